@@ -1,0 +1,451 @@
+"""Configuration schema: one dataclass per Hydra group, registered in the ConfigStore.
+
+The YAML files in ``conf/`` extend these schemas. ``validate(cfg)`` checks every value at
+start-up and raises :class:`ConfigError` naming the key, before any work is done.
+Each section's ``check()`` returns ``[(key, message), ...]`` for its own fields.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from typing import Any, List, Optional
+
+STAGES = ["pipeline", "meshes", "analyze", "label", "scenes", "preview", "train", "eval", "verify", "export"]
+GROUPS = ["stage", "objects", "gripper", "volume", "camera", "executor"]
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid. The message names the key."""
+
+
+def _pos(v, key, out, allow_zero=False):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)) or v < 0 or (v == 0 and not allow_zero):
+        out.append((key, f"must be {'>= 0' if allow_zero else '> 0'}, got {v!r}"))
+
+
+def _range(lo_hi, key, out, lo=-math.inf, hi=math.inf):
+    if len(lo_hi) != 2 or not (lo <= lo_hi[0] <= lo_hi[1] <= hi):
+        out.append((key, f"must be [min, max] with {lo} <= min <= max <= {hi}, got {list(lo_hi)!r}"))
+
+
+@dataclass
+class StageConfig:
+    name: str = "pipeline"
+    # stages the pipeline runs, in order (only used by stage=pipeline)
+    steps: List[str] = field(default_factory=lambda: ["meshes", "analyze", "label", "scenes"])
+
+    def check(self):
+        out = []
+        if self.name not in STAGES:
+            out.append(("stage", f"unknown stage {self.name!r}; choose one of {STAGES}"))
+        for s in self.steps:
+            if s not in STAGES or s == "pipeline":
+                out.append(("stage.steps", f"unknown step {s!r}"))
+        return out
+
+
+@dataclass
+class ObjectsConfig:
+    name: str = "demo"                     # set name: out/meshes/<name>
+    kind: str = "primitive"                # primitive | procedural | folder
+    count: int = 8
+    path: Optional[str] = None             # folder kind: where the user's meshes are
+    scale: float = 1.0                     # folder kind: factor applied to every mesh
+    target_size_m: Optional[float] = None  # folder kind: rescale so the largest extent is this
+    density_kg_m3: float = 400.0
+    min_size_m: float = 0.01               # reject meshes smaller than this (largest extent)
+    max_size_m: float = 0.5                # and larger than this
+    target_edge_m: float = 0.004           # vertex density for contact sampling
+    coacd_threshold: float = 0.08          # CoACD concavity threshold (lower = more hulls)
+    coacd_max_hulls: int = 16
+    coacd_mcts_iterations: int = 60
+    cache_dir: Optional[str] = None        # CoACD cache; default <out>/cache/coacd
+
+    def check(self):
+        out = []
+        if self.kind not in ("primitive", "procedural", "folder"):
+            out.append(("objects.kind", f"unknown kind {self.kind!r}; choose primitive, procedural or folder"))
+        if self.count < 1:
+            out.append(("objects.count", f"must be >= 1, got {self.count}"))
+        if self.kind == "folder" and not self.path:
+            out.append(("objects.path", "objects=folder needs objects.path=DIR"))
+        _pos(self.scale, "objects.scale", out)
+        if self.target_size_m is not None:
+            _pos(self.target_size_m, "objects.target_size_m", out)
+        _pos(self.density_kg_m3, "objects.density_kg_m3", out)
+        _pos(self.min_size_m, "objects.min_size_m", out)
+        if self.max_size_m <= self.min_size_m:
+            out.append(("objects.max_size_m", f"must exceed objects.min_size_m ({self.min_size_m}), got {self.max_size_m}"))
+        _pos(self.target_edge_m, "objects.target_edge_m", out)
+        _pos(self.coacd_threshold, "objects.coacd_threshold", out)
+        if self.coacd_max_hulls < 1:
+            out.append(("objects.coacd_max_hulls", f"must be >= 1, got {self.coacd_max_hulls}"))
+        if self.coacd_mcts_iterations < 1:
+            out.append(("objects.coacd_mcts_iterations", f"must be >= 1, got {self.coacd_mcts_iterations}"))
+        return out
+
+
+@dataclass
+class GripperConfig:
+    name: str = "franka"
+    max_opening_m: float = 0.08
+    finger_travel_m: float = 0.04
+    finger_base_z_m: float = 0.0584
+    fingertip_depth_m: float = 0.1034
+    clearance_m: float = 0.005        # fingers open to width + 2 * clearance (capped at max)
+    grip_force_n: float = 70.0        # total closing force of both fingers
+
+    def check(self):
+        out = []
+        if self.name != "franka":
+            out.append(("gripper.name", f"unknown gripper {self.name!r}; available: ['franka']"))
+        _pos(self.max_opening_m, "gripper.max_opening_m", out)
+        _pos(self.finger_travel_m, "gripper.finger_travel_m", out)
+        _pos(self.fingertip_depth_m, "gripper.fingertip_depth_m", out)
+        _pos(self.clearance_m, "gripper.clearance_m", out, allow_zero=True)
+        _pos(self.grip_force_n, "gripper.grip_force_n", out)
+        return out
+
+    def model(self):
+        from datagen.gripper import get_gripper
+
+        return get_gripper(self.name, max_opening_m=self.max_opening_m, finger_travel_m=self.finger_travel_m,
+                           finger_base_z_m=self.finger_base_z_m, fingertip_depth_m=self.fingertip_depth_m)
+
+
+@dataclass
+class VolumeConfig:
+    name: str = "default"
+    size_m: List[float] = field(default_factory=lambda: [0.384, 0.384, 0.288])  # x, y, z above the tray floor
+    voxel_size_m: float = 0.006
+    truncation_m: float = 0.012
+    keep_after: List[int] = field(default_factory=lambda: [6, 11, 15, 20])     # frames fused per kept volume
+    device: str = "auto"                 # auto | cpu | cuda
+
+    @property
+    def shape(self) -> tuple:
+        return tuple(int(round(s / self.voxel_size_m)) for s in self.size_m)
+
+    def check(self):
+        out = []
+        if len(self.size_m) != 3:
+            out.append(("volume.size_m", f"must have 3 values, got {list(self.size_m)!r}"))
+        for i, s in enumerate(self.size_m):
+            _pos(s, f"volume.size_m[{i}]", out)
+        _pos(self.voxel_size_m, "volume.voxel_size_m", out)
+        _pos(self.truncation_m, "volume.truncation_m", out)
+        if not self.keep_after or any(k < 1 for k in self.keep_after) or list(self.keep_after) != sorted(set(self.keep_after)):
+            out.append(("volume.keep_after", f"must be increasing frame counts >= 1, got {list(self.keep_after)!r}"))
+        if self.device not in ("auto", "cpu", "cuda"):
+            out.append(("volume.device", f"must be auto, cpu or cuda, got {self.device!r}"))
+        return out
+
+
+@dataclass
+class CameraConfig:
+    name: str = "default"
+    width: int = 640
+    height: int = 480
+    fov_y_deg: float = 42.0
+    near_m: float = 0.1
+    far_m: float = 2.0
+    frames: int = 20
+    first_height_m: float = 0.67
+    radius_m: List[float] = field(default_factory=lambda: [0.5, 0.7])
+    polar_deg: List[float] = field(default_factory=lambda: [0.0, 45.0])
+    noise: bool = True                   # Kinect-style axial/lateral noise and dropout
+    noise_axial_m: float = 0.0012        # at 1 m; grows quadratically with depth
+    noise_lateral_px: float = 0.5
+    dropout: float = 0.01
+
+    def check(self):
+        out = []
+        if self.width < 1:
+            out.append(("camera.width", f"must be >= 1, got {self.width}"))
+        if self.height < 1:
+            out.append(("camera.height", f"must be >= 1, got {self.height}"))
+        if not (0 < self.fov_y_deg < 180):
+            out.append(("camera.fov_y_deg", f"must be in (0, 180), got {self.fov_y_deg}"))
+        _pos(self.near_m, "camera.near_m", out)
+        if self.far_m <= self.near_m:
+            out.append(("camera.far_m", f"must exceed camera.near_m, got {self.far_m}"))
+        if self.frames < 1:
+            out.append(("camera.frames", f"must be >= 1, got {self.frames}"))
+        _range(self.radius_m, "camera.radius_m", out, lo=1e-3)
+        _range(self.polar_deg, "camera.polar_deg", out, lo=0.0, hi=90.0)
+        _pos(self.noise_axial_m, "camera.noise_axial_m", out, allow_zero=True)
+        _pos(self.noise_lateral_px, "camera.noise_lateral_px", out, allow_zero=True)
+        if not (0 <= self.dropout < 1):
+            out.append(("camera.dropout", f"must be in [0, 1), got {self.dropout}"))
+        return out
+
+
+@dataclass
+class ExecutorConfig:
+    name: str = "process"                # serial | process | ray
+    workers: int = 0                     # 0: one per CPU core
+    address: Optional[str] = None        # ray: cluster address; default RAY_ADDRESS or a local instance
+    max_in_flight: int = 0               # 0: 2 x workers
+    retries: int = 2                     # re-runs of a unit whose worker died or that raised
+    num_cpus_per_unit: float = 1.0
+    memory_per_unit_mb: int = 0          # ray: memory resource per unit (0: unset)
+
+    def check(self):
+        out = []
+        if self.name not in ("serial", "process", "ray"):
+            out.append(("executor", f"unknown executor {self.name!r}; choose serial, process or ray"))
+        if self.workers < 0:
+            out.append(("executor.workers", f"must be >= 0, got {self.workers}"))
+        if self.max_in_flight < 0:
+            out.append(("executor.max_in_flight", f"must be >= 0, got {self.max_in_flight}"))
+        if self.retries < 0:
+            out.append(("executor.retries", f"must be >= 0, got {self.retries}"))
+        _pos(self.num_cpus_per_unit, "executor.num_cpus_per_unit", out)
+        return out
+
+
+@dataclass
+class AnalyzeConfig:
+    contacts: int = 2000                 # surface contacts sampled per object
+    sampling: str = "area"               # area | vertices
+    min_width_m: float = 0.002
+    antipodal_threshold: float = 0.93    # s >= threshold passes analytically
+    approach_angles: int = 64            # over 2 pi about the grasp axis
+    batch_poses: int = 4096              # poses per FCL query round
+
+    def check(self):
+        out = []
+        if self.contacts < 1:
+            out.append(("analyze.contacts", f"must be >= 1, got {self.contacts}"))
+        if self.sampling not in ("area", "vertices"):
+            out.append(("analyze.sampling", f"must be area or vertices, got {self.sampling!r}"))
+        _pos(self.min_width_m, "analyze.min_width_m", out, allow_zero=True)
+        if not (0 < self.antipodal_threshold <= 1):
+            out.append(("analyze.antipodal_threshold", f"must be in (0, 1], got {self.antipodal_threshold}"))
+        if self.approach_angles < 1:
+            out.append(("analyze.approach_angles", f"must be >= 1, got {self.approach_angles}"))
+        if self.batch_poses < 1:
+            out.append(("analyze.batch_poses", f"must be >= 1, got {self.batch_poses}"))
+        return out
+
+
+@dataclass
+class LabelConfig:
+    pairs_per_object: int = 64           # analytic passes drawn per object (spread over the surface)
+    angles_per_pair: int = 4             # collision-free approach angles tried per pair
+    trials: int = 4                      # K perturbed trials per (pair, angle)
+    quality_threshold: float = 0.5       # label = success fraction >= threshold
+    timestep_s: float = 0.002
+    approach_m: float = 0.05
+    approach_s: float = 0.25
+    close_s: float = 0.5
+    lift_m: float = 0.10
+    lift_s: float = 0.4
+    shake_s: float = 0.5
+    shake_amplitude_m: float = 0.02
+    shake_amplitude_deg: float = 10.0
+    shake_hz: float = 2.0
+    jitter_m: float = 0.003
+    jitter_deg: float = 3.0
+    friction_range: List[float] = field(default_factory=lambda: [0.6, 1.0])
+    mass_scale_range: List[float] = field(default_factory=lambda: [0.8, 1.2])
+    min_finger_gap_m: float = 0.002      # fingers closed further than this: object lost
+    max_slip_m: float = 0.02             # object displacement relative to the hand at the end
+    threads: int = 1                     # MjData threads per unit
+
+    def check(self):
+        out = []
+        for k in ("pairs_per_object", "angles_per_pair", "trials", "threads"):
+            if getattr(self, k) < 1:
+                out.append((f"label.{k}", f"must be >= 1, got {getattr(self, k)}"))
+        if not (0 <= self.quality_threshold <= 1):
+            out.append(("label.quality_threshold", f"must be in [0, 1], got {self.quality_threshold}"))
+        for k in ("timestep_s", "close_s", "lift_s", "approach_s"):
+            _pos(getattr(self, k), f"label.{k}", out)
+        for k in ("approach_m", "lift_m", "shake_s", "shake_amplitude_m", "shake_amplitude_deg", "shake_hz",
+                  "jitter_m", "jitter_deg", "min_finger_gap_m", "max_slip_m"):
+            _pos(getattr(self, k), f"label.{k}", out, allow_zero=True)
+        _range(self.friction_range, "label.friction_range", out, lo=0.0)
+        _range(self.mass_scale_range, "label.mass_scale_range", out, lo=1e-3)
+        return out
+
+
+@dataclass
+class ScenesConfig:
+    num_scenes: int = 4
+    scenes_per_shard: int = 2
+    object_counts: List[int] = field(default_factory=lambda: [5, 10, 15, 20])
+    drop_height_m: List[float] = field(default_factory=lambda: [0.37, 0.40])
+    settle_s: float = 1.5
+    tray_size_m: List[float] = field(default_factory=lambda: [0.384, 0.384])
+    store_depth: bool = False
+    observed_tsdf_max: float = 0.5       # |tsdf| (truncation units) at both contacts to call them observed
+    repaired_per_object: int = 8         # re-paired negatives per object and scene
+
+    def check(self):
+        out = []
+        if self.num_scenes < 1:
+            out.append(("scenes.num_scenes", f"must be >= 1, got {self.num_scenes}"))
+        if self.scenes_per_shard < 1:
+            out.append(("scenes.scenes_per_shard", f"must be >= 1, got {self.scenes_per_shard}"))
+        if not self.object_counts or any(c < 1 for c in self.object_counts):
+            out.append(("scenes.object_counts", f"must be counts >= 1, got {list(self.object_counts)!r}"))
+        _range(self.drop_height_m, "scenes.drop_height_m", out, lo=0.0)
+        _pos(self.settle_s, "scenes.settle_s", out)
+        if not (0 < self.observed_tsdf_max <= 1):
+            out.append(("scenes.observed_tsdf_max", f"must be in (0, 1], got {self.observed_tsdf_max}"))
+        return out
+
+
+@dataclass
+class TrainConfig:
+    name: str = "cpn"
+    epochs: int = 20
+    batch_volumes: int = 2
+    pairs_per_volume: int = 512
+    positive_fraction: float = 0.5
+    lr: float = 5e-4
+    weight_decay: float = 0.0
+    channels: List[int] = field(default_factory=lambda: [16, 32, 64, 128, 256])
+    val_fraction: float = 0.2
+    class_weighted: bool = False
+    augment: bool = True
+    num_workers: int = 2
+    device: str = "auto"
+    amp: bool = True
+    checkpoint_every: int = 1
+    resume: bool = True
+
+    def check(self):
+        out = []
+        for k in ("epochs", "batch_volumes", "pairs_per_volume", "checkpoint_every"):
+            if getattr(self, k) < 1:
+                out.append((f"train.{k}", f"must be >= 1, got {getattr(self, k)}"))
+        if not (0 < self.positive_fraction < 1):
+            out.append(("train.positive_fraction", f"must be in (0, 1), got {self.positive_fraction}"))
+        _pos(self.lr, "train.lr", out)
+        if not (0 <= self.val_fraction < 1):
+            out.append(("train.val_fraction", f"must be in [0, 1), got {self.val_fraction}"))
+        if not self.channels or any(c < 1 for c in self.channels):
+            out.append(("train.channels", f"must be positive widths, got {list(self.channels)!r}"))
+        if self.num_workers < 0:
+            out.append(("train.num_workers", f"must be >= 0, got {self.num_workers}"))
+        return out
+
+
+@dataclass
+class EvalConfig:
+    name: str = "default"
+    checkpoint: Optional[str] = None     # default: the shipped checkpoint
+    rounds: int = 2                      # rounds per clutter level
+    object_counts: List[int] = field(default_factory=lambda: [5])
+    methods: List[str] = field(default_factory=lambda: ["cpn", "antipodal", "normal"])
+    top_fraction: float = 0.003
+    approach_angles: int = 32            # over pi
+    cluster_radius_m: float = 0.02
+    width_margin_m: float = 0.01
+    max_failures: int = 3
+    single_shot: bool = True
+
+    def check(self):
+        out = []
+        if self.rounds < 1:
+            out.append(("eval.rounds", f"must be >= 1, got {self.rounds}"))
+        if not self.object_counts or any(c < 1 for c in self.object_counts):
+            out.append(("eval.object_counts", f"must be counts >= 1, got {list(self.object_counts)!r}"))
+        if not (0 < self.top_fraction <= 1):
+            out.append(("eval.top_fraction", f"must be in (0, 1], got {self.top_fraction}"))
+        if self.approach_angles < 1:
+            out.append(("eval.approach_angles", f"must be >= 1, got {self.approach_angles}"))
+        _pos(self.cluster_radius_m, "eval.cluster_radius_m", out)
+        return out
+
+
+@dataclass
+class Config:
+    stage: StageConfig = field(default_factory=StageConfig)
+    objects: ObjectsConfig = field(default_factory=ObjectsConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+    volume: VolumeConfig = field(default_factory=VolumeConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    analyze: AnalyzeConfig = field(default_factory=AnalyzeConfig)
+    label: LabelConfig = field(default_factory=LabelConfig)
+    scenes: ScenesConfig = field(default_factory=ScenesConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    out: str = "outputs"                 # output root
+    seed: int = 0                        # global seed; every unit derives its own from it
+    data: Optional[str] = None           # train/verify/export: a scenes or labels folder
+    format: str = "acronym"              # export format
+    progress: bool = True                # progress bars
+
+    def check(self):
+        out = []
+        if self.seed < 0:
+            out.append(("seed", f"must be >= 0, got {self.seed}"))
+        if not self.out:
+            out.append(("out", "must be a folder path"))
+        if self.format not in ("acronym",):
+            out.append(("format", f"unknown export format {self.format!r}; available: ['acronym']"))
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if is_dataclass(v):
+                out.extend(v.check())
+        return out
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Config":
+        kwargs = {}
+        for f in fields(cls):
+            if f.name not in d:
+                continue
+            v = d[f.name]
+            sub = f.default_factory() if f.default_factory is not MISSING else None
+            if is_dataclass(sub) and isinstance(v, dict):
+                kwargs[f.name] = type(sub)(**v)
+            else:
+                kwargs[f.name] = v
+        return cls(**kwargs)
+
+    def hash(self) -> str:
+        """Short stable hash of the resolved config (stored in every HDF5 file)."""
+        return config_hash(self.to_dict())
+
+
+def config_hash(d: dict) -> str:
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def validate(cfg: Config) -> Config:
+    problems = cfg.check()
+    if problems:
+        key, msg = problems[0]
+        more = f" (and {len(problems) - 1} more problem(s))" if len(problems) > 1 else ""
+        raise ConfigError(f"{key}: {msg}{more}")
+    return cfg
+
+
+SCHEMAS = {
+    "stage": StageConfig,
+    "objects": ObjectsConfig,
+    "gripper": GripperConfig,
+    "volume": VolumeConfig,
+    "camera": CameraConfig,
+    "executor": ExecutorConfig,
+}
+
+
+def register_configs() -> None:
+    """Register the schemas in Hydra's ConfigStore (idempotent)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(name="config_schema", node=Config)
+    for group, schema in SCHEMAS.items():
+        cs.store(group=group, name="schema", node=schema)

@@ -1,0 +1,189 @@
+"""Executors: run work units serially, in local processes, or on Ray. Units never know which.
+
+Every executor yields one result dict per unit as units finish (see
+:func:`datagen.units.execute_unit`), keeps a bounded number of units in flight, and re-runs a
+unit whose worker died or that raised, up to ``executor.retries`` times.
+"""
+from __future__ import annotations
+
+import os
+from collections import deque
+from typing import Iterator
+
+from datagen.units import Unit, execute_unit
+
+
+def cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+class Executor:
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.workers = cfg.workers or cpu_count()
+        self.max_in_flight = cfg.max_in_flight or 2 * self.workers
+        self.retries = cfg.retries
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        pass
+
+    def run(self, fn_ref: str, units: list[Unit], cfg_dict: dict, stage: str) -> Iterator[dict]:
+        raise NotImplementedError
+
+    def _final(self, result: dict, attempt: int) -> bool:
+        """Whether a result is final (else the unit is run again)."""
+        return result["status"] != "failed" or attempt > self.retries
+
+
+class SerialExecutor(Executor):
+    """In this process, one unit after another (for debugging: breakpoints work)."""
+
+    def run(self, fn_ref, units, cfg_dict, stage):
+        for u in units:
+            attempt = 1
+            while True:
+                r = execute_unit(fn_ref, u, cfg_dict, stage)
+                r["attempt"] = attempt
+                if self._final(r, attempt):
+                    yield r
+                    break
+                attempt += 1
+
+
+def _worker_init() -> None:
+    import datagen  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
+
+    # One core per worker: the executor does the parallelism.
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+class ProcessExecutor(Executor):
+    """Local worker processes (spawned, so MuJoCo/EGL/torch state is never forked)."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self._pool = None
+
+    def _new_pool(self):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
+                                   initializer=_worker_init)
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def run(self, fn_ref, units, cfg_dict, stage):
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        queue = deque((u, 1) for u in units)
+        in_flight = {}
+        self._pool = self._pool or self._new_pool()
+        while queue or in_flight:
+            while queue and len(in_flight) < self.max_in_flight:
+                u, attempt = queue.popleft()
+                in_flight[self._pool.submit(execute_unit, fn_ref, u, cfg_dict, stage)] = (u, attempt)
+            done, _ = wait(list(in_flight), return_when=FIRST_COMPLETED)
+            broken = False
+            for fut in done:
+                u, attempt = in_flight.pop(fut)
+                try:
+                    r = fut.result()
+                except BrokenProcessPool as e:
+                    broken = True
+                    r = {"unit": u.id, "status": "failed", "seed": None, "seconds": 0.0, "counts": {},
+                         "error": f"WorkerDied: the worker process running this unit exited ({e})"}
+                except Exception as e:  # noqa: BLE001 - e.g. a result that cannot be pickled
+                    r = {"unit": u.id, "status": "failed", "seed": None, "seconds": 0.0, "counts": {},
+                         "error": f"{type(e).__name__}: {e}"}
+                r["attempt"] = attempt
+                if self._final(r, attempt):
+                    yield r
+                else:
+                    queue.append((u, attempt + 1))
+            if broken:
+                # Every unit still in the dead pool is lost: re-queue it (without counting an
+                # attempt against the units that were only waiting) and start a fresh pool.
+                for fut, (u, attempt) in list(in_flight.items()):
+                    queue.appendleft((u, attempt))
+                in_flight.clear()
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = self._new_pool()
+
+
+class RayExecutor(Executor):
+    """Ray tasks, one per unit: a local instance, or the cluster of ``executor.address`` /
+    ``RAY_ADDRESS`` (as set by ``ray job submit``)."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        import ray
+
+        self._ray = ray
+        self._started = False
+        if not ray.is_initialized():
+            address = cfg.address or os.environ.get("RAY_ADDRESS")
+            kwargs = dict(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
+                          configure_logging=False)
+            if address:
+                ray.init(address=address, **kwargs)
+            else:
+                ray.init(num_cpus=self.workers, **kwargs)
+            self._started = True
+        if not cfg.workers:
+            self.workers = max(1, int(ray.cluster_resources().get("CPU", 1) // cfg.num_cpus_per_unit))
+            self.max_in_flight = cfg.max_in_flight or 2 * self.workers
+
+    def close(self):
+        if self._started:
+            self._ray.shutdown()
+
+    def run(self, fn_ref, units, cfg_dict, stage):
+        ray = self._ray
+        options = {"num_cpus": self.cfg.num_cpus_per_unit, "max_retries": self.retries,
+                   "runtime_env": {"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+                                                "OMP_NUM_THREADS": "1"}}}
+        if self.cfg.memory_per_unit_mb:
+            options["memory"] = self.cfg.memory_per_unit_mb * 1024 * 1024
+        remote = ray.remote(execute_unit).options(**options)
+        cfg_ref = ray.put(cfg_dict)
+        queue = deque((u, 1) for u in units)
+        in_flight = {}
+        while queue or in_flight:
+            while queue and len(in_flight) < self.max_in_flight:
+                u, attempt = queue.popleft()
+                in_flight[remote.remote(fn_ref, u, cfg_ref, stage)] = (u, attempt)
+            done, _ = ray.wait(list(in_flight), num_returns=1)
+            for ref in done:
+                u, attempt = in_flight.pop(ref)
+                try:
+                    r = ray.get(ref)
+                except Exception as e:  # noqa: BLE001 - worker died past Ray's own retries
+                    r = {"unit": u.id, "status": "failed", "seed": None, "seconds": 0.0, "counts": {},
+                         "error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+                r["attempt"] = attempt
+                if self._final(r, attempt):
+                    yield r
+                else:
+                    queue.append((u, attempt + 1))
+
+
+def make_executor(cfg) -> Executor:
+    kinds = {"serial": SerialExecutor, "process": ProcessExecutor, "ray": RayExecutor}
+    if cfg.name not in kinds:
+        raise ValueError(f"executor: unknown executor {cfg.name!r}; choose one of {sorted(kinds)}")
+    return kinds[cfg.name](cfg)

@@ -1,0 +1,25 @@
+"""Where each stage reads and writes, from the output root and the object set name."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def stage_dir(cfg, stage: str, name: str | None = None) -> Path:
+    """<out>/<stage>/<set or run name>."""
+    return Path(cfg.out) / stage / (name or cfg.objects.name)
+
+
+def meshes_dir(cfg) -> Path:
+    return stage_dir(cfg, "meshes")
+
+
+def analysis_dir(cfg) -> Path:
+    return stage_dir(cfg, "analysis")
+
+
+def labels_dir(cfg) -> Path:
+    return stage_dir(cfg, "labels")
+
+
+def scenes_dir(cfg) -> Path:
+    return stage_dir(cfg, "scenes")

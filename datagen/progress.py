@@ -1,0 +1,12 @@
+"""Progress bars (tqdm) that stay quiet when disabled or when output is not a terminal in CI."""
+from __future__ import annotations
+
+import os
+import sys
+
+
+def progress(total: int | None = None, desc: str = "", enabled: bool = True, unit: str = "unit"):
+    from tqdm.auto import tqdm
+
+    disable = not enabled or (os.environ.get("CI") == "true" and not sys.stderr.isatty())
+    return tqdm(total=total, desc=desc, unit=unit, disable=disable, dynamic_ncols=True, leave=True)

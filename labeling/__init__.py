@@ -1,0 +1,1 @@
+"""Per-mesh antipodal analysis (ray casting + FCL) and physical validation (MuJoCo)."""

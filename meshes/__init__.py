@@ -1,0 +1,1 @@
+"""Object sets: generators, importer, normalisation, convex decomposition, catalog."""

@@ -1,0 +1,28 @@
+"""Module-level unit functions for the executor tests (workers import them by name)."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from datagen.units import SkipUnit, atomic_output
+
+
+def write_random(unit, cfg, rng):
+    """Writes a few random numbers; fails on demand (payload) to test retries and resume."""
+    marker = unit.payload.get("fail_marker")
+    if marker and not Path(marker).exists():
+        raise RuntimeError(f"planned failure of {unit.id}")
+    if unit.payload.get("always_fail"):
+        raise RuntimeError(f"unit {unit.id} always fails")
+    if unit.payload.get("bad_input"):
+        raise SkipUnit(f"bad input in {unit.id}")
+    if unit.payload.get("kill_marker"):
+        marker = Path(unit.payload["kill_marker"])
+        if not marker.exists():
+            marker.write_text("killed once")
+            os._exit(17)  # the worker process dies mid-unit
+    values = rng.random(4).tolist()
+    with atomic_output(unit.output) as tmp:
+        Path(tmp).write_text(json.dumps({"id": unit.id, "values": values}))
+    return {"numbers": len(values)}

@@ -1,0 +1,1 @@
+"""CPN model, shard dataset, trainer, TSDF grasp detector and closed-loop evaluation."""
