@@ -1,0 +1,206 @@
+"""The skeleton every stage stands on: CLI, config validation, seeds, atomic outputs, manifests,
+resume, and the executors (serial, process, ray) giving the same results."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagen.__main__ import compose, main, UsageError
+from datagen.config import Config, ConfigError, validate
+from datagen.units import Manifest, Unit, atomic_output, run_stage, unit_rng, unit_seed
+from tests.unit_fns import write_random
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cfg(executor="serial", **kw) -> Config:
+    cfg = Config()
+    cfg.executor.name = executor
+    cfg.executor.workers = 2
+    cfg.progress = False
+    for k, v in kw.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+# ----------------------------------------------------------------------------- CLI and config
+def test_help_lists_stages_and_groups():
+    out = subprocess.run([sys.executable, "-m", "datagen", "--help"], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0
+    for stage in ("meshes", "analyze", "label", "scenes", "train", "eval"):
+        assert f"  {stage} " in out.stdout
+    for group in ("objects", "gripper", "volume", "camera", "executor"):
+        assert f"  {group} " in out.stdout
+    assert "primitive" in out.stdout and "paper" in out.stdout
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("stage=nosuchstage", "stage"),
+        ("objects.count=-3", "objects.count"),
+        ("volume.voxel_size_m=0", "volume.voxel_size_m"),
+        ("gripper.max_opening_m=0", "gripper.max_opening_m"),
+        ("camera.frames=abc", "camera.frames"),
+        ("executor=nosuch", "executor"),
+        ("not_a_key=1", "not_a_key"),
+        ("volume.keep_after=[6,3]", "volume.keep_after"),
+    ],
+)
+def test_bad_values_fail_with_one_line_naming_the_key(override, key, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "datagen", override, f"out={tmp_path}"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    lines = [l for l in proc.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith(f"error: {key}")
+    assert not any(tmp_path.iterdir()), "nothing may be written before the config is valid"
+
+
+def test_compose_defaults_and_overrides():
+    cfg = compose([])
+    assert cfg.stage.name == "pipeline" and cfg.objects.name == "demo" and cfg.executor.name == "process"
+    cfg = compose(["stage=label", "objects=primitive", "executor=ray", "volume=paper", "out=/x/y", "seed=7"])
+    assert (cfg.stage.name, cfg.objects.kind, cfg.objects.count) == ("label", "primitive", 200)
+    assert cfg.volume.shape == (128, 128, 96)
+    assert cfg.executor.name == "ray" and cfg.out == "/x/y" and cfg.seed == 7
+    assert compose(["volume=default"]).volume.shape == (64, 64, 48)
+
+
+def test_validate_collects_problems_and_names_first():
+    cfg = Config()
+    cfg.objects.count = 0
+    cfg.analyze.approach_angles = 0
+    with pytest.raises(ConfigError, match=r"^objects.count: .* \(and 1 more problem"):
+        validate(cfg)
+
+
+def test_folder_objects_need_a_path():
+    with pytest.raises(UsageError, match="objects.path"):
+        compose(["objects=folder"])
+
+
+def test_config_round_trip_and_hash_stable():
+    cfg = compose(["objects=primitive", "seed=3"])
+    again = Config.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert again == cfg and again.hash() == cfg.hash()
+    other = compose(["objects=primitive", "seed=4"])
+    assert other.hash() != cfg.hash()
+
+
+# ----------------------------------------------------------------------------- seeds
+def test_unit_seeds_depend_only_on_seed_stage_and_id():
+    a = unit_seed(0, "label", "obj-1")
+    assert a == unit_seed(0, "label", "obj-1")
+    assert len({a, unit_seed(1, "label", "obj-1"), unit_seed(0, "scenes", "obj-1"), unit_seed(0, "label", "obj-2")}) == 4
+    x = unit_rng(5, "s", "u").random(8)
+    np.testing.assert_array_equal(x, unit_rng(5, "s", "u").random(8))
+
+
+# ----------------------------------------------------------------------------- atomic outputs
+def test_atomic_output_leaves_nothing_on_failure(tmp_path):
+    final = tmp_path / "out.txt"
+    final.write_text("old and complete")
+    with pytest.raises(RuntimeError):
+        with atomic_output(final) as tmp:
+            Path(tmp).write_text("half")
+            raise RuntimeError("crash mid-write")
+    assert final.read_text() == "old and complete"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]
+
+
+def test_atomic_output_folder(tmp_path):
+    final = tmp_path / "obj"
+    with atomic_output(final) as tmp:
+        Path(tmp).mkdir()
+        (Path(tmp) / "a.json").write_text("{}")
+        assert not final.exists()
+    assert (final / "a.json").is_file()
+
+
+# ----------------------------------------------------------------------------- run_stage
+def _units(d: Path, n=5, **payload):
+    return [Unit(id=f"u{i}", output=str(d / f"u{i}.json"), payload=dict(payload)) for i in range(n)]
+
+
+def _values(d: Path, n=5):
+    return [json.loads((d / f"u{i}.json").read_text())["values"] for i in range(n)]
+
+
+def test_resume_after_a_unit_raises(tmp_path):
+    marker = tmp_path / "allow"
+    units = _units(tmp_path, 4)
+    units[2] = Unit(id="u2", output=str(tmp_path / "u2.json"), payload={"fail_marker": str(marker)})
+    cfg = _cfg("serial")
+    cfg.executor.retries = 1
+    s = run_stage("t", cfg, units, write_random, tmp_path)
+    assert (s.ok, s.failed) == (3, 1) and not s.success
+    assert "planned failure" in s.failures[0][1]
+    assert not (tmp_path / "u2.json").exists()
+    rows = Manifest(tmp_path / "manifest.jsonl").read()
+    assert [r["attempt"] for r in rows if r["unit"] == "u2"] == [2]
+    marker.write_text("ok now")
+    s2 = run_stage("t", cfg, units, write_random, tmp_path)
+    assert (s2.ok, s2.done_before, s2.failed) == (1, 3, 0)
+    # The resumed unit gets the same seed as it would have in the first run.
+    ref = tmp_path / "ref"
+    run_stage("t", cfg, _units(ref, 4), write_random, ref)
+    assert _values(tmp_path, 4) == _values(ref, 4)
+    assert json.loads((tmp_path / "config.json").read_text())["config_hash"] == cfg.hash()
+
+
+def test_skip_unit_is_recorded_not_failed(tmp_path):
+    units = _units(tmp_path, 2) + [Unit(id="bad", output=str(tmp_path / "bad.json"), payload={"bad_input": True})]
+    s = run_stage("t", _cfg("serial"), units, write_random, tmp_path)
+    assert (s.ok, s.skipped, s.failed) == (2, 1, 0) and s.success
+    rows = {r["unit"]: r for r in Manifest(tmp_path / "manifest.jsonl").read()}
+    assert rows["bad"]["status"] == "skipped" and "bad input in bad" in rows["bad"]["error"]
+    assert rows["u0"]["status"] == "ok" and rows["u0"]["seed"] == unit_seed(0, "t", "u0")
+
+
+def test_unit_that_keeps_failing_is_recorded_after_bounded_retries(tmp_path):
+    units = _units(tmp_path, 2) + [Unit(id="doomed", output=str(tmp_path / "d.json"), payload={"always_fail": True})]
+    cfg = _cfg("process")
+    cfg.executor.retries = 2
+    s = run_stage("t", cfg, units, write_random, tmp_path)
+    assert (s.ok, s.failed) == (2, 1)
+    rows = [r for r in Manifest(tmp_path / "manifest.jsonl").read() if r["unit"] == "doomed"]
+    assert len(rows) == 1 and rows[0]["attempt"] == 3 and "always fails" in rows[0]["error"]
+
+
+def test_process_worker_killed_mid_unit_is_retried(tmp_path):
+    units = _units(tmp_path, 4)
+    units[1] = Unit(id="u1", output=str(tmp_path / "u1.json"), payload={"kill_marker": str(tmp_path / "killed")})
+    s = run_stage("t", _cfg("process"), units, write_random, tmp_path)
+    assert (tmp_path / "killed").exists(), "the worker should have died once"
+    assert (s.ok, s.failed) == (4, 0)
+    assert _values(tmp_path, 4) == _values_ref(tmp_path / "ref", 4)
+
+
+def _values_ref(d, n):
+    run_stage("t", _cfg("serial"), _units(d, n), write_random, d)
+    return _values(d, n)
+
+
+@pytest.mark.parametrize("executor", ["process", "ray"])
+def test_executors_give_the_serial_results(executor, tmp_path):
+    ref = _values_ref(tmp_path / "serial", 6)
+    d = tmp_path / executor
+    s = run_stage("t", _cfg(executor), _units(d, 6), write_random, d)
+    assert (s.ok, s.failed) == (6, 0) and s.counts == {"numbers": 24}
+    assert _values(d, 6) == ref
+
+
+def test_main_runs_a_stage_and_reports_missing_inputs(tmp_path, capsys):
+    # stage=analyze without an object set: one clear error line, exit 1, no traceback.
+    rc = main(["stage=analyze", f"out={tmp_path}", "executor=serial", "progress=false"])
+    err = capsys.readouterr().err
+    if rc == 2 and "not implemented" in err:
+        pytest.skip("analyze stage not present")
+    assert rc == 1
+    assert "stage=meshes" in err and "Traceback" not in err
