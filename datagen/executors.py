@@ -154,9 +154,18 @@ class RayExecutor(Executor):
 
     def run(self, fn_ref, units, cfg_dict, stage):
         ray = self._ray
+        # Workers import unit functions by module name: give them the driver's import roots
+        # (on a multi-node cluster the code reaches the nodes through `ray job submit
+        # --working-dir .` or the project's image; these paths are then simply absent).
+        from pathlib import Path
+
+        roots = [os.getcwd(), str(Path(__file__).resolve().parents[1])]
+        if os.environ.get("PYTHONPATH"):
+            roots.append(os.environ["PYTHONPATH"])
+        env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1",
+               "PYTHONPATH": os.pathsep.join(dict.fromkeys(roots))}
         options = {"num_cpus": self.cfg.num_cpus_per_unit, "max_retries": self.retries,
-                   "runtime_env": {"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-                                                "OMP_NUM_THREADS": "1"}}}
+                   "runtime_env": {"env_vars": env}}
         if self.cfg.memory_per_unit_mb:
             options["memory"] = self.cfg.memory_per_unit_mb * 1024 * 1024
         remote = ray.remote(execute_unit).options(**options)

@@ -26,3 +26,11 @@ def write_random(unit, cfg, rng):
     with atomic_output(unit.output) as tmp:
         Path(tmp).write_text(json.dumps({"id": unit.id, "values": values}))
     return {"numbers": len(values)}
+
+
+def slow_write(unit, cfg, rng):
+    """Sleeps a little, then writes: for interrupt/resume tests."""
+    import time
+
+    time.sleep(float(unit.payload.get("sleep", 0.3)))
+    return write_random(unit, cfg, rng)

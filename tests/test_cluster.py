@@ -1,0 +1,140 @@
+"""Scale-out against a real Ray head started on 127.0.0.1 (`ray start --head`), and faults:
+a worker killed mid-unit, a driver interrupted with Ctrl-C and restarted."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from datagen.config import Config
+from datagen.units import Manifest, Unit, run_stage
+from tests.unit_fns import write_random
+
+ROOT = Path(__file__).resolve().parents[1]
+RAY = str(Path(sys.executable).with_name("ray"))
+
+pytestmark = pytest.mark.cluster
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ray_head(tmp_path_factory):
+    port = _free_port()
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
+    temp = tmp_path_factory.mktemp("ray")
+    cmd = [RAY, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1", "--num-cpus=2",
+           "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={temp}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120)
+
+
+def _cfg(address: str | None = None, executor: str = "ray") -> Config:
+    cfg = Config()
+    cfg.executor.name = executor
+    cfg.executor.address = address
+    cfg.progress = False
+    return cfg
+
+
+def _units(d: Path, n: int, **payload):
+    return [Unit(id=f"u{i}", output=str(d / f"u{i}.json"), payload=dict(payload)) for i in range(n)]
+
+
+def _values(d: Path, n: int):
+    return [json.loads((d / f"u{i}.json").read_text())["values"] for i in range(n)]
+
+
+def test_units_on_a_running_cluster_match_serial(ray_head, tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    ref = tmp_path / "serial"
+    run_stage("t", _cfg(executor="serial"), _units(ref, 6), write_random, ref)
+    d = tmp_path / "ray"
+    s = run_stage("t", _cfg(ray_head), _units(d, 6), write_random, d)
+    assert (s.ok, s.failed) == (6, 0)
+    assert _values(d, 6) == _values(ref, 6)
+
+
+def test_ray_address_from_environment(ray_head, tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    monkeypatch.setenv("RAY_ADDRESS", ray_head)
+    s = run_stage("t", _cfg(None), _units(tmp_path, 3), write_random, tmp_path)
+    assert (s.ok, s.failed) == (3, 0)
+
+
+def test_worker_killed_mid_unit_is_retried_exactly_once(ray_head, tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    units = _units(tmp_path, 5)
+    units[2] = Unit(id="u2", output=str(tmp_path / "u2.json"), payload={"kill_marker": str(tmp_path / "died")})
+    s = run_stage("t", _cfg(ray_head), units, write_random, tmp_path)
+    assert (tmp_path / "died").exists(), "the worker should have been killed once"
+    assert (s.ok, s.failed) == (5, 0)
+    rows = Manifest(tmp_path / "manifest.jsonl").read()
+    assert sorted(r["unit"] for r in rows if r["status"] == "ok") == [f"u{i}" for i in range(5)]
+    assert sorted(p.name for p in tmp_path.glob("u*.json")) == [f"u{i}.json" for i in range(5)]
+    assert not list(tmp_path.glob(".*tmp-*")), "no temporary leftovers"
+    ref = tmp_path / "ref"
+    run_stage("t", _cfg(executor="serial"), _units(ref, 5), write_random, ref)
+    assert _values(tmp_path, 5) == _values(ref, 5)
+
+
+DRIVER = textwrap.dedent(
+    """
+    import sys
+    from pathlib import Path
+    from datagen.config import Config
+    from datagen.units import Unit, run_stage
+    from tests.unit_fns import slow_write
+    if __name__ == "__main__":
+        out = Path(sys.argv[1]); executor = sys.argv[2]
+        cfg = Config(); cfg.executor.name = executor; cfg.executor.workers = 2; cfg.progress = False
+        units = [Unit(id=f"u{i:02d}", output=str(out / f"u{i:02d}.json"), payload={"sleep": 0.4})
+                 for i in range(12)]
+        s = run_stage("t", cfg, units, slow_write, out)
+        print("SUMMARY", s.ok, s.done_before, s.failed)
+    """
+)
+
+
+@pytest.mark.parametrize("executor", ["process", "serial"])
+def test_interrupted_driver_resumes_without_redoing_units(executor, tmp_path):
+    script = tmp_path / "driver.py"
+    script.write_text(DRIVER)
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, str(script), str(out), executor], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list(out.glob("u*.json"))) < 3:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)  # Ctrl-C
+    proc.communicate(timeout=60)
+    finished = {p.name for p in out.glob("u*.json")}
+    assert 3 <= len(finished) < 12, "the interrupt should land mid-run"
+    for p in out.glob("u*.json"):
+        json.loads(p.read_text())  # every output present is complete
+    before = {p.name: p.stat().st_mtime_ns for p in out.glob("u*.json")}
+    again = subprocess.run([sys.executable, str(script), str(out), executor], cwd=ROOT, env=env,
+                           capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr[-2000:]
+    ok, done_before, failed = map(int, again.stdout.split("SUMMARY")[1].split())
+    assert failed == 0 and done_before >= len(finished) and ok + done_before == 12
+    for name, mtime in before.items():
+        assert (out / name).stat().st_mtime_ns == mtime, f"{name} was redone"
+    assert len(list(out.glob("u*.json"))) == 12
