@@ -10,7 +10,7 @@ import hashlib
 import json
 import math
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
-from typing import Any, List, Optional
+from typing import Any, ClassVar, List, Optional
 
 STAGES = ["pipeline", "meshes", "analyze", "label", "scenes", "preview", "train", "eval", "verify", "export"]
 GROUPS = ["stage", "objects", "gripper", "volume", "camera", "executor"]
@@ -61,7 +61,13 @@ class ObjectsConfig:
     coacd_threshold: float = 0.08          # CoACD concavity threshold (lower = more hulls)
     coacd_max_hulls: int = 16
     coacd_mcts_iterations: int = 60
+    coacd_preprocess_resolution: int = 50  # CoACD manifold pre-processing voxel resolution
+    coacd_resolution: int = 2000           # CoACD surface samples per concavity evaluation
+    coacd_cache: bool = True               # reuse decompositions by content hash (false: always recompute)
     cache_dir: Optional[str] = None        # CoACD cache; default <out>/cache/coacd
+    # collision hulls: auto (convex -> own hull, built shapes -> their convex parts, other meshes
+    # -> CoACD) | coacd (CoACD for every non-convex mesh) | convex (one convex hull each)
+    hulls: str = "auto"
 
     def check(self):
         out = []
@@ -84,6 +90,11 @@ class ObjectsConfig:
             out.append(("objects.coacd_max_hulls", f"must be >= 1, got {self.coacd_max_hulls}"))
         if self.coacd_mcts_iterations < 1:
             out.append(("objects.coacd_mcts_iterations", f"must be >= 1, got {self.coacd_mcts_iterations}"))
+        for k in ("coacd_preprocess_resolution", "coacd_resolution"):
+            if getattr(self, k) < 1:
+                out.append((f"objects.{k}", f"must be >= 1, got {getattr(self, k)}"))
+        if self.hulls not in ("auto", "coacd", "convex"):
+            out.append(("objects.hulls", f"must be auto, coacd or convex, got {self.hulls!r}"))
         return out
 
 
@@ -123,6 +134,10 @@ class VolumeConfig:
     truncation_m: float = 0.012
     keep_after: List[int] = field(default_factory=lambda: [6, 11, 15, 20])     # frames fused per kept volume
     device: str = "auto"                 # auto | cpu | cuda
+    # voxel layers below the tray floor (origin z = -floor_voxels * voxel_size_m), so the floor's
+    # zero crossing lies between voxel centres and is part of the fused surface
+    floor_voxels: int = 2
+    slab_voxels: int = 8                 # CPU fusion works on x-slabs this thick (cache-sized)
 
     @property
     def shape(self) -> tuple:
@@ -140,6 +155,10 @@ class VolumeConfig:
             out.append(("volume.keep_after", f"must be increasing frame counts >= 1, got {list(self.keep_after)!r}"))
         if self.device not in ("auto", "cpu", "cuda"):
             out.append(("volume.device", f"must be auto, cpu or cuda, got {self.device!r}"))
+        if self.floor_voxels < 0:
+            out.append(("volume.floor_voxels", f"must be >= 0, got {self.floor_voxels}"))
+        if self.slab_voxels < 1:
+            out.append(("volume.slab_voxels", f"must be >= 1, got {self.slab_voxels}"))
         return out
 
 
@@ -283,6 +302,17 @@ class ScenesConfig:
     store_depth: bool = False
     observed_tsdf_max: float = 0.5       # |tsdf| (truncation units) at both contacts to call them observed
     repaired_per_object: int = 8         # re-paired negatives per object and scene
+    # settling: stop early once every object is slower than these (checked after settle_min_s)
+    settle_min_s: float = 0.4
+    rest_speed_m_s: float = 0.01
+    rest_speed_rad_s: float = 0.1
+    timestep_s: float = 0.002            # drop simulation step
+    # re-paired negatives: the new pair must be clearly non-antipodal and turn the grasp axis
+    repaired_antipodal_max: float = 0.5  # |cos a1| * |cos a2| below this
+    repaired_min_angle_deg: float = 30.0
+    compression: str = "gzip"            # shard datasets: gzip (any HDF5 reader) | lzf (h5py only, faster)
+    compression_level: int = 1           # gzip level 1..9 (volumes are large: 1 is 3-4x faster than 4)
+    preview_scenes: int = 1              # stage=preview: scenes drawn (from the first shard on)
 
     def check(self):
         out = []
@@ -296,42 +326,98 @@ class ScenesConfig:
         _pos(self.settle_s, "scenes.settle_s", out)
         if not (0 < self.observed_tsdf_max <= 1):
             out.append(("scenes.observed_tsdf_max", f"must be in (0, 1], got {self.observed_tsdf_max}"))
+        if len(self.tray_size_m) != 2:
+            out.append(("scenes.tray_size_m", f"must have 2 values (x, y), got {list(self.tray_size_m)!r}"))
+        for i, v in enumerate(self.tray_size_m):
+            _pos(v, f"scenes.tray_size_m[{i}]", out)
+        if self.repaired_per_object < 0:
+            out.append(("scenes.repaired_per_object", f"must be >= 0, got {self.repaired_per_object}"))
+        _pos(self.settle_min_s, "scenes.settle_min_s", out, allow_zero=True)
+        _pos(self.rest_speed_m_s, "scenes.rest_speed_m_s", out)
+        _pos(self.rest_speed_rad_s, "scenes.rest_speed_rad_s", out)
+        _pos(self.timestep_s, "scenes.timestep_s", out)
+        if not (0 < self.repaired_antipodal_max <= 1):
+            out.append(("scenes.repaired_antipodal_max", f"must be in (0, 1], got {self.repaired_antipodal_max}"))
+        if not (0 <= self.repaired_min_angle_deg <= 90):
+            out.append(("scenes.repaired_min_angle_deg", f"must be in [0, 90], got {self.repaired_min_angle_deg}"))
+        if self.compression not in ("gzip", "lzf"):
+            out.append(("scenes.compression", f"must be gzip or lzf, got {self.compression!r}"))
+        if not (1 <= self.compression_level <= 9):
+            out.append(("scenes.compression_level", f"must be in 1..9, got {self.compression_level}"))
+        if self.preview_scenes < 1:
+            out.append(("scenes.preview_scenes", f"must be >= 1, got {self.preview_scenes}"))
         return out
 
 
 @dataclass
 class TrainConfig:
-    name: str = "cpn"
+    name: str = "cpn"                    # run name: out/train/<name>
     epochs: int = 20
-    batch_volumes: int = 2
-    pairs_per_volume: int = 512
-    positive_fraction: float = 0.5
-    lr: float = 5e-4
+    batch_volumes: int = 2               # volumes per optimisation step
+    pairs_per_volume: int = 512          # pairs drawn per volume (paper: 512)
+    positive_fraction: float = 0.5       # of those, positive (paper: half)
+    lr: float = 5e-4                     # Adam (paper: 5e-4)
     weight_decay: float = 0.0
-    channels: List[int] = field(default_factory=lambda: [16, 32, 64, 128, 256])
-    val_fraction: float = 0.2
-    class_weighted: bool = False
-    augment: bool = True
-    num_workers: int = 2
-    device: str = "auto"
-    amp: bool = True
-    checkpoint_every: int = 1
-    resume: bool = True
+    schedule: str = "cosine"             # cosine | step | constant learning-rate schedule per epoch
+    lr_final_fraction: float = 0.05      # cosine: the last epoch's lr as a fraction of lr
+    step_epochs: int = 0                 # step: lr x 0.1 every this many epochs (0: a third of the run)
+    preset: str = "cpu"                  # U-Net widths: cpu 8-16-32-64-128 | paper 16-32-64-128-256
+    channels: List[int] = field(default_factory=list)   # explicit widths per level (overrides preset)
+    feature_scales: int = 4              # finest decoder scales sampled at each contact
+    head_hidden: List[int] = field(default_factory=lambda: [128, 128])  # pair MLP (paper: 128-128)
+    pair_geometry: bool = True           # add symmetric pair geometry (width, normal alignment) to the head
+    val_fraction: float = 0.2            # fraction of scenes (never pairs) held out for validation
+    class_weighted: bool = False         # BCE weights so both classes of a batch weigh the same
+    augment: bool = True                 # flips in x/y and 90-degree rotations about z (train only)
+    num_workers: int = 2                 # DataLoader worker processes (0: in the training process)
+    device: str = "auto"                 # auto | cpu | cuda
+    amp: bool = True                     # mixed precision (CUDA only)
+    checkpoint_every: int = 1            # epochs between numbered checkpoints (last.pt every epoch)
+    keep_checkpoints: int = 3            # numbered checkpoints kept (0: all)
+    max_minutes: float = 0.0             # stop after the epoch that passes this budget (0: no limit)
+    resume: bool = True                  # continue from checkpoints/last.pt when it exists
+
+    PRESETS: ClassVar[dict] = {"cpu": [8, 16, 32, 64, 128], "paper": [16, 32, 64, 128, 256]}
+
+    def resolved_channels(self) -> List[int]:
+        return list(self.channels) if self.channels else list(self.PRESETS.get(self.preset, []))
 
     def check(self):
         out = []
-        for k in ("epochs", "batch_volumes", "pairs_per_volume", "checkpoint_every"):
+        for k in ("epochs", "batch_volumes", "pairs_per_volume", "checkpoint_every", "feature_scales"):
             if getattr(self, k) < 1:
                 out.append((f"train.{k}", f"must be >= 1, got {getattr(self, k)}"))
         if not (0 < self.positive_fraction < 1):
             out.append(("train.positive_fraction", f"must be in (0, 1), got {self.positive_fraction}"))
         _pos(self.lr, "train.lr", out)
+        _pos(self.weight_decay, "train.weight_decay", out, allow_zero=True)
+        if self.schedule not in ("cosine", "step", "constant"):
+            out.append(("train.schedule", f"must be cosine, step or constant, got {self.schedule!r}"))
+        if not (0 < self.lr_final_fraction <= 1):
+            out.append(("train.lr_final_fraction", f"must be in (0, 1], got {self.lr_final_fraction}"))
+        if self.step_epochs < 0:
+            out.append(("train.step_epochs", f"must be >= 0, got {self.step_epochs}"))
         if not (0 <= self.val_fraction < 1):
             out.append(("train.val_fraction", f"must be in [0, 1), got {self.val_fraction}"))
-        if not self.channels or any(c < 1 for c in self.channels):
-            out.append(("train.channels", f"must be positive widths, got {list(self.channels)!r}"))
+        if not self.channels and self.preset not in self.PRESETS:
+            out.append(("train.preset", f"unknown preset {self.preset!r}; choose one of {sorted(self.PRESETS)}"))
+        ch = self.resolved_channels()
+        if self.channels and (len(ch) < 2 or any(c < 1 for c in ch)):
+            out.append(("train.channels", f"must be >= 2 positive widths, got {list(self.channels)!r}"))
+        elif ch and self.feature_scales > len(ch) - 1:
+            out.append(("train.feature_scales", f"must be <= {len(ch) - 1} (decoder levels of channels {ch}), "
+                                                f"got {self.feature_scales}"))
+        if not self.head_hidden or any(h < 1 for h in self.head_hidden):
+            out.append(("train.head_hidden", f"must be positive widths, got {list(self.head_hidden)!r}"))
         if self.num_workers < 0:
             out.append(("train.num_workers", f"must be >= 0, got {self.num_workers}"))
+        if self.device not in ("auto", "cpu", "cuda"):
+            out.append(("train.device", f"must be auto, cpu or cuda, got {self.device!r}"))
+        if self.keep_checkpoints < 0:
+            out.append(("train.keep_checkpoints", f"must be >= 0, got {self.keep_checkpoints}"))
+        _pos(self.max_minutes, "train.max_minutes", out, allow_zero=True)
+        if not self.name or "/" in self.name or self.name in (".", ".."):
+            out.append(("train.name", f"must be a plain folder name, got {self.name!r}"))
         return out
 
 
@@ -348,9 +434,31 @@ class EvalConfig:
     width_margin_m: float = 0.01
     max_failures: int = 3
     single_shot: bool = True
+    # detector (training/detector.py)
+    min_width_m: float = 0.004           # pairs narrower than this are ray-march artefacts
+    max_contacts: int = 20000            # marching-cubes vertices kept (even stride subsample)
+    march_step_voxels: float = 0.5       # ray-march step along -n, in voxels
+    batch_pairs: int = 8192              # pairs per scorer call
+    min_candidates: int = 64             # top-k floor when the top fraction keeps fewer pairs
+    max_candidates: int = 256            # top-k cap on pairs checked for approach collisions
+    point_spacing_m: float = 0.006       # gripper surface-point spacing for the TSDF check
+    max_grasps: int = 8                  # ranked grasps returned (one per cluster)
+    normal_depth_m: float = 0.02         # normal baseline: grasp centre this far inside along -n
+    normal_width_m: float = 0.08         # normal baseline: fixed opening width
+    normal_points: int = 1024            # normal baseline: surface points tried
 
     def check(self):
         out = []
+        for k in ("max_contacts", "batch_pairs", "min_candidates", "max_candidates", "max_grasps",
+                  "normal_points"):
+            if getattr(self, k) < 1:
+                out.append((f"eval.{k}", f"must be >= 1, got {getattr(self, k)}"))
+        for k in ("march_step_voxels", "point_spacing_m", "normal_width_m"):
+            _pos(getattr(self, k), f"eval.{k}", out)
+        for k in ("min_width_m", "width_margin_m", "normal_depth_m"):
+            _pos(getattr(self, k), f"eval.{k}", out, allow_zero=True)
+        if self.min_candidates > self.max_candidates:
+            out.append(("eval.min_candidates", f"must be <= eval.max_candidates ({self.max_candidates}), got {self.min_candidates}"))
         if self.rounds < 1:
             out.append(("eval.rounds", f"must be >= 1, got {self.rounds}"))
         if not self.object_counts or any(c < 1 for c in self.object_counts):

@@ -1,0 +1,650 @@
+"""Contact grasp detection on a TSDF volume: TSDF in, ranked 7-DoF Franka grasps out.
+
+The pipeline of the paper (VCPD), every step vectorised over all contacts / pairs / poses:
+
+1. **Contacts.** Marching cubes (scikit-image) on the TSDF at level 0 -> surface points ``p``;
+   outward normals ``n`` = the normalised TSDF gradient at ``p`` (it points towards free space).
+2. **Pairing.** March every ray ``p - t n`` (``t`` up to the gripper's max opening) through the
+   volume with trilinear lookups; ``p'`` is the *exit* zero crossing (inside -> free), located to
+   sub-voxel accuracy by linear interpolation between the two samples around the sign change.
+   Rays that never enter, leave the volume first, or find no exit are unmatched and dropped, as
+   are pairs narrower than ``min_width_m``.
+3. **Scoring.** All pairs are scored in batches by a :class:`PairScorer` (the CPN, or the
+   analytic antipodal baseline); scores are in [0, 1].
+4. **Top fraction.** Candidates are the pairs with ``score >= best * (1 - top_fraction)`` (the
+   paper keeps 0.3 % of the best score). Because a fraction of a near-constant score can keep
+   one pair or thousands, the set is widened to the ``min_candidates`` best pairs when it is
+   smaller and cut to the ``max_candidates`` best when larger (ties broken by index, so the
+   result is deterministic).
+5. **Approach.** Each candidate is rotated about its grasp axis over ``approach_angles`` angles
+   spanning pi: from horizontal through straight down to the other horizontal (angle 0 of
+   :func:`datagen.geometry.grasp_frames` is the top-down approach, the span is centred on it:
+   approaches from below the grasp are never feasible in a tray). The gripper's surface points
+   (palm and both fingers opened to ``width + width_margin_m``) are transformed into the volume
+   and looked up trilinearly: a pose is feasible when every point is in free space (TSDF > 0, or
+   outside the volume but above ``outside_free_above_z``), its grasp centre lies inside the
+   volume and the fingertips stay above the floor. Fingers are tested first and the palm only
+   for the survivors (the fingers collide far more often and have ~10x fewer points).
+6. **Clustering.** Feasible pairs are clustered on their grasp centres (radius
+   ``cluster_radius_m``): the density of a pair is the summed score of the feasible pairs within
+   the radius; the best cluster is the neighbourhood of the densest pair, its pose the member
+   nearest the cluster's mean centre, at the approach angle nearest the middle of that pair's
+   feasible arc (the most clearance). The members are removed and the next cluster is taken, up
+   to ``max_grasps`` grasps, ranked best first.
+
+A second detector, :class:`NormalDetector`, is the paper's comparison: approach along ``-n`` at
+surface points with a fixed opening width (no pairing, no scores), clustered the same way.
+
+Volumes: ``tsdf`` (X, Y, Z) float in truncation units (> 0 free, < 0 inside); voxel (i, j, k)
+has its centre at ``origin + (ijk + 0.5) * voxel_size_m`` in the world frame (metres).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from datagen import geometry as geo
+
+METHODS = ("cpn", "antipodal", "normal")
+
+
+# --------------------------------------------------------------------------- the volume
+@dataclass
+class TSDFVolume:
+    """A TSDF in truncation units on a regular grid.
+
+    tsdf: (X, Y, Z) float32, > 0 free, < 0 inside, clipped to [-1, 1].
+    origin: (3,) world position (m) of the corner of voxel (0, 0, 0); voxel centres sit at
+    ``origin + (ijk + 0.5) * voxel_size_m``.
+    weight: optional (X, Y, Z) fusion weights; voxels of weight 0 (never observed) are masked
+    out of marching cubes so the boundary of the unobserved region makes no phantom surface.
+    floor_z: world height of the support surface (default: ``origin[2]``).
+    outside_free_above_z: points outside the volume count as free above this height (default:
+    ``floor_z``; set it to the top of the tray walls to keep the hand off them).
+    """
+
+    tsdf: np.ndarray
+    origin: np.ndarray
+    voxel_size_m: float
+    truncation_m: float
+    weight: Optional[np.ndarray] = None
+    floor_z: Optional[float] = None
+    outside_free_above_z: Optional[float] = None
+
+    def __post_init__(self):
+        self.tsdf = np.ascontiguousarray(self.tsdf, dtype=np.float32)
+        if self.tsdf.ndim != 3 or min(self.tsdf.shape) < 2:
+            raise ValueError(f"TSDF volume must be (X, Y, Z) with every side >= 2, got shape {self.tsdf.shape}")
+        if not np.isfinite(self.tsdf).all():
+            raise ValueError("TSDF volume holds non-finite values")
+        self.origin = np.asarray(self.origin, dtype=np.float64).reshape(3)
+        if not self.voxel_size_m > 0 or not self.truncation_m > 0:
+            raise ValueError(f"voxel_size_m and truncation_m must be > 0, got {self.voxel_size_m}, {self.truncation_m}")
+        if self.weight is not None and np.shape(self.weight) != self.tsdf.shape:
+            raise ValueError(f"weight shape {np.shape(self.weight)} differs from the TSDF's {self.tsdf.shape}")
+        if self.floor_z is None:
+            self.floor_z = float(self.origin[2])
+        if self.outside_free_above_z is None:
+            self.outside_free_above_z = float(self.floor_z)
+        self._grid = None
+
+    @property
+    def shape(self) -> tuple:
+        return self.tsdf.shape
+
+    @property
+    def upper(self) -> np.ndarray:
+        """(3,) world corner opposite ``origin``."""
+        return self.origin + np.asarray(self.shape) * self.voxel_size_m
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(..., 3) world points -> (...) bool, inside the volume's box."""
+        p = np.asarray(points)
+        return np.all((p >= self.origin) & (p <= self.upper), axis=-1)
+
+    def _torch(self):
+        """The grid as a (1,1,Z,Y,X) float32 tensor for ``grid_sample`` (cached)."""
+        if getattr(self, "_grid", None) is None:
+            import torch
+
+            self._grid = torch.from_numpy(np.ascontiguousarray(self.tsdf.transpose(2, 1, 0)))[None, None]
+            dims = np.asarray(self.shape, dtype=np.float64)
+            # world -> grid_sample's [-1, 1] coordinates (align_corners: -1 and 1 are the end voxel centres)
+            self._scale = torch.tensor(2.0 / ((dims - 1) * self.voxel_size_m), dtype=torch.float32)
+            self._offset = torch.tensor(-2.0 * (self.origin / self.voxel_size_m + 0.5) / (dims - 1) - 1.0,
+                                        dtype=torch.float32)
+            self._lo = torch.tensor(self.origin, dtype=torch.float32)
+            self._hi = torch.tensor(self.upper, dtype=torch.float32)
+        return self._grid
+
+    def sample_torch(self, points, fill: float = 1.0):
+        """Trilinear TSDF at a (N,3) float32 torch tensor of world points -> values (N,), inside (N,)."""
+        import torch
+        import torch.nn.functional as F
+
+        grid = self._torch()
+        g = points * self._scale + self._offset
+        v = F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
+                          align_corners=True).view(-1)
+        inside = ((points >= self._lo) & (points <= self._hi)).all(dim=-1)
+        return torch.where(inside, v, torch.full_like(v, fill)), inside
+
+    def free_torch(self, points):
+        """(N,3) float32 torch world points -> (N,) bool free (see :meth:`free`)."""
+        v, inside = self.sample_torch(points)
+        return torch_where_free(v, inside, points[:, 2], self.outside_free_above_z)
+
+    def sample(self, points: np.ndarray, fill: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Trilinear TSDF at (..., 3) world points -> values (...) float32, inside (...) bool.
+
+        Points outside the volume's box get ``fill``; points between the box and the outermost
+        voxel centres take the value at those centres (border clamp)."""
+        import torch
+
+        p = np.asarray(points)
+        lead = p.shape[:-1]
+        pt = torch.from_numpy(np.ascontiguousarray(p.reshape(-1, 3), dtype=np.float32))
+        with torch.no_grad():
+            v, inside = self.sample_torch(pt, fill)
+        return v.numpy().reshape(lead), inside.numpy().reshape(lead)
+
+    def gradient(self, points: np.ndarray) -> np.ndarray:
+        """TSDF gradient (..., 3) per metre at world points (central differences, one voxel)."""
+        p = np.asarray(points, dtype=np.float64)
+        h = self.voxel_size_m
+        offs = np.concatenate([np.eye(3), -np.eye(3)]) * h                   # (6,3)
+        v, _ = self.sample(p[..., None, :] + offs)                          # (...,6)
+        return (v[..., :3] - v[..., 3:]) / (2 * h)
+
+    def normals(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Outward unit normals (..., 3) (towards free space) and a (...) bool where defined."""
+        g = self.gradient(points)
+        norm = np.linalg.norm(g, axis=-1)
+        ok = norm > 1e-6
+        return g / np.maximum(norm, 1e-12)[..., None], ok
+
+    def free(self, points: np.ndarray) -> np.ndarray:
+        """(..., 3) world points -> (...) bool: in free space (TSDF > 0 inside the volume, above
+        ``outside_free_above_z`` outside it)."""
+        v, inside = self.sample(points)
+        z = np.asarray(points)[..., 2]
+        return np.where(inside, v > 0.0, z > self.outside_free_above_z)
+
+
+def torch_where_free(values, inside, z, above_z: float):
+    """Free space: TSDF > 0 inside the volume, height above ``above_z`` outside it."""
+    import torch
+
+    return torch.where(inside, values > 0.0, z > above_z)
+
+
+def volume_from_sdf(sdf: Callable[[np.ndarray], np.ndarray], origin, shape, voxel_size_m: float,
+                    truncation_m: float, **kwargs) -> TSDFVolume:
+    """An exact TSDF from a signed distance function (metres, > 0 outside) sampled at the voxel
+    centres: ``clip(sdf / truncation, -1, 1)``. For tests and benchmarks."""
+    origin = np.asarray(origin, dtype=np.float64)
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    centres = origin + (idx + 0.5) * voxel_size_m
+    tsdf = np.clip(sdf(centres) / truncation_m, -1.0, 1.0).astype(np.float32)
+    return TSDFVolume(tsdf, origin, voxel_size_m, truncation_m, **kwargs)
+
+
+# --------------------------------------------------------------------------- parameters, results
+@dataclass
+class DetectorParams:
+    """Detector settings (the ``eval`` config section; see :meth:`from_config`)."""
+
+    max_opening_m: float = 0.08
+    top_fraction: float = 0.003
+    approach_angles: int = 32
+    cluster_radius_m: float = 0.02
+    width_margin_m: float = 0.01
+    min_width_m: float = 0.004
+    max_contacts: int = 20000
+    march_step_voxels: float = 0.5
+    batch_pairs: int = 8192
+    min_candidates: int = 64
+    max_candidates: int = 256
+    point_spacing_m: float = 0.006
+    max_grasps: int = 8
+    normal_depth_m: float = 0.02
+    normal_width_m: float = 0.08
+    normal_points: int = 1024
+    max_points_per_chunk: int = 1 << 21    # gripper points looked up per vectorised batch
+
+    @classmethod
+    def from_config(cls, cfg) -> "DetectorParams":
+        e = cfg.eval
+        return cls(max_opening_m=cfg.gripper.max_opening_m, top_fraction=e.top_fraction,
+                   approach_angles=e.approach_angles, cluster_radius_m=e.cluster_radius_m,
+                   width_margin_m=e.width_margin_m, min_width_m=e.min_width_m, max_contacts=e.max_contacts,
+                   march_step_voxels=e.march_step_voxels, batch_pairs=e.batch_pairs,
+                   min_candidates=e.min_candidates, max_candidates=e.max_candidates,
+                   point_spacing_m=e.point_spacing_m, max_grasps=e.max_grasps, normal_depth_m=e.normal_depth_m,
+                   normal_width_m=min(e.normal_width_m, cfg.gripper.max_opening_m), normal_points=e.normal_points)
+
+
+@dataclass
+class Grasps:
+    """Ranked grasps (best first), world frame.
+
+    T_world_grasp (G,4,4) float64: grasp frames (y grasp axis, z approach, origin the fingertip
+    centre between the contacts); width_m (G,) float64 opening to command (pair width + margin,
+    capped at the max opening); score (G,) float64; p1, p2 (G,3) float64 the contacts (for the
+    normal baseline p1 is the surface point and p2 = p1); cluster_size (G,) int64 feasible pairs
+    in the grasp's cluster. ``timings`` (seconds per step) and ``stats`` (counts per step)."""
+
+    T_world_grasp: np.ndarray
+    width_m: np.ndarray
+    score: np.ndarray
+    p1: np.ndarray
+    p2: np.ndarray
+    cluster_size: np.ndarray
+    timings: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(len(self.width_m))
+
+    @classmethod
+    def empty(cls, timings=None, stats=None) -> "Grasps":
+        return cls(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)),
+                   np.zeros(0, dtype=np.int64), dict(timings or {}), dict(stats or {}))
+
+
+class _Timer:
+    def __init__(self):
+        self.t = {}
+        self._t0 = time.perf_counter()
+        self._last = self._t0
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.t[name] = self.t.get(name, 0.0) + now - self._last
+        self._last = now
+
+    def done(self) -> dict:
+        self.t["total"] = time.perf_counter() - self._t0
+        return {k: round(v, 6) for k, v in self.t.items()}
+
+
+# --------------------------------------------------------------------------- steps
+def surface_contacts(volume: TSDFVolume, max_contacts: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Marching-cubes vertices (K,3) and outward unit normals (K,3), world frame, float64.
+
+    Empty arrays when the TSDF has no zero crossing. More than ``max_contacts`` vertices are
+    thinned by an even stride (deterministic)."""
+    from skimage.measure import marching_cubes
+
+    t = volume.tsdf
+    if not (t.min() < 0.0 < t.max()):
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    mask = None if volume.weight is None else np.asarray(volume.weight) > 0
+    try:
+        verts, _, _, _ = marching_cubes(t, level=0.0, mask=mask, allow_degenerate=False)
+    except (ValueError, RuntimeError):   # no crossing inside the mask
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    if max_contacts is not None and len(verts) > max_contacts:
+        verts = verts[np.linspace(0, len(verts) - 1, max_contacts).round().astype(np.int64)]
+    p = volume.origin + (verts.astype(np.float64) + 0.5) * volume.voxel_size_m
+    n, ok = volume.normals(p)
+    return p[ok], n[ok]
+
+
+def march_pairs(volume: TSDFVolume, p: np.ndarray, n: np.ndarray, max_width_m: float,
+                step_voxels: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Opposite contacts along the inverse normals, all rays at once.
+
+    p, n: (K,3) surface points and outward unit normals (world). Samples ``p - t n`` at
+    ``t = s0 + k * ds`` (``ds = step_voxels * voxel``, ``s0 = ds / 2``) up to ``max_width_m``;
+    the ray must enter the object within its first two samples, then ``p'`` is the first sign
+    change back to free space, interpolated linearly between the samples around it. A ray that
+    leaves the volume before that, or finds no exit, is unmatched.
+    Returns p2 (K,3) float64 (NaN where unmatched) and matched (K,) bool."""
+    K = len(p)
+    if K == 0:
+        return np.zeros((0, 3)), np.zeros(0, dtype=bool)
+    ds = step_voxels * volume.voxel_size_m
+    S = int(np.ceil((max_width_m - 0.5 * ds) / ds)) + 1
+    t = 0.5 * ds + ds * np.arange(S)                                      # (S,)
+    pts = p[:, None, :] - t[None, :, None] * n[:, None, :]               # (K,S,3)
+    v, inside = volume.sample(pts)                                        # (K,S)
+    neg = (v < 0) & inside
+    first_neg = np.argmax(neg, axis=1)
+    entered = neg.any(axis=1) & (first_neg <= 1)
+    k = np.arange(S)[None, :]
+    # First sample after entering that is free or outside the volume: a valid exit only if free.
+    stop = (k > first_neg[:, None]) & ((v >= 0) | ~inside)
+    e = np.argmax(stop, axis=1)
+    rows = np.arange(K)
+    matched = entered & stop.any(axis=1) & inside[rows, e]
+    e = np.maximum(e, 1)
+    va, vb = v[rows, e - 1], v[rows, e]
+    frac = np.clip(va / np.where(va - vb != 0, va - vb, -1e-9), 0.0, 1.0)
+    tc = t[e - 1] + frac * ds
+    matched &= tc <= max_width_m
+    p2 = p - tc[:, None] * n
+    p2[~matched] = np.nan
+    return p2, matched
+
+
+def rank_candidates(score: np.ndarray, p1: np.ndarray, p2: np.ndarray, params: DetectorParams) -> np.ndarray:
+    """Indices of the candidate pairs, best first.
+
+    The pairs within ``top_fraction`` of the best score, thinned to one per 5 mm centre cell and
+    axis bin (:func:`dedup_candidates`), widened to the ``min_candidates`` best (thinned) pairs
+    when fewer, cut to ``max_candidates`` when more. Sorting is stable: deterministic."""
+    order = np.argsort(-score, kind="stable")
+    order = dedup_candidates(order, p1, p2, cell_m=0.25 * params.cluster_radius_m)
+    best = score[order[0]]
+    within = int(np.count_nonzero(score[order] >= best * (1.0 - params.top_fraction)))
+    keep = int(np.clip(within, min(params.min_candidates, len(order)), params.max_candidates))
+    return order[:keep]
+
+
+def top_down_angles(count: int) -> np.ndarray:
+    """(count,) approach angles (rad) over pi, centred on the top-down approach (angle 0)."""
+    # Steps of pi / count with angle 0 (straight down when the grasp axis is horizontal) included.
+    return geo.approach_angles(count, np.pi) - (count // 2) * (np.pi / count)
+
+
+class GripperPoints:
+    """The gripper's surface points split into palm and fingers, for any opening width.
+
+    ``Gripper.surface_points`` samples each part with a fixed seed, so its points at widths 0 and
+    the max opening differ only by the fingers' +-w/2 shift along y: that shift's sign tells
+    which point belongs to which finger, and gives the points at any width in one expression."""
+
+    def __init__(self, gripper, spacing_m: float):
+        p0 = gripper.surface_points(0.0, spacing_m)
+        p1 = gripper.surface_points(gripper.max_opening_m, spacing_m)
+        side = np.round((p1[:, 1] - p0[:, 1]) / (0.5 * gripper.max_opening_m)).astype(np.int64)
+        self.palm = p0[side == 0]                                          # (Pp,3) hand frame
+        self.finger = p0[side != 0]                                        # (Pf,3) at width 0
+        self.finger_side = side[side != 0].astype(np.float64)             # (Pf,) +1 left, -1 right
+        self.gripper = gripper
+
+    def fingers_at(self, width_m: np.ndarray) -> np.ndarray:
+        """(M,) widths -> (M,Pf,3) finger points in the hand frame."""
+        w = np.clip(np.asarray(width_m, dtype=np.float64), 0.0, self.gripper.max_opening_m)
+        pts = np.broadcast_to(self.finger, (len(w),) + self.finger.shape).copy()
+        pts[..., 1] += 0.5 * w[:, None] * self.finger_side[None, :]
+        return pts
+
+
+def feasible_poses(volume: TSDFVolume, gp: GripperPoints, T_world_grasp: np.ndarray, width_m: np.ndarray,
+                   chunk_points: int = 1 << 21) -> np.ndarray:
+    """Which grasp poses keep the whole gripper in free space.
+
+    T_world_grasp: (M,4,4) grasp frames; width_m: (M,) openings. Returns (M,) bool: grasp centre
+    inside the volume and above the floor, every finger and palm point free
+    (:meth:`TSDFVolume.free`). A cascade keeps the cost near that of the feasible poses alone:
+    every 4th finger point, all finger points, every 8th palm point, all palm points, each stage
+    only on the poses that passed the one before (most colliding poses fail in the first)."""
+    import torch
+
+    M = len(T_world_grasp)
+    ok = volume.contains(T_world_grasp[:, :3, 3]) & (T_world_grasp[:, 2, 3] > volume.floor_z)
+    if M == 0:
+        return ok
+    T = gp.gripper.hand_poses(T_world_grasp)
+    R = torch.from_numpy(np.ascontiguousarray(T[:, :3, :3].transpose(0, 2, 1), dtype=np.float32))  # (M,3,3) R^T
+    t = torch.from_numpy(np.ascontiguousarray(T[:, :3, 3], dtype=np.float32))                        # (M,3)
+    half = torch.from_numpy(0.5 * np.clip(np.asarray(width_m, dtype=np.float32), 0, gp.gripper.max_opening_m))
+    finger = torch.from_numpy(gp.finger.astype(np.float32))
+    side = torch.from_numpy(gp.finger_side.astype(np.float32))
+    palm = torch.from_numpy(gp.palm.astype(np.float32))
+    okt = torch.from_numpy(ok)
+    stages = [("finger", slice(None, None, 4)), ("finger", slice(None)),
+              ("palm", slice(None, None, 8)), ("palm", slice(None))]
+    with torch.no_grad():
+        for part, sl in stages:
+            local = finger[sl] if part == "finger" else palm[sl]            # (P,3) hand frame
+            per = max(1, chunk_points // len(local))
+            idx_all = torch.nonzero(okt).view(-1)
+            for s in range(0, len(idx_all), per):                            # batches of poses
+                idx = idx_all[s:s + per]
+                pts = local.expand(len(idx), -1, -1)
+                if part == "finger":
+                    pts = pts.clone()
+                    pts[..., 1] += half[idx, None] * side[sl][None, :]
+                w = torch.baddbmm(t[idx, None, :], pts, R[idx])             # (B,P,3) world
+                free = volume.free_torch(w.reshape(-1, 3)).view(len(idx), -1).all(dim=1)
+                okt[idx] = free
+    return okt.numpy()
+
+
+def dedup_candidates(order: np.ndarray, p1: np.ndarray, p2: np.ndarray, cell_m: float,
+                     axis_bins: int = 12) -> np.ndarray:
+    """Keep the first (best) pair of ``order`` per (grasp-centre cell, grasp-axis bin).
+
+    Near-identical pairs from neighbouring vertices would otherwise fill the candidate budget
+    with one grasp; ``order`` stays sorted. cell_m: centre cell size (m); the canonical axis is
+    binned by its direction (about 180/axis_bins deg)."""
+    c = 0.5 * (p1[order] + p2[order])
+    y = geo.canonical_grasp_axis(p1[order], p2[order])
+    key = np.concatenate([np.floor(c / cell_m), np.round(y * axis_bins / np.pi)], axis=1).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return order[np.sort(first)]
+
+
+def cluster_grasps(centres: np.ndarray, score: np.ndarray, frames: np.ndarray, feasible: np.ndarray,
+                   radius_m: float, max_grasps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Greedy density clustering of feasible candidates.
+
+    centres (C,3), score (C,), frames (C,A,4,4) grasp frames per approach angle, feasible (C,A)
+    bool. Returns chosen candidate indices (G,), chosen angle indices (G,), cluster sizes (G,),
+    best cluster first."""
+    has = feasible.any(axis=1)
+    cand = np.nonzero(has)[0]
+    if len(cand) == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty
+    c = centres[cand]
+    s = np.maximum(score[cand], 1e-9)
+    near = np.sum((c[:, None, :] - c[None, :, :]) ** 2, axis=-1) <= radius_m ** 2   # (C',C')
+    remaining = np.ones(len(cand), dtype=bool)
+    chosen, angles, sizes = [], [], []
+    for _ in range(max_grasps):                                   # one iteration per cluster
+        if not remaining.any():
+            break
+        density = near[:, remaining] @ s[remaining]
+        density[~remaining] = -1.0
+        seed = int(np.argmax(density))
+        members = near[seed] & remaining
+        mean = c[members].mean(axis=0)
+        midx = np.nonzero(members)[0]
+        central = midx[np.argmin(np.sum((c[midx] - mean) ** 2, axis=-1))]
+        k = cand[central]
+        # Middle of the feasible arc: the angle whose approach is closest to the mean approach.
+        z = frames[k, :, :3, 2]
+        fz = z[feasible[k]].mean(axis=0)
+        dots = np.where(feasible[k], z @ fz, -np.inf)
+        chosen.append(k)
+        angles.append(int(np.argmax(dots)))
+        sizes.append(int(members.sum()))
+        remaining &= ~members
+    return np.asarray(chosen, dtype=np.int64), np.asarray(angles, dtype=np.int64), np.asarray(sizes, dtype=np.int64)
+
+
+# --------------------------------------------------------------------------- scorers
+class PairScorer:
+    """Scores contact pairs on one volume. ``bind(volume)`` does the per-volume work (e.g. the
+    network's encoder) and returns ``f(p1, p2, n1, n2) -> (B,) float scores in [0, 1]`` for
+    (B,3) world-frame batches. ``min_score``: pairs below it are never grasped."""
+
+    name = "base"
+    min_score = 0.0
+
+    def bind(self, volume: TSDFVolume) -> Callable:
+        raise NotImplementedError
+
+
+class AntipodalScorer(PairScorer):
+    """The analytic baseline: antipodal score |cos a1| |cos a2| of the TSDF-gradient normals."""
+
+    name = "antipodal"
+
+    def __init__(self, min_score: float = 0.93):
+        self.min_score = float(min_score)
+
+    def bind(self, volume: TSDFVolume) -> Callable:
+        def score(p1, p2, n1, n2):
+            return geo.antipodal_score(p1, p2, n1, n2)
+        return score
+
+
+class CPNScorer(PairScorer):
+    """The contact point network from a checkpoint (``training.checkpoint.load_model``)."""
+
+    name = "cpn"
+
+    def __init__(self, path: str, device: str = "cpu", min_score: float = 0.5):
+        from training.checkpoint import load_model
+
+        self.model, self.meta = load_model(path, device)
+        self.model.eval()
+        self.device = device
+        self.path = str(path)
+        self.min_score = float(min_score)
+
+    def bind(self, volume: TSDFVolume) -> Callable:
+        return self.model.pair_scorer(volume.tsdf, volume.origin, volume.voxel_size_m, device=self.device)
+
+
+# --------------------------------------------------------------------------- detectors
+class PairDetector:
+    """Contact-pair grasp detector: TSDF -> ranked grasps (:class:`Grasps`)."""
+
+    def __init__(self, scorer: PairScorer, gripper=None, params: DetectorParams | None = None):
+        from datagen.gripper import Gripper
+
+        self.scorer = scorer
+        self.gripper = gripper or Gripper()
+        self.params = params or DetectorParams(max_opening_m=self.gripper.max_opening_m)
+        self.points = GripperPoints(self.gripper, self.params.point_spacing_m)
+        self.angles = top_down_angles(self.params.approach_angles)
+
+    @property
+    def name(self) -> str:
+        return self.scorer.name
+
+    def detect(self, volume: TSDFVolume) -> Grasps:
+        P = self.params
+        tm = _Timer()
+        stats = {}
+        p, n = surface_contacts(volume, P.max_contacts)
+        stats["contacts"] = len(p)
+        tm.lap("contacts")
+        p2, matched = march_pairs(volume, p, n, P.max_opening_m, P.march_step_voxels)
+        width = np.linalg.norm(p2 - p, axis=-1)
+        keep = matched & (width >= P.min_width_m)
+        keep &= 0.5 * (p[:, 2] + p2[:, 2]) > volume.floor_z
+        p1, p2, n1, width = p[keep], p2[keep], n[keep], width[keep]
+        n2, _ = volume.normals(p2)
+        stats["pairs"] = len(p1)
+        tm.lap("ray_march")
+        if len(p1) == 0:
+            return Grasps.empty(tm.done(), stats)
+        f = self.scorer.bind(volume)
+        B = P.batch_pairs
+        score = np.concatenate([np.asarray(f(p1[s:s + B], p2[s:s + B], n1[s:s + B], n2[s:s + B]), dtype=np.float64)
+                                for s in range(0, len(p1), B)])
+        tm.lap("score")
+        good = score >= self.scorer.min_score
+        stats["above_min_score"] = int(good.sum())
+        if not good.any():
+            return Grasps.empty(tm.done(), stats)
+        gi = np.nonzero(good)[0]
+        cand = gi[rank_candidates(score[gi], p1[gi], p2[gi], P)]
+        stats["candidates"] = len(cand)
+        tm.lap("select")
+        frames = geo.grasp_frames(p1[cand], p2[cand], self.angles)            # (C,A,4,4)
+        C, A = frames.shape[:2]
+        opening = np.minimum(width[cand] + P.width_margin_m, P.max_opening_m)
+        feas = feasible_poses(volume, self.points, frames.reshape(C * A, 4, 4), np.repeat(opening, A),
+                              P.max_points_per_chunk).reshape(C, A)
+        stats["feasible_poses"] = int(feas.sum())
+        stats["feasible_pairs"] = int(feas.any(axis=1).sum())
+        tm.lap("approach")
+        centres = frames[:, 0, :3, 3]
+        k, a, sizes = cluster_grasps(centres, score[cand], frames, feas, P.cluster_radius_m, P.max_grasps)
+        tm.lap("cluster")
+        if len(k) == 0:
+            return Grasps.empty(tm.done(), stats)
+        ci = cand[k]
+        return Grasps(frames[k, a], opening[k], score[ci], p1[ci], p2[ci], sizes, tm.done(), stats)
+
+
+class NormalDetector:
+    """The paper's normal baseline: approach along -n at surface points, fixed opening width.
+
+    Grasp frames: z = -n, origin ``p - normal_depth_m * n`` (the fingertips reach that far
+    below the surface), the grasp axis y at ``approach_angles`` angles over pi about z (the hand
+    is symmetric under a half turn about z). Every pose scores 1; feasible poses are clustered as
+    in :class:`PairDetector`, so the chosen pose is the centre of the densest graspable patch."""
+
+    name = "normal"
+
+    def __init__(self, gripper=None, params: DetectorParams | None = None):
+        from datagen.gripper import Gripper
+
+        self.gripper = gripper or Gripper()
+        self.params = params or DetectorParams(max_opening_m=self.gripper.max_opening_m)
+        self.points = GripperPoints(self.gripper, self.params.point_spacing_m)
+        self.angles = geo.approach_angles(self.params.approach_angles, np.pi)
+
+    def detect(self, volume: TSDFVolume) -> Grasps:
+        P = self.params
+        tm = _Timer()
+        p, n = surface_contacts(volume, P.max_contacts)
+        stats = {"contacts": len(p)}
+        # Points on the floor are no objects: the fingertips must end above it.
+        keep = p[:, 2] - P.normal_depth_m * np.maximum(-n[:, 2], 0) > volume.floor_z + 0.5 * volume.voxel_size_m
+        p, n = p[keep], n[keep]
+        if len(p) > P.normal_points:
+            sel = np.linspace(0, len(p) - 1, P.normal_points).round().astype(np.int64)
+            p, n = p[sel], n[sel]
+        stats["candidates"] = len(p)
+        tm.lap("contacts")
+        if len(p) == 0:
+            return Grasps.empty(tm.done(), stats)
+        z = -n
+        ref = np.where(np.abs(z[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+        e1 = geo.normalize(ref - np.sum(ref * z, -1, keepdims=True) * z)
+        e2 = np.cross(z, e1)
+        c, s = np.cos(self.angles)[None, :, None], np.sin(self.angles)[None, :, None]
+        y = c * e1[:, None] + s * e2[:, None]                                  # (C,A,3)
+        zb = np.broadcast_to(z[:, None], y.shape)
+        x = np.cross(y, zb)
+        centre = p - P.normal_depth_m * n
+        frames = geo.make_transform(np.stack([x, y, zb], -1), np.broadcast_to(centre[:, None], y.shape))
+        C, A = frames.shape[:2]
+        width = np.full(C, P.normal_width_m)
+        feas = feasible_poses(volume, self.points, frames.reshape(C * A, 4, 4), np.repeat(width, A),
+                              P.max_points_per_chunk).reshape(C, A)
+        stats["feasible_poses"] = int(feas.sum())
+        tm.lap("approach")
+        k, a, sizes = cluster_grasps(centre, np.ones(C), frames, feas, P.cluster_radius_m, P.max_grasps)
+        tm.lap("cluster")
+        if len(k) == 0:
+            return Grasps.empty(tm.done(), stats)
+        return Grasps(frames[k, a], width[k], np.ones(len(k)), p[k], p[k], sizes, tm.done(), stats)
+
+
+def make_detector(method: str, cfg, checkpoint: str | None = None, device: str = "cpu"):
+    """A detector for ``method`` in :data:`METHODS` with the config's ``eval`` parameters."""
+    params = DetectorParams.from_config(cfg)
+    gripper = cfg.gripper.model()
+    if method == "normal":
+        return NormalDetector(gripper, params)
+    if method == "antipodal":
+        return PairDetector(AntipodalScorer(cfg.analyze.antipodal_threshold), gripper, params)
+    if method == "cpn":
+        if checkpoint is None:
+            raise FileNotFoundError("method cpn needs a checkpoint (eval.checkpoint=PATH)")
+        return PairDetector(CPNScorer(checkpoint, device), gripper, params)
+    raise ValueError(f"eval.methods: unknown method {method!r}; choose from {list(METHODS)}")
