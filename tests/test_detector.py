@@ -8,7 +8,7 @@ import pytest
 from datagen import geometry as geo
 from datagen.gripper import Gripper
 from training.detector import (AntipodalScorer, DetectorParams, GripperPoints, NormalDetector, PairDetector,
-                               TSDFVolume, feasible_poses, march_pairs, surface_contacts, top_down_angles,
+                               TSDFGrid, feasible_poses, march_pairs, surface_contacts, top_down_angles,
                                volume_from_sdf)
 
 VS = 0.006
@@ -60,11 +60,11 @@ def test_trilinear_lookup_is_exact_on_a_linear_field():
 
 def test_volume_rejects_bad_input():
     with pytest.raises(ValueError, match="shape"):
-        TSDFVolume(np.zeros((4, 4)), np.zeros(3), VS, TRUNC)
+        TSDFGrid(np.zeros((4, 4)), np.zeros(3), VS, TRUNC)
     with pytest.raises(ValueError, match="non-finite"):
-        TSDFVolume(np.full((4, 4, 4), np.nan), np.zeros(3), VS, TRUNC)
+        TSDFGrid(np.full((4, 4, 4), np.nan), np.zeros(3), VS, TRUNC)
     with pytest.raises(ValueError, match="weight"):
-        TSDFVolume(np.zeros((4, 4, 4)), np.zeros(3), VS, TRUNC, weight=np.zeros((3, 3, 3)))
+        TSDFGrid(np.zeros((4, 4, 4)), np.zeros(3), VS, TRUNC, weight=np.zeros((3, 3, 3)))
 
 
 def test_ray_march_finds_the_antipode_on_a_sphere():
@@ -140,7 +140,7 @@ def test_empty_tray_gives_no_grasp(gripper):
     assert len(PairDetector(AntipodalScorer(), gripper).detect(vol)) == 0   # ...but not a grasp
     assert len(NormalDetector(gripper).detect(vol)) == 0
     # A volume with no surface at all.
-    free = TSDFVolume(np.ones(SHAPE, np.float32), ORIGIN, VS, TRUNC)
+    free = TSDFGrid(np.ones(SHAPE, np.float32), ORIGIN, VS, TRUNC)
     assert len(PairDetector(AntipodalScorer(), gripper).detect(free)) == 0
 
 

@@ -53,14 +53,17 @@ METHODS = ("cpn", "antipodal", "normal")
 
 # --------------------------------------------------------------------------- the volume
 @dataclass
-class TSDFVolume:
-    """A TSDF in truncation units on a regular grid.
+class TSDFGrid:
+    """A TSDF in truncation units on a regular grid, read-only, with trilinear lookups.
 
-    tsdf: (X, Y, Z) float32, > 0 free, < 0 inside, clipped to [-1, 1].
+    tsdf: (X, Y, Z) float32, > 0 free, < 0 inside, in [-1, 1] (what ``datagen.tsdf`` fuses and
+    the shards store; unobserved voxels there keep tsdf = 1 with weight 0).
     origin: (3,) world position (m) of the corner of voxel (0, 0, 0); voxel centres sit at
     ``origin + (ijk + 0.5) * voxel_size_m``.
-    weight: optional (X, Y, Z) fusion weights; voxels of weight 0 (never observed) are masked
-    out of marching cubes so the boundary of the unobserved region makes no phantom surface.
+    weight: optional (X, Y, Z) fusion weights. Voxels of weight 0 were never observed: they are
+    masked out of marching cubes (no phantom surface where the observed region ends), count as
+    occupied in the lookups (a gripper point there is not known to be free, and a ray through
+    them has not left the object), and an exit crossing must lie between observed samples.
     floor_z: world height of the support surface (default: ``origin[2]``).
     outside_free_above_z: points outside the volume count as free above this height (default:
     ``floor_z``; set it to the top of the tray walls to keep the hand off them).
@@ -83,17 +86,30 @@ class TSDFVolume:
         self.origin = np.asarray(self.origin, dtype=np.float64).reshape(3)
         if not self.voxel_size_m > 0 or not self.truncation_m > 0:
             raise ValueError(f"voxel_size_m and truncation_m must be > 0, got {self.voxel_size_m}, {self.truncation_m}")
-        if self.weight is not None and np.shape(self.weight) != self.tsdf.shape:
-            raise ValueError(f"weight shape {np.shape(self.weight)} differs from the TSDF's {self.tsdf.shape}")
+        if self.weight is not None:
+            if np.shape(self.weight) != self.tsdf.shape:
+                raise ValueError(f"weight shape {np.shape(self.weight)} differs from the TSDF's {self.tsdf.shape}")
+            self.weight = np.asarray(self.weight)
         if self.floor_z is None:
             self.floor_z = float(self.origin[2])
         if self.outside_free_above_z is None:
             self.outside_free_above_z = float(self.floor_z)
         self._grid = None
 
+    @classmethod
+    def from_fused(cls, volume, **kwargs) -> "TSDFGrid":
+        """From a :class:`datagen.tsdf.TSDFGrid` being fused (copies its tsdf and weight)."""
+        return cls(volume.tsdf.detach().cpu().numpy(), volume.origin, volume.voxel_size_m, volume.truncation_m,
+                   weight=volume.weight.detach().cpu().numpy(), **kwargs)
+
     @property
     def shape(self) -> tuple:
         return self.tsdf.shape
+
+    @property
+    def known(self) -> np.ndarray | None:
+        """(X, Y, Z) bool observed voxels, or None when every voxel is (no weights given)."""
+        return None if self.weight is None else self.weight > 0
 
     @property
     def upper(self) -> np.ndarray:
@@ -106,11 +122,15 @@ class TSDFVolume:
         return np.all((p >= self.origin) & (p <= self.upper), axis=-1)
 
     def _torch(self):
-        """The grid as a (1,1,Z,Y,X) float32 tensor for ``grid_sample`` (cached)."""
-        if getattr(self, "_grid", None) is None:
+        """Lookup grids as (1,1,Z,Y,X) float32 tensors for ``grid_sample`` (cached): the TSDF with
+        unobserved voxels set to -1, and the observed indicator (None without weights)."""
+        if self._grid is None:
             import torch
 
-            self._grid = torch.from_numpy(np.ascontiguousarray(self.tsdf.transpose(2, 1, 0)))[None, None]
+            eff = self.tsdf if self.weight is None else np.where(self.weight > 0, self.tsdf, np.float32(-1.0))
+            self._grid = torch.from_numpy(np.ascontiguousarray(eff.transpose(2, 1, 0)))[None, None]
+            self._known = None if self.weight is None else torch.from_numpy(
+                np.ascontiguousarray((self.weight > 0).transpose(2, 1, 0), dtype=np.float32))[None, None]
             dims = np.asarray(self.shape, dtype=np.float64)
             # world -> grid_sample's [-1, 1] coordinates (align_corners: -1 and 1 are the end voxel centres)
             self._scale = torch.tensor(2.0 / ((dims - 1) * self.voxel_size_m), dtype=torch.float32)
@@ -120,36 +140,57 @@ class TSDFVolume:
             self._hi = torch.tensor(self.upper, dtype=torch.float32)
         return self._grid
 
-    def sample_torch(self, points, fill: float = 1.0):
-        """Trilinear TSDF at a (N,3) float32 torch tensor of world points -> values (N,), inside (N,)."""
-        import torch
+    def _lookup(self, grid, points):
         import torch.nn.functional as F
 
-        grid = self._torch()
         g = points * self._scale + self._offset
-        v = F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
-                          align_corners=True).view(-1)
+        return F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
+                             align_corners=True).view(-1)
+
+    def sample_torch(self, points, fill: float = 1.0):
+        """Trilinear TSDF (unobserved = -1) at (N,3) float32 torch world points -> values (N,)
+        and inside (N,) bool; ``fill`` outside the volume's box."""
+        import torch
+
+        v = self._lookup(self._torch(), points)
         inside = ((points >= self._lo) & (points <= self._hi)).all(dim=-1)
         return torch.where(inside, v, torch.full_like(v, fill)), inside
+
+    def known_torch(self, points):
+        """(N,3) float32 torch world points -> (N,) trilinear observed fraction (1 without weights)."""
+        import torch
+
+        self._torch()
+        if self._known is None:
+            return torch.ones(points.shape[0])
+        return self._lookup(self._known, points)
 
     def free_torch(self, points):
         """(N,3) float32 torch world points -> (N,) bool free (see :meth:`free`)."""
         v, inside = self.sample_torch(points)
         return torch_where_free(v, inside, points[:, 2], self.outside_free_above_z)
 
-    def sample(self, points: np.ndarray, fill: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        """Trilinear TSDF at (..., 3) world points -> values (...) float32, inside (...) bool.
-
-        Points outside the volume's box get ``fill``; points between the box and the outermost
-        voxel centres take the value at those centres (border clamp)."""
+    def _np(self, fn, points):
         import torch
 
         p = np.asarray(points)
-        lead = p.shape[:-1]
         pt = torch.from_numpy(np.ascontiguousarray(p.reshape(-1, 3), dtype=np.float32))
         with torch.no_grad():
-            v, inside = self.sample_torch(pt, fill)
-        return v.numpy().reshape(lead), inside.numpy().reshape(lead)
+            out = fn(pt)
+        if isinstance(out, tuple):
+            return tuple(o.numpy().reshape(p.shape[:-1]) for o in out)
+        return out.numpy().reshape(p.shape[:-1])
+
+    def sample(self, points: np.ndarray, fill: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Trilinear TSDF at (..., 3) world points -> values (...) float32, inside (...) bool.
+
+        Unobserved voxels read as -1. Points outside the volume's box get ``fill``; points
+        between the box and the outermost voxel centres take the border value."""
+        return self._np(lambda pt: self.sample_torch(pt, fill), points)
+
+    def observed(self, points: np.ndarray) -> np.ndarray:
+        """(..., 3) world points -> (...) float32 observed fraction of the 8 surrounding voxels."""
+        return self._np(self.known_torch, points)
 
     def gradient(self, points: np.ndarray) -> np.ndarray:
         """TSDF gradient (..., 3) per metre at world points (central differences, one voxel)."""
@@ -169,9 +210,7 @@ class TSDFVolume:
     def free(self, points: np.ndarray) -> np.ndarray:
         """(..., 3) world points -> (...) bool: in free space (TSDF > 0 inside the volume, above
         ``outside_free_above_z`` outside it)."""
-        v, inside = self.sample(points)
-        z = np.asarray(points)[..., 2]
-        return np.where(inside, v > 0.0, z > self.outside_free_above_z)
+        return self._np(self.free_torch, points)
 
 
 def torch_where_free(values, inside, z, above_z: float):
@@ -182,14 +221,14 @@ def torch_where_free(values, inside, z, above_z: float):
 
 
 def volume_from_sdf(sdf: Callable[[np.ndarray], np.ndarray], origin, shape, voxel_size_m: float,
-                    truncation_m: float, **kwargs) -> TSDFVolume:
+                    truncation_m: float, **kwargs) -> TSDFGrid:
     """An exact TSDF from a signed distance function (metres, > 0 outside) sampled at the voxel
     centres: ``clip(sdf / truncation, -1, 1)``. For tests and benchmarks."""
     origin = np.asarray(origin, dtype=np.float64)
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
     centres = origin + (idx + 0.5) * voxel_size_m
     tsdf = np.clip(sdf(centres) / truncation_m, -1.0, 1.0).astype(np.float32)
-    return TSDFVolume(tsdf, origin, voxel_size_m, truncation_m, **kwargs)
+    return TSDFGrid(tsdf, origin, voxel_size_m, truncation_m, **kwargs)
 
 
 # --------------------------------------------------------------------------- parameters, results
@@ -272,7 +311,7 @@ class _Timer:
 
 
 # --------------------------------------------------------------------------- steps
-def surface_contacts(volume: TSDFVolume, max_contacts: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def surface_contacts(volume: TSDFGrid, max_contacts: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Marching-cubes vertices (K,3) and outward unit normals (K,3), world frame, float64.
 
     Empty arrays when the TSDF has no zero crossing. More than ``max_contacts`` vertices are
@@ -282,7 +321,7 @@ def surface_contacts(volume: TSDFVolume, max_contacts: int | None = None) -> tup
     t = volume.tsdf
     if not (t.min() < 0.0 < t.max()):
         return np.zeros((0, 3)), np.zeros((0, 3))
-    mask = None if volume.weight is None else np.asarray(volume.weight) > 0
+    mask = volume.known
     try:
         verts, _, _, _ = marching_cubes(t, level=0.0, mask=mask, allow_degenerate=False)
     except (ValueError, RuntimeError):   # no crossing inside the mask
@@ -294,7 +333,7 @@ def surface_contacts(volume: TSDFVolume, max_contacts: int | None = None) -> tup
     return p[ok], n[ok]
 
 
-def march_pairs(volume: TSDFVolume, p: np.ndarray, n: np.ndarray, max_width_m: float,
+def march_pairs(volume: TSDFGrid, p: np.ndarray, n: np.ndarray, max_width_m: float,
                 step_voxels: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """Opposite contacts along the inverse normals, all rays at once.
 
@@ -322,6 +361,10 @@ def march_pairs(volume: TSDFVolume, p: np.ndarray, n: np.ndarray, max_width_m: f
     rows = np.arange(K)
     matched = entered & stop.any(axis=1) & inside[rows, e]
     e = np.maximum(e, 1)
+    if volume.weight is not None:
+        # An exit out of unobserved space is the edge of what was seen, not the object's far side.
+        seen = volume.observed(np.stack([pts[rows, e - 1], pts[rows, e]], axis=1))   # (K,2)
+        matched &= (seen > 0.99).all(axis=1)
     va, vb = v[rows, e - 1], v[rows, e]
     frac = np.clip(va / np.where(va - vb != 0, va - vb, -1e-9), 0.0, 1.0)
     tc = t[e - 1] + frac * ds
@@ -375,13 +418,13 @@ class GripperPoints:
         return pts
 
 
-def feasible_poses(volume: TSDFVolume, gp: GripperPoints, T_world_grasp: np.ndarray, width_m: np.ndarray,
+def feasible_poses(volume: TSDFGrid, gp: GripperPoints, T_world_grasp: np.ndarray, width_m: np.ndarray,
                    chunk_points: int = 1 << 21) -> np.ndarray:
     """Which grasp poses keep the whole gripper in free space.
 
     T_world_grasp: (M,4,4) grasp frames; width_m: (M,) openings. Returns (M,) bool: grasp centre
     inside the volume and above the floor, every finger and palm point free
-    (:meth:`TSDFVolume.free`). A cascade keeps the cost near that of the feasible poses alone:
+    (:meth:`TSDFGrid.free`). A cascade keeps the cost near that of the feasible poses alone:
     every 4th finger point, all finger points, every 8th palm point, all palm points, each stage
     only on the poses that passed the one before (most colliding poses fail in the first)."""
     import torch
@@ -479,7 +522,7 @@ class PairScorer:
     name = "base"
     min_score = 0.0
 
-    def bind(self, volume: TSDFVolume) -> Callable:
+    def bind(self, volume: TSDFGrid) -> Callable:
         raise NotImplementedError
 
 
@@ -491,7 +534,7 @@ class AntipodalScorer(PairScorer):
     def __init__(self, min_score: float = 0.93):
         self.min_score = float(min_score)
 
-    def bind(self, volume: TSDFVolume) -> Callable:
+    def bind(self, volume: TSDFGrid) -> Callable:
         def score(p1, p2, n1, n2):
             return geo.antipodal_score(p1, p2, n1, n2)
         return score
@@ -511,7 +554,7 @@ class CPNScorer(PairScorer):
         self.path = str(path)
         self.min_score = float(min_score)
 
-    def bind(self, volume: TSDFVolume) -> Callable:
+    def bind(self, volume: TSDFGrid) -> Callable:
         return self.model.pair_scorer(volume.tsdf, volume.origin, volume.voxel_size_m, device=self.device)
 
 
@@ -532,7 +575,7 @@ class PairDetector:
     def name(self) -> str:
         return self.scorer.name
 
-    def detect(self, volume: TSDFVolume) -> Grasps:
+    def detect(self, volume: TSDFGrid) -> Grasps:
         P = self.params
         tm = _Timer()
         stats = {}
@@ -597,7 +640,7 @@ class NormalDetector:
         self.points = GripperPoints(self.gripper, self.params.point_spacing_m)
         self.angles = geo.approach_angles(self.params.approach_angles, np.pi)
 
-    def detect(self, volume: TSDFVolume) -> Grasps:
+    def detect(self, volume: TSDFGrid) -> Grasps:
         P = self.params
         tm = _Timer()
         p, n = surface_contacts(volume, P.max_contacts)
