@@ -1,0 +1,188 @@
+"""stage=verify data=DIR: check a dataset folder (analysis, labels or scene shards) and report.
+
+One unit per HDF5 file, run on the configured executor. Each file is checked for: a known
+``schema_version`` and kind; finite values in every floating-point dataset; consistent sizes
+(pairs, angles, volumes); unit normals; ``success <= trials``; TSDF values within [-1, 1];
+rigid object poses; and, for scene shards, the sha256 checksum and label counts recorded in
+``index.json``. Reports go to ``<out>/verify/<folder name>/`` (``report.json`` plus one JSON per
+file); the command exits 1 when any file has a problem.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from datagen.paths import stage_dir
+from datagen.units import Unit, atomic_output, run_stage, write_json_atomic
+
+
+class DatasetProblem(Exception):
+    pass
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _walk(group):
+    import h5py
+
+    out = {}
+    group.visititems(lambda name, obj: out.__setitem__(name, obj) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def _check_finite(datasets: dict, problems: list) -> None:
+    for name, ds in datasets.items():
+        if ds.dtype.kind == "f" and ds.size:
+            data = ds[()]
+            bad = ~np.isfinite(data)
+            if bad.any():
+                problems.append(f"{name}: {int(bad.sum())} non-finite value(s)")
+
+
+def _check_pairs(ds: dict, problems: list, prefix: str = "") -> int:
+    """Shared checks of a pair block (p1, p2, n1, n2 and per-pair arrays). Returns M."""
+    need = [f"{prefix}{k}" for k in ("p1", "p2", "n1", "n2")]
+    missing = [k for k in need if k not in ds]
+    if missing:
+        problems.append(f"missing datasets {missing}")
+        return 0
+    m = ds[need[0]].shape[0]
+    for k in need:
+        if ds[k].shape != (m, 3):
+            problems.append(f"{k}: shape {ds[k].shape}, expected ({m}, 3)")
+    for k in need[2:]:
+        n = ds[k][()]
+        if n.size and np.abs(np.linalg.norm(n, axis=-1) - 1).max() > 1e-3:
+            problems.append(f"{k}: normals are not unit length")
+    for name, d in ds.items():
+        if name.startswith(prefix) and d.ndim >= 1 and name not in need and "/" not in name[len(prefix):]:
+            if name.endswith("approach_angles") or name.endswith("observed"):
+                continue
+            if d.shape[0] != m:
+                problems.append(f"{name}: first dimension {d.shape[0]}, expected {m} pairs")
+    return m
+
+
+def check_object_file(f, ds: dict, problems: list) -> dict:
+    n = _check_pairs(ds, problems)
+    a = ds["approach_angles"].shape[0] if "approach_angles" in ds else 0
+    if "collision_free" in ds and ds["collision_free"].shape != (n, a):
+        problems.append(f"collision_free: shape {ds['collision_free'].shape}, expected ({n}, {a})")
+    counts = {"pairs": n, "analytic_ok": int(ds["analytic_ok"][()].sum()) if "analytic_ok" in ds else 0}
+    if "physics/trials" in ds:
+        trials, success = ds["physics/trials"][()], ds["physics/success"][()]
+        if trials.shape != (n, a) or success.shape != (n, a):
+            problems.append(f"physics/trials {trials.shape} / success {success.shape}, expected ({n}, {a})")
+        elif (success > trials).any():
+            problems.append("physics/success exceeds physics/trials")
+        counts["trials"] = int(trials.sum())
+        counts["positives"] = int(ds["label"][()].sum()) if "label" in ds else 0
+    return counts
+
+
+def check_scene_file(f, problems: list) -> dict:
+    import h5py
+
+    counts = {"scenes": 0, "volumes": 0, "pairs": 0, "positives": 0}
+    for sid, scene in f.items():
+        if not isinstance(scene, h5py.Group):
+            continue
+        ds = _walk(scene)
+        where = f"{sid}/"
+        local: list = []
+        m = _check_pairs(ds, local, prefix="pairs/")
+        if "volume/tsdf" in ds:
+            tsdf = ds["volume/tsdf"]
+            v = tsdf.shape[0]
+            data = tsdf[()].astype(np.float32)
+            if np.isfinite(data).all() and (np.abs(data) > 1.0 + 1e-3).any():
+                local.append("volume/tsdf: values outside [-1, 1]")
+            if "pairs/observed" in ds and ds["pairs/observed"].shape != (v, m):
+                local.append(f"pairs/observed: shape {ds['pairs/observed'].shape}, expected ({v}, {m})")
+            counts["volumes"] += v
+        else:
+            local.append("missing volume/tsdf")
+        if "objects/T_world_object" in ds:
+            T = ds["objects/T_world_object"][()]
+            R = T[:, :3, :3]
+            if T.size and np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max() > 1e-4:
+                local.append("objects/T_world_object: rotations are not orthonormal")
+        if "pairs/label" in ds:
+            counts["positives"] += int(ds["pairs/label"][()].sum())
+        counts["scenes"] += 1
+        counts["pairs"] += m
+        problems.extend(where + p for p in local)
+    return counts
+
+
+def process(unit: Unit, cfg, rng) -> dict:
+    from datagen.schema import SchemaError, check_file
+    import h5py
+
+    path = Path(unit.payload["path"])
+    problems: list[str] = []
+    counts: dict = {"files": 1}
+    expected = unit.payload.get("index_entry")
+    if expected and expected.get("sha256"):
+        digest = sha256_file(path)
+        if digest != expected["sha256"]:
+            problems.append(f"checksum mismatch: index.json has {expected['sha256'][:12]}..., file is {digest[:12]}...")
+    try:
+        with h5py.File(path, "r") as f:
+            check_file(f, None, path)
+            kind = f.attrs.get("kind")
+            kind = kind.decode() if isinstance(kind, bytes) else kind
+            ds = _walk(f)
+            _check_finite(ds, problems)
+            if kind == "scenes":
+                counts.update(check_scene_file(f, problems))
+                if expected:
+                    for key in ("scenes", "positives"):
+                        if key in expected and int(expected[key]) != counts.get(key):
+                            problems.append(f"index.json says {key}={expected[key]}, file has {counts.get(key)}")
+            else:
+                counts.update(check_object_file(f, ds, problems))
+    except (OSError, SchemaError) as e:
+        problems.append(str(e).splitlines()[0])
+    counts["problems"] = len(problems)
+    with atomic_output(unit.output) as tmp:
+        Path(tmp).write_text(json.dumps({"file": str(path), "counts": counts, "problems": problems}, indent=2))
+    if problems:
+        raise DatasetProblem(f"{path.name}: " + "; ".join(problems[:5]) + (" ..." if len(problems) > 5 else ""))
+    return counts
+
+
+def run(cfg):
+    if not cfg.data:
+        raise ValueError("data: stage=verify needs data=DIR (an analysis, labels or scenes folder)")
+    src = Path(cfg.data)
+    if not src.is_dir():
+        raise FileNotFoundError(f"data: no such folder {src}")
+    files = sorted(src.glob("*.h5"))
+    index = {}
+    if (src / "index.json").is_file():
+        data = json.loads((src / "index.json").read_text())
+        index = {Path(s["path"]).name: s for s in data.get("shards", [])}
+        for name in index:
+            if not (src / name).is_file():
+                raise FileNotFoundError(f"index.json lists {name}, which is missing from {src}")
+    if not files:
+        raise FileNotFoundError(f"no HDF5 files in {src}")
+    out = stage_dir(cfg, "verify", src.name)
+    shutil.rmtree(out, ignore_errors=True)  # a check is always made afresh
+    cfg.executor.retries = 0                # a problem is not transient
+    units = [Unit(id=p.stem, output=str(out / f"{p.stem}.json"),
+                  payload={"path": str(p.resolve()), "index_entry": index.get(p.name)}) for p in files]
+    summary = run_stage("verify", cfg, units, process, out, desc="verify")
+    write_json_atomic(out / "report.json", summary.to_dict())
+    return summary
