@@ -1,0 +1,110 @@
+"""stage=meshes: build an object set (primitive | procedural | folder) ready for analysis and physics.
+
+One unit per object. A unit's output is its object folder ``<out>/meshes/<set>/<object_id>/``
+(object.json, visual.obj, hulls/hull_000.obj ...), written through ``atomic_output`` so a
+half-written object never exists. After the units, ``catalog.json`` lists the objects that
+completed, in unit order. Bad input (unreadable, non-watertight, zero volume, NaN, wrong size,
+URDF with a missing mesh) is a skipped unit with the file and the reason in the manifest.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from datagen.paths import meshes_dir
+from datagen.units import SkipUnit, Summary, Unit, atomic_output, run_stage
+
+STAGE = "meshes"
+
+
+def coacd_cache_dir(cfg) -> Path:
+    return Path(cfg.objects.cache_dir) if cfg.objects.cache_dir else Path(cfg.out) / "cache" / "coacd"
+
+
+def list_units(cfg) -> list[Unit]:
+    """One unit per object, in set order. Generated ids depend on the index only
+    (``primitive-0007-box``, ``procedural-0003``); folder ids on the relative path."""
+    o = cfg.objects
+    out = meshes_dir(cfg)
+    if o.kind == "primitive":
+        from meshes.primitives import kind_of
+
+        ids = [(f"primitive-{i:04d}-{kind_of(i)}", {"generator": "primitive", "index": i}) for i in range(o.count)]
+    elif o.kind == "procedural":
+        ids = [(f"procedural-{i:04d}", {"generator": "procedural", "index": i}) for i in range(o.count)]
+    else:
+        from meshes import folder
+
+        root = Path(o.path)
+        files = folder.find_files(root)[: o.count]
+        if not files:
+            raise FileNotFoundError(f"objects.path: no OBJ/STL/PLY/URDF files under {root}")
+        ids = [(folder.object_id(root, f), {"file": str(f)}) for f in files]
+    return [Unit(id=uid, output=str(out / uid), payload=payload) for uid, payload in ids]
+
+
+def _generated(unit, cfg, rng):
+    from meshes import primitives, procedural
+    from meshes.process import MeshError, repair, union
+
+    o = cfg.objects
+    gen = primitives.generate if unit.payload["generator"] == "primitive" else procedural.generate
+    shape = gen(int(unit.payload["index"]), rng, o.target_edge_m)
+    try:
+        mesh = repair(union(shape.parts))
+    except MeshError as e:   # a generator bug, not bad input: fail loudly
+        raise RuntimeError(f"{unit.id}: generated shape is invalid: {e}") from None
+    return mesh, shape.parts, shape.spec(), shape.kind, 1.0, (True if shape.convex else None)
+
+
+def _imported(unit, cfg):
+    from meshes import folder
+    from meshes.process import MeshError, check_solid, normalise_scale, repair, union
+
+    o = cfg.objects
+    file = unit.payload["file"]
+    try:
+        pieces = [repair(m) for m in folder.load(file)]
+        for p in pieces:
+            check_solid(p)
+        mesh = union(pieces) if len(pieces) > 1 else pieces[0]
+        scale = normalise_scale(mesh, o.scale, o.target_size_m)
+    except (folder.BadFile, MeshError) as e:
+        raise SkipUnit(f"{file}: {e}") from None
+    kind = "urdf" if file.lower().endswith(".urdf") else "file"
+    return mesh, None, file, kind, scale, None
+
+
+def process(unit: Unit, cfg, rng) -> dict:
+    """Build one object folder. ``rng`` (from seed, stage, unit id) draws a generated object's
+    parameters; imported files use none."""
+    from meshes.process import MeshError, build_object
+
+    o = cfg.objects
+    if "generator" in unit.payload:
+        mesh, parts, source, kind, scale, convex = _generated(unit, cfg, rng)
+    else:
+        mesh, parts, source, kind, scale, convex = _imported(unit, cfg)
+    with atomic_output(unit.output) as tmp:
+        try:
+            record, info = build_object(mesh, object_id=unit.id, source=source, kind=kind, ocfg=o, folder=tmp,
+                                        parts=parts, scale=scale, hulls=o.hulls, cache_dir=coacd_cache_dir(cfg),
+                                        known_convex=convex)
+        except MeshError as e:
+            if "generator" in unit.payload:
+                raise RuntimeError(f"{unit.id}: generated shape is invalid: {e}") from None
+            raise SkipUnit(f"{source}: {e}") from None
+    return {"objects": 1, "vertices": info["vertices"], "hulls": info["hulls"], "coacd": info["coacd"],
+            "coacd_cache_hits": info["coacd_cache_hits"]}
+
+
+def run(cfg) -> Summary:
+    from meshes.catalog import load_object, write_catalog
+
+    out = meshes_dir(cfg)
+    units = list_units(cfg)
+    summary = run_stage(STAGE, cfg, units, process, out, desc=f"meshes {cfg.objects.name}")
+    records = [load_object(u.output) for u in units if (Path(u.output) / "object.json").is_file()]
+    path = write_catalog(out, cfg.objects.name, records,
+                         extra={"kind": cfg.objects.kind, "seed": cfg.seed, "config_hash": cfg.hash()})
+    summary.extra.update({"catalog": str(path), "objects": len(records)})
+    return summary
