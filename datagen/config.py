@@ -445,7 +445,7 @@ class EvalConfig:
     max_grasps: int = 8                  # ranked grasps returned (one per cluster)
     normal_depth_m: float = 0.02         # normal baseline: grasp centre this far inside along -n
     normal_width_m: float = 0.08         # normal baseline: fixed opening width
-    normal_points: int = 1024            # normal baseline: surface points tried
+    normal_points: int = 512             # normal baseline: surface points tried
 
     def check(self):
         out = []

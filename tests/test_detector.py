@@ -58,6 +58,25 @@ def test_trilinear_lookup_is_exact_on_a_linear_field():
     assert not inside[0] and v[0] == pytest.approx(0.7)
 
 
+def test_free_space_outside_the_volume_follows_the_height_rule():
+    vol = scene(floor_sdf, outside_free_above_z=0.06)          # e.g. the top of the tray walls
+    pts = np.array([[0.0, 0.0, 0.1],      # inside, above the floor: free
+                    [0.0, 0.0, -0.01],    # inside, below the floor: not free
+                    [0.5, 0.0, 0.1],      # outside, above the walls: free
+                    [0.5, 0.0, 0.03],     # outside, below the wall top: not free
+                    [0.0, 0.0, 1.0],      # far above: free
+                    [0.0, 0.0, -1.0]])    # far below: not free
+    assert vol.free(pts).tolist() == [True, False, True, False, True, False]
+    # Unobserved voxels are not free; marching cubes ignores them.
+    w = np.ones(SHAPE, np.float32)
+    w[:, :, 20:] = 0
+    seen = scene(floor_sdf, weight=w)
+    z_unseen = ORIGIN[2] + 30.5 * VS
+    assert seen.free(np.array([[0.0, 0.0, z_unseen]])).tolist() == [False]
+    p, _ = surface_contacts(seen)
+    assert len(p) > 0 and np.abs(p[:, 2]).max() < VS          # only the floor, no frontier surface
+
+
 def test_volume_rejects_bad_input():
     with pytest.raises(ValueError, match="shape"):
         TSDFGrid(np.zeros((4, 4)), np.zeros(3), VS, TRUNC)

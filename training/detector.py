@@ -41,6 +41,7 @@ has its centre at ``origin + (ijk + 0.5) * voxel_size_m`` in the world frame (me
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
@@ -95,6 +96,7 @@ class TSDFGrid:
         if self.outside_free_above_z is None:
             self.outside_free_above_z = float(self.floor_z)
         self._grid = None
+        self._fgrid = None
 
     @classmethod
     def from_fused(cls, volume, **kwargs) -> "TSDFGrid":
@@ -165,10 +167,68 @@ class TSDFGrid:
             return torch.ones(points.shape[0])
         return self._lookup(self._known, points)
 
+    def _free_grid(self):
+        """The lookup grid padded by one voxel layer that encodes the space outside the volume:
+        +1 where the padded voxel's centre is above ``outside_free_above_z``, -1 below. With
+        ``grid_sample``'s border clamp every point anywhere reads the right side of that rule (to
+        within one voxel at the volume's faces), so a free test is one lookup and a sign, no
+        inside/outside bookkeeping. Returns the (1,1,Z+2,Y+2,X+2) grid, the world -> normalised
+        scale (3,) and offset (3,) as float32 tensors (cached)."""
+        if getattr(self, "_fgrid", None) is None:
+            import torch
+
+            eff = self.tsdf if self.weight is None else np.where(self.weight > 0, self.tsdf, np.float32(-1.0))
+            X, Y, Z = self.shape
+            zc = self.origin[2] + (np.arange(Z + 2) - 0.5) * self.voxel_size_m
+            out = np.where(zc > self.outside_free_above_z, np.float32(1.0), np.float32(-1.0))
+            padded = np.broadcast_to(out[None, None, :], (X + 2, Y + 2, Z + 2)).copy()
+            padded[1:-1, 1:-1, 1:-1] = eff
+            dims = np.asarray(padded.shape, dtype=np.float64)
+            origin = self.origin - self.voxel_size_m
+            self._fgrid = (torch.from_numpy(np.ascontiguousarray(padded.transpose(2, 1, 0)))[None, None],
+                           torch.tensor(2.0 / ((dims - 1) * self.voxel_size_m), dtype=torch.float32),
+                           torch.tensor(-2.0 * (origin / self.voxel_size_m + 0.5) / (dims - 1) - 1.0,
+                                        dtype=torch.float32))
+        return self._fgrid
+
     def free_torch(self, points):
         """(N,3) float32 torch world points -> (N,) bool free (see :meth:`free`)."""
-        v, inside = self.sample_torch(points)
-        return torch_where_free(v, inside, points[:, 2], self.outside_free_above_z)
+        import torch.nn.functional as F
+
+        grid, scale, offset = self._free_grid()
+        g = points * scale + offset
+        v = F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
+                          align_corners=True).view(-1)
+        return v > 0.0
+
+    def poses_free(self, R, t, local, shift=None, chunk_points: int = 1 << 21):
+        """Whether point sets are entirely free, for many poses at once.
+
+        R (B,3,3), t (B,3) float32 torch: hand poses in the world; local (P,3) float32 torch
+        points in the hand frame, shared by every pose; shift: optional ((B,) float32, (P,)
+        float32) -> the points of pose b are ``local + shift[0][b] * shift[1][:, None] * e_y``
+        (the fingers' opening). Returns (B,) bool torch. One GEMM per batch: the normalisation
+        to grid coordinates is folded into the poses."""
+        import torch
+        import torch.nn.functional as F
+
+        grid, scale, offset = self._free_grid()
+        B, P = R.shape[0], local.shape[0]
+        Rn = R * scale[None, :, None]                                     # rows scaled: world -> grid
+        tn = t * scale + offset
+        out = torch.empty(B, dtype=torch.bool)
+        per = max(1, chunk_points // max(1, P))
+        for s in range(0, B, per):                                          # batches of poses
+            e = min(B, s + per)
+            # (P,3) @ (3, 3b) -> (P, b, 3) grid coordinates
+            g = (local @ Rn[s:e].permute(2, 0, 1).reshape(3, -1)).view(P, e - s, 3)
+            g = g + tn[s:e][None]
+            if shift is not None:
+                g = g + (shift[1][:, None, None] * shift[0][s:e][None, :, None]) * Rn[s:e, :, 1][None]
+            v = F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
+                              align_corners=True).view(P, e - s)
+            out[s:e] = v.amin(dim=0) > 0.0
+        return out
 
     def _np(self, fn, points):
         import torch
@@ -209,15 +269,8 @@ class TSDFGrid:
 
     def free(self, points: np.ndarray) -> np.ndarray:
         """(..., 3) world points -> (...) bool: in free space (TSDF > 0 inside the volume, above
-        ``outside_free_above_z`` outside it)."""
+        ``outside_free_above_z`` outside it, to within a voxel at the volume's faces)."""
         return self._np(self.free_torch, points)
-
-
-def torch_where_free(values, inside, z, above_z: float):
-    """Free space: TSDF > 0 inside the volume, height above ``above_z`` outside it."""
-    import torch
-
-    return torch.where(inside, values > 0.0, z > above_z)
 
 
 def volume_from_sdf(sdf: Callable[[np.ndarray], np.ndarray], origin, shape, voxel_size_m: float,
@@ -251,7 +304,7 @@ class DetectorParams:
     max_grasps: int = 8
     normal_depth_m: float = 0.02
     normal_width_m: float = 0.08
-    normal_points: int = 1024
+    normal_points: int = 512
     max_points_per_chunk: int = 1 << 21    # gripper points looked up per vectorised batch
 
     @classmethod
@@ -418,15 +471,20 @@ class GripperPoints:
         return pts
 
 
+FULL = (("finger", 4), ("finger", 1), ("palm", 8), ("palm", 1))   # (part, point stride) cascade
+SCREEN = (("finger", 4), ("palm", 8))
+
+
 def feasible_poses(volume: TSDFGrid, gp: GripperPoints, T_world_grasp: np.ndarray, width_m: np.ndarray,
-                   chunk_points: int = 1 << 21) -> np.ndarray:
+                   chunk_points: int = 1 << 21, stages=FULL) -> np.ndarray:
     """Which grasp poses keep the whole gripper in free space.
 
     T_world_grasp: (M,4,4) grasp frames; width_m: (M,) openings. Returns (M,) bool: grasp centre
     inside the volume and above the floor, every finger and palm point free
-    (:meth:`TSDFGrid.free`). A cascade keeps the cost near that of the feasible poses alone:
-    every 4th finger point, all finger points, every 8th palm point, all palm points, each stage
-    only on the poses that passed the one before (most colliding poses fail in the first)."""
+    (:meth:`TSDFGrid.free`). ``stages`` is a cascade of (part, point stride), each run only on
+    the poses that passed the one before; the default ends with every point of both parts, so
+    the answer is exact, and most colliding poses are rejected by the sparse first stages.
+    :data:`SCREEN` (sparse points only) is a necessary condition, not a sufficient one."""
     import torch
 
     M = len(T_world_grasp)
@@ -434,30 +492,64 @@ def feasible_poses(volume: TSDFGrid, gp: GripperPoints, T_world_grasp: np.ndarra
     if M == 0:
         return ok
     T = gp.gripper.hand_poses(T_world_grasp)
-    R = torch.from_numpy(np.ascontiguousarray(T[:, :3, :3].transpose(0, 2, 1), dtype=np.float32))  # (M,3,3) R^T
-    t = torch.from_numpy(np.ascontiguousarray(T[:, :3, 3], dtype=np.float32))                        # (M,3)
+    R = torch.from_numpy(np.ascontiguousarray(T[:, :3, :3], dtype=np.float32))      # (M,3,3)
+    t = torch.from_numpy(np.ascontiguousarray(T[:, :3, 3], dtype=np.float32))       # (M,3)
     half = torch.from_numpy(0.5 * np.clip(np.asarray(width_m, dtype=np.float32), 0, gp.gripper.max_opening_m))
     finger = torch.from_numpy(gp.finger.astype(np.float32))
     side = torch.from_numpy(gp.finger_side.astype(np.float32))
     palm = torch.from_numpy(gp.palm.astype(np.float32))
     okt = torch.from_numpy(ok)
-    stages = [("finger", slice(None, None, 4)), ("finger", slice(None)),
-              ("palm", slice(None, None, 8)), ("palm", slice(None))]
     with torch.no_grad():
-        for part, sl in stages:
-            local = finger[sl] if part == "finger" else palm[sl]            # (P,3) hand frame
-            per = max(1, chunk_points // len(local))
-            idx_all = torch.nonzero(okt).view(-1)
-            for s in range(0, len(idx_all), per):                            # batches of poses
-                idx = idx_all[s:s + per]
-                pts = local.expand(len(idx), -1, -1)
-                if part == "finger":
-                    pts = pts.clone()
-                    pts[..., 1] += half[idx, None] * side[sl][None, :]
-                w = torch.baddbmm(t[idx, None, :], pts, R[idx])             # (B,P,3) world
-                free = volume.free_torch(w.reshape(-1, 3)).view(len(idx), -1).all(dim=1)
-                okt[idx] = free
+        for part, stride in stages:
+            idx = torch.nonzero(okt).view(-1)
+            if len(idx) == 0:
+                break
+            if part == "finger":
+                free = volume.poses_free(R[idx], t[idx], finger[::stride], (half[idx], side[::stride]), chunk_points)
+            else:
+                free = volume.poses_free(R[idx], t[idx], palm[::stride], None, chunk_points)
+            okt[idx] = free
     return okt.numpy()
+
+
+def middle_angle(frames: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """Per pose set, the allowed angle nearest the middle of the allowed arc.
+
+    frames (C,A,4,4), allowed (C,A) bool -> (C,) angle index: the allowed approach vector with the
+    largest dot product with the mean allowed approach (the most clearance on both sides).
+    Rows with nothing allowed get index 0."""
+    z = frames[..., :3, 2]                                                  # (C,A,3)
+    mean = np.sum(z * allowed[..., None], axis=1)                           # (C,3)
+    dots = np.where(allowed, np.einsum("cak,ck->ca", z, mean), -np.inf)
+    return np.argmax(dots, axis=1)
+
+
+def select_approaches(volume: TSDFGrid, gp: GripperPoints, frames: np.ndarray, width_m: np.ndarray,
+                      chunk_points: int = 1 << 21, verify_rounds: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Approach selection for candidate pairs, exact for the poses it returns.
+
+    frames (C,A,4,4) grasp frames per pair and approach angle; width_m (C,) openings. Every pose
+    is screened with sparse gripper points (:data:`SCREEN`); then each pair's pose nearest the
+    middle of its screened arc is checked with every point (:func:`feasible_poses`), and where it
+    fails the next middle of the remaining arc, up to ``verify_rounds`` rounds (each round is
+    one vectorised call over all unresolved pairs). Returns ok (C,) bool (a verified pose
+    exists), angle (C,) int (its index) and screened (C,A) bool."""
+    C, A = frames.shape[:2]
+    flat = frames.reshape(C * A, 4, 4)
+    screened = feasible_poses(volume, gp, flat, np.repeat(width_m, A), chunk_points, SCREEN).reshape(C, A)
+    allowed = screened.copy()
+    ok = np.zeros(C, dtype=bool)
+    angle = np.zeros(C, dtype=np.int64)
+    for _ in range(verify_rounds):                       # rounds, each over every unresolved pair
+        todo = np.nonzero(~ok & allowed.any(axis=1))[0]
+        if len(todo) == 0:
+            break
+        a = middle_angle(frames[todo], allowed[todo])
+        good = feasible_poses(volume, gp, frames[todo, a], width_m[todo], chunk_points)
+        ok[todo[good]] = True
+        angle[todo[good]] = a[good]
+        allowed[todo[~good], a[~good]] = False
+    return ok, angle, screened
 
 
 def dedup_candidates(order: np.ndarray, p1: np.ndarray, p2: np.ndarray, cell_m: float,
@@ -474,43 +566,36 @@ def dedup_candidates(order: np.ndarray, p1: np.ndarray, p2: np.ndarray, cell_m: 
     return order[np.sort(first)]
 
 
-def cluster_grasps(centres: np.ndarray, score: np.ndarray, frames: np.ndarray, feasible: np.ndarray,
-                   radius_m: float, max_grasps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Greedy density clustering of feasible candidates.
+def cluster_grasps(centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radius_m: float,
+                   max_grasps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy density clustering of the feasible candidates.
 
-    centres (C,3), score (C,), frames (C,A,4,4) grasp frames per approach angle, feasible (C,A)
-    bool. Returns chosen candidate indices (G,), chosen angle indices (G,), cluster sizes (G,),
-    best cluster first."""
-    has = feasible.any(axis=1)
-    cand = np.nonzero(has)[0]
+    centres (C,3) grasp centres, score (C,), ok (C,) bool feasible. The density of a candidate
+    is the summed score of the feasible candidates within ``radius_m``; the densest one seeds a
+    cluster (its neighbourhood), whose member nearest the members' mean centre is returned; the
+    members are removed and the next cluster follows. Returns candidate indices (G,) and cluster
+    sizes (G,), best cluster first."""
+    cand = np.nonzero(ok)[0]
     if len(cand) == 0:
         empty = np.zeros(0, dtype=np.int64)
-        return empty, empty, empty
+        return empty, empty
     c = centres[cand]
     s = np.maximum(score[cand], 1e-9)
     near = np.sum((c[:, None, :] - c[None, :, :]) ** 2, axis=-1) <= radius_m ** 2   # (C',C')
     remaining = np.ones(len(cand), dtype=bool)
-    chosen, angles, sizes = [], [], []
+    chosen, sizes = [], []
     for _ in range(max_grasps):                                   # one iteration per cluster
         if not remaining.any():
             break
         density = near[:, remaining] @ s[remaining]
         density[~remaining] = -1.0
-        seed = int(np.argmax(density))
-        members = near[seed] & remaining
-        mean = c[members].mean(axis=0)
+        members = near[int(np.argmax(density))] & remaining
         midx = np.nonzero(members)[0]
-        central = midx[np.argmin(np.sum((c[midx] - mean) ** 2, axis=-1))]
-        k = cand[central]
-        # Middle of the feasible arc: the angle whose approach is closest to the mean approach.
-        z = frames[k, :, :3, 2]
-        fz = z[feasible[k]].mean(axis=0)
-        dots = np.where(feasible[k], z @ fz, -np.inf)
-        chosen.append(k)
-        angles.append(int(np.argmax(dots)))
-        sizes.append(int(members.sum()))
+        mean = c[midx].mean(axis=0)
+        chosen.append(cand[midx[np.argmin(np.sum((c[midx] - mean) ** 2, axis=-1))]])
+        sizes.append(len(midx))
         remaining &= ~members
-    return np.asarray(chosen, dtype=np.int64), np.asarray(angles, dtype=np.int64), np.asarray(sizes, dtype=np.int64)
+    return np.asarray(chosen, dtype=np.int64), np.asarray(sizes, dtype=np.int64)
 
 
 # --------------------------------------------------------------------------- scorers
@@ -608,18 +693,16 @@ class PairDetector:
         frames = geo.grasp_frames(p1[cand], p2[cand], self.angles)            # (C,A,4,4)
         C, A = frames.shape[:2]
         opening = np.minimum(width[cand] + P.width_margin_m, P.max_opening_m)
-        feas = feasible_poses(volume, self.points, frames.reshape(C * A, 4, 4), np.repeat(opening, A),
-                              P.max_points_per_chunk).reshape(C, A)
-        stats["feasible_poses"] = int(feas.sum())
-        stats["feasible_pairs"] = int(feas.any(axis=1).sum())
+        ok, angle, screened = select_approaches(volume, self.points, frames, opening, P.max_points_per_chunk)
+        stats["screened_poses"] = int(screened.sum())
+        stats["feasible_pairs"] = int(ok.sum())
         tm.lap("approach")
-        centres = frames[:, 0, :3, 3]
-        k, a, sizes = cluster_grasps(centres, score[cand], frames, feas, P.cluster_radius_m, P.max_grasps)
+        k, sizes = cluster_grasps(frames[:, 0, :3, 3], score[cand], ok, P.cluster_radius_m, P.max_grasps)
         tm.lap("cluster")
         if len(k) == 0:
             return Grasps.empty(tm.done(), stats)
         ci = cand[k]
-        return Grasps(frames[k, a], opening[k], score[ci], p1[ci], p2[ci], sizes, tm.done(), stats)
+        return Grasps(frames[k, angle[k]], opening[k], score[ci], p1[ci], p2[ci], sizes, tm.done(), stats)
 
 
 class NormalDetector:
@@ -665,17 +748,25 @@ class NormalDetector:
         x = np.cross(y, zb)
         centre = p - P.normal_depth_m * n
         frames = geo.make_transform(np.stack([x, y, zb], -1), np.broadcast_to(centre[:, None], y.shape))
-        C, A = frames.shape[:2]
+        C = len(frames)
         width = np.full(C, P.normal_width_m)
-        feas = feasible_poses(volume, self.points, frames.reshape(C * A, 4, 4), np.repeat(width, A),
-                              P.max_points_per_chunk).reshape(C, A)
-        stats["feasible_poses"] = int(feas.sum())
+        ok, angle, screened = select_approaches(volume, self.points, frames, width, P.max_points_per_chunk)
+        stats["screened_poses"] = int(screened.sum())
+        stats["feasible_points"] = int(ok.sum())
         tm.lap("approach")
-        k, a, sizes = cluster_grasps(centre, np.ones(C), frames, feas, P.cluster_radius_m, P.max_grasps)
+        k, sizes = cluster_grasps(centre, np.ones(C), ok, P.cluster_radius_m, P.max_grasps)
         tm.lap("cluster")
         if len(k) == 0:
             return Grasps.empty(tm.done(), stats)
-        return Grasps(frames[k, a], width[k], np.ones(len(k)), p[k], p[k], sizes, tm.done(), stats)
+        return Grasps(frames[k, angle[k]], width[k], np.ones(len(k)), p[k], p[k], sizes, tm.done(), stats)
+
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "cpn-default.pt"
+
+
+def default_checkpoint() -> Path | None:
+    """The CPN checkpoint shipped with the repository, or None when there is none."""
+    return DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None
 
 
 def make_detector(method: str, cfg, checkpoint: str | None = None, device: str = "cpu"):

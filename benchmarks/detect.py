@@ -1,0 +1,169 @@
+"""Latency of the TSDF grasp detector, per step and in total, for the default and the paper's volume.
+
+The volume is an exact TSDF of a fixed synthetic clutter scene (boxes, cylinders and spheres at
+random poses on the tray floor, seed 0), so the work per step is that of a real scene without
+running the data pipeline. Methods: the analytic antipodal scorer, the normal baseline and the
+CPN (the shipped checkpoint when present, otherwise a randomly initialised network of the
+default preset: the same arithmetic, meaningless scores). Each configuration runs once to warm
+up and then ``--repeats`` times; the median is reported.
+
+The limit measured in the same run is the fusion of one 640x480 depth frame into the same
+volume (``datagen.tsdf``): a closed loop fuses and detects once per view, so
+``total_over_fusion`` says how much the detector costs next to the fusion it follows, and
+``total_over_1s`` compares with the one-second budget of the closed loop on CPU.
+
+    .venv/bin/python benchmarks/detect.py [--repeats 3] [--volumes default,paper]
+
+Prints one JSON line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+VOLUMES = {"default": ((64, 64, 48), 0.006, 0.018), "paper": ((128, 128, 96), 0.003, 0.005)}
+
+
+def clutter_sdf(rng: np.random.Generator, count: int = 10):
+    """A signed distance function (m) of ``count`` primitives resting on the floor z = 0."""
+    from datagen import geometry as geo
+
+    prims = []
+    for _ in range(count):
+        kind = rng.choice(["box", "cyl", "sphere"])
+        c = np.array([*rng.uniform(-0.15, 0.15, 2), 0.0])
+        R = geo.axis_angle_to_mat(np.array([0, 0, 1.0]), rng.uniform(0, np.pi))
+        if kind == "box":
+            half = rng.uniform([0.01, 0.01, 0.01], [0.04, 0.03, 0.03])
+            c[2] = half[2]
+        elif kind == "cyl":
+            half = np.array([rng.uniform(0.01, 0.03), rng.uniform(0.02, 0.05), 0.0])
+            c[2] = half[1]
+        else:
+            half = np.array([rng.uniform(0.015, 0.035), 0, 0])
+            c[2] = half[0]
+        prims.append((kind, c, R, half))
+
+    def sdf(x):
+        d = x[..., 2].copy()
+        for kind, c, R, half in prims:
+            q = (x - c) @ R
+            if kind == "box":
+                e = np.abs(q) - half
+                di = np.linalg.norm(np.maximum(e, 0), axis=-1) + np.minimum(e.max(-1), 0)
+            elif kind == "cyl":
+                r = np.linalg.norm(q[..., :2], axis=-1) - half[0]
+                h = np.abs(q[..., 2]) - half[1]
+                di = np.minimum(np.maximum(r, h), 0) + np.linalg.norm(np.maximum(np.stack([r, h], -1), 0), axis=-1)
+            else:
+                di = np.linalg.norm(q, axis=-1) - half[0]
+            d = np.minimum(d, di)
+        return d
+    return sdf
+
+
+def _median_timings(runs: list[dict]) -> dict:
+    keys = runs[0].keys()
+    return {k: round(float(np.median([r.get(k, 0.0) for r in runs])) * 1e3, 3) for k in keys}
+
+
+def fusion_time(shape, voxel, trunc, repeats: int) -> float:
+    """Seconds to fuse one 640x480 frame (a plane 0.6 m below a top-down camera)."""
+    from datagen import geometry as geo
+    from datagen.tsdf import TSDFVolume
+
+    vol = TSDFVolume(np.array([-0.5 * shape[0] * voxel, -0.5 * shape[1] * voxel, -2 * voxel]), voxel, shape, trunc)
+    K = geo.intrinsics(640, 480, 42.0)
+    T = geo.look_at(np.array([0, 0, 0.6]), np.zeros(3))
+    depth = np.full((480, 640), 0.6, np.float32)
+    vol.integrate(depth, K, T)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        vol.integrate(depth, K, T)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--volumes", default="default,paper")
+    ap.add_argument("--methods", default="antipodal,normal,cpn")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from datagen.gripper import Gripper
+    from training.detector import AntipodalScorer, DetectorParams, NormalDetector, PairDetector, volume_from_sdf
+
+    gripper = Gripper()
+    params = DetectorParams()
+    detectors = {}
+    cpn_source = None
+    for m in args.methods.split(","):
+        if m == "antipodal":
+            detectors[m] = PairDetector(AntipodalScorer(), gripper, params)
+        elif m == "normal":
+            detectors[m] = NormalDetector(gripper, params)
+        elif m == "cpn":
+            detectors[m], cpn_source = _cpn_detector(gripper, params)
+    out = {"benchmark": "detect", "device": "cpu", "torch_threads": torch.get_num_threads(),
+           "cpus": os.cpu_count(), "python": platform.python_version(), "repeats": args.repeats,
+           "cpn_weights": cpn_source, "units": "ms", "volumes": {}}
+    sdf = clutter_sdf(np.random.default_rng(0))
+    for name in args.volumes.split(","):
+        shape, voxel, trunc = VOLUMES[name]
+        origin = np.array([-0.5 * shape[0] * voxel, -0.5 * shape[1] * voxel, -2 * voxel])
+        vol = volume_from_sdf(sdf, origin, shape, voxel, trunc, floor_z=0.0)
+        fuse_s = fusion_time(shape, voxel, trunc, args.repeats)
+        entry = {"shape": list(shape), "voxel_size_m": voxel, "fusion_640x480_ms": round(fuse_s * 1e3, 3),
+                 "methods": {}}
+        for m, det in detectors.items():
+            det.detect(vol)                                    # warm-up (caches, allocator)
+            runs, stats = [], None
+            for _ in range(args.repeats):
+                g = det.detect(vol)
+                runs.append(g.timings)
+                stats = g.stats
+            t = _median_timings(runs)
+            entry["methods"][m] = {"steps_ms": t, "grasps": len(g), "stats": stats,
+                                   "total_over_fusion": round(t["total"] / (fuse_s * 1e3), 2),
+                                   "total_over_1s": round(t["total"] / 1e3, 3)}
+        out["volumes"][name] = entry
+    print(json.dumps(out, separators=(",", ":")))
+    return 0
+
+
+def _cpn_detector(gripper, params):
+    """The shipped checkpoint's CPN, or a random default-preset CPN for timing only."""
+    from training.detector import CPNScorer, PairDetector, default_checkpoint
+
+    path = default_checkpoint()
+    if path is not None:
+        return PairDetector(CPNScorer(str(path)), gripper, params), str(path.name)
+
+    from training.model import CPNParams, build_model
+
+    class RandomCPN(CPNScorer):
+        def __init__(self):
+            import torch
+
+            torch.manual_seed(0)
+            self.model = build_model(CPNParams()).eval()
+            self.device, self.path, self.min_score = "cpu", None, 0.0
+
+    return PairDetector(RandomCPN(), gripper, params), "random-init (no checkpoint shipped)"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
