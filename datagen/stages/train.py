@@ -1,0 +1,63 @@
+"""stage=train: the contact point network on scene shards.
+
+``python -m datagen stage=train data=<out>/scenes/<set> [train.key=value ...]`` (``data`` defaults
+to ``<out>/scenes/<objects.name>``). Writes ``<out>/train/<train.name>/``: ``checkpoints/*.pt``,
+``metrics.jsonl``, ``learning_curve.png``, ``data.json``, ``config.json`` and ``manifest.jsonl``.
+
+Training is one job, not a set of work units: it runs in this process (its DataLoader workers
+are its own child processes, which an executor's daemonic workers could not start). It resumes
+from ``checkpoints/last.pt`` when run again (``train.resume``).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from datagen.paths import scenes_dir, stage_dir
+from datagen.units import Manifest, Summary, save_resolved_config
+
+
+def run(cfg) -> Summary:
+    from training.trainer import train
+
+    data = Path(cfg.data) if cfg.data else scenes_dir(cfg)
+    out_dir = stage_dir(cfg, "train", cfg.train.name)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_resolved_config(cfg, out_dir)
+    manifest = Manifest(out_dir / "manifest.jsonl")
+    summary = Summary(stage="train", out_dir=str(out_dir), total=1)
+    t0 = time.perf_counter()
+    record = {"unit": "train", "seed": int(cfg.seed), "error": ""}
+    try:
+        result = train(cfg, data, out_dir)
+    except (FileNotFoundError, ValueError) as e:
+        # bad input or an impossible resume: recorded, then one line from the CLI
+        manifest.append({**record, "status": "skipped", "error": str(e), "seconds": round(time.perf_counter() - t0, 3),
+                         "counts": {}})
+        raise
+    except Exception as e:  # noqa: BLE001 - recorded; the stage exits non-zero
+        summary.failed = 1
+        summary.failures.append(("train", f"{type(e).__name__}: {e}"))
+        manifest.append({**record, "status": "failed", "error": f"{type(e).__name__}: {e}",
+                         "seconds": round(time.perf_counter() - t0, 3), "counts": {}})
+        summary.seconds = time.perf_counter() - t0
+        return summary
+    last = result["last"]
+    counts = {"epochs_done": result["epochs_done"], "epochs_run": result["epochs_run"],
+              "train_volumes": result["train_volumes"], "val_volumes": result["val_volumes"]}
+    for k in ("val_ap", "val_accuracy", "val_loss", "train_loss"):
+        if last.get(k) is not None:
+            counts[k] = round(float(last[k]), 4)
+    if result["epochs_run"] == 0:
+        summary.done_before = 1
+    else:
+        summary.ok = 1
+    summary.counts = counts
+    summary.extra = {"checkpoint": result["checkpoint"], "best": result["best"], "device": result["device"]}
+    manifest.append({**record, "status": "ok" if result["epochs_run"] else "done",
+                     "seconds": round(time.perf_counter() - t0, 3), "counts": counts})
+    summary.seconds = time.perf_counter() - t0
+    best = result["best"]
+    print(f"[train] checkpoint {result['checkpoint']} (best epoch {best['epoch']}"
+          + (f", val AP {best['val_ap']:.3f})" if best.get("val_ap") is not None else ")"))
+    return summary

@@ -1,0 +1,72 @@
+"""CPN checkpoints: ``torch.save`` of plain tensors and dicts, loaded with ``weights_only=True``.
+
+A checkpoint is a dict:
+
+* ``format`` ``"cpn-checkpoint"``, ``format_version`` (int), ``schema_version`` (the scene shard
+  schema it was trained on), ``created`` (UTC ISO 8601), ``torch_version``;
+* ``epoch`` (int): epochs completed; ``model_params``: :class:`training.model.CPNParams` as a dict;
+  ``model_state``: the state dict;
+* ``optimizer_state`` and ``scaler_state`` (absent in a weights-only checkpoint such as ``best.pt``);
+* ``config`` (the resolved config dict) and ``config_hash``; ``volume``: ``shape`` (X, Y, Z),
+  ``voxel_size_m``, ``truncation_m`` of the training volumes; ``data``: shards and scene split;
+* ``history``: the per-epoch metrics (as in ``metrics.jsonl``); ``best``: epoch and metric of the
+  best validation epoch so far.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+from pathlib import Path
+
+import torch
+
+FORMAT = "cpn-checkpoint"
+FORMAT_VERSION = 1
+
+
+def save_checkpoint(path, payload: dict) -> Path:
+    """Write ``payload`` (plain types and tensors) atomically to ``path``."""
+    from datagen.units import atomic_output
+
+    payload = {"format": FORMAT, "format_version": FORMAT_VERSION,
+               "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+               "torch_version": str(torch.__version__), **payload}
+    with atomic_output(path) as tmp:
+        torch.save(payload, tmp)
+    return Path(path)
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """The checkpoint dict; refuses files that are not CPN checkpoints of a known version."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - a clear message for any unreadable file
+        raise ValueError(f"checkpoint {path} cannot be read as a weights-only torch file: {e}") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a CPN checkpoint (no format={FORMAT!r})")
+    if int(ckpt.get("format_version", -1)) != FORMAT_VERSION:
+        raise ValueError(f"{path}: checkpoint format_version {ckpt.get('format_version')} is not supported "
+                         f"(this reader knows {FORMAT_VERSION})")
+    return ckpt
+
+
+def load_model(path, device="cpu"):
+    """``(model, meta)``: the CPN of a checkpoint in eval mode on ``device``.
+
+    ``meta`` is the checkpoint without the tensors: ``epoch``, ``model_params``, ``volume``
+    (``shape``, ``voxel_size_m``, ``truncation_m`` of the training volumes: apply the model to
+    volumes of the same voxel size), ``config``, ``history``, ``best``, ``schema_version``, ...
+    The model's input convention is documented in :mod:`training.model` (``model.pair_scorer``
+    takes world points)."""
+    from training.model import CPNParams, build_model
+
+    device = torch.device(device)
+    ckpt = load_checkpoint(path, map_location=device)
+    model = build_model(CPNParams.from_dict(ckpt["model_params"]), device)
+    model.load_state_dict(ckpt["model_state"])
+    model.eval()
+    meta = {k: v for k, v in ckpt.items() if k not in ("model_state", "optimizer_state", "scaler_state")}
+    meta["path"] = str(path)
+    return model, meta

@@ -1,0 +1,353 @@
+"""Scene shards as a torch Dataset: one sample = one TSDF volume and a balanced draw of its pairs.
+
+Reading. :func:`index_shards` opens every shard once (``datagen.schema.check_file(f, "scenes")``
+refuses an unknown ``schema_version``), checks that all volumes share one grid shape and voxel
+size, and lists the volumes ``(shard, scene, v)`` with the number of positive and negative pairs
+observed in each. Volumes with no observed pair at all are left out (counted in
+``ShardIndex.empty_volumes``).
+
+Sampling. A sample draws ``pairs_per_volume`` pairs among the pairs observed in its volume,
+``round(positive_fraction * P)`` of them positive. Every available pair of a class is used once
+before any is repeated; draws with replacement fill up a class that has too few. A volume with no
+observed positive (or no negative) gives all ``P`` pairs from the class it has: it still teaches
+that class, and the batch's other volumes usually supply the other. Each sample's random draws
+(pairs and augmentation) come from ``SeedSequence(seed, spawn_key=(stream, epoch, index))``, so
+they do not depend on the number of DataLoader workers, and a resumed run draws what the
+uninterrupted run would have drawn.
+
+Coordinates. Pair points are returned in grid coordinates ``w = (p - origin) / voxel_size_m``
+(voxel (i,j,k) centre at (i+.5, j+.5, k+.5)), the CPN's input convention.
+
+Augmentation (training only): an element of the symmetry group of the grid about z: a flip in x
+then ``k`` quarter turns about z (the 8 elements of the dihedral group when X == Y, otherwise
+``k`` in {0, 2}, which gives identity, x flip, y flip and their product). It is applied to the
+volume and, consistently, to the pair points and normals.
+
+Split. :func:`split_scenes` splits by scene (never by pair or volume): the sorted scene keys
+are permuted by ``SeedSequence(seed, spawn_key=(split stream,))`` and the first
+``round(val_fraction * n)`` (at least 1 when ``val_fraction > 0`` and there are 2 scenes or
+more, at most ``n - 1``) are held out.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+_STREAM_SPLIT = 1
+_STREAM_TRAIN = 2
+_STREAM_VAL = 3
+_STREAM_LOADER = 4
+
+_PAIR_DATASETS = ("pairs/p1", "pairs/p2", "pairs/n1", "pairs/n2", "pairs/label", "pairs/observed")
+
+
+@dataclass(frozen=True)
+class VolumeRecord:
+    shard: str            # path of the shard file
+    scene: str            # scene group name in the shard
+    v: int                # volume index in the scene
+    positives: int        # observed positive pairs in this volume
+    negatives: int        # observed negative pairs in this volume
+
+    @property
+    def scene_key(self) -> str:
+        return f"{Path(self.shard).name}/{self.scene}"
+
+
+@dataclass
+class ShardIndex:
+    shards: list                  # shard paths, sorted
+    volumes: list                 # [VolumeRecord]
+    shape: tuple                  # (X, Y, Z) of every volume
+    voxel_size_m: float
+    truncation_m: float
+    origins: dict = field(default_factory=dict)   # scene key -> (3,) float64 origin, metres world
+    shard_info: list = field(default_factory=list)  # [{name, bytes, config_hash, created, scenes}]
+    empty_volumes: int = 0        # volumes without any observed pair (left out)
+
+    @property
+    def scene_keys(self) -> list:
+        return sorted({r.scene_key for r in self.volumes})
+
+    def select(self, scene_keys) -> list:
+        keys = set(scene_keys)
+        return [r for r in self.volumes if r.scene_key in keys]
+
+
+def find_shards(data_dir) -> list:
+    """Sorted scene shard paths (``*.h5``) in a scenes folder."""
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise FileNotFoundError(f"data: {data_dir} is not a folder of scene shards; run stage=scenes first "
+                                f"or pass data=DIR (a folder <out>/scenes/<set>)")
+    shards = sorted(p for p in data_dir.glob("*.h5") if not p.name.startswith("."))
+    if not shards:
+        raise FileNotFoundError(f"data: no scene shards (*.h5) in {data_dir}; run stage=scenes first")
+    return shards
+
+
+def _attr(g, name, path):
+    if name not in g.attrs:
+        raise ValueError(f"{path}: {g.name} has no attribute {name!r}")
+    return g.attrs[name]
+
+
+def index_shards(paths) -> ShardIndex:
+    """Open every shard once: schema check, grid consistency, per-volume pair counts."""
+    import h5py
+
+    from datagen.schema import check_file
+
+    volumes, origins, info = [], {}, []
+    shape = voxel = trunc = None
+    first = None
+    empty = 0
+    for path in sorted(Path(p) for p in paths):
+        with h5py.File(path, "r") as f:
+            check_file(f, "scenes", path)
+            scenes = sorted(k for k in f.keys() if isinstance(f[k], h5py.Group))
+            info.append({"name": path.name, "bytes": path.stat().st_size,
+                         "config_hash": _str(f.attrs.get("config_hash", "")),
+                         "created": _str(f.attrs.get("created", "")), "scenes": len(scenes)})
+            for sid in scenes:
+                g = f[sid]
+                for name in ("volume/tsdf",) + _PAIR_DATASETS:
+                    if name not in g:
+                        raise ValueError(f"{path}: scene {sid} has no dataset {name!r} (not a scene shard?)")
+                tsdf = g["volume/tsdf"]
+                if tsdf.ndim != 4:
+                    raise ValueError(f"{path}: {sid}/volume/tsdf has shape {tsdf.shape}, expected (V, X, Y, Z)")
+                vg = g["volume"]
+                s = tuple(int(n) for n in tsdf.shape[1:])
+                vs = float(_attr(vg, "voxel_size_m", path))
+                tr = float(_attr(vg, "truncation_m", path))
+                origin = np.asarray(_attr(vg, "origin", path), dtype=np.float64).reshape(3)
+                if shape is None:
+                    shape, voxel, trunc, first = s, vs, tr, f"{path.name}/{sid}"
+                elif s != shape or not math.isclose(vs, voxel, rel_tol=1e-6):
+                    raise ValueError(f"{path}: scene {sid} has a {s} volume of {vs * 1000:.3f} mm voxels but "
+                                     f"{first} has {shape} of {voxel * 1000:.3f} mm; one training run needs one grid")
+                observed = g["pairs/observed"][()].astype(bool)
+                label = g["pairs/label"][()].astype(bool)
+                m = label.shape[0]
+                if observed.shape != (tsdf.shape[0], m) or g["pairs/p1"].shape != (m, 3):
+                    raise ValueError(f"{path}: scene {sid}: pairs/observed {observed.shape}, pairs/label ({m},), "
+                                     f"pairs/p1 {g['pairs/p1'].shape} and volume/tsdf {tsdf.shape} disagree")
+                key = f"{path.name}/{sid}"
+                origins[key] = origin
+                pos = (observed & label).sum(1)
+                neg = (observed & ~label).sum(1)
+                for v in range(tsdf.shape[0]):
+                    if pos[v] + neg[v] == 0:
+                        empty += 1
+                        continue
+                    volumes.append(VolumeRecord(str(path), sid, v, int(pos[v]), int(neg[v])))
+    if shape is None:
+        raise ValueError(f"data: the shards {[str(p) for p in paths]} hold no scenes")
+    if not volumes:
+        raise ValueError("data: no volume of the shards has an observed pair to train on")
+    return ShardIndex([str(p) for p in sorted(Path(p) for p in paths)], volumes, shape, voxel, trunc,
+                      origins, info, empty)
+
+
+def _str(v) -> str:
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def split_scenes(scene_keys, val_fraction: float, seed: int):
+    """(train keys, validation keys), by scene, deterministic from the seed (see module doc)."""
+    keys = sorted(scene_keys)
+    n = len(keys)
+    n_val = int(round(val_fraction * n))
+    if val_fraction > 0 and n >= 2:
+        n_val = min(max(n_val, 1), n - 1)
+    else:
+        n_val = 0
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(_STREAM_SPLIT,)))
+    order = rng.permutation(n)
+    val = sorted(keys[i] for i in order[:n_val])
+    train = sorted(keys[i] for i in order[n_val:])
+    return train, val
+
+
+# ------------------------------------------------------------------------------- augmentation
+def augment_transform(rng: np.random.Generator, shape) -> tuple:
+    """A random grid symmetry (quarter_turns, flip_x); odd turns only when X == Y."""
+    turns = int(rng.integers(4)) if shape[0] == shape[1] else 2 * int(rng.integers(2))
+    return turns, bool(rng.integers(2))
+
+
+def apply_transform(tsdf: np.ndarray, points: list, vectors: list, turns: int, flip_x: bool):
+    """Apply ``flip_x`` then ``turns`` quarter turns about +z (x -> y) to a grid and its geometry.
+
+    tsdf (X, Y, Z); points: list of (N, 3) grid coordinates (voxel units, centre of voxel i at
+    i + 0.5); vectors: list of (N, 3) directions (normals). Returns (tsdf', points', vectors')
+    with ``tsdf'`` sampled at ``points'`` equal to ``tsdf`` sampled at ``points``."""
+    points = [np.array(p, dtype=np.float32, copy=True) for p in points]
+    vectors = [np.array(v, dtype=np.float32, copy=True) for v in vectors]
+    if flip_x:
+        tsdf = tsdf[::-1]
+        for p in points:
+            p[:, 0] = tsdf.shape[0] - p[:, 0]
+        for v in vectors:
+            v[:, 0] = -v[:, 0]
+    for _ in range(turns % 4):
+        # np.rot90 over (x, y): new[i, j] = old[j, Y - 1 - i]; continuous w' = (Y - w_y, w_x).
+        ny = tsdf.shape[1]
+        tsdf = np.rot90(tsdf, 1, axes=(0, 1))
+        for p in points:
+            p[:, 0], p[:, 1] = ny - p[:, 1], p[:, 0].copy()
+        for v in vectors:
+            v[:, 0], v[:, 1] = -v[:, 1], v[:, 0].copy()
+    return np.ascontiguousarray(tsdf), points, vectors
+
+
+# ------------------------------------------------------------------------------- the dataset
+def draw_pairs(rng: np.random.Generator, positives: np.ndarray, negatives: np.ndarray, count: int,
+               positive_fraction: float) -> np.ndarray:
+    """Indices (count,) of pairs: ``round(fraction * count)`` from ``positives`` and the rest from
+    ``negatives``; each class uses all its pairs before repeating any (see module doc)."""
+    if len(positives) == 0 and len(negatives) == 0:
+        raise ValueError("no pairs to draw from")
+    if len(positives) == 0:
+        n_pos = 0
+    elif len(negatives) == 0:
+        n_pos = count
+    else:
+        n_pos = int(round(positive_fraction * count))
+    return np.concatenate([_draw(rng, positives, n_pos), _draw(rng, negatives, count - n_pos)])
+
+
+def _draw(rng, pool: np.ndarray, n: int) -> np.ndarray:
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    if len(pool) >= n:
+        return pool[rng.choice(len(pool), n, replace=False)]
+    return np.concatenate([pool[rng.permutation(len(pool))], pool[rng.integers(0, len(pool), n - len(pool))]])
+
+
+class VolumePairDataset(Dataset):
+    """Samples of ``records`` (list of :class:`VolumeRecord`); ``dataset[(epoch, i)]`` or ``[i]``.
+
+    Returns a dict: ``tsdf`` (1, X, Y, Z) float32 truncation units; ``w1``, ``w2`` (P, 3) float32
+    grid coordinates of the contacts; ``n1``, ``n2`` (P, 3) float32 unit outward normals (in the
+    augmented grid's axes); ``label`` (P,) float32 1 = positive; ``kind`` (P,) int64 the pair kind;
+    ``index`` () int64 the sample index."""
+
+    def __init__(self, index: ShardIndex, records: list, pairs_per_volume: int, positive_fraction: float,
+                 augment: bool, seed: int, stream: int = _STREAM_TRAIN):
+        self.index = index
+        self.records = list(records)
+        self.pairs_per_volume = int(pairs_per_volume)
+        self.positive_fraction = float(positive_fraction)
+        self.augment = bool(augment)
+        self.seed = int(seed)
+        self.stream = int(stream)
+        self._files, self._pid = {}, None
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_files"], state["_pid"] = {}, None   # h5py handles never cross processes
+        return state
+
+    def _file(self, path: str):
+        import h5py
+
+        if self._pid != os.getpid():
+            self._files, self._pid = {}, os.getpid()
+        f = self._files.get(path)
+        if f is None:
+            f = self._files[path] = h5py.File(path, "r")
+        return f
+
+    def close(self) -> None:
+        for f in self._files.values():
+            f.close()
+        self._files = {}
+
+    def rng(self, epoch: int, i: int) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(self.stream, int(epoch), int(i))))
+
+    def __getitem__(self, key):
+        epoch, i = key if isinstance(key, tuple) else (0, key)
+        rec = self.records[i]
+        rng = self.rng(epoch, i)
+        g = self._file(rec.shard)[rec.scene]
+        tsdf = g["volume/tsdf"][rec.v].astype(np.float32)
+        observed = g["pairs/observed"][rec.v].astype(bool)
+        label = g["pairs/label"][()].astype(bool)
+        idx = draw_pairs(rng, np.flatnonzero(observed & label), np.flatnonzero(observed & ~label),
+                         self.pairs_per_volume, self.positive_fraction)
+        origin = self.index.origins[rec.scene_key]
+        vs = self.index.voxel_size_m
+        w1 = (g["pairs/p1"][()][idx].astype(np.float64) - origin) / vs
+        w2 = (g["pairs/p2"][()][idx].astype(np.float64) - origin) / vs
+        n1 = g["pairs/n1"][()][idx]
+        n2 = g["pairs/n2"][()][idx]
+        kind = g["pairs/kind"][()][idx].astype(np.int64) if "pairs/kind" in g else np.zeros(len(idx), np.int64)
+        if self.augment:
+            turns, flip = augment_transform(rng, tsdf.shape)
+            tsdf, (w1, w2), (n1, n2) = apply_transform(tsdf, [w1, w2], [n1, n2], turns, flip)
+        return {
+            "tsdf": torch.from_numpy(np.ascontiguousarray(tsdf, dtype=np.float32))[None],
+            "w1": torch.from_numpy(np.asarray(w1, dtype=np.float32)),
+            "w2": torch.from_numpy(np.asarray(w2, dtype=np.float32)),
+            "n1": torch.from_numpy(np.asarray(n1, dtype=np.float32)),
+            "n2": torch.from_numpy(np.asarray(n2, dtype=np.float32)),
+            "label": torch.from_numpy(label[idx].astype(np.float32)),
+            "kind": torch.from_numpy(kind),
+            "index": torch.tensor(i, dtype=torch.int64),
+        }
+
+
+class EpochSampler(Sampler):
+    """Yields ``(epoch, index)`` keys, shuffled per epoch from the seed when ``shuffle``.
+
+    Carrying the epoch in the key lets persistent DataLoader workers draw each epoch's pairs and
+    augmentation without being re-created; call :meth:`set_epoch` before iterating."""
+
+    def __init__(self, n: int, shuffle: bool, seed: int, fixed_epoch: int | None = None):
+        self.n, self.shuffle, self.seed = int(n), bool(shuffle), int(seed)
+        self.fixed_epoch = fixed_epoch
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        e = self.epoch if self.fixed_epoch is None else self.fixed_epoch
+        order = np.arange(self.n)
+        if self.shuffle:
+            order = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(_STREAM_LOADER, e))).permutation(self.n)
+        return iter([(e, int(i)) for i in order])
+
+
+def _worker_init(worker_id: int) -> None:
+    # Workers do h5py/numpy work; one intra-op thread each leaves the cores to the training step.
+    torch.set_num_threads(1)
+
+
+def make_loader(dataset: VolumePairDataset, batch_size: int, shuffle: bool, num_workers: int, seed: int,
+                pin_memory: bool = False, fixed_epoch: int | None = None) -> DataLoader:
+    """A DataLoader over ``dataset`` with an :class:`EpochSampler` (``loader.sampler.set_epoch``).
+
+    Worker torch seeds derive from the global seed through the loader's generator."""
+    sampler = EpochSampler(len(dataset), shuffle, seed, fixed_epoch)
+    gen = torch.Generator()
+    gen.manual_seed(int(np.random.SeedSequence(int(seed), spawn_key=(_STREAM_LOADER,)).generate_state(1)[0]))
+    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
+                      worker_init_fn=_worker_init if num_workers else None, generator=gen,
+                      persistent_workers=num_workers > 0, pin_memory=pin_memory,
+                      prefetch_factor=2 if num_workers else None)

@@ -1,0 +1,370 @@
+"""Training loop of the CPN: BCE, Adam with a per-epoch schedule, AMP on CUDA, checkpoints, resume.
+
+Outputs in the run folder ``<out>/train/<train.name>/`` (see docs/dataset-format.md, section
+train): ``checkpoints/last.pt`` (every epoch, full state for resuming), ``checkpoints/epoch-NNNN.pt``
+(every ``checkpoint_every`` epochs, the newest ``keep_checkpoints`` kept), ``checkpoints/best.pt``
+(weights only, best validation AP), ``metrics.jsonl`` (one line per epoch), ``learning_curve.png``
+and ``data.json`` (the shards, their checksums and the scene split).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from training.checkpoint import load_checkpoint, save_checkpoint
+from training.dataset import (_STREAM_TRAIN, _STREAM_VAL, VolumePairDataset, find_shards, index_shards,
+                              make_loader, split_scenes)
+from training.model import CPNParams, build_model, count_parameters
+
+
+# ------------------------------------------------------------------------------ pure pieces
+def resolve_device(name: str = "auto") -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("train.device=cuda but torch sees no CUDA device; use train.device=auto or cpu")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def model_params(tcfg, voxel_size_m: float, max_opening_m: float = 0.08) -> CPNParams:
+    """CPN hyper-parameters from the train config and the training volumes' voxel size."""
+    return CPNParams(channels=tcfg.resolved_channels(), feature_scales=tcfg.feature_scales,
+                     head_hidden=list(tcfg.head_hidden), pair_geometry=tcfg.pair_geometry,
+                     voxel_size_m=float(voxel_size_m), width_scale_m=float(max_opening_m))
+
+
+def lr_at(epoch: int, tcfg) -> float:
+    """Learning rate of epoch ``epoch`` (0-based): cosine from lr to lr * lr_final_fraction over the
+    run, step (x 0.1 every ``step_epochs``, default a third of the run) or constant."""
+    if tcfg.schedule == "constant" or tcfg.epochs <= 1:
+        return float(tcfg.lr)
+    if tcfg.schedule == "step":
+        every = tcfg.step_epochs or max(1, math.ceil(tcfg.epochs / 3))
+        return float(tcfg.lr * 0.1 ** (epoch // every))
+    lo = tcfg.lr * tcfg.lr_final_fraction
+    return float(lo + (tcfg.lr - lo) * 0.5 * (1 + math.cos(math.pi * epoch / (tcfg.epochs - 1))))
+
+
+def bce_loss(logits: torch.Tensor, labels: torch.Tensor, class_weighted: bool = False) -> torch.Tensor:
+    """Mean binary cross-entropy; ``class_weighted`` weighs the batch's two classes equally."""
+    weight = None
+    if class_weighted:
+        n, pos = labels.numel(), labels.sum()
+        neg = n - pos
+        if pos > 0 and neg > 0:
+            weight = torch.where(labels > 0.5, n / (2 * pos), n / (2 * neg))
+    return F.binary_cross_entropy_with_logits(logits, labels, weight=weight)
+
+
+def average_precision(scores: np.ndarray, labels: np.ndarray) -> float | None:
+    """Area under the step precision-recall curve, sum_k (R_k - R_{k-1}) P_k over the distinct
+    score thresholds (tied scores form one threshold). None without positives."""
+    scores = np.asarray(scores, dtype=np.float64).ravel()
+    labels = np.asarray(labels).ravel().astype(bool)
+    n_pos = int(labels.sum())
+    if n_pos == 0:
+        return None
+    order = np.argsort(-scores, kind="mergesort")
+    s, y = scores[order], labels[order]
+    tp = np.cumsum(y)
+    fp = np.cumsum(~y)
+    last = np.r_[np.flatnonzero(np.diff(s) != 0), len(s) - 1]
+    tp, fp = tp[last], fp[last]
+    precision = tp / (tp + fp)
+    recall = tp / n_pos
+    return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+
+
+def binary_metrics(prob: np.ndarray, labels: np.ndarray, threshold: float = 0.5) -> dict:
+    """accuracy, precision, recall, ap, positive_rate (predicted) and label_positive_rate."""
+    prob = np.asarray(prob, dtype=np.float64).ravel()
+    y = np.asarray(labels).ravel() > 0.5
+    pred = prob >= threshold
+    tp = int((pred & y).sum())
+    n_pred, n_pos = int(pred.sum()), int(y.sum())
+    return {
+        "accuracy": float((pred == y).mean()) if len(y) else None,
+        "precision": tp / n_pred if n_pred else None,
+        "recall": tp / n_pos if n_pos else None,
+        "ap": average_precision(prob, y),
+        "positive_rate": float(pred.mean()) if len(y) else None,
+        "label_positive_rate": float(y.mean()) if len(y) else None,
+    }
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def plot_learning_curve(history: list, path) -> None:
+    """Loss, validation AP/accuracy and learning rate against the epoch, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from datagen.units import atomic_output
+
+    ep = [h["epoch"] for h in history]
+
+    def col(k):
+        return [np.nan if h.get(k) is None else h[k] for h in history]
+
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    ax[0].plot(ep, col("train_loss"), "o-", label="train")
+    ax[0].plot(ep, col("val_loss"), "s-", label="validation")
+    ax[0].set(xlabel="epoch", ylabel="BCE loss", title="loss")
+    ax[1].plot(ep, col("val_ap"), "s-", label="val AP")
+    ax[1].plot(ep, col("val_accuracy"), "^-", label="val accuracy")
+    ax[1].plot(ep, col("train_accuracy"), "o--", label="train accuracy")
+    ax[1].set(xlabel="epoch", ylim=(0, 1.02), title="pair classification")
+    ax[2].plot(ep, col("lr"), "o-")
+    ax[2].set(xlabel="epoch", ylabel="learning rate", title="schedule")
+    for a in ax[:2]:
+        a.legend(loc="best", fontsize=8)
+    from matplotlib.ticker import MaxNLocator
+
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.xaxis.set_major_locator(MaxNLocator(integer=True))
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------ the loop
+class RunPaths:
+    def __init__(self, out_dir):
+        self.root = Path(out_dir)
+        self.checkpoints = self.root / "checkpoints"
+        self.last = self.checkpoints / "last.pt"
+        self.best = self.checkpoints / "best.pt"
+        self.metrics = self.root / "metrics.jsonl"
+        self.curve = self.root / "learning_curve.png"
+        self.data = self.root / "data.json"
+
+    def epoch(self, e: int) -> Path:
+        return self.checkpoints / f"epoch-{e:04d}.pt"
+
+
+def _to(batch: dict, device) -> dict:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def _run_batches(model, loader, device, use_amp, class_weighted, optimizer=None, scaler=None, bar=None):
+    """One pass; trains when ``optimizer`` is given. Returns (mean loss, probs, labels, kinds, wait s)."""
+    losses, probs, labels, kinds = [], [], [], []
+    wait = 0.0
+    tick = time.perf_counter()
+    for batch in loader:
+        wait += time.perf_counter() - tick
+        b = _to(batch, device)
+        with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
+            if optimizer is None:
+                with torch.no_grad():
+                    logits = model(b["tsdf"], b["w1"], b["w2"])
+            else:
+                logits = model(b["tsdf"], b["w1"], b["w2"])
+        loss = bce_loss(logits.float(), b["label"], class_weighted)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"training loss is {loss.item()}; lower train.lr or check the data")
+        if optimizer is not None:
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
+        n = b["label"].numel()
+        losses.append((loss.item(), n))
+        probs.append(torch.sigmoid(logits.detach().float()).cpu().numpy().ravel())
+        labels.append(batch["label"].numpy().ravel())
+        kinds.append(batch["kind"].numpy().ravel())
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"loss={loss.item():.3f}")
+        tick = time.perf_counter()
+    if not losses:
+        return None, np.zeros(0), np.zeros(0), np.zeros(0, np.int64), wait
+    total = sum(n for _, n in losses)
+    return (sum(l * n for l, n in losses) / total, np.concatenate(probs), np.concatenate(labels),
+            np.concatenate(kinds), wait)
+
+
+def _clean_run(paths: RunPaths) -> None:
+    """train.resume=false: drop the previous run's checkpoints and metrics in this run folder."""
+    if paths.checkpoints.is_dir():
+        for p in paths.checkpoints.glob("*.pt"):
+            p.unlink()
+    for p in (paths.metrics, paths.curve):
+        if p.exists():
+            p.unlink()
+
+
+def describe_data(index, data_dir, train_keys, val_keys, train_records, val_records) -> dict:
+    shards = []
+    for info, path in zip(index.shard_info, index.shards):
+        shards.append({**info, "sha256": _file_sha256(Path(path))})
+    return {"data_dir": str(data_dir), "shards": shards, "shape": list(index.shape),
+            "voxel_size_m": index.voxel_size_m, "truncation_m": index.truncation_m,
+            "train_scenes": list(train_keys), "val_scenes": list(val_keys),
+            "train_volumes": len(train_records), "val_volumes": len(val_records),
+            "train_positive_pairs": int(sum(r.positives for r in train_records)),
+            "train_negative_pairs": int(sum(r.negatives for r in train_records)),
+            "empty_volumes": index.empty_volumes}
+
+
+def train(cfg, data_dir, out_dir, log=print) -> dict:
+    """Train (or resume) a CPN on the scene shards in ``data_dir``; outputs in ``out_dir``.
+
+    Returns a summary dict: epochs_done, epochs_run, best (epoch, val_ap), last metrics row, paths."""
+    from datagen.progress import progress
+    from datagen.schema import SCHEMA_VERSION
+    from datagen.units import write_json_atomic
+
+    t = cfg.train
+    paths = RunPaths(out_dir)
+    paths.checkpoints.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(t.device)
+    use_amp = bool(t.amp and device.type == "cuda")
+    data_dir = Path(data_dir)
+
+    index = index_shards(find_shards(data_dir))
+    train_keys, val_keys = split_scenes(index.scene_keys, t.val_fraction, cfg.seed)
+    train_records, val_records = index.select(train_keys), index.select(val_keys)
+    if not train_records:
+        raise ValueError(f"data: no training volume with observed pairs in {data_dir}")
+    data = describe_data(index, data_dir, train_keys, val_keys, train_records, val_records)
+    write_json_atomic(paths.data, data)
+    if (data_dir / "index.json").is_file():
+        shutil.copyfile(data_dir / "index.json", paths.root / "data_index.json")
+
+    params = model_params(t, index.voxel_size_m, cfg.gripper.max_opening_m)
+    torch.manual_seed(int(np.random.SeedSequence(int(cfg.seed), spawn_key=(7,)).generate_state(1)[0]))
+    model = build_model(params, device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+    scaler = torch.amp.GradScaler(device.type, enabled=use_amp)
+
+    start, history, best = 0, [], {"epoch": None, "val_ap": None, "train_loss": None}
+    if t.resume and paths.last.is_file():
+        ckpt = load_checkpoint(paths.last, device)
+        if ckpt["model_params"] != params.to_dict():
+            raise ValueError(f"train.resume: {paths.last} holds a model with {ckpt['model_params']}, the config "
+                             f"asks for {params.to_dict()}; use another train.name or train.resume=false")
+        model.load_state_dict(ckpt["model_state"])
+        optimizer.load_state_dict(ckpt["optimizer_state"])
+        if ckpt.get("scaler_state"):
+            scaler.load_state_dict(ckpt["scaler_state"])
+        start, history, best = int(ckpt["epoch"]), list(ckpt["history"]), dict(ckpt["best"])
+        log(f"[train] resuming {paths.root} after epoch {start}")
+    elif not t.resume:
+        _clean_run(paths)
+
+    log(f"[train] {len(train_records)} training volumes ({len(train_keys)} scenes), {len(val_records)} "
+        f"validation volumes ({len(val_keys)} scenes), grid {index.shape} at {index.voxel_size_m * 1000:.1f} mm; "
+        f"CPN {params.channels}, {count_parameters(model) / 1e6:.2f} M parameters, on {device}")
+
+    pin = device.type == "cuda"
+    train_ds = VolumePairDataset(index, train_records, t.pairs_per_volume, t.positive_fraction, t.augment,
+                                 cfg.seed, _STREAM_TRAIN)
+    val_ds = VolumePairDataset(index, val_records, t.pairs_per_volume, t.positive_fraction, False,
+                               cfg.seed, _STREAM_VAL)
+    train_loader = make_loader(train_ds, t.batch_volumes, True, t.num_workers, cfg.seed, pin)
+    val_loader = make_loader(val_ds, t.batch_volumes, False, t.num_workers, cfg.seed, pin, fixed_epoch=0) \
+        if len(val_ds) else None
+
+    def payload(epoch, full=True):
+        d = {"schema_version": SCHEMA_VERSION, "epoch": epoch, "model_params": params.to_dict(),
+             "model_state": model.state_dict(), "config": cfg.to_dict(), "config_hash": cfg.hash(),
+             "volume": {"shape": list(index.shape), "voxel_size_m": index.voxel_size_m,
+                        "truncation_m": index.truncation_m},
+             "data": data, "history": history, "best": best}
+        if full:
+            d["optimizer_state"] = optimizer.state_dict()
+            d["scaler_state"] = scaler.state_dict() if use_amp else {}
+        return d
+
+    t_run = time.perf_counter()
+    epochs_run = 0
+    try:
+        for epoch in range(start, t.epochs):
+            lr = lr_at(epoch, t)
+            for g in optimizer.param_groups:
+                g["lr"] = lr
+            t0 = time.perf_counter()
+            model.train()
+            train_loader.sampler.set_epoch(epoch)
+            bar = progress(total=len(train_loader), desc=f"train {epoch + 1}/{t.epochs}", unit="batch",
+                           enabled=cfg.progress)
+            tr_loss, tr_p, tr_y, _, wait = _run_batches(model, train_loader, device, use_amp, t.class_weighted,
+                                                        optimizer, scaler, bar)
+            bar.close()
+            t_train = time.perf_counter() - t0
+            row = {"epoch": epoch + 1, "lr": lr, "train_loss": tr_loss}
+            trm = binary_metrics(tr_p, tr_y)
+            row.update(train_accuracy=trm["accuracy"], train_ap=trm["ap"])
+            t1 = time.perf_counter()
+            if val_loader is not None:
+                model.eval()
+                va_loss, va_p, va_y, va_k, _ = _run_batches(model, val_loader, device, use_amp, t.class_weighted)
+                row["val_loss"] = va_loss
+                row.update({f"val_{k}": v for k, v in binary_metrics(va_p, va_y).items()})
+                for k in np.unique(va_k):
+                    sel = va_k == k
+                    row[f"val_accuracy_kind_{int(k)}"] = float(((va_p[sel] >= 0.5) == (va_y[sel] > 0.5)).mean())
+            row.update(train_seconds=round(t_train, 3), val_seconds=round(time.perf_counter() - t1, 3),
+                       seconds=round(time.perf_counter() - t0, 3),
+                       train_volumes_per_s=round(len(train_ds) / t_train, 4),
+                       data_wait_fraction=round(wait / t_train, 4))
+            history.append(row)
+            score = row.get("val_ap")
+            improved = (best["val_ap"] is None or (score is not None and score > best["val_ap"])) \
+                if val_loader is not None else (best["train_loss"] is None or tr_loss < best["train_loss"])
+            if improved:
+                best = {"epoch": epoch + 1, "val_ap": score, "train_loss": tr_loss}
+            save_checkpoint(paths.last, payload(epoch + 1))
+            if (epoch + 1) % t.checkpoint_every == 0 or epoch + 1 == t.epochs:
+                shutil.copyfile(paths.last, paths.epoch(epoch + 1))
+                if t.keep_checkpoints:
+                    for old in sorted(paths.checkpoints.glob("epoch-*.pt"))[:-t.keep_checkpoints]:
+                        old.unlink()
+            if improved:
+                save_checkpoint(paths.best, payload(epoch + 1, full=False))
+            _write_metrics(paths, history)
+            epochs_run += 1
+            log(f"[train] epoch {epoch + 1}/{t.epochs}: " + ", ".join(
+                f"{k}={v:.4g}" for k, v in row.items()
+                if k in ("train_loss", "val_loss", "val_accuracy", "val_ap", "seconds") and v is not None))
+            if t.max_minutes and time.perf_counter() - t_run > 60 * t.max_minutes and epoch + 1 < t.epochs:
+                log(f"[train] stopping after epoch {epoch + 1}: train.max_minutes={t.max_minutes} reached; "
+                    f"run again to continue")
+                break
+    finally:
+        for ds in (train_ds, val_ds):
+            ds.close()
+    if history:
+        _write_metrics(paths, history)
+    return {"epochs_done": history[-1]["epoch"] if history else 0, "epochs_run": epochs_run,
+            "best": best, "last": history[-1] if history else {}, "device": str(device),
+            "parameters": count_parameters(model), "train_volumes": len(train_records),
+            "val_volumes": len(val_records), "checkpoint": str(paths.best if paths.best.exists() else paths.last),
+            "seconds": time.perf_counter() - t_run}
+
+
+def _write_metrics(paths: RunPaths, history: list) -> None:
+    from datagen.units import atomic_output
+
+    with atomic_output(paths.metrics) as tmp:
+        Path(tmp).write_text("".join(json.dumps(r) + "\n" for r in history))
+    plot_learning_curve(history, paths.curve)
