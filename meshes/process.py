@@ -243,9 +243,7 @@ def coacd_hulls(mesh: trimesh.Trimesh, settings: CoacdSettings, cache_dir: str |
                 return hulls, True
         except Exception:  # noqa: BLE001 - a corrupt cache entry is recomputed
             pass
-    import coacd
-
-    coacd.set_log_level("error")
+    coacd = _import_coacd()
     parts = coacd.run_coacd(
         coacd.Mesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32)),
         threshold=settings.threshold, max_convex_hull=settings.max_hulls,
@@ -267,6 +265,28 @@ def coacd_hulls(mesh: trimesh.Trimesh, settings: CoacdSettings, cache_dir: str |
         np.savez(tmp, counts=counts, vertices=verts)
         os.replace(tmp, path)
     return hulls, False
+
+
+def _import_coacd():
+    """coacd with one OpenMP thread: its multi-threaded runs differ from run to run (hull count
+    and time), one thread gives the same hulls for the same input. libgomp reads the variable
+    when coacd loads, so it is set around the first import only (torch etc. keep theirs)."""
+    import sys
+
+    if "coacd" not in sys.modules:
+        old = os.environ.get("OMP_NUM_THREADS")
+        os.environ["OMP_NUM_THREADS"] = "1"
+        try:
+            import coacd  # noqa: F401
+        finally:
+            if old is None:
+                os.environ.pop("OMP_NUM_THREADS", None)
+            else:
+                os.environ["OMP_NUM_THREADS"] = old
+    import coacd
+
+    coacd.set_log_level("error")
+    return coacd
 
 
 def cap_hulls(hulls: list, max_hulls: int) -> list:

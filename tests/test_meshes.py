@@ -133,6 +133,9 @@ def test_coacd_hulls_are_valid_capped_and_cached(tmp_path):
     assert hit and len(again) == len(hulls)
     for a, b in zip(hulls, again):
         np.testing.assert_allclose(np.sort(a.vertices, axis=0), np.sort(b.vertices, axis=0))
+    # without the cache, CoACD decomposes again and gives the same hulls (one OpenMP thread)
+    fresh, hit = coacd_hulls(mesh, settings, None)
+    assert not hit and [h.vertices.tolist() for h in fresh] == [h.vertices.tolist() for h in hulls]
     # other settings: another cache entry
     coacd_hulls(mesh, CoacdSettings(max_hulls=2), tmp_path)
     assert len(list(tmp_path.rglob("*.npz"))) == 2
