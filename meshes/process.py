@@ -132,10 +132,7 @@ def remesh(mesh: trimesh.Trimesh, target_edge_m: float) -> trimesh.Trimesh:
     Long edges are bisected (trimesh.remesh.subdivide_to_size: shared midpoints, no cracks);
     a mesh much denser than the target is first simplified with manifold3d within a tolerance
     of a twentieth of the target edge. The geometry of flat faces is unchanged."""
-    m = mesh
-    edges = m.edges_unique_length
-    if len(edges) and np.median(edges) < 0.35 * target_edge_m:
-        m = _simplify(m, tolerance=0.05 * target_edge_m)
+    m = decimate(mesh, target_edge_m)
     # max_edge 1.5x the target: bisection halves edges, so the mean lands near the target.
     v, f = trimesh.remesh.subdivide_to_size(m.vertices, m.faces, max_edge=1.5 * target_edge_m, max_iter=12)
     out = from_arrays(v, f)
@@ -143,6 +140,15 @@ def remesh(mesh: trimesh.Trimesh, target_edge_m: float) -> trimesh.Trimesh:
     if not out.is_watertight:
         raise MeshError("remeshing broke watertightness")
     return out
+
+
+def decimate(mesh: trimesh.Trimesh, target_edge_m: float) -> trimesh.Trimesh:
+    """``mesh`` simplified within ``target_edge_m / 20`` when its median edge is under a third
+    of the target (a dense scan), else ``mesh`` itself."""
+    edges = mesh.edges_unique_length
+    if len(edges) and np.median(edges) < 0.35 * target_edge_m:
+        return _simplify(mesh, tolerance=0.05 * target_edge_m)
+    return mesh
 
 
 def _to_manifold(mesh: trimesh.Trimesh):
@@ -350,20 +356,23 @@ def build_object(mesh: trimesh.Trimesh, *, object_id: str, source: str, kind: st
     props = mass_properties(mesh, ocfg.density_kg_m3)
     convex = is_convex(mesh) if known_convex is None else bool(known_convex)
 
+    # a dense scan is decimated once: hulls (CoACD's time grows with the face count; a convex
+    # hull of 40k points is a slow MuJoCo geom) and the visual mesh both start from it
+    coarse = decimate(mesh, ocfg.target_edge_m)
     info = {"coacd": 0, "coacd_cache_hits": 0}
     if convex or hulls == "convex":
-        hull_meshes = [convex_hull(mesh.vertices)]
+        hull_meshes = [convex_hull(coarse.vertices)]
         if hull_meshes[0] is None:
             raise MeshError("degenerate convex hull (flat mesh)")
     elif hulls == "auto" and parts:
         hull_meshes = part_hulls(parts, ocfg.coacd_max_hulls)
     else:
         cache = cache_dir if getattr(ocfg, "coacd_cache", True) else None
-        hull_meshes, hit = coacd_hulls(mesh, CoacdSettings.from_config(ocfg), cache)
+        hull_meshes, hit = coacd_hulls(coarse, CoacdSettings.from_config(ocfg), cache)
         info["coacd"] = 1
         info["coacd_cache_hits"] = int(hit)
 
-    visual = remesh(mesh, ocfg.target_edge_m)
+    visual = remesh(coarse, ocfg.target_edge_m)
     record = ObjectRecord(
         id=object_id, source=source, kind=kind, scale=float(scale),
         mass_kg=props["mass_kg"], inertia=props["inertia"].tolist(),

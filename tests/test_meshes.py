@@ -331,6 +331,21 @@ def test_folder_import_obj_stl_ply_and_urdf(tmp_path):
         assert max(r.extents_m) == pytest.approx(0.1, rel=1e-6), r.id
 
 
+def test_dense_scan_is_decimated_to_the_target_edge(tmp_path):
+    src = tmp_path / "scan"
+    src.mkdir()
+    dense = trimesh.creation.icosphere(subdivisions=6, radius=0.03)      # 0.6 mm edges
+    dense.export(src / "scan.ply")
+    s = run_meshes(make_cfg(tmp_path / "out", name="scan", kind="folder", path=str(src)))
+    assert s.ok == 1
+    rec = load_catalog(tmp_path / "out" / "meshes" / "scan")[0]
+    assert rec.num_vertices < len(dense.vertices) / 3
+    edges = rec.load_mesh().edges_unique_length
+    assert 0.5 * 0.004 < edges.mean() < 1.5 * 0.004
+    assert rec.volume_m3 == pytest.approx(dense.volume, rel=1e-6)   # mass from the source geometry
+    assert len(rec.load_hulls()[0].vertices) < len(dense.vertices) / 3
+
+
 def test_folder_import_non_convex_goes_through_coacd(tmp_path):
     src = tmp_path / "objects"
     src.mkdir()
