@@ -178,6 +178,7 @@ class CameraConfig:
     noise_axial_m: float = 0.0012        # at 1 m; grows quadratically with depth
     noise_lateral_px: float = 0.5
     dropout: float = 0.01
+    target_z_m: float = 0.0              # cameras look at (0, 0, target_z_m): the tray floor's centre
 
     def check(self):
         out = []
@@ -297,6 +298,9 @@ class ScenesConfig:
     scenes_per_shard: int = 2
     object_counts: List[int] = field(default_factory=lambda: [5, 10, 15, 20])
     drop_height_m: List[float] = field(default_factory=lambda: [0.37, 0.40])
+    # centre of the drop region relative to the tray centre (x, y); objects landing outside the
+    # tray are removed, so an offset past the walls empties the scene
+    drop_offset_m: List[float] = field(default_factory=lambda: [0.0, 0.0])
     settle_s: float = 1.5
     tray_size_m: List[float] = field(default_factory=lambda: [0.384, 0.384])
     store_depth: bool = False
@@ -326,6 +330,8 @@ class ScenesConfig:
         _pos(self.settle_s, "scenes.settle_s", out)
         if not (0 < self.observed_tsdf_max <= 1):
             out.append(("scenes.observed_tsdf_max", f"must be in (0, 1], got {self.observed_tsdf_max}"))
+        if len(self.drop_offset_m) != 2:
+            out.append(("scenes.drop_offset_m", f"must have 2 values (x, y), got {list(self.drop_offset_m)!r}"))
         if len(self.tray_size_m) != 2:
             out.append(("scenes.tray_size_m", f"must have 2 values (x, y), got {list(self.tray_size_m)!r}"))
         for i, v in enumerate(self.tray_size_m):

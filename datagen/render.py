@@ -1,0 +1,144 @@
+"""Offscreen depth rendering with MuJoCo and a Kinect-style depth-sensor noise model.
+
+Cameras are given as ``T_world_camera`` in the OpenCV convention (x right, y down, z forward;
+see :func:`datagen.geometry.look_at`) with a pinhole ``K`` from
+:func:`datagen.geometry.intrinsics` (square pixels, principal point at the image centre).
+MuJoCo cameras look along their -z axis with +y up (the OpenGL convention), so the camera
+frame is turned half a turn about its x axis: ``R_mujoco = R_opencv @ diag(1, -1, -1)``.
+
+Depth images are (H,W) float32 metres along the optical axis (z of the camera frame), row 0
+at the top of the image, pixel (v, u) covering ``[u, u+1) x [v, v+1)`` in the coordinates of
+``K`` (its centre at ``u + 0.5``). 0 marks a pixel without a return (nothing within the far
+plane, or a dropout of the noise model).
+
+mujoco is imported inside the functions (the module is imported by the scenes stage only).
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+CAMERA_NAME = "datagen_depth"
+
+# OpenCV camera axes -> MuJoCo camera axes (x stays, y and z flip).
+CV_TO_MJ = np.diag([1.0, -1.0, -1.0])
+
+
+def camera_xml(fov_y_deg: float) -> str:
+    """A fixed world camera whose pose is set per frame by :class:`DepthCamera`."""
+    return f'<camera name="{CAMERA_NAME}" mode="fixed" pos="0 0 1" fovy="{float(fov_y_deg):.9g}"/>'
+
+
+def opencv_to_mujoco(T_world_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(4,4) OpenCV T_world_camera -> MuJoCo camera position (3,) and orientation matrix (3,3)."""
+    T = np.asarray(T_world_camera, dtype=np.float64)
+    return T[:3, 3].copy(), T[:3, :3] @ CV_TO_MJ
+
+
+def check_intrinsics(K: np.ndarray, width: int, height: int, fov_y_deg: float) -> None:
+    """MuJoCo's camera model is a symmetric frustum from fovy: refuse a K it cannot render."""
+    fy = 0.5 * height / np.tan(0.5 * np.deg2rad(fov_y_deg))
+    expect = np.array([[fy, 0.0, width / 2.0], [0.0, fy, height / 2.0], [0.0, 0.0, 1.0]])
+    if not np.allclose(K, expect, rtol=1e-6, atol=1e-6):
+        raise ValueError(f"camera K {np.asarray(K).tolist()} is not the centred square-pixel pinhole of "
+                         f"{width}x{height} at fov_y {fov_y_deg} deg that MuJoCo renders")
+
+
+class DepthCamera:
+    """Renders depth images of a MuJoCo model from OpenCV camera poses.
+
+    The model must contain :func:`camera_xml` and an offscreen buffer of at least
+    ``width x height`` (``datagen.mjcf.world(offscreen=...)``). ``near_m``/``far_m`` set the
+    clipping planes (written into the model's visual map, which also sets how MuJoCo linearises
+    the depth buffer)."""
+
+    def __init__(self, model, width: int, height: int, near_m: float = 0.1, far_m: float = 2.0):
+        import mujoco
+
+        self.model = model
+        self.width, self.height = int(width), int(height)
+        self.cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
+        if self.cam_id < 0:
+            raise ValueError(f"model has no camera {CAMERA_NAME!r}; add datagen.render.camera_xml()")
+        # near/far are fractions of the model extent in MuJoCo: make them metres.
+        model.stat.extent = 1.0
+        model.vis.map.znear = float(near_m)
+        model.vis.map.zfar = float(far_m)
+        self.near_m, self.far_m = float(near_m), float(far_m)
+        self.fov_y_deg = float(model.cam_fovy[self.cam_id])
+        self._renderer = mujoco.Renderer(model, height=self.height, width=self.width)
+        self._renderer.enable_depth_rendering()
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._cam.fixedcamid = self.cam_id
+        self._buf = np.empty((self.height, self.width), dtype=np.float32)
+
+    @property
+    def K(self) -> np.ndarray:
+        from datagen.geometry import intrinsics
+
+        return intrinsics(self.width, self.height, self.fov_y_deg)
+
+    def render(self, data, T_world_camera: np.ndarray) -> np.ndarray:
+        """Noise-free depth (H,W) float32 metres, 0 where nothing is within the far plane.
+
+        ``data`` must hold current kinematics (mj_forward or a step); the camera pose is
+        written straight into ``data.cam_xpos``/``cam_xmat`` so no kinematics pass is needed."""
+        pos, xmat = opencv_to_mujoco(T_world_camera)
+        data.cam_xpos[self.cam_id] = pos
+        data.cam_xmat[self.cam_id] = xmat.ravel()
+        self._renderer.update_scene(data, camera=self._cam)
+        depth = self._renderer.render(out=self._buf).copy()
+        depth[depth >= self.far_m * 0.999] = 0.0
+        return depth
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@lru_cache(maxsize=1)
+def _gauss_table() -> np.ndarray:
+    """Standard normal quantiles at the 65536 uniform 16-bit levels (inverse CDF lookup)."""
+    from scipy.special import ndtri
+
+    return ndtri((np.arange(65536, dtype=np.float64) + 0.5) / 65536.0).astype(np.float32)
+
+
+def add_depth_noise(depth: np.ndarray, rng: np.random.Generator, axial_m: float = 0.0012,
+                    lateral_px: float = 0.5, dropout: float = 0.01) -> np.ndarray:
+    """Kinect-style noise on a depth image (H,W) float32 metres (0 = no return) -> new image.
+
+    * lateral: every pixel takes the depth of a neighbour offset by N(0, lateral_px) pixels in
+      u and v (rounded), which jitters depth edges as a structured-light sensor does;
+    * axial: N(0, axial_m * z^2) added along the ray (``axial_m`` is the sigma at 1 m);
+    * dropout: each pixel is lost (0) with probability ``dropout``.
+    Random numbers come from 16-bit uniform draws through an inverse-CDF table (one
+    ``rng.bytes`` call per image: several times faster than per-pixel normal sampling)."""
+    depth = np.asarray(depth, dtype=np.float32)
+    H, W = depth.shape
+    raw = np.frombuffer(rng.bytes(4 * H * W * 2), dtype=np.uint16).reshape(4, H, W)
+    g = _gauss_table()
+    out = depth
+    if lateral_px > 0:
+        du = np.rint(g[raw[0]] * lateral_px).astype(np.int32)
+        dv = np.rint(g[raw[1]] * lateral_px).astype(np.int32)
+        uu = np.clip(np.arange(W, dtype=np.int32)[None, :] + du, 0, W - 1)
+        vv = np.clip(np.arange(H, dtype=np.int32)[:, None] + dv, 0, H - 1)
+        out = depth[vv, uu]
+    else:
+        out = depth.copy()
+    if axial_m > 0:
+        out = out + g[raw[2]] * (axial_m * out * out)
+    if dropout > 0:
+        out[raw[3] < np.uint16(min(65535, int(round(dropout * 65536))))] = 0.0
+    out[~(out > 0)] = 0.0  # no negative or NaN depths; keeps the no-return pixels at 0
+    return out.astype(np.float32, copy=False)

@@ -1,0 +1,327 @@
+"""Clutter scenes: a tray world, the drop/settle simulation, and the scene's labelled pairs.
+
+World frame: the tray is centred at the origin with its floor at z = 0 (``datagen.mjcf.tray``).
+Object frames are the catalog's (centre of mass, metres), so a MuJoCo body's pose is the
+object's ``T_world_object``.
+
+Simulation (:func:`drop_objects`): every object gets a uniform random orientation and a random
+position above the tray interior at ``scenes.drop_height_m``; an object whose bounding sphere
+would overlap one placed before is lifted above it (so nothing starts interpenetrating and the
+drop is one simulation, not one per object). The world is stepped until every object is at rest
+or ``scenes.settle_s`` has passed. Objects whose centre of mass is outside the tray interior
+(or below the floor) are removed from the scene.
+
+Pairs (:func:`transfer_pairs`, :func:`repair_contacts`, :func:`assign_kinds`): labelled
+contacts in the object frame are carried to the world by the settled pose; re-paired negatives
+match a positive pair's first contact with another contact of the same object.
+
+mujoco and trimesh are imported inside the functions.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from datagen import geometry as geo
+
+# pairs/kind values (docs/dataset-format.md)
+KIND_POSITIVE = 0
+KIND_FAILED = 1          # physically failed (tried, label false)
+KIND_COLLIDES = 2        # physically good, every approach collides in the scene
+KIND_REPAIRED = 3        # re-paired contacts of a positive pair
+KIND_NAMES = {KIND_POSITIVE: "positive", KIND_FAILED: "failed", KIND_COLLIDES: "collides",
+              KIND_REPAIRED: "repaired"}
+
+FAR_AWAY = np.array([0.0, 0.0, -50.0])   # where removed objects are parked (beyond any far plane)
+
+
+# --------------------------------------------------------------------------- world
+def bounding_radius(rec) -> float:
+    """Radius of a sphere about the centre of mass containing the object (from its extents)."""
+    return 0.5 * float(np.linalg.norm(rec.extents_m))
+
+
+def sample_drop_poses(records, rng: np.random.Generator, tray_size_m, drop_height_m,
+                      offset_m=(0.0, 0.0)) -> np.ndarray:
+    """Initial poses T_world_object (K,4,4) above the tray, bounding spheres not overlapping.
+
+    x, y uniform over the tray interior (shrunk by half the object's radius so it falls in)
+    moved by ``offset_m``, z uniform in ``drop_height_m``; an object is lifted above every
+    earlier one it overlaps."""
+    K = len(records)
+    R = geo.random_rotations(rng, K)
+    r = np.array([bounding_radius(rec) for rec in records])
+    half = 0.5 * np.asarray(tray_size_m, dtype=np.float64)
+    span = np.maximum(half[None, :] - 0.5 * r[:, None], 0.0)
+    xy = rng.uniform(-1.0, 1.0, size=(K, 2)) * span + np.asarray(offset_m, dtype=np.float64)
+    z = rng.uniform(drop_height_m[0], drop_height_m[1], size=K)
+    pos = np.concatenate([xy, z[:, None]], axis=1)
+    for k in range(1, K):  # loop over objects: each needs the earlier ones' final heights
+        d_xy = np.linalg.norm(pos[:k, :2] - pos[k, :2], axis=1)
+        reach = r[:k] + r[k]
+        overlap = d_xy < reach
+        if overlap.any():
+            # the lowest height at which the two spheres just touch, over every overlapping one
+            lift = pos[:k, 2] + np.sqrt(np.maximum(reach**2 - d_xy**2, 0.0)) + 1e-3
+            pos[k, 2] = max(pos[k, 2], float(lift[overlap].max()))
+    return geo.make_transform(R, pos)
+
+
+def scene_xml(records, T_world_object, tray_size_m, camera_fov_y_deg: float, offscreen=(640, 480),
+              timestep: float = 0.002) -> str:
+    """MJCF of the tray with free bodies ``obj0..objK-1`` at the given poses and the depth camera."""
+    from datagen import mjcf
+    from datagen.render import camera_xml
+
+    assets, bodies = [], []
+    for k, rec in enumerate(records):
+        name = f"obj{k}"
+        assets.append(mjcf.object_assets(rec, name))
+        q = geo.mat_to_quat(T_world_object[k, :3, :3])
+        bodies.append(mjcf.object_body(rec, name, pos=T_world_object[k, :3, 3], quat=q, free=True))
+    body = mjcf.tray(tuple(tray_size_m)) + "".join(bodies) + camera_xml(camera_fov_y_deg)
+    return mjcf.world(body, "".join(assets), timestep=timestep, offscreen=tuple(offscreen))
+
+
+@dataclass
+class DropResult:
+    """Outcome of one drop. Arrays are per dropped object (K)."""
+    model: object                       # mujoco.MjModel (free bodies obj0..)
+    data: object                        # mujoco.MjData after settling; removed objects parked away
+    T_world_object: np.ndarray          # (K,4,4) float64 settled poses
+    kept: np.ndarray                    # (K,) bool, inside the tray
+    reasons: list = field(default_factory=list)   # (K,) '' or why the object was removed
+    sim_time_s: float = 0.0
+    settled: bool = True                # every object came to rest before settle_s
+    warnings: list = field(default_factory=list)  # MuJoCo warnings (empty for a good drop)
+
+
+def _body_qpos_adr(model, k: int) -> int:
+    import mujoco
+
+    jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"obj{k}_joint")
+    return int(model.jnt_qposadr[jid])
+
+
+def drop_objects(records, rng: np.random.Generator, scenes_cfg, camera_cfg=None, timestep: float = 0.002,
+                 T_start: np.ndarray | None = None) -> DropResult:
+    """Drop ``records`` into the tray, settle, record poses, remove objects that left the tray.
+
+    ``T_start`` (K,4,4) overrides the sampled initial poses (tests). The returned model carries
+    the depth camera of ``camera_cfg`` and an offscreen buffer of its size."""
+    import mujoco
+
+    from datagen import mjcf
+
+    fov = camera_cfg.fov_y_deg if camera_cfg is not None else 42.0
+    size = (camera_cfg.width, camera_cfg.height) if camera_cfg is not None else (640, 480)
+    T0 = sample_drop_poses(records, rng, scenes_cfg.tray_size_m, scenes_cfg.drop_height_m,
+                           scenes_cfg.drop_offset_m) if T_start is None \
+        else np.asarray(T_start, dtype=np.float64)
+    model = mujoco.MjModel.from_xml_string(scene_xml(records, T0, scenes_cfg.tray_size_m, fov, size, timestep))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    K = len(records)
+    bodies = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"obj{k}") for k in range(K)])
+    # Check rest every few steps: all bodies slower than the thresholds after a first fall.
+    check_every = max(1, int(round(0.05 / timestep)))
+    max_steps = int(np.ceil(scenes_cfg.settle_s / timestep))
+    min_steps = int(np.ceil(min(scenes_cfg.settle_s, scenes_cfg.settle_min_s) / timestep))
+    steps, settled = 0, False
+    while steps < max_steps:
+        mujoco.mj_step(model, data, nstep=check_every)
+        steps += check_every
+        if not mjcf.state_finite(data):
+            break
+        if steps >= min_steps:
+            v = data.cvel[bodies]                    # (K,6) angular, linear
+            if (np.abs(v[:, 3:]).max() < scenes_cfg.rest_speed_m_s
+                    and np.abs(v[:, :3]).max() < scenes_cfg.rest_speed_rad_s):
+                settled = True
+                break
+    warns = mjcf.warnings(model, data)
+    finite = mjcf.state_finite(data)
+    pos = data.xpos[bodies].copy()
+    R = data.xmat[bodies].reshape(K, 3, 3).copy()
+    T = geo.make_transform(R, pos)
+    half = 0.5 * np.asarray(scenes_cfg.tray_size_m)
+    reasons = []
+    for k in range(K):
+        if not finite or not np.isfinite(T[k]).all():
+            reasons.append("non-finite state")
+        elif abs(pos[k, 0]) > half[0] or abs(pos[k, 1]) > half[1]:
+            reasons.append("left the tray")
+        elif pos[k, 2] < -0.005:
+            reasons.append("fell through the floor")
+        else:
+            reasons.append("")
+    kept = np.array([r == "" for r in reasons], dtype=bool)
+    if finite:
+        park_removed(model, data, kept)
+    return DropResult(model=model, data=data, T_world_object=T, kept=kept, reasons=reasons,
+                      sim_time_s=steps * timestep, settled=settled, warnings=warns)
+
+
+def park_removed(model, data, kept: np.ndarray) -> None:
+    """Move removed objects far below the scene (out of every view) and update kinematics."""
+    import mujoco
+
+    for k in np.flatnonzero(~kept):
+        adr = _body_qpos_adr(model, int(k))
+        data.qpos[adr:adr + 3] = FAR_AWAY + np.array([0.0, 0.0, -float(k)])
+        data.qpos[adr + 3:adr + 7] = (1.0, 0.0, 0.0, 0.0)
+    data.qvel[:] = 0.0
+    mujoco.mj_forward(model, data)
+
+
+def environment_meshes(model, records, T_world_object, kept):
+    """Collision environment of a settled scene apart from the floor: meshes and 4x4 transforms.
+
+    The tray walls as convex solids (a list of one box each, see
+    :meth:`datagen.collision.HandCollisionChecker.set_environment`), then every kept object's
+    visual mesh at its pose. The floor is the plane z = 0 (:func:`below_floor`)."""
+    import mujoco
+    import trimesh
+
+    meshes, transforms = [], []
+    for g in range(model.ngeom):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+        if name.startswith("wall_"):
+            meshes.append([trimesh.creation.box(extents=2 * model.geom_size[g])])
+            transforms.append(geo.translation(model.geom_pos[g]))
+    cache = {}
+    for k in np.flatnonzero(kept):
+        rec = records[k]
+        if rec.id not in cache:
+            cache[rec.id] = rec.load_mesh()
+        meshes.append(cache[rec.id])
+        transforms.append(np.asarray(T_world_object[k], dtype=np.float64))
+    return meshes, transforms
+
+
+def _hull_vertices(mesh) -> np.ndarray:
+    from scipy.spatial import ConvexHull
+
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    return v[ConvexHull(v).vertices]
+
+
+def below_floor(gripper, T_world_grasp0: np.ndarray, angles, width_m) -> np.ndarray:
+    """Hand poses that reach below the floor plane z = 0: (N,4,4), (A,), (N,) -> (N,A) bool.
+
+    The floor is MuJoCo's infinite plane, so a pose collides with it exactly when a vertex of
+    a part's convex hull is below z = 0 (a linear function's minimum over a solid is at a hull
+    vertex). Pose (n, a) is ``T_world_grasp0[n] @ rot_y(angles[a])``, the hand
+    ``gripper.T_grasp_hand`` behind it (as ``HandCollisionChecker.grasp_collisions``)."""
+    from datagen.gripper import collision_meshes
+
+    hand, finger = collision_meshes(gripper)
+    hv, fv = _hull_vertices(hand), _hull_vertices(finger)
+    T0 = np.asarray(T_world_grasp0, dtype=np.float64)
+    angles = np.asarray(angles, dtype=np.float64)
+    left, right = gripper.finger_transforms(np.asarray(width_m, dtype=np.float64))     # (N,4,4)
+    Tgh = gripper.T_grasp_hand
+    # part vertices in the base grasp frame per pair, before the rotation about y: (N,P,3)
+    pts = np.concatenate([
+        np.broadcast_to(geo.transform_points(Tgh, hv), (len(T0), len(hv), 3)),
+        geo.transform_points(Tgh @ left, fv), geo.transform_points(Tgh @ right, fv)], axis=1)
+    # world z of a part point q after the rotation by a about y (Ry q = (c qx + s qz, qy, c qz - s qx)):
+    # z = oz + r2y qy + c (r2x qx + r2z qz) + s (r2x qz - r2z qx), r2 the third row of R0
+    r2 = T0[:, 2, :3]                                                               # (N,3)
+    zc = r2[:, None, 0] * pts[..., 0] + r2[:, None, 2] * pts[..., 2]               # (N,P)
+    zs = r2[:, None, 0] * pts[..., 2] - r2[:, None, 2] * pts[..., 0]
+    z0 = r2[:, None, 1] * pts[..., 1] + T0[:, None, 2, 3]
+    c, s = np.cos(angles), np.sin(angles)
+    out = np.zeros((len(T0), len(angles)), dtype=bool)
+    step = 256                                                                      # bounds the (n,P,A) block
+    for i in range(0, len(T0), step):
+        z = z0[i:i + step, :, None] + zc[i:i + step, :, None] * c + zs[i:i + step, :, None] * s
+        out[i:i + step] = z.min(axis=1) < 0.0
+    return out
+
+
+# --------------------------------------------------------------------------- pairs
+def transfer_pairs(T_world_object: np.ndarray, p1, p2, n1, n2):
+    """Contacts and normals (N,3) in the object frame -> world frame by one pose (4,4).
+
+    Returns p1, p2, n1, n2 (N,3) float64 in the world frame."""
+    T = np.asarray(T_world_object, dtype=np.float64)
+    return (geo.transform_points(T, p1), geo.transform_points(T, p2),
+            geo.transform_vectors(T, n1), geo.transform_vectors(T, n2))
+
+
+def repair_contacts(src_p, src_n, src_dir, pool_p, pool_n, rng: np.random.Generator, *,
+                    min_width_m: float, max_width_m: float, antipodal_max: float, min_angle_deg: float):
+    """Re-pair contacts: each source contact with another contact of the same object.
+
+    src_p, src_n (R,3): the first contacts (and normals) of positive pairs; src_dir (R,3) their
+    unit grasp directions. pool_p, pool_n (P,3): candidate partner contacts of the same object.
+    A partner is valid when the new width is within [min_width_m, max_width_m], the new
+    direction differs from the old by at least ``min_angle_deg`` (either sign) and the new pair
+    is clearly not antipodal (score < ``antipodal_max``). One valid partner is drawn uniformly
+    per source. Returns (rows (R',) int index into the sources, q (R',3), nq (R',3))."""
+    src_p = np.asarray(src_p, dtype=np.float64)
+    pool_p = np.asarray(pool_p, dtype=np.float64)
+    if len(src_p) == 0 or len(pool_p) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    d = pool_p[None, :, :] - src_p[:, None, :]                        # (R,P,3)
+    width = np.linalg.norm(d, axis=-1)
+    g = d / np.maximum(width[..., None], 1e-12)
+    s = np.abs(np.einsum("rpk,rk->rp", g, geo.normalize(src_n))) * \
+        np.abs(np.einsum("rpk,pk->rp", g, geo.normalize(pool_n)))
+    turn = np.abs(np.einsum("rpk,rk->rp", g, geo.normalize(src_dir)))
+    valid = ((width >= max(min_width_m, 1e-6)) & (width <= max_width_m) & (s < antipodal_max)
+             & (turn <= np.cos(np.deg2rad(min_angle_deg))))
+    pick = np.argmax(rng.random(valid.shape) * valid, axis=1)
+    rows = np.flatnonzero(valid[np.arange(len(src_p)), pick])
+    j = pick[rows]
+    return rows, pool_p[j], np.asarray(pool_n, dtype=np.float64)[j]
+
+
+def sample_tsdf(tsdf: np.ndarray, weight: np.ndarray, origin, voxel_size_m: float, points) -> tuple:
+    """Trilinear TSDF and the smallest corner weight at world points.
+
+    tsdf, weight (X,Y,Z) (voxel (i,j,k) centre = origin + (ijk + 0.5) * voxel_size_m); points
+    (M,3) world metres. Returns (M,) float32 tsdf (1 outside the volume) and (M,) float32 weight
+    (0 outside the volume)."""
+    pts = np.asarray(points, dtype=np.float64)
+    shape = np.array(tsdf.shape)
+    f = (pts - np.asarray(origin, dtype=np.float64)) / voxel_size_m - 0.5
+    i0 = np.floor(f).astype(np.int64)
+    inside = np.all((i0 >= 0) & (i0 + 1 < shape), axis=1)
+    i0 = np.clip(i0, 0, shape - 2)
+    t = np.clip(f - i0, 0.0, 1.0)
+    val = np.zeros(len(pts))
+    wmin = np.full(len(pts), np.inf)
+    for corner in range(8):  # 8 corners of the cell, each one vectorised gather
+        o = np.array([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
+        idx = i0 + o
+        c = np.prod(np.where(o == 1, t, 1.0 - t), axis=1)
+        val += c * tsdf[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64)
+        wmin = np.minimum(wmin, weight[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64))
+    val[~inside] = 1.0
+    wmin[~inside] = 0.0
+    return val.astype(np.float32), wmin.astype(np.float32)
+
+
+def observed_mask(tsdf, weight, origin, voxel_size_m, p1, p2, tsdf_max: float) -> np.ndarray:
+    """(M,) bool: both contacts on the fused surface (|tsdf| <= tsdf_max, weight > 0 at both)."""
+    t1, w1 = sample_tsdf(tsdf, weight, origin, voxel_size_m, p1)
+    t2, w2 = sample_tsdf(tsdf, weight, origin, voxel_size_m, p2)
+    return (np.abs(t1) <= tsdf_max) & (np.abs(t2) <= tsdf_max) & (w1 > 0) & (w2 > 0)
+
+
+def assign_kinds(label: np.ndarray, tried: np.ndarray, approach_free: np.ndarray) -> np.ndarray:
+    """Kinds of transferred labelled pairs: (M,) bool label/tried, (M,A) bool -> (M,) uint8.
+
+    0: label and at least one approach free in the scene; 2: label but every approach collides;
+    1: tried and failed. Untried pairs get 255 (the caller leaves them out)."""
+    any_free = np.asarray(approach_free, dtype=bool).any(axis=1)
+    label = np.asarray(label, dtype=bool)
+    tried = np.asarray(tried, dtype=bool)
+    kind = np.full(len(label), 255, dtype=np.uint8)
+    kind[tried & ~label] = KIND_FAILED
+    kind[label & any_free] = KIND_POSITIVE
+    kind[label & ~any_free] = KIND_COLLIDES
+    return kind

@@ -1,0 +1,232 @@
+"""Scene shards: the HDF5 writer and reader, and the set's ``index.json``.
+
+One shard holds ``scenes.scenes_per_shard`` scenes, one group per scene (layout in
+``docs/dataset-format.md``, section *scenes*). A scene is passed around as a plain dict::
+
+    {"id": "scene-000000",
+     "attrs": {"seed": int, "object_set": str, "num_objects": int, ...},
+     "arrays": {"objects/id": (K,) str, "objects/T_world_object": (K,4,4) float64, ...},
+     "group_attrs": {"volume": {"origin": (3,), "voxel_size_m": float, "truncation_m": float}}}
+
+``write_shard`` and ``ShardReader.read_scene`` are exact inverses (same keys, dtypes, values).
+Files are written through :func:`datagen.units.atomic_output`; readers check
+``schema_version`` with :func:`datagen.schema.check_file` and refuse an unknown one.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from datagen.schema import COMPRESSION, check_file, write_root_attrs
+
+KIND = "scenes"
+INDEX_NAME = "index.json"
+INDEX_VERSION = 1
+# datasets chunked one volume / one frame per chunk, so reading one volume reads one chunk
+PER_ITEM_CHUNKS = ("volume/tsdf", "volume/weight", "camera/depth")
+STRING_ARRAYS = ("objects/id",)
+
+
+def shard_name(index: int) -> str:
+    return f"shard-{index:05d}.h5"
+
+
+def _compression(kind: str, level: int) -> dict:
+    if kind == "lzf":
+        return dict(compression="lzf", shuffle=True)
+    return dict(compression="gzip", compression_opts=int(level), shuffle=True)
+
+
+def _attr_value(v):
+    if isinstance(v, (dict, list, tuple)) and not isinstance(v, np.ndarray):
+        if isinstance(v, dict) or any(isinstance(x, (dict, str)) for x in v):
+            return json.dumps(v)
+        return np.asarray(v)
+    return v
+
+
+def _read_attr(v):
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def write_scene(f, scene: dict, compression: str = "gzip", level: int = 1) -> None:
+    """One scene group into an open h5py file (see the module docstring for ``scene``)."""
+    import h5py
+
+    g = f.create_group(scene["id"])
+    for k, v in scene["attrs"].items():
+        g.attrs[k] = _attr_value(v)
+    big = _compression(compression, level)
+    for name, data in scene["arrays"].items():
+        if name in STRING_ARRAYS:
+            g.create_dataset(name, data=np.asarray([str(s) for s in data], dtype=object),
+                             dtype=h5py.string_dtype("utf-8"))
+            continue
+        data = np.asarray(data)
+        if name in PER_ITEM_CHUNKS and data.ndim >= 2 and data.size > 0:
+            g.create_dataset(name, data=data, chunks=(1,) + data.shape[1:], **big)
+        elif data.ndim > 0 and data.size >= 64:
+            g.create_dataset(name, data=data, **COMPRESSION)
+        else:
+            g.create_dataset(name, data=data)
+    for group, attrs in scene.get("group_attrs", {}).items():
+        sub = g.require_group(group)
+        for k, v in attrs.items():
+            sub.attrs[k] = _attr_value(v)
+
+
+def write_shard(path: str | Path, scenes: list[dict], config_hash: str, attrs: dict | None = None,
+                compression: str = "gzip", level: int = 1) -> Path:
+    """Write a shard atomically (temporary file + rename). ``attrs`` go to the root."""
+    import h5py
+
+    from datagen.units import atomic_output
+
+    if not scenes:
+        raise ValueError(f"{path}: refusing to write a shard without scenes")
+    with atomic_output(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            write_root_attrs(f, KIND, config_hash, **{k: _attr_value(v) for k, v in (attrs or {}).items()})
+            for scene in scenes:
+                write_scene(f, scene, compression, level)
+    return Path(path)
+
+
+class ShardReader:
+    """Reads a shard written by :func:`write_shard` (schema checked on open).
+
+    ``scene_ids`` in file order; ``read_scene(id)`` returns the dict ``write_shard`` took;
+    ``read_volume(id, v)`` one kept volume without touching the others."""
+
+    def __init__(self, path: str | Path):
+        import h5py
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"no scene shard at {self.path}")
+        self.file = h5py.File(self.path, "r")
+        try:
+            check_file(self.file, KIND, self.path)
+        except Exception:
+            self.file.close()
+            raise
+        self.scene_ids = sorted(k for k in self.file.keys())
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        self.file.close()
+
+    @property
+    def attrs(self) -> dict:
+        return {k: _read_attr(v) for k, v in self.file.attrs.items()}
+
+    def read_scene(self, scene_id: str, volumes: bool = True) -> dict:
+        import h5py
+
+        g = self.file[scene_id]
+        arrays, group_attrs = {}, {}
+
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                if not volumes and name in ("volume/tsdf", "volume/weight"):
+                    return
+                if name in STRING_ARRAYS:
+                    arrays[name] = np.asarray(obj.asstr()[()], dtype=object)
+                else:
+                    arrays[name] = obj[()]
+            elif isinstance(obj, h5py.Group) and len(obj.attrs):
+                group_attrs[name] = {k: _read_attr(v) for k, v in obj.attrs.items()}
+
+        g.visititems(visit)
+        return {"id": scene_id, "attrs": {k: _read_attr(v) for k, v in g.attrs.items()},
+                "arrays": arrays, "group_attrs": group_attrs}
+
+    def volume_info(self, scene_id: str) -> dict:
+        """origin (3,), voxel_size_m, truncation_m, frames (V,), shape (V,X,Y,Z)."""
+        g = self.file[scene_id]["volume"]
+        return {"origin": np.asarray(g.attrs["origin"], dtype=np.float64),
+                "voxel_size_m": float(g.attrs["voxel_size_m"]), "truncation_m": float(g.attrs["truncation_m"]),
+                "frames": g["frames"][()], "shape": g["tsdf"].shape}
+
+    def read_volume(self, scene_id: str, v: int) -> tuple[np.ndarray, np.ndarray]:
+        """Volume ``v`` of a scene: tsdf (X,Y,Z) float16 and weight (X,Y,Z) uint8."""
+        g = self.file[scene_id]["volume"]
+        return g["tsdf"][v], g["weight"][v]
+
+
+def sha256_file(path: str | Path, block: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(block):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def shard_summary(path: str | Path) -> dict:
+    """What index.json records about one shard (from its root attributes)."""
+    with ShardReader(path) as r:
+        a = r.attrs
+        scenes = int(a.get("num_scenes", len(r.scene_ids)))
+        volumes = int(a.get("num_volumes", 0))
+        pairs = json.loads(a.get("pairs_by_kind", "{}"))
+    return {"scenes": scenes, "volumes": volumes, "pairs_by_kind": pairs}
+
+
+def write_index(folder: str | Path, object_set: str, config_hash: str) -> dict:
+    """Scan ``folder`` for shards and write ``index.json`` atomically; returns the index.
+
+    A shard's checksum is reused from the previous index when its size and mtime did not
+    change (re-runs do not re-read finished shards)."""
+    from datagen.units import write_json_atomic
+
+    folder = Path(folder)
+    old = {}
+    prev = folder / INDEX_NAME
+    if prev.is_file():
+        try:
+            old = {s["path"]: s for s in json.loads(prev.read_text()).get("shards", [])}
+        except (json.JSONDecodeError, KeyError, TypeError):
+            old = {}
+    shards = []
+    totals = {"shards": 0, "scenes": 0, "volumes": 0, "pairs_by_kind": {}}
+    for p in sorted(folder.glob("shard-*.h5")):
+        st = os.stat(p)
+        entry = old.get(p.name)
+        if entry and entry.get("bytes") == st.st_size and entry.get("mtime_ns") == st.st_mtime_ns:
+            rec = dict(entry)
+        else:
+            rec = {"path": p.name, **shard_summary(p), "bytes": st.st_size, "mtime_ns": st.st_mtime_ns,
+                   "sha256": sha256_file(p)}
+        shards.append(rec)
+        totals["shards"] += 1
+        totals["scenes"] += rec["scenes"]
+        totals["volumes"] += rec["volumes"]
+        for k, n in rec["pairs_by_kind"].items():
+            totals["pairs_by_kind"][k] = totals["pairs_by_kind"].get(k, 0) + int(n)
+    index = {"index_version": INDEX_VERSION, "kind": KIND, "object_set": object_set, "config_hash": config_hash,
+             "shards": shards, "totals": totals}
+    write_json_atomic(folder / INDEX_NAME, index)
+    return index
+
+
+def read_index(folder: str | Path) -> dict:
+    path = Path(folder) / INDEX_NAME
+    if not path.is_file():
+        raise FileNotFoundError(f"no {INDEX_NAME} in {folder}: run `python -m datagen stage=scenes` first")
+    index = json.loads(path.read_text())
+    if index.get("index_version") != INDEX_VERSION:
+        raise ValueError(f"{path}: index_version {index.get('index_version')!r} is not {INDEX_VERSION}")
+    return index

@@ -1,0 +1,133 @@
+"""Depth rendering: the OpenCV -> MuJoCo camera convention, depth values, the noise model."""
+import numpy as np
+import pytest
+
+import datagen  # noqa: F401  (MUJOCO_GL before mujoco)
+from datagen import geometry as geo
+from datagen import mjcf
+from datagen.render import CV_TO_MJ, DepthCamera, add_depth_noise, camera_xml, check_intrinsics, opencv_to_mujoco
+
+W, H, FOV = 320, 240, 42.0
+BOX_CENTRE = np.array([0.05, -0.03, 0.02])   # off-centre so a mirrored image would be caught
+BOX_HALF = 0.02
+
+
+@pytest.fixture(scope="module")
+def box_world():
+    import mujoco
+
+    body = (mjcf.floor(1.0) + f'<geom type="box" pos="{BOX_CENTRE[0]} {BOX_CENTRE[1]} {BOX_CENTRE[2]}" '
+            f'size="{BOX_HALF} {BOX_HALF} {BOX_HALF}"/>' + camera_xml(FOV))
+    model = mujoco.MjModel.from_xml_string(mjcf.world(body, offscreen=(W, H)))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    cam = DepthCamera(model, W, H, near_m=0.1, far_m=2.0)
+    yield model, data, cam
+    cam.close()
+
+
+def backproject(depth, K, T_world_camera):
+    """World points (P,3) of every pixel with a return (pixel centres at u + 0.5, v + 0.5)."""
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u].astype(np.float64)
+    pc = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)
+    return geo.transform_points(T_world_camera, pc)
+
+
+def scene_distance(p):
+    """Distance of world points to the union of the floor plane z = 0 and the box surface."""
+    q = np.abs(p - BOX_CENTRE) - BOX_HALF
+    box = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+    return np.minimum(np.abs(p[:, 2]), np.abs(box))
+
+
+def test_opencv_to_mujoco_axes():
+    T = geo.look_at(np.array([0.1, 0.2, 0.7]), np.array([0.0, 0.0, 0.0]))
+    pos, R = opencv_to_mujoco(T)
+    assert np.allclose(pos, [0.1, 0.2, 0.7])
+    # MuJoCo looks along its -z and has +y up: -z_mj is the OpenCV forward axis, +y_mj is -y_cv (up)
+    assert np.allclose(-R[:, 2], T[:3, 2])
+    assert np.allclose(R[:, 1], -T[:3, 1])
+    assert np.allclose(R[:, 0], T[:3, 0])
+    assert np.isclose(np.linalg.det(R), 1.0)
+    assert np.allclose(CV_TO_MJ @ CV_TO_MJ, np.eye(3))
+
+
+def test_depth_straight_down_matches_analytic(box_world):
+    _, data, cam = box_world
+    height = 0.67
+    T = geo.look_at(np.array([0.0, 0.0, height]), np.zeros(3))
+    depth = cam.render(data, T)
+    K = cam.K
+    # the box top's centre projects where K and T say, at the analytic depth
+    top = BOX_CENTRE + [0, 0, BOX_HALF]
+    pc = geo.transform_points(geo.invert(T), top[None])[0]
+    u, v = K[0, 0] * pc[0] / pc[2] + K[0, 2], K[1, 1] * pc[1] / pc[2] + K[1, 2]
+    assert depth[int(v), int(u)] == pytest.approx(height - top[2], abs=1e-4)
+    # the mirrored position (a flipped image would put the box there) shows the floor
+    um, vm = 2 * K[0, 2] - u, 2 * K[1, 2] - v
+    assert depth[int(vm), int(um)] == pytest.approx(height, abs=1e-4)
+    # image-up is world +y for a straight-down camera (geometry.look_at): the box at y < 0 is low
+    assert v > K[1, 2] and u > K[0, 2]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_backprojected_pixels_lie_on_the_scene(box_world, seed):
+    """Every pixel of tilted cameras, lifted with K and T_world_camera, lands on the floor or box."""
+    _, data, cam = box_world
+    Ts = geo.sample_viewpoints(np.random.default_rng(seed), 3, np.zeros(3), (0.5, 0.7), (20.0, 45.0), None)
+    for T in Ts:
+        depth = cam.render(data, T)
+        assert (depth > 0).mean() > 0.5
+        pts = backproject(depth, cam.K, T)
+        assert scene_distance(pts).max() < 1e-4
+        on_box = scene_distance(pts) < np.abs(pts[:, 2]) - 1e-4  # nearer the box than the floor
+        assert on_box.sum() > 50
+
+
+def test_no_return_is_zero(box_world):
+    _, data, cam = box_world
+    T = geo.look_at(np.array([0.0, 0.0, 0.3]), np.array([0.0, 0.0, 1.0]))  # looking up at the sky
+    assert np.all(cam.render(data, T) == 0)
+
+
+def test_intrinsics_check():
+    K = geo.intrinsics(W, H, FOV)
+    check_intrinsics(K, W, H, FOV)
+    bad = K.copy()
+    bad[0, 2] += 3
+    with pytest.raises(ValueError, match="pinhole"):
+        check_intrinsics(bad, W, H, FOV)
+
+
+def test_missing_camera_is_a_clear_error():
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_string(mjcf.world(mjcf.floor(1.0), offscreen=(W, H)))
+    with pytest.raises(ValueError, match="camera_xml"):
+        DepthCamera(model, W, H)
+
+
+def test_noise_axial_grows_with_depth_squared():
+    rng = np.random.default_rng(0)
+    for z in (0.5, 1.0, 1.5):
+        depth = np.full((240, 320), z, np.float32)
+        noisy = add_depth_noise(depth, rng, axial_m=0.002, lateral_px=0.0, dropout=0.0)
+        assert noisy.std() == pytest.approx(0.002 * z * z, rel=0.05)
+        assert abs(noisy.mean() - z) < 1e-4
+
+
+def test_noise_dropout_lateral_and_determinism():
+    rng = np.random.default_rng(1)
+    depth = np.tile(np.linspace(0.5, 1.0, 320, dtype=np.float32), (240, 1))
+    depth[:, :10] = 0.0
+    noisy = add_depth_noise(depth, rng, axial_m=0.0, lateral_px=0.7, dropout=0.05)
+    lost = noisy == 0
+    assert 0.04 < lost[:, 20:].mean() < 0.06
+    # lateral shifts take the value of a nearby column (the image varies along u only)
+    col_step = depth[0, 11] - depth[0, 10]
+    shift = np.abs(noisy - depth)[:, 20:-20][~lost[:, 20:-20]] / col_step
+    assert np.allclose(shift, np.round(shift), atol=1e-2) and shift.max() <= 5 and (shift > 0.5).mean() > 0.2
+    again = add_depth_noise(depth, np.random.default_rng(1), axial_m=0.0, lateral_px=0.7, dropout=0.05)
+    assert again.tobytes() == noisy.tobytes()
+    assert np.all(add_depth_noise(np.zeros((8, 8), np.float32), rng) == 0)

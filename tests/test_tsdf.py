@@ -1,0 +1,163 @@
+"""TSDF fusion: a rendered sphere against its analytic signed distance, layout, kept volumes."""
+import numpy as np
+import pytest
+
+import datagen  # noqa: F401
+from datagen import geometry as geo
+from datagen import mjcf
+from datagen.config import VolumeConfig
+from datagen.render import DepthCamera, camera_xml
+from datagen.scene import observed_mask, sample_tsdf
+from datagen.tsdf import TSDFVolume, fuse_frames, observed_cubes, surface_mesh, volume_origin
+
+W, H = 320, 240
+CENTRE, RADIUS = np.array([0.02, -0.01, 0.06]), 0.05
+
+
+@pytest.fixture(scope="module")
+def sphere_frames():
+    """8 noise-free depth frames of a sphere on the floor, cameras as in the scenes stage."""
+    import mujoco
+
+    body = mjcf.floor(1.0) + f'<geom type="sphere" pos="{" ".join(map(str, CENTRE))}" size="{RADIUS}"/>' + camera_xml(42)
+    model = mujoco.MjModel.from_xml_string(mjcf.world(body, offscreen=(W, H)))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    Ts = geo.sample_viewpoints(np.random.default_rng(0), 8, np.zeros(3), (0.5, 0.7), (0.0, 45.0), 0.67)
+    with DepthCamera(model, W, H) as cam:
+        depths = np.stack([cam.render(data, T) for T in Ts])
+        K = cam.K
+    return depths, K, Ts
+
+
+def small_cfg(voxel=0.004, trunc=0.008):
+    return VolumeConfig(size_m=[0.24, 0.24, 0.16], voxel_size_m=voxel, truncation_m=trunc)
+
+
+@pytest.mark.parametrize("voxel,trunc", [(0.004, 0.008), (0.003, 0.005)])
+def test_fused_sphere_matches_analytic_distance(sphere_frames, voxel, trunc):
+    depths, K, Ts = sphere_frames
+    vol = TSDFVolume.from_config(small_cfg(voxel, trunc), "cpu")
+    for d, T in zip(depths, Ts):
+        vol.integrate(d, K, T)
+    tsdf, weight = vol.tsdf.numpy(), vol.weight.numpy()
+    P = vol.voxel_centres()
+    sd_sphere = np.linalg.norm(P - CENTRE, axis=-1) - RADIUS
+    normal_z = (P[..., 2] - CENTRE[2]) / np.linalg.norm(P - CENTRE, axis=-1)
+    # voxels within a voxel of the sphere's upper cap (seen by every camera) ...
+    cap = (np.abs(sd_sphere) < voxel) & (normal_z > 0.7)
+    assert cap.sum() > 300 and weight[cap].min() > 0
+    assert np.abs(tsdf[cap] * trunc - sd_sphere[cap]).max() < voxel
+    # ... and of the floor away from the sphere's shadow
+    floor = (np.abs(P[..., 2]) < voxel) & (np.linalg.norm(P[..., :2] - CENTRE[:2], axis=-1) > RADIUS + 3 * trunc)
+    floor &= weight > 0
+    assert floor.sum() > 1000
+    assert np.abs(tsdf[floor] * trunc - P[..., 2][floor]).max() < voxel
+    # the fused zero level of the whole observed sphere lies within a voxel of the sphere
+    verts, faces, normals = surface_mesh(tsdf, weight, vol.origin, voxel)
+    on_sphere = np.linalg.norm(verts - CENTRE, axis=1) < RADIUS + 3 * voxel
+    on_sphere &= verts[:, 2] > 2 * voxel                     # not the floor
+    assert on_sphere.sum() > 300
+    assert np.abs(np.linalg.norm(verts[on_sphere] - CENTRE, axis=1) - RADIUS).max() < voxel
+    outward = (verts[on_sphere] - CENTRE) / np.linalg.norm(verts[on_sphere] - CENTRE, axis=1, keepdims=True)
+    assert np.mean(np.sum(normals[on_sphere] * outward, axis=1)) > 0.9     # normals point to free space
+
+
+def test_signs_and_unobserved(sphere_frames):
+    depths, K, Ts = sphere_frames
+    vol = TSDFVolume.from_config(small_cfg(), "cpu")
+    for d, T in zip(depths, Ts):
+        vol.integrate(d, K, T)
+    tsdf, weight = vol.tsdf.numpy(), vol.weight.numpy()
+    P = vol.voxel_centres()
+    sd = np.minimum(np.linalg.norm(P - CENTRE, axis=-1) - RADIUS, P[..., 2])
+    assert np.all(tsdf[(sd > 0.03) & (weight > 0)] == 1.0)          # free space far from surfaces
+    deep = sd < -0.02
+    assert np.all(weight[deep] == 0) and np.all(tsdf[deep] == 1.0)   # never observed: weight 0, tsdf 1
+    assert weight.max() <= len(depths) and tsdf.min() >= -1.0
+
+
+def test_layout_slabs_and_device_agree(sphere_frames):
+    """Slab size changes nothing; the index order is x, y, z with centres at origin + (ijk+.5) v."""
+    depths, K, Ts = sphere_frames
+    cfg = small_cfg()
+    results = []
+    for slab in (1, 8, cfg.shape[0]):
+        vol = TSDFVolume(volume_origin(cfg), cfg.voxel_size_m, cfg.shape, cfg.truncation_m, "cpu", slab_voxels=slab)
+        for d, T in zip(depths[:3], Ts[:3]):
+            vol.integrate(d, K, T)
+        results.append((vol.tsdf.numpy().copy(), vol.weight.numpy().copy()))
+    for t, w in results[1:]:
+        assert np.array_equal(t, results[0][0]) and np.array_equal(w, results[0][1])
+    vol = TSDFVolume.from_config(cfg, "cpu")
+    c = vol.voxel_centres()
+    assert c.shape == cfg.shape + (3,)
+    assert np.allclose(c[2, 5, 7], vol.origin + (np.array([2, 5, 7]) + 0.5) * cfg.voxel_size_m)
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu(sphere_frames):
+    depths, K, Ts = sphere_frames
+    out = []
+    for dev in ("cpu", "cuda"):
+        vol = TSDFVolume.from_config(small_cfg(), dev)
+        for d, T in zip(depths, Ts):
+            vol.integrate(d, K, T)
+        out.append(vol.snapshot())
+    assert np.abs(out[0][0].astype(np.float32) - out[1][0].astype(np.float32)).max() < 2e-3
+    assert np.array_equal(out[0][1], out[1][1])
+
+
+def test_paper_volume_geometry():
+    cfg = VolumeConfig(voxel_size_m=0.003, truncation_m=0.005)
+    assert cfg.shape == (128, 128, 96)
+    assert np.allclose(volume_origin(cfg), [-0.192, -0.192, -0.006])
+
+
+def test_fuse_frames_keeps_volumes_after_counts(sphere_frames):
+    depths, K, Ts = sphere_frames
+    vol = TSDFVolume.from_config(small_cfg(), "cpu")
+    tsdf, weight, frames = fuse_frames(vol, depths[:5], K, Ts[:5], [2, 4, 11])
+    assert frames.tolist() == [2, 4] and frames.dtype == np.int16
+    assert tsdf.dtype == np.float16 and weight.dtype == np.uint8 and tsdf.shape == (2,) + small_cfg().shape
+    again = TSDFVolume.from_config(small_cfg(), "cpu")
+    for d, T in zip(depths[:2], Ts[:2]):
+        again.integrate(d, K, T)
+    t2, w2 = again.snapshot()
+    assert np.array_equal(tsdf[0], t2) and np.array_equal(weight[0], w2)
+    assert weight[0].max() == 2 and weight[1].max() == 4
+    # none of the counts reached: the volume after every frame
+    _, _, frames = fuse_frames(vol, depths[:3], K, Ts[:3], [6, 11])
+    assert frames.tolist() == [3]
+
+
+def test_empty_frame_changes_nothing():
+    vol = TSDFVolume.from_config(small_cfg(), "cpu")
+    vol.integrate(np.zeros((H, W), np.float32), geo.intrinsics(W, H, 42), geo.look_at(np.array([0, 0, 0.6]), np.zeros(3)))
+    assert float(vol.weight.sum()) == 0 and float(vol.tsdf.min()) == 1.0
+
+
+def test_sample_tsdf_is_trilinear_and_observed_needs_weight():
+    cfg = small_cfg()
+    origin = volume_origin(cfg)
+    vol = TSDFVolume.from_config(cfg, "cpu")
+    c = vol.voxel_centres()
+    field = (0.3 * c[..., 0] - 0.2 * c[..., 1] + 0.5 * c[..., 2]).astype(np.float32)   # linear: exact
+    weight = np.ones(cfg.shape, np.uint8)
+    pts = np.random.default_rng(0).uniform(origin + 0.01, origin + np.array(cfg.size_m) - 0.01, size=(200, 3))
+    val, w = sample_tsdf(field, weight, origin, cfg.voxel_size_m, pts)
+    assert np.allclose(val, pts @ [0.3, -0.2, 0.5], atol=1e-6) and np.all(w == 1)
+    val, w = sample_tsdf(field, weight, origin, cfg.voxel_size_m, np.array([[5.0, 0, 0]]))
+    assert val[0] == 1.0 and w[0] == 0                                                   # outside
+    zero = np.zeros(cfg.shape, np.float32)
+    weight[:, :, : cfg.shape[2] // 2] = 0
+    low, high = np.array([[0.0, 0.0, 0.02]]), np.array([[0.0, 0.0, 0.12]])
+    assert not observed_mask(zero, weight, origin, cfg.voxel_size_m, low, high, 0.5)[0]
+    assert observed_mask(zero, weight, origin, cfg.voxel_size_m, high, high, 0.5)[0]
+
+
+def test_observed_cubes_erodes():
+    w = np.zeros((6, 6, 6), np.uint8)
+    w[1:5, 1:5, 1:5] = 1
+    m = observed_cubes(w)
+    assert m.sum() == 8 and m[2:4, 2:4, 2:4].all()
