@@ -377,6 +377,7 @@ class TrainConfig:
     augment: bool = True                 # flips in x/y and 90-degree rotations about z (train only)
     num_workers: int = 2                 # DataLoader worker processes (0: in the training process)
     device: str = "auto"                 # auto | cpu | cuda
+    threads: int = 0                     # torch intra-op CPU threads (0: half the cores, at least 1)
     amp: bool = True                     # mixed precision (CUDA only)
     checkpoint_every: int = 1            # epochs between numbered checkpoints (last.pt every epoch)
     keep_checkpoints: int = 3            # numbered checkpoints kept (0: all)
@@ -417,6 +418,8 @@ class TrainConfig:
             out.append(("train.head_hidden", f"must be positive widths, got {list(self.head_hidden)!r}"))
         if self.num_workers < 0:
             out.append(("train.num_workers", f"must be >= 0, got {self.num_workers}"))
+        if self.threads < 0:
+            out.append(("train.threads", f"must be >= 0, got {self.threads}"))
         if self.device not in ("auto", "cpu", "cuda"):
             out.append(("train.device", f"must be auto, cpu or cuda, got {self.device!r}"))
         if self.keep_checkpoints < 0:

@@ -34,6 +34,29 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
         "quality": ("(N,)", "float32", "best success fraction over tried angles"),
         "label": ("(N,)", "bool", "quality >= label threshold"),
     },
+    # one group per scene: /<scene_id>/<name>
+    "scenes": {
+        "objects/id": ("(K,)", "str", "object id in the set's catalog"),
+        "objects/T_world_object": ("(K,4,4)", "float64", "settled object pose, world <- object (COM frame), m"),
+        "objects/scale": ("(K,)", "float32", "scale applied to the object's source geometry"),
+        "camera/K": ("(3,3)", "float64", "pinhole intrinsics, pixels"),
+        "camera/T_world_camera": ("(F,4,4)", "float64", "camera poses, OpenCV convention (x right, y down, z forward), m"),
+        "camera/depth": ("(F,H,W)", "float16", "depth frames as fused (noisy), m along z, 0 = no return; optional"),
+        "volume/tsdf": ("(V,X,Y,Z)", "float16", "TSDF in truncation units [-1,1], >0 free, <0 inside, index x,y,z"),
+        "volume/weight": ("(V,X,Y,Z)", "uint8", "frames that observed the voxel, 0 = unobserved"),
+        "volume/frames": ("(V,)", "int16", "frames fused into each kept volume"),
+        "pairs/p1": ("(M,3)", "float32", "contact, world frame, m"),
+        "pairs/p2": ("(M,3)", "float32", "matched contact, world frame, m"),
+        "pairs/n1": ("(M,3)", "float32", "outward unit normal at p1, world frame"),
+        "pairs/n2": ("(M,3)", "float32", "outward unit normal at p2, world frame"),
+        "pairs/object": ("(M,)", "int16", "index into objects/"),
+        "pairs/label": ("(M,)", "uint8", "1 positive (kind 0), 0 negative"),
+        "pairs/kind": ("(M,)", "uint8", "0 positive, 1 physically failed, 2 every approach collides, 3 re-paired"),
+        "pairs/quality": ("(M,)", "float32", "physical success fraction (0 for re-paired)"),
+        "pairs/observed": ("(V,M)", "bool", "both contacts on the fused surface of volume v"),
+        "pairs/approach_free": ("(M,A)", "bool", "hand free of the whole scene at approach angle a"),
+        "pairs/approach_angles": ("(A,)", "float32", "approach angles about the grasp axis, rad"),
+    },
 }
 
 
