@@ -23,6 +23,18 @@ TINY_CLI = ["train.channels=[4,8,16]", "train.feature_scales=2", "train.pairs_pe
             "train.head_hidden=[16]", "progress=false"]
 
 
+@pytest.fixture(scope="module", autouse=True)
+def stage_threads():
+    """The stage's CPU thread count for this module (restored after): OpenMP threads spin-wait
+    on each other when the cores are shared."""
+    from training.trainer import cpu_threads
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(cpu_threads())
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
     return make_shards(tmp_path_factory.mktemp("scenes") / "fixture", shards=2, scenes_per_shard=3, seed=1)

@@ -34,6 +34,17 @@ def resolve_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
+def cpu_threads(threads: int = 0) -> int:
+    """torch intra-op threads: ``threads``, or for 0 half the usable cores (at least 1).
+
+    Measured on a 2-core machine shared with other jobs: one thread trained 2.7 volumes/s, two
+    threads 0.36 (OpenMP threads spin-waiting on each other when cores are oversubscribed); the
+    DataLoader workers need some CPU too. Set ``train.threads`` on a dedicated machine."""
+    from datagen.executors import cpu_count
+
+    return int(threads) if threads else max(1, cpu_count() // 2)
+
+
 def model_params(tcfg, voxel_size_m: float, max_opening_m: float = 0.08) -> CPNParams:
     """CPN hyper-parameters from the train config and the training volumes' voxel size."""
     return CPNParams(channels=tcfg.resolved_channels(), feature_scales=tcfg.feature_scales,
@@ -237,6 +248,7 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
     paths = RunPaths(out_dir)
     paths.checkpoints.mkdir(parents=True, exist_ok=True)
     device = resolve_device(t.device)
+    torch.set_num_threads(cpu_threads(t.threads))
     use_amp = bool(t.amp and device.type == "cuda")
     data_dir = Path(data_dir)
 
