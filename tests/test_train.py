@@ -353,3 +353,17 @@ def test_resume_refuses_a_different_model(shards, tmp_path, capsys):
     assert main(base + ["train.epochs=2", "train.head_hidden=[8]"]) == 1
     assert "train.resume" in capsys.readouterr().err
     assert main(base + ["train.epochs=1", "train.head_hidden=[8]", "train.resume=false"]) == 0
+
+
+def test_time_budget_stops_at_an_epoch_boundary_and_the_next_run_continues(shards, tmp_path):
+    base = ["stage=train", f"data={shards}", f"out={tmp_path}", "train.epochs=3", "train.num_workers=0",
+            "train.val_fraction=0", *TINY_CLI]
+    assert main(base + ["train.max_minutes=0.000001"]) == 0
+    metrics = tmp_path / "train" / "cpn" / "metrics.jsonl"
+    rows = [json.loads(l) for l in metrics.read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1] and "val_loss" not in rows[0]     # no validation scenes
+    assert main(base) == 0
+    assert [json.loads(l)["epoch"] for l in metrics.read_text().splitlines()] == [1, 2, 3]
+    # without validation the best checkpoint follows the training loss
+    best = load_checkpoint(tmp_path / "train" / "cpn" / "checkpoints" / "best.pt")
+    assert "optimizer_state" not in best and best["best"]["val_ap"] is None
