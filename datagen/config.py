@@ -234,9 +234,14 @@ class AnalyzeConfig:
     antipodal_threshold: float = 0.93    # s >= threshold passes analytically
     approach_angles: int = 64            # over 2 pi about the grasp axis
     batch_poses: int = 4096              # poses per FCL query round
+    collision_geometry: str = "mesh"     # mesh (visual mesh, FCL triangle soup) | hulls (convex hulls, solids)
+    cover_spacing_m: float = 0.004       # collision pre-filter point spacing: speed only, never the result
 
     def check(self):
         out = []
+        if self.collision_geometry not in ("mesh", "hulls"):
+            out.append(("analyze.collision_geometry", f"must be mesh or hulls, got {self.collision_geometry!r}"))
+        _pos(self.cover_spacing_m, "analyze.cover_spacing_m", out)
         if self.contacts < 1:
             out.append(("analyze.contacts", f"must be >= 1, got {self.contacts}"))
         if self.sampling not in ("area", "vertices"):

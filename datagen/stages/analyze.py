@@ -1,0 +1,95 @@
+"""stage=analyze: per-mesh antipodal contact pairs and collision-free approach angles.
+
+One unit per object of the set built by stage=meshes; each writes
+``<out>/analysis/<set>/<object_id>.h5`` (see docs/dataset-format.md, section analysis) through
+``atomic_output``. The work itself is :func:`labeling.antipodal.analyze_mesh`; collisions are
+checked with FCL on the real Franka hand meshes (:mod:`datagen.collision`).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from datagen.paths import analysis_dir, meshes_dir
+from datagen.units import SkipUnit, Summary, Unit, atomic_output, run_stage, unit_seed
+
+STAGE = "analyze"
+
+
+def list_units(cfg) -> list[Unit]:
+    from meshes.catalog import load_catalog
+
+    out = analysis_dir(cfg)
+    return [Unit(id=rec.id, output=str(out / f"{rec.id}.h5"), payload={"dir": str(rec.dir)})
+            for rec in load_catalog(meshes_dir(cfg))]
+
+
+def _load(rec, geometry: str):
+    """The object's visual mesh (rays, contacts) and what the hand is checked against."""
+    try:
+        mesh = rec.load_mesh()
+    except Exception as e:  # noqa: BLE001 - unreadable file: bad input
+        raise SkipUnit(f"{rec.visual_path}: cannot read the mesh: {e}") from None
+    if len(mesh.faces) == 0 or not mesh.is_watertight:
+        raise SkipUnit(f"{rec.visual_path}: mesh is not watertight ({len(mesh.faces)} faces)")
+    if not mesh.is_winding_consistent or mesh.volume <= 0:
+        raise SkipUnit(f"{rec.visual_path}: inconsistent or inward face winding (volume {mesh.volume:.3g} m^3)")
+    if geometry == "mesh":
+        return mesh, mesh
+    hulls = rec.load_hulls()
+    if not hulls:
+        raise SkipUnit(f"{rec.dir}: analyze.collision_geometry=hulls but the object has no hulls")
+    return mesh, hulls
+
+
+def write_analysis(path, result: dict, cfg, object_id: str, seed: int) -> None:
+    """Write one analysis file (float32 geometry, bool masks) with its root attributes."""
+    import h5py
+    import numpy as np
+
+    from datagen.schema import write_array, write_root_attrs
+
+    g, a = cfg.gripper, cfg.analyze
+    with atomic_output(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            write_root_attrs(f, "analysis", cfg.hash(), object_id=object_id, gripper=g.name, seed=seed,
+                             max_opening_m=g.max_opening_m, clearance_m=g.clearance_m,
+                             fingertip_depth_m=g.fingertip_depth_m, finger_base_z_m=g.finger_base_z_m,
+                             antipodal_threshold=a.antipodal_threshold, min_width_m=a.min_width_m,
+                             contacts_sampled=a.contacts, sampling=a.sampling,
+                             collision_geometry=a.collision_geometry)
+            for k in ("p1", "p2", "n1", "n2"):
+                write_array(f, k, np.asarray(result[k], dtype=np.float32).reshape(-1, 3))
+            for k in ("width_m", "antipodal", "approach_angles"):
+                write_array(f, k, np.asarray(result[k], dtype=np.float32))
+            write_array(f, "analytic_ok", np.asarray(result["analytic_ok"], dtype=bool))
+            write_array(f, "collision_free", np.asarray(result["collision_free"], dtype=bool)
+                        .reshape(len(result["p1"]), len(result["approach_angles"])))
+
+
+def process(unit: Unit, cfg, rng) -> dict:
+    """Analyse one object: contacts, matched pairs, scores, collision-free approaches."""
+    from datagen.collision import HandCollisionChecker
+    from labeling.antipodal import analyze_mesh
+    from meshes.catalog import load_object
+
+    rec = load_object(unit.payload["dir"])
+    mesh, env = _load(rec, cfg.analyze.collision_geometry)
+    a = cfg.analyze
+    gripper = cfg.gripper.model()
+    checker = HandCollisionChecker(gripper, cover_spacing_m=a.cover_spacing_m, batch_poses=a.batch_poses)
+    result = analyze_mesh(mesh, gripper, rng, contacts=a.contacts, sampling=a.sampling,
+                          min_width_m=a.min_width_m, antipodal_threshold=a.antipodal_threshold,
+                          approach_angles=a.approach_angles, clearance_m=cfg.gripper.clearance_m,
+                          checker=checker, environment=env)
+    write_analysis(unit.output, result, cfg, rec.id, unit_seed(cfg.seed, STAGE, unit.id))
+    counts = dict(result["counts"])
+    counts["collision_seconds"] = round(result["seconds"]["collision"], 4)
+    return counts
+
+
+def run(cfg) -> Summary:
+    out = analysis_dir(cfg)
+    units = list_units(cfg)
+    summary = run_stage(STAGE, cfg, units, process, out, desc=f"analyze {cfg.objects.name}")
+    summary.extra["analysis_dir"] = str(Path(out))
+    return summary
