@@ -258,37 +258,54 @@ class AnalyzeConfig:
 
 @dataclass
 class LabelConfig:
-    pairs_per_object: int = 64           # analytic passes drawn per object (spread over the surface)
+    # Trial budget (the embedded demo, 6 objects, labels in well under a minute on 2 cores;
+    # a full set is a cluster job: the stage prints the trials and core-hours it implies).
+    pairs_per_object: int = 32           # analytic passes drawn per object (farthest-point spread)
     angles_per_pair: int = 4             # collision-free approach angles tried per pair
-    trials: int = 4                      # K perturbed trials per (pair, angle)
+    trials: int = 4                      # K trials per (pair, angle): 1 nominal + K-1 perturbed
     quality_threshold: float = 0.5       # label = success fraction >= threshold
-    timestep_s: float = 0.002
+    # Simulator (labeling/physics.py; checked against a 1 ms reference by tests and benchmark)
+    timestep_s: float = 0.005
+    solver: str = "Newton"               # Newton | CG | PGS
+    solver_iterations: int = 20          # cap; Newton converges in ~1.5 iterations here
+    ls_iterations: int = 50              # line-search cap; fewer lets the solve diverge at contact
+    impratio: float = 10.0               # friction-to-normal impedance ratio (elliptic cones)
+    # Motion of one trial (VGN's approach/close/lift plus a shake)
     approach_m: float = 0.05
     approach_s: float = 0.25
     close_s: float = 0.5
     lift_m: float = 0.10
     lift_s: float = 0.4
     shake_s: float = 0.5
-    shake_amplitude_m: float = 0.02
-    shake_amplitude_deg: float = 10.0
-    shake_hz: float = 2.0
-    jitter_m: float = 0.003
-    jitter_deg: float = 3.0
-    friction_range: List[float] = field(default_factory=lambda: [0.6, 1.0])
-    mass_scale_range: List[float] = field(default_factory=lambda: [0.8, 1.2])
+    shake_amplitude_m: float = 0.03      # circle radius in the vertical plane: peak 3 g at 5 Hz
+    shake_amplitude_deg: float = 10.0    # wobble about the hand's x and y axes
+    shake_hz: float = 5.0
+    # Perturbations of trials 1..K-1 (trial 0 is nominal)
+    jitter_m: float = 0.003              # translation, uniform in a ball of this radius
+    jitter_deg: float = 3.0              # rotation about a uniform axis, angle uniform in [0, this]
+    friction_range: List[float] = field(default_factory=lambda: [0.6, 1.0])    # sliding friction
+    mass_scale_range: List[float] = field(default_factory=lambda: [0.8, 1.2])  # on mass and inertia
+    # Success criterion at the end of the shake
     min_finger_gap_m: float = 0.002      # fingers closed further than this: object lost
-    max_slip_m: float = 0.02             # object displacement relative to the hand at the end
-    threads: int = 1                     # MjData threads per unit
+    max_slip_m: float = 0.02             # object box corners moved less than this in the hand frame
+    threads: int = 1                     # rollout threads per unit (units already run one per core)
 
     def check(self):
         out = []
-        for k in ("pairs_per_object", "angles_per_pair", "trials", "threads"):
+        for k in ("pairs_per_object", "angles_per_pair", "trials", "threads", "solver_iterations", "ls_iterations"):
             if getattr(self, k) < 1:
                 out.append((f"label.{k}", f"must be >= 1, got {getattr(self, k)}"))
+        if self.trials > 255:
+            out.append(("label.trials", f"must be <= 255 (stored as uint8 counts), got {self.trials}"))
+        if self.solver not in ("Newton", "CG", "PGS"):
+            out.append(("label.solver", f"must be Newton, CG or PGS, got {self.solver!r}"))
         if not (0 <= self.quality_threshold <= 1):
             out.append(("label.quality_threshold", f"must be in [0, 1], got {self.quality_threshold}"))
-        for k in ("timestep_s", "close_s", "lift_s", "approach_s"):
+        for k in ("timestep_s", "close_s", "lift_s", "approach_s", "impratio"):
             _pos(getattr(self, k), f"label.{k}", out)
+        if self.timestep_s > 0.005:
+            out.append(("label.timestep_s", f"must be <= 0.005 (the contact and weld time constants, "
+                                            f"0.01 s, need 2 steps), got {self.timestep_s}"))
         for k in ("approach_m", "lift_m", "shake_s", "shake_amplitude_m", "shake_amplitude_deg", "shake_hz",
                   "jitter_m", "jitter_deg", "min_finger_gap_m", "max_slip_m"):
             _pos(getattr(self, k), f"label.{k}", out, allow_zero=True)
