@@ -236,19 +236,6 @@ class CPN(nn.Module):
     def forward(self, tsdf: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor) -> torch.Tensor:
         return self.score(self.features(tsdf), w1, w2)
 
-    @torch.no_grad()
-    def score_pairs(self, tsdf: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor,
-                    chunk: int = 65536) -> torch.Tensor:
-        """Inference: probabilities (M,) of many pairs on one volume (X, Y, Z) or (1, 1, X, Y, Z),
-        w1, w2 (M, 3) grid coordinates; the U-Net runs once, the head in chunks."""
-        if tsdf.dim() == 3:
-            tsdf = tsdf[None, None]
-        feats = self.features(tsdf)
-        out = [torch.sigmoid(self.score(feats, w1[i:i + chunk][None], w2[i:i + chunk][None])[0])
-               for i in range(0, w1.shape[0], chunk)]
-        return torch.cat(out) if out else w1.new_zeros(0)
-
-
     def pair_scorer(self, tsdf, origin, voxel_size_m: float, device="cpu", chunk: int = 65536):
         """Bind the network to one volume for inference; returns ``score(p1, p2, n1=None, n2=None)``.
 
