@@ -477,10 +477,44 @@ class EvalConfig:
     normal_depth_m: float = 0.02         # normal baseline: grasp centre this far inside along -n
     normal_width_m: float = 0.08         # normal baseline: fixed opening width
     normal_points: int = 512             # normal baseline: surface points tried
+    # closed loop (training/evaluate.py)
+    frames: int = 4                      # depth views per attempt (closed loop and single shot)
+    max_attempts: int = 0                # per method and round; 0: 2 x objects + 2
+    camera_offset_m: List[float] = field(default_factory=lambda: [0.05, 0.0, 0.0])  # eye-in-hand camera, hand frame
+    approach_m: float = 0.08             # pre-grasp stand-off along the approach axis
+    lift_m: float = 0.2                  # lift height after closing (the tray walls are 0.06 m)
+    move_speed_m_s: float = 0.5          # hand speed between views and to the pre-grasp pose
+    turn_speed_rad_s: float = 3.0
+    approach_speed_m_s: float = 0.1
+    lift_speed_m_s: float = 0.2
+    close_s: float = 0.6
+    hold_s: float = 0.4
+    timestep_s: float = 0.002
+    min_finger_gap_m: float = 0.002      # fingers closer than this at the end: nothing held
+    strip: bool = True                   # image strip of the first round (strip.png)
+    device: str = "auto"                 # CPN: auto | cpu | cuda
 
     def check(self):
         out = []
-        for k in ("max_contacts", "batch_pairs", "min_candidates", "max_candidates", "max_grasps",
+        for m in self.methods:
+            if m not in ("cpn", "antipodal", "normal"):
+                out.append(("eval.methods", f"unknown method {m!r}; choose from ['cpn', 'antipodal', 'normal']"))
+        if not self.methods:
+            out.append(("eval.methods", "needs at least one method"))
+        if len(self.camera_offset_m) != 3:
+            out.append(("eval.camera_offset_m", f"must have 3 values, got {list(self.camera_offset_m)!r}"))
+        if self.max_attempts < 0:
+            out.append(("eval.max_attempts", f"must be >= 0, got {self.max_attempts}"))
+        if self.max_failures < 1:
+            out.append(("eval.max_failures", f"must be >= 1, got {self.max_failures}"))
+        for k in ("move_speed_m_s", "turn_speed_rad_s", "approach_speed_m_s", "lift_speed_m_s", "timestep_s",
+                  "close_s"):
+            _pos(getattr(self, k), f"eval.{k}", out)
+        for k in ("approach_m", "lift_m", "hold_s", "min_finger_gap_m"):
+            _pos(getattr(self, k), f"eval.{k}", out, allow_zero=True)
+        if self.device not in ("auto", "cpu", "cuda"):
+            out.append(("eval.device", f"must be auto, cpu or cuda, got {self.device!r}"))
+        for k in ("frames", "max_contacts", "batch_pairs", "min_candidates", "max_candidates", "max_grasps",
                   "normal_points"):
             if getattr(self, k) < 1:
                 out.append((f"eval.{k}", f"must be >= 1, got {getattr(self, k)}"))

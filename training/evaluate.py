@@ -1,0 +1,607 @@
+"""Closed-loop clutter removal in MuJoCo with an eye-in-hand depth camera, and its metrics.
+
+One *round*: N objects are dropped into the tray (:func:`datagen.scene.drop_objects`); every
+method then clears the same settled scene with the same random streams (depth noise, fallback
+views), so methods differ only by what they detect. An *attempt* (:meth:`Evaluator.attempt`):
+
+1. the TSDF is reset and the free-floating Franka hand (``datagen.franka``: mocap target + weld,
+   force-limited fingers) starts with its camera straight above the tray;
+2. **closed loop** (variant ``loop``): at each of ``eval.frames`` views the camera renders a depth
+   frame (noise model of ``datagen.render``), it is fused (``datagen.tsdf``), the detector runs
+   on the volume so far, and the hand moves part of the way toward the best grasp's pre-grasp
+   pose (``eval.approach_m`` back along the approach axis), arriving there at the last view;
+   **single shot** (variant ``single``): the camera visits ``eval.frames`` viewpoints around the
+   tray first (as ``stage=scenes`` samples them), then the detector runs once;
+   when no grasp is known yet, the next view is the next of those viewpoints;
+3. the hand moves to the pre-grasp pose, opens to the grasp width, approaches along its z,
+   closes with the full grip force, lifts ``eval.lift_m`` and holds;
+4. success: the fingers have not closed completely and an object rose with the hand. Lifted
+   objects are removed. An object whose grasp failed ``eval.max_failures`` times in a row is
+   removed by hand; objects pushed out of the tray are removed too.
+
+The round of a method ends when the tray is empty, the detector finds no grasp, or after
+``eval.max_attempts`` attempts.
+
+Metrics (per attempt, aggregated per method and clutter level as in the paper):
+
+* **AS**: antipodal score of the executed grasp on the true meshes: rays along the closing line
+  from each finger pad's inner face towards the other (the grasp axis through the grasp centre)
+  hit the true posed meshes at c1, c2 with face normals m1, m2; AS = |cos a1| |cos a2| of those
+  (0 when a ray hits nothing between the pads);
+* **CFR**: collision-free rate: the hand at the chosen grasp pose and opening against the true
+  scene (tray and object meshes), :class:`datagen.collision.HandCollisionChecker` (exact FCL);
+* **GSR**: grasp success rate = successes / attempts;
+* **GCR**: grasp completion rate = objects removed by successful grasps / objects in the round.
+
+Heavy imports (mujoco, torch, trimesh) are inside the functions.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from datagen import geometry as geo
+
+HAND = "hand"
+WALL_HEIGHT_M = 0.06            # datagen.mjcf.tray's default wall height
+PARK_XY_M = 5.0                 # removed objects wait at (5 + k/2, 5, 0.5) m, far outside every view
+HAND_GEOM_GROUP = 4             # hand collision geoms: not drawn by the depth camera or the strip
+VARIANTS = ("loop", "single")
+
+
+# --------------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class Motion:
+    """Speeds and times of the hand (``eval`` config section)."""
+    approach_m: float = 0.08
+    lift_m: float = 0.2
+    move_speed_m_s: float = 0.5
+    turn_speed_rad_s: float = 3.0
+    approach_speed_m_s: float = 0.1
+    lift_speed_m_s: float = 0.2
+    close_s: float = 0.6
+    hold_s: float = 0.4
+    settle_s: float = 0.2
+    timestep_s: float = 0.002
+    min_finger_gap_m: float = 0.002
+
+    @classmethod
+    def from_config(cls, e) -> "Motion":
+        return cls(approach_m=e.approach_m, lift_m=e.lift_m, move_speed_m_s=e.move_speed_m_s,
+                   turn_speed_rad_s=e.turn_speed_rad_s, approach_speed_m_s=e.approach_speed_m_s,
+                   lift_speed_m_s=e.lift_speed_m_s, close_s=e.close_s, hold_s=e.hold_s,
+                   timestep_s=e.timestep_s, min_finger_gap_m=e.min_finger_gap_m)
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Quaternions (w,x,y,z) between q0 and q1 at fractions u (S,) -> (S,4)."""
+    q0 = q0 / np.linalg.norm(q0)
+    q1 = q1 / np.linalg.norm(q1)
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0[None] + u[:, None] * (q1 - q0)[None]
+        return q / np.linalg.norm(q, axis=1, keepdims=True)
+    th = np.arccos(np.clip(d, -1, 1))
+    s = np.sin(th)
+    return (np.sin((1 - u) * th)[:, None] * q0 + np.sin(u * th)[:, None] * q1) / s
+
+
+def interpolate_pose(T0: np.ndarray, T1: np.ndarray, u: float) -> np.ndarray:
+    """Rigid pose a fraction u of the way from T0 to T1 (lerp of position, slerp of rotation)."""
+    q = _slerp(geo.mat_to_quat(T0[:3, :3]), geo.mat_to_quat(T1[:3, :3]), np.array([u]))[0]
+    return geo.make_transform(geo.quat_to_mat(q), (1 - u) * T0[:3, 3] + u * T1[:3, 3])
+
+
+# --------------------------------------------------------------------------- the world
+class ClutterWorld:
+    """Tray, objects ``obj0..`` at their settled poses, the free-floating hand, the depth camera.
+
+    records: (K,) object records; T_world_object (K,4,4) settled poses; kept (K,) bool (objects
+    that stayed in the tray). ``reset()`` restores that state."""
+
+    def __init__(self, records, T_world_object, kept, cfg, strip_size=(320, 240)):
+        import mujoco
+
+        from datagen import franka, mjcf
+        from datagen.render import DepthCamera, camera_xml
+
+        self.cfg = cfg
+        self.records = list(records)
+        self.gripper = cfg.gripper.model()
+        self.motion = Motion.from_config(cfg.eval)
+        cam = cfg.camera
+        tray_size = tuple(cfg.scenes.tray_size_m)
+        assets, bodies = [franka.hand_assets(self.gripper, HAND, visual=True)], []
+        for k, rec in enumerate(self.records):
+            assets.append(mjcf.object_assets(rec, f"obj{k}"))
+            bodies.append(mjcf.object_body(rec, f"obj{k}", pos=T_world_object[k, :3, 3],
+                                           quat=geo.mat_to_quat(T_world_object[k, :3, :3]), free=True))
+        body = (mjcf.tray(tray_size) + "".join(bodies) + camera_xml(cam.fov_y_deg)
+                + franka.hand_body(self.gripper, HAND, pos=(0.0, 0.0, 1.0), visual=True))
+        size = (max(cam.width, strip_size[0]), max(cam.height, strip_size[1]))
+        options = 'solver="Newton" iterations="50" ls_iterations="20" impratio="10"'
+        xml = mjcf.world(body, "".join(assets), timestep=self.motion.timestep_s, offscreen=size, options=options,
+                         extra=franka.hand_extra(self.gripper, HAND, cfg.gripper.grip_force_n))
+        self.model = m = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(m)
+        self.mj = mujoco
+        oid = lambda kind, name: mujoco.mj_name2id(m, kind, name)  # noqa: E731
+        self.hand_body = oid(mujoco.mjtObj.mjOBJ_BODY, HAND)
+        self.mocap = int(m.body_mocapid[oid(mujoco.mjtObj.mjOBJ_BODY, f"{HAND}_target")])
+        self.hand_qadr = int(m.jnt_qposadr[oid(mujoco.mjtObj.mjOBJ_JOINT, f"{HAND}_free")])
+        self.hand_vadr = int(m.jnt_dofadr[oid(mujoco.mjtObj.mjOBJ_JOINT, f"{HAND}_free")])
+        self.finger_qadr = [int(m.jnt_qposadr[oid(mujoco.mjtObj.mjOBJ_JOINT, f"{HAND}_{s}_joint")])
+                            for s in ("left", "right")]
+        self.grip = oid(mujoco.mjtObj.mjOBJ_ACTUATOR, f"{HAND}_grip")
+        # The simulated body's frame is the grasp (TCP) frame; the hand (flange) frame sits
+        # behind it (datagen.franka: T_body_hand = Gripper.T_grasp_hand).
+        self.T_body_hand = self.gripper.T_grasp_hand
+        self.T_hand_body = geo.invert(self.T_body_hand)
+        self.obj_body = np.array([oid(mujoco.mjtObj.mjOBJ_BODY, f"obj{k}") for k in range(len(self.records))])
+        self.obj_qadr = np.array([int(m.jnt_qposadr[oid(mujoco.mjtObj.mjOBJ_JOINT, f"obj{k}_joint")])
+                                  for k in range(len(self.records))])
+        hand_bodies = {self.hand_body, oid(mujoco.mjtObj.mjOBJ_BODY, f"{HAND}_left"),
+                       oid(mujoco.mjtObj.mjOBJ_BODY, f"{HAND}_right")}
+        for g in range(m.ngeom):
+            # The eye-in-hand camera does not see its own hand (a real system masks those pixels).
+            if int(m.geom_bodyid[g]) in hand_bodies and int(m.geom_group[g]) != 3:
+                m.geom_group[g] = HAND_GEOM_GROUP
+        self.obj_geoms = [np.flatnonzero(m.geom_bodyid == b) for b in self.obj_body]
+        self._contype = m.geom_contype.copy()
+        self._conaffinity = m.geom_conaffinity.copy()
+        self.kept0 = np.asarray(kept, dtype=bool).copy()
+        self.T0 = np.asarray(T_world_object, dtype=np.float64).copy()
+        self.camera = DepthCamera(m, cam.width, cam.height, cam.near_m, cam.far_m)
+        self.K = self.camera.K
+        self.T_hand_camera = geo.translation(np.asarray(cfg.eval.camera_offset_m, dtype=np.float64))
+        self._strip = None
+        self._strip_size = strip_size
+        self._mesh_cache = {}
+        self.reset()
+
+    # ----------------------------------------------------------------- state
+    def start_pose(self) -> np.ndarray:
+        """Hand pose with the camera straight above the tray centre at camera.first_height_m."""
+        cam = self.cfg.camera
+        target = np.array([0.0, 0.0, cam.target_z_m])
+        T_wc = geo.look_at(target + np.array([0.0, 0.0, cam.first_height_m]), target)
+        off = geo.translation(np.asarray(self.cfg.eval.camera_offset_m, dtype=np.float64))
+        return T_wc @ geo.invert(off)
+
+    def reset(self) -> None:
+        """Objects back to their settled poses (removed ones parked), hand at the start pose."""
+        mj, m, d = self.mj, self.model, self.data
+        mj.mj_resetData(m, d)
+        for k in range(len(self.records)):
+            a = self.obj_qadr[k]
+            d.qpos[a:a + 3] = self.T0[k, :3, 3]
+            d.qpos[a + 3:a + 7] = geo.mat_to_quat(self.T0[k, :3, :3])
+        self.present = self.kept0.copy()
+        m.body_gravcomp[self.obj_body] = 0.0
+        m.geom_contype[:] = self._contype
+        m.geom_conaffinity[:] = self._conaffinity
+        self._park(~self.present)
+        self.set_hand(self.start_pose(), self.gripper.max_opening_m)
+
+    def _park(self, mask: np.ndarray) -> None:
+        """Take objects out of the scene: beside it, out of every view, weightless and without
+        contacts (not below it: the floor plane is infinite, an object under it would be pushed
+        up with the force of a 50 m penetration)."""
+        m = self.model
+        for k in np.flatnonzero(mask):
+            a = self.obj_qadr[k]
+            self.data.qpos[a:a + 3] = (PARK_XY_M + 0.5 * float(k), PARK_XY_M, 0.5)
+            self.data.qpos[a + 3:a + 7] = (1.0, 0.0, 0.0, 0.0)
+            self.data.qvel[m.jnt_dofadr[m.body_jntadr[self.obj_body[k]]] + np.arange(6)] = 0.0
+            m.body_gravcomp[self.obj_body[k]] = 1.0
+            g = self.obj_geoms[k]
+            m.geom_contype[g] = 0
+            m.geom_conaffinity[g] = 0
+        self.mj.mj_forward(m, self.data)
+
+    def remove(self, mask: np.ndarray) -> None:
+        mask = np.asarray(mask, dtype=bool) & self.present
+        self.present &= ~mask
+        self._park(mask)
+
+    def set_hand(self, T_world_hand: np.ndarray, opening_m: float) -> None:
+        """Teleport the hand (and its mocap target) with the fingers at ``opening_m``, at rest."""
+        d = self.data
+        T_body = T_world_hand @ self.T_hand_body
+        q = geo.mat_to_quat(T_body[:3, :3])
+        d.mocap_pos[self.mocap] = T_body[:3, 3]
+        d.mocap_quat[self.mocap] = q
+        a = self.hand_qadr
+        d.qpos[a:a + 3] = T_body[:3, 3]
+        d.qpos[a + 3:a + 7] = q
+        d.qvel[self.hand_vadr:self.hand_vadr + 6] = 0.0
+        half = 0.5 * min(opening_m, self.gripper.max_opening_m)
+        for adr in self.finger_qadr:
+            d.qpos[adr] = half
+        d.ctrl[self.grip] = half
+        self.mj.mj_forward(self.model, d)
+
+    def hand_pose(self) -> np.ndarray:
+        """Current T_world_hand (4,4) (flange frame) of the simulated hand."""
+        d = self.data
+        return geo.make_transform(d.xmat[self.hand_body].reshape(3, 3), d.xpos[self.hand_body]) @ self.T_body_hand
+
+    def target_pose(self) -> np.ndarray:
+        """The commanded T_world_hand (4,4) (the mocap target's flange frame)."""
+        d = self.data
+        return geo.make_transform(geo.quat_to_mat(d.mocap_quat[self.mocap]), d.mocap_pos[self.mocap]) @ self.T_body_hand
+
+    def finger_gap(self) -> float:
+        return float(sum(self.data.qpos[a] for a in self.finger_qadr))
+
+    def object_poses(self) -> np.ndarray:
+        d = self.data
+        return geo.make_transform(d.xmat[self.obj_body].reshape(-1, 3, 3), d.xpos[self.obj_body])
+
+    def in_tray(self) -> np.ndarray:
+        """(K,) bool objects present and still inside the tray."""
+        p = self.data.xpos[self.obj_body]
+        half = 0.5 * np.asarray(self.cfg.scenes.tray_size_m)
+        return self.present & (np.abs(p[:, 0]) <= half[0]) & (np.abs(p[:, 1]) <= half[1]) & (p[:, 2] > -0.02)
+
+    # ----------------------------------------------------------------- motion
+    def step(self, n: int) -> None:
+        self.mj.mj_step(self.model, self.data, nstep=max(1, int(n)))
+
+    def move(self, T_target_hand: np.ndarray, speed_m_s: float, ctrl: float | None = None) -> None:
+        """Drive the hand from the commanded pose to ``T_target_hand`` (flange frame) along a
+        smooth (smoothstep) profile, with the weld's feed-forward lead, then settle."""
+        from datagen.franka import weld_lead
+
+        M = self.motion
+        if ctrl is not None:
+            self.data.ctrl[self.grip] = ctrl
+        T0 = self.target_pose() @ self.T_hand_body                         # body frames
+        T1 = T_target_hand @ self.T_hand_body
+        dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+        R = T0[:3, :3].T @ T1[:3, :3]
+        angle = float(np.arccos(np.clip(0.5 * (np.trace(R) - 1), -1, 1)))
+        dur = max(dist / speed_m_s, angle / M.turn_speed_rad_s, 2 * M.timestep_s)
+        steps = int(np.ceil(dur / M.timestep_s))
+        s = np.arange(1, steps + 1) / steps
+        u = s * s * (3 - 2 * s)                                              # smoothstep
+        du = 6 * s * (1 - s) / dur                                           # d u / dt
+        ddu = (6 - 12 * s) / dur ** 2
+        t1, t2 = weld_lead()
+        q = _slerp(geo.mat_to_quat(T0[:3, :3]), geo.mat_to_quat(T1[:3, :3]), u)
+        delta = (T1[:3, 3] - T0[:3, 3])[None]
+        pos = T0[:3, 3][None] + (u + t1 * du + t2 * ddu)[:, None] * delta
+        for i in range(steps):                                               # time steps
+            self.data.mocap_pos[self.mocap] = pos[i]
+            self.data.mocap_quat[self.mocap] = q[i]
+            self.mj.mj_step(self.model, self.data)
+        self.step(int(np.ceil(M.settle_s / M.timestep_s)))
+
+    # ----------------------------------------------------------------- sensing
+    def camera_pose(self) -> np.ndarray:
+        return self.hand_pose() @ self.T_hand_camera
+
+    def render_depth(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Depth (H,W) float32 m from the eye-in-hand camera (noise of the camera config) and its
+        T_world_camera (4,4)."""
+        from datagen.render import add_depth_noise
+
+        cam = self.cfg.camera
+        T = self.camera_pose()
+        depth = self.camera.render(self.data, T)
+        if cam.noise:
+            depth = add_depth_noise(depth, rng, cam.noise_axial_m, cam.noise_lateral_px, cam.dropout)
+        return depth, T
+
+    def snapshot(self) -> np.ndarray:
+        """RGB (H,W,3) uint8 overview of the tray with the hand's visual meshes (image strip)."""
+        mj = self.mj
+        if self._strip is None:
+            w, h = self._strip_size
+            r = mj.Renderer(self.model, height=h, width=w)
+            opt = mj.MjvOption()
+            opt.geomgroup[:] = 0
+            for g in (1, 2, 3):
+                opt.geomgroup[g] = 1
+            cam = mj.MjvCamera()
+            cam.type = mj.mjtCamera.mjCAMERA_FREE
+            cam.lookat[:] = (0.0, 0.0, 0.08)
+            cam.distance, cam.azimuth, cam.elevation = 0.95, 135.0, -40.0
+            self._strip = (r, opt, cam)
+        r, opt, cam = self._strip
+        r.update_scene(self.data, camera=cam, scene_option=opt)
+        return r.render().copy()
+
+    def close(self) -> None:
+        self.camera.close()
+        if self._strip is not None:
+            self._strip[0].close()
+            self._strip = None
+
+    # ----------------------------------------------------------------- truth
+    def true_meshes(self, mask: np.ndarray | None = None):
+        """Posed object meshes (trimesh, world) of the present objects (or ``mask``) and their indices."""
+        mask = self.in_tray() if mask is None else mask
+        T = self.object_poses()
+        out, idx = [], []
+        for k in np.flatnonzero(mask):
+            rec = self.records[k]
+            if rec.id not in self._mesh_cache:
+                self._mesh_cache[rec.id] = rec.load_mesh()
+            mesh = self._mesh_cache[rec.id].copy()
+            mesh.apply_transform(T[k])
+            out.append(mesh)
+            idx.append(int(k))
+        return out, np.asarray(idx, dtype=np.int64)
+
+    def environment(self):
+        """Collision environment of the current true scene: meshes and transforms (world)."""
+        from datagen.scene import environment_meshes
+
+        return environment_meshes(self.model, self.records, self.object_poses(), self.in_tray())
+
+    # ----------------------------------------------------------------- grasp execution
+    def execute(self, T_world_grasp: np.ndarray, width_m: float, frames: list | None = None) -> dict:
+        """Pre-grasp, approach, close, lift, hold. Returns the outcome (success, lifted objects,
+        finger gap). ``frames``: a list that receives RGB snapshots (after closing, after lifting)."""
+        from datagen import mjcf
+        from datagen.franka import CLOSE_CTRL_M
+
+        M = self.motion
+        opening = float(min(width_m, self.gripper.max_opening_m))
+        T_grasp_hand = self.gripper.hand_poses(T_world_grasp)
+        T_pre = T_grasp_hand @ geo.translation([0.0, 0.0, -M.approach_m])
+        z0 = self.data.xpos[self.obj_body, 2].copy()
+        present0 = self.in_tray()
+        self.move(T_pre, M.move_speed_m_s, ctrl=0.5 * opening)
+        self.move(T_grasp_hand, M.approach_speed_m_s)
+        self.data.ctrl[self.grip] = CLOSE_CTRL_M
+        self.step(int(np.ceil(M.close_s / M.timestep_s)))
+        if frames is not None:
+            frames.append(self.snapshot())
+        T_lift = self.target_pose()
+        T_lift[2, 3] += M.lift_m
+        self.move(T_lift, M.lift_speed_m_s)
+        self.step(int(np.ceil(M.hold_s / M.timestep_s)))
+        if frames is not None:
+            frames.append(self.snapshot())
+        gap = self.finger_gap()
+        rise = self.data.xpos[self.obj_body, 2] - z0
+        lifted = present0 & (rise > 0.5 * M.lift_m)
+        success = bool(lifted.any() and gap > M.min_finger_gap_m)
+        return {"success": success, "lifted": np.flatnonzero(lifted).tolist(), "finger_gap_m": gap,
+                "finite": mjcf.state_finite(self.data)}
+
+
+def mjcf_warning_name(i: int) -> str:
+    import mujoco
+
+    return mujoco.mjtWarning(int(i)).name
+
+
+# --------------------------------------------------------------------------- metrics on the truth
+def closing_line_contacts(meshes, T_world_grasp: np.ndarray, width_m: float):
+    """Where the closing fingers meet the true meshes.
+
+    meshes: posed trimesh meshes (world). Rays start at the two pad faces (grasp centre +- w/2
+    along the grasp axis y) and run towards each other. Returns (c1, c2, m1, m2, hit1, hit2, obj1,
+    obj2): contact points (3,), face normals (3,), bool hits within the gap, mesh indices (-1
+    without a hit)."""
+    import trimesh
+
+    c = T_world_grasp[:3, 3]
+    y = T_world_grasp[:3, 1]
+    half = 0.5 * float(width_m)
+    origins = np.stack([c + half * y, c - half * y])
+    dirs = np.stack([-y, y])
+    out_p = np.full((2, 3), np.nan)
+    out_n = np.full((2, 3), np.nan)
+    obj = np.array([-1, -1])
+    best = np.full(2, np.inf)
+    for k, mesh in enumerate(meshes):                     # loop over objects
+        loc, ray, tri = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+        if len(loc) == 0:
+            continue
+        d = np.einsum("ij,ij->i", loc - origins[ray], dirs[ray])
+        for r, dist, p, t in zip(ray, d, loc, tri):        # at most two hits (one per ray)
+            if -1e-9 <= dist <= 2 * half and dist < best[r]:
+                best[r], out_p[r], out_n[r], obj[r] = dist, p, mesh.face_normals[t], k
+    _ = trimesh
+    hit = np.isfinite(best)
+    return out_p[0], out_p[1], out_n[0], out_n[1], bool(hit[0]), bool(hit[1]), int(obj[0]), int(obj[1])
+
+
+def true_antipodal_score(meshes, T_world_grasp: np.ndarray, width_m: float) -> tuple[float, int]:
+    """AS of a grasp on the true meshes and the index of the mesh it closes on (-1: none)."""
+    c1, c2, m1, m2, h1, h2, o1, o2 = closing_line_contacts(meshes, T_world_grasp, width_m)
+    if not (h1 and h2):
+        return 0.0, (o1 if h1 else o2)
+    if np.linalg.norm(c2 - c1) < 1e-6:
+        return 0.0, o1
+    return float(geo.antipodal_score(c1, c2, m1, m2)), (o1 if o1 == o2 else o1)
+
+
+# --------------------------------------------------------------------------- the evaluator
+@dataclass
+class AttemptResult:
+    grasp_found: bool
+    views: int
+    detect_s: float
+    T_world_grasp: np.ndarray | None = None
+    width_m: float = 0.0
+    score: float = 0.0
+    cluster_size: int = 0
+    stats: dict = field(default_factory=dict)
+
+
+class Evaluator:
+    """Runs the attempts of one method on a :class:`ClutterWorld`."""
+
+    def __init__(self, world: ClutterWorld, detector, variant: str, cfg):
+        from datagen.collision import HandCollisionChecker
+        from datagen.tsdf import TSDFVolume
+
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown variant {variant!r}; choose one of {VARIANTS}")
+        self.world = world
+        self.detector = detector
+        self.variant = variant
+        self.cfg = cfg
+        self.frames = int(cfg.eval.frames)
+        self.volume = TSDFVolume.from_config(cfg.volume, device="cpu")
+        self.checker = HandCollisionChecker(world.gripper)
+        self.wall_top = WALL_HEIGHT_M + 0.005
+
+    def _grid(self):
+        from training.detector import TSDFGrid
+
+        return TSDFGrid.from_fused(self.volume, floor_z=0.0, outside_free_above_z=self.wall_top)
+
+    def _views(self, rng: np.random.Generator) -> np.ndarray:
+        """Hand poses (F,4,4) of the single-shot views (camera poses as stage=scenes samples them)."""
+        cam = self.cfg.camera
+        target = np.array([0.0, 0.0, cam.target_z_m])
+        T_wc = geo.sample_viewpoints(rng, self.frames, target, cam.radius_m, cam.polar_deg, cam.first_height_m)
+        return T_wc @ geo.invert(self.world.T_hand_camera)
+
+    def acquire(self, rng: np.random.Generator) -> AttemptResult:
+        """Views, fusion and detection up to the chosen grasp (the hand ends at its last view)."""
+        w = self.world
+        self.volume.reset()
+        w.set_hand(w.start_pose(), w.gripper.max_opening_m)
+        w.step(1)
+        views = self._views(rng)
+        best, detect_s, stats = None, 0.0, {}
+        M = w.motion
+        for f in range(self.frames):                                    # views
+            depth, T_wc = w.render_depth(rng)
+            self.volume.integrate(depth, w.K, T_wc)
+            if self.variant == "loop" or f == self.frames - 1:
+                t0 = time.perf_counter()
+                g = self.detector.detect(self._grid())
+                detect_s += time.perf_counter() - t0
+                stats = g.stats
+                if len(g):
+                    best = (g.T_world_grasp[0], float(g.width_m[0]), float(g.score[0]), int(g.cluster_size[0]))
+            if f == self.frames - 1:
+                break
+            if self.variant == "loop" and best is not None:
+                T_pre = w.gripper.hand_poses(best[0]) @ geo.translation([0.0, 0.0, -M.approach_m])
+                nxt = interpolate_pose(w.target_pose(), T_pre, 1.0 / (self.frames - 1 - f))
+            else:
+                nxt = views[f + 1]
+            w.move(nxt, M.move_speed_m_s, ctrl=0.5 * w.gripper.max_opening_m)
+        if best is None:
+            return AttemptResult(False, self.frames, detect_s, stats=stats)
+        return AttemptResult(True, self.frames, detect_s, best[0], best[1], best[2], best[3], stats)
+
+    def run(self, rng: np.random.Generator, max_attempts: int, max_failures: int, strip: list | None = None) -> dict:
+        """Clear the tray with this method. Returns the attempts and the round's totals."""
+        w = self.world
+        w.reset()
+        n_objects = int(w.present.sum())
+        attempts, end = [], "max_attempts"
+        streak_obj, streak = -1, 0
+        cleared = by_hand = fell = 0
+        if strip is not None:
+            strip.append(w.snapshot())
+        for i in range(max_attempts):                                   # attempts
+            if not w.in_tray().any():
+                end = "cleared"
+                break
+            t0 = time.perf_counter()
+            warn0 = np.array([wn.number for wn in w.data.warning])
+            acq = self.acquire(rng)
+            if not acq.grasp_found:
+                end = "no_grasp"
+                break
+            T = acq.T_world_grasp
+            meshes, idx = w.true_meshes()
+            as_score, hit = true_antipodal_score(meshes, T, acq.width_m)
+            target = int(idx[hit]) if hit >= 0 else self._nearest_object(T[:3, 3])
+            env_m, env_T = w.environment()
+            self.checker.set_environment(env_m, env_T)
+            collides = bool(self.checker.in_collision(w.gripper.hand_poses(T)[None], np.array([acq.width_m]))[0])
+            out = w.execute(T, acq.width_m, strip if strip is not None and len(strip) < 9 else None)
+            lifted = np.zeros(len(w.records), bool)
+            lifted[out["lifted"]] = True
+            removed_by_hand = False
+            if out["success"]:
+                w.remove(lifted)
+                cleared += int(lifted.sum())
+                streak_obj, streak = -1, 0
+            else:
+                streak = streak + 1 if target == streak_obj else 1
+                streak_obj = target
+                if streak >= max_failures and target >= 0:
+                    m = np.zeros(len(w.records), bool)
+                    m[target] = True
+                    w.remove(m)
+                    by_hand += 1
+                    removed_by_hand = True
+                    streak_obj, streak = -1, 0
+                if lifted.any():                                        # dropped from the hand
+                    pass
+            out_of_tray = w.present & ~w.in_tray()
+            fell += int(out_of_tray.sum())
+            w.remove(out_of_tray)
+            attempts.append({
+                "attempt": i, "views": acq.views, "detect_s": round(acq.detect_s, 4),
+                "seconds": round(time.perf_counter() - t0, 3),
+                "T_world_grasp": np.round(T, 6).tolist(), "width_m": round(acq.width_m, 5),
+                "score": round(acq.score, 5), "cluster_size": acq.cluster_size,
+                "target_object": target, "target_id": w.records[target].id if target >= 0 else None,
+                "AS": round(as_score, 5), "collision_free": not collides, "success": out["success"],
+                "lifted": out["lifted"], "finger_gap_m": round(out["finger_gap_m"], 5),
+                "removed_by_hand": removed_by_hand, "fell_out": np.flatnonzero(out_of_tray).tolist(),
+                "detector": {k: int(v) for k, v in acq.stats.items()},
+            })
+            new = np.array([wn.number for wn in w.data.warning]) - warn0
+            if new.any() or not out["finite"]:
+                # MuJoCo resets an unstable simulation: the rest of this round would be meaningless.
+                attempts[-1]["sim_warnings"] = [mjcf_warning_name(i) for i in np.flatnonzero(new)]
+                end = "sim_warning"
+                break
+            w.set_hand(w.start_pose(), w.gripper.max_opening_m)
+        else:
+            if not w.in_tray().any():
+                end = "cleared"
+        return {"objects": n_objects, "attempts": attempts, "end": end, "cleared": cleared,
+                "removed_by_hand": by_hand, "fell_out": fell, "left": int(w.in_tray().sum())}
+
+    def _nearest_object(self, point: np.ndarray) -> int:
+        present = np.flatnonzero(self.world.in_tray())
+        if len(present) == 0:
+            return -1
+        p = self.world.object_poses()[present, :3, 3]
+        return int(present[np.argmin(np.linalg.norm(p - point, axis=1))])
+
+
+# --------------------------------------------------------------------------- aggregation
+def summarise(attempts: list[dict], objects: int, cleared: int) -> dict:
+    """AS, CFR, GSR (means over attempts) and GCR (cleared / objects) of a set of attempts."""
+    n = len(attempts)
+    mean = lambda key: float(np.mean([float(a[key]) for a in attempts])) if n else float("nan")  # noqa: E731
+    return {"attempts": n, "successes": int(sum(a["success"] for a in attempts)),
+            "AS": mean("AS"), "CFR": mean("collision_free"), "GSR": mean("success"),
+            "GCR": cleared / objects if objects else float("nan"), "objects": objects, "cleared": cleared}
+
+
+def aggregate(rounds: list[dict]) -> dict:
+    """{variant: {level: metrics}} over rounds (attempts pooled, objects and clears summed)."""
+    out: dict = {}
+    for r in rounds:
+        for name, res in r["variants"].items():
+            slot = out.setdefault(name, {}).setdefault(str(r["objects_dropped"]), {"attempts": [], "objects": 0,
+                                                                                   "cleared": 0, "rounds": 0})
+            slot["attempts"] += res["attempts"]
+            slot["objects"] += res["objects"]
+            slot["cleared"] += res["cleared"]
+            slot["rounds"] += 1
+    return {name: {lvl: {**summarise(s["attempts"], s["objects"], s["cleared"]), "rounds": s["rounds"]}
+                   for lvl, s in sorted(levels.items(), key=lambda kv: int(kv[0]))}
+            for name, levels in out.items()}
