@@ -200,3 +200,31 @@ def test_detection_is_deterministic_and_ranked(gripper):
     # Every returned pose is feasible.
     gp = GripperPoints(gripper, DetectorParams().point_spacing_m)
     assert feasible_poses(vol, gp, a.T_world_grasp, a.width_m).all()
+
+
+def test_cpn_scorer_from_a_checkpoint_drives_the_detector(gripper, tmp_path):
+    """The CPN path end to end on a tiny random network: whatever its scores, every pair of a lone
+    box crosses two faces, so the grasp must too."""
+    import torch
+
+    from training.checkpoint import save_checkpoint
+    from training.detector import CPNScorer
+    from training.model import CPNParams, build_model
+
+    torch.manual_seed(0)
+    params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=VS)
+    model = build_model(params)
+    path = save_checkpoint(tmp_path / "tiny.pt", {"epoch": 0, "model_params": params.to_dict(),
+                                                  "model_state": model.state_dict(),
+                                                  "volume": {"shape": list(SHAPE), "voxel_size_m": VS,
+                                                             "truncation_m": TRUNC}})
+    scorer = CPNScorer(str(path), min_score=0.0)
+    half = np.array([0.02, 0.015, 0.025])
+    vol = scene(floor_sdf, box_sdf([0.0, 0.0, half[2]], half))
+    g = PairDetector(scorer, gripper).detect(vol)
+    assert len(g) >= 1 and np.all((g.score >= 0) & (g.score <= 1))
+    w = np.linalg.norm(g.p2[0] - g.p1[0])
+    assert min(abs(w - 2 * half[0]), abs(w - 2 * half[1])) < 0.5 * VS
+    # Order invariance of the network carries through: swapping the contacts keeps the score.
+    f = scorer.bind(vol)
+    np.testing.assert_allclose(f(g.p1, g.p2, None, None), f(g.p2, g.p1, None, None), atol=1e-6)
