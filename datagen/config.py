@@ -260,7 +260,7 @@ class AnalyzeConfig:
 class LabelConfig:
     # Trial budget (the embedded demo, 6 objects, labels in well under a minute on 2 cores;
     # a full set is a cluster job: the stage prints the trials and core-hours it implies).
-    pairs_per_object: int = 32           # analytic passes drawn per object (farthest-point spread)
+    pairs_per_object: int = 48           # analytic passes drawn per object (farthest-point spread)
     angles_per_pair: int = 4             # collision-free approach angles tried per pair
     trials: int = 4                      # K trials per (pair, angle): 1 nominal + K-1 perturbed
     quality_threshold: float = 0.5       # label = success fraction >= threshold

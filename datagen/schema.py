@@ -28,11 +28,13 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
         "approach_angles": ("(A,)", "float32", "approach angles about the grasp axis, rad"),
         "collision_free": ("(N,A)", "bool", "hand free of the object at that approach"),
     },
-    "labels": {
-        "physics/trials": ("(N,A)", "uint8", "valid physical trials run"),
-        "physics/success": ("(N,A)", "uint8", "successful trials"),
-        "quality": ("(N,)", "float32", "best success fraction over tried angles"),
-        "label": ("(N,)", "bool", "quality >= label threshold"),
+    "labels": {   # plus every "analysis" dataset, copied
+        "physics/trials": ("(N,A)", "uint8", "valid physical trials run at (pair, angle)"),
+        "physics/success": ("(N,A)", "uint8", "successful trials among them"),
+        "physics/invalid": ("(N,A)", "uint8", "trials marked invalid (MuJoCo warning or non-finite state)"),
+        "quality": ("(N,)", "float32", "best success fraction over the pair's tried angles; NaN untried"),
+        "label": ("(N,)", "bool", "quality >= label.quality_threshold (False where untried)"),
+        "tried": ("(N,)", "bool", "the pair has at least one valid trial (quality finite)"),
     },
     # one group per scene: /<scene_id>/<name>
     "scenes": {

@@ -271,7 +271,9 @@ def aggregate(plan: Plan, results: "Results", shape: tuple[int, int], threshold:
 
     Returns trials, success, invalid (N,A) uint8; quality (N,) float32 = best success fraction
     over the pair's tried angles with valid trials (NaN where none); label (N,) bool = quality
-    >= threshold (False where NaN); tried (N,) bool."""
+    >= threshold (False where NaN); tried (N,) bool = the pair has at least one valid trial
+    (exactly where quality is finite; a pair whose trials were all invalid shows only in
+    ``invalid``)."""
     N, A = shape
     K = plan.per_candidate
     valid = results.valid.reshape(-1, K).sum(axis=1)
@@ -285,8 +287,7 @@ def aggregate(plan: Plan, results: "Results", shape: tuple[int, int], threshold:
     frac = np.where(trials > 0, success / np.maximum(trials, 1), -1.0)
     best = frac.max(axis=1) if A else np.full(N, -1.0)
     quality = np.where(best >= 0, best, np.nan).astype(np.float32)
-    tried = np.zeros(N, bool)
-    tried[plan.pair] = True
+    tried = trials.sum(axis=1) > 0
     label = np.nan_to_num(quality, nan=-1.0) >= threshold
     return {"trials": trials, "success": success, "invalid": invalid, "quality": quality,
             "label": label, "tried": tried}

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -129,7 +130,7 @@ def test_aggregate_counts_quality_and_labels():
     assert agg["quality"][0] == pytest.approx(1.0)            # best angle: 3 of 3 valid
     assert np.isnan(agg["quality"][1]) and np.isnan(agg["quality"][2])   # untried / all invalid
     np.testing.assert_array_equal(agg["label"], [True, False, False])
-    np.testing.assert_array_equal(agg["tried"], [True, False, True])
+    np.testing.assert_array_equal(agg["tried"], [True, False, False])   # pair 2: only invalid trials
     assert agg["trials"].dtype == np.uint8 and agg["quality"].dtype == np.float32
 
 
@@ -252,8 +253,8 @@ def test_stage_end_to_end(tmp_path, capsys):
             assert np.all(succ <= trials) and np.all(trials + inval <= 2)
             tried = f["tried"][()]
             assert np.all(~tried | (f["analytic_ok"][()] & f["collision_free"][()].any(1)))
-            ran = (trials + inval)[tried].sum(axis=1)
-            assert np.all(ran > 0) and not np.any((trials + inval)[~tried])
+            assert np.all(trials[tried].sum(axis=1) > 0) and not np.any(trials[~tried])
+            np.testing.assert_array_equal(np.isfinite(f["quality"][()]), tried)
             assert np.all(f["collision_free"][()][trials + inval > 0])
             q = f["quality"][()]
             np.testing.assert_array_equal(f["label"][()], np.nan_to_num(q, nan=-1) >= 0.5)
@@ -263,6 +264,11 @@ def test_stage_end_to_end(tmp_path, capsys):
         assert f["label"][()].sum() >= 5                 # the 5 cm box is graspable across its faces
     with open_checked(ldir / "box9.h5", "labels") as f:
         assert not f["tried"][()].any()                  # nothing fits the hand: no trials at all
+    # every dataset is documented in the labels section of the dataset document
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "dataset-format.md").read_text()
+    section = doc.split("<!-- section: labels -->")[1].split("<!-- end: labels -->")[0]
+    for name in DATASETS["labels"]:
+        assert f"`{name}`" in section, name
     # a re-run skips the finished units
     assert _run_stage(tmp_path / "a") == 0
     assert "3 already done" in capsys.readouterr().out

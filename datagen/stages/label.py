@@ -86,12 +86,12 @@ def process(unit: Unit, cfg, rng) -> dict:
     lab, gripper = cfg.label, cfg.gripper.model()
     N, A = arrays["collision_free"].shape
     plan = physics.plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng)
-    t_sim = time.perf_counter()
+    t_sim, c_sim = time.perf_counter(), time.process_time()
     with physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, physics.Settings.from_config(lab),
                           threads=lab.threads) as sim:
         results = sim.run(plan.trials, physics.Motion.from_config(lab),
                           physics.Criterion(lab.min_finger_gap_m, lab.max_slip_m))
-    sim_s = time.perf_counter() - t_sim
+    sim_s, cpu_s = time.perf_counter() - t_sim, time.process_time() - c_sim
     agg = physics.aggregate(plan, results, (N, A), lab.quality_threshold)
 
     n_trials = len(plan.trials)
@@ -102,9 +102,11 @@ def process(unit: Unit, cfg, rng) -> dict:
         "candidates_tried": int(len(plan.pair)), "candidates_all": plan.candidates_all,
         "trials_per_candidate": int(plan.per_candidate), "trials_run": n_trials, "trials_valid": n_valid,
         "trials_invalid": n_trials - n_valid, "trials_success": n_succ,
-        "success_rate": float(n_succ / n_valid) if n_valid else float("nan"),
+        "success_rate": float(n_succ / n_valid) if n_valid else None,
         "positives": int(agg["label"].sum()),
-        "sim_seconds": round(sim_s, 4), "trials_per_s": round(n_trials / sim_s, 2) if sim_s > 0 else 0.0,
+        # CPU seconds of the simulation (the per-core rate; wall time grows with contention)
+        "sim_seconds": round(sim_s, 4), "sim_cpu_seconds": round(cpu_s, 4),
+        "trials_per_cpu_s": round(n_trials / cpu_s, 2) if cpu_s > 0 else 0.0,
         "steps_per_trial": physics.Motion.from_config(lab).steps(lab.timestep_s),
     }
     with atomic_output(unit.output) as tmp:
@@ -116,18 +118,17 @@ def process(unit: Unit, cfg, rng) -> dict:
                              seed=unit_seed(cfg.seed, STAGE, unit.id),
                              analysis_config_hash=str(attrs.get("config_hash", "")),
                              timestep_s=lab.timestep_s, quality_threshold=lab.quality_threshold,
-                             stats=json.dumps(stats), **{k: v for k, v in stats.items() if k != "success_rate"},
-                             success_rate=stats["success_rate"])
+                             stats=json.dumps(stats),
+                             **{k: (np.nan if v is None else v) for k, v in stats.items()})
             g = dst.create_group("physics")
             for k in ("trials", "success", "invalid"):
                 write_array(g, k, agg[k])
             for k in ("quality", "label", "tried"):
                 write_array(dst, k, agg[k])
     stats["unit_seconds"] = round(time.perf_counter() - t0, 4)
-    return {k: v for k, v in stats.items() if isinstance(v, (int, float)) and k not in ("success_rate",
-                                                                                        "trials_per_s",
-                                                                                        "steps_per_trial",
-                                                                                        "trials_per_candidate")}
+    # manifest counts are summed over units: only additive quantities
+    return {k: v for k, v in stats.items()
+            if k not in ("success_rate", "trials_per_cpu_s", "steps_per_trial", "trials_per_candidate")}
 
 
 def _object_stats(path: Path) -> dict | None:
@@ -141,7 +142,11 @@ def _object_stats(path: Path) -> dict | None:
 
 
 def set_summary(cfg, units: list[Unit]) -> dict:
-    """Per-object statistics of every labels file of the set, totals and the budget figures."""
+    """Per-object statistics of every labels file of the set, totals and the budget figures.
+
+    The projection scales this run's mean trials per object to every object of the set, at the
+    measured rate per CPU core; "exhaustive" is every collision-free candidate of every
+    analytic pass with ``label.trials`` trials each."""
     objects = {}
     for u in units:
         st = _object_stats(Path(u.output)) if Path(u.output).exists() else None
@@ -151,31 +156,34 @@ def set_summary(cfg, units: list[Unit]) -> dict:
            ("trials_run", "trials_valid", "trials_invalid", "trials_success", "positives", "pairs_tried",
             "candidates_tried", "candidates_all", "pairs_eligible")}
     sim_s = float(sum(o["sim_seconds"] for o in objects.values()))
-    rate = tot["trials_run"] / sim_s if sim_s > 0 else float("nan")
-    n_obj = max(len(objects), 1)
-    K = cfg.label.trials
-    full_trials = tot["candidates_all"] * K
-    budget = {
-        "objects_labelled": len(objects),
-        "objects_in_set": len(units),
-        "trials_per_s_per_core": round(rate, 2),
-        # the chosen budget for every object of the set (objects not labelled counted at the mean)
-        "budget_trials_set": int(round(tot["trials_run"] / n_obj * len(units))),
-        "budget_core_hours_set": round(tot["trials_run"] / n_obj * len(units) / rate / 3600, 4) if rate == rate else None,
-        # exhaustive: every collision-free candidate of every analytic pass, K trials each
-        "exhaustive_trials_set": int(round(full_trials / n_obj * len(units))),
-        "exhaustive_core_hours_set": round(full_trials / n_obj * len(units) / rate / 3600, 3) if rate == rate else None,
+    cpu_s = float(sum(o["sim_cpu_seconds"] for o in objects.values()))
+    rate = tot["trials_run"] / cpu_s if cpu_s > 0 and tot["trials_run"] else None
+    scale = len(units) / max(len(objects), 1)
+    budget_trials = tot["trials_run"] * scale
+    full_trials = tot["candidates_all"] * cfg.label.trials * scale
+
+    def core_hours(n):
+        return round(n / rate / 3600.0, 4) if rate else None
+
+    return {
+        "stage": STAGE, "set": cfg.objects.name, "config_hash": cfg.hash(),
+        "budget": {"pairs_per_object": cfg.label.pairs_per_object, "angles_per_pair": cfg.label.angles_per_pair,
+                   "trials": cfg.label.trials, "steps_per_trial": next(iter(objects.values()))["steps_per_trial"]
+                   if objects else None, "timestep_s": cfg.label.timestep_s},
+        "totals": {**tot, "sim_seconds": round(sim_s, 3), "sim_cpu_seconds": round(cpu_s, 3),
+                   "success_rate": tot["trials_success"] / tot["trials_valid"] if tot["trials_valid"] else None},
+        "projection": {
+            "objects_labelled": len(objects), "objects_in_set": len(units),
+            "trials_per_s_per_core": round(rate, 2) if rate else None,
+            "budget_trials_set": int(round(budget_trials)), "budget_core_hours_set": core_hours(budget_trials),
+            "exhaustive_trials_set": int(round(full_trials)), "exhaustive_core_hours_set": core_hours(full_trials),
+        },
+        "objects": {k: {"trials": o["trials_run"], "valid": o["trials_valid"], "invalid": o["trials_invalid"],
+                        "success_rate": o["success_rate"], "positives": o["positives"],
+                        "pairs_tried": o["pairs_tried"], "seconds": o["sim_seconds"],
+                        "cpu_seconds": o["sim_cpu_seconds"]}
+                    for k, o in objects.items()},
     }
-    return {"stage": STAGE, "set": cfg.objects.name, "config_hash": cfg.hash(),
-            "budget": {"pairs_per_object": cfg.label.pairs_per_object,
-                       "angles_per_pair": cfg.label.angles_per_pair, "trials": K},
-            "totals": {**tot, "sim_seconds": round(sim_s, 3),
-                       "success_rate": tot["trials_success"] / tot["trials_valid"] if tot["trials_valid"] else None},
-            "projection": budget,
-            "objects": {k: {"trials": o["trials_run"], "valid": o["trials_valid"], "invalid": o["trials_invalid"],
-                            "success_rate": o["success_rate"], "positives": o["positives"],
-                            "pairs_tried": o["pairs_tried"], "seconds": o["sim_seconds"]}
-                        for k, o in objects.items()}}
 
 
 def run(cfg) -> Summary:
