@@ -215,6 +215,18 @@ def test_same_seed_same_labels(boxes):
     assert not all(np.array_equal(a, b) for a, b in zip(out[0], out[2]))
 
 
+def test_threaded_rollout_gives_the_same_results(boxes):
+    arrays = lf.box_candidates(boxes["box5"].extents_m, angles=8, grid=2)
+    lab = replace(LabelConfig(), pairs_per_object=4, angles_per_pair=2, trials=2)
+    plan = ph.plan_trials(arrays, lab, Gripper(), 0.005, np.random.default_rng(0))
+    out = []
+    for threads in (1, 2):
+        with ph.GraspSim(boxes["box5"], threads=threads) as sim:
+            out.append(sim.run(plan.trials))
+    np.testing.assert_array_equal(out[0].success, out[1].success)
+    np.testing.assert_array_equal(out[0].slip_m, out[1].slip_m)
+
+
 # --------------------------------------------------------------------------- the stage end to end
 def _run_stage(out, *extra):
     from datagen.__main__ import main
@@ -286,3 +298,11 @@ def test_stage_skips_a_missing_or_bad_analysis_file(tmp_path, capsys):
     assert "skipped bar" in out and "no analysis file" in out
     assert "skipped box5" in out and "collision_free" in out
     assert not (tmp_path / "labels" / "fx" / "bar.h5").exists()
+
+
+def test_stage_skips_an_object_mujoco_cannot_build(tmp_path, capsys):
+    lf.box_set(tmp_path, "fx", [("box5", [0.05] * 3, 0.06)])
+    (tmp_path / "meshes" / "fx" / "box5" / "hulls" / "hull_000.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 1\n")
+    assert _run_stage(tmp_path) == 0
+    out = capsys.readouterr().out
+    assert "skipped box5" in out and "MuJoCo cannot build" in out

@@ -87,8 +87,12 @@ def process(unit: Unit, cfg, rng) -> dict:
     N, A = arrays["collision_free"].shape
     plan = physics.plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng)
     t_sim, c_sim = time.perf_counter(), time.process_time()
-    with physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, physics.Settings.from_config(lab),
-                          threads=lab.threads) as sim:
+    try:
+        sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, physics.Settings.from_config(lab),
+                               threads=lab.threads)
+    except ValueError as e:       # MuJoCo's compile error: a hull it cannot use
+        raise SkipUnit(f"{rec.id}: MuJoCo cannot build the object's model from {rec.dir}: {e}") from None
+    with sim:
         results = sim.run(plan.trials, physics.Motion.from_config(lab),
                           physics.Criterion(lab.min_finger_gap_m, lab.max_slip_m))
     sim_s, cpu_s = time.perf_counter() - t_sim, time.process_time() - c_sim
