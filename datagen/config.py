@@ -493,9 +493,12 @@ class EvalConfig:
     min_finger_gap_m: float = 0.002      # fingers closer than this at the end: nothing held
     strip: bool = True                   # image strip of the first round (strip.png)
     device: str = "auto"                 # CPN: auto | cpu | cuda
+    cpn_min_score: float = 0.5           # CPN pairs below this probability are never grasped
 
     def check(self):
         out = []
+        if not (0 <= self.cpn_min_score <= 1):
+            out.append(("eval.cpn_min_score", f"must be in [0, 1], got {self.cpn_min_score}"))
         for m in self.methods:
             if m not in ("cpn", "antipodal", "normal"):
                 out.append(("eval.methods", f"unknown method {m!r}; choose from ['cpn', 'antipodal', 'normal']"))

@@ -128,20 +128,48 @@ def test_world_tracks_the_hand_hides_it_and_parks_objects(object_set):
         assert not any(wn.number for wn in w.data.warning)
         w.reset()
         assert w.in_tray().tolist() == [True, True]
+        # CFR against the true scene: straddling the box (x extent 3.5 cm) from above is free;
+        # closed to 2 cm the fingers cut it; 3 cm lower the fingertips are in the floor.
+        from datagen.collision import HandCollisionChecker
+
+        checker = HandCollisionChecker(w.gripper)
+        c = w.object_poses()[0, :3, 3]
+        T = geo.grasp_frames(c[None] - [0.0175, 0, 0], c[None] + [0.0175, 0, 0], np.zeros(1))[0, 0]
+        assert T[2, 2] < -0.99 and not w.pose_collides(checker, T, 0.06)
+        assert w.pose_collides(checker, T, 0.02)
+        low = T.copy()
+        low[2, 3] -= 0.03
+        assert w.pose_collides(checker, low, 0.06)
     finally:
         w.close()
 
 
 # ----------------------------------------------------------------------------- end to end
+def tiny_checkpoint(path: Path) -> Path:
+    """A randomly initialised small CPN (exercises the network path; its scores mean nothing)."""
+    import torch
+
+    from training.checkpoint import save_checkpoint
+    from training.model import CPNParams, build_model
+
+    torch.manual_seed(0)
+    params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=0.006)
+    return save_checkpoint(path, {"epoch": 0, "model_params": params.to_dict(),
+                                  "model_state": build_model(params).state_dict(),
+                                  "volume": {"shape": [64, 64, 48], "voxel_size_m": 0.006, "truncation_m": 0.018}})
+
+
 def test_one_eval_round_end_to_end(object_set):
     out = Path(object_set)
+    ckpt = tiny_checkpoint(out / "tiny.pt")
     args = ["stage=eval", "objects=demo", f"out={out}", "executor=serial", "progress=false", *SMALL_CAMERA,
-            "eval.frames=2", "eval.rounds=1", "eval.object_counts=[2]", "eval.methods=[antipodal,normal]",
-            "eval.name=e2e"]
+            "eval.frames=2", "eval.rounds=1", "eval.object_counts=[2]", "eval.methods=[cpn,antipodal,normal]",
+            f"eval.checkpoint={ckpt}", "eval.cpn_min_score=0", "eval.name=e2e"]
     assert main(args) == 0
     d = out / "eval" / "e2e"
     res = json.loads((d / "results.json").read_text())
-    assert res["variants"] == ["antipodal", "normal", "antipodal-single", "normal-single"]
+    assert res["checkpoint"] == str(ckpt.resolve()) and res["notes"] == []
+    assert res["variants"] == ["cpn", "antipodal", "normal", "cpn-single", "antipodal-single", "normal-single"]
     rnd = res["rounds"][0]
     assert rnd["objects_dropped"] == 2 and len(rnd["objects"]) == 2
     for name in res["variants"]:

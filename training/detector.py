@@ -780,5 +780,5 @@ def make_detector(method: str, cfg, checkpoint: str | None = None, device: str =
     if method == "cpn":
         if checkpoint is None:
             raise FileNotFoundError("method cpn needs a checkpoint (eval.checkpoint=PATH)")
-        return PairDetector(CPNScorer(checkpoint, device), gripper, params)
+        return PairDetector(CPNScorer(checkpoint, device, min_score=cfg.eval.cpn_min_score), gripper, params)
     raise ValueError(f"eval.methods: unknown method {method!r}; choose from {list(METHODS)}")

@@ -29,7 +29,8 @@ Metrics (per attempt, aggregated per method and clutter level as in the paper):
   hit the true posed meshes at c1, c2 with face normals m1, m2; AS = |cos a1| |cos a2| of those
   (0 when a ray hits nothing between the pads);
 * **CFR**: collision-free rate: the hand at the chosen grasp pose and opening against the true
-  scene (tray and object meshes), :class:`datagen.collision.HandCollisionChecker` (exact FCL);
+  scene: tray walls and object meshes with :class:`datagen.collision.HandCollisionChecker`
+  (exact FCL), the floor plane with :func:`datagen.scene.below_floor`;
 * **GSR**: grasp success rate = successes / attempts;
 * **GCR**: grasp completion rate = objects removed by successful grasps / objects in the round.
 
@@ -310,7 +311,7 @@ class ClutterWorld:
             cam = mj.MjvCamera()
             cam.type = mj.mjtCamera.mjCAMERA_FREE
             cam.lookat[:] = (0.0, 0.0, 0.08)
-            cam.distance, cam.azimuth, cam.elevation = 0.95, 135.0, -40.0
+            cam.distance, cam.azimuth, cam.elevation = 0.72, 135.0, -45.0
             self._strip = (r, opt, cam)
         r, opt, cam = self._strip
         r.update_scene(self.data, camera=cam, scene_option=opt)
@@ -339,10 +340,30 @@ class ClutterWorld:
         return out, np.asarray(idx, dtype=np.int64)
 
     def environment(self):
-        """Collision environment of the current true scene: meshes and transforms (world)."""
-        from datagen.scene import environment_meshes
+        """Collision environment of the current true scene for ``HandCollisionChecker``: the tray
+        walls (convex solids) and every object's mesh at its pose (world). The floor is the plane
+        z = 0, checked by :func:`datagen.scene.below_floor`."""
+        from datagen.scene import tray_walls
 
-        return environment_meshes(self.model, self.records, self.object_poses(), self.in_tray())
+        meshes, transforms = tray_walls(self.model)
+        T = self.object_poses()
+        for k in np.flatnonzero(self.in_tray()):
+            rec = self.records[k]
+            if rec.id not in self._mesh_cache:
+                self._mesh_cache[rec.id] = rec.load_mesh()
+            meshes.append(self._mesh_cache[rec.id])
+            transforms.append(T[k])
+        return meshes, transforms
+
+    def pose_collides(self, checker, T_world_grasp: np.ndarray, width_m: float) -> bool:
+        """The hand at a grasp pose and opening against the true scene (walls, objects, floor)."""
+        from datagen.scene import below_floor
+
+        meshes, transforms = self.environment()
+        checker.set_environment(meshes, transforms)
+        hand = self.gripper.hand_poses(T_world_grasp)[None]
+        hit = bool(checker.in_collision(hand, np.array([width_m]))[0])
+        return hit or bool(below_floor(self.gripper, T_world_grasp[None], np.zeros(1), np.array([width_m]))[0, 0])
 
     # ----------------------------------------------------------------- grasp execution
     def execute(self, T_world_grasp: np.ndarray, width_m: float, frames: list | None = None) -> dict:
@@ -523,9 +544,7 @@ class Evaluator:
             meshes, idx = w.true_meshes()
             as_score, hit = true_antipodal_score(meshes, T, acq.width_m)
             target = int(idx[hit]) if hit >= 0 else self._nearest_object(T[:3, 3])
-            env_m, env_T = w.environment()
-            self.checker.set_environment(env_m, env_T)
-            collides = bool(self.checker.in_collision(w.gripper.hand_poses(T)[None], np.array([acq.width_m]))[0])
+            collides = w.pose_collides(self.checker, T, acq.width_m)
             out = w.execute(T, acq.width_m, strip if strip is not None and len(strip) < 9 else None)
             lifted = np.zeros(len(w.records), bool)
             lifted[out["lifted"]] = True
