@@ -18,19 +18,25 @@ The pipeline of the paper (VCPD), every step vectorised over all contacts / pair
    result is deterministic).
 5. **Approach.** Each candidate is rotated about its grasp axis over ``approach_angles`` angles
    spanning pi: from horizontal through straight down to the other horizontal (angle 0 of
-   :func:`datagen.geometry.grasp_frames` is the top-down approach, the span is centred on it:
+   :func:`datagen.geometry.grasp_frames` is the top-down approach and the span is centred on it:
    approaches from below the grasp are never feasible in a tray). The gripper's surface points
    (palm and both fingers opened to ``width + width_margin_m``) are transformed into the volume
-   and looked up trilinearly: a pose is feasible when every point is in free space (TSDF > 0, or
-   outside the volume but above ``outside_free_above_z``), its grasp centre lies inside the
-   volume and the fingertips stay above the floor. Fingers are tested first and the palm only
-   for the survivors (the fingers collide far more often and have ~10x fewer points).
+   and looked up trilinearly: a pose is feasible when every point is in free space (TSDF > 0;
+   outside the volume, above ``outside_free_above_z``), its grasp centre lies inside the volume
+   and above the floor. Cost control (:func:`select_approaches`): every pose is screened with
+   every 4th finger point and every 8th palm point; then, per pair, the screened pose nearest the
+   middle of the screened arc (the most clearance) is checked with all points, and if it fails
+   the middle of what remains, up to three rounds. The returned pose is always verified with all
+   points; a pair whose three middles all fail counts as infeasible (conservative).
 6. **Clustering.** Feasible pairs are clustered on their grasp centres (radius
    ``cluster_radius_m``): the density of a pair is the summed score of the feasible pairs within
-   the radius; the best cluster is the neighbourhood of the densest pair, its pose the member
-   nearest the cluster's mean centre, at the approach angle nearest the middle of that pair's
-   feasible arc (the most clearance). The members are removed and the next cluster is taken, up
-   to ``max_grasps`` grasps, ranked best first.
+   the radius; the best cluster is the neighbourhood of the densest pair, its grasp the member
+   nearest the cluster's mean centre (at its verified approach). The members are removed and
+   the next cluster is taken, up to ``max_grasps`` grasps, ranked best first.
+
+Everything is vectorised over contacts, pairs, angles and points (numpy and torch
+``grid_sample`` on the CPU); the only Python loops run over batches, verification rounds and
+clusters.
 
 A second detector, :class:`NormalDetector`, is the paper's comparison: approach along ``-n`` at
 surface points with a fixed opening width (no pairing, no scores), clustered the same way.
@@ -41,8 +47,8 @@ has its centre at ``origin + (ijk + 0.5) * voxel_size_m`` in the world frame (me
 from __future__ import annotations
 
 import time
-from pathlib import Path
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Optional
 
 import numpy as np

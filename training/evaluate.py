@@ -412,8 +412,6 @@ def closing_line_contacts(meshes, T_world_grasp: np.ndarray, width_m: float):
     along the grasp axis y) and run towards each other. Returns (c1, c2, m1, m2, hit1, hit2, obj1,
     obj2): contact points (3,), face normals (3,), bool hits within the gap, mesh indices (-1
     without a hit)."""
-    import trimesh
-
     c = T_world_grasp[:3, 3]
     y = T_world_grasp[:3, 1]
     half = 0.5 * float(width_m)
@@ -431,7 +429,6 @@ def closing_line_contacts(meshes, T_world_grasp: np.ndarray, width_m: float):
         for r, dist, p, t in zip(ray, d, loc, tri):        # at most two hits (one per ray)
             if -1e-9 <= dist <= 2 * half and dist < best[r]:
                 best[r], out_p[r], out_n[r], obj[r] = dist, p, mesh.face_normals[t], k
-    _ = trimesh
     hit = np.isfinite(best)
     return out_p[0], out_p[1], out_n[0], out_n[1], bool(hit[0]), bool(hit[1]), int(obj[0]), int(obj[1])
 
@@ -443,7 +440,7 @@ def true_antipodal_score(meshes, T_world_grasp: np.ndarray, width_m: float) -> t
         return 0.0, (o1 if h1 else o2)
     if np.linalg.norm(c2 - c1) < 1e-6:
         return 0.0, o1
-    return float(geo.antipodal_score(c1, c2, m1, m2)), (o1 if o1 == o2 else o1)
+    return float(geo.antipodal_score(c1, c2, m1, m2)), o1
 
 
 # --------------------------------------------------------------------------- the evaluator
@@ -563,8 +560,6 @@ class Evaluator:
                     by_hand += 1
                     removed_by_hand = True
                     streak_obj, streak = -1, 0
-                if lifted.any():                                        # dropped from the hand
-                    pass
             out_of_tray = w.present & ~w.in_tray()
             fell += int(out_of_tray.sum())
             w.remove(out_of_tray)
