@@ -1,31 +1,37 @@
 """Batched collision checks of the parallel-jaw hand (palm + two fingers) against an environment.
 
 Shared by stage=analyze (hand vs one object), stage=scenes (hand vs a whole scene) and the eval
-(collision-free rate). The result of every query is *exactly* what plain FCL says on the real
-meshes, one ``fcl.collide`` per part and environment item, OR-ed:
+(collision-free rate). Every answer is *exactly* what plain FCL says on the real meshes, one
+``fcl.collide`` per part and environment item, OR-ed (``in_collision_fcl`` is that reference):
 
 * environment meshes are FCL ``BVHModel`` triangle soups: a collision is a triangle of the hand
-  touching a triangle of the mesh (FCL's semantics; a part wholly inside a mesh, or a mesh wholly
-  inside a part, touches no triangle and is free);
-* convex hull lists become one FCL ``Convex`` per hull, a solid: a hand triangle inside the hull
-  collides.
+  touching a triangle of the mesh (FCL's semantics: a part wholly inside a mesh, or a mesh
+  wholly inside a part, touches no triangle and is free);
+* convex hull lists become one FCL ``Convex`` per hull, a solid: a hand triangle inside it collides.
 
-FCL costs ~15 us a call from Python, so the checker first decides what it can with exact,
-vectorised certificates and calls FCL only for the poses they leave open:
+A Python call of ``fcl.collide`` costs ~10-20 us, so the checker first decides what it can with
+exact, vectorised certificates, in grasp frames where every part is an axis-aligned box (outer
+boxes hold all its triangles, inner boxes lie inside its solid touching none):
 
-* **free**: every point of an item's surface lies within ``r`` of one of its *cover points*
-  (the vertices of the surface subdivided to ``cover_spacing_m``; ``r`` is the exact covering
-  radius of those triangles). A part whose axis-aligned outer box, grown by ``r``, holds no cover
-  point touches none of the item's triangles;
-* **collision**: a cover point strictly inside a box certified to lie inside the part's solid
-  (``_inner_box``), on a connected surface component that also has a point outside the part,
-  means that component crosses the part's surface, so two triangles intersect.
+1. **hull pass** (every angle of every pair at once): a separating axis between a part's box and
+   an item's convex hull (box axes with the hull's vertices, hull face planes) means free; a
+   hull vertex (a surface point) strictly inside an inner box means collision; for items whose
+   solid is convex, an inner-box point strictly inside the hull and one strictly outside mean
+   collision (overlapping connected solids, each reaching outside the other, have crossing
+   surfaces);
+2. **sphere hierarchy** for what is still open: the item's surface is covered by *cover points*
+   (the vertices of the surface subdivided to ``cover_spacing_m``; ``r`` the exact covering
+   radius), grouped in coarse and fine grid cells. A part whose outer boxes, grown by a
+   sphere's radius, meet no sphere is free; a sphere inside an inner box, on a surface
+   component that reaches outside the part, means collision. In cylindrical coordinates about
+   the grasp axis the approach angles at which a point lies in a box are at most four arcs, so
+   a pass costs pairs x spheres, not pairs x angles x spheres. Spheres near an angle still open
+   are refined a level, while that costs fewer than ``refine_budget`` spheres per open angle;
+3. **FCL** for the parts still open at each pose.
 
-Poses are grouped as the grasp analysis produces them: a base grasp frame per pair rotated
-about its grasp axis (y) by A approach angles. In the grasp frame every part is an axis-aligned
-box, so in cylindrical coordinates about the grasp axis (height ``y``, radius ``rho``, angle)
-one pass over the cover points per pair gives, for each point, the arcs of approach angles at
-which it lies in a part's box: the work grows with pairs x points, not pairs x angles x points.
+Poses come as the grasp analysis produces them: a base grasp frame per pair rotated about its
+grasp axis (y) by A approach angles (``grasp_collisions``); ``in_collision`` takes any poses as
+pairs with one angle.
 """
 from __future__ import annotations
 
@@ -280,6 +286,11 @@ class _Item:
     bound: float            #      and its radius
     wit_points: np.ndarray = None      # (W,3) extreme cover points of each component
     wit_comp: np.ndarray = None        # (W,)
+    hull_points: np.ndarray = None     # (H,3) vertices of the convex hull of the cover points
+    hull_comp: np.ndarray = None       # (H,)
+    hull_planes: np.ndarray = None     # (F,4) n, d: n.x <= d on the hull (every face plane)
+    sep_planes: np.ndarray = None      # (F',4) at most MAX_SEP_PLANES of them, spread in direction
+    solid_convex: bool = False         # the item's solid is its hull (convex hull items, convex meshes)
     planes: np.ndarray | None = None   # convex solids: (F,4) outward n, d with n.x <= d inside
     convex: bool = False
 
@@ -324,7 +335,8 @@ class HandCollisionChecker:
         # fine cells of the sphere hierarchy (coarse cells are 4x): a speed knob only
         self.cluster_m = 1.5 * self.cover_spacing_m
         self.cluster_ratio = 4
-        self.slab_levels = 'all'
+        # spheres painted per open angle worth refining before FCL takes over (~ an FCL call)
+        self.refine_budget = 8.0
         self._geom = _gripper_parts(gripper)
         self._palm = fcl.CollisionObject(_bvh(self._geom["palm"].vertices, self._geom["palm"].faces))
         self._finger = fcl.CollisionObject(_bvh(self._geom["finger"].vertices, self._geom["finger"].faces))
@@ -356,7 +368,9 @@ class HandCollisionChecker:
                     raise ValueError(f"set_environment: mesh {k} has no faces")
                 pts, comp, ncomp, r = _cover(v, f, self.cover_spacing_m)
                 obj = fcl.CollisionObject(_bvh(v, f), _fcl_transform(T))
-                items.append(self._make_item(obj, geo.transform_points(T, pts), comp, ncomp, r))
+                item = self._make_item(obj, geo.transform_points(T, pts), comp, ncomp, r)
+                item.solid_convex = ncomp == 1 and _mesh_is_hull(geo.transform_points(T, v), f, item.hull_planes)
+                items.append(item)
             else:
                 for h, hull in enumerate(entry):
                     v = np.asarray(getattr(hull, "vertices", hull), dtype=np.float64)
@@ -377,6 +391,7 @@ class HandCollisionChecker:
                     item = self._make_item(obj, geo.transform_points(T, pts), np.zeros(len(pts), np.int64), 1, r)
                     item.planes = np.column_stack([n_ref, d_ref])
                     item.convex = True
+                    item.solid_convex = True
                     items.append(item)
         self._items = items
         self._r = max((it.radius for it in items), default=0.0)
@@ -425,7 +440,7 @@ class HandCollisionChecker:
                 wit.append(np.unique(idx[np.argmax(proj[idx], axis=0)]))
         wit = np.concatenate(wit) if wit else np.zeros(0, np.int64)
         return _Item(obj, levels, np.bincount(comp0[comp0 >= 0], minlength=ncomp), float(r), centre, bound,
-                     pts[wit], comp[wit])
+                     pts[wit], comp[wit], *_hull(pts, comp))
 
     # ----------------------------------------------------------------- public queries
     def in_collision(self, T_ref_hand, width_m) -> np.ndarray:
@@ -461,11 +476,8 @@ class HandCollisionChecker:
         """Reference: plain per-pose FCL, every part against every item. (M,) bool."""
         T = np.asarray(T_ref_hand, dtype=np.float64).reshape(-1, 4, 4)
         w = np.broadcast_to(np.asarray(width_m, dtype=np.float64), (len(T),))
-        left, right = self.gripper.finger_transforms(w)
-        out = np.zeros(len(T), bool)
-        for i in range(len(T)):
-            out[i], calls = self._fcl_pose(T[i], left[i], right[i], (True, True, True), None)
-            self.stats.fcl_calls += calls
+        out, calls = self._fcl_poses(T, w, np.ones((len(T), 3), bool), None)
+        self.stats.fcl_calls += calls
         return out
 
     # ----------------------------------------------------------------- internals
@@ -530,11 +542,13 @@ class HandCollisionChecker:
         # per (pair, part, angle): still open / certified colliding; free = neither
         open_ = np.broadcast_to(item_near.any(-1)[:, :, None], (n, 3, A)).copy()
         coll = np.zeros((n, 3, A), bool)
+        self._hull_pass(R0, o0, angles, boxes, item_near, outside_ok, open_, coll)
+        frozen = np.zeros((n, 3), bool)        # (pair, part) left to FCL instead of refined
         # candidates per (item, part): pair rows and sphere indices at the current level
         cands = {}
         for i, item in enumerate(items):
             for j in range(3):
-                rows = np.flatnonzero(item_near[:, j, i])
+                rows = np.flatnonzero(item_near[:, j, i] & open_[:, j].any(1))
                 if len(rows):
                     K = len(item.levels[0].centre)
                     cands[i, j] = (np.repeat(rows, K), np.tile(np.arange(K), len(rows)))
@@ -554,10 +568,7 @@ class HandCollisionChecker:
                 rows, el, loc, bound = rows[q], el[q], loc[q], bound[q]
                 rho, phi = np.hypot(loc[:, 0], loc[:, 2]), np.arctan2(loc[:, 0], loc[:, 2])
                 ivs = []
-                outer = boxes[j]["outer"] if (self.slab_levels == 'all' or L == nlev - 1) else [boxes[j]["aabb"]]
-                if self.slab_levels == 'none':
-                    outer = [boxes[j]["aabb"]]
-                for lo, hi in outer:
+                for lo, hi in boxes[j]["outer"]:
                     lo, hi = lo[rows], hi[rows]
                     s = np.flatnonzero((loc[:, 1] >= lo[:, 1] - bound) & (loc[:, 1] <= hi[:, 1] + bound))
                     if len(s) == 0:
@@ -583,13 +594,25 @@ class HandCollisionChecker:
             # and in_L are this level's exact certificates there
             coll |= open_ & in_L
             pose_coll = coll.any(1)
-            open_ &= near_L & ~in_L & ~pose_coll[:, None, :]
+            active = ~frozen[:, :, None]
+            open_ &= (near_L | ~active) & ~in_L & ~pose_coll[:, None, :]
             if L == nlev - 1 or not open_.any():
                 break
-            # refine the spheres near a part at an angle still open
-            cands = {}
+            # refine the spheres near a part at an angle still open, where that is cheaper than
+            # FCL: a (pair, part) whose refinement would paint more than ``refine_budget``
+            # spheres per open angle stays open (frozen) and goes to FCL
+            needs, cost = {}, np.zeros((n, 3))
             for (i, j), (rows, el, iv) in kept.items():
-                need = painter.touches(rows, iv, open_[:, j])
+                need = painter.touches(rows, iv, open_[:, j]) & ~frozen[rows, j]
+                if need.any():
+                    needs[i, j] = need
+                    cost[:, j] += np.bincount(rows[need], weights=items[i].levels[L].child_count[el[need]],
+                                              minlength=n)
+            frozen |= cost > min(float(self.refine_budget), 1e300) * open_.sum(2)
+            cands = {}
+            for (i, j), need in needs.items():
+                rows, el, _ = kept[i, j]
+                need = need & ~frozen[rows, j]
                 if not need.any():
                     continue
                 lev = items[i].levels[L]
@@ -626,36 +649,181 @@ class HandCollisionChecker:
         result = collide.copy()
         pn, pa = np.nonzero(undecided)
         if len(pn):
-            Rk = rot_y(angles)
-            T_hand = T0[pn] @ Rk[pa] @ self.gripper.T_grasp_hand
-            left, right = self.gripper.finger_transforms(w[pn])
-            todo = ~free_part[pn, :, pa]                                        # (m,3)
-            calls = 0
-            for m in range(len(pn)):
-                hit, c = self._fcl_pose(T_hand[m], left[m], right[m], todo[m], item_near[pn[m]])
-                result[pn[m], pa[m]] = hit
-                calls += c
+            T_hand = T0[pn] @ rot_y(angles)[pa] @ self.gripper.T_grasp_hand
+            hit, calls = self._fcl_poses(T_hand, w[pn], ~free_part[pn, :, pa], item_near[pn])
+            result[pn, pa] = hit
             stats.fcl_poses += len(pn)
             stats.fcl_calls += calls
         self.stats.add(stats)
         return result
 
-    def _fcl_pose(self, T_hand, T_left, T_right, parts, item_near) -> tuple[bool, int]:
-        """FCL for one pose: the given parts (palm, left, right) against the (near) items.
-        Returns (collides, number of fcl.collide calls)."""
-        calls = 0
-        for j, (obj, T) in enumerate(((self._palm, T_hand), (self._finger, T_hand @ T_left),
-                                      (self._finger, T_hand @ T_right))):
-            if not parts[j]:
-                continue
-            obj.setTransform(_fcl_transform(T))
+    def _hull_pass(self, R0, o0, angles, boxes, item_near, outside_ok, open_, coll) -> None:
+        """Each part's box against each item's convex hull, every angle at once (in place).
+
+        Free: a separating axis of the box and the hull (the box's own axes, tested with the
+        hull vertices, or a hull face plane): the hull holds the surface, so nothing touches.
+        Collision: a hull vertex (a surface point) strictly inside an inner box, on a component
+        reaching outside the part; or, for items whose solid is convex, a point of an inner box
+        (inside the part's solid) strictly inside the hull, another strictly outside it, and a
+        surface point of the item outside the part: two connected solids that overlap, each
+        reaching outside the other, have crossing surfaces. These settle most angles of objects
+        met face on with a few hundred numbers per pose instead of the surface spheres."""
+        n, A = open_.shape[0], open_.shape[2]
+        cs = np.stack([np.cos(angles), np.sin(angles)], -1)                 # z = (a, b) . cs
+        sc = np.stack([-np.sin(angles), np.cos(angles)], -1)                # x = (a, b) . sc
+        for j in range(3):
+            lo, hi = boxes[j]["aabb"]
+            free = np.ones((n, A), bool)
+            hit = np.zeros((n, A), bool)
             for i, item in enumerate(self._items):
-                if item_near is not None and not item_near[j, i]:
+                rows = np.flatnonzero(item_near[:, j, i] & open_[:, j].any(1))
+                if len(rows) == 0:
                     continue
-                calls += 1
-                if _collide(obj, item.fcl_obj):
-                    return True, calls
-        return False, calls
+                R, o = R0[rows], o0[rows]
+                l, h = lo[rows], hi[rows]
+                X = np.maximum(np.abs(l[:, 0]), np.abs(h[:, 0]))
+                # (a) the box's own axes, with the hull vertices: (m,H) b, yy, a
+                loc = np.matmul(item.hull_points[None] - o[:, None], R)
+                yy = loc[..., 1]
+                ab = np.stack([loc[..., 2], loc[..., 0]], 1)                          # (m,2,H)
+                z = np.matmul(cs[None], ab)                                            # (m,A,H)
+                x = np.matmul(sc[None], ab)
+                sep = ((z.min(2) > h[:, 2, None]) | (z.max(2) < l[:, 2, None])
+                       | (x.min(2) > X[:, None]) | (x.max(2) < -X[:, None])
+                       | ((yy.min(1) > h[:, 1]) | (yy.max(1) < l[:, 1]))[:, None])
+                # (b) hull face planes where still open: min over the box of n.x - d > 0
+                pm, pa = np.nonzero(open_[rows, j] & ~sep)
+                P = item.sep_planes
+                if len(pm) and len(P):
+                    N = P[:, :3]
+                    nu, nv = (R[:, :, 2] @ N.T)[pm], (R[:, :, 0] @ N.T)[pm]            # (k,F)
+                    ny = (R[:, :, 1] @ N.T)[pm]
+                    no = (o @ N.T - P[None, :, 3])[pm]
+                    cz, sz = cs[pa, 0, None], cs[pa, 1, None]
+                    nz, nx = cz * nu + sz * nv, cz * nv - sz * nu
+                    yc, hy = 0.5 * (l[pm, 1] + h[pm, 1]), 0.5 * (h[pm, 1] - l[pm, 1])
+                    zc, hz = 0.5 * (l[pm, 2] + h[pm, 2]), 0.5 * (h[pm, 2] - l[pm, 2])
+                    low = (no + yc[:, None] * ny + zc[:, None] * nz - hy[:, None] * np.abs(ny)
+                           - hz[:, None] * np.abs(nz) - X[pm, None] * np.abs(nx))
+                    sep[pm[(low > EPS_M).any(1)], pa[(low > EPS_M).any(1)]] = True
+                free[rows] &= sep
+                # (c) hull vertices inside an inner box, where still open
+                pm, pa = np.nonzero(open_[rows, j] & ~sep)
+                if len(pm) == 0:
+                    continue
+                okc = outside_ok[i, j][rows]                                            # (m,C)
+                ok = okc[pm][:, item.hull_comp]                                         # (k,H)
+                zk, xk, yk = z[pm, pa], x[pm, pa], yy[pm]
+                got = np.zeros(len(pm), bool)
+                for ilo, ihi in boxes[j]["inner"]:
+                    il, ih = ilo[rows][pm], ihi[rows][pm]
+                    Xi = np.minimum(-il[:, 0], ih[:, 0])[:, None]
+                    got |= (ok & (yk >= il[:, 1, None]) & (yk <= ih[:, 1, None]) & (np.abs(xk) <= Xi)
+                            & (zk >= il[:, 2, None]) & (zk <= ih[:, 2, None])).any(1)
+                hit[rows[pm[got]], pa[got]] = True
+                if not (item.solid_convex and len(item.hull_planes) <= MAX_INSIDE_PLANES):
+                    continue
+                # (d) convex solid: grid points of the inner boxes inside / outside the hull
+                keep = ~got & okc[pm].any(1)
+                pm, pa = pm[keep], pa[keep]
+                if len(pm) == 0:
+                    continue
+                P = item.hull_planes
+                Rp = R[pm] @ rot_y(angles[pa])[:, :3, :3]                               # (k,3,3)
+                nk = np.matmul(P[None, :, :3], Rp)                                      # (k,F,3) grasp frame
+                dk = P[None, :, 3] - o[pm] @ P[:, :3].T                                 # (k,F)
+                found_in = np.zeros(len(pm), bool)
+                found_out = np.zeros(len(pm), bool)
+                for ilo, ihi in boxes[j]["inner"]:
+                    il, ih = ilo[rows][pm], ihi[rows][pm]
+                    Xi = np.minimum(-il[:, 0], ih[:, 0])
+                    # the centre and the six face centres of the inner box
+                    u = _BOX_PROBES                                                     # (7,3) in [-1,1]
+                    ctr = np.stack([0 * Xi, 0.5 * (il[:, 1] + ih[:, 1]), 0.5 * (il[:, 2] + ih[:, 2])], -1)
+                    half = np.stack([Xi, 0.5 * (ih[:, 1] - il[:, 1]), 0.5 * (ih[:, 2] - il[:, 2])], -1)
+                    q = ctr[:, None] + half[:, None] * u[None]
+                    worst = (np.matmul(q, np.swapaxes(nk, 1, 2)) - dk[:, None]).max(-1)  # (k,Q)
+                    found_in |= (worst < -EPS_M).any(1)
+                    found_out |= (worst > EPS_M).any(1)
+                good = found_in & found_out
+                hit[rows[pm[good]], pa[good]] = True
+            coll[:, j] |= open_[:, j] & hit
+            open_[:, j] &= ~free & ~hit
+
+    def _fcl_poses(self, T_hand, width, parts, item_near) -> tuple[np.ndarray, int]:
+        """Plain FCL, one pose at a time: the given parts (M,3) of the hand at T_hand (M,4,4),
+        fingers at ``width`` (M,), against the items marked in item_near (M,3,items) (all when
+        None). Returns ((M,) bool, number of fcl.collide calls)."""
+        import fcl
+
+        left, right = self.gripper.finger_transforms(width)
+        # every part's pose up front: the loop only hands them to FCL
+        T_parts = (T_hand, T_hand @ left, T_hand @ right)
+        objs = (self._palm, self._finger, self._finger)
+        request = fcl.CollisionRequest()
+        collide, Transform, Result = fcl.collide, fcl.Transform, fcl.CollisionResult
+        fobjs = [it.fcl_obj for it in self._items]
+        out = np.zeros(len(T_hand), bool)
+        calls = 0
+        for m in range(len(T_hand)):
+            for j in range(3):
+                if not parts[m, j]:
+                    continue
+                T = T_parts[j][m]
+                obj = objs[j]
+                obj.setTransform(Transform(T[:3, :3], T[:3, 3]))
+                for i, fo in enumerate(fobjs):
+                    if item_near is not None and not item_near[m, j, i]:
+                        continue
+                    calls += 1
+                    if collide(obj, fo, request, Result()):
+                        out[m] = True
+                        break
+                if out[m]:
+                    break
+        return out, calls
+
+
+_BOX_PROBES = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+MAX_SEP_PLANES = 96          # hull planes tried as separating axes (all of them for containment)
+MAX_INSIDE_PLANES = 256      # above this the convex containment test is skipped (FCL decides)
+
+
+def _hull(pts, comp):
+    """Hull vertices (surface points), their components, every face plane, a spread subset."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        h = ConvexHull(pts)
+    except (QhullError, ValueError):          # flat or degenerate: no planes, every point
+        return pts, comp, np.zeros((0, 4)), np.zeros((0, 4))
+    eq = np.column_stack([h.equations[:, :3], -h.equations[:, 3]])     # n.x <= d
+    planes = np.unique(np.round(eq, 12), axis=0)
+    sep = planes
+    if len(planes) > MAX_SEP_PLANES:          # farthest-point spread of the normals
+        pick = [0]
+        dmin = np.full(len(planes), np.inf)
+        for _ in range(MAX_SEP_PLANES - 1):   # small fixed loop over planes, not poses
+            dmin = np.minimum(dmin, np.linalg.norm(planes[:, :3] - planes[pick[-1], :3], axis=1))
+            pick.append(int(np.argmax(dmin)))
+        sep = planes[np.sort(pick)]
+    return pts[h.vertices], comp[h.vertices], planes, sep
+
+
+def _mesh_is_hull(vertices, faces, planes, tol=1e-8) -> bool:
+    """True when every face of the (watertight) mesh lies on a face plane of its hull: its
+    solid is then the hull itself, within ``tol`` metres."""
+    if len(planes) == 0 or len(planes) > MAX_INSIDE_PLANES * 8:
+        return False
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]     # (F,3,3)
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    on = np.ones(len(tri), bool)
+    for s in range(0, len(tri), 4096):        # bounded memory
+        t = tri[s:s + 4096]
+        res = np.abs(np.einsum("fkj,pj->fkp", t, planes[:, :3]) - planes[None, None, :, 3]).max(1)  # (f,P)
+        aligned = (fn[s:s + 4096] @ planes[:, :3].T) > 0
+        on[s:s + 4096] = ((res <= tol) & aligned).any(1)
+    return bool(on.all())
 
 
 def _swept_near(loc, bound, lo, hi) -> np.ndarray:

@@ -179,14 +179,17 @@ def test_checker_agrees_with_plain_fcl_on_random_poses(name):
     assert s.free_prefilter > 0 and s.collision_prefilter > 0
 
 
-@pytest.mark.parametrize("name", ["box", "cylinder", "two_components", "scene_hulls_and_mesh"])
+@pytest.mark.parametrize("name", ["box", "cylinder", "two_components", "torus_placed", "scene_hulls_and_mesh"])
 @pytest.mark.parametrize("angles", [geo.approach_angles(64), geo.approach_angles(12, np.pi),
                                     np.array([0.3, 1.1, 1.2, 4.0])])
-def test_grasp_collisions_agree_with_plain_fcl(name, angles):
-    """Pair x angle sets (the analysis' path, arcs for evenly spaced angles) vs per-pose FCL."""
+@pytest.mark.parametrize("budget", [8.0, np.inf])
+def test_grasp_collisions_agree_with_plain_fcl(name, angles, budget):
+    """Pair x angle sets (the analysis' path, arcs for evenly spaced angles) vs per-pose FCL;
+    an unlimited refinement budget takes every open pose down to the cover points."""
     meshes, transforms, env = ENVS[name]
     rng = np.random.default_rng(3)
     ch = HandCollisionChecker(GRIPPER)
+    ch.refine_budget = budget
     ch.set_environment(meshes, transforms)
     # contacts on the first mesh item plus random pairs around it
     target = next(m for m in meshes if isinstance(m, trimesh.Trimesh))
