@@ -336,6 +336,9 @@ class ScenesConfig:
     # re-paired negatives: the new pair must be clearly non-antipodal and turn the grasp axis
     repaired_antipodal_max: float = 0.5  # |cos a1| * |cos a2| below this
     repaired_min_angle_deg: float = 30.0
+    # check the approach angles of negative pairs too (kinds 1, 3); else their approach_free is
+    # all False (they are negatives whatever the scene check says), 2-3x fewer hand poses
+    check_negatives: bool = False
     compression: str = "gzip"            # shard datasets: gzip (any HDF5 reader) | lzf (h5py only, faster)
     compression_level: int = 1           # gzip level 1..9 (volumes are large: 1 is 3-4x faster than 4)
     preview_scenes: int = 1              # stage=preview: scenes drawn (from the first shard on)

@@ -113,32 +113,46 @@ def _gauss_table() -> np.ndarray:
     return ndtri((np.arange(65536, dtype=np.float64) + 0.5) / 65536.0).astype(np.float32)
 
 
+@lru_cache(maxsize=16)
+def _shift_table(sigma_px: float) -> np.ndarray:
+    """Pixel shifts round(N(0, sigma)) at the 256 uniform 8-bit levels (int32)."""
+    from scipy.special import ndtri
+
+    return np.rint(ndtri((np.arange(256) + 0.5) / 256.0) * sigma_px).astype(np.int32)
+
+
+@lru_cache(maxsize=8)
+def _pixel_grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.arange(H, dtype=np.int32)[:, None], np.arange(W, dtype=np.int32)[None, :]
+
+
 def add_depth_noise(depth: np.ndarray, rng: np.random.Generator, axial_m: float = 0.0012,
                     lateral_px: float = 0.5, dropout: float = 0.01) -> np.ndarray:
     """Kinect-style noise on a depth image (H,W) float32 metres (0 = no return) -> new image.
 
-    * lateral: every pixel takes the depth of a neighbour offset by N(0, lateral_px) pixels in
-      u and v (rounded), which jitters depth edges as a structured-light sensor does;
+    * lateral: every pixel takes the depth of a neighbour offset by round(N(0, lateral_px))
+      pixels in u and v, which jitters depth edges as a structured-light sensor does;
     * axial: N(0, axial_m * z^2) added along the ray (``axial_m`` is the sigma at 1 m);
     * dropout: each pixel is lost (0) with probability ``dropout``.
-    Random numbers come from 16-bit uniform draws through an inverse-CDF table (one
-    ``rng.bytes`` call per image: several times faster than per-pixel normal sampling)."""
+    Random numbers come from one ``rng.bytes`` call per image, turned into normal deviates by
+    inverse-CDF tables (8-bit for the pixel shifts, 16-bit for the axial noise): several times
+    faster than per-pixel normal sampling."""
     depth = np.asarray(depth, dtype=np.float32)
     H, W = depth.shape
-    raw = np.frombuffer(rng.bytes(4 * H * W * 2), dtype=np.uint16).reshape(4, H, W)
-    g = _gauss_table()
-    out = depth
+    raw = rng.bytes(6 * H * W)
+    shifts = np.frombuffer(raw, dtype=np.uint8, count=2 * H * W).reshape(2, H, W)
+    levels = np.frombuffer(raw, dtype=np.uint16, offset=2 * H * W, count=2 * H * W).reshape(2, H, W)
     if lateral_px > 0:
-        du = np.rint(g[raw[0]] * lateral_px).astype(np.int32)
-        dv = np.rint(g[raw[1]] * lateral_px).astype(np.int32)
-        uu = np.clip(np.arange(W, dtype=np.int32)[None, :] + du, 0, W - 1)
-        vv = np.clip(np.arange(H, dtype=np.int32)[:, None] + dv, 0, H - 1)
-        out = depth[vv, uu]
+        table = _shift_table(float(lateral_px))
+        rows, cols = _pixel_grid(H, W)
+        vv = np.clip(rows + table[shifts[1]], 0, H - 1)
+        uu = np.clip(cols + table[shifts[0]], 0, W - 1)
+        out = np.take(depth.ravel(), vv * W + uu)
     else:
         out = depth.copy()
     if axial_m > 0:
-        out = out + g[raw[2]] * (axial_m * out * out)
+        out += _gauss_table()[levels[0]] * (np.float32(axial_m) * out * out)
     if dropout > 0:
-        out[raw[3] < np.uint16(min(65535, int(round(dropout * 65536))))] = 0.0
-    out[~(out > 0)] = 0.0  # no negative or NaN depths; keeps the no-return pixels at 0
-    return out.astype(np.float32, copy=False)
+        out[levels[1] < np.uint16(min(65535, int(round(dropout * 65536))))] = 0.0
+    np.fmax(out, 0.0, out=out)  # no negative (or NaN) depths; 0 stays "no return"
+    return out

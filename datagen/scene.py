@@ -175,12 +175,11 @@ def park_removed(model, data, kept: np.ndarray) -> None:
     mujoco.mj_forward(model, data)
 
 
-def environment_meshes(model, records, T_world_object, kept):
-    """Collision environment of a settled scene apart from the floor: meshes and 4x4 transforms.
+def tray_walls(model):
+    """The tray walls of a scene model as convex solids: (list of [box], list of 4x4 world poses).
 
-    The tray walls as convex solids (a list of one box each, see
-    :meth:`datagen.collision.HandCollisionChecker.set_environment`), then every kept object's
-    visual mesh at its pose. The floor is the plane z = 0 (:func:`below_floor`)."""
+    The format of :meth:`datagen.collision.HandCollisionChecker.set_environment`; the floor is
+    the plane z = 0 (:func:`below_floor`)."""
     import mujoco
     import trimesh
 
@@ -190,14 +189,21 @@ def environment_meshes(model, records, T_world_object, kept):
         if name.startswith("wall_"):
             meshes.append([trimesh.creation.box(extents=2 * model.geom_size[g])])
             transforms.append(geo.translation(model.geom_pos[g]))
-    cache = {}
-    for k in np.flatnonzero(kept):
-        rec = records[k]
-        if rec.id not in cache:
-            cache[rec.id] = rec.load_mesh()
-        meshes.append(cache[rec.id])
-        transforms.append(np.asarray(T_world_object[k], dtype=np.float64))
     return meshes, transforms
+
+
+def hand_reach_m(gripper) -> float:
+    """Radius about the grasp frame's origin containing the whole hand at any opening (m)."""
+    from datagen.gripper import collision_meshes
+
+    hand, finger = collision_meshes(gripper)
+    Tgh = gripper.T_grasp_hand
+    left, right = gripper.finger_transforms(np.array([0.0, gripper.max_opening_m]))
+    pts = [geo.transform_points(Tgh, np.asarray(hand.vertices))]
+    for T in (left, right):
+        for Tk in T:
+            pts.append(geo.transform_points(Tgh @ Tk, np.asarray(finger.vertices)))
+    return float(np.linalg.norm(np.concatenate(pts), axis=1).max())
 
 
 def _hull_vertices(mesh) -> np.ndarray:

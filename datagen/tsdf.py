@@ -13,9 +13,12 @@ of ``min(sdf / truncation, 1)`` with weight 1 per frame (voxels further behind t
 occluded and left alone).
 
 Speed: the projection is affine in the voxel indices, so the pixel coordinates times depth
-``(u z, v z, z)`` are sums of three 1-D ramps (one broadcast add each instead of a (N,3)x(3,3)
-matmul), and on the CPU the volume is swept in x-slabs of ``slab_voxels`` so each slab's
-temporaries stay in cache (3-5x faster than whole-volume passes on one core).
+``(u z, v z, z)`` are sums of 1-D ramps (one broadcast add each instead of a (N,3)x(3,3)
+matmul); the depth image gets a zero border so out-of-image voxels read "no return" without
+bounds masks; masks are float32 (torch's CPU comparisons into float are several times faster
+than into bool); slabs whose 8 corners project outside the image are skipped; and on the CPU the
+volume is swept in x-slabs of ``slab_voxels`` so each slab's temporaries stay in cache. About 12
+float passes over the volume per frame.
 """
 from __future__ import annotations
 
@@ -66,8 +69,10 @@ class TSDFVolume:
         self._ramp = [(torch.arange(n, dtype=torch.float64, device=dev) + 0.5) * self.voxel_size_m for n in (X, Y, Z)]
         s = self.slab
         self._buf = [torch.empty((s, Y, Z), dtype=torch.float32, device=dev) for _ in range(3)]
-        self._mask = torch.empty((s, Y, Z), dtype=torch.bool, device=dev)
-        self._tmp_mask = torch.empty((s, Y, Z), dtype=torch.bool, device=dev)
+        # masks are float32 (0/1): torch's CPU comparisons into float outputs are ~4x faster than
+        # into bool, and they multiply straight into the update
+        self._mask = torch.empty((s, Y, Z), dtype=torch.float32, device=dev)
+        self._tmp_mask = torch.empty((s, Y, Z), dtype=torch.float32, device=dev)
 
     @classmethod
     def from_config(cls, volume_cfg, device: str | None = None) -> "TSDFVolume":
@@ -81,52 +86,67 @@ class TSDFVolume:
 
     def integrate(self, depth, K: np.ndarray, T_world_camera: np.ndarray, near_m: float = 1e-3) -> None:
         """Fuse one depth image (H,W) metres (0 = no return; numpy or torch), pinhole K (3,3)
-        and OpenCV T_world_camera (4,4). Pixel (v,u) covers [u,u+1) x [v,v+1) in K's coordinates."""
+        and OpenCV T_world_camera (4,4). Pixel (v,u) covers [u,u+1) x [v,v+1) in K's coordinates.
+
+        Voxels nearer the camera than ``max(near_m, 1.01 truncation)`` are left alone."""
         torch = self.torch
         depth_t = torch.as_tensor(np.ascontiguousarray(depth, dtype=np.float32) if isinstance(depth, np.ndarray) else depth,
-                                  dtype=torch.float32).to(self.device).contiguous()
+                                  dtype=torch.float32).to(self.device)
         H, W = depth_t.shape
-        depth_flat = depth_t.reshape(-1)
+        # A zero border: pixels outside the image read "no return", so no bounds masks are needed.
+        padded = torch.zeros((H + 2, W + 2), dtype=torch.float32, device=self.device)
+        padded[1:-1, 1:-1] = depth_t
+        depth_flat = padded.reshape(-1)
         K = np.asarray(K, dtype=np.float64)
         T = np.asarray(T_world_camera, dtype=np.float64)
         R_cw = T[:3, :3].T                                   # world -> camera rotation
         M = K @ R_cw                                         # rows give (u z, v z, z)
         b = M @ (self.origin - T[:3, 3])                     # value at the origin
-        M_t = torch.as_tensor(M, device=self.device)
         X, Y, Z = self.shape
-        ry, rz = self._ramp[1], self._ramp[2]
-        # (Y,Z) part of each affine row, shared by every slab
-        yz = [((M_t[r, 1] * ry)[:, None] + (M_t[r, 2] * rz)[None, :] + float(b[r])).to(torch.float32) for r in range(3)]
+        ramps = [r.cpu().numpy() for r in self._ramp]
+        dev = self.device
+        # (Y,Z) part of each affine row, shared by every slab; the x part per slab
+        yz = [torch.as_tensor((M[r, 1] * ramps[1])[:, None] + (M[r, 2] * ramps[2])[None, :] + b[r],
+                              dtype=torch.float32, device=dev) for r in range(3)]
+        xs = [torch.as_tensor(M[r, 0] * ramps[0], dtype=torch.float32, device=dev) for r in range(3)]
         trunc = self.truncation_m
+        # a return d = 0 gives sdf = -z < -trunc, so "sdf >= -trunc" alone also rejects no-returns
+        near = max(float(near_m), 1.01 * trunc)
+        corners_yz = np.array([[M[:, 1] * ramps[1][a] + M[:, 2] * ramps[2][c] + b for a in (0, -1)] for c in (0, -1)])
+        corners_yz = corners_yz.reshape(-1, 3)                # (4, 3) rows (u z, v z, z) at the 4 y-z corners
         for i0 in range(0, X, self.slab):
             i1 = min(X, i0 + self.slab)
             n = i1 - i0
-            rx = self._ramp[0][i0:i1]
-            uz, vz, z = (torch.add(yz[r][None, :, :], (M_t[r, 0] * rx).to(torch.float32)[:, None, None],
-                                   out=self._buf[r][:n]) for r in range(3))
-            mask, tmp = self._mask[:n], self._tmp_mask[:n]
-            torch.gt(z, near_m, out=mask)
-            z.clamp_(min=near_m)                              # no inf/NaN where the mask is off
-            u = uz.div_(z)
-            v = vz.div_(z)
-            mask &= torch.ge(u, 0.0, out=tmp)
-            mask &= torch.lt(u, float(W), out=tmp)
-            mask &= torch.ge(v, 0.0, out=tmp)
-            mask &= torch.lt(v, float(H), out=tmp)
-            if not bool(mask.any()):
+            # slab culling from its 8 corners (a box projects inside the hull of its corners when
+            # it is in front of the camera): skip slabs outside the image or behind the camera
+            cx = np.concatenate([corners_yz + M[:, 0] * ramps[0][i0], corners_yz + M[:, 0] * ramps[0][i1 - 1]])
+            zc = cx[:, 2]
+            z_min = zc.min()                                  # an affine function's minimum is at a corner
+            if zc.max() <= near:
                 continue
-            u.clamp_(0.0, W - 1.0).floor_()
-            v.clamp_(0.0, H - 1.0).floor_()
-            idx = v.mul_(float(W)).add_(u).to(torch.int64)  # exact: H*W < 2**24
-            d = torch.take(depth_flat, idx)
-            mask &= torch.gt(d, 0.0, out=tmp)
+            if zc.min() > near:
+                uc, vc = cx[:, 0] / zc, cx[:, 1] / zc
+                if uc.max() < 0 or uc.min() >= W or vc.max() < 0 or vc.min() >= H:
+                    continue
+            uz, vz, z = (torch.add(yz[r][None, :, :], xs[r][i0:i1, None, None], out=self._buf[r][:n]) for r in range(3))
+            m = self._mask[:n]
+            behind = z_min <= near
+            if behind:                                        # rare: part of the slab too near the camera
+                zmask = torch.ge(z, near, out=self._tmp_mask[:n])
+                z.clamp_(min=near)
+            u = uz.div_(z).add_(1.0).clamp_(0.0, W + 1.0)    # +1: the padded image's column
+            v = vz.div_(z).add_(1.0).clamp_(0.0, H + 1.0)
+            idx = v.floor_().mul_(float(W + 2)).add_(u.floor_()).to(torch.int32)   # exact below 2**24
+            d = torch.index_select(depth_flat, 0, idx.reshape(-1)).reshape(n, Y, Z)
             sdf = d.sub_(z)
-            mask &= torch.ge(sdf, -trunc, out=tmp)
+            torch.ge(sdf, -trunc, out=m)                      # float mask: 1 where the voxel is updated
+            if behind:
+                m.mul_(zmask)
             obs = sdf.div_(trunc).clamp_(max=1.0)
             w = self.weight[i0:i1]
-            m = mask.to(torch.float32)
             w.add_(m)
-            self.tsdf[i0:i1].lerp_(obs, m.div_(w.clamp(min=1.0)))
+            wt = torch.clamp(w, min=1.0, out=self._buf[0][:n])
+            self.tsdf[i0:i1].lerp_(obs, m.div_(wt))
         self.frames += 1
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray]:

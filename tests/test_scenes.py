@@ -339,3 +339,35 @@ def test_config_checks():
     cfg.scenes.drop_offset_m = [0.0]
     keys = [k for k, _ in cfg.check()]
     assert "scenes.compression" in keys and "scenes.drop_offset_m" in keys
+
+
+def test_scene_collisions_match_one_checker_over_the_whole_scene(fixture_set):
+    """Floor plane, cached wall and per-object checkers give what one checker of the whole scene
+    (floor as a thick convex slab) gives, for every checked pair and angle."""
+    import trimesh
+
+    from datagen.collision import HandCollisionChecker
+    from datagen.scene import tray_walls
+    from datagen.stages.scenes import load_labels, scene_pairs
+
+    out, records = fixture_set
+    cfg = Config()
+    cfg.objects.name = "fixture"
+    cfg.out = str(out)
+    cfg.scenes.check_negatives = True
+    pool = [records[0], records[1], records[0], records[1]]
+    drop = drop_objects(pool, np.random.default_rng(5), cfg.scenes)
+    labels = {r.id: load_labels(out / "labels" / "fixture" / f"{r.id}.h5") for r in records}
+    gripper = cfg.gripper.model()
+    pairs = scene_pairs(cfg, pool, labels, drop, np.random.default_rng(0), gripper)
+    ref = HandCollisionChecker(gripper, cover_spacing_m=0.02)
+    walls, walls_T = tray_walls(drop.model)
+    slab = [trimesh.creation.box(extents=(1.2, 1.2, 0.4))]
+    meshes = [slab] + walls + [pool[k].load_mesh() for k in range(len(pool))]
+    transforms = [geo.translation([0, 0, -0.2])] + walls_T + list(drop.T_world_object)
+    ref.set_environment(meshes, transforms)
+    p1, p2 = pairs["p1"].astype(np.float64), pairs["p2"].astype(np.float64)
+    width = np.minimum(np.linalg.norm(p2 - p1, axis=1) + 2 * cfg.gripper.clearance_m, gripper.max_opening_m)
+    want = ~ref.grasp_collisions(geo.grasp_frames(p1, p2, np.zeros(1))[:, 0], pairs["angles"], width)
+    assert np.array_equal(pairs["approach_free"], want)
+    assert 0.05 < want.mean() < 0.95

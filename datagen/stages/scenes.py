@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -93,13 +94,13 @@ def render_frames(drop, cfg, T_world_camera, rng) -> tuple[np.ndarray, np.ndarra
     return depths, K
 
 
-def scene_pairs(cfg, records, labels, drop, rng, checker, gripper) -> dict:
+def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     """Labelled pairs of the kept objects in the world frame, with kinds and approach_free.
 
     Returns arrays p1, p2, n1, n2 (M,3) float64, object (M,) int (index among the kept
     objects), kind (M,) uint8, quality (M,) float32, approach_free (M,A) bool, angles (A,)."""
-    from datagen.scene import (KIND_REPAIRED, assign_kinds, below_floor, environment_meshes, repair_contacts,
-                               transfer_pairs)
+    from datagen.scene import (KIND_REPAIRED, assign_kinds, below_floor, bounding_radius, hand_reach_m,
+                               repair_contacts, transfer_pairs)
 
     kept = np.flatnonzero(drop.kept)
     angles = None
@@ -146,16 +147,31 @@ def scene_pairs(cfg, records, labels, drop, rng, checker, gripper) -> dict:
     M = len(cat["p1"])
     approach_free = np.zeros((M, len(angles)), dtype=bool)
     if M and len(angles):
-        meshes, transforms = environment_meshes(drop.model, records, drop.T_world_object, drop.kept)
-        checker.set_environment(meshes, transforms)
         T0 = geo.grasp_frames(cat["p1"], cat["p2"], np.zeros(1))[:, 0]
         # the hand approaches open by the clearance on each side, as in the per-object analysis
         width = np.minimum(np.linalg.norm(cat["p2"] - cat["p1"], axis=1) + 2 * cfg.gripper.clearance_m,
                            gripper.max_opening_m)
         approach_free = ~below_floor(gripper, T0, angles, width)
+        # the scene check decides the kind of physically good pairs; the others are negatives
+        # whatever it says, so they are checked only on request (else approach_free is False)
+        checked = cat["label"] | bool(cfg.scenes.check_negatives)
+        approach_free[~checked] = False
         todo = np.flatnonzero(approach_free.any(axis=1))
         if len(todo):
-            approach_free[todo] &= ~checker.grasp_collisions(T0[todo], angles, width[todo])
+            approach_free[todo] &= ~wall_checker(gripper, tuple(cfg.scenes.tray_size_m)).grasp_collisions(
+                T0[todo], angles, width[todo])
+        # objects one by one, each in its own frame with a checker built once per process: the
+        # result is the OR over environment items either way, and no per-scene set-up is needed
+        reach = hand_reach_m(gripper)
+        for k in kept:
+            rec = records[k]
+            T_wo = drop.T_world_object[k]
+            near = np.linalg.norm(T0[:, :3, 3] - T_wo[:3, 3], axis=1) <= reach + bounding_radius(rec)
+            todo = np.flatnonzero(near & approach_free.any(axis=1))
+            if len(todo):
+                checker = object_checker(gripper, rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)
+                T_og = geo.invert(T_wo) @ T0[todo]
+                approach_free[todo] &= ~checker.grasp_collisions(T_og, angles, width[todo])
     kind = assign_kinds(cat["label"], cat["tried"], approach_free)
     kind[cat["repaired"]] = KIND_REPAIRED
     keep = kind != 255
@@ -165,7 +181,7 @@ def scene_pairs(cfg, records, labels, drop, rng, checker, gripper) -> dict:
             "angles": angles.astype(np.float32)}
 
 
-def build_scene(scene_id: str, seed: int, pool: list, labels: dict, cfg, volume, checker, gripper,
+def build_scene(scene_id: str, seed: int, pool: list, labels: dict, cfg, volume, gripper,
                 timers: dict, T_start=None) -> tuple[dict | None, str]:
     """One scene as a shard dict (:mod:`datagen.shards`), or (None, reason) when skipped."""
     from datagen.scene import KIND_POSITIVE, drop_objects, observed_mask
@@ -190,7 +206,7 @@ def build_scene(scene_id: str, seed: int, pool: list, labels: dict, cfg, volume,
     tsdf, weight, frames = fuse_frames(volume, depths, K, T_wc, cfg.volume.keep_after)
     timers["fuse_s"] += time.perf_counter() - t
     t = time.perf_counter()
-    pairs = scene_pairs(cfg, records, labels, drop, rng, checker, gripper)
+    pairs = scene_pairs(cfg, records, labels, drop, rng, gripper)
     observed = np.stack([observed_mask(tsdf[v], weight[v], volume.origin, volume.voxel_size_m, pairs["p1"],
                                        pairs["p2"], cfg.scenes.observed_tsdf_max) for v in range(len(frames))]) \
         if len(pairs["p1"]) else np.zeros((len(frames), 0), bool)
@@ -228,11 +244,49 @@ def build_scene(scene_id: str, seed: int, pool: list, labels: dict, cfg, volume,
 
 
 # --------------------------------------------------------------------------- the unit
+WALL_COVER_SPACING_M = 0.01   # the walls' pre-filter points: speed only, never the result
+
+
+@lru_cache(maxsize=4)
+def wall_checker(gripper, tray_size_m: tuple):
+    """A checker holding the tray walls, built once per process: they are the same in every
+    scene, and as large flat boxes they are the costliest part of an environment to set up."""
+    import mujoco
+
+    from datagen.collision import HandCollisionChecker
+    from datagen.mjcf import tray, world
+    from datagen.scene import tray_walls
+
+    model = mujoco.MjModel.from_xml_string(world(tray(tray_size_m)))
+    checker = HandCollisionChecker(gripper, cover_spacing_m=WALL_COVER_SPACING_M)
+    checker.set_environment(*tray_walls(model))
+    return checker
+
+
+_OBJECT_CHECKERS: dict = {}
+OBJECT_CHECKERS_MAX = 256     # checkers kept per process (one per object and setting)
+
+
+def object_checker(gripper, rec, geometry: str, cover_spacing_m: float):
+    """A checker holding one object in its own frame (visual mesh or hulls, as the analysis),
+    built once per process and object: objects recur across scenes and shards."""
+    from datagen.collision import HandCollisionChecker
+
+    key = (gripper, str(rec.dir), rec.content_hash, geometry, float(cover_spacing_m))
+    checker = _OBJECT_CHECKERS.get(key)
+    if checker is None:
+        if len(_OBJECT_CHECKERS) >= OBJECT_CHECKERS_MAX:
+            _OBJECT_CHECKERS.pop(next(iter(_OBJECT_CHECKERS)))
+        checker = HandCollisionChecker(gripper, cover_spacing_m=cover_spacing_m)
+        checker.set_environment([rec.load_hulls() if geometry == "hulls" else rec.load_mesh()])
+        _OBJECT_CHECKERS[key] = checker
+    return checker
+
+
 def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     """One shard: ``payload`` has first_scene, count, objects (ids with label files)."""
     import torch
 
-    from datagen.collision import HandCollisionChecker
     from datagen.scene import KIND_NAMES
     from datagen.shards import write_shard
     from datagen.tsdf import TSDFVolume, resolve_device
@@ -249,14 +303,13 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
         pool = [by_id[i] for i in ids]
         labels = {i: load_labels(labels_dir(cfg) / f"{i}.h5") for i in ids}
         gripper = cfg.gripper.model()
-        checker = HandCollisionChecker(gripper)
         volume = TSDFVolume.from_config(cfg.volume, resolve_device(cfg.volume.device))
         timers = {k: 0.0 for k in TIMERS}
         scenes, skipped = [], []
         for s in range(int(unit.payload["count"])):
             scene_id = f"scene-{int(unit.payload['first_scene']) + s:06d}"
             seed = int(rng.integers(0, 2**63 - 1))
-            scene, why = build_scene(scene_id, seed, pool, labels, cfg, volume, checker, gripper, timers)
+            scene, why = build_scene(scene_id, seed, pool, labels, cfg, volume, gripper, timers)
             if scene is None:
                 skipped.append({"scene": scene_id, "seed": seed, "reason": why})
             else:

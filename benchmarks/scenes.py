@@ -1,0 +1,188 @@
+"""Scene generation and shard reading throughput; prints one JSON line.
+
+The paper's setting on one core: scenes of 10 objects, 20 depth frames of 640 x 480 with sensor
+noise, the paper's volume (128 x 128 x 96 at 3 mm, volumes kept after 6, 11, 15, 20 frames),
+written as shards. Objects: the demo primitive set built by stage=meshes; their label files
+are made here (contacts sampled on each mesh, matched by a ray along -n, 64 tried pairs with
+the antipodal score standing in for the physical label, 64 approach angles) so the benchmark
+needs no physics labelling run.
+
+Reported: seconds per scene and its split (drop, render, fuse, transfer + collision, write),
+the ratio against the 4 s per scene target, and limits measured in the same run: bare MuJoCo
+depth renders per second of the same scene (no noise), one float32 add over the whole volume
+(the fusion's cost in such passes per frame), MuJoCo steps per second of the drop. Reading:
+raw read seconds per volume (``datagen.shards.ShardReader``) and the torch Dataset's volumes/s
+(``training.dataset``, when it exists).
+
+    .venv/bin/python benchmarks/scenes.py [--scenes 3] [--objects 10] [--frames 20] [--volume paper]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+TARGET_S_PER_SCENE = 4.0
+
+
+def make_labels(records, labels_dir: Path, rng, contacts=2000, tried=64, angles=64, max_width=0.08):
+    """Label files for the records: ray-matched antipodal pairs (see the module docstring)."""
+    import numpy as np
+
+    from datagen import geometry as geo
+    from tests.scene_fixtures import write_label_file
+
+    for rec in records:
+        mesh = rec.load_mesh()
+        p, fid = mesh.sample(contacts, return_index=True, seed=int(rng.integers(1 << 31)))
+        n = mesh.face_normals[fid]
+        hits, ray, tri = mesh.ray.intersects_location(p - 1e-5 * n, -n, multiple_hits=False)
+        p1, n1 = p[ray], n[ray]
+        p2, n2 = hits, mesh.face_normals[tri]
+        w = np.linalg.norm(p2 - p1, axis=1)
+        s = geo.antipodal_score(p1, p2, n1, n2)
+        ok = (w > 0.002) & (w < max_width) & (s >= 0.93)
+        p1, p2, n1, n2, s = p1[ok], p2[ok], n1[ok], n2[ok], s[ok]
+        is_tried = np.zeros(len(p1), bool)
+        is_tried[rng.permutation(len(p1))[:tried]] = True
+        write_label_file(labels_dir / f"{rec.id}.h5", rec.id, p1, p2, n1, n2, label=is_tried & (s >= 0.97),
+                         tried=is_tried, angles=angles)
+
+
+def add_rate(shape, seconds=0.5) -> float:
+    """Whole-volume float32 adds per second on one thread (the fusion's unit of work)."""
+    import torch
+
+    a, b, c = torch.rand(shape), torch.rand(shape), torch.empty(shape)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        torch.add(a, b, out=c)
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def bare_render_rate(cfg, records, rng, frames=20) -> tuple[float, float]:
+    """(depth renders/s without noise, mj_step/s while settling) of one dropped scene."""
+    import mujoco
+
+    from datagen.render import DepthCamera
+    from datagen.scene import drop_objects
+    from datagen.stages.scenes import camera_poses
+
+    pool = [records[i] for i in rng.integers(0, len(records), size=cfg.scenes.object_counts[0])]
+    t0 = time.perf_counter()
+    drop = drop_objects(pool, rng, cfg.scenes, cfg.camera, timestep=cfg.scenes.timestep_s)
+    steps = drop.sim_time_s / cfg.scenes.timestep_s
+    step_rate = steps / (time.perf_counter() - t0)
+    T = camera_poses(cfg, rng)
+    with DepthCamera(drop.model, cfg.camera.width, cfg.camera.height, cfg.camera.near_m, cfg.camera.far_m) as cam:
+        cam.render(drop.data, T[0])
+        t0 = time.perf_counter()
+        for f in range(frames):
+            cam.render(drop.data, T[f % len(T)])
+        render_rate = frames / (time.perf_counter() - t0)
+    del mujoco
+    return render_rate, step_rate
+
+
+def read_rates(shard: Path) -> dict:
+    import numpy as np
+
+    from datagen.shards import ShardReader
+
+    out = {}
+    with ShardReader(shard) as r:
+        keys = [(sid, v) for sid in r.scene_ids for v in range(len(r.file[sid]["volume/frames"]))]
+        t0 = time.perf_counter()
+        for sid, v in keys:
+            t, w = r.read_volume(sid, v)
+            np.asarray(t, dtype=np.float32)
+        out["raw_read_s_per_volume"] = round((time.perf_counter() - t0) / len(keys), 4)
+    try:
+        from training.dataset import VolumePairDataset, index_shards
+    except ImportError:
+        return out
+    index = index_shards([str(shard)])
+    ds = VolumePairDataset(index, index.volumes, pairs_per_volume=512, positive_fraction=0.5, augment=True, seed=0)
+    if len(ds):
+        ds[0]
+        t0 = time.perf_counter()
+        reps = max(8, 2 * len(ds))
+        for i in range(reps):
+            ds[(1, i % len(ds))]
+        out["dataset_volumes_per_s"] = round(reps / (time.perf_counter() - t0), 1)
+        ds.close()
+    return out
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=int, default=3)
+    ap.add_argument("--objects", type=int, default=10)
+    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--volume", default="paper")
+    ap.add_argument("--camera", default="default")
+    args = ap.parse_args(argv)
+
+    import numpy as np
+    import torch
+
+    import datagen  # noqa: F401
+    from datagen.__main__ import compose
+    from datagen.stages import get_stage
+    from datagen.stages.scenes import TIMERS, list_units, process
+    from datagen.units import unit_rng
+    from meshes.catalog import load_catalog
+
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        base = ["objects=demo", f"out={tmp}", "executor=serial", "progress=false"]
+        get_stage("meshes").run(compose(["stage=meshes", *base]))
+        cfg = compose(["stage=scenes", *base, f"volume={args.volume}", f"camera={args.camera}",
+                       f"camera.frames={args.frames}", f"scenes.object_counts=[{args.objects}]",
+                       f"scenes.num_scenes={args.scenes}", f"scenes.scenes_per_shard={args.scenes}"])
+        records = load_catalog(Path(tmp) / "meshes" / "demo")
+        rng = np.random.default_rng(0)
+        make_labels(records, Path(tmp) / "labels" / "demo", rng)
+        unit = list_units(cfg, [r.id for r in records])[0]
+        t0 = time.perf_counter()
+        counts = process(unit, cfg, unit_rng(cfg.seed, "scenes", unit.id))
+        wall = time.perf_counter() - t0
+        n = counts["scenes"]
+        render_rate, step_rate = bare_render_rate(cfg, records, rng, args.frames)
+        passes = add_rate(cfg.volume.shape)
+        reads = read_rates(Path(unit.output))
+    split = {k.replace("_s", ""): round(counts[k] / n, 3) for k in TIMERS}
+    per_scene = wall / n
+    frames_fused = args.frames * n
+    out = {
+        "benchmark": "scenes",
+        "setting": {"objects": args.objects, "frames": args.frames, "camera": f"{cfg.camera.width}x{cfg.camera.height}",
+                    "volume": list(cfg.volume.shape), "voxel_size_m": cfg.volume.voxel_size_m, "scenes": n,
+                    "threads": 1, "device": "cpu"},
+        "s_per_scene": round(per_scene, 3),
+        "split_s_per_scene": split,
+        "other_s_per_scene": round(per_scene - sum(split.values()), 3),
+        "vs_target_4s": round(per_scene / TARGET_S_PER_SCENE, 3),
+        "render_fps": round(frames_fused / counts["render_s"], 1),
+        "bare_render_fps": round(render_rate, 1),
+        "render_vs_bare": round((frames_fused / counts["render_s"]) / render_rate, 3),
+        "fuse_ms_per_frame": round(1000 * counts["fuse_s"] / frames_fused, 2),
+        "fuse_in_volume_add_passes": round((counts["fuse_s"] / frames_fused) * passes, 1),
+        "drop_mj_steps_per_s": round(step_rate, 0),
+        "pairs_per_scene": round(counts["pairs"] / n, 1),
+        "pairs_positive_per_scene": round(counts["pairs_positive"] / n, 1),
+        **reads,
+    }
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
