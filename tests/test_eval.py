@@ -88,6 +88,10 @@ def test_cpn_without_checkpoint_falls_back_with_a_note(tmp_path, monkeypatch):
     cfg = small_cfg(tmp_path, methods=["cpn", "normal"])
     methods, ckpt, notes = stage.resolve_methods(cfg)
     assert methods == ["antipodal", "normal"] and ckpt is None and "falls back" in notes[0]
+    # A checkpoint trained into the same output root is found.
+    best = tiny_checkpoint(tmp_path / "train" / "cpn" / "checkpoints" / "best.pt")
+    methods, ckpt, notes = stage.resolve_methods(cfg)
+    assert methods == ["cpn", "normal"] and ckpt == str(best) and notes == []
     cfg.eval.checkpoint = str(tmp_path / "missing.pt")
     with pytest.raises(FileNotFoundError, match="eval.checkpoint"):
         stage.resolve_methods(cfg)

@@ -11,9 +11,10 @@ After the units: ``results.json`` (every attempt and the aggregates per method a
 level), ``report.md`` (the paper's table: methods x clutter levels with AS / CFR / GSR / GCR),
 ``success_vs_clutter.png`` and ``strip.png`` (one round, an overview image per grasp).
 
-The CPN runs from ``eval.checkpoint``, or the repository's shipped checkpoint
-(``checkpoints/cpn-default.pt``); without either, the ``cpn`` method falls back to the antipodal
-scorer (said on the console and in the report).
+The CPN runs from ``eval.checkpoint``, else the repository's shipped checkpoint
+(``checkpoints/cpn-default.pt``), else the best checkpoint of ``stage=train`` in the same output
+root (``<out>/train/<train.name>/checkpoints/best.pt``); without any, the ``cpn`` method falls
+back to the antipodal scorer (said on the console and in the report).
 """
 from __future__ import annotations
 
@@ -56,12 +57,13 @@ def resolve_methods(cfg) -> tuple[list[str], str | None, list[str]]:
                 raise FileNotFoundError(f"eval.checkpoint: {cfg.eval.checkpoint} does not exist")
             ckpt = str(Path(cfg.eval.checkpoint).resolve())
         else:
-            found = default_checkpoint()
+            trained = stage_dir(cfg, "train", cfg.train.name) / "checkpoints" / "best.pt"
+            found = default_checkpoint() or (trained if trained.is_file() else None)
             ckpt = str(found) if found is not None else None
         if ckpt is None:
-            msg = ("no CPN checkpoint: eval.checkpoint is unset and the repository ships no "
-                   "checkpoints/cpn-default.pt, so the cpn method falls back to the antipodal scorer "
-                   "(train one with stage=train and pass eval.checkpoint=PATH)")
+            msg = ("no CPN checkpoint: eval.checkpoint is unset, the repository ships no "
+                   f"checkpoints/cpn-default.pt and there is no {trained}, so the cpn method falls back "
+                   "to the antipodal scorer (train one with stage=train, or pass eval.checkpoint=PATH)")
             notes.append(msg)
             i = methods.index("cpn")
             methods = [m for m in methods if m != "cpn"]
