@@ -142,6 +142,7 @@ class Summary:
     skipped: int = 0            # bad input (SkipUnit)
     done_before: int = 0        # complete from an earlier run
     seconds: float = 0.0
+    unit_seconds: float = 0.0   # summed time of the completed units (this run and earlier ones)
     counts: dict = field(default_factory=dict)
     failures: list = field(default_factory=list)   # [(unit id, first line of the error)]
     skips: list = field(default_factory=list)      # [(unit id, reason)] for bad input
@@ -159,7 +160,7 @@ class Summary:
     def to_dict(self) -> dict:
         return {"stage": self.stage, "out_dir": self.out_dir, "total": self.total, "ok": self.ok,
                 "failed": self.failed, "skipped": self.skipped, "done_before": self.done_before,
-                "seconds": round(self.seconds, 3), "counts": self.counts, "failures": self.failures,
+                "seconds": round(self.seconds, 3), "unit_seconds": round(self.unit_seconds, 3), "counts": self.counts, "failures": self.failures,
                 "skips": self.skips,
                 **self.extra}
 
@@ -230,12 +231,18 @@ def run_stage(stage: str, cfg, units: Iterable[Unit], fn: Callable, out_dir: str
     manifest = Manifest(out_dir / "manifest.jsonl")
     summary = Summary(stage=stage, out_dir=str(out_dir), total=len(units))
     t0 = time.perf_counter()
+    # Counts of units finished by an earlier run come from their manifest lines, so the summary
+    # of a resumed stage describes the whole output, not only what this run added.
+    earlier = {r["unit"]: r for r in manifest.read() if r.get("status") == "ok"}
     pending = []
     for u in units:
         if Path(u.output).exists():
             summary.done_before += 1
+            counts = earlier.get(u.id, {}).get("counts", {})
+            summary.add_counts(counts)
+            summary.unit_seconds += float(earlier.get(u.id, {}).get("seconds", 0.0))
             manifest.append({"unit": u.id, "status": "done", "error": "", "seed": unit_seed(cfg.seed, stage, u.id),
-                             "seconds": 0.0, "counts": {}})
+                             "seconds": 0.0, "counts": counts})
         else:
             pending.append(u)
     fn_ref = function_ref(fn)
@@ -249,6 +256,7 @@ def run_stage(stage: str, cfg, units: Iterable[Unit], fn: Callable, out_dir: str
                 if status == "ok":
                     summary.ok += 1
                     summary.add_counts(result["counts"])
+                    summary.unit_seconds += float(result["seconds"])
                 elif status == "skipped":
                     summary.skipped += 1
                     summary.skips.append((result["unit"], result["error"]))
