@@ -211,3 +211,9 @@ def test_same_seed_same_round_bytes(object_set, tmp_path):
         stage.process(unit, cfg, unit_rng(cfg.seed, "eval", "n02-r000"))
         outs.append(path.read_bytes())
     assert outs[0] == outs[1]
+
+
+def test_eval_without_an_object_set_says_what_to_run(tmp_path, capsys):
+    assert main(["stage=eval", f"out={tmp_path}", "progress=false"]) == 1
+    err = capsys.readouterr().err
+    assert "stage=meshes" in err and len(err.strip().splitlines()) == 1

@@ -272,7 +272,7 @@ def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict]) 
     if plot:
         lines += ["![success against clutter level](success_vs_clutter.png)", ""]
     if strip:
-        lines += ["One round (overview after each grasp closes and after each lift):", "", "![one round](strip.png)", ""]
+        lines += ["One round (overview at the start, after each grasp closes and after each lift):", "", "![one round](strip.png)", ""]
     return "\n".join(lines)
 
 
