@@ -200,7 +200,5 @@ def test_main_runs_a_stage_and_reports_missing_inputs(tmp_path, capsys):
     # stage=analyze without an object set: one clear error line, exit 1, no traceback.
     rc = main(["stage=analyze", f"out={tmp_path}", "executor=serial", "progress=false"])
     err = capsys.readouterr().err
-    if rc == 2 and "not implemented" in err:
-        pytest.skip("analyze stage not present")
     assert rc == 1
     assert "stage=meshes" in err and "Traceback" not in err

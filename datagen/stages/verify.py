@@ -4,8 +4,8 @@ One unit per HDF5 file, run on the configured executor. Each file is checked for
 ``schema_version`` and kind; finite values in every floating-point dataset; consistent sizes
 (pairs, angles, volumes); unit normals; ``success <= trials``; TSDF values within [-1, 1];
 rigid object poses; and, for scene shards, the sha256 checksum and label counts recorded in
-``index.json``. Reports go to ``<out>/verify/<folder name>/`` (``report.json`` plus one JSON per
-file); the command exits 1 when any file has a problem.
+``index.json``. Reports go to ``<out>/verify/<parent>-<folder>/`` (e.g. ``scenes-demo``):
+``report.json`` plus one JSON per file; the command exits 1 when any file has a problem.
 """
 from __future__ import annotations
 
@@ -40,8 +40,19 @@ def _walk(group):
     return out
 
 
+# Datasets where NaN has a documented meaning: a pair's quality is NaN exactly when it was not
+# tried physically (checked against `tried` below).
+NAN_MEANS_UNTRIED = {"quality"}
+
+
 def _check_finite(datasets: dict, problems: list) -> None:
     for name, ds in datasets.items():
+        if name in NAN_MEANS_UNTRIED and "tried" in datasets:
+            tried = datasets["tried"][()].astype(bool)
+            finite = np.isfinite(ds[()])
+            if (finite != tried).any():
+                problems.append(f"{name}: {int((finite != tried).sum())} value(s) finite where not tried or NaN where tried")
+            continue
         if ds.dtype.kind == "f" and ds.size:
             data = ds[()]
             bad = ~np.isfinite(data)
@@ -147,9 +158,11 @@ def process(unit: Unit, cfg, rng) -> dict:
             if kind == "scenes":
                 counts.update(check_scene_file(f, problems))
                 if expected:
-                    for key in ("scenes", "positives"):
-                        if key in expected and int(expected[key]) != counts.get(key):
-                            problems.append(f"index.json says {key}={expected[key]}, file has {counts.get(key)}")
+                    claimed = {"scenes": expected.get("scenes"),
+                               "positives": expected.get("pairs_by_kind", {}).get("positive")}
+                    for key, value in claimed.items():
+                        if value is not None and int(value) != counts.get(key):
+                            problems.append(f"index.json says {key}={value}, file has {counts.get(key)}")
             else:
                 counts.update(check_object_file(f, ds, problems))
     except (OSError, SchemaError) as e:
@@ -178,7 +191,7 @@ def run(cfg):
                 raise FileNotFoundError(f"index.json lists {name}, which is missing from {src}")
     if not files:
         raise FileNotFoundError(f"no HDF5 files in {src}")
-    out = stage_dir(cfg, "verify", src.name)
+    out = stage_dir(cfg, "verify", f"{src.parent.name}-{src.name}")
     shutil.rmtree(out, ignore_errors=True)  # a check is always made afresh
     cfg.executor.retries = 0                # a problem is not transient
     units = [Unit(id=p.stem, output=str(out / f"{p.stem}.json"),
