@@ -151,14 +151,16 @@ def main(argv=None) -> dict:
         rng = np.random.default_rng(0)
         make_labels(records, Path(tmp) / "labels" / "demo", rng)
         unit = list_units(cfg, [r.id for r in records])[0]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         counts = process(unit, cfg, unit_rng(cfg.seed, "scenes", unit.id))
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         n = counts["scenes"]
         render_rate, step_rate = bare_render_rate(cfg, records, rng, args.frames)
         passes = add_rate(cfg.volume.shape)
         reads = read_rates(Path(unit.output))
-    split = {k.replace("_s", ""): round(counts[k] / n, 3) for k in TIMERS}
+    names = {"drop_s": "drop", "render_s": "render", "fuse_s": "fuse", "pairs_s": "transfer_collision",
+             "write_s": "write"}
+    split = {names[k]: round(counts[k] / n, 3) for k in TIMERS}
     per_scene = wall / n
     frames_fused = args.frames * n
     out = {
@@ -167,6 +169,7 @@ def main(argv=None) -> dict:
                     "volume": list(cfg.volume.shape), "voxel_size_m": cfg.volume.voxel_size_m, "scenes": n,
                     "threads": 1, "device": "cpu"},
         "s_per_scene": round(per_scene, 3),
+        "cpu_s_per_scene": round(cpu / n, 3),     # this process's CPU time: less sensitive to a busy machine
         "split_s_per_scene": split,
         "other_s_per_scene": round(per_scene - sum(split.values()), 3),
         "vs_target_4s": round(per_scene / TARGET_S_PER_SCENE, 3),

@@ -12,6 +12,7 @@ folder), three images in ``<out>/preview/<set>/``:
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -130,16 +131,18 @@ def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positiv
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         light = np.array([0.3, -0.4, 0.87])
         shade = 0.35 + 0.6 * np.abs(n @ light)
-        ax.add_collection3d(Poly3DCollection(tri, facecolors=np.stack([shade] * 3 + [np.ones_like(shade)], 1) * 0.9,
-                                             edgecolor="none"))
-    for mask, colour in ((positive, "limegreen"), (~positive, "red")):
+        # translucent, so the pairs (whose segments run through the objects) stay visible
+        rgba = np.stack([shade * 0.9] * 3 + [np.full_like(shade, 0.35)], 1)
+        ax.add_collection3d(Poly3DCollection(tri, facecolors=rgba, edgecolor="none"))
+    # negatives first, positives drawn over them; at most MAX_PAIRS_DRAWN of each
+    for mask, colour, lw in ((~positive, "red", 1.0), (positive, "limegreen", 2.0)):
         idx = np.flatnonzero(mask)
         if len(idx) > MAX_PAIRS_DRAWN:
             idx = np.sort(rng.choice(idx, MAX_PAIRS_DRAWN, replace=False))
         if len(idx):
             seg = np.stack([p1[idx], p2[idx]], 1)
-            ax.add_collection3d(Line3DCollection(seg, colors=colour, linewidths=1.6))
-            ax.scatter(*np.concatenate([p1[idx], p2[idx]]).T, color=colour, s=4, depthshade=False)
+            ax.add_collection3d(Line3DCollection(seg, colors=colour, linewidths=lw))
+            ax.scatter(*np.concatenate([p1[idx], p2[idx]]).T, color=colour, s=6, depthshade=False)
     X, Y, Z = tsdf.shape
     lo = np.asarray(origin)
     hi = lo + np.array([X, Y, Z]) * voxel_size_m
@@ -149,7 +152,7 @@ def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positiv
     ax.view_init(elev=50, azim=-60)
     ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)"), ax.set_zlabel("z (m)")
     ax.set_title(title + f"\n{int(positive.sum())} positive (green), {int((~positive).sum())} negative (red) "
-                 f"observed pairs", fontsize=9)
+                 f"observed pairs (at most {MAX_PAIRS_DRAWN} of each drawn)", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
 
@@ -186,6 +189,7 @@ def run(cfg) -> Summary:
     matplotlib.use("Agg")
     from datagen.shards import ShardReader
 
+    t0 = time.perf_counter()
     out_dir = stage_dir(cfg, "preview")
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = Summary(stage="preview", out_dir=str(out_dir))
@@ -204,5 +208,6 @@ def run(cfg) -> Summary:
         if left <= 0:
             break
     summary.counts["png"] = len(written)
+    summary.seconds = time.perf_counter() - t0
     summary.extra["files"] = [str(p) for p in written]
     return summary
