@@ -8,9 +8,11 @@ default preset: the same arithmetic, meaningless scores). Each configuration run
 up and then ``--repeats`` times; the median is reported.
 
 The limit measured in the same run is the fusion of one 640x480 depth frame into the same
-volume (``datagen.tsdf``): a closed loop fuses and detects once per view, so
-``total_over_fusion`` says how much the detector costs next to the fusion it follows, and
-``total_over_1s`` compares with the one-second budget of the closed loop on CPU.
+volume (``datagen.tsdf``), timed right before every detection: a closed loop fuses and detects
+once per view, so ``total_over_fusion`` (median of the per-repeat ratios) says how much the
+detector costs next to the fusion it follows, and ``total_over_1s`` compares the median total
+with the one-second budget of the closed loop on CPU. ``total_min_ms`` is the fastest repeat
+(the least disturbed by other processes); ``loadavg_1m`` tells how busy the machine was.
 
     .venv/bin/python benchmarks/detect.py [--repeats 3] [--volumes default,paper]
 
@@ -76,22 +78,24 @@ def _median_timings(runs: list[dict]) -> dict:
     return {k: round(float(np.median([r.get(k, 0.0) for r in runs])) * 1e3, 3) for k in keys}
 
 
-def fusion_time(shape, voxel, trunc, repeats: int) -> float:
-    """Seconds to fuse one 640x480 frame (a plane 0.6 m below a top-down camera)."""
-    from datagen import geometry as geo
-    from datagen.tsdf import TSDFVolume
+class Fusion:
+    """One 640x480 frame (a plane 0.6 m below a top-down camera) fused into the volume."""
 
-    vol = TSDFVolume(np.array([-0.5 * shape[0] * voxel, -0.5 * shape[1] * voxel, -2 * voxel]), voxel, shape, trunc)
-    K = geo.intrinsics(640, 480, 42.0)
-    T = geo.look_at(np.array([0, 0, 0.6]), np.zeros(3))
-    depth = np.full((480, 640), 0.6, np.float32)
-    vol.integrate(depth, K, T)
-    times = []
-    for _ in range(repeats):
+    def __init__(self, shape, voxel, trunc):
+        from datagen import geometry as geo
+        from datagen.tsdf import TSDFVolume
+
+        self.vol = TSDFVolume(np.array([-0.5 * shape[0] * voxel, -0.5 * shape[1] * voxel, -2 * voxel]), voxel,
+                              shape, trunc)
+        self.K = geo.intrinsics(640, 480, 42.0)
+        self.T = geo.look_at(np.array([0, 0, 0.6]), np.zeros(3))
+        self.depth = np.full((480, 640), 0.6, np.float32)
+        self()                                               # warm-up
+
+    def __call__(self) -> float:
         t0 = time.perf_counter()
-        vol.integrate(depth, K, T)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        self.vol.integrate(self.depth, self.K, self.T)
+        return time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
@@ -118,27 +122,35 @@ def main(argv=None) -> int:
         elif m == "cpn":
             detectors[m], cpn_source = _cpn_detector(gripper, params)
     out = {"benchmark": "detect", "device": "cpu", "torch_threads": torch.get_num_threads(),
-           "cpus": os.cpu_count(), "python": platform.python_version(), "repeats": args.repeats,
+           "cpus": os.cpu_count(), "loadavg_1m": round(os.getloadavg()[0], 2), "python": platform.python_version(),
+           "repeats": args.repeats,
            "cpn_weights": cpn_source, "units": "ms", "volumes": {}}
     sdf = clutter_sdf(np.random.default_rng(0))
     for name in args.volumes.split(","):
         shape, voxel, trunc = VOLUMES[name]
         origin = np.array([-0.5 * shape[0] * voxel, -0.5 * shape[1] * voxel, -2 * voxel])
         vol = volume_from_sdf(sdf, origin, shape, voxel, trunc, floor_z=0.0)
-        fuse_s = fusion_time(shape, voxel, trunc, args.repeats)
-        entry = {"shape": list(shape), "voxel_size_m": voxel, "fusion_640x480_ms": round(fuse_s * 1e3, 3),
-                 "methods": {}}
+        fusion = Fusion(shape, voxel, trunc)
+        entry = {"shape": list(shape), "voxel_size_m": voxel, "methods": {}}
+        fuse_all = []
         for m, det in detectors.items():
             det.detect(vol)                                    # warm-up (caches, allocator)
-            runs, stats = [], None
+            runs, ratios, stats = [], [], None
             for _ in range(args.repeats):
+                # The limit is measured right beside each detection: on a shared machine the
+                # ratio of the pair is far steadier than either time.
+                f = fusion()
                 g = det.detect(vol)
                 runs.append(g.timings)
+                ratios.append(g.timings["total"] / f)
+                fuse_all.append(f)
                 stats = g.stats
             t = _median_timings(runs)
-            entry["methods"][m] = {"steps_ms": t, "grasps": len(g), "stats": stats,
-                                   "total_over_fusion": round(t["total"] / (fuse_s * 1e3), 2),
+            entry["methods"][m] = {"steps_ms": t, "total_min_ms": round(min(r["total"] for r in runs) * 1e3, 3),
+                                   "grasps": len(g), "stats": stats,
+                                   "total_over_fusion": round(float(np.median(ratios)), 2),
                                    "total_over_1s": round(t["total"] / 1e3, 3)}
+        entry["fusion_640x480_ms"] = round(float(np.median(fuse_all)) * 1e3, 3)
         out["volumes"][name] = entry
     print(json.dumps(out, separators=(",", ":")))
     return 0
