@@ -31,18 +31,25 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def ray_head(tmp_path_factory):
-    port = _free_port()
-    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0")
+def ray_cluster(tmp_path_factory):
+    """One real head on loopback for the module: GCS address, job server address, environment."""
+    port, dash = _free_port(), _free_port()
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0",
+               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
     temp = tmp_path_factory.mktemp("ray")
     cmd = [RAY, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1", "--num-cpus=2",
-           "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={temp}"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+           "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}", "--disable-usage-stats", f"--temp-dir={temp}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=180)
     assert proc.returncode == 0, proc.stderr[-2000:]
     try:
-        yield f"127.0.0.1:{port}"
+        yield {"address": f"127.0.0.1:{port}", "jobs": f"http://127.0.0.1:{dash}", "env": env}
     finally:
         subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120)
+
+
+@pytest.fixture()
+def ray_head(ray_cluster):
+    return ray_cluster["address"]
 
 
 def _cfg(address: str | None = None, executor: str = "ray") -> Config:
@@ -138,3 +145,18 @@ def test_interrupted_driver_resumes_without_redoing_units(executor, tmp_path):
     for name, mtime in before.items():
         assert (out / name).stat().st_mtime_ns == mtime, f"{name} was redone"
     assert len(list(out.glob("u*.json"))) == 12
+
+
+@pytest.mark.slow
+def test_ray_job_submit_runs_a_stage_on_the_cluster(ray_cluster, tmp_path):
+    """`ray job submit --working-dir . -- python -m datagen stage=meshes executor=ray` as in docs/cluster.md."""
+    address, env = ray_cluster["jobs"], ray_cluster["env"]
+    out = tmp_path / "shared"
+    cmd = [RAY, "job", "submit", "--address", address, "--working-dir", ".",
+           "--runtime-env-json", json.dumps({"excludes": [".venv", ".git", "outputs", "*.h5"]}), "--",
+           "python", "-m", "datagen", "stage=meshes", "objects.count=3", "executor=ray", f"out={out}", "progress=false"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    assert "3 ok" in proc.stdout
+    catalog = json.loads((out / "meshes" / "demo" / "catalog.json").read_text())
+    assert catalog["count"] == 3
