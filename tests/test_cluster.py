@@ -160,3 +160,39 @@ def test_ray_job_submit_runs_a_stage_on_the_cluster(ray_cluster, tmp_path):
     assert "3 ok" in proc.stdout
     catalog = json.loads((out / "meshes" / "demo" / "catalog.json").read_text())
     assert catalog["count"] == 3
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
+def test_worker_killed_from_outside_during_a_run(tmp_path):
+    """SIGKILL one worker of a running stage: the stage completes, every unit exactly once."""
+    script = tmp_path / "driver.py"
+    script.write_text(DRIVER)
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, str(script), str(out), "process"], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list(out.glob("u*.json"))) < 2:
+        time.sleep(0.05)
+    workers = [c for c in _children(proc.pid) if "spawn" in Path(f"/proc/{c}/cmdline").read_text(errors="ignore")]
+    assert workers, "no worker process found"
+    os.kill(workers[0], signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr[-2000:]
+    ok, done_before, failed = map(int, stdout.split("SUMMARY")[1].split())
+    assert (ok, failed) == (12, 0)
+    rows = Manifest(out / "manifest.jsonl").read()
+    oks = [r["unit"] for r in rows if r["status"] == "ok"]
+    assert sorted(oks) == sorted(set(oks)) and len(oks) == 12
+    for p in out.glob("u*.json"):
+        json.loads(p.read_text())
+    assert not list(out.glob(".*tmp-*"))
