@@ -7,7 +7,9 @@ are made here (contacts sampled on each mesh, matched by a ray along -n, 64 trie
 the antipodal score standing in for the physical label, 64 approach angles) so the benchmark
 needs no physics labelling run.
 
-Reported: seconds per scene and its split (drop, render, fuse, transfer + collision, write),
+Reported (after a one-scene warm-up that builds what a worker keeps between shards: the
+collision checkers of the objects and the tray walls, the GL context; its time is reported
+apart): seconds per scene and its split (drop, render, fuse, transfer + collision, write),
 the ratio against the 4 s per scene target, and limits measured in the same run: bare MuJoCo
 depth renders per second of the same scene (no noise), one float32 add over the whole volume
 (the fusion's cost in such passes per frame), MuJoCo steps per second of the drop. Reading:
@@ -137,7 +139,7 @@ def main(argv=None) -> dict:
     from datagen.__main__ import compose
     from datagen.stages import get_stage
     from datagen.stages.scenes import TIMERS, list_units, process
-    from datagen.units import unit_rng
+    from datagen.units import Unit, unit_rng
     from meshes.catalog import load_catalog
 
     torch.set_num_threads(1)
@@ -150,7 +152,15 @@ def main(argv=None) -> dict:
         records = load_catalog(Path(tmp) / "meshes" / "demo")
         rng = np.random.default_rng(0)
         make_labels(records, Path(tmp) / "labels" / "demo", rng)
-        unit = list_units(cfg, [r.id for r in records])[0]
+        units = list_units(cfg, [r.id for r in records])
+        # warm-up: one scene of another unit builds what a worker keeps between shards (the
+        # per-object and wall collision checkers, the GL context); reported apart
+        warm = Unit(id="warmup", output=str(Path(tmp) / "warmup.h5"),
+                    payload={**units[0].payload, "count": 1, "first_scene": 10_000})
+        t0 = time.perf_counter()
+        process(warm, cfg, unit_rng(cfg.seed, "scenes", warm.id))
+        warmup_s = time.perf_counter() - t0
+        unit = units[0]
         t0, c0 = time.perf_counter(), time.process_time()
         counts = process(unit, cfg, unit_rng(cfg.seed, "scenes", unit.id))
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -168,6 +178,7 @@ def main(argv=None) -> dict:
         "setting": {"objects": args.objects, "frames": args.frames, "camera": f"{cfg.camera.width}x{cfg.camera.height}",
                     "volume": list(cfg.volume.shape), "voxel_size_m": cfg.volume.voxel_size_m, "scenes": n,
                     "threads": 1, "device": "cpu"},
+        "warmup_first_scene_s": round(warmup_s, 3),
         "s_per_scene": round(per_scene, 3),
         "cpu_s_per_scene": round(cpu / n, 3),     # this process's CPU time: less sensitive to a busy machine
         "split_s_per_scene": split,
