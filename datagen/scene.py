@@ -20,6 +20,8 @@ mujoco and trimesh are imported inside the functions.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -37,9 +39,23 @@ FAR_AWAY = np.array([0.0, 0.0, -50.0])   # where removed objects are parked (bey
 
 
 # --------------------------------------------------------------------------- world
+_RADII: dict = {}
+
+
 def bounding_radius(rec) -> float:
-    """Radius of a sphere about the centre of mass containing the object (from its extents)."""
-    return 0.5 * float(np.linalg.norm(rec.extents_m))
+    """Radius of a sphere about the centre of mass (the object frame's origin) containing the
+    object's visual mesh and its collision hulls (m). Read once per process and object."""
+    key = (str(rec.dir), rec.content_hash)
+    r = _RADII.get(key)
+    if r is None:
+        import trimesh
+
+        pts = [np.asarray(trimesh.load(p, force="mesh", process=False).vertices)
+               for p in [rec.visual_path, *rec.hull_paths] if Path(p).is_file()]
+        # the extents' half diagonal about the box centre, when no file can be read
+        r = float(max(np.linalg.norm(v, axis=1).max() for v in pts)) if pts else float(np.linalg.norm(rec.extents_m))
+        _RADII[key] = r
+    return r
 
 
 def sample_drop_poses(records, rng: np.random.Generator, tray_size_m, drop_height_m,
@@ -192,6 +208,7 @@ def tray_walls(model):
     return meshes, transforms
 
 
+@lru_cache(maxsize=8)
 def hand_reach_m(gripper) -> float:
     """Radius about the grasp frame's origin containing the whole hand at any opening (m)."""
     from datagen.gripper import collision_meshes

@@ -8,8 +8,8 @@ import pytest
 import datagen  # noqa: F401
 from datagen import geometry as geo
 from datagen.config import Config, ScenesConfig
-from datagen.scene import (KIND_COLLIDES, KIND_FAILED, KIND_POSITIVE, assign_kinds, below_floor, drop_objects,
-                           repair_contacts, sample_drop_poses, transfer_pairs)
+from datagen.scene import (KIND_COLLIDES, KIND_FAILED, KIND_POSITIVE, assign_kinds, below_floor, bounding_radius,
+                           drop_objects, repair_contacts, sample_drop_poses, transfer_pairs)
 from datagen.schema import DATASETS, SchemaError
 from datagen.shards import ShardReader, read_index, sha256_file, write_shard
 from tests.scene_fixtures import BOX_EXTENTS, make_fixture_set
@@ -53,7 +53,9 @@ def test_drop_poses_do_not_overlap(fixture_set):
     _, records = fixture_set
     pool = records * 6
     T = sample_drop_poses(pool, np.random.default_rng(0), (0.1, 0.1), (0.37, 0.40))
-    r = np.array([0.5 * np.linalg.norm(rec.extents_m) for rec in pool])
+    r = np.array([bounding_radius(rec) for rec in pool])
+    for rec in records:   # the radius contains the mesh about the centre of mass
+        assert bounding_radius(rec) == pytest.approx(np.linalg.norm(rec.load_mesh().vertices, axis=1).max())
     d = np.linalg.norm(T[:, None, :3, 3] - T[None, :, :3, 3], axis=-1)
     off = ~np.eye(len(pool), dtype=bool)
     assert np.all(d[off] >= (r[:, None] + r[None, :])[off] - 1e-9)
