@@ -132,7 +132,7 @@ def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positiv
         light = np.array([0.3, -0.4, 0.87])
         shade = 0.35 + 0.6 * np.abs(n @ light)
         # translucent, so the pairs (whose segments run through the objects) stay visible
-        rgba = np.stack([shade * 0.9] * 3 + [np.full_like(shade, 0.35)], 1)
+        rgba = np.stack([shade * 0.9] * 3 + [np.full_like(shade, 0.5)], 1)
         ax.add_collection3d(Poly3DCollection(tri, facecolors=rgba, edgecolor="none"))
     # negatives first, positives drawn over them; at most MAX_PAIRS_DRAWN of each
     for mask, colour, lw in ((~positive, "red", 1.0), (positive, "limegreen", 2.0)):
