@@ -13,12 +13,12 @@ A Python call of ``fcl.collide`` costs ~10-20 us, so the checker first decides w
 exact, vectorised certificates, in grasp frames where every part is an axis-aligned box (outer
 boxes hold all its triangles, inner boxes lie inside its solid touching none):
 
-1. **hull pass** (every angle of every pair at once): a separating axis between a part's box and
-   an item's convex hull (box axes with the hull's vertices, hull face planes) means free; a
-   hull vertex (a surface point) strictly inside an inner box means collision; for items whose
-   solid is convex, an inner-box point strictly inside the hull and one strictly outside mean
-   collision (overlapping connected solids, each reaching outside the other, have crossing
-   surfaces);
+1. **hull pass** (every angle of every pair at once): a separating axis between a part's boxes
+   and an item's convex hull (box axes with the hull's vertices, hull face planes) means free;
+   a surface probe point strictly inside an inner box means collision; for items whose solid
+   is convex, an inner box overlapping the hull on every separating axis and reaching outside
+   it means collision (overlapping connected solids, each reaching outside the other, have
+   crossing surfaces);
 2. **sphere hierarchy** for what is still open: the item's surface is covered by *cover points*
    (the vertices of the surface subdivided to ``cover_spacing_m``; ``r`` the exact covering
    radius), grouped in coarse and fine grid cells. A part whose outer boxes, grown by a
@@ -259,7 +259,8 @@ def _gripper_parts(gripper) -> dict:
             # the finger's pad is its -y face (the left finger's, mirrored for the right one)
             outer = [(lo, hi)]
             extra = lambda p, y=lo[1]: np.array([(y + 0.0005) - p[1]])          # noqa: E731
-        inner = [b for b in (_inner_box(m, bvh), _inner_box(m, bvh, extra)) if b is not None]
+        inner = [_inner_box(m, bvh), _inner_box(m, bvh, extra)]
+        inner = [b for b in inner if b is not None]
         out[name] = _PartGeometry(v, f, (lo, hi), outer, inner)
     return out
 
@@ -290,6 +291,10 @@ class _Item:
     hull_comp: np.ndarray = None       # (H,)
     hull_planes: np.ndarray = None     # (F,4) n, d: n.x <= d on the hull (every face plane)
     sep_planes: np.ndarray = None      # (F',4) at most MAX_SEP_PLANES of them, spread in direction
+    hull_edges: np.ndarray = None      # (E,3) unit directions of the hull's edges
+    hull_plane_min: np.ndarray = None  # (F,) min over the hull of n.x per plane
+    probe_points: np.ndarray = None    # (Q,3) surface points tried inside the parts' inner boxes
+    probe_comp: np.ndarray = None      # (Q,)
     solid_convex: bool = False         # the item's solid is its hull (convex hull items, convex meshes)
     planes: np.ndarray | None = None   # convex solids: (F,4) outward n, d with n.x <= d inside
     convex: bool = False
@@ -439,8 +444,11 @@ class HandCollisionChecker:
             if len(idx):
                 wit.append(np.unique(idx[np.argmax(proj[idx], axis=0)]))
         wit = np.concatenate(wit) if wit else np.zeros(0, np.int64)
-        return _Item(obj, levels, np.bincount(comp0[comp0 >= 0], minlength=ncomp), float(r), centre, bound,
-                     pts[wit], comp[wit], *_hull(pts, comp))
+        item = _Item(obj, levels, np.bincount(comp0[comp0 >= 0], minlength=ncomp), float(r), centre, bound,
+                     pts[wit], comp[wit], *_hull(pts, comp), None, *_probes(pts, comp))
+        item.hull_plane_min = (item.hull_points @ item.hull_planes[:, :3].T).min(0) if len(item.hull_planes) \
+            else np.zeros(0)
+        return item
 
     # ----------------------------------------------------------------- public queries
     def in_collision(self, T_ref_hand, width_m) -> np.ndarray:
@@ -658,16 +666,17 @@ class HandCollisionChecker:
         return result
 
     def _hull_pass(self, R0, o0, angles, boxes, item_near, outside_ok, open_, coll) -> None:
-        """Each part's box against each item's convex hull, every angle at once (in place).
+        """Each part's boxes against each item's convex hull, every angle at once (in place).
 
-        Free: a separating axis of the box and the hull (the box's own axes, tested with the
-        hull vertices, or a hull face plane): the hull holds the surface, so nothing touches.
-        Collision: a hull vertex (a surface point) strictly inside an inner box, on a component
-        reaching outside the part; or, for items whose solid is convex, a point of an inner box
-        (inside the part's solid) strictly inside the hull, another strictly outside it, and a
-        surface point of the item outside the part: two connected solids that overlap, each
-        reaching outside the other, have crossing surfaces. These settle most angles of objects
-        met face on with a few hundred numbers per pose instead of the surface spheres."""
+        Free: a separating axis between the part's box (or each of its tighter outer boxes) and
+        the hull: the box's own axes (with the hull vertices) or a hull face plane; the hull
+        holds the surface, so nothing touches. Collision: a probe surface point strictly inside
+        an inner box, on a component reaching outside the part; or, for small hulls of items
+        whose solid is convex, an inner box overlapping the hull by EPS_M on every axis of the
+        separating-axis theorem (box axes, all hull planes, edge x edge) and reaching beyond a
+        hull plane, with a surface point of the item outside the part: two connected solids
+        that overlap, each reaching outside the other, have crossing surfaces. These settle
+        most angles of objects met face on with a few hundred numbers per pose."""
         n, A = open_.shape[0], open_.shape[2]
         cs = np.stack([np.cos(angles), np.sin(angles)], -1)                 # z = (a, b) . cs
         sc = np.stack([-np.sin(angles), np.cos(angles)], -1)                # x = (a, b) . sc
@@ -682,71 +691,117 @@ class HandCollisionChecker:
                 R, o = R0[rows], o0[rows]
                 l, h = lo[rows], hi[rows]
                 X = np.maximum(np.abs(l[:, 0]), np.abs(h[:, 0]))
-                # (a) the box's own axes, with the hull vertices: (m,H) b, yy, a
-                loc = np.matmul(item.hull_points[None] - o[:, None], R)
-                yy = loc[..., 1]
-                ab = np.stack([loc[..., 2], loc[..., 0]], 1)                          # (m,2,H)
-                z = np.matmul(cs[None], ab)                                            # (m,A,H)
-                x = np.matmul(sc[None], ab)
-                sep = ((z.min(2) > h[:, 2, None]) | (z.max(2) < l[:, 2, None])
-                       | (x.min(2) > X[:, None]) | (x.max(2) < -X[:, None])
-                       | ((yy.min(1) > h[:, 1]) | (yy.max(1) < l[:, 1]))[:, None])
-                # (b) hull face planes where still open: min over the box of n.x - d > 0
+                # (a) the box's own axes, with all hull vertices (b, yy, a in the base frame)
+                sep = np.zeros((len(rows), A), bool)
+                have_v = len(item.hull_points) <= MAX_AXIS_VERTS
+                if have_v:
+                    loc = np.matmul(item.hull_points[None] - o[:, None], R)           # (m,H,3)
+                    yy = loc[..., 1]
+
+                    def verts_at(pm, pa):
+                        """Hull vertices in the grasp frames of the gathered poses: x, y, z (k,H)."""
+                        ck, sk = cs[pa, 0, None], cs[pa, 1, None]
+                        a_, b_ = loc[pm, :, 2], loc[pm, :, 0]
+                        return ck * b_ - sk * a_, loc[pm, :, 1], ck * a_ + sk * b_
+
+                # the palm faces objects along its axes: all angles at once, vertex-major
+                # (H,m,A) so the reductions run across whole slices
+                if have_v and (j == 0 or len(item.hull_points) <= 32):
+                    av, bv = loc[..., 2].T[:, :, None], loc[..., 0].T[:, :, None]
+                    zt = av * cs[:, 0] + bv * cs[:, 1]
+                    xt = bv * cs[:, 0] - av * cs[:, 1]
+                    sep = ((zt.min(0) > h[:, 2, None]) | (zt.max(0) < l[:, 2, None])
+                           | (xt.min(0) > X[:, None]) | (xt.max(0) < -X[:, None])
+                           | ((yy.min(1) > h[:, 1]) | (yy.max(1) < l[:, 1]))[:, None])
+                    del zt, xt
+                # (b) hull face planes where still open: min over the box of n.x - d > 0. For a
+                # finger the candidates are the planes facing it along the grasp axis (the contact
+                # faces), for the palm a spread of directions
                 pm, pa = np.nonzero(open_[rows, j] & ~sep)
-                P = item.sep_planes
-                if len(pm) and len(P):
-                    N = P[:, :3]
-                    nu, nv = (R[:, :, 2] @ N.T)[pm], (R[:, :, 0] @ N.T)[pm]            # (k,F)
-                    ny = (R[:, :, 1] @ N.T)[pm]
-                    no = (o @ N.T - P[None, :, 3])[pm]
-                    cz, sz = cs[pa, 0, None], cs[pa, 1, None]
-                    nz, nx = cz * nu + sz * nv, cz * nv - sz * nu
-                    yc, hy = 0.5 * (l[pm, 1] + h[pm, 1]), 0.5 * (h[pm, 1] - l[pm, 1])
-                    zc, hz = 0.5 * (l[pm, 2] + h[pm, 2]), 0.5 * (h[pm, 2] - l[pm, 2])
-                    low = (no + yc[:, None] * ny + zc[:, None] * nz - hy[:, None] * np.abs(ny)
-                           - hz[:, None] * np.abs(nz) - X[pm, None] * np.abs(nx))
-                    sep[pm[(low > EPS_M).any(1)], pa[(low > EPS_M).any(1)]] = True
+                Pall = item.hull_planes if len(item.hull_planes) else item.sep_planes
+                if len(pm) and len(Pall):
+                    if j > 0 and len(Pall) > FINGER_PLANES:
+                        facing = (1.0 if j == 1 else -1.0) * (R[:, :, 1] @ Pall[:, :3].T)     # (m,F)
+                        Pm = Pall[np.argpartition(-facing, FINGER_PLANES - 1, axis=1)[:, :FINGER_PLANES]]
+                    else:
+                        Ps = item.sep_planes if j == 0 else Pall
+                        Pm = np.broadcast_to(Ps[None], (len(rows),) + Ps.shape)              # (m,K,4)
+                    Pk = Pm[pm]                                                              # (k,K,4)
+                    Rg = R[pm] @ rot_y(angles[pa])[:, :3, :3]                                # ref <- grasp
+                    ng = np.matmul(Pk[..., :3], Rg)                                          # (k,K,3) grasp frame
+                    lb, hb = l[pm], h[pm]
+                    Xb = np.maximum(np.abs(lb[:, 0]), np.abs(hb[:, 0]))
+                    ctr = np.stack([0 * Xb, 0.5 * (lb[:, 1] + hb[:, 1]), 0.5 * (lb[:, 2] + hb[:, 2])], -1)
+                    half = np.stack([Xb, 0.5 * (hb[:, 1] - lb[:, 1]), 0.5 * (hb[:, 2] - lb[:, 2])], -1)
+                    low = (np.einsum("kfi,ki->kf", Pk[..., :3], o[pm]) - Pk[..., 3]
+                           + np.einsum("kfi,ki->kf", ng, ctr) - np.einsum("kfi,ki->kf", np.abs(ng), half))
+                    s_ = (low > EPS_M).any(1)
+                    sep[pm[s_], pa[s_]] = True
                 free[rows] &= sep
-                # (c) hull vertices inside an inner box, where still open
+                # (c) probe surface points inside an inner box, where still open (convex solids
+                # with small hulls get the exact overlap test (d) instead)
                 pm, pa = np.nonzero(open_[rows, j] & ~sep)
                 if len(pm) == 0:
                     continue
                 okc = outside_ok[i, j][rows]                                            # (m,C)
-                ok = okc[pm][:, item.hull_comp]                                         # (k,H)
-                zk, xk, yk = z[pm, pa], x[pm, pa], yy[pm]
-                got = np.zeros(len(pm), bool)
-                for ilo, ihi in boxes[j]["inner"]:
-                    il, ih = ilo[rows][pm], ihi[rows][pm]
-                    Xi = np.minimum(-il[:, 0], ih[:, 0])[:, None]
-                    got |= (ok & (yk >= il[:, 1, None]) & (yk <= ih[:, 1, None]) & (np.abs(xk) <= Xi)
-                            & (zk >= il[:, 2, None]) & (zk <= ih[:, 2, None])).any(1)
-                hit[rows[pm[got]], pa[got]] = True
-                if not (item.solid_convex and len(item.hull_planes) <= MAX_INSIDE_PLANES):
+                E, H = len(item.hull_edges), len(item.hull_points)
+                exact = (item.solid_convex and len(item.hull_planes) <= MAX_INSIDE_PLANES
+                         and have_v and 3 * E * H <= MAX_EDGE_WORK)
+                if not exact:
+                    got = np.zeros(len(pm), bool)
+                    ok = okc[pm][:, item.probe_comp]                                    # (k,Q)
+                    locp = np.matmul(item.probe_points[None] - o[:, None], R)[pm]       # (k,Q,3)
+                    ck, sk = cs[pa, 0, None], cs[pa, 1, None]
+                    zk = ck * locp[..., 2] + sk * locp[..., 0]
+                    xk = ck * locp[..., 0] - sk * locp[..., 2]
+                    yk = locp[..., 1]
+                    for ilo, ihi in boxes[j]["inner"]:
+                        il, ih = ilo[rows][pm], ihi[rows][pm]
+                        Xi = np.minimum(-il[:, 0], ih[:, 0])[:, None]
+                        got |= (ok & (yk >= il[:, 1, None]) & (yk <= ih[:, 1, None]) & (np.abs(xk) <= Xi)
+                                & (zk >= il[:, 2, None]) & (zk <= ih[:, 2, None])).any(1)
+                    hit[rows[pm[got]], pa[got]] = True
+                if not exact:
                     continue
-                # (d) convex solid: grid points of the inner boxes inside / outside the hull
-                keep = ~got & okc[pm].any(1)
+                # (d) convex solid: an inner box overlapping the hull (no separating axis among
+                # all of box axes, hull planes and edge x edge axes, each overlapping by EPS) and
+                # reaching outside it (its support beyond a hull plane)
+                keep = okc[pm].any(1)
                 pm, pa = pm[keep], pa[keep]
                 if len(pm) == 0:
                     continue
                 P = item.hull_planes
-                Rp = R[pm] @ rot_y(angles[pa])[:, :3, :3]                               # (k,3,3)
-                nk = np.matmul(P[None, :, :3], Rp)                                      # (k,F,3) grasp frame
-                dk = P[None, :, 3] - o[pm] @ P[:, :3].T                                 # (k,F)
-                found_in = np.zeros(len(pm), bool)
-                found_out = np.zeros(len(pm), bool)
+                Rk = R[pm] @ rot_y(angles[pa])[:, :3, :3]                               # ref <- grasp
+                ng = np.matmul(P[None, :, :3], Rk)                                      # (k,F,3) normals, grasp frame
+                no = o[pm] @ P[:, :3].T                                                 # (k,F)
+                vg = np.stack(verts_at(pm, pa), -1)                                     # (k,H,3) grasp frame
+                vmin, vmax = vg.min(1), vg.max(1)                                       # (k,3)
+                e = np.einsum("kji,ej->kei", Rk, item.hull_edges)                       # (k,E,3) grasp frame
+                ex, ey, ez = e[..., 0], e[..., 1], e[..., 2]
+                zero = np.zeros_like(ex)
+                ax = np.concatenate([np.stack([zero, -ez, ey], -1), np.stack([ez, zero, -ex], -1),
+                                     np.stack([-ey, ex, zero], -1)], 1)                 # (k,3E,3)
+                norm = np.linalg.norm(ax, axis=-1)
+                usable = norm > 1e-6               # parallel edges: the face normals cover them
+                ax = ax / np.maximum(norm, 1e-300)[..., None]
+                proj = np.matmul(ax, np.swapaxes(vg, 1, 2))                             # (k,3E,H)
+                pmin, pmax = proj.min(2), proj.max(2)
                 for ilo, ihi in boxes[j]["inner"]:
                     il, ih = ilo[rows][pm], ihi[rows][pm]
                     Xi = np.minimum(-il[:, 0], ih[:, 0])
-                    # the centre and the six face centres of the inner box
-                    u = _BOX_PROBES                                                     # (7,3) in [-1,1]
                     ctr = np.stack([0 * Xi, 0.5 * (il[:, 1] + ih[:, 1]), 0.5 * (il[:, 2] + ih[:, 2])], -1)
                     half = np.stack([Xi, 0.5 * (ih[:, 1] - il[:, 1]), 0.5 * (ih[:, 2] - il[:, 2])], -1)
-                    q = ctr[:, None] + half[:, None] * u[None]
-                    worst = (np.matmul(q, np.swapaxes(nk, 1, 2)) - dk[:, None]).max(-1)  # (k,Q)
-                    found_in |= (worst < -EPS_M).any(1)
-                    found_out |= (worst > EPS_M).any(1)
-                good = found_in & found_out
-                hit[rows[pm[good]], pa[good]] = True
+                    gap = np.maximum(vmin - (ctr + half), (ctr - half) - vmax).max(1)   # box axes
+                    c_ = no + np.einsum("kfi,ki->kf", ng, ctr)                          # planes, ref frame
+                    r_ = np.einsum("kfi,ki->kf", np.abs(ng), half)
+                    gap = np.maximum(gap, np.maximum(item.hull_plane_min[None] - (c_ + r_), (c_ - r_) - P[None, :, 3]).max(1))
+                    ce = np.einsum("kai,ki->ka", ax, ctr)
+                    re = np.einsum("kai,ki->ka", np.abs(ax), half)
+                    ge = np.where(usable, np.maximum(pmin - (ce + re), (ce - re) - pmax), -np.inf)
+                    gap = np.maximum(gap, ge.max(1) if ge.shape[1] else -np.inf)
+                    reaches_out = ((c_ + r_) - P[None, :, 3] > EPS_M).any(1)
+                    good = (Xi > 0) & (gap < -EPS_M) & reaches_out
+                    hit[rows[pm[good]], pa[good]] = True
             coll[:, j] |= open_[:, j] & hit
             open_[:, j] &= ~free & ~hit
 
@@ -784,7 +839,10 @@ class HandCollisionChecker:
         return out, calls
 
 
-_BOX_PROBES = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+MAX_PROBES = 128             # surface probe points per item
+FINGER_PLANES = 8            # hull planes facing a finger tried as its separating axes
+MAX_EDGE_WORK = 12000        # edge axes x hull vertices per pose for the edge-edge axes
+MAX_AXIS_VERTS = 256         # hull vertices beyond which the box-axis test is skipped
 MAX_SEP_PLANES = 96          # hull planes tried as separating axes (all of them for containment)
 MAX_INSIDE_PLANES = 256      # above this the convex containment test is skipped (FCL decides)
 
@@ -796,18 +854,54 @@ def _hull(pts, comp):
     try:
         h = ConvexHull(pts)
     except (QhullError, ValueError):          # flat or degenerate: no planes, every point
-        return pts, comp, np.zeros((0, 4)), np.zeros((0, 4))
+        return pts, comp, np.zeros((0, 4)), np.zeros((0, 4)), np.zeros((0, 3))
     eq = np.column_stack([h.equations[:, :3], -h.equations[:, 3]])     # n.x <= d
     planes = np.unique(np.round(eq, 12), axis=0)
-    sep = planes
-    if len(planes) > MAX_SEP_PLANES:          # farthest-point spread of the normals
-        pick = [0]
-        dmin = np.full(len(planes), np.inf)
-        for _ in range(MAX_SEP_PLANES - 1):   # small fixed loop over planes, not poses
-            dmin = np.minimum(dmin, np.linalg.norm(planes[:, :3] - planes[pick[-1], :3], axis=1))
-            pick.append(int(np.argmax(dmin)))
-        sep = planes[np.sort(pick)]
-    return pts[h.vertices], comp[h.vertices], planes, sep
+    sep = planes[_spread(planes[:, :3], MAX_SEP_PLANES)]       # normals spread over directions
+    # directions of the hull's true edges (between facets of different planes), deduplicated
+    key = np.round(eq, 9)
+    tri, nb = h.simplices, h.neighbors
+    ends = []
+    for k in range(3):                       # edge opposite vertex k of each triangle
+        other = nb[:, k]
+        real = np.any(key != key[other], axis=1)
+        a, b = tri[:, (k + 1) % 3][real], tri[:, (k + 2) % 3][real]
+        ends.append(np.stack([a, b], -1))
+    e = np.concatenate(ends)
+    d = pts[e[:, 1]] - pts[e[:, 0]]
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+    d *= np.where((d[:, 0] < -1e-9) | ((np.abs(d[:, 0]) <= 1e-9) & (d[:, 1] < -1e-9))
+                  | ((np.abs(d[:, 0]) <= 1e-9) & (np.abs(d[:, 1]) <= 1e-9) & (d[:, 2] < 0)), -1.0, 1.0)[:, None]
+    edges = np.unique(np.round(d, 9), axis=0) if len(d) else np.zeros((0, 3))
+    return pts[h.vertices], comp[h.vertices], planes, sep, edges
+
+
+def _probes(pts, comp):
+    """Surface points spread over the item (hull vertices first): any one strictly inside an
+    inner box certifies a collision, so a few hundred catch most deep contacts cheaply."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        hv = ConvexHull(pts).vertices
+    except (QhullError, ValueError):
+        hv = np.zeros(0, np.int64)
+    hv = hv[_spread(pts[hv], MAX_PROBES // 2)]
+    rest = np.setdiff1d(np.arange(len(pts)), hv)
+    idx = np.concatenate([hv, rest[_spread(pts[rest], MAX_PROBES - len(hv))]]) if len(rest) else hv
+    return pts[idx], comp[idx]
+
+
+def _spread(points, k: int) -> np.ndarray:
+    """Indices of at most k of the points, farthest-point spread (deterministic, sorted)."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) <= k:
+        return np.arange(len(points))
+    pick = [0]
+    dmin = np.full(len(points), np.inf)
+    for _ in range(k - 1):                   # a fixed small loop over picks, not over poses
+        dmin = np.minimum(dmin, np.linalg.norm(points - points[pick[-1]], axis=1))
+        pick.append(int(np.argmax(dmin)))
+    return np.sort(np.array(pick))
 
 
 def _mesh_is_hull(vertices, faces, planes, tol=1e-8) -> bool:

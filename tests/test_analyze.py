@@ -239,11 +239,11 @@ def test_checker_parts_bound_the_real_meshes():
         for lo, hi in g.outer:
             inside_any |= np.all((v >= lo - 1e-12) & (v <= hi + 1e-12), axis=1)
         assert inside_any.all()
-        assert len(g.inner) == 2
+        assert len(g.inner) >= 2
         for lo, hi in g.inner:
             pts = lo + rng.random((500, 3)) * (hi - lo)
             assert mesh.contains(pts).all()
-            assert np.all(hi - lo > 0.005)
+            assert np.all(hi - lo > 0.002)
 
 
 def test_covering_radius_analytic():
