@@ -292,6 +292,7 @@ class _Item:
     hull_planes: np.ndarray = None     # (F,4) n, d: n.x <= d on the hull (every face plane)
     sep_planes: np.ndarray = None      # (F',4) at most MAX_SEP_PLANES of them, spread in direction
     hull_edges: np.ndarray = None      # (E,3) unit directions of the hull's edges
+    axis_points: np.ndarray = None     # (V,3) points whose hull holds the item's (box-axis test)
     hull_plane_min: np.ndarray = None  # (F,) min over the hull of n.x per plane
     probe_points: np.ndarray = None    # (Q,3) surface points tried inside the parts' inner boxes
     probe_comp: np.ndarray = None      # (Q,)
@@ -704,15 +705,17 @@ class HandCollisionChecker:
                         a_, b_ = loc[pm, :, 2], loc[pm, :, 0]
                         return ck * b_ - sk * a_, loc[pm, :, 1], ck * a_ + sk * b_
 
-                # the palm faces objects along its axes: all angles at once, vertex-major
-                # (H,m,A) so the reductions run across whole slices
-                if have_v and (j == 0 or len(item.hull_points) <= 32):
-                    av, bv = loc[..., 2].T[:, :, None], loc[..., 0].T[:, :, None]
+                # the palm faces objects along its axes: all angles at once, with points whose
+                # hull holds the item's, vertex-major (V,m,A) so the reductions run across slices
+                V = len(item.axis_points)
+                if V <= 2 * MAX_AXIS_VERTS and (j == 0 or V <= 32):
+                    la = np.matmul(item.axis_points[None] - o[:, None], R)            # (m,V,3)
+                    av, bv = la[..., 2].T[:, :, None], la[..., 0].T[:, :, None]
                     zt = av * cs[:, 0] + bv * cs[:, 1]
                     xt = bv * cs[:, 0] - av * cs[:, 1]
                     sep = ((zt.min(0) > h[:, 2, None]) | (zt.max(0) < l[:, 2, None])
                            | (xt.min(0) > X[:, None]) | (xt.max(0) < -X[:, None])
-                           | ((yy.min(1) > h[:, 1]) | (yy.max(1) < l[:, 1]))[:, None])
+                           | ((la[..., 1].min(1) > h[:, 1]) | (la[..., 1].max(1) < l[:, 1]))[:, None])
                     del zt, xt
                 # (b) hull face planes where still open: min over the box of n.x - d > 0. For a
                 # finger the candidates are the planes facing it along the grasp axis (the contact
@@ -854,7 +857,7 @@ def _hull(pts, comp):
     try:
         h = ConvexHull(pts)
     except (QhullError, ValueError):          # flat or degenerate: no planes, every point
-        return pts, comp, np.zeros((0, 4)), np.zeros((0, 4)), np.zeros((0, 3))
+        return pts, comp, np.zeros((0, 4)), np.zeros((0, 4)), np.zeros((0, 3)), pts
     eq = np.column_stack([h.equations[:, :3], -h.equations[:, 3]])     # n.x <= d
     planes = np.unique(np.round(eq, 12), axis=0)
     sep = planes[_spread(planes[:, :3], MAX_SEP_PLANES)]       # normals spread over directions
@@ -873,7 +876,26 @@ def _hull(pts, comp):
     d *= np.where((d[:, 0] < -1e-9) | ((np.abs(d[:, 0]) <= 1e-9) & (d[:, 1] < -1e-9))
                   | ((np.abs(d[:, 0]) <= 1e-9) & (np.abs(d[:, 1]) <= 1e-9) & (d[:, 2] < 0)), -1.0, 1.0)[:, None]
     edges = np.unique(np.round(d, 9), axis=0) if len(d) else np.zeros((0, 3))
-    return pts[h.vertices], comp[h.vertices], planes, sep, edges
+    return pts[h.vertices], comp[h.vertices], planes, sep, edges, _axis_points(pts[h.vertices], sep)
+
+
+def _axis_points(hull_vertices, sep_planes):
+    """Points whose convex hull holds the item's hull, at most ~MAX_AXIS_VERTS of them: the
+    hull's own vertices, or for dense hulls the corners of the polytope of the spread support
+    planes (it holds the hull: every plane supports it)."""
+    from scipy.spatial import HalfspaceIntersection, QhullError
+
+    if len(hull_vertices) <= MAX_AXIS_VERTS:
+        return hull_vertices
+    try:
+        hs = np.column_stack([sep_planes[:, :3], -sep_planes[:, 3]])        # n.x - d <= 0
+        corners = HalfspaceIntersection(hs, hull_vertices.mean(0)).intersections
+    except (QhullError, ValueError):
+        return hull_vertices
+    corners = corners[np.all(np.isfinite(corners), axis=1)]
+    # a corner set that is not bounded by the planes would not hold the hull: keep the vertices
+    ok = len(corners) >= 4 and np.all(corners @ sep_planes[:, :3].T <= sep_planes[None, :, 3] + 1e-9)
+    return corners if ok and len(corners) <= 2 * MAX_AXIS_VERTS else hull_vertices
 
 
 def _probes(pts, comp):
