@@ -24,37 +24,18 @@ Prints one JSON line.
 """
 from __future__ import annotations
 
-import os
-
-for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "TBB_NUM_THREADS"):
-    os.environ.setdefault(_v, "1")     # one core: "per core" figures
+import _common  # noqa: F401  (first: one-thread pools, repo on the path)
+from _common import build_objects
 
 import argparse
+import os
 import json
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-
-def build_objects(tmp: str, count: int):
-    from datagen.config import Config, ObjectsConfig
-    from datagen.paths import meshes_dir
-    from datagen.stages import meshes as stage
-    from meshes.catalog import load_catalog
-
-    cfg = Config()
-    cfg.out, cfg.progress = tmp, False
-    cfg.executor.name = "serial"
-    cfg.objects = ObjectsConfig(name="bench", kind="primitive", count=count)
-    summary = stage.run(cfg)
-    assert summary.ok == count, summary.lines()
-    return load_catalog(meshes_dir(cfg))
 
 
 def known_grasps(tmp: str):

@@ -10,7 +10,7 @@ import hashlib
 import json
 import math
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
-from typing import Any, ClassVar, List, Optional
+from typing import ClassVar, List, Optional
 
 STAGES = ["pipeline", "meshes", "analyze", "label", "scenes", "preview", "train", "eval", "verify", "export"]
 GROUPS = ["stage", "objects", "gripper", "volume", "camera", "executor"]

@@ -1,0 +1,32 @@
+"""Shared set-up of the benchmarks: one-core runs and a small primitive object set.
+
+Import it first (before numpy): it pins the BLAS/OpenMP thread pools to one thread so the
+figures are per core, and puts the repository on the import path."""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "TBB_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")     # one core: "per core" figures
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def build_objects(tmp: str, count: int):
+    """The first ``count`` objects of the primitive set, built by stage=meshes into ``tmp``."""
+    from datagen.config import Config, ObjectsConfig
+    from datagen.paths import meshes_dir
+    from datagen.stages import meshes as stage
+    from meshes.catalog import load_catalog
+
+    cfg = Config()
+    cfg.out, cfg.progress = tmp, False
+    cfg.executor.name = "serial"
+    cfg.objects = ObjectsConfig(name="bench", kind="primitive", count=count)
+    summary = stage.run(cfg)
+    assert summary.ok == count, summary.lines()
+    return load_catalog(meshes_dir(cfg))
