@@ -262,6 +262,8 @@ class LabelConfig:
     # a full set is a cluster job: the stage prints the trials and core-hours it implies).
     pairs_per_object: int = 48           # analytic passes drawn per object (farthest-point spread)
     angles_per_pair: int = 4             # collision-free approach angles tried per pair
+    near_miss_fraction: float = 0.25     # share of the pairs drawn just below the antipodal threshold
+    near_miss_min_antipodal: float = 0.6 # lowest antipodal score of a near miss
     trials: int = 4                      # K trials per (pair, angle): 1 nominal + K-1 perturbed
     quality_threshold: float = 0.5       # label = success fraction >= threshold
     # Simulator (labeling/physics.py; checked against a 1 ms reference by tests and benchmark)
@@ -301,6 +303,10 @@ class LabelConfig:
             out.append(("label.solver", f"must be Newton, CG or PGS, got {self.solver!r}"))
         if not (0 <= self.quality_threshold <= 1):
             out.append(("label.quality_threshold", f"must be in [0, 1], got {self.quality_threshold}"))
+        if not (0 <= self.near_miss_fraction <= 1):
+            out.append(("label.near_miss_fraction", f"must be in [0, 1], got {self.near_miss_fraction}"))
+        if not (0 <= self.near_miss_min_antipodal <= 1):
+            out.append(("label.near_miss_min_antipodal", f"must be in [0, 1], got {self.near_miss_min_antipodal}"))
         for k in ("timestep_s", "close_s", "lift_s", "approach_s", "impratio"):
             _pos(getattr(self, k), f"label.{k}", out)
         if self.timestep_s > 0.005:

@@ -241,15 +241,28 @@ def plan_trials(analysis: dict, label, gripper: Gripper, clearance_m: float, rng
     """Choose pairs, angles and perturbations for one object from its analysis arrays.
 
     analysis: p1, p2 (N,3), width_m (N,), analytic_ok (N,), approach_angles (A,),
-    collision_free (N,A). Pairs: ``label.pairs_per_object`` analytic passes with at least one
-    collision-free angle, farthest-point sampled on the contact midpoints; angles:
+    collision_free (N,A), antipodal (N,) (optional). Pairs: ``label.pairs_per_object`` pairs with
+    at least one collision-free angle, farthest-point sampled on the contact midpoints: analytic
+    passes, and a ``label.near_miss_fraction`` share of near misses (antipodal score in
+    [``label.near_miss_min_antipodal``, threshold)) when the object has them; angles:
     ``label.angles_per_pair`` of each pair's collision-free angles (:func:`spread_angles`);
     ``label.trials`` trials each (:func:`perturbations`). Every draw comes from ``rng``."""
     free = np.asarray(analysis["collision_free"], dtype=bool)
     ok = np.asarray(analysis["analytic_ok"], dtype=bool) & free.any(axis=1)
     eligible = np.flatnonzero(ok)
     mid = 0.5 * (np.asarray(analysis["p1"], np.float64) + np.asarray(analysis["p2"], np.float64))
-    pairs = eligible[farthest_points(mid[eligible], label.pairs_per_object, rng)]
+    # Near misses: a share of the budget goes to pairs just below the analytic threshold, where
+    # the antipodal score alone cannot tell; physics decides them (positives the analytic rule
+    # would miss, and the physically failed negatives the dataset needs).
+    n_near = int(round(label.pairs_per_object * label.near_miss_fraction))
+    near = np.zeros(0, dtype=np.int64)
+    if n_near and "antipodal" in analysis:
+        s = np.asarray(analysis["antipodal"], np.float64)
+        near = np.flatnonzero(~np.asarray(analysis["analytic_ok"], bool) & free.any(axis=1)
+                              & (s >= label.near_miss_min_antipodal))
+        near = near[farthest_points(mid[near], n_near, rng)]
+    pairs = eligible[farthest_points(mid[eligible], label.pairs_per_object - len(near), rng)]
+    pairs = np.concatenate([pairs, near])
     ang_idx, mask = spread_angles(free[pairs], label.angles_per_pair, rng)
     pair = np.repeat(pairs, mask.sum(axis=1))
     angle = ang_idx[mask]

@@ -306,3 +306,23 @@ def test_stage_skips_an_object_mujoco_cannot_build(tmp_path, capsys):
     assert _run_stage(tmp_path) == 0
     out = capsys.readouterr().out
     assert "skipped box5" in out and "MuJoCo cannot build" in out
+
+
+def test_plan_spends_the_near_miss_share_below_the_threshold():
+    """A quarter of the pairs budget goes to near misses (antipodal in [min, threshold)), the
+    rest to analytic passes; all of them have a collision-free angle."""
+    rng = np.random.default_rng(0)
+    N, A = 200, 8
+    p1 = rng.uniform(-0.02, 0.02, (N, 3))
+    p2 = p1 + np.array([0.0, 0.04, 0.0])
+    s = np.concatenate([np.full(100, 0.97), np.full(60, 0.75), np.full(40, 0.3)])
+    analysis = {"p1": p1, "p2": p2, "width_m": np.full(N, 0.04), "antipodal": s, "analytic_ok": s >= 0.93,
+                "approach_angles": geo.approach_angles(A), "collision_free": np.ones((N, A), bool)}
+    lab = LabelConfig(pairs_per_object=40, angles_per_pair=2, trials=1)
+    plan = ph.plan_trials(analysis, lab, Gripper(), 0.005, rng)
+    pairs = np.unique(plan.pair)
+    assert len(pairs) == 40
+    assert np.sum(s[pairs] >= 0.93) == 30
+    assert np.all((s[pairs] >= 0.93) | ((s[pairs] >= 0.6) & (s[pairs] < 0.93)))
+    lab0 = LabelConfig(pairs_per_object=40, angles_per_pair=2, trials=1, near_miss_fraction=0.0)
+    assert np.all(s[np.unique(ph.plan_trials(analysis, lab0, Gripper(), 0.005, rng).pair)] >= 0.93)

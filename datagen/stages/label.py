@@ -55,6 +55,8 @@ def read_analysis(path: Path) -> tuple[dict, dict]:
         if missing:
             raise SkipUnit(f"{path}: missing dataset(s) {missing}")
         arrays = {k: f[k][()] for k in ANALYSIS_REQUIRED}
+        if "antipodal" in f:
+            arrays["antipodal"] = f["antipodal"][()]
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
     N, A = len(arrays["p1"]), len(arrays["approach_angles"])
     expect = {"p1": (N, 3), "p2": (N, 3), "width_m": (N,), "analytic_ok": (N,), "approach_angles": (A,),
