@@ -214,6 +214,8 @@ def test_same_seed_same_round_bytes(object_set, tmp_path):
 
 
 def test_eval_without_an_object_set_says_what_to_run(tmp_path, capsys):
-    assert main(["stage=eval", f"out={tmp_path}", "progress=false"]) == 1
+    # A folder set must be imported first; generated sets (primitive, procedural) are built.
+    assert main(["stage=eval", f"out={tmp_path}", "objects=folder", f"objects.path={tmp_path}",
+                 "progress=false"]) == 1
     err = capsys.readouterr().err
     assert "stage=meshes" in err and len(err.strip().splitlines()) == 1

@@ -148,7 +148,19 @@ def run(cfg) -> Summary:
 
     mdir = meshes_dir(cfg)
     if not (mdir / "catalog.json").is_file():
-        raise FileNotFoundError(f"no object set at {mdir}: run stage=meshes objects={cfg.objects.name} first")
+        if cfg.objects.kind == "folder":
+            raise FileNotFoundError(f"no object set at {mdir}: run stage=meshes objects={cfg.objects.name} first")
+        # A generated set costs seconds: build it rather than send the user away.
+        import copy
+
+        from datagen.stages import meshes as meshes_stage
+
+        print(f"[eval] building the object set {cfg.objects.name!r} first (stage=meshes)")
+        mcfg = copy.deepcopy(cfg)
+        mcfg.stage.name = "meshes"
+        built = meshes_stage.run(mcfg)
+        if not built.success:
+            raise ValueError(f"could not build the object set {cfg.objects.name!r}: {built.failures[:3]}")
     if not load_catalog(mdir):
         raise ValueError(f"object set {mdir} is empty")
     methods, ckpt, notes = resolve_methods(cfg)
