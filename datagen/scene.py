@@ -335,12 +335,17 @@ def observed_mask(tsdf, weight, origin, voxel_size_m, p1, p2, tsdf_max: float) -
     return (np.abs(t1) <= tsdf_max) & (np.abs(t2) <= tsdf_max) & (w1 > 0) & (w2 > 0)
 
 
-def assign_kinds(label: np.ndarray, tried: np.ndarray, approach_free: np.ndarray) -> np.ndarray:
+def assign_kinds(label: np.ndarray, tried: np.ndarray, approach_free: np.ndarray,
+                 good_angle: np.ndarray | None = None) -> np.ndarray:
     """Kinds of transferred labelled pairs: (M,) bool label/tried, (M,A) bool -> (M,) uint8.
 
-    0: label and at least one approach free in the scene; 2: label but every approach collides;
+    0: label and at least one approach free in the scene (with ``good_angle`` (M,A): at least one
+    angle both physically good in isolation and free in the scene); 2: label but no such approach;
     1: tried and failed. Untried pairs get 255 (the caller leaves them out)."""
-    any_free = np.asarray(approach_free, dtype=bool).any(axis=1)
+    free = np.asarray(approach_free, dtype=bool)
+    if good_angle is not None:
+        free = free & np.asarray(good_angle, dtype=bool)
+    any_free = free.any(axis=1)
     label = np.asarray(label, dtype=bool)
     tried = np.asarray(tried, dtype=bool)
     kind = np.full(len(label), 255, dtype=np.uint8)

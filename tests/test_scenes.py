@@ -370,6 +370,24 @@ def test_scene_collisions_match_one_checker_over_the_whole_scene(fixture_set):
     ref.set_environment(meshes, transforms)
     p1, p2 = pairs["p1"].astype(np.float64), pairs["p2"].astype(np.float64)
     width = np.minimum(np.linalg.norm(p2 - p1, axis=1) + 2 * cfg.gripper.clearance_m, gripper.max_opening_m)
-    want = ~ref.grasp_collisions(geo.grasp_frames(p1, p2, np.zeros(1))[:, 0], pairs["angles"], width)
+    T0 = pairs["T0"]
+    # T0 is a grasp frame of the pair: origin at the midpoint, y along the grasp axis.
+    np.testing.assert_allclose(T0[:, :3, 3], 0.5 * (p1 + p2), atol=1e-6)
+    axis = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.abs(np.sum(T0[:, :3, 1] * axis, axis=1)), 1.0, atol=1e-5)
+    want = ~ref.grasp_collisions(T0, pairs["angles"], width)
     assert np.array_equal(pairs["approach_free"], want)
     assert 0.05 < want.mean() < 0.95
+
+
+def test_kinds_need_one_angle_both_physically_good_and_free_in_the_scene():
+    from datagen.scene import KIND_COLLIDES, KIND_FAILED, KIND_POSITIVE, assign_kinds
+
+    label = np.array([True, True, False, False])
+    tried = np.array([True, True, True, False])
+    free = np.array([[False, True], [True, True], [True, True], [True, True]])
+    good = np.array([[True, False], [False, True], [False, False], [False, False]])
+    kind = assign_kinds(label, tried, free, good)
+    # pair 0 held only at angle 0, which collides in the scene; pair 1 held at a free angle
+    assert kind.tolist() == [KIND_COLLIDES, KIND_POSITIVE, KIND_FAILED, 255]
+    assert assign_kinds(label, tried, free).tolist()[:2] == [KIND_POSITIVE, KIND_POSITIVE]

@@ -54,7 +54,8 @@ def load_labels(path: Path) -> dict:
     """The datasets of a label file this stage uses (schema checked)."""
     from datagen.schema import open_checked
 
-    keys = ("p1", "p2", "n1", "n2", "width_m", "approach_angles", "quality", "label", "tried")
+    keys = ("p1", "p2", "n1", "n2", "width_m", "approach_angles", "quality", "label", "tried",
+            "physics/trials", "physics/success")
     with open_checked(path, "labels") as f:
         missing = [k for k in keys if k not in f]
         if missing:
@@ -66,6 +67,9 @@ def load_labels(path: Path) -> dict:
             raise SkipUnit(f"{path}: {k} has {len(out[k])} rows, p1 has {n}")
     out["label"] = out["label"].astype(bool) & out["tried"].astype(bool)
     out["tried"] = out["tried"].astype(bool)
+    if out["physics/trials"].shape != (n, len(out["approach_angles"])):
+        raise SkipUnit(f"{path}: physics/trials has shape {out['physics/trials'].shape}, "
+                       f"expected ({n}, {len(out['approach_angles'])})")
     return out
 
 
@@ -98,13 +102,17 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     """Labelled pairs of the kept objects in the world frame, with kinds and approach_free.
 
     Returns arrays p1, p2, n1, n2 (M,3) float64, object (M,) int (index among the kept
-    objects), kind (M,) uint8, quality (M,) float32, approach_free (M,A) bool, angles (A,)."""
+    objects), kind (M,) uint8, quality (M,) float32, approach_free (M,A) bool, angles (A,), and
+    T0 (M,4,4) the world grasp frame at angle 0 (the object-frame reference of the label files,
+    carried by the pose; approach angle a is T0 turned by angles[a] about its y axis)."""
     from datagen.scene import (KIND_REPAIRED, assign_kinds, below_floor, bounding_radius, hand_reach_m,
                                repair_contacts, transfer_pairs)
 
     kept = np.flatnonzero(drop.kept)
     angles = None
-    parts = {k: [] for k in ("p1", "p2", "n1", "n2", "object", "label", "tried", "quality", "repaired")}
+    parts = {k: [] for k in ("p1", "p2", "n1", "n2", "object", "label", "tried", "quality", "repaired",
+                             "T0", "good")}
+    threshold = cfg.label.quality_threshold
     for new_k, k in enumerate(kept):  # loop over objects; each object's pairs are vectorised
         rec = records[k]
         lab = labels[rec.id]
@@ -117,6 +125,11 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
         T = drop.T_world_object[k]
         rows = np.flatnonzero(lab["tried"])
         p1, p2, n1, n2 = transfer_pairs(T, lab["p1"][rows], lab["p2"][rows], lab["n1"][rows], lab["n2"][rows])
+        # Grasp frames at angle 0 built in the object frame and carried by the pose, so angle
+        # index a means the same hand pose here as in the label file's physics/* columns.
+        parts["T0"].append(T @ geo.grasp_frames(lab["p1"][rows], lab["p2"][rows], np.zeros(1))[:, 0])
+        trials, success = lab["physics/trials"][rows], lab["physics/success"][rows]
+        parts["good"].append((trials > 0) & (success >= threshold * np.maximum(trials, 1)))
         parts["p1"].append(p1), parts["p2"].append(p2), parts["n1"].append(n1), parts["n2"].append(n2)
         parts["object"].append(np.full(len(rows), new_k))
         parts["label"].append(lab["label"][rows]), parts["tried"].append(np.ones(len(rows), bool))
@@ -140,14 +153,16 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
             parts["label"].append(np.zeros(len(sel), bool)), parts["tried"].append(np.zeros(len(sel), bool))
             parts["quality"].append(np.zeros(len(sel), np.float32))
             parts["repaired"].append(np.ones(len(sel), bool))
+            parts["T0"].append(T @ geo.grasp_frames(lab["p1"][src][sel], q, np.zeros(1))[:, 0])
+            parts["good"].append(np.zeros((len(sel), len(a)), bool))
     if angles is None:
         angles = np.zeros(0)
-    cat = {k: (np.concatenate(v) if v else np.zeros((0, 3) if k in ("p1", "p2", "n1", "n2") else 0))
-           for k, v in parts.items()}
+    empty = {"p1": (0, 3), "p2": (0, 3), "n1": (0, 3), "n2": (0, 3), "T0": (0, 4, 4), "good": (0, len(angles))}
+    cat = {k: (np.concatenate(v) if v else np.zeros(empty.get(k, 0))) for k, v in parts.items()}
     M = len(cat["p1"])
     approach_free = np.zeros((M, len(angles)), dtype=bool)
     if M and len(angles):
-        T0 = geo.grasp_frames(cat["p1"], cat["p2"], np.zeros(1))[:, 0]
+        T0 = cat["T0"]
         # the hand approaches open by the clearance on each side, as in the per-object analysis
         width = np.minimum(np.linalg.norm(cat["p2"] - cat["p1"], axis=1) + 2 * cfg.gripper.clearance_m,
                            gripper.max_opening_m)
@@ -172,12 +187,13 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
                 checker = object_checker(gripper, rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)
                 T_og = geo.invert(T_wo) @ T0[todo]
                 approach_free[todo] &= ~checker.grasp_collisions(T_og, angles, width[todo])
-    kind = assign_kinds(cat["label"], cat["tried"], approach_free)
+    kind = assign_kinds(cat["label"], cat["tried"], approach_free, cat["good"])
     kind[cat["repaired"]] = KIND_REPAIRED
     keep = kind != 255
     return {"p1": cat["p1"][keep], "p2": cat["p2"][keep], "n1": cat["n1"][keep], "n2": cat["n2"][keep],
             "object": cat["object"][keep].astype(np.int16), "kind": kind[keep],
             "quality": cat["quality"][keep].astype(np.float32), "approach_free": approach_free[keep],
+            "T0": cat["T0"][keep],
             "angles": angles.astype(np.float32)}
 
 
