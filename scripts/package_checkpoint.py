@@ -1,0 +1,83 @@
+"""Copy a trained CPN checkpoint into checkpoints/ with the manifest of the data it was trained on.
+
+    .venv/bin/python scripts/package_checkpoint.py OUT/train/cpn OUT/scenes/primitive [--name cpn-default]
+
+Writes checkpoints/<name>.pt (the weights-only best checkpoint) and checkpoints/<name>.json:
+the training config, the final and best validation metrics, and the dataset's index.json
+(shards with sha256 checksums, label counts) plus the config of the stages that made it.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def scrub(obj, prefix: str):
+    """The same structure with the local output root replaced by ``<out>`` in every string
+    (a shipped file must not carry the paths of the machine that made it)."""
+    if isinstance(obj, str):
+        return obj.replace(prefix, "<out>")
+    if isinstance(obj, dict):
+        return {k: scrub(v, prefix) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(scrub(v, prefix) for v in obj)
+    return obj
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("train_dir", type=Path)
+    ap.add_argument("data_dir", type=Path)
+    ap.add_argument("--name", default="cpn-default")
+    a = ap.parse_args()
+    best = a.train_dir / "checkpoints" / "best.pt"
+    metrics = [json.loads(line) for line in (a.train_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    if not best.is_file() or not metrics:
+        raise SystemExit(f"{a.train_dir}: no best.pt or metrics.jsonl")
+    out = ROOT / "checkpoints"
+    out.mkdir(exist_ok=True)
+    dst = out / f"{a.name}.pt"
+    data_root = a.data_dir.resolve().parent.parent
+    prefix = str(data_root)
+    import torch
+
+    ckpt = torch.load(best, map_location="cpu", weights_only=True)
+    ckpt = {k: (v if k == "model_state" else scrub(v, prefix)) for k, v in ckpt.items()}
+    tmp = dst.with_suffix(".pt.tmp")
+    torch.save(ckpt, tmp)
+    tmp.replace(dst)
+    scored = [m for m in metrics if m.get("val_ap") is not None]
+    best_epoch = max(scored, key=lambda m: m["val_ap"]) if scored else metrics[-1]
+    stage_configs = {}
+    for stage in ("meshes", "analysis", "labels", "scenes"):
+        cfg = data_root / stage / a.data_dir.name / "config.json"
+        if cfg.is_file():
+            stage_configs[stage] = json.loads(cfg.read_text())["config_hash"]
+    card = {
+        "checkpoint": dst.name,
+        "sha256": hashlib.sha256(dst.read_bytes()).hexdigest(),
+        "trained_on": {
+            "index": json.loads((a.data_dir / "index.json").read_text()),
+            "stage_config_hashes": stage_configs,
+            "scenes_config": json.loads((data_root / "scenes" / a.data_dir.name / "config.json").read_text())["config"],
+        },
+        "train_config": json.loads((a.train_dir / "config.json").read_text()),
+        "data_split": json.loads((a.train_dir / "data.json").read_text()) if (a.train_dir / "data.json").is_file() else None,
+        "best_epoch": best_epoch,
+        "final_epoch": metrics[-1],
+    }
+    card = scrub(card, prefix)
+    tmp = out / f"{a.name}.json.tmp"
+    tmp.write_text(json.dumps(card, indent=2))
+    tmp.replace(out / f"{a.name}.json")
+    print(json.dumps({"checkpoint": str(dst.relative_to(ROOT)), "bytes": dst.stat().st_size,
+                      "best_epoch": best_epoch.get("epoch"), "val_ap": best_epoch.get("val_ap"),
+                      "val_accuracy": best_epoch.get("val_accuracy")}))
+
+
+if __name__ == "__main__":
+    main()
