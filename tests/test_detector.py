@@ -7,7 +7,7 @@ import pytest
 
 from datagen import geometry as geo
 from datagen.gripper import Gripper
-from training.detector import (AntipodalScorer, DetectorParams, GripperPoints, NormalDetector, PairDetector,
+from training.detector import (TSDFGrid, AntipodalScorer, DetectorParams, GripperPoints, NormalDetector, PairDetector,
                                TSDFGrid, feasible_poses, march_pairs, surface_contacts, top_down_angles,
                                volume_from_sdf)
 
@@ -228,3 +228,24 @@ def test_cpn_scorer_from_a_checkpoint_drives_the_detector(gripper, tmp_path):
     # Order invariance of the network carries through: swapping the contacts keeps the score.
     f = scorer.bind(vol)
     np.testing.assert_allclose(f(g.p1, g.p2, None, None), f(g.p2, g.p1, None, None), atol=1e-6)
+
+
+def test_no_surface_where_observed_inside_meets_unobserved_space():
+    """A box seen from above: its inside is observed only near its top face (as in a fused view,
+    where voxels far behind the surface are never updated). The edge between those observed
+    inside voxels and the unobserved ones below (tsdf 1) is no surface."""
+    top = 0.075
+    vol = scene(floor_sdf, box_sdf([0.0, 0.0, top / 2], [0.04, 0.04, top / 2]))
+    w = np.ones(SHAPE, np.float32)
+    z = ORIGIN[2] + (np.arange(SHAPE[2]) + 0.5) * VS
+    inside_xy = np.zeros(SHAPE[:2], bool)
+    inside_xy[27:37, 27:37] = True
+    deep = z < top - 3 * VS                      # more than a truncation below the top face
+    w[inside_xy[:, :, None] & deep[None, None, :]] = 0
+    t = vol.tsdf.copy()
+    t[w == 0] = 1.0                              # never-updated voxels keep their initial value
+    seen = TSDFGrid(t, vol.origin, vol.voxel_size_m, vol.truncation_m, weight=w, floor_z=0.0)
+    p, _ = surface_contacts(seen)
+    above_box = (np.abs(p[:, 0]) < 0.03) & (np.abs(p[:, 1]) < 0.03)
+    assert above_box.any()
+    assert np.abs(p[above_box, 2] - top).max() < VS, "a contact below the top face: spurious surface"

@@ -380,7 +380,11 @@ def surface_contacts(volume: TSDFGrid, max_contacts: int | None = None) -> tuple
     t = volume.tsdf
     if not (t.min() < 0.0 < t.max()):
         return np.zeros((0, 3)), np.zeros((0, 3))
-    mask = volume.known
+    from datagen.tsdf import observed_cubes
+
+    # Only cubes whose whole neighbourhood was observed: skimage tests one corner per cube, and
+    # the edge of the observed region would otherwise appear as a surface behind the real one.
+    mask = None if volume.known is None else observed_cubes(volume.known)
     try:
         verts, _, _, _ = marching_cubes(t, level=0.0, mask=mask, allow_degenerate=False)
     except (ValueError, RuntimeError):   # no crossing inside the mask
