@@ -7,7 +7,7 @@ import pytest
 
 from datagen import geometry as geo
 from datagen.gripper import Gripper
-from training.detector import (TSDFGrid, AntipodalScorer, DetectorParams, GripperPoints, NormalDetector, PairDetector,
+from training.detector import (AntipodalScorer, DetectorParams, GripperPoints, NormalDetector, PairDetector,
                                TSDFGrid, feasible_poses, march_pairs, surface_contacts, top_down_angles,
                                volume_from_sdf)
 
