@@ -54,7 +54,9 @@ def unit_seed(seed: int, stage: str, unit_id: str) -> int:
 
 
 def unit_rng(seed: int, stage: str, unit_id: str) -> np.random.Generator:
-    return np.random.default_rng(seed_sequence(seed, stage, unit_id))
+    """The unit's generator: ``default_rng(unit_seed(...))``, so the seed stored in a unit's
+    outputs and manifest line recreates its random stream on its own."""
+    return np.random.default_rng(unit_seed(seed, stage, unit_id))
 
 
 @contextlib.contextmanager

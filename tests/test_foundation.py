@@ -100,6 +100,8 @@ def test_unit_seeds_depend_only_on_seed_stage_and_id():
     assert len({a, unit_seed(1, "label", "obj-1"), unit_seed(0, "scenes", "obj-1"), unit_seed(0, "label", "obj-2")}) == 4
     x = unit_rng(5, "s", "u").random(8)
     np.testing.assert_array_equal(x, unit_rng(5, "s", "u").random(8))
+    # the stored seed alone recreates the stream
+    np.testing.assert_array_equal(x, np.random.default_rng(unit_seed(5, "s", "u")).random(8))
 
 
 # ----------------------------------------------------------------------------- atomic outputs
