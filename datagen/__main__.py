@@ -134,9 +134,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("\ninterrupted: finished units are kept; run the same command again to resume", file=sys.stderr)
         return 130
-    except (FileNotFoundError, ValueError) as e:
-        # Missing inputs (an earlier stage not run) and bad data: one line, no traceback.
-        print(f"error: {e}", file=sys.stderr)
+    except (OSError, ValueError, ConnectionError) as e:
+        # Missing inputs (an earlier stage not run), unreadable or bad data, an unreachable
+        # cluster: one line, no traceback.
+        print(f"error: {type(e).__name__ + ': ' if not isinstance(e, (FileNotFoundError, ValueError)) else ''}{e}",
+              file=sys.stderr)
         return 1
     for line in summary.lines():
         print(line)

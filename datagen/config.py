@@ -50,7 +50,7 @@ class StageConfig:
 class ObjectsConfig:
     name: str = "demo"                     # set name: out/meshes/<name>
     kind: str = "primitive"                # primitive | procedural | folder
-    count: int = 8
+    count: int = 6
     path: Optional[str] = None             # folder kind: where the user's meshes are
     scale: float = 1.0                     # folder kind: factor applied to every mesh
     target_size_m: Optional[float] = None  # folder kind: rescale so the largest extent is this
@@ -131,7 +131,7 @@ class VolumeConfig:
     name: str = "default"
     size_m: List[float] = field(default_factory=lambda: [0.384, 0.384, 0.288])  # x, y, z above the tray floor
     voxel_size_m: float = 0.006
-    truncation_m: float = 0.012
+    truncation_m: float = 0.018
     keep_after: List[int] = field(default_factory=lambda: [6, 11, 15, 20])     # frames fused per kept volume
     device: str = "auto"                 # auto | cpu | cuda
     # voxel layers below the tray floor (origin z = -floor_voxels * voxel_size_m), so the floor's
@@ -210,6 +210,7 @@ class ExecutorConfig:
     max_in_flight: int = 0               # 0: 2 x workers
     retries: int = 2                     # re-runs of a unit whose worker died or that raised
     num_cpus_per_unit: float = 1.0
+    num_gpus_per_unit: float = 0.0      # ray: GPUs per unit (e.g. 0.25 for scenes fusion/rendering on GPU nodes)
     memory_per_unit_mb: int = 0          # ray: memory resource per unit (0: unset)
 
     def check(self):
@@ -223,6 +224,7 @@ class ExecutorConfig:
         if self.retries < 0:
             out.append(("executor.retries", f"must be >= 0, got {self.retries}"))
         _pos(self.num_cpus_per_unit, "executor.num_cpus_per_unit", out)
+        _pos(self.num_gpus_per_unit, "executor.num_gpus_per_unit", out, allow_zero=True)
         return out
 
 

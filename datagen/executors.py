@@ -59,14 +59,6 @@ class SerialExecutor(Executor):
                 attempt += 1
 
 
-def _worker_init() -> None:
-    import datagen  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
-
-    # One core per worker: the executor does the parallelism.
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-
-
 class ProcessExecutor(Executor):
     """Local worker processes (spawned, so MuJoCo/EGL/torch state is never forked)."""
 
@@ -78,8 +70,11 @@ class ProcessExecutor(Executor):
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
+        from datagen import _worker
+
+        # The initializer's module imports no numpy, so its thread limits precede every library.
         return ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
-                                   initializer=_worker_init)
+                                   initializer=_worker.init)
 
     def close(self):
         if self._pool is not None:
@@ -164,8 +159,10 @@ class RayExecutor(Executor):
             roots.append(os.environ["PYTHONPATH"])
         env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1",
                "PYTHONPATH": os.pathsep.join(dict.fromkeys(roots))}
-        options = {"num_cpus": self.cfg.num_cpus_per_unit, "max_retries": self.retries,
-                   "runtime_env": {"env_vars": env}}
+        # Ray itself does not retry (max_retries=0): the driver re-runs a unit whose worker died,
+        # counting it against executor.retries like any other failure.
+        options = {"num_cpus": self.cfg.num_cpus_per_unit, "num_gpus": self.cfg.num_gpus_per_unit,
+                   "max_retries": 0, "runtime_env": {"env_vars": env}}
         if self.cfg.memory_per_unit_mb:
             options["memory"] = self.cfg.memory_per_unit_mb * 1024 * 1024
         remote = ray.remote(execute_unit).options(**options)

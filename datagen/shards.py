@@ -112,7 +112,10 @@ class ShardReader:
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"no scene shard at {self.path}")
-        self.file = h5py.File(self.path, "r")
+        try:
+            self.file = h5py.File(self.path, "r")
+        except OSError as e:
+            raise OSError(f"{self.path}: not a readable HDF5 shard ({e})") from None
         try:
             check_file(self.file, KIND, self.path)
         except Exception:

@@ -217,6 +217,21 @@ def save_resolved_config(cfg, out_dir: str | Path) -> None:
     write_json_atomic(Path(out_dir) / "config.json", {"config_hash": cfg.hash(), "config": cfg.to_dict()})
 
 
+def _sweep_temporaries(units: list[Unit]) -> None:
+    """Remove temporaries of this stage's outputs left by a killed run (never a final output)."""
+    seen = set()
+    for u in units:
+        final = Path(u.output)
+        if final.parent in seen or not final.parent.is_dir():
+            continue
+        seen.add(final.parent)
+        for tmp in final.parent.glob(".*.tmp-*"):
+            if tmp.is_dir():
+                shutil.rmtree(tmp, ignore_errors=True)
+            else:
+                tmp.unlink(missing_ok=True)
+
+
 def run_stage(stage: str, cfg, units: Iterable[Unit], fn: Callable, out_dir: str | Path,
               desc: str | None = None) -> Summary:
     """Run ``fn`` over the units not yet complete, recording every result in the manifest."""
@@ -232,6 +247,7 @@ def run_stage(stage: str, cfg, units: Iterable[Unit], fn: Callable, out_dir: str
         raise ValueError(f"stage {stage}: duplicate unit ids")
     manifest = Manifest(out_dir / "manifest.jsonl")
     summary = Summary(stage=stage, out_dir=str(out_dir), total=len(units))
+    _sweep_temporaries(units)
     t0 = time.perf_counter()
     # Counts of units finished by an earlier run come from their manifest lines, so the summary
     # of a resumed stage describes the whole output, not only what this run added.

@@ -204,3 +204,25 @@ def test_main_runs_a_stage_and_reports_missing_inputs(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 1
     assert "stage=meshes" in err and "Traceback" not in err
+
+
+def test_schema_defaults_are_the_command_line_defaults():
+    """Config() in code and `python -m datagen` with no arguments mean the same run."""
+    assert compose([]).to_dict() == Config().to_dict()
+
+
+def test_a_rerun_sweeps_temporaries_of_a_killed_run(tmp_path):
+    stale = tmp_path / ".u0.json.tmp-123-abcd"
+    stale.write_text("half")
+    (tmp_path / ".u1.json.tmp-9-ffff").mkdir()
+    s = run_stage("t", _cfg("serial"), _units(tmp_path, 2), write_random, tmp_path)
+    assert s.ok == 2 and not list(tmp_path.glob(".*.tmp-*"))
+
+
+def test_unreadable_input_is_one_line_not_a_traceback(tmp_path, capsys):
+    bad = tmp_path / "scenes" / "demo"
+    bad.mkdir(parents=True)
+    (bad / "shard-00000.h5").write_bytes(b"not an hdf5 file")
+    rc = main(["stage=preview", f"out={tmp_path}", "progress=false"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1

@@ -77,6 +77,6 @@ def report(cfg, summaries: dict, seconds: float) -> list[str]:
         lines.append(f"  {'':<{width}}  -> {where}")
     if "scenes" in summaries:
         scenes = summaries["scenes"].out_dir
-        lines.append(f"  next: python -m datagen stage=preview out={cfg.out}   |   "
+        lines.append(f"  next: python -m datagen stage=preview objects={cfg.objects.name} out={cfg.out}   |   "
                      f"python -m datagen stage=train data={scenes} out={cfg.out}")
     return lines

@@ -193,7 +193,9 @@ def run(cfg) -> Summary:
     out_dir = stage_dir(cfg, "preview")
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = Summary(stage="preview", out_dir=str(out_dir))
-    rng = np.random.default_rng(cfg.seed)
+    from datagen.units import unit_rng
+
+    rng = unit_rng(cfg.seed, "preview", cfg.objects.name)
     written = []
     left = cfg.scenes.preview_scenes
     for path in _shard_paths(cfg):

@@ -376,6 +376,12 @@ def list_units(cfg, object_ids: list) -> list[Unit]:
 def run(cfg) -> Summary:
     from datagen.shards import INDEX_NAME, write_index
 
+    if cfg.volume.device == "cuda" and cfg.executor.name != "ray":
+        # Local workers see this machine's devices: say it once, not once per shard. (On Ray the
+        # driver may have no GPU while the units' nodes do.)
+        from datagen.tsdf import resolve_device
+
+        resolve_device("cuda")
     pool, missing = labelled_objects(cfg)
     if not pool:
         raise FileNotFoundError(f"no label files for the objects of {meshes_dir(cfg)} in {labels_dir(cfg)}: "
