@@ -212,6 +212,55 @@ class Manifest:
         return rows
 
 
+# Config sections whose values shape a stage's outputs (executor, progress and later stages'
+# sections do not). Keys that only add units (a larger set, more scenes) are left out.
+OUTPUT_SECTIONS = {
+    "meshes": ("seed", "objects"),
+    "analyze": ("seed", "objects", "gripper", "analyze"),
+    "label": ("seed", "objects", "gripper", "analyze", "label"),
+    "scenes": ("seed", "objects", "gripper", "analyze", "label", "volume", "camera", "scenes"),
+    "eval": ("seed", "objects", "gripper", "volume", "camera", "scenes", "eval"),
+}
+ADDS_UNITS_ONLY = {"objects.count", "scenes.num_scenes", "eval.rounds", "eval.checkpoint"}
+
+
+def _flatten(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_changes(stage: str, old: dict, new: dict) -> list[str]:
+    """``key: old -> new`` for every value of the stage's output sections that differs."""
+    sections = OUTPUT_SECTIONS.get(stage)
+    if not sections:
+        return []
+    a = {k: v for k, v in _flatten(old).items() if k.split(".")[0] in sections and k not in ADDS_UNITS_ONLY}
+    b = {k: v for k, v in _flatten(new).items() if k.split(".")[0] in sections and k not in ADDS_UNITS_ONLY}
+    return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def check_same_config(stage: str, cfg, out_dir: Path, units: list[Unit]) -> None:
+    """Refuse to add to outputs that another config made (they would be skipped as done and
+    ``config.json`` would no longer describe them)."""
+    path = Path(out_dir) / "config.json"
+    if not path.is_file() or not any(Path(u.output).exists() for u in units):
+        return
+    try:
+        old = json.loads(path.read_text())["config"]
+    except (ValueError, KeyError):
+        return
+    changes = config_changes(stage, old, cfg.to_dict())
+    if changes:
+        more = f" (and {len(changes) - 3} more)" if len(changes) > 3 else ""
+        raise ValueError(f"{out_dir} holds {stage} outputs made with another config ({'; '.join(changes[:3])}{more}); "
+                         f"use another out= or objects.name=, or delete that folder to rebuild")
+
+
 def save_resolved_config(cfg, out_dir: str | Path) -> None:
     """The resolved config beside a stage's outputs (config.json, with its hash)."""
     write_json_atomic(Path(out_dir) / "config.json", {"config_hash": cfg.hash(), "config": cfg.to_dict()})
@@ -240,8 +289,9 @@ def run_stage(stage: str, cfg, units: Iterable[Unit], fn: Callable, out_dir: str
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    save_resolved_config(cfg, out_dir)
     units = list(units)
+    check_same_config(stage, cfg, out_dir, units)
+    save_resolved_config(cfg, out_dir)
     ids = [u.id for u in units]
     if len(set(ids)) != len(ids):
         raise ValueError(f"stage {stage}: duplicate unit ids")

@@ -226,3 +226,19 @@ def test_unreadable_input_is_one_line_not_a_traceback(tmp_path, capsys):
     rc = main(["stage=preview", f"out={tmp_path}", "progress=false"])
     err = capsys.readouterr().err
     assert rc == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_rerun_with_another_config_is_refused_not_silently_mixed(tmp_path):
+    cfg = _cfg("serial")
+    assert run_stage("analyze", cfg, _units(tmp_path, 2), write_random, tmp_path).ok == 2
+    # executor settings and a larger set are no change to the outputs: resume
+    cfg.executor.workers = 1
+    cfg.objects.count = 10
+    assert run_stage("analyze", cfg, _units(tmp_path, 3), write_random, tmp_path).done_before == 2
+    cfg.analyze.approach_angles = 32
+    with pytest.raises(ValueError, match=r"analyze.approach_angles: 64 -> 32"):
+        run_stage("analyze", cfg, _units(tmp_path, 3), write_random, tmp_path)
+    # a later stage's section does not concern this stage
+    cfg.analyze.approach_angles = 64
+    cfg.train.epochs = 99
+    assert run_stage("analyze", cfg, _units(tmp_path, 3), write_random, tmp_path).done_before == 3
