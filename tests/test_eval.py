@@ -132,18 +132,22 @@ def test_world_tracks_the_hand_hides_it_and_parks_objects(object_set):
         assert not any(wn.number for wn in w.data.warning)
         w.reset()
         assert w.in_tray().tolist() == [True, True]
-        # CFR against the true scene: straddling the box (x extent 3.5 cm) from above is free;
-        # closed to 2 cm the fingers cut it; 3 cm lower the fingertips are in the floor.
+        # CFR against the true scene: straddling the box across x from above, open 1.5 cm wider
+        # than the box, is free; closed 1.5 cm narrower the fingers cut it; lowered until the
+        # fingertips are 1 cm under the floor, they collide.
         from datagen.collision import HandCollisionChecker
 
         checker = HandCollisionChecker(w.gripper)
-        c = w.object_poses()[0, :3, 3]
-        T = geo.grasp_frames(c[None] - [0.0175, 0, 0], c[None] + [0.0175, 0, 0], np.zeros(1))[0, 0]
-        assert T[2, 2] < -0.99 and not w.pose_collides(checker, T, 0.06)
-        assert w.pose_collides(checker, T, 0.02)
+        ex, ez = recs[0].extents_m[0], recs[0].extents_m[2]
+        assert ex + 0.015 <= w.gripper.max_opening_m, "the demo box must be graspable across x"
+        c = w.object_poses()[0, :3, 3].copy()
+        c[2] += ez / 2 - 0.02                      # 2 cm below the top face: the palm stays above it
+        T = geo.grasp_frames(c[None] - [ex / 2, 0, 0], c[None] + [ex / 2, 0, 0], np.zeros(1))[0, 0]
+        assert T[2, 2] < -0.99 and not w.pose_collides(checker, T, ex + 0.015)
+        assert w.pose_collides(checker, T, ex - 0.015)
         low = T.copy()
-        low[2, 3] -= 0.03
-        assert w.pose_collides(checker, low, 0.06)
+        low[2, 3] -= ez - 0.02 + 0.01               # fingertip centre 1 cm under the floor
+        assert w.pose_collides(checker, low, ex + 0.015)
     finally:
         w.close()
 
@@ -167,7 +171,7 @@ def test_one_eval_round_end_to_end(object_set):
     out = Path(object_set)
     ckpt = tiny_checkpoint(out / "tiny.pt")
     args = ["stage=eval", "objects=demo", f"out={out}", "executor=serial", "progress=false", *SMALL_CAMERA,
-            "eval.frames=2", "eval.rounds=1", "eval.object_counts=[2]", "eval.methods=[cpn,antipodal,normal]",
+            "eval.frames=4", "eval.rounds=1", "eval.object_counts=[2]", "eval.methods=[cpn,antipodal,normal]",
             f"eval.checkpoint={ckpt}", "eval.cpn_min_score=0", "eval.name=e2e"]
     assert main(args) == 0
     d = out / "eval" / "e2e"
@@ -183,7 +187,7 @@ def test_one_eval_round_end_to_end(object_set):
         for a in v["attempts"]:
             assert 0.0 <= a["AS"] <= 1.0 and isinstance(a["collision_free"], bool)
             assert np.asarray(a["T_world_grasp"]).shape == (4, 4)
-            assert a["views"] == 2 and "sim_warnings" not in a
+            assert a["views"] == 4 and "sim_warnings" not in a
         agg = res["aggregates"][name]["2"]
         assert agg["attempts"] == len(v["attempts"]) and 0.0 <= agg["GSR"] <= 1.0
         assert agg["cleared"] == v["cleared"] <= v["objects"]
