@@ -124,7 +124,9 @@ class ClutterWorld:
         body = (mjcf.tray(tray_size) + "".join(bodies) + camera_xml(cam.fov_y_deg)
                 + franka.hand_body(self.gripper, HAND, pos=(0.0, 0.0, 1.0), visual=True))
         size = (max(cam.width, strip_size[0]), max(cam.height, strip_size[1]))
-        options = 'solver="Newton" iterations="50" ls_iterations="20" impratio="10"'
+        # Newton with a full line search: capping it (20 steps) lets rare first contacts diverge
+        # without a MuJoCo warning (measured for the label model, docs/dataset-format.md).
+        options = 'solver="Newton" iterations="50" ls_iterations="50" impratio="10"'
         xml = mjcf.world(body, "".join(assets), timestep=self.motion.timestep_s, offscreen=size, options=options,
                          extra=franka.hand_extra(self.gripper, HAND, cfg.gripper.grip_force_n))
         self.model = m = mujoco.MjModel.from_xml_string(xml)
