@@ -35,6 +35,10 @@ def test_verify_reports_checksum_mismatch_and_nonfinite(tiny_dataset, tmp_path, 
     assert main(["stage=verify", f"data={scenes}", f"out={tmp_path}", *Q]) == 1
     out = capsys.readouterr().out
     assert "checksum mismatch" in out and "non-finite" in out
+    import json
+
+    report = json.loads((tmp_path / "verify" / "scenes-demo" / "report.json").read_text())
+    assert report["counts"]["problems"] >= 2 and report["files_with_problems"] == [shard.name]
 
 
 def test_verify_refuses_unknown_schema_version(tiny_dataset, tmp_path, capsys):

@@ -197,5 +197,10 @@ def run(cfg):
     units = [Unit(id=p.stem, output=str(out / f"{p.stem}.json"),
                   payload={"path": str(p.resolve()), "index_entry": index.get(p.name)}) for p in files]
     summary = run_stage("verify", cfg, units, process, out, desc="verify")
+    # A file with problems is a failed unit (its counts are not summed): total them from the
+    # per-file reports so report.json says how many problems the dataset has.
+    reports = [json.loads(Path(u.output).read_text()) for u in units if Path(u.output).is_file()]
+    summary.counts["problems"] = sum(len(r["problems"]) for r in reports)
+    summary.extra["files_with_problems"] = sorted(Path(r["file"]).name for r in reports if r["problems"])
     write_json_atomic(out / "report.json", summary.to_dict())
     return summary
