@@ -8,7 +8,6 @@ and ``data.json`` (the shards, their checksums and the scene split).
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import shutil
@@ -19,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from datagen.shards import sha256_file
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.dataset import (_STREAM_TRAIN, _STREAM_VAL, VolumePairDataset, find_shards, index_shards,
                               make_loader, split_scenes)
@@ -109,14 +109,6 @@ def binary_metrics(prob: np.ndarray, labels: np.ndarray, threshold: float = 0.5)
         "positive_rate": float(pred.mean()) if len(y) else None,
         "label_positive_rate": float(y.mean()) if len(y) else None,
     }
-
-
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def plot_learning_curve(history: list, path) -> None:
@@ -226,7 +218,7 @@ def _clean_run(paths: RunPaths) -> None:
 def describe_data(index, data_dir, train_keys, val_keys, train_records, val_records) -> dict:
     shards = []
     for info, path in zip(index.shard_info, index.shards):
-        shards.append({**info, "sha256": _file_sha256(Path(path))})
+        shards.append({**info, "sha256": sha256_file(path)})
     return {"data_dir": str(data_dir), "shards": shards, "shape": list(index.shape),
             "voxel_size_m": index.voxel_size_m, "truncation_m": index.truncation_m,
             "train_scenes": list(train_keys), "val_scenes": list(val_keys),

@@ -9,7 +9,6 @@ rigid object poses; and, for scene shards, the sha256 checksum and label counts 
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -17,19 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from datagen.paths import stage_dir
+from datagen.shards import sha256_file
 from datagen.units import Unit, atomic_output, run_stage, write_json_atomic
 
 
 class DatasetProblem(Exception):
     pass
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _walk(group):
