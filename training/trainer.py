@@ -26,6 +26,14 @@ from training.model import CPNParams, build_model, count_parameters
 
 
 # ------------------------------------------------------------------------------ pure pieces
+def copy_atomic(src: Path, dst: Path) -> None:
+    """Copy through a temporary beside ``dst`` and rename: a reader never sees half a file."""
+    from datagen.units import atomic_output
+
+    with atomic_output(dst) as tmp:
+        shutil.copyfile(src, tmp)
+
+
 def resolve_device(name: str = "auto") -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise ValueError("train.device=cuda but torch sees no CUDA device; use train.device=auto or cpu")
@@ -252,7 +260,7 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
     data = describe_data(index, data_dir, train_keys, val_keys, train_records, val_records)
     write_json_atomic(paths.data, data)
     if (data_dir / "index.json").is_file():
-        shutil.copyfile(data_dir / "index.json", paths.root / "data_index.json")
+        copy_atomic(data_dir / "index.json", paths.root / "data_index.json")
 
     params = model_params(t, index.voxel_size_m, cfg.gripper.max_opening_m)
     torch.manual_seed(int(np.random.SeedSequence(int(cfg.seed), spawn_key=(7,)).generate_state(1)[0]))
@@ -339,7 +347,7 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
                 best = {"epoch": epoch + 1, "val_ap": score, "train_loss": tr_loss}
             save_checkpoint(paths.last, payload(epoch + 1))
             if (epoch + 1) % t.checkpoint_every == 0 or epoch + 1 == t.epochs:
-                shutil.copyfile(paths.last, paths.epoch(epoch + 1))
+                copy_atomic(paths.last, paths.epoch(epoch + 1))
                 if t.keep_checkpoints:
                     for old in sorted(paths.checkpoints.glob("epoch-*.pt"))[:-t.keep_checkpoints]:
                         old.unlink()
