@@ -5,7 +5,7 @@ executor=process and executor.workers = 1 and 2 (and optionally ray). Efficiency
 is rate(2) / (2 * rate(1)). Memory per worker is the peak resident set of the worker processes.
 Prints one JSON line.
 
-    .venv/bin/python benchmarks/scaling.py [--objects 4] [--scenes 4] [--executor process|ray]
+    .venv/bin/python benchmarks/scaling.py [--objects 4] [--scenes 12] [--executor process|ray]
 """
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ def _child_peak_rss_mb() -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--objects", type=int, default=4)
-    ap.add_argument("--scenes", type=int, default=4)
+    ap.add_argument("--scenes", type=int, default=12)
     ap.add_argument("--executor", default="process", choices=["process", "ray"])
     a = ap.parse_args()
 
