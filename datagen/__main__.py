@@ -96,6 +96,9 @@ def compose(overrides: list[str]):
     finally:
         GlobalHydra.instance().clear()
     assert isinstance(obj, Config)
+    # Absolute output root: workers (other processes, other cluster nodes) must write where the
+    # driver means, whatever their working directory.
+    obj.out = str(Path(obj.out).expanduser().resolve()) if obj.out else obj.out
     try:
         return validate(obj)
     except ConfigError as e:

@@ -600,9 +600,13 @@ class Config:
                 kwargs[f.name] = v
         return cls(**kwargs)
 
+    # Where and how a run executes, not what it makes: left out of the hash, so the same data
+    # made on a laptop and on a cluster, or in another folder, has the same config hash.
+    RUNTIME_KEYS: ClassVar[tuple] = ("out", "progress", "executor", "stage")
+
     def hash(self) -> str:
         """Short stable hash of the resolved config (stored in every HDF5 file)."""
-        return config_hash(self.to_dict())
+        return config_hash({k: v for k, v in self.to_dict().items() if k not in self.RUNTIME_KEYS})
 
 
 def config_hash(d: dict) -> str:

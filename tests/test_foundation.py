@@ -91,6 +91,13 @@ def test_config_round_trip_and_hash_stable():
     assert again == cfg and again.hash() == cfg.hash()
     other = compose(["objects=primitive", "seed=4"])
     assert other.hash() != cfg.hash()
+    # where and how it runs is not part of what it makes
+    assert compose(["objects=primitive", "seed=3", "out=/elsewhere", "executor=ray", "progress=false"]).hash() == cfg.hash()
+
+
+def test_output_root_is_made_absolute(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert compose(["out=rel/run"]).out == str(tmp_path / "rel" / "run")
 
 
 # ----------------------------------------------------------------------------- seeds
@@ -208,7 +215,9 @@ def test_main_runs_a_stage_and_reports_missing_inputs(tmp_path, capsys):
 
 def test_schema_defaults_are_the_command_line_defaults():
     """Config() in code and `python -m datagen` with no arguments mean the same run."""
-    assert compose([]).to_dict() == Config().to_dict()
+    expected = Config().to_dict()
+    expected["out"] = str(Path(expected["out"]).resolve())     # the CLI makes the root absolute
+    assert compose([]).to_dict() == expected
 
 
 def test_a_rerun_sweeps_temporaries_of_a_killed_run(tmp_path):
