@@ -35,7 +35,7 @@ pairs with one angle.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -680,7 +680,6 @@ class HandCollisionChecker:
         most angles of objects met face on with a few hundred numbers per pose."""
         n, A = open_.shape[0], open_.shape[2]
         cs = np.stack([np.cos(angles), np.sin(angles)], -1)                 # z = (a, b) . cs
-        sc = np.stack([-np.sin(angles), np.cos(angles)], -1)                # x = (a, b) . sc
         for j in range(3):
             lo, hi = boxes[j]["aabb"]
             free = np.ones((n, A), bool)
@@ -697,7 +696,6 @@ class HandCollisionChecker:
                 have_v = len(item.hull_points) <= MAX_AXIS_VERTS
                 if have_v:
                     loc = np.matmul(item.hull_points[None] - o[:, None], R)           # (m,H,3)
-                    yy = loc[..., 1]
 
                     def verts_at(pm, pa):
                         """Hull vertices in the grasp frames of the gathered poses: x, y, z (k,H)."""
@@ -915,15 +913,9 @@ def _probes(pts, comp):
 
 def _spread(points, k: int) -> np.ndarray:
     """Indices of at most k of the points, farthest-point spread (deterministic, sorted)."""
-    points = np.asarray(points, dtype=np.float64)
     if len(points) <= k:
         return np.arange(len(points))
-    pick = [0]
-    dmin = np.full(len(points), np.inf)
-    for _ in range(k - 1):                   # a fixed small loop over picks, not over poses
-        dmin = np.minimum(dmin, np.linalg.norm(points - points[pick[-1]], axis=1))
-        pick.append(int(np.argmax(dmin)))
-    return np.sort(np.array(pick))
+    return np.sort(geo.farthest_point_indices(points, k, start=0))
 
 
 def _mesh_is_hull(vertices, faces, planes, tol=1e-8) -> bool:

@@ -59,6 +59,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from datagen.gripper import Gripper
+from datagen.mjcf import _f
 
 HAND_MASS_KG = 0.73
 HAND_INERTIA = (0.001, 0.0025, 0.0017)          # diagonal, about the COM, kg m^2
@@ -76,10 +77,6 @@ WELD_SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)     # constant impedance: a linear s
 LIMIT_SOLREF = (0.01, 1.0)                      # finger joint limits and the coupling
 SERVO_KP = 4000.0                               # N/m on half the gap
 CLOSE_CTRL_M = -0.03                            # ctrl that saturates the closing force
-
-
-def _f(v) -> str:
-    return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
 
 
 def hand_assets(gripper: Gripper = Gripper(), prefix: str = "hand", visual: bool = False) -> str:

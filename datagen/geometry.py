@@ -185,6 +185,24 @@ def grasp_frames(p1, p2, angles) -> np.ndarray:
     return make_transform(R, np.broadcast_to(centre[:, None, :], z.shape))
 
 
+def farthest_point_indices(points: np.ndarray, count: int, start: int = 0) -> np.ndarray:
+    """Indices (min(count, n),) of a farthest-point sample of ``points`` (n,3), in pick order,
+    starting at index ``start``. One vectorised distance update per pick (the loop is over
+    picks, not over points)."""
+    points = np.asarray(points, dtype=np.float64)
+    n = len(points)
+    count = min(int(count), n)
+    if count <= 0:
+        return np.zeros(0, dtype=np.int64)
+    idx = np.empty(count, dtype=np.int64)
+    idx[0] = int(start)
+    dist = np.linalg.norm(points - points[idx[0]], axis=1)
+    for i in range(1, count):
+        idx[i] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.linalg.norm(points - points[idx[i]], axis=1))
+    return idx
+
+
 def approach_angles(count: int, span: float = 2 * np.pi) -> np.ndarray:
     """count evenly spaced angles in [0, span), float64 radians."""
     return np.arange(count, dtype=np.float64) * (span / count)

@@ -38,8 +38,9 @@ def opencv_to_mujoco(T_world_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 def check_intrinsics(K: np.ndarray, width: int, height: int, fov_y_deg: float) -> None:
     """MuJoCo's camera model is a symmetric frustum from fovy: refuse a K it cannot render."""
-    fy = 0.5 * height / np.tan(0.5 * np.deg2rad(fov_y_deg))
-    expect = np.array([[fy, 0.0, width / 2.0], [0.0, fy, height / 2.0], [0.0, 0.0, 1.0]])
+    from datagen.geometry import intrinsics
+
+    expect = intrinsics(width, height, fov_y_deg)
     if not np.allclose(K, expect, rtol=1e-6, atol=1e-6):
         raise ValueError(f"camera K {np.asarray(K).tolist()} is not the centred square-pixel pinhole of "
                          f"{width}x{height} at fov_y {fov_y_deg} deg that MuJoCo renders")

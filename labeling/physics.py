@@ -189,21 +189,11 @@ def perturbations(rng: np.random.Generator, count: int, trials: int, jitter_m: f
 
 
 def farthest_points(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
-    """Indices (min(count, n),) of a farthest-point sample of ``points`` (n,3), seeded start.
-
-    One vectorised distance update per pick (the loop is over picks, not over points)."""
-    points = np.asarray(points, dtype=np.float64)
+    """Indices (min(count, n),) of a farthest-point sample of ``points`` (n,3), seeded start."""
     n = len(points)
-    count = min(int(count), n)
-    if count <= 0:
+    if min(int(count), n) <= 0:
         return np.zeros(0, dtype=np.int64)
-    idx = np.empty(count, dtype=np.int64)
-    idx[0] = rng.integers(n)
-    dist = np.linalg.norm(points - points[idx[0]], axis=1)
-    for i in range(1, count):
-        idx[i] = int(np.argmax(dist))
-        dist = np.minimum(dist, np.linalg.norm(points - points[idx[i]], axis=1))
-    return idx
+    return geo.farthest_point_indices(points, count, start=int(rng.integers(n)))
 
 
 def spread_angles(free: np.ndarray, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
