@@ -32,8 +32,12 @@ TORCH_SPEC=${DATAGEN_TORCH_SPEC:-torch==2.13.0}
 if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
   if [ "${DATAGEN_TORCH_CUDA:-0}" = "1" ]; then
     $PIP install "$TORCH_SPEC"
-  elif $PIP install --no-index "$TORCH_SPEC" >/dev/null 2>&1; then
+  elif TORCH_TMP=$(mktemp -d) && $PIP download -q --no-deps --no-index -d "$TORCH_TMP" "$TORCH_SPEC" >/dev/null 2>&1; then
+    # A CPU wheel in pip's find-links (a local wheel folder): install that file, its
+    # dependencies from the ordinary index.
     echo "[setup] torch from a local wheel"
+    $PIP install -q "$TORCH_TMP"/torch-*.whl
+    rm -rf "$TORCH_TMP"
   else
     $PIP install "$TORCH_SPEC" --index-url https://download.pytorch.org/whl/cpu
   fi
