@@ -550,6 +550,26 @@ class EvalConfig:
         return out
 
 
+# --- export (stage=export) -------------------------------------------------------------------
+EXPORT_FORMATS = ("acronym", "scenes")
+
+
+@dataclass
+class ExportConfig:
+    # ACRONYM: add the analysis' colliding and non-antipodal candidates as negatives (each grasp
+    # carries a label_source flag), so every object has both classes
+    analysis_negatives: bool = True
+    analysis_negatives_max: int = 256    # per object, and at most as many as its physical grasps; half from each source
+    categories: Optional[str] = None     # JSON {object id or fnmatch pattern: Category}; default: from the set
+    min_grasps: int = 8                  # verify: an object with this many grasps must have both classes
+
+    def check(self):
+        out = []
+        _pos(self.analysis_negatives_max, "export.analysis_negatives_max", out, allow_zero=True)
+        _pos(self.min_grasps, "export.min_grasps", out)
+        return out
+
+
 @dataclass
 class Config:
     stage: StageConfig = field(default_factory=StageConfig)
@@ -563,10 +583,11 @@ class Config:
     scenes: ScenesConfig = field(default_factory=ScenesConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
     out: str = "outputs"                 # output root
     seed: int = 0                        # global seed; every unit derives its own from it
     data: Optional[str] = None           # train/verify/export: a scenes or labels folder
-    format: str = "acronym"              # export format
+    format: str = "acronym"              # export format: acronym | scenes
     progress: bool = True                # progress bars
 
     def check(self):
@@ -575,8 +596,8 @@ class Config:
             out.append(("seed", f"must be >= 0, got {self.seed}"))
         if not self.out:
             out.append(("out", "must be a folder path"))
-        if self.format not in ("acronym",):
-            out.append(("format", f"unknown export format {self.format!r}; available: ['acronym']"))
+        if self.format not in EXPORT_FORMATS:
+            out.append(("format", f"unknown export format {self.format!r}; available: {list(EXPORT_FORMATS)}"))
         for f in fields(self):
             v = getattr(self, f.name)
             if is_dataclass(v):

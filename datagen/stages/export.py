@@ -1,116 +1,137 @@
-"""stage=export format=acronym: per-object grasp files in the ACRONYM layout.
+"""stage=export format=acronym|scenes: our data in layouts that external trainers read unchanged.
 
-Existing trainers that read ACRONYM (``grasps/transforms``, ``grasps/qualities/flex/
-object_in_gripper``, ``object/file``, ``object/scale``, ``gripper/type``) can use our physically
-validated labels unchanged. Layout, under ``<out>/export/acronym/<set>/``::
+* ``format=acronym``: one grasp file per object in the ACRONYM layout (``acronym_tools``,
+  Contact-GraspNet's ``tools/create_contact_infos.py`` and other readers of that dataset), with
+  physical successes and failures and, by default, the analysis' colliding and non-antipodal
+  candidates as flagged failures (:mod:`datagen.exports.acronym`). Reads ``<out>/labels/<set>``
+  (or ``data=DIR``) and the set's meshes; writes ``<out>/export/acronym/<set>/``.
+* ``format=scenes``: one file per scene in Contact-GraspNet's ``scene_contacts`` layout (object
+  mesh paths, poses, scales, world-frame grasps with contacts and labels, camera intrinsics and
+  poses) so a user can render point clouds of our scenes (:mod:`datagen.exports.scenes`).
+  Reads ``<out>/scenes/<set>`` (or ``data=DIR``), the set's labels and meshes; writes
+  ``<out>/export/scenes/<set>/``.
 
-    grasps/<object_id>.h5     one file per object
-    meshes/<object_id>.obj    the object's mesh (object frame = centre of mass, metres)
-
-Every tried (pair, approach angle) candidate becomes one grasp. ACRONYM's Franka frame has its
-origin at the hand base, z the approach and the fingers opening along x; ours opens along y, so
-``T_object_grasp = T_object_hand @ Rz(90 deg)``.
+Both are checked by ``stage=verify data=<export folder>`` (:mod:`datagen.exports.check`); the
+layouts are documented field by field in ``docs/dataset-format.md`` (External readers).
 """
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
-import numpy as np
-
-from datagen import geometry as geo
-from datagen.paths import labels_dir, meshes_dir, stage_dir
-from datagen.units import SkipUnit, Unit, atomic_output, run_stage
-
-# Our hand frame -> ACRONYM's franka_panda frame (fingers along x instead of y).
-R_HAND_ACRONYM = geo.make_transform(geo.axis_angle_to_mat(np.array([0.0, 0.0, 1.0]), np.pi / 2), np.zeros(3))
+from datagen.paths import labels_dir, meshes_dir, scenes_dir, stage_dir
+from datagen.units import SkipUnit, Unit, atomic_output, run_stage, write_json_atomic
 
 
 def export_dir(cfg) -> Path:
     return stage_dir(cfg, "export", f"{cfg.format}/{cfg.objects.name}")
 
 
-def grasps_from_labels(f, gripper, quality_threshold: float):
-    """Tried candidates of one labels file -> dict of ACRONYM-ready arrays (G = tried pairs x angles)."""
-    p1, p2 = f["p1"][()], f["p2"][()]
-    angles = f["approach_angles"][()].astype(np.float64)
-    trials = f["physics/trials"][()].astype(np.int64)
-    success = f["physics/success"][()].astype(np.int64)
-    pair, ang = np.nonzero(trials > 0)
-    T_grasp = geo.grasp_frames(p1[pair], p2[pair], angles)[np.arange(len(pair)), ang]  # (G,4,4)
-    T_hand = gripper.hand_poses(T_grasp)
-    fraction = success[pair, ang] / trials[pair, ang]
-    return {
-        "transforms": T_hand @ R_HAND_ACRONYM,
-        "object_in_gripper": (fraction >= quality_threshold).astype(np.int64),
-        "success_fraction": fraction.astype(np.float32),
-        "trials": trials[pair, ang].astype(np.uint8),
-        "contacts": np.stack([p1[pair], p2[pair]], axis=1).astype(np.float32),
-        "width_m": f["width_m"][()][pair].astype(np.float32),
-        "pair_index": pair.astype(np.int32),
-        "angle_index": ang.astype(np.int32),
-    }
+def _categories(cfg, records) -> dict:
+    from datagen.exports.naming import category_of, load_category_map
+
+    mapping = load_category_map(cfg.export.categories)
+    return {r.id: category_of(r, cfg.objects.name, mapping, cfg.objects.path) for r in records}
 
 
+# --------------------------------------------------------------------------- ACRONYM
 def process(unit: Unit, cfg, rng) -> dict:
-    import h5py
-
+    """One object: its labels file -> one ACRONYM grasp file and its mesh."""
+    from datagen.exports import acronym
+    from datagen.exports.naming import copy_mesh
     from datagen.schema import open_checked
     from meshes.catalog import load_object
 
     rec = load_object(unit.payload["object_dir"])
     src = Path(unit.payload["labels"])
     with open_checked(src, "labels") as f:
-        g = grasps_from_labels(f, cfg.gripper.model(), cfg.label.quality_threshold)
+        missing = [k for k in ("p1", "p2", "width_m", "approach_angles", "collision_free", "analytic_ok",
+                               "physics/trials", "physics/success") if k not in f]
+        if missing:
+            raise SkipUnit(f"{src.name}: labels file lacks {missing}")
+        g = acronym.grasps_from_labels(f, cfg.gripper.model(), cfg.label.quality_threshold,
+                                       cfg.export.analysis_negatives, cfg.export.analysis_negatives_max, rng)
     if len(g["transforms"]) == 0:
         raise SkipUnit(f"{rec.id}: no physically tried candidates in {src.name}")
     root = Path(unit.payload["root"])
-    mesh_rel = f"meshes/{rec.id}.obj"
-    (root / "meshes").mkdir(parents=True, exist_ok=True)
-    with atomic_output(root / mesh_rel) as tmp:
-        shutil.copyfile(rec.visual_path, tmp)
+    copy_mesh(rec, root, unit.payload["mesh"])
     with atomic_output(unit.output) as tmp:
-        with h5py.File(tmp, "w") as out:
-            out.attrs["producer"] = "datagen"
-            out.attrs["source"] = str(src)
-            out.attrs["config_hash"] = cfg.hash()
-            out.create_dataset("grasps/transforms", data=g["transforms"])
-            out.create_dataset("grasps/qualities/flex/object_in_gripper", data=g["object_in_gripper"])
-            out.create_dataset("grasps/qualities/datagen/success_fraction", data=g["success_fraction"])
-            out.create_dataset("grasps/qualities/datagen/trials", data=g["trials"])
-            out.create_dataset("grasps/contacts", data=g["contacts"])
-            out.create_dataset("grasps/width_m", data=g["width_m"])
-            out.create_dataset("grasps/source_pair", data=g["pair_index"])
-            out.create_dataset("grasps/source_angle", data=g["angle_index"])
-            out.create_dataset("object/file", data=mesh_rel)
-            out.create_dataset("object/scale", data=1.0)
-            out.create_dataset("object/mass", data=float(rec.mass_kg))
-            out.create_dataset("object/density", data=float(rec.density_kg_m3))
-            out.create_dataset("object/volume", data=float(rec.volume_m3))
-            out.create_dataset("object/com", data=np.zeros(3))
-            out.create_dataset("object/inertia", data=np.asarray(rec.inertia, dtype=np.float64))
-            out.create_dataset("object/friction", data=float(np.mean(cfg.label.friction_range)))
-            out.create_dataset("gripper/type", data="franka_panda")
-            out.create_dataset("gripper/configuration", data=g["width_m"])
-    return {"grasps": int(len(g["transforms"])), "positive_grasps": int(g["object_in_gripper"].sum())}
+        acronym.write_grasp_file(tmp, g, rec, unit.payload["mesh"], unit.payload["category"], cfg, src.name)
+    positives = int(g["object_in_gripper"].sum())
+    return {"grasps": int(len(g["transforms"])), "positive_grasps": positives,
+            "negative_grasps": int(len(g["transforms"]) - positives),
+            "physics_grasps": int((g["label_source"] == acronym.SOURCE_PHYSICS).sum())}
 
 
-def run(cfg):
+def run_acronym(cfg):
+    from datagen.exports.naming import grasp_file_name, mesh_rel_path
     from meshes.catalog import load_catalog
 
-    if cfg.format != "acronym":
-        raise ValueError(f"format: unknown export format {cfg.format!r}; available: ['acronym']")
     src = Path(cfg.data) if cfg.data else labels_dir(cfg)
     if not src.is_dir():
         raise FileNotFoundError(f"no labels at {src}: run `python -m datagen stage=label` first (or set data=DIR)")
     records = {r.id: r for r in load_catalog(meshes_dir(cfg))}
+    cats = _categories(cfg, records.values())
     root = export_dir(cfg)
     units = []
     for path in sorted(src.glob("*.h5")):
-        if path.stem not in records:
+        rec = records.get(path.stem)
+        if rec is None:
             continue
-        units.append(Unit(id=path.stem, output=str(root / "grasps" / f"{path.stem}.h5"),
-                          payload={"labels": str(path), "object_dir": records[path.stem].dir, "root": str(root)}))
+        cat = cats[rec.id]
+        units.append(Unit(id=path.stem, output=str(root / "grasps" / grasp_file_name(cat, rec.id)),
+                          payload={"labels": str(path), "object_dir": rec.dir, "root": str(root),
+                                   "category": cat, "mesh": mesh_rel_path(cat, rec.id)}))
     if not units:
         raise FileNotFoundError(f"no label files for the objects of set {cfg.objects.name!r} in {src}")
+    names = [Path(u.output).name for u in units]
+    if len(set(names)) != len(names):
+        raise ValueError("export: two objects map to one ACRONYM file name; give them distinct ids or categories "
+                         "(export.categories)")
     return run_stage("export", cfg, units, process, root, desc="export acronym")
+
+
+# --------------------------------------------------------------------------- scenes
+def process_shard(unit: Unit, cfg, rng) -> dict:
+    """One shard: each of its scenes -> one ``scene_contacts/<n>.npz``; then the shard's summary."""
+    from datagen.exports import scenes
+
+    counts = scenes.export_shard(Path(unit.payload["shard"]), Path(unit.payload["root"]), cfg,
+                                 unit.payload["meshes"], Path(unit.payload["labels"]))
+    write_json_atomic(unit.output, {"shard": Path(unit.payload["shard"]).name, "counts": counts})
+    return counts
+
+
+def run_scenes(cfg):
+    from datagen.exports import scenes
+    from datagen.exports.naming import copy_mesh, mesh_rel_path
+    from meshes.catalog import load_catalog
+
+    src = Path(cfg.data) if cfg.data else scenes_dir(cfg)
+    shards = sorted(src.glob("shard-*.h5")) if src.is_dir() else []
+    if not shards:
+        raise FileNotFoundError(f"no scene shards in {src}: run `python -m datagen stage=scenes` first (or set data=DIR)")
+    if not labels_dir(cfg).is_dir():
+        raise FileNotFoundError(f"no labels at {labels_dir(cfg)}: the scene export reads the per-angle physics there")
+    records = load_catalog(meshes_dir(cfg))
+    cats = _categories(cfg, records)
+    root = export_dir(cfg)
+    meshes = {}
+    for rec in records:  # the driver copies each mesh once; the units only reference them
+        rel = mesh_rel_path(cats[rec.id], rec.id)
+        copy_mesh(rec, root, rel)
+        meshes[rec.id] = {"path": rel, "dir": rec.dir}
+    scenes.write_support(root, cfg)
+    units = [Unit(id=p.stem, output=str(root / "shards" / f"{p.stem}.json"),
+                  payload={"shard": str(p.resolve()), "root": str(root), "meshes": meshes,
+                           "labels": str(labels_dir(cfg))}) for p in shards]
+    summary = run_stage("export", cfg, units, process_shard, root, desc="export scenes")
+    scenes.write_readme(root, cfg, summary)
+    return summary
+
+
+def run(cfg):
+    if cfg.format == "acronym":
+        return run_acronym(cfg)
+    if cfg.format == "scenes":
+        return run_scenes(cfg)
+    raise ValueError(f"format: unknown export format {cfg.format!r}; available: ['acronym', 'scenes']")

@@ -1,5 +1,7 @@
 """stage=verify data=DIR: check a dataset folder (analysis, labels or scene shards) and report.
 
+An export folder (stage=export) is handed to :mod:`datagen.exports.check`.
+
 One unit per HDF5 file, run on the configured executor. Each file is checked for: a known
 ``schema_version`` and kind; finite values in every floating-point dataset; consistent sizes
 (pairs, angles, volumes); unit normals; ``success <= trials``; TSDF values within [-1, 1];
@@ -173,6 +175,13 @@ def run(cfg):
     src = Path(cfg.data)
     if not src.is_dir():
         raise FileNotFoundError(f"data: no such folder {src}")
+    # --- exports (ACRONYM, scenes) have their own checks: datagen.exports.check
+    from datagen.exports import check as export_check
+
+    export = export_check.detect(src)
+    if export is not None:
+        return export_check.run(cfg, *export)
+    # ---
     files = sorted(src.glob("*.h5"))
     index = {}
     if (src / "index.json").is_file():

@@ -1,0 +1,147 @@
+"""Per-object grasp files in the ACRONYM layout (Eppner et al. 2021, ``acronym_tools``).
+
+Layout of an export root ``<out>/export/acronym/<set>/``::
+
+    grasps/<Category>_<id>_<scale>.h5    one file per object
+    meshes/<Category>/<id>.obj           its mesh (object frame = centre of mass, metres)
+
+**Gripper frame.** ACRONYM's ``panda`` gripper has its origin at the hand's flange, z the
+approach axis and the fingers sliding along +-x (its published model: the finger mesh at
+``(-q, 0, 0.0584)``, the same mesh turned half a turn about z at ``(+q, 0, 0.0584)``, q the
+opening of one finger; its marker: fingers at x = +-0.041 from z = 0.066 to 0.112). Our hand
+frame (``datagen.gripper``) has the fingers along +-y, the unturned finger at +y. The one
+rotation about z that maps our hand onto ACRONYM's part by part (palm onto palm, unturned
+finger onto unturned finger) takes our +y to their -x: our hand mesh equals ACRONYM's turned by
+-90 deg about z, so ``T_object_panda = T_object_hand @ Rz(-90 deg)``. The two fingers alone are
+symmetric under a half turn; the palm is not (its back differs by 19 mm from its half-turned
+self), so the sign matters: ``tests/test_export.py`` places the format's gripper at exported
+poses and finds it on our simulated hand to 1e-6 m, and 19 mm off with +90 deg.
+
+**Grasps.** Every physically tried (pair, approach angle) of the labels file is one grasp with
+its success fraction (``label_source`` 0). With ``export.analysis_negatives`` (default) as many candidates as there
+are physical grasps (at most ``export.analysis_negatives_max``) that the analysis rules out
+are added as failures:
+approaches where the hand intersects the object (``collision_free`` false; source 1) and
+collision-free approaches of pairs that are not antipodal or too wide (``analytic_ok`` false;
+source 2), neither of them simulated; drawn with the unit's generator, half from each source.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from datagen import geometry as geo
+
+GRIPPER_TYPE = "panda"
+# Our hand frame -> ACRONYM's panda frame: T_object_panda = T_object_hand @ T_HAND_PANDA.
+T_HAND_PANDA = geo.make_transform(geo.axis_angle_to_mat(np.array([0.0, 0.0, 1.0]), -np.pi / 2), np.zeros(3))
+# Where each grasp's label comes from (grasps/qualities/datagen/label_source).
+SOURCE_PHYSICS, SOURCE_COLLISION, SOURCE_NON_ANTIPODAL = 0, 1, 2
+SOURCE_NAMES = {SOURCE_PHYSICS: "physics", SOURCE_COLLISION: "collision", SOURCE_NON_ANTIPODAL: "non_antipodal"}
+# Optional per-pair datasets of newer label files copied per grasp when present.
+OPTIONAL_PAIR_FIELDS = {"stratum": "source_stratum", "candidate_stratum": "source_stratum"}
+
+
+def panda_poses(T_ref_grasp: np.ndarray, gripper) -> np.ndarray:
+    """Grasp frames (...,4,4) (``datagen.geometry.grasp_frames``) -> ACRONYM panda poses (...,4,4)."""
+    return gripper.hand_poses(T_ref_grasp) @ T_HAND_PANDA
+
+
+def _sample(rng, cells: np.ndarray, k: int) -> np.ndarray:
+    if k >= len(cells):
+        return cells
+    return cells[np.sort(rng.choice(len(cells), size=k, replace=False))]
+
+
+def select_candidates(f, analysis_negatives: bool, max_negatives: int, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pair, angle, source) index arrays (G,) of the grasps exported from one labels file."""
+    trials = f["physics/trials"][()].astype(np.int64)
+    tried = trials > 0
+    pair, ang = np.nonzero(tried)
+    source = np.full(len(pair), SOURCE_PHYSICS, np.uint8)
+    if not analysis_negatives or max_negatives <= 0:
+        return pair, ang, source
+    free = f["collision_free"][()].astype(bool)
+    ok = f["analytic_ok"][()].astype(bool)
+    colliding = np.argwhere(~free & ~tried)
+    non_antipodal = np.argwhere(free & ~ok[:, None] & ~tried)
+    # at most as many as the physical grasps, so the simulated labels stay at least half the file
+    budget = min(int(max_negatives), max(len(pair), 1))
+    k_col = min(len(colliding), max(budget // 2, budget - len(non_antipodal)))
+    k_non = min(len(non_antipodal), budget - k_col)
+    col = _sample(rng, colliding, k_col).reshape(-1, 2)
+    non = _sample(rng, non_antipodal, k_non).reshape(-1, 2)
+    pair = np.concatenate([pair, col[:, 0], non[:, 0]])
+    ang = np.concatenate([ang, col[:, 1], non[:, 1]])
+    source = np.concatenate([source, np.full(len(col), SOURCE_COLLISION, np.uint8),
+                             np.full(len(non), SOURCE_NON_ANTIPODAL, np.uint8)])
+    return pair, ang, source
+
+
+def grasps_from_labels(f, gripper, quality_threshold: float, analysis_negatives: bool = True,
+                       max_negatives: int = 256, rng=None) -> dict:
+    """One labels file -> ACRONYM-ready arrays, G grasps (see the module docstring)."""
+    rng = rng if rng is not None else np.random.default_rng(0)
+    pair, ang, source = select_candidates(f, analysis_negatives, max_negatives, rng)
+    p1, p2 = f["p1"][()], f["p2"][()]
+    angles = f["approach_angles"][()].astype(np.float64)
+    trials = f["physics/trials"][()].astype(np.int64)[pair, ang]
+    success = f["physics/success"][()].astype(np.int64)[pair, ang]
+    T_grasp = geo.grasp_frames(p1[pair], p2[pair], angles)[np.arange(len(pair)), ang]  # (G,4,4)
+    fraction = np.where(trials > 0, success / np.maximum(trials, 1), 0.0)
+    physical = source == SOURCE_PHYSICS
+    out = {
+        "transforms": panda_poses(T_grasp, gripper),
+        "object_in_gripper": (physical & (fraction >= quality_threshold)).astype(np.int64),
+        "success_fraction": fraction.astype(np.float32),
+        "trials": trials.astype(np.uint8),
+        "label_source": source,
+        "contacts": np.stack([p1[pair], p2[pair]], axis=1).astype(np.float32),
+        "width_m": f["width_m"][()][pair].astype(np.float32),
+        "pair_index": pair.astype(np.int32),
+        "angle_index": ang.astype(np.int32),
+    }
+    for name, dst in OPTIONAL_PAIR_FIELDS.items():
+        if name in f and f[name].shape[:1] == p1.shape[:1] and dst not in out:
+            out[dst] = f[name][()][pair]
+    return out
+
+
+def write_grasp_file(path, g: dict, rec, mesh_rel: str, category: str, cfg, source_name: str) -> None:
+    """Write one ACRONYM file at ``path`` (a temporary path: the caller renames it)."""
+    import h5py
+
+    from datagen.exports.naming import MESH_SCALE
+    from datagen.schema import write_array
+
+    with h5py.File(path, "w") as out:
+        out.attrs["producer"] = "datagen"
+        out.attrs["format"] = "acronym"
+        out.attrs["object_id"] = rec.id
+        out.attrs["category"] = category
+        out.attrs["source"] = source_name
+        out.attrs["config_hash"] = cfg.hash()
+        out.attrs["label_sources"] = json.dumps(SOURCE_NAMES)
+        out.attrs["quality_threshold"] = float(cfg.label.quality_threshold)
+        write_array(out, "grasps/transforms", g["transforms"])
+        write_array(out, "grasps/qualities/flex/object_in_gripper", g["object_in_gripper"])
+        write_array(out, "grasps/qualities/datagen/success_fraction", g["success_fraction"])
+        write_array(out, "grasps/qualities/datagen/trials", g["trials"])
+        write_array(out, "grasps/qualities/datagen/label_source", g["label_source"])
+        write_array(out, "grasps/contacts", g["contacts"])
+        write_array(out, "grasps/width_m", g["width_m"])
+        write_array(out, "grasps/source_pair", g["pair_index"])
+        write_array(out, "grasps/source_angle", g["angle_index"])
+        if "source_stratum" in g:
+            write_array(out, "grasps/source_stratum", g["source_stratum"])
+        out.create_dataset("object/file", data=mesh_rel)
+        out.create_dataset("object/scale", data=float(MESH_SCALE))
+        out.create_dataset("object/mass", data=float(rec.mass_kg))
+        out.create_dataset("object/density", data=float(rec.density_kg_m3))
+        out.create_dataset("object/volume", data=float(rec.volume_m3))
+        out.create_dataset("object/com", data=np.zeros(3))
+        out.create_dataset("object/inertia", data=np.asarray(rec.inertia, dtype=np.float64))
+        out.create_dataset("object/friction", data=float(np.mean(cfg.label.friction_range)))
+        out.create_dataset("gripper/type", data=GRIPPER_TYPE)
+        out.create_dataset("gripper/configuration", data=float(cfg.gripper.model().finger_travel_m))

@@ -1,0 +1,279 @@
+"""Per-scene files in Contact-GraspNet's ``scene_contacts`` layout, for point-cloud grasp trainers.
+
+Contact-GraspNet (Sundermeyer et al. 2021) trains on table-top scenes stored one ``.npz`` per
+scene under ``<root>/scene_contacts/`` (``contact_graspnet/data.py: load_scene_contacts``) and
+renders their point clouds itself from the object meshes (``scene_renderer.py``). This export
+writes our settled tray scenes in that layout, plus the labelled negatives and our cameras, so
+a trainer renders point clouds of exactly the scenes we simulated::
+
+    <out>/export/scenes/<set>/scene_contacts/<n>.npz   one per scene (n = the scene number)
+    <out>/export/scenes/<set>/meshes/<Category>/<id>.obj, meshes/tray.obj
+    <out>/export/scenes/<set>/export.json               format, counts and every field's meaning
+    <out>/export/scenes/<set>/shards/<shard>.json       per-shard counts (the resumable units)
+
+Fields of a scene file: :data:`FIELDS` (the same text is in ``export.json`` and in
+``docs/dataset-format.md``). The candidates of a scene are the (pair, approach angle) grasps of
+its shard's pairs: for pairs from a label file (kinds 0-2) every physically tried angle, the
+label positive where the angle's success fraction reaches ``label.quality_threshold`` and the
+hand is free of the whole scene (``pairs/approach_free``), with the kind saying why a negative is
+one (1 failed in the trials, 2 good alone but colliding in the scene); for re-paired pairs
+(kind 3) one grasp, at the first approach angle free in the scene (angle 0 when none is or the
+scene did not check negatives). The per-angle physics comes from the label files: a scene pair is
+matched to its label-file row by its contacts carried back into the object frame.
+"""
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from datagen import geometry as geo
+
+FORMAT_VERSION = 1
+SUPPORT_REL = "meshes/tray.obj"
+MATCH_TOL_M = 1e-5
+KIND_REPAIRED = 3
+# OpenCV camera (x right, y down, z forward) -> OpenGL/pyrender camera (x right, y up, z back).
+CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+FIELDS = {
+    "obj_paths": ("(K,)", "str", "mesh file of each object, relative to the export root (meshes/<Category>/<id>.obj)"),
+    "obj_scales": ("(K,)", "float64", "scale a reader applies to the mesh file (1: the files are in metres)"),
+    "obj_transforms": ("(K,4,4)", "float64", "world pose of the scaled mesh after subtracting its vertex mean, as Contact-GraspNet's renderer centres it"),
+    "T_world_object": ("(K,4,4)", "float64", "world pose of the mesh file's own frame (origin at the centre of mass)"),
+    "object_ids": ("(K,)", "str", "object id in the set's catalog"),
+    "grasp_transforms": ("(P,4,4)", "float64", "positive grasps, world frame, ACRONYM panda gripper frame (flange origin, z approach, fingers along x)"),
+    "scene_contact_points": ("(P,2,3)", "float64", "the two contacts of each positive grasp, world frame, m"),
+    "obj_grasp_idcs": ("(K,)", "int64", "index of each object's first positive (positives are grouped by object)"),
+    "candidate_transforms": ("(C,4,4)", "float64", "every labelled grasp, world frame, panda gripper frame"),
+    "candidate_contact_points": ("(C,2,3)", "float64", "its two contacts, world frame, m"),
+    "candidate_labels": ("(C,)", "uint8", "1 positive, 0 negative"),
+    "candidate_kind": ("(C,)", "uint8", "0 positive, 1 physically failed at this angle, 2 good alone but colliding in the scene, 3 re-paired contacts"),
+    "candidate_quality": ("(C,)", "float32", "success fraction of the trials at this (pair, angle); 0 for re-paired"),
+    "candidate_width_m": ("(C,)", "float32", "contact distance, m"),
+    "candidate_object": ("(C,)", "int16", "index into obj_paths"),
+    "candidate_pair": ("(C,)", "int32", "row of pairs/* in the scene's shard group"),
+    "candidate_angle": ("(C,)", "int16", "column of pairs/approach_free (and of the label file's physics/*)"),
+    "camera_K": ("(3,3)", "float64", "pinhole intrinsics, pixels"),
+    "image_size": ("(2,)", "int32", "height, width of the depth images, pixels"),
+    "camera_poses": ("(F,4,4)", "float64", "T_world_camera of the scene's depth frames, OpenCV (x right, y down, z forward)"),
+    "camera_poses_opengl": ("(F,4,4)", "float64", "the same poses in the OpenGL/pyrender convention (x right, y up, z backward)"),
+    "support_path": ("()", "str", "tray mesh (floor top at z = 0 and walls), relative to the export root, world coordinates"),
+    "support_transform": ("(4,4)", "float64", "its pose (identity: the file is in world coordinates, not centred)"),
+    "scene_id": ("()", "str", "scene group name in the shard"),
+    "shard": ("()", "str", "shard file the scene comes from"),
+}
+
+
+@lru_cache(maxsize=64)
+def _labels(path: str) -> dict:
+    from datagen.schema import open_checked
+
+    with open_checked(path, "labels") as f:
+        return {k: f[k][()] for k in ("p1", "p2", "approach_angles", "physics/trials", "physics/success")}
+
+
+@lru_cache(maxsize=256)
+def _vertex_mean(mesh_path: str) -> np.ndarray:
+    import trimesh
+
+    return np.asarray(trimesh.load(mesh_path, force="mesh", process=False).vertices, dtype=np.float64).mean(axis=0)
+
+
+def _match_rows(lab: dict, p1_obj: np.ndarray, p2_obj: np.ndarray) -> np.ndarray:
+    """Label-file row of each pair (contacts in the object frame), -1 where none is within tolerance."""
+    from scipy.spatial import cKDTree
+
+    if len(p1_obj) == 0 or len(lab["p1"]) == 0:
+        return np.full(len(p1_obj), -1, np.int64)
+    tree = cKDTree(np.hstack([lab["p1"], lab["p2"]]).astype(np.float64))
+    dist, idx = tree.query(np.hstack([p1_obj, p2_obj]), k=1)
+    return np.where(dist <= MATCH_TOL_M, idx, -1)
+
+
+def scene_candidates(g, labels_dir: Path, threshold: float, gripper) -> dict:
+    """Candidates (world frame) of one scene group of a shard; see the module docstring."""
+    from datagen.exports.acronym import panda_poses
+
+    ids = [s.decode() if isinstance(s, bytes) else str(s) for s in g["objects/id"][()]]
+    T_wo = g["objects/T_world_object"][()].astype(np.float64)
+    P1, P2 = g["pairs/p1"][()].astype(np.float64), g["pairs/p2"][()].astype(np.float64)
+    obj = g["pairs/object"][()].astype(np.int64)
+    kind = g["pairs/kind"][()].astype(np.int64)
+    free = g["pairs/approach_free"][()].astype(bool)
+    angles = g["pairs/approach_angles"][()].astype(np.float64)
+    A = len(angles)
+    parts = {k: [] for k in ("pair", "angle", "label", "kind", "quality", "p1o", "p2o")}
+    for k in np.unique(obj):
+        m = np.flatnonzero(obj == k)
+        T_ow = geo.invert(T_wo[k])
+        p1o, p2o = geo.transform_points(T_ow, P1[m]), geo.transform_points(T_ow, P2[m])
+        rep = kind[m] == KIND_REPAIRED
+        if (~rep).any():
+            lab = _labels(str(Path(labels_dir) / f"{ids[k]}.h5"))
+            if len(lab["approach_angles"]) != A or not np.allclose(lab["approach_angles"], angles, atol=1e-6):
+                raise ValueError(f"{ids[k]}: the label file's approach angles differ from the scene's")
+            sel = m[~rep]
+            rows = _match_rows(lab, p1o[~rep], p2o[~rep])
+            if (rows < 0).any():
+                raise ValueError(f"{ids[k]}: {int((rows < 0).sum())} scene pair(s) have no row in its label file; "
+                                 "the labels changed after the scenes were made")
+            trials = lab["physics/trials"][rows].astype(np.int64)
+            success = lab["physics/success"][rows].astype(np.int64)
+            tried = trials > 0
+            frac = np.where(tried, success / np.maximum(trials, 1), 0.0)
+            good = tried & (frac >= threshold)
+            pi, ai = np.nonzero(tried)
+            pos = good[pi, ai] & free[sel[pi], ai]
+            parts["pair"].append(sel[pi]), parts["angle"].append(ai)
+            parts["label"].append(pos)
+            parts["kind"].append(np.where(pos, 0, np.where(good[pi, ai], 2, 1)))
+            parts["quality"].append(frac[pi, ai])
+            parts["p1o"].append(lab["p1"][rows][pi].astype(np.float64))
+            parts["p2o"].append(lab["p2"][rows][pi].astype(np.float64))
+        if rep.any():
+            sel = m[rep]
+            first_free = np.where(free[sel].any(axis=1), np.argmax(free[sel], axis=1), 0)
+            parts["pair"].append(sel), parts["angle"].append(first_free)
+            parts["label"].append(np.zeros(len(sel), bool)), parts["kind"].append(np.full(len(sel), KIND_REPAIRED))
+            parts["quality"].append(np.zeros(len(sel)))
+            parts["p1o"].append(p1o[rep]), parts["p2o"].append(p2o[rep])
+    cat = {k: (np.concatenate(v) if v else np.zeros((0, 3) if k in ("p1o", "p2o") else 0)) for k, v in parts.items()}
+    pair, ang = cat["pair"].astype(np.int64), cat["angle"].astype(np.int64)
+    C = len(pair)
+    if C and A:
+        T_og = geo.grasp_frames(cat["p1o"], cat["p2o"], angles)[np.arange(C), ang]
+        T_world = panda_poses(T_wo[obj[pair]] @ T_og, gripper)
+    else:
+        T_world = np.zeros((0, 4, 4))
+    order = np.argsort(obj[pair], kind="stable")
+    contacts = np.stack([P1[pair], P2[pair]], axis=1)
+    return {"transforms": T_world[order], "contacts": contacts[order], "labels": cat["label"][order].astype(np.uint8),
+            "kind": cat["kind"][order].astype(np.uint8), "quality": cat["quality"][order].astype(np.float32),
+            "width": np.linalg.norm(contacts[:, 1] - contacts[:, 0], axis=1)[order].astype(np.float32),
+            "object": obj[pair][order].astype(np.int16), "pair": pair[order].astype(np.int32),
+            "angle": ang[order].astype(np.int16)}
+
+
+def _image_size(shard: Path, K: np.ndarray) -> np.ndarray:
+    cfg_path = shard.parent / "config.json"
+    if cfg_path.is_file():
+        cam = json.loads(cfg_path.read_text()).get("config", {}).get("camera", {})
+        if "height" in cam and "width" in cam:
+            return np.array([cam["height"], cam["width"]], np.int32)
+    return np.array([round(2 * K[1, 2]), round(2 * K[0, 2])], np.int32)
+
+
+def scene_record(g, scene_id: str, shard: Path, meshes: dict, labels_dir: Path, threshold: float, gripper) -> dict:
+    """The arrays of one scene file (:data:`FIELDS`)."""
+    from datagen.exports.naming import MESH_SCALE
+
+    ids = [s.decode() if isinstance(s, bytes) else str(s) for s in g["objects/id"][()]]
+    missing = [i for i in ids if i not in meshes]
+    if missing:
+        raise ValueError(f"{shard.name}/{scene_id}: objects {missing} are not in the set's catalog")
+    T_wo = g["objects/T_world_object"][()].astype(np.float64)
+    means = np.stack([_vertex_mean(str(Path(meshes[i]["dir"]) / "visual.obj")) for i in ids]) * MESH_SCALE
+    c = scene_candidates(g, labels_dir, threshold, gripper)
+    pos = c["labels"] == 1
+    K_obj = len(ids)
+    K = g["camera/K"][()].astype(np.float64)
+    T_wc = g["camera/T_world_camera"][()].astype(np.float64)
+    return {
+        "obj_paths": np.asarray([meshes[i]["path"] for i in ids], dtype=str),
+        "obj_scales": np.full(K_obj, MESH_SCALE, np.float64),
+        "obj_transforms": T_wo @ geo.translation(means),
+        "T_world_object": T_wo,
+        "object_ids": np.asarray(ids, dtype=str),
+        "grasp_transforms": c["transforms"][pos],
+        "scene_contact_points": c["contacts"][pos],
+        "obj_grasp_idcs": np.searchsorted(c["object"][pos], np.arange(K_obj)).astype(np.int64),
+        "candidate_transforms": c["transforms"],
+        "candidate_contact_points": c["contacts"],
+        "candidate_labels": c["labels"],
+        "candidate_kind": c["kind"],
+        "candidate_quality": c["quality"],
+        "candidate_width_m": c["width"],
+        "candidate_object": c["object"],
+        "candidate_pair": c["pair"],
+        "candidate_angle": c["angle"],
+        "camera_K": K,
+        "image_size": _image_size(shard, K),
+        "camera_poses": T_wc,
+        "camera_poses_opengl": T_wc @ CV_TO_GL,
+        "support_path": np.asarray(SUPPORT_REL),
+        "support_transform": np.eye(4),
+        "scene_id": np.asarray(scene_id),
+        "shard": np.asarray(shard.name),
+    }
+
+
+def scene_file_name(scene_id: str) -> str:
+    """``scene-000012`` -> ``000012.npz`` (Contact-GraspNet numbers its scene files)."""
+    digits = "".join(ch for ch in scene_id if ch.isdigit())
+    return f"{int(digits):06d}.npz" if digits else f"{scene_id}.npz"
+
+
+def export_shard(shard: Path, root: Path, cfg, meshes: dict, labels_dir: Path) -> dict:
+    """Write every scene of a shard; returns counts (scenes, positives, negatives by kind)."""
+    from datagen.shards import ShardReader
+    from datagen.units import atomic_output
+
+    gripper = cfg.gripper.model()
+    counts = {"scenes": 0, "candidates": 0, "positive_grasps": 0, "failed": 0, "collides": 0, "repaired": 0}
+    with ShardReader(shard) as r:
+        for sid in r.scene_ids:
+            try:
+                rec = scene_record(r.file[sid], sid, shard, meshes, labels_dir, cfg.label.quality_threshold, gripper)
+            except ValueError as e:
+                from datagen.units import SkipUnit
+
+                raise SkipUnit(str(e)) from None
+            out = root / "scene_contacts" / scene_file_name(sid)
+            with atomic_output(out) as tmp:
+                with open(tmp, "wb") as fh:
+                    np.savez(fh, **rec)
+            kinds = np.bincount(rec["candidate_kind"], minlength=4)
+            counts["scenes"] += 1
+            counts["candidates"] += int(len(rec["candidate_kind"]))
+            counts["positive_grasps"] += int(kinds[0])
+            counts["failed"] += int(kinds[1])
+            counts["collides"] += int(kinds[2])
+            counts["repaired"] += int(kinds[3])
+    return counts
+
+
+def tray_mesh(tray_size_m, wall_height: float = 0.06, wall_thickness: float = 0.01, floor_size_m: float = 1.0):
+    """The simulated tray as one mesh in world coordinates: a floor slab (top at z = 0) and the
+    four walls of ``datagen.mjcf.tray``."""
+    import trimesh
+
+    sx, sy = 0.5 * tray_size_m[0], 0.5 * tray_size_m[1]
+    h, t = 0.5 * wall_height, 0.5 * wall_thickness
+    boxes = [((0.0, 0.0, -t), (floor_size_m, floor_size_m, wall_thickness)),
+             ((sx + t, 0.0, h), (2 * t, 2 * (sy + 2 * t), 2 * h)), ((-sx - t, 0.0, h), (2 * t, 2 * (sy + 2 * t), 2 * h)),
+             ((0.0, sy + t, h), (2 * (sx + 2 * t), 2 * t, 2 * h)), ((0.0, -sy - t, h), (2 * (sx + 2 * t), 2 * t, 2 * h))]
+    return trimesh.util.concatenate([trimesh.creation.box(extents=e, transform=geo.translation(p)) for p, e in boxes])
+
+
+def write_support(root: Path, cfg) -> None:
+    from datagen.units import atomic_output
+
+    with atomic_output(Path(root) / SUPPORT_REL) as tmp:
+        tray_mesh(tuple(cfg.scenes.tray_size_m)).export(tmp, file_type="obj")
+
+
+def write_readme(root: Path, cfg, summary) -> None:
+    """``export.json``: what the folder holds, for a reader without this code."""
+    from datagen.units import write_json_atomic
+
+    write_json_atomic(Path(root) / "export.json", {
+        "format": "scenes", "format_version": FORMAT_VERSION, "layout": "contact_graspnet scene_contacts",
+        "object_set": cfg.objects.name, "config_hash": cfg.hash(), "gripper": "panda",
+        "gripper_configuration": float(cfg.gripper.model().finger_travel_m),
+        "quality_threshold": float(cfg.label.quality_threshold),
+        "counts": summary.counts,
+        "fields": {k: {"shape": s, "dtype": d, "meaning": m} for k, (s, d, m) in FIELDS.items()},
+    })
