@@ -62,6 +62,61 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
 }
 
 
+# --- exports (stage=export): layouts of other projects, documented in docs/dataset-format.md
+# ("External readers"); format -> {dataset or field: (shape, dtype, meaning)}. Not our schema
+# (no schema_version): the files follow the other project's conventions.
+EXPORT_DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
+    "acronym": {
+        "grasps/transforms": ("(G,4,4)", "float64", "T_object_gripper, panda frame (flange origin, z approach, fingers along x), m"),
+        "grasps/qualities/flex/object_in_gripper": ("(G,)", "int64", "1 success, 0 failure (the format's name; the simulator is MuJoCo)"),
+        "grasps/qualities/datagen/success_fraction": ("(G,)", "float32", "successes / valid trials; 0 where not simulated"),
+        "grasps/qualities/datagen/trials": ("(G,)", "uint8", "valid physical trials run; 0 for analysis negatives"),
+        "grasps/qualities/datagen/label_source": ("(G,)", "uint8", "0 physics, 1 collision (analysis), 2 non_antipodal (analysis)"),
+        "grasps/contacts": ("(G,2,3)", "float32", "contact pair p1, p2, object frame, m"),
+        "grasps/width_m": ("(G,)", "float32", "contact distance, m"),
+        "grasps/source_pair": ("(G,)", "int32", "row in the labels file"),
+        "grasps/source_angle": ("(G,)", "int32", "approach-angle column in the labels file"),
+        "object/file": ("()", "str", "mesh path relative to the export root: meshes/<Category>/<id>.obj"),
+        "object/scale": ("()", "float64", "scale applied to the mesh on loading (1: metres)"),
+        "object/mass": ("()", "float64", "kg"),
+        "object/density": ("()", "float64", "kg/m^3"),
+        "object/volume": ("()", "float64", "m^3"),
+        "object/com": ("(3,)", "float64", "centre of mass in the mesh frame (the origin), m"),
+        "object/inertia": ("(3,3)", "float64", "about the centre of mass, kg m^2"),
+        "object/friction": ("()", "float64", "mid-range friction of the label trials"),
+        "gripper/type": ("()", "str", "panda"),
+        "gripper/configuration": ("()", "float64", "opening of one finger the grasps are made with, m (0.04: open)"),
+    },
+    "scenes": {
+        "obj_paths": ("(K,)", "str", "mesh file of each object, relative to the export root (meshes/<Category>/<id>.obj)"),
+        "obj_scales": ("(K,)", "float64", "scale a reader applies to the mesh file (1: the files are in metres)"),
+        "obj_transforms": ("(K,4,4)", "float64", "world pose of the scaled mesh after subtracting its vertex mean, as Contact-GraspNet's renderer centres it"),
+        "T_world_object": ("(K,4,4)", "float64", "world pose of the mesh file's own frame (origin at the centre of mass)"),
+        "object_ids": ("(K,)", "str", "object id in the set's catalog"),
+        "grasp_transforms": ("(P,4,4)", "float64", "positive grasps, world frame, ACRONYM panda gripper frame (flange origin, z approach, fingers along x)"),
+        "scene_contact_points": ("(P,2,3)", "float64", "the two contacts of each positive grasp, world frame, m"),
+        "obj_grasp_idcs": ("(K,)", "int64", "index of each object's first positive (positives are grouped by object)"),
+        "candidate_transforms": ("(C,4,4)", "float64", "every labelled grasp, world frame, panda gripper frame"),
+        "candidate_contact_points": ("(C,2,3)", "float64", "its two contacts, world frame, m"),
+        "candidate_labels": ("(C,)", "uint8", "1 positive, 0 negative"),
+        "candidate_kind": ("(C,)", "uint8", "0 positive, 1 physically failed at this angle, 2 good alone but colliding in the scene, 3 re-paired contacts"),
+        "candidate_quality": ("(C,)", "float32", "success fraction of the trials at this (pair, angle); 0 for re-paired"),
+        "candidate_width_m": ("(C,)", "float32", "contact distance, m"),
+        "candidate_object": ("(C,)", "int16", "index into obj_paths"),
+        "candidate_pair": ("(C,)", "int32", "row of pairs/* in the scene's shard group"),
+        "candidate_angle": ("(C,)", "int16", "column of pairs/approach_free (and of the label file's physics/*)"),
+        "camera_K": ("(3,3)", "float64", "pinhole intrinsics, pixels"),
+        "image_size": ("(2,)", "int32", "height, width of the depth images, pixels"),
+        "camera_poses": ("(F,4,4)", "float64", "T_world_camera of the scene's depth frames, OpenCV (x right, y down, z forward)"),
+        "camera_poses_opengl": ("(F,4,4)", "float64", "the same poses in the OpenGL/pyrender convention (x right, y up, z backward)"),
+        "support_path": ("()", "str", "tray mesh (floor top at z = 0 and walls), relative to the export root, world coordinates"),
+        "support_transform": ("(4,4)", "float64", "its pose (identity: the file is in world coordinates, not centred)"),
+        "scene_id": ("()", "str", "scene group name in the shard"),
+        "shard": ("()", "str", "shard file the scene comes from"),
+    },
+}
+
+
 class SchemaError(ValueError):
     """A file does not follow the schema this reader knows."""
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from datagen.schema import DATASETS
+from datagen.schema import DATASETS, EXPORT_DATASETS
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "dataset-format.md"
 SECTION = {"analysis": "analysis", "labels": "labels", "scenes": "scenes"}
@@ -34,3 +34,15 @@ def test_every_dataset_is_documented_with_its_shape_and_dtype(kind):
         doc_shape, doc_dtype = doc[name]
         assert doc_shape == shape.replace(" ", ""), f"{kind}/{name}: doc shape {doc_shape}, schema {shape}"
         assert doc_dtype == dtype, f"{kind}/{name}: doc dtype {doc_dtype}, schema {dtype}"
+
+
+# --- exports: each layout's table in the "External readers" section
+EXPORT_SECTION = {"acronym": "export-acronym", "scenes": "export-scenes"}
+
+
+@pytest.mark.parametrize("fmt", sorted(EXPORT_SECTION))
+def test_every_export_field_is_documented_with_its_shape_and_dtype(fmt):
+    doc = _doc_tables(EXPORT_SECTION[fmt])
+    for name, (shape, dtype, _) in EXPORT_DATASETS[fmt].items():
+        assert name in doc, f"export {fmt}: {name} is not documented"
+        assert doc[name] == (shape.replace(" ", ""), dtype), f"export {fmt}/{name}: doc {doc[name]}, schema {shape} {dtype}"

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.schema import EXPORT_DATASETS
 
 FORMAT_VERSION = 1
 SUPPORT_REL = "meshes/tray.obj"
@@ -38,33 +39,8 @@ KIND_REPAIRED = 3
 # OpenCV camera (x right, y down, z forward) -> OpenGL/pyrender camera (x right, y up, z back).
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
-FIELDS = {
-    "obj_paths": ("(K,)", "str", "mesh file of each object, relative to the export root (meshes/<Category>/<id>.obj)"),
-    "obj_scales": ("(K,)", "float64", "scale a reader applies to the mesh file (1: the files are in metres)"),
-    "obj_transforms": ("(K,4,4)", "float64", "world pose of the scaled mesh after subtracting its vertex mean, as Contact-GraspNet's renderer centres it"),
-    "T_world_object": ("(K,4,4)", "float64", "world pose of the mesh file's own frame (origin at the centre of mass)"),
-    "object_ids": ("(K,)", "str", "object id in the set's catalog"),
-    "grasp_transforms": ("(P,4,4)", "float64", "positive grasps, world frame, ACRONYM panda gripper frame (flange origin, z approach, fingers along x)"),
-    "scene_contact_points": ("(P,2,3)", "float64", "the two contacts of each positive grasp, world frame, m"),
-    "obj_grasp_idcs": ("(K,)", "int64", "index of each object's first positive (positives are grouped by object)"),
-    "candidate_transforms": ("(C,4,4)", "float64", "every labelled grasp, world frame, panda gripper frame"),
-    "candidate_contact_points": ("(C,2,3)", "float64", "its two contacts, world frame, m"),
-    "candidate_labels": ("(C,)", "uint8", "1 positive, 0 negative"),
-    "candidate_kind": ("(C,)", "uint8", "0 positive, 1 physically failed at this angle, 2 good alone but colliding in the scene, 3 re-paired contacts"),
-    "candidate_quality": ("(C,)", "float32", "success fraction of the trials at this (pair, angle); 0 for re-paired"),
-    "candidate_width_m": ("(C,)", "float32", "contact distance, m"),
-    "candidate_object": ("(C,)", "int16", "index into obj_paths"),
-    "candidate_pair": ("(C,)", "int32", "row of pairs/* in the scene's shard group"),
-    "candidate_angle": ("(C,)", "int16", "column of pairs/approach_free (and of the label file's physics/*)"),
-    "camera_K": ("(3,3)", "float64", "pinhole intrinsics, pixels"),
-    "image_size": ("(2,)", "int32", "height, width of the depth images, pixels"),
-    "camera_poses": ("(F,4,4)", "float64", "T_world_camera of the scene's depth frames, OpenCV (x right, y down, z forward)"),
-    "camera_poses_opengl": ("(F,4,4)", "float64", "the same poses in the OpenGL/pyrender convention (x right, y up, z backward)"),
-    "support_path": ("()", "str", "tray mesh (floor top at z = 0 and walls), relative to the export root, world coordinates"),
-    "support_transform": ("(4,4)", "float64", "its pose (identity: the file is in world coordinates, not centred)"),
-    "scene_id": ("()", "str", "scene group name in the shard"),
-    "shard": ("()", "str", "shard file the scene comes from"),
-}
+# Every field of a scene file: name -> (shape, dtype, meaning), kept with the docs by tests/test_docs.py.
+FIELDS = EXPORT_DATASETS["scenes"]
 
 
 @lru_cache(maxsize=64)
