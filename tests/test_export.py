@@ -13,6 +13,7 @@ import pytest
 from datagen import geometry as geo
 from datagen.__main__ import main
 from datagen.gripper import Gripper
+from datagen.schema import EXPORT_DATASETS
 from tests import external_readers as ext
 
 Q = ["executor=serial", "progress=false"]
@@ -134,6 +135,11 @@ def test_acronym_export_reads_back_with_the_format_reader(tiny_dataset, tmp_path
         assert set(np.unique(d["success"])) == {0, 1}
         ext.sample_balanced(d["success"], 8, rng)
         with h5py.File(d["path"], "r") as f:
+            for name, (shape, dtype, _) in EXPORT_DATASETS["acronym"].items():   # the documented layout
+                ds = f[name]
+                assert (h5py.check_string_dtype(ds.dtype) is not None) if dtype == "str" else ds.dtype == dtype, name
+                dims = [w for w in shape.strip("()").split(",") if w]
+                assert len(ds.shape) == len(dims) and all(not w.isdigit() or int(w) == n for w, n in zip(dims, ds.shape))
             source = f["grasps/qualities/datagen/label_source"][()]
             frac = f["grasps/qualities/datagen/success_fraction"][()]
             pair, angle = f["grasps/source_pair"][()], f["grasps/source_angle"][()]
@@ -196,7 +202,10 @@ def test_scene_export_reads_back_as_contact_graspnet_scenes(tiny_dataset, tmp_pa
     assert len(scenes) == index["totals"]["scenes"] == 2
     fields = json.loads((root / "export.json").read_text())["fields"]
     for s in scenes:
-        assert set(fields) <= set(s)
+        assert set(fields) == set(EXPORT_DATASETS["scenes"]) and set(fields) <= set(s)
+        for name, (shape, dtype, _) in EXPORT_DATASETS["scenes"].items():           # the documented layout
+            assert s[name].dtype.kind == "U" if dtype == "str" else s[name].dtype == dtype, name
+            assert s[name].ndim == len([w for w in shape.strip("()").split(",") if w]), name
         shard = out / "scenes" / "demo" / str(s["shard"])
         with h5py.File(shard, "r") as f:
             g = f[str(s["scene_id"])]
