@@ -241,3 +241,55 @@ def test_scene_export_reads_back_as_contact_graspnet_scenes(tiny_dataset, tmp_pa
         np.testing.assert_allclose(s["camera_poses_opengl"][:, :3, 1:3], -s["camera_poses"][:, :3, 1:3])
         np.testing.assert_allclose(s["image_size"][::-1] / 2.0, s["camera_K"][:2, 2])
         assert (root / str(s["support_path"])).is_file()
+
+
+def _mark_untried_candidates(labels_path):
+    """Rows 0-5 of a fixture label file untried; rows 0-2 not antipodal, rows 3-5 colliding at angles 0-3."""
+    with h5py.File(labels_path, "r+") as f:
+        for k in ("physics/trials", "physics/success"):
+            v = f[k][()]
+            v[:6] = 0
+            f[k][...] = v
+        ok = f["analytic_ok"][()]
+        ok[:3] = False
+        f["analytic_ok"][...] = ok
+        free = f["collision_free"][()]
+        free[3:6, :4] = False
+        f["collision_free"][...] = free
+
+
+@pytest.mark.parametrize("budget,expect", [(256, (12, 24)), (10, (5, 5))])
+def test_analysis_negatives_come_from_both_sources_within_the_budget(fixture_export, tmp_path, budget, expect):
+    runs = []
+    for run in ("a", "b"):
+        out = tmp_path / run
+        shutil.copytree(fixture_export, out, ignore=shutil.ignore_patterns("export"))
+        _mark_untried_candidates(out / "labels" / "fixture" / "box.h5")
+        assert main(["stage=export", "objects.name=fixture", f"export.analysis_negatives_max={budget}",
+                     f"out={out}", *Q]) == 0
+        with h5py.File(out / "export" / "acronym" / "fixture" / "grasps" / "Box_box_1.0.h5", "r") as f:
+            runs.append({k: f[f"grasps/{k}"][()] for k in ("qualities/datagen/label_source", "source_pair",
+                                                           "source_angle", "qualities/flex/object_in_gripper")})
+    src, pair, angle = runs[0]["qualities/datagen/label_source"], runs[0]["source_pair"], runs[0]["source_angle"]
+    assert ((src == 1).sum(), (src == 2).sum()) == expect and (src == 0).sum() == 12 * 8
+    assert set(pair[src == 1]) <= {3, 4, 5} and (angle[src == 1] < 4).all() and set(pair[src == 2]) <= {0, 1, 2}
+    assert (runs[0]["qualities/flex/object_in_gripper"][src > 0] == 0).all()
+    for k in runs[0]:                                   # the unit's seed: the same draw every run
+        np.testing.assert_array_equal(runs[0][k], runs[1][k])
+
+
+def test_names_and_categories_follow_the_formats_rules(tmp_path):
+    from types import SimpleNamespace
+
+    from datagen.exports.naming import category_of, grasp_file_name, mesh_rel_path
+
+    root = tmp_path / "objs"
+    rec = lambda oid, kind, source="": SimpleNamespace(id=oid, kind=kind, source=source)  # noqa: E731
+    assert category_of(rec("primitive-0003-tri_prism", "tri_prism"), "demo", {}) == "TriPrism"
+    assert category_of(rec("file-cup_a-1a2b3c", "file", str(root / "mugs" / "cup_a.obj")), "kitchen", {}, str(root)) == "Mugs"
+    assert category_of(rec("file-cup-1a2b3c", "file", str(root / "cup.obj")), "my_set", {}, str(root)) == "MySet"
+    assert category_of(rec("file-cup-1a2b3c", "file"), "s", {"file-cup-*": "Cup"}) == "Cup"
+    name = grasp_file_name("Mugs", "file-cup_a-1a2b3c")
+    category, obj_id, scale = ext.parse_grasp_file_name(name)   # the format's readers split at "_"
+    assert (category, obj_id, scale) == ("Mugs", "file-cup-a-1a2b3c", 1.0)
+    assert mesh_rel_path("Mugs", "file-cup_a-1a2b3c") == f"meshes/Mugs/{obj_id}.obj"

@@ -13,17 +13,18 @@ frame (``datagen.gripper``) has the fingers along +-y, the unturned finger at +y
 rotation about z that maps our hand onto ACRONYM's part by part (palm onto palm, unturned
 finger onto unturned finger) takes our +y to their -x: our hand mesh equals ACRONYM's turned by
 -90 deg about z, so ``T_object_panda = T_object_hand @ Rz(-90 deg)``. The two fingers alone are
-symmetric under a half turn; the palm is not (its back differs by 19 mm from its half-turned
-self), so the sign matters: ``tests/test_export.py`` places the format's gripper at exported
-poses and finds it on our simulated hand to 1e-6 m, and 19 mm off with +90 deg.
+symmetric under a half turn; the palm is not (its back lies 19 mm from the surface of its
+half-turned self), so the sign matters: ``tests/test_export.py`` places the format's gripper at
+exported poses and finds every vertex of palm and fingers on our simulated MuJoCo hand to within
+1e-6 m (4e-9 m measured), and palm vertices more than 15 mm off with +90 deg (33 mm measured).
 
 **Grasps.** Every physically tried (pair, approach angle) of the labels file is one grasp with
-its success fraction (``label_source`` 0). With ``export.analysis_negatives`` (default) as many candidates as there
-are physical grasps (at most ``export.analysis_negatives_max``) that the analysis rules out
-are added as failures:
-approaches where the hand intersects the object (``collision_free`` false; source 1) and
-collision-free approaches of pairs that are not antipodal or too wide (``analytic_ok`` false;
-source 2), neither of them simulated; drawn with the unit's generator, half from each source.
+its success fraction (``label_source`` 0). With ``export.analysis_negatives`` (default) as many
+candidates as there are physical grasps (at most ``export.analysis_negatives_max``) that the
+analysis rules out are added as failures: approaches where the hand intersects the object
+(``collision_free`` false; source 1) and collision-free approaches of pairs that are not
+antipodal or too wide (``analytic_ok`` false; source 2), neither of them simulated; drawn with
+the unit's generator, half from each source (the other's share when one has too few).
 """
 from __future__ import annotations
 
