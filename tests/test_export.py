@@ -240,7 +240,14 @@ def test_scene_export_reads_back_as_contact_graspnet_scenes(tiny_dataset, tmp_pa
         # cameras: OpenGL poses are the OpenCV ones with y and z flipped; the image centre is K's
         np.testing.assert_allclose(s["camera_poses_opengl"][:, :3, 1:3], -s["camera_poses"][:, :3, 1:3])
         np.testing.assert_allclose(s["image_size"][::-1] / 2.0, s["camera_K"][:2, 2])
-        assert (root / str(s["support_path"])).is_file()
+        # the tray as simulated: floor top at z = 0, walls 6 cm high with inner faces at the tray's size
+        import trimesh
+
+        tray = trimesh.load(root / str(s["support_path"]), force="mesh")
+        np.testing.assert_allclose(s["support_transform"], np.eye(4))
+        half = 0.5 * np.asarray(json.loads((out / "scenes" / "demo" / "config.json").read_text())["config"]["scenes"]["tray_size_m"])
+        probes = [[0.0, 0.0, 0.0], [half[0], 0.0, 0.03], [-half[0], 0.0, 0.03], [0.0, half[1], 0.03], [0.0, -half[1], 0.03]]
+        assert tray.nearest.on_surface(probes)[1].max() < 1e-9 and tray.bounds[1][2] == pytest.approx(0.06)
 
 
 def _mark_untried_candidates(labels_path):

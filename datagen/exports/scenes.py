@@ -133,12 +133,20 @@ def scene_candidates(g, labels_dir: Path, threshold: float, gripper) -> dict:
             "angle": ang[order].astype(np.int16)}
 
 
+def made_with(scenes_folder: Path, section: str) -> dict:
+    """A section of the config the shards were made with (``config.json`` beside them), {} if absent."""
+    path = Path(scenes_folder) / "config.json"
+    try:
+        return json.loads(path.read_text()).get("config", {}).get(section, {}) or {}
+    except (OSError, ValueError):
+        return {}
+
+
 def _image_size(shard: Path, K: np.ndarray) -> np.ndarray:
-    cfg_path = shard.parent / "config.json"
-    if cfg_path.is_file():
-        cam = json.loads(cfg_path.read_text()).get("config", {}).get("camera", {})
-        if "height" in cam and "width" in cam:
-            return np.array([cam["height"], cam["width"]], np.int32)
+    cam = made_with(shard.parent, "camera")
+    if "height" in cam and "width" in cam:
+        return np.array([cam["height"], cam["width"]], np.int32)
+    # the principal point is the image centre (datagen.geometry.intrinsics)
     return np.array([round(2 * K[1, 2]), round(2 * K[0, 2])], np.int32)
 
 
@@ -234,11 +242,13 @@ def tray_mesh(tray_size_m, wall_height: float = 0.06, wall_thickness: float = 0.
     return trimesh.util.concatenate([trimesh.creation.box(extents=e, transform=geo.translation(p)) for p, e in boxes])
 
 
-def write_support(root: Path, cfg) -> None:
+def write_support(root: Path, cfg, scenes_folder: Path) -> None:
+    """``meshes/tray.obj``, the tray of the config the shards were made with."""
     from datagen.units import atomic_output
 
+    size = made_with(scenes_folder, "scenes").get("tray_size_m", cfg.scenes.tray_size_m)
     with atomic_output(Path(root) / SUPPORT_REL) as tmp:
-        tray_mesh(tuple(cfg.scenes.tray_size_m)).export(tmp, file_type="obj")
+        tray_mesh(tuple(size)).export(tmp, file_type="obj")
 
 
 def write_readme(root: Path, cfg, summary) -> None:

@@ -120,7 +120,7 @@ def run_scenes(cfg):
         rel = mesh_rel_path(cats[rec.id], rec.id)
         copy_mesh(rec, root, rel)
         meshes[rec.id] = {"path": rel, "dir": rec.dir}
-    scenes.write_support(root, cfg)
+    scenes.write_support(root, cfg, src)
     units = [Unit(id=p.stem, output=str(root / "shards" / f"{p.stem}.json"),
                   payload={"shard": str(p.resolve()), "root": str(root), "meshes": meshes,
                            "labels": str(labels_dir(cfg))}) for p in shards]
