@@ -101,6 +101,9 @@ def check_acronym_file(path: Path, root: Path, min_grasps: int, problems: list) 
         if success.shape != (G,):
             problems.append(f"grasps/qualities/flex/object_in_gripper: shape {success.shape}, expected ({G},)")
             return counts
+        if T.dtype.kind != "f" or success.dtype.kind not in "iub":
+            problems.append(f"dtypes: grasps/transforms {T.dtype}, object_in_gripper {success.dtype}; "
+                            f"expected floating point and integer")
         if not np.isin(success, (0, 1)).all():
             problems.append("grasps/qualities/flex/object_in_gripper: values other than 0 and 1")
         gtype = _str(f["gripper/type"])

@@ -1,13 +1,16 @@
 """stage=export format=acronym|scenes: our data in layouts that external trainers read unchanged.
 
-* ``format=acronym``: one grasp file per object in the ACRONYM layout (``acronym_tools``,
-  Contact-GraspNet's ``tools/create_contact_infos.py`` and other readers of that dataset), with
-  physical successes and failures and, by default, the analysis' colliding and non-antipodal
-  candidates as flagged failures (:mod:`datagen.exports.acronym`). Reads ``<out>/labels/<set>``
+* ``format=acronym``: one grasp file per object in the ACRONYM layout, for readers of that
+  dataset (its ``acronym_tools``, Contact-GraspNet's ``tools/create_contact_infos.py``): its
+  names, fields, ``panda`` gripper frame and open configuration, with physical successes and
+  failures and, by default, the analysis' colliding and non-antipodal candidates as flagged
+  failures (:mod:`datagen.exports.acronym`). ``tests/test_export.py`` reads it back with a
+  reader written from the format's description and places the format's gripper on our hand. Reads ``<out>/labels/<set>``
   (or ``data=DIR``) and the set's meshes; writes ``<out>/export/acronym/<set>/``.
 * ``format=scenes``: one file per scene in Contact-GraspNet's ``scene_contacts`` layout (object
   mesh paths, poses, scales, world-frame grasps with contacts and labels, camera intrinsics and
-  poses) so a user can render point clouds of our scenes (:mod:`datagen.exports.scenes`).
+  poses, the tray) so a user can render point clouds of our scenes (:mod:`datagen.exports.scenes`);
+  the tests place the meshes the way Contact-GraspNet's renderer does and find the contacts on them.
   Reads ``<out>/scenes/<set>`` (or ``data=DIR``), the set's labels and meshes; writes
   ``<out>/export/scenes/<set>/``.
 
