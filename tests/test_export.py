@@ -300,3 +300,18 @@ def test_names_and_categories_follow_the_formats_rules(tmp_path):
     category, obj_id, scale = ext.parse_grasp_file_name(name)   # the format's readers split at "_"
     assert (category, obj_id, scale) == ("Mugs", "file-cup-a-1a2b3c", 1.0)
     assert mesh_rel_path("Mugs", "file-cup_a-1a2b3c") == f"meshes/Mugs/{obj_id}.obj"
+
+
+def test_optional_label_fields_are_carried_when_present(fixture_export, tmp_path):
+    """Newer label files may hold a per-pair candidate stratum: it travels with each grasp."""
+    out = tmp_path / "run"
+    shutil.copytree(fixture_export, out, ignore=shutil.ignore_patterns("export"))
+    with h5py.File(out / "labels" / "fixture" / "box.h5", "r+") as f:
+        f["stratum"] = (np.arange(len(f["p1"])) % 4).astype(np.uint8)
+        f["physics/angle_quality"] = np.zeros(f["physics/trials"].shape, np.float32)   # unknown: ignored
+    assert main(["stage=export", "objects.name=fixture", f"out={out}", *Q]) == 0
+    root = out / "export" / "acronym" / "fixture" / "grasps"
+    with h5py.File(root / "Box_box_1.0.h5", "r") as f:
+        np.testing.assert_array_equal(f["grasps/source_stratum"][()], f["grasps/source_pair"][()] % 4)
+    with h5py.File(root / "Cylinder_cylinder_1.0.h5", "r") as f:
+        assert "grasps/source_stratum" not in f

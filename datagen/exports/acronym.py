@@ -89,7 +89,9 @@ def grasps_from_labels(f, gripper, quality_threshold: float, analysis_negatives:
     angles = f["approach_angles"][()].astype(np.float64)
     trials = f["physics/trials"][()].astype(np.int64)[pair, ang]
     success = f["physics/success"][()].astype(np.int64)[pair, ang]
-    T_grasp = geo.grasp_frames(p1[pair], p2[pair], angles)[np.arange(len(pair)), ang]  # (G,4,4)
+    # frames of each distinct pair at every angle (U,A,4,4), then one per grasp: memory ~ pairs x angles
+    upair, inv = np.unique(pair, return_inverse=True)
+    T_grasp = geo.grasp_frames(p1[upair], p2[upair], angles)[inv.reshape(-1), ang]      # (G,4,4)
     fraction = np.where(trials > 0, success / np.maximum(trials, 1), 0.0)
     physical = source == SOURCE_PHYSICS
     out = {

@@ -120,7 +120,9 @@ def scene_candidates(g, labels_dir: Path, threshold: float, gripper) -> dict:
     pair, ang = cat["pair"].astype(np.int64), cat["angle"].astype(np.int64)
     C = len(pair)
     if C and A:
-        T_og = geo.grasp_frames(cat["p1o"], cat["p2o"], angles)[np.arange(C), ang]
+        # frames of each distinct pair at every angle, then one per candidate (memory ~ pairs x angles)
+        upair, first, inv = np.unique(pair, return_index=True, return_inverse=True)
+        T_og = geo.grasp_frames(cat["p1o"][first], cat["p2o"][first], angles)[inv.reshape(-1), ang]
         T_world = panda_poses(T_wo[obj[pair]] @ T_og, gripper)
     else:
         T_world = np.zeros((0, 4, 4))
