@@ -59,7 +59,8 @@ def _rigid_problems(T: np.ndarray, name: str) -> list[str]:
     orth = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-1, -2))
     det = np.linalg.det(R)
     bottom = np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1)
-    bad = (orth > RIGID_TOL) | (np.abs(det - 1) > RIGID_TOL) | (bottom > RIGID_TOL) | ~np.isfinite(T).all(axis=(-1, -2))
+    bad = np.atleast_1d((orth > RIGID_TOL) | (np.abs(det - 1) > RIGID_TOL) | (bottom > RIGID_TOL)
+                        | ~np.isfinite(T).all(axis=(-1, -2)))
     if bad.any():
         out.append(f"{name}: {int(bad.sum())} of {len(bad)} transforms are not rigid (first at {int(np.argmax(bad))})")
     return out

@@ -53,7 +53,7 @@ def process(unit: Unit, cfg, rng) -> dict:
             raise SkipUnit(f"{src.name}: labels file lacks {missing}")
         g = acronym.grasps_from_labels(f, cfg.gripper.model(), cfg.label.quality_threshold,
                                        cfg.export.analysis_negatives, cfg.export.analysis_negatives_max, rng)
-    if len(g["transforms"]) == 0:
+    if not (g["label_source"] == acronym.SOURCE_PHYSICS).any():
         raise SkipUnit(f"{rec.id}: no physically tried candidates in {src.name}")
     root = Path(unit.payload["root"])
     copy_mesh(rec, root, unit.payload["mesh"])
