@@ -82,7 +82,9 @@ def test_format_gripper_at_exported_poses_coincides_with_the_simulated_hand(fixt
     with h5py.File(path, "r") as f:
         T_export = f["grasps/transforms"][()]
         pair, angle = f["grasps/source_pair"][()], f["grasps/source_angle"][()]
+        simulated_grasp = f["grasps/qualities/datagen/label_source"][()] == 0
         q = float(f["gripper/configuration"][()])
+    T_export, pair, angle = T_export[simulated_grasp], pair[simulated_grasp], angle[simulated_grasp]
     with h5py.File(fixture_export / "labels" / "fixture" / "box.h5", "r") as f:
         T_grasp = geo.grasp_frames(f["p1"][()], f["p2"][()], f["approach_angles"][()])[pair, angle]
     pick = np.linspace(0, len(T_export) - 1, 6).astype(int)     # a spread of pairs and angles
@@ -156,15 +158,15 @@ def test_acronym_export_reads_back_with_the_format_reader(tiny_dataset, tmp_path
         np.testing.assert_allclose(frac[phys], success[pair[phys], angle[phys]] / trials[pair[phys], angle[phys]])
         np.testing.assert_array_equal(d["success"][phys], (frac[phys] >= thr).astype(int))
         # analysis negatives: untried, labelled failures, and really colliding / non-antipodal
-        assert names == {"0": "physics", "1": "collision", "2": "non_antipodal"}
+        assert names == {"0": "physics", "1": "collision", "2": "non_antipodal", "3": "pushed"}
         assert (d["success"][~phys] == 0).all() and (trials[pair[~phys], angle[~phys]] == 0).all()
         assert (~free[pair[source == 1], angle[source == 1]]).all()
         assert (~ok[pair[source == 2]]).all() and free[pair[source == 2], angle[source == 2]].all()
         assert (~phys).sum() <= phys.sum()
         # contacts on the mesh, between the fingers: fingertip centre 0.1034 m along z, fingers along x
         assert mesh.nearest.on_surface(contacts.reshape(-1, 3))[1].max() < 1e-5
-        T = d["transforms"]
-        np.testing.assert_allclose(T[:, :3, 3] + 0.1034 * T[:, :3, 2], contacts.mean(axis=1), atol=1e-5)
+        T = d["transforms"][source != 3]
+        np.testing.assert_allclose(T[:, :3, 3] + 0.1034 * T[:, :3, 2], contacts[source != 3].mean(axis=1), atol=1e-5)
 
 
 def test_acronym_export_without_analysis_negatives_holds_only_physics(fixture_export, tmp_path):
@@ -279,6 +281,9 @@ def test_analysis_negatives_come_from_both_sources_within_the_budget(fixture_exp
                                                            "source_angle", "qualities/flex/object_in_gripper")})
     src, pair, angle = runs[0]["qualities/datagen/label_source"], runs[0]["source_pair"], runs[0]["source_angle"]
     assert ((src == 1).sum(), (src == 2).sum()) == expect and (src == 0).sum() == 12 * 8
+    # the rest of the budget (min(budget, 96 simulated grasps)) is pushed simulated grasps
+    assert 0.9 * (min(budget, 96) - sum(expect)) <= (src == 3).sum() <= min(budget, 96) - sum(expect)
+    assert set(pair[src == 3]) <= set(range(6, 18))
     assert set(pair[src == 1]) <= {3, 4, 5} and (angle[src == 1] < 4).all() and set(pair[src == 2]) <= {0, 1, 2}
     assert (runs[0]["qualities/flex/object_in_gripper"][src > 0] == 0).all()
     for k in runs[0]:                                   # the unit's seed: the same draw every run
@@ -315,3 +320,36 @@ def test_optional_label_fields_are_carried_when_present(fixture_export, tmp_path
         np.testing.assert_array_equal(f["grasps/source_stratum"][()], f["grasps/source_pair"][()] % 4)
     with h5py.File(root / "Cylinder_cylinder_1.0.h5", "r") as f:
         assert "grasps/source_stratum" not in f
+
+
+def test_pushed_negatives_put_the_hand_into_the_object(fixture_export):
+    """The fixture's objects are never ruled out by the analysis (every candidate antipodal and
+    free): their negatives beyond the physical failures are simulated grasps pushed into them."""
+    from datagen.collision import HandCollisionChecker
+    from datagen.exports.acronym import T_HAND_PANDA, push_distance_m
+    from meshes.catalog import load_object
+
+    gripper = Gripper()
+    root = fixture_export / "export" / "acronym" / "fixture"
+    for path, oid in ((root / "grasps" / "Box_box_1.0.h5", "box"), (root / "grasps" / "Cylinder_cylinder_1.0.h5", "cylinder")):
+        with h5py.File(path, "r") as f:
+            src = f["grasps/qualities/datagen/label_source"][()]
+            T = f["grasps/transforms"][()]
+            contacts = f["grasps/contacts"][()].astype(np.float64)
+            width = f["grasps/width_m"][()]
+            success = f["grasps/qualities/flex/object_in_gripper"][()]
+            trials = f["grasps/qualities/datagen/trials"][()]
+        pushed = src == 3
+        # one per simulated grasp drawn; a pose whose hand does not cut the object's surface (the
+        # object wholly inside the palm's volume) is dropped
+        assert 0.9 * (src == 0).sum() <= pushed.sum() <= (src == 0).sum()
+        assert (success[pushed] == 0).all() and (trials[pushed] == 0).all()
+        # the pose: the simulated grasp moved along its approach, the grasp centre inside the palm
+        tip = T[pushed, :3, 3] + gripper.fingertip_depth_m * T[pushed, :3, 2]
+        np.testing.assert_allclose(tip - push_distance_m(gripper) * T[pushed, :3, 2], contacts[pushed].mean(axis=1),
+                                   atol=1e-6)
+        # plain per-pose FCL on the object mesh: every pushed hand intersects the object
+        checker = HandCollisionChecker(gripper)
+        checker.set_environment([load_object(fixture_export / "meshes" / "fixture" / oid).load_mesh()])
+        T_hand = T[pushed] @ np.linalg.inv(T_HAND_PANDA)
+        assert checker.in_collision_fcl(T_hand, np.minimum(width[pushed] + 0.01, 0.08)).all()

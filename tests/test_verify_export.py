@@ -75,6 +75,7 @@ def test_export_acronym_reads_back_with_plain_h5py(tiny_dataset, tmp_path):
             mesh_file = f["object/file"][()].decode()
             scale = float(f["object/scale"][()])
             contacts = np.array(f["grasps/contacts"])
+            between = f["grasps/qualities/datagen/label_source"][()] != 3     # pushed negatives are not
             assert f["gripper/type"][()].decode() == "panda"
             assert float(f["gripper/configuration"][()]) == gripper.finger_travel_m
         assert T.shape[1:] == (4, 4) and len(T) == len(success) == len(contacts) > 0
@@ -84,7 +85,7 @@ def test_export_acronym_reads_back_with_plain_h5py(tiny_dataset, tmp_path):
         np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
         # The fingertip centre lies at the contacts' midpoint, and the panda finger axis (x) is the grasp axis.
         tip = T[:, :3, 3] + gripper.fingertip_depth_m * T[:, :3, 2]
-        np.testing.assert_allclose(tip, contacts.mean(axis=1), atol=1e-5)
+        np.testing.assert_allclose(tip[between], contacts[between].mean(axis=1), atol=1e-5)
         axis = contacts[:, 1] - contacts[:, 0]
         axis /= np.linalg.norm(axis, axis=1, keepdims=True)
         np.testing.assert_allclose(np.abs(np.sum(axis * T[:, :3, 0], axis=1)), 1.0, atol=1e-5)

@@ -24,7 +24,13 @@ candidates as there are physical grasps (at most ``export.analysis_negatives_max
 analysis rules out are added as failures: approaches where the hand intersects the object
 (``collision_free`` false; source 1) and collision-free approaches of pairs that are not
 antipodal or too wide (``analytic_ok`` false; source 2), neither of them simulated; drawn with
-the unit's generator, half from each source (the other's share when one has too few).
+the unit's generator, half from each source (the other's share when one has too few). What the
+two leave of the budget (objects the analysis never rules out, like a small sphere held at every
+approach) is filled with simulated grasps pushed along the approach until the grasp centre is
+5 mm inside the palm, kept where the hand then intersects the object (FCL on the analysis'
+geometry; source 3): the "hard negatives" of 6-DOF GraspNet. Their contacts are those of the
+grasp they were pushed from (no longer between the fingers). Every object with a simulated
+success thus has both classes.
 """
 from __future__ import annotations
 
@@ -38,8 +44,12 @@ GRIPPER_TYPE = "panda"
 # Our hand frame -> ACRONYM's panda frame: T_object_panda = T_object_hand @ T_HAND_PANDA.
 T_HAND_PANDA = geo.make_transform(geo.axis_angle_to_mat(np.array([0.0, 0.0, 1.0]), -np.pi / 2), np.zeros(3))
 # Where each grasp's label comes from (grasps/qualities/datagen/label_source).
-SOURCE_PHYSICS, SOURCE_COLLISION, SOURCE_NON_ANTIPODAL = 0, 1, 2
-SOURCE_NAMES = {SOURCE_PHYSICS: "physics", SOURCE_COLLISION: "collision", SOURCE_NON_ANTIPODAL: "non_antipodal"}
+SOURCE_PHYSICS, SOURCE_COLLISION, SOURCE_NON_ANTIPODAL, SOURCE_PUSHED = 0, 1, 2, 3
+SOURCE_NAMES = {SOURCE_PHYSICS: "physics", SOURCE_COLLISION: "collision", SOURCE_NON_ANTIPODAL: "non_antipodal",
+                SOURCE_PUSHED: "pushed"}
+# A pushed negative moves a simulated grasp this far past the point where the palm's front face
+# reaches the grasp centre, along the approach (the palm then cuts through the object).
+PUSH_MARGIN_M = 0.005
 # Optional per-pair datasets of newer label files copied per grasp when present.
 OPTIONAL_PAIR_FIELDS = {"stratum": "source_stratum", "candidate_stratum": "source_stratum"}
 
@@ -73,25 +83,65 @@ def select_candidates(f, analysis_negatives: bool, max_negatives: int, rng) -> t
     k_non = min(len(non_antipodal), budget - k_col)
     col = _sample(rng, colliding, k_col).reshape(-1, 2)
     non = _sample(rng, non_antipodal, k_non).reshape(-1, 2)
-    pair = np.concatenate([pair, col[:, 0], non[:, 0]])
-    ang = np.concatenate([ang, col[:, 1], non[:, 1]])
+    # the rest of the budget (objects the analysis never rules out, e.g. a small sphere): simulated
+    # grasps pushed into the object; the caller keeps those whose hand really intersects it
+    push = _sample(rng, np.argwhere(tried), budget - len(col) - len(non)).reshape(-1, 2)
+    pair = np.concatenate([pair, col[:, 0], non[:, 0], push[:, 0]])
+    ang = np.concatenate([ang, col[:, 1], non[:, 1], push[:, 1]])
     source = np.concatenate([source, np.full(len(col), SOURCE_COLLISION, np.uint8),
-                             np.full(len(non), SOURCE_NON_ANTIPODAL, np.uint8)])
+                             np.full(len(non), SOURCE_NON_ANTIPODAL, np.uint8),
+                             np.full(len(push), SOURCE_PUSHED, np.uint8)])
     return pair, ang, source
 
 
+def push_distance_m(gripper) -> float:
+    """How far a pushed negative moves along the approach: the grasp centre ends
+    :data:`PUSH_MARGIN_M` behind the palm's front face (from the hand's collision mesh)."""
+    from datagen.gripper import collision_meshes
+
+    palm_front_z = float(collision_meshes(gripper)[0].bounds[1][2])
+    return gripper.fingertip_depth_m - palm_front_z + PUSH_MARGIN_M
+
+
+def object_collision_check(rec, gripper, clearance_m: float, geometry: str = "mesh", cover_spacing_m: float = 0.004):
+    """``collides(T_object_grasp (K,4,4), width_m (K,)) -> (K,) bool``: the hand (fingers opened
+    to the contact width + 2 clearance, as in the analysis) against the object, exact FCL
+    (``datagen.collision.HandCollisionChecker``, the analysis' geometry)."""
+    from datagen.collision import HandCollisionChecker
+
+    checker = HandCollisionChecker(gripper, cover_spacing_m=cover_spacing_m)
+    checker.set_environment([rec.load_hulls() if geometry == "hulls" else rec.load_mesh()])
+
+    def collides(T_grasp, width_m):
+        opening = np.minimum(np.asarray(width_m, np.float64) + 2 * clearance_m, gripper.max_opening_m)
+        return checker.grasp_collisions(T_grasp, np.zeros(1), opening)[:, 0]
+
+    return collides
+
+
 def grasps_from_labels(f, gripper, quality_threshold: float, analysis_negatives: bool = True,
-                       max_negatives: int = 256, rng=None) -> dict:
-    """One labels file -> ACRONYM-ready arrays, G grasps (see the module docstring)."""
+                       max_negatives: int = 256, rng=None, collides=None) -> dict:
+    """One labels file -> ACRONYM-ready arrays, G grasps (see the module docstring).
+
+    ``collides`` (:func:`object_collision_check`) decides which pushed negatives are kept;
+    without it there are none."""
     rng = rng if rng is not None else np.random.default_rng(0)
     pair, ang, source = select_candidates(f, analysis_negatives, max_negatives, rng)
     p1, p2 = f["p1"][()], f["p2"][()]
+    width = f["width_m"][()]
     angles = f["approach_angles"][()].astype(np.float64)
-    trials = f["physics/trials"][()].astype(np.int64)[pair, ang]
-    success = f["physics/success"][()].astype(np.int64)[pair, ang]
+    pushed = source == SOURCE_PUSHED
     # frames of each distinct pair at every angle (U,A,4,4), then one per grasp: memory ~ pairs x angles
     upair, inv = np.unique(pair, return_inverse=True)
     T_grasp = geo.grasp_frames(p1[upair], p2[upair], angles)[inv.reshape(-1), ang]      # (G,4,4)
+    if pushed.any():
+        T_grasp[pushed] = T_grasp[pushed] @ geo.translation([0.0, 0.0, push_distance_m(gripper)])
+        keep = ~pushed
+        if collides is not None:
+            keep[pushed] = collides(T_grasp[pushed], width[pair[pushed]])
+        pair, ang, source, T_grasp, pushed = pair[keep], ang[keep], source[keep], T_grasp[keep], pushed[keep]
+    trials = np.where(pushed, 0, f["physics/trials"][()].astype(np.int64)[pair, ang])
+    success = np.where(pushed, 0, f["physics/success"][()].astype(np.int64)[pair, ang])
     fraction = np.where(trials > 0, success / np.maximum(trials, 1), 0.0)
     physical = source == SOURCE_PHYSICS
     out = {
@@ -101,7 +151,7 @@ def grasps_from_labels(f, gripper, quality_threshold: float, analysis_negatives:
         "trials": trials.astype(np.uint8),
         "label_source": source,
         "contacts": np.stack([p1[pair], p2[pair]], axis=1).astype(np.float32),
-        "width_m": f["width_m"][()][pair].astype(np.float32),
+        "width_m": width[pair].astype(np.float32),
         "pair_index": pair.astype(np.int32),
         "angle_index": ang.astype(np.int32),
     }

@@ -12,7 +12,8 @@ value in (0, 0.04]); the name ``<Category>_<id>_<scale>.h5`` against ``object/fi
 (``meshes/<Category>/<id>.obj``, present) and ``object/scale``; rigid transforms (orthonormal,
 det +1, last row 0 0 0 1); contacts (``grasps/contacts``) on the scaled mesh (within
 :data:`SURFACE_TOL_M`) and between the fingers (their midpoint at the fingertip centre, their
-line along the gripper's x axis); the label sources; and both classes present in every file
+line along the gripper's x axis; for pushed negatives on the approach axis behind it); the
+label sources; and both classes present in every file
 with at least ``export.min_grasps`` grasps. Scene files: every field of
 ``datagen.exports.scenes.FIELDS`` with its shape, rigid object, grasp and camera poses, mesh
 files present, positive contacts on their object's mesh placed by ``obj_transforms`` (the
@@ -160,11 +161,17 @@ def check_acronym_file(path: Path, root: Path, min_grasps: int, problems: list) 
                                     f"(up to {d.max() * 1000:.2f} mm)")
                 counts["contact_max_off_mesh_mm"] = float(d.max() * 1000) if len(d) else 0.0
                 tip = T[:, :3, 3] + FINGERTIP_DEPTH_M * T[:, :3, 2]
-                mid_err = np.linalg.norm(tip - contacts.mean(axis=1), axis=1)
+                off_tip = contacts.mean(axis=1) - tip
+                # pushed negatives (label_source 3) hold the contacts of the grasp they were pushed
+                # from: on the gripper's approach axis, behind the fingertip centre (towards the palm)
+                pushed = (f["grasps/qualities/datagen/label_source"][()] == 3
+                          if "grasps/qualities/datagen/label_source" in f else np.zeros(G, bool))
+                ahead = np.sum(off_tip * T[:, :3, 2], axis=1)
+                mid_err = np.linalg.norm(off_tip - np.where(pushed, ahead, 0.0)[:, None] * T[:, :3, 2], axis=1)
                 axis = contacts[:, 1] - contacts[:, 0]
                 axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
                 along = np.abs(np.sum(axis * T[:, :3, 0], axis=1))
-                if G and (mid_err.max() > 1e-4 or along.min() < 1 - 1e-4):
+                if G and (mid_err.max() > 1e-4 or along.min() < 1 - 1e-4 or (ahead[pushed] > 1e-4).any()):
                     problems.append(f"grasps/contacts are not between the fingers: fingertip centre up to "
                                     f"{mid_err.max() * 1000:.2f} mm from their midpoint, |cos| to x down to {along.min():.4f}")
     return counts

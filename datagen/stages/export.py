@@ -51,8 +51,11 @@ def process(unit: Unit, cfg, rng) -> dict:
                                "physics/trials", "physics/success") if k not in f]
         if missing:
             raise SkipUnit(f"{src.name}: labels file lacks {missing}")
-        g = acronym.grasps_from_labels(f, cfg.gripper.model(), cfg.label.quality_threshold,
-                                       cfg.export.analysis_negatives, cfg.export.analysis_negatives_max, rng)
+        gripper = cfg.gripper.model()
+        collides = acronym.object_collision_check(rec, gripper, cfg.gripper.clearance_m, cfg.analyze.collision_geometry,
+                                                  cfg.analyze.cover_spacing_m)
+        g = acronym.grasps_from_labels(f, gripper, cfg.label.quality_threshold, cfg.export.analysis_negatives,
+                                       cfg.export.analysis_negatives_max, rng, collides)
     if not (g["label_source"] == acronym.SOURCE_PHYSICS).any():
         raise SkipUnit(f"{rec.id}: no physically tried candidates in {src.name}")
     root = Path(unit.payload["root"])
@@ -62,7 +65,8 @@ def process(unit: Unit, cfg, rng) -> dict:
     positives = int(g["object_in_gripper"].sum())
     return {"grasps": int(len(g["transforms"])), "positive_grasps": positives,
             "negative_grasps": int(len(g["transforms"]) - positives),
-            "physics_grasps": int((g["label_source"] == acronym.SOURCE_PHYSICS).sum())}
+            "physics_grasps": int((g["label_source"] == acronym.SOURCE_PHYSICS).sum()),
+            "pushed_grasps": int((g["label_source"] == acronym.SOURCE_PUSHED).sum())}
 
 
 def run_acronym(cfg):
