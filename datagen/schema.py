@@ -71,7 +71,7 @@ EXPORT_DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
         "grasps/qualities/flex/object_in_gripper": ("(G,)", "int64", "1 success, 0 failure (the format's name; the simulator is MuJoCo)"),
         "grasps/qualities/datagen/success_fraction": ("(G,)", "float32", "successes / valid trials; 0 where not simulated"),
         "grasps/qualities/datagen/trials": ("(G,)", "uint8", "valid physical trials run; 0 for analysis negatives"),
-        "grasps/qualities/datagen/label_source": ("(G,)", "uint8", "0 physics, 1 collision (analysis), 2 non_antipodal (analysis)"),
+        "grasps/qualities/datagen/label_source": ("(G,)", "uint8", "0 physics, 1 collision, 2 non_antipodal (analysis), 3 pushed (simulated grasp pushed into the object)"),
         "grasps/contacts": ("(G,2,3)", "float32", "contact pair p1, p2, object frame, m"),
         "grasps/width_m": ("(G,)", "float32", "contact distance, m"),
         "grasps/source_pair": ("(G,)", "int32", "row in the labels file"),

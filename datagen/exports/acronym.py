@@ -107,14 +107,16 @@ def object_collision_check(rec, gripper, clearance_m: float, geometry: str = "me
     """``collides(T_object_grasp (K,4,4), width_m (K,)) -> (K,) bool``: the hand (fingers opened
     to the contact width + 2 clearance, as in the analysis) against the object, exact FCL
     (``datagen.collision.HandCollisionChecker``, the analysis' geometry)."""
-    from datagen.collision import HandCollisionChecker
-
-    checker = HandCollisionChecker(gripper, cover_spacing_m=cover_spacing_m)
-    checker.set_environment([rec.load_hulls() if geometry == "hulls" else rec.load_mesh()])
+    checker = []   # built on the first call: most objects need no pushed negatives
 
     def collides(T_grasp, width_m):
+        if not checker:
+            from datagen.collision import HandCollisionChecker
+
+            checker.append(HandCollisionChecker(gripper, cover_spacing_m=cover_spacing_m))
+            checker[0].set_environment([rec.load_hulls() if geometry == "hulls" else rec.load_mesh()])
         opening = np.minimum(np.asarray(width_m, np.float64) + 2 * clearance_m, gripper.max_opening_m)
-        return checker.grasp_collisions(T_grasp, np.zeros(1), opening)[:, 0]
+        return checker[0].grasp_collisions(T_grasp, np.zeros(1), opening)[:, 0]
 
     return collides
 
