@@ -13,7 +13,7 @@ STAGE_MODULES = {
     "train": ("datagen.stages.train", "train the contact point network on scene shards"),
     "eval": ("datagen.stages.eval", "closed-loop clutter removal with the detector"),
     "verify": ("datagen.stages.verify", "check a dataset: schema, checksums, counts, finite values"),
-    "export": ("datagen.stages.export", "export labels for external trainers (ACRONYM layout)"),
+    "export": ("datagen.stages.export", "for external trainers: ACRONYM grasp files or Contact-GraspNet scenes (format=)"),
 }
 
 
