@@ -556,10 +556,11 @@ EXPORT_FORMATS = ("acronym", "scenes")
 
 @dataclass
 class ExportConfig:
-    # ACRONYM: add the analysis' colliding and non-antipodal candidates as negatives (each grasp
-    # carries a label_source flag), so every object has both classes
+    # ACRONYM: add negatives the analysis decides (colliding and non-antipodal candidates, else
+    # simulated grasps pushed into the object), each grasp with a label_source flag, so every
+    # object with a simulated success has both classes
     analysis_negatives: bool = True
-    analysis_negatives_max: int = 256    # per object, and at most as many as its physical grasps; half from each source
+    analysis_negatives_max: int = 256    # per object, and at most as many as its simulated grasps
     categories: Optional[str] = None     # JSON {object id or fnmatch pattern: Category}; default: from the set
     min_grasps: int = 8                  # verify: an object with this many grasps must have both classes
 

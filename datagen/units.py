@@ -220,7 +220,7 @@ OUTPUT_SECTIONS = {
     "label": ("seed", "objects", "gripper", "analyze", "label"),
     "scenes": ("seed", "objects", "gripper", "analyze", "label", "volume", "camera", "scenes"),
     "eval": ("seed", "objects", "gripper", "volume", "camera", "scenes", "eval"),
-    "export": ("seed", "objects", "gripper", "analyze", "label", "volume", "camera", "scenes", "export", "format"),
+    "export": ("seed", "objects", "gripper", "analyze", "label", "export", "format"),
 }
 ADDS_UNITS_ONLY = {"objects.count", "scenes.num_scenes", "eval.rounds", "eval.checkpoint"}
 
