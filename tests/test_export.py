@@ -353,3 +353,10 @@ def test_pushed_negatives_put_the_hand_into_the_object(fixture_export):
         checker.set_environment([load_object(fixture_export / "meshes" / "fixture" / oid).load_mesh()])
         T_hand = T[pushed] @ np.linalg.inv(T_HAND_PANDA)
         assert checker.in_collision_fcl(T_hand, np.minimum(width[pushed] + 0.01, 0.08)).all()
+
+
+def test_export_refuses_to_mix_settings_in_one_folder(fixture_export, tmp_path, capsys):
+    out = tmp_path / "run"
+    shutil.copytree(fixture_export, out)
+    assert main(["stage=export", "objects.name=fixture", "export.analysis_negatives=false", f"out={out}", *Q]) == 1
+    assert "export.analysis_negatives: True -> False" in capsys.readouterr().err
