@@ -1,9 +1,20 @@
 #!/usr/bin/env bash
 # Installs everything the pipeline needs into ./.venv, plus the system libraries for offscreen
 # rendering (EGL / OSMesa). Safe to run again: it only does what is missing.
+#
+# Versions: the exact ones of requirements.lock (a pip constraints file written by `make lock`),
+# so every machine gets the set the test suite passed with. pyproject.toml keeps the ranges.
+#   DATAGEN_LOCK=none      install the newest versions pyproject.toml allows instead
+#   DATAGEN_LOCK=FILE      another constraints file
+#   DATAGEN_VENV=DIR       another environment folder (default .venv; `make lock` uses a scratch one)
+#   DATAGEN_TORCH_CUDA=1   the CUDA build of torch from the ordinary index (default: the CPU build)
+# A dependency that pyproject.toml names and the lock does not pin is still installed (the
+# newest allowed version), with a line saying to run `make lock`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
+VENV=${DATAGEN_VENV:-.venv}
+LOCK=${DATAGEN_LOCK:-requirements.lock}
 
 # 1. System libraries for MuJoCo's offscreen rendering (Mesa's EGL and OSMesa).
 need_libs() { ! ldconfig -p 2>/dev/null | grep -q "libEGL.so.1" || ! ldconfig -p 2>/dev/null | grep -q "libOSMesa.so"; }
@@ -20,30 +31,71 @@ if need_libs; then
 fi
 
 # 2. The virtual environment.
-if [ ! -x .venv/bin/python ]; then
-  echo "[setup] creating .venv"
-  "$PYTHON" -m venv .venv
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "[setup] creating $VENV"
+  "$PYTHON" -m venv "$VENV"
 fi
-PIP=".venv/bin/python -m pip"
+VPY="$VENV/bin/python"
+PIP="$VPY -m pip"
 
-# 3. torch: a CPU build unless asked for CUDA (DATAGEN_TORCH_CUDA=1), never a surprise multi-GB
-#    CUDA download. A wheel in pip's find-links (a local wheel folder) is used when present.
-TORCH_SPEC=${DATAGEN_TORCH_SPEC:-torch==2.13.0}
-if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
+# 3. The lock, when it was made for this Python and platform (exact versions are per platform).
+CONSTRAINT=()
+if [ "$LOCK" != "none" ]; then
+  if [ ! -f "$LOCK" ]; then
+    echo "[setup] error: $LOCK: no such lock file (run \`make lock\`, or DATAGEN_LOCK=none to use pyproject.toml's ranges)" >&2
+    exit 1
+  fi
+  if why=$("$VPY" scripts/lockfile.py matches "$LOCK"); then
+    CONSTRAINT=(-c "$LOCK")
+    echo "[setup] versions from $LOCK"
+  else
+    echo "[setup] warning: $why: installing the newest versions pyproject.toml allows (\`make lock\` pins them for this machine)" >&2
+    LOCK=none
+  fi
+fi
+
+# 4. torch: a CPU build unless asked for CUDA (DATAGEN_TORCH_CUDA=1), never a surprise multi-GB
+#    CUDA download. A wheel in pip's find-links (a local wheel folder) is used when present. The
+#    lock pins the public version (2.13.0), which the CPU build (2.13.0+cpu) satisfies.
+if [ "$LOCK" != "none" ]; then
+  TORCH_DEFAULT="torch==$(sed -n 's/^torch==\([^ ;#]*\).*/\1/p' "$LOCK")"
+else
+  TORCH_DEFAULT=$(grep -o '"torch[<>=!~][^";]*' pyproject.toml | tr -d '"')
+fi
+TORCH_SPEC=${DATAGEN_TORCH_SPEC:-$TORCH_DEFAULT}
+torch_ok() {
+  local have
+  have=$("$VPY" -c "import importlib.metadata as m; print(m.version('torch'))" 2>/dev/null) || return 1
+  # An existing torch that the lock does not allow (an older .venv) is replaced by the same route.
+  [ "$LOCK" = "none" ] || [ "${have%%+*}" = "${TORCH_SPEC#torch==}" ]
+}
+if ! torch_ok; then
   if [ "${DATAGEN_TORCH_CUDA:-0}" = "1" ]; then
-    $PIP install "$TORCH_SPEC"
+    $PIP install "$TORCH_SPEC" ${CONSTRAINT[@]+"${CONSTRAINT[@]}"}
   elif TORCH_TMP=$(mktemp -d) && $PIP download -q --no-deps --no-index -d "$TORCH_TMP" "$TORCH_SPEC" >/dev/null 2>&1; then
     # A CPU wheel in pip's find-links (a local wheel folder): install that file, its
     # dependencies from the ordinary index.
     echo "[setup] torch from a local wheel"
-    $PIP install -q "$TORCH_TMP"/torch-*.whl
+    $PIP install -q "$TORCH_TMP"/torch-*.whl ${CONSTRAINT[@]+"${CONSTRAINT[@]}"}
     rm -rf "$TORCH_TMP"
   else
-    $PIP install "$TORCH_SPEC" --index-url https://download.pytorch.org/whl/cpu
+    # Only torch itself from the CPU index; its dependencies come from the ordinary index with
+    # the rest (step 5), at the locked versions.
+    $PIP install --no-deps "$TORCH_SPEC" --index-url https://download.pytorch.org/whl/cpu
   fi
 fi
 
-# 4. The project (editable, so conf/ and the assets are read in place) and test tools.
-$PIP install -q -e ".[dev]"
-touch .venv/.installed
-echo "[setup] ready: .venv"
+# 5. The project (editable, so conf/ and the assets are read in place) and test tools.
+if ! $PIP install -q -e ".[dev]" ${CONSTRAINT[@]+"${CONSTRAINT[@]}"}; then
+  if [ "$LOCK" != "none" ]; then
+    echo "[setup] error: installing with $LOCK failed (a locked version conflicts with pyproject.toml or is not available): run \`make lock\` to re-resolve it" >&2
+  fi
+  exit 1
+fi
+if [ "$LOCK" != "none" ]; then
+  for name in $("$VPY" scripts/lockfile.py missing "$LOCK"); do
+    echo "[setup] note: $name is in pyproject.toml but not in $LOCK: installed the newest allowed version; run \`make lock\` to pin it" >&2
+  done
+fi
+touch "$VENV/.installed"
+echo "[setup] ready: $VENV"
