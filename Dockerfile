@@ -1,4 +1,5 @@
-# CPU image of the pipeline (also the image for Ray cluster nodes, see docs/cluster.md).
+# CPU image of the pipeline (also the image for Ray cluster nodes, see docs/cluster.md), with
+# the exact versions of requirements.lock (made for this image's Python 3.11 on Linux x86_64).
 # GPU nodes: build with --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu128
 FROM python:3.11-slim-bookworm
 
@@ -10,7 +11,11 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /app
-RUN pip install --no-cache-dir torch==2.13.0 --index-url ${TORCH_INDEX}
+COPY requirements.lock ./
+# torch alone from its build's index (the locked release: CPU or CUDA build as TORCH_INDEX says);
+# its dependencies come with the rest, at the locked versions.
+RUN pip install --no-cache-dir --no-deps "torch==$(sed -n 's/^torch==\([^ ;#]*\).*/\1/p' requirements.lock)" \
+      --index-url ${TORCH_INDEX}
 COPY pyproject.toml README.md ./
 COPY datagen ./datagen
 COPY meshes ./meshes
@@ -18,7 +23,7 @@ COPY labeling ./labeling
 COPY training ./training
 COPY conf ./conf
 COPY checkpoints ./checkpoints
-RUN pip install --no-cache-dir -e .
+RUN pip install --no-cache-dir -c requirements.lock -e .
 
 ENTRYPOINT ["python", "-m", "datagen"]
 CMD []

@@ -105,7 +105,27 @@ def compose(overrides: list[str]):
         raise UsageError(str(e)) from None
 
 
+# The project's own packages: an import error inside them is a bug and keeps its traceback.
+PROJECT_PACKAGES = {"datagen", "meshes", "labeling", "training"}
+
+
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except ImportError as e:
+        top = (e.name or "").split(".")[0]
+        if not top or top in PROJECT_PACKAGES:
+            raise
+        # Typically a `ray job submit ... -- python -m datagen` whose `python` is not the
+        # project's environment: say which interpreter, in one line.
+        what = f"no module named {top!r}" if isinstance(e, ModuleNotFoundError) else \
+            f"cannot import {e.name!r} ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+        print(f"error: {what} for {sys.executable}: run datagen with the project's environment "
+              "(activate its .venv, or use its image)", file=sys.stderr)
+        return 1
+
+
+def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ("-h", "--help", "help") for a in argv):
         print(help_text())

@@ -1,5 +1,7 @@
-"""Scale-out against a real Ray head started on 127.0.0.1 (`ray start --head`), and faults:
-a worker killed mid-unit, a driver interrupted with Ctrl-C and restarted."""
+"""Scale-out against a real Ray head started on 127.0.0.1 (`ray start --head` with token
+authentication, on ports reserved at run time, in the suite's own HOME), a whole pipeline
+submitted with `ray job submit` and verified, and faults: a worker killed mid-unit, a driver
+interrupted with Ctrl-C and restarted."""
 from __future__ import annotations
 
 import json
@@ -8,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -24,27 +27,84 @@ RAY = str(Path(sys.executable).with_name("ray"))
 pytestmark = pytest.mark.cluster
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _free_ports(n: int) -> list[int]:
+    """n distinct ports free on loopback now (all held open until every one is chosen)."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _marked_pids(marker: str) -> list[int]:
+    """Processes whose environment carries ``marker`` (every process of one test head: the
+    head's services, its workers, and job drivers, which Ray starts in sessions of their own)."""
+    pids = []
+    for env in Path("/proc").glob("[0-9]*/environ"):
+        try:
+            if marker.encode() in env.read_bytes().split(b"\0"):
+                pids.append(int(env.parent.name))
+        except OSError:
+            pass
+    return [p for p in pids if p != os.getpid()]
+
+
+def _stop_head(marker: str) -> None:
+    """Stop exactly this test's Ray processes (``ray stop`` would stop every Ray on the machine)."""
+    for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+        pids = _marked_pids(marker)
+        for pid in pids:
+            try:
+                os.kill(pid, sig)
+            except OSError:
+                pass
+        deadline = time.time() + wait_s
+        while pids and time.time() < deadline:
+            pids = [p for p in pids if Path(f"/proc/{p}").exists() and "Z" not in _state(p)]
+            time.sleep(0.2)
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return "Z"
 
 
 @pytest.fixture(scope="module")
-def ray_cluster(tmp_path_factory):
-    """One real head on loopback for the module: GCS address, job server address, environment."""
-    port, dash = _free_port(), _free_port()
-    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0",
+def ray_cluster():
+    """One real head on loopback for the module, as docs/cluster.md starts one: token
+    authentication on, the token made with `ray get-auth-token --generate` in the session's own
+    HOME (tests/conftest.py), every port reserved here. Yields the GCS address, the job server
+    address and the environment (venv first on PATH, the token's HOME) for `ray` commands."""
+    home = Path(os.environ["HOME"])
+    assert str(home) == os.environ.get("DATAGEN_TEST_HOME"), "the suite must run in its own HOME (tests/conftest.py)"
+    names = ["port", "dashboard-port", "ray-client-server-port", "dashboard-agent-listen-port",
+             "dashboard-agent-grpc-port", "runtime-env-agent-port", "metrics-export-port",
+             "node-manager-port", "object-manager-port"]
+    ports = dict(zip(names, _free_ports(len(names))))
+    marker = f"DATAGEN_TEST_RAY_HEAD={os.getpid()}-{ports['port']}"
+    env = dict(os.environ, RAY_AUTH_MODE="token",
                PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
-    temp = tmp_path_factory.mktemp("ray")
-    cmd = [RAY, "start", "--head", f"--port={port}", "--node-ip-address=127.0.0.1", "--num-cpus=2",
-           "--dashboard-host=127.0.0.1", f"--dashboard-port={dash}", "--disable-usage-stats", f"--temp-dir={temp}"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=180)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    env[marker.split("=")[0]] = marker.split("=")[1]
+    token = subprocess.run([RAY, "get-auth-token", "--generate"], capture_output=True, text=True, env=env, timeout=60)
+    assert token.returncode == 0 and len(token.stdout.strip()) >= 32, token.stderr[-2000:]
+    assert (home / ".ray" / "auth_token").read_text().strip() == token.stdout.strip()
+    temp = Path(tempfile.mkdtemp(prefix="dgh", dir=os.environ["RAY_TMPDIR"]))  # short: Ray's socket paths
+    cmd = [RAY, "start", "--head", "--node-ip-address=127.0.0.1", "--num-cpus=2", "--dashboard-host=127.0.0.1",
+           *(f"--{k}={v}" for k, v in ports.items()), "--disable-usage-stats", f"--temp-dir={temp}"]
     try:
-        yield {"address": f"127.0.0.1:{port}", "jobs": f"http://127.0.0.1:{dash}", "env": env}
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=180)
+        assert proc.returncode == 0, (proc.stdout + proc.stderr)[-2000:]
+        yield {"address": f"127.0.0.1:{ports['port']}", "jobs": f"http://127.0.0.1:{ports['dashboard-port']}",
+               "env": env, "token": token.stdout.strip()}
     finally:
-        subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120)
+        _stop_head(marker)
 
 
 @pytest.fixture()
@@ -103,16 +163,21 @@ def test_worker_killed_mid_unit_is_retried_exactly_once(ray_head, tmp_path, monk
 
 DRIVER = textwrap.dedent(
     """
+    import signal
     import sys
     from pathlib import Path
     from datagen.config import Config
     from datagen.units import Unit, run_stage
     from tests.unit_fns import slow_write
     if __name__ == "__main__":
-        out = Path(sys.argv[1]); executor = sys.argv[2]
+        # Ctrl-C raises KeyboardInterrupt, as in a terminal, even when the suite runs as a
+        # background job of a non-interactive shell (which starts it with SIGINT ignored).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        out = Path(sys.argv[1]); executor = sys.argv[2]; gate = sys.argv[3] if len(sys.argv) > 3 else None
         cfg = Config(); cfg.executor.name = executor; cfg.executor.workers = 2; cfg.progress = False
-        units = [Unit(id=f"u{i:02d}", output=str(out / f"u{i:02d}.json"), payload={"sleep": 0.4})
-                 for i in range(12)]
+        # With a gate, units after the first three wait for it: the interrupt lands mid-run.
+        units = [Unit(id=f"u{i:02d}", output=str(out / f"u{i:02d}.json"),
+                      payload={"sleep": 0.4, "gate": gate if i >= 3 else None}) for i in range(12)]
         s = run_stage("t", cfg, units, slow_write, out)
         print("SUMMARY", s.ok, s.done_before, s.failed)
     """
@@ -124,13 +189,16 @@ def test_interrupted_driver_resumes_without_redoing_units(executor, tmp_path):
     script = tmp_path / "driver.py"
     script.write_text(DRIVER)
     out = tmp_path / "out"
+    gate = tmp_path / "gate"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, str(script), str(out), executor], cwd=ROOT, env=env,
+    proc = subprocess.Popen([sys.executable, str(script), str(out), executor, str(gate)], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     while time.time() < deadline and len(list(out.glob("u*.json"))) < 3:
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)  # Ctrl-C
+    time.sleep(0.5)
+    gate.write_text("open")  # the units the interrupted driver still waits for may finish now
     proc.communicate(timeout=60)
     finished = {p.name for p in out.glob("u*.json")}
     assert 3 <= len(finished) < 12, "the interrupt should land mid-run"
@@ -147,19 +215,57 @@ def test_interrupted_driver_resumes_without_redoing_units(executor, tmp_path):
     assert len(list(out.glob("u*.json"))) == 12
 
 
+def test_the_head_refuses_a_client_without_its_token(ray_cluster, tmp_path):
+    """Token authentication is really on: the job API answers the token's holder only."""
+    env, jobs = ray_cluster["env"], ray_cluster["jobs"]
+    ok = subprocess.run([RAY, "job", "list", "--address", jobs], capture_output=True, text=True, env=env, timeout=120)
+    assert ok.returncode == 0, (ok.stdout + ok.stderr)[-2000:]
+    stranger = dict(env, HOME=str(tmp_path), RAY_AUTH_TOKEN="0" * 64)
+    bad = subprocess.run([RAY, "job", "list", "--address", jobs], capture_output=True, text=True, env=stranger,
+                         timeout=120)
+    assert bad.returncode != 0
+    assert "token" in (bad.stdout + bad.stderr).lower()
+
+
 @pytest.mark.slow
-def test_ray_job_submit_runs_a_stage_on_the_cluster(ray_cluster, tmp_path):
-    """`ray job submit --working-dir . -- python -m datagen stage=meshes executor=ray` as in docs/cluster.md."""
+def test_ray_job_submit_runs_the_pipeline_then_verify_checks_it(ray_cluster, tmp_path):
+    """docs/cluster.md's submission: `ray job submit --working-dir . -- python -m datagen
+    stage=pipeline executor=ray out=SHARED` with the token, then `stage=verify` on the scenes."""
+    from tests.conftest import TINY_PIPELINE
+
     address, env = ray_cluster["jobs"], ray_cluster["env"]
     out = tmp_path / "shared"
+    tiny = [a for a in TINY_PIPELINE if not a.startswith("executor=")]
     cmd = [RAY, "job", "submit", "--address", address, "--working-dir", ".",
            "--runtime-env-json", json.dumps({"excludes": [".venv", ".git", "outputs", "*.h5"]}), "--",
-           "python", "-m", "datagen", "stage=meshes", "objects.count=3", "executor=ray", f"out={out}", "progress=false"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
-    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
-    assert "3 ok" in proc.stdout
-    catalog = json.loads((out / "meshes" / "demo" / "catalog.json").read_text())
-    assert catalog["count"] == 3
+           "python", "-m", "datagen", "stage=pipeline", *tiny, "executor=ray", f"out={out}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    log = (proc.stdout + proc.stderr)[-4000:]
+    assert proc.returncode == 0, log
+    assert "succeeded" in proc.stdout.lower(), log
+    index = json.loads((out / "scenes" / "demo" / "index.json").read_text())
+    shards = index["shards"]
+    assert len(shards) == 2, log
+    verify = subprocess.run([sys.executable, "-m", "datagen", "stage=verify", f"data={out / 'scenes' / 'demo'}",
+                             f"out={tmp_path / 'checks'}", "executor=serial", "progress=false"],
+                            capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    assert verify.returncode == 0, (verify.stdout + verify.stderr)[-3000:]
+    report = json.loads((tmp_path / "checks" / "verify" / "scenes-demo" / "report.json").read_text())
+    assert (report["total"], report["ok"], report["failed"]) == (len(shards), len(shards), 0)
+    assert report["counts"]["problems"] == 0 and report["files_with_problems"] == []
+
+
+def test_a_python_without_the_dependencies_fails_with_one_line(tmp_path):
+    """A job whose `python` is not the project's environment (here: the same interpreter without
+    its site-packages) stops with one line naming the missing module and the interpreter."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, "-S", "-m", "datagen", "stage=meshes", f"out={tmp_path}"], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr[-2000:]
+    assert "no module named" in lines[0] and sys.executable in lines[0] and ".venv" in lines[0]
+    assert not list(tmp_path.iterdir()), "nothing written"
 
 
 def _children(pid: int) -> list[int]:

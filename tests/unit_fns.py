@@ -29,8 +29,14 @@ def write_random(unit, cfg, rng):
 
 
 def slow_write(unit, cfg, rng):
-    """Sleeps a little, then writes: for interrupt/resume tests."""
+    """Sleeps a little, then writes: for interrupt/resume tests. With a ``gate`` path in the
+    payload it first waits (at most 120 s) until that file exists, so a test can hold units
+    back until it has interrupted the driver, whatever the machine's load."""
     import time
 
+    gate = unit.payload.get("gate")
+    deadline = time.time() + 120
+    while gate and not Path(gate).exists() and time.time() < deadline:
+        time.sleep(0.02)
     time.sleep(float(unit.payload.get("sleep", 0.3)))
     return write_random(unit, cfg, rng)
