@@ -88,10 +88,9 @@ def ray_cluster():
              "dashboard-agent-grpc-port", "runtime-env-agent-port", "metrics-export-port",
              "node-manager-port", "object-manager-port"]
     ports = dict(zip(names, _free_ports(len(names))))
-    marker = f"DATAGEN_TEST_RAY_HEAD={os.getpid()}-{ports['port']}"
-    env = dict(os.environ, RAY_AUTH_MODE="token",
+    head_id = f"{os.getpid()}-{ports['port']}"
+    env = dict(os.environ, RAY_AUTH_MODE="token", DATAGEN_TEST_RAY_HEAD=head_id,
                PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
-    env[marker.split("=")[0]] = marker.split("=")[1]
     token = subprocess.run([RAY, "get-auth-token", "--generate"], capture_output=True, text=True, env=env, timeout=60)
     assert token.returncode == 0 and len(token.stdout.strip()) >= 32, token.stderr[-2000:]
     assert (home / ".ray" / "auth_token").read_text().strip() == token.stdout.strip()
@@ -104,7 +103,7 @@ def ray_cluster():
         yield {"address": f"127.0.0.1:{ports['port']}", "jobs": f"http://127.0.0.1:{ports['dashboard-port']}",
                "env": env, "token": token.stdout.strip()}
     finally:
-        _stop_head(marker)
+        _stop_head(f"DATAGEN_TEST_RAY_HEAD={head_id}")
 
 
 @pytest.fixture()
@@ -216,9 +215,13 @@ def test_interrupted_driver_resumes_without_redoing_units(executor, tmp_path):
 
 
 def test_the_head_refuses_a_client_without_its_token(ray_cluster, tmp_path):
-    """Token authentication is really on: the job API answers the token's holder only."""
+    """Token authentication is really on: the job API answers the token's holders only (the
+    token file in HOME, or the token in RAY_AUTH_TOKEN), not a client with another token."""
     env, jobs = ray_cluster["env"], ray_cluster["jobs"]
     ok = subprocess.run([RAY, "job", "list", "--address", jobs], capture_output=True, text=True, env=env, timeout=120)
+    assert ok.returncode == 0, (ok.stdout + ok.stderr)[-2000:]
+    holder = dict(env, HOME=str(tmp_path), RAY_AUTH_TOKEN=ray_cluster["token"])
+    ok = subprocess.run([RAY, "job", "list", "--address", jobs], capture_output=True, text=True, env=holder, timeout=120)
     assert ok.returncode == 0, (ok.stdout + ok.stderr)[-2000:]
     stranger = dict(env, HOME=str(tmp_path), RAY_AUTH_TOKEN="0" * 64)
     bad = subprocess.run([RAY, "job", "list", "--address", jobs], capture_output=True, text=True, env=stranger,
