@@ -68,6 +68,14 @@ class ObjectsConfig:
     # collision hulls: auto (convex -> own hull, built shapes -> their convex parts, other meshes
     # -> CoACD) | coacd (CoACD for every non-convex mesh) | convex (one convex hull each)
     hulls: str = "auto"
+    # imported meshes that are not closed solids: convert (point-cloud-utils' Manifold conversion,
+    # then measured) | repair (fill small holes only) | reject (only meshes closed as given)
+    watertight: str = "convert"
+    convert_resolution: int = 5000         # conversion octree leaves (faces and time grow with it)
+    convert_tries: int = 2                 # a result off by more than convert_max_shift is redone at 4x resolution
+    convert_max_shift: float = 0.05        # refuse a conversion moving the surface > this share of the size
+    wall_thickness_m: float = 0.002        # wall given to open shells (a bottle's, a mug's inside)
+    max_faces: int = 200000                # denser meshes are decimated to this before anything else
 
     def check(self):
         out = []
@@ -95,6 +103,16 @@ class ObjectsConfig:
                 out.append((f"objects.{k}", f"must be >= 1, got {getattr(self, k)}"))
         if self.hulls not in ("auto", "coacd", "convex"):
             out.append(("objects.hulls", f"must be auto, coacd or convex, got {self.hulls!r}"))
+        if self.watertight not in ("convert", "repair", "reject"):
+            out.append(("objects.watertight", f"must be convert, repair or reject, got {self.watertight!r}"))
+        if self.convert_resolution < 100:
+            out.append(("objects.convert_resolution", f"must be >= 100, got {self.convert_resolution}"))
+        if self.convert_tries < 1:
+            out.append(("objects.convert_tries", f"must be >= 1, got {self.convert_tries}"))
+        _pos(self.convert_max_shift, "objects.convert_max_shift", out)
+        _pos(self.wall_thickness_m, "objects.wall_thickness_m", out)
+        if self.max_faces < 1000:
+            out.append(("objects.max_faces", f"must be >= 1000, got {self.max_faces}"))
         return out
 
 

@@ -36,6 +36,8 @@ class ObjectRecord:
     hull_files: list = field(default_factory=list)
     content_hash: str = ""
     convex: bool = False
+    offset_m: list = field(default_factory=lambda: [0.0, 0.0, 0.0])   # object = scale * source + offset
+    watertight: dict = field(default_factory=dict)   # imported files: how the solid was made (method, distances)
     dir: str = ""                    # absolute folder, filled in when loaded (not stored)
 
     def to_dict(self) -> dict:
@@ -104,7 +106,8 @@ def write_catalog(folder: str | Path, set_name: str, records: list[ObjectRecord]
         "count": len(records),
         "objects": [
             {"id": r.id, "kind": r.kind, "mass_kg": r.mass_kg, "extents_m": r.extents_m,
-             "num_hulls": r.num_hulls, "num_vertices": r.num_vertices}
+             "num_hulls": r.num_hulls, "num_vertices": r.num_vertices,
+             **({"watertight": r.watertight} if r.watertight else {})}
             for r in records
         ],
         **(extra or {}),

@@ -41,23 +41,55 @@ def check_finite(mesh: trimesh.Trimesh) -> None:
         raise MeshError(f"{bad} vertices are NaN or infinite")
 
 
-def repair(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    """Merge duplicate vertices, drop degenerate/duplicate faces, fix winding and normals,
-    fill small holes. Returns a new mesh; the geometry is not moved."""
+def repair(mesh: trimesh.Trimesh, fill_holes: bool = True) -> trimesh.Trimesh:
+    """Merge duplicate vertices, drop degenerate/duplicate faces, fill small holes (when
+    ``fill_holes``), fix winding and normals. Returns a new mesh; the geometry is not moved.
+
+    Never makes the mesh worse: a step is kept only if it adds no edge that is open or shared
+    by more than two faces, so a mesh closed on input stays closed (a sliver or a doubled face
+    that the closed surface needs stays; two closed boxes that touch stay two closed boxes).
+    A closed mesh is then cleaned by manifold3d (degenerate triangles collapsed, surface kept)."""
+    from meshes.watertight import bad_edge_count
+
     check_finite(mesh)
     m = mesh.copy()
-    m.merge_vertices()
-    m.update_faces(m.nondegenerate_faces())
-    m.update_faces(m.unique_faces())
-    m.remove_unreferenced_vertices()
-    if len(m.faces) == 0:
+    bad = bad_edge_count(m)
+
+    def attempt(step) -> None:
+        nonlocal m, bad
+        trial = m.copy()
+        step(trial)
+        if len(trial.faces) == 0:
+            return
+        b = bad_edge_count(trial)
+        if b <= bad:
+            m, bad = trial, b
+
+    attempt(lambda t: t.merge_vertices())
+    attempt(lambda t: (t.update_faces(t.nondegenerate_faces()), t.remove_unreferenced_vertices()))
+    attempt(lambda t: (t.update_faces(t.unique_faces()), t.remove_unreferenced_vertices()))
+    if len(m.faces) == 0 or float(m.area) <= 0:
         raise MeshError("every face is degenerate (zero area)")
-    if not m.is_watertight:
-        _fill_small_holes(m)
+    if fill_holes and not m.is_watertight:
+        attempt(_fill_small_holes)
     trimesh.repair.fix_winding(m)
     with np.errstate(invalid="ignore", divide="ignore"):   # a zero-volume shell: check_solid says so
         trimesh.repair.fix_inversion(m, multibody=True)
+    if m.is_watertight and (~m.nondegenerate_faces()).any():
+        m = _manifold_clean(m)
     return m
+
+
+def _manifold_clean(m: trimesh.Trimesh) -> trimesh.Trimesh:
+    """A closed mesh through manifold3d, which collapses degenerate triangles without opening
+    the surface; ``m`` itself when manifold3d refuses it or the result differs in volume."""
+    man = _to_manifold(m)
+    if man is None:
+        return m
+    out = _from_manifold(man)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        same = abs(float(out.volume) - float(m.volume)) <= 1e-9 * max(abs(float(m.volume)), 1e-30)
+    return out if out.is_watertight and same else m
 
 
 def _fill_small_holes(m: trimesh.Trimesh) -> None:
@@ -154,15 +186,17 @@ def decimate(mesh: trimesh.Trimesh, target_edge_m: float) -> trimesh.Trimesh:
 def _to_manifold(mesh: trimesh.Trimesh):
     import manifold3d
 
+    # fresh writable copies: manifold3d refuses read-only buffers (its own earlier output)
     man = manifold3d.Manifold(manifold3d.Mesh64(
-        vert_properties=np.ascontiguousarray(mesh.vertices, dtype=np.float64),
-        tri_verts=np.ascontiguousarray(mesh.faces, dtype=np.uint64)))
+        vert_properties=np.array(mesh.vertices, dtype=np.float64, order="C", copy=True),
+        tri_verts=np.array(mesh.faces, dtype=np.uint64, order="C", copy=True)))
     return man if man.status() == manifold3d.Error.NoError else None
 
 
 def _from_manifold(man) -> trimesh.Trimesh:
     out = man.to_mesh64()   # float64 throughout: part vertices stay exact
-    return from_arrays(np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts, dtype=np.int64))
+    return from_arrays(np.array(out.vert_properties, dtype=np.float64)[:, :3].copy(),
+                       np.array(out.tri_verts, dtype=np.int64))
 
 
 def _simplify(mesh: trimesh.Trimesh, tolerance: float) -> trimesh.Trimesh:
@@ -335,14 +369,23 @@ def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None
 
 
 # --------------------------------------------------------------------------- the chain
+def _rounded(info: dict) -> dict:
+    """Floats to 6 significant digits (object.json is read by people; seconds vary run to run
+    and are left out so the same input gives the same bytes)."""
+    return {k: (float(f"{v:.6g}") if isinstance(v, float) else v) for k, v in info.items() if k != "seconds"}
+
+
 def build_object(mesh: trimesh.Trimesh, *, object_id: str, source: str, kind: str, ocfg, folder: str | Path,
                  parts: list | None = None, scale: float = 1.0, hulls: str = "auto",
-                 cache_dir: str | Path | None = None, known_convex: bool | None = None) -> tuple:
+                 cache_dir: str | Path | None = None, known_convex: bool | None = None,
+                 solid_info: dict | None = None) -> tuple:
     """Turn a (repaired, scaled) mesh into an object folder: object.json, visual.obj, hulls/.
 
     mesh: watertight, metres, any frame. parts: a known convex decomposition (same frame) or
     None. hulls: ``auto`` (convex -> own hull, parts -> parts, else CoACD), ``coacd`` (CoACD for
-    every non-convex mesh) or ``convex`` (one convex hull). Returns (ObjectRecord, info dict)."""
+    every non-convex mesh) or ``convex`` (one convex hull). solid_info: how an imported mesh was
+    made watertight (``meshes.watertight.make_solid``), stored in object.json. Returns
+    (ObjectRecord, info dict)."""
     from meshes.catalog import ObjectRecord
 
     check_solid(mesh)
@@ -380,7 +423,8 @@ def build_object(mesh: trimesh.Trimesh, *, object_id: str, source: str, kind: st
         density_kg_m3=float(ocfg.density_kg_m3), num_vertices=int(len(visual.vertices)),
         num_faces=int(len(visual.faces)), num_hulls=len(hull_meshes),
         hull_files=[f"hulls/hull_{i:03d}.obj" for i in range(len(hull_meshes))],
-        content_hash=content_hash(visual)[:16], convex=convex,
+        content_hash=content_hash(visual)[:16], convex=convex, offset_m=(-com).tolist(),
+        watertight=_rounded(solid_info or {}),
     )
     folder = Path(folder)
     (folder / "hulls").mkdir(parents=True, exist_ok=True)

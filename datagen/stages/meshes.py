@@ -3,7 +3,8 @@
 One unit per object. A unit's output is its object folder ``<out>/meshes/<set>/<object_id>/``
 (object.json, visual.obj, hulls/hull_000.obj ...), written through ``atomic_output`` so a
 half-written object never exists. After the units, ``catalog.json`` lists the objects that
-completed, in unit order. Bad input (unreadable, non-watertight, zero volume, NaN, wrong size,
+completed, in unit order. Imported meshes are made watertight solids first (``meshes.watertight``).
+Bad input (unreadable, not convertible, zero volume, NaN, wrong size,
 URDF with a missing mesh) is a skipped unit with the file and the reason in the manifest.
 """
 from __future__ import annotations
@@ -53,25 +54,27 @@ def _generated(unit, cfg, rng):
         mesh = repair(union(shape.parts))
     except MeshError as e:   # a generator bug, not bad input: fail loudly
         raise RuntimeError(f"{unit.id}: generated shape is invalid: {e}") from None
-    return mesh, shape.parts, shape.spec(), shape.kind, 1.0, (True if shape.convex else None)
+    return mesh, shape.parts, shape.spec(), shape.kind, 1.0, (True if shape.convex else None), None
 
 
 def _imported(unit, cfg):
+    """The file's meshes, scaled, made one watertight solid (``meshes.watertight.make_solid``:
+    face cap, never-worse repair, union of closed bodies, or conversion by
+    ``objects.watertight``). Returns the mesh, its source, kind, scale and what was done."""
     from meshes import folder
-    from meshes.process import MeshError, check_solid, normalise_scale, repair, union
+    from meshes.process import MeshError
+    from meshes.watertight import make_solid, scale_pieces
 
     o = cfg.objects
     file = unit.payload["file"]
     try:
-        pieces = [repair(m) for m in folder.load(file)]
-        for p in pieces:
-            check_solid(p)
-        mesh = union(pieces) if len(pieces) > 1 else pieces[0]
-        scale = normalise_scale(mesh, o.scale, o.target_size_m)
+        pieces = folder.load(file)
+        scale = scale_pieces(pieces, o.scale, o.target_size_m)
+        mesh, info = make_solid(pieces, o)
     except (folder.BadFile, MeshError) as e:
         raise SkipUnit(f"{file}: {e}") from None
     kind = "urdf" if file.lower().endswith(".urdf") else "file"
-    return mesh, None, file, kind, scale, None
+    return mesh, None, file, kind, scale, None, info
 
 
 def process(unit: Unit, cfg, rng) -> dict:
@@ -81,20 +84,25 @@ def process(unit: Unit, cfg, rng) -> dict:
 
     o = cfg.objects
     if "generator" in unit.payload:
-        mesh, parts, source, kind, scale, convex = _generated(unit, cfg, rng)
+        mesh, parts, source, kind, scale, convex, solid = _generated(unit, cfg, rng)
     else:
-        mesh, parts, source, kind, scale, convex = _imported(unit, cfg)
+        mesh, parts, source, kind, scale, convex, solid = _imported(unit, cfg)
     with atomic_output(unit.output) as tmp:
         try:
             record, info = build_object(mesh, object_id=unit.id, source=source, kind=kind, ocfg=o, folder=tmp,
                                         parts=parts, scale=scale, hulls=o.hulls, cache_dir=coacd_cache_dir(cfg),
-                                        known_convex=convex)
+                                        known_convex=convex, solid_info=solid)
         except MeshError as e:
             if "generator" in unit.payload:
                 raise RuntimeError(f"{unit.id}: generated shape is invalid: {e}") from None
             raise SkipUnit(f"{source}: {e}") from None
-    return {"objects": 1, "vertices": info["vertices"], "hulls": info["hulls"], "coacd": info["coacd"],
-            "coacd_cache_hits": info["coacd_cache_hits"]}
+    counts = {"objects": 1, "vertices": info["vertices"], "hulls": info["hulls"], "coacd": info["coacd"],
+              "coacd_cache_hits": info["coacd_cache_hits"]}
+    if solid is not None:
+        counts["converted"] = int(solid["method"] == "convert")
+        counts["decimated"] = int("decimated_to" in solid)
+        counts["convert_s"] = round(float(solid.get("seconds", 0.0)), 3)
+    return counts
 
 
 def run(cfg) -> Summary:
@@ -107,4 +115,7 @@ def run(cfg) -> Summary:
     path = write_catalog(out, cfg.objects.name, records,
                          extra={"kind": cfg.objects.kind, "seed": cfg.seed, "config_hash": cfg.hash()})
     summary.extra.update({"catalog": str(path), "objects": len(records)})
+    changed = {r.id: r.watertight for r in records if r.watertight.get("method", "none") != "none"}
+    if changed:   # what was done to the user's meshes, per object (also in object.json and catalog.json)
+        summary.extra["watertight"] = changed
     return summary
