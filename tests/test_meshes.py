@@ -384,7 +384,9 @@ def test_bad_input_is_skipped_with_a_clear_reason(tmp_path):
     inverted = P.box([0.04, 0.05, 0.06])
     inverted.invert()                                      # inside-out: repaired, not refused
     inverted.export(src / "inverted.stl")
-    s = run_meshes(make_cfg(tmp_path / "out", name="bad", kind="folder", path=str(src), count=100))
+    # objects.watertight=repair: fill small holes only, refuse what stays open (convert is tested below)
+    s = run_meshes(make_cfg(tmp_path / "out", name="bad", kind="folder", path=str(src), count=100,
+                            watertight="repair"))
     assert s.failed == 0 and s.ok == 1 and s.skipped == 8
     reasons = {}
     for uid, why in s.skips:
@@ -419,3 +421,211 @@ def test_config_rejects_unknown_hull_mode(tmp_path):
     from datagen.__main__ import main
 
     assert main(["stage=meshes", f"out={tmp_path}", "objects.hulls=magic"]) == 2
+
+
+# --------------------------------------------------------------------------- real-world meshes
+def _revolve(profile, sections=32):
+    """A surface of revolution about z from an (r, z) polyline; open where the polyline ends off the axis."""
+    return trimesh.creation.revolve(np.asarray(profile, dtype=np.float64), sections=sections)
+
+
+def _sliver_box(extents):
+    """A closed box whose top face has a T-junction closed by a zero-area triangle (as exported
+    by CAD tools): removing the sliver would open the box."""
+    a, b, c = np.asarray(extents) / 2
+    v = np.array([[-a, -b, -c], [a, -b, -c], [a, b, -c], [-a, b, -c],
+                  [-a, -b, c], [a, -b, c], [a, b, c], [-a, b, c], [0.0, -b, c]])   # 8: on the top front edge
+    f = np.array([[0, 2, 1], [0, 3, 2],                      # bottom
+                  [0, 1, 5], [0, 5, 4],                      # front (edge 4-5 holds vertex 8 on the top side)
+                  [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7],
+                  [4, 8, 7], [8, 6, 7], [8, 5, 6],           # top, split at 8
+                  [4, 5, 8]])                                # the sliver: 4, 8, 5 are collinear
+    return trimesh.Trimesh(v, f, process=False)
+
+
+def _touching_boxes():
+    """Two closed boxes stacked face to face, each with its own vertices: closed as given; merging
+    vertices doubles the shared face (a duplicate face with the opposite winding)."""
+    lo = P.box_at((0, 0, 0), (0.04, 0.05, 0.03))
+    hi = P.box_at((0, 0, 0.03), (0.04, 0.05, 0.07))
+    return trimesh.util.concatenate([lo, hi])
+
+
+def _flipped_box():
+    m = P.box([0.04, 0.05, 0.06])
+    faces = m.faces.copy()
+    faces[::3] = faces[::3, ::-1]                            # a third of the faces wound the wrong way
+    return trimesh.Trimesh(m.vertices, faces, process=False)
+
+
+def _cut_can():
+    can = _revolve([(0, 0), (0.033, 0), (0.033, 0.12), (0, 0.12)], sections=48)
+    can = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(can.vertices, can.faces, 0.01), process=False)
+    c = can.triangles_center
+    can.update_faces(~((c[:, 2] > 0.085) & (c[:, 0] > 0.01)))   # a window cut out of the top of the wall
+    can.remove_unreferenced_vertices()
+    return can
+
+
+def _mug():
+    """An open cup (a single sheet) with a closed handle pushed through its wall."""
+    cup = _revolve([(0, 0), (0.04, 0), (0.04, 0.09)])
+    handle = trimesh.creation.torus(0.025, 0.006, 24, 12)
+    handle.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    handle.apply_translation([0.062, 0, 0.045])
+    return trimesh.util.concatenate([cup, handle])
+
+
+def _overlapping_boxes():
+    return trimesh.util.concatenate([P.box_at((0, 0, 0), (0.06, 0.04, 0.04)), P.box_at((0.03, 0.02, 0.02), (0.08, 0.06, 0.05))])
+
+
+BROKEN = {   # name: (mesh maker, what must come out: "exact" volume, or a "shell" around an open cavity)
+    "open_bottle": (lambda: _revolve([(0, 0), (0.03, 0), (0.03, 0.10), (0.012, 0.125), (0.012, 0.16)]), "shell"),
+    "bowl": (lambda: _revolve([(0, 0), (0.04, 0), (0.065, 0.05)]), "shell"),
+    "cut_can": (_cut_can, "shell"),
+    "mug": (_mug, "shell"),
+    "sliver_box": (lambda: _sliver_box([0.04, 0.05, 0.06]), 0.04 * 0.05 * 0.06),
+    "touching_boxes": (_touching_boxes, 0.04 * 0.05 * 0.07),
+    "flipped_box": (_flipped_box, 0.04 * 0.05 * 0.06),
+    "overlapping_boxes": (_overlapping_boxes, 0.06 * 0.04 * 0.04 + 0.05 * 0.04 * 0.03 - 0.03 * 0.02 * 0.02),
+}
+
+
+def test_repair_never_opens_a_closed_mesh():
+    """Slivers and doubled faces that the closed surface needs stay; the old repair opened both."""
+    for make in (lambda: _sliver_box([0.04, 0.05, 0.06]), _touching_boxes):
+        raw = make()
+        assert raw.is_watertight
+        out = repair(raw)
+        assert out.is_watertight and out.is_winding_consistent, make
+        assert out.volume == pytest.approx(raw.volume, rel=1e-9)
+    old = _sliver_box([0.04, 0.05, 0.06])                   # what dropping degenerate faces does
+    old.update_faces(old.nondegenerate_faces())
+    assert not old.is_watertight
+    # a mesh that is not closed is still cleaned: a duplicated face goes, a flipped one is turned
+    box = P.box([0.03, 0.03, 0.03])
+    dup = trimesh.Trimesh(box.vertices, np.concatenate([box.faces, box.faces[:2]]), process=False)
+    assert not dup.is_watertight and repair(dup).is_watertight
+    flipped = repair(_flipped_box())
+    assert flipped.is_watertight and flipped.volume == pytest.approx(0.04 * 0.05 * 0.06, rel=1e-9)
+
+
+def test_dense_face_cap_decimates_before_anything_else():
+    from meshes.watertight import cap_faces
+
+    dense = trimesh.creation.icosphere(subdivisions=7, radius=0.04)      # 327,680 faces
+    capped = cap_faces(dense, 100000)
+    assert len(capped.faces) <= 100000 and capped.is_watertight
+    assert capped.volume == pytest.approx(dense.volume, rel=0.01)
+    # an open (not manifold) dense mesh is clustered on a grid instead
+    open_dense = dense.copy()
+    open_dense.update_faces(open_dense.triangles_center[:, 2] < 0.035)
+    clustered = cap_faces(open_dense, 50000)
+    assert len(clustered.faces) <= 50000
+    assert abs(clustered.bounds - open_dense.bounds).max() < 0.002
+    assert cap_faces(P.box([0.03] * 3), 1000).faces.shape == (12, 3)      # under the cap: itself
+
+
+def test_surface_distance_of_offset_spheres():
+    from meshes.watertight import surface_distance
+
+    a = P.sphere(0.03, 4)
+    b = P.sphere(0.032, 4)
+    haus, mean = surface_distance(a, b)
+    assert haus == pytest.approx(0.002, abs=2e-4) and mean == pytest.approx(0.002, abs=2e-4)
+    assert surface_distance(a, a)[0] < 1e-9
+
+
+@pytest.fixture(scope="module")
+def broken_set(tmp_path_factory):
+    """The broken real-style meshes imported with the default objects.watertight=convert."""
+    src = tmp_path_factory.mktemp("broken")
+    inputs = {}
+    for name, (make, _) in BROKEN.items():
+        m = make()
+        inputs[name] = m
+        m.export(src / f"{name}.stl" if name != "touching_boxes" else src / f"{name}.obj")
+    out = tmp_path_factory.mktemp("broken_out")
+    cfg = make_cfg(out, name="broken", kind="folder", path=str(src), count=100, hulls="convex")
+    summary = run_meshes(cfg)
+    recs = {Path(r.source).stem: r for r in load_catalog(Path(out) / "meshes" / "broken")}
+    return summary, recs, inputs, cfg
+
+
+def test_broken_real_style_meshes_import_as_solids(broken_set):
+    summary, recs, inputs, cfg = broken_set
+    assert (summary.ok, summary.skipped, summary.failed) == (len(BROKEN), 0, 0), summary.skips
+    catalog = json.loads((Path(cfg.out) / "meshes" / "broken" / "catalog.json").read_text())
+    listed = {e["id"]: e for e in catalog["objects"]}
+    for name, (_, expect) in BROKEN.items():
+        rec = recs[name]
+        visual = rec.load_mesh()
+        assert visual.is_watertight and visual.is_winding_consistent and visual.volume > 0, name
+        assert rec.volume_m3 > 0
+        w = rec.watertight
+        if expect == "shell":
+            assert w["method"] == "convert" and w["resolution"] >= cfg.objects.convert_resolution, (name, w)
+            assert 0 < w["hausdorff_share"] <= cfg.objects.convert_max_shift, (name, w)
+            assert w["mean_distance_m"] <= w["hausdorff_m"] and w["mean_distance_m"] < 0.002
+            assert listed[rec.id]["watertight"]["hausdorff_m"] == w["hausdorff_m"]        # and in the catalog
+            assert summary.extra["watertight"][rec.id]["method"] == "convert"              # and in the summary
+            # a wall, not a block: the volume is about the surface times the wall thickness,
+            # and a point inside the container is outside the solid
+            src = inputs[name]
+            wall = cfg.objects.wall_thickness_m
+            assert 0.4 * src.area * wall < rec.volume_m3 < 2.0 * src.area * wall, (name, rec.volume_m3)
+            inside = np.array([[0.0, 0.0, src.bounds[0, 2] + 0.4 * (src.bounds[1, 2] - src.bounds[0, 2])]])
+            object_point = rec.scale * inside + np.asarray(rec.offset_m)
+            assert not visual.contains(object_point)[0], name
+        else:
+            assert w["method"] in ("none", "union"), (name, w)
+            assert rec.volume_m3 == pytest.approx(expect, rel=1e-6), name
+    assert recs["overlapping_boxes"].watertight["bodies_joined"] == 2
+    assert summary.counts["converted"] == sum(e == "shell" for _, e in BROKEN.values())
+
+
+def test_broken_real_style_meshes_settle_without_warnings(broken_set):
+    from datagen import mjcf
+
+    _, recs, _, _ = broken_set
+    for name, rec in recs.items():
+        _, data, warns, lowest = _settle(rec)
+        assert not warns and mjcf.state_finite(data), (name, warns)
+        assert abs(lowest) < 0.005 and np.linalg.norm(data.qvel[:3]) < 0.05, (name, lowest, data.qvel)
+
+
+def test_watertight_modes_and_the_distance_bound(tmp_path):
+    src = tmp_path / "open"
+    src.mkdir()
+    _revolve([(0, 0), (0.04, 0), (0.065, 0.05)]).export(src / "bowl.stl")
+    skipped = {}
+    for mode, extra in (("reject", {}), ("repair", {}), ("convert", {"convert_max_shift": 1e-4, "convert_tries": 1})):
+        s = run_meshes(make_cfg(tmp_path / "out", name=f"bowl-{mode}", kind="folder", path=str(src),
+                                watertight=mode, **extra))
+        assert (s.ok, s.skipped) == (0, 1), mode
+        skipped[mode] = s.skips[0][1]
+    assert "not watertight (" in skipped["reject"] and "objects.watertight=convert" in skipped["reject"]
+    assert "not watertight after repair" in skipped["repair"]
+    assert "moved the surface by up to" in skipped["convert"] and "objects.convert_max_shift" in skipped["convert"]
+    from datagen.__main__ import main
+
+    assert main(["stage=meshes", f"out={tmp_path}", "objects=folder", f"objects.path={src}",
+                 "objects.watertight=mend"]) == 2
+
+
+@pytest.mark.slow
+def test_dense_scan_imports_within_the_face_cap(tmp_path):
+    """A 327k-face scan-like sphere: decimated first (recorded), then the usual chain; the
+    simplification of manifold3d's own output no longer trips over read-only buffers."""
+    src = tmp_path / "dense"
+    src.mkdir()
+    dense = trimesh.creation.icosphere(subdivisions=7, radius=0.04)
+    dense.export(src / "dense.ply")
+    s = run_meshes(make_cfg(tmp_path / "out", name="dense", kind="folder", path=str(src)))
+    assert (s.ok, s.failed) == (1, 0), s.failures
+    rec = load_catalog(tmp_path / "out" / "meshes" / "dense")[0]
+    assert rec.watertight["input_faces"] == len(dense.faces)
+    assert rec.watertight["decimated_to"] <= ObjectsConfig().max_faces
+    assert rec.volume_m3 == pytest.approx(dense.volume, rel=0.01)
+    assert s.counts["decimated"] == 1
