@@ -16,6 +16,7 @@ from meshes import procedural
 from meshes.catalog import load_catalog, load_object
 from meshes.process import (CoacdSettings, MeshError, build_object, cap_hulls, check_size, coacd_hulls,
                             mass_properties, normalise_scale, remesh, repair, union)
+from tests.mesh_fixtures import BROKEN, flipped_box, revolve, sliver_box, touching_boxes
 
 GRASP_OPENING_M = 0.08
 
@@ -424,90 +425,23 @@ def test_config_rejects_unknown_hull_mode(tmp_path):
 
 
 # --------------------------------------------------------------------------- real-world meshes
-def _revolve(profile, sections=32):
-    """A surface of revolution about z from an (r, z) polyline; open where the polyline ends off the axis."""
-    return trimesh.creation.revolve(np.asarray(profile, dtype=np.float64), sections=sections)
-
-
-def _sliver_box(extents):
-    """A closed box whose top face has a T-junction closed by a zero-area triangle (as exported
-    by CAD tools): removing the sliver would open the box."""
-    a, b, c = np.asarray(extents) / 2
-    v = np.array([[-a, -b, -c], [a, -b, -c], [a, b, -c], [-a, b, -c],
-                  [-a, -b, c], [a, -b, c], [a, b, c], [-a, b, c], [0.0, -b, c]])   # 8: on the top front edge
-    f = np.array([[0, 2, 1], [0, 3, 2],                      # bottom
-                  [0, 1, 5], [0, 5, 4],                      # front (edge 4-5 holds vertex 8 on the top side)
-                  [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7],
-                  [4, 8, 7], [8, 6, 7], [8, 5, 6],           # top, split at 8
-                  [4, 5, 8]])                                # the sliver: 4, 8, 5 are collinear
-    return trimesh.Trimesh(v, f, process=False)
-
-
-def _touching_boxes():
-    """Two closed boxes stacked face to face, each with its own vertices: closed as given; merging
-    vertices doubles the shared face (a duplicate face with the opposite winding)."""
-    lo = P.box_at((0, 0, 0), (0.04, 0.05, 0.03))
-    hi = P.box_at((0, 0, 0.03), (0.04, 0.05, 0.07))
-    return trimesh.util.concatenate([lo, hi])
-
-
-def _flipped_box():
-    m = P.box([0.04, 0.05, 0.06])
-    faces = m.faces.copy()
-    faces[::3] = faces[::3, ::-1]                            # a third of the faces wound the wrong way
-    return trimesh.Trimesh(m.vertices, faces, process=False)
-
-
-def _cut_can():
-    can = _revolve([(0, 0), (0.033, 0), (0.033, 0.12), (0, 0.12)], sections=48)
-    can = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(can.vertices, can.faces, 0.01), process=False)
-    c = can.triangles_center
-    can.update_faces(~((c[:, 2] > 0.085) & (c[:, 0] > 0.01)))   # a window cut out of the top of the wall
-    can.remove_unreferenced_vertices()
-    return can
-
-
-def _mug():
-    """An open cup (a single sheet) with a closed handle pushed through its wall."""
-    cup = _revolve([(0, 0), (0.04, 0), (0.04, 0.09)])
-    handle = trimesh.creation.torus(0.025, 0.006, 24, 12)
-    handle.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
-    handle.apply_translation([0.062, 0, 0.045])
-    return trimesh.util.concatenate([cup, handle])
-
-
-def _overlapping_boxes():
-    return trimesh.util.concatenate([P.box_at((0, 0, 0), (0.06, 0.04, 0.04)), P.box_at((0.03, 0.02, 0.02), (0.08, 0.06, 0.05))])
-
-
-BROKEN = {   # name: (mesh maker, what must come out: "exact" volume, or a "shell" around an open cavity)
-    "open_bottle": (lambda: _revolve([(0, 0), (0.03, 0), (0.03, 0.10), (0.012, 0.125), (0.012, 0.16)]), "shell"),
-    "bowl": (lambda: _revolve([(0, 0), (0.04, 0), (0.065, 0.05)]), "shell"),
-    "cut_can": (_cut_can, "shell"),
-    "mug": (_mug, "shell"),
-    "sliver_box": (lambda: _sliver_box([0.04, 0.05, 0.06]), 0.04 * 0.05 * 0.06),
-    "touching_boxes": (_touching_boxes, 0.04 * 0.05 * 0.07),
-    "flipped_box": (_flipped_box, 0.04 * 0.05 * 0.06),
-    "overlapping_boxes": (_overlapping_boxes, 0.06 * 0.04 * 0.04 + 0.05 * 0.04 * 0.03 - 0.03 * 0.02 * 0.02),
-}
-
 
 def test_repair_never_opens_a_closed_mesh():
     """Slivers and doubled faces that the closed surface needs stay; the old repair opened both."""
-    for make in (lambda: _sliver_box([0.04, 0.05, 0.06]), _touching_boxes):
+    for make in (lambda: sliver_box([0.04, 0.05, 0.06]), touching_boxes):
         raw = make()
         assert raw.is_watertight
         out = repair(raw)
         assert out.is_watertight and out.is_winding_consistent, make
         assert out.volume == pytest.approx(raw.volume, rel=1e-9)
-    old = _sliver_box([0.04, 0.05, 0.06])                   # what dropping degenerate faces does
+    old = sliver_box([0.04, 0.05, 0.06])                   # what dropping degenerate faces does
     old.update_faces(old.nondegenerate_faces())
     assert not old.is_watertight
     # a mesh that is not closed is still cleaned: a duplicated face goes, a flipped one is turned
     box = P.box([0.03, 0.03, 0.03])
     dup = trimesh.Trimesh(box.vertices, np.concatenate([box.faces, box.faces[:2]]), process=False)
     assert not dup.is_watertight and repair(dup).is_watertight
-    flipped = repair(_flipped_box())
+    flipped = repair(flipped_box())
     assert flipped.is_watertight and flipped.volume == pytest.approx(0.04 * 0.05 * 0.06, rel=1e-9)
 
 
@@ -598,7 +532,7 @@ def test_broken_real_style_meshes_settle_without_warnings(broken_set):
 def test_watertight_modes_and_the_distance_bound(tmp_path):
     src = tmp_path / "open"
     src.mkdir()
-    _revolve([(0, 0), (0.04, 0), (0.065, 0.05)]).export(src / "bowl.stl")
+    revolve([(0, 0), (0.04, 0), (0.065, 0.05)]).export(src / "bowl.stl")
     skipped = {}
     for mode, extra in (("reject", {}), ("repair", {}), ("convert", {"convert_max_shift": 1e-4, "convert_tries": 1})):
         s = run_meshes(make_cfg(tmp_path / "out", name=f"bowl-{mode}", kind="folder", path=str(src),
@@ -629,3 +563,17 @@ def test_dense_scan_imports_within_the_face_cap(tmp_path):
     assert rec.watertight["decimated_to"] <= ObjectsConfig().max_faces
     assert rec.volume_m3 == pytest.approx(dense.volume, rel=0.01)
     assert s.counts["decimated"] == 1
+
+
+def test_preview_draws_the_converted_mesh_over_the_input(broken_set):
+    import imageio.v3 as iio
+
+    from datagen.stages import preview
+
+    summary, recs, _, cfg = broken_set
+    s = preview.run(cfg)                                     # an object set without scenes: previews of the objects
+    changed = sorted(r.id for r in recs.values() if r.watertight["method"] != "none")
+    pngs = sorted(p.name for p in (Path(cfg.out) / "preview" / "broken").glob("*_watertight.png"))
+    assert pngs == [f"{i}_watertight.png" for i in changed] and s.counts["objects"] == len(changed)
+    img = iio.imread(Path(cfg.out) / "preview" / "broken" / pngs[0])
+    assert img.ndim == 3 and img.shape[0] > 300 and img[..., :3].std() > 10

@@ -9,6 +9,11 @@ folder), three images in ``<out>/preview/<set>/``:
   a vertical slice through the tray centre (unobserved voxels grey);
 * ``<scene>_surface.png``: the fused surface of the last volume (marching cubes on observed
   voxels) with the pairs observed in it, positives green and negatives red.
+
+Per imported object that ``stage=meshes`` changed (converted, bodies joined, holes filled, or
+decimated), ``<object>_watertight.png``: the object's mesh (grey) with the input file's surface
+over it (red), in 3-D and in a section through the centre, titled with what was done and the
+distances. These need only the object set, not scenes.
 """
 from __future__ import annotations
 
@@ -157,6 +162,70 @@ def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positiv
     _save(fig, path)
 
 
+def draw_watertight(path: Path, rec) -> bool:
+    """The object's mesh with the input file's surface over it (object frame); False when the
+    source file cannot be read any more."""
+    import matplotlib.pyplot as plt
+    import trimesh
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from meshes import folder
+
+    try:
+        pieces = folder.load(rec.source)
+    except (folder.BadFile, OSError):
+        return False
+    src = trimesh.util.concatenate(pieces) if len(pieces) > 1 else pieces[0]
+    src.apply_scale(rec.scale)
+    src.apply_translation(rec.offset_m)
+    out = rec.load_mesh()
+    fig = plt.figure(figsize=(11, 5.2), dpi=100)
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    for m, face, edge in ((out, (0.6, 0.6, 0.6, 0.35), "none"), (src, (1, 0, 0, 0.0), (0.85, 0.1, 0.1, 0.5))):
+        tri = m.triangles[:: max(1, len(m.faces) // 6000)]   # a subset keeps the drawing fast
+        ax.add_collection3d(Poly3DCollection(tri, facecolors=face, edgecolors=edge, linewidths=0.3))
+    lo, hi = out.bounds.min(), out.bounds.max()
+    ax.set_xlim(lo, hi), ax.set_ylim(lo, hi), ax.set_zlim(lo, hi)
+    ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)"), ax.set_zlabel("z (m)")
+    ax2 = fig.add_subplot(1, 2, 2)
+    y = 1e-4 * float(np.max(out.extents))     # just off the centre: a plane through vertices cuts badly
+    for m, colour, style in ((out, "0.45", "-"), (src, "red", "--")):
+        sec = m.section(plane_origin=[0, y, 0], plane_normal=[0, 1, 0])
+        for line in [] if sec is None else sec.discrete:
+            ax2.plot(line[:, 0], line[:, 2], color=colour, lw=1.2, ls=style)
+    ax2.set_aspect("equal")
+    ax2.set_xlabel("x (m)"), ax2.set_ylabel("z (m)")
+    ax2.set_title("section y = 0: object (grey), input file (red, dashed)", fontsize=9)
+    w = rec.watertight
+    what = w.get("method", "none")
+    if what == "convert":
+        what += (f" at resolution {w['resolution']}: Hausdorff {w['hausdorff_m'] * 1000:.2f} mm "
+                 f"({100 * w['hausdorff_share']:.1f} % of the size), mean {w['mean_distance_m'] * 1000:.2f} mm")
+    if "decimated_to" in w:
+        what += f"; decimated {w['input_faces']} -> {w['decimated_to']} faces"
+    fig.suptitle(f"{rec.id}: {what}", fontsize=9)
+    _save(fig, path)
+    return True
+
+
+def preview_objects(cfg, out_dir: Path) -> list[Path]:
+    """``<object>_watertight.png`` for every object of the set whose mesh import changed it."""
+    from meshes.catalog import load_catalog
+
+    try:
+        records = load_catalog(meshes_dir(cfg))
+    except FileNotFoundError:
+        return []
+    written = []
+    for rec in records:
+        w = rec.watertight
+        if w and (w.get("method", "none") != "none" or "decimated_to" in w):
+            p = out_dir / f"{rec.id}_watertight.png"
+            if draw_watertight(p, rec):
+                written.append(p)
+    return written
+
+
 def preview_scene(cfg, scene: dict, out_dir: Path, rng: np.random.Generator) -> list[Path]:
     a = scene["arrays"]
     vol = scene["group_attrs"]["volume"]
@@ -196,9 +265,16 @@ def run(cfg) -> Summary:
     from datagen.units import unit_rng
 
     rng = unit_rng(cfg.seed, "preview", cfg.objects.name)
-    written = []
+    written = preview_objects(cfg, out_dir)
+    summary.counts["objects"] = len(written)
+    try:
+        shards = _shard_paths(cfg)
+    except FileNotFoundError:
+        if not written:
+            raise
+        shards = []              # an object set without scenes yet: its mesh previews only
     left = cfg.scenes.preview_scenes
-    for path in _shard_paths(cfg):
+    for path in shards:
         with ShardReader(path) as r:
             for sid in r.scene_ids:
                 if left <= 0:
