@@ -168,7 +168,10 @@ def remesh(mesh: trimesh.Trimesh, target_edge_m: float) -> trimesh.Trimesh:
     # max_edge 1.5x the target: bisection halves edges, so the mean lands near the target.
     v, f = trimesh.remesh.subdivide_to_size(m.vertices, m.faces, max_edge=1.5 * target_edge_m, max_iter=12)
     out = from_arrays(v, f)
-    out.merge_vertices()
+    if not out.is_watertight:
+        # merge by position only when needed: a converted surface may touch itself (two
+        # vertices at one point), and merging those would pinch it open
+        out.merge_vertices()
     if not out.is_watertight:
         raise MeshError("remeshing broke watertightness")
     return out

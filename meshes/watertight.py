@@ -245,7 +245,7 @@ def make_solid(pieces: list, ocfg) -> tuple[trimesh.Trimesh, dict]:
     ``hausdorff_share`` (of the largest extent). Raises MeshError with an actionable reason."""
     import time
 
-    from meshes.process import check_finite, repair
+    from meshes.process import check_finite, check_solid, repair
 
     t0 = time.perf_counter()
     mode = ocfg.watertight
@@ -271,6 +271,8 @@ def make_solid(pieces: list, ocfg) -> tuple[trimesh.Trimesh, dict]:
             info["method"] = "union"
         return joined, info
     bad = bad_edge_count(whole)
+    if bad == 0 and joined is None:
+        check_solid(whole)    # closed but flat or inside out: says which (zero volume, winding)
     if mode == "reject":
         raise MeshError(f"not watertight ({bad} open or non-manifold edges); objects.watertight=convert "
                         f"converts such meshes")
