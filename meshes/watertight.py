@@ -51,7 +51,8 @@ def bad_edge_count(mesh: trimesh.Trimesh) -> int:
     """Edges not shared by exactly two faces (open or non-manifold); 0 for a closed manifold."""
     if len(mesh.faces) == 0:
         return 0
-    _, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
+    e = np.asarray(mesh.edges_sorted, dtype=np.int64)
+    _, counts = np.unique(e[:, 0] * (int(e.max()) + 1) + e[:, 1], return_counts=True)
     return int((counts != 2).sum())
 
 
@@ -92,13 +93,14 @@ def cap_faces(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
     man = _to_manifold(mesh) if mesh.is_watertight else None
     if man is not None:
         tol = 1e-4 * size
-        for _ in range(12):           # each pass from the original manifold, tolerance x2
+        for _ in range(8):            # each pass from the original manifold
             out = _from_manifold(man.simplify(tol))
             if len(out.faces) <= max_faces:
                 if out.is_watertight and out.volume > 0:
                     return out
                 break
-            tol *= 2.0
+            # on a smooth surface the faces left go as 1 / tolerance: aim a little under the cap
+            tol *= max(1.5, 1.25 * len(out.faces) / max_faces)
     return _cluster(mesh, max_faces)
 
 
