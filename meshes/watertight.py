@@ -13,20 +13,23 @@ A user's mesh goes through :func:`make_solid` (called by the folder importer):
 4. **Otherwise** by ``objects.watertight``: ``reject`` skips it; ``repair`` fills small holes
    (a triangle, a quad) and skips what is still open; ``convert`` (the default) converts it:
 
+   * closed bodies are first joined exactly (manifold3d union), so the conversion only has the
+     open parts to close;
    * point-cloud-utils' Manifold conversion (Huang et al. 2018, the conversion ACRONYM runs over
-     ShapeNet) at ``objects.convert_resolution`` octree leaves (then 4x that, up to
-     ``objects.convert_tries`` tries, while the result is off by more than the bound) gives a watertight manifold that
-     wraps the input at about one leaf's distance, the outside of every surface and, for an open
-     surface (a bottle's or mug's inside), its back too;
-   * each of its vertices is then moved to its closest point on the input surface, or, when it
-     lies behind the input face (the inside of an open container, the back of a sheet),
-     ``objects.wall_thickness_m`` behind it: open shells come out as solids with that wall,
-     closed parts keep their surface;
+     ShapeNet) at ``objects.convert_resolution`` octree leaves gives a watertight manifold that
+     wraps the input at about one leaf's distance: the outside of every surface and, for an
+     open surface (a bottle's or mug's inside), its other side too;
+   * each of its vertices is moved back: onto its closest input point where solid material lies
+     behind that point, else (both sides of an open sheet, the rim of an opening) to half
+     ``objects.wall_thickness_m`` from it, so an open shell becomes a wall of that thickness
+     centred on the sheet while closed parts keep their surface (the input's face orientation
+     is not trusted: real meshes often have it wrong);
    * manifold3d simplifies the result within a tenth of ``objects.target_edge_m``.
 
    The conversion is measured: two-sided Hausdorff and mean surface distance between the input
    and the result (:func:`surface_distance`). A result whose Hausdorff distance exceeds
-   ``objects.convert_max_shift`` times the object's largest extent is refused with that figure.
+   ``objects.convert_max_shift`` times the object's largest extent is redone at 4x the
+   resolution (``objects.convert_tries`` tries in all) and then refused with that figure.
 
 Where the conversion cannot keep a wall: an opening narrower than about one octree leaf (the
 object's size over roughly ``sqrt(convert_resolution / 6)``) is closed over and what is behind
@@ -42,7 +45,6 @@ import trimesh
 
 from meshes.process import MeshError, from_arrays
 
-WATERTIGHT_MODES = ("convert", "repair", "reject")
 DISTANCE_SAMPLES = 20000      # points per side for the surface distances (seeded)
 
 
@@ -291,15 +293,21 @@ def make_solid(pieces: list, ocfg) -> tuple[trimesh.Trimesh, dict]:
     parts = ([joined] if joined is not None else closed) + open_
     whole = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
     size = float(np.max(whole.extents))
-    res = int(ocfg.convert_resolution)
+    haus = share = mean = None
     for attempt in range(int(ocfg.convert_tries)):
-        if attempt:
-            res *= 4             # finer octree: narrower openings and thinner parts kept, ~4x the time
-        out = convert(whole, res, float(ocfg.wall_thickness_m), 0.1 * float(ocfg.target_edge_m))
+        # a finer octree each try keeps narrower openings and thinner parts (~4x the time)
+        res = int(ocfg.convert_resolution) * 4 ** attempt
+        try:
+            out = convert(whole, res, float(ocfg.wall_thickness_m), 0.1 * float(ocfg.target_edge_m))
+        except MeshError:
+            continue
         haus, mean = surface_distance(whole, out)
         share = haus / size
         if share <= float(ocfg.convert_max_shift):
             break
+    if haus is None:
+        raise MeshError(f"watertight conversion did not give a closed solid (up to resolution {res}); "
+                        f"close the mesh's {bad} open edges in a mesh editor")
     info.update({"method": "convert", "library": "point-cloud-utils make_mesh_watertight",
                  "resolution": res, "wall_thickness_m": float(ocfg.wall_thickness_m),
                  "hausdorff_m": haus, "mean_distance_m": mean, "hausdorff_share": share,
