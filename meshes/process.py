@@ -1,6 +1,7 @@
 """Mesh processing for object sets: repair, checks, scaling, centring, mass, remeshing, hulls.
 
-A mesh becomes an object in a fixed chain (see :func:`build_object`): repair -> check
+Imported meshes are first made watertight solids by :mod:`meshes.watertight` (which uses
+:func:`repair` here). A mesh becomes an object in a fixed chain (see :func:`build_object`): check
 (finite, watertight, positive volume) -> scale -> size check -> centre at the centre of mass ->
 mass and inertia from the density -> collision hulls -> visual remesh -> files. Every check
 raises :class:`MeshError` with what is wrong; the stage turns it into a skipped unit.
