@@ -598,3 +598,14 @@ def test_household_script_writes_urdfs_the_importer_reads(tmp_path):
     np.testing.assert_allclose(mesh.extents, [0.06, 0.04, 0.04], rtol=0.02)
     with pytest.raises(FileNotFoundError, match="pip install --no-deps"):
         hm.locate("no-such-distribution-here", "x.obj")
+
+
+def test_manifold_output_can_be_simplified_again():
+    """manifold3d's own output goes back into manifold3d (a second decimation pass used to fail
+    on its read-only buffers with 'incompatible function arguments')."""
+    from meshes.process import _from_manifold, _simplify, _to_manifold
+
+    once = _from_manifold(_to_manifold(trimesh.creation.icosphere(subdivisions=5, radius=0.03)))
+    twice = _simplify(_simplify(once, 1e-4), 2e-4)
+    assert twice.is_watertight and len(twice.faces) < len(once.faces)
+    assert twice.volume == pytest.approx(once.volume, rel=0.02)
