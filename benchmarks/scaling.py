@@ -52,7 +52,7 @@ def main() -> None:
     common = [f"objects.count={a.objects}", "progress=false", "seed=0"]
     label_args = ["label.pairs_per_object=16", "label.angles_per_pair=2", "label.trials=4"]
     scene_args = [f"scenes.num_scenes={a.scenes}", "scenes.scenes_per_shard=1", "scenes.object_counts=[5]",
-                  "camera=small"]
+                  "camera=small", "volume.keep_after=[6]"]
     try:
         prep = base / "prep"
         for stage in ("meshes", "analyze"):

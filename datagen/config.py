@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import ClassVar, List, Optional
 
@@ -212,6 +213,10 @@ class ExecutorConfig:
     num_cpus_per_unit: float = 1.0
     num_gpus_per_unit: float = 0.0      # ray: GPUs per unit (e.g. 0.25 for scenes fusion/rendering on GPU nodes)
     memory_per_unit_mb: int = 0          # ray: memory resource per unit (0: unset)
+    # refuse at start-up a config whose largest buffers of one unit (volume, depth images) are
+    # estimated above this (0: no cap); the estimate is in the error message
+    max_unit_memory_mb: int = 8192
+    lock_wait_s: float = 0.0             # another run writing the same output folder: wait this long, then fail
 
     def check(self):
         out = []
@@ -219,6 +224,11 @@ class ExecutorConfig:
             out.append(("executor", f"unknown executor {self.name!r}; choose serial, process or ray"))
         if self.workers < 0:
             out.append(("executor.workers", f"must be >= 0, got {self.workers}"))
+        if self.workers > MAX_WORKERS:
+            out.append(("executor.workers", f"must be <= {MAX_WORKERS}, got {self.workers}"))
+        if self.max_unit_memory_mb < 0:
+            out.append(("executor.max_unit_memory_mb", f"must be >= 0, got {self.max_unit_memory_mb}"))
+        _pos(self.lock_wait_s, "executor.lock_wait_s", out, allow_zero=True)
         if self.max_in_flight < 0:
             out.append(("executor.max_in_flight", f"must be >= 0, got {self.max_in_flight}"))
         if self.retries < 0:
@@ -458,8 +468,6 @@ class TrainConfig:
         if self.keep_checkpoints < 0:
             out.append(("train.keep_checkpoints", f"must be >= 0, got {self.keep_checkpoints}"))
         _pos(self.max_minutes, "train.max_minutes", out, allow_zero=True)
-        if not self.name or "/" in self.name or self.name in (".", ".."):
-            out.append(("train.name", f"must be a plain folder name, got {self.name!r}"))
         return out
 
 
@@ -568,6 +576,9 @@ class Config:
     data: Optional[str] = None           # train/verify/export: a scenes or labels folder
     format: str = "acronym"              # export format
     progress: bool = True                # progress bars
+    # train/export/eval: files whose checksum or counts disagree with the dataset's index.json
+    # (or manifest): refuse (default) or warn and use them anyway
+    data_mismatch: str = "refuse"
 
     def check(self):
         out = []
@@ -577,10 +588,18 @@ class Config:
             out.append(("out", "must be a folder path"))
         if self.format not in ("acronym",):
             out.append(("format", f"unknown export format {self.format!r}; available: ['acronym']"))
+        if self.data_mismatch not in ("refuse", "warn"):
+            out.append(("data_mismatch", f"must be refuse or warn, got {self.data_mismatch!r}"))
+        # every value first: a NaN or a 20-digit count makes the sections' own comparisons
+        # meaningless, so those are reported only for values that passed
+        generic = value_problems(self)
+        if generic:
+            return generic
         for f in fields(self):
             v = getattr(self, f.name)
             if is_dataclass(v):
                 out.extend(v.check())
+        out.extend(run_problems(self))
         return out
 
     def to_dict(self) -> dict:
@@ -607,6 +626,94 @@ class Config:
     def hash(self) -> str:
         """Short stable hash of the resolved config (stored in every HDF5 file)."""
         return config_hash({k: v for k, v in self.to_dict().items() if k not in self.RUNTIME_KEYS})
+
+
+# ----------------------------------------------------------------------------- generic checks
+# One pass over every field of every section, so a field added to any section is covered too:
+# floats finite and of sane magnitude, counts bounded, names that become folders plain.
+MAX_ABS_FLOAT = 1e9
+MAX_COUNT = 10**8                        # any int field (seed aside)
+MAX_UNITS = 10**6                        # work units one stage may list
+MAX_WORKERS = 4096
+INT_LIMITS = {"seed": 2**63 - 1, "objects.count": MAX_UNITS}
+PLAIN_NAMES = ("objects.name", "eval.name", "train.name")   # each becomes one folder under out=
+_PLAIN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+
+
+def _values(obj, prefix=""):
+    """(key, value) of every leaf of a config (lists give ``key[i]``)."""
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        key = f"{prefix}{f.name}"
+        if is_dataclass(v):
+            yield from _values(v, key + ".")
+        elif isinstance(v, (list, tuple)):
+            for i, x in enumerate(v):
+                yield f"{key}[{i}]", x
+        else:
+            yield key, v
+
+
+def value_problems(cfg) -> list:
+    """[(key, message)] for non-finite or huge floats, unbounded counts and non-plain names."""
+    out = []
+    for key, v in _values(cfg):
+        if isinstance(v, bool) or v is None:
+            continue
+        if isinstance(v, float):
+            if not math.isfinite(v):
+                out.append((key, f"must be a finite number, got {v!r}"))
+            elif abs(v) > MAX_ABS_FLOAT:
+                out.append((key, f"must be within +-{MAX_ABS_FLOAT:g}, got {v!r}"))
+        elif isinstance(v, int):
+            limit = INT_LIMITS.get(key.split("[")[0], MAX_COUNT)
+            if abs(v) > limit:
+                out.append((key, f"must be <= {limit}, got {v}"))
+    for key in PLAIN_NAMES:
+        section, name = key.split(".")
+        v = getattr(getattr(cfg, section), name)
+        if not isinstance(v, str) or not _PLAIN.match(v) or v in (".", ".."):
+            out.append((key, f"must be a plain folder name (letters, digits, _ . -), got {v!r}"))
+    return out
+
+
+def _fuses_scenes(cfg) -> bool:
+    return cfg.stage.name == "scenes" or (cfg.stage.name == "pipeline" and "scenes" in cfg.stage.steps)
+
+
+def memory_estimate(cfg) -> dict:
+    """Bytes of the largest buffers one unit holds: the TSDF volume (float32 tsdf + weight while
+    fusing, the slab or one-pass temporaries, float16 + uint8 per kept volume) and the depth
+    images (float32 frames with the noise model's temporaries)."""
+    voxels = 1
+    for n in cfg.volume.shape:
+        voxels *= max(int(n), 1)
+    kept = max(len(cfg.volume.keep_after), 1)
+    frames = max(int(cfg.camera.frames), int(cfg.eval.frames))
+    return {"volume": voxels * (8 + 16 + 3 * kept), "images": frames * int(cfg.camera.width) * int(cfg.camera.height) * 16}
+
+
+def run_problems(cfg) -> list:
+    """Checks across sections: frame counts, units per stage, the memory of one unit."""
+    out = []
+    if _fuses_scenes(cfg):
+        beyond = [k for k in cfg.volume.keep_after if k > cfg.camera.frames]
+        if beyond:
+            out.append(("volume.keep_after", f"counts {beyond} exceed camera.frames={cfg.camera.frames} "
+                                             f"(a volume cannot be kept after frames never fused)"))
+    if cfg.scenes.scenes_per_shard >= 1 and math.ceil(cfg.scenes.num_scenes / cfg.scenes.scenes_per_shard) > MAX_UNITS:
+        out.append(("scenes.num_scenes", f"gives more than {MAX_UNITS} shards; raise scenes.scenes_per_shard"))
+    cap = cfg.executor.max_unit_memory_mb
+    if cap and cfg.volume.voxel_size_m > 0 and all(s > 0 for s in cfg.volume.size_m):
+        est = memory_estimate(cfg)
+        for what, key in (("volume", "volume.voxel_size_m"), ("images", "camera.width")):
+            mb = est[what] / 2**20
+            if mb > cap:
+                detail = (f"{cfg.volume.shape} voxels" if what == "volume" else
+                          f"{max(cfg.camera.frames, cfg.eval.frames)} frames of {cfg.camera.width}x{cfg.camera.height}")
+                out.append((key, f"one unit's {what} ({detail}) needs about {mb:,.0f} MB, above "
+                                 f"executor.max_unit_memory_mb={cap}"))
+    return out
 
 
 def config_hash(d: dict) -> str:

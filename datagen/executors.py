@@ -1,8 +1,14 @@
 """Executors: run work units serially, in local processes, or on Ray. Units never know which.
 
-Every executor yields one result dict per unit as units finish (see
+Every executor yields one result dict per attempt as units finish (see
 :func:`datagen.units.execute_unit`), keeps a bounded number of units in flight, and re-runs a
-unit whose worker died or that raised, up to ``executor.retries`` times.
+unit whose worker died or that raised, up to ``executor.retries`` times; an attempt that is
+run again is yielded with ``retry: True`` (the manifest keeps a line per attempt).
+
+Local worker processes never outlive the driver: each asks the kernel for SIGKILL when its
+parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``) and watches its parent's pid from a thread (any
+platform), so a driver killed by SIGKILL, SIGTERM or a lost session takes its workers with it;
+a driver leaving with an exception terminates its workers instead of waiting for their units.
 """
 from __future__ import annotations
 
@@ -20,20 +26,27 @@ def cpu_count() -> int:
         return os.cpu_count() or 1
 
 
+def local_workers(requested: int, units: int | None = None) -> int:
+    """Worker processes for this machine: ``requested`` (0: one per core), at most two per core
+    (more only adds memory and contention) and at most one per unit."""
+    n = min(requested or cpu_count(), 2 * cpu_count())
+    return max(1, min(n, units) if units else n)
+
+
 class Executor:
-    def __init__(self, cfg):
+    def __init__(self, cfg, units: int | None = None):
         self.cfg = cfg
-        self.workers = cfg.workers or cpu_count()
+        self.workers = local_workers(cfg.workers, units)
         self.max_in_flight = cfg.max_in_flight or 2 * self.workers
         self.retries = cfg.retries
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, exc_type, *exc):
+        self.close(abort=exc_type is not None)
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         pass
 
     def run(self, fn_ref: str, units: list[Unit], cfg_dict: dict, stage: str) -> Iterator[dict]:
@@ -56,14 +69,15 @@ class SerialExecutor(Executor):
                 if self._final(r, attempt):
                     yield r
                     break
+                yield {**r, "retry": True}
                 attempt += 1
 
 
 class ProcessExecutor(Executor):
     """Local worker processes (spawned, so MuJoCo/EGL/torch state is never forked)."""
 
-    def __init__(self, cfg):
-        super().__init__(cfg)
+    def __init__(self, cfg, units: int | None = None):
+        super().__init__(cfg, units)
         self._pool = None
 
     def _new_pool(self):
@@ -74,11 +88,18 @@ class ProcessExecutor(Executor):
 
         # The initializer's module imports no numpy, so its thread limits precede every library.
         return ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
-                                   initializer=_worker.init)
+                                   initializer=_worker.init, initargs=(os.getpid(),))
 
-    def close(self):
+    def close(self, abort: bool = False):
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            if abort:
+                # interrupted or failing driver: the units in flight are not waited for (their
+                # temporaries are swept by the next run)
+                for p in list(getattr(self._pool, "_processes", {}).values()):
+                    p.terminate()
+                self._pool.shutdown(wait=False, cancel_futures=True)
+            else:
+                self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
     def run(self, fn_ref, units, cfg_dict, stage):
@@ -109,6 +130,7 @@ class ProcessExecutor(Executor):
                 if self._final(r, attempt):
                     yield r
                 else:
+                    yield {**r, "retry": True}
                     queue.append((u, attempt + 1))
             if broken:
                 # Every unit still in the dead pool is lost: re-queue it (without counting an
@@ -124,8 +146,11 @@ class RayExecutor(Executor):
     """Ray tasks, one per unit: a local instance, or the cluster of ``executor.address`` /
     ``RAY_ADDRESS`` (as set by ``ray job submit``)."""
 
-    def __init__(self, cfg):
-        super().__init__(cfg)
+    def __init__(self, cfg, units: int | None = None):
+        super().__init__(cfg, units)
+        # on Ray, workers are the cluster's: the requested count bounds the tasks in flight
+        self.workers = cfg.workers or cpu_count()
+        self.max_in_flight = cfg.max_in_flight or 2 * self.workers
         import ray
 
         self._ray = ray
@@ -143,7 +168,7 @@ class RayExecutor(Executor):
             self.workers = max(1, int(ray.cluster_resources().get("CPU", 1) // cfg.num_cpus_per_unit))
             self.max_in_flight = cfg.max_in_flight or 2 * self.workers
 
-    def close(self):
+    def close(self, abort: bool = False):
         if self._started:
             self._ray.shutdown()
 
@@ -185,11 +210,13 @@ class RayExecutor(Executor):
                 if self._final(r, attempt):
                     yield r
                 else:
+                    yield {**r, "retry": True}
                     queue.append((u, attempt + 1))
 
 
-def make_executor(cfg) -> Executor:
+def make_executor(cfg, units: int | None = None) -> Executor:
+    """The executor of ``executor.name``; ``units``: how many units it will run (caps local workers)."""
     kinds = {"serial": SerialExecutor, "process": ProcessExecutor, "ray": RayExecutor}
     if cfg.name not in kinds:
         raise ValueError(f"executor: unknown executor {cfg.name!r}; choose one of {sorted(kinds)}")
-    return kinds[cfg.name](cfg)
+    return kinds[cfg.name](cfg, units)

@@ -6,10 +6,18 @@ manifest. The function knows nothing of the executor that runs it.
 
 * Seeds: ``SeedSequence(global seed, spawn_key=hash(stage, unit id))``: independent of the
   order, the executor and the number of workers.
-* Outputs: a unit writes through :func:`atomic_output` (temporary path + rename), so a unit
-  whose ``output`` exists is complete and is skipped on a re-run.
+* Outputs: a unit writes through :func:`atomic_output` (temporary path + rename), so an output
+  is never half written. The worker records the output's sha256 in the unit's manifest line; a
+  re-run skips a unit only if its output opens, has the schema of its kind and matches that
+  checksum (:func:`check_output`), and otherwise sets the output aside and re-does the unit,
+  saying why in the manifest (status ``redo``). An output that no manifest line records (its
+  run died before the driver wrote the line) is re-done, so counts always match the outputs.
 * Manifest: the driver (only the driver) appends one JSON line per unit and attempt to
-  ``<stage dir>/manifest.jsonl``.
+  ``<stage dir>/manifest.jsonl``: a failed attempt that is run again is a ``retried`` line.
+* One writer per output folder: :class:`OutputLock` (``<stage dir>/.lock`` with the holder's
+  pid and host). A second run waits ``executor.lock_wait_s`` and then fails naming the holder;
+  the lock of a dead process on this host is taken over. The start-up sweep removes only
+  temporaries whose writer process is dead.
 * Bad input: a unit raises :class:`SkipUnit` to be recorded as ``skipped`` with its reason
   (not retried, not a failure). Any other exception is retried up to ``executor.retries``
   times and then recorded as ``failed``; the stage goes on and exits non-zero at the end.
@@ -21,6 +29,7 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import time
 import traceback
 import uuid
@@ -80,6 +89,111 @@ def atomic_output(final: str | Path):
             tmp.unlink()
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether a process of this id exists on this host."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    except OverflowError:
+        return False
+    return True
+
+
+def _tmp_writer_pid(name: str) -> int | None:
+    """The writer's pid in a temporary's name ``.<final>.tmp-<pid>-<hex>``, or None."""
+    tail = name.rpartition(".tmp-")[2]
+    pid = tail.split("-")[0]
+    return int(pid) if pid.isdigit() else None
+
+
+HOST = socket.gethostname()
+
+
+class OutputLocked(RuntimeError):
+    """Another live run holds the output folder's lock. The message names it."""
+
+
+class OutputLock:
+    """One writer per output folder: ``<folder>/.lock`` holds ``{pid, host, stage, started}``.
+
+    Taken with an exclusive create. A lock whose holder is a dead process of this host is stale
+    and taken over; a live holder (or one on another host, whose liveness cannot be checked) is
+    waited for ``wait_s`` seconds, then :class:`OutputLocked` names it."""
+
+    NAME = ".lock"
+
+    def __init__(self, folder: str | Path, stage: str = "", wait_s: float = 0.0):
+        self.folder = Path(folder)
+        self.path = self.folder / self.NAME
+        self.stage, self.wait_s = stage, float(wait_s)
+        self.held = False
+
+    def holder(self) -> dict | None:
+        try:
+            return json.loads(self.path.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError):
+            return {}     # being written this instant, or damaged: judged by its age below
+
+    def _stale(self, h: dict) -> bool:
+        if not h:
+            try:
+                return time.time() - self.path.stat().st_mtime > 30.0
+            except FileNotFoundError:
+                return True
+        return h.get("host") == HOST and not pid_alive(int(h.get("pid", -1)))
+
+    def acquire(self) -> "OutputLock":
+        self.folder.mkdir(parents=True, exist_ok=True)
+        deadline = time.monotonic() + self.wait_s
+        while True:
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                h = self.holder()
+                if h is None:
+                    continue
+                if self._stale(h):
+                    # rename first: of two runs taking over the same stale lock only one wins
+                    grave = self.path.with_name(f"{self.NAME}.stale-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+                    with contextlib.suppress(FileNotFoundError):
+                        os.rename(self.path, grave)
+                        grave.unlink()
+                    continue
+                if time.monotonic() < deadline:
+                    time.sleep(min(0.5, max(deadline - time.monotonic(), 0.01)))
+                    continue
+                where = "this host" if h.get("host") == HOST else f"host {h.get('host')!r}"
+                gone = "" if h.get("host") == HOST else f"; if that run is gone, delete {self.path}"
+                raise OutputLocked(f"{self.folder} is being written by pid {h.get('pid')} on {where} "
+                                   f"({h.get('stage') or 'a run'} since {h.get('started')}); wait for it "
+                                   f"or use another out={gone}") from None
+            with os.fdopen(fd, "w") as f:
+                json.dump({"pid": os.getpid(), "host": HOST, "stage": self.stage,
+                           "started": time.strftime("%Y-%m-%dT%H:%M:%S")}, f)
+            self.held = True
+            return self
+
+    def release(self) -> None:
+        if self.held:
+            h = self.holder()
+            if h and h.get("pid") == os.getpid() and h.get("host") == HOST:
+                self.path.unlink(missing_ok=True)
+            self.held = False
+
+    def __enter__(self):
+        return self.acquire()
+
+    def __exit__(self, *exc):
+        self.release()
+
+
 def write_json_atomic(path: str | Path, data) -> Path:
     with atomic_output(path) as tmp:
         Path(tmp).write_text(json.dumps(data, indent=2, default=_json_default))
@@ -130,8 +244,84 @@ def execute_unit(fn_ref: str, unit: Unit, cfg_dict: dict, stage: str) -> dict:
     except Exception as e:  # noqa: BLE001 - recorded in the manifest, the stage goes on
         counts, status = {}, "failed"
         error = f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=8)}"
+    seconds = round(time.perf_counter() - t0, 4)
+    digest = None
+    if status == "ok" and Path(unit.output).exists():
+        try:
+            digest = output_digest(unit.output)
+        except OSError as e:
+            status, error = "failed", f"OSError: {unit.output}: cannot read the output back ({e})"
     return {"unit": unit.id, "status": status, "error": error, "seed": seed,
-            "seconds": round(time.perf_counter() - t0, 4), "counts": counts, "pid": os.getpid()}
+            "seconds": seconds, "counts": counts, "pid": os.getpid(), "sha256": digest}
+
+
+def output_digest(path: str | Path) -> str:
+    """sha256 of a unit's output: the file's bytes, or for a folder its files' relative paths
+    and contents in sorted order."""
+    from datagen.shards import sha256_file
+
+    p = Path(path)
+    if not p.is_dir():
+        return sha256_file(p)
+    h = hashlib.sha256()
+    for f in sorted(x for x in p.rglob("*") if x.is_file()):
+        h.update(f.relative_to(p).as_posix().encode() + b"\0" + bytes.fromhex(sha256_file(f)))
+    return h.hexdigest()
+
+
+def check_output(path: str | Path) -> str | None:
+    """Why a unit's existing output cannot be accepted as complete, or None when it can: an
+    HDF5 file must open and, when it carries ``schema_version``, be of a known version and
+    hold every dataset of its kind (:data:`datagen.schema.DATASETS`); a JSON file must parse;
+    a folder must hold a file."""
+    p = Path(path)
+    if p.is_dir():
+        return None if any(x.is_file() for x in p.rglob("*")) else "the output folder is empty"
+    if not p.is_file():
+        return "the output is not a regular file"
+    if p.suffix == ".json":
+        try:
+            json.loads(p.read_text())
+        except (OSError, ValueError) as e:
+            return f"{p.name} does not parse as JSON ({e})"
+        return None
+    if p.suffix != ".h5":
+        return None
+    import h5py
+
+    from datagen.schema import DATASETS, SchemaError, check_file
+
+    try:
+        with h5py.File(p, "r") as f:
+            if "schema_version" not in f.attrs:
+                return None          # a file of an external layout (export): opening is the check
+            check_file(f, None, p)
+            kind = f.attrs.get("kind")
+            kind = kind.decode() if isinstance(kind, bytes) else str(kind)
+            need = dict(DATASETS.get(kind, {}))
+            if kind == "labels":
+                need.update(DATASETS["analysis"])
+            if kind == "scenes":
+                groups = [g for g in f.values() if isinstance(g, h5py.Group)]
+                if not groups:
+                    return f"{p.name} holds no scene"
+                optional = {"camera/depth"}
+                for g in groups:
+                    missing = sorted(k for k in need if k not in optional and k not in g)
+                    if missing:
+                        return f"{p.name}: scene {g.name.strip('/')} lacks {missing}"
+                    for k in need:
+                        if k in g:
+                            g[k].id  # noqa: B018 - touching each dataset's header
+            else:
+                missing = sorted(k for k in need if k not in f)
+                if missing:
+                    return f"{p.name} lacks {missing}"
+                for k in need:
+                    f[k][()]      # reading the data finds truncation and broken chunks
+    except (OSError, SchemaError, KeyError, ValueError) as e:
+        return f"{p.name} does not open as a complete {p.suffix[1:].upper()} file ({str(e).splitlines()[0]})"
+    return None
 
 
 @dataclass
@@ -142,7 +332,8 @@ class Summary:
     ok: int = 0
     failed: int = 0
     skipped: int = 0            # bad input (SkipUnit)
-    done_before: int = 0        # complete from an earlier run
+    done_before: int = 0        # complete from an earlier run (verified)
+    redone: int = 0             # outputs of an earlier run rejected on resume and re-done
     seconds: float = 0.0
     unit_seconds: float = 0.0   # summed time of the completed units (this run and earlier ones)
     counts: dict = field(default_factory=dict)
@@ -161,7 +352,7 @@ class Summary:
 
     def to_dict(self) -> dict:
         return {"stage": self.stage, "out_dir": self.out_dir, "total": self.total, "ok": self.ok,
-                "failed": self.failed, "skipped": self.skipped, "done_before": self.done_before,
+                "failed": self.failed, "skipped": self.skipped, "done_before": self.done_before, "redone": self.redone,
                 "seconds": round(self.seconds, 3), "unit_seconds": round(self.unit_seconds, 3), "counts": self.counts, "failures": self.failures,
                 "skips": self.skips,
                 **self.extra}
@@ -169,6 +360,8 @@ class Summary:
     def lines(self) -> list[str]:
         out = [f"[{self.stage}] {self.ok} ok, {self.done_before} already done, {self.skipped} skipped, "
                f"{self.failed} failed of {self.total} units in {self.seconds:.1f} s -> {self.out_dir}"]
+        if self.redone:
+            out.append(f"  {self.redone} earlier output(s) failed the resume check and were re-done (see manifest.jsonl)")
         if self.counts:
             out.append("  " + ", ".join(f"{k}={_fmt(v)}" for k, v in sorted(self.counts.items())))
         for uid, why in self.skips[:10]:
@@ -267,7 +460,8 @@ def save_resolved_config(cfg, out_dir: str | Path) -> None:
 
 
 def _sweep_temporaries(units: list[Unit]) -> None:
-    """Remove temporaries of this stage's outputs left by a killed run (never a final output)."""
+    """Remove temporaries of this stage's outputs whose writer process is dead (a killed run's);
+    never a final output, never a temporary a live process is writing."""
     seen = set()
     for u in units:
         final = Path(u.output)
@@ -275,21 +469,61 @@ def _sweep_temporaries(units: list[Unit]) -> None:
             continue
         seen.add(final.parent)
         for tmp in final.parent.glob(".*.tmp-*"):
+            pid = _tmp_writer_pid(tmp.name)
+            if pid is None or pid_alive(pid):
+                continue
             if tmp.is_dir():
                 shutil.rmtree(tmp, ignore_errors=True)
             else:
                 tmp.unlink(missing_ok=True)
 
 
+def _set_aside(path: Path) -> Path:
+    """Move a rejected output out of the way (hidden, so no reader globs it); nothing is deleted."""
+    aside = path.with_name(f".{path.name}.rejected")
+    if aside.is_dir():
+        shutil.rmtree(aside)
+    elif aside.exists():
+        aside.unlink()
+    os.replace(path, aside)
+    return aside
+
+
+def _resume_problem(u: Unit, record: dict | None, check: Callable | None) -> tuple[str | None, str | None]:
+    """(why the unit's existing output must be re-done or None, its sha256 when accepted)."""
+    if record is None:
+        return "no manifest line records this output (its run stopped before recording it)", None
+    why = check_output(u.output)
+    if why is None and check is not None:
+        why = check(u, Path(u.output))
+    if why:
+        return why, None
+    try:
+        digest = output_digest(u.output)
+    except OSError as e:
+        return f"{u.output}: unreadable ({e})", None
+    if record.get("sha256") and record["sha256"] != digest:
+        return (f"checksum {digest[:12]}... differs from the {record['sha256'][:12]}... recorded when it was "
+                f"written"), None
+    return None, digest
+
+
 def run_stage(stage: str, cfg, units: Iterable[Unit], fn: Callable, out_dir: str | Path,
-              desc: str | None = None) -> Summary:
-    """Run ``fn`` over the units not yet complete, recording every result in the manifest."""
+              desc: str | None = None, check: Callable | None = None) -> Summary:
+    """Run ``fn`` over the units not yet complete, recording every result in the manifest.
+
+    ``check(unit, path) -> reason | None`` is a stage's own test of an existing output (beside
+    :func:`check_output` and the checksum) before it is accepted as done."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with OutputLock(out_dir, stage, getattr(cfg.executor, "lock_wait_s", 0.0)):
+        return _run_stage(stage, cfg, list(units), fn, out_dir, desc, check)
+
+
+def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
     from datagen.executors import make_executor
     from datagen.progress import progress
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    units = list(units)
     check_same_config(stage, cfg, out_dir, units)
     save_resolved_config(cfg, out_dir)
     ids = [u.id for u in units]
@@ -300,25 +534,42 @@ def run_stage(stage: str, cfg, units: Iterable[Unit], fn: Callable, out_dir: str
     _sweep_temporaries(units)
     t0 = time.perf_counter()
     # Counts of units finished by an earlier run come from their manifest lines, so the summary
-    # of a resumed stage describes the whole output, not only what this run added.
-    earlier = {r["unit"]: r for r in manifest.read() if r.get("status") == "ok"}
+    # of a resumed stage describes the whole output, not only what this run added; an output is
+    # accepted only if it passes the resume check (else it is set aside and re-done).
+    earlier = {}
+    for r in manifest.read():
+        if r.get("status") in ("ok", "done"):
+            earlier[r["unit"]] = r
+        elif r.get("status") == "redo":
+            earlier.pop(r["unit"], None)
     pending = []
     for u in units:
         if Path(u.output).exists():
-            summary.done_before += 1
-            counts = earlier.get(u.id, {}).get("counts", {})
-            summary.add_counts(counts)
-            summary.unit_seconds += float(earlier.get(u.id, {}).get("seconds", 0.0))
-            manifest.append({"unit": u.id, "status": "done", "error": "", "seed": unit_seed(cfg.seed, stage, u.id),
-                             "seconds": 0.0, "counts": counts})
-        else:
-            pending.append(u)
+            why, digest = _resume_problem(u, earlier.get(u.id), check)
+            if why is None:
+                summary.done_before += 1
+                counts = earlier[u.id].get("counts", {})
+                summary.add_counts(counts)
+                summary.unit_seconds += float(earlier[u.id].get("seconds", 0.0))
+                manifest.append({"unit": u.id, "status": "done", "error": "", "seed": unit_seed(cfg.seed, stage, u.id),
+                                 "seconds": float(earlier[u.id].get("seconds", 0.0)), "counts": counts,
+                                 "sha256": digest})
+                continue
+            aside = _set_aside(Path(u.output))
+            summary.redone += 1
+            manifest.append({"unit": u.id, "status": "redo", "error": f"{u.output}: {why}; set aside as {aside.name}",
+                             "seed": unit_seed(cfg.seed, stage, u.id), "seconds": 0.0, "counts": {}})
+        pending.append(u)
     fn_ref = function_ref(fn)
     cfg_dict = cfg.to_dict()
     if pending:
         bar = progress(total=len(pending), desc=desc or stage, enabled=cfg.progress)
-        with make_executor(cfg.executor) as ex:
+        with make_executor(cfg.executor, len(pending)) as ex:
             for result in ex.run(fn_ref, pending, cfg_dict, stage):
+                if result.pop("retry", False):
+                    # a failed attempt that runs again: its own line, never counted in the summary
+                    manifest.append({**result, "status": "retried"})
+                    continue
                 manifest.append(result)
                 status = result["status"]
                 if status == "ok":

@@ -10,7 +10,7 @@ import pytest
 TINY_PIPELINE = [
     "objects.count=2", "analyze.contacts=400", "label.pairs_per_object=8", "label.angles_per_pair=2",
     "label.trials=2", "scenes.num_scenes=2", "scenes.scenes_per_shard=1", "scenes.object_counts=[3]",
-    "camera=small", "executor=serial", "progress=false",
+    "camera=small", "volume.keep_after=[6]", "executor=serial", "progress=false",
 ]
 
 

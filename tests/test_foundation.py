@@ -152,7 +152,8 @@ def test_resume_after_a_unit_raises(tmp_path):
     assert "planned failure" in s.failures[0][1]
     assert not (tmp_path / "u2.json").exists()
     rows = Manifest(tmp_path / "manifest.jsonl").read()
-    assert [r["attempt"] for r in rows if r["unit"] == "u2"] == [2]
+    # a line per attempt: the first failed and was run again, the second is final
+    assert [(r["attempt"], r["status"]) for r in rows if r["unit"] == "u2"] == [(1, "retried"), (2, "failed")]
     marker.write_text("ok now")
     s2 = run_stage("t", cfg, units, write_random, tmp_path)
     assert (s2.ok, s2.done_before, s2.failed) == (1, 3, 0)
@@ -179,7 +180,8 @@ def test_unit_that_keeps_failing_is_recorded_after_bounded_retries(tmp_path):
     s = run_stage("t", cfg, units, write_random, tmp_path)
     assert (s.ok, s.failed) == (2, 1)
     rows = [r for r in Manifest(tmp_path / "manifest.jsonl").read() if r["unit"] == "doomed"]
-    assert len(rows) == 1 and rows[0]["attempt"] == 3 and "always fails" in rows[0]["error"]
+    assert [(r["attempt"], r["status"]) for r in rows] == [(1, "retried"), (2, "retried"), (3, "failed")]
+    assert all("always fails" in r["error"] for r in rows)
 
 
 def test_process_worker_killed_mid_unit_is_retried(tmp_path):
@@ -221,9 +223,9 @@ def test_schema_defaults_are_the_command_line_defaults():
 
 
 def test_a_rerun_sweeps_temporaries_of_a_killed_run(tmp_path):
-    stale = tmp_path / ".u0.json.tmp-123-abcd"
+    stale = tmp_path / ".u0.json.tmp-999999999-abcd"     # a pid no process can have
     stale.write_text("half")
-    (tmp_path / ".u1.json.tmp-9-ffff").mkdir()
+    (tmp_path / ".u1.json.tmp-999999998-ffff").mkdir()
     s = run_stage("t", _cfg("serial"), _units(tmp_path, 2), write_random, tmp_path)
     assert s.ok == 2 and not list(tmp_path.glob(".*.tmp-*"))
 
