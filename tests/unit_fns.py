@@ -34,3 +34,17 @@ def slow_write(unit, cfg, rng):
 
     time.sleep(float(unit.payload.get("sleep", 0.3)))
     return write_random(unit, cfg, rng)
+
+
+def write_h5(unit, cfg, rng):
+    """A small HDF5 output with the pipeline's root attributes (kind ``test``)."""
+    import h5py
+
+    from datagen.schema import write_root_attrs
+
+    values = rng.random(256)
+    with atomic_output(unit.output) as tmp:
+        with h5py.File(tmp, "w") as f:
+            write_root_attrs(f, "test", "0" * 16)
+            f.create_dataset("values", data=values)
+    return {"numbers": len(values)}

@@ -14,15 +14,20 @@ import time
 from pathlib import Path
 
 from datagen.paths import scenes_dir, stage_dir
-from datagen.units import Manifest, Summary, save_resolved_config
+from datagen.units import Manifest, OutputLock, Summary, save_resolved_config
 
 
 def run(cfg) -> Summary:
-    from training.trainer import train
-
     data = Path(cfg.data) if cfg.data else scenes_dir(cfg)
     out_dir = stage_dir(cfg, "train", cfg.train.name)
     out_dir.mkdir(parents=True, exist_ok=True)
+    with OutputLock(out_dir, "train", cfg.executor.lock_wait_s):
+        return _run(cfg, data, out_dir)
+
+
+def _run(cfg, data: Path, out_dir: Path) -> Summary:
+    from training.trainer import train
+
     save_resolved_config(cfg, out_dir)
     manifest = Manifest(out_dir / "manifest.jsonl")
     summary = Summary(stage="train", out_dir=str(out_dir), total=1)
