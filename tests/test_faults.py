@@ -17,9 +17,10 @@ import pytest
 
 from datagen.__main__ import UsageError, compose
 from datagen.config import Config, ConfigError, validate
-from datagen.executors import make_executor
-from datagen.units import HOST, Manifest, OutputLock, OutputLocked, Unit, run_stage
-from tests.unit_fns import write_h5, write_random
+from datagen import executors, units
+from datagen.units import Manifest, Unit, run_stage
+from tests import unit_fns
+from tests.unit_fns import write_random
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -142,7 +143,7 @@ def test_an_output_no_manifest_records_is_redone_and_counted(tmp_path):
 @pytest.mark.parametrize("damage", ["truncate", "flip"])
 def test_resume_redoes_a_damaged_output_and_says_why(damage, tmp_path):
     cfg = _cfg()
-    run_stage("t", cfg, _units(tmp_path, suffix="h5"), write_h5, tmp_path)
+    run_stage("t", cfg, _units(tmp_path, suffix="h5"), unit_fns.write_h5, tmp_path)
     target = tmp_path / "u2.h5"
     good = target.read_bytes()
     assert _rows(tmp_path, "u2")[0]["sha256"]
@@ -152,7 +153,7 @@ def test_resume_redoes_a_damaged_output_and_says_why(damage, tmp_path):
         bad = bytearray(good)
         bad[len(bad) // 2] ^= 0xFF
         target.write_bytes(bytes(bad))
-    s = run_stage("t", cfg, _units(tmp_path, suffix="h5"), write_h5, tmp_path)
+    s = run_stage("t", cfg, _units(tmp_path, suffix="h5"), unit_fns.write_h5, tmp_path)
     assert (s.ok, s.done_before, s.redone, s.failed) == (1, 3, 1, 0)
     assert s.counts == {"numbers": 4 * 256}
     redo = [r for r in _rows(tmp_path, "u2") if r["status"] == "redo"]
@@ -181,7 +182,7 @@ def test_a_second_run_into_the_same_folder_fails_naming_the_holder(tmp_path):
             time.sleep(0.1)
         _wait_for_workers(proc)
         temporaries = sorted(p.name for p in tmp_path.glob(".*.tmp-*"))
-        with pytest.raises(OutputLocked, match=rf"pid {proc.pid} on this host"):
+        with pytest.raises(units.OutputLocked, match=rf"pid {proc.pid} on this host"):
             run_stage("t", _cfg(), _units(tmp_path), write_random, tmp_path)
         # the refused run swept nothing of the live run's
         assert all((tmp_path / n).exists() or (tmp_path / n.split(".tmp-")[0][1:]).exists() for n in temporaries)
@@ -193,7 +194,7 @@ def test_a_second_run_into_the_same_folder_fails_naming_the_holder(tmp_path):
 
 
 def test_a_stale_lock_is_taken_over_and_only_dead_writers_temporaries_are_swept(tmp_path):
-    (tmp_path / ".lock").write_text(json.dumps({"pid": 999999999, "host": HOST, "stage": "t"}))
+    (tmp_path / ".lock").write_text(json.dumps({"pid": 999999999, "host": units.HOST, "stage": "t"}))
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
         mine = tmp_path / f".u0.json.tmp-{live.pid}-abcd"
@@ -210,8 +211,8 @@ def test_a_stale_lock_is_taken_over_and_only_dead_writers_temporaries_are_swept(
 
 def test_a_lock_of_another_host_is_never_taken_over(tmp_path):
     (tmp_path / ".lock").write_text(json.dumps({"pid": 1, "host": "elsewhere", "stage": "t", "started": "x"}))
-    with pytest.raises(OutputLocked, match=r"host 'elsewhere'.*delete"):
-        OutputLock(tmp_path, "t").acquire()
+    with pytest.raises(units.OutputLocked, match=r"host 'elsewhere'.*delete"):
+        units.OutputLock(tmp_path, "t").acquire()
 
 
 # ----------------------------------------------------------------------------- values
@@ -262,7 +263,7 @@ def test_every_float_field_of_every_section_is_checked_finite():
 def test_local_workers_are_capped_by_units_and_cores():
     cfg = _cfg("process")
     cfg.executor.workers = 4000
-    ex = make_executor(cfg.executor, 3)
+    ex = executors.make_executor(cfg.executor, 3)
     assert ex.workers == 3
-    ex = make_executor(cfg.executor, 10**6)
+    ex = executors.make_executor(cfg.executor, 10**6)
     assert ex.workers <= 2 * (os.cpu_count() or 1)
