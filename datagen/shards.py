@@ -188,9 +188,13 @@ def shard_summary(path: str | Path) -> dict:
     return {"scenes": scenes, "volumes": volumes, "pairs_by_kind": pairs}
 
 
-def write_index(folder: str | Path, object_set: str, config_hash: str) -> dict:
-    """Scan ``folder`` for shards and write ``index.json`` atomically; returns the index.
+def write_index(folder: str | Path, object_set: str, config_hash: str, shard_names: list | None = None) -> dict:
+    """Write ``index.json`` atomically for the shards of this config; returns the index.
 
+    ``shard_names``: the shard files this config's units make (in order). Exactly those that
+    exist are listed; the others are ``absent`` (skipped or failed units, see the manifest);
+    any other ``*.h5`` in the folder (a stray copy, a shard of a larger earlier run) is named
+    under ``ignored`` and never listed. Without ``shard_names`` every ``shard-*.h5`` is listed.
     A shard's checksum is reused from the previous index when its size and mtime did not
     change (re-runs do not re-read finished shards)."""
     from datagen.units import write_json_atomic
@@ -203,9 +207,15 @@ def write_index(folder: str | Path, object_set: str, config_hash: str) -> dict:
             old = {s["path"]: s for s in json.loads(prev.read_text()).get("shards", [])}
         except (json.JSONDecodeError, KeyError, TypeError):
             old = {}
+    present = sorted(p.name for p in folder.glob("*.h5") if not p.name.startswith("."))
+    if shard_names is None:
+        names = [n for n in present if n.startswith("shard-")]
+    else:
+        names = [n for n in shard_names if (folder / n).is_file()]
     shards = []
     totals = {"shards": 0, "scenes": 0, "volumes": 0, "pairs_by_kind": {}}
-    for p in sorted(folder.glob("shard-*.h5")):
+    for name in names:
+        p = folder / name
         st = os.stat(p)
         entry = old.get(p.name)
         if entry and entry.get("bytes") == st.st_size and entry.get("mtime_ns") == st.st_mtime_ns:
@@ -221,8 +231,102 @@ def write_index(folder: str | Path, object_set: str, config_hash: str) -> dict:
             totals["pairs_by_kind"][k] = totals["pairs_by_kind"].get(k, 0) + int(n)
     index = {"index_version": INDEX_VERSION, "kind": KIND, "object_set": object_set, "config_hash": config_hash,
              "shards": shards, "totals": totals}
+    if shard_names is not None:
+        index["absent"] = [n for n in shard_names if not (folder / n).is_file()]
+        index["ignored"] = [n for n in present if n not in set(names)]
     write_json_atomic(folder / INDEX_NAME, index)
     return index
+
+
+def scene_counts(f) -> dict:
+    """What a shard's data holds (an open h5py file): scenes, volumes, pairs per kind name."""
+    import h5py
+
+    from datagen.scene import KIND_NAMES
+
+    scenes, volumes = 0, 0
+    by_kind = {name: 0 for name in KIND_NAMES.values()}
+    for g in f.values():
+        if not isinstance(g, h5py.Group):
+            continue
+        scenes += 1
+        if "volume/frames" in g:
+            volumes += int(g["volume/frames"].shape[0])
+        if "pairs/kind" in g:
+            kinds = g["pairs/kind"][()]
+            for k, name in KIND_NAMES.items():
+                by_kind[name] += int((kinds == k).sum())
+    return {"scenes": scenes, "volumes": volumes, "pairs_by_kind": by_kind}
+
+
+def count_disagreements(claimed: dict, actual: dict, who: str) -> list:
+    """``who says key=x, the data has y`` for every count of ``claimed`` (scenes, volumes,
+    pairs_by_kind) that differs from ``actual`` (:func:`scene_counts`)."""
+    out = []
+    for key in ("scenes", "volumes"):
+        if claimed.get(key) is not None and int(claimed[key]) != actual[key]:
+            out.append(f"{who} says {key}={claimed[key]}, the data has {actual[key]}")
+    kinds = claimed.get("pairs_by_kind")
+    if isinstance(kinds, str):
+        kinds = json.loads(kinds)
+    for name, n in (kinds or {}).items():
+        if int(n) != actual["pairs_by_kind"].get(name, 0):
+            out.append(f"{who} says pairs_by_kind[{name}]={n}, the data has {actual['pairs_by_kind'].get(name, 0)}")
+    return out
+
+
+def checked_shards(folder: str | Path, mismatch: str = "refuse", log=print) -> tuple[list, dict]:
+    """The shards of a scenes folder a reader may use, checked against ``index.json``.
+
+    Returns (paths, index entries by file name). With an index: exactly the shards it lists
+    (files it does not list are ignored, said once), each of which must exist and match its
+    recorded size and sha256; a mismatch raises ``ValueError`` naming the file, or with
+    ``mismatch="warn"`` is logged and the file used. Without an index: every ``*.h5`` of the
+    folder, said once (no checksums to check). Counts are checked by the reader that opens the
+    files (:func:`count_disagreements`)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"data: {folder} is not a folder of scene shards; run stage=scenes first "
+                                f"or pass data=DIR (a folder <out>/scenes/<set>)")
+    files = sorted(p for p in folder.glob("*.h5") if not p.name.startswith("."))
+    if not (folder / INDEX_NAME).is_file():
+        if files:
+            log(f"[data] {folder} has no {INDEX_NAME}: using its {len(files)} shard(s) without checksum checks")
+        return files, {}
+    index = read_index(folder)
+    entries = {Path(e["path"]).name: e for e in index.get("shards", [])}
+    if not entries:
+        raise FileNotFoundError(f"data: {INDEX_NAME} of {folder} lists no shard (every unit skipped or failed; "
+                                f"see its manifest.jsonl)")
+    unlisted = [p.name for p in files if p.name not in entries]
+    if unlisted:
+        log(f"[data] ignoring {len(unlisted)} file(s) {INDEX_NAME} does not list: {', '.join(unlisted[:5])}"
+            + (" ..." if len(unlisted) > 5 else ""))
+    paths = []
+    for name, e in entries.items():
+        p = folder / name
+        if not p.is_file():
+            raise FileNotFoundError(f"data: {INDEX_NAME} of {folder} lists {name}, which is missing")
+        problems = []
+        size = p.stat().st_size
+        if e.get("bytes") is not None and int(e["bytes"]) != size:
+            problems.append(f"{size} bytes, {INDEX_NAME} recorded {e['bytes']}")
+        elif e.get("sha256"):
+            digest = sha256_file(p)
+            if digest != e["sha256"]:
+                problems.append(f"sha256 {digest[:12]}..., {INDEX_NAME} recorded {e['sha256'][:12]}...")
+        if problems:
+            mismatch_problem(f"{p}: " + "; ".join(problems), mismatch, log)
+        paths.append(p)
+    return paths, entries
+
+
+def mismatch_problem(message: str, mismatch: str, log=print) -> None:
+    """Refuse data that disagrees with its index (``ValueError``) or, told to, warn and go on."""
+    if mismatch == "warn":
+        log(f"[data] warning: {message} (used anyway: data_mismatch=warn)")
+        return
+    raise ValueError(f"data: {message}; regenerate it, or pass data_mismatch=warn to use it anyway")
 
 
 def read_index(folder: str | Path) -> dict:

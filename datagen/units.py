@@ -126,6 +126,7 @@ class OutputLock:
     waited for ``wait_s`` seconds, then :class:`OutputLocked` names it."""
 
     NAME = ".lock"
+    _held: dict = {}          # lock path -> nesting depth in this process (re-entrant)
 
     def __init__(self, folder: str | Path, stage: str = "", wait_s: float = 0.0):
         self.folder = Path(folder)
@@ -151,6 +152,11 @@ class OutputLock:
 
     def acquire(self) -> "OutputLock":
         self.folder.mkdir(parents=True, exist_ok=True)
+        key = str(self.path.resolve())
+        if OutputLock._held.get(key):
+            OutputLock._held[key] += 1
+            self.held = True
+            return self
         deadline = time.monotonic() + self.wait_s
         while True:
             try:
@@ -177,15 +183,21 @@ class OutputLock:
             with os.fdopen(fd, "w") as f:
                 json.dump({"pid": os.getpid(), "host": HOST, "stage": self.stage,
                            "started": time.strftime("%Y-%m-%dT%H:%M:%S")}, f)
+            OutputLock._held[key] = 1
             self.held = True
             return self
 
     def release(self) -> None:
         if self.held:
+            key = str(self.path.resolve())
+            OutputLock._held[key] = OutputLock._held.get(key, 1) - 1
+            self.held = False
+            if OutputLock._held[key] > 0:
+                return
+            del OutputLock._held[key]
             h = self.holder()
             if h and h.get("pid") == os.getpid() and h.get("host") == HOST:
                 self.path.unlink(missing_ok=True)
-            self.held = False
 
     def __enter__(self):
         return self.acquire()

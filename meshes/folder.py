@@ -3,9 +3,14 @@
 Mesh files that a URDF of the folder references are imported through that URDF only (with its
 scale and origins), not a second time on their own. A URDF object is the union of its
 ``<collision>`` geometry (``<visual>`` when it has none): meshes (filenames relative to the
-URDF, ``package://`` and ``file://`` prefixes stripped, ``scale`` applied), boxes, cylinders and
-spheres, each placed by its ``<origin xyz rpy>``. Articulated URDFs (several links carrying
-geometry) are not objects and are refused.
+URDF, a ``package://`` prefix stripped, ``scale`` applied), boxes, cylinders and spheres, each
+placed by its ``<origin xyz rpy>``. Articulated URDFs (several links carrying geometry) are not
+objects and are refused.
+
+Inputs stay inside their folder (:func:`check_confined`): a mesh filename that is absolute or a
+URL (``file://``, ``http://``) is refused, every file read must resolve inside
+``objects.path`` (no ``..`` out of it, symlinks only to targets inside it) and be a regular
+file.
 """
 from __future__ import annotations
 
@@ -36,7 +41,10 @@ def object_id(root: Path, path: Path) -> str:
 
 
 def find_files(root: str | Path) -> list[Path]:
-    """Importable files under ``root`` (sorted), minus meshes that a URDF there references."""
+    """Importable files under ``root`` (sorted), minus meshes that a URDF there references.
+
+    A file that escapes the folder (a symlink to a target outside it) is listed, so that its
+    unit reports why it is skipped, but never opened here."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"objects.path: no such folder {root}")
@@ -44,9 +52,9 @@ def find_files(root: str | Path) -> list[Path]:
                    and not any(part.startswith(".") for part in p.relative_to(root).parts))
     referenced = set()
     for p in files:
-        if p.suffix.lower() == ".urdf":
+        if p.suffix.lower() == ".urdf" and outside_reason(p, root) is None:
             try:
-                for geom in _urdf_geometries(p, missing_ok=True):
+                for geom in _urdf_geometries(p, missing_ok=True, root=root):
                     if geom.get("file") is not None:
                         referenced.add(Path(geom["file"]).resolve())
             except BadFile:
@@ -74,8 +82,53 @@ def _rpy_matrix(rpy: np.ndarray) -> np.ndarray:
                      [-sp, cp * sr, cp * cr]])
 
 
-def _urdf_geometries(path: Path, missing_ok: bool = False) -> list[dict]:
-    """The geometry of a single-link URDF: [{"T": (4,4), "file"| "box"| ...}]."""
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:")
+
+
+def outside_reason(path: Path, root: Path) -> str | None:
+    """Why ``path`` may not be read as an input of folder ``root`` (None: it may): it resolves
+    (symlinks followed) outside ``root``, or is not a regular file."""
+    real = Path(path).resolve()
+    if not real.is_relative_to(Path(root).resolve()):
+        return f"resolves to {real}, outside objects.path {root}"
+    if real.exists() and not real.is_file():
+        return f"{real} is not a regular file"
+    return None
+
+
+def mesh_path(urdf: Path, fname: str, root: Path | None = None) -> Path:
+    """The file a URDF's ``<mesh filename>`` names: relative to the URDF (``package://pkg/x``
+    also tried without the package name), never absolute, never a URL, and with ``root``
+    inside that folder. Raises BadFile."""
+    rel = fname[len("package://"):] if fname.startswith("package://") else fname
+    if _URL.match(rel) or rel.startswith("//"):
+        raise BadFile(f"mesh filename {fname!r} is a URL; only paths relative to the URDF are read")
+    if Path(rel).is_absolute() or rel.startswith("~"):
+        raise BadFile(f"mesh filename {fname!r} is an absolute path; only paths relative to the URDF are read")
+    f = urdf.parent / rel
+    parts = Path(rel).parts
+    if not f.is_file() and rel != fname and len(parts) > 1 and (urdf.parent / Path(*parts[1:])).is_file():
+        f = urdf.parent / Path(*parts[1:])     # package://pkg/meshes/x.obj: the path without the package
+    if root is not None:
+        why = outside_reason(f, root)
+        if why:
+            raise BadFile(f"mesh filename {fname!r} {why}")
+    return f
+
+
+def check_confined(path: str | Path, root: str | Path) -> None:
+    """Raise BadFile when an input file, or a mesh its URDF names, escapes folder ``root``."""
+    path, root = Path(path), Path(root)
+    why = outside_reason(path, root)
+    if why:
+        raise BadFile(why)
+    if path.suffix.lower() == ".urdf":
+        _urdf_geometries(path, missing_ok=True, root=root)
+
+
+def _urdf_geometries(path: Path, missing_ok: bool = False, root: Path | None = None) -> list[dict]:
+    """The geometry of a single-link URDF: [{"T": (4,4), "file"| "box"| ...}]; mesh files
+    through :func:`mesh_path` (confined to ``root`` when given)."""
     try:
         tree = ET.parse(path)
     except (ET.ParseError, OSError) as e:
@@ -105,12 +158,7 @@ def _urdf_geometries(path: Path, missing_ok: bool = False) -> list[dict]:
             fname = g.get("filename")
             if not fname:
                 raise BadFile("<mesh> without a filename")
-            rel = re.sub(r"^(package|file)://", "", fname)
-            f = (path.parent / rel) if not Path(rel).is_absolute() else Path(rel)
-            if not f.is_file() and rel != fname and fname.startswith("package://"):
-                # package://pkg/meshes/x.obj: try the path without the package name
-                f2 = path.parent / Path(*Path(rel).parts[1:]) if len(Path(rel).parts) > 1 else f
-                f = f2 if f2.is_file() else f
+            f = mesh_path(path, fname, root)
             if not f.is_file() and not missing_ok:
                 raise BadFile(f"mesh file {fname!r} not found (looked for {f})")
             out.append({"T": T, "file": str(f), "scale": _floats(g.get("scale"), 3, 1.0)})

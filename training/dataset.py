@@ -1,8 +1,11 @@
 """Scene shards as a torch Dataset: one sample = one TSDF volume and a balanced draw of its pairs.
 
-Reading. :func:`index_shards` opens every shard once (``datagen.schema.check_file(f, "scenes")``
-refuses an unknown ``schema_version``), checks that all volumes share one grid shape and voxel
-size, and lists the volumes ``(shard, scene, v)`` with the number of positive and negative pairs
+Reading. :func:`datagen.shards.checked_shards` chooses the files: exactly those ``index.json``
+lists, each matching its recorded size and sha256 (every ``*.h5`` when there is no index).
+:func:`index_shards` opens every shard once (``datagen.schema.check_file(f, "scenes")``
+refuses an unknown ``schema_version``), refuses a scene that two files hold and a file whose
+scene, volume or pair counts disagree with its index entry (``data_mismatch=warn``: a warning),
+checks that all volumes share one grid shape and voxel size, and lists the volumes ``(shard, scene, v)`` with the number of positive and negative pairs
 observed in each. Volumes with no observed pair at all are left out (counted in
 ``ShardIndex.empty_volumes``).
 
@@ -98,13 +101,18 @@ def _attr(g, name, path):
     return g.attrs[name]
 
 
-def index_shards(paths) -> ShardIndex:
-    """Open every shard once: schema check, grid consistency, per-volume pair counts."""
+def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", log=print) -> ShardIndex:
+    """Open every shard once: schema check, grid consistency, per-volume pair counts.
+
+    ``expected``: index.json entries by file name; a file whose counts disagree is refused (or
+    with ``mismatch="warn"`` logged). A scene held by two files is always refused."""
     import h5py
 
     from datagen.schema import check_file
+    from datagen.shards import count_disagreements, mismatch_problem, scene_counts
 
     volumes, origins, info = [], {}, []
+    owner: dict = {}
     shape = voxel = trunc = None
     first = None
     empty = 0
@@ -112,6 +120,16 @@ def index_shards(paths) -> ShardIndex:
         with h5py.File(path, "r") as f:
             check_file(f, "scenes", path)
             scenes = sorted(k for k in f.keys() if isinstance(f[k], h5py.Group))
+            for sid in scenes:
+                if sid in owner:
+                    raise ValueError(f"data: scene {sid} is in both {owner[sid]} and {path} (a copied shard?); "
+                                     f"one scene in two files would be both trained and validated on")
+                owner[sid] = path
+            entry = (expected or {}).get(path.name)
+            if entry is not None:
+                problems = count_disagreements(entry, scene_counts(f), "index.json")
+                if problems:
+                    mismatch_problem(f"{path}: " + "; ".join(problems), mismatch, log)
             info.append({"name": path.name, "bytes": path.stat().st_size,
                          "config_hash": _str(f.attrs.get("config_hash", "")),
                          "created": _str(f.attrs.get("created", "")), "scenes": len(scenes)})

@@ -252,7 +252,10 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
     use_amp = bool(t.amp and device.type == "cuda")
     data_dir = Path(data_dir)
 
-    index = index_shards(find_shards(data_dir))
+    from datagen.shards import checked_shards
+
+    shard_paths, entries = checked_shards(data_dir, cfg.data_mismatch, log)
+    index = index_shards(shard_paths or find_shards(data_dir), entries, cfg.data_mismatch, log)
     train_keys, val_keys = split_scenes(index.scene_keys, t.val_fraction, cfg.seed)
     train_records, val_records = index.select(train_keys), index.select(val_keys)
     if not train_records:

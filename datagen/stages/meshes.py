@@ -63,6 +63,8 @@ def _imported(unit, cfg):
     o = cfg.objects
     file = unit.payload["file"]
     try:
+        if o.path:
+            folder.check_confined(file, o.path)     # nothing outside objects.path is read
         pieces = [repair(m) for m in folder.load(file)]
         for p in pieces:
             check_solid(p)

@@ -32,7 +32,7 @@ import numpy as np
 
 from datagen import geometry as geo
 from datagen.paths import labels_dir, meshes_dir, scenes_dir
-from datagen.units import SkipUnit, Summary, Unit, run_stage
+from datagen.units import OutputLock, SkipUnit, Summary, Unit, run_stage
 
 PRODUCER_STAGE = "scenes"
 TIMERS = ("drop_s", "render_s", "fuse_s", "pairs_s", "write_s")
@@ -56,11 +56,14 @@ def load_labels(path: Path) -> dict:
 
     keys = ("p1", "p2", "n1", "n2", "width_m", "approach_angles", "quality", "label", "tried",
             "physics/trials", "physics/success")
-    with open_checked(path, "labels") as f:
-        missing = [k for k in keys if k not in f]
-        if missing:
-            raise SkipUnit(f"{path}: label file lacks {missing}")
-        out = {k: f[k][()] for k in keys}
+    try:
+        with open_checked(path, "labels") as f:
+            missing = [k for k in keys if k not in f]
+            if missing:
+                raise SkipUnit(f"{path}: label file lacks {missing}")
+            out = {k: f[k][()] for k in keys}
+    except OSError as e:   # h5py's messages (a flipped byte: "inflate() failed") name no file
+        raise OSError(f"{path}: unreadable label file ({str(e).splitlines()[0]}); re-run stage=label for it") from None
     n = len(out["p1"])
     for k in ("p2", "n1", "n2", "width_m", "quality", "label", "tried"):
         if len(out[k]) != n:
@@ -373,6 +376,26 @@ def list_units(cfg, object_ids: list) -> list[Unit]:
             for i in range(n)]
 
 
+def check_shard(unit: Unit, path: Path) -> str | None:
+    """The resume check of an existing shard beyond its schema and checksum: it is this unit's
+    (``unit`` attribute), holds its scenes (kept + skipped = the unit's count) and its own
+    count attributes agree with its data."""
+    import h5py
+
+    from datagen.shards import count_disagreements, scene_counts
+
+    with h5py.File(path, "r") as f:
+        a = f.attrs
+        if str(a.get("unit", unit.id)) != unit.id:
+            return f"written by unit {a.get('unit')!r}, not {unit.id}"
+        made = int(a.get("num_scenes", 0)) + int(a.get("num_skipped_scenes", 0))
+        if made != int(unit.payload["count"]):
+            return f"holds {made} scenes (kept and skipped), this config's unit makes {unit.payload['count']}"
+        claimed = {"scenes": a.get("num_scenes"), "volumes": a.get("num_volumes"), "pairs_by_kind": a.get("pairs_by_kind")}
+        problems = count_disagreements(claimed, scene_counts(f), "its attributes")
+    return "; ".join(problems) or None
+
+
 def run(cfg) -> Summary:
     from datagen.shards import INDEX_NAME, write_index
 
@@ -388,8 +411,11 @@ def run(cfg) -> Summary:
                                 f"run `python -m datagen stage=label objects={cfg.objects.name}` first")
     out = scenes_dir(cfg)
     units = list_units(cfg, [r.id for r in pool])
-    summary = run_stage(PRODUCER_STAGE, cfg, units, process, out, desc=f"scenes {cfg.objects.name}")
-    index = write_index(out, cfg.objects.name, cfg.hash())
+    with OutputLock(out, PRODUCER_STAGE, cfg.executor.lock_wait_s):
+        summary = run_stage(PRODUCER_STAGE, cfg, units, process, out, desc=f"scenes {cfg.objects.name}",
+                            check=check_shard)
+        # exactly this config's shards: no stray copies, none of a larger earlier run
+        index = write_index(out, cfg.objects.name, cfg.hash(), [Path(u.output).name for u in units])
     summary.extra["index"] = str(out / INDEX_NAME)
     summary.extra["totals"] = index["totals"]
     if missing:

@@ -3,8 +3,10 @@
 One unit per HDF5 file, run on the configured executor. Each file is checked for: a known
 ``schema_version`` and kind; finite values in every floating-point dataset; consistent sizes
 (pairs, angles, volumes); unit normals; ``success <= trials``; TSDF values within [-1, 1];
-rigid object poses; and, for scene shards, the sha256 checksum and label counts recorded in
-``index.json``. Reports go to ``<out>/verify/<parent>-<folder>/`` (e.g. ``scenes-demo``):
+rigid object poses; for scene shards, a file's own count attributes (``num_scenes``,
+``num_volumes``, ``pairs_by_kind``) against its data, and, when the folder has an
+``index.json``, the sha256 checksum and counts recorded there (a folder of shards without one
+is said in the summary; a file the index does not list is a problem). Reports go to ``<out>/verify/<parent>-<folder>/`` (e.g. ``scenes-demo``):
 ``report.json`` plus one JSON per file; the command exits 1 when any file has a problem.
 """
 from __future__ import annotations
@@ -128,6 +130,21 @@ def check_scene_file(f, problems: list) -> dict:
     return counts
 
 
+def scene_count_problems(f, expected: dict | None, unlisted: bool) -> list:
+    """A shard's counts against its own attributes (always) and its index.json entry (if any)."""
+    from datagen.shards import count_disagreements, scene_counts
+
+    actual = scene_counts(f)
+    a = f.attrs
+    own = {"scenes": a.get("num_scenes"), "volumes": a.get("num_volumes"), "pairs_by_kind": a.get("pairs_by_kind")}
+    problems = count_disagreements(own, actual, "its attributes")
+    if expected:
+        problems += count_disagreements(expected, actual, "index.json")
+    if unlisted:
+        problems.append("not listed in index.json (a stray or stale file: readers ignore it)")
+    return problems
+
+
 def process(unit: Unit, cfg, rng) -> dict:
     from datagen.schema import SchemaError, check_file
     import h5py
@@ -149,12 +166,7 @@ def process(unit: Unit, cfg, rng) -> dict:
             _check_finite(ds, problems)
             if kind == "scenes":
                 counts.update(check_scene_file(f, problems))
-                if expected:
-                    claimed = {"scenes": expected.get("scenes"),
-                               "positives": expected.get("pairs_by_kind", {}).get("positive")}
-                    for key, value in claimed.items():
-                        if value is not None and int(value) != counts.get(key):
-                            problems.append(f"index.json says {key}={value}, file has {counts.get(key)}")
+                problems.extend(scene_count_problems(f, expected, unit.payload.get("unlisted", False)))
             else:
                 counts.update(check_object_file(f, ds, problems))
     except (OSError, SchemaError) as e:
@@ -186,9 +198,14 @@ def run(cfg):
     out = stage_dir(cfg, "verify", f"{src.parent.name}-{src.name}")
     shutil.rmtree(out, ignore_errors=True)  # a check is always made afresh
     cfg.executor.retries = 0                # a problem is not transient
+    has_index = (src / "index.json").is_file()
     units = [Unit(id=p.stem, output=str(out / f"{p.stem}.json"),
-                  payload={"path": str(p.resolve()), "index_entry": index.get(p.name)}) for p in files]
+                  payload={"path": str(p.resolve()), "index_entry": index.get(p.name),
+                           "unlisted": has_index and p.name not in index}) for p in files]
     summary = run_stage("verify", cfg, units, process, out, desc="verify")
+    if not has_index and any(p.name.startswith("shard-") for p in files):
+        summary.extra["note"] = f"{src} has no index.json: checksums not checked (internal counts were)"
+        print(f"[verify] {summary.extra['note']}")
     # A file with problems is a failed unit (its counts are not summed): total them from the
     # per-file reports so report.json says how many problems the dataset has.
     reports = [json.loads(Path(u.output).read_text()) for u in units if Path(u.output).is_file()]
