@@ -267,3 +267,203 @@ def test_local_workers_are_capped_by_units_and_cores():
     assert ex.workers == 3
     ex = executors.make_executor(cfg.executor, 10**6)
     assert ex.workers <= 2 * (os.cpu_count() or 1)
+
+
+# ----------------------------------------------------------------------------- datasets
+def _indexed_shards(folder: Path, shards=2) -> Path:
+    """Synthetic shards with their own count attributes and an index.json, as stage=scenes makes."""
+    import h5py
+
+    from datagen import shards as sh
+    from tests.train_fixtures import make_shards
+
+    make_shards(folder, shards=shards, scenes_per_shard=2, volumes=2, shape=(16, 16, 12), pairs_per_object=8)
+    names = sorted(p.name for p in folder.glob("*.h5"))
+    for n in names:
+        with h5py.File(folder / n, "r+") as f:
+            c = sh.scene_counts(f)
+            f.attrs.update(num_scenes=c["scenes"], num_volumes=c["volumes"], pairs_by_kind=json.dumps(c["pairs_by_kind"]))
+    sh.write_index(folder, "fixture", "0" * 16, names)
+    return folder
+
+
+def _train_args(data: Path, out: Path, *extra):
+    return ["stage=train", f"data={data}", f"out={out}", "train.epochs=1", "train.num_workers=0", "train.batch_volumes=2",
+            "train.pairs_per_volume=16", "train.channels=[4,8]", "train.feature_scales=1", "train.head_hidden=[8]",
+            "train.val_fraction=0", "executor=serial", "progress=false", *extra]
+
+
+def test_train_refuses_a_shard_that_contradicts_its_checksum(tmp_path, capsys):
+    import h5py
+
+    from datagen.__main__ import main
+
+    data = _indexed_shards(tmp_path / "scenes")
+    with h5py.File(data / "shard-00000.h5", "r+") as f:
+        g = next(iter(f.values()))
+        g["pairs/label"][...] = 1 - g["pairs/label"][()]        # labels flipped in place
+    assert main(_train_args(data, tmp_path / "run")) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "shard-00000.h5" in err[0] and "sha256" in err[0] and "data_mismatch=warn" in err[0]
+    assert not (tmp_path / "run" / "train" / "cpn" / "checkpoints" / "last.pt").exists()
+    # told to, the reader warns and uses the file
+    from datagen import shards as sh
+
+    said = []
+    paths, _ = sh.checked_shards(data, "warn", said.append)
+    assert len(paths) == 2 and any("warning" in s and "shard-00000.h5" in s for s in said)
+
+
+def test_counts_that_disagree_with_the_index_are_refused(tmp_path):
+    from datagen import shards as sh
+    from training.dataset import index_shards
+
+    data = _indexed_shards(tmp_path / "scenes")
+    index = json.loads((data / "index.json").read_text())
+    index["shards"][1]["pairs_by_kind"]["positive"] += 5
+    index["shards"][1].pop("sha256")              # a hand-edited index: only the counts can tell
+    (data / "index.json").write_text(json.dumps(index))
+    paths, entries = sh.checked_shards(data)
+    with pytest.raises(ValueError, match=r"shard-00001.h5: index.json says pairs_by_kind\[positive\]="):
+        index_shards(paths, entries)
+
+
+def test_files_the_index_does_not_list_are_ignored_and_duplicate_scenes_refused(tmp_path):
+    import shutil
+
+    from datagen import shards as sh
+    from training.dataset import index_shards
+
+    data = _indexed_shards(tmp_path / "scenes")
+    shutil.copy(data / "shard-00000.h5", data / "copy-of-shard.h5")       # same scenes, another name
+    said = []
+    paths, entries = sh.checked_shards(data, log=said.append)
+    assert [p.name for p in paths] == ["shard-00000.h5", "shard-00001.h5"]
+    assert any("copy-of-shard.h5" in s for s in said)
+    assert len(index_shards(paths, entries).scene_keys) == 4
+    (data / "index.json").unlink()
+    with pytest.raises(ValueError, match=r"scene scene-0000\d is in both .*copy-of-shard.h5"):
+        index_shards(sh.checked_shards(data, log=said.append)[0])
+    assert any("no index.json" in s for s in said)
+
+
+def test_the_index_lists_exactly_this_configs_shards(tmp_path):
+    """Stray copies and shards of a larger earlier run (num_scenes lowered) are not listed."""
+    import shutil
+
+    from datagen import shards as sh
+    from datagen.stages.scenes import list_units
+
+    data = _indexed_shards(tmp_path / "scenes", shards=3)
+    shutil.copy(data / "shard-00000.h5", data / "shard-00000-copy.h5")
+    cfg = _cfg(out=str(tmp_path))
+    cfg.scenes.num_scenes, cfg.scenes.scenes_per_shard = 4, 2      # two shards now, three before
+    names = [Path(u.output).name for u in list_units(cfg, ["a"])]
+    index = sh.write_index(data, "fixture", "0" * 16, names)
+    assert [s["path"] for s in index["shards"]] == ["shard-00000.h5", "shard-00001.h5"]
+    assert index["totals"]["scenes"] == 4
+    assert index["ignored"] == ["shard-00000-copy.h5", "shard-00002.h5"] and index["absent"] == []
+
+
+def test_a_scenes_resume_redoes_a_shard_of_another_unit_size(tmp_path):
+    from datagen import shards as sh
+    from datagen.stages.scenes import check_shard
+
+    data = _indexed_shards(tmp_path / "scenes", shards=1)
+    import h5py
+
+    with h5py.File(data / "shard-00000.h5", "r+") as f:
+        f.attrs.update(unit="shard-00000", num_skipped_scenes=0)
+    unit = Unit(id="shard-00000", output=str(data / "shard-00000.h5"), payload={"first_scene": 0, "count": 1})
+    assert "holds 2 scenes" in check_shard(unit, data / "shard-00000.h5")
+    unit2 = Unit(id="shard-00000", output=unit.output, payload={"first_scene": 0, "count": 2})
+    assert check_shard(unit2, data / "shard-00000.h5") is None
+    assert sh.scene_counts  # the counts helper the check uses
+
+
+def test_verify_checks_a_shards_own_counts_without_an_index(tmp_path, capsys):
+    import h5py
+
+    from datagen.__main__ import main
+
+    data = _indexed_shards(tmp_path / "scenes")
+    (data / "index.json").unlink()
+    with h5py.File(data / "shard-00001.h5", "r+") as f:
+        kinds = json.loads(f.attrs["pairs_by_kind"])
+        kinds["positive"] += 1
+        f.attrs["pairs_by_kind"] = json.dumps(kinds)
+    assert main(["stage=verify", f"data={data}", f"out={tmp_path / 'v'}", "executor=serial", "progress=false"]) == 1
+    out = capsys.readouterr().out
+    assert "its attributes says pairs_by_kind[positive]" in out and "shard-00001" in out
+    assert "no index.json" in out
+
+
+def test_an_unreadable_label_file_error_names_the_file(tmp_path):
+    import h5py
+    import numpy as np
+
+    from datagen.schema import write_root_attrs
+    from datagen.stages.scenes import load_labels
+
+    path = tmp_path / "obj.h5"
+    n, a = 4000, 8
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "w") as f:
+        write_root_attrs(f, "labels", "0" * 16)
+        for k in ("p1", "p2", "n1", "n2"):
+            f.create_dataset(k, data=rng.random((n, 3)).astype(np.float32), compression="gzip", chunks=(n, 3))
+        for k in ("width_m", "quality"):
+            f.create_dataset(k, data=rng.random(n).astype(np.float32))
+        for k in ("label", "tried"):
+            f.create_dataset(k, data=np.ones(n, bool))
+        f.create_dataset("approach_angles", data=np.zeros(a, np.float32))
+        f.create_dataset("physics/trials", data=np.ones((n, a), np.uint8))
+        f.create_dataset("physics/success", data=np.ones((n, a), np.uint8))
+        offset = f["p1"].id.get_chunk_info(0).byte_offset
+    raw = bytearray(path.read_bytes())
+    for i in range(offset + 100, offset + 140):
+        raw[i] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    with pytest.raises(OSError, match=re.escape(str(path))):
+        load_labels(path)
+
+
+# ----------------------------------------------------------------------------- inputs confined
+URDF = """<?xml version="1.0"?>
+<robot name="r"><link name="base"><collision><geometry><mesh filename="{}"/></geometry></collision></link></robot>"""
+
+
+def _box(path: Path) -> None:
+    import trimesh
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    trimesh.creation.box([0.04, 0.05, 0.06]).export(path)
+
+
+@pytest.mark.parametrize("escape", ["dotdot", "absolute", "file_url", "proc", "symlinked_mesh", "symlinked_urdf"])
+def test_urdf_meshes_and_files_outside_objects_path_are_never_imported(escape, tmp_path):
+    from datagen.__main__ import main
+
+    outside = tmp_path / "secret" / "x.obj"
+    _box(outside)
+    src = tmp_path / "objects" / "set"
+    src.mkdir(parents=True)
+    _box(src / "inside" / "ok.obj")
+    fname = {"dotdot": "../../secret/x.obj", "absolute": str(outside), "file_url": f"file://{outside}",
+             "proc": "/proc/self/environ"}.get(escape, "link.obj")
+    if escape == "symlinked_urdf":
+        (tmp_path / "secret" / "r.urdf").write_text(URDF.format("x.obj"))
+        (src / "r.urdf").symlink_to(tmp_path / "secret" / "r.urdf")
+    else:
+        (src / "r.urdf").write_text(URDF.format(fname))
+        if escape == "symlinked_mesh":
+            (src / "link.obj").symlink_to(outside)
+    out = tmp_path / "out"
+    assert main(["stage=meshes", "objects=folder", f"objects.path={src}", "objects.name=mine", f"out={out}",
+                 "executor=serial", "progress=false"]) == 0
+    rows = {r["unit"]: r for r in Manifest(out / "meshes" / "mine" / "manifest.jsonl").read()}
+    urdf = [r for u, r in rows.items() if u.startswith("file-r-")]
+    assert len(urdf) == 1 and urdf[0]["status"] == "skipped", rows
+    assert any(w in urdf[0]["error"] for w in ("outside objects.path", "absolute path", "is a URL")), urdf[0]["error"]
+    ok = [r for u, r in rows.items() if u.startswith("file-ok-")]
+    assert ok and ok[0]["status"] == "ok"
