@@ -275,6 +275,12 @@ def count_disagreements(claimed: dict, actual: dict, who: str) -> list:
     return out
 
 
+def mismatch_problem(message: str, mismatch: str, log=print) -> None:
+    from datagen.units import mismatch_problem as problem
+
+    problem(message, mismatch, log)
+
+
 def checked_shards(folder: str | Path, mismatch: str = "refuse", log=print) -> tuple[list, dict]:
     """The shards of a scenes folder a reader may use, checked against ``index.json``.
 
@@ -319,14 +325,6 @@ def checked_shards(folder: str | Path, mismatch: str = "refuse", log=print) -> t
             mismatch_problem(f"{p}: " + "; ".join(problems), mismatch, log)
         paths.append(p)
     return paths, entries
-
-
-def mismatch_problem(message: str, mismatch: str, log=print) -> None:
-    """Refuse data that disagrees with its index (``ValueError``) or, told to, warn and go on."""
-    if mismatch == "warn":
-        log(f"[data] warning: {message} (used anyway: data_mismatch=warn)")
-        return
-    raise ValueError(f"data: {message}; regenerate it, or pass data_mismatch=warn to use it anyway")
 
 
 def read_index(folder: str | Path) -> dict:

@@ -255,7 +255,11 @@ def execute_unit(fn_ref: str, unit: Unit, cfg_dict: dict, stage: str) -> dict:
         counts, status, error = {}, "skipped", str(e)
     except Exception as e:  # noqa: BLE001 - recorded in the manifest, the stage goes on
         counts, status = {}, "failed"
-        error = f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=8)}"
+        text = str(e)
+        if isinstance(e, OSError) and not getattr(e, "filename", None) and "/" not in text:
+            # an I/O error that names no file (h5py's often do not): name the unit's output
+            text = f"{text} (unit {unit.id}, output {unit.output})"
+        error = f"{type(e).__name__}: {text}\n{traceback.format_exc(limit=8)}"
     seconds = round(time.perf_counter() - t0, 4)
     digest = None
     if status == "ok" and Path(unit.output).exists():
@@ -415,6 +419,39 @@ class Manifest:
                 except json.JSONDecodeError:
                     continue  # a line cut by a crash of the driver; the unit's output decides
         return rows
+
+
+def mismatch_problem(message: str, mismatch: str, log=print) -> None:
+    """Refuse data that disagrees with its index (``ValueError``) or, told to, warn and go on."""
+    if mismatch == "warn":
+        log(f"[data] warning: {message} (used anyway: data_mismatch=warn)")
+        return
+    raise ValueError(f"data: {message}; regenerate it, or pass data_mismatch=warn to use it anyway")
+
+
+def check_against_manifest(paths: Iterable[Path], folder: str | Path, mismatch: str = "refuse", log=print) -> int:
+    """Check outputs ``<unit id>[.<ext>]`` (files or folders) of a stage folder against the sha256 its manifest recorded
+    when they were written (a reader's check where there is no index.json). A mismatch is
+    refused naming the file (or, ``mismatch="warn"``, logged). Returns how many were checked;
+    files without a recorded checksum (older manifests) are not checked."""
+    recorded = {}
+    for r in Manifest(Path(folder) / "manifest.jsonl").read():
+        if r.get("status") in ("ok", "done") and r.get("sha256"):
+            recorded[r["unit"]] = r["sha256"]
+        elif r.get("status") == "redo":
+            recorded.pop(r["unit"], None)
+    checked = 0
+    for p in paths:
+        p = Path(p)
+        want = recorded.get(p.stem)
+        if want is None:
+            continue
+        digest = output_digest(p)
+        checked += 1
+        if digest != want:
+            mismatch_problem(f"{p}: sha256 {digest[:12]}..., its manifest recorded {want[:12]}... when it was "
+                             f"written", mismatch, log)
+    return checked
 
 
 # Config sections whose values shape a stage's outputs (executor, progress and later stages'

@@ -146,6 +146,10 @@ def test_resume_redoes_a_damaged_output_and_says_why(damage, tmp_path):
     run_stage("t", cfg, _units(tmp_path, suffix="h5"), unit_fns.write_h5, tmp_path)
     target = tmp_path / "u2.h5"
     good = target.read_bytes()
+    import h5py
+
+    with h5py.File(target, "r") as f:
+        good_values = f["values"][()]
     assert _rows(tmp_path, "u2")[0]["sha256"]
     if damage == "truncate":
         target.write_bytes(good[:1000])
@@ -159,7 +163,11 @@ def test_resume_redoes_a_damaged_output_and_says_why(damage, tmp_path):
     redo = [r for r in _rows(tmp_path, "u2") if r["status"] == "redo"]
     assert len(redo) == 1 and str(target) in redo[0]["error"]
     assert ("checksum" if damage == "flip" else "does not open") in redo[0]["error"]
-    assert target.read_bytes() == good
+    import h5py
+    import numpy as np
+
+    with h5py.File(target, "r") as f:        # same seed, same values (the `created` stamp differs)
+        np.testing.assert_array_equal(f["values"][()], good_values)
     assert (tmp_path / ".u2.h5.rejected").is_file(), "the damaged output is set aside, not deleted"
 
 
@@ -467,3 +475,19 @@ def test_urdf_meshes_and_files_outside_objects_path_are_never_imported(escape, t
     assert any(w in urdf[0]["error"] for w in ("outside objects.path", "absolute path", "is a URL")), urdf[0]["error"]
     ok = [r for u, r in rows.items() if u.startswith("file-ok-")]
     assert ok and ok[0]["status"] == "ok"
+
+
+def test_export_and_eval_inputs_are_checked_against_their_stages_manifest(tmp_path):
+    """Label files (export) and object folders (eval) have no index.json: the checksums their
+    stage's manifest recorded stand in for it."""
+    run_stage("t", _cfg(), _units(tmp_path), write_random, tmp_path)
+    files = sorted(tmp_path.glob("u*.json"))
+    assert units.check_against_manifest(files, tmp_path) == 4
+    data = json.loads(files[1].read_text())
+    data["values"][0] = 0.5
+    files[1].write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=re.escape(str(files[1])) + ".*recorded"):
+        units.check_against_manifest(files, tmp_path)
+    said = []
+    units.check_against_manifest(files, tmp_path, "warn", said.append)
+    assert len(said) == 1 and "u1.json" in said[0]

@@ -161,8 +161,13 @@ def run(cfg) -> Summary:
         built = meshes_stage.run(mcfg)
         if not built.success:
             raise ValueError(f"could not build the object set {cfg.objects.name!r}: {built.failures[:3]}")
-    if not load_catalog(mdir):
+    records = load_catalog(mdir)
+    if not records:
         raise ValueError(f"object set {mdir} is empty")
+    # the object folders must be those stage=meshes wrote (checksums in its manifest)
+    from datagen.units import check_against_manifest
+
+    check_against_manifest([Path(r.dir) for r in records], mdir, cfg.data_mismatch)
     methods, ckpt, notes = resolve_methods(cfg)
     for n in notes:
         print(f"[eval] {n}")

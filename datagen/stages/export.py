@@ -113,4 +113,8 @@ def run(cfg):
                           payload={"labels": str(path), "object_dir": records[path.stem].dir, "root": str(root)}))
     if not units:
         raise FileNotFoundError(f"no label files for the objects of set {cfg.objects.name!r} in {src}")
+    # label files must be those their stage wrote (checksums in its manifest)
+    from datagen.units import check_against_manifest
+
+    check_against_manifest([Path(u.payload["labels"]) for u in units], src, cfg.data_mismatch)
     return run_stage("export", cfg, units, process, root, desc="export acronym")
