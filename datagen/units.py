@@ -101,7 +101,10 @@ def pid_alive(pid: int) -> bool:
         return True
     except OverflowError:
         return False
-    return True
+    try:        # a zombie (exited, not yet reaped by its parent) holds nothing any more
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 def _tmp_writer_pid(name: str) -> int | None:
@@ -179,7 +182,7 @@ class OutputLock:
                 gone = "" if h.get("host") == HOST else f"; if that run is gone, delete {self.path}"
                 raise OutputLocked(f"{self.folder} is being written by pid {h.get('pid')} on {where} "
                                    f"({h.get('stage') or 'a run'} since {h.get('started')}); wait for it "
-                                   f"or use another out={gone}") from None
+                                   f"or use another out=DIR{gone}") from None
             with os.fdopen(fd, "w") as f:
                 json.dump({"pid": os.getpid(), "host": HOST, "stage": self.stage,
                            "started": time.strftime("%Y-%m-%dT%H:%M:%S")}, f)

@@ -491,3 +491,42 @@ def test_export_and_eval_inputs_are_checked_against_their_stages_manifest(tmp_pa
     said = []
     units.check_against_manifest(files, tmp_path, "warn", said.append)
     assert len(said) == 1 and "u1.json" in said[0]
+
+
+def test_a_second_run_told_to_wait_runs_once_the_holder_is_gone(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(1.5)"])
+    (tmp_path / ".lock").write_text(json.dumps({"pid": holder.pid, "host": units.HOST, "stage": "t", "started": "x"}))
+    cfg = _cfg()
+    cfg.executor.lock_wait_s = 30.0
+    t = time.monotonic()
+    s = run_stage("t", cfg, _units(tmp_path), write_random, tmp_path)
+    holder.wait()
+    assert s.ok == 4 and time.monotonic() - t >= 1.0
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_sigterm_of_the_cli_stops_workers_releases_the_lock_and_keeps_finished_units(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "datagen", "stage=meshes", "objects.count=40", f"out={tmp_path}",
+                             "executor=process", "executor.workers=2", "progress=false"], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    folder = tmp_path / "meshes" / "demo"
+    try:
+        t = time.monotonic()
+        while time.monotonic() - t < 120 and not any(r["status"] == "ok" for r in _rows(folder)
+                                                     if (folder / "manifest.jsonl").is_file()):
+            time.sleep(0.2)
+        kids = _children(proc.pid)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 130, err
+        assert "interrupted" in err and "Traceback" not in err
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and any(_alive(k) for k in kids):
+            time.sleep(0.1)
+        assert not [k for k in kids if _alive(k)]
+        assert not (folder / ".lock").exists()
+        done = [r["unit"] for r in _rows(folder) if r["status"] == "ok"]
+        assert done and all((folder / u / "object.json").is_file() for u in done)
+    finally:
+        proc.kill()

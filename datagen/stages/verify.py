@@ -19,7 +19,7 @@ import numpy as np
 
 from datagen.paths import stage_dir
 from datagen.shards import sha256_file
-from datagen.units import Unit, atomic_output, run_stage, write_json_atomic
+from datagen.units import OutputLock, Unit, atomic_output, run_stage, write_json_atomic
 
 
 class DatasetProblem(Exception):
@@ -196,7 +196,14 @@ def run(cfg):
     if not files:
         raise FileNotFoundError(f"no HDF5 files in {src}")
     out = stage_dir(cfg, "verify", f"{src.parent.name}-{src.name}")
-    shutil.rmtree(out, ignore_errors=True)  # a check is always made afresh
+    with OutputLock(out, "verify", cfg.executor.lock_wait_s) as lock:
+        return _verify(cfg, src, files, index, out, lock)
+
+
+def _verify(cfg, src: Path, files: list, index: dict, out: Path, lock) -> object:
+    for p in out.iterdir():                 # a check is always made afresh (under the lock)
+        if p != lock.path:
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
     cfg.executor.retries = 0                # a problem is not transient
     has_index = (src / "index.json").is_file()
     units = [Unit(id=p.stem, output=str(out / f"{p.stem}.json"),
