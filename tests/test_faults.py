@@ -530,3 +530,8 @@ def test_sigterm_of_the_cli_stops_workers_releases_the_lock_and_keeps_finished_u
         assert done and all((folder / u / "object.json").is_file() for u in done)
     finally:
         proc.kill()
+        for k in _children(proc.pid) | set(locals().get("kids", ())):
+            try:
+                os.kill(k, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
