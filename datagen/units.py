@@ -433,8 +433,9 @@ def mismatch_problem(message: str, mismatch: str, log=print) -> None:
 
 
 def check_against_manifest(paths: Iterable[Path], folder: str | Path, mismatch: str = "refuse", log=print) -> int:
-    """Check outputs ``<unit id>[.<ext>]`` (files or folders) of a stage folder against the sha256 its manifest recorded
-    when they were written (a reader's check where there is no index.json). A mismatch is
+    """Check outputs (files ``<unit id>.<ext>``, folders ``<unit id>``) of a stage folder against
+    the sha256 its manifest recorded when they were written (a reader's check where there is
+    no index.json: label files for export, object folders for eval). A mismatch is
     refused naming the file (or, ``mismatch="warn"``, logged). Returns how many were checked;
     files without a recorded checksum (older manifests) are not checked."""
     recorded = {}
@@ -446,7 +447,7 @@ def check_against_manifest(paths: Iterable[Path], folder: str | Path, mismatch: 
     checked = 0
     for p in paths:
         p = Path(p)
-        want = recorded.get(p.stem)
+        want = recorded.get(p.name if p.is_dir() else p.stem)
         if want is None:
             continue
         digest = output_digest(p)
