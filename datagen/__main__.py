@@ -105,21 +105,32 @@ def compose(overrides: list[str]):
         raise UsageError(str(e)) from None
 
 
-def _terminate_as_interrupt() -> None:
+def _sigterm_as_interrupt(fn):
     """SIGTERM (``kill``, a scheduler's stop) ends a run like Ctrl-C: workers are stopped, the
-    output folder's lock released, finished units kept."""
-    import signal
-    import threading
+    output folder's lock released, finished units kept, exit 130."""
+    import functools
 
-    if threading.current_thread() is not threading.main_thread():
-        return None
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        import signal
+        import threading
 
-    def handler(signum, frame):
-        raise KeyboardInterrupt
+        if threading.current_thread() is not threading.main_thread():
+            return fn(*args, **kwargs)
 
-    return signal.signal(signal.SIGTERM, handler)
+        def interrupt(signum, frame):
+            raise KeyboardInterrupt
+
+        previous = signal.signal(signal.SIGTERM, interrupt)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+    return wrapper
 
 
+@_sigterm_as_interrupt
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ("-h", "--help", "help") for a in argv):
@@ -140,19 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0
 
-    previous = _terminate_as_interrupt()
-    try:
-        return _run(cfg)
-    finally:
-        if previous is not None:
-            import signal
-
-            signal.signal(signal.SIGTERM, previous)
-
-
-def _run(cfg) -> int:
     from datagen.stages import StageUnavailable, get_stage
-    from datagen.units import OutputLocked
 
     try:
         module = get_stage(cfg.stage.name)
@@ -164,9 +163,6 @@ def _run(cfg) -> int:
     except KeyboardInterrupt:
         print("\ninterrupted: finished units are kept; run the same command again to resume", file=sys.stderr)
         return 130
-    except OutputLocked as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
     except (OSError, ValueError, ConnectionError) as e:
         # Missing inputs (an earlier stage not run), unreadable or bad data, an unreachable
         # cluster: one line, no traceback.

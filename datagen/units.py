@@ -117,7 +117,7 @@ def _tmp_writer_pid(name: str) -> int | None:
 HOST = socket.gethostname()
 
 
-class OutputLocked(RuntimeError):
+class OutputLocked(OSError):
     """Another live run holds the output folder's lock. The message names it."""
 
 
@@ -339,7 +339,7 @@ def check_output(path: str | Path) -> str | None:
                 for k in need:
                     f[k][()]      # reading the data finds truncation and broken chunks
     except (OSError, SchemaError, KeyError, ValueError) as e:
-        return f"{p.name} does not open as a complete {p.suffix[1:].upper()} file ({str(e).splitlines()[0]})"
+        return f"{p.name} does not open as a complete HDF5 file ({str(e).splitlines()[0]})"
     return None
 
 
