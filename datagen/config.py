@@ -621,7 +621,7 @@ class Config:
 
     # Where and how a run executes, not what it makes: left out of the hash, so the same data
     # made on a laptop and on a cluster, or in another folder, has the same config hash.
-    RUNTIME_KEYS: ClassVar[tuple] = ("out", "progress", "executor", "stage")
+    RUNTIME_KEYS: ClassVar[tuple] = ("out", "progress", "executor", "stage", "data_mismatch")
 
     def hash(self) -> str:
         """Short stable hash of the resolved config (stored in every HDF5 file)."""
