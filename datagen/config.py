@@ -683,14 +683,15 @@ def _fuses_scenes(cfg) -> bool:
 
 def memory_estimate(cfg) -> dict:
     """Bytes of the largest buffers one unit holds: the TSDF volume (float32 tsdf + weight while
-    fusing, the slab or one-pass temporaries, float16 + uint8 per kept volume) and the depth
-    images (float32 frames with the noise model's temporaries)."""
+    fusing, 8 B a voxel; up to 12 float32 temporaries a voxel when fused in one pass on a GPU,
+    48 B; float16 + uint8 per kept volume, 3 B) and the depth images (float32 frames with the
+    noise model's temporaries, 16 B a pixel)."""
     voxels = 1
     for n in cfg.volume.shape:
         voxels *= max(int(n), 1)
     kept = max(len(cfg.volume.keep_after), 1)
     frames = max(int(cfg.camera.frames), int(cfg.eval.frames))
-    return {"volume": voxels * (8 + 16 + 3 * kept), "images": frames * int(cfg.camera.width) * int(cfg.camera.height) * 16}
+    return {"volume": voxels * (8 + 48 + 3 * kept), "images": frames * int(cfg.camera.width) * int(cfg.camera.height) * 16}
 
 
 def run_problems(cfg) -> list:
