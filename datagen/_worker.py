@@ -52,3 +52,91 @@ def init(parent: int | None = None) -> None:
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     watch_parent(parent)
+
+
+# ----------------------------------------------------------------------------- the reaper
+def _stat(pid: int) -> tuple[int, int] | None:
+    """(parent pid, start time) of a process from /proc, or None when it is gone."""
+    try:
+        fields = open(f"/proc/{pid}/stat").read().rpartition(")")[2].split()
+    except OSError:
+        return None
+    return int(fields[1]), int(fields[19])
+
+
+def _descendants(root: int) -> dict:
+    """{pid: start time} of every descendant of ``root`` (from /proc)."""
+    children: dict = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            st = _stat(int(name))
+            if st is not None:
+                children.setdefault(st[0], []).append((int(name), st[1]))
+    out, todo = {}, [root]
+    while todo:
+        for pid, start in children.get(todo.pop(), ()):
+            if pid not in out:
+                out[pid] = start
+                todo.append(pid)
+    return out
+
+
+def reap(driver: int, interval_s: float = WATCH_INTERVAL_S) -> None:
+    """Run beside a driver that started processes it cannot ask to die with it (a local Ray
+    instance: its agents outlive a killed raylet by minutes). Keeps a list of the driver's
+    descendants; when the driver dies, SIGKILLs those still running (same pid and start time,
+    so never a process that merely reused a pid). A line on stdin (or its end while the driver
+    lives) ends the reaper without killing anything."""
+    import time
+
+    me = os.getpid()
+    stop = threading.Event()
+
+    def read_stdin():
+        sys.stdin.readline()
+        stop.set()
+
+    threading.Thread(target=read_stdin, daemon=True).start()
+    seen: dict = {}
+    while True:
+        if os.getppid() != driver:
+            for pid, start in seen.items():
+                st = _stat(pid)
+                if st is not None and st[1] == start:
+                    try:
+                        os.kill(pid, signal.SIGKILL)
+                    except (ProcessLookupError, PermissionError):
+                        pass
+            return
+        if stop.is_set():
+            return
+        seen = {p: s for p, s in _descendants(driver).items() if p != me}
+        time.sleep(interval_s)
+
+
+def start_reaper():
+    """A reaper process for this driver (Linux; None elsewhere). Stop it with :func:`stop_reaper`."""
+    import subprocess
+
+    if not os.path.isdir("/proc/self"):
+        return None
+    return subprocess.Popen([sys.executable, "-m", "datagen._worker", "reap", str(os.getpid())],
+                            stdin=subprocess.PIPE, text=True)
+
+
+def stop_reaper(proc) -> None:
+    if proc is None:
+        return
+    try:
+        proc.stdin.write("stop\n")
+        proc.stdin.close()
+    except (OSError, ValueError):
+        pass
+    try:
+        proc.wait(timeout=5)
+    except Exception:  # noqa: BLE001 - a reaper that does not answer is ended
+        proc.kill()
+
+
+if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "reap":
+    reap(int(sys.argv[2]))

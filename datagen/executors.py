@@ -9,6 +9,8 @@ Local worker processes never outlive the driver: each asks the kernel for SIGKIL
 parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``) and watches its parent's pid from a thread (any
 platform), so a driver killed by SIGKILL, SIGTERM or a lost session takes its workers with it;
 a driver leaving with an exception terminates its workers instead of waiting for their units.
+A local Ray instance started by the driver is watched by a reaper process (``datagen._worker``)
+that kills what is left of it when the driver dies.
 """
 from __future__ import annotations
 
@@ -155,6 +157,7 @@ class RayExecutor(Executor):
 
         self._ray = ray
         self._started = False
+        self._reaper = None
         if not ray.is_initialized():
             address = cfg.address or os.environ.get("RAY_ADDRESS")
             kwargs = dict(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
@@ -162,7 +165,12 @@ class RayExecutor(Executor):
             if address:
                 ray.init(address=address, **kwargs)
             else:
-                ray.init(num_cpus=self.workers, **kwargs)
+                # a local instance is ours: a reaper ends its processes if this driver is killed
+                from datagen import _worker
+
+                self._reaper = _worker.start_reaper()
+                # "local": a new instance, never whatever cluster another user last started here
+                ray.init(address="local", num_cpus=self.workers, **kwargs)
             self._started = True
         if not cfg.workers:
             self.workers = max(1, int(ray.cluster_resources().get("CPU", 1) // cfg.num_cpus_per_unit))
@@ -171,6 +179,12 @@ class RayExecutor(Executor):
     def close(self, abort: bool = False):
         if self._started:
             self._ray.shutdown()
+            self._started = False
+        if self._reaper is not None:
+            from datagen import _worker
+
+            _worker.stop_reaper(self._reaper)
+            self._reaper = None
 
     def run(self, fn_ref, units, cfg_dict, stage):
         ray = self._ray

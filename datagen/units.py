@@ -270,8 +270,20 @@ def execute_unit(fn_ref: str, unit: Unit, cfg_dict: dict, stage: str) -> dict:
             digest = output_digest(unit.output)
         except OSError as e:
             status, error = "failed", f"OSError: {unit.output}: cannot read the output back ({e})"
-    return {"unit": unit.id, "status": status, "error": error, "seed": seed,
-            "seconds": seconds, "counts": counts, "pid": os.getpid(), "sha256": digest}
+    result = {"unit": unit.id, "status": status, "error": error, "seed": seed,
+              "seconds": seconds, "counts": counts, "pid": os.getpid(), "sha256": digest}
+    if digest is not None:
+        # the result beside the output, until the driver has recorded it: a driver that dies
+        # first (its result in transit) leaves a finished output that the next run can record
+        with contextlib.suppress(OSError, TypeError, ValueError):
+            write_json_atomic(result_path(unit.output), result)
+    return result
+
+
+def result_path(output: str | Path) -> Path:
+    """Where a worker leaves a finished unit's result until the manifest records it (hidden)."""
+    output = Path(output)
+    return output.with_name(f".{output.name}.unit-result")
 
 
 def output_digest(path: str | Path) -> str:
@@ -542,10 +554,20 @@ def _set_aside(path: Path) -> Path:
     return aside
 
 
+def _recovered_result(u: Unit) -> dict | None:
+    """The result a worker left beside its finished output (:func:`result_path`), or None."""
+    try:
+        r = json.loads(result_path(u.output).read_text())
+    except (OSError, ValueError):
+        return None
+    return r if isinstance(r, dict) and r.get("unit") == u.id and r.get("status") == "ok" and r.get("sha256") else None
+
+
 def _resume_problem(u: Unit, record: dict | None, check: Callable | None) -> tuple[str | None, str | None]:
     """(why the unit's existing output must be re-done or None, its sha256 when accepted)."""
     if record is None:
-        return "no manifest line records this output (its run stopped before recording it)", None
+        return ("no manifest line records this output, nor a result left beside it (its run stopped "
+                "before recording it)"), None
     why = check_output(u.output)
     if why is None and check is not None:
         why = check(u, Path(u.output))
@@ -597,6 +619,12 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
             earlier.pop(r["unit"], None)
     pending = []
     for u in units:
+        recovered = None
+        if Path(u.output).exists() and u.id not in earlier:
+            # finished, but its driver died before recording it: the worker's result beside it
+            recovered = _recovered_result(u)
+            if recovered is not None:
+                earlier[u.id] = recovered
         if Path(u.output).exists():
             why, digest = _resume_problem(u, earlier.get(u.id), check)
             if why is None:
@@ -606,15 +634,18 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
                 summary.unit_seconds += float(earlier[u.id].get("seconds", 0.0))
                 manifest.append({"unit": u.id, "status": "done", "error": "", "seed": unit_seed(cfg.seed, stage, u.id),
                                  "seconds": float(earlier[u.id].get("seconds", 0.0)), "counts": counts,
-                                 "sha256": digest})
+                                 "sha256": digest, **({"recovered": True} if recovered is not None else {})})
+                result_path(u.output).unlink(missing_ok=True)
                 continue
             aside = _set_aside(Path(u.output))
             summary.redone += 1
             manifest.append({"unit": u.id, "status": "redo", "error": f"{u.output}: {why}; set aside as {aside.name}",
                              "seed": unit_seed(cfg.seed, stage, u.id), "seconds": 0.0, "counts": {}})
+        result_path(u.output).unlink(missing_ok=True)
         pending.append(u)
     fn_ref = function_ref(fn)
     cfg_dict = cfg.to_dict()
+    outputs = {u.id: u.output for u in pending}
     if pending:
         bar = progress(total=len(pending), desc=desc or stage, enabled=cfg.progress)
         with make_executor(cfg.executor, len(pending)) as ex:
@@ -624,6 +655,8 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
                     manifest.append({**result, "status": "retried"})
                     continue
                 manifest.append(result)
+                if result.get("sha256"):     # recorded now: the worker's copy of the result goes
+                    result_path(outputs[result["unit"]]).unlink(missing_ok=True)
                 status = result["status"]
                 if status == "ok":
                     summary.ok += 1

@@ -64,6 +64,13 @@ def _children(pid: int) -> set:
     return out
 
 
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_text(errors="ignore")
+    except OSError:
+        return ""
+
+
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0]
@@ -81,15 +88,16 @@ from tests.unit_fns import slow_write
 
 out = Path(sys.argv[1])
 cfg = Config()
-cfg.executor.name, cfg.executor.workers, cfg.progress = "process", 2, False
+cfg.executor.name, cfg.executor.workers, cfg.progress = sys.argv[3], 2, False
 units = [Unit(id=f"u{i}", output=str(out / f"u{i}.json"), payload={"sleep": float(sys.argv[2])}) for i in range(4)]
 run_stage("t", cfg, units, slow_write, out)
 """
 
 
-def _start_driver(out: Path, sleep: float) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.Popen([sys.executable, "-c", DRIVER, str(out), str(sleep)], cwd=ROOT, env=env)
+def _start_driver(out: Path, sleep: float, executor="process") -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    env["PYTHONPATH"] = str(ROOT)
+    return subprocess.Popen([sys.executable, "-c", DRIVER, str(out), str(sleep), executor], cwd=ROOT, env=env)
 
 
 def _wait_for_workers(proc, n=2, timeout=60.0) -> set:
@@ -104,9 +112,17 @@ def _wait_for_workers(proc, n=2, timeout=60.0) -> set:
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_no_worker_outlives_a_killed_driver(sig, tmp_path):
-    proc = _start_driver(tmp_path, sleep=60)
+@pytest.mark.parametrize("sig, executor", [
+    (signal.SIGKILL, "process"), (signal.SIGTERM, "process"),
+    pytest.param(signal.SIGKILL, "ray", marks=pytest.mark.slow),   # a local instance: gcs, raylet, agents
+])
+def test_no_worker_outlives_a_killed_driver(sig, executor, tmp_path):
+    proc = _start_driver(tmp_path, sleep=60, executor=executor)
+    if executor == "ray":
+        t = time.monotonic()
+        while time.monotonic() - t < 90 and not any(
+                "execute_unit" in _cmdline(k) for k in _children(proc.pid)):
+            time.sleep(0.5)
     kids = _wait_for_workers(proc)
     try:
         os.kill(proc.pid, sig)
@@ -137,6 +153,23 @@ def test_an_output_no_manifest_records_is_redone_and_counted(tmp_path):
     assert [r["status"] for r in _rows(tmp_path, "u1")] == ["redo", "ok"]
     assert "no manifest line" in _rows(tmp_path, "u1")[0]["error"]
     assert (tmp_path / "u1.json").read_bytes() == before      # same seed, same bytes
+
+
+def test_a_finished_output_its_driver_never_recorded_is_recorded_from_the_workers_result(tmp_path):
+    """A worker finished (output and its result beside it) while its driver was being killed."""
+    cfg = _cfg()
+    us = _units(tmp_path)
+    run_stage("t", cfg, us[:3], write_random, tmp_path)
+    r = units.execute_unit(units.function_ref(write_random), us[3], cfg.to_dict(), "t")   # no driver records it
+    assert r["status"] == "ok" and not _rows(tmp_path, "u3")
+    mtime = (tmp_path / "u3.json").stat().st_mtime_ns
+    s = run_stage("t", cfg, us, write_random, tmp_path)
+    assert (s.ok, s.done_before, s.redone) == (0, 4, 0)
+    assert s.counts == {"numbers": 16}
+    row = _rows(tmp_path, "u3")[-1]
+    assert row["status"] == "done" and row["recovered"] and row["sha256"] == r["sha256"]
+    assert (tmp_path / "u3.json").stat().st_mtime_ns == mtime
+    assert not list(tmp_path.glob(".*.unit-result")), "a recorded result leaves nothing beside the output"
 
 
 # ----------------------------------------------------------------------------- resume checks
