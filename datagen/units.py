@@ -10,8 +10,9 @@ manifest. The function knows nothing of the executor that runs it.
   is never half written. The worker records the output's sha256 in the unit's manifest line; a
   re-run skips a unit only if its output opens, has the schema of its kind and matches that
   checksum (:func:`check_output`), and otherwise sets the output aside and re-does the unit,
-  saying why in the manifest (status ``redo``). An output that no manifest line records (its
-  run died before the driver wrote the line) is re-done, so counts always match the outputs.
+  saying why in the manifest (status ``redo``). A worker leaves its result beside the output
+  (:func:`result_path`) until the driver records it, so an output whose driver died first is
+  recorded on resume from it; one with no record at all is re-done: counts match the outputs.
 * Manifest: the driver (only the driver) appends one JSON line per unit and attempt to
   ``<stage dir>/manifest.jsonl``: a failed attempt that is run again is a ``retried`` line.
 * One writer per output folder: :class:`OutputLock` (``<stage dir>/.lock`` with the holder's
