@@ -81,6 +81,35 @@ def _descendants(root: int) -> dict:
     return out
 
 
+def _kill_tree(seen: dict) -> None:
+    """SIGKILL the processes of ``seen`` ({pid: start time}) still running, and every process
+    they started since: each is stopped first (SIGSTOP), so none can start another or be
+    re-parented before the children of the stopped ones are collected too."""
+    me = os.getpid()
+    stopped: dict = {}
+    todo = dict(seen)
+    while todo:
+        for pid, start in todo.items():
+            st = _stat(pid)
+            if pid != me and st is not None and st[1] == start:
+                try:
+                    os.kill(pid, signal.SIGSTOP)
+                    stopped[pid] = start
+                except (ProcessLookupError, PermissionError):
+                    pass
+        todo = {}
+        for name in os.listdir("/proc"):
+            if name.isdigit() and int(name) not in stopped:
+                st = _stat(int(name))
+                if st is not None and st[0] in stopped:
+                    todo[int(name)] = st[1]
+    for pid in stopped:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
 def reap(driver: int, interval_s: float = WATCH_INTERVAL_S) -> None:
     """Run beside a driver that started processes it cannot ask to die with it (a local Ray
     instance: its agents outlive a killed raylet by minutes). Keeps a list of the driver's
@@ -100,13 +129,7 @@ def reap(driver: int, interval_s: float = WATCH_INTERVAL_S) -> None:
     seen: dict = {}
     while True:
         if os.getppid() != driver:
-            for pid, start in seen.items():
-                st = _stat(pid)
-                if st is not None and st[1] == start:
-                    try:
-                        os.kill(pid, signal.SIGKILL)
-                    except (ProcessLookupError, PermissionError):
-                        pass
+            _kill_tree(seen)
             return
         if stop.is_set():
             return

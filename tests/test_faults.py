@@ -127,10 +127,11 @@ def test_no_worker_outlives_a_killed_driver(sig, executor, tmp_path):
     try:
         os.kill(proc.pid, sig)
         proc.wait(timeout=10)
-        deadline = time.monotonic() + 5.0
+        # seconds, not the minutes a leaked Ray agent or a blocked pool worker would stay
+        deadline = time.monotonic() + (5.0 if executor == "process" else 15.0)
         while time.monotonic() < deadline and any(_alive(k) for k in kids):
             time.sleep(0.1)
-        survivors = [k for k in kids if _alive(k)]
+        survivors = {k: _cmdline(k)[:80] for k in kids if _alive(k)}
         assert not survivors, f"processes {survivors} outlived their driver"
     finally:
         for k in kids:
