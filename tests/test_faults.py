@@ -407,20 +407,22 @@ def test_the_index_lists_exactly_this_configs_shards(tmp_path):
     assert index["ignored"] == ["shard-00000-copy.h5", "shard-00002.h5"] and index["absent"] == []
 
 
-def test_a_scenes_resume_redoes_a_shard_of_another_unit_size(tmp_path):
-    from datagen import shards as sh
+def test_a_scenes_resume_rejects_a_shard_of_another_unit_size_or_with_wrong_counts(tmp_path):
+    import h5py
+
     from datagen.stages.scenes import check_shard
 
     data = _indexed_shards(tmp_path / "scenes", shards=1)
-    import h5py
-
-    with h5py.File(data / "shard-00000.h5", "r+") as f:
+    path = data / "shard-00000.h5"
+    with h5py.File(path, "r+") as f:
         f.attrs.update(unit="shard-00000", num_skipped_scenes=0)
-    unit = Unit(id="shard-00000", output=str(data / "shard-00000.h5"), payload={"first_scene": 0, "count": 1})
-    assert "holds 2 scenes" in check_shard(unit, data / "shard-00000.h5")
-    unit2 = Unit(id="shard-00000", output=unit.output, payload={"first_scene": 0, "count": 2})
-    assert check_shard(unit2, data / "shard-00000.h5") is None
-    assert sh.scene_counts  # the counts helper the check uses
+    unit = Unit(id="shard-00000", output=str(path), payload={"first_scene": 0, "count": 2})
+    assert check_shard(unit, path) is None
+    smaller = Unit(id="shard-00000", output=str(path), payload={"first_scene": 0, "count": 1})
+    assert "holds 2 scenes" in check_shard(smaller, path)
+    with h5py.File(path, "r+") as f:
+        f.attrs["num_volumes"] = 99
+    assert "its attributes says volumes=99" in check_shard(unit, path)
 
 
 def test_verify_checks_a_shards_own_counts_without_an_index(tmp_path, capsys):
