@@ -109,6 +109,32 @@ def compose(overrides: list[str]):
 PROJECT_PACKAGES = {"datagen", "meshes", "labeling", "training"}
 
 
+def _sigterm_as_interrupt(fn):
+    """SIGTERM (``kill``, a scheduler's stop) ends a run like Ctrl-C: workers are stopped, the
+    output folder's lock released, finished units kept, exit 130."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        import signal
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            return fn(*args, **kwargs)
+
+        def interrupt(signum, frame):
+            raise KeyboardInterrupt
+
+        previous = signal.signal(signal.SIGTERM, interrupt)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+    return wrapper
+
+
+@_sigterm_as_interrupt
 def main(argv: list[str] | None = None) -> int:
     try:
         return _main(argv)

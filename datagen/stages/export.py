@@ -94,6 +94,10 @@ def run_acronym(cfg):
     if len(set(names)) != len(names):
         raise ValueError("export: two objects map to one ACRONYM file name; give them distinct ids or categories "
                          "(export.categories)")
+    # label files must be those their stage wrote (checksums in its manifest)
+    from datagen.units import check_against_manifest
+
+    check_against_manifest([Path(u.payload["labels"]) for u in units], src, cfg.data_mismatch)
     return run_stage("export", cfg, units, process, root, desc="export acronym")
 
 

@@ -68,6 +68,8 @@ def _imported(unit, cfg):
     o = cfg.objects
     file = unit.payload["file"]
     try:
+        if o.path:
+            folder.check_confined(file, o.path)     # nothing outside objects.path is read
         pieces = folder.load(file)
         scale = scale_pieces(pieces, o.scale, o.target_size_m)
         mesh, info = make_solid(pieces, o)
