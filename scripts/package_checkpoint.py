@@ -3,17 +3,27 @@
     .venv/bin/python scripts/package_checkpoint.py OUT/train/cpn OUT/scenes/primitive [--name cpn-default]
 
 Writes checkpoints/<name>.pt (the weights-only best checkpoint) and checkpoints/<name>.json:
-the training config, the final and best validation metrics, and the dataset's index.json
-(shards with sha256 checksums, label counts) plus the config of the stages that made it.
+the training config, the final and best validation metrics, the dataset's index.json (shards
+with sha256 checksums, label counts), the config of the stages that made it, and the training
+objects by content hash (``trained_on.objects``, :mod:`training.heldout`), so that
+``stage=eval`` can refuse to report on them.
+
+    .venv/bin/python scripts/package_checkpoint.py --objects-from OUT/meshes/primitive [--name cpn-default]
+
+adds (or replaces) only ``trained_on.objects`` of an existing manifest, from an object set
+rebuilt with the manifest's own ``objects`` config (checked key by key; the .pt is not touched).
 """
 from __future__ import annotations
 
 import argparse
 import hashlib
 import json
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
 
 
 def scrub(obj, prefix: str):
@@ -28,12 +38,53 @@ def scrub(obj, prefix: str):
     return obj
 
 
+def objects_of(meshes_set_dir: Path) -> dict:
+    """``trained_on.objects`` from an object set folder (``OUT/meshes/<set>``)."""
+    from meshes.catalog import load_catalog
+    from training.heldout import objects_block
+
+    records = load_catalog(meshes_set_dir)
+    if not records:
+        raise SystemExit(f"{meshes_set_dir}: no objects in catalog.json")
+    return objects_block(records, meshes_set_dir.name)
+
+
+def add_objects(name: str, meshes_set_dir: Path) -> None:
+    """Add the training objects to an existing manifest, after checking that the object set was
+    made with the manifest's own ``objects`` config (every key both have) and the same seed."""
+    path = ROOT / "checkpoints" / f"{name}.json"
+    card = json.loads(path.read_text())
+    want = card["trained_on"]["scenes_config"]
+    made = json.loads((meshes_set_dir / "config.json").read_text())["config"]
+    diff = [k for k in want["objects"] if k in made["objects"] and made["objects"][k] != want["objects"][k]]
+    if want.get("seed") != made.get("seed"):
+        diff.append("seed")
+    if diff:
+        raise SystemExit(f"{meshes_set_dir}: made with other objects settings than {path.name} records: {diff}")
+    block = objects_of(meshes_set_dir)
+    if block["count"] != want["objects"]["count"]:
+        raise SystemExit(f"{meshes_set_dir}: {block['count']} objects, the manifest trained on "
+                         f"objects.count={want['objects']['count']}")
+    card["trained_on"]["objects"] = block
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(card, indent=2))
+    tmp.replace(path)
+    print(json.dumps({"manifest": str(path.relative_to(ROOT)), "objects": block["count"], "set": block["set"]}))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("train_dir", type=Path)
-    ap.add_argument("data_dir", type=Path)
+    ap.add_argument("train_dir", type=Path, nargs="?")
+    ap.add_argument("data_dir", type=Path, nargs="?")
     ap.add_argument("--name", default="cpn-default")
+    ap.add_argument("--objects-from", type=Path, default=None,
+                    help="only add trained_on.objects to an existing manifest, from this object set folder")
     a = ap.parse_args()
+    if a.objects_from is not None:
+        add_objects(a.name, a.objects_from)
+        return
+    if a.train_dir is None or a.data_dir is None:
+        ap.error("train_dir and data_dir are required (or --objects-from)")
     best = a.train_dir / "checkpoints" / "best.pt"
     metrics = [json.loads(line) for line in (a.train_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
     if not best.is_file() or not metrics:
@@ -64,6 +115,7 @@ def main() -> None:
             "index": json.loads((a.data_dir / "index.json").read_text()),
             "stage_config_hashes": stage_configs,
             "scenes_config": json.loads((data_root / "scenes" / a.data_dir.name / "config.json").read_text())["config"],
+            "objects": objects_of(data_root / "meshes" / a.data_dir.name),
         },
         "train_config": json.loads((a.train_dir / "config.json").read_text()),
         "data_split": json.loads((a.train_dir / "data.json").read_text()) if (a.train_dir / "data.json").is_file() else None,

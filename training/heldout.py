@@ -1,0 +1,108 @@
+"""Held-out objects by construction: the objects a checkpoint was trained on, named by content.
+
+**The object hash** (defined here, once): the sha256 (hex, 64 characters) of an object's
+``visual.obj`` exactly as ``stage=meshes`` writes it, i.e. of the repaired, scaled, centred and
+remeshed surface the labels, scenes and the eval all use. Two objects with the same hash are the
+same geometry, whatever their id, set name or source file; regenerating a set with the same code
+and seed gives the same bytes (tested), so the hash also recognises a training primitive that an
+eval rebuilt under another name.
+
+A checkpoint's data manifest (``checkpoints/<name>.json`` beside ``<name>.pt``, written by
+``scripts/package_checkpoint.py``) lists them under ``trained_on.objects``::
+
+    {"hash": "sha256(visual.obj)", "set": "primitive", "count": 48,
+     "objects": [{"id": "primitive-0000-box", "sha256": "..."}, ...]}
+
+``stage=eval`` refuses to report on an object set that contains any of them unless
+``eval.allow_seen_objects=true``, and then marks every table "seen objects".
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+HASH_NAME = "sha256(visual.obj)"
+
+
+def object_hash(record) -> str:
+    """sha256 hex of the object's ``visual.obj`` (see the module doc)."""
+    path = Path(record.visual_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: object {record.id} has no visual mesh")
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def object_entries(records) -> list[dict]:
+    """[{"id", "sha256"}] of catalog records, in catalog order."""
+    return [{"id": r.id, "sha256": object_hash(r)} for r in records]
+
+
+def objects_block(records, set_name: str) -> dict:
+    """The ``trained_on.objects`` block of a data manifest."""
+    entries = object_entries(records)
+    return {"hash": HASH_NAME, "set": set_name, "count": len(entries), "objects": entries}
+
+
+def manifest_for(checkpoint) -> Path | None:
+    """The data manifest of a checkpoint (``<stem>.json`` beside it), or None."""
+    if checkpoint is None:
+        return None
+    p = Path(checkpoint).with_suffix(".json")
+    return p if p.is_file() else None
+
+
+def training_objects(checkpoint) -> dict | None:
+    """``{"manifest": path, "set": name, "sha256": {hash: id}}`` of the objects the checkpoint
+    was trained on, or None when its manifest does not list them (unknown, not "none")."""
+    path = manifest_for(checkpoint)
+    if path is None:
+        return None
+    try:
+        card = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: unreadable checkpoint manifest: {e}") from None
+    block = (card.get("trained_on") or {}).get("objects")
+    if not block:
+        return None
+    if block.get("hash") != HASH_NAME:
+        raise ValueError(f"{path}: trained_on.objects.hash is {block.get('hash')!r}; this reader knows {HASH_NAME!r}")
+    try:
+        hashes = {o["sha256"]: o["id"] for o in block["objects"]}
+    except (KeyError, TypeError):
+        raise ValueError(f"{path}: trained_on.objects.objects must be a list of {{id, sha256}}") from None
+    return {"manifest": str(path), "set": block.get("set"), "sha256": hashes}
+
+
+def seen_objects(records, trained: dict | None) -> list[dict]:
+    """The records whose hash is among the training objects: [{"id", "trained_as"}]."""
+    if not trained:
+        return []
+    out = []
+    for r in records:
+        h = object_hash(r)
+        if h in trained["sha256"]:
+            out.append({"id": r.id, "trained_as": trained["sha256"][h]})
+    return out
+
+
+def check_held_out(records, checkpoint, allow_seen: bool, set_name: str) -> dict:
+    """The held-out status of an eval object set against a checkpoint.
+
+    Returns ``{"status": "held-out" | "seen objects" | "unknown" | "no checkpoint", "seen": [...],
+    "manifest": path or None, "training_objects": n}``. Raises ValueError (one line) when objects
+    are seen and ``allow_seen`` is false."""
+    if checkpoint is None:
+        return {"status": "no checkpoint", "seen": [], "manifest": None, "training_objects": 0}
+    trained = training_objects(checkpoint)
+    if trained is None:
+        return {"status": "unknown", "seen": [], "manifest": None, "training_objects": 0}
+    seen = seen_objects(records, trained)
+    if seen and not allow_seen:
+        names = ", ".join(s["id"] for s in seen[:3]) + (" ..." if len(seen) > 3 else "")
+        raise ValueError(f"objects {set_name}: {len(seen)} of {len(records)} objects ({names}) are training objects "
+                         f"of the checkpoint (by content hash, {trained['manifest']}); evaluate on held-out objects "
+                         f"(objects=procedural or objects=folder) or pass eval.allow_seen_objects=true to report "
+                         f"them marked 'seen objects'")
+    return {"status": "seen objects" if seen else "held-out", "seen": seen, "manifest": trained["manifest"],
+            "training_objects": len(trained["sha256"])}
