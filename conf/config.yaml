@@ -7,6 +7,7 @@ defaults:
   - volume: default
   - camera: default
   - executor: process
+  - eval: default
   - _self_
 
 out: outputs      # output root: <out>/<stage>/<set>/...

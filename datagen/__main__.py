@@ -66,8 +66,9 @@ def compose(overrides: list[str]):
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
-    from datagen.config import Config, ConfigError, register_configs, validate
+    from datagen.config import Config, ConfigError, register_configs, stage_default_overrides, validate
 
+    overrides = stage_default_overrides(overrides)
     register_configs()
     GlobalHydra.instance().clear()
     try:

@@ -463,12 +463,22 @@ class TrainConfig:
         return out
 
 
+EVAL_PROTOCOLS = ("single_grasp", "clutter_removal")
+
+
 @dataclass
 class EvalConfig:
     name: str = "default"
     checkpoint: Optional[str] = None     # default: the shipped checkpoint
-    rounds: int = 2                      # rounds per clutter level
-    object_counts: List[int] = field(default_factory=lambda: [5])
+    # Protocols (the paper's two tables), on the same seeded scenes for every method:
+    # single_grasp (Table 1: one grasp per scene, AS / CFR / GSR over eval.scenes scenes per level),
+    # clutter_removal (Table 2: clear the tray, GSR / GCR over eval.rounds rounds per level).
+    protocols: List[str] = field(default_factory=lambda: ["single_grasp", "clutter_removal"])
+    scenes: int = 3                      # single_grasp: independent scenes per clutter level
+    rounds: int = 1                      # clutter_removal: rounds per clutter level (the first scenes)
+    object_counts: List[int] = field(default_factory=lambda: [5, 10])
+    allow_seen_objects: bool = False     # report on the checkpoint's training objects (marked "seen objects")
+    failure_strips: int = 4              # image strips of failed attempts in the report
     methods: List[str] = field(default_factory=lambda: ["cpn", "antipodal", "normal"])
     top_fraction: float = 0.003
     approach_angles: int = 32            # over pi
@@ -508,6 +518,17 @@ class EvalConfig:
 
     def check(self):
         out = []
+        for p in self.protocols:
+            if p not in EVAL_PROTOCOLS:
+                out.append(("eval.protocols", f"unknown protocol {p!r}; choose from {list(EVAL_PROTOCOLS)}"))
+        if not self.protocols:
+            out.append(("eval.protocols", "needs at least one protocol"))
+        if self.scenes < 0:
+            out.append(("eval.scenes", f"must be >= 0, got {self.scenes}"))
+        if self.failure_strips < 0:
+            out.append(("eval.failure_strips", f"must be >= 0, got {self.failure_strips}"))
+        if "single_grasp" in self.protocols and self.scenes < 1:
+            out.append(("eval.scenes", "must be >= 1 with the single_grasp protocol"))
         if not (0 <= self.cpn_min_score <= 1):
             out.append(("eval.cpn_min_score", f"must be in [0, 1], got {self.cpn_min_score}"))
         for m in self.methods:
@@ -538,8 +559,8 @@ class EvalConfig:
             _pos(getattr(self, k), f"eval.{k}", out, allow_zero=True)
         if self.min_candidates > self.max_candidates:
             out.append(("eval.min_candidates", f"must be <= eval.max_candidates ({self.max_candidates}), got {self.min_candidates}"))
-        if self.rounds < 1:
-            out.append(("eval.rounds", f"must be >= 1, got {self.rounds}"))
+        if self.rounds < 0 or ("clutter_removal" in self.protocols and self.rounds < 1):
+            out.append(("eval.rounds", f"must be >= 1 with the clutter_removal protocol, got {self.rounds}"))
         if not self.object_counts or any(c < 1 for c in self.object_counts):
             out.append(("eval.object_counts", f"must be counts >= 1, got {list(self.object_counts)!r}"))
         if not (0 < self.top_fraction <= 1):
@@ -629,7 +650,21 @@ SCHEMAS = {
     "volume": VolumeConfig,
     "camera": CameraConfig,
     "executor": ExecutorConfig,
+    "eval": EvalConfig,
 }
+
+# Group options a stage uses when the command line names none: the eval runs on held-out
+# objects (the procedural set), never on the demo set the shipped checkpoint was trained on.
+STAGE_DEFAULT_OPTIONS = {"eval": {"objects": "procedural"}}
+
+
+def stage_default_overrides(overrides: list[str]) -> list[str]:
+    """``overrides`` with the stage's default group options (:data:`STAGE_DEFAULT_OPTIONS`)
+    put first where the command line does not choose that group itself."""
+    stage = next((o.split("=", 1)[1] for o in overrides if o.startswith("stage=")), None)
+    extra = [f"{g}={opt}" for g, opt in STAGE_DEFAULT_OPTIONS.get(stage, {}).items()
+             if not any(o.split("=", 1)[0].lstrip("+~") == g for o in overrides)]
+    return extra + list(overrides)
 
 
 def register_configs() -> None:

@@ -562,6 +562,54 @@ def select_approaches(volume: TSDFGrid, gp: GripperPoints, frames: np.ndarray, w
     return ok, angle, screened
 
 
+BLOCKED = ("centre_outside", "floor", "wall", "unobserved", "object", "dense_points")
+
+
+def blocking_causes(volume: TSDFGrid, gp: GripperPoints, frames: np.ndarray, width_m: np.ndarray,
+                    max_angles: int = 8) -> dict:
+    """Why candidate pairs have no free approach, for the "no grasp" diagnosis.
+
+    frames (C,A,4,4) grasp frames of the rejected candidates at their approach angles (at most
+    ``max_angles`` of them, evenly spaced, are classified), width_m (C,) openings. A pose counts
+    as ``centre_outside`` (grasp centre outside the volume), ``floor`` (centre below the floor),
+    else by the most frequent place of its sparse (:data:`SCREEN`) gripper points that are not
+    free: ``floor`` (below the floor plane + half a voxel), ``wall`` (outside the volume's xy
+    extent, where the tray walls stand, below ``outside_free_above_z``), ``unobserved`` (never
+    seen by the camera), ``object`` (observed occupied TSDF); ``dense_points`` when the sparse
+    points are all free (only the full point set collides). A candidate counts under the most
+    frequent cause of its poses. Returns {cause: candidates} for every cause in :data:`BLOCKED`."""
+    out = dict.fromkeys(BLOCKED, 0)
+    C, A = frames.shape[:2]
+    if C == 0:
+        return out
+    frames = frames[:, ::max(1, -(-A // max_angles))]
+    A = frames.shape[1]
+    flat = frames.reshape(C * A, 4, 4)
+    T = gp.gripper.hand_poses(flat)                                           # (M,4,4) hand frames
+    w = np.repeat(np.asarray(width_m, dtype=np.float64), A)
+    palm = gp.palm[::8]
+    local = np.concatenate([gp.fingers_at(w)[:, ::4], np.broadcast_to(palm, (len(w),) + palm.shape)], axis=1)
+    pts = np.matmul(local, np.transpose(T[:, :3, :3], (0, 2, 1))) + T[:, None, :3, 3]   # (M,P,3) world
+    blocked = ~volume.free(pts)
+    xy_in = np.all((pts[..., :2] >= volume.origin[:2]) & (pts[..., :2] <= volume.upper[:2]), axis=-1)
+    floor = pts[..., 2] < volume.floor_z + 0.5 * volume.voxel_size_m
+    wall = ~xy_in & ~floor
+    rest = ~floor & ~wall
+    if volume.weight is not None:
+        unobs = rest & volume.contains(pts) & (volume.observed(pts) <= 0.5)
+    else:
+        unobs = np.zeros_like(rest)
+    obj = rest & ~unobs
+    counts = np.stack([(blocked & c).sum(axis=1) for c in (floor, wall, unobs, obj)], axis=1)   # (M,4)
+    centre = flat[:, :3, 3]
+    cause = np.where(counts.sum(axis=1) == 0, 5, 1 + np.argmax(counts, axis=1))
+    cause = np.where(centre[:, 2] <= volume.floor_z, 1, cause)
+    cause = np.where(~volume.contains(centre), 0, cause)                       # (M,) index into BLOCKED
+    per = (cause.reshape(C, A)[..., None] == np.arange(len(BLOCKED))).sum(axis=1)    # (C,6)
+    top = np.bincount(np.argmax(per, axis=1), minlength=len(BLOCKED))
+    return {k: int(v) for k, v in zip(BLOCKED, top)}
+
+
 def dedup_candidates(order: np.ndarray, p1: np.ndarray, p2: np.ndarray, cell_m: float,
                      axis_bins: int = 12) -> np.ndarray:
     """Keep the first (best) pair of ``order`` per (grasp-centre cell, grasp-axis bin).
@@ -679,7 +727,9 @@ class PairDetector:
         tm.lap("contacts")
         p2, matched = march_pairs(volume, p, n, P.max_opening_m, P.march_step_voxels)
         width = np.linalg.norm(p2 - p, axis=-1)
+        stats["paired_within_opening"] = int(matched.sum())
         keep = matched & (width >= P.min_width_m)
+        stats["wider_than_min"] = int(keep.sum())
         keep &= 0.5 * (p[:, 2] + p2[:, 2]) > volume.floor_z
         p1, p2, n1, width = p[keep], p2[keep], n[keep], width[keep]
         n2, _ = volume.normals(p2)
@@ -705,7 +755,10 @@ class PairDetector:
         opening = np.minimum(width[cand] + P.width_margin_m, P.max_opening_m)
         ok, angle, screened = select_approaches(volume, self.points, frames, opening, P.max_points_per_chunk)
         stats["screened_poses"] = int(screened.sum())
+        stats["screened_pairs"] = int(screened.any(axis=1).sum())
         stats["feasible_pairs"] = int(ok.sum())
+        stats.update({f"blocked_{k}": v for k, v in
+                      blocking_causes(volume, self.points, frames[~ok], opening[~ok]).items()})
         tm.lap("approach")
         k, sizes = cluster_grasps(frames[:, 0, :3, 3], score[cand], ok, P.cluster_radius_m, P.max_grasps)
         tm.lap("cluster")
@@ -763,6 +816,8 @@ class NormalDetector:
         ok, angle, screened = select_approaches(volume, self.points, frames, width, P.max_points_per_chunk)
         stats["screened_poses"] = int(screened.sum())
         stats["feasible_points"] = int(ok.sum())
+        stats.update({f"blocked_{k}": v for k, v in
+                      blocking_causes(volume, self.points, frames[~ok], width[~ok]).items()})
         tm.lap("approach")
         k, sizes = cluster_grasps(centre, np.ones(C), ok, P.cluster_radius_m, P.max_grasps)
         tm.lap("cluster")
