@@ -15,12 +15,19 @@ views), so methods differ only by what they detect. An *attempt* (:meth:`Evaluat
    when no grasp is known yet, the next view is the next of those viewpoints;
 3. the hand moves to the pre-grasp pose, opens to the grasp width, approaches along its z,
    closes with the full grip force, lifts ``eval.lift_m`` and holds;
-4. success: the fingers have not closed completely and an object rose with the hand. Lifted
-   objects are removed. An object whose grasp failed ``eval.max_failures`` times in a row is
-   removed by hand; objects pushed out of the tray are removed too.
+4. success: the *targeted* object (the one the closing line meets on the true meshes, else the
+   object nearest the grasp centre) rose with the hand and is still held after the hold, and
+   the fingers have not closed completely. Another object coming up is recorded
+   (``other_lifted``; ``wrong_object`` when the target stayed) and is not a success.
 
-The round of a method ends when the tray is empty, the detector finds no grasp, or after
-``eval.max_attempts`` attempts.
+Two protocols (the paper's two tables), both on the same settled scene for every method:
+
+* **single grasp** (:meth:`Evaluator.single`, Table 1): one attempt on the fresh scene;
+* **clutter removal** (:meth:`Evaluator.run`, Table 2): attempts until the tray is empty. Lifted
+  objects are removed; an object whose grasp failed ``eval.max_failures`` times in a row is
+  removed by hand; objects pushed out of the tray are removed too. The round ends when the tray
+  is empty, the detector finds no grasp (its counters of that detection are kept: where the
+  candidates died, :func:`diagnose_no_grasp`), or after ``eval.max_attempts`` attempts.
 
 Metrics (per attempt, aggregated per method and clutter level as in the paper):
 
@@ -32,7 +39,11 @@ Metrics (per attempt, aggregated per method and clutter level as in the paper):
   scene: tray walls and object meshes with :class:`datagen.collision.HandCollisionChecker`
   (exact FCL), the floor plane with :func:`datagen.scene.below_floor`;
 * **GSR**: grasp success rate = successes / attempts;
-* **GCR**: grasp completion rate = objects removed by successful grasps / objects in the round.
+* **GCR**: grasp completion rate = targeted objects removed by successful grasps / objects in
+  the round.
+
+Every rate is reported with its count and a 95 % Wilson interval (:func:`wilson_interval`); the
+mean AS with a normal-approximation interval.
 
 Heavy imports (mujoco, torch, trimesh) are inside the functions.
 """
@@ -368,9 +379,13 @@ class ClutterWorld:
         return hit or bool(below_floor(self.gripper, T_world_grasp[None], np.zeros(1), np.array([width_m]))[0, 0])
 
     # ----------------------------------------------------------------- grasp execution
-    def execute(self, T_world_grasp: np.ndarray, width_m: float, frames: list | None = None) -> dict:
-        """Pre-grasp, approach, close, lift, hold. Returns the outcome (success, lifted objects,
-        finger gap). ``frames``: a list that receives RGB snapshots (after closing, after lifting)."""
+    def execute(self, T_world_grasp: np.ndarray, width_m: float, frames: list | None = None,
+                target: int = -1) -> dict:
+        """Pre-grasp, approach, close, lift, hold. Returns the outcome: ``success`` (the targeted
+        object ``target`` rose with the hand and is still held after the hold, fingers not
+        closed on nothing), ``lifted`` (every object that rose), ``other_lifted`` (lifted objects
+        that are not the target: recorded, never a success), finger gap. ``frames``: a list that
+        receives RGB snapshots (after closing, after lifting)."""
         from datagen import mjcf
         from datagen.franka import CLOSE_CTRL_M
 
@@ -395,9 +410,11 @@ class ClutterWorld:
         gap = self.finger_gap()
         rise = self.data.xpos[self.obj_body, 2] - z0
         lifted = present0 & (rise > 0.5 * M.lift_m)
-        success = bool(lifted.any() and gap > M.min_finger_gap_m)
-        return {"success": success, "lifted": np.flatnonzero(lifted).tolist(), "finger_gap_m": gap,
-                "finite": mjcf.state_finite(self.data)}
+        held = gap > M.min_finger_gap_m
+        success = bool(0 <= target < len(lifted) and lifted[target] and held)
+        other = [int(k) for k in np.flatnonzero(lifted) if k != target]
+        return {"success": success, "lifted": np.flatnonzero(lifted).tolist(), "other_lifted": other,
+                "finger_gap_m": gap, "finite": mjcf.state_finite(self.data)}
 
 
 def mjcf_warning_name(i: int) -> str:
@@ -519,65 +536,118 @@ class Evaluator:
             return AttemptResult(False, self.frames, detect_s, stats=stats)
         return AttemptResult(True, self.frames, detect_s, best[0], best[1], best[2], best[3], stats)
 
-    def run(self, rng: np.random.Generator, max_attempts: int, max_failures: int, strip: list | None = None) -> dict:
-        """Clear the tray with this method. Returns the attempts and the round's totals."""
+    def attempt(self, rng: np.random.Generator, index: int, frames: list | None = None):
+        """One attempt on the current scene: acquire, judge the chosen grasp on the truth, execute.
+
+        Returns (record, acquisition): record is None when the detector found no grasp (the
+        acquisition's ``stats`` then say where the candidates died). The targeted object is the
+        one the closing line meets on the true meshes (else the object nearest the grasp
+        centre); success means that object was lifted and held (:meth:`ClutterWorld.execute`)."""
+        w = self.world
+        t0 = time.perf_counter()
+        acq = self.acquire(rng)
+        if not acq.grasp_found:
+            return None, acq
+        T = acq.T_world_grasp
+        meshes, idx = w.true_meshes()
+        as_score, hit = true_antipodal_score(meshes, T, acq.width_m)
+        target = int(idx[hit]) if hit >= 0 else self._nearest_object(T[:3, 3])
+        collides = w.pose_collides(self.checker, T, acq.width_m)
+        out = w.execute(T, acq.width_m, frames, target=target)
+        rec = {
+            "attempt": index, "views": acq.views, "detect_s": round(acq.detect_s, 4),
+            "seconds": round(time.perf_counter() - t0, 3),
+            "T_world_grasp": np.round(T, 6).tolist(), "width_m": round(acq.width_m, 5),
+            "score": round(acq.score, 5), "cluster_size": acq.cluster_size,
+            "target_object": target, "target_id": w.records[target].id if target >= 0 else None,
+            "AS": round(as_score, 5), "collision_free": not collides, "success": out["success"],
+            "lifted": out["lifted"], "other_lifted": out["other_lifted"],
+            "wrong_object": bool(out["other_lifted"]) and not out["success"],
+            "finger_gap_m": round(out["finger_gap_m"], 5),
+            "detector": {k: int(v) for k, v in acq.stats.items()},
+        }
+        rec["_finite"] = out["finite"]
+        return rec, acq
+
+    def single(self, rng: np.random.Generator, frames: list | None = None) -> dict:
+        """The single-grasp protocol (the paper's Table 1): one grasp on the freshly reset scene.
+        Returns {"objects", "attempt" (None when no grasp was found), "no_grasp" (detector stats
+        when none was), "sim_warnings"}."""
+        w = self.world
+        w.reset()
+        warn0 = np.array([wn.number for wn in w.data.warning])
+        rec, acq = self.attempt(rng, 0, frames)
+        out = {"objects": int(w.present.sum()), "attempt": None, "no_grasp": None}
+        if rec is None:
+            out["no_grasp"] = {k: int(v) for k, v in acq.stats.items()}
+            return out
+        finite = rec.pop("_finite")
+        new = np.array([wn.number for wn in w.data.warning]) - warn0
+        if new.any() or not finite:
+            rec["sim_warnings"] = [mjcf_warning_name(i) for i in np.flatnonzero(new)]
+        out["attempt"] = rec
+        return out
+
+    def run(self, rng: np.random.Generator, max_attempts: int, max_failures: int, strip: list | None = None,
+            failures: list | None = None) -> dict:
+        """Clear the tray with this method (the clutter-removal protocol, the paper's Table 2).
+
+        A successful grasp removes the targeted object (and any other object that came up with
+        it, counted in ``other_removed``, not as cleared); an object whose grasps failed
+        ``max_failures`` times in a row is removed by hand; objects pushed out of the tray are
+        removed. The round ends when the tray is empty (``cleared``), the detector finds no grasp
+        (``no_grasp``, with the detector's stats of that last acquisition), after
+        ``max_attempts`` attempts, or on a MuJoCo warning. ``failures``: receives
+        (attempt index, [RGB frames]) of failed attempts."""
         w = self.world
         w.reset()
         n_objects = int(w.present.sum())
         attempts, end = [], "max_attempts"
         streak_obj, streak = -1, 0
-        cleared = by_hand = fell = 0
+        cleared = by_hand = fell = other_removed = 0
+        no_grasp = None
         if strip is not None:
             strip.append(w.snapshot())
         for i in range(max_attempts):                                   # attempts
             if not w.in_tray().any():
                 end = "cleared"
                 break
-            t0 = time.perf_counter()
             warn0 = np.array([wn.number for wn in w.data.warning])
-            acq = self.acquire(rng)
-            if not acq.grasp_found:
+            frames = strip if strip is not None and len(strip) < 9 else ([] if failures is not None else None)
+            n_before = len(frames) if frames is not None else 0
+            rec, acq = self.attempt(rng, i, frames)
+            if rec is None:
                 end = "no_grasp"
+                no_grasp = {k: int(v) for k, v in acq.stats.items()}
                 break
-            T = acq.T_world_grasp
-            meshes, idx = w.true_meshes()
-            as_score, hit = true_antipodal_score(meshes, T, acq.width_m)
-            target = int(idx[hit]) if hit >= 0 else self._nearest_object(T[:3, 3])
-            collides = w.pose_collides(self.checker, T, acq.width_m)
-            out = w.execute(T, acq.width_m, strip if strip is not None and len(strip) < 9 else None)
+            finite = rec.pop("_finite")
+            target = rec["target_object"]
             lifted = np.zeros(len(w.records), bool)
-            lifted[out["lifted"]] = True
+            lifted[rec["lifted"]] = True
             removed_by_hand = False
-            if out["success"]:
-                w.remove(lifted)
-                cleared += int(lifted.sum())
+            if rec["success"]:
+                cleared += 1
+                other_removed += int(lifted.sum()) - 1
                 streak_obj, streak = -1, 0
             else:
+                other_removed += int(lifted.sum())
                 streak = streak + 1 if target == streak_obj else 1
                 streak_obj = target
-                if streak >= max_failures and target >= 0:
-                    m = np.zeros(len(w.records), bool)
-                    m[target] = True
-                    w.remove(m)
+                if streak >= max_failures and target >= 0 and w.present[target] and not lifted[target]:
+                    lifted[target] = True                 # removed by hand with what came up
                     by_hand += 1
                     removed_by_hand = True
                     streak_obj, streak = -1, 0
+                if failures is not None and frames is not None:
+                    failures.append((i, frames[n_before:]))
+            w.remove(lifted)
             out_of_tray = w.present & ~w.in_tray()
             fell += int(out_of_tray.sum())
             w.remove(out_of_tray)
-            attempts.append({
-                "attempt": i, "views": acq.views, "detect_s": round(acq.detect_s, 4),
-                "seconds": round(time.perf_counter() - t0, 3),
-                "T_world_grasp": np.round(T, 6).tolist(), "width_m": round(acq.width_m, 5),
-                "score": round(acq.score, 5), "cluster_size": acq.cluster_size,
-                "target_object": target, "target_id": w.records[target].id if target >= 0 else None,
-                "AS": round(as_score, 5), "collision_free": not collides, "success": out["success"],
-                "lifted": out["lifted"], "finger_gap_m": round(out["finger_gap_m"], 5),
-                "removed_by_hand": removed_by_hand, "fell_out": np.flatnonzero(out_of_tray).tolist(),
-                "detector": {k: int(v) for k, v in acq.stats.items()},
-            })
+            rec.update(removed_by_hand=removed_by_hand, fell_out=np.flatnonzero(out_of_tray).tolist())
+            attempts.append(rec)
             new = np.array([wn.number for wn in w.data.warning]) - warn0
-            if new.any() or not out["finite"]:
+            if new.any() or not finite:
                 # MuJoCo resets an unstable simulation: the rest of this round would be meaningless.
                 attempts[-1]["sim_warnings"] = [mjcf_warning_name(i) for i in np.flatnonzero(new)]
                 end = "sim_warning"
@@ -587,7 +657,8 @@ class Evaluator:
             if not w.in_tray().any():
                 end = "cleared"
         return {"objects": n_objects, "attempts": attempts, "end": end, "cleared": cleared,
-                "removed_by_hand": by_hand, "fell_out": fell, "left": int(w.in_tray().sum())}
+                "removed_by_hand": by_hand, "fell_out": fell, "other_removed": other_removed,
+                "left": int(w.in_tray().sum()), "no_grasp": no_grasp}
 
     def _nearest_object(self, point: np.ndarray) -> int:
         present = np.flatnonzero(self.world.in_tray())
@@ -598,26 +669,132 @@ class Evaluator:
 
 
 # --------------------------------------------------------------------------- aggregation
+Z95 = 1.959963984540054          # two-sided 95 % normal quantile
+
+
+def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial rate k / n (95 % by default); (nan, nan) when n = 0."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def rate(k: int, n: int) -> dict:
+    """{"rate", "k", "n", "ci95": [lo, hi]} (Wilson); rate nan when n = 0."""
+    lo, hi = wilson_interval(int(k), int(n))
+    return {"rate": k / n if n else float("nan"), "k": int(k), "n": int(n), "ci95": [lo, hi]}
+
+
+def mean_interval(values) -> dict:
+    """{"mean", "n", "ci95"}: the mean with a normal-approximation 95 % interval (mean +- 1.96 s / sqrt n)."""
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) == 0:
+        return {"mean": float("nan"), "n": 0, "ci95": [float("nan"), float("nan")]}
+    half = Z95 * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float("nan")
+    return {"mean": float(v.mean()), "n": int(len(v)), "ci95": [float(v.mean() - half), float(v.mean() + half)]}
+
+
 def summarise(attempts: list[dict], objects: int, cleared: int) -> dict:
-    """AS, CFR, GSR (means over attempts) and GCR (cleared / objects) of a set of attempts."""
+    """AS, CFR, GSR (means over attempts) and GCR (cleared / objects) of a set of attempts, and
+    each with its count and 95 % interval under ``intervals`` (Wilson for the rates, a normal
+    approximation for the mean AS); ``wrong_object``: attempts that lifted another object only."""
     n = len(attempts)
     mean = lambda key: float(np.mean([float(a[key]) for a in attempts])) if n else float("nan")  # noqa: E731
-    return {"attempts": n, "successes": int(sum(a["success"] for a in attempts)),
+    k = lambda key: int(sum(bool(a.get(key)) for a in attempts))  # noqa: E731
+    return {"attempts": n, "successes": k("success"),
             "AS": mean("AS"), "CFR": mean("collision_free"), "GSR": mean("success"),
-            "GCR": cleared / objects if objects else float("nan"), "objects": objects, "cleared": cleared}
+            "GCR": cleared / objects if objects else float("nan"), "objects": objects, "cleared": cleared,
+            "wrong_object": k("wrong_object"),
+            "intervals": {"AS": mean_interval([a["AS"] for a in attempts]),
+                          "CFR": rate(k("collision_free"), n), "GSR": rate(k("success"), n),
+                          "GCR": rate(cleared, objects), "wrong_object": rate(k("wrong_object"), n)}}
 
 
 def aggregate(rounds: list[dict]) -> dict:
-    """{variant: {level: metrics}} over rounds (attempts pooled, objects and clears summed)."""
+    """Clutter removal: {variant: {level: metrics}} over rounds (attempts pooled, objects and
+    clears summed). Rounds without clutter-removal results (single-grasp only scenes) are skipped."""
     out: dict = {}
     for r in rounds:
-        for name, res in r["variants"].items():
+        for name, res in (r.get("variants") or {}).items():
             slot = out.setdefault(name, {}).setdefault(str(r["objects_dropped"]), {"attempts": [], "objects": 0,
-                                                                                   "cleared": 0, "rounds": 0})
+                                                                                   "cleared": 0, "rounds": 0,
+                                                                                   "ends": {}})
             slot["attempts"] += res["attempts"]
             slot["objects"] += res["objects"]
             slot["cleared"] += res["cleared"]
             slot["rounds"] += 1
-    return {name: {lvl: {**summarise(s["attempts"], s["objects"], s["cleared"]), "rounds": s["rounds"]}
+            slot["ends"][res.get("end", "?")] = slot["ends"].get(res.get("end", "?"), 0) + 1
+    return {name: {lvl: {**summarise(s["attempts"], s["objects"], s["cleared"]), "rounds": s["rounds"],
+                         "ends": s["ends"]}
                    for lvl, s in sorted(levels.items(), key=lambda kv: int(kv[0]))}
             for name, levels in out.items()}
+
+
+def aggregate_single(rounds: list[dict]) -> dict:
+    """Single grasp: {variant: {level: metrics}} over scenes: AS, CFR, GSR over the executed
+    grasps, ``no_grasp`` scenes (no grasp found) and ``GSR_scenes`` (successes / scenes) beside."""
+    out: dict = {}
+    for r in rounds:
+        for name, res in (r.get("single_grasp") or {}).items():
+            slot = out.setdefault(name, {}).setdefault(str(r["objects_dropped"]), {"attempts": [], "scenes": 0,
+                                                                                   "no_grasp": 0})
+            slot["scenes"] += 1
+            if res["attempt"] is None:
+                slot["no_grasp"] += 1
+            else:
+                slot["attempts"].append(res["attempt"])
+    agg = {}
+    for name, levels in out.items():
+        agg[name] = {}
+        for lvl, s in sorted(levels.items(), key=lambda kv: int(kv[0])):
+            m = summarise(s["attempts"], 0, 0)
+            for key in ("GCR", "objects", "cleared"):
+                m.pop(key)
+            m["intervals"].pop("GCR")
+            m.update(scenes=s["scenes"], no_grasp=s["no_grasp"])
+            m["intervals"]["GSR_scenes"] = rate(m["successes"], s["scenes"])
+            m["GSR_scenes"] = m["intervals"]["GSR_scenes"]["rate"]
+            agg[name][lvl] = m
+    return agg
+
+
+DIAGNOSIS_CHAIN = ("contacts", "paired_within_opening", "wider_than_min", "pairs", "above_min_score",
+                   "candidates", "screened_pairs", "feasible_pairs")
+
+
+def diagnose_no_grasp(stats: dict) -> str:
+    """Where a detection with no grasp lost its candidates: the first counter of
+    :data:`DIAGNOSIS_CHAIN` (or ``feasible_points`` for the normal baseline) that is zero, e.g.
+    ``above_min_score`` = every pair scored below the method's threshold; ``feasible_pairs`` =
+    candidates existed but every approach was blocked (see the ``blocked_*`` counters)."""
+    chain = [k for k in DIAGNOSIS_CHAIN if k in stats] + (["feasible_points"] if "feasible_points" in stats else [])
+    for k in chain:
+        if int(stats.get(k, 0)) == 0:
+            return k
+    return "clustering"
+
+
+def no_grasp_totals(rounds: list[dict]) -> dict:
+    """Per variant: the detections that found no grasp while objects were left (clutter-removal
+    rounds that ended on it, single-grasp scenes without a grasp), by where the candidates died,
+    and the summed ``blocked_*`` causes of the rejected candidates."""
+    out: dict = {}
+    for r in rounds:
+        sources = [(n, v["no_grasp"]) for n, v in (r.get("variants") or {}).items()
+                   if v.get("end") == "no_grasp" and v.get("left", 0) > 0]
+        sources += [(n, v["no_grasp"]) for n, v in (r.get("single_grasp") or {}).items() if v.get("no_grasp")]
+        for name, stats in sources:
+            if not stats:
+                continue
+            slot = out.setdefault(name, {"detections": 0, "died_at": {}, "blocked": {}})
+            slot["detections"] += 1
+            at = diagnose_no_grasp(stats)
+            slot["died_at"][at] = slot["died_at"].get(at, 0) + 1
+            for k, v in stats.items():
+                if k.startswith("blocked_"):
+                    slot["blocked"][k[8:]] = slot["blocked"].get(k[8:], 0) + int(v)
+    return out

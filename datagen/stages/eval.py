@@ -1,15 +1,32 @@
-"""stage=eval: closed-loop clutter removal with the grasp detector, and the paper's metrics.
+"""stage=eval: the paper's two evaluation protocols with the grasp detector, on held-out objects.
 
-One work unit = one round: ``eval.object_counts`` x ``eval.rounds`` units. A round drops N
-objects of the set (with replacement when N exceeds the set) into the tray, then every method
-(``eval.methods``; with ``eval.single_shot`` also each method's single-shot variant) clears the
-same settled scene with the same random streams (:mod:`training.evaluate`). The unit writes
-``rounds/<id>.json`` (deterministic: same seed, same bytes), ``rounds/<id>.timings.json``
-(wall-clock seconds) and, for the first round, ``rounds/<id>.strip.png``.
+One work unit = one seeded scene ``n<objects>-r<index>``: N objects of the set (with replacement
+when N exceeds the set) dropped into the tray and settled. Every method (``eval.methods``; with
+``eval.single_shot`` also each method's single-shot perception variant) then runs on that same
+scene with the same random streams (:mod:`training.evaluate`):
 
-After the units: ``results.json`` (every attempt and the aggregates per method and clutter
-level), ``report.md`` (the paper's table: methods x clutter levels with AS / CFR / GSR / GCR),
-``success_vs_clutter.png`` and ``strip.png`` (one round, an overview image per grasp).
+* ``single_grasp`` (the paper's Table 1) on the first ``eval.scenes`` scenes of each level: one
+  grasp per scene; AS, CFR, GSR;
+* ``clutter_removal`` (Table 2) on the first ``eval.rounds`` scenes: clear the tray, an object
+  removed after ``eval.max_failures`` successive failures; GSR, GCR.
+
+Success is the targeted object lifted and held; another object coming up is counted apart
+(``wrong_object``). Every rate is reported with its count and a 95 % Wilson interval. A detection
+that finds no grasp while objects are left is diagnosed (where the candidates died, what blocked
+the approaches) and the report totals it.
+
+Held out by construction: the CPN checkpoint's data manifest lists its training objects by
+content hash (:mod:`training.heldout`); the stage refuses an object set containing any of them
+unless ``eval.allow_seen_objects=true``, and then marks every table "seen objects". Without an
+``objects=`` choice, ``stage=eval`` uses the held-out procedural set.
+
+The unit writes ``rounds/<id>.json`` (deterministic: same seed, same bytes),
+``rounds/<id>.timings.json`` (wall-clock seconds), for the first scene ``rounds/<id>.strip.png``
+and, when an attempt failed, ``rounds/<id>.failures.png`` (after closing | after lifting, one row
+per failed attempt, captions in the JSON). After the units (a re-run merges whatever units have
+finished, so a cluster run can be summarised while it goes on): ``results.json`` (every attempt,
+the aggregates per protocol, method and clutter level with intervals, the no-grasp diagnosis),
+``report.md``, ``success_vs_clutter.png``, ``strip.png``.
 
 The CPN runs from ``eval.checkpoint``, else the repository's shipped checkpoint
 (``checkpoints/cpn-default.pt``), else the best checkpoint of ``stage=train`` in the same output
@@ -30,6 +47,13 @@ from datagen.paths import meshes_dir, stage_dir
 from datagen.units import SkipUnit, Summary, Unit, atomic_output, run_stage, write_json_atomic
 
 METRICS = ("AS", "CFR", "GSR", "GCR")
+SINGLE_METRICS = ("AS", "CFR", "GSR")
+REMOVAL_METRICS = ("GSR", "GCR")
+# What each method is, said wherever results are shown: the normal baseline is a heuristic
+# (approach along the inverse normal at a fixed width), not the paper's learned VPN.
+METHOD_LABELS = {"cpn": "CPN (learned contact-pair scores)",
+                 "antipodal": "TSDF antipodal score (analytic)",
+                 "normal": "normal-based heuristic (not the paper's VPN)"}
 
 
 def eval_dir(cfg) -> Path:
@@ -82,7 +106,8 @@ def _torch_threads(cfg) -> None:
 
 
 def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
-    """One round: drop the objects, run every method variant on the same scene."""
+    """One scene: drop the objects, run every method variant on it under the unit's protocols
+    (payload ``single_grasp`` / ``clutter_removal``; without them, clutter removal only)."""
     from meshes.catalog import load_catalog
     from training.detector import make_detector
     from training.evaluate import ClutterWorld, Evaluator
@@ -90,6 +115,8 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
 
     _torch_threads(cfg)
     p = unit.payload
+    do_single = bool(p.get("single_grasp", False))
+    do_removal = bool(p.get("clutter_removal", "single_grasp" not in p))
     records = load_catalog(meshes_dir(cfg))
     n = int(p["objects"])
     idx = rng.choice(len(records), size=n, replace=n > len(records))
@@ -104,34 +131,70 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     detectors = {m: make_detector(m, cfg, p.get("checkpoint"), device) for m in p["methods"]}
     world = ClutterWorld(chosen, drop.T_world_object, drop.kept, cfg)
     max_attempts = cfg.eval.max_attempts or 2 * n + 2
-    results, timings, strip = {}, {}, None
+    keep_failures = int(getattr(cfg.eval, "failure_strips", 0))
+    results, single, timings, strip, failures = {}, {}, {}, None, []
     try:
         for name, method, variant in variant_names(p["methods"], cfg.eval.single_shot):
-            t0 = time.perf_counter()
-            frames = [] if (p.get("strip") and strip is None) else None
             ev = Evaluator(world, detectors[method], variant, cfg)
-            res = ev.run(np.random.default_rng(variant_seed), max_attempts, cfg.eval.max_failures, frames)
-            timings[name] = {"seconds": round(time.perf_counter() - t0, 3),
-                             "detect_s": [a.pop("detect_s") for a in res["attempts"]],
-                             "attempt_s": [a.pop("seconds") for a in res["attempts"]]}
-            results[name] = {"method": method, "variant": variant, **res}
-            if frames:
-                strip = (name, frames)
+            tm = timings.setdefault(name, {})
+            if do_single:
+                t0 = time.perf_counter()
+                frames = [] if keep_failures else None
+                res = ev.single(np.random.default_rng(variant_seed), frames)
+                a = res["attempt"]
+                if a is not None:
+                    tm["single_grasp"] = {"seconds": round(time.perf_counter() - t0, 3),
+                                          "detect_s": a.pop("detect_s"), "attempt_s": a.pop("seconds")}
+                    if frames and not a["success"]:
+                        failures.append(({"variant": name, "protocol": "single_grasp", "attempt": 0,
+                                          "target_id": a["target_id"], "wrong_object": a["wrong_object"]}, frames))
+                single[name] = {"method": method, "variant": variant, **res}
+            if do_removal:
+                t0 = time.perf_counter()
+                frames = [] if (p.get("strip") and strip is None) else None
+                fails = [] if keep_failures else None
+                res = ev.run(np.random.default_rng(variant_seed), max_attempts, cfg.eval.max_failures, frames, fails)
+                tm["clutter_removal"] = {"seconds": round(time.perf_counter() - t0, 3),
+                                         "detect_s": [a.pop("detect_s") for a in res["attempts"]],
+                                         "attempt_s": [a.pop("seconds") for a in res["attempts"]]}
+                results[name] = {"method": method, "variant": variant, **res}
+                if frames:
+                    strip = (name, frames)
+                for i, fr in fails or []:
+                    a = res["attempts"][i]
+                    failures.append(({"variant": name, "protocol": "clutter_removal", "attempt": i,
+                                      "target_id": a["target_id"], "wrong_object": a["wrong_object"]}, fr))
     finally:
         world.close()
     out = {"round": unit.id, "objects_dropped": n, "level_round": int(p["round"]),
            "seed": int(p["seed"]), "variant_seed": variant_seed,
            "objects": [r.id for r in chosen], "kept": drop.kept.tolist(),
-           "T_world_object": np.round(drop.T_world_object, 6).tolist(), "variants": results}
+           "T_world_object": np.round(drop.T_world_object, 6).tolist(),
+           "protocols": [k for k, on in (("single_grasp", do_single), ("clutter_removal", do_removal)) if on],
+           "variants": results, "single_grasp": single}
     out_path = Path(unit.output)
     write_json_atomic(out_path.with_name(f"{unit.id}.timings.json"), timings)
     if strip is not None:
         _write_strip(out_path.with_name(f"{unit.id}.strip.png"), strip[1])
         out["strip_variant"] = strip[0]
+    failures = [(c, f) for c, f in failures if len(f) >= 2][:keep_failures]
+    if failures:
+        _write_rows(out_path.with_name(f"{unit.id}.failures.png"), [f[:2] for _, f in failures])
+        out["failure_strip"] = [c for c, _ in failures]
     write_json_atomic(out_path, out)
-    attempts = sum(len(r["attempts"]) for r in results.values())
-    return {"rounds": 1, "attempts": attempts, "successes": sum(a["success"] for r in results.values()
-                                                               for a in r["attempts"])}
+    attempts = sum(len(r["attempts"]) for r in results.values()) + sum(r["attempt"] is not None
+                                                                      for r in single.values())
+    successes = (sum(a["success"] for r in results.values() for a in r["attempts"])
+                 + sum(bool(r["attempt"] and r["attempt"]["success"]) for r in single.values()))
+    return {"rounds": int(do_removal), "scenes": int(do_single), "attempts": attempts, "successes": successes}
+
+
+def _write_rows(path: Path, rows: list) -> None:
+    """One PNG: each row the frames of one attempt side by side."""
+    import imageio.v3 as iio
+
+    with atomic_output(path) as tmp:
+        iio.imwrite(tmp, np.concatenate([np.concatenate(r, axis=1) for r in rows], axis=0), extension=".png")
 
 
 def _write_strip(path: Path, frames: list) -> None:
@@ -163,7 +226,16 @@ def run(cfg) -> Summary:
             raise ValueError(f"could not build the object set {cfg.objects.name!r}: {built.failures[:3]}")
     if not load_catalog(mdir):
         raise ValueError(f"object set {mdir} is empty")
+    from training.heldout import check_held_out
+
     methods, ckpt, notes = resolve_methods(cfg)
+    held = check_held_out(load_catalog(mdir), ckpt if "cpn" in methods else None, cfg.eval.allow_seen_objects,
+                          cfg.objects.name)
+    if held["status"] == "seen objects":
+        notes.append(f"SEEN OBJECTS: {len(held['seen'])} object(s) of this set are training objects of the "
+                     f"checkpoint (eval.allow_seen_objects=true); these figures do not measure generalisation")
+    elif held["status"] == "unknown":
+        print("[eval] held-out status unknown: the checkpoint has no data manifest listing its training objects")
     for n in notes:
         print(f"[eval] {n}")
     device = "cpu"
@@ -174,17 +246,21 @@ def run(cfg) -> Summary:
     out = eval_dir(cfg)
     units = []
     first = True
+    protocols = set(cfg.eval.protocols)
+    n_single = cfg.eval.scenes if "single_grasp" in protocols else 0
+    n_removal = cfg.eval.rounds if "clutter_removal" in protocols else 0
     for level in cfg.eval.object_counts:
-        for r in range(cfg.eval.rounds):
+        for r in range(max(n_single, n_removal)):
             uid = f"n{int(level):02d}-r{r:03d}"
             units.append(Unit(uid, str(out / "rounds" / f"{uid}.json"),
                               {"objects": int(level), "round": r, "methods": methods, "checkpoint": ckpt,
                                "device": device, "seed": unit_seed(cfg.seed, "eval", uid),
-                               "strip": bool(cfg.eval.strip and first)}))
+                               "single_grasp": r < n_single, "clutter_removal": r < n_removal,
+                               "strip": bool(cfg.eval.strip and first and r < n_removal)}))
             first = False
     summary = run_stage("eval", cfg, units, process, out, desc="eval rounds")
     rounds = [json.loads(Path(u.output).read_text()) for u in units if Path(u.output).is_file()]
-    results = write_results(cfg, out, rounds, methods, ckpt, notes)
+    results = write_results(cfg, out, rounds, methods, ckpt, notes, held)
     summary.extra["results"] = str(out / "results.json")
     summary.extra["report"] = str(out / "report.md")
     for line in table_lines(results):
@@ -192,29 +268,60 @@ def run(cfg) -> Summary:
     return summary
 
 
-def write_results(cfg, out: Path, rounds: list[dict], methods, ckpt, notes) -> dict:
-    """results.json, report.md, the plot and the strip from the finished rounds."""
-    from training.evaluate import aggregate
+def write_results(cfg, out: Path, rounds: list[dict], methods, ckpt, notes, held: dict | None = None) -> dict:
+    """results.json, report.md, the plot and the strips from the finished rounds."""
+    from training.evaluate import aggregate, aggregate_single, no_grasp_totals
 
     names = [n for n, _, _ in variant_names(methods, cfg.eval.single_shot)]
     agg = aggregate(rounds)
-    results = {"kind": "eval-results", "version": 1, "config_hash": cfg.hash(), "object_set": cfg.objects.name,
-               "methods": methods, "variants": names, "checkpoint": ckpt, "notes": notes,
+    single = aggregate_single(rounds)
+    held = held or {"status": "unknown", "seen": [], "manifest": None, "training_objects": 0}
+    results = {"kind": "eval-results", "version": 2, "config_hash": cfg.hash(), "object_set": cfg.objects.name,
+               "methods": methods, "method_labels": {m: METHOD_LABELS[m] for m in methods},
+               "variants": names, "checkpoint": ckpt, "notes": notes,
+               "held_out": held, "seen_objects": held["status"] == "seen objects",
+               "protocols": list(cfg.eval.protocols),
                "object_counts": list(cfg.eval.object_counts), "rounds_per_level": cfg.eval.rounds,
+               "scenes_per_level": cfg.eval.scenes,
                "volume": {"shape": list(cfg.volume.shape), "voxel_size_m": cfg.volume.voxel_size_m},
                "camera": {"width": cfg.camera.width, "height": cfg.camera.height, "frames": cfg.eval.frames},
-               "aggregates": agg, "rounds": rounds}
+               "aggregates": agg, "single_grasp": single, "no_grasp": no_grasp_totals(rounds), "rounds": rounds}
     write_json_atomic(out / "results.json", _finite(results))
     strip_src = next((out / "rounds" / f"{r['round']}.strip.png" for r in rounds
                       if (out / "rounds" / f"{r['round']}.strip.png").is_file()), None)
     if strip_src is not None:
         with atomic_output(out / "strip.png") as tmp:
             shutil.copyfile(strip_src, tmp)
-    if agg:
-        plot_success(out / "success_vs_clutter.png", agg, names)
+    fails = _failure_strips(out, rounds, cfg.eval.failure_strips)
+    if agg or single:
+        plot_success(out / "success_vs_clutter.png", agg, single, names, results["seen_objects"])
     with atomic_output(out / "report.md") as tmp:
-        Path(tmp).write_text(report_markdown(results, strip_src is not None, bool(agg), rounds))
+        Path(tmp).write_text(report_markdown(results, strip_src is not None, bool(agg or single), rounds, fails))
     return results
+
+
+def _failure_strips(out: Path, rounds: list[dict], limit: int) -> list[dict]:
+    """The first ``limit`` failed attempts over the rounds that have a failure strip, copied to
+    ``failures.png`` (one row per attempt) with their captions."""
+    import imageio.v3 as iio
+
+    rows, caps = [], []
+    for r in rounds:
+        src = out / "rounds" / f"{r['round']}.failures.png"
+        if not src.is_file() or len(caps) >= limit:
+            continue
+        img = iio.imread(src)
+        per = img.shape[0] // max(1, len(r.get("failure_strip", [])))
+        for i, c in enumerate(r.get("failure_strip", [])):
+            if len(caps) >= limit:
+                break
+            rows.append(img[i * per:(i + 1) * per])
+            caps.append({"round": r["round"], **c})
+    if rows and len({x.shape for x in rows}) == 1:
+        with atomic_output(out / "failures.png") as tmp:
+            iio.imwrite(tmp, np.concatenate(rows, axis=0), extension=".png")
+        return caps
+    return []
 
 
 def _finite(o):
@@ -234,82 +341,159 @@ def _fmt(v, pct=True) -> str:
     return f"{100 * v:.1f}" if pct else f"{v:.3f}"
 
 
+def _cell(iv: dict | None, pct: bool = True) -> str:
+    """A rate as "value (k/n, lo-hi)" in %, or a mean as "value (n, lo-hi)"."""
+    if not iv or not iv.get("n"):
+        return "-"
+    if "rate" in iv:
+        lo, hi = iv["ci95"]
+        return f"{_fmt(iv['rate'])} ({iv['k']}/{iv['n']}, {_fmt(lo)}-{_fmt(hi)})"
+    lo, hi = iv["ci95"]
+    ci = f", {_fmt(lo)}-{_fmt(hi)}" if lo is not None and np.isfinite(lo) else ""
+    return f"{_fmt(iv['mean'])} (n={iv['n']}{ci})"
+
+
+def _name(variant: str) -> str:
+    """Table name of a variant: the normal baseline is labelled a heuristic everywhere."""
+    base, _, single = variant.partition("-single")
+    label = {"normal": "normal (heuristic)"}.get(base, base)
+    return label + ("-single" if variant.endswith("-single") else "")
+
+
 def table_lines(results: dict) -> list[str]:
-    """The paper's table: one row per method variant, AS / CFR / GSR / GCR per clutter level."""
-    agg = results["aggregates"]
+    """The paper's compact tables (rates in %): Table 1 AS / CFR / GSR and Table 2 GSR / GCR per
+    clutter level, one row per method variant."""
     levels = [str(c) for c in results["object_counts"]]
-    head = "| method | " + " | ".join(f"{lvl} obj: {m}" for lvl in levels for m in METRICS) + " |"
-    sep = "|" + "---|" * (1 + len(levels) * len(METRICS))
-    rows = [head, sep]
-    for name in results["variants"]:
-        cells = []
-        for lvl in levels:
-            a = agg.get(name, {}).get(lvl)
-            cells += [_fmt(a[m]) if a else "-" for m in METRICS]
-        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+    seen = " (SEEN OBJECTS)" if results.get("seen_objects") else ""
+    rows = []
+    for title, agg, metrics in (("single grasp (Table 1)", results.get("single_grasp") or {}, SINGLE_METRICS),
+                                ("clutter removal (Table 2)", results.get("aggregates") or {}, REMOVAL_METRICS)):
+        if not agg:
+            continue
+        rows += [f"{title}{seen}:",
+                 "| method | " + " | ".join(f"{lvl} obj: {m}" for lvl in levels for m in metrics) + " |",
+                 "|" + "---|" * (1 + len(levels) * len(metrics))]
+        for name in results["variants"]:
+            cells = []
+            for lvl in levels:
+                a = agg.get(name, {}).get(lvl)
+                cells += [_fmt(a[m]) if a else "-" for m in metrics]
+            rows.append(f"| {_name(name)} | " + " | ".join(cells) + " |")
+        rows.append("")
     return rows
 
 
-def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict]) -> str:
-    agg = results["aggregates"]
-    lines = ["# Clutter removal evaluation", "",
-             f"Object set `{results['object_set']}`, clutter levels {results['object_counts']} objects, "
-             f"{results['rounds_per_level']} round(s) per level, {results['camera']['frames']} depth views per "
-             f"attempt ({results['camera']['width']}x{results['camera']['height']}), volume "
+def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict], failures: list | None = None) -> str:
+    seen = results.get("seen_objects")
+    mark = " — SEEN OBJECTS" if seen else ""
+    held = results.get("held_out") or {}
+    lines = [f"# Grasp evaluation{mark}", "",
+             f"Object set `{results['object_set']}`, clutter levels {results['object_counts']} objects; "
+             f"single grasp: {results['scenes_per_level']} scene(s) per level, clutter removal: "
+             f"{results['rounds_per_level']} round(s) per level (protocols: {', '.join(results['protocols'])}); "
+             f"{results['camera']['frames']} depth views per attempt "
+             f"({results['camera']['width']}x{results['camera']['height']}), volume "
              f"{'x'.join(map(str, results['volume']['shape']))} at {results['volume']['voxel_size_m'] * 1000:g} mm, "
              f"config `{results['config_hash']}`.", "",
              f"CPN checkpoint: `{results['checkpoint']}`" if results["checkpoint"] else
-             "CPN checkpoint: none (see notes).", ""]
+             "CPN checkpoint: none (see notes).", "",
+             f"Objects against the checkpoint's training objects (content hash): **{held.get('status', 'unknown')}**"
+             + (f" ({len(held.get('seen', []))} seen: " + ", ".join(s["id"] for s in held.get("seen", [])[:8]) + ")"
+                if seen else "") + ".", ""]
     for n in results["notes"]:
         lines += [f"> **Note:** {n}", ""]
-    lines += ["AS: antipodal score of the executed grasp on the true meshes (%); CFR: chosen pose "
-              "collision-free against the true scene (%); GSR: grasp success rate (%); GCR: grasp "
-              "completion rate, objects removed by grasps / objects (%). `-single`: all views first, "
-              "then one detection; otherwise the closed loop (re-detection at every view).", ""]
-    lines += table_lines(results) + [""]
-    lines += ["| method | objects | attempts | successes | cleared | rounds |", "|---|---|---|---|---|---|"]
-    for name in results["variants"]:
-        for lvl, a in agg.get(name, {}).items():
-            lines.append(f"| {name} | {lvl} | {a['attempts']} | {a['successes']} | {a['cleared']} / "
-                         f"{a['objects']} | {a['rounds']} |")
-    lines.append("")
-    ends = {}
-    for r in rounds:
-        for name, v in r["variants"].items():
-            ends.setdefault(name, {}).setdefault(v["end"], 0)
-            ends[name][v["end"]] += 1
-    if ends:
-        lines += ["Round endings: " + "; ".join(f"{n}: " + ", ".join(f"{k} x{c}" for k, c in e.items())
-                                              for n, e in ends.items()), ""]
+    lines += ["Methods: " + "; ".join(f"`{m}`: {lab}" for m, lab in results.get("method_labels", {}).items())
+              + ". `-single`: all views first, then one detection; otherwise the closed loop (re-detection "
+              "at every view).", "",
+              "AS: antipodal score of the executed grasp on the true meshes (mean, %, with a normal-approximation "
+              "95 % interval); CFR: chosen pose collision-free against the true scene; GSR: the targeted object "
+              "lifted and held / grasps executed; GCR: targeted objects removed by grasps / objects. Rates in % "
+              "as value (count, 95 % Wilson interval). 'wrong object': grasps that lifted another object "
+              "but not the target (not successes).", ""]
+    lines += table_lines(results)
+    single = results.get("single_grasp") or {}
+    if single:
+        lines += [f"## Single grasp (Table 1){mark}", "",
+                  "| method | objects | scenes | no grasp | AS | CFR | GSR | GSR over scenes | wrong object |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for name in results["variants"]:
+            for lvl, a in single.get(name, {}).items():
+                iv = a["intervals"]
+                lines.append(f"| {_name(name)} | {lvl} | {a['scenes']} | {a['no_grasp']} | {_cell(iv['AS'])} | "
+                             f"{_cell(iv['CFR'])} | {_cell(iv['GSR'])} | {_cell(iv['GSR_scenes'])} | "
+                             f"{_cell(iv['wrong_object'])} |")
+        lines.append("")
+    agg = results.get("aggregates") or {}
+    if agg:
+        lines += [f"## Clutter removal (Table 2){mark}", "",
+                  "| method | objects | rounds | GSR | GCR | wrong object | round endings |", "|---|---|---|---|---|---|---|"]
+        for name in results["variants"]:
+            for lvl, a in agg.get(name, {}).items():
+                iv = a["intervals"]
+                ends = ", ".join(f"{k} x{c}" for k, c in sorted(a.get("ends", {}).items()))
+                lines.append(f"| {_name(name)} | {lvl} | {a['rounds']} | {_cell(iv['GSR'])} | {_cell(iv['GCR'])} | "
+                             f"{_cell(iv['wrong_object'])} | {ends} |")
+        lines += ["", "GCR pools the objects of a level's rounds; its interval treats them as independent."
+                  " Attempts are pooled the same way for GSR.", ""]
+    ng = results.get("no_grasp") or {}
+    if ng:
+        lines += ["## No grasp with objects left", "",
+                  "Detections that returned no grasp while objects were in the tray, by the first detector "
+                  "stage that kept no candidate (`above_min_score`: every pair scored below the method's "
+                  "threshold; `feasible_pairs`/`feasible_points`: every approach blocked), and what blocked the "
+                  "rejected candidates' approaches (summed over those detections).", "",
+                  "| method | detections | died at | blocked approaches |", "|---|---|---|---|"]
+        for name, d in ng.items():
+            died = ", ".join(f"{k} x{c}" for k, c in sorted(d["died_at"].items(), key=lambda kv: -kv[1]))
+            blocked = ", ".join(f"{k} {c}" for k, c in sorted(d["blocked"].items(), key=lambda kv: -kv[1]) if c)
+            lines.append(f"| {_name(name)} | {d['detections']} | {died} | {blocked or '-'} |")
+        lines.append("")
     if plot:
         lines += ["![success against clutter level](success_vs_clutter.png)", ""]
     if strip:
-        lines += ["One round (overview at the start, after each grasp closes and after each lift):", "", "![one round](strip.png)", ""]
+        lines += ["One clutter-removal round (overview at the start, after each grasp closes and after each lift):",
+                  "", "![one round](strip.png)", ""]
+    if failures:
+        lines += ["Failed attempts (after closing | after lifting), top to bottom:", ""]
+        lines += [f"{i + 1}. `{c['round']}` {_name(c['variant'])}, {c['protocol']} attempt {c['attempt']}, target "
+                  f"`{c['target_id']}`" + (" (another object came up)" if c.get("wrong_object") else "")
+                  for i, c in enumerate(failures)]
+        lines += ["", "![failed attempts](failures.png)", ""]
     return "\n".join(lines)
 
 
-def plot_success(path: Path, agg: dict, names: list[str]) -> None:
+def plot_success(path: Path, agg: dict, single: dict, names: list[str], seen: bool = False) -> None:
+    """Success against clutter with 95 % Wilson interval bars: single-grasp CFR and GSR,
+    clutter-removal GSR and GCR."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 4, figsize=(14, 3.4))
-    for ax, m in zip(axes, METRICS):
-        for name in names:
-            if name not in agg:
+    panels = [("single grasp: CFR", single, "CFR"), ("single grasp: GSR", single, "GSR"),
+              ("clutter removal: GSR", agg, "GSR"), ("clutter removal: GCR", agg, "GCR")]
+    panels = [p for p in panels if p[1]]
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4), squeeze=False)
+    levels = sorted({int(k) for src in (agg, single) for v in src.values() for k in v})
+    for ax, (title, src, m) in zip(axes[0], panels):
+        for j, name in enumerate(names):
+            if name not in src:
                 continue
-            lv = sorted(agg[name], key=int)
-            y = [agg[name][k][m] for k in lv]
-            ax.plot([int(k) for k in lv], [100 * v if v is not None else np.nan for v in y], marker="o",
-                    linestyle="--" if name.endswith("-single") else "-", label=name)
-        ax.set_xticks(sorted({int(k) for v in agg.values() for k in v}))
-        ax.set_title(m)
+            lv = sorted(src[name], key=int)
+            iv = [src[name][k]["intervals"][m] for k in lv]
+            y = np.array([100 * v["rate"] if v["n"] else np.nan for v in iv])
+            lo = np.array([100 * v["ci95"][0] if v["n"] else np.nan for v in iv])
+            hi = np.array([100 * v["ci95"][1] if v["n"] else np.nan for v in iv])
+            x = np.array([int(k) for k in lv]) + 0.25 * (j - len(names) / 2)       # dodge the bars
+            ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=3,
+                        linestyle="--" if name.endswith("-single") else "-", label=_name(name))
+        ax.set_xticks(levels)
+        ax.set_title(title + (" (seen objects)" if seen else ""), fontsize=9)
         ax.set_xlabel("objects in the tray")
         ax.set_ylim(-5, 105)
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("%")
-    axes[-1].legend(fontsize=8, loc="lower left")
+    axes[0][0].set_ylabel("% (95 % Wilson interval)")
+    axes[0][-1].legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     with atomic_output(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
