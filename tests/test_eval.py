@@ -11,7 +11,8 @@ import pytest
 from datagen import geometry as geo
 from datagen.__main__ import main
 from datagen.config import Config
-from training.evaluate import aggregate, interpolate_pose, summarise, true_antipodal_score
+from training.evaluate import (aggregate, diagnose_no_grasp, interpolate_pose, summarise, true_antipodal_score,
+                               wilson_interval)
 
 SMALL_CAMERA = ["camera=small", "camera.width=160", "camera.height=120"]
 
@@ -171,8 +172,8 @@ def test_one_eval_round_end_to_end(object_set):
     out = Path(object_set)
     ckpt = tiny_checkpoint(out / "tiny.pt")
     args = ["stage=eval", "objects=demo", f"out={out}", "executor=serial", "progress=false", *SMALL_CAMERA,
-            "eval.frames=4", "eval.rounds=1", "eval.object_counts=[2]", "eval.methods=[cpn,antipodal,normal]",
-            f"eval.checkpoint={ckpt}", "eval.cpn_min_score=0", "eval.name=e2e"]
+            "eval.frames=4", "eval.rounds=1", "eval.scenes=2", "eval.object_counts=[2]",
+            "eval.methods=[cpn,antipodal,normal]", f"eval.checkpoint={ckpt}", "eval.cpn_min_score=0", "eval.name=e2e"]
     assert main(args) == 0
     d = out / "eval" / "e2e"
     res = json.loads((d / "results.json").read_text())
@@ -200,6 +201,34 @@ def test_one_eval_round_end_to_end(object_set):
     before = (d / "rounds" / "n02-r000.json").read_bytes()
     assert main(args) == 0                              # resumes: the finished round is kept
     assert (d / "rounds" / "n02-r000.json").read_bytes() == before
+    # Both protocols on the same seeded scenes: scene 0 has a single grasp and a clutter-removal
+    # round per variant, scene 1 a single grasp only; the documented fields are there.
+    assert [r["protocols"] for r in res["rounds"]] == [["single_grasp", "clutter_removal"], ["single_grasp"]]
+    assert res["rounds"][1]["variants"] == {}
+    for name in res["variants"]:
+        s1 = res["single_grasp"][name]["2"]
+        assert s1["scenes"] == 2 and s1["attempts"] + s1["no_grasp"] == 2
+        for m in ("AS", "CFR", "GSR"):
+            iv = s1["intervals"][m]
+            assert iv["n"] == s1["attempts"]
+            if iv["n"]:
+                lo, hi = iv["ci95"]
+                value = iv["mean"] if m == "AS" else iv["rate"]
+                assert (lo <= value <= hi) or (m == "AS" and iv["n"] == 1)
+        for r in res["rounds"]:
+            a = r["single_grasp"][name]["attempt"]
+            if a is not None:
+                assert {"target_object", "target_id", "success", "other_lifted", "wrong_object", "AS",
+                        "collision_free", "detector"} <= set(a)
+                assert not (a["success"] and a["target_object"] not in a["lifted"])
+            else:
+                assert r["single_grasp"][name]["no_grasp"]["contacts"] >= 0
+        cr = res["aggregates"][name]["2"]["intervals"]
+        assert cr["GCR"]["n"] == rnd["variants"][name]["objects"]
+        assert cr["GSR"]["n"] == len(rnd["variants"][name]["attempts"])
+    assert res["held_out"]["status"] == "unknown" and not res["seen_objects"]
+    assert "## Single grasp (Table 1)" in report and "## Clutter removal (Table 2)" in report
+    assert "normal (heuristic)" in report and "not the paper's VPN" in report
 
 
 def test_same_seed_same_round_bytes(object_set, tmp_path):
@@ -223,3 +252,177 @@ def test_eval_without_an_object_set_says_what_to_run(tmp_path, capsys):
                  "progress=false"]) == 1
     err = capsys.readouterr().err
     assert "stage=meshes" in err and len(err.strip().splitlines()) == 1
+
+
+# ----------------------------------------------------------------------------- rates and intervals
+def test_wilson_interval_against_known_values():
+    # Reference values of the 95 % Wilson score interval (z = 1.96).
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.27753), abs=5e-5)
+    assert wilson_interval(5, 10) == pytest.approx((0.23659, 0.76341), abs=5e-5)
+    assert wilson_interval(10, 10) == pytest.approx((0.72247, 1.0), abs=5e-5)
+    assert wilson_interval(81, 263) == pytest.approx((0.25529, 0.36621), abs=5e-5)
+    assert all(np.isnan(wilson_interval(0, 0)))
+    m = summarise([{"success": True, "collision_free": True, "AS": 1.0}] * 9
+                  + [{"success": False, "collision_free": True, "AS": 0.5, "wrong_object": True}], 10, 9)
+    assert m["intervals"]["GSR"] == {"rate": 0.9, "k": 9, "n": 10, "ci95": list(wilson_interval(9, 10))}
+    assert m["wrong_object"] == 1 and m["intervals"]["GCR"]["k"] == 9
+
+
+def test_no_grasp_diagnosis_names_the_stage_that_emptied():
+    chain = {"contacts": 900, "paired_within_opening": 40, "wider_than_min": 40, "pairs": 38, "above_min_score": 0}
+    assert diagnose_no_grasp(chain) == "above_min_score"
+    chain.update(above_min_score=12, candidates=12, screened_pairs=3, feasible_pairs=0)
+    assert diagnose_no_grasp(chain) == "feasible_pairs"
+    assert diagnose_no_grasp({"contacts": 0}) == "contacts"
+    assert diagnose_no_grasp({"contacts": 50, "candidates": 50, "feasible_points": 0}) == "feasible_points"
+
+
+def test_blocked_approaches_are_told_apart():
+    from datagen.gripper import Gripper
+    from training.detector import GripperPoints, blocking_causes, volume_from_sdf
+
+    vs, origin, shape = 0.006, np.array([-0.192, -0.192, -0.018]), (64, 64, 48)
+
+    def sdf(x):
+        q = np.abs(x - [0.0, 0.0, 0.02]) - [0.025, 0.015, 0.02]
+        box = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+        return np.minimum(box, x[..., 2])
+
+    vol = volume_from_sdf(sdf, origin, shape, vs, 0.018, floor_z=0.0, outside_free_above_z=0.065)
+    gp = GripperPoints(Gripper(), 0.006)
+    T = geo.grasp_frames(np.array([[0, -0.015, 0.02]]), np.array([[0, 0.015, 0.02]]), np.array([0.0]))[0, 0]
+
+    def moved(dx=0.0, dz=0.0):
+        out = T.copy()
+        out[0, 3] += dx
+        out[2, 3] += dz
+        return out[None, None]
+
+    def cause(frames, width):
+        got = blocking_causes(vol, gp, frames, np.array([width]))
+        return [k for k, v in got.items() if v]
+
+    assert cause(moved(), 0.01) == ["object"]                  # closed too far: the fingers cut the box
+    assert cause(moved(dz=-0.027), 0.04) == ["floor"]           # fingertips through the floor
+    assert cause(moved(dx=0.19, dz=0.01), 0.04) == ["wall"]     # beside the tray, below the wall top
+    assert cause(moved(dx=0.5), 0.04) == ["centre_outside"]
+    assert cause(moved(), 0.04) == ["dense_points"]             # free at the sparse points
+
+
+# ----------------------------------------------------------------------------- held out by construction
+def test_stage_eval_defaults_to_held_out_objects_and_paper_preset_composes():
+    from datagen.__main__ import compose
+
+    assert compose(["stage=eval"]).objects.name == "procedural"
+    assert compose(["stage=eval", "objects=demo"]).objects.name == "demo"
+    assert compose([]).objects.name == "demo"                     # the data pipeline keeps its default
+    paper = compose(["stage=eval", "eval=paper"]).eval
+    assert paper.scenes == 1000 and list(paper.object_counts) == [5, 10, 15, 20]
+    assert set(paper.protocols) == {"single_grasp", "clutter_removal"}
+
+
+def test_shipped_manifest_names_the_demo_objects_as_training_objects(object_set, tmp_path):
+    from meshes.catalog import load_catalog
+    from training.detector import DEFAULT_CHECKPOINT
+    from training.heldout import check_held_out, object_entries
+
+    records = load_catalog(Path(object_set) / "meshes" / "demo")
+    # The hash is of the file the meshes stage writes: rebuilding the set gives the same hashes.
+    assert main(["stage=meshes", "objects=demo", "objects.count=1", f"out={tmp_path}", "executor=serial",
+                 "progress=false"]) == 0
+    again = load_catalog(tmp_path / "meshes" / "demo")
+    assert object_entries(again) == object_entries(records[:1])
+    if not DEFAULT_CHECKPOINT.with_suffix(".json").is_file():
+        pytest.skip("no shipped checkpoint manifest")
+    with pytest.raises(ValueError, match="eval.allow_seen_objects=true"):
+        check_held_out(records, DEFAULT_CHECKPOINT, False, "demo")
+    held = check_held_out(records, DEFAULT_CHECKPOINT, True, "demo")
+    assert held["status"] == "seen objects" and len(held["seen"]) == len(records)
+
+
+def test_eval_refuses_seen_objects_and_marks_them_when_allowed(object_set, tmp_path, capsys):
+    from datagen.stages import eval as stage
+    from meshes.catalog import load_catalog
+    from training.heldout import check_held_out, objects_block
+
+    records = load_catalog(Path(object_set) / "meshes" / "demo")
+    ckpt = tiny_checkpoint(tmp_path / "seen.pt")
+    # The manifest beside the checkpoint lists one demo object (renamed: the hash decides).
+    block = objects_block(records[1:2], "other")
+    block["objects"][0]["id"] = "renamed-object"
+    (tmp_path / "seen.json").write_text(json.dumps({"trained_on": {"objects": block}}))
+    args = ["stage=eval", "objects=demo", f"out={object_set}", "executor=serial", "progress=false",
+            f"eval.checkpoint={ckpt}", "eval.name=seen"]
+    assert main(args) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "renamed" not in err and records[1].id in err
+    assert "eval.allow_seen_objects=true" in err
+    assert not (Path(object_set) / "eval" / "seen" / "rounds").exists()
+    # Allowed: every table says so.
+    held = check_held_out(records, str(ckpt), True, "demo")
+    assert held["status"] == "seen objects" and held["seen"] == [{"id": records[1].id, "trained_as": "renamed-object"}]
+    cfg = small_cfg(tmp_path, methods=["antipodal"], single_shot=False)
+    a = {"success": True, "collision_free": True, "AS": 0.9, "wrong_object": False}
+    rounds = [{"round": "n02-r000", "objects_dropped": 2,
+               "variants": {"antipodal": {"attempts": [a], "objects": 2, "cleared": 1, "end": "no_grasp", "left": 1,
+                                          "no_grasp": {"contacts": 10, "pairs": 4, "above_min_score": 0}}},
+               "single_grasp": {"antipodal": {"attempt": a, "no_grasp": None}}}]
+    res = stage.write_results(cfg, tmp_path, rounds, ["antipodal"], str(ckpt), [], held)
+    report = (tmp_path / "report.md").read_text()
+    assert res["seen_objects"] and report.count("SEEN OBJECTS") >= 3
+    assert res["no_grasp"]["antipodal"]["died_at"] == {"above_min_score": 1}
+    assert res["single_grasp"]["antipodal"]["2"]["GSR"] == 1.0 and res["aggregates"]["antipodal"]["2"]["GCR"] == 0.5
+
+
+def test_success_is_the_targeted_object_lifted(object_set):
+    from meshes.catalog import load_catalog
+    from training.evaluate import ClutterWorld
+
+    cfg = small_cfg(object_set)
+    recs = load_catalog(Path(object_set) / "meshes" / "demo")[:2]
+    T = geo.make_transform(np.broadcast_to(np.eye(3), (2, 3, 3)),
+                           np.array([[0.06, 0.0, 0.5 * recs[0].extents_m[2]], [-0.1, 0.08, 0.5 * recs[1].extents_m[2]]]))
+    w = ClutterWorld(recs, T, np.array([True, True]), cfg)
+    try:
+        ex, ez = recs[0].extents_m[0], recs[0].extents_m[2]
+        c = w.object_poses()[0, :3, 3].copy()
+        c[2] += ez / 2 - 0.02
+        G = geo.grasp_frames(c[None] - [ex / 2, 0, 0], c[None] + [ex / 2, 0, 0], np.zeros(1))[0, 0]
+        # Box 0 is grasped and lifted; called a success only when box 0 was the target.
+        right = w.execute(G, ex + 0.015, target=0)
+        assert right["success"] and right["lifted"] == [0] and right["other_lifted"] == []
+        w.reset()
+        wrong = w.execute(G, ex + 0.015, target=1)
+        assert not wrong["success"] and wrong["lifted"] == [0] and wrong["other_lifted"] == [0]
+    finally:
+        w.close()
+
+
+def test_natural_prevalence_figures(tiny_dataset, tmp_path):
+    import h5py
+
+    from training.classification import evaluate_pairs, natural_metrics
+
+    # Known answers on hand-made scores: 2 positives among 6 pairs.
+    prob = np.array([0.9, 0.6, 0.7, 0.2, 0.1, 0.4])
+    label = np.array([1, 1, 0, 0, 0, 0], bool)
+    kind = np.array([0, 0, 2, 2, 3, 1])
+    m = natural_metrics(prob, label, kind)
+    assert m["prevalence"] == pytest.approx(1 / 3) and m["accuracy"]["k"] == 5
+    assert m["ap"] == pytest.approx((1 + 2 / 3) / 2)              # ranks 1 and 3
+    assert m["by_kind"]["scene-colliding"]["accuracy"]["k"] == 1
+    assert m["by_kind"]["scene-colliding"]["ap_vs_positives"] == pytest.approx((1 + 2 / 3) / 2)
+    assert m["by_kind"]["re-paired"]["ap_vs_positives"] == 1.0
+    # On real shards: every observed pair once (natural), the trainer's balanced draw beside it.
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt")
+    data = Path(tiny_dataset) / "scenes" / "demo"
+    res = evaluate_pairs(ckpt, data)
+    observed = 0
+    for p in sorted(data.glob("*.h5")):
+        with h5py.File(p, "r") as f:
+            for g in f.values():
+                if isinstance(g, h5py.Group) and "pairs/observed" in g:
+                    observed += int(g["pairs/observed"][()].sum())
+    assert res["natural"]["pairs"] == observed > 0
+    assert sum(k["pairs"] for k in res["natural"]["by_kind"].values()) == observed
+    assert res["balanced"]["pairs"] == 512 * res["volumes"] and "balanced" in res["balanced"]["label"]
