@@ -757,8 +757,8 @@ class PairDetector:
         stats["screened_poses"] = int(screened.sum())
         stats["screened_pairs"] = int(screened.any(axis=1).sum())
         stats["feasible_pairs"] = int(ok.sum())
-        stats.update({f"blocked_{k}": v for k, v in
-                      blocking_causes(volume, self.points, frames[~ok], opening[~ok]).items()})
+        if not ok.any():        # no grasp: say what blocked the approaches (only then: it costs a detection's worth)
+            stats.update({f"blocked_{k}": v for k, v in blocking_causes(volume, self.points, frames, opening).items()})
         tm.lap("approach")
         k, sizes = cluster_grasps(frames[:, 0, :3, 3], score[cand], ok, P.cluster_radius_m, P.max_grasps)
         tm.lap("cluster")
@@ -816,8 +816,8 @@ class NormalDetector:
         ok, angle, screened = select_approaches(volume, self.points, frames, width, P.max_points_per_chunk)
         stats["screened_poses"] = int(screened.sum())
         stats["feasible_points"] = int(ok.sum())
-        stats.update({f"blocked_{k}": v for k, v in
-                      blocking_causes(volume, self.points, frames[~ok], width[~ok]).items()})
+        if not ok.any():
+            stats.update({f"blocked_{k}": v for k, v in blocking_causes(volume, self.points, frames, width).items()})
         tm.lap("approach")
         k, sizes = cluster_grasps(centre, np.ones(C), ok, P.cluster_radius_m, P.max_grasps)
         tm.lap("cluster")
