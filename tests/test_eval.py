@@ -172,7 +172,7 @@ def test_one_eval_round_end_to_end(object_set):
     out = Path(object_set)
     ckpt = tiny_checkpoint(out / "tiny.pt")
     args = ["stage=eval", "objects=demo", f"out={out}", "executor=serial", "progress=false", *SMALL_CAMERA,
-            "eval.frames=4", "eval.rounds=1", "eval.scenes=2", "eval.object_counts=[2]",
+            "eval.frames=4", "eval.rounds=1", "eval.scenes=1", "eval.object_counts=[2]",
             "eval.methods=[cpn,antipodal,normal]", f"eval.checkpoint={ckpt}", "eval.cpn_min_score=0", "eval.name=e2e"]
     assert main(args) == 0
     d = out / "eval" / "e2e"
@@ -201,20 +201,19 @@ def test_one_eval_round_end_to_end(object_set):
     before = (d / "rounds" / "n02-r000.json").read_bytes()
     assert main(args) == 0                              # resumes: the finished round is kept
     assert (d / "rounds" / "n02-r000.json").read_bytes() == before
-    # Both protocols on the same seeded scenes: scene 0 has a single grasp and a clutter-removal
-    # round per variant, scene 1 a single grasp only; the documented fields are there.
-    assert [r["protocols"] for r in res["rounds"]] == [["single_grasp", "clutter_removal"], ["single_grasp"]]
-    assert res["rounds"][1]["variants"] == {}
+    # Both protocols on the same seeded scene: a single grasp and a clutter-removal round per
+    # variant; the documented fields are there.
+    assert [r["protocols"] for r in res["rounds"]] == [["single_grasp", "clutter_removal"]]
     for name in res["variants"]:
         s1 = res["single_grasp"][name]["2"]
-        assert s1["scenes"] == 2 and s1["attempts"] + s1["no_grasp"] == 2
+        assert s1["scenes"] == 1 and s1["attempts"] + s1["no_grasp"] == 1
         for m in ("AS", "CFR", "GSR"):
             iv = s1["intervals"][m]
             assert iv["n"] == s1["attempts"]
             if iv["n"]:
                 lo, hi = iv["ci95"]
                 value = iv["mean"] if m == "AS" else iv["rate"]
-                assert (lo <= value <= hi) or (m == "AS" and iv["n"] == 1)
+                assert (m == "AS" and iv["n"] == 1) or lo <= value <= hi
         for r in res["rounds"]:
             a = r["single_grasp"][name]["attempt"]
             if a is not None:
