@@ -221,7 +221,8 @@ OUTPUT_SECTIONS = {
     "scenes": ("seed", "objects", "gripper", "analyze", "label", "volume", "camera", "scenes"),
     "eval": ("seed", "objects", "gripper", "volume", "camera", "scenes", "eval"),
 }
-ADDS_UNITS_ONLY = {"objects.count", "scenes.num_scenes", "eval.rounds", "eval.checkpoint"}
+ADDS_UNITS_ONLY = {"objects.count", "scenes.num_scenes", "eval.rounds", "eval.checkpoint", "eval.scenes",
+                   "eval.allow_seen_objects"}
 
 
 def _flatten(d, prefix=""):

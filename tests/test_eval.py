@@ -201,9 +201,12 @@ def test_one_eval_round_end_to_end(object_set):
     before = (d / "rounds" / "n02-r000.json").read_bytes()
     assert main(args) == 0                              # resumes: the finished round is kept
     assert (d / "rounds" / "n02-r000.json").read_bytes() == before
-    # Both protocols on the same seeded scene: a single grasp and a clutter-removal round per
-    # variant; the documented fields are there.
-    assert [r["protocols"] for r in res["rounds"]] == [["single_grasp", "clutter_removal"]]
+    # Both protocols on the same seeded scene (two units): a clutter-removal round and a single
+    # grasp per variant; the documented fields are there.
+    assert [(r["round"], r["protocols"]) for r in res["rounds"]] == [("n02-r000", ["clutter_removal"]),
+                                                                    ("n02-s000", ["single_grasp"])]
+    assert res["rounds"][0]["T_world_object"] == res["rounds"][1]["T_world_object"]
+    assert res["rounds"][0]["objects"] == res["rounds"][1]["objects"]
     for name in res["variants"]:
         s1 = res["single_grasp"][name]["2"]
         assert s1["scenes"] == 1 and s1["attempts"] + s1["no_grasp"] == 1

@@ -1,14 +1,19 @@
 """stage=eval: the paper's two evaluation protocols with the grasp detector, on held-out objects.
 
-One work unit = one seeded scene ``n<objects>-r<index>``: N objects of the set (with replacement
-when N exceeds the set) dropped into the tray and settled. Every method (``eval.methods``; with
-``eval.single_shot`` also each method's single-shot perception variant) then runs on that same
-scene with the same random streams (:mod:`training.evaluate`):
+A seeded scene ``n<objects>-r<index>``: N objects of the set (with replacement when N exceeds
+the set) dropped into the tray and settled, from a generator derived from (seed, eval, scene
+key). One work unit = one scene under one protocol, on which every method (``eval.methods``;
+with ``eval.single_shot`` also each method's single-shot perception variant) runs with the same
+random streams (:mod:`training.evaluate`):
 
-* ``single_grasp`` (the paper's Table 1) on the first ``eval.scenes`` scenes of each level: one
-  grasp per scene; AS, CFR, GSR;
-* ``clutter_removal`` (Table 2) on the first ``eval.rounds`` scenes: clear the tray, an object
-  removed after ``eval.max_failures`` successive failures; GSR, GCR.
+* ``single_grasp`` (the paper's Table 1), units ``n<objects>-s<index>`` on the first
+  ``eval.scenes`` scenes of each level: one grasp per scene; AS, CFR, GSR;
+* ``clutter_removal`` (Table 2), units ``n<objects>-r<index>`` on the first ``eval.rounds``
+  scenes: clear the tray, an object removed after ``eval.max_failures`` successive failures;
+  GSR, GCR.
+
+Scene k's two units drop the same scene, so the protocols are compared on the same scenes too;
+adding scenes or rounds only adds units.
 
 Success is the targeted object lifted and held; another object coming up is counted apart
 (``wrong_object``). Every rate is reported with its count and a 95 % Wilson interval. A detection
@@ -113,10 +118,16 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     from training.evaluate import ClutterWorld, Evaluator
     from datagen.scene import drop_objects
 
+    from datagen.units import unit_rng
+
     _torch_threads(cfg)
     p = unit.payload
-    do_single = bool(p.get("single_grasp", False))
-    do_removal = bool(p.get("clutter_removal", "single_grasp" not in p))
+    protocol = p.get("protocol", "clutter_removal")
+    do_single, do_removal = protocol == "single_grasp", protocol == "clutter_removal"
+    if p.get("scene", unit.id) != unit.id:
+        # The scene's generator (the drop and every method's streams) comes from the scene key,
+        # shared by the single-grasp and clutter-removal units of that scene: both see the same scene.
+        rng = unit_rng(cfg.seed, "eval", p["scene"])
     records = load_catalog(meshes_dir(cfg))
     n = int(p["objects"])
     idx = rng.choice(len(records), size=n, replace=n > len(records))
@@ -166,11 +177,11 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
                                       "target_id": a["target_id"], "wrong_object": a["wrong_object"]}, fr))
     finally:
         world.close()
-    out = {"round": unit.id, "objects_dropped": n, "level_round": int(p["round"]),
+    out = {"round": unit.id, "scene": p.get("scene", unit.id), "objects_dropped": n, "level_round": int(p["round"]),
            "seed": int(p["seed"]), "variant_seed": variant_seed,
            "objects": [r.id for r in chosen], "kept": drop.kept.tolist(),
            "T_world_object": np.round(drop.T_world_object, 6).tolist(),
-           "protocols": [k for k, on in (("single_grasp", do_single), ("clutter_removal", do_removal)) if on],
+           "protocols": [protocol],
            "variants": results, "single_grasp": single}
     out_path = Path(unit.output)
     write_json_atomic(out_path.with_name(f"{unit.id}.timings.json"), timings)
@@ -186,7 +197,8 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
                                                                       for r in single.values())
     successes = (sum(a["success"] for r in results.values() for a in r["attempts"])
                  + sum(bool(r["attempt"] and r["attempt"]["success"]) for r in single.values()))
-    return {"rounds": int(do_removal), "scenes": int(do_single), "attempts": attempts, "successes": successes}
+    return {"rounds": int(do_removal), "single_grasp_scenes": int(do_single), "attempts": attempts,
+            "successes": successes}
 
 
 def _write_rows(path: Path, rows: list) -> None:
@@ -250,14 +262,18 @@ def run(cfg) -> Summary:
     n_single = cfg.eval.scenes if "single_grasp" in protocols else 0
     n_removal = cfg.eval.rounds if "clutter_removal" in protocols else 0
     for level in cfg.eval.object_counts:
-        for r in range(max(n_single, n_removal)):
-            uid = f"n{int(level):02d}-r{r:03d}"
-            units.append(Unit(uid, str(out / "rounds" / f"{uid}.json"),
-                              {"objects": int(level), "round": r, "methods": methods, "checkpoint": ckpt,
-                               "device": device, "seed": unit_seed(cfg.seed, "eval", uid),
-                               "single_grasp": r < n_single, "clutter_removal": r < n_removal,
-                               "strip": bool(cfg.eval.strip and first and r < n_removal)}))
-            first = False
+        # Scene k of a level is n<level>-r<k>: its clutter-removal unit has that id, its
+        # single-grasp unit n<level>-s<k> drops the same scene (same seed).
+        for protocol, count, tag in (("clutter_removal", n_removal, "r"), ("single_grasp", n_single, "s")):
+            for r in range(count):
+                scene = f"n{int(level):02d}-r{r:03d}"
+                uid = f"n{int(level):02d}-{tag}{r:03d}"
+                units.append(Unit(uid, str(out / "rounds" / f"{uid}.json"),
+                                  {"objects": int(level), "round": r, "scene": scene, "protocol": protocol,
+                                   "methods": methods, "checkpoint": ckpt, "device": device,
+                                   "seed": unit_seed(cfg.seed, "eval", scene),
+                                   "strip": bool(cfg.eval.strip and first and protocol == "clutter_removal")}))
+                first = first and protocol != "clutter_removal"
     summary = run_stage("eval", cfg, units, process, out, desc="eval rounds")
     rounds = [json.loads(Path(u.output).read_text()) for u in units if Path(u.output).is_file()]
     results = write_results(cfg, out, rounds, methods, ckpt, notes, held)
