@@ -689,13 +689,17 @@ def rate(k: int, n: int) -> dict:
     return {"rate": k / n if n else float("nan"), "k": int(k), "n": int(n), "ci95": [lo, hi]}
 
 
-def mean_interval(values) -> dict:
-    """{"mean", "n", "ci95"}: the mean with a normal-approximation 95 % interval (mean +- 1.96 s / sqrt n)."""
+def mean_interval(values, lo_hi: tuple | None = (0.0, 1.0)) -> dict:
+    """{"mean", "n", "ci95"}: the mean with a normal-approximation 95 % interval (mean +- 1.96 s / sqrt n),
+    clipped to the values' range ``lo_hi`` (AS is in [0, 1])."""
     v = np.asarray(values, dtype=np.float64)
     if len(v) == 0:
         return {"mean": float("nan"), "n": 0, "ci95": [float("nan"), float("nan")]}
     half = Z95 * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float("nan")
-    return {"mean": float(v.mean()), "n": int(len(v)), "ci95": [float(v.mean() - half), float(v.mean() + half)]}
+    lo, hi = v.mean() - half, v.mean() + half
+    if np.isfinite(half) and lo_hi is not None:        # a score in [lo_hi]: the interval stays inside
+        lo, hi = max(lo, lo_hi[0]), min(hi, lo_hi[1])
+    return {"mean": float(v.mean()), "n": int(len(v)), "ci95": [float(lo), float(hi)]}
 
 
 def summarise(attempts: list[dict], objects: int, cleared: int) -> dict:
