@@ -8,7 +8,7 @@ defaults:
   - camera: default
   - executor: process
   - eval: default
-  - optional recipe: null   # recipe=paper: the paper's data recipe (conf/recipe/paper.yaml)
+  - recipe: null            # recipe=paper: the paper's data recipe (conf/recipe/paper.yaml)
   - _self_
 
 out: outputs      # output root: <out>/<stage>/<set>/...

@@ -13,7 +13,7 @@ from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import ClassVar, List, Optional
 
 STAGES = ["pipeline", "meshes", "analyze", "label", "scenes", "preview", "train", "eval", "verify", "export"]
-GROUPS = ["stage", "objects", "gripper", "volume", "camera", "executor"]
+GROUPS = ["stage", "objects", "gripper", "volume", "camera", "executor", "eval", "recipe"]
 
 
 class ConfigError(ValueError):

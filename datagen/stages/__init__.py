@@ -11,7 +11,7 @@ STAGE_MODULES = {
     "scenes": ("datagen.stages.scenes", "tray scenes, multi-view depth, TSDF volumes, labelled pairs"),
     "preview": ("datagen.stages.preview", "PNG previews of a scene shard"),
     "train": ("datagen.stages.train", "train the contact point network on scene shards"),
-    "eval": ("datagen.stages.eval", "closed-loop clutter removal with the detector"),
+    "eval": ("datagen.stages.eval", "single-grasp and clutter-removal evals on held-out objects"),
     "verify": ("datagen.stages.verify", "check a dataset: schema, checksums, counts, finite values"),
     "export": ("datagen.stages.export", "export labels for external trainers (ACRONYM layout)"),
 }
