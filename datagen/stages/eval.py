@@ -501,7 +501,7 @@ def plot_success(path: Path, agg: dict, single: dict, names: list[str], seen: bo
             lo = np.array([100 * v["ci95"][0] if v["n"] else np.nan for v in iv])
             hi = np.array([100 * v["ci95"][1] if v["n"] else np.nan for v in iv])
             x = np.array([int(k) for k in lv]) + 0.25 * (j - len(names) / 2)       # dodge the bars
-            ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=3,
+            ax.errorbar(x, y, yerr=[np.clip(y - lo, 0, None), np.clip(hi - y, 0, None)], marker="o", capsize=3,
                         linestyle="--" if name.endswith("-single") else "-", label=_name(name))
         ax.set_xticks(levels)
         ax.set_title(title + (" (seen objects)" if seen else ""), fontsize=9)
