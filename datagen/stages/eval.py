@@ -459,7 +459,8 @@ def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict], 
                   "threshold; `feasible_pairs`/`feasible_points`: every approach blocked), and what blocked the "
                   "rejected candidates' approaches (summed over those detections).", "",
                   "| method | detections | died at | blocked approaches |", "|---|---|---|---|"]
-        for name, d in ng.items():
+        for name in [v for v in results["variants"] if v in ng] + [v for v in ng if v not in results["variants"]]:
+            d = ng[name]
             died = ", ".join(f"{k} x{c}" for k, c in sorted(d["died_at"].items(), key=lambda kv: -kv[1]))
             blocked = ", ".join(f"{k} {c}" for k, c in sorted(d["blocked"].items(), key=lambda kv: -kv[1]) if c)
             lines.append(f"| {_name(name)} | {d['detections']} | {died} | {blocked or '-'} |")
