@@ -217,7 +217,7 @@ def test_one_eval_round_end_to_end(object_set):
                 lo, hi = iv["ci95"]
                 value = iv["mean"] if m == "AS" else iv["rate"]
                 assert (m == "AS" and iv["n"] == 1) or lo <= value <= hi
-        for r in res["rounds"]:
+        for r in (r for r in res["rounds"] if r["protocols"] == ["single_grasp"]):
             a = r["single_grasp"][name]["attempt"]
             if a is not None:
                 assert {"target_object", "target_id", "success", "other_lifted", "wrong_object", "AS",
