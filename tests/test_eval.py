@@ -373,6 +373,7 @@ def test_eval_refuses_seen_objects_and_marks_them_when_allowed(object_set, tmp_p
     report = (tmp_path / "report.md").read_text()
     assert res["seen_objects"] and report.count("SEEN OBJECTS") >= 3
     assert res["no_grasp"]["antipodal"]["died_at"] == {"above_min_score": 1}
+    assert res["no_grasp"]["antipodal"]["objects_left"] == 1
     assert res["single_grasp"]["antipodal"]["2"]["GSR"] == 1.0 and res["aggregates"]["antipodal"]["2"]["GCR"] == 0.5
 
 

@@ -656,9 +656,15 @@ class Evaluator:
         else:
             if not w.in_tray().any():
                 end = "cleared"
+        left = np.flatnonzero(w.in_tray())
+        opening = w.gripper.max_opening_m
         return {"objects": n_objects, "attempts": attempts, "end": end, "cleared": cleared,
                 "removed_by_hand": by_hand, "fell_out": fell, "other_removed": other_removed,
-                "left": int(w.in_tray().sum()), "no_grasp": no_grasp}
+                "left": int(len(left)), "no_grasp": no_grasp,
+                # objects left whose every bounding-box side is wider than the hand opens: no
+                # method can close on them (a property of the object set, not of a detector)
+                "left_wider_than_opening": [w.records[k].id for k in left
+                                            if min(w.records[k].extents_m) > opening]}
 
     def _nearest_object(self, point: np.ndarray) -> int:
         present = np.flatnonzero(self.world.in_tray())
@@ -789,6 +795,12 @@ def no_grasp_totals(rounds: list[dict]) -> dict:
     and the summed ``blocked_*`` causes of the rejected candidates."""
     out: dict = {}
     for r in rounds:
+        for n, v in (r.get("variants") or {}).items():
+            if v.get("end") == "no_grasp" and v.get("left", 0) > 0:
+                slot = out.setdefault(n, {"detections": 0, "died_at": {}, "blocked": {}})
+                slot["objects_left"] = slot.get("objects_left", 0) + int(v["left"])
+                slot["left_wider_than_opening"] = (slot.get("left_wider_than_opening", 0)
+                                                   + len(v.get("left_wider_than_opening", [])))
         sources = [(n, v["no_grasp"]) for n, v in (r.get("variants") or {}).items()
                    if v.get("end") == "no_grasp" and v.get("left", 0) > 0]
         sources += [(n, v["no_grasp"]) for n, v in (r.get("single_grasp") or {}).items() if v.get("no_grasp")]

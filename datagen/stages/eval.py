@@ -458,12 +458,14 @@ def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict], 
                   "stage that kept no candidate (`above_min_score`: every pair scored below the method's "
                   "threshold; `feasible_pairs`/`feasible_points`: every approach blocked), and what blocked the "
                   "rejected candidates' approaches (summed over those detections).", "",
-                  "| method | detections | died at | blocked approaches |", "|---|---|---|---|"]
+                  "| method | detections | died at | blocked approaches | clutter removal: objects left (wider than "
+                  "the opening) |", "|---|---|---|---|---|"]
         for name in [v for v in results["variants"] if v in ng] + [v for v in ng if v not in results["variants"]]:
             d = ng[name]
             died = ", ".join(f"{k} x{c}" for k, c in sorted(d["died_at"].items(), key=lambda kv: -kv[1]))
             blocked = ", ".join(f"{k} {c}" for k, c in sorted(d["blocked"].items(), key=lambda kv: -kv[1]) if c)
-            lines.append(f"| {_name(name)} | {d['detections']} | {died} | {blocked or '-'} |")
+            left = (f"{d['objects_left']} ({d.get('left_wider_than_opening', 0)})" if "objects_left" in d else "-")
+            lines.append(f"| {_name(name)} | {d['detections']} | {died} | {blocked or '-'} | {left} |")
         lines.append("")
     if plot:
         lines += ["![success against clutter level](success_vs_clutter.png)", ""]
