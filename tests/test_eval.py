@@ -360,6 +360,14 @@ def test_eval_refuses_seen_objects_and_marks_them_when_allowed(object_set, tmp_p
     assert len(err.splitlines()) == 1 and "renamed" not in err and records[1].id in err
     assert "eval.allow_seen_objects=true" in err
     assert not (Path(object_set) / "eval" / "seen" / "rounds").exists()
+    # A checkpoint of stage=train (no manifest) is checked against the object set of its run.
+    from training.checkpoint import load_checkpoint, save_checkpoint
+
+    run_ckpt = load_checkpoint(ckpt)
+    run_ckpt["config"] = {"out": str(object_set), "objects": {"name": "demo"}}
+    save_checkpoint(tmp_path / "run" / "best.pt", {k: v for k, v in run_ckpt.items() if k != "created"})
+    held_run = check_held_out(records, str(tmp_path / "run" / "best.pt"), True, "demo")
+    assert held_run["status"] == "seen objects" and len(held_run["seen"]) == len(records)
     # Allowed: every table says so.
     held = check_held_out(records, str(ckpt), True, "demo")
     assert held["status"] == "seen objects" and held["seen"] == [{"id": records[1].id, "trained_as": "renamed-object"}]

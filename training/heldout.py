@@ -13,6 +13,8 @@ A checkpoint's data manifest (``checkpoints/<name>.json`` beside ``<name>.pt``, 
     {"hash": "sha256(visual.obj)", "set": "primitive", "count": 48,
      "objects": [{"id": "primitive-0000-box", "sha256": "..."}, ...]}
 
+A checkpoint without that manifest (``stage=train``'s ``best.pt``) is checked against every
+object of the set named in its config, while ``<out>/meshes/<set>`` exists.
 ``stage=eval`` refuses to report on an object set that contains any of them unless
 ``eval.allow_seen_objects=true``, and then marks every table "seen objects".
 """
@@ -52,19 +54,40 @@ def manifest_for(checkpoint) -> Path | None:
     return p if p.is_file() else None
 
 
+def _from_training_run(checkpoint) -> dict | None:
+    """Training objects of a checkpoint without a manifest (``stage=train``'s own): every object
+    of the set its config names, ``<out>/meshes/<objects.name>`` (a superset of those in its
+    scenes: conservative), when that folder still exists."""
+    from meshes.catalog import load_catalog
+    from training.checkpoint import load_checkpoint
+
+    try:
+        cfg = load_checkpoint(checkpoint).get("config") or {}
+    except (OSError, ValueError):
+        return None
+    out, name = cfg.get("out"), (cfg.get("objects") or {}).get("name")
+    mdir = Path(str(out)) / "meshes" / str(name) if out and name else None
+    if mdir is None or not (mdir / "catalog.json").is_file():
+        return None
+    records = load_catalog(mdir)
+    return {"manifest": str(mdir / "catalog.json"), "set": name,
+            "sha256": {object_hash(r): r.id for r in records}}
+
+
 def training_objects(checkpoint) -> dict | None:
     """``{"manifest": path, "set": name, "sha256": {hash: id}}`` of the objects the checkpoint
-    was trained on, or None when its manifest does not list them (unknown, not "none")."""
+    was trained on: from its data manifest, else from the object set of its training run
+    (:func:`_from_training_run`); None when neither is available (unknown, not "none")."""
     path = manifest_for(checkpoint)
     if path is None:
-        return None
+        return _from_training_run(checkpoint)
     try:
         card = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: unreadable checkpoint manifest: {e}") from None
     block = (card.get("trained_on") or {}).get("objects")
     if not block:
-        return None
+        return _from_training_run(checkpoint)
     if block.get("hash") != HASH_NAME:
         raise ValueError(f"{path}: trained_on.objects.hash is {block.get('hash')!r}; this reader knows {HASH_NAME!r}")
     try:
