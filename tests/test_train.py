@@ -308,8 +308,10 @@ def test_stage_end_to_end_writes_checkpoints_metrics_and_curve(shards, tmp_path)
     rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 1
     for k in ("train_loss", "val_loss", "val_accuracy", "val_precision", "val_recall", "val_ap",
-              "val_positive_rate", "seconds", "lr"):
+              "val_positive_rate", "seconds", "lr", "val_natural_accuracy", "val_natural_prevalence"):
         assert k in rows[0] and rows[0][k] is not None and math.isfinite(rows[0][k]), k
+    # every observed validation pair once: the natural prevalence, below the balanced 50 %
+    assert 0 < rows[0]["val_natural_prevalence"] < 0.5
     data = json.loads((run / "data.json").read_text())
     assert not set(data["train_scenes"]) & set(data["val_scenes"]) and len(data["shards"]) == 2
     assert len(data["shards"][0]["sha256"]) == 64

@@ -137,8 +137,9 @@ def plot_learning_curve(history: list, path) -> None:
     ax[0].plot(ep, col("train_loss"), "o-", label="train")
     ax[0].plot(ep, col("val_loss"), "s-", label="validation")
     ax[0].set(xlabel="epoch", ylabel="BCE loss", title="loss")
-    ax[1].plot(ep, col("val_ap"), "s-", label="val AP")
-    ax[1].plot(ep, col("val_accuracy"), "^-", label="val accuracy")
+    ax[1].plot(ep, col("val_ap"), "s-", label="val AP (balanced)")
+    ax[1].plot(ep, col("val_accuracy"), "^-", label="val accuracy (balanced)")
+    ax[1].plot(ep, col("val_natural_ap"), "s:", label="val AP (natural prevalence)")
     ax[1].plot(ep, col("train_accuracy"), "o--", label="train accuracy")
     ax[1].set(xlabel="epoch", ylim=(0, 1.02), title="pair classification")
     ax[2].plot(ep, col("lr"), "o-")
@@ -335,6 +336,14 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
                 for k in np.unique(va_k):
                     sel = va_k == k
                     row[f"val_accuracy_kind_{int(k)}"] = float(((va_p[sel] >= 0.5) == (va_y[sel] > 0.5)).mean())
+                # The balanced figures above select the model; beside them every observed pair of the
+                # validation volumes once, at its natural prevalence (training.classification).
+                from training.classification import natural_metrics, score_volumes
+
+                nat_p, nat_y, nat_k, _ = score_volumes(model, index, val_records, device)
+                nat = natural_metrics(nat_p, nat_y, nat_k)
+                row.update(val_natural_ap=nat["ap"], val_natural_accuracy=nat["accuracy"]["rate"],
+                           val_natural_prevalence=nat["prevalence"])
             row.update(train_seconds=round(t_train, 3), val_seconds=round(time.perf_counter() - t1, 3),
                        seconds=round(time.perf_counter() - t0, 3),
                        train_volumes_per_s=round(len(train_ds) / t_train, 4),
