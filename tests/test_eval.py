@@ -437,3 +437,23 @@ def test_natural_prevalence_figures(tiny_dataset, tmp_path):
     assert res["natural"]["pairs"] == observed > 0
     assert sum(k["pairs"] for k in res["natural"]["by_kind"].values()) == observed
     assert res["balanced"]["pairs"] == 512 * res["volumes"] and "balanced" in res["balanced"]["label"]
+
+
+def test_cost_projection_from_a_measured_run(tiny_dataset):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("project_cost", Path(__file__).resolve().parents[1] / "scripts"
+                                                  / "project_cost.py")
+    pc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pc)
+    rates = pc.measure(Path(tiny_dataset), "demo")
+    assert set(rates) == {"meshes", "analyze", "label", "scenes"}
+    assert rates["label"]["measured"] == 2 and rates["scenes"]["measured"] == 2   # 2 objects, 2 scenes
+    seconds = sum(json.loads(line)["seconds"] for line in
+                  (Path(tiny_dataset) / "labels" / "demo" / "manifest.jsonl").read_text().splitlines()
+                  if json.loads(line)["status"] == "ok")
+    assert rates["label"]["seconds_per"] == pytest.approx(seconds / 2)
+    hours = pc.project(rates, objects=191, scenes=8000)
+    assert hours["label"] == pytest.approx(round(rates["label"]["seconds_per"] * 191 / 3600, 2))
+    assert hours["scenes"] == pytest.approx(round(rates["scenes"]["seconds_per"] * 8000 / 3600, 2))
+    assert hours["total"] == pytest.approx(sum(v for k, v in hours.items() if k != "total"), abs=0.011)
