@@ -7,6 +7,8 @@ defaults:
   - volume: default
   - camera: default
   - executor: process
+  - eval: default
+  - recipe: null            # recipe=paper: the paper's data recipe (conf/recipe/paper.yaml)
   - _self_
 
 out: outputs      # output root: <out>/<stage>/<set>/...

@@ -481,7 +481,8 @@ OUTPUT_SECTIONS = {
     "eval": ("seed", "objects", "gripper", "volume", "camera", "scenes", "eval"),
     "export": ("seed", "objects", "gripper", "analyze", "label", "export", "format"),
 }
-ADDS_UNITS_ONLY = {"objects.count", "scenes.num_scenes", "eval.rounds", "eval.checkpoint"}
+ADDS_UNITS_ONLY = {"objects.count", "scenes.num_scenes", "eval.rounds", "eval.checkpoint", "eval.scenes",
+                   "eval.allow_seen_objects"}
 
 
 def _flatten(d, prefix=""):
