@@ -4,7 +4,7 @@
 
 Walks every HDF5 file under OUT and hashes each dataset's dtype, shape and bytes and every
 attribute, leaving out the attributes that record when or by which run a file was made
-(``created``, ``producer``); JSON outputs are hashed with the same keys dropped. Prints one line
+(``created``, ``producer``) or how fast (timings, also inside JSON text attributes). Prints one line
 per file (``sha256  path``) and a total, so two runs of the same config made by different code
 can be compared file by file: equal digests mean equal data.
 """
@@ -16,7 +16,25 @@ import json
 import sys
 from pathlib import Path
 
-VOLATILE = {"created", "producer", "seconds", "elapsed_s", "started", "finished", "host", "pid"}
+VOLATILE = {"created", "producer", "started", "finished", "host", "pid"}
+
+
+def volatile(key: str) -> bool:
+    """Keys that record when, where or how fast a file was made, not what it holds: timings
+    (``*seconds``, ``*_s``, ``*_per_cpu_s``) vary run to run on the same data."""
+    return key in VOLATILE or key.endswith(("seconds", "_s")) or "_per_cpu_s" in key or "_per_s" in key
+
+
+def _maybe_json(v):
+    """A JSON text attribute (e.g. per-file stats) with its timing keys dropped, else v."""
+    if isinstance(v, bytes):
+        v = v.decode(errors="replace")
+    if isinstance(v, str) and v[:1] in "{[":
+        try:
+            return json.dumps(_strip(json.loads(v)), sort_keys=True)
+        except ValueError:
+            return v
+    return v
 
 
 def _attr_bytes(v) -> bytes:
@@ -37,10 +55,10 @@ def h5_digest(path: Path) -> str:
     def add(name, obj):
         h.update(name.encode())
         for k in sorted(obj.attrs):
-            if k in VOLATILE:
+            if volatile(k):
                 continue
             h.update(k.encode())
-            h.update(_attr_bytes(obj.attrs[k]))
+            h.update(_attr_bytes(_maybe_json(obj.attrs[k])))
         if isinstance(obj, h5py.Dataset):
             data = obj[()]
             a = np.asarray(data)
@@ -55,14 +73,10 @@ def h5_digest(path: Path) -> str:
 
 def _strip(o):
     if isinstance(o, dict):
-        return {k: _strip(v) for k, v in sorted(o.items()) if k not in VOLATILE}
+        return {k: _strip(v) for k, v in sorted(o.items()) if not volatile(k)}
     if isinstance(o, list):
         return [_strip(v) for v in o]
     return o
-
-
-def json_digest(path: Path) -> str:
-    return hashlib.sha256(json.dumps(_strip(json.loads(path.read_text())), sort_keys=True).encode()).hexdigest()
 
 
 def digests(root: Path) -> dict[str, str]:
