@@ -108,7 +108,8 @@ def main(argv=None) -> int:
     import torch
 
     from datagen.gripper import Gripper
-    from training.detector import AntipodalScorer, DetectorParams, NormalDetector, PairDetector, volume_from_sdf
+    from datagen.tsdf import volume_from_sdf
+    from training.detector import AntipodalScorer, DetectorParams, NormalDetector, PairDetector
 
     gripper = Gripper()
     params = DetectorParams()

@@ -75,7 +75,7 @@ def bare_render_rate(cfg, records, rng, frames=20) -> tuple[float, float]:
 
     from datagen.render import DepthCamera
     from datagen.scene import drop_objects
-    from datagen.stages.scenes import camera_poses
+    from datagen.scene import camera_poses
 
     pool = [records[i] for i in rng.integers(0, len(records), size=cfg.scenes.object_counts[0])]
     t0 = time.perf_counter()

@@ -19,6 +19,7 @@ mujoco and trimesh are imported inside the functions.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -302,39 +303,6 @@ def repair_contacts(src_p, src_n, src_dir, pool_p, pool_n, rng: np.random.Genera
     return rows, pool_p[j], np.asarray(pool_n, dtype=np.float64)[j]
 
 
-def sample_tsdf(tsdf: np.ndarray, weight: np.ndarray, origin, voxel_size_m: float, points) -> tuple:
-    """Trilinear TSDF and the smallest corner weight at world points.
-
-    tsdf, weight (X,Y,Z) (voxel (i,j,k) centre = origin + (ijk + 0.5) * voxel_size_m); points
-    (M,3) world metres. Returns (M,) float32 tsdf (1 outside the volume) and (M,) float32 weight
-    (0 outside the volume)."""
-    pts = np.asarray(points, dtype=np.float64)
-    shape = np.array(tsdf.shape)
-    f = (pts - np.asarray(origin, dtype=np.float64)) / voxel_size_m - 0.5
-    i0 = np.floor(f).astype(np.int64)
-    inside = np.all((i0 >= 0) & (i0 + 1 < shape), axis=1)
-    i0 = np.clip(i0, 0, shape - 2)
-    t = np.clip(f - i0, 0.0, 1.0)
-    val = np.zeros(len(pts))
-    wmin = np.full(len(pts), np.inf)
-    for corner in range(8):  # 8 corners of the cell, each one vectorised gather
-        o = np.array([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
-        idx = i0 + o
-        c = np.prod(np.where(o == 1, t, 1.0 - t), axis=1)
-        val += c * tsdf[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64)
-        wmin = np.minimum(wmin, weight[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64))
-    val[~inside] = 1.0
-    wmin[~inside] = 0.0
-    return val.astype(np.float32), wmin.astype(np.float32)
-
-
-def observed_mask(tsdf, weight, origin, voxel_size_m, p1, p2, tsdf_max: float) -> np.ndarray:
-    """(M,) bool: both contacts on the fused surface (|tsdf| <= tsdf_max, weight > 0 at both)."""
-    t1, w1 = sample_tsdf(tsdf, weight, origin, voxel_size_m, p1)
-    t2, w2 = sample_tsdf(tsdf, weight, origin, voxel_size_m, p2)
-    return (np.abs(t1) <= tsdf_max) & (np.abs(t2) <= tsdf_max) & (w1 > 0) & (w2 > 0)
-
-
 def assign_kinds(label: np.ndarray, tried: np.ndarray, approach_free: np.ndarray,
                  good_angle: np.ndarray | None = None) -> np.ndarray:
     """Kinds of transferred labelled pairs: (M,) bool label/tried, (M,A) bool -> (M,) uint8.
@@ -353,3 +321,92 @@ def assign_kinds(label: np.ndarray, tried: np.ndarray, approach_free: np.ndarray
     kind[label & any_free] = KIND_POSITIVE
     kind[label & ~any_free] = KIND_COLLIDES
     return kind
+
+
+# --------------------------------------------------------------------------- one scene
+def camera_poses(cfg, rng: np.random.Generator) -> np.ndarray:
+    """(F,4,4) OpenCV T_world_camera looking at the tray centre (plus camera.target_z_m)."""
+    c = cfg.camera
+    return geo.sample_viewpoints(rng, c.frames, [0.0, 0.0, c.target_z_m], tuple(c.radius_m), tuple(c.polar_deg),
+                                 c.first_height_m)
+
+
+def render_frames(drop, cfg, T_world_camera, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Depth images (F,H,W) float32 metres (noisy when camera.noise) and K (3,3)."""
+    from datagen.render import DepthCamera, add_depth_noise, check_intrinsics
+
+    c = cfg.camera
+    K = geo.intrinsics(c.width, c.height, c.fov_y_deg)
+    depths = np.empty((len(T_world_camera), c.height, c.width), dtype=np.float32)
+    with DepthCamera(drop.model, c.width, c.height, c.near_m, c.far_m) as cam:
+        check_intrinsics(K, c.width, c.height, cam.fov_y_deg)
+        for f, T in enumerate(T_world_camera):
+            d = cam.render(drop.data, T)
+            if c.noise:
+                d = add_depth_noise(d, rng, c.noise_axial_m, c.noise_lateral_px, c.dropout)
+            depths[f] = d
+    return depths, K
+
+
+def build_scene(scene_id: str, seed: int, pool: list, labels: dict, cfg, volume, gripper,
+                timers: dict, T_start=None) -> tuple[dict | None, str]:
+    """One scene as a shard dict (:mod:`datagen.shards`), or (None, reason) when skipped."""
+    from datagen.pairs import scene_pairs
+    from datagen.tsdf import TSDFVolume, fuse_frames
+
+    rng = np.random.default_rng(seed)
+    count = int(rng.choice(np.asarray(cfg.scenes.object_counts)))
+    records = [pool[i] for i in rng.integers(0, len(pool), size=count)]
+    t = time.perf_counter()
+    drop = drop_objects(records, rng, cfg.scenes, cfg.camera, timestep=cfg.scenes.timestep_s, T_start=T_start)
+    timers["drop_s"] += time.perf_counter() - t
+    if drop.warnings:
+        return None, "mujoco warnings: " + "; ".join(drop.warnings)
+    if not drop.kept.any():
+        why = sorted(set(r for r in drop.reasons if r))
+        return None, f"all {count} objects left the scene ({', '.join(why)})"
+    t = time.perf_counter()
+    T_wc = camera_poses(cfg, rng)
+    depths, K = render_frames(drop, cfg, T_wc, rng)
+    timers["render_s"] += time.perf_counter() - t
+    t = time.perf_counter()
+    tsdf, weight, frames = fuse_frames(volume, depths, K, T_wc, cfg.volume.keep_after)
+    timers["fuse_s"] += time.perf_counter() - t
+    t = time.perf_counter()
+    pairs = scene_pairs(cfg, records, labels, drop, rng, gripper)
+    observed = np.stack([TSDFVolume.from_arrays(tsdf[v], volume.origin, volume.voxel_size_m, volume.truncation_m,
+                                                weight=weight[v]).pairs_observed(pairs["p1"], pairs["p2"],
+                                                                                 cfg.scenes.observed_tsdf_max)
+                         for v in range(len(frames))]) \
+        if len(pairs["p1"]) else np.zeros((len(frames), 0), bool)
+    timers["pairs_s"] += time.perf_counter() - t
+    kept = np.flatnonzero(drop.kept)
+    arrays = {
+        "objects/id": np.asarray([records[k].id for k in kept], dtype=object),
+        "objects/T_world_object": drop.T_world_object[kept].astype(np.float64),
+        "objects/scale": np.asarray([records[k].scale for k in kept], dtype=np.float32),
+        "camera/K": K.astype(np.float64),
+        "camera/T_world_camera": T_wc.astype(np.float64),
+        "volume/tsdf": tsdf,
+        "volume/weight": weight,
+        "volume/frames": frames,
+        "pairs/p1": pairs["p1"].astype(np.float32),
+        "pairs/p2": pairs["p2"].astype(np.float32),
+        "pairs/n1": pairs["n1"].astype(np.float32),
+        "pairs/n2": pairs["n2"].astype(np.float32),
+        "pairs/object": pairs["object"],
+        "pairs/label": (pairs["kind"] == KIND_POSITIVE).astype(np.uint8),
+        "pairs/kind": pairs["kind"],
+        "pairs/quality": pairs["quality"],
+        "pairs/observed": observed,
+        "pairs/approach_free": pairs["approach_free"],
+        "pairs/approach_angles": pairs["angles"],
+    }
+    if cfg.scenes.store_depth:
+        arrays["camera/depth"] = depths.astype(np.float16)
+    attrs = {"seed": int(seed), "object_set": cfg.objects.name, "num_objects": int(len(kept)),
+             "dropped": int(count), "removed": int(count - len(kept)), "settled": bool(drop.settled),
+             "sim_time_s": float(drop.sim_time_s)}
+    group_attrs = {"volume": {"origin": np.asarray(volume.origin, dtype=np.float64),
+                              "voxel_size_m": float(volume.voxel_size_m), "truncation_m": float(volume.truncation_m)}}
+    return {"id": scene_id, "attrs": attrs, "arrays": arrays, "group_attrs": group_attrs}, ""

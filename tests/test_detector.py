@@ -7,9 +7,9 @@ import pytest
 
 from datagen import geometry as geo
 from datagen.gripper import Gripper
+from datagen.tsdf import TSDFVolume, volume_from_sdf
 from training.detector import (AntipodalScorer, DetectorParams, GripperPoints, NormalDetector, PairDetector,
-                               TSDFGrid, feasible_poses, march_pairs, surface_contacts, top_down_angles,
-                               volume_from_sdf)
+                               feasible_poses, march_pairs, surface_contacts, top_down_angles)
 
 VS = 0.006
 TRUNC = 0.018
@@ -79,11 +79,11 @@ def test_free_space_outside_the_volume_follows_the_height_rule():
 
 def test_volume_rejects_bad_input():
     with pytest.raises(ValueError, match="shape"):
-        TSDFGrid(np.zeros((4, 4)), np.zeros(3), VS, TRUNC)
+        TSDFVolume.from_arrays(np.zeros((4, 4)), np.zeros(3), VS, TRUNC)
     with pytest.raises(ValueError, match="non-finite"):
-        TSDFGrid(np.full((4, 4, 4), np.nan), np.zeros(3), VS, TRUNC)
+        TSDFVolume.from_arrays(np.full((4, 4, 4), np.nan), np.zeros(3), VS, TRUNC)
     with pytest.raises(ValueError, match="weight"):
-        TSDFGrid(np.zeros((4, 4, 4)), np.zeros(3), VS, TRUNC, weight=np.zeros((3, 3, 3)))
+        TSDFVolume.from_arrays(np.zeros((4, 4, 4)), np.zeros(3), VS, TRUNC, weight=np.zeros((3, 3, 3)))
 
 
 def test_ray_march_finds_the_antipode_on_a_sphere():
@@ -159,7 +159,7 @@ def test_empty_tray_gives_no_grasp(gripper):
     assert len(PairDetector(AntipodalScorer(), gripper).detect(vol)) == 0   # ...but not a grasp
     assert len(NormalDetector(gripper).detect(vol)) == 0
     # A volume with no surface at all.
-    free = TSDFGrid(np.ones(SHAPE, np.float32), ORIGIN, VS, TRUNC)
+    free = TSDFVolume.from_arrays(np.ones(SHAPE, np.float32), ORIGIN, VS, TRUNC)
     assert len(PairDetector(AntipodalScorer(), gripper).detect(free)) == 0
 
 
@@ -244,7 +244,7 @@ def test_no_surface_where_observed_inside_meets_unobserved_space():
     w[inside_xy[:, :, None] & deep[None, None, :]] = 0
     t = vol.tsdf.copy()
     t[w == 0] = 1.0                              # never-updated voxels keep their initial value
-    seen = TSDFGrid(t, vol.origin, vol.voxel_size_m, vol.truncation_m, weight=w, floor_z=0.0)
+    seen = TSDFVolume.from_arrays(t, vol.origin, vol.voxel_size_m, vol.truncation_m, weight=w, floor_z=0.0)
     p, _ = surface_contacts(seen)
     above_box = (np.abs(p[:, 0]) < 0.03) & (np.abs(p[:, 1]) < 0.03)
     assert above_box.any()

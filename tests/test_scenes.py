@@ -350,7 +350,8 @@ def test_scene_collisions_match_one_checker_over_the_whole_scene(fixture_set):
 
     from datagen.collision import HandCollisionChecker
     from datagen.scene import tray_walls
-    from datagen.stages.scenes import load_labels, scene_pairs
+    from datagen.pairs import scene_pairs
+    from datagen.stages.scenes import load_labels
 
     out, records = fixture_set
     cfg = Config()

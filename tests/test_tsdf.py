@@ -7,7 +7,6 @@ from datagen import geometry as geo
 from datagen import mjcf
 from datagen.config import VolumeConfig
 from datagen.render import DepthCamera, camera_xml
-from datagen.scene import observed_mask, sample_tsdf
 from datagen.tsdf import TSDFVolume, fuse_frames, observed_cubes, surface_mesh, volume_origin
 
 W, H = 320, 240
@@ -40,7 +39,7 @@ def test_fused_sphere_matches_analytic_distance(sphere_frames, voxel, trunc):
     vol = TSDFVolume.from_config(small_cfg(voxel, trunc), "cpu")
     for d, T in zip(depths, Ts):
         vol.integrate(d, K, T)
-    tsdf, weight = vol.tsdf.numpy(), vol.weight.numpy()
+    tsdf, weight = vol.tsdf, vol.weight
     P = vol.voxel_centres()
     sd_sphere = np.linalg.norm(P - CENTRE, axis=-1) - RADIUS
     normal_z = (P[..., 2] - CENTRE[2]) / np.linalg.norm(P - CENTRE, axis=-1)
@@ -68,7 +67,7 @@ def test_signs_and_unobserved(sphere_frames):
     vol = TSDFVolume.from_config(small_cfg(), "cpu")
     for d, T in zip(depths, Ts):
         vol.integrate(d, K, T)
-    tsdf, weight = vol.tsdf.numpy(), vol.weight.numpy()
+    tsdf, weight = vol.tsdf, vol.weight
     P = vol.voxel_centres()
     sd = np.minimum(np.linalg.norm(P - CENTRE, axis=-1) - RADIUS, P[..., 2])
     assert np.all(tsdf[(sd > 0.03) & (weight > 0)] == 1.0)          # free space far from surfaces
@@ -86,7 +85,7 @@ def test_layout_slabs_and_device_agree(sphere_frames):
         vol = TSDFVolume(volume_origin(cfg), cfg.voxel_size_m, cfg.shape, cfg.truncation_m, "cpu", slab_voxels=slab)
         for d, T in zip(depths[:3], Ts[:3]):
             vol.integrate(d, K, T)
-        results.append((vol.tsdf.numpy().copy(), vol.weight.numpy().copy()))
+        results.append((vol.tsdf.copy(), vol.weight.copy()))
     for t, w in results[1:]:
         assert np.array_equal(t, results[0][0]) and np.array_equal(w, results[0][1])
     vol = TSDFVolume.from_config(cfg, "cpu")
@@ -137,23 +136,77 @@ def test_empty_frame_changes_nothing():
     assert float(vol.weight.sum()) == 0 and float(vol.tsdf.min()) == 1.0
 
 
-def test_sample_tsdf_is_trilinear_and_observed_needs_weight():
+def test_sample_with_weight_is_trilinear_and_observed_needs_weight():
     cfg = small_cfg()
     origin = volume_origin(cfg)
-    vol = TSDFVolume.from_config(cfg, "cpu")
-    c = vol.voxel_centres()
+    c = TSDFVolume.from_config(cfg, "cpu").voxel_centres()
     field = (0.3 * c[..., 0] - 0.2 * c[..., 1] + 0.5 * c[..., 2]).astype(np.float32)   # linear: exact
     weight = np.ones(cfg.shape, np.uint8)
+    vol = TSDFVolume.from_arrays(field, origin, cfg.voxel_size_m, cfg.truncation_m, weight=weight)
     pts = np.random.default_rng(0).uniform(origin + 0.01, origin + np.array(cfg.size_m) - 0.01, size=(200, 3))
-    val, w = sample_tsdf(field, weight, origin, cfg.voxel_size_m, pts)
+    val, w = vol.sample_with_weight(pts)
     assert np.allclose(val, pts @ [0.3, -0.2, 0.5], atol=1e-6) and np.all(w == 1)
-    val, w = sample_tsdf(field, weight, origin, cfg.voxel_size_m, np.array([[5.0, 0, 0]]))
+    val, w = vol.sample_with_weight(np.array([[5.0, 0, 0]]))
     assert val[0] == 1.0 and w[0] == 0                                                   # outside
-    zero = np.zeros(cfg.shape, np.float32)
     weight[:, :, : cfg.shape[2] // 2] = 0
+    zero = TSDFVolume.from_arrays(np.zeros(cfg.shape, np.float32), origin, cfg.voxel_size_m, cfg.truncation_m,
+                                  weight=weight)
     low, high = np.array([[0.0, 0.0, 0.02]]), np.array([[0.0, 0.0, 0.12]])
-    assert not observed_mask(zero, weight, origin, cfg.voxel_size_m, low, high, 0.5)[0]
-    assert observed_mask(zero, weight, origin, cfg.voxel_size_m, high, high, 0.5)[0]
+    assert not zero.pairs_observed(low, high, 0.5)[0]
+    assert zero.pairs_observed(high, high, 0.5)[0]
+
+
+def _trilinear_reference(tsdf, weight, origin, voxel, pts):
+    """Point by point (no vectorisation): the float64 trilinear value and the smallest of the 8
+    corner weights, 1 and 0 outside the cell grid."""
+    vals, ws = [], []
+    for p in pts:
+        f = (p - origin) / voxel - 0.5
+        i = np.floor(f).astype(int)
+        if np.any(i < 0) or np.any(i + 1 >= tsdf.shape):
+            vals.append(1.0), ws.append(0.0)
+            continue
+        t = f - i
+        v, w = 0.0, np.inf
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    c = (t[0] if dx else 1 - t[0]) * (t[1] if dy else 1 - t[1]) * (t[2] if dz else 1 - t[2])
+                    v += c * float(tsdf[i[0] + dx, i[1] + dy, i[2] + dz])
+                    w = min(w, float(weight[i[0] + dx, i[1] + dy, i[2] + dz]))
+        vals.append(v), ws.append(w)
+    return np.asarray(vals), np.asarray(ws)
+
+
+def test_one_volume_class_fuses_and_reads_the_stored_arrays_alike(sphere_frames):
+    """The scene stage reads the stored (float16, uint8) volume, the eval loop a copy of the live
+    one: both reads of one class, each matching a point-by-point reference."""
+    depths, K, Ts = sphere_frames
+    cfg = small_cfg()
+    vol = TSDFVolume.from_config(cfg, "cpu")
+    for d, T in zip(depths[:3], Ts[:3]):
+        vol.integrate(d, K, T)
+    t16, w8 = vol.snapshot()
+    stored = TSDFVolume.from_arrays(t16, vol.origin, vol.voxel_size_m, vol.truncation_m, weight=w8)
+    rng = np.random.default_rng(1)
+    pts = vol.origin + rng.uniform(-0.01, np.array(cfg.size_m) + 0.01, size=(300, 3))
+    val, w = stored.sample_with_weight(pts)
+    ref_v, ref_w = _trilinear_reference(t16, w8, vol.origin, vol.voxel_size_m, pts)
+    assert np.allclose(val, ref_v, atol=1e-6) and np.array_equal(w, ref_w.astype(np.float32))
+    # the live volume's copy: what fusion holds, read by grid_sample (unobserved = -1)
+    live = vol.copy(floor_z=0.0)
+    assert np.array_equal(live.tsdf, vol.tsdf) and live.tsdf is not vol.tsdf and live.floor_z == 0.0
+    eff = np.where(vol.weight > 0, vol.tsdf, -1.0)
+    inner = np.all((pts > vol.origin + 0.5 * vol.voxel_size_m)
+                   & (pts < vol.origin + (np.array(cfg.shape) - 0.5) * vol.voxel_size_m), axis=1)
+    s, inside = live.sample(pts[inner])
+    ref_s, _ = _trilinear_reference(eff, np.ones(cfg.shape), vol.origin, vol.voxel_size_m, pts[inner])
+    assert inside.all() and np.allclose(s, ref_s, atol=1e-5)
+    # fusing more frames changes the live volume, not the copy; a stored volume is read-only
+    vol.integrate(depths[3], K, Ts[3])
+    assert not np.array_equal(live.weight, vol.weight)
+    with pytest.raises(ValueError, match="read-only"):
+        stored.integrate(depths[0], K, Ts[0])
 
 
 def test_observed_cubes_erodes():

@@ -42,252 +42,22 @@ A second detector, :class:`NormalDetector`, is the paper's comparison: approach 
 surface points with a fixed opening width (no pairing, no scores), clustered the same way.
 
 Volumes: ``tsdf`` (X, Y, Z) float in truncation units (> 0 free, < 0 inside); voxel (i, j, k)
-has its centre at ``origin + (ijk + 0.5) * voxel_size_m`` in the world frame (metres).
+has its centre at ``origin + (ijk + 0.5) * voxel_size_m`` in the world frame (metres); the lookups are
+:class:`datagen.tsdf.TSDFVolume`'s.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable
 
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.tsdf import TSDFVolume
 
 METHODS = ("cpn", "antipodal", "normal")
-
-
-# --------------------------------------------------------------------------- the volume
-@dataclass
-class TSDFGrid:
-    """A TSDF in truncation units on a regular grid, read-only, with trilinear lookups.
-
-    tsdf: (X, Y, Z) float32, > 0 free, < 0 inside, in [-1, 1] (what ``datagen.tsdf`` fuses and
-    the shards store; unobserved voxels there keep tsdf = 1 with weight 0).
-    origin: (3,) world position (m) of the corner of voxel (0, 0, 0); voxel centres sit at
-    ``origin + (ijk + 0.5) * voxel_size_m``.
-    weight: optional (X, Y, Z) fusion weights. Voxels of weight 0 were never observed: they are
-    masked out of marching cubes (no phantom surface where the observed region ends), count as
-    occupied in the lookups (a gripper point there is not known to be free, and a ray through
-    them has not left the object), and an exit crossing must lie between observed samples.
-    floor_z: world height of the support surface (default: ``origin[2]``).
-    outside_free_above_z: points outside the volume count as free above this height (default:
-    ``floor_z``; set it to the top of the tray walls to keep the hand off them).
-    """
-
-    tsdf: np.ndarray
-    origin: np.ndarray
-    voxel_size_m: float
-    truncation_m: float
-    weight: Optional[np.ndarray] = None
-    floor_z: Optional[float] = None
-    outside_free_above_z: Optional[float] = None
-
-    def __post_init__(self):
-        self.tsdf = np.ascontiguousarray(self.tsdf, dtype=np.float32)
-        if self.tsdf.ndim != 3 or min(self.tsdf.shape) < 2:
-            raise ValueError(f"TSDF volume must be (X, Y, Z) with every side >= 2, got shape {self.tsdf.shape}")
-        if not np.isfinite(self.tsdf).all():
-            raise ValueError("TSDF volume holds non-finite values")
-        self.origin = np.asarray(self.origin, dtype=np.float64).reshape(3)
-        if not self.voxel_size_m > 0 or not self.truncation_m > 0:
-            raise ValueError(f"voxel_size_m and truncation_m must be > 0, got {self.voxel_size_m}, {self.truncation_m}")
-        if self.weight is not None:
-            if np.shape(self.weight) != self.tsdf.shape:
-                raise ValueError(f"weight shape {np.shape(self.weight)} differs from the TSDF's {self.tsdf.shape}")
-            self.weight = np.asarray(self.weight)
-        if self.floor_z is None:
-            self.floor_z = float(self.origin[2])
-        if self.outside_free_above_z is None:
-            self.outside_free_above_z = float(self.floor_z)
-        self._grid = None
-        self._fgrid = None
-
-    @classmethod
-    def from_fused(cls, volume, **kwargs) -> "TSDFGrid":
-        """From a :class:`datagen.tsdf.TSDFGrid` being fused (copies its tsdf and weight)."""
-        return cls(volume.tsdf.detach().cpu().numpy(), volume.origin, volume.voxel_size_m, volume.truncation_m,
-                   weight=volume.weight.detach().cpu().numpy(), **kwargs)
-
-    @property
-    def shape(self) -> tuple:
-        return self.tsdf.shape
-
-    @property
-    def known(self) -> np.ndarray | None:
-        """(X, Y, Z) bool observed voxels, or None when every voxel is (no weights given)."""
-        return None if self.weight is None else self.weight > 0
-
-    @property
-    def upper(self) -> np.ndarray:
-        """(3,) world corner opposite ``origin``."""
-        return self.origin + np.asarray(self.shape) * self.voxel_size_m
-
-    def contains(self, points: np.ndarray) -> np.ndarray:
-        """(..., 3) world points -> (...) bool, inside the volume's box."""
-        p = np.asarray(points)
-        return np.all((p >= self.origin) & (p <= self.upper), axis=-1)
-
-    def _torch(self):
-        """Lookup grids as (1,1,Z,Y,X) float32 tensors for ``grid_sample`` (cached): the TSDF with
-        unobserved voxels set to -1, and the observed indicator (None without weights)."""
-        if self._grid is None:
-            import torch
-
-            eff = self.tsdf if self.weight is None else np.where(self.weight > 0, self.tsdf, np.float32(-1.0))
-            self._grid = torch.from_numpy(np.ascontiguousarray(eff.transpose(2, 1, 0)))[None, None]
-            self._known = None if self.weight is None else torch.from_numpy(
-                np.ascontiguousarray((self.weight > 0).transpose(2, 1, 0), dtype=np.float32))[None, None]
-            dims = np.asarray(self.shape, dtype=np.float64)
-            # world -> grid_sample's [-1, 1] coordinates (align_corners: -1 and 1 are the end voxel centres)
-            self._scale = torch.tensor(2.0 / ((dims - 1) * self.voxel_size_m), dtype=torch.float32)
-            self._offset = torch.tensor(-2.0 * (self.origin / self.voxel_size_m + 0.5) / (dims - 1) - 1.0,
-                                        dtype=torch.float32)
-            self._lo = torch.tensor(self.origin, dtype=torch.float32)
-            self._hi = torch.tensor(self.upper, dtype=torch.float32)
-        return self._grid
-
-    def _lookup(self, grid, points):
-        import torch.nn.functional as F
-
-        g = points * self._scale + self._offset
-        return F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
-                             align_corners=True).view(-1)
-
-    def sample_torch(self, points, fill: float = 1.0):
-        """Trilinear TSDF (unobserved = -1) at (N,3) float32 torch world points -> values (N,)
-        and inside (N,) bool; ``fill`` outside the volume's box."""
-        import torch
-
-        v = self._lookup(self._torch(), points)
-        inside = ((points >= self._lo) & (points <= self._hi)).all(dim=-1)
-        return torch.where(inside, v, torch.full_like(v, fill)), inside
-
-    def known_torch(self, points):
-        """(N,3) float32 torch world points -> (N,) trilinear observed fraction (1 without weights)."""
-        import torch
-
-        self._torch()
-        if self._known is None:
-            return torch.ones(points.shape[0])
-        return self._lookup(self._known, points)
-
-    def _free_grid(self):
-        """The lookup grid padded by one voxel layer that encodes the space outside the volume:
-        +1 where the padded voxel's centre is above ``outside_free_above_z``, -1 below. With
-        ``grid_sample``'s border clamp every point anywhere reads the right side of that rule (to
-        within one voxel at the volume's faces), so a free test is one lookup and a sign, no
-        inside/outside bookkeeping. Returns the (1,1,Z+2,Y+2,X+2) grid, the world -> normalised
-        scale (3,) and offset (3,) as float32 tensors (cached)."""
-        if getattr(self, "_fgrid", None) is None:
-            import torch
-
-            eff = self.tsdf if self.weight is None else np.where(self.weight > 0, self.tsdf, np.float32(-1.0))
-            X, Y, Z = self.shape
-            zc = self.origin[2] + (np.arange(Z + 2) - 0.5) * self.voxel_size_m
-            out = np.where(zc > self.outside_free_above_z, np.float32(1.0), np.float32(-1.0))
-            padded = np.broadcast_to(out[None, None, :], (X + 2, Y + 2, Z + 2)).copy()
-            padded[1:-1, 1:-1, 1:-1] = eff
-            dims = np.asarray(padded.shape, dtype=np.float64)
-            origin = self.origin - self.voxel_size_m
-            self._fgrid = (torch.from_numpy(np.ascontiguousarray(padded.transpose(2, 1, 0)))[None, None],
-                           torch.tensor(2.0 / ((dims - 1) * self.voxel_size_m), dtype=torch.float32),
-                           torch.tensor(-2.0 * (origin / self.voxel_size_m + 0.5) / (dims - 1) - 1.0,
-                                        dtype=torch.float32))
-        return self._fgrid
-
-    def free_torch(self, points):
-        """(N,3) float32 torch world points -> (N,) bool free (see :meth:`free`)."""
-        import torch.nn.functional as F
-
-        grid, scale, offset = self._free_grid()
-        g = points * scale + offset
-        v = F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
-                          align_corners=True).view(-1)
-        return v > 0.0
-
-    def poses_free(self, R, t, local, shift=None, chunk_points: int = 1 << 21):
-        """Whether point sets are entirely free, for many poses at once.
-
-        R (B,3,3), t (B,3) float32 torch: hand poses in the world; local (P,3) float32 torch
-        points in the hand frame, shared by every pose; shift: optional ((B,) float32, (P,)
-        float32) -> the points of pose b are ``local + shift[0][b] * shift[1][:, None] * e_y``
-        (the fingers' opening). Returns (B,) bool torch. One GEMM per batch: the normalisation
-        to grid coordinates is folded into the poses."""
-        import torch
-        import torch.nn.functional as F
-
-        grid, scale, offset = self._free_grid()
-        B, P = R.shape[0], local.shape[0]
-        Rn = R * scale[None, :, None]                                     # rows scaled: world -> grid
-        tn = t * scale + offset
-        out = torch.empty(B, dtype=torch.bool)
-        per = max(1, chunk_points // max(1, P))
-        for s in range(0, B, per):                                          # batches of poses
-            e = min(B, s + per)
-            # (P,3) @ (3, 3b) -> (P, b, 3) grid coordinates
-            g = (local @ Rn[s:e].permute(2, 0, 1).reshape(3, -1)).view(P, e - s, 3)
-            g = g + tn[s:e][None]
-            if shift is not None:
-                g = g + (shift[1][:, None, None] * shift[0][s:e][None, :, None]) * Rn[s:e, :, 1][None]
-            v = F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
-                              align_corners=True).view(P, e - s)
-            out[s:e] = v.amin(dim=0) > 0.0
-        return out
-
-    def _np(self, fn, points):
-        import torch
-
-        p = np.asarray(points)
-        pt = torch.from_numpy(np.ascontiguousarray(p.reshape(-1, 3), dtype=np.float32))
-        with torch.no_grad():
-            out = fn(pt)
-        if isinstance(out, tuple):
-            return tuple(o.numpy().reshape(p.shape[:-1]) for o in out)
-        return out.numpy().reshape(p.shape[:-1])
-
-    def sample(self, points: np.ndarray, fill: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        """Trilinear TSDF at (..., 3) world points -> values (...) float32, inside (...) bool.
-
-        Unobserved voxels read as -1. Points outside the volume's box get ``fill``; points
-        between the box and the outermost voxel centres take the border value."""
-        return self._np(lambda pt: self.sample_torch(pt, fill), points)
-
-    def observed(self, points: np.ndarray) -> np.ndarray:
-        """(..., 3) world points -> (...) float32 observed fraction of the 8 surrounding voxels."""
-        return self._np(self.known_torch, points)
-
-    def gradient(self, points: np.ndarray) -> np.ndarray:
-        """TSDF gradient (..., 3) per metre at world points (central differences, one voxel)."""
-        p = np.asarray(points, dtype=np.float64)
-        h = self.voxel_size_m
-        offs = np.concatenate([np.eye(3), -np.eye(3)]) * h                   # (6,3)
-        v, _ = self.sample(p[..., None, :] + offs)                          # (...,6)
-        return (v[..., :3] - v[..., 3:]) / (2 * h)
-
-    def normals(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Outward unit normals (..., 3) (towards free space) and a (...) bool where defined."""
-        g = self.gradient(points)
-        norm = np.linalg.norm(g, axis=-1)
-        ok = norm > 1e-6
-        return g / np.maximum(norm, 1e-12)[..., None], ok
-
-    def free(self, points: np.ndarray) -> np.ndarray:
-        """(..., 3) world points -> (...) bool: in free space (TSDF > 0 inside the volume, above
-        ``outside_free_above_z`` outside it, to within a voxel at the volume's faces)."""
-        return self._np(self.free_torch, points)
-
-
-def volume_from_sdf(sdf: Callable[[np.ndarray], np.ndarray], origin, shape, voxel_size_m: float,
-                    truncation_m: float, **kwargs) -> TSDFGrid:
-    """An exact TSDF from a signed distance function (metres, > 0 outside) sampled at the voxel
-    centres: ``clip(sdf / truncation, -1, 1)``. For tests and benchmarks."""
-    origin = np.asarray(origin, dtype=np.float64)
-    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
-    centres = origin + (idx + 0.5) * voxel_size_m
-    tsdf = np.clip(sdf(centres) / truncation_m, -1.0, 1.0).astype(np.float32)
-    return TSDFGrid(tsdf, origin, voxel_size_m, truncation_m, **kwargs)
 
 
 # --------------------------------------------------------------------------- parameters, results
@@ -370,7 +140,7 @@ class _Timer:
 
 
 # --------------------------------------------------------------------------- steps
-def surface_contacts(volume: TSDFGrid, max_contacts: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def surface_contacts(volume: TSDFVolume, max_contacts: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Marching-cubes vertices (K,3) and outward unit normals (K,3), world frame, float64.
 
     Empty arrays when the TSDF has no zero crossing. More than ``max_contacts`` vertices are
@@ -396,7 +166,7 @@ def surface_contacts(volume: TSDFGrid, max_contacts: int | None = None) -> tuple
     return p[ok], n[ok]
 
 
-def march_pairs(volume: TSDFGrid, p: np.ndarray, n: np.ndarray, max_width_m: float,
+def march_pairs(volume: TSDFVolume, p: np.ndarray, n: np.ndarray, max_width_m: float,
                 step_voxels: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """Opposite contacts along the inverse normals, all rays at once.
 
@@ -485,13 +255,13 @@ FULL = (("finger", 4), ("finger", 1), ("palm", 8), ("palm", 1))   # (part, point
 SCREEN = (("finger", 4), ("palm", 8))
 
 
-def feasible_poses(volume: TSDFGrid, gp: GripperPoints, T_world_grasp: np.ndarray, width_m: np.ndarray,
+def feasible_poses(volume: TSDFVolume, gp: GripperPoints, T_world_grasp: np.ndarray, width_m: np.ndarray,
                    chunk_points: int = 1 << 21, stages=FULL) -> np.ndarray:
     """Which grasp poses keep the whole gripper in free space.
 
     T_world_grasp: (M,4,4) grasp frames; width_m: (M,) openings. Returns (M,) bool: grasp centre
     inside the volume and above the floor, every finger and palm point free
-    (:meth:`TSDFGrid.free`). ``stages`` is a cascade of (part, point stride), each run only on
+    (:meth:`TSDFVolume.free`). ``stages`` is a cascade of (part, point stride), each run only on
     the poses that passed the one before; the default ends with every point of both parts, so
     the answer is exact, and most colliding poses are rejected by the sparse first stages.
     :data:`SCREEN` (sparse points only) is a necessary condition, not a sufficient one."""
@@ -534,7 +304,7 @@ def middle_angle(frames: np.ndarray, allowed: np.ndarray) -> np.ndarray:
     return np.argmax(dots, axis=1)
 
 
-def select_approaches(volume: TSDFGrid, gp: GripperPoints, frames: np.ndarray, width_m: np.ndarray,
+def select_approaches(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray, width_m: np.ndarray,
                       chunk_points: int = 1 << 21, verify_rounds: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Approach selection for candidate pairs, exact for the poses it returns.
 
@@ -565,7 +335,7 @@ def select_approaches(volume: TSDFGrid, gp: GripperPoints, frames: np.ndarray, w
 BLOCKED = ("centre_outside", "floor", "wall", "unobserved", "object", "dense_points")
 
 
-def blocking_causes(volume: TSDFGrid, gp: GripperPoints, frames: np.ndarray, width_m: np.ndarray,
+def blocking_causes(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray, width_m: np.ndarray,
                     max_angles: int = 8) -> dict:
     """Why candidate pairs have no free approach, for the "no grasp" diagnosis.
 
@@ -665,7 +435,7 @@ class PairScorer:
     name = "base"
     min_score = 0.0
 
-    def bind(self, volume: TSDFGrid) -> Callable:
+    def bind(self, volume: TSDFVolume) -> Callable:
         raise NotImplementedError
 
 
@@ -677,7 +447,7 @@ class AntipodalScorer(PairScorer):
     def __init__(self, min_score: float = 0.93):
         self.min_score = float(min_score)
 
-    def bind(self, volume: TSDFGrid) -> Callable:
+    def bind(self, volume: TSDFVolume) -> Callable:
         def score(p1, p2, n1, n2):
             return geo.antipodal_score(p1, p2, n1, n2)
         return score
@@ -697,7 +467,7 @@ class CPNScorer(PairScorer):
         self.path = str(path)
         self.min_score = float(min_score)
 
-    def bind(self, volume: TSDFGrid) -> Callable:
+    def bind(self, volume: TSDFVolume) -> Callable:
         return self.model.pair_scorer(volume.tsdf, volume.origin, volume.voxel_size_m, device=self.device)
 
 
@@ -718,7 +488,7 @@ class PairDetector:
     def name(self) -> str:
         return self.scorer.name
 
-    def detect(self, volume: TSDFGrid) -> Grasps:
+    def detect(self, volume: TSDFVolume) -> Grasps:
         P = self.params
         tm = _Timer()
         stats = {}
@@ -786,7 +556,7 @@ class NormalDetector:
         self.points = GripperPoints(self.gripper, self.params.point_spacing_m)
         self.angles = geo.approach_angles(self.params.approach_angles, np.pi)
 
-    def detect(self, volume: TSDFGrid) -> Grasps:
+    def detect(self, volume: TSDFVolume) -> Grasps:
         P = self.params
         tm = _Timer()
         p, n = surface_contacts(volume, P.max_contacts)

@@ -494,9 +494,7 @@ class Evaluator:
         self.wall_top = WALL_HEIGHT_M + 0.005
 
     def _grid(self):
-        from training.detector import TSDFGrid
-
-        return TSDFGrid.from_fused(self.volume, floor_z=0.0, outside_free_above_z=self.wall_top)
+        return self.volume.copy(floor_z=0.0, outside_free_above_z=self.wall_top)
 
     def _views(self, rng: np.random.Generator) -> np.ndarray:
         """Hand poses (F,4,4) of the single-shot views (camera poses as stage=scenes samples them)."""
