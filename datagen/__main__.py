@@ -172,7 +172,7 @@ def _main(argv: list[str] | None) -> int:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0
 
-    from datagen.stages import StageUnavailable, get_stage
+    from datagen.stages import StageUnavailable, get_stage, run_stage_module
 
     try:
         module = get_stage(cfg.stage.name)
@@ -180,7 +180,7 @@ def _main(argv: list[str] | None) -> int:
         print(f"error: {e.args[0]}", file=sys.stderr)
         return 2
     try:
-        summary = module.run(cfg)
+        summary = run_stage_module(module, cfg)
     except KeyboardInterrupt:
         print("\ninterrupted: finished units are kept; run the same command again to resume", file=sys.stderr)
         return 130

@@ -83,6 +83,33 @@ def world(body_xml: str, assets_xml: str = "", timestep: float = 0.002, extra: s
 </mujoco>"""
 
 
+class Named:
+    """Indices and state addresses by name in a compiled model, the one way this project looks
+    them up (the idea of dm_control's ``Physics.named``, reduced to what it reads).
+
+    ``kind`` is a MuJoCo object type name: 'body', 'joint', 'geom', 'actuator', 'camera'. A name
+    the model lacks raises KeyError naming it."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def id(self, kind: str, name: str) -> int:
+        import mujoco
+
+        i = mujoco.mj_name2id(self.model, getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}"), name)
+        if i < 0:
+            raise KeyError(f"the MuJoCo model has no {kind} named {name!r}")
+        return int(i)
+
+    def qpos(self, joint: str) -> int:
+        """Address of the joint's first coordinate in ``data.qpos``."""
+        return int(self.model.jnt_qposadr[self.id("joint", joint)])
+
+    def dof(self, joint: str) -> int:
+        """Address of the joint's first degree of freedom in ``data.qvel``."""
+        return int(self.model.jnt_dofadr[self.id("joint", joint)])
+
+
 def warnings(model, data) -> list[str]:
     """MuJoCo warnings raised so far in ``data`` (empty when none), as readable strings."""
     import mujoco

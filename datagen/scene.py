@@ -13,7 +13,12 @@ or ``scenes.settle_s`` has passed. Objects whose centre of mass is outside the t
 
 Pairs (:func:`transfer_pairs`, :func:`repair_contacts`, :func:`assign_kinds`): labelled
 contacts in the object frame are carried to the world by the settled pose; re-paired negatives
-match a positive pair's first contact with another contact of the same object.
+match a positive pair's first contact with another contact of the same object; a whole scene's
+pairs, checked and with their kinds, are :func:`datagen.pairs.scene_pairs`.
+
+One scene (:func:`build_scene`): drop, render (:func:`camera_poses`, :func:`render_frames`),
+fuse, pairs and their observed flags, as the shard dict ``stage=scenes`` writes. The eval world
+(:class:`training.evaluate.ClutterWorld`) is :func:`scene_xml` with the hand added.
 
 mujoco and trimesh are imported inside the functions.
 """
@@ -86,8 +91,12 @@ def sample_drop_poses(records, rng: np.random.Generator, tray_size_m, drop_heigh
 
 
 def scene_xml(records, T_world_object, tray_size_m, camera_fov_y_deg: float, offscreen=(640, 480),
-              timestep: float = 0.002) -> str:
-    """MJCF of the tray with free bodies ``obj0..objK-1`` at the given poses and the depth camera."""
+              timestep: float = 0.002, *, assets_xml: str = "", body_xml: str = "", options: str = "",
+              extra: str = "") -> str:
+    """MJCF of the tray with free bodies ``obj0..objK-1`` at the given poses and the depth camera.
+
+    The eval world adds its hand: ``assets_xml`` before the objects' assets, ``body_xml`` after
+    the camera, ``options`` and ``extra`` as :func:`datagen.mjcf.world`'s."""
     from datagen import mjcf
     from datagen.render import camera_xml
 
@@ -97,8 +106,9 @@ def scene_xml(records, T_world_object, tray_size_m, camera_fov_y_deg: float, off
         assets.append(mjcf.object_assets(rec, name))
         q = geo.mat_to_quat(T_world_object[k, :3, :3])
         bodies.append(mjcf.object_body(rec, name, pos=T_world_object[k, :3, 3], quat=q, free=True))
-    body = mjcf.tray(tuple(tray_size_m)) + "".join(bodies) + camera_xml(camera_fov_y_deg)
-    return mjcf.world(body, "".join(assets), timestep=timestep, offscreen=tuple(offscreen))
+    body = mjcf.tray(tuple(tray_size_m)) + "".join(bodies) + camera_xml(camera_fov_y_deg) + body_xml
+    return mjcf.world(body, assets_xml + "".join(assets), timestep=timestep, offscreen=tuple(offscreen),
+                      options=options, extra=extra)
 
 
 @dataclass
@@ -112,13 +122,6 @@ class DropResult:
     sim_time_s: float = 0.0
     settled: bool = True                # every object came to rest before settle_s
     warnings: list = field(default_factory=list)  # MuJoCo warnings (empty for a good drop)
-
-
-def _body_qpos_adr(model, k: int) -> int:
-    import mujoco
-
-    jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"obj{k}_joint")
-    return int(model.jnt_qposadr[jid])
 
 
 def drop_objects(records, rng: np.random.Generator, scenes_cfg, camera_cfg=None, timestep: float = 0.002,
@@ -140,7 +143,8 @@ def drop_objects(records, rng: np.random.Generator, scenes_cfg, camera_cfg=None,
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     K = len(records)
-    bodies = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"obj{k}") for k in range(K)])
+    named = mjcf.Named(model)
+    bodies = np.array([named.id("body", f"obj{k}") for k in range(K)])
     # Check rest every few steps: all bodies slower than the thresholds after a first fall.
     check_every = max(1, int(round(0.05 / timestep)))
     max_steps = int(np.ceil(scenes_cfg.settle_s / timestep))
@@ -184,8 +188,11 @@ def park_removed(model, data, kept: np.ndarray) -> None:
     """Move removed objects far below the scene (out of every view) and update kinematics."""
     import mujoco
 
+    from datagen.mjcf import Named
+
+    named = Named(model)
     for k in np.flatnonzero(~kept):
-        adr = _body_qpos_adr(model, int(k))
+        adr = named.qpos(f"obj{int(k)}_joint")
         data.qpos[adr:adr + 3] = FAR_AWAY + np.array([0.0, 0.0, -float(k)])
         data.qpos[adr + 3:adr + 7] = (1.0, 0.0, 0.0, 0.0)
     data.qvel[:] = 0.0

@@ -257,6 +257,19 @@ def test_eval_without_an_object_set_says_what_to_run(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- rates and intervals
+def test_a_missing_generated_set_is_built_first_by_the_meshes_stage(tmp_path):
+    """stage=eval imports no other stage: it names stage=meshes as its prerequisite for a missing
+    generated set, and the registry runs that first."""
+    from datagen.stages import eval as stage
+
+    cfg = small_cfg(tmp_path)
+    assert stage.prerequisites(cfg) == [("meshes", "the object set 'demo'")]
+    with pytest.raises(FileNotFoundError, match="stage=meshes"):
+        stage.run(cfg)                                   # alone it never builds one
+    src = Path(stage.__file__).read_text()
+    assert "datagen.stages import meshes" not in src and "get_stage" not in src
+
+
 def test_wilson_interval_against_known_values():
     # Reference values of the 95 % Wilson score interval (z = 1.96).
     assert wilson_interval(0, 10) == pytest.approx((0.0, 0.27753), abs=5e-5)

@@ -71,6 +71,20 @@ def test_objects_that_leave_the_tray_are_removed(fixture_set):
     assert np.all(drop.data.xpos[1:, 2] < -10)
 
 
+def test_named_addresses_match_mujocos_and_a_missing_name_is_named(fixture_set):
+    from datagen.mjcf import Named
+
+    _, records = fixture_set
+    drop = drop_objects(records, np.random.default_rng(0), ScenesConfig())
+    m, named = drop.model, Named(drop.model)
+    for k in range(len(records)):
+        j = m.joint(f"obj{k}_joint")
+        assert named.qpos(f"obj{k}_joint") == m.jnt_qposadr[j.id] and named.dof(f"obj{k}_joint") == m.jnt_dofadr[j.id]
+        assert named.id("body", f"obj{k}") == m.body(f"obj{k}").id
+    with pytest.raises(KeyError, match="no joint named 'obj99_joint'"):
+        named.qpos("obj99_joint")
+
+
 # --------------------------------------------------------------------------- pairs
 def test_transferred_pair_lands_on_the_posed_mesh(fixture_set):
     _, records = fixture_set

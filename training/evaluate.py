@@ -65,7 +65,7 @@ VARIANTS = ("loop", "single")
 
 # --------------------------------------------------------------------------- settings
 @dataclass(frozen=True)
-class Motion:
+class HandMotion:
     """Speeds and times of the hand (``eval`` config section)."""
     approach_m: float = 0.08
     lift_m: float = 0.2
@@ -80,7 +80,7 @@ class Motion:
     min_finger_gap_m: float = 0.002
 
     @classmethod
-    def from_config(cls, e) -> "Motion":
+    def from_config(cls, e) -> "HandMotion":
         return cls(approach_m=e.approach_m, lift_m=e.lift_m, move_speed_m_s=e.move_speed_m_s,
                    turn_speed_rad_s=e.turn_speed_rad_s, approach_speed_m_s=e.approach_speed_m_s,
                    lift_speed_m_s=e.lift_speed_m_s, close_s=e.close_s, hold_s=e.hold_s,
@@ -119,47 +119,42 @@ class ClutterWorld:
         import mujoco
 
         from datagen import franka, mjcf
-        from datagen.render import DepthCamera, camera_xml
+        from datagen.render import DepthCamera
+        from datagen.scene import scene_xml
 
         self.cfg = cfg
         self.records = list(records)
         self.gripper = cfg.gripper.model()
-        self.motion = Motion.from_config(cfg.eval)
+        self.motion = HandMotion.from_config(cfg.eval)
         cam = cfg.camera
-        tray_size = tuple(cfg.scenes.tray_size_m)
-        assets, bodies = [franka.hand_assets(self.gripper, HAND, visual=True)], []
-        for k, rec in enumerate(self.records):
-            assets.append(mjcf.object_assets(rec, f"obj{k}"))
-            bodies.append(mjcf.object_body(rec, f"obj{k}", pos=T_world_object[k, :3, 3],
-                                           quat=geo.mat_to_quat(T_world_object[k, :3, :3]), free=True))
-        body = (mjcf.tray(tray_size) + "".join(bodies) + camera_xml(cam.fov_y_deg)
-                + franka.hand_body(self.gripper, HAND, pos=(0.0, 0.0, 1.0), visual=True))
         size = (max(cam.width, strip_size[0]), max(cam.height, strip_size[1]))
-        # Newton with a full line search: capping it (20 steps) lets rare first contacts diverge
-        # without a MuJoCo warning (measured for the label model, docs/dataset-format.md).
-        options = 'solver="Newton" iterations="50" ls_iterations="50" impratio="10"'
-        xml = mjcf.world(body, "".join(assets), timestep=self.motion.timestep_s, offscreen=size, options=options,
-                         extra=franka.hand_extra(self.gripper, HAND, cfg.gripper.grip_force_n))
+        # The scene stage's tray world with the hand added. Newton with a full line search:
+        # capping it (20 steps) lets rare first contacts diverge without a MuJoCo warning
+        # (measured for the label model, docs/dataset-format.md).
+        xml = scene_xml(self.records, T_world_object, cfg.scenes.tray_size_m, cam.fov_y_deg, size,
+                        self.motion.timestep_s,
+                        assets_xml=franka.hand_assets(self.gripper, HAND, visual=True),
+                        body_xml=franka.hand_body(self.gripper, HAND, pos=(0.0, 0.0, 1.0), visual=True),
+                        options='solver="Newton" iterations="50" ls_iterations="50" impratio="10"',
+                        extra=franka.hand_extra(self.gripper, HAND, cfg.gripper.grip_force_n))
         self.model = m = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(m)
         self.mj = mujoco
-        oid = lambda kind, name: mujoco.mj_name2id(m, kind, name)  # noqa: E731
-        self.hand_body = oid(mujoco.mjtObj.mjOBJ_BODY, HAND)
-        self.mocap = int(m.body_mocapid[oid(mujoco.mjtObj.mjOBJ_BODY, f"{HAND}_target")])
-        self.hand_qadr = int(m.jnt_qposadr[oid(mujoco.mjtObj.mjOBJ_JOINT, f"{HAND}_free")])
-        self.hand_vadr = int(m.jnt_dofadr[oid(mujoco.mjtObj.mjOBJ_JOINT, f"{HAND}_free")])
-        self.finger_qadr = [int(m.jnt_qposadr[oid(mujoco.mjtObj.mjOBJ_JOINT, f"{HAND}_{s}_joint")])
-                            for s in ("left", "right")]
-        self.grip = oid(mujoco.mjtObj.mjOBJ_ACTUATOR, f"{HAND}_grip")
+        named = mjcf.Named(m)
+        self.hand_body = named.id("body", HAND)
+        self.mocap = int(m.body_mocapid[named.id("body", f"{HAND}_target")])
+        self.hand_qadr = named.qpos(f"{HAND}_free")
+        self.hand_vadr = named.dof(f"{HAND}_free")
+        self.finger_qadr = [named.qpos(f"{HAND}_{s}_joint") for s in ("left", "right")]
+        self.grip = named.id("actuator", f"{HAND}_grip")
         # The simulated body's frame is the grasp (TCP) frame; the hand (flange) frame sits
         # behind it (datagen.franka: T_body_hand = Gripper.T_grasp_hand).
         self.T_body_hand = self.gripper.T_grasp_hand
         self.T_hand_body = geo.invert(self.T_body_hand)
-        self.obj_body = np.array([oid(mujoco.mjtObj.mjOBJ_BODY, f"obj{k}") for k in range(len(self.records))])
-        self.obj_qadr = np.array([int(m.jnt_qposadr[oid(mujoco.mjtObj.mjOBJ_JOINT, f"obj{k}_joint")])
-                                  for k in range(len(self.records))])
-        hand_bodies = {self.hand_body, oid(mujoco.mjtObj.mjOBJ_BODY, f"{HAND}_left"),
-                       oid(mujoco.mjtObj.mjOBJ_BODY, f"{HAND}_right")}
+        self.obj_body = np.array([named.id("body", f"obj{k}") for k in range(len(self.records))])
+        self.obj_qadr = np.array([named.qpos(f"obj{k}_joint") for k in range(len(self.records))])
+        self.obj_vadr = np.array([named.dof(f"obj{k}_joint") for k in range(len(self.records))])
+        hand_bodies = {self.hand_body, named.id("body", f"{HAND}_left"), named.id("body", f"{HAND}_right")}
         for g in range(m.ngeom):
             # The eye-in-hand camera does not see its own hand (a real system masks those pixels).
             if int(m.geom_bodyid[g]) in hand_bodies and int(m.geom_group[g]) != 3:
@@ -210,7 +205,7 @@ class ClutterWorld:
             a = self.obj_qadr[k]
             self.data.qpos[a:a + 3] = (PARK_XY_M + 0.5 * float(k), PARK_XY_M, 0.5)
             self.data.qpos[a + 3:a + 7] = (1.0, 0.0, 0.0, 0.0)
-            self.data.qvel[m.jnt_dofadr[m.body_jntadr[self.obj_body[k]]] + np.arange(6)] = 0.0
+            self.data.qvel[self.obj_vadr[k] + np.arange(6)] = 0.0
             m.body_gravcomp[self.obj_body[k]] = 1.0
             g = self.obj_geoms[k]
             m.geom_contype[g] = 0

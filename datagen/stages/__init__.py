@@ -1,4 +1,8 @@
-"""Stage registry: name -> module exposing ``run(cfg) -> Summary``. Imported lazily."""
+"""Stage registry: name -> module exposing ``run(cfg) -> Summary``. Imported lazily.
+
+No stage module imports another: a stage that can make a missing input itself names the stage
+that makes it (``prerequisites(cfg) -> [(stage, what)]``), and :func:`run_stage_module` runs
+those first (the CLI and the pipeline call stages through it)."""
 from __future__ import annotations
 
 import importlib
@@ -19,6 +23,21 @@ STAGE_MODULES = {
 
 class StageUnavailable(RuntimeError):
     pass
+
+
+def run_stage_module(module, cfg):
+    """``module.run(cfg)`` after the stages its ``prerequisites(cfg)`` names (each ``(stage,
+    what)``: run ``stage`` on this config to build ``what``); ValueError when one fails."""
+    import copy
+
+    for step, what in getattr(module, "prerequisites", lambda _cfg: [])(cfg):
+        print(f"[{cfg.stage.name}] building {what} first (stage={step})")
+        step_cfg = copy.deepcopy(cfg)
+        step_cfg.stage.name = step
+        built = get_stage(step).run(step_cfg)
+        if not built.success:
+            raise ValueError(f"could not build {what}: {built.failures[:3]}")
+    return module.run(cfg)
 
 
 def get_stage(name: str):

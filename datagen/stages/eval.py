@@ -217,25 +217,25 @@ def _write_strip(path: Path, frames: list) -> None:
 
 
 # --------------------------------------------------------------------------- the stage
+def prerequisites(cfg) -> list[tuple[str, str]]:
+    """The stages to run before this one (:func:`datagen.stages.run_stage_module`): a missing
+    generated object set costs seconds, so stage=meshes builds it rather than the user being sent
+    away; a folder set must be imported by the user."""
+    mdir = meshes_dir(cfg)
+    if (mdir / "catalog.json").is_file():
+        return []
+    if cfg.objects.kind == "folder":
+        raise FileNotFoundError(f"no object set at {mdir}: run stage=meshes objects={cfg.objects.name} first")
+    return [("meshes", f"the object set {cfg.objects.name!r}")]
+
+
 def run(cfg) -> Summary:
     from datagen.units import unit_seed
     from meshes.catalog import load_catalog
 
     mdir = meshes_dir(cfg)
     if not (mdir / "catalog.json").is_file():
-        if cfg.objects.kind == "folder":
-            raise FileNotFoundError(f"no object set at {mdir}: run stage=meshes objects={cfg.objects.name} first")
-        # A generated set costs seconds: build it rather than send the user away.
-        import copy
-
-        from datagen.stages import meshes as meshes_stage
-
-        print(f"[eval] building the object set {cfg.objects.name!r} first (stage=meshes)")
-        mcfg = copy.deepcopy(cfg)
-        mcfg.stage.name = "meshes"
-        built = meshes_stage.run(mcfg)
-        if not built.success:
-            raise ValueError(f"could not build the object set {cfg.objects.name!r}: {built.failures[:3]}")
+        raise FileNotFoundError(f"no object set at {mdir}: run stage=meshes objects={cfg.objects.name} first")
     records = load_catalog(mdir)
     if not records:
         raise ValueError(f"object set {mdir} is empty")

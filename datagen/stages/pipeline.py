@@ -4,7 +4,7 @@ from __future__ import annotations
 import copy
 import time
 
-from datagen.stages import StageUnavailable, get_stage
+from datagen.stages import StageUnavailable, get_stage, run_stage_module
 from datagen.units import Summary
 
 
@@ -19,7 +19,7 @@ def run(cfg) -> Summary:
             continue
         step_cfg = copy.deepcopy(cfg)
         step_cfg.stage.name = step
-        s = module.run(step_cfg)
+        s = run_stage_module(module, step_cfg)
         summaries[step] = s
         for line in s.lines():
             print(line)

@@ -12,8 +12,11 @@ Per scene, from a seed drawn from the unit's rng (stored in the scene's attrs):
    (:mod:`datagen.tsdf`);
 4. carry every object's tried pairs into the world by its pose, add re-paired negatives,
    check every pair's approach angles for hand collisions with the whole scene (tray and all
-   objects, :class:`datagen.collision.HandCollisionChecker`), assign kinds, and mark per volume
-   which pairs are observed.
+   objects, :class:`datagen.collision.HandCollisionChecker`), assign kinds (:mod:`datagen.pairs`),
+   and mark per volume which pairs are observed (:meth:`datagen.tsdf.TSDFVolume.pairs_observed`).
+
+One scene is :func:`datagen.scene.build_scene`; this module lists the shards, runs their scenes
+and writes them.
 
 A scene whose objects all left the tray (or whose simulation raised MuJoCo warnings) is not
 written: it is counted in the shard's ``skipped_scenes`` attribute and the manifest counts. A
