@@ -108,7 +108,7 @@ def main(argv=None) -> dict:
         t1 = time.perf_counter()
         score(p1, p2)
         t2 = time.perf_counter()
-        del loader
+        loader = None            # its workers end before the temporary folder goes
 
     macs = conv_macs(params, shape)
     conv_gflops = 3 * 2 * macs * vol_s / 1e9          # backward ~ 2x forward

@@ -13,6 +13,7 @@ import sys
 import threading
 
 import datagen  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
+from datagen.runtime import single_threaded_workers
 
 PR_SET_PDEATHSIG = 1
 WATCH_INTERVAL_S = 0.5
@@ -49,8 +50,7 @@ def watch_parent(parent: int | None = None) -> None:
 
 
 def init(parent: int | None = None) -> None:
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
+    single_threaded_workers()
     watch_parent(parent)
 
 

@@ -1,9 +1,12 @@
 """Executors: run work units serially, in local processes, or on Ray. Units never know which.
 
 Every executor yields one result dict per attempt as units finish (see
-:func:`datagen.units.execute_unit`), keeps a bounded number of units in flight, and re-runs a
+:func:`datagen.worker.execute_unit`), keeps a bounded number of units in flight, and re-runs a
 unit whose worker died or that raised, up to ``executor.retries`` times; an attempt that is
-run again is yielded with ``retry: True`` (the manifest keeps a line per attempt).
+run again is yielded with ``retry: True`` (the manifest keeps a line per attempt). The loop
+that does this is written once (:meth:`Executor._schedule`); an executor supplies only how to
+submit a unit, wait for finished ones and read a result (:func:`failure` for a unit whose
+worker never returned one).
 
 Local worker processes never outlive the driver: each asks the kernel for SIGKILL when its
 parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``) and watches its parent's pid from a thread (any
@@ -16,23 +19,18 @@ from __future__ import annotations
 
 import os
 from collections import deque
-from typing import Iterator
+from typing import Any, Callable, Hashable, Iterable, Iterator
 
-from datagen.units import Unit, execute_unit
+from datagen.runtime import SINGLE_THREAD_ENV, cpu_count, local_workers
+from datagen.worker import Unit, execute_unit
 
-
-def cpu_count() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
+__all__ = ["Executor", "ProcessExecutor", "RayExecutor", "SerialExecutor", "cpu_count", "failure",
+           "local_workers", "make_executor"]
 
 
-def local_workers(requested: int, units: int | None = None) -> int:
-    """Worker processes for this machine: ``requested`` (0: one per core), at most two per core
-    (more only adds memory and contention) and at most one per unit."""
-    n = min(requested or cpu_count(), 2 * cpu_count())
-    return max(1, min(n, units) if units else n)
+def failure(unit: Unit, error: str) -> dict:
+    """The result of an attempt whose worker returned none (it died, or its result was lost)."""
+    return {"unit": unit.id, "status": "failed", "seed": None, "seconds": 0.0, "counts": {}, "error": error}
 
 
 class Executor:
@@ -58,21 +56,59 @@ class Executor:
         """Whether a result is final (else the unit is run again)."""
         return result["status"] != "failed" or attempt > self.retries
 
+    # a retried unit runs again at once (serial) or after the units already waiting
+    retry_first = False
+
+    def _schedule(self, units: list[Unit], submit: Callable[[Unit], Hashable],
+                  finished: Callable[[list], Iterable], outcome: Callable[[Any, Unit], dict],
+                  lost: Callable[[], bool] = lambda: False) -> Iterator[dict]:
+        """The one retry loop of every executor: at most ``max_in_flight`` units submitted, each
+        finished one's result (``outcome(handle, unit)``) yielded with its attempt number, a
+        failed attempt re-queued while retries are left (yielded with ``retry: True``). When
+        ``lost()`` says the units still in flight are gone (a broken pool), they are queued
+        again without counting an attempt."""
+        queue = deque((u, 1) for u in units)
+        in_flight: dict = {}
+        while queue or in_flight:
+            while queue and len(in_flight) < self.max_in_flight:
+                u, attempt = queue.popleft()
+                in_flight[submit(u)] = (u, attempt)
+            for handle in finished(list(in_flight)):
+                u, attempt = in_flight.pop(handle)
+                r = outcome(handle, u)
+                r["attempt"] = attempt
+                if self._final(r, attempt):
+                    yield r
+                else:
+                    yield {**r, "retry": True}
+                    if self.retry_first:
+                        queue.appendleft((u, attempt + 1))
+                    else:
+                        queue.append((u, attempt + 1))
+            if lost():
+                for handle, (u, attempt) in list(in_flight.items()):
+                    queue.appendleft((u, attempt))
+                in_flight.clear()
+
 
 class SerialExecutor(Executor):
     """In this process, one unit after another (for debugging: breakpoints work)."""
 
+    retry_first = True
+
+    def __init__(self, cfg, units: int | None = None):
+        super().__init__(cfg, units)
+        self.max_in_flight = 1
+
     def run(self, fn_ref, units, cfg_dict, stage):
-        for u in units:
-            attempt = 1
-            while True:
-                r = execute_unit(fn_ref, u, cfg_dict, stage)
-                r["attempt"] = attempt
-                if self._final(r, attempt):
-                    yield r
-                    break
-                yield {**r, "retry": True}
-                attempt += 1
+        results: dict = {}
+
+        def submit(u):
+            handle = object()
+            results[handle] = execute_unit(fn_ref, u, cfg_dict, stage)
+            return handle
+
+        yield from self._schedule(units, submit, lambda handles: handles, lambda h, u: results.pop(h))
 
 
 class ProcessExecutor(Executor):
@@ -108,40 +144,34 @@ class ProcessExecutor(Executor):
         from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
 
-        queue = deque((u, 1) for u in units)
-        in_flight = {}
         self._pool = self._pool or self._new_pool()
-        while queue or in_flight:
-            while queue and len(in_flight) < self.max_in_flight:
-                u, attempt = queue.popleft()
-                in_flight[self._pool.submit(execute_unit, fn_ref, u, cfg_dict, stage)] = (u, attempt)
-            done, _ = wait(list(in_flight), return_when=FIRST_COMPLETED)
-            broken = False
-            for fut in done:
-                u, attempt = in_flight.pop(fut)
-                try:
-                    r = fut.result()
-                except BrokenProcessPool as e:
-                    broken = True
-                    r = {"unit": u.id, "status": "failed", "seed": None, "seconds": 0.0, "counts": {},
-                         "error": f"WorkerDied: the worker process running this unit exited ({e})"}
-                except Exception as e:  # noqa: BLE001 - e.g. a result that cannot be pickled
-                    r = {"unit": u.id, "status": "failed", "seed": None, "seconds": 0.0, "counts": {},
-                         "error": f"{type(e).__name__}: {e}"}
-                r["attempt"] = attempt
-                if self._final(r, attempt):
-                    yield r
-                else:
-                    yield {**r, "retry": True}
-                    queue.append((u, attempt + 1))
-            if broken:
-                # Every unit still in the dead pool is lost: re-queue it (without counting an
-                # attempt against the units that were only waiting) and start a fresh pool.
-                for fut, (u, attempt) in list(in_flight.items()):
-                    queue.appendleft((u, attempt))
-                in_flight.clear()
-                self._pool.shutdown(wait=False, cancel_futures=True)
-                self._pool = self._new_pool()
+        broken = []
+
+        def submit(u):
+            return self._pool.submit(execute_unit, fn_ref, u, cfg_dict, stage)
+
+        def finished(futures):
+            return wait(futures, return_when=FIRST_COMPLETED)[0]
+
+        def outcome(fut, u):
+            try:
+                return fut.result()
+            except BrokenProcessPool as e:
+                broken.append(True)
+                return failure(u, f"WorkerDied: the worker process running this unit exited ({e})")
+            except Exception as e:  # noqa: BLE001 - e.g. a result that cannot be pickled
+                return failure(u, f"{type(e).__name__}: {e}")
+
+        def lost():
+            # every unit still in a dead pool is lost: they are queued again and a fresh pool started
+            if not broken:
+                return False
+            broken.clear()
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._new_pool()
+            return True
+
+        yield from self._schedule(units, submit, finished, outcome, lost)
 
 
 class RayExecutor(Executor):
@@ -196,7 +226,7 @@ class RayExecutor(Executor):
         roots = [os.getcwd(), str(Path(__file__).resolve().parents[1])]
         if os.environ.get("PYTHONPATH"):
             roots.append(os.environ["PYTHONPATH"])
-        env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1",
+        env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), **SINGLE_THREAD_ENV,
                "PYTHONPATH": os.pathsep.join(dict.fromkeys(roots))}
         # Ray itself does not retry (max_retries=0): the driver re-runs a unit whose worker died,
         # counting it against executor.retries like any other failure.
@@ -206,26 +236,15 @@ class RayExecutor(Executor):
             options["memory"] = self.cfg.memory_per_unit_mb * 1024 * 1024
         remote = ray.remote(execute_unit).options(**options)
         cfg_ref = ray.put(cfg_dict)
-        queue = deque((u, 1) for u in units)
-        in_flight = {}
-        while queue or in_flight:
-            while queue and len(in_flight) < self.max_in_flight:
-                u, attempt = queue.popleft()
-                in_flight[remote.remote(fn_ref, u, cfg_ref, stage)] = (u, attempt)
-            done, _ = ray.wait(list(in_flight), num_returns=1)
-            for ref in done:
-                u, attempt = in_flight.pop(ref)
-                try:
-                    r = ray.get(ref)
-                except Exception as e:  # noqa: BLE001 - worker died past Ray's own retries
-                    r = {"unit": u.id, "status": "failed", "seed": None, "seconds": 0.0, "counts": {},
-                         "error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
-                r["attempt"] = attempt
-                if self._final(r, attempt):
-                    yield r
-                else:
-                    yield {**r, "retry": True}
-                    queue.append((u, attempt + 1))
+
+        def outcome(ref, u):
+            try:
+                return ray.get(ref)
+            except Exception as e:  # noqa: BLE001 - worker died past Ray's own retries
+                return failure(u, f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+
+        yield from self._schedule(units, lambda u: remote.remote(fn_ref, u, cfg_ref, stage),
+                                  lambda refs: ray.wait(refs, num_returns=1)[0], outcome)
 
 
 def make_executor(cfg, units: int | None = None) -> Executor:

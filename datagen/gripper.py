@@ -61,12 +61,6 @@ class Gripper:
         d = self.collision_dir if kind == "collision" else self.visual_dir
         return {"hand": d / "hand.stl", "finger": d / "finger.stl"}
 
-    def check_assets(self) -> None:
-        for kind in ("collision", "visual"):
-            for part, path in self.mesh_paths(kind).items():
-                if not path.is_file():
-                    raise FileNotFoundError(f"gripper {self.name}: missing {kind} mesh for {part}: {path}")
-
     def surface_points(self, width_m: float, spacing_m: float = 0.005) -> np.ndarray:
         """Points on the collision surfaces of palm and both fingers in the hand frame (P,3).
 

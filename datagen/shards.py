@@ -9,15 +9,16 @@ One shard holds ``scenes.scenes_per_shard`` scenes, one group per scene (layout 
      "group_attrs": {"volume": {"origin": (3,), "voxel_size_m": float, "truncation_m": float}}}
 
 ``write_shard`` and ``ShardReader.read_scene`` are exact inverses (same keys, dtypes, values).
-Files are written through :func:`datagen.units.atomic_output`; readers check
+Files are written through :func:`datagen.fileio.atomic_output`; readers check
 ``schema_version`` with :func:`datagen.schema.check_file` and refuse an unknown one.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
+
+from datagen.fileio import atomic_output, mismatch_problem, sha256_file, write_json_atomic
 
 import numpy as np
 
@@ -88,8 +89,6 @@ def write_shard(path: str | Path, scenes: list[dict], config_hash: str, attrs: d
     """Write a shard atomically (temporary file + rename). ``attrs`` go to the root."""
     import h5py
 
-    from datagen.units import atomic_output
-
     if not scenes:
         raise ValueError(f"{path}: refusing to write a shard without scenes")
     with atomic_output(path) as tmp:
@@ -157,25 +156,10 @@ class ShardReader:
         return {"id": scene_id, "attrs": {k: _read_attr(v) for k, v in g.attrs.items()},
                 "arrays": arrays, "group_attrs": group_attrs}
 
-    def volume_info(self, scene_id: str) -> dict:
-        """origin (3,), voxel_size_m, truncation_m, frames (V,), shape (V,X,Y,Z)."""
-        g = self.file[scene_id]["volume"]
-        return {"origin": np.asarray(g.attrs["origin"], dtype=np.float64),
-                "voxel_size_m": float(g.attrs["voxel_size_m"]), "truncation_m": float(g.attrs["truncation_m"]),
-                "frames": g["frames"][()], "shape": g["tsdf"].shape}
-
     def read_volume(self, scene_id: str, v: int) -> tuple[np.ndarray, np.ndarray]:
         """Volume ``v`` of a scene: tsdf (X,Y,Z) float16 and weight (X,Y,Z) uint8."""
         g = self.file[scene_id]["volume"]
         return g["tsdf"][v], g["weight"][v]
-
-
-def sha256_file(path: str | Path, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def shard_summary(path: str | Path) -> dict:
@@ -197,8 +181,6 @@ def write_index(folder: str | Path, object_set: str, config_hash: str, shard_nam
     under ``ignored`` and never listed. Without ``shard_names`` every ``shard-*.h5`` is listed.
     A shard's checksum is reused from the previous index when its size and mtime did not
     change (re-runs do not re-read finished shards)."""
-    from datagen.units import write_json_atomic
-
     folder = Path(folder)
     old = {}
     prev = folder / INDEX_NAME
@@ -273,12 +255,6 @@ def count_disagreements(claimed: dict, actual: dict, who: str) -> list:
         if int(n) != actual["pairs_by_kind"].get(name, 0):
             out.append(f"{who} says pairs_by_kind[{name}]={n}, the data has {actual['pairs_by_kind'].get(name, 0)}")
     return out
-
-
-def mismatch_problem(message: str, mismatch: str, log=print) -> None:
-    from datagen.units import mismatch_problem as problem
-
-    problem(message, mismatch, log)
 
 
 def checked_shards(folder: str | Path, mismatch: str = "refuse", log=print) -> tuple[list, dict]:

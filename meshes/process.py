@@ -21,7 +21,7 @@ import numpy as np
 import trimesh
 
 MIN_HULL_VOLUME_M3 = 1e-9     # hull slivers below 1 mm^3 carry no contact and upset inertia
-HOLE_FILL_MAX_EDGES = 8       # fill_holes closes only small holes (a triangle, a quad...)
+
 
 
 class MeshError(ValueError):

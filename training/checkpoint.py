@@ -19,14 +19,14 @@ from pathlib import Path
 
 import torch
 
+from datagen.fileio import atomic_output
+
 FORMAT = "cpn-checkpoint"
 FORMAT_VERSION = 1
 
 
 def save_checkpoint(path, payload: dict) -> Path:
     """Write ``payload`` (plain types and tensors) atomically to ``path``."""
-    from datagen.units import atomic_output
-
     payload = {"format": FORMAT, "format_version": FORMAT_VERSION,
                "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                "torch_version": str(torch.__version__), **payload}

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
 from pathlib import Path
 
@@ -18,7 +17,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from datagen.shards import sha256_file
+from datagen.fileio import atomic_output, copy_atomic, save_figure, sha256_file, write_json_atomic
+from datagen.runtime import cpu_threads, resolve_device
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.dataset import (_STREAM_TRAIN, _STREAM_VAL, VolumePairDataset, find_shards, index_shards,
                               make_loader, split_scenes)
@@ -26,33 +26,6 @@ from training.model import CPNParams, build_model, count_parameters
 
 
 # ------------------------------------------------------------------------------ pure pieces
-def copy_atomic(src: Path, dst: Path) -> None:
-    """Copy through a temporary beside ``dst`` and rename: a reader never sees half a file."""
-    from datagen.units import atomic_output
-
-    with atomic_output(dst) as tmp:
-        shutil.copyfile(src, tmp)
-
-
-def resolve_device(name: str = "auto") -> torch.device:
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("train.device=cuda but torch sees no CUDA device; use train.device=auto or cpu")
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
-def cpu_threads(threads: int = 0) -> int:
-    """torch intra-op threads: ``threads``, or for 0 half the usable cores (at least 1).
-
-    Measured on a 2-core machine shared with other jobs: one thread trained 2.7 volumes/s, two
-    threads 0.36 (OpenMP threads spin-waiting on each other when cores are oversubscribed); the
-    DataLoader workers need some CPU too. Set ``train.threads`` on a dedicated machine."""
-    from datagen.executors import cpu_count
-
-    return int(threads) if threads else max(1, cpu_count() // 2)
-
-
 def model_params(tcfg, voxel_size_m: float, max_opening_m: float = 0.08) -> CPNParams:
     """CPN hyper-parameters from the train config and the training volumes' voxel size."""
     return CPNParams(channels=tcfg.resolved_channels(), feature_scales=tcfg.feature_scales,
@@ -126,8 +99,6 @@ def plot_learning_curve(history: list, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from datagen.units import atomic_output
-
     ep = [h["epoch"] for h in history]
 
     def col(k):
@@ -152,9 +123,7 @@ def plot_learning_curve(history: list, path) -> None:
         a.grid(alpha=0.3)
         a.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
 
 
 # ------------------------------------------------------------------------------ the loop
@@ -243,12 +212,10 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
     Returns a summary dict: epochs_done, epochs_run, best (epoch, val_ap), last metrics row, paths."""
     from datagen.progress import progress
     from datagen.schema import SCHEMA_VERSION
-    from datagen.units import write_json_atomic
-
     t = cfg.train
     paths = RunPaths(out_dir)
     paths.checkpoints.mkdir(parents=True, exist_ok=True)
-    device = resolve_device(t.device)
+    device = torch.device(resolve_device(t.device, "train.device"))
     torch.set_num_threads(cpu_threads(t.threads))
     use_amp = bool(t.amp and device.type == "cuda")
     data_dir = Path(data_dir)
@@ -387,8 +354,6 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
 
 
 def _write_metrics(paths: RunPaths, history: list) -> None:
-    from datagen.units import atomic_output
-
     with atomic_output(paths.metrics) as tmp:
         Path(tmp).write_text("".join(json.dumps(r) + "\n" for r in history))
     plot_learning_curve(history, paths.curve)

@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
 from pathlib import Path
 
 import numpy as np
+
+from datagen.fileio import atomic_output
 
 SURFACE_TOL_M = 1e-4
 RIGID_TOL = 1e-5
@@ -258,10 +259,9 @@ def check_scene_file(path: Path, root: Path, problems: list) -> dict:
     return counts
 
 
-# --------------------------------------------------------------------------- the stage
+# --------------------------------------------------------------------------- one unit of stage=verify
 def process(unit, cfg, rng) -> dict:
-    from datagen.units import atomic_output
-
+    """One export file checked (the unit function of ``stage=verify`` on an export folder)."""
     path, root = Path(unit.payload["path"]), Path(unit.payload["root"])
     problems: list[str] = []
     try:
@@ -278,30 +278,3 @@ def process(unit, cfg, rng) -> dict:
     if problems:
         raise ExportProblem(f"{path.name}: " + "; ".join(problems[:5]) + (" ..." if len(problems) > 5 else ""))
     return counts
-
-
-def run(cfg, fmt: str, root: Path):
-    from datagen.paths import stage_dir
-    from datagen.units import Unit, run_stage, write_json_atomic
-
-    files = sorted((root / "grasps").glob("*.h5")) if fmt == "acronym" else sorted((root / "scene_contacts").glob("*.npz"))
-    if not files:
-        raise FileNotFoundError(f"no {'grasp' if fmt == 'acronym' else 'scene'} files in {root}")
-    out = stage_dir(cfg, "verify", f"export-{fmt}-{root.name}")
-    shutil.rmtree(out, ignore_errors=True)  # a check is always made afresh
-    cfg.executor.retries = 0                # a problem is not transient
-    units = [Unit(id=p.stem, output=str(out / f"{p.stem}.json"),
-                  payload={"path": str(p.resolve()), "root": str(root.resolve()), "format": fmt}) for p in files]
-    summary = run_stage("verify", cfg, units, process, out, desc=f"verify {fmt} export")
-    reports = [json.loads(Path(u.output).read_text()) for u in units if Path(u.output).is_file()]
-    summary.counts = {}
-    for r in reports:  # failed units' counts are summed too: the report describes the whole export
-        for k, v in r["counts"].items():
-            if k.endswith("_mm"):
-                summary.counts[k] = max(summary.counts.get(k, 0.0), v)
-            else:
-                summary.counts[k] = summary.counts.get(k, 0) + v
-    summary.extra["format"] = fmt
-    summary.extra["files_with_problems"] = sorted(Path(r["file"]).name for r in reports if r["problems"])
-    write_json_atomic(out / "report.json", summary.to_dict())
-    return summary

@@ -87,7 +87,7 @@ def mesh_rel_path(category: str, object_id: str) -> str:
 
 def copy_mesh(rec, root: Path, rel: str) -> Path:
     """Copy the object's visual.obj to ``root / rel`` (atomically; kept when already there)."""
-    from datagen.units import atomic_output
+    from datagen.fileio import atomic_output
 
     dst = Path(root) / rel
     if dst.is_file() and dst.stat().st_size == Path(rec.visual_path).stat().st_size:

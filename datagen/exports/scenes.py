@@ -205,7 +205,7 @@ def scene_file_name(scene_id: str) -> str:
 def export_shard(shard: Path, root: Path, cfg, meshes: dict, labels_dir: Path) -> dict:
     """Write every scene of a shard; returns counts (scenes, positives, negatives by kind)."""
     from datagen.shards import ShardReader
-    from datagen.units import atomic_output
+    from datagen.fileio import atomic_output
 
     gripper = cfg.gripper.model()
     counts = {"scenes": 0, "candidates": 0, "positive_grasps": 0, "failed": 0, "collides": 0, "repaired": 0}
@@ -214,7 +214,7 @@ def export_shard(shard: Path, root: Path, cfg, meshes: dict, labels_dir: Path) -
             try:
                 rec = scene_record(r.file[sid], sid, shard, meshes, labels_dir, cfg.label.quality_threshold, gripper)
             except ValueError as e:
-                from datagen.units import SkipUnit
+                from datagen.worker import SkipUnit
 
                 raise SkipUnit(str(e)) from None
             out = root / "scene_contacts" / scene_file_name(sid)
@@ -246,7 +246,7 @@ def tray_mesh(tray_size_m, wall_height: float = 0.06, wall_thickness: float = 0.
 
 def write_support(root: Path, cfg, scenes_folder: Path) -> None:
     """``meshes/tray.obj``, the tray of the config the shards were made with."""
-    from datagen.units import atomic_output
+    from datagen.fileio import atomic_output
 
     size = made_with(scenes_folder, "scenes").get("tray_size_m", cfg.scenes.tray_size_m)
     with atomic_output(Path(root) / SUPPORT_REL) as tmp:
@@ -255,7 +255,7 @@ def write_support(root: Path, cfg, scenes_folder: Path) -> None:
 
 def write_readme(root: Path, cfg, summary) -> None:
     """``export.json``: what the folder holds, for a reader without this code."""
-    from datagen.units import write_json_atomic
+    from datagen.fileio import write_json_atomic
 
     write_json_atomic(Path(root) / "export.json", {
         "format": "scenes", "format_version": FORMAT_VERSION, "layout": "contact_graspnet scene_contacts",

@@ -10,7 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from datagen.paths import analysis_dir, meshes_dir
-from datagen.units import SkipUnit, Summary, Unit, atomic_output, run_stage, unit_seed
+from datagen.fileio import atomic_output
+from datagen.runner import Summary, run_stage
+from datagen.worker import SkipUnit, Unit, unit_seed
 
 STAGE = "analyze"
 

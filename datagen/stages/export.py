@@ -22,7 +22,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from datagen.paths import labels_dir, meshes_dir, scenes_dir, stage_dir
-from datagen.units import SkipUnit, Unit, atomic_output, run_stage, write_json_atomic
+from datagen.fileio import atomic_output, write_json_atomic
+from datagen.runner import run_stage
+from datagen.worker import SkipUnit, Unit
+
+STAGE = "export"          # feeds the unit seeds (datagen.worker.seed_sequence): never renamed
 
 
 def export_dir(cfg) -> Path:
@@ -95,10 +99,10 @@ def run_acronym(cfg):
         raise ValueError("export: two objects map to one ACRONYM file name; give them distinct ids or categories "
                          "(export.categories)")
     # label files must be those their stage wrote (checksums in its manifest)
-    from datagen.units import check_against_manifest
+    from datagen.fileio import check_against_manifest
 
     check_against_manifest([Path(u.payload["labels"]) for u in units], src, cfg.data_mismatch)
-    return run_stage("export", cfg, units, process, root, desc="export acronym")
+    return run_stage(STAGE, cfg, units, process, root, desc="export acronym")
 
 
 # --------------------------------------------------------------------------- scenes
@@ -135,7 +139,7 @@ def run_scenes(cfg):
     units = [Unit(id=p.stem, output=str(root / "shards" / f"{p.stem}.json"),
                   payload={"shard": str(p.resolve()), "root": str(root), "meshes": meshes,
                            "labels": str(labels_dir(cfg))}) for p in shards]
-    summary = run_stage("export", cfg, units, process_shard, root, desc="export scenes")
+    summary = run_stage(STAGE, cfg, units, process_shard, root, desc="export scenes")
     scenes.write_readme(root, cfg, summary)
     return summary
 

@@ -12,7 +12,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from datagen.paths import meshes_dir
-from datagen.units import SkipUnit, Summary, Unit, atomic_output, run_stage
+from datagen.fileio import atomic_output
+from datagen.runner import Summary, run_stage
+from datagen.worker import SkipUnit, Unit
 
 STAGE = "meshes"
 

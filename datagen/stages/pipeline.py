@@ -5,7 +5,7 @@ import copy
 import time
 
 from datagen.stages import StageUnavailable, get_stage
-from datagen.units import Summary
+from datagen.runner import Summary
 
 
 def run(cfg) -> Summary:

@@ -23,7 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from datagen.paths import meshes_dir, scenes_dir, stage_dir
-from datagen.units import Summary
+from datagen.fileio import save_figure
+from datagen.runner import Summary
+
+STAGE = "preview"         # feeds the preview's random choice (datagen.worker.unit_rng): never renamed
 
 MAX_PAIRS_DRAWN = 150      # per class, so the segments stay readable
 MAX_FACES_DRAWN = 60000    # marching cubes step grows until the surface has fewer faces
@@ -38,16 +41,6 @@ def _shard_paths(cfg) -> list[Path]:
         raise FileNotFoundError(f"no scene shards in {src}: run `python -m datagen stage=scenes` first "
                                 f"or pass data=FOLDER_OR_SHARD")
     return paths
-
-
-def _save(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    from datagen.units import atomic_output
-
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
 
 
 def rerender_depth(cfg, scene: dict, frame: int = 0) -> np.ndarray | None:
@@ -88,7 +81,7 @@ def draw_depth(path: Path, depth: np.ndarray, title: str) -> None:
     ax.set_axis_off()
     fig.colorbar(im, ax=ax, fraction=0.035, label="depth (m); blank = no return")
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def draw_tsdf(path: Path, tsdf: np.ndarray, weight: np.ndarray, origin, voxel_size_m: float, title: str) -> None:
@@ -112,7 +105,7 @@ def draw_tsdf(path: Path, tsdf: np.ndarray, weight: np.ndarray, origin, voxel_si
     axes[1].set_xlabel("x (m)"), axes[1].set_ylabel("z (m)")
     fig.colorbar(im, ax=axes, fraction=0.025, label="tsdf (truncation units; >0 free, <0 inside; grey unobserved)")
     fig.suptitle(title, fontsize=10)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positive, title: str,
@@ -159,7 +152,7 @@ def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positiv
     ax.set_title(title + f"\n{int(positive.sum())} positive (green), {int((~positive).sum())} negative (red) "
                  f"observed pairs (at most {MAX_PAIRS_DRAWN} of each drawn)", fontsize=9)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def draw_watertight(path: Path, rec) -> bool:
@@ -204,7 +197,7 @@ def draw_watertight(path: Path, rec) -> bool:
     if "decimated_to" in w:
         what += f"; decimated {w['input_faces']} -> {w['decimated_to']} faces"
     fig.suptitle(f"{rec.id}: {what}", fontsize=9)
-    _save(fig, path)
+    save_figure(fig, path)
     return True
 
 
@@ -262,9 +255,9 @@ def run(cfg) -> Summary:
     out_dir = stage_dir(cfg, "preview")
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = Summary(stage="preview", out_dir=str(out_dir))
-    from datagen.units import unit_rng
+    from datagen.worker import unit_rng
 
-    rng = unit_rng(cfg.seed, "preview", cfg.objects.name)
+    rng = unit_rng(cfg.seed, STAGE, cfg.objects.name)
     written = preview_objects(cfg, out_dir)
     summary.counts["objects"] = len(written)
     try:

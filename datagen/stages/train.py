@@ -14,7 +14,8 @@ import time
 from pathlib import Path
 
 from datagen.paths import scenes_dir, stage_dir
-from datagen.units import Manifest, OutputLock, Summary, save_resolved_config
+from datagen.fileio import Manifest
+from datagen.runner import OutputLock, Summary, save_resolved_config
 
 
 def run(cfg) -> Summary:

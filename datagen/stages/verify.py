@@ -20,8 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from datagen.paths import stage_dir
-from datagen.shards import sha256_file
-from datagen.units import OutputLock, Unit, atomic_output, run_stage, write_json_atomic
+from datagen.fileio import atomic_output, sha256_file, write_json_atomic
+from datagen.runner import OutputLock, run_stage
+from datagen.worker import Unit
+
+STAGE = "verify"          # feeds the unit seeds (datagen.worker.seed_sequence): never renamed
 
 
 class DatasetProblem(Exception):
@@ -192,7 +195,7 @@ def run(cfg):
 
     export = export_check.detect(src)
     if export is not None:
-        return export_check.run(cfg, *export)
+        return run_export_check(cfg, *export)
     # ---
     files = sorted(src.glob("*.h5"))
     index = {}
@@ -204,7 +207,7 @@ def run(cfg):
                 raise FileNotFoundError(f"index.json lists {name}, which is missing from {src}")
     if not files:
         raise FileNotFoundError(f"no HDF5 files in {src}")
-    out = stage_dir(cfg, "verify", f"{src.parent.name}-{src.name}")
+    out = stage_dir(cfg, STAGE, f"{src.parent.name}-{src.name}")
     with OutputLock(out, "verify", cfg.executor.lock_wait_s) as lock:
         return _verify(cfg, src, files, index, out, lock)
 
@@ -218,7 +221,7 @@ def _verify(cfg, src: Path, files: list, index: dict, out: Path, lock) -> object
     units = [Unit(id=p.stem, output=str(out / f"{p.stem}.json"),
                   payload={"path": str(p.resolve()), "index_entry": index.get(p.name),
                            "unlisted": has_index and p.name not in index}) for p in files]
-    summary = run_stage("verify", cfg, units, process, out, desc="verify")
+    summary = run_stage(STAGE, cfg, units, process, out, desc="verify")
     if not has_index and any(p.name.startswith("shard-") for p in files):
         summary.extra["note"] = f"{src} has no index.json: checksums not checked (internal counts were)"
         print(f"[verify] {summary.extra['note']}")
@@ -226,6 +229,33 @@ def _verify(cfg, src: Path, files: list, index: dict, out: Path, lock) -> object
     # per-file reports so report.json says how many problems the dataset has.
     reports = [json.loads(Path(u.output).read_text()) for u in units if Path(u.output).is_file()]
     summary.counts["problems"] = sum(len(r["problems"]) for r in reports)
+    summary.extra["files_with_problems"] = sorted(Path(r["file"]).name for r in reports if r["problems"])
+    write_json_atomic(out / "report.json", summary.to_dict())
+    return summary
+
+
+def run_export_check(cfg, fmt: str, root: Path):
+    """Check an export folder's files (:func:`datagen.exports.check.process`, one unit per file)."""
+    from datagen.exports import check as export_check
+
+    files = sorted((root / "grasps").glob("*.h5")) if fmt == "acronym" else sorted((root / "scene_contacts").glob("*.npz"))
+    if not files:
+        raise FileNotFoundError(f"no {'grasp' if fmt == 'acronym' else 'scene'} files in {root}")
+    out = stage_dir(cfg, STAGE, f"export-{fmt}-{root.name}")
+    shutil.rmtree(out, ignore_errors=True)  # a check is always made afresh
+    cfg.executor.retries = 0                # a problem is not transient
+    units = [Unit(id=p.stem, output=str(out / f"{p.stem}.json"),
+                  payload={"path": str(p.resolve()), "root": str(root.resolve()), "format": fmt}) for p in files]
+    summary = run_stage(STAGE, cfg, units, export_check.process, out, desc=f"verify {fmt} export")
+    reports = [json.loads(Path(u.output).read_text()) for u in units if Path(u.output).is_file()]
+    summary.counts = {}
+    for r in reports:  # failed units' counts are summed too: the report describes the whole export
+        for k, v in r["counts"].items():
+            if k.endswith("_mm"):
+                summary.counts[k] = max(summary.counts.get(k, 0.0), v)
+            else:
+                summary.counts[k] = summary.counts.get(k, 0) + v
+    summary.extra["format"] = fmt
     summary.extra["files_with_problems"] = sorted(Path(r["file"]).name for r in reports if r["problems"])
     write_json_atomic(out / "report.json", summary.to_dict())
     return summary
