@@ -6,7 +6,9 @@ import re
 import sys
 from pathlib import Path
 
-CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+from datagen.resources import package_data
+
+CONF_DIR = package_data("conf")
 
 HELP = """\
 usage: python -m datagen [stage=NAME] [GROUP=OPTION ...] [key=value ...] [--cfg] [--help]

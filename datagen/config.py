@@ -11,7 +11,7 @@ import json
 import math
 import re
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
-from typing import ClassVar, List, Optional
+from typing import Any, ClassVar, List, Optional
 
 STAGES = ["pipeline", "meshes", "analyze", "label", "scenes", "preview", "train", "eval", "verify", "export"]
 GROUPS = ["stage", "objects", "gripper", "volume", "camera", "executor", "eval", "recipe"]
@@ -668,13 +668,13 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Config":
-        kwargs = {}
+        kwargs: dict[str, Any] = {}
         for f in fields(cls):
             if f.name not in d:
                 continue
             v = d[f.name]
             sub = f.default_factory() if f.default_factory is not MISSING else None
-            if is_dataclass(sub) and isinstance(v, dict):
+            if is_dataclass(sub) and not isinstance(sub, type) and isinstance(v, dict):
                 kwargs[f.name] = type(sub)(**v)
             else:
                 kwargs[f.name] = v
@@ -809,7 +809,7 @@ STAGE_DEFAULT_OPTIONS = {"eval": {"objects": "procedural"}}
 def stage_default_overrides(overrides: list[str]) -> list[str]:
     """``overrides`` with the stage's default group options (:data:`STAGE_DEFAULT_OPTIONS`)
     put first where the command line does not choose that group itself."""
-    stage = next((o.split("=", 1)[1] for o in overrides if o.startswith("stage=")), None)
+    stage = next((o.split("=", 1)[1] for o in overrides if o.startswith("stage=")), "")
     extra = [f"{g}={opt}" for g, opt in STAGE_DEFAULT_OPTIONS.get(stage, {}).items()
              if not any(o.split("=", 1)[0].lstrip("+~") == g for o in overrides)]
     return extra + list(overrides)

@@ -190,8 +190,8 @@ class RayExecutor(Executor):
         self._reaper = None
         if not ray.is_initialized():
             address = cfg.address or os.environ.get("RAY_ADDRESS")
-            kwargs = dict(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
-                          configure_logging=False)
+            kwargs: dict[str, Any] = dict(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
+                                      configure_logging=False)
             if address:
                 ray.init(address=address, **kwargs)
             else:

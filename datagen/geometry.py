@@ -239,8 +239,8 @@ def sample_viewpoints(
     the target; the others lie on a sphere shell around it with radius and polar angle drawn
     uniformly in the given ranges and a uniform azimuth."""
     target = np.asarray(target, dtype=np.float64)
-    r = rng.uniform(*radius_range, size=count)
-    polar = np.deg2rad(rng.uniform(*polar_range_deg, size=count))
+    r = rng.uniform(radius_range[0], radius_range[1], size=count)
+    polar = np.deg2rad(rng.uniform(polar_range_deg[0], polar_range_deg[1], size=count))
     az = rng.uniform(0, 2 * np.pi, size=count)
     eye = target + np.stack(
         [r * np.sin(polar) * np.cos(az), r * np.sin(polar) * np.sin(az), r * np.cos(polar)], -1

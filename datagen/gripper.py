@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.resources import package_data
 
-ASSETS = Path(__file__).resolve().parent / "assets" / "franka_hand"
+ASSETS = package_data("assets") / "franka_hand"
 
 
 @dataclass(frozen=True)

@@ -18,10 +18,9 @@ import json
 import os
 from pathlib import Path
 
-from datagen.fileio import atomic_output, mismatch_problem, sha256_file, write_json_atomic
-
 import numpy as np
 
+from datagen.fileio import atomic_output, mismatch_problem, sha256_file, write_json_atomic
 from datagen.schema import COMPRESSION, check_file, write_root_attrs
 
 KIND = "scenes"

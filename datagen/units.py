@@ -11,12 +11,40 @@ Stages and user code may import these names from here. Library modules import
 """
 from __future__ import annotations
 
-from datagen.fileio import (Manifest, atomic_output, check_against_manifest, mismatch_problem, output_digest,
-                            sha256_file, write_json_atomic)
-from datagen.runner import (ADDS_UNITS_ONLY, HOST, OUTPUT_SECTIONS, OutputLock, OutputLocked, Summary, check_output,
-                            check_same_config, config_changes, pid_alive, run_stage, save_resolved_config)
-from datagen.worker import (SkipUnit, Unit, execute_unit, function_ref, resolve_function, result_path, seed_sequence,
-                            unit_rng, unit_seed)
+from datagen.fileio import (
+                            Manifest,
+                            atomic_output,
+                            check_against_manifest,
+                            mismatch_problem,
+                            output_digest,
+                            sha256_file,
+                            write_json_atomic,
+)
+from datagen.runner import (
+                            ADDS_UNITS_ONLY,
+                            HOST,
+                            OUTPUT_SECTIONS,
+                            OutputLock,
+                            OutputLocked,
+                            Summary,
+                            check_output,
+                            check_same_config,
+                            config_changes,
+                            pid_alive,
+                            run_stage,
+                            save_resolved_config,
+)
+from datagen.worker import (
+                            SkipUnit,
+                            Unit,
+                            execute_unit,
+                            function_ref,
+                            resolve_function,
+                            result_path,
+                            seed_sequence,
+                            unit_rng,
+                            unit_seed,
+)
 
 __all__ = [
     "ADDS_UNITS_ONLY", "HOST", "OUTPUT_SECTIONS", "Manifest", "OutputLock", "OutputLocked", "SkipUnit", "Summary",

@@ -21,7 +21,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -60,7 +60,7 @@ def resolve_function(ref: str) -> Callable:
     module, _, name = ref.partition(":")
     import importlib
 
-    fn = importlib.import_module(module)
+    fn: Any = importlib.import_module(module)
     for part in name.split("."):
         fn = getattr(fn, part)
     return fn

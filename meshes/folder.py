@@ -193,7 +193,6 @@ def load_mesh_file(path: str | Path):
 
 def load_urdf(path: str | Path) -> list:
     """The URDF's geometry as a list of trimesh meshes in the link frame (metres)."""
-    import trimesh
 
     from meshes import primitives as P
 

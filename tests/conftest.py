@@ -29,7 +29,7 @@ os.environ.update(
 for _var in ("RAY_ADDRESS", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH"):
     os.environ.pop(_var, None)
 
-import pytest
+import pytest  # noqa: E402  (after the environment above is cleaned)
 
 # The smallest complete dataset: 2 objects through meshes -> analyze -> label -> scenes.
 TINY_PIPELINE = [

@@ -10,7 +10,7 @@ import trimesh
 from datagen import geometry as geo
 from datagen.collision import HandCollisionChecker, covering_radius, rot_y
 from datagen.gripper import Gripper, collision_meshes
-from labeling.antipodal import analyze_mesh, finger_opening, match_contacts, sample_contacts
+from labeling.antipodal import finger_opening, match_contacts, sample_contacts
 
 GRIPPER = Gripper()
 
@@ -365,7 +365,7 @@ def test_stage_end_to_end(tiny_set):
 def test_same_seed_same_bytes(tiny_set, tmp_path):
     import h5py
 
-    from datagen.stages.analyze import process, list_units
+    from datagen.stages.analyze import list_units, process
     from datagen.units import Unit, unit_rng
 
     cfg = make_cfg(tiny_set)

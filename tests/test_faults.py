@@ -4,20 +4,19 @@ index, inputs that point outside their folder."""
 from __future__ import annotations
 
 import json
-import re
 import os
+import re
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
 import pytest
 
+from datagen import executors, units
 from datagen.__main__ import UsageError, compose
 from datagen.config import Config, ConfigError, validate
-from datagen import executors, units
 from datagen.units import Manifest, Unit, run_stage
 from tests import unit_fns
 from tests.unit_fns import write_random

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen.__main__ import compose, main, UsageError
+from datagen.__main__ import UsageError, compose, main
 from datagen.config import Config, ConfigError, validate
 from datagen.units import Manifest, Unit, atomic_output, run_stage, unit_rng, unit_seed
 from tests.unit_fns import write_random

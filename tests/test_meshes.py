@@ -14,8 +14,19 @@ from datagen.units import unit_rng
 from meshes import primitives as P
 from meshes import procedural
 from meshes.catalog import load_catalog, load_object
-from meshes.process import (CoacdSettings, MeshError, build_object, cap_hulls, check_size, coacd_hulls,
-                            mass_properties, normalise_scale, remesh, repair, union)
+from meshes.process import (
+    CoacdSettings,
+    MeshError,
+    build_object,
+    cap_hulls,
+    check_size,
+    coacd_hulls,
+    mass_properties,
+    normalise_scale,
+    remesh,
+    repair,
+    union,
+)
 from tests.mesh_fixtures import BROKEN, flipped_box, revolve, sliver_box, touching_boxes
 
 GRASP_OPENING_M = 0.08

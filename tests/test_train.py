@@ -13,8 +13,7 @@ from datagen.config import TrainConfig
 from datagen.schema import SchemaError
 from tests.train_fixtures import make_scene, make_shards, write_shard
 from training.checkpoint import load_checkpoint, load_model
-from training.dataset import (VolumePairDataset, apply_transform, draw_pairs, find_shards, index_shards,
-                              make_loader, split_scenes)
+from training.dataset import VolumePairDataset, apply_transform, draw_pairs, find_shards, index_shards, make_loader, split_scenes
 from training.model import CPN, PRESETS, CPNParams, sample_grid, world_to_grid
 from training.trainer import average_precision, bce_loss, binary_metrics, lr_at
 

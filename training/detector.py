@@ -54,6 +54,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.resources import package_data
 
 METHODS = ("cpn", "antipodal", "normal")
 
@@ -826,7 +827,7 @@ class NormalDetector:
         return Grasps(frames[k, angle[k]], width[k], np.ones(len(k)), p[k], p[k], sizes, tm.done(), stats)
 
 
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "cpn-default.pt"
+DEFAULT_CHECKPOINT = package_data("checkpoints") / "cpn-default.pt"   # shipped with the package
 
 
 def default_checkpoint() -> Path | None:

@@ -119,7 +119,7 @@ def check_acronym_file(path: Path, root: Path, min_grasps: int, problems: list) 
         mesh_rel = _str(f["object/file"])
         m = NAME.match(path.name)
         if not m:
-            problems.append(f"file name is not <Category>_<id>_<scale>.h5")
+            problems.append("file name is not <Category>_<id>_<scale>.h5")
         else:
             if mesh_rel != f"meshes/{m['category']}/{m['id']}.obj":
                 problems.append(f"object/file is {mesh_rel!r}, the name says meshes/{m['category']}/{m['id']}.obj")

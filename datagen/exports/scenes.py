@@ -204,8 +204,8 @@ def scene_file_name(scene_id: str) -> str:
 
 def export_shard(shard: Path, root: Path, cfg, meshes: dict, labels_dir: Path) -> dict:
     """Write every scene of a shard; returns counts (scenes, positives, negatives by kind)."""
-    from datagen.shards import ShardReader
     from datagen.fileio import atomic_output
+    from datagen.shards import ShardReader
 
     gripper = cfg.gripper.model()
     counts = {"scenes": 0, "candidates": 0, "positive_grasps": 0, "failed": 0, "collides": 0, "repaired": 0}

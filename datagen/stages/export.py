@@ -21,8 +21,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from datagen.paths import labels_dir, meshes_dir, scenes_dir, stage_dir
 from datagen.fileio import atomic_output, write_json_atomic
+from datagen.paths import labels_dir, meshes_dir, scenes_dir, stage_dir
 from datagen.runner import run_stage
 from datagen.worker import SkipUnit, Unit
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from datagen.paths import meshes_dir
 from datagen.fileio import atomic_output
+from datagen.paths import meshes_dir
 from datagen.runner import Summary, run_stage
 from datagen.worker import SkipUnit, Unit
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 import copy
 import time
 
-from datagen.stages import StageUnavailable, get_stage
 from datagen.runner import Summary
+from datagen.stages import StageUnavailable, get_stage
 
 
 def run(cfg) -> Summary:

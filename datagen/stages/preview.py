@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.paths import meshes_dir, scenes_dir, stage_dir
 from datagen.fileio import save_figure
+from datagen.paths import meshes_dir, scenes_dir, stage_dir
 from datagen.runner import Summary
 
 STAGE = "preview"         # feeds the preview's random choice (datagen.worker.unit_rng): never renamed

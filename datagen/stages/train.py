@@ -13,8 +13,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from datagen.paths import scenes_dir, stage_dir
 from datagen.fileio import Manifest
+from datagen.paths import scenes_dir, stage_dir
 from datagen.runner import OutputLock, Summary, save_resolved_config
 
 

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.paths import stage_dir
 from datagen.fileio import atomic_output, sha256_file, write_json_atomic
+from datagen.paths import stage_dir
 from datagen.runner import OutputLock, run_stage
 from datagen.worker import Unit
 
@@ -151,8 +151,9 @@ def scene_count_problems(f, expected: dict | None, unlisted: bool) -> list:
 
 
 def process(unit: Unit, cfg, rng) -> dict:
-    from datagen.schema import SchemaError, check_file
     import h5py
+
+    from datagen.schema import SchemaError, check_file
 
     path = Path(unit.payload["path"])
     problems: list[str] = []
