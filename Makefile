@@ -2,7 +2,7 @@
 # `make lock` re-resolves requirements.lock (the exact versions setup installs) and tests them.
 PY := .venv/bin/python
 
-.PHONY: run test setup lock clean
+.PHONY: run test lint setup lock clean
 
 .venv/.installed: pyproject.toml requirements.lock scripts/setup.sh scripts/lockfile.py
 	bash scripts/setup.sh
@@ -14,6 +14,10 @@ run: setup
 
 test: setup
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# ruff and mypy alone (tests/test_structure.py runs both within `make test`)
+lint: setup
+	$(PY) -m ruff check . && $(PY) -m mypy
 
 lock:
 	bash scripts/lock.sh

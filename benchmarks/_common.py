@@ -8,12 +8,14 @@ import os
 import sys
 from pathlib import Path
 
-for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "TBB_NUM_THREADS"):
-    os.environ.setdefault(_v, "1")     # one core: "per core" figures
-
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+from datagen.runtime import SINGLE_THREAD_ENV  # noqa: E402  (standard library only: numpy not loaded yet)
+
+for _v in (*SINGLE_THREAD_ENV, "TBB_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")     # one core: "per core" figures
 
 
 def build_objects(tmp: str, count: int):

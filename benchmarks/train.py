@@ -54,7 +54,7 @@ def main(argv=None) -> dict:
     from training.trainer import bce_loss, model_params
 
     shape, voxel, trunc = ((64, 64, 48), 0.006, 0.018) if args.volume == "default" else ((128, 128, 96), 0.003, 0.005)
-    from training.trainer import cpu_threads
+    from datagen.runtime import cpu_threads
 
     torch.set_num_threads(cpu_threads(args.threads))
     t = TrainConfig(preset=args.preset)

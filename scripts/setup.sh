@@ -85,7 +85,8 @@ if ! torch_ok; then
   fi
 fi
 
-# 5. The project (editable, so conf/ and the assets are read in place) and test tools.
+# 5. The project (editable, so edits take effect in place; a plain `pip install .` also works: conf/,
+#    checkpoints/ and the assets are package data) and the test tools (pytest, ruff, mypy).
 if ! $PIP install -q -e ".[dev]" ${CONSTRAINT[@]+"${CONSTRAINT[@]}"}; then
   if [ "$LOCK" != "none" ]; then
     echo "[setup] error: installing with $LOCK failed (a locked version conflicts with pyproject.toml or is not available): run \`make lock\` to re-resolve it" >&2

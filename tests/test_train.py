@@ -26,12 +26,10 @@ TINY_CLI = ["train.channels=[4,8,16]", "train.feature_scales=2", "train.pairs_pe
 def stage_threads():
     """The stage's CPU thread count for this module (restored after): OpenMP threads spin-wait
     on each other when the cores are shared."""
-    from training.trainer import cpu_threads
+    from datagen.runtime import cpu_threads, torch_threads
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(cpu_threads())
-    yield
-    torch.set_num_threads(before)
+    with torch_threads(cpu_threads()):
+        yield
 
 
 @pytest.fixture(scope="module")

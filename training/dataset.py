@@ -353,7 +353,8 @@ class EpochSampler(Sampler):
 
 
 def _worker_init(worker_id: int) -> None:
-    # Workers do h5py/numpy work; one intra-op thread each leaves the cores to the training step.
+    # Workers do h5py/numpy work; one intra-op thread each leaves the cores to the training step
+    # (the thread policy of datagen.runtime: worker processes run single-threaded).
     torch.set_num_threads(1)
 
 
