@@ -54,7 +54,7 @@ def main(argv=None) -> dict:
     from training.trainer import bce_loss, model_params
 
     shape, voxel, trunc = ((64, 64, 48), 0.006, 0.018) if args.volume == "default" else ((128, 128, 96), 0.003, 0.005)
-    from training.trainer import cpu_threads
+    from datagen.runtime import cpu_threads
 
     torch.set_num_threads(cpu_threads(args.threads))
     t = TrainConfig(preset=args.preset)
@@ -108,7 +108,7 @@ def main(argv=None) -> dict:
         t1 = time.perf_counter()
         score(p1, p2)
         t2 = time.perf_counter()
-        del loader
+        loader = None            # its workers end before the temporary folder goes
 
     macs = conv_macs(params, shape)
     conv_gflops = 3 * 2 * macs * vol_s / 1e9          # backward ~ 2x forward

@@ -13,8 +13,7 @@ from datagen.config import TrainConfig
 from datagen.schema import SchemaError
 from tests.train_fixtures import make_scene, make_shards, write_shard
 from training.checkpoint import load_checkpoint, load_model
-from training.dataset import (VolumePairDataset, apply_transform, draw_pairs, find_shards, index_shards,
-                              make_loader, split_scenes)
+from training.dataset import VolumePairDataset, apply_transform, draw_pairs, find_shards, index_shards, make_loader, split_scenes
 from training.model import CPN, PRESETS, CPNParams, sample_grid, world_to_grid
 from training.trainer import average_precision, bce_loss, binary_metrics, lr_at
 
@@ -27,12 +26,10 @@ TINY_CLI = ["train.channels=[4,8,16]", "train.feature_scales=2", "train.pairs_pe
 def stage_threads():
     """The stage's CPU thread count for this module (restored after): OpenMP threads spin-wait
     on each other when the cores are shared."""
-    from training.trainer import cpu_threads
+    from datagen.runtime import cpu_threads, torch_threads
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(cpu_threads())
-    yield
-    torch.set_num_threads(before)
+    with torch_threads(cpu_threads()):
+        yield
 
 
 @pytest.fixture(scope="module")

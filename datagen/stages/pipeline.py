@@ -4,8 +4,8 @@ from __future__ import annotations
 import copy
 import time
 
+from datagen.runner import Summary
 from datagen.stages import StageUnavailable, get_stage, run_stage_module
-from datagen.units import Summary
 
 
 def run(cfg) -> Summary:
