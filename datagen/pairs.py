@@ -21,8 +21,15 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     objects), kind (M,) uint8, quality (M,) float32, approach_free (M,A) bool, angles (A,), and
     T0 (M,4,4) the world grasp frame at angle 0 (the object-frame reference of the label files,
     carried by the pose; approach angle a is T0 turned by angles[a] about its y axis)."""
-    from datagen.scene import (KIND_REPAIRED, assign_kinds, below_floor, bounding_radius, hand_reach_m,
-                               repair_contacts, transfer_pairs)
+    from datagen.scene import (
+        KIND_REPAIRED,
+        assign_kinds,
+        below_floor,
+        bounding_radius,
+        hand_reach_m,
+        repair_contacts,
+        transfer_pairs,
+    )
 
     kept = np.flatnonzero(drop.kept)
     angles = None

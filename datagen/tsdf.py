@@ -35,15 +35,7 @@ from typing import Callable
 
 import numpy as np
 
-
-def resolve_device(name: str = "auto") -> str:
-    import torch
-
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("volume.device=cuda but torch sees no CUDA device; use volume.device=auto or cpu")
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return name
+from datagen.runtime import resolve_device
 
 
 def volume_origin(volume_cfg) -> np.ndarray:
@@ -124,7 +116,7 @@ class TSDFVolume:
     @classmethod
     def from_config(cls, volume_cfg, device: str | None = None) -> "TSDFVolume":
         return cls(volume_origin(volume_cfg), volume_cfg.voxel_size_m, volume_cfg.shape, volume_cfg.truncation_m,
-                   device=device or resolve_device(volume_cfg.device), slab_voxels=volume_cfg.slab_voxels)
+                   device=device or resolve_device(volume_cfg.device, "volume.device"), slab_voxels=volume_cfg.slab_voxels)
 
     @classmethod
     def from_arrays(cls, tsdf, origin, voxel_size_m: float, truncation_m: float, weight=None,

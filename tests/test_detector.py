@@ -8,8 +8,17 @@ import pytest
 from datagen import geometry as geo
 from datagen.gripper import Gripper
 from datagen.tsdf import TSDFVolume, volume_from_sdf
-from training.detector import (AntipodalScorer, DetectorParams, GripperPoints, NormalDetector, PairDetector,
-                               feasible_poses, march_pairs, surface_contacts, top_down_angles)
+from training.detector import (
+    AntipodalScorer,
+    DetectorParams,
+    GripperPoints,
+    NormalDetector,
+    PairDetector,
+    feasible_poses,
+    march_pairs,
+    surface_contacts,
+    top_down_angles,
+)
 
 VS = 0.006
 TRUNC = 0.018

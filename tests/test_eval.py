@@ -11,8 +11,7 @@ import pytest
 from datagen import geometry as geo
 from datagen.__main__ import main
 from datagen.config import Config
-from training.evaluate import (aggregate, diagnose_no_grasp, interpolate_pose, summarise, true_antipodal_score,
-                               wilson_interval)
+from training.evaluate import aggregate, diagnose_no_grasp, interpolate_pose, summarise, true_antipodal_score, wilson_interval
 
 SMALL_CAMERA = ["camera=small", "camera.width=160", "camera.height=120"]
 
@@ -82,8 +81,8 @@ def test_metrics_aggregate_attempts_and_rounds():
 
 
 def test_cpn_without_checkpoint_falls_back_with_a_note(tmp_path, monkeypatch):
-    from datagen.stages import eval as stage
     import training.detector as det
+    from datagen.stages import eval as stage
 
     monkeypatch.setattr(det, "DEFAULT_CHECKPOINT", tmp_path / "none.pt")
     cfg = small_cfg(tmp_path, methods=["cpn", "normal"])

@@ -1,5 +1,4 @@
 """stage=scenes: drop/settle, pair transfer and kinds, shards, index, skips, preview, end to end."""
-import json
 from pathlib import Path
 
 import numpy as np
@@ -8,8 +7,18 @@ import pytest
 import datagen  # noqa: F401
 from datagen import geometry as geo
 from datagen.config import Config, ScenesConfig
-from datagen.scene import (KIND_COLLIDES, KIND_FAILED, KIND_POSITIVE, assign_kinds, below_floor, bounding_radius,
-                           drop_objects, repair_contacts, sample_drop_poses, transfer_pairs)
+from datagen.scene import (
+    KIND_COLLIDES,
+    KIND_FAILED,
+    KIND_POSITIVE,
+    assign_kinds,
+    below_floor,
+    bounding_radius,
+    drop_objects,
+    repair_contacts,
+    sample_drop_poses,
+    transfer_pairs,
+)
 from datagen.schema import DATASETS, SchemaError
 from datagen.shards import ShardReader, read_index, sha256_file, write_shard
 from tests.scene_fixtures import BOX_EXTENTS, make_fixture_set
@@ -363,8 +372,8 @@ def test_scene_collisions_match_one_checker_over_the_whole_scene(fixture_set):
     import trimesh
 
     from datagen.collision import HandCollisionChecker
-    from datagen.scene import tray_walls
     from datagen.pairs import scene_pairs
+    from datagen.scene import tray_walls
     from datagen.stages.scenes import load_labels
 
     out, records = fixture_set

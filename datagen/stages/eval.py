@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.fileio import save_figure
 from datagen.paths import meshes_dir, stage_dir
 from datagen.units import SkipUnit, Summary, Unit, atomic_output, run_stage, write_json_atomic
 
@@ -105,20 +106,21 @@ def resolve_methods(cfg) -> tuple[list[str], str | None, list[str]]:
 def _torch_threads(cfg) -> None:
     import torch
 
+    from datagen.runtime import share_threads
+
     workers = cfg.executor.workers or os.cpu_count() or 1
     if cfg.executor.name != "serial":
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(1, workers)))
+        torch.set_num_threads(share_threads(workers))
 
 
 def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     """One scene: drop the objects, run every method variant on it under the unit's protocols
     (payload ``single_grasp`` / ``clutter_removal``; without them, clutter removal only)."""
+    from datagen.scene import drop_objects
+    from datagen.units import unit_rng
     from meshes.catalog import load_catalog
     from training.detector import make_detector
     from training.evaluate import ClutterWorld, Evaluator
-    from datagen.scene import drop_objects
-
-    from datagen.units import unit_rng
 
     _torch_threads(cfg)
     p = unit.payload
@@ -258,9 +260,9 @@ def run(cfg) -> Summary:
         print(f"[eval] {n}")
     device = "cpu"
     if "cpn" in methods:
-        from datagen.tsdf import resolve_device
+        from datagen.runtime import resolve_device
 
-        device = resolve_device(cfg.eval.device)
+        device = resolve_device(cfg.eval.device, "eval.device")
     out = eval_dir(cfg)
     units = []
     first = True
@@ -520,6 +522,4 @@ def plot_success(path: Path, agg: dict, single: dict, names: list[str], seen: bo
     axes[0][0].set_ylabel("% (95 % Wilson interval)")
     axes[0][-1].legend(fontsize=7, loc="lower left")
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)

@@ -82,9 +82,10 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     """One shard: ``payload`` has first_scene, count, objects (ids with label files)."""
     import torch
 
+    from datagen.runtime import resolve_device
     from datagen.scene import KIND_NAMES, build_scene
     from datagen.shards import write_shard
-    from datagen.tsdf import TSDFVolume, resolve_device
+    from datagen.tsdf import TSDFVolume
     from meshes.catalog import load_catalog
 
     threads_before = torch.get_num_threads()
@@ -98,7 +99,7 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
         pool = [by_id[i] for i in ids]
         labels = {i: load_labels(labels_dir(cfg) / f"{i}.h5") for i in ids}
         gripper = cfg.gripper.model()
-        volume = TSDFVolume.from_config(cfg.volume, resolve_device(cfg.volume.device))
+        volume = TSDFVolume.from_config(cfg.volume, resolve_device(cfg.volume.device, "volume.device"))
         timers = {k: 0.0 for k in TIMERS}
         scenes, skipped = [], []
         for s in range(int(unit.payload["count"])):
@@ -178,9 +179,9 @@ def run(cfg) -> Summary:
     if cfg.volume.device == "cuda" and cfg.executor.name != "ray":
         # Local workers see this machine's devices: say it once, not once per shard. (On Ray the
         # driver may have no GPU while the units' nodes do.)
-        from datagen.tsdf import resolve_device
+        from datagen.runtime import resolve_device
 
-        resolve_device("cuda")
+        resolve_device("cuda", "volume.device")
     pool, missing = labelled_objects(cfg)
     if not pool:
         raise FileNotFoundError(f"no label files for the objects of {meshes_dir(cfg)} in {labels_dir(cfg)}: "
