@@ -238,9 +238,18 @@ class AnalyzeConfig:
     batch_poses: int = 4096              # poses per FCL query round
     collision_geometry: str = "mesh"     # mesh (visual mesh, FCL triangle soup) | hulls (convex hulls, solids)
     cover_spacing_m: float = 0.004       # collision pre-filter point spacing: speed only, never the result
+    # friction-cone sampler: contacts matched along a direction inside a cone around -n
+    # (half-angle 45 deg: the friction cone of mu = 1, the top of label.friction_range, so the
+    # pairs span held and slipping grasps at every friction the trials draw)
+    cone_contacts: int = 1000
+    cone_half_angle_deg: float = 45.0
 
     def check(self):
         out = []
+        if self.cone_contacts < 0:
+            out.append(("analyze.cone_contacts", f"must be >= 0, got {self.cone_contacts}"))
+        if not (0 <= self.cone_half_angle_deg < 90):
+            out.append(("analyze.cone_half_angle_deg", f"must be in [0, 90), got {self.cone_half_angle_deg}"))
         if self.collision_geometry not in ("mesh", "hulls"):
             out.append(("analyze.collision_geometry", f"must be mesh or hulls, got {self.collision_geometry!r}"))
         _pos(self.cover_spacing_m, "analyze.cover_spacing_m", out)
@@ -262,9 +271,11 @@ class AnalyzeConfig:
 class LabelConfig:
     # Trial budget (the embedded demo, 6 objects, labels in well under a minute on 2 cores;
     # a full set is a cluster job: the stage prints the trials and core-hours it implies).
-    pairs_per_object: int = 48           # analytic passes drawn per object (farthest-point spread)
+    pairs_per_object: int = 48           # pairs drawn per object (farthest-point spread in each stratum)
     angles_per_pair: int = 4             # collision-free approach angles tried per pair
-    near_miss_fraction: float = 0.25     # share of the pairs drawn just below the antipodal threshold
+    # budget shares of the strata: analytic passes, near misses, pairs well below the threshold,
+    # friction-cone sampler pairs (labeling.physics.strata); unused shares go to the others
+    stratum_fractions: List[float] = field(default_factory=lambda: [0.3, 0.2, 0.15, 0.35])
     near_miss_min_antipodal: float = 0.6 # lowest antipodal score of a near miss
     trials: int = 4                      # K trials per (pair, angle): 1 nominal + K-1 perturbed
     quality_threshold: float = 0.5       # label = success fraction >= threshold
@@ -284,11 +295,18 @@ class LabelConfig:
     shake_amplitude_m: float = 0.03      # circle radius in the vertical plane: peak 3 g at 5 Hz
     shake_amplitude_deg: float = 10.0    # wobble about the hand's x and y axes
     shake_hz: float = 5.0
-    # Perturbations of trials 1..K-1 (trial 0 is nominal)
+    support: str = "touch"               # the object's weight acts from: touch (fingers reach it) | lift
+    # Contact model of the pads (patch: several points over the pad, point: one per pad) and
+    # the model every candidate is also run under, to flag model-sensitive labels (none: skip)
+    contact_model: str = "patch"
+    compare_contact_model: str = "point"
+    # The world varies between trials 1..K-1 (trial 0 is nominal); ranges and their sources
+    # in docs/dataset-format.md (labels)
     jitter_m: float = 0.003              # translation, uniform in a ball of this radius
     jitter_deg: float = 3.0              # rotation about a uniform axis, angle uniform in [0, this]
-    friction_range: List[float] = field(default_factory=lambda: [0.6, 1.0])    # sliding friction
-    mass_scale_range: List[float] = field(default_factory=lambda: [0.8, 1.2])  # on mass and inertia
+    friction_range: List[float] = field(default_factory=lambda: [0.2, 1.0])    # sliding friction, uniform
+    density_range: List[float] = field(default_factory=lambda: [150.0, 1100.0])  # kg/m^3, log-uniform
+    com_offset_fraction: float = 0.2     # COM offset per axis, uniform in +- this x half extent
     # Success criterion at the end of the shake
     min_finger_gap_m: float = 0.002      # fingers closed further than this: object lost
     max_slip_m: float = 0.02             # object box corners moved less than this in the hand frame
@@ -305,8 +323,19 @@ class LabelConfig:
             out.append(("label.solver", f"must be Newton, CG or PGS, got {self.solver!r}"))
         if not (0 <= self.quality_threshold <= 1):
             out.append(("label.quality_threshold", f"must be in [0, 1], got {self.quality_threshold}"))
-        if not (0 <= self.near_miss_fraction <= 1):
-            out.append(("label.near_miss_fraction", f"must be in [0, 1], got {self.near_miss_fraction}"))
+        fr = list(self.stratum_fractions)
+        if len(fr) != 4 or any(not (0 <= x <= 1) for x in fr) or sum(fr) <= 0:
+            out.append(("label.stratum_fractions", f"must be 4 shares in [0, 1] (analytic, near_miss, below, "
+                                                   f"cone) with a positive sum, got {fr}"))
+        if self.support not in ("touch", "lift"):
+            out.append(("label.support", f"must be touch or lift, got {self.support!r}"))
+        if self.contact_model not in ("patch", "point"):
+            out.append(("label.contact_model", f"must be patch or point, got {self.contact_model!r}"))
+        if self.compare_contact_model not in ("patch", "point", "none"):
+            out.append(("label.compare_contact_model",
+                        f"must be patch, point or none, got {self.compare_contact_model!r}"))
+        if not (0 <= self.com_offset_fraction <= 1):
+            out.append(("label.com_offset_fraction", f"must be in [0, 1], got {self.com_offset_fraction}"))
         if not (0 <= self.near_miss_min_antipodal <= 1):
             out.append(("label.near_miss_min_antipodal", f"must be in [0, 1], got {self.near_miss_min_antipodal}"))
         for k in ("timestep_s", "close_s", "lift_s", "approach_s", "impratio"):
@@ -318,7 +347,7 @@ class LabelConfig:
                   "jitter_m", "jitter_deg", "min_finger_gap_m", "max_slip_m"):
             _pos(getattr(self, k), f"label.{k}", out, allow_zero=True)
         _range(self.friction_range, "label.friction_range", out, lo=0.0)
-        _range(self.mass_scale_range, "label.mass_scale_range", out, lo=1e-3)
+        _range(self.density_range, "label.density_range", out, lo=1.0)
         return out
 
 

@@ -80,6 +80,32 @@ class Settings:
 
 
 @dataclass(frozen=True)
+class ContactModel:
+    """How the finger pads touch the object (sources in docs/dataset-format.md, labels).
+
+    ``patch``: MuJoCo's multi-point convex collision (multiccd) puts several contact points
+    on the overlap of the pad's flat face and the object, so the pad resists turning and
+    tilting over its area; each point carries the torsional friction of a Hertzian rubber
+    patch (``torsion_patch_m`` x mu). ``point``: one contact per pad (multiccd off) carrying
+    the torsional friction of the whole pad as a uniform-pressure disc (``torsion_pad_m`` x
+    mu). Both: condim 6 with rolling friction ``rolling_m``."""
+    name: str = "patch"
+    torsion_patch_m: float = 0.00365    # 3 pi/16 a, a = 6.2 mm (Hertz: 35 N, R 3 cm, E 2.5 MPa rubber)
+    torsion_pad_m: float = 0.00713      # 2/3 a, a = 10.7 mm: a 2 x 1.8 cm pad as a disc
+    rolling_m: float = 0.0001           # rolling resistance length of rubber (c_rr 0.01 x a)
+
+    @property
+    def multiccd(self) -> bool:
+        if self.name not in ("patch", "point"):
+            raise ValueError(f"label.contact_model must be patch or point, got {self.name!r}")
+        return self.name == "patch"
+
+    @property
+    def torsion_per_mu(self) -> float:
+        return self.torsion_patch_m if self.multiccd else self.torsion_pad_m
+
+
+@dataclass(frozen=True)
 class Motion:
     """Timing and amplitudes of one trial (seconds, metres, degrees, Hz)."""
     approach_m: float = 0.05
@@ -91,6 +117,7 @@ class Motion:
     shake_amplitude_m: float = 0.03
     shake_amplitude_deg: float = 10.0
     shake_hz: float = 5.0
+    support: str = "touch"        # touch: the weight acts once the fingers reach the object; lift: at the lift
 
     @classmethod
     def from_config(cls, label) -> "Motion":
@@ -125,26 +152,41 @@ class Trials:
     T_jitter    (B,4,4) float64  perturbation of the grasp frame, in the grasp frame
     friction    (B,)  float64    sliding friction of every contact
     mass_scale  (B,)  float64    factor on the object's mass and inertia
+    com_offset  (B,3) float64    centre-of-mass offset from the geometric one, object frame, m
+    width_m     (B,)  float64    contact width |p2 - p1| (when the fingers touch; NaN: unknown,
+                                 the object is then supported until the fingers are closed
+                                 as far as the opening allows, see :func:`support_steps`)
     """
     T_obj_grasp: np.ndarray
     opening_m: np.ndarray
     T_jitter: np.ndarray
     friction: np.ndarray
     mass_scale: np.ndarray
+    com_offset: np.ndarray | None = None
+    width_m: np.ndarray | None = None
+
+    def __post_init__(self):
+        b = len(self.opening_m)
+        if self.com_offset is None:
+            self.com_offset = np.zeros((b, 3))
+        if self.width_m is None:
+            self.width_m = np.full(b, np.nan)
 
     def __len__(self) -> int:
         return len(self.opening_m)
 
     def take(self, idx) -> "Trials":
         return Trials(self.T_obj_grasp[idx], self.opening_m[idx], self.T_jitter[idx], self.friction[idx],
-                      self.mass_scale[idx])
+                      self.mass_scale[idx], self.com_offset[idx], self.width_m[idx])
 
     @classmethod
-    def nominal(cls, T_obj_grasp, opening_m, friction: float = 0.8) -> "Trials":
+    def nominal(cls, T_obj_grasp, opening_m, friction: float = 0.8, width_m=None) -> "Trials":
         T = np.asarray(T_obj_grasp, dtype=np.float64).reshape(-1, 4, 4)
         b = len(T)
+        w = None if width_m is None else np.broadcast_to(np.asarray(width_m, float), (b,)).copy()
         return cls(T, np.broadcast_to(np.asarray(opening_m, float), (b,)).copy(),
-                   np.broadcast_to(np.eye(4), (b, 4, 4)).copy(), np.full(b, float(friction)), np.ones(b))
+                   np.broadcast_to(np.eye(4), (b, 4, 4)).copy(), np.full(b, float(friction)), np.ones(b),
+                   None, w)
 
 
 @dataclass
@@ -163,29 +205,68 @@ class Results:
 
 
 # --------------------------------------------------------------------------- sampling
-def perturbations(rng: np.random.Generator, count: int, trials: int, jitter_m: float, jitter_deg: float,
-                  friction_range, mass_scale_range) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Perturbations for ``count`` candidates x ``trials`` trials -> (count*trials,) rows.
+@dataclass(frozen=True)
+class Variation:
+    """How the world varies between trials (``label.*``; ranges and their sources in
+    docs/dataset-format.md, section labels).
 
-    Trial 0 of each candidate is the nominal one (no jitter, mid-range friction, nominal mass),
-    so ``trials=1`` is the single unperturbed trial of the paper; the others draw a translation
-    uniform in a ball of radius ``jitter_m``, a rotation about a uniform axis by an angle uniform
-    in [0, jitter_deg] (both about the grasp centre), friction uniform in ``friction_range`` and
-    a mass scale uniform in ``mass_scale_range``. Returns T_jitter (C*K,4,4), friction (C*K,),
-    mass_scale (C*K,), candidate-major."""
-    n = count * trials
-    direction = geo.normalize(rng.normal(size=(n, 3)))
-    radius = jitter_m * np.cbrt(rng.random(n))
-    axis = geo.normalize(rng.normal(size=(n, 3)))
-    angle = np.deg2rad(jitter_deg) * rng.random(n)
-    friction = rng.uniform(friction_range[0], friction_range[1], size=n)
-    mass = rng.uniform(mass_scale_range[0], mass_scale_range[1], size=n)
-    T = geo.make_transform(geo.axis_angle_to_mat(axis, angle), direction * radius[:, None])
-    nominal = (np.arange(n) % trials) == 0
-    T[nominal] = np.eye(4)
-    friction[nominal] = 0.5 * (friction_range[0] + friction_range[1])
-    mass[nominal] = 1.0
-    return T, friction, mass
+    jitter_m, jitter_deg: hand pose relative to the object (ball radius, rotation angle);
+    friction_range: sliding friction of the pad-object contact, uniform; density_range:
+    the object's density in kg/m^3, log-uniform (mass and inertia scale with it);
+    com_offset_fraction: centre-of-mass offset per axis, uniform in +- this fraction of the
+    object's half extent."""
+    jitter_m: float = 0.003
+    jitter_deg: float = 3.0
+    friction_range: tuple = (0.2, 1.0)
+    density_range: tuple = (150.0, 1100.0)
+    com_offset_fraction: float = 0.2
+
+    @classmethod
+    def from_config(cls, label) -> "Variation":
+        return cls(label.jitter_m, label.jitter_deg, tuple(label.friction_range), tuple(label.density_range),
+                   label.com_offset_fraction)
+
+    @property
+    def nominal_friction(self) -> float:
+        return 0.5 * (self.friction_range[0] + self.friction_range[1])
+
+    @property
+    def nominal_density(self) -> float:
+        return float(np.sqrt(self.density_range[0] * self.density_range[1]))
+
+    def sample(self, rng: np.random.Generator, count: int, trials: int, density0: float, extents_m) -> dict:
+        """Perturbations of ``count`` candidates x ``trials`` trials -> (count*trials,) rows,
+        candidate-major: T_jitter (n,4,4), friction (n,), mass_scale (n,) (drawn density /
+        ``density0``, the density the object's record was built with), com_offset (n,3).
+
+        Trial 0 of each candidate is the nominal one (no jitter, mid-range friction, the
+        geometric mean of the density range, no COM offset), so ``trials=1`` is the single
+        unperturbed trial of the paper; the others draw a translation uniform in a ball of
+        radius ``jitter_m``, a rotation about a uniform axis by an angle uniform in
+        [0, jitter_deg] (both about the grasp centre), and the world's parameters above."""
+        n = count * trials
+        direction = geo.normalize(rng.normal(size=(n, 3)))
+        radius = self.jitter_m * np.cbrt(rng.random(n))
+        axis = geo.normalize(rng.normal(size=(n, 3)))
+        angle = np.deg2rad(self.jitter_deg) * rng.random(n)
+        friction = rng.uniform(self.friction_range[0], self.friction_range[1], size=n)
+        lo, hi = np.log(self.density_range[0]), np.log(self.density_range[1])
+        density = np.exp(rng.uniform(lo, hi, size=n))
+        half = 0.5 * np.asarray(extents_m, dtype=np.float64).reshape(3)
+        com = rng.uniform(-1.0, 1.0, size=(n, 3)) * self.com_offset_fraction * half
+        T = geo.make_transform(geo.axis_angle_to_mat(axis, angle), direction * radius[:, None])
+        nominal = (np.arange(n) % trials) == 0
+        T[nominal] = np.eye(4)
+        friction[nominal] = self.nominal_friction
+        density[nominal] = self.nominal_density
+        com[nominal] = 0.0
+        return {"T_jitter": T, "friction": friction, "mass_scale": density / float(density0), "com_offset": com}
+
+    def trials(self, rng, T_obj_grasp, opening_m, width_m, K: int, density0: float, extents_m) -> Trials:
+        """K perturbed trials (candidate-major) of each candidate (C,4,4), (C,), (C,)."""
+        v = self.sample(rng, len(T_obj_grasp), K, density0, extents_m)
+        return Trials(np.repeat(T_obj_grasp, K, axis=0), np.repeat(opening_m, K), v["T_jitter"], v["friction"],
+                      v["mass_scale"], v["com_offset"], np.repeat(width_m, K))
 
 
 def farthest_points(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -212,71 +293,114 @@ def spread_angles(free: np.ndarray, count: int, rng: np.random.Generator) -> tup
     return np.take_along_axis(order, pos, axis=1), mask
 
 
+STRATA = ("analytic", "near_miss", "below", "cone")
+STRATUM_NONE = 255               # a pair the budget did not draw
+
+
+def strata(analysis: dict, near_miss_min_antipodal: float) -> np.ndarray:
+    """Stratum (N,) uint8 of every analysis pair (index into :data:`STRATA`).
+
+    0 analytic: matched along -n1 and ``analytic_ok``; 1 near_miss: matched along -n1, not
+    analytic_ok, antipodal >= ``near_miss_min_antipodal``; 2 below: matched along -n1 with a
+    lower score (far from antipodal); 3 cone: matched by the friction-cone sampler
+    (``source`` = 1), whatever its score."""
+    ok = np.asarray(analysis["analytic_ok"], dtype=bool)
+    N = len(ok)
+    source = np.asarray(analysis.get("source", np.zeros(N, np.uint8)))
+    s = np.asarray(analysis["antipodal"], np.float64) if "antipodal" in analysis else np.where(ok, 1.0, 0.0)
+    st = np.where(ok, 0, np.where(s >= near_miss_min_antipodal, 1, 2))
+    return np.where(source == 1, 3, st).astype(np.uint8)
+
+
+def allocate(total: int, fractions, available) -> np.ndarray:
+    """Pairs drawn per stratum: ``round(total * fraction)`` each, capped by what the stratum
+    has; what a stratum cannot use goes to the others in proportion to their fractions (then
+    to any stratum with pairs left), so the budget is spent whenever there are pairs."""
+    f = np.asarray(fractions, dtype=np.float64)
+    avail = np.asarray(available, dtype=np.int64)
+    want = np.floor(total * f / max(f.sum(), 1e-12) + 0.5).astype(np.int64)
+    want[np.argmax(f)] += total - want.sum()                    # rounding: the sum is the total
+    n = np.minimum(np.maximum(want, 0), avail)
+    for _ in range(len(f) + 1):                                 # at most one round per stratum
+        left = total - n.sum()
+        spare = avail - n
+        if left <= 0 or spare.sum() == 0:
+            break
+        w = np.where(spare > 0, np.maximum(f, 1e-9), 0.0)
+        add = np.minimum(np.floor(left * w / w.sum()).astype(np.int64), spare)
+        if add.sum() == 0:
+            add[np.argmax(spare)] = min(left, spare.max())
+        n += add
+    return n
+
+
 @dataclass
 class Plan:
     """The trials of one object: candidates (pair, angle) and their K trials (candidate-major).
 
     pair (C,) int64 index into the analysis pairs; angle (C,) int64 index into approach_angles;
-    eligible: number of analytic passes with at least one collision-free angle; candidates_all:
-    collision-free (pair, angle) candidates among them (the exhaustive budget)."""
+    stratum (N,) uint8 the stratum each analysis pair was drawn in (:data:`STRATUM_NONE` where
+    not drawn); eligible: number of analytic passes with at least one collision-free angle;
+    candidates_all: collision-free (pair, angle) candidates among them (the exhaustive budget);
+    available (4,) pairs with a free angle per stratum."""
     pair: np.ndarray
     angle: np.ndarray
     trials: Trials
     per_candidate: int
     eligible: int
     candidates_all: int
+    stratum: np.ndarray | None = None
+    available: np.ndarray | None = None
 
 
-def plan_trials(analysis: dict, label, gripper: Gripper, clearance_m: float, rng: np.random.Generator) -> Plan:
+def plan_trials(analysis: dict, label, gripper: Gripper, clearance_m: float, rng: np.random.Generator,
+                rec=None) -> Plan:
     """Choose pairs, angles and perturbations for one object from its analysis arrays.
 
     analysis: p1, p2 (N,3), width_m (N,), analytic_ok (N,), approach_angles (A,),
-    collision_free (N,A), antipodal (N,) (optional). Pairs: ``label.pairs_per_object`` pairs with
-    at least one collision-free angle, farthest-point sampled on the contact midpoints: analytic
-    passes, and a ``label.near_miss_fraction`` share of near misses (antipodal score in
-    [``label.near_miss_min_antipodal``, threshold)) when the object has them; angles:
+    collision_free (N,A), antipodal (N,) and source (N,) (optional). Pairs: the
+    ``label.pairs_per_object`` budget split over the strata (:func:`strata`) by
+    ``label.stratum_fractions`` (:func:`allocate`), each stratum's pairs farthest-point sampled
+    on the contact midpoints among its pairs with at least one collision-free angle; angles:
     ``label.angles_per_pair`` of each pair's collision-free angles (:func:`spread_angles`);
-    ``label.trials`` trials each (:func:`perturbations`). Every draw comes from ``rng``."""
+    ``label.trials`` trials each (:meth:`Variation.trials`; ``rec`` the object's record: its
+    density and extents; without it the record's mass is taken as nominal and the extents
+    from the contacts). Every draw comes from ``rng``."""
     free = np.asarray(analysis["collision_free"], dtype=bool)
-    ok = np.asarray(analysis["analytic_ok"], dtype=bool) & free.any(axis=1)
+    N = len(free)
+    has_free = free.any(axis=1) if free.size else np.zeros(N, bool)
+    ok = np.asarray(analysis["analytic_ok"], dtype=bool) & has_free
     eligible = np.flatnonzero(ok)
-    mid = 0.5 * (np.asarray(analysis["p1"], np.float64) + np.asarray(analysis["p2"], np.float64))
-    # Near misses: a share of the budget goes to pairs just below the analytic threshold, where
-    # the antipodal score alone cannot tell; physics decides them (positives the analytic rule
-    # would miss, and the physically failed negatives the dataset needs).
-    n_near = int(round(label.pairs_per_object * label.near_miss_fraction))
-    near = np.zeros(0, dtype=np.int64)
-    if n_near and "antipodal" in analysis:
-        s = np.asarray(analysis["antipodal"], np.float64)
-        near = np.flatnonzero(~np.asarray(analysis["analytic_ok"], bool) & free.any(axis=1)
-                              & (s >= label.near_miss_min_antipodal))
-        near = near[farthest_points(mid[near], n_near, rng)]
-    pairs = eligible[farthest_points(mid[eligible], label.pairs_per_object - len(near), rng)]
-    pairs = np.concatenate([pairs, near])
+    p1, p2 = np.asarray(analysis["p1"], np.float64), np.asarray(analysis["p2"], np.float64)
+    mid = 0.5 * (p1 + p2)
+    st = strata(analysis, label.near_miss_min_antipodal)
+    pools = [np.flatnonzero((st == k) & has_free) for k in range(len(STRATA))]
+    counts = allocate(int(label.pairs_per_object), label.stratum_fractions, [len(p) for p in pools])
+    drawn = [pool[farthest_points(mid[pool], c, rng)] for pool, c in zip(pools, counts)]
+    pairs = np.concatenate(drawn).astype(np.int64) if drawn else np.zeros(0, np.int64)
+    stratum = np.full(N, STRATUM_NONE, np.uint8)
+    stratum[pairs] = st[pairs]
     ang_idx, mask = spread_angles(free[pairs], label.angles_per_pair, rng)
     pair = np.repeat(pairs, mask.sum(axis=1))
     angle = ang_idx[mask]
     K = int(label.trials)
-    T_obj_grasp = geo.grasp_frames(np.asarray(analysis["p1"])[pair], np.asarray(analysis["p2"])[pair],
-                                   np.asarray(analysis["approach_angles"], np.float64))
+    T_obj_grasp = geo.grasp_frames(p1[pair], p2[pair], np.asarray(analysis["approach_angles"], np.float64))
     T_obj_grasp = T_obj_grasp[np.arange(len(pair)), angle]
     width = np.asarray(analysis["width_m"], np.float64)[pair]
     opening = np.minimum(width + 2.0 * clearance_m, gripper.max_opening_m)
-    T_jit, friction, mass = perturbations(rng, len(pair), K, label.jitter_m, label.jitter_deg,
-                                          label.friction_range, label.mass_scale_range)
-    trials = Trials(np.repeat(T_obj_grasp, K, axis=0), np.repeat(opening, K), T_jit, friction, mass)
+    var = Variation.from_config(label)
+    if rec is not None:
+        density0, extents = float(rec.density_kg_m3), rec.extents_m
+    else:
+        density0 = var.nominal_density
+        pts = np.vstack([p1, p2]) if N else np.zeros((1, 3))
+        extents = pts.max(0) - pts.min(0)
+    trials = var.trials(rng, T_obj_grasp, opening, width, K, density0, extents)
     return Plan(pair.astype(np.int64), angle.astype(np.int64), trials, K, int(len(eligible)),
-                int(free[eligible].sum()))
+                int(free[eligible].sum()), stratum, np.array([len(p) for p in pools], np.int64))
 
 
-def aggregate(plan: Plan, results: "Results", shape: tuple[int, int], threshold: float) -> dict:
-    """Per-candidate counts scattered into the analysis grid and the per-pair labels.
-
-    Returns trials, success, invalid (N,A) uint8; quality (N,) float32 = best success fraction
-    over the pair's tried angles with valid trials (NaN where none); label (N,) bool = quality
-    >= threshold (False where NaN); tried (N,) bool = the pair has at least one valid trial
-    (exactly where quality is finite; a pair whose trials were all invalid shows only in
-    ``invalid``)."""
+def _per_angle(plan: Plan, results: "Results", shape: tuple[int, int]):
     N, A = shape
     K = plan.per_candidate
     valid = results.valid.reshape(-1, K).sum(axis=1)
@@ -287,13 +411,47 @@ def aggregate(plan: Plan, results: "Results", shape: tuple[int, int], threshold:
     trials[plan.pair, plan.angle] = valid
     success[plan.pair, plan.angle] = succ
     invalid[plan.pair, plan.angle] = K - valid
+    return trials, success, invalid
+
+
+def pair_labels(trials: np.ndarray, success: np.ndarray, threshold: float) -> dict:
+    """Pair-level labels from per-angle counts (N,A): quality (N,) float32 = best success
+    fraction over the tried angles (NaN where none), label = quality >= threshold;
+    quality_pooled = all successes / all valid trials of the pair; angle_quality (N,A)
+    float32 the per-angle fraction (NaN untried)."""
+    N, A = trials.shape
     frac = np.where(trials > 0, success / np.maximum(trials, 1), -1.0)
     best = frac.max(axis=1) if A else np.full(N, -1.0)
     quality = np.where(best >= 0, best, np.nan).astype(np.float32)
-    tried = trials.sum(axis=1) > 0
-    label = np.nan_to_num(quality, nan=-1.0) >= threshold
-    return {"trials": trials, "success": success, "invalid": invalid, "quality": quality,
-            "label": label, "tried": tried}
+    tot = trials.sum(axis=1)
+    pooled = np.where(tot > 0, success.sum(axis=1) / np.maximum(tot, 1), np.nan).astype(np.float32)
+    return {"quality": quality, "label": np.nan_to_num(quality, nan=-1.0) >= threshold,
+            "quality_pooled": pooled, "angle_quality": np.where(frac >= 0, frac, np.nan).astype(np.float32),
+            "tried": tot > 0}
+
+
+def aggregate(plan: Plan, results: "Results", shape: tuple[int, int], threshold: float,
+              alt: "Results | None" = None) -> dict:
+    """Per-candidate counts scattered into the analysis grid and the per-pair labels.
+
+    Returns trials, success, invalid (N,A) uint8; quality (N,) float32 = best success fraction
+    over the pair's tried angles with valid trials (NaN where none); label (N,) bool = quality
+    >= threshold (False where NaN); tried (N,) bool = the pair has at least one valid trial
+    (exactly where quality is finite; a pair whose trials were all invalid shows only in
+    ``invalid``); quality_pooled (N,), angle_quality (N,A) (:func:`pair_labels`); stratum (N,).
+    With ``alt`` (the same trials under the other contact model): alt_trials, alt_success
+    (N,A) uint8, alt_label (N,) bool and model_flip (N,) bool: tried under both and the
+    labels differ."""
+    trials, success, invalid = _per_angle(plan, results, shape)
+    out = {"trials": trials, "success": success, "invalid": invalid, **pair_labels(trials, success, threshold)}
+    out["stratum"] = (plan.stratum if plan.stratum is not None
+                      else np.full(shape[0], STRATUM_NONE, np.uint8))
+    if alt is not None:
+        at, asu, _ = _per_angle(plan, alt, shape)
+        lab2 = pair_labels(at, asu, threshold)
+        out.update(alt_trials=at, alt_success=asu, alt_label=lab2["label"],
+                   model_flip=out["tried"] & lab2["tried"] & (out["label"] != lab2["label"]))
+    return out
 
 
 # --------------------------------------------------------------------------- trajectories
@@ -347,8 +505,27 @@ def motion_profile(motion: Motion, dt: float) -> dict:
         "tilt_x": ang * np.sin(phase),
         "tilt_y": ang * np.cos(phase),
         "closing": step >= na,
-        "weightless": step < na + nc,
+        "weightless": step < na + nc,         # the "lift" protocol; "touch": see support_steps
     }
+
+
+def support_steps(motion: Motion, trials: Trials, dt: float, grip_force_n: float) -> np.ndarray:
+    """Steps (B,) from the start during which the object's weight is carried by a support.
+
+    ``lift``: approach + close (the weight comes on when the lift starts, as from a table).
+    ``touch``: approach + the time the pads need to travel from the opening to the contacts
+    at the free closing speed (``grip_force_n / 2 / FINGER_DAMPING`` per finger) plus the
+    jitter radius, so the weight acts from the moment both fingers touch and the grip builds
+    under load; a trial without a known width keeps the support until the lift."""
+    na, nc, _, _ = motion.phase_steps(dt)
+    if motion.support == "lift":
+        return np.full(len(trials), na + nc, np.int64)
+    if motion.support != "touch":
+        raise ValueError(f"label.support must be touch or lift, got {motion.support!r}")
+    v = 0.5 * grip_force_n / franka.FINGER_DAMPING
+    travel = 0.5 * np.maximum(trials.opening_m - trials.width_m, 0.0) + 0.003
+    n = na + np.ceil(travel / v / dt)
+    return np.where(np.isfinite(n), np.minimum(n, na + nc), na + nc).astype(np.int64)
 
 
 def _qexp(rotvec):
@@ -419,24 +596,33 @@ class GraspSim:
     rec: :class:`meshes.catalog.ObjectRecord`; ``threads`` > 1 runs a rollout thread pool."""
 
     def __init__(self, rec, gripper: Gripper = Gripper(), grip_force_n: float = 70.0,
-                 settings: Settings = Settings(), threads: int = 1):
+                 settings: Settings = Settings(), threads: int = 1, contact: ContactModel = ContactModel()):
         import mujoco
 
         from datagen import mjcf
 
         self.rec, self.gripper, self.settings, self.threads = rec, gripper, settings, int(threads)
         self.grip_force_n = float(grip_force_n)
-        body = franka.hand_body(gripper) + mjcf.object_body(rec, "obj", free=True)
+        self.contact = contact
+        # simple="false": the object's COM moves per trial (body_ipos), which MuJoCo allows only
+        # for a body not compiled as "simple" (inertial frame fixed at the body frame)
+        obj = mjcf.object_body(rec, "obj", free=True).replace('<body name="obj"', '<body name="obj" simple="false"', 1)
+        body = franka.hand_body(gripper) + obj
         assets = franka.hand_assets(gripper) + mjcf.object_assets(rec, "obj")
         xml = mjcf.world(body, assets, timestep=settings.timestep_s, options=settings.options(),
                          extra=franka.hand_extra(gripper, grip_force_n=grip_force_n))
         m = mujoco.MjModel.from_xml_string(xml)
         # One contact model for every geom (hand and object): the pair's friction is then the
         # trial's friction, and the solref is the same at every time step (see datagen.franka).
-        m.geom_friction[:] = franka.FINGER_FRICTION
+        m.geom_friction[:] = (franka.FINGER_FRICTION[0], contact.torsion_per_mu * franka.FINGER_FRICTION[0],
+                              contact.rolling_m)
         m.geom_solref[:] = franka.CONTACT_SOLREF
         m.geom_solimp[:] = franka.CONTACT_SOLIMP
-        m.geom_condim[:] = 4
+        m.geom_condim[:] = 6
+        if contact.multiccd:
+            m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_MULTICCD)
+        else:
+            m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MULTICCD)
         self.model = m
         self.obj_body = m.body("obj").id
         self.obj_qpos = int(m.jnt_qposadr[m.joint("obj_joint").id])
@@ -445,19 +631,27 @@ class GraspSim:
         self.finger_qpos = np.array([m.jnt_qposadr[m.joint(f"hand_{s}_joint").id] for s in ("left", "right")])
         self.mass0 = float(m.body_mass[self.obj_body])
         self.inertia0 = m.body_inertia[self.obj_body].copy()
+        self.ipos0 = m.body_ipos[self.obj_body].copy()
         # corners of the object's box (extents about the COM, object frame): slip is measured
         # on them, so an object turning in the hand counts as well as one sliding out
         half = 0.5 * np.asarray(rec.extents_m, dtype=np.float64)
         self.corners = half * np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
         self.spec_full = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        self.spec_ctrl = int(mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_QFRC_APPLIED
-                             | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT)
+        parts = [("ctrl", mujoco.mjtState.mjSTATE_CTRL), ("xfrc", mujoco.mjtState.mjSTATE_XFRC_APPLIED),
+                 ("mocap_pos", mujoco.mjtState.mjSTATE_MOCAP_POS), ("mocap_quat", mujoco.mjtState.mjSTATE_MOCAP_QUAT)]
+        self.spec_ctrl = int(sum(int(b) for _, b in parts))
+        # offsets of each component in the control vector (MuJoCo orders them by bit)
+        self.ctrl_at, at = {}, 0
+        for name, bit in sorted(parts, key=lambda x: int(x[1])):
+            self.ctrl_at[name] = at
+            at += mujoco.mj_stateSize(m, int(bit))
         self.nstate = mujoco.mj_stateSize(m, self.spec_full)
         self.ncontrol = mujoco.mj_stateSize(m, self.spec_ctrl)
         data = mujoco.MjData(m)
         self.state0 = np.empty(self.nstate)
         mujoco.mj_getState(m, data, self.state0, self.spec_full)
         self._datas = [mujoco.MjData(m) for _ in range(max(1, self.threads))]
+        self._const_data = mujoco.MjData(m)
         self._models: list = []
         self._rollout = None
 
@@ -496,13 +690,16 @@ class GraspSim:
         qpos[:, self.finger_qpos] = franka.hand_qpos(opening)
         qpos[:, self.obj_qpos:self.obj_qpos + 3] = T_world_obj[:, :3, 3]
         qpos[:, self.obj_qpos + 3:self.obj_qpos + 7] = geo.mat_to_quat(T_world_obj[:, :3, :3])
-        nv = self.model.nv
         u = np.zeros((B, S, self.ncontrol))
-        u[:, :, 0] = np.where(prof["closing"][None, :], franka.CLOSE_CTRL_M, 0.5 * opening[:, None])
+        c = self.ctrl_at
+        u[:, :, c["ctrl"]] = np.where(prof["closing"][None, :], franka.CLOSE_CTRL_M, 0.5 * opening[:, None])
+        # the support: an upward force equal to the weight at the COM (xfrc_applied acts there)
         weight = self.mass0 * trials.mass_scale * GRAVITY
-        u[:, :, 1 + self.obj_dof + 2] = weight[:, None] * prof["weightless"][None, :]
-        u[:, :, 1 + nv:1 + nv + 3] = pos
-        u[:, :, 1 + nv + 3:1 + nv + 7] = quat
+        held = np.arange(S)[None, :] < support_steps(motion, trials, dt, self.grip_force_n)[:, None]
+        u[:, :, c["xfrc"] + 6 * self.obj_body + 2] = weight[:, None] * held
+        u[:, :, c["mocap_pos"]:c["mocap_pos"] + 3] = pos
+        u[:, :, c["mocap_quat"]:c["mocap_quat"] + 4] = quat
+        prof = dict(prof, support_steps=held.sum(axis=1))
         return x0, u, prof
 
     # ---------------------------------------------------------------- running
@@ -518,14 +715,26 @@ class GraspSim:
         return Results.concat(parts)
 
     def _models_for(self, trials: Trials) -> list:
-        """One model per trial with its friction and object mass (copies reused across batches)."""
+        """One model per trial with its friction, object mass and COM (copies reused across
+        batches; a loop over the batch's models, not over steps)."""
         while len(self._models) < len(trials):
             self._models.append(copy.deepcopy(self.model))
         models = self._models[:len(trials)]
-        for mdl, mu, s in zip(models, trials.friction, trials.mass_scale):
+        import mujoco
+
+        tors = self.contact.torsion_per_mu
+        for mdl, mu, s, com in zip(models, trials.friction, trials.mass_scale, trials.com_offset):
             mdl.geom_friction[:, 0] = mu
-            mdl.body_mass[self.obj_body] = self.mass0 * s
-            mdl.body_inertia[self.obj_body] = self.inertia0 * s
+            mdl.geom_friction[:, 1] = tors * mu
+            if (mdl.body_mass[self.obj_body] != self.mass0 * s
+                    or np.any(mdl.body_ipos[self.obj_body] != self.ipos0 + com)):
+                mdl.body_mass[self.obj_body] = self.mass0 * s
+                mdl.body_inertia[self.obj_body] = self.inertia0 * s
+                mdl.body_ipos[self.obj_body] = self.ipos0 + com
+                # the constraint regularisation uses the bodies' inverse weights, computed at
+                # compile time: without this, a heavier object gets the light one's contact
+                # softness and a held object can spin out of the fingers and blow up
+                mujoco.mj_setConst(mdl, self._const_data)
         return models
 
     def _run_batch(self, trials: Trials, motion: Motion, criterion: Criterion) -> Results:
@@ -567,24 +776,22 @@ class GraspSim:
         return Results(valid, success, np.where(valid, gap, np.nan), np.where(valid, slip, np.nan))
 
     # ---------------------------------------------------------------- measurement
-    def raw_step_rate(self, trials: Trials, motion: Motion = Motion()) -> tuple[float, int]:
-        """mj_step calls per second on this model, timing only mj_step, over the same trials
-        (one MjData, controls written between the timed calls). Returns (rate, steps)."""
+    def rollout_limit(self, trials: Trials, motion: Motion = Motion(), repeats: int = 1) -> tuple[float, int]:
+        """The physical limit: trials per second of ``mujoco.rollout`` alone on this model with
+        the same controls and per-trial models (inputs prepared beforehand, outside the timed
+        region; only the C loop over trials and steps is timed). Returns (trials/s, trials)."""
         import time
 
-        import mujoco
-
-        x0, u, _ = self.inputs(trials, motion)
-        models = self._models_for(trials)
-        d = mujoco.MjData(self.model)
-        spent, steps = 0.0, 0
-        for b, mdl in enumerate(models):
-            mujoco.mj_resetData(mdl, d)
-            mujoco.mj_setState(mdl, d, x0[b], self.spec_full)
-            for k in range(u.shape[1]):
-                mujoco.mj_setState(mdl, d, u[b, k], self.spec_ctrl)
+        S = motion.steps(self.settings.timestep_s)
+        batch = max(1, MAX_BATCH_STEPS // S)
+        spent, n = 0.0, 0
+        for _ in range(repeats):
+            for i in range(0, len(trials), batch):
+                sub = trials.take(slice(i, i + batch))
+                x0, u, _ = self.inputs(sub, motion)
+                models = self._models_for(sub)
                 t0 = time.perf_counter()
-                mujoco.mj_step(mdl, d)
+                self.simulate(x0, u, models)
                 spent += time.perf_counter() - t0
-            steps += u.shape[1]
-        return steps / spent, steps
+                n += len(sub)
+        return n / spent, n

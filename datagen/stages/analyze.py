@@ -56,12 +56,14 @@ def write_analysis(path, result: dict, cfg, object_id: str, seed: int) -> None:
                              fingertip_depth_m=g.fingertip_depth_m, finger_base_z_m=g.finger_base_z_m,
                              antipodal_threshold=a.antipodal_threshold, min_width_m=a.min_width_m,
                              contacts_sampled=a.contacts, sampling=a.sampling,
-                             collision_geometry=a.collision_geometry)
+                             collision_geometry=a.collision_geometry, cone_contacts=a.cone_contacts,
+                             cone_half_angle_deg=a.cone_half_angle_deg)
             for k in ("p1", "p2", "n1", "n2"):
                 write_array(f, k, np.asarray(result[k], dtype=np.float32).reshape(-1, 3))
             for k in ("width_m", "antipodal", "approach_angles"):
                 write_array(f, k, np.asarray(result[k], dtype=np.float32))
             write_array(f, "analytic_ok", np.asarray(result["analytic_ok"], dtype=bool))
+            write_array(f, "source", np.asarray(result["source"], dtype=np.uint8))
             write_array(f, "collision_free", np.asarray(result["collision_free"], dtype=bool)
                         .reshape(len(result["p1"]), len(result["approach_angles"])))
 
@@ -80,7 +82,8 @@ def process(unit: Unit, cfg, rng) -> dict:
     result = analyze_mesh(mesh, gripper, rng, contacts=a.contacts, sampling=a.sampling,
                           min_width_m=a.min_width_m, antipodal_threshold=a.antipodal_threshold,
                           approach_angles=a.approach_angles, clearance_m=cfg.gripper.clearance_m,
-                          checker=checker, environment=env)
+                          checker=checker, environment=env, cone_contacts=a.cone_contacts,
+                          cone_half_angle_deg=a.cone_half_angle_deg)
     write_analysis(unit.output, result, cfg, rec.id, unit_seed(cfg.seed, STAGE, unit.id))
     counts = dict(result["counts"])
     counts["collision_seconds"] = round(result["seconds"]["collision"], 4)

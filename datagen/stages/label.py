@@ -23,7 +23,8 @@ from datagen.units import SkipUnit, Summary, Unit, atomic_output, run_stage, uni
 
 STAGE = "label"
 ANALYSIS_REQUIRED = ("p1", "p2", "width_m", "analytic_ok", "approach_angles", "collision_free")
-OWN = ("physics", "quality", "label", "tried")    # datasets this stage writes (never copied)
+# datasets this stage writes (never copied)
+OWN = ("physics", "quality", "label", "tried", "stratum", "quality_pooled", "alt_label", "model_flip")
 
 
 def list_units(cfg) -> list[Unit]:
@@ -55,12 +56,15 @@ def read_analysis(path: Path) -> tuple[dict, dict]:
         if missing:
             raise SkipUnit(f"{path}: missing dataset(s) {missing}")
         arrays = {k: f[k][()] for k in ANALYSIS_REQUIRED}
-        if "antipodal" in f:
-            arrays["antipodal"] = f["antipodal"][()]
+        for k in ("antipodal", "source"):
+            if k in f:
+                arrays[k] = f[k][()]
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
     N, A = len(arrays["p1"]), len(arrays["approach_angles"])
     expect = {"p1": (N, 3), "p2": (N, 3), "width_m": (N,), "analytic_ok": (N,), "approach_angles": (A,),
               "collision_free": (N, A)}
+    if "source" in arrays:
+        expect["source"] = (N,)
     for k, shape in expect.items():
         if arrays[k].shape != shape:
             raise SkipUnit(f"{path}: dataset {k} has shape {arrays[k].shape}, expected {shape}")
@@ -87,33 +91,49 @@ def process(unit: Unit, cfg, rng) -> dict:
         raise SkipUnit(f"{unit.payload['object_dir']}: {e}") from None
     lab, gripper = cfg.label, cfg.gripper.model()
     N, A = arrays["collision_free"].shape
-    plan = physics.plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng)
-    t_sim, c_sim = time.perf_counter(), time.process_time()
-    try:
-        sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, physics.Settings.from_config(lab),
-                               threads=lab.threads)
-    except ValueError as e:       # MuJoCo's compile error: a hull it cannot use
-        raise SkipUnit(f"{rec.id}: MuJoCo cannot build the object's model from {rec.dir}: {e}") from None
-    with sim:
-        results = sim.run(plan.trials, physics.Motion.from_config(lab),
-                          physics.Criterion(lab.min_finger_gap_m, lab.max_slip_m))
-    sim_s, cpu_s = time.perf_counter() - t_sim, time.process_time() - c_sim
-    agg = physics.aggregate(plan, results, (N, A), lab.quality_threshold)
+    plan = physics.plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng, rec=rec)
+    motion = physics.Motion.from_config(lab)
+    criterion = physics.Criterion(lab.min_finger_gap_m, lab.max_slip_m)
+    models = [lab.contact_model] + ([lab.compare_contact_model]
+                                    if lab.compare_contact_model not in ("none", lab.contact_model) else [])
+    results, sim_s, cpu_s = [], 0.0, 0.0
+    for name in models:
+        t_sim, c_sim = time.perf_counter(), time.process_time()
+        try:
+            sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, physics.Settings.from_config(lab),
+                                   threads=lab.threads, contact=physics.ContactModel(name))
+        except ValueError as e:       # MuJoCo's compile error: a hull it cannot use
+            raise SkipUnit(f"{rec.id}: MuJoCo cannot build the object's model from {rec.dir}: {e}") from None
+        with sim:
+            results.append(sim.run(plan.trials, motion, criterion))
+        sim_s, cpu_s = sim_s + time.perf_counter() - t_sim, cpu_s + time.process_time() - c_sim
+    agg = physics.aggregate(plan, results[0], (N, A), lab.quality_threshold,
+                            alt=results[1] if len(results) > 1 else None)
+    results = results[0]
 
     n_trials = len(plan.trials)
     n_valid = int(results.valid.sum())
     n_succ = int(results.success.sum())
+    tried = agg["tried"]
+    pooled_label = np.nan_to_num(agg["quality_pooled"], nan=-1.0) >= lab.quality_threshold
     stats = {
-        "pairs": int(N), "pairs_eligible": plan.eligible, "pairs_tried": int(agg["tried"].sum()),
+        "pairs": int(N), "pairs_eligible": plan.eligible, "pairs_tried": int(tried.sum()),
         "candidates_tried": int(len(plan.pair)), "candidates_all": plan.candidates_all,
         "trials_per_candidate": int(plan.per_candidate), "trials_run": n_trials, "trials_valid": n_valid,
         "trials_invalid": n_trials - n_valid, "trials_success": n_succ,
         "success_rate": float(n_succ / n_valid) if n_valid else None,
-        "positives": int(agg["label"].sum()),
+        "positives": int(agg["label"].sum()), "negatives": int((tried & ~agg["label"]).sum()),
+        "pairs_by_stratum": {nm: int(((agg["stratum"] == k) & tried).sum()) for k, nm in enumerate(physics.STRATA)},
+        "positives_by_stratum": {nm: int(((agg["stratum"] == k) & agg["label"]).sum())
+                                 for k, nm in enumerate(physics.STRATA)},
+        "available_by_stratum": {nm: int(n) for nm, n in zip(physics.STRATA, plan.available)},
+        "pooled_rule_changes": int((tried & (pooled_label != agg["label"])).sum()),
+        "contact_models": models,
+        "model_flips": int(agg["model_flip"].sum()) if "model_flip" in agg else None,
         # CPU seconds of the simulation (the per-core rate; wall time grows with contention)
         "sim_seconds": round(sim_s, 4), "sim_cpu_seconds": round(cpu_s, 4),
-        "trials_per_cpu_s": round(n_trials / cpu_s, 2) if cpu_s > 0 else 0.0,
-        "steps_per_trial": physics.Motion.from_config(lab).steps(lab.timestep_s),
+        "trials_per_cpu_s": round(n_trials * len(models) / cpu_s, 2) if cpu_s > 0 else 0.0,
+        "steps_per_trial": motion.steps(lab.timestep_s),
     }
     with atomic_output(unit.output) as tmp:
         with h5py.File(apath, "r") as src, h5py.File(tmp, "w") as dst:
@@ -125,16 +145,22 @@ def process(unit: Unit, cfg, rng) -> dict:
                              analysis_config_hash=str(attrs.get("config_hash", "")),
                              timestep_s=lab.timestep_s, quality_threshold=lab.quality_threshold,
                              stats=json.dumps(stats),
-                             **{k: (np.nan if v is None else v) for k, v in stats.items()})
+                             support=lab.support, contact_model=lab.contact_model,
+                             compare_contact_model=lab.compare_contact_model,
+                             **{k: (np.nan if v is None else v) for k, v in stats.items()
+                                if not isinstance(v, (dict, list))})
             g = dst.create_group("physics")
-            for k in ("trials", "success", "invalid"):
-                write_array(g, k, agg[k])
-            for k in ("quality", "label", "tried"):
-                write_array(dst, k, agg[k])
+            for k in ("trials", "success", "invalid", "angle_quality", "alt_trials", "alt_success"):
+                if k in agg:
+                    write_array(g, k, agg[k])
+            for k in ("quality", "label", "tried", "stratum", "quality_pooled", "alt_label", "model_flip"):
+                if k in agg:
+                    write_array(dst, k, agg[k])
     stats["unit_seconds"] = round(time.perf_counter() - t0, 4)
     # manifest counts are summed over units: only additive quantities
     return {k: v for k, v in stats.items()
-            if k not in ("success_rate", "trials_per_cpu_s", "steps_per_trial", "trials_per_candidate")}
+            if k not in ("success_rate", "trials_per_cpu_s", "steps_per_trial", "trials_per_candidate")
+            and isinstance(v, (int, float))}
 
 
 def _object_stats(path: Path) -> dict | None:
