@@ -41,6 +41,26 @@ def box_record(folder: str | Path, extents, mass_kg: float, object_id: str = "bo
     return rec
 
 
+def sphere_record(folder: str | Path, radius: float, mass_kg: float, object_id: str = "sphere") -> ObjectRecord:
+    """Write a sphere object folder (an icosphere, its own convex hull) and return its record."""
+    import trimesh
+
+    folder = Path(folder)
+    (folder / "hulls").mkdir(parents=True, exist_ok=True)
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=radius)
+    mesh.export(folder / "hulls" / "hull_000.obj")
+    mesh.export(folder / "visual.obj")
+    volume = float(mesh.volume)
+    inertia = 0.4 * mass_kg * radius * radius * np.eye(3)
+    rec = ObjectRecord(id=object_id, source=f"sphere({radius})", kind="sphere", scale=1.0, mass_kg=float(mass_kg),
+                       inertia=inertia.tolist(), extents_m=[2 * radius] * 3, volume_m3=volume,
+                       density_kg_m3=float(mass_kg / volume), num_vertices=len(mesh.vertices),
+                       num_faces=len(mesh.faces), num_hulls=1, hull_files=["hulls/hull_000.obj"], content_hash="",
+                       convex=True, dir=str(folder.resolve()))
+    rec.write(folder)
+    return rec
+
+
 def face_pairs(extents, grid: int = 3, margin: float = 0.2) -> tuple[np.ndarray, ...]:
     """Contact pairs across the three pairs of opposite faces on a grid x grid pattern.
 

@@ -20,15 +20,18 @@ A = 0.025   # half size of the 5 cm box
 
 
 # --------------------------------------------------------------------------- helpers
-def grasp_quality(rec, p1, p2, angles, trials=8, settings=ph.Settings(), motion=ph.Motion(), seed=0):
-    """Success fraction per approach angle of one contact pair, with perturbed trials."""
+def grasp_quality(rec, p1, p2, angles, trials=8, settings=ph.Settings(), motion=ph.Motion(), seed=0,
+                  variation=None, contact=ph.ContactModel()):
+    """Success fraction per approach angle of one contact pair, with perturbed trials (the
+    default world variation, or ``variation``, at the record's own mass: the tests name it)."""
     T = geo.grasp_frames(np.atleast_2d(p1), np.atleast_2d(p2), np.asarray(angles, float)).reshape(-1, 4, 4)
     width = float(np.linalg.norm(np.subtract(p2, p1)))
-    lab = LabelConfig()
-    Tj, fr, ms = ph.perturbations(np.random.default_rng(seed), len(T), trials, lab.jitter_m, lab.jitter_deg,
-                                  lab.friction_range, lab.mass_scale_range)
-    tr = ph.Trials(np.repeat(T, trials, 0), np.full(len(T) * trials, min(width + 0.01, 0.08)), Tj, fr, ms)
-    with ph.GraspSim(rec, settings=settings) as sim:
+    var = replace(variation or ph.Variation.from_config(LabelConfig()),
+                  density_range=(rec.density_kg_m3, rec.density_kg_m3))
+    C = len(T)
+    tr = var.trials(np.random.default_rng(seed), T, np.full(C, min(width + 0.01, 0.08)), np.full(C, width), trials,
+                    rec.density_kg_m3, rec.extents_m)
+    with ph.GraspSim(rec, settings=settings, contact=contact) as sim:
         r = sim.run(tr, motion)
     assert r.valid.all()
     return r.success.reshape(-1, trials).mean(axis=1)
@@ -42,7 +45,15 @@ def boxes(tmp_path_factory):
         "box9": lf.box_record(d / "box9", [0.09, 0.09, 0.09], 0.3, "box9"),
         "heavy": lf.box_record(d / "heavy", [0.05, 0.05, 0.05], 2.0, "heavy"),
         "bar": lf.box_record(d / "bar", [0.15, 0.03, 0.03], 0.3, "bar"),
+        "light": lf.box_record(d / "light", [0.05, 0.05, 0.05], 0.3, "light"),
+        "sphere": lf.sphere_record(d / "sphere", 0.03, 0.1, "sphere"),
     }
+
+
+def fixed_world(friction: float) -> ph.Variation:
+    """Pose jitter only: every trial at one friction, no COM offset (grasp_quality keeps the
+    record's own mass)."""
+    return ph.Variation(0.003, 3.0, (friction, friction), (1.0, 1.0), 0.0)
 
 
 # --------------------------------------------------------------------------- pure functions
@@ -69,16 +80,33 @@ def test_spread_angles_takes_free_angles_evenly():
     assert idx[2, 0] == 3
 
 
-def test_perturbations_first_trial_nominal_others_in_range():
-    T, fr, ms = ph.perturbations(np.random.default_rng(0), 10, 5, 0.003, 3.0, [0.6, 1.0], [0.8, 1.2])
-    assert T.shape == (50, 4, 4) and fr.shape == ms.shape == (50,)
+def test_variation_first_trial_nominal_others_in_range():
+    var = ph.Variation(0.003, 3.0, (0.2, 1.0), (150.0, 1100.0), 0.2)
+    v = var.sample(np.random.default_rng(0), 10, 5, density0=400.0, extents_m=[0.1, 0.05, 0.02])
+    T, fr, ms, com = v["T_jitter"], v["friction"], v["mass_scale"], v["com_offset"]
+    assert T.shape == (50, 4, 4) and fr.shape == ms.shape == (50,) and com.shape == (50, 3)
     nominal = np.arange(50) % 5 == 0
     np.testing.assert_array_equal(T[nominal], np.broadcast_to(np.eye(4), (10, 4, 4)))
-    assert np.all(fr[nominal] == 0.8) and np.all(ms[nominal] == 1.0)
+    assert np.all(fr[nominal] == 0.6) and np.allclose(ms[nominal] * 400.0, np.sqrt(150 * 1100))
+    assert np.all(com[nominal] == 0)
     assert np.all(np.linalg.norm(T[:, :3, 3], axis=1) <= 0.003 + 1e-12)
     angle = np.degrees(np.arccos(np.clip((np.trace(T[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
     assert np.all(angle <= 3.0 + 1e-9) and angle[~nominal].max() > 1.0
-    assert np.all((fr >= 0.6) & (fr <= 1.0)) and np.all((ms >= 0.8) & (ms <= 1.2))
+    assert np.all((fr >= 0.2) & (fr <= 1.0)) and fr[~nominal].min() < 0.4
+    assert np.all((ms * 400 >= 150 - 1e-9) & (ms * 400 <= 1100 + 1e-9))
+    assert np.all(np.abs(com) <= 0.2 * np.array([0.05, 0.025, 0.01]) + 1e-12) and np.abs(com[:, 0]).max() > 0.005
+
+
+def test_strata_and_allocation():
+    s = np.array([0.97, 0.95, 0.8, 0.61, 0.3, 0.1, 0.99, 0.2])
+    source = np.array([0, 0, 0, 0, 0, 0, 1, 1], np.uint8)
+    st = ph.strata({"analytic_ok": s >= 0.93, "antipodal": s, "source": source}, 0.6)
+    assert st.tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+    np.testing.assert_array_equal(ph.allocate(20, [0.3, 0.2, 0.15, 0.35], [100, 100, 100, 100]), [6, 4, 3, 7])
+    # empty strata give their share to the others; the total is spent while pairs are left
+    n = ph.allocate(48, [0.3, 0.2, 0.15, 0.35], [500, 0, 0, 300])
+    assert n.sum() == 48 and n[1] == n[2] == 0 and n[3] > n[0] > 14
+    assert ph.allocate(48, [0.3, 0.2, 0.15, 0.35], [3, 2, 1, 5]).tolist() == [3, 2, 1, 5]
 
 
 def test_motion_profile_is_smooth_and_reaches_its_targets():
@@ -99,6 +127,11 @@ def test_motion_profile_is_smooth_and_reaches_its_targets():
     assert np.max(np.abs(np.diff(p["side"], 2))) / dt ** 2 == pytest.approx(peaks["side"], rel=0.1)
     assert np.degrees(np.abs(p["tilt_x"]).max()) == pytest.approx(m.shake_amplitude_deg, rel=0.01)
     assert p["closing"].sum() == nc + nl + ns and p["weightless"].sum() == na + nc
+    # the "touch" protocol: the support goes once the pads have crossed the clearance
+    tr = ph.Trials.nominal(np.broadcast_to(np.eye(4), (2, 4, 4)), [0.05, 0.05], width_m=[0.04, np.nan])
+    n = ph.support_steps(m, tr, dt, 70.0)
+    assert na < n[0] < na + 20 and n[1] == na + nc               # 5 + 3 mm at 0.1 m/s: 16 steps
+    assert np.all(ph.support_steps(replace(m, support="lift"), tr, dt, 70.0) == na + nc)
 
 
 def test_grasp_trajectory_backs_off_along_the_approach_and_ends_on_the_grasp():
@@ -170,6 +203,55 @@ def test_heavy_box_slips_out_during_the_shake(boxes):
     # the same 2 kg box without the shake is held: it is the shake that shakes it out
     calm = replace(ph.Motion(), shake_amplitude_m=0.0, shake_amplitude_deg=0.0)
     assert np.all(grasp_quality(boxes["heavy"], [0, -A, 0], [0, A, 0], [0.0], trials=4, motion=calm) >= 0.75)
+
+
+def test_sphere_grasped_far_from_antipodal_fails(boxes):
+    """A chord 50 deg off both normals: tan 50 deg = 1.19 is above every friction drawn (<= 1),
+    so the pads squeeze the sphere out whatever the trial's friction, mass or COM."""
+    R, th = 0.03, np.deg2rad(50.0)
+    p1 = np.array([0.0, -R, 0.0])
+    p2 = p1 + 2 * R * np.cos(th) * np.array([np.sin(th), np.cos(th), 0.0])
+    s = geo.antipodal_score(p1[None], p2[None], (p1 / R)[None], (p2 / R)[None])[0]
+    assert s == pytest.approx(np.cos(th) ** 2, abs=1e-6) and s < 0.5
+    q = grasp_quality(boxes["sphere"], p1, p2, [0.0, np.pi / 2], trials=4)
+    assert np.all(q == 0.0), q
+    # the diametral pair of the same sphere holds
+    assert np.all(grasp_quality(boxes["sphere"], [0, -R, 0], [0, R, 0], [0.0], trials=4) >= 0.75)
+
+
+def test_box_across_two_faces_at_low_friction_and_heavy_slips_out(boxes):
+    """Friction 0.2: the 70 N grip holds 14 N, less than the 2 kg box's weight (19.6 N), which
+    acts from the moment the fingers touch; the same grasp of a 0.3 kg box (4 g at the shake:
+    11.8 N) holds."""
+    low = fixed_world(0.2)
+    assert np.all(grasp_quality(boxes["heavy"], [0, -A, 0], [0, A, 0], [0.0, np.pi / 2], trials=4,
+                                variation=low) == 0.0)
+    assert np.all(grasp_quality(boxes["light"], [0, -A, 0], [0, A, 0], [0.0, np.pi / 2], trials=4,
+                                variation=low) >= 0.75)
+
+
+def test_high_friction_pair_below_the_analytic_threshold_holds_and_is_positive(boxes):
+    """Contacts on opposite faces of the 5 cm box, the chord through the centre 20 deg off both
+    normals: antipodal cos^2 20 deg = 0.883 < 0.93 (an analytic failure, a near miss), but
+    tan 20 deg = 0.36 is inside the friction cone at friction 1, so physics keeps it."""
+    d = A * np.tan(np.deg2rad(20.0))
+    p1, p2 = np.array([[-d, -A, 0.0]]), np.array([[d, A, 0.0]])
+    n1, n2 = np.array([[0, -1.0, 0]]), np.array([[0, 1.0, 0]])
+    s = geo.antipodal_score(p1, p2, n1, n2)
+    assert 0.85 < s[0] < 0.93
+    A_ = 4
+    analysis = {"p1": p1, "p2": p2, "n1": n1, "n2": n2, "width_m": np.linalg.norm(p2 - p1, axis=1),
+                "antipodal": s, "analytic_ok": s >= 0.93, "approach_angles": geo.approach_angles(A_),
+                "collision_free": np.array([[True, False, True, False]]), "source": np.zeros(1, np.uint8)}
+    lab = replace(LabelConfig(), pairs_per_object=1, angles_per_pair=2, trials=4, friction_range=[1.0, 1.0],
+                  com_offset_fraction=0.0)
+    plan = ph.plan_trials(analysis, lab, Gripper(), 0.005, np.random.default_rng(0), rec=boxes["light"])
+    assert plan.stratum.tolist() == [1] and sorted(plan.angle.tolist()) == [0, 2]
+    with ph.GraspSim(boxes["light"]) as sim:
+        r = sim.run(plan.trials, ph.Motion.from_config(lab))
+    agg = ph.aggregate(plan, r, (1, A_), lab.quality_threshold)
+    assert agg["label"][0] and agg["quality"][0] >= 0.75 and not analysis["analytic_ok"][0]
+    assert agg["trials"][0].tolist() == [4, 0, 4, 0]
 
 
 def test_labels_match_the_fine_reference_setting(boxes):
@@ -264,7 +346,10 @@ def test_stage_end_to_end(tmp_path, capsys):
             trials, succ, inval = f["physics/trials"][()], f["physics/success"][()], f["physics/invalid"][()]
             assert np.all(succ <= trials) and np.all(trials + inval <= 2)
             tried = f["tried"][()]
-            assert np.all(~tried | (f["analytic_ok"][()] & f["collision_free"][()].any(1)))
+            assert np.all(~tried | f["collision_free"][()].any(1))
+            st = f["stratum"][()]
+            assert np.all(st[tried] < 4) and np.all((st == 255) | f["collision_free"][()].any(1))
+            np.testing.assert_array_equal(f["model_flip"][()], tried & (f["alt_label"][()] != f["label"][()]))
             assert np.all(trials[tried].sum(axis=1) > 0) and not np.any(trials[~tried])
             np.testing.assert_array_equal(np.isfinite(f["quality"][()]), tried)
             assert np.all(f["collision_free"][()][trials + inval > 0])
@@ -308,21 +393,49 @@ def test_stage_skips_an_object_mujoco_cannot_build(tmp_path, capsys):
     assert "skipped box5" in out and "MuJoCo cannot build" in out
 
 
-def test_plan_spends_the_near_miss_share_below_the_threshold():
-    """A quarter of the pairs budget goes to near misses (antipodal in [min, threshold)), the
-    rest to analytic passes; all of them have a collision-free angle."""
+def test_plan_draws_every_stratum_with_free_approaches():
+    """The budget is split over analytic passes, near misses, pairs far below the threshold and
+    friction-cone pairs; every drawn pair has a collision-free angle and its stratum stored."""
     rng = np.random.default_rng(0)
-    N, A = 200, 8
+    N, A = 300, 8
     p1 = rng.uniform(-0.02, 0.02, (N, 3))
     p2 = p1 + np.array([0.0, 0.04, 0.0])
-    s = np.concatenate([np.full(100, 0.97), np.full(60, 0.75), np.full(40, 0.3)])
+    s = np.concatenate([np.full(100, 0.97), np.full(60, 0.75), np.full(40, 0.3), rng.uniform(0.2, 1.0, 100)])
+    source = np.concatenate([np.zeros(200, np.uint8), np.ones(100, np.uint8)])
+    free = np.ones((N, A), bool)
+    free[::7] = False                                     # some pairs have no free approach at all
     analysis = {"p1": p1, "p2": p2, "width_m": np.full(N, 0.04), "antipodal": s, "analytic_ok": s >= 0.93,
-                "approach_angles": geo.approach_angles(A), "collision_free": np.ones((N, A), bool)}
+                "approach_angles": geo.approach_angles(A), "collision_free": free, "source": source}
     lab = LabelConfig(pairs_per_object=40, angles_per_pair=2, trials=1)
     plan = ph.plan_trials(analysis, lab, Gripper(), 0.005, rng)
     pairs = np.unique(plan.pair)
-    assert len(pairs) == 40
-    assert np.sum(s[pairs] >= 0.93) == 30
-    assert np.all((s[pairs] >= 0.93) | ((s[pairs] >= 0.6) & (s[pairs] < 0.93)))
-    lab0 = LabelConfig(pairs_per_object=40, angles_per_pair=2, trials=1, near_miss_fraction=0.0)
-    assert np.all(s[np.unique(ph.plan_trials(analysis, lab0, Gripper(), 0.005, rng).pair)] >= 0.93)
+    assert len(pairs) == 40 and free[pairs].any(1).all()
+    st = plan.stratum
+    np.testing.assert_array_equal(np.flatnonzero(st != 255), pairs)
+    assert np.bincount(st[pairs], minlength=4).tolist() == [12, 8, 6, 14]
+    assert np.all(s[st == 0] >= 0.93) and np.all((s[st == 1] >= 0.6) & (s[st == 1] < 0.93))
+    assert np.all(s[st == 2] < 0.6) and np.all(source[st == 3] == 1)
+    only = replace(lab, stratum_fractions=[1.0, 0.0, 0.0, 0.0])
+    assert np.all(s[np.unique(ph.plan_trials(analysis, only, Gripper(), 0.005, rng).pair)] >= 0.93)
+
+
+def test_antipodal_cone_sampler_pairs_leave_the_solid_inside_the_cone():
+    import trimesh
+
+    from labeling.antipodal import SOURCE_CONE, analyze_mesh, cone_directions
+
+    n = geo.normalize(np.random.default_rng(0).normal(size=(500, 3)))
+    d = cone_directions(n, 30.0, np.random.default_rng(1))
+    cosang = np.sum(d * -n, axis=1)
+    assert np.allclose(np.linalg.norm(d, axis=1), 1) and cosang.min() >= np.cos(np.deg2rad(30)) - 1e-9
+    assert cosang.min() < np.cos(np.deg2rad(25))            # the whole cone is used
+    box = trimesh.creation.box(extents=[0.05, 0.04, 0.03])
+    res = analyze_mesh(box, Gripper(), np.random.default_rng(0), contacts=200, approach_angles=8,
+                       cone_contacts=200, cone_half_angle_deg=40.0)
+    src = res["source"]
+    assert (src == SOURCE_CONE).sum() > 100 and res["collision_free"].shape == (len(src), 8)
+    cone = src == SOURCE_CONE
+    # a cone pair's p2 lies on the surface, and spans antipodal scores the normal rays miss
+    _, dist, _ = box.nearest.on_surface(res["p2"][cone])
+    assert dist.max() < 1e-6
+    assert res["antipodal"][~cone].min() > 0.99 and res["antipodal"][cone].min() < 0.3
