@@ -167,6 +167,15 @@ def test_aggregate_counts_quality_and_labels():
     assert agg["trials"].dtype == np.uint8 and agg["quality"].dtype == np.float32
 
 
+def test_wilson_interval():
+    from labeling.report import rate, wilson
+
+    lo, hi = wilson(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)   # textbook values
+    assert wilson(0, 0) is None and wilson(0, 20)[0] == 0.0 and wilson(20, 20)[1] == 1.0
+    assert rate(3, 4)["rate"] == 0.75 and rate(0, 0)["rate"] is None
+
+
 def test_config_checks():
     cfg = Config()
     validate(cfg)
@@ -332,7 +341,18 @@ def test_stage_end_to_end(tmp_path, capsys):
     summary = json.loads((ldir / "summary.json").read_text())
     assert set(summary["objects"]) == {"box5", "box9", "bar"}
     assert summary["totals"]["trials_run"] == sum(o["trials"] for o in summary["objects"].values()) > 0
-    assert summary["projection"]["budget_trials_set"] == summary["totals"]["trials_run"]
+    assert summary["projection"]["budget_trials_set"] == summary["totals"]["trials_simulated"] \
+        == 2 * summary["totals"]["trials_run"]                   # both contact models
+    lab = summary["labels"]
+    assert lab["pairs_tried"] == lab["positives"] + lab["negatives"] == summary["totals"]["pairs_tried"]
+    assert lab["positive_rate"]["n"] == lab["pairs_tried"] and len(lab["positive_rate"]["ci95"]) == 2
+    assert sum(r["n"] for r in lab["by_stratum"].values()) == lab["pairs_tried"]
+    assert sum(lab["quality_hist"]["counts"]) == lab["pairs_tried"]
+    assert sum(sum(v.values()) for v in lab["confusion"].values()) == lab["pairs_tried"]
+    card = (ldir / "labels.md").read_text()
+    assert "positive rate" in card and "analytic pass" in card and "`box5`" in card
+    for png in ("labels_rates.png", "labels_quality_confusion.png", "labels_objects.png"):
+        assert (ldir / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"({png})" in card
     for oid in ("box5", "box9", "bar"):
         paths = [tmp_path / r / "labels" / "fx" / f"{oid}.h5" for r in ("a", "b")]
         with open_checked(paths[0], "labels") as f, h5py.File(paths[1], "r") as g:

@@ -120,6 +120,7 @@ def process(unit: Unit, cfg, rng) -> dict:
         "pairs": int(N), "pairs_eligible": plan.eligible, "pairs_tried": int(tried.sum()),
         "candidates_tried": int(len(plan.pair)), "candidates_all": plan.candidates_all,
         "trials_per_candidate": int(plan.per_candidate), "trials_run": n_trials, "trials_valid": n_valid,
+        "trials_simulated": n_trials * len(models),
         "trials_invalid": n_trials - n_valid, "trials_success": n_succ,
         "success_rate": float(n_succ / n_valid) if n_valid else None,
         "positives": int(agg["label"].sum()), "negatives": int((tried & ~agg["label"]).sum()),
@@ -184,15 +185,18 @@ def set_summary(cfg, units: list[Unit]) -> dict:
         st = _object_stats(Path(u.output)) if Path(u.output).exists() else None
         if st is not None:
             objects[u.id] = st
-    tot = {k: int(sum(o[k] for o in objects.values())) for k in
+    tot = {k: int(sum(o.get(k, 0) for o in objects.values())) for k in
            ("trials_run", "trials_valid", "trials_invalid", "trials_success", "positives", "pairs_tried",
-            "candidates_tried", "candidates_all", "pairs_eligible")}
+            "candidates_tried", "candidates_all", "pairs_eligible", "negatives", "trials_simulated")}
     sim_s = float(sum(o["sim_seconds"] for o in objects.values()))
     cpu_s = float(sum(o["sim_cpu_seconds"] for o in objects.values()))
-    rate = tot["trials_run"] / cpu_s if cpu_s > 0 and tot["trials_run"] else None
+    # every simulated trial (both contact models) over the simulation's CPU time
+    simulated = tot["trials_simulated"] or tot["trials_run"]
+    rate = simulated / cpu_s if cpu_s > 0 and simulated else None
+    n_models = simulated / tot["trials_run"] if tot["trials_run"] else 1.0
     scale = len(units) / max(len(objects), 1)
-    budget_trials = tot["trials_run"] * scale
-    full_trials = tot["candidates_all"] * cfg.label.trials * scale
+    budget_trials = simulated * scale
+    full_trials = tot["candidates_all"] * cfg.label.trials * scale * n_models
 
     def core_hours(n):
         return round(n / rate / 3600.0, 4) if rate else None
@@ -212,18 +216,42 @@ def set_summary(cfg, units: list[Unit]) -> dict:
         },
         "objects": {k: {"trials": o["trials_run"], "valid": o["trials_valid"], "invalid": o["trials_invalid"],
                         "success_rate": o["success_rate"], "positives": o["positives"],
-                        "pairs_tried": o["pairs_tried"], "seconds": o["sim_seconds"],
+                        "negatives": o.get("negatives"), "pairs_tried": o["pairs_tried"],
+                        "pairs_by_stratum": o.get("pairs_by_stratum"),
+                        "positives_by_stratum": o.get("positives_by_stratum"),
+                        "model_flips": o.get("model_flips"), "seconds": o["sim_seconds"],
                         "cpu_seconds": o["sim_cpu_seconds"]}
                     for k, o in objects.items()},
     }
+
+
+def card_header(cfg) -> dict:
+    lab = cfg.label
+    return {"set": cfg.objects.name, "config_hash": cfg.hash(),
+            "budget": f"{lab.pairs_per_object} pairs per object (strata shares {list(lab.stratum_fractions)} of "
+                      f"analytic / near_miss / below / cone) x {lab.angles_per_pair} angles x {lab.trials} trials",
+            "world": f"friction U{list(lab.friction_range)}, density log-U{list(lab.density_range)} kg/m^3, COM offset "
+                     f"+-{lab.com_offset_fraction} x half extent, pose jitter {lab.jitter_m * 1000:g} mm / "
+                     f"{lab.jitter_deg:g} deg",
+            "contact_model": lab.contact_model, "compare_contact_model": lab.compare_contact_model,
+            "support": lab.support}
 
 
 def run(cfg) -> Summary:
     units = list_units(cfg)
     out = labels_dir(cfg)
     summary = run_stage(STAGE, cfg, units, process, out, desc="label")
+    from labeling import report as card
+
     report = set_summary(cfg, units)
+    tab = card.tables(card.collect([u.output for u in units], cfg.label.quality_threshold),
+                      cfg.label.quality_threshold)
+    report["labels"] = {k: v for k, v in tab.items() if k != "objects"}
+    for oid, o in tab["objects"].items():
+        if oid in report["objects"]:
+            report["objects"][oid]["card"] = o
     write_json_atomic(out / "summary.json", report)
+    card.write_card(out, tab, card_header(cfg))
     p = report["projection"]
     summary.extra["label"] = report["projection"] | {"summary_json": str(out / "summary.json")}
     print(f"[label] {report['totals']['trials_run']} trials ({report['totals']['trials_invalid']} invalid) on "
@@ -233,4 +261,8 @@ def run(cfg) -> Summary:
           f"{cfg.label.trials} trials: {p['budget_trials_set']} trials for the set = "
           f"{p['budget_core_hours_set']} core-hours; exhaustive (every collision-free candidate): "
           f"{p['exhaustive_trials_set']} trials = {p['exhaustive_core_hours_set']} core-hours")
+    t = tab["targets"]
+    print(f"[label] pairs tried {tab['pairs_tried']}, positive {card.fmt(tab['positive_rate'])}; candidates "
+          f"failed {card.fmt(tab['candidate_fail_rate'])}; objects below {int(100 * t['min_class_share'])} % of a "
+          f"class: {len(t['objects_below_min_class_share'])} of {t['objects_checked']}; card {out / 'labels.md'}")
     return summary
