@@ -415,30 +415,34 @@ def _per_angle(plan: Plan, results: "Results", shape: tuple[int, int]):
 
 
 def pair_labels(trials: np.ndarray, success: np.ndarray, threshold: float) -> dict:
-    """Pair-level labels from per-angle counts (N,A): quality (N,) float32 = best success
-    fraction over the tried angles (NaN where none), label = quality >= threshold;
-    quality_pooled = all successes / all valid trials of the pair; angle_quality (N,A)
-    float32 the per-angle fraction (NaN untried)."""
+    """Pair-level labels from per-angle counts (N,A).
+
+    quality (N,) float32 = every success over every valid trial of the pair's tried angles
+    (NaN where none): the chance that a collision-free approach of this pair holds, which is
+    what a detector that picks the approach by collision alone gets; label = quality >=
+    threshold. quality_best = the best angle's success fraction (the rule before: it labels a
+    pair positive when one of its angles passed, and a max over noisy per-angle estimates is
+    biased upward); angle_quality (N,A) float32 the per-angle fraction (NaN untried); the
+    per-angle counts themselves are kept in the label file."""
     N, A = trials.shape
     frac = np.where(trials > 0, success / np.maximum(trials, 1), -1.0)
     best = frac.max(axis=1) if A else np.full(N, -1.0)
-    quality = np.where(best >= 0, best, np.nan).astype(np.float32)
     tot = trials.sum(axis=1)
-    pooled = np.where(tot > 0, success.sum(axis=1) / np.maximum(tot, 1), np.nan).astype(np.float32)
+    quality = np.where(tot > 0, success.sum(axis=1) / np.maximum(tot, 1), np.nan).astype(np.float32)
     return {"quality": quality, "label": np.nan_to_num(quality, nan=-1.0) >= threshold,
-            "quality_pooled": pooled, "angle_quality": np.where(frac >= 0, frac, np.nan).astype(np.float32),
-            "tried": tot > 0}
+            "quality_best": np.where(best >= 0, best, np.nan).astype(np.float32),
+            "angle_quality": np.where(frac >= 0, frac, np.nan).astype(np.float32), "tried": tot > 0}
 
 
 def aggregate(plan: Plan, results: "Results", shape: tuple[int, int], threshold: float,
               alt: "Results | None" = None) -> dict:
     """Per-candidate counts scattered into the analysis grid and the per-pair labels.
 
-    Returns trials, success, invalid (N,A) uint8; quality (N,) float32 = best success fraction
-    over the pair's tried angles with valid trials (NaN where none); label (N,) bool = quality
+    Returns trials, success, invalid (N,A) uint8; quality (N,) float32 = success fraction over
+    all valid trials of the pair's tried angles (NaN where none); label (N,) bool = quality
     >= threshold (False where NaN); tried (N,) bool = the pair has at least one valid trial
     (exactly where quality is finite; a pair whose trials were all invalid shows only in
-    ``invalid``); quality_pooled (N,), angle_quality (N,A) (:func:`pair_labels`); stratum (N,).
+    ``invalid``); quality_best (N,), angle_quality (N,A) (:func:`pair_labels`); stratum (N,).
     With ``alt`` (the same trials under the other contact model): alt_trials, alt_success
     (N,A) uint8, alt_label (N,) bool and model_flip (N,) bool: tried under both and the
     labels differ."""

@@ -7,7 +7,7 @@ object, positive rate by stratum and by antipodal-score bin, the quality histogr
 confusion matrix of the physical label against the analytic verdict.
 
 Units of counting: a *pair* is one analysis row (its label is the pair-level rule of
-``labeling.physics.pair_labels``); a *candidate* is one (pair, approach angle) with valid
+``labeling.physics.pair_labels``: pooled over its tried angles); a *candidate* is one (pair, approach angle) with valid
 trials, failed when its success fraction is below ``label.quality_threshold``.
 """
 from __future__ import annotations
@@ -67,7 +67,7 @@ def collect(paths, threshold: float) -> dict:
                     "antipodal": f["antipodal"][()] if "antipodal" in f else np.full(N, np.nan),
                     "stratum": f["stratum"][()] if "stratum" in f else np.full(N, 255, np.uint8),
                     "model_flip": f["model_flip"][()] if "model_flip" in f else None,
-                    "quality_pooled": f["quality_pooled"][()] if "quality_pooled" in f else None,
+                    "quality_best": f["quality_best"][()] if "quality_best" in f else None,
                     "cand_n": int((trials > 0).sum()),
                     "cand_fail": int(((trials > 0) & (success < threshold * np.maximum(trials, 1))).sum()),
                     "trials": int(trials.sum() + (f["physics/invalid"][()].sum() if "physics/invalid" in f else 0)),
@@ -98,8 +98,8 @@ def tables(data: dict, threshold: float, min_candidates: int = 20, min_share: fl
                                    "physics_neg": int((tried & ~ok & ~label).sum())}}
     flips = [d["model_flip"] for d in data.values() if d["model_flip"] is not None]
     flip_n = int(sum(int((d["model_flip"] & d["tried"]).sum()) for d in data.values() if d["model_flip"] is not None))
-    pooled = [d for d in data.values() if d["quality_pooled"] is not None]
-    pooled_changes = int(sum(int((d["tried"] & ((np.nan_to_num(d["quality_pooled"], nan=-1) >= threshold)
+    pooled = [d for d in data.values() if d["quality_best"] is not None]
+    pooled_changes = int(sum(int((d["tried"] & ((np.nan_to_num(d["quality_best"], nan=-1) >= threshold)
                                                 != d["label"])).sum()) for d in pooled))
     cand_n = int(sum(d["cand_n"] for d in data.values()))
     cand_fail = int(sum(d["cand_fail"] for d in data.values()))
@@ -127,7 +127,7 @@ def tables(data: dict, threshold: float, min_candidates: int = 20, min_share: fl
         "quality_hist": {"edges": [round(e, 3) for e in edges.tolist()], "counts": hist.tolist()},
         "confusion": confusion,
         "model_flips": rate(flip_n, int(tried.sum())) if flips else None,
-        "pooled_rule_changes": rate(pooled_changes, int(sum(int(d["tried"].sum()) for d in pooled))),
+        "best_angle_rule_changes": rate(pooled_changes, int(sum(int(d["tried"].sum()) for d in pooled))),
         "targets": {"candidate_fail_share_min": 0.25, "min_candidates": min_candidates, "min_class_share": min_share,
                     "candidate_fail_share": round(cand_fail / cand_n, 4) if cand_n else None,
                     "objects_checked": int(sum(d["cand_n"] >= min_candidates for d in data.values())),
@@ -214,8 +214,9 @@ def write_card(folder: Path, tab: dict, header: dict) -> Path:
              f"Config hash `{header['config_hash']}`. Budget: {header['budget']}. World per trial: "
              f"{header['world']}. Contact model `{header['contact_model']}`, compared with "
              f"`{header['compare_contact_model']}`; the object's weight acts from `{header['support']}`.", "",
-             "Rates are `percent (k/n; 95 % Wilson interval)`. A pair's label is the best success fraction "
-             "over its tried approach angles >= the quality threshold; a candidate is one (pair, angle).", "",
+             "Rates are `percent (k/n; 95 % Wilson interval)`. A pair's label: its success fraction over "
+             "the valid trials of all its tried approach angles >= the quality threshold; a candidate is one "
+             "(pair, angle).", "",
              "## The set", "",
              f"* pairs tried: {tab['pairs_tried']}, positive {fmt(tab['positive_rate'])}",
              f"* candidates tried: {tab['candidates']}, physically failed {fmt(tab['candidate_fail_rate'])} "
@@ -225,8 +226,8 @@ def write_card(folder: Path, tab: dict, header: dict) -> Path:
              + (", ".join(f"`{o}`" for o in t["objects_below_min_class_share"]) or "none"),
              f"* labels that flip between the two contact models (`model_flip`): "
              + (fmt(tab["model_flips"]) if tab["model_flips"] else "not measured"),
-             f"* pairs whose label the pooled rule (all angles' trials together) would change: "
-             f"{fmt(tab['pooled_rule_changes'])}", "",
+             f"* pairs whose label the best-angle rule (positive when one angle passes) would change: "
+             f"{fmt(tab['best_angle_rule_changes'])} (all of them positive under it, negative here)", "",
              "| stratum | positive rate |", "| --- | --- |"]
     lines += [f"| {k} | {fmt(v)} |" for k, v in tab["by_stratum"].items()]
     lines += ["", "| antipodal score | positive rate |", "| --- | --- |"]

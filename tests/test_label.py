@@ -160,7 +160,9 @@ def test_aggregate_counts_quality_and_labels():
     agg = ph.aggregate(plan, r, (3, 4), threshold=0.5)
     assert agg["trials"][0, 1] == 4 and agg["trials"][0, 3] == 3 and agg["trials"][2, 0] == 0
     assert agg["success"][0, 3] == 3 and agg["invalid"][0, 3] == 1 and agg["invalid"][2, 0] == 4
-    assert agg["quality"][0] == pytest.approx(1.0)            # best angle: 3 of 3 valid
+    assert agg["quality"][0] == pytest.approx(4 / 7)          # all angles: 4 successes in 7 valid trials
+    assert agg["quality_best"][0] == pytest.approx(1.0)       # the best angle: 3 of 3
+    assert np.isnan(agg["angle_quality"][0, 0]) and agg["angle_quality"][0, 1] == 0.25
     assert np.isnan(agg["quality"][1]) and np.isnan(agg["quality"][2])   # untried / all invalid
     np.testing.assert_array_equal(agg["label"], [True, False, False])
     np.testing.assert_array_equal(agg["tried"], [True, False, False])   # pair 2: only invalid trials

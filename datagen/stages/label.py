@@ -24,7 +24,7 @@ from datagen.units import SkipUnit, Summary, Unit, atomic_output, run_stage, uni
 STAGE = "label"
 ANALYSIS_REQUIRED = ("p1", "p2", "width_m", "analytic_ok", "approach_angles", "collision_free")
 # datasets this stage writes (never copied)
-OWN = ("physics", "quality", "label", "tried", "stratum", "quality_pooled", "alt_label", "model_flip")
+OWN = ("physics", "quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip")
 
 
 def list_units(cfg) -> list[Unit]:
@@ -115,7 +115,7 @@ def process(unit: Unit, cfg, rng) -> dict:
     n_valid = int(results.valid.sum())
     n_succ = int(results.success.sum())
     tried = agg["tried"]
-    pooled_label = np.nan_to_num(agg["quality_pooled"], nan=-1.0) >= lab.quality_threshold
+    best_label = np.nan_to_num(agg["quality_best"], nan=-1.0) >= lab.quality_threshold
     stats = {
         "pairs": int(N), "pairs_eligible": plan.eligible, "pairs_tried": int(tried.sum()),
         "candidates_tried": int(len(plan.pair)), "candidates_all": plan.candidates_all,
@@ -128,7 +128,7 @@ def process(unit: Unit, cfg, rng) -> dict:
         "positives_by_stratum": {nm: int(((agg["stratum"] == k) & agg["label"]).sum())
                                  for k, nm in enumerate(physics.STRATA)},
         "available_by_stratum": {nm: int(n) for nm, n in zip(physics.STRATA, plan.available)},
-        "pooled_rule_changes": int((tried & (pooled_label != agg["label"])).sum()),
+        "best_angle_rule_changes": int((tried & (best_label != agg["label"])).sum()),
         "contact_models": models,
         "model_flips": int(agg["model_flip"].sum()) if "model_flip" in agg else None,
         # CPU seconds of the simulation (the per-core rate; wall time grows with contention)
@@ -154,7 +154,7 @@ def process(unit: Unit, cfg, rng) -> dict:
             for k in ("trials", "success", "invalid", "angle_quality", "alt_trials", "alt_success"):
                 if k in agg:
                     write_array(g, k, agg[k])
-            for k in ("quality", "label", "tried", "stratum", "quality_pooled", "alt_label", "model_flip"):
+            for k in ("quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip"):
                 if k in agg:
                     write_array(dst, k, agg[k])
     stats["unit_seconds"] = round(time.perf_counter() - t0, 4)
