@@ -1,24 +1,31 @@
-"""Throughput of stage=label's physical trials against the raw mj_step limit, and label agreement
-with a fine reference setting.
+"""stage=label on the primitive set: what physics decides, how fast against MuJoCo's own stepping
+rate, and how well the labels agree with a fine reference setting.
 
-Objects: the first primitives of the project's primitive set (box, cylinder, sphere; built by
-stage=meshes in a temporary folder) with their analysis (labeling.antipodal, ``--contacts``
-contacts, 64 approach angles), the default trial budget of ``label.*``, one thread.
+Objects: the first ``--objects`` primitives of ``objects=primitive`` (generated from the default
+seed 0, so the subset is the same on every run; ``--full`` takes all 200), built by
+stage=meshes and analysed with the default ``analyze.*`` (or read from ``--analysis DIR``, an
+``out/analysis/<set>`` folder made with the default config); the default ``label.*`` budget,
+one thread, the unit seeds of the stage.
 
-* ``trials_per_s_per_core``: trials / CPU seconds of ``GraspSim.run`` (planning of the controls,
-  per-trial models, rollout, evaluation), ``trials_per_s_wall`` the same per wall second.
-* ``raw_mj_step_per_s``: the limit measured in the same run on the same models and trials:
-  ``mj_step`` alone (each call timed, controls written between calls) over a subset of the
-  trials; ``limit_trials_per_s`` = raw rate / ``steps_per_trial``; ``ratio_to_limit`` = wall
-  trial rate / limit (target >= 0.6; trial rate target >= 40 per core).
-* ``sim_seconds_per_trial``: simulated time one trial covers (approach, close, lift, shake).
-* ``label_agreement``: fraction of test grasps whose binary label (quality >= threshold) is the
-  same under the fast setting and the reference (1 ms step, converged solver), with K trials
-  each; the grasps: known-answer box grasps (centre, offset, corner, 2 kg, too wide, a long bar
-  off-centre) and candidates drawn from the primitives' analysis. ``quality_mae`` the mean
-  absolute difference of the success fractions.
+* ``trials_per_core_s``: trials / CPU seconds of ``GraspSim.run`` (controls, per-trial models,
+  rollout, evaluation) over every trial of both contact models.
+* ``limit_trials_per_core_s``: the physical limit measured in the same run, on the same models
+  and controls: ``mujoco.rollout`` alone (inputs prepared outside the timed region), on up to
+  ``--limit-trials`` trials per object; ``ratio_to_limit`` = the first / the second (target
+  >= 0.8).
+* ``labels_per_core_s``: labelled pairs / CPU seconds of planning and simulating.
+* ``candidate_fail_share``: (pair, angle) candidates with a success fraction below the
+  threshold among the tried ones (target >= 0.25); ``objects_below_min_class_share``: objects
+  with >= 20 candidates and < 10 % of either class.
+* ``reference``: up to ``--ref-per-class`` candidates of each fast label, spread over the
+  objects, re-run with the same trials at the fine setting (1 ms step, 100 Newton iterations);
+  ``agreement_by_class`` the share of the reference's positives (negatives) the fast setting
+  labels the same (target >= 0.95 each, with >= 100 candidates per class).
+* ``protocols``: the same reference candidates with the weight acting from the touch (the
+  stage's protocol) and from the lift: how many candidate labels differ.
+* ``contact_models``: pairs whose label flips between the patch and the point contact model.
 
-    .venv/bin/python benchmarks/label.py [--contacts 400] [--objects 3] [--raw-trials 16] [--ref-candidates 8]
+    .venv/bin/python benchmarks/label.py [--objects 24] [--full] [--analysis DIR] [--ref-per-class 130]
 
 Prints one JSON line.
 """
@@ -28,62 +35,58 @@ import _common  # noqa: F401  (first: one-thread pools, repo on the path)
 from _common import build_objects
 
 import argparse
-import os
 import json
+import os
 import platform
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 
-def known_grasps(tmp: str):
-    """(record, p1, p2) of the known-answer box grasps (see tests/test_label.py)."""
-    from tests.label_fixtures import box_record
+def analysis_arrays(rec, cfg, checker, folder):
+    """The analysis arrays of one object: read from ``folder`` or computed (default config)."""
+    from datagen.stages.label import read_analysis
+    from datagen.units import unit_rng
+    from labeling.antipodal import analyze_mesh
 
-    a = 0.025
-    box5 = box_record(Path(tmp) / "box5", [0.05] * 3, 0.06, "box5")
-    heavy = box_record(Path(tmp) / "heavy", [0.05] * 3, 2.0, "heavy")
-    box9 = box_record(Path(tmp) / "box9", [0.09] * 3, 0.3, "box9")
-    bar = box_record(Path(tmp) / "bar", [0.15, 0.03, 0.03], 0.3, "bar")
-    return [(box5, [0, -a, 0], [0, a, 0]), (box5, [0.015, -a, 0.015], [0.015, a, 0.015]),
-            (box5, [a, a - 0.01, 0], [a - 0.01, a, 0]), (heavy, [0, -a, 0], [0, a, 0]),
-            (box9, [0, -0.045, 0], [0, 0.045, 0]), (bar, [0, -0.015, 0], [0, 0.015, 0]),
-            (bar, [0.05, -0.015, 0], [0.05, 0.015, 0])]
+    if folder is not None:
+        arrays, _ = read_analysis(Path(folder) / f"{rec.id}.h5")
+        return arrays
+    a = cfg.analyze
+    return analyze_mesh(rec.load_mesh(), cfg.gripper.model(), unit_rng(cfg.seed, "analyze", rec.id),
+                        contacts=a.contacts, sampling=a.sampling, min_width_m=a.min_width_m,
+                        antipodal_threshold=a.antipodal_threshold, approach_angles=a.approach_angles,
+                        clearance_m=cfg.gripper.clearance_m, checker=checker, cone_contacts=a.cone_contacts,
+                        cone_half_angle_deg=a.cone_half_angle_deg)
 
 
-def qualities(rec, T_obj_grasp, opening, lab, settings, trials, rng_seed=0):
-    """Success fraction per candidate (C,) with ``trials`` perturbed trials each."""
-    from labeling import physics as ph
-
-    C = len(T_obj_grasp)
-    Tj, fr, ms = ph.perturbations(np.random.default_rng(rng_seed), C, trials, lab.jitter_m, lab.jitter_deg,
-                                  lab.friction_range, lab.mass_scale_range)
-    tr = ph.Trials(np.repeat(T_obj_grasp, trials, 0), np.repeat(opening, trials), Tj, fr, ms)
-    with ph.GraspSim(rec, settings=settings) as sim:
-        r = sim.run(tr, ph.Motion.from_config(lab), ph.Criterion(lab.min_finger_gap_m, lab.max_slip_m))
-    return r.success.reshape(C, trials).mean(1), int((~r.valid).sum())
+def candidate_labels(results, K, threshold):
+    """Per candidate (C,): success fraction over its valid trials and its label."""
+    v = results.valid.reshape(-1, K).sum(1)
+    s = results.success.reshape(-1, K).sum(1)
+    q = np.where(v > 0, s / np.maximum(v, 1), np.nan)
+    return q, np.nan_to_num(q, nan=-1) >= threshold, v > 0
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--contacts", type=int, default=400)
-    ap.add_argument("--objects", type=int, default=3, help="first primitives of the set (box, cylinder, sphere)")
-    ap.add_argument("--raw-trials", type=int, default=16, help="trials per object in the raw mj_step loop")
-    ap.add_argument("--ref-candidates", type=int, default=8, help="analysis candidates per object checked "
-                                                                   "against the reference")
-    ap.add_argument("--ref-trials", type=int, default=4)
+    ap.add_argument("--objects", type=int, default=24, help="first primitives of objects=primitive")
+    ap.add_argument("--full", action="store_true", help="the whole primitive set (200 objects)")
+    ap.add_argument("--analysis", default=None, help="read the analysis files from this folder")
+    ap.add_argument("--limit-trials", type=int, default=145, help="trials per object timed by rollout alone")
+    ap.add_argument("--ref-per-class", type=int, default=130, help="reference candidates per fast label")
     args = ap.parse_args()
 
     import mujoco
 
-    from datagen import geometry as geo
     from datagen.collision import HandCollisionChecker
     from datagen.config import Config
     from datagen.units import unit_rng
     from labeling import physics as ph
-    from labeling.antipodal import analyze_mesh
+    from labeling.report import rate
 
     cfg = Config()
     lab, gcfg = cfg.label, cfg.gripper
@@ -91,68 +94,112 @@ def main() -> None:
     fast = ph.Settings.from_config(lab)
     ref = fast.reference()
     motion = ph.Motion.from_config(lab)
-    steps = motion.steps(fast.timestep_s)
-    per_object = {}
-    n_trials = cpu_s = wall_s = raw_steps = raw_s = 0.0
-    invalid = 0
-    agree_fast, agree_ref = [], []
+    crit = ph.Criterion(lab.min_finger_gap_m, lab.max_slip_m)
+    K, thr = int(lab.trials), lab.quality_threshold
+    count = 200 if args.full else args.objects
+    per_object, cands = {}, []
+    cpu_sim = cpu_plan = cpu_limit = 0.0
+    n_sim = n_limit = 0
+    pairs_labelled = flips = flips_n = 0
+    cand_fail = cand_n = 0
+    t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        recs = build_objects(tmp, args.objects)
-        checker = HandCollisionChecker(gripper)
+        recs = build_objects(tmp, count)
+        checker = HandCollisionChecker(gripper, cover_spacing_m=cfg.analyze.cover_spacing_m,
+                                       batch_poses=cfg.analyze.batch_poses)
         for rec in recs:
-            res = analyze_mesh(rec.load_mesh(), gripper, unit_rng(0, "analyze", rec.id), contacts=args.contacts,
-                               approach_angles=cfg.analyze.approach_angles, clearance_m=gcfg.clearance_m,
-                               checker=checker)
-            plan = ph.plan_trials(res, lab, gripper, gcfg.clearance_m, unit_rng(0, "label", rec.id))
-            sim = ph.GraspSim(rec, gripper, gcfg.grip_force_n, fast)
-            c0, t0 = time.process_time(), time.perf_counter()
-            r = sim.run(plan.trials, motion, ph.Criterion(lab.min_finger_gap_m, lab.max_slip_m))
-            c1, t1 = time.process_time() - c0, time.perf_counter() - t0
-            sub = plan.trials.take(np.linspace(0, len(plan.trials) - 1, args.raw_trials).astype(int))
-            rate, nsteps = sim.raw_step_rate(sub, motion)
-            sim.close()
-            n_trials += len(plan.trials)
-            cpu_s += c1
-            wall_s += t1
-            raw_steps += nsteps
-            raw_s += nsteps / rate
-            invalid += int((~r.valid).sum())
-            per_object[rec.id] = {"hulls": rec.num_hulls, "trials": len(plan.trials),
-                                  "trials_per_s_per_core": round(len(plan.trials) / c1, 1),
-                                  "raw_mj_step_per_s": round(rate), "success_rate": round(float(r.success.mean()), 3)}
-            # reference check on a spread subset of this object's candidates
-            pick = np.linspace(0, len(plan.pair) - 1, min(args.ref_candidates, len(plan.pair))).astype(int)
-            T = plan.trials.T_obj_grasp[::plan.per_candidate][pick]
-            opening = plan.trials.opening_m[::plan.per_candidate][pick]
-            agree_fast.append(qualities(rec, T, opening, lab, fast, args.ref_trials)[0])
-            agree_ref.append(qualities(rec, T, opening, lab, ref, args.ref_trials)[0])
-        for rec, p1, p2 in known_grasps(tmp):
-            T = geo.grasp_frames(np.array([p1], float), np.array([p2], float), np.array([0.0, np.pi / 2]))[0]
-            opening = np.full(2, min(np.linalg.norm(np.subtract(p2, p1)) + 2 * gcfg.clearance_m, 0.08))
-            agree_fast.append(qualities(rec, T, opening, lab, fast, args.ref_trials)[0])
-            agree_ref.append(qualities(rec, T, opening, lab, ref, args.ref_trials)[0])
-
-    qf, qr = np.concatenate(agree_fast), np.concatenate(agree_ref)
-    raw = raw_steps / raw_s
-    limit = raw / steps
-    wall_rate = n_trials / wall_s
+            arrays = analysis_arrays(rec, cfg, checker, args.analysis)
+            N, A = np.asarray(arrays["collision_free"]).shape
+            c0 = time.process_time()
+            plan = ph.plan_trials(arrays, lab, gripper, gcfg.clearance_m, unit_rng(cfg.seed, "label", rec.id), rec=rec)
+            cpu_plan += time.process_time() - c0
+            res = {}
+            for name in (lab.contact_model, lab.compare_contact_model):
+                with ph.GraspSim(rec, gripper, gcfg.grip_force_n, fast, contact=ph.ContactModel(name)) as sim:
+                    c0 = time.process_time()
+                    res[name] = sim.run(plan.trials, motion, crit)
+                    cpu_sim += time.process_time() - c0
+                    n_sim += len(plan.trials)
+                    if name == lab.contact_model and len(plan.trials):
+                        m = min(args.limit_trials, len(plan.trials))
+                        sub = plan.trials.take(np.linspace(0, len(plan.trials) - 1, m).astype(int))
+                        c0 = time.process_time()
+                        sim.rollout_limit(sub, motion)
+                        cpu_limit += time.process_time() - c0
+                        n_limit += m
+            main, alt = res[lab.contact_model], res[lab.compare_contact_model]
+            agg = ph.aggregate(plan, main, (N, A), thr, alt=alt)
+            q, lbl, valid = candidate_labels(main, K, thr)
+            pairs_labelled += int(agg["tried"].sum())
+            flips += int(agg["model_flip"].sum())
+            flips_n += int(agg["tried"].sum())
+            cand_n += int(valid.sum())
+            cand_fail += int((valid & ~lbl).sum())
+            per_object[rec.id] = {"candidates": int(valid.sum()), "failed": int((valid & ~lbl).sum()),
+                                  "pairs": int(agg["tried"].sum()), "positives": int(agg["label"].sum()),
+                                  "model_flips": int(agg["model_flip"].sum())}
+            for c in np.flatnonzero(valid):
+                cands.append((rec, plan, c, bool(lbl[c])))
+        # reference: the same trials of a spread subset of candidates, per fast label
+        rng = np.random.default_rng(0)
+        chosen = []
+        for cls in (True, False):
+            idx = [i for i, x in enumerate(cands) if x[3] == cls]
+            chosen += list(rng.choice(idx, size=min(args.ref_per_class, len(idx)), replace=False)) if idx else []
+        by_obj: dict = {}
+        for i in chosen:
+            rec, plan, c, f = cands[i]
+            by_obj.setdefault(rec.id, (rec, plan, []))[2].append((c, f))
+        fast_lab, ref_lab, lift_lab, ref_valid = [], [], [], []
+        c_ref = time.process_time()
+        for rec, plan, items in by_obj.values():
+            cs = np.array([c for c, _ in items])
+            rows = (cs[:, None] * K + np.arange(K)[None, :]).ravel()
+            tr = plan.trials.take(rows)
+            with ph.GraspSim(rec, gripper, gcfg.grip_force_n, ref, contact=ph.ContactModel(lab.contact_model)) as sim:
+                _, rl, rv = candidate_labels(sim.run(tr, motion, crit), K, thr)
+            with ph.GraspSim(rec, gripper, gcfg.grip_force_n, fast, contact=ph.ContactModel(lab.contact_model)) as sim:
+                _, ll, _ = candidate_labels(sim.run(tr, replace(motion, support="lift"), crit), K, thr)
+            fast_lab += [f for _, f in items]
+            ref_lab += list(rl)
+            ref_valid += list(rv)
+            lift_lab += list(ll)
+        c_ref = time.process_time() - c_ref
+    fl, rl, rv, ll = (np.array(x, bool) for x in (fast_lab, ref_lab, ref_valid, lift_lab))
+    fl, rl, ll = fl[rv], rl[rv], ll[rv]
+    limit = n_limit / cpu_limit if cpu_limit else None
+    trial_rate = n_sim / cpu_sim if cpu_sim else None
+    exceptions = [k for k, o in per_object.items()
+                  if o["candidates"] >= 20 and min(o["failed"], o["candidates"] - o["failed"]) < 0.1 * o["candidates"]]
     out = {
         "benchmark": "label",
-        "trials_per_s_per_core": round(n_trials / cpu_s, 1),
-        "trials_per_s_wall": round(wall_rate, 1),
-        "raw_mj_step_per_s": round(raw),
-        "steps_per_trial": steps,
-        "limit_trials_per_s": round(limit, 1),
-        "ratio_to_limit": round(wall_rate / limit, 3),
-        "sim_seconds_per_trial": round(motion.seconds, 3),
-        "timestep_s": fast.timestep_s,
-        "label_agreement": round(float(np.mean((qf >= lab.quality_threshold) == (qr >= lab.quality_threshold))), 3),
-        "quality_mae": round(float(np.mean(np.abs(qf - qr))), 3),
-        "agreement_grasps": int(len(qf)),
-        "reference": {"timestep_s": ref.timestep_s, "iterations": ref.iterations, "ls_iterations": ref.ls_iterations},
-        "trials": int(n_trials), "invalid": invalid,
-        "targets": {"trials_per_s_per_core": 40, "ratio_to_limit": 0.6},
+        "objects": len(per_object), "object_set": f"primitive, first {count} (seed {cfg.seed})",
+        "trials": n_sim, "trials_per_core_s": round(trial_rate, 1) if trial_rate else None,
+        "limit_trials_per_core_s": round(limit, 1) if limit else None,
+        "ratio_to_limit": round(trial_rate / limit, 3) if limit and trial_rate else None,
+        "limit_trials_timed": n_limit,
+        "steps_per_trial": motion.steps(fast.timestep_s),
+        "labels_per_core_s": round(pairs_labelled / (cpu_sim + cpu_plan), 2) if cpu_sim else None,
+        "pairs_labelled": pairs_labelled,
+        "candidates": cand_n, "candidate_fail_share": rate(cand_fail, cand_n),
+        "objects_below_min_class_share": exceptions,
+        "reference": {"timestep_s": ref.timestep_s, "iterations": ref.iterations, "ls_iterations": ref.ls_iterations,
+                      "candidates": int(len(rl)), "reference_positives": int(rl.sum()),
+                      "reference_negatives": int((~rl).sum()),
+                      "agreement_by_class": {"positive": rate(int((fl & rl).sum()), int(rl.sum())),
+                                             "negative": rate(int((~fl & ~rl).sum()), int((~rl).sum()))},
+                      "agreement_by_fast_label": {"positive": rate(int((fl & rl).sum()), int(fl.sum())),
+                                                  "negative": rate(int((~fl & ~rl).sum()), int((~fl).sum()))},
+                      "cpu_seconds": round(c_ref, 1)},
+        "protocols": {"compared": "weight from touch (stage) vs from lift, same candidates and trials",
+                      "labels_differ": rate(int((fl != ll).sum()), int(len(fl))),
+                      "positive_touch": int(fl.sum()), "positive_lift": int(ll.sum())},
+        "contact_models": {"compared": f"{lab.contact_model} vs {lab.compare_contact_model}",
+                           "pair_labels_flip": rate(flips, flips_n)},
+        "targets": {"candidate_fail_share": 0.25, "agreement_per_class": 0.95, "candidates_per_class": 100,
+                    "ratio_to_limit": 0.8},
         "per_object": per_object,
+        "wall_s": round(time.perf_counter() - t_start, 1),
         "mujoco": mujoco.__version__, "machine": platform.machine(), "cpus": os.cpu_count(),
     }
     print(json.dumps(out))

@@ -30,7 +30,7 @@ from datagen import geometry as geo
 # pairs/kind values (docs/dataset-format.md)
 KIND_POSITIVE = 0
 KIND_FAILED = 1          # physically failed (tried, label false)
-KIND_COLLIDES = 2        # physically good, every approach collides in the scene
+KIND_COLLIDES = 2        # physically good, but no physically good approach is free in the scene
 KIND_REPAIRED = 3        # re-paired contacts of a positive pair
 KIND_NAMES = {KIND_POSITIVE: "positive", KIND_FAILED: "failed", KIND_COLLIDES: "collides",
               KIND_REPAIRED: "repaired"}

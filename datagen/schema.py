@@ -53,7 +53,7 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
         "pairs/n2": ("(M,3)", "float32", "outward unit normal at p2, world frame"),
         "pairs/object": ("(M,)", "int16", "index into objects/"),
         "pairs/label": ("(M,)", "uint8", "1 positive (kind 0), 0 negative"),
-        "pairs/kind": ("(M,)", "uint8", "0 positive, 1 physically failed, 2 every approach collides, 3 re-paired"),
+        "pairs/kind": ("(M,)", "uint8", "0 positive, 1 physically failed, 2 no physically good approach free in the scene, 3 re-paired"),
         "pairs/quality": ("(M,)", "float32", "physical success fraction (0 for re-paired)"),
         "pairs/observed": ("(V,M)", "bool", "both contacts on the fused surface of volume v"),
         "pairs/approach_free": ("(M,A)", "bool", "hand free of the whole scene at approach angle a"),

@@ -8,6 +8,11 @@ file per object) so the scenes stage can run before those stages exist:
   (0.03) are physical positives; pairs across the x faces (0.05) are tried and failed;
 * cylinder r 0.02 m, h 0.06 m: diametral pairs (width 0.04) are positives; axial pairs
   (0.06, top to bottom face) are tried and failed; a few diametral pairs are left untried.
+
+Per angle, as the label stage records them: each tried pair has half its angles tried
+(alternating), a positive pair fails at one of them (0 of ``trials``) and holds at the
+others, a failed pair holds in one trial of one angle only. So a positive pair's scene kind
+depends on which of its angles are free in the scene, and the kind test can fail.
 """
 from __future__ import annotations
 
@@ -83,9 +88,18 @@ def write_label_file(path: Path, object_id: str, p1, p2, n1, n2, label, tried, a
     N = len(p1)
     A = int(angles)
     path.parent.mkdir(parents=True, exist_ok=True)
-    success = np.where(label[:, None], trials, 0).astype(np.uint8) * np.ones((1, A), np.uint8)
-    physics_trials = np.where(tried[:, None], trials, 0).astype(np.uint8) * np.ones((1, A), np.uint8)
-    success = np.minimum(success, physics_trials)
+    label, tried = np.asarray(label, bool), np.asarray(tried, bool)
+    i = np.arange(N)[:, None]
+    a = np.arange(A)[None, :]
+    angle_tried = tried[:, None] & ((a % 2) == (i % 2))                    # half the angles, alternating
+    rank = a // 2                                                            # 0.. among the tried angles
+    n_tried = max((A + 1) // 2, 1)
+    failing = rank == (i % n_tried)                                          # one failing angle per pair
+    physics_trials = np.where(angle_tried, trials, 0).astype(np.uint8)
+    success = np.where(label[:, None], np.where(failing, 0, trials), np.where(failing, 1, 0))
+    success = np.where(angle_tried, success, 0).astype(np.uint8)
+    quality = np.where(tried, success.sum(1) / np.maximum(physics_trials.sum(1), 1), np.nan).astype(np.float32)
+    assert np.all((np.nan_to_num(quality, nan=-1) >= 0.5) == (label & tried))
     with h5py.File(path, "w") as f:
         write_root_attrs(f, "labels", config_hash, object_id=object_id, gripper="franka")
         f["p1"] = np.asarray(p1, np.float32)
@@ -99,7 +113,7 @@ def write_label_file(path: Path, object_id: str, p1, p2, n1, n2, label, tried, a
         f["collision_free"] = np.ones((N, A), bool)
         f["physics/trials"] = physics_trials
         f["physics/success"] = success
-        f["quality"] = np.where(label, 1.0, 0.0).astype(np.float32)
+        f["quality"] = quality
         f["label"] = np.asarray(label, bool)
         f["tried"] = np.asarray(tried, bool)
     return path

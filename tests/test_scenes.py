@@ -252,7 +252,8 @@ def test_stage_end_to_end(stage_run):
                 kinds_seen |= set(kind.tolist())
                 assert np.array_equal(a["pairs/label"], (kind == KIND_POSITIVE).astype(np.uint8))
                 free = a["pairs/approach_free"]
-                assert np.all(free[kind == KIND_POSITIVE].any(1)) and not free[kind == KIND_COLLIDES].any()
+                # kind 2 may have free angles: physically failed ones (test_scene_kinds_follow_the_per_angle_labels)
+                assert np.all(free[kind == KIND_POSITIVE].any(1))
                 assert a["pairs/observed"].shape == (2, len(kind))
                 # more frames observe at least as much on average
                 assert a["pairs/observed"][1].sum() >= a["pairs/observed"][0].sum() * 0.8
@@ -378,6 +379,40 @@ def test_scene_collisions_match_one_checker_over_the_whole_scene(fixture_set):
     want = ~ref.grasp_collisions(T0, pairs["angles"], width)
     assert np.array_equal(pairs["approach_free"], want)
     assert 0.05 < want.mean() < 0.95
+
+
+def test_scene_kinds_follow_the_per_angle_labels(fixture_set):
+    """A transferred pair is positive only with an angle both physically good in the label
+    file and free in the scene; the fixture's positives fail at some angles, so a stage that
+    took any free angle would fail this test."""
+    from datagen.scene import KIND_REPAIRED
+    from datagen.stages.scenes import load_labels, scene_pairs
+
+    out, records = fixture_set
+    cfg = Config()
+    cfg.objects.name = "fixture"
+    cfg.out = str(out)
+    pool = [records[0], records[1], records[0], records[1]]
+    drop = drop_objects(pool, np.random.default_rng(5), cfg.scenes)
+    labels = {r.id: load_labels(out / "labels" / "fixture" / f"{r.id}.h5") for r in records}
+    pairs = scene_pairs(cfg, pool, labels, drop, np.random.default_rng(0), cfg.gripper.model())
+    good, positive = [], []
+    for k in np.flatnonzero(drop.kept):            # the order scene_pairs emits labelled pairs in
+        lab = labels[pool[k].id]
+        rows = np.flatnonzero(lab["tried"])
+        t, s = lab["physics/trials"][rows], lab["physics/success"][rows]
+        good.append((t > 0) & (s >= cfg.label.quality_threshold * np.maximum(t, 1)))
+        positive.append(lab["label"][rows])
+    good, positive = np.concatenate(good), np.concatenate(positive)
+    sel = pairs["kind"] != KIND_REPAIRED
+    kind, free = pairs["kind"][sel], pairs["approach_free"][sel]
+    assert len(kind) == len(good)
+    assert np.all((free & good)[kind == KIND_POSITIVE].any(1))
+    assert not np.any((free & good)[kind == KIND_COLLIDES].any(1))
+    assert np.all(kind[~positive] == KIND_FAILED) and np.all(kind[positive] != KIND_FAILED)
+    # the case that tells the rules apart is there: positives with a free but failed angle
+    assert np.any(positive & (free & ~good).any(1))
+    assert (kind == KIND_FAILED).sum() >= 0.2 * len(kind)          # physically failed pairs are common
 
 
 def test_kinds_need_one_angle_both_physically_good_and_free_in_the_scene():
