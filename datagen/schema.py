@@ -27,14 +27,23 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
         "analytic_ok": ("(N,)", "bool", "antipodal >= threshold and width within the opening"),
         "approach_angles": ("(A,)", "float32", "approach angles about the grasp axis, rad"),
         "collision_free": ("(N,A)", "bool", "hand free of the object at that approach"),
+        "source": ("(N,)", "uint8", "how p2 was matched: 0 ray along -n1, 1 ray inside the friction cone around -n1"),
     },
     "labels": {   # plus every "analysis" dataset, copied
         "physics/trials": ("(N,A)", "uint8", "valid physical trials run at (pair, angle)"),
         "physics/success": ("(N,A)", "uint8", "successful trials among them"),
         "physics/invalid": ("(N,A)", "uint8", "trials marked invalid (MuJoCo warning or non-finite state)"),
-        "quality": ("(N,)", "float32", "best success fraction over the pair's tried angles; NaN untried"),
+        "physics/angle_quality": ("(N,A)", "float32", "success / trials at (pair, angle); NaN where not tried"),
+        "physics/alt_trials": ("(N,A)", "uint8", "valid trials under the comparison contact model (same trials)"),
+        "physics/alt_success": ("(N,A)", "uint8", "successful trials under the comparison contact model"),
+        "quality": ("(N,)", "float32", "successes / valid trials over all the pair's tried angles; NaN untried"),
+        "quality_best": ("(N,)", "float32", "best success fraction over the pair's tried angles; NaN untried"),
         "label": ("(N,)", "bool", "quality >= label.quality_threshold (False where untried)"),
         "tried": ("(N,)", "bool", "the pair has at least one valid trial (quality finite)"),
+        "stratum": ("(N,)", "uint8", "budget stratum the pair was drawn in: 0 analytic, 1 near_miss, 2 below, "
+                                     "3 cone; 255 not drawn"),
+        "alt_label": ("(N,)", "bool", "the label under the comparison contact model"),
+        "model_flip": ("(N,)", "bool", "tried under both contact models and the labels differ"),
     },
     # one group per scene: /<scene_id>/<name>
     "scenes": {
