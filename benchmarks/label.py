@@ -10,9 +10,10 @@ one thread, the unit seeds of the stage.
 * ``trials_per_core_s``: trials / CPU seconds of ``GraspSim.run`` (controls, per-trial models,
   rollout, evaluation) over every trial of both contact models.
 * ``limit_trials_per_core_s``: the physical limit measured in the same run, on the same models
-  and controls: ``mujoco.rollout`` alone (inputs prepared outside the timed region), on up to
-  ``--limit-trials`` trials per object; ``ratio_to_limit`` = the first / the second (target
-  >= 0.8).
+  and controls: ``mujoco.rollout`` alone (inputs prepared outside the timed region, only the
+  C loop timed), on up to ``--limit-trials`` trials of each object and contact model, each
+  object's and model's rate weighted by its trial count; ``ratio_to_limit`` = the first / the
+  second (target >= 0.8).
 * ``labels_per_core_s``: labelled pairs / CPU seconds of planning and simulating.
 * ``candidate_fail_share``: (pair, angle) candidates with a success fraction below the
   threshold among the tried ones (target >= 0.25); ``objects_below_min_class_share``: objects
@@ -94,12 +95,13 @@ def main() -> None:
     fast = ph.Settings.from_config(lab)
     ref = fast.reference()
     motion = ph.Motion.from_config(lab)
-    crit = ph.Criterion(lab.min_finger_gap_m, lab.max_slip_m)
+    crit = ph.Criterion(lab.min_finger_gap_m, lab.max_slip_m, lab.max_turn_deg)
     K, thr = int(lab.trials), lab.quality_threshold
     count = 200 if args.full else args.objects
     per_object, cands = {}, []
-    cpu_sim = cpu_plan = cpu_limit = 0.0
+    cpu_sim = cpu_plan = 0.0
     n_sim = n_limit = 0
+    limit_s = 0.0          # rollout-only CPU seconds the simulated trials would take
     pairs_labelled = flips = flips_n = 0
     cand_fail = cand_n = 0
     t_start = time.perf_counter()
@@ -120,12 +122,12 @@ def main() -> None:
                     res[name] = sim.run(plan.trials, motion, crit)
                     cpu_sim += time.process_time() - c0
                     n_sim += len(plan.trials)
-                    if name == lab.contact_model and len(plan.trials):
+                    if len(plan.trials):
+                        # the limit on this model: rollout alone over a spread subset of its trials
                         m = min(args.limit_trials, len(plan.trials))
                         sub = plan.trials.take(np.linspace(0, len(plan.trials) - 1, m).astype(int))
-                        c0 = time.process_time()
-                        sim.rollout_limit(sub, motion)
-                        cpu_limit += time.process_time() - c0
+                        lim, _ = sim.rollout_limit(sub, motion)
+                        limit_s += len(plan.trials) / lim
                         n_limit += m
             main, alt = res[lab.contact_model], res[lab.compare_contact_model]
             agg = ph.aggregate(plan, main, (N, A), thr, alt=alt)
@@ -167,7 +169,7 @@ def main() -> None:
         c_ref = time.process_time() - c_ref
     fl, rl, rv, ll = (np.array(x, bool) for x in (fast_lab, ref_lab, ref_valid, lift_lab))
     fl, rl, ll = fl[rv], rl[rv], ll[rv]
-    limit = n_limit / cpu_limit if cpu_limit else None
+    limit = n_sim / limit_s if limit_s else None
     trial_rate = n_sim / cpu_sim if cpu_sim else None
     exceptions = [k for k, o in per_object.items()
                   if o["candidates"] >= 20 and min(o["failed"], o["candidates"] - o["failed"]) < 0.1 * o["candidates"]]

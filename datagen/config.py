@@ -310,6 +310,7 @@ class LabelConfig:
     # Success criterion at the end of the shake
     min_finger_gap_m: float = 0.002      # fingers closed further than this: object lost
     max_slip_m: float = 0.02             # object box corners moved less than this in the hand frame
+    max_turn_deg: float = 15.0           # the grasp axis turned less than this in the hand while closing
     threads: int = 1                     # rollout threads per unit (units already run one per core)
 
     def check(self):
@@ -344,7 +345,7 @@ class LabelConfig:
             out.append(("label.timestep_s", f"must be <= 0.005 (the contact and weld time constants, "
                                             f"0.01 s, need 2 steps), got {self.timestep_s}"))
         for k in ("approach_m", "lift_m", "shake_s", "shake_amplitude_m", "shake_amplitude_deg", "shake_hz",
-                  "jitter_m", "jitter_deg", "min_finger_gap_m", "max_slip_m"):
+                  "jitter_m", "jitter_deg", "min_finger_gap_m", "max_slip_m", "max_turn_deg"):
             _pos(getattr(self, k), f"label.{k}", out, allow_zero=True)
         _range(self.friction_range, "label.friction_range", out, lo=0.0)
         _range(self.density_range, "label.density_range", out, lo=1.0)

@@ -140,6 +140,9 @@ class Motion:
 class Criterion:
     min_finger_gap_m: float = 0.002
     max_slip_m: float = 0.02
+    # the grasp axis (p2 - p1, object frame) may turn at most this much in the hand while the
+    # fingers close: an object squeezed round into another pair was not held at this one
+    max_turn_deg: float = 15.0
 
 
 @dataclass
@@ -193,15 +196,22 @@ class Trials:
 class Results:
     """Per trial (B,): valid bool, success bool (False where invalid), final finger gap (m),
     slip (m): the largest displacement of the object's box corners in the hand frame since the
-    end of closing. gap and slip are NaN where invalid."""
+    end of closing; turn (deg): how far the grasp axis turned in the hand while the fingers
+    closed. gap, slip and turn are NaN where invalid."""
     valid: np.ndarray
     success: np.ndarray
     gap_m: np.ndarray
     slip_m: np.ndarray
+    turn_deg: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.turn_deg is None:
+            self.turn_deg = np.zeros(len(self.valid))
 
     @classmethod
     def concat(cls, parts: list["Results"]) -> "Results":
-        return cls(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("valid", "success", "gap_m", "slip_m")))
+        return cls(*(np.concatenate([getattr(p, k) for p in parts])
+                     for k in ("valid", "success", "gap_m", "slip_m", "turn_deg")))
 
 
 # --------------------------------------------------------------------------- sampling
@@ -300,16 +310,18 @@ STRATUM_NONE = 255               # a pair the budget did not draw
 def strata(analysis: dict, near_miss_min_antipodal: float) -> np.ndarray:
     """Stratum (N,) uint8 of every analysis pair (index into :data:`STRATA`).
 
-    0 analytic: matched along -n1 and ``analytic_ok``; 1 near_miss: matched along -n1, not
-    analytic_ok, antipodal >= ``near_miss_min_antipodal``; 2 below: matched along -n1 with a
-    lower score (far from antipodal); 3 cone: matched by the friction-cone sampler
-    (``source`` = 1), whatever its score."""
+    0 analytic: matched along -n1 (``source`` 0) and ``analytic_ok``; 1 near_miss: not
+    analytic_ok, antipodal >= ``near_miss_min_antipodal``; 2 below: a lower score (far from
+    antipodal); 3 cone: matched by the friction-cone sampler (``source`` 1) and analytic_ok.
+    Near misses and pairs below come from either sampler (on primitives the rays along -n are
+    nearly all exactly antipodal, so the cone sampler is where they come from); ``source``
+    tells which."""
     ok = np.asarray(analysis["analytic_ok"], dtype=bool)
     N = len(ok)
     source = np.asarray(analysis.get("source", np.zeros(N, np.uint8)))
     s = np.asarray(analysis["antipodal"], np.float64) if "antipodal" in analysis else np.where(ok, 1.0, 0.0)
-    st = np.where(ok, 0, np.where(s >= near_miss_min_antipodal, 1, 2))
-    return np.where(source == 1, 3, st).astype(np.uint8)
+    st = np.where(ok, np.where(source == 1, 3, 0), np.where(s >= near_miss_min_antipodal, 1, 2))
+    return st.astype(np.uint8)
 
 
 def allocate(total: int, fractions, available) -> np.ndarray:
@@ -703,7 +715,7 @@ class GraspSim:
         u[:, :, c["xfrc"] + 6 * self.obj_body + 2] = weight[:, None] * held
         u[:, :, c["mocap_pos"]:c["mocap_pos"] + 3] = pos
         u[:, :, c["mocap_quat"]:c["mocap_quat"] + 4] = quat
-        prof = dict(prof, support_steps=held.sum(axis=1))
+        prof = dict(prof, support_steps=held.sum(axis=1), axis_obj=trials.T_obj_grasp[:, :3, 1].copy())
         return x0, u, prof
 
     # ---------------------------------------------------------------- running
@@ -715,7 +727,7 @@ class GraspSim:
                  for i in range(0, len(trials), batch)]
         if not parts:
             e = np.zeros(0)
-            return Results(e.astype(bool), e.astype(bool), e, e)
+            return Results(e.astype(bool), e.astype(bool), e, e, e)
         return Results.concat(parts)
 
     def _models_for(self, trials: Trials) -> list:
@@ -776,8 +788,20 @@ class GraspSim:
 
         slip = np.linalg.norm(corners_in_hand(end) - corners_in_hand(close_end), axis=-1).max(-1)
         gap = end[:, self.finger_qpos].sum(-1)
-        success = valid & (gap > criterion.min_finger_gap_m) & (slip < criterion.max_slip_m)
-        return Results(valid, success, np.where(valid, gap, np.nan), np.where(valid, slip, np.nan))
+        turn = np.zeros(len(state))
+        if "axis_obj" in prof:
+            def axis_in_hand(q):
+                R_h = geo.quat_to_mat(_safe_quat(q[:, self.hand_qpos + 3:self.hand_qpos + 7]))
+                R_o = geo.quat_to_mat(_safe_quat(q[:, self.obj_qpos + 3:self.obj_qpos + 7]))
+                return np.einsum("bji,bjk,bk->bi", R_h, R_o, prof["axis_obj"])
+            # before the fingers move (end of the approach) against the end of closing; the
+            # axis has no sign (a half turn about z maps the hand onto itself)
+            c = np.abs(np.sum(axis_in_hand(qpos[:, max(na - 1, 0)]) * axis_in_hand(close_end), -1))
+            turn = np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
+        success = (valid & (gap > criterion.min_finger_gap_m) & (slip < criterion.max_slip_m)
+                   & (turn < criterion.max_turn_deg))
+        return Results(valid, success, np.where(valid, gap, np.nan), np.where(valid, slip, np.nan),
+                       np.where(valid, turn, np.nan))
 
     # ---------------------------------------------------------------- measurement
     def rollout_limit(self, trials: Trials, motion: Motion = Motion(), repeats: int = 1) -> tuple[float, int]:

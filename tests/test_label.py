@@ -98,10 +98,10 @@ def test_variation_first_trial_nominal_others_in_range():
 
 
 def test_strata_and_allocation():
-    s = np.array([0.97, 0.95, 0.8, 0.61, 0.3, 0.1, 0.99, 0.2])
-    source = np.array([0, 0, 0, 0, 0, 0, 1, 1], np.uint8)
+    s = np.array([0.97, 0.95, 0.8, 0.61, 0.3, 0.1, 0.99, 0.2, 0.7])
+    source = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1], np.uint8)
     st = ph.strata({"analytic_ok": s >= 0.93, "antipodal": s, "source": source}, 0.6)
-    assert st.tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+    assert st.tolist() == [0, 0, 1, 1, 2, 2, 3, 2, 1]
     np.testing.assert_array_equal(ph.allocate(20, [0.3, 0.2, 0.15, 0.35], [100, 100, 100, 100]), [6, 4, 3, 7])
     # empty strata give their share to the others; the total is spent while pairs are left
     n = ph.allocate(48, [0.3, 0.2, 0.15, 0.35], [500, 0, 0, 300])
@@ -422,7 +422,7 @@ def test_plan_draws_every_stratum_with_free_approaches():
     N, A = 300, 8
     p1 = rng.uniform(-0.02, 0.02, (N, 3))
     p2 = p1 + np.array([0.0, 0.04, 0.0])
-    s = np.concatenate([np.full(100, 0.97), np.full(60, 0.75), np.full(40, 0.3), rng.uniform(0.2, 1.0, 100)])
+    s = np.concatenate([np.full(100, 0.97), np.full(60, 0.75), np.full(40, 0.3), np.full(100, 0.95)])
     source = np.concatenate([np.zeros(200, np.uint8), np.ones(100, np.uint8)])
     free = np.ones((N, A), bool)
     free[::7] = False                                     # some pairs have no free approach at all
@@ -436,7 +436,7 @@ def test_plan_draws_every_stratum_with_free_approaches():
     np.testing.assert_array_equal(np.flatnonzero(st != 255), pairs)
     assert np.bincount(st[pairs], minlength=4).tolist() == [12, 8, 6, 14]
     assert np.all(s[st == 0] >= 0.93) and np.all((s[st == 1] >= 0.6) & (s[st == 1] < 0.93))
-    assert np.all(s[st == 2] < 0.6) and np.all(source[st == 3] == 1)
+    assert np.all(s[st == 2] < 0.6) and np.all((source[st == 3] == 1) & (s[st == 3] >= 0.93))
     only = replace(lab, stratum_fractions=[1.0, 0.0, 0.0, 0.0])
     assert np.all(s[np.unique(ph.plan_trials(analysis, only, Gripper(), 0.005, rng).pair)] >= 0.93)
 

@@ -93,7 +93,7 @@ def process(unit: Unit, cfg, rng) -> dict:
     N, A = arrays["collision_free"].shape
     plan = physics.plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng, rec=rec)
     motion = physics.Motion.from_config(lab)
-    criterion = physics.Criterion(lab.min_finger_gap_m, lab.max_slip_m)
+    criterion = physics.Criterion(lab.min_finger_gap_m, lab.max_slip_m, lab.max_turn_deg)
     models = [lab.contact_model] + ([lab.compare_contact_model]
                                     if lab.compare_contact_model not in ("none", lab.contact_model) else [])
     results, sim_s, cpu_s = [], 0.0, 0.0
