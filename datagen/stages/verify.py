@@ -34,7 +34,9 @@ def _walk(group):
 
 # Datasets where NaN has a documented meaning: a pair's quality is NaN exactly when it was not
 # tried physically (checked against `tried` below).
-NAN_MEANS_UNTRIED = {"quality"}
+NAN_MEANS_UNTRIED = {"quality", "quality_best"}
+# per (pair, angle): NaN exactly where that angle has no valid trial (checked against its counts)
+NAN_MEANS_ANGLE_UNTRIED = {"physics/angle_quality": "physics/trials"}
 
 
 def _check_finite(datasets: dict, problems: list) -> None:
@@ -44,6 +46,12 @@ def _check_finite(datasets: dict, problems: list) -> None:
             finite = np.isfinite(ds[()])
             if (finite != tried).any():
                 problems.append(f"{name}: {int((finite != tried).sum())} value(s) finite where not tried or NaN where tried")
+            continue
+        if name in NAN_MEANS_ANGLE_UNTRIED and NAN_MEANS_ANGLE_UNTRIED[name] in datasets:
+            tried = datasets[NAN_MEANS_ANGLE_UNTRIED[name]][()] > 0
+            finite = np.isfinite(ds[()])
+            if finite.shape != tried.shape or (finite != tried).any():
+                problems.append(f"{name}: finite where {NAN_MEANS_ANGLE_UNTRIED[name]} is 0 or NaN where it is not")
             continue
         if ds.dtype.kind == "f" and ds.size:
             data = ds[()]
