@@ -263,6 +263,15 @@ def test_high_friction_pair_below_the_analytic_threshold_holds_and_is_positive(b
     agg = ph.aggregate(plan, r, (1, A_), lab.quality_threshold)
     assert agg["label"][0] and agg["quality"][0] >= 0.75 and not analysis["analytic_ok"][0]
     assert agg["trials"][0].tolist() == [4, 0, 4, 0]
+    assert np.nanmax(r.turn_deg) < 5.0                       # held where it was gripped
+    # at friction 0.2 (tan 20 deg = 0.36 outside the cone) the box turns in the fingers until
+    # its faces lie on the pads: held, but at another pair, so this one fails
+    plan0 = ph.plan_trials(analysis, replace(lab, friction_range=[0.2, 0.2]), Gripper(), 0.005,
+                           np.random.default_rng(0), rec=boxes["light"])
+    with ph.GraspSim(boxes["light"]) as sim:
+        r0 = sim.run(plan0.trials, ph.Motion.from_config(lab))
+    assert np.nanmin(r0.turn_deg) > 15.0 and not r0.success.any()
+    assert not ph.aggregate(plan0, r0, (1, A_), lab.quality_threshold)["label"][0]
 
 
 def test_labels_match_the_fine_reference_setting(boxes):
