@@ -1,14 +1,18 @@
 """stage=label: physical validation of the analytic grasp candidates in MuJoCo (Franka hand).
 
-One unit per object: read ``<out>/analysis/<set>/<id>.h5``, choose the trial budget
-(:func:`labeling.physics.plan_trials`), run every trial of the object in one model through
-``mujoco.rollout`` (:class:`labeling.physics.GraspSim`), and write
+One unit per object: read ``<out>/analysis/<set>/<id>.h5``, choose the trial budget over the
+candidate strata (:func:`labeling.physics.plan_trials`), run every trial of the object in one
+model through ``mujoco.rollout`` (:class:`labeling.physics.GraspSim`), once per contact model
+(``label.contact_model`` and ``label.compare_contact_model``), and write
 ``<out>/labels/<set>/<id>.h5``: the analysis datasets copied, plus ``physics/trials``,
-``physics/success``, ``physics/invalid`` (N,A) uint8, ``quality`` (N,) float32, ``label`` and
-``tried`` (N,) bool (see docs/dataset-format.md, section labels). After the units,
-``summary.json`` in the same folder lists per-object trials, success rates and times, and the
-budget: how many trials the chosen budget means for the whole set and how long it takes at the
-measured rate, against the exhaustive budget (every collision-free candidate).
+``physics/success``, ``physics/invalid``, ``physics/angle_quality`` and the comparison model's
+``physics/alt_*`` (N,A), ``quality``, ``quality_best`` (N,) float32, ``label``, ``tried``,
+``alt_label``, ``model_flip`` (N,) bool and ``stratum`` (N,) uint8 (see docs/dataset-format.md,
+section labels). After the units, ``summary.json`` in the same folder lists per-object trials,
+success rates and times, the budget (how many trials the chosen budget means for the whole set
+and how long it takes at the measured rate, against the exhaustive budget), and what physics
+decided (:mod:`labeling.report`), which ``labels.md`` (the dataset card, with PNG plots)
+presents.
 """
 from __future__ import annotations
 
