@@ -96,7 +96,8 @@ def box_candidates(extents, angles: int = 8, grid: int = 3, gripper: Gripper = G
     collision_free = support_back < PALM_CLEARANCE_M
     ok = (antipodal >= 0.93) & (width <= gripper.max_opening_m)
     return {"p1": p1, "p2": p2, "n1": n1, "n2": n2, "width_m": width, "antipodal": antipodal,
-            "analytic_ok": ok, "approach_angles": approach, "collision_free": collision_free & ok[:, None]}
+            "analytic_ok": ok, "approach_angles": approach, "collision_free": collision_free & ok[:, None],
+            "source": np.zeros(len(p1), np.uint8)}
 
 
 def write_analysis(path: str | Path, arrays: dict, object_id: str, config_hash: str = "fixture") -> Path:

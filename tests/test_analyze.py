@@ -351,10 +351,13 @@ def test_stage_end_to_end(tiny_set):
             assert np.all(s[ok] >= 0.93 - 1e-6) and np.all(s[~ok] < 0.93 + 1e-6)
             # some analytic grasps have a free approach
             assert (f["collision_free"][:][ok]).any()
-    # the cube's pairs are all across opposite faces
+    # the cube's pairs matched along -n are all across opposite faces; the friction-cone
+    # sampler's (source 1) span the scores
     with h5py.File(adir / "cube.h5") as f:
-        np.testing.assert_allclose(f["width_m"][:], 0.05, atol=1e-6)
-        assert f["analytic_ok"][:].all()
+        normal = f["source"][:] == 0
+        assert normal.any() and (~normal).any()
+        np.testing.assert_allclose(f["width_m"][:][normal], 0.05, atol=1e-6)
+        assert f["analytic_ok"][:][normal].all() and not f["analytic_ok"][:][~normal].all()
     rows = [json.loads(line) for line in (adir / "manifest.jsonl").read_text().splitlines()]
     assert all(r["status"] == "ok" for r in rows) and rows[0]["counts"]["pairs"] > 0
     # a second run finds every unit done
