@@ -275,7 +275,7 @@ class LabelConfig:
     angles_per_pair: int = 4             # collision-free approach angles tried per pair
     # budget shares of the strata: analytic passes, near misses, pairs well below the threshold,
     # friction-cone sampler pairs (labeling.physics.strata); unused shares go to the others
-    stratum_fractions: List[float] = field(default_factory=lambda: [0.3, 0.2, 0.15, 0.35])
+    stratum_fractions: List[float] = field(default_factory=lambda: [0.25, 0.25, 0.2, 0.3])
     near_miss_min_antipodal: float = 0.6 # lowest antipodal score of a near miss
     trials: int = 4                      # K trials per (pair, angle): 1 nominal + K-1 perturbed
     quality_threshold: float = 0.5       # label = success fraction >= threshold

@@ -443,7 +443,7 @@ def test_plan_draws_every_stratum_with_free_approaches():
     assert len(pairs) == 40 and free[pairs].any(1).all()
     st = plan.stratum
     np.testing.assert_array_equal(np.flatnonzero(st != 255), pairs)
-    assert np.bincount(st[pairs], minlength=4).tolist() == [12, 8, 6, 14]
+    assert np.bincount(st[pairs], minlength=4).tolist() == [10, 10, 8, 12]
     assert np.all(s[st == 0] >= 0.93) and np.all((s[st == 1] >= 0.6) & (s[st == 1] < 0.93))
     assert np.all(s[st == 2] < 0.6) and np.all((source[st == 3] == 1) & (s[st == 3] >= 0.93))
     only = replace(lab, stratum_fractions=[1.0, 0.0, 0.0, 0.0])
