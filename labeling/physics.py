@@ -20,16 +20,25 @@ Trial (times and distances from ``label.*``)::
 World frame: the nominal grasp frame sits at the origin with its approach axis pointing down
 (world -z), so gravity pulls the object out of the hand along the fingers (the picking case,
 independent of how the mesh happens to be oriented). Gravity is on for the whole trial; the
-object is held weightless (an applied force equal to its weight) until the lift starts, as if it
-rested on a support that vanishes when the hand lifts. Pose jitter moves the hand relative to
-the object; friction and mass are per-trial model parameters (one model copy per trial in a
-batch, reused across batches).
+object floats (an upward force equal to its weight at its COM) until the pads reach it
+(``support="touch"``, :func:`support_steps`; ``"lift"``: until the lift starts). The world
+varies per trial (:class:`Variation`: pose jitter of the hand relative to the object, friction,
+density, COM offset); friction, mass, inertia and COM are per-trial model parameters (one
+model copy per trial in a batch, reused across batches, MuJoCo's mass-derived constants
+recomputed). The pads touch as patches or as points (:class:`ContactModel`).
 
-Success: at the end, the finger gap is above ``min_finger_gap_m`` and the corners of the
+Budget (:func:`plan_trials`): pairs drawn in strata (:func:`strata`: analytic passes, near
+misses, pairs far below the threshold, friction-cone sampler pairs) by shares
+(:func:`allocate`), angles spread over each pair's collision-free ones; per-angle counts and
+the pair-level rule in :func:`aggregate` / :func:`pair_labels`.
+
+Success: at the end, the finger gap is above ``min_finger_gap_m``, the corners of the
 object's box (``extents_m`` about the COM) have moved less than ``max_slip_m`` in the hand frame
 since the end of closing (so an object turning in the fingers counts, not only one sliding
-out). A trial that raised any MuJoCo warning (rollout stops it there: its clock stalls) or
-reached a non-finite state is *invalid*: neither success nor failure.
+out), and the grasp axis turned less than ``max_turn_deg`` in the hand while the fingers
+closed (an object squeezed round into another pair was not held at this one). A trial that
+raised any MuJoCo warning (rollout stops it there: its clock stalls) or reached a non-finite
+state is *invalid*: neither success nor failure.
 
 Simulator settings (:class:`Settings`, from ``label.*``): 5 ms step, ``implicitfast``,
 elliptic cones, ``impratio`` 10, Newton with up to 20 iterations and 50 line-search iterations
