@@ -36,6 +36,7 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
         "physics/angle_quality": ("(N,A)", "float32", "success / trials at (pair, angle); NaN where not tried"),
         "physics/alt_trials": ("(N,A)", "uint8", "valid trials under the comparison contact model (same trials)"),
         "physics/alt_success": ("(N,A)", "uint8", "successful trials under the comparison contact model"),
+        "physics/angle_flip": ("(N,A)", "bool", "tried under both contact models and the candidate's verdict differs"),
         "quality": ("(N,)", "float32", "successes / valid trials over all the pair's tried angles; NaN untried"),
         "quality_best": ("(N,)", "float32", "best success fraction over the pair's tried angles; NaN untried"),
         "label": ("(N,)", "bool", "quality >= label.quality_threshold (False where untried)"),

@@ -466,7 +466,7 @@ def aggregate(plan: Plan, results: "Results", shape: tuple[int, int], threshold:
     ``invalid``); quality_best (N,), angle_quality (N,A) (:func:`pair_labels`); stratum (N,).
     With ``alt`` (the same trials under the other contact model): alt_trials, alt_success
     (N,A) uint8, alt_label (N,) bool and model_flip (N,) bool: tried under both and the
-    labels differ."""
+    labels differ; angle_flip (N,A) bool the same per candidate (pair, angle)."""
     trials, success, invalid = _per_angle(plan, results, shape)
     out = {"trials": trials, "success": success, "invalid": invalid, **pair_labels(trials, success, threshold)}
     out["stratum"] = (plan.stratum if plan.stratum is not None
@@ -474,8 +474,12 @@ def aggregate(plan: Plan, results: "Results", shape: tuple[int, int], threshold:
     if alt is not None:
         at, asu, _ = _per_angle(plan, alt, shape)
         lab2 = pair_labels(at, asu, threshold)
+        both = (trials > 0) & (at > 0)
+        good = success >= threshold * np.maximum(trials, 1)
+        good2 = asu >= threshold * np.maximum(at, 1)
         out.update(alt_trials=at, alt_success=asu, alt_label=lab2["label"],
-                   model_flip=out["tried"] & lab2["tried"] & (out["label"] != lab2["label"]))
+                   model_flip=out["tried"] & lab2["tried"] & (out["label"] != lab2["label"]),
+                   angle_flip=both & (good != good2))
     return out
 
 

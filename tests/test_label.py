@@ -381,6 +381,9 @@ def test_stage_end_to_end(tmp_path, capsys):
             st = f["stratum"][()]
             assert np.all(st[tried] < 4) and np.all((st == 255) | f["collision_free"][()].any(1))
             np.testing.assert_array_equal(f["model_flip"][()], tried & (f["alt_label"][()] != f["label"][()]))
+            at, asu = f["physics/alt_trials"][()], f["physics/alt_success"][()]
+            np.testing.assert_array_equal(f["physics/angle_flip"][()], (trials > 0) & (at > 0)
+                                          & ((succ >= 0.5 * trials) != (asu >= 0.5 * at)))
             assert np.all(trials[tried].sum(axis=1) > 0) and not np.any(trials[~tried])
             np.testing.assert_array_equal(np.isfinite(f["quality"][()]), tried)
             assert np.all(f["collision_free"][()][trials + inval > 0])

@@ -155,7 +155,7 @@ def process(unit: Unit, cfg, rng) -> dict:
                              **{k: (np.nan if v is None else v) for k, v in stats.items()
                                 if not isinstance(v, (dict, list))})
             g = dst.create_group("physics")
-            for k in ("trials", "success", "invalid", "angle_quality", "alt_trials", "alt_success"):
+            for k in ("trials", "success", "invalid", "angle_quality", "alt_trials", "alt_success", "angle_flip"):
                 if k in agg:
                     write_array(g, k, agg[k])
             for k in ("quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip"):
