@@ -78,6 +78,15 @@ def collect(paths, threshold: float) -> dict:
     return out
 
 
+def by_bin(tried, label, score) -> dict:
+    """Positive rate of the tried pairs per antipodal-score bin (:data:`ANTIPODAL_BINS`)."""
+    out = {}
+    for lo, hi in zip(ANTIPODAL_BINS[:-1], ANTIPODAL_BINS[1:]):
+        sel = tried & (score >= lo) & (score < hi)
+        out[f"[{lo:.2f}, {min(hi, 1.0):.2f}{']' if hi > 1 else ')'}"] = rate(int((label & sel).sum()), int(sel.sum()))
+    return out
+
+
 def tables(data: dict, threshold: float, min_candidates: int = 20, min_share: float = 0.10) -> dict:
     """Counts and rates of the set and of every object (see the module docstring)."""
     def cat(k):
@@ -87,10 +96,7 @@ def tables(data: dict, threshold: float, min_candidates: int = 20, min_share: fl
     ok, st, s, q = cat("analytic_ok").astype(bool), cat("stratum"), cat("antipodal"), cat("quality")
     by_stratum = {name: rate(int((label & tried & (st == k)).sum()), int((tried & (st == k)).sum()))
                   for k, name in enumerate(STRATA)}
-    bins = {}
-    for lo, hi in zip(ANTIPODAL_BINS[:-1], ANTIPODAL_BINS[1:]):
-        sel = tried & (s >= lo) & (s < hi)
-        bins[f"[{lo:.2f}, {min(hi, 1.0):.2f}{']' if hi > 1 else ')'}"] = rate(int((label & sel).sum()), int(sel.sum()))
+    bins = by_bin(tried, label, s)
     hist, edges = np.histogram(q[tried], bins=QUALITY_BINS, range=(0.0, 1.0))
     confusion = {"analytic_pass": {"physics_pos": int((tried & ok & label).sum()),
                                    "physics_neg": int((tried & ok & ~label).sum())},
@@ -111,6 +117,7 @@ def tables(data: dict, threshold: float, min_candidates: int = 20, min_share: fl
              "candidates": d["cand_n"], "candidate_fail_rate": rate(d["cand_fail"], d["cand_n"]),
              "by_stratum": {name: rate(int((t & lb & (d["stratum"] == k)).sum()), int((t & (d["stratum"] == k)).sum()))
                             for k, name in enumerate(STRATA)},
+             "by_antipodal": by_bin(t, lb, d["antipodal"]),
              "analytic_overturned": int((t & d["analytic_ok"] & ~lb).sum()),
              "analytic_rescued": int((t & ~d["analytic_ok"] & lb).sum()),
              "model_flips": int((d["model_flip"] & t).sum()) if d["model_flip"] is not None else None}
@@ -249,6 +256,11 @@ def write_card(folder: Path, tab: dict, header: dict) -> Path:
               "| object | " + " | ".join(STRATA) + " |", "| --- |" + " --- |" * len(STRATA)]
     for oid, o in tab["objects"].items():
         lines.append(f"| `{oid}` | " + " | ".join(fmt(o["by_stratum"][k]) for k in STRATA) + " |")
+    bins = list(tab["by_antipodal"])
+    lines += ["", "Positive rate by antipodal score, per object:", "",
+              "| object | " + " | ".join(bins) + " |", "| --- |" + " --- |" * len(bins)]
+    for oid, o in tab["objects"].items():
+        lines.append(f"| `{oid}` | " + " | ".join(fmt(o["by_antipodal"][k]) for k in bins) + " |")
     path = folder / "labels.md"
     tmp = path.with_suffix(".md.tmp")
     tmp.write_text("\n".join(lines) + "\n")
