@@ -68,7 +68,7 @@ MAX_BATCH_STEPS = 48_000          # trials x steps per rollout call (memory of t
 @dataclass(frozen=True)
 class Settings:
     """MuJoCo solver settings of the label model."""
-    timestep_s: float = 0.005
+    timestep_s: float = 0.0025
     solver: str = "Newton"
     iterations: int = 20
     ls_iterations: int = 50
@@ -818,9 +818,10 @@ class GraspSim:
 
     # ---------------------------------------------------------------- measurement
     def rollout_limit(self, trials: Trials, motion: Motion = Motion(), repeats: int = 1) -> tuple[float, int]:
-        """The physical limit: trials per second of ``mujoco.rollout`` alone on this model with
-        the same controls and per-trial models (inputs prepared beforehand, outside the timed
-        region; only the C loop over trials and steps is timed). Returns (trials/s, trials)."""
+        """The physical limit: trials per CPU second of ``mujoco.rollout`` alone on this model
+        with the same controls and per-trial models (inputs prepared beforehand, outside the
+        timed region; only the C loop over trials and steps is timed; with ``threads`` > 1 the
+        pool's threads are not counted). Returns (trials/s, trials)."""
         import time
 
         S = motion.steps(self.settings.timestep_s)
@@ -831,8 +832,8 @@ class GraspSim:
                 sub = trials.take(slice(i, i + batch))
                 x0, u, _ = self.inputs(sub, motion)
                 models = self._models_for(sub)
-                t0 = time.perf_counter()
+                t0 = time.process_time()          # CPU time: the rollout runs in this thread
                 self.simulate(x0, u, models)
-                spent += time.perf_counter() - t0
+                spent += time.process_time() - t0
                 n += len(sub)
         return n / spent, n
