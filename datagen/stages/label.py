@@ -215,6 +215,7 @@ def set_summary(cfg, units: list[Unit]) -> dict:
         "projection": {
             "objects_labelled": len(objects), "objects_in_set": len(units),
             "trials_per_s_per_core": round(rate, 2) if rate else None,
+            "labels_per_s_per_core": round(tot["pairs_tried"] / cpu_s, 3) if cpu_s > 0 else None,
             "budget_trials_set": int(round(budget_trials)), "budget_core_hours_set": core_hours(budget_trials),
             "exhaustive_trials_set": int(round(full_trials)), "exhaustive_core_hours_set": core_hours(full_trials),
         },
