@@ -280,7 +280,7 @@ class LabelConfig:
     trials: int = 4                      # K trials per (pair, angle): 1 nominal + K-1 perturbed
     quality_threshold: float = 0.5       # label = success fraction >= threshold
     # Simulator (labeling/physics.py; checked against a 1 ms reference by tests and benchmark)
-    timestep_s: float = 0.0025
+    timestep_s: float = 0.002
     solver: str = "Newton"               # Newton | CG | PGS
     solver_iterations: int = 20          # cap; Newton converges in ~1.5 iterations here
     ls_iterations: int = 50              # line-search cap; fewer lets the solve diverge at contact

@@ -69,7 +69,7 @@ MAX_BATCH_STEPS = 48_000          # trials x steps per rollout call (memory of t
 @dataclass(frozen=True)
 class Settings:
     """MuJoCo solver settings of the label model."""
-    timestep_s: float = 0.0025
+    timestep_s: float = 0.002
     solver: str = "Newton"
     iterations: int = 20
     ls_iterations: int = 50
