@@ -40,7 +40,7 @@ closed (an object squeezed round into another pair was not held at this one). A 
 raised any MuJoCo warning (rollout stops it there: its clock stalls) or reached a non-finite
 state is *invalid*: neither success nor failure.
 
-Simulator settings (:class:`Settings`, from ``label.*``): 2.5 ms step (trials at a criterion's
+Simulator settings (:class:`Settings`, from ``label.*``): 2 ms step (trials at a criterion's
 edge agree with the 1 ms reference far better than at 5 ms, see docs), ``implicitfast``,
 elliptic cones, ``impratio`` 10, Newton with up to 20 iterations and 50 line-search iterations
 (Newton converges in 1.5 iterations on average here, so the caps cost nothing; with a cap of 4
