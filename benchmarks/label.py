@@ -131,7 +131,7 @@ def main() -> None:
                         n_limit += m
             main, alt = res[lab.contact_model], res[lab.compare_contact_model]
             agg = ph.aggregate(plan, main, (N, A), thr, alt=alt)
-            q, lbl, valid = candidate_labels(main, K, thr)
+            _, lbl, valid = candidate_labels(main, K, thr)
             pairs_labelled += int(agg["tried"].sum())
             flips += int(agg["model_flip"].sum())
             flips_n += int(agg["tried"].sum())
