@@ -26,7 +26,7 @@ one thread, the unit seeds of the stage.
   stage's protocol) and from the lift: how many candidate labels differ.
 * ``contact_models``: pairs whose label flips between the patch and the point contact model.
 
-    .venv/bin/python benchmarks/label.py [--objects 24] [--full] [--analysis DIR] [--ref-per-class 130]
+    .venv/bin/python benchmarks/label.py [--objects 24] [--full] [--analysis DIR] [--ref-per-class 200]
 
 Prints one JSON line.
 """
@@ -78,7 +78,7 @@ def main() -> None:
     ap.add_argument("--full", action="store_true", help="the whole primitive set (200 objects)")
     ap.add_argument("--analysis", default=None, help="read the analysis files from this folder")
     ap.add_argument("--limit-trials", type=int, default=145, help="trials per object timed by rollout alone")
-    ap.add_argument("--ref-per-class", type=int, default=130, help="reference candidates per fast label")
+    ap.add_argument("--ref-per-class", type=int, default=200, help="reference candidates per fast label")
     args = ap.parse_args()
 
     import mujoco
