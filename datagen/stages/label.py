@@ -1,14 +1,18 @@
 """stage=label: physical validation of the analytic grasp candidates in MuJoCo (Franka hand).
 
-One unit per object: read ``<out>/analysis/<set>/<id>.h5``, choose the trial budget
-(:func:`labeling.physics.plan_trials`), run every trial of the object in one model through
-``mujoco.rollout`` (:class:`labeling.physics.GraspSim`), and write
+One unit per object: read ``<out>/analysis/<set>/<id>.h5``, choose the trial budget over the
+candidate strata (:func:`labeling.physics.plan_trials`), run every trial of the object in one
+model through ``mujoco.rollout`` (:class:`labeling.physics.GraspSim`), once per contact model
+(``label.contact_model`` and ``label.compare_contact_model``), and write
 ``<out>/labels/<set>/<id>.h5``: the analysis datasets copied, plus ``physics/trials``,
-``physics/success``, ``physics/invalid`` (N,A) uint8, ``quality`` (N,) float32, ``label`` and
-``tried`` (N,) bool (see docs/dataset-format.md, section labels). After the units,
-``summary.json`` in the same folder lists per-object trials, success rates and times, and the
-budget: how many trials the chosen budget means for the whole set and how long it takes at the
-measured rate, against the exhaustive budget (every collision-free candidate).
+``physics/success``, ``physics/invalid``, ``physics/angle_quality`` and the comparison model's
+``physics/alt_*`` (N,A), ``quality``, ``quality_best`` (N,) float32, ``label``, ``tried``,
+``alt_label``, ``model_flip`` (N,) bool and ``stratum`` (N,) uint8 (see docs/dataset-format.md,
+section labels). After the units, ``summary.json`` in the same folder lists per-object trials,
+success rates and times, the budget (how many trials the chosen budget means for the whole set
+and how long it takes at the measured rate, against the exhaustive budget), and what physics
+decided (:mod:`labeling.report`), which ``labels.md`` (the dataset card, with PNG plots)
+presents.
 """
 from __future__ import annotations
 
@@ -23,7 +27,8 @@ from datagen.units import SkipUnit, Summary, Unit, atomic_output, run_stage, uni
 
 STAGE = "label"
 ANALYSIS_REQUIRED = ("p1", "p2", "width_m", "analytic_ok", "approach_angles", "collision_free")
-OWN = ("physics", "quality", "label", "tried")    # datasets this stage writes (never copied)
+# datasets this stage writes (never copied)
+OWN = ("physics", "quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip")
 
 
 def list_units(cfg) -> list[Unit]:
@@ -55,12 +60,15 @@ def read_analysis(path: Path) -> tuple[dict, dict]:
         if missing:
             raise SkipUnit(f"{path}: missing dataset(s) {missing}")
         arrays = {k: f[k][()] for k in ANALYSIS_REQUIRED}
-        if "antipodal" in f:
-            arrays["antipodal"] = f["antipodal"][()]
+        for k in ("antipodal", "source"):
+            if k in f:
+                arrays[k] = f[k][()]
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
     N, A = len(arrays["p1"]), len(arrays["approach_angles"])
     expect = {"p1": (N, 3), "p2": (N, 3), "width_m": (N,), "analytic_ok": (N,), "approach_angles": (A,),
               "collision_free": (N, A)}
+    if "source" in arrays:
+        expect["source"] = (N,)
     for k, shape in expect.items():
         if arrays[k].shape != shape:
             raise SkipUnit(f"{path}: dataset {k} has shape {arrays[k].shape}, expected {shape}")
@@ -87,33 +95,50 @@ def process(unit: Unit, cfg, rng) -> dict:
         raise SkipUnit(f"{unit.payload['object_dir']}: {e}") from None
     lab, gripper = cfg.label, cfg.gripper.model()
     N, A = arrays["collision_free"].shape
-    plan = physics.plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng)
-    t_sim, c_sim = time.perf_counter(), time.process_time()
-    try:
-        sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, physics.Settings.from_config(lab),
-                               threads=lab.threads)
-    except ValueError as e:       # MuJoCo's compile error: a hull it cannot use
-        raise SkipUnit(f"{rec.id}: MuJoCo cannot build the object's model from {rec.dir}: {e}") from None
-    with sim:
-        results = sim.run(plan.trials, physics.Motion.from_config(lab),
-                          physics.Criterion(lab.min_finger_gap_m, lab.max_slip_m))
-    sim_s, cpu_s = time.perf_counter() - t_sim, time.process_time() - c_sim
-    agg = physics.aggregate(plan, results, (N, A), lab.quality_threshold)
+    plan = physics.plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng, rec=rec)
+    motion = physics.Motion.from_config(lab)
+    criterion = physics.Criterion(lab.min_finger_gap_m, lab.max_slip_m, lab.max_turn_deg)
+    models = [lab.contact_model] + ([lab.compare_contact_model]
+                                    if lab.compare_contact_model not in ("none", lab.contact_model) else [])
+    results, sim_s, cpu_s = [], 0.0, 0.0
+    for name in models:
+        t_sim, c_sim = time.perf_counter(), time.process_time()
+        try:
+            sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, physics.Settings.from_config(lab),
+                                   threads=lab.threads, contact=physics.ContactModel(name))
+        except ValueError as e:       # MuJoCo's compile error: a hull it cannot use
+            raise SkipUnit(f"{rec.id}: MuJoCo cannot build the object's model from {rec.dir}: {e}") from None
+        with sim:
+            results.append(sim.run(plan.trials, motion, criterion))
+        sim_s, cpu_s = sim_s + time.perf_counter() - t_sim, cpu_s + time.process_time() - c_sim
+    agg = physics.aggregate(plan, results[0], (N, A), lab.quality_threshold,
+                            alt=results[1] if len(results) > 1 else None)
+    results = results[0]
 
     n_trials = len(plan.trials)
     n_valid = int(results.valid.sum())
     n_succ = int(results.success.sum())
+    tried = agg["tried"]
+    best_label = np.nan_to_num(agg["quality_best"], nan=-1.0) >= lab.quality_threshold
     stats = {
-        "pairs": int(N), "pairs_eligible": plan.eligible, "pairs_tried": int(agg["tried"].sum()),
+        "pairs": int(N), "pairs_eligible": plan.eligible, "pairs_tried": int(tried.sum()),
         "candidates_tried": int(len(plan.pair)), "candidates_all": plan.candidates_all,
         "trials_per_candidate": int(plan.per_candidate), "trials_run": n_trials, "trials_valid": n_valid,
+        "trials_simulated": n_trials * len(models),
         "trials_invalid": n_trials - n_valid, "trials_success": n_succ,
         "success_rate": float(n_succ / n_valid) if n_valid else None,
-        "positives": int(agg["label"].sum()),
+        "positives": int(agg["label"].sum()), "negatives": int((tried & ~agg["label"]).sum()),
+        "pairs_by_stratum": {nm: int(((agg["stratum"] == k) & tried).sum()) for k, nm in enumerate(physics.STRATA)},
+        "positives_by_stratum": {nm: int(((agg["stratum"] == k) & agg["label"]).sum())
+                                 for k, nm in enumerate(physics.STRATA)},
+        "available_by_stratum": {nm: int(n) for nm, n in zip(physics.STRATA, plan.available)},
+        "best_angle_rule_changes": int((tried & (best_label != agg["label"])).sum()),
+        "contact_models": models,
+        "model_flips": int(agg["model_flip"].sum()) if "model_flip" in agg else None,
         # CPU seconds of the simulation (the per-core rate; wall time grows with contention)
         "sim_seconds": round(sim_s, 4), "sim_cpu_seconds": round(cpu_s, 4),
-        "trials_per_cpu_s": round(n_trials / cpu_s, 2) if cpu_s > 0 else 0.0,
-        "steps_per_trial": physics.Motion.from_config(lab).steps(lab.timestep_s),
+        "trials_per_cpu_s": round(n_trials * len(models) / cpu_s, 2) if cpu_s > 0 else 0.0,
+        "steps_per_trial": motion.steps(lab.timestep_s),
     }
     with atomic_output(unit.output) as tmp:
         with h5py.File(apath, "r") as src, h5py.File(tmp, "w") as dst:
@@ -125,16 +150,22 @@ def process(unit: Unit, cfg, rng) -> dict:
                              analysis_config_hash=str(attrs.get("config_hash", "")),
                              timestep_s=lab.timestep_s, quality_threshold=lab.quality_threshold,
                              stats=json.dumps(stats),
-                             **{k: (np.nan if v is None else v) for k, v in stats.items()})
+                             support=lab.support, contact_model=lab.contact_model,
+                             compare_contact_model=lab.compare_contact_model,
+                             **{k: (np.nan if v is None else v) for k, v in stats.items()
+                                if not isinstance(v, (dict, list))})
             g = dst.create_group("physics")
-            for k in ("trials", "success", "invalid"):
-                write_array(g, k, agg[k])
-            for k in ("quality", "label", "tried"):
-                write_array(dst, k, agg[k])
+            for k in ("trials", "success", "invalid", "angle_quality", "alt_trials", "alt_success", "angle_flip"):
+                if k in agg:
+                    write_array(g, k, agg[k])
+            for k in ("quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip"):
+                if k in agg:
+                    write_array(dst, k, agg[k])
     stats["unit_seconds"] = round(time.perf_counter() - t0, 4)
     # manifest counts are summed over units: only additive quantities
     return {k: v for k, v in stats.items()
-            if k not in ("success_rate", "trials_per_cpu_s", "steps_per_trial", "trials_per_candidate")}
+            if k not in ("success_rate", "trials_per_cpu_s", "steps_per_trial", "trials_per_candidate")
+            and isinstance(v, (int, float))}
 
 
 def _object_stats(path: Path) -> dict | None:
@@ -158,15 +189,18 @@ def set_summary(cfg, units: list[Unit]) -> dict:
         st = _object_stats(Path(u.output)) if Path(u.output).exists() else None
         if st is not None:
             objects[u.id] = st
-    tot = {k: int(sum(o[k] for o in objects.values())) for k in
+    tot = {k: int(sum(o.get(k, 0) for o in objects.values())) for k in
            ("trials_run", "trials_valid", "trials_invalid", "trials_success", "positives", "pairs_tried",
-            "candidates_tried", "candidates_all", "pairs_eligible")}
+            "candidates_tried", "candidates_all", "pairs_eligible", "negatives", "trials_simulated")}
     sim_s = float(sum(o["sim_seconds"] for o in objects.values()))
     cpu_s = float(sum(o["sim_cpu_seconds"] for o in objects.values()))
-    rate = tot["trials_run"] / cpu_s if cpu_s > 0 and tot["trials_run"] else None
+    # every simulated trial (both contact models) over the simulation's CPU time
+    simulated = tot["trials_simulated"] or tot["trials_run"]
+    rate = simulated / cpu_s if cpu_s > 0 and simulated else None
+    n_models = simulated / tot["trials_run"] if tot["trials_run"] else 1.0
     scale = len(units) / max(len(objects), 1)
-    budget_trials = tot["trials_run"] * scale
-    full_trials = tot["candidates_all"] * cfg.label.trials * scale
+    budget_trials = simulated * scale
+    full_trials = tot["candidates_all"] * cfg.label.trials * scale * n_models
 
     def core_hours(n):
         return round(n / rate / 3600.0, 4) if rate else None
@@ -181,23 +215,48 @@ def set_summary(cfg, units: list[Unit]) -> dict:
         "projection": {
             "objects_labelled": len(objects), "objects_in_set": len(units),
             "trials_per_s_per_core": round(rate, 2) if rate else None,
+            "labels_per_s_per_core": round(tot["pairs_tried"] / cpu_s, 3) if cpu_s > 0 else None,
             "budget_trials_set": int(round(budget_trials)), "budget_core_hours_set": core_hours(budget_trials),
             "exhaustive_trials_set": int(round(full_trials)), "exhaustive_core_hours_set": core_hours(full_trials),
         },
         "objects": {k: {"trials": o["trials_run"], "valid": o["trials_valid"], "invalid": o["trials_invalid"],
                         "success_rate": o["success_rate"], "positives": o["positives"],
-                        "pairs_tried": o["pairs_tried"], "seconds": o["sim_seconds"],
+                        "negatives": o.get("negatives"), "pairs_tried": o["pairs_tried"],
+                        "pairs_by_stratum": o.get("pairs_by_stratum"),
+                        "positives_by_stratum": o.get("positives_by_stratum"),
+                        "model_flips": o.get("model_flips"), "seconds": o["sim_seconds"],
                         "cpu_seconds": o["sim_cpu_seconds"]}
                     for k, o in objects.items()},
     }
+
+
+def card_header(cfg) -> dict:
+    lab = cfg.label
+    return {"set": cfg.objects.name, "config_hash": cfg.hash(),
+            "budget": f"{lab.pairs_per_object} pairs per object (strata shares {list(lab.stratum_fractions)} of "
+                      f"analytic / near_miss / below / cone) x {lab.angles_per_pair} angles x {lab.trials} trials",
+            "world": f"friction U{list(lab.friction_range)}, density log-U{list(lab.density_range)} kg/m^3, COM offset "
+                     f"+-{lab.com_offset_fraction} x half extent, pose jitter {lab.jitter_m * 1000:g} mm / "
+                     f"{lab.jitter_deg:g} deg",
+            "contact_model": lab.contact_model, "compare_contact_model": lab.compare_contact_model,
+            "support": lab.support}
 
 
 def run(cfg) -> Summary:
     units = list_units(cfg)
     out = labels_dir(cfg)
     summary = run_stage(STAGE, cfg, units, process, out, desc="label")
+    from labeling import report as card
+
     report = set_summary(cfg, units)
+    tab = card.tables(card.collect([u.output for u in units], cfg.label.quality_threshold),
+                      cfg.label.quality_threshold)
+    report["labels"] = {k: v for k, v in tab.items() if k != "objects"}
+    for oid, o in tab["objects"].items():
+        if oid in report["objects"]:
+            report["objects"][oid]["card"] = o
     write_json_atomic(out / "summary.json", report)
+    card.write_card(out, tab, card_header(cfg))
     p = report["projection"]
     summary.extra["label"] = report["projection"] | {"summary_json": str(out / "summary.json")}
     print(f"[label] {report['totals']['trials_run']} trials ({report['totals']['trials_invalid']} invalid) on "
@@ -207,4 +266,8 @@ def run(cfg) -> Summary:
           f"{cfg.label.trials} trials: {p['budget_trials_set']} trials for the set = "
           f"{p['budget_core_hours_set']} core-hours; exhaustive (every collision-free candidate): "
           f"{p['exhaustive_trials_set']} trials = {p['exhaustive_core_hours_set']} core-hours")
+    t = tab["targets"]
+    print(f"[label] pairs tried {tab['pairs_tried']}, positive {card.fmt(tab['positive_rate'])}; candidates "
+          f"failed {card.fmt(tab['candidate_fail_rate'])}; objects below {int(100 * t['min_class_share'])} % of a "
+          f"class: {len(t['objects_below_min_class_share'])} of {t['objects_checked']}; card {out / 'labels.md'}")
     return summary
