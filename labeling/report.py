@@ -12,26 +12,20 @@ trials, failed when its success fraction is below ``label.quality_threshold``.
 """
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 
+from datagen.stats import wilson_interval
 from labeling.physics import STRATA
 
 ANTIPODAL_BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 0.93, 1.0 + 1e-6)
 QUALITY_BINS = 10
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float] | None:
+def wilson(k: int, n: int) -> tuple[float, float] | None:
     """95 % Wilson score interval of k successes in n trials (None where n = 0)."""
-    if n <= 0:
-        return None
-    p = k / n
-    d = 1.0 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return (max(0.0, c - h), min(1.0, c + h))
+    return wilson_interval(k, n) if n > 0 else None
 
 
 def rate(k: int, n: int) -> dict:

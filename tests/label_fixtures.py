@@ -101,9 +101,9 @@ def box_candidates(extents, angles: int = 8, grid: int = 3, gripper: Gripper = G
 
 
 def write_analysis(path: str | Path, arrays: dict, object_id: str, config_hash: str = "fixture") -> Path:
-    from datagen.schema import write_array, write_root_attrs
-
     import h5py
+
+    from datagen.schema import write_array, write_root_attrs
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.stats import Z95, wilson_interval
 
 HAND = "hand"
 WALL_HEIGHT_M = 0.06            # datagen.mjcf.tray's default wall height
@@ -668,21 +669,6 @@ class Evaluator:
 
 
 # --------------------------------------------------------------------------- aggregation
-Z95 = 1.959963984540054          # two-sided 95 % normal quantile
-
-
-def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial rate k / n (95 % by default); (nan, nan) when n = 0."""
-    if n <= 0:
-        return float("nan"), float("nan")
-    p = k / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    # The interval always holds p (at k = 0 or k = n the bound equals p up to rounding).
-    return float(max(0.0, min(p, centre - half))), float(min(1.0, max(p, centre + half)))
-
-
 def rate(k: int, n: int) -> dict:
     """{"rate", "k", "n", "ci95": [lo, hi]} (Wilson); rate nan when n = 0."""
     lo, hi = wilson_interval(int(k), int(n))
