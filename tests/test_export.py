@@ -276,13 +276,16 @@ def test_analysis_negatives_come_from_both_sources_within_the_budget(fixture_exp
         _mark_untried_candidates(out / "labels" / "fixture" / "box.h5")
         assert main(["stage=export", "objects.name=fixture", f"export.analysis_negatives_max={budget}",
                      f"out={out}", *Q]) == 0
+        with h5py.File(out / "labels" / "fixture" / "box.h5", "r") as f:
+            simulated = int((f["physics/trials"][()] > 0).sum())        # (pair, angle) run in physics
         with h5py.File(out / "export" / "acronym" / "fixture" / "grasps" / "Box_box_1.0.h5", "r") as f:
             runs.append({k: f[f"grasps/{k}"][()] for k in ("qualities/datagen/label_source", "source_pair",
                                                            "source_angle", "qualities/flex/object_in_gripper")})
     src, pair, angle = runs[0]["qualities/datagen/label_source"], runs[0]["source_pair"], runs[0]["source_angle"]
-    assert ((src == 1).sum(), (src == 2).sum()) == expect and (src == 0).sum() == 12 * 8
-    # the rest of the budget (min(budget, 96 simulated grasps)) is pushed simulated grasps
-    assert 0.9 * (min(budget, 96) - sum(expect)) <= (src == 3).sum() <= min(budget, 96) - sum(expect)
+    assert simulated > 0 and ((src == 1).sum(), (src == 2).sum()) == expect and (src == 0).sum() == simulated
+    # the rest of the budget (min(budget, simulated grasps)) is pushed simulated grasps
+    room = min(budget, simulated) - sum(expect)
+    assert 0.9 * room <= (src == 3).sum() <= room
     assert set(pair[src == 3]) <= set(range(6, 18))
     assert set(pair[src == 1]) <= {3, 4, 5} and (angle[src == 1] < 4).all() and set(pair[src == 2]) <= {0, 1, 2}
     assert (runs[0]["qualities/flex/object_in_gripper"][src > 0] == 0).all()
