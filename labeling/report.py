@@ -42,8 +42,10 @@ def fmt(r: dict) -> str:
 
 
 def collect(paths, threshold: float) -> dict:
-    """Per object id: the arrays the card needs from its label file (missing ones skipped)."""
-    import h5py
+    """Per object id: the arrays the card needs from its label file (missing or unreadable files
+    skipped)."""
+    from datagen.formats import labels
+    from datagen.schema import SchemaError
 
     out = {}
     for path in paths:
@@ -51,22 +53,22 @@ def collect(paths, threshold: float) -> dict:
         if not path.exists():
             continue
         try:
-            with h5py.File(path, "r") as f:
-                tried = f["tried"][()]
-                trials, success = f["physics/trials"][()], f["physics/success"][()]
-                N = len(tried)
-                rec = {
-                    "tried": tried, "label": f["label"][()], "quality": f["quality"][()],
-                    "analytic_ok": f["analytic_ok"][()],
-                    "antipodal": f["antipodal"][()] if "antipodal" in f else np.full(N, np.nan),
-                    "stratum": f["stratum"][()] if "stratum" in f else np.full(N, 255, np.uint8),
-                    "model_flip": f["model_flip"][()] if "model_flip" in f else None,
-                    "quality_best": f["quality_best"][()] if "quality_best" in f else None,
-                    "cand_n": int((trials > 0).sum()),
-                    "cand_fail": int(((trials > 0) & (success < threshold * np.maximum(trials, 1))).sum()),
-                    "trials": int(trials.sum() + (f["physics/invalid"][()].sum() if "physics/invalid" in f else 0)),
-                }
-        except (OSError, KeyError):
+            f = labels.read(path)
+            tried = f["tried"]
+            trials, success = f["physics/trials"], f["physics/success"]
+            N = len(tried)
+            rec = {
+                "tried": tried, "label": f["label"], "quality": f["quality"],
+                "analytic_ok": f["analytic_ok"],
+                "antipodal": f["antipodal"] if "antipodal" in f else np.full(N, np.nan),
+                "stratum": f["stratum"] if "stratum" in f else np.full(N, 255, np.uint8),
+                "model_flip": f["model_flip"] if "model_flip" in f else None,
+                "quality_best": f["quality_best"] if "quality_best" in f else None,
+                "cand_n": int((trials > 0).sum()),
+                "cand_fail": int(((trials > 0) & (success < threshold * np.maximum(trials, 1))).sum()),
+                "trials": int(trials.sum() + (f["physics/invalid"].sum() if "physics/invalid" in f else 0)),
+            }
+        except (OSError, KeyError, SchemaError):
             continue
         out[path.stem] = rec
     return out

@@ -101,17 +101,9 @@ def box_candidates(extents, angles: int = 8, grid: int = 3, gripper: Gripper = G
 
 
 def write_analysis(path: str | Path, arrays: dict, object_id: str, config_hash: str = "fixture") -> Path:
-    import h5py
+    from datagen.formats import analysis
 
-    from datagen.schema import write_array, write_root_attrs
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(path, "w") as f:
-        write_root_attrs(f, "analysis", config_hash, object_id=object_id, gripper="franka")
-        for k, v in arrays.items():
-            write_array(f, k, v)
-    return path
+    return analysis.write(path, arrays, {"config_hash": config_hash, "object_id": object_id, "gripper": "franka"})
 
 
 def box_set(out: str | Path, set_name: str, boxes: list[tuple[str, list, float]], angles: int = 8,

@@ -80,10 +80,8 @@ def cylinder_pairs(rng, n_diametral: int, n_axial: int):
 def write_label_file(path: Path, object_id: str, p1, p2, n1, n2, label, tried, angles: int = 8,
                      trials: int = 4, config_hash: str = "fixture") -> Path:
     """A label file in the layout stage=label writes (root kind 'labels')."""
-    import h5py
-
     from datagen import geometry as geo
-    from datagen.schema import write_root_attrs
+    from datagen.formats import labels
 
     N = len(p1)
     A = int(angles)
@@ -100,22 +98,15 @@ def write_label_file(path: Path, object_id: str, p1, p2, n1, n2, label, tried, a
     success = np.where(angle_tried, success, 0).astype(np.uint8)
     quality = np.where(tried, success.sum(1) / np.maximum(physics_trials.sum(1), 1), np.nan).astype(np.float32)
     assert np.all((np.nan_to_num(quality, nan=-1) >= 0.5) == (label & tried))
-    with h5py.File(path, "w") as f:
-        write_root_attrs(f, "labels", config_hash, object_id=object_id, gripper="franka")
-        f["p1"] = np.asarray(p1, np.float32)
-        f["p2"] = np.asarray(p2, np.float32)
-        f["n1"] = np.asarray(n1, np.float32)
-        f["n2"] = np.asarray(n2, np.float32)
-        f["width_m"] = np.linalg.norm(np.asarray(p2) - np.asarray(p1), axis=1).astype(np.float32)
-        f["antipodal"] = geo.antipodal_score(p1, p2, n1, n2).astype(np.float32)
-        f["analytic_ok"] = np.ones(N, bool)
-        f["approach_angles"] = geo.approach_angles(A).astype(np.float32)
-        f["collision_free"] = np.ones((N, A), bool)
-        f["physics/trials"] = physics_trials
-        f["physics/success"] = success
-        f["quality"] = quality
-        f["label"] = np.asarray(label, bool)
-        f["tried"] = np.asarray(tried, bool)
+    labels.write(path, {
+        "p1": np.asarray(p1, np.float32), "p2": np.asarray(p2, np.float32),
+        "n1": np.asarray(n1, np.float32), "n2": np.asarray(n2, np.float32),
+        "width_m": np.linalg.norm(np.asarray(p2) - np.asarray(p1), axis=1).astype(np.float32),
+        "antipodal": geo.antipodal_score(p1, p2, n1, n2).astype(np.float32),
+        "analytic_ok": np.ones(N, bool), "approach_angles": geo.approach_angles(A).astype(np.float32),
+        "collision_free": np.ones((N, A), bool), "physics/trials": physics_trials, "physics/success": success,
+        "quality": quality, "label": label, "tried": tried,
+    }, {"config_hash": config_hash, "object_id": object_id, "gripper": "franka"})
     return path
 
 

@@ -410,7 +410,8 @@ def test_scene_kinds_follow_the_per_angle_labels(fixture_set):
     file and free in the scene; the fixture's positives fail at some angles, so a stage that
     took any free angle would fail this test."""
     from datagen.scene import KIND_REPAIRED
-    from datagen.stages.scenes import load_labels, scene_pairs
+    from datagen.pairs import scene_pairs
+    from datagen.stages.scenes import load_labels
 
     out, records = fixture_set
     cfg = Config()

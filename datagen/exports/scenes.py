@@ -45,10 +45,9 @@ FIELDS = EXPORT_DATASETS["scenes"]
 
 @lru_cache(maxsize=64)
 def _labels(path: str) -> dict:
-    from datagen.schema import open_checked
+    from datagen.formats import labels
 
-    with open_checked(path, "labels") as f:
-        return {k: f[k][()] for k in ("p1", "p2", "approach_angles", "physics/trials", "physics/success")}
+    return labels.read(path, ("p1", "p2", "approach_angles", "physics/trials", "physics/success")).arrays
 
 
 @lru_cache(maxsize=256)

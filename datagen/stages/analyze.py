@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from datagen.fileio import atomic_output
 from datagen.paths import analysis_dir, meshes_dir
 from datagen.runner import Summary, run_stage
 from datagen.worker import SkipUnit, Unit, unit_seed
@@ -45,29 +44,17 @@ def _load(rec, geometry: str):
 
 def write_analysis(path, result: dict, cfg, object_id: str, seed: int) -> None:
     """Write one analysis file (float32 geometry, bool masks) with its root attributes."""
-    import h5py
-    import numpy as np
-
-    from datagen.schema import write_array, write_root_attrs
+    from datagen.formats import analysis
 
     g, a = cfg.gripper, cfg.analyze
-    with atomic_output(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            write_root_attrs(f, "analysis", cfg.hash(), object_id=object_id, gripper=g.name, seed=seed,
-                             max_opening_m=g.max_opening_m, clearance_m=g.clearance_m,
-                             fingertip_depth_m=g.fingertip_depth_m, finger_base_z_m=g.finger_base_z_m,
-                             antipodal_threshold=a.antipodal_threshold, min_width_m=a.min_width_m,
-                             contacts_sampled=a.contacts, sampling=a.sampling,
-                             collision_geometry=a.collision_geometry, cone_contacts=a.cone_contacts,
-                             cone_half_angle_deg=a.cone_half_angle_deg)
-            for k in ("p1", "p2", "n1", "n2"):
-                write_array(f, k, np.asarray(result[k], dtype=np.float32).reshape(-1, 3))
-            for k in ("width_m", "antipodal", "approach_angles"):
-                write_array(f, k, np.asarray(result[k], dtype=np.float32))
-            write_array(f, "analytic_ok", np.asarray(result["analytic_ok"], dtype=bool))
-            write_array(f, "source", np.asarray(result["source"], dtype=np.uint8))
-            write_array(f, "collision_free", np.asarray(result["collision_free"], dtype=bool)
-                        .reshape(len(result["p1"]), len(result["approach_angles"])))
+    analysis.write(path, analysis.cast(result), dict(
+        config_hash=cfg.hash(), object_id=object_id, gripper=g.name, seed=seed,
+        max_opening_m=g.max_opening_m, clearance_m=g.clearance_m,
+        fingertip_depth_m=g.fingertip_depth_m, finger_base_z_m=g.finger_base_z_m,
+        antipodal_threshold=a.antipodal_threshold, min_width_m=a.min_width_m,
+        contacts_sampled=a.contacts, sampling=a.sampling,
+        collision_geometry=a.collision_geometry, cone_contacts=a.cone_contacts,
+        cone_half_angle_deg=a.cone_half_angle_deg))
 
 
 def process(unit: Unit, cfg, rng) -> dict:

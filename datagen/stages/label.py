@@ -23,10 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from datagen.paths import analysis_dir, labels_dir, meshes_dir
-from datagen.units import SkipUnit, Summary, Unit, atomic_output, run_stage, unit_seed, write_json_atomic
+from datagen.units import SkipUnit, Summary, Unit, run_stage, unit_seed, write_json_atomic
 
 STAGE = "label"
-ANALYSIS_REQUIRED = ("p1", "p2", "width_m", "analytic_ok", "approach_angles", "collision_free")
 # datasets this stage writes (never copied)
 OWN = ("physics", "quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip")
 
@@ -43,46 +42,30 @@ def list_units(cfg) -> list[Unit]:
 
 
 def read_analysis(path: Path) -> tuple[dict, dict]:
-    """The arrays a label run needs, checked, and the file's root attributes.
+    """Every schema dataset of the analysis file, checked (:mod:`datagen.formats.analysis`), and
+    the file's root attributes.
 
     Raises :class:`SkipUnit` naming the file and the problem for a missing file, an unknown
-    schema, a missing dataset or inconsistent shapes."""
-    from datagen.schema import SchemaError, open_checked
+    schema, a missing dataset, a shape or dtype off the schema or non-finite geometry."""
+    from datagen.formats import analysis
+    from datagen.schema import SchemaError
 
     if not path.is_file():
         raise SkipUnit(f"{path}: no analysis file (run stage=analyze first)")
     try:
-        f = open_checked(path, "analysis")
+        rec = analysis.read(path)
     except (SchemaError, OSError) as e:
-        raise SkipUnit(f"{path}: {e}") from None
-    with f:
-        missing = [k for k in ANALYSIS_REQUIRED if k not in f]
-        if missing:
-            raise SkipUnit(f"{path}: missing dataset(s) {missing}")
-        arrays = {k: f[k][()] for k in ANALYSIS_REQUIRED}
-        for k in ("antipodal", "source"):
-            if k in f:
-                arrays[k] = f[k][()]
-        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-    N, A = len(arrays["p1"]), len(arrays["approach_angles"])
-    expect = {"p1": (N, 3), "p2": (N, 3), "width_m": (N,), "analytic_ok": (N,), "approach_angles": (A,),
-              "collision_free": (N, A)}
-    if "source" in arrays:
-        expect["source"] = (N,)
-    for k, shape in expect.items():
-        if arrays[k].shape != shape:
-            raise SkipUnit(f"{path}: dataset {k} has shape {arrays[k].shape}, expected {shape}")
+        raise SkipUnit(str(e) if str(path) in str(e) else f"{path}: {e}") from None
+    arrays = rec.arrays
     for k in ("p1", "p2", "width_m", "approach_angles"):
         if not np.isfinite(arrays[k]).all():
             raise SkipUnit(f"{path}: dataset {k} has non-finite values")
-    return arrays, attrs
+    return arrays, rec.attrs
 
 
 def process(unit: Unit, cfg, rng) -> dict:
     """Label one object: plan, simulate, aggregate, write the labels file atomically."""
-    import h5py
-
-    from datagen.schema import write_array, write_root_attrs
+    from datagen.formats import labels
     from labeling import physics
     from meshes.catalog import load_object
 
@@ -140,27 +123,19 @@ def process(unit: Unit, cfg, rng) -> dict:
         "trials_per_cpu_s": round(n_trials * len(models) / cpu_s, 2) if cpu_s > 0 else 0.0,
         "steps_per_trial": motion.steps(lab.timestep_s),
     }
-    with atomic_output(unit.output) as tmp:
-        with h5py.File(apath, "r") as src, h5py.File(tmp, "w") as dst:
-            for name in src:
-                if name not in OWN:
-                    src.copy(src[name], dst, name=name)
-            write_root_attrs(dst, "labels", cfg.hash(), object_id=rec.id, gripper=cfg.gripper.name,
-                             seed=unit_seed(cfg.seed, STAGE, unit.id),
-                             analysis_config_hash=str(attrs.get("config_hash", "")),
-                             timestep_s=lab.timestep_s, quality_threshold=lab.quality_threshold,
-                             stats=json.dumps(stats),
-                             support=lab.support, contact_model=lab.contact_model,
-                             compare_contact_model=lab.compare_contact_model,
-                             **{k: (np.nan if v is None else v) for k, v in stats.items()
-                                if not isinstance(v, (dict, list))})
-            g = dst.create_group("physics")
-            for k in ("trials", "success", "invalid", "angle_quality", "alt_trials", "alt_success", "angle_flip"):
-                if k in agg:
-                    write_array(g, k, agg[k])
-            for k in ("quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip"):
-                if k in agg:
-                    write_array(dst, k, agg[k])
+    own = {**{f"physics/{k}": agg[k] for k in ("trials", "success", "invalid", "angle_quality", "alt_trials",
+                                                "alt_success", "angle_flip") if k in agg},
+           **{k: agg[k] for k in ("quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip")
+              if k in agg}}
+    labels.write(unit.output, {**{k: v for k, v in arrays.items() if k.split("/")[0] not in OWN}, **own}, dict(
+        config_hash=cfg.hash(), object_id=rec.id, gripper=cfg.gripper.name,
+        seed=unit_seed(cfg.seed, STAGE, unit.id),
+        analysis_config_hash=str(attrs.get("config_hash", "")),
+        timestep_s=lab.timestep_s, quality_threshold=lab.quality_threshold,
+        stats=json.dumps(stats),
+        support=lab.support, contact_model=lab.contact_model,
+        compare_contact_model=lab.compare_contact_model,
+        **{k: (np.nan if v is None else v) for k, v in stats.items() if not isinstance(v, (dict, list))}))
     stats["unit_seconds"] = round(time.perf_counter() - t0, 4)
     # manifest counts are summed over units: only additive quantities
     return {k: v for k, v in stats.items()

@@ -52,28 +52,20 @@ def labelled_objects(cfg) -> tuple[list, list]:
 
 
 def load_labels(path: Path) -> dict:
-    """The datasets of a label file this stage uses (schema checked)."""
-    from datagen.schema import open_checked
+    """The datasets of a label file this stage uses, checked against the schema
+    (:mod:`datagen.formats.labels`)."""
+    from datagen.formats import DatasetError, labels
 
     keys = ("p1", "p2", "n1", "n2", "width_m", "approach_angles", "quality", "label", "tried",
             "physics/trials", "physics/success")
     try:
-        with open_checked(path, "labels") as f:
-            missing = [k for k in keys if k not in f]
-            if missing:
-                raise SkipUnit(f"{path}: label file lacks {missing}")
-            out = {k: f[k][()] for k in keys}
-    except OSError as e:   # h5py's messages (a flipped byte: "inflate() failed") name no file
-        raise OSError(f"{path}: unreadable label file ({str(e).splitlines()[0]}); re-run stage=label for it") from None
-    n = len(out["p1"])
-    for k in ("p2", "n1", "n2", "width_m", "quality", "label", "tried"):
-        if len(out[k]) != n:
-            raise SkipUnit(f"{path}: {k} has {len(out[k])} rows, p1 has {n}")
+        out = dict(labels.read(path, keys).arrays)
+    except DatasetError as e:   # shapes, dtypes, a dataset missing: this object is skipped
+        raise SkipUnit(str(e)) from None
+    except OSError as e:
+        raise OSError(f"{e}; re-run stage=label for it") from None
     out["label"] = out["label"].astype(bool) & out["tried"].astype(bool)
     out["tried"] = out["tried"].astype(bool)
-    if out["physics/trials"].shape != (n, len(out["approach_angles"])):
-        raise SkipUnit(f"{path}: physics/trials has shape {out['physics/trials'].shape}, "
-                       f"expected ({n}, {len(out['approach_angles'])})")
     return out
 
 

@@ -91,6 +91,26 @@ def _check_pairs(ds: dict, problems: list, prefix: str = "") -> int:
     return m
 
 
+def schema_problems(f, kind: str, ds: dict) -> list[str]:
+    """Shapes and dtypes against the schema table (:func:`datagen.formats.check_arrays`): the
+    file's datasets, or for a shard each scene group's."""
+    import h5py
+
+    from datagen.formats import DatasetError, check_arrays
+
+    if kind not in ("analysis", "labels", "scenes"):
+        return []
+    groups = {"schema": ds} if kind != "scenes" else {
+        sid: _walk(g) for sid, g in f.items() if isinstance(g, h5py.Group)}
+    problems = []
+    for name, datasets in groups.items():
+        try:
+            check_arrays(kind, datasets, name)
+        except DatasetError as e:
+            problems.append(str(e))
+    return problems
+
+
 def check_object_file(f, ds: dict, problems: list) -> dict:
     n = _check_pairs(ds, problems)
     a = ds["approach_angles"].shape[0] if "approach_angles" in ds else 0
@@ -177,6 +197,7 @@ def process(unit: Unit, cfg, rng) -> dict:
             kind = f.attrs.get("kind")
             kind = kind.decode() if isinstance(kind, bytes) else kind
             ds = _walk(f)
+            problems.extend(schema_problems(f, kind, ds))
             _check_finite(ds, problems)
             if kind == "scenes":
                 counts.update(check_scene_file(f, problems))
