@@ -180,6 +180,7 @@ def check_output(path: str | Path) -> str | None:
         return None
     import h5py
 
+    from datagen.formats import table
     from datagen.schema import DATASETS, SchemaError, check_file
 
     try:
@@ -189,9 +190,7 @@ def check_output(path: str | Path) -> str | None:
             check_file(f, None, p)
             kind = f.attrs.get("kind")
             kind = kind.decode() if isinstance(kind, bytes) else str(kind)
-            need = dict(DATASETS.get(kind, {}))
-            if kind == "labels":
-                need.update(DATASETS["analysis"])
+            need = table(kind) if kind in DATASETS else {}
             if kind == "scenes":
                 groups = [g for g in f.values() if isinstance(g, h5py.Group)]
                 if not groups:

@@ -8,7 +8,8 @@ One shard holds ``scenes.scenes_per_shard`` scenes, one group per scene (layout 
      "arrays": {"objects/id": (K,) str, "objects/T_world_object": (K,4,4) float64, ...},
      "group_attrs": {"volume": {"origin": (3,), "voxel_size_m": float, "truncation_m": float}}}
 
-``write_shard`` and ``ShardReader.read_scene`` are exact inverses (same keys, dtypes, values).
+``write_shard`` and ``ShardReader.read_scene`` are exact inverses (same keys, dtypes, values);
+both check a scene's arrays against ``DATASETS["scenes"]`` (:func:`datagen.formats.check_arrays`).
 Files are written through :func:`datagen.fileio.atomic_output`; readers check
 ``schema_version`` with :func:`datagen.schema.check_file` and refuse an unknown one.
 """
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.fileio import atomic_output, mismatch_problem, sha256_file, write_json_atomic
+from datagen.formats import check_arrays
 from datagen.schema import COMPRESSION, check_file, write_root_attrs
 
 KIND = "scenes"
@@ -61,6 +63,8 @@ def write_scene(f, scene: dict, compression: str = "gzip", level: int = 1) -> No
     """One scene group into an open h5py file (see the module docstring for ``scene``)."""
     import h5py
 
+    check_arrays(KIND, {k: np.asarray(v) for k, v in scene["arrays"].items()},
+                 f"{getattr(f, 'filename', '?')}: scene {scene['id']}")
     g = f.create_group(scene["id"])
     for k, v in scene["attrs"].items():
         g.attrs[k] = _attr_value(v)
@@ -152,6 +156,7 @@ class ShardReader:
                 group_attrs[name] = {k: _read_attr(v) for k, v in obj.attrs.items()}
 
         g.visititems(visit)
+        check_arrays(KIND, arrays, f"{self.path}: scene {scene_id}")
         return {"id": scene_id, "attrs": {k: _read_attr(v) for k, v in g.attrs.items()},
                 "arrays": arrays, "group_attrs": group_attrs}
 

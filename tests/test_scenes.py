@@ -409,8 +409,8 @@ def test_scene_kinds_follow_the_per_angle_labels(fixture_set):
     """A transferred pair is positive only with an angle both physically good in the label
     file and free in the scene; the fixture's positives fail at some angles, so a stage that
     took any free angle would fail this test."""
-    from datagen.scene import KIND_REPAIRED
     from datagen.pairs import scene_pairs
+    from datagen.scene import KIND_REPAIRED
     from datagen.stages.scenes import load_labels
 
     out, records = fixture_set

@@ -18,7 +18,9 @@ def write(path: str | Path, data: dict, attrs: dict) -> Path:
     return write_file(path, KIND, data, attrs)
 
 
-def read(path: str | Path, keys=None) -> Record:
-    """The file's checked arrays and root attributes: ``keys`` (each required), default every
-    schema dataset it holds (``REQUIRED`` among them)."""
-    return read_file(path, KIND, keys, REQUIRED if keys is None else tuple(keys))
+def read(path: str | Path, keys=None, required=None) -> Record:
+    """The file's checked arrays and root attributes: ``keys``, default every schema dataset it
+    holds; ``required`` (default ``keys``, or ``REQUIRED`` when reading everything) must be there."""
+    if required is None:
+        required = REQUIRED if keys is None else tuple(keys)
+    return read_file(path, KIND, keys, required)

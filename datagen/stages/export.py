@@ -45,21 +45,21 @@ def process(unit: Unit, cfg, rng) -> dict:
     """One object: its labels file -> one ACRONYM grasp file and its mesh."""
     from datagen.exports import acronym
     from datagen.exports.naming import copy_mesh
-    from datagen.schema import open_checked
+    from datagen.formats import DatasetError, labels
     from meshes.catalog import load_object
 
     rec = load_object(unit.payload["object_dir"])
     src = Path(unit.payload["labels"])
-    with open_checked(src, "labels") as f:
-        missing = [k for k in ("p1", "p2", "width_m", "approach_angles", "collision_free", "analytic_ok",
-                               "physics/trials", "physics/success") if k not in f]
-        if missing:
-            raise SkipUnit(f"{src.name}: labels file lacks {missing}")
-        gripper = cfg.gripper.model()
-        collides = acronym.object_collision_check(rec, gripper, cfg.gripper.clearance_m, cfg.analyze.collision_geometry,
-                                                  cfg.analyze.cover_spacing_m)
-        g = acronym.grasps_from_labels(f, gripper, cfg.label.quality_threshold, cfg.export.analysis_negatives,
-                                       cfg.export.analysis_negatives_max, rng, collides)
+    try:
+        f = labels.read(src, required=("p1", "p2", "width_m", "approach_angles", "collision_free", "analytic_ok",
+                                       "physics/trials", "physics/success"))
+    except DatasetError as e:   # a dataset missing or off the schema: this object is skipped
+        raise SkipUnit(str(e)) from None
+    gripper = cfg.gripper.model()
+    collides = acronym.object_collision_check(rec, gripper, cfg.gripper.clearance_m, cfg.analyze.collision_geometry,
+                                              cfg.analyze.cover_spacing_m)
+    g = acronym.grasps_from_labels(f, gripper, cfg.label.quality_threshold, cfg.export.analysis_negatives,
+                                   cfg.export.analysis_negatives_max, rng, collides)
     if not (g["label_source"] == acronym.SOURCE_PHYSICS).any():
         raise SkipUnit(f"{rec.id}: no physically tried candidates in {src.name}")
     root = Path(unit.payload["root"])
