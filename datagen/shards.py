@@ -63,8 +63,6 @@ def write_scene(f, scene: dict, compression: str = "gzip", level: int = 1) -> No
     """One scene group into an open h5py file (see the module docstring for ``scene``)."""
     import h5py
 
-    check_arrays(KIND, {k: np.asarray(v) for k, v in scene["arrays"].items()},
-                 f"{getattr(f, 'filename', '?')}: scene {scene['id']}")
     g = f.create_group(scene["id"])
     for k, v in scene["attrs"].items():
         g.attrs[k] = _attr_value(v)
@@ -94,6 +92,8 @@ def write_shard(path: str | Path, scenes: list[dict], config_hash: str, attrs: d
 
     if not scenes:
         raise ValueError(f"{path}: refusing to write a shard without scenes")
+    for scene in scenes:        # every scene against the schema before anything is written
+        check_arrays(KIND, {k: np.asarray(v) for k, v in scene["arrays"].items()}, f"{path}: scene {scene['id']}")
     with atomic_output(path) as tmp:
         with h5py.File(tmp, "w") as f:
             write_root_attrs(f, KIND, config_hash, **{k: _attr_value(v) for k, v in (attrs or {}).items()})

@@ -128,3 +128,26 @@ def test_verify_reports_a_dataset_off_the_schema(tmp_path):
     with h5py.File(path) as f:
         problems = schema_problems(f, "analysis", _walk(f))
     assert problems == ["schema: dataset source has dtype int64, the schema says uint8"]
+
+
+def test_a_shard_scene_off_the_schema_is_refused_on_writing_and_reading(tmp_path):
+    from datagen.shards import ShardReader, write_shard
+
+    scene = {"id": "scene-000000", "attrs": {"seed": 1},
+             "arrays": {"objects/id": np.asarray(["a", "b"], dtype=object),
+                        "objects/scale": np.ones(2, np.float32),
+                        "pairs/p1": np.zeros((4, 3), np.float32), "pairs/object": np.zeros(4, np.int16)}}
+    path = write_shard(tmp_path / "shard-00000.h5", [scene], "abc")
+    with ShardReader(path) as r:
+        back = r.read_scene("scene-000000")
+    assert list(back["arrays"]["objects/id"]) == ["a", "b"] and back["arrays"]["pairs/p1"].dtype == np.float32
+    bad = {**scene, "arrays": {**scene["arrays"], "pairs/object": np.zeros(5, np.int16)}}
+    with pytest.raises(DatasetError, match="shard-00001.h5: scene scene-000000: dataset pairs/object has shape \\(5,\\): M = 5"):
+        write_shard(tmp_path / "shard-00001.h5", [bad], "abc")
+    assert not (tmp_path / "shard-00001.h5").exists()
+    with h5py.File(path, "r+") as f:            # a reader of a file changed behind its back
+        del f["scene-000000/objects/scale"]
+        f["scene-000000/objects/scale"] = np.ones(2, np.float64)
+    with ShardReader(path) as r, pytest.raises(DatasetError, match=f"{path}: scene scene-000000: dataset "
+                                                                   "objects/scale has dtype float64"):
+        r.read_scene("scene-000000")

@@ -3,7 +3,8 @@
 An export folder (stage=export) is handed to :mod:`datagen.exports.check`.
 
 One unit per HDF5 file, run on the configured executor. Each file is checked for: a known
-``schema_version`` and kind; finite values in every floating-point dataset; consistent sizes
+``schema_version`` and kind; every dataset's name, dtype and shape against the schema table
+(:func:`datagen.formats.check_arrays`, per scene group in a shard); finite values in every floating-point dataset; consistent sizes
 (pairs, angles, volumes); unit normals; ``success <= trials``; TSDF values within [-1, 1];
 rigid object poses; for scene shards, a file's own count attributes (``num_scenes``,
 ``num_volumes``, ``pairs_by_kind``) against its data, and, when the folder has an
