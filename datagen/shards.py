@@ -8,7 +8,8 @@ One shard holds ``scenes.scenes_per_shard`` scenes, one group per scene (layout 
      "arrays": {"objects/id": (K,) str, "objects/T_world_object": (K,4,4) float64, ...},
      "group_attrs": {"volume": {"origin": (3,), "voxel_size_m": float, "truncation_m": float}}}
 
-``write_shard`` and ``ShardReader.read_scene`` are exact inverses (same keys, dtypes, values).
+``write_shard`` and ``ShardReader.read_scene`` are exact inverses (same keys, dtypes, values);
+both check a scene's arrays against ``DATASETS["scenes"]`` (:func:`datagen.formats.check_arrays`).
 Files are written through :func:`datagen.fileio.atomic_output`; readers check
 ``schema_version`` with :func:`datagen.schema.check_file` and refuse an unknown one.
 """
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.fileio import atomic_output, mismatch_problem, sha256_file, write_json_atomic
+from datagen.formats import check_arrays
 from datagen.schema import COMPRESSION, check_file, write_root_attrs
 
 KIND = "scenes"
@@ -90,6 +92,8 @@ def write_shard(path: str | Path, scenes: list[dict], config_hash: str, attrs: d
 
     if not scenes:
         raise ValueError(f"{path}: refusing to write a shard without scenes")
+    for scene in scenes:        # every scene against the schema before anything is written
+        check_arrays(KIND, {k: np.asarray(v) for k, v in scene["arrays"].items()}, f"{path}: scene {scene['id']}")
     with atomic_output(path) as tmp:
         with h5py.File(tmp, "w") as f:
             write_root_attrs(f, KIND, config_hash, **{k: _attr_value(v) for k, v in (attrs or {}).items()})
@@ -152,6 +156,7 @@ class ShardReader:
                 group_attrs[name] = {k: _read_attr(v) for k, v in obj.attrs.items()}
 
         g.visititems(visit)
+        check_arrays(KIND, arrays, f"{self.path}: scene {scene_id}")
         return {"id": scene_id, "attrs": {k: _read_attr(v) for k, v in g.attrs.items()},
                 "arrays": arrays, "group_attrs": group_attrs}
 

@@ -3,7 +3,8 @@
 An export folder (stage=export) is handed to :mod:`datagen.exports.check`.
 
 One unit per HDF5 file, run on the configured executor. Each file is checked for: a known
-``schema_version`` and kind; finite values in every floating-point dataset; consistent sizes
+``schema_version`` and kind; every dataset's name, dtype and shape against the schema table
+(:func:`datagen.formats.check_arrays`, per scene group in a shard); finite values in every floating-point dataset; consistent sizes
 (pairs, angles, volumes); unit normals; ``success <= trials``; TSDF values within [-1, 1];
 rigid object poses; for scene shards, a file's own count attributes (``num_scenes``,
 ``num_volumes``, ``pairs_by_kind``) against its data, and, when the folder has an
@@ -89,6 +90,26 @@ def _check_pairs(ds: dict, problems: list, prefix: str = "") -> int:
             if d.shape[0] != m:
                 problems.append(f"{name}: first dimension {d.shape[0]}, expected {m} pairs")
     return m
+
+
+def schema_problems(f, kind: str, ds: dict) -> list[str]:
+    """Shapes and dtypes against the schema table (:func:`datagen.formats.check_arrays`): the
+    file's datasets, or for a shard each scene group's."""
+    import h5py
+
+    from datagen.formats import DatasetError, check_arrays
+
+    if kind not in ("analysis", "labels", "scenes"):
+        return []
+    groups = {"schema": ds} if kind != "scenes" else {
+        sid: _walk(g) for sid, g in f.items() if isinstance(g, h5py.Group)}
+    problems = []
+    for name, datasets in groups.items():
+        try:
+            check_arrays(kind, datasets, name)
+        except DatasetError as e:
+            problems.append(str(e))
+    return problems
 
 
 def check_object_file(f, ds: dict, problems: list) -> dict:
@@ -177,6 +198,7 @@ def process(unit: Unit, cfg, rng) -> dict:
             kind = f.attrs.get("kind")
             kind = kind.decode() if isinstance(kind, bytes) else kind
             ds = _walk(f)
+            problems.extend(schema_problems(f, kind, ds))
             _check_finite(ds, problems)
             if kind == "scenes":
                 counts.update(check_scene_file(f, problems))
