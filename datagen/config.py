@@ -710,13 +710,61 @@ class Config:
                 kwargs[f.name] = v
         return cls(**kwargs)
 
-    # Where and how a run executes, not what it makes: left out of the hash, so the same data
+    # Where and how a run executes, not what it makes: never part of a hash, so the same data
     # made on a laptop and on a cluster, or in another folder, has the same config hash.
     RUNTIME_KEYS: ClassVar[tuple] = ("out", "progress", "executor", "stage", "data_mismatch")
 
-    def hash(self) -> str:
-        """Short stable hash of the resolved config (stored in every HDF5 file)."""
-        return config_hash({k: v for k, v in self.to_dict().items() if k not in self.RUNTIME_KEYS})
+    def hash(self, stage: str) -> str:
+        """The stage's config hash (:func:`stage_hash`), stored in every file the stage writes."""
+        return stage_hash(self, stage)
+
+
+# ----------------------------------------------------------------------------- stage hashes
+# Config sections whose values shape a stage's outputs (where and how a run executes, progress and
+# later stages' sections do not). Keys that only add units (a larger set, more scenes) are left
+# out. One table for both the hash written into a stage's files and the resume check, so a
+# config the resume check accepts as the same writes the same hash.
+OUTPUT_SECTIONS = {
+    "meshes": ("seed", "objects"),
+    "analyze": ("seed", "objects", "gripper", "analyze"),
+    "label": ("seed", "objects", "gripper", "analyze", "label"),
+    "scenes": ("seed", "objects", "gripper", "analyze", "label", "volume", "camera", "scenes"),
+    "train": ("seed", "objects", "gripper", "analyze", "label", "volume", "camera", "scenes", "train"),
+    "eval": ("seed", "objects", "gripper", "volume", "camera", "scenes", "eval"),
+    "export": ("seed", "objects", "gripper", "analyze", "label", "export", "format"),
+    "verify": ("seed", "export"),        # its reports depend on the files it reads, made afresh each run
+}
+ADDS_UNITS_ONLY = {"objects.count", "scenes.num_scenes", "eval.rounds", "eval.checkpoint", "eval.scenes",
+                   "eval.allow_seen_objects"}
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def stage_values(stage: str, d: dict) -> dict:
+    """``{dotted key: value}`` of a config dict that shape ``stage``'s outputs (a stage not in
+    :data:`OUTPUT_SECTIONS`: every section but the runtime keys)."""
+    sections = OUTPUT_SECTIONS.get(stage)
+    flat = _flatten({k: v for k, v in d.items() if k not in Config.RUNTIME_KEYS})
+    return {k: v for k, v in flat.items()
+            if (sections is None or k.split(".")[0] in sections) and k not in ADDS_UNITS_ONLY}
+
+
+def stage_hash_of(stage: str, d: dict) -> str:
+    """16 hex digits over the values of a config dict that shape ``stage``'s outputs."""
+    return config_hash(stage_values(stage, d))
+
+
+def stage_hash(cfg: "Config", stage: str) -> str:
+    """The hash written into every file ``stage`` writes and compared by the resume check."""
+    return stage_hash_of(stage, cfg.to_dict())
 
 
 # ----------------------------------------------------------------------------- generic checks

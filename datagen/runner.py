@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
+from datagen.config import ADDS_UNITS_ONLY, OUTPUT_SECTIONS, stage_hash, stage_hash_of, stage_values  # noqa: F401 (re-exported)
 from datagen.executors import make_executor
 from datagen.fileio import Manifest, output_digest, write_json_atomic
 from datagen.progress import progress
@@ -268,37 +269,9 @@ def _fmt(v):
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-# Config sections whose values shape a stage's outputs (executor, progress and later stages'
-# sections do not). Keys that only add units (a larger set, more scenes) are left out.
-OUTPUT_SECTIONS = {
-    "meshes": ("seed", "objects"),
-    "analyze": ("seed", "objects", "gripper", "analyze"),
-    "label": ("seed", "objects", "gripper", "analyze", "label"),
-    "scenes": ("seed", "objects", "gripper", "analyze", "label", "volume", "camera", "scenes"),
-    "eval": ("seed", "objects", "gripper", "volume", "camera", "scenes", "eval"),
-    "export": ("seed", "objects", "gripper", "analyze", "label", "export", "format"),
-}
-ADDS_UNITS_ONLY = {"objects.count", "scenes.num_scenes", "eval.rounds", "eval.checkpoint", "eval.scenes",
-                   "eval.allow_seen_objects"}
-
-
-def _flatten(d, prefix=""):
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def config_changes(stage: str, old: dict, new: dict) -> list[str]:
     """``key: old -> new`` for every value of the stage's output sections that differs."""
-    sections = OUTPUT_SECTIONS.get(stage)
-    if not sections:
-        return []
-    a = {k: v for k, v in _flatten(old).items() if k.split(".")[0] in sections and k not in ADDS_UNITS_ONLY}
-    b = {k: v for k, v in _flatten(new).items() if k.split(".")[0] in sections and k not in ADDS_UNITS_ONLY}
+    a, b = stage_values(stage, old), stage_values(stage, new)
     return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
 
 
@@ -312,6 +285,8 @@ def check_same_config(stage: str, cfg, out_dir: Path, units: list[Unit]) -> None
         old = json.loads(path.read_text())["config"]
     except (ValueError, KeyError):
         return
+    if stage_hash_of(stage, old) == stage_hash(cfg, stage):
+        return
     changes = config_changes(stage, old, cfg.to_dict())
     if changes:
         more = f" (and {len(changes) - 3} more)" if len(changes) > 3 else ""
@@ -319,9 +294,9 @@ def check_same_config(stage: str, cfg, out_dir: Path, units: list[Unit]) -> None
                          f"use another out= or objects.name=, or delete that folder to rebuild")
 
 
-def save_resolved_config(cfg, out_dir: str | Path) -> None:
-    """The resolved config beside a stage's outputs (config.json, with its hash)."""
-    write_json_atomic(Path(out_dir) / "config.json", {"config_hash": cfg.hash(), "config": cfg.to_dict()})
+def save_resolved_config(cfg, out_dir: str | Path, stage: str) -> None:
+    """The resolved config beside a stage's outputs (config.json, with the stage's hash)."""
+    write_json_atomic(Path(out_dir) / "config.json", {"config_hash": stage_hash(cfg, stage), "config": cfg.to_dict()})
 
 
 def _sweep_temporaries(units: list[Unit]) -> None:
@@ -397,7 +372,7 @@ def run_stage(stage: str, cfg, units: Iterable[Unit], fn: Callable, out_dir: str
 
 def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
     check_same_config(stage, cfg, out_dir, units)
-    save_resolved_config(cfg, out_dir)
+    save_resolved_config(cfg, out_dir, stage)
     ids = [u.id for u in units]
     if len(set(ids)) != len(ids):
         raise ValueError(f"stage {stage}: duplicate unit ids")

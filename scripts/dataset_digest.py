@@ -1,12 +1,14 @@
 """Content digest of a run's outputs, for "same seed, same data" checks across code changes.
 
-    python scripts/dataset_digest.py OUT [--json]
+    python scripts/dataset_digest.py OUT [--json] [--ignore ATTR ...]
 
 Walks every HDF5 file under OUT and hashes each dataset's dtype, shape and bytes and every
 attribute, leaving out the attributes that record when or by which run a file was made
 (``created``, ``producer``) or how fast (timings, also inside JSON text attributes). Prints one line
 per file (``sha256  path``) and a total, so two runs of the same config made by different code
-can be compared file by file: equal digests mean equal data.
+can be compared file by file: equal digests mean equal data. ``--ignore ATTR`` (repeatable) leaves
+out attributes of that name too (also inside JSON text attributes), e.g. ``config_hash`` when
+comparing runs whose code hashes the config differently.
 """
 from __future__ import annotations
 
@@ -19,19 +21,19 @@ from pathlib import Path
 VOLATILE = {"created", "producer", "started", "finished", "host", "pid"}
 
 
-def volatile(key: str) -> bool:
+def volatile(key: str, ignore: frozenset = frozenset()) -> bool:
     """Keys that record when, where or how fast a file was made, not what it holds: timings
-    (``*seconds``, ``*_s``, ``*_per_cpu_s``) vary run to run on the same data."""
-    return key in VOLATILE or key.endswith(("seconds", "_s")) or "_per_cpu_s" in key or "_per_s" in key
+    (``*seconds``, ``*_s``, ``*_per_cpu_s``) vary run to run on the same data; and ``ignore``."""
+    return key in VOLATILE or key in ignore or key.endswith(("seconds", "_s")) or "_per_cpu_s" in key or "_per_s" in key
 
 
-def _maybe_json(v):
+def _maybe_json(v, ignore: frozenset = frozenset()):
     """A JSON text attribute (e.g. per-file stats) with its timing keys dropped, else v."""
     if isinstance(v, bytes):
         v = v.decode(errors="replace")
     if isinstance(v, str) and v[:1] in "{[":
         try:
-            return json.dumps(_strip(json.loads(v)), sort_keys=True)
+            return json.dumps(_strip(json.loads(v), ignore), sort_keys=True)
         except ValueError:
             return v
     return v
@@ -46,7 +48,7 @@ def _attr_bytes(v) -> bytes:
     return a.dtype.str.encode() + repr(a.shape).encode() + a.tobytes()
 
 
-def h5_digest(path: Path) -> str:
+def h5_digest(path: Path, ignore: frozenset = frozenset()) -> str:
     import h5py
     import numpy as np
 
@@ -55,10 +57,10 @@ def h5_digest(path: Path) -> str:
     def add(name, obj):
         h.update(name.encode())
         for k in sorted(obj.attrs):
-            if volatile(k):
+            if volatile(k, ignore):
                 continue
             h.update(k.encode())
-            h.update(_attr_bytes(_maybe_json(obj.attrs[k])))
+            h.update(_attr_bytes(_maybe_json(obj.attrs[k], ignore)))
         if isinstance(obj, h5py.Dataset):
             data = obj[()]
             a = np.asarray(data)
@@ -71,22 +73,22 @@ def h5_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def _strip(o):
+def _strip(o, ignore: frozenset = frozenset()):
     if isinstance(o, dict):
-        return {k: _strip(v) for k, v in sorted(o.items()) if not volatile(k)}
+        return {k: _strip(v, ignore) for k, v in sorted(o.items()) if not volatile(k, ignore)}
     if isinstance(o, list):
-        return [_strip(v) for v in o]
+        return [_strip(v, ignore) for v in o]
     return o
 
 
-def digests(root: Path) -> dict[str, str]:
+def digests(root: Path, ignore: frozenset = frozenset()) -> dict[str, str]:
     out = {}
     for p in sorted(root.rglob("*")):
         if not p.is_file() or p.name.startswith("."):
             continue
         rel = str(p.relative_to(root))
         if p.suffix == ".h5":
-            out[rel] = h5_digest(p)
+            out[rel] = h5_digest(p, ignore)
         elif p.suffix in (".obj", ".npz"):
             out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
     return out
@@ -96,11 +98,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path)
     ap.add_argument("--json", action="store_true", help="one JSON object instead of lines")
+    ap.add_argument("--ignore", action="append", default=[], metavar="ATTR",
+                    help="leave out attributes of this name too (repeatable), e.g. config_hash")
     a = ap.parse_args(argv)
     if not a.out.is_dir():
         print(f"error: {a.out} is not a folder", file=sys.stderr)
         return 2
-    d = digests(a.out)
+    d = digests(a.out, frozenset(a.ignore))
     total = hashlib.sha256("".join(f"{k}{v}" for k, v in d.items()).encode()).hexdigest()
     if a.json:
         print(json.dumps({"files": d, "total": total}))

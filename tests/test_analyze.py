@@ -333,7 +333,7 @@ def test_stage_end_to_end(tiny_set):
     for oid in ("cube", "ball", "can"):
         with open_checked(adir / f"{oid}.h5", "analysis") as f:
             assert f.attrs["object_id"] == oid and f.attrs["gripper"] == "franka"
-            assert f.attrs["config_hash"] == cfg.hash()
+            assert f.attrs["config_hash"] == cfg.hash("analyze")
             assert f.attrs["max_opening_m"] == pytest.approx(0.08)
             assert f.attrs["antipodal_threshold"] == pytest.approx(0.93)
             for name in ("clearance_m", "fingertip_depth_m", "seed"):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from datagen.__main__ import UsageError, compose, main
-from datagen.config import Config, ConfigError, validate
+from datagen.config import OUTPUT_SECTIONS, Config, ConfigError, validate
 from datagen.units import Manifest, Unit, atomic_output, run_stage, unit_rng, unit_seed
 from tests.unit_fns import write_random
 
@@ -88,11 +88,30 @@ def test_folder_objects_need_a_path():
 def test_config_round_trip_and_hash_stable():
     cfg = compose(["objects=primitive", "seed=3"])
     again = Config.from_dict(json.loads(json.dumps(cfg.to_dict())))
-    assert again == cfg and again.hash() == cfg.hash()
+    assert again == cfg and again.hash("analyze") == cfg.hash("analyze")
     other = compose(["objects=primitive", "seed=4"])
-    assert other.hash() != cfg.hash()
+    assert other.hash("analyze") != cfg.hash("analyze")
     # where and how it runs is not part of what it makes
-    assert compose(["objects=primitive", "seed=3", "out=/elsewhere", "executor=ray", "progress=false"]).hash() == cfg.hash()
+    elsewhere = compose(["objects=primitive", "seed=3", "out=/elsewhere", "executor=ray", "progress=false"])
+    assert all(elsewhere.hash(s) == cfg.hash(s) for s in OUTPUT_SECTIONS)
+
+
+def test_stage_hash_and_resume_check_agree(tmp_path):
+    """One table decides both: a later stage's keys leave the analysis hash alone and resume
+    accepts them; a key of the stage's own section changes the hash and resume refuses."""
+    base = compose(["objects=primitive", "seed=3"])
+    later = compose(["objects=primitive", "seed=3", "eval.approach_m=0.07", "train.epochs=3"])
+    own = compose(["objects=primitive", "seed=3", "analyze.approach_angles=7"])
+    assert later.hash("analyze") == base.hash("analyze") and later.hash("eval") != base.hash("eval")
+    assert own.hash("analyze") != base.hash("analyze")
+    units = _units(tmp_path, 2)
+    for c in (base, later, own):
+        c.executor.name = "serial"
+    run_stage("analyze", base, units, write_random, tmp_path)
+    assert json.loads((tmp_path / "config.json").read_text())["config_hash"] == base.hash("analyze")
+    assert run_stage("analyze", later, units, write_random, tmp_path).done_before == 2
+    with pytest.raises(ValueError, match=r"another config \(analyze.approach_angles: 64 -> 7\)"):
+        run_stage("analyze", own, units, write_random, tmp_path)
 
 
 def test_output_root_is_made_absolute(tmp_path, monkeypatch):
@@ -161,7 +180,7 @@ def test_resume_after_a_unit_raises(tmp_path):
     ref = tmp_path / "ref"
     run_stage("t", cfg, _units(ref, 4), write_random, ref)
     assert _values(tmp_path, 4) == _values(ref, 4)
-    assert json.loads((tmp_path / "config.json").read_text())["config_hash"] == cfg.hash()
+    assert json.loads((tmp_path / "config.json").read_text())["config_hash"] == cfg.hash("t")
 
 
 def test_skip_unit_is_recorded_not_failed(tmp_path):

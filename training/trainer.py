@@ -268,7 +268,7 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
 
     def payload(epoch, full=True):
         d = {"schema_version": SCHEMA_VERSION, "epoch": epoch, "model_params": params.to_dict(),
-             "model_state": model.state_dict(), "config": cfg.to_dict(), "config_hash": cfg.hash(),
+             "model_state": model.state_dict(), "config": cfg.to_dict(), "config_hash": cfg.hash("train"),
              "volume": {"shape": list(index.shape), "voxel_size_m": index.voxel_size_m,
                         "truncation_m": index.truncation_m},
              "data": data, "history": history, "best": best}

@@ -176,7 +176,7 @@ def write_grasp_file(path, g: dict, rec, mesh_rel: str, category: str, cfg, sour
         out.attrs["object_id"] = rec.id
         out.attrs["category"] = category
         out.attrs["source"] = source_name
-        out.attrs["config_hash"] = cfg.hash()
+        out.attrs["config_hash"] = cfg.hash("export")
         out.attrs["label_sources"] = json.dumps(SOURCE_NAMES)
         out.attrs["quality_threshold"] = float(cfg.label.quality_threshold)
         write_array(out, "grasps/transforms", g["transforms"])

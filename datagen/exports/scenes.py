@@ -259,7 +259,7 @@ def write_readme(root: Path, cfg, summary) -> None:
 
     write_json_atomic(Path(root) / "export.json", {
         "format": "scenes", "format_version": FORMAT_VERSION, "layout": "contact_graspnet scene_contacts",
-        "object_set": cfg.objects.name, "config_hash": cfg.hash(), "gripper": "panda",
+        "object_set": cfg.objects.name, "config_hash": cfg.hash("export"), "gripper": "panda",
         "gripper_configuration": float(cfg.gripper.model().finger_travel_m),
         "quality_threshold": float(cfg.label.quality_threshold),
         "counts": summary.counts,

@@ -53,7 +53,7 @@ def write_analysis(path, result: dict, cfg, object_id: str, seed: int) -> None:
     g, a = cfg.gripper, cfg.analyze
     with atomic_output(path) as tmp:
         with h5py.File(tmp, "w") as f:
-            write_root_attrs(f, "analysis", cfg.hash(), object_id=object_id, gripper=g.name, seed=seed,
+            write_root_attrs(f, "analysis", cfg.hash(STAGE), object_id=object_id, gripper=g.name, seed=seed,
                              max_opening_m=g.max_opening_m, clearance_m=g.clearance_m,
                              fingertip_depth_m=g.fingertip_depth_m, finger_base_z_m=g.finger_base_z_m,
                              antipodal_threshold=a.antipodal_threshold, min_width_m=a.min_width_m,

@@ -300,7 +300,7 @@ def write_results(cfg, out: Path, rounds: list[dict], methods, ckpt, notes, held
     agg = aggregate(rounds)
     single = aggregate_single(rounds)
     held = held or {"status": "unknown", "seen": [], "manifest": None, "training_objects": 0}
-    results = {"kind": "eval-results", "version": 2, "config_hash": cfg.hash(), "object_set": cfg.objects.name,
+    results = {"kind": "eval-results", "version": 2, "config_hash": cfg.hash("eval"), "object_set": cfg.objects.name,
                "methods": methods, "method_labels": {m: METHOD_LABELS[m] for m in methods},
                "variants": names, "checkpoint": ckpt, "notes": notes,
                "held_out": held, "seen_objects": held["status"] == "seen objects",

@@ -145,7 +145,7 @@ def process(unit: Unit, cfg, rng) -> dict:
             for name in src:
                 if name not in OWN:
                     src.copy(src[name], dst, name=name)
-            write_root_attrs(dst, "labels", cfg.hash(), object_id=rec.id, gripper=cfg.gripper.name,
+            write_root_attrs(dst, "labels", cfg.hash(STAGE), object_id=rec.id, gripper=cfg.gripper.name,
                              seed=unit_seed(cfg.seed, STAGE, unit.id),
                              analysis_config_hash=str(attrs.get("config_hash", "")),
                              timestep_s=lab.timestep_s, quality_threshold=lab.quality_threshold,
@@ -206,7 +206,7 @@ def set_summary(cfg, units: list[Unit]) -> dict:
         return round(n / rate / 3600.0, 4) if rate else None
 
     return {
-        "stage": STAGE, "set": cfg.objects.name, "config_hash": cfg.hash(),
+        "stage": STAGE, "set": cfg.objects.name, "config_hash": cfg.hash(STAGE),
         "budget": {"pairs_per_object": cfg.label.pairs_per_object, "angles_per_pair": cfg.label.angles_per_pair,
                    "trials": cfg.label.trials, "steps_per_trial": next(iter(objects.values()))["steps_per_trial"]
                    if objects else None, "timestep_s": cfg.label.timestep_s},
@@ -232,7 +232,7 @@ def set_summary(cfg, units: list[Unit]) -> dict:
 
 def card_header(cfg) -> dict:
     lab = cfg.label
-    return {"set": cfg.objects.name, "config_hash": cfg.hash(),
+    return {"set": cfg.objects.name, "config_hash": cfg.hash(STAGE),
             "budget": f"{lab.pairs_per_object} pairs per object (strata shares {list(lab.stratum_fractions)} of "
                       f"analytic / near_miss / below / cone) x {lab.angles_per_pair} angles x {lab.trials} trials",
             "world": f"friction U{list(lab.friction_range)}, density log-U{list(lab.density_range)} kg/m^3, COM offset "

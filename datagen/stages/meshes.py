@@ -117,7 +117,7 @@ def run(cfg) -> Summary:
     summary = run_stage(STAGE, cfg, units, process, out, desc=f"meshes {cfg.objects.name}")
     records = [load_object(u.output) for u in units if (Path(u.output) / "object.json").is_file()]
     path = write_catalog(out, cfg.objects.name, records,
-                         extra={"kind": cfg.objects.kind, "seed": cfg.seed, "config_hash": cfg.hash()})
+                         extra={"kind": cfg.objects.kind, "seed": cfg.seed, "config_hash": cfg.hash(STAGE)})
     summary.extra.update({"catalog": str(path), "objects": len(records)})
     changed = {r.id: r.watertight for r in records if r.watertight.get("method", "none") != "none"}
     if changed:   # what was done to the user's meshes, per object (also in object.json and catalog.json)

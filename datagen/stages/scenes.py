@@ -121,7 +121,7 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
             observed += int(sc["arrays"]["pairs/observed"][-1].sum()) if kinds.size else 0
         volumes = sum(len(sc["arrays"]["volume/frames"]) for sc in scenes)
         t = time.perf_counter()
-        write_shard(unit.output, scenes, cfg.hash(), attrs={
+        write_shard(unit.output, scenes, cfg.hash(PRODUCER_STAGE), attrs={
             "object_set": cfg.objects.name, "num_scenes": len(scenes), "num_volumes": volumes,
             "pairs_by_kind": by_kind, "skipped_scenes": json.dumps(skipped), "num_skipped_scenes": len(skipped),
             "unit": unit.id}, compression=cfg.scenes.compression, level=cfg.scenes.compression_level)
@@ -192,7 +192,7 @@ def run(cfg) -> Summary:
         summary = run_stage(PRODUCER_STAGE, cfg, units, process, out, desc=f"scenes {cfg.objects.name}",
                             check=check_shard)
         # exactly this config's shards: no stray copies, none of a larger earlier run
-        index = write_index(out, cfg.objects.name, cfg.hash(), [Path(u.output).name for u in units])
+        index = write_index(out, cfg.objects.name, cfg.hash(PRODUCER_STAGE), [Path(u.output).name for u in units])
     summary.extra["index"] = str(out / INDEX_NAME)
     summary.extra["totals"] = index["totals"]
     if missing:

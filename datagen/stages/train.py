@@ -29,7 +29,7 @@ def run(cfg) -> Summary:
 def _run(cfg, data: Path, out_dir: Path) -> Summary:
     from training.trainer import train
 
-    save_resolved_config(cfg, out_dir)
+    save_resolved_config(cfg, out_dir, "train")
     manifest = Manifest(out_dir / "manifest.jsonl")
     summary = Summary(stage="train", out_dir=str(out_dir), total=1)
     t0 = time.perf_counter()
