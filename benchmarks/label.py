@@ -94,7 +94,7 @@ def main() -> None:
     gripper = gcfg.model()
     fast = ph.Settings.from_config(lab)
     ref = fast.reference()
-    motion = ph.Motion.from_config(lab)
+    motion = lab
     crit = ph.Criterion(lab.min_finger_gap_m, lab.max_slip_m, lab.max_turn_deg)
     K, thr = int(lab.trials), lab.quality_threshold
     count = 200 if args.full else args.objects
@@ -180,7 +180,7 @@ def main() -> None:
         "limit_trials_per_core_s": round(limit, 1) if limit else None,
         "ratio_to_limit": round(trial_rate / limit, 3) if limit and trial_rate else None,
         "limit_trials_timed": n_limit,
-        "steps_per_trial": motion.steps(fast.timestep_s),
+        "steps_per_trial": ph.trial_steps(motion, fast.timestep_s),
         "labels_per_core_s": round(pairs_labelled / (cpu_sim + cpu_plan), 2) if cpu_sim else None,
         "pairs_labelled": pairs_labelled,
         "candidates": cand_n, "candidate_fail_share": rate(cand_fail, cand_n),

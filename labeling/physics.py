@@ -57,6 +57,7 @@ import numpy as np
 
 from datagen import franka
 from datagen import geometry as geo
+from datagen.config import LabelConfig
 from datagen.gripper import Gripper
 
 GRAVITY = 9.81
@@ -115,35 +116,18 @@ class ContactModel:
         return self.torsion_patch_m if self.multiccd else self.torsion_pad_m
 
 
-@dataclass(frozen=True)
-class Motion:
-    """Timing and amplitudes of one trial (seconds, metres, degrees, Hz)."""
-    approach_m: float = 0.05
-    approach_s: float = 0.25
-    close_s: float = 0.5
-    lift_m: float = 0.10
-    lift_s: float = 0.4
-    shake_s: float = 0.5
-    shake_amplitude_m: float = 0.03
-    shake_amplitude_deg: float = 10.0
-    shake_hz: float = 5.0
-    support: str = "touch"        # touch: the weight acts once the fingers reach the object; lift: at the lift
+# The motion of one trial (approach_m, approach_s, close_s, lift_m, lift_s, shake_s,
+# shake_amplitude_m, shake_amplitude_deg, shake_hz, support: seconds, metres, degrees, Hz) is read
+# directly from the ``label`` config section (:class:`datagen.config.LabelConfig`): no copy here.
+def phase_steps(motion: LabelConfig, dt: float) -> tuple[int, int, int, int]:
+    """Steps of (approach, close, lift, shake) at time step ``dt``."""
+    n = [int(round(s / dt)) for s in (motion.approach_s, motion.close_s, motion.lift_s, motion.shake_s)]
+    return n[0], max(n[1], 1), n[2], n[3]
 
-    @classmethod
-    def from_config(cls, label) -> "Motion":
-        return cls(**{k: getattr(label, k) for k in cls.__dataclass_fields__})
 
-    @property
-    def seconds(self) -> float:
-        return self.approach_s + self.close_s + self.lift_s + self.shake_s
-
-    def phase_steps(self, dt: float) -> tuple[int, int, int, int]:
-        """Steps of (approach, close, lift, shake) at time step ``dt``."""
-        n = [int(round(s / dt)) for s in (self.approach_s, self.close_s, self.lift_s, self.shake_s)]
-        return n[0], max(n[1], 1), n[2], n[3]
-
-    def steps(self, dt: float) -> int:
-        return sum(self.phase_steps(dt))
+def trial_steps(motion: LabelConfig, dt: float) -> int:
+    """Time steps of one trial at time step ``dt``."""
+    return sum(phase_steps(motion, dt))
 
 
 @dataclass(frozen=True)
@@ -507,14 +491,14 @@ def _qaxis(axis: int, angle):
     return q
 
 
-def motion_profile(motion: Motion, dt: float) -> dict:
+def motion_profile(motion: LabelConfig, dt: float) -> dict:
     """Desired motion sampled at t_k = k dt, k = 0..S (S+1 samples; sample 0 is the start).
 
     back: distance the grasp centre is backed off along -z_grasp; up: world +z offset (lift +
     shake); side: world x offset (shake); tilt_x, tilt_y: shake rotations about the grasp x and
     y axes (rad). Per step k = 0..S-1 (the step from t_k to t_k+1): closing (fingers commanded
     closed) and weightless (object weight compensated)."""
-    na, nc, nl, ns = motion.phase_steps(dt)
+    na, nc, nl, ns = phase_steps(motion, dt)
     S = na + nc + nl + ns
     k = np.arange(S + 1)
     back = motion.approach_m * (1.0 - _smooth(k / max(na, 1)))
@@ -539,7 +523,7 @@ def motion_profile(motion: Motion, dt: float) -> dict:
     }
 
 
-def support_steps(motion: Motion, trials: Trials, dt: float, grip_force_n: float) -> np.ndarray:
+def support_steps(motion: LabelConfig, trials: Trials, dt: float, grip_force_n: float) -> np.ndarray:
     """Steps (B,) from the start during which the object's weight is carried by a support.
 
     ``lift``: approach + close (the weight comes on when the lift starts, as from a table).
@@ -547,7 +531,7 @@ def support_steps(motion: Motion, trials: Trials, dt: float, grip_force_n: float
     at the free closing speed (``grip_force_n / 2 / FINGER_DAMPING`` per finger) plus the
     jitter radius, so the weight acts from the moment both fingers touch and the grip builds
     under load; a trial without a known width keeps the support until the lift."""
-    na, nc, _, _ = motion.phase_steps(dt)
+    na, nc, _, _ = phase_steps(motion, dt)
     if motion.support == "lift":
         return np.full(len(trials), na + nc, np.int64)
     if motion.support != "touch":
@@ -704,7 +688,7 @@ class GraspSim:
         T_world_grasp = G0 @ trials.T_jitter
         return T_world_grasp, T_world_obj
 
-    def inputs(self, trials: Trials, motion: Motion):
+    def inputs(self, trials: Trials, motion: LabelConfig):
         """Initial states (B,nstate), controls (B,S,ncontrol) and the motion profile."""
         dt = self.settings.timestep_s
         prof = motion_profile(motion, dt)
@@ -733,9 +717,9 @@ class GraspSim:
         return x0, u, prof
 
     # ---------------------------------------------------------------- running
-    def run(self, trials: Trials, motion: Motion = Motion(), criterion: Criterion = Criterion()) -> Results:
+    def run(self, trials: Trials, motion: LabelConfig = LabelConfig(), criterion: Criterion = Criterion()) -> Results:
         """Simulate every trial; batches bounded by :data:`MAX_BATCH_STEPS`."""
-        S = motion.steps(self.settings.timestep_s)
+        S = trial_steps(motion, self.settings.timestep_s)
         batch = max(1, MAX_BATCH_STEPS // S)
         parts = [self._run_batch(trials.take(slice(i, i + batch)), motion, criterion)
                  for i in range(0, len(trials), batch)]
@@ -767,7 +751,7 @@ class GraspSim:
                 mujoco.mj_setConst(mdl, self._const_data)
         return models
 
-    def _run_batch(self, trials: Trials, motion: Motion, criterion: Criterion) -> Results:
+    def _run_batch(self, trials: Trials, motion: LabelConfig, criterion: Criterion) -> Results:
         x0, u, prof = self.inputs(trials, motion)
         return self.evaluate(self.simulate(x0, u, self._models_for(trials)), prof, criterion)
 
@@ -818,14 +802,14 @@ class GraspSim:
                        np.where(valid, turn, np.nan))
 
     # ---------------------------------------------------------------- measurement
-    def rollout_limit(self, trials: Trials, motion: Motion = Motion(), repeats: int = 1) -> tuple[float, int]:
+    def rollout_limit(self, trials: Trials, motion: LabelConfig = LabelConfig(), repeats: int = 1) -> tuple[float, int]:
         """The physical limit: trials per CPU second of ``mujoco.rollout`` alone on this model
         with the same controls and per-trial models (inputs prepared beforehand, outside the
         timed region; only the C loop over trials and steps is timed; with ``threads`` > 1 the
         pool's threads are not counted). Returns (trials/s, trials)."""
         import time
 
-        S = motion.steps(self.settings.timestep_s)
+        S = trial_steps(motion, self.settings.timestep_s)
         batch = max(1, MAX_BATCH_STEPS // S)
         spent, n = 0.0, 0
         for _ in range(repeats):

@@ -20,7 +20,7 @@ A = 0.025   # half size of the 5 cm box
 
 
 # --------------------------------------------------------------------------- helpers
-def grasp_quality(rec, p1, p2, angles, trials=8, settings=ph.Settings(), motion=ph.Motion(), seed=0,
+def grasp_quality(rec, p1, p2, angles, trials=8, settings=ph.Settings(), motion=LabelConfig(), seed=0,
                   variation=None, contact=ph.ContactModel()):
     """Success fraction per approach angle of one contact pair, with perturbed trials (the
     default world variation, or ``variation``, at the record's own mass: the tests name it)."""
@@ -110,7 +110,7 @@ def test_strata_and_allocation():
 
 
 def test_motion_profile_is_smooth_and_reaches_its_targets():
-    m = ph.Motion()
+    m = LabelConfig()
     dt = 0.005
     p = ph.motion_profile(m, dt)
     na, nc, nl, ns = p["steps"]
@@ -135,7 +135,7 @@ def test_motion_profile_is_smooth_and_reaches_its_targets():
 
 
 def test_grasp_trajectory_backs_off_along_the_approach_and_ends_on_the_grasp():
-    m = ph.Motion()
+    m = LabelConfig()
     p = ph.motion_profile(m, 0.005)
     T = geo.make_transform(geo.axis_angle_to_mat(np.array([1.0, 2.0, 3.0]), 0.7), np.array([0.1, 0.2, 0.3]))
     pos, quat = ph.grasp_trajectory(T[None], p)
@@ -212,7 +212,7 @@ def test_heavy_box_slips_out_during_the_shake(boxes):
     q = grasp_quality(boxes["heavy"], [0, -A, 0], [0, A, 0], [0.0, np.pi / 2])
     assert np.all(q <= 0.25), q
     # the same 2 kg box without the shake is held: it is the shake that shakes it out
-    calm = replace(ph.Motion(), shake_amplitude_m=0.0, shake_amplitude_deg=0.0)
+    calm = replace(LabelConfig(), shake_amplitude_m=0.0, shake_amplitude_deg=0.0)
     assert np.all(grasp_quality(boxes["heavy"], [0, -A, 0], [0, A, 0], [0.0], trials=4, motion=calm) >= 0.75)
 
 
@@ -259,7 +259,7 @@ def test_high_friction_pair_below_the_analytic_threshold_holds_and_is_positive(b
     plan = ph.plan_trials(analysis, lab, Gripper(), 0.005, np.random.default_rng(0), rec=boxes["light"])
     assert plan.stratum.tolist() == [1] and sorted(plan.angle.tolist()) == [0, 2]
     with ph.GraspSim(boxes["light"]) as sim:
-        r = sim.run(plan.trials, ph.Motion.from_config(lab))
+        r = sim.run(plan.trials, lab)
     agg = ph.aggregate(plan, r, (1, A_), lab.quality_threshold)
     assert agg["label"][0] and agg["quality"][0] >= 0.75 and not analysis["analytic_ok"][0]
     assert agg["trials"][0].tolist() == [4, 0, 4, 0]
@@ -269,7 +269,7 @@ def test_high_friction_pair_below_the_analytic_threshold_holds_and_is_positive(b
     plan0 = ph.plan_trials(analysis, replace(lab, friction_range=[0.2, 0.2]), Gripper(), 0.005,
                            np.random.default_rng(0), rec=boxes["light"])
     with ph.GraspSim(boxes["light"]) as sim:
-        r0 = sim.run(plan0.trials, ph.Motion.from_config(lab))
+        r0 = sim.run(plan0.trials, lab)
     assert np.nanmin(r0.turn_deg) > 15.0 and not r0.success.any()
     assert not ph.aggregate(plan0, r0, (1, A_), lab.quality_threshold)["label"][0]
 
@@ -294,7 +294,7 @@ def test_a_trial_with_a_mujoco_warning_is_invalid(boxes):
     T = geo.grasp_frames(np.array([[0, -A, 0]]), np.array([[0, A, 0]]), np.array([0.0]))[0]
     tr = ph.Trials.nominal(np.repeat(T, 3, 0), 0.06)
     with ph.GraspSim(boxes["box5"]) as sim:
-        x0, u, prof = sim.inputs(tr, ph.Motion())
+        x0, u, prof = sim.inputs(tr, LabelConfig())
         x0[1, 1 + sim.model.nq + sim.obj_dof] = np.nan          # trial 1: NaN object velocity
         state = sim.simulate(x0, u, sim._models_for(tr))
         r = sim.evaluate(state, prof, ph.Criterion())
@@ -310,7 +310,7 @@ def test_same_seed_same_labels(boxes):
     for seed in (5, 5, 6):
         plan = ph.plan_trials(arrays, lab, Gripper(), 0.005, np.random.default_rng(seed))
         with ph.GraspSim(boxes["bar"]) as sim:
-            r = sim.run(plan.trials, ph.Motion.from_config(lab))
+            r = sim.run(plan.trials, lab)
         out.append((plan.pair, plan.angle, r.success, r.slip_m))
     for a, b in zip(out[0], out[1]):
         np.testing.assert_array_equal(a, b)

@@ -96,7 +96,7 @@ def process(unit: Unit, cfg, rng) -> dict:
     lab, gripper = cfg.label, cfg.gripper.model()
     N, A = arrays["collision_free"].shape
     plan = physics.plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng, rec=rec)
-    motion = physics.Motion.from_config(lab)
+    motion = lab                       # the trial's motion is the label section itself
     criterion = physics.Criterion(lab.min_finger_gap_m, lab.max_slip_m, lab.max_turn_deg)
     models = [lab.contact_model] + ([lab.compare_contact_model]
                                     if lab.compare_contact_model not in ("none", lab.contact_model) else [])
@@ -138,7 +138,7 @@ def process(unit: Unit, cfg, rng) -> dict:
         # CPU seconds of the simulation (the per-core rate; wall time grows with contention)
         "sim_seconds": round(sim_s, 4), "sim_cpu_seconds": round(cpu_s, 4),
         "trials_per_cpu_s": round(n_trials * len(models) / cpu_s, 2) if cpu_s > 0 else 0.0,
-        "steps_per_trial": motion.steps(lab.timestep_s),
+        "steps_per_trial": physics.trial_steps(motion, lab.timestep_s),
     }
     with atomic_output(unit.output) as tmp:
         with h5py.File(apath, "r") as src, h5py.File(tmp, "w") as dst:
