@@ -64,28 +64,10 @@ HAND_GEOM_GROUP = 4             # hand collision geoms: not drawn by the depth c
 VARIANTS = ("loop", "single")
 
 
-# --------------------------------------------------------------------------- settings
-@dataclass(frozen=True)
-class HandMotion:
-    """Speeds and times of the hand (``eval`` config section)."""
-    approach_m: float = 0.08
-    lift_m: float = 0.2
-    move_speed_m_s: float = 0.5
-    turn_speed_rad_s: float = 3.0
-    approach_speed_m_s: float = 0.1
-    lift_speed_m_s: float = 0.2
-    close_s: float = 0.6
-    hold_s: float = 0.4
-    settle_s: float = 0.2
-    timestep_s: float = 0.002
-    min_finger_gap_m: float = 0.002
-
-    @classmethod
-    def from_config(cls, e) -> "HandMotion":
-        return cls(approach_m=e.approach_m, lift_m=e.lift_m, move_speed_m_s=e.move_speed_m_s,
-                   turn_speed_rad_s=e.turn_speed_rad_s, approach_speed_m_s=e.approach_speed_m_s,
-                   lift_speed_m_s=e.lift_speed_m_s, close_s=e.close_s, hold_s=e.hold_s,
-                   timestep_s=e.timestep_s, min_finger_gap_m=e.min_finger_gap_m)
+# The hand's speeds and times are the ``eval`` config section itself (``cfg.eval``: approach_m,
+# lift_m, move_speed_m_s, turn_speed_rad_s, approach_speed_m_s, lift_speed_m_s, close_s, hold_s,
+# timestep_s, min_finger_gap_m), read directly: no copy of it here.
+SETTLE_S = 0.2                  # the hand rests this long after each move before it looks again
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -126,7 +108,7 @@ class ClutterWorld:
         self.cfg = cfg
         self.records = list(records)
         self.gripper = cfg.gripper.model()
-        self.motion = HandMotion.from_config(cfg.eval)
+        self.motion = cfg.eval         # speeds and times of the hand (the eval section)
         cam = cfg.camera
         size = (max(cam.width, strip_size[0]), max(cam.height, strip_size[1]))
         # The scene stage's tray world with the hand added. Newton with a full line search:
@@ -289,7 +271,7 @@ class ClutterWorld:
             self.data.mocap_pos[self.mocap] = pos[i]
             self.data.mocap_quat[self.mocap] = q[i]
             self.mj.mj_step(self.model, self.data)
-        self.step(int(np.ceil(M.settle_s / M.timestep_s)))
+        self.step(int(np.ceil(SETTLE_S / M.timestep_s)))
 
     # ----------------------------------------------------------------- sensing
     def camera_pose(self) -> np.ndarray:
