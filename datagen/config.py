@@ -31,6 +31,34 @@ def _range(lo_hi, key, out, lo=-math.inf, hi=math.inf):
         out.append((key, f"must be [min, max] with {lo} <= min <= max <= {hi}, got {list(lo_hi)!r}"))
 
 
+def bounded(default: Any = MISSING, *, gt=None, ge=None, le=None) -> Any:
+    """A field whose value one generic check (:func:`bound_problems`) keeps within bounds:
+    ``gt`` (exclusive) or ``ge`` (inclusive) below, ``le`` above."""
+    bounds = {k: b for k, b in (("gt", gt), ("ge", ge), ("le", le)) if b is not None}
+    return field(default=default, metadata={"bounds": bounds})
+
+
+def _bound_text(b: dict) -> str:
+    if "ge" in b and "le" in b:
+        return f"in [{b['ge']}, {b['le']}]"
+    parts = [f"> {b['gt']}"] if "gt" in b else [f">= {b['ge']}"] if "ge" in b else []
+    return " and ".join(parts + ([f"<= {b['le']}"] if "le" in b else []))
+
+
+def bound_problems(section, prefix: str) -> list:
+    """[(key, "must be ..., got v")] for the fields of a section declared with :func:`bounded`."""
+    out = []
+    for f in fields(section):
+        b = f.metadata.get("bounds")
+        if not b:
+            continue
+        v = getattr(section, f.name)
+        number = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if not number or ("gt" in b and v <= b["gt"]) or ("ge" in b and v < b["ge"]) or ("le" in b and v > b["le"]):
+            out.append((f"{prefix}.{f.name}", f"must be {_bound_text(b)}, got {v!r}"))
+    return out
+
+
 @dataclass
 class StageConfig:
     name: str = "pipeline"
@@ -51,19 +79,19 @@ class StageConfig:
 class ObjectsConfig:
     name: str = "demo"                     # set name: out/meshes/<name>
     kind: str = "primitive"                # primitive | procedural | folder
-    count: int = 6
+    count: int = bounded(6, ge=1)
     path: Optional[str] = None             # folder kind: where the user's meshes are
-    scale: float = 1.0                     # folder kind: factor applied to every mesh
+    scale: float = bounded(1.0, gt=0)                     # folder kind: factor applied to every mesh
     target_size_m: Optional[float] = None  # folder kind: rescale so the largest extent is this
-    density_kg_m3: float = 400.0
-    min_size_m: float = 0.01               # reject meshes smaller than this (largest extent)
+    density_kg_m3: float = bounded(400.0, gt=0)
+    min_size_m: float = bounded(0.01, gt=0)               # reject meshes smaller than this (largest extent)
     max_size_m: float = 0.5                # and larger than this
-    target_edge_m: float = 0.004           # vertex density for contact sampling
-    coacd_threshold: float = 0.08          # CoACD concavity threshold (lower = more hulls)
-    coacd_max_hulls: int = 16
-    coacd_mcts_iterations: int = 60
-    coacd_preprocess_resolution: int = 50  # CoACD manifold pre-processing voxel resolution
-    coacd_resolution: int = 2000           # CoACD surface samples per concavity evaluation
+    target_edge_m: float = bounded(0.004, gt=0)           # vertex density for contact sampling
+    coacd_threshold: float = bounded(0.08, gt=0)          # CoACD concavity threshold (lower = more hulls)
+    coacd_max_hulls: int = bounded(16, ge=1)
+    coacd_mcts_iterations: int = bounded(60, ge=1)
+    coacd_preprocess_resolution: int = bounded(50, ge=1)  # CoACD manifold pre-processing voxel resolution
+    coacd_resolution: int = bounded(2000, ge=1)           # CoACD surface samples per concavity evaluation
     coacd_cache: bool = True               # reuse decompositions by content hash (false: always recompute)
     cache_dir: Optional[str] = None        # CoACD cache; default <out>/cache/coacd
     # collision hulls: auto (convex -> own hull, built shapes -> their convex parts, other meshes
@@ -73,45 +101,27 @@ class ObjectsConfig:
     # then measured) | repair (fill small holes only) | reject (only meshes closed as given)
     watertight: str = "convert"
     convert_resolution: int = 5000         # conversion octree leaves (faces and time grow with it)
-    convert_tries: int = 2                 # a result off by more than convert_max_shift is redone at 4x resolution
-    convert_max_shift: float = 0.05        # refuse a conversion moving the surface > this share of the size
-    wall_thickness_m: float = 0.002        # wall given to open shells (a bottle's, a mug's inside)
+    convert_tries: int = bounded(2, ge=1)                 # a result off by more than convert_max_shift is redone at 4x resolution
+    convert_max_shift: float = bounded(0.05, gt=0)        # refuse a conversion moving the surface > this share of the size
+    wall_thickness_m: float = bounded(0.002, gt=0)        # wall given to open shells (a bottle's, a mug's inside)
     max_faces: int = 200000                # denser meshes are decimated to this before anything else
 
     def check(self):
         out = []
         if self.kind not in ("primitive", "procedural", "folder"):
             out.append(("objects.kind", f"unknown kind {self.kind!r}; choose primitive, procedural or folder"))
-        if self.count < 1:
-            out.append(("objects.count", f"must be >= 1, got {self.count}"))
         if self.kind == "folder" and not self.path:
             out.append(("objects.path", "objects=folder needs objects.path=DIR"))
-        _pos(self.scale, "objects.scale", out)
         if self.target_size_m is not None:
             _pos(self.target_size_m, "objects.target_size_m", out)
-        _pos(self.density_kg_m3, "objects.density_kg_m3", out)
-        _pos(self.min_size_m, "objects.min_size_m", out)
         if self.max_size_m <= self.min_size_m:
             out.append(("objects.max_size_m", f"must exceed objects.min_size_m ({self.min_size_m}), got {self.max_size_m}"))
-        _pos(self.target_edge_m, "objects.target_edge_m", out)
-        _pos(self.coacd_threshold, "objects.coacd_threshold", out)
-        if self.coacd_max_hulls < 1:
-            out.append(("objects.coacd_max_hulls", f"must be >= 1, got {self.coacd_max_hulls}"))
-        if self.coacd_mcts_iterations < 1:
-            out.append(("objects.coacd_mcts_iterations", f"must be >= 1, got {self.coacd_mcts_iterations}"))
-        for k in ("coacd_preprocess_resolution", "coacd_resolution"):
-            if getattr(self, k) < 1:
-                out.append((f"objects.{k}", f"must be >= 1, got {getattr(self, k)}"))
         if self.hulls not in ("auto", "coacd", "convex"):
             out.append(("objects.hulls", f"must be auto, coacd or convex, got {self.hulls!r}"))
         if self.watertight not in ("convert", "repair", "reject"):
             out.append(("objects.watertight", f"must be convert, repair or reject, got {self.watertight!r}"))
         if self.convert_resolution < 100:
             out.append(("objects.convert_resolution", f"must be >= 100, got {self.convert_resolution}"))
-        if self.convert_tries < 1:
-            out.append(("objects.convert_tries", f"must be >= 1, got {self.convert_tries}"))
-        _pos(self.convert_max_shift, "objects.convert_max_shift", out)
-        _pos(self.wall_thickness_m, "objects.wall_thickness_m", out)
         if self.max_faces < 1000:
             out.append(("objects.max_faces", f"must be >= 1000, got {self.max_faces}"))
         return out
@@ -120,22 +130,17 @@ class ObjectsConfig:
 @dataclass
 class GripperConfig:
     name: str = "franka"
-    max_opening_m: float = 0.08
-    finger_travel_m: float = 0.04
+    max_opening_m: float = bounded(0.08, gt=0)
+    finger_travel_m: float = bounded(0.04, gt=0)
     finger_base_z_m: float = 0.0584
-    fingertip_depth_m: float = 0.1034
-    clearance_m: float = 0.005        # fingers open to width + 2 * clearance (capped at max)
-    grip_force_n: float = 70.0        # total closing force of both fingers
+    fingertip_depth_m: float = bounded(0.1034, gt=0)
+    clearance_m: float = bounded(0.005, ge=0)        # fingers open to width + 2 * clearance (capped at max)
+    grip_force_n: float = bounded(70.0, gt=0)        # total closing force of both fingers
 
     def check(self):
         out = []
         if self.name != "franka":
             out.append(("gripper.name", f"unknown gripper {self.name!r}; available: ['franka']"))
-        _pos(self.max_opening_m, "gripper.max_opening_m", out)
-        _pos(self.finger_travel_m, "gripper.finger_travel_m", out)
-        _pos(self.fingertip_depth_m, "gripper.fingertip_depth_m", out)
-        _pos(self.clearance_m, "gripper.clearance_m", out, allow_zero=True)
-        _pos(self.grip_force_n, "gripper.grip_force_n", out)
         return out
 
     def model(self):
@@ -149,14 +154,14 @@ class GripperConfig:
 class VolumeConfig:
     name: str = "default"
     size_m: List[float] = field(default_factory=lambda: [0.384, 0.384, 0.288])  # x, y, z above the tray floor
-    voxel_size_m: float = 0.006
-    truncation_m: float = 0.018
+    voxel_size_m: float = bounded(0.006, gt=0)
+    truncation_m: float = bounded(0.018, gt=0)
     keep_after: List[int] = field(default_factory=lambda: [6, 11, 15, 20])     # frames fused per kept volume
     device: str = "auto"                 # auto | cpu | cuda
     # voxel layers below the tray floor (origin z = -floor_voxels * voxel_size_m), so the floor's
     # zero crossing lies between voxel centres and is part of the fused surface
     floor_voxels: int = 2
-    slab_voxels: int = 8                 # CPU fusion works on x-slabs this thick (cache-sized)
+    slab_voxels: int = bounded(8, ge=1)                 # CPU fusion works on x-slabs this thick (cache-sized)
 
     @property
     def shape(self) -> tuple:
@@ -168,54 +173,41 @@ class VolumeConfig:
             out.append(("volume.size_m", f"must have 3 values, got {list(self.size_m)!r}"))
         for i, s in enumerate(self.size_m):
             _pos(s, f"volume.size_m[{i}]", out)
-        _pos(self.voxel_size_m, "volume.voxel_size_m", out)
-        _pos(self.truncation_m, "volume.truncation_m", out)
         if not self.keep_after or any(k < 1 for k in self.keep_after) or list(self.keep_after) != sorted(set(self.keep_after)):
             out.append(("volume.keep_after", f"must be increasing frame counts >= 1, got {list(self.keep_after)!r}"))
         if self.device not in ("auto", "cpu", "cuda"):
             out.append(("volume.device", f"must be auto, cpu or cuda, got {self.device!r}"))
         if self.floor_voxels < 0:
             out.append(("volume.floor_voxels", f"must be >= 0, got {self.floor_voxels}"))
-        if self.slab_voxels < 1:
-            out.append(("volume.slab_voxels", f"must be >= 1, got {self.slab_voxels}"))
         return out
 
 
 @dataclass
 class CameraConfig:
     name: str = "default"
-    width: int = 640
-    height: int = 480
+    width: int = bounded(640, ge=1)
+    height: int = bounded(480, ge=1)
     fov_y_deg: float = 42.0
-    near_m: float = 0.1
+    near_m: float = bounded(0.1, gt=0)
     far_m: float = 2.0
-    frames: int = 20
+    frames: int = bounded(20, ge=1)
     first_height_m: float = 0.67
     radius_m: List[float] = field(default_factory=lambda: [0.5, 0.7])
     polar_deg: List[float] = field(default_factory=lambda: [0.0, 45.0])
     noise: bool = True                   # Kinect-style axial/lateral noise and dropout
-    noise_axial_m: float = 0.0012        # at 1 m; grows quadratically with depth
-    noise_lateral_px: float = 0.5
+    noise_axial_m: float = bounded(0.0012, ge=0)        # at 1 m; grows quadratically with depth
+    noise_lateral_px: float = bounded(0.5, ge=0)
     dropout: float = 0.01
     target_z_m: float = 0.0              # cameras look at (0, 0, target_z_m): the tray floor's centre
 
     def check(self):
         out = []
-        if self.width < 1:
-            out.append(("camera.width", f"must be >= 1, got {self.width}"))
-        if self.height < 1:
-            out.append(("camera.height", f"must be >= 1, got {self.height}"))
         if not (0 < self.fov_y_deg < 180):
             out.append(("camera.fov_y_deg", f"must be in (0, 180), got {self.fov_y_deg}"))
-        _pos(self.near_m, "camera.near_m", out)
         if self.far_m <= self.near_m:
             out.append(("camera.far_m", f"must exceed camera.near_m, got {self.far_m}"))
-        if self.frames < 1:
-            out.append(("camera.frames", f"must be >= 1, got {self.frames}"))
         _range(self.radius_m, "camera.radius_m", out, lo=1e-3)
         _range(self.polar_deg, "camera.polar_deg", out, lo=0.0, hi=90.0)
-        _pos(self.noise_axial_m, "camera.noise_axial_m", out, allow_zero=True)
-        _pos(self.noise_lateral_px, "camera.noise_lateral_px", out, allow_zero=True)
         if not (0 <= self.dropout < 1):
             out.append(("camera.dropout", f"must be in [0, 1), got {self.dropout}"))
         return out
@@ -228,13 +220,13 @@ class ExecutorConfig:
     address: Optional[str] = None        # ray: cluster address; default RAY_ADDRESS or a local instance
     max_in_flight: int = 0               # 0: 2 x workers
     retries: int = 2                     # re-runs of a unit whose worker died or that raised
-    num_cpus_per_unit: float = 1.0
-    num_gpus_per_unit: float = 0.0      # ray: GPUs per unit (e.g. 0.25 for scenes fusion/rendering on GPU nodes)
+    num_cpus_per_unit: float = bounded(1.0, gt=0)
+    num_gpus_per_unit: float = bounded(0.0, ge=0)      # ray: GPUs per unit (e.g. 0.25 for scenes fusion/rendering on GPU nodes)
     memory_per_unit_mb: int = 0          # ray: memory resource per unit (0: unset)
     # refuse at start-up a config whose largest buffers of one unit (volume, depth images) are
     # estimated above this (0: no cap); the estimate is in the error message
     max_unit_memory_mb: int = 8192
-    lock_wait_s: float = 0.0             # another run writing the same output folder: wait this long, then fail
+    lock_wait_s: float = bounded(0.0, ge=0)             # another run writing the same output folder: wait this long, then fail
 
     def check(self):
         out = []
@@ -246,26 +238,23 @@ class ExecutorConfig:
             out.append(("executor.workers", f"must be <= {MAX_WORKERS}, got {self.workers}"))
         if self.max_unit_memory_mb < 0:
             out.append(("executor.max_unit_memory_mb", f"must be >= 0, got {self.max_unit_memory_mb}"))
-        _pos(self.lock_wait_s, "executor.lock_wait_s", out, allow_zero=True)
         if self.max_in_flight < 0:
             out.append(("executor.max_in_flight", f"must be >= 0, got {self.max_in_flight}"))
         if self.retries < 0:
             out.append(("executor.retries", f"must be >= 0, got {self.retries}"))
-        _pos(self.num_cpus_per_unit, "executor.num_cpus_per_unit", out)
-        _pos(self.num_gpus_per_unit, "executor.num_gpus_per_unit", out, allow_zero=True)
         return out
 
 
 @dataclass
 class AnalyzeConfig:
-    contacts: int = 2000                 # surface contacts sampled per object
+    contacts: int = bounded(2000, ge=1)                 # surface contacts sampled per object
     sampling: str = "area"               # area | vertices
-    min_width_m: float = 0.002
+    min_width_m: float = bounded(0.002, ge=0)
     antipodal_threshold: float = 0.93    # s >= threshold passes analytically
-    approach_angles: int = 64            # over 2 pi about the grasp axis
-    batch_poses: int = 4096              # poses per FCL query round
+    approach_angles: int = bounded(64, ge=1)            # over 2 pi about the grasp axis
+    batch_poses: int = bounded(4096, ge=1)              # poses per FCL query round
     collision_geometry: str = "mesh"     # mesh (visual mesh, FCL triangle soup) | hulls (convex hulls, solids)
-    cover_spacing_m: float = 0.004       # collision pre-filter point spacing: speed only, never the result
+    cover_spacing_m: float = bounded(0.004, gt=0)       # collision pre-filter point spacing: speed only, never the result
     # friction-cone sampler: contacts matched along a direction inside a cone around -n
     # (half-angle 45 deg: the friction cone of mu = 1, the top of label.friction_range, so the
     # pairs span held and slipping grasps at every friction the trials draw)
@@ -280,18 +269,10 @@ class AnalyzeConfig:
             out.append(("analyze.cone_half_angle_deg", f"must be in [0, 90), got {self.cone_half_angle_deg}"))
         if self.collision_geometry not in ("mesh", "hulls"):
             out.append(("analyze.collision_geometry", f"must be mesh or hulls, got {self.collision_geometry!r}"))
-        _pos(self.cover_spacing_m, "analyze.cover_spacing_m", out)
-        if self.contacts < 1:
-            out.append(("analyze.contacts", f"must be >= 1, got {self.contacts}"))
         if self.sampling not in ("area", "vertices"):
             out.append(("analyze.sampling", f"must be area or vertices, got {self.sampling!r}"))
-        _pos(self.min_width_m, "analyze.min_width_m", out, allow_zero=True)
         if not (0 < self.antipodal_threshold <= 1):
             out.append(("analyze.antipodal_threshold", f"must be in (0, 1], got {self.antipodal_threshold}"))
-        if self.approach_angles < 1:
-            out.append(("analyze.approach_angles", f"must be >= 1, got {self.approach_angles}"))
-        if self.batch_poses < 1:
-            out.append(("analyze.batch_poses", f"must be >= 1, got {self.batch_poses}"))
         return out
 
 
@@ -299,30 +280,30 @@ class AnalyzeConfig:
 class LabelConfig:
     # Trial budget (the embedded demo, 6 objects, labels in well under a minute on 2 cores;
     # a full set is a cluster job: the stage prints the trials and core-hours it implies).
-    pairs_per_object: int = 48           # pairs drawn per object (farthest-point spread in each stratum)
-    angles_per_pair: int = 4             # collision-free approach angles tried per pair
+    pairs_per_object: int = bounded(48, ge=1)           # pairs drawn per object (farthest-point spread in each stratum)
+    angles_per_pair: int = bounded(4, ge=1)             # collision-free approach angles tried per pair
     # budget shares of the strata: analytic passes, near misses, pairs well below the threshold,
     # friction-cone sampler pairs (labeling.physics.strata); unused shares go to the others
     stratum_fractions: List[float] = field(default_factory=lambda: [0.25, 0.25, 0.2, 0.3])
-    near_miss_min_antipodal: float = 0.6 # lowest antipodal score of a near miss
-    trials: int = 4                      # K trials per (pair, angle): 1 nominal + K-1 perturbed
-    quality_threshold: float = 0.5       # label = success fraction >= threshold
+    near_miss_min_antipodal: float = bounded(0.6, ge=0, le=1) # lowest antipodal score of a near miss
+    trials: int = bounded(4, ge=1)                      # K trials per (pair, angle): 1 nominal + K-1 perturbed
+    quality_threshold: float = bounded(0.5, ge=0, le=1)       # label = success fraction >= threshold
     # Simulator (labeling/physics.py; checked against a 1 ms reference by tests and benchmark)
-    timestep_s: float = 0.002
+    timestep_s: float = bounded(0.002, gt=0)
     solver: str = "Newton"               # Newton | CG | PGS
-    solver_iterations: int = 20          # cap; Newton converges in ~1.5 iterations here
-    ls_iterations: int = 50              # line-search cap; fewer lets the solve diverge at contact
-    impratio: float = 10.0               # friction-to-normal impedance ratio (elliptic cones)
+    solver_iterations: int = bounded(20, ge=1)          # cap; Newton converges in ~1.5 iterations here
+    ls_iterations: int = bounded(50, ge=1)              # line-search cap; fewer lets the solve diverge at contact
+    impratio: float = bounded(10.0, gt=0)               # friction-to-normal impedance ratio (elliptic cones)
     # Motion of one trial (VGN's approach/close/lift plus a shake)
-    approach_m: float = 0.05
-    approach_s: float = 0.25
-    close_s: float = 0.5
-    lift_m: float = 0.10
-    lift_s: float = 0.4
-    shake_s: float = 0.5
-    shake_amplitude_m: float = 0.03      # circle radius in the vertical plane: peak 3 g at 5 Hz
-    shake_amplitude_deg: float = 10.0    # wobble about the hand's x and y axes
-    shake_hz: float = 5.0
+    approach_m: float = bounded(0.05, ge=0)
+    approach_s: float = bounded(0.25, gt=0)
+    close_s: float = bounded(0.5, gt=0)
+    lift_m: float = bounded(0.10, ge=0)
+    lift_s: float = bounded(0.4, gt=0)
+    shake_s: float = bounded(0.5, ge=0)
+    shake_amplitude_m: float = bounded(0.03, ge=0)      # circle radius in the vertical plane: peak 3 g at 5 Hz
+    shake_amplitude_deg: float = bounded(10.0, ge=0)    # wobble about the hand's x and y axes
+    shake_hz: float = bounded(5.0, ge=0)
     support: str = "touch"               # the object's weight acts from: touch (fingers reach it) | lift
     # Contact model of the pads (patch: several points over the pad, point: one per pad) and
     # the model every candidate is also run under, to flag model-sensitive labels (none: skip)
@@ -330,28 +311,23 @@ class LabelConfig:
     compare_contact_model: str = "point"
     # The world varies between trials 1..K-1 (trial 0 is nominal); ranges and their sources
     # in docs/dataset-format.md (labels)
-    jitter_m: float = 0.003              # translation, uniform in a ball of this radius
-    jitter_deg: float = 3.0              # rotation about a uniform axis, angle uniform in [0, this]
+    jitter_m: float = bounded(0.003, ge=0)              # translation, uniform in a ball of this radius
+    jitter_deg: float = bounded(3.0, ge=0)              # rotation about a uniform axis, angle uniform in [0, this]
     friction_range: List[float] = field(default_factory=lambda: [0.2, 1.0])    # sliding friction, uniform
     density_range: List[float] = field(default_factory=lambda: [150.0, 1100.0])  # kg/m^3, log-uniform
-    com_offset_fraction: float = 0.2     # COM offset per axis, uniform in +- this x half extent
+    com_offset_fraction: float = bounded(0.2, ge=0, le=1)     # COM offset per axis, uniform in +- this x half extent
     # Success criterion at the end of the shake
-    min_finger_gap_m: float = 0.002      # fingers closed further than this: object lost
-    max_slip_m: float = 0.02             # object box corners moved less than this in the hand frame
-    max_turn_deg: float = 15.0           # the grasp axis turned less than this in the hand while closing
-    threads: int = 1                     # rollout threads per unit (units already run one per core)
+    min_finger_gap_m: float = bounded(0.002, ge=0)      # fingers closed further than this: object lost
+    max_slip_m: float = bounded(0.02, ge=0)             # object box corners moved less than this in the hand frame
+    max_turn_deg: float = bounded(15.0, ge=0)           # the grasp axis turned less than this in the hand while closing
+    threads: int = bounded(1, ge=1)                     # rollout threads per unit (units already run one per core)
 
     def check(self):
-        out = []
-        for k in ("pairs_per_object", "angles_per_pair", "trials", "threads", "solver_iterations", "ls_iterations"):
-            if getattr(self, k) < 1:
-                out.append((f"label.{k}", f"must be >= 1, got {getattr(self, k)}"))
+        out = []                         # bounds of single values: bounded() fields
         if self.trials > 255:
             out.append(("label.trials", f"must be <= 255 (stored as uint8 counts), got {self.trials}"))
         if self.solver not in ("Newton", "CG", "PGS"):
             out.append(("label.solver", f"must be Newton, CG or PGS, got {self.solver!r}"))
-        if not (0 <= self.quality_threshold <= 1):
-            out.append(("label.quality_threshold", f"must be in [0, 1], got {self.quality_threshold}"))
         fr = list(self.stratum_fractions)
         if len(fr) != 4 or any(not (0 <= x <= 1) for x in fr) or sum(fr) <= 0:
             out.append(("label.stratum_fractions", f"must be 4 shares in [0, 1] (analytic, near_miss, below, "
@@ -363,18 +339,9 @@ class LabelConfig:
         if self.compare_contact_model not in ("patch", "point", "none"):
             out.append(("label.compare_contact_model",
                         f"must be patch, point or none, got {self.compare_contact_model!r}"))
-        if not (0 <= self.com_offset_fraction <= 1):
-            out.append(("label.com_offset_fraction", f"must be in [0, 1], got {self.com_offset_fraction}"))
-        if not (0 <= self.near_miss_min_antipodal <= 1):
-            out.append(("label.near_miss_min_antipodal", f"must be in [0, 1], got {self.near_miss_min_antipodal}"))
-        for k in ("timestep_s", "close_s", "lift_s", "approach_s", "impratio"):
-            _pos(getattr(self, k), f"label.{k}", out)
         if self.timestep_s > 0.005:
             out.append(("label.timestep_s", f"must be <= 0.005 (the contact and weld time constants, "
                                             f"0.01 s, need 2 steps), got {self.timestep_s}"))
-        for k in ("approach_m", "lift_m", "shake_s", "shake_amplitude_m", "shake_amplitude_deg", "shake_hz",
-                  "jitter_m", "jitter_deg", "min_finger_gap_m", "max_slip_m", "max_turn_deg"):
-            _pos(getattr(self, k), f"label.{k}", out, allow_zero=True)
         _range(self.friction_range, "label.friction_range", out, lo=0.0)
         _range(self.density_range, "label.density_range", out, lo=1.0)
         return out
@@ -382,23 +349,23 @@ class LabelConfig:
 
 @dataclass
 class ScenesConfig:
-    num_scenes: int = 4
-    scenes_per_shard: int = 2
+    num_scenes: int = bounded(4, ge=1)
+    scenes_per_shard: int = bounded(2, ge=1)
     object_counts: List[int] = field(default_factory=lambda: [5, 10, 15, 20])
     drop_height_m: List[float] = field(default_factory=lambda: [0.37, 0.40])
     # centre of the drop region relative to the tray centre (x, y); objects landing outside the
     # tray are removed, so an offset past the walls empties the scene
     drop_offset_m: List[float] = field(default_factory=lambda: [0.0, 0.0])
-    settle_s: float = 1.5
+    settle_s: float = bounded(1.5, gt=0)
     tray_size_m: List[float] = field(default_factory=lambda: [0.384, 0.384])
     store_depth: bool = False
     observed_tsdf_max: float = 0.5       # |tsdf| (truncation units) at both contacts to call them observed
     repaired_per_object: int = 8         # re-paired negatives per object and scene
     # settling: stop early once every object is slower than these (checked after settle_min_s)
-    settle_min_s: float = 0.4
-    rest_speed_m_s: float = 0.01
-    rest_speed_rad_s: float = 0.1
-    timestep_s: float = 0.002            # drop simulation step
+    settle_min_s: float = bounded(0.4, ge=0)
+    rest_speed_m_s: float = bounded(0.01, gt=0)
+    rest_speed_rad_s: float = bounded(0.1, gt=0)
+    timestep_s: float = bounded(0.002, gt=0)            # drop simulation step
     # re-paired negatives: the new pair must be clearly non-antipodal and turn the grasp axis
     repaired_antipodal_max: float = 0.5  # |cos a1| * |cos a2| below this
     repaired_min_angle_deg: float = 30.0
@@ -407,18 +374,13 @@ class ScenesConfig:
     check_negatives: bool = False
     compression: str = "gzip"            # shard datasets: gzip (any HDF5 reader) | lzf (h5py only, faster)
     compression_level: int = 1           # gzip level 1..9 (volumes are large: 1 is 3-4x faster than 4)
-    preview_scenes: int = 1              # stage=preview: scenes drawn (from the first shard on)
+    preview_scenes: int = bounded(1, ge=1)              # stage=preview: scenes drawn (from the first shard on)
 
     def check(self):
         out = []
-        if self.num_scenes < 1:
-            out.append(("scenes.num_scenes", f"must be >= 1, got {self.num_scenes}"))
-        if self.scenes_per_shard < 1:
-            out.append(("scenes.scenes_per_shard", f"must be >= 1, got {self.scenes_per_shard}"))
         if not self.object_counts or any(c < 1 for c in self.object_counts):
             out.append(("scenes.object_counts", f"must be counts >= 1, got {list(self.object_counts)!r}"))
         _range(self.drop_height_m, "scenes.drop_height_m", out, lo=0.0)
-        _pos(self.settle_s, "scenes.settle_s", out)
         if not (0 < self.observed_tsdf_max <= 1):
             out.append(("scenes.observed_tsdf_max", f"must be in (0, 1], got {self.observed_tsdf_max}"))
         if len(self.drop_offset_m) != 2:
@@ -429,10 +391,6 @@ class ScenesConfig:
             _pos(v, f"scenes.tray_size_m[{i}]", out)
         if self.repaired_per_object < 0:
             out.append(("scenes.repaired_per_object", f"must be >= 0, got {self.repaired_per_object}"))
-        _pos(self.settle_min_s, "scenes.settle_min_s", out, allow_zero=True)
-        _pos(self.rest_speed_m_s, "scenes.rest_speed_m_s", out)
-        _pos(self.rest_speed_rad_s, "scenes.rest_speed_rad_s", out)
-        _pos(self.timestep_s, "scenes.timestep_s", out)
         if not (0 < self.repaired_antipodal_max <= 1):
             out.append(("scenes.repaired_antipodal_max", f"must be in (0, 1], got {self.repaired_antipodal_max}"))
         if not (0 <= self.repaired_min_angle_deg <= 90):
@@ -441,26 +399,24 @@ class ScenesConfig:
             out.append(("scenes.compression", f"must be gzip or lzf, got {self.compression!r}"))
         if not (1 <= self.compression_level <= 9):
             out.append(("scenes.compression_level", f"must be in 1..9, got {self.compression_level}"))
-        if self.preview_scenes < 1:
-            out.append(("scenes.preview_scenes", f"must be >= 1, got {self.preview_scenes}"))
         return out
 
 
 @dataclass
 class TrainConfig:
     name: str = "cpn"                    # run name: out/train/<name>
-    epochs: int = 20
-    batch_volumes: int = 2               # volumes per optimisation step
-    pairs_per_volume: int = 512          # pairs drawn per volume (paper: 512)
+    epochs: int = bounded(20, ge=1)
+    batch_volumes: int = bounded(2, ge=1)               # volumes per optimisation step
+    pairs_per_volume: int = bounded(512, ge=1)          # pairs drawn per volume (paper: 512)
     positive_fraction: float = 0.5       # of those, positive (paper: half)
-    lr: float = 5e-4                     # Adam (paper: 5e-4)
-    weight_decay: float = 0.0
+    lr: float = bounded(5e-4, gt=0)                     # Adam (paper: 5e-4)
+    weight_decay: float = bounded(0.0, ge=0)
     schedule: str = "cosine"             # cosine | step | constant learning-rate schedule per epoch
     lr_final_fraction: float = 0.05      # cosine: the last epoch's lr as a fraction of lr
     step_epochs: int = 0                 # step: lr x 0.1 every this many epochs (0: a third of the run)
     preset: str = "cpu"                  # U-Net widths: cpu 8-16-32-64-128 | paper 16-32-64-128-256
     channels: List[int] = field(default_factory=list)   # explicit widths per level (overrides preset)
-    feature_scales: int = 4              # finest decoder scales sampled at each contact
+    feature_scales: int = bounded(4, ge=1)              # finest decoder scales sampled at each contact
     head_hidden: List[int] = field(default_factory=lambda: [128, 128])  # pair MLP (paper: 128-128)
     pair_geometry: bool = True           # add symmetric pair geometry (width, normal alignment) to the head
     val_fraction: float = 0.2            # fraction of scenes (never pairs) held out for validation
@@ -470,9 +426,9 @@ class TrainConfig:
     device: str = "auto"                 # auto | cpu | cuda
     threads: int = 0                     # torch intra-op CPU threads (0: half the cores, at least 1)
     amp: bool = True                     # mixed precision (CUDA only)
-    checkpoint_every: int = 1            # epochs between numbered checkpoints (last.pt every epoch)
+    checkpoint_every: int = bounded(1, ge=1)            # epochs between numbered checkpoints (last.pt every epoch)
     keep_checkpoints: int = 3            # numbered checkpoints kept (0: all)
-    max_minutes: float = 0.0             # stop after the epoch that passes this budget (0: no limit)
+    max_minutes: float = bounded(0.0, ge=0)             # stop after the epoch that passes this budget (0: no limit)
     resume: bool = True                  # continue from checkpoints/last.pt when it exists
 
     PRESETS: ClassVar[dict] = {"cpu": [8, 16, 32, 64, 128], "paper": [16, 32, 64, 128, 256]}
@@ -482,13 +438,8 @@ class TrainConfig:
 
     def check(self):
         out = []
-        for k in ("epochs", "batch_volumes", "pairs_per_volume", "checkpoint_every", "feature_scales"):
-            if getattr(self, k) < 1:
-                out.append((f"train.{k}", f"must be >= 1, got {getattr(self, k)}"))
         if not (0 < self.positive_fraction < 1):
             out.append(("train.positive_fraction", f"must be in (0, 1), got {self.positive_fraction}"))
-        _pos(self.lr, "train.lr", out)
-        _pos(self.weight_decay, "train.weight_decay", out, allow_zero=True)
         if self.schedule not in ("cosine", "step", "constant"):
             out.append(("train.schedule", f"must be cosine, step or constant, got {self.schedule!r}"))
         if not (0 < self.lr_final_fraction <= 1):
@@ -515,7 +466,6 @@ class TrainConfig:
             out.append(("train.device", f"must be auto, cpu or cuda, got {self.device!r}"))
         if self.keep_checkpoints < 0:
             out.append(("train.keep_checkpoints", f"must be >= 0, got {self.keep_checkpoints}"))
-        _pos(self.max_minutes, "train.max_minutes", out, allow_zero=True)
         return out
 
 
@@ -537,37 +487,37 @@ class EvalConfig:
     failure_strips: int = 4              # image strips of failed attempts in the report
     methods: List[str] = field(default_factory=lambda: ["cpn", "antipodal", "normal"])
     top_fraction: float = 0.003
-    approach_angles: int = 32            # over pi
-    cluster_radius_m: float = 0.02
-    width_margin_m: float = 0.01
-    max_failures: int = 3
+    approach_angles: int = bounded(32, ge=1)            # over pi
+    cluster_radius_m: float = bounded(0.02, gt=0)
+    width_margin_m: float = bounded(0.01, ge=0)
+    max_failures: int = bounded(3, ge=1)
     single_shot: bool = True
     # detector (training/detector.py)
-    min_width_m: float = 0.004           # pairs narrower than this are ray-march artefacts
+    min_width_m: float = bounded(0.004, ge=0)           # pairs narrower than this are ray-march artefacts
     max_contacts: int = 20000            # marching-cubes vertices kept (even stride subsample)
-    march_step_voxels: float = 0.5       # ray-march step along -n, in voxels
+    march_step_voxels: float = bounded(0.5, gt=0)       # ray-march step along -n, in voxels
     batch_pairs: int = 8192              # pairs per scorer call
     min_candidates: int = 64             # top-k floor when the top fraction keeps fewer pairs
     max_candidates: int = 256            # top-k cap on pairs checked for approach collisions
-    point_spacing_m: float = 0.006       # gripper surface-point spacing for the TSDF check
+    point_spacing_m: float = bounded(0.006, gt=0)       # gripper surface-point spacing for the TSDF check
     max_grasps: int = 8                  # ranked grasps returned (one per cluster)
-    normal_depth_m: float = 0.02         # normal baseline: grasp centre this far inside along -n
-    normal_width_m: float = 0.08         # normal baseline: fixed opening width
+    normal_depth_m: float = bounded(0.02, ge=0)         # normal baseline: grasp centre this far inside along -n
+    normal_width_m: float = bounded(0.08, gt=0)         # normal baseline: fixed opening width
     normal_points: int = 512             # normal baseline: surface points tried
     # closed loop (training/evaluate.py)
     frames: int = 4                      # depth views per attempt (closed loop and single shot)
     max_attempts: int = 0                # per method and round; 0: 2 x objects + 2
     camera_offset_m: List[float] = field(default_factory=lambda: [0.05, 0.0, 0.0])  # eye-in-hand camera, hand frame
-    approach_m: float = 0.08             # pre-grasp stand-off along the approach axis
-    lift_m: float = 0.2                  # lift height after closing (the tray walls are 0.06 m)
+    approach_m: float = bounded(0.08, ge=0)             # pre-grasp stand-off along the approach axis
+    lift_m: float = bounded(0.2, ge=0)                  # lift height after closing (the tray walls are 0.06 m)
     move_speed_m_s: float = 0.5          # hand speed between views and to the pre-grasp pose
     turn_speed_rad_s: float = 3.0
     approach_speed_m_s: float = 0.1
     lift_speed_m_s: float = 0.2
     close_s: float = 0.6
-    hold_s: float = 0.4
+    hold_s: float = bounded(0.4, ge=0)
     timestep_s: float = 0.002
-    min_finger_gap_m: float = 0.002      # fingers closer than this at the end: nothing held
+    min_finger_gap_m: float = bounded(0.002, ge=0)      # fingers closer than this at the end: nothing held
     strip: bool = True                   # image strip of the first round (strip.png)
     device: str = "auto"                 # CPN: auto | cpu | cuda
     cpn_min_score: float = 0.5           # CPN pairs below this probability are never grasped
@@ -596,23 +546,15 @@ class EvalConfig:
             out.append(("eval.camera_offset_m", f"must have 3 values, got {list(self.camera_offset_m)!r}"))
         if self.max_attempts < 0:
             out.append(("eval.max_attempts", f"must be >= 0, got {self.max_attempts}"))
-        if self.max_failures < 1:
-            out.append(("eval.max_failures", f"must be >= 1, got {self.max_failures}"))
         for k in ("move_speed_m_s", "turn_speed_rad_s", "approach_speed_m_s", "lift_speed_m_s", "timestep_s",
                   "close_s"):
             _pos(getattr(self, k), f"eval.{k}", out)
-        for k in ("approach_m", "lift_m", "hold_s", "min_finger_gap_m"):
-            _pos(getattr(self, k), f"eval.{k}", out, allow_zero=True)
         if self.device not in ("auto", "cpu", "cuda"):
             out.append(("eval.device", f"must be auto, cpu or cuda, got {self.device!r}"))
         for k in ("frames", "max_contacts", "batch_pairs", "min_candidates", "max_candidates", "max_grasps",
                   "normal_points"):
             if getattr(self, k) < 1:
                 out.append((f"eval.{k}", f"must be >= 1, got {getattr(self, k)}"))
-        for k in ("march_step_voxels", "point_spacing_m", "normal_width_m"):
-            _pos(getattr(self, k), f"eval.{k}", out)
-        for k in ("min_width_m", "width_margin_m", "normal_depth_m"):
-            _pos(getattr(self, k), f"eval.{k}", out, allow_zero=True)
         if self.min_candidates > self.max_candidates:
             out.append(("eval.min_candidates", f"must be <= eval.max_candidates ({self.max_candidates}), got {self.min_candidates}"))
         if self.rounds < 0 or ("clutter_removal" in self.protocols and self.rounds < 1):
@@ -621,9 +563,6 @@ class EvalConfig:
             out.append(("eval.object_counts", f"must be counts >= 1, got {list(self.object_counts)!r}"))
         if not (0 < self.top_fraction <= 1):
             out.append(("eval.top_fraction", f"must be in (0, 1], got {self.top_fraction}"))
-        if self.approach_angles < 1:
-            out.append(("eval.approach_angles", f"must be >= 1, got {self.approach_angles}"))
-        _pos(self.cluster_radius_m, "eval.cluster_radius_m", out)
         return out
 
 
@@ -637,14 +576,12 @@ class ExportConfig:
     # simulated grasps pushed into the object), each grasp with a label_source flag, so every
     # object with a simulated success has both classes
     analysis_negatives: bool = True
-    analysis_negatives_max: int = 256    # per object, and at most as many as its simulated grasps
+    analysis_negatives_max: int = bounded(256, ge=0)    # per object, and at most as many as its simulated grasps
     categories: Optional[str] = None     # JSON {object id or fnmatch pattern: Category}; default: from the set
-    min_grasps: int = 8                  # verify: an object with this many grasps must have both classes
+    min_grasps: int = bounded(8, gt=0)                  # verify: an object with this many grasps must have both classes
 
     def check(self):
         out = []
-        _pos(self.analysis_negatives_max, "export.analysis_negatives_max", out, allow_zero=True)
-        _pos(self.min_grasps, "export.min_grasps", out)
         return out
 
 
@@ -689,6 +626,7 @@ class Config:
         for f in fields(self):
             v = getattr(self, f.name)
             if is_dataclass(v):
+                out.extend(bound_problems(v, f.name))
                 out.extend(v.check())
         out.extend(run_problems(self))
         return out

@@ -80,6 +80,29 @@ def test_validate_collects_problems_and_names_first():
         validate(cfg)
 
 
+def test_every_bounded_field_is_checked_with_a_one_line_error_naming_it():
+    """Each value range declared on a field (``bounded``) is enforced by the one generic check."""
+    from dataclasses import fields, is_dataclass
+
+    seen = 0
+    for sec in fields(Config):
+        if not is_dataclass(getattr(Config(), sec.name)):
+            continue
+        for f in fields(getattr(Config(), sec.name)):
+            b = f.metadata.get("bounds")
+            if not b:
+                continue
+            bad = [b["gt"]] if "gt" in b else []
+            bad += ([b["ge"] - 1] if "ge" in b else []) + ([b["le"] + 1] if "le" in b else [])
+            for v in bad:
+                cfg = Config()
+                setattr(getattr(cfg, sec.name), f.name, type(getattr(cfg, sec.name).__dict__[f.name])(v))
+                with pytest.raises(ConfigError, match=rf"^{sec.name}\.{f.name}: must be .+, got "):
+                    validate(cfg)
+                seen += 1
+    assert seen > 60
+
+
 def test_folder_objects_need_a_path():
     with pytest.raises(UsageError, match="objects.path"):
         compose(["objects=folder"])
