@@ -36,6 +36,7 @@ import platform
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -180,7 +181,7 @@ def main() -> None:
 
     from datagen.config import Config, ObjectsConfig
     from datagen.stages import meshes as stage
-    from meshes.process import CoacdSettings, coacd_hulls
+    from meshes.process import coacd_hulls
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Config()
@@ -193,7 +194,7 @@ def main() -> None:
         assert summary.ok == args.count, summary.lines()
 
         ocfg = ObjectsConfig()
-        ours = CoacdSettings.from_config(ocfg)
+        ours = ocfg
         meshes = _non_convex_meshes(args.procedural)
         miss, hulls, faces = {}, {}, {}
         cache = Path(tmp) / "cache"                          # empty: every first call decomposes
@@ -209,7 +210,8 @@ def main() -> None:
             _, hit = coacd_hulls(m, ours, cache)
             hit_s[uid] = time.perf_counter() - t0
             assert hit, uid
-        lib = CoacdSettings(threshold=0.05, max_hulls=ocfg.coacd_max_hulls, mcts_iterations=150)
+        lib = replace(ocfg, coacd_threshold=0.05, coacd_mcts_iterations=150, coacd_preprocess_resolution=50,
+                      coacd_resolution=2000)
         lib_s = {}
         for uid in list(meshes)[:2]:
             t0 = time.perf_counter()
@@ -223,8 +225,8 @@ def main() -> None:
         "primitive_objects": args.count,
         "primitive_objects_per_s": round(args.count / prim_s, 2),
         "primitive_s_total": round(prim_s, 2),
-        "coacd_settings": {"threshold": ours.threshold, "mcts_iterations": ours.mcts_iterations,
-                           "max_hulls": ours.max_hulls, "resolution": ours.resolution},
+        "coacd_settings": {"threshold": ours.coacd_threshold, "mcts_iterations": ours.coacd_mcts_iterations,
+                           "max_hulls": ours.coacd_max_hulls, "resolution": ours.coacd_resolution},
         "coacd_s_per_object": {k: round(v, 3) for k, v in miss.items()},
         "coacd_s_per_object_mean": round(mean_miss, 3),
         "coacd_hulls": hulls,

@@ -14,11 +14,12 @@ import hashlib
 import json
 import os
 import uuid
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import trimesh
+
+from datagen.config import ObjectsConfig
 
 MIN_HULL_VOLUME_M3 = 1e-9     # hull slivers below 1 mm^3 carry no contact and upset inertia
 
@@ -243,21 +244,15 @@ def convex_hull(points: np.ndarray) -> trimesh.Trimesh | None:
     return hull
 
 
-@dataclass(frozen=True)
-class CoacdSettings:
-    threshold: float = 0.08
-    max_hulls: int = 16
-    mcts_iterations: int = 60
-    preprocess_resolution: int = 50
-    resolution: int = 2000
-    seed: int = 0
+COACD_SEED = 0                 # CoACD's own random seed: fixed, so a decomposition is repeatable
 
-    @classmethod
-    def from_config(cls, ocfg) -> "CoacdSettings":
-        return cls(threshold=float(ocfg.coacd_threshold), max_hulls=int(ocfg.coacd_max_hulls),
-                   mcts_iterations=int(ocfg.coacd_mcts_iterations),
-                   preprocess_resolution=int(ocfg.coacd_preprocess_resolution),
-                   resolution=int(ocfg.coacd_resolution))
+
+def _coacd_settings(ocfg: ObjectsConfig) -> dict:
+    """The CoACD settings of the ``objects`` section as CoACD names them (also the cache key)."""
+    return {"threshold": float(ocfg.coacd_threshold), "max_hulls": int(ocfg.coacd_max_hulls),
+            "mcts_iterations": int(ocfg.coacd_mcts_iterations),
+            "preprocess_resolution": int(ocfg.coacd_preprocess_resolution),
+            "resolution": int(ocfg.coacd_resolution), "seed": COACD_SEED}
 
 
 def content_hash(mesh: trimesh.Trimesh, extra: dict | None = None) -> str:
@@ -270,12 +265,14 @@ def content_hash(mesh: trimesh.Trimesh, extra: dict | None = None) -> str:
     return h.hexdigest()
 
 
-def coacd_hulls(mesh: trimesh.Trimesh, settings: CoacdSettings, cache_dir: str | Path | None = None) -> tuple[list, bool]:
-    """Convex decomposition with CoACD, cached by a content hash of (mesh, settings).
+def coacd_hulls(mesh: trimesh.Trimesh, ocfg: ObjectsConfig, cache_dir: str | Path | None = None) -> tuple[list, bool]:
+    """Convex decomposition with CoACD (settings: the ``objects`` section's ``coacd_*`` fields,
+    read directly), cached by a content hash of (mesh, settings).
 
     Returns ([trimesh.Trimesh hulls], cache_hit). Hulls are valid MuJoCo meshes, at most
-    ``settings.max_hulls`` of them."""
-    key = content_hash(mesh, {"coacd": settings.__dict__, "v": 1})
+    ``ocfg.coacd_max_hulls`` of them."""
+    settings = _coacd_settings(ocfg)
+    key = content_hash(mesh, {"coacd": settings, "v": 1})
     path = Path(cache_dir) / key[:2] / f"{key}.npz" if cache_dir else None
     if path is not None and path.is_file():
         try:
@@ -290,12 +287,12 @@ def coacd_hulls(mesh: trimesh.Trimesh, settings: CoacdSettings, cache_dir: str |
     coacd = _import_coacd()
     parts = coacd.run_coacd(
         coacd.Mesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32)),
-        threshold=settings.threshold, max_convex_hull=settings.max_hulls,
-        preprocess_resolution=settings.preprocess_resolution, resolution=settings.resolution,
-        mcts_iterations=settings.mcts_iterations, seed=settings.seed,
+        threshold=settings["threshold"], max_convex_hull=settings["max_hulls"],
+        preprocess_resolution=settings["preprocess_resolution"], resolution=settings["resolution"],
+        mcts_iterations=settings["mcts_iterations"], seed=settings["seed"],
     )
     hulls = [h for h in (convex_hull(np.asarray(v)) for v, _ in parts) if h is not None]
-    hulls = cap_hulls(hulls, settings.max_hulls)
+    hulls = cap_hulls(hulls, settings["max_hulls"])
     if not hulls:
         whole = convex_hull(mesh.vertices)
         if whole is None:
@@ -415,7 +412,7 @@ def build_object(mesh: trimesh.Trimesh, *, object_id: str, source: str, kind: st
         hull_meshes = part_hulls(parts, ocfg.coacd_max_hulls)
     else:
         cache = cache_dir if getattr(ocfg, "coacd_cache", True) else None
-        hull_meshes, hit = coacd_hulls(coarse, CoacdSettings.from_config(ocfg), cache)
+        hull_meshes, hit = coacd_hulls(coarse, ocfg, cache)
         info["coacd"] = 1
         info["coacd_cache_hits"] = int(hit)
 

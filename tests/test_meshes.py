@@ -15,7 +15,6 @@ from meshes import primitives as P
 from meshes import procedural
 from meshes.catalog import load_catalog, load_object
 from meshes.process import (
-    CoacdSettings,
     MeshError,
     build_object,
     cap_hulls,
@@ -134,7 +133,7 @@ def test_mass_properties_of_a_sphere_approach_the_analytic_value():
 def test_coacd_hulls_are_valid_capped_and_cached(tmp_path):
     mesh = repair(union(P.t_shape(0.08, 0.06, 0.025, 0.03)))
     mesh.apply_translation(-mesh.center_mass)
-    settings = CoacdSettings(max_hulls=3)
+    settings = ObjectsConfig(coacd_max_hulls=3)
     hulls, hit = coacd_hulls(mesh, settings, tmp_path)
     assert not hit and 1 <= len(hulls) <= 3
     for h in hulls:
@@ -149,7 +148,7 @@ def test_coacd_hulls_are_valid_capped_and_cached(tmp_path):
     fresh, hit = coacd_hulls(mesh, settings, None)
     assert not hit and [h.vertices.tolist() for h in fresh] == [h.vertices.tolist() for h in hulls]
     # other settings: another cache entry
-    coacd_hulls(mesh, CoacdSettings(max_hulls=2), tmp_path)
+    coacd_hulls(mesh, ObjectsConfig(coacd_max_hulls=2), tmp_path)
     assert len(list(tmp_path.rglob("*.npz"))) == 2
 
 
