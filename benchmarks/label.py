@@ -92,8 +92,8 @@ def main() -> None:
     cfg = Config()
     lab, gcfg = cfg.label, cfg.gripper
     gripper = gcfg.model()
-    fast = ph.Settings.from_config(lab)
-    ref = fast.reference()
+    fast = lab
+    ref = ph.reference_settings(lab)
     motion = lab
     crit = ph.Criterion(lab.min_finger_gap_m, lab.max_slip_m, lab.max_turn_deg)
     K, thr = int(lab.trials), lab.quality_threshold

@@ -40,12 +40,12 @@ closed (an object squeezed round into another pair was not held at this one). A 
 raised any MuJoCo warning (rollout stops it there: its clock stalls) or reached a non-finite
 state is *invalid*: neither success nor failure.
 
-Simulator settings (:class:`Settings`, from ``label.*``): 2 ms step (trials at a criterion's
+Simulator settings (the ``label`` config section itself): 2 ms step (trials at a criterion's
 edge agree with the 1 ms reference far better than at 5 ms, see docs), ``implicitfast``,
 elliptic cones, ``impratio`` 10, Newton with up to 20 iterations and 50 line-search iterations
 (Newton converges in 1.5 iterations on average here, so the caps cost nothing; with a cap of 4
 iterations or 20 line-search steps the solve diverges on a few per cent of the first contacts
-and launches the object, silently). :meth:`Settings.reference` is the fine setting (1 ms,
+and launches the object, silently). :func:`reference_settings` is the fine setting (1 ms,
 100/50 iterations) the labels are checked against (tests, ``benchmarks/label.py``).
 """
 from __future__ import annotations
@@ -67,27 +67,17 @@ MAX_BATCH_STEPS = 48_000          # trials x steps per rollout call (memory of t
 
 
 # --------------------------------------------------------------------------- settings
-@dataclass(frozen=True)
-class Settings:
-    """MuJoCo solver settings of the label model."""
-    timestep_s: float = 0.002
-    solver: str = "Newton"
-    iterations: int = 20
-    ls_iterations: int = 50
-    impratio: float = 10.0
+# MuJoCo solver settings of the label model (timestep_s, solver, solver_iterations,
+# ls_iterations, impratio) are read directly from the ``label`` config section: no copy here.
+def reference_settings(label: LabelConfig, timestep_s: float = 0.001) -> LabelConfig:
+    """The fine setting labels are validated against: small step, converged solver."""
+    return replace(label, timestep_s=timestep_s, solver_iterations=100, ls_iterations=50)
 
-    @classmethod
-    def from_config(cls, label) -> "Settings":
-        return cls(timestep_s=label.timestep_s, solver=label.solver, iterations=label.solver_iterations,
-                   ls_iterations=label.ls_iterations, impratio=label.impratio)
 
-    def reference(self, timestep_s: float = 0.001) -> "Settings":
-        """The fine setting labels are validated against: small step, converged solver."""
-        return replace(self, timestep_s=timestep_s, iterations=100, ls_iterations=50)
-
-    def options(self) -> str:
-        return (f'solver="{self.solver}" iterations="{self.iterations}" '
-                f'ls_iterations="{self.ls_iterations}" impratio="{self.impratio:.9g}"')
+def solver_options(label: LabelConfig) -> str:
+    """The MJCF ``<option>`` attributes of the label section's solver settings."""
+    return (f'solver="{label.solver}" iterations="{label.solver_iterations}" '
+            f'ls_iterations="{label.ls_iterations}" impratio="{label.impratio:.9g}"')
 
 
 @dataclass(frozen=True)
@@ -610,7 +600,7 @@ class GraspSim:
     rec: :class:`meshes.catalog.ObjectRecord`; ``threads`` > 1 runs a rollout thread pool."""
 
     def __init__(self, rec, gripper: Gripper = Gripper(), grip_force_n: float = 70.0,
-                 settings: Settings = Settings(), threads: int = 1, contact: ContactModel = ContactModel()):
+                 settings: LabelConfig = LabelConfig(), threads: int = 1, contact: ContactModel = ContactModel()):
         import mujoco
 
         from datagen import mjcf
@@ -623,7 +613,7 @@ class GraspSim:
         obj = mjcf.object_body(rec, "obj", free=True).replace('<body name="obj"', '<body name="obj" simple="false"', 1)
         body = franka.hand_body(gripper) + obj
         assets = franka.hand_assets(gripper) + mjcf.object_assets(rec, "obj")
-        xml = mjcf.world(body, assets, timestep=settings.timestep_s, options=settings.options(),
+        xml = mjcf.world(body, assets, timestep=settings.timestep_s, options=solver_options(settings),
                          extra=franka.hand_extra(gripper, grip_force_n=grip_force_n))
         m = mujoco.MjModel.from_xml_string(xml)
         # One contact model for every geom (hand and object): the pair's friction is then the

@@ -20,7 +20,7 @@ A = 0.025   # half size of the 5 cm box
 
 
 # --------------------------------------------------------------------------- helpers
-def grasp_quality(rec, p1, p2, angles, trials=8, settings=ph.Settings(), motion=LabelConfig(), seed=0,
+def grasp_quality(rec, p1, p2, angles, trials=8, settings=LabelConfig(), motion=LabelConfig(), seed=0,
                   variation=None, contact=ph.ContactModel()):
     """Success fraction per approach angle of one contact pair, with perturbed trials (the
     default world variation, or ``variation``, at the record's own mass: the tests name it)."""
@@ -283,7 +283,7 @@ def test_labels_match_the_fine_reference_setting(boxes):
     fast, ref = [], []
     for name, p1, p2 in cases:
         fast.append(grasp_quality(boxes[name], p1, p2, angles, trials=4))
-        ref.append(grasp_quality(boxes[name], p1, p2, angles, trials=4, settings=ph.Settings().reference()))
+        ref.append(grasp_quality(boxes[name], p1, p2, angles, trials=4, settings=ph.reference_settings(LabelConfig())))
     fast, ref = np.concatenate(fast), np.concatenate(ref)
     np.testing.assert_array_equal(fast >= 0.5, ref >= 0.5)
     assert np.abs(fast - ref).max() <= 0.25

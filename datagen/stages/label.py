@@ -104,7 +104,7 @@ def process(unit: Unit, cfg, rng) -> dict:
     for name in models:
         t_sim, c_sim = time.perf_counter(), time.process_time()
         try:
-            sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, physics.Settings.from_config(lab),
+            sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, lab,
                                    threads=lab.threads, contact=physics.ContactModel(name))
         except ValueError as e:       # MuJoCo's compile error: a hull it cannot use
             raise SkipUnit(f"{rec.id}: MuJoCo cannot build the object's model from {rec.dir}: {e}") from None
