@@ -40,12 +40,12 @@ closed (an object squeezed round into another pair was not held at this one). A 
 raised any MuJoCo warning (rollout stops it there: its clock stalls) or reached a non-finite
 state is *invalid*: neither success nor failure.
 
-Simulator settings (:class:`Settings`, from ``label.*``): 2 ms step (trials at a criterion's
+Simulator settings (the ``label`` config section itself): 2 ms step (trials at a criterion's
 edge agree with the 1 ms reference far better than at 5 ms, see docs), ``implicitfast``,
 elliptic cones, ``impratio`` 10, Newton with up to 20 iterations and 50 line-search iterations
 (Newton converges in 1.5 iterations on average here, so the caps cost nothing; with a cap of 4
 iterations or 20 line-search steps the solve diverges on a few per cent of the first contacts
-and launches the object, silently). :meth:`Settings.reference` is the fine setting (1 ms,
+and launches the object, silently). :func:`reference_settings` is the fine setting (1 ms,
 100/50 iterations) the labels are checked against (tests, ``benchmarks/label.py``).
 """
 from __future__ import annotations
@@ -57,6 +57,7 @@ import numpy as np
 
 from datagen import franka
 from datagen import geometry as geo
+from datagen.config import LabelConfig
 from datagen.gripper import Gripper
 
 GRAVITY = 9.81
@@ -66,27 +67,17 @@ MAX_BATCH_STEPS = 48_000          # trials x steps per rollout call (memory of t
 
 
 # --------------------------------------------------------------------------- settings
-@dataclass(frozen=True)
-class Settings:
-    """MuJoCo solver settings of the label model."""
-    timestep_s: float = 0.002
-    solver: str = "Newton"
-    iterations: int = 20
-    ls_iterations: int = 50
-    impratio: float = 10.0
+# MuJoCo solver settings of the label model (timestep_s, solver, solver_iterations,
+# ls_iterations, impratio) are read directly from the ``label`` config section: no copy here.
+def reference_settings(label: LabelConfig, timestep_s: float = 0.001) -> LabelConfig:
+    """The fine setting labels are validated against: small step, converged solver."""
+    return replace(label, timestep_s=timestep_s, solver_iterations=100, ls_iterations=50)
 
-    @classmethod
-    def from_config(cls, label) -> "Settings":
-        return cls(timestep_s=label.timestep_s, solver=label.solver, iterations=label.solver_iterations,
-                   ls_iterations=label.ls_iterations, impratio=label.impratio)
 
-    def reference(self, timestep_s: float = 0.001) -> "Settings":
-        """The fine setting labels are validated against: small step, converged solver."""
-        return replace(self, timestep_s=timestep_s, iterations=100, ls_iterations=50)
-
-    def options(self) -> str:
-        return (f'solver="{self.solver}" iterations="{self.iterations}" '
-                f'ls_iterations="{self.ls_iterations}" impratio="{self.impratio:.9g}"')
+def solver_options(label: LabelConfig) -> str:
+    """The MJCF ``<option>`` attributes of the label section's solver settings."""
+    return (f'solver="{label.solver}" iterations="{label.solver_iterations}" '
+            f'ls_iterations="{label.ls_iterations}" impratio="{label.impratio:.9g}"')
 
 
 @dataclass(frozen=True)
@@ -115,35 +106,18 @@ class ContactModel:
         return self.torsion_patch_m if self.multiccd else self.torsion_pad_m
 
 
-@dataclass(frozen=True)
-class Motion:
-    """Timing and amplitudes of one trial (seconds, metres, degrees, Hz)."""
-    approach_m: float = 0.05
-    approach_s: float = 0.25
-    close_s: float = 0.5
-    lift_m: float = 0.10
-    lift_s: float = 0.4
-    shake_s: float = 0.5
-    shake_amplitude_m: float = 0.03
-    shake_amplitude_deg: float = 10.0
-    shake_hz: float = 5.0
-    support: str = "touch"        # touch: the weight acts once the fingers reach the object; lift: at the lift
+# The motion of one trial (approach_m, approach_s, close_s, lift_m, lift_s, shake_s,
+# shake_amplitude_m, shake_amplitude_deg, shake_hz, support: seconds, metres, degrees, Hz) is read
+# directly from the ``label`` config section (:class:`datagen.config.LabelConfig`): no copy here.
+def phase_steps(motion: LabelConfig, dt: float) -> tuple[int, int, int, int]:
+    """Steps of (approach, close, lift, shake) at time step ``dt``."""
+    n = [int(round(s / dt)) for s in (motion.approach_s, motion.close_s, motion.lift_s, motion.shake_s)]
+    return n[0], max(n[1], 1), n[2], n[3]
 
-    @classmethod
-    def from_config(cls, label) -> "Motion":
-        return cls(**{k: getattr(label, k) for k in cls.__dataclass_fields__})
 
-    @property
-    def seconds(self) -> float:
-        return self.approach_s + self.close_s + self.lift_s + self.shake_s
-
-    def phase_steps(self, dt: float) -> tuple[int, int, int, int]:
-        """Steps of (approach, close, lift, shake) at time step ``dt``."""
-        n = [int(round(s / dt)) for s in (self.approach_s, self.close_s, self.lift_s, self.shake_s)]
-        return n[0], max(n[1], 1), n[2], n[3]
-
-    def steps(self, dt: float) -> int:
-        return sum(self.phase_steps(dt))
+def trial_steps(motion: LabelConfig, dt: float) -> int:
+    """Time steps of one trial at time step ``dt``."""
+    return sum(phase_steps(motion, dt))
 
 
 @dataclass(frozen=True)
@@ -507,14 +481,14 @@ def _qaxis(axis: int, angle):
     return q
 
 
-def motion_profile(motion: Motion, dt: float) -> dict:
+def motion_profile(motion: LabelConfig, dt: float) -> dict:
     """Desired motion sampled at t_k = k dt, k = 0..S (S+1 samples; sample 0 is the start).
 
     back: distance the grasp centre is backed off along -z_grasp; up: world +z offset (lift +
     shake); side: world x offset (shake); tilt_x, tilt_y: shake rotations about the grasp x and
     y axes (rad). Per step k = 0..S-1 (the step from t_k to t_k+1): closing (fingers commanded
     closed) and weightless (object weight compensated)."""
-    na, nc, nl, ns = motion.phase_steps(dt)
+    na, nc, nl, ns = phase_steps(motion, dt)
     S = na + nc + nl + ns
     k = np.arange(S + 1)
     back = motion.approach_m * (1.0 - _smooth(k / max(na, 1)))
@@ -539,7 +513,7 @@ def motion_profile(motion: Motion, dt: float) -> dict:
     }
 
 
-def support_steps(motion: Motion, trials: Trials, dt: float, grip_force_n: float) -> np.ndarray:
+def support_steps(motion: LabelConfig, trials: Trials, dt: float, grip_force_n: float) -> np.ndarray:
     """Steps (B,) from the start during which the object's weight is carried by a support.
 
     ``lift``: approach + close (the weight comes on when the lift starts, as from a table).
@@ -547,7 +521,7 @@ def support_steps(motion: Motion, trials: Trials, dt: float, grip_force_n: float
     at the free closing speed (``grip_force_n / 2 / FINGER_DAMPING`` per finger) plus the
     jitter radius, so the weight acts from the moment both fingers touch and the grip builds
     under load; a trial without a known width keeps the support until the lift."""
-    na, nc, _, _ = motion.phase_steps(dt)
+    na, nc, _, _ = phase_steps(motion, dt)
     if motion.support == "lift":
         return np.full(len(trials), na + nc, np.int64)
     if motion.support != "touch":
@@ -626,7 +600,7 @@ class GraspSim:
     rec: :class:`meshes.catalog.ObjectRecord`; ``threads`` > 1 runs a rollout thread pool."""
 
     def __init__(self, rec, gripper: Gripper = Gripper(), grip_force_n: float = 70.0,
-                 settings: Settings = Settings(), threads: int = 1, contact: ContactModel = ContactModel()):
+                 settings: LabelConfig = LabelConfig(), threads: int = 1, contact: ContactModel = ContactModel()):
         import mujoco
 
         from datagen import mjcf
@@ -639,7 +613,7 @@ class GraspSim:
         obj = mjcf.object_body(rec, "obj", free=True).replace('<body name="obj"', '<body name="obj" simple="false"', 1)
         body = franka.hand_body(gripper) + obj
         assets = franka.hand_assets(gripper) + mjcf.object_assets(rec, "obj")
-        xml = mjcf.world(body, assets, timestep=settings.timestep_s, options=settings.options(),
+        xml = mjcf.world(body, assets, timestep=settings.timestep_s, options=solver_options(settings),
                          extra=franka.hand_extra(gripper, grip_force_n=grip_force_n))
         m = mujoco.MjModel.from_xml_string(xml)
         # One contact model for every geom (hand and object): the pair's friction is then the
@@ -704,7 +678,7 @@ class GraspSim:
         T_world_grasp = G0 @ trials.T_jitter
         return T_world_grasp, T_world_obj
 
-    def inputs(self, trials: Trials, motion: Motion):
+    def inputs(self, trials: Trials, motion: LabelConfig):
         """Initial states (B,nstate), controls (B,S,ncontrol) and the motion profile."""
         dt = self.settings.timestep_s
         prof = motion_profile(motion, dt)
@@ -733,9 +707,9 @@ class GraspSim:
         return x0, u, prof
 
     # ---------------------------------------------------------------- running
-    def run(self, trials: Trials, motion: Motion = Motion(), criterion: Criterion = Criterion()) -> Results:
+    def run(self, trials: Trials, motion: LabelConfig = LabelConfig(), criterion: Criterion = Criterion()) -> Results:
         """Simulate every trial; batches bounded by :data:`MAX_BATCH_STEPS`."""
-        S = motion.steps(self.settings.timestep_s)
+        S = trial_steps(motion, self.settings.timestep_s)
         batch = max(1, MAX_BATCH_STEPS // S)
         parts = [self._run_batch(trials.take(slice(i, i + batch)), motion, criterion)
                  for i in range(0, len(trials), batch)]
@@ -767,7 +741,7 @@ class GraspSim:
                 mujoco.mj_setConst(mdl, self._const_data)
         return models
 
-    def _run_batch(self, trials: Trials, motion: Motion, criterion: Criterion) -> Results:
+    def _run_batch(self, trials: Trials, motion: LabelConfig, criterion: Criterion) -> Results:
         x0, u, prof = self.inputs(trials, motion)
         return self.evaluate(self.simulate(x0, u, self._models_for(trials)), prof, criterion)
 
@@ -818,14 +792,14 @@ class GraspSim:
                        np.where(valid, turn, np.nan))
 
     # ---------------------------------------------------------------- measurement
-    def rollout_limit(self, trials: Trials, motion: Motion = Motion(), repeats: int = 1) -> tuple[float, int]:
+    def rollout_limit(self, trials: Trials, motion: LabelConfig = LabelConfig(), repeats: int = 1) -> tuple[float, int]:
         """The physical limit: trials per CPU second of ``mujoco.rollout`` alone on this model
         with the same controls and per-trial models (inputs prepared beforehand, outside the
         timed region; only the C loop over trials and steps is timed; with ``threads`` > 1 the
         pool's threads are not counted). Returns (trials/s, trials)."""
         import time
 
-        S = motion.steps(self.settings.timestep_s)
+        S = trial_steps(motion, self.settings.timestep_s)
         batch = max(1, MAX_BATCH_STEPS // S)
         spent, n = 0.0, 0
         for _ in range(repeats):

@@ -48,7 +48,7 @@ def write_analysis(path, result: dict, cfg, object_id: str, seed: int) -> None:
 
     g, a = cfg.gripper, cfg.analyze
     analysis.write(path, analysis.cast(result), dict(
-        config_hash=cfg.hash(), object_id=object_id, gripper=g.name, seed=seed,
+        config_hash=cfg.hash(STAGE), object_id=object_id, gripper=g.name, seed=seed,
         max_opening_m=g.max_opening_m, clearance_m=g.clearance_m,
         fingertip_depth_m=g.fingertip_depth_m, finger_base_z_m=g.finger_base_z_m,
         antipodal_threshold=a.antipodal_threshold, min_width_m=a.min_width_m,

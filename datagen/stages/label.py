@@ -79,7 +79,7 @@ def process(unit: Unit, cfg, rng) -> dict:
     lab, gripper = cfg.label, cfg.gripper.model()
     N, A = arrays["collision_free"].shape
     plan = physics.plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng, rec=rec)
-    motion = physics.Motion.from_config(lab)
+    motion = lab                       # the trial's motion is the label section itself
     criterion = physics.Criterion(lab.min_finger_gap_m, lab.max_slip_m, lab.max_turn_deg)
     models = [lab.contact_model] + ([lab.compare_contact_model]
                                     if lab.compare_contact_model not in ("none", lab.contact_model) else [])
@@ -87,7 +87,7 @@ def process(unit: Unit, cfg, rng) -> dict:
     for name in models:
         t_sim, c_sim = time.perf_counter(), time.process_time()
         try:
-            sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, physics.Settings.from_config(lab),
+            sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, lab,
                                    threads=lab.threads, contact=physics.ContactModel(name))
         except ValueError as e:       # MuJoCo's compile error: a hull it cannot use
             raise SkipUnit(f"{rec.id}: MuJoCo cannot build the object's model from {rec.dir}: {e}") from None
@@ -121,14 +121,14 @@ def process(unit: Unit, cfg, rng) -> dict:
         # CPU seconds of the simulation (the per-core rate; wall time grows with contention)
         "sim_seconds": round(sim_s, 4), "sim_cpu_seconds": round(cpu_s, 4),
         "trials_per_cpu_s": round(n_trials * len(models) / cpu_s, 2) if cpu_s > 0 else 0.0,
-        "steps_per_trial": motion.steps(lab.timestep_s),
+        "steps_per_trial": physics.trial_steps(motion, lab.timestep_s),
     }
     own = {**{f"physics/{k}": agg[k] for k in ("trials", "success", "invalid", "angle_quality", "alt_trials",
                                                 "alt_success", "angle_flip") if k in agg},
            **{k: agg[k] for k in ("quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip")
               if k in agg}}
     labels.write(unit.output, {**{k: v for k, v in arrays.items() if k.split("/")[0] not in OWN}, **own}, dict(
-        config_hash=cfg.hash(), object_id=rec.id, gripper=cfg.gripper.name,
+        config_hash=cfg.hash(STAGE), object_id=rec.id, gripper=cfg.gripper.name,
         seed=unit_seed(cfg.seed, STAGE, unit.id),
         analysis_config_hash=str(attrs.get("config_hash", "")),
         timestep_s=lab.timestep_s, quality_threshold=lab.quality_threshold,
@@ -181,7 +181,7 @@ def set_summary(cfg, units: list[Unit]) -> dict:
         return round(n / rate / 3600.0, 4) if rate else None
 
     return {
-        "stage": STAGE, "set": cfg.objects.name, "config_hash": cfg.hash(),
+        "stage": STAGE, "set": cfg.objects.name, "config_hash": cfg.hash(STAGE),
         "budget": {"pairs_per_object": cfg.label.pairs_per_object, "angles_per_pair": cfg.label.angles_per_pair,
                    "trials": cfg.label.trials, "steps_per_trial": next(iter(objects.values()))["steps_per_trial"]
                    if objects else None, "timestep_s": cfg.label.timestep_s},
@@ -207,7 +207,7 @@ def set_summary(cfg, units: list[Unit]) -> dict:
 
 def card_header(cfg) -> dict:
     lab = cfg.label
-    return {"set": cfg.objects.name, "config_hash": cfg.hash(),
+    return {"set": cfg.objects.name, "config_hash": cfg.hash(STAGE),
             "budget": f"{lab.pairs_per_object} pairs per object (strata shares {list(lab.stratum_fractions)} of "
                       f"analytic / near_miss / below / cone) x {lab.angles_per_pair} angles x {lab.trials} trials",
             "world": f"friction U{list(lab.friction_range)}, density log-U{list(lab.density_range)} kg/m^3, COM offset "
