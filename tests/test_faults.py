@@ -234,6 +234,26 @@ def test_a_second_run_into_the_same_folder_fails_naming_the_holder(tmp_path):
     assert all(r["status"] == "ok" for r in _rows(tmp_path))
 
 
+def test_a_stage_holds_its_lock_until_its_summary_files_are_written(tmp_path, monkeypatch):
+    """The catalog (meshes) is written after the units; a second run must not get in between."""
+    import meshes.catalog as catalog
+
+    from datagen.stages import get_stage
+
+    seen = []
+    real = catalog.write_catalog
+
+    def spy(folder, *a, **kw):
+        seen.append(json.loads((Path(folder) / ".lock").read_text())["pid"])
+        return real(folder, *a, **kw)
+
+    monkeypatch.setattr(catalog, "write_catalog", spy)
+    cfg = compose(["stage=meshes", "objects.count=1", "executor=serial", "progress=false", f"out={tmp_path}"])
+    assert get_stage("meshes").run(cfg).success
+    assert seen == [os.getpid()]
+    assert not (tmp_path / "meshes" / cfg.objects.name / ".lock").exists()
+
+
 def test_a_stale_lock_is_taken_over_and_only_dead_writers_temporaries_are_swept(tmp_path):
     (tmp_path / ".lock").write_text(json.dumps({"pid": 999999999, "host": units.HOST, "stage": "t"}))
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])

@@ -50,7 +50,7 @@ import numpy as np
 
 from datagen.fileio import save_figure
 from datagen.paths import meshes_dir, stage_dir
-from datagen.units import SkipUnit, Summary, Unit, atomic_output, run_stage, write_json_atomic
+from datagen.units import OutputLock, SkipUnit, Summary, Unit, atomic_output, run_stage, write_json_atomic
 
 METRICS = ("AS", "CFR", "GSR", "GCR")
 SINGLE_METRICS = ("AS", "CFR", "GSR")
@@ -232,6 +232,13 @@ def prerequisites(cfg) -> list[tuple[str, str]]:
 
 
 def run(cfg) -> Summary:
+    """The stage under its output folder's lock, held until its last summary file is written
+    (the lock is re-entrant: the runner's own acquire nests inside)."""
+    with OutputLock(eval_dir(cfg), "eval", cfg.executor.lock_wait_s):
+        return _run(cfg)
+
+
+def _run(cfg) -> Summary:
     from datagen.units import unit_seed
     from meshes.catalog import load_catalog
 

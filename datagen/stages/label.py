@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.paths import analysis_dir, labels_dir, meshes_dir
-from datagen.units import SkipUnit, Summary, Unit, run_stage, unit_seed, write_json_atomic
+from datagen.units import OutputLock, SkipUnit, Summary, Unit, run_stage, unit_seed, write_json_atomic
 
 STAGE = "label"
 # datasets this stage writes (never copied)
@@ -218,6 +218,13 @@ def card_header(cfg) -> dict:
 
 
 def run(cfg) -> Summary:
+    """The stage under its output folder's lock, held until its last summary file is written
+    (the lock is re-entrant: the runner's own acquire nests inside)."""
+    with OutputLock(labels_dir(cfg), STAGE, cfg.executor.lock_wait_s):
+        return _run(cfg)
+
+
+def _run(cfg) -> Summary:
     units = list_units(cfg)
     out = labels_dir(cfg)
     summary = run_stage(STAGE, cfg, units, process, out, desc="label")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from datagen.fileio import atomic_output
 from datagen.paths import meshes_dir
-from datagen.runner import Summary, run_stage
+from datagen.runner import OutputLock, Summary, run_stage
 from datagen.worker import SkipUnit, Unit
 
 STAGE = "meshes"
@@ -110,6 +110,13 @@ def process(unit: Unit, cfg, rng) -> dict:
 
 
 def run(cfg) -> Summary:
+    """The stage under its output folder's lock, held until its last summary file is written
+    (the lock is re-entrant: the runner's own acquire nests inside)."""
+    with OutputLock(meshes_dir(cfg), STAGE, cfg.executor.lock_wait_s):
+        return _run(cfg)
+
+
+def _run(cfg) -> Summary:
     from meshes.catalog import load_object, write_catalog
 
     out = meshes_dir(cfg)
