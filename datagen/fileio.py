@@ -52,6 +52,16 @@ def write_json_atomic(path: str | Path, data) -> Path:
     return Path(path)
 
 
+def write_check_report(output: str | Path, file: str | Path, counts: dict, problems: list[str]) -> str | None:
+    """One checked file's report ``{"file", "counts", "problems"}`` written atomically to ``output``
+    (``counts["problems"]`` set); returns the one-line summary of its problems, None when clean."""
+    counts["problems"] = len(problems)
+    write_json_atomic(output, {"file": str(file), "counts": counts, "problems": problems})
+    if not problems:
+        return None
+    return f"{Path(file).name}: " + "; ".join(problems[:5]) + (" ..." if len(problems) > 5 else "")
+
+
 def json_default(o):
     if isinstance(o, (np.integer,)):
         return int(o)

@@ -19,19 +19,12 @@ from datagen.__main__ import UsageError, compose
 from datagen.config import Config, ConfigError, validate
 from datagen.units import Manifest, Unit, run_stage
 from tests import unit_fns
-from tests.unit_fns import write_random
+from tests.unit_fns import runner_cfg, write_random
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _cfg(executor="serial", **kw) -> Config:
-    cfg = Config()
-    cfg.executor.name = executor
-    cfg.executor.workers = 2
-    cfg.progress = False
-    for k, v in kw.items():
-        setattr(cfg, k, v)
-    return cfg
+_cfg = runner_cfg
 
 
 def _units(d: Path, n=4, suffix="json", **payload):

@@ -13,19 +13,12 @@ import pytest
 from datagen.__main__ import UsageError, compose, main
 from datagen.config import OUTPUT_SECTIONS, Config, ConfigError, validate
 from datagen.units import Manifest, Unit, atomic_output, run_stage, unit_rng, unit_seed
-from tests.unit_fns import write_random
+from tests.unit_fns import runner_cfg, write_random
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _cfg(executor="serial", **kw) -> Config:
-    cfg = Config()
-    cfg.executor.name = executor
-    cfg.executor.workers = 2
-    cfg.progress = False
-    for k, v in kw.items():
-        setattr(cfg, k, v)
-    return cfg
+_cfg = runner_cfg
 
 
 # ----------------------------------------------------------------------------- CLI and config

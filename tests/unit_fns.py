@@ -54,3 +54,17 @@ def write_h5(unit, cfg, rng):
             write_root_attrs(f, "test", "0" * 16)
             f.create_dataset("values", data=values)
     return {"numbers": len(values)}
+
+
+def runner_cfg(executor: str = "serial", **kw):
+    """A default config for the runner tests: ``executor``, 2 workers, no progress bars, and
+    root keys from ``kw``."""
+    from datagen.config import Config
+
+    cfg = Config()
+    cfg.executor.name = executor
+    cfg.executor.workers = 2
+    cfg.progress = False
+    for k, v in kw.items():
+        setattr(cfg, k, v)
+    return cfg

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.fileio import atomic_output
+from datagen.fileio import write_check_report
 
 SURFACE_TOL_M = 1e-4
 RIGID_TOL = 1e-5
@@ -272,9 +272,7 @@ def process(unit, cfg, rng) -> dict:
     except (OSError, ValueError, KeyError) as e:
         counts = {"files": 1}
         problems.append(f"unreadable: {str(e).splitlines()[0]}")
-    counts["problems"] = len(problems)
-    with atomic_output(unit.output) as tmp:
-        Path(tmp).write_text(json.dumps({"file": str(path), "counts": counts, "problems": problems}, indent=2))
-    if problems:
-        raise ExportProblem(f"{path.name}: " + "; ".join(problems[:5]) + (" ..." if len(problems) > 5 else ""))
+    summary = write_check_report(unit.output, path, counts, problems)
+    if summary:
+        raise ExportProblem(summary)
     return counts

@@ -122,10 +122,13 @@ def write_file(path, kind: str, data: dict, attrs: dict) -> Path:
     return path
 
 
-def read_file(path, kind: str, keys=None, required=()) -> Record:
+def read_file(path, kind: str, keys=None, required=None, essentials=()) -> Record:
     """Open ``path`` after the schema check (version and kind) and read ``keys`` (default: every
-    schema dataset it holds), checked by :func:`read_datasets`. An unreadable file raises
-    ``OSError`` naming it."""
+    schema dataset it holds), checked by :func:`read_datasets`. ``required`` must be there; by
+    default ``keys``, or the kind's ``essentials`` when reading everything. An unreadable file
+    raises ``OSError`` naming it."""
+    if required is None:
+        required = tuple(essentials) if keys is None else tuple(keys)
     path = Path(path)
     try:
         with open_checked(path, kind) as f:

@@ -35,6 +35,4 @@ def write(path: str | Path, data: dict, attrs: dict) -> Path:
 def read(path: str | Path, keys=None, required=None) -> Record:
     """The file's checked arrays and root attributes: ``keys``, default every schema dataset it
     holds; ``required`` (default ``keys``, or ``REQUIRED`` when reading everything) must be there."""
-    if required is None:
-        required = REQUIRED if keys is None else tuple(keys)
-    return read_file(path, KIND, keys, required)
+    return read_file(path, KIND, keys, required, REQUIRED)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.fileio import atomic_output, sha256_file, write_json_atomic
+from datagen.fileio import sha256_file, write_check_report, write_json_atomic
 from datagen.paths import stage_dir
 from datagen.runner import OutputLock, run_stage
 from datagen.worker import Unit
@@ -207,11 +207,9 @@ def process(unit: Unit, cfg, rng) -> dict:
                 counts.update(check_object_file(f, ds, problems))
     except (OSError, SchemaError) as e:
         problems.append(str(e).splitlines()[0])
-    counts["problems"] = len(problems)
-    with atomic_output(unit.output) as tmp:
-        Path(tmp).write_text(json.dumps({"file": str(path), "counts": counts, "problems": problems}, indent=2))
-    if problems:
-        raise DatasetProblem(f"{path.name}: " + "; ".join(problems[:5]) + (" ..." if len(problems) > 5 else ""))
+    summary = write_check_report(unit.output, path, counts, problems)
+    if summary:
+        raise DatasetProblem(summary)
     return counts
 
 
