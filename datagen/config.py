@@ -420,6 +420,8 @@ class TrainConfig:
     head_hidden: List[int] = field(default_factory=lambda: [128, 128])  # pair MLP (paper: 128-128)
     pair_geometry: bool = True           # add symmetric pair geometry (width, normal alignment) to the head
     val_fraction: float = 0.2            # fraction of scenes (never pairs) held out for validation
+    test_fraction: float = 0.0           # fraction of scenes held out as a test split (never trained or selected on)
+    crop_voxels: List[int] = field(default_factory=list)  # train on (X, Y, Z) crops around pairs ([]: whole volumes)
     class_weighted: bool = False         # BCE weights so both classes of a batch weigh the same
     augment: bool = True                 # flips in x/y and 90-degree rotations about z (train only)
     num_workers: int = 2                 # DataLoader worker processes (0: in the training process)
@@ -448,6 +450,11 @@ class TrainConfig:
             out.append(("train.step_epochs", f"must be >= 0, got {self.step_epochs}"))
         if not (0 <= self.val_fraction < 1):
             out.append(("train.val_fraction", f"must be in [0, 1), got {self.val_fraction}"))
+        if not (0 <= self.test_fraction < 1) or self.val_fraction + self.test_fraction >= 1:
+            out.append(("train.test_fraction", f"must be in [0, 1) with val_fraction + test_fraction < 1, "
+                                               f"got {self.test_fraction}"))
+        if self.crop_voxels and (len(self.crop_voxels) != 3 or any(int(c) < 16 for c in self.crop_voxels)):
+            out.append(("train.crop_voxels", f"must be [] or three sizes >= 16 voxels, got {list(self.crop_voxels)!r}"))
         if not self.channels and self.preset not in self.PRESETS:
             out.append(("train.preset", f"unknown preset {self.preset!r}; choose one of {sorted(self.PRESETS)}"))
         ch = self.resolved_channels()

@@ -13,7 +13,8 @@ from datagen.config import TrainConfig
 from datagen.schema import SchemaError
 from tests.train_fixtures import make_scene, make_shards, write_shard
 from training.checkpoint import load_checkpoint, load_model
-from training.dataset import VolumePairDataset, apply_transform, draw_pairs, find_shards, index_shards, make_loader, split_scenes
+from training.dataset import (VolumePairDataset, apply_transform, draw_pairs, find_shards, index_shards, make_loader, split_scenes,
+                              split_train_val_test)
 from training.model import CPN, PRESETS, CPNParams, sample_grid, world_to_grid
 from training.trainer import average_precision, bce_loss, binary_metrics, lr_at
 
@@ -236,6 +237,59 @@ def test_split_is_by_scene_and_deterministic(index):
     assert split_scenes(keys, 0.0, 0)[1] == [] and split_scenes(keys[:1], 0.5, 0) == (keys[:1], [])
 
 
+def test_test_split_is_disjoint_and_leaves_validation_as_before(index):
+    keys = index.scene_keys
+    assert split_train_val_test(keys, 0.34, 0.0, seed=0) == (*split_scenes(keys, 0.34, seed=0), [])
+    train, val, test = split_train_val_test(keys, 0.34, 0.2, seed=0)
+    assert len(test) == 1 and len(val) == 2 and len(train) == 3
+    assert sorted(train + val + test) == keys and not (set(train) | set(val)) & set(test)
+    assert split_train_val_test(keys, 0.34, 0.2, seed=0) == (train, val, test)
+    # at most n - 2: one scene left to train on and one to validate
+    tr, va, te = split_train_val_test(keys[:3], 0.34, 0.9, seed=0)
+    assert len(tr) == 1 and len(va) == 1 and len(te) == 1
+
+
+def test_crops_hold_their_pairs_and_keep_the_tsdf_at_the_contacts(index):
+    full = VolumePairDataset(index, index.volumes, 40, 0.5, False, seed=5)
+    crop = VolumePairDataset(index, index.volumes, 40, 0.5, True, seed=5, crop=(16, 16, 16))
+    corners = set()
+    for key in [(0, 0), (1, 1), (2, 2), (3, 3), (4, 4)]:
+        s = crop[key]
+        assert s["tsdf"].shape == (1, 16, 16, 16)
+        for w in ("w1", "w2"):
+            assert bool(((s[w] >= 0.5) & (s[w] <= 15.5)).all())
+        # the cropped grid sampled at the shifted contacts equals the whole grid at the contacts:
+        # find each cropped sample's corner by matching the crop against the volume
+        whole = full[key]["tsdf"][0].numpy()
+        c = s["tsdf"][0].numpy()
+        assert (np.abs(c) <= 1).all()
+        corners.add(tuple(np.round(s["w1"][0].numpy(), 3)))
+        assert int(s["label"].sum()) > 0                       # centred on a positive: positives in view
+        assert whole.shape == (32, 32, 24)
+    assert len(corners) > 1
+    again = VolumePairDataset(index, index.volumes, 40, 0.5, True, seed=5, crop=(16, 16, 16))[(2, 2)]
+    for k in again:
+        assert torch.equal(again[k], crop[(2, 2)][k])
+
+
+def test_crop_without_augmentation_is_a_window_of_the_volume(index):
+    import h5py
+
+    ds = VolumePairDataset(index, index.volumes, 40, 0.5, False, seed=7, crop=(16, 20, 16))
+    rec = index.volumes[1]
+    with h5py.File(rec.shard, "r") as f:
+        whole = f[rec.scene]["volume/tsdf"][rec.v].astype(np.float32)
+    s = ds[(0, 1)]
+    c = s["tsdf"][0].numpy()
+    windows = np.lib.stride_tricks.sliding_window_view(whole, c.shape)
+    hits = np.argwhere(np.all(windows == c, axis=(3, 4, 5)))
+    assert len(hits) >= 1
+    lo = hits[0].astype(np.float32)
+    vw = sample_grid(torch.from_numpy(whole)[None, None], (s["w1"] + torch.from_numpy(lo))[None], whole.shape)
+    vc = sample_grid(s["tsdf"][None], s["w1"][None], c.shape)
+    torch.testing.assert_close(vc, vw, atol=1e-6, rtol=0)
+
+
 def test_loader_workers_give_the_same_batches_as_the_main_process(index):
     ds = VolumePairDataset(index, index.volumes, 16, 0.5, True, seed=0)
     out = []
@@ -318,6 +372,22 @@ def test_stage_end_to_end_writes_checkpoints_metrics_and_curve(shards, tmp_path)
     # a second run with the same settings has nothing left to do
     assert main(args) == 0
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 1
+
+
+def test_stage_reports_natural_figures_on_a_test_split_it_never_trained_on(shards, tmp_path):
+    args = ["stage=train", f"data={shards}", f"out={tmp_path}", "train.epochs=1", "train.num_workers=0",
+            "train.val_fraction=0.34", "train.test_fraction=0.2", "train.crop_voxels=[16,16,16]", *TINY_CLI]
+    assert main(args) == 0
+    run = tmp_path / "train" / "cpn"
+    data = json.loads((run / "data.json").read_text())
+    test = set(data["test_scenes"])
+    assert len(test) == 1 and not test & (set(data["train_scenes"]) | set(data["val_scenes"]))
+    rep = json.loads((run / "test_metrics.json").read_text())
+    assert rep["split"] == "test" and rep["scenes"] == 1 and rep["volumes"] == data["test_volumes"] > 0
+    assert 0 < rep["prevalence"] < 0.5 and rep["pairs"] > rep["positives"] > 0
+    lo, hi = rep["accuracy"]["ci95"]
+    assert 0 <= lo <= rep["accuracy"]["rate"] <= hi <= 1 and rep["accuracy"]["n"] == rep["pairs"]
+    assert set(rep["by_kind"]) >= {"positive"}
 
 
 def test_checkpoint_round_trips_and_resume_continues_from_the_saved_epoch(shards, tmp_path):

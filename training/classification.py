@@ -137,6 +137,19 @@ def evaluate_pairs(checkpoint, data_dir, device: str = "cpu", pairs_per_volume: 
                          "pairs": int(len(pick)), "ap": bal["ap"], "accuracy": bal["accuracy"]}}
 
 
+def test_split_report(checkpoint, index, records, device: str = "cpu") -> dict:
+    """The trainer's test-split figures: :func:`natural_metrics` of the checkpoint on every
+    observed pair of ``records`` (scenes neither trained nor selected on), with the split's size."""
+    from training.checkpoint import load_model
+
+    model, meta = load_model(checkpoint, device)
+    prob, label, kind, _ = score_volumes(model, index, records, device)
+    out = natural_metrics(prob, label, kind)
+    out.update(split="test", checkpoint=str(checkpoint), epoch=int(meta.get("epoch", 0)),
+               volumes=len(records), scenes=len({r.scene_key for r in records}))
+    return out
+
+
 def shard_objects(data_dir) -> list[str]:
     """Object ids used by the scenes of a shard folder (sorted, unique)."""
     import h5py

@@ -26,10 +26,20 @@ then ``k`` quarter turns about z (the 8 elements of the dihedral group when X ==
 ``k`` in {0, 2}, which gives identity, x flip, y flip and their product). It is applied to the
 volume and, consistently, to the pair points and normals.
 
+Crops (``crop``, training on large volumes): a sample is an (cx, cy, cz) window of its volume,
+centred on the midpoint of one observed pair (a positive when the volume has one) plus a uniform
+offset of up to a quarter of the window per axis, moved inside the volume; pairs are drawn among
+the observed pairs with both contacts inside the window, and their grid coordinates are shifted
+by the window's corner. The network is fully convolutional, so it is applied to whole volumes
+at evaluation; crops cut the cost of a training step by the ratio of the voxel counts.
+
 Split. :func:`split_scenes` splits by scene (never by pair or volume): the sorted scene keys
 are permuted by ``SeedSequence(seed, spawn_key=(split stream,))`` and the first
 ``round(val_fraction * n)`` (at least 1 when ``val_fraction > 0`` and there are 2 scenes or
-more, at most ``n - 1``) are held out.
+more, at most ``n - 1``) are held out. :func:`split_train_val_test` first takes a test split
+from its own stream (``round(test_fraction * n)``, at least 1 when ``test_fraction > 0`` and
+there are 3 scenes or more) and splits the rest as above with the same number of validation
+scenes as the whole set would give; with ``test_fraction = 0`` it equals :func:`split_scenes`.
 """
 from __future__ import annotations
 
@@ -46,6 +56,7 @@ _STREAM_SPLIT = 1
 _STREAM_TRAIN = 2
 _STREAM_VAL = 3
 _STREAM_LOADER = 4
+_STREAM_TEST = 5
 
 _PAIR_DATASETS = ("pairs/p1", "pairs/p2", "pairs/n1", "pairs/n2", "pairs/label", "pairs/observed")
 
@@ -194,6 +205,42 @@ def split_scenes(scene_keys, val_fraction: float, seed: int):
     return train, val
 
 
+def split_train_val_test(scene_keys, val_fraction: float, test_fraction: float, seed: int):
+    """(train, validation, test) scene keys (see module doc): the test split is never trained or
+    selected on; the validation split selects the model."""
+    keys = sorted(scene_keys)
+    n = len(keys)
+    n_test = int(round(test_fraction * n))
+    if test_fraction > 0 and n >= 3:
+        n_test = min(max(n_test, 1), n - 2)
+    else:
+        n_test = 0
+    if n_test == 0:
+        return (*split_scenes(keys, val_fraction, seed), [])
+    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(_STREAM_TEST,)))
+    order = rng.permutation(n)
+    test = sorted(keys[i] for i in order[:n_test])
+    rest = sorted(keys[i] for i in order[n_test:])
+    n_val = int(round(val_fraction * n))
+    train, val = split_scenes(rest, n_val / len(rest), seed) if n_val else (rest, [])
+    return train, val, test
+
+
+def crop_window(rng: np.random.Generator, centre: np.ndarray, shape, crop) -> np.ndarray:
+    """Integer corner (3,) of a ``crop`` window around grid point ``centre`` with a random offset of
+    up to a quarter window per axis, inside a grid of ``shape`` (see module doc)."""
+    crop = np.minimum(np.asarray(crop, dtype=np.int64), np.asarray(shape, dtype=np.int64))
+    jitter = rng.uniform(-0.25, 0.25, 3) * crop
+    lo = np.floor(np.asarray(centre, dtype=np.float64) + jitter - 0.5 * crop).astype(np.int64)
+    return np.clip(lo, 0, np.asarray(shape, dtype=np.int64) - crop)
+
+
+def inside_window(w: np.ndarray, lo: np.ndarray, crop, margin: float = 0.5) -> np.ndarray:
+    """(N,) True where grid points ``w`` (N, 3) lie inside the window [lo, lo + crop) by ``margin``."""
+    rel = w - lo
+    return np.all((rel >= margin) & (rel <= np.asarray(crop) - margin), axis=-1)
+
+
 # ------------------------------------------------------------------------------- augmentation
 def augment_transform(rng: np.random.Generator, shape) -> tuple:
     """A random grid symmetry (quarter_turns, flip_x); odd turns only when X == Y."""
@@ -259,8 +306,9 @@ class VolumePairDataset(Dataset):
     ``index`` () int64 the sample index."""
 
     def __init__(self, index: ShardIndex, records: list, pairs_per_volume: int, positive_fraction: float,
-                 augment: bool, seed: int, stream: int = _STREAM_TRAIN):
+                 augment: bool, seed: int, stream: int = _STREAM_TRAIN, crop=None):
         self.index = index
+        self.crop = tuple(int(c) for c in crop) if crop else None
         self.records = list(records)
         self.pairs_per_volume = int(pairs_per_volume)
         self.positive_fraction = float(positive_fraction)
@@ -303,12 +351,24 @@ class VolumePairDataset(Dataset):
         tsdf = g["volume/tsdf"][rec.v].astype(np.float32)
         observed = g["pairs/observed"][rec.v].astype(bool)
         label = g["pairs/label"][()].astype(bool)
-        idx = draw_pairs(rng, np.flatnonzero(observed & label), np.flatnonzero(observed & ~label),
-                         self.pairs_per_volume, self.positive_fraction)
         origin = self.index.origins[rec.scene_key]
         vs = self.index.voxel_size_m
-        w1 = (g["pairs/p1"][()][idx].astype(np.float64) - origin) / vs
-        w2 = (g["pairs/p2"][()][idx].astype(np.float64) - origin) / vs
+        a1 = (g["pairs/p1"][()].astype(np.float64) - origin) / vs
+        a2 = (g["pairs/p2"][()].astype(np.float64) - origin) / vs
+        if self.crop is not None:
+            pool = np.flatnonzero(observed & label)
+            pool = pool if len(pool) else np.flatnonzero(observed)
+            c = int(pool[rng.integers(len(pool))])
+            crop = np.minimum(self.crop, tsdf.shape)
+            lo = crop_window(rng, 0.5 * (a1[c] + a2[c]), tsdf.shape, crop)
+            inside = inside_window(a1, lo, crop) & inside_window(a2, lo, crop)
+            inside[c] = True
+            observed = observed & inside
+            tsdf = tsdf[lo[0]:lo[0] + crop[0], lo[1]:lo[1] + crop[1], lo[2]:lo[2] + crop[2]]
+            a1, a2 = a1 - lo, a2 - lo
+        idx = draw_pairs(rng, np.flatnonzero(observed & label), np.flatnonzero(observed & ~label),
+                         self.pairs_per_volume, self.positive_fraction)
+        w1, w2 = a1[idx], a2[idx]
         n1 = g["pairs/n1"][()][idx]
         n2 = g["pairs/n2"][()][idx]
         kind = g["pairs/kind"][()][idx].astype(np.int64) if "pairs/kind" in g else np.zeros(len(idx), np.int64)

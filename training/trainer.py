@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from datagen.fileio import atomic_output, copy_atomic, save_figure, sha256_file, write_json_atomic
 from datagen.runtime import cpu_threads, resolve_device
 from training.checkpoint import load_checkpoint, save_checkpoint
-from training.dataset import _STREAM_TRAIN, _STREAM_VAL, VolumePairDataset, find_shards, index_shards, make_loader, split_scenes
+from training.dataset import _STREAM_TRAIN, _STREAM_VAL, VolumePairDataset, find_shards, index_shards, make_loader, split_train_val_test
 from training.model import CPNParams, build_model, count_parameters
 
 
@@ -135,6 +135,7 @@ class RunPaths:
         self.metrics = self.root / "metrics.jsonl"
         self.curve = self.root / "learning_curve.png"
         self.data = self.root / "data.json"
+        self.test = self.root / "test_metrics.json"
 
     def epoch(self, e: int) -> Path:
         return self.checkpoints / f"epoch-{e:04d}.pt"
@@ -187,7 +188,7 @@ def _clean_run(paths: RunPaths) -> None:
     if paths.checkpoints.is_dir():
         for p in paths.checkpoints.glob("*.pt"):
             p.unlink()
-    for p in (paths.metrics, paths.curve):
+    for p in (paths.metrics, paths.curve, paths.test):
         if p.exists():
             p.unlink()
 
@@ -223,11 +224,14 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
 
     shard_paths, entries = checked_shards(data_dir, cfg.data_mismatch, log)
     index = index_shards(shard_paths or find_shards(data_dir), entries, cfg.data_mismatch, log)
-    train_keys, val_keys = split_scenes(index.scene_keys, t.val_fraction, cfg.seed)
+    train_keys, val_keys, test_keys = split_train_val_test(index.scene_keys, t.val_fraction, t.test_fraction,
+                                                           cfg.seed)
     train_records, val_records = index.select(train_keys), index.select(val_keys)
+    test_records = index.select(test_keys)
     if not train_records:
         raise ValueError(f"data: no training volume with observed pairs in {data_dir}")
     data = describe_data(index, data_dir, train_keys, val_keys, train_records, val_records)
+    data.update(test_scenes=list(test_keys), test_volumes=len(test_records))
     write_json_atomic(paths.data, data)
     if (data_dir / "index.json").is_file():
         copy_atomic(data_dir / "index.json", paths.root / "data_index.json")
@@ -258,10 +262,11 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
         f"CPN {params.channels}, {count_parameters(model) / 1e6:.2f} M parameters, on {device}")
 
     pin = device.type == "cuda"
+    crop = list(t.crop_voxels) or None
     train_ds = VolumePairDataset(index, train_records, t.pairs_per_volume, t.positive_fraction, t.augment,
-                                 cfg.seed, _STREAM_TRAIN)
+                                 cfg.seed, _STREAM_TRAIN, crop=crop)
     val_ds = VolumePairDataset(index, val_records, t.pairs_per_volume, t.positive_fraction, False,
-                               cfg.seed, _STREAM_VAL)
+                               cfg.seed, _STREAM_VAL, crop=crop)
     train_loader = make_loader(train_ds, t.batch_volumes, True, t.num_workers, cfg.seed, pin)
     val_loader = make_loader(val_ds, t.batch_volumes, False, t.num_workers, cfg.seed, pin, fixed_epoch=0) \
         if len(val_ds) else None
@@ -345,10 +350,20 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
             ds.close()
     if history:
         _write_metrics(paths, history)
+    test = None
+    if test_records and (epochs_run or not paths.test.is_file()) and paths.best.is_file():
+        # The reported figures: the selected checkpoint on scenes it was neither trained nor selected on.
+        from training.classification import test_split_report
+
+        test = test_split_report(paths.best, index, test_records, device)
+        write_json_atomic(paths.test, test)
+        log(f"[train] test split ({len(test_keys)} scenes, {test['pairs']} pairs at prevalence "
+            f"{test['prevalence']:.3f}): AP {test['ap']:.3f}, accuracy {test['accuracy']['rate']:.3f} -> {paths.test}")
     return {"epochs_done": history[-1]["epoch"] if history else 0, "epochs_run": epochs_run,
             "best": best, "last": history[-1] if history else {}, "device": str(device),
             "parameters": count_parameters(model), "train_volumes": len(train_records),
-            "val_volumes": len(val_records), "checkpoint": str(paths.best if paths.best.exists() else paths.last),
+            "val_volumes": len(val_records), "test_volumes": len(test_records), "test": test,
+            "checkpoint": str(paths.best if paths.best.exists() else paths.last),
             "seconds": time.perf_counter() - t_run}
 
 
