@@ -483,6 +483,9 @@ EVAL_PROTOCOLS = ("single_grasp", "clutter_removal")
 class EvalConfig:
     name: str = "default"
     checkpoint: Optional[str] = None     # default: the shipped checkpoint
+    # checkpoint: the TSDF volume of the CPN checkpoint's training data (its voxel and truncation;
+    # the network refuses other voxel sizes) | config: the volume.* section as given
+    volume: str = "checkpoint"
     # Protocols (the paper's two tables), on the same seeded scenes for every method:
     # single_grasp (Table 1: one grasp per scene, AS / CFR / GSR over eval.scenes scenes per level),
     # clutter_removal (Table 2: clear the tray, GSR / GCR over eval.rounds rounds per level).
@@ -536,6 +539,8 @@ class EvalConfig:
                 out.append(("eval.protocols", f"unknown protocol {p!r}; choose from {list(EVAL_PROTOCOLS)}"))
         if not self.protocols:
             out.append(("eval.protocols", "needs at least one protocol"))
+        if self.volume not in ("checkpoint", "config"):
+            out.append(("eval.volume", f"must be checkpoint or config, got {self.volume!r}"))
         if self.scenes < 0:
             out.append(("eval.scenes", f"must be >= 0, got {self.scenes}"))
         if self.failure_strips < 0:

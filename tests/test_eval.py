@@ -97,6 +97,30 @@ def test_cpn_without_checkpoint_falls_back_with_a_note(tmp_path, monkeypatch):
         stage.resolve_methods(cfg)
 
 
+def test_eval_runs_at_the_checkpoint_volume_unless_told_otherwise(tmp_path):
+    from datagen.stages import eval as stage
+    from training.checkpoint import load_checkpoint, save_checkpoint
+
+    cfg = small_cfg(tmp_path, methods=["cpn", "normal"])
+    ckpt = load_checkpoint(tiny_checkpoint(tmp_path / "a.pt"))
+    ckpt["volume"] = {"shape": [96, 96, 72], "voxel_size_m": 0.004, "truncation_m": 0.012}
+    path = save_checkpoint(tmp_path / "fine.pt", {k: v for k, v in ckpt.items() if k != "created"})
+    assert cfg.volume.voxel_size_m == 0.006
+    notes = []
+    got = stage.volume_of_checkpoint(cfg, str(path), notes)
+    assert got.volume.voxel_size_m == 0.004 and got.volume.truncation_m == 0.012
+    assert got.volume.shape == (96, 96, 72) and list(got.volume.size_m) == list(cfg.volume.size_m)
+    assert cfg.volume.voxel_size_m == 0.006                      # the caller's config is not changed
+    assert len(notes) == 1 and "4 mm voxels" in notes[0] and "eval.volume=checkpoint" in notes[0]
+    assert got.hash("eval") != cfg.hash("eval")                 # recorded: another volume, other results
+    # the checkpoint's volume already: nothing to say; eval.volume=config keeps the config's
+    notes = []
+    assert stage.volume_of_checkpoint(got, str(path), notes) is got and notes == []
+    cfg.eval.volume = "config"
+    assert stage.volume_of_checkpoint(cfg, str(path), notes).volume.voxel_size_m == 0.006 and notes == []
+    assert stage.volume_of_checkpoint(cfg, None, notes) is cfg
+
+
 # ----------------------------------------------------------------------------- the world
 def test_world_tracks_the_hand_hides_it_and_parks_objects(object_set):
     from meshes.catalog import load_catalog

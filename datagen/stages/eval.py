@@ -102,6 +102,30 @@ def resolve_methods(cfg) -> tuple[list[str], str | None, list[str]]:
     return methods, ckpt, notes
 
 
+def volume_of_checkpoint(cfg, ckpt: str | None, notes: list):
+    """``cfg`` with the CPN checkpoint's training volume (voxel size, truncation) when
+    ``eval.volume=checkpoint`` and it differs from ``volume.*``, said in ``notes``; the
+    workspace (``volume.size_m``) stays the config's. Every method then sees the same volume."""
+    import dataclasses
+
+    if ckpt is None or cfg.eval.volume != "checkpoint":
+        return cfg
+    from training.checkpoint import load_checkpoint
+
+    vol = load_checkpoint(ckpt).get("volume") or {}
+    vs, tr = vol.get("voxel_size_m"), vol.get("truncation_m")
+    if not vs or not tr:
+        return cfg
+    v = cfg.volume
+    if abs(vs - v.voxel_size_m) <= 1e-9 and abs(tr - v.truncation_m) <= 1e-9:
+        return cfg
+    notes.append(f"volume: {vs * 1000:g} mm voxels, {tr * 1000:g} mm truncation, the CPN checkpoint's training "
+                 f"volume (eval.volume=checkpoint; volume.* asked for {v.voxel_size_m * 1000:g} mm)")
+    name = v.name if abs(vs - v.voxel_size_m) <= 1e-9 else f"checkpoint-{vs * 1000:g}mm"
+    return dataclasses.replace(cfg, volume=dataclasses.replace(v, name=name, voxel_size_m=float(vs),
+                                                               truncation_m=float(tr)))
+
+
 # --------------------------------------------------------------------------- one round
 def _torch_threads(cfg) -> None:
     import torch
@@ -263,6 +287,7 @@ def _run(cfg) -> Summary:
                      f"checkpoint (eval.allow_seen_objects=true); these figures do not measure generalisation")
     elif held["status"] == "unknown":
         print("[eval] held-out status unknown: the checkpoint has no data manifest listing its training objects")
+    cfg = volume_of_checkpoint(cfg, ckpt if "cpn" in methods else None, notes)
     for n in notes:
         print(f"[eval] {n}")
     device = "cpu"
