@@ -100,7 +100,7 @@ def main(argv=None) -> dict:
                 if step:
                     step_times.append(t2 - t0)
                     waits.append(t1 - t0)
-            del it, loader                    # its workers end before the temporary folder goes
+            it.close()                        # the loader and its workers end with this function
             return float(np.mean(step_times)), float(np.sum(waits) / np.sum(step_times))
 
         step_s, wait_share = timed_steps(None)

@@ -2,11 +2,18 @@
 
     .venv/bin/python scripts/package_checkpoint.py OUT/train/cpn OUT/scenes/primitive [--name cpn-default]
 
-Writes checkpoints/<name>.pt (the weights-only best checkpoint) and checkpoints/<name>.json:
-the training config, the final and best validation metrics, the dataset's index.json (shards
-with sha256 checksums, label counts), the config of the stages that made it, and the training
-objects by content hash (``trained_on.objects``, :mod:`training.heldout`), so that
-``stage=eval`` can refuse to report on them.
+        [--command "python -m datagen ..."]...
+
+Writes checkpoints/<name>.pt (the weights-only best checkpoint), checkpoints/<name>.json and
+checkpoints/<name>-learning_curve.png. The JSON: ``summary`` (objects, scenes, volumes and pairs
+per kind of the data; the train / validation / test split by scenes and volumes), ``commands``
+(the exact commands that made the data and the checkpoint, as given with ``--command``), the
+training config, the final and best validation metrics, every epoch's metrics (``history``),
+the test split's natural-prevalence figures (``test_split``, from the run's
+``test_metrics.json``), the dataset's index.json (shards with sha256 checksums, label counts),
+the config of the stages that made it, and the training objects by content hash
+(``trained_on.objects``, :mod:`training.heldout`), so that ``stage=eval`` can refuse to report
+on them.
 
     .venv/bin/python scripts/package_checkpoint.py --objects-from OUT/meshes/primitive [--name cpn-default]
 
@@ -72,11 +79,34 @@ def add_objects(name: str, meshes_set_dir: Path) -> None:
     print(json.dumps({"manifest": str(path.relative_to(ROOT)), "objects": block["count"], "set": block["set"]}))
 
 
+def summary_of(index: dict, objects: dict, split: dict | None) -> dict:
+    """What the checkpoint was trained on, in totals: objects, scenes, volumes, pairs per kind,
+    and the split of scenes and volumes into train / validation / test."""
+    kinds: dict = {}
+    for sh in index.get("shards", []):
+        for k, v in (sh.get("pairs_by_kind") or {}).items():
+            kinds[k] = kinds.get(k, 0) + int(v)
+    out = {"objects": int(objects["count"]), "object_set": objects["set"],
+           "scenes": sum(int(sh.get("scenes", 0)) for sh in index.get("shards", [])),
+           "volumes": sum(int(sh.get("volumes", 0)) for sh in index.get("shards", [])),
+           "shards": len(index.get("shards", [])), "pairs_by_kind": kinds, "pairs": sum(kinds.values())}
+    if split:
+        out["split"] = {"train_scenes": len(split.get("train_scenes", [])),
+                        "val_scenes": len(split.get("val_scenes", [])),
+                        "test_scenes": len(split.get("test_scenes", [])),
+                        "train_volumes": split.get("train_volumes"), "val_volumes": split.get("val_volumes"),
+                        "test_volumes": split.get("test_volumes"), "empty_volumes": split.get("empty_volumes"),
+                        "voxel_size_m": split.get("voxel_size_m"), "shape": split.get("shape")}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("train_dir", type=Path, nargs="?")
     ap.add_argument("data_dir", type=Path, nargs="?")
     ap.add_argument("--name", default="cpn-default")
+    ap.add_argument("--command", action="append", default=[],
+                    help="a command that made the data or the checkpoint (repeat, in order)")
     ap.add_argument("--objects-from", type=Path, default=None,
                     help="only add trained_on.objects to an existing manifest, from this object set folder")
     a = ap.parse_args()
@@ -108,19 +138,33 @@ def main() -> None:
         cfg = data_root / stage / a.data_dir.name / "config.json"
         if cfg.is_file():
             stage_configs[stage] = json.loads(cfg.read_text())["config_hash"]
+    index = json.loads((a.data_dir / "index.json").read_text())
+    split = json.loads((a.train_dir / "data.json").read_text()) if (a.train_dir / "data.json").is_file() else None
+    objects = objects_of(data_root / "meshes" / a.data_dir.name)
+    test_path = a.train_dir / "test_metrics.json"
+    curve = a.train_dir / "learning_curve.png"
+    if curve.is_file():
+        tmp_png = out / f"{a.name}-learning_curve.png.tmp"
+        tmp_png.write_bytes(curve.read_bytes())
+        tmp_png.replace(out / f"{a.name}-learning_curve.png")
     card = {
         "checkpoint": dst.name,
+        "summary": summary_of(index, objects, split),
+        "commands": list(a.command),
         "sha256": hashlib.sha256(dst.read_bytes()).hexdigest(),
         "trained_on": {
-            "index": json.loads((a.data_dir / "index.json").read_text()),
+            "index": index,
             "stage_config_hashes": stage_configs,
             "scenes_config": json.loads((data_root / "scenes" / a.data_dir.name / "config.json").read_text())["config"],
-            "objects": objects_of(data_root / "meshes" / a.data_dir.name),
+            "objects": objects,
         },
         "train_config": json.loads((a.train_dir / "config.json").read_text()),
-        "data_split": json.loads((a.train_dir / "data.json").read_text()) if (a.train_dir / "data.json").is_file() else None,
+        "data_split": split,
         "best_epoch": best_epoch,
         "final_epoch": metrics[-1],
+        "history": metrics,
+        "test_split": json.loads(test_path.read_text()) if test_path.is_file() else None,
+        "learning_curve": f"{a.name}-learning_curve.png" if curve.is_file() else None,
     }
     card = scrub(card, prefix)
     tmp = out / f"{a.name}.json.tmp"

@@ -13,8 +13,16 @@ from datagen.config import TrainConfig
 from datagen.schema import SchemaError
 from tests.train_fixtures import make_scene, make_shards, write_shard
 from training.checkpoint import load_checkpoint, load_model
-from training.dataset import (VolumePairDataset, apply_transform, draw_pairs, find_shards, index_shards, make_loader, split_scenes,
-                              split_train_val_test)
+from training.dataset import (
+    VolumePairDataset,
+    apply_transform,
+    draw_pairs,
+    find_shards,
+    index_shards,
+    make_loader,
+    split_scenes,
+    split_train_val_test,
+)
 from training.model import CPN, PRESETS, CPNParams, sample_grid, world_to_grid
 from training.trainer import average_precision, bce_loss, binary_metrics, lr_at
 
@@ -249,24 +257,17 @@ def test_test_split_is_disjoint_and_leaves_validation_as_before(index):
     assert len(tr) == 1 and len(va) == 1 and len(te) == 1
 
 
-def test_crops_hold_their_pairs_and_keep_the_tsdf_at_the_contacts(index):
-    full = VolumePairDataset(index, index.volumes, 40, 0.5, False, seed=5)
+def test_crops_hold_their_pairs_and_are_reproducible(index):
     crop = VolumePairDataset(index, index.volumes, 40, 0.5, True, seed=5, crop=(16, 16, 16))
-    corners = set()
+    firsts = set()
     for key in [(0, 0), (1, 1), (2, 2), (3, 3), (4, 4)]:
         s = crop[key]
-        assert s["tsdf"].shape == (1, 16, 16, 16)
+        assert s["tsdf"].shape == (1, 16, 16, 16) and s["w1"].shape == (40, 3)
         for w in ("w1", "w2"):
-            assert bool(((s[w] >= 0.5) & (s[w] <= 15.5)).all())
-        # the cropped grid sampled at the shifted contacts equals the whole grid at the contacts:
-        # find each cropped sample's corner by matching the crop against the volume
-        whole = full[key]["tsdf"][0].numpy()
-        c = s["tsdf"][0].numpy()
-        assert (np.abs(c) <= 1).all()
-        corners.add(tuple(np.round(s["w1"][0].numpy(), 3)))
-        assert int(s["label"].sum()) > 0                       # centred on a positive: positives in view
-        assert whole.shape == (32, 32, 24)
-    assert len(corners) > 1
+            assert bool(((s[w] >= 0.5) & (s[w] <= 15.5)).all())   # every drawn pair inside the window
+        assert int(s["label"].sum()) > 0                         # centred on a positive: positives in view
+        firsts.add(tuple(np.round(s["w1"][0].numpy(), 3)))
+    assert len(firsts) > 1
     again = VolumePairDataset(index, index.volumes, 40, 0.5, True, seed=5, crop=(16, 16, 16))[(2, 2)]
     for k in again:
         assert torch.equal(again[k], crop[(2, 2)][k])

@@ -20,7 +20,15 @@ import torch.nn.functional as F
 from datagen.fileio import atomic_output, copy_atomic, save_figure, sha256_file, write_json_atomic
 from datagen.runtime import cpu_threads, resolve_device
 from training.checkpoint import load_checkpoint, save_checkpoint
-from training.dataset import _STREAM_TRAIN, _STREAM_VAL, VolumePairDataset, find_shards, index_shards, make_loader, split_train_val_test
+from training.dataset import (
+    _STREAM_TRAIN,
+    _STREAM_VAL,
+    VolumePairDataset,
+    find_shards,
+    index_shards,
+    make_loader,
+    split_train_val_test,
+)
 from training.model import CPNParams, build_model, count_parameters
 
 
