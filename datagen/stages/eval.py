@@ -333,6 +333,7 @@ def write_results(cfg, out: Path, rounds: list[dict], methods, ckpt, notes, held
     single = aggregate_single(rounds)
     held = held or {"status": "unknown", "seen": [], "manifest": None, "training_objects": 0}
     results = {"kind": "eval-results", "version": 2, "config_hash": cfg.hash("eval"), "object_set": cfg.objects.name,
+               "preset": cfg.eval.name,
                "methods": methods, "method_labels": {m: METHOD_LABELS[m] for m in methods},
                "variants": names, "checkpoint": ckpt, "notes": notes,
                "held_out": held, "seen_objects": held["status"] == "seen objects",
@@ -456,6 +457,9 @@ def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict], 
              f"Objects against the checkpoint's training objects (content hash): **{held.get('status', 'unknown')}**"
              + (f" ({len(held.get('seen', []))} seen: " + ", ".join(s["id"] for s in held.get("seen", [])[:8]) + ")"
                 if seen else "") + ".", ""]
+    if results.get("preset") == "light":
+        lines += ["> **Smoke test (eval=light):** a few scenes per level; the intervals are too wide to rank "
+                  "methods. Use the default eval or eval=paper for figures.", ""]
     for n in results["notes"]:
         lines += [f"> **Note:** {n}", ""]
     lines += ["Methods: " + "; ".join(f"`{m}`: {lab}" for m, lab in results.get("method_labels", {}).items())
