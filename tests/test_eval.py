@@ -172,6 +172,13 @@ def test_world_tracks_the_hand_hides_it_and_parks_objects(object_set):
         low = T.copy()
         low[2, 3] -= ez - 0.02 + 0.01               # fingertip centre 1 cm under the floor
         assert w.pose_collides(checker, low, ex + 0.015)
+        # the world's own checker rebuilds its environment only when the scene changed
+        chk = w.hand_checker()
+        assert w.hand_checker() is chk and w.pose_collides(chk, T, ex - 0.015)
+        w.remove(np.array([True, False]))
+        assert not w.pose_collides(chk, T, ex - 0.015)            # the box is gone from the scene
+        w.reset()
+        assert w.pose_collides(chk, T, ex - 0.015)
     finally:
         w.close()
 
@@ -196,7 +203,7 @@ def test_one_eval_round_end_to_end(object_set):
     ckpt = tiny_checkpoint(out / "tiny.pt")
     args = ["stage=eval", "objects=demo", f"out={out}", "executor=serial", "progress=false", *SMALL_CAMERA,
             "eval.frames=4", "eval.rounds=1", "eval.scenes=1", "eval.object_counts=[2]",
-            "eval.methods=[cpn,antipodal,normal]", f"eval.checkpoint={ckpt}", "eval.cpn_min_score=0", "eval.name=e2e"]
+            "eval.single_shot=true", "eval.methods=[cpn,antipodal,normal]", f"eval.checkpoint={ckpt}", "eval.cpn_min_score=0", "eval.name=e2e"]
     assert main(args) == 0
     d = out / "eval" / "e2e"
     res = json.loads((d / "results.json").read_text())
@@ -358,6 +365,10 @@ def test_stage_eval_defaults_to_held_out_objects_and_paper_preset_composes():
     paper = compose(["stage=eval", "eval=paper"]).eval
     assert paper.scenes == 1000 and list(paper.object_counts) == [5, 10, 15, 20]
     assert set(paper.protocols) == {"single_grasp", "clutter_removal"}
+    default, light = compose(["stage=eval"]).eval, compose(["stage=eval", "eval=light"]).eval
+    assert default.volume == light.volume == paper.volume == "checkpoint"
+    assert light.name == "light" and light.scenes < default.scenes < paper.scenes
+    assert max(light.object_counts) < max(default.object_counts) == 20
 
 
 def test_shipped_manifest_names_the_demo_objects_as_training_objects(object_set, tmp_path):

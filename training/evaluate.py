@@ -153,6 +153,7 @@ class ClutterWorld:
         self._strip = None
         self._strip_size = strip_size
         self._mesh_cache = {}
+        self._checker, self._env_key = None, None
         self.reset()
 
     # ----------------------------------------------------------------- state
@@ -346,12 +347,26 @@ class ClutterWorld:
             transforms.append(T[k])
         return meshes, transforms
 
+    def hand_checker(self):
+        """The world's one hand collision checker: its environment (:meth:`pose_collides`) is
+        rebuilt only when the scene changed, so every method variant of a single-grasp scene,
+        which starts from the same reset state, shares one build."""
+        from datagen.collision import HandCollisionChecker
+
+        if self._checker is None:
+            self._checker = HandCollisionChecker(self.gripper)
+        return self._checker
+
     def pose_collides(self, checker, T_world_grasp: np.ndarray, width_m: float) -> bool:
         """The hand at a grasp pose and opening against the true scene (walls, objects, floor)."""
         from datagen.scene import below_floor
 
-        meshes, transforms = self.environment()
-        checker.set_environment(meshes, transforms)
+        key = (id(checker), tuple(np.flatnonzero(self.in_tray()).tolist()),
+               np.round(self.object_poses(), 9).tobytes())
+        if self._env_key != key:
+            meshes, transforms = self.environment()
+            checker.set_environment(meshes, transforms)
+            self._env_key = key
         hand = self.gripper.hand_poses(T_world_grasp)[None]
         hit = bool(checker.in_collision(hand, np.array([width_m]))[0])
         return hit or bool(below_floor(self.gripper, T_world_grasp[None], np.zeros(1), np.array([width_m]))[0, 0])
@@ -457,7 +472,6 @@ class Evaluator:
     """Runs the attempts of one method on a :class:`ClutterWorld`."""
 
     def __init__(self, world: ClutterWorld, detector, variant: str, cfg):
-        from datagen.collision import HandCollisionChecker
         from datagen.tsdf import TSDFVolume
 
         if variant not in VARIANTS:
@@ -468,7 +482,7 @@ class Evaluator:
         self.cfg = cfg
         self.frames = int(cfg.eval.frames)
         self.volume = TSDFVolume.from_config(cfg.volume, device="cpu")
-        self.checker = HandCollisionChecker(world.gripper)
+        self.checker = world.hand_checker()
         self.wall_top = WALL_HEIGHT_M + 0.005
 
     def _grid(self):
