@@ -107,12 +107,13 @@ def main(argv=None) -> int:
 
     import torch
 
+    from datagen.config import EvalConfig
     from datagen.gripper import Gripper
     from datagen.tsdf import volume_from_sdf
-    from training.detector import AntipodalScorer, DetectorParams, NormalDetector, PairDetector
+    from training.detector import AntipodalScorer, NormalDetector, PairDetector
 
     gripper = Gripper()
-    params = DetectorParams()
+    params = EvalConfig()
     detectors = {}
     cpn_source = None
     for m in args.methods.split(","):

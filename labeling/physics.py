@@ -22,7 +22,7 @@ World frame: the nominal grasp frame sits at the origin with its approach axis p
 independent of how the mesh happens to be oriented). Gravity is on for the whole trial; the
 object floats (an upward force equal to its weight at its COM) until the pads reach it
 (``support="touch"``, :func:`support_steps`; ``"lift"``: until the lift starts). The world
-varies per trial (:class:`Variation`: pose jitter of the hand relative to the object, friction,
+varies per trial (:func:`sample_variation`: pose jitter of the hand relative to the object, friction,
 density, COM offset); friction, mass, inertia and COM are per-trial model parameters (one
 model copy per trial in a batch, reused across batches, MuJoCo's mass-derived constants
 recomputed). The pads touch as patches or as points (:class:`ContactModel`).
@@ -199,68 +199,59 @@ class Results:
 
 
 # --------------------------------------------------------------------------- sampling
-@dataclass(frozen=True)
-class Variation:
-    """How the world varies between trials (``label.*``; ranges and their sources in
-    docs/dataset-format.md, section labels).
+# How the world varies between trials is read directly from the ``label`` config section
+# (ranges and their sources in docs/dataset-format.md, section labels): jitter_m, jitter_deg:
+# hand pose relative to the object (ball radius, rotation angle); friction_range: sliding
+# friction of the pad-object contact, uniform; density_range: the object's density in kg/m^3,
+# log-uniform (mass and inertia scale with it); com_offset_fraction: centre-of-mass offset per
+# axis, uniform in +- this fraction of the object's half extent. No copy of them here.
+def nominal_friction(label: LabelConfig) -> float:
+    """The friction of the nominal trial: the middle of ``label.friction_range``."""
+    return 0.5 * (label.friction_range[0] + label.friction_range[1])
 
-    jitter_m, jitter_deg: hand pose relative to the object (ball radius, rotation angle);
-    friction_range: sliding friction of the pad-object contact, uniform; density_range:
-    the object's density in kg/m^3, log-uniform (mass and inertia scale with it);
-    com_offset_fraction: centre-of-mass offset per axis, uniform in +- this fraction of the
-    object's half extent."""
-    jitter_m: float = 0.003
-    jitter_deg: float = 3.0
-    friction_range: tuple = (0.2, 1.0)
-    density_range: tuple = (150.0, 1100.0)
-    com_offset_fraction: float = 0.2
 
-    @classmethod
-    def from_config(cls, label) -> "Variation":
-        return cls(label.jitter_m, label.jitter_deg, tuple(label.friction_range), tuple(label.density_range),
-                   label.com_offset_fraction)
+def nominal_density(label: LabelConfig) -> float:
+    """The density of the nominal trial: the geometric mean of ``label.density_range``."""
+    return float(np.sqrt(label.density_range[0] * label.density_range[1]))
 
-    @property
-    def nominal_friction(self) -> float:
-        return 0.5 * (self.friction_range[0] + self.friction_range[1])
 
-    @property
-    def nominal_density(self) -> float:
-        return float(np.sqrt(self.density_range[0] * self.density_range[1]))
+def sample_variation(label: LabelConfig, rng: np.random.Generator, count: int, trials: int, density0: float,
+                     extents_m) -> dict:
+    """Perturbations of ``count`` candidates x ``trials`` trials -> (count*trials,) rows,
+    candidate-major: T_jitter (n,4,4), friction (n,), mass_scale (n,) (drawn density /
+    ``density0``, the density the object's record was built with), com_offset (n,3).
 
-    def sample(self, rng: np.random.Generator, count: int, trials: int, density0: float, extents_m) -> dict:
-        """Perturbations of ``count`` candidates x ``trials`` trials -> (count*trials,) rows,
-        candidate-major: T_jitter (n,4,4), friction (n,), mass_scale (n,) (drawn density /
-        ``density0``, the density the object's record was built with), com_offset (n,3).
+    Trial 0 of each candidate is the nominal one (no jitter, mid-range friction, the
+    geometric mean of the density range, no COM offset), so ``trials=1`` is the single
+    unperturbed trial of the paper; the others draw a translation uniform in a ball of
+    radius ``jitter_m``, a rotation about a uniform axis by an angle uniform in
+    [0, jitter_deg] (both about the grasp centre), and the world's parameters above."""
+    n = count * trials
+    direction = geo.normalize(rng.normal(size=(n, 3)))
+    radius = label.jitter_m * np.cbrt(rng.random(n))
+    axis = geo.normalize(rng.normal(size=(n, 3)))
+    angle = np.deg2rad(label.jitter_deg) * rng.random(n)
+    friction = rng.uniform(label.friction_range[0], label.friction_range[1], size=n)
+    lo, hi = np.log(label.density_range[0]), np.log(label.density_range[1])
+    density = np.exp(rng.uniform(lo, hi, size=n))
+    half = 0.5 * np.asarray(extents_m, dtype=np.float64).reshape(3)
+    com = rng.uniform(-1.0, 1.0, size=(n, 3)) * label.com_offset_fraction * half
+    T = geo.make_transform(geo.axis_angle_to_mat(axis, angle), direction * radius[:, None])
+    nominal = (np.arange(n) % trials) == 0
+    T[nominal] = np.eye(4)
+    friction[nominal] = nominal_friction(label)
+    density[nominal] = nominal_density(label)
+    com[nominal] = 0.0
+    return {"T_jitter": T, "friction": friction, "mass_scale": density / float(density0), "com_offset": com}
 
-        Trial 0 of each candidate is the nominal one (no jitter, mid-range friction, the
-        geometric mean of the density range, no COM offset), so ``trials=1`` is the single
-        unperturbed trial of the paper; the others draw a translation uniform in a ball of
-        radius ``jitter_m``, a rotation about a uniform axis by an angle uniform in
-        [0, jitter_deg] (both about the grasp centre), and the world's parameters above."""
-        n = count * trials
-        direction = geo.normalize(rng.normal(size=(n, 3)))
-        radius = self.jitter_m * np.cbrt(rng.random(n))
-        axis = geo.normalize(rng.normal(size=(n, 3)))
-        angle = np.deg2rad(self.jitter_deg) * rng.random(n)
-        friction = rng.uniform(self.friction_range[0], self.friction_range[1], size=n)
-        lo, hi = np.log(self.density_range[0]), np.log(self.density_range[1])
-        density = np.exp(rng.uniform(lo, hi, size=n))
-        half = 0.5 * np.asarray(extents_m, dtype=np.float64).reshape(3)
-        com = rng.uniform(-1.0, 1.0, size=(n, 3)) * self.com_offset_fraction * half
-        T = geo.make_transform(geo.axis_angle_to_mat(axis, angle), direction * radius[:, None])
-        nominal = (np.arange(n) % trials) == 0
-        T[nominal] = np.eye(4)
-        friction[nominal] = self.nominal_friction
-        density[nominal] = self.nominal_density
-        com[nominal] = 0.0
-        return {"T_jitter": T, "friction": friction, "mass_scale": density / float(density0), "com_offset": com}
 
-    def trials(self, rng, T_obj_grasp, opening_m, width_m, K: int, density0: float, extents_m) -> Trials:
-        """K perturbed trials (candidate-major) of each candidate (C,4,4), (C,), (C,)."""
-        v = self.sample(rng, len(T_obj_grasp), K, density0, extents_m)
-        return Trials(np.repeat(T_obj_grasp, K, axis=0), np.repeat(opening_m, K), v["T_jitter"], v["friction"],
-                      v["mass_scale"], v["com_offset"], np.repeat(width_m, K))
+def variation_trials(label: LabelConfig, rng, T_obj_grasp, opening_m, width_m, K: int, density0: float,
+                     extents_m) -> Trials:
+    """K perturbed trials (candidate-major, :func:`sample_variation`) of each candidate (C,4,4),
+    (C,), (C,)."""
+    v = sample_variation(label, rng, len(T_obj_grasp), K, density0, extents_m)
+    return Trials(np.repeat(T_obj_grasp, K, axis=0), np.repeat(opening_m, K), v["T_jitter"], v["friction"],
+                  v["mass_scale"], v["com_offset"], np.repeat(width_m, K))
 
 
 def farthest_points(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -359,7 +350,7 @@ def plan_trials(analysis: dict, label, gripper: Gripper, clearance_m: float, rng
     ``label.stratum_fractions`` (:func:`allocate`), each stratum's pairs farthest-point sampled
     on the contact midpoints among its pairs with at least one collision-free angle; angles:
     ``label.angles_per_pair`` of each pair's collision-free angles (:func:`spread_angles`);
-    ``label.trials`` trials each (:meth:`Variation.trials`; ``rec`` the object's record: its
+    ``label.trials`` trials each (:func:`variation_trials`; ``rec`` the object's record: its
     density and extents; without it the record's mass is taken as nominal and the extents
     from the contacts). Every draw comes from ``rng``."""
     free = np.asarray(analysis["collision_free"], dtype=bool)
@@ -384,14 +375,13 @@ def plan_trials(analysis: dict, label, gripper: Gripper, clearance_m: float, rng
     T_obj_grasp = T_obj_grasp[np.arange(len(pair)), angle]
     width = np.asarray(analysis["width_m"], np.float64)[pair]
     opening = np.minimum(width + 2.0 * clearance_m, gripper.max_opening_m)
-    var = Variation.from_config(label)
     if rec is not None:
         density0, extents = float(rec.density_kg_m3), rec.extents_m
     else:
-        density0 = var.nominal_density
+        density0 = nominal_density(label)
         pts = np.vstack([p1, p2]) if N else np.zeros((1, 3))
         extents = pts.max(0) - pts.min(0)
-    trials = var.trials(rng, T_obj_grasp, opening, width, K, density0, extents)
+    trials = variation_trials(label, rng, T_obj_grasp, opening, width, K, density0, extents)
     return Plan(pair.astype(np.int64), angle.astype(np.int64), trials, K, int(len(eligible)),
                 int(free[eligible].sum()), stratum, np.array([len(p) for p in pools], np.int64))
 

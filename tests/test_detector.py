@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from datagen import geometry as geo
+from datagen.config import EvalConfig
 from datagen.gripper import Gripper
 from datagen.tsdf import TSDFVolume, volume_from_sdf
 from training.detector import (
     AntipodalScorer,
-    DetectorParams,
     GripperPoints,
     NormalDetector,
     PairDetector,
@@ -145,7 +145,7 @@ def test_box_gives_a_grasp_across_two_faces(gripper, yaw):
     half = np.array([0.03, 0.0175, 0.025])
     R = geo.axis_angle_to_mat(np.array([0, 0, 1.0]), yaw)
     vol = scene(floor_sdf, box_sdf([0.02, -0.01, half[2]], half, R))
-    params = DetectorParams()
+    params = EvalConfig()
     g = PairDetector(AntipodalScorer(), gripper, params).detect(vol)
     assert len(g) >= 1
     y = g.T_world_grasp[0, :3, 1]
@@ -192,6 +192,9 @@ def test_normal_baseline_approaches_a_box_face_along_its_inverse_normal(gripper)
         assert abs(abs(p - centre)[face] - half[face]) < 0.5 * VS
         assert z[2] < 0.5                                # never from below
     assert (g.width_m == pytest.approx(0.08))
+    # the fixed width (eval.normal_width_m) is capped at the hand's largest opening
+    narrow = NormalDetector(Gripper(max_opening_m=0.06), EvalConfig()).detect(vol)
+    assert len(narrow) >= 1 and np.all(narrow.width_m == 0.06)
 
 
 def test_detection_is_deterministic_and_ranked(gripper):
@@ -205,9 +208,9 @@ def test_detection_is_deterministic_and_ranked(gripper):
     # One grasp per cluster: the returned centres are at least a cluster radius apart.
     c = a.T_world_grasp[:, :3, 3]
     d = np.linalg.norm(c[:, None] - c[None], axis=-1) + np.eye(len(c))
-    assert d.min() > DetectorParams().cluster_radius_m
+    assert d.min() > EvalConfig().cluster_radius_m
     # Every returned pose is feasible.
-    gp = GripperPoints(gripper, DetectorParams().point_spacing_m)
+    gp = GripperPoints(gripper, EvalConfig().point_spacing_m)
     assert feasible_poses(vol, gp, a.T_world_grasp, a.width_m).all()
 
 

@@ -26,11 +26,10 @@ def grasp_quality(rec, p1, p2, angles, trials=8, settings=LabelConfig(), motion=
     default world variation, or ``variation``, at the record's own mass: the tests name it)."""
     T = geo.grasp_frames(np.atleast_2d(p1), np.atleast_2d(p2), np.asarray(angles, float)).reshape(-1, 4, 4)
     width = float(np.linalg.norm(np.subtract(p2, p1)))
-    var = replace(variation or ph.Variation.from_config(LabelConfig()),
-                  density_range=(rec.density_kg_m3, rec.density_kg_m3))
+    var = replace(variation or LabelConfig(), density_range=[rec.density_kg_m3, rec.density_kg_m3])
     C = len(T)
-    tr = var.trials(np.random.default_rng(seed), T, np.full(C, min(width + 0.01, 0.08)), np.full(C, width), trials,
-                    rec.density_kg_m3, rec.extents_m)
+    tr = ph.variation_trials(var, np.random.default_rng(seed), T, np.full(C, min(width + 0.01, 0.08)),
+                             np.full(C, width), trials, rec.density_kg_m3, rec.extents_m)
     with ph.GraspSim(rec, settings=settings, contact=contact) as sim:
         r = sim.run(tr, motion)
     assert r.valid.all()
@@ -50,10 +49,11 @@ def boxes(tmp_path_factory):
     }
 
 
-def fixed_world(friction: float) -> ph.Variation:
+def fixed_world(friction: float) -> LabelConfig:
     """Pose jitter only: every trial at one friction, no COM offset (grasp_quality keeps the
     record's own mass)."""
-    return ph.Variation(0.003, 3.0, (friction, friction), (1.0, 1.0), 0.0)
+    return replace(LabelConfig(), jitter_m=0.003, jitter_deg=3.0, friction_range=[friction, friction],
+                   density_range=[1.0, 1.0], com_offset_fraction=0.0)
 
 
 # --------------------------------------------------------------------------- pure functions
@@ -81,8 +81,9 @@ def test_spread_angles_takes_free_angles_evenly():
 
 
 def test_variation_first_trial_nominal_others_in_range():
-    var = ph.Variation(0.003, 3.0, (0.2, 1.0), (150.0, 1100.0), 0.2)
-    v = var.sample(np.random.default_rng(0), 10, 5, density0=400.0, extents_m=[0.1, 0.05, 0.02])
+    var = replace(LabelConfig(), jitter_m=0.003, jitter_deg=3.0, friction_range=[0.2, 1.0],
+                  density_range=[150.0, 1100.0], com_offset_fraction=0.2)
+    v = ph.sample_variation(var, np.random.default_rng(0), 10, 5, density0=400.0, extents_m=[0.1, 0.05, 0.02])
     T, fr, ms, com = v["T_jitter"], v["friction"], v["mass_scale"], v["com_offset"]
     assert T.shape == (50, 4, 4) and fr.shape == ms.shape == (50,) and com.shape == (50, 3)
     nominal = np.arange(50) % 5 == 0

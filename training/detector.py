@@ -55,6 +55,7 @@ from typing import Callable
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.config import EvalConfig
 from datagen.resources import package_data
 from datagen.tsdf import TSDFVolume
 
@@ -62,38 +63,12 @@ METHODS = ("cpn", "antipodal", "normal")
 
 
 # --------------------------------------------------------------------------- parameters, results
-@dataclass
-class DetectorParams:
-    """Detector settings (the ``eval`` config section; see :meth:`from_config`)."""
-
-    max_opening_m: float = 0.08
-    top_fraction: float = 0.003
-    approach_angles: int = 32
-    cluster_radius_m: float = 0.02
-    width_margin_m: float = 0.01
-    min_width_m: float = 0.004
-    max_contacts: int = 20000
-    march_step_voxels: float = 0.5
-    batch_pairs: int = 8192
-    min_candidates: int = 64
-    max_candidates: int = 256
-    point_spacing_m: float = 0.006
-    max_grasps: int = 8
-    normal_depth_m: float = 0.02
-    normal_width_m: float = 0.08
-    normal_points: int = 512
-    max_points_per_chunk: int = 1 << 21    # gripper points looked up per vectorised batch
-
-    @classmethod
-    def from_config(cls, cfg) -> "DetectorParams":
-        e = cfg.eval
-        return cls(max_opening_m=cfg.gripper.max_opening_m, top_fraction=e.top_fraction,
-                   approach_angles=e.approach_angles, cluster_radius_m=e.cluster_radius_m,
-                   width_margin_m=e.width_margin_m, min_width_m=e.min_width_m, max_contacts=e.max_contacts,
-                   march_step_voxels=e.march_step_voxels, batch_pairs=e.batch_pairs,
-                   min_candidates=e.min_candidates, max_candidates=e.max_candidates,
-                   point_spacing_m=e.point_spacing_m, max_grasps=e.max_grasps, normal_depth_m=e.normal_depth_m,
-                   normal_width_m=min(e.normal_width_m, cfg.gripper.max_opening_m), normal_points=e.normal_points)
+# The detector's settings are the ``eval`` config section itself (:class:`datagen.config.EvalConfig`:
+# top_fraction, approach_angles, cluster_radius_m, width_margin_m, min_width_m, max_contacts,
+# march_step_voxels, batch_pairs, min_candidates, max_candidates, point_spacing_m, max_grasps,
+# normal_depth_m, normal_width_m, normal_points), read directly: no copy here. The largest
+# opening is the gripper's; the normal baseline's fixed width is capped at it.
+MAX_POINTS_PER_CHUNK = 1 << 21    # gripper points looked up per vectorised batch
 
 
 @dataclass
@@ -208,7 +183,7 @@ def march_pairs(volume: TSDFVolume, p: np.ndarray, n: np.ndarray, max_width_m: f
     return p2, matched
 
 
-def rank_candidates(score: np.ndarray, p1: np.ndarray, p2: np.ndarray, params: DetectorParams) -> np.ndarray:
+def rank_candidates(score: np.ndarray, p1: np.ndarray, p2: np.ndarray, params: EvalConfig) -> np.ndarray:
     """Indices of the candidate pairs, best first.
 
     The pairs within ``top_fraction`` of the best score, thinned to one per 5 mm centre cell and
@@ -476,12 +451,12 @@ class CPNScorer(PairScorer):
 class PairDetector:
     """Contact-pair grasp detector: TSDF -> ranked grasps (:class:`Grasps`)."""
 
-    def __init__(self, scorer: PairScorer, gripper=None, params: DetectorParams | None = None):
+    def __init__(self, scorer: PairScorer, gripper=None, params: EvalConfig | None = None):
         from datagen.gripper import Gripper
 
         self.scorer = scorer
         self.gripper = gripper or Gripper()
-        self.params = params or DetectorParams(max_opening_m=self.gripper.max_opening_m)
+        self.params = params or EvalConfig()
         self.points = GripperPoints(self.gripper, self.params.point_spacing_m)
         self.angles = top_down_angles(self.params.approach_angles)
 
@@ -496,7 +471,8 @@ class PairDetector:
         p, n = surface_contacts(volume, P.max_contacts)
         stats["contacts"] = len(p)
         tm.lap("contacts")
-        p2, matched = march_pairs(volume, p, n, P.max_opening_m, P.march_step_voxels)
+        max_opening_m = self.gripper.max_opening_m
+        p2, matched = march_pairs(volume, p, n, max_opening_m, P.march_step_voxels)
         width = np.linalg.norm(p2 - p, axis=-1)
         stats["paired_within_opening"] = int(matched.sum())
         keep = matched & (width >= P.min_width_m)
@@ -523,8 +499,8 @@ class PairDetector:
         tm.lap("select")
         frames = geo.grasp_frames(p1[cand], p2[cand], self.angles)            # (C,A,4,4)
         C, A = frames.shape[:2]
-        opening = np.minimum(width[cand] + P.width_margin_m, P.max_opening_m)
-        ok, angle, screened = select_approaches(volume, self.points, frames, opening, P.max_points_per_chunk)
+        opening = np.minimum(width[cand] + P.width_margin_m, max_opening_m)
+        ok, angle, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK)
         stats["screened_poses"] = int(screened.sum())
         stats["screened_pairs"] = int(screened.any(axis=1).sum())
         stats["feasible_pairs"] = int(ok.sum())
@@ -549,11 +525,11 @@ class NormalDetector:
 
     name = "normal"
 
-    def __init__(self, gripper=None, params: DetectorParams | None = None):
+    def __init__(self, gripper=None, params: EvalConfig | None = None):
         from datagen.gripper import Gripper
 
         self.gripper = gripper or Gripper()
-        self.params = params or DetectorParams(max_opening_m=self.gripper.max_opening_m)
+        self.params = params or EvalConfig()
         self.points = GripperPoints(self.gripper, self.params.point_spacing_m)
         self.angles = geo.approach_angles(self.params.approach_angles, np.pi)
 
@@ -583,8 +559,8 @@ class NormalDetector:
         centre = p - P.normal_depth_m * n
         frames = geo.make_transform(np.stack([x, y, zb], -1), np.broadcast_to(centre[:, None], y.shape))
         C = len(frames)
-        width = np.full(C, P.normal_width_m)
-        ok, angle, screened = select_approaches(volume, self.points, frames, width, P.max_points_per_chunk)
+        width = np.full(C, min(P.normal_width_m, self.gripper.max_opening_m))
+        ok, angle, screened = select_approaches(volume, self.points, frames, width, MAX_POINTS_PER_CHUNK)
         stats["screened_poses"] = int(screened.sum())
         stats["feasible_points"] = int(ok.sum())
         if not ok.any():
@@ -607,7 +583,7 @@ def default_checkpoint() -> Path | None:
 
 def make_detector(method: str, cfg, checkpoint: str | None = None, device: str = "cpu"):
     """A detector for ``method`` in :data:`METHODS` with the config's ``eval`` parameters."""
-    params = DetectorParams.from_config(cfg)
+    params = cfg.eval
     gripper = cfg.gripper.model()
     if method == "normal":
         return NormalDetector(gripper, params)
