@@ -107,9 +107,9 @@ def main(argv=None) -> int:
 
     import torch
 
-    from datagen.config import EvalConfig
     from datagen.gripper import Gripper
     from datagen.tsdf import volume_from_sdf
+    from training.config import EvalConfig
     from training.detector import AntipodalScorer, NormalDetector, PairDetector
 
     gripper = Gripper()

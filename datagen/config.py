@@ -1,8 +1,16 @@
-"""Configuration schema: one dataclass per Hydra group, registered in the ConfigStore.
+"""Configuration schema: the root :class:`Config` nesting one dataclass per section, registered
+in Hydra's ConfigStore (a group's options in ``conf/<group>/`` extend its section's schema).
 
-The YAML files in ``conf/`` extend these schemas. ``validate(cfg)`` checks every value at
-start-up and raises :class:`ConfigError` naming the key, before any work is done.
-Each section's ``check()`` returns ``[(key, message), ...]`` for its own fields.
+Each component owns its section, beside its code, read there directly: ``objects`` in
+:mod:`meshes.config`, ``analyze`` and ``label`` in :mod:`labeling.config`, ``train`` and
+``eval`` in :mod:`training.config`; the core's sections (``stage``, ``gripper``, ``volume``,
+``camera``, ``executor``, ``scenes``, ``export``) are here. All of them are importable from here
+too. ``validate(cfg)`` checks every value at start-up and raises :class:`ConfigError` naming the
+key, before any work is done. Each section's ``check()`` returns ``[(key, message), ...]`` for
+its own fields; ranges of single values are declared on the fields (:func:`bounded`).
+
+This module is the one place where the core imports the components: exactly their config
+modules, which import nothing of the project but :mod:`datagen.configbase`.
 """
 from __future__ import annotations
 
@@ -13,50 +21,13 @@ import re
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any, ClassVar, List, Optional
 
+from datagen.configbase import ConfigError, bound_problems, bounded, check_positive, check_range
+from labeling.config import AnalyzeConfig, LabelConfig
+from meshes.config import ObjectsConfig
+from training.config import EvalConfig, TrainConfig
+
 STAGES = ["pipeline", "meshes", "analyze", "label", "scenes", "preview", "train", "eval", "verify", "export"]
 GROUPS = ["stage", "objects", "gripper", "volume", "camera", "executor", "eval", "recipe"]
-
-
-class ConfigError(ValueError):
-    """A configuration value is invalid. The message names the key."""
-
-
-def _pos(v, key, out, allow_zero=False):
-    if v is None or (isinstance(v, float) and not math.isfinite(v)) or v < 0 or (v == 0 and not allow_zero):
-        out.append((key, f"must be {'>= 0' if allow_zero else '> 0'}, got {v!r}"))
-
-
-def _range(lo_hi, key, out, lo=-math.inf, hi=math.inf):
-    if len(lo_hi) != 2 or not (lo <= lo_hi[0] <= lo_hi[1] <= hi):
-        out.append((key, f"must be [min, max] with {lo} <= min <= max <= {hi}, got {list(lo_hi)!r}"))
-
-
-def bounded(default: Any = MISSING, *, gt=None, ge=None, le=None) -> Any:
-    """A field whose value one generic check (:func:`bound_problems`) keeps within bounds:
-    ``gt`` (exclusive) or ``ge`` (inclusive) below, ``le`` above."""
-    bounds = {k: b for k, b in (("gt", gt), ("ge", ge), ("le", le)) if b is not None}
-    return field(default=default, metadata={"bounds": bounds})
-
-
-def _bound_text(b: dict) -> str:
-    if "ge" in b and "le" in b:
-        return f"in [{b['ge']}, {b['le']}]"
-    parts = [f"> {b['gt']}"] if "gt" in b else [f">= {b['ge']}"] if "ge" in b else []
-    return " and ".join(parts + ([f"<= {b['le']}"] if "le" in b else []))
-
-
-def bound_problems(section, prefix: str) -> list:
-    """[(key, "must be ..., got v")] for the fields of a section declared with :func:`bounded`."""
-    out = []
-    for f in fields(section):
-        b = f.metadata.get("bounds")
-        if not b:
-            continue
-        v = getattr(section, f.name)
-        number = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-        if not number or ("gt" in b and v <= b["gt"]) or ("ge" in b and v < b["ge"]) or ("le" in b and v > b["le"]):
-            out.append((f"{prefix}.{f.name}", f"must be {_bound_text(b)}, got {v!r}"))
-    return out
 
 
 @dataclass
@@ -72,58 +43,6 @@ class StageConfig:
         for s in self.steps:
             if s not in STAGES or s == "pipeline":
                 out.append(("stage.steps", f"unknown step {s!r}"))
-        return out
-
-
-@dataclass
-class ObjectsConfig:
-    name: str = "demo"                     # set name: out/meshes/<name>
-    kind: str = "primitive"                # primitive | procedural | folder
-    count: int = bounded(6, ge=1)
-    path: Optional[str] = None             # folder kind: where the user's meshes are
-    scale: float = bounded(1.0, gt=0)                     # folder kind: factor applied to every mesh
-    target_size_m: Optional[float] = None  # folder kind: rescale so the largest extent is this
-    density_kg_m3: float = bounded(400.0, gt=0)
-    min_size_m: float = bounded(0.01, gt=0)               # reject meshes smaller than this (largest extent)
-    max_size_m: float = 0.5                # and larger than this
-    target_edge_m: float = bounded(0.004, gt=0)           # vertex density for contact sampling
-    coacd_threshold: float = bounded(0.08, gt=0)          # CoACD concavity threshold (lower = more hulls)
-    coacd_max_hulls: int = bounded(16, ge=1)
-    coacd_mcts_iterations: int = bounded(60, ge=1)
-    coacd_preprocess_resolution: int = bounded(50, ge=1)  # CoACD manifold pre-processing voxel resolution
-    coacd_resolution: int = bounded(2000, ge=1)           # CoACD surface samples per concavity evaluation
-    coacd_cache: bool = True               # reuse decompositions by content hash (false: always recompute)
-    cache_dir: Optional[str] = None        # CoACD cache; default <out>/cache/coacd
-    # collision hulls: auto (convex -> own hull, built shapes -> their convex parts, other meshes
-    # -> CoACD) | coacd (CoACD for every non-convex mesh) | convex (one convex hull each)
-    hulls: str = "auto"
-    # imported meshes that are not closed solids: convert (point-cloud-utils' Manifold conversion,
-    # then measured) | repair (fill small holes only) | reject (only meshes closed as given)
-    watertight: str = "convert"
-    convert_resolution: int = 5000         # conversion octree leaves (faces and time grow with it)
-    convert_tries: int = bounded(2, ge=1)                 # a result off by more than convert_max_shift is redone at 4x resolution
-    convert_max_shift: float = bounded(0.05, gt=0)        # refuse a conversion moving the surface > this share of the size
-    wall_thickness_m: float = bounded(0.002, gt=0)        # wall given to open shells (a bottle's, a mug's inside)
-    max_faces: int = 200000                # denser meshes are decimated to this before anything else
-
-    def check(self):
-        out = []
-        if self.kind not in ("primitive", "procedural", "folder"):
-            out.append(("objects.kind", f"unknown kind {self.kind!r}; choose primitive, procedural or folder"))
-        if self.kind == "folder" and not self.path:
-            out.append(("objects.path", "objects=folder needs objects.path=DIR"))
-        if self.target_size_m is not None:
-            _pos(self.target_size_m, "objects.target_size_m", out)
-        if self.max_size_m <= self.min_size_m:
-            out.append(("objects.max_size_m", f"must exceed objects.min_size_m ({self.min_size_m}), got {self.max_size_m}"))
-        if self.hulls not in ("auto", "coacd", "convex"):
-            out.append(("objects.hulls", f"must be auto, coacd or convex, got {self.hulls!r}"))
-        if self.watertight not in ("convert", "repair", "reject"):
-            out.append(("objects.watertight", f"must be convert, repair or reject, got {self.watertight!r}"))
-        if self.convert_resolution < 100:
-            out.append(("objects.convert_resolution", f"must be >= 100, got {self.convert_resolution}"))
-        if self.max_faces < 1000:
-            out.append(("objects.max_faces", f"must be >= 1000, got {self.max_faces}"))
         return out
 
 
@@ -172,7 +91,7 @@ class VolumeConfig:
         if len(self.size_m) != 3:
             out.append(("volume.size_m", f"must have 3 values, got {list(self.size_m)!r}"))
         for i, s in enumerate(self.size_m):
-            _pos(s, f"volume.size_m[{i}]", out)
+            check_positive(s, f"volume.size_m[{i}]", out)
         if not self.keep_after or any(k < 1 for k in self.keep_after) or list(self.keep_after) != sorted(set(self.keep_after)):
             out.append(("volume.keep_after", f"must be increasing frame counts >= 1, got {list(self.keep_after)!r}"))
         if self.device not in ("auto", "cpu", "cuda"):
@@ -206,8 +125,8 @@ class CameraConfig:
             out.append(("camera.fov_y_deg", f"must be in (0, 180), got {self.fov_y_deg}"))
         if self.far_m <= self.near_m:
             out.append(("camera.far_m", f"must exceed camera.near_m, got {self.far_m}"))
-        _range(self.radius_m, "camera.radius_m", out, lo=1e-3)
-        _range(self.polar_deg, "camera.polar_deg", out, lo=0.0, hi=90.0)
+        check_range(self.radius_m, "camera.radius_m", out, lo=1e-3)
+        check_range(self.polar_deg, "camera.polar_deg", out, lo=0.0, hi=90.0)
         if not (0 <= self.dropout < 1):
             out.append(("camera.dropout", f"must be in [0, 1), got {self.dropout}"))
         return out
@@ -246,108 +165,6 @@ class ExecutorConfig:
 
 
 @dataclass
-class AnalyzeConfig:
-    contacts: int = bounded(2000, ge=1)                 # surface contacts sampled per object
-    sampling: str = "area"               # area | vertices
-    min_width_m: float = bounded(0.002, ge=0)
-    antipodal_threshold: float = 0.93    # s >= threshold passes analytically
-    approach_angles: int = bounded(64, ge=1)            # over 2 pi about the grasp axis
-    batch_poses: int = bounded(4096, ge=1)              # poses per FCL query round
-    collision_geometry: str = "mesh"     # mesh (visual mesh, FCL triangle soup) | hulls (convex hulls, solids)
-    cover_spacing_m: float = bounded(0.004, gt=0)       # collision pre-filter point spacing: speed only, never the result
-    # friction-cone sampler: contacts matched along a direction inside a cone around -n
-    # (half-angle 45 deg: the friction cone of mu = 1, the top of label.friction_range, so the
-    # pairs span held and slipping grasps at every friction the trials draw)
-    cone_contacts: int = 1000
-    cone_half_angle_deg: float = 45.0
-
-    def check(self):
-        out = []
-        if self.cone_contacts < 0:
-            out.append(("analyze.cone_contacts", f"must be >= 0, got {self.cone_contacts}"))
-        if not (0 <= self.cone_half_angle_deg < 90):
-            out.append(("analyze.cone_half_angle_deg", f"must be in [0, 90), got {self.cone_half_angle_deg}"))
-        if self.collision_geometry not in ("mesh", "hulls"):
-            out.append(("analyze.collision_geometry", f"must be mesh or hulls, got {self.collision_geometry!r}"))
-        if self.sampling not in ("area", "vertices"):
-            out.append(("analyze.sampling", f"must be area or vertices, got {self.sampling!r}"))
-        if not (0 < self.antipodal_threshold <= 1):
-            out.append(("analyze.antipodal_threshold", f"must be in (0, 1], got {self.antipodal_threshold}"))
-        return out
-
-
-@dataclass
-class LabelConfig:
-    # Trial budget (the embedded demo, 6 objects, labels in well under a minute on 2 cores;
-    # a full set is a cluster job: the stage prints the trials and core-hours it implies).
-    pairs_per_object: int = bounded(48, ge=1)           # pairs drawn per object (farthest-point spread in each stratum)
-    angles_per_pair: int = bounded(4, ge=1)             # collision-free approach angles tried per pair
-    # budget shares of the strata: analytic passes, near misses, pairs well below the threshold,
-    # friction-cone sampler pairs (labeling.physics.strata); unused shares go to the others
-    stratum_fractions: List[float] = field(default_factory=lambda: [0.25, 0.25, 0.2, 0.3])
-    near_miss_min_antipodal: float = bounded(0.6, ge=0, le=1) # lowest antipodal score of a near miss
-    trials: int = bounded(4, ge=1)                      # K trials per (pair, angle): 1 nominal + K-1 perturbed
-    quality_threshold: float = bounded(0.5, ge=0, le=1)       # label = success fraction >= threshold
-    # Simulator (labeling/physics.py; checked against a 1 ms reference by tests and benchmark)
-    timestep_s: float = bounded(0.002, gt=0)
-    solver: str = "Newton"               # Newton | CG | PGS
-    solver_iterations: int = bounded(20, ge=1)          # cap; Newton converges in ~1.5 iterations here
-    ls_iterations: int = bounded(50, ge=1)              # line-search cap; fewer lets the solve diverge at contact
-    impratio: float = bounded(10.0, gt=0)               # friction-to-normal impedance ratio (elliptic cones)
-    # Motion of one trial (VGN's approach/close/lift plus a shake)
-    approach_m: float = bounded(0.05, ge=0)
-    approach_s: float = bounded(0.25, gt=0)
-    close_s: float = bounded(0.5, gt=0)
-    lift_m: float = bounded(0.10, ge=0)
-    lift_s: float = bounded(0.4, gt=0)
-    shake_s: float = bounded(0.5, ge=0)
-    shake_amplitude_m: float = bounded(0.03, ge=0)      # circle radius in the vertical plane: peak 3 g at 5 Hz
-    shake_amplitude_deg: float = bounded(10.0, ge=0)    # wobble about the hand's x and y axes
-    shake_hz: float = bounded(5.0, ge=0)
-    support: str = "touch"               # the object's weight acts from: touch (fingers reach it) | lift
-    # Contact model of the pads (patch: several points over the pad, point: one per pad) and
-    # the model every candidate is also run under, to flag model-sensitive labels (none: skip)
-    contact_model: str = "patch"
-    compare_contact_model: str = "point"
-    # The world varies between trials 1..K-1 (trial 0 is nominal); ranges and their sources
-    # in docs/dataset-format.md (labels)
-    jitter_m: float = bounded(0.003, ge=0)              # translation, uniform in a ball of this radius
-    jitter_deg: float = bounded(3.0, ge=0)              # rotation about a uniform axis, angle uniform in [0, this]
-    friction_range: List[float] = field(default_factory=lambda: [0.2, 1.0])    # sliding friction, uniform
-    density_range: List[float] = field(default_factory=lambda: [150.0, 1100.0])  # kg/m^3, log-uniform
-    com_offset_fraction: float = bounded(0.2, ge=0, le=1)     # COM offset per axis, uniform in +- this x half extent
-    # Success criterion at the end of the shake
-    min_finger_gap_m: float = bounded(0.002, ge=0)      # fingers closed further than this: object lost
-    max_slip_m: float = bounded(0.02, ge=0)             # object box corners moved less than this in the hand frame
-    max_turn_deg: float = bounded(15.0, ge=0)           # the grasp axis turned less than this in the hand while closing
-    threads: int = bounded(1, ge=1)                     # rollout threads per unit (units already run one per core)
-
-    def check(self):
-        out = []                         # bounds of single values: bounded() fields
-        if self.trials > 255:
-            out.append(("label.trials", f"must be <= 255 (stored as uint8 counts), got {self.trials}"))
-        if self.solver not in ("Newton", "CG", "PGS"):
-            out.append(("label.solver", f"must be Newton, CG or PGS, got {self.solver!r}"))
-        fr = list(self.stratum_fractions)
-        if len(fr) != 4 or any(not (0 <= x <= 1) for x in fr) or sum(fr) <= 0:
-            out.append(("label.stratum_fractions", f"must be 4 shares in [0, 1] (analytic, near_miss, below, "
-                                                   f"cone) with a positive sum, got {fr}"))
-        if self.support not in ("touch", "lift"):
-            out.append(("label.support", f"must be touch or lift, got {self.support!r}"))
-        if self.contact_model not in ("patch", "point"):
-            out.append(("label.contact_model", f"must be patch or point, got {self.contact_model!r}"))
-        if self.compare_contact_model not in ("patch", "point", "none"):
-            out.append(("label.compare_contact_model",
-                        f"must be patch, point or none, got {self.compare_contact_model!r}"))
-        if self.timestep_s > 0.005:
-            out.append(("label.timestep_s", f"must be <= 0.005 (the contact and weld time constants, "
-                                            f"0.01 s, need 2 steps), got {self.timestep_s}"))
-        _range(self.friction_range, "label.friction_range", out, lo=0.0)
-        _range(self.density_range, "label.density_range", out, lo=1.0)
-        return out
-
-
-@dataclass
 class ScenesConfig:
     num_scenes: int = bounded(4, ge=1)
     scenes_per_shard: int = bounded(2, ge=1)
@@ -380,7 +197,7 @@ class ScenesConfig:
         out = []
         if not self.object_counts or any(c < 1 for c in self.object_counts):
             out.append(("scenes.object_counts", f"must be counts >= 1, got {list(self.object_counts)!r}"))
-        _range(self.drop_height_m, "scenes.drop_height_m", out, lo=0.0)
+        check_range(self.drop_height_m, "scenes.drop_height_m", out, lo=0.0)
         if not (0 < self.observed_tsdf_max <= 1):
             out.append(("scenes.observed_tsdf_max", f"must be in (0, 1], got {self.observed_tsdf_max}"))
         if len(self.drop_offset_m) != 2:
@@ -388,7 +205,7 @@ class ScenesConfig:
         if len(self.tray_size_m) != 2:
             out.append(("scenes.tray_size_m", f"must have 2 values (x, y), got {list(self.tray_size_m)!r}"))
         for i, v in enumerate(self.tray_size_m):
-            _pos(v, f"scenes.tray_size_m[{i}]", out)
+            check_positive(v, f"scenes.tray_size_m[{i}]", out)
         if self.repaired_per_object < 0:
             out.append(("scenes.repaired_per_object", f"must be >= 0, got {self.repaired_per_object}"))
         if not (0 < self.repaired_antipodal_max <= 1):
@@ -399,170 +216,6 @@ class ScenesConfig:
             out.append(("scenes.compression", f"must be gzip or lzf, got {self.compression!r}"))
         if not (1 <= self.compression_level <= 9):
             out.append(("scenes.compression_level", f"must be in 1..9, got {self.compression_level}"))
-        return out
-
-
-@dataclass
-class TrainConfig:
-    name: str = "cpn"                    # run name: out/train/<name>
-    epochs: int = bounded(20, ge=1)
-    batch_volumes: int = bounded(2, ge=1)               # volumes per optimisation step
-    pairs_per_volume: int = bounded(512, ge=1)          # pairs drawn per volume (paper: 512)
-    positive_fraction: float = 0.5       # of those, positive (paper: half)
-    lr: float = bounded(5e-4, gt=0)                     # Adam (paper: 5e-4)
-    weight_decay: float = bounded(0.0, ge=0)
-    schedule: str = "cosine"             # cosine | step | constant learning-rate schedule per epoch
-    lr_final_fraction: float = 0.05      # cosine: the last epoch's lr as a fraction of lr
-    step_epochs: int = 0                 # step: lr x 0.1 every this many epochs (0: a third of the run)
-    preset: str = "cpu"                  # U-Net widths: cpu 8-16-32-64-128 | paper 16-32-64-128-256
-    channels: List[int] = field(default_factory=list)   # explicit widths per level (overrides preset)
-    feature_scales: int = bounded(4, ge=1)              # finest decoder scales sampled at each contact
-    head_hidden: List[int] = field(default_factory=lambda: [128, 128])  # pair MLP (paper: 128-128)
-    pair_geometry: bool = True           # add symmetric pair geometry (width, normal alignment) to the head
-    val_fraction: float = 0.2            # fraction of scenes (never pairs) held out for validation
-    class_weighted: bool = False         # BCE weights so both classes of a batch weigh the same
-    augment: bool = True                 # flips in x/y and 90-degree rotations about z (train only)
-    num_workers: int = 2                 # DataLoader worker processes (0: in the training process)
-    device: str = "auto"                 # auto | cpu | cuda
-    threads: int = 0                     # torch intra-op CPU threads (0: half the cores, at least 1)
-    amp: bool = True                     # mixed precision (CUDA only)
-    checkpoint_every: int = bounded(1, ge=1)            # epochs between numbered checkpoints (last.pt every epoch)
-    keep_checkpoints: int = 3            # numbered checkpoints kept (0: all)
-    max_minutes: float = bounded(0.0, ge=0)             # stop after the epoch that passes this budget (0: no limit)
-    resume: bool = True                  # continue from checkpoints/last.pt when it exists
-
-    PRESETS: ClassVar[dict] = {"cpu": [8, 16, 32, 64, 128], "paper": [16, 32, 64, 128, 256]}
-
-    def resolved_channels(self) -> List[int]:
-        return list(self.channels) if self.channels else list(self.PRESETS.get(self.preset, []))
-
-    def check(self):
-        out = []
-        if not (0 < self.positive_fraction < 1):
-            out.append(("train.positive_fraction", f"must be in (0, 1), got {self.positive_fraction}"))
-        if self.schedule not in ("cosine", "step", "constant"):
-            out.append(("train.schedule", f"must be cosine, step or constant, got {self.schedule!r}"))
-        if not (0 < self.lr_final_fraction <= 1):
-            out.append(("train.lr_final_fraction", f"must be in (0, 1], got {self.lr_final_fraction}"))
-        if self.step_epochs < 0:
-            out.append(("train.step_epochs", f"must be >= 0, got {self.step_epochs}"))
-        if not (0 <= self.val_fraction < 1):
-            out.append(("train.val_fraction", f"must be in [0, 1), got {self.val_fraction}"))
-        if not self.channels and self.preset not in self.PRESETS:
-            out.append(("train.preset", f"unknown preset {self.preset!r}; choose one of {sorted(self.PRESETS)}"))
-        ch = self.resolved_channels()
-        if self.channels and (len(ch) < 2 or any(c < 1 for c in ch)):
-            out.append(("train.channels", f"must be >= 2 positive widths, got {list(self.channels)!r}"))
-        elif ch and self.feature_scales > len(ch) - 1:
-            out.append(("train.feature_scales", f"must be <= {len(ch) - 1} (decoder levels of channels {ch}), "
-                                                f"got {self.feature_scales}"))
-        if not self.head_hidden or any(h < 1 for h in self.head_hidden):
-            out.append(("train.head_hidden", f"must be positive widths, got {list(self.head_hidden)!r}"))
-        if self.num_workers < 0:
-            out.append(("train.num_workers", f"must be >= 0, got {self.num_workers}"))
-        if self.threads < 0:
-            out.append(("train.threads", f"must be >= 0, got {self.threads}"))
-        if self.device not in ("auto", "cpu", "cuda"):
-            out.append(("train.device", f"must be auto, cpu or cuda, got {self.device!r}"))
-        if self.keep_checkpoints < 0:
-            out.append(("train.keep_checkpoints", f"must be >= 0, got {self.keep_checkpoints}"))
-        return out
-
-
-EVAL_PROTOCOLS = ("single_grasp", "clutter_removal")
-
-
-@dataclass
-class EvalConfig:
-    name: str = "default"
-    checkpoint: Optional[str] = None     # default: the shipped checkpoint
-    # Protocols (the paper's two tables), on the same seeded scenes for every method:
-    # single_grasp (Table 1: one grasp per scene, AS / CFR / GSR over eval.scenes scenes per level),
-    # clutter_removal (Table 2: clear the tray, GSR / GCR over eval.rounds rounds per level).
-    protocols: List[str] = field(default_factory=lambda: ["single_grasp", "clutter_removal"])
-    scenes: int = 3                      # single_grasp: independent scenes per clutter level
-    rounds: int = 1                      # clutter_removal: rounds per clutter level (the first scenes)
-    object_counts: List[int] = field(default_factory=lambda: [5, 10])
-    allow_seen_objects: bool = False     # report on the checkpoint's training objects (marked "seen objects")
-    failure_strips: int = 4              # image strips of failed attempts in the report
-    methods: List[str] = field(default_factory=lambda: ["cpn", "antipodal", "normal"])
-    top_fraction: float = 0.003
-    approach_angles: int = bounded(32, ge=1)            # over pi
-    cluster_radius_m: float = bounded(0.02, gt=0)
-    width_margin_m: float = bounded(0.01, ge=0)
-    max_failures: int = bounded(3, ge=1)
-    single_shot: bool = True
-    # detector (training/detector.py)
-    min_width_m: float = bounded(0.004, ge=0)           # pairs narrower than this are ray-march artefacts
-    max_contacts: int = 20000            # marching-cubes vertices kept (even stride subsample)
-    march_step_voxels: float = bounded(0.5, gt=0)       # ray-march step along -n, in voxels
-    batch_pairs: int = 8192              # pairs per scorer call
-    min_candidates: int = 64             # top-k floor when the top fraction keeps fewer pairs
-    max_candidates: int = 256            # top-k cap on pairs checked for approach collisions
-    point_spacing_m: float = bounded(0.006, gt=0)       # gripper surface-point spacing for the TSDF check
-    max_grasps: int = 8                  # ranked grasps returned (one per cluster)
-    normal_depth_m: float = bounded(0.02, ge=0)         # normal baseline: grasp centre this far inside along -n
-    normal_width_m: float = bounded(0.08, gt=0)         # normal baseline: fixed opening width
-    normal_points: int = 512             # normal baseline: surface points tried
-    # closed loop (training/evaluate.py)
-    frames: int = 4                      # depth views per attempt (closed loop and single shot)
-    max_attempts: int = 0                # per method and round; 0: 2 x objects + 2
-    camera_offset_m: List[float] = field(default_factory=lambda: [0.05, 0.0, 0.0])  # eye-in-hand camera, hand frame
-    approach_m: float = bounded(0.08, ge=0)             # pre-grasp stand-off along the approach axis
-    lift_m: float = bounded(0.2, ge=0)                  # lift height after closing (the tray walls are 0.06 m)
-    move_speed_m_s: float = 0.5          # hand speed between views and to the pre-grasp pose
-    turn_speed_rad_s: float = 3.0
-    approach_speed_m_s: float = 0.1
-    lift_speed_m_s: float = 0.2
-    close_s: float = 0.6
-    hold_s: float = bounded(0.4, ge=0)
-    timestep_s: float = 0.002
-    min_finger_gap_m: float = bounded(0.002, ge=0)      # fingers closer than this at the end: nothing held
-    strip: bool = True                   # image strip of the first round (strip.png)
-    device: str = "auto"                 # CPN: auto | cpu | cuda
-    cpn_min_score: float = 0.5           # CPN pairs below this probability are never grasped
-
-    def check(self):
-        out = []
-        for p in self.protocols:
-            if p not in EVAL_PROTOCOLS:
-                out.append(("eval.protocols", f"unknown protocol {p!r}; choose from {list(EVAL_PROTOCOLS)}"))
-        if not self.protocols:
-            out.append(("eval.protocols", "needs at least one protocol"))
-        if self.scenes < 0:
-            out.append(("eval.scenes", f"must be >= 0, got {self.scenes}"))
-        if self.failure_strips < 0:
-            out.append(("eval.failure_strips", f"must be >= 0, got {self.failure_strips}"))
-        if "single_grasp" in self.protocols and self.scenes < 1:
-            out.append(("eval.scenes", "must be >= 1 with the single_grasp protocol"))
-        if not (0 <= self.cpn_min_score <= 1):
-            out.append(("eval.cpn_min_score", f"must be in [0, 1], got {self.cpn_min_score}"))
-        for m in self.methods:
-            if m not in ("cpn", "antipodal", "normal"):
-                out.append(("eval.methods", f"unknown method {m!r}; choose from ['cpn', 'antipodal', 'normal']"))
-        if not self.methods:
-            out.append(("eval.methods", "needs at least one method"))
-        if len(self.camera_offset_m) != 3:
-            out.append(("eval.camera_offset_m", f"must have 3 values, got {list(self.camera_offset_m)!r}"))
-        if self.max_attempts < 0:
-            out.append(("eval.max_attempts", f"must be >= 0, got {self.max_attempts}"))
-        for k in ("move_speed_m_s", "turn_speed_rad_s", "approach_speed_m_s", "lift_speed_m_s", "timestep_s",
-                  "close_s"):
-            _pos(getattr(self, k), f"eval.{k}", out)
-        if self.device not in ("auto", "cpu", "cuda"):
-            out.append(("eval.device", f"must be auto, cpu or cuda, got {self.device!r}"))
-        for k in ("frames", "max_contacts", "batch_pairs", "min_candidates", "max_candidates", "max_grasps",
-                  "normal_points"):
-            if getattr(self, k) < 1:
-                out.append((f"eval.{k}", f"must be >= 1, got {getattr(self, k)}"))
-        if self.min_candidates > self.max_candidates:
-            out.append(("eval.min_candidates", f"must be <= eval.max_candidates ({self.max_candidates}), got {self.min_candidates}"))
-        if self.rounds < 0 or ("clutter_removal" in self.protocols and self.rounds < 1):
-            out.append(("eval.rounds", f"must be >= 1 with the clutter_removal protocol, got {self.rounds}"))
-        if not self.object_counts or any(c < 1 for c in self.object_counts):
-            out.append(("eval.object_counts", f"must be counts >= 1, got {list(self.object_counts)!r}"))
-        if not (0 < self.top_fraction <= 1):
-            out.append(("eval.top_fraction", f"must be in (0, 1], got {self.top_fraction}"))
         return out
 
 

@@ -57,8 +57,8 @@ import numpy as np
 
 from datagen import franka
 from datagen import geometry as geo
-from datagen.config import LabelConfig
 from datagen.gripper import Gripper
+from labeling.config import LabelConfig
 
 GRAVITY = 9.81
 # Nominal world grasp frame: approach axis (z) pointing down, grasp axis along -y.
@@ -108,7 +108,7 @@ class ContactModel:
 
 # The motion of one trial (approach_m, approach_s, close_s, lift_m, lift_s, shake_s,
 # shake_amplitude_m, shake_amplitude_deg, shake_hz, support: seconds, metres, degrees, Hz) is read
-# directly from the ``label`` config section (:class:`datagen.config.LabelConfig`): no copy here.
+# directly from the ``label`` config section (:class:`labeling.config.LabelConfig`): no copy here.
 def phase_steps(motion: LabelConfig, dt: float) -> tuple[int, int, int, int]:
     """Steps of (approach, close, lift, shake) at time step ``dt``."""
     n = [int(round(s / dt)) for s in (motion.approach_s, motion.close_s, motion.lift_s, motion.shake_s)]

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from datagen.config import ObjectsConfig
+from meshes.config import ObjectsConfig
 
 MIN_HULL_VOLUME_M3 = 1e-9     # hull slivers below 1 mm^3 carry no contact and upset inertia
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from datagen import geometry as geo
-from datagen.config import EvalConfig
 from datagen.gripper import Gripper
 from datagen.tsdf import TSDFVolume, volume_from_sdf
+from training.config import EvalConfig
 from training.detector import (
     AntipodalScorer,
     GripperPoints,

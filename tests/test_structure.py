@@ -8,7 +8,11 @@ The rule, checked on the imports (``ast``) of every module of the four packages:
 * nothing imports a stage module (``datagen.stages.<name>``): stages are reached through the
   registry (``datagen.stages.get_stage``) by name;
 * the worker side and the file I/O never import the runner (no cycle: runner -> executors ->
-  worker -> fileio).
+  worker -> fileio);
+* the shared core of ``datagen`` never imports ``meshes``, ``labeling`` or ``training``, with one
+  exception: the root schema (``datagen.config``) nests the components' config sections and
+  imports exactly their config modules (``<component>.config``), which import nothing of the
+  project but the config base (``datagen.configbase``).
 """
 from __future__ import annotations
 
@@ -26,6 +30,10 @@ RUNNER_SIDE = {"datagen.runner", "datagen.units", "datagen.executors"}
 DRIVERS = RUNNER_SIDE | {"datagen.__main__"}
 # Known exceptions while a rework is under way; each entry names the import to be removed.
 PENDING: set[tuple[str, str]] = set()
+COMPONENTS = ("meshes", "labeling", "training")
+ROOT_SCHEMA = "datagen.config"                              # nests every component's section
+SECTIONS = {f"{c}.config" for c in COMPONENTS}              # a component's own config section
+CONFIG_BASE = "datagen.configbase"                          # what every section is built from
 
 
 def module_name(path: Path) -> str:
@@ -80,6 +88,40 @@ def test_the_dependency_rule_holds_for_every_module():
             elif library and name in RUNNER_SIDE:
                 problems.append(f"{mod} (a library module) imports {name} (write files through datagen.fileio)")
     assert not problems, "\n".join(problems)
+
+
+def _within(name: str, modules) -> bool:
+    return any(name == m or name.startswith(m + ".") for m in modules)
+
+
+def test_the_core_imports_no_component_but_the_root_schema_their_config_sections():
+    mods = modules()
+    core = {m for m in mods if m.split(".")[0] == "datagen" and m not in DRIVERS and not is_stage(m)
+            and m != "datagen.stages"}
+    assert {"datagen.worker", "datagen.fileio", ROOT_SCHEMA, CONFIG_BASE} <= core
+    problems = []
+    for mod in sorted(core):
+        for name in sorted(mods[mod]):
+            if name.split(".")[0] in COMPONENTS and not (mod == ROOT_SCHEMA and _within(name, SECTIONS)):
+                problems.append(f"{mod} (the shared core) imports the component module {name}")
+    assert not problems, "\n".join(problems)
+    assert SECTIONS <= mods[ROOT_SCHEMA] and SECTIONS <= set(mods), "every component's section nested in the root"
+    # a section pulls in nothing of the project but the config base (no component library code,
+    # no root schema: no cycle), and the config base nothing of the project at all
+    for mod in sorted(SECTIONS | {CONFIG_BASE}):
+        own = {n for n in mods[mod] if n.split(".")[0] in PACKAGES}
+        allowed = {CONFIG_BASE} if mod in SECTIONS else set()
+        assert all(_within(n, allowed) for n in own), f"{mod} imports {sorted(own)}"
+
+
+def test_the_root_schema_loads_no_component_library_and_no_heavy_library():
+    code = ("import sys, datagen.config; print(' '.join(sorted(m for m in sys.modules "
+            "if m.split('.')[0] in ('meshes', 'labeling', 'training', 'numpy', 'torch', 'mujoco', 'h5py', "
+            "'trimesh', 'fcl'))))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == sorted(["labeling", "labeling.config", "meshes", "meshes.config", "training",
+                                       "training.config"])
 
 
 def test_worker_side_and_file_io_do_not_import_the_runner():

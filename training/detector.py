@@ -55,15 +55,15 @@ from typing import Callable
 import numpy as np
 
 from datagen import geometry as geo
-from datagen.config import EvalConfig
 from datagen.resources import package_data
 from datagen.tsdf import TSDFVolume
+from training.config import EvalConfig
 
 METHODS = ("cpn", "antipodal", "normal")
 
 
 # --------------------------------------------------------------------------- parameters, results
-# The detector's settings are the ``eval`` config section itself (:class:`datagen.config.EvalConfig`:
+# The detector's settings are the ``eval`` config section itself (:class:`training.config.EvalConfig`:
 # top_fraction, approach_angles, cluster_radius_m, width_margin_m, min_width_m, max_contacts,
 # march_step_voxels, batch_pairs, min_candidates, max_candidates, point_spacing_m, max_grasps,
 # normal_depth_m, normal_width_m, normal_points), read directly: no copy here. The largest
