@@ -95,7 +95,7 @@ def main() -> None:
     fast = lab
     ref = ph.reference_settings(lab)
     motion = lab
-    crit = ph.Criterion(lab.min_finger_gap_m, lab.max_slip_m, lab.max_turn_deg)
+    crit = lab                # the success criterion: the label section itself
     K, thr = int(lab.trials), lab.quality_threshold
     count = 200 if args.full else args.objects
     per_object, cands = {}, []

@@ -120,13 +120,10 @@ def trial_steps(motion: LabelConfig, dt: float) -> int:
     return sum(phase_steps(motion, dt))
 
 
-@dataclass(frozen=True)
-class Criterion:
-    min_finger_gap_m: float = 0.002
-    max_slip_m: float = 0.02
-    # the grasp axis (p2 - p1, object frame) may turn at most this much in the hand while the
-    # fingers close: an object squeezed round into another pair was not held at this one
-    max_turn_deg: float = 15.0
+# The success criterion (min_finger_gap_m, max_slip_m, max_turn_deg: the grasp axis, p2 - p1 in
+# the object frame, may turn at most this much in the hand while the fingers close, since an
+# object squeezed round into another pair was not held at this one) is read directly from the
+# ``label`` config section too: no copy here.
 
 
 @dataclass
@@ -697,8 +694,10 @@ class GraspSim:
         return x0, u, prof
 
     # ---------------------------------------------------------------- running
-    def run(self, trials: Trials, motion: LabelConfig = LabelConfig(), criterion: Criterion = Criterion()) -> Results:
-        """Simulate every trial; batches bounded by :data:`MAX_BATCH_STEPS`."""
+    def run(self, trials: Trials, motion: LabelConfig = LabelConfig(), criterion: LabelConfig | None = None) -> Results:
+        """Simulate every trial; batches bounded by :data:`MAX_BATCH_STEPS`. Success is judged by
+        ``criterion``'s min_finger_gap_m, max_slip_m and max_turn_deg (default: ``motion``'s)."""
+        criterion = motion if criterion is None else criterion
         S = trial_steps(motion, self.settings.timestep_s)
         batch = max(1, MAX_BATCH_STEPS // S)
         parts = [self._run_batch(trials.take(slice(i, i + batch)), motion, criterion)
@@ -731,7 +730,7 @@ class GraspSim:
                 mujoco.mj_setConst(mdl, self._const_data)
         return models
 
-    def _run_batch(self, trials: Trials, motion: LabelConfig, criterion: Criterion) -> Results:
+    def _run_batch(self, trials: Trials, motion: LabelConfig, criterion: LabelConfig) -> Results:
         x0, u, prof = self.inputs(trials, motion)
         return self.evaluate(self.simulate(x0, u, self._models_for(trials)), prof, criterion)
 
@@ -746,8 +745,8 @@ class GraspSim:
         state, _ = self._rollout.rollout(models, self._datas, x0, u, control_spec=self.spec_ctrl)
         return state
 
-    def evaluate(self, state: np.ndarray, prof: dict, criterion: Criterion) -> Results:
-        """Success/validity from the rollout states (B,S,nstate)."""
+    def evaluate(self, state: np.ndarray, prof: dict, criterion: LabelConfig) -> Results:
+        """Success/validity from the rollout states (B,S,nstate) by the label section ``criterion``."""
         dt = self.settings.timestep_s
         na, nc, nl, ns = prof["steps"]
         S = state.shape[1]

@@ -298,7 +298,7 @@ def test_a_trial_with_a_mujoco_warning_is_invalid(boxes):
         x0, u, prof = sim.inputs(tr, LabelConfig())
         x0[1, 1 + sim.model.nq + sim.obj_dof] = np.nan          # trial 1: NaN object velocity
         state = sim.simulate(x0, u, sim._models_for(tr))
-        r = sim.evaluate(state, prof, ph.Criterion())
+        r = sim.evaluate(state, prof, LabelConfig())
     np.testing.assert_array_equal(r.valid, [True, False, True])
     assert not r.success[1] and np.isnan(r.slip_m[1])
     assert r.success[0] and r.success[2]

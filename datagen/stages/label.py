@@ -79,8 +79,7 @@ def process(unit: Unit, cfg, rng) -> dict:
     lab, gripper = cfg.label, cfg.gripper.model()
     N, A = arrays["collision_free"].shape
     plan = physics.plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng, rec=rec)
-    motion = lab                       # the trial's motion is the label section itself
-    criterion = physics.Criterion(lab.min_finger_gap_m, lab.max_slip_m, lab.max_turn_deg)
+    motion = criterion = lab           # the trial's motion and success criterion: the label section itself
     models = [lab.contact_model] + ([lab.compare_contact_model]
                                     if lab.compare_contact_model not in ("none", lab.contact_model) else [])
     results, sim_s, cpu_s = [], 0.0, 0.0
