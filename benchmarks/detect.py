@@ -109,10 +109,11 @@ def main(argv=None) -> int:
 
     from datagen.gripper import Gripper
     from datagen.tsdf import volume_from_sdf
-    from training.detector import AntipodalScorer, DetectorParams, NormalDetector, PairDetector
+    from training.config import EvalConfig
+    from training.detector import AntipodalScorer, NormalDetector, PairDetector
 
     gripper = Gripper()
-    params = DetectorParams()
+    params = EvalConfig()
     detectors = {}
     cpn_source = None
     for m in args.methods.split(","):
