@@ -402,6 +402,9 @@ class ScenesConfig:
         return out
 
 
+MODEL_KINDS = ("cpn", "vgn", "vpn")     # training/models.py REGISTRY
+
+
 @dataclass
 class TrainConfig:
     name: str = "cpn"                    # run name: out/train/<name>
@@ -430,6 +433,8 @@ class TrainConfig:
     keep_checkpoints: int = 3            # numbered checkpoints kept (0: all)
     max_minutes: float = bounded(0.0, ge=0)             # stop after the epoch that passes this budget (0: no limit)
     resume: bool = True                  # continue from checkpoints/last.pt when it exists
+    # --- model kind (training/models.py): one loop and one checkpoint format for all
+    model: str = "cpn"                   # cpn | vgn | vpn
 
     PRESETS: ClassVar[dict] = {"cpu": [8, 16, 32, 64, 128], "paper": [16, 32, 64, 128, 256]}
 
@@ -466,10 +471,24 @@ class TrainConfig:
             out.append(("train.device", f"must be auto, cpu or cuda, got {self.device!r}"))
         if self.keep_checkpoints < 0:
             out.append(("train.keep_checkpoints", f"must be >= 0, got {self.keep_checkpoints}"))
+        if self.model not in MODEL_KINDS:
+            out.append(("train.model", f"unknown model kind {self.model!r}; choose from {list(MODEL_KINDS)}"))
         return out
 
 
 EVAL_PROTOCOLS = ("single_grasp", "clutter_removal")
+EVAL_METHODS = ("cpn", "vgn", "vpn", "antipodal", "normal")   # training/detector.py METHODS
+LEARNED_METHODS = MODEL_KINDS                                    # methods that need a checkpoint
+
+
+@dataclass
+class LearnedCheckpoints:
+    """``eval.checkpoints.<method>``: the checkpoint of each learned baseline (the CPN's is
+    ``eval.checkpoint``); None: ``checkpoints/<method>-default.pt``, else the best checkpoint of
+    ``<out>/train/<method>/``, else the method is skipped with a note."""
+
+    vgn: Optional[str] = None
+    vpn: Optional[str] = None
 
 
 @dataclass
@@ -521,6 +540,10 @@ class EvalConfig:
     strip: bool = True                   # image strip of the first round (strip.png)
     device: str = "auto"                 # CPN: auto | cpu | cuda
     cpn_min_score: float = 0.5           # CPN pairs below this probability are never grasped
+    # --- learned baselines (training/models.py): one checkpoint per learned method other than cpn
+    checkpoints: LearnedCheckpoints = field(default_factory=lambda: LearnedCheckpoints())
+    vgn_min_quality: float = 0.5         # VGN voxels below this quality are never grasped
+    vgn_nms_voxels: int = bounded(3, ge=1)             # VGN non-maximum suppression window, voxels per side
 
     def check(self):
         out = []
@@ -538,8 +561,10 @@ class EvalConfig:
         if not (0 <= self.cpn_min_score <= 1):
             out.append(("eval.cpn_min_score", f"must be in [0, 1], got {self.cpn_min_score}"))
         for m in self.methods:
-            if m not in ("cpn", "antipodal", "normal"):
-                out.append(("eval.methods", f"unknown method {m!r}; choose from ['cpn', 'antipodal', 'normal']"))
+            if m not in EVAL_METHODS:
+                out.append(("eval.methods", f"unknown method {m!r}; choose from {list(EVAL_METHODS)}"))
+        if not (0 <= self.vgn_min_quality <= 1):
+            out.append(("eval.vgn_min_quality", f"must be in [0, 1], got {self.vgn_min_quality}"))
         if not self.methods:
             out.append(("eval.methods", "needs at least one method"))
         if len(self.camera_offset_m) != 3:
@@ -567,7 +592,7 @@ class EvalConfig:
 
 
 # --- export (stage=export) -------------------------------------------------------------------
-EXPORT_FORMATS = ("acronym", "scenes")
+EXPORT_FORMATS = ("acronym", "scenes", "vgn")
 
 
 @dataclass
@@ -673,7 +698,7 @@ OUTPUT_SECTIONS = {
     "verify": ("seed", "export"),        # its reports depend on the files it reads, made afresh each run
 }
 ADDS_UNITS_ONLY = {"objects.count", "scenes.num_scenes", "eval.rounds", "eval.checkpoint", "eval.scenes",
-                   "eval.allow_seen_objects"}
+                   "eval.allow_seen_objects", "eval.checkpoints.vgn", "eval.checkpoints.vpn"}
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:

@@ -1,10 +1,14 @@
-"""CPN checkpoints: ``torch.save`` of plain tensors and dicts, loaded with ``weights_only=True``.
+"""Model checkpoints (every kind of :mod:`training.models`): ``torch.save`` of plain tensors and
+dicts, loaded with ``weights_only=True``.
 
-A checkpoint is a dict:
+A checkpoint is a dict (the format name stays ``cpn-checkpoint`` for every kind, so readers of
+older files keep working):
 
 * ``format`` ``"cpn-checkpoint"``, ``format_version`` (int), ``schema_version`` (the scene shard
   schema it was trained on), ``created`` (UTC ISO 8601), ``torch_version``;
-* ``epoch`` (int): epochs completed; ``model_params``: :class:`training.model.CPNParams` as a dict;
+* ``epoch`` (int): epochs completed; ``model`` (str): the kind (``cpn``, ``vgn``, ``vpn``;
+  absent in older checkpoints, which are all ``cpn``); ``model_params``: the kind's
+  hyper-parameters as a dict (:class:`training.model.CPNParams`, :class:`training.vgn.VGNParams`);
   ``model_state``: the state dict;
 * ``optimizer_state`` and ``scaler_state`` (absent in a weights-only checkpoint such as ``best.pt``);
 * ``config`` (the resolved config dict) and ``config_hash``; ``volume``: ``shape`` (X, Y, Z),
@@ -53,20 +57,27 @@ def load_checkpoint(path, map_location="cpu") -> dict:
 
 
 def load_model(path, device="cpu"):
-    """``(model, meta)``: the CPN of a checkpoint in eval mode on ``device``.
+    """``(model, meta)``: the model of a checkpoint, of its kind (``meta["model"]``), in eval mode
+    on ``device``.
 
-    ``meta`` is the checkpoint without the tensors: ``epoch``, ``model_params``, ``volume``
+    ``meta`` is the checkpoint without the tensors: ``model``, ``epoch``, ``model_params``, ``volume``
     (``shape``, ``voxel_size_m``, ``truncation_m`` of the training volumes: apply the model to
     volumes of the same voxel size), ``config``, ``history``, ``best``, ``schema_version``, ...
-    The model's input convention is documented in :mod:`training.model` (``model.pair_scorer``
-    takes world points)."""
-    from training.model import CPNParams, build_model
+    The CPN's input convention is documented in :mod:`training.model` (``model.pair_scorer``
+    takes world points), the VGN's in :mod:`training.vgn`."""
+    from training.models import get_kind
 
     device = torch.device(device)
     ckpt = load_checkpoint(path, map_location=device)
-    model = build_model(CPNParams.from_dict(ckpt["model_params"]), device)
+    name = str(ckpt.get("model", "cpn"))
+    try:
+        kind = get_kind(name)
+    except ValueError:
+        raise ValueError(f"{path}: checkpoint of model kind {name!r}, which this code does not know") from None
+    model = kind.build(ckpt["model_params"], str(device))
     model.load_state_dict(ckpt["model_state"])
     model.eval()
     meta = {k: v for k, v in ckpt.items() if k not in ("model_state", "optimizer_state", "scaler_state")}
+    meta["model"] = name
     meta["path"] = str(path)
     return model, meta

@@ -358,15 +358,16 @@ def _worker_init(worker_id: int) -> None:
     torch.set_num_threads(1)
 
 
-def make_loader(dataset: VolumePairDataset, batch_size: int, shuffle: bool, num_workers: int, seed: int,
-                pin_memory: bool = False, fixed_epoch: int | None = None) -> DataLoader:
-    """A DataLoader over ``dataset`` with an :class:`EpochSampler` (``loader.sampler.set_epoch``).
+def make_loader(dataset: Dataset, batch_size: int, shuffle: bool, num_workers: int, seed: int,
+                pin_memory: bool = False, fixed_epoch: int | None = None, collate=None) -> DataLoader:
+    """A DataLoader over ``dataset`` with an :class:`EpochSampler` (``loader.sampler.set_epoch``);
+    ``collate`` None is torch's default collate.
 
     Worker torch seeds derive from the global seed through the loader's generator."""
     sampler = EpochSampler(len(dataset), shuffle, seed, fixed_epoch)
     gen = torch.Generator()
     gen.manual_seed(int(np.random.SeedSequence(int(seed), spawn_key=(_STREAM_LOADER,)).generate_state(1)[0]))
-    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
+    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers, collate_fn=collate,
                       worker_init_fn=_worker_init if num_workers else None, generator=gen,
                       persistent_workers=num_workers > 0, pin_memory=pin_memory,
                       prefetch_factor=2 if num_workers else None)

@@ -58,7 +58,8 @@ from datagen import geometry as geo
 from datagen.resources import package_data
 from datagen.tsdf import TSDFVolume
 
-METHODS = ("cpn", "antipodal", "normal")
+METHODS = ("cpn", "vgn", "vpn", "antipodal", "normal")
+LEARNED = ("cpn", "vgn", "vpn")         # the methods with a checkpoint (training.models kinds)
 
 
 # --------------------------------------------------------------------------- parameters, results
@@ -600,13 +601,16 @@ class NormalDetector:
 DEFAULT_CHECKPOINT = package_data("checkpoints") / "cpn-default.pt"   # shipped with the package
 
 
-def default_checkpoint() -> Path | None:
-    """The CPN checkpoint shipped with the repository, or None when there is none."""
-    return DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.is_file() else None
+def default_checkpoint(method: str = "cpn") -> Path | None:
+    """The checkpoint ``checkpoints/<method>-default.pt`` shipped with the repository, or None."""
+    path = DEFAULT_CHECKPOINT if method == "cpn" else package_data("checkpoints") / f"{method}-default.pt"
+    return path if path.is_file() else None
 
 
 def make_detector(method: str, cfg, checkpoint: str | None = None, device: str = "cpu"):
-    """A detector for ``method`` in :data:`METHODS` with the config's ``eval`` parameters."""
+    """A detector for ``method`` in :data:`METHODS` with the config's ``eval`` parameters; the
+    learned methods (:data:`LEARNED`) are built by their model kind (:mod:`training.models`)
+    from ``checkpoint``."""
     params = DetectorParams.from_config(cfg)
     gripper = cfg.gripper.model()
     if method == "normal":
@@ -617,4 +621,10 @@ def make_detector(method: str, cfg, checkpoint: str | None = None, device: str =
         if checkpoint is None:
             raise FileNotFoundError("method cpn needs a checkpoint (eval.checkpoint=PATH)")
         return PairDetector(CPNScorer(checkpoint, device, min_score=cfg.eval.cpn_min_score), gripper, params)
+    if method in LEARNED:
+        from training.models import get_kind
+
+        if checkpoint is None:
+            raise FileNotFoundError(f"method {method} needs a checkpoint (eval.checkpoints.{method}=PATH)")
+        return get_kind(method).detector(checkpoint, cfg, device)
     raise ValueError(f"eval.methods: unknown method {method!r}; choose from {list(METHODS)}")

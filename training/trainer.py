@@ -1,4 +1,5 @@
-"""Training loop of the CPN: BCE, Adam with a per-epoch schedule, AMP on CUDA, checkpoints, resume.
+"""One training loop for every model kind (``train.model``: :mod:`training.models`): the kind's
+loss, Adam with a per-epoch schedule, AMP on CUDA, checkpoints, resume.
 
 Outputs in the run folder ``<out>/train/<train.name>/`` (see docs/dataset-format.md, section
 train): ``checkpoints/last.pt`` (every epoch, full state for resuming), ``checkpoints/epoch-NNNN.pt``
@@ -20,8 +21,8 @@ import torch.nn.functional as F
 from datagen.fileio import atomic_output, copy_atomic, save_figure, sha256_file, write_json_atomic
 from datagen.runtime import cpu_threads, resolve_device
 from training.checkpoint import load_checkpoint, save_checkpoint
-from training.dataset import _STREAM_TRAIN, _STREAM_VAL, VolumePairDataset, find_shards, index_shards, make_loader, split_scenes
-from training.model import CPNParams, build_model, count_parameters
+from training.dataset import _STREAM_TRAIN, _STREAM_VAL, find_shards, index_shards, make_loader, split_scenes
+from training.model import CPNParams, count_parameters
 
 
 # ------------------------------------------------------------------------------ pure pieces
@@ -144,8 +145,10 @@ def _to(batch: dict, device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
-def _run_batches(model, loader, device, use_amp, class_weighted, optimizer=None, scaler=None, bar=None):
-    """One pass; trains when ``optimizer`` is given. Returns (mean loss, probs, labels, kinds, wait s)."""
+def _run_batches(model, loader, device, use_amp, loss_fn, optimizer=None, scaler=None, bar=None):
+    """One pass; trains when ``optimizer`` is given. ``loss_fn(model, batch) -> (loss, scores,
+    labels, kinds)`` (:class:`training.models.ModelKind`). Returns (mean loss over samples,
+    scores, labels, kinds, wait s)."""
     losses, probs, labels, kinds = [], [], [], []
     wait = 0.0
     tick = time.perf_counter()
@@ -155,10 +158,9 @@ def _run_batches(model, loader, device, use_amp, class_weighted, optimizer=None,
         with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
             if optimizer is None:
                 with torch.no_grad():
-                    logits = model(b["tsdf"], b["w1"], b["w2"])
+                    loss, p, y, k = loss_fn(model, b)
             else:
-                logits = model(b["tsdf"], b["w1"], b["w2"])
-        loss = bce_loss(logits.float(), b["label"], class_weighted)
+                loss, p, y, k = loss_fn(model, b)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"training loss is {loss.item()}; lower train.lr or check the data")
         if optimizer is not None:
@@ -166,18 +168,18 @@ def _run_batches(model, loader, device, use_amp, class_weighted, optimizer=None,
             scaler.scale(loss).backward()
             scaler.step(optimizer)
             scaler.update()
-        n = b["label"].numel()
+        n = len(y)
         losses.append((loss.item(), n))
-        probs.append(torch.sigmoid(logits.detach().float()).cpu().numpy().ravel())
-        labels.append(batch["label"].numpy().ravel())
-        kinds.append(batch["kind"].numpy().ravel())
+        probs.append(np.asarray(p, dtype=np.float32).ravel())
+        labels.append(np.asarray(y).ravel())
+        kinds.append(np.asarray(k).ravel())
         if bar is not None:
             bar.update(1)
             bar.set_postfix_str(f"loss={loss.item():.3f}")
         tick = time.perf_counter()
     if not losses:
         return None, np.zeros(0), np.zeros(0), np.zeros(0, np.int64), wait
-    total = sum(n for _, n in losses)
+    total = max(sum(n for _, n in losses), 1)
     return (sum(l * n for l, n in losses) / total, np.concatenate(probs), np.concatenate(labels),
             np.concatenate(kinds), wait)
 
@@ -206,7 +208,7 @@ def describe_data(index, data_dir, train_keys, val_keys, train_records, val_reco
 
 
 def train(cfg, data_dir, out_dir, log=print) -> dict:
-    """Train (or resume) a CPN on the scene shards in ``data_dir``; outputs in ``out_dir``.
+    """Train (or resume) a model of kind ``train.model`` on the scene shards in ``data_dir``; outputs in ``out_dir``.
 
     Returns a summary dict: epochs_done, epochs_run, best (epoch, val_ap), last metrics row, paths."""
     from datagen.progress import progress
@@ -232,18 +234,25 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
     if (data_dir / "index.json").is_file():
         copy_atomic(data_dir / "index.json", paths.root / "data_index.json")
 
-    params = model_params(t, index.voxel_size_m, cfg.gripper.max_opening_m)
+    from training.models import get_kind
+
+    kind = get_kind(t.model)
+    params = kind.params(cfg, index)
     torch.manual_seed(int(np.random.SeedSequence(int(cfg.seed), spawn_key=(7,)).generate_state(1)[0]))
-    model = build_model(params, device)
+    model = kind.build(params, device)
+    model.train_options = {"class_weighted": bool(t.class_weighted)}
     optimizer = torch.optim.Adam(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
     scaler = torch.amp.GradScaler(device.type, enabled=use_amp)
 
     start, history, best = 0, [], {"epoch": None, "val_ap": None, "train_loss": None}
     if t.resume and paths.last.is_file():
         ckpt = load_checkpoint(paths.last, device)
-        if ckpt["model_params"] != params.to_dict():
+        if ckpt.get("model", "cpn") != kind.name:
+            raise ValueError(f"train.resume: {paths.last} holds a {ckpt.get('model', 'cpn')} model, the config asks "
+                             f"for train.model={kind.name}; use another train.name or train.resume=false")
+        if ckpt["model_params"] != params:
             raise ValueError(f"train.resume: {paths.last} holds a model with {ckpt['model_params']}, the config "
-                             f"asks for {params.to_dict()}; use another train.name or train.resume=false")
+                             f"asks for {params}; use another train.name or train.resume=false")
         model.load_state_dict(ckpt["model_state"])
         optimizer.load_state_dict(ckpt["optimizer_state"])
         if ckpt.get("scaler_state"):
@@ -255,19 +264,17 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
 
     log(f"[train] {len(train_records)} training volumes ({len(train_keys)} scenes), {len(val_records)} "
         f"validation volumes ({len(val_keys)} scenes), grid {index.shape} at {index.voxel_size_m * 1000:.1f} mm; "
-        f"CPN {params.channels}, {count_parameters(model) / 1e6:.2f} M parameters, on {device}")
+        f"{kind.name.upper()} {params.get('channels')}, {count_parameters(model) / 1e6:.2f} M parameters, on {device}")
 
     pin = device.type == "cuda"
-    train_ds = VolumePairDataset(index, train_records, t.pairs_per_volume, t.positive_fraction, t.augment,
-                                 cfg.seed, _STREAM_TRAIN)
-    val_ds = VolumePairDataset(index, val_records, t.pairs_per_volume, t.positive_fraction, False,
-                               cfg.seed, _STREAM_VAL)
-    train_loader = make_loader(train_ds, t.batch_volumes, True, t.num_workers, cfg.seed, pin)
-    val_loader = make_loader(val_ds, t.batch_volumes, False, t.num_workers, cfg.seed, pin, fixed_epoch=0) \
-        if len(val_ds) else None
+    train_ds = kind.dataset(cfg, index, train_records, t.augment, cfg.seed, _STREAM_TRAIN)
+    val_ds = kind.dataset(cfg, index, val_records, False, cfg.seed, _STREAM_VAL)
+    train_loader = make_loader(train_ds, t.batch_volumes, True, t.num_workers, cfg.seed, pin, collate=kind.collate)
+    val_loader = make_loader(val_ds, t.batch_volumes, False, t.num_workers, cfg.seed, pin, fixed_epoch=0,
+                             collate=kind.collate) if len(val_ds) else None
 
     def payload(epoch, full=True):
-        d = {"schema_version": SCHEMA_VERSION, "epoch": epoch, "model_params": params.to_dict(),
+        d = {"schema_version": SCHEMA_VERSION, "epoch": epoch, "model": kind.name, "model_params": params,
              "model_state": model.state_dict(), "config": cfg.to_dict(), "config_hash": cfg.hash("train"),
              "volume": {"shape": list(index.shape), "voxel_size_m": index.voxel_size_m,
                         "truncation_m": index.truncation_m},
@@ -289,7 +296,7 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
             train_loader.sampler.set_epoch(epoch)
             bar = progress(total=len(train_loader), desc=f"train {epoch + 1}/{t.epochs}", unit="batch",
                            enabled=cfg.progress)
-            tr_loss, tr_p, tr_y, _, wait = _run_batches(model, train_loader, device, use_amp, t.class_weighted,
+            tr_loss, tr_p, tr_y, _, wait = _run_batches(model, train_loader, device, use_amp, kind.loss,
                                                         optimizer, scaler, bar)
             bar.close()
             t_train = time.perf_counter() - t0
@@ -299,20 +306,22 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
             t1 = time.perf_counter()
             if val_loader is not None:
                 model.eval()
-                va_loss, va_p, va_y, va_k, _ = _run_batches(model, val_loader, device, use_amp, t.class_weighted)
+                va_loss, va_p, va_y, va_k, _ = _run_batches(model, val_loader, device, use_amp, kind.loss)
                 row["val_loss"] = va_loss
                 row.update({f"val_{k}": v for k, v in binary_metrics(va_p, va_y).items()})
                 for k in np.unique(va_k):
                     sel = va_k == k
                     row[f"val_accuracy_kind_{int(k)}"] = float(((va_p[sel] >= 0.5) == (va_y[sel] > 0.5)).mean())
                 # The balanced figures above select the model; beside them every observed pair of the
-                # validation volumes once, at its natural prevalence (training.classification).
-                from training.classification import natural_metrics, score_volumes
+                # validation volumes once, at its natural prevalence (training.classification; the
+                # CPN scores pairs, the other kinds their own grasp representations).
+                if kind.name == "cpn":
+                    from training.classification import natural_metrics, score_volumes
 
-                nat_p, nat_y, nat_k, _ = score_volumes(model, index, val_records, device)
-                nat = natural_metrics(nat_p, nat_y, nat_k)
-                row.update(val_natural_ap=nat["ap"], val_natural_accuracy=nat["accuracy"]["rate"],
-                           val_natural_prevalence=nat["prevalence"])
+                    nat_p, nat_y, nat_k, _ = score_volumes(model, index, val_records, device)
+                    nat = natural_metrics(nat_p, nat_y, nat_k)
+                    row.update(val_natural_ap=nat["ap"], val_natural_accuracy=nat["accuracy"]["rate"],
+                               val_natural_prevalence=nat["prevalence"])
             row.update(train_seconds=round(t_train, 3), val_seconds=round(time.perf_counter() - t1, 3),
                        seconds=round(time.perf_counter() - t0, 3),
                        train_volumes_per_s=round(len(train_ds) / t_train, 4),
@@ -342,7 +351,8 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
                 break
     finally:
         for ds in (train_ds, val_ds):
-            ds.close()
+            if hasattr(ds, "close"):
+                ds.close()
     if history:
         _write_metrics(paths, history)
     return {"epochs_done": history[-1]["epoch"] if history else 0, "epochs_run": epochs_run,

@@ -59,7 +59,9 @@ REMOVAL_METRICS = ("GSR", "GCR")
 # (approach along the inverse normal at a fixed width), not the paper's learned VPN.
 METHOD_LABELS = {"cpn": "CPN (learned contact-pair scores)",
                  "antipodal": "TSDF antipodal score (analytic)",
-                 "normal": "normal-based heuristic (not the paper's VPN)"}
+                 "normal": "normal-based heuristic (not the paper's VPN)",
+                 "vgn": "VGN (learned volumetric grasp quality, orientation, width)",
+                 "vpn": "VPN (learned per-point approach and rotation scores)"}
 
 
 def eval_dir(cfg) -> Path:
@@ -102,6 +104,32 @@ def resolve_methods(cfg) -> tuple[list[str], str | None, list[str]]:
     return methods, ckpt, notes
 
 
+def resolve_learned(cfg, methods: list, notes: list) -> tuple[list[str], dict]:
+    """(methods, {method: checkpoint}) for the learned baselines other than the CPN: each from
+    ``eval.checkpoints.<method>``, else the shipped ``checkpoints/<method>-default.pt``, else
+    ``<out>/train/<method>/checkpoints/best.pt``; a method without any is left out, with a note."""
+    from training.detector import LEARNED, default_checkpoint
+
+    found = {}
+    for m in [m for m in methods if m in LEARNED and m != "cpn"]:
+        given = getattr(cfg.eval.checkpoints, m, None)
+        if given:
+            if not Path(given).is_file():
+                raise FileNotFoundError(f"eval.checkpoints.{m}: {given} does not exist")
+            found[m] = str(Path(given).resolve())
+            continue
+        trained = stage_dir(cfg, "train", m) / "checkpoints" / "best.pt"
+        path = default_checkpoint(m) or (trained if trained.is_file() else None)
+        if path is None:
+            notes.append(f"no {m.upper()} checkpoint: eval.checkpoints.{m} is unset, the repository ships no "
+                         f"checkpoints/{m}-default.pt and there is no {trained}, so the {m} method is skipped "
+                         f"(train one with stage=train train.model={m} train.name={m})")
+            continue
+        found[m] = str(path)
+        notes.append(f"{m.upper()} checkpoint: {path}")
+    return [m for m in methods if m not in LEARNED or m == "cpn" or m in found], found
+
+
 # --------------------------------------------------------------------------- one round
 def _torch_threads(cfg) -> None:
     import torch
@@ -141,7 +169,8 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
         raise SkipUnit("every dropped object left the tray")
     variant_seed = int(rng.integers(2**63 - 1))
     device = p.get("device", "cpu")
-    detectors = {m: make_detector(m, cfg, p.get("checkpoint"), device) for m in p["methods"]}
+    learned = p.get("checkpoints") or {}
+    detectors = {m: make_detector(m, cfg, learned.get(m, p.get("checkpoint")), device) for m in p["methods"]}
     world = ClutterWorld(chosen, drop.T_world_object, drop.kept, cfg)
     max_attempts = cfg.eval.max_attempts or 2 * n + 2
     keep_failures = int(getattr(cfg.eval, "failure_strips", 0))
@@ -256,7 +285,12 @@ def _run(cfg) -> Summary:
     from training.heldout import check_held_out
 
     methods, ckpt, notes = resolve_methods(cfg)
-    held = check_held_out(load_catalog(mdir), ckpt if "cpn" in methods else None, cfg.eval.allow_seen_objects,
+    methods, learned = resolve_learned(cfg, methods, notes)
+    if not methods:
+        raise ValueError("eval.methods: no method left to run: " + "; ".join(notes))
+    # the CPN's training objects, else those of the first learned baseline's checkpoint
+    held_ckpt = ckpt if "cpn" in methods else next(iter(learned.values()), None)
+    held = check_held_out(load_catalog(mdir), held_ckpt, cfg.eval.allow_seen_objects,
                           cfg.objects.name)
     if held["status"] == "seen objects":
         notes.append(f"SEEN OBJECTS: {len(held['seen'])} object(s) of this set are training objects of the "
@@ -266,7 +300,7 @@ def _run(cfg) -> Summary:
     for n in notes:
         print(f"[eval] {n}")
     device = "cpu"
-    if "cpn" in methods:
+    if "cpn" in methods or learned:
         from datagen.runtime import resolve_device
 
         device = resolve_device(cfg.eval.device, "eval.device")
@@ -285,7 +319,8 @@ def _run(cfg) -> Summary:
                 uid = f"n{int(level):02d}-{tag}{r:03d}"
                 units.append(Unit(uid, str(out / "rounds" / f"{uid}.json"),
                                   {"objects": int(level), "round": r, "scene": scene, "protocol": protocol,
-                                   "methods": methods, "checkpoint": ckpt, "device": device,
+                                   "methods": methods, "checkpoint": ckpt, "checkpoints": learned,
+                                   "device": device,
                                    "seed": unit_seed(cfg.seed, "eval", scene),
                                    "strip": bool(cfg.eval.strip and first and protocol == "clutter_removal")}))
                 first = first and protocol != "clutter_removal"

@@ -1,0 +1,333 @@
+"""VGN, the Volumetric Grasping Network (Breyer et al., CoRL 2020), written from its paper.
+
+**Input.** A 40^3 TSDF of the workspace: the scene volume resampled trilinearly onto the cube
+of :func:`datagen.exports.vgn.grid_for_volume` (default and paper volume: a 0.384 m cube of
+9.6 mm voxels from the volume's corner; above the volume's top it is empty, +1), in the scene
+volume's truncation units (> 0 free, unobserved voxels +1 as the shards store them).
+
+**Network** (:class:`VGN`). A fully convolutional 3-D encoder-decoder: three strided
+convolutions (``channels`` 16-32-64, kernels 5-3-3, stride 2: 40 -> 20 -> 10 -> 5), then three
+convolutions (64-32-16, kernels 3-3-5) each followed by 2x trilinear upsampling back to 40^3,
+ReLU throughout; three per-voxel heads (5^3 convolutions): grasp quality (a logit; sigmoid ->
+probability of success), orientation (4 values normalised to a unit quaternion x, y, z, w) and
+opening width (in grid voxels).
+
+**Loss** (:func:`vgn_loss`), per labelled voxel as in the paper: BCE on the quality, and for
+positives the orientation loss ``min(1 - |<q, q_hat>|, 1 - |<q Rz(pi), q_hat>|)`` (the hand's
+half-turn symmetry about its approach axis) plus ``0.01 (w - w_hat)^2`` on the width in voxels.
+
+**Labels** from our physics (:func:`datagen.exports.vgn.scene_grasps`): every observed pair of
+a training volume is a grasp at its midpoint's voxel with its frame's quaternion and its width;
+a sample is one volume with ``train.pairs_per_volume`` of them drawn as for the CPN
+(``train.positive_fraction`` positive). Augmentation: quarter turns of the cube about +z,
+applied to the grid, the grasp centres and frames.
+
+**Grasp selection** (:class:`VGNDetector`): quality smoothed by nothing, masked to voxels within
+half the max opening of the observed surface band, above the floor, with a predicted width in
+[``eval.min_width_m``, max opening]; thresholded at ``eval.vgn_min_quality``; non-maximum
+suppression (a voxel is kept when it is the maximum of its ``eval.vgn_nms_voxels``^3
+neighbourhood); ranked by quality; the ``eval.max_candidates`` best are checked against the TSDF
+with the same gripper-point screening as every other method
+(:func:`training.detector.select_approaches`, both half-turn frames of a voxel as its two
+"angles"), and the ``eval.max_grasps`` best feasible ones returned.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import List
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from datagen.exports.vgn import RESOLUTION, VGNGrid, grid_for_volume, resample_tsdf, voxel_to_grasp
+
+WIDTH_LOSS_WEIGHT = 0.01     # on the squared width error in voxels (the paper's weight)
+
+
+@dataclass
+class VGNParams:
+    """Hyper-parameters of a VGN; stored in every checkpoint (plain types only)."""
+
+    channels: List[int] = field(default_factory=lambda: [16, 32, 64])
+    resolution: int = RESOLUTION
+    grid_voxel_size_m: float = 0.0096     # of the training grid (0.384 m / 40)
+    source_voxel_size_m: float = 0.006    # of the scene volumes it was trained on
+    max_opening_m: float = 0.08
+
+    def __post_init__(self):
+        self.channels = [int(c) for c in self.channels]
+        if len(self.channels) != 3 or min(self.channels) < 1:
+            raise ValueError(f"VGN channels: three positive widths, got {self.channels}")
+        if self.resolution % 8:
+            raise ValueError(f"VGN resolution must be a multiple of 8, got {self.resolution}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "VGNParams":
+        return cls(**d)
+
+
+class VGN(nn.Module):
+    """``forward(grid) -> (quality logits (B,1,R,R,R), unit quaternions (B,4,R,R,R), width in
+    voxels (B,1,R,R,R))`` for grids (B,1,R,R,R) in truncation units."""
+
+    def __init__(self, params: VGNParams | None = None):
+        super().__init__()
+        self.params = p = params or VGNParams()
+        c1, c2, c3 = p.channels
+        self.enc = nn.ModuleList([nn.Conv3d(1, c1, 5, stride=2, padding=2), nn.Conv3d(c1, c2, 3, stride=2, padding=1),
+                                  nn.Conv3d(c2, c3, 3, stride=2, padding=1)])
+        self.dec = nn.ModuleList([nn.Conv3d(c3, c3, 3, padding=1), nn.Conv3d(c3, c2, 3, padding=1),
+                                  nn.Conv3d(c2, c1, 5, padding=2)])
+        self.quality = nn.Conv3d(c1, 1, 5, padding=2)
+        self.rotation = nn.Conv3d(c1, 4, 5, padding=2)
+        self.width = nn.Conv3d(c1, 1, 5, padding=2)
+
+    def forward(self, grid: torch.Tensor):
+        sizes = [tuple(grid.shape[2:])]
+        h = grid
+        for conv in self.enc:
+            h = F.relu(conv(h))
+            sizes.append(tuple(h.shape[2:]))
+        for conv, size in zip(self.dec, sizes[-2::-1]):
+            h = F.interpolate(F.relu(conv(h)), size=size, mode="trilinear", align_corners=False)
+        return self.quality(h), F.normalize(self.rotation(h), dim=1, eps=1e-6), self.width(h)
+
+
+def build_model(params: VGNParams, device="cpu") -> VGN:
+    return VGN(params).to(device)
+
+
+# --------------------------------------------------------------------------- quaternions
+def half_turn_torch(q: torch.Tensor) -> torch.Tensor:
+    """(..., 4) quaternions (x, y, z, w) -> q * Rz(pi) = (y, -x, w, -z)."""
+    return torch.stack([q[..., 1], -q[..., 0], q[..., 3], -q[..., 2]], dim=-1)
+
+
+def rotation_loss(q_true: torch.Tensor, q_pred: torch.Tensor) -> torch.Tensor:
+    """(..., 4) -> (...): min over the half-turn symmetry of 1 - |<q, q_hat>|."""
+    a = 1.0 - (q_true * q_pred).sum(-1).abs()
+    b = 1.0 - (half_turn_torch(q_true) * q_pred).sum(-1).abs()
+    return torch.minimum(a, b)
+
+
+def _gather(vol: torch.Tensor, voxel: torch.Tensor) -> torch.Tensor:
+    """vol (B,C,R,R,R), voxel (B,P,3) int -> (B,P,C) values at those voxels."""
+    B, C, R = vol.shape[0], vol.shape[1], vol.shape[2]
+    v = voxel.clamp(0, R - 1)
+    flat = (v[..., 0] * R + v[..., 1]) * R + v[..., 2]                   # (B,P)
+    return vol.reshape(B, C, -1).gather(2, flat[:, None, :].expand(B, C, flat.shape[1])).transpose(1, 2)
+
+
+def vgn_loss(model: nn.Module, b: dict):
+    """The paper's loss at the labelled voxels of a batch (see the module docstring).
+
+    Returns (mean loss over valid grasps, quality probabilities, labels, kinds) as numpy (N,)."""
+    q, rot, width = model(b["grid"])
+    ql = _gather(q.float(), b["voxel"])[..., 0]
+    rl = _gather(rot.float(), b["voxel"])
+    wl = _gather(width.float(), b["voxel"])[..., 0]
+    y, valid = b["label"], b["valid"]
+    per = F.binary_cross_entropy_with_logits(ql, y, reduction="none")
+    per = per + y * (rotation_loss(b["quat"], rl) + WIDTH_LOSS_WEIGHT * (wl - b["width"]) ** 2)
+    loss = (per * valid).sum() / valid.sum().clamp_min(1.0)
+    keep = valid.detach().cpu().numpy().ravel() > 0
+    scores = torch.sigmoid(ql.detach()).cpu().numpy().ravel()[keep]
+    return loss, scores, y.detach().cpu().numpy().ravel()[keep], b["kind"].detach().cpu().numpy().ravel()[keep]
+
+
+# --------------------------------------------------------------------------- data
+class VGNVolumeDataset(torch.utils.data.Dataset):
+    """One sample = one volume of ``records``: its 40^3 grid and ``pairs_per_volume`` labelled
+    grasps (the CPN's balanced draw). ``dataset[(epoch, i)]`` or ``[i]``.
+
+    Returns ``grid`` (1,R,R,R) float32; ``voxel`` (P,3) int64; ``quat`` (P,4) float32 (x, y, z,
+    w); ``width`` (P,) float32 in grid voxels; ``label`` (P,) float32; ``kind`` (P,) int64;
+    ``valid`` (P,) float32 (0 where the grasp centre is outside the cube); ``index`` ()."""
+
+    def __init__(self, index, records, pairs_per_volume: int, positive_fraction: float, augment: bool,
+                 seed: int, stream: int, resolution: int = RESOLUTION):
+        from training.dataset import VolumePairDataset
+
+        self.base = VolumePairDataset(index, records, pairs_per_volume, positive_fraction, augment, seed, stream)
+        self.resolution = int(resolution)
+        self._tables: dict = {}
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def close(self) -> None:
+        self.base.close()
+
+    def grid(self, rec) -> VGNGrid:
+        ix = self.base.index
+        return grid_for_volume(ix.origins[rec.scene_key], ix.shape, ix.voxel_size_m, self.resolution)
+
+    def _table(self, rec, g):
+        """All pairs' frames and widths of a scene, computed once per process."""
+        from datagen.exports.vgn import pair_frames
+
+        key = rec.scene_key
+        if key not in self._tables:
+            p1, p2 = g["pairs/p1"][()].astype(np.float64), g["pairs/p2"][()].astype(np.float64)
+            self._tables[key] = (pair_frames(g), np.linalg.norm(p2 - p1, axis=1))
+        return self._tables[key]
+
+    def __getitem__(self, key):
+        from scipy.spatial.transform import Rotation
+
+        from training.dataset import apply_transform, augment_transform, draw_pairs
+
+        epoch, i = key if isinstance(key, tuple) else (0, key)
+        ds = self.base
+        rec = ds.records[i]
+        rng = ds.rng(epoch, i)
+        g = ds._file(rec.shard)[rec.scene]
+        tsdf = g["volume/tsdf"][rec.v].astype(np.float32)
+        observed = g["pairs/observed"][rec.v].astype(bool)
+        label = g["pairs/label"][()].astype(bool)
+        idx = draw_pairs(rng, np.flatnonzero(observed & label), np.flatnonzero(observed & ~label),
+                         ds.pairs_per_volume, ds.positive_fraction)
+        frames, widths = self._table(rec, g)
+        kind = g["pairs/kind"][()][idx].astype(np.int64) if "pairs/kind" in g else np.zeros(len(idx), np.int64)
+        grid = self.grid(rec)
+        vol = resample_tsdf(tsdf, ds.index.origins[rec.scene_key], ds.index.voxel_size_m, grid)
+        T = frames[idx]
+        w = (T[:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m        # continuous grid coordinates
+        axes = [T[:, :3, 0], T[:, :3, 1], T[:, :3, 2]]
+        if ds.augment:
+            turns, _ = augment_transform(rng, vol.shape)
+            vol, (w,), axes = apply_transform(vol, [w], axes, turns, False)
+        R = np.stack([np.asarray(a, dtype=np.float64) for a in axes], axis=-1)
+        quat = Rotation.from_matrix(R).as_quat()
+        voxel = np.floor(w).astype(np.int64)
+        valid = np.all((voxel >= 0) & (voxel < self.resolution), axis=1)
+        return {
+            "grid": torch.from_numpy(np.ascontiguousarray(vol, dtype=np.float32))[None],
+            "voxel": torch.from_numpy(np.clip(voxel, 0, self.resolution - 1)),
+            "quat": torch.from_numpy(quat.astype(np.float32)),
+            "width": torch.from_numpy((widths[idx] / grid.voxel_size_m).astype(np.float32)),
+            "label": torch.from_numpy(label[idx].astype(np.float32)),
+            "kind": torch.from_numpy(kind),
+            "valid": torch.from_numpy(valid.astype(np.float32)),
+            "index": torch.tensor(i, dtype=torch.int64),
+        }
+
+
+# --------------------------------------------------------------------------- detection
+class VGNDetector:
+    """TSDF volume -> ranked, collision-checked 7-DoF grasps (:class:`training.detector.Grasps`)."""
+
+    name = "vgn"
+
+    def __init__(self, model: VGN, gripper=None, params=None, min_quality: float = 0.5, nms_voxels: int = 3,
+                 device: str = "cpu"):
+        from datagen.gripper import Gripper
+        from training.detector import DetectorParams, GripperPoints
+
+        self.model = model.eval()
+        self.gripper = gripper or Gripper()
+        self.params = params or DetectorParams(max_opening_m=self.gripper.max_opening_m)
+        self.points = GripperPoints(self.gripper, self.params.point_spacing_m)
+        self.min_quality = float(min_quality)
+        self.nms_voxels = int(nms_voxels)
+        self.device = torch.device(device)
+
+    def grid_for(self, volume) -> VGNGrid:
+        p = self.model.params
+        grid = grid_for_volume(volume.origin, volume.shape, volume.voxel_size_m, p.resolution)
+        if abs(grid.voxel_size_m - p.grid_voxel_size_m) > 0.01 * p.grid_voxel_size_m:
+            import warnings
+
+            warnings.warn(f"VGN trained on a {p.grid_voxel_size_m * 1000:.2f} mm grid is applied to a "
+                          f"{grid.voxel_size_m * 1000:.2f} mm grid; its output may be meaningless", stacklevel=2)
+        return grid
+
+    def select(self, grid: VGNGrid, t, seen, q, width_m, floor_z: float) -> tuple[np.ndarray, dict]:
+        """Candidate voxels (C,3), best first: mask, threshold, non-maximum suppression."""
+        from scipy.ndimage import binary_dilation, maximum_filter
+
+        P = self.params
+        reach = max(1, math.ceil(0.5 * P.max_opening_m / grid.voxel_size_m))
+        near = binary_dilation((np.abs(t) < 1.0) & (seen > 0.5), iterations=reach)
+        z = grid.centres()[..., 2]
+        valid = near & (z > floor_z + 0.5 * grid.voxel_size_m) & (width_m >= P.min_width_m) & (width_m <= P.max_opening_m)
+        qm = np.where(valid, q, 0.0)
+        peak = (qm == maximum_filter(qm, size=self.nms_voxels, mode="constant", cval=0.0)) & (qm >= self.min_quality)
+        cand = np.argwhere(peak)
+        order = np.argsort(-qm[peak], kind="stable")[: P.max_candidates]
+        return cand[order], {"valid_voxels": int(valid.sum()), "above_threshold": int((qm >= self.min_quality).sum()),
+                             "candidates": int(len(order))}
+
+    def detect(self, volume):
+        from training.detector import Grasps, _Timer, blocking_causes, select_approaches
+
+        P = self.params
+        tm = _Timer()
+        grid = self.grid_for(volume)
+        res = resample_tsdf(volume.tsdf, volume.origin, volume.voxel_size_m, grid, volume.weight)
+        t, seen = res if volume.weight is not None else (res, np.ones_like(res))
+        tm.lap("resample")
+        x = torch.from_numpy(np.ascontiguousarray(t, dtype=np.float32))[None, None].to(self.device)
+        with torch.no_grad():
+            ql, rot, wv = self.model(x)
+        q = torch.sigmoid(ql)[0, 0].cpu().numpy()
+        rot = rot[0].permute(1, 2, 3, 0).cpu().numpy()
+        width_m = wv[0, 0].cpu().numpy() * grid.voxel_size_m
+        tm.lap("network")
+        cand, stats = self.select(grid, t, seen, q, width_m, volume.floor_z)
+        tm.lap("select")
+        if len(cand) == 0:
+            return Grasps.empty(tm.done(), stats)
+        ci = tuple(cand.T)
+        from datagen.exports.vgn import half_turn
+
+        quat = rot[ci]
+        T0, w = voxel_to_grasp(cand, quat, width_m[ci], grid)
+        T1, _ = voxel_to_grasp(cand, half_turn(quat), width_m[ci], grid)
+        frames = np.stack([T0, T1], axis=1)                                 # (C,2,4,4): the two half-turn frames
+        opening = np.minimum(w + P.width_margin_m, P.max_opening_m)
+        ok, angle, screened = select_approaches(volume, self.points, frames, opening, P.max_points_per_chunk)
+        stats["screened_poses"] = int(screened.sum())
+        stats["feasible_pairs"] = int(ok.sum())
+        if not ok.any():
+            stats.update({f"blocked_{k}": v for k, v in blocking_causes(volume, self.points, frames, opening).items()})
+        tm.lap("approach")
+        k = np.flatnonzero(ok)[: P.max_grasps]
+        if len(k) == 0:
+            return Grasps.empty(tm.done(), stats)
+        T = frames[k, angle[k]]
+        y, c = T[:, :3, 1], T[:, :3, 3]
+        half = 0.5 * w[k][:, None]
+        return Grasps(T, opening[k], q[ci][k].astype(np.float64), c - half * y, c + half * y,
+                      np.ones(len(k), dtype=np.int64), tm.done(), stats)
+
+
+# --------------------------------------------------------------------------- the model kind
+def kind_params(cfg, index) -> dict:
+    grid = grid_for_volume(np.zeros(3), index.shape, index.voxel_size_m, RESOLUTION)
+    return VGNParams(grid_voxel_size_m=float(grid.voxel_size_m), source_voxel_size_m=float(index.voxel_size_m),
+                     max_opening_m=float(cfg.gripper.max_opening_m)).to_dict()
+
+
+def kind_build(params: dict, device="cpu") -> VGN:
+    return build_model(VGNParams.from_dict(params), device)
+
+
+def kind_dataset(cfg, index, records, augment: bool, seed: int, stream: int):
+    t = cfg.train
+    return VGNVolumeDataset(index, records, t.pairs_per_volume, t.positive_fraction, augment, seed, stream)
+
+
+def kind_detector(path, cfg, device="cpu") -> VGNDetector:
+    from training.checkpoint import load_model
+    from training.detector import DetectorParams
+
+    model, _ = load_model(path, device)
+    return VGNDetector(model, cfg.gripper.model(), DetectorParams.from_config(cfg), cfg.eval.vgn_min_quality,
+                       cfg.eval.vgn_nms_voxels, device)
