@@ -17,7 +17,11 @@ label sources; and both classes present in every file
 with at least ``export.min_grasps`` grasps. Scene files: every field of
 ``datagen.exports.scenes.FIELDS`` with its shape, rigid object, grasp and camera poses, mesh
 files present, positive contacts on their object's mesh placed by ``obj_transforms`` (the
-centred mesh) and by ``T_world_object``, positives and candidates consistent.
+centred mesh) and by ``T_world_object``, positives and candidates consistent. VGN exports
+(``grasps.csv`` beside ``scenes/``): each ``scenes/<id>.npz`` holds ``grid`` (1,40,40,40)
+float32 in [0, 1] with an observed surface; ``grasps.csv`` has VGN's columns in order, a scene
+file for every scene id, unit quaternions, positions inside the cube of ``setup.json``, widths
+in (0, max opening] and both labels (:mod:`datagen.exports.vgn`).
 """
 from __future__ import annotations
 
@@ -50,6 +54,8 @@ def detect(src: Path) -> tuple[str, Path] | None:
         return "scenes", src
     if src.name == "scene_contacts" and any(src.glob("*.npz")):
         return "scenes", src.parent
+    if (src / "grasps.csv").is_file() and (src / "scenes").is_dir():
+        return "vgn", src
     return None
 
 
@@ -267,6 +273,11 @@ def process(unit, cfg, rng) -> dict:
     try:
         if unit.payload["format"] == "acronym":
             counts = check_acronym_file(path, root, int(cfg.export.min_grasps), problems)
+        elif unit.payload["format"] == "vgn":
+            from datagen.exports import vgn
+
+            counts = (vgn.check_table(path, root, problems) if path.suffix == ".csv"
+                      else vgn.check_scene_file(path, problems))
         else:
             counts = check_scene_file(path, root, problems)
     except (OSError, ValueError, KeyError) as e:

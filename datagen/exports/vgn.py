@@ -37,7 +37,8 @@ metres; label 0/1) and ``setup.json`` (``size``, the cube's side in m, ``max_ope
 ``finger_depth``, and our ``origin_world`` and volume). The grid follows Open3D's voxel export
 that VGN reads: ``(tsdf + 1) / 2`` where the voxel was observed and |tsdf| < 0.98, 0 elsewhere
 (the band is our volume's truncation, not VGN's 4 voxels). The scene's last volume (most frames)
-is exported with the pairs observed in it. ``shards/<shard>.json`` and ``shards/<shard>.csv``
+is exported with the pairs observed in it (less those wider than the max opening or centred
+outside the cube: ``left_out`` in the counts). ``shards/<shard>.json`` and ``shards/<shard>.csv``
 are the resumable units' outputs; ``grasps.csv`` is their concatenation in shard order.
 """
 from __future__ import annotations
@@ -198,8 +199,10 @@ def scene_grasps(g, v: int, observed_only: bool = True) -> dict:
 
 
 # --------------------------------------------------------------------------- the export
-def scene_record(g, scene_id: str, resolution: int = RESOLUTION) -> tuple[np.ndarray, list, VGNGrid]:
-    """(grid (1,R,R,R) float32 in VGN's values, CSV rows, the grid) of a scene's last volume."""
+def scene_record(g, scene_id: str, max_opening_m: float, resolution: int = RESOLUTION) -> tuple[np.ndarray, list, VGNGrid]:
+    """(grid (1,R,R,R) float32 in VGN's values, CSV rows, the grid) of a scene's last volume.
+    Grasps whose centre is outside the cube or whose width exceeds ``max_opening_m`` (re-paired
+    contacts can be) are left out."""
     vol = g["volume"]
     v = len(vol["frames"]) - 1
     tsdf = vol["tsdf"][v].astype(np.float32)
@@ -214,7 +217,7 @@ def scene_record(g, scene_id: str, resolution: int = RESOLUTION) -> tuple[np.nda
     ijk, quat, width, inside = grasp_to_voxel(gr["T_world_grasp"], gr["width_m"], grid)
     pos = gr["T_world_grasp"][:, :3, 3] - np.asarray(grid.origin)
     rows = [(scene_id, *(float(x) for x in quat[i]), *(float(x) for x in pos[i]), float(width[i]), int(gr["label"][i]))
-            for i in np.flatnonzero(inside)]
+            for i in np.flatnonzero(inside & (width > 0) & (width <= max_opening_m))]
     return values, rows, grid
 
 
@@ -228,22 +231,22 @@ def _csv_text(rows: list, header: bool) -> str:
     return buf.getvalue()
 
 
-def export_shard(shard: Path, root: Path, csv_path: Path) -> dict:
+def export_shard(shard: Path, root: Path, csv_path: Path, max_opening_m: float) -> dict:
     """Every scene of a shard -> ``scenes/<scene_id>.npz``; its grasps -> ``csv_path`` (no header)."""
     from datagen.fileio import atomic_output
     from datagen.shards import ShardReader
 
-    counts = {"scenes": 0, "grasps": 0, "positive_grasps": 0, "negative_grasps": 0, "outside_grid": 0}
+    counts = {"scenes": 0, "grasps": 0, "positive_grasps": 0, "negative_grasps": 0, "left_out": 0}
     rows_all: list = []
     with ShardReader(shard) as r:
         for sid in r.scene_ids:
             g = r.file[sid]
-            values, rows, _ = scene_record(g, sid)
+            values, rows, _ = scene_record(g, sid, max_opening_m)
             with atomic_output(Path(root) / "scenes" / f"{sid}.npz") as tmp:
                 with open(tmp, "wb") as fh:
                     np.savez_compressed(fh, grid=values)
             v = len(g["volume/frames"]) - 1
-            counts["outside_grid"] += int(g["pairs/observed"][v].sum()) - len(rows)
+            counts["left_out"] += int(g["pairs/observed"][v].sum()) - len(rows)
             counts["scenes"] += 1
             counts["grasps"] += len(rows)
             counts["positive_grasps"] += sum(int(x[9]) for x in rows)

@@ -1,4 +1,4 @@
-"""stage=export format=acronym|scenes: our data in layouts that external trainers read unchanged.
+"""stage=export format=acronym|scenes|vgn: our data in layouts that external trainers read unchanged.
 
 * ``format=acronym``: one grasp file per object in the ACRONYM layout, for readers of that
   dataset (its ``acronym_tools``, Contact-GraspNet's ``tools/create_contact_infos.py``): its
@@ -14,7 +14,13 @@
   Reads ``<out>/scenes/<set>`` (or ``data=DIR``), the set's labels and meshes; writes
   ``<out>/export/scenes/<set>/``.
 
-Both are checked by ``stage=verify data=<export folder>`` (:mod:`datagen.exports.check`); the
+* ``format=vgn``: VGN's public dataset layout (a 40^3 TSDF grid per scene in
+  ``scenes/<scene_id>.npz``, one ``grasps.csv`` with the scene id, quaternion, position, width
+  and label of every grasp, ``setup.json``) so a user can train the original VGN code on our
+  data (:mod:`datagen.exports.vgn`). Reads ``<out>/scenes/<set>`` (or ``data=DIR``) only; writes
+  ``<out>/export/vgn/<set>/``.
+
+All three are checked by ``stage=verify data=<export folder>`` (:mod:`datagen.exports.check`); the
 layouts are documented field by field in ``docs/dataset-format.md`` (External readers).
 """
 from __future__ import annotations
@@ -144,9 +150,47 @@ def run_scenes(cfg):
     return summary
 
 
+# --------------------------------------------------------------------------- VGN
+def process_vgn_shard(unit: Unit, cfg, rng) -> dict:
+    """One shard: each scene -> ``scenes/<scene_id>.npz``, its grasps -> ``shards/<shard>.csv``."""
+    from datagen.exports import vgn
+
+    counts = vgn.export_shard(Path(unit.payload["shard"]), Path(unit.payload["root"]), Path(unit.payload["csv"]),
+                              cfg.gripper.max_opening_m)
+    write_json_atomic(unit.output, {"shard": Path(unit.payload["shard"]).name, "counts": counts})
+    return counts
+
+
+def run_vgn(cfg):
+    from datagen.exports import vgn
+    from datagen.runner import OutputLock
+
+    src = Path(cfg.data) if cfg.data else scenes_dir(cfg)
+    shards = sorted(src.glob("shard-*.h5")) if src.is_dir() else []
+    if not shards:
+        raise FileNotFoundError(f"no scene shards in {src}: run `python -m datagen stage=scenes` first (or set data=DIR)")
+    root = export_dir(cfg)
+    with OutputLock(root, "export", cfg.executor.lock_wait_s):   # grasps.csv and setup.json under the lock too
+        units = [Unit(id=p.stem, output=str(root / "shards" / f"{p.stem}.json"),
+                      payload={"shard": str(p.resolve()), "root": str(root),
+                               "csv": str(root / "shards" / f"{p.stem}.csv")}) for p in shards]
+        summary = run_stage(STAGE, cfg, units, process_vgn_shard, root, desc="export vgn")
+        parts = [u.payload["csv"] for u in units if Path(u.output).is_file() and Path(u.payload["csv"]).is_file()]
+        summary.counts["table_rows"] = vgn.write_table(root, parts)
+        from datagen.shards import ShardReader
+
+        with ShardReader(shards[0]) as r:
+            g = r.file[r.scene_ids[0]]["volume"]
+            grid = vgn.grid_for_volume(g.attrs["origin"], g["tsdf"].shape[1:], float(g.attrs["voxel_size_m"]))
+        vgn.write_setup(root, cfg, grid, summary)
+    return summary
+
+
 def run(cfg):
     if cfg.format == "acronym":
         return run_acronym(cfg)
     if cfg.format == "scenes":
         return run_scenes(cfg)
-    raise ValueError(f"format: unknown export format {cfg.format!r}; available: ['acronym', 'scenes']")
+    if cfg.format == "vgn":
+        return run_vgn(cfg)
+    raise ValueError(f"format: unknown export format {cfg.format!r}; available: ['acronym', 'scenes', 'vgn']")

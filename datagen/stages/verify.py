@@ -267,7 +267,12 @@ def run_export_check(cfg, fmt: str, root: Path):
     """Check an export folder's files (:func:`datagen.exports.check.process`, one unit per file)."""
     from datagen.exports import check as export_check
 
-    files = sorted((root / "grasps").glob("*.h5")) if fmt == "acronym" else sorted((root / "scene_contacts").glob("*.npz"))
+    if fmt == "acronym":
+        files = sorted((root / "grasps").glob("*.h5"))
+    elif fmt == "vgn":
+        files = sorted((root / "scenes").glob("*.npz")) + [root / "grasps.csv"]
+    else:
+        files = sorted((root / "scene_contacts").glob("*.npz"))
     if not files:
         raise FileNotFoundError(f"no {'grasp' if fmt == 'acronym' else 'scene'} files in {root}")
     out = stage_dir(cfg, STAGE, f"export-{fmt}-{root.name}")
