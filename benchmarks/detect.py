@@ -2,9 +2,13 @@
 
 The volume is an exact TSDF of a fixed synthetic clutter scene (boxes, cylinders and spheres at
 random poses on the tray floor, seed 0), so the work per step is that of a real scene without
-running the data pipeline. Methods: the analytic antipodal scorer, the normal baseline and the
+running the data pipeline. Methods: the analytic antipodal scorer, the normal baseline, the
 CPN (the shipped checkpoint when present, otherwise a randomly initialised network of the
-default preset: the same arithmetic, meaningless scores). Each configuration runs once to warm
+default preset: the same arithmetic, meaningless scores), VGN (``checkpoints/vgn-default.pt``
+when shipped, otherwise a randomly initialised network with its quality threshold at 0 so every
+step does its full work) and VPN (only with a shipped ``checkpoints/vpn-default.pt``). The
+steps are each detector's own (``steps_ms``): contacts, ray march, score, select, approach,
+cluster for the pair detectors; resample, network, select, approach for VGN. Each configuration runs once to warm
 up and then ``--repeats`` times; the median is reported.
 
 The limit measured in the same run is the fusion of one 640x480 depth frame into the same
@@ -102,7 +106,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--volumes", default="default,paper")
-    ap.add_argument("--methods", default="antipodal,normal,cpn")
+    ap.add_argument("--methods", default="antipodal,normal,cpn,vgn,vpn")
     args = ap.parse_args(argv)
 
     import torch
@@ -113,7 +117,7 @@ def main(argv=None) -> int:
 
     gripper = Gripper()
     params = DetectorParams()
-    detectors = {}
+    detectors, weights = {}, {}
     cpn_source = None
     for m in args.methods.split(","):
         if m == "antipodal":
@@ -122,10 +126,15 @@ def main(argv=None) -> int:
             detectors[m] = NormalDetector(gripper, params)
         elif m == "cpn":
             detectors[m], cpn_source = _cpn_detector(gripper, params)
+            weights[m] = cpn_source
+        elif m in ("vgn", "vpn"):
+            det, weights[m] = _learned_detector(m, gripper, params)
+            if det is not None:
+                detectors[m] = det
     out = {"benchmark": "detect", "device": "cpu", "torch_threads": torch.get_num_threads(),
            "cpus": os.cpu_count(), "loadavg_1m": round(os.getloadavg()[0], 2), "python": platform.python_version(),
            "repeats": args.repeats,
-           "cpn_weights": cpn_source, "units": "ms", "volumes": {}}
+           "cpn_weights": cpn_source, "weights": weights, "units": "ms", "volumes": {}}
     sdf = clutter_sdf(np.random.default_rng(0))
     for name in args.volumes.split(","):
         shape, voxel, trunc = VOLUMES[name]
@@ -176,6 +185,28 @@ def _cpn_detector(gripper, params):
             self.device, self.path, self.min_score = "cpu", None, 0.0
 
     return PairDetector(RandomCPN(), gripper, params), "random-init (no checkpoint shipped)"
+
+
+def _learned_detector(method: str, gripper, params):
+    """(detector or None, weights source) of a learned baseline: its shipped checkpoint, else for
+    VGN a random-init network (threshold 0: every step does its full work), else None."""
+    from training.detector import default_checkpoint
+
+    path = default_checkpoint(method)
+    if path is not None:
+        from datagen.config import Config
+        from training.models import get_kind
+
+        return get_kind(method).detector(str(path), Config(), "cpu"), str(path.name)
+    if method != "vgn":
+        return None, f"skipped (no checkpoints/{method}-default.pt shipped)"
+    import torch
+
+    from training.vgn import VGNDetector, VGNParams, build_model
+
+    torch.manual_seed(0)
+    return (VGNDetector(build_model(VGNParams()).eval(), gripper, params, min_quality=0.0),
+            "random-init (no checkpoint shipped)")
 
 
 if __name__ == "__main__":

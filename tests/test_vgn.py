@@ -204,7 +204,6 @@ def test_vgn_detector_returns_ranked_collision_checked_grasps_on_a_box():
     centre = np.array([0.0, 0.0, half[2]])
     vol = scene(floor_sdf, box_sdf(centre, half))
     grid = layout.grid_for_volume(vol.origin, vol.shape, vol.voxel_size_m)
-    c = grid.centres()
     # quality: a bump on the box centre, a higher one deep in the floor (must be masked), a lower
     # one beside the box whose top-down grasp lands the fingers in the box (must be rejected)
     q = np.full((40, 40, 40), 0.05)
