@@ -317,3 +317,33 @@ def test_a_checkpoint_without_a_model_kind_loads_as_a_cpn(tmp_path):
     loaded, meta = load_model(tmp_path / "old.pt")
     assert isinstance(loaded, CPN) and meta["model"] == "cpn"
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
+
+
+# ----------------------------------------------------------------------------- the eval
+def tiny_vgn_checkpoint(path):
+    from training.checkpoint import save_checkpoint
+    from training.vgn import VGNParams, build_model
+
+    torch.manual_seed(0)
+    params = VGNParams(channels=[4, 8, 16])
+    save_checkpoint(path, {"epoch": 0, "model": "vgn", "model_params": params.to_dict(),
+                           "model_state": build_model(params).state_dict()})
+    return path
+
+
+def test_learned_methods_take_their_checkpoint_or_are_left_out_with_a_note(tmp_path, monkeypatch):
+    import training.detector as det
+    from datagen.__main__ import compose
+    from datagen.stages import eval as stage
+
+    monkeypatch.setattr(det, "package_data", lambda name: tmp_path / "none")
+    cfg = compose(["stage=eval", f"out={tmp_path}", "eval.methods=[vgn,normal]"])
+    notes: list = []
+    assert stage.resolve_learned(cfg, ["vgn", "normal"], notes) == (["normal"], {})
+    assert "vgn method is skipped" in notes[0] and "train.model=vgn" in notes[0]
+    best = tiny_vgn_checkpoint(tmp_path / "train" / "vgn" / "checkpoints" / "best.pt")
+    methods, found = stage.resolve_learned(cfg, ["vgn", "normal"], [])
+    assert methods == ["vgn", "normal"] and found == {"vgn": str(best)}
+    cfg.eval.checkpoints.vgn = str(tmp_path / "missing.pt")
+    with pytest.raises(FileNotFoundError, match="eval.checkpoints.vgn"):
+        stage.resolve_learned(cfg, ["vgn"], [])

@@ -117,6 +117,7 @@ def resolve_learned(cfg, methods: list, notes: list) -> tuple[list[str], dict]:
             if not Path(given).is_file():
                 raise FileNotFoundError(f"eval.checkpoints.{m}: {given} does not exist")
             found[m] = str(Path(given).resolve())
+            notes.append(f"{m.upper()} checkpoint: {found[m]}")
             continue
         trained = stage_dir(cfg, "train", m) / "checkpoints" / "best.pt"
         path = default_checkpoint(m) or (trained if trained.is_file() else None)
