@@ -79,10 +79,13 @@ def _vgn(attr: str) -> Callable:
 
 # ------------------------------------------------------------------------------ VPN
 def _vpn_kind() -> ModelKind | None:
-    """The VPN's kind from :mod:`training.vpn` (its ``KIND``), when that module exists."""
+    """The VPN's kind from :mod:`training.vpn` (its ``KIND``), when that module exists; it is
+    registered on the first :func:`get_kind` (the VPN module imports this one for ModelKind)."""
     try:
         from training import vpn
-    except ImportError:
+    except ModuleNotFoundError as e:
+        if e.name != "training.vpn":      # the module exists but an import inside it failed
+            raise
         return None
     return getattr(vpn, "KIND", None)
 
@@ -96,7 +99,7 @@ REGISTRY: dict[str, ModelKind] = {
 
 def get_kind(name: str) -> ModelKind:
     """The registered kind ``name``; one-line error naming ``train.model`` and the choices."""
-    if name not in REGISTRY and name == "vpn":
+    if "vpn" not in REGISTRY:
         kind = _vpn_kind()
         if kind is not None:
             REGISTRY["vpn"] = kind
