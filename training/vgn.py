@@ -22,8 +22,9 @@ a sample is one volume with ``train.pairs_per_volume`` of them drawn as for the 
 (``train.positive_fraction`` positive). Augmentation: quarter turns of the cube about +z,
 applied to the grid, the grasp centres and frames.
 
-**Grasp selection** (:class:`VGNDetector`): quality smoothed by nothing, masked to voxels within
-half the max opening of the observed surface band, above the floor, with a predicted width in
+**Grasp selection** (:class:`VGNDetector`): the quality masked to voxels within half the max
+opening of the observed surface band (a grasp centre lies between two contacts, so it may be
+inside an object but never far from a surface), above the floor, with a predicted width in
 [``eval.min_width_m``, max opening]; thresholded at ``eval.vgn_min_quality``; non-maximum
 suppression (a voxel is kept when it is the maximum of its ``eval.vgn_nms_voxels``^3
 neighbourhood); ranked by quality; the ``eval.max_candidates`` best are checked against the TSDF
