@@ -81,8 +81,10 @@ def _vgn(attr: str) -> Callable:
 def _vpn_kind() -> ModelKind | None:
     """The VPN's kind from :mod:`training.vpn` (its ``KIND``), when that module exists; it is
     registered on the first :func:`get_kind` (the VPN module imports this one for ModelKind)."""
+    import importlib
+
     try:
-        from training import vpn
+        vpn = importlib.import_module("training.vpn")
     except ModuleNotFoundError as e:
         if e.name != "training.vpn":      # the module exists but an import inside it failed
             raise
