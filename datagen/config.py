@@ -220,7 +220,7 @@ class ScenesConfig:
 
 
 # --- export (stage=export) -------------------------------------------------------------------
-EXPORT_FORMATS = ("acronym", "scenes")
+EXPORT_FORMATS = ("acronym", "scenes", "vgn")
 
 
 @dataclass
@@ -326,7 +326,7 @@ OUTPUT_SECTIONS = {
     "verify": ("seed", "export"),        # its reports depend on the files it reads, made afresh each run
 }
 ADDS_UNITS_ONLY = {"objects.count", "scenes.num_scenes", "eval.rounds", "eval.checkpoint", "eval.scenes",
-                   "eval.allow_seen_objects"}
+                   "eval.allow_seen_objects", "eval.checkpoints.vgn", "eval.checkpoints.vpn"}
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
