@@ -1,0 +1,359 @@
+"""The VPN baseline: frames of surface points and their inverse, the labels it learns from the
+pairs' trials, its dataset and loss, overfitting two volumes, checkpoints and the detector."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from datagen import geometry as geo
+from datagen.config import Config
+from datagen.gripper import Gripper
+from datagen.tsdf import TSDFVolume, volume_from_sdf
+from tests.train_fixtures import make_scene, write_shard
+from training.checkpoint import load_checkpoint, save_checkpoint
+from training.dataset import find_shards, index_shards, make_loader
+from training.detector import DetectorParams, GripperPoints, feasible_poses
+from training.trainer import average_precision
+from training.vpn import (
+    VPN,
+    VPNDetector,
+    VPNParams,
+    angle_bin,
+    bin_angles,
+    build_vpn,
+    grasps_to_points,
+    pair_grasp_points,
+    point_frames,
+    radius_nms,
+    vpn_collate,
+    vpn_dataset,
+    vpn_detector,
+    vpn_loss,
+    vpn_params,
+)
+
+VS = 0.006
+TRUNC = 0.018
+SHAPE = (48, 48, 32)
+ORIGIN = np.array([-0.144, -0.144, -3 * VS])       # three voxel layers below the floor (z = 0)
+TINY = dict(channels=[4, 8, 16], feature_scales=2, head_hidden=[32])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def stage_threads():
+    from datagen.runtime import cpu_threads, torch_threads
+
+    with torch_threads(cpu_threads()):
+        yield
+
+
+def box_sdf(centre, half, R=np.eye(3)):
+    centre, half = np.asarray(centre, float), np.asarray(half, float)
+
+    def f(x):
+        q = np.abs((x - centre) @ R) - half
+        return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+    return f
+
+
+def floor_scene(*sdfs, origin=ORIGIN, shape=SHAPE, vs=VS, trunc=TRUNC):
+    return volume_from_sdf(lambda x: np.minimum.reduce([x[..., 2]] + [f(x) for f in sdfs]), origin, shape, vs,
+                           trunc, floor_z=0.0)
+
+
+def with_approaches(sc: dict, count: int = 16) -> dict:
+    """The shard datasets a scene stage adds per approach angle: which hand poses about each pair's
+    axis are free (here the detector's TSDF check of the Franka hand on the scene's cleaner volume)."""
+    angles = geo.approach_angles(count)
+    vol = TSDFVolume.from_arrays(sc["volume/tsdf"][-1].astype(np.float32), sc["origin"], sc["voxel_size_m"],
+                                 sc["truncation_m"])
+    T = geo.grasp_frames(sc["pairs/p1"], sc["pairs/p2"], angles)
+    w = np.linalg.norm(sc["pairs/p2"] - sc["pairs/p1"], axis=1) + 0.01
+    free = feasible_poses(vol, GripperPoints(Gripper(), 0.006), T.reshape(-1, 4, 4), np.repeat(w, count))
+    sc["pairs/approach_free"] = free.reshape(len(w), count)
+    sc["pairs/approach_angles"] = angles.astype(np.float32)
+    return sc
+
+
+@pytest.fixture(scope="module")
+def index(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("vpn-scenes")
+    rng = np.random.default_rng(1)
+    write_shard(folder / "shard-00000.h5", {f"scene-{k:05d}": with_approaches(make_scene(rng)) for k in range(2)})
+    return index_shards(find_shards(folder), log=lambda *a: None)
+
+
+def tiny_cfg(**train):
+    cfg = Config()
+    cfg.train.channels, cfg.train.feature_scales, cfg.train.head_hidden = TINY["channels"], 2, [32]
+    cfg.train.pairs_per_volume = 96
+    for k, v in train.items():
+        setattr(cfg.train, k, v)
+    return cfg
+
+
+def stack(items):
+    return vpn_collate(items)
+
+
+# ------------------------------------------------------------------ frames, bins, label conversion
+def test_bins_cover_a_half_turn_with_the_hand_symmetry():
+    K = 8
+    centres = bin_angles(K)
+    assert np.allclose(centres, np.arange(K) * np.pi / K)
+    assert (angle_bin(centres, K) == np.arange(K)).all()
+    assert (angle_bin(centres + np.pi, K) == np.arange(K)).all()                      # half turn: same bin
+    assert (angle_bin(centres + 0.49 * np.pi / K, K) == np.arange(K)).all()
+    assert (angle_bin(centres - 0.49 * np.pi / K, K) == np.arange(K)).all()
+    assert angle_bin(np.array([np.pi - 1e-3]), K)[0] == 0                           # wraps to bin 0
+
+
+def test_point_frames_and_their_inverse_round_trip():
+    """A VPN frame at a surface point, converted back through the volume, gives the point, the
+    bin and (rebuilt at the bin centre) the frame, up to the half turn and half a bin."""
+    rng = np.random.default_rng(0)
+    K, depth = 8, 0.02
+    centre, r = np.array([0.05, -0.03, 0.035]), 0.035
+    bc, half = np.array([-0.05, 0.04, 0.025]), np.array([0.03, 0.022, 0.025])
+    vol = floor_scene(lambda x: np.linalg.norm(x - centre, axis=-1) - r, box_sdf(bc, half))
+    # analytic surface points: the sphere's upper cap and the box's top face and two side faces
+    u = geo.normalize(rng.normal(size=(60, 3)) * [1, 1, 0.4] + [0, 0, 1.2])
+    top = bc + np.c_[rng.uniform(-0.6, 0.6, (30, 2)) * half[:2], np.full(30, half[2])]
+    side = bc + np.c_[np.full(30, half[0]), rng.uniform(-0.6, 0.6, 30) * half[1], rng.uniform(-0.2, 0.6, 30) * half[2]]
+    p = np.concatenate([centre + r * u, top, side])
+    n = np.concatenate([u, np.tile([0, 0, 1.0], (30, 1)), np.tile([1.0, 0, 0], (30, 1))])
+    k = rng.integers(0, K, len(p))
+    a = bin_angles(K)[k] + rng.uniform(-0.4, 0.4, len(p)) * np.pi / K + np.pi * rng.integers(0, 2, len(p))
+    T = point_frames(p, n, a, depth)
+    np.testing.assert_allclose(T[:, :3, 2], -n, atol=1e-12)
+    np.testing.assert_allclose(T[:, :3, 3], p - depth * n, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("nij,nik->njk", T[:, :3, :3], T[:, :3, :3]), np.broadcast_to(np.eye(3), (len(p), 3, 3)),
+                               atol=1e-12)
+    assert np.allclose(np.linalg.det(T[:, :3, :3]), 1.0)
+
+    back = grasps_to_points(vol, T, K, depth + 0.02)
+    assert back["hit"].all()
+    assert np.abs(np.linalg.norm(back["p"] - p, axis=1)).max() < 0.15 * VS          # the point
+    assert np.abs(back["depth"] - depth).max() < 0.15 * VS
+    assert np.degrees(back["tilt"]).max() < 3.0
+    assert (back["bin"] == k).all()                                                  # the bin
+    rebuilt = point_frames(back["p"], back["n"], bin_angles(K)[back["bin"]], depth)
+    np.testing.assert_allclose(rebuilt[:, :3, 3], T[:, :3, 3], atol=0.25 * VS)       # the frame
+    assert np.all(np.sum(rebuilt[:, :3, 2] * T[:, :3, 2], -1) > math.cos(math.radians(3)))
+    cos_y = np.abs(np.sum(rebuilt[:, :3, 1] * T[:, :3, 1], -1))                      # y up to its sign
+    assert np.all(cos_y >= math.cos(0.5 * np.pi / K + math.radians(3)))
+
+
+def test_pair_grasps_become_point_labels_on_a_box():
+    """A pair across the side faces of a box on the floor, approached from above, lands on the top
+    face with the normal's frame; from the side it meets the side face; from below it never does."""
+    half = np.array([0.03, 0.018, 0.02])
+    vol = floor_scene(box_sdf([0, 0, half[2]], half))
+    h = 0.015
+    p1 = np.array([[-half[0], 0.004, h], [-0.004, -half[1], h]])
+    p2 = np.array([[half[0], 0.004, h], [-0.004, half[1], h]])
+    angles = np.array([0.0, 0.5 * np.pi, np.pi])          # straight down, horizontal, from below
+    params = VPNParams(voxel_size_m=VS, bins=8)           # depth 2 cm +- 1 cm, tilt <= 20 deg
+    free = np.array([[True, True, False], [True, False, False]])
+    grasps, counts = pair_grasp_points(vol, p1, p2, angles, np.array([1, 1]), np.array([0, 0]), free, params)
+    assert counts["grasps"] == 6 and counts["positive"] == 3
+    # from below the approach never leaves the box and the floor; the pair along y approached
+    # horizontally meets the far end face 3.4 cm away: too deep for the VPN's 2 cm
+    assert counts["hit"] == 4 and counts["tilt_ok"] == 4 and counts["kept"] == 3
+    far = grasps_to_points(vol, geo.grasp_frames(p1[1:], p2[1:], angles[1:2])[0], 8, params.search_m)
+    assert far["hit"][0] and far["depth"][0] == pytest.approx(0.034, abs=0.1 * VS)
+    top = grasps["angle"] == 0
+    assert top.sum() == 2
+    np.testing.assert_allclose(grasps["n"][top], [[0, 0, 1]] * 2, atol=1e-3)
+    np.testing.assert_allclose(grasps["p"][top][:, 2], 2 * half[2], atol=0.1 * VS)
+    np.testing.assert_allclose(grasps["p"][top][:, :2], 0.5 * (p1 + p2)[:, :2], atol=1e-6)
+    np.testing.assert_allclose(grasps["depth"][top], 2 * half[2] - h, atol=0.1 * VS)
+    # grasp axis x -> angle 0 about the downward approach, axis y -> a quarter turn (bin 4 of 8)
+    assert grasps["bin"][top].tolist() == [0, 4]
+    assert grasps["label"].tolist() == [True, True, True]
+    assert grasps["width"][top].tolist() == pytest.approx([2 * half[0], 2 * half[1]], abs=1e-9)
+    side = (grasps["pair"] == 0) & (grasps["angle"] == 1)
+    assert side.sum() == 1 and abs(grasps["n"][side][0] @ geo.grasp_frames(p1[:1], p2[:1], angles[1:2])[0, 0, :3, 2]) > 0.99
+    # colliding angles of a positive pair are negatives of kind 2; failed pairs keep their kind
+    g2, _ = pair_grasp_points(vol, p1, p2, angles, np.array([1, 0]), np.array([0, 1]),
+                              np.array([[False, True, False], [True, True, False]]), params)
+    assert dict(zip(zip(g2["pair"].tolist(), g2["angle"].tolist()), g2["kind"].tolist())) == \
+        {(0, 0): 2, (0, 1): 0, (1, 0): 1}
+
+
+def test_approaches_at_the_contacts_would_never_be_along_the_normal():
+    """Why the label point is where the approach meets the surface, not a contact: an antipodal
+    pair's approach is perpendicular to the grasp axis, hence to both contact normals."""
+    rng = np.random.default_rng(2)
+    u = geo.normalize(rng.normal(size=(50, 3)))
+    T = geo.grasp_frames(0.03 * u, -0.03 * u, geo.approach_angles(16))
+    assert np.abs(np.einsum("mak,mk->ma", T[..., :3, 2], u)).max() < 1e-9
+
+
+# ------------------------------------------------------------------ dataset, loss, training
+def test_dataset_batches_feed_the_loss(index):
+    cfg = tiny_cfg()
+    ds = vpn_dataset(cfg, index, index.volumes, augment=True, seed=0)
+    assert len(ds) == len(index.volumes)
+    item = ds[(0, 1)]
+    G = cfg.train.pairs_per_volume
+    assert item["w"].shape == (G, 3) and item["bin"].shape == item["label"].shape == item["width"].shape == (G,)
+    assert item["label"].sum() == round(cfg.train.positive_fraction * G)
+    assert ((item["bin"] >= 0) & (item["bin"] < VPNParams().bins)).all()
+    assert (item["width"] > 0).all() and (item["width"] <= cfg.gripper.max_opening_m).all()
+    # the augmented sample reads the same TSDF at its points as the original one
+    plain = vpn_dataset(cfg, index, index.volumes, augment=False, seed=0)[(0, 1)]
+    from training.model import sample_grid
+
+    def at(s):
+        return sample_grid(s["tsdf"][None], s["w"][None], s["tsdf"].shape[1:])[0, :, 0]
+    torch.testing.assert_close(at(item), at(plain), atol=1e-4, rtol=0)
+    assert torch.equal(item["label"], plain["label"])
+    # a loader batch, padded by vpn_collate, goes through the loss and its gradient
+    torch.manual_seed(0)
+    model = build_vpn(vpn_params(cfg, index))
+    loader = make_loader(ds, 2, True, 0, seed=0)
+    loader.collate_fn = vpn_collate
+    batch = next(iter(loader))
+    loss, scores, labels, kinds = vpn_loss(model, batch)
+    assert torch.isfinite(loss) and loss.requires_grad
+    loss.backward()
+    assert all(p.grad is not None for p in model.parameters())
+    n = int(batch["valid"].sum())
+    assert scores.shape == labels.shape == kinds.shape == (n,) and n == 2 * G
+    assert ((scores > 0) & (scores < 1)).all() and set(np.unique(labels)) == {0.0, 1.0}
+    assert set(np.unique(kinds)) <= {0, 1, 2, 3}
+
+
+def test_collate_pads_volumes_without_grasps():
+    a = {"tsdf": torch.zeros(1, 4, 4, 4), "index": torch.tensor(0), "w": torch.ones(3, 3),
+         "bin": torch.tensor([1, 2, 3]), "label": torch.tensor([1.0, 0.0, 1.0]), "width": torch.full((3,), 0.03),
+         "kind": torch.tensor([0, 1, 0])}
+    b = {**a, "index": torch.tensor(1), "w": torch.zeros(0, 3), "bin": torch.zeros(0, dtype=torch.int64),
+         "label": torch.zeros(0), "width": torch.zeros(0), "kind": torch.zeros(0, dtype=torch.int64)}
+    batch = vpn_collate([a, b])
+    assert batch["valid"].tolist() == [[True] * 3, [False] * 3]
+    assert batch["w"].shape == (2, 3, 3) and batch["kind"][1].tolist() == [-1] * 3
+    model = VPN(VPNParams(**TINY, voxel_size_m=0.01))
+    empty = vpn_collate([b, b])
+    loss, scores, _, _ = vpn_loss(model, empty)
+    assert loss.item() == 0.0 and loss.requires_grad and scores.shape == (0,)
+
+
+def test_dataset_refuses_shards_without_approaches(tmp_path):
+    write_shard(tmp_path / "shard-00000.h5", {"scene-00000": make_scene(np.random.default_rng(0))})
+    idx = index_shards(find_shards(tmp_path), log=lambda *a: None)
+    with pytest.raises(ValueError, match="pairs/approach_free"):
+        vpn_dataset(tiny_cfg(), idx, idx.volumes, augment=False, seed=0)[0]
+
+
+def grasp_scores(model, ds, i):
+    """Probabilities and labels of every surviving grasp of volume i (no draw, no augmentation)."""
+    tsdf, g, _ = ds.volume_grasps(i)
+    origin = ds.index.origins[ds.records[i].scene_key]
+    prob, _ = model.point_scorer(tsdf, origin, ds.index.voxel_size_m)(g["p"])
+    from training.vpn import axis_angle
+
+    b = angle_bin(axis_angle(g["n"], g["axis"]), model.params.bins)
+    return prob[np.arange(len(b)), b], g["label"]
+
+
+@pytest.fixture(scope="module")
+def overfit(index):
+    """A VPN trained on the two volumes of one scene; returns (model, initial loss, losses, records)."""
+    cfg = tiny_cfg()
+    records = [r for r in index.volumes if r.scene == index.volumes[0].scene][:2]
+    ds = vpn_dataset(cfg, index, records, augment=False, seed=0)
+    torch.manual_seed(0)
+    model = build_vpn(vpn_params(cfg, index))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for step in range(60):
+        batch = vpn_collate([ds[(step, i)] for i in range(2)])
+        loss = vpn_loss(model, batch)[0]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    model.eval()
+    return model, ds, losses
+
+
+def test_vpn_overfits_two_volumes(overfit):
+    model, ds, losses = overfit
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:3]), f"loss {losses[:3]} -> {losses[-5:]}"
+    for i in range(2):
+        score, label = grasp_scores(model, ds, i)
+        assert label.any() and (~label).any()
+        assert score[label].mean() > score[~label].mean() + 0.4
+        assert average_precision(score, label) > 0.9
+
+
+def test_checkpoint_rebuilds_the_same_model(overfit, tmp_path):
+    model, ds, _ = overfit
+    path = save_checkpoint(tmp_path / "vpn.pt", {"model": "vpn", "epoch": 1, "model_params": model.params.to_dict(),
+                                                 "model_state": model.state_dict()})
+    ckpt = load_checkpoint(path)
+    again = build_vpn(ckpt["model_params"], "cpu")
+    again.load_state_dict(ckpt["model_state"])
+    again.eval()
+    batch = vpn_collate([ds[0], ds[1]])
+    with torch.no_grad():
+        for a, b in zip(model(batch["tsdf"], batch["w"]), again(batch["tsdf"], batch["w"])):
+            assert torch.equal(a, b)
+    # a CPN checkpoint is refused by name
+    cpn = save_checkpoint(tmp_path / "cpn.pt", {"epoch": 1, "model_params": {}, "model_state": {}})
+    with pytest.raises(ValueError, match="not a VPN"):
+        VPNDetector(str(cpn))
+
+
+# ------------------------------------------------------------------ the detector
+def test_radius_nms_keeps_the_best_per_neighbourhood():
+    c = np.array([[0, 0, 0], [0.01, 0, 0], [0.05, 0, 0], [0.051, 0, 0], [0.2, 0, 0.0]])
+    s = np.array([0.9, 0.95, 0.5, 0.7, 0.99])
+    ok = np.array([True, True, True, True, False])
+    k, size = radius_nms(c, s, ok, 0.02, 8)
+    assert k.tolist() == [1, 3] and size.tolist() == [2, 2]
+    assert radius_nms(c, s, ok, 0.02, 1)[0].tolist() == [1]
+    assert len(radius_nms(c, s, np.zeros(5, bool), 0.02, 8)[0]) == 0
+
+
+def test_detector_returns_ranked_collision_checked_grasps_on_a_box(overfit, tmp_path):
+    model, _, _ = overfit
+    path = save_checkpoint(tmp_path / "vpn.pt", {"model": "vpn", "epoch": 1, "model_params": model.params.to_dict(),
+                                                 "model_state": model.state_dict()})
+    vs = model.params.voxel_size_m              # the fixture's 1 cm voxels
+    half = np.array([0.025, 0.018, 0.03])
+    vol = floor_scene(box_sdf([0.01, -0.01, half[2]], half), origin=np.array([-0.16, -0.16, -2 * vs]),
+                      shape=(32, 32, 20), vs=vs, trunc=0.03)
+    cfg = Config()
+    det = vpn_detector(str(path), cfg, "cpu")
+    assert det.name == "vpn"
+    det.min_score = 0.0
+    g = det.detect(vol)
+    assert len(g) >= 1
+    assert (np.diff(g.score) <= 0).all() and ((g.score >= 0) & (g.score <= 1)).all()
+    R = g.T_world_grasp[:, :3, :3]
+    np.testing.assert_allclose(np.einsum("gij,gik->gjk", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    n, _ = vol.normals(g.p1)
+    np.testing.assert_allclose(g.T_world_grasp[:, :3, 2], -n, atol=1e-9)             # approach along -n
+    np.testing.assert_allclose(g.T_world_grasp[:, :3, 3], g.p1 + model.params.depth_m * g.T_world_grasp[:, :3, 2],
+                               atol=1e-9)
+    # on the box (no floor points), every pose free of the volume, openings within the hand
+    assert np.all(np.abs(g.p1[:, :2] - [0.01, -0.01]) <= half[:2] + vs) and np.all(g.p1[:, 2] > 0.5 * vs)
+    params = DetectorParams.from_config(cfg)
+    assert feasible_poses(vol, GripperPoints(det.gripper, params.point_spacing_m), g.T_world_grasp, g.width_m).all()
+    assert np.all((g.width_m >= params.width_margin_m) & (g.width_m <= cfg.gripper.max_opening_m))
+    c = g.T_world_grasp[:, :3, 3]
+    d = np.linalg.norm(c[:, None] - c[None], axis=-1) + np.eye(len(c))
+    assert d.min() > params.cluster_radius_m
+    assert set(g.timings) >= {"contacts", "score", "select", "approach", "nms", "total"}
+    again = det.detect(vol)
+    assert np.array_equal(again.T_world_grasp, g.T_world_grasp) and np.array_equal(again.score, g.score)
+    # an empty tray gives no grasp
+    assert len(det.detect(floor_scene(origin=np.array([-0.16, -0.16, -2 * vs]), shape=(32, 32, 20), vs=vs,
+                                      trunc=0.03))) == 0

@@ -1,0 +1,583 @@
+"""The volumetric point network (VPN), a learned normal-based baseline trained on our physical labels.
+
+VPN (Cai et al., "Real-time collision-free grasp pose detection with geometry-aware refinement
+using high-resolution volume", RA-L 2022; reference [12] of the VCPD paper) grasps at single
+surface points: the hand approaches a point ``p`` along its inverse surface normal ``-n``, and the
+network scores the rotations of the hand about that approach and predicts the opening width.
+It is written here from that description; where the description leaves a detail open the choice
+below is ours.
+
+**Grasp frame of a surface point** (:func:`point_frames`). ``z = -n`` (approach), grasp axis
+``y = cos(a) e1 + sin(a) e2`` in the tangent plane, ``x = y x z``, origin ``p - depth_m * n``:
+the fingertip centre ``depth_m`` below the surface (``eval.normal_depth_m``, 2 cm, as the
+:class:`training.detector.NormalDetector` places its frames). The tangent basis is the normal
+baseline's (:func:`tangent_basis`): ``e1`` the projection of the world x axis onto the tangent
+plane (of the world y axis where ``|n_x| >= 0.9``), ``e2 = z x e1``. The hand is symmetric under a
+half turn about z, so ``a`` lives in ``[0, pi)``, cut into ``bins`` (default 8) bins of
+``pi / bins`` centred on ``k pi / bins`` (:func:`angle_bin`).
+
+**Network** (:class:`VPN`). The CPN's 3-D U-Net (:class:`training.model.CPN` without its pair
+head, same presets, same input convention: grid coordinates, TSDF in truncation units), its
+``feature_scales`` finest decoder levels sampled trilinearly at ``p``, concatenated with the
+normalised TSDF gradient at ``p`` (3 values: the bins are defined relative to the normal, so the
+head is told it); an MLP (``head_hidden``, LeakyReLU) gives ``2 * bins`` outputs: one logit per
+rotation bin and one width per bin (``sigmoid * max opening``; the width depends on the grasp
+axis, e.g. across the short or the long side of a box). Loss: binary cross-entropy of the
+labelled bin's logit, plus ``width_weight`` x the squared error of the labelled bin's width (in
+units of the max opening) on positives. Bins without a label at a point are not supervised.
+
+**Labels from the physical trials** (:func:`pair_grasp_points`). The scene shards hold, per
+labelled pair, the pair's physical verdict (``pairs/label``: the pooled success fraction of its
+tried angles reaches ``label.quality_threshold``) and, per approach angle about the pair axis,
+whether the hand is free of the scene there (``pairs/approach_free``). Each (pair, approach
+angle) is one grasp: frame :func:`datagen.geometry.grasp_frames` (centre ``c`` the contacts'
+midpoint, grasp axis ``y`` from p1 to p2, approach ``z``), label = pair positive and this angle
+free in the scene (the pooled rule: the chance that a collision-free approach of the pair holds;
+per-angle successes are in the label files, not in the shards), width = the contact distance.
+Its VPN point is where its approach meets the surface (:func:`grasps_to_points`, the inverse of
+:func:`point_frames`): the line ``c - t z``, ``t in [0, depth_m + depth_tolerance_m + 1 voxel]``,
+sampled every half voxel, the last sign change from inside to free going towards the hand
+(everything beyond it free and the point observed), located by linear interpolation; ``n`` =
+the TSDF normal there, ``depth = t``, ``tilt`` = the angle between ``z`` and ``-n``, the bin from
+the grasp axis projected onto the tangent plane. The grasp survives when its approach is within
+``max_tilt_deg`` (20 deg) of ``-n`` and its depth within ``depth_tolerance_m`` (1 cm) of
+``depth_m``: only then is the VPN pose (exactly along ``-n``, at the fixed depth, axis in the
+bin) close to the trial's pose, so that the trial's outcome can stand for it (on the synthetic
+training fixture a 2 cm tolerance keeps three times the positives but a quarter of the grasps
+then have a neighbour within 1 cm in the same bin with the opposite label, against a sixth at 1 cm). The VPN's point is *not* a contact of the pair: an antipodal
+pair's approach is perpendicular to its grasp axis, i.e. to the contact normals, so no grasp is
+ever along the inverse normal *at a contact*; the hand meets the surface between the fingers.
+Grasp kinds (for the per-kind metrics): 0 positive, otherwise the pair's kind, with kind-0
+pairs at an angle that collides in the scene counted as 2.
+
+**Detection** (:class:`VPNDetector`): surface points (:func:`training.detector.surface_contacts`,
+those whose fingertips stay above the floor, as the normal baseline), every bin scored, per point
+the best bin; points with a score of at least ``min_score`` (``eval.vpn_min_score``, 0.5) ranked,
+one per ``cluster_radius_m / 4`` cell, the ``max_candidates`` best checked for collisions with
+:func:`training.detector.select_approaches` (the other detectors' TSDF screening, here with one
+pose per point), then a radius NMS (:func:`radius_nms`, ``cluster_radius_m``) keeps the best
+feasible grasp per neighbourhood, up to ``max_grasps``, best first. Opening = predicted width +
+``width_margin_m``, clipped to the gripper's opening.
+
+Config keys: the VPN's own settings are :class:`VPNParams` (defaults here; ``train.vpn_bins``,
+``train.vpn_max_tilt_deg``, ``train.vpn_depth_tolerance_m``, ``train.vpn_width_weight`` and
+``eval.vpn_min_score`` are read when the config has them); the U-Net comes from ``train.preset``
+/ ``channels`` / ``feature_scales`` / ``head_hidden``, the depth from ``eval.normal_depth_m``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import List
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from datagen import geometry as geo
+from datagen.tsdf import TSDFVolume
+from training.dataset import _STREAM_TRAIN, VolumePairDataset, apply_transform, augment_transform, draw_pairs
+from training.model import CPN, PRESETS, CPNParams, sample_grid, tsdf_gradient
+
+MODEL_NAME = "vpn"
+
+
+# ------------------------------------------------------------------------------ parameters
+@dataclass
+class VPNParams:
+    """Hyper-parameters of a VPN and of its label conversion; stored in every checkpoint."""
+
+    channels: List[int] = field(default_factory=lambda: list(PRESETS["cpu"]))
+    feature_scales: int = 4          # finest decoder scales sampled at the point
+    head_hidden: List[int] = field(default_factory=lambda: [128, 128])
+    max_groups: int = 8              # GroupNorm groups (at most)
+    negative_slope: float = 0.01     # LeakyReLU
+    voxel_size_m: float = 0.006      # of the training volumes
+    width_scale_m: float = 0.08      # the gripper's max opening: widths are sigmoid * this
+    bins: int = 8                    # rotation bins about the normal over a half turn
+    depth_m: float = 0.02            # fingertip centre below the surface point (eval.normal_depth_m)
+    max_tilt_deg: float = 20.0       # labels: approach within this angle of -n
+    depth_tolerance_m: float = 0.01  # labels: |grasp depth - depth_m| within this
+    width_weight: float = 1.0        # loss: weight of the width term
+
+    def __post_init__(self):
+        self.channels = [int(c) for c in self.channels]
+        self.head_hidden = [int(c) for c in self.head_hidden]
+        if self.bins < 1:
+            raise ValueError(f"vpn bins must be >= 1, got {self.bins}")
+        if not 0 < self.max_tilt_deg < 90:
+            raise ValueError(f"vpn max_tilt_deg must be in (0, 90), got {self.max_tilt_deg}")
+        if self.depth_m < 0 or self.depth_tolerance_m < 0:
+            raise ValueError(f"vpn depth_m and depth_tolerance_m must be >= 0, got {self.depth_m}, "
+                             f"{self.depth_tolerance_m}")
+        self.unet_params()       # checks channels / feature_scales
+
+    def unet_params(self) -> CPNParams:
+        """The CPN parameters of the shared U-Net (its pair head is not used)."""
+        return CPNParams(channels=self.channels, feature_scales=self.feature_scales, head_hidden=[],
+                         pair_geometry=False, max_groups=self.max_groups, negative_slope=self.negative_slope,
+                         voxel_size_m=self.voxel_size_m, width_scale_m=self.width_scale_m)
+
+    @property
+    def search_m(self) -> float:
+        """How far back along the approach line the surface is looked for."""
+        return self.depth_m + self.depth_tolerance_m + self.voxel_size_m
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "VPNParams":
+        return cls(**d)
+
+    @classmethod
+    def from_config(cls, cfg, voxel_size_m: float) -> "VPNParams":
+        t, d = cfg.train, cls()
+        return cls(channels=t.resolved_channels(), feature_scales=t.feature_scales, head_hidden=list(t.head_hidden),
+                   voxel_size_m=float(voxel_size_m), width_scale_m=float(cfg.gripper.max_opening_m),
+                   bins=int(getattr(t, "vpn_bins", d.bins)), depth_m=float(cfg.eval.normal_depth_m),
+                   max_tilt_deg=float(getattr(t, "vpn_max_tilt_deg", d.max_tilt_deg)),
+                   depth_tolerance_m=float(getattr(t, "vpn_depth_tolerance_m", d.depth_tolerance_m)),
+                   width_weight=float(getattr(t, "vpn_width_weight", d.width_weight)))
+
+
+# ------------------------------------------------------------------------------ frames and bins
+def tangent_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(..., 3) outward unit normals -> tangent unit vectors e1, e2 (..., 3) with z = -n, e2 = z x e1.
+
+    e1 is the world x axis projected onto the tangent plane, the world y axis where |n_x| >= 0.9
+    (the normal baseline's reference)."""
+    z = -np.asarray(n, dtype=np.float64)
+    ref = np.where(np.abs(z[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    e1 = geo.normalize(ref - np.sum(ref * z, -1, keepdims=True) * z)
+    return e1, np.cross(z, e1)
+
+
+def bin_angles(bins: int) -> np.ndarray:
+    """(bins,) rotation of the grasp axis about the approach at each bin's centre, rad: k pi / bins."""
+    return geo.approach_angles(bins, np.pi)
+
+
+def angle_bin(angle: np.ndarray, bins: int) -> np.ndarray:
+    """Bin index (int64) of axis angles (rad, any value): the nearest centre k pi / bins, mod pi."""
+    return np.round(np.mod(np.asarray(angle, dtype=np.float64), np.pi) / (np.pi / bins)).astype(np.int64) % bins
+
+
+def axis_angle(n: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Angle in [0, pi) of grasp axes y (..., 3) about the approach -n, from e1 of :func:`tangent_basis`
+    (y is projected onto the tangent plane; y and -y give the same angle)."""
+    e1, e2 = tangent_basis(n)
+    y = np.asarray(y, dtype=np.float64)
+    return np.mod(np.arctan2(np.sum(y * e2, -1), np.sum(y * e1, -1)), np.pi)
+
+
+def point_frames(p: np.ndarray, n: np.ndarray, angle: np.ndarray, depth_m: float) -> np.ndarray:
+    """VPN grasp frames T_world_grasp (..., 4, 4) at surface points.
+
+    p, n (..., 3) world points and outward unit normals; angle (...) rotation of the grasp axis
+    about the approach (rad, from e1 of :func:`tangent_basis`). z = -n, y = cos(a) e1 + sin(a) e2,
+    x = y x z, origin p - depth_m n. Inverse: :func:`grasps_to_points`."""
+    p = np.asarray(p, dtype=np.float64)
+    n = geo.normalize(n)
+    a = np.asarray(angle, dtype=np.float64)[..., None]
+    e1, e2 = tangent_basis(n)
+    z = -n
+    y = np.cos(a) * e1 + np.sin(a) * e2
+    x = np.cross(y, z)
+    return geo.make_transform(np.stack([x, y, z], -1), p - float(depth_m) * n)
+
+
+def grasps_to_points(volume: TSDFVolume, T_world_grasp: np.ndarray, bins: int, search_m: float,
+                     step_voxels: float = 0.5) -> dict:
+    """Where each grasp's approach meets the surface: the inverse of :func:`point_frames`.
+
+    T_world_grasp (N, 4, 4) grasp frames (z approach, y grasp axis, origin the fingertip centre).
+    The line ``c - t z`` is sampled at ``t = 0, ds, ..`` up to ``search_m`` (``ds = step_voxels``
+    voxels; outside the volume a sample is free above ``outside_free_above_z`` and occupied below,
+    as in the detector's collision rule); the surface point is the last sign change from inside
+    (<= 0) to free (> 0) going back towards the hand, with every sample beyond it free,
+    interpolated linearly; it must be
+    observed (all 8 voxels, when the volume has weights) and have a normal. Returns a dict of
+    (N,) / (N, 3) arrays: ``p`` surface point (NaN where none), ``n`` TSDF normal there, ``depth``
+    (t of p, m), ``tilt`` (rad between z and -n), ``angle`` (of y about -n, [0, pi)), ``bin``,
+    ``hit`` (bool: a surface point was found)."""
+    T = np.asarray(T_world_grasp, dtype=np.float64).reshape(-1, 4, 4)
+    N = len(T)
+    c, y, z = T[:, :3, 3], T[:, :3, 1], T[:, :3, 2]
+    ds = step_voxels * volume.voxel_size_m
+    S = int(math.ceil(search_m / ds)) + 1
+    t = ds * np.arange(S)                                                    # (S,)
+    if N == 0:
+        z3, z1 = np.zeros((0, 3)), np.zeros(0)
+        return {"p": z3, "n": z3, "depth": z1, "tilt": z1, "angle": z1, "bin": np.zeros(0, np.int64),
+                "hit": np.zeros(0, bool)}
+    q = c[:, None, :] - t[None, :, None] * z[:, None, :]                    # (N,S,3)
+    v, inside = volume.sample(q)                                              # (N,S)
+    # outside the volume: free above outside_free_above_z, occupied below (the detector's rule)
+    v = np.where(inside, v, np.where(q[..., 2] > volume.outside_free_above_z, 1.0, -1.0))
+    nonpos = v <= 0.0
+    last = S - 1 - np.argmax(nonpos[:, ::-1], axis=1)                         # last inside sample
+    hit = nonpos.any(axis=1) & (last < S - 1)
+    j = np.minimum(last, S - 2)
+    rows = np.arange(N)
+    va, vb = v[rows, j], v[rows, j + 1]
+    frac = np.clip(-va / np.where(vb - va > 0, vb - va, 1.0), 0.0, 1.0)
+    depth = t[j] + frac * ds
+    p = c - depth[:, None] * z
+    if volume.weight is not None:
+        hit &= volume.observed(p) > 0.99
+    n, ok = volume.normals(p)
+    hit &= ok
+    tilt = np.arccos(np.clip(-np.sum(z * n, -1), -1.0, 1.0))
+    angle = axis_angle(n, y)
+    p[~hit] = np.nan
+    return {"p": p, "n": n, "depth": depth, "tilt": tilt, "angle": angle, "bin": angle_bin(angle, bins), "hit": hit}
+
+
+def pair_grasp_points(volume: TSDFVolume, p1: np.ndarray, p2: np.ndarray, approach_angles: np.ndarray,
+                      pair_label: np.ndarray, pair_kind: np.ndarray, approach_free: np.ndarray,
+                      params: VPNParams) -> tuple[dict, dict]:
+    """The labelled grasps of pairs (every pair x approach angle) as VPN point labels.
+
+    p1, p2 (M, 3) world contacts; approach_angles (A,) rad about the pair axis
+    (:func:`datagen.geometry.grasp_frames`); pair_label (M,) bool; pair_kind (M,) int;
+    approach_free (M, A) bool. Returns (grasps, counts): grasps holds the survivors (see the
+    module docstring) as arrays ``p``, ``n`` (G, 3) world point and TSDF normal, ``axis`` (G, 3)
+    the trial's grasp axis, ``bin``, ``label`` (bool), ``kind``, ``width`` (m), ``tilt``,
+    ``depth``, ``pair``, ``angle`` (row and column of the source); counts: ``grasps`` (M x A),
+    ``hit`` (the approach meets the surface), ``tilt_ok``, ``depth_ok`` (each among those before),
+    ``kept``, ``kept_positive``, ``positive`` (positive grasps before the conversion)."""
+    p1 = np.asarray(p1, dtype=np.float64).reshape(-1, 3)
+    p2 = np.asarray(p2, dtype=np.float64).reshape(-1, 3)
+    angles = np.asarray(approach_angles, dtype=np.float64).reshape(-1)
+    M, A = len(p1), len(angles)
+    free = np.asarray(approach_free, dtype=bool).reshape(M, A)
+    label = (np.asarray(pair_label).reshape(M, 1) > 0) & free                     # (M,A)
+    kind = np.asarray(pair_kind, dtype=np.int64).reshape(M, 1)
+    kind = np.where(label, 0, np.where(kind == 0, 2, kind))                         # (M,A)
+    T = geo.grasp_frames(p1, p2, angles).reshape(-1, 4, 4) if M and A else np.zeros((0, 4, 4))
+    conv = grasps_to_points(volume, T, params.bins, params.search_m)
+    hit = conv["hit"]
+    tilt_ok = hit & (conv["tilt"] <= math.radians(params.max_tilt_deg))
+    keep = tilt_ok & (np.abs(conv["depth"] - params.depth_m) <= params.depth_tolerance_m)
+    pair, ang = np.divmod(np.arange(M * A), max(A, 1))
+    width = np.linalg.norm(p2 - p1, axis=-1)
+    k = np.flatnonzero(keep)
+    grasps = {"p": conv["p"][k], "n": conv["n"][k], "axis": T[k, :3, 1] if len(k) else np.zeros((0, 3)),
+              "bin": conv["bin"][k], "label": label.reshape(-1)[k], "kind": kind.reshape(-1)[k],
+              "width": width[pair[k]], "tilt": conv["tilt"][k], "depth": conv["depth"][k],
+              "pair": pair[k], "angle": ang[k]}
+    counts = {"grasps": M * A, "positive": int(label.sum()), "hit": int(hit.sum()), "tilt_ok": int(tilt_ok.sum()),
+              "depth_ok": int(keep.sum()), "kept": int(len(k)), "kept_positive": int(grasps["label"].sum())}
+    return grasps, counts
+
+
+# ------------------------------------------------------------------------------ the network
+class VPN(nn.Module):
+    """``forward(tsdf, w) -> (logits, width_m)``: tsdf (B, 1, X, Y, Z) truncation units, w (B, M, 3)
+    grid coordinates of surface points (the CPN's convention); logits (B, M, bins) (sigmoid ->
+    probability that the hand at that bin holds), width_m (B, M, bins) in [0, width_scale_m]."""
+
+    def __init__(self, params: VPNParams | None = None):
+        super().__init__()
+        self.params = p = params or VPNParams()
+        self.unet = CPN(p.unet_params())
+        self.unet.head = nn.Identity()       # the CPN's pair head is not part of the VPN
+        layers: list = []
+        cin = p.unet_params().contact_channels + 3
+        for h in p.head_hidden:
+            layers += [nn.Linear(cin, h), nn.LeakyReLU(p.negative_slope, inplace=True)]
+            cin = h
+        layers.append(nn.Linear(cin, 2 * p.bins))
+        self.head = nn.Sequential(*layers)
+
+    def features(self, tsdf: torch.Tensor) -> dict:
+        """The U-Net's decoder scales and the TSDF gradient of the (padded) volume."""
+        feats = self.unet.features(tsdf)
+        feats["grad"] = tsdf_gradient(self.unet.pad(tsdf))
+        return feats
+
+    def point_outputs(self, feats: dict, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        a = self.unet.contact_features(feats, w)
+        n = F.normalize(sample_grid(feats["grad"], w, feats["size"]), dim=-1, eps=1e-6).to(a.dtype)
+        out = self.head(torch.cat([a, n], dim=-1))
+        K = self.params.bins
+        return out[..., :K], torch.sigmoid(out[..., K:]) * self.params.width_scale_m
+
+    def forward(self, tsdf: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.point_outputs(self.features(tsdf), w)
+
+    def point_scorer(self, tsdf, origin, voxel_size_m: float, device="cpu", chunk: int = 65536):
+        """Bind to one volume (the U-Net runs once); returns ``f(p) -> (prob (N, bins), width_m (N, bins))``
+        float32 arrays for world points p (N, 3) metres. tsdf (X, Y, Z) truncation units."""
+        import warnings
+
+        if abs(float(voxel_size_m) - self.params.voxel_size_m) > 0.01 * self.params.voxel_size_m:
+            warnings.warn(f"VPN trained on {self.params.voxel_size_m * 1000:.1f} mm voxels is applied to "
+                          f"{float(voxel_size_m) * 1000:.1f} mm voxels; its scores may be meaningless", stacklevel=2)
+        dev = torch.device(device)
+        grid = torch.as_tensor(np.ascontiguousarray(tsdf), dtype=torch.float32, device=dev)[None, None]
+        was_training = self.training
+        self.eval()
+        with torch.no_grad():
+            feats = self.features(grid)
+        self.train(was_training)
+        origin = torch.as_tensor(np.asarray(origin, dtype=np.float64), dtype=torch.float64, device=dev)
+        K = self.params.bins
+
+        def score(p):
+            w = ((torch.as_tensor(np.asarray(p), dtype=torch.float64, device=dev) - origin) / voxel_size_m).float()
+            probs, widths = [], []
+            with torch.no_grad():
+                for i in range(0, w.shape[0], chunk):
+                    lg, wd = self.point_outputs(feats, w[None, i:i + chunk])
+                    probs.append(torch.sigmoid(lg[0]))
+                    widths.append(wd[0])
+            if not probs:
+                return np.zeros((0, K), np.float32), np.zeros((0, K), np.float32)
+            return (torch.cat(probs).cpu().numpy().astype(np.float32),
+                    torch.cat(widths).cpu().numpy().astype(np.float32))
+
+        return score
+
+
+def build_vpn(params: dict, device="cpu") -> VPN:
+    """A VPN from its parameter dict (:meth:`VPNParams.to_dict`, as stored in a checkpoint), on
+    ``device`` in channels-last-3d layout."""
+    p = params if isinstance(params, VPNParams) else VPNParams.from_dict(dict(params))
+    return VPN(p).to(device).to(memory_format=torch.channels_last_3d)
+
+
+def vpn_params(cfg, shard_index) -> dict:
+    """The VPN's parameters (stored in the checkpoint) from the config and the training volumes."""
+    return VPNParams.from_config(cfg, shard_index.voxel_size_m).to_dict()
+
+
+# ------------------------------------------------------------------------------ the dataset
+class VPNDataset(VolumePairDataset):
+    """Samples of ``records``: one volume and a balanced draw of its VPN point labels.
+
+    ``dataset[(epoch, i)]`` or ``[i]`` returns a dict: ``tsdf`` (1, X, Y, Z) float32; ``w`` (G, 3)
+    float32 grid coordinates of the surface points; ``bin`` (G,) int64 rotation bin; ``label`` (G,)
+    float32; ``width`` (G,) float32 m; ``kind`` (G,) int64; ``index`` () int64. G is
+    ``grasps_per_volume`` (``train.pairs_per_volume``), ``round(positive_fraction * G)`` positive,
+    drawn as :func:`training.dataset.draw_pairs` does, among the observed pairs' grasps that
+    survive :func:`pair_grasp_points`; G = 0 for a volume where none does. Augmentation as the
+    CPN's (grid symmetries about z), applied to the volume, the points, the normals and the grasp
+    axes, the bins computed after it in the augmented grid's axes. Batch with :func:`vpn_collate`."""
+
+    def __init__(self, index, records: list, grasps_per_volume: int, positive_fraction: float, augment: bool,
+                 seed: int, stream: int = _STREAM_TRAIN, params: VPNParams | None = None):
+        super().__init__(index, records, grasps_per_volume, positive_fraction, augment, seed, stream)
+        self.params = params or VPNParams(voxel_size_m=index.voxel_size_m)
+
+    def volume_grasps(self, i: int) -> tuple[np.ndarray, dict, dict]:
+        """(tsdf (X, Y, Z) float32, grasps, counts) of record ``i``: every surviving grasp."""
+        rec = self.records[i]
+        g = self._file(rec.shard)[rec.scene]
+        for name in ("pairs/approach_free", "pairs/approach_angles"):
+            if name not in g:
+                raise ValueError(f"{rec.shard}: scene {rec.scene} has no dataset {name!r}; VPN labels need the "
+                                 f"per-angle approaches of stage=scenes")
+        tsdf = g["volume/tsdf"][rec.v].astype(np.float32)
+        weight = g["volume/weight"][rec.v] if "volume/weight" in g else None
+        obs = np.flatnonzero(g["pairs/observed"][rec.v])
+        vol = TSDFVolume.from_arrays(tsdf, self.index.origins[rec.scene_key], self.index.voxel_size_m,
+                                     self.index.truncation_m, weight=weight)
+        kind = g["pairs/kind"][()][obs] if "pairs/kind" in g else np.where(g["pairs/label"][()][obs] > 0, 0, 1)
+        grasps, counts = pair_grasp_points(vol, g["pairs/p1"][()][obs], g["pairs/p2"][()][obs],
+                                           g["pairs/approach_angles"][()], g["pairs/label"][()][obs], kind,
+                                           g["pairs/approach_free"][()][obs], self.params)
+        return tsdf, grasps, counts
+
+    def __getitem__(self, key):
+        epoch, i = key if isinstance(key, tuple) else (0, key)
+        rng = self.rng(epoch, i)
+        tsdf, gr, _ = self.volume_grasps(i)
+        lab = gr["label"]
+        if len(lab):
+            idx = draw_pairs(rng, np.flatnonzero(lab), np.flatnonzero(~lab), self.pairs_per_volume,
+                             self.positive_fraction)
+        else:
+            idx = np.zeros(0, np.int64)
+        w = (gr["p"][idx] - self.index.origins[self.records[i].scene_key]) / self.index.voxel_size_m
+        n, axis = gr["n"][idx], gr["axis"][idx]
+        if self.augment:
+            turns, flip = augment_transform(rng, tsdf.shape)
+            tsdf, (w,), (n, axis) = apply_transform(tsdf, [w], [n, axis], turns, flip)
+        b = angle_bin(axis_angle(n, axis), self.params.bins)
+        return {
+            "tsdf": torch.from_numpy(np.ascontiguousarray(tsdf, dtype=np.float32))[None],
+            "w": torch.from_numpy(np.asarray(w, dtype=np.float32).reshape(-1, 3)),
+            "bin": torch.from_numpy(b.astype(np.int64)),
+            "label": torch.from_numpy(lab[idx].astype(np.float32)),
+            "width": torch.from_numpy(gr["width"][idx].astype(np.float32)),
+            "kind": torch.from_numpy(gr["kind"][idx].astype(np.int64)),
+            "index": torch.tensor(i, dtype=torch.int64),
+        }
+
+
+def vpn_dataset(cfg, index, records, augment: bool, seed: int, stream: int = _STREAM_TRAIN) -> VPNDataset:
+    """The VPN's dataset over ``records`` with the config's draw sizes and label conversion."""
+    t = cfg.train
+    return VPNDataset(index, records, t.pairs_per_volume, t.positive_fraction, augment, seed, stream,
+                      VPNParams.from_config(cfg, index.voxel_size_m))
+
+
+def vpn_collate(items: list) -> dict:
+    """Batch :class:`VPNDataset` items whose grasp counts differ: the per-grasp arrays are padded
+    to the batch's largest count, and ``valid`` (B, G) bool marks the real entries."""
+    B = len(items)
+    G = max((len(it["label"]) for it in items), default=0)
+    out = {"tsdf": torch.stack([it["tsdf"] for it in items]), "index": torch.stack([it["index"] for it in items]),
+           "w": torch.zeros(B, G, 3), "bin": torch.zeros(B, G, dtype=torch.int64), "label": torch.zeros(B, G),
+           "width": torch.zeros(B, G), "kind": torch.full((B, G), -1, dtype=torch.int64),
+           "valid": torch.zeros(B, G, dtype=torch.bool)}
+    for b, it in enumerate(items):
+        g = len(it["label"])
+        for k in ("w", "bin", "label", "width", "kind"):
+            out[k][b, :g] = it[k]
+        out["valid"][b, :g] = True
+    return out
+
+
+def vpn_loss(model: VPN, batch: dict) -> tuple:
+    """(loss, scores, labels, kinds) of a collated batch on the model's device: BCE of each grasp's
+    bin logit plus ``width_weight`` x the squared width error (in max openings) on positives;
+    scores (N,) the probabilities of the N valid grasps, labels (N,), kinds (N,) numpy."""
+    logits, width = model(batch["tsdf"], batch["w"])
+    k = batch["bin"].unsqueeze(-1)
+    v = batch["valid"]
+    lg = logits.gather(-1, k).squeeze(-1)[v].float()
+    wd = width.gather(-1, k).squeeze(-1)[v].float()
+    y = batch["label"][v].float()
+    if y.numel() == 0:
+        loss = logits.float().sum() * 0.0 + width.float().sum() * 0.0     # keeps the graph, no grasp to learn
+    else:
+        loss = F.binary_cross_entropy_with_logits(lg, y)
+        pos = y > 0.5
+        if bool(pos.any()):
+            scale = model.params.width_scale_m
+            loss = loss + model.params.width_weight * (((wd[pos] - batch["width"][v][pos].float()) / scale) ** 2).mean()
+    return (loss, torch.sigmoid(lg.detach()).cpu().numpy(), y.cpu().numpy(),
+            batch["kind"][v].cpu().numpy())
+
+
+# ------------------------------------------------------------------------------ the detector
+def radius_nms(centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radius_m: float,
+               max_grasps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy non-maximum suppression: the best feasible candidate, then the best one farther
+    than ``radius_m`` from every chosen, ... up to ``max_grasps``. centres (C, 3), score (C,), ok
+    (C,) bool. Returns indices (G,) best first and the feasible candidates each one suppressed
+    (itself included)."""
+    cand = np.flatnonzero(ok)
+    if len(cand) == 0:
+        e = np.zeros(0, np.int64)
+        return e, e
+    cand = cand[np.argsort(-score[cand], kind="stable")]
+    c = centres[cand]
+    alive = np.ones(len(cand), dtype=bool)
+    chosen, sizes = [], []
+    for _ in range(max_grasps):                   # one iteration per kept grasp
+        if not alive.any():
+            break
+        i = int(np.argmax(alive))                 # best remaining (cand is sorted)
+        near = alive & (np.sum((c - c[i]) ** 2, axis=-1) <= radius_m ** 2)
+        chosen.append(cand[i])
+        sizes.append(int(near.sum()))
+        alive &= ~near
+    return np.asarray(chosen, dtype=np.int64), np.asarray(sizes, dtype=np.int64)
+
+
+class VPNDetector:
+    """VPN grasp detection on a TSDF volume (see the module docstring). ``name`` is ``"vpn"``."""
+
+    name = MODEL_NAME
+
+    def __init__(self, path, cfg=None, device: str = "cpu", gripper=None, params=None,
+                 min_score: float | None = None):
+        from training.checkpoint import load_checkpoint
+        from training.detector import DetectorParams, GripperPoints
+
+        ckpt = load_checkpoint(path, map_location=device)
+        if ckpt.get("model", "cpn") != MODEL_NAME:
+            raise ValueError(f"checkpoint {path} holds a {ckpt.get('model', 'cpn')!r} model, not a VPN (model: 'vpn')")
+        self.model = build_vpn(ckpt["model_params"], device)
+        self.model.load_state_dict(ckpt["model_state"])
+        self.model.eval()
+        self.meta = {k: v for k, v in ckpt.items() if k not in ("model_state", "optimizer_state", "scaler_state")}
+        self.path, self.device = str(path), device
+        if gripper is None:
+            if cfg is not None:
+                gripper = cfg.gripper.model()
+            else:
+                from datagen.gripper import Gripper
+                gripper = Gripper()
+        self.gripper = gripper
+        self.params = params or (DetectorParams.from_config(cfg) if cfg is not None
+                                 else DetectorParams(max_opening_m=gripper.max_opening_m))
+        default = 0.5 if cfg is None else float(getattr(cfg.eval, "vpn_min_score", 0.5))
+        self.min_score = default if min_score is None else float(min_score)
+        self.points = GripperPoints(self.gripper, self.params.point_spacing_m)
+
+    def detect(self, volume: TSDFVolume):
+        from training.detector import Grasps, _Timer, blocking_causes, select_approaches, surface_contacts
+
+        P, vp = self.params, self.model.params
+        tm = _Timer()
+        p, n = surface_contacts(volume, P.max_contacts)
+        stats = {"contacts": len(p)}
+        keep = p[:, 2] - vp.depth_m * np.maximum(-n[:, 2], 0) > volume.floor_z + 0.5 * volume.voxel_size_m
+        p, n = p[keep], n[keep]
+        stats["above_floor"] = len(p)
+        tm.lap("contacts")
+        if len(p) == 0:
+            return Grasps.empty(tm.done(), stats)
+        prob, width = self.model.point_scorer(volume.tsdf, volume.origin, volume.voxel_size_m, self.device)(p)
+        best = np.argmax(prob, axis=1)
+        rows = np.arange(len(p))
+        score, width = prob[rows, best].astype(np.float64), width[rows, best].astype(np.float64)
+        tm.lap("score")
+        good = np.flatnonzero(score >= self.min_score)
+        stats["above_min_score"] = len(good)
+        if len(good) == 0:
+            return Grasps.empty(tm.done(), stats)
+        order = good[np.argsort(-score[good], kind="stable")]
+        cell = np.floor(p[order] / (0.25 * P.cluster_radius_m)).astype(np.int64)
+        _, first = np.unique(cell, axis=0, return_index=True)
+        cand = order[np.sort(first)][:P.max_candidates]
+        stats["candidates"] = len(cand)
+        tm.lap("select")
+        frames = point_frames(p[cand], n[cand], bin_angles(vp.bins)[best[cand]], vp.depth_m)[:, None]   # (C,1,4,4)
+        opening = np.clip(width[cand] + P.width_margin_m, 0.0, min(P.max_opening_m, self.gripper.max_opening_m))
+        ok, _, screened = select_approaches(volume, self.points, frames, opening, P.max_points_per_chunk)
+        stats["screened_poses"] = int(screened.sum())
+        stats["feasible_points"] = int(ok.sum())
+        if not ok.any():
+            stats.update({f"blocked_{k}": v for k, v in blocking_causes(volume, self.points, frames, opening).items()})
+        tm.lap("approach")
+        k, sizes = radius_nms(frames[:, 0, :3, 3], score[cand], ok, P.cluster_radius_m, P.max_grasps)
+        tm.lap("nms")
+        if len(k) == 0:
+            return Grasps.empty(tm.done(), stats)
+        ci = cand[k]
+        return Grasps(frames[k, 0], opening[k], score[ci], p[ci], p[ci], sizes, tm.done(), stats)
+
+
+def vpn_detector(path: str, cfg, device: str = "cpu") -> VPNDetector:
+    """The VPN detector of a checkpoint, with the config's ``eval`` settings and gripper."""
+    return VPNDetector(path, cfg, device)
+
+
+def _model_kind():
+    """The registry entry (``training.models.ModelKind``) when that registry exists, else None."""
+    try:
+        from training.models import ModelKind
+    except ImportError:
+        return None
+    return ModelKind(name=MODEL_NAME, params=vpn_params, build=build_vpn, dataset=vpn_dataset,
+                     collate=vpn_collate, loss=vpn_loss, detector=vpn_detector)
+
+
+VPN_KIND = _model_kind()
