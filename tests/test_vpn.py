@@ -357,3 +357,27 @@ def test_detector_returns_ranked_collision_checked_grasps_on_a_box(overfit, tmp_
     # an empty tray gives no grasp
     assert len(det.detect(floor_scene(origin=np.array([-0.16, -0.16, -2 * vs]), shape=(32, 32, 20), vs=vs,
                                       trunc=0.03))) == 0
+
+
+# ------------------------------------------------------------------ through the shared trainer
+def test_stage_train_model_vpn_writes_a_checkpoint_the_detector_loads(index, tmp_path):
+    """``stage=train train.model=vpn``: the trainer loop of every model kind, its checkpoint read back
+    by ``load_model`` and the eval's ``make_detector`` (runs where the model-kind registry exists)."""
+    models = pytest.importorskip("training.models")
+    from datagen.__main__ import main
+    from training.checkpoint import load_model
+    from training.detector import make_detector
+    from training.vpn import KIND, VPN_KIND
+
+    assert VPN_KIND is KIND and models.get_kind("vpn") is VPN_KIND
+    assert (VPN_KIND.collate, VPN_KIND.loss, VPN_KIND.detector) == (vpn_collate, vpn_loss, vpn_detector)
+    data = index.shards[0].rsplit("/", 1)[0]
+    assert main([f"out={tmp_path}", "stage=train", f"data={data}", "train.model=vpn", "train.name=vpn",
+                 "train.channels=[4,8,16]", "train.feature_scales=2", "train.head_hidden=[16]",
+                 "train.pairs_per_volume=32", "train.epochs=1", "train.num_workers=0", "train.val_fraction=0.5",
+                 "progress=false"]) == 0
+    best = tmp_path / "train" / "vpn" / "checkpoints" / "best.pt"
+    model, meta = load_model(best)
+    assert isinstance(model, VPN) and meta["model"] == "vpn" and meta["model_params"]["bins"] == VPNParams().bins
+    det = make_detector("vpn", Config(), str(best))
+    assert det.name == "vpn" and isinstance(det, VPNDetector)

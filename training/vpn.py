@@ -43,8 +43,9 @@ the grasp axis projected onto the tangent plane. The grasp survives when its app
 ``max_tilt_deg`` (20 deg) of ``-n`` and its depth within ``depth_tolerance_m`` (1 cm) of
 ``depth_m``: only then is the VPN pose (exactly along ``-n``, at the fixed depth, axis in the
 bin) close to the trial's pose, so that the trial's outcome can stand for it (on the synthetic
-training fixture a 2 cm tolerance keeps three times the positives but a quarter of the grasps
-then have a neighbour within 1 cm in the same bin with the opposite label, against a sixth at 1 cm). The VPN's point is *not* a contact of the pair: an antipodal
+training fixture a 2 cm tolerance keeps 3.1 times the positives, 1860 against 595, but then 24 %
+of the kept grasps (984/4035) have a neighbour within 1 cm in the same bin with the opposite
+label, against 19 % (262/1411) at 1 cm). The VPN's point is *not* a contact of the pair: an antipodal
 pair's approach is perpendicular to its grasp axis, i.e. to the contact normals, so no grasp is
 ever along the inverse normal *at a contact*; the hand meets the surface between the fingers.
 Grasp kinds (for the per-kind metrics): 0 positive, otherwise the pair's kind, with kind-0
@@ -444,8 +445,9 @@ def vpn_collate(items: list) -> dict:
 
 def vpn_loss(model: VPN, batch: dict) -> tuple:
     """(loss, scores, labels, kinds) of a collated batch on the model's device: BCE of each grasp's
-    bin logit plus ``width_weight`` x the squared width error (in max openings) on positives;
-    scores (N,) the probabilities of the N valid grasps, labels (N,), kinds (N,) numpy."""
+    bin logit (both classes weighing the same when the trainer sets ``model.train_options``
+    ``class_weighted``) plus ``width_weight`` x the squared width error (in max openings) on
+    positives; scores (N,) the probabilities of the N valid grasps, labels (N,), kinds (N,) numpy."""
     logits, width = model(batch["tsdf"], batch["w"])
     k = batch["bin"].unsqueeze(-1)
     v = batch["valid"]
@@ -455,7 +457,9 @@ def vpn_loss(model: VPN, batch: dict) -> tuple:
     if y.numel() == 0:
         loss = logits.float().sum() * 0.0 + width.float().sum() * 0.0     # keeps the graph, no grasp to learn
     else:
-        loss = F.binary_cross_entropy_with_logits(lg, y)
+        from training.trainer import bce_loss
+
+        loss = bce_loss(lg, y, bool(getattr(model, "train_options", {}).get("class_weighted", False)))
         pos = y > 0.5
         if bool(pos.any()):
             scale = model.params.width_scale_m
@@ -581,3 +585,4 @@ def _model_kind():
 
 
 VPN_KIND = _model_kind()
+KIND = VPN_KIND        # the name training.models looks up
