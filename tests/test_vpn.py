@@ -109,6 +109,9 @@ def test_bins_cover_a_half_turn_with_the_hand_symmetry():
     assert (angle_bin(centres + 0.49 * np.pi / K, K) == np.arange(K)).all()
     assert (angle_bin(centres - 0.49 * np.pi / K, K) == np.arange(K)).all()
     assert angle_bin(np.array([np.pi - 1e-3]), K)[0] == 0                           # wraps to bin 0
+    for bad in ({"bins": 0}, {"max_tilt_deg": 90.0}, {"depth_tolerance_m": -0.01}, {"feature_scales": 9}):
+        with pytest.raises(ValueError):
+            VPNParams(**bad)
 
 
 def test_point_frames_and_their_inverse_round_trip():

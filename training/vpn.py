@@ -63,7 +63,8 @@ feasible grasp per neighbourhood, up to ``max_grasps``, best first. Opening = pr
 Config keys: the VPN's own settings are :class:`VPNParams` (defaults here; ``train.vpn_bins``,
 ``train.vpn_max_tilt_deg``, ``train.vpn_depth_tolerance_m``, ``train.vpn_width_weight`` and
 ``eval.vpn_min_score`` are read when the config has them); the U-Net comes from ``train.preset``
-/ ``channels`` / ``feature_scales`` / ``head_hidden``, the depth from ``eval.normal_depth_m``.
+/ ``channels`` / ``feature_scales`` / ``head_hidden``, the depth from ``train.vpn_depth_m`` when
+the config has it, else ``eval.normal_depth_m``.
 """
 from __future__ import annotations
 
@@ -137,7 +138,8 @@ class VPNParams:
         t, d = cfg.train, cls()
         return cls(channels=t.resolved_channels(), feature_scales=t.feature_scales, head_hidden=list(t.head_hidden),
                    voxel_size_m=float(voxel_size_m), width_scale_m=float(cfg.gripper.max_opening_m),
-                   bins=int(getattr(t, "vpn_bins", d.bins)), depth_m=float(cfg.eval.normal_depth_m),
+                   bins=int(getattr(t, "vpn_bins", d.bins)),
+                   depth_m=float(getattr(t, "vpn_depth_m", cfg.eval.normal_depth_m)),
                    max_tilt_deg=float(getattr(t, "vpn_max_tilt_deg", d.max_tilt_deg)),
                    depth_tolerance_m=float(getattr(t, "vpn_depth_tolerance_m", d.depth_tolerance_m)),
                    width_weight=float(getattr(t, "vpn_width_weight", d.width_weight)))
