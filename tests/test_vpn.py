@@ -15,7 +15,7 @@ from datagen.tsdf import TSDFVolume, volume_from_sdf
 from tests.train_fixtures import make_scene, write_shard
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.dataset import find_shards, index_shards, make_loader
-from training.detector import DetectorParams, GripperPoints, feasible_poses
+from training.detector import GripperPoints, feasible_poses
 from training.trainer import average_precision
 from training.vpn import (
     VPN,
@@ -348,7 +348,7 @@ def test_detector_returns_ranked_collision_checked_grasps_on_a_box(overfit, tmp_
                                atol=1e-9)
     # on the box (no floor points), every pose free of the volume, openings within the hand
     assert np.all(np.abs(g.p1[:, :2] - [0.01, -0.01]) <= half[:2] + vs) and np.all(g.p1[:, 2] > 0.5 * vs)
-    params = DetectorParams.from_config(cfg)
+    params = cfg.eval
     assert feasible_poses(vol, GripperPoints(det.gripper, params.point_spacing_m), g.T_world_grasp, g.width_m).all()
     assert np.all((g.width_m >= params.width_margin_m) & (g.width_m <= cfg.gripper.max_opening_m))
     c = g.T_world_grasp[:, :3, 3]

@@ -504,7 +504,8 @@ class VPNDetector:
     def __init__(self, path, cfg=None, device: str = "cpu", gripper=None, params=None,
                  min_score: float | None = None):
         from training.checkpoint import load_checkpoint
-        from training.detector import DetectorParams, GripperPoints
+        from training.config import EvalConfig
+        from training.detector import GripperPoints
 
         ckpt = load_checkpoint(path, map_location=device)
         if ckpt.get("model", "cpn") != MODEL_NAME:
@@ -521,14 +522,13 @@ class VPNDetector:
                 from datagen.gripper import Gripper
                 gripper = Gripper()
         self.gripper = gripper
-        self.params = params or (DetectorParams.from_config(cfg) if cfg is not None
-                                 else DetectorParams(max_opening_m=gripper.max_opening_m))
+        self.params = params or (cfg.eval if cfg is not None else EvalConfig())
         default = 0.5 if cfg is None else float(getattr(cfg.eval, "vpn_min_score", 0.5))
         self.min_score = default if min_score is None else float(min_score)
         self.points = GripperPoints(self.gripper, self.params.point_spacing_m)
 
     def detect(self, volume: TSDFVolume):
-        from training.detector import Grasps, _Timer, blocking_causes, select_approaches, surface_contacts
+        from training.detector import MAX_POINTS_PER_CHUNK, Grasps, _Timer, blocking_causes, select_approaches, surface_contacts
 
         P, vp = self.params, self.model.params
         tm = _Timer()
@@ -556,8 +556,8 @@ class VPNDetector:
         stats["candidates"] = len(cand)
         tm.lap("select")
         frames = point_frames(p[cand], n[cand], bin_angles(vp.bins)[best[cand]], vp.depth_m)[:, None]   # (C,1,4,4)
-        opening = np.clip(width[cand] + P.width_margin_m, 0.0, min(P.max_opening_m, self.gripper.max_opening_m))
-        ok, _, screened = select_approaches(volume, self.points, frames, opening, P.max_points_per_chunk)
+        opening = np.clip(width[cand] + P.width_margin_m, 0.0, self.gripper.max_opening_m)
+        ok, _, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK)
         stats["screened_poses"] = int(screened.sum())
         stats["feasible_points"] = int(ok.sum())
         if not ok.any():
