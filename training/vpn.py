@@ -580,7 +580,9 @@ def _model_kind():
     """The registry entry (``training.models.ModelKind``) when that registry exists, else None."""
     try:
         from training.models import ModelKind
-    except ImportError:
+    except ModuleNotFoundError as e:
+        if e.name != "training.models":       # the registry exists but an import inside it failed
+            raise
         return None
     return ModelKind(name=MODEL_NAME, params=vpn_params, build=build_vpn, dataset=vpn_dataset,
                      collate=vpn_collate, loss=vpn_loss, detector=vpn_detector)
