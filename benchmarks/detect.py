@@ -5,8 +5,8 @@ random poses on the tray floor, seed 0), so the work per step is that of a real 
 running the data pipeline. Methods: the analytic antipodal scorer, the normal baseline, the
 CPN (the shipped checkpoint when present, otherwise a randomly initialised network of the
 default preset: the same arithmetic, meaningless scores), VGN (``checkpoints/vgn-default.pt``
-when shipped, otherwise a randomly initialised network with its quality threshold at 0 so every
-step does its full work) and VPN (only with a shipped ``checkpoints/vpn-default.pt``). The
+when shipped, otherwise a randomly initialised network with its quality threshold at 0 and its
+widths near 4 cm so every step does its full work) and VPN (only with a shipped ``checkpoints/vpn-default.pt``). The
 steps are each detector's own (``steps_ms``): contacts, ray march, score, select, approach,
 cluster for the pair detectors; resample, network, select, approach for VGN. Each configuration runs once to warm
 up and then ``--repeats`` times; the median is reported.
@@ -205,7 +205,10 @@ def _learned_detector(method: str, gripper, params):
     from training.vgn import VGNDetector, VGNParams, build_model
 
     torch.manual_seed(0)
-    return (VGNDetector(build_model(VGNParams()).eval(), gripper, params, min_quality=0.0),
+    model = build_model(VGNParams()).eval()
+    with torch.no_grad():        # widths of about 4 cm, so candidates reach the approach check
+        model.width.bias.fill_(0.04 / model.params.grid_voxel_size_m)
+    return (VGNDetector(model, gripper, params, min_quality=0.0),
             "random-init (no checkpoint shipped)")
 
 

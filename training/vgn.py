@@ -259,10 +259,11 @@ class VGNDetector:
         z = grid.centres()[..., 2]
         valid = near & (z > floor_z + 0.5 * grid.voxel_size_m) & (width_m >= P.min_width_m) & (width_m <= P.max_opening_m)
         qm = np.where(valid, q, 0.0)
-        peak = (qm == maximum_filter(qm, size=self.nms_voxels, mode="constant", cval=0.0)) & (qm >= self.min_quality)
+        peak = valid & (qm == maximum_filter(qm, size=self.nms_voxels, mode="constant", cval=0.0)) \
+            & (qm >= self.min_quality)
         cand = np.argwhere(peak)
         order = np.argsort(-qm[peak], kind="stable")[: P.max_candidates]
-        return cand[order], {"valid_voxels": int(valid.sum()), "above_threshold": int((qm >= self.min_quality).sum()),
+        return cand[order], {"valid_voxels": int(valid.sum()), "above_threshold": int((valid & (qm >= self.min_quality)).sum()),
                              "candidates": int(len(order))}
 
     def detect(self, volume):
