@@ -289,17 +289,7 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Config":
-        kwargs: dict[str, Any] = {}
-        for f in fields(cls):
-            if f.name not in d:
-                continue
-            v = d[f.name]
-            sub = f.default_factory() if f.default_factory is not MISSING else None
-            if is_dataclass(sub) and not isinstance(sub, type) and isinstance(v, dict):
-                kwargs[f.name] = type(sub)(**v)
-            else:
-                kwargs[f.name] = v
-        return cls(**kwargs)
+        return _dataclass_from_dict(cls, d)
 
     # Where and how a run executes, not what it makes: never part of a hash, so the same data
     # made on a laptop and on a cluster, or in another folder, has the same config hash.
@@ -308,6 +298,22 @@ class Config:
     def hash(self, stage: str) -> str:
         """The stage's config hash (:func:`stage_hash`), stored in every file the stage writes."""
         return stage_hash(self, stage)
+
+
+def _dataclass_from_dict(cls, d: dict):
+    """``cls(**d)`` with every field whose default is a dataclass (a section, or a group inside
+    one such as ``eval.checkpoints``) rebuilt from its dict the same way."""
+    kwargs: dict[str, Any] = {}
+    for f in fields(cls):
+        if f.name not in d:
+            continue
+        v = d[f.name]
+        sub = f.default_factory() if f.default_factory is not MISSING else None
+        if is_dataclass(sub) and not isinstance(sub, type) and isinstance(v, dict):
+            kwargs[f.name] = _dataclass_from_dict(type(sub), v)
+        else:
+            kwargs[f.name] = v
+    return cls(**kwargs)
 
 
 # ----------------------------------------------------------------------------- stage hashes

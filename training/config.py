@@ -116,9 +116,9 @@ class EvalConfig:
     # single_grasp (Table 1: one grasp per scene, AS / CFR / GSR over eval.scenes scenes per level),
     # clutter_removal (Table 2: clear the tray, GSR / GCR over eval.rounds rounds per level).
     protocols: List[str] = field(default_factory=lambda: ["single_grasp", "clutter_removal"])
-    scenes: int = 3                      # single_grasp: independent scenes per clutter level
+    scenes: int = 4                      # single_grasp: independent scenes per clutter level
     rounds: int = 1                      # clutter_removal: rounds per clutter level (the first scenes)
-    object_counts: List[int] = field(default_factory=lambda: [5, 10])
+    object_counts: List[int] = field(default_factory=lambda: [5, 10, 20])
     allow_seen_objects: bool = False     # report on the checkpoint's training objects (marked "seen objects")
     failure_strips: int = 4              # image strips of failed attempts in the report
     methods: List[str] = field(default_factory=lambda: ["cpn", "antipodal", "normal"])
@@ -127,7 +127,7 @@ class EvalConfig:
     cluster_radius_m: float = bounded(0.02, gt=0)
     width_margin_m: float = bounded(0.01, ge=0)
     max_failures: int = bounded(3, ge=1)
-    single_shot: bool = True
+    single_shot: bool = False            # also each method's single-shot variant (all views, then one detection)
     # detector (training/detector.py)
     min_width_m: float = bounded(0.004, ge=0)           # pairs narrower than this are ray-march artefacts
     max_contacts: int = 20000            # marching-cubes vertices kept (even stride subsample)
