@@ -189,19 +189,23 @@ def _str(v) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
 
+def _split_count(fraction: float, n: int, at_least: int, leave: int) -> int:
+    """round(fraction * n), at least 1 when fraction > 0 and n >= at_least, leaving ``leave`` keys."""
+    if fraction <= 0 or n < at_least:
+        return 0
+    return min(max(int(round(fraction * n)), 1), n - leave)
+
+
+def _take(keys: list, count: int, seed: int, stream: int) -> tuple[list, list]:
+    """(taken, rest), both sorted: the first ``count`` keys of the seeded permutation of ``stream``."""
+    order = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(stream,))).permutation(len(keys))
+    return sorted(keys[i] for i in order[:count]), sorted(keys[i] for i in order[count:])
+
+
 def split_scenes(scene_keys, val_fraction: float, seed: int):
     """(train keys, validation keys), by scene, deterministic from the seed (see module doc)."""
     keys = sorted(scene_keys)
-    n = len(keys)
-    n_val = int(round(val_fraction * n))
-    if val_fraction > 0 and n >= 2:
-        n_val = min(max(n_val, 1), n - 1)
-    else:
-        n_val = 0
-    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(_STREAM_SPLIT,)))
-    order = rng.permutation(n)
-    val = sorted(keys[i] for i in order[:n_val])
-    train = sorted(keys[i] for i in order[n_val:])
+    val, train = _take(keys, _split_count(val_fraction, len(keys), 2, 1), seed, _STREAM_SPLIT)
     return train, val
 
 
@@ -210,17 +214,10 @@ def split_train_val_test(scene_keys, val_fraction: float, test_fraction: float, 
     selected on; the validation split selects the model."""
     keys = sorted(scene_keys)
     n = len(keys)
-    n_test = int(round(test_fraction * n))
-    if test_fraction > 0 and n >= 3:
-        n_test = min(max(n_test, 1), n - 2)
-    else:
-        n_test = 0
+    n_test = _split_count(test_fraction, n, 3, 2)
     if n_test == 0:
         return (*split_scenes(keys, val_fraction, seed), [])
-    rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(_STREAM_TEST,)))
-    order = rng.permutation(n)
-    test = sorted(keys[i] for i in order[:n_test])
-    rest = sorted(keys[i] for i in order[n_test:])
+    test, rest = _take(keys, n_test, seed, _STREAM_TEST)
     n_val = int(round(val_fraction * n))
     train, val = split_scenes(rest, n_val / len(rest), seed) if n_val else (rest, [])
     return train, val, test

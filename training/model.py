@@ -243,21 +243,9 @@ class CPN(nn.Module):
         of voxel (0,0,0) in metres, voxel_size_m its voxel edge. The returned function takes world
         points p1, p2 (N, 3) metres (normals are accepted and ignored: the network reads the
         geometry from the TSDF) and returns (N,) float32 probabilities. The U-Net runs once here."""
-        import warnings
-
         import numpy as np
 
-        if abs(float(voxel_size_m) - self.params.voxel_size_m) > 0.01 * self.params.voxel_size_m:
-            warnings.warn(f"CPN trained on {self.params.voxel_size_m * 1000:.1f} mm voxels is applied to "
-                          f"{float(voxel_size_m) * 1000:.1f} mm voxels; its scores may be meaningless", stacklevel=2)
-        dev = torch.device(device)
-        grid = torch.as_tensor(np.ascontiguousarray(tsdf), dtype=torch.float32, device=dev)[None, None]
-        was_training = self.training
-        self.eval()
-        with torch.no_grad():
-            feats = self.features(grid)
-        self.train(was_training)
-        origin = torch.as_tensor(np.asarray(origin, dtype=np.float64), dtype=torch.float64, device=dev)
+        feats, origin, dev = encode_volume(self, tsdf, origin, voxel_size_m, device, "CPN")
 
         def score(p1, p2, n1=None, n2=None):
             w1 = ((torch.as_tensor(np.asarray(p1), dtype=torch.float64, device=dev) - origin) / voxel_size_m).float()
@@ -269,6 +257,28 @@ class CPN(nn.Module):
             return (torch.cat(out) if out else w1.new_zeros(0)).cpu().numpy().astype(np.float32)
 
         return score
+
+
+def encode_volume(model: nn.Module, tsdf, origin, voxel_size_m: float, device, label: str):
+    """A volume's encoder features for a scorer bound to it: ``(feats, origin tensor (3,) float64,
+    device)``; the U-Net runs once in eval mode (the model's mode is restored). Warns when the
+    volume's voxel size is not the one ``model.params`` was trained on."""
+    import warnings
+
+    import numpy as np
+
+    trained = model.params.voxel_size_m
+    if abs(float(voxel_size_m) - trained) > 0.01 * trained:
+        warnings.warn(f"{label} trained on {trained * 1000:.1f} mm voxels is applied to "
+                      f"{float(voxel_size_m) * 1000:.1f} mm voxels; its scores may be meaningless", stacklevel=3)
+    dev = torch.device(device)
+    grid = torch.as_tensor(np.ascontiguousarray(tsdf), dtype=torch.float32, device=dev)[None, None]
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        feats = model.features(grid)
+    model.train(was_training)
+    return feats, torch.as_tensor(np.asarray(origin, dtype=np.float64), dtype=torch.float64, device=dev), dev
 
 
 def build_model(params: CPNParams, device="cpu") -> CPN:

@@ -314,19 +314,9 @@ class VPN(nn.Module):
     def point_scorer(self, tsdf, origin, voxel_size_m: float, device="cpu", chunk: int = 65536):
         """Bind to one volume (the U-Net runs once); returns ``f(p) -> (prob (N, bins), width_m (N, bins))``
         float32 arrays for world points p (N, 3) metres. tsdf (X, Y, Z) truncation units."""
-        import warnings
+        from training.model import encode_volume
 
-        if abs(float(voxel_size_m) - self.params.voxel_size_m) > 0.01 * self.params.voxel_size_m:
-            warnings.warn(f"VPN trained on {self.params.voxel_size_m * 1000:.1f} mm voxels is applied to "
-                          f"{float(voxel_size_m) * 1000:.1f} mm voxels; its scores may be meaningless", stacklevel=2)
-        dev = torch.device(device)
-        grid = torch.as_tensor(np.ascontiguousarray(tsdf), dtype=torch.float32, device=dev)[None, None]
-        was_training = self.training
-        self.eval()
-        with torch.no_grad():
-            feats = self.features(grid)
-        self.train(was_training)
-        origin = torch.as_tensor(np.asarray(origin, dtype=np.float64), dtype=torch.float64, device=dev)
+        feats, origin, dev = encode_volume(self, tsdf, origin, voxel_size_m, device, "VPN")
         K = self.params.bins
 
         def score(p):
