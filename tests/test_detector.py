@@ -242,6 +242,54 @@ def test_cpn_scorer_from_a_checkpoint_drives_the_detector(gripper, tmp_path):
     np.testing.assert_allclose(f(g.p1, g.p2, None, None), f(g.p2, g.p1, None, None), atol=1e-6)
 
 
+def test_cpn_antipodal_gates_on_both_scores_and_ranks_by_their_product(gripper, tmp_path):
+    """``cpn_antipodal``: a pair below either method's gate scores 0 (never grasped); the rest rank
+    by CPN probability x antipodal score, so an antipodal pair beats a likelier but skewed one."""
+    from training.detector import GatedScorer
+
+    class Fixed(AntipodalScorer):
+        def __init__(self, values, min_score):
+            self.values, self.min_score = np.asarray(values, float), min_score
+
+        def bind(self, volume):
+            return lambda p1, p2, n1, n2: self.values
+
+    cpn = Fixed([0.9, 0.8, 0.4, 0.99], 0.5)
+    ant = Fixed([0.95, 0.99, 0.99, 0.90], 0.93)
+    f = GatedScorer(cpn, ant).bind(None)
+    z = np.zeros((4, 3))
+    np.testing.assert_allclose(f(z, z, z, z), [0.9 * 0.95, 0.8 * 0.99, 0.0, 0.0])
+    # the method from the config, on a lone box with a tiny random CPN: the grasps it returns
+    # pass the antipodal gate, and their scores are the product of the two
+    import torch
+
+    from datagen.config import Config
+    from training.checkpoint import save_checkpoint
+    from training.detector import CPNScorer, make_detector
+    from training.model import CPNParams, build_model
+
+    torch.manual_seed(0)
+    params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=VS)
+    path = save_checkpoint(tmp_path / "tiny.pt", {"epoch": 0, "model_params": params.to_dict(),
+                                                  "model_state": build_model(params).state_dict(),
+                                                  "volume": {"shape": list(SHAPE), "voxel_size_m": VS,
+                                                             "truncation_m": TRUNC}})
+    cfg = Config()
+    cfg.eval.cpn_min_score = 0.0
+    det = make_detector("cpn_antipodal", cfg, str(path))
+    half = np.array([0.02, 0.015, 0.025])
+    vol = scene(floor_sdf, box_sdf([0.0, 0.0, half[2]], half))
+    g = det.detect(vol)
+    assert len(g) >= 1
+    (n1, _), (n2, _) = vol.normals(g.p1), vol.normals(g.p2)
+    a = geo.antipodal_score(g.p1, g.p2, n1, n2)
+    assert np.all(a >= cfg.analyze.antipodal_threshold)
+    c = CPNScorer(str(path), min_score=0.0).bind(vol)(g.p1, g.p2, n1, n2)
+    np.testing.assert_allclose(g.score, c * a, rtol=1e-5)
+    with pytest.raises(FileNotFoundError, match="cpn_antipodal needs the CPN checkpoint"):
+        make_detector("cpn_antipodal", cfg, None)
+
+
 def test_no_surface_where_observed_inside_meets_unobserved_space():
     """A box seen from above: its inside is observed only near its top face (as in a fused view,
     where voxels far behind the surface are never updated). The edge between those observed

@@ -231,6 +231,32 @@ def test_dataset_batches_feed_the_loss(index):
     assert set(np.unique(kinds)) <= {0, 1, 2, 3}
 
 
+def test_crops_keep_the_grasps_inside_their_window_and_read_the_same_tsdf(index):
+    crop = [16, 16, 16]
+    full = vpn_dataset(tiny_cfg(), index, index.volumes, augment=False, seed=0)
+    cut = vpn_dataset(tiny_cfg(crop_voxels=crop), index, index.volumes, augment=False, seed=0)
+    from training.model import sample_grid
+
+    for i in range(len(index.volumes)):
+        item = cut[(0, i)]
+        assert tuple(item["tsdf"].shape[1:]) == tuple(min(c, s) for c, s in zip(crop, index.shape))
+        w = item["w"].numpy()
+        assert len(w) and item["label"].sum() > 0
+        assert ((w >= 0.5) & (w <= np.asarray(item["tsdf"].shape[1:]) - 0.5)).all()
+        # each cropped point is a grasp point of the whole volume, with the same TSDF value there
+        tsdf, gr, _ = full.volume_grasps(i)
+        ref = (gr["p"] - index.origins[index.volumes[i].scene_key]) / index.voxel_size_m
+        at_crop = sample_grid(item["tsdf"][None], item["w"][None], item["tsdf"].shape[1:])[0, :, 0]
+        # the window's integer corner: the offset that maps every cropped point onto a full-volume point
+        cands = ref - w[0]
+        cands = cands[np.all(np.abs(cands - np.round(cands)) < 1e-4, axis=1)]
+        lo = next(c for c in np.round(cands) if all(np.any(np.all(np.abs(ref - c - p) < 1e-4, 1)) for p in w))
+        assert np.allclose(lo, np.round(lo)) and (lo >= 0).all()
+        whole = torch.from_numpy(tsdf)[None]
+        at_whole = sample_grid(whole[None], torch.from_numpy((w + lo).astype(np.float32))[None], whole.shape[1:])[0, :, 0]
+        torch.testing.assert_close(at_crop, at_whole, atol=1e-5, rtol=0)
+
+
 def test_collate_pads_volumes_without_grasps():
     a = {"tsdf": torch.zeros(1, 4, 4, 4), "index": torch.tensor(0), "w": torch.ones(3, 3),
          "bin": torch.tensor([1, 2, 3]), "label": torch.tensor([1.0, 0.0, 1.0]), "width": torch.full((3,), 0.03),

@@ -91,7 +91,7 @@ class TrainConfig:
 
 
 EVAL_PROTOCOLS = ("single_grasp", "clutter_removal")
-EVAL_METHODS = ("cpn", "vgn", "vpn", "antipodal", "normal")   # training/detector.py METHODS
+EVAL_METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal")   # training/detector.py METHODS
 LEARNED_METHODS = MODEL_KINDS                                    # methods that need a checkpoint
 
 

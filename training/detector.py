@@ -59,8 +59,9 @@ from datagen.resources import package_data
 from datagen.tsdf import TSDFVolume
 from training.config import EvalConfig
 
-METHODS = ("cpn", "vgn", "vpn", "antipodal", "normal")
+METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal")
 LEARNED = ("cpn", "vgn", "vpn")         # the methods with a checkpoint (training.models kinds)
+CPN_METHODS = ("cpn", "cpn_antipodal")  # the methods that read the CPN checkpoint (eval.checkpoint)
 
 
 # --------------------------------------------------------------------------- parameters, results
@@ -448,6 +449,29 @@ class CPNScorer(PairScorer):
         return self.model.pair_scorer(volume.tsdf, volume.origin, volume.voxel_size_m, device=self.device)
 
 
+class GatedScorer(PairScorer):
+    """The CPN ranked with the analytic score as a prior (method ``cpn_antipodal``): a pair is a
+    candidate only where the CPN's probability is at least ``cpn.min_score`` and its TSDF antipodal
+    score at least ``antipodal.min_score`` (the two methods' own gates), and candidates rank by
+    the product of the two. The CPN alone ranks by predicted physical success; the product also
+    prefers the pairs whose normals oppose each other."""
+
+    name = "cpn_antipodal"
+    min_score = 1e-9
+
+    def __init__(self, cpn: CPNScorer, antipodal: AntipodalScorer):
+        self.cpn, self.antipodal = cpn, antipodal
+
+    def bind(self, volume: TSDFVolume) -> Callable:
+        f_cpn, f_ant = self.cpn.bind(volume), self.antipodal.bind(volume)
+
+        def score(p1, p2, n1, n2):
+            a = np.asarray(f_ant(p1, p2, n1, n2), dtype=np.float64)
+            c = np.asarray(f_cpn(p1, p2, n1, n2), dtype=np.float64)
+            return np.where((c >= self.cpn.min_score) & (a >= self.antipodal.min_score), c * a, 0.0)
+        return score
+
+
 # --------------------------------------------------------------------------- detectors
 class PairDetector:
     """Contact-pair grasp detector: TSDF -> ranked grasps (:class:`Grasps`)."""
@@ -597,6 +621,11 @@ def make_detector(method: str, cfg, checkpoint: str | None = None, device: str =
         if checkpoint is None:
             raise FileNotFoundError("method cpn needs a checkpoint (eval.checkpoint=PATH)")
         return PairDetector(CPNScorer(checkpoint, device, min_score=cfg.eval.cpn_min_score), gripper, params)
+    if method == "cpn_antipodal":
+        if checkpoint is None:
+            raise FileNotFoundError("method cpn_antipodal needs the CPN checkpoint (eval.checkpoint=PATH)")
+        return PairDetector(GatedScorer(CPNScorer(checkpoint, device, min_score=cfg.eval.cpn_min_score),
+                                        AntipodalScorer(cfg.analyze.antipodal_threshold)), gripper, params)
     if method in LEARNED:
         from training.models import get_kind
 

@@ -79,7 +79,8 @@ from torch import nn
 
 from datagen import geometry as geo
 from datagen.tsdf import TSDFVolume
-from training.dataset import _STREAM_TRAIN, VolumePairDataset, apply_transform, augment_transform, draw_pairs
+from training.dataset import (_STREAM_TRAIN, VolumePairDataset, apply_transform, augment_transform, crop_window,
+                              draw_pairs, inside_window)
 from training.model import CPN, PRESETS, CPNParams, sample_grid, tsdf_gradient
 
 MODEL_NAME = "vpn"
@@ -358,11 +359,16 @@ class VPNDataset(VolumePairDataset):
     drawn as :func:`training.dataset.draw_pairs` does, among the observed pairs' grasps that
     survive :func:`pair_grasp_points`; G = 0 for a volume where none does. Augmentation as the
     CPN's (grid symmetries about z), applied to the volume, the points, the normals and the grasp
-    axes, the bins computed after it in the augmented grid's axes. Batch with :func:`vpn_collate`."""
+    axes, the bins computed after it in the augmented grid's axes. Batch with :func:`vpn_collate`.
+
+    ``crop`` (X, Y, Z) voxels (``train.crop_voxels``): as the CPN's crops, a sample is a window of
+    its volume around one of its positive grasp points (any grasp point where it has none), with a
+    random offset of up to a quarter window (:func:`training.dataset.crop_window`), and the draw
+    is made among the grasps whose point lies inside it."""
 
     def __init__(self, index, records: list, grasps_per_volume: int, positive_fraction: float, augment: bool,
-                 seed: int, stream: int = _STREAM_TRAIN, params: VPNParams | None = None):
-        super().__init__(index, records, grasps_per_volume, positive_fraction, augment, seed, stream)
+                 seed: int, stream: int = _STREAM_TRAIN, params: VPNParams | None = None, crop=None):
+        super().__init__(index, records, grasps_per_volume, positive_fraction, augment, seed, stream, crop=crop)
         self.params = params or VPNParams(voxel_size_m=index.voxel_size_m)
 
     def volume_grasps(self, i: int) -> tuple[np.ndarray, dict, dict]:
@@ -389,12 +395,22 @@ class VPNDataset(VolumePairDataset):
         rng = self.rng(epoch, i)
         tsdf, gr, _ = self.volume_grasps(i)
         lab = gr["label"]
-        if len(lab):
-            idx = draw_pairs(rng, np.flatnonzero(lab), np.flatnonzero(~lab), self.pairs_per_volume,
+        w_all = (gr["p"] - self.index.origins[self.records[i].scene_key]) / self.index.voxel_size_m
+        keep = np.ones(len(lab), dtype=bool)
+        if self.crop is not None:
+            crop = np.minimum(self.crop, tsdf.shape)
+            pool = np.flatnonzero(lab) if lab.any() else np.arange(len(lab))
+            centre = w_all[int(pool[rng.integers(len(pool))])] if len(pool) else 0.5 * np.asarray(tsdf.shape)
+            lo = crop_window(rng, centre, tsdf.shape, crop)
+            keep = inside_window(w_all, lo, crop)
+            tsdf = tsdf[lo[0]:lo[0] + crop[0], lo[1]:lo[1] + crop[1], lo[2]:lo[2] + crop[2]]
+            w_all = w_all - lo
+        if keep.any():
+            idx = draw_pairs(rng, np.flatnonzero(keep & lab), np.flatnonzero(keep & ~lab), self.pairs_per_volume,
                              self.positive_fraction)
         else:
             idx = np.zeros(0, np.int64)
-        w = (gr["p"][idx] - self.index.origins[self.records[i].scene_key]) / self.index.voxel_size_m
+        w = w_all[idx]
         n, axis = gr["n"][idx], gr["axis"][idx]
         if self.augment:
             turns, flip = augment_transform(rng, tsdf.shape)
@@ -415,7 +431,7 @@ def vpn_dataset(cfg, index, records, augment: bool, seed: int, stream: int = _ST
     """The VPN's dataset over ``records`` with the config's draw sizes and label conversion."""
     t = cfg.train
     return VPNDataset(index, records, t.pairs_per_volume, t.positive_fraction, augment, seed, stream,
-                      VPNParams.from_config(cfg, index.voxel_size_m))
+                      VPNParams.from_config(cfg, index.voxel_size_m), crop=list(t.crop_voxels) or None)
 
 
 def vpn_collate(items: list) -> dict:

@@ -58,6 +58,7 @@ REMOVAL_METRICS = ("GSR", "GCR")
 # What each method is, said wherever results are shown: the normal baseline is a heuristic
 # (approach along the inverse normal at a fixed width), not the paper's learned VPN.
 METHOD_LABELS = {"cpn": "CPN (learned contact-pair scores)",
+                 "cpn_antipodal": "CPN x TSDF antipodal score (the CPN ranked with the analytic prior)",
                  "antipodal": "TSDF antipodal score (analytic)",
                  "normal": "normal-based heuristic (not the paper's VPN)",
                  "vgn": "VGN (learned volumetric grasp quality, orientation, width)",
@@ -78,12 +79,12 @@ def variant_names(methods, single_shot: bool) -> list[tuple[str, str, str]]:
 
 def resolve_methods(cfg) -> tuple[list[str], str | None, list[str]]:
     """(methods, checkpoint path or None, notes) after the checkpoint fallback."""
-    from training.detector import default_checkpoint
+    from training.detector import CPN_METHODS, default_checkpoint
 
     methods = list(dict.fromkeys(cfg.eval.methods))
     notes = []
     ckpt = None
-    if "cpn" in methods:
+    if any(m in CPN_METHODS for m in methods):
         if cfg.eval.checkpoint:
             if not Path(cfg.eval.checkpoint).is_file():
                 raise FileNotFoundError(f"eval.checkpoint: {cfg.eval.checkpoint} does not exist")
@@ -97,8 +98,8 @@ def resolve_methods(cfg) -> tuple[list[str], str | None, list[str]]:
                    f"checkpoints/cpn-default.pt and there is no {trained}, so the cpn method falls back "
                    "to the antipodal scorer (train one with stage=train, or pass eval.checkpoint=PATH)")
             notes.append(msg)
-            i = methods.index("cpn")
-            methods = [m for m in methods if m != "cpn"]
+            i = min(methods.index(m) for m in methods if m in CPN_METHODS)
+            methods = [m for m in methods if m not in CPN_METHODS]
             if "antipodal" not in methods:
                 methods.insert(i, "antipodal")
     return methods, ckpt, notes
@@ -314,7 +315,8 @@ def _run(cfg) -> Summary:
     if not methods:
         raise ValueError("eval.methods: no method left to run: " + "; ".join(notes))
     # the CPN's training objects, else those of the first learned baseline's checkpoint
-    held_ckpt = ckpt if "cpn" in methods else next(iter(learned.values()), None)
+    uses_cpn = ckpt is not None and any(m in CPN_METHODS for m in methods)
+    held_ckpt = ckpt if uses_cpn else next(iter(learned.values()), None)
     held = check_held_out(load_catalog(mdir), held_ckpt, cfg.eval.allow_seen_objects,
                           cfg.objects.name)
     if held["status"] == "seen objects":
@@ -322,11 +324,11 @@ def _run(cfg) -> Summary:
                      f"checkpoint (eval.allow_seen_objects=true); these figures do not measure generalisation")
     elif held["status"] == "unknown":
         print("[eval] held-out status unknown: the checkpoint has no data manifest listing its training objects")
-    cfg = volume_of_checkpoint(cfg, ckpt if "cpn" in methods else None, notes)
+    cfg = volume_of_checkpoint(cfg, ckpt if uses_cpn else None, notes)
     for n in notes:
         print(f"[eval] {n}")
     device = "cpu"
-    if "cpn" in methods or learned:
+    if uses_cpn or learned:
         from datagen.runtime import resolve_device
 
         device = resolve_device(cfg.eval.device, "eval.device")
