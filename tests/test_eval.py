@@ -88,10 +88,19 @@ def test_cpn_without_checkpoint_falls_back_with_a_note(tmp_path, monkeypatch):
     cfg = small_cfg(tmp_path, methods=["cpn", "normal"])
     methods, ckpt, notes = stage.resolve_methods(cfg)
     assert methods == ["antipodal", "normal"] and ckpt is None and "falls back" in notes[0]
+    # cpn_antipodal reads the same checkpoint and falls back the same way (antipodal only once)
+    cfg.eval.methods = ["normal", "cpn_antipodal", "cpn"]
+    methods, _, _ = stage.resolve_methods(cfg)
+    assert methods == ["normal", "antipodal"]
+    cfg.eval.methods = ["cpn", "normal"]
     # A checkpoint trained into the same output root is found.
     best = tiny_checkpoint(tmp_path / "train" / "cpn" / "checkpoints" / "best.pt")
     methods, ckpt, notes = stage.resolve_methods(cfg)
     assert methods == ["cpn", "normal"] and ckpt == str(best) and notes == []
+    cfg.eval.methods = ["cpn_antipodal", "normal"]
+    methods, ckpt, notes = stage.resolve_methods(cfg)
+    assert methods == ["cpn_antipodal", "normal"] and ckpt == str(best) and notes == []
+    cfg.eval.methods = ["cpn", "normal"]
     cfg.eval.checkpoint = str(tmp_path / "missing.pt")
     with pytest.raises(FileNotFoundError, match="eval.checkpoint"):
         stage.resolve_methods(cfg)

@@ -308,6 +308,7 @@ def _run(cfg) -> Summary:
 
     check_against_manifest([Path(r.dir) for r in records], mdir, cfg.data_mismatch)
 
+    from training.detector import CPN_METHODS
     from training.heldout import check_held_out
 
     methods, ckpt, notes = resolve_methods(cfg)
