@@ -3,7 +3,7 @@
 The volume is an exact TSDF of a fixed synthetic clutter scene (boxes, cylinders and spheres at
 random poses on the tray floor, seed 0), so the work per step is that of a real scene without
 running the data pipeline. Methods: the analytic antipodal scorer, the normal baseline, the
-CPN (the shipped checkpoint when present, otherwise a randomly initialised network of the
+CPN, alone and gated and ranked with the antipodal score (``cpn_antipodal``) (the shipped checkpoint when present, otherwise a randomly initialised network of the
 default preset: the same arithmetic, meaningless scores), VGN (``checkpoints/vgn-default.pt``
 when shipped, otherwise a randomly initialised network with its quality threshold at 0 and its
 widths near 4 cm so every step does its full work) and VPN (only with a shipped ``checkpoints/vpn-default.pt``). The
@@ -18,7 +18,7 @@ detector costs next to the fusion it follows, and ``total_over_1s`` compares the
 with the one-second budget of the closed loop on CPU. ``total_min_ms`` is the fastest repeat
 (the least disturbed by other processes); ``loadavg_1m`` tells how busy the machine was.
 
-    .venv/bin/python benchmarks/detect.py [--repeats 3] [--volumes default,paper]
+    .venv/bin/python benchmarks/detect.py [--repeats 3] [--volumes default,fine,paper]
 
 Prints one JSON line.
 """
@@ -36,7 +36,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-VOLUMES = {"default": ((64, 64, 48), 0.006, 0.018), "paper": ((128, 128, 96), 0.003, 0.005)}
+# default: volume.* of the config; fine: volume=fine, the shipped checkpoints' 4 mm volume and so
+# the eval's (eval.volume=checkpoint); paper: volume=paper
+VOLUMES = {"default": ((64, 64, 48), 0.006, 0.018), "fine": ((96, 96, 72), 0.004, 0.012),
+           "paper": ((128, 128, 96), 0.003, 0.005)}
 
 
 def clutter_sdf(rng: np.random.Generator, count: int = 10):
@@ -105,8 +108,8 @@ class Fusion:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--volumes", default="default,paper")
-    ap.add_argument("--methods", default="antipodal,normal,cpn,vgn,vpn")
+    ap.add_argument("--volumes", default="default,fine,paper")
+    ap.add_argument("--methods", default="antipodal,normal,cpn,cpn_antipodal,vgn,vpn")
     args = ap.parse_args(argv)
 
     import torch
@@ -128,6 +131,11 @@ def main(argv=None) -> int:
         elif m == "cpn":
             detectors[m], cpn_source = _cpn_detector(gripper, params)
             weights[m] = cpn_source
+        elif m == "cpn_antipodal":
+            from training.detector import GatedScorer
+
+            cpn, weights[m] = _cpn_detector(gripper, params)
+            detectors[m] = PairDetector(GatedScorer(cpn.scorer, AntipodalScorer()), gripper, params)
         elif m in ("vgn", "vpn"):
             det, weights[m] = _learned_detector(m, gripper, params)
             if det is not None:

@@ -387,8 +387,9 @@ class TSDFVolume:
                           align_corners=True).view(-1)
         return v > 0.0
 
-    def poses_free(self, R, t, local, shift=None, chunk_points: int = 1 << 21):
-        """Whether point sets are entirely free, for many poses at once.
+    def poses_free(self, R, t, local, shift=None, chunk_points: int = 1 << 21, clearance_m: float = 0.0):
+        """Whether point sets are entirely free, for many poses at once (with ``clearance_m`` > 0:
+        every point at least that far from the fused surface, TSDF > clearance / truncation).
 
         R (B,3,3), t (B,3) float32 torch: hand poses in the world; local (P,3) float32 torch
         points in the hand frame, shared by every pose; shift: optional ((B,) float32, (P,)
@@ -398,6 +399,10 @@ class TSDFVolume:
         import torch
         import torch.nn.functional as F
 
+        if not 0.0 <= clearance_m < self.truncation_m:
+            raise ValueError(f"eval.clearance_m must be in [0, the volume's truncation {self.truncation_m} m), "
+                             f"got {clearance_m}")
+        level = float(clearance_m) / self.truncation_m
         grid, scale, offset = self._free_grid()
         B, P = R.shape[0], local.shape[0]
         Rn = R * scale[None, :, None]                                     # rows scaled: world -> grid
@@ -413,7 +418,7 @@ class TSDFVolume:
                 g = g + (shift[1][:, None, None] * shift[0][s:e][None, :, None]) * Rn[s:e, :, 1][None]
             v = F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
                               align_corners=True).view(P, e - s)
-            out[s:e] = v.amin(dim=0) > 0.0
+            out[s:e] = v.amin(dim=0) > level
         return out
 
     def _np(self, fn, points):

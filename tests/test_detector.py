@@ -137,6 +137,14 @@ def test_feasibility_of_poses_around_a_box(gripper):
     assert ok.tolist() == [True, False]
     # Closed too far: the fingers cut the box.
     assert not feasible_poses(vol, gp, T, np.array([0.01]))[0]
+    # eval.clearance_m: fingers 2 mm off the box's sides are free, but not with 3 mm of clearance;
+    # at 5 mm off they keep 3 mm.
+    near = np.array([0.034])
+    assert feasible_poses(vol, gp, T, near)[0]
+    assert not feasible_poses(vol, gp, T, near, clearance_m=0.003)[0]
+    assert feasible_poses(vol, gp, T, np.array([0.04]), clearance_m=0.003)[0]
+    with pytest.raises(ValueError, match="eval.clearance_m"):
+        feasible_poses(vol, gp, T, near, clearance_m=TRUNC)
 
 
 # ----------------------------------------------------------------------------- detectors

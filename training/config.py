@@ -126,6 +126,7 @@ class EvalConfig:
     approach_angles: int = bounded(32, ge=1)            # over pi
     cluster_radius_m: float = bounded(0.02, gt=0)
     width_margin_m: float = bounded(0.01, ge=0)
+    clearance_m: float = bounded(0.0, ge=0)             # TSDF check: the hand's points this far from the fused surface
     max_failures: int = bounded(3, ge=1)
     single_shot: bool = False            # also each method's single-shot variant (all views, then one detection)
     # detector (training/detector.py)

@@ -234,7 +234,7 @@ SCREEN = (("finger", 4), ("palm", 8))
 
 
 def feasible_poses(volume: TSDFVolume, gp: GripperPoints, T_world_grasp: np.ndarray, width_m: np.ndarray,
-                   chunk_points: int = 1 << 21, stages=FULL) -> np.ndarray:
+                   chunk_points: int = 1 << 21, stages=FULL, clearance_m: float = 0.0) -> np.ndarray:
     """Which grasp poses keep the whole gripper in free space.
 
     T_world_grasp: (M,4,4) grasp frames; width_m: (M,) openings. Returns (M,) bool: grasp centre
@@ -242,7 +242,9 @@ def feasible_poses(volume: TSDFVolume, gp: GripperPoints, T_world_grasp: np.ndar
     (:meth:`TSDFVolume.free`). ``stages`` is a cascade of (part, point stride), each run only on
     the poses that passed the one before; the default ends with every point of both parts, so
     the answer is exact, and most colliding poses are rejected by the sparse first stages.
-    :data:`SCREEN` (sparse points only) is a necessary condition, not a sufficient one."""
+    :data:`SCREEN` (sparse points only) is a necessary condition, not a sufficient one.
+    ``clearance_m`` (``eval.clearance_m``): every point also at least that far from the fused
+    surface (:meth:`TSDFVolume.poses_free`)."""
     import torch
 
     M = len(T_world_grasp)
@@ -263,9 +265,10 @@ def feasible_poses(volume: TSDFVolume, gp: GripperPoints, T_world_grasp: np.ndar
             if len(idx) == 0:
                 break
             if part == "finger":
-                free = volume.poses_free(R[idx], t[idx], finger[::stride], (half[idx], side[::stride]), chunk_points)
+                free = volume.poses_free(R[idx], t[idx], finger[::stride], (half[idx], side[::stride]), chunk_points,
+                                         clearance_m)
             else:
-                free = volume.poses_free(R[idx], t[idx], palm[::stride], None, chunk_points)
+                free = volume.poses_free(R[idx], t[idx], palm[::stride], None, chunk_points, clearance_m)
             okt[idx] = free
     return okt.numpy()
 
@@ -283,7 +286,8 @@ def middle_angle(frames: np.ndarray, allowed: np.ndarray) -> np.ndarray:
 
 
 def select_approaches(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray, width_m: np.ndarray,
-                      chunk_points: int = 1 << 21, verify_rounds: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      chunk_points: int = 1 << 21, verify_rounds: int = 3,
+                      clearance_m: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Approach selection for candidate pairs, exact for the poses it returns.
 
     frames (C,A,4,4) grasp frames per pair and approach angle; width_m (C,) openings. Every pose
@@ -294,7 +298,8 @@ def select_approaches(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray,
     exists), angle (C,) int (its index) and screened (C,A) bool."""
     C, A = frames.shape[:2]
     flat = frames.reshape(C * A, 4, 4)
-    screened = feasible_poses(volume, gp, flat, np.repeat(width_m, A), chunk_points, SCREEN).reshape(C, A)
+    screened = feasible_poses(volume, gp, flat, np.repeat(width_m, A), chunk_points, SCREEN,
+                              clearance_m).reshape(C, A)
     allowed = screened.copy()
     ok = np.zeros(C, dtype=bool)
     angle = np.zeros(C, dtype=np.int64)
@@ -303,7 +308,7 @@ def select_approaches(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray,
         if len(todo) == 0:
             break
         a = middle_angle(frames[todo], allowed[todo])
-        good = feasible_poses(volume, gp, frames[todo, a], width_m[todo], chunk_points)
+        good = feasible_poses(volume, gp, frames[todo, a], width_m[todo], chunk_points, clearance_m=clearance_m)
         ok[todo[good]] = True
         angle[todo[good]] = a[good]
         allowed[todo[~good], a[~good]] = False
@@ -525,7 +530,8 @@ class PairDetector:
         frames = geo.grasp_frames(p1[cand], p2[cand], self.angles)            # (C,A,4,4)
         C, A = frames.shape[:2]
         opening = np.minimum(width[cand] + P.width_margin_m, max_opening_m)
-        ok, angle, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK)
+        ok, angle, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK,
+                                                clearance_m=P.clearance_m)
         stats["screened_poses"] = int(screened.sum())
         stats["screened_pairs"] = int(screened.any(axis=1).sum())
         stats["feasible_pairs"] = int(ok.sum())
@@ -585,7 +591,8 @@ class NormalDetector:
         frames = geo.make_transform(np.stack([x, y, zb], -1), np.broadcast_to(centre[:, None], y.shape))
         C = len(frames)
         width = np.full(C, min(P.normal_width_m, self.gripper.max_opening_m))
-        ok, angle, screened = select_approaches(volume, self.points, frames, width, MAX_POINTS_PER_CHUNK)
+        ok, angle, screened = select_approaches(volume, self.points, frames, width, MAX_POINTS_PER_CHUNK,
+                                                clearance_m=P.clearance_m)
         stats["screened_poses"] = int(screened.sum())
         stats["feasible_points"] = int(ok.sum())
         if not ok.any():

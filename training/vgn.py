@@ -296,7 +296,8 @@ class VGNDetector:
         T1, _ = voxel_to_grasp(cand, half_turn(quat), width_m[ci], grid)
         frames = np.stack([T0, T1], axis=1)                                 # (C,2,4,4): the two half-turn frames
         opening = np.minimum(w + P.width_margin_m, self.gripper.max_opening_m)
-        ok, angle, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK)
+        ok, angle, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK,
+                                                clearance_m=P.clearance_m)
         stats["screened_poses"] = int(screened.sum())
         stats["feasible_pairs"] = int(ok.sum())
         if not ok.any():

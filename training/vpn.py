@@ -563,7 +563,8 @@ class VPNDetector:
         tm.lap("select")
         frames = point_frames(p[cand], n[cand], bin_angles(vp.bins)[best[cand]], vp.depth_m)[:, None]   # (C,1,4,4)
         opening = np.clip(width[cand] + P.width_margin_m, 0.0, self.gripper.max_opening_m)
-        ok, _, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK)
+        ok, _, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK,
+                                                clearance_m=P.clearance_m)
         stats["screened_poses"] = int(screened.sum())
         stats["feasible_points"] = int(ok.sum())
         if not ok.any():
