@@ -3,6 +3,7 @@ report, and one small round of stage=eval end to end."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -269,6 +270,34 @@ def test_one_eval_round_end_to_end(object_set):
         assert cr["GSR"]["n"] == len(rnd["variants"][name]["attempts"])
     assert res["held_out"]["status"] == "unknown" and not res["seen_objects"]
     assert "## Single grasp (Table 1)" in report and "## Clutter removal (Table 2)" in report
+    # scripts/collision_causes.py re-checks every colliding single grasp against the truth
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from collision_causes import causes
+
+    got = causes(d, out / "meshes" / "demo")["methods"]
+    for name in res["methods"]:
+        a = next(r for r in res["rounds"] if r["protocols"] == ["single_grasp"])["single_grasp"][name]["attempt"]
+        row = got[name]
+        assert row["attempts"] == (a is not None)
+        assert row["colliding"] == (a is not None and not a["collision_free"])
+        assert row["floor"] + row["target"] + row["other"] == row["colliding"]
+    # forced causes: the hand closed on the target's centre hits the target; 5 cm below it, the floor
+    single = next(r for r in res["rounds"] if r["protocols"] == ["single_grasp"])
+    k = 0
+    centre = np.asarray(single["T_world_object"][k])[:3, 3]
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])                   # approach straight down
+    T[:3, 3] = centre
+    floor = T.copy()
+    floor[2, 3] = -0.05
+    forced = {m: {"attempt": {"collision_free": False, "T_world_grasp": t.tolist(), "width_m": 0.0,
+                              "target_object": k}} for m, t in (("a", T), ("b", floor))}
+    fake = {"object_set": res["object_set"], "rounds": [{**single, "single_grasp": forced}]}
+    d2 = out / "eval" / "forced"
+    d2.mkdir()
+    (d2 / "results.json").write_text(json.dumps(fake))
+    got = causes(d2, out / "meshes" / "demo")["methods"]
+    assert (got["a"]["target"], got["b"]["floor"]) == (1, 1) and got["a"]["colliding_share"] == 1.0
     assert "normal (heuristic)" in report and "not the paper's VPN" in report
 
 
