@@ -79,8 +79,15 @@ from torch import nn
 
 from datagen import geometry as geo
 from datagen.tsdf import TSDFVolume
-from training.dataset import (_STREAM_TRAIN, VolumePairDataset, apply_transform, augment_transform, crop_window,
-                              draw_pairs, inside_window)
+from training.dataset import (
+    _STREAM_TRAIN,
+    VolumePairDataset,
+    apply_transform,
+    augment_transform,
+    crop_window,
+    draw_pairs,
+    inside_window,
+)
 from training.model import CPN, PRESETS, CPNParams, sample_grid, tsdf_gradient
 
 MODEL_NAME = "vpn"
