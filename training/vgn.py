@@ -22,9 +22,13 @@ a sample is one volume with ``train.pairs_per_volume`` of them drawn as for the 
 (``train.positive_fraction`` positive). Augmentation: quarter turns of the cube about +z,
 applied to the grid, the grasp centres and frames.
 
-**Grasp selection** (:class:`VGNDetector`): the quality masked to voxels within half the max
-opening of the observed surface band (a grasp centre lies between two contacts, so it may be
-inside an object but never far from a surface), above the floor, with a predicted width in
+**Grasp selection** (:class:`VGNDetector`): the quality masked to the voxels where the labels
+put grasp centres (:data:`MASK_TSDF`, :data:`MASK_VOXELS`): the observed voxels with -1 < TSDF
+< 0.5 and the unobserved voxels within two voxels of them (the inside of an object beyond the
+truncation), never observed free space, where no label ever was and the network's output means
+nothing (a mask reaching 4 cm into free space selected grasps there, at TSDF 0.99, centred
+4 cm from any object). On the shipped checkpoint's training volumes this mask holds 95.3 % of
+the positive grasp centres in 22 % of the voxels of that 4 cm dilation; above the floor, with a predicted width in
 [``eval.min_width_m``, max opening]; thresholded at ``eval.vgn_min_quality``; non-maximum
 suppression (a voxel is kept when it is the maximum of its ``eval.vgn_nms_voxels``^3
 neighbourhood); ranked by quality; the ``eval.max_candidates`` best are checked against the TSDF
@@ -34,7 +38,6 @@ with the same gripper-point screening as every other method
 """
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 from typing import List
 
@@ -46,6 +49,8 @@ from torch import nn
 from datagen.exports.vgn import RESOLUTION, VGNGrid, grid_for_volume, resample_tsdf, voxel_to_grasp
 
 WIDTH_LOSS_WEIGHT = 0.01     # on the squared width error in voxels (the paper's weight)
+MASK_TSDF = 0.5              # grasp centres: the observed band -1 < TSDF < this (truncation units)...
+MASK_VOXELS = 2              # ...and the unobserved voxels this near it
 
 
 @dataclass
@@ -255,8 +260,8 @@ class VGNDetector:
         from scipy.ndimage import binary_dilation, maximum_filter
 
         P = self.params
-        reach = max(1, math.ceil(0.5 * self.gripper.max_opening_m / grid.voxel_size_m))
-        near = binary_dilation((np.abs(t) < 1.0) & (seen > 0.5), iterations=reach)
+        band = (t > -1.0) & (t < MASK_TSDF) & (seen > 0.5)
+        near = binary_dilation(band, iterations=MASK_VOXELS) & (band | (seen <= 0.5))
         z = grid.centres()[..., 2]
         valid = (near & (z > floor_z + 0.5 * grid.voxel_size_m) & (width_m >= P.min_width_m)
                  & (width_m <= self.gripper.max_opening_m))
