@@ -138,7 +138,17 @@ def test_vgn_overfits_two_volumes(index):
 
     full = VGNVolumeDataset(index, index.volumes[:2], 48, 0.5, False, 0, 2)
     sample = full[0]
-    assert sample["grid"].shape == (1, 40, 40, 40) and sample["voxel"].shape == (48, 3)
+    from training.vgn import EMPTY_FRACTION, KIND_EMPTY, MASK_TSDF
+
+    E = round(EMPTY_FRACTION * 48)
+    assert sample["grid"].shape == (1, 40, 40, 40) and sample["voxel"].shape == (48 + E, 3)
+    # the empty negatives come last: label 0, their own kind, on the band, no pair centre beside them
+    assert (sample["kind"][48:] == KIND_EMPTY).all() and (sample["label"][48:] == 0).all()
+    assert (sample["kind"][:48] != KIND_EMPTY).all()
+    t = sample["grid"][0][tuple(sample["voxel"][48:].T)]
+    assert ((t > -1) & (t < MASK_TSDF)).all()
+    d = (sample["voxel"][48:, None, :] - sample["voxel"][None, :48, :]).abs().amax(-1)
+    assert (d[:, sample["valid"][:48] > 0] > 1).all()
     # a 16^3 grid keeps the test to seconds; the network is the same at any multiple of 8
     ds = VGNVolumeDataset(index, index.volumes[:2], 48, 0.5, False, 0, 2, resolution=16)
     batch = torch.utils.data.default_collate([ds[0], ds[1]])
@@ -205,15 +215,18 @@ def test_vgn_detector_returns_ranked_collision_checked_grasps_on_a_box():
     vol = scene(floor_sdf, box_sdf(centre, half))
     grid = layout.grid_for_volume(vol.origin, vol.shape, vol.voxel_size_m)
     # quality: a bump on the box centre, a higher one deep in the floor (must be masked), a lower
-    # one beside the box whose top-down grasp lands the fingers in the box (must be rejected)
+    # one just beside the box whose top-down grasp lands the fingers in the box (must be rejected)
     q = np.full((40, 40, 40), 0.05)
     ib, _ = grid.voxel_of(centre[None])
     ib = tuple(ib[0])
     q[ib] = 0.9
     ifl, _ = grid.voxel_of(np.array([[0.1, 0.1, -0.008]]))
     q[tuple(ifl[0])] = 0.99
-    iside, _ = grid.voxel_of(np.array([[half[0] + 0.012, 0.0, half[2]]]))
+    iside, _ = grid.voxel_of(np.array([[half[0] + 0.004, 0.0, half[2]]]))
     q[tuple(iside[0])] = 0.8
+    # and one in observed free space 4 cm above the box, where no label ever is (must be masked)
+    iup, _ = grid.voxel_of(np.array([[0.0, 0.0, 2 * half[2] + 0.04]]))
+    q[tuple(iup[0])] = 0.95
     down = Rotation.from_matrix(geo.make_transform(np.array([[0, 1.0, 0], [1.0, 0, 0], [0, 0, -1.0]]),
                                                    np.zeros(3))[:3, :3]).as_quat()   # y = world x, z down
     quat = np.broadcast_to(down, (40, 40, 40, 4)).copy()
@@ -222,7 +235,7 @@ def test_vgn_detector_returns_ranked_collision_checked_grasps_on_a_box():
     det = VGNDetector(FixedOutputs(params, q, quat, width), Gripper(), min_quality=0.5)
     g = det.detect(vol)
     assert len(g) == 1, g.stats
-    assert g.stats["candidates"] == 2                       # the floor voxel masked, two peaks left
+    assert g.stats["candidates"] == 2                       # floor and free-space voxels masked, two peaks left
     assert g.stats["feasible_pairs"] == 1                   # the one beside the box collides
     T = g.T_world_grasp[0]
     assert np.abs(T[:3, 3] - centre).max() <= grid.voxel_size_m

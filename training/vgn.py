@@ -19,7 +19,11 @@ half-turn symmetry about its approach axis) plus ``0.01 (w - w_hat)^2`` on the w
 **Labels** from our physics (:func:`datagen.exports.vgn.scene_grasps`): every observed pair of
 a training volume is a grasp at its midpoint's voxel with its frame's quaternion and its width;
 a sample is one volume with ``train.pairs_per_volume`` of them drawn as for the CPN
-(``train.positive_fraction`` positive). Augmentation: quarter turns of the cube about +z,
+(``train.positive_fraction`` positive), plus ``EMPTY_FRACTION`` x as many **empty** negatives
+(:func:`empty_voxels`: voxels of the detector's band with no pair centre within a voxel, label
+0, kind 4). Pair midpoints alone never put a label where a hand would close on nothing, and a
+VGN trained on them alone rated the top faces of objects highest (grasps 2-4 cm above the
+object centres, 0 of 40 lifted on the held-out scenes); VGN's own data has those failures. Augmentation: quarter turns of the cube about +z,
 applied to the grid, the grasp centres and frames.
 
 **Grasp selection** (:class:`VGNDetector`): the quality masked to the voxels where the labels
@@ -51,6 +55,8 @@ from datagen.exports.vgn import RESOLUTION, VGNGrid, grid_for_volume, resample_t
 WIDTH_LOSS_WEIGHT = 0.01     # on the squared width error in voxels (the paper's weight)
 MASK_TSDF = 0.5              # grasp centres: the observed band -1 < TSDF < this (truncation units)...
 MASK_VOXELS = 2              # ...and the unobserved voxels this near it
+EMPTY_FRACTION = 0.25        # "empty" negatives per volume, as a fraction of train.pairs_per_volume
+KIND_EMPTY = 4               # their kind in the loss's outputs (0-3: the shards' pair kinds)
 
 
 @dataclass
@@ -202,10 +208,23 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
         frames, widths = self._table(rec, g)
         kind = g["pairs/kind"][()][idx].astype(np.int64) if "pairs/kind" in g else np.zeros(len(idx), np.int64)
         grid = self.grid(rec)
-        vol = resample_tsdf(tsdf, ds.index.origins[rec.scene_key], ds.index.voxel_size_m, grid)
+        weight = g["volume/weight"][rec.v] if "volume/weight" in g else None
+        res = resample_tsdf(tsdf, ds.index.origins[rec.scene_key], ds.index.voxel_size_m, grid, weight)
+        vol, seen = res if weight is not None else (res, np.ones_like(res))
         T = frames[idx]
         w = (T[:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m        # continuous grid coordinates
         axes = [T[:, :3, 0], T[:, :3, 1], T[:, :3, 2]]
+        width = widths[idx] / grid.voxel_size_m
+        lab = label[idx].astype(np.float32)
+        n_empty = int(round(EMPTY_FRACTION * ds.pairs_per_volume))
+        if n_empty:
+            centres = (frames[observed][:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m
+            ew = empty_voxels(rng, vol, seen, centres, n_empty)
+            w = np.concatenate([w, ew])
+            axes = [np.concatenate([a, np.tile(e, (len(ew), 1))]) for a, e in zip(axes, np.eye(3))]
+            width = np.concatenate([width, np.zeros(len(ew))])
+            lab = np.concatenate([lab, np.zeros(len(ew), np.float32)])
+            kind = np.concatenate([kind, np.full(len(ew), KIND_EMPTY, np.int64)])
         if ds.augment:
             turns, _ = augment_transform(rng, vol.shape)
             vol, (w,), axes = apply_transform(vol, [w], axes, turns, False)
@@ -217,12 +236,33 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
             "grid": torch.from_numpy(np.ascontiguousarray(vol, dtype=np.float32))[None],
             "voxel": torch.from_numpy(np.clip(voxel, 0, self.resolution - 1)),
             "quat": torch.from_numpy(quat.astype(np.float32)),
-            "width": torch.from_numpy((widths[idx] / grid.voxel_size_m).astype(np.float32)),
-            "label": torch.from_numpy(label[idx].astype(np.float32)),
+            "width": torch.from_numpy(np.asarray(width, dtype=np.float32)),
+            "label": torch.from_numpy(lab),
             "kind": torch.from_numpy(kind),
             "valid": torch.from_numpy(valid.astype(np.float32)),
             "index": torch.tensor(i, dtype=torch.int64),
         }
+
+
+def empty_voxels(rng: np.random.Generator, t: np.ndarray, seen: np.ndarray, centres: np.ndarray,
+                 count: int) -> np.ndarray:
+    """Grid coordinates (count, 3) of "empty" grasp centres, voxel centres drawn uniformly among
+    the voxels of the detector's observed band (-1 < TSDF < :data:`MASK_TSDF`, observed) that are
+    not within one voxel (3^3) of any observed pair's centre ``centres`` (N, 3), with
+    replacement; (0, 3) when there is none. They are labelled failures: a hand centred there
+    closes on no labelled pair (the negatives of VGN's own data: grasps that close on nothing)."""
+    from scipy.ndimage import binary_dilation
+
+    R = t.shape[0]
+    band = (t > -1.0) & (t < MASK_TSDF) & (seen > 0.5)
+    near = np.zeros(t.shape, dtype=bool)
+    ijk = np.floor(np.asarray(centres, dtype=np.float64).reshape(-1, 3)).astype(np.int64)
+    ijk = ijk[np.all((ijk >= 0) & (ijk < R), axis=1)]
+    near[tuple(ijk.T)] = True
+    pool = np.argwhere(band & ~binary_dilation(near, structure=np.ones((3, 3, 3), dtype=bool)))
+    if len(pool) == 0 or count <= 0:
+        return np.zeros((0, 3))
+    return pool[rng.integers(len(pool), size=count)] + 0.5
 
 
 # --------------------------------------------------------------------------- detection
