@@ -209,8 +209,7 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
         kind = g["pairs/kind"][()][idx].astype(np.int64) if "pairs/kind" in g else np.zeros(len(idx), np.int64)
         grid = self.grid(rec)
         weight = g["volume/weight"][rec.v] if "volume/weight" in g else None
-        res = resample_tsdf(tsdf, ds.index.origins[rec.scene_key], ds.index.voxel_size_m, grid, weight)
-        vol, seen = res if weight is not None else (res, np.ones_like(res))
+        vol, seen = resample_with_seen(tsdf, ds.index.origins[rec.scene_key], ds.index.voxel_size_m, grid, weight)
         T = frames[idx]
         w = (T[:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m        # continuous grid coordinates
         axes = [T[:, :3, 0], T[:, :3, 1], T[:, :3, 2]]
@@ -244,6 +243,20 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
         }
 
 
+def resample_with_seen(tsdf, origin, voxel_size_m: float, grid: VGNGrid, weight=None):
+    """(t, seen) on the cube (:func:`datagen.exports.vgn.resample_tsdf`); seen is all ones
+    without a weight grid."""
+    if weight is None:
+        t = resample_tsdf(tsdf, origin, voxel_size_m, grid)
+        return t, np.ones_like(t)
+    return resample_tsdf(tsdf, origin, voxel_size_m, grid, weight)
+
+
+def label_band(t: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """The observed voxels of the cube where labels put grasp centres: -1 < TSDF < :data:`MASK_TSDF`."""
+    return (t > -1.0) & (t < MASK_TSDF) & (seen > 0.5)
+
+
 def empty_voxels(rng: np.random.Generator, t: np.ndarray, seen: np.ndarray, centres: np.ndarray,
                  count: int) -> np.ndarray:
     """Grid coordinates (count, 3) of "empty" grasp centres, voxel centres drawn uniformly among
@@ -254,7 +267,7 @@ def empty_voxels(rng: np.random.Generator, t: np.ndarray, seen: np.ndarray, cent
     from scipy.ndimage import binary_dilation
 
     R = t.shape[0]
-    band = (t > -1.0) & (t < MASK_TSDF) & (seen > 0.5)
+    band = label_band(t, seen)
     near = np.zeros(t.shape, dtype=bool)
     ijk = np.floor(np.asarray(centres, dtype=np.float64).reshape(-1, 3)).astype(np.int64)
     ijk = ijk[np.all((ijk >= 0) & (ijk < R), axis=1)]
@@ -300,7 +313,7 @@ class VGNDetector:
         from scipy.ndimage import binary_dilation, maximum_filter
 
         P = self.params
-        band = (t > -1.0) & (t < MASK_TSDF) & (seen > 0.5)
+        band = label_band(t, seen)
         near = binary_dilation(band, iterations=MASK_VOXELS) & (band | (seen <= 0.5))
         z = grid.centres()[..., 2]
         valid = (near & (z > floor_z + 0.5 * grid.voxel_size_m) & (width_m >= P.min_width_m)
@@ -319,8 +332,7 @@ class VGNDetector:
         P = self.params
         tm = _Timer()
         grid = self.grid_for(volume)
-        res = resample_tsdf(volume.tsdf, volume.origin, volume.voxel_size_m, grid, volume.weight)
-        t, seen = res if volume.weight is not None else (res, np.ones_like(res))
+        t, seen = resample_with_seen(volume.tsdf, volume.origin, volume.voxel_size_m, grid, volume.weight)
         tm.lap("resample")
         x = torch.from_numpy(np.ascontiguousarray(t, dtype=np.float32))[None, None].to(self.device)
         with torch.no_grad():
