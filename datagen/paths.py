@@ -23,3 +23,10 @@ def labels_dir(cfg) -> Path:
 
 def scenes_dir(cfg) -> Path:
     return stage_dir(cfg, "scenes")
+
+
+def labels_beside(scenes_folder) -> Path:
+    """The label files of a scenes folder in the standard layout: ``<out>/scenes/<set>`` ->
+    ``<out>/labels/<set>`` (whether or not it exists)."""
+    folder = Path(scenes_folder)
+    return folder.parent.parent / "labels" / folder.name

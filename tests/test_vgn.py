@@ -274,6 +274,7 @@ def test_export_writes_the_vgn_layout_and_its_check_passes_and_fails(shards, tmp
     assert set(num[:, 8]) == {0.0, 1.0} and np.allclose(np.linalg.norm(num[:, :4], axis=1), 1, atol=1e-6)
     # positions are grid-frame metres: back in the world they are the pairs' midpoints
     assert (num[:, 4:7] >= 0).all() and (num[:, 4:7] <= setup["size"]).all()
+    assert setup["labels"] == "pair"                          # shards alone: no label files beside them
     assert main(["stage=verify", f"data={root}", f"out={out}", "executor=serial", "progress=false"]) == 0
     report = json.loads((out / "verify" / "export-vgn-primitive" / "report.json").read_text())
     assert report["counts"]["grasps"] == len(rows) - 1 and report["counts"]["scenes"] == 4
@@ -360,3 +361,95 @@ def test_learned_methods_take_their_checkpoint_or_are_left_out_with_a_note(tmp_p
     cfg.eval.checkpoints.vgn = str(tmp_path / "missing.pt")
     with pytest.raises(FileNotFoundError, match="eval.checkpoints.vgn"):
         stage.resolve_learned(cfg, ["vgn"], [])
+
+
+# ----------------------------------------------------------------------------- per-angle labels
+def test_vgn_labels_one_grasp_per_tried_pair_and_approach_angle_from_the_label_files(tiny_dataset):
+    """On a real pipeline's shards and label files: every physically tried (pair, angle) is one
+    grasp in that angle's frame of the label file, positive exactly when that angle's success
+    fraction reaches the threshold and the hand is free there in the scene."""
+    import h5py
+
+    from datagen.__main__ import compose
+    from datagen.formats import labels as labels_format
+    from training.vgn import VGNVolumeDataset, kind_params, labels_for
+
+    data = tiny_dataset / "scenes" / "demo"
+    index = index_shards(find_shards(data))
+    cfg = compose(["stage=train", f"data={data}", "train.model=vgn"])
+    folder, threshold = labels_for(cfg, index)
+    assert folder == tiny_dataset / "labels" / "demo" and threshold == cfg.label.quality_threshold
+    assert kind_params(cfg, index)["labels"] == "angle"
+    assert labels_for(compose(["stage=train", "train.vgn_labels=pair"]), index)[0] is None
+    ds = VGNVolumeDataset(index, index.volumes, 64, 0.5, False, 0, 2, labels_dir=folder, quality_threshold=threshold)
+    checked = positives = 0
+    for rec in index.volumes[::len(index.volumes) // 2 or 1]:
+        with h5py.File(rec.shard, "r") as f:
+            g = f[rec.scene]
+            tab = ds._table(rec, g)
+            ids = [s.decode() for s in g["objects/id"][()]]
+            T_wo = g["objects/T_world_object"][()]
+            free = g["pairs/approach_free"][()]
+            angles = g["pairs/approach_angles"][()].astype(np.float64)
+            kind = g["pairs/kind"][()]
+            P1, P2, obj = g["pairs/p1"][()], g["pairs/p2"][()], g["pairs/object"][()]
+            tried = 0
+            for k in np.unique(obj[kind != 3]):
+                lab = labels_format.read(str(folder / f"{ids[k]}.h5"), ("p1", "p2", "physics/trials",
+                                                                       "physics/success")).arrays
+                tried_k = lab["physics/trials"] > 0
+                rows = np.flatnonzero((obj == k) & (kind != 3))
+                for m in rows:                                           # the pair's label-file row
+                    p1o, p2o = geo.transform_points(geo.invert(T_wo[k]), np.stack([P1[m], P2[m]]))
+                    r = int(np.argmin(np.linalg.norm(lab["p1"] - p1o, axis=1) + np.linalg.norm(lab["p2"] - p2o, axis=1)))
+                    sel = np.flatnonzero(tab["pair"] == m)
+                    assert len(sel) == tried_k[r].sum()
+                    tried += len(sel)
+                    frames_k = T_wo[k] @ geo.grasp_frames(lab["p1"][r][None], lab["p2"][r][None], angles)[0]
+                    for j in sel:
+                        a = int(np.argmin([np.abs(frames_k[i] - tab["frames"][j]).max() for i in range(len(angles))]))
+                        assert np.abs(frames_k[a] - tab["frames"][j]).max() < 1e-4 and tried_k[r, a]
+                        frac = lab["physics/success"][r, a] / lab["physics/trials"][r, a]
+                        assert tab["label"][j] == (frac >= threshold and free[m, a])
+                        positives += int(tab["label"][j])
+            assert tried == int((kind[tab["pair"]] != 3).sum())
+            assert set(np.flatnonzero(kind == 0)) <= set(tab["pair"][tab["label"]])  # kind 0: a good free angle
+            checked += 1
+    assert checked and len(tab["pair"]) and positives
+    s = ds[0]
+    assert s["quat"].shape == (64 + round(0.25 * 64), 4)
+    assert torch.allclose(s["quat"].norm(dim=1), torch.ones(len(s["quat"])), atol=1e-5)
+
+
+def test_vgn_export_beside_label_files_writes_one_row_per_tried_angle(tiny_dataset, tmp_path):
+    import h5py
+
+    from datagen.exports.scenes import scene_candidates
+    from datagen.gripper import Gripper
+
+    data = tiny_dataset / "scenes" / "demo"
+    out = tmp_path / "out"
+    assert main(["stage=export", "format=vgn", f"data={data}", f"out={out}", "objects=demo",
+                 "executor=serial", "progress=false"]) == 0
+    root = out / "export" / "vgn" / "demo"
+    setup = json.loads((root / "setup.json").read_text())
+    assert setup["labels"] == "angle" and setup["format_version"] == 2
+    with open(root / "grasps.csv", newline="") as fh:
+        rows = list(csv.reader(fh))[1:]
+    expected = positives = 0
+    for shard in sorted(data.glob("shard-*.h5")):
+        with h5py.File(shard, "r") as f:
+            for sid, g in f.items():
+                if not (isinstance(g, h5py.Group) and "pairs/observed" in g):
+                    continue
+                c = scene_candidates(g, tiny_dataset / "labels" / "demo", 0.5, Gripper())
+                seen = g["pairs/observed"][len(g["volume/frames"]) - 1].astype(bool)[c["pair"]]
+                grid = layout.grid_for_volume(g["volume"].attrs["origin"], g["volume/tsdf"].shape[1:],
+                                              float(g["volume"].attrs["voxel_size_m"]))
+                local = c["frames"][:, :3, 3] - np.asarray(grid.origin)
+                inside = np.all((local >= 0) & (local < grid.size_m), axis=1)
+                ok = seen & inside & (c["width"] > 0) & (c["width"] <= 0.08)
+                expected += int(ok.sum())
+                positives += int((c["labels"][ok] == 1).sum())
+    assert len(rows) == expected > 0 and sum(int(r[9]) for r in rows) == positives > 0
+    assert main(["stage=verify", f"data={root}", f"out={out}", "executor=serial", "progress=false"]) == 0

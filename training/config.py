@@ -44,6 +44,7 @@ class TrainConfig:
     resume: bool = True                  # continue from checkpoints/last.pt when it exists
     # --- model kind (training/models.py): one loop and one checkpoint format for all
     model: str = "cpn"                   # cpn | vgn | vpn
+    vgn_labels: str = "auto"             # vgn: angle (one grasp per tried pair x approach angle, from the label files) | pair | auto (angle where the label files are found)
 
     PRESETS: ClassVar[dict] = {"cpu": [8, 16, 32, 64, 128], "paper": [16, 32, 64, 128, 256]}
 
@@ -85,6 +86,8 @@ class TrainConfig:
             out.append(("train.device", f"must be auto, cpu or cuda, got {self.device!r}"))
         if self.keep_checkpoints < 0:
             out.append(("train.keep_checkpoints", f"must be >= 0, got {self.keep_checkpoints}"))
+        if self.vgn_labels not in ("auto", "angle", "pair"):
+            out.append(("train.vgn_labels", f"must be auto, angle or pair, got {self.vgn_labels!r}"))
         if self.model not in MODEL_KINDS:
             out.append(("train.model", f"unknown model kind {self.model!r}; choose from {list(MODEL_KINDS)}"))
         return out

@@ -16,8 +16,11 @@ opening width (in grid voxels).
 positives the orientation loss ``min(1 - |<q, q_hat>|, 1 - |<q Rz(pi), q_hat>|)`` (the hand's
 half-turn symmetry about its approach axis) plus ``0.01 (w - w_hat)^2`` on the width in voxels.
 
-**Labels** from our physics (:func:`datagen.exports.vgn.scene_grasps`): every observed pair of
-a training volume is a grasp at its midpoint's voxel with its frame's quaternion and its width;
+**Labels** from our physics (:func:`datagen.exports.vgn.scene_grasp_table`): every physically
+tried (pair, approach angle) of the label files whose pair a training volume observes is a
+grasp at the pair midpoint's voxel, in that angle's frame, with the contact distance as width,
+positive where that angle succeeded and is free in the scene (``train.vgn_labels=angle``, the
+default where the label files are found; ``pair``: each pair once with its pooled label);
 a sample is one volume with ``train.pairs_per_volume`` of them drawn as for the CPN
 (``train.positive_fraction`` positive), plus ``EMPTY_FRACTION`` x as many **empty** negatives
 (:func:`empty_voxels`: voxels of the detector's band with no pair centre within a voxel, label
@@ -68,6 +71,7 @@ class VGNParams:
     grid_voxel_size_m: float = 0.0096     # of the training grid (0.384 m / 40)
     source_voxel_size_m: float = 0.006    # of the scene volumes it was trained on
     max_opening_m: float = 0.08
+    labels: str = "pair"                  # the rule of its training labels: angle | pair (train.vgn_labels)
 
     def __post_init__(self):
         self.channels = [int(c) for c in self.channels]
@@ -163,11 +167,14 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
     ``valid`` (P,) float32 (0 where the grasp centre is outside the cube); ``index`` ()."""
 
     def __init__(self, index, records, pairs_per_volume: int, positive_fraction: float, augment: bool,
-                 seed: int, stream: int, resolution: int = RESOLUTION):
+                 seed: int, stream: int, resolution: int = RESOLUTION, labels_dir=None,
+                 quality_threshold: float = 0.5):
         from training.dataset import VolumePairDataset
 
         self.base = VolumePairDataset(index, records, pairs_per_volume, positive_fraction, augment, seed, stream)
         self.resolution = int(resolution)
+        self.labels_dir = None if labels_dir is None else str(labels_dir)
+        self.quality_threshold = float(quality_threshold)
         self._tables: dict = {}
 
     def __len__(self) -> int:
@@ -180,14 +187,22 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
         ix = self.base.index
         return grid_for_volume(ix.origins[rec.scene_key], ix.shape, ix.voxel_size_m, self.resolution)
 
-    def _table(self, rec, g):
-        """All pairs' frames and widths of a scene, computed once per process."""
-        from datagen.exports.vgn import pair_frames
-
+    def _table(self, rec, g) -> dict:
+        """The labelled grasps of a scene, computed once per process: ``frames`` (G,4,4) float32
+        world grasp frames, ``width`` (G,) m, ``label`` (G,) bool, ``kind`` (G,) int64 and
+        ``pair`` (G,) the shard pair row (whose ``pairs/observed`` decides if a volume sees it).
+        :func:`datagen.exports.vgn.scene_grasp_table`: with ``labels_dir`` one grasp per
+        physically tried (pair, approach angle) of the label files, else one per pair."""
         key = rec.scene_key
         if key not in self._tables:
-            p1, p2 = g["pairs/p1"][()].astype(np.float64), g["pairs/p2"][()].astype(np.float64)
-            self._tables[key] = (pair_frames(g), np.linalg.norm(p2 - p1, axis=1))
+            from datagen.exports.vgn import scene_grasp_table
+
+            t = scene_grasp_table(g, self.labels_dir, self.quality_threshold)
+            self._tables[key] = {"frames": np.asarray(t["T_world_grasp"], dtype=np.float32),
+                                 "width": np.asarray(t["width_m"], dtype=np.float64),
+                                 "label": np.asarray(t["label"], dtype=bool),
+                                 "kind": np.asarray(t["kind"], dtype=np.int64),
+                                 "pair": np.asarray(t["pair"], dtype=np.int64)}
         return self._tables[key]
 
     def __getitem__(self, key):
@@ -201,23 +216,23 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
         rng = ds.rng(epoch, i)
         g = ds._file(rec.shard)[rec.scene]
         tsdf = g["volume/tsdf"][rec.v].astype(np.float32)
-        observed = g["pairs/observed"][rec.v].astype(bool)
-        label = g["pairs/label"][()].astype(bool)
+        tab = self._table(rec, g)
+        observed = g["pairs/observed"][rec.v].astype(bool)[tab["pair"]]
+        label = tab["label"]
         idx = draw_pairs(rng, np.flatnonzero(observed & label), np.flatnonzero(observed & ~label),
                          ds.pairs_per_volume, ds.positive_fraction)
-        frames, widths = self._table(rec, g)
-        kind = g["pairs/kind"][()][idx].astype(np.int64) if "pairs/kind" in g else np.zeros(len(idx), np.int64)
+        kind = tab["kind"][idx]
         grid = self.grid(rec)
         weight = g["volume/weight"][rec.v] if "volume/weight" in g else None
         vol, seen = resample_with_seen(tsdf, ds.index.origins[rec.scene_key], ds.index.voxel_size_m, grid, weight)
-        T = frames[idx]
+        T = tab["frames"][idx].astype(np.float64)
         w = (T[:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m        # continuous grid coordinates
         axes = [T[:, :3, 0], T[:, :3, 1], T[:, :3, 2]]
-        width = widths[idx] / grid.voxel_size_m
+        width = tab["width"][idx] / grid.voxel_size_m
         lab = label[idx].astype(np.float32)
         n_empty = int(round(EMPTY_FRACTION * ds.pairs_per_volume))
         if n_empty:
-            centres = (frames[observed][:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m
+            centres = (tab["frames"][observed][:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m
             ew = empty_voxels(rng, vol, seen, centres, n_empty)
             w = np.concatenate([w, ew])
             axes = [np.concatenate([a, np.tile(e, (len(ew), 1))]) for a, e in zip(axes, np.eye(3))]
@@ -373,17 +388,45 @@ class VGNDetector:
 # --------------------------------------------------------------------------- the model kind
 def kind_params(cfg, index) -> dict:
     grid = grid_for_volume(np.zeros(3), index.shape, index.voxel_size_m, RESOLUTION)
+    labels, _ = labels_for(cfg, index)
     return VGNParams(grid_voxel_size_m=float(grid.voxel_size_m), source_voxel_size_m=float(index.voxel_size_m),
-                     max_opening_m=float(cfg.gripper.max_opening_m)).to_dict()
+                     max_opening_m=float(cfg.gripper.max_opening_m),
+                     labels="pair" if labels is None else "angle").to_dict()
 
 
 def kind_build(params: dict, device="cpu") -> VGN:
     return build_model(VGNParams.from_dict(params), device)
 
 
+def labels_for(cfg, index):
+    """(labels folder or None, quality threshold) of ``train.vgn_labels``: the label files beside
+    the shards (``<out>/scenes/<set>`` -> ``<out>/labels/<set>``) and the threshold the shards
+    were labelled with; ``pair`` gives None, ``auto`` None where that folder is absent, ``angle``
+    a clear error there."""
+    from pathlib import Path
+
+    from datagen.exports.scenes import made_with
+    from datagen.paths import labels_beside
+
+    mode = cfg.train.vgn_labels
+    threshold = float(cfg.label.quality_threshold)
+    if mode == "pair" or not index.volumes:
+        return None, threshold
+    folder = Path(index.volumes[0].shard).parent
+    labels = labels_beside(folder)
+    if not labels.is_dir():
+        if mode == "angle":
+            raise FileNotFoundError(f"train.vgn_labels=angle reads the label files of the shards in {folder} at "
+                                    f"{labels}, which does not exist (train.vgn_labels=pair labels per pair)")
+        return None, threshold
+    return labels, float(made_with(folder, "label").get("quality_threshold", threshold))
+
+
 def kind_dataset(cfg, index, records, augment: bool, seed: int, stream: int):
     t = cfg.train
-    return VGNVolumeDataset(index, records, t.pairs_per_volume, t.positive_fraction, augment, seed, stream)
+    labels, threshold = labels_for(cfg, index)
+    return VGNVolumeDataset(index, records, t.pairs_per_volume, t.positive_fraction, augment, seed, stream,
+                            labels_dir=labels, quality_threshold=threshold)
 
 
 def kind_detector(path, cfg, device="cpu") -> VGNDetector:

@@ -69,7 +69,9 @@ def _match_rows(lab: dict, p1_obj: np.ndarray, p2_obj: np.ndarray) -> np.ndarray
 
 
 def scene_candidates(g, labels_dir: Path, threshold: float, gripper) -> dict:
-    """Candidates (world frame) of one scene group of a shard; see the module docstring."""
+    """Candidates (world frame) of one scene group of a shard; see the module docstring.
+    ``transforms`` are the Panda hand poses of the export, ``frames`` the same grasps as this
+    project's grasp frames (:func:`datagen.geometry.grasp_frames` of the label file, in the world)."""
     from datagen.exports.acronym import panda_poses
 
     ids = [s.decode() if isinstance(s, bytes) else str(s) for s in g["objects/id"][()]]
@@ -122,12 +124,13 @@ def scene_candidates(g, labels_dir: Path, threshold: float, gripper) -> dict:
         # frames of each distinct pair at every angle, then one per candidate (memory ~ pairs x angles)
         upair, first, inv = np.unique(pair, return_index=True, return_inverse=True)
         T_og = geo.grasp_frames(cat["p1o"][first], cat["p2o"][first], angles)[inv.reshape(-1), ang]
-        T_world = panda_poses(T_wo[obj[pair]] @ T_og, gripper)
+        frames = T_wo[obj[pair]] @ T_og
+        T_world = panda_poses(frames, gripper)
     else:
-        T_world = np.zeros((0, 4, 4))
+        frames = T_world = np.zeros((0, 4, 4))
     order = np.argsort(obj[pair], kind="stable")
     contacts = np.stack([P1[pair], P2[pair]], axis=1)
-    return {"transforms": T_world[order], "contacts": contacts[order], "labels": cat["label"][order].astype(np.uint8),
+    return {"transforms": T_world[order], "frames": frames[order], "contacts": contacts[order], "labels": cat["label"][order].astype(np.uint8),
             "kind": cat["kind"][order].astype(np.uint8), "quality": cat["quality"][order].astype(np.float32),
             "width": np.linalg.norm(contacts[:, 1] - contacts[:, 0], axis=1)[order].astype(np.float32),
             "object": obj[pair][order].astype(np.int16), "pair": pair[order].astype(np.int32),

@@ -17,17 +17,18 @@ VGN and ``scipy.spatial.transform.Rotation`` write it) and the width; :func:`vox
 goes back (origin at the voxel centre, so within half a voxel per axis). The hand is symmetric
 under a half turn about its approach axis: q and q * Rz(pi) (:func:`half_turn`) are one grasp.
 
-**Labels from our physics** (:func:`scene_grasps`). Each observed pair of a shard scene is one
-grasp: centre the pair's midpoint, width its contact distance, label ``pairs/label`` (kind 0
-positive), kind ``pairs/kind``. A shard stores the physical outcome per pair (pooled over the
-tried approach angles) and, per approach angle, whether the hand is free in the scene
-(``pairs/approach_free``); the per-angle trial counts stay in the label files. The grasp's
-rotation about its axis is therefore the approach angle free in the scene that comes nearest
-to straight down (the frames of the label files, ``T_world_object @ grasp_frames(p1_obj,
-p2_obj, approach_angles)``, so the angle is one of the hand poses the scene stage checked);
-for a pair with no free angle (negatives: the scenes check them only with
-``scenes.check_negatives``) or a shard without ``pairs/approach_free``, the frame of angle 0
-built in the world (the top-down approach about the same axis).
+**Labels from our physics** (:func:`scene_grasp_table`). Per approach angle, where the set's
+label files are beside the shards: every physically tried (pair, approach angle) of a scene's
+pairs is one grasp, VGN's own unit (a hand pose tried in simulation and its outcome): centre
+the pair's midpoint, rotation that angle's frame of the label file (``T_world_object @
+grasp_frames(p1_obj, p2_obj, approach_angles)``), width the contact distance, positive where
+that angle's success fraction reaches the threshold and the hand is free there in the scene
+(the scene export's candidates, :func:`datagen.exports.scenes.scene_candidates`); re-paired
+pairs once, negative. Per pair, without label files: each pair once, label ``pairs/label``
+(kind 0 positive); its rotation about the grasp axis is the approach angle free in the scene
+that comes nearest to straight down (:func:`pair_frames`); for a pair with no free angle or a
+shard without ``pairs/approach_free``, the frame of angle 0 built in the world (the top-down
+approach about the same axis).
 
 **Export layout** (``<out>/export/vgn/<set>/``), VGN's raw dataset as ``vgn/io.py`` reads it:
 ``scenes/<scene_id>.npz`` with ``grid`` (1, 40, 40, 40) float32, ``grasps.csv`` with the
@@ -54,7 +55,7 @@ import numpy as np
 from datagen import geometry as geo
 
 RESOLUTION = 40
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2           # 2: one row per tried (pair, approach angle) where the label files are found
 CSV_COLUMNS = ("scene_id", "qx", "qy", "qz", "qw", "x", "y", "z", "width", "label")
 OPEN3D_BAND = 0.98           # Open3D exports voxels with |tsdf| below this (VGN's grid input)
 
@@ -186,23 +187,50 @@ def pair_frames(g, rows: np.ndarray | None = None) -> np.ndarray:
     return T
 
 
-def scene_grasps(g, v: int, observed_only: bool = True) -> dict:
-    """The grasps of volume ``v`` of a shard scene group ``g``: ``rows`` (N,) pair rows,
-    ``T_world_grasp`` (N,4,4), ``width_m`` (N,), ``label`` (N,) uint8, ``kind`` (N,) uint8."""
+def scene_grasp_table(g, labels_dir=None, threshold: float = 0.5, gripper=None) -> dict:
+    """Every labelled grasp of a shard scene (all its volumes): ``pair`` (G,) the shard pair
+    row, ``T_world_grasp`` (G,4,4), ``width_m`` (G,), ``label`` (G,) uint8, ``kind`` (G,) uint8,
+    ``angle`` (G,) int16 (the column of ``pairs/approach_free``; -1 for the per-pair rule).
+
+    With ``labels_dir`` (the per-angle rule, the module docstring): every physically tried
+    (pair, approach angle) of the label files, positive where that angle's success fraction
+    reaches ``threshold`` and the hand is free there in the scene, and each re-paired pair once
+    (:func:`datagen.exports.scenes.scene_candidates`). Without: each pair once, label
+    ``pairs/label``, in the frame of :func:`pair_frames`."""
+    if labels_dir is not None:
+        from datagen.exports.scenes import scene_candidates
+        from datagen.gripper import Gripper
+
+        c = scene_candidates(g, Path(labels_dir), threshold, gripper or Gripper())
+        return {"pair": c["pair"].astype(np.int64), "T_world_grasp": c["frames"], "width_m": c["width"].astype(np.float64),
+                "label": c["labels"].astype(np.uint8), "kind": c["kind"].astype(np.uint8),
+                "angle": c["angle"].astype(np.int16)}
     M = len(g["pairs/label"])
-    rows = np.flatnonzero(g["pairs/observed"][v].astype(bool)) if observed_only else np.arange(M)
-    p1 = g["pairs/p1"][()][rows].astype(np.float64)
-    p2 = g["pairs/p2"][()][rows].astype(np.float64)
-    kind = g["pairs/kind"][()][rows].astype(np.uint8) if "pairs/kind" in g else np.zeros(len(rows), np.uint8)
-    return {"rows": rows, "T_world_grasp": pair_frames(g, rows), "width_m": np.linalg.norm(p2 - p1, axis=1),
-            "label": g["pairs/label"][()][rows].astype(np.uint8), "kind": kind}
+    p1 = g["pairs/p1"][()].astype(np.float64)
+    p2 = g["pairs/p2"][()].astype(np.float64)
+    kind = g["pairs/kind"][()].astype(np.uint8) if "pairs/kind" in g else np.zeros(M, np.uint8)
+    return {"pair": np.arange(M), "T_world_grasp": pair_frames(g), "width_m": np.linalg.norm(p2 - p1, axis=1),
+            "label": g["pairs/label"][()].astype(np.uint8), "kind": kind, "angle": np.full(M, -1, np.int16)}
+
+
+def scene_grasps(g, v: int, observed_only: bool = True, labels_dir=None, threshold: float = 0.5) -> dict:
+    """The grasps of volume ``v`` of a shard scene group ``g`` (:func:`scene_grasp_table`, those
+    whose pair is observed in ``v``): ``rows`` (N,) pair rows, ``T_world_grasp`` (N,4,4),
+    ``width_m`` (N,), ``label`` (N,) uint8, ``kind`` (N,) uint8, ``angle`` (N,)."""
+    t = scene_grasp_table(g, labels_dir, threshold)
+    keep = g["pairs/observed"][v].astype(bool)[t["pair"]] if observed_only else np.ones(len(t["pair"]), bool)
+    out = {k: val[keep] for k, val in t.items()}
+    out["rows"] = out.pop("pair")
+    return out
 
 
 # --------------------------------------------------------------------------- the export
-def scene_record(g, scene_id: str, max_opening_m: float, resolution: int = RESOLUTION) -> tuple[np.ndarray, list, VGNGrid]:
-    """(grid (1,R,R,R) float32 in VGN's values, CSV rows, the grid) of a scene's last volume.
+def scene_record(g, scene_id: str, max_opening_m: float, resolution: int = RESOLUTION, labels_dir=None,
+                 threshold: float = 0.5) -> tuple[np.ndarray, list, VGNGrid, int]:
+    """(grid (1,R,R,R) float32 in VGN's values, CSV rows, the grid, the grasps before leaving
+    out) of a scene's last volume.
     Grasps whose centre is outside the cube or whose width exceeds ``max_opening_m`` (re-paired
-    contacts can be) are left out."""
+    contacts can be) are left out. ``labels_dir``: the per-angle rule (:func:`scene_grasp_table`)."""
     vol = g["volume"]
     v = len(vol["frames"]) - 1
     tsdf = vol["tsdf"][v].astype(np.float32)
@@ -213,12 +241,12 @@ def scene_record(g, scene_id: str, max_opening_m: float, resolution: int = RESOL
     res = resample_tsdf(tsdf, origin, voxel, grid, weight)
     t, seen = res if weight is not None else (res, None)
     values = vgn_grid_values(t, seen)[None]
-    gr = scene_grasps(g, v)
+    gr = scene_grasps(g, v, labels_dir=labels_dir, threshold=threshold)
     ijk, quat, width, inside = grasp_to_voxel(gr["T_world_grasp"], gr["width_m"], grid)
     pos = gr["T_world_grasp"][:, :3, 3] - np.asarray(grid.origin)
     rows = [(scene_id, *(float(x) for x in quat[i]), *(float(x) for x in pos[i]), float(width[i]), int(gr["label"][i]))
             for i in np.flatnonzero(inside & (width > 0) & (width <= max_opening_m))]
-    return values, rows, grid
+    return values, rows, grid, len(gr["rows"])
 
 
 def _csv_text(rows: list, header: bool) -> str:
@@ -231,8 +259,10 @@ def _csv_text(rows: list, header: bool) -> str:
     return buf.getvalue()
 
 
-def export_shard(shard: Path, root: Path, csv_path: Path, max_opening_m: float) -> dict:
-    """Every scene of a shard -> ``scenes/<scene_id>.npz``; its grasps -> ``csv_path`` (no header)."""
+def export_shard(shard: Path, root: Path, csv_path: Path, max_opening_m: float, labels_dir=None,
+                 threshold: float = 0.5) -> dict:
+    """Every scene of a shard -> ``scenes/<scene_id>.npz``; its grasps -> ``csv_path`` (no header).
+    ``labels_dir``: one grasp per tried (pair, approach angle) (:func:`scene_grasp_table`)."""
     from datagen.fileio import atomic_output
     from datagen.shards import ShardReader
 
@@ -241,12 +271,11 @@ def export_shard(shard: Path, root: Path, csv_path: Path, max_opening_m: float) 
     with ShardReader(shard) as r:
         for sid in r.scene_ids:
             g = r.file[sid]
-            values, rows, _ = scene_record(g, sid, max_opening_m)
+            values, rows, _, total = scene_record(g, sid, max_opening_m, labels_dir=labels_dir, threshold=threshold)
             with atomic_output(Path(root) / "scenes" / f"{sid}.npz") as tmp:
                 with open(tmp, "wb") as fh:
                     np.savez_compressed(fh, grid=values)
-            v = len(g["volume/frames"]) - 1
-            counts["left_out"] += int(g["pairs/observed"][v].sum()) - len(rows)
+            counts["left_out"] += total - len(rows)
             counts["scenes"] += 1
             counts["grasps"] += len(rows)
             counts["positive_grasps"] += sum(int(x[9]) for x in rows)
@@ -272,7 +301,7 @@ def write_table(root: Path, parts: list) -> int:
     return n
 
 
-def write_setup(root: Path, cfg, grid: VGNGrid, summary) -> None:
+def write_setup(root: Path, cfg, grid: VGNGrid, summary, labels: str = "pair") -> None:
     """``setup.json``: VGN's setup keys plus what a reader needs to place the grid in our world."""
     from datagen.fileio import write_json_atomic
 
@@ -281,7 +310,7 @@ def write_setup(root: Path, cfg, grid: VGNGrid, summary) -> None:
         "format": "vgn", "format_version": FORMAT_VERSION, "size": grid.size_m, "resolution": grid.resolution,
         "voxel_size_m": grid.voxel_size_m, "origin_world": list(grid.origin),
         "max_opening_width": float(gripper.max_opening_m), "finger_depth": float(gripper.finger_length_m),
-        "columns": list(CSV_COLUMNS), "object_set": cfg.objects.name, "config_hash": cfg.hash("export"),
+        "columns": list(CSV_COLUMNS), "labels": labels, "object_set": cfg.objects.name, "config_hash": cfg.hash("export"),
         "counts": summary.counts,
     })
 

@@ -155,8 +155,10 @@ def process_vgn_shard(unit: Unit, cfg, rng) -> dict:
     """One shard: each scene -> ``scenes/<scene_id>.npz``, its grasps -> ``shards/<shard>.csv``."""
     from datagen.exports import vgn
 
+    labels = unit.payload.get("labels")
     counts = vgn.export_shard(Path(unit.payload["shard"]), Path(unit.payload["root"]), Path(unit.payload["csv"]),
-                              cfg.gripper.max_opening_m)
+                              cfg.gripper.max_opening_m, labels_dir=labels,
+                              threshold=float(unit.payload.get("threshold", cfg.label.quality_threshold)))
     write_json_atomic(unit.output, {"shard": Path(unit.payload["shard"]).name, "counts": counts})
     return counts
 
@@ -170,10 +172,17 @@ def run_vgn(cfg):
     if not shards:
         raise FileNotFoundError(f"no scene shards in {src}: run `python -m datagen stage=scenes` first (or set data=DIR)")
     root = export_dir(cfg)
+    from datagen.exports.scenes import made_with
+    from datagen.paths import labels_beside
+
+    labels = labels_beside(src.resolve())                  # per-angle labels where the label files are there
+    rule = {"labels": str(labels), "threshold": float(made_with(src, "label").get("quality_threshold",
+                                                                                   cfg.label.quality_threshold))} \
+        if labels.is_dir() else {}
     with OutputLock(root, "export", cfg.executor.lock_wait_s):   # grasps.csv and setup.json under the lock too
         units = [Unit(id=p.stem, output=str(root / "shards" / f"{p.stem}.json"),
                       payload={"shard": str(p.resolve()), "root": str(root),
-                               "csv": str(root / "shards" / f"{p.stem}.csv")}) for p in shards]
+                               "csv": str(root / "shards" / f"{p.stem}.csv"), **rule}) for p in shards]
         summary = run_stage(STAGE, cfg, units, process_vgn_shard, root, desc="export vgn")
         parts = [u.payload["csv"] for u in units if Path(u.output).is_file() and Path(u.payload["csv"]).is_file()]
         summary.counts["table_rows"] = vgn.write_table(root, parts)
@@ -182,7 +191,7 @@ def run_vgn(cfg):
         with ShardReader(shards[0]) as r:
             g = r.file[r.scene_ids[0]]["volume"]
             grid = vgn.grid_for_volume(g.attrs["origin"], g["tsdf"].shape[1:], float(g.attrs["voxel_size_m"]))
-        vgn.write_setup(root, cfg, grid, summary)
+        vgn.write_setup(root, cfg, grid, summary, labels="angle" if rule else "pair")
     return summary
 
 
