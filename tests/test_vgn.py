@@ -298,11 +298,24 @@ def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards,
     from training.vgn import VGN
 
     args = ["stage=train", "train.model=vgn", "train.name=vgn", f"data={shards}", f"out={tmp_path}",
-            "train.epochs=1", "train.num_workers=0", "train.pairs_per_volume=16", "progress=false"]
+            "train.epochs=1", "train.num_workers=0", "train.pairs_per_volume=16", "train.val_fraction=0.25",
+            "train.test_fraction=0.25", "progress=false"]
     assert main(args) == 0
     run = tmp_path / "train" / "vgn"
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 1 and np.isfinite(rows[0]["train_loss"]) and rows[0]["val_ap"] is not None
+    # the test split: every observed grasp of the test scenes' volumes once (pair rule: no label files here)
+    import h5py
+
+    test = json.loads((run / "test_metrics.json").read_text())
+    scenes = json.loads((run / "data.json").read_text())["test_scenes"]
+    observed = 0
+    for p in sorted(shards.glob("*.h5")):
+        with h5py.File(p, "r") as f:
+            observed += sum(int(f[k]["pairs/observed"][()].sum()) for k in f
+                            if isinstance(f[k], h5py.Group) and f"{p.name}/{k}" in scenes)
+    assert test["split"] == "test" and test["pairs"] == observed > 0 and len(scenes) == 1
+    assert 0 < test["positives"] < test["pairs"] and 0 <= test["ap"] <= 1
     model, meta = load_model(run / "checkpoints" / "best.pt")
     assert isinstance(model, VGN) and meta["model"] == "vgn" and not model.training
     assert meta["model_params"]["grid_voxel_size_m"] == pytest.approx(0.008)

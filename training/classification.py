@@ -137,13 +137,19 @@ def evaluate_pairs(checkpoint, data_dir, device: str = "cpu", pairs_per_volume: 
                          "pairs": int(len(pick)), "ap": bal["ap"], "accuracy": bal["accuracy"]}}
 
 
-def test_split_report(checkpoint, index, records, device: str = "cpu") -> dict:
+def test_split_report(checkpoint, index, records, device: str = "cpu", cfg=None) -> dict | None:
     """The trainer's test-split figures: :func:`natural_metrics` of the checkpoint on every
-    observed pair of ``records`` (scenes neither trained nor selected on), with the split's size."""
+    labelled item ``records`` observe, once (scenes neither trained nor selected on), with the
+    split's size: the CPN's observed pairs, VGN's observed grasps (its kind's ``score_volumes``);
+    None for a kind without one."""
     from training.checkpoint import load_model
+    from training.models import get_kind
 
     model, meta = load_model(checkpoint, device)
-    prob, label, kind, _ = score_volumes(model, index, records, device)
+    kind_of = get_kind(meta.get("model", "cpn"))
+    if kind_of.score_volumes is None:
+        return None
+    prob, label, kind = kind_of.score_volumes(model, cfg, index, records, device)
     out = natural_metrics(prob, label, kind)
     out.update(split="test", checkpoint=str(checkpoint), epoch=int(meta.get("epoch", 0)),
                volumes=len(records), scenes=len({r.scene_key for r in records}))

@@ -28,6 +28,9 @@ class ModelKind:
     collate: Callable[[list], dict] | None      # None = torch default collate
     loss: Callable[[torch.nn.Module, dict], tuple]  # (model, batch on device) -> (loss, scores, labels, kinds) numpy (N,)
     detector: Callable[[str, Any, str], Any]    # (checkpoint path, cfg, device) -> object with .name and .detect(volume)
+    # (model, cfg, index, records, device) -> (prob, label, kind) of every labelled item the volumes
+    # observe, once (the natural prevalence of the trainer's test split); None: no test figures
+    score_volumes: Callable[..., tuple] | None = None
 
 
 # ------------------------------------------------------------------------------ CPN
@@ -67,6 +70,13 @@ def _cpn_detector(path, cfg, device="cpu"):
     return PairDetector(CPNScorer(path, device, min_score=cfg.eval.cpn_min_score), cfg.gripper.model(), cfg.eval)
 
 
+def _cpn_score_volumes(model, cfg, index, records, device="cpu") -> tuple:
+    from training.classification import score_volumes
+
+    prob, label, kind, _ = score_volumes(model, index, records, device)
+    return prob, label, kind
+
+
 # ------------------------------------------------------------------------------ VGN
 def _vgn(attr: str) -> Callable:
     def call(*args, **kwargs):
@@ -93,9 +103,10 @@ def _vpn_kind() -> ModelKind | None:
 
 
 REGISTRY: dict[str, ModelKind] = {
-    "cpn": ModelKind("cpn", _cpn_params, _cpn_build, _cpn_dataset, None, _cpn_loss, _cpn_detector),
+    "cpn": ModelKind("cpn", _cpn_params, _cpn_build, _cpn_dataset, None, _cpn_loss, _cpn_detector,
+                     _cpn_score_volumes),
     "vgn": ModelKind("vgn", _vgn("kind_params"), _vgn("kind_build"), _vgn("kind_dataset"), None, _vgn("vgn_loss"),
-                     _vgn("kind_detector")),
+                     _vgn("kind_detector"), _vgn("score_volumes")),
 }
 
 

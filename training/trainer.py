@@ -360,11 +360,12 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
     if history:
         _write_metrics(paths, history)
     test = None
-    if test_records and kind.name == "cpn" and (epochs_run or not paths.test.is_file()) and paths.best.is_file():
+    if test_records and kind.score_volumes is not None and (epochs_run or not paths.test.is_file()) \
+            and paths.best.is_file():
         # The reported figures: the selected checkpoint on scenes it was neither trained nor selected on.
         from training.classification import test_split_report
 
-        test = test_split_report(paths.best, index, test_records, device)
+        test = test_split_report(paths.best, index, test_records, device, cfg)
         write_json_atomic(paths.test, test)
         log(f"[train] test split ({len(test_keys)} scenes, {test['pairs']} pairs at prevalence "
             f"{test['prevalence']:.3f}): AP {test['ap']:.3f}, accuracy {test['accuracy']['rate']:.3f} -> {paths.test}")

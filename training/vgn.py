@@ -386,6 +386,50 @@ class VGNDetector:
 
 
 # --------------------------------------------------------------------------- the model kind
+def score_volumes(model: VGN, cfg, index, records, device="cpu") -> tuple:
+    """(prob, label, kind) flat arrays: the network's quality at the voxel of every labelled grasp
+    that ``records`` observe, once (the natural prevalence; the empty negatives, which the
+    trainer adds, are not among them), by the checkpoint's own label rule
+    (``model_params.labels``); grasps centred outside the cube are left out, as in training."""
+    from pathlib import Path
+
+    from datagen.exports.scenes import made_with
+    from datagen.paths import labels_beside
+
+    labels, threshold = None, float(cfg.label.quality_threshold) if cfg is not None else 0.5
+    if records and model.params.labels == "angle":
+        folder = Path(records[0].shard).parent
+        labels = labels_beside(folder)
+        threshold = float(made_with(folder, "label").get("quality_threshold", threshold))
+    ds = VGNVolumeDataset(index, records, 1, 0.5, False, 0, 0, labels_dir=labels, quality_threshold=threshold)
+    dev = torch.device(device)
+    model = model.to(dev).eval()
+    probs, ys, kinds = [], [], []
+    try:
+        for rec in records:
+            g = ds.base._file(rec.shard)[rec.scene]
+            tab = ds._table(rec, g)
+            obs = g["pairs/observed"][rec.v].astype(bool)[tab["pair"]]
+            if not obs.any():
+                continue
+            grid = ds.grid(rec)
+            weight = g["volume/weight"][rec.v] if "volume/weight" in g else None
+            t, _ = resample_with_seen(g["volume/tsdf"][rec.v].astype(np.float32), index.origins[rec.scene_key],
+                                      index.voxel_size_m, grid, weight)
+            with torch.no_grad():
+                ql, _, _ = model(torch.from_numpy(np.ascontiguousarray(t, dtype=np.float32))[None, None].to(dev))
+            q = torch.sigmoid(ql)[0, 0].float().cpu().numpy()
+            ijk = np.floor((tab["frames"][obs][:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m).astype(np.int64)
+            inside = np.all((ijk >= 0) & (ijk < grid.resolution), axis=1)
+            probs.append(q[tuple(ijk[inside].T)])
+            ys.append(tab["label"][obs][inside])
+            kinds.append(tab["kind"][obs][inside])
+    finally:
+        ds.close()
+    cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))
+    return cat(probs, np.float64), cat(ys, bool), cat(kinds, np.int64)
+
+
 def kind_params(cfg, index) -> dict:
     grid = grid_for_volume(np.zeros(3), index.shape, index.voxel_size_m, RESOLUTION)
     labels, _ = labels_for(cfg, index)
