@@ -426,7 +426,9 @@ def score_volumes(model: VGN, cfg, index, records, device="cpu") -> tuple:
             kinds.append(tab["kind"][obs][inside])
     finally:
         ds.close()
-    cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))
+    def cat(xs, dt):
+        return np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt)
+
     return cat(probs, np.float64), cat(ys, bool), cat(kinds, np.int64)
 
 
