@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -316,6 +317,18 @@ def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards,
                             if isinstance(f[k], h5py.Group) and f"{p.name}/{k}" in scenes)
     assert test["split"] == "test" and test["pairs"] == observed > 0 and len(scenes) == 1
     assert 0 < test["positives"] < test["pairs"] and 0 <= test["ap"] <= 1
+    # the script rewrites the same figures from the run folder alone
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("tsr", str(Path(__file__).parents[1] / "scripts" / "test_split_report.py"))
+    tsr = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tsr)
+    (run / "test_metrics.json").unlink()
+    assert tsr.main([str(run)]) == 0
+    again = json.loads((run / "test_metrics.json").read_text())
+    assert {k: again[k] for k in ("pairs", "positives", "ap", "accuracy")} == \
+        {k: test[k] for k in ("pairs", "positives", "ap", "accuracy")}
+    assert tsr.main([str(tmp_path)]) == 2                       # not a run folder
     model, meta = load_model(run / "checkpoints" / "best.pt")
     assert isinstance(model, VGN) and meta["model"] == "vgn" and not model.training
     assert meta["model_params"]["grid_voxel_size_m"] == pytest.approx(0.008)
