@@ -543,3 +543,24 @@ def test_cost_projection_from_a_measured_run(tiny_dataset):
     assert hours["label"] == pytest.approx(round(rates["label"]["seconds_per"] * 191 / 3600, 2))
     assert hours["scenes"] == pytest.approx(round(rates["scenes"]["seconds_per"] * 8000 / 3600, 2))
     assert hours["total"] == pytest.approx(sum(v for k, v in hours.items() if k != "total"), abs=0.011)
+
+
+def test_held_out_check_covers_every_checkpoint_the_eval_uses(object_set, tmp_path):
+    """Learned methods trained on different objects: one seen object in any of their manifests
+    marks (or refuses) the whole eval, naming that method."""
+    from meshes.catalog import load_catalog
+    from training.heldout import check_held_out_all, objects_block
+
+    records = load_catalog(Path(object_set) / "meshes" / "demo")
+    clean, dirty = tiny_checkpoint(tmp_path / "clean.pt"), tiny_checkpoint(tmp_path / "dirty.pt")
+    (tmp_path / "clean.json").write_text(json.dumps({"trained_on": {"objects": objects_block([], "none")}}))
+    (tmp_path / "dirty.json").write_text(json.dumps({"trained_on": {"objects": objects_block(records[:1], "demo")}}))
+    assert check_held_out_all(records, {"cpn": str(clean)}, False, "demo")["status"] == "held-out"
+    with pytest.raises(ValueError, match=r"^vgn: .*eval.allow_seen_objects=true"):
+        check_held_out_all(records, {"cpn": str(clean), "vgn": str(dirty)}, False, "demo")
+    held = check_held_out_all(records, {"cpn": str(clean), "vgn": str(dirty)}, True, "demo")
+    assert held["status"] == "seen objects" and [s["id"] for s in held["seen"]] == [records[0].id]
+    assert held["by_method"]["cpn"]["status"] == "held-out" and held["by_method"]["vgn"]["seen"] == 1
+    nomanifest = tiny_checkpoint(tmp_path / "bare.pt")
+    assert check_held_out_all(records, {"cpn": str(clean), "vpn": str(nomanifest)}, False, "demo")["status"] == "unknown"
+    assert check_held_out_all(records, {}, False, "demo")["status"] == "no checkpoint"

@@ -129,3 +129,32 @@ def check_held_out(records, checkpoint, allow_seen: bool, set_name: str) -> dict
                          f"them marked 'seen objects'")
     return {"status": "seen objects" if seen else "held-out", "seen": seen, "manifest": trained["manifest"],
             "training_objects": len(trained["sha256"])}
+
+
+def check_held_out_all(records, checkpoints: dict, allow_seen: bool, set_name: str) -> dict:
+    """:func:`check_held_out` against every checkpoint an eval uses (``{method: path}``; the
+    learned methods may have been trained on different objects), combined: "seen objects" when
+    any checkpoint trained on one of the set's objects (raising, as one line naming that method,
+    unless ``allow_seen``), else "unknown" when any checkpoint lists no training objects, else
+    "held-out"; "no checkpoint" for an eval without learned methods. ``seen`` is the union;
+    ``by_method`` each checkpoint's own status, manifest and training-object count."""
+    if not checkpoints:
+        return check_held_out(records, None, allow_seen, set_name)
+    parts = {}
+    for method, path in checkpoints.items():
+        try:
+            parts[method] = check_held_out(records, path, allow_seen, set_name)
+        except ValueError as e:
+            raise ValueError(f"{method}: {e}") from None
+    statuses = [p["status"] for p in parts.values()]
+    status = "seen objects" if "seen objects" in statuses else "unknown" if "unknown" in statuses else "held-out"
+    seen, ids = [], set()
+    for p in parts.values():
+        for s in p["seen"]:
+            if s["id"] not in ids:
+                ids.add(s["id"])
+                seen.append(s)
+    first = next(iter(parts.values()))
+    return {"status": status, "seen": seen, "manifest": first["manifest"], "training_objects": first["training_objects"],
+            "by_method": {m: {k: p[k] for k in ("status", "manifest", "training_objects")} | {"seen": len(p["seen"])}
+                          for m, p in parts.items()}}

@@ -309,17 +309,16 @@ def _run(cfg) -> Summary:
     check_against_manifest([Path(r.dir) for r in records], mdir, cfg.data_mismatch)
 
     from training.detector import CPN_METHODS
-    from training.heldout import check_held_out
+    from training.heldout import check_held_out_all
 
     methods, ckpt, notes = resolve_methods(cfg)
     methods, learned = resolve_learned(cfg, methods, notes)
     if not methods:
         raise ValueError("eval.methods: no method left to run: " + "; ".join(notes))
-    # the CPN's training objects, else those of the first learned baseline's checkpoint
+    # the training objects of every checkpoint the eval uses (the CPN's and each learned baseline's)
     uses_cpn = ckpt is not None and any(m in CPN_METHODS for m in methods)
-    held_ckpt = ckpt if uses_cpn else next(iter(learned.values()), None)
-    held = check_held_out(load_catalog(mdir), held_ckpt, cfg.eval.allow_seen_objects,
-                          cfg.objects.name)
+    held = check_held_out_all(load_catalog(mdir), ({"cpn": ckpt} if uses_cpn else {}) | dict(learned),
+                              cfg.eval.allow_seen_objects, cfg.objects.name)
     if held["status"] == "seen objects":
         notes.append(f"SEEN OBJECTS: {len(held['seen'])} object(s) of this set are training objects of the "
                      f"checkpoint (eval.allow_seen_objects=true); these figures do not measure generalisation")
@@ -493,9 +492,13 @@ def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict], 
              f"config `{results['config_hash']}`.", "",
              f"CPN checkpoint: `{results['checkpoint']}`" if results["checkpoint"] else
              "CPN checkpoint: none (see notes).", "",
-             f"Objects against the checkpoint's training objects (content hash): **{held.get('status', 'unknown')}**"
+             f"Objects against the training objects of every checkpoint used (content hash): "
+             f"**{held.get('status', 'unknown')}**"
              + (f" ({len(held.get('seen', []))} seen: " + ", ".join(s["id"] for s in held.get("seen", [])[:8]) + ")"
-                if seen else "") + ".", ""]
+                if seen else "")
+             + (" (" + "; ".join(f"{m}: {b['status']}, {b['training_objects']} training objects"
+                                 for m, b in held["by_method"].items()) + ")" if held.get("by_method") else "")
+             + ".", ""]
     if results.get("preset") == "light":
         lines += ["> **Smoke test (eval=light):** a few scenes per level; the intervals are too wide to rank "
                   "methods. Use the default eval or eval=paper for figures.", ""]
