@@ -89,7 +89,8 @@ def ray_cluster():
              "node-manager-port", "object-manager-port"]
     ports = dict(zip(names, _free_ports(len(names))))
     head_id = f"{os.getpid()}-{ports['port']}"
-    env = dict(os.environ, RAY_AUTH_MODE="token", DATAGEN_TEST_RAY_HEAD=head_id,
+    # a loaded 2-core machine can take longer than Ray's default wait for the raylet to register
+    env = dict(os.environ, RAY_AUTH_MODE="token", DATAGEN_TEST_RAY_HEAD=head_id, RAY_raylet_start_wait_time_s="120",
                PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
     token = subprocess.run([RAY, "get-auth-token", "--generate"], capture_output=True, text=True, env=env, timeout=60)
     assert token.returncode == 0 and len(token.stdout.strip()) >= 32, token.stderr[-2000:]
