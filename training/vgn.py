@@ -198,11 +198,9 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
             from datagen.exports.vgn import scene_grasp_table
 
             t = scene_grasp_table(g, self.labels_dir, self.quality_threshold)
-            self._tables[key] = {"frames": np.asarray(t["T_world_grasp"], dtype=np.float32),
-                                 "width": np.asarray(t["width_m"], dtype=np.float64),
-                                 "label": np.asarray(t["label"], dtype=bool),
-                                 "kind": np.asarray(t["kind"], dtype=np.int64),
-                                 "pair": np.asarray(t["pair"], dtype=np.int64)}
+            self._tables[key] = {"frames": t["T_world_grasp"].astype(np.float32), "width": t["width_m"],
+                                 "label": t["label"].astype(bool), "kind": t["kind"].astype(np.int64),
+                                 "pair": t["pair"]}
         return self._tables[key]
 
     def __getitem__(self, key):
@@ -393,14 +391,11 @@ def score_volumes(model: VGN, cfg, index, records, device="cpu") -> tuple:
     (``model_params.labels``); grasps centred outside the cube are left out, as in training."""
     from pathlib import Path
 
-    from datagen.exports.scenes import made_with
-    from datagen.paths import labels_beside
+    from datagen.exports.vgn import label_files_beside
 
     labels, threshold = None, float(cfg.label.quality_threshold) if cfg is not None else 0.5
     if records and model.params.labels == "angle":
-        folder = Path(records[0].shard).parent
-        labels = labels_beside(folder)
-        threshold = float(made_with(folder, "label").get("quality_threshold", threshold))
+        labels, threshold = label_files_beside(Path(records[0].shard).parent, threshold)
     ds = VGNVolumeDataset(index, records, 1, 0.5, False, 0, 0, labels_dir=labels, quality_threshold=threshold)
     dev = torch.device(device)
     model = model.to(dev).eval()
@@ -451,7 +446,7 @@ def labels_for(cfg, index):
     a clear error there."""
     from pathlib import Path
 
-    from datagen.exports.scenes import made_with
+    from datagen.exports.vgn import label_files_beside
     from datagen.paths import labels_beside
 
     mode = cfg.train.vgn_labels
@@ -459,13 +454,11 @@ def labels_for(cfg, index):
     if mode == "pair" or not index.volumes:
         return None, threshold
     folder = Path(index.volumes[0].shard).parent
-    labels = labels_beside(folder)
-    if not labels.is_dir():
-        if mode == "angle":
-            raise FileNotFoundError(f"train.vgn_labels=angle reads the label files of the shards in {folder} at "
-                                    f"{labels}, which does not exist (train.vgn_labels=pair labels per pair)")
-        return None, threshold
-    return labels, float(made_with(folder, "label").get("quality_threshold", threshold))
+    labels, threshold = label_files_beside(folder, threshold)
+    if labels is None and mode == "angle":
+        raise FileNotFoundError(f"train.vgn_labels=angle reads the label files of the shards in {folder} at "
+                                f"{labels_beside(folder)}, which does not exist (train.vgn_labels=pair labels per pair)")
+    return labels, threshold
 
 
 def kind_dataset(cfg, index, records, augment: bool, seed: int, stream: int):

@@ -187,6 +187,19 @@ def pair_frames(g, rows: np.ndarray | None = None) -> np.ndarray:
     return T
 
 
+def label_files_beside(scenes_folder, default_threshold: float = 0.5) -> tuple[Path | None, float]:
+    """(label folder, threshold) of the per-angle rule for a folder of scene shards: the set's
+    label files in the standard layout (:func:`datagen.paths.labels_beside`), or None where that
+    folder does not exist, and the ``label.quality_threshold`` the shards were made with
+    (``default_threshold`` where their config does not say)."""
+    from datagen.exports.scenes import made_with
+    from datagen.paths import labels_beside
+
+    labels = labels_beside(scenes_folder)
+    threshold = float(made_with(Path(scenes_folder), "label").get("quality_threshold", default_threshold))
+    return (labels if labels.is_dir() else None), threshold
+
+
 def scene_grasp_table(g, labels_dir=None, threshold: float = 0.5, gripper=None) -> dict:
     """Every labelled grasp of a shard scene (all its volumes): ``pair`` (G,) the shard pair
     row, ``T_world_grasp`` (G,4,4), ``width_m`` (G,), ``label`` (G,) uint8, ``kind`` (G,) uint8,

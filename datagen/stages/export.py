@@ -172,13 +172,8 @@ def run_vgn(cfg):
     if not shards:
         raise FileNotFoundError(f"no scene shards in {src}: run `python -m datagen stage=scenes` first (or set data=DIR)")
     root = export_dir(cfg)
-    from datagen.exports.scenes import made_with
-    from datagen.paths import labels_beside
-
-    labels = labels_beside(src.resolve())                  # per-angle labels where the label files are there
-    rule = {"labels": str(labels), "threshold": float(made_with(src, "label").get("quality_threshold",
-                                                                                   cfg.label.quality_threshold))} \
-        if labels.is_dir() else {}
+    labels, threshold = vgn.label_files_beside(src.resolve(), cfg.label.quality_threshold)
+    rule = {"labels": str(labels), "threshold": threshold} if labels is not None else {}   # per angle where found
     with OutputLock(root, "export", cfg.executor.lock_wait_s):   # grasps.csv and setup.json under the lock too
         units = [Unit(id=p.stem, output=str(root / "shards" / f"{p.stem}.json"),
                       payload={"shard": str(p.resolve()), "root": str(root),
