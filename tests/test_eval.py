@@ -564,3 +564,73 @@ def test_held_out_check_covers_every_checkpoint_the_eval_uses(object_set, tmp_pa
     nomanifest = tiny_checkpoint(tmp_path / "bare.pt")
     assert check_held_out_all(records, {"cpn": str(clean), "vpn": str(nomanifest)}, False, "demo")["status"] == "unknown"
     assert check_held_out_all(records, {}, False, "demo")["status"] == "no checkpoint"
+
+
+def test_true_contact_pairs_on_a_box():
+    import trimesh
+
+    from training.detector import true_contact_pairs
+
+    box = trimesh.creation.box(extents=(0.04, 0.06, 0.05))
+    p1, p2, n1, n2 = true_contact_pairs([box], 2000, 0.08, seed=3)
+    assert len(p1) > 1900                                     # every surface point pairs with its opposite face
+    w = np.linalg.norm(p2 - p1, axis=1)
+    assert np.all(np.isclose(w[:, None], [0.04, 0.05, 0.06], atol=1e-6).any(axis=1))
+    np.testing.assert_allclose(p2, p1 - w[:, None] * n1, atol=1e-6)   # across the solid along -n1
+    np.testing.assert_allclose(n2, -n1, atol=1e-9)
+    assert geo.antipodal_score(p1, p2, n1, n2) == pytest.approx(np.ones(len(p1)))
+    # Pairs wider than the opening are dropped: only the 4 cm and 5 cm sides remain under 5.5 cm.
+    q1, q2, _, _ = true_contact_pairs([box], 2000, 0.055, seed=3)
+    assert np.linalg.norm(q2 - q1, axis=1).max() <= 0.05 + 1e-6 and len(q1) < len(p1)
+
+
+def test_truth_upper_bound_grasps_on_the_true_contacts(object_set):
+    from datagen.tsdf import TSDFVolume
+    from meshes.catalog import load_catalog
+    from training.detector import TruthPairDetector, make_detector
+    from training.evaluate import ClutterWorld, Evaluator
+
+    cfg = small_cfg(object_set, frames=3)
+    det = make_detector("truth_antipodal", cfg)
+    assert isinstance(det, TruthPairDetector)
+    with pytest.raises(RuntimeError, match="bind_world"):
+        det.detect(TSDFVolume.from_config(cfg.volume, device="cpu"))
+    recs = load_catalog(Path(object_set) / "meshes" / "demo")[:2]
+    T = geo.make_transform(np.broadcast_to(np.eye(3), (2, 3, 3)),
+                           np.array([[0.06, 0.0, 0.5 * recs[0].extents_m[2]], [-0.08, 0.05, 0.5 * recs[1].extents_m[2]]]))
+    w = ClutterWorld(recs, T, np.array([True, True]), cfg)
+    try:
+        det.bind_world(w)
+        acq = Evaluator(w, det, "single", cfg).acquire(np.random.default_rng(0))
+        assert acq.grasp_found and acq.stats["pairs"] > 0 and acq.stats["feasible_pairs"] > 0
+        meshes, _ = w.true_meshes()
+        score, obj = true_antipodal_score(meshes, acq.T_world_grasp, acq.width_m)
+        assert obj >= 0 and score >= cfg.analyze.antipodal_threshold     # closes on true antipodal contacts
+        assert not w.pose_collides(w.hand_checker(), acq.T_world_grasp, acq.width_m)
+    finally:
+        w.close()
+
+
+def test_report_says_which_targets_are_missed_and_by_how_much():
+    from datagen.stages.eval import check_targets, target_lines
+    from training.config import EvalTargets
+
+    def single(as_, cfr_k, gsr_k, n=40):
+        return {"20": {"AS": as_, "CFR": cfr_k / n, "GSR": gsr_k / n}}
+
+    results = {"variants": ["cpn", "antipodal", "cpn-single", "antipodal-single"],
+               "single_grasp": {"cpn": single(0.929, 33, 40), "antipodal": single(0.940, 34, 39),
+                                "cpn-single": single(0.95, 38, 39), "antipodal-single": single(0.96, 37, 39)},
+               "aggregates": {"cpn": {"20": {"GCR": 1.0}}, "antipodal": {"20": {"GCR": 0.9}}}}
+    c = check_targets(results, EvalTargets())
+    cpn = c["variants"]["cpn"]
+    assert cpn["AS"]["met"] is False and cpn["AS"]["gap"] == pytest.approx(-0.011)
+    assert cpn["CFR"]["gap"] == pytest.approx(33 / 40 - 0.90) and cpn["GSR"]["met"] and cpn["GCR"]["met"]
+    assert cpn["ahead_of_reference"] == {"AS": False, "CFR": False}
+    assert c["variants"]["cpn-single"]["ahead_of_reference"] == {"AS": False, "CFR": True}   # against antipodal-single
+    assert "ahead_of_reference" not in c["variants"]["antipodal"]
+    assert c["variants"]["antipodal"]["GCR"]["met"] is False
+    text = "\n".join(target_lines(c))
+    assert "| cpn | 0.929: **missed by 0.011** | 82.5 %: **missed by 7.5 points** | 100.0 %: met | 100.0 %: met | AS no, CFR no |" in text
+    # A level that was not run gives no section.
+    assert check_targets(results, EvalTargets(level=5)) == {} and target_lines({}) == []

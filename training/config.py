@@ -94,7 +94,7 @@ class TrainConfig:
 
 
 EVAL_PROTOCOLS = ("single_grasp", "clutter_removal")
-EVAL_METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal")   # training/detector.py METHODS
+EVAL_METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal", "truth_antipodal")   # training/detector.py METHODS
 LEARNED_METHODS = MODEL_KINDS                                    # methods that need a checkpoint
 
 
@@ -106,6 +106,22 @@ class LearnedCheckpoints:
 
     vgn: Optional[str] = None
     vpn: Optional[str] = None
+
+
+@dataclass
+class EvalTargets:
+    """``eval.targets``: the figures the report checks every method against, at ``level`` objects
+    (default: the paper's Table 1 on its procedural set at 20 objects, AS 0.942, CFR 90.3 %, GSR
+    98.1 %, rounded to this project's targets; GCR from the clutter-removal protocol). The report
+    says per method which are met and by how much each is missed, and whether the method is
+    ahead of ``reference`` (the TSDF antipodal score) in the same run."""
+
+    level: int = 20
+    AS: float = 0.94
+    CFR: float = 0.90
+    GSR: float = 0.95
+    GCR: float = 0.95
+    reference: str = "antipodal"
 
 
 @dataclass
@@ -165,6 +181,7 @@ class EvalConfig:
     checkpoints: LearnedCheckpoints = field(default_factory=lambda: LearnedCheckpoints())
     vgn_min_quality: float = 0.5         # VGN voxels below this quality are never grasped
     vgn_nms_voxels: int = bounded(3, ge=1)             # VGN non-maximum suppression window, voxels per side
+    targets: EvalTargets = field(default_factory=lambda: EvalTargets())   # checked in report.md
 
     def check(self):
         out = []
@@ -190,6 +207,9 @@ class EvalConfig:
             out.append(("eval.vgn_min_quality", f"must be in [0, 1], got {self.vgn_min_quality}"))
         if not self.methods:
             out.append(("eval.methods", "needs at least one method"))
+        for k in ("AS", "CFR", "GSR", "GCR"):
+            if not (0 <= getattr(self.targets, k) <= 1):
+                out.append((f"eval.targets.{k}", f"must be in [0, 1], got {getattr(self.targets, k)}"))
         if len(self.camera_offset_m) != 3:
             out.append(("eval.camera_offset_m", f"must have 3 values, got {list(self.camera_offset_m)!r}"))
         if self.max_attempts < 0:

@@ -38,6 +38,10 @@ Everything is vectorised over contacts, pairs, angles and points (numpy and torc
 ``grid_sample`` on the CPU); the only Python loops run over batches, verification rounds and
 clusters.
 
+An upper bound, :class:`TruthPairDetector` (method ``truth_antipodal``), runs steps 3-6 on contact
+pairs taken from the simulation's true meshes instead of the TSDF (a perfect contact scorer with
+the same view of the scene for the approach check); it is reported as a bound, never as a method.
+
 A second detector, :class:`NormalDetector`, is the paper's comparison: approach along ``-n`` at
 surface points with a fixed opening width (no pairing, no scores), clustered the same way.
 
@@ -59,7 +63,8 @@ from datagen.resources import package_data
 from datagen.tsdf import TSDFVolume
 from training.config import EvalConfig
 
-METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal")
+METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal", "truth_antipodal")
+TRUTH_METHODS = ("truth_antipodal",)  # read the simulation's true meshes: upper bounds, not methods
 LEARNED = ("cpn", "vgn", "vpn")         # the methods with a checkpoint (training.models kinds)
 CPN_METHODS = ("cpn", "cpn_antipodal")  # the methods that read the CPN checkpoint (eval.checkpoint)
 
@@ -495,14 +500,21 @@ class PairDetector:
         return self.scorer.name
 
     def detect(self, volume: TSDFVolume) -> Grasps:
-        P = self.params
         tm = _Timer()
         stats = {}
+        p1, p2, n1, n2, width = self.pairs(volume, stats)
+        tm.lap("ray_march")
+        if len(p1) == 0:
+            return Grasps.empty(tm.done(), stats)
+        return self.grasps_from_pairs(volume, p1, p2, n1, n2, width, stats, tm)
+
+    def pairs(self, volume: TSDFVolume, stats: dict):
+        """Steps 1-2: contacts on the TSDF surface and their pairs within the opening (p1, p2, n1,
+        n2, width), counted in ``stats``."""
+        P = self.params
         p, n = surface_contacts(volume, P.max_contacts)
         stats["contacts"] = len(p)
-        tm.lap("contacts")
-        max_opening_m = self.gripper.max_opening_m
-        p2, matched = march_pairs(volume, p, n, max_opening_m, P.march_step_voxels)
+        p2, matched = march_pairs(volume, p, n, self.gripper.max_opening_m, P.march_step_voxels)
         width = np.linalg.norm(p2 - p, axis=-1)
         stats["paired_within_opening"] = int(matched.sum())
         keep = matched & (width >= P.min_width_m)
@@ -511,9 +523,12 @@ class PairDetector:
         p1, p2, n1, width = p[keep], p2[keep], n[keep], width[keep]
         n2, _ = volume.normals(p2)
         stats["pairs"] = len(p1)
-        tm.lap("ray_march")
-        if len(p1) == 0:
-            return Grasps.empty(tm.done(), stats)
+        return p1, p2, n1, n2, width
+
+    def grasps_from_pairs(self, volume: TSDFVolume, p1, p2, n1, n2, width, stats: dict, tm: _Timer) -> Grasps:
+        """Steps 3-6 on given pairs: score, top fraction, free approach in ``volume``, clusters."""
+        P = self.params
+        max_opening_m = self.gripper.max_opening_m
         f = self.scorer.bind(volume)
         B = P.batch_pairs
         score = np.concatenate([np.asarray(f(p1[s:s + B], p2[s:s + B], n1[s:s + B], n2[s:s + B]), dtype=np.float64)
@@ -528,7 +543,6 @@ class PairDetector:
         stats["candidates"] = len(cand)
         tm.lap("select")
         frames = geo.grasp_frames(p1[cand], p2[cand], self.angles)            # (C,A,4,4)
-        C, A = frames.shape[:2]
         opening = np.minimum(width[cand] + P.width_margin_m, max_opening_m)
         ok, angle, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK,
                                                 clearance_m=P.clearance_m)
@@ -544,6 +558,67 @@ class PairDetector:
             return Grasps.empty(tm.done(), stats)
         ci = cand[k]
         return Grasps(frames[k, angle[k]], opening[k], score[ci], p1[ci], p2[ci], sizes, tm.done(), stats)
+
+
+def true_contact_pairs(meshes, count: int, max_width_m: float, seed: int = 0):
+    """Antipodal contact pairs on the true meshes (the upper bound's contacts).
+
+    ``count`` points are sampled uniformly over the surfaces of ``meshes`` (posed trimesh meshes,
+    world frame) with their face normals n1; a ray from each point along -n1 (started just inside)
+    meets the same solid's far side at p2 with face normal n2. Pairs wider than ``max_width_m``
+    or without a hit are dropped. Returns (p1, p2, n1, n2) as (P,3) float64."""
+    import trimesh
+
+    empty = (np.zeros((0, 3)),) * 4
+    if not meshes or count <= 0:
+        return empty
+    scene = trimesh.util.concatenate(list(meshes))
+    p1, face = trimesh.sample.sample_surface(scene, int(count), seed=int(seed))
+    n1 = np.asarray(scene.face_normals[face], dtype=np.float64)
+    p1 = np.asarray(p1, dtype=np.float64)
+    origins = p1 - 1e-5 * n1
+    loc, ray, tri = scene.ray.intersects_location(origins, -n1, multiple_hits=False)
+    if len(ray) == 0:
+        return empty
+    p2, n2, a = np.asarray(loc, dtype=np.float64), np.asarray(scene.face_normals[tri], dtype=np.float64), p1[ray]
+    keep = np.linalg.norm(p2 - a, axis=1) <= max_width_m
+    return a[keep], p2[keep], n1[ray][keep], n2[keep]
+
+
+class TruthPairDetector(PairDetector):
+    """The upper bound of the pair detectors (method ``truth_antipodal``): contacts and normals from
+    the **true meshes** of the objects in the tray (:func:`true_contact_pairs`, as many points as the
+    TSDF detectors keep contacts), scored by the antipodal score of the true normals with the
+    analytic threshold; the approach is then checked in the observed volume exactly as for the
+    other pair methods (steps 4-6), so it is what a perfect contact scorer would do with the same
+    view of the scene. It reads the simulation's ground truth and is not a method a robot can
+    run; :meth:`bind_world` gives it the world before each scene."""
+
+    def __init__(self, gripper=None, params: EvalConfig | None = None, min_score: float = 0.93):
+        super().__init__(AntipodalScorer(min_score), gripper, params)
+        self.scorer.name = "truth_antipodal"
+        self.world = None
+        self.calls = 0
+
+    def bind_world(self, world) -> None:
+        self.world = world
+        self.calls = 0
+
+    def pairs(self, volume: TSDFVolume, stats: dict):
+        if self.world is None:
+            raise RuntimeError("truth_antipodal: bind_world(world) before detect (it reads the true meshes)")
+        P = self.params
+        meshes, _ = self.world.true_meshes()
+        p1, p2, n1, n2 = true_contact_pairs(meshes, P.max_contacts, self.gripper.max_opening_m, seed=self.calls)
+        self.calls += 1
+        stats["contacts"] = int(P.max_contacts) if meshes else 0
+        stats["paired_within_opening"] = len(p1)
+        width = np.linalg.norm(p2 - p1, axis=-1)
+        keep = width >= P.min_width_m
+        stats["wider_than_min"] = int(keep.sum())
+        keep &= 0.5 * (p1[:, 2] + p2[:, 2]) > volume.floor_z
+        stats["pairs"] = int(keep.sum())
+        return p1[keep], p2[keep], n1[keep], n2[keep], width[keep]
 
 
 class NormalDetector:
@@ -624,6 +699,8 @@ def make_detector(method: str, cfg, checkpoint: str | None = None, device: str =
         return NormalDetector(gripper, params)
     if method == "antipodal":
         return PairDetector(AntipodalScorer(cfg.analyze.antipodal_threshold), gripper, params)
+    if method == "truth_antipodal":
+        return TruthPairDetector(gripper, params, cfg.analyze.antipodal_threshold)
     if method == "cpn":
         if checkpoint is None:
             raise FileNotFoundError("method cpn needs a checkpoint (eval.checkpoint=PATH)")

@@ -62,7 +62,9 @@ METHOD_LABELS = {"cpn": "CPN (learned contact-pair scores)",
                  "antipodal": "TSDF antipodal score (analytic)",
                  "normal": "normal-based heuristic (not the paper's VPN)",
                  "vgn": "VGN (learned volumetric grasp quality, orientation, width)",
-                 "vpn": "VPN (learned per-point approach and rotation scores)"}
+                 "vpn": "VPN (learned per-point approach and rotation scores)",
+                 "truth_antipodal": "UPPER BOUND, reads the true meshes: antipodal pairs of the true surfaces and "
+                                    "normals, approach checked in the observed TSDF (not a method a robot can run)"}
 
 
 def eval_dir(cfg) -> Path:
@@ -198,6 +200,9 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     learned = p.get("checkpoints") or {}
     detectors = {m: make_detector(m, cfg, learned.get(m, p.get("checkpoint")), device) for m in p["methods"]}
     world = ClutterWorld(chosen, drop.T_world_object, drop.kept, cfg)
+    for d in detectors.values():
+        if hasattr(d, "bind_world"):            # the upper bound reads the true meshes
+            d.bind_world(world)
     max_attempts = cfg.eval.max_attempts or 2 * n + 2
     keep_failures = int(getattr(cfg.eval, "failure_strips", 0))
     results, single, timings, strip, failures = {}, {}, {}, None, []
@@ -381,6 +386,7 @@ def write_results(cfg, out: Path, rounds: list[dict], methods, ckpt, notes, held
                "volume": {"shape": list(cfg.volume.shape), "voxel_size_m": cfg.volume.voxel_size_m},
                "camera": {"width": cfg.camera.width, "height": cfg.camera.height, "frames": cfg.eval.frames},
                "aggregates": agg, "single_grasp": single, "no_grasp": no_grasp_totals(rounds), "rounds": rounds}
+    results["targets"] = check_targets(results, cfg.eval.targets)
     write_json_atomic(out / "results.json", _finite(results))
     strip_src = next((out / "rounds" / f"{r['round']}.strip.png" for r in rounds
                       if (out / "rounds" / f"{r['round']}.strip.png").is_file()), None)
@@ -451,8 +457,70 @@ def _cell(iv: dict | None, pct: bool = True) -> str:
 def _name(variant: str) -> str:
     """Table name of a variant: the normal baseline is labelled a heuristic everywhere."""
     base, _, single = variant.partition("-single")
-    label = {"normal": "normal (heuristic)"}.get(base, base)
+    label = {"normal": "normal (heuristic)", "truth_antipodal": "truth_antipodal (UPPER BOUND)"}.get(base, base)
     return label + ("-single" if variant.endswith("-single") else "")
+
+
+def check_targets(results: dict, targets) -> dict:
+    """Every variant against ``eval.targets`` at its level: per metric the value, the target,
+    met or not and the gap (value - target, negative when missed); AS and CFR of the single-grasp
+    protocol, GSR of it too, GCR of clutter removal; and whether the variant is ahead of the
+    reference method's same variant (AS and CFR) in the same run. {} when the level was not run."""
+    lvl = str(int(targets.level))
+    single, removal = results.get("single_grasp") or {}, results.get("aggregates") or {}
+    ref_name = str(targets.reference)
+    out = {}
+    for name in results.get("variants", []):
+        s = (single.get(name) or {}).get(lvl)
+        r = (removal.get(name) or {}).get(lvl)
+        if s is None and r is None:
+            continue
+        row = {}
+        for metric, src in (("AS", s), ("CFR", s), ("GSR", s), ("GCR", r)):
+            v = src.get(metric) if src else None
+            if v is None or not np.isfinite(v):
+                continue
+            t = float(getattr(targets, metric))
+            row[metric] = {"value": float(v), "target": t, "met": bool(v >= t - 1e-12), "gap": float(v - t)}
+        base, _, _ = name.partition("-single")
+        ref = ref_name + name[len(base):]
+        rs = (single.get(ref) or {}).get(lvl)
+        if base != ref_name and s is not None and rs is not None:
+            row["ahead_of_reference"] = {m: bool(s[m] > rs[m]) for m in ("AS", "CFR")
+                                         if np.isfinite(s[m]) and np.isfinite(rs[m])}
+        out[name] = row
+    if not out:
+        return {}
+    return {"level": int(targets.level), "reference": ref_name,
+            "targets": {m: float(getattr(targets, m)) for m in ("AS", "CFR", "GSR", "GCR")}, "variants": out}
+
+
+def target_lines(check: dict) -> list[str]:
+    """The report's section on the targets: met, or missed by how much, per method."""
+    if not check:
+        return []
+    t = check["targets"]
+    ref = check["reference"]
+    lines = [f"## Against the targets at {check['level']} objects", "",
+             f"Targets: AS >= {t['AS']:.3f}, CFR >= {100 * t['CFR']:.1f} %, GSR >= {100 * t['GSR']:.1f} % "
+             f"(single grasp), GCR >= {100 * t['GCR']:.1f} % (clutter removal), ahead of `{ref}` on the same "
+             "scenes (`eval.targets`). Point estimates against the targets; the intervals are in the tables "
+             "above.", "",
+             f"| method | AS | CFR | GSR | GCR | ahead of {ref} (AS, CFR) |", "|---|---|---|---|---|---|"]
+    for name, row in check["variants"].items():
+        cells = []
+        for m in ("AS", "CFR", "GSR", "GCR"):
+            c = row.get(m)
+            if c is None:
+                cells.append("-")
+                continue
+            v = f"{c['value']:.3f}" if m == "AS" else f"{100 * c['value']:.1f} %"
+            gap = f"{-c['gap']:.3f}" if m == "AS" else f"{-100 * c['gap']:.1f} points"
+            cells.append(f"{v}: met" if c["met"] else f"{v}: **missed by {gap}**")
+        a = row.get("ahead_of_reference")
+        cells.append("-" if not a else ", ".join(f"{m} {'yes' if v else 'no'}" for m, v in a.items()))
+        lines.append(f"| {_name(name)} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def table_lines(results: dict) -> list[str]:
@@ -513,6 +581,7 @@ def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict], 
               "as value (count, 95 % Wilson interval). 'wrong object': grasps that lifted another object "
               "but not the target (not successes).", ""]
     lines += table_lines(results)
+    lines += target_lines(results.get("targets") or {})
     single = results.get("single_grasp") or {}
     if single:
         lines += [f"## Single grasp (Table 1){mark}", "",
