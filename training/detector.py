@@ -502,18 +502,19 @@ class PairDetector:
     def detect(self, volume: TSDFVolume) -> Grasps:
         tm = _Timer()
         stats = {}
-        p1, p2, n1, n2, width = self.pairs(volume, stats)
+        p1, p2, n1, n2, width = self.pairs(volume, stats, tm)
         tm.lap("ray_march")
         if len(p1) == 0:
             return Grasps.empty(tm.done(), stats)
         return self.grasps_from_pairs(volume, p1, p2, n1, n2, width, stats, tm)
 
-    def pairs(self, volume: TSDFVolume, stats: dict):
+    def pairs(self, volume: TSDFVolume, stats: dict, tm: _Timer):
         """Steps 1-2: contacts on the TSDF surface and their pairs within the opening (p1, p2, n1,
-        n2, width), counted in ``stats``."""
+        n2, width), counted in ``stats``; timed as ``contacts`` and ``ray_march``."""
         P = self.params
         p, n = surface_contacts(volume, P.max_contacts)
         stats["contacts"] = len(p)
+        tm.lap("contacts")
         p2, matched = march_pairs(volume, p, n, self.gripper.max_opening_m, P.march_step_voxels)
         width = np.linalg.norm(p2 - p, axis=-1)
         stats["paired_within_opening"] = int(matched.sum())
@@ -604,13 +605,14 @@ class TruthPairDetector(PairDetector):
         self.world = world
         self.calls = 0
 
-    def pairs(self, volume: TSDFVolume, stats: dict):
+    def pairs(self, volume: TSDFVolume, stats: dict, tm: _Timer):
         if self.world is None:
             raise RuntimeError("truth_antipodal: bind_world(world) before detect (it reads the true meshes)")
         P = self.params
         meshes, _ = self.world.true_meshes()
         p1, p2, n1, n2 = true_contact_pairs(meshes, P.max_contacts, self.gripper.max_opening_m, seed=self.calls)
         self.calls += 1
+        tm.lap("contacts")
         stats["contacts"] = int(P.max_contacts) if meshes else 0
         stats["paired_within_opening"] = len(p1)
         width = np.linalg.norm(p2 - p1, axis=-1)
