@@ -634,3 +634,23 @@ def test_report_says_which_targets_are_missed_and_by_how_much():
     assert "| cpn | 0.929: **missed by 0.011** | 82.5 %: **missed by 7.5 points** | 100.0 %: met | 100.0 %: met | AS no, CFR no |" in text
     # A level that was not run gives no section.
     assert check_targets(results, EvalTargets(level=5)) == {} and target_lines({}) == []
+
+
+def test_stage_eval_runs_the_upper_bound_and_checks_the_targets(object_set):
+    out = Path(object_set)
+    args = ["stage=eval", "objects=demo", f"out={out}", "executor=serial", "progress=false", *SMALL_CAMERA,
+            "eval.frames=4", "eval.scenes=1", "eval.object_counts=[2]", "eval.protocols=[single_grasp]",
+            "eval.methods=[truth_antipodal,antipodal]", "eval.name=bound", "eval.targets.level=2"]
+    assert main(args) == 0
+    d = out / "eval" / "bound"
+    res = json.loads((d / "results.json").read_text())
+    assert res["methods"] == ["truth_antipodal", "antipodal"] and "UPPER BOUND" in res["method_labels"]["truth_antipodal"]
+    a = res["rounds"][0]["single_grasp"]["truth_antipodal"]["attempt"]
+    assert a is not None and a["detector"]["pairs"] > 0            # it read the true meshes of this scene
+    assert a["AS"] >= 0.93                                          # and closed on true antipodal contacts
+    t = res["targets"]
+    assert t["level"] == 2 and set(t["variants"]) == {"truth_antipodal", "antipodal"}
+    assert t["variants"]["truth_antipodal"]["AS"]["value"] == pytest.approx(a["AS"], abs=1e-9)
+    assert "ahead_of_reference" in t["variants"]["truth_antipodal"]
+    report = (d / "report.md").read_text()
+    assert "## Against the targets at 2 objects" in report and "truth_antipodal (UPPER BOUND)" in report

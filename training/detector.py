@@ -589,8 +589,9 @@ def true_contact_pairs(meshes, count: int, max_width_m: float, seed: int = 0):
 class TruthPairDetector(PairDetector):
     """The upper bound of the pair detectors (method ``truth_antipodal``): contacts and normals from
     the **true meshes** of the objects in the tray (:func:`true_contact_pairs`, as many points as the
-    TSDF detectors keep contacts), scored by the antipodal score of the true normals with the
-    analytic threshold; the approach is then checked in the observed volume exactly as for the
+    TSDF detectors keep contacts), those whose both contacts the views saw (the free space a voxel
+    outside each is observed, as the TSDF methods' contacts are by construction), scored by the
+    antipodal score of the true normals with the analytic threshold; the approach is then checked in the observed volume exactly as for the
     other pair methods (steps 4-6), so it is what a perfect contact scorer would do with the same
     view of the scene. It reads the simulation's ground truth and is not a method a robot can
     run; :meth:`bind_world` gives it the world before each scene."""
@@ -614,6 +615,11 @@ class TruthPairDetector(PairDetector):
         self.calls += 1
         tm.lap("contacts")
         stats["contacts"] = int(P.max_contacts) if meshes else 0
+        # Only the contacts the views saw: the free space one voxel outside each contact was
+        # observed (the TSDF methods' contacts are on the fused surface by construction).
+        h = volume.voxel_size_m
+        seen = (volume.observed(p1 + h * n1) >= 0.5) & (volume.observed(p2 + h * n2) >= 0.5)
+        p1, p2, n1, n2 = p1[seen], p2[seen], n1[seen], n2[seen]
         stats["paired_within_opening"] = len(p1)
         width = np.linalg.norm(p2 - p1, axis=-1)
         keep = width >= P.min_width_m
