@@ -593,6 +593,7 @@ def test_truth_upper_bound_grasps_on_the_true_contacts(object_set):
     cfg = small_cfg(object_set, frames=3)
     det = make_detector("truth_antipodal", cfg)
     assert isinstance(det, TruthPairDetector)
+    assert det.params.max_candidates == TruthPairDetector.CANDIDATE_FACTOR * cfg.eval.max_candidates
     with pytest.raises(RuntimeError, match="bind_world"):
         det.detect(TSDFVolume.from_config(cfg.volume, device="cpu"))
     recs = load_catalog(Path(object_set) / "meshes" / "demo")[:2]

@@ -591,12 +591,23 @@ class TruthPairDetector(PairDetector):
     the **true meshes** of the objects in the tray (:func:`true_contact_pairs`, as many points as the
     TSDF detectors keep contacts), those whose both contacts the views saw (the free space a voxel
     outside each is observed, as the TSDF methods' contacts are by construction), scored by the
-    antipodal score of the true normals with the analytic threshold; the approach is then checked in the observed volume exactly as for the
-    other pair methods (steps 4-6), so it is what a perfect contact scorer would do with the same
-    view of the scene. It reads the simulation's ground truth and is not a method a robot can
+    antipodal score of the true normals with the analytic threshold; the approach is then checked
+    in the observed volume as for the other pair methods (steps 4-6, on up to
+    :attr:`CANDIDATE_FACTOR` times ``eval.max_candidates`` pairs: true pairs tie), so it is what a
+    perfect contact scorer would do with the same view of the scene. It reads the simulation's
+    ground truth and is not a method a robot can
     run; :meth:`bind_world` gives it the world before each scene."""
 
+    CANDIDATE_FACTOR = 16     # approach checks on up to this many times eval.max_candidates pairs
+
     def __init__(self, gripper=None, params: EvalConfig | None = None, min_score: float = 0.93):
+        import dataclasses
+
+        # True antipodal pairs tie at a score of 1 by the thousand (flat faces), so the candidate
+        # cap of the TSDF methods would keep an arbitrary few hundred of them; the bound checks
+        # the approach of up to CANDIDATE_FACTOR times as many.
+        params = params or EvalConfig()
+        params = dataclasses.replace(params, max_candidates=self.CANDIDATE_FACTOR * int(params.max_candidates))
         super().__init__(AntipodalScorer(min_score), gripper, params)
         self.scorer.name = "truth_antipodal"
         self.world = None
