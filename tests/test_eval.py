@@ -129,6 +129,14 @@ def test_eval_runs_at_the_checkpoint_volume_unless_told_otherwise(tmp_path):
     cfg.eval.volume = "config"
     assert stage.volume_of_checkpoint(cfg, str(path), notes).volume.voxel_size_m == 0.006 and notes == []
     assert stage.volume_of_checkpoint(cfg, None, notes) is cfg
+    # without a CPN method the first learned baseline's checkpoint gives the volume, said so
+    assert stage.volume_source(None, {"vgn": "v.pt", "vpn": "p.pt"}) == ("vgn", "v.pt")
+    assert stage.volume_source("c.pt", {"vgn": "v.pt"}) == ("cpn", "c.pt")
+    assert stage.volume_source(None, {}) == ("cpn", None)
+    cfg.eval.volume = "checkpoint"
+    notes = []
+    assert stage.volume_of_checkpoint(cfg, str(path), notes, "vgn").volume.voxel_size_m == 0.004
+    assert "the VGN checkpoint's training volume" in notes[0]
 
 
 # ----------------------------------------------------------------------------- the world

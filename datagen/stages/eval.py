@@ -107,10 +107,20 @@ def resolve_methods(cfg) -> tuple[list[str], str | None, list[str]]:
     return methods, ckpt, notes
 
 
-def volume_of_checkpoint(cfg, ckpt: str | None, notes: list):
-    """``cfg`` with the CPN checkpoint's training volume (voxel size, truncation) when
-    ``eval.volume=checkpoint`` and it differs from ``volume.*``, said in ``notes``; the
-    workspace (``volume.size_m``) stays the config's. Every method then sees the same volume."""
+def volume_source(cpn_checkpoint: str | None, learned: dict) -> tuple[str, str | None]:
+    """(method, checkpoint) whose training volume the eval uses (``eval.volume=checkpoint``): the
+    CPN's when a CPN method runs, else the first learned baseline's (every checkpoint records its
+    volume), else none (``volume.*`` as configured)."""
+    if cpn_checkpoint is not None:
+        return "cpn", cpn_checkpoint
+    return next(iter(learned.items()), ("cpn", None))
+
+
+def volume_of_checkpoint(cfg, ckpt: str | None, notes: list, method: str = "cpn"):
+    """``cfg`` with the training volume (voxel size, truncation) of ``method``'s checkpoint (the
+    CPN's; without a CPN method, the first learned baseline's) when ``eval.volume=checkpoint``
+    and it differs from ``volume.*``, said in ``notes``; the workspace (``volume.size_m``) stays
+    the config's. Every method then sees the same volume."""
     import dataclasses
 
     if ckpt is None or cfg.eval.volume != "checkpoint":
@@ -124,7 +134,7 @@ def volume_of_checkpoint(cfg, ckpt: str | None, notes: list):
     v = cfg.volume
     if abs(vs - v.voxel_size_m) <= 1e-9 and abs(tr - v.truncation_m) <= 1e-9:
         return cfg
-    notes.append(f"volume: {vs * 1000:g} mm voxels, {tr * 1000:g} mm truncation, the CPN checkpoint's training "
+    notes.append(f"volume: {vs * 1000:g} mm voxels, {tr * 1000:g} mm truncation, the {method.upper()} checkpoint's training "
                  f"volume (eval.volume=checkpoint; volume.* asked for {v.voxel_size_m * 1000:g} mm)")
     name = v.name if abs(vs - v.voxel_size_m) <= 1e-9 else f"checkpoint-{vs * 1000:g}mm"
     return dataclasses.replace(cfg, volume=dataclasses.replace(v, name=name, voxel_size_m=float(vs),
@@ -329,7 +339,8 @@ def _run(cfg) -> Summary:
                      f"checkpoint (eval.allow_seen_objects=true); these figures do not measure generalisation")
     elif held["status"] == "unknown":
         print("[eval] held-out status unknown: the checkpoint has no data manifest listing its training objects")
-    cfg = volume_of_checkpoint(cfg, ckpt if uses_cpn else None, notes)
+    src, path = volume_source(ckpt if uses_cpn else None, learned)
+    cfg = volume_of_checkpoint(cfg, path, notes, src)
     for n in notes:
         print(f"[eval] {n}")
     device = "cpu"
