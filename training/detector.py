@@ -64,7 +64,6 @@ from datagen.tsdf import TSDFVolume
 from training.config import EvalConfig
 
 METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal", "truth_antipodal")
-TRUTH_METHODS = ("truth_antipodal",)  # read the simulation's true meshes: upper bounds, not methods
 LEARNED = ("cpn", "vgn", "vpn")         # the methods with a checkpoint (training.models kinds)
 CPN_METHODS = ("cpn", "cpn_antipodal")  # the methods that read the CPN checkpoint (eval.checkpoint)
 
@@ -518,13 +517,19 @@ class PairDetector:
         p2, matched = march_pairs(volume, p, n, self.gripper.max_opening_m, P.march_step_voxels)
         width = np.linalg.norm(p2 - p, axis=-1)
         stats["paired_within_opening"] = int(matched.sum())
-        keep = matched & (width >= P.min_width_m)
-        stats["wider_than_min"] = int(keep.sum())
-        keep &= 0.5 * (p[:, 2] + p2[:, 2]) > volume.floor_z
+        keep = self._graspable(volume, p, p2, width, matched, stats)
         p1, p2, n1, width = p[keep], p2[keep], n[keep], width[keep]
         n2, _ = volume.normals(p2)
-        stats["pairs"] = len(p1)
         return p1, p2, n1, n2, width
+
+    def _graspable(self, volume: TSDFVolume, p1, p2, width, keep, stats: dict) -> np.ndarray:
+        """``keep`` narrowed to the pairs at least ``min_width_m`` wide whose centre is above the
+        floor, counted as ``wider_than_min`` and ``pairs``."""
+        keep = keep & (width >= self.params.min_width_m)
+        stats["wider_than_min"] = int(keep.sum())
+        keep &= 0.5 * (p1[:, 2] + p2[:, 2]) > volume.floor_z
+        stats["pairs"] = int(keep.sum())
+        return keep
 
     def grasps_from_pairs(self, volume: TSDFVolume, p1, p2, n1, n2, width, stats: dict, tm: _Timer) -> Grasps:
         """Steps 3-6 on given pairs: score, top fraction, free approach in ``volume``, clusters."""
@@ -629,14 +634,10 @@ class TruthPairDetector(PairDetector):
         # Only the contacts the views saw: the free space one voxel outside each contact was
         # observed (the TSDF methods' contacts are on the fused surface by construction).
         h = volume.voxel_size_m
-        seen = (volume.observed(p1 + h * n1) >= 0.5) & (volume.observed(p2 + h * n2) >= 0.5)
-        p1, p2, n1, n2 = p1[seen], p2[seen], n1[seen], n2[seen]
-        stats["paired_within_opening"] = len(p1)
+        seen = (volume.observed(np.stack([p1 + h * n1, p2 + h * n2])) >= 0.5).all(axis=0)
+        stats["paired_within_opening"] = int(seen.sum())
         width = np.linalg.norm(p2 - p1, axis=-1)
-        keep = width >= P.min_width_m
-        stats["wider_than_min"] = int(keep.sum())
-        keep &= 0.5 * (p1[:, 2] + p2[:, 2]) > volume.floor_z
-        stats["pairs"] = int(keep.sum())
+        keep = self._graspable(volume, p1, p2, width, seen, stats)
         return p1[keep], p2[keep], n1[keep], n2[keep], width[keep]
 
 
