@@ -9,8 +9,10 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+# the repository first, ahead of this folder (the script's own, first on the path): else
+# ``benchmarks/meshes.py`` would shadow the ``meshes`` package whenever the repository is on
+# PYTHONPATH (which appends it after the script's folder)
+sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != ROOT]
 
 from datagen.runtime import SINGLE_THREAD_ENV  # noqa: E402  (standard library only: numpy not loaded yet)
 

@@ -27,8 +27,11 @@ one thread, the unit seeds of the stage.
 * ``contact_models``: pairs whose label flips between the patch and the point contact model.
 
     .venv/bin/python benchmarks/label.py [--objects 24] [--full] [--analysis DIR] [--ref-per-class 200]
+    .venv/bin/python benchmarks/label.py --smoke     # every code path at a tiny size (seconds): not a measurement
 
-Prints one JSON line.
+``--smoke``: the first 2 primitives, 6 pairs per object, 8 trials timed by rollout alone, 3
+reference candidates per fast label. Prints one JSON line (and one progress line per object on
+stderr).
 """
 from __future__ import annotations
 
@@ -39,6 +42,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -79,7 +83,10 @@ def main() -> None:
     ap.add_argument("--analysis", default=None, help="read the analysis files from this folder")
     ap.add_argument("--limit-trials", type=int, default=145, help="trials per object timed by rollout alone")
     ap.add_argument("--ref-per-class", type=int, default=200, help="reference candidates per fast label")
+    ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     args = ap.parse_args()
+    if args.smoke:
+        args.objects, args.full, args.limit_trials, args.ref_per_class = 2, False, 8, 3
 
     import mujoco
 
@@ -90,6 +97,8 @@ def main() -> None:
     from labeling.report import rate
 
     cfg = Config()
+    if args.smoke:
+        cfg.label = replace(cfg.label, pairs_per_object=6)
     lab, gcfg = cfg.label, cfg.gripper
     gripper = gcfg.model()
     fast = lab
@@ -142,6 +151,8 @@ def main() -> None:
                                   "model_flips": int(agg["model_flip"].sum())}
             for c in np.flatnonzero(valid):
                 cands.append((rec, plan, c, bool(lbl[c])))
+            print(f"label benchmark: object {len(per_object)}/{len(recs)} {rec.id}, "
+                  f"{time.perf_counter() - t_start:.0f} s", file=sys.stderr, flush=True)
         # reference: the same trials of a spread subset of candidates, per fast label
         rng = np.random.default_rng(0)
         chosen = []
@@ -174,7 +185,7 @@ def main() -> None:
     exceptions = [k for k, o in per_object.items()
                   if o["candidates"] >= 20 and min(o["failed"], o["candidates"] - o["failed"]) < 0.1 * o["candidates"]]
     out = {
-        "benchmark": "label",
+        "benchmark": "label", "smoke": args.smoke, "pairs_per_object": lab.pairs_per_object,
         "objects": len(per_object), "object_set": f"primitive, first {count} (seed {cfg.seed})",
         "trials": n_sim, "trials_per_core_s": round(trial_rate, 1) if trial_rate else None,
         "limit_trials_per_core_s": round(limit, 1) if limit else None,
@@ -185,7 +196,7 @@ def main() -> None:
         "pairs_labelled": pairs_labelled,
         "candidates": cand_n, "candidate_fail_share": rate(cand_fail, cand_n),
         "objects_below_min_class_share": exceptions,
-        "reference": {"timestep_s": ref.timestep_s, "iterations": ref.iterations, "ls_iterations": ref.ls_iterations,
+        "reference": {"timestep_s": ref.timestep_s, "iterations": ref.solver_iterations, "ls_iterations": ref.ls_iterations,
                       "candidates": int(len(rl)), "reference_positives": int(rl.sum()),
                       "reference_negatives": int((~rl).sum()),
                       "agreement_by_class": {"positive": rate(int((fl & rl).sum()), int(rl.sum())),
