@@ -16,6 +16,7 @@ contacts each, 64 approach angles over 2 pi, the Franka hand.
   collisions).
 
     .venv/bin/python benchmarks/analyze.py [--contacts 2000] [--angles 64] [--raw 20000]
+    .venv/bin/python benchmarks/analyze.py --smoke    # one object, 300 contacts, 8 angles: not a measurement
 
 Prints one JSON line.
 """
@@ -58,7 +59,10 @@ def main() -> None:
     ap.add_argument("--angles", type=int, default=64)
     ap.add_argument("--raw", type=int, default=20000, help="poses in the raw and plain FCL loops")
     ap.add_argument("--objects", type=int, default=3, help="first primitives of the set (box, cylinder, sphere)")
+    ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     args = ap.parse_args()
+    if args.smoke:
+        args.objects, args.contacts, args.angles, args.raw = 1, 300, 8, 200
 
     from datagen import geometry as geo
     from datagen.collision import HandCollisionChecker
@@ -109,7 +113,7 @@ def main() -> None:
     stage_rate = tot_poses / tot_coll_s
     raw = tot_poses / tot_raw_s
     result = {
-        "benchmark": "analyze",
+        "benchmark": "analyze", "smoke": args.smoke,
         "contacts": args.contacts, "angles": args.angles,
         "stage_poses_per_s": round(stage_rate),
         "raw_fcl_collide_per_s": round(raw),

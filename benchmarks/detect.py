@@ -19,6 +19,8 @@ with the one-second budget of the closed loop on CPU. ``total_min_ms`` is the fa
 (the least disturbed by other processes); ``loadavg_1m`` tells how busy the machine was.
 
     .venv/bin/python benchmarks/detect.py [--repeats 3] [--volumes default,fine,paper]
+    .venv/bin/python benchmarks/detect.py --smoke     # every method, the default volume, 1 repeat, no
+                                                      # warm-up: not a measurement
 
 Prints one JSON line.
 """
@@ -110,7 +112,10 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--volumes", default="default,fine,paper")
     ap.add_argument("--methods", default="antipodal,normal,cpn,cpn_antipodal,vgn,vpn")
+    ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.repeats, args.volumes = 1, "default"
 
     import torch
 
@@ -140,7 +145,7 @@ def main(argv=None) -> int:
             det, weights[m] = _learned_detector(m, gripper, params)
             if det is not None:
                 detectors[m] = det
-    out = {"benchmark": "detect", "device": "cpu", "torch_threads": torch.get_num_threads(),
+    out = {"benchmark": "detect", "smoke": args.smoke, "device": "cpu", "torch_threads": torch.get_num_threads(),
            "cpus": os.cpu_count(), "loadavg_1m": round(os.getloadavg()[0], 2), "python": platform.python_version(),
            "repeats": args.repeats,
            "cpn_weights": cpn_source, "weights": weights, "units": "ms", "volumes": {}}
@@ -153,7 +158,8 @@ def main(argv=None) -> int:
         entry = {"shape": list(shape), "voxel_size_m": voxel, "methods": {}}
         fuse_all = []
         for m, det in detectors.items():
-            det.detect(vol)                                    # warm-up (caches, allocator)
+            if not args.smoke:
+                det.detect(vol)                                # warm-up (caches, allocator)
             runs, ratios, stats = [], [], None
             for _ in range(args.repeats):
                 # The limit is measured right beside each detection: on a shared machine the

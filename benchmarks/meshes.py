@@ -24,6 +24,11 @@ and the cost of a CoACD cache hit.
 
     .venv/bin/python benchmarks/meshes.py [--count 40] [--procedural 2] [--folder DIR]
         [--dense-faces 1000000] [--only watertight]
+    .venv/bin/python benchmarks/meshes.py --smoke [--only watertight] [--folder DIR]
+
+``--smoke`` (every code path at a tiny size, not a measurement): 2 primitives, the L-shape alone
+through CoACD (ours and the library's defaults), two of the broken fixtures (one converted, one
+exact), and a 5120-face icosphere imported under a 2000-face cap.
 
 Prints one JSON line.
 """
@@ -42,14 +47,17 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def _non_convex_meshes(n_procedural: int) -> dict:
+SMOKE_BROKEN = ("open_bottle", "sliver_box")     # one converted shell, one exact solid
+
+
+def _non_convex_meshes(n_procedural: int, primitives=(4, 10)) -> dict:
     from datagen.units import unit_rng
     from meshes import primitives as P
     from meshes import procedural
     from meshes.process import repair, union
 
     out = {}
-    for i in (4, 10):                                   # l_shape, arch in the kind cycle
+    for i in primitives:                                # 4, 10: l_shape, arch in the kind cycle
         uid = f"primitive-{i:04d}-{P.kind_of(i)}"
         out[uid] = union(P.generate(i, unit_rng(0, "meshes", uid)).parts)
     for i in range(n_procedural):
@@ -63,7 +71,7 @@ def _non_convex_meshes(n_procedural: int) -> dict:
     return meshes
 
 
-def _watertight(folder_dir: str | None) -> dict:
+def _watertight(folder_dir: str | None, names=None) -> dict:
     """make_solid on the broken fixtures (+ a folder's files), and the library alone as the limit."""
     import numpy as np
     import point_cloud_utils as pcu
@@ -76,7 +84,8 @@ def _watertight(folder_dir: str | None) -> dict:
     from tests.mesh_fixtures import BROKEN
 
     ocfg = ObjectsConfig()
-    inputs = {f"fixture:{k}": (lambda make=make: [make()]) for k, (make, _) in BROKEN.items()}
+    inputs = {f"fixture:{k}": (lambda make=make: [make()]) for k, (make, _) in BROKEN.items()
+              if names is None or k in names}
     if folder_dir:
         for f in folder.find_files(folder_dir):
             inputs[f"file:{Path(f).relative_to(folder_dir).as_posix()}"] = (lambda f=f: folder.load(f))
@@ -124,7 +133,7 @@ def _watertight(folder_dir: str | None) -> dict:
             if lib_h else None}
 
 
-def _dense(faces: int) -> dict:
+def _dense(faces: int, max_faces: int | None = None) -> dict:
     """A dense icosphere imported by the meshes stage in this process: time, peak memory, faces."""
     import resource
 
@@ -150,6 +159,8 @@ def _dense(faces: int) -> dict:
         cfg.out, cfg.progress = str(Path(tmp) / "out"), False
         cfg.executor.name = "serial"
         cfg.objects = ObjectsConfig(name="dense", kind="folder", path=str(src))
+        if max_faces is not None:
+            cfg.objects.max_faces = max_faces
         t0 = time.perf_counter()
         summary = stage.run(cfg)
         import_s = time.perf_counter() - t0
@@ -170,11 +181,17 @@ def main() -> None:
     ap.add_argument("--folder", default=None, help="also make solids of every file in this folder")
     ap.add_argument("--dense-faces", type=int, default=0, help="import an icosphere of at least this many faces")
     ap.add_argument("--only", choices=["watertight"], default=None, help="only the watertight (and dense) figures")
+    ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     args = ap.parse_args()
+    broken, primitives, max_faces = None, (4, 10), None
+    if args.smoke:
+        args.count, args.procedural, args.dense_faces = 2, 0, args.dense_faces or 5000
+        broken, primitives, max_faces = SMOKE_BROKEN, (4,), 2000
     if args.only == "watertight":
-        result = {"benchmark": "meshes.watertight", "watertight": _watertight(args.folder)}
+        result = {"benchmark": "meshes.watertight", "smoke": args.smoke,
+                  "watertight": _watertight(args.folder, broken)}
         if args.dense_faces:
-            result["dense"] = _dense(args.dense_faces)
+            result["dense"] = _dense(args.dense_faces, max_faces)
         result.update({"cpus": os.cpu_count(), "machine": platform.machine()})
         print(json.dumps(result))
         return
@@ -195,7 +212,7 @@ def main() -> None:
 
         ocfg = ObjectsConfig()
         ours = ocfg
-        meshes = _non_convex_meshes(args.procedural)
+        meshes = _non_convex_meshes(args.procedural, primitives)
         miss, hulls, faces = {}, {}, {}
         cache = Path(tmp) / "cache"                          # empty: every first call decomposes
         for uid, m in meshes.items():
@@ -221,7 +238,7 @@ def main() -> None:
     mean_miss = sum(miss.values()) / len(miss)
     mean_hit = sum(hit_s.values()) / len(hit_s)
     result = {
-        "benchmark": "meshes",
+        "benchmark": "meshes", "smoke": args.smoke,
         "primitive_objects": args.count,
         "primitive_objects_per_s": round(args.count / prim_s, 2),
         "primitive_s_total": round(prim_s, 2),
@@ -235,8 +252,8 @@ def main() -> None:
         "cache_hit_over_miss": round(mean_hit / mean_miss, 6),
         "library_defaults_s": {k: round(v, 3) for k, v in lib_s.items()},
         "speedup_vs_library_defaults": round(sum(lib_s.values()) / sum(miss[k] for k in lib_s), 2),
-        "watertight": _watertight(args.folder),
-        **({"dense": _dense(args.dense_faces)} if args.dense_faces else {}),
+        "watertight": _watertight(args.folder, broken),
+        **({"dense": _dense(args.dense_faces, max_faces)} if args.dense_faces else {}),
         "executor": "serial, 1 process",
         "cpus": os.cpu_count(),
         "machine": platform.machine(),

@@ -6,6 +6,7 @@ recorded. The limit, measured in the same run, is reading the same bytes once wi
 the ratio says how much the checks cost beyond that one read. Prints one JSON line.
 
     .venv/bin/python benchmarks/resume.py [--units 40] [--mb 4]
+    .venv/bin/python benchmarks/resume.py --smoke     # 2 units of 0.1 MB: not a measurement
 """
 from __future__ import annotations
 
@@ -41,7 +42,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--units", type=int, default=40)
     ap.add_argument("--mb", type=float, default=4.0)
+    ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     a = ap.parse_args()
+    if a.smoke:
+        a.units, a.mb = 2, 0.1
 
     from datagen.config import Config
     from datagen.shards import sha256_file
@@ -69,7 +73,7 @@ def main() -> None:
         assert again.done_before == a.units and again.redone == 0
         total_mb = sum(Path(u.output).stat().st_size for u in units) / 2**20
         print(json.dumps({
-            "benchmark": "resume", "units": a.units, "mb_total": round(total_mb, 1),
+            "benchmark": "resume", "smoke": a.smoke, "units": a.units, "mb_total": round(total_mb, 1),
             "write_s": round(write_s, 3), "resume_s": round(resume_s, 3), "sha256_only_s": round(hash_s, 3),
             "resume_ms_per_unit": round(1000 * resume_s / a.units, 2),
             "resume_mb_per_s": round(total_mb / resume_s, 1),

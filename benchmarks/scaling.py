@@ -6,6 +6,7 @@ is rate(2) / (2 * rate(1)). Memory per worker is the peak resident set of the wo
 Prints one JSON line.
 
     .venv/bin/python benchmarks/scaling.py [--objects 4] [--scenes 12] [--executor process|ray]
+    .venv/bin/python benchmarks/scaling.py --smoke    # 2 objects, 2 scenes, a small budget: not a measurement
 """
 from __future__ import annotations
 
@@ -46,20 +47,27 @@ def main() -> None:
     ap.add_argument("--objects", type=int, default=4)
     ap.add_argument("--scenes", type=int, default=12)
     ap.add_argument("--executor", default="process", choices=["process", "ray"])
+    ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     a = ap.parse_args()
+    if a.smoke:
+        a.objects, a.scenes = 2, 2
 
     base = Path(tempfile.mkdtemp(prefix="scaling-"))
-    common = [f"objects.count={a.objects}", "progress=false", "seed=0"]
-    label_args = ["label.pairs_per_object=16", "label.angles_per_pair=2", "label.trials=4"]
-    scene_args = [f"scenes.num_scenes={a.scenes}", "scenes.scenes_per_shard=1", "scenes.object_counts=[5]",
-                  "camera=small", "volume.keep_after=[6]"]
+    common = [f"objects.count={a.objects}", "progress=false", "seed=0",
+              *(["analyze.contacts=300", "analyze.approach_angles=8"] if a.smoke else [])]
+    label_args = (["label.pairs_per_object=4", "label.angles_per_pair=1", "label.trials=2"] if a.smoke else
+                  ["label.pairs_per_object=16", "label.angles_per_pair=2", "label.trials=4"])
+    scene_args = [f"scenes.num_scenes={a.scenes}", "scenes.scenes_per_shard=1",
+                  *(["scenes.object_counts=[2]", "camera=small", "camera.frames=2", "volume.keep_after=[2]"]
+                    if a.smoke else ["scenes.object_counts=[5]", "camera=small", "volume.keep_after=[6]"])]
     try:
-        prep = base / "prep"
+        prep = base / "prep"                  # not timed (serial at smoke size: no worker start-up)
+        prep_executor = "executor=serial" if a.smoke else "executor=process"
         for stage in ("meshes", "analyze"):
-            _run([f"stage={stage}", f"out={prep}", "executor=process", *common])
-        _run(["stage=label", f"out={prep}", "executor=process", *common, *label_args])
+            _run([f"stage={stage}", f"out={prep}", prep_executor, *common])
+        _run(["stage=label", f"out={prep}", prep_executor, *common, *label_args])
 
-        result = {"benchmark": "scaling", "executor": a.executor, "objects": a.objects, "scenes": a.scenes}
+        result = {"benchmark": "scaling", "smoke": a.smoke, "executor": a.executor, "objects": a.objects, "scenes": a.scenes}
         for stage, extra, unit_key in (("label", label_args, "trials_run"), ("scenes", scene_args, "scenes")):
             rates = {}
             for workers in (1, 2):

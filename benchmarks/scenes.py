@@ -17,6 +17,7 @@ raw read seconds per volume (``datagen.shards.ShardReader``) and the torch Datas
 (``training.dataset``, when it exists).
 
     .venv/bin/python benchmarks/scenes.py [--scenes 3] [--objects 10] [--frames 20] [--volume paper]
+    .venv/bin/python benchmarks/scenes.py --smoke     # 1 scene, 3 objects, 2 small frames, 6 mm: not a measurement
 """
 from __future__ import annotations
 
@@ -130,7 +131,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--volume", default="paper")
     ap.add_argument("--camera", default="default")
+    ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     args = ap.parse_args(argv)
+    extra = []
+    if args.smoke:
+        args.scenes, args.objects, args.frames, args.volume, args.camera = 1, 3, 2, "default", "small"
+        extra = ["volume.keep_after=[1,2]"]
 
     import numpy as np
     import torch
@@ -144,11 +150,12 @@ def main(argv=None) -> dict:
 
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
-        base = ["objects=demo", f"out={tmp}", "executor=serial", "progress=false"]
+        base = ["objects=demo", f"out={tmp}", "executor=serial", "progress=false",
+                *(["objects.count=3"] if args.smoke else [])]
         get_stage("meshes").run(compose(["stage=meshes", *base]))
         cfg = compose(["stage=scenes", *base, f"volume={args.volume}", f"camera={args.camera}",
                        f"camera.frames={args.frames}", f"scenes.object_counts=[{args.objects}]",
-                       f"scenes.num_scenes={args.scenes}", f"scenes.scenes_per_shard={args.scenes}"])
+                       f"scenes.num_scenes={args.scenes}", f"scenes.scenes_per_shard={args.scenes}", *extra])
         records = load_catalog(Path(tmp) / "meshes" / "demo")
         rng = np.random.default_rng(0)
         make_labels(records, Path(tmp) / "labels" / "demo", rng)
@@ -174,7 +181,7 @@ def main(argv=None) -> dict:
     per_scene = wall / n
     frames_fused = args.frames * n
     out = {
-        "benchmark": "scenes",
+        "benchmark": "scenes", "smoke": args.smoke,
         "setting": {"objects": args.objects, "frames": args.frames, "camera": f"{cfg.camera.width}x{cfg.camera.height}",
                     "volume": list(cfg.volume.shape), "voxel_size_m": cfg.volume.voxel_size_m, "scenes": n,
                     "threads": 1, "device": "cpu"},

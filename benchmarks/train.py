@@ -9,6 +9,7 @@ for a batch / step time), inference pairs/s on one volume (U-Net once + the pair
 
     .venv/bin/python benchmarks/train.py [--steps 6] [--preset cpu|paper] [--volume default|fine|paper]
         [--crop X Y Z]
+    .venv/bin/python benchmarks/train.py --smoke      # 1 step, 16^3 crops too, no loader workers: not a measurement
 
 ``--crop``: the same steps also on (X, Y, Z) crops of the volumes (``train.crop_voxels``), timed in
 the same run; ``crop_speedup`` is the whole-volume step time over the crop step time.
@@ -47,7 +48,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--workers", type=int, default=None, help="DataLoader workers (default: train.num_workers)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: the stage's default, half the cores)")
     ap.add_argument("--crop", type=int, nargs=3, default=None, help="also time training on crops of this size")
+    ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.steps, args.volume, args.crop = 1, "default", args.crop or [16, 16, 16]
+        args.workers = 0 if args.workers is None else args.workers
 
     import numpy as np
     import torch
@@ -110,7 +115,7 @@ def main(argv=None) -> dict:
         # inference: one volume, the U-Net once and many pairs through the head
         model.eval()
         rng = np.random.default_rng(0)
-        n_pairs = 20000
+        n_pairs = 2000 if args.smoke else 20000
         extent = np.array(shape) * voxel
         p1 = rng.uniform(0, extent, (n_pairs, 3))
         p2 = p1 + rng.normal(0, 0.02, (n_pairs, 3))
@@ -124,9 +129,9 @@ def main(argv=None) -> dict:
 
     macs = conv_macs(params, shape)
     conv_gflops = 3 * 2 * macs * vol_s / 1e9          # backward ~ 2x forward
-    peak = matmul_gflops()
+    peak = matmul_gflops(0.1 if args.smoke else 1.0)
     result = {
-        "benchmark": "train",
+        "benchmark": "train", "smoke": args.smoke,
         "device": "cpu",
         "torch_threads": torch.get_num_threads(),
         "load_average_1min": round(os.getloadavg()[0], 2),

@@ -54,7 +54,7 @@ def project(rates: dict, objects: int, scenes: int, train: dict | None = None, e
         out[stage] = round(r["seconds_per"] * n / 3600.0, 2)
     if train and epochs:
         vps = float(train["train_volumes_per_s"])
-        cores = int(train.get("threads") or os.cpu_count() or 1)
+        cores = int(train.get("torch_threads") or os.cpu_count() or 1)     # the threads it trained with
         out["train"] = round(4 * scenes * epochs / vps / 3600.0 * cores, 2)
     out["total"] = round(sum(out.values()), 2)
     return out

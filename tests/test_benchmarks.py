@@ -1,0 +1,428 @@
+"""Every benchmark, and every script the README tells users to run, run as a user runs it: a
+fresh process (this interpreter, the checkout on PYTHONPATH) in an empty folder, at smoke size.
+
+Each must exit 0 and print exactly one JSON line holding the keys its figures are quoted with
+in the README and docs/, with finite values of the right type. No speed is checked: a smoke run
+is not a measurement. A benchmark added to ``benchmarks/`` without an entry in ``SMOKE`` fails
+``test_every_benchmark_has_a_smoke_run``."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCHMARKS = sorted(p.stem for p in (ROOT / "benchmarks").glob("*.py") if p.name != "_common.py")
+
+
+def run_script(script: str, args: list[str], cwd: Path, env_path: list[Path] = (), timeout: int = 900,
+               check: bool = True) -> subprocess.CompletedProcess:
+    """``python SCRIPT ARGS`` in ``cwd`` with the checkout (and ``env_path``) on PYTHONPATH."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), *map(str, env_path)])}
+    proc = subprocess.run([sys.executable, str(ROOT / script), *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=timeout)
+    if check:
+        assert proc.returncode == 0, f"{script} {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-4000:]}"
+    return proc
+
+
+def one_json_line(proc: subprocess.CompletedProcess) -> dict:
+    lines = [ln for ln in proc.stdout.splitlines() if ln.strip()]
+    assert len(lines) == 1, f"expected one JSON line on stdout, got {len(lines)}:\n{proc.stdout[-2000:]}"
+    out = json.loads(lines[0])
+    assert isinstance(out, dict)
+    return out
+
+
+def number(x, lo: float = -math.inf, integer: bool = False):
+    """A finite int or float (not a bool), at least ``lo``."""
+    assert isinstance(x, int if integer else (int, float)) and not isinstance(x, bool), f"not a number: {x!r}"
+    assert math.isfinite(x) and x >= lo, x
+    return x
+
+
+def positive(x):
+    number(x)
+    assert x > 0, x
+    return x
+
+
+def rate(r: dict, nonempty: bool = True) -> dict:
+    """A rate as ``labeling.report.rate`` writes it: k of n, the rate and its Wilson interval."""
+    assert set(r) == {"k", "n", "rate", "ci95"}, r
+    number(r["k"], 0, True)
+    number(r["n"], r["k"], True)
+    if nonempty:
+        assert r["n"] > 0, r
+    if r["n"]:
+        assert r["rate"] == pytest.approx(r["k"] / r["n"])
+        lo, hi = r["ci95"]
+        assert 0 <= lo <= r["rate"] <= hi <= 1, r
+    return r
+
+
+# ----------------------------------------------------------------------------- the benchmarks
+def check_label(o):
+    # docs/dataset-format.md quotes the trial rate, its limit and ratio, labels per core-second,
+    # the agreement with the fine reference per class, the protocols and the contact models
+    assert o["benchmark"] == "label" and o["smoke"] is True and o["objects"] == 2
+    assert set(o["per_object"]) == {"primitive-0000-box", "primitive-0001-cylinder"}
+    for k in ("trials_per_core_s", "limit_trials_per_core_s", "ratio_to_limit", "labels_per_core_s"):
+        positive(o[k])
+    number(o["trials"], 1, True)
+    number(o["limit_trials_timed"], 1, True)
+    number(o["pairs_labelled"], 1, True)
+    number(o["steps_per_trial"], 1, True)
+    assert o["candidates"] == rate(o["candidate_fail_share"])["n"]
+    assert isinstance(o["objects_below_min_class_share"], list)
+    ref = o["reference"]
+    assert (ref["timestep_s"], ref["iterations"], ref["ls_iterations"]) == (0.001, 100, 50)
+    assert ref["reference_positives"] + ref["reference_negatives"] == ref["candidates"] > 0
+    by_class = ref["agreement_by_class"]
+    assert rate(by_class["positive"])["n"] == ref["reference_positives"]
+    assert rate(by_class["negative"])["n"] == ref["reference_negatives"]
+    rate(ref["agreement_by_fast_label"]["positive"])
+    rate(ref["agreement_by_fast_label"]["negative"])
+    number(ref["cpu_seconds"], 0)
+    p = o["protocols"]
+    assert rate(p["labels_differ"])["n"] == ref["candidates"]
+    number(p["positive_touch"], 0, True)
+    number(p["positive_lift"], 0, True)
+    assert rate(o["contact_models"]["pair_labels_flip"])["n"] == o["pairs_labelled"]
+    assert o["contact_models"]["compared"] == "patch vs point"
+    assert set(o["targets"]) >= {"candidate_fail_share", "agreement_per_class", "ratio_to_limit"}
+    positive(o["wall_s"])
+
+
+def check_analyze(o):
+    assert o["benchmark"] == "analyze" and o["smoke"] is True and len(o["objects"]) == 1
+    for k in ("stage_poses_per_s", "raw_fcl_collide_per_s", "ratio", "seconds_per_object"):
+        positive(o[k])
+    assert o["agree"] is True                 # the stage's answers equal plain FCL on every pose
+    for row in o["objects"].values():
+        for k in ("stage_poses_per_s", "raw_fcl_collide_per_s", "plain_fcl_poses_per_s", "seconds_per_object"):
+            positive(row[k])
+        assert 0 <= row["collision_free_fraction"] <= 1 and row["agree"] is True
+        assert set(row["seconds"]) >= {"collision"}
+
+
+def check_detect(o):
+    # README: total ms per method and volume with its main step (score, network, approach, ray
+    # march) and total_over_1s
+    assert o["benchmark"] == "detect" and o["smoke"] is True and set(o["volumes"]) == {"default"}
+    v = o["volumes"]["default"]
+    assert v["shape"] == [64, 64, 48] and v["voxel_size_m"] == 0.006
+    positive(v["fusion_640x480_ms"])
+    steps = {"antipodal": ("approach", "ray_march"), "normal": ("approach",), "cpn": ("score",),
+             "cpn_antipodal": ("score",), "vgn": ("network",), "vpn": ("score",)}
+    assert set(v["methods"]) == set(steps), "every method runs (the shipped CPN, VGN and VPN checkpoints)"
+    for m, row in v["methods"].items():
+        for k in ("total", *steps[m]):
+            positive(row["steps_ms"][k])
+        assert row["total_over_1s"] == pytest.approx(row["steps_ms"]["total"] / 1e3, abs=1e-3)
+        positive(row["total_min_ms"])
+        positive(row["total_over_fusion"])
+        number(row["grasps"], 0, True)
+        assert isinstance(row["stats"], dict)
+    assert o["cpn_weights"] == o["weights"]["cpn"] == "cpn-default.pt"
+
+
+def check_meshes(o):
+    assert o["benchmark"] == "meshes" and o["smoke"] is True and o["primitive_objects"] == 2
+    for k in ("primitive_objects_per_s", "coacd_s_per_object_mean", "cache_hit_s_per_object",
+              "cache_hit_over_miss", "speedup_vs_library_defaults"):
+        positive(o[k])
+    assert set(o["coacd_s_per_object"]) == set(o["library_defaults_s"]) == {"primitive-0004-l_shape"}
+    number(o["coacd_hulls"]["primitive-0004-l_shape"], 1, True)
+    check_watertight(o["watertight"], {"fixture:open_bottle", "fixture:sliver_box"})
+    d = o["dense"]                            # README: a dense scan imports in bounded time and memory
+    assert d["faces"] >= 5000 and d["max_faces"] == 2000 and 0 < d["decimated_to"] <= 2000
+    for k in ("import_s", "import_s_over_read_s", "peak_rss_mb", "volume_rel_error"):
+        number(d[k], 0)
+    number(d["visual_faces"], 1, True)
+
+
+def check_watertight(w, names):
+    # README: per object what was done, the seconds and the distances; made solids, converted,
+    # none past the bound
+    assert set(w["objects"]) == names and w["count"] == len(names)
+    assert w["skipped"] == sum("skipped" in r for r in w["objects"].values())
+    assert w["converted"] == sum(r.get("method") == "convert" for r in w["objects"].values()) >= 1
+    for row in w["objects"].values():
+        if "skipped" in row:
+            continue
+        number(row["s"], 0)
+        assert row["method"] in ("none", "repair", "union", "convert"), row
+        if row["method"] == "convert":
+            for k in ("hausdorff_mm", "mean_mm", "hausdorff_share"):
+                number(row[k], 0)
+            number(row["library_default"]["hausdorff_mm"], 0)
+    positive(w["convert_s_over_library_default"])
+    positive(w["hausdorff_over_library_default"])
+
+
+def check_resume(o):
+    assert o["benchmark"] == "resume" and o["smoke"] is True and o["units"] == 2
+    for k in ("write_s", "resume_s", "resume_ms_per_unit", "resume_mb_per_s", "ratio_resume_to_sha256_only"):
+        positive(o[k])
+    number(o["sha256_only_s"], 0)
+
+
+def check_scaling(o):
+    assert o["benchmark"] == "scaling" and o["smoke"] is True and (o["objects"], o["scenes"]) == (2, 2)
+    for stage, unit in (("label", "trials_run"), ("scenes", "scenes")):
+        number(o[f"{stage}_{unit}"], 1, True)
+        for k in ("wall_s_1w", "wall_s_2w", "per_s_1w", "per_s_2w", "efficiency_2w"):
+            positive(o[f"{stage}_{k}"])
+    assert o["scenes_scenes"] == 2
+    positive(o["worker_peak_rss_mb"])
+
+
+def check_scenes(o):
+    assert o["benchmark"] == "scenes" and o["smoke"] is True
+    assert o["setting"]["scenes"] == 1 and o["setting"]["objects"] == 3
+    assert set(o["split_s_per_scene"]) == {"drop", "render", "fuse", "transfer_collision", "write"}
+    for v in o["split_s_per_scene"].values():
+        number(v, 0)
+    for k in ("s_per_scene", "cpu_s_per_scene", "vs_target_4s", "render_fps", "bare_render_fps", "render_vs_bare",
+              "fuse_ms_per_frame", "drop_mj_steps_per_s", "raw_read_s_per_volume", "dataset_volumes_per_s"):
+        positive(o[k])
+    number(o["pairs_per_scene"], 1)
+    number(o["pairs_positive_per_scene"], 0)
+
+
+def check_train(o):
+    # README and docs: training volumes/s, the loader's share, minutes per 1000 volume samples,
+    # the crop speed-up; scripts/project_cost.py reads train_volumes_per_s and torch_threads
+    assert o["benchmark"] == "train" and o["smoke"] is True and o["volume_shape"] == [64, 64, 48]
+    for k in ("train_step_s", "train_volumes_per_s", "train_pairs_per_s", "minutes_per_1000_volume_samples",
+              "infer_unet_s", "infer_pairs_per_s", "conv_gmac_per_volume", "train_conv_gflops_per_s",
+              "matmul_gflops_per_s", "crop_train_step_s", "crop_train_volumes_per_s", "crop_speedup"):
+        positive(o[k])
+    assert 0 <= o["loader_share_of_step"] <= 1
+    number(o["torch_threads"], 1, True)
+    assert o["crop_voxels"] == [16, 16, 16] and o["parameters"] > 1_000_000
+
+
+# benchmark: (smoke arguments, check of its JSON line, slow)
+SMOKE = {
+    "analyze": (["--smoke"], check_analyze, False),
+    "detect": (["--smoke"], check_detect, True),
+    "label": (["--smoke"], check_label, False),
+    "meshes": (["--smoke"], check_meshes, False),
+    "resume": (["--smoke"], check_resume, False),
+    "scaling": (["--smoke"], check_scaling, True),
+    "scenes": (["--smoke"], check_scenes, False),
+    "train": (["--smoke"], check_train, True),
+}
+_outputs: dict = {}
+
+
+def smoke_output(name: str, tmp: Path) -> dict:
+    """The JSON line of ``benchmarks/<name>.py --smoke`` run in the empty folder ``tmp`` (once per session)."""
+    if name not in _outputs:
+        args, _, _ = SMOKE[name]
+        tmp.mkdir(parents=True, exist_ok=True)
+        assert not any(tmp.iterdir())
+        proc = run_script(f"benchmarks/{name}.py", args, tmp)
+        _outputs[name] = one_json_line(proc)
+    return _outputs[name]
+
+
+def test_every_benchmark_has_a_smoke_run():
+    assert BENCHMARKS and set(SMOKE) == set(BENCHMARKS), \
+        f"benchmarks without a smoke run here: {sorted(set(BENCHMARKS) - set(SMOKE))}; gone: {sorted(set(SMOKE) - set(BENCHMARKS))}"
+    for name in BENCHMARKS:
+        assert "--smoke" in (ROOT / "benchmarks" / f"{name}.py").read_text(), name
+
+
+@pytest.mark.parametrize("name", [pytest.param(b, marks=[pytest.mark.slow] if SMOKE.get(b, (0, 0, False))[2] else [])
+                                  for b in BENCHMARKS])
+def test_benchmark_smoke(name, tmp_path):
+    assert name in SMOKE, f"benchmarks/{name}.py has no smoke run in tests/test_benchmarks.py"
+    SMOKE[name][1](smoke_output(name, tmp_path / "run"))
+
+
+def test_meshes_watertight_on_a_folder(tmp_path):
+    """The README's ``benchmarks/meshes.py --only watertight --folder DEST``: the folder's files too."""
+    import trimesh
+
+    folder = tmp_path / "household" / "box"
+    folder.mkdir(parents=True)
+    box = trimesh.creation.box([0.04, 0.05, 0.06])
+    trimesh.Trimesh(box.vertices, box.faces[1:], process=False).export(folder / "open_box.obj")   # one hole
+    (tmp_path / "household" / "unreadable.obj").write_text("not a mesh\n")
+    run = tmp_path / "run"
+    run.mkdir()
+    o = one_json_line(run_script("benchmarks/meshes.py", ["--smoke", "--only", "watertight", "--folder",
+                                                          str(tmp_path / "household")], run))
+    assert o["benchmark"] == "meshes.watertight" and "coacd_s_per_object" not in o
+    names = {"fixture:open_bottle", "fixture:sliver_box", "file:box/open_box.obj", "file:unreadable.obj"}
+    check_watertight(o["watertight"], names)
+    assert "skipped" not in o["watertight"]["objects"]["file:box/open_box.obj"]
+    assert "skipped" in o["watertight"]["objects"]["file:unreadable.obj"]
+    assert o["dense"]["decimated_to"] <= 2000
+
+
+# ----------------------------------------------------------------------------- the scripts
+def test_project_cost_script(tiny_dataset, tmp_path):
+    """``scripts/project_cost.py OUT --train-json BENCH.json`` on a measured tiny run, with the
+    train benchmark's own JSON line."""
+    train = smoke_output("train", tmp_path / "train-run")
+    (tmp_path / "train.json").write_text(json.dumps(train) + "\n")
+    o = one_json_line(run_script("scripts/project_cost.py", [str(tiny_dataset), "--set", "demo", "--objects", "191",
+                                                             "--scenes", "8000", "--train-json", "train.json",
+                                                             "--epochs", "20"], tmp_path))
+    assert o["recipe"] == {"objects": 191, "scenes": 8000, "epochs": 20, "voxel_size_m": 0.006, "camera": [320, 240, 8]}
+    assert set(o["measured"]) == {"meshes", "analyze", "label", "scenes"}
+    assert o["measured"]["label"]["measured"] == 2 and o["measured"]["scenes"]["measured"] == 2
+    h = o["core_hours"]
+    assert set(h) == {"meshes", "analyze", "label", "scenes", "train", "total"}
+    for stage in ("meshes", "analyze", "label", "scenes"):
+        number(h[stage], 0)
+    # training: 4 volumes per scene x epochs at the benchmark's rate, on the threads it ran with
+    want = 4 * 8000 * 20 / train["train_volumes_per_s"] / 3600 * train["torch_threads"]
+    assert h["train"] == pytest.approx(round(want, 2))
+    assert h["total"] == pytest.approx(sum(v for k, v in h.items() if k != "total"), abs=0.02)
+    positive(o["machine"]["cpus"])
+    bad = run_script("scripts/project_cost.py", [str(tmp_path / "nothing")], tmp_path, check=False)
+    assert bad.returncode == 1 and bad.stdout == "" and "no manifest" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def tiny_cpn(path: Path, voxel_size_m: float = 0.006) -> Path:
+    """A randomly initialised small CPN (the script's path; its scores mean nothing)."""
+    import torch
+
+    from training.checkpoint import save_checkpoint
+    from training.model import CPNParams, build_model
+
+    torch.manual_seed(0)
+    params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=voxel_size_m)
+    return save_checkpoint(path, {"epoch": 0, "model_params": params.to_dict(),
+                                  "model_state": build_model(params).state_dict(),
+                                  "volume": {"shape": [64, 64, 48], "voxel_size_m": voxel_size_m,
+                                             "truncation_m": 3 * voxel_size_m}})
+
+
+def test_classification_report_script(tiny_dataset, tmp_path):
+    """``scripts/classification_report.py CHECKPOINT SHARD_DIR``: the README's AP, accuracy with
+    its Wilson interval, per kind, and the balanced figure beside them."""
+    import h5py
+
+    ckpt = tiny_cpn(tmp_path / "tiny.pt")
+    data = Path(tiny_dataset) / "scenes" / "demo"
+    o = one_json_line(run_script("scripts/classification_report.py", [str(ckpt), str(data), "--out", "report.json"],
+                                 tmp_path))
+    assert json.loads((tmp_path / "report.json").read_text()) == o
+    observed = 0
+    for p in sorted(data.glob("shard-*.h5")):
+        with h5py.File(p, "r") as f:
+            observed += sum(int(g["pairs/observed"][()].sum()) for g in f.values()
+                            if isinstance(g, h5py.Group) and "pairs/observed" in g)
+    n = o["natural"]
+    assert n["pairs"] == observed > 0 and o["volumes"] >= 1 and o["scenes"] == 2
+    assert 0 <= n["ap"] <= 1 and 0 <= n["prevalence"] <= 1
+    rate(n["accuracy"])
+    assert n["accuracy"]["n"] == observed
+    assert sum(k["pairs"] for k in n["by_kind"].values()) == observed
+    for kind, row in n["by_kind"].items():
+        assert kind in ("positive", "physically failed", "scene-colliding", "re-paired"), kind
+        rate(row["accuracy"])
+    b = o["balanced"]
+    assert "balanced" in b["label"] and b["pairs"] == 512 * o["volumes"] and 0 <= b["ap"] <= 1
+    assert o["held_out"]["status"] == "unknown"           # a checkpoint without a card
+    # the wrong volume: one line naming both voxel sizes, exit 1
+    other = tiny_cpn(tmp_path / "fine.pt", 0.004)
+    bad = run_script("scripts/classification_report.py", [str(other), str(data)], tmp_path, check=False)
+    assert bad.returncode == 1 and bad.stdout == "" and len(bad.stderr.strip().splitlines()) == 1
+    assert "6.0 mm" in bad.stderr and "4.0 mm" in bad.stderr
+
+
+@pytest.mark.slow
+def test_collision_causes_script(tmp_path):
+    """``scripts/collision_causes.py OUT/eval/NAME`` on a real tiny eval, plus colliding poses of
+    known cause (through the floor, closing on the target) put into a copy of its results."""
+    from datagen.__main__ import main
+
+    out = tmp_path / "out"
+    assert main(["stage=eval", "objects=demo", "objects.count=2", f"out={out}", "executor=serial", "progress=false",
+                 "camera=small", "camera.width=160", "camera.height=120", "eval.frames=2", "eval.scenes=1",
+                 "eval.object_counts=[2]", "eval.protocols=[single_grasp]", "eval.methods=[normal]",
+                 "eval.name=smoke"]) == 0
+    res = json.loads((out / "eval" / "smoke" / "results.json").read_text())
+    o = one_json_line(run_script("scripts/collision_causes.py", [str(out / "eval" / "smoke")], tmp_path))
+    assert o["eval"] == "smoke" and o["object_set"] == "demo" and set(o["methods"]) == {"normal"}
+    (rnd,) = res["rounds"]
+    a = rnd["single_grasp"]["normal"]["attempt"]
+    row = o["methods"]["normal"]
+    assert row["attempts"] == (a is not None) and row["colliding"] == (a is not None and not a["collision_free"])
+    assert row["floor"] + row["target"] + row["other"] == row["colliding"]
+    # known causes: straight down onto the target's centre closed to 0 (the target), and 5 cm
+    # under the floor (the floor)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = np.asarray(rnd["T_world_object"][0])[:3, 3]
+    floor = T.copy()
+    floor[2, 3] = -0.05
+    forced = {m: {"attempt": {"collision_free": False, "T_world_grasp": t.tolist(), "width_m": 0.0, "target_object": 0}}
+              for m, t in (("on_target", T), ("under_floor", floor))}
+    (out / "eval" / "forced").mkdir()
+    (out / "eval" / "forced" / "results.json").write_text(json.dumps({**res, "rounds": [{**rnd, "single_grasp": forced}]}))
+    o = one_json_line(run_script("scripts/collision_causes.py", [str(out / "eval" / "forced"), "--objects",
+                                                                 str(out / "meshes" / "demo")], tmp_path))
+    got = o["methods"]
+    assert (got["on_target"]["target"], got["under_floor"]["floor"]) == (1, 1)
+    assert got["on_target"]["colliding_share"] == got["under_floor"]["colliding_share"] == 1.0
+    assert got["on_target"]["scenes"] == {rnd["round"]: "target"}
+    bad = run_script("scripts/collision_causes.py", [str(out / "eval" / "none")], tmp_path, check=False)
+    assert bad.returncode != 0 and "no results.json" in bad.stderr and bad.stdout == ""
+
+
+def fake_distribution(site: Path, name: str, version: str, files: dict[str, bytes]) -> None:
+    """An installed distribution as importlib.metadata finds it: ``<name>-<version>.dist-info``
+    with METADATA and a RECORD listing ``files`` (written under ``site``)."""
+    info = site / f"{name.replace('-', '_')}-{version}.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: {version}\n")
+    (info / "LICENSE.txt").write_text(f"{name} licence text\n")
+    for rel, data in files.items():
+        (site / rel).parent.mkdir(parents=True, exist_ok=True)
+        (site / rel).write_bytes(data)
+    rows = [*files, f"{info.name}/METADATA", f"{info.name}/LICENSE.txt", f"{info.name}/RECORD"]
+    (info / "RECORD").write_text("".join(f"{r},,\n" for r in rows))
+
+
+def test_household_meshes_script(tmp_path):
+    """``scripts/household_meshes.py DEST``: the packages it reads from (pybullet's data files
+    here) are built locally as installed distributions, so no download is needed; the copy, its
+    URDF scales and licences, and the folder importer on the result. A package that is not
+    installed is one line with the install command."""
+    import trimesh
+
+    from meshes import folder
+
+    box = trimesh.creation.box([1.0, 0.6, 0.4])
+    obj = trimesh.exchange.obj.export_obj(box).encode()
+    site = tmp_path / "site"
+    fake_distribution(site, "pybullet", "3.2.7", {"pybullet_data/duck.obj": obj, "pybullet_data/objects/mug.obj": obj})
+    dest = tmp_path / "household"
+    proc = run_script("scripts/household_meshes.py", [str(dest), "--only", "duck", "mug"], tmp_path, [site])
+    assert proc.stdout.strip() == f"2 objects in {dest}"
+    assert sorted(p.name for p in dest.iterdir()) == ["LICENSES", "duck", "mug"]
+    assert (dest / "duck" / "duck.obj").read_bytes() == obj
+    assert (dest / "LICENSES" / "pybullet-LICENSE.txt").read_text() == "pybullet licence text\n"
+    (duck,) = folder.load(dest / "duck" / "duck.urdf")               # pybullet's duck URDF scale, 0.05
+    np.testing.assert_allclose(duck.extents, [0.05, 0.03, 0.02], rtol=1e-6)
+    (mug,) = folder.load(dest / "mug" / "mug.urdf")
+    np.testing.assert_allclose(mug.extents, [1.0, 0.6, 0.4], rtol=1e-6)
+    bad = run_script("scripts/household_meshes.py", [str(tmp_path / "more"), "--only", "bottle"], tmp_path, [site],
+                     check=False)
+    assert bad.returncode == 2 and bad.stdout == "" and len(bad.stderr.strip().splitlines()) == 1
+    assert "robosuite is not installed" in bad.stderr and "pip install --no-deps robosuite==1.5.2" in bad.stderr
