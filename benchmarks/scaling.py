@@ -11,6 +11,7 @@ Prints one JSON line.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -31,7 +32,8 @@ def _run(args: list[str]) -> tuple[float, dict]:
 
     cfg = compose(args)
     t0 = time.perf_counter()
-    summary = get_stage(cfg.stage.name).run(cfg)
+    with contextlib.redirect_stdout(sys.stderr):      # the stages' own report lines: stdout holds the JSON line
+        summary = get_stage(cfg.stage.name).run(cfg)
     wall = time.perf_counter() - t0
     if not summary.success:
         raise SystemExit(f"stage {cfg.stage.name} failed: {summary.failures[:3]}")
