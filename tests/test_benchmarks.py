@@ -249,6 +249,32 @@ def test_benchmark_smoke(name, tmp_path):
     SMOKE[name][1](smoke_output(name, tmp_path / "run"))
 
 
+def keys(o, prefix=""):
+    """Every key path of a JSON object (``per_object``'s object ids left out)."""
+    out = set()
+    for k, v in o.items():
+        out.add(prefix + k)
+        if isinstance(v, dict) and k != "per_object":
+            out |= keys(v, prefix + k + ".")
+    return out
+
+
+def test_readme_label_line_is_the_benchmarks(tmp_path):
+    """The label benchmark's full JSON line quoted in the README has every key the benchmark
+    prints now, and the prose beside it quotes that line's figures."""
+    readme = (ROOT / "README.md").read_text()
+    quoted = [ln for ln in readme.splitlines() if ln.startswith('{"benchmark": "label"')]
+    assert len(quoted) == 1, "the README quotes one label benchmark line"
+    line = json.loads(quoted[0])
+    assert line["smoke"] is False and line["objects"] == 24
+    assert keys(line) == keys(smoke_output("label", tmp_path / "run"))
+    for k in ("trials_per_core_s", "limit_trials_per_core_s", "ratio_to_limit", "labels_per_core_s"):
+        assert f"{line[k]:g}" in readme.replace(quoted[0], ""), k
+    agree = line["reference"]["agreement_by_class"]
+    for cls in ("positive", "negative"):
+        assert f"({agree[cls]['k']}/{agree[cls]['n']};" in readme
+
+
 def test_meshes_watertight_on_a_folder(tmp_path):
     """The README's ``benchmarks/meshes.py --only watertight --folder DEST``: the folder's files too."""
     import trimesh
