@@ -19,8 +19,8 @@ with the one-second budget of the closed loop on CPU. ``total_min_ms`` is the fa
 (the least disturbed by other processes); ``loadavg_1m`` tells how busy the machine was.
 
     .venv/bin/python benchmarks/detect.py [--repeats 3] [--volumes default,fine,paper]
-    .venv/bin/python benchmarks/detect.py --smoke     # every method, the default volume, 1 repeat, no
-                                                      # warm-up: not a measurement
+    .venv/bin/python benchmarks/detect.py --smoke     # every method on a 48x48x36 volume of 8 mm voxels,
+                                                      # 1 repeat, no warm-up: not a measurement
 
 Prints one JSON line.
 """
@@ -41,7 +41,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 # default: volume.* of the config; fine: volume=fine, the shipped checkpoints' 4 mm volume and so
 # the eval's (eval.volume=checkpoint); paper: volume=paper
 VOLUMES = {"default": ((64, 64, 48), 0.006, 0.018), "fine": ((96, 96, 72), 0.004, 0.012),
-           "paper": ((128, 128, 96), 0.003, 0.005)}
+           "paper": ((128, 128, 96), 0.003, 0.005),
+           "smoke": ((48, 48, 36), 0.008, 0.024)}      # the default's extent in 8 mm voxels: --smoke only
 
 
 def clutter_sdf(rng: np.random.Generator, count: int = 10):
@@ -115,7 +116,7 @@ def main(argv=None) -> int:
     ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     args = ap.parse_args(argv)
     if args.smoke:
-        args.repeats, args.volumes = 1, "default"
+        args.repeats, args.volumes = 1, "smoke"
 
     import torch
 

@@ -29,8 +29,8 @@ one thread, the unit seeds of the stage.
     .venv/bin/python benchmarks/label.py [--objects 24] [--full] [--analysis DIR] [--ref-per-class 200]
     .venv/bin/python benchmarks/label.py --smoke     # every code path at a tiny size (seconds): not a measurement
 
-``--smoke``: the first 2 primitives, 6 pairs per object, 8 trials timed by rollout alone, 3
-reference candidates per fast label. Prints one JSON line (and one progress line per object on
+``--smoke``: the first 2 primitives analysed with 500 contacts (and 250 from the cone sampler),
+4 pairs per object, 8 trials timed by rollout alone, 3 reference candidates per fast label. Prints one JSON line (and one progress line per object on
 stderr).
 """
 from __future__ import annotations
@@ -98,7 +98,8 @@ def main() -> None:
 
     cfg = Config()
     if args.smoke:
-        cfg.label = replace(cfg.label, pairs_per_object=6)
+        cfg.label = replace(cfg.label, pairs_per_object=4)
+        cfg.analyze = replace(cfg.analyze, contacts=500, cone_contacts=250)
     lab, gcfg = cfg.label, cfg.gripper
     gripper = gcfg.model()
     fast = lab

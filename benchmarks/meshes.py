@@ -28,7 +28,8 @@ and the cost of a CoACD cache hit.
 
 ``--smoke`` (every code path at a tiny size, not a measurement): 2 primitives, the L-shape alone
 through CoACD (ours and the library's defaults), two of the broken fixtures (one converted, one
-exact), and a 5120-face icosphere imported under a 2000-face cap.
+exact; the library's conversion at resolution 2000 instead of its default), and a 5120-face
+icosphere imported under a 2000-face cap.
 
 Prints one JSON line.
 """
@@ -71,7 +72,7 @@ def _non_convex_meshes(n_procedural: int, primitives=(4, 10)) -> dict:
     return meshes
 
 
-def _watertight(folder_dir: str | None, names=None) -> dict:
+def _watertight(folder_dir: str | None, names=None, library_resolution: float = 20000.0) -> dict:
     """make_solid on the broken fixtures (+ a folder's files), and the library alone as the limit."""
     import numpy as np
     import point_cloud_utils as pcu
@@ -113,7 +114,8 @@ def _watertight(folder_dir: str | None, names=None) -> dict:
             whole = trimesh.util.concatenate([repair(p, fill_holes=False) for p in pieces])
             t0 = time.perf_counter()
             vw, fw = pcu.make_mesh_watertight(np.ascontiguousarray(whole.vertices, dtype=np.float64),
-                                              np.ascontiguousarray(whole.faces, dtype=np.int32), 20000.0, seed=0)
+                                              np.ascontiguousarray(whole.faces, dtype=np.int32), library_resolution,
+                                              seed=0)
             lt = time.perf_counter() - t0
             raw = trimesh.Trimesh(vw, fw, process=False)
             lh, lm = surface_distance(whole, raw)
@@ -183,13 +185,13 @@ def main() -> None:
     ap.add_argument("--only", choices=["watertight"], default=None, help="only the watertight (and dense) figures")
     ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     args = ap.parse_args()
-    broken, primitives, max_faces = None, (4, 10), None
+    broken, primitives, max_faces, lib_res = None, (4, 10), None, 20000.0
     if args.smoke:
         args.count, args.procedural, args.dense_faces = 2, 0, args.dense_faces or 5000
-        broken, primitives, max_faces = SMOKE_BROKEN, (4,), 2000
+        broken, primitives, max_faces, lib_res = SMOKE_BROKEN, (4,), 2000, 2000.0
     if args.only == "watertight":
         result = {"benchmark": "meshes.watertight", "smoke": args.smoke,
-                  "watertight": _watertight(args.folder, broken)}
+                  "watertight": _watertight(args.folder, broken, lib_res)}
         if args.dense_faces:
             result["dense"] = _dense(args.dense_faces, max_faces)
         result.update({"cpus": os.cpu_count(), "machine": platform.machine()})
@@ -252,7 +254,7 @@ def main() -> None:
         "cache_hit_over_miss": round(mean_hit / mean_miss, 6),
         "library_defaults_s": {k: round(v, 3) for k, v in lib_s.items()},
         "speedup_vs_library_defaults": round(sum(lib_s.values()) / sum(miss[k] for k in lib_s), 2),
-        "watertight": _watertight(args.folder, broken),
+        "watertight": _watertight(args.folder, broken, lib_res),
         **({"dense": _dense(args.dense_faces, max_faces)} if args.dense_faces else {}),
         "executor": "serial, 1 process",
         "cpus": os.cpu_count(),

@@ -67,7 +67,6 @@ def main() -> None:
         prep_executor = "executor=serial" if a.smoke else "executor=process"
         for stage in ("meshes", "analyze"):
             _run([f"stage={stage}", f"out={prep}", prep_executor, *common])
-        _run(["stage=label", f"out={prep}", prep_executor, *common, *label_args])
 
         result = {"benchmark": "scaling", "smoke": a.smoke, "executor": a.executor, "objects": a.objects, "scenes": a.scenes}
         for stage, extra, unit_key in (("label", label_args, "trials_run"), ("scenes", scene_args, "scenes")):
@@ -76,8 +75,8 @@ def main() -> None:
                 out = base / f"{stage}-{workers}"
                 shutil.copytree(prep / "meshes", out / "meshes")
                 shutil.copytree(prep / "analysis", out / "analysis")
-                if stage == "scenes":
-                    shutil.copytree(prep / "labels", out / "labels")
+                if stage == "scenes":             # the labels of the 1-worker label run (the same bytes as 2's)
+                    shutil.copytree(base / "label-1" / "labels", out / "labels")
                 wall, counts = _run([f"stage={stage}", f"out={out}", f"executor={a.executor}",
                                      f"executor.workers={workers}", *common, *extra])
                 rates[workers] = counts.get(unit_key, 0) / wall

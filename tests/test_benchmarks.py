@@ -115,12 +115,14 @@ def check_analyze(o):
 def check_detect(o):
     # README: total ms per method and volume with its main step (score, network, approach, ray
     # march) and total_over_1s
-    assert o["benchmark"] == "detect" and o["smoke"] is True and set(o["volumes"]) == {"default"}
-    v = o["volumes"]["default"]
-    assert v["shape"] == [64, 64, 48] and v["voxel_size_m"] == 0.006
+    assert o["benchmark"] == "detect" and o["smoke"] is True and set(o["volumes"]) == {"smoke"}
+    v = o["volumes"]["smoke"]
+    assert v["shape"] == [48, 48, 36] and v["voxel_size_m"] == 0.008
     positive(v["fusion_640x480_ms"])
-    steps = {"antipodal": ("approach", "ray_march"), "normal": ("approach",), "cpn": ("score",),
-             "cpn_antipodal": ("score",), "vgn": ("network",), "vpn": ("score",)}
+    # every method gets as far as a grasp (each step of its detector ran)
+    steps = {"antipodal": ("ray_march", "score", "approach", "cluster"), "normal": ("approach", "cluster"),
+             "cpn": ("ray_march", "score", "approach", "cluster"), "cpn_antipodal": ("score", "approach", "cluster"),
+             "vgn": ("resample", "network", "approach"), "vpn": ("score", "approach", "nms")}
     assert set(v["methods"]) == set(steps), "every method runs (the shipped CPN, VGN and VPN checkpoints)"
     for m, row in v["methods"].items():
         for k in ("total", *steps[m]):
@@ -128,7 +130,7 @@ def check_detect(o):
         assert row["total_over_1s"] == pytest.approx(row["steps_ms"]["total"] / 1e3, abs=1e-3)
         positive(row["total_min_ms"])
         positive(row["total_over_fusion"])
-        number(row["grasps"], 0, True)
+        number(row["grasps"], 1, True)
         assert isinstance(row["stats"], dict)
     assert o["cpn_weights"] == o["weights"]["cpn"] == "cpn-default.pt"
 
@@ -213,13 +215,13 @@ def check_train(o):
 # benchmark: (smoke arguments, check of its JSON line, slow)
 SMOKE = {
     "analyze": (["--smoke"], check_analyze, False),
-    "detect": (["--smoke"], check_detect, True),
+    "detect": (["--smoke"], check_detect, False),
     "label": (["--smoke"], check_label, False),
     "meshes": (["--smoke"], check_meshes, False),
     "resume": (["--smoke"], check_resume, False),
     "scaling": (["--smoke"], check_scaling, True),
     "scenes": (["--smoke"], check_scenes, False),
-    "train": (["--smoke"], check_train, True),
+    "train": (["--smoke"], check_train, False),
 }
 _outputs: dict = {}
 
