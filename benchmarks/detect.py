@@ -183,7 +183,7 @@ def _cpn_detector(gripper, params):
     if path is not None:
         return PairDetector(CPNScorer(str(path)), gripper, params), str(path.name)
 
-    from training.model import CPNParams, build_model
+    from training.cpn import CPNParams, build_model
 
     class RandomCPN(CPNScorer):
         def __init__(self):
@@ -204,7 +204,7 @@ def _learned_detector(method: str, gripper, params):
     path = default_checkpoint(method)
     if path is not None:
         from datagen.config import Config
-        from training.models import get_kind
+        from training.kinds import get_kind
 
         return get_kind(method).detector(str(path), Config(), "cpu"), str(path.name)
     if method != "vgn":

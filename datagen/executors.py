@@ -1,7 +1,7 @@
 """Executors: run work units serially, in local processes, or on Ray. Units never know which.
 
 Every executor yields one result dict per attempt as units finish (see
-:func:`datagen.worker.execute_unit`), keeps a bounded number of units in flight, and re-runs a
+:func:`datagen.workunit.execute_unit`), keeps a bounded number of units in flight, and re-runs a
 unit whose worker died or that raised, up to ``executor.retries`` times; an attempt that is
 run again is yielded with ``retry: True`` (the manifest keeps a line per attempt). The loop
 that does this is written once (:meth:`Executor._schedule`); an executor supplies only how to
@@ -12,7 +12,7 @@ Local worker processes never outlive the driver: each asks the kernel for SIGKIL
 parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``) and watches its parent's pid from a thread (any
 platform), so a driver killed by SIGKILL, SIGTERM or a lost session takes its workers with it;
 a driver leaving with an exception terminates its workers instead of waiting for their units.
-A local Ray instance started by the driver is watched by a reaper process (``datagen._worker``)
+A local Ray instance started by the driver is watched by a reaper process (``datagen.workerprocess``)
 that kills what is left of it when the driver dies.
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ from collections import deque
 from typing import Any, Callable, Hashable, Iterable, Iterator
 
 from datagen.runtime import SINGLE_THREAD_ENV, cpu_count, local_workers
-from datagen.worker import Unit, execute_unit
+from datagen.workunit import Unit, execute_unit
 
 __all__ = ["Executor", "ProcessExecutor", "RayExecutor", "SerialExecutor", "cpu_count", "failure",
            "local_workers", "make_executor"]
@@ -122,11 +122,11 @@ class ProcessExecutor(Executor):
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        from datagen import _worker
+        from datagen import workerprocess
 
         # The initializer's module imports no numpy, so its thread limits precede every library.
         return ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
-                                   initializer=_worker.init, initargs=(os.getpid(),))
+                                   initializer=workerprocess.init, initargs=(os.getpid(),))
 
     def close(self, abort: bool = False):
         if self._pool is not None:
@@ -196,9 +196,9 @@ class RayExecutor(Executor):
                 ray.init(address=address, **kwargs)
             else:
                 # a local instance is ours: a reaper ends its processes if this driver is killed
-                from datagen import _worker
+                from datagen import workerprocess
 
-                self._reaper = _worker.start_reaper()
+                self._reaper = workerprocess.start_reaper()
                 # "local": a new instance, never whatever cluster another user last started here
                 ray.init(address="local", num_cpus=self.workers, **kwargs)
             self._started = True
@@ -211,9 +211,9 @@ class RayExecutor(Executor):
             self._ray.shutdown()
             self._started = False
         if self._reaper is not None:
-            from datagen import _worker
+            from datagen import workerprocess
 
-            _worker.stop_reaper(self._reaper)
+            workerprocess.stop_reaper(self._reaper)
             self._reaper = None
 
     def run(self, fn_ref, units, cfg_dict, stage):

@@ -11,7 +11,7 @@ from functools import lru_cache
 import numpy as np
 
 from datagen import geometry as geo
-from datagen.worker import SkipUnit
+from datagen.workunit import SkipUnit
 
 
 def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:

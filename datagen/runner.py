@@ -1,7 +1,7 @@
 """The driver of a stage: runs its units on an executor, with the lock, the resume check and the manifest.
 
 A stage lists its units and hands them to :func:`run_stage` with a module-level function
-``process(unit, cfg, rng) -> dict`` that does the work of one unit (see :mod:`datagen.worker`)
+``process(unit, cfg, rng) -> dict`` that does the work of one unit (see :mod:`datagen.workunit`)
 and returns counts for the manifest. The function knows nothing of the executor that runs it.
 
 * Outputs: a unit writes through :func:`datagen.fileio.atomic_output`, so an output is never
@@ -9,7 +9,7 @@ and returns counts for the manifest. The function knows nothing of the executor 
   skips a unit only if its output opens, has the schema of its kind and matches that checksum
   (:func:`check_output`), and otherwise sets the output aside and re-does the unit, saying why
   in the manifest (status ``redo``). A worker leaves its result beside the output
-  (:func:`datagen.worker.result_path`) until the driver records it, so an output whose driver
+  (:func:`datagen.workunit.result_path`) until the driver records it, so an output whose driver
   died first is recorded on resume from it; one with no record at all is re-done: counts match
   the outputs.
 * Manifest: the driver (only the driver) appends one JSON line per unit and attempt to
@@ -38,7 +38,7 @@ from datagen.config import ADDS_UNITS_ONLY, OUTPUT_SECTIONS, stage_hash, stage_h
 from datagen.executors import make_executor
 from datagen.fileio import Manifest, output_digest, write_json_atomic
 from datagen.progress import progress
-from datagen.worker import Unit, function_ref, result_path, unit_seed
+from datagen.workunit import Unit, function_ref, result_path, unit_seed
 
 
 def pid_alive(pid: int) -> bool:

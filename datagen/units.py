@@ -1,13 +1,13 @@
 """Work units and running a stage: the public names, gathered from where they live.
 
-* :mod:`datagen.worker`: the unit (:class:`Unit`, :class:`SkipUnit`), its seeds and running one
+* :mod:`datagen.workunit`: the unit (:class:`Unit`, :class:`SkipUnit`), its seeds and running one
   unit in any process;
 * :mod:`datagen.runner`: the driver (:func:`run_stage`, the output lock, the resume check, the
   summary);
 * :mod:`datagen.fileio`: atomic outputs, JSON, checksums and the manifest's JSON lines.
 
 Stages and user code may import these names from here. Library modules import
-:mod:`datagen.fileio` (or :mod:`datagen.worker`) directly, never this module or the runner.
+:mod:`datagen.fileio` (or :mod:`datagen.workunit`) directly, never this module or the runner.
 """
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ from datagen.runner import (
                             run_stage,
                             save_resolved_config,
 )
-from datagen.worker import (
+from datagen.workunit import (
                             SkipUnit,
                             Unit,
                             execute_unit,

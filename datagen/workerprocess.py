@@ -143,7 +143,7 @@ def start_reaper():
 
     if not os.path.isdir("/proc/self"):
         return None
-    return subprocess.Popen([sys.executable, "-m", "datagen._worker", "reap", str(os.getpid())],
+    return subprocess.Popen([sys.executable, "-m", "datagen.workerprocess", "reap", str(os.getpid())],
                             stdin=subprocess.PIPE, text=True)
 
 

@@ -207,7 +207,7 @@ def tiny_checkpoint(path: Path) -> Path:
     import torch
 
     from training.checkpoint import save_checkpoint
-    from training.model import CPNParams, build_model
+    from training.cpn import CPNParams, build_model
 
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=0.006)

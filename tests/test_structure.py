@@ -98,7 +98,7 @@ def test_the_core_imports_no_component_but_the_root_schema_their_config_sections
     mods = modules()
     core = {m for m in mods if m.split(".")[0] == "datagen" and m not in DRIVERS and not is_stage(m)
             and m != "datagen.stages"}
-    assert {"datagen.worker", "datagen.fileio", ROOT_SCHEMA, CONFIG_BASE} <= core
+    assert {"datagen.workunit", "datagen.fileio", ROOT_SCHEMA, CONFIG_BASE} <= core
     problems = []
     for mod in sorted(core):
         for name in sorted(mods[mod]):
@@ -126,7 +126,7 @@ def test_the_root_schema_loads_no_component_library_and_no_heavy_library():
 
 def test_worker_side_and_file_io_do_not_import_the_runner():
     mods = modules()
-    for mod in ("datagen.worker", "datagen.fileio", "datagen.runtime", "datagen.executors"):
+    for mod in ("datagen.workunit", "datagen.fileio", "datagen.runtime", "datagen.executors"):
         assert not mods[mod] & {"datagen.runner", "datagen.units"}, mod
     assert not mods["datagen.fileio"] & {m for m in mods if m.startswith("datagen.") and m != "datagen.fileio"}
 

@@ -13,6 +13,7 @@ from datagen.config import TrainConfig
 from datagen.schema import SchemaError
 from tests.train_fixtures import make_scene, make_shards, write_shard
 from training.checkpoint import load_checkpoint, load_model
+from training.cpn import CPN, PRESETS, CPNParams, sample_grid, world_to_grid
 from training.dataset import (
     VolumePairDataset,
     apply_transform,
@@ -23,7 +24,6 @@ from training.dataset import (
     split_scenes,
     split_train_val_test,
 )
-from training.model import CPN, PRESETS, CPNParams, sample_grid, world_to_grid
 from training.trainer import average_precision, bce_loss, binary_metrics, lr_at
 
 SMALL = dict(channels=[8, 16, 32, 64], feature_scales=3)

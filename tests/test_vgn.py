@@ -295,7 +295,7 @@ def test_export_writes_the_vgn_layout_and_its_check_passes_and_fails(shards, tmp
 # ----------------------------------------------------------------------------- the CLI
 def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards, tmp_path, capsys):
     from training.checkpoint import load_model
-    from training.models import get_kind
+    from training.kinds import get_kind
     from training.vgn import VGN
 
     args = ["stage=train", "train.model=vgn", "train.name=vgn", f"data={shards}", f"out={tmp_path}",
@@ -348,7 +348,7 @@ def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards,
 
 def test_a_checkpoint_without_a_model_kind_loads_as_a_cpn(tmp_path):
     from training.checkpoint import load_model, save_checkpoint
-    from training.model import CPN, CPNParams, build_model
+    from training.cpn import CPN, CPNParams, build_model
 
     params = CPNParams(channels=[4, 8], feature_scales=1, head_hidden=[8])
     model = build_model(params)

@@ -209,7 +209,7 @@ def test_dataset_batches_feed_the_loss(index):
     assert (item["width"] > 0).all() and (item["width"] <= cfg.gripper.max_opening_m).all()
     # the augmented sample reads the same TSDF at its points as the original one
     plain = vpn_dataset(cfg, index, index.volumes, augment=False, seed=0)[(0, 1)]
-    from training.model import sample_grid
+    from training.cpn import sample_grid
 
     def at(s):
         return sample_grid(s["tsdf"][None], s["w"][None], s["tsdf"].shape[1:])[0, :, 0]
@@ -235,7 +235,7 @@ def test_crops_keep_the_grasps_inside_their_window_and_read_the_same_tsdf(index)
     crop = [16, 16, 16]
     full = vpn_dataset(tiny_cfg(), index, index.volumes, augment=False, seed=0)
     cut = vpn_dataset(tiny_cfg(crop_voxels=crop), index, index.volumes, augment=False, seed=0)
-    from training.model import sample_grid
+    from training.cpn import sample_grid
 
     for i in range(len(index.volumes)):
         item = cut[(0, i)]
@@ -392,7 +392,7 @@ def test_detector_returns_ranked_collision_checked_grasps_on_a_box(overfit, tmp_
 def test_stage_train_model_vpn_writes_a_checkpoint_the_detector_loads(index, tmp_path):
     """``stage=train train.model=vpn``: the trainer loop of every model kind, its checkpoint read back
     by ``load_model`` and the eval's ``make_detector`` (runs where the model-kind registry exists)."""
-    models = pytest.importorskip("training.models")
+    models = pytest.importorskip("training.kinds")
     from datagen.__main__ import main
     from training.checkpoint import load_model
     from training.detector import make_detector

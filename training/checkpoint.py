@@ -1,4 +1,4 @@
-"""Model checkpoints (every kind of :mod:`training.models`): ``torch.save`` of plain tensors and
+"""Model checkpoints (every kind of :mod:`training.kinds`): ``torch.save`` of plain tensors and
 dicts, loaded with ``weights_only=True``.
 
 A checkpoint is a dict (the format name stays ``cpn-checkpoint`` for every kind, so readers of
@@ -8,7 +8,7 @@ older files keep working):
   schema it was trained on), ``created`` (UTC ISO 8601), ``torch_version``;
 * ``epoch`` (int): epochs completed; ``model`` (str): the kind (``cpn``, ``vgn``, ``vpn``;
   absent in older checkpoints, which are all ``cpn``); ``model_params``: the kind's
-  hyper-parameters as a dict (:class:`training.model.CPNParams`, :class:`training.vgn.VGNParams`);
+  hyper-parameters as a dict (:class:`training.cpn.CPNParams`, :class:`training.vgn.VGNParams`);
   ``model_state``: the state dict;
 * ``optimizer_state`` and ``scaler_state`` (absent in a weights-only checkpoint such as ``best.pt``);
 * ``config`` (the resolved config dict) and ``config_hash``; ``volume``: ``shape`` (X, Y, Z),
@@ -63,9 +63,9 @@ def load_model(path, device="cpu"):
     ``meta`` is the checkpoint without the tensors: ``model``, ``epoch``, ``model_params``, ``volume``
     (``shape``, ``voxel_size_m``, ``truncation_m`` of the training volumes: apply the model to
     volumes of the same voxel size), ``config``, ``history``, ``best``, ``schema_version``, ...
-    The CPN's input convention is documented in :mod:`training.model` (``model.pair_scorer``
+    The CPN's input convention is documented in :mod:`training.cpn` (``model.pair_scorer``
     takes world points), the VGN's in :mod:`training.vgn`."""
-    from training.models import get_kind
+    from training.kinds import get_kind
 
     device = torch.device(device)
     ckpt = load_checkpoint(path, map_location=device)

@@ -143,7 +143,7 @@ def test_split_report(checkpoint, index, records, device: str = "cpu", cfg=None)
     split's size: the CPN's observed pairs, VGN's observed grasps (its kind's ``score_volumes``);
     None for a kind without one."""
     from training.checkpoint import load_model
-    from training.models import get_kind
+    from training.kinds import get_kind
 
     model, meta = load_model(checkpoint, device)
     kind_of = get_kind(meta.get("model", "cpn"))

@@ -9,7 +9,7 @@ from typing import ClassVar, List, Optional
 
 from datagen.configbase import bounded, check_positive
 
-MODEL_KINDS = ("cpn", "vgn", "vpn")     # training/models.py REGISTRY
+MODEL_KINDS = ("cpn", "vgn", "vpn")     # training/kinds.py REGISTRY
 
 
 @dataclass
@@ -42,7 +42,7 @@ class TrainConfig:
     keep_checkpoints: int = 3            # numbered checkpoints kept (0: all)
     max_minutes: float = bounded(0.0, ge=0)             # stop after the epoch that passes this budget (0: no limit)
     resume: bool = True                  # continue from checkpoints/last.pt when it exists
-    # --- model kind (training/models.py): one loop and one checkpoint format for all
+    # --- model kind (training/kinds.py): one loop and one checkpoint format for all
     model: str = "cpn"                   # cpn | vgn | vpn
     vgn_labels: str = "auto"             # vgn: angle (one grasp per tried pair x approach angle, from the label files) | pair | auto (angle where the label files are found)
 
@@ -177,7 +177,7 @@ class EvalConfig:
     strip: bool = True                   # image strip of the first round (strip.png)
     device: str = "auto"                 # CPN: auto | cpu | cuda
     cpn_min_score: float = 0.5           # CPN pairs below this probability are never grasped
-    # --- learned baselines (training/models.py): one checkpoint per learned method other than cpn
+    # --- learned baselines (training/kinds.py): one checkpoint per learned method other than cpn
     checkpoints: LearnedCheckpoints = field(default_factory=lambda: LearnedCheckpoints())
     vgn_min_quality: float = 0.5         # VGN voxels below this quality are never grasped
     vgn_nms_voxels: int = bounded(3, ge=1)             # VGN non-maximum suppression window, voxels per side

@@ -64,7 +64,7 @@ from datagen.tsdf import TSDFVolume
 from training.config import EvalConfig
 
 METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal", "truth_antipodal")
-LEARNED = ("cpn", "vgn", "vpn")         # the methods with a checkpoint (training.models kinds)
+LEARNED = ("cpn", "vgn", "vpn")         # the methods with a checkpoint (training.kinds kinds)
 CPN_METHODS = ("cpn", "cpn_antipodal")  # the methods that read the CPN checkpoint (eval.checkpoint)
 
 
@@ -711,7 +711,7 @@ def default_checkpoint(method: str = "cpn") -> Path | None:
 
 def make_detector(method: str, cfg, checkpoint: str | None = None, device: str = "cpu"):
     """A detector for ``method`` in :data:`METHODS` with the config's ``eval`` parameters; the
-    learned methods (:data:`LEARNED`) are built by their model kind (:mod:`training.models`)
+    learned methods (:data:`LEARNED`) are built by their model kind (:mod:`training.kinds`)
     from ``checkpoint``."""
     params = cfg.eval
     gripper = cfg.gripper.model()
@@ -731,7 +731,7 @@ def make_detector(method: str, cfg, checkpoint: str | None = None, device: str =
         return PairDetector(GatedScorer(CPNScorer(checkpoint, device, min_score=cfg.eval.cpn_min_score),
                                         AntipodalScorer(cfg.analyze.antipodal_threshold)), gripper, params)
     if method in LEARNED:
-        from training.models import get_kind
+        from training.kinds import get_kind
 
         if checkpoint is None:
             raise FileNotFoundError(f"method {method} needs a checkpoint (eval.checkpoints.{method}=PATH)")

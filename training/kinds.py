@@ -41,7 +41,7 @@ def _cpn_params(cfg, index) -> dict:
 
 
 def _cpn_build(params: dict, device="cpu") -> torch.nn.Module:
-    from training.model import CPNParams, build_model
+    from training.cpn import CPNParams, build_model
 
     return build_model(CPNParams.from_dict(params), device)
 

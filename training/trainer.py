@@ -1,4 +1,4 @@
-"""One training loop for every model kind (``train.model``: :mod:`training.models`): the kind's
+"""One training loop for every model kind (``train.model``: :mod:`training.kinds`): the kind's
 loss, Adam with a per-epoch schedule, AMP on CUDA, checkpoints, resume.
 
 Outputs in the run folder ``<out>/train/<train.name>/`` (see docs/dataset-format.md, section
@@ -21,8 +21,8 @@ import torch.nn.functional as F
 from datagen.fileio import atomic_output, copy_atomic, save_figure, sha256_file, write_json_atomic
 from datagen.runtime import cpu_threads, resolve_device
 from training.checkpoint import load_checkpoint, save_checkpoint
+from training.cpn import CPNParams, count_parameters
 from training.dataset import _STREAM_TRAIN, _STREAM_VAL, find_shards, index_shards, make_loader, split_train_val_test
-from training.model import CPNParams, count_parameters
 
 
 # ------------------------------------------------------------------------------ pure pieces
@@ -148,7 +148,7 @@ def _to(batch: dict, device) -> dict:
 
 def _run_batches(model, loader, device, use_amp, loss_fn, optimizer=None, scaler=None, bar=None):
     """One pass; trains when ``optimizer`` is given. ``loss_fn(model, batch) -> (loss, scores,
-    labels, kinds)`` (:class:`training.models.ModelKind`). Returns (mean loss over samples,
+    labels, kinds)`` (:class:`training.kinds.ModelKind`). Returns (mean loss over samples,
     scores, labels, kinds, wait s)."""
     losses, probs, labels, kinds = [], [], [], []
     wait = 0.0
@@ -238,7 +238,7 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
     if (data_dir / "index.json").is_file():
         copy_atomic(data_dir / "index.json", paths.root / "data_index.json")
 
-    from training.models import get_kind
+    from training.kinds import get_kind
 
     kind = get_kind(t.model)
     params = kind.params(cfg, index)

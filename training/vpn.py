@@ -16,7 +16,7 @@ plane (of the world y axis where ``|n_x| >= 0.9``), ``e2 = z x e1``. The hand is
 half turn about z, so ``a`` lives in ``[0, pi)``, cut into ``bins`` (default 8) bins of
 ``pi / bins`` centred on ``k pi / bins`` (:func:`angle_bin`).
 
-**Network** (:class:`VPN`). The CPN's 3-D U-Net (:class:`training.model.CPN` without its pair
+**Network** (:class:`VPN`). The CPN's 3-D U-Net (:class:`training.cpn.CPN` without its pair
 head, same presets, same input convention: grid coordinates, TSDF in truncation units), its
 ``feature_scales`` finest decoder levels sampled trilinearly at ``p``, concatenated with the
 normalised TSDF gradient at ``p`` (3 values: the bins are defined relative to the normal, so the
@@ -79,6 +79,7 @@ from torch import nn
 
 from datagen import geometry as geo
 from datagen.tsdf import TSDFVolume
+from training.cpn import CPN, PRESETS, CPNParams, sample_grid, tsdf_gradient
 from training.dataset import (
     _STREAM_TRAIN,
     VolumePairDataset,
@@ -88,7 +89,6 @@ from training.dataset import (
     draw_pairs,
     inside_window,
 )
-from training.model import CPN, PRESETS, CPNParams, sample_grid, tsdf_gradient
 
 MODEL_NAME = "vpn"
 
@@ -322,7 +322,7 @@ class VPN(nn.Module):
     def point_scorer(self, tsdf, origin, voxel_size_m: float, device="cpu", chunk: int = 65536):
         """Bind to one volume (the U-Net runs once); returns ``f(p) -> (prob (N, bins), width_m (N, bins))``
         float32 arrays for world points p (N, 3) metres. tsdf (X, Y, Z) truncation units."""
-        from training.model import encode_volume
+        from training.cpn import encode_volume
 
         feats, origin, dev = encode_volume(self, tsdf, origin, voxel_size_m, device, "VPN")
         K = self.params.bins
@@ -591,11 +591,11 @@ def vpn_detector(path: str, cfg, device: str = "cpu") -> VPNDetector:
 
 
 def _model_kind():
-    """The registry entry (``training.models.ModelKind``) when that registry exists, else None."""
+    """The registry entry (``training.kinds.ModelKind``) when that registry exists, else None."""
     try:
-        from training.models import ModelKind
+        from training.kinds import ModelKind
     except ModuleNotFoundError as e:
-        if e.name != "training.models":       # the registry exists but an import inside it failed
+        if e.name != "training.kinds":       # the registry exists but an import inside it failed
             raise
         return None
     return ModelKind(name=MODEL_NAME, params=vpn_params, build=build_vpn, dataset=vpn_dataset,
@@ -603,4 +603,4 @@ def _model_kind():
 
 
 VPN_KIND = _model_kind()
-KIND = VPN_KIND        # the name training.models looks up
+KIND = VPN_KIND        # the name training.kinds looks up

@@ -216,7 +216,7 @@ def export_shard(shard: Path, root: Path, cfg, meshes: dict, labels_dir: Path) -
             try:
                 rec = scene_record(r.file[sid], sid, shard, meshes, labels_dir, cfg.label.quality_threshold, gripper)
             except ValueError as e:
-                from datagen.worker import SkipUnit
+                from datagen.workunit import SkipUnit
 
                 raise SkipUnit(str(e)) from None
             out = root / "scene_contacts" / scene_file_name(sid)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from datagen.paths import analysis_dir, meshes_dir
 from datagen.runner import Summary, run_stage
-from datagen.worker import SkipUnit, Unit, unit_seed
+from datagen.workunit import SkipUnit, Unit, unit_seed
 
 STAGE = "analyze"
 

@@ -30,9 +30,9 @@ from pathlib import Path
 from datagen.fileio import atomic_output, write_json_atomic
 from datagen.paths import labels_dir, meshes_dir, scenes_dir, stage_dir
 from datagen.runner import run_stage
-from datagen.worker import SkipUnit, Unit
+from datagen.workunit import SkipUnit, Unit
 
-STAGE = "export"          # feeds the unit seeds (datagen.worker.seed_sequence): never renamed
+STAGE = "export"          # feeds the unit seeds (datagen.workunit.seed_sequence): never renamed
 
 
 def export_dir(cfg) -> Path:

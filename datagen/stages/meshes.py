@@ -14,7 +14,7 @@ from pathlib import Path
 from datagen.fileio import atomic_output
 from datagen.paths import meshes_dir
 from datagen.runner import OutputLock, Summary, run_stage
-from datagen.worker import SkipUnit, Unit
+from datagen.workunit import SkipUnit, Unit
 
 STAGE = "meshes"
 

@@ -26,7 +26,7 @@ from datagen.fileio import save_figure
 from datagen.paths import meshes_dir, scenes_dir, stage_dir
 from datagen.runner import Summary
 
-STAGE = "preview"         # feeds the preview's random choice (datagen.worker.unit_rng): never renamed
+STAGE = "preview"         # feeds the preview's random choice (datagen.workunit.unit_rng): never renamed
 
 MAX_PAIRS_DRAWN = 150      # per class, so the segments stay readable
 MAX_FACES_DRAWN = 60000    # marching cubes step grows until the surface has fewer faces
@@ -255,7 +255,7 @@ def run(cfg) -> Summary:
     out_dir = stage_dir(cfg, "preview")
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = Summary(stage="preview", out_dir=str(out_dir))
-    from datagen.worker import unit_rng
+    from datagen.workunit import unit_rng
 
     rng = unit_rng(cfg.seed, STAGE, cfg.objects.name)
     written = preview_objects(cfg, out_dir)

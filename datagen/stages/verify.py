@@ -23,9 +23,9 @@ import numpy as np
 from datagen.fileio import sha256_file, write_check_report, write_json_atomic
 from datagen.paths import stage_dir
 from datagen.runner import OutputLock, run_stage
-from datagen.worker import Unit
+from datagen.workunit import Unit
 
-STAGE = "verify"          # feeds the unit seeds (datagen.worker.seed_sequence): never renamed
+STAGE = "verify"          # feeds the unit seeds (datagen.workunit.seed_sequence): never renamed
 
 
 class DatasetProblem(Exception):
