@@ -177,7 +177,8 @@ def main(argv=None) -> int:
 
 def _cpn_detector(gripper, params):
     """The shipped checkpoint's CPN, or a random default-preset CPN for timing only."""
-    from training.detector import CPNScorer, PairDetector, default_checkpoint
+    from training.detector import CPNScorer, PairDetector
+    from training.methods import default_checkpoint
 
     path = default_checkpoint()
     if path is not None:
@@ -199,7 +200,7 @@ def _cpn_detector(gripper, params):
 def _learned_detector(method: str, gripper, params):
     """(detector or None, weights source) of a learned baseline: its shipped checkpoint, else for
     VGN a random-init network (threshold 0: every step does its full work), else None."""
-    from training.detector import default_checkpoint
+    from training.methods import default_checkpoint
 
     path = default_checkpoint(method)
     if path is not None:

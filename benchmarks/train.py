@@ -56,7 +56,8 @@ def main(argv=None) -> dict:
     from tests.train_fixtures import make_shards
     from training.dataset import VolumePairDataset, find_shards, index_shards, make_loader
     from training.cpn import build_model, conv_macs, count_parameters
-    from training.trainer import bce_loss, model_params
+    from training.metrics import bce_loss
+    from training.cpnkind import model_params
 
     shape, voxel, trunc = {"default": ((64, 64, 48), 0.006, 0.018), "fine": ((96, 96, 72), 0.004, 0.012),
                            "paper": ((128, 128, 96), 0.003, 0.005)}[args.volume]

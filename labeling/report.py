@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.stats import rate as stats_rate
 from datagen.stats import wilson_interval
 from labeling.physics import STRATA
 
@@ -29,10 +30,9 @@ def wilson(k: int, n: int) -> tuple[float, float] | None:
 
 
 def rate(k: int, n: int) -> dict:
-    """{"k", "n", "rate", "ci95"}: a rate with its count and interval (rate None where n = 0)."""
-    ci = wilson(int(k), int(n))
-    return {"k": int(k), "n": int(n), "rate": (k / n) if n else None,
-            "ci95": [round(ci[0], 4), round(ci[1], 4)] if ci else None}
+    """The card's rate (:func:`datagen.stats.rate`): rate and interval None where n = 0 (the
+    summary is JSON), the interval's bounds to 4 digits."""
+    return stats_rate(k, n, empty=None, digits=4)
 
 
 def fmt(r: dict) -> str:

@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
-    from training.classification import evaluate_pairs, held_out_status
+    from training.checkpointreport import evaluate_pairs, held_out_status
 
     try:
         res = evaluate_pairs(a.checkpoint, a.data_dir, a.device, seed=a.seed)

@@ -5,7 +5,7 @@
 For a run trained before its kind had test figures, or to recompute them: the run's best
 checkpoint on every labelled item of its test scenes (``data.json`` ``test_scenes``, scenes it
 was neither trained nor selected on) once, at the natural prevalence, as the trainer writes them
-(:func:`training.classification.test_split_report`). Prints the file's JSON on one line.
+(:func:`training.checkpointreport.test_split_report`). Prints the file's JSON on one line.
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ if str(ROOT) not in sys.path:
 
 def main(argv=None) -> int:
     from datagen.fileio import write_json_atomic
-    from training.classification import test_split_report
+    from training.checkpointreport import test_split_report
     from training.dataset import find_shards, index_shards
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

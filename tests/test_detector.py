@@ -274,7 +274,8 @@ def test_cpn_antipodal_gates_on_both_scores_and_ranks_by_their_product(gripper, 
     from datagen.config import Config
     from training.checkpoint import save_checkpoint
     from training.cpn import CPNParams, build_model
-    from training.detector import CPNScorer, make_detector
+    from training.detector import CPNScorer
+    from training.methods import make_detector
 
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=VS)

@@ -82,7 +82,7 @@ def test_metrics_aggregate_attempts_and_rounds():
 
 
 def test_cpn_without_checkpoint_falls_back_with_a_note(tmp_path, monkeypatch):
-    import training.detector as det
+    import training.methods as det
     from datagen.stages import eval as stage
 
     monkeypatch.setattr(det, "DEFAULT_CHECKPOINT", tmp_path / "none.pt")
@@ -419,8 +419,8 @@ def test_stage_eval_defaults_to_held_out_objects_and_paper_preset_composes():
 
 def test_shipped_manifest_names_the_demo_objects_as_training_objects(object_set, tmp_path):
     from meshes.catalog import load_catalog
-    from training.detector import DEFAULT_CHECKPOINT
     from training.heldout import check_held_out, object_entries
+    from training.methods import DEFAULT_CHECKPOINT
 
     records = load_catalog(Path(object_set) / "meshes" / "demo")
     # The hash is of the file the meshes stage writes: rebuilding the set gives the same hashes.
@@ -506,7 +506,8 @@ def test_success_is_the_targeted_object_lifted(object_set):
 def test_natural_prevalence_figures(tiny_dataset, tmp_path):
     import h5py
 
-    from training.classification import evaluate_pairs, natural_metrics
+    from training.checkpointreport import evaluate_pairs
+    from training.classification import natural_metrics
 
     # Known answers on hand-made scores: 2 positives among 6 pairs.
     prob = np.array([0.9, 0.6, 0.7, 0.2, 0.1, 0.4])
@@ -595,8 +596,9 @@ def test_true_contact_pairs_on_a_box():
 def test_truth_upper_bound_grasps_on_the_true_contacts(object_set):
     from datagen.tsdf import TSDFVolume
     from meshes.catalog import load_catalog
-    from training.detector import TruthPairDetector, make_detector
+    from training.detector import TruthPairDetector
     from training.evaluate import ClutterWorld, Evaluator
+    from training.methods import make_detector
 
     cfg = small_cfg(object_set, frames=3)
     det = make_detector("truth_antipodal", cfg)

@@ -12,7 +12,7 @@ from datagen.__main__ import main
 from datagen.config import TrainConfig
 from datagen.schema import SchemaError
 from tests.train_fixtures import make_scene, make_shards, write_shard
-from training.checkpoint import load_checkpoint, load_model
+from training.checkpoint import load_checkpoint
 from training.cpn import CPN, PRESETS, CPNParams, sample_grid, world_to_grid
 from training.dataset import (
     VolumePairDataset,
@@ -24,7 +24,9 @@ from training.dataset import (
     split_scenes,
     split_train_val_test,
 )
-from training.trainer import average_precision, bce_loss, binary_metrics, lr_at
+from training.kinds import load_model
+from training.metrics import average_precision, bce_loss, binary_metrics
+from training.trainer import lr_at
 
 SMALL = dict(channels=[8, 16, 32, 64], feature_scales=3)
 TINY_CLI = ["train.channels=[4,8,16]", "train.feature_scales=2", "train.pairs_per_volume=32",

@@ -294,8 +294,7 @@ def test_export_writes_the_vgn_layout_and_its_check_passes_and_fails(shards, tmp
 
 # ----------------------------------------------------------------------------- the CLI
 def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards, tmp_path, capsys):
-    from training.checkpoint import load_model
-    from training.kinds import get_kind
+    from training.kinds import get_kind, load_model
     from training.vgn import VGN
 
     args = ["stage=train", "train.model=vgn", "train.name=vgn", f"data={shards}", f"out={tmp_path}",
@@ -347,8 +346,9 @@ def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards,
 
 
 def test_a_checkpoint_without_a_model_kind_loads_as_a_cpn(tmp_path):
-    from training.checkpoint import load_model, save_checkpoint
+    from training.checkpoint import save_checkpoint
     from training.cpn import CPN, CPNParams, build_model
+    from training.kinds import load_model
 
     params = CPNParams(channels=[4, 8], feature_scales=1, head_hidden=[8])
     model = build_model(params)
@@ -372,7 +372,7 @@ def tiny_vgn_checkpoint(path):
 
 
 def test_learned_methods_take_their_checkpoint_or_are_left_out_with_a_note(tmp_path, monkeypatch):
-    import training.detector as det
+    import training.methods as det
     from datagen.__main__ import compose
     from datagen.stages import eval as stage
 

@@ -16,7 +16,7 @@ from tests.train_fixtures import make_scene, write_shard
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.dataset import find_shards, index_shards, make_loader
 from training.detector import GripperPoints, feasible_poses
-from training.trainer import average_precision
+from training.metrics import average_precision
 from training.vpn import (
     VPN,
     VPNDetector,
@@ -394,8 +394,8 @@ def test_stage_train_model_vpn_writes_a_checkpoint_the_detector_loads(index, tmp
     by ``load_model`` and the eval's ``make_detector`` (runs where the model-kind registry exists)."""
     models = pytest.importorskip("training.kinds")
     from datagen.__main__ import main
-    from training.checkpoint import load_model
-    from training.detector import make_detector
+    from training.kinds import load_model
+    from training.methods import make_detector
     from training.vpn import KIND, VPN_KIND
 
     assert VPN_KIND is KIND and models.get_kind("vpn") is VPN_KIND

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import datetime as _dt
 from pathlib import Path
+from typing import Callable
 
 import torch
 
@@ -56,28 +57,34 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     return ckpt
 
 
-def load_model(path, device="cpu"):
-    """``(model, meta)``: the model of a checkpoint, of its kind (``meta["model"]``), in eval mode
-    on ``device``.
+def model_from(ckpt: dict, path, build: Callable[[dict, str], torch.nn.Module], device="cpu"):
+    """``(model, meta)`` of a checkpoint dict read from ``path``: the module ``build(model_params,
+    device)`` with the checkpoint's weights, in eval mode on ``device``.
 
     ``meta`` is the checkpoint without the tensors: ``model``, ``epoch``, ``model_params``, ``volume``
     (``shape``, ``voxel_size_m``, ``truncation_m`` of the training volumes: apply the model to
     volumes of the same voxel size), ``config``, ``history``, ``best``, ``schema_version``, ...
-    The CPN's input convention is documented in :mod:`training.cpn` (``model.pair_scorer``
-    takes world points), the VGN's in :mod:`training.vgn`."""
-    from training.kinds import get_kind
-
+    Which ``build`` a checkpoint needs is its kind's (:func:`training.kinds.load_model` looks it up
+    by ``model``); a kind's own detector passes its own (:func:`load_kind_model`)."""
     device = torch.device(device)
-    ckpt = load_checkpoint(path, map_location=device)
-    name = str(ckpt.get("model", "cpn"))
-    try:
-        kind = get_kind(name)
-    except ValueError:
-        raise ValueError(f"{path}: checkpoint of model kind {name!r}, which this code does not know") from None
-    model = kind.build(ckpt["model_params"], str(device))
+    model = build(ckpt["model_params"], str(device))
     model.load_state_dict(ckpt["model_state"])
     model.eval()
     meta = {k: v for k, v in ckpt.items() if k not in ("model_state", "optimizer_state", "scaler_state")}
-    meta["model"] = name
+    meta["model"] = kind_of(ckpt)
     meta["path"] = str(path)
     return model, meta
+
+
+def kind_of(ckpt: dict) -> str:
+    """The model kind a checkpoint holds (``model``; absent in older files, which are all CPNs)."""
+    return str(ckpt.get("model", "cpn"))
+
+
+def load_kind_model(path, kind: str, build: Callable[[dict, str], torch.nn.Module], device="cpu"):
+    """``(model, meta)`` of a checkpoint that must hold a model of kind ``kind`` (one-line error
+    naming the kind found otherwise), built by that kind's ``build``: see :func:`model_from`."""
+    ckpt = load_checkpoint(path, map_location=torch.device(device))
+    if kind_of(ckpt) != kind:
+        raise ValueError(f"checkpoint {path} holds a {kind_of(ckpt)!r} model, not a {kind.upper()} (model: {kind!r})")
+    return model_from(ckpt, path, build, device)

@@ -286,6 +286,11 @@ def build_model(params: CPNParams, device="cpu") -> CPN:
     return CPN(params).to(device).to(memory_format=torch.channels_last_3d)
 
 
+def build_from_params(params: dict, device="cpu") -> CPN:
+    """The CPN of a checkpoint's ``model_params`` dict (:meth:`CPNParams.to_dict`)."""
+    return build_model(CPNParams.from_dict(params), device)
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 

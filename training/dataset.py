@@ -52,6 +52,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from datagen.schema import check_file
+from datagen.shards import count_disagreements, mismatch_problem, scene_counts
+
 _STREAM_SPLIT = 1
 _STREAM_TRAIN = 2
 _STREAM_VAL = 3
@@ -119,8 +122,6 @@ def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", 
     with ``mismatch="warn"`` logged). A scene held by two files is always refused."""
     import h5py
 
-    from datagen.schema import check_file
-    from datagen.shards import count_disagreements, mismatch_problem, scene_counts
 
     volumes, origins, info = [], {}, []
     owner: dict = {}

@@ -53,20 +53,16 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from datagen import geometry as geo
-from datagen.resources import package_data
-from datagen.tsdf import TSDFVolume
+from datagen.gripper import Gripper
+from datagen.tsdf import TSDFVolume, observed_cubes
+from training.checkpoint import load_kind_model
 from training.config import EvalConfig
-
-METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal", "truth_antipodal")
-LEARNED = ("cpn", "vgn", "vpn")         # the methods with a checkpoint (training.kinds kinds)
-CPN_METHODS = ("cpn", "cpn_antipodal")  # the methods that read the CPN checkpoint (eval.checkpoint)
-
+from training.cpn import build_from_params
 
 # --------------------------------------------------------------------------- parameters, results
 # The detector's settings are the ``eval`` config section itself (:class:`training.config.EvalConfig`:
@@ -132,7 +128,6 @@ def surface_contacts(volume: TSDFVolume, max_contacts: int | None = None) -> tup
     t = volume.tsdf
     if not (t.min() < 0.0 < t.max()):
         return np.zeros((0, 3)), np.zeros((0, 3))
-    from datagen.tsdf import observed_cubes
 
     # Only cubes whose whole neighbourhood was observed: skimage tests one corner per cube, and
     # the edge of the observed region would otherwise appear as a surface behind the real one.
@@ -441,14 +436,13 @@ class AntipodalScorer(PairScorer):
 
 
 class CPNScorer(PairScorer):
-    """The contact point network from a checkpoint (``training.checkpoint.load_model``)."""
+    """The contact point network from a checkpoint of the CPN kind
+    (:func:`training.checkpoint.load_kind_model`)."""
 
     name = "cpn"
 
     def __init__(self, path: str, device: str = "cpu", min_score: float = 0.5):
-        from training.checkpoint import load_model
-
-        self.model, self.meta = load_model(path, device)
+        self.model, self.meta = load_kind_model(path, "cpn", build_from_params, device)
         self.model.eval()
         self.device = device
         self.path = str(path)
@@ -486,7 +480,6 @@ class PairDetector:
     """Contact-pair grasp detector: TSDF -> ranked grasps (:class:`Grasps`)."""
 
     def __init__(self, scorer: PairScorer, gripper=None, params: EvalConfig | None = None):
-        from datagen.gripper import Gripper
 
         self.scorer = scorer
         self.gripper = gripper or Gripper()
@@ -652,7 +645,6 @@ class NormalDetector:
     name = "normal"
 
     def __init__(self, gripper=None, params: EvalConfig | None = None):
-        from datagen.gripper import Gripper
 
         self.gripper = gripper or Gripper()
         self.params = params or EvalConfig()
@@ -698,42 +690,3 @@ class NormalDetector:
         if len(k) == 0:
             return Grasps.empty(tm.done(), stats)
         return Grasps(frames[k, angle[k]], width[k], np.ones(len(k)), p[k], p[k], sizes, tm.done(), stats)
-
-
-DEFAULT_CHECKPOINT = package_data("checkpoints") / "cpn-default.pt"   # shipped with the package
-
-
-def default_checkpoint(method: str = "cpn") -> Path | None:
-    """The checkpoint ``checkpoints/<method>-default.pt`` shipped with the repository, or None."""
-    path = DEFAULT_CHECKPOINT if method == "cpn" else package_data("checkpoints") / f"{method}-default.pt"
-    return path if path.is_file() else None
-
-
-def make_detector(method: str, cfg, checkpoint: str | None = None, device: str = "cpu"):
-    """A detector for ``method`` in :data:`METHODS` with the config's ``eval`` parameters; the
-    learned methods (:data:`LEARNED`) are built by their model kind (:mod:`training.kinds`)
-    from ``checkpoint``."""
-    params = cfg.eval
-    gripper = cfg.gripper.model()
-    if method == "normal":
-        return NormalDetector(gripper, params)
-    if method == "antipodal":
-        return PairDetector(AntipodalScorer(cfg.analyze.antipodal_threshold), gripper, params)
-    if method == "truth_antipodal":
-        return TruthPairDetector(gripper, params, cfg.analyze.antipodal_threshold)
-    if method == "cpn":
-        if checkpoint is None:
-            raise FileNotFoundError("method cpn needs a checkpoint (eval.checkpoint=PATH)")
-        return PairDetector(CPNScorer(checkpoint, device, min_score=cfg.eval.cpn_min_score), gripper, params)
-    if method == "cpn_antipodal":
-        if checkpoint is None:
-            raise FileNotFoundError("method cpn_antipodal needs the CPN checkpoint (eval.checkpoint=PATH)")
-        return PairDetector(GatedScorer(CPNScorer(checkpoint, device, min_score=cfg.eval.cpn_min_score),
-                                        AntipodalScorer(cfg.analyze.antipodal_threshold)), gripper, params)
-    if method in LEARNED:
-        from training.kinds import get_kind
-
-        if checkpoint is None:
-            raise FileNotFoundError(f"method {method} needs a checkpoint (eval.checkpoints.{method}=PATH)")
-        return get_kind(method).detector(checkpoint, cfg, device)
-    raise ValueError(f"eval.methods: unknown method {method!r}; choose from {list(METHODS)}")

@@ -54,8 +54,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from datagen import franka, mjcf
 from datagen import geometry as geo
-from datagen.stats import Z95, wilson_interval
+from datagen.collision import HandCollisionChecker
+from datagen.franka import CLOSE_CTRL_M, weld_lead
+from datagen.render import DepthCamera, add_depth_noise
+from datagen.scene import below_floor, scene_xml, tray_walls
+from datagen.stats import Z95, rate
+from datagen.tsdf import TSDFVolume
 
 HAND = "hand"
 WALL_HEIGHT_M = 0.06            # datagen.mjcf.tray's default wall height
@@ -101,9 +107,6 @@ class ClutterWorld:
     def __init__(self, records, T_world_object, kept, cfg, strip_size=(320, 240)):
         import mujoco
 
-        from datagen import franka, mjcf
-        from datagen.render import DepthCamera
-        from datagen.scene import scene_xml
 
         self.cfg = cfg
         self.records = list(records)
@@ -248,7 +251,6 @@ class ClutterWorld:
     def move(self, T_target_hand: np.ndarray, speed_m_s: float, ctrl: float | None = None) -> None:
         """Drive the hand from the commanded pose to ``T_target_hand`` (flange frame) along a
         smooth (smoothstep) profile, with the weld's feed-forward lead, then settle."""
-        from datagen.franka import weld_lead
 
         M = self.motion
         if ctrl is not None:
@@ -281,7 +283,6 @@ class ClutterWorld:
     def render_depth(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Depth (H,W) float32 m from the eye-in-hand camera (noise of the camera config) and its
         T_world_camera (4,4)."""
-        from datagen.render import add_depth_noise
 
         cam = self.cfg.camera
         T = self.camera_pose()
@@ -335,7 +336,6 @@ class ClutterWorld:
         """Collision environment of the current true scene for ``HandCollisionChecker``: the tray
         walls (convex solids) and every object's mesh at its pose (world). The floor is the plane
         z = 0, checked by :func:`datagen.scene.below_floor`."""
-        from datagen.scene import tray_walls
 
         meshes, transforms = tray_walls(self.model)
         T = self.object_poses()
@@ -351,7 +351,6 @@ class ClutterWorld:
         """The world's one hand collision checker: its environment (:meth:`pose_collides`) is
         rebuilt only when the scene changed, so every method variant of a single-grasp scene,
         which starts from the same reset state, shares one build."""
-        from datagen.collision import HandCollisionChecker
 
         if self._checker is None:
             self._checker = HandCollisionChecker(self.gripper)
@@ -359,7 +358,6 @@ class ClutterWorld:
 
     def pose_collides(self, checker, T_world_grasp: np.ndarray, width_m: float) -> bool:
         """The hand at a grasp pose and opening against the true scene (walls, objects, floor)."""
-        from datagen.scene import below_floor
 
         key = (id(checker), tuple(np.flatnonzero(self.in_tray()).tolist()),
                np.round(self.object_poses(), 9).tobytes())
@@ -379,8 +377,6 @@ class ClutterWorld:
         closed on nothing), ``lifted`` (every object that rose), ``other_lifted`` (lifted objects
         that are not the target: recorded, never a success), finger gap. ``frames``: a list that
         receives RGB snapshots (after closing, after lifting)."""
-        from datagen import mjcf
-        from datagen.franka import CLOSE_CTRL_M
 
         M = self.motion
         opening = float(min(width_m, self.gripper.max_opening_m))
@@ -472,7 +468,6 @@ class Evaluator:
     """Runs the attempts of one method on a :class:`ClutterWorld`."""
 
     def __init__(self, world: ClutterWorld, detector, variant: str, cfg):
-        from datagen.tsdf import TSDFVolume
 
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; choose one of {VARIANTS}")
@@ -665,12 +660,6 @@ class Evaluator:
 
 
 # --------------------------------------------------------------------------- aggregation
-def rate(k: int, n: int) -> dict:
-    """{"rate", "k", "n", "ci95": [lo, hi]} (Wilson); rate nan when n = 0."""
-    lo, hi = wilson_interval(int(k), int(n))
-    return {"rate": k / n if n else float("nan"), "k": int(k), "n": int(n), "ci95": [lo, hi]}
-
-
 def mean_interval(values, lo_hi: tuple | None = (0.0, 1.0)) -> dict:
     """{"mean", "n", "ci95"}: the mean with a normal-approximation 95 % interval (mean +- 1.96 s / sqrt n),
     clipped to the values' range ``lo_hi`` (AS is in [0, 1])."""

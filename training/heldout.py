@@ -24,6 +24,9 @@ import hashlib
 import json
 from pathlib import Path
 
+from meshes.catalog import load_catalog
+from training.checkpoint import load_checkpoint
+
 HASH_NAME = "sha256(visual.obj)"
 
 
@@ -58,8 +61,6 @@ def _from_training_run(checkpoint) -> dict | None:
     """Training objects of a checkpoint without a manifest (``stage=train``'s own): every object
     of the set its config names, ``<out>/meshes/<objects.name>`` (a superset of those in its
     scenes: conservative), when that folder still exists."""
-    from meshes.catalog import load_catalog
-    from training.checkpoint import load_checkpoint
 
     try:
         cfg = load_checkpoint(checkpoint).get("config") or {}

@@ -16,23 +16,22 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from datagen.fileio import atomic_output, copy_atomic, save_figure, sha256_file, write_json_atomic
+from datagen.progress import progress
 from datagen.runtime import cpu_threads, resolve_device
+from datagen.schema import SCHEMA_VERSION
+from datagen.shards import checked_shards
 from training.checkpoint import load_checkpoint, save_checkpoint
-from training.cpn import CPNParams, count_parameters
+from training.checkpointreport import test_split_report
+from training.classification import natural_metrics, score_volumes
+from training.cpn import count_parameters
 from training.dataset import _STREAM_TRAIN, _STREAM_VAL, find_shards, index_shards, make_loader, split_train_val_test
+from training.kinds import get_kind
+from training.metrics import binary_metrics
 
 
 # ------------------------------------------------------------------------------ pure pieces
-def model_params(tcfg, voxel_size_m: float, max_opening_m: float = 0.08) -> CPNParams:
-    """CPN hyper-parameters from the train config and the training volumes' voxel size."""
-    return CPNParams(channels=tcfg.resolved_channels(), feature_scales=tcfg.feature_scales,
-                     head_hidden=list(tcfg.head_hidden), pair_geometry=tcfg.pair_geometry,
-                     voxel_size_m=float(voxel_size_m), width_scale_m=float(max_opening_m))
-
-
 def lr_at(epoch: int, tcfg) -> float:
     """Learning rate of epoch ``epoch`` (0-based): cosine from lr to lr * lr_final_fraction over the
     run, step (x 0.1 every ``step_epochs``, default a third of the run) or constant."""
@@ -43,53 +42,6 @@ def lr_at(epoch: int, tcfg) -> float:
         return float(tcfg.lr * 0.1 ** (epoch // every))
     lo = tcfg.lr * tcfg.lr_final_fraction
     return float(lo + (tcfg.lr - lo) * 0.5 * (1 + math.cos(math.pi * epoch / (tcfg.epochs - 1))))
-
-
-def bce_loss(logits: torch.Tensor, labels: torch.Tensor, class_weighted: bool = False) -> torch.Tensor:
-    """Mean binary cross-entropy; ``class_weighted`` weighs the batch's two classes equally."""
-    weight = None
-    if class_weighted:
-        n, pos = labels.numel(), labels.sum()
-        neg = n - pos
-        if pos > 0 and neg > 0:
-            weight = torch.where(labels > 0.5, n / (2 * pos), n / (2 * neg))
-    return F.binary_cross_entropy_with_logits(logits, labels, weight=weight)
-
-
-def average_precision(scores: np.ndarray, labels: np.ndarray) -> float | None:
-    """Area under the step precision-recall curve, sum_k (R_k - R_{k-1}) P_k over the distinct
-    score thresholds (tied scores form one threshold). None without positives."""
-    scores = np.asarray(scores, dtype=np.float64).ravel()
-    labels = np.asarray(labels).ravel().astype(bool)
-    n_pos = int(labels.sum())
-    if n_pos == 0:
-        return None
-    order = np.argsort(-scores, kind="mergesort")
-    s, y = scores[order], labels[order]
-    tp = np.cumsum(y)
-    fp = np.cumsum(~y)
-    last = np.r_[np.flatnonzero(np.diff(s) != 0), len(s) - 1]
-    tp, fp = tp[last], fp[last]
-    precision = tp / (tp + fp)
-    recall = tp / n_pos
-    return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
-
-
-def binary_metrics(prob: np.ndarray, labels: np.ndarray, threshold: float = 0.5) -> dict:
-    """accuracy, precision, recall, ap, positive_rate (predicted) and label_positive_rate."""
-    prob = np.asarray(prob, dtype=np.float64).ravel()
-    y = np.asarray(labels).ravel() > 0.5
-    pred = prob >= threshold
-    tp = int((pred & y).sum())
-    n_pred, n_pos = int(pred.sum()), int(y.sum())
-    return {
-        "accuracy": float((pred == y).mean()) if len(y) else None,
-        "precision": tp / n_pred if n_pred else None,
-        "recall": tp / n_pos if n_pos else None,
-        "ap": average_precision(prob, y),
-        "positive_rate": float(pred.mean()) if len(y) else None,
-        "label_positive_rate": float(y.mean()) if len(y) else None,
-    }
 
 
 def plot_learning_curve(history: list, path) -> None:
@@ -148,7 +100,7 @@ def _to(batch: dict, device) -> dict:
 
 def _run_batches(model, loader, device, use_amp, loss_fn, optimizer=None, scaler=None, bar=None):
     """One pass; trains when ``optimizer`` is given. ``loss_fn(model, batch) -> (loss, scores,
-    labels, kinds)`` (:class:`training.kinds.ModelKind`). Returns (mean loss over samples,
+    labels, kinds)`` (:class:`training.kind.ModelKind`). Returns (mean loss over samples,
     scores, labels, kinds, wait s)."""
     losses, probs, labels, kinds = [], [], [], []
     wait = 0.0
@@ -212,8 +164,6 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
     """Train (or resume) a model of kind ``train.model`` on the scene shards in ``data_dir``; outputs in ``out_dir``.
 
     Returns a summary dict: epochs_done, epochs_run, best (epoch, val_ap), last metrics row, paths."""
-    from datagen.progress import progress
-    from datagen.schema import SCHEMA_VERSION
     t = cfg.train
     paths = RunPaths(out_dir)
     paths.checkpoints.mkdir(parents=True, exist_ok=True)
@@ -222,7 +172,6 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
     use_amp = bool(t.amp and device.type == "cuda")
     data_dir = Path(data_dir)
 
-    from datagen.shards import checked_shards
 
     shard_paths, entries = checked_shards(data_dir, cfg.data_mismatch, log)
     index = index_shards(shard_paths or find_shards(data_dir), entries, cfg.data_mismatch, log)
@@ -238,7 +187,6 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
     if (data_dir / "index.json").is_file():
         copy_atomic(data_dir / "index.json", paths.root / "data_index.json")
 
-    from training.kinds import get_kind
 
     kind = get_kind(t.model)
     params = kind.params(cfg, index)
@@ -320,7 +268,6 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
                 # validation volumes once, at its natural prevalence (training.classification; the
                 # CPN scores pairs, the other kinds their own grasp representations).
                 if kind.name == "cpn":
-                    from training.classification import natural_metrics, score_volumes
 
                     nat_p, nat_y, nat_k, _ = score_volumes(model, index, val_records, device)
                     nat = natural_metrics(nat_p, nat_y, nat_k)
@@ -363,7 +310,6 @@ def train(cfg, data_dir, out_dir, log=print) -> dict:
     if test_records and kind.score_volumes is not None and (epochs_run or not paths.test.is_file()) \
             and paths.best.is_file():
         # The reported figures: the selected checkpoint on scenes it was neither trained nor selected on.
-        from training.classification import test_split_report
 
         test = test_split_report(paths.best, index, test_records, device, cfg)
         write_json_atomic(paths.test, test)

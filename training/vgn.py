@@ -53,7 +53,23 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from datagen.exports.vgn import RESOLUTION, VGNGrid, grid_for_volume, resample_tsdf, voxel_to_grasp
+from datagen.exports.vgn import (
+    RESOLUTION,
+    VGNGrid,
+    grid_for_volume,
+    half_turn,
+    label_files_beside,
+    resample_tsdf,
+    scene_grasp_table,
+    voxel_to_grasp,
+)
+from datagen.gripper import Gripper
+from datagen.paths import labels_beside
+from training.checkpoint import load_kind_model
+from training.config import EvalConfig
+from training.dataset import VolumePairDataset, apply_transform, augment_transform, draw_pairs
+from training.detector import MAX_POINTS_PER_CHUNK, Grasps, GripperPoints, _Timer, blocking_causes, select_approaches
+from training.kind import ModelKind
 
 WIDTH_LOSS_WEIGHT = 0.01     # on the squared width error in voxels (the paper's weight)
 MASK_TSDF = 0.5              # grasp centres: the observed band -1 < TSDF < this (truncation units)...
@@ -169,7 +185,6 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
     def __init__(self, index, records, pairs_per_volume: int, positive_fraction: float, augment: bool,
                  seed: int, stream: int, resolution: int = RESOLUTION, labels_dir=None,
                  quality_threshold: float = 0.5):
-        from training.dataset import VolumePairDataset
 
         self.base = VolumePairDataset(index, records, pairs_per_volume, positive_fraction, augment, seed, stream)
         self.resolution = int(resolution)
@@ -195,7 +210,6 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
         physically tried (pair, approach angle) of the label files, else one per pair."""
         key = rec.scene_key
         if key not in self._tables:
-            from datagen.exports.vgn import scene_grasp_table
 
             t = scene_grasp_table(g, self.labels_dir, self.quality_threshold)
             self._tables[key] = {"frames": t["T_world_grasp"].astype(np.float32), "width": t["width_m"],
@@ -206,7 +220,6 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
     def __getitem__(self, key):
         from scipy.spatial.transform import Rotation
 
-        from training.dataset import apply_transform, augment_transform, draw_pairs
 
         epoch, i = key if isinstance(key, tuple) else (0, key)
         ds = self.base
@@ -299,9 +312,6 @@ class VGNDetector:
 
     def __init__(self, model: VGN, gripper=None, params=None, min_quality: float = 0.5, nms_voxels: int = 3,
                  device: str = "cpu"):
-        from datagen.gripper import Gripper
-        from training.config import EvalConfig
-        from training.detector import GripperPoints
 
         self.model = model.eval()
         self.gripper = gripper or Gripper()
@@ -340,7 +350,6 @@ class VGNDetector:
                              "candidates": int(len(order))}
 
     def detect(self, volume):
-        from training.detector import MAX_POINTS_PER_CHUNK, Grasps, _Timer, blocking_causes, select_approaches
 
         P = self.params
         tm = _Timer()
@@ -359,7 +368,6 @@ class VGNDetector:
         if len(cand) == 0:
             return Grasps.empty(tm.done(), stats)
         ci = tuple(cand.T)
-        from datagen.exports.vgn import half_turn
 
         quat = rot[ci]
         T0, w = voxel_to_grasp(cand, quat, width_m[ci], grid)
@@ -391,7 +399,6 @@ def score_volumes(model: VGN, cfg, index, records, device="cpu") -> tuple:
     (``model_params.labels``); grasps centred outside the cube are left out, as in training."""
     from pathlib import Path
 
-    from datagen.exports.vgn import label_files_beside
 
     labels, threshold = None, float(cfg.label.quality_threshold) if cfg is not None else 0.5
     if records and model.params.labels == "angle":
@@ -446,8 +453,6 @@ def labels_for(cfg, index):
     a clear error there."""
     from pathlib import Path
 
-    from datagen.exports.vgn import label_files_beside
-    from datagen.paths import labels_beside
 
     mode = cfg.train.vgn_labels
     threshold = float(cfg.label.quality_threshold)
@@ -469,8 +474,9 @@ def kind_dataset(cfg, index, records, augment: bool, seed: int, stream: int):
 
 
 def kind_detector(path, cfg, device="cpu") -> VGNDetector:
-    from training.checkpoint import load_model
-
-    model, _ = load_model(path, device)
+    model, _ = load_kind_model(path, "vgn", kind_build, device)
     return VGNDetector(model, cfg.gripper.model(), cfg.eval, cfg.eval.vgn_min_quality,
                        cfg.eval.vgn_nms_voxels, device)
+
+
+KIND = ModelKind("vgn", kind_params, kind_build, kind_dataset, None, vgn_loss, kind_detector, score_volumes)

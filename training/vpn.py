@@ -78,8 +78,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from datagen import geometry as geo
+from datagen.gripper import Gripper
 from datagen.tsdf import TSDFVolume
-from training.cpn import CPN, PRESETS, CPNParams, sample_grid, tsdf_gradient
+from training.checkpoint import load_kind_model
+from training.config import EvalConfig
+from training.cpn import CPN, PRESETS, CPNParams, encode_volume, sample_grid, tsdf_gradient
 from training.dataset import (
     _STREAM_TRAIN,
     VolumePairDataset,
@@ -89,6 +92,17 @@ from training.dataset import (
     draw_pairs,
     inside_window,
 )
+from training.detector import (
+    MAX_POINTS_PER_CHUNK,
+    Grasps,
+    GripperPoints,
+    _Timer,
+    blocking_causes,
+    select_approaches,
+    surface_contacts,
+)
+from training.kind import ModelKind
+from training.metrics import bce_loss
 
 MODEL_NAME = "vpn"
 
@@ -322,7 +336,6 @@ class VPN(nn.Module):
     def point_scorer(self, tsdf, origin, voxel_size_m: float, device="cpu", chunk: int = 65536):
         """Bind to one volume (the U-Net runs once); returns ``f(p) -> (prob (N, bins), width_m (N, bins))``
         float32 arrays for world points p (N, 3) metres. tsdf (X, Y, Z) truncation units."""
-        from training.cpn import encode_volume
 
         feats, origin, dev = encode_volume(self, tsdf, origin, voxel_size_m, device, "VPN")
         K = self.params.bins
@@ -472,8 +485,6 @@ def vpn_loss(model: VPN, batch: dict) -> tuple:
     if y.numel() == 0:
         loss = logits.float().sum() * 0.0 + width.float().sum() * 0.0     # keeps the graph, no grasp to learn
     else:
-        from training.trainer import bce_loss
-
         loss = bce_loss(lg, y, bool(getattr(model, "train_options", {}).get("class_weighted", False)))
         pos = y > 0.5
         if bool(pos.any()):
@@ -516,23 +527,13 @@ class VPNDetector:
 
     def __init__(self, path, cfg=None, device: str = "cpu", gripper=None, params=None,
                  min_score: float | None = None):
-        from training.checkpoint import load_checkpoint
-        from training.config import EvalConfig
-        from training.detector import GripperPoints
 
-        ckpt = load_checkpoint(path, map_location=device)
-        if ckpt.get("model", "cpn") != MODEL_NAME:
-            raise ValueError(f"checkpoint {path} holds a {ckpt.get('model', 'cpn')!r} model, not a VPN (model: 'vpn')")
-        self.model = build_vpn(ckpt["model_params"], device)
-        self.model.load_state_dict(ckpt["model_state"])
-        self.model.eval()
-        self.meta = {k: v for k, v in ckpt.items() if k not in ("model_state", "optimizer_state", "scaler_state")}
+        self.model, self.meta = load_kind_model(path, MODEL_NAME, build_vpn, device)
         self.path, self.device = str(path), device
         if gripper is None:
             if cfg is not None:
                 gripper = cfg.gripper.model()
             else:
-                from datagen.gripper import Gripper
                 gripper = Gripper()
         self.gripper = gripper
         self.params = params or (cfg.eval if cfg is not None else EvalConfig())
@@ -541,7 +542,6 @@ class VPNDetector:
         self.points = GripperPoints(self.gripper, self.params.point_spacing_m)
 
     def detect(self, volume: TSDFVolume):
-        from training.detector import MAX_POINTS_PER_CHUNK, Grasps, _Timer, blocking_causes, select_approaches, surface_contacts
 
         P, vp = self.params, self.model.params
         tm = _Timer()
@@ -590,17 +590,6 @@ def vpn_detector(path: str, cfg, device: str = "cpu") -> VPNDetector:
     return VPNDetector(path, cfg, device)
 
 
-def _model_kind():
-    """The registry entry (``training.kinds.ModelKind``) when that registry exists, else None."""
-    try:
-        from training.kinds import ModelKind
-    except ModuleNotFoundError as e:
-        if e.name != "training.kinds":       # the registry exists but an import inside it failed
-            raise
-        return None
-    return ModelKind(name=MODEL_NAME, params=vpn_params, build=build_vpn, dataset=vpn_dataset,
-                     collate=vpn_collate, loss=vpn_loss, detector=vpn_detector)
-
-
-VPN_KIND = _model_kind()
-KIND = VPN_KIND        # the name training.kinds looks up
+KIND = ModelKind(name=MODEL_NAME, params=vpn_params, build=build_vpn, dataset=vpn_dataset, collate=vpn_collate,
+                 loss=vpn_loss, detector=vpn_detector)
+VPN_KIND = KIND        # the name this module's users know

@@ -81,7 +81,7 @@ def variant_names(methods, single_shot: bool) -> list[tuple[str, str, str]]:
 
 def resolve_methods(cfg) -> tuple[list[str], str | None, list[str]]:
     """(methods, checkpoint path or None, notes) after the checkpoint fallback."""
-    from training.detector import CPN_METHODS, default_checkpoint
+    from training.methods import CPN_METHODS, default_checkpoint
 
     methods = list(dict.fromkeys(cfg.eval.methods))
     notes = []
@@ -145,7 +145,7 @@ def resolve_learned(cfg, methods: list, notes: list) -> tuple[list[str], dict]:
     """(methods, {method: checkpoint}) for the learned baselines other than the CPN: each from
     ``eval.checkpoints.<method>``, else the shipped ``checkpoints/<method>-default.pt``, else
     ``<out>/train/<method>/checkpoints/best.pt``; a method without any is left out, with a note."""
-    from training.detector import LEARNED, default_checkpoint
+    from training.methods import LEARNED, default_checkpoint
 
     found = {}
     for m in [m for m in methods if m in LEARNED and m != "cpn"]:
@@ -185,8 +185,8 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     from datagen.scene import drop_objects
     from datagen.units import unit_rng
     from meshes.catalog import load_catalog
-    from training.detector import make_detector
     from training.evaluate import ClutterWorld, Evaluator
+    from training.methods import make_detector
 
     _torch_threads(cfg)
     p = unit.payload
@@ -323,8 +323,8 @@ def _run(cfg) -> Summary:
 
     check_against_manifest([Path(r.dir) for r in records], mdir, cfg.data_mismatch)
 
-    from training.detector import CPN_METHODS
     from training.heldout import check_held_out_all
+    from training.methods import CPN_METHODS
 
     methods, ckpt, notes = resolve_methods(cfg)
     methods, learned = resolve_learned(cfg, methods, notes)
