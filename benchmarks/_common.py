@@ -23,7 +23,7 @@ def build_objects(tmp: str, count: int):
     from datagen.config import Config, ObjectsConfig
     from datagen.paths import meshes_dir
     from datagen.stages import meshes as stage
-    from meshes.catalog import load_catalog
+    from datagen.catalog import load_catalog
 
     cfg = Config()
     cfg.out, cfg.progress = tmp, False

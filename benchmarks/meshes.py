@@ -46,7 +46,7 @@ def _non_convex_meshes(n_procedural: int) -> dict:
     from datagen.units import unit_rng
     from meshes import primitives as P
     from meshes import procedural
-    from meshes.process import repair, union
+    from meshes.repair import repair, union
 
     out = {}
     for i in (4, 10):                                   # l_shape, arch in the kind cycle
@@ -71,7 +71,7 @@ def _watertight(folder_dir: str | None) -> dict:
 
     from datagen.config import ObjectsConfig
     from meshes import folder
-    from meshes.process import MeshError, repair
+    from meshes.repair import MeshError, repair
     from meshes.watertight import make_solid, scale_pieces, surface_distance
     from tests.mesh_fixtures import BROKEN
 
@@ -132,7 +132,7 @@ def _dense(faces: int) -> dict:
 
     from datagen.config import Config, ObjectsConfig
     from datagen.stages import meshes as stage
-    from meshes.catalog import load_catalog
+    from datagen.catalog import load_catalog
 
     sub = 0
     while 20 * 4 ** sub < faces:

@@ -140,7 +140,7 @@ def main(argv=None) -> dict:
     from datagen.stages import get_stage
     from datagen.stages.scenes import TIMERS, list_units, process
     from datagen.units import Unit, unit_rng
-    from meshes.catalog import load_catalog
+    from datagen.catalog import load_catalog
 
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:

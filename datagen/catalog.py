@@ -15,6 +15,8 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 CATALOG_VERSION = 1
 
 
@@ -116,3 +118,22 @@ def write_catalog(folder: str | Path, set_name: str, records: list[ObjectRecord]
     tmp.write_text(json.dumps(data, indent=2))
     tmp.replace(folder / "catalog.json")
     return folder / "catalog.json"
+
+
+_RADII: dict = {}
+
+
+def bounding_radius(rec) -> float:
+    """Radius of a sphere about the centre of mass (the object frame's origin) containing the
+    object's visual mesh and its collision hulls (m). Read once per process and object."""
+    key = (str(rec.dir), rec.content_hash)
+    r = _RADII.get(key)
+    if r is None:
+        import trimesh  # heavy: only where a radius is first read
+
+        pts = [np.asarray(trimesh.load(p, force="mesh", process=False).vertices)
+               for p in [rec.visual_path, *rec.hull_paths] if Path(p).is_file()]
+        # the extents' half diagonal about the box centre, when no file can be read
+        r = float(max(np.linalg.norm(v, axis=1).max() for v in pts)) if pts else float(np.linalg.norm(rec.extents_m))
+        _RADII[key] = r
+    return r

@@ -41,6 +41,7 @@ from functools import lru_cache
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.gripper import collision_meshes
 
 EPS_M = 1e-7                 # margin for float rounding in both certificates (m)
 PARTS = ("palm", "left", "right")
@@ -241,7 +242,6 @@ class _PartGeometry:
 
 @lru_cache(maxsize=8)
 def _gripper_parts(gripper) -> dict:
-    from datagen.gripper import collision_meshes
 
     hand, finger = collision_meshes(gripper)
     out = {}

@@ -1,7 +1,7 @@
 """MuJoCo world assembly shared by the stages: objects as free bodies, floor, tray, warnings.
 
 Builders return MJCF text fragments so one world can combine objects, a tray and the hand
-(:mod:`datagen.franka`). Object geometry comes from :class:`meshes.catalog.ObjectRecord`: one
+(:mod:`datagen.franka`). Object geometry comes from :class:`datagen.catalog.ObjectRecord`: one
 mesh geom per convex hull, the mass and full inertia from ``stage=meshes``.
 """
 from __future__ import annotations
@@ -9,6 +9,8 @@ from __future__ import annotations
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
+
+from datagen import geometry as geo
 
 # Default contact settings for objects (documented in docs/architecture.md).
 OBJECT_FRICTION = (0.8, 0.01, 0.001)   # sliding, torsional, rolling
@@ -123,3 +125,20 @@ def warnings(model, data) -> list[str]:
 
 def state_finite(data) -> bool:
     return bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
+
+
+def tray_walls(model):
+    """The tray walls of a scene model as convex solids: (list of [box], list of 4x4 world poses).
+
+    The format of :meth:`datagen.collision.HandCollisionChecker.set_environment`; the floor is
+    the plane z = 0 (:func:`below_floor`)."""
+    import mujoco
+    import trimesh
+
+    meshes, transforms = [], []
+    for g in range(model.ngeom):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+        if name.startswith("wall_"):
+            meshes.append([trimesh.creation.box(extents=2 * model.geom_size[g])])
+            transforms.append(geo.translation(model.geom_pos[g]))
+    return meshes, transforms

@@ -11,9 +11,134 @@ from functools import lru_cache
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.catalog import bounding_radius
+from datagen.collision import HandCollisionChecker
+from datagen.gripper import collision_meshes
+from datagen.mjcf import tray, tray_walls, world
 from datagen.workunit import SkipUnit
 
+# pairs/kind values (docs/dataset-format.md)
+KIND_POSITIVE = 0
+KIND_FAILED = 1          # physically failed (tried, label false)
+KIND_COLLIDES = 2        # physically good, but no physically good approach is free in the scene
+KIND_REPAIRED = 3        # re-paired contacts of a positive pair
+KIND_NAMES = {KIND_POSITIVE: "positive", KIND_FAILED: "failed", KIND_COLLIDES: "collides",
+              KIND_REPAIRED: "repaired"}
 
+
+def transfer_pairs(T_world_object: np.ndarray, p1, p2, n1, n2):
+    """Contacts and normals (N,3) in the object frame -> world frame by one pose (4,4).
+
+    Returns p1, p2, n1, n2 (N,3) float64 in the world frame."""
+    T = np.asarray(T_world_object, dtype=np.float64)
+    return (geo.transform_points(T, p1), geo.transform_points(T, p2),
+            geo.transform_vectors(T, n1), geo.transform_vectors(T, n2))
+
+
+def repair_contacts(src_p, src_n, src_dir, pool_p, pool_n, rng: np.random.Generator, *,
+                    min_width_m: float, max_width_m: float, antipodal_max: float, min_angle_deg: float):
+    """Re-pair contacts: each source contact with another contact of the same object.
+
+    src_p, src_n (R,3): the first contacts (and normals) of positive pairs; src_dir (R,3) their
+    unit grasp directions. pool_p, pool_n (P,3): candidate partner contacts of the same object.
+    A partner is valid when the new width is within [min_width_m, max_width_m], the new
+    direction differs from the old by at least ``min_angle_deg`` (either sign) and the new pair
+    is clearly not antipodal (score < ``antipodal_max``). One valid partner is drawn uniformly
+    per source. Returns (rows (R',) int index into the sources, q (R',3), nq (R',3))."""
+    src_p = np.asarray(src_p, dtype=np.float64)
+    pool_p = np.asarray(pool_p, dtype=np.float64)
+    if len(src_p) == 0 or len(pool_p) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    d = pool_p[None, :, :] - src_p[:, None, :]                        # (R,P,3)
+    width = np.linalg.norm(d, axis=-1)
+    g = d / np.maximum(width[..., None], 1e-12)
+    s = np.abs(np.einsum("rpk,rk->rp", g, geo.normalize(src_n))) * \
+        np.abs(np.einsum("rpk,pk->rp", g, geo.normalize(pool_n)))
+    turn = np.abs(np.einsum("rpk,rk->rp", g, geo.normalize(src_dir)))
+    valid = ((width >= max(min_width_m, 1e-6)) & (width <= max_width_m) & (s < antipodal_max)
+             & (turn <= np.cos(np.deg2rad(min_angle_deg))))
+    pick = np.argmax(rng.random(valid.shape) * valid, axis=1)
+    rows = np.flatnonzero(valid[np.arange(len(src_p)), pick])
+    j = pick[rows]
+    return rows, pool_p[j], np.asarray(pool_n, dtype=np.float64)[j]
+
+
+def assign_kinds(label: np.ndarray, tried: np.ndarray, approach_free: np.ndarray,
+                 good_angle: np.ndarray | None = None) -> np.ndarray:
+    """Kinds of transferred labelled pairs: (M,) bool label/tried, (M,A) bool -> (M,) uint8.
+
+    0: label and at least one approach free in the scene (with ``good_angle`` (M,A): at least one
+    angle both physically good in isolation and free in the scene); 2: label but no such approach;
+    1: tried and failed. Untried pairs get 255 (the caller leaves them out)."""
+    free = np.asarray(approach_free, dtype=bool)
+    if good_angle is not None:
+        free = free & np.asarray(good_angle, dtype=bool)
+    any_free = free.any(axis=1)
+    label = np.asarray(label, dtype=bool)
+    tried = np.asarray(tried, dtype=bool)
+    kind = np.full(len(label), 255, dtype=np.uint8)
+    kind[tried & ~label] = KIND_FAILED
+    kind[label & any_free] = KIND_POSITIVE
+    kind[label & ~any_free] = KIND_COLLIDES
+    return kind
+
+
+# --------------------------------------------------------------------------- the hand against the floor
+@lru_cache(maxsize=8)
+def hand_reach_m(gripper) -> float:
+    """Radius about the grasp frame's origin containing the whole hand at any opening (m)."""
+
+    hand, finger = collision_meshes(gripper)
+    Tgh = gripper.T_grasp_hand
+    left, right = gripper.finger_transforms(np.array([0.0, gripper.max_opening_m]))
+    pts = [geo.transform_points(Tgh, np.asarray(hand.vertices))]
+    for T in (left, right):
+        for Tk in T:
+            pts.append(geo.transform_points(Tgh @ Tk, np.asarray(finger.vertices)))
+    return float(np.linalg.norm(np.concatenate(pts), axis=1).max())
+
+
+def _hull_vertices(mesh) -> np.ndarray:
+    from scipy.spatial import ConvexHull
+
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    return v[ConvexHull(v).vertices]
+
+
+def below_floor(gripper, T_world_grasp0: np.ndarray, angles, width_m) -> np.ndarray:
+    """Hand poses that reach below the floor plane z = 0: (N,4,4), (A,), (N,) -> (N,A) bool.
+
+    The floor is MuJoCo's infinite plane, so a pose collides with it exactly when a vertex of
+    a part's convex hull is below z = 0 (a linear function's minimum over a solid is at a hull
+    vertex). Pose (n, a) is ``T_world_grasp0[n] @ rot_y(angles[a])``, the hand
+    ``gripper.T_grasp_hand`` behind it (as ``HandCollisionChecker.grasp_collisions``)."""
+
+    hand, finger = collision_meshes(gripper)
+    hv, fv = _hull_vertices(hand), _hull_vertices(finger)
+    T0 = np.asarray(T_world_grasp0, dtype=np.float64)
+    angles = np.asarray(angles, dtype=np.float64)
+    left, right = gripper.finger_transforms(np.asarray(width_m, dtype=np.float64))     # (N,4,4)
+    Tgh = gripper.T_grasp_hand
+    # part vertices in the base grasp frame per pair, before the rotation about y: (N,P,3)
+    pts = np.concatenate([
+        np.broadcast_to(geo.transform_points(Tgh, hv), (len(T0), len(hv), 3)),
+        geo.transform_points(Tgh @ left, fv), geo.transform_points(Tgh @ right, fv)], axis=1)
+    # world z of a part point q after the rotation by a about y (Ry q = (c qx + s qz, qy, c qz - s qx)):
+    # z = oz + r2y qy + c (r2x qx + r2z qz) + s (r2x qz - r2z qx), r2 the third row of R0
+    r2 = T0[:, 2, :3]                                                               # (N,3)
+    zc = r2[:, None, 0] * pts[..., 0] + r2[:, None, 2] * pts[..., 2]               # (N,P)
+    zs = r2[:, None, 0] * pts[..., 2] - r2[:, None, 2] * pts[..., 0]
+    z0 = r2[:, None, 1] * pts[..., 1] + T0[:, None, 2, 3]
+    c, s = np.cos(angles), np.sin(angles)
+    out = np.zeros((len(T0), len(angles)), dtype=bool)
+    step = 256                                                                      # bounds the (n,P,A) block
+    for i in range(0, len(T0), step):
+        z = z0[i:i + step, :, None] + zc[i:i + step, :, None] * c + zs[i:i + step, :, None] * s
+        out[i:i + step] = z.min(axis=1) < 0.0
+    return out
+
+
+# --------------------------------------------------------------------------- a scene's pairs
 def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     """Labelled pairs of the kept objects in the world frame, with kinds and approach_free.
 
@@ -21,16 +146,6 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     objects), kind (M,) uint8, quality (M,) float32, approach_free (M,A) bool, angles (A,), and
     T0 (M,4,4) the world grasp frame at angle 0 (the object-frame reference of the label files,
     carried by the pose; approach angle a is T0 turned by angles[a] about its y axis)."""
-    from datagen.scene import (
-        KIND_REPAIRED,
-        assign_kinds,
-        below_floor,
-        bounding_radius,
-        hand_reach_m,
-        repair_contacts,
-        transfer_pairs,
-    )
-
     kept = np.flatnonzero(drop.kept)
     angles = None
     parts = {k: [] for k in ("p1", "p2", "n1", "n2", "object", "label", "tried", "quality", "repaired",
@@ -129,9 +244,6 @@ def wall_checker(gripper, tray_size_m: tuple):
     scene, and as large flat boxes they are the costliest part of an environment to set up."""
     import mujoco
 
-    from datagen.collision import HandCollisionChecker
-    from datagen.mjcf import tray, world
-    from datagen.scene import tray_walls
 
     model = mujoco.MjModel.from_xml_string(world(tray(tray_size_m)))
     checker = HandCollisionChecker(gripper, cover_spacing_m=WALL_COVER_SPACING_M)
@@ -146,7 +258,6 @@ OBJECT_CHECKERS_MAX = 256     # checkers kept per process (one per object and se
 def object_checker(gripper, rec, geometry: str, cover_spacing_m: float):
     """A checker holding one object in its own frame (visual mesh or hulls, as the analysis),
     built once per process and object: objects recur across scenes and shards."""
-    from datagen.collision import HandCollisionChecker
 
     key = (gripper, str(rec.dir), rec.content_hash, geometry, float(cover_spacing_m))
     checker = _OBJECT_CHECKERS.get(key)

@@ -19,6 +19,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from datagen.geometry import intrinsics
+
 CAMERA_NAME = "datagen_depth"
 
 # OpenCV camera axes -> MuJoCo camera axes (x stays, y and z flip).
@@ -38,7 +40,6 @@ def opencv_to_mujoco(T_world_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 def check_intrinsics(K: np.ndarray, width: int, height: int, fov_y_deg: float) -> None:
     """MuJoCo's camera model is a symmetric frustum from fovy: refuse a K it cannot render."""
-    from datagen.geometry import intrinsics
 
     expect = intrinsics(width, height, fov_y_deg)
     if not np.allclose(K, expect, rtol=1e-6, atol=1e-6):
@@ -77,7 +78,6 @@ class DepthCamera:
 
     @property
     def K(self) -> np.ndarray:
-        from datagen.geometry import intrinsics
 
         return intrinsics(self.width, self.height, self.fov_y_deg)
 

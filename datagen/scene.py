@@ -11,10 +11,11 @@ drop is one simulation, not one per object). The world is stepped until every ob
 or ``scenes.settle_s`` has passed. Objects whose centre of mass is outside the tray interior
 (or below the floor) are removed from the scene.
 
-Pairs (:func:`transfer_pairs`, :func:`repair_contacts`, :func:`assign_kinds`): labelled
-contacts in the object frame are carried to the world by the settled pose; re-paired negatives
-match a positive pair's first contact with another contact of the same object; a whole scene's
-pairs, checked and with their kinds, are :func:`datagen.pairs.scene_pairs`.
+Pairs (:mod:`datagen.pairs`: their kinds, :func:`~datagen.pairs.transfer_pairs`,
+:func:`~datagen.pairs.repair_contacts`, :func:`~datagen.pairs.assign_kinds`): labelled contacts in
+the object frame are carried to the world by the settled pose; re-paired negatives match a
+positive pair's first contact with another contact of the same object; a whole scene's pairs,
+checked and with their kinds, are :func:`datagen.pairs.scene_pairs`.
 
 One scene (:func:`build_scene`): drop, render (:func:`camera_poses`, :func:`render_frames`),
 fuse, pairs and their observed flags, as the shard dict ``stage=scenes`` writes. The eval world
@@ -26,44 +27,21 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
 from datagen import geometry as geo
-
-# pairs/kind values (docs/dataset-format.md)
-KIND_POSITIVE = 0
-KIND_FAILED = 1          # physically failed (tried, label false)
-KIND_COLLIDES = 2        # physically good, but no physically good approach is free in the scene
-KIND_REPAIRED = 3        # re-paired contacts of a positive pair
-KIND_NAMES = {KIND_POSITIVE: "positive", KIND_FAILED: "failed", KIND_COLLIDES: "collides",
-              KIND_REPAIRED: "repaired"}
+from datagen import mjcf
+from datagen.catalog import bounding_radius
+from datagen.mjcf import Named
+from datagen.pairs import KIND_POSITIVE, scene_pairs
+from datagen.render import DepthCamera, add_depth_noise, camera_xml, check_intrinsics
+from datagen.tsdf import TSDFVolume, fuse_frames
 
 FAR_AWAY = np.array([0.0, 0.0, -50.0])   # where removed objects are parked (beyond any far plane)
 
 
 # --------------------------------------------------------------------------- world
-_RADII: dict = {}
-
-
-def bounding_radius(rec) -> float:
-    """Radius of a sphere about the centre of mass (the object frame's origin) containing the
-    object's visual mesh and its collision hulls (m). Read once per process and object."""
-    key = (str(rec.dir), rec.content_hash)
-    r = _RADII.get(key)
-    if r is None:
-        import trimesh
-
-        pts = [np.asarray(trimesh.load(p, force="mesh", process=False).vertices)
-               for p in [rec.visual_path, *rec.hull_paths] if Path(p).is_file()]
-        # the extents' half diagonal about the box centre, when no file can be read
-        r = float(max(np.linalg.norm(v, axis=1).max() for v in pts)) if pts else float(np.linalg.norm(rec.extents_m))
-        _RADII[key] = r
-    return r
-
-
 def sample_drop_poses(records, rng: np.random.Generator, tray_size_m, drop_height_m,
                       offset_m=(0.0, 0.0)) -> np.ndarray:
     """Initial poses T_world_object (K,4,4) above the tray, bounding spheres not overlapping.
@@ -97,8 +75,6 @@ def scene_xml(records, T_world_object, tray_size_m, camera_fov_y_deg: float, off
 
     The eval world adds its hand: ``assets_xml`` before the objects' assets, ``body_xml`` after
     the camera, ``options`` and ``extra`` as :func:`datagen.mjcf.world`'s."""
-    from datagen import mjcf
-    from datagen.render import camera_xml
 
     assets, bodies = [], []
     for k, rec in enumerate(records):
@@ -132,7 +108,6 @@ def drop_objects(records, rng: np.random.Generator, scenes_cfg, camera_cfg=None,
     the depth camera of ``camera_cfg`` and an offscreen buffer of its size."""
     import mujoco
 
-    from datagen import mjcf
 
     fov = camera_cfg.fov_y_deg if camera_cfg is not None else 42.0
     size = (camera_cfg.width, camera_cfg.height) if camera_cfg is not None else (640, 480)
@@ -188,7 +163,6 @@ def park_removed(model, data, kept: np.ndarray) -> None:
     """Move removed objects far below the scene (out of every view) and update kinematics."""
     import mujoco
 
-    from datagen.mjcf import Named
 
     named = Named(model)
     for k in np.flatnonzero(~kept):
@@ -197,137 +171,6 @@ def park_removed(model, data, kept: np.ndarray) -> None:
         data.qpos[adr + 3:adr + 7] = (1.0, 0.0, 0.0, 0.0)
     data.qvel[:] = 0.0
     mujoco.mj_forward(model, data)
-
-
-def tray_walls(model):
-    """The tray walls of a scene model as convex solids: (list of [box], list of 4x4 world poses).
-
-    The format of :meth:`datagen.collision.HandCollisionChecker.set_environment`; the floor is
-    the plane z = 0 (:func:`below_floor`)."""
-    import mujoco
-    import trimesh
-
-    meshes, transforms = [], []
-    for g in range(model.ngeom):
-        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
-        if name.startswith("wall_"):
-            meshes.append([trimesh.creation.box(extents=2 * model.geom_size[g])])
-            transforms.append(geo.translation(model.geom_pos[g]))
-    return meshes, transforms
-
-
-@lru_cache(maxsize=8)
-def hand_reach_m(gripper) -> float:
-    """Radius about the grasp frame's origin containing the whole hand at any opening (m)."""
-    from datagen.gripper import collision_meshes
-
-    hand, finger = collision_meshes(gripper)
-    Tgh = gripper.T_grasp_hand
-    left, right = gripper.finger_transforms(np.array([0.0, gripper.max_opening_m]))
-    pts = [geo.transform_points(Tgh, np.asarray(hand.vertices))]
-    for T in (left, right):
-        for Tk in T:
-            pts.append(geo.transform_points(Tgh @ Tk, np.asarray(finger.vertices)))
-    return float(np.linalg.norm(np.concatenate(pts), axis=1).max())
-
-
-def _hull_vertices(mesh) -> np.ndarray:
-    from scipy.spatial import ConvexHull
-
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    return v[ConvexHull(v).vertices]
-
-
-def below_floor(gripper, T_world_grasp0: np.ndarray, angles, width_m) -> np.ndarray:
-    """Hand poses that reach below the floor plane z = 0: (N,4,4), (A,), (N,) -> (N,A) bool.
-
-    The floor is MuJoCo's infinite plane, so a pose collides with it exactly when a vertex of
-    a part's convex hull is below z = 0 (a linear function's minimum over a solid is at a hull
-    vertex). Pose (n, a) is ``T_world_grasp0[n] @ rot_y(angles[a])``, the hand
-    ``gripper.T_grasp_hand`` behind it (as ``HandCollisionChecker.grasp_collisions``)."""
-    from datagen.gripper import collision_meshes
-
-    hand, finger = collision_meshes(gripper)
-    hv, fv = _hull_vertices(hand), _hull_vertices(finger)
-    T0 = np.asarray(T_world_grasp0, dtype=np.float64)
-    angles = np.asarray(angles, dtype=np.float64)
-    left, right = gripper.finger_transforms(np.asarray(width_m, dtype=np.float64))     # (N,4,4)
-    Tgh = gripper.T_grasp_hand
-    # part vertices in the base grasp frame per pair, before the rotation about y: (N,P,3)
-    pts = np.concatenate([
-        np.broadcast_to(geo.transform_points(Tgh, hv), (len(T0), len(hv), 3)),
-        geo.transform_points(Tgh @ left, fv), geo.transform_points(Tgh @ right, fv)], axis=1)
-    # world z of a part point q after the rotation by a about y (Ry q = (c qx + s qz, qy, c qz - s qx)):
-    # z = oz + r2y qy + c (r2x qx + r2z qz) + s (r2x qz - r2z qx), r2 the third row of R0
-    r2 = T0[:, 2, :3]                                                               # (N,3)
-    zc = r2[:, None, 0] * pts[..., 0] + r2[:, None, 2] * pts[..., 2]               # (N,P)
-    zs = r2[:, None, 0] * pts[..., 2] - r2[:, None, 2] * pts[..., 0]
-    z0 = r2[:, None, 1] * pts[..., 1] + T0[:, None, 2, 3]
-    c, s = np.cos(angles), np.sin(angles)
-    out = np.zeros((len(T0), len(angles)), dtype=bool)
-    step = 256                                                                      # bounds the (n,P,A) block
-    for i in range(0, len(T0), step):
-        z = z0[i:i + step, :, None] + zc[i:i + step, :, None] * c + zs[i:i + step, :, None] * s
-        out[i:i + step] = z.min(axis=1) < 0.0
-    return out
-
-
-# --------------------------------------------------------------------------- pairs
-def transfer_pairs(T_world_object: np.ndarray, p1, p2, n1, n2):
-    """Contacts and normals (N,3) in the object frame -> world frame by one pose (4,4).
-
-    Returns p1, p2, n1, n2 (N,3) float64 in the world frame."""
-    T = np.asarray(T_world_object, dtype=np.float64)
-    return (geo.transform_points(T, p1), geo.transform_points(T, p2),
-            geo.transform_vectors(T, n1), geo.transform_vectors(T, n2))
-
-
-def repair_contacts(src_p, src_n, src_dir, pool_p, pool_n, rng: np.random.Generator, *,
-                    min_width_m: float, max_width_m: float, antipodal_max: float, min_angle_deg: float):
-    """Re-pair contacts: each source contact with another contact of the same object.
-
-    src_p, src_n (R,3): the first contacts (and normals) of positive pairs; src_dir (R,3) their
-    unit grasp directions. pool_p, pool_n (P,3): candidate partner contacts of the same object.
-    A partner is valid when the new width is within [min_width_m, max_width_m], the new
-    direction differs from the old by at least ``min_angle_deg`` (either sign) and the new pair
-    is clearly not antipodal (score < ``antipodal_max``). One valid partner is drawn uniformly
-    per source. Returns (rows (R',) int index into the sources, q (R',3), nq (R',3))."""
-    src_p = np.asarray(src_p, dtype=np.float64)
-    pool_p = np.asarray(pool_p, dtype=np.float64)
-    if len(src_p) == 0 or len(pool_p) == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
-    d = pool_p[None, :, :] - src_p[:, None, :]                        # (R,P,3)
-    width = np.linalg.norm(d, axis=-1)
-    g = d / np.maximum(width[..., None], 1e-12)
-    s = np.abs(np.einsum("rpk,rk->rp", g, geo.normalize(src_n))) * \
-        np.abs(np.einsum("rpk,pk->rp", g, geo.normalize(pool_n)))
-    turn = np.abs(np.einsum("rpk,rk->rp", g, geo.normalize(src_dir)))
-    valid = ((width >= max(min_width_m, 1e-6)) & (width <= max_width_m) & (s < antipodal_max)
-             & (turn <= np.cos(np.deg2rad(min_angle_deg))))
-    pick = np.argmax(rng.random(valid.shape) * valid, axis=1)
-    rows = np.flatnonzero(valid[np.arange(len(src_p)), pick])
-    j = pick[rows]
-    return rows, pool_p[j], np.asarray(pool_n, dtype=np.float64)[j]
-
-
-def assign_kinds(label: np.ndarray, tried: np.ndarray, approach_free: np.ndarray,
-                 good_angle: np.ndarray | None = None) -> np.ndarray:
-    """Kinds of transferred labelled pairs: (M,) bool label/tried, (M,A) bool -> (M,) uint8.
-
-    0: label and at least one approach free in the scene (with ``good_angle`` (M,A): at least one
-    angle both physically good in isolation and free in the scene); 2: label but no such approach;
-    1: tried and failed. Untried pairs get 255 (the caller leaves them out)."""
-    free = np.asarray(approach_free, dtype=bool)
-    if good_angle is not None:
-        free = free & np.asarray(good_angle, dtype=bool)
-    any_free = free.any(axis=1)
-    label = np.asarray(label, dtype=bool)
-    tried = np.asarray(tried, dtype=bool)
-    kind = np.full(len(label), 255, dtype=np.uint8)
-    kind[tried & ~label] = KIND_FAILED
-    kind[label & any_free] = KIND_POSITIVE
-    kind[label & ~any_free] = KIND_COLLIDES
-    return kind
 
 
 # --------------------------------------------------------------------------- one scene
@@ -340,7 +183,6 @@ def camera_poses(cfg, rng: np.random.Generator) -> np.ndarray:
 
 def render_frames(drop, cfg, T_world_camera, rng) -> tuple[np.ndarray, np.ndarray]:
     """Depth images (F,H,W) float32 metres (noisy when camera.noise) and K (3,3)."""
-    from datagen.render import DepthCamera, add_depth_noise, check_intrinsics
 
     c = cfg.camera
     K = geo.intrinsics(c.width, c.height, c.fov_y_deg)
@@ -358,8 +200,6 @@ def render_frames(drop, cfg, T_world_camera, rng) -> tuple[np.ndarray, np.ndarra
 def build_scene(scene_id: str, seed: int, pool: list, labels: dict, cfg, volume, gripper,
                 timers: dict, T_start=None) -> tuple[dict | None, str]:
     """One scene as a shard dict (:mod:`datagen.shards`), or (None, reason) when skipped."""
-    from datagen.pairs import scene_pairs
-    from datagen.tsdf import TSDFVolume, fuse_frames
 
     rng = np.random.default_rng(seed)
     count = int(rng.choice(np.asarray(cfg.scenes.object_counts)))

@@ -23,6 +23,7 @@ import numpy as np
 
 from datagen.fileio import atomic_output, mismatch_problem, sha256_file, write_json_atomic
 from datagen.formats import check_arrays
+from datagen.pairs import KIND_NAMES
 from datagen.schema import COMPRESSION, check_file, write_root_attrs
 
 KIND = "scenes"
@@ -228,7 +229,6 @@ def scene_counts(f) -> dict:
     """What a shard's data holds (an open h5py file): scenes, volumes, pairs per kind name."""
     import h5py
 
-    from datagen.scene import KIND_NAMES
 
     scenes, volumes = 0, 0
     by_kind = {name: 0 for name in KIND_NAMES.values()}

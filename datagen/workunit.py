@@ -25,6 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from datagen.config import Config
 from datagen.fileio import output_digest, write_json_atomic
 
 
@@ -75,7 +76,6 @@ def function_ref(fn: Callable) -> str:
 
 def execute_unit(fn_ref: str, unit: Unit, cfg_dict: dict, stage: str) -> dict:
     """Run one unit in whatever process the executor chose. Never raises for unit errors."""
-    from datagen.config import Config
 
     cfg = Config.from_dict(cfg_dict)
     seed = unit_seed(cfg.seed, stage, unit.id)

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.collision import HandCollisionChecker
 
 RAY_OFFSET_M = 1e-5          # rays start this far inside the surface (well above float error)
 SOURCE_NORMAL = 0            # p2 matched along -n1
@@ -155,7 +156,6 @@ def analyze_mesh(mesh, gripper, rng: np.random.Generator, *, contacts: int = 200
     sampler (:func:`cone_directions`); their rows follow the normal-ray pairs and have
     ``source`` = :data:`SOURCE_CONE`. Returns a dict of the arrays in the analysis file (object
     frame, float64 here) plus ``counts`` and ``seconds`` (per step)."""
-    from datagen.collision import HandCollisionChecker
 
     t0 = time.perf_counter()
     pts, nrm = sample_contacts(mesh, contacts, rng, sampling)

@@ -55,7 +55,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from datagen import franka
+from datagen import franka, mjcf
 from datagen import geometry as geo
 from datagen.gripper import Gripper
 from labeling.config import LabelConfig
@@ -584,13 +584,12 @@ def _safe_quat(q):
 class GraspSim:
     """The label model of one object and a rollout engine for batches of trials.
 
-    rec: :class:`meshes.catalog.ObjectRecord`; ``threads`` > 1 runs a rollout thread pool."""
+    rec: :class:`datagen.catalog.ObjectRecord`; ``threads`` > 1 runs a rollout thread pool."""
 
     def __init__(self, rec, gripper: Gripper = Gripper(), grip_force_n: float = 70.0,
                  settings: LabelConfig = LabelConfig(), threads: int = 1, contact: ContactModel = ContactModel()):
         import mujoco
 
-        from datagen import mjcf
 
         self.rec, self.gripper, self.settings, self.threads = rec, gripper, settings, int(threads)
         self.grip_force_n = float(grip_force_n)

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.formats import labels
+from datagen.schema import SchemaError
 from datagen.stats import rate as stats_rate
 from datagen.stats import wilson_interval
 from labeling.physics import STRATA
@@ -44,8 +46,6 @@ def fmt(r: dict) -> str:
 def collect(paths, threshold: float) -> dict:
     """Per object id: the arrays the card needs from its label file (missing or unreadable files
     skipped)."""
-    from datagen.formats import labels
-    from datagen.schema import SchemaError
 
     out = {}
     for path in paths:

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from meshes import primitives as P
+
 MESH_SUFFIXES = (".obj", ".stl", ".ply")
 SUFFIXES = MESH_SUFFIXES + (".urdf",)
 
@@ -194,7 +196,6 @@ def load_mesh_file(path: str | Path):
 def load_urdf(path: str | Path) -> list:
     """The URDF's geometry as a list of trimesh meshes in the link frame (metres)."""
 
-    from meshes import primitives as P
 
     path = Path(path)
     meshes = []

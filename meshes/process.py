@@ -1,7 +1,7 @@
 """Mesh processing for object sets: repair, checks, scaling, centring, mass, remeshing, hulls.
 
-Imported meshes are first made watertight solids by :mod:`meshes.watertight` (which uses
-:func:`repair` here). A mesh becomes an object in a fixed chain (see :func:`build_object`): check
+Imported meshes are first made watertight solids by :mod:`meshes.watertight`; the repair and
+the manifold3d conversions both use are :mod:`meshes.repair`. A mesh becomes an object in a fixed chain (see :func:`build_object`): check
 (finite, watertight, positive volume) -> scale -> size check -> centre at the centre of mass ->
 mass and inertia from the density -> collision hulls -> visual remesh -> files. Every check
 raises :class:`MeshError` with what is wrong; the stage turns it into a skipped unit.
@@ -19,99 +19,12 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from datagen.catalog import ObjectRecord
 from meshes.config import ObjectsConfig
+from meshes.repair import MeshError, check_solid, from_arrays, simplify
 
 MIN_HULL_VOLUME_M3 = 1e-9     # hull slivers below 1 mm^3 carry no contact and upset inertia
 
-
-
-class MeshError(ValueError):
-    """The mesh cannot become a valid object (bad input). The message says what is wrong."""
-
-
-# --------------------------------------------------------------------------- repair and checks
-def from_arrays(vertices, faces) -> trimesh.Trimesh:
-    return trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64),
-                           process=False, validate=False)
-
-
-def check_finite(mesh: trimesh.Trimesh) -> None:
-    if len(mesh.vertices) == 0 or len(mesh.faces) == 0:
-        raise MeshError("empty mesh (no vertices or faces)")
-    if not np.isfinite(mesh.vertices).all():
-        bad = int((~np.isfinite(mesh.vertices)).any(axis=1).sum())
-        raise MeshError(f"{bad} vertices are NaN or infinite")
-
-
-def repair(mesh: trimesh.Trimesh, fill_holes: bool = True) -> trimesh.Trimesh:
-    """Merge duplicate vertices, drop degenerate/duplicate faces, fill small holes (when
-    ``fill_holes``), fix winding and normals. Returns a new mesh; the geometry is not moved.
-
-    Never makes the mesh worse: a step is kept only if it adds no edge that is open or shared
-    by more than two faces, so a mesh closed on input stays closed (a sliver or a doubled face
-    that the closed surface needs stays; two closed boxes that touch stay two closed boxes).
-    A closed mesh is then cleaned by manifold3d (degenerate triangles collapsed, surface kept)."""
-    from meshes.watertight import bad_edge_count
-
-    check_finite(mesh)
-    m = mesh.copy()
-    bad = bad_edge_count(m)
-
-    def attempt(step) -> None:
-        nonlocal m, bad
-        trial = m.copy()
-        step(trial)
-        if len(trial.faces) == 0:
-            return
-        b = bad_edge_count(trial)
-        if b <= bad:
-            m, bad = trial, b
-
-    attempt(lambda t: t.merge_vertices())
-    attempt(lambda t: (t.update_faces(t.nondegenerate_faces()), t.remove_unreferenced_vertices()))
-    attempt(lambda t: (t.update_faces(t.unique_faces()), t.remove_unreferenced_vertices()))
-    if len(m.faces) == 0 or float(m.area) <= 0:
-        raise MeshError("every face is degenerate (zero area)")
-    if fill_holes and not m.is_watertight:
-        attempt(_fill_small_holes)
-    trimesh.repair.fix_winding(m)
-    with np.errstate(invalid="ignore", divide="ignore"):   # a zero-volume shell: check_solid says so
-        trimesh.repair.fix_inversion(m, multibody=True)
-    if m.is_watertight and (~m.nondegenerate_faces()).any():
-        m = _manifold_clean(m)
-    return m
-
-
-def _manifold_clean(m: trimesh.Trimesh) -> trimesh.Trimesh:
-    """A closed mesh through manifold3d, which collapses degenerate triangles without opening
-    the surface; ``m`` itself when manifold3d refuses it or the result differs in volume."""
-    man = _to_manifold(m)
-    if man is None:
-        return m
-    out = _from_manifold(man)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        same = abs(float(out.volume) - float(m.volume)) <= 1e-9 * max(abs(float(m.volume)), 1e-30)
-    return out if out.is_watertight and same else m
-
-
-def _fill_small_holes(m: trimesh.Trimesh) -> None:
-    """trimesh.repair.fill_holes closes only triangle/quad holes; that is what we want (a large
-    hole is a modelling error, not something to guess a surface for)."""
-    trimesh.repair.fill_holes(m)
-
-
-def check_solid(mesh: trimesh.Trimesh) -> None:
-    """Watertight, consistently wound, with a positive enclosed volume."""
-    if not mesh.is_watertight:
-        open_edges = int(len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)))
-        raise MeshError(f"not watertight after repair ({open_edges} open edges)")
-    if not mesh.is_winding_consistent:
-        raise MeshError("inconsistent face winding after repair")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        vol = float(mesh.volume)
-    # relative to the bounding box: a closed but flat shell (coplanar faces) encloses nothing
-    if not np.isfinite(vol) or vol <= 1e-9 * float(np.max(mesh.extents)) ** 3:
-        raise MeshError(f"zero or negative volume ({vol:.3g} m^3)")
 
 
 def check_size(mesh: trimesh.Trimesh, min_size_m: float, max_size_m: float) -> None:
@@ -184,49 +97,8 @@ def decimate(mesh: trimesh.Trimesh, target_edge_m: float) -> trimesh.Trimesh:
     of the target (a dense scan), else ``mesh`` itself."""
     edges = mesh.edges_unique_length
     if len(edges) and np.median(edges) < 0.35 * target_edge_m:
-        return _simplify(mesh, tolerance=0.05 * target_edge_m)
+        return simplify(mesh, tolerance=0.05 * target_edge_m)
     return mesh
-
-
-def _to_manifold(mesh: trimesh.Trimesh):
-    import manifold3d
-
-    # fresh writable copies: manifold3d refuses read-only buffers (its own earlier output)
-    man = manifold3d.Manifold(manifold3d.Mesh64(
-        vert_properties=np.array(mesh.vertices, dtype=np.float64, order="C", copy=True),
-        tri_verts=np.array(mesh.faces, dtype=np.uint64, order="C", copy=True)))
-    return man if man.status() == manifold3d.Error.NoError else None
-
-
-def _from_manifold(man) -> trimesh.Trimesh:
-    out = man.to_mesh64()   # float64 throughout: part vertices stay exact
-    return from_arrays(np.array(out.vert_properties, dtype=np.float64)[:, :3].copy(),
-                       np.array(out.tri_verts, dtype=np.int64))
-
-
-def _simplify(mesh: trimesh.Trimesh, tolerance: float) -> trimesh.Trimesh:
-    man = _to_manifold(mesh)
-    if man is None:
-        return mesh   # not a clean manifold for manifold3d: keep the dense mesh
-    simple = _from_manifold(man.simplify(tolerance))
-    if not simple.is_watertight or simple.volume <= 0:
-        return mesh
-    return simple
-
-
-def union(parts: list) -> trimesh.Trimesh:
-    """Boolean union of watertight meshes (manifold3d, float64): one watertight mesh."""
-    if len(parts) == 1:
-        return parts[0].copy()
-    import manifold3d
-
-    mans = [_to_manifold(p) for p in parts]
-    if any(m is None for m in mans):
-        raise MeshError("a part is not a closed manifold; cannot take the union")
-    out = _from_manifold(manifold3d.Manifold.batch_boolean(mans, manifold3d.OpType.Add))
-    if len(out.faces) == 0:
-        raise MeshError("empty union")
-    return out
 
 
 # --------------------------------------------------------------------------- hulls
@@ -387,7 +259,6 @@ def build_object(mesh: trimesh.Trimesh, *, object_id: str, source: str, kind: st
     every non-convex mesh) or ``convex`` (one convex hull). solid_info: how an imported mesh was
     made watertight (``meshes.watertight.make_solid``), stored in object.json. Returns
     (ObjectRecord, info dict)."""
-    from meshes.catalog import ObjectRecord
 
     check_solid(mesh)
     check_size(mesh, ocfg.min_size_m, ocfg.max_size_m)

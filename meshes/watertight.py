@@ -5,7 +5,7 @@ A user's mesh goes through :func:`make_solid` (called by the folder importer):
 1. **Face cap.** A mesh over ``objects.max_faces`` is decimated before anything else (a closed
    manifold by manifold3d's simplification at a growing tolerance, anything else by vertex
    clustering on a grid), so every later step sees at most that many faces.
-2. **Repair that never makes it worse** (:func:`meshes.process.repair`): each cleaning step is
+2. **Repair that never makes it worse** (:func:`meshes.repair.repair`): each cleaning step is
    kept only if it does not add an open or non-manifold edge, so a mesh closed on input stays
    closed.
 3. **Closed as it is?** Watertight, consistently wound, positive volume: kept as it is; several
@@ -43,29 +43,24 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from meshes.process import MeshError, from_arrays
+from meshes.repair import (
+    MeshError,
+    bad_edge_count,
+    check_finite,
+    check_solid,
+    from_arrays,
+    from_manifold,
+    is_solid,
+    repair,
+    simplify,
+    to_manifold,
+    union,
+)
 
 DISTANCE_SAMPLES = 20000      # points per side for the surface distances (seeded)
 
 
-# --------------------------------------------------------------------------- edges
-def bad_edge_count(mesh: trimesh.Trimesh) -> int:
-    """Edges not shared by exactly two faces (open or non-manifold); 0 for a closed manifold."""
-    if len(mesh.faces) == 0:
-        return 0
-    e = np.asarray(mesh.edges_sorted, dtype=np.int64)
-    _, counts = np.unique(e[:, 0] * (int(e.max()) + 1) + e[:, 1], return_counts=True)
-    return int((counts != 2).sum())
-
-
-def is_solid(mesh: trimesh.Trimesh) -> bool:
-    if not (mesh.is_watertight and mesh.is_winding_consistent):
-        return False
-    with np.errstate(invalid="ignore", divide="ignore"):
-        vol = float(mesh.volume)
-    return bool(np.isfinite(vol) and vol > 1e-9 * float(np.max(mesh.extents)) ** 3)
-
-
+# --------------------------------------------------------------------------- scale
 def scale_pieces(pieces: list, scale: float = 1.0, target_size_m: float | None = None) -> float:
     """Scale every piece in place by ``scale``, or so the largest extent of all of them together
     is ``target_size_m``. Returns the factor."""
@@ -89,14 +84,13 @@ def cap_faces(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
     copy (manifold3d simplification of a closed manifold, vertex clustering otherwise)."""
     if len(mesh.faces) <= max_faces:
         return mesh
-    from meshes.process import _from_manifold, _to_manifold
 
     size = float(np.max(mesh.extents))
-    man = _to_manifold(mesh) if mesh.is_watertight else None
+    man = to_manifold(mesh) if mesh.is_watertight else None
     if man is not None:
         tol = 1e-4 * size
         for _ in range(8):            # each pass from the original manifold
-            out = _from_manifold(man.simplify(tol))
+            out = from_manifold(man.simplify(tol))
             if len(out.faces) <= max_faces:
                 if out.is_watertight and out.volume > 0:
                     return out
@@ -183,7 +177,6 @@ def convert(mesh: trimesh.Trimesh, resolution: int, wall_thickness_m: float, sim
     input's face orientation is not used: real meshes often have it wrong."""
     import point_cloud_utils as pcu
 
-    from meshes.process import _simplify
 
     v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
     f = np.ascontiguousarray(mesh.faces, dtype=np.int32)
@@ -206,7 +199,7 @@ def convert(mesh: trimesh.Trimesh, resolution: int, wall_thickness_m: float, sim
     out = from_arrays(moved, fw.astype(np.int64))
     if out.volume < 0:
         out.invert()
-    simple = _simplify(out, tolerance=simplify_tol_m)
+    simple = simplify(out, tolerance=simplify_tol_m)
     if not is_solid(simple):
         raise MeshError("watertight conversion did not give a closed solid")
     return simple
@@ -229,7 +222,6 @@ def split_closed(mesh: trimesh.Trimesh, debris_share: float = 1e-3) -> tuple[lis
 
 def _join(closed: list):
     """The union of closed bodies (manifold3d), or None when there are none or it fails."""
-    from meshes.process import union
 
     if not closed:
         return None
@@ -249,7 +241,6 @@ def make_solid(pieces: list, ocfg) -> tuple[trimesh.Trimesh, dict]:
     ``hausdorff_share`` (of the largest extent). Raises MeshError with an actionable reason."""
     import time
 
-    from meshes.process import check_finite, check_solid, repair
 
     t0 = time.perf_counter()
     mode = ocfg.watertight

@@ -28,10 +28,10 @@ if str(ROOT) not in sys.path:
 
 
 def causes(eval_dir: Path, objects_dir: Path | None = None) -> dict:
+    from datagen.catalog import load_catalog
     from datagen.collision import HandCollisionChecker
     from datagen.gripper import Gripper
-    from datagen.scene import below_floor
-    from meshes.catalog import load_catalog
+    from datagen.pairs import below_floor
 
     res = json.loads((eval_dir / "results.json").read_text())
     objects_dir = objects_dir or eval_dir.parents[1] / "meshes" / res["object_set"]

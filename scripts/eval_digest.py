@@ -5,7 +5,7 @@ across code changes (the HDF5 outputs have ``scripts/dataset_digest.py``).
 
 Hashes every ``eval/<name>/results.json`` under OUT with the keys that record when or how fast it
 was made left out (the same rule as ``dataset_digest.py``: ``created``, ``*_s``, ``*seconds``, ...),
-every ``train/<name>/metrics.jsonl`` the same way, and the tensors of every checkpoint under
+every ``train/<name>/metrics.jsonl`` the same way (also ``data_wait_fraction``, a timing share), and the tensors of every checkpoint under
 ``train/<name>/checkpoints/`` (names, dtypes, shapes, bytes). Prints one line per file
 (``sha256  path``) and a total: equal digests mean equal results. The output root's own path is
 written ``<out>`` before hashing, so runs into two folders compare.
@@ -22,8 +22,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from dataset_digest import _strip  # noqa: E402  (the one rule of what is volatile)
 
 
+# timing figures of a training epoch that the shared rule's names do not catch
+TIMING = frozenset({"data_wait_fraction"})
+
+
 def json_digest(value) -> str:
-    return hashlib.sha256(json.dumps(_strip(value), sort_keys=True).encode()).hexdigest()
+    return hashlib.sha256(json.dumps(_strip(value, TIMING), sort_keys=True).encode()).hexdigest()
 
 
 def _text(path: Path, out: Path) -> str:

@@ -47,7 +47,7 @@ def scrub(obj, prefix: str):
 
 def objects_of(meshes_set_dir: Path) -> dict:
     """``trained_on.objects`` from an object set folder (``OUT/meshes/<set>``)."""
-    from meshes.catalog import load_catalog
+    from datagen.catalog import load_catalog
     from training.heldout import objects_block
 
     records = load_catalog(meshes_set_dir)

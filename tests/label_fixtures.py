@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.catalog import ObjectRecord, write_catalog
 from datagen.gripper import Gripper
-from meshes.catalog import ObjectRecord, write_catalog
 
 # The palm's lowest point is 0.066 m along z from the flange, 0.0374 m behind the fingertip
 # centre; keep 3 mm of margin.

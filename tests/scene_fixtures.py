@@ -1,7 +1,7 @@
 """Small object sets and label files with analytically known pairs, for the scenes tests.
 
 ``make_fixture_set(out)`` writes what stage=meshes and stage=label would (a box and a
-cylinder as :class:`meshes.catalog.ObjectRecord` folders with hull OBJ files, and one label
+cylinder as :class:`datagen.catalog.ObjectRecord` folders with hull OBJ files, and one label
 file per object) so the scenes stage can run before those stages exist:
 
 * box 0.05 x 0.04 x 0.03 m: antipodal pairs across the y faces (width 0.04) and the z faces
@@ -26,7 +26,7 @@ DENSITY = 400.0
 
 
 def _record(mesh, oid: str, kind: str, folder: Path):
-    from meshes.catalog import ObjectRecord
+    from datagen.catalog import ObjectRecord
 
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "hulls").mkdir(exist_ok=True)
@@ -115,7 +115,7 @@ def make_fixture_set(out: str | Path, set_name: str = "fixture", pairs: int = 12
     """Box + cylinder set under ``<out>/meshes/<set>`` and labels under ``<out>/labels/<set>``."""
     import trimesh
 
-    from meshes.catalog import write_catalog
+    from datagen.catalog import write_catalog
 
     out = Path(out)
     rng = np.random.default_rng(seed)

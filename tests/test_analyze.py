@@ -274,7 +274,7 @@ def test_set_environment_bad_input():
 # --------------------------------------------------------------------------- the stage
 def write_object(set_dir: Path, oid: str, mesh, hulls=None):
     """A minimal object folder + record, as stage=meshes writes them."""
-    from meshes.catalog import ObjectRecord
+    from datagen.catalog import ObjectRecord
 
     d = set_dir / oid
     (d / "hulls").mkdir(parents=True)
@@ -295,7 +295,7 @@ def write_object(set_dir: Path, oid: str, mesh, hulls=None):
 
 @pytest.fixture
 def tiny_set(tmp_path):
-    from meshes.catalog import write_catalog
+    from datagen.catalog import write_catalog
 
     set_dir = tmp_path / "meshes" / "tiny"
     recs = [write_object(set_dir, "cube", trimesh.creation.box(extents=(0.05, 0.05, 0.05))),
@@ -389,7 +389,7 @@ def test_same_seed_same_bytes(tiny_set, tmp_path):
 
 
 def test_stage_hull_geometry_and_bad_object(tiny_set):
-    from meshes.catalog import load_catalog, write_catalog
+    from datagen.catalog import load_catalog, write_catalog
 
     set_dir = tiny_set / "meshes" / "tiny"
     broken = trimesh.creation.box(extents=(0.04, 0.04, 0.04))

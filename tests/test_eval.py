@@ -141,7 +141,7 @@ def test_eval_runs_at_the_checkpoint_volume_unless_told_otherwise(tmp_path):
 
 # ----------------------------------------------------------------------------- the world
 def test_world_tracks_the_hand_hides_it_and_parks_objects(object_set):
-    from meshes.catalog import load_catalog
+    from datagen.catalog import load_catalog
     from training.evaluate import ClutterWorld
 
     cfg = small_cfg(object_set)
@@ -418,7 +418,7 @@ def test_stage_eval_defaults_to_held_out_objects_and_paper_preset_composes():
 
 
 def test_shipped_manifest_names_the_demo_objects_as_training_objects(object_set, tmp_path):
-    from meshes.catalog import load_catalog
+    from datagen.catalog import load_catalog
     from training.heldout import check_held_out, object_entries
     from training.methods import DEFAULT_CHECKPOINT
 
@@ -437,8 +437,8 @@ def test_shipped_manifest_names_the_demo_objects_as_training_objects(object_set,
 
 
 def test_eval_refuses_seen_objects_and_marks_them_when_allowed(object_set, tmp_path, capsys):
+    from datagen.catalog import load_catalog
     from datagen.stages import eval as stage
-    from meshes.catalog import load_catalog
     from training.heldout import check_held_out, objects_block
 
     records = load_catalog(Path(object_set) / "meshes" / "demo")
@@ -480,7 +480,7 @@ def test_eval_refuses_seen_objects_and_marks_them_when_allowed(object_set, tmp_p
 
 
 def test_success_is_the_targeted_object_lifted(object_set):
-    from meshes.catalog import load_catalog
+    from datagen.catalog import load_catalog
     from training.evaluate import ClutterWorld
 
     cfg = small_cfg(object_set)
@@ -557,7 +557,7 @@ def test_cost_projection_from_a_measured_run(tiny_dataset):
 def test_held_out_check_covers_every_checkpoint_the_eval_uses(object_set, tmp_path):
     """Learned methods trained on different objects: one seen object in any of their manifests
     marks (or refuses) the whole eval, naming that method."""
-    from meshes.catalog import load_catalog
+    from datagen.catalog import load_catalog
     from training.heldout import check_held_out_all, objects_block
 
     records = load_catalog(Path(object_set) / "meshes" / "demo")
@@ -594,8 +594,8 @@ def test_true_contact_pairs_on_a_box():
 
 
 def test_truth_upper_bound_grasps_on_the_true_contacts(object_set):
+    from datagen.catalog import load_catalog
     from datagen.tsdf import TSDFVolume
-    from meshes.catalog import load_catalog
     from training.detector import TruthPairDetector
     from training.evaluate import ClutterWorld, Evaluator
     from training.methods import make_detector

@@ -328,9 +328,9 @@ def test_optional_label_fields_are_carried_when_present(fixture_export, tmp_path
 def test_pushed_negatives_put_the_hand_into_the_object(fixture_export):
     """The fixture's objects are never ruled out by the analysis (every candidate antipodal and
     free): their negatives beyond the physical failures are simulated grasps pushed into them."""
+    from datagen.catalog import load_object
     from datagen.collision import HandCollisionChecker
     from datagen.exports.acronym import T_HAND_PANDA, push_distance_m
-    from meshes.catalog import load_object
 
     gripper = Gripper()
     root = fixture_export / "export" / "acronym" / "fixture"

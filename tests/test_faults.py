@@ -229,7 +229,7 @@ def test_a_second_run_into_the_same_folder_fails_naming_the_holder(tmp_path):
 
 def test_a_stage_holds_its_lock_until_its_summary_files_are_written(tmp_path, monkeypatch):
     """The catalog (meshes) is written after the units; a second run must not get in between."""
-    import meshes.catalog as catalog
+    import datagen.catalog as catalog
     from datagen.stages import get_stage
 
     seen = []

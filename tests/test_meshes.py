@@ -9,23 +9,13 @@ import numpy as np
 import pytest
 import trimesh
 
+from datagen.catalog import load_catalog, load_object
 from datagen.config import Config, ObjectsConfig
 from datagen.units import unit_rng
 from meshes import primitives as P
 from meshes import procedural
-from meshes.catalog import load_catalog, load_object
-from meshes.process import (
-    MeshError,
-    build_object,
-    cap_hulls,
-    check_size,
-    coacd_hulls,
-    mass_properties,
-    normalise_scale,
-    remesh,
-    repair,
-    union,
-)
+from meshes.process import build_object, cap_hulls, check_size, coacd_hulls, mass_properties, normalise_scale, remesh
+from meshes.repair import MeshError, repair, union
 from tests.mesh_fixtures import BROKEN, flipped_box, revolve, sliver_box, touching_boxes
 
 GRASP_OPENING_M = 0.08
@@ -613,9 +603,9 @@ def test_household_script_writes_urdfs_the_importer_reads(tmp_path):
 def test_manifold_output_can_be_simplified_again():
     """manifold3d's own output goes back into manifold3d (a second decimation pass used to fail
     on its read-only buffers with 'incompatible function arguments')."""
-    from meshes.process import _from_manifold, _simplify, _to_manifold
+    from meshes.repair import from_manifold, simplify, to_manifold
 
-    once = _from_manifold(_to_manifold(trimesh.creation.icosphere(subdivisions=5, radius=0.03)))
-    twice = _simplify(_simplify(once, 1e-4), 2e-4)
+    once = from_manifold(to_manifold(trimesh.creation.icosphere(subdivisions=5, radius=0.03)))
+    twice = simplify(simplify(once, 1e-4), 2e-4)
     assert twice.is_watertight and len(twice.faces) < len(once.faces)
     assert twice.volume == pytest.approx(once.volume, rel=0.02)

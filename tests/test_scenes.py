@@ -6,19 +6,10 @@ import pytest
 
 import datagen  # noqa: F401
 from datagen import geometry as geo
+from datagen.catalog import bounding_radius
 from datagen.config import Config, ScenesConfig
-from datagen.scene import (
-    KIND_COLLIDES,
-    KIND_FAILED,
-    KIND_POSITIVE,
-    assign_kinds,
-    below_floor,
-    bounding_radius,
-    drop_objects,
-    repair_contacts,
-    sample_drop_poses,
-    transfer_pairs,
-)
+from datagen.pairs import KIND_COLLIDES, KIND_FAILED, KIND_POSITIVE, assign_kinds, below_floor, repair_contacts, transfer_pairs
+from datagen.scene import drop_objects, sample_drop_poses
 from datagen.schema import DATASETS, SchemaError
 from datagen.shards import ShardReader, read_index, sha256_file, write_shard
 from tests.scene_fixtures import BOX_EXTENTS, make_fixture_set
@@ -252,7 +243,7 @@ def test_documented_datasets(stage_run):
 
 # --------------------------------------------------------------------------- the stage
 def test_stage_end_to_end(stage_run):
-    from meshes.catalog import load_catalog
+    from datagen.catalog import load_catalog
 
     folder = stage_run / "scenes" / "fixture"
     index = read_index(folder)
@@ -373,8 +364,8 @@ def test_scene_collisions_match_one_checker_over_the_whole_scene(fixture_set):
     import trimesh
 
     from datagen.collision import HandCollisionChecker
+    from datagen.mjcf import tray_walls
     from datagen.pairs import scene_pairs
-    from datagen.scene import tray_walls
     from datagen.stages.scenes import load_labels
 
     out, records = fixture_set
@@ -409,8 +400,7 @@ def test_scene_kinds_follow_the_per_angle_labels(fixture_set):
     """A transferred pair is positive only with an angle both physically good in the label
     file and free in the scene; the fixture's positives fail at some angles, so a stage that
     took any free angle would fail this test."""
-    from datagen.pairs import scene_pairs
-    from datagen.scene import KIND_REPAIRED
+    from datagen.pairs import KIND_REPAIRED, scene_pairs
     from datagen.stages.scenes import load_labels
 
     out, records = fixture_set
@@ -441,7 +431,7 @@ def test_scene_kinds_follow_the_per_angle_labels(fixture_set):
 
 
 def test_kinds_need_one_angle_both_physically_good_and_free_in_the_scene():
-    from datagen.scene import KIND_COLLIDES, KIND_FAILED, KIND_POSITIVE, assign_kinds
+    from datagen.pairs import KIND_COLLIDES, KIND_FAILED, KIND_POSITIVE, assign_kinds
 
     label = np.array([True, True, False, False])
     tried = np.array([True, True, True, False])

@@ -1,6 +1,12 @@
 """The code's structure: the dependency rule of docs/architecture.md, and the linter and type check.
 
-The rule, checked on the imports (``ast``) of every module of the four packages:
+The rule, checked on the imports (``ast``) of every module of the four packages (module-level
+imports, imports inside functions and ``importlib.import_module`` with a literal name, all counted):
+
+* the graph of project-internal imports has no cycle (no strongly connected component of more
+  than one module); a failure prints one circle of each;
+* every import points down the layer table core -> components -> exports -> drivers (the runner
+  side, stages and the CLI), and no component (meshes, labeling, training) imports another;
 
 * library modules (everything but the stage modules, the runner side and the CLI) never import
   the runner side (``datagen.runner``, its facade ``datagen.units``, ``datagen.executors``) or a
@@ -42,9 +48,21 @@ def module_name(path: Path) -> str:
     return ".".join(parts)
 
 
+def _import_module_literal(node: ast.AST) -> str | None:
+    """The module of ``importlib.import_module("a.b")`` (or ``import_module("a.b")``) with a
+    literal name, else None."""
+    if not isinstance(node, ast.Call) or not node.args or not isinstance(node.args[0], ast.Constant):
+        return None
+    f = node.func
+    named = (isinstance(f, ast.Attribute) and f.attr == "import_module") or \
+        (isinstance(f, ast.Name) and f.id == "import_module")
+    return node.args[0].value if named and isinstance(node.args[0].value, str) else None
+
+
 def imported(path: Path) -> set[str]:
     """Every module an import statement of ``path`` names (``from a import b`` gives ``a`` and
-    ``a.b``, since b may be a module), at any depth (lazy imports inside functions included)."""
+    ``a.b``, since b may be a module), at any depth (lazy imports inside functions included), and
+    every module ``importlib.import_module`` is called with by a literal name."""
     tree = ast.parse(path.read_text(), filename=str(path))
     package = module_name(path).rpartition(".")[0] if path.name != "__init__.py" else module_name(path)
     out = set()
@@ -58,6 +76,8 @@ def imported(path: Path) -> set[str]:
                 base = ".".join([*anchor, base] if base else anchor)
             out.add(base)
             out.update(f"{base}.{a.name}" for a in node.names)
+        elif (name := _import_module_literal(node)) is not None:
+            out.add(name)
     return out
 
 
@@ -140,6 +160,154 @@ def test_the_import_parser_sees_lazy_and_relative_imports(tmp_path, monkeypatch)
     src.write_text("def f():\n    from datagen.units import run_stage\n    from . import meshes\n")
     monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
     assert {"datagen.units", "datagen.units.run_stage", "datagen.stages", "datagen.stages.meshes"} <= imported(src)
+
+
+# ----------------------------------------------------------------------------- the import graph
+def project_edges(mods: dict[str, set[str]]) -> dict[str, set[str]]:
+    """The graph of project-internal imports: each module -> the project modules it imports (every
+    kind counted: module level, inside functions, ``importlib.import_module`` with a literal name).
+    A name resolves to the longest project module it starts with (``from a import b`` is a.b when
+    a.b is a module, else a); a module's import of itself (``from . import x`` in a package) is not
+    an edge."""
+    edges: dict[str, set[str]] = {}
+    for mod, names in mods.items():
+        out = set()
+        for name in names:
+            while name and name not in mods:
+                name = name.rpartition(".")[0]
+            if name and name != mod:
+                out.add(name)
+        edges[mod] = out
+    return edges
+
+
+def strongly_connected(edges: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (or one importing itself)
+    (Tarjan, iterative), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    on_stack: set[str] = set()
+    stack: list[str] = []
+    out = []
+    for root in sorted(edges):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(edges[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            v, it = work[-1]
+            w = next(it, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on_stack.add(w)
+                    work.append((w, iter(sorted(edges[w]))))
+                elif w in on_stack:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on_stack.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1 or v in edges[v]:
+                    out.append(sorted(comp))
+    return out
+
+
+def a_cycle(edges: dict[str, set[str]], comp: list[str]) -> list[str]:
+    """One circle through a component's first module: a -> b -> ... -> a (breadth first)."""
+    start, members = comp[0], set(comp)
+    prev: dict[str, str] = {}
+    frontier = [start]
+    while frontier:
+        nxt = []
+        for v in frontier:
+            for w in sorted(edges[v] & members):
+                if w == start:
+                    path = [v]
+                    while path[-1] != start:
+                        path.append(prev[path[-1]])
+                    return [start, *reversed(path[:-1]), start] if len(path) > 1 else [start, v, start]
+                if w not in prev:
+                    prev[w] = v
+                    nxt.append(w)
+        frontier = nxt
+    return comp
+
+
+def test_the_import_graph_has_no_cycle():
+    edges = project_edges(modules())
+    assert sum(map(len, edges.values())) > 250, "the graph should hold every project import"
+    cycles = [" -> ".join(a_cycle(edges, c)) for c in strongly_connected(edges)]
+    assert not cycles, "import cycles (every import counted, lazy ones too):\n" + "\n".join(cycles)
+
+
+def test_the_cycle_check_finds_a_cycle_through_a_function_level_and_an_importlib_import(tmp_path, monkeypatch):
+    # the checker itself: a circle closed by a lazy import and one closed by importlib are both found
+    pkg = tmp_path / "training"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from training import b\n")
+    (pkg / "b.py").write_text("def f():\n    from training.a import x\n")
+    (pkg / "c.py").write_text("import importlib\nM = importlib.import_module('training.d')\n")
+    (pkg / "d.py").write_text("from training.c import M\n")
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
+    mods = {module_name(p): imported(p) for p in sorted(pkg.rglob("*.py"))}
+    edges = project_edges(mods)
+    assert strongly_connected(edges) == [["training.a", "training.b"], ["training.c", "training.d"]]
+    assert a_cycle(edges, ["training.a", "training.b"]) == ["training.a", "training.b", "training.a"]
+
+
+# The layers of docs/architecture.md, lowest first: a module imports only modules of its own layer
+# or below. core: the shared library of datagen with every component's config section (which the
+# root schema nests); components: meshes, labeling, training; exports: datagen/exports (readers of
+# other projects' formats, built from the core and the components); drivers: the runner side, the
+# stage registry and stages, the CLI.
+LAYERS = ("core", "components", "exports", "drivers")
+# Known exceptions to the layer table while a rework is under way, each the import to be removed:
+# the VGN network trains on the VGN export's grid, grasp <-> voxel conversion and per-angle grasp
+# table (datagen/exports/vgn.py, which builds on the scene export's candidates); that
+# representation is to move into the core, below both.
+LAYER_PENDING = {("training.vgn", "datagen.exports.vgn")}
+
+
+def layer(mod: str) -> str:
+    top = mod.split(".")[0]
+    if mod in DRIVERS or mod == "datagen.stages" or is_stage(mod):
+        return "drivers"
+    if mod == "datagen.exports" or mod.startswith("datagen.exports."):
+        return "exports"
+    if top in COMPONENTS and mod not in SECTIONS and mod != top:
+        return "components"
+    return "core"
+
+
+def test_every_import_points_down_the_layer_table():
+    edges = project_edges(modules())
+    assert {layer(m) for m in edges} == set(LAYERS)
+    problems = [f"{m} ({layer(m)}) imports {n} ({layer(n)})" for m in sorted(edges) for n in sorted(edges[m])
+                if LAYERS.index(layer(n)) > LAYERS.index(layer(m)) and (m, n) not in LAYER_PENDING]
+    assert not problems, "\n".join(problems)
+    assert all(n in edges[m] for m, n in LAYER_PENDING), "a pending exception is gone: drop it from LAYER_PENDING"
+
+
+def test_no_component_imports_another():
+    # meshes, labeling and training share only through the core (datagen's library, e.g. the
+    # object catalog datagen.catalog); a component's config section is core (nested by the root)
+    edges = project_edges(modules())
+    problems = [f"{m} imports {n}" for m in sorted(edges) for n in sorted(edges[m])
+                if layer(m) == layer(n) == "components" and m.split(".")[0] != n.split(".")[0]]
+    assert not problems, "\n".join(problems)
 
 
 def _tool(module: str, *args: str) -> subprocess.CompletedProcess:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import h5py
 
-from meshes.catalog import load_catalog
+from datagen.catalog import load_catalog
 from training.classification import balanced_draw, natural_metrics, score_volumes
 from training.dataset import find_shards, index_shards
 from training.heldout import seen_objects, training_objects

@@ -37,7 +37,7 @@ Metrics (per attempt, aggregated per method and clutter level as in the paper):
   (0 when a ray hits nothing between the pads);
 * **CFR**: collision-free rate: the hand at the chosen grasp pose and opening against the true
   scene: tray walls and object meshes with :class:`datagen.collision.HandCollisionChecker`
-  (exact FCL), the floor plane with :func:`datagen.scene.below_floor`;
+  (exact FCL), the floor plane with :func:`datagen.pairs.below_floor`;
 * **GSR**: grasp success rate = successes / attempts;
 * **GCR**: grasp completion rate = targeted objects removed by successful grasps / objects in
   the round.
@@ -58,8 +58,10 @@ from datagen import franka, mjcf
 from datagen import geometry as geo
 from datagen.collision import HandCollisionChecker
 from datagen.franka import CLOSE_CTRL_M, weld_lead
+from datagen.mjcf import tray_walls
+from datagen.pairs import below_floor
 from datagen.render import DepthCamera, add_depth_noise
-from datagen.scene import below_floor, scene_xml, tray_walls
+from datagen.scene import scene_xml
 from datagen.stats import Z95, rate
 from datagen.tsdf import TSDFVolume
 
@@ -335,7 +337,7 @@ class ClutterWorld:
     def environment(self):
         """Collision environment of the current true scene for ``HandCollisionChecker``: the tray
         walls (convex solids) and every object's mesh at its pose (world). The floor is the plane
-        z = 0, checked by :func:`datagen.scene.below_floor`."""
+        z = 0, checked by :func:`datagen.pairs.below_floor`."""
 
         meshes, transforms = tray_walls(self.model)
         T = self.object_poses()

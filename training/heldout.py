@@ -24,7 +24,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from meshes.catalog import load_catalog
+from datagen.catalog import load_catalog
 from training.checkpoint import load_checkpoint
 
 HASH_NAME = "sha256(visual.obj)"

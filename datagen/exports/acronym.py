@@ -39,6 +39,10 @@ import json
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.collision import HandCollisionChecker
+from datagen.exports.naming import MESH_SCALE
+from datagen.gripper import collision_meshes
+from datagen.schema import write_array
 
 GRIPPER_TYPE = "panda"
 # Our hand frame -> ACRONYM's panda frame: T_object_panda = T_object_hand @ T_HAND_PANDA.
@@ -97,7 +101,6 @@ def select_candidates(f, analysis_negatives: bool, max_negatives: int, rng) -> t
 def push_distance_m(gripper) -> float:
     """How far a pushed negative moves along the approach: the grasp centre ends
     :data:`PUSH_MARGIN_M` behind the palm's front face (from the hand's collision mesh)."""
-    from datagen.gripper import collision_meshes
 
     palm_front_z = float(collision_meshes(gripper)[0].bounds[1][2])
     return gripper.fingertip_depth_m - palm_front_z + PUSH_MARGIN_M
@@ -111,7 +114,6 @@ def object_collision_check(rec, gripper, clearance_m: float, geometry: str = "me
 
     def collides(T_grasp, width_m):
         if not checker:
-            from datagen.collision import HandCollisionChecker
 
             checker.append(HandCollisionChecker(gripper, cover_spacing_m=cover_spacing_m))
             checker[0].set_environment([rec.load_hulls() if geometry == "hulls" else rec.load_mesh()])
@@ -167,8 +169,6 @@ def write_grasp_file(path, g: dict, rec, mesh_rel: str, category: str, cfg, sour
     """Write one ACRONYM file at ``path`` (a temporary path: the caller renames it)."""
     import h5py
 
-    from datagen.exports.naming import MESH_SCALE
-    from datagen.schema import write_array
 
     with h5py.File(path, "w") as out:
         out.attrs["producer"] = "datagen"

@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.exports import vgn
+from datagen.exports.scenes import FIELDS
 from datagen.fileio import write_check_report
 
 SURFACE_TOL_M = 1e-4
@@ -188,7 +190,6 @@ def check_acronym_file(path: Path, root: Path, min_grasps: int, problems: list) 
 def check_scene_file(path: Path, root: Path, problems: list) -> dict:
     import trimesh
 
-    from datagen.exports.scenes import FIELDS
 
     counts: dict = {"files": 1, "scenes": 1}
     with np.load(path, allow_pickle=False) as z:
@@ -274,7 +275,6 @@ def process(unit, cfg, rng) -> dict:
         if unit.payload["format"] == "acronym":
             counts = check_acronym_file(path, root, int(cfg.export.min_grasps), problems)
         elif unit.payload["format"] == "vgn":
-            from datagen.exports import vgn
 
             counts = (vgn.check_table(path, root, problems) if path.suffix == ".csv"
                       else vgn.check_scene_file(path, problems))

@@ -17,6 +17,8 @@ import re
 import shutil
 from pathlib import Path
 
+from datagen.fileio import atomic_output
+
 # Exported meshes are the object's visual.obj, already scaled to metres: the scale a reader
 # applies (object/scale, obj_scales, and the scale in the ACRONYM file name) is 1.
 MESH_SCALE = 1.0
@@ -87,7 +89,6 @@ def mesh_rel_path(category: str, object_id: str) -> str:
 
 def copy_mesh(rec, root: Path, rel: str) -> Path:
     """Copy the object's visual.obj to ``root / rel`` (atomically; kept when already there)."""
-    from datagen.fileio import atomic_output
 
     dst = Path(root) / rel
     if dst.is_file() and dst.stat().st_size == Path(rec.visual_path).stat().st_size:

@@ -30,7 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.exports.acronym import panda_poses
+from datagen.exports.naming import MESH_SCALE
+from datagen.fileio import atomic_output, write_json_atomic
+from datagen.formats import labels
 from datagen.schema import EXPORT_DATASETS
+from datagen.shards import ShardReader
+from datagen.workunit import SkipUnit
 
 FORMAT_VERSION = 1
 SUPPORT_REL = "meshes/tray.obj"
@@ -45,7 +51,6 @@ FIELDS = EXPORT_DATASETS["scenes"]
 
 @lru_cache(maxsize=64)
 def _labels(path: str) -> dict:
-    from datagen.formats import labels
 
     return labels.read(path, ("p1", "p2", "approach_angles", "physics/trials", "physics/success")).arrays
 
@@ -72,7 +77,6 @@ def scene_candidates(g, labels_dir: Path, threshold: float, gripper) -> dict:
     """Candidates (world frame) of one scene group of a shard; see the module docstring.
     ``transforms`` are the Panda hand poses of the export, ``frames`` the same grasps as this
     project's grasp frames (:func:`datagen.geometry.grasp_frames` of the label file, in the world)."""
-    from datagen.exports.acronym import panda_poses
 
     ids = [s.decode() if isinstance(s, bytes) else str(s) for s in g["objects/id"][()]]
     T_wo = g["objects/T_world_object"][()].astype(np.float64)
@@ -156,7 +160,6 @@ def _image_size(shard: Path, K: np.ndarray) -> np.ndarray:
 
 def scene_record(g, scene_id: str, shard: Path, meshes: dict, labels_dir: Path, threshold: float, gripper) -> dict:
     """The arrays of one scene file (:data:`FIELDS`)."""
-    from datagen.exports.naming import MESH_SCALE
 
     ids = [s.decode() if isinstance(s, bytes) else str(s) for s in g["objects/id"][()]]
     missing = [i for i in ids if i not in meshes]
@@ -206,8 +209,6 @@ def scene_file_name(scene_id: str) -> str:
 
 def export_shard(shard: Path, root: Path, cfg, meshes: dict, labels_dir: Path) -> dict:
     """Write every scene of a shard; returns counts (scenes, positives, negatives by kind)."""
-    from datagen.fileio import atomic_output
-    from datagen.shards import ShardReader
 
     gripper = cfg.gripper.model()
     counts = {"scenes": 0, "candidates": 0, "positive_grasps": 0, "failed": 0, "collides": 0, "repaired": 0}
@@ -216,7 +217,6 @@ def export_shard(shard: Path, root: Path, cfg, meshes: dict, labels_dir: Path) -
             try:
                 rec = scene_record(r.file[sid], sid, shard, meshes, labels_dir, cfg.label.quality_threshold, gripper)
             except ValueError as e:
-                from datagen.workunit import SkipUnit
 
                 raise SkipUnit(str(e)) from None
             out = root / "scene_contacts" / scene_file_name(sid)
@@ -248,7 +248,6 @@ def tray_mesh(tray_size_m, wall_height: float = 0.06, wall_thickness: float = 0.
 
 def write_support(root: Path, cfg, scenes_folder: Path) -> None:
     """``meshes/tray.obj``, the tray of the config the shards were made with."""
-    from datagen.fileio import atomic_output
 
     size = made_with(scenes_folder, "scenes").get("tray_size_m", cfg.scenes.tray_size_m)
     with atomic_output(Path(root) / SUPPORT_REL) as tmp:
@@ -257,7 +256,6 @@ def write_support(root: Path, cfg, scenes_folder: Path) -> None:
 
 def write_readme(root: Path, cfg, summary) -> None:
     """``export.json``: what the folder holds, for a reader without this code."""
-    from datagen.fileio import write_json_atomic
 
     write_json_atomic(Path(root) / "export.json", {
         "format": "scenes", "format_version": FORMAT_VERSION, "layout": "contact_graspnet scene_contacts",

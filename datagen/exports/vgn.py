@@ -53,6 +53,11 @@ from pathlib import Path
 import numpy as np
 
 from datagen import geometry as geo
+from datagen.exports.scenes import made_with, scene_candidates
+from datagen.fileio import atomic_output, write_json_atomic
+from datagen.gripper import Gripper
+from datagen.paths import labels_beside
+from datagen.shards import ShardReader
 
 RESOLUTION = 40
 FORMAT_VERSION = 2           # 2: one row per tried (pair, approach angle) where the label files are found
@@ -192,8 +197,6 @@ def label_files_beside(scenes_folder, default_threshold: float = 0.5) -> tuple[P
     label files in the standard layout (:func:`datagen.paths.labels_beside`), or None where that
     folder does not exist, and the ``label.quality_threshold`` the shards were made with
     (``default_threshold`` where their config does not say)."""
-    from datagen.exports.scenes import made_with
-    from datagen.paths import labels_beside
 
     labels = labels_beside(scenes_folder)
     threshold = float(made_with(Path(scenes_folder), "label").get("quality_threshold", default_threshold))
@@ -211,8 +214,6 @@ def scene_grasp_table(g, labels_dir=None, threshold: float = 0.5, gripper=None) 
     (:func:`datagen.exports.scenes.scene_candidates`). Without: each pair once, label
     ``pairs/label``, in the frame of :func:`pair_frames`."""
     if labels_dir is not None:
-        from datagen.exports.scenes import scene_candidates
-        from datagen.gripper import Gripper
 
         c = scene_candidates(g, Path(labels_dir), threshold, gripper or Gripper())
         return {"pair": c["pair"].astype(np.int64), "T_world_grasp": c["frames"], "width_m": c["width"].astype(np.float64),
@@ -276,8 +277,6 @@ def export_shard(shard: Path, root: Path, csv_path: Path, max_opening_m: float, 
                  threshold: float = 0.5) -> dict:
     """Every scene of a shard -> ``scenes/<scene_id>.npz``; its grasps -> ``csv_path`` (no header).
     ``labels_dir``: one grasp per tried (pair, approach angle) (:func:`scene_grasp_table`)."""
-    from datagen.fileio import atomic_output
-    from datagen.shards import ShardReader
 
     counts = {"scenes": 0, "grasps": 0, "positive_grasps": 0, "negative_grasps": 0, "left_out": 0}
     rows_all: list = []
@@ -301,7 +300,6 @@ def export_shard(shard: Path, root: Path, csv_path: Path, max_opening_m: float, 
 
 def write_table(root: Path, parts: list) -> int:
     """``grasps.csv``: the header and the per-shard parts in order; returns the row count."""
-    from datagen.fileio import atomic_output
 
     n = 0
     with atomic_output(Path(root) / "grasps.csv") as tmp:
@@ -316,7 +314,6 @@ def write_table(root: Path, parts: list) -> int:
 
 def write_setup(root: Path, cfg, grid: VGNGrid, summary, labels: str = "pair") -> None:
     """``setup.json``: VGN's setup keys plus what a reader needs to place the grid in our world."""
-    from datagen.fileio import write_json_atomic
 
     gripper = cfg.gripper.model()
     write_json_atomic(Path(root) / "setup.json", {

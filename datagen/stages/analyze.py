@@ -9,15 +9,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from datagen.catalog import load_catalog, load_object
+from datagen.collision import HandCollisionChecker
+from datagen.formats import analysis
 from datagen.paths import analysis_dir, meshes_dir
 from datagen.runner import Summary, run_stage
 from datagen.workunit import SkipUnit, Unit, unit_seed
+from labeling.antipodal import analyze_mesh
 
 STAGE = "analyze"
 
 
 def list_units(cfg) -> list[Unit]:
-    from meshes.catalog import load_catalog
 
     out = analysis_dir(cfg)
     return [Unit(id=rec.id, output=str(out / f"{rec.id}.h5"), payload={"dir": str(rec.dir)})
@@ -44,7 +47,6 @@ def _load(rec, geometry: str):
 
 def write_analysis(path, result: dict, cfg, object_id: str, seed: int) -> None:
     """Write one analysis file (float32 geometry, bool masks) with its root attributes."""
-    from datagen.formats import analysis
 
     g, a = cfg.gripper, cfg.analyze
     analysis.write(path, analysis.cast(result), dict(
@@ -59,9 +61,6 @@ def write_analysis(path, result: dict, cfg, object_id: str, seed: int) -> None:
 
 def process(unit: Unit, cfg, rng) -> dict:
     """Analyse one object: contacts, matched pairs, scores, collision-free approaches."""
-    from datagen.collision import HandCollisionChecker
-    from labeling.antipodal import analyze_mesh
-    from meshes.catalog import load_object
 
     rec = load_object(unit.payload["dir"])
     mesh, env = _load(rec, cfg.analyze.collision_geometry)

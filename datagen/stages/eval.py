@@ -48,9 +48,24 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.catalog import load_catalog
 from datagen.fileio import save_figure
 from datagen.paths import meshes_dir, stage_dir
-from datagen.units import OutputLock, SkipUnit, Summary, Unit, atomic_output, run_stage, write_json_atomic
+from datagen.runtime import resolve_device, share_threads
+from datagen.scene import drop_objects
+from datagen.units import (
+    OutputLock,
+    SkipUnit,
+    Summary,
+    Unit,
+    atomic_output,
+    check_against_manifest,
+    run_stage,
+    unit_rng,
+    unit_seed,
+    write_json_atomic,
+)
+from training.evaluate import ClutterWorld, Evaluator, aggregate, aggregate_single, no_grasp_totals
 
 METRICS = ("AS", "CFR", "GSR", "GCR")
 SINGLE_METRICS = ("AS", "CFR", "GSR")
@@ -172,7 +187,6 @@ def resolve_learned(cfg, methods: list, notes: list) -> tuple[list[str], dict]:
 def _torch_threads(cfg) -> None:
     import torch
 
-    from datagen.runtime import share_threads
 
     workers = cfg.executor.workers or os.cpu_count() or 1
     if cfg.executor.name != "serial":
@@ -182,10 +196,6 @@ def _torch_threads(cfg) -> None:
 def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     """One scene: drop the objects, run every method variant on it under the unit's protocols
     (payload ``single_grasp`` / ``clutter_removal``; without them, clutter removal only)."""
-    from datagen.scene import drop_objects
-    from datagen.units import unit_rng
-    from meshes.catalog import load_catalog
-    from training.evaluate import ClutterWorld, Evaluator
     from training.methods import make_detector
 
     _torch_threads(cfg)
@@ -309,8 +319,6 @@ def run(cfg) -> Summary:
 
 
 def _run(cfg) -> Summary:
-    from datagen.units import unit_seed
-    from meshes.catalog import load_catalog
 
     mdir = meshes_dir(cfg)
     if not (mdir / "catalog.json").is_file():
@@ -319,7 +327,6 @@ def _run(cfg) -> Summary:
     if not records:
         raise ValueError(f"object set {mdir} is empty")
     # the object folders must be those stage=meshes wrote (checksums in its manifest)
-    from datagen.units import check_against_manifest
 
     check_against_manifest([Path(r.dir) for r in records], mdir, cfg.data_mismatch)
 
@@ -345,7 +352,6 @@ def _run(cfg) -> Summary:
         print(f"[eval] {n}")
     device = "cpu"
     if uses_cpn or learned:
-        from datagen.runtime import resolve_device
 
         device = resolve_device(cfg.eval.device, "eval.device")
     out = eval_dir(cfg)
@@ -380,7 +386,6 @@ def _run(cfg) -> Summary:
 
 def write_results(cfg, out: Path, rounds: list[dict], methods, ckpt, notes, held: dict | None = None) -> dict:
     """results.json, report.md, the plot and the strips from the finished rounds."""
-    from training.evaluate import aggregate, aggregate_single, no_grasp_totals
 
     names = [n for n, _, _ in variant_names(methods, cfg.eval.single_shot)]
     agg = aggregate(rounds)

@@ -27,9 +27,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from datagen.fileio import atomic_output, write_json_atomic
+from datagen.catalog import load_catalog, load_object
+from datagen.exports import acronym, scenes, vgn
+from datagen.exports.naming import category_of, copy_mesh, grasp_file_name, load_category_map, mesh_rel_path
+from datagen.fileio import atomic_output, check_against_manifest, write_json_atomic
+from datagen.formats import DatasetError, labels
 from datagen.paths import labels_dir, meshes_dir, scenes_dir, stage_dir
-from datagen.runner import run_stage
+from datagen.runner import OutputLock, run_stage
+from datagen.shards import ShardReader
 from datagen.workunit import SkipUnit, Unit
 
 STAGE = "export"          # feeds the unit seeds (datagen.workunit.seed_sequence): never renamed
@@ -40,7 +45,6 @@ def export_dir(cfg) -> Path:
 
 
 def _categories(cfg, records) -> dict:
-    from datagen.exports.naming import category_of, load_category_map
 
     mapping = load_category_map(cfg.export.categories)
     return {r.id: category_of(r, cfg.objects.name, mapping, cfg.objects.path) for r in records}
@@ -49,10 +53,6 @@ def _categories(cfg, records) -> dict:
 # --------------------------------------------------------------------------- ACRONYM
 def process(unit: Unit, cfg, rng) -> dict:
     """One object: its labels file -> one ACRONYM grasp file and its mesh."""
-    from datagen.exports import acronym
-    from datagen.exports.naming import copy_mesh
-    from datagen.formats import DatasetError, labels
-    from meshes.catalog import load_object
 
     rec = load_object(unit.payload["object_dir"])
     src = Path(unit.payload["labels"])
@@ -80,8 +80,6 @@ def process(unit: Unit, cfg, rng) -> dict:
 
 
 def run_acronym(cfg):
-    from datagen.exports.naming import grasp_file_name, mesh_rel_path
-    from meshes.catalog import load_catalog
 
     src = Path(cfg.data) if cfg.data else labels_dir(cfg)
     if not src.is_dir():
@@ -105,7 +103,6 @@ def run_acronym(cfg):
         raise ValueError("export: two objects map to one ACRONYM file name; give them distinct ids or categories "
                          "(export.categories)")
     # label files must be those their stage wrote (checksums in its manifest)
-    from datagen.fileio import check_against_manifest
 
     check_against_manifest([Path(u.payload["labels"]) for u in units], src, cfg.data_mismatch)
     return run_stage(STAGE, cfg, units, process, root, desc="export acronym")
@@ -114,7 +111,6 @@ def run_acronym(cfg):
 # --------------------------------------------------------------------------- scenes
 def process_shard(unit: Unit, cfg, rng) -> dict:
     """One shard: each of its scenes -> one ``scene_contacts/<n>.npz``; then the shard's summary."""
-    from datagen.exports import scenes
 
     counts = scenes.export_shard(Path(unit.payload["shard"]), Path(unit.payload["root"]), cfg,
                                  unit.payload["meshes"], Path(unit.payload["labels"]))
@@ -123,9 +119,6 @@ def process_shard(unit: Unit, cfg, rng) -> dict:
 
 
 def run_scenes(cfg):
-    from datagen.exports import scenes
-    from datagen.exports.naming import copy_mesh, mesh_rel_path
-    from meshes.catalog import load_catalog
 
     src = Path(cfg.data) if cfg.data else scenes_dir(cfg)
     shards = sorted(src.glob("shard-*.h5")) if src.is_dir() else []
@@ -153,7 +146,6 @@ def run_scenes(cfg):
 # --------------------------------------------------------------------------- VGN
 def process_vgn_shard(unit: Unit, cfg, rng) -> dict:
     """One shard: each scene -> ``scenes/<scene_id>.npz``, its grasps -> ``shards/<shard>.csv``."""
-    from datagen.exports import vgn
 
     labels = unit.payload.get("labels")
     counts = vgn.export_shard(Path(unit.payload["shard"]), Path(unit.payload["root"]), Path(unit.payload["csv"]),
@@ -164,8 +156,6 @@ def process_vgn_shard(unit: Unit, cfg, rng) -> dict:
 
 
 def run_vgn(cfg):
-    from datagen.exports import vgn
-    from datagen.runner import OutputLock
 
     src = Path(cfg.data) if cfg.data else scenes_dir(cfg)
     shards = sorted(src.glob("shard-*.h5")) if src.is_dir() else []
@@ -181,7 +171,6 @@ def run_vgn(cfg):
         summary = run_stage(STAGE, cfg, units, process_vgn_shard, root, desc="export vgn")
         parts = [u.payload["csv"] for u in units if Path(u.output).is_file() and Path(u.payload["csv"]).is_file()]
         summary.counts["table_rows"] = vgn.write_table(root, parts)
-        from datagen.shards import ShardReader
 
         with ShardReader(shards[0]) as r:
             g = r.file[r.scene_ids[0]]["volume"]

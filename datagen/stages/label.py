@@ -22,8 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.catalog import load_catalog, load_object
+from datagen.formats import analysis, labels
 from datagen.paths import analysis_dir, labels_dir, meshes_dir
+from datagen.schema import SchemaError
 from datagen.units import OutputLock, SkipUnit, Summary, Unit, run_stage, unit_seed, write_json_atomic
+from labeling import physics
+from labeling import report as card
 
 STAGE = "label"
 # datasets this stage writes (never copied)
@@ -32,7 +37,6 @@ OWN = ("physics", "quality", "label", "tried", "stratum", "quality_best", "alt_l
 
 def list_units(cfg) -> list[Unit]:
     """One unit per object of the set's catalog, in catalog order."""
-    from meshes.catalog import load_catalog
 
     records = load_catalog(meshes_dir(cfg))
     adir, ldir = analysis_dir(cfg), labels_dir(cfg)
@@ -47,8 +51,6 @@ def read_analysis(path: Path) -> tuple[dict, dict]:
 
     Raises :class:`SkipUnit` naming the file and the problem for a missing file, an unknown
     schema, a missing dataset, a shape or dtype off the schema or non-finite geometry."""
-    from datagen.formats import analysis
-    from datagen.schema import SchemaError
 
     if not path.is_file():
         raise SkipUnit(f"{path}: no analysis file (run stage=analyze first)")
@@ -65,9 +67,6 @@ def read_analysis(path: Path) -> tuple[dict, dict]:
 
 def process(unit: Unit, cfg, rng) -> dict:
     """Label one object: plan, simulate, aggregate, write the labels file atomically."""
-    from datagen.formats import labels
-    from labeling import physics
-    from meshes.catalog import load_object
 
     t0 = time.perf_counter()
     apath = Path(unit.payload["analysis"])
@@ -227,7 +226,6 @@ def _run(cfg) -> Summary:
     units = list_units(cfg)
     out = labels_dir(cfg)
     summary = run_stage(STAGE, cfg, units, process, out, desc="label")
-    from labeling import report as card
 
     report = set_summary(cfg, units)
     tab = card.tables(card.collect([u.output for u in units], cfg.label.quality_threshold),

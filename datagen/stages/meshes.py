@@ -47,7 +47,7 @@ def list_units(cfg) -> list[Unit]:
 
 def _generated(unit, cfg, rng):
     from meshes import primitives, procedural
-    from meshes.process import MeshError, repair, union
+    from meshes.repair import MeshError, repair, union
 
     o = cfg.objects
     gen = primitives.generate if unit.payload["generator"] == "primitive" else procedural.generate
@@ -64,7 +64,7 @@ def _imported(unit, cfg):
     face cap, never-worse repair, union of closed bodies, or conversion by
     ``objects.watertight``). Returns the mesh, its source, kind, scale and what was done."""
     from meshes import folder
-    from meshes.process import MeshError
+    from meshes.repair import MeshError
     from meshes.watertight import make_solid, scale_pieces
 
     o = cfg.objects
@@ -84,7 +84,8 @@ def _imported(unit, cfg):
 def process(unit: Unit, cfg, rng) -> dict:
     """Build one object folder. ``rng`` (from seed, stage, unit id) draws a generated object's
     parameters; imported files use none."""
-    from meshes.process import MeshError, build_object
+    from meshes.process import build_object
+    from meshes.repair import MeshError
 
     o = cfg.objects
     if "generator" in unit.payload:
@@ -117,7 +118,7 @@ def run(cfg) -> Summary:
 
 
 def _run(cfg) -> Summary:
-    from meshes.catalog import load_object, write_catalog
+    from datagen.catalog import load_object, write_catalog
 
     out = meshes_dir(cfg)
     units = list_units(cfg)

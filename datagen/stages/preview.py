@@ -22,9 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.catalog import load_catalog
 from datagen.fileio import save_figure
 from datagen.paths import meshes_dir, scenes_dir, stage_dir
+from datagen.render import DepthCamera
 from datagen.runner import Summary
+from datagen.scene import scene_xml
+from datagen.shards import ShardReader
+from datagen.tsdf import surface_mesh
+from datagen.workunit import unit_rng
 
 STAGE = "preview"         # feeds the preview's random choice (datagen.workunit.unit_rng): never renamed
 
@@ -47,9 +53,6 @@ def rerender_depth(cfg, scene: dict, frame: int = 0) -> np.ndarray | None:
     """Noise-free depth (H,W) of a recorded scene from its camera ``frame``; None without meshes."""
     import mujoco
 
-    from datagen.render import DepthCamera
-    from datagen.scene import scene_xml
-    from meshes.catalog import load_catalog
 
     a = scene["arrays"]
     try:
@@ -113,7 +116,6 @@ def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positiv
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
-    from datagen.tsdf import surface_mesh
 
     step = 1
     while True:
@@ -203,7 +205,6 @@ def draw_watertight(path: Path, rec) -> bool:
 
 def preview_objects(cfg, out_dir: Path) -> list[Path]:
     """``<object>_watertight.png`` for every object of the set whose mesh import changed it."""
-    from meshes.catalog import load_catalog
 
     try:
         records = load_catalog(meshes_dir(cfg))
@@ -249,13 +250,11 @@ def run(cfg) -> Summary:
     import matplotlib
 
     matplotlib.use("Agg")
-    from datagen.shards import ShardReader
 
     t0 = time.perf_counter()
     out_dir = stage_dir(cfg, "preview")
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = Summary(stage="preview", out_dir=str(out_dir))
-    from datagen.workunit import unit_rng
 
     rng = unit_rng(cfg.seed, STAGE, cfg.objects.name)
     written = preview_objects(cfg, out_dir)

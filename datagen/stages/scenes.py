@@ -32,7 +32,14 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.catalog import load_catalog
+from datagen.formats import DatasetError, labels
+from datagen.pairs import KIND_NAMES
 from datagen.paths import labels_dir, meshes_dir, scenes_dir
+from datagen.runtime import resolve_device
+from datagen.scene import build_scene
+from datagen.shards import INDEX_NAME, count_disagreements, scene_counts, shard_name, write_index, write_shard
+from datagen.tsdf import TSDFVolume
 from datagen.units import OutputLock, SkipUnit, Summary, Unit, run_stage
 
 PRODUCER_STAGE = "scenes"
@@ -42,7 +49,6 @@ TIMERS = ("drop_s", "render_s", "fuse_s", "pairs_s", "write_s")
 # --------------------------------------------------------------------------- inputs
 def labelled_objects(cfg) -> tuple[list, list]:
     """(records with a label file, ids of records without one), in catalog order."""
-    from meshes.catalog import load_catalog
 
     records = load_catalog(meshes_dir(cfg))
     ldir = labels_dir(cfg)
@@ -54,7 +60,6 @@ def labelled_objects(cfg) -> tuple[list, list]:
 def load_labels(path: Path) -> dict:
     """The datasets of a label file this stage uses, checked against the schema
     (:mod:`datagen.formats.labels`)."""
-    from datagen.formats import DatasetError, labels
 
     keys = ("p1", "p2", "n1", "n2", "width_m", "approach_angles", "quality", "label", "tried",
             "physics/trials", "physics/success")
@@ -74,11 +79,6 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     """One shard: ``payload`` has first_scene, count, objects (ids with label files)."""
     import torch
 
-    from datagen.runtime import resolve_device
-    from datagen.scene import KIND_NAMES, build_scene
-    from datagen.shards import write_shard
-    from datagen.tsdf import TSDFVolume
-    from meshes.catalog import load_catalog
 
     threads_before = torch.get_num_threads()
     torch.set_num_threads(max(1, int(cfg.executor.num_cpus_per_unit)))
@@ -134,7 +134,6 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
 
 # --------------------------------------------------------------------------- the stage
 def list_units(cfg, object_ids: list) -> list[Unit]:
-    from datagen.shards import shard_name
 
     out = scenes_dir(cfg)
     per = cfg.scenes.scenes_per_shard
@@ -151,7 +150,6 @@ def check_shard(unit: Unit, path: Path) -> str | None:
     count attributes agree with its data."""
     import h5py
 
-    from datagen.shards import count_disagreements, scene_counts
 
     with h5py.File(path, "r") as f:
         a = f.attrs
@@ -166,12 +164,10 @@ def check_shard(unit: Unit, path: Path) -> str | None:
 
 
 def run(cfg) -> Summary:
-    from datagen.shards import INDEX_NAME, write_index
 
     if cfg.volume.device == "cuda" and cfg.executor.name != "ray":
         # Local workers see this machine's devices: say it once, not once per shard. (On Ray the
         # driver may have no GPU while the units' nodes do.)
-        from datagen.runtime import resolve_device
 
         resolve_device("cuda", "volume.device")
     pool, missing = labelled_objects(cfg)
