@@ -38,12 +38,12 @@ def raw_rate(gripper, mesh, T_hand) -> tuple[float, int]:
     """Plain Python loop: one fcl.collide of the palm against the object per pose."""
     import fcl
 
-    from datagen.collision import _bvh
+    from datagen.collision import mesh_bvh
     from datagen.gripper import collision_meshes
 
     hand, _ = collision_meshes(gripper)
-    palm = fcl.CollisionObject(_bvh(hand.vertices, hand.faces))
-    obj = fcl.CollisionObject(_bvh(mesh.vertices, mesh.faces))
+    palm = fcl.CollisionObject(mesh_bvh(hand.vertices, hand.faces))
+    obj = fcl.CollisionObject(mesh_bvh(mesh.vertices, mesh.faces))
     hits = 0
     t0 = time.perf_counter()
     for T in T_hand:

@@ -87,13 +87,16 @@ def main() -> None:
     from datagen.config import Config
     from datagen.units import unit_rng
     from labeling import physics as ph
+    from labeling import labels as llabels
+    from labeling import planning as lplanning
+    from labeling import trials as ltrials
     from labeling.report import rate
 
     cfg = Config()
     lab, gcfg = cfg.label, cfg.gripper
     gripper = gcfg.model()
     fast = lab
-    ref = ph.reference_settings(lab)
+    ref = ltrials.reference_settings(lab)
     motion = lab
     crit = lab                # the success criterion: the label section itself
     K, thr = int(lab.trials), lab.quality_threshold
@@ -113,11 +116,11 @@ def main() -> None:
             arrays = analysis_arrays(rec, cfg, checker, args.analysis)
             N, A = np.asarray(arrays["collision_free"]).shape
             c0 = time.process_time()
-            plan = ph.plan_trials(arrays, lab, gripper, gcfg.clearance_m, unit_rng(cfg.seed, "label", rec.id), rec=rec)
+            plan = lplanning.plan_trials(arrays, lab, gripper, gcfg.clearance_m, unit_rng(cfg.seed, "label", rec.id), rec=rec)
             cpu_plan += time.process_time() - c0
             res = {}
             for name in (lab.contact_model, lab.compare_contact_model):
-                with ph.GraspSim(rec, gripper, gcfg.grip_force_n, fast, contact=ph.ContactModel(name)) as sim:
+                with ph.GraspSim(rec, gripper, gcfg.grip_force_n, fast, contact=ltrials.ContactModel(name)) as sim:
                     c0 = time.process_time()
                     res[name] = sim.run(plan.trials, motion, crit)
                     cpu_sim += time.process_time() - c0
@@ -130,7 +133,7 @@ def main() -> None:
                         limit_s += len(plan.trials) / lim
                         n_limit += m
             main, alt = res[lab.contact_model], res[lab.compare_contact_model]
-            agg = ph.aggregate(plan, main, (N, A), thr, alt=alt)
+            agg = llabels.aggregate(plan, main, (N, A), thr, alt=alt)
             _, lbl, valid = candidate_labels(main, K, thr)
             pairs_labelled += int(agg["tried"].sum())
             flips += int(agg["model_flip"].sum())
@@ -158,9 +161,9 @@ def main() -> None:
             cs = np.array([c for c, _ in items])
             rows = (cs[:, None] * K + np.arange(K)[None, :]).ravel()
             tr = plan.trials.take(rows)
-            with ph.GraspSim(rec, gripper, gcfg.grip_force_n, ref, contact=ph.ContactModel(lab.contact_model)) as sim:
+            with ph.GraspSim(rec, gripper, gcfg.grip_force_n, ref, contact=ltrials.ContactModel(lab.contact_model)) as sim:
                 _, rl, rv = candidate_labels(sim.run(tr, motion, crit), K, thr)
-            with ph.GraspSim(rec, gripper, gcfg.grip_force_n, fast, contact=ph.ContactModel(lab.contact_model)) as sim:
+            with ph.GraspSim(rec, gripper, gcfg.grip_force_n, fast, contact=ltrials.ContactModel(lab.contact_model)) as sim:
                 _, ll, _ = candidate_labels(sim.run(tr, replace(motion, support="lift"), crit), K, thr)
             fast_lab += [f for _, f in items]
             ref_lab += list(rl)
@@ -180,7 +183,7 @@ def main() -> None:
         "limit_trials_per_core_s": round(limit, 1) if limit else None,
         "ratio_to_limit": round(trial_rate / limit, 3) if limit and trial_rate else None,
         "limit_trials_timed": n_limit,
-        "steps_per_trial": ph.trial_steps(motion, fast.timestep_s),
+        "steps_per_trial": ltrials.trial_steps(motion, fast.timestep_s),
         "labels_per_core_s": round(pairs_labelled / (cpu_sim + cpu_plan), 2) if cpu_sim else None,
         "pairs_labelled": pairs_labelled,
         "candidates": cand_n, "candidate_fail_share": rate(cand_fail, cand_n),

@@ -49,7 +49,8 @@ _TWO_PI = 2.0 * np.pi
 
 
 # --------------------------------------------------------------------------- small helpers
-def _bvh(vertices, faces):
+def mesh_bvh(vertices, faces):
+    """An FCL ``BVHModel`` of a triangle mesh: vertices (V,3) float64, faces (F,3) int."""
     import fcl
 
     m = fcl.BVHModel()
@@ -249,7 +250,7 @@ def _gripper_parts(gripper) -> dict:
         v = np.asarray(m.vertices, dtype=np.float64)
         f = np.asarray(m.faces, dtype=np.int64)
         lo, hi = v.min(0), v.max(0)
-        bvh = _bvh(v, f)
+        bvh = mesh_bvh(v, f)
         if name == "palm":
             # the palm narrows towards its front face (+z, where objects meet it): slabs along z
             # follow that taper; a second inner box hugs the front face
@@ -344,8 +345,8 @@ class HandCollisionChecker:
         # spheres painted per open angle worth refining before FCL takes over (~ an FCL call)
         self.refine_budget = 8.0
         self._geom = _gripper_parts(gripper)
-        self._palm = fcl.CollisionObject(_bvh(self._geom["palm"].vertices, self._geom["palm"].faces))
-        self._finger = fcl.CollisionObject(_bvh(self._geom["finger"].vertices, self._geom["finger"].faces))
+        self._palm = fcl.CollisionObject(mesh_bvh(self._geom["palm"].vertices, self._geom["palm"].faces))
+        self._finger = fcl.CollisionObject(mesh_bvh(self._geom["finger"].vertices, self._geom["finger"].faces))
         self._items: list[_Item] = []
         self._r = 0.0
         self.stats = CheckStats()
@@ -373,7 +374,7 @@ class HandCollisionChecker:
                 if len(f) == 0:
                     raise ValueError(f"set_environment: mesh {k} has no faces")
                 pts, comp, ncomp, r = _cover(v, f, self.cover_spacing_m)
-                obj = fcl.CollisionObject(_bvh(v, f), _fcl_transform(T))
+                obj = fcl.CollisionObject(mesh_bvh(v, f), _fcl_transform(T))
                 item = self._make_item(obj, geo.transform_points(T, pts), comp, ncomp, r)
                 item.solid_convex = ncomp == 1 and _mesh_is_hull(geo.transform_points(T, v), f, item.hull_planes)
                 items.append(item)

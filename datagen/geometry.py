@@ -254,3 +254,45 @@ def intrinsics(width: int, height: int, fov_y_deg: float) -> np.ndarray:
     """Pinhole K (3,3) for a vertical field of view, principal point at the image centre."""
     fy = 0.5 * height / np.tan(0.5 * np.deg2rad(fov_y_deg))
     return np.array([[fy, 0.0, width / 2.0], [0.0, fy, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+# --------------------------------------------------------------------------- quaternion algebra (w, x, y, z)
+def quat_mul(a, b):
+    """Quaternion products (w,x,y,z), broadcasting (...,4)."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def quat_about_axis(axis: int, angle):
+    """Rotations by ``angle`` (...,) rad about the frame axis ``axis`` (0 x, 1 y, 2 z) as unit
+    quaternions (...,4) (w,x,y,z)."""
+    angle = np.asarray(angle, dtype=np.float64)
+    q = np.zeros(angle.shape + (4,))
+    q[..., 0] = np.cos(0.5 * angle)
+    q[..., 1 + axis] = np.sin(0.5 * angle)
+    return q
+
+
+def quat_exp(rotvec):
+    """Rotation vectors (...,3) -> unit quaternions (...,4)."""
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    scale = np.where(angle > 1e-12, np.sin(half) / np.maximum(angle, 1e-12), 0.5)
+    return np.concatenate([np.cos(half), rotvec * scale], axis=-1)
+
+
+def quat_log_relative(qa, qb):
+    """Rotation vectors of qa^-1 qb (...,3) in qa's frame (small or large angles)."""
+    d = quat_mul(qa * np.array([1.0, -1, -1, -1]), qb)
+    d = d * np.where(d[..., :1] < 0, -1.0, 1.0)
+    v = d[..., 1:]
+    sin_half = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(sin_half, d[..., :1])
+    return np.where(sin_half > 1e-12, v * angle / np.maximum(sin_half, 1e-12), 2.0 * v)
+
+
+def quat_or_identity(q):
+    """Quaternions with all-zero rows (a zeroed invalid state) replaced by identity."""
+    return np.where((np.abs(q).sum(-1, keepdims=True) == 0), np.array([1.0, 0, 0, 0]), q)

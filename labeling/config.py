@@ -48,7 +48,7 @@ class LabelConfig:
     pairs_per_object: int = bounded(48, ge=1)           # pairs drawn per object (farthest-point spread in each stratum)
     angles_per_pair: int = bounded(4, ge=1)             # collision-free approach angles tried per pair
     # budget shares of the strata: analytic passes, near misses, pairs well below the threshold,
-    # friction-cone sampler pairs (labeling.physics.strata); unused shares go to the others
+    # friction-cone sampler pairs (labeling.planning.strata); unused shares go to the others
     stratum_fractions: List[float] = field(default_factory=lambda: [0.25, 0.25, 0.2, 0.3])
     near_miss_min_antipodal: float = bounded(0.6, ge=0, le=1) # lowest antipodal score of a near miss
     trials: int = bounded(4, ge=1)                      # K trials per (pair, angle): 1 nominal + K-1 perturbed

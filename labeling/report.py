@@ -7,7 +7,7 @@ object, positive rate by stratum and by antipodal-score bin, the quality histogr
 confusion matrix of the physical label against the analytic verdict.
 
 Units of counting: a *pair* is one analysis row (its label is the pair-level rule of
-``labeling.physics.pair_labels``: pooled over its tried angles); a *candidate* is one (pair, approach angle) with valid
+``labeling.labels.pair_labels``: pooled over its tried angles); a *candidate* is one (pair, approach angle) with valid
 trials, failed when its success fraction is below ``label.quality_threshold``.
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ from datagen.formats import labels
 from datagen.schema import SchemaError
 from datagen.stats import rate as stats_rate
 from datagen.stats import wilson_interval
-from labeling.physics import STRATA
+from labeling.planning import STRATA
 
 ANTIPODAL_BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 0.93, 1.0 + 1e-6)
 QUALITY_BINS = 10

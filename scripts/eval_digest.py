@@ -21,7 +21,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from dataset_digest import _strip  # noqa: E402  (the one rule of what is volatile)
 
-
 # timing figures of a training epoch that the shared rule's names do not catch
 TIMING = frozenset({"data_wait_fraction"})
 

@@ -106,7 +106,7 @@ def test_free_closing_speed_is_about_the_real_hand():
 def test_weld_lead_tracks_a_commanded_motion():
     """With the feed-forward lead the welded hand follows a fast commanded motion to < 0.2 mm;
     without it, it lags by millimetres."""
-    from labeling.physics import weld_targets
+    from labeling.motion import weld_targets
 
     m, d = hand_model()
     dt = m.opt.timestep

@@ -13,7 +13,11 @@ pytest.importorskip("mujoco")
 from datagen import geometry as geo  # noqa: E402
 from datagen.config import Config, LabelConfig, validate  # noqa: E402
 from datagen.gripper import Gripper  # noqa: E402
+from labeling import labels as llabels  # noqa: E402
+from labeling import motion as lmotion  # noqa: E402
 from labeling import physics as ph  # noqa: E402
+from labeling import planning as lplanning  # noqa: E402
+from labeling import trials as ltrials  # noqa: E402
 from tests import label_fixtures as lf  # noqa: E402
 
 A = 0.025   # half size of the 5 cm box
@@ -21,14 +25,14 @@ A = 0.025   # half size of the 5 cm box
 
 # --------------------------------------------------------------------------- helpers
 def grasp_quality(rec, p1, p2, angles, trials=8, settings=LabelConfig(), motion=LabelConfig(), seed=0,
-                  variation=None, contact=ph.ContactModel()):
+                  variation=None, contact=ltrials.ContactModel()):
     """Success fraction per approach angle of one contact pair, with perturbed trials (the
     default world variation, or ``variation``, at the record's own mass: the tests name it)."""
     T = geo.grasp_frames(np.atleast_2d(p1), np.atleast_2d(p2), np.asarray(angles, float)).reshape(-1, 4, 4)
     width = float(np.linalg.norm(np.subtract(p2, p1)))
     var = replace(variation or LabelConfig(), density_range=[rec.density_kg_m3, rec.density_kg_m3])
     C = len(T)
-    tr = ph.variation_trials(var, np.random.default_rng(seed), T, np.full(C, min(width + 0.01, 0.08)),
+    tr = lplanning.variation_trials(var, np.random.default_rng(seed), T, np.full(C, min(width + 0.01, 0.08)),
                              np.full(C, width), trials, rec.density_kg_m3, rec.extents_m)
     with ph.GraspSim(rec, settings=settings, contact=contact) as sim:
         r = sim.run(tr, motion)
@@ -60,11 +64,11 @@ def fixed_world(friction: float) -> LabelConfig:
 def test_farthest_points_spreads_and_is_seeded():
     rng = np.random.default_rng(0)
     pts = np.vstack([rng.normal(size=(50, 3)) * 0.001 + c for c in np.eye(3)])   # 3 tight clusters
-    idx = ph.farthest_points(pts, 3, np.random.default_rng(1))
+    idx = lplanning.farthest_points(pts, 3, np.random.default_rng(1))
     assert sorted(set(idx // 50)) == [0, 1, 2]                                      # one per cluster
-    np.testing.assert_array_equal(idx, ph.farthest_points(pts, 3, np.random.default_rng(1)))
-    assert len(ph.farthest_points(pts, 1000, rng)) == len(pts)
-    assert len(ph.farthest_points(pts[:0], 5, rng)) == 0
+    np.testing.assert_array_equal(idx, lplanning.farthest_points(pts, 3, np.random.default_rng(1)))
+    assert len(lplanning.farthest_points(pts, 1000, rng)) == len(pts)
+    assert len(lplanning.farthest_points(pts[:0], 5, rng)) == 0
 
 
 def test_spread_angles_takes_free_angles_evenly():
@@ -72,7 +76,7 @@ def test_spread_angles_takes_free_angles_evenly():
     free[0] = True
     free[1, 4:8] = True
     free[2, [3]] = True
-    idx, mask = ph.spread_angles(free, 4, np.random.default_rng(0))
+    idx, mask = lplanning.spread_angles(free, 4, np.random.default_rng(0))
     assert mask[0].all() and mask[1].all() and mask.sum(axis=1)[2] == 1
     assert free[np.arange(3)[:, None], idx][mask].all()
     assert len(set(idx[0])) == 4 and np.all(np.diff(np.sort(idx[0])) == 4)       # every 4th of 16
@@ -83,7 +87,7 @@ def test_spread_angles_takes_free_angles_evenly():
 def test_variation_first_trial_nominal_others_in_range():
     var = replace(LabelConfig(), jitter_m=0.003, jitter_deg=3.0, friction_range=[0.2, 1.0],
                   density_range=[150.0, 1100.0], com_offset_fraction=0.2)
-    v = ph.sample_variation(var, np.random.default_rng(0), 10, 5, density0=400.0, extents_m=[0.1, 0.05, 0.02])
+    v = lplanning.sample_variation(var, np.random.default_rng(0), 10, 5, density0=400.0, extents_m=[0.1, 0.05, 0.02])
     T, fr, ms, com = v["T_jitter"], v["friction"], v["mass_scale"], v["com_offset"]
     assert T.shape == (50, 4, 4) and fr.shape == ms.shape == (50,) and com.shape == (50, 3)
     nominal = np.arange(50) % 5 == 0
@@ -101,19 +105,19 @@ def test_variation_first_trial_nominal_others_in_range():
 def test_strata_and_allocation():
     s = np.array([0.97, 0.95, 0.8, 0.61, 0.3, 0.1, 0.99, 0.2, 0.7])
     source = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1], np.uint8)
-    st = ph.strata({"analytic_ok": s >= 0.93, "antipodal": s, "source": source}, 0.6)
+    st = lplanning.strata({"analytic_ok": s >= 0.93, "antipodal": s, "source": source}, 0.6)
     assert st.tolist() == [0, 0, 1, 1, 2, 2, 3, 2, 1]
-    np.testing.assert_array_equal(ph.allocate(20, [0.3, 0.2, 0.15, 0.35], [100, 100, 100, 100]), [6, 4, 3, 7])
+    np.testing.assert_array_equal(lplanning.allocate(20, [0.3, 0.2, 0.15, 0.35], [100, 100, 100, 100]), [6, 4, 3, 7])
     # empty strata give their share to the others; the total is spent while pairs are left
-    n = ph.allocate(48, [0.3, 0.2, 0.15, 0.35], [500, 0, 0, 300])
+    n = lplanning.allocate(48, [0.3, 0.2, 0.15, 0.35], [500, 0, 0, 300])
     assert n.sum() == 48 and n[1] == n[2] == 0 and n[3] > n[0] > 14
-    assert ph.allocate(48, [0.3, 0.2, 0.15, 0.35], [3, 2, 1, 5]).tolist() == [3, 2, 1, 5]
+    assert lplanning.allocate(48, [0.3, 0.2, 0.15, 0.35], [3, 2, 1, 5]).tolist() == [3, 2, 1, 5]
 
 
 def test_motion_profile_is_smooth_and_reaches_its_targets():
     m = LabelConfig()
     dt = 0.005
-    p = ph.motion_profile(m, dt)
+    p = lmotion.motion_profile(m, dt)
     na, nc, nl, ns = p["steps"]
     assert (na, nc, nl, ns) == (50, 100, 80, 100) and len(p["back"]) == na + nc + nl + ns + 1
     assert p["back"][0] == pytest.approx(m.approach_m) and p["back"][na] == pytest.approx(0.0)
@@ -129,36 +133,36 @@ def test_motion_profile_is_smooth_and_reaches_its_targets():
     assert np.degrees(np.abs(p["tilt_x"]).max()) == pytest.approx(m.shake_amplitude_deg, rel=0.01)
     assert p["closing"].sum() == nc + nl + ns and p["weightless"].sum() == na + nc
     # the "touch" protocol: the support goes once the pads have crossed the clearance
-    tr = ph.Trials.nominal(np.broadcast_to(np.eye(4), (2, 4, 4)), [0.05, 0.05], width_m=[0.04, np.nan])
-    n = ph.support_steps(m, tr, dt, 70.0)
+    tr = ltrials.Trials.nominal(np.broadcast_to(np.eye(4), (2, 4, 4)), [0.05, 0.05], width_m=[0.04, np.nan])
+    n = lmotion.support_steps(m, tr, dt, 70.0)
     assert na < n[0] < na + 20 and n[1] == na + nc               # 5 + 3 mm at 0.1 m/s: 16 steps
-    assert np.all(ph.support_steps(replace(m, support="lift"), tr, dt, 70.0) == na + nc)
+    assert np.all(lmotion.support_steps(replace(m, support="lift"), tr, dt, 70.0) == na + nc)
 
 
 def test_grasp_trajectory_backs_off_along_the_approach_and_ends_on_the_grasp():
     m = LabelConfig()
-    p = ph.motion_profile(m, 0.005)
+    p = lmotion.motion_profile(m, 0.005)
     T = geo.make_transform(geo.axis_angle_to_mat(np.array([1.0, 2.0, 3.0]), 0.7), np.array([0.1, 0.2, 0.3]))
-    pos, quat = ph.grasp_trajectory(T[None], p)
+    pos, quat = lmotion.grasp_trajectory(T[None], p)
     na = p["steps"][0]
     np.testing.assert_allclose(pos[0, 0], T[:3, 3] - m.approach_m * T[:3, 2], atol=1e-12)
     np.testing.assert_allclose(pos[0, na], T[:3, 3], atol=1e-12)
     np.testing.assert_allclose(geo.quat_to_mat(quat[0, na]), T[:3, :3], atol=1e-9)
     # with no lead the weld targets are the desired poses themselves
-    tp, tq = ph.weld_targets(pos, quat, 0.005, (0.0, 0.0))
+    tp, tq = lmotion.weld_targets(pos, quat, 0.005, (0.0, 0.0))
     np.testing.assert_allclose(tp, pos[:, :-1], atol=1e-12)
     np.testing.assert_allclose(np.abs(np.sum(tq * quat[:, :-1], -1)), 1.0, atol=1e-12)
 
 
 def test_aggregate_counts_quality_and_labels():
     K = 4
-    plan = ph.Plan(pair=np.array([0, 0, 2]), angle=np.array([1, 3, 0]),
-                   trials=ph.Trials.nominal(np.broadcast_to(np.eye(4), (12, 4, 4)), 0.05), per_candidate=K,
+    plan = lplanning.Plan(pair=np.array([0, 0, 2]), angle=np.array([1, 3, 0]),
+                   trials=ltrials.Trials.nominal(np.broadcast_to(np.eye(4), (12, 4, 4)), 0.05), per_candidate=K,
                    eligible=2, candidates_all=5)
     valid = np.array([1, 1, 1, 1, 1, 1, 0, 1, 0, 0, 0, 0], bool)
     success = np.array([1, 0, 0, 0, 1, 1, 0, 1, 0, 0, 0, 0], bool)
-    r = ph.Results(valid, success, np.zeros(12), np.zeros(12))
-    agg = ph.aggregate(plan, r, (3, 4), threshold=0.5)
+    r = ltrials.Results(valid, success, np.zeros(12), np.zeros(12))
+    agg = llabels.aggregate(plan, r, (3, 4), threshold=0.5)
     assert agg["trials"][0, 1] == 4 and agg["trials"][0, 3] == 3 and agg["trials"][2, 0] == 0
     assert agg["success"][0, 3] == 3 and agg["invalid"][0, 3] == 1 and agg["invalid"][2, 0] == 4
     assert agg["quality"][0] == pytest.approx(4 / 7)          # all angles: 4 successes in 7 valid trials
@@ -257,22 +261,22 @@ def test_high_friction_pair_below_the_analytic_threshold_holds_and_is_positive(b
                 "collision_free": np.array([[True, False, True, False]]), "source": np.zeros(1, np.uint8)}
     lab = replace(LabelConfig(), pairs_per_object=1, angles_per_pair=2, trials=4, friction_range=[1.0, 1.0],
                   com_offset_fraction=0.0)
-    plan = ph.plan_trials(analysis, lab, Gripper(), 0.005, np.random.default_rng(0), rec=boxes["light"])
+    plan = lplanning.plan_trials(analysis, lab, Gripper(), 0.005, np.random.default_rng(0), rec=boxes["light"])
     assert plan.stratum.tolist() == [1] and sorted(plan.angle.tolist()) == [0, 2]
     with ph.GraspSim(boxes["light"]) as sim:
         r = sim.run(plan.trials, lab)
-    agg = ph.aggregate(plan, r, (1, A_), lab.quality_threshold)
+    agg = llabels.aggregate(plan, r, (1, A_), lab.quality_threshold)
     assert agg["label"][0] and agg["quality"][0] >= 0.75 and not analysis["analytic_ok"][0]
     assert agg["trials"][0].tolist() == [4, 0, 4, 0]
     assert np.nanmax(r.turn_deg) < 5.0                       # held where it was gripped
     # at friction 0.2 (tan 20 deg = 0.36 outside the cone) the box turns in the fingers until
     # its faces lie on the pads: held, but at another pair, so this one fails
-    plan0 = ph.plan_trials(analysis, replace(lab, friction_range=[0.2, 0.2]), Gripper(), 0.005,
+    plan0 = lplanning.plan_trials(analysis, replace(lab, friction_range=[0.2, 0.2]), Gripper(), 0.005,
                            np.random.default_rng(0), rec=boxes["light"])
     with ph.GraspSim(boxes["light"]) as sim:
         r0 = sim.run(plan0.trials, lab)
     assert np.nanmin(r0.turn_deg) > 15.0 and not r0.success.any()
-    assert not ph.aggregate(plan0, r0, (1, A_), lab.quality_threshold)["label"][0]
+    assert not llabels.aggregate(plan0, r0, (1, A_), lab.quality_threshold)["label"][0]
 
 
 def test_labels_match_the_fine_reference_setting(boxes):
@@ -284,7 +288,7 @@ def test_labels_match_the_fine_reference_setting(boxes):
     fast, ref = [], []
     for name, p1, p2 in cases:
         fast.append(grasp_quality(boxes[name], p1, p2, angles, trials=4))
-        ref.append(grasp_quality(boxes[name], p1, p2, angles, trials=4, settings=ph.reference_settings(LabelConfig())))
+        ref.append(grasp_quality(boxes[name], p1, p2, angles, trials=4, settings=ltrials.reference_settings(LabelConfig())))
     fast, ref = np.concatenate(fast), np.concatenate(ref)
     np.testing.assert_array_equal(fast >= 0.5, ref >= 0.5)
     assert np.abs(fast - ref).max() <= 0.25
@@ -293,7 +297,7 @@ def test_labels_match_the_fine_reference_setting(boxes):
 def test_a_trial_with_a_mujoco_warning_is_invalid(boxes):
     """A non-finite state makes MuJoCo warn; rollout stops that trial and it is marked invalid."""
     T = geo.grasp_frames(np.array([[0, -A, 0]]), np.array([[0, A, 0]]), np.array([0.0]))[0]
-    tr = ph.Trials.nominal(np.repeat(T, 3, 0), 0.06)
+    tr = ltrials.Trials.nominal(np.repeat(T, 3, 0), 0.06)
     with ph.GraspSim(boxes["box5"]) as sim:
         x0, u, prof = sim.inputs(tr, LabelConfig())
         x0[1, 1 + sim.model.nq + sim.obj_dof] = np.nan          # trial 1: NaN object velocity
@@ -309,7 +313,7 @@ def test_same_seed_same_labels(boxes):
     lab = replace(LabelConfig(), pairs_per_object=6, angles_per_pair=2, trials=3)
     out = []
     for seed in (5, 5, 6):
-        plan = ph.plan_trials(arrays, lab, Gripper(), 0.005, np.random.default_rng(seed))
+        plan = lplanning.plan_trials(arrays, lab, Gripper(), 0.005, np.random.default_rng(seed))
         with ph.GraspSim(boxes["bar"]) as sim:
             r = sim.run(plan.trials, lab)
         out.append((plan.pair, plan.angle, r.success, r.slip_m))
@@ -321,7 +325,7 @@ def test_same_seed_same_labels(boxes):
 def test_threaded_rollout_gives_the_same_results(boxes):
     arrays = lf.box_candidates(boxes["box5"].extents_m, angles=8, grid=2)
     lab = replace(LabelConfig(), pairs_per_object=4, angles_per_pair=2, trials=2)
-    plan = ph.plan_trials(arrays, lab, Gripper(), 0.005, np.random.default_rng(0))
+    plan = lplanning.plan_trials(arrays, lab, Gripper(), 0.005, np.random.default_rng(0))
     out = []
     for threads in (1, 2):
         with ph.GraspSim(boxes["box5"], threads=threads) as sim:
@@ -442,7 +446,7 @@ def test_plan_draws_every_stratum_with_free_approaches():
     analysis = {"p1": p1, "p2": p2, "width_m": np.full(N, 0.04), "antipodal": s, "analytic_ok": s >= 0.93,
                 "approach_angles": geo.approach_angles(A), "collision_free": free, "source": source}
     lab = LabelConfig(pairs_per_object=40, angles_per_pair=2, trials=1)
-    plan = ph.plan_trials(analysis, lab, Gripper(), 0.005, rng)
+    plan = lplanning.plan_trials(analysis, lab, Gripper(), 0.005, rng)
     pairs = np.unique(plan.pair)
     assert len(pairs) == 40 and free[pairs].any(1).all()
     st = plan.stratum
@@ -451,7 +455,7 @@ def test_plan_draws_every_stratum_with_free_approaches():
     assert np.all(s[st == 0] >= 0.93) and np.all((s[st == 1] >= 0.6) & (s[st == 1] < 0.93))
     assert np.all(s[st == 2] < 0.6) and np.all((source[st == 3] == 1) & (s[st == 3] >= 0.93))
     only = replace(lab, stratum_fractions=[1.0, 0.0, 0.0, 0.0])
-    assert np.all(s[np.unique(ph.plan_trials(analysis, only, Gripper(), 0.005, rng).pair)] >= 0.93)
+    assert np.all(s[np.unique(lplanning.plan_trials(analysis, only, Gripper(), 0.005, rng).pair)] >= 0.93)
 
 
 def test_antipodal_cone_sampler_pairs_leave_the_solid_inside_the_cone():

@@ -1,7 +1,7 @@
 """stage=label: physical validation of the analytic grasp candidates in MuJoCo (Franka hand).
 
 One unit per object: read ``<out>/analysis/<set>/<id>.h5``, choose the trial budget over the
-candidate strata (:func:`labeling.physics.plan_trials`), run every trial of the object in one
+candidate strata (:func:`labeling.planning.plan_trials`), run every trial of the object in one
 model through ``mujoco.rollout`` (:class:`labeling.physics.GraspSim`), once per contact model
 (``label.contact_model`` and ``label.compare_contact_model``), and write
 ``<out>/labels/<set>/<id>.h5``: the analysis datasets copied, plus ``physics/trials``,
@@ -29,6 +29,9 @@ from datagen.schema import SchemaError
 from datagen.units import OutputLock, SkipUnit, Summary, Unit, run_stage, unit_seed, write_json_atomic
 from labeling import physics
 from labeling import report as card
+from labeling.labels import aggregate
+from labeling.planning import STRATA, plan_trials
+from labeling.trials import ContactModel, trial_steps
 
 STAGE = "label"
 # datasets this stage writes (never copied)
@@ -77,7 +80,7 @@ def process(unit: Unit, cfg, rng) -> dict:
         raise SkipUnit(f"{unit.payload['object_dir']}: {e}") from None
     lab, gripper = cfg.label, cfg.gripper.model()
     N, A = arrays["collision_free"].shape
-    plan = physics.plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng, rec=rec)
+    plan = plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng, rec=rec)
     motion = criterion = lab           # the trial's motion and success criterion: the label section itself
     models = [lab.contact_model] + ([lab.compare_contact_model]
                                     if lab.compare_contact_model not in ("none", lab.contact_model) else [])
@@ -86,13 +89,13 @@ def process(unit: Unit, cfg, rng) -> dict:
         t_sim, c_sim = time.perf_counter(), time.process_time()
         try:
             sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, lab,
-                                   threads=lab.threads, contact=physics.ContactModel(name))
+                                   threads=lab.threads, contact=ContactModel(name))
         except ValueError as e:       # MuJoCo's compile error: a hull it cannot use
             raise SkipUnit(f"{rec.id}: MuJoCo cannot build the object's model from {rec.dir}: {e}") from None
         with sim:
             results.append(sim.run(plan.trials, motion, criterion))
         sim_s, cpu_s = sim_s + time.perf_counter() - t_sim, cpu_s + time.process_time() - c_sim
-    agg = physics.aggregate(plan, results[0], (N, A), lab.quality_threshold,
+    agg = aggregate(plan, results[0], (N, A), lab.quality_threshold,
                             alt=results[1] if len(results) > 1 else None)
     results = results[0]
 
@@ -109,17 +112,17 @@ def process(unit: Unit, cfg, rng) -> dict:
         "trials_invalid": n_trials - n_valid, "trials_success": n_succ,
         "success_rate": float(n_succ / n_valid) if n_valid else None,
         "positives": int(agg["label"].sum()), "negatives": int((tried & ~agg["label"]).sum()),
-        "pairs_by_stratum": {nm: int(((agg["stratum"] == k) & tried).sum()) for k, nm in enumerate(physics.STRATA)},
+        "pairs_by_stratum": {nm: int(((agg["stratum"] == k) & tried).sum()) for k, nm in enumerate(STRATA)},
         "positives_by_stratum": {nm: int(((agg["stratum"] == k) & agg["label"]).sum())
-                                 for k, nm in enumerate(physics.STRATA)},
-        "available_by_stratum": {nm: int(n) for nm, n in zip(physics.STRATA, plan.available)},
+                                 for k, nm in enumerate(STRATA)},
+        "available_by_stratum": {nm: int(n) for nm, n in zip(STRATA, plan.available)},
         "best_angle_rule_changes": int((tried & (best_label != agg["label"])).sum()),
         "contact_models": models,
         "model_flips": int(agg["model_flip"].sum()) if "model_flip" in agg else None,
         # CPU seconds of the simulation (the per-core rate; wall time grows with contention)
         "sim_seconds": round(sim_s, 4), "sim_cpu_seconds": round(cpu_s, 4),
         "trials_per_cpu_s": round(n_trials * len(models) / cpu_s, 2) if cpu_s > 0 else 0.0,
-        "steps_per_trial": physics.trial_steps(motion, lab.timestep_s),
+        "steps_per_trial": trial_steps(motion, lab.timestep_s),
     }
     own = {**{f"physics/{k}": agg[k] for k in ("trials", "success", "invalid", "angle_quality", "alt_trials",
                                                 "alt_success", "angle_flip") if k in agg},
