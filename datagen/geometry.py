@@ -296,3 +296,24 @@ def quat_log_relative(qa, qb):
 def quat_or_identity(q):
     """Quaternions with all-zero rows (a zeroed invalid state) replaced by identity."""
     return np.where((np.abs(q).sum(-1, keepdims=True) == 0), np.array([1.0, 0, 0, 0]), q)
+
+
+def quat_slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Quaternions (w,x,y,z) between q0 and q1 at fractions u (S,) -> (S,4)."""
+    q0 = q0 / np.linalg.norm(q0)
+    q1 = q1 / np.linalg.norm(q1)
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0[None] + u[:, None] * (q1 - q0)[None]
+        return q / np.linalg.norm(q, axis=1, keepdims=True)
+    th = np.arccos(np.clip(d, -1, 1))
+    s = np.sin(th)
+    return (np.sin((1 - u) * th)[:, None] * q0 + np.sin(u * th)[:, None] * q1) / s
+
+
+def interpolate_pose(T0: np.ndarray, T1: np.ndarray, u: float) -> np.ndarray:
+    """Rigid pose a fraction u of the way from T0 to T1 (lerp of position, slerp of rotation)."""
+    q = quat_slerp(mat_to_quat(T0[:3, :3]), mat_to_quat(T1[:3, :3]), np.array([u]))[0]
+    return make_transform(quat_to_mat(q), (1 - u) * T0[:3, 3] + u * T1[:3, 3])

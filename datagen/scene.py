@@ -19,7 +19,7 @@ checked and with their kinds, are :func:`datagen.pairs.scene_pairs`.
 
 One scene (:func:`build_scene`): drop, render (:func:`camera_poses`, :func:`render_frames`),
 fuse, pairs and their observed flags, as the shard dict ``stage=scenes`` writes. The eval world
-(:class:`training.evaluate.ClutterWorld`) is :func:`scene_xml` with the hand added.
+(:class:`datagen.world.ClutterWorld`) is :func:`scene_xml` with the hand added.
 
 mujoco and trimesh are imported inside the functions.
 """

@@ -12,7 +12,9 @@ import pytest
 from datagen import geometry as geo
 from datagen.__main__ import main
 from datagen.config import Config
-from training.evaluate import aggregate, diagnose_no_grasp, interpolate_pose, summarise, true_antipodal_score, wilson_interval
+from datagen.geometry import interpolate_pose
+from datagen.stats import wilson_interval
+from training.evalmetrics import aggregate, diagnose_no_grasp, summarise, true_antipodal_score
 
 SMALL_CAMERA = ["camera=small", "camera.width=160", "camera.height=120"]
 
@@ -142,7 +144,7 @@ def test_eval_runs_at_the_checkpoint_volume_unless_told_otherwise(tmp_path):
 # ----------------------------------------------------------------------------- the world
 def test_world_tracks_the_hand_hides_it_and_parks_objects(object_set):
     from datagen.catalog import load_catalog
-    from training.evaluate import ClutterWorld
+    from datagen.world import ClutterWorld
 
     cfg = small_cfg(object_set)
     recs = load_catalog(Path(object_set) / "meshes" / "demo")[:2]
@@ -481,7 +483,7 @@ def test_eval_refuses_seen_objects_and_marks_them_when_allowed(object_set, tmp_p
 
 def test_success_is_the_targeted_object_lifted(object_set):
     from datagen.catalog import load_catalog
-    from training.evaluate import ClutterWorld
+    from datagen.world import ClutterWorld
 
     cfg = small_cfg(object_set)
     recs = load_catalog(Path(object_set) / "meshes" / "demo")[:2]
@@ -596,8 +598,9 @@ def test_true_contact_pairs_on_a_box():
 def test_truth_upper_bound_grasps_on_the_true_contacts(object_set):
     from datagen.catalog import load_catalog
     from datagen.tsdf import TSDFVolume
+    from datagen.world import ClutterWorld
     from training.detector import TruthPairDetector
-    from training.evaluate import ClutterWorld, Evaluator
+    from training.evaluate import Evaluator
     from training.methods import make_detector
 
     cfg = small_cfg(object_set, frames=3)
@@ -623,8 +626,8 @@ def test_truth_upper_bound_grasps_on_the_true_contacts(object_set):
 
 
 def test_report_says_which_targets_are_missed_and_by_how_much():
-    from datagen.stages.eval import check_targets, target_lines
     from training.config import EvalTargets
+    from training.report import check_targets, target_lines
 
     def single(as_, cfr_k, gsr_k, n=40):
         return {"20": {"AS": as_, "CFR": cfr_k / n, "GSR": gsr_k / n}}
