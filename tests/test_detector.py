@@ -8,17 +8,9 @@ import pytest
 from datagen import geometry as geo
 from datagen.gripper import Gripper
 from datagen.tsdf import TSDFVolume, volume_from_sdf
+from training.approach import GripperPoints, feasible_poses
 from training.config import EvalConfig
-from training.detector import (
-    AntipodalScorer,
-    GripperPoints,
-    NormalDetector,
-    PairDetector,
-    feasible_poses,
-    march_pairs,
-    surface_contacts,
-    top_down_angles,
-)
+from training.detector import AntipodalScorer, NormalDetector, PairDetector, march_pairs, surface_contacts, top_down_angles
 
 VS = 0.006
 TRUNC = 0.018

@@ -373,7 +373,7 @@ def test_no_grasp_diagnosis_names_the_stage_that_emptied():
 def test_blocked_approaches_are_told_apart():
     from datagen.gripper import Gripper
     from datagen.tsdf import volume_from_sdf
-    from training.detector import GripperPoints, blocking_causes
+    from training.approach import GripperPoints, blocking_causes
 
     vs, origin, shape = 0.006, np.array([-0.192, -0.192, -0.018]), (64, 64, 48)
 

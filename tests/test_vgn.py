@@ -208,7 +208,7 @@ class FixedOutputs(torch.nn.Module):
 def test_vgn_detector_returns_ranked_collision_checked_grasps_on_a_box():
     from datagen.gripper import Gripper
     from tests.test_detector import box_sdf, floor_sdf, scene
-    from training.detector import GripperPoints, feasible_poses
+    from training.approach import GripperPoints, feasible_poses
     from training.vgn import VGNDetector, VGNParams
 
     half = np.array([0.02, 0.015, 0.03])

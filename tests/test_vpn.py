@@ -13,9 +13,9 @@ from datagen.config import Config
 from datagen.gripper import Gripper
 from datagen.tsdf import TSDFVolume, volume_from_sdf
 from tests.train_fixtures import make_scene, write_shard
+from training.approach import GripperPoints, feasible_poses, radius_nms
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.dataset import find_shards, index_shards, make_loader
-from training.detector import GripperPoints, feasible_poses
 from training.metrics import average_precision
 from training.vpn import (
     VPN,
@@ -27,7 +27,6 @@ from training.vpn import (
     grasps_to_points,
     pair_grasp_points,
     point_frames,
-    radius_nms,
     vpn_collate,
     vpn_dataset,
     vpn_detector,

@@ -65,10 +65,15 @@ from datagen.exports.vgn import (
 )
 from datagen.gripper import Gripper
 from datagen.paths import labels_beside
+from training.approach import (
+    Grasps,
+    GripperPoints,
+    Timer,
+    screened_grasps,
+)
 from training.checkpoint import load_kind_model
 from training.config import EvalConfig
 from training.dataset import VolumePairDataset, apply_transform, augment_transform, draw_pairs
-from training.detector import MAX_POINTS_PER_CHUNK, Grasps, GripperPoints, _Timer, blocking_causes, select_approaches
 from training.kind import ModelKind
 
 WIDTH_LOSS_WEIGHT = 0.01     # on the squared width error in voxels (the paper's weight)
@@ -306,7 +311,7 @@ def empty_voxels(rng: np.random.Generator, t: np.ndarray, seen: np.ndarray, cent
 
 # --------------------------------------------------------------------------- detection
 class VGNDetector:
-    """TSDF volume -> ranked, collision-checked 7-DoF grasps (:class:`training.detector.Grasps`)."""
+    """TSDF volume -> ranked, collision-checked 7-DoF grasps (:class:`training.approach.Grasps`)."""
 
     name = "vgn"
 
@@ -352,7 +357,7 @@ class VGNDetector:
     def detect(self, volume):
 
         P = self.params
-        tm = _Timer()
+        tm = Timer()
         grid = self.grid_for(volume)
         t, seen = resample_with_seen(volume.tsdf, volume.origin, volume.voxel_size_m, grid, volume.weight)
         tm.lap("resample")
@@ -374,21 +379,10 @@ class VGNDetector:
         T1, _ = voxel_to_grasp(cand, half_turn(quat), width_m[ci], grid)
         frames = np.stack([T0, T1], axis=1)                                 # (C,2,4,4): the two half-turn frames
         opening = np.minimum(w + P.width_margin_m, self.gripper.max_opening_m)
-        ok, angle, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK,
-                                                clearance_m=P.clearance_m)
-        stats["screened_poses"] = int(screened.sum())
-        stats["feasible_pairs"] = int(ok.sum())
-        if not ok.any():
-            stats.update({f"blocked_{k}": v for k, v in blocking_causes(volume, self.points, frames, opening).items()})
-        tm.lap("approach")
-        k = np.flatnonzero(ok)[: P.max_grasps]
-        if len(k) == 0:
-            return Grasps.empty(tm.done(), stats)
-        T = frames[k, angle[k]]
-        y, c = T[:, :3, 1], T[:, :3, 3]
-        half = 0.5 * w[k][:, None]
-        return Grasps(T, opening[k], q[ci][k].astype(np.float64), c - half * y, c + half * y,
-                      np.ones(len(k), dtype=np.int64), tm.done(), stats)
+        centre, axis = frames[..., :3, 3], frames[..., :3, 1]                # (C,2,3): contacts per frame
+        half = 0.5 * w[:, None, None]
+        return screened_grasps(volume, self.points, frames, opening, q[ci].astype(np.float64), centre - half * axis,
+                               centre + half * axis, P, stats, tm, selection="ranked", lap=None)
 
 
 # --------------------------------------------------------------------------- the model kind

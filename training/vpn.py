@@ -80,6 +80,12 @@ from torch import nn
 from datagen import geometry as geo
 from datagen.gripper import Gripper
 from datagen.tsdf import TSDFVolume
+from training.approach import (
+    Grasps,
+    GripperPoints,
+    Timer,
+    screened_grasps,
+)
 from training.checkpoint import load_kind_model
 from training.config import EvalConfig
 from training.cpn import CPN, PRESETS, CPNParams, encode_volume, sample_grid, tsdf_gradient
@@ -92,15 +98,7 @@ from training.dataset import (
     draw_pairs,
     inside_window,
 )
-from training.detector import (
-    MAX_POINTS_PER_CHUNK,
-    Grasps,
-    GripperPoints,
-    _Timer,
-    blocking_causes,
-    select_approaches,
-    surface_contacts,
-)
+from training.detector import surface_contacts
 from training.kind import ModelKind
 from training.metrics import bce_loss
 
@@ -495,31 +493,6 @@ def vpn_loss(model: VPN, batch: dict) -> tuple:
 
 
 # ------------------------------------------------------------------------------ the detector
-def radius_nms(centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radius_m: float,
-               max_grasps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy non-maximum suppression: the best feasible candidate, then the best one farther
-    than ``radius_m`` from every chosen, ... up to ``max_grasps``. centres (C, 3), score (C,), ok
-    (C,) bool. Returns indices (G,) best first and the feasible candidates each one suppressed
-    (itself included)."""
-    cand = np.flatnonzero(ok)
-    if len(cand) == 0:
-        e = np.zeros(0, np.int64)
-        return e, e
-    cand = cand[np.argsort(-score[cand], kind="stable")]
-    c = centres[cand]
-    alive = np.ones(len(cand), dtype=bool)
-    chosen, sizes = [], []
-    for _ in range(max_grasps):                   # one iteration per kept grasp
-        if not alive.any():
-            break
-        i = int(np.argmax(alive))                 # best remaining (cand is sorted)
-        near = alive & (np.sum((c - c[i]) ** 2, axis=-1) <= radius_m ** 2)
-        chosen.append(cand[i])
-        sizes.append(int(near.sum()))
-        alive &= ~near
-    return np.asarray(chosen, dtype=np.int64), np.asarray(sizes, dtype=np.int64)
-
-
 class VPNDetector:
     """VPN grasp detection on a TSDF volume (see the module docstring). ``name`` is ``"vpn"``."""
 
@@ -544,7 +517,7 @@ class VPNDetector:
     def detect(self, volume: TSDFVolume):
 
         P, vp = self.params, self.model.params
-        tm = _Timer()
+        tm = Timer()
         p, n = surface_contacts(volume, P.max_contacts)
         stats = {"contacts": len(p)}
         keep = p[:, 2] - vp.depth_m * np.maximum(-n[:, 2], 0) > volume.floor_z + 0.5 * volume.voxel_size_m
@@ -570,19 +543,8 @@ class VPNDetector:
         tm.lap("select")
         frames = point_frames(p[cand], n[cand], bin_angles(vp.bins)[best[cand]], vp.depth_m)[:, None]   # (C,1,4,4)
         opening = np.clip(width[cand] + P.width_margin_m, 0.0, self.gripper.max_opening_m)
-        ok, _, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK,
-                                                clearance_m=P.clearance_m)
-        stats["screened_poses"] = int(screened.sum())
-        stats["feasible_points"] = int(ok.sum())
-        if not ok.any():
-            stats.update({f"blocked_{k}": v for k, v in blocking_causes(volume, self.points, frames, opening).items()})
-        tm.lap("approach")
-        k, sizes = radius_nms(frames[:, 0, :3, 3], score[cand], ok, P.cluster_radius_m, P.max_grasps)
-        tm.lap("nms")
-        if len(k) == 0:
-            return Grasps.empty(tm.done(), stats)
-        ci = cand[k]
-        return Grasps(frames[k, 0], opening[k], score[ci], p[ci], p[ci], sizes, tm.done(), stats)
+        return screened_grasps(volume, self.points, frames, opening, score[cand], p[cand], p[cand], P, stats, tm,
+                               selection="nms", counted="points", lap="nms")
 
 
 def vpn_detector(path: str, cfg, device: str = "cpu") -> VPNDetector:
