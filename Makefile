@@ -15,9 +15,10 @@ run: setup
 test: setup
 	$(PY) -m pytest $(PYTEST_ARGS)
 
-# ruff and mypy alone (tests/test_structure.py runs both within `make test`)
+# ruff, ruff format and mypy alone (tests/test_structure.py runs all three within `make test`;
+# .pre-commit-config.yaml runs them before a commit)
 lint: setup
-	$(PY) -m ruff check . && $(PY) -m mypy
+	$(PY) -m ruff check . && $(PY) -m ruff format --check . && $(PY) -m mypy
 
 lock:
 	bash scripts/lock.sh

@@ -30,10 +30,9 @@ def write_payload(unit, cfg, rng):
     from datagen.units import atomic_output
 
     n = int(unit.payload["mb"] * 2**20 / 8)
-    with atomic_output(unit.output) as tmp:
-        with h5py.File(tmp, "w") as f:
-            write_root_attrs(f, "bench", "0" * 16)
-            f.create_dataset("values", data=rng.random(n))
+    with atomic_output(unit.output) as tmp, h5py.File(tmp, "w") as f:
+        write_root_attrs(f, "bench", "0" * 16)
+        f.create_dataset("values", data=rng.random(n))
     return {"values": n}
 
 

@@ -48,7 +48,7 @@ class ObjectRecord:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict, dir: str | Path = "") -> "ObjectRecord":
+    def from_dict(cls, d: dict, dir: str | Path = "") -> ObjectRecord:
         known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__ and k != "dir"}
         return cls(**known, dir=str(dir))
 

@@ -181,7 +181,7 @@ def _inner_box(mesh, bvh, extra=None):
             {"type": "ineq", "fun": lambda p: np.array([p[0], p[2] - p[1], p[4] - p[3]]) - 1e-6}]
     if extra is not None:
         cons.append({"type": "ineq", "fun": extra})
-        c = np.array([0.0, *[0.5 * (a + b) for a, b in zip(v.min(0)[1:], v.max(0)[1:])]])
+        c = np.array([0.0, *[0.5 * (a + b) for a, b in zip(v.min(0)[1:], v.max(0)[1:], strict=False)]])
         x0 = np.array([1e-4, c[1] - 1e-4, c[1] + 1e-4, c[2] - 1e-4, c[2] + 1e-4])
     res = minimize(neg_log_volume, x0, constraints=cons, method="SLSQP",
                    options=dict(maxiter=500, ftol=1e-14))
@@ -218,7 +218,7 @@ def _slab_boxes(vertices, faces, cuts):
     e = np.asarray(faces)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     a, b = v[e[:, 0]], v[e[:, 1]]
     out = []
-    for z0, z1 in zip(cuts[:-1], cuts[1:]):
+    for z0, z1 in zip(cuts[:-1], cuts[1:], strict=False):
         pts = [v[(v[:, 2] >= z0) & (v[:, 2] <= z1)]]
         for zc in (z0, z1):
             cross = (a[:, 2] - zc) * (b[:, 2] - zc) < 0
@@ -314,7 +314,7 @@ class CheckStats:
     fcl_poses: int = 0
     fcl_calls: int = 0
 
-    def add(self, other: "CheckStats") -> None:
+    def add(self, other: CheckStats) -> None:
         for k in self.__dataclass_fields__:
             setattr(self, k, getattr(self, k) + getattr(other, k))
 
@@ -364,7 +364,7 @@ class HandCollisionChecker:
         if len(transforms) != len(meshes):
             raise ValueError(f"set_environment: {len(meshes)} meshes but {len(transforms)} transforms")
         items = []
-        for k, (entry, T) in enumerate(zip(meshes, transforms)):
+        for k, (entry, T) in enumerate(zip(meshes, transforms, strict=False)):
             T = np.asarray(T, dtype=np.float64)
             if T.shape != (4, 4) or not np.all(np.isfinite(T)):
                 raise ValueError(f"set_environment: transform {k} must be a finite 4x4 matrix")
@@ -503,7 +503,7 @@ class HandCollisionChecker:
         and lists ``outer`` and ``inner`` of (lo, hi), each (n,3); outer boxes grown and inner
         ones shrunk by EPS_M."""
         out = []
-        for name, T in zip(PARTS, self._part_transforms(w)):
+        for name, T in zip(PARTS, self._part_transforms(w), strict=False):
             g = self._geom["palm" if name == "palm" else "finger"]
             R = T[0, :3, :3]
             s = np.diag(R)
@@ -511,7 +511,7 @@ class HandCollisionChecker:
                 raise NotImplementedError("gripper parts must be axis-aligned in the grasp frame")
             t = T[:, :3, 3]
 
-            def place(lohi, grow):
+            def place(lohi, grow, s=s, t=t):      # used within this iteration only
                 lo, hi = np.asarray(lohi[0]), np.asarray(lohi[1])
                 return np.where(s > 0, lo, -hi) + t - grow, np.where(s > 0, hi, -lo) + t + grow
 
@@ -588,7 +588,7 @@ class HandCollisionChecker:
                     ivs.append((s[idx], k0, k1))
                 if not ivs:
                     continue
-                iv = tuple(np.concatenate(x) for x in zip(*ivs))
+                iv = tuple(np.concatenate(x) for x in zip(*ivs, strict=False))
                 near_L[:, j] |= painter.aggregate(rows, iv, n)
                 kept[i, j] = (rows, el, iv)
                 g, cp = lev.geom[el], lev.comp[el]
@@ -698,7 +698,7 @@ class HandCollisionChecker:
                 if have_v:
                     loc = np.matmul(item.hull_points[None] - o[:, None], R)           # (m,H,3)
 
-                    def verts_at(pm, pa):
+                    def verts_at(pm, pa, loc=loc):
                         """Hull vertices in the grasp frames of the gathered poses: x, y, z (k,H)."""
                         ck, sk = cs[pa, 0, None], cs[pa, 1, None]
                         a_, b_ = loc[pm, :, 2], loc[pm, :, 0]

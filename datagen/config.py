@@ -288,7 +288,7 @@ class Config:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Config":
+    def from_dict(cls, d: dict) -> Config:
         return _dataclass_from_dict(cls, d)
 
     # Where and how a run executes, not what it makes: never part of a hash, so the same data
@@ -359,7 +359,7 @@ def stage_hash_of(stage: str, d: dict) -> str:
     return config_hash(stage_values(stage, d))
 
 
-def stage_hash(cfg: "Config", stage: str) -> str:
+def stage_hash(cfg: Config, stage: str) -> str:
     """The hash written into every file ``stage`` writes and compared by the resume check."""
     return stage_hash_of(stage, cfg.to_dict())
 

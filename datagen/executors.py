@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import os
 from collections import deque
-from typing import Any, Callable, Hashable, Iterable, Iterator
+from collections.abc import Callable, Hashable, Iterable, Iterator
+from typing import Any
 
 from datagen.runtime import SINGLE_THREAD_ENV, cpu_count, local_workers
 from datagen.workunit import Unit, execute_unit
@@ -86,7 +87,7 @@ class Executor:
                     else:
                         queue.append((u, attempt + 1))
             if lost():
-                for handle, (u, attempt) in list(in_flight.items()):
+                for u, attempt in list(in_flight.values()):
                     queue.appendleft((u, attempt))
                 in_flight.clear()
 

@@ -13,7 +13,7 @@ numpy only at import time; trimesh is imported where meshes are loaded.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +69,7 @@ class Gripper:
         return _surface_points(self, float(width_m), float(spacing_m))
 
 
-@lru_cache(maxsize=None)
+@cache
 def collision_meshes(gripper: Gripper = Gripper()):
     """trimesh meshes (hand, finger) of the collision geometry, each in its own frame."""
     import trimesh

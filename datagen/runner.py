@@ -30,9 +30,9 @@ import shutil
 import socket
 import time
 import uuid
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
 
 from datagen.config import ADDS_UNITS_ONLY, OUTPUT_SECTIONS, stage_hash, stage_hash_of, stage_values  # noqa: F401 (re-exported)
 from datagen.executors import make_executor
@@ -105,7 +105,7 @@ class OutputLock:
                 return True
         return h.get("host") == HOST and not pid_alive(int(h.get("pid", -1)))
 
-    def acquire(self) -> "OutputLock":
+    def acquire(self) -> OutputLock:
         self.folder.mkdir(parents=True, exist_ok=True)
         key = str(self.path.resolve())
         if OutputLock._held.get(key):

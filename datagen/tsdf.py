@@ -31,7 +31,7 @@ weight.
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -114,13 +114,13 @@ class TSDFVolume:
         self._host = None
 
     @classmethod
-    def from_config(cls, volume_cfg, device: str | None = None) -> "TSDFVolume":
+    def from_config(cls, volume_cfg, device: str | None = None) -> TSDFVolume:
         return cls(volume_origin(volume_cfg), volume_cfg.voxel_size_m, volume_cfg.shape, volume_cfg.truncation_m,
                    device=device or resolve_device(volume_cfg.device, "volume.device"), slab_voxels=volume_cfg.slab_voxels)
 
     @classmethod
     def from_arrays(cls, tsdf, origin, voxel_size_m: float, truncation_m: float, weight=None,
-                    floor_z: float | None = None, outside_free_above_z: float | None = None) -> "TSDFVolume":
+                    floor_z: float | None = None, outside_free_above_z: float | None = None) -> TSDFVolume:
         """A read-only volume over ``tsdf`` (X,Y,Z) (kept as float32) and optional ``weight``
         (X,Y,Z) (kept in its own dtype)."""
         self = cls.__new__(cls)
@@ -142,7 +142,7 @@ class TSDFVolume:
         self.frames = 0
         return self
 
-    def copy(self, **kwargs) -> "TSDFVolume":
+    def copy(self, **kwargs) -> TSDFVolume:
         """A read-only copy of the current values (``floor_z``, ``outside_free_above_z`` as
         :meth:`from_arrays`; default: this volume's)."""
         kw = {"floor_z": self.floor_z, "outside_free_above_z": self.outside_free_above_z, **kwargs}

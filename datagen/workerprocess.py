@@ -7,6 +7,7 @@ A worker dies with its driver: on Linux the kernel sends it SIGKILL when the par
 (``prctl(PR_SET_PDEATHSIG)``); everywhere a daemon thread checks the parent's pid and ends the
 process once it has been re-parented. (A pool worker holds both ends of its call queue, so it
 would never see end-of-file and would otherwise wait forever.)"""
+import contextlib
 import os
 import signal
 import sys
@@ -58,7 +59,8 @@ def init(parent: int | None = None) -> None:
 def _stat(pid: int) -> tuple[int, int] | None:
     """(parent pid, start time) of a process from /proc, or None when it is gone."""
     try:
-        fields = open(f"/proc/{pid}/stat").read().rpartition(")")[2].split()
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rpartition(")")[2].split()
     except OSError:
         return None
     return int(fields[1]), int(fields[19])
@@ -104,10 +106,8 @@ def _kill_tree(seen: dict) -> None:
                 if st is not None and st[0] in stopped:
                     todo[int(name)] = st[1]
     for pid in stopped:
-        try:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
             os.kill(pid, signal.SIGKILL)
-        except (ProcessLookupError, PermissionError):
-            pass
 
 
 def reap(driver: int, interval_s: float = WATCH_INTERVAL_S) -> None:

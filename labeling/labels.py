@@ -9,7 +9,7 @@ from labeling.planning import STRATUM_NONE, Plan
 from labeling.trials import Results
 
 
-def _per_angle(plan: Plan, results: "Results", shape: tuple[int, int]):
+def _per_angle(plan: Plan, results: Results, shape: tuple[int, int]):
     N, A = shape
     K = plan.per_candidate
     valid = results.valid.reshape(-1, K).sum(axis=1)
@@ -43,8 +43,8 @@ def pair_labels(trials: np.ndarray, success: np.ndarray, threshold: float) -> di
             "angle_quality": np.where(frac >= 0, frac, np.nan).astype(np.float32), "tried": tot > 0}
 
 
-def aggregate(plan: Plan, results: "Results", shape: tuple[int, int], threshold: float,
-              alt: "Results | None" = None) -> dict:
+def aggregate(plan: Plan, results: Results, shape: tuple[int, int], threshold: float,
+              alt: Results | None = None) -> dict:
     """Per-candidate counts scattered into the analysis grid and the per-pair labels.
 
     Returns trials, success, invalid (N,A) uint8; quality (N,) float32 = success fraction over

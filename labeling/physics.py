@@ -72,10 +72,11 @@ class GraspSim:
     rec: :class:`datagen.catalog.ObjectRecord`; ``threads`` > 1 runs a rollout thread pool."""
 
     def __init__(self, rec, gripper: Gripper = Gripper(), grip_force_n: float = 70.0,
-                 settings: LabelConfig = LabelConfig(), threads: int = 1, contact: ContactModel = ContactModel()):
+                 settings: LabelConfig | None = None, threads: int = 1, contact: ContactModel = ContactModel()):
         import mujoco
 
 
+        settings = LabelConfig() if settings is None else settings
         self.rec, self.gripper, self.settings, self.threads = rec, gripper, settings, int(threads)
         self.grip_force_n = float(grip_force_n)
         self.contact = contact
@@ -178,9 +179,10 @@ class GraspSim:
         return x0, u, prof
 
     # ---------------------------------------------------------------- running
-    def run(self, trials: Trials, motion: LabelConfig = LabelConfig(), criterion: LabelConfig | None = None) -> Results:
+    def run(self, trials: Trials, motion: LabelConfig | None = None, criterion: LabelConfig | None = None) -> Results:
         """Simulate every trial; batches bounded by :data:`MAX_BATCH_STEPS`. Success is judged by
         ``criterion``'s min_finger_gap_m, max_slip_m and max_turn_deg (default: ``motion``'s)."""
+        motion = LabelConfig() if motion is None else motion
         criterion = motion if criterion is None else criterion
         S = trial_steps(motion, self.settings.timestep_s)
         batch = max(1, MAX_BATCH_STEPS // S)
@@ -200,7 +202,7 @@ class GraspSim:
         import mujoco
 
         tors = self.contact.torsion_per_mu
-        for mdl, mu, s, com in zip(models, trials.friction, trials.mass_scale, trials.com_offset):
+        for mdl, mu, s, com in zip(models, trials.friction, trials.mass_scale, trials.com_offset, strict=False):
             mdl.geom_friction[:, 0] = mu
             mdl.geom_friction[:, 1] = tors * mu
             if (mdl.body_mass[self.obj_body] != self.mass0 * s
@@ -265,13 +267,14 @@ class GraspSim:
                        np.where(valid, turn, np.nan))
 
     # ---------------------------------------------------------------- measurement
-    def rollout_limit(self, trials: Trials, motion: LabelConfig = LabelConfig(), repeats: int = 1) -> tuple[float, int]:
+    def rollout_limit(self, trials: Trials, motion: LabelConfig | None = None, repeats: int = 1) -> tuple[float, int]:
         """The physical limit: trials per CPU second of ``mujoco.rollout`` alone on this model
         with the same controls and per-trial models (inputs prepared beforehand, outside the
         timed region; only the C loop over trials and steps is timed; with ``threads`` > 1 the
         pool's threads are not counted). Returns (trials/s, trials)."""
         import time
 
+        motion = LabelConfig() if motion is None else motion
         S = trial_steps(motion, self.settings.timestep_s)
         batch = max(1, MAX_BATCH_STEPS // S)
         spent, n = 0.0, 0

@@ -180,7 +180,7 @@ def plan_trials(analysis: dict, label, gripper: Gripper, clearance_m: float, rng
     st = strata(analysis, label.near_miss_min_antipodal)
     pools = [np.flatnonzero((st == k) & has_free) for k in range(len(STRATA))]
     counts = allocate(int(label.pairs_per_object), label.stratum_fractions, [len(p) for p in pools])
-    drawn = [pool[farthest_points(mid[pool], c, rng)] for pool, c in zip(pools, counts)]
+    drawn = [pool[farthest_points(mid[pool], c, rng)] for pool, c in zip(pools, counts, strict=False)]
     pairs = np.concatenate(drawn).astype(np.int64) if drawn else np.zeros(0, np.int64)
     stratum = np.full(N, STRATUM_NONE, np.uint8)
     stratum[pairs] = st[pairs]

@@ -62,8 +62,8 @@ def collect(paths, threshold: float) -> dict:
                 "analytic_ok": f["analytic_ok"],
                 "antipodal": f["antipodal"] if "antipodal" in f else np.full(N, np.nan),
                 "stratum": f["stratum"] if "stratum" in f else np.full(N, 255, np.uint8),
-                "model_flip": f["model_flip"] if "model_flip" in f else None,
-                "quality_best": f["quality_best"] if "quality_best" in f else None,
+                "model_flip": f["model_flip"] if "model_flip" in f else None,  # noqa: SIM401 (a Record has no get)
+                "quality_best": f["quality_best"] if "quality_best" in f else None,  # noqa: SIM401
                 "cand_n": int((trials > 0).sum()),
                 "cand_fail": int(((trials > 0) & (success < threshold * np.maximum(trials, 1))).sum()),
                 "trials": int(trials.sum() + (f["physics/invalid"].sum() if "physics/invalid" in f else 0)),
@@ -77,7 +77,7 @@ def collect(paths, threshold: float) -> dict:
 def by_bin(tried, label, score) -> dict:
     """Positive rate of the tried pairs per antipodal-score bin (:data:`ANTIPODAL_BINS`)."""
     out = {}
-    for lo, hi in zip(ANTIPODAL_BINS[:-1], ANTIPODAL_BINS[1:]):
+    for lo, hi in zip(ANTIPODAL_BINS[:-1], ANTIPODAL_BINS[1:], strict=False):
         sel = tried & (score >= lo) & (score < hi)
         out[f"[{lo:.2f}, {min(hi, 1.0):.2f}{']' if hi > 1 else ')'}"] = rate(int((label & sel).sum()), int(sel.sum()))
     return out

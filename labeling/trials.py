@@ -112,12 +112,12 @@ class Trials:
     def __len__(self) -> int:
         return len(self.opening_m)
 
-    def take(self, idx) -> "Trials":
+    def take(self, idx) -> Trials:
         return Trials(self.T_obj_grasp[idx], self.opening_m[idx], self.T_jitter[idx], self.friction[idx],
                       self.mass_scale[idx], self.com_offset[idx], self.width_m[idx])
 
     @classmethod
-    def nominal(cls, T_obj_grasp, opening_m, friction: float = 0.8, width_m=None) -> "Trials":
+    def nominal(cls, T_obj_grasp, opening_m, friction: float = 0.8, width_m=None) -> Trials:
         T = np.asarray(T_obj_grasp, dtype=np.float64).reshape(-1, 4, 4)
         b = len(T)
         w = None if width_m is None else np.broadcast_to(np.asarray(width_m, float), (b,)).copy()
@@ -143,7 +143,7 @@ class Results:
             self.turn_deg = np.zeros(len(self.valid))
 
     @classmethod
-    def concat(cls, parts: list["Results"]) -> "Results":
+    def concat(cls, parts: list[Results]) -> Results:
         return cls(*(np.concatenate([getattr(p, k) for p in parts])
                      for k in ("valid", "success", "gap_m", "slip_m", "turn_deg")))
 

@@ -301,7 +301,7 @@ def build_object(mesh: trimesh.Trimesh, *, object_id: str, source: str, kind: st
     folder = Path(folder)
     (folder / "hulls").mkdir(parents=True, exist_ok=True)
     write_obj(folder / record.visual_file, visual.vertices, visual.faces)
-    for name, h in zip(record.hull_files, hull_meshes):
+    for name, h in zip(record.hull_files, hull_meshes, strict=False):
         write_obj(folder / name, h.vertices, h.faces)
     record.write(folder)
     info.update({"vertices": record.num_vertices, "hulls": record.num_hulls, "mass_kg": record.mass_kg})

@@ -341,7 +341,7 @@ def test_stage_end_to_end(tiny_set):
             assert set(DATASETS["analysis"]) <= set(f.keys())
             N = f["p1"].shape[0]
             assert N > 0
-            for name, (shape, dtype, _) in DATASETS["analysis"].items():
+            for name, (_shape, dtype, _) in DATASETS["analysis"].items():
                 assert f[name].dtype == np.dtype(dtype), name
             assert f["collision_free"].shape == (N, 16) and f["approach_angles"].shape == (16,)
             w = f["width_m"][:]
@@ -410,5 +410,5 @@ def test_documented_datasets():
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "dataset-format.md").read_text()
     section = doc.split("<!-- section: analysis -->")[1].split("<!-- end: analysis -->")[0]
-    for name, (shape, dtype, _) in DATASETS["analysis"].items():
+    for name, (_shape, _dtype, _) in DATASETS["analysis"].items():
         assert f"`{name}`" in section, name

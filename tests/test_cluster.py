@@ -4,6 +4,7 @@ submitted with `ray job submit` and verified, and faults: a worker killed mid-un
 interrupted with Ctrl-C and restarted."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -59,10 +60,8 @@ def _stop_head(marker: str) -> None:
     for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
         pids = _marked_pids(marker)
         for pid in pids:
-            try:
+            with contextlib.suppress(OSError):
                 os.kill(pid, sig)
-            except OSError:
-                pass
         deadline = time.time() + wait_s
         while pids and time.time() < deadline:
             pids = [p for p in pids if Path(f"/proc/{p}").exists() and "Z" not in _state(p)]
@@ -87,7 +86,7 @@ def ray_cluster():
     names = ["port", "dashboard-port", "ray-client-server-port", "dashboard-agent-listen-port",
              "dashboard-agent-grpc-port", "runtime-env-agent-port", "metrics-export-port",
              "node-manager-port", "object-manager-port"]
-    ports = dict(zip(names, _free_ports(len(names))))
+    ports = dict(zip(names, _free_ports(len(names)), strict=False))
     head_id = f"{os.getpid()}-{ports['port']}"
     # a loaded 2-core machine can take longer than Ray's default wait for the raylet to register
     env = dict(os.environ, RAY_AUTH_MODE="token", DATAGEN_TEST_RAY_HEAD=head_id, RAY_raylet_start_wait_time_s="120",
@@ -275,10 +274,8 @@ def test_a_python_without_the_dependencies_fails_with_one_line(tmp_path):
 def _children(pid: int) -> list[int]:
     out = []
     for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
+        with contextlib.suppress(OSError):
             out += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:
-            pass
     return out
 
 

@@ -18,7 +18,8 @@ SHAPE = (64, 64, 48)
 ORIGIN = np.array([-0.192, -0.192, -3 * VS])     # three voxel layers below the floor (z = 0)
 
 
-def box_sdf(centre, half, R=np.eye(3)):
+def box_sdf(centre, half, R=None):
+    R = np.eye(3) if R is None else R
     centre, half = np.asarray(centre, float), np.asarray(half, float)
 
     def f(x):
@@ -183,7 +184,7 @@ def test_normal_baseline_approaches_a_box_face_along_its_inverse_normal(gripper)
     vol = scene(floor_sdf, box_sdf(centre, half))
     g = NormalDetector(gripper).detect(vol)
     assert len(g) >= 1
-    for T, p in zip(g.T_world_grasp, g.p1):
+    for T, p in zip(g.T_world_grasp, g.p1, strict=False):
         z = T[:3, 2]
         face = int(np.argmax(np.abs(z)))
         assert abs(z[face]) > 0.99                       # along -n of one face (no edge normals)

@@ -91,7 +91,7 @@ def test_format_gripper_at_exported_poses_coincides_with_the_simulated_hand(fixt
     simulated = _simulated_parts(T_grasp[pick], 2 * q)
     hand_v, finger_v = _format_gripper_meshes()
     parts = ext.panda_gripper_parts(hand_v, finger_v, q)
-    for T, sim in zip(T_export[pick], simulated):
+    for T, sim in zip(T_export[pick], simulated, strict=False):
         placed = {k: geo.transform_points(T, v) for k, v in parts.items()}
         # palm onto palm; the format's unturned finger (-x) is our unturned left one (+y)
         for ours, theirs in (("palm", "hand"), ("left_pad", "finger_r"), ("right_pad", "finger_l")):
@@ -141,7 +141,7 @@ def test_acronym_export_reads_back_with_the_format_reader(tiny_dataset, tmp_path
                 ds = f[name]
                 assert (h5py.check_string_dtype(ds.dtype) is not None) if dtype == "str" else ds.dtype == dtype, name
                 dims = [w for w in shape.strip("()").split(",") if w]
-                assert len(ds.shape) == len(dims) and all(not w.isdigit() or int(w) == n for w, n in zip(dims, ds.shape))
+                assert len(ds.shape) == len(dims) and all(not w.isdigit() or int(w) == n for w, n in zip(dims, ds.shape, strict=False))
             source = f["grasps/qualities/datagen/label_source"][()]
             frac = f["grasps/qualities/datagen/success_fraction"][()]
             pair, angle = f["grasps/source_pair"][()], f["grasps/source_angle"][()]
@@ -217,7 +217,7 @@ def test_scene_export_reads_back_as_contact_graspnet_scenes(tiny_dataset, tmp_pa
             np.testing.assert_allclose(s["camera_poses"], g["camera/T_world_camera"][()])
             np.testing.assert_allclose(s["camera_K"], g["camera/K"][()])
         # Contact-GraspNet's way of placing the meshes gives the simulated scene
-        for k, (rel, scale, T) in enumerate(zip(s["obj_paths"], s["obj_scales"], s["obj_transforms"])):
+        for k, (rel, scale, T) in enumerate(zip(s["obj_paths"], s["obj_scales"], s["obj_transforms"], strict=False)):
             placed = ext.place_scene_mesh(str(root), str(rel), float(scale), T)
             import trimesh
 

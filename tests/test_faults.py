@@ -3,6 +3,7 @@ folder, values that pass a type check but break the run, datasets that disagree 
 index, inputs that point outside their folder."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -127,10 +128,8 @@ def test_no_worker_outlives_a_killed_driver(sig, executor, tmp_path):
         assert not survivors, f"processes {survivors} outlived their driver"
     finally:
         for k in kids:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(k, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
 
 
 def test_an_output_no_manifest_records_is_redone_and_counted(tmp_path):
@@ -578,7 +577,5 @@ def test_sigterm_of_the_cli_stops_workers_releases_the_lock_and_keeps_finished_u
     finally:
         proc.kill()
         for k in _children(proc.pid) | set(locals().get("kids", ())):
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(k, signal.SIGKILL)
-            except ProcessLookupError:
-                pass

@@ -150,10 +150,9 @@ def test_unit_seeds_depend_only_on_seed_stage_and_id():
 def test_atomic_output_leaves_nothing_on_failure(tmp_path):
     final = tmp_path / "out.txt"
     final.write_text("old and complete")
-    with pytest.raises(RuntimeError):
-        with atomic_output(final) as tmp:
-            Path(tmp).write_text("half")
-            raise RuntimeError("crash mid-write")
+    with pytest.raises(RuntimeError), atomic_output(final) as tmp:
+        Path(tmp).write_text("half")
+        raise RuntimeError("crash mid-write")
     assert final.read_text() == "old and complete"
     assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]
 

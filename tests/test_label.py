@@ -24,10 +24,12 @@ A = 0.025   # half size of the 5 cm box
 
 
 # --------------------------------------------------------------------------- helpers
-def grasp_quality(rec, p1, p2, angles, trials=8, settings=LabelConfig(), motion=LabelConfig(), seed=0,
+def grasp_quality(rec, p1, p2, angles, trials=8, settings=None, motion=None, seed=0,
                   variation=None, contact=ltrials.ContactModel()):
     """Success fraction per approach angle of one contact pair, with perturbed trials (the
     default world variation, or ``variation``, at the record's own mass: the tests name it)."""
+    settings = LabelConfig() if settings is None else settings
+    motion = LabelConfig() if motion is None else motion
     T = geo.grasp_frames(np.atleast_2d(p1), np.atleast_2d(p2), np.asarray(angles, float)).reshape(-1, 4, 4)
     width = float(np.linalg.norm(np.subtract(p2, p1)))
     var = replace(variation or LabelConfig(), density_range=[rec.density_kg_m3, rec.density_kg_m3])
@@ -190,7 +192,7 @@ def test_config_checks():
                 dict(friction_range=[1.0, 0.5]), dict(impratio=0.0)):
         c = Config()
         c.label = replace(c.label, **bad)
-        with pytest.raises(Exception):
+        with pytest.raises(ValueError):
             validate(c)
 
 
@@ -317,9 +319,9 @@ def test_same_seed_same_labels(boxes):
         with ph.GraspSim(boxes["bar"]) as sim:
             r = sim.run(plan.trials, lab)
         out.append((plan.pair, plan.angle, r.success, r.slip_m))
-    for a, b in zip(out[0], out[1]):
+    for a, b in zip(out[0], out[1], strict=False):
         np.testing.assert_array_equal(a, b)
-    assert not all(np.array_equal(a, b) for a, b in zip(out[0], out[2]))
+    assert not all(np.array_equal(a, b) for a, b in zip(out[0], out[2], strict=False))
 
 
 def test_threaded_rollout_gives_the_same_results(boxes):
@@ -372,7 +374,7 @@ def test_stage_end_to_end(tmp_path, capsys):
     for oid in ("box5", "box9", "bar"):
         paths = [tmp_path / r / "labels" / "fx" / f"{oid}.h5" for r in ("a", "b")]
         with open_checked(paths[0], "labels") as f, h5py.File(paths[1], "r") as g:
-            for name, (shape, dtype, _) in DATASETS["labels"].items():
+            for name, (_shape, dtype, _) in DATASETS["labels"].items():
                 assert f[name].dtype == np.dtype(dtype), name
                 np.testing.assert_array_equal(f[name][()], g[name][()])   # same seed, same labels
             for name in DATASETS["analysis"]:

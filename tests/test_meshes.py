@@ -132,7 +132,7 @@ def test_coacd_hulls_are_valid_capped_and_cached(tmp_path):
     assert len(list(tmp_path.rglob("*.npz"))) == 1
     again, hit = coacd_hulls(mesh, settings, tmp_path)
     assert hit and len(again) == len(hulls)
-    for a, b in zip(hulls, again):
+    for a, b in zip(hulls, again, strict=False):
         np.testing.assert_allclose(np.sort(a.vertices, axis=0), np.sort(b.vertices, axis=0))
     # without the cache, CoACD decomposes again and gives the same hulls (one OpenMP thread)
     fresh, hit = coacd_hulls(mesh, settings, None)
@@ -390,7 +390,7 @@ def test_bad_input_is_skipped_with_a_clear_reason(tmp_path):
                             watertight="repair"))
     assert s.failed == 0 and s.ok == 1 and s.skipped == 8
     reasons = {}
-    for uid, why in s.skips:
+    for _uid, why in s.skips:
         name = Path(why.split(":")[0]).name
         reasons[name] = why
     expect = {"empty.obj": "empty file", "garbage.ply": "unreadable", "open_box.stl": "not watertight",

@@ -1,4 +1,5 @@
-"""The code's structure: the dependency rule of docs/architecture.md, and the linter and type check.
+"""The code's structure: the dependency rule of docs/architecture.md, the linter, the formatter and
+the type check (the same three the pre-commit hooks run).
 
 The rule, checked on the imports (``ast``) of every module of the four packages (module-level
 imports, imports inside functions and ``importlib.import_module`` with a literal name, all counted):
@@ -321,10 +322,28 @@ def test_ruff_passes():
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
 
 
-def test_mypy_passes_on_the_core(tmp_path):
-    # the files are listed in pyproject.toml ([tool.mypy] files); a fresh cache outside the checkout
+def test_the_tree_is_formatted():
+    r = _tool("ruff", "format", "--no-cache", "--check", ".")
+    assert r.returncode == 0, "run `ruff format .`:\n" + r.stdout[-4000:] + r.stderr[-2000:]
+
+
+def test_mypy_passes_on_every_package(tmp_path):
+    # the packages are listed in pyproject.toml ([tool.mypy] files); a fresh cache outside the checkout
+    tomllib = pytest.importorskip("tomllib")     # Python 3.11+
+    files = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["mypy"]["files"]
+    assert sorted(files) == sorted(PACKAGES), "mypy checks every package"
     r = _tool("mypy", "--cache-dir", str(tmp_path / "mypy-cache"))
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+
+
+def test_the_pre_commit_hooks_run_the_suite_s_linter_formatter_and_type_check():
+    yaml = pytest.importorskip("yaml")
+    config = yaml.safe_load((ROOT / ".pre-commit-config.yaml").read_text())
+    hooks = {h["id"]: h for repo in config["repos"] for h in repo["hooks"]}
+    assert set(hooks) >= {"ruff", "ruff-format", "mypy"}
+    assert hooks["ruff"]["entry"].split()[:4] == ["python", "-m", "ruff", "check"]
+    assert hooks["ruff-format"]["entry"].split()[:4] == ["python", "-m", "ruff", "format"]
+    assert hooks["mypy"]["entry"].split()[:3] == ["python", "-m", "mypy"] and hooks["mypy"]["pass_filenames"] is False
 
 
 def test_package_data_is_found_and_every_shipped_file_is_declared():

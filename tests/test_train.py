@@ -301,7 +301,7 @@ def test_loader_workers_give_the_same_batches_as_the_main_process(index):
         loader.sampler.set_epoch(1)
         out.append([b for b in loader])
     assert len(out[0]) == len(out[1]) == 6
-    for a, b in zip(*out):
+    for a, b in zip(*out, strict=False):
         for k in a:
             assert torch.equal(a[k], b[k])
 

@@ -37,7 +37,7 @@ def small_cfg(voxel=0.004, trunc=0.008):
 def test_fused_sphere_matches_analytic_distance(sphere_frames, voxel, trunc):
     depths, K, Ts = sphere_frames
     vol = TSDFVolume.from_config(small_cfg(voxel, trunc), "cpu")
-    for d, T in zip(depths, Ts):
+    for d, T in zip(depths, Ts, strict=False):
         vol.integrate(d, K, T)
     tsdf, weight = vol.tsdf, vol.weight
     P = vol.voxel_centres()
@@ -65,7 +65,7 @@ def test_fused_sphere_matches_analytic_distance(sphere_frames, voxel, trunc):
 def test_signs_and_unobserved(sphere_frames):
     depths, K, Ts = sphere_frames
     vol = TSDFVolume.from_config(small_cfg(), "cpu")
-    for d, T in zip(depths, Ts):
+    for d, T in zip(depths, Ts, strict=False):
         vol.integrate(d, K, T)
     tsdf, weight = vol.tsdf, vol.weight
     P = vol.voxel_centres()
@@ -83,7 +83,7 @@ def test_layout_slabs_and_device_agree(sphere_frames):
     results = []
     for slab in (1, 8, cfg.shape[0]):
         vol = TSDFVolume(volume_origin(cfg), cfg.voxel_size_m, cfg.shape, cfg.truncation_m, "cpu", slab_voxels=slab)
-        for d, T in zip(depths[:3], Ts[:3]):
+        for d, T in zip(depths[:3], Ts[:3], strict=False):
             vol.integrate(d, K, T)
         results.append((vol.tsdf.copy(), vol.weight.copy()))
     for t, w in results[1:]:
@@ -100,7 +100,7 @@ def test_cuda_matches_cpu(sphere_frames):
     out = []
     for dev in ("cpu", "cuda"):
         vol = TSDFVolume.from_config(small_cfg(), dev)
-        for d, T in zip(depths, Ts):
+        for d, T in zip(depths, Ts, strict=False):
             vol.integrate(d, K, T)
         out.append(vol.snapshot())
     assert np.abs(out[0][0].astype(np.float32) - out[1][0].astype(np.float32)).max() < 2e-3
@@ -120,7 +120,7 @@ def test_fuse_frames_keeps_volumes_after_counts(sphere_frames):
     assert frames.tolist() == [2, 4] and frames.dtype == np.int16
     assert tsdf.dtype == np.float16 and weight.dtype == np.uint8 and tsdf.shape == (2,) + small_cfg().shape
     again = TSDFVolume.from_config(small_cfg(), "cpu")
-    for d, T in zip(depths[:2], Ts[:2]):
+    for d, T in zip(depths[:2], Ts[:2], strict=False):
         again.integrate(d, K, T)
     t2, w2 = again.snapshot()
     assert np.array_equal(tsdf[0], t2) and np.array_equal(weight[0], w2)
@@ -184,7 +184,7 @@ def test_one_volume_class_fuses_and_reads_the_stored_arrays_alike(sphere_frames)
     depths, K, Ts = sphere_frames
     cfg = small_cfg()
     vol = TSDFVolume.from_config(cfg, "cpu")
-    for d, T in zip(depths[:3], Ts[:3]):
+    for d, T in zip(depths[:3], Ts[:3], strict=False):
         vol.integrate(d, K, T)
     t16, w8 = vol.snapshot()
     stored = TSDFVolume.from_arrays(t16, vol.origin, vol.voxel_size_m, vol.truncation_m, weight=w8)

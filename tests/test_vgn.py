@@ -356,7 +356,7 @@ def test_a_checkpoint_without_a_model_kind_loads_as_a_cpn(tmp_path):
                                           "model_state": model.state_dict()})
     loaded, meta = load_model(tmp_path / "old.pt")
     assert isinstance(loaded, CPN) and meta["model"] == "cpn"
-    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values(), strict=False))
 
 
 # ----------------------------------------------------------------------------- the eval
@@ -465,7 +465,7 @@ def test_vgn_export_beside_label_files_writes_one_row_per_tried_angle(tiny_datas
     expected = positives = 0
     for shard in sorted(data.glob("shard-*.h5")):
         with h5py.File(shard, "r") as f:
-            for sid, g in f.items():
+            for _sid, g in f.items():
                 if not (isinstance(g, h5py.Group) and "pairs/observed" in g):
                     continue
                 c = scene_candidates(g, tiny_dataset / "labels" / "demo", 0.5, Gripper())

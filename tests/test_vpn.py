@@ -49,7 +49,8 @@ def stage_threads():
         yield
 
 
-def box_sdf(centre, half, R=np.eye(3)):
+def box_sdf(centre, half, R=None):
+    R = np.eye(3) if R is None else R
     centre, half = np.asarray(centre, float), np.asarray(half, float)
 
     def f(x):
@@ -182,7 +183,7 @@ def test_pair_grasps_become_point_labels_on_a_box():
     # colliding angles of a positive pair are negatives of kind 2; failed pairs keep their kind
     g2, _ = pair_grasp_points(vol, p1, p2, angles, np.array([1, 0]), np.array([0, 1]),
                               np.array([[False, True, False], [True, True, False]]), params)
-    assert dict(zip(zip(g2["pair"].tolist(), g2["angle"].tolist()), g2["kind"].tolist())) == \
+    assert dict(zip(zip(g2["pair"].tolist(), g2["angle"].tolist(), strict=False), g2["kind"].tolist(), strict=False)) == \
         {(0, 0): 2, (0, 1): 0, (1, 0): 1}
 
 
@@ -238,7 +239,7 @@ def test_crops_keep_the_grasps_inside_their_window_and_read_the_same_tsdf(index)
 
     for i in range(len(index.volumes)):
         item = cut[(0, i)]
-        assert tuple(item["tsdf"].shape[1:]) == tuple(min(c, s) for c, s in zip(crop, index.shape))
+        assert tuple(item["tsdf"].shape[1:]) == tuple(min(c, s) for c, s in zip(crop, index.shape, strict=False))
         w = item["w"].numpy()
         assert len(w) and item["label"].sum() > 0
         assert ((w >= 0.5) & (w <= np.asarray(item["tsdf"].shape[1:]) - 0.5)).all()
@@ -330,7 +331,7 @@ def test_checkpoint_rebuilds_the_same_model(overfit, tmp_path):
     again.eval()
     batch = vpn_collate([ds[0], ds[1]])
     with torch.no_grad():
-        for a, b in zip(model(batch["tsdf"], batch["w"]), again(batch["tsdf"], batch["w"])):
+        for a, b in zip(model(batch["tsdf"], batch["w"]), again(batch["tsdf"], batch["w"]), strict=False):
             assert torch.equal(a, b)
     # a CPN checkpoint is refused by name
     cpn = save_checkpoint(tmp_path / "cpn.pt", {"epoch": 1, "model_params": {}, "model_state": {}})

@@ -33,7 +33,7 @@ def sphere_pairs(rng, centre, radius, n):
     a = rng.uniform(np.radians(45), np.radians(120), size=(n, 1))
     u2 = np.cos(a) * u + np.sin(a) * _perpendicular(rng, u)
     neg = (centre + radius * u, centre + radius * u2, u, u2)
-    return [np.concatenate(x) for x in zip(pos, neg)] + [np.r_[np.zeros(n), np.ones(n)].astype(np.uint8)]
+    return [np.concatenate(x) for x in zip(pos, neg, strict=False)] + [np.r_[np.zeros(n), np.ones(n)].astype(np.uint8)]
 
 
 def box_pairs(rng, R, centre, half, n):
@@ -79,7 +79,7 @@ def make_scene(rng: np.random.Generator, shape=(32, 32, 24), voxel_size_m=0.01, 
     parts = [sphere_pairs(rng, centres[0], radii[0], pairs_per_object),
              sphere_pairs(rng, centres[1], radii[1], pairs_per_object),
              box_pairs(rng, R, centres[2], half, pairs_per_object)]
-    p1, p2, n1, n2, kind = (np.concatenate(x) for x in zip(*parts))
+    p1, p2, n1, n2, kind = (np.concatenate(x) for x in zip(*parts, strict=False))
     obj = np.repeat(np.arange(3), 2 * pairs_per_object).astype(np.int16)
     # re-paired negatives: the first contact of a positive pair on one object with the second
     # contact of a positive pair on the next object

@@ -49,10 +49,9 @@ def write_h5(unit, cfg, rng):
     from datagen.schema import write_root_attrs
 
     values = rng.random(256)
-    with atomic_output(unit.output) as tmp:
-        with h5py.File(tmp, "w") as f:
-            write_root_attrs(f, "test", "0" * 16)
-            f.create_dataset("values", data=values)
+    with atomic_output(unit.output) as tmp, h5py.File(tmp, "w") as f:
+        write_root_attrs(f, "test", "0" * 16)
+        f.create_dataset("values", data=values)
     return {"numbers": len(values)}
 
 

@@ -42,7 +42,7 @@ class Grasps:
         return int(len(self.width_m))
 
     @classmethod
-    def empty(cls, timings=None, stats=None) -> "Grasps":
+    def empty(cls, timings=None, stats=None) -> Grasps:
         return cls(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)),
                    np.zeros(0, dtype=np.int64), dict(timings or {}), dict(stats or {}))
 
@@ -209,10 +209,7 @@ def blocking_causes(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray, w
     floor = pts[..., 2] < volume.floor_z + 0.5 * volume.voxel_size_m
     wall = ~xy_in & ~floor
     rest = ~floor & ~wall
-    if volume.weight is not None:
-        unobs = rest & volume.contains(pts) & (volume.observed(pts) <= 0.5)
-    else:
-        unobs = np.zeros_like(rest)
+    unobs = rest & volume.contains(pts) & (volume.observed(pts) <= 0.5) if volume.weight is not None else np.zeros_like(rest)
     obj = rest & ~unobs
     counts = np.stack([(blocked & c).sum(axis=1) for c in (floor, wall, unobs, obj)], axis=1)   # (M,4)
     centre = flat[:, :3, 3]
@@ -221,7 +218,7 @@ def blocking_causes(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray, w
     cause = np.where(~volume.contains(centre), 0, cause)                       # (M,) index into BLOCKED
     per = (cause.reshape(C, A)[..., None] == np.arange(len(BLOCKED))).sum(axis=1)    # (C,6)
     top = np.bincount(np.argmax(per, axis=1), minlength=len(BLOCKED))
-    return {k: int(v) for k, v in zip(BLOCKED, top)}
+    return {k: int(v) for k, v in zip(BLOCKED, top, strict=False)}
 
 
 def cluster_grasps(centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radius_m: float,

@@ -19,8 +19,8 @@ older files keep working):
 from __future__ import annotations
 
 import datetime as _dt
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import List
 
 import torch
 import torch.nn.functional as F
@@ -42,9 +41,9 @@ NUM_GEOMETRY_FEATURES = 4
 class CPNParams:
     """Hyper-parameters of a CPN; stored in every checkpoint (plain types only)."""
 
-    channels: List[int] = field(default_factory=lambda: list(PRESETS["cpu"]))
+    channels: list[int] = field(default_factory=lambda: list(PRESETS["cpu"]))
     feature_scales: int = 4          # finest decoder scales sampled at each contact
-    head_hidden: List[int] = field(default_factory=lambda: [128, 128])
+    head_hidden: list[int] = field(default_factory=lambda: [128, 128])
     pair_geometry: bool = True       # add the symmetric geometric pair features to the head
     max_groups: int = 8              # GroupNorm groups (at most; a divisor of the width)
     negative_slope: float = 0.01     # LeakyReLU
@@ -61,7 +60,7 @@ class CPNParams:
                              f"{self.channels}, got {self.feature_scales}")
 
     @property
-    def decoder_channels(self) -> List[int]:
+    def decoder_channels(self) -> list[int]:
         """Widths of decoder levels 0 (finest) .. L-2."""
         return [max(c // 2, 2) for c in self.channels[:-1]]
 
@@ -83,7 +82,7 @@ class CPNParams:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CPNParams":
+    def from_dict(cls, d: dict) -> CPNParams:
         return cls(**d)
 
 

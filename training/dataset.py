@@ -131,7 +131,7 @@ def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", 
     for path in sorted(Path(p) for p in paths):
         with h5py.File(path, "r") as f:
             check_file(f, "scenes", path)
-            scenes = sorted(k for k in f.keys() if isinstance(f[k], h5py.Group))
+            scenes = sorted(k for k in f if isinstance(f[k], h5py.Group))
             for sid in scenes:
                 if sid in owner:
                     raise ValueError(f"data: scene {sid} is in both {owner[sid]} and {path} (a copied shard?); "

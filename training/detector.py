@@ -55,7 +55,7 @@ has its centre at ``origin + (ijk + 0.5) * voxel_size_m`` in the world frame (me
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

@@ -34,7 +34,7 @@ def closing_line_contacts(meshes, T_world_grasp: np.ndarray, width_m: float):
         if len(loc) == 0:
             continue
         d = np.einsum("ij,ij->i", loc - origins[ray], dirs[ray])
-        for r, dist, p, t in zip(ray, d, loc, tri):        # at most two hits (one per ray)
+        for r, dist, p, t in zip(ray, d, loc, tri, strict=False):        # at most two hits (one per ray)
             if -1e-9 <= dist <= 2 * half and dist < best[r]:
                 best[r], out_p[r], out_n[r], obj[r] = dist, p, mesh.face_normals[t], k
     hit = np.isfinite(best)

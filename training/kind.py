@@ -8,8 +8,9 @@ The trainer sets ``model.train_options`` (a dict of ``train.*`` flags a loss may
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import torch
 

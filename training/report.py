@@ -312,7 +312,7 @@ def plot_success(path: Path, agg: dict, single: dict, names: list[str], seen: bo
     panels = [p for p in panels if p[1]]
     fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4), squeeze=False)
     levels = sorted({int(k) for src in (agg, single) for v in src.values() for k in v})
-    for ax, (title, src, m) in zip(axes[0], panels):
+    for ax, (title, src, m) in zip(axes[0], panels, strict=False):
         for j, name in enumerate(names):
             if name not in src:
                 continue

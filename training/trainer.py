@@ -149,7 +149,7 @@ def _clean_run(paths: RunPaths) -> None:
 
 def describe_data(index, data_dir, train_keys, val_keys, train_records, val_records) -> dict:
     shards = []
-    for info, path in zip(index.shard_info, index.shards):
+    for info, path in zip(index.shard_info, index.shards, strict=False):
         shards.append({**info, "sha256": sha256_file(path)})
     return {"data_dir": str(data_dir), "shards": shards, "shape": list(index.shape),
             "voxel_size_m": index.voxel_size_m, "truncation_m": index.truncation_m,

@@ -46,7 +46,6 @@ with the same gripper-point screening as every other method
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import List
 
 import numpy as np
 import torch
@@ -87,7 +86,7 @@ KIND_EMPTY = 4               # their kind in the loss's outputs (0-3: the shards
 class VGNParams:
     """Hyper-parameters of a VGN; stored in every checkpoint (plain types only)."""
 
-    channels: List[int] = field(default_factory=lambda: [16, 32, 64])
+    channels: list[int] = field(default_factory=lambda: [16, 32, 64])
     resolution: int = RESOLUTION
     grid_voxel_size_m: float = 0.0096     # of the training grid (0.384 m / 40)
     source_voxel_size_m: float = 0.006    # of the scene volumes it was trained on
@@ -105,7 +104,7 @@ class VGNParams:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "VGNParams":
+    def from_dict(cls, d: dict) -> VGNParams:
         return cls(**d)
 
 
@@ -131,7 +130,7 @@ class VGN(nn.Module):
         for conv in self.enc:
             h = F.relu(conv(h))
             sizes.append(tuple(h.shape[2:]))
-        for conv, size in zip(self.dec, sizes[-2::-1]):
+        for conv, size in zip(self.dec, sizes[-2::-1], strict=False):
             h = F.interpolate(F.relu(conv(h)), size=size, mode="trilinear", align_corners=False)
         return self.quality(h), F.normalize(self.rotation(h), dim=1, eps=1e-6), self.width(h)
 
@@ -251,7 +250,7 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
             centres = (tab["frames"][observed][:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m
             ew = empty_voxels(rng, vol, seen, centres, n_empty)
             w = np.concatenate([w, ew])
-            axes = [np.concatenate([a, np.tile(e, (len(ew), 1))]) for a, e in zip(axes, np.eye(3))]
+            axes = [np.concatenate([a, np.tile(e, (len(ew), 1))]) for a, e in zip(axes, np.eye(3), strict=False)]
             width = np.concatenate([width, np.zeros(len(ew))])
             lab = np.concatenate([lab, np.zeros(len(ew), np.float32)])
             kind = np.concatenate([kind, np.full(len(ew), KIND_EMPTY, np.int64)])

@@ -70,7 +70,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import List
 
 import numpy as np
 import torch
@@ -110,9 +109,9 @@ MODEL_NAME = "vpn"
 class VPNParams:
     """Hyper-parameters of a VPN and of its label conversion; stored in every checkpoint."""
 
-    channels: List[int] = field(default_factory=lambda: list(PRESETS["cpu"]))
+    channels: list[int] = field(default_factory=lambda: list(PRESETS["cpu"]))
     feature_scales: int = 4          # finest decoder scales sampled at the point
-    head_hidden: List[int] = field(default_factory=lambda: [128, 128])
+    head_hidden: list[int] = field(default_factory=lambda: [128, 128])
     max_groups: int = 8              # GroupNorm groups (at most)
     negative_slope: float = 0.01     # LeakyReLU
     voxel_size_m: float = 0.006      # of the training volumes
@@ -150,11 +149,11 @@ class VPNParams:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "VPNParams":
+    def from_dict(cls, d: dict) -> VPNParams:
         return cls(**d)
 
     @classmethod
-    def from_config(cls, cfg, voxel_size_m: float) -> "VPNParams":
+    def from_config(cls, cfg, voxel_size_m: float) -> VPNParams:
         t, d = cfg.train, cls()
         return cls(channels=t.resolved_channels(), feature_scales=t.feature_scales, head_hidden=list(t.head_hidden),
                    voxel_size_m=float(voxel_size_m), width_scale_m=float(cfg.gripper.max_opening_m),
@@ -504,10 +503,7 @@ class VPNDetector:
         self.model, self.meta = load_kind_model(path, MODEL_NAME, build_vpn, device)
         self.path, self.device = str(path), device
         if gripper is None:
-            if cfg is not None:
-                gripper = cfg.gripper.model()
-            else:
-                gripper = Gripper()
+            gripper = cfg.gripper.model() if cfg is not None else Gripper()
         self.gripper = gripper
         self.params = params or (cfg.eval if cfg is not None else EvalConfig())
         default = 0.5 if cfg is None else float(getattr(cfg.eval, "vpn_min_score", 0.5))

@@ -205,7 +205,7 @@ def check_scene_file(path: Path, root: Path, problems: list) -> dict:
         if len([w for w in want if w]) != len(got):
             problems.append(f"{k}: shape {got}, expected {shape}")
             continue
-        for w, g in zip([w for w in want if w], got):
+        for w, g in zip([w for w in want if w], got, strict=False):
             if w.isdigit():
                 if int(w) != g:
                     problems.append(f"{k}: shape {got}, expected {shape}")

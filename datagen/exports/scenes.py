@@ -220,9 +220,8 @@ def export_shard(shard: Path, root: Path, cfg, meshes: dict, labels_dir: Path) -
 
                 raise SkipUnit(str(e)) from None
             out = root / "scene_contacts" / scene_file_name(sid)
-            with atomic_output(out) as tmp:
-                with open(tmp, "wb") as fh:
-                    np.savez(fh, **rec)
+            with atomic_output(out) as tmp, open(tmp, "wb") as fh:
+                np.savez(fh, **rec)
             kinds = np.bincount(rec["candidate_kind"], minlength=4)
             counts["scenes"] += 1
             counts["candidates"] += int(len(rec["candidate_kind"]))

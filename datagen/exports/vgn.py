@@ -284,9 +284,8 @@ def export_shard(shard: Path, root: Path, csv_path: Path, max_opening_m: float, 
         for sid in r.scene_ids:
             g = r.file[sid]
             values, rows, _, total = scene_record(g, sid, max_opening_m, labels_dir=labels_dir, threshold=threshold)
-            with atomic_output(Path(root) / "scenes" / f"{sid}.npz") as tmp:
-                with open(tmp, "wb") as fh:
-                    np.savez_compressed(fh, grid=values)
+            with atomic_output(Path(root) / "scenes" / f"{sid}.npz") as tmp, open(tmp, "wb") as fh:
+                np.savez_compressed(fh, grid=values)
             counts["left_out"] += total - len(rows)
             counts["scenes"] += 1
             counts["grasps"] += len(rows)
@@ -302,13 +301,12 @@ def write_table(root: Path, parts: list) -> int:
     """``grasps.csv``: the header and the per-shard parts in order; returns the row count."""
 
     n = 0
-    with atomic_output(Path(root) / "grasps.csv") as tmp:
-        with open(tmp, "w") as out:
-            out.write(",".join(CSV_COLUMNS) + "\n")
-            for p in parts:
-                text = Path(p).read_text()
-                n += text.count("\n")
-                out.write(text)
+    with atomic_output(Path(root) / "grasps.csv") as tmp, open(tmp, "w") as out:
+        out.write(",".join(CSV_COLUMNS) + "\n")
+        for p in parts:
+            text = Path(p).read_text()
+            n += text.count("\n")
+            out.write(text)
     return n
 
 

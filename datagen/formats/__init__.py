@@ -60,7 +60,7 @@ def check_arrays(kind: str, arrays: dict, name: str) -> dict[str, int]:
         want = parse_shape(shape_spec)
         if len(a.shape) != len(want):
             raise DatasetError(f"{name}: dataset {key} has shape {tuple(a.shape)}, the schema says {shape_spec}")
-        for got, w in zip(a.shape, want):
+        for got, w in zip(a.shape, want, strict=False):
             if isinstance(w, int):
                 if got != w:
                     raise DatasetError(f"{name}: dataset {key} has shape {tuple(a.shape)}, the schema says {shape_spec}")
@@ -114,11 +114,10 @@ def write_file(path, kind: str, data: dict, attrs: dict) -> Path:
     check_arrays(kind, data, str(path))
     extra = dict(attrs)
     config_hash = extra.pop("config_hash")
-    with atomic_output(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            write_root_attrs(f, kind, config_hash, **extra)
-            for k, v in data.items():
-                write_array(f, k, v)
+    with atomic_output(path) as tmp, h5py.File(tmp, "w") as f:
+        write_root_attrs(f, kind, config_hash, **extra)
+        for k, v in data.items():
+            write_array(f, k, v)
     return path
 
 

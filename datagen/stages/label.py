@@ -115,7 +115,7 @@ def process(unit: Unit, cfg, rng) -> dict:
         "pairs_by_stratum": {nm: int(((agg["stratum"] == k) & tried).sum()) for k, nm in enumerate(STRATA)},
         "positives_by_stratum": {nm: int(((agg["stratum"] == k) & agg["label"]).sum())
                                  for k, nm in enumerate(STRATA)},
-        "available_by_stratum": {nm: int(n) for nm, n in zip(STRATA, plan.available)},
+        "available_by_stratum": {nm: int(n) for nm, n in zip(STRATA, plan.available, strict=False)},
         "best_angle_rule_changes": int((tried & (best_label != agg["label"])).sum()),
         "contact_models": models,
         "model_flips": int(agg["model_flip"].sum()) if "model_flip" in agg else None,
