@@ -184,14 +184,14 @@ def _cpn_detector(gripper, params):
     if path is not None:
         return PairDetector(CPNScorer(str(path)), gripper, params), str(path.name)
 
-    from training.cpn import CPNParams, build_model
+    from training.cpn import CPNParams, build_cpn
 
     class RandomCPN(CPNScorer):
         def __init__(self):
             import torch
 
             torch.manual_seed(0)
-            self.model = build_model(CPNParams()).eval()
+            self.model = build_cpn(CPNParams()).eval()
             self.device, self.path, self.min_score = "cpu", None, 0.0
 
     return PairDetector(RandomCPN(), gripper, params), "random-init (no checkpoint shipped)"
@@ -212,10 +212,10 @@ def _learned_detector(method: str, gripper, params):
         return None, f"skipped (no checkpoints/{method}-default.pt shipped)"
     import torch
 
-    from training.vgn import VGNDetector, VGNParams, build_model
+    from training.vgn import VGNDetector, VGNParams, build_vgn
 
     torch.manual_seed(0)
-    model = build_model(VGNParams()).eval()
+    model = build_vgn(VGNParams()).eval()
     with torch.no_grad():        # widths of about 4 cm, so candidates reach the approach check
         model.width.bias.fill_(0.04 / model.params.grid_voxel_size_m)
     return (VGNDetector(model, gripper, params, min_quality=0.0),

@@ -55,7 +55,7 @@ def main(argv=None) -> dict:
     from datagen.config import TrainConfig
     from tests.train_fixtures import make_shards
     from training.dataset import VolumePairDataset, find_shards, index_shards, make_loader
-    from training.cpn import build_model, conv_macs, count_parameters
+    from training.cpn import build_cpn, conv_macs, count_parameters
     from training.metrics import bce_loss
     from training.cpnkind import model_params
 
@@ -72,7 +72,7 @@ def main(argv=None) -> dict:
         index = index_shards(find_shards(folder))
         torch.manual_seed(0)
         params = model_params(t, voxel)
-        model = build_model(params, "cpu")
+        model = build_cpn(params, "cpu")
         opt = torch.optim.Adam(model.parameters(), lr=t.lr)
 
         def timed_steps(crop):

@@ -221,12 +221,12 @@ def test_cpn_scorer_from_a_checkpoint_drives_the_detector(gripper, tmp_path):
     import torch
 
     from training.checkpoint import save_checkpoint
-    from training.cpn import CPNParams, build_model
+    from training.cpn import CPNParams, build_cpn
     from training.detector import CPNScorer
 
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=VS)
-    model = build_model(params)
+    model = build_cpn(params)
     path = save_checkpoint(tmp_path / "tiny.pt", {"epoch": 0, "model_params": params.to_dict(),
                                                   "model_state": model.state_dict(),
                                                   "volume": {"shape": list(SHAPE), "voxel_size_m": VS,
@@ -266,14 +266,14 @@ def test_cpn_antipodal_gates_on_both_scores_and_ranks_by_their_product(gripper, 
 
     from datagen.config import Config
     from training.checkpoint import save_checkpoint
-    from training.cpn import CPNParams, build_model
+    from training.cpn import CPNParams, build_cpn
     from training.detector import CPNScorer
     from training.methods import make_detector
 
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=VS)
     path = save_checkpoint(tmp_path / "tiny.pt", {"epoch": 0, "model_params": params.to_dict(),
-                                                  "model_state": build_model(params).state_dict(),
+                                                  "model_state": build_cpn(params).state_dict(),
                                                   "volume": {"shape": list(SHAPE), "voxel_size_m": VS,
                                                              "truncation_m": TRUNC}})
     cfg = Config()

@@ -209,12 +209,12 @@ def tiny_checkpoint(path: Path) -> Path:
     import torch
 
     from training.checkpoint import save_checkpoint
-    from training.cpn import CPNParams, build_model
+    from training.cpn import CPNParams, build_cpn
 
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=0.006)
     return save_checkpoint(path, {"epoch": 0, "model_params": params.to_dict(),
-                                  "model_state": build_model(params).state_dict(),
+                                  "model_state": build_cpn(params).state_dict(),
                                   "volume": {"shape": [64, 64, 48], "voxel_size_m": 0.006, "truncation_m": 0.018}})
 
 

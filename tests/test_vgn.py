@@ -347,11 +347,11 @@ def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards,
 
 def test_a_checkpoint_without_a_model_kind_loads_as_a_cpn(tmp_path):
     from training.checkpoint import save_checkpoint
-    from training.cpn import CPN, CPNParams, build_model
+    from training.cpn import CPN, CPNParams, build_cpn
     from training.kinds import load_model
 
     params = CPNParams(channels=[4, 8], feature_scales=1, head_hidden=[8])
-    model = build_model(params)
+    model = build_cpn(params)
     save_checkpoint(tmp_path / "old.pt", {"epoch": 1, "model_params": params.to_dict(),
                                           "model_state": model.state_dict()})
     loaded, meta = load_model(tmp_path / "old.pt")
@@ -362,12 +362,12 @@ def test_a_checkpoint_without_a_model_kind_loads_as_a_cpn(tmp_path):
 # ----------------------------------------------------------------------------- the eval
 def tiny_vgn_checkpoint(path):
     from training.checkpoint import save_checkpoint
-    from training.vgn import VGNParams, build_model
+    from training.vgn import VGNParams, build_vgn
 
     torch.manual_seed(0)
     params = VGNParams(channels=[4, 8, 16])
     save_checkpoint(path, {"epoch": 0, "model": "vgn", "model_params": params.to_dict(),
-                           "model_state": build_model(params).state_dict()})
+                           "model_state": build_vgn(params).state_dict()})
     return path
 
 

@@ -280,14 +280,14 @@ def encode_volume(model: nn.Module, tsdf, origin, voxel_size_m: float, device, l
     return feats, torch.as_tensor(np.asarray(origin, dtype=np.float64), dtype=torch.float64, device=dev), dev
 
 
-def build_model(params: CPNParams, device="cpu") -> CPN:
+def build_cpn(params: CPNParams, device="cpu") -> CPN:
     """A CPN on ``device`` in channels-last-3d layout (2-3x faster 3-D convolutions on CPU)."""
     return CPN(params).to(device).to(memory_format=torch.channels_last_3d)
 
 
 def build_from_params(params: dict, device="cpu") -> CPN:
     """The CPN of a checkpoint's ``model_params`` dict (:meth:`CPNParams.to_dict`)."""
-    return build_model(CPNParams.from_dict(params), device)
+    return build_cpn(CPNParams.from_dict(params), device)
 
 
 def count_parameters(model: nn.Module) -> int:

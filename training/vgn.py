@@ -135,7 +135,7 @@ class VGN(nn.Module):
         return self.quality(h), F.normalize(self.rotation(h), dim=1, eps=1e-6), self.width(h)
 
 
-def build_model(params: VGNParams, device="cpu") -> VGN:
+def build_vgn(params: VGNParams, device="cpu") -> VGN:
     return VGN(params).to(device)
 
 
@@ -436,7 +436,7 @@ def kind_params(cfg, index) -> dict:
 
 
 def kind_build(params: dict, device="cpu") -> VGN:
-    return build_model(VGNParams.from_dict(params), device)
+    return build_vgn(VGNParams.from_dict(params), device)
 
 
 def labels_for(cfg, index):
