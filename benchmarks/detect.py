@@ -184,20 +184,21 @@ def main(argv=None) -> int:
 
 def _cpn_detector(gripper, params):
     """The shipped checkpoint's CPN, or a random default-preset CPN for timing only."""
-    from training.detector import CPNScorer, PairDetector, default_checkpoint
+    from training.detector import CPNScorer, PairDetector
+    from training.methods import default_checkpoint
 
     path = default_checkpoint()
     if path is not None:
         return PairDetector(CPNScorer(str(path)), gripper, params), str(path.name)
 
-    from training.model import CPNParams, build_model
+    from training.cpn import CPNParams, build_cpn
 
     class RandomCPN(CPNScorer):
         def __init__(self):
             import torch
 
             torch.manual_seed(0)
-            self.model = build_model(CPNParams()).eval()
+            self.model = build_cpn(CPNParams()).eval()
             self.device, self.path, self.min_score = "cpu", None, 0.0
 
     return PairDetector(RandomCPN(), gripper, params), "random-init (no checkpoint shipped)"
@@ -206,22 +207,22 @@ def _cpn_detector(gripper, params):
 def _learned_detector(method: str, gripper, params):
     """(detector or None, weights source) of a learned baseline: its shipped checkpoint, else for
     VGN a random-init network (threshold 0: every step does its full work), else None."""
-    from training.detector import default_checkpoint
+    from training.methods import default_checkpoint
 
     path = default_checkpoint(method)
     if path is not None:
         from datagen.config import Config
-        from training.models import get_kind
+        from training.kinds import get_kind
 
         return get_kind(method).detector(str(path), Config(), "cpu"), str(path.name)
     if method != "vgn":
         return None, f"skipped (no checkpoints/{method}-default.pt shipped)"
     import torch
 
-    from training.vgn import VGNDetector, VGNParams, build_model
+    from training.vgn import VGNDetector, VGNParams, build_vgn
 
     torch.manual_seed(0)
-    model = build_model(VGNParams()).eval()
+    model = build_vgn(VGNParams()).eval()
     with torch.no_grad():        # widths of about 4 cm, so candidates reach the approach check
         model.width.bias.fill_(0.04 / model.params.grid_voxel_size_m)
     return (VGNDetector(model, gripper, params, min_quality=0.0),

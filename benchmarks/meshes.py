@@ -55,7 +55,7 @@ def _non_convex_meshes(n_procedural: int, primitives=(4, 10)) -> dict:
     from datagen.units import unit_rng
     from meshes import primitives as P
     from meshes import procedural
-    from meshes.process import repair, union
+    from meshes.repair import repair, union
 
     out = {}
     for i in primitives:                                # 4, 10: l_shape, arch in the kind cycle
@@ -80,7 +80,7 @@ def _watertight(folder_dir: str | None, names=None, library_resolution: float = 
 
     from datagen.config import ObjectsConfig
     from meshes import folder
-    from meshes.process import MeshError, repair
+    from meshes.repair import MeshError, repair
     from meshes.watertight import make_solid, scale_pieces, surface_distance
     from tests.mesh_fixtures import BROKEN
 
@@ -143,7 +143,7 @@ def _dense(faces: int, max_faces: int | None = None) -> dict:
 
     from datagen.config import Config, ObjectsConfig
     from datagen.stages import meshes as stage
-    from meshes.catalog import load_catalog
+    from datagen.catalog import load_catalog
 
     sub = 0
     while 20 * 4 ** sub < faces:

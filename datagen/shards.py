@@ -23,6 +23,7 @@ import numpy as np
 
 from datagen.fileio import atomic_output, mismatch_problem, sha256_file, write_json_atomic
 from datagen.formats import check_arrays
+from datagen.pairs import KIND_NAMES
 from datagen.schema import COMPRESSION, check_file, write_root_attrs
 
 KIND = "scenes"
@@ -94,11 +95,10 @@ def write_shard(path: str | Path, scenes: list[dict], config_hash: str, attrs: d
         raise ValueError(f"{path}: refusing to write a shard without scenes")
     for scene in scenes:        # every scene against the schema before anything is written
         check_arrays(KIND, {k: np.asarray(v) for k, v in scene["arrays"].items()}, f"{path}: scene {scene['id']}")
-    with atomic_output(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            write_root_attrs(f, KIND, config_hash, **{k: _attr_value(v) for k, v in (attrs or {}).items()})
-            for scene in scenes:
-                write_scene(f, scene, compression, level)
+    with atomic_output(path) as tmp, h5py.File(tmp, "w") as f:
+        write_root_attrs(f, KIND, config_hash, **{k: _attr_value(v) for k, v in (attrs or {}).items()})
+        for scene in scenes:
+            write_scene(f, scene, compression, level)
     return Path(path)
 
 
@@ -123,7 +123,7 @@ class ShardReader:
         except Exception:
             self.file.close()
             raise
-        self.scene_ids = sorted(k for k in self.file.keys())
+        self.scene_ids = sorted(k for k in self.file)
 
     def __enter__(self):
         return self
@@ -228,7 +228,6 @@ def scene_counts(f) -> dict:
     """What a shard's data holds (an open h5py file): scenes, volumes, pairs per kind name."""
     import h5py
 
-    from datagen.scene import KIND_NAMES
 
     scenes, volumes = 0, 0
     by_kind = {name: 0 for name in KIND_NAMES.values()}

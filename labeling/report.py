@@ -7,7 +7,7 @@ object, positive rate by stratum and by antipodal-score bin, the quality histogr
 confusion matrix of the physical label against the analytic verdict.
 
 Units of counting: a *pair* is one analysis row (its label is the pair-level rule of
-``labeling.physics.pair_labels``: pooled over its tried angles); a *candidate* is one (pair, approach angle) with valid
+``labeling.labels.pair_labels``: pooled over its tried angles); a *candidate* is one (pair, approach angle) with valid
 trials, failed when its success fraction is below ``label.quality_threshold``.
 """
 from __future__ import annotations
@@ -16,8 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.formats import labels
+from datagen.schema import SchemaError
+from datagen.stats import rate as stats_rate
 from datagen.stats import wilson_interval
-from labeling.physics import STRATA
+from labeling.planning import STRATA
 
 ANTIPODAL_BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 0.93, 1.0 + 1e-6)
 QUALITY_BINS = 10
@@ -29,10 +32,9 @@ def wilson(k: int, n: int) -> tuple[float, float] | None:
 
 
 def rate(k: int, n: int) -> dict:
-    """{"k", "n", "rate", "ci95"}: a rate with its count and interval (rate None where n = 0)."""
-    ci = wilson(int(k), int(n))
-    return {"k": int(k), "n": int(n), "rate": (k / n) if n else None,
-            "ci95": [round(ci[0], 4), round(ci[1], 4)] if ci else None}
+    """The card's rate (:func:`datagen.stats.rate`): rate and interval None where n = 0 (the
+    summary is JSON), the interval's bounds to 4 digits."""
+    return stats_rate(k, n, empty=None, digits=4)
 
 
 def fmt(r: dict) -> str:
@@ -44,8 +46,6 @@ def fmt(r: dict) -> str:
 def collect(paths, threshold: float) -> dict:
     """Per object id: the arrays the card needs from its label file (missing or unreadable files
     skipped)."""
-    from datagen.formats import labels
-    from datagen.schema import SchemaError
 
     out = {}
     for path in paths:
@@ -62,8 +62,8 @@ def collect(paths, threshold: float) -> dict:
                 "analytic_ok": f["analytic_ok"],
                 "antipodal": f["antipodal"] if "antipodal" in f else np.full(N, np.nan),
                 "stratum": f["stratum"] if "stratum" in f else np.full(N, 255, np.uint8),
-                "model_flip": f["model_flip"] if "model_flip" in f else None,
-                "quality_best": f["quality_best"] if "quality_best" in f else None,
+                "model_flip": f["model_flip"] if "model_flip" in f else None,  # noqa: SIM401 (a Record has no get)
+                "quality_best": f["quality_best"] if "quality_best" in f else None,  # noqa: SIM401
                 "cand_n": int((trials > 0).sum()),
                 "cand_fail": int(((trials > 0) & (success < threshold * np.maximum(trials, 1))).sum()),
                 "trials": int(trials.sum() + (f["physics/invalid"].sum() if "physics/invalid" in f else 0)),
@@ -77,7 +77,7 @@ def collect(paths, threshold: float) -> dict:
 def by_bin(tried, label, score) -> dict:
     """Positive rate of the tried pairs per antipodal-score bin (:data:`ANTIPODAL_BINS`)."""
     out = {}
-    for lo, hi in zip(ANTIPODAL_BINS[:-1], ANTIPODAL_BINS[1:]):
+    for lo, hi in zip(ANTIPODAL_BINS[:-1], ANTIPODAL_BINS[1:], strict=False):
         sel = tried & (score >= lo) & (score < hi)
         out[f"[{lo:.2f}, {min(hi, 1.0):.2f}{']' if hi > 1 else ')'}"] = rate(int((label & sel).sum()), int(sel.sum()))
     return out

@@ -8,17 +8,9 @@ import pytest
 from datagen import geometry as geo
 from datagen.gripper import Gripper
 from datagen.tsdf import TSDFVolume, volume_from_sdf
+from training.approach import GripperPoints, feasible_poses
 from training.config import EvalConfig
-from training.detector import (
-    AntipodalScorer,
-    GripperPoints,
-    NormalDetector,
-    PairDetector,
-    feasible_poses,
-    march_pairs,
-    surface_contacts,
-    top_down_angles,
-)
+from training.detector import AntipodalScorer, NormalDetector, PairDetector, march_pairs, surface_contacts, top_down_angles
 
 VS = 0.006
 TRUNC = 0.018
@@ -26,7 +18,8 @@ SHAPE = (64, 64, 48)
 ORIGIN = np.array([-0.192, -0.192, -3 * VS])     # three voxel layers below the floor (z = 0)
 
 
-def box_sdf(centre, half, R=np.eye(3)):
+def box_sdf(centre, half, R=None):
+    R = np.eye(3) if R is None else R
     centre, half = np.asarray(centre, float), np.asarray(half, float)
 
     def f(x):
@@ -191,7 +184,7 @@ def test_normal_baseline_approaches_a_box_face_along_its_inverse_normal(gripper)
     vol = scene(floor_sdf, box_sdf(centre, half))
     g = NormalDetector(gripper).detect(vol)
     assert len(g) >= 1
-    for T, p in zip(g.T_world_grasp, g.p1):
+    for T, p in zip(g.T_world_grasp, g.p1, strict=False):
         z = T[:3, 2]
         face = int(np.argmax(np.abs(z)))
         assert abs(z[face]) > 0.99                       # along -n of one face (no edge normals)
@@ -228,12 +221,12 @@ def test_cpn_scorer_from_a_checkpoint_drives_the_detector(gripper, tmp_path):
     import torch
 
     from training.checkpoint import save_checkpoint
+    from training.cpn import CPNParams, build_cpn
     from training.detector import CPNScorer
-    from training.model import CPNParams, build_model
 
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=VS)
-    model = build_model(params)
+    model = build_cpn(params)
     path = save_checkpoint(tmp_path / "tiny.pt", {"epoch": 0, "model_params": params.to_dict(),
                                                   "model_state": model.state_dict(),
                                                   "volume": {"shape": list(SHAPE), "voxel_size_m": VS,
@@ -273,13 +266,14 @@ def test_cpn_antipodal_gates_on_both_scores_and_ranks_by_their_product(gripper, 
 
     from datagen.config import Config
     from training.checkpoint import save_checkpoint
-    from training.detector import CPNScorer, make_detector
-    from training.model import CPNParams, build_model
+    from training.cpn import CPNParams, build_cpn
+    from training.detector import CPNScorer
+    from training.methods import make_detector
 
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=VS)
     path = save_checkpoint(tmp_path / "tiny.pt", {"epoch": 0, "model_params": params.to_dict(),
-                                                  "model_state": build_model(params).state_dict(),
+                                                  "model_state": build_cpn(params).state_dict(),
                                                   "volume": {"shape": list(SHAPE), "voxel_size_m": VS,
                                                              "truncation_m": TRUNC}})
     cfg = Config()

@@ -12,7 +12,9 @@ import pytest
 from datagen import geometry as geo
 from datagen.__main__ import main
 from datagen.config import Config
-from training.evaluate import aggregate, diagnose_no_grasp, interpolate_pose, summarise, true_antipodal_score, wilson_interval
+from datagen.geometry import interpolate_pose
+from datagen.stats import wilson_interval
+from training.evalmetrics import aggregate, diagnose_no_grasp, summarise, true_antipodal_score
 
 SMALL_CAMERA = ["camera=small", "camera.width=160", "camera.height=120"]
 
@@ -82,7 +84,7 @@ def test_metrics_aggregate_attempts_and_rounds():
 
 
 def test_cpn_without_checkpoint_falls_back_with_a_note(tmp_path, monkeypatch):
-    import training.detector as det
+    import training.methods as det
     from datagen.stages import eval as stage
 
     monkeypatch.setattr(det, "DEFAULT_CHECKPOINT", tmp_path / "none.pt")
@@ -141,8 +143,8 @@ def test_eval_runs_at_the_checkpoint_volume_unless_told_otherwise(tmp_path):
 
 # ----------------------------------------------------------------------------- the world
 def test_world_tracks_the_hand_hides_it_and_parks_objects(object_set):
-    from meshes.catalog import load_catalog
-    from training.evaluate import ClutterWorld
+    from datagen.catalog import load_catalog
+    from datagen.world import ClutterWorld
 
     cfg = small_cfg(object_set)
     recs = load_catalog(Path(object_set) / "meshes" / "demo")[:2]
@@ -207,12 +209,12 @@ def tiny_checkpoint(path: Path) -> Path:
     import torch
 
     from training.checkpoint import save_checkpoint
-    from training.model import CPNParams, build_model
+    from training.cpn import CPNParams, build_cpn
 
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=0.006)
     return save_checkpoint(path, {"epoch": 0, "model_params": params.to_dict(),
-                                  "model_state": build_model(params).state_dict(),
+                                  "model_state": build_cpn(params).state_dict(),
                                   "volume": {"shape": [64, 64, 48], "voxel_size_m": 0.006, "truncation_m": 0.018}})
 
 
@@ -371,7 +373,7 @@ def test_no_grasp_diagnosis_names_the_stage_that_emptied():
 def test_blocked_approaches_are_told_apart():
     from datagen.gripper import Gripper
     from datagen.tsdf import volume_from_sdf
-    from training.detector import GripperPoints, blocking_causes
+    from training.approach import GripperPoints, blocking_causes
 
     vs, origin, shape = 0.006, np.array([-0.192, -0.192, -0.018]), (64, 64, 48)
 
@@ -418,9 +420,9 @@ def test_stage_eval_defaults_to_held_out_objects_and_paper_preset_composes():
 
 
 def test_shipped_manifest_names_the_demo_objects_as_training_objects(object_set, tmp_path):
-    from meshes.catalog import load_catalog
-    from training.detector import DEFAULT_CHECKPOINT
+    from datagen.catalog import load_catalog
     from training.heldout import check_held_out, object_entries
+    from training.methods import DEFAULT_CHECKPOINT
 
     records = load_catalog(Path(object_set) / "meshes" / "demo")
     # The hash is of the file the meshes stage writes: rebuilding the set gives the same hashes.
@@ -437,8 +439,8 @@ def test_shipped_manifest_names_the_demo_objects_as_training_objects(object_set,
 
 
 def test_eval_refuses_seen_objects_and_marks_them_when_allowed(object_set, tmp_path, capsys):
+    from datagen.catalog import load_catalog
     from datagen.stages import eval as stage
-    from meshes.catalog import load_catalog
     from training.heldout import check_held_out, objects_block
 
     records = load_catalog(Path(object_set) / "meshes" / "demo")
@@ -480,8 +482,8 @@ def test_eval_refuses_seen_objects_and_marks_them_when_allowed(object_set, tmp_p
 
 
 def test_success_is_the_targeted_object_lifted(object_set):
-    from meshes.catalog import load_catalog
-    from training.evaluate import ClutterWorld
+    from datagen.catalog import load_catalog
+    from datagen.world import ClutterWorld
 
     cfg = small_cfg(object_set)
     recs = load_catalog(Path(object_set) / "meshes" / "demo")[:2]
@@ -506,7 +508,8 @@ def test_success_is_the_targeted_object_lifted(object_set):
 def test_natural_prevalence_figures(tiny_dataset, tmp_path):
     import h5py
 
-    from training.classification import evaluate_pairs, natural_metrics
+    from training.checkpointreport import evaluate_pairs
+    from training.classification import natural_metrics
 
     # Known answers on hand-made scores: 2 positives among 6 pairs.
     prob = np.array([0.9, 0.6, 0.7, 0.2, 0.1, 0.4])
@@ -556,7 +559,7 @@ def test_cost_projection_from_a_measured_run(tiny_dataset):
 def test_held_out_check_covers_every_checkpoint_the_eval_uses(object_set, tmp_path):
     """Learned methods trained on different objects: one seen object in any of their manifests
     marks (or refuses) the whole eval, naming that method."""
-    from meshes.catalog import load_catalog
+    from datagen.catalog import load_catalog
     from training.heldout import check_held_out_all, objects_block
 
     records = load_catalog(Path(object_set) / "meshes" / "demo")
@@ -593,10 +596,12 @@ def test_true_contact_pairs_on_a_box():
 
 
 def test_truth_upper_bound_grasps_on_the_true_contacts(object_set):
+    from datagen.catalog import load_catalog
     from datagen.tsdf import TSDFVolume
-    from meshes.catalog import load_catalog
-    from training.detector import TruthPairDetector, make_detector
-    from training.evaluate import ClutterWorld, Evaluator
+    from datagen.world import ClutterWorld
+    from training.detector import TruthPairDetector
+    from training.evaluate import Evaluator
+    from training.methods import make_detector
 
     cfg = small_cfg(object_set, frames=3)
     det = make_detector("truth_antipodal", cfg)
@@ -621,8 +626,8 @@ def test_truth_upper_bound_grasps_on_the_true_contacts(object_set):
 
 
 def test_report_says_which_targets_are_missed_and_by_how_much():
-    from datagen.stages.eval import check_targets, target_lines
     from training.config import EvalTargets
+    from training.report import check_targets, target_lines
 
     def single(as_, cfr_k, gsr_k, n=40):
         return {"20": {"AS": as_, "CFR": cfr_k / n, "GSR": gsr_k / n}}

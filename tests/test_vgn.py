@@ -208,7 +208,7 @@ class FixedOutputs(torch.nn.Module):
 def test_vgn_detector_returns_ranked_collision_checked_grasps_on_a_box():
     from datagen.gripper import Gripper
     from tests.test_detector import box_sdf, floor_sdf, scene
-    from training.detector import GripperPoints, feasible_poses
+    from training.approach import GripperPoints, feasible_poses
     from training.vgn import VGNDetector, VGNParams
 
     half = np.array([0.02, 0.015, 0.03])
@@ -294,8 +294,7 @@ def test_export_writes_the_vgn_layout_and_its_check_passes_and_fails(shards, tmp
 
 # ----------------------------------------------------------------------------- the CLI
 def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards, tmp_path, capsys):
-    from training.checkpoint import load_model
-    from training.models import get_kind
+    from training.kinds import get_kind, load_model
     from training.vgn import VGN
 
     args = ["stage=train", "train.model=vgn", "train.name=vgn", f"data={shards}", f"out={tmp_path}",
@@ -347,32 +346,33 @@ def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards,
 
 
 def test_a_checkpoint_without_a_model_kind_loads_as_a_cpn(tmp_path):
-    from training.checkpoint import load_model, save_checkpoint
-    from training.model import CPN, CPNParams, build_model
+    from training.checkpoint import save_checkpoint
+    from training.cpn import CPN, CPNParams, build_cpn
+    from training.kinds import load_model
 
     params = CPNParams(channels=[4, 8], feature_scales=1, head_hidden=[8])
-    model = build_model(params)
+    model = build_cpn(params)
     save_checkpoint(tmp_path / "old.pt", {"epoch": 1, "model_params": params.to_dict(),
                                           "model_state": model.state_dict()})
     loaded, meta = load_model(tmp_path / "old.pt")
     assert isinstance(loaded, CPN) and meta["model"] == "cpn"
-    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values()))
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values(), strict=False))
 
 
 # ----------------------------------------------------------------------------- the eval
 def tiny_vgn_checkpoint(path):
     from training.checkpoint import save_checkpoint
-    from training.vgn import VGNParams, build_model
+    from training.vgn import VGNParams, build_vgn
 
     torch.manual_seed(0)
     params = VGNParams(channels=[4, 8, 16])
     save_checkpoint(path, {"epoch": 0, "model": "vgn", "model_params": params.to_dict(),
-                           "model_state": build_model(params).state_dict()})
+                           "model_state": build_vgn(params).state_dict()})
     return path
 
 
 def test_learned_methods_take_their_checkpoint_or_are_left_out_with_a_note(tmp_path, monkeypatch):
-    import training.detector as det
+    import training.methods as det
     from datagen.__main__ import compose
     from datagen.stages import eval as stage
 
@@ -465,7 +465,7 @@ def test_vgn_export_beside_label_files_writes_one_row_per_tried_angle(tiny_datas
     expected = positives = 0
     for shard in sorted(data.glob("shard-*.h5")):
         with h5py.File(shard, "r") as f:
-            for sid, g in f.items():
+            for _sid, g in f.items():
                 if not (isinstance(g, h5py.Group) and "pairs/observed" in g):
                     continue
                 c = scene_candidates(g, tiny_dataset / "labels" / "demo", 0.5, Gripper())

@@ -13,10 +13,10 @@ from datagen.config import Config
 from datagen.gripper import Gripper
 from datagen.tsdf import TSDFVolume, volume_from_sdf
 from tests.train_fixtures import make_scene, write_shard
+from training.approach import GripperPoints, feasible_poses, radius_nms
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.dataset import find_shards, index_shards, make_loader
-from training.detector import GripperPoints, feasible_poses
-from training.trainer import average_precision
+from training.metrics import average_precision
 from training.vpn import (
     VPN,
     VPNDetector,
@@ -27,7 +27,6 @@ from training.vpn import (
     grasps_to_points,
     pair_grasp_points,
     point_frames,
-    radius_nms,
     vpn_collate,
     vpn_dataset,
     vpn_detector,
@@ -50,7 +49,8 @@ def stage_threads():
         yield
 
 
-def box_sdf(centre, half, R=np.eye(3)):
+def box_sdf(centre, half, R=None):
+    R = np.eye(3) if R is None else R
     centre, half = np.asarray(centre, float), np.asarray(half, float)
 
     def f(x):
@@ -183,7 +183,7 @@ def test_pair_grasps_become_point_labels_on_a_box():
     # colliding angles of a positive pair are negatives of kind 2; failed pairs keep their kind
     g2, _ = pair_grasp_points(vol, p1, p2, angles, np.array([1, 0]), np.array([0, 1]),
                               np.array([[False, True, False], [True, True, False]]), params)
-    assert dict(zip(zip(g2["pair"].tolist(), g2["angle"].tolist()), g2["kind"].tolist())) == \
+    assert dict(zip(zip(g2["pair"].tolist(), g2["angle"].tolist(), strict=False), g2["kind"].tolist(), strict=False)) == \
         {(0, 0): 2, (0, 1): 0, (1, 0): 1}
 
 
@@ -209,7 +209,7 @@ def test_dataset_batches_feed_the_loss(index):
     assert (item["width"] > 0).all() and (item["width"] <= cfg.gripper.max_opening_m).all()
     # the augmented sample reads the same TSDF at its points as the original one
     plain = vpn_dataset(cfg, index, index.volumes, augment=False, seed=0)[(0, 1)]
-    from training.model import sample_grid
+    from training.cpn import sample_grid
 
     def at(s):
         return sample_grid(s["tsdf"][None], s["w"][None], s["tsdf"].shape[1:])[0, :, 0]
@@ -235,11 +235,11 @@ def test_crops_keep_the_grasps_inside_their_window_and_read_the_same_tsdf(index)
     crop = [16, 16, 16]
     full = vpn_dataset(tiny_cfg(), index, index.volumes, augment=False, seed=0)
     cut = vpn_dataset(tiny_cfg(crop_voxels=crop), index, index.volumes, augment=False, seed=0)
-    from training.model import sample_grid
+    from training.cpn import sample_grid
 
     for i in range(len(index.volumes)):
         item = cut[(0, i)]
-        assert tuple(item["tsdf"].shape[1:]) == tuple(min(c, s) for c, s in zip(crop, index.shape))
+        assert tuple(item["tsdf"].shape[1:]) == tuple(min(c, s) for c, s in zip(crop, index.shape, strict=False))
         w = item["w"].numpy()
         assert len(w) and item["label"].sum() > 0
         assert ((w >= 0.5) & (w <= np.asarray(item["tsdf"].shape[1:]) - 0.5)).all()
@@ -331,7 +331,7 @@ def test_checkpoint_rebuilds_the_same_model(overfit, tmp_path):
     again.eval()
     batch = vpn_collate([ds[0], ds[1]])
     with torch.no_grad():
-        for a, b in zip(model(batch["tsdf"], batch["w"]), again(batch["tsdf"], batch["w"])):
+        for a, b in zip(model(batch["tsdf"], batch["w"]), again(batch["tsdf"], batch["w"]), strict=False):
             assert torch.equal(a, b)
     # a CPN checkpoint is refused by name
     cpn = save_checkpoint(tmp_path / "cpn.pt", {"epoch": 1, "model_params": {}, "model_state": {}})
@@ -392,10 +392,10 @@ def test_detector_returns_ranked_collision_checked_grasps_on_a_box(overfit, tmp_
 def test_stage_train_model_vpn_writes_a_checkpoint_the_detector_loads(index, tmp_path):
     """``stage=train train.model=vpn``: the trainer loop of every model kind, its checkpoint read back
     by ``load_model`` and the eval's ``make_detector`` (runs where the model-kind registry exists)."""
-    models = pytest.importorskip("training.models")
+    models = pytest.importorskip("training.kinds")
     from datagen.__main__ import main
-    from training.checkpoint import load_model
-    from training.detector import make_detector
+    from training.kinds import load_model
+    from training.methods import make_detector
     from training.vpn import KIND, VPN_KIND
 
     assert VPN_KIND is KIND and models.get_kind("vpn") is VPN_KIND

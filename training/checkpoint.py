@@ -1,4 +1,4 @@
-"""Model checkpoints (every kind of :mod:`training.models`): ``torch.save`` of plain tensors and
+"""Model checkpoints (every kind of :mod:`training.kinds`): ``torch.save`` of plain tensors and
 dicts, loaded with ``weights_only=True``.
 
 A checkpoint is a dict (the format name stays ``cpn-checkpoint`` for every kind, so readers of
@@ -8,7 +8,7 @@ older files keep working):
   schema it was trained on), ``created`` (UTC ISO 8601), ``torch_version``;
 * ``epoch`` (int): epochs completed; ``model`` (str): the kind (``cpn``, ``vgn``, ``vpn``;
   absent in older checkpoints, which are all ``cpn``); ``model_params``: the kind's
-  hyper-parameters as a dict (:class:`training.model.CPNParams`, :class:`training.vgn.VGNParams`);
+  hyper-parameters as a dict (:class:`training.cpn.CPNParams`, :class:`training.vgn.VGNParams`);
   ``model_state``: the state dict;
 * ``optimizer_state`` and ``scaler_state`` (absent in a weights-only checkpoint such as ``best.pt``);
 * ``config`` (the resolved config dict) and ``config_hash``; ``volume``: ``shape`` (X, Y, Z),
@@ -19,6 +19,7 @@ older files keep working):
 from __future__ import annotations
 
 import datetime as _dt
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -56,28 +57,34 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     return ckpt
 
 
-def load_model(path, device="cpu"):
-    """``(model, meta)``: the model of a checkpoint, of its kind (``meta["model"]``), in eval mode
-    on ``device``.
+def model_from(ckpt: dict, path, build: Callable[[dict, str], torch.nn.Module], device="cpu"):
+    """``(model, meta)`` of a checkpoint dict read from ``path``: the module ``build(model_params,
+    device)`` with the checkpoint's weights, in eval mode on ``device``.
 
     ``meta`` is the checkpoint without the tensors: ``model``, ``epoch``, ``model_params``, ``volume``
     (``shape``, ``voxel_size_m``, ``truncation_m`` of the training volumes: apply the model to
     volumes of the same voxel size), ``config``, ``history``, ``best``, ``schema_version``, ...
-    The CPN's input convention is documented in :mod:`training.model` (``model.pair_scorer``
-    takes world points), the VGN's in :mod:`training.vgn`."""
-    from training.models import get_kind
-
+    Which ``build`` a checkpoint needs is its kind's (:func:`training.kinds.load_model` looks it up
+    by ``model``); a kind's own detector passes its own (:func:`load_kind_model`)."""
     device = torch.device(device)
-    ckpt = load_checkpoint(path, map_location=device)
-    name = str(ckpt.get("model", "cpn"))
-    try:
-        kind = get_kind(name)
-    except ValueError:
-        raise ValueError(f"{path}: checkpoint of model kind {name!r}, which this code does not know") from None
-    model = kind.build(ckpt["model_params"], str(device))
+    model = build(ckpt["model_params"], str(device))
     model.load_state_dict(ckpt["model_state"])
     model.eval()
     meta = {k: v for k, v in ckpt.items() if k not in ("model_state", "optimizer_state", "scaler_state")}
-    meta["model"] = name
+    meta["model"] = kind_of(ckpt)
     meta["path"] = str(path)
     return model, meta
+
+
+def kind_of(ckpt: dict) -> str:
+    """The model kind a checkpoint holds (``model``; absent in older files, which are all CPNs)."""
+    return str(ckpt.get("model", "cpn"))
+
+
+def load_kind_model(path, kind: str, build: Callable[[dict, str], torch.nn.Module], device="cpu"):
+    """``(model, meta)`` of a checkpoint that must hold a model of kind ``kind`` (one-line error
+    naming the kind found otherwise), built by that kind's ``build``: see :func:`model_from`."""
+    ckpt = load_checkpoint(path, map_location=torch.device(device))
+    if kind_of(ckpt) != kind:
+        raise ValueError(f"checkpoint {path} holds a {kind_of(ckpt)!r} model, not a {kind.upper()} (model: {kind!r})")
+    return model_from(ckpt, path, build, device)

@@ -52,6 +52,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from datagen.schema import check_file
+from datagen.shards import count_disagreements, mismatch_problem, scene_counts
+
 _STREAM_SPLIT = 1
 _STREAM_TRAIN = 2
 _STREAM_VAL = 3
@@ -119,8 +122,6 @@ def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", 
     with ``mismatch="warn"`` logged). A scene held by two files is always refused."""
     import h5py
 
-    from datagen.schema import check_file
-    from datagen.shards import count_disagreements, mismatch_problem, scene_counts
 
     volumes, origins, info = [], {}, []
     owner: dict = {}
@@ -130,7 +131,7 @@ def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", 
     for path in sorted(Path(p) for p in paths):
         with h5py.File(path, "r") as f:
             check_file(f, "scenes", path)
-            scenes = sorted(k for k in f.keys() if isinstance(f[k], h5py.Group))
+            scenes = sorted(k for k in f if isinstance(f[k], h5py.Group))
             for sid in scenes:
                 if sid in owner:
                     raise ValueError(f"data: scene {sid} is in both {owner[sid]} and {path} (a copied shard?); "

@@ -46,14 +46,34 @@ with the same gripper-point screening as every other method
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import List
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from datagen.exports.vgn import RESOLUTION, VGNGrid, grid_for_volume, resample_tsdf, voxel_to_grasp
+from datagen.exports.vgn import (
+    RESOLUTION,
+    VGNGrid,
+    grid_for_volume,
+    half_turn,
+    label_files_beside,
+    resample_tsdf,
+    scene_grasp_table,
+    voxel_to_grasp,
+)
+from datagen.gripper import Gripper
+from datagen.paths import labels_beside
+from training.approach import (
+    Grasps,
+    GripperPoints,
+    Timer,
+    screened_grasps,
+)
+from training.checkpoint import load_kind_model
+from training.config import EvalConfig
+from training.dataset import VolumePairDataset, apply_transform, augment_transform, draw_pairs
+from training.kind import ModelKind
 
 WIDTH_LOSS_WEIGHT = 0.01     # on the squared width error in voxels (the paper's weight)
 MASK_TSDF = 0.5              # grasp centres: the observed band -1 < TSDF < this (truncation units)...
@@ -66,7 +86,7 @@ KIND_EMPTY = 4               # their kind in the loss's outputs (0-3: the shards
 class VGNParams:
     """Hyper-parameters of a VGN; stored in every checkpoint (plain types only)."""
 
-    channels: List[int] = field(default_factory=lambda: [16, 32, 64])
+    channels: list[int] = field(default_factory=lambda: [16, 32, 64])
     resolution: int = RESOLUTION
     grid_voxel_size_m: float = 0.0096     # of the training grid (0.384 m / 40)
     source_voxel_size_m: float = 0.006    # of the scene volumes it was trained on
@@ -84,7 +104,7 @@ class VGNParams:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "VGNParams":
+    def from_dict(cls, d: dict) -> VGNParams:
         return cls(**d)
 
 
@@ -110,12 +130,12 @@ class VGN(nn.Module):
         for conv in self.enc:
             h = F.relu(conv(h))
             sizes.append(tuple(h.shape[2:]))
-        for conv, size in zip(self.dec, sizes[-2::-1]):
+        for conv, size in zip(self.dec, sizes[-2::-1], strict=False):
             h = F.interpolate(F.relu(conv(h)), size=size, mode="trilinear", align_corners=False)
         return self.quality(h), F.normalize(self.rotation(h), dim=1, eps=1e-6), self.width(h)
 
 
-def build_model(params: VGNParams, device="cpu") -> VGN:
+def build_vgn(params: VGNParams, device="cpu") -> VGN:
     return VGN(params).to(device)
 
 
@@ -169,7 +189,6 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
     def __init__(self, index, records, pairs_per_volume: int, positive_fraction: float, augment: bool,
                  seed: int, stream: int, resolution: int = RESOLUTION, labels_dir=None,
                  quality_threshold: float = 0.5):
-        from training.dataset import VolumePairDataset
 
         self.base = VolumePairDataset(index, records, pairs_per_volume, positive_fraction, augment, seed, stream)
         self.resolution = int(resolution)
@@ -195,7 +214,6 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
         physically tried (pair, approach angle) of the label files, else one per pair."""
         key = rec.scene_key
         if key not in self._tables:
-            from datagen.exports.vgn import scene_grasp_table
 
             t = scene_grasp_table(g, self.labels_dir, self.quality_threshold)
             self._tables[key] = {"frames": t["T_world_grasp"].astype(np.float32), "width": t["width_m"],
@@ -206,7 +224,6 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
     def __getitem__(self, key):
         from scipy.spatial.transform import Rotation
 
-        from training.dataset import apply_transform, augment_transform, draw_pairs
 
         epoch, i = key if isinstance(key, tuple) else (0, key)
         ds = self.base
@@ -233,7 +250,7 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
             centres = (tab["frames"][observed][:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m
             ew = empty_voxels(rng, vol, seen, centres, n_empty)
             w = np.concatenate([w, ew])
-            axes = [np.concatenate([a, np.tile(e, (len(ew), 1))]) for a, e in zip(axes, np.eye(3))]
+            axes = [np.concatenate([a, np.tile(e, (len(ew), 1))]) for a, e in zip(axes, np.eye(3), strict=False)]
             width = np.concatenate([width, np.zeros(len(ew))])
             lab = np.concatenate([lab, np.zeros(len(ew), np.float32)])
             kind = np.concatenate([kind, np.full(len(ew), KIND_EMPTY, np.int64)])
@@ -293,15 +310,12 @@ def empty_voxels(rng: np.random.Generator, t: np.ndarray, seen: np.ndarray, cent
 
 # --------------------------------------------------------------------------- detection
 class VGNDetector:
-    """TSDF volume -> ranked, collision-checked 7-DoF grasps (:class:`training.detector.Grasps`)."""
+    """TSDF volume -> ranked, collision-checked 7-DoF grasps (:class:`training.approach.Grasps`)."""
 
     name = "vgn"
 
     def __init__(self, model: VGN, gripper=None, params=None, min_quality: float = 0.5, nms_voxels: int = 3,
                  device: str = "cpu"):
-        from datagen.gripper import Gripper
-        from training.config import EvalConfig
-        from training.detector import GripperPoints
 
         self.model = model.eval()
         self.gripper = gripper or Gripper()
@@ -340,10 +354,9 @@ class VGNDetector:
                              "candidates": int(len(order))}
 
     def detect(self, volume):
-        from training.detector import MAX_POINTS_PER_CHUNK, Grasps, _Timer, blocking_causes, select_approaches
 
         P = self.params
-        tm = _Timer()
+        tm = Timer()
         grid = self.grid_for(volume)
         t, seen = resample_with_seen(volume.tsdf, volume.origin, volume.voxel_size_m, grid, volume.weight)
         tm.lap("resample")
@@ -359,28 +372,16 @@ class VGNDetector:
         if len(cand) == 0:
             return Grasps.empty(tm.done(), stats)
         ci = tuple(cand.T)
-        from datagen.exports.vgn import half_turn
 
         quat = rot[ci]
         T0, w = voxel_to_grasp(cand, quat, width_m[ci], grid)
         T1, _ = voxel_to_grasp(cand, half_turn(quat), width_m[ci], grid)
         frames = np.stack([T0, T1], axis=1)                                 # (C,2,4,4): the two half-turn frames
         opening = np.minimum(w + P.width_margin_m, self.gripper.max_opening_m)
-        ok, angle, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK,
-                                                clearance_m=P.clearance_m)
-        stats["screened_poses"] = int(screened.sum())
-        stats["feasible_pairs"] = int(ok.sum())
-        if not ok.any():
-            stats.update({f"blocked_{k}": v for k, v in blocking_causes(volume, self.points, frames, opening).items()})
-        tm.lap("approach")
-        k = np.flatnonzero(ok)[: P.max_grasps]
-        if len(k) == 0:
-            return Grasps.empty(tm.done(), stats)
-        T = frames[k, angle[k]]
-        y, c = T[:, :3, 1], T[:, :3, 3]
-        half = 0.5 * w[k][:, None]
-        return Grasps(T, opening[k], q[ci][k].astype(np.float64), c - half * y, c + half * y,
-                      np.ones(len(k), dtype=np.int64), tm.done(), stats)
+        centre, axis = frames[..., :3, 3], frames[..., :3, 1]                # (C,2,3): contacts per frame
+        half = 0.5 * w[:, None, None]
+        return screened_grasps(volume, self.points, frames, opening, q[ci].astype(np.float64), centre - half * axis,
+                               centre + half * axis, P, stats, tm, selection="ranked", lap=None)
 
 
 # --------------------------------------------------------------------------- the model kind
@@ -391,7 +392,6 @@ def score_volumes(model: VGN, cfg, index, records, device="cpu") -> tuple:
     (``model_params.labels``); grasps centred outside the cube are left out, as in training."""
     from pathlib import Path
 
-    from datagen.exports.vgn import label_files_beside
 
     labels, threshold = None, float(cfg.label.quality_threshold) if cfg is not None else 0.5
     if records and model.params.labels == "angle":
@@ -436,7 +436,7 @@ def kind_params(cfg, index) -> dict:
 
 
 def kind_build(params: dict, device="cpu") -> VGN:
-    return build_model(VGNParams.from_dict(params), device)
+    return build_vgn(VGNParams.from_dict(params), device)
 
 
 def labels_for(cfg, index):
@@ -446,8 +446,6 @@ def labels_for(cfg, index):
     a clear error there."""
     from pathlib import Path
 
-    from datagen.exports.vgn import label_files_beside
-    from datagen.paths import labels_beside
 
     mode = cfg.train.vgn_labels
     threshold = float(cfg.label.quality_threshold)
@@ -469,8 +467,9 @@ def kind_dataset(cfg, index, records, augment: bool, seed: int, stream: int):
 
 
 def kind_detector(path, cfg, device="cpu") -> VGNDetector:
-    from training.checkpoint import load_model
-
-    model, _ = load_model(path, device)
+    model, _ = load_kind_model(path, "vgn", kind_build, device)
     return VGNDetector(model, cfg.gripper.model(), cfg.eval, cfg.eval.vgn_min_quality,
                        cfg.eval.vgn_nms_voxels, device)
+
+
+KIND = ModelKind("vgn", kind_params, kind_build, kind_dataset, None, vgn_loss, kind_detector, score_volumes)

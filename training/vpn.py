@@ -16,7 +16,7 @@ plane (of the world y axis where ``|n_x| >= 0.9``), ``e2 = z x e1``. The hand is
 half turn about z, so ``a`` lives in ``[0, pi)``, cut into ``bins`` (default 8) bins of
 ``pi / bins`` centred on ``k pi / bins`` (:func:`angle_bin`).
 
-**Network** (:class:`VPN`). The CPN's 3-D U-Net (:class:`training.model.CPN` without its pair
+**Network** (:class:`VPN`). The CPN's 3-D U-Net (:class:`training.cpn.CPN` without its pair
 head, same presets, same input convention: grid coordinates, TSDF in truncation units), its
 ``feature_scales`` finest decoder levels sampled trilinearly at ``p``, concatenated with the
 normalised TSDF gradient at ``p`` (3 values: the bins are defined relative to the normal, so the
@@ -70,7 +70,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import List
 
 import numpy as np
 import torch
@@ -78,7 +77,17 @@ import torch.nn.functional as F
 from torch import nn
 
 from datagen import geometry as geo
+from datagen.gripper import Gripper
 from datagen.tsdf import TSDFVolume
+from training.approach import (
+    Grasps,
+    GripperPoints,
+    Timer,
+    screened_grasps,
+)
+from training.checkpoint import load_kind_model
+from training.config import EvalConfig
+from training.cpn import CPN, PRESETS, CPNParams, encode_volume, sample_grid, tsdf_gradient
 from training.dataset import (
     _STREAM_TRAIN,
     VolumePairDataset,
@@ -88,7 +97,9 @@ from training.dataset import (
     draw_pairs,
     inside_window,
 )
-from training.model import CPN, PRESETS, CPNParams, sample_grid, tsdf_gradient
+from training.detector import surface_contacts
+from training.kind import ModelKind
+from training.metrics import bce_loss
 
 MODEL_NAME = "vpn"
 
@@ -98,9 +109,9 @@ MODEL_NAME = "vpn"
 class VPNParams:
     """Hyper-parameters of a VPN and of its label conversion; stored in every checkpoint."""
 
-    channels: List[int] = field(default_factory=lambda: list(PRESETS["cpu"]))
+    channels: list[int] = field(default_factory=lambda: list(PRESETS["cpu"]))
     feature_scales: int = 4          # finest decoder scales sampled at the point
-    head_hidden: List[int] = field(default_factory=lambda: [128, 128])
+    head_hidden: list[int] = field(default_factory=lambda: [128, 128])
     max_groups: int = 8              # GroupNorm groups (at most)
     negative_slope: float = 0.01     # LeakyReLU
     voxel_size_m: float = 0.006      # of the training volumes
@@ -138,11 +149,11 @@ class VPNParams:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "VPNParams":
+    def from_dict(cls, d: dict) -> VPNParams:
         return cls(**d)
 
     @classmethod
-    def from_config(cls, cfg, voxel_size_m: float) -> "VPNParams":
+    def from_config(cls, cfg, voxel_size_m: float) -> VPNParams:
         t, d = cfg.train, cls()
         return cls(channels=t.resolved_channels(), feature_scales=t.feature_scales, head_hidden=list(t.head_hidden),
                    voxel_size_m=float(voxel_size_m), width_scale_m=float(cfg.gripper.max_opening_m),
@@ -322,7 +333,6 @@ class VPN(nn.Module):
     def point_scorer(self, tsdf, origin, voxel_size_m: float, device="cpu", chunk: int = 65536):
         """Bind to one volume (the U-Net runs once); returns ``f(p) -> (prob (N, bins), width_m (N, bins))``
         float32 arrays for world points p (N, 3) metres. tsdf (X, Y, Z) truncation units."""
-        from training.model import encode_volume
 
         feats, origin, dev = encode_volume(self, tsdf, origin, voxel_size_m, device, "VPN")
         K = self.params.bins
@@ -472,8 +482,6 @@ def vpn_loss(model: VPN, batch: dict) -> tuple:
     if y.numel() == 0:
         loss = logits.float().sum() * 0.0 + width.float().sum() * 0.0     # keeps the graph, no grasp to learn
     else:
-        from training.trainer import bce_loss
-
         loss = bce_loss(lg, y, bool(getattr(model, "train_options", {}).get("class_weighted", False)))
         pos = y > 0.5
         if bool(pos.any()):
@@ -484,31 +492,6 @@ def vpn_loss(model: VPN, batch: dict) -> tuple:
 
 
 # ------------------------------------------------------------------------------ the detector
-def radius_nms(centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radius_m: float,
-               max_grasps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy non-maximum suppression: the best feasible candidate, then the best one farther
-    than ``radius_m`` from every chosen, ... up to ``max_grasps``. centres (C, 3), score (C,), ok
-    (C,) bool. Returns indices (G,) best first and the feasible candidates each one suppressed
-    (itself included)."""
-    cand = np.flatnonzero(ok)
-    if len(cand) == 0:
-        e = np.zeros(0, np.int64)
-        return e, e
-    cand = cand[np.argsort(-score[cand], kind="stable")]
-    c = centres[cand]
-    alive = np.ones(len(cand), dtype=bool)
-    chosen, sizes = [], []
-    for _ in range(max_grasps):                   # one iteration per kept grasp
-        if not alive.any():
-            break
-        i = int(np.argmax(alive))                 # best remaining (cand is sorted)
-        near = alive & (np.sum((c - c[i]) ** 2, axis=-1) <= radius_m ** 2)
-        chosen.append(cand[i])
-        sizes.append(int(near.sum()))
-        alive &= ~near
-    return np.asarray(chosen, dtype=np.int64), np.asarray(sizes, dtype=np.int64)
-
-
 class VPNDetector:
     """VPN grasp detection on a TSDF volume (see the module docstring). ``name`` is ``"vpn"``."""
 
@@ -516,24 +499,11 @@ class VPNDetector:
 
     def __init__(self, path, cfg=None, device: str = "cpu", gripper=None, params=None,
                  min_score: float | None = None):
-        from training.checkpoint import load_checkpoint
-        from training.config import EvalConfig
-        from training.detector import GripperPoints
 
-        ckpt = load_checkpoint(path, map_location=device)
-        if ckpt.get("model", "cpn") != MODEL_NAME:
-            raise ValueError(f"checkpoint {path} holds a {ckpt.get('model', 'cpn')!r} model, not a VPN (model: 'vpn')")
-        self.model = build_vpn(ckpt["model_params"], device)
-        self.model.load_state_dict(ckpt["model_state"])
-        self.model.eval()
-        self.meta = {k: v for k, v in ckpt.items() if k not in ("model_state", "optimizer_state", "scaler_state")}
+        self.model, self.meta = load_kind_model(path, MODEL_NAME, build_vpn, device)
         self.path, self.device = str(path), device
         if gripper is None:
-            if cfg is not None:
-                gripper = cfg.gripper.model()
-            else:
-                from datagen.gripper import Gripper
-                gripper = Gripper()
+            gripper = cfg.gripper.model() if cfg is not None else Gripper()
         self.gripper = gripper
         self.params = params or (cfg.eval if cfg is not None else EvalConfig())
         default = 0.5 if cfg is None else float(getattr(cfg.eval, "vpn_min_score", 0.5))
@@ -541,10 +511,9 @@ class VPNDetector:
         self.points = GripperPoints(self.gripper, self.params.point_spacing_m)
 
     def detect(self, volume: TSDFVolume):
-        from training.detector import MAX_POINTS_PER_CHUNK, Grasps, _Timer, blocking_causes, select_approaches, surface_contacts
 
         P, vp = self.params, self.model.params
-        tm = _Timer()
+        tm = Timer()
         p, n = surface_contacts(volume, P.max_contacts)
         stats = {"contacts": len(p)}
         keep = p[:, 2] - vp.depth_m * np.maximum(-n[:, 2], 0) > volume.floor_z + 0.5 * volume.voxel_size_m
@@ -570,19 +539,8 @@ class VPNDetector:
         tm.lap("select")
         frames = point_frames(p[cand], n[cand], bin_angles(vp.bins)[best[cand]], vp.depth_m)[:, None]   # (C,1,4,4)
         opening = np.clip(width[cand] + P.width_margin_m, 0.0, self.gripper.max_opening_m)
-        ok, _, screened = select_approaches(volume, self.points, frames, opening, MAX_POINTS_PER_CHUNK,
-                                                clearance_m=P.clearance_m)
-        stats["screened_poses"] = int(screened.sum())
-        stats["feasible_points"] = int(ok.sum())
-        if not ok.any():
-            stats.update({f"blocked_{k}": v for k, v in blocking_causes(volume, self.points, frames, opening).items()})
-        tm.lap("approach")
-        k, sizes = radius_nms(frames[:, 0, :3, 3], score[cand], ok, P.cluster_radius_m, P.max_grasps)
-        tm.lap("nms")
-        if len(k) == 0:
-            return Grasps.empty(tm.done(), stats)
-        ci = cand[k]
-        return Grasps(frames[k, 0], opening[k], score[ci], p[ci], p[ci], sizes, tm.done(), stats)
+        return screened_grasps(volume, self.points, frames, opening, score[cand], p[cand], p[cand], P, stats, tm,
+                               selection="nms", counted="points", lap="nms")
 
 
 def vpn_detector(path: str, cfg, device: str = "cpu") -> VPNDetector:
@@ -590,17 +548,6 @@ def vpn_detector(path: str, cfg, device: str = "cpu") -> VPNDetector:
     return VPNDetector(path, cfg, device)
 
 
-def _model_kind():
-    """The registry entry (``training.models.ModelKind``) when that registry exists, else None."""
-    try:
-        from training.models import ModelKind
-    except ModuleNotFoundError as e:
-        if e.name != "training.models":       # the registry exists but an import inside it failed
-            raise
-        return None
-    return ModelKind(name=MODEL_NAME, params=vpn_params, build=build_vpn, dataset=vpn_dataset,
-                     collate=vpn_collate, loss=vpn_loss, detector=vpn_detector)
-
-
-VPN_KIND = _model_kind()
-KIND = VPN_KIND        # the name training.models looks up
+KIND = ModelKind(name=MODEL_NAME, params=vpn_params, build=build_vpn, dataset=vpn_dataset, collate=vpn_collate,
+                 loss=vpn_loss, detector=vpn_detector)
+VPN_KIND = KIND        # the name this module's users know
