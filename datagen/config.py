@@ -146,6 +146,9 @@ class ExecutorConfig:
     # estimated above this (0: no cap); the estimate is in the error message
     max_unit_memory_mb: int = 8192
     lock_wait_s: float = bounded(0.0, ge=0)             # another run writing the same output folder: wait this long, then fail
+    # a temporary of another host (whose writer cannot be checked from here) is swept only once
+    # untouched this long (0: never); this host's go as soon as their writer's pid is dead
+    foreign_tmp_age_s: float = bounded(86400.0, ge=0)
 
     def check(self):
         out = []

@@ -1,7 +1,8 @@
 """File I/O shared by every module: atomic outputs, JSON, checksums, the manifest's JSON lines.
 
-* :func:`atomic_output` writes through a temporary path beside the final one (``.<name>.tmp-<pid>-<hex>``)
-  and renames it when complete, so a reader never sees half an output.
+* :func:`atomic_output` writes through a temporary path beside the final one
+  (``.<name>.tmp-<host>-<pid>-<hex>``, :func:`tmp_name`) and renames it when complete, so a reader
+  never sees half an output; :func:`tmp_writer` reads the writer back from such a name.
 * :func:`sha256_file` and :func:`output_digest` are the checksums recorded in manifests and indexes.
 * :class:`Manifest` reads and appends ``manifest.jsonl``; :func:`check_against_manifest` is a
   reader's check of outputs against the checksums their stage recorded.
@@ -15,13 +16,42 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import shutil
+import socket
 import time
 import uuid
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
+
+HOST = socket.gethostname()
+
+
+def host_tag(host: str) -> str:
+    """A host name as it appears in a temporary's name (filename-safe, at most 64 characters)."""
+    return re.sub(r"[^A-Za-z0-9._-]", "_", host)[:64] or "unknown"
+
+
+def tmp_name(final: str | Path) -> Path:
+    """The temporary path of a write to ``final``: ``.<name>.tmp-<host>-<pid>-<hex>`` beside it, so
+    that on a folder shared by several nodes a sweep can tell whose it is (:func:`tmp_writer`)."""
+    final = Path(final)
+    return final.with_name(f".{final.name}.tmp-{host_tag(HOST)}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def tmp_writer(name: str) -> tuple[str | None, int] | None:
+    """(host, pid) of the writer of a temporary named by :func:`tmp_name`; (None, pid) for the
+    older host-less ``.<name>.tmp-<pid>-<hex>``; None for a name of neither form."""
+    if ".tmp-" not in name:
+        return None
+    parts = name.rpartition(".tmp-")[2].rsplit("-", 2)
+    if len(parts) == 3 and parts[1].isdigit() and parts[0]:
+        return parts[0], int(parts[1])
+    if len(parts) == 2 and parts[0].isdigit():
+        return None, int(parts[0])
+    return None
 
 
 @contextlib.contextmanager
@@ -32,7 +62,7 @@ def atomic_output(final: str | Path):
     is untouched, so a reader never sees half an output."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    tmp = tmp_name(final)
     try:
         yield tmp
         if final.is_dir() and tmp.is_dir():

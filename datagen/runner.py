@@ -17,7 +17,8 @@ and returns counts for the manifest. The function knows nothing of the executor 
 * One writer per output folder: :class:`OutputLock` (``<stage dir>/.lock`` with the holder's
   pid and host). A second run waits ``executor.lock_wait_s`` and then fails naming the holder;
   the lock of a dead process on this host is taken over. The start-up sweep removes only
-  temporaries whose writer process is dead.
+  temporaries whose writer is known dead: this host's, of a pid not alive (a temporary's name
+  carries its writer's host and pid); another host's only past ``executor.foreign_tmp_age_s``.
 * Failures: a unit's exception is retried up to ``executor.retries`` times and then recorded
   as ``failed``; the stage goes on and exits non-zero at the end.
 """
@@ -27,7 +28,6 @@ import contextlib
 import json
 import os
 import shutil
-import socket
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -36,7 +36,7 @@ from typing import Callable, Iterable
 
 from datagen.config import ADDS_UNITS_ONLY, OUTPUT_SECTIONS, stage_hash, stage_hash_of, stage_values  # noqa: F401 (re-exported)
 from datagen.executors import make_executor
-from datagen.fileio import Manifest, output_digest, write_json_atomic
+from datagen.fileio import HOST, Manifest, host_tag, output_digest, tmp_writer, write_json_atomic
 from datagen.progress import progress
 from datagen.worker import Unit, function_ref, result_path, unit_seed
 
@@ -59,14 +59,6 @@ def pid_alive(pid: int) -> bool:
         return True
 
 
-def _tmp_writer_pid(name: str) -> int | None:
-    """The writer's pid in a temporary's name ``.<final>.tmp-<pid>-<hex>``, or None."""
-    tail = name.rpartition(".tmp-")[2]
-    pid = tail.split("-")[0]
-    return int(pid) if pid.isdigit() else None
-
-
-HOST = socket.gethostname()
 
 
 class OutputLocked(OSError):
@@ -298,23 +290,47 @@ def save_resolved_config(cfg, out_dir: str | Path, stage: str) -> None:
     write_json_atomic(Path(out_dir) / "config.json", {"config_hash": stage_hash(cfg, stage), "config": cfg.to_dict()})
 
 
-def _sweep_temporaries(units: list[Unit]) -> None:
-    """Remove temporaries of this stage's outputs whose writer process is dead (a killed run's);
-    never a final output, never a temporary a live process is writing."""
+def sweepable(tmp: Path, foreign_age_s: float, now: float | None = None) -> bool:
+    """Whether a temporary (:func:`datagen.fileio.tmp_name`) is a dead writer's and may go.
+
+    Its holder is known dead only when the name says this host and that pid is not alive here.
+    A temporary of another host (or of the older host-less form) cannot be judged from here: it
+    goes only once untouched for ``foreign_age_s`` seconds (0: never)."""
+    writer = tmp_writer(tmp.name)
+    if writer is None:
+        return False
+    host, pid = writer
+    if host is not None and host == host_tag(HOST):
+        return not pid_alive(pid)
+    if foreign_age_s <= 0:
+        return False
+    try:
+        age = (time.time() if now is None else now) - tmp.lstat().st_mtime
+    except FileNotFoundError:
+        return False
+    return age > foreign_age_s
+
+
+def _sweep_temporaries(units: list[Unit], foreign_age_s: float = 86400.0) -> list[Path]:
+    """Remove temporaries of this stage's outputs whose writer is known dead (:func:`sweepable`);
+    never a final output, never a temporary a live process, or a recent one of another host, is
+    writing. Returns what was removed."""
     seen = set()
+    removed = []
     for u in units:
         final = Path(u.output)
         if final.parent in seen or not final.parent.is_dir():
             continue
         seen.add(final.parent)
         for tmp in final.parent.glob(".*.tmp-*"):
-            pid = _tmp_writer_pid(tmp.name)
-            if pid is None or pid_alive(pid):
+            if not sweepable(tmp, foreign_age_s):
                 continue
             if tmp.is_dir():
                 shutil.rmtree(tmp, ignore_errors=True)
             else:
                 tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
 
 
 def _set_aside(path: Path) -> Path:
@@ -377,7 +393,7 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
         raise ValueError(f"stage {stage}: duplicate unit ids")
     manifest = Manifest(out_dir / "manifest.jsonl")
     summary = Summary(stage=stage, out_dir=str(out_dir), total=len(units))
-    _sweep_temporaries(units)
+    _sweep_temporaries(units, float(getattr(cfg.executor, "foreign_tmp_age_s", 86400.0)))
     t0 = time.perf_counter()
     # Counts of units finished by an earlier run come from their manifest lines, so the summary
     # of a resumed stage describes the whole output, not only what this run added; an output is

@@ -250,8 +250,10 @@ def test_a_stale_lock_is_taken_over_and_only_dead_writers_temporaries_are_swept(
     (tmp_path / ".lock").write_text(json.dumps({"pid": 999999999, "host": units.HOST, "stage": "t"}))
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
-        mine = tmp_path / f".u0.json.tmp-{live.pid}-abcd"
-        dead = tmp_path / ".u1.json.tmp-999999999-abcd"
+        from datagen.fileio import host_tag
+
+        mine = tmp_path / f".u0.json.tmp-{host_tag(units.HOST)}-{live.pid}-abcd"
+        dead = tmp_path / f".u1.json.tmp-{host_tag(units.HOST)}-999999999-abcd"
         mine.write_text("being written")
         dead.write_text("half")
         s = run_stage("t", _cfg(), _units(tmp_path), write_random, tmp_path)

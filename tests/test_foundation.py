@@ -258,9 +258,11 @@ def test_schema_defaults_are_the_command_line_defaults():
 
 
 def test_a_rerun_sweeps_temporaries_of_a_killed_run(tmp_path):
-    stale = tmp_path / ".u0.json.tmp-999999999-abcd"     # a pid no process can have
+    from datagen.fileio import HOST, host_tag
+
+    stale = tmp_path / f".u0.json.tmp-{host_tag(HOST)}-999999999-abcd"     # a pid no process can have
     stale.write_text("half")
-    (tmp_path / ".u1.json.tmp-999999998-ffff").mkdir()
+    (tmp_path / f".u1.json.tmp-{host_tag(HOST)}-999999998-ffff").mkdir()
     s = run_stage("t", _cfg("serial"), _units(tmp_path, 2), write_random, tmp_path)
     assert s.ok == 2 and not list(tmp_path.glob(".*.tmp-*"))
 
