@@ -140,8 +140,14 @@ class Manifest:
 
     def append(self, record: dict) -> None:
         record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), **record}
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record, default=json_default) + "\n")
+        line = json.dumps(record, default=json_default) + "\n"
+        with open(self.path, "ab+") as f:
+            # a last line cut by a crash (no newline) ends here, so this record is a line of its own
+            if f.seek(0, os.SEEK_END) > 0:
+                f.seek(-1, os.SEEK_END)
+                if f.read(1) != b"\n":
+                    line = "\n" + line
+            f.write(line.encode())
             f.flush()
             os.fsync(f.fileno())
 

@@ -217,6 +217,7 @@ class Summary:
     skipped: int = 0            # bad input (SkipUnit)
     done_before: int = 0        # complete from an earlier run (verified)
     redone: int = 0             # outputs of an earlier run rejected on resume and re-done
+    adopted: int = 0            # of done_before: outputs no manifest line recorded, adopted on their checks
     seconds: float = 0.0
     unit_seconds: float = 0.0   # summed time of the completed units (this run and earlier ones)
     counts: dict = field(default_factory=dict)
@@ -236,6 +237,7 @@ class Summary:
     def to_dict(self) -> dict:
         return {"stage": self.stage, "out_dir": self.out_dir, "total": self.total, "ok": self.ok,
                 "failed": self.failed, "skipped": self.skipped, "done_before": self.done_before, "redone": self.redone,
+                "adopted": self.adopted,
                 "seconds": round(self.seconds, 3), "unit_seconds": round(self.unit_seconds, 3), "counts": self.counts, "failures": self.failures,
                 "skips": self.skips,
                 **self.extra}
@@ -243,6 +245,9 @@ class Summary:
     def lines(self) -> list[str]:
         out = [f"[{self.stage}] {self.ok} ok, {self.done_before} already done, {self.skipped} skipped, "
                f"{self.failed} failed of {self.total} units in {self.seconds:.1f} s -> {self.out_dir}"]
+        if self.adopted:
+            out.append(f"  {self.adopted} output(s) with no manifest record adopted after their checks (schema, "
+                       f"stage hash, checksum where one survives); {self.redone} re-done")
         if self.redone:
             out.append(f"  {self.redone} earlier output(s) failed the resume check and were re-done (see manifest.jsonl)")
         if self.counts:
@@ -353,6 +358,60 @@ def _recovered_result(u: Unit) -> dict | None:
     return r if isinstance(r, dict) and r.get("unit") == u.id and r.get("status") == "ok" and r.get("sha256") else None
 
 
+def output_stage_hash(path: str | Path) -> str | None:
+    """The stage hash an output carries (HDF5 root attribute or a JSON file's ``config_hash``), or
+    None when it carries none."""
+    p = Path(path)
+    try:
+        if p.suffix == ".h5" and p.is_file():
+            import h5py
+
+            with h5py.File(p, "r") as f:
+                v = f.attrs.get("config_hash")
+            return (v.decode() if isinstance(v, bytes) else str(v)) if v is not None else None
+        if p.suffix == ".json" and p.is_file():
+            d = json.loads(p.read_text())
+            return str(d["config_hash"]) if isinstance(d, dict) and "config_hash" in d else None
+    except (OSError, ValueError, KeyError):
+        return None
+    return None
+
+
+def surviving_checksums(out_dir: Path) -> dict:
+    """{output file name: sha256} recorded outside the manifest when the outputs were written: the
+    folder's ``index.json`` (a scenes folder's shard list); empty when there is none."""
+    try:
+        index = json.loads((Path(out_dir) / "index.json").read_text())
+        return {str(e["path"]): str(e["sha256"]) for e in index.get("shards", []) if e.get("sha256")}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def adoption_problem(u: Unit, want_hash: str, check: Callable | None, sums: dict) -> tuple[str | None, str | None]:
+    """(why an output that no manifest line records cannot be adopted or None, its sha256 when it
+    can): it must pass :func:`check_output` and the stage's own check, carry this config's stage
+    hash, and match the checksum recorded for it outside the manifest where one survives."""
+    got = output_stage_hash(u.output)
+    if got is None:
+        return ("no manifest line records this output, nor a result left beside it, and it carries no "
+                "stage hash to check it by"), None
+    if got != want_hash:
+        return f"its stage hash {got} is not this config's {want_hash}", None
+    why = check_output(u.output)
+    if why is None and check is not None:
+        why = check(u, Path(u.output))
+    if why:
+        return why, None
+    try:
+        digest = output_digest(u.output)
+    except OSError as e:
+        return f"{u.output}: unreadable ({e})", None
+    want = sums.get(Path(u.output).name)
+    if want and want != digest:
+        return f"checksum {digest[:12]}... differs from the {want[:12]}... its index recorded", None
+    return None, digest
+
+
 def _resume_problem(u: Unit, record: dict | None, check: Callable | None) -> tuple[str | None, str | None]:
     """(why the unit's existing output must be re-done or None, its sha256 when accepted)."""
     if record is None:
@@ -405,6 +464,8 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
         elif r.get("status") == "redo":
             earlier.pop(r["unit"], None)
     pending = []
+    sums = surviving_checksums(out_dir)
+    want_hash = stage_hash(cfg, stage)
     for u in units:
         recovered = None
         if Path(u.output).exists() and u.id not in earlier:
@@ -412,6 +473,23 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
             recovered = _recovered_result(u)
             if recovered is not None:
                 earlier[u.id] = recovered
+        if Path(u.output).exists() and u.id not in earlier:
+            # no record at all (manifest.jsonl deleted or cut short): adopted on its own checks
+            why, digest = adoption_problem(u, want_hash, check, sums)
+            if why is None:
+                summary.done_before += 1
+                summary.adopted += 1
+                manifest.append({"unit": u.id, "status": "done", "error": "", "seed": unit_seed(cfg.seed, stage, u.id),
+                                 "seconds": 0.0, "counts": {}, "sha256": digest, "adopted": True,
+                                 "checksum_checked": Path(u.output).name in sums})
+                continue
+            aside = _set_aside(Path(u.output))
+            summary.redone += 1
+            manifest.append({"unit": u.id, "status": "redo", "error": f"{u.output}: {why}; set aside as {aside.name}",
+                             "seed": unit_seed(cfg.seed, stage, u.id), "seconds": 0.0, "counts": {}})
+            result_path(u.output).unlink(missing_ok=True)
+            pending.append(u)
+            continue
         if Path(u.output).exists():
             why, digest = _resume_problem(u, earlier.get(u.id), check)
             if why is None:

@@ -71,3 +71,72 @@ def test_only_temporaries_of_known_dead_holders_are_swept(tmp_path):
     finally:
         live.kill()
         live.wait()
+
+
+# ----------------------------------------------------------------------------- a lost manifest
+def _stage_args(out: Path, stage: str):
+    from tests.conftest import TINY_PIPELINE
+
+    return [f"stage={stage}", f"out={out}", *TINY_PIPELINE]
+
+
+def _copy_dataset(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst, symlinks=True)
+    for lock in dst.rglob(".lock"):
+        lock.unlink()
+    return dst
+
+
+def test_label_without_its_manifest_adopts_checked_outputs_and_redoes_the_rest(tiny_dataset, tmp_path, capsys):
+    import h5py
+
+    from datagen.__main__ import main
+
+    out = _copy_dataset(tiny_dataset, tmp_path / "run")
+    folder = out / "labels" / "demo"
+    files = sorted(folder.glob("*.h5"))
+    assert len(files) == 2
+    before = {p.name: p.read_bytes() for p in files}
+    (folder / "manifest.jsonl").unlink()
+    with h5py.File(files[1], "r+") as f:       # another config's output cannot be adopted
+        f.attrs["config_hash"] = "0" * 16
+    capsys.readouterr()
+    assert main(_stage_args(out, "label")) == 0
+    said = capsys.readouterr().out
+    assert "1 output(s) with no manifest record adopted" in said and "1 re-done" in said, said
+    rows = {r["unit"]: r for r in Manifest(folder / "manifest.jsonl").read()}
+    adopted = [u for u, r in rows.items() if r.get("adopted")]
+    assert adopted == [files[0].stem] and rows[files[0].stem]["status"] == "done"
+    assert rows[files[1].stem]["status"] == "ok"
+    assert any(r["status"] == "redo" and "stage hash" in r["error"] for r in Manifest(folder / "manifest.jsonl").read())
+    assert files[0].read_bytes() == before[files[0].name], "an adopted output is not rewritten"
+    with h5py.File(files[1], "r") as f:
+        assert f.attrs["config_hash"] != "0" * 16
+
+
+def test_scenes_with_a_cut_manifest_adopt_shards_matching_their_index(tiny_dataset, tmp_path, capsys):
+    from datagen.__main__ import main
+
+    out = _copy_dataset(tiny_dataset, tmp_path / "run")
+    folder = out / "scenes" / "demo"
+    shards = sorted(folder.glob("shard-*.h5"))
+    assert len(shards) == 2
+    # the manifest cut in the middle of its first line (a driver killed while writing it)
+    (folder / "manifest.jsonl").write_text((folder / "manifest.jsonl").read_text()[:40])
+    raw = bytearray(shards[1].read_bytes())        # a flipped byte the index's sha256 catches
+    raw[-200] ^= 0xFF
+    shards[1].write_bytes(bytes(raw))
+    mtime = shards[0].stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(_stage_args(out, "scenes")) == 0
+    said = capsys.readouterr().out
+    assert "1 output(s) with no manifest record adopted" in said and "1 re-done" in said, said
+    rows = Manifest(folder / "manifest.jsonl").read()
+    done = [r for r in rows if r.get("adopted")]
+    assert [r["unit"] for r in done] == [shards[0].stem] and done[0]["checksum_checked"]
+    redo = [r for r in rows if r["status"] == "redo"]
+    assert len(redo) == 1 and redo[0]["unit"] == shards[1].stem
+    assert shards[0].stat().st_mtime_ns == mtime
+    assert main(["stage=verify", f"data={folder}", f"out={tmp_path / 'v'}", "executor=serial", "progress=false"]) == 0
