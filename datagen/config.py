@@ -139,6 +139,10 @@ class ExecutorConfig:
     address: Optional[str] = None        # ray: cluster address; default RAY_ADDRESS or a local instance
     max_in_flight: int = 0               # 0: 2 x workers
     retries: int = 2                     # re-runs of a unit whose worker died or that raised
+    # a unit running longer than this is stopped (its worker process killed and replaced),
+    # recorded as failed (UnitTimeout) and not retried; the stage goes on (0: no limit;
+    # process and ray executors; serial runs in the driver and cannot be stopped)
+    unit_timeout_s: float = bounded(0.0, ge=0)
     num_cpus_per_unit: float = bounded(1.0, gt=0)
     num_gpus_per_unit: float = bounded(0.0, ge=0)      # ray: GPUs per unit (e.g. 0.25 for scenes fusion/rendering on GPU nodes)
     memory_per_unit_mb: int = 0          # ray: memory resource per unit (0: unset)

@@ -8,6 +8,14 @@ that does this is written once (:meth:`Executor._schedule`); an executor supplie
 submit a unit, wait for finished ones and read a result (:func:`failure` for a unit whose
 worker never returned one).
 
+A unit running past ``executor.unit_timeout_s`` (0: no limit) is stopped: locally its worker
+process is killed and replaced (:mod:`datagen.procpool`: one unit per process over its own
+pipe, so exactly that unit's worker), on Ray its task is cancelled with ``force=True`` (which
+kills its worker; the limit counts from submission, so no more tasks are kept in flight than
+the cluster's unit slots). It is recorded as failed (``UnitTimeout: ...``) and never retried:
+it would only run past its limit again. A local worker that dies fails only its own unit,
+with the signal that ended it (SIGKILL: as the kernel's OOM killer kills).
+
 Local worker processes never outlive the driver: each asks the kernel for SIGKILL when its
 parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``) and watches its parent's pid from a thread (any
 platform), so a driver killed by SIGKILL, SIGTERM or a lost session takes its workers with it;
@@ -18,6 +26,7 @@ that kills what is left of it when the driver dies.
 from __future__ import annotations
 
 import os
+import time
 from collections import deque
 from typing import Any, Callable, Hashable, Iterable, Iterator
 
@@ -26,6 +35,9 @@ from datagen.worker import Unit, execute_unit
 
 __all__ = ["Executor", "ProcessExecutor", "RayExecutor", "SerialExecutor", "cpu_count", "failure",
            "local_workers", "make_executor"]
+
+
+TIMEOUT = "UnitTimeout"     # the error of a unit stopped at executor.unit_timeout_s (never retried)
 
 
 def failure(unit: Unit, error: str) -> dict:
@@ -39,6 +51,7 @@ class Executor:
         self.workers = local_workers(cfg.workers, units)
         self.max_in_flight = cfg.max_in_flight or 2 * self.workers
         self.retries = cfg.retries
+        self.timeout_s = float(getattr(cfg, "unit_timeout_s", 0.0) or 0.0)
 
     def __enter__(self):
         return self
@@ -54,19 +67,18 @@ class Executor:
 
     def _final(self, result: dict, attempt: int) -> bool:
         """Whether a result is final (else the unit is run again)."""
+        if result["status"] == "failed" and str(result.get("error", "")).startswith(TIMEOUT):
+            return True       # a unit over its time limit would only run past it again
         return result["status"] != "failed" or attempt > self.retries
 
     # a retried unit runs again at once (serial) or after the units already waiting
     retry_first = False
 
     def _schedule(self, units: list[Unit], submit: Callable[[Unit], Hashable],
-                  finished: Callable[[list], Iterable], outcome: Callable[[Any, Unit], dict],
-                  lost: Callable[[], bool] = lambda: False) -> Iterator[dict]:
+                  finished: Callable[[list], Iterable], outcome: Callable[[Any, Unit], dict]) -> Iterator[dict]:
         """The one retry loop of every executor: at most ``max_in_flight`` units submitted, each
         finished one's result (``outcome(handle, unit)``) yielded with its attempt number, a
-        failed attempt re-queued while retries are left (yielded with ``retry: True``). When
-        ``lost()`` says the units still in flight are gone (a broken pool), they are queued
-        again without counting an attempt."""
+        failed attempt re-queued while retries are left (yielded with ``retry: True``)."""
         queue = deque((u, 1) for u in units)
         in_flight: dict = {}
         while queue or in_flight:
@@ -85,10 +97,6 @@ class Executor:
                         queue.appendleft((u, attempt + 1))
                     else:
                         queue.append((u, attempt + 1))
-            if lost():
-                for handle, (u, attempt) in list(in_flight.items()):
-                    queue.appendleft((u, attempt))
-                in_flight.clear()
 
 
 class SerialExecutor(Executor):
@@ -112,66 +120,41 @@ class SerialExecutor(Executor):
 
 
 class ProcessExecutor(Executor):
-    """Local worker processes (spawned, so MuJoCo/EGL/torch state is never forked)."""
+    """Local worker processes (spawned, so MuJoCo/EGL/torch state is never forked), one unit at a
+    time each (:class:`datagen.procpool.WorkerPool`): a unit over ``executor.unit_timeout_s`` has
+    its worker killed and replaced, a worker that dies fails only its own unit."""
 
     def __init__(self, cfg, units: int | None = None):
         super().__init__(cfg, units)
         self._pool = None
 
     def _new_pool(self):
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        from datagen.procpool import WorkerPool
 
-        from datagen import _worker
-
-        # The initializer's module imports no numpy, so its thread limits precede every library.
-        return ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
-                                   initializer=_worker.init, initargs=(os.getpid(),))
+        return WorkerPool(self.workers, self.timeout_s)
 
     def close(self, abort: bool = False):
         if self._pool is not None:
-            if abort:
-                # interrupted or failing driver: the units in flight are not waited for (their
-                # temporaries are swept by the next run)
-                for p in list(getattr(self._pool, "_processes", {}).values()):
-                    p.terminate()
-                self._pool.shutdown(wait=False, cancel_futures=True)
-            else:
-                self._pool.shutdown(wait=True, cancel_futures=True)
+            # interrupted or failing driver: the units in flight are not waited for (their
+            # temporaries are swept by the next run)
+            self._pool.close(abort=abort)
             self._pool = None
 
     def run(self, fn_ref, units, cfg_dict, stage):
-        from concurrent.futures import FIRST_COMPLETED, wait
-        from concurrent.futures.process import BrokenProcessPool
-
         self._pool = self._pool or self._new_pool()
-        broken = []
+        pool = self._pool
+        done: dict = {}
 
-        def submit(u):
-            return self._pool.submit(execute_unit, fn_ref, u, cfg_dict, stage)
+        def finished(handles):
+            for handle, result, why in pool.finished():
+                done[handle] = (result, why)
+                yield handle
 
-        def finished(futures):
-            return wait(futures, return_when=FIRST_COMPLETED)[0]
+        def outcome(handle, u):
+            result, why = done.pop(handle)
+            return result if result is not None else failure(u, why)
 
-        def outcome(fut, u):
-            try:
-                return fut.result()
-            except BrokenProcessPool as e:
-                broken.append(True)
-                return failure(u, f"WorkerDied: the worker process running this unit exited ({e})")
-            except Exception as e:  # noqa: BLE001 - e.g. a result that cannot be pickled
-                return failure(u, f"{type(e).__name__}: {e}")
-
-        def lost():
-            # every unit still in a dead pool is lost: they are queued again and a fresh pool started
-            if not broken:
-                return False
-            broken.clear()
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = self._new_pool()
-            return True
-
-        yield from self._schedule(units, submit, finished, outcome, lost)
+        yield from self._schedule(units, lambda u: pool.submit(fn_ref, u, cfg_dict, stage), finished, outcome)
 
 
 class RayExecutor(Executor):
@@ -237,14 +220,44 @@ class RayExecutor(Executor):
         remote = ray.remote(execute_unit).options(**options)
         cfg_ref = ray.put(cfg_dict)
 
+        started: dict = {}
+        timed_out: set = set()
+        if self.timeout_s > 0:
+            # the limit counts from submission: no more tasks in flight than the cluster runs at once
+            self.max_in_flight = min(self.max_in_flight, self.workers)
+
+        def submit(u):
+            ref = remote.remote(fn_ref, u, cfg_ref, stage)
+            started[ref] = time.monotonic()
+            return ref
+
+        def finished(refs):
+            while True:
+                wait_s = None
+                if self.timeout_s > 0:
+                    wait_s = max(0.0, min(started[r] + self.timeout_s for r in refs) - time.monotonic())
+                ready = ray.wait(refs, num_returns=1, timeout=wait_s)[0]
+                if ready:
+                    return ready
+                late = [r for r in refs if time.monotonic() - started[r] >= self.timeout_s]
+                for r in late:      # kills the worker process running it; Ray starts another
+                    ray.cancel(r, force=True)
+                    timed_out.add(r)
+                if late:
+                    return late
+
         def outcome(ref, u):
+            t0 = started.pop(ref, None)
+            if ref in timed_out:
+                timed_out.discard(ref)
+                return failure(u, f"{TIMEOUT}: unit {u.id} ran past executor.unit_timeout_s={self.timeout_s:g} s "
+                                  f"({time.monotonic() - (t0 or 0):.0f} s in flight); its task was cancelled and its worker killed")
             try:
                 return ray.get(ref)
             except Exception as e:  # noqa: BLE001 - worker died past Ray's own retries
                 return failure(u, f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
 
-        yield from self._schedule(units, lambda u: remote.remote(fn_ref, u, cfg_ref, stage),
-                                  lambda refs: ray.wait(refs, num_returns=1)[0], outcome)
+        yield from self._schedule(units, submit, finished, outcome)
 
 
 def make_executor(cfg, units: int | None = None) -> Executor:

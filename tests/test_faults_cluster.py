@@ -140,3 +140,90 @@ def test_scenes_with_a_cut_manifest_adopt_shards_matching_their_index(tiny_datas
     assert len(redo) == 1 and redo[0]["unit"] == shards[1].stem
     assert shards[0].stat().st_mtime_ns == mtime
     assert main(["stage=verify", f"data={folder}", f"out={tmp_path / 'v'}", "executor=serial", "progress=false"]) == 0
+
+
+# ----------------------------------------------------------------------------- time limits
+def _gone(pid: int, wait_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0]
+        except OSError:
+            return True
+        if state == "Z":
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.mark.parametrize("executor", ["process", pytest.param("ray", marks=pytest.mark.slow)])
+def test_a_unit_over_its_time_limit_is_stopped_recorded_and_the_stage_goes_on(executor, tmp_path):
+    from tests import fault_fns
+
+    cfg = runner_cfg(executor)
+    cfg.executor.unit_timeout_s = 4.0 if executor == "process" else 15.0   # a Ray worker starts slower
+    cfg.executor.retries = 2
+    units = _units(tmp_path, 5)
+    units[1] = Unit(id="u1", output=str(tmp_path / "u1.json"), payload={"hang": str(tmp_path / "stuck.pid")})
+    t = time.monotonic()
+    s = run_stage("t", cfg, units, fault_fns.hang_or_write, tmp_path)
+    assert time.monotonic() - t < 60, "the stuck unit held the stage"
+    assert (s.ok, s.failed) == (4, 1)
+    assert s.failures[0][0] == "u1" and "UnitTimeout" in s.failures[0][1] and "unit_timeout_s=" in s.failures[0][1]
+    rows = _rows(tmp_path, "u1")
+    assert [(r["attempt"], r["status"]) for r in rows] == [(1, "failed")], "a timed-out unit is not retried"
+    assert _gone(int((tmp_path / "stuck.pid").read_text())), "the stuck worker was killed"
+    assert sorted(p.name for p in tmp_path.glob("u*.json")) == ["u0.json", "u2.json", "u3.json", "u4.json"]
+
+
+@pytest.mark.slow
+def test_coacd_on_a_pathological_mesh_is_stopped_by_the_time_limit(tmp_path, capsys):
+    """A real CoACD run (native code, minutes with these settings) is stopped at the limit; the
+    convex object of the same set is converted."""
+    import trimesh
+
+    from datagen.__main__ import main
+
+    src = tmp_path / "objects"
+    src.mkdir()
+    trimesh.creation.box([0.04, 0.05, 0.06]).export(src / "box.obj")
+    trimesh.creation.torus(0.04, 0.012, major_sections=64, minor_sections=32).export(src / "torus.obj")
+    out = tmp_path / "out"
+    t = time.monotonic()
+    code = main(["stage=meshes", "objects=folder", f"objects.path={src}", "objects.name=mine", f"out={out}",
+                 "objects.coacd_threshold=0.01", "objects.coacd_max_hulls=64", "objects.coacd_mcts_iterations=400",
+                 "objects.coacd_resolution=20000", "objects.coacd_preprocess_resolution=100", "objects.coacd_cache=false",
+                 "executor=process", "executor.workers=2", "executor.unit_timeout_s=25", "progress=false"])
+    assert time.monotonic() - t < 90
+    assert code == 1
+    rows = {r["unit"]: r for r in Manifest(out / "meshes" / "mine" / "manifest.jsonl").read()}
+    torus = [r for u, r in rows.items() if "torus" in u]
+    box = [r for u, r in rows.items() if "box" in u]
+    assert torus[0]["status"] == "failed" and torus[0]["error"].startswith("UnitTimeout"), torus
+    assert box[0]["status"] == "ok"
+    assert "FAILED" in capsys.readouterr().out
+
+
+# ----------------------------------------------------------------------------- killed workers
+@pytest.mark.parametrize("executor", ["process", pytest.param("ray", marks=pytest.mark.slow)])
+def test_a_worker_killed_as_by_the_oom_killer_is_recorded_retried_then_failed_by_name(executor, tmp_path):
+    from tests import fault_fns
+
+    cfg = runner_cfg(executor)
+    cfg.executor.retries = 2
+    counts = tmp_path / "kills"
+    units = _units(tmp_path, 4)
+    units[0] = Unit(id="u0", output=str(tmp_path / "u0.json"), payload={"kills": 1, "count_dir": str(counts)})
+    units[3] = Unit(id="u3", output=str(tmp_path / "u3.json"), payload={"kills": -1, "count_dir": str(counts)})
+    s = run_stage("t", cfg, units, fault_fns.sigkilled, tmp_path)
+    assert (s.ok, s.failed) == (3, 1) and not s.success
+    assert s.failures[0][0] == "u3"
+    rows = _rows(tmp_path, "u3")
+    assert [(r["attempt"], r["status"]) for r in rows] == [(1, "retried"), (2, "retried"), (3, "failed")]
+    if executor == "process":
+        assert all("SIGKILL" in r["error"] and "u3" in r["error"] for r in rows), rows
+    assert len(list(counts.glob("u3.*"))) == 3, "run exactly 1 + executor.retries times"
+    assert [r["status"] for r in _rows(tmp_path, "u0")] == ["retried", "ok"]
+    # the others ran once each, on workers the killed ones did not take down
+    for u in ("u1", "u2"):
+        assert [r["status"] for r in _rows(tmp_path, u)] == ["ok"]
