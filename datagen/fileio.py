@@ -13,6 +13,7 @@ checkpoints, exports) write through this module, never through the stage runner.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -54,6 +55,34 @@ def tmp_writer(name: str) -> tuple[str | None, int] | None:
     return None
 
 
+class DiskFull(OSError):
+    """An output could not be written for want of space (or quota); the message names it."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+@contextlib.contextmanager
+def hdf5_file(path: str | Path):
+    """An HDF5 file for writing, built in memory and written to ``path`` in one plain write
+    when the block ends. A disk that fills up then raises ``OSError`` (ENOSPC) from that write,
+    where the HDF5 library writing to disk directly can fail inside its own clean-up (and has
+    crashed the process); nothing is written when the block raises."""
+    import h5py
+
+    f = h5py.File(f"{Path(path).name}-{uuid.uuid4().hex}", "w", driver="core", backing_store=False)
+    try:
+        yield f
+        f.flush()
+        image = f.id.get_file_image()
+    finally:
+        f.close()
+    with open(path, "wb") as out:
+        out.write(image)
+        out.flush()
+        os.fsync(out.fileno())
+
+
 @contextlib.contextmanager
 def atomic_output(final: str | Path):
     """Yield a temporary path beside ``final``; rename it to ``final`` when the block succeeds.
@@ -68,6 +97,12 @@ def atomic_output(final: str | Path):
         if final.is_dir() and tmp.is_dir():
             shutil.rmtree(final)
         os.replace(tmp, final)
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise DiskFull(e.errno, f"no space left on the device of {final} while writing it ({e.strerror}); "
+                                    f"nothing was kept of it: free space there and run the same command again",
+                           str(final)) from None
+        raise
     finally:
         if tmp.is_dir():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.fileio import atomic_output, mismatch_problem, sha256_file, write_json_atomic
+from datagen.fileio import atomic_output, hdf5_file, mismatch_problem, sha256_file, write_json_atomic
 from datagen.formats import check_arrays
 from datagen.schema import COMPRESSION, check_file, write_root_attrs
 
@@ -88,14 +88,12 @@ def write_scene(f, scene: dict, compression: str = "gzip", level: int = 1) -> No
 def write_shard(path: str | Path, scenes: list[dict], config_hash: str, attrs: dict | None = None,
                 compression: str = "gzip", level: int = 1) -> Path:
     """Write a shard atomically (temporary file + rename). ``attrs`` go to the root."""
-    import h5py
-
     if not scenes:
         raise ValueError(f"{path}: refusing to write a shard without scenes")
     for scene in scenes:        # every scene against the schema before anything is written
         check_arrays(KIND, {k: np.asarray(v) for k, v in scene["arrays"].items()}, f"{path}: scene {scene['id']}")
     with atomic_output(path) as tmp:
-        with h5py.File(tmp, "w") as f:
+        with hdf5_file(tmp) as f:
             write_root_attrs(f, KIND, config_hash, **{k: _attr_value(v) for k, v in (attrs or {}).items()})
             for scene in scenes:
                 write_scene(f, scene, compression, level)

@@ -227,3 +227,74 @@ def test_a_worker_killed_as_by_the_oom_killer_is_recorded_retried_then_failed_by
     # the others ran once each, on workers the killed ones did not take down
     for u in ("u1", "u2"):
         assert [r["status"] for r in _rows(tmp_path, u)] == ["ok"]
+
+
+# ----------------------------------------------------------------------------- a full disk
+def _digest(folder: Path) -> str:
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "dataset_digest.py"), str(folder)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return proc.stdout.strip().splitlines()[-1].split()[0]
+
+
+@pytest.fixture()
+def small_disk(tmp_path):
+    """A size-limited tmpfs mounted in the test (needs the right to mount: root, or a user
+    namespace that grants it), unmounted afterwards whatever happens. Yields (dir, resize)."""
+    import shutil
+
+    if not shutil.which("mount") or not sys.platform.startswith("linux"):
+        pytest.skip("no mount(8) on this platform: a size-limited file system cannot be made")
+    d = tmp_path / "disk"
+    d.mkdir()
+    probe = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(d)], capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.skip(f"this platform forbids mounting a tmpfs here ({probe.stderr.strip()[:200]})")
+
+    def resize(size_bytes: int) -> None:
+        r = subprocess.run(["mount", "-o", f"remount,size={size_bytes}", str(d)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+
+    try:
+        yield d, resize
+    finally:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def test_a_disk_filling_during_scenes_fails_naming_the_path_and_resumes_to_the_same_data(tiny_dataset, small_disk,
+                                                                                          tmp_path, capsys):
+    import shutil
+
+    from datagen.__main__ import main
+
+    disk, resize = small_disk
+    out = tmp_path / "run"
+    out.mkdir()
+    for part in ("meshes", "analysis", "labels"):
+        _copy_dataset(tiny_dataset / part, out / part)
+    (out / "scenes").symlink_to(disk)
+    ref = tiny_dataset / "scenes" / "demo"
+    first = (ref / "shard-00000.h5").stat().st_size
+    # room for the first shard and the folder's small files, not for the second shard
+    resize(first + 48 * 1024)
+    capsys.readouterr()
+    assert main(_stage_args(out, "scenes")) == 1
+    said = capsys.readouterr()
+    folder = out / "scenes" / "demo"
+    target = folder / "shard-00001.h5"
+    assert "no space left" in said.out and str(target) in said.out, said.out
+    assert "Traceback" not in said.err
+    assert (folder / "shard-00000.h5").is_file()
+    assert not target.exists(), "no partial shard under its final name"
+    assert not list(folder.glob(".*.tmp-*")), "nothing half-written left behind"
+    failed = [r for r in Manifest(folder / "manifest.jsonl").read() if r["status"] == "failed"]
+    assert [r["unit"] for r in failed] == ["shard-00001"] and str(target) in failed[0]["error"]
+    mtime = (folder / "shard-00000.h5").stat().st_mtime_ns
+    resize(8 * 1024 * 1024)          # space freed
+    assert main(_stage_args(out, "scenes")) == 0
+    rows = Manifest(folder / "manifest.jsonl").read()
+    assert [r["status"] for r in rows if r["unit"] == "shard-00000"][-1] == "done"
+    assert [r["status"] for r in rows if r["unit"] == "shard-00001"][-1] == "ok"
+    assert (folder / "shard-00000.h5").stat().st_mtime_ns == mtime, "the finished shard was not redone"
+    assert _digest(folder) == _digest(ref), "the resumed data differ from an undisturbed run's"
+    shutil.rmtree(folder)            # the mount is removed by the fixture

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.fileio import atomic_output
+from datagen.fileio import atomic_output, hdf5_file
 from datagen.schema import DATASETS, SchemaError, open_checked, write_array, write_root_attrs
 
 
@@ -108,14 +108,12 @@ def write_file(path, kind: str, data: dict, attrs: dict) -> Path:
     """Check ``data`` against the schema of ``kind``, then write it atomically with the root
     attributes (``attrs`` holds ``config_hash`` and the kind's own attributes), each array
     through :func:`datagen.schema.write_array` (compressed beyond a few elements)."""
-    import h5py
-
     path = Path(path)
     check_arrays(kind, data, str(path))
     extra = dict(attrs)
     config_hash = extra.pop("config_hash")
     with atomic_output(path) as tmp:
-        with h5py.File(tmp, "w") as f:
+        with hdf5_file(tmp) as f:
             write_root_attrs(f, kind, config_hash, **extra)
             for k, v in data.items():
                 write_array(f, k, v)
