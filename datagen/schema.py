@@ -163,6 +163,9 @@ def check_file(f, kind: str | None = None, path: str | Path | None = None) -> No
         got = got.decode() if isinstance(got, bytes) else got
         if got != kind:
             raise SchemaError(f"{name}: file kind {got!r}, expected {kind!r}")
+    from datagen.limits import check_hdf5_sizes
+
+    check_hdf5_sizes(f, name)     # absurd declared shapes, compression bombs: before anything is read
 
 
 def open_checked(path: str | Path, kind: str | None = None, mode: str = "r"):

@@ -182,6 +182,11 @@ def load_mesh_file(path: str | Path):
         raise BadFile("file not found")
     if path.stat().st_size == 0:
         raise BadFile("empty file")
+    from datagen.limits import check_mesh_header
+
+    lie = check_mesh_header(path)
+    if lie:
+        raise BadFile(lie)
     try:
         loaded = trimesh.load(path, force="mesh", process=False)
     except Exception as e:  # noqa: BLE001 - any parser error is bad input

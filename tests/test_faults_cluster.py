@@ -298,3 +298,171 @@ def test_a_disk_filling_during_scenes_fails_naming_the_path_and_resumes_to_the_s
     assert (folder / "shard-00000.h5").stat().st_mtime_ns == mtime, "the finished shard was not redone"
     assert _digest(folder) == _digest(ref), "the resumed data differ from an undisturbed run's"
     shutil.rmtree(folder)            # the mount is removed by the fixture
+
+
+# ----------------------------------------------------------------------------- hostile inputs
+def _run_measured(args: list[str], tmp_path: Path, timeout: float = 180.0) -> tuple[int, str, str, float]:
+    """Run ``python args...`` and return (exit code, stdout, stderr, peak RSS in MB of that
+    process, from the kernel's accounting of it: os.wait4)."""
+    out, err = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    with open(out, "w") as o, open(err, "w") as e:
+        proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=o, stderr=e)
+        deadline = time.monotonic() + timeout
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.monotonic() > deadline:
+                proc.kill()
+                proc.wait()
+                raise AssertionError(f"{args} ran past {timeout} s")
+            time.sleep(0.05)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return proc.returncode, out.read_text(), err.read_text(), usage.ru_maxrss / 1024.0
+
+
+def _hostile_shard(path: Path, how: str) -> Path:
+    """A scenes shard with this project's root attributes whose one TSDF dataset declares an
+    absurd shape with no data behind it, or is a compression bomb (1 GB of zeros in 100 chunks of
+    10 MB, each stored as a few kB of deflate)."""
+    import zlib
+
+    import h5py
+    import numpy as np
+
+    from datagen.schema import write_root_attrs
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        write_root_attrs(f, "scenes", "0" * 16)
+        f.attrs.update(num_scenes=1, num_volumes=1, pairs_by_kind=json.dumps({}))
+        g = f.create_group("scene-000000")
+        if how == "shape":
+            g.create_dataset("volume/tsdf", shape=(1, 10**5, 10**5, 10**5), dtype=np.float32, chunks=(1, 64, 64, 64))
+        else:
+            ds = g.create_dataset("volume/tsdf", shape=(1, 1000, 500, 500), dtype=np.float32,
+                                  chunks=(1, 10, 500, 500), compression="gzip")
+            chunk = zlib.compress(np.zeros((1, 10, 500, 500), np.float32).tobytes(), 9)
+            for i in range(100):
+                ds.id.write_direct_chunk((0, 10 * i, 0, 0), chunk)
+    return path
+
+
+RSS_BOUND_MB = 700      # an interpreter with torch and h5py loaded; reading either dataset takes > 1000 MB
+
+
+@pytest.mark.parametrize("how", ["shape", "bomb"])
+def test_verify_refuses_absurd_shapes_and_compression_bombs_in_bounded_memory(how, tmp_path):
+    data = tmp_path / "scenes"
+    _hostile_shard(data / "shard-00000.h5", how)
+    code, out, err, rss = _run_measured(["-m", "datagen", "stage=verify", f"data={data}", f"out={tmp_path / 'v'}",
+                                         "executor=serial", "progress=false"], tmp_path)
+    assert code == 1, out + err
+    assert "shard-00000.h5" in out and "volume/tsdf" in out, out
+    assert ("compression bomb" if how == "bomb" else "declares shape") in out, out
+    assert "Traceback" not in err
+    assert rss < RSS_BOUND_MB, f"peak RSS {rss:.0f} MB"
+
+
+@pytest.mark.parametrize("how", ["shape", "bomb"])
+def test_train_refuses_a_hostile_shard_with_one_line_in_bounded_memory(how, tmp_path):
+    from datagen import shards as sh
+
+    data = tmp_path / "scenes"
+    _hostile_shard(data / "shard-00000.h5", how)
+    # a consistent folder (an index with the file's true checksum): only the sizes give it away
+    (data / "index.json").write_text(json.dumps({"index_version": 1, "kind": "scenes", "object_set": "x",
+                                                 "config_hash": "0" * 16, "shards": [
+                                                     {"path": "shard-00000.h5", "sha256": sh.sha256_file(data / "shard-00000.h5"),
+                                                      "scenes": 1, "volumes": 1, "pairs_by_kind": {}}]}))
+    code, out, err, rss = _run_measured(["-m", "datagen", "stage=train", f"data={data}", f"out={tmp_path / 'run'}",
+                                         "train.epochs=1", "train.num_workers=0", "executor=serial", "progress=false"],
+                                        tmp_path)
+    assert code == 1, out + err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "shard-00000.h5" in lines[0] and "volume/tsdf" in lines[0], err
+    assert rss < RSS_BOUND_MB, f"peak RSS {rss:.0f} MB"
+
+
+def test_mesh_files_with_lying_headers_are_skipped_in_bounded_memory(tmp_path):
+    import trimesh
+
+    src = tmp_path / "objects"
+    src.mkdir()
+    trimesh.creation.box([0.04, 0.05, 0.06]).export(src / "box.obj")
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\nproperty float x\nproperty float y\n"
+              "property float z\nelement face 1000000000\nproperty list uchar int vertex_indices\nend_header\n")
+    (src / "liar_bin.ply").write_bytes(header.encode() + os.urandom(240))
+    (src / "liar_ascii.ply").write_text(header.replace("binary_little_endian", "ascii") + "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    # an OBJ has no counts in its header: a face that points a billion vertices past the three it has
+    (src / "liar.obj").write_text("# vertices 1000000000\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 1000000000\n")
+    out = tmp_path / "out"
+    code, said, err, rss = _run_measured(["-m", "datagen", "stage=meshes", "objects=folder", f"objects.path={src}",
+                                          "objects.name=mine", f"out={out}", "executor=serial", "progress=false"],
+                                         tmp_path)
+    assert code == 0, said + err
+    rows = {r["unit"]: r for r in Manifest(out / "meshes" / "mine" / "manifest.jsonl").read()}
+    by = {u.split("-")[1]: r for u, r in rows.items()}
+    assert by["box"]["status"] == "ok"
+    for name in ("liar_bin", "liar_ascii"):
+        r = next(r for u, r in rows.items() if u.startswith(f"file-{name}-"))
+        assert r["status"] == "skipped" and "header declares element vertex 1000000000" in r["error"], r
+    r = next(r for u, r in rows.items() if u.startswith("file-liar-"))
+    assert r["status"] == "skipped" and "out of bounds" in r["error"], r
+    assert rss < RSS_BOUND_MB, f"peak RSS {rss:.0f} MB"
+
+
+def test_a_non_checkpoint_and_a_code_executing_pickle_are_refused_with_one_line(tmp_path):
+    import pickle
+
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    ckpts = tmp_path / "run" / "train" / "cpn" / "checkpoints"
+    ckpts.mkdir(parents=True)
+    import torch
+
+    torch.save({"format": "cpn-checkpoint", "x": Evil()}, ckpts / "last.pt")       # a torch zip holding the pickle
+    (tmp_path / "plain.pt").write_bytes(pickle.dumps(Evil()))                      # a bare pickle
+    (tmp_path / "noise.pt").write_bytes(os.urandom(4096))
+    probe = ("import sys\nfrom training.checkpoint import load_checkpoint\n"
+             "for p in sys.argv[1:]:\n    try:\n        load_checkpoint(p)\n    except ValueError as e:\n"
+             "        print(str(e).splitlines()[0][:300])\n")
+    code, out, err, rss = _run_measured(["-c", probe, str(ckpts / "last.pt"), str(tmp_path / "plain.pt"),
+                                         str(tmp_path / "noise.pt")], tmp_path)
+    assert code == 0, err
+    lines = out.strip().splitlines()
+    assert len(lines) == 3 and all("cannot be read as a weights-only torch file" in line for line in lines), out
+    assert not marker.exists(), "loading a checkpoint ran code from it"
+    assert rss < RSS_BOUND_MB
+    # through the CLI: stage=train resuming from a hostile last.pt stops with one line naming it
+    data = _indexed_tiny_shards(tmp_path / "scenes")
+    code, out, err, _ = _run_measured(["-m", "datagen", "stage=train", f"data={data}", f"out={tmp_path / 'run'}",
+                                       "train.epochs=1", "train.num_workers=0", "train.batch_volumes=2",
+                                       "train.pairs_per_volume=16", "train.channels=[4,8]", "train.feature_scales=1",
+                                       "train.head_hidden=[8]", "train.val_fraction=0", "executor=serial",
+                                       "progress=false"], tmp_path)
+    assert code == 1, out + err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "last.pt" in lines[0], err
+    assert not marker.exists()
+
+
+def _indexed_tiny_shards(folder: Path) -> Path:
+    import h5py
+
+    from datagen import shards as sh
+    from tests.train_fixtures import make_shards
+
+    make_shards(folder, shards=1, scenes_per_shard=2, volumes=2, shape=(16, 16, 12), pairs_per_object=8)
+    names = sorted(p.name for p in folder.glob("*.h5"))
+    for n in names:
+        with h5py.File(folder / n, "r+") as f:
+            c = sh.scene_counts(f)
+            f.attrs.update(num_scenes=c["scenes"], num_volumes=c["volumes"], pairs_by_kind=json.dumps(c["pairs_by_kind"]))
+    sh.write_index(folder, "fixture", "0" * 16, names)
+    return folder

@@ -39,6 +39,17 @@ def save_checkpoint(path, payload: dict) -> Path:
     return Path(path)
 
 
+def _load_reason(e: Exception) -> str:
+    """One line of why ``torch.load(weights_only=True)`` refused a file: the global it would have
+    had to import (a pickle that runs code asks for one), else the error's first line. (Torch's
+    own message goes on for lines and suggests ``weights_only=False``, which would run the code.)"""
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    for line in lines:
+        if "GLOBAL" in line:
+            return line[:200]
+    return (lines[0] if lines else type(e).__name__)[:200]
+
+
 def load_checkpoint(path, map_location="cpu") -> dict:
     """The checkpoint dict; refuses files that are not CPN checkpoints of a known version."""
     path = Path(path)
@@ -47,7 +58,8 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - a clear message for any unreadable file
-        raise ValueError(f"checkpoint {path} cannot be read as a weights-only torch file: {e}") from None
+        raise ValueError(f"checkpoint {path} cannot be read as a weights-only torch file ({_load_reason(e)}); "
+                         f"a file that needs more than tensors and plain types is never loaded") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ValueError(f"{path} is not a CPN checkpoint (no format={FORMAT!r})")
     if int(ckpt.get("format_version", -1)) != FORMAT_VERSION:

@@ -182,6 +182,7 @@ def scene_count_problems(f, expected: dict | None, unlisted: bool) -> list:
 def process(unit: Unit, cfg, rng) -> dict:
     import h5py
 
+    from datagen.limits import InputTooLarge
     from datagen.schema import SchemaError, check_file
 
     path = Path(unit.payload["path"])
@@ -205,7 +206,7 @@ def process(unit: Unit, cfg, rng) -> dict:
                 problems.extend(scene_count_problems(f, expected, unit.payload.get("unlisted", False)))
             else:
                 counts.update(check_object_file(f, ds, problems))
-    except (OSError, SchemaError) as e:
+    except (OSError, SchemaError, InputTooLarge) as e:
         problems.append(str(e).splitlines()[0])
     summary = write_check_report(unit.output, path, counts, problems)
     if summary:
