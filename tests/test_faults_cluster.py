@@ -466,3 +466,110 @@ def _indexed_tiny_shards(folder: Path) -> Path:
             f.attrs.update(num_scenes=c["scenes"], num_volumes=c["volumes"], pairs_by_kind=json.dumps(c["pairs_by_kind"]))
     sh.write_index(folder, "fixture", "0" * 16, names)
     return folder
+
+
+# ----------------------------------------------------------------------------- a real multi-node cluster
+CLUSTER_ARGS = ["objects.count=3", "analyze.contacts=400", "label.pairs_per_object=8", "label.angles_per_pair=2",
+                "label.trials=2", "scenes.num_scenes=6", "scenes.scenes_per_shard=1", "scenes.object_counts=[3]",
+                "camera=small", "volume.keep_after=[6]", "progress=false"]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A head (no CPUs: it runs only drivers) and two worker nodes of one CPU each, on loopback,
+    with token authentication, their own temp dirs and ports picked now; torn down whatever
+    happens."""
+    from tests.ray_nodes import Cluster
+
+    c = Cluster({"a": 1, "b": 1}, head_cpus=0)
+    try:
+        c.start()
+        yield c
+    finally:
+        c.stop()
+
+
+@pytest.fixture(scope="module")
+def labelled(tmp_path_factory):
+    """meshes, analysis and labels of CLUSTER_ARGS' objects, made locally."""
+    from datagen.__main__ import main
+
+    out = tmp_path_factory.mktemp("labelled")
+    for stage in ("meshes", "analyze", "label"):
+        assert main([f"stage={stage}", f"out={out}", *CLUSTER_ARGS, "executor=serial"]) == 0
+    return out
+
+
+def _driver(c, out: Path, stage: str) -> subprocess.Popen:
+    env = dict(c.env, PYTHONPATH=str(ROOT))
+    return subprocess.Popen([sys.executable, "-m", "datagen", f"stage={stage}", f"out={out}", *CLUSTER_ARGS,
+                             "executor=ray", f"executor.address={c.address}"], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for_unit_on(c, node: str, proc: subprocess.Popen, timeout: float = 180.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if c.running_units(node):
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"the stage ended before a unit ran on node {node}: {proc.stdout.read()[-3000:]}")
+        time.sleep(0.1)
+    raise AssertionError(f"no unit ran on node {node} in {timeout} s")
+
+
+def _exactly_once(folder: Path, n: int) -> list[dict]:
+    rows = Manifest(folder / "manifest.jsonl").read()
+    ok = [r["unit"] for r in rows if r["status"] in ("ok", "done")]
+    assert len(ok) == n and len(set(ok)) == n, f"units recorded {sorted(ok)}"
+    return rows
+
+
+def _node_loss(c, out: Path, stage: str, folder: Path, n_units: int, victim: str) -> list[dict]:
+    """Run a stage on the cluster, kill node ``victim`` while it runs a unit, check the stage
+    finished with every unit exactly once, then start a replacement node."""
+    proc = _driver(c, out, stage)
+    try:
+        _wait_for_unit_on(c, victim, proc)
+        killed = c.kill_node(victim)
+        assert killed, f"node {victim} had no processes"
+        log, _ = proc.communicate(timeout=400)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, log[-4000:]
+    rows = _exactly_once(folder, n_units)
+    lost = [r for r in rows if r["status"] == "retried"]
+    assert lost, "the unit running on the lost node was not retried"
+    assert not list(folder.glob(".*.tmp-*")) and not list(folder.glob(".*.unit-result"))
+    c.add_node(f"{victim}2", 1)          # back to two worker nodes for the next test
+    return rows
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_a_worker_node_lost_mid_label_the_stage_finishes_on_the_other_exactly_once(cluster, labelled, tmp_path):
+    from datagen.__main__ import main
+    from datagen.runner import check_output
+
+    out = _copy_dataset(labelled, tmp_path / "run")
+    import shutil
+
+    shutil.rmtree(out / "labels")
+    folder = out / "labels" / "demo"
+    _node_loss(cluster, out, "label", folder, 3, "a")
+    for p in folder.glob("*.h5"):
+        assert check_output(p) is None
+    assert main(["stage=verify", f"data={folder}", f"out={tmp_path / 'v'}", "executor=serial", "progress=false"]) == 0
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_a_worker_node_lost_mid_scenes_the_stage_finishes_on_the_other_exactly_once(cluster, labelled, tmp_path):
+    from datagen.__main__ import main
+
+    out = _copy_dataset(labelled, tmp_path / "run")
+    folder = out / "scenes" / "demo"
+    _node_loss(cluster, out, "scenes", folder, 6, "b")
+    index = json.loads((folder / "index.json").read_text())
+    assert index["totals"]["scenes"] == 6 and len(index["shards"]) == 6
+    assert main(["stage=verify", f"data={folder}", f"out={tmp_path / 'v'}", "executor=serial", "progress=false"]) == 0
