@@ -573,3 +573,56 @@ def test_a_worker_node_lost_mid_scenes_the_stage_finishes_on_the_other_exactly_o
     index = json.loads((folder / "index.json").read_text())
     assert index["totals"]["scenes"] == 6 and len(index["shards"]) == 6
     assert main(["stage=verify", f"data={folder}", f"out={tmp_path / 'v'}", "executor=serial", "progress=false"]) == 0
+
+
+def _job_driver_pids(c, out: Path) -> list[int]:
+    """The driver process of a submitted job (started by the head's job supervisor)."""
+    from tests.ray_nodes import cmdline, marked_pids
+
+    return [p for p in marked_pids(c.marker("head")) if "datagen" in cmdline(p) and f"out={out}" in cmdline(p)
+            and "ray job" not in cmdline(p)]
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_a_killed_job_driver_resubmitted_runs_only_the_unfinished_units(cluster, labelled, tmp_path):
+    import signal
+
+    from tests.ray_nodes import RAY
+
+    out = _copy_dataset(labelled, tmp_path / "run")
+    folder = out / "scenes" / "demo"
+    cmd = [RAY, "job", "submit", "--address", cluster.jobs, "--working-dir", ".",
+           "--runtime-env-json", json.dumps({"excludes": [".venv", ".git", "outputs", "*.h5", "*.pt"]})]
+    entry = ["--", "python", "-m", "datagen", "stage=scenes", f"out={out}", *CLUSTER_ARGS, "executor=ray"]
+    first = subprocess.run([*cmd, "--no-wait", *entry], capture_output=True, text=True, env=cluster.env, cwd=ROOT,
+                           timeout=300)
+    assert first.returncode == 0, (first.stdout + first.stderr)[-3000:]
+    deadline = time.monotonic() + 300
+    finished: list = []
+    while time.monotonic() < deadline:
+        rows = Manifest(folder / "manifest.jsonl").read() if (folder / "manifest.jsonl").is_file() else []
+        finished = [r["unit"] for r in rows if r["status"] == "ok"]
+        if finished:
+            break
+        time.sleep(0.2)
+    assert finished, "the job recorded no unit"
+    drivers = _job_driver_pids(cluster, out)
+    assert drivers, "the job's driver process was not found"
+    for pid in drivers:
+        os.kill(pid, signal.SIGKILL)        # the driver lost mid-stage (its machine, its session)
+    time.sleep(1.0)
+    before = [r for r in Manifest(folder / "manifest.jsonl").read()]
+    ok_before = {r["unit"] for r in before if r["status"] == "ok"}
+    assert len(ok_before) < 6, "the driver should die mid-stage"
+    mtimes = {u: (folder / f"{u}.h5").stat().st_mtime_ns for u in ok_before}
+    again = subprocess.run([*cmd, *entry], capture_output=True, text=True, env=cluster.env, cwd=ROOT, timeout=600)
+    assert again.returncode == 0, (again.stdout + again.stderr)[-4000:]
+    after = Manifest(folder / "manifest.jsonl").read()[len(before):]
+    ran = {r["unit"] for r in after if r["status"] == "ok"}
+    assert not ran & ok_before, f"units {sorted(ran & ok_before)} finished before the kill were run again"
+    done = {r["unit"] for r in after if r["status"] == "done"}
+    assert ok_before <= done and len(ran | done) == 6 and not ran & done
+    for u, m in mtimes.items():
+        assert (folder / f"{u}.h5").stat().st_mtime_ns == m
+    assert json.loads((folder / "index.json").read_text())["totals"]["scenes"] == 6
