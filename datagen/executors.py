@@ -255,7 +255,13 @@ class RayExecutor(Executor):
             try:
                 return ray.get(ref)
             except Exception as e:  # noqa: BLE001 - worker died past Ray's own retries
-                return failure(u, f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+                first = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+                if type(e).__name__ in ("WorkerCrashedError", "NodeDiedError", "LocalRayletDiedError",
+                                        "OutOfMemoryError"):
+                    # Ray does not pass on the signal: a SIGKILL (the OOM killer) or a lost node
+                    return failure(u, f"WorkerDied: the Ray worker running unit {u.id} died, killed or with its "
+                                      f"node lost ({first})")
+                return failure(u, first)
 
         yield from self._schedule(units, submit, finished, outcome)
 

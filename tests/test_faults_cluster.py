@@ -205,7 +205,7 @@ def test_coacd_on_a_pathological_mesh_is_stopped_by_the_time_limit(tmp_path, cap
 
 
 # ----------------------------------------------------------------------------- killed workers
-@pytest.mark.parametrize("executor", ["process", pytest.param("ray", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("executor", ["process"])     # on Ray: the node-loss tests below, tests/test_cluster.py
 def test_a_worker_killed_as_by_the_oom_killer_is_recorded_retried_then_failed_by_name(executor, tmp_path):
     from tests import fault_fns
 
@@ -469,9 +469,11 @@ def _indexed_tiny_shards(folder: Path) -> Path:
 
 
 # ----------------------------------------------------------------------------- a real multi-node cluster
-CLUSTER_ARGS = ["objects.count=3", "analyze.contacts=400", "label.pairs_per_object=8", "label.angles_per_pair=2",
-                "label.trials=2", "scenes.num_scenes=6", "scenes.scenes_per_shard=1", "scenes.object_counts=[3]",
-                "camera=small", "volume.keep_after=[6]", "progress=false"]
+def _cluster_args() -> list[str]:
+    """The tiny pipeline's config (tests/conftest.py) with six scenes, one per shard."""
+    from tests.conftest import TINY_PIPELINE
+
+    return [a for a in TINY_PIPELINE if not a.startswith(("executor=", "scenes.num_scenes="))] + ["scenes.num_scenes=6"]
 
 
 @pytest.fixture(scope="module")
@@ -489,20 +491,19 @@ def cluster():
         c.stop()
 
 
-@pytest.fixture(scope="module")
-def labelled(tmp_path_factory):
-    """meshes, analysis and labels of CLUSTER_ARGS' objects, made locally."""
-    from datagen.__main__ import main
+@pytest.fixture()
+def labelled(tiny_dataset, tmp_path):
+    """A copy of the tiny dataset's meshes, analysis and labels (the cluster tests' inputs)."""
+    import shutil
 
-    out = tmp_path_factory.mktemp("labelled")
-    for stage in ("meshes", "analyze", "label"):
-        assert main([f"stage={stage}", f"out={out}", *CLUSTER_ARGS, "executor=serial"]) == 0
+    out = _copy_dataset(tiny_dataset, tmp_path / "run")
+    shutil.rmtree(out / "scenes")
     return out
 
 
 def _driver(c, out: Path, stage: str) -> subprocess.Popen:
     env = dict(c.env, PYTHONPATH=str(ROOT))
-    return subprocess.Popen([sys.executable, "-m", "datagen", f"stage={stage}", f"out={out}", *CLUSTER_ARGS,
+    return subprocess.Popen([sys.executable, "-m", "datagen", f"stage={stage}", f"out={out}", *_cluster_args(),
                              "executor=ray", f"executor.address={c.address}"], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -548,15 +549,15 @@ def _node_loss(c, out: Path, stage: str, folder: Path, n_units: int, victim: str
 @pytest.mark.cluster
 @pytest.mark.slow
 def test_a_worker_node_lost_mid_label_the_stage_finishes_on_the_other_exactly_once(cluster, labelled, tmp_path):
+    import shutil
+
     from datagen.__main__ import main
     from datagen.runner import check_output
 
-    out = _copy_dataset(labelled, tmp_path / "run")
-    import shutil
-
+    out = labelled
     shutil.rmtree(out / "labels")
     folder = out / "labels" / "demo"
-    _node_loss(cluster, out, "label", folder, 3, "a")
+    _node_loss(cluster, out, "label", folder, 2, "a")
     for p in folder.glob("*.h5"):
         assert check_output(p) is None
     assert main(["stage=verify", f"data={folder}", f"out={tmp_path / 'v'}", "executor=serial", "progress=false"]) == 0
@@ -567,7 +568,7 @@ def test_a_worker_node_lost_mid_label_the_stage_finishes_on_the_other_exactly_on
 def test_a_worker_node_lost_mid_scenes_the_stage_finishes_on_the_other_exactly_once(cluster, labelled, tmp_path):
     from datagen.__main__ import main
 
-    out = _copy_dataset(labelled, tmp_path / "run")
+    out = labelled
     folder = out / "scenes" / "demo"
     _node_loss(cluster, out, "scenes", folder, 6, "b")
     index = json.loads((folder / "index.json").read_text())
@@ -590,11 +591,11 @@ def test_a_killed_job_driver_resubmitted_runs_only_the_unfinished_units(cluster,
 
     from tests.ray_nodes import RAY
 
-    out = _copy_dataset(labelled, tmp_path / "run")
+    out = labelled
     folder = out / "scenes" / "demo"
     cmd = [RAY, "job", "submit", "--address", cluster.jobs, "--working-dir", ".",
            "--runtime-env-json", json.dumps({"excludes": [".venv", ".git", "outputs", "*.h5", "*.pt"]})]
-    entry = ["--", "python", "-m", "datagen", "stage=scenes", f"out={out}", *CLUSTER_ARGS, "executor=ray"]
+    entry = ["--", "python", "-m", "datagen", "stage=scenes", f"out={out}", *_cluster_args(), "executor=ray"]
     first = subprocess.run([*cmd, "--no-wait", *entry], capture_output=True, text=True, env=cluster.env, cwd=ROOT,
                            timeout=300)
     assert first.returncode == 0, (first.stdout + first.stderr)[-3000:]
