@@ -59,8 +59,6 @@ def pid_alive(pid: int) -> bool:
         return True
 
 
-
-
 class OutputLocked(OSError):
     """Another live run holds the output folder's lock. The message names it."""
 
