@@ -16,7 +16,8 @@ and returns counts for the manifest. The function knows nothing of the executor 
   ``<stage dir>/manifest.jsonl``: a failed attempt that is run again is a ``retried`` line.
 * One writer per output folder: :class:`OutputLock` (``<stage dir>/.lock`` with the holder's
   pid and host). A second run waits ``executor.lock_wait_s`` and then fails naming the holder;
-  the lock of a dead process on this host is taken over. The start-up sweep removes only
+  the lock of a dead process on this host is taken over. The sweep at the start and the end
+  of a run removes only
   temporaries whose writer is known dead: this host's, of a pid not alive (a temporary's name
   carries its writer's host and pid); another host's only past ``executor.foreign_tmp_age_s``.
 * Failures: a unit's exception is retried up to ``executor.retries`` times and then recorded
@@ -534,5 +535,7 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
                 bar.update(1)
                 bar.set_postfix_str(f"failed={summary.failed}" if summary.failed else "")
         bar.close()
+        # what workers killed during this run left behind (this host's dead pids; see sweepable)
+        _sweep_temporaries(pending, float(getattr(cfg.executor, "foreign_tmp_age_s", 86400.0)))
     summary.seconds = time.perf_counter() - t0
     return summary

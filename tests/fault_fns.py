@@ -30,5 +30,11 @@ def sigkilled(unit, cfg, rng):
         done = len(list(d.glob(f"{unit.id}.*")))
         if kills < 0 or done < kills:
             (d / f"{unit.id}.{done}").write_text(str(os.getpid()))
+            if unit.payload.get("mid_write"):        # killed with its temporary half written
+                from datagen.fileio import atomic_output
+
+                with atomic_output(unit.output) as tmp:
+                    Path(tmp).write_text("half")
+                    os.kill(os.getpid(), signal.SIGKILL)
             os.kill(os.getpid(), signal.SIGKILL)
     return write_random(unit, cfg, rng)

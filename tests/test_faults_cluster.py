@@ -213,7 +213,8 @@ def test_a_worker_killed_as_by_the_oom_killer_is_recorded_retried_then_failed_by
     cfg.executor.retries = 2
     counts = tmp_path / "kills"
     units = _units(tmp_path, 4)
-    units[0] = Unit(id="u0", output=str(tmp_path / "u0.json"), payload={"kills": 1, "count_dir": str(counts)})
+    units[0] = Unit(id="u0", output=str(tmp_path / "u0.json"),
+                    payload={"kills": 1, "count_dir": str(counts), "mid_write": True})
     units[3] = Unit(id="u3", output=str(tmp_path / "u3.json"), payload={"kills": -1, "count_dir": str(counts)})
     s = run_stage("t", cfg, units, fault_fns.sigkilled, tmp_path)
     assert (s.ok, s.failed) == (3, 1) and not s.success
@@ -224,6 +225,7 @@ def test_a_worker_killed_as_by_the_oom_killer_is_recorded_retried_then_failed_by
         assert all("SIGKILL" in r["error"] and "u3" in r["error"] for r in rows), rows
     assert len(list(counts.glob("u3.*"))) == 3, "run exactly 1 + executor.retries times"
     assert [r["status"] for r in _rows(tmp_path, "u0")] == ["retried", "ok"]
+    assert not list(tmp_path.glob(".*.tmp-*")), "the killed worker's temporary is swept when the stage ends"
     # the others ran once each, on workers the killed ones did not take down
     for u in ("u1", "u2"):
         assert [r["status"] for r in _rows(tmp_path, u)] == ["ok"]
