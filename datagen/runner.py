@@ -17,9 +17,9 @@ and returns counts for the manifest. The function knows nothing of the executor 
 * One writer per output folder: :class:`OutputLock` (``<stage dir>/.lock`` with the holder's
   pid and host). A second run waits ``executor.lock_wait_s`` and then fails naming the holder;
   the lock of a dead process on this host is taken over. The sweep at the start and the end
-  of a run removes only
-  temporaries whose writer is known dead: this host's, of a pid not alive (a temporary's name
-  carries its writer's host and pid); another host's only past ``executor.foreign_tmp_age_s``.
+  of a run removes only temporaries whose writer is known dead: this host's, of a pid not alive
+  (a temporary's name carries its writer's host and pid); another host's only past
+  ``executor.foreign_tmp_age_s``.
 * Failures: a unit's exception is retried up to ``executor.retries`` times and then recorded
   as ``failed``; the stage goes on and exits non-zero at the end.
 """
