@@ -139,6 +139,10 @@ class ExecutorConfig:
     address: Optional[str] = None        # ray: cluster address; default RAY_ADDRESS or a local instance
     max_in_flight: int = 0               # 0: 2 x workers
     retries: int = 2                     # re-runs of a unit whose worker died or that raised
+    # a unit running longer than this is stopped (its worker process killed and replaced),
+    # recorded as failed (UnitTimeout) and not retried; the stage goes on (0: no limit;
+    # process and ray executors; serial runs in the driver and cannot be stopped)
+    unit_timeout_s: float = bounded(0.0, ge=0)
     num_cpus_per_unit: float = bounded(1.0, gt=0)
     num_gpus_per_unit: float = bounded(0.0, ge=0)      # ray: GPUs per unit (e.g. 0.25 for scenes fusion/rendering on GPU nodes)
     memory_per_unit_mb: int = 0          # ray: memory resource per unit (0: unset)
@@ -146,6 +150,9 @@ class ExecutorConfig:
     # estimated above this (0: no cap); the estimate is in the error message
     max_unit_memory_mb: int = 8192
     lock_wait_s: float = bounded(0.0, ge=0)             # another run writing the same output folder: wait this long, then fail
+    # a temporary of another host (whose writer cannot be checked from here) is swept only once
+    # untouched this long (0: never); this host's go as soon as their writer's pid is dead
+    foreign_tmp_age_s: float = bounded(86400.0, ge=0)
 
     def check(self):
         out = []

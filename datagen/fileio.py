@@ -1,7 +1,8 @@
 """File I/O shared by every module: atomic outputs, JSON, checksums, the manifest's JSON lines.
 
-* :func:`atomic_output` writes through a temporary path beside the final one (``.<name>.tmp-<pid>-<hex>``)
-  and renames it when complete, so a reader never sees half an output.
+* :func:`atomic_output` writes through a temporary path beside the final one
+  (``.<name>.tmp-<host>-<pid>-<hex>``, :func:`tmp_name`) and renames it when complete, so a reader
+  never sees half an output; :func:`tmp_writer` reads the writer back from such a name.
 * :func:`sha256_file` and :func:`output_digest` are the checksums recorded in manifests and indexes.
 * :class:`Manifest` reads and appends ``manifest.jsonl``; :func:`check_against_manifest` is a
   reader's check of outputs against the checksums their stage recorded.
@@ -12,16 +13,74 @@ checkpoints, exports) write through this module, never through the stage runner.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
+import re
 import shutil
+import socket
 import time
 import uuid
 from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
+
+HOST = socket.gethostname()
+
+
+def host_tag(host: str) -> str:
+    """A host name as it appears in a temporary's name (filename-safe, at most 64 characters)."""
+    return re.sub(r"[^A-Za-z0-9._-]", "_", host)[:64] or "unknown"
+
+
+def tmp_name(final: str | Path) -> Path:
+    """The temporary path of a write to ``final``: ``.<name>.tmp-<host>-<pid>-<hex>`` beside it, so
+    that on a folder shared by several nodes a sweep can tell whose it is (:func:`tmp_writer`)."""
+    final = Path(final)
+    return final.with_name(f".{final.name}.tmp-{host_tag(HOST)}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def tmp_writer(name: str) -> tuple[str | None, int] | None:
+    """(host, pid) of the writer of a temporary named by :func:`tmp_name`; (None, pid) for the
+    older host-less ``.<name>.tmp-<pid>-<hex>``; None for a name of neither form."""
+    if ".tmp-" not in name:
+        return None
+    parts = name.rpartition(".tmp-")[2].rsplit("-", 2)
+    if len(parts) == 3 and parts[1].isdigit() and parts[0]:
+        return parts[0], int(parts[1])
+    if len(parts) == 2 and parts[0].isdigit():
+        return None, int(parts[0])
+    return None
+
+
+class DiskFull(OSError):
+    """An output could not be written for want of space (or quota); the message names it."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+@contextlib.contextmanager
+def hdf5_file(path: str | Path):
+    """An HDF5 file for writing, built in memory and written to ``path`` in one plain write
+    when the block ends. A disk that fills up then raises ``OSError`` (ENOSPC) from that write,
+    where the HDF5 library writing to disk directly can fail inside its own clean-up (and has
+    crashed the process); nothing is written when the block raises."""
+    import h5py
+
+    f = h5py.File(f"{Path(path).name}-{uuid.uuid4().hex}", "w", driver="core", backing_store=False)
+    try:
+        yield f
+        f.flush()
+        image = f.id.get_file_image()
+    finally:
+        f.close()
+    with open(path, "wb") as out:
+        out.write(image)
+        out.flush()
+        os.fsync(out.fileno())
 
 
 @contextlib.contextmanager
@@ -32,12 +91,18 @@ def atomic_output(final: str | Path):
     is untouched, so a reader never sees half an output."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    tmp = tmp_name(final)
     try:
         yield tmp
         if final.is_dir() and tmp.is_dir():
             shutil.rmtree(final)
         os.replace(tmp, final)
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise DiskFull(e.errno, f"no space left on the device of {final} while writing it ({e.strerror}); "
+                                    f"nothing was kept of it: free space there and run the same command again",
+                           str(final)) from None
+        raise
     finally:
         if tmp.is_dir():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -110,8 +175,14 @@ class Manifest:
 
     def append(self, record: dict) -> None:
         record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), **record}
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record, default=json_default) + "\n")
+        line = json.dumps(record, default=json_default) + "\n"
+        with open(self.path, "ab+") as f:
+            # a last line cut by a crash (no newline) ends here, so this record is a line of its own
+            if f.seek(0, os.SEEK_END) > 0:
+                f.seek(-1, os.SEEK_END)
+                if f.read(1) != b"\n":
+                    line = "\n" + line
+            f.write(line.encode())
             f.flush()
             os.fsync(f.fileno())
 

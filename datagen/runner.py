@@ -16,8 +16,10 @@ and returns counts for the manifest. The function knows nothing of the executor 
   ``<stage dir>/manifest.jsonl``: a failed attempt that is run again is a ``retried`` line.
 * One writer per output folder: :class:`OutputLock` (``<stage dir>/.lock`` with the holder's
   pid and host). A second run waits ``executor.lock_wait_s`` and then fails naming the holder;
-  the lock of a dead process on this host is taken over. The start-up sweep removes only
-  temporaries whose writer process is dead.
+  the lock of a dead process on this host is taken over. The sweep at the start and the end
+  of a run removes only temporaries whose writer is known dead: this host's, of a pid not alive
+  (a temporary's name carries its writer's host and pid); another host's only past
+  ``executor.foreign_tmp_age_s``.
 * Failures: a unit's exception is retried up to ``executor.retries`` times and then recorded
   as ``failed``; the stage goes on and exits non-zero at the end.
 """
@@ -27,7 +29,6 @@ import contextlib
 import json
 import os
 import shutil
-import socket
 import time
 import uuid
 from collections.abc import Callable, Iterable
@@ -36,7 +37,7 @@ from pathlib import Path
 
 from datagen.config import ADDS_UNITS_ONLY, OUTPUT_SECTIONS, stage_hash, stage_hash_of, stage_values  # noqa: F401 (re-exported)
 from datagen.executors import make_executor
-from datagen.fileio import Manifest, output_digest, write_json_atomic
+from datagen.fileio import HOST, Manifest, host_tag, output_digest, tmp_writer, write_json_atomic
 from datagen.progress import progress
 from datagen.workunit import Unit, function_ref, result_path, unit_seed
 
@@ -57,16 +58,6 @@ def pid_alive(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
     except (OSError, IndexError):
         return True
-
-
-def _tmp_writer_pid(name: str) -> int | None:
-    """The writer's pid in a temporary's name ``.<final>.tmp-<pid>-<hex>``, or None."""
-    tail = name.rpartition(".tmp-")[2]
-    pid = tail.split("-")[0]
-    return int(pid) if pid.isdigit() else None
-
-
-HOST = socket.gethostname()
 
 
 class OutputLocked(OSError):
@@ -225,6 +216,7 @@ class Summary:
     skipped: int = 0            # bad input (SkipUnit)
     done_before: int = 0        # complete from an earlier run (verified)
     redone: int = 0             # outputs of an earlier run rejected on resume and re-done
+    adopted: int = 0            # of done_before: outputs no manifest line recorded, adopted on their checks
     seconds: float = 0.0
     unit_seconds: float = 0.0   # summed time of the completed units (this run and earlier ones)
     counts: dict = field(default_factory=dict)
@@ -244,6 +236,7 @@ class Summary:
     def to_dict(self) -> dict:
         return {"stage": self.stage, "out_dir": self.out_dir, "total": self.total, "ok": self.ok,
                 "failed": self.failed, "skipped": self.skipped, "done_before": self.done_before, "redone": self.redone,
+                "adopted": self.adopted,
                 "seconds": round(self.seconds, 3), "unit_seconds": round(self.unit_seconds, 3), "counts": self.counts, "failures": self.failures,
                 "skips": self.skips,
                 **self.extra}
@@ -251,6 +244,9 @@ class Summary:
     def lines(self) -> list[str]:
         out = [f"[{self.stage}] {self.ok} ok, {self.done_before} already done, {self.skipped} skipped, "
                f"{self.failed} failed of {self.total} units in {self.seconds:.1f} s -> {self.out_dir}"]
+        if self.adopted:
+            out.append(f"  {self.adopted} output(s) with no manifest record adopted after their checks (schema, "
+                       f"stage hash, checksum where one survives); {self.redone} re-done")
         if self.redone:
             out.append(f"  {self.redone} earlier output(s) failed the resume check and were re-done (see manifest.jsonl)")
         if self.counts:
@@ -298,23 +294,47 @@ def save_resolved_config(cfg, out_dir: str | Path, stage: str) -> None:
     write_json_atomic(Path(out_dir) / "config.json", {"config_hash": stage_hash(cfg, stage), "config": cfg.to_dict()})
 
 
-def _sweep_temporaries(units: list[Unit]) -> None:
-    """Remove temporaries of this stage's outputs whose writer process is dead (a killed run's);
-    never a final output, never a temporary a live process is writing."""
+def sweepable(tmp: Path, foreign_age_s: float, now: float | None = None) -> bool:
+    """Whether a temporary (:func:`datagen.fileio.tmp_name`) is a dead writer's and may go.
+
+    Its holder is known dead only when the name says this host and that pid is not alive here.
+    A temporary of another host (or of the older host-less form) cannot be judged from here: it
+    goes only once untouched for ``foreign_age_s`` seconds (0: never)."""
+    writer = tmp_writer(tmp.name)
+    if writer is None:
+        return False
+    host, pid = writer
+    if host is not None and host == host_tag(HOST):
+        return not pid_alive(pid)
+    if foreign_age_s <= 0:
+        return False
+    try:
+        age = (time.time() if now is None else now) - tmp.lstat().st_mtime
+    except FileNotFoundError:
+        return False
+    return age > foreign_age_s
+
+
+def _sweep_temporaries(units: list[Unit], foreign_age_s: float = 86400.0) -> list[Path]:
+    """Remove temporaries of this stage's outputs whose writer is known dead (:func:`sweepable`);
+    never a final output, never a temporary a live process, or a recent one of another host, is
+    writing. Returns what was removed."""
     seen = set()
+    removed = []
     for u in units:
         final = Path(u.output)
         if final.parent in seen or not final.parent.is_dir():
             continue
         seen.add(final.parent)
         for tmp in final.parent.glob(".*.tmp-*"):
-            pid = _tmp_writer_pid(tmp.name)
-            if pid is None or pid_alive(pid):
+            if not sweepable(tmp, foreign_age_s):
                 continue
             if tmp.is_dir():
                 shutil.rmtree(tmp, ignore_errors=True)
             else:
                 tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
 
 
 def _set_aside(path: Path) -> Path:
@@ -335,6 +355,60 @@ def _recovered_result(u: Unit) -> dict | None:
     except (OSError, ValueError):
         return None
     return r if isinstance(r, dict) and r.get("unit") == u.id and r.get("status") == "ok" and r.get("sha256") else None
+
+
+def output_stage_hash(path: str | Path) -> str | None:
+    """The stage hash an output carries (HDF5 root attribute or a JSON file's ``config_hash``), or
+    None when it carries none."""
+    p = Path(path)
+    try:
+        if p.suffix == ".h5" and p.is_file():
+            import h5py
+
+            with h5py.File(p, "r") as f:
+                v = f.attrs.get("config_hash")
+            return (v.decode() if isinstance(v, bytes) else str(v)) if v is not None else None
+        if p.suffix == ".json" and p.is_file():
+            d = json.loads(p.read_text())
+            return str(d["config_hash"]) if isinstance(d, dict) and "config_hash" in d else None
+    except (OSError, ValueError, KeyError):
+        return None
+    return None
+
+
+def surviving_checksums(out_dir: Path) -> dict:
+    """{output file name: sha256} recorded outside the manifest when the outputs were written: the
+    folder's ``index.json`` (a scenes folder's shard list); empty when there is none."""
+    try:
+        index = json.loads((Path(out_dir) / "index.json").read_text())
+        return {str(e["path"]): str(e["sha256"]) for e in index.get("shards", []) if e.get("sha256")}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def adoption_problem(u: Unit, want_hash: str, check: Callable | None, sums: dict) -> tuple[str | None, str | None]:
+    """(why an output that no manifest line records cannot be adopted or None, its sha256 when it
+    can): it must pass :func:`check_output` and the stage's own check, carry this config's stage
+    hash, and match the checksum recorded for it outside the manifest where one survives."""
+    got = output_stage_hash(u.output)
+    if got is None:
+        return ("no manifest line records this output, nor a result left beside it, and it carries no "
+                "stage hash to check it by"), None
+    if got != want_hash:
+        return f"its stage hash {got} is not this config's {want_hash}", None
+    why = check_output(u.output)
+    if why is None and check is not None:
+        why = check(u, Path(u.output))
+    if why:
+        return why, None
+    try:
+        digest = output_digest(u.output)
+    except OSError as e:
+        return f"{u.output}: unreadable ({e})", None
+    want = sums.get(Path(u.output).name)
+    if want and want != digest:
+        return f"checksum {digest[:12]}... differs from the {want[:12]}... its index recorded", None
+    return None, digest
 
 
 def _resume_problem(u: Unit, record: dict | None, check: Callable | None) -> tuple[str | None, str | None]:
@@ -377,7 +451,7 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
         raise ValueError(f"stage {stage}: duplicate unit ids")
     manifest = Manifest(out_dir / "manifest.jsonl")
     summary = Summary(stage=stage, out_dir=str(out_dir), total=len(units))
-    _sweep_temporaries(units)
+    _sweep_temporaries(units, float(getattr(cfg.executor, "foreign_tmp_age_s", 86400.0)))
     t0 = time.perf_counter()
     # Counts of units finished by an earlier run come from their manifest lines, so the summary
     # of a resumed stage describes the whole output, not only what this run added; an output is
@@ -389,6 +463,8 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
         elif r.get("status") == "redo":
             earlier.pop(r["unit"], None)
     pending = []
+    sums = surviving_checksums(out_dir)
+    want_hash = stage_hash(cfg, stage)
     for u in units:
         recovered = None
         if Path(u.output).exists() and u.id not in earlier:
@@ -396,6 +472,23 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
             recovered = _recovered_result(u)
             if recovered is not None:
                 earlier[u.id] = recovered
+        if Path(u.output).exists() and u.id not in earlier:
+            # no record at all (manifest.jsonl deleted or cut short): adopted on its own checks
+            why, digest = adoption_problem(u, want_hash, check, sums)
+            if why is None:
+                summary.done_before += 1
+                summary.adopted += 1
+                manifest.append({"unit": u.id, "status": "done", "error": "", "seed": unit_seed(cfg.seed, stage, u.id),
+                                 "seconds": 0.0, "counts": {}, "sha256": digest, "adopted": True,
+                                 "checksum_checked": Path(u.output).name in sums})
+                continue
+            aside = _set_aside(Path(u.output))
+            summary.redone += 1
+            manifest.append({"unit": u.id, "status": "redo", "error": f"{u.output}: {why}; set aside as {aside.name}",
+                             "seed": unit_seed(cfg.seed, stage, u.id), "seconds": 0.0, "counts": {}})
+            result_path(u.output).unlink(missing_ok=True)
+            pending.append(u)
+            continue
         if Path(u.output).exists():
             why, digest = _resume_problem(u, earlier.get(u.id), check)
             if why is None:
@@ -442,5 +535,7 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
                 bar.update(1)
                 bar.set_postfix_str(f"failed={summary.failed}" if summary.failed else "")
         bar.close()
+        # what workers killed during this run left behind (this host's dead pids; see sweepable)
+        _sweep_temporaries(pending, float(getattr(cfg.executor, "foreign_tmp_age_s", 86400.0)))
     summary.seconds = time.perf_counter() - t0
     return summary
