@@ -36,6 +36,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+import contextlib
 
 ROOT = Path(__file__).resolve().parents[1]
 # the repository first: this folder's meshes.py and scenes.py would shadow the packages
@@ -55,10 +56,8 @@ def _children(pid: int) -> list[int]:
     parents: dict = {}
     for p in Path("/proc").iterdir():
         if p.name.isdigit():
-            try:
+            with contextlib.suppress(OSError, IndexError, ValueError):
                 parents.setdefault(int((p / "stat").read_text().rpartition(")")[2].split()[1]), []).append(int(p.name))
-            except (OSError, IndexError, ValueError):
-                pass
     while todo:
         for c in parents.get(todo.pop(), ()):
             out.append(c)
@@ -112,18 +111,17 @@ def run_stage_cmd(a, cluster, out: Path, stage: str, env: dict, chaos: dict | No
                 else ["executor=process", f"executor.workers={a.nodes * a.cpus_per_node}"])
     cmd = [sys.executable, "-m", "datagen", f"stage={stage}", f"out={out}", *stage_args(a), *executor,
            f"executor.retries={a.retries}"]
-    log = open(out.parent / f"{out.name}-{stage}.log", "a")
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    thread = None
-    if chaos is not None:
-        thread = Chaos(a, cluster, proc, rng, chaos)
-        thread.start()
-    code = proc.wait()
-    if thread is not None:
-        thread.stop.set()
-        thread.join(timeout=300)
-        chaos["errors"] += thread.errors
-    log.close()
+    with open(out.parent / f"{out.name}-{stage}.log", "a") as log:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+        thread = None
+        if chaos is not None:
+            thread = Chaos(a, cluster, proc, rng, chaos)
+            thread.start()
+        code = proc.wait()
+        if thread is not None:
+            thread.stop.set()
+            thread.join(timeout=300)
+            chaos["errors"] += thread.errors
     return code
 
 
@@ -133,7 +131,7 @@ def account(out: Path, stage_dirs: dict) -> dict:
     from datagen.runner import check_output
 
     done = redone = lost = duplicated = units = 0
-    for stage, folder in stage_dirs.items():
+    for _stage, folder in stage_dirs.items():
         rows = Manifest(folder / "manifest.jsonl").read()
         outputs = {p.stem: p for p in folder.glob("*.h5")}
         final: dict = {}

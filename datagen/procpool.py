@@ -11,6 +11,7 @@ module first, and :func:`datagen.workerprocess.init` must set its thread limits 
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import signal
@@ -106,10 +107,8 @@ class WorkerPool:
                 self._slots.append(idle)
             handle, unit, job = self._queue.popleft()
             idle.job, idle.started = (handle, unit), time.monotonic()
-            try:
+            with contextlib.suppress(BrokenPipeError, OSError):   # a dead worker: its sentinel says so in finished()
                 idle.conn.send(job)
-            except (BrokenPipeError, OSError):
-                pass            # the worker is dead: its sentinel says so in finished()
 
     def _replace(self, slot: _Slot) -> None:
         slot.kill()
@@ -162,10 +161,8 @@ class WorkerPool:
             if abort or s.job is not None:
                 s.kill()
                 continue
-            try:
+            with contextlib.suppress(BrokenPipeError, OSError):
                 s.conn.send(None)
-            except (BrokenPipeError, OSError):
-                pass
         for s in self._slots:
             s.proc.join(timeout=5)
             if s.proc.is_alive():

@@ -93,11 +93,10 @@ def write_shard(path: str | Path, scenes: list[dict], config_hash: str, attrs: d
         raise ValueError(f"{path}: refusing to write a shard without scenes")
     for scene in scenes:        # every scene against the schema before anything is written
         check_arrays(KIND, {k: np.asarray(v) for k, v in scene["arrays"].items()}, f"{path}: scene {scene['id']}")
-    with atomic_output(path) as tmp:
-        with hdf5_file(tmp) as f:
-            write_root_attrs(f, KIND, config_hash, **{k: _attr_value(v) for k, v in (attrs or {}).items()})
-            for scene in scenes:
-                write_scene(f, scene, compression, level)
+    with atomic_output(path) as tmp, hdf5_file(tmp) as f:
+        write_root_attrs(f, KIND, config_hash, **{k: _attr_value(v) for k, v in (attrs or {}).items()})
+        for scene in scenes:
+            write_scene(f, scene, compression, level)
     return Path(path)
 
 

@@ -9,6 +9,7 @@ the whole cluster torn down without touching any other Ray on the machine (``ray
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -71,10 +72,8 @@ def kill_marked(value: str, sig: int = signal.SIGKILL, wait_s: float = 10.0) -> 
     """Send ``sig`` to every process of one node and wait until they are gone."""
     pids = marked_pids(value)
     for pid in pids:
-        try:
+        with contextlib.suppress(OSError):
             os.kill(pid, sig)
-        except OSError:
-            pass
     deadline = time.time() + wait_s
     left = pids
     while left and time.time() < deadline:
@@ -107,7 +106,7 @@ class Cluster:
         return dict(self.env, **{MARKER: self.marker(node)})
 
     def _start(self, node: str, args: list[str]) -> None:
-        ports = dict(zip(NODE_PORTS, free_ports(len(NODE_PORTS))))
+        ports = dict(zip(NODE_PORTS, free_ports(len(NODE_PORTS)), strict=False))
         temp = self.root / node
         temp.mkdir()
         cmd = [RAY, "start", "--node-ip-address=127.0.0.1", "--disable-usage-stats", f"--temp-dir={temp}",
@@ -117,7 +116,7 @@ class Cluster:
             raise RuntimeError(f"ray start of node {node} failed: {(proc.stdout + proc.stderr)[-2000:]}")
         self.nodes.append(node)
 
-    def start(self) -> "Cluster":
+    def start(self) -> Cluster:
         home = Path(os.environ["HOME"])
         # a loaded 2-core machine can take longer than Ray's default wait for a raylet; a lost
         # node is noticed within seconds, not the default half minute
@@ -130,7 +129,7 @@ class Cluster:
             raise RuntimeError(f"no auth token: {token.stderr[-2000:]}")
         self.token = token.stdout.strip()
         assert (home / ".ray" / "auth_token").read_text().strip() == self.token
-        head = dict(zip(HEAD_PORTS, free_ports(len(HEAD_PORTS))))
+        head = dict(zip(HEAD_PORTS, free_ports(len(HEAD_PORTS)), strict=False))
         self._start("head", ["--head", f"--num-cpus={self.head_cpus}", "--dashboard-host=127.0.0.1",
                              *(f"--{k}={v}" for k, v in head.items())])
         self.address = f"127.0.0.1:{head['port']}"

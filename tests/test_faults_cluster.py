@@ -60,7 +60,7 @@ def test_only_temporaries_of_known_dead_holders_are_swept(tmp_path):
         for what, (name, kept) in files.items():
             assert (tmp_path / name).exists() == kept, what
         # 0: another host's temporary is never swept, however old
-        for what, (name, kept) in files.items():
+        for name, _kept in files.values():
             (tmp_path / name).write_text("half")
             os.utime(tmp_path / name, (old, old))
         cfg.executor.foreign_tmp_age_s = 0.0

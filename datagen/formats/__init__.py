@@ -112,11 +112,10 @@ def write_file(path, kind: str, data: dict, attrs: dict) -> Path:
     check_arrays(kind, data, str(path))
     extra = dict(attrs)
     config_hash = extra.pop("config_hash")
-    with atomic_output(path) as tmp:
-        with hdf5_file(tmp) as f:
-            write_root_attrs(f, kind, config_hash, **extra)
-            for k, v in data.items():
-                write_array(f, k, v)
+    with atomic_output(path) as tmp, hdf5_file(tmp) as f:
+        write_root_attrs(f, kind, config_hash, **extra)
+        for k, v in data.items():
+            write_array(f, k, v)
     return path
 
 
