@@ -1,17 +1,17 @@
 """``python -m datagen [stage=NAME] [key=value ...]``: compose the Hydra config, check it, run a stage."""
 from __future__ import annotations
 
-import json
 import re
 import sys
 from pathlib import Path
+from typing import Any
 
 from datagen.resources import package_data
 
 CONF_DIR = package_data("conf")
 
 HELP = """\
-usage: python -m datagen [stage=NAME] [GROUP=OPTION ...] [key=value ...] [--cfg] [--help]
+usage: python -m datagen [-m] [stage=NAME] [GROUP=OPTION ...] [key=value ...] [--cfg job] [--help]
 
 Contact-grasp dataset pipeline. With no arguments: the embedded default, the data pipeline
 (meshes -> analyze -> label -> scenes) on a small demo object set, written under ./outputs.
@@ -31,14 +31,26 @@ common keys:
   data=DIR           stage=train/verify/export: the dataset folder to read
   progress=false     no progress bars
 
-flags:
-  --cfg    print the resolved config and exit
-  --help   this text
+flags (Hydra's own; see --hydra-help):
+  -m, --multirun       a sweep: seed=0,1,2  seed=range(3)  objects=glob(*)  one job each, under
+                       hydra.sweep.dir (default OUT/multirun/DATE/TIME/N); hydra/launcher=basic
+                       (default), submitit_local, submitit_slurm (extra 'slurm'), ray (extra 'ray')
+  --cfg job|hydra|all  print the composed config (YAML) and exit; --resolve resolves it,
+                       --package PKG prints one section
+  --info [WHAT]        Hydra's information (all, config, defaults, defaults-tree, plugins, searchpath)
+  --shell-completion   install=bash|zsh|fish: tab completion of overrides
+  -v, --verbose        debug log lines too (hydra.verbose=true; hydra.verbose=NAME for one logger)
+  -q, --quiet          warnings and errors only
+  --help               this text
+
+hydra keys: hydra.run.dir=DIR (the output root, as out=DIR), hydra.job.chdir=true (run in it),
+  with -m: hydra.sweep.dir=DIR, hydra.sweep.subdir=PATTERN, hydra.launcher.KEY=VALUE
 
 examples:
   python -m datagen stage=meshes objects=primitive
   python -m datagen stage=label objects=primitive executor=ray label.trials=8
   python -m datagen stage=scenes objects=primitive volume=paper camera=default
+  python -m datagen -m stage=meshes seed=0,1 hydra/launcher=submitit_slurm
 """
 
 
@@ -55,8 +67,34 @@ def help_text() -> str:
     return HELP.format(stages=stages, groups=groups)
 
 
-class UsageError(Exception):
-    pass
+from datagen.hydra_cli import UsageError  # noqa: E402  (one error type for every usage problem)
+
+
+def _added_key_problem(override: str) -> str | None:
+    """``+key=value`` for a key outside the schema: the same one line as a typo without ``+``
+    (Hydra would add it to the config, and the schema would drop it silently)."""
+    import dataclasses
+
+    from datagen.config import GROUPS, Config
+
+    if not override.startswith("+"):
+        return None
+    key = override.lstrip("+").split("=", 1)[0].split("@", 1)[0]
+    if key in GROUPS or "/" in key or key == "hydra" or key.startswith("hydra."):
+        return None                      # a config group option (+recipe=paper), Hydra's own node
+    node: Any = Config
+    for part in key.split("."):
+        if node is dict:
+            return None                  # a dict-valued field takes new keys
+        if node is None:
+            return f"{key}: Key {part!r} not in a value (it has no sub-keys)"
+        names = {f.name: f for f in dataclasses.fields(node)}
+        if part not in names:
+            return f"{key}: Key {part!r} not in {node.__name__!r}"
+        f = names[part]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        node = type(default) if dataclasses.is_dataclass(default) else (dict if isinstance(default, dict) else None)
+    return None
 
 
 def compose(overrides: list[str]):
@@ -71,6 +109,10 @@ def compose(overrides: list[str]):
     from datagen.config import Config, ConfigError, register_configs, stage_default_overrides, validate
 
     overrides = stage_default_overrides(overrides)
+    for o in overrides:
+        problem = _added_key_problem(o)
+        if problem:
+            raise UsageError(problem)
     register_configs()
     GlobalHydra.instance().clear()
     try:
@@ -159,21 +201,42 @@ def _main(argv: list[str] | None) -> int:
     if any(a in ("-h", "--help", "help") for a in argv):
         print(help_text())
         return 0
-    print_cfg = "--cfg" in argv
-    argv = [a for a in argv if a != "--cfg"]
-    bad = [a for a in argv if a.startswith("-")]
-    if bad:
-        print(f"error: unknown flag {bad[0]!r} (see --help)", file=sys.stderr)
-        return 2
+    from datagen import hydra_cli, logs
+
     try:
-        cfg = compose(argv)
+        args, overrides = hydra_cli.parse(argv)
+        hydra_cli.refuse_unsupported(args)
+        if hydra_cli.wants_hydra_print(args):
+            return hydra_cli.hydra_print(args, overrides)
+        logs.configure(verbose=args.verbose, quiet=args.quiet, hydra_verbose=hydra_cli._value(overrides, "hydra.verbose"))
+        if args.multirun:
+            return hydra_cli.multirun(overrides)
+        plain, hydra_opts = hydra_cli.single_run_overrides(overrides)
+        if hydra_opts["chdir"]:
+            plain = hydra_cli.chdir_inputs(plain)
+        cfg = compose(plain)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if print_cfg:
-        print(json.dumps(cfg.to_dict(), indent=2))
-        return 0
+    except hydra_cli.PrintedAndExit as e:
+        return e.code
+    if not hydra_opts["chdir"]:
+        return run_config(cfg, argv=argv, overrides=overrides)
+    # hydra.job.chdir=true: the run's working directory is its output root (Hydra's meaning)
+    import os
 
+    here = os.getcwd()
+    Path(cfg.out).mkdir(parents=True, exist_ok=True)
+    os.chdir(cfg.out)
+    try:
+        return run_config(cfg, argv=argv, overrides=overrides)
+    finally:
+        os.chdir(here)
+
+
+def run_config(cfg, argv: list[str] | None = None, overrides: list[str] | None = None, job: str | None = None) -> int:
+    """Run the stage a checked config names; the exit status (errors in one line on stderr)."""
+    from datagen import runinfo
     from datagen.stages import StageUnavailable, get_stage, run_stage_module
 
     try:
@@ -182,7 +245,8 @@ def _main(argv: list[str] | None) -> int:
         print(f"error: {e.args[0]}", file=sys.stderr)
         return 2
     try:
-        summary = run_stage_module(module, cfg)
+        with runinfo.invocation(argv if argv is not None else sys.argv[1:], overrides or [], job=job):
+            summary = run_stage_module(module, cfg)
     except KeyboardInterrupt:
         print("\ninterrupted: finished units are kept; run the same command again to resume", file=sys.stderr)
         return 130

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
+from datagen import runinfo
 from datagen.config import ADDS_UNITS_ONLY, OUTPUT_SECTIONS, stage_hash, stage_hash_of, stage_values  # noqa: F401 (re-exported)
 from datagen.executors import make_executor
 from datagen.fileio import Manifest, output_digest, write_json_atomic
@@ -296,6 +297,7 @@ def check_same_config(stage: str, cfg, out_dir: Path, units: list[Unit]) -> None
 def save_resolved_config(cfg, out_dir: str | Path, stage: str) -> None:
     """The resolved config beside a stage's outputs (config.json, with the stage's hash)."""
     write_json_atomic(Path(out_dir) / "config.json", {"config_hash": stage_hash(cfg, stage), "config": cfg.to_dict()})
+    runinfo.record(out_dir, stage, stage_hash(cfg, stage))   # run.json: command, code and dependency versions
 
 
 def _sweep_temporaries(units: list[Unit]) -> None:

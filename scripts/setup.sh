@@ -8,6 +8,8 @@
 #   DATAGEN_LOCK=FILE      another constraints file
 #   DATAGEN_VENV=DIR       another environment folder (default .venv; `make lock` uses a scratch one)
 #   DATAGEN_TORCH_CUDA=1   the CUDA build of torch from the ordinary index (default: the CPU build)
+#   DATAGEN_EXTRAS=LIST    the project's extras to install (default dev,slurm,tensorboard; add
+#                          ray for the Hydra Ray launcher: dev,slurm,tensorboard,ray)
 # A dependency that pyproject.toml names and the lock does not pin is still installed (the
 # newest allowed version), with a line saying to run `make lock`.
 set -euo pipefail
@@ -86,8 +88,10 @@ if ! torch_ok; then
 fi
 
 # 5. The project (editable, so edits take effect in place; a plain `pip install .` also works: conf/,
-#    checkpoints/ and the assets are package data) and the test tools (pytest, ruff, mypy).
-if ! $PIP install -q -e ".[dev]" ${CONSTRAINT[@]+"${CONSTRAINT[@]}"}; then
+#    checkpoints/ and the assets are package data), the test tools (pytest, ruff, mypy), the
+#    SLURM launcher for -m sweeps (its local executor is tested) and TensorBoard.
+EXTRAS=${DATAGEN_EXTRAS:-dev,slurm,tensorboard}
+if ! $PIP install -q -e ".[$EXTRAS]" ${CONSTRAINT[@]+"${CONSTRAINT[@]}"}; then
   if [ "$LOCK" != "none" ]; then
     echo "[setup] error: installing with $LOCK failed (a locked version conflicts with pyproject.toml or is not available): run \`make lock\` to re-resolve it" >&2
   fi
