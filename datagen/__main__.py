@@ -236,7 +236,7 @@ def _main(argv: list[str] | None) -> int:
 
 def run_config(cfg, argv: list[str] | None = None, overrides: list[str] | None = None, job: str | None = None) -> int:
     """Run the stage a checked config names; the exit status (errors in one line on stderr)."""
-    from datagen import runinfo
+    from datagen import outcome, runinfo
     from datagen.stages import StageUnavailable, get_stage, run_stage_module
 
     try:
@@ -244,6 +244,7 @@ def run_config(cfg, argv: list[str] | None = None, overrides: list[str] | None =
     except (KeyError, StageUnavailable) as e:
         print(f"error: {e.args[0]}", file=sys.stderr)
         return 2
+    before = outcome.folders(cfg.out)
     try:
         with runinfo.invocation(argv if argv is not None else sys.argv[1:], overrides or [], job=job):
             summary = run_stage_module(module, cfg)
@@ -252,7 +253,8 @@ def run_config(cfg, argv: list[str] | None = None, overrides: list[str] | None =
         return 130
     except (OSError, ValueError, ConnectionError) as e:
         # Missing inputs (an earlier stage not run), unreadable or bad data, an unreachable
-        # cluster: one line, no traceback.
+        # cluster: one line, no traceback, and no folder left that holds nothing.
+        outcome.remove_empty_new(cfg.out, before)
         print(f"error: {type(e).__name__ + ': ' if not isinstance(e, (FileNotFoundError, ValueError)) else ''}{e}",
               file=sys.stderr)
         return 1
@@ -261,6 +263,10 @@ def run_config(cfg, argv: list[str] | None = None, overrides: list[str] | None =
     if not summary.success:
         print(f"[{summary.stage}] {summary.failed} unit(s) failed; see the manifest in {summary.out_dir}",
               file=sys.stderr)
+        return 1
+    problem = outcome.nothing_made(summary)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
         return 1
     return 0
 

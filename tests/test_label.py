@@ -413,7 +413,7 @@ def test_stage_skips_a_missing_or_bad_analysis_file(tmp_path, capsys):
 
     with h5py.File(tmp_path / "analysis" / "fx" / "box5.h5", "a") as f:
         del f["collision_free"]
-    assert _run_stage(tmp_path) == 0                      # skipped units are not failures
+    assert _run_stage(tmp_path) == 1                      # every unit skipped: the run made nothing
     out = capsys.readouterr().out
     assert "skipped bar" in out and "no analysis file" in out
     assert "skipped box5" in out and "collision_free" in out
@@ -423,7 +423,7 @@ def test_stage_skips_a_missing_or_bad_analysis_file(tmp_path, capsys):
 def test_stage_skips_an_object_mujoco_cannot_build(tmp_path, capsys):
     lf.box_set(tmp_path, "fx", [("box5", [0.05] * 3, 0.06)])
     (tmp_path / "meshes" / "fx" / "box5" / "hulls" / "hull_000.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 1\n")
-    assert _run_stage(tmp_path) == 0
+    assert _run_stage(tmp_path) == 1                      # its only unit skipped: the run made nothing
     out = capsys.readouterr().out
     assert "skipped box5" in out and "MuJoCo cannot build" in out
 

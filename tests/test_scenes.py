@@ -328,7 +328,7 @@ def test_scenes_whose_objects_all_fall_out_are_skipped(fixture_set, tmp_path):
     shutil.copytree(out / "meshes", tmp_path / "meshes")
     shutil.copytree(out / "labels", tmp_path / "labels")
     assert main(["stage=scenes", f"out={tmp_path}", *BASE, "scenes.num_scenes=1",
-                 "scenes.drop_offset_m=[0.6,0.0]"]) == 0
+                 "scenes.drop_offset_m=[0.6,0.0]"]) == 1                    # its only scene skipped: nothing made
     folder = tmp_path / "scenes" / "fixture"
     assert not list(folder.glob("shard-*.h5"))                       # never written empty
     rows = Manifest(folder / "manifest.jsonl").read()

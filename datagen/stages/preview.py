@@ -24,7 +24,7 @@ import numpy as np
 
 from datagen.fileio import save_figure
 from datagen.paths import meshes_dir, scenes_dir, stage_dir
-from datagen.runner import Summary
+from datagen.runner import Summary, save_resolved_config
 
 STAGE = "preview"         # feeds the preview's random choice (datagen.worker.unit_rng): never renamed
 
@@ -254,6 +254,7 @@ def run(cfg) -> Summary:
     t0 = time.perf_counter()
     out_dir = stage_dir(cfg, "preview")
     out_dir.mkdir(parents=True, exist_ok=True)
+    save_resolved_config(cfg, out_dir, STAGE)    # config.json (and run.json) like every stage
     summary = Summary(stage="preview", out_dir=str(out_dir))
     from datagen.worker import unit_rng
 
