@@ -33,7 +33,7 @@ LAUNCHER_EXTRAS = {"submitit_local": "slurm", "submitit_slurm": "slurm", "ray": 
 LAUNCHER_PACKAGES = {"slurm": "hydra-submitit-launcher", "ray": "hydra-ray-launcher"}
 
 
-class UsageError(Exception):
+class UsageError(ValueError):
     pass
 
 

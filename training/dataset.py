@@ -314,6 +314,44 @@ class VolumePairDataset(Dataset):
         self.stream = int(stream)
         self._files, self._pid = {}, None
 
+    @classmethod
+    def from_folder(cls, folder, split: str = "train", *, pairs_per_volume: int | None = None,
+                    positive_fraction: float | None = None, augment: bool | None = None, seed: int = 0,
+                    val_fraction: float | None = None, test_fraction: float | None = None, crop=None,
+                    mismatch: str = "refuse") -> "VolumePairDataset":
+        """The dataset of a scenes folder (``<out>/scenes/<set>``): the shards its ``index.json``
+        lists, checked as ``stage=train`` checks them, split by scene as ``stage=train`` splits
+        them with the same ``seed`` and fractions (defaults: ``train.*`` of the config).
+        ``split``: ``train``, ``val``, ``test`` or ``all``; augmentation defaults to on for
+        ``train`` only."""
+        from datagen.shards import checked_shards
+        from training.config import TrainConfig
+
+        if split not in ("train", "val", "test", "all"):
+            raise ValueError(f"split: must be train, val, test or all, got {split!r}")
+        t = TrainConfig()
+        paths, entries = checked_shards(folder, mismatch, log=lambda _msg: None)
+        index = index_shards(paths or find_shards(folder), entries, mismatch, log=lambda _msg: None)
+        vf = t.val_fraction if val_fraction is None else float(val_fraction)
+        tf = t.test_fraction if test_fraction is None else float(test_fraction)
+        train_keys, val_keys, test_keys = split_train_val_test(index.scene_keys, vf, tf, seed)
+        keys = {"train": train_keys, "val": val_keys, "test": test_keys, "all": index.scene_keys}[split]
+        stream = {"train": _STREAM_TRAIN, "val": _STREAM_VAL, "test": _STREAM_TEST, "all": _STREAM_VAL}[split]
+        return cls(index, index.select(keys), t.pairs_per_volume if pairs_per_volume is None else pairs_per_volume,
+                   t.positive_fraction if positive_fraction is None else positive_fraction,
+                   (split == "train" and t.augment) if augment is None else augment, seed, stream,
+                   crop if crop is not None else (t.crop_voxels or None))
+
+    def volume(self, i: int):
+        """Sample ``i``'s whole TSDF volume (not cropped, not augmented) as a read-only
+        :class:`datagen.tsdf.TSDFVolume` in the world frame (the tray floor at z = 0)."""
+        from datagen.tsdf import TSDFVolume
+
+        rec = self.records[i]
+        g = self._file(rec.shard)[rec.scene]
+        return TSDFVolume.from_arrays(g["volume/tsdf"][rec.v], self.index.origins[rec.scene_key],
+                                      self.index.voxel_size_m, self.index.truncation_m, floor_z=0.0)
+
     def __len__(self) -> int:
         return len(self.records)
 
