@@ -236,7 +236,7 @@ def _main(argv: list[str] | None) -> int:
 
 def run_config(cfg, argv: list[str] | None = None, overrides: list[str] | None = None, job: str | None = None) -> int:
     """Run the stage a checked config names; the exit status (errors in one line on stderr)."""
-    from datagen import outcome, runinfo
+    from datagen import logs, outcome, runinfo
     from datagen.stages import StageUnavailable, get_stage, run_stage_module
 
     try:
@@ -248,6 +248,8 @@ def run_config(cfg, argv: list[str] | None = None, overrides: list[str] | None =
     try:
         with runinfo.invocation(argv if argv is not None else sys.argv[1:], overrides or [], job=job):
             summary = run_stage_module(module, cfg)
+            for line in summary.lines():     # on stdout and in the run's log file
+                logs.get("datagen.cli").info(line)
     except KeyboardInterrupt:
         print("\ninterrupted: finished units are kept; run the same command again to resume", file=sys.stderr)
         return 130
@@ -258,8 +260,6 @@ def run_config(cfg, argv: list[str] | None = None, overrides: list[str] | None =
         print(f"error: {type(e).__name__ + ': ' if not isinstance(e, (FileNotFoundError, ValueError)) else ''}{e}",
               file=sys.stderr)
         return 1
-    for line in summary.lines():
-        print(line)
     if not summary.success:
         print(f"[{summary.stage}] {summary.failed} unit(s) failed; see the manifest in {summary.out_dir}",
               file=sys.stderr)

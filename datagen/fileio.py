@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import os
 import shutil
 import time
@@ -129,7 +130,7 @@ class Manifest:
         return rows
 
 
-def mismatch_problem(message: str, mismatch: str, log=print) -> None:
+def mismatch_problem(message: str, mismatch: str, log=logging.getLogger("datagen.fileio").warning) -> None:
     """Refuse data that disagrees with its index (``ValueError``) or, told to, warn and go on."""
     if mismatch == "warn":
         log(f"[data] warning: {message} (used anyway: data_mismatch=warn)")
@@ -137,7 +138,8 @@ def mismatch_problem(message: str, mismatch: str, log=print) -> None:
     raise ValueError(f"data: {message}; regenerate it, or pass data_mismatch=warn to use it anyway")
 
 
-def check_against_manifest(paths: Iterable[Path], folder: str | Path, mismatch: str = "refuse", log=print) -> int:
+def check_against_manifest(paths: Iterable[Path], folder: str | Path, mismatch: str = "refuse",
+                           log=logging.getLogger("datagen.fileio").info) -> int:
     """Check outputs (files ``<unit id>.<ext>``, folders ``<unit id>``) of a stage folder against
     the sha256 its manifest recorded when they were written (a reader's check where there is
     no index.json: label files for export, object folders for eval). A mismatch is

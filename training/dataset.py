@@ -52,6 +52,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from datagen import logs
+
 _STREAM_SPLIT = 1
 _STREAM_TRAIN = 2
 _STREAM_VAL = 3
@@ -112,7 +114,7 @@ def _attr(g, name, path):
     return g.attrs[name]
 
 
-def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", log=print) -> ShardIndex:
+def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", log=logs.get(__name__).info) -> ShardIndex:
     """Open every shard once: schema check, grid consistency, per-volume pair counts.
 
     ``expected``: index.json entries by file name; a file whose counts disagree is refused (or

@@ -18,8 +18,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from datagen import logs
 from datagen.fileio import atomic_output, copy_atomic, save_figure, sha256_file, write_json_atomic
 from datagen.runtime import cpu_threads, resolve_device
+from training import tensorboard
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.dataset import _STREAM_TRAIN, _STREAM_VAL, find_shards, index_shards, make_loader, split_train_val_test
 from training.model import CPNParams, count_parameters
@@ -208,7 +210,7 @@ def describe_data(index, data_dir, train_keys, val_keys, train_records, val_reco
             "empty_volumes": index.empty_volumes}
 
 
-def train(cfg, data_dir, out_dir, log=print) -> dict:
+def train(cfg, data_dir, out_dir, log=logs.get(__name__).info) -> dict:
     """Train (or resume) a model of kind ``train.model`` on the scene shards in ``data_dir``; outputs in ``out_dir``.
 
     Returns a summary dict: epochs_done, epochs_run, best (epoch, val_ap), last metrics row, paths."""
@@ -381,3 +383,4 @@ def _write_metrics(paths: RunPaths, history: list) -> None:
     with atomic_output(paths.metrics) as tmp:
         Path(tmp).write_text("".join(json.dumps(r) + "\n" for r in history))
     plot_learning_curve(history, paths.curve)
+    tensorboard.write_history(paths.root, history)     # the same scalars for TensorBoard (when installed)

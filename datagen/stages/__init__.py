@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import importlib
 
+from datagen import logs
+
 STAGE_MODULES = {
     "pipeline": ("datagen.stages.pipeline", "meshes -> analyze -> label -> scenes, end to end"),
     "meshes": ("datagen.stages.meshes", "prepare an object set: normalise, check, CoACD hulls, mass"),
@@ -31,7 +33,7 @@ def run_stage_module(module, cfg):
     import copy
 
     for step, what in getattr(module, "prerequisites", lambda _cfg: [])(cfg):
-        print(f"[{cfg.stage.name}] building {what} first (stage={step})")
+        logs.get(__name__).info(f"[{cfg.stage.name}] building {what} first (stage={step})")
         step_cfg = copy.deepcopy(cfg)
         step_cfg.stage.name = step
         built = get_stage(step).run(step_cfg)

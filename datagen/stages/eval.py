@@ -48,9 +48,12 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen import logs
 from datagen.fileio import save_figure
 from datagen.paths import meshes_dir, stage_dir
 from datagen.units import OutputLock, SkipUnit, Summary, Unit, atomic_output, run_stage, write_json_atomic
+
+log = logs.get(__name__)
 
 METRICS = ("AS", "CFR", "GSR", "GCR")
 SINGLE_METRICS = ("AS", "CFR", "GSR")
@@ -338,11 +341,11 @@ def _run(cfg) -> Summary:
         notes.append(f"SEEN OBJECTS: {len(held['seen'])} object(s) of this set are training objects of the "
                      f"checkpoint (eval.allow_seen_objects=true); these figures do not measure generalisation")
     elif held["status"] == "unknown":
-        print("[eval] held-out status unknown: the checkpoint has no data manifest listing its training objects")
+        log.info("[eval] held-out status unknown: the checkpoint has no data manifest listing its training objects")
     src, path = volume_source(ckpt if uses_cpn else None, learned)
     cfg = volume_of_checkpoint(cfg, path, notes, src)
     for n in notes:
-        print(f"[eval] {n}")
+        log.info(f"[eval] {n}")
     device = "cpu"
     if uses_cpn or learned:
         from datagen.runtime import resolve_device
@@ -374,7 +377,7 @@ def _run(cfg) -> Summary:
     summary.extra["results"] = str(out / "results.json")
     summary.extra["report"] = str(out / "report.md")
     for line in table_lines(results):
-        print(line)
+        log.info(line)
     return summary
 
 

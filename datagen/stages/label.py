@@ -22,8 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen import logs
 from datagen.paths import analysis_dir, labels_dir, meshes_dir
 from datagen.units import OutputLock, SkipUnit, Summary, Unit, run_stage, unit_seed, write_json_atomic
+
+log = logs.get(__name__)
 
 STAGE = "label"
 # datasets this stage writes (never copied)
@@ -240,15 +243,15 @@ def _run(cfg) -> Summary:
     card.write_card(out, tab, card_header(cfg))
     p = report["projection"]
     summary.extra["label"] = report["projection"] | {"summary_json": str(out / "summary.json")}
-    print(f"[label] {report['totals']['trials_run']} trials ({report['totals']['trials_invalid']} invalid) on "
+    log.info(f"[label] {report['totals']['trials_run']} trials ({report['totals']['trials_invalid']} invalid) on "
           f"{p['objects_labelled']} objects at {p['trials_per_s_per_core']} trials/s per core; "
           f"success rate {report['totals']['success_rate']}")
-    print(f"[label] budget {cfg.label.pairs_per_object} pairs x {cfg.label.angles_per_pair} angles x "
+    log.info(f"[label] budget {cfg.label.pairs_per_object} pairs x {cfg.label.angles_per_pair} angles x "
           f"{cfg.label.trials} trials: {p['budget_trials_set']} trials for the set = "
           f"{p['budget_core_hours_set']} core-hours; exhaustive (every collision-free candidate): "
           f"{p['exhaustive_trials_set']} trials = {p['exhaustive_core_hours_set']} core-hours")
     t = tab["targets"]
-    print(f"[label] pairs tried {tab['pairs_tried']}, positive {card.fmt(tab['positive_rate'])}; candidates "
+    log.info(f"[label] pairs tried {tab['pairs_tried']}, positive {card.fmt(tab['positive_rate'])}; candidates "
           f"failed {card.fmt(tab['candidate_fail_rate'])}; objects below {int(100 * t['min_class_share'])} % of a "
           f"class: {len(t['objects_below_min_class_share'])} of {t['objects_checked']}; card {out / 'labels.md'}")
     return summary

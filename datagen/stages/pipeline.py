@@ -4,8 +4,11 @@ from __future__ import annotations
 import copy
 import time
 
+from datagen import logs
 from datagen.runner import Summary
 from datagen.stages import StageUnavailable, get_stage, run_stage_module
+
+log = logs.get(__name__)
 
 
 def run(cfg) -> Summary:
@@ -15,16 +18,16 @@ def run(cfg) -> Summary:
         try:
             module = get_stage(step)
         except StageUnavailable as e:
-            print(f"[pipeline] skipping {step}: {e}")
+            log.info(f"[pipeline] skipping {step}: {e}")
             continue
         step_cfg = copy.deepcopy(cfg)
         step_cfg.stage.name = step
         s = run_stage_module(module, step_cfg)
         summaries[step] = s
         for line in s.lines():
-            print(line)
+            log.info(line)
         if not s.success:
-            print(f"[pipeline] {step} had failures; later steps run on what succeeded")
+            log.info(f"[pipeline] {step} had failures; later steps run on what succeeded")
     total = Summary(stage="pipeline", out_dir=cfg.out)
     for s in summaries.values():
         total.total += s.total
@@ -36,7 +39,7 @@ def run(cfg) -> Summary:
         total.extra.setdefault("stages", {})[s.stage] = s.to_dict()
     total.seconds = time.perf_counter() - t0
     for line in report(cfg, summaries, total.seconds):
-        print(line)
+        log.info(line)
     return total
 
 

@@ -13,9 +13,12 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from datagen import logs
 from datagen.fileio import Manifest
 from datagen.paths import scenes_dir, stage_dir
 from datagen.runner import OutputLock, Summary, save_resolved_config
+
+log = logs.get(__name__)
 
 
 def run(cfg) -> Summary:
@@ -64,6 +67,6 @@ def _run(cfg, data: Path, out_dir: Path) -> Summary:
                      "seconds": round(time.perf_counter() - t0, 3), "counts": counts})
     summary.seconds = time.perf_counter() - t0
     best = result["best"]
-    print(f"[train] checkpoint {result['checkpoint']} (best epoch {best['epoch']}"
+    log.info(f"[train] checkpoint {result['checkpoint']} (best epoch {best['epoch']}"
           + (f", val AP {best['val_ap']:.3f})" if best.get("val_ap") is not None else ")"))
     return summary

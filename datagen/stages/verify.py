@@ -20,10 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen import logs
 from datagen.fileio import sha256_file, write_check_report, write_json_atomic
 from datagen.paths import stage_dir
 from datagen.runner import OutputLock, run_stage
 from datagen.worker import Unit
+
+log = logs.get(__name__)
 
 STAGE = "verify"          # feeds the unit seeds (datagen.worker.seed_sequence): never renamed
 
@@ -253,7 +256,7 @@ def _verify(cfg, src: Path, files: list, index: dict, out: Path, lock) -> object
     summary = run_stage(STAGE, cfg, units, process, out, desc="verify")
     if not has_index and any(p.name.startswith("shard-") for p in files):
         summary.extra["note"] = f"{src} has no index.json: checksums not checked (internal counts were)"
-        print(f"[verify] {summary.extra['note']}")
+        log.info(f"[verify] {summary.extra['note']}")
     # A file with problems is a failed unit (its counts are not summed): total them from the
     # per-file reports so report.json says how many problems the dataset has.
     reports = [json.loads(Path(u.output).read_text()) for u in units if Path(u.output).is_file()]
