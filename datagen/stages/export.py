@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from datagen import cards
 from datagen.fileio import atomic_output, write_json_atomic
 from datagen.paths import labels_dir, meshes_dir, scenes_dir, stage_dir
 from datagen.runner import run_stage
@@ -191,10 +192,10 @@ def run_vgn(cfg):
 
 
 def run(cfg):
-    if cfg.format == "acronym":
-        return run_acronym(cfg)
-    if cfg.format == "scenes":
-        return run_scenes(cfg)
-    if cfg.format == "vgn":
-        return run_vgn(cfg)
+    run_format = {"acronym": run_acronym, "scenes": run_scenes, "vgn": run_vgn}.get(cfg.format)
+    if run_format is not None:
+        summary = run_format(cfg)
+        if summary.ok + summary.done_before:
+            cards.write_export_card(cfg, export_dir(cfg), summary)     # README.md: the dataset card
+        return summary
     raise ValueError(f"format: unknown export format {cfg.format!r}; available: ['acronym', 'scenes', 'vgn']")

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen import cards
 from datagen.paths import labels_dir, meshes_dir, scenes_dir
 from datagen.units import OutputLock, SkipUnit, Summary, Unit, run_stage
 
@@ -185,6 +186,7 @@ def run(cfg) -> Summary:
                             check=check_shard)
         # exactly this config's shards: no stray copies, none of a larger earlier run
         index = write_index(out, cfg.objects.name, cfg.hash(PRODUCER_STAGE), [Path(u.output).name for u in units])
+        cards.write_scene_card(cfg, out, index)     # README.md: the dataset card
     summary.extra["index"] = str(out / INDEX_NAME)
     summary.extra["totals"] = index["totals"]
     if missing:
