@@ -235,6 +235,9 @@ def multirun(overrides: list[str]) -> int:
     its jobs (a job whose launcher lost it counts 1)."""
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.utils import JobStatus
+    from hydra.errors import HydraException
+    from hydra.types import RunMode
+    from omegaconf.errors import OmegaConfBaseException
 
     from datagen.config import stage_default_overrides
 
@@ -242,6 +245,13 @@ def multirun(overrides: list[str]) -> int:
     GlobalHydra.instance().clear()
     hydra = _hydra()
     try:
+        # Hydra's own keys (hydra.launcher.*, hydra.sweep.*) checked as Hydra composes them, before
+        # anything is launched: one line naming the key
+        try:
+            hydra.compose_config(config_name="config", overrides=stage_default_overrides(overrides),
+                                 run_mode=RunMode.MULTIRUN, with_log_configuration=False)
+        except (HydraException, OmegaConfBaseException) as e:
+            raise UsageError(_one_line(e)) from None
         batches = hydra.multirun(config_name="config", task_function=sweep_task,
                                  overrides=stage_default_overrides(overrides))
     finally:
@@ -260,6 +270,19 @@ def multirun(overrides: list[str]) -> int:
         print(f"error: {len(jobs)} sweep jobs, {len(returns)} returned", file=sys.stderr)
         rc = max(rc, 1)
     return rc
+
+
+def _one_line(e: BaseException) -> str:
+    """``key: reason`` of a Hydra or OmegaConf composition error."""
+    import re
+
+    text = str(e)
+    cause = e.__cause__
+    m = re.search(r"Could not override '([^']+)'", text)
+    reason = str(cause).splitlines()[0] if cause is not None and str(cause) else text.splitlines()[0]
+    if m and "To append to your config use" in text:
+        reason = f"no such key (add one with +{m.group(1)}=VALUE where the node takes new keys)"
+    return f"{m.group(1)}: {reason}" if m else text.splitlines()[0]
 
 
 def hydra_print(args: argparse.Namespace, overrides: list[str]) -> int:

@@ -96,6 +96,7 @@ def test_sweep_syntax_expands_as_the_basic_sweeper_does():
     (["hydra/launcher=submitit_local"], "error: hydra/launcher: applies to -m/--multirun"),
     (["hydra.job.name=x"], "error: hydra.job.name: not used by datagen"),
     (["-m", "seed=0,1", "hydra/launcher=nosuch"], "error: hydra/launcher: unknown option 'nosuch'"),
+    (["-m", "seed=0,1", "hydra/launcher=submitit_local", "hydra.launcher.nosuch=1"], "error: hydra.launcher.nosuch: "),
     (["hydra.job.chdir=maybe"], "error: hydra.job.chdir: must be true or false"),
     (["--cfg", "nosuch"], "error: argument --cfg/-c: invalid choice: 'nosuch'"),
     (["--resolve"], "error: --resolve: can only be used with --cfg"),
@@ -191,3 +192,18 @@ def test_every_run_records_its_command_code_and_dependency_versions(tmp_path):
     assert run["cpu"] and run["python"] == sys.version.split()[0]
     log = (folder / run["log"]).read_text()
     assert "meshes run: python -m datagen" in log
+
+
+@pytest.mark.slow
+@pytest.mark.cluster
+def test_a_two_seed_sweep_runs_through_the_ray_launcher(tmp_path):
+    """hydra-ray-launcher (the `ray` extra) with this project's Ray: each job a Ray task on a local
+    instance the launcher starts (in the suite's own HOME and Ray temp folder)."""
+    pytest.importorskip("hydra_plugins.hydra_ray_launcher", reason="the 'ray' extra: pip install '.[ray]'")
+    proc = cli("-m", *TINY_MESHES, "seed=0,1", f"out={tmp_path}", "hydra/launcher=ray",
+               "+hydra.launcher.ray.init.num_cpus=2", "+hydra.launcher.ray.init.include_dashboard=false", timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    jobs = _jobs(tmp_path)
+    assert sorted(jobs) == [0, 1]
+    for num, folder in jobs.items():
+        _check_job(folder, seed=num)
