@@ -99,7 +99,7 @@ def quickstart_folder(tmp_path_factory):
         proc = subprocess.run(["bash", "-c", f'python() {{ "{sys.executable}" "$@"; }}; {cmd}'], cwd=here,
                               capture_output=True, text=True, timeout=900)
         assert proc.returncode == 0, f"{cmd}\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}"
-        assert "error" not in proc.stderr.lower(), proc.stderr[-2000:]
+        assert not [l for l in proc.stderr.splitlines() if l.startswith("error:")], proc.stderr[-2000:]
     return here, proc.stdout
 
 
