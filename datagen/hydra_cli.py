@@ -360,7 +360,7 @@ def chdir_inputs(overrides: list[str]) -> list[str]:
     out = []
     for o in overrides:
         k = _key(o)
-        if k in ("data", "objects.path", "eval.checkpoint", "train.init") and "=" in o:
+        if k in ("data", "objects.path", "eval.checkpoint", "export.categories") and "=" in o:
             v = o.split("=", 1)[1]
             if v and v not in ("null", "default", "checkpoint") and not os.path.isabs(v) and os.path.exists(v):
                 o = f"{o.split('=', 1)[0]}={os.path.abspath(v)}"

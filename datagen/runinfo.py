@@ -120,6 +120,10 @@ def record(out_dir: str | Path, stage: str, config_hash: str) -> None:
     rec = run_record(stage, config_hash)
     if _current is not None:
         name = f"run-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{os.getpid()}.log"
+        n = 2
+        while (out_dir / name).exists():     # two runs of one process within a second: each its own file
+            name = f"{name.rsplit('.log', 1)[0].split('~')[0]}~{n}.log"
+            n += 1
         handler = logs.attach(out_dir / name)
         _current["logs"].append(handler)
         rec["log"] = name
