@@ -16,6 +16,7 @@ import contextlib
 import errno
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
@@ -200,7 +201,7 @@ class Manifest:
         return rows
 
 
-def mismatch_problem(message: str, mismatch: str, log=print) -> None:
+def mismatch_problem(message: str, mismatch: str, log=logging.getLogger("datagen.fileio").warning) -> None:
     """Refuse data that disagrees with its index (``ValueError``) or, told to, warn and go on."""
     if mismatch == "warn":
         log(f"[data] warning: {message} (used anyway: data_mismatch=warn)")
@@ -208,7 +209,8 @@ def mismatch_problem(message: str, mismatch: str, log=print) -> None:
     raise ValueError(f"data: {message}; regenerate it, or pass data_mismatch=warn to use it anyway")
 
 
-def check_against_manifest(paths: Iterable[Path], folder: str | Path, mismatch: str = "refuse", log=print) -> int:
+def check_against_manifest(paths: Iterable[Path], folder: str | Path, mismatch: str = "refuse",
+                           log=logging.getLogger("datagen.fileio").info) -> int:
     """Check outputs (files ``<unit id>.<ext>``, folders ``<unit id>``) of a stage folder against
     the sha256 its manifest recorded when they were written (a reader's check where there is
     no index.json: label files for export, object folders for eval). A mismatch is

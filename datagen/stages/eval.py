@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen import logs
 from datagen.catalog import load_catalog
 from datagen.paths import meshes_dir, stage_dir
 from datagen.runtime import resolve_device, share_threads
@@ -66,6 +67,8 @@ from datagen.units import (
 from datagen.world import ClutterWorld
 from training.evaluate import Evaluator, variant_names
 from training.report import table_lines, write_results
+
+log = logs.get(__name__)
 
 
 def eval_dir(cfg) -> Path:
@@ -323,11 +326,11 @@ def _run(cfg) -> Summary:
         notes.append(f"SEEN OBJECTS: {len(held['seen'])} object(s) of this set are training objects of the "
                      f"checkpoint (eval.allow_seen_objects=true); these figures do not measure generalisation")
     elif held["status"] == "unknown":
-        print("[eval] held-out status unknown: the checkpoint has no data manifest listing its training objects")
+        log.info("[eval] held-out status unknown: the checkpoint has no data manifest listing its training objects")
     src, path = volume_source(ckpt if uses_cpn else None, learned)
     cfg = volume_of_checkpoint(cfg, path, notes, src)
     for n in notes:
-        print(f"[eval] {n}")
+        log.info(f"[eval] {n}")
     device = "cpu"
     if uses_cpn or learned:
 
@@ -358,5 +361,5 @@ def _run(cfg) -> Summary:
     summary.extra["results"] = str(out / "results.json")
     summary.extra["report"] = str(out / "report.md")
     for line in table_lines(results):
-        print(line)
+        log.info(line)
     return summary

@@ -26,7 +26,7 @@ from datagen.catalog import load_catalog
 from datagen.fileio import save_figure
 from datagen.paths import meshes_dir, scenes_dir, stage_dir
 from datagen.render import DepthCamera
-from datagen.runner import Summary
+from datagen.runner import Summary, save_resolved_config
 from datagen.scene import scene_xml
 from datagen.shards import ShardReader
 from datagen.tsdf import surface_mesh
@@ -254,6 +254,7 @@ def run(cfg) -> Summary:
     t0 = time.perf_counter()
     out_dir = stage_dir(cfg, "preview")
     out_dir.mkdir(parents=True, exist_ok=True)
+    save_resolved_config(cfg, out_dir, STAGE)    # config.json (and run.json) like every stage
     summary = Summary(stage="preview", out_dir=str(out_dir))
 
     rng = unit_rng(cfg.seed, STAGE, cfg.objects.name)

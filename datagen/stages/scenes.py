@@ -35,6 +35,7 @@ import numpy as np
 from datagen.catalog import load_catalog
 from datagen.formats import DatasetError, labels
 from datagen.pairs import KIND_NAMES
+from datagen import cards
 from datagen.paths import labels_dir, meshes_dir, scenes_dir
 from datagen.runtime import resolve_device
 from datagen.scene import build_scene
@@ -181,6 +182,7 @@ def run(cfg) -> Summary:
                             check=check_shard)
         # exactly this config's shards: no stray copies, none of a larger earlier run
         index = write_index(out, cfg.objects.name, cfg.hash(PRODUCER_STAGE), [Path(u.output).name for u in units])
+        cards.write_scene_card(cfg, out, index)     # README.md: the dataset card
     summary.extra["index"] = str(out / INDEX_NAME)
     summary.extra["totals"] = index["totals"]
     if missing:
