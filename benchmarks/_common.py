@@ -2,6 +2,7 @@
 
 Import it first (before numpy): it pins the BLAS/OpenMP thread pools to one thread so the
 figures are per core, and puts the repository on the import path."""
+
 from __future__ import annotations
 
 import os
@@ -17,7 +18,7 @@ sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != 
 from datagen.runtime import SINGLE_THREAD_ENV  # noqa: E402  (standard library only: numpy not loaded yet)
 
 for _v in (*SINGLE_THREAD_ENV, "TBB_NUM_THREADS"):
-    os.environ.setdefault(_v, "1")     # one core: "per core" figures
+    os.environ.setdefault(_v, "1")  # one core: "per core" figures
 
 
 def build_objects(tmp: str, count: int):

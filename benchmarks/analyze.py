@@ -20,6 +20,7 @@ contacts each, 64 approach angles over 2 pi, the Franka hand.
 
 Prints one JSON line.
 """
+
 from __future__ import annotations
 
 import _common  # noqa: F401  (first: one-thread pools, repo on the path)
@@ -76,12 +77,19 @@ def main() -> None:
     tot_poses = tot_coll_s = tot_raw_s = tot_obj_s = 0.0
     with tempfile.TemporaryDirectory() as tmp:
         recs = build_objects(tmp, args.objects)
-        checker = HandCollisionChecker(gripper)          # hand BVHs once, reused for every object
+        checker = HandCollisionChecker(gripper)  # hand BVHs once, reused for every object
         for rec in recs:
             mesh = rec.load_mesh()
             t0 = time.perf_counter()
-            res = analyze_mesh(mesh, gripper, unit_rng(0, "analyze", rec.id), contacts=args.contacts,
-                               approach_angles=args.angles, clearance_m=gcfg.clearance_m, checker=checker)
+            res = analyze_mesh(
+                mesh,
+                gripper,
+                unit_rng(0, "analyze", rec.id),
+                contacts=args.contacts,
+                approach_angles=args.angles,
+                clearance_m=gcfg.clearance_m,
+                checker=checker,
+            )
             obj_s = time.perf_counter() - t0
             n, a = res["collision_free"].shape
             coll_s = res["seconds"]["collision"]
@@ -98,11 +106,16 @@ def main() -> None:
             agree = bool(np.array_equal(plain, ~res["collision_free"].reshape(-1)[flat]))
             stage_rate = n * a / coll_s
             per_object[rec.id] = {
-                "faces": len(mesh.faces), "pairs": n, "angles": a,
+                "faces": len(mesh.faces),
+                "pairs": n,
+                "angles": a,
                 "collision_free_fraction": round(float(res["collision_free"].mean()), 3),
-                "stage_poses_per_s": round(stage_rate), "raw_fcl_collide_per_s": round(raw),
-                "ratio": round(stage_rate / raw, 2), "plain_fcl_poses_per_s": round(plain_rate),
-                "agree": agree, "fcl_calls_per_pose": round(res["counts"]["fcl_calls"] / (n * a), 4),
+                "stage_poses_per_s": round(stage_rate),
+                "raw_fcl_collide_per_s": round(raw),
+                "ratio": round(stage_rate / raw, 2),
+                "plain_fcl_poses_per_s": round(plain_rate),
+                "agree": agree,
+                "fcl_calls_per_pose": round(res["counts"]["fcl_calls"] / (n * a), 4),
                 "seconds_per_object": round(obj_s, 3),
                 "seconds": {k: round(v, 3) for k, v in res["seconds"].items()},
             }
@@ -113,8 +126,10 @@ def main() -> None:
     stage_rate = tot_poses / tot_coll_s
     raw = tot_poses / tot_raw_s
     result = {
-        "benchmark": "analyze", "smoke": args.smoke,
-        "contacts": args.contacts, "angles": args.angles,
+        "benchmark": "analyze",
+        "smoke": args.smoke,
+        "contacts": args.contacts,
+        "angles": args.angles,
         "stage_poses_per_s": round(stage_rate),
         "raw_fcl_collide_per_s": round(raw),
         "ratio": round(stage_rate / raw, 2),

@@ -21,6 +21,7 @@ Ray cluster, no node kills), so that the suite can run it; ``--executor process`
 at any size. Everything runs in a temporary folder (``--tmp``) with a HOME of its own, so no
 ``~/.ray`` of the user is read or written; all of it is removed at the end.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,9 +47,19 @@ STAGES = ("label", "scenes")
 
 
 def stage_args(a) -> list[str]:
-    return [f"objects.count={a.objects}", "analyze.contacts=400", "label.pairs_per_object=8", "label.angles_per_pair=2",
-            "label.trials=2", f"scenes.num_scenes={a.scenes}", f"scenes.scenes_per_shard={a.scenes_per_shard}",
-            "scenes.object_counts=[3]", "camera=small", "volume.keep_after=[6]", "progress=false"]
+    return [
+        f"objects.count={a.objects}",
+        "analyze.contacts=400",
+        "label.pairs_per_object=8",
+        "label.angles_per_pair=2",
+        "label.trials=2",
+        f"scenes.num_scenes={a.scenes}",
+        f"scenes.scenes_per_shard={a.scenes_per_shard}",
+        "scenes.object_counts=[3]",
+        "camera=small",
+        "volume.keep_after=[6]",
+        "progress=false",
+    ]
 
 
 def _children(pid: int) -> list[int]:
@@ -107,10 +118,21 @@ class Chaos(threading.Thread):
 
 
 def run_stage_cmd(a, cluster, out: Path, stage: str, env: dict, chaos: dict | None, rng: random.Random) -> int:
-    executor = (["executor=ray", f"executor.address={cluster.address}"] if cluster is not None
-                else ["executor=process", f"executor.workers={a.nodes * a.cpus_per_node}"])
-    cmd = [sys.executable, "-m", "datagen", f"stage={stage}", f"out={out}", *stage_args(a), *executor,
-           f"executor.retries={a.retries}"]
+    executor = (
+        ["executor=ray", f"executor.address={cluster.address}"]
+        if cluster is not None
+        else ["executor=process", f"executor.workers={a.nodes * a.cpus_per_node}"]
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "datagen",
+        f"stage={stage}",
+        f"out={out}",
+        *stage_args(a),
+        *executor,
+        f"executor.retries={a.retries}",
+    ]
     with open(out.parent / f"{out.name}-{stage}.log", "a") as log:
         proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
         thread = None
@@ -149,14 +171,15 @@ def account(out: Path, stage_dirs: dict) -> dict:
             else:
                 done += 1
             # one `ok` per unit; a later run's `done` lines re-state it, they do not add one
-            if oks.count("ok") > 1 or u not in recorded:       # done twice, or an output no unit owns
+            if oks.count("ok") > 1 or u not in recorded:  # done twice, or an output no unit owns
                 duplicated += 1
     return {"units": units, "done": done, "redone": redone, "lost": lost, "duplicated": duplicated}
 
 
 def digest(folder: Path) -> str:
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "dataset_digest.py"), str(folder)],
-                          capture_output=True, text=True, timeout=1800)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "dataset_digest.py"), str(folder)], capture_output=True, text=True, timeout=1800
+    )
     return proc.stdout.strip().splitlines()[-1].split()[0] if proc.returncode == 0 and proc.stdout.strip() else ""
 
 
@@ -181,26 +204,42 @@ def main() -> None:
     root = Path(tempfile.mkdtemp(prefix="chaos-", dir=a.tmp))
     home = root / "home"
     home.mkdir()
-    ray_tmp = Path(tempfile.mkdtemp(prefix="dgch"))      # short: Ray's socket paths
+    ray_tmp = Path(tempfile.mkdtemp(prefix="dgch"))  # short: Ray's socket paths
     # a HOME of its own: the cluster's token and Ray's files never touch the user's ~/.ray
-    os.environ.update(HOME=str(home), RAY_TMPDIR=str(ray_tmp), RAY_USAGE_STATS_ENABLED="0",
-                      PYTHONPATH=os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    os.environ.update(
+        HOME=str(home),
+        RAY_TMPDIR=str(ray_tmp),
+        RAY_USAGE_STATS_ENABLED="0",
+        PYTHONPATH=os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]),
+    )
     for v in ("RAY_ADDRESS", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH"):
         os.environ.pop(v, None)
     cluster = None
-    result: dict = {"benchmark": "chaos", "executor": a.executor, "scenes": a.scenes, "objects": a.objects,
-                    "nodes": a.nodes, "cpus_per_node": a.cpus_per_node, "smoke": a.smoke}
+    result: dict = {
+        "benchmark": "chaos",
+        "executor": a.executor,
+        "scenes": a.scenes,
+        "objects": a.objects,
+        "nodes": a.nodes,
+        "cpus_per_node": a.cpus_per_node,
+        "smoke": a.smoke,
+    }
     try:
         base = root / "base"
         env = dict(os.environ)
-        for stage in ("meshes", "analyze"):       # the inputs, made once, locally
-            subprocess.run([sys.executable, "-m", "datagen", f"stage={stage}", f"out={base}", *stage_args(a),
-                            "executor=process"], cwd=ROOT, env=env, check=True, capture_output=True, timeout=3600)
+        for stage in ("meshes", "analyze"):  # the inputs, made once, locally
+            subprocess.run(
+                [sys.executable, "-m", "datagen", f"stage={stage}", f"out={base}", *stage_args(a), "executor=process"],
+                cwd=ROOT,
+                env=env,
+                check=True,
+                capture_output=True,
+                timeout=3600,
+            )
         if a.executor == "ray":
             from tests.ray_nodes import Cluster
 
-            cluster = Cluster({f"n{i}": a.cpus_per_node for i in range(a.nodes)}, head_cpus=0,
-                              root=str(ray_tmp)).start()
+            cluster = Cluster({f"n{i}": a.cpus_per_node for i in range(a.nodes)}, head_cpus=0, root=str(ray_tmp)).start()
             env = dict(cluster.env, PYTHONPATH=os.environ["PYTHONPATH"])
         walls = {}
         chaos = {"worker_kills": 0, "node_kills": 0, "replacements": 0, "errors": []}
@@ -212,7 +251,7 @@ def main() -> None:
             for stage in STAGES:
                 code = run_stage_cmd(a, cluster, out, stage, env, chaos if name == "chaos" else None, rng)
                 if code != 0 and name == "chaos":
-                    resumed += 1       # units failed past their retries: the command run again
+                    resumed += 1  # units failed past their retries: the command run again
                     code = run_stage_cmd(a, cluster, out, stage, env, None, rng)
                 if code != 0:
                     raise RuntimeError(f"{name} {stage} exited {code}: see {out.parent / f'{out.name}-{stage}.log'}")
@@ -220,11 +259,20 @@ def main() -> None:
         dirs = {s: root / "chaos" / ("labels" if s == "label" else "scenes") / "demo" for s in STAGES}
         result.update(account(root / "chaos", dirs))
         same = all(digest(root / "chaos" / sub) == digest(root / "undisturbed" / sub) != "" for sub in ("labels", "scenes"))
-        result.update({"worker_kills": chaos["worker_kills"], "node_kills": chaos["node_kills"],
-                       "reruns_after_spent_retries": resumed, "digest_equal": same,
-                       "wall_s_undisturbed": round(walls["undisturbed"], 1), "wall_s_chaos": round(walls["chaos"], 1),
-                       "overhead": round(walls["chaos"] / walls["undisturbed"], 3),
-                       "chaos_errors": chaos["errors"][:3], "cpus": os.cpu_count(), "machine": platform.machine()})
+        result.update(
+            {
+                "worker_kills": chaos["worker_kills"],
+                "node_kills": chaos["node_kills"],
+                "reruns_after_spent_retries": resumed,
+                "digest_equal": same,
+                "wall_s_undisturbed": round(walls["undisturbed"], 1),
+                "wall_s_chaos": round(walls["chaos"], 1),
+                "overhead": round(walls["chaos"] / walls["undisturbed"], 3),
+                "chaos_errors": chaos["errors"][:3],
+                "cpus": os.cpu_count(),
+                "machine": platform.machine(),
+            }
+        )
         result["ok"] = result["lost"] == 0 and result["duplicated"] == 0 and same
     except Exception as e:  # noqa: BLE001 - one JSON line whatever happens
         result.update(ok=False, error=f"{type(e).__name__}: {str(e)[:500]}")

@@ -24,6 +24,7 @@ with the one-second budget of the closed loop on CPU. ``total_min_ms`` is the fa
 
 Prints one JSON line.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,9 +41,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 # default: volume.* of the config; fine: volume=fine, the shipped checkpoints' 4 mm volume and so
 # the eval's (eval.volume=checkpoint); paper: volume=paper
-VOLUMES = {"default": ((64, 64, 48), 0.006, 0.018), "fine": ((96, 96, 72), 0.004, 0.012),
-           "paper": ((128, 128, 96), 0.003, 0.005),
-           "smoke": ((48, 48, 36), 0.008, 0.024)}      # the default's extent in 8 mm voxels: --smoke only
+VOLUMES = {
+    "default": ((64, 64, 48), 0.006, 0.018),
+    "fine": ((96, 96, 72), 0.004, 0.012),
+    "paper": ((128, 128, 96), 0.003, 0.005),
+    "smoke": ((48, 48, 36), 0.008, 0.024),
+}  # the default's extent in 8 mm voxels: --smoke only
 
 
 def clutter_sdf(rng: np.random.Generator, count: int = 10):
@@ -80,6 +84,7 @@ def clutter_sdf(rng: np.random.Generator, count: int = 10):
                 di = np.linalg.norm(q, axis=-1) - half[0]
             d = np.minimum(d, di)
         return d
+
     return sdf
 
 
@@ -95,12 +100,11 @@ class Fusion:
         from datagen import geometry as geo
         from datagen.tsdf import TSDFVolume
 
-        self.vol = TSDFVolume(np.array([-0.5 * shape[0] * voxel, -0.5 * shape[1] * voxel, -2 * voxel]), voxel,
-                              shape, trunc)
+        self.vol = TSDFVolume(np.array([-0.5 * shape[0] * voxel, -0.5 * shape[1] * voxel, -2 * voxel]), voxel, shape, trunc)
         self.K = geo.intrinsics(640, 480, 42.0)
         self.T = geo.look_at(np.array([0, 0, 0.6]), np.zeros(3))
         self.depth = np.full((480, 640), 0.6, np.float32)
-        self()                                               # warm-up
+        self()  # warm-up
 
     def __call__(self) -> float:
         t0 = time.perf_counter()
@@ -146,10 +150,20 @@ def main(argv=None) -> int:
             det, weights[m] = _learned_detector(m, gripper, params)
             if det is not None:
                 detectors[m] = det
-    out = {"benchmark": "detect", "smoke": args.smoke, "device": "cpu", "torch_threads": torch.get_num_threads(),
-           "cpus": os.cpu_count(), "loadavg_1m": round(os.getloadavg()[0], 2), "python": platform.python_version(),
-           "repeats": args.repeats,
-           "cpn_weights": cpn_source, "weights": weights, "units": "ms", "volumes": {}}
+    out = {
+        "benchmark": "detect",
+        "smoke": args.smoke,
+        "device": "cpu",
+        "torch_threads": torch.get_num_threads(),
+        "cpus": os.cpu_count(),
+        "loadavg_1m": round(os.getloadavg()[0], 2),
+        "python": platform.python_version(),
+        "repeats": args.repeats,
+        "cpn_weights": cpn_source,
+        "weights": weights,
+        "units": "ms",
+        "volumes": {},
+    }
     sdf = clutter_sdf(np.random.default_rng(0))
     for name in args.volumes.split(","):
         shape, voxel, trunc = VOLUMES[name]
@@ -160,7 +174,7 @@ def main(argv=None) -> int:
         fuse_all = []
         for m, det in detectors.items():
             if not args.smoke:
-                det.detect(vol)                                # warm-up (caches, allocator)
+                det.detect(vol)  # warm-up (caches, allocator)
             runs, ratios, stats = [], [], None
             for _ in range(args.repeats):
                 # The limit is measured right beside each detection: on a shared machine the
@@ -172,10 +186,14 @@ def main(argv=None) -> int:
                 fuse_all.append(f)
                 stats = g.stats
             t = _median_timings(runs)
-            entry["methods"][m] = {"steps_ms": t, "total_min_ms": round(min(r["total"] for r in runs) * 1e3, 3),
-                                   "grasps": len(g), "stats": stats,
-                                   "total_over_fusion": round(float(np.median(ratios)), 2),
-                                   "total_over_1s": round(t["total"] / 1e3, 3)}
+            entry["methods"][m] = {
+                "steps_ms": t,
+                "total_min_ms": round(min(r["total"] for r in runs) * 1e3, 3),
+                "grasps": len(g),
+                "stats": stats,
+                "total_over_fusion": round(float(np.median(ratios)), 2),
+                "total_over_1s": round(t["total"] / 1e3, 3),
+            }
         entry["fusion_640x480_ms"] = round(float(np.median(fuse_all)) * 1e3, 3)
         out["volumes"][name] = entry
     print(json.dumps(out, separators=(",", ":")))
@@ -223,10 +241,9 @@ def _learned_detector(method: str, gripper, params):
 
     torch.manual_seed(0)
     model = build_vgn(VGNParams()).eval()
-    with torch.no_grad():        # widths of about 4 cm, so candidates reach the approach check
+    with torch.no_grad():  # widths of about 4 cm, so candidates reach the approach check
         model.width.bias.fill_(0.04 / model.params.grid_voxel_size_m)
-    return (VGNDetector(model, gripper, params, min_quality=0.0),
-            "random-init (no checkpoint shipped)")
+    return (VGNDetector(model, gripper, params, min_quality=0.0), "random-init (no checkpoint shipped)")
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ one thread, the unit seeds of the stage.
 4 pairs per object, 8 trials timed by rollout alone, 3 reference candidates per fast label. Prints one JSON line (and one progress line per object on
 stderr).
 """
+
 from __future__ import annotations
 
 import _common  # noqa: F401  (first: one-thread pools, repo on the path)
@@ -61,11 +62,20 @@ def analysis_arrays(rec, cfg, checker, folder):
         arrays, _ = read_analysis(Path(folder) / f"{rec.id}.h5")
         return arrays
     a = cfg.analyze
-    return analyze_mesh(rec.load_mesh(), cfg.gripper.model(), unit_rng(cfg.seed, "analyze", rec.id),
-                        contacts=a.contacts, sampling=a.sampling, min_width_m=a.min_width_m,
-                        antipodal_threshold=a.antipodal_threshold, approach_angles=a.approach_angles,
-                        clearance_m=cfg.gripper.clearance_m, checker=checker, cone_contacts=a.cone_contacts,
-                        cone_half_angle_deg=a.cone_half_angle_deg)
+    return analyze_mesh(
+        rec.load_mesh(),
+        cfg.gripper.model(),
+        unit_rng(cfg.seed, "analyze", rec.id),
+        contacts=a.contacts,
+        sampling=a.sampling,
+        min_width_m=a.min_width_m,
+        antipodal_threshold=a.antipodal_threshold,
+        approach_angles=a.approach_angles,
+        clearance_m=cfg.gripper.clearance_m,
+        checker=checker,
+        cone_contacts=a.cone_contacts,
+        cone_half_angle_deg=a.cone_half_angle_deg,
+    )
 
 
 def candidate_labels(results, K, threshold):
@@ -108,20 +118,19 @@ def main() -> None:
     fast = lab
     ref = ltrials.reference_settings(lab)
     motion = lab
-    crit = lab                # the success criterion: the label section itself
+    crit = lab  # the success criterion: the label section itself
     K, thr = int(lab.trials), lab.quality_threshold
     count = 200 if args.full else args.objects
     per_object, cands = {}, []
     cpu_sim = cpu_plan = 0.0
     n_sim = n_limit = 0
-    limit_s = 0.0          # rollout-only CPU seconds the simulated trials would take
+    limit_s = 0.0  # rollout-only CPU seconds the simulated trials would take
     pairs_labelled = flips = flips_n = 0
     cand_fail = cand_n = 0
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         recs = build_objects(tmp, count)
-        checker = HandCollisionChecker(gripper, cover_spacing_m=cfg.analyze.cover_spacing_m,
-                                       batch_poses=cfg.analyze.batch_poses)
+        checker = HandCollisionChecker(gripper, cover_spacing_m=cfg.analyze.cover_spacing_m, batch_poses=cfg.analyze.batch_poses)
         for rec in recs:
             arrays = analysis_arrays(rec, cfg, checker, args.analysis)
             N, A = np.asarray(arrays["collision_free"]).shape
@@ -150,13 +159,20 @@ def main() -> None:
             flips_n += int(agg["tried"].sum())
             cand_n += int(valid.sum())
             cand_fail += int((valid & ~lbl).sum())
-            per_object[rec.id] = {"candidates": int(valid.sum()), "failed": int((valid & ~lbl).sum()),
-                                  "pairs": int(agg["tried"].sum()), "positives": int(agg["label"].sum()),
-                                  "model_flips": int(agg["model_flip"].sum())}
+            per_object[rec.id] = {
+                "candidates": int(valid.sum()),
+                "failed": int((valid & ~lbl).sum()),
+                "pairs": int(agg["tried"].sum()),
+                "positives": int(agg["label"].sum()),
+                "model_flips": int(agg["model_flip"].sum()),
+            }
             for c in np.flatnonzero(valid):
                 cands.append((rec, plan, c, bool(lbl[c])))
-            print(f"label benchmark: object {len(per_object)}/{len(recs)} {rec.id}, "
-                  f"{time.perf_counter() - t_start:.0f} s", file=sys.stderr, flush=True)
+            print(
+                f"label benchmark: object {len(per_object)}/{len(recs)} {rec.id}, {time.perf_counter() - t_start:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
         # reference: the same trials of a spread subset of candidates, per fast label
         rng = np.random.default_rng(0)
         chosen = []
@@ -186,38 +202,66 @@ def main() -> None:
     fl, rl, ll = fl[rv], rl[rv], ll[rv]
     limit = n_sim / limit_s if limit_s else None
     trial_rate = n_sim / cpu_sim if cpu_sim else None
-    exceptions = [k for k, o in per_object.items()
-                  if o["candidates"] >= 20 and min(o["failed"], o["candidates"] - o["failed"]) < 0.1 * o["candidates"]]
+    exceptions = [
+        k
+        for k, o in per_object.items()
+        if o["candidates"] >= 20 and min(o["failed"], o["candidates"] - o["failed"]) < 0.1 * o["candidates"]
+    ]
     out = {
-        "benchmark": "label", "smoke": args.smoke, "pairs_per_object": lab.pairs_per_object,
-        "objects": len(per_object), "object_set": f"primitive, first {count} (seed {cfg.seed})",
-        "trials": n_sim, "trials_per_core_s": round(trial_rate, 1) if trial_rate else None,
+        "benchmark": "label",
+        "smoke": args.smoke,
+        "pairs_per_object": lab.pairs_per_object,
+        "objects": len(per_object),
+        "object_set": f"primitive, first {count} (seed {cfg.seed})",
+        "trials": n_sim,
+        "trials_per_core_s": round(trial_rate, 1) if trial_rate else None,
         "limit_trials_per_core_s": round(limit, 1) if limit else None,
         "ratio_to_limit": round(trial_rate / limit, 3) if limit and trial_rate else None,
         "limit_trials_timed": n_limit,
         "steps_per_trial": ltrials.trial_steps(motion, fast.timestep_s),
         "labels_per_core_s": round(pairs_labelled / (cpu_sim + cpu_plan), 2) if cpu_sim else None,
         "pairs_labelled": pairs_labelled,
-        "candidates": cand_n, "candidate_fail_share": rate(cand_fail, cand_n),
+        "candidates": cand_n,
+        "candidate_fail_share": rate(cand_fail, cand_n),
         "objects_below_min_class_share": exceptions,
-        "reference": {"timestep_s": ref.timestep_s, "iterations": ref.solver_iterations, "ls_iterations": ref.ls_iterations,
-                      "candidates": int(len(rl)), "reference_positives": int(rl.sum()),
-                      "reference_negatives": int((~rl).sum()),
-                      "agreement_by_class": {"positive": rate(int((fl & rl).sum()), int(rl.sum())),
-                                             "negative": rate(int((~fl & ~rl).sum()), int((~rl).sum()))},
-                      "agreement_by_fast_label": {"positive": rate(int((fl & rl).sum()), int(fl.sum())),
-                                                  "negative": rate(int((~fl & ~rl).sum()), int((~fl).sum()))},
-                      "cpu_seconds": round(c_ref, 1)},
-        "protocols": {"compared": "weight from touch (stage) vs from lift, same candidates and trials",
-                      "labels_differ": rate(int((fl != ll).sum()), int(len(fl))),
-                      "positive_touch": int(fl.sum()), "positive_lift": int(ll.sum())},
-        "contact_models": {"compared": f"{lab.contact_model} vs {lab.compare_contact_model}",
-                           "pair_labels_flip": rate(flips, flips_n)},
-        "targets": {"candidate_fail_share": 0.25, "agreement_per_class": 0.95, "candidates_per_class": 100,
-                    "ratio_to_limit": 0.8},
+        "reference": {
+            "timestep_s": ref.timestep_s,
+            "iterations": ref.solver_iterations,
+            "ls_iterations": ref.ls_iterations,
+            "candidates": int(len(rl)),
+            "reference_positives": int(rl.sum()),
+            "reference_negatives": int((~rl).sum()),
+            "agreement_by_class": {
+                "positive": rate(int((fl & rl).sum()), int(rl.sum())),
+                "negative": rate(int((~fl & ~rl).sum()), int((~rl).sum())),
+            },
+            "agreement_by_fast_label": {
+                "positive": rate(int((fl & rl).sum()), int(fl.sum())),
+                "negative": rate(int((~fl & ~rl).sum()), int((~fl).sum())),
+            },
+            "cpu_seconds": round(c_ref, 1),
+        },
+        "protocols": {
+            "compared": "weight from touch (stage) vs from lift, same candidates and trials",
+            "labels_differ": rate(int((fl != ll).sum()), int(len(fl))),
+            "positive_touch": int(fl.sum()),
+            "positive_lift": int(ll.sum()),
+        },
+        "contact_models": {
+            "compared": f"{lab.contact_model} vs {lab.compare_contact_model}",
+            "pair_labels_flip": rate(flips, flips_n),
+        },
+        "targets": {
+            "candidate_fail_share": 0.25,
+            "agreement_per_class": 0.95,
+            "candidates_per_class": 100,
+            "ratio_to_limit": 0.8,
+        },
         "per_object": per_object,
         "wall_s": round(time.perf_counter() - t_start, 1),
-        "mujoco": mujoco.__version__, "machine": platform.machine(), "cpus": os.cpu_count(),
+        "mujoco": mujoco.__version__,
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
     }
     print(json.dumps(out))
 

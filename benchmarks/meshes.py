@@ -33,6 +33,7 @@ icosphere imported under a 2000-face cap.
 
 Prints one JSON line.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,7 +49,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-SMOKE_BROKEN = ("open_bottle", "sliver_box")     # one converted shell, one exact solid
+SMOKE_BROKEN = ("open_bottle", "sliver_box")  # one converted shell, one exact solid
 
 
 def _non_convex_meshes(n_procedural: int, primitives=(4, 10)) -> dict:
@@ -58,7 +59,7 @@ def _non_convex_meshes(n_procedural: int, primitives=(4, 10)) -> dict:
     from meshes.repair import repair, union
 
     out = {}
-    for i in primitives:                                # 4, 10: l_shape, arch in the kind cycle
+    for i in primitives:  # 4, 10: l_shape, arch in the kind cycle
         uid = f"primitive-{i:04d}-{P.kind_of(i)}"
         out[uid] = union(P.generate(i, unit_rng(0, "meshes", uid)).parts)
     for i in range(n_procedural):
@@ -67,7 +68,7 @@ def _non_convex_meshes(n_procedural: int, primitives=(4, 10)) -> dict:
     meshes = {}
     for uid, m in out.items():
         m = repair(m)
-        m.apply_translation(-m.center_mass)             # as build_object hands it to CoACD
+        m.apply_translation(-m.center_mass)  # as build_object hands it to CoACD
         meshes[uid] = m
     return meshes
 
@@ -85,11 +86,10 @@ def _watertight(folder_dir: str | None, names=None, library_resolution: float = 
     from tests.mesh_fixtures import BROKEN
 
     ocfg = ObjectsConfig()
-    inputs = {f"fixture:{k}": (lambda make=make: [make()]) for k, (make, _) in BROKEN.items()
-              if names is None or k in names}
+    inputs = {f"fixture:{k}": (lambda make=make: [make()]) for k, (make, _) in BROKEN.items() if names is None or k in names}
     if folder_dir:
         for f in folder.find_files(folder_dir):
-            inputs[f"file:{Path(f).relative_to(folder_dir).as_posix()}"] = (lambda f=f: folder.load(f))
+            inputs[f"file:{Path(f).relative_to(folder_dir).as_posix()}"] = lambda f=f: folder.load(f)
     rows, ours_s, lib_s, ours_h, lib_h = {}, 0.0, 0.0, [], []
     for name, load in inputs.items():
         try:
@@ -108,31 +108,46 @@ def _watertight(folder_dir: str | None, names=None, library_resolution: float = 
         row = {"s": round(dt, 3), "method": info["method"], "faces_in": info["input_faces"]}
         if info["method"] == "convert":
             size = float(np.max(mesh.extents))
-            row.update({"resolution": info["resolution"], "hausdorff_mm": round(info["hausdorff_m"] * 1000, 3),
-                        "mean_mm": round(info["mean_distance_m"] * 1000, 4),
-                        "hausdorff_share": round(info["hausdorff_share"], 4)})
+            row.update(
+                {
+                    "resolution": info["resolution"],
+                    "hausdorff_mm": round(info["hausdorff_m"] * 1000, 3),
+                    "mean_mm": round(info["mean_distance_m"] * 1000, 4),
+                    "hausdorff_share": round(info["hausdorff_share"], 4),
+                }
+            )
             whole = trimesh.util.concatenate([repair(p, fill_holes=False) for p in pieces])
             t0 = time.perf_counter()
-            vw, fw = pcu.make_mesh_watertight(np.ascontiguousarray(whole.vertices, dtype=np.float64),
-                                              np.ascontiguousarray(whole.faces, dtype=np.int32), library_resolution,
-                                              seed=0)
+            vw, fw = pcu.make_mesh_watertight(
+                np.ascontiguousarray(whole.vertices, dtype=np.float64),
+                np.ascontiguousarray(whole.faces, dtype=np.int32),
+                library_resolution,
+                seed=0,
+            )
             lt = time.perf_counter() - t0
             raw = trimesh.Trimesh(vw, fw, process=False)
             lh, lm = surface_distance(whole, raw)
-            row["library_default"] = {"s": round(lt, 3), "hausdorff_mm": round(lh * 1000, 3),
-                                      "mean_mm": round(lm * 1000, 4), "hausdorff_share": round(lh / size, 4)}
+            row["library_default"] = {
+                "s": round(lt, 3),
+                "hausdorff_mm": round(lh * 1000, 3),
+                "mean_mm": round(lm * 1000, 4),
+                "hausdorff_share": round(lh / size, 4),
+            }
             ours_s += dt
             lib_s += lt
             ours_h.append(info["hausdorff_m"])
             lib_h.append(lh)
         rows[name] = row
     skipped = [k for k, r in rows.items() if "skipped" in r]
-    return {"objects": rows, "count": len(rows), "skipped": len(skipped),
-            "converted": sum(r.get("method") == "convert" for r in rows.values()),
-            "convert_s_total": round(ours_s, 3),
-            "convert_s_over_library_default": round(ours_s / lib_s, 3) if lib_s else None,
-            "hausdorff_over_library_default": round(float(np.mean(np.array(ours_h) / np.array(lib_h))), 3)
-            if lib_h else None}
+    return {
+        "objects": rows,
+        "count": len(rows),
+        "skipped": len(skipped),
+        "converted": sum(r.get("method") == "convert" for r in rows.values()),
+        "convert_s_total": round(ours_s, 3),
+        "convert_s_over_library_default": round(ours_s / lib_s, 3) if lib_s else None,
+        "hausdorff_over_library_default": round(float(np.mean(np.array(ours_h) / np.array(lib_h))), 3) if lib_h else None,
+    }
 
 
 def _dense(faces: int, max_faces: int | None = None) -> dict:
@@ -146,7 +161,7 @@ def _dense(faces: int, max_faces: int | None = None) -> dict:
     from datagen.catalog import load_catalog
 
     sub = 0
-    while 20 * 4 ** sub < faces:
+    while 20 * 4**sub < faces:
         sub += 1
     dense = trimesh.creation.icosphere(subdivisions=sub, radius=0.04)
     with tempfile.TemporaryDirectory() as tmp:
@@ -168,12 +183,18 @@ def _dense(faces: int, max_faces: int | None = None) -> dict:
         import_s = time.perf_counter() - t0
         assert summary.ok == 1, summary.lines()
         rec = load_catalog(Path(cfg.out) / "meshes" / "dense")[0]
-    return {"faces": int(len(dense.faces)), "import_s": round(import_s, 2), "read_s": round(read_s, 2),
-            "import_s_over_read_s": round(import_s / read_s, 2),
-            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-            "rss_before_mb": round(rss0, 1), "decimated_to": rec.watertight.get("decimated_to"),
-            "max_faces": cfg.objects.max_faces, "visual_faces": rec.num_faces,
-            "volume_rel_error": round(abs(rec.volume_m3 - dense.volume) / dense.volume, 6)}
+    return {
+        "faces": int(len(dense.faces)),
+        "import_s": round(import_s, 2),
+        "read_s": round(read_s, 2),
+        "import_s_over_read_s": round(import_s / read_s, 2),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "rss_before_mb": round(rss0, 1),
+        "decimated_to": rec.watertight.get("decimated_to"),
+        "max_faces": cfg.objects.max_faces,
+        "visual_faces": rec.num_faces,
+        "volume_rel_error": round(abs(rec.volume_m3 - dense.volume) / dense.volume, 6),
+    }
 
 
 def main() -> None:
@@ -190,8 +211,7 @@ def main() -> None:
         args.count, args.procedural, args.dense_faces = 2, 0, args.dense_faces or 5000
         broken, primitives, max_faces, lib_res = SMOKE_BROKEN, (4,), 2000, 2000.0
     if args.only == "watertight":
-        result = {"benchmark": "meshes.watertight", "smoke": args.smoke,
-                  "watertight": _watertight(args.folder, broken, lib_res)}
+        result = {"benchmark": "meshes.watertight", "smoke": args.smoke, "watertight": _watertight(args.folder, broken, lib_res)}
         if args.dense_faces:
             result["dense"] = _dense(args.dense_faces, max_faces)
         result.update({"cpus": os.cpu_count(), "machine": platform.machine()})
@@ -216,7 +236,7 @@ def main() -> None:
         ours = ocfg
         meshes = _non_convex_meshes(args.procedural, primitives)
         miss, hulls, faces = {}, {}, {}
-        cache = Path(tmp) / "cache"                          # empty: every first call decomposes
+        cache = Path(tmp) / "cache"  # empty: every first call decomposes
         for uid, m in meshes.items():
             t0 = time.perf_counter()
             hs, hit = coacd_hulls(m, ours, cache)
@@ -229,8 +249,9 @@ def main() -> None:
             _, hit = coacd_hulls(m, ours, cache)
             hit_s[uid] = time.perf_counter() - t0
             assert hit, uid
-        lib = replace(ocfg, coacd_threshold=0.05, coacd_mcts_iterations=150, coacd_preprocess_resolution=50,
-                      coacd_resolution=2000)
+        lib = replace(
+            ocfg, coacd_threshold=0.05, coacd_mcts_iterations=150, coacd_preprocess_resolution=50, coacd_resolution=2000
+        )
         lib_s = {}
         for uid in list(meshes)[:2]:
             t0 = time.perf_counter()
@@ -240,12 +261,17 @@ def main() -> None:
     mean_miss = sum(miss.values()) / len(miss)
     mean_hit = sum(hit_s.values()) / len(hit_s)
     result = {
-        "benchmark": "meshes", "smoke": args.smoke,
+        "benchmark": "meshes",
+        "smoke": args.smoke,
         "primitive_objects": args.count,
         "primitive_objects_per_s": round(args.count / prim_s, 2),
         "primitive_s_total": round(prim_s, 2),
-        "coacd_settings": {"threshold": ours.coacd_threshold, "mcts_iterations": ours.coacd_mcts_iterations,
-                           "max_hulls": ours.coacd_max_hulls, "resolution": ours.coacd_resolution},
+        "coacd_settings": {
+            "threshold": ours.coacd_threshold,
+            "mcts_iterations": ours.coacd_mcts_iterations,
+            "max_hulls": ours.coacd_max_hulls,
+            "resolution": ours.coacd_resolution,
+        },
         "coacd_s_per_object": {k: round(v, 3) for k, v in miss.items()},
         "coacd_s_per_object_mean": round(mean_miss, 3),
         "coacd_hulls": hulls,

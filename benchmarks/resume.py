@@ -8,6 +8,7 @@ the ratio says how much the checks cost beyond that one read. Prints one JSON li
     .venv/bin/python benchmarks/resume.py [--units 40] [--mb 4]
     .venv/bin/python benchmarks/resume.py --smoke     # 2 units of 0.1 MB: not a measurement
 """
+
 from __future__ import annotations
 
 import argparse
@@ -71,14 +72,23 @@ def main() -> None:
         resume_s = time.perf_counter() - t
         assert again.done_before == a.units and again.redone == 0
         total_mb = sum(Path(u.output).stat().st_size for u in units) / 2**20
-        print(json.dumps({
-            "benchmark": "resume", "smoke": a.smoke, "units": a.units, "mb_total": round(total_mb, 1),
-            "write_s": round(write_s, 3), "resume_s": round(resume_s, 3), "sha256_only_s": round(hash_s, 3),
-            "resume_ms_per_unit": round(1000 * resume_s / a.units, 2),
-            "resume_mb_per_s": round(total_mb / resume_s, 1),
-            "ratio_resume_to_sha256_only": round(resume_s / hash_s, 2) if hash_s > 0 else None,
-            "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-        }))
+        print(
+            json.dumps(
+                {
+                    "benchmark": "resume",
+                    "smoke": a.smoke,
+                    "units": a.units,
+                    "mb_total": round(total_mb, 1),
+                    "write_s": round(write_s, 3),
+                    "resume_s": round(resume_s, 3),
+                    "sha256_only_s": round(hash_s, 3),
+                    "resume_ms_per_unit": round(1000 * resume_s / a.units, 2),
+                    "resume_mb_per_s": round(total_mb / resume_s, 1),
+                    "ratio_resume_to_sha256_only": round(resume_s / hash_s, 2) if hash_s > 0 else None,
+                    "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+                }
+            )
+        )
     finally:
         shutil.rmtree(base, ignore_errors=True)
 

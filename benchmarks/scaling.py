@@ -8,6 +8,7 @@ Prints one JSON line.
     .venv/bin/python benchmarks/scaling.py [--objects 4] [--scenes 12] [--executor process|ray]
     .venv/bin/python benchmarks/scaling.py --smoke    # 2 objects, 2 scenes, a small budget: not a measurement
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,7 +33,7 @@ def _run(args: list[str]) -> tuple[float, dict]:
 
     cfg = compose(args)
     t0 = time.perf_counter()
-    with contextlib.redirect_stdout(sys.stderr):      # the stages' own report lines: stdout holds the JSON line
+    with contextlib.redirect_stdout(sys.stderr):  # the stages' own report lines: stdout holds the JSON line
         summary = get_stage(cfg.stage.name).run(cfg)
     wall = time.perf_counter() - t0
     if not summary.success:
@@ -55,15 +56,28 @@ def main() -> None:
         a.objects, a.scenes = 2, 2
 
     base = Path(tempfile.mkdtemp(prefix="scaling-"))
-    common = [f"objects.count={a.objects}", "progress=false", "seed=0",
-              *(["analyze.contacts=300", "analyze.approach_angles=8"] if a.smoke else [])]
-    label_args = (["label.pairs_per_object=4", "label.angles_per_pair=1", "label.trials=2"] if a.smoke else
-                  ["label.pairs_per_object=16", "label.angles_per_pair=2", "label.trials=4"])
-    scene_args = [f"scenes.num_scenes={a.scenes}", "scenes.scenes_per_shard=1",
-                  *(["scenes.object_counts=[2]", "camera=small", "camera.frames=2", "volume.keep_after=[2]"]
-                    if a.smoke else ["scenes.object_counts=[5]", "camera=small", "volume.keep_after=[6]"])]
+    common = [
+        f"objects.count={a.objects}",
+        "progress=false",
+        "seed=0",
+        *(["analyze.contacts=300", "analyze.approach_angles=8"] if a.smoke else []),
+    ]
+    label_args = (
+        ["label.pairs_per_object=4", "label.angles_per_pair=1", "label.trials=2"]
+        if a.smoke
+        else ["label.pairs_per_object=16", "label.angles_per_pair=2", "label.trials=4"]
+    )
+    scene_args = [
+        f"scenes.num_scenes={a.scenes}",
+        "scenes.scenes_per_shard=1",
+        *(
+            ["scenes.object_counts=[2]", "camera=small", "camera.frames=2", "volume.keep_after=[2]"]
+            if a.smoke
+            else ["scenes.object_counts=[5]", "camera=small", "volume.keep_after=[6]"]
+        ),
+    ]
     try:
-        prep = base / "prep"                  # not timed (serial at smoke size: no worker start-up)
+        prep = base / "prep"  # not timed (serial at smoke size: no worker start-up)
         prep_executor = "executor=serial" if a.smoke else "executor=process"
         for stage in ("meshes", "analyze"):
             _run([f"stage={stage}", f"out={prep}", prep_executor, *common])
@@ -75,10 +89,11 @@ def main() -> None:
                 out = base / f"{stage}-{workers}"
                 shutil.copytree(prep / "meshes", out / "meshes")
                 shutil.copytree(prep / "analysis", out / "analysis")
-                if stage == "scenes":             # the labels of the 1-worker label run (the same bytes as 2's)
+                if stage == "scenes":  # the labels of the 1-worker label run (the same bytes as 2's)
                     shutil.copytree(base / "label-1" / "labels", out / "labels")
-                wall, counts = _run([f"stage={stage}", f"out={out}", f"executor={a.executor}",
-                                     f"executor.workers={workers}", *common, *extra])
+                wall, counts = _run(
+                    [f"stage={stage}", f"out={out}", f"executor={a.executor}", f"executor.workers={workers}", *common, *extra]
+                )
                 rates[workers] = counts.get(unit_key, 0) / wall
                 result[f"{stage}_{unit_key}"] = counts.get(unit_key, 0)
                 result[f"{stage}_wall_s_{workers}w"] = round(wall, 2)

@@ -19,6 +19,7 @@ raw read seconds per volume (``datagen.shards.ShardReader``) and the torch Datas
     .venv/bin/python benchmarks/scenes.py [--scenes 3] [--objects 10] [--frames 20] [--volume paper]
     .venv/bin/python benchmarks/scenes.py --smoke     # 1 scene, 3 objects, 2 small frames, 6 mm: not a measurement
 """
+
 from __future__ import annotations
 
 import argparse
@@ -54,8 +55,9 @@ def make_labels(records, labels_dir: Path, rng, contacts=2000, tried=64, angles=
         p1, p2, n1, n2, s = p1[ok], p2[ok], n1[ok], n2[ok], s[ok]
         is_tried = np.zeros(len(p1), bool)
         is_tried[rng.permutation(len(p1))[:tried]] = True
-        write_label_file(labels_dir / f"{rec.id}.h5", rec.id, p1, p2, n1, n2, label=is_tried & (s >= 0.97),
-                         tried=is_tried, angles=angles)
+        write_label_file(
+            labels_dir / f"{rec.id}.h5", rec.id, p1, p2, n1, n2, label=is_tried & (s >= 0.97), tried=is_tried, angles=angles
+        )
 
 
 def add_rate(shape, seconds=0.5) -> float:
@@ -150,20 +152,30 @@ def main(argv=None) -> dict:
 
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
-        base = ["objects=demo", f"out={tmp}", "executor=serial", "progress=false",
-                *(["objects.count=3"] if args.smoke else [])]
+        base = ["objects=demo", f"out={tmp}", "executor=serial", "progress=false", *(["objects.count=3"] if args.smoke else [])]
         get_stage("meshes").run(compose(["stage=meshes", *base]))
-        cfg = compose(["stage=scenes", *base, f"volume={args.volume}", f"camera={args.camera}",
-                       f"camera.frames={args.frames}", f"scenes.object_counts=[{args.objects}]",
-                       f"scenes.num_scenes={args.scenes}", f"scenes.scenes_per_shard={args.scenes}", *extra])
+        cfg = compose(
+            [
+                "stage=scenes",
+                *base,
+                f"volume={args.volume}",
+                f"camera={args.camera}",
+                f"camera.frames={args.frames}",
+                f"scenes.object_counts=[{args.objects}]",
+                f"scenes.num_scenes={args.scenes}",
+                f"scenes.scenes_per_shard={args.scenes}",
+                *extra,
+            ]
+        )
         records = load_catalog(Path(tmp) / "meshes" / "demo")
         rng = np.random.default_rng(0)
         make_labels(records, Path(tmp) / "labels" / "demo", rng)
         units = list_units(cfg, [r.id for r in records])
         # warm-up: one scene of another unit builds what a worker keeps between shards (the
         # per-object and wall collision checkers, the GL context); reported apart
-        warm = Unit(id="warmup", output=str(Path(tmp) / "warmup.h5"),
-                    payload={**units[0].payload, "count": 1, "first_scene": 10_000})
+        warm = Unit(
+            id="warmup", output=str(Path(tmp) / "warmup.h5"), payload={**units[0].payload, "count": 1, "first_scene": 10_000}
+        )
         t0 = time.perf_counter()
         process(warm, cfg, unit_rng(cfg.seed, "scenes", warm.id))
         warmup_s = time.perf_counter() - t0
@@ -175,19 +187,26 @@ def main(argv=None) -> dict:
         render_rate, step_rate = bare_render_rate(cfg, records, rng, args.frames)
         passes = add_rate(cfg.volume.shape)
         reads = read_rates(Path(unit.output))
-    names = {"drop_s": "drop", "render_s": "render", "fuse_s": "fuse", "pairs_s": "transfer_collision",
-             "write_s": "write"}
+    names = {"drop_s": "drop", "render_s": "render", "fuse_s": "fuse", "pairs_s": "transfer_collision", "write_s": "write"}
     split = {names[k]: round(counts[k] / n, 3) for k in TIMERS}
     per_scene = wall / n
     frames_fused = args.frames * n
     out = {
-        "benchmark": "scenes", "smoke": args.smoke,
-        "setting": {"objects": args.objects, "frames": args.frames, "camera": f"{cfg.camera.width}x{cfg.camera.height}",
-                    "volume": list(cfg.volume.shape), "voxel_size_m": cfg.volume.voxel_size_m, "scenes": n,
-                    "threads": 1, "device": "cpu"},
+        "benchmark": "scenes",
+        "smoke": args.smoke,
+        "setting": {
+            "objects": args.objects,
+            "frames": args.frames,
+            "camera": f"{cfg.camera.width}x{cfg.camera.height}",
+            "volume": list(cfg.volume.shape),
+            "voxel_size_m": cfg.volume.voxel_size_m,
+            "scenes": n,
+            "threads": 1,
+            "device": "cpu",
+        },
         "warmup_first_scene_s": round(warmup_s, 3),
         "s_per_scene": round(per_scene, 3),
-        "cpu_s_per_scene": round(cpu / n, 3),     # this process's CPU time: less sensitive to a busy machine
+        "cpu_s_per_scene": round(cpu / n, 3),  # this process's CPU time: less sensitive to a busy machine
         "split_s_per_scene": split,
         "other_s_per_scene": round(per_scene - sum(split.values()), 3),
         "vs_target_4s": round(per_scene / TARGET_S_PER_SCENE, 3),

@@ -14,6 +14,7 @@ for a batch / step time), inference pairs/s on one volume (U-Net once + the pair
 ``--crop``: the same steps also on (X, Y, Z) crops of the volumes (``train.crop_voxels``), timed in
 the same run; ``crop_speedup`` is the whole-volume step time over the crop step time.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,7 +38,7 @@ def matmul_gflops(seconds: float = 1.0) -> float:
     while time.perf_counter() - t0 < seconds:
         a @ b
         n += 1
-    return 2 * 1024 ** 3 * n / (time.perf_counter() - t0) / 1e9
+    return 2 * 1024**3 * n / (time.perf_counter() - t0) / 1e9
 
 
 def main(argv=None) -> dict:
@@ -64,16 +65,28 @@ def main(argv=None) -> dict:
     from training.metrics import bce_loss
     from training.cpnkind import model_params
 
-    shape, voxel, trunc = {"default": ((64, 64, 48), 0.006, 0.018), "fine": ((96, 96, 72), 0.004, 0.012),
-                           "paper": ((128, 128, 96), 0.003, 0.005)}[args.volume]
+    shape, voxel, trunc = {
+        "default": ((64, 64, 48), 0.006, 0.018),
+        "fine": ((96, 96, 72), 0.004, 0.012),
+        "paper": ((128, 128, 96), 0.003, 0.005),
+    }[args.volume]
     from datagen.runtime import cpu_threads
 
     torch.set_num_threads(cpu_threads(args.threads))
     t = TrainConfig(preset=args.preset)
     workers = t.num_workers if args.workers is None else args.workers
     with tempfile.TemporaryDirectory() as tmp:
-        folder = make_shards(Path(tmp) / "scenes", shards=1, scenes_per_shard=2, seed=0, shape=shape,
-                             voxel_size_m=voxel, truncation_m=trunc, pairs_per_object=200, volumes=4)
+        folder = make_shards(
+            Path(tmp) / "scenes",
+            shards=1,
+            scenes_per_shard=2,
+            seed=0,
+            shape=shape,
+            voxel_size_m=voxel,
+            truncation_m=trunc,
+            pairs_per_object=200,
+            volumes=4,
+        )
         index = index_shards(find_shards(folder))
         torch.manual_seed(0)
         params = model_params(t, voxel)
@@ -81,8 +94,7 @@ def main(argv=None) -> dict:
         opt = torch.optim.Adam(model.parameters(), lr=t.lr)
 
         def timed_steps(crop):
-            ds = VolumePairDataset(index, index.volumes, t.pairs_per_volume, t.positive_fraction, True, seed=0,
-                                   crop=crop)
+            ds = VolumePairDataset(index, index.volumes, t.pairs_per_volume, t.positive_fraction, True, seed=0, crop=crop)
             loader = make_loader(ds, t.batch_volumes, True, workers, seed=0)
 
             def batches():
@@ -94,7 +106,7 @@ def main(argv=None) -> dict:
 
             it = batches()
             step_times, waits = [], []
-            for step in range(args.steps + 1):          # step 0 warms up (oneDNN kernels, worker start)
+            for step in range(args.steps + 1):  # step 0 warms up (oneDNN kernels, worker start)
                 t0 = time.perf_counter()
                 b = next(it)
                 t1 = time.perf_counter()
@@ -106,7 +118,7 @@ def main(argv=None) -> dict:
                 if step:
                     step_times.append(t2 - t0)
                     waits.append(t1 - t0)
-            it.close()                        # the loader and its workers end with this function
+            it.close()  # the loader and its workers end with this function
             return float(np.mean(step_times)), float(np.sum(waits) / np.sum(step_times))
 
         step_s, wait_share = timed_steps(None)
@@ -121,7 +133,7 @@ def main(argv=None) -> dict:
         p1 = rng.uniform(0, extent, (n_pairs, 3))
         p2 = p1 + rng.normal(0, 0.02, (n_pairs, 3))
         tsdf = rng.uniform(-1, 1, shape).astype(np.float32)
-        model.pair_scorer(tsdf, np.zeros(3), voxel)(p1[:10], p2[:10])       # warm-up
+        model.pair_scorer(tsdf, np.zeros(3), voxel)(p1[:10], p2[:10])  # warm-up
         t0 = time.perf_counter()
         score = model.pair_scorer(tsdf, np.zeros(3), voxel)
         t1 = time.perf_counter()
@@ -129,10 +141,11 @@ def main(argv=None) -> dict:
         t2 = time.perf_counter()
 
     macs = conv_macs(params, shape)
-    conv_gflops = 3 * 2 * macs * vol_s / 1e9          # backward ~ 2x forward
+    conv_gflops = 3 * 2 * macs * vol_s / 1e9  # backward ~ 2x forward
     peak = matmul_gflops(0.1 if args.smoke else 1.0)
     result = {
-        "benchmark": "train", "smoke": args.smoke,
+        "benchmark": "train",
+        "smoke": args.smoke,
         "device": "cpu",
         "torch_threads": torch.get_num_threads(),
         "load_average_1min": round(os.getloadavg()[0], 2),
@@ -157,9 +170,12 @@ def main(argv=None) -> dict:
         "conv_to_matmul_ratio": round(conv_gflops / peak, 4),
     }
     if crop_step_s is not None:
-        result.update(crop_voxels=list(args.crop), crop_train_step_s=round(crop_step_s, 4),
-                      crop_train_volumes_per_s=round(t.batch_volumes / crop_step_s, 3),
-                      crop_speedup=round(step_s / crop_step_s, 3))
+        result.update(
+            crop_voxels=list(args.crop),
+            crop_train_step_s=round(crop_step_s, 4),
+            crop_train_volumes_per_s=round(t.batch_volumes / crop_step_s, 3),
+            crop_speedup=round(step_s / crop_step_s, 3),
+        )
     print(json.dumps(result))
     return result
 

@@ -1,4 +1,5 @@
 """datagen: physically validated contact-grasp datasets, the CPN detector and its evaluation."""
+
 import os as _os
 
 __version__ = "0.1.0"
@@ -11,8 +12,13 @@ if _os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
     _os.environ.setdefault("PYOPENGL_PLATFORM", _os.environ["MUJOCO_GL"])
 
 # The Python API (datagen/api.py), loaded on first use so that `import datagen` stays light.
-_LAZY = {"load_dataset": "datagen.api", "detect": "datagen.api", "run": "datagen.api",
-         "VolumePairDataset": "training.dataset", "UsageError": "datagen.hydra_cli"}
+_LAZY = {
+    "load_dataset": "datagen.api",
+    "detect": "datagen.api",
+    "run": "datagen.api",
+    "VolumePairDataset": "training.dataset",
+    "UsageError": "datagen.hydra_cli",
+}
 __all__ = ["__version__", *_LAZY]
 
 

@@ -1,4 +1,5 @@
 """``python -m datagen [stage=NAME] [key=value ...]``: compose the Hydra config, check it, run a stage."""
+
 from __future__ import annotations
 
 import re
@@ -81,11 +82,11 @@ def _added_key_problem(override: str) -> str | None:
         return None
     key = override.lstrip("+").split("=", 1)[0].split("@", 1)[0]
     if key in GROUPS or "/" in key or key == "hydra" or key.startswith("hydra."):
-        return None                      # a config group option (+recipe=paper), Hydra's own node
+        return None  # a config group option (+recipe=paper), Hydra's own node
     node: Any = Config
     for part in key.split("."):
         if node is dict:
-            return None                  # a dict-valued field takes new keys
+            return None  # a dict-valued field takes new keys
         if node is None:
             return f"{key}: Key {part!r} not in a value (it has no sub-keys)"
         names = {f.name: f for f in dataclasses.fields(node)}
@@ -189,10 +190,16 @@ def main(argv: list[str] | None = None) -> int:
             raise
         # Typically a `ray job submit ... -- python -m datagen` whose `python` is not the
         # project's environment: say which interpreter, in one line.
-        what = f"no module named {top!r}" if isinstance(e, ModuleNotFoundError) else \
-            f"cannot import {e.name!r} ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
-        print(f"error: {what} for {sys.executable}: run datagen with the project's environment "
-              "(activate its .venv, or use its image)", file=sys.stderr)
+        what = (
+            f"no module named {top!r}"
+            if isinstance(e, ModuleNotFoundError)
+            else f"cannot import {e.name!r} ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+        )
+        print(
+            f"error: {what} for {sys.executable}: run datagen with the project's environment "
+            "(activate its .venv, or use its image)",
+            file=sys.stderr,
+        )
         return 1
 
 
@@ -248,7 +255,7 @@ def run_config(cfg, argv: list[str] | None = None, overrides: list[str] | None =
     try:
         with runinfo.invocation(argv if argv is not None else sys.argv[1:], overrides or [], job=job):
             summary = run_stage_module(module, cfg)
-            for line in summary.lines():     # on stdout and in the run's log file
+            for line in summary.lines():  # on stdout and in the run's log file
                 logs.get("datagen.cli").info(line)
     except KeyboardInterrupt:
         print("\ninterrupted: finished units are kept; run the same command again to resume", file=sys.stderr)
@@ -257,12 +264,12 @@ def run_config(cfg, argv: list[str] | None = None, overrides: list[str] | None =
         # Missing inputs (an earlier stage not run), unreadable or bad data, an unreachable
         # cluster: one line, no traceback, and no folder left that holds nothing.
         outcome.remove_empty_new(cfg.out, before)
-        print(f"error: {type(e).__name__ + ': ' if not isinstance(e, (FileNotFoundError, ValueError)) else ''}{e}",
-              file=sys.stderr)
+        print(
+            f"error: {type(e).__name__ + ': ' if not isinstance(e, (FileNotFoundError, ValueError)) else ''}{e}", file=sys.stderr
+        )
         return 1
     if not summary.success:
-        print(f"[{summary.stage}] {summary.failed} unit(s) failed; see the manifest in {summary.out_dir}",
-              file=sys.stderr)
+        print(f"[{summary.stage}] {summary.failed} unit(s) failed; see the manifest in {summary.out_dir}", file=sys.stderr)
         return 1
     problem = outcome.nothing_made(summary)
     if problem:

@@ -12,6 +12,7 @@ when called.
 * :func:`run` -> one stage, as ``python -m datagen stage=NAME key=value ...`` runs it (the same
   checks, outputs, ``run.json`` and log file), returning its summary.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -45,9 +46,16 @@ def _is_views(x: Any) -> bool:
     return isinstance(x, (list, tuple)) and len(x) > 0 and all(isinstance(v, (list, tuple)) and len(v) == 3 for v in x)
 
 
-def detect(tsdf_or_depth_views: Any, checkpoint: str | Path | None = None, *, origin: Sequence[float] | None = None,
-           voxel_size_m: float | None = None, truncation_m: float | None = None, device: str = "cpu",
-           overrides: Sequence[str] = ()):
+def detect(
+    tsdf_or_depth_views: Any,
+    checkpoint: str | Path | None = None,
+    *,
+    origin: Sequence[float] | None = None,
+    voxel_size_m: float | None = None,
+    truncation_m: float | None = None,
+    device: str = "cpu",
+    overrides: Sequence[str] = (),
+):
     """Grasps detected by a trained model, best first, in the world frame
     (:class:`training.detector.Grasps`: ``T_world_grasp`` (G, 4, 4), ``width_m`` (G,), ``score``
     (G,), the contacts ``p1``, ``p2`` (G, 3), with per-step ``stats`` and ``timings``).
@@ -79,21 +87,32 @@ def detect(tsdf_or_depth_views: Any, checkpoint: str | Path | None = None, *, or
     if isinstance(tsdf_or_depth_views, TSDFVolume):
         volume = tsdf_or_depth_views
     elif _is_views(tsdf_or_depth_views):
-        volume = TSDFVolume(volume_origin(cfg.volume), cfg.volume.voxel_size_m, cfg.volume.shape, cfg.volume.truncation_m,
-                            device=device, slab_voxels=cfg.volume.slab_voxels)
+        volume = TSDFVolume(
+            volume_origin(cfg.volume),
+            cfg.volume.voxel_size_m,
+            cfg.volume.shape,
+            cfg.volume.truncation_m,
+            device=device,
+            slab_voxels=cfg.volume.slab_voxels,
+        )
         for depth, K, T_world_camera in tsdf_or_depth_views:
-            volume.integrate(np.asarray(depth, dtype=np.float32), np.asarray(K, dtype=np.float64),
-                             np.asarray(T_world_camera, dtype=np.float64))
+            volume.integrate(
+                np.asarray(depth, dtype=np.float32), np.asarray(K, dtype=np.float64), np.asarray(T_world_camera, dtype=np.float64)
+            )
     else:
         arr = np.asarray(tsdf_or_depth_views)
         if arr.ndim != 3 or origin is None or voxel_size_m is None or truncation_m is None:
-            raise ValueError("detect: pass a TSDFVolume, depth views [(depth, K, T_world_camera), ...], or an "
-                             "(X, Y, Z) TSDF array with origin=, voxel_size_m= and truncation_m=")
+            raise ValueError(
+                "detect: pass a TSDFVolume, depth views [(depth, K, T_world_camera), ...], or an "
+                "(X, Y, Z) TSDF array with origin=, voxel_size_m= and truncation_m="
+            )
         volume = TSDFVolume.from_arrays(arr, origin, voxel_size_m, truncation_m)
     want = trained.get("voxel_size_m")
     if want and abs(volume.voxel_size_m - float(want)) > 1e-3 * float(want):
-        raise ValueError(f"detect: the volume has {volume.voxel_size_m * 1000:.3f} mm voxels, the checkpoint {path} "
-                         f"was trained on {float(want) * 1000:.3f} mm ones")
+        raise ValueError(
+            f"detect: the volume has {volume.voxel_size_m * 1000:.3f} mm voxels, the checkpoint {path} "
+            f"was trained on {float(want) * 1000:.3f} mm ones"
+        )
     detector = get_kind(str(meta.get("model", "cpn"))).detector(str(path), cfg, device)
     return detector.detect(volume)
 

@@ -9,6 +9,7 @@ Layout of one object set::
 
 All geometry is in the object frame: origin at the centre of mass, metres.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,12 +24,12 @@ CATALOG_VERSION = 1
 @dataclass
 class ObjectRecord:
     id: str
-    source: str                      # generator spec or original file path
-    kind: str                        # sphere | box | cylinder | ... | procedural | file
-    scale: float                     # scale applied to the source geometry
+    source: str  # generator spec or original file path
+    kind: str  # sphere | box | cylinder | ... | procedural | file
+    scale: float  # scale applied to the source geometry
     mass_kg: float
-    inertia: list                    # 3x3 about the centre of mass, object frame, kg m^2
-    extents_m: list                  # axis-aligned bounding box size, object frame
+    inertia: list  # 3x3 about the centre of mass, object frame, kg m^2
+    extents_m: list  # axis-aligned bounding box size, object frame
     volume_m3: float
     density_kg_m3: float
     num_vertices: int
@@ -38,9 +39,9 @@ class ObjectRecord:
     hull_files: list = field(default_factory=list)
     content_hash: str = ""
     convex: bool = False
-    offset_m: list = field(default_factory=lambda: [0.0, 0.0, 0.0])   # object = scale * source + offset
-    watertight: dict = field(default_factory=dict)   # imported files: how the solid was made (method, distances)
-    dir: str = ""                    # absolute folder, filled in when loaded (not stored)
+    offset_m: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # object = scale * source + offset
+    watertight: dict = field(default_factory=dict)  # imported files: how the solid was made (method, distances)
+    dir: str = ""  # absolute folder, filled in when loaded (not stored)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -91,9 +92,7 @@ def load_catalog(folder: str | Path) -> list[ObjectRecord]:
     folder = Path(folder)
     cat = folder / "catalog.json"
     if not cat.is_file():
-        raise FileNotFoundError(
-            f"no object set at {folder} (missing catalog.json): run `python -m datagen stage=meshes` first"
-        )
+        raise FileNotFoundError(f"no object set at {folder} (missing catalog.json): run `python -m datagen stage=meshes` first")
     data = json.loads(cat.read_text())
     if data.get("catalog_version") != CATALOG_VERSION:
         raise ValueError(f"{cat}: catalog_version {data.get('catalog_version')!r} is not {CATALOG_VERSION}")
@@ -107,9 +106,15 @@ def write_catalog(folder: str | Path, set_name: str, records: list[ObjectRecord]
         "set": set_name,
         "count": len(records),
         "objects": [
-            {"id": r.id, "kind": r.kind, "mass_kg": r.mass_kg, "extents_m": r.extents_m,
-             "num_hulls": r.num_hulls, "num_vertices": r.num_vertices,
-             **({"watertight": r.watertight} if r.watertight else {})}
+            {
+                "id": r.id,
+                "kind": r.kind,
+                "mass_kg": r.mass_kg,
+                "extents_m": r.extents_m,
+                "num_hulls": r.num_hulls,
+                "num_vertices": r.num_vertices,
+                **({"watertight": r.watertight} if r.watertight else {}),
+            }
             for r in records
         ],
         **(extra or {}),
@@ -131,8 +136,11 @@ def bounding_radius(rec) -> float:
     if r is None:
         import trimesh  # heavy: only where a radius is first read
 
-        pts = [np.asarray(trimesh.load(p, force="mesh", process=False).vertices)
-               for p in [rec.visual_path, *rec.hull_paths] if Path(p).is_file()]
+        pts = [
+            np.asarray(trimesh.load(p, force="mesh", process=False).vertices)
+            for p in [rec.visual_path, *rec.hull_paths]
+            if Path(p).is_file()
+        ]
         # the extents' half diagonal about the box centre, when no file can be read
         r = float(max(np.linalg.norm(v, axis=1).max() for v in pts)) if pts else float(np.linalg.norm(rec.extents_m))
         _RADII[key] = r

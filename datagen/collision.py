@@ -33,6 +33,7 @@ Poses come as the grasp analysis produces them: a base grasp frame per pair rota
 grasp axis (y) by A approach angles (``grasp_collisions``); ``in_collision`` takes any poses as
 pairs with one angle.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -43,7 +44,7 @@ import numpy as np
 from datagen import geometry as geo
 from datagen.gripper import collision_meshes
 
-EPS_M = 1e-7                 # margin for float rounding in both certificates (m)
+EPS_M = 1e-7  # margin for float rounding in both certificates (m)
 PARTS = ("palm", "left", "right")
 _TWO_PI = 2.0 * np.pi
 
@@ -86,12 +87,12 @@ def covering_radius(vertices: np.ndarray, faces: np.ndarray) -> float:
 
     Exact: the maximum of the lower envelope of the three distance functions over a triangle
     lies at the circumcentre (when inside) or where a perpendicular bisector crosses an edge."""
-    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]          # (F,3,3)
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]  # (F,3,3)
     if len(tri) == 0:
         return 0.0
     cands = []
-    for i, j in ((0, 1), (0, 2), (1, 2)):          # bisector of vertices i, j ...
-        for e0, e1 in ((0, 1), (1, 2), (2, 0)):    # ... crossing edge e0 -> e1
+    for i, j in ((0, 1), (0, 2), (1, 2)):  # bisector of vertices i, j ...
+        for e0, e1 in ((0, 1), (1, 2), (2, 0)):  # ... crossing edge e0 -> e1
             P0, D = tri[:, e0], tri[:, e1] - tri[:, e0]
             Vi, Vj = tri[:, i], tri[:, j]
             # |P0 + sD - Vi|^2 = |P0 + sD - Vj|^2 is linear in s
@@ -105,13 +106,14 @@ def covering_radius(vertices: np.ndarray, faces: np.ndarray) -> float:
     axb = np.cross(a, b)
     den = 2 * np.sum(axb * axb, -1)
     with np.errstate(divide="ignore", invalid="ignore"):
-        cc = tri[:, 0] + (np.cross(axb, a) * np.sum(b * b, -1)[:, None]
-                          + np.cross(b, axb) * np.sum(a * a, -1)[:, None]) / den[:, None]
+        cc = (
+            tri[:, 0]
+            + (np.cross(axb, a) * np.sum(b * b, -1)[:, None] + np.cross(b, axb) * np.sum(a * a, -1)[:, None]) / den[:, None]
+        )
     cc = np.where(np.isfinite(cc), cc, tri[:, 0])
-    n_inside = np.stack([np.sum(np.cross(tri[:, (k + 1) % 3] - tri[:, k], cc - tri[:, k]) * axb, -1)
-                         for k in range(3)], -1)
+    n_inside = np.stack([np.sum(np.cross(tri[:, (k + 1) % 3] - tri[:, k], cc - tri[:, k]) * axb, -1) for k in range(3)], -1)
     cands.append(np.where((n_inside >= 0).all(-1)[:, None], cc, tri[:, 0]))
-    C = np.stack(cands, 1)                                                   # (F,K,3)
+    C = np.stack(cands, 1)  # (F,K,3)
     d = np.linalg.norm(C[:, :, None, :] - tri[:, None, :, :], axis=-1).min(-1)  # (F,K)
     return float(d.max())
 
@@ -139,8 +141,7 @@ def _cover(vertices, faces, spacing_m):
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     face_comp, ncomp = _components(vertices, faces)
-    v, f, idx = trimesh.remesh.subdivide_to_size(vertices, faces, max_edge=spacing_m, max_iter=16,
-                                                 return_index=True)
+    v, f, idx = trimesh.remesh.subdivide_to_size(vertices, faces, max_edge=spacing_m, max_iter=16, return_index=True)
     r = covering_radius(v, f)
     # one point per distinct vertex position that a triangle uses (midpoints come out repeated)
     pts, first, inv = np.unique(v, axis=0, return_index=True, return_inverse=True)
@@ -164,27 +165,27 @@ def _inner_box(mesh, bvh, extra=None):
     from scipy.spatial import ConvexHull
 
     v = np.asarray(mesh.vertices, dtype=np.float64)
-    E = ConvexHull(v).equations                      # n.x + e <= 0 inside
+    E = ConvexHull(v).equations  # n.x + e <= 0 inside
     N, d = E[:, :3], -E[:, 3]
 
-    def corner_max(p):                               # max of n.x over the box, per plane
+    def corner_max(p):  # max of n.x over the box, per plane
         X, y0, y1, z0, z1 = p
-        return (np.abs(N[:, 0]) * X + np.maximum(N[:, 1] * y0, N[:, 1] * y1)
-                + np.maximum(N[:, 2] * z0, N[:, 2] * z1))
+        return np.abs(N[:, 0]) * X + np.maximum(N[:, 1] * y0, N[:, 1] * y1) + np.maximum(N[:, 2] * z0, N[:, 2] * z1)
 
     def neg_log_volume(p):
         return -np.sum(np.log(np.maximum([p[0], p[2] - p[1], p[4] - p[3]], 1e-12)))
 
     c = v.mean(0)
     x0 = np.array([1e-4, c[1] - 1e-4, c[1] + 1e-4, c[2] - 1e-4, c[2] + 1e-4])
-    cons = [{"type": "ineq", "fun": lambda p: d - corner_max(p)},
-            {"type": "ineq", "fun": lambda p: np.array([p[0], p[2] - p[1], p[4] - p[3]]) - 1e-6}]
+    cons = [
+        {"type": "ineq", "fun": lambda p: d - corner_max(p)},
+        {"type": "ineq", "fun": lambda p: np.array([p[0], p[2] - p[1], p[4] - p[3]]) - 1e-6},
+    ]
     if extra is not None:
         cons.append({"type": "ineq", "fun": extra})
         c = np.array([0.0, *[0.5 * (a + b) for a, b in zip(v.min(0)[1:], v.max(0)[1:], strict=False)]])
         x0 = np.array([1e-4, c[1] - 1e-4, c[1] + 1e-4, c[2] - 1e-4, c[2] + 1e-4])
-    res = minimize(neg_log_volume, x0, constraints=cons, method="SLSQP",
-                   options=dict(maxiter=500, ftol=1e-14))
+    res = minimize(neg_log_volume, x0, constraints=cons, method="SLSQP", options=dict(maxiter=500, ftol=1e-14))
     X, y0, y1, z0, z1 = res.x
     lo0, hi0 = np.array([-X, y0, z0]), np.array([X, y1, z1])
     part = fcl.CollisionObject(bvh)
@@ -199,12 +200,12 @@ def _inner_box(mesh, bvh, extra=None):
         return None
     if clear(1.0):
         good = 1.0
-    else:                                            # the mesh dents into its hull: shrink
+    else:  # the mesh dents into its hull: shrink
         good, bad = 1e-3, 1.0
         for _ in range(40):
             mid = 0.5 * (good + bad)
             good, bad = (mid, bad) if clear(mid) else (good, mid)
-    good *= 1.0 - 1e-6                               # strictly inside, away from every triangle
+    good *= 1.0 - 1e-6  # strictly inside, away from every triangle
     half = 0.5 * (hi0 - lo0) * good
     return centre - half, centre + half
 
@@ -236,9 +237,9 @@ def _slab_boxes(vertices, faces, cuts):
 class _PartGeometry:
     vertices: np.ndarray
     faces: np.ndarray
-    aabb: tuple             # (lo, hi) of the part's vertices, own frame
-    outer: list             # [(lo, hi)] boxes whose union holds every triangle, own frame
-    inner: list             # [(lo, hi)] boxes inside the solid, touching no triangle, own frame
+    aabb: tuple  # (lo, hi) of the part's vertices, own frame
+    outer: list  # [(lo, hi)] boxes whose union holds every triangle, own frame
+    inner: list  # [(lo, hi)] boxes inside the solid, touching no triangle, own frame
 
 
 @lru_cache(maxsize=8)
@@ -255,11 +256,11 @@ def _gripper_parts(gripper) -> dict:
             # the palm narrows towards its front face (+z, where objects meet it): slabs along z
             # follow that taper; a second inner box hugs the front face
             outer = _slab_boxes(v, f, np.linspace(lo[2], hi[2], 9)[[0, 4, 5, 6, 7, 8]])
-            extra = lambda p, z=hi[2]: np.array([p[4] - (z - 0.0005)])          # noqa: E731
+            extra = lambda p, z=hi[2]: np.array([p[4] - (z - 0.0005)])  # noqa: E731
         else:
             # the finger's pad is its -y face (the left finger's, mirrored for the right one)
             outer = [(lo, hi)]
-            extra = lambda p, y=lo[1]: np.array([(y + 0.0005) - p[1]])          # noqa: E731
+            extra = lambda p, y=lo[1]: np.array([(y + 0.0005) - p[1]])  # noqa: E731
         inner = [_inner_box(m, bvh), _inner_box(m, bvh, extra)]
         inner = [b for b in inner if b is not None]
         out[name] = _PartGeometry(v, f, (lo, hi), outer, inner)
@@ -269,36 +270,38 @@ def _gripper_parts(gripper) -> dict:
 @dataclass
 class _Level:
     """Spheres covering parts of an item's surface; level 0 is coarse, the last the points."""
-    centre: np.ndarray      # (K,3) reference frame
+
+    centre: np.ndarray  # (K,3) reference frame
     bound: float | np.ndarray  # (K,) radius holding every surface point the sphere stands for
-    geom: np.ndarray        # (K,) radius holding the cover points themselves
-    comp: np.ndarray        # (K,) surface component when all members share one, else -1
-    child_start: np.ndarray | None = None   # (K,) children in the next level (contiguous)
+    geom: np.ndarray  # (K,) radius holding the cover points themselves
+    comp: np.ndarray  # (K,) surface component when all members share one, else -1
+    child_start: np.ndarray | None = None  # (K,) children in the next level (contiguous)
     child_count: np.ndarray | None = None
 
 
 @dataclass
 class _Item:
     """One environment entry as FCL sees it, with its cover points in a sphere hierarchy."""
+
     fcl_obj: object
-    levels: list            # [_Level], coarse to points
-    comp_pure: np.ndarray   # (C,) level-0 spheres of a single component, per component
-    radius: float           # covering radius of the points (m)
-    centre: np.ndarray      # (3,) bounding sphere of the item's surface
-    bound: float            #      and its radius
-    wit_points: np.ndarray = None      # (W,3) extreme cover points of each component
-    wit_comp: np.ndarray = None        # (W,)
-    hull_points: np.ndarray = None     # (H,3) vertices of the convex hull of the cover points
-    hull_comp: np.ndarray = None       # (H,)
-    hull_planes: np.ndarray = None     # (F,4) n, d: n.x <= d on the hull (every face plane)
-    sep_planes: np.ndarray = None      # (F',4) at most MAX_SEP_PLANES of them, spread in direction
-    hull_edges: np.ndarray = None      # (E,3) unit directions of the hull's edges
-    axis_points: np.ndarray = None     # (V,3) points whose hull holds the item's (box-axis test)
+    levels: list  # [_Level], coarse to points
+    comp_pure: np.ndarray  # (C,) level-0 spheres of a single component, per component
+    radius: float  # covering radius of the points (m)
+    centre: np.ndarray  # (3,) bounding sphere of the item's surface
+    bound: float  #      and its radius
+    wit_points: np.ndarray = None  # (W,3) extreme cover points of each component
+    wit_comp: np.ndarray = None  # (W,)
+    hull_points: np.ndarray = None  # (H,3) vertices of the convex hull of the cover points
+    hull_comp: np.ndarray = None  # (H,)
+    hull_planes: np.ndarray = None  # (F,4) n, d: n.x <= d on the hull (every face plane)
+    sep_planes: np.ndarray = None  # (F',4) at most MAX_SEP_PLANES of them, spread in direction
+    hull_edges: np.ndarray = None  # (E,3) unit directions of the hull's edges
+    axis_points: np.ndarray = None  # (V,3) points whose hull holds the item's (box-axis test)
     hull_plane_min: np.ndarray = None  # (F,) min over the hull of n.x per plane
-    probe_points: np.ndarray = None    # (Q,3) surface points tried inside the parts' inner boxes
-    probe_comp: np.ndarray = None      # (Q,)
-    solid_convex: bool = False         # the item's solid is its hull (convex hull items, convex meshes)
-    planes: np.ndarray | None = None   # convex solids: (F,4) outward n, d with n.x <= d inside
+    probe_points: np.ndarray = None  # (Q,3) surface points tried inside the parts' inner boxes
+    probe_comp: np.ndarray = None  # (Q,)
+    solid_convex: bool = False  # the item's solid is its hull (convex hull items, convex meshes)
+    planes: np.ndarray | None = None  # convex solids: (F,4) outward n, d with n.x <= d inside
     convex: bool = False
 
     @property
@@ -413,9 +416,9 @@ class HandCollisionChecker:
         pts, comp, kf, kc = pts[order], comp[order], kf[order], kc[order]
         new_f = np.concatenate([[True], np.any(kf[1:] != kf[:-1], axis=1)])
         new_c = np.concatenate([[True], np.any(kc[1:] != kc[:-1], axis=1)])
-        f_start = np.flatnonzero(new_f)                       # fine cells: runs of points
+        f_start = np.flatnonzero(new_f)  # fine cells: runs of points
         c_start_pts = np.flatnonzero(new_c)
-        c_start = np.searchsorted(f_start, c_start_pts)       # coarse cells: runs of fine cells
+        c_start = np.searchsorted(f_start, c_start_pts)  # coarse cells: runs of fine cells
 
         def spheres(start):
             lo = np.minimum.reduceat(pts, start, axis=0)
@@ -430,26 +433,39 @@ class HandCollisionChecker:
         cc1, g1, comp1 = spheres(f_start)
         nf = np.diff(np.append(c_start, len(f_start)))
         npf = np.diff(np.append(f_start, len(pts)))
-        levels = [_Level(cc0, g0 + r, g0, comp0, c_start, nf),
-                  _Level(cc1, g1 + r, g1, comp1, f_start, npf),
-                  _Level(np.ascontiguousarray(pts), np.full(len(pts), r), np.zeros(len(pts)), comp)]
+        levels = [
+            _Level(cc0, g0 + r, g0, comp0, c_start, nf),
+            _Level(cc1, g1 + r, g1, comp1, f_start, npf),
+            _Level(np.ascontiguousarray(pts), np.full(len(pts), r), np.zeros(len(pts)), comp),
+        ]
         centre = 0.5 * (pts.min(0) + pts.max(0))
         bound = float(np.linalg.norm(pts - centre, axis=1).max()) + r
         # per component, its extreme points along 26 directions: witnesses that a component
         # reaches outside a part
-        dirs = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
-                         if (i, j, k) != (0, 0, 0)], dtype=np.float64)
-        proj = pts @ dirs.T                                                   # (P,26)
+        dirs = np.array(
+            [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)], dtype=np.float64
+        )
+        proj = pts @ dirs.T  # (P,26)
         wit = []
-        for c in range(ncomp):                   # loop over surface components, not points
+        for c in range(ncomp):  # loop over surface components, not points
             idx = np.flatnonzero(comp == c)
             if len(idx):
                 wit.append(np.unique(idx[np.argmax(proj[idx], axis=0)]))
         wit = np.concatenate(wit) if wit else np.zeros(0, np.int64)
-        item = _Item(obj, levels, np.bincount(comp0[comp0 >= 0], minlength=ncomp), float(r), centre, bound,
-                     pts[wit], comp[wit], *_hull(pts, comp), None, *_probes(pts, comp))
-        item.hull_plane_min = (item.hull_points @ item.hull_planes[:, :3].T).min(0) if len(item.hull_planes) \
-            else np.zeros(0)
+        item = _Item(
+            obj,
+            levels,
+            np.bincount(comp0[comp0 >= 0], minlength=ncomp),
+            float(r),
+            centre,
+            bound,
+            pts[wit],
+            comp[wit],
+            *_hull(pts, comp),
+            None,
+            *_probes(pts, comp),
+        )
+        item.hull_plane_min = (item.hull_points @ item.hull_planes[:, :3].T).min(0) if len(item.hull_planes) else np.zeros(0)
         return item
 
     # ----------------------------------------------------------------- public queries
@@ -479,7 +495,7 @@ class HandCollisionChecker:
         npts = max(1, max(len(it.levels[0].centre) for it in self._items))
         chunk = int(np.clip(min(2_000_000 // npts, self.batch_poses // max(1, len(angles))), 1, 4096))
         for s in range(0, len(T0), chunk):
-            out[s:s + chunk] = self._decide(T0[s:s + chunk], angles, w[s:s + chunk])
+            out[s : s + chunk] = self._decide(T0[s : s + chunk], angles, w[s : s + chunk])
         return out
 
     def in_collision_fcl(self, T_ref_hand, width_m) -> np.ndarray:
@@ -511,19 +527,24 @@ class HandCollisionChecker:
                 raise NotImplementedError("gripper parts must be axis-aligned in the grasp frame")
             t = T[:, :3, 3]
 
-            def place(lohi, grow, s=s, t=t):      # used within this iteration only
+            def place(lohi, grow, s=s, t=t):  # used within this iteration only
                 lo, hi = np.asarray(lohi[0]), np.asarray(lohi[1])
                 return np.where(s > 0, lo, -hi) + t - grow, np.where(s > 0, hi, -lo) + t + grow
 
-            out.append({"aabb": place(g.aabb, EPS_M), "outer": [place(b, EPS_M) for b in g.outer],
-                        "inner": [place(b, -EPS_M) for b in g.inner]})
+            out.append(
+                {
+                    "aabb": place(g.aabb, EPS_M),
+                    "outer": [place(b, EPS_M) for b in g.outer],
+                    "inner": [place(b, -EPS_M) for b in g.inner],
+                }
+            )
         return out
 
     def _decide(self, T0, angles, w):
         """(n,A) collisions for one chunk of pairs: certificates level by level, then FCL."""
         n, A = len(T0), len(angles)
         stats = CheckStats(poses=n * A)
-        R0, o0 = T0[:, :3, :3], T0[:, :3, 3]                               # grasp axes, origins
+        R0, o0 = T0[:, :3, :3], T0[:, :3, 3]  # grasp axes, origins
         boxes = self._boxes(w)
         painter = _Painter(angles)
         items = self._items
@@ -531,13 +552,13 @@ class HandCollisionChecker:
         outside_ok = {}
         for i, item in enumerate(items):
             c = np.einsum("nk,nkj->nj", item.centre[None] - o0, R0)
-            wit = np.matmul(item.wit_points[None] - o0[:, None], R0)           # (n,W,3)
+            wit = np.matmul(item.wit_points[None] - o0[:, None], R0)  # (n,W,3)
             for j in range(3):
                 lo, hi = boxes[j]["aabb"]
                 item_near[:, j, i] = _swept_near(c, item.bound, lo, hi)
                 # a component with a witness outside the part's swept box has surface outside
                 # the part at every angle: only such components can certify a crossing
-                out = ~_swept_near(wit, 0.0, lo[:, None], hi[:, None])          # (n,W)
+                out = ~_swept_near(wit, 0.0, lo[:, None], hi[:, None])  # (n,W)
                 ncomp = len(item.comp_pure)
                 r_, w_ = np.nonzero(out)
                 okc = np.zeros(n * ncomp, bool)
@@ -545,7 +566,7 @@ class HandCollisionChecker:
                 # ... or a coarse sphere of a single component outside it
                 lev = item.levels[0]
                 pure = np.flatnonzero(lev.comp >= 0)
-                loc0 = np.matmul(lev.centre[pure][None] - o0[:, None], R0)      # (n,K,3)
+                loc0 = np.matmul(lev.centre[pure][None] - o0[:, None], R0)  # (n,K,3)
                 r_, k_ = np.nonzero(~_swept_near(loc0, lev.bound[pure][None], lo[:, None], hi[:, None]))
                 okc[r_ * ncomp + lev.comp[pure][k_]] = True
                 outside_ok[i, j] = okc.reshape(n, ncomp)
@@ -553,7 +574,7 @@ class HandCollisionChecker:
         open_ = np.broadcast_to(item_near.any(-1)[:, :, None], (n, 3, A)).copy()
         coll = np.zeros((n, 3, A), bool)
         self._hull_pass(R0, o0, angles, boxes, item_near, outside_ok, open_, coll)
-        frozen = np.zeros((n, 3), bool)        # (pair, part) left to FCL instead of refined
+        frozen = np.zeros((n, 3), bool)  # (pair, part) left to FCL instead of refined
         # candidates per (item, part): pair rows and sphere indices at the current level
         cands = {}
         for i, item in enumerate(items):
@@ -616,8 +637,7 @@ class HandCollisionChecker:
                 need = painter.touches(rows, iv, open_[:, j]) & ~frozen[rows, j]
                 if need.any():
                     needs[i, j] = need
-                    cost[:, j] += np.bincount(rows[need], weights=items[i].levels[L].child_count[el[need]],
-                                              minlength=n)
+                    cost[:, j] += np.bincount(rows[need], weights=items[i].levels[L].child_count[el[need]], minlength=n)
             frozen |= cost > min(float(self.refine_budget), 1e300) * open_.sum(2)
             cands = {}
             for (i, j), need in needs.items():
@@ -631,7 +651,7 @@ class HandCollisionChecker:
                 rep = np.repeat(np.arange(len(el)), cnt)
                 child = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt) + lev.child_start[el][rep]
                 cands[i, j] = (rows[rep], child)
-        free_part = ~open_ & ~coll                                             # (n,3,A)
+        free_part = ~open_ & ~coll  # (n,3,A)
         # convex solids: a part whose box no hull point comes near is wholly inside or outside
         # that hull; its box centre tells which
         if any(it.convex for it in items):
@@ -639,7 +659,7 @@ class HandCollisionChecker:
             for j in range(3):
                 lo, hi = boxes[j]["aabb"]
                 centre_g = 0.5 * (lo + hi)
-                centre_g[:, 0] = 0.0            # the x-symmetric box used above holds x = 0
+                centre_g[:, 0] = 0.0  # the x-symmetric box used above holds x = 0
                 for i, item in enumerate(items):
                     if not item.convex:
                         continue
@@ -651,7 +671,7 @@ class HandCollisionChecker:
                     ins = (x @ item.planes[:, :3].T <= item.planes[:, 3][None]).all(1)
                     coll[pn[ins], j, pa[ins]] = True
                     free_part[pn[ins], j, pa[ins]] = False
-        collide = coll.any(1)                                                   # (n,A)
+        collide = coll.any(1)  # (n,A)
         free = free_part.all(1) & ~collide
         undecided = ~collide & ~free
         stats.collision_prefilter += int(collide.sum())
@@ -680,7 +700,7 @@ class HandCollisionChecker:
         that overlap, each reaching outside the other, have crossing surfaces. These settle
         most angles of objects met face on with a few hundred numbers per pose."""
         n, A = open_.shape[0], open_.shape[2]
-        cs = np.stack([np.cos(angles), np.sin(angles)], -1)                 # z = (a, b) . cs
+        cs = np.stack([np.cos(angles), np.sin(angles)], -1)  # z = (a, b) . cs
         for j in range(3):
             lo, hi = boxes[j]["aabb"]
             free = np.ones((n, A), bool)
@@ -696,7 +716,7 @@ class HandCollisionChecker:
                 sep = np.zeros((len(rows), A), bool)
                 have_v = len(item.hull_points) <= MAX_AXIS_VERTS
                 if have_v:
-                    loc = np.matmul(item.hull_points[None] - o[:, None], R)           # (m,H,3)
+                    loc = np.matmul(item.hull_points[None] - o[:, None], R)  # (m,H,3)
 
                     def verts_at(pm, pa, loc=loc):
                         """Hull vertices in the grasp frames of the gathered poses: x, y, z (k,H)."""
@@ -708,13 +728,17 @@ class HandCollisionChecker:
                 # hull holds the item's, vertex-major (V,m,A) so the reductions run across slices
                 V = len(item.axis_points)
                 if V <= 2 * MAX_AXIS_VERTS and (j == 0 or V <= 32):
-                    la = np.matmul(item.axis_points[None] - o[:, None], R)            # (m,V,3)
+                    la = np.matmul(item.axis_points[None] - o[:, None], R)  # (m,V,3)
                     av, bv = la[..., 2].T[:, :, None], la[..., 0].T[:, :, None]
                     zt = av * cs[:, 0] + bv * cs[:, 1]
                     xt = bv * cs[:, 0] - av * cs[:, 1]
-                    sep = ((zt.min(0) > h[:, 2, None]) | (zt.max(0) < l[:, 2, None])
-                           | (xt.min(0) > X[:, None]) | (xt.max(0) < -X[:, None])
-                           | ((la[..., 1].min(1) > h[:, 1]) | (la[..., 1].max(1) < l[:, 1]))[:, None])
+                    sep = (
+                        (zt.min(0) > h[:, 2, None])
+                        | (zt.max(0) < l[:, 2, None])
+                        | (xt.min(0) > X[:, None])
+                        | (xt.max(0) < -X[:, None])
+                        | ((la[..., 1].min(1) > h[:, 1]) | (la[..., 1].max(1) < l[:, 1]))[:, None]
+                    )
                     del zt, xt
                 # (b) hull face planes where still open: min over the box of n.x - d > 0. For a
                 # finger the candidates are the planes facing it along the grasp axis (the contact
@@ -723,20 +747,24 @@ class HandCollisionChecker:
                 Pall = item.hull_planes if len(item.hull_planes) else item.sep_planes
                 if len(pm) and len(Pall):
                     if j > 0 and len(Pall) > FINGER_PLANES:
-                        facing = (1.0 if j == 1 else -1.0) * (R[:, :, 1] @ Pall[:, :3].T)     # (m,F)
+                        facing = (1.0 if j == 1 else -1.0) * (R[:, :, 1] @ Pall[:, :3].T)  # (m,F)
                         Pm = Pall[np.argpartition(-facing, FINGER_PLANES - 1, axis=1)[:, :FINGER_PLANES]]
                     else:
                         Ps = item.sep_planes if j == 0 else Pall
-                        Pm = np.broadcast_to(Ps[None], (len(rows),) + Ps.shape)              # (m,K,4)
-                    Pk = Pm[pm]                                                              # (k,K,4)
-                    Rg = R[pm] @ rot_y(angles[pa])[:, :3, :3]                                # ref <- grasp
-                    ng = np.matmul(Pk[..., :3], Rg)                                          # (k,K,3) grasp frame
+                        Pm = np.broadcast_to(Ps[None], (len(rows),) + Ps.shape)  # (m,K,4)
+                    Pk = Pm[pm]  # (k,K,4)
+                    Rg = R[pm] @ rot_y(angles[pa])[:, :3, :3]  # ref <- grasp
+                    ng = np.matmul(Pk[..., :3], Rg)  # (k,K,3) grasp frame
                     lb, hb = l[pm], h[pm]
                     Xb = np.maximum(np.abs(lb[:, 0]), np.abs(hb[:, 0]))
                     ctr = np.stack([0 * Xb, 0.5 * (lb[:, 1] + hb[:, 1]), 0.5 * (lb[:, 2] + hb[:, 2])], -1)
                     half = np.stack([Xb, 0.5 * (hb[:, 1] - lb[:, 1]), 0.5 * (hb[:, 2] - lb[:, 2])], -1)
-                    low = (np.einsum("kfi,ki->kf", Pk[..., :3], o[pm]) - Pk[..., 3]
-                           + np.einsum("kfi,ki->kf", ng, ctr) - np.einsum("kfi,ki->kf", np.abs(ng), half))
+                    low = (
+                        np.einsum("kfi,ki->kf", Pk[..., :3], o[pm])
+                        - Pk[..., 3]
+                        + np.einsum("kfi,ki->kf", ng, ctr)
+                        - np.einsum("kfi,ki->kf", np.abs(ng), half)
+                    )
                     s_ = (low > EPS_M).any(1)
                     sep[pm[s_], pa[s_]] = True
                 free[rows] &= sep
@@ -745,14 +773,13 @@ class HandCollisionChecker:
                 pm, pa = np.nonzero(open_[rows, j] & ~sep)
                 if len(pm) == 0:
                     continue
-                okc = outside_ok[i, j][rows]                                            # (m,C)
+                okc = outside_ok[i, j][rows]  # (m,C)
                 E, H = len(item.hull_edges), len(item.hull_points)
-                exact = (item.solid_convex and len(item.hull_planes) <= MAX_INSIDE_PLANES
-                         and have_v and 3 * E * H <= MAX_EDGE_WORK)
+                exact = item.solid_convex and len(item.hull_planes) <= MAX_INSIDE_PLANES and have_v and 3 * E * H <= MAX_EDGE_WORK
                 if not exact:
                     got = np.zeros(len(pm), bool)
-                    ok = okc[pm][:, item.probe_comp]                                    # (k,Q)
-                    locp = np.matmul(item.probe_points[None] - o[:, None], R)[pm]       # (k,Q,3)
+                    ok = okc[pm][:, item.probe_comp]  # (k,Q)
+                    locp = np.matmul(item.probe_points[None] - o[:, None], R)[pm]  # (k,Q,3)
                     ck, sk = cs[pa, 0, None], cs[pa, 1, None]
                     zk = ck * locp[..., 2] + sk * locp[..., 0]
                     xk = ck * locp[..., 0] - sk * locp[..., 2]
@@ -760,8 +787,14 @@ class HandCollisionChecker:
                     for ilo, ihi in boxes[j]["inner"]:
                         il, ih = ilo[rows][pm], ihi[rows][pm]
                         Xi = np.minimum(-il[:, 0], ih[:, 0])[:, None]
-                        got |= (ok & (yk >= il[:, 1, None]) & (yk <= ih[:, 1, None]) & (np.abs(xk) <= Xi)
-                                & (zk >= il[:, 2, None]) & (zk <= ih[:, 2, None])).any(1)
+                        got |= (
+                            ok
+                            & (yk >= il[:, 1, None])
+                            & (yk <= ih[:, 1, None])
+                            & (np.abs(xk) <= Xi)
+                            & (zk >= il[:, 2, None])
+                            & (zk <= ih[:, 2, None])
+                        ).any(1)
                     hit[rows[pm[got]], pa[got]] = True
                 if not exact:
                     continue
@@ -773,28 +806,29 @@ class HandCollisionChecker:
                 if len(pm) == 0:
                     continue
                 P = item.hull_planes
-                Rk = R[pm] @ rot_y(angles[pa])[:, :3, :3]                               # ref <- grasp
-                ng = np.matmul(P[None, :, :3], Rk)                                      # (k,F,3) normals, grasp frame
-                no = o[pm] @ P[:, :3].T                                                 # (k,F)
-                vg = np.stack(verts_at(pm, pa), -1)                                     # (k,H,3) grasp frame
-                vmin, vmax = vg.min(1), vg.max(1)                                       # (k,3)
-                e = np.einsum("kji,ej->kei", Rk, item.hull_edges)                       # (k,E,3) grasp frame
+                Rk = R[pm] @ rot_y(angles[pa])[:, :3, :3]  # ref <- grasp
+                ng = np.matmul(P[None, :, :3], Rk)  # (k,F,3) normals, grasp frame
+                no = o[pm] @ P[:, :3].T  # (k,F)
+                vg = np.stack(verts_at(pm, pa), -1)  # (k,H,3) grasp frame
+                vmin, vmax = vg.min(1), vg.max(1)  # (k,3)
+                e = np.einsum("kji,ej->kei", Rk, item.hull_edges)  # (k,E,3) grasp frame
                 ex, ey, ez = e[..., 0], e[..., 1], e[..., 2]
                 zero = np.zeros_like(ex)
-                ax = np.concatenate([np.stack([zero, -ez, ey], -1), np.stack([ez, zero, -ex], -1),
-                                     np.stack([-ey, ex, zero], -1)], 1)                 # (k,3E,3)
+                ax = np.concatenate(
+                    [np.stack([zero, -ez, ey], -1), np.stack([ez, zero, -ex], -1), np.stack([-ey, ex, zero], -1)], 1
+                )  # (k,3E,3)
                 norm = np.linalg.norm(ax, axis=-1)
-                usable = norm > 1e-6               # parallel edges: the face normals cover them
+                usable = norm > 1e-6  # parallel edges: the face normals cover them
                 ax = ax / np.maximum(norm, 1e-300)[..., None]
-                proj = np.matmul(ax, np.swapaxes(vg, 1, 2))                             # (k,3E,H)
+                proj = np.matmul(ax, np.swapaxes(vg, 1, 2))  # (k,3E,H)
                 pmin, pmax = proj.min(2), proj.max(2)
                 for ilo, ihi in boxes[j]["inner"]:
                     il, ih = ilo[rows][pm], ihi[rows][pm]
                     Xi = np.minimum(-il[:, 0], ih[:, 0])
                     ctr = np.stack([0 * Xi, 0.5 * (il[:, 1] + ih[:, 1]), 0.5 * (il[:, 2] + ih[:, 2])], -1)
                     half = np.stack([Xi, 0.5 * (ih[:, 1] - il[:, 1]), 0.5 * (ih[:, 2] - il[:, 2])], -1)
-                    gap = np.maximum(vmin - (ctr + half), (ctr - half) - vmax).max(1)   # box axes
-                    c_ = no + np.einsum("kfi,ki->kf", ng, ctr)                          # planes, ref frame
+                    gap = np.maximum(vmin - (ctr + half), (ctr - half) - vmax).max(1)  # box axes
+                    c_ = no + np.einsum("kfi,ki->kf", ng, ctr)  # planes, ref frame
                     r_ = np.einsum("kfi,ki->kf", np.abs(ng), half)
                     gap = np.maximum(gap, np.maximum(item.hull_plane_min[None] - (c_ + r_), (c_ - r_) - P[None, :, 3]).max(1))
                     ce = np.einsum("kai,ki->ka", ax, ctr)
@@ -841,12 +875,12 @@ class HandCollisionChecker:
         return out, calls
 
 
-MAX_PROBES = 128             # surface probe points per item
-FINGER_PLANES = 8            # hull planes facing a finger tried as its separating axes
-MAX_EDGE_WORK = 12000        # edge axes x hull vertices per pose for the edge-edge axes
-MAX_AXIS_VERTS = 256         # hull vertices beyond which the box-axis test is skipped
-MAX_SEP_PLANES = 96          # hull planes tried as separating axes (all of them for containment)
-MAX_INSIDE_PLANES = 256      # above this the convex containment test is skipped (FCL decides)
+MAX_PROBES = 128  # surface probe points per item
+FINGER_PLANES = 8  # hull planes facing a finger tried as its separating axes
+MAX_EDGE_WORK = 12000  # edge axes x hull vertices per pose for the edge-edge axes
+MAX_AXIS_VERTS = 256  # hull vertices beyond which the box-axis test is skipped
+MAX_SEP_PLANES = 96  # hull planes tried as separating axes (all of them for containment)
+MAX_INSIDE_PLANES = 256  # above this the convex containment test is skipped (FCL decides)
 
 
 def _hull(pts, comp):
@@ -855,16 +889,16 @@ def _hull(pts, comp):
 
     try:
         h = ConvexHull(pts)
-    except (QhullError, ValueError):          # flat or degenerate: no planes, every point
+    except (QhullError, ValueError):  # flat or degenerate: no planes, every point
         return pts, comp, np.zeros((0, 4)), np.zeros((0, 4)), np.zeros((0, 3)), pts
-    eq = np.column_stack([h.equations[:, :3], -h.equations[:, 3]])     # n.x <= d
+    eq = np.column_stack([h.equations[:, :3], -h.equations[:, 3]])  # n.x <= d
     planes = np.unique(np.round(eq, 12), axis=0)
-    sep = planes[_spread(planes[:, :3], MAX_SEP_PLANES)]       # normals spread over directions
+    sep = planes[_spread(planes[:, :3], MAX_SEP_PLANES)]  # normals spread over directions
     # directions of the hull's true edges (between facets of different planes), deduplicated
     key = np.round(eq, 9)
     tri, nb = h.simplices, h.neighbors
     ends = []
-    for k in range(3):                       # edge opposite vertex k of each triangle
+    for k in range(3):  # edge opposite vertex k of each triangle
         other = nb[:, k]
         real = np.any(key != key[other], axis=1)
         a, b = tri[:, (k + 1) % 3][real], tri[:, (k + 2) % 3][real]
@@ -872,8 +906,13 @@ def _hull(pts, comp):
     e = np.concatenate(ends)
     d = pts[e[:, 1]] - pts[e[:, 0]]
     d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
-    d *= np.where((d[:, 0] < -1e-9) | ((np.abs(d[:, 0]) <= 1e-9) & (d[:, 1] < -1e-9))
-                  | ((np.abs(d[:, 0]) <= 1e-9) & (np.abs(d[:, 1]) <= 1e-9) & (d[:, 2] < 0)), -1.0, 1.0)[:, None]
+    d *= np.where(
+        (d[:, 0] < -1e-9)
+        | ((np.abs(d[:, 0]) <= 1e-9) & (d[:, 1] < -1e-9))
+        | ((np.abs(d[:, 0]) <= 1e-9) & (np.abs(d[:, 1]) <= 1e-9) & (d[:, 2] < 0)),
+        -1.0,
+        1.0,
+    )[:, None]
     edges = np.unique(np.round(d, 9), axis=0) if len(d) else np.zeros((0, 3))
     return pts[h.vertices], comp[h.vertices], planes, sep, edges, _axis_points(pts[h.vertices], sep)
 
@@ -887,7 +926,7 @@ def _axis_points(hull_vertices, sep_planes):
     if len(hull_vertices) <= MAX_AXIS_VERTS:
         return hull_vertices
     try:
-        hs = np.column_stack([sep_planes[:, :3], -sep_planes[:, 3]])        # n.x - d <= 0
+        hs = np.column_stack([sep_planes[:, :3], -sep_planes[:, 3]])  # n.x - d <= 0
         corners = HalfspaceIntersection(hs, hull_vertices.mean(0)).intersections
     except (QhullError, ValueError):
         return hull_vertices
@@ -924,14 +963,14 @@ def _mesh_is_hull(vertices, faces, planes, tol=1e-8) -> bool:
     solid is then the hull itself, within ``tol`` metres."""
     if len(planes) == 0 or len(planes) > MAX_INSIDE_PLANES * 8:
         return False
-    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]     # (F,3,3)
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]  # (F,3,3)
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     on = np.ones(len(tri), bool)
-    for s in range(0, len(tri), 4096):        # bounded memory
-        t = tri[s:s + 4096]
+    for s in range(0, len(tri), 4096):  # bounded memory
+        t = tri[s : s + 4096]
         res = np.abs(np.einsum("fkj,pj->fkp", t, planes[:, :3]) - planes[None, None, :, 3]).max(1)  # (f,P)
-        aligned = (fn[s:s + 4096] @ planes[:, :3].T) > 0
-        on[s:s + 4096] = ((res <= tol) & aligned).any(1)
+        aligned = (fn[s : s + 4096] @ planes[:, :3].T) > 0
+        on[s : s + 4096] = ((res <= tol) & aligned).any(1)
     return bool(on.all())
 
 
@@ -975,8 +1014,9 @@ class _Painter:
         self.angles = a
         self.A = len(a)
         d = np.diff(a)
-        self.uniform = bool(self.A >= 8 and d[0] > 0 and np.allclose(d, d[0], rtol=0, atol=1e-12)
-                            and self.A * d[0] <= _TWO_PI + 1e-9)
+        self.uniform = bool(
+            self.A >= 8 and d[0] > 0 and np.allclose(d, d[0], rtol=0, atol=1e-12) and self.A * d[0] <= _TWO_PI + 1e-9
+        )
         self.delta = float(d[0]) if self.uniform else 0.0
 
     def intervals(self, rho, phi, X, Z0, Z1):
@@ -992,10 +1032,10 @@ class _Painter:
             rs = np.maximum(rho, 1e-300)
             c1, c0, s = Z1 / rs, Z0 / rs, X / rs
         ok = (c1 >= -1.0) & (c0 <= 1.0) & (X >= 0)
-        tA = np.arccos(np.clip(c1, -1.0, 1.0))          # z <= Z1  <=>  |psi| >= tA
-        tB = np.arccos(np.clip(c0, -1.0, 1.0))          # z >= Z0  <=>  |psi| <= tB
+        tA = np.arccos(np.clip(c1, -1.0, 1.0))  # z <= Z1  <=>  |psi| >= tA
+        tB = np.arccos(np.clip(c0, -1.0, 1.0))  # z >= Z0  <=>  |psi| <= tB
         full = s >= 1.0
-        beta = np.arcsin(np.clip(s, 0.0, 1.0))          # |x| <= X <=> |psi| <= beta or >= pi - beta
+        beta = np.arcsin(np.clip(s, 0.0, 1.0))  # |x| <= X <=> |psi| <= beta or >= pi - beta
         # |psi| in [lo1, hi1] or [lo2, hi2]; psi and -psi both
         lo = np.concatenate([tA, np.maximum(tA, np.pi - beta)])
         hi = np.concatenate([np.where(full, tB, np.minimum(tB, beta)), tB])
@@ -1008,14 +1048,16 @@ class _Painter:
         tb = np.concatenate([ph - lo, ph + hi])
         idx = np.concatenate([idx, idx])
         m = np.floor(ta / _TWO_PI)
-        ta, tb = ta - _TWO_PI * m, tb - _TWO_PI * m     # ta in [0, 2 pi)
+        ta, tb = ta - _TWO_PI * m, tb - _TWO_PI * m  # ta in [0, 2 pi)
         k0 = np.ceil(ta / self.delta)
         k1 = np.minimum(np.floor(tb / self.delta), A - 1)
-        k1w = np.minimum(np.floor((tb - _TWO_PI) / self.delta), A - 1)   # wrapped part, from 0
+        k1w = np.minimum(np.floor((tb - _TWO_PI) / self.delta), A - 1)  # wrapped part, from 0
         g1, g2 = k0 <= k1, (tb >= _TWO_PI) & (k1w >= 0)
-        return (np.concatenate([idx[g1], idx[g2]]),
-                np.concatenate([k0[g1], np.zeros(int(g2.sum()))]).astype(np.int64),
-                np.concatenate([k1[g1], k1w[g2]]).astype(np.int64))
+        return (
+            np.concatenate([idx[g1], idx[g2]]),
+            np.concatenate([k0[g1], np.zeros(int(g2.sum()))]).astype(np.int64),
+            np.concatenate([k1[g1], k1w[g2]]).astype(np.int64),
+        )
 
     def aggregate(self, rows, iv, n_rows) -> np.ndarray:
         """OR of the runs into (n_rows, A), candidate i belonging to row rows[i]."""

@@ -12,6 +12,7 @@ its own fields; ranges of single values are declared on the fields (:func:`bound
 This module is the one place where the core imports the components: exactly their config
 modules, which import nothing of the project but :mod:`datagen.configbase`.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -53,8 +54,8 @@ class GripperConfig:
     finger_travel_m: float = bounded(0.04, gt=0)
     finger_base_z_m: float = 0.0584
     fingertip_depth_m: float = bounded(0.1034, gt=0)
-    clearance_m: float = bounded(0.005, ge=0)        # fingers open to width + 2 * clearance (capped at max)
-    grip_force_n: float = bounded(70.0, gt=0)        # total closing force of both fingers
+    clearance_m: float = bounded(0.005, ge=0)  # fingers open to width + 2 * clearance (capped at max)
+    grip_force_n: float = bounded(70.0, gt=0)  # total closing force of both fingers
 
     def check(self):
         out = []
@@ -65,8 +66,13 @@ class GripperConfig:
     def model(self):
         from datagen.gripper import get_gripper
 
-        return get_gripper(self.name, max_opening_m=self.max_opening_m, finger_travel_m=self.finger_travel_m,
-                           finger_base_z_m=self.finger_base_z_m, fingertip_depth_m=self.fingertip_depth_m)
+        return get_gripper(
+            self.name,
+            max_opening_m=self.max_opening_m,
+            finger_travel_m=self.finger_travel_m,
+            finger_base_z_m=self.finger_base_z_m,
+            fingertip_depth_m=self.fingertip_depth_m,
+        )
 
 
 @dataclass
@@ -75,12 +81,12 @@ class VolumeConfig:
     size_m: List[float] = field(default_factory=lambda: [0.384, 0.384, 0.288])  # x, y, z above the tray floor
     voxel_size_m: float = bounded(0.006, gt=0)
     truncation_m: float = bounded(0.018, gt=0)
-    keep_after: List[int] = field(default_factory=lambda: [6, 11, 15, 20])     # frames fused per kept volume
-    device: str = "auto"                 # auto | cpu | cuda
+    keep_after: List[int] = field(default_factory=lambda: [6, 11, 15, 20])  # frames fused per kept volume
+    device: str = "auto"  # auto | cpu | cuda
     # voxel layers below the tray floor (origin z = -floor_voxels * voxel_size_m), so the floor's
     # zero crossing lies between voxel centres and is part of the fused surface
     floor_voxels: int = 2
-    slab_voxels: int = bounded(8, ge=1)                 # CPU fusion works on x-slabs this thick (cache-sized)
+    slab_voxels: int = bounded(8, ge=1)  # CPU fusion works on x-slabs this thick (cache-sized)
 
     @property
     def shape(self) -> tuple:
@@ -113,11 +119,11 @@ class CameraConfig:
     first_height_m: float = 0.67
     radius_m: List[float] = field(default_factory=lambda: [0.5, 0.7])
     polar_deg: List[float] = field(default_factory=lambda: [0.0, 45.0])
-    noise: bool = True                   # Kinect-style axial/lateral noise and dropout
-    noise_axial_m: float = bounded(0.0012, ge=0)        # at 1 m; grows quadratically with depth
+    noise: bool = True  # Kinect-style axial/lateral noise and dropout
+    noise_axial_m: float = bounded(0.0012, ge=0)  # at 1 m; grows quadratically with depth
     noise_lateral_px: float = bounded(0.5, ge=0)
     dropout: float = 0.01
-    target_z_m: float = 0.0              # cameras look at (0, 0, target_z_m): the tray floor's centre
+    target_z_m: float = 0.0  # cameras look at (0, 0, target_z_m): the tray floor's centre
 
     def check(self):
         out = []
@@ -134,22 +140,22 @@ class CameraConfig:
 
 @dataclass
 class ExecutorConfig:
-    name: str = "process"                # serial | process | ray
-    workers: int = 0                     # 0: one per CPU core
-    address: Optional[str] = None        # ray: cluster address; default RAY_ADDRESS or a local instance
-    max_in_flight: int = 0               # 0: 2 x workers
-    retries: int = 2                     # re-runs of a unit whose worker died or that raised
+    name: str = "process"  # serial | process | ray
+    workers: int = 0  # 0: one per CPU core
+    address: Optional[str] = None  # ray: cluster address; default RAY_ADDRESS or a local instance
+    max_in_flight: int = 0  # 0: 2 x workers
+    retries: int = 2  # re-runs of a unit whose worker died or that raised
     # a unit running longer than this is stopped (its worker process killed and replaced),
     # recorded as failed (UnitTimeout) and not retried; the stage goes on (0: no limit;
     # process and ray executors; serial runs in the driver and cannot be stopped)
     unit_timeout_s: float = bounded(0.0, ge=0)
     num_cpus_per_unit: float = bounded(1.0, gt=0)
-    num_gpus_per_unit: float = bounded(0.0, ge=0)      # ray: GPUs per unit (e.g. 0.25 for scenes fusion/rendering on GPU nodes)
-    memory_per_unit_mb: int = 0          # ray: memory resource per unit (0: unset)
+    num_gpus_per_unit: float = bounded(0.0, ge=0)  # ray: GPUs per unit (e.g. 0.25 for scenes fusion/rendering on GPU nodes)
+    memory_per_unit_mb: int = 0  # ray: memory resource per unit (0: unset)
     # refuse at start-up a config whose largest buffers of one unit (volume, depth images) are
     # estimated above this (0: no cap); the estimate is in the error message
     max_unit_memory_mb: int = 8192
-    lock_wait_s: float = bounded(0.0, ge=0)             # another run writing the same output folder: wait this long, then fail
+    lock_wait_s: float = bounded(0.0, ge=0)  # another run writing the same output folder: wait this long, then fail
     # a temporary of another host (whose writer cannot be checked from here) is swept only once
     # untouched this long (0: never); this host's go as soon as their writer's pid is dead
     foreign_tmp_age_s: float = bounded(86400.0, ge=0)
@@ -183,22 +189,22 @@ class ScenesConfig:
     settle_s: float = bounded(1.5, gt=0)
     tray_size_m: List[float] = field(default_factory=lambda: [0.384, 0.384])
     store_depth: bool = False
-    observed_tsdf_max: float = 0.5       # |tsdf| (truncation units) at both contacts to call them observed
-    repaired_per_object: int = 8         # re-paired negatives per object and scene
+    observed_tsdf_max: float = 0.5  # |tsdf| (truncation units) at both contacts to call them observed
+    repaired_per_object: int = 8  # re-paired negatives per object and scene
     # settling: stop early once every object is slower than these (checked after settle_min_s)
     settle_min_s: float = bounded(0.4, ge=0)
     rest_speed_m_s: float = bounded(0.01, gt=0)
     rest_speed_rad_s: float = bounded(0.1, gt=0)
-    timestep_s: float = bounded(0.002, gt=0)            # drop simulation step
+    timestep_s: float = bounded(0.002, gt=0)  # drop simulation step
     # re-paired negatives: the new pair must be clearly non-antipodal and turn the grasp axis
     repaired_antipodal_max: float = 0.5  # |cos a1| * |cos a2| below this
     repaired_min_angle_deg: float = 30.0
     # check the approach angles of negative pairs too (kinds 1, 3); else their approach_free is
     # all False (they are negatives whatever the scene check says), 2-3x fewer hand poses
     check_negatives: bool = False
-    compression: str = "gzip"            # shard datasets: gzip (any HDF5 reader) | lzf (h5py only, faster)
-    compression_level: int = 1           # gzip level 1..9 (volumes are large: 1 is 3-4x faster than 4)
-    preview_scenes: int = bounded(1, ge=1)              # stage=preview: scenes drawn (from the first shard on)
+    compression: str = "gzip"  # shard datasets: gzip (any HDF5 reader) | lzf (h5py only, faster)
+    compression_level: int = 1  # gzip level 1..9 (volumes are large: 1 is 3-4x faster than 4)
+    preview_scenes: int = bounded(1, ge=1)  # stage=preview: scenes drawn (from the first shard on)
 
     def check(self):
         out = []
@@ -236,9 +242,9 @@ class ExportConfig:
     # simulated grasps pushed into the object), each grasp with a label_source flag, so every
     # object with a simulated success has both classes
     analysis_negatives: bool = True
-    analysis_negatives_max: int = bounded(256, ge=0)    # per object, and at most as many as its simulated grasps
-    categories: Optional[str] = None     # JSON {object id or fnmatch pattern: Category}; default: from the set
-    min_grasps: int = bounded(8, gt=0)                  # verify: an object with this many grasps must have both classes
+    analysis_negatives_max: int = bounded(256, ge=0)  # per object, and at most as many as its simulated grasps
+    categories: Optional[str] = None  # JSON {object id or fnmatch pattern: Category}; default: from the set
+    min_grasps: int = bounded(8, gt=0)  # verify: an object with this many grasps must have both classes
 
     def check(self):
         out = []
@@ -259,11 +265,11 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
-    out: str = "outputs"                 # output root
-    seed: int = 0                        # global seed; every unit derives its own from it
-    data: Optional[str] = None           # train/verify/export: a scenes or labels folder
-    format: str = "acronym"              # export format: acronym | scenes
-    progress: bool = True                # progress bars
+    out: str = "outputs"  # output root
+    seed: int = 0  # global seed; every unit derives its own from it
+    data: Optional[str] = None  # train/verify/export: a scenes or labels folder
+    format: str = "acronym"  # export format: acronym | scenes
+    progress: bool = True  # progress bars
     # train/export/eval: files whose checksum or counts disagree with the dataset's index.json
     # (or manifest): refuse (default) or warn and use them anyway
     data_mismatch: str = "refuse"
@@ -336,10 +342,18 @@ OUTPUT_SECTIONS = {
     "train": ("seed", "objects", "gripper", "analyze", "label", "volume", "camera", "scenes", "train"),
     "eval": ("seed", "objects", "gripper", "volume", "camera", "scenes", "eval"),
     "export": ("seed", "objects", "gripper", "analyze", "label", "export", "format"),
-    "verify": ("seed", "export"),        # its reports depend on the files it reads, made afresh each run
+    "verify": ("seed", "export"),  # its reports depend on the files it reads, made afresh each run
 }
-ADDS_UNITS_ONLY = {"objects.count", "scenes.num_scenes", "eval.rounds", "eval.checkpoint", "eval.scenes",
-                   "eval.allow_seen_objects", "eval.checkpoints.vgn", "eval.checkpoints.vpn"}
+ADDS_UNITS_ONLY = {
+    "objects.count",
+    "scenes.num_scenes",
+    "eval.rounds",
+    "eval.checkpoint",
+    "eval.scenes",
+    "eval.allow_seen_objects",
+    "eval.checkpoints.vgn",
+    "eval.checkpoints.vpn",
+}
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -357,8 +371,7 @@ def stage_values(stage: str, d: dict) -> dict:
     :data:`OUTPUT_SECTIONS`: every section but the runtime keys)."""
     sections = OUTPUT_SECTIONS.get(stage)
     flat = _flatten({k: v for k, v in d.items() if k not in Config.RUNTIME_KEYS})
-    return {k: v for k, v in flat.items()
-            if (sections is None or k.split(".")[0] in sections) and k not in ADDS_UNITS_ONLY}
+    return {k: v for k, v in flat.items() if (sections is None or k.split(".")[0] in sections) and k not in ADDS_UNITS_ONLY}
 
 
 def stage_hash_of(stage: str, d: dict) -> str:
@@ -375,11 +388,11 @@ def stage_hash(cfg: Config, stage: str) -> str:
 # One pass over every field of every section, so a field added to any section is covered too:
 # floats finite and of sane magnitude, counts bounded, names that become folders plain.
 MAX_ABS_FLOAT = 1e9
-MAX_COUNT = 10**8                        # any int field (seed aside)
-MAX_UNITS = 10**6                        # work units one stage may list
+MAX_COUNT = 10**8  # any int field (seed aside)
+MAX_UNITS = 10**6  # work units one stage may list
 MAX_WORKERS = 4096
 INT_LIMITS = {"seed": 2**63 - 1, "objects.count": MAX_UNITS}
-PLAIN_NAMES = ("objects.name", "eval.name", "train.name")   # each becomes one folder under out=
+PLAIN_NAMES = ("objects.name", "eval.name", "train.name")  # each becomes one folder under out=
 _PLAIN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 
 
@@ -443,8 +456,13 @@ def run_problems(cfg) -> list:
     if _fuses_scenes(cfg):
         beyond = [k for k in cfg.volume.keep_after if k > cfg.camera.frames]
         if beyond:
-            out.append(("volume.keep_after", f"counts {beyond} exceed camera.frames={cfg.camera.frames} "
-                                             f"(a volume cannot be kept after frames never fused)"))
+            out.append(
+                (
+                    "volume.keep_after",
+                    f"counts {beyond} exceed camera.frames={cfg.camera.frames} "
+                    f"(a volume cannot be kept after frames never fused)",
+                )
+            )
     if cfg.scenes.scenes_per_shard >= 1 and math.ceil(cfg.scenes.num_scenes / cfg.scenes.scenes_per_shard) > MAX_UNITS:
         out.append(("scenes.num_scenes", f"gives more than {MAX_UNITS} shards; raise scenes.scenes_per_shard"))
     cap = cfg.executor.max_unit_memory_mb
@@ -453,10 +471,14 @@ def run_problems(cfg) -> list:
         for what, key in (("volume", "volume.voxel_size_m"), ("images", "camera.width")):
             mb = est[what] / 2**20
             if mb > cap:
-                detail = (f"{cfg.volume.shape} voxels" if what == "volume" else
-                          f"{max(cfg.camera.frames, cfg.eval.frames)} frames of {cfg.camera.width}x{cfg.camera.height}")
-                out.append((key, f"one unit's {what} ({detail}) needs about {mb:,.0f} MB, above "
-                                 f"executor.max_unit_memory_mb={cap}"))
+                detail = (
+                    f"{cfg.volume.shape} voxels"
+                    if what == "volume"
+                    else f"{max(cfg.camera.frames, cfg.eval.frames)} frames of {cfg.camera.width}x{cfg.camera.height}"
+                )
+                out.append(
+                    (key, f"one unit's {what} ({detail}) needs about {mb:,.0f} MB, above executor.max_unit_memory_mb={cap}")
+                )
     return out
 
 
@@ -492,8 +514,11 @@ def stage_default_overrides(overrides: list[str]) -> list[str]:
     """``overrides`` with the stage's default group options (:data:`STAGE_DEFAULT_OPTIONS`)
     put first where the command line does not choose that group itself."""
     stage = next((o.split("=", 1)[1] for o in overrides if o.startswith("stage=")), "")
-    extra = [f"{g}={opt}" for g, opt in STAGE_DEFAULT_OPTIONS.get(stage, {}).items()
-             if not any(o.split("=", 1)[0].lstrip("+~") == g for o in overrides)]
+    extra = [
+        f"{g}={opt}"
+        for g, opt in STAGE_DEFAULT_OPTIONS.get(stage, {}).items()
+        if not any(o.split("=", 1)[0].lstrip("+~") == g for o in overrides)
+    ]
     return extra + list(overrides)
 
 

@@ -6,6 +6,7 @@ the core's in ``datagen.config``); the root schema (:class:`datagen.config.Confi
 This module imports nothing of the project, so a component's section never pulls in the root
 schema or another component.
 """
+
 from __future__ import annotations
 
 import math

@@ -23,6 +23,7 @@ a driver leaving with an exception terminates its workers instead of waiting for
 A local Ray instance started by the driver is watched by a reaper process (``datagen.workerprocess``)
 that kills what is left of it when the driver dies.
 """
+
 from __future__ import annotations
 
 import os
@@ -34,11 +35,19 @@ from typing import Any
 from datagen.runtime import SINGLE_THREAD_ENV, cpu_count, local_workers
 from datagen.workunit import Unit, execute_unit
 
-__all__ = ["Executor", "ProcessExecutor", "RayExecutor", "SerialExecutor", "cpu_count", "failure",
-           "local_workers", "make_executor"]
+__all__ = [
+    "Executor",
+    "ProcessExecutor",
+    "RayExecutor",
+    "SerialExecutor",
+    "cpu_count",
+    "failure",
+    "local_workers",
+    "make_executor",
+]
 
 
-TIMEOUT = "UnitTimeout"     # the error of a unit stopped at executor.unit_timeout_s (never retried)
+TIMEOUT = "UnitTimeout"  # the error of a unit stopped at executor.unit_timeout_s (never retried)
 
 
 def failure(unit: Unit, error: str) -> dict:
@@ -69,14 +78,19 @@ class Executor:
     def _final(self, result: dict, attempt: int) -> bool:
         """Whether a result is final (else the unit is run again)."""
         if result["status"] == "failed" and str(result.get("error", "")).startswith(TIMEOUT):
-            return True       # a unit over its time limit would only run past it again
+            return True  # a unit over its time limit would only run past it again
         return result["status"] != "failed" or attempt > self.retries
 
     # a retried unit runs again at once (serial) or after the units already waiting
     retry_first = False
 
-    def _schedule(self, units: list[Unit], submit: Callable[[Unit], Hashable],
-                  finished: Callable[[list], Iterable], outcome: Callable[[Any, Unit], dict]) -> Iterator[dict]:
+    def _schedule(
+        self,
+        units: list[Unit],
+        submit: Callable[[Unit], Hashable],
+        finished: Callable[[list], Iterable],
+        outcome: Callable[[Any, Unit], dict],
+    ) -> Iterator[dict]:
         """The one retry loop of every executor: at most ``max_in_flight`` units submitted, each
         finished one's result (``outcome(handle, unit)``) yielded with its attempt number, a
         failed attempt re-queued while retries are left (yielded with ``retry: True``)."""
@@ -174,8 +188,9 @@ class RayExecutor(Executor):
         self._reaper = None
         if not ray.is_initialized():
             address = cfg.address or os.environ.get("RAY_ADDRESS")
-            kwargs: dict[str, Any] = dict(ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
-                                      configure_logging=False)
+            kwargs: dict[str, Any] = dict(
+                ignore_reinit_error=True, include_dashboard=False, log_to_driver=False, configure_logging=False
+            )
             if address:
                 ray.init(address=address, **kwargs)
             else:
@@ -210,12 +225,19 @@ class RayExecutor(Executor):
         roots = [os.getcwd(), str(Path(__file__).resolve().parents[1])]
         if os.environ.get("PYTHONPATH"):
             roots.append(os.environ["PYTHONPATH"])
-        env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), **SINGLE_THREAD_ENV,
-               "PYTHONPATH": os.pathsep.join(dict.fromkeys(roots))}
+        env = {
+            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+            **SINGLE_THREAD_ENV,
+            "PYTHONPATH": os.pathsep.join(dict.fromkeys(roots)),
+        }
         # Ray itself does not retry (max_retries=0): the driver re-runs a unit whose worker died,
         # counting it against executor.retries like any other failure.
-        options = {"num_cpus": self.cfg.num_cpus_per_unit, "num_gpus": self.cfg.num_gpus_per_unit,
-                   "max_retries": 0, "runtime_env": {"env_vars": env}}
+        options = {
+            "num_cpus": self.cfg.num_cpus_per_unit,
+            "num_gpus": self.cfg.num_gpus_per_unit,
+            "max_retries": 0,
+            "runtime_env": {"env_vars": env},
+        }
         if self.cfg.memory_per_unit_mb:
             options["memory"] = self.cfg.memory_per_unit_mb * 1024 * 1024
         remote = ray.remote(execute_unit).options(**options)
@@ -241,7 +263,7 @@ class RayExecutor(Executor):
                 if ready:
                     return ready
                 late = [r for r in refs if time.monotonic() - started[r] >= self.timeout_s]
-                for r in late:      # kills the worker process running it; Ray starts another
+                for r in late:  # kills the worker process running it; Ray starts another
                     ray.cancel(r, force=True)
                     timed_out.add(r)
                 if late:
@@ -251,17 +273,20 @@ class RayExecutor(Executor):
             t0 = started.pop(ref, None)
             if ref in timed_out:
                 timed_out.discard(ref)
-                return failure(u, f"{TIMEOUT}: unit {u.id} ran past executor.unit_timeout_s={self.timeout_s:g} s "
-                                  f"({time.monotonic() - (t0 or 0):.0f} s in flight); its task was cancelled and its worker killed")
+                return failure(
+                    u,
+                    f"{TIMEOUT}: unit {u.id} ran past executor.unit_timeout_s={self.timeout_s:g} s "
+                    f"({time.monotonic() - (t0 or 0):.0f} s in flight); its task was cancelled and its worker killed",
+                )
             try:
                 return ray.get(ref)
             except Exception as e:  # noqa: BLE001 - worker died past Ray's own retries
                 first = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
-                if type(e).__name__ in ("WorkerCrashedError", "NodeDiedError", "LocalRayletDiedError",
-                                        "OutOfMemoryError"):
+                if type(e).__name__ in ("WorkerCrashedError", "NodeDiedError", "LocalRayletDiedError", "OutOfMemoryError"):
                     # Ray does not pass on the signal: a SIGKILL (the OOM killer) or a lost node
-                    return failure(u, f"WorkerDied: the Ray worker running unit {u.id} died, killed or with its "
-                                      f"node lost ({first})")
+                    return failure(
+                        u, f"WorkerDied: the Ray worker running unit {u.id} died, killed or with its node lost ({first})"
+                    )
                 return failure(u, first)
 
         yield from self._schedule(units, submit, finished, outcome)

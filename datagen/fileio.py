@@ -10,6 +10,7 @@
 numpy is the only import beyond the standard library: library modules (shards, trainer,
 checkpoints, exports) write through this module, never through the stage runner.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -100,9 +101,12 @@ def atomic_output(final: str | Path):
         os.replace(tmp, final)
     except OSError as e:
         if e.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise DiskFull(e.errno, f"no space left on the device of {final} while writing it ({e.strerror}); "
-                                    f"nothing was kept of it: free space there and run the same command again",
-                           str(final)) from None
+            raise DiskFull(
+                e.errno,
+                f"no space left on the device of {final} while writing it ({e.strerror}); "
+                f"nothing was kept of it: free space there and run the same command again",
+                str(final),
+            ) from None
         raise
     finally:
         if tmp.is_dir():
@@ -209,8 +213,9 @@ def mismatch_problem(message: str, mismatch: str, log=logging.getLogger("datagen
     raise ValueError(f"data: {message}; regenerate it, or pass data_mismatch=warn to use it anyway")
 
 
-def check_against_manifest(paths: Iterable[Path], folder: str | Path, mismatch: str = "refuse",
-                           log=logging.getLogger("datagen.fileio").info) -> int:
+def check_against_manifest(
+    paths: Iterable[Path], folder: str | Path, mismatch: str = "refuse", log=logging.getLogger("datagen.fileio").info
+) -> int:
     """Check outputs (files ``<unit id>.<ext>``, folders ``<unit id>``) of a stage folder against
     the sha256 its manifest recorded when they were written (a reader's check where there is
     no index.json: label files for export, object folders for eval). A mismatch is
@@ -231,8 +236,9 @@ def check_against_manifest(paths: Iterable[Path], folder: str | Path, mismatch: 
         digest = output_digest(p)
         checked += 1
         if digest != want:
-            mismatch_problem(f"{p}: sha256 {digest[:12]}..., its manifest recorded {want[:12]}... when it was "
-                             f"written", mismatch, log)
+            mismatch_problem(
+                f"{p}: sha256 {digest[:12]}..., its manifest recorded {want[:12]}... when it was written", mismatch, log
+            )
     return checked
 
 

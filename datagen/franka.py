@@ -52,6 +52,7 @@ Joint ``q`` of each finger is its pad's distance from the y = 0 plane, so the fi
   contact oscillates by +-2 mm at a 5 ms step; with the armature it is steady and matches a
   1 ms step to 0.1 mm.
 """
+
 from __future__ import annotations
 
 from xml.sax.saxutils import quoteattr
@@ -62,37 +63,47 @@ from datagen.gripper import Gripper
 from datagen.mjcf import _f
 
 HAND_MASS_KG = 0.73
-HAND_INERTIA = (0.001, 0.0025, 0.0017)          # diagonal, about the COM, kg m^2
-HAND_COM = (0.0, 0.0, 0.03)                     # flange frame, m
+HAND_INERTIA = (0.001, 0.0025, 0.0017)  # diagonal, about the COM, kg m^2
+HAND_COM = (0.0, 0.0, 0.03)  # flange frame, m
 FINGER_MASS_KG = 0.015
 FINGER_INERTIA = (2.4e-6, 2.4e-6, 1.0e-6)
-FINGER_COM = (0.0, 0.01, 0.03)                  # finger frame, m
-FINGER_ARMATURE = 0.3                           # kg, reflected inertia of the geared finger drive
-FINGER_DAMPING = 350.0                          # N s/m per finger: caps the free closing speed
-FINGER_FRICTION = (0.8, 0.005, 0.0001)          # sliding, torsional (m), rolling (m)
-CONTACT_SOLREF = (0.01, 1.0)                    # time constant s, damping ratio
+FINGER_COM = (0.0, 0.01, 0.03)  # finger frame, m
+FINGER_ARMATURE = 0.3  # kg, reflected inertia of the geared finger drive
+FINGER_DAMPING = 350.0  # N s/m per finger: caps the free closing speed
+FINGER_FRICTION = (0.8, 0.005, 0.0001)  # sliding, torsional (m), rolling (m)
+CONTACT_SOLREF = (0.01, 1.0)  # time constant s, damping ratio
 CONTACT_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
-WELD_SOLREF = (0.01, 1.0)                       # time constant s, damping ratio
-WELD_SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)     # constant impedance: a linear spring-damper
-LIMIT_SOLREF = (0.01, 1.0)                      # finger joint limits and the coupling
-SERVO_KP = 4000.0                               # N/m on half the gap
-CLOSE_CTRL_M = -0.03                            # ctrl that saturates the closing force
+WELD_SOLREF = (0.01, 1.0)  # time constant s, damping ratio
+WELD_SOLIMP = (0.99, 0.99, 0.001, 0.5, 2.0)  # constant impedance: a linear spring-damper
+LIMIT_SOLREF = (0.01, 1.0)  # finger joint limits and the coupling
+SERVO_KP = 4000.0  # N/m on half the gap
+CLOSE_CTRL_M = -0.03  # ctrl that saturates the closing force
 
 
 def hand_assets(gripper: Gripper = Gripper(), prefix: str = "hand", visual: bool = False) -> str:
     """``<mesh>`` assets of the collision (and optionally visual) meshes."""
     col = gripper.mesh_paths("collision")
-    out = [f'<mesh name="{prefix}_palm_c" file={quoteattr(str(col["hand"]))}/>',
-           f'<mesh name="{prefix}_finger_c" file={quoteattr(str(col["finger"]))}/>']
+    out = [
+        f'<mesh name="{prefix}_palm_c" file={quoteattr(str(col["hand"]))}/>',
+        f'<mesh name="{prefix}_finger_c" file={quoteattr(str(col["finger"]))}/>',
+    ]
     if visual:
         vis = gripper.mesh_paths("visual")
-        out += [f'<mesh name="{prefix}_palm_v" file={quoteattr(str(vis["hand"]))}/>',
-                f'<mesh name="{prefix}_finger_v" file={quoteattr(str(vis["finger"]))}/>']
+        out += [
+            f'<mesh name="{prefix}_palm_v" file={quoteattr(str(vis["hand"]))}/>',
+            f'<mesh name="{prefix}_finger_v" file={quoteattr(str(vis["finger"]))}/>',
+        ]
     return "\n".join(out)
 
 
-def hand_body(gripper: Gripper = Gripper(), prefix: str = "hand", pos=(0, 0, 0), quat=(1, 0, 0, 0),
-              friction=FINGER_FRICTION, visual: bool = False) -> str:
+def hand_body(
+    gripper: Gripper = Gripper(),
+    prefix: str = "hand",
+    pos=(0, 0, 0),
+    quat=(1, 0, 0, 0),
+    friction=FINGER_FRICTION,
+    visual: bool = False,
+) -> str:
     """The mocap target and the welded free hand with its two fingers (worldbody children).
 
     ``pos``/``quat`` (w,x,y,z): initial pose of the grasp (TCP) frame in the world. The finger
@@ -101,14 +112,25 @@ def hand_body(gripper: Gripper = Gripper(), prefix: str = "hand", pos=(0, 0, 0),
     travel = gripper.finger_travel_m
     depth = gripper.fingertip_depth_m
     flange = f'pos="0 0 {-depth:.9g}"'
-    contact = (f'condim="4" friction="{_f(friction)}" solref="{_f(CONTACT_SOLREF)}" '
-               f'solimp="{_f(CONTACT_SOLIMP)}"')
-    vis_palm = (f'<geom name="{prefix}_palm_vis" type="mesh" mesh="{prefix}_palm_v" {flange} contype="0" '
-                f'conaffinity="0" group="3" rgba="0.9 0.9 0.9 1"/>') if visual else ""
+    contact = f'condim="4" friction="{_f(friction)}" solref="{_f(CONTACT_SOLREF)}" solimp="{_f(CONTACT_SOLIMP)}"'
+    vis_palm = (
+        (
+            f'<geom name="{prefix}_palm_vis" type="mesh" mesh="{prefix}_palm_v" {flange} contype="0" '
+            f'conaffinity="0" group="3" rgba="0.9 0.9 0.9 1"/>'
+        )
+        if visual
+        else ""
+    )
 
     def finger(side: str, fquat: str) -> str:
-        vis = (f'<geom name="{prefix}_{side}_vis" type="mesh" mesh="{prefix}_finger_v" contype="0" '
-               f'conaffinity="0" group="3" rgba="0.3 0.3 0.3 1"/>') if visual else ""
+        vis = (
+            (
+                f'<geom name="{prefix}_{side}_vis" type="mesh" mesh="{prefix}_finger_v" contype="0" '
+                f'conaffinity="0" group="3" rgba="0.3 0.3 0.3 1"/>'
+            )
+            if visual
+            else ""
+        )
         return (
             f'<body name="{prefix}_{side}" pos="0 0 {gripper.finger_base_z_m - depth:.9g}" quat="{fquat}" '
             f'gravcomp="1">'
@@ -128,7 +150,7 @@ def hand_body(gripper: Gripper = Gripper(), prefix: str = "hand", pos=(0, 0, 0),
         f'<inertial pos="{_f(com)}" mass="{HAND_MASS_KG}" diaginertia="{_f(HAND_INERTIA)}"/>'
         f'<geom name="{prefix}_palm" type="mesh" mesh="{prefix}_palm_c" {flange} {contact} '
         f'rgba="0.9 0.9 0.9 1" group="0"/>{vis_palm}'
-        f'{finger("left", "1 0 0 0")}{finger("right", "0 0 0 1")}'
+        f"{finger('left', '1 0 0 0')}{finger('right', '0 0 0 1')}"
         f"</body>"
     )
 

@@ -12,6 +12,7 @@ Conventions
   along ``-z`` (see :mod:`datagen.gripper`).
 * Cameras: ``T_world_camera`` in the OpenCV convention (x right, y down, z forward).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -64,9 +65,15 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
     w, x, y, z = np.moveaxis(q, -1, 0)
     R = np.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - z * w),
+            2 * (x * z + y * w),
+            2 * (x * y + z * w),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - x * w),
+            2 * (x * z - y * w),
+            2 * (y * z + x * w),
+            1 - 2 * (x * x + y * y),
         ],
         axis=-1,
     )
@@ -87,17 +94,13 @@ def mat_to_quat(R: np.ndarray) -> np.ndarray:
     q = np.empty((R.shape[0], 4))
     # branch 0: trace
     s = np.sqrt(np.maximum(1.0 + tr, EPS)) * 2
-    q0 = np.stack([0.25 * s, (R[:, 2, 1] - R[:, 1, 2]) / s, (R[:, 0, 2] - R[:, 2, 0]) / s,
-                   (R[:, 1, 0] - R[:, 0, 1]) / s], -1)
+    q0 = np.stack([0.25 * s, (R[:, 2, 1] - R[:, 1, 2]) / s, (R[:, 0, 2] - R[:, 2, 0]) / s, (R[:, 1, 0] - R[:, 0, 1]) / s], -1)
     s1 = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, EPS)) * 2
-    q1 = np.stack([(R[:, 2, 1] - R[:, 1, 2]) / s1, 0.25 * s1, (R[:, 0, 1] + R[:, 1, 0]) / s1,
-                   (R[:, 0, 2] + R[:, 2, 0]) / s1], -1)
+    q1 = np.stack([(R[:, 2, 1] - R[:, 1, 2]) / s1, 0.25 * s1, (R[:, 0, 1] + R[:, 1, 0]) / s1, (R[:, 0, 2] + R[:, 2, 0]) / s1], -1)
     s2 = np.sqrt(np.maximum(1.0 + m11 - m00 - m22, EPS)) * 2
-    q2 = np.stack([(R[:, 0, 2] - R[:, 2, 0]) / s2, (R[:, 0, 1] + R[:, 1, 0]) / s2, 0.25 * s2,
-                   (R[:, 1, 2] + R[:, 2, 1]) / s2], -1)
+    q2 = np.stack([(R[:, 0, 2] - R[:, 2, 0]) / s2, (R[:, 0, 1] + R[:, 1, 0]) / s2, 0.25 * s2, (R[:, 1, 2] + R[:, 2, 1]) / s2], -1)
     s3 = np.sqrt(np.maximum(1.0 + m22 - m00 - m11, EPS)) * 2
-    q3 = np.stack([(R[:, 1, 0] - R[:, 0, 1]) / s3, (R[:, 0, 2] + R[:, 2, 0]) / s3,
-                   (R[:, 1, 2] + R[:, 2, 1]) / s3, 0.25 * s3], -1)
+    q3 = np.stack([(R[:, 1, 0] - R[:, 0, 1]) / s3, (R[:, 0, 2] + R[:, 2, 0]) / s3, (R[:, 1, 2] + R[:, 2, 1]) / s3, 0.25 * s3], -1)
     allq = np.stack([q0, q1, q2, q3], axis=1)
     q = allq[np.arange(R.shape[0]), k]
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
@@ -172,15 +175,15 @@ def grasp_frames(p1, p2, angles) -> np.ndarray:
     p1 = np.asarray(p1, dtype=np.float64)
     p2 = np.asarray(p2, dtype=np.float64)
     angles = np.asarray(angles, dtype=np.float64)
-    y = canonical_grasp_axis(p1, p2)                      # (N,3)
-    u = approach_reference(y)                             # (N,3)
-    v = np.cross(y, u)                                    # (N,3), completes u, v about y
+    y = canonical_grasp_axis(p1, p2)  # (N,3)
+    u = approach_reference(y)  # (N,3)
+    v = np.cross(y, u)  # (N,3), completes u, v about y
     c = np.cos(angles)[None, :, None]
     s = np.sin(angles)[None, :, None]
-    z = c * u[:, None, :] + s * v[:, None, :]             # (N,A,3)
+    z = c * u[:, None, :] + s * v[:, None, :]  # (N,A,3)
     yb = np.broadcast_to(y[:, None, :], z.shape)
     x = np.cross(yb, z)
-    R = np.stack([x, yb, z], axis=-1)                     # columns x, y, z
+    R = np.stack([x, yb, z], axis=-1)  # columns x, y, z
     centre = 0.5 * (p1 + p2)
     return make_transform(R, np.broadcast_to(centre[:, None, :], z.shape))
 
@@ -242,9 +245,7 @@ def sample_viewpoints(
     r = rng.uniform(radius_range[0], radius_range[1], size=count)
     polar = np.deg2rad(rng.uniform(polar_range_deg[0], polar_range_deg[1], size=count))
     az = rng.uniform(0, 2 * np.pi, size=count)
-    eye = target + np.stack(
-        [r * np.sin(polar) * np.cos(az), r * np.sin(polar) * np.sin(az), r * np.cos(polar)], -1
-    )
+    eye = target + np.stack([r * np.sin(polar) * np.cos(az), r * np.sin(polar) * np.sin(az), r * np.cos(polar)], -1)
     if first_height_m is not None and count > 0:
         eye[0] = target + np.array([0.0, 0.0, first_height_m])
     return look_at(eye, target)
@@ -261,8 +262,15 @@ def quat_mul(a, b):
     """Quaternion products (w,x,y,z), broadcasting (...,4)."""
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
     bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        -1,
+    )
 
 
 def quat_about_axis(axis: int, angle):

@@ -10,6 +10,7 @@ Only the Franka hand is shipped (real meshes under ``datagen/assets/franka_hand`
 
 numpy only at import time; trimesh is imported where meshes are loaded.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -27,12 +28,12 @@ ASSETS = package_data("assets") / "franka_hand"
 @dataclass(frozen=True)
 class Gripper:
     name: str = "franka"
-    max_opening_m: float = 0.08          # both fingers fully open
-    finger_travel_m: float = 0.04        # each finger
-    finger_base_z_m: float = 0.0584      # finger bodies along the approach axis
-    fingertip_depth_m: float = 0.1034    # fingertip centre along the approach axis
-    finger_length_m: float = 0.054       # pad extent along z from the finger base
-    finger_width_m: float = 0.021        # pad extent along x
+    max_opening_m: float = 0.08  # both fingers fully open
+    finger_travel_m: float = 0.04  # each finger
+    finger_base_z_m: float = 0.0584  # finger bodies along the approach axis
+    fingertip_depth_m: float = 0.1034  # fingertip centre along the approach axis
+    finger_length_m: float = 0.054  # pad extent along z from the finger base
+    finger_width_m: float = 0.021  # pad extent along x
     collision_dir: Path = ASSETS / "collision"
     visual_dir: Path = ASSETS / "visual"
 
@@ -53,9 +54,7 @@ class Gripper:
         base = np.full_like(half, self.finger_base_z_m)
         left = geo.translation(np.stack([zeros, half, base], -1))
         R_flip = np.diag([-1.0, -1.0, 1.0])
-        right = geo.make_transform(
-            np.broadcast_to(R_flip, half.shape + (3, 3)), np.stack([zeros, -half, base], -1)
-        )
+        right = geo.make_transform(np.broadcast_to(R_flip, half.shape + (3, 3)), np.stack([zeros, -half, base], -1))
         return left, right
 
     def mesh_paths(self, kind: str = "collision") -> dict[str, Path]:
@@ -84,8 +83,11 @@ def _surface_points(gripper: Gripper, width_m: float, spacing_m: float) -> np.nd
 
     hand, finger = collision_meshes(gripper)
     pts = []
-    for mesh, T in ((hand, np.eye(4)), (finger, gripper.finger_transforms(width_m)[0]),
-                    (finger, gripper.finger_transforms(width_m)[1])):
+    for mesh, T in (
+        (hand, np.eye(4)),
+        (finger, gripper.finger_transforms(width_m)[0]),
+        (finger, gripper.finger_transforms(width_m)[1]),
+    ):
         count = max(16, int(np.ceil(mesh.area / spacing_m**2)))
         # Even spacing (deterministic seed) so the check is reproducible.
         samples, _ = trimesh.sample.sample_surface_even(mesh, count, seed=0)

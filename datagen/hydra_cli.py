@@ -16,6 +16,7 @@ folder are resolved first), ``hydra.verbose`` sets log levels; ``hydra.sweep.dir
 ``hydra.sweep.subdir`` (each job's ``out=``), ``hydra/launcher=`` and ``hydra.launcher.*`` apply
 to sweeps. Any other ``hydra.*`` key, or a sweep key without ``-m``, is refused in one line.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -81,7 +82,7 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
             rest.append(a)
     try:
         args = parser.parse_args(rest)
-    except SystemExit as e:              # --version: Hydra's version printed
+    except SystemExit as e:  # --version: Hydra's version printed
         raise PrintedAndExit(int(e.code or 0)) from None
     args.verbose, args.quiet = verbose, quiet
     return args, list(args.overrides)
@@ -108,8 +109,10 @@ def check_hydra_overrides(overrides: list[str], multirun: bool) -> None:
             if not multirun:
                 raise UsageError(f"{k}: applies to -m/--multirun sweeps only")
             continue
-        raise UsageError(f"{k}: not used by datagen (it honours {', '.join(RUN_HYDRA_KEYS)}; with -m also "
-                         "hydra.sweep.dir, hydra.sweep.subdir, hydra/launcher=, hydra.launcher.*)")
+        raise UsageError(
+            f"{k}: not used by datagen (it honours {', '.join(RUN_HYDRA_KEYS)}; with -m also "
+            "hydra.sweep.dir, hydra.sweep.subdir, hydra/launcher=, hydra.launcher.*)"
+        )
 
 
 def _value(overrides: list[str], key: str) -> str | None:
@@ -172,12 +175,16 @@ def _launcher_problem(overrides: list[str]) -> str | None:
     installed = {p.__name__ for p in Plugins.instance().discover(Launcher)}
     need = {"submitit_local": "LocalLauncher", "submitit_slurm": "SlurmLauncher", "ray": "RayLauncher"}
     if name not in need:
-        return (f"hydra/launcher: unknown option {name!r}; available: basic, submitit_local, submitit_slurm "
-                "(extra 'slurm'), ray (extra 'ray')")
+        return (
+            f"hydra/launcher: unknown option {name!r}; available: basic, submitit_local, submitit_slurm "
+            "(extra 'slurm'), ray (extra 'ray')"
+        )
     if need[name] not in installed:
         extra = LAUNCHER_EXTRAS[name]
-        return (f"hydra/launcher: {name!r} needs {LAUNCHER_PACKAGES[extra]}: "
-                f"pip install 'datagen[{extra}]' (or scripts/setup.sh with DATAGEN_EXTRAS={extra})")
+        return (
+            f"hydra/launcher: {name!r} needs {LAUNCHER_PACKAGES[extra]}: "
+            f"pip install 'datagen[{extra}]' (or scripts/setup.sh with DATAGEN_EXTRAS={extra})"
+        )
     return None
 
 
@@ -248,12 +255,15 @@ def multirun(overrides: list[str]) -> int:
         # Hydra's own keys (hydra.launcher.*, hydra.sweep.*) checked as Hydra composes them, before
         # anything is launched: one line naming the key
         try:
-            hydra.compose_config(config_name="config", overrides=stage_default_overrides(overrides),
-                                 run_mode=RunMode.MULTIRUN, with_log_configuration=False)
+            hydra.compose_config(
+                config_name="config",
+                overrides=stage_default_overrides(overrides),
+                run_mode=RunMode.MULTIRUN,
+                with_log_configuration=False,
+            )
         except (HydraException, OmegaConfBaseException) as e:
             raise UsageError(_one_line(e)) from None
-        batches = hydra.multirun(config_name="config", task_function=sweep_task,
-                                 overrides=stage_default_overrides(overrides))
+        batches = hydra.multirun(config_name="config", task_function=sweep_task, overrides=stage_default_overrides(overrides))
     finally:
         GlobalHydra.instance().clear()
     rc = 0
@@ -263,8 +273,11 @@ def multirun(overrides: list[str]) -> int:
             rc = max(rc, r._return_value)
         else:
             err = r._return_value
-            print(f"error: sweep job {r.hydra_cfg.hydra.job.num if r.hydra_cfg else '?'}: "
-                  f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}", file=sys.stderr)
+            print(
+                f"error: sweep job {r.hydra_cfg.hydra.job.num if r.hydra_cfg else '?'}: "
+                f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}",
+                file=sys.stderr,
+            )
             rc = max(rc, 1)
     if len(returns) != len(jobs):
         print(f"error: {len(jobs)} sweep jobs, {len(returns)} returned", file=sys.stderr)
@@ -297,8 +310,9 @@ def hydra_print(args: argparse.Namespace, overrides: list[str]) -> int:
     if args.resolve and args.cfg is None:
         raise UsageError("--resolve: can only be used with --cfg (or --help)")
     if args.shell_completion and not any(_key(o) in ("install", "uninstall", "query") for o in overrides):
-        raise UsageError("--shell-completion: give install=bash|zsh|fish (print the script to source), "
-                         "uninstall=SHELL or query=SHELL")
+        raise UsageError(
+            "--shell-completion: give install=bash|zsh|fish (print the script to source), uninstall=SHELL or query=SHELL"
+        )
     if args.cfg is not None:
         check_hydra_overrides(overrides, multirun=bool(args.multirun))
         if args.multirun:
@@ -313,8 +327,7 @@ def hydra_print(args: argparse.Namespace, overrides: list[str]) -> int:
     if args.cfg == "hydra" and args.resolve and not args.package:
         return _print_resolved_hydra(overrides)
     try:
-        _run_hydra(args=args, args_parser=_parser(), task_function=sweep_task, config_path=str(CONF_DIR),
-                   config_name="config")
+        _run_hydra(args=args, args_parser=_parser(), task_function=sweep_task, config_path=str(CONF_DIR), config_name="config")
     except SystemExit as e:
         return int(e.code or 0)
     finally:
@@ -331,8 +344,7 @@ def _print_resolved_hydra(overrides: list[str]) -> int:
 
     hydra = _hydra()
     try:
-        cfg = hydra.compose_config(config_name="config", overrides=overrides, run_mode=RunMode.RUN,
-                                   with_log_configuration=False)
+        cfg = hydra.compose_config(config_name="config", overrides=overrides, run_mode=RunMode.RUN, with_log_configuration=False)
         OmegaConf.resolve(cfg)
         sys.stdout.write(OmegaConf.to_yaml(OmegaConf.create({"hydra": cfg.hydra})))
     finally:
@@ -345,11 +357,17 @@ def wants_hydra_print(args: argparse.Namespace) -> bool:
 
 
 def refuse_unsupported(args: argparse.Namespace) -> None:
-    for flag, name in (("config_path", "--config-path/-cp"), ("config_name", "--config-name/-cn"),
-                       ("config_dir", "--config-dir/-cd"), ("experimental_rerun", "--experimental-rerun")):
+    for flag, name in (
+        ("config_path", "--config-path/-cp"),
+        ("config_name", "--config-name/-cn"),
+        ("config_dir", "--config-dir/-cd"),
+        ("experimental_rerun", "--experimental-rerun"),
+    ):
         if getattr(args, flag):
-            raise UsageError(f"{name}: not supported: the config is the project's conf/ ('config'); "
-                             "choose its options with GROUP=OPTION and key=value")
+            raise UsageError(
+                f"{name}: not supported: the config is the project's conf/ ('config'); "
+                "choose its options with GROUP=OPTION and key=value"
+            )
     if args.package and args.cfg is None:
         raise UsageError("--package: can only be used with --cfg")
 

@@ -12,13 +12,14 @@ No dataset this project writes comes near these limits (the largest, a scene's T
 label file's per-angle table, is tens of MB at the paper's sizes and expands at most a few
 hundred times: mostly-zero trial counts).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
 
-MAX_DATASET_BYTES = 1 << 30        # 1 GiB declared for one dataset
-RATIO_CHECK_BYTES = 64 << 20       # datasets declaring more than this ...
-MAX_EXPANSION = 100                # ... may expand at most this many times over their stored bytes
+MAX_DATASET_BYTES = 1 << 30  # 1 GiB declared for one dataset
+RATIO_CHECK_BYTES = 64 << 20  # datasets declaring more than this ...
+MAX_EXPANSION = 100  # ... may expand at most this many times over their stored bytes
 
 
 class InputTooLarge(ValueError):
@@ -37,23 +38,43 @@ def check_hdf5_sizes(f, path=None) -> None:
             return
         declared = int(obj.size) * int(obj.dtype.itemsize)
         if declared > MAX_DATASET_BYTES:
-            problems.append(f"dataset {key} declares shape {obj.shape} of {obj.dtype} ({declared:,} bytes), above "
-                            f"the {MAX_DATASET_BYTES:,} a reader allocates for one dataset")
+            problems.append(
+                f"dataset {key} declares shape {obj.shape} of {obj.dtype} ({declared:,} bytes), above "
+                f"the {MAX_DATASET_BYTES:,} a reader allocates for one dataset"
+            )
             return
         if declared > RATIO_CHECK_BYTES:
             stored = int(obj.id.get_storage_size())
             if declared > MAX_EXPANSION * max(stored, 1):
-                problems.append(f"dataset {key} declares {declared:,} bytes but stores {stored:,} (expands "
-                                f"{declared / max(stored, 1):,.0f} times, above {MAX_EXPANSION}): a compression bomb "
-                                f"or a declared shape with no data behind it")
+                problems.append(
+                    f"dataset {key} declares {declared:,} bytes but stores {stored:,} (expands "
+                    f"{declared / max(stored, 1):,.0f} times, above {MAX_EXPANSION}): a compression bomb "
+                    f"or a declared shape with no data behind it"
+                )
 
     f.visititems(visit)
     if problems:
         raise InputTooLarge(f"{name}: {problems[0]}; refused before reading it")
 
 
-PLY_MIN_BYTES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-                 "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+PLY_MIN_BYTES = {
+    "char": 1,
+    "uchar": 1,
+    "int8": 1,
+    "uint8": 1,
+    "short": 2,
+    "ushort": 2,
+    "int16": 2,
+    "uint16": 2,
+    "int": 4,
+    "uint": 4,
+    "int32": 4,
+    "uint32": 4,
+    "float": 4,
+    "float32": 4,
+    "double": 8,
+    "float64": 8,
+}
 
 
 def check_mesh_header(path: str | Path) -> str | None:
@@ -68,9 +89,9 @@ def check_mesh_header(path: str | Path) -> str | None:
         head = fh.read(65536)
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
-        return None                 # not a PLY header this check understands: the parser decides
+        return None  # not a PLY header this check understands: the parser decides
     binary, need = False, 0
-    element: list = []              # [count, bytes per element]
+    element: list = []  # [count, bytes per element]
     for line in head[:end].decode("ascii", "replace").splitlines():
         words = line.split()
         if not words:

@@ -6,6 +6,7 @@ stderr); levels: INFO by default, ``-v``/``--verbose`` or ``hydra.verbose=true``
 also logs to a file beside its manifest (:func:`attach`, called by :mod:`datagen.runinfo`), with
 times and levels. Progress bars (tqdm) are not log lines and are unchanged.
 """
+
 from __future__ import annotations
 
 import logging

@@ -4,6 +4,7 @@ Builders return MJCF text fragments so one world can combine objects, a tray and
 (:mod:`datagen.franka`). Object geometry comes from :class:`datagen.catalog.ObjectRecord`: one
 mesh geom per convex hull, the mass and full inertia from ``stage=meshes``.
 """
+
 from __future__ import annotations
 
 from xml.sax.saxutils import quoteattr
@@ -13,7 +14,7 @@ import numpy as np
 from datagen import geometry as geo
 
 # Default contact settings for objects (documented in docs/architecture.md).
-OBJECT_FRICTION = (0.8, 0.01, 0.001)   # sliding, torsional, rolling
+OBJECT_FRICTION = (0.8, 0.01, 0.001)  # sliding, torsional, rolling
 OBJECT_SOLREF = (0.004, 1.0)
 OBJECT_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2)
 
@@ -24,13 +25,19 @@ def _f(v) -> str:
 
 def object_assets(rec, name: str) -> str:
     """<mesh> assets for an object's hulls (absolute file paths)."""
-    return "\n".join(
-        f'<mesh name="{name}_h{i}" file={quoteattr(str(p))}/>' for i, p in enumerate(rec.hull_paths)
-    )
+    return "\n".join(f'<mesh name="{name}_h{i}" file={quoteattr(str(p))}/>' for i, p in enumerate(rec.hull_paths))
 
 
-def object_body(rec, name: str, pos=(0, 0, 0), quat=(1, 0, 0, 0), free: bool = True,
-                friction=OBJECT_FRICTION, mass_scale: float = 1.0, rgba=(0.8, 0.5, 0.3, 1)) -> str:
+def object_body(
+    rec,
+    name: str,
+    pos=(0, 0, 0),
+    quat=(1, 0, 0, 0),
+    free: bool = True,
+    friction=OBJECT_FRICTION,
+    mass_scale: float = 1.0,
+    rgba=(0.8, 0.5, 0.3, 1),
+) -> str:
     """A body with one mesh geom per hull, explicit mass/inertia about the centre of mass."""
     I = np.asarray(rec.inertia, dtype=np.float64) * mass_scale
     full = [I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]]
@@ -48,8 +55,10 @@ def object_body(rec, name: str, pos=(0, 0, 0), quat=(1, 0, 0, 0), free: bool = T
 
 
 def floor(size=1.0) -> str:
-    return (f'<geom name="floor" type="plane" size="{size} {size} 0.01" friction="{_f(OBJECT_FRICTION)}" '
-            f'rgba="0.6 0.6 0.6 1" group="1"/>')
+    return (
+        f'<geom name="floor" type="plane" size="{size} {size} 0.01" friction="{_f(OBJECT_FRICTION)}" '
+        f'rgba="0.6 0.6 0.6 1" group="1"/>'
+    )
 
 
 def tray(size_xy=(0.384, 0.384), wall_height=0.06, wall_thickness=0.01, centre=(0.0, 0.0)) -> str:
@@ -64,13 +73,19 @@ def tray(size_xy=(0.384, 0.384), wall_height=0.06, wall_thickness=0.01, centre=(
         ("wall_ny", (cx, cy - sy - t, h), (sx + 2 * t, t, h)),
     ]
     return floor(max(sx, sy) * 4) + "".join(
-        f'<geom name="{n}" type="box" pos="{_f(p)}" size="{_f(s)}" rgba="0.5 0.5 0.55 1" group="1"/>'
-        for n, p, s in walls
+        f'<geom name="{n}" type="box" pos="{_f(p)}" size="{_f(s)}" rgba="0.5 0.5 0.55 1" group="1"/>' for n, p, s in walls
     )
 
 
-def world(body_xml: str, assets_xml: str = "", timestep: float = 0.002, extra: str = "",
-          options: str = "", gravity=(0, 0, -9.81), offscreen=(640, 480)) -> str:
+def world(
+    body_xml: str,
+    assets_xml: str = "",
+    timestep: float = 0.002,
+    extra: str = "",
+    options: str = "",
+    gravity=(0, 0, -9.81),
+    offscreen=(640, 480),
+) -> str:
     """A complete MJCF model around bodies/geoms placed in the worldbody."""
     return f"""<mujoco model="datagen">
   <compiler angle="radian" autolimits="true"/>

@@ -8,6 +8,7 @@ of the output root's folders before a run and, after a run that failed, remove t
 created that hold nothing but its own records (``config.json``, ``run.json``, its log file, a
 manifest without a finished unit): outputs and anything that existed before are never touched.
 """
+
 from __future__ import annotations
 
 import os
@@ -16,7 +17,7 @@ from pathlib import Path
 
 # files a run writes about itself before any unit; a folder holding only these holds nothing
 RECORD_FILES = {"config.json", "run.json", ".lock"}
-DEPTH = 3                                  # <out>/<stage>/<set> and export's <out>/export/<format>/<set>
+DEPTH = 3  # <out>/<stage>/<set> and export's <out>/export/<format>/<set>
 
 
 def _one(s: dict) -> str | None:
@@ -24,7 +25,9 @@ def _one(s: dict) -> str | None:
     made = int(s.get("ok", 0)) + int(s.get("done_before", 0))
     counts = s.get("counts") or {}
     if total == 0 and not any(isinstance(v, (int, float)) and v > 0 for v in counts.values()):
-        return f"[{stage}] nothing to do: its inputs list no unit (see {s.get('out_dir')}; did the stage before it make anything?)"
+        return (
+            f"[{stage}] nothing to do: its inputs list no unit (see {s.get('out_dir')}; did the stage before it make anything?)"
+        )
     if total > 0 and made == 0 and int(s.get("failed", 0)) == 0:
         skips = s.get("skips") or []
         why = f": {skips[0][0]}: {skips[0][1]}" if skips else ""

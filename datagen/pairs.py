@@ -4,6 +4,7 @@ whole scene for hand collisions, their kinds assigned (:func:`scene_pairs`).
 The collision checkers hold what recurs across scenes and shards, built once per process: the
 tray walls (:func:`wall_checker`) and each object in its own frame (:func:`object_checker`).
 """
+
 from __future__ import annotations
 
 from functools import lru_cache
@@ -19,11 +20,10 @@ from datagen.workunit import SkipUnit
 
 # pairs/kind values (docs/dataset-format.md)
 KIND_POSITIVE = 0
-KIND_FAILED = 1          # physically failed (tried, label false)
-KIND_COLLIDES = 2        # physically good, but no physically good approach is free in the scene
-KIND_REPAIRED = 3        # re-paired contacts of a positive pair
-KIND_NAMES = {KIND_POSITIVE: "positive", KIND_FAILED: "failed", KIND_COLLIDES: "collides",
-              KIND_REPAIRED: "repaired"}
+KIND_FAILED = 1  # physically failed (tried, label false)
+KIND_COLLIDES = 2  # physically good, but no physically good approach is free in the scene
+KIND_REPAIRED = 3  # re-paired contacts of a positive pair
+KIND_NAMES = {KIND_POSITIVE: "positive", KIND_FAILED: "failed", KIND_COLLIDES: "collides", KIND_REPAIRED: "repaired"}
 
 
 def transfer_pairs(T_world_object: np.ndarray, p1, p2, n1, n2):
@@ -31,12 +31,22 @@ def transfer_pairs(T_world_object: np.ndarray, p1, p2, n1, n2):
 
     Returns p1, p2, n1, n2 (N,3) float64 in the world frame."""
     T = np.asarray(T_world_object, dtype=np.float64)
-    return (geo.transform_points(T, p1), geo.transform_points(T, p2),
-            geo.transform_vectors(T, n1), geo.transform_vectors(T, n2))
+    return (geo.transform_points(T, p1), geo.transform_points(T, p2), geo.transform_vectors(T, n1), geo.transform_vectors(T, n2))
 
 
-def repair_contacts(src_p, src_n, src_dir, pool_p, pool_n, rng: np.random.Generator, *,
-                    min_width_m: float, max_width_m: float, antipodal_max: float, min_angle_deg: float):
+def repair_contacts(
+    src_p,
+    src_n,
+    src_dir,
+    pool_p,
+    pool_n,
+    rng: np.random.Generator,
+    *,
+    min_width_m: float,
+    max_width_m: float,
+    antipodal_max: float,
+    min_angle_deg: float,
+):
     """Re-pair contacts: each source contact with another contact of the same object.
 
     src_p, src_n (R,3): the first contacts (and normals) of positive pairs; src_dir (R,3) their
@@ -49,22 +59,26 @@ def repair_contacts(src_p, src_n, src_dir, pool_p, pool_n, rng: np.random.Genera
     pool_p = np.asarray(pool_p, dtype=np.float64)
     if len(src_p) == 0 or len(pool_p) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
-    d = pool_p[None, :, :] - src_p[:, None, :]                        # (R,P,3)
+    d = pool_p[None, :, :] - src_p[:, None, :]  # (R,P,3)
     width = np.linalg.norm(d, axis=-1)
     g = d / np.maximum(width[..., None], 1e-12)
-    s = np.abs(np.einsum("rpk,rk->rp", g, geo.normalize(src_n))) * \
-        np.abs(np.einsum("rpk,pk->rp", g, geo.normalize(pool_n)))
+    s = np.abs(np.einsum("rpk,rk->rp", g, geo.normalize(src_n))) * np.abs(np.einsum("rpk,pk->rp", g, geo.normalize(pool_n)))
     turn = np.abs(np.einsum("rpk,rk->rp", g, geo.normalize(src_dir)))
-    valid = ((width >= max(min_width_m, 1e-6)) & (width <= max_width_m) & (s < antipodal_max)
-             & (turn <= np.cos(np.deg2rad(min_angle_deg))))
+    valid = (
+        (width >= max(min_width_m, 1e-6))
+        & (width <= max_width_m)
+        & (s < antipodal_max)
+        & (turn <= np.cos(np.deg2rad(min_angle_deg)))
+    )
     pick = np.argmax(rng.random(valid.shape) * valid, axis=1)
     rows = np.flatnonzero(valid[np.arange(len(src_p)), pick])
     j = pick[rows]
     return rows, pool_p[j], np.asarray(pool_n, dtype=np.float64)[j]
 
 
-def assign_kinds(label: np.ndarray, tried: np.ndarray, approach_free: np.ndarray,
-                 good_angle: np.ndarray | None = None) -> np.ndarray:
+def assign_kinds(
+    label: np.ndarray, tried: np.ndarray, approach_free: np.ndarray, good_angle: np.ndarray | None = None
+) -> np.ndarray:
     """Kinds of transferred labelled pairs: (M,) bool label/tried, (M,A) bool -> (M,) uint8.
 
     0: label and at least one approach free in the scene (with ``good_angle`` (M,A): at least one
@@ -117,24 +131,29 @@ def below_floor(gripper, T_world_grasp0: np.ndarray, angles, width_m) -> np.ndar
     hv, fv = _hull_vertices(hand), _hull_vertices(finger)
     T0 = np.asarray(T_world_grasp0, dtype=np.float64)
     angles = np.asarray(angles, dtype=np.float64)
-    left, right = gripper.finger_transforms(np.asarray(width_m, dtype=np.float64))     # (N,4,4)
+    left, right = gripper.finger_transforms(np.asarray(width_m, dtype=np.float64))  # (N,4,4)
     Tgh = gripper.T_grasp_hand
     # part vertices in the base grasp frame per pair, before the rotation about y: (N,P,3)
-    pts = np.concatenate([
-        np.broadcast_to(geo.transform_points(Tgh, hv), (len(T0), len(hv), 3)),
-        geo.transform_points(Tgh @ left, fv), geo.transform_points(Tgh @ right, fv)], axis=1)
+    pts = np.concatenate(
+        [
+            np.broadcast_to(geo.transform_points(Tgh, hv), (len(T0), len(hv), 3)),
+            geo.transform_points(Tgh @ left, fv),
+            geo.transform_points(Tgh @ right, fv),
+        ],
+        axis=1,
+    )
     # world z of a part point q after the rotation by a about y (Ry q = (c qx + s qz, qy, c qz - s qx)):
     # z = oz + r2y qy + c (r2x qx + r2z qz) + s (r2x qz - r2z qx), r2 the third row of R0
-    r2 = T0[:, 2, :3]                                                               # (N,3)
-    zc = r2[:, None, 0] * pts[..., 0] + r2[:, None, 2] * pts[..., 2]               # (N,P)
+    r2 = T0[:, 2, :3]  # (N,3)
+    zc = r2[:, None, 0] * pts[..., 0] + r2[:, None, 2] * pts[..., 2]  # (N,P)
     zs = r2[:, None, 0] * pts[..., 2] - r2[:, None, 2] * pts[..., 0]
     z0 = r2[:, None, 1] * pts[..., 1] + T0[:, None, 2, 3]
     c, s = np.cos(angles), np.sin(angles)
     out = np.zeros((len(T0), len(angles)), dtype=bool)
-    step = 256                                                                      # bounds the (n,P,A) block
+    step = 256  # bounds the (n,P,A) block
     for i in range(0, len(T0), step):
-        z = z0[i:i + step, :, None] + zc[i:i + step, :, None] * c + zs[i:i + step, :, None] * s
-        out[i:i + step] = z.min(axis=1) < 0.0
+        z = z0[i : i + step, :, None] + zc[i : i + step, :, None] * c + zs[i : i + step, :, None] * s
+        out[i : i + step] = z.min(axis=1) < 0.0
     return out
 
 
@@ -148,8 +167,7 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     carried by the pose; approach angle a is T0 turned by angles[a] about its y axis)."""
     kept = np.flatnonzero(drop.kept)
     angles = None
-    parts = {k: [] for k in ("p1", "p2", "n1", "n2", "object", "label", "tried", "quality", "repaired",
-                             "T0", "good")}
+    parts = {k: [] for k in ("p1", "p2", "n1", "n2", "object", "label", "tried", "quality", "repaired", "T0", "good")}
     threshold = cfg.label.quality_threshold
     for new_k, k in enumerate(kept):  # loop over objects; each object's pairs are vectorised
         rec = records[k]
@@ -158,8 +176,10 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
         if angles is None:
             angles = a
         elif a.shape != angles.shape or not np.allclose(a, angles):
-            raise SkipUnit(f"label files disagree on approach_angles ({rec.id}: {len(a)} angles, "
-                           f"others: {len(angles)}); re-run stage=analyze with one setting")
+            raise SkipUnit(
+                f"label files disagree on approach_angles ({rec.id}: {len(a)} angles, "
+                f"others: {len(angles)}); re-run stage=analyze with one setting"
+            )
         T = drop.T_world_object[k]
         rows = np.flatnonzero(lab["tried"])
         p1, p2, n1, n2 = transfer_pairs(T, lab["p1"][rows], lab["p2"][rows], lab["n1"][rows], lab["n2"][rows])
@@ -181,10 +201,18 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
             pool_p = np.concatenate([lab["p1"], lab["p2"]])
             pool_n = np.concatenate([lab["n1"], lab["n2"]])
             g = geo.normalize(lab["p2"][src].astype(np.float64) - lab["p1"][src])
-            sel, q, nq = repair_contacts(lab["p1"][src], lab["n1"][src], g, pool_p, pool_n, rng,
-                                         min_width_m=cfg.analyze.min_width_m, max_width_m=gripper.max_opening_m,
-                                         antipodal_max=cfg.scenes.repaired_antipodal_max,
-                                         min_angle_deg=cfg.scenes.repaired_min_angle_deg)
+            sel, q, nq = repair_contacts(
+                lab["p1"][src],
+                lab["n1"][src],
+                g,
+                pool_p,
+                pool_n,
+                rng,
+                min_width_m=cfg.analyze.min_width_m,
+                max_width_m=gripper.max_opening_m,
+                antipodal_max=cfg.scenes.repaired_antipodal_max,
+                min_angle_deg=cfg.scenes.repaired_min_angle_deg,
+            )
             rp1, rq, rn1, rnq = transfer_pairs(T, lab["p1"][src][sel], q, lab["n1"][src][sel], nq)
             parts["p1"].append(rp1), parts["p2"].append(rq), parts["n1"].append(rn1), parts["n2"].append(rnq)
             parts["object"].append(np.full(len(sel), new_k))
@@ -202,8 +230,7 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     if M and len(angles):
         T0 = cat["T0"]
         # the hand approaches open by the clearance on each side, as in the per-object analysis
-        width = np.minimum(np.linalg.norm(cat["p2"] - cat["p1"], axis=1) + 2 * cfg.gripper.clearance_m,
-                           gripper.max_opening_m)
+        width = np.minimum(np.linalg.norm(cat["p2"] - cat["p1"], axis=1) + 2 * cfg.gripper.clearance_m, gripper.max_opening_m)
         approach_free = ~below_floor(gripper, T0, angles, width)
         # the scene check decides the kind of physically good pairs; the others are negatives
         # whatever it says, so they are checked only on request (else approach_free is False)
@@ -212,7 +239,8 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
         todo = np.flatnonzero(approach_free.any(axis=1))
         if len(todo):
             approach_free[todo] &= ~wall_checker(gripper, tuple(cfg.scenes.tray_size_m)).grasp_collisions(
-                T0[todo], angles, width[todo])
+                T0[todo], angles, width[todo]
+            )
         # objects one by one, each in its own frame with a checker built once per process: the
         # result is the OR over environment items either way, and no per-scene set-up is needed
         reach = hand_reach_m(gripper)
@@ -228,14 +256,21 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     kind = assign_kinds(cat["label"], cat["tried"], approach_free, cat["good"])
     kind[cat["repaired"]] = KIND_REPAIRED
     keep = kind != 255
-    return {"p1": cat["p1"][keep], "p2": cat["p2"][keep], "n1": cat["n1"][keep], "n2": cat["n2"][keep],
-            "object": cat["object"][keep].astype(np.int16), "kind": kind[keep],
-            "quality": cat["quality"][keep].astype(np.float32), "approach_free": approach_free[keep],
-            "T0": cat["T0"][keep],
-            "angles": angles.astype(np.float32)}
+    return {
+        "p1": cat["p1"][keep],
+        "p2": cat["p2"][keep],
+        "n1": cat["n1"][keep],
+        "n2": cat["n2"][keep],
+        "object": cat["object"][keep].astype(np.int16),
+        "kind": kind[keep],
+        "quality": cat["quality"][keep].astype(np.float32),
+        "approach_free": approach_free[keep],
+        "T0": cat["T0"][keep],
+        "angles": angles.astype(np.float32),
+    }
 
 
-WALL_COVER_SPACING_M = 0.01   # the walls' pre-filter points: speed only, never the result
+WALL_COVER_SPACING_M = 0.01  # the walls' pre-filter points: speed only, never the result
 
 
 @lru_cache(maxsize=4)
@@ -244,7 +279,6 @@ def wall_checker(gripper, tray_size_m: tuple):
     scene, and as large flat boxes they are the costliest part of an environment to set up."""
     import mujoco
 
-
     model = mujoco.MjModel.from_xml_string(world(tray(tray_size_m)))
     checker = HandCollisionChecker(gripper, cover_spacing_m=WALL_COVER_SPACING_M)
     checker.set_environment(*tray_walls(model))
@@ -252,7 +286,7 @@ def wall_checker(gripper, tray_size_m: tuple):
 
 
 _OBJECT_CHECKERS: dict = {}
-OBJECT_CHECKERS_MAX = 256     # checkers kept per process (one per object and setting)
+OBJECT_CHECKERS_MAX = 256  # checkers kept per process (one per object and setting)
 
 
 def object_checker(gripper, rec, geometry: str, cover_spacing_m: float):

@@ -1,4 +1,5 @@
 """Where each stage reads and writes, from the output root and the object set name."""
+
 from __future__ import annotations
 
 from pathlib import Path

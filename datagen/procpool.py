@@ -9,6 +9,7 @@ sends SIGKILL) fails exactly its own unit, with the signal that ended it.
 Imports nothing beyond the standard library at module level: a worker process imports this
 module first, and :func:`datagen.workerprocess.init` must set its thread limits before numpy loads.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -38,9 +39,17 @@ def _serve(conn, parent: int) -> None:
         result = execute_unit(fn_ref, unit, cfg_dict, stage)
         try:
             conn.send(result)
-        except (TypeError, AttributeError, ValueError) as e:     # a result that cannot be pickled
-            conn.send({"unit": unit.id, "status": "failed", "seed": None, "seconds": 0.0, "counts": {},
-                       "error": f"{type(e).__name__}: the unit's result cannot be sent back ({e})"})
+        except (TypeError, AttributeError, ValueError) as e:  # a result that cannot be pickled
+            conn.send(
+                {
+                    "unit": unit.id,
+                    "status": "failed",
+                    "seed": None,
+                    "seconds": 0.0,
+                    "counts": {},
+                    "error": f"{type(e).__name__}: the unit's result cannot be sent back ({e})",
+                }
+            )
         except (BrokenPipeError, OSError):
             return
 
@@ -66,7 +75,7 @@ class _Slot:
         self.proc = ctx.Process(target=_serve, args=(child_conn, os.getpid()), daemon=True)
         self.proc.start()
         child_conn.close()
-        self.job: Any = None          # (handle, unit) being run
+        self.job: Any = None  # (handle, unit) being run
         self.started = 0.0
 
     def kill(self) -> None:
@@ -107,7 +116,7 @@ class WorkerPool:
                 self._slots.append(idle)
             handle, unit, job = self._queue.popleft()
             idle.job, idle.started = (handle, unit), time.monotonic()
-            with contextlib.suppress(BrokenPipeError, OSError):   # a dead worker: its sentinel says so in finished()
+            with contextlib.suppress(BrokenPipeError, OSError):  # a dead worker: its sentinel says so in finished()
                 idle.conn.send(job)
 
     def _replace(self, slot: _Slot) -> None:
@@ -141,16 +150,24 @@ class WorkerPool:
                         continue
                 if s.proc.sentinel in ready or not s.proc.is_alive():
                     s.proc.join(timeout=5)
-                    why = (f"WorkerDied: the worker process (pid {s.proc.pid}) running unit {unit.id} ended: "
-                           f"{exit_cause(s.proc.exitcode)}")
+                    why = (
+                        f"WorkerDied: the worker process (pid {s.proc.pid}) running unit {unit.id} ended: "
+                        f"{exit_cause(s.proc.exitcode)}"
+                    )
                     self._replace(s)
                     out.append((handle, None, why))
                     continue
                 if self.timeout_s > 0 and time.monotonic() - s.started >= self.timeout_s:
                     pid = s.proc.pid
                     self._replace(s)
-                    out.append((handle, None, f"UnitTimeout: unit {unit.id} ran past executor.unit_timeout_s="
-                                              f"{self.timeout_s:g} s; its worker (pid {pid}) was killed"))
+                    out.append(
+                        (
+                            handle,
+                            None,
+                            f"UnitTimeout: unit {unit.id} ran past executor.unit_timeout_s="
+                            f"{self.timeout_s:g} s; its worker (pid {pid}) was killed",
+                        )
+                    )
         return out
 
     def pids(self) -> list[int]:

@@ -1,4 +1,5 @@
 """Progress bars (tqdm) that stay quiet when disabled or when output is not a terminal in CI."""
+
 from __future__ import annotations
 
 import os

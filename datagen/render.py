@@ -13,6 +13,7 @@ plane, or a dropout of the noise model).
 
 mujoco is imported inside the functions (the module is imported by the scenes stage only).
 """
+
 from __future__ import annotations
 
 from functools import lru_cache
@@ -43,8 +44,10 @@ def check_intrinsics(K: np.ndarray, width: int, height: int, fov_y_deg: float) -
 
     expect = intrinsics(width, height, fov_y_deg)
     if not np.allclose(K, expect, rtol=1e-6, atol=1e-6):
-        raise ValueError(f"camera K {np.asarray(K).tolist()} is not the centred square-pixel pinhole of "
-                         f"{width}x{height} at fov_y {fov_y_deg} deg that MuJoCo renders")
+        raise ValueError(
+            f"camera K {np.asarray(K).tolist()} is not the centred square-pixel pinhole of "
+            f"{width}x{height} at fov_y {fov_y_deg} deg that MuJoCo renders"
+        )
 
 
 class DepthCamera:
@@ -127,8 +130,9 @@ def _pixel_grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
     return np.arange(H, dtype=np.int32)[:, None], np.arange(W, dtype=np.int32)[None, :]
 
 
-def add_depth_noise(depth: np.ndarray, rng: np.random.Generator, axial_m: float = 0.0012,
-                    lateral_px: float = 0.5, dropout: float = 0.01) -> np.ndarray:
+def add_depth_noise(
+    depth: np.ndarray, rng: np.random.Generator, axial_m: float = 0.0012, lateral_px: float = 0.5, dropout: float = 0.01
+) -> np.ndarray:
     """Kinect-style noise on a depth image (H,W) float32 metres (0 = no return) -> new image.
 
     * lateral: every pixel takes the depth of a neighbour offset by round(N(0, lateral_px))

@@ -6,6 +6,7 @@ data (pyproject.toml maps the project's top-level ``conf/`` and ``checkpoints/``
 source checkout used in place (``PYTHONPATH``, an editable install) has them at the top level of
 the project. Standard library only.
 """
+
 from __future__ import annotations
 
 from importlib import resources
@@ -23,5 +24,6 @@ def package_data(name: str) -> Path:
     source = SOURCE_ROOT / name
     if source.is_dir():
         return source
-    raise FileNotFoundError(f"datagen: the package data folder {name!r} is missing from {shipped} and {source}; "
-                            f"reinstall the package")
+    raise FileNotFoundError(
+        f"datagen: the package data folder {name!r} is missing from {shipped} and {source}; reinstall the package"
+    )

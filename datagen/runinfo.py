@@ -8,6 +8,7 @@ the run's log file ``run-<UTC time>-<pid>.log`` beside the manifest (:mod:`datag
 that adds to a folder later writes its own log file; ``run.json`` describes the latest run and
 names its log.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -24,9 +25,26 @@ from typing import Any, Iterator
 
 RUN_NAME = "run.json"
 # the distributions whose versions shape what a run makes (present ones are recorded)
-DEPENDENCIES = ("numpy", "scipy", "mujoco", "trimesh", "python-fcl", "coacd", "manifold3d", "point-cloud-utils",
-                "h5py", "torch", "ray", "hydra-core", "omegaconf", "scikit-image", "hydra-submitit-launcher",
-                "hydra-ray-launcher", "submitit", "tensorboard")
+DEPENDENCIES = (
+    "numpy",
+    "scipy",
+    "mujoco",
+    "trimesh",
+    "python-fcl",
+    "coacd",
+    "manifold3d",
+    "point-cloud-utils",
+    "h5py",
+    "torch",
+    "ray",
+    "hydra-core",
+    "omegaconf",
+    "scikit-image",
+    "hydra-submitit-launcher",
+    "hydra-ray-launcher",
+    "submitit",
+    "tensorboard",
+)
 _REPO = Path(__file__).resolve().parents[1]
 
 _current: dict[str, Any] | None = None
@@ -63,8 +81,13 @@ def code_version() -> dict:
             sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=_REPO, capture_output=True, text=True, timeout=10)
             if sha.returncode == 0:
                 out["commit"] = sha.stdout.strip()
-                st = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=_REPO,
-                                    capture_output=True, text=True, timeout=30)
+                st = subprocess.run(
+                    ["git", "status", "--porcelain", "--untracked-files=no"],
+                    cwd=_REPO,
+                    capture_output=True,
+                    text=True,
+                    timeout=30,
+                )
                 out["dirty"] = bool(st.stdout.strip()) if st.returncode == 0 else None
         except (OSError, subprocess.SubprocessError):
             pass
@@ -101,13 +124,22 @@ def run_record(stage: str, config_hash: str) -> dict:
     cur = _current or {}
     argv = cur.get("argv")
     return {
-        "stage": stage, "config_hash": config_hash,
+        "stage": stage,
+        "config_hash": config_hash,
         "command": None if argv is None else shlex.join(["python", "-m", "datagen", *argv]),
-        "argv": argv, "overrides": cur.get("overrides"), "sweep_job": cur.get("job"),
+        "argv": argv,
+        "overrides": cur.get("overrides"),
+        "sweep_job": cur.get("job"),
         "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "host": socket.gethostname(), "pid": os.getpid(), "cwd": os.getcwd(),
-        "code": code_version(), "python": sys.version.split()[0], "platform": platform.platform(),
-        "cpu": cpu_model(), "cpus": os.cpu_count(), "dependencies": dependency_versions(),
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "cwd": os.getcwd(),
+        "code": code_version(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "cpu": cpu_model(),
+        "cpus": os.cpu_count(),
+        "dependencies": dependency_versions(),
     }
 
 
@@ -121,7 +153,7 @@ def record(out_dir: str | Path, stage: str, config_hash: str) -> None:
     if _current is not None:
         name = f"run-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{os.getpid()}.log"
         n = 2
-        while (out_dir / name).exists():     # two runs of one process within a second: each its own file
+        while (out_dir / name).exists():  # two runs of one process within a second: each its own file
             name = f"{name.rsplit('.log', 1)[0].split('~')[0]}~{n}.log"
             n += 1
         handler = logs.attach(out_dir / name)

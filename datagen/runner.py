@@ -23,6 +23,7 @@ and returns counts for the manifest. The function knows nothing of the executor 
 * Failures: a unit's exception is retried up to ``executor.retries`` times and then recorded
   as ``failed``; the stage goes on and exits non-zero at the end.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -55,7 +56,7 @@ def pid_alive(pid: int) -> bool:
         return True
     except OverflowError:
         return False
-    try:        # a zombie (exited, not yet reaped by its parent) holds nothing any more
+    try:  # a zombie (exited, not yet reaped by its parent) holds nothing any more
         return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z"
     except (OSError, IndexError):
         return True
@@ -73,7 +74,7 @@ class OutputLock:
     waited for ``wait_s`` seconds, then :class:`OutputLocked` names it."""
 
     NAME = ".lock"
-    _held: dict = {}          # lock path -> nesting depth in this process (re-entrant)
+    _held: dict = {}  # lock path -> nesting depth in this process (re-entrant)
 
     def __init__(self, folder: str | Path, stage: str = "", wait_s: float = 0.0):
         self.folder = Path(folder)
@@ -87,7 +88,7 @@ class OutputLock:
         except FileNotFoundError:
             return None
         except (OSError, ValueError):
-            return {}     # being written this instant, or damaged: judged by its age below
+            return {}  # being written this instant, or damaged: judged by its age below
 
     def _stale(self, h: dict) -> bool:
         if not h:
@@ -124,12 +125,15 @@ class OutputLock:
                     continue
                 where = "this host" if h.get("host") == HOST else f"host {h.get('host')!r}"
                 gone = "" if h.get("host") == HOST else f"; if that run is gone, delete {self.path}"
-                raise OutputLocked(f"{self.folder} is being written by pid {h.get('pid')} on {where} "
-                                   f"({h.get('stage') or 'a run'} since {h.get('started')}); wait for it "
-                                   f"or use another out=DIR{gone}") from None
+                raise OutputLocked(
+                    f"{self.folder} is being written by pid {h.get('pid')} on {where} "
+                    f"({h.get('stage') or 'a run'} since {h.get('started')}); wait for it "
+                    f"or use another out=DIR{gone}"
+                ) from None
             with os.fdopen(fd, "w") as f:
-                json.dump({"pid": os.getpid(), "host": HOST, "stage": self.stage,
-                           "started": time.strftime("%Y-%m-%dT%H:%M:%S")}, f)
+                json.dump(
+                    {"pid": os.getpid(), "host": HOST, "stage": self.stage, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}, f
+                )
             OutputLock._held[key] = 1
             self.held = True
             return self
@@ -179,7 +183,7 @@ def check_output(path: str | Path) -> str | None:
     try:
         with h5py.File(p, "r") as f:
             if "schema_version" not in f.attrs:
-                return None          # a file of an external layout (export): opening is the check
+                return None  # a file of an external layout (export): opening is the check
             check_file(f, None, p)
             kind = f.attrs.get("kind")
             kind = kind.decode() if isinstance(kind, bytes) else str(kind)
@@ -201,7 +205,7 @@ def check_output(path: str | Path) -> str | None:
                 if missing:
                     return f"{p.name} lacks {missing}"
                 for k in need:
-                    f[k][()]      # reading the data finds truncation and broken chunks
+                    f[k][()]  # reading the data finds truncation and broken chunks
     except (OSError, SchemaError, KeyError, ValueError) as e:
         return f"{p.name} does not open as a complete HDF5 file ({str(e).splitlines()[0]})"
     return None
@@ -214,15 +218,15 @@ class Summary:
     total: int = 0
     ok: int = 0
     failed: int = 0
-    skipped: int = 0            # bad input (SkipUnit)
-    done_before: int = 0        # complete from an earlier run (verified)
-    redone: int = 0             # outputs of an earlier run rejected on resume and re-done
-    adopted: int = 0            # of done_before: outputs no manifest line recorded, adopted on their checks
+    skipped: int = 0  # bad input (SkipUnit)
+    done_before: int = 0  # complete from an earlier run (verified)
+    redone: int = 0  # outputs of an earlier run rejected on resume and re-done
+    adopted: int = 0  # of done_before: outputs no manifest line recorded, adopted on their checks
     seconds: float = 0.0
-    unit_seconds: float = 0.0   # summed time of the completed units (this run and earlier ones)
+    unit_seconds: float = 0.0  # summed time of the completed units (this run and earlier ones)
     counts: dict = field(default_factory=dict)
-    failures: list = field(default_factory=list)   # [(unit id, first line of the error)]
-    skips: list = field(default_factory=list)      # [(unit id, reason)] for bad input
+    failures: list = field(default_factory=list)  # [(unit id, first line of the error)]
+    skips: list = field(default_factory=list)  # [(unit id, reason)] for bad input
     extra: dict = field(default_factory=dict)
 
     @property
@@ -235,19 +239,34 @@ class Summary:
                 self.counts[k] = self.counts.get(k, 0) + v
 
     def to_dict(self) -> dict:
-        return {"stage": self.stage, "out_dir": self.out_dir, "total": self.total, "ok": self.ok,
-                "failed": self.failed, "skipped": self.skipped, "done_before": self.done_before, "redone": self.redone,
-                "adopted": self.adopted,
-                "seconds": round(self.seconds, 3), "unit_seconds": round(self.unit_seconds, 3), "counts": self.counts, "failures": self.failures,
-                "skips": self.skips,
-                **self.extra}
+        return {
+            "stage": self.stage,
+            "out_dir": self.out_dir,
+            "total": self.total,
+            "ok": self.ok,
+            "failed": self.failed,
+            "skipped": self.skipped,
+            "done_before": self.done_before,
+            "redone": self.redone,
+            "adopted": self.adopted,
+            "seconds": round(self.seconds, 3),
+            "unit_seconds": round(self.unit_seconds, 3),
+            "counts": self.counts,
+            "failures": self.failures,
+            "skips": self.skips,
+            **self.extra,
+        }
 
     def lines(self) -> list[str]:
-        out = [f"[{self.stage}] {self.ok} ok, {self.done_before} already done, {self.skipped} skipped, "
-               f"{self.failed} failed of {self.total} units in {self.seconds:.1f} s -> {self.out_dir}"]
+        out = [
+            f"[{self.stage}] {self.ok} ok, {self.done_before} already done, {self.skipped} skipped, "
+            f"{self.failed} failed of {self.total} units in {self.seconds:.1f} s -> {self.out_dir}"
+        ]
         if self.adopted:
-            out.append(f"  {self.adopted} output(s) with no manifest record adopted after their checks (schema, "
-                       f"stage hash, checksum where one survives); {self.redone} re-done")
+            out.append(
+                f"  {self.adopted} output(s) with no manifest record adopted after their checks (schema, "
+                f"stage hash, checksum where one survives); {self.redone} re-done"
+            )
         if self.redone:
             out.append(f"  {self.redone} earlier output(s) failed the resume check and were re-done (see manifest.jsonl)")
         if self.counts:
@@ -286,14 +305,16 @@ def check_same_config(stage: str, cfg, out_dir: Path, units: list[Unit]) -> None
     changes = config_changes(stage, old, cfg.to_dict())
     if changes:
         more = f" (and {len(changes) - 3} more)" if len(changes) > 3 else ""
-        raise ValueError(f"{out_dir} holds {stage} outputs made with another config ({'; '.join(changes[:3])}{more}); "
-                         f"use another out= or objects.name=, or delete that folder to rebuild")
+        raise ValueError(
+            f"{out_dir} holds {stage} outputs made with another config ({'; '.join(changes[:3])}{more}); "
+            f"use another out= or objects.name=, or delete that folder to rebuild"
+        )
 
 
 def save_resolved_config(cfg, out_dir: str | Path, stage: str) -> None:
     """The resolved config beside a stage's outputs (config.json, with the stage's hash)."""
     write_json_atomic(Path(out_dir) / "config.json", {"config_hash": stage_hash(cfg, stage), "config": cfg.to_dict()})
-    runinfo.record(out_dir, stage, stage_hash(cfg, stage))   # run.json: command, code and dependency versions
+    runinfo.record(out_dir, stage, stage_hash(cfg, stage))  # run.json: command, code and dependency versions
 
 
 def sweepable(tmp: Path, foreign_age_s: float, now: float | None = None) -> bool:
@@ -394,8 +415,9 @@ def adoption_problem(u: Unit, want_hash: str, check: Callable | None, sums: dict
     hash, and match the checksum recorded for it outside the manifest where one survives."""
     got = output_stage_hash(u.output)
     if got is None:
-        return ("no manifest line records this output, nor a result left beside it, and it carries no "
-                "stage hash to check it by"), None
+        return (
+            "no manifest line records this output, nor a result left beside it, and it carries no stage hash to check it by"
+        ), None
     if got != want_hash:
         return f"its stage hash {got} is not this config's {want_hash}", None
     why = check_output(u.output)
@@ -416,8 +438,7 @@ def adoption_problem(u: Unit, want_hash: str, check: Callable | None, sums: dict
 def _resume_problem(u: Unit, record: dict | None, check: Callable | None) -> tuple[str | None, str | None]:
     """(why the unit's existing output must be re-done or None, its sha256 when accepted)."""
     if record is None:
-        return ("no manifest line records this output, nor a result left beside it (its run stopped "
-                "before recording it)"), None
+        return ("no manifest line records this output, nor a result left beside it (its run stopped before recording it)"), None
     why = check_output(u.output)
     if why is None and check is not None:
         why = check(u, Path(u.output))
@@ -428,13 +449,19 @@ def _resume_problem(u: Unit, record: dict | None, check: Callable | None) -> tup
     except OSError as e:
         return f"{u.output}: unreadable ({e})", None
     if record.get("sha256") and record["sha256"] != digest:
-        return (f"checksum {digest[:12]}... differs from the {record['sha256'][:12]}... recorded when it was "
-                f"written"), None
+        return (f"checksum {digest[:12]}... differs from the {record['sha256'][:12]}... recorded when it was written"), None
     return None, digest
 
 
-def run_stage(stage: str, cfg, units: Iterable[Unit], fn: Callable, out_dir: str | Path,
-              desc: str | None = None, check: Callable | None = None) -> Summary:
+def run_stage(
+    stage: str,
+    cfg,
+    units: Iterable[Unit],
+    fn: Callable,
+    out_dir: str | Path,
+    desc: str | None = None,
+    check: Callable | None = None,
+) -> Summary:
     """Run ``fn`` over the units not yet complete, recording every result in the manifest.
 
     ``check(unit, path) -> reason | None`` is a stage's own test of an existing output (beside
@@ -480,14 +507,32 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
             if why is None:
                 summary.done_before += 1
                 summary.adopted += 1
-                manifest.append({"unit": u.id, "status": "done", "error": "", "seed": unit_seed(cfg.seed, stage, u.id),
-                                 "seconds": 0.0, "counts": {}, "sha256": digest, "adopted": True,
-                                 "checksum_checked": Path(u.output).name in sums})
+                manifest.append(
+                    {
+                        "unit": u.id,
+                        "status": "done",
+                        "error": "",
+                        "seed": unit_seed(cfg.seed, stage, u.id),
+                        "seconds": 0.0,
+                        "counts": {},
+                        "sha256": digest,
+                        "adopted": True,
+                        "checksum_checked": Path(u.output).name in sums,
+                    }
+                )
                 continue
             aside = _set_aside(Path(u.output))
             summary.redone += 1
-            manifest.append({"unit": u.id, "status": "redo", "error": f"{u.output}: {why}; set aside as {aside.name}",
-                             "seed": unit_seed(cfg.seed, stage, u.id), "seconds": 0.0, "counts": {}})
+            manifest.append(
+                {
+                    "unit": u.id,
+                    "status": "redo",
+                    "error": f"{u.output}: {why}; set aside as {aside.name}",
+                    "seed": unit_seed(cfg.seed, stage, u.id),
+                    "seconds": 0.0,
+                    "counts": {},
+                }
+            )
             result_path(u.output).unlink(missing_ok=True)
             pending.append(u)
             continue
@@ -498,15 +543,32 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
                 counts = earlier[u.id].get("counts", {})
                 summary.add_counts(counts)
                 summary.unit_seconds += float(earlier[u.id].get("seconds", 0.0))
-                manifest.append({"unit": u.id, "status": "done", "error": "", "seed": unit_seed(cfg.seed, stage, u.id),
-                                 "seconds": float(earlier[u.id].get("seconds", 0.0)), "counts": counts,
-                                 "sha256": digest, **({"recovered": True} if recovered is not None else {})})
+                manifest.append(
+                    {
+                        "unit": u.id,
+                        "status": "done",
+                        "error": "",
+                        "seed": unit_seed(cfg.seed, stage, u.id),
+                        "seconds": float(earlier[u.id].get("seconds", 0.0)),
+                        "counts": counts,
+                        "sha256": digest,
+                        **({"recovered": True} if recovered is not None else {}),
+                    }
+                )
                 result_path(u.output).unlink(missing_ok=True)
                 continue
             aside = _set_aside(Path(u.output))
             summary.redone += 1
-            manifest.append({"unit": u.id, "status": "redo", "error": f"{u.output}: {why}; set aside as {aside.name}",
-                             "seed": unit_seed(cfg.seed, stage, u.id), "seconds": 0.0, "counts": {}})
+            manifest.append(
+                {
+                    "unit": u.id,
+                    "status": "redo",
+                    "error": f"{u.output}: {why}; set aside as {aside.name}",
+                    "seed": unit_seed(cfg.seed, stage, u.id),
+                    "seconds": 0.0,
+                    "counts": {},
+                }
+            )
         result_path(u.output).unlink(missing_ok=True)
         pending.append(u)
     fn_ref = function_ref(fn)
@@ -521,7 +583,7 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
                     manifest.append({**result, "status": "retried"})
                     continue
                 manifest.append(result)
-                if result.get("sha256"):     # recorded now: the worker's copy of the result goes
+                if result.get("sha256"):  # recorded now: the worker's copy of the result goes
                     result_path(outputs[result["unit"]]).unlink(missing_ok=True)
                 status = result["status"]
                 if status == "ok":

@@ -13,6 +13,7 @@ Policy:
 * devices: ``auto`` is CUDA when torch sees one, else the CPU; asking for ``cuda`` without one
   is refused naming the config key (:func:`resolve_device`).
 """
+
 from __future__ import annotations
 
 import contextlib

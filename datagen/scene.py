@@ -23,6 +23,7 @@ fuse, pairs and their observed flags, as the shard dict ``stage=scenes`` writes.
 
 mujoco and trimesh are imported inside the functions.
 """
+
 from __future__ import annotations
 
 import time
@@ -38,12 +39,11 @@ from datagen.pairs import KIND_POSITIVE, scene_pairs
 from datagen.render import DepthCamera, add_depth_noise, camera_xml, check_intrinsics
 from datagen.tsdf import TSDFVolume, fuse_frames
 
-FAR_AWAY = np.array([0.0, 0.0, -50.0])   # where removed objects are parked (beyond any far plane)
+FAR_AWAY = np.array([0.0, 0.0, -50.0])  # where removed objects are parked (beyond any far plane)
 
 
 # --------------------------------------------------------------------------- world
-def sample_drop_poses(records, rng: np.random.Generator, tray_size_m, drop_height_m,
-                      offset_m=(0.0, 0.0)) -> np.ndarray:
+def sample_drop_poses(records, rng: np.random.Generator, tray_size_m, drop_height_m, offset_m=(0.0, 0.0)) -> np.ndarray:
     """Initial poses T_world_object (K,4,4) above the tray, bounding spheres not overlapping.
 
     x, y uniform over the tray interior (shrunk by half the object's radius so it falls in)
@@ -68,9 +68,19 @@ def sample_drop_poses(records, rng: np.random.Generator, tray_size_m, drop_heigh
     return geo.make_transform(R, pos)
 
 
-def scene_xml(records, T_world_object, tray_size_m, camera_fov_y_deg: float, offscreen=(640, 480),
-              timestep: float = 0.002, *, assets_xml: str = "", body_xml: str = "", options: str = "",
-              extra: str = "") -> str:
+def scene_xml(
+    records,
+    T_world_object,
+    tray_size_m,
+    camera_fov_y_deg: float,
+    offscreen=(640, 480),
+    timestep: float = 0.002,
+    *,
+    assets_xml: str = "",
+    body_xml: str = "",
+    options: str = "",
+    extra: str = "",
+) -> str:
     """MJCF of the tray with free bodies ``obj0..objK-1`` at the given poses and the depth camera.
 
     The eval world adds its hand: ``assets_xml`` before the objects' assets, ``body_xml`` after
@@ -83,37 +93,41 @@ def scene_xml(records, T_world_object, tray_size_m, camera_fov_y_deg: float, off
         q = geo.mat_to_quat(T_world_object[k, :3, :3])
         bodies.append(mjcf.object_body(rec, name, pos=T_world_object[k, :3, 3], quat=q, free=True))
     body = mjcf.tray(tuple(tray_size_m)) + "".join(bodies) + camera_xml(camera_fov_y_deg) + body_xml
-    return mjcf.world(body, assets_xml + "".join(assets), timestep=timestep, offscreen=tuple(offscreen),
-                      options=options, extra=extra)
+    return mjcf.world(
+        body, assets_xml + "".join(assets), timestep=timestep, offscreen=tuple(offscreen), options=options, extra=extra
+    )
 
 
 @dataclass
 class DropResult:
     """Outcome of one drop. Arrays are per dropped object (K)."""
-    model: object                       # mujoco.MjModel (free bodies obj0..)
-    data: object                        # mujoco.MjData after settling; removed objects parked away
-    T_world_object: np.ndarray          # (K,4,4) float64 settled poses
-    kept: np.ndarray                    # (K,) bool, inside the tray
-    reasons: list = field(default_factory=list)   # (K,) '' or why the object was removed
+
+    model: object  # mujoco.MjModel (free bodies obj0..)
+    data: object  # mujoco.MjData after settling; removed objects parked away
+    T_world_object: np.ndarray  # (K,4,4) float64 settled poses
+    kept: np.ndarray  # (K,) bool, inside the tray
+    reasons: list = field(default_factory=list)  # (K,) '' or why the object was removed
     sim_time_s: float = 0.0
-    settled: bool = True                # every object came to rest before settle_s
+    settled: bool = True  # every object came to rest before settle_s
     warnings: list = field(default_factory=list)  # MuJoCo warnings (empty for a good drop)
 
 
-def drop_objects(records, rng: np.random.Generator, scenes_cfg, camera_cfg=None, timestep: float = 0.002,
-                 T_start: np.ndarray | None = None) -> DropResult:
+def drop_objects(
+    records, rng: np.random.Generator, scenes_cfg, camera_cfg=None, timestep: float = 0.002, T_start: np.ndarray | None = None
+) -> DropResult:
     """Drop ``records`` into the tray, settle, record poses, remove objects that left the tray.
 
     ``T_start`` (K,4,4) overrides the sampled initial poses (tests). The returned model carries
     the depth camera of ``camera_cfg`` and an offscreen buffer of its size."""
     import mujoco
 
-
     fov = camera_cfg.fov_y_deg if camera_cfg is not None else 42.0
     size = (camera_cfg.width, camera_cfg.height) if camera_cfg is not None else (640, 480)
-    T0 = sample_drop_poses(records, rng, scenes_cfg.tray_size_m, scenes_cfg.drop_height_m,
-                           scenes_cfg.drop_offset_m) if T_start is None \
+    T0 = (
+        sample_drop_poses(records, rng, scenes_cfg.tray_size_m, scenes_cfg.drop_height_m, scenes_cfg.drop_offset_m)
+        if T_start is None
         else np.asarray(T_start, dtype=np.float64)
+    )
     model = mujoco.MjModel.from_xml_string(scene_xml(records, T0, scenes_cfg.tray_size_m, fov, size, timestep))
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -131,9 +145,8 @@ def drop_objects(records, rng: np.random.Generator, scenes_cfg, camera_cfg=None,
         if not mjcf.state_finite(data):
             break
         if steps >= min_steps:
-            v = data.cvel[bodies]                    # (K,6) angular, linear
-            if (np.abs(v[:, 3:]).max() < scenes_cfg.rest_speed_m_s
-                    and np.abs(v[:, :3]).max() < scenes_cfg.rest_speed_rad_s):
+            v = data.cvel[bodies]  # (K,6) angular, linear
+            if np.abs(v[:, 3:]).max() < scenes_cfg.rest_speed_m_s and np.abs(v[:, :3]).max() < scenes_cfg.rest_speed_rad_s:
                 settled = True
                 break
     warns = mjcf.warnings(model, data)
@@ -155,20 +168,27 @@ def drop_objects(records, rng: np.random.Generator, scenes_cfg, camera_cfg=None,
     kept = np.array([r == "" for r in reasons], dtype=bool)
     if finite:
         park_removed(model, data, kept)
-    return DropResult(model=model, data=data, T_world_object=T, kept=kept, reasons=reasons,
-                      sim_time_s=steps * timestep, settled=settled, warnings=warns)
+    return DropResult(
+        model=model,
+        data=data,
+        T_world_object=T,
+        kept=kept,
+        reasons=reasons,
+        sim_time_s=steps * timestep,
+        settled=settled,
+        warnings=warns,
+    )
 
 
 def park_removed(model, data, kept: np.ndarray) -> None:
     """Move removed objects far below the scene (out of every view) and update kinematics."""
     import mujoco
 
-
     named = Named(model)
     for k in np.flatnonzero(~kept):
         adr = named.qpos(f"obj{int(k)}_joint")
-        data.qpos[adr:adr + 3] = FAR_AWAY + np.array([0.0, 0.0, -float(k)])
-        data.qpos[adr + 3:adr + 7] = (1.0, 0.0, 0.0, 0.0)
+        data.qpos[adr : adr + 3] = FAR_AWAY + np.array([0.0, 0.0, -float(k)])
+        data.qpos[adr + 3 : adr + 7] = (1.0, 0.0, 0.0, 0.0)
     data.qvel[:] = 0.0
     mujoco.mj_forward(model, data)
 
@@ -177,8 +197,7 @@ def park_removed(model, data, kept: np.ndarray) -> None:
 def camera_poses(cfg, rng: np.random.Generator) -> np.ndarray:
     """(F,4,4) OpenCV T_world_camera looking at the tray centre (plus camera.target_z_m)."""
     c = cfg.camera
-    return geo.sample_viewpoints(rng, c.frames, [0.0, 0.0, c.target_z_m], tuple(c.radius_m), tuple(c.polar_deg),
-                                 c.first_height_m)
+    return geo.sample_viewpoints(rng, c.frames, [0.0, 0.0, c.target_z_m], tuple(c.radius_m), tuple(c.polar_deg), c.first_height_m)
 
 
 def render_frames(drop, cfg, T_world_camera, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -197,8 +216,9 @@ def render_frames(drop, cfg, T_world_camera, rng) -> tuple[np.ndarray, np.ndarra
     return depths, K
 
 
-def build_scene(scene_id: str, seed: int, pool: list, labels: dict, cfg, volume, gripper,
-                timers: dict, T_start=None) -> tuple[dict | None, str]:
+def build_scene(
+    scene_id: str, seed: int, pool: list, labels: dict, cfg, volume, gripper, timers: dict, T_start=None
+) -> tuple[dict | None, str]:
     """One scene as a shard dict (:mod:`datagen.shards`), or (None, reason) when skipped."""
 
     rng = np.random.default_rng(seed)
@@ -221,11 +241,18 @@ def build_scene(scene_id: str, seed: int, pool: list, labels: dict, cfg, volume,
     timers["fuse_s"] += time.perf_counter() - t
     t = time.perf_counter()
     pairs = scene_pairs(cfg, records, labels, drop, rng, gripper)
-    observed = np.stack([TSDFVolume.from_arrays(tsdf[v], volume.origin, volume.voxel_size_m, volume.truncation_m,
-                                                weight=weight[v]).pairs_observed(pairs["p1"], pairs["p2"],
-                                                                                 cfg.scenes.observed_tsdf_max)
-                         for v in range(len(frames))]) \
-        if len(pairs["p1"]) else np.zeros((len(frames), 0), bool)
+    observed = (
+        np.stack(
+            [
+                TSDFVolume.from_arrays(
+                    tsdf[v], volume.origin, volume.voxel_size_m, volume.truncation_m, weight=weight[v]
+                ).pairs_observed(pairs["p1"], pairs["p2"], cfg.scenes.observed_tsdf_max)
+                for v in range(len(frames))
+            ]
+        )
+        if len(pairs["p1"])
+        else np.zeros((len(frames), 0), bool)
+    )
     timers["pairs_s"] += time.perf_counter() - t
     kept = np.flatnonzero(drop.kept)
     arrays = {
@@ -251,9 +278,20 @@ def build_scene(scene_id: str, seed: int, pool: list, labels: dict, cfg, volume,
     }
     if cfg.scenes.store_depth:
         arrays["camera/depth"] = depths.astype(np.float16)
-    attrs = {"seed": int(seed), "object_set": cfg.objects.name, "num_objects": int(len(kept)),
-             "dropped": int(count), "removed": int(count - len(kept)), "settled": bool(drop.settled),
-             "sim_time_s": float(drop.sim_time_s)}
-    group_attrs = {"volume": {"origin": np.asarray(volume.origin, dtype=np.float64),
-                              "voxel_size_m": float(volume.voxel_size_m), "truncation_m": float(volume.truncation_m)}}
+    attrs = {
+        "seed": int(seed),
+        "object_set": cfg.objects.name,
+        "num_objects": int(len(kept)),
+        "dropped": int(count),
+        "removed": int(count - len(kept)),
+        "settled": bool(drop.settled),
+        "sim_time_s": float(drop.sim_time_s),
+    }
+    group_attrs = {
+        "volume": {
+            "origin": np.asarray(volume.origin, dtype=np.float64),
+            "voxel_size_m": float(volume.voxel_size_m),
+            "truncation_m": float(volume.truncation_m),
+        }
+    }
     return {"id": scene_id, "attrs": attrs, "arrays": arrays, "group_attrs": group_attrs}, ""

@@ -4,6 +4,7 @@ One module for every HDF5 file the pipeline writes (analysis, labels, scene shar
 datasets of each file kind are documented in ``docs/dataset-format.md``; a test keeps that
 document and the ``DATASETS`` tables below in step.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -29,7 +30,7 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
         "collision_free": ("(N,A)", "bool", "hand free of the object at that approach"),
         "source": ("(N,)", "uint8", "how p2 was matched: 0 ray along -n1, 1 ray inside the friction cone around -n1"),
     },
-    "labels": {   # plus every "analysis" dataset, copied
+    "labels": {  # plus every "analysis" dataset, copied
         "physics/trials": ("(N,A)", "uint8", "valid physical trials run at (pair, angle)"),
         "physics/success": ("(N,A)", "uint8", "successful trials among them"),
         "physics/invalid": ("(N,A)", "uint8", "trials marked invalid (MuJoCo warning or non-finite state)"),
@@ -41,8 +42,11 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
         "quality_best": ("(N,)", "float32", "best success fraction over the pair's tried angles; NaN untried"),
         "label": ("(N,)", "bool", "quality >= label.quality_threshold (False where untried)"),
         "tried": ("(N,)", "bool", "the pair has at least one valid trial (quality finite)"),
-        "stratum": ("(N,)", "uint8", "budget stratum the pair was drawn in: 0 analytic, 1 near_miss, 2 below, "
-                                     "3 cone; 255 not drawn"),
+        "stratum": (
+            "(N,)",
+            "uint8",
+            "budget stratum the pair was drawn in: 0 analytic, 1 near_miss, 2 below, 3 cone; 255 not drawn",
+        ),
         "alt_label": ("(N,)", "bool", "the label under the comparison contact model"),
         "model_flip": ("(N,)", "bool", "tried under both contact models and the labels differ"),
     },
@@ -63,7 +67,11 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
         "pairs/n2": ("(M,3)", "float32", "outward unit normal at p2, world frame"),
         "pairs/object": ("(M,)", "int16", "index into objects/"),
         "pairs/label": ("(M,)", "uint8", "1 positive (kind 0), 0 negative"),
-        "pairs/kind": ("(M,)", "uint8", "0 positive, 1 physically failed, 2 no physically good approach free in the scene, 3 re-paired"),
+        "pairs/kind": (
+            "(M,)",
+            "uint8",
+            "0 positive, 1 physically failed, 2 no physically good approach free in the scene, 3 re-paired",
+        ),
         "pairs/quality": ("(M,)", "float32", "physical success fraction (0 for re-paired)"),
         "pairs/observed": ("(V,M)", "bool", "both contacts on the fused surface of volume v"),
         "pairs/approach_free": ("(M,A)", "bool", "hand free of the whole scene at approach angle a"),
@@ -77,11 +85,23 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
 # (no schema_version): the files follow the other project's conventions.
 EXPORT_DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
     "acronym": {
-        "grasps/transforms": ("(G,4,4)", "float64", "T_object_gripper, panda frame (flange origin, z approach, fingers along x), m"),
-        "grasps/qualities/flex/object_in_gripper": ("(G,)", "int64", "1 success, 0 failure (the format's name; the simulator is MuJoCo)"),
+        "grasps/transforms": (
+            "(G,4,4)",
+            "float64",
+            "T_object_gripper, panda frame (flange origin, z approach, fingers along x), m",
+        ),
+        "grasps/qualities/flex/object_in_gripper": (
+            "(G,)",
+            "int64",
+            "1 success, 0 failure (the format's name; the simulator is MuJoCo)",
+        ),
         "grasps/qualities/datagen/success_fraction": ("(G,)", "float32", "successes / valid trials; 0 where not simulated"),
         "grasps/qualities/datagen/trials": ("(G,)", "uint8", "valid physical trials run; 0 for analysis negatives"),
-        "grasps/qualities/datagen/label_source": ("(G,)", "uint8", "0 physics, 1 collision, 2 non_antipodal (analysis), 3 pushed (simulated grasp pushed into the object)"),
+        "grasps/qualities/datagen/label_source": (
+            "(G,)",
+            "uint8",
+            "0 physics, 1 collision, 2 non_antipodal (analysis), 3 pushed (simulated grasp pushed into the object)",
+        ),
         "grasps/contacts": ("(G,2,3)", "float32", "contact pair p1, p2, object frame, m"),
         "grasps/width_m": ("(G,)", "float32", "contact distance, m"),
         "grasps/source_pair": ("(G,)", "int32", "row in the labels file"),
@@ -100,16 +120,28 @@ EXPORT_DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
     "scenes": {
         "obj_paths": ("(K,)", "str", "mesh file of each object, relative to the export root (meshes/<Category>/<id>.obj)"),
         "obj_scales": ("(K,)", "float64", "scale a reader applies to the mesh file (1: the files are in metres)"),
-        "obj_transforms": ("(K,4,4)", "float64", "world pose of the scaled mesh after subtracting its vertex mean, as Contact-GraspNet's renderer centres it"),
+        "obj_transforms": (
+            "(K,4,4)",
+            "float64",
+            "world pose of the scaled mesh after subtracting its vertex mean, as Contact-GraspNet's renderer centres it",
+        ),
         "T_world_object": ("(K,4,4)", "float64", "world pose of the mesh file's own frame (origin at the centre of mass)"),
         "object_ids": ("(K,)", "str", "object id in the set's catalog"),
-        "grasp_transforms": ("(P,4,4)", "float64", "positive grasps, world frame, ACRONYM panda gripper frame (flange origin, z approach, fingers along x)"),
+        "grasp_transforms": (
+            "(P,4,4)",
+            "float64",
+            "positive grasps, world frame, ACRONYM panda gripper frame (flange origin, z approach, fingers along x)",
+        ),
         "scene_contact_points": ("(P,2,3)", "float64", "the two contacts of each positive grasp, world frame, m"),
         "obj_grasp_idcs": ("(K,)", "int64", "index of each object's first positive (positives are grouped by object)"),
         "candidate_transforms": ("(C,4,4)", "float64", "every labelled grasp, world frame, panda gripper frame"),
         "candidate_contact_points": ("(C,2,3)", "float64", "its two contacts, world frame, m"),
         "candidate_labels": ("(C,)", "uint8", "1 positive, 0 negative"),
-        "candidate_kind": ("(C,)", "uint8", "0 positive, 1 physically failed at this angle, 2 good alone but colliding in the scene, 3 re-paired contacts"),
+        "candidate_kind": (
+            "(C,)",
+            "uint8",
+            "0 positive, 1 physically failed at this angle, 2 good alone but colliding in the scene, 3 re-paired contacts",
+        ),
         "candidate_quality": ("(C,)", "float32", "success fraction of the trials at this (pair, angle); 0 for re-paired"),
         "candidate_width_m": ("(C,)", "float32", "contact distance, m"),
         "candidate_object": ("(C,)", "int16", "index into obj_paths"),
@@ -118,7 +150,11 @@ EXPORT_DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
         "camera_K": ("(3,3)", "float64", "pinhole intrinsics, pixels"),
         "image_size": ("(2,)", "int32", "height, width of the depth images, pixels"),
         "camera_poses": ("(F,4,4)", "float64", "T_world_camera of the scene's depth frames, OpenCV (x right, y down, z forward)"),
-        "camera_poses_opengl": ("(F,4,4)", "float64", "the same poses in the OpenGL/pyrender convention (x right, y up, z backward)"),
+        "camera_poses_opengl": (
+            "(F,4,4)",
+            "float64",
+            "the same poses in the OpenGL/pyrender convention (x right, y up, z backward)",
+        ),
         "support_path": ("()", "str", "tray mesh (floor top at z = 0 and walls), relative to the export root, world coordinates"),
         "support_transform": ("(4,4)", "float64", "its pose (identity: the file is in world coordinates, not centred)"),
         "scene_id": ("()", "str", "scene group name in the shard"),
@@ -165,7 +201,7 @@ def check_file(f, kind: str | None = None, path: str | Path | None = None) -> No
             raise SchemaError(f"{name}: file kind {got!r}, expected {kind!r}")
     from datagen.limits import check_hdf5_sizes
 
-    check_hdf5_sizes(f, name)     # absurd declared shapes, compression bombs: before anything is read
+    check_hdf5_sizes(f, name)  # absurd declared shapes, compression bombs: before anything is read
 
 
 def open_checked(path: str | Path, kind: str | None = None, mode: str = "r"):

@@ -13,6 +13,7 @@ both check a scene's arrays against ``DATASETS["scenes"]`` (:func:`datagen.forma
 Files are written through :func:`datagen.fileio.atomic_output`; readers check
 ``schema_version`` with :func:`datagen.schema.check_file` and refuse an unknown one.
 """
+
 from __future__ import annotations
 
 import json
@@ -71,8 +72,7 @@ def write_scene(f, scene: dict, compression: str = "gzip", level: int = 1) -> No
     big = _compression(compression, level)
     for name, data in scene["arrays"].items():
         if name in STRING_ARRAYS:
-            g.create_dataset(name, data=np.asarray([str(s) for s in data], dtype=object),
-                             dtype=h5py.string_dtype("utf-8"))
+            g.create_dataset(name, data=np.asarray([str(s) for s in data], dtype=object), dtype=h5py.string_dtype("utf-8"))
             continue
         data = np.asarray(data)
         if name in PER_ITEM_CHUNKS and data.ndim >= 2 and data.size > 0:
@@ -87,12 +87,13 @@ def write_scene(f, scene: dict, compression: str = "gzip", level: int = 1) -> No
             sub.attrs[k] = _attr_value(v)
 
 
-def write_shard(path: str | Path, scenes: list[dict], config_hash: str, attrs: dict | None = None,
-                compression: str = "gzip", level: int = 1) -> Path:
+def write_shard(
+    path: str | Path, scenes: list[dict], config_hash: str, attrs: dict | None = None, compression: str = "gzip", level: int = 1
+) -> Path:
     """Write a shard atomically (temporary file + rename). ``attrs`` go to the root."""
     if not scenes:
         raise ValueError(f"{path}: refusing to write a shard without scenes")
-    for scene in scenes:        # every scene against the schema before anything is written
+    for scene in scenes:  # every scene against the schema before anything is written
         check_arrays(KIND, {k: np.asarray(v) for k, v in scene["arrays"].items()}, f"{path}: scene {scene['id']}")
     with atomic_output(path) as tmp, hdf5_file(tmp) as f:
         write_root_attrs(f, KIND, config_hash, **{k: _attr_value(v) for k, v in (attrs or {}).items()})
@@ -156,8 +157,12 @@ class ShardReader:
 
         g.visititems(visit)
         check_arrays(KIND, arrays, f"{self.path}: scene {scene_id}")
-        return {"id": scene_id, "attrs": {k: _read_attr(v) for k, v in g.attrs.items()},
-                "arrays": arrays, "group_attrs": group_attrs}
+        return {
+            "id": scene_id,
+            "attrs": {k: _read_attr(v) for k, v in g.attrs.items()},
+            "arrays": arrays,
+            "group_attrs": group_attrs,
+        }
 
     def read_volume(self, scene_id: str, v: int) -> tuple[np.ndarray, np.ndarray]:
         """Volume ``v`` of a scene: tsdf (X,Y,Z) float16 and weight (X,Y,Z) uint8."""
@@ -206,16 +211,21 @@ def write_index(folder: str | Path, object_set: str, config_hash: str, shard_nam
         if entry and entry.get("bytes") == st.st_size and entry.get("mtime_ns") == st.st_mtime_ns:
             rec = dict(entry)
         else:
-            rec = {"path": p.name, **shard_summary(p), "bytes": st.st_size, "mtime_ns": st.st_mtime_ns,
-                   "sha256": sha256_file(p)}
+            rec = {"path": p.name, **shard_summary(p), "bytes": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": sha256_file(p)}
         shards.append(rec)
         totals["shards"] += 1
         totals["scenes"] += rec["scenes"]
         totals["volumes"] += rec["volumes"]
         for k, n in rec["pairs_by_kind"].items():
             totals["pairs_by_kind"][k] = totals["pairs_by_kind"].get(k, 0) + int(n)
-    index = {"index_version": INDEX_VERSION, "kind": KIND, "object_set": object_set, "config_hash": config_hash,
-             "shards": shards, "totals": totals}
+    index = {
+        "index_version": INDEX_VERSION,
+        "kind": KIND,
+        "object_set": object_set,
+        "config_hash": config_hash,
+        "shards": shards,
+        "totals": totals,
+    }
     if shard_names is not None:
         index["absent"] = [n for n in shard_names if not (folder / n).is_file()]
         index["ignored"] = [n for n in present if n not in set(names)]
@@ -226,7 +236,6 @@ def write_index(folder: str | Path, object_set: str, config_hash: str, shard_nam
 def scene_counts(f) -> dict:
     """What a shard's data holds (an open h5py file): scenes, volumes, pairs per kind name."""
     import h5py
-
 
     scenes, volumes = 0, 0
     by_kind = {name: 0 for name in KIND_NAMES.values()}
@@ -270,8 +279,10 @@ def checked_shards(folder: str | Path, mismatch: str = "refuse", log=logs.get(__
     files (:func:`count_disagreements`)."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise FileNotFoundError(f"data: {folder} is not a folder of scene shards; run stage=scenes first "
-                                f"or pass data=DIR (a folder <out>/scenes/<set>)")
+        raise FileNotFoundError(
+            f"data: {folder} is not a folder of scene shards; run stage=scenes first "
+            f"or pass data=DIR (a folder <out>/scenes/<set>)"
+        )
     files = sorted(p for p in folder.glob("*.h5") if not p.name.startswith("."))
     if not (folder / INDEX_NAME).is_file():
         if files:
@@ -280,12 +291,15 @@ def checked_shards(folder: str | Path, mismatch: str = "refuse", log=logs.get(__
     index = read_index(folder)
     entries = {Path(e["path"]).name: e for e in index.get("shards", [])}
     if not entries:
-        raise FileNotFoundError(f"data: {INDEX_NAME} of {folder} lists no shard (every unit skipped or failed; "
-                                f"see its manifest.jsonl)")
+        raise FileNotFoundError(
+            f"data: {INDEX_NAME} of {folder} lists no shard (every unit skipped or failed; see its manifest.jsonl)"
+        )
     unlisted = [p.name for p in files if p.name not in entries]
     if unlisted:
-        log(f"[data] ignoring {len(unlisted)} file(s) {INDEX_NAME} does not list: {', '.join(unlisted[:5])}"
-            + (" ..." if len(unlisted) > 5 else ""))
+        log(
+            f"[data] ignoring {len(unlisted)} file(s) {INDEX_NAME} does not list: {', '.join(unlisted[:5])}"
+            + (" ..." if len(unlisted) > 5 else "")
+        )
     paths = []
     for name, e in entries.items():
         p = folder / name

@@ -3,11 +3,12 @@
 :func:`wilson_interval` is the one Wilson score interval of the project: the label card
 (``labeling.report``), the eval (``training.evaluate``) and the classification figures use it.
 """
+
 from __future__ import annotations
 
 import math
 
-Z95 = 1.959963984540054          # two-sided 95 % normal quantile
+Z95 = 1.959963984540054  # two-sided 95 % normal quantile
 
 
 def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:

@@ -29,6 +29,7 @@ with unobserved voxels read as -1; the dataset's reads (:meth:`~TSDFVolume.sampl
 :meth:`~TSDFVolume.pairs_observed`) are float64 trilinear in numpy with the smallest corner
 weight.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -72,8 +73,7 @@ class TSDFVolume:
     ``floor_z``; set it to the top of the tray walls to keep the hand off them).
     """
 
-    def __init__(self, origin, voxel_size_m: float, shape, truncation_m: float, device: str = "cpu",
-                 slab_voxels: int = 8):
+    def __init__(self, origin, voxel_size_m: float, shape, truncation_m: float, device: str = "cpu", slab_voxels: int = 8):
         import torch
 
         self.torch = torch
@@ -115,12 +115,26 @@ class TSDFVolume:
 
     @classmethod
     def from_config(cls, volume_cfg, device: str | None = None) -> TSDFVolume:
-        return cls(volume_origin(volume_cfg), volume_cfg.voxel_size_m, volume_cfg.shape, volume_cfg.truncation_m,
-                   device=device or resolve_device(volume_cfg.device, "volume.device"), slab_voxels=volume_cfg.slab_voxels)
+        return cls(
+            volume_origin(volume_cfg),
+            volume_cfg.voxel_size_m,
+            volume_cfg.shape,
+            volume_cfg.truncation_m,
+            device=device or resolve_device(volume_cfg.device, "volume.device"),
+            slab_voxels=volume_cfg.slab_voxels,
+        )
 
     @classmethod
-    def from_arrays(cls, tsdf, origin, voxel_size_m: float, truncation_m: float, weight=None,
-                    floor_z: float | None = None, outside_free_above_z: float | None = None) -> TSDFVolume:
+    def from_arrays(
+        cls,
+        tsdf,
+        origin,
+        voxel_size_m: float,
+        truncation_m: float,
+        weight=None,
+        floor_z: float | None = None,
+        outside_free_above_z: float | None = None,
+    ) -> TSDFVolume:
         """A read-only volume over ``tsdf`` (X,Y,Z) (kept as float32) and optional ``weight``
         (X,Y,Z) (kept in its own dtype)."""
         self = cls.__new__(cls)
@@ -147,8 +161,9 @@ class TSDFVolume:
         :meth:`from_arrays`; default: this volume's)."""
         kw = {"floor_z": self.floor_z, "outside_free_above_z": self.outside_free_above_z, **kwargs}
         w = self.weight
-        return TSDFVolume.from_arrays(self.tsdf.copy(), self.origin, self.voxel_size_m, self.truncation_m,
-                                      weight=None if w is None else w.copy(), **kw)
+        return TSDFVolume.from_arrays(
+            self.tsdf.copy(), self.origin, self.voxel_size_m, self.truncation_m, weight=None if w is None else w.copy(), **kw
+        )
 
     # ----------------------------------------------------------------- host arrays
     @property
@@ -186,8 +201,9 @@ class TSDFVolume:
         self._writable()
         self._invalidate()
         torch = self.torch
-        depth_t = torch.as_tensor(np.ascontiguousarray(depth, dtype=np.float32) if isinstance(depth, np.ndarray) else depth,
-                                  dtype=torch.float32).to(self.device)
+        depth_t = torch.as_tensor(
+            np.ascontiguousarray(depth, dtype=np.float32) if isinstance(depth, np.ndarray) else depth, dtype=torch.float32
+        ).to(self.device)
         H, W = depth_t.shape
         # A zero border: pixels outside the image read "no return", so no bounds masks are needed.
         padded = torch.zeros((H + 2, W + 2), dtype=torch.float32, device=self.device)
@@ -195,21 +211,23 @@ class TSDFVolume:
         depth_flat = padded.reshape(-1)
         K = np.asarray(K, dtype=np.float64)
         T = np.asarray(T_world_camera, dtype=np.float64)
-        R_cw = T[:3, :3].T                                   # world -> camera rotation
-        M = K @ R_cw                                         # rows give (u z, v z, z)
-        b = M @ (self.origin - T[:3, 3])                     # value at the origin
+        R_cw = T[:3, :3].T  # world -> camera rotation
+        M = K @ R_cw  # rows give (u z, v z, z)
+        b = M @ (self.origin - T[:3, 3])  # value at the origin
         X, Y, Z = self.shape
         ramps = [r.cpu().numpy() for r in self._ramp]
         dev = self.device
         # (Y,Z) part of each affine row, shared by every slab; the x part per slab
-        yz = [torch.as_tensor((M[r, 1] * ramps[1])[:, None] + (M[r, 2] * ramps[2])[None, :] + b[r],
-                              dtype=torch.float32, device=dev) for r in range(3)]
+        yz = [
+            torch.as_tensor((M[r, 1] * ramps[1])[:, None] + (M[r, 2] * ramps[2])[None, :] + b[r], dtype=torch.float32, device=dev)
+            for r in range(3)
+        ]
         xs = [torch.as_tensor(M[r, 0] * ramps[0], dtype=torch.float32, device=dev) for r in range(3)]
         trunc = self.truncation_m
         # a return d = 0 gives sdf = -z < -trunc, so "sdf >= -trunc" alone also rejects no-returns
         near = max(float(near_m), 1.01 * trunc)
         corners_yz = np.array([[M[:, 1] * ramps[1][a] + M[:, 2] * ramps[2][c] + b for a in (0, -1)] for c in (0, -1)])
-        corners_yz = corners_yz.reshape(-1, 3)                # (4, 3) rows (u z, v z, z) at the 4 y-z corners
+        corners_yz = corners_yz.reshape(-1, 3)  # (4, 3) rows (u z, v z, z) at the 4 y-z corners
         for i0 in range(0, X, self.slab):
             i1 = min(X, i0 + self.slab)
             n = i1 - i0
@@ -217,7 +235,7 @@ class TSDFVolume:
             # it is in front of the camera): skip slabs outside the image or behind the camera
             cx = np.concatenate([corners_yz + M[:, 0] * ramps[0][i0], corners_yz + M[:, 0] * ramps[0][i1 - 1]])
             zc = cx[:, 2]
-            z_min = zc.min()                                  # an affine function's minimum is at a corner
+            z_min = zc.min()  # an affine function's minimum is at a corner
             if zc.max() <= near:
                 continue
             if zc.min() > near:
@@ -227,15 +245,15 @@ class TSDFVolume:
             uz, vz, z = (torch.add(yz[r][None, :, :], xs[r][i0:i1, None, None], out=self._buf[r][:n]) for r in range(3))
             m = self._mask[:n]
             behind = z_min <= near
-            if behind:                                        # rare: part of the slab too near the camera
+            if behind:  # rare: part of the slab too near the camera
                 zmask = torch.ge(z, near, out=self._tmp_mask[:n])
                 z.clamp_(min=near)
-            u = uz.div_(z).add_(1.0).clamp_(0.0, W + 1.0)    # +1: the padded image's column
+            u = uz.div_(z).add_(1.0).clamp_(0.0, W + 1.0)  # +1: the padded image's column
             v = vz.div_(z).add_(1.0).clamp_(0.0, H + 1.0)
-            idx = v.floor_().mul_(float(W + 2)).add_(u.floor_()).to(torch.int32)   # exact below 2**24
+            idx = v.floor_().mul_(float(W + 2)).add_(u.floor_()).to(torch.int32)  # exact below 2**24
             d = torch.index_select(depth_flat, 0, idx.reshape(-1)).reshape(n, Y, Z)
             sdf = d.sub_(z)
-            torch.ge(sdf, -trunc, out=m)                      # float mask: 1 where the voxel is updated
+            torch.ge(sdf, -trunc, out=m)  # float mask: 1 where the voxel is updated
             if behind:
                 m.mul_(zmask)
             obs = sdf.div_(trunc).clamp_(max=1.0)
@@ -317,13 +335,15 @@ class TSDFVolume:
 
             eff = self.tsdf if self.weight is None else np.where(self.weight > 0, self.tsdf, np.float32(-1.0))
             self._grid = torch.from_numpy(np.ascontiguousarray(eff.transpose(2, 1, 0)))[None, None]
-            self._known = None if self.weight is None else torch.from_numpy(
-                np.ascontiguousarray((self.weight > 0).transpose(2, 1, 0), dtype=np.float32))[None, None]
+            self._known = (
+                None
+                if self.weight is None
+                else torch.from_numpy(np.ascontiguousarray((self.weight > 0).transpose(2, 1, 0), dtype=np.float32))[None, None]
+            )
             dims = np.asarray(self.shape, dtype=np.float64)
             # world -> grid_sample's [-1, 1] coordinates (align_corners: -1 and 1 are the end voxel centres)
             self._scale = torch.tensor(2.0 / ((dims - 1) * self.voxel_size_m), dtype=torch.float32)
-            self._offset = torch.tensor(-2.0 * (self.origin / self.voxel_size_m + 0.5) / (dims - 1) - 1.0,
-                                        dtype=torch.float32)
+            self._offset = torch.tensor(-2.0 * (self.origin / self.voxel_size_m + 0.5) / (dims - 1) - 1.0, dtype=torch.float32)
             self._lo = torch.tensor(self.origin, dtype=torch.float32)
             self._hi = torch.tensor(self.upper, dtype=torch.float32)
         return self._grid
@@ -332,8 +352,7 @@ class TSDFVolume:
         import torch.nn.functional as F
 
         g = points * self._scale + self._offset
-        return F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
-                             align_corners=True).view(-1)
+        return F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border", align_corners=True).view(-1)
 
     def sample_torch(self, points, fill: float = 1.0):
         """Trilinear TSDF (unobserved = -1) at (N,3) float32 torch world points -> values (N,)
@@ -371,10 +390,11 @@ class TSDFVolume:
             padded[1:-1, 1:-1, 1:-1] = eff
             dims = np.asarray(padded.shape, dtype=np.float64)
             origin = self.origin - self.voxel_size_m
-            self._fgrid = (torch.from_numpy(np.ascontiguousarray(padded.transpose(2, 1, 0)))[None, None],
-                           torch.tensor(2.0 / ((dims - 1) * self.voxel_size_m), dtype=torch.float32),
-                           torch.tensor(-2.0 * (origin / self.voxel_size_m + 0.5) / (dims - 1) - 1.0,
-                                        dtype=torch.float32))
+            self._fgrid = (
+                torch.from_numpy(np.ascontiguousarray(padded.transpose(2, 1, 0)))[None, None],
+                torch.tensor(2.0 / ((dims - 1) * self.voxel_size_m), dtype=torch.float32),
+                torch.tensor(-2.0 * (origin / self.voxel_size_m + 0.5) / (dims - 1) - 1.0, dtype=torch.float32),
+            )
         return self._fgrid
 
     def free_torch(self, points):
@@ -383,8 +403,7 @@ class TSDFVolume:
 
         grid, scale, offset = self._free_grid()
         g = points * scale + offset
-        v = F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
-                          align_corners=True).view(-1)
+        v = F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border", align_corners=True).view(-1)
         return v > 0.0
 
     def poses_free(self, R, t, local, shift=None, chunk_points: int = 1 << 21, clearance_m: float = 0.0):
@@ -400,24 +419,24 @@ class TSDFVolume:
         import torch.nn.functional as F
 
         if not 0.0 <= clearance_m < self.truncation_m:
-            raise ValueError(f"eval.clearance_m must be in [0, the volume's truncation {self.truncation_m} m), "
-                             f"got {clearance_m}")
+            raise ValueError(f"eval.clearance_m must be in [0, the volume's truncation {self.truncation_m} m), got {clearance_m}")
         level = float(clearance_m) / self.truncation_m
         grid, scale, offset = self._free_grid()
         B, P = R.shape[0], local.shape[0]
-        Rn = R * scale[None, :, None]                                     # rows scaled: world -> grid
+        Rn = R * scale[None, :, None]  # rows scaled: world -> grid
         tn = t * scale + offset
         out = torch.empty(B, dtype=torch.bool)
         per = max(1, chunk_points // max(1, P))
-        for s in range(0, B, per):                                          # batches of poses
+        for s in range(0, B, per):  # batches of poses
             e = min(B, s + per)
             # (P,3) @ (3, 3b) -> (P, b, 3) grid coordinates
             g = (local @ Rn[s:e].permute(2, 0, 1).reshape(3, -1)).view(P, e - s, 3)
             g = g + tn[s:e][None]
             if shift is not None:
                 g = g + (shift[1][:, None, None] * shift[0][s:e][None, :, None]) * Rn[s:e, :, 1][None]
-            v = F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border",
-                              align_corners=True).view(P, e - s)
+            v = F.grid_sample(grid, g.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border", align_corners=True).view(
+                P, e - s
+            )
             out[s:e] = v.amin(dim=0) > level
         return out
 
@@ -447,8 +466,8 @@ class TSDFVolume:
         """TSDF gradient (..., 3) per metre at world points (central differences, one voxel)."""
         p = np.asarray(points, dtype=np.float64)
         h = self.voxel_size_m
-        offs = np.concatenate([np.eye(3), -np.eye(3)]) * h                   # (6,3)
-        v, _ = self.sample(p[..., None, :] + offs)                          # (...,6)
+        offs = np.concatenate([np.eye(3), -np.eye(3)]) * h  # (6,3)
+        v, _ = self.sample(p[..., None, :] + offs)  # (...,6)
         return (v[..., :3] - v[..., 3:]) / (2 * h)
 
     def normals(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -463,8 +482,10 @@ class TSDFVolume:
         ``outside_free_above_z`` outside it, to within a voxel at the volume's faces)."""
         return self._np(self.free_torch, points)
 
-def volume_from_sdf(sdf: Callable[[np.ndarray], np.ndarray], origin, shape, voxel_size_m: float,
-                    truncation_m: float, **kwargs) -> TSDFVolume:
+
+def volume_from_sdf(
+    sdf: Callable[[np.ndarray], np.ndarray], origin, shape, voxel_size_m: float, truncation_m: float, **kwargs
+) -> TSDFVolume:
     """An exact TSDF from a signed distance function (metres, > 0 outside) sampled at the voxel
     centres: ``clip(sdf / truncation, -1, 1)``. For tests and benchmarks."""
     origin = np.asarray(origin, dtype=np.float64)
@@ -491,7 +512,6 @@ def fuse_frames(volume: TSDFVolume, depths, K, T_world_camera, keep_after) -> tu
             tsdfs.append(t)
             weights.append(w)
     return np.stack(tsdfs), np.stack(weights), np.asarray(keep, dtype=np.int16)
-
 
 
 def observed_cubes(weight: np.ndarray) -> np.ndarray:
@@ -529,5 +549,8 @@ def surface_mesh(tsdf: np.ndarray, weight: np.ndarray, origin, voxel_size_m: flo
     except (ValueError, RuntimeError):
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3))
     # skimage's normals follow the gradient's negative: flip so they point to tsdf > 0 (free space)
-    return (np.asarray(origin, dtype=np.float64) + (verts + 0.5) * voxel_size_m, faces.astype(np.int64),
-            -normals.astype(np.float64))
+    return (
+        np.asarray(origin, dtype=np.float64) + (verts + 0.5) * voxel_size_m,
+        faces.astype(np.int64),
+        -normals.astype(np.float64),
+    )

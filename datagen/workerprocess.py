@@ -7,6 +7,7 @@ A worker dies with its driver: on Linux the kernel sends it SIGKILL when the par
 (``prctl(PR_SET_PDEATHSIG)``); everywhere a daemon thread checks the parent's pid and ends the
 process once it has been re-parented. (A pool worker holds both ends of its call queue, so it
 would never see end-of-file and would otherwise wait forever.)"""
+
 import contextlib
 import os
 import signal
@@ -37,7 +38,7 @@ def _watch_parent(parent: int) -> None:
 
     while True:
         if os.getppid() != parent:
-            os._exit(1)     # the driver is gone: nothing this worker finishes would be recorded
+            os._exit(1)  # the driver is gone: nothing this worker finishes would be recorded
         time.sleep(WATCH_INTERVAL_S)
 
 
@@ -45,7 +46,7 @@ def watch_parent(parent: int | None = None) -> None:
     """End this process when ``parent`` (default: the current parent) exits."""
     parent = os.getppid() if parent is None else int(parent)
     _die_with_parent_linux()
-    if os.getppid() != parent:       # the parent died before the request took effect
+    if os.getppid() != parent:  # the parent died before the request took effect
         os._exit(1)
     threading.Thread(target=_watch_parent, args=(parent,), name="parent-watch", daemon=True).start()
 
@@ -143,8 +144,9 @@ def start_reaper():
 
     if not os.path.isdir("/proc/self"):
         return None
-    return subprocess.Popen([sys.executable, "-m", "datagen.workerprocess", "reap", str(os.getpid())],
-                            stdin=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "datagen.workerprocess", "reap", str(os.getpid())], stdin=subprocess.PIPE, text=True
+    )
 
 
 def stop_reaper(proc) -> None:

@@ -12,6 +12,7 @@ output's sha256 and returns the result dict the driver (:mod:`datagen.runner`) r
 * A finished unit's result is also left beside its output (:func:`result_path`) until the
   driver has recorded it, so a driver that dies first loses nothing.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -36,14 +37,14 @@ class SkipUnit(Exception):
 
 @dataclass(frozen=True)
 class Unit:
-    id: str                       # stable and filename-safe
-    output: str                   # final output path; its existence means the unit is done
+    id: str  # stable and filename-safe
+    output: str  # final output path; its existence means the unit is done
     payload: dict = field(default_factory=dict)  # plain JSON-able data for the unit
 
 
 def seed_sequence(seed: int, stage: str, unit_id: str) -> np.random.SeedSequence:
     digest = hashlib.sha256(f"{stage}/{unit_id}".encode()).digest()
-    key = tuple(int.from_bytes(digest[i:i + 4], "little") for i in range(0, 16, 4))
+    key = tuple(int.from_bytes(digest[i : i + 4], "little") for i in range(0, 16, 4))
     return np.random.SeedSequence(entropy=int(seed), spawn_key=key)
 
 
@@ -100,8 +101,16 @@ def execute_unit(fn_ref: str, unit: Unit, cfg_dict: dict, stage: str) -> dict:
             digest = output_digest(unit.output)
         except OSError as e:
             status, error = "failed", f"OSError: {unit.output}: cannot read the output back ({e})"
-    result = {"unit": unit.id, "status": status, "error": error, "seed": seed,
-              "seconds": seconds, "counts": counts, "pid": os.getpid(), "sha256": digest}
+    result = {
+        "unit": unit.id,
+        "status": status,
+        "error": error,
+        "seed": seed,
+        "seconds": seconds,
+        "counts": counts,
+        "pid": os.getpid(),
+        "sha256": digest,
+    }
     if digest is not None:
         # the result beside the output, until the driver has recorded it: a driver that dies
         # first (its result in transit) leaves a finished output that the next run can record

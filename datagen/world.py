@@ -8,6 +8,7 @@ for the walls and objects, :func:`datagen.pairs.below_floor` for the floor) and 
 
 mujoco and trimesh are imported inside the functions.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,15 +23,15 @@ from datagen.render import DepthCamera, add_depth_noise
 from datagen.scene import scene_xml
 
 HAND = "hand"
-WALL_HEIGHT_M = 0.06            # datagen.mjcf.tray's default wall height
-PARK_XY_M = 5.0                 # removed objects wait at (5 + k/2, 5, 0.5) m, far outside every view
-HAND_GEOM_GROUP = 4             # hand collision geoms: not drawn by the depth camera or the strip
+WALL_HEIGHT_M = 0.06  # datagen.mjcf.tray's default wall height
+PARK_XY_M = 5.0  # removed objects wait at (5 + k/2, 5, 0.5) m, far outside every view
+HAND_GEOM_GROUP = 4  # hand collision geoms: not drawn by the depth camera or the strip
 
 
 # The hand's speeds and times are the ``eval`` config section itself (``cfg.eval``: approach_m,
 # lift_m, move_speed_m_s, turn_speed_rad_s, approach_speed_m_s, lift_speed_m_s, close_s, hold_s,
 # timestep_s, min_finger_gap_m), read directly: no copy of it here.
-SETTLE_S = 0.2                  # the hand rests this long after each move before it looks again
+SETTLE_S = 0.2  # the hand rests this long after each move before it looks again
 
 
 # --------------------------------------------------------------------------- the world
@@ -43,22 +44,27 @@ class ClutterWorld:
     def __init__(self, records, T_world_object, kept, cfg, strip_size=(320, 240)):
         import mujoco
 
-
         self.cfg = cfg
         self.records = list(records)
         self.gripper = cfg.gripper.model()
-        self.motion = cfg.eval         # speeds and times of the hand (the eval section)
+        self.motion = cfg.eval  # speeds and times of the hand (the eval section)
         cam = cfg.camera
         size = (max(cam.width, strip_size[0]), max(cam.height, strip_size[1]))
         # The scene stage's tray world with the hand added. Newton with a full line search:
         # capping it (20 steps) lets rare first contacts diverge without a MuJoCo warning
         # (measured for the label model, docs/dataset-format.md).
-        xml = scene_xml(self.records, T_world_object, cfg.scenes.tray_size_m, cam.fov_y_deg, size,
-                        self.motion.timestep_s,
-                        assets_xml=franka.hand_assets(self.gripper, HAND, visual=True),
-                        body_xml=franka.hand_body(self.gripper, HAND, pos=(0.0, 0.0, 1.0), visual=True),
-                        options='solver="Newton" iterations="50" ls_iterations="50" impratio="10"',
-                        extra=franka.hand_extra(self.gripper, HAND, cfg.gripper.grip_force_n))
+        xml = scene_xml(
+            self.records,
+            T_world_object,
+            cfg.scenes.tray_size_m,
+            cam.fov_y_deg,
+            size,
+            self.motion.timestep_s,
+            assets_xml=franka.hand_assets(self.gripper, HAND, visual=True),
+            body_xml=franka.hand_body(self.gripper, HAND, pos=(0.0, 0.0, 1.0), visual=True),
+            options='solver="Newton" iterations="50" ls_iterations="50" impratio="10"',
+            extra=franka.hand_extra(self.gripper, HAND, cfg.gripper.grip_force_n),
+        )
         self.model = m = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(m)
         self.mj = mujoco
@@ -110,8 +116,8 @@ class ClutterWorld:
         mj.mj_resetData(m, d)
         for k in range(len(self.records)):
             a = self.obj_qadr[k]
-            d.qpos[a:a + 3] = self.T0[k, :3, 3]
-            d.qpos[a + 3:a + 7] = geo.mat_to_quat(self.T0[k, :3, :3])
+            d.qpos[a : a + 3] = self.T0[k, :3, 3]
+            d.qpos[a + 3 : a + 7] = geo.mat_to_quat(self.T0[k, :3, :3])
         self.present = self.kept0.copy()
         m.body_gravcomp[self.obj_body] = 0.0
         m.geom_contype[:] = self._contype
@@ -126,8 +132,8 @@ class ClutterWorld:
         m = self.model
         for k in np.flatnonzero(mask):
             a = self.obj_qadr[k]
-            self.data.qpos[a:a + 3] = (PARK_XY_M + 0.5 * float(k), PARK_XY_M, 0.5)
-            self.data.qpos[a + 3:a + 7] = (1.0, 0.0, 0.0, 0.0)
+            self.data.qpos[a : a + 3] = (PARK_XY_M + 0.5 * float(k), PARK_XY_M, 0.5)
+            self.data.qpos[a + 3 : a + 7] = (1.0, 0.0, 0.0, 0.0)
             self.data.qvel[self.obj_vadr[k] + np.arange(6)] = 0.0
             m.body_gravcomp[self.obj_body[k]] = 1.0
             g = self.obj_geoms[k]
@@ -148,9 +154,9 @@ class ClutterWorld:
         d.mocap_pos[self.mocap] = T_body[:3, 3]
         d.mocap_quat[self.mocap] = q
         a = self.hand_qadr
-        d.qpos[a:a + 3] = T_body[:3, 3]
-        d.qpos[a + 3:a + 7] = q
-        d.qvel[self.hand_vadr:self.hand_vadr + 6] = 0.0
+        d.qpos[a : a + 3] = T_body[:3, 3]
+        d.qpos[a + 3 : a + 7] = q
+        d.qvel[self.hand_vadr : self.hand_vadr + 6] = 0.0
         half = 0.5 * min(opening_m, self.gripper.max_opening_m)
         for adr in self.finger_qadr:
             d.qpos[adr] = half
@@ -191,7 +197,7 @@ class ClutterWorld:
         M = self.motion
         if ctrl is not None:
             self.data.ctrl[self.grip] = ctrl
-        T0 = self.target_pose() @ self.T_hand_body                         # body frames
+        T0 = self.target_pose() @ self.T_hand_body  # body frames
         T1 = T_target_hand @ self.T_hand_body
         dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
         R = T0[:3, :3].T @ T1[:3, :3]
@@ -199,14 +205,14 @@ class ClutterWorld:
         dur = max(dist / speed_m_s, angle / M.turn_speed_rad_s, 2 * M.timestep_s)
         steps = int(np.ceil(dur / M.timestep_s))
         s = np.arange(1, steps + 1) / steps
-        u = s * s * (3 - 2 * s)                                              # smoothstep
-        du = 6 * s * (1 - s) / dur                                           # d u / dt
-        ddu = (6 - 12 * s) / dur ** 2
+        u = s * s * (3 - 2 * s)  # smoothstep
+        du = 6 * s * (1 - s) / dur  # d u / dt
+        ddu = (6 - 12 * s) / dur**2
         t1, t2 = weld_lead()
         q = geo.quat_slerp(geo.mat_to_quat(T0[:3, :3]), geo.mat_to_quat(T1[:3, :3]), u)
         delta = (T1[:3, 3] - T0[:3, 3])[None]
         pos = T0[:3, 3][None] + (u + t1 * du + t2 * ddu)[:, None] * delta
-        for i in range(steps):                                               # time steps
+        for i in range(steps):  # time steps
             self.data.mocap_pos[self.mocap] = pos[i]
             self.data.mocap_quat[self.mocap] = q[i]
             self.mj.mj_step(self.model, self.data)
@@ -295,8 +301,7 @@ class ClutterWorld:
     def pose_collides(self, checker, T_world_grasp: np.ndarray, width_m: float) -> bool:
         """The hand at a grasp pose and opening against the true scene (walls, objects, floor)."""
 
-        key = (id(checker), tuple(np.flatnonzero(self.in_tray()).tolist()),
-               np.round(self.object_poses(), 9).tobytes())
+        key = (id(checker), tuple(np.flatnonzero(self.in_tray()).tolist()), np.round(self.object_poses(), 9).tobytes())
         if self._env_key != key:
             meshes, transforms = self.environment()
             checker.set_environment(meshes, transforms)
@@ -306,8 +311,7 @@ class ClutterWorld:
         return hit or bool(below_floor(self.gripper, T_world_grasp[None], np.zeros(1), np.array([width_m]))[0, 0])
 
     # ----------------------------------------------------------------- grasp execution
-    def execute(self, T_world_grasp: np.ndarray, width_m: float, frames: list | None = None,
-                target: int = -1) -> dict:
+    def execute(self, T_world_grasp: np.ndarray, width_m: float, frames: list | None = None, target: int = -1) -> dict:
         """Pre-grasp, approach, close, lift, hold. Returns the outcome: ``success`` (the targeted
         object ``target`` rose with the hand and is still held after the hold, fingers not
         closed on nothing), ``lifted`` (every object that rose), ``other_lifted`` (lifted objects
@@ -338,13 +342,16 @@ class ClutterWorld:
         held = gap > M.min_finger_gap_m
         success = bool(0 <= target < len(lifted) and lifted[target] and held)
         other = [int(k) for k in np.flatnonzero(lifted) if k != target]
-        return {"success": success, "lifted": np.flatnonzero(lifted).tolist(), "other_lifted": other,
-                "finger_gap_m": gap, "finite": mjcf.state_finite(self.data)}
+        return {
+            "success": success,
+            "lifted": np.flatnonzero(lifted).tolist(),
+            "other_lifted": other,
+            "finger_gap_m": gap,
+            "finite": mjcf.state_finite(self.data),
+        }
 
 
 def mjcf_warning_name(i: int) -> str:
     import mujoco
 
     return mujoco.mjtWarning(int(i)).name
-
-

@@ -18,6 +18,7 @@ For one watertight mesh in its object frame (metres, origin at the centre of mas
 
 Rays go through trimesh's ``mesh.ray`` (embree through embreex when installed).
 """
+
 from __future__ import annotations
 
 import time
@@ -28,23 +29,24 @@ import numpy as np
 from datagen import geometry as geo
 from datagen.collision import HandCollisionChecker
 
-RAY_OFFSET_M = 1e-5          # rays start this far inside the surface (well above float error)
-SOURCE_NORMAL = 0            # p2 matched along -n1
-SOURCE_CONE = 1              # p2 matched along a direction inside a cone around -n1
+RAY_OFFSET_M = 1e-5  # rays start this far inside the surface (well above float error)
+SOURCE_NORMAL = 0  # p2 matched along -n1
+SOURCE_CONE = 1  # p2 matched along a direction inside a cone around -n1
 
 
 @dataclass
 class PairSet:
     """Matched contact pairs of one mesh, object frame (all arrays have N rows)."""
-    p1: np.ndarray            # (N,3) float64 contact, m
-    p2: np.ndarray            # (N,3) float64 matched contact along -n1, m
-    n1: np.ndarray            # (N,3) float64 outward unit normal at p1
-    n2: np.ndarray            # (N,3) float64 outward unit normal at p2
-    width_m: np.ndarray       # (N,) float64 |p2 - p1|
-    antipodal: np.ndarray     # (N,) float64 |cos a1| * |cos a2|
-    sampled: int = 0          # contacts sampled before matching
-    no_hit: int = 0           # rays that hit nothing or entered the solid first
-    out_of_range: int = 0     # widths outside [min_width_m, max_width_m]
+
+    p1: np.ndarray  # (N,3) float64 contact, m
+    p2: np.ndarray  # (N,3) float64 matched contact along -n1, m
+    n1: np.ndarray  # (N,3) float64 outward unit normal at p1
+    n2: np.ndarray  # (N,3) float64 outward unit normal at p2
+    width_m: np.ndarray  # (N,) float64 |p2 - p1|
+    antipodal: np.ndarray  # (N,) float64 |cos a1| * |cos a2|
+    sampled: int = 0  # contacts sampled before matching
+    no_hit: int = 0  # rays that hit nothing or entered the solid first
+    out_of_range: int = 0  # widths outside [min_width_m, max_width_m]
 
     def __len__(self) -> int:
         return len(self.p1)
@@ -68,7 +70,7 @@ def sample_contacts(mesh, count: int, rng: np.random.Generator, method: str = "a
         face = np.minimum(np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right"), len(tri) - 1)
         u, v = rng.random(count), rng.random(count)
         su = np.sqrt(u)
-        b = np.stack([1.0 - su, su * (1.0 - v), su * v], -1)             # uniform barycentric
+        b = np.stack([1.0 - su, su * (1.0 - v), su * v], -1)  # uniform barycentric
         points = np.einsum("nk,nkj->nj", b, tri[face])
         normals = np.asarray(mesh.face_normals, dtype=np.float64)[face]
     elif method == "vertices":
@@ -89,7 +91,7 @@ def cone_directions(normals, half_angle_deg: float, rng: np.random.Generator) ->
     axis = -geo.normalize(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
     n = len(axis)
     cos_max = np.cos(np.deg2rad(half_angle_deg))
-    c = 1.0 - rng.random(n) * (1.0 - cos_max)                   # cos of the angle to the axis
+    c = 1.0 - rng.random(n) * (1.0 - cos_max)  # cos of the angle to the axis
     phi = 2.0 * np.pi * rng.random(n)
     # an orthonormal basis (u, v) of the plane normal to each axis
     helper = np.where(np.abs(axis[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
@@ -99,8 +101,9 @@ def cone_directions(normals, half_angle_deg: float, rng: np.random.Generator) ->
     return geo.normalize(c[:, None] * axis + s[:, None] * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v))
 
 
-def match_contacts(mesh, points, normals, max_width_m: float, min_width_m: float = 0.0,
-                   offset_m: float = RAY_OFFSET_M, directions=None) -> PairSet:
+def match_contacts(
+    mesh, points, normals, max_width_m: float, min_width_m: float = 0.0, offset_m: float = RAY_OFFSET_M, directions=None
+) -> PairSet:
     """Cast rays from ``points - offset * normals`` along ``-normals`` (or ``directions`` (n,3),
     unit, pointing into the solid); keep exits in range.
 
@@ -128,8 +131,17 @@ def match_contacts(mesh, points, normals, max_width_m: float, min_width_m: float
     in_range = leaves & (width <= max_width_m) & (width >= min_width_m)
     keep = np.flatnonzero(in_range)
     p1, p2, nn1, nn2 = points[keep], hit_pos[keep], normals[keep], n2[keep]
-    return PairSet(p1, p2, nn1, nn2, width[keep], geo.antipodal_score(p1, p2, nn1, nn2),
-                   sampled=n, no_hit=int((~leaves).sum()), out_of_range=int((leaves & ~in_range).sum()))
+    return PairSet(
+        p1,
+        p2,
+        nn1,
+        nn2,
+        width[keep],
+        geo.antipodal_score(p1, p2, nn1, nn2),
+        sampled=n,
+        no_hit=int((~leaves).sum()),
+        out_of_range=int((leaves & ~in_range).sum()),
+    )
 
 
 def finger_opening(width_m, clearance_m: float, max_opening_m: float) -> np.ndarray:
@@ -138,16 +150,30 @@ def finger_opening(width_m, clearance_m: float, max_opening_m: float) -> np.ndar
 
 
 def _concat(a: PairSet, b: PairSet) -> PairSet:
-    return PairSet(*(np.concatenate([getattr(a, k), getattr(b, k)]) for k in
-                     ("p1", "p2", "n1", "n2", "width_m", "antipodal")),
-                   sampled=a.sampled + b.sampled, no_hit=a.no_hit + b.no_hit,
-                   out_of_range=a.out_of_range + b.out_of_range)
+    return PairSet(
+        *(np.concatenate([getattr(a, k), getattr(b, k)]) for k in ("p1", "p2", "n1", "n2", "width_m", "antipodal")),
+        sampled=a.sampled + b.sampled,
+        no_hit=a.no_hit + b.no_hit,
+        out_of_range=a.out_of_range + b.out_of_range,
+    )
 
 
-def analyze_mesh(mesh, gripper, rng: np.random.Generator, *, contacts: int = 2000, sampling: str = "area",
-                 min_width_m: float = 0.002, antipodal_threshold: float = 0.93, approach_angles: int = 64,
-                 clearance_m: float = 0.005, checker=None, environment=None, cone_contacts: int = 0,
-                 cone_half_angle_deg: float = 45.0) -> dict:
+def analyze_mesh(
+    mesh,
+    gripper,
+    rng: np.random.Generator,
+    *,
+    contacts: int = 2000,
+    sampling: str = "area",
+    min_width_m: float = 0.002,
+    antipodal_threshold: float = 0.93,
+    approach_angles: int = 64,
+    clearance_m: float = 0.005,
+    checker=None,
+    environment=None,
+    cone_contacts: int = 0,
+    cone_half_angle_deg: float = 45.0,
+) -> dict:
     """The whole analysis of one mesh.
 
     ``checker``: a :class:`datagen.collision.HandCollisionChecker` for ``gripper`` (built here
@@ -163,8 +189,9 @@ def analyze_mesh(mesh, gripper, rng: np.random.Generator, *, contacts: int = 200
     source = np.full(len(pairs), SOURCE_NORMAL, np.uint8)
     if cone_contacts > 0:
         cpts, cnrm = sample_contacts(mesh, cone_contacts, rng, sampling)
-        cone = match_contacts(mesh, cpts, cnrm, gripper.max_opening_m, min_width_m,
-                              directions=cone_directions(cnrm, cone_half_angle_deg, rng))
+        cone = match_contacts(
+            mesh, cpts, cnrm, gripper.max_opening_m, min_width_m, directions=cone_directions(cnrm, cone_half_angle_deg, rng)
+        )
         pairs = _concat(pairs, cone)
         source = np.concatenate([source, np.full(len(cone), SOURCE_CONE, np.uint8)])
     t1 = time.perf_counter()
@@ -177,19 +204,32 @@ def analyze_mesh(mesh, gripper, rng: np.random.Generator, *, contacts: int = 200
     # every kept pair is checked: they are exactly the pairs the fingers can straddle, and
     # labelling / scene negatives need the approach mask whatever the analytic score
     T0 = geo.grasp_frames(pairs.p1, pairs.p2, np.zeros(1))[:, 0]
-    collides = checker.grasp_collisions(T0, angles, finger_opening(pairs.width_m, clearance_m,
-                                                                    gripper.max_opening_m))
+    collides = checker.grasp_collisions(T0, angles, finger_opening(pairs.width_m, clearance_m, gripper.max_opening_m))
     t3 = time.perf_counter()
     analytic_ok = (pairs.antipodal >= antipodal_threshold) & (pairs.width_m <= gripper.max_opening_m)
     free = ~collides
     return {
-        "p1": pairs.p1, "p2": pairs.p2, "n1": pairs.n1, "n2": pairs.n2, "width_m": pairs.width_m,
-        "antipodal": pairs.antipodal, "analytic_ok": analytic_ok, "approach_angles": angles,
-        "collision_free": free, "source": source,
-        "counts": {"contacts": pairs.sampled, "cone_pairs": int((source == SOURCE_CONE).sum()), "no_hit": pairs.no_hit, "out_of_range": pairs.out_of_range,
-                   "pairs": len(pairs), "analytic_ok": int(analytic_ok.sum()), "poses": int(free.size),
-                   "collision_free": int(free.sum()),
-                   "analytic_ok_free": int((free & analytic_ok[:, None]).any(1).sum()),
-                   "fcl_calls": checker.stats.fcl_calls - calls0},
+        "p1": pairs.p1,
+        "p2": pairs.p2,
+        "n1": pairs.n1,
+        "n2": pairs.n2,
+        "width_m": pairs.width_m,
+        "antipodal": pairs.antipodal,
+        "analytic_ok": analytic_ok,
+        "approach_angles": angles,
+        "collision_free": free,
+        "source": source,
+        "counts": {
+            "contacts": pairs.sampled,
+            "cone_pairs": int((source == SOURCE_CONE).sum()),
+            "no_hit": pairs.no_hit,
+            "out_of_range": pairs.out_of_range,
+            "pairs": len(pairs),
+            "analytic_ok": int(analytic_ok.sum()),
+            "poses": int(free.size),
+            "collision_free": int(free.sum()),
+            "analytic_ok_free": int((free & analytic_ok[:, None]).any(1).sum()),
+            "fcl_calls": checker.stats.fcl_calls - calls0,
+        },
         "seconds": {"pairs": t1 - t0, "environment": t2 - t1, "collision": t3 - t2},
     }

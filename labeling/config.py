@@ -2,6 +2,7 @@
 (``labeling.antipodal``) and the physical trials (``labeling.physics``, which reads the label
 section directly: solver, motion, world variation, success criterion). Nested in the root schema
 (:class:`datagen.config.Config`)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -12,14 +13,14 @@ from datagen.configbase import bounded, check_range
 
 @dataclass
 class AnalyzeConfig:
-    contacts: int = bounded(2000, ge=1)                 # surface contacts sampled per object
-    sampling: str = "area"               # area | vertices
+    contacts: int = bounded(2000, ge=1)  # surface contacts sampled per object
+    sampling: str = "area"  # area | vertices
     min_width_m: float = bounded(0.002, ge=0)
-    antipodal_threshold: float = 0.93    # s >= threshold passes analytically
-    approach_angles: int = bounded(64, ge=1)            # over 2 pi about the grasp axis
-    batch_poses: int = bounded(4096, ge=1)              # poses per FCL query round
-    collision_geometry: str = "mesh"     # mesh (visual mesh, FCL triangle soup) | hulls (convex hulls, solids)
-    cover_spacing_m: float = bounded(0.004, gt=0)       # collision pre-filter point spacing: speed only, never the result
+    antipodal_threshold: float = 0.93  # s >= threshold passes analytically
+    approach_angles: int = bounded(64, ge=1)  # over 2 pi about the grasp axis
+    batch_poses: int = bounded(4096, ge=1)  # poses per FCL query round
+    collision_geometry: str = "mesh"  # mesh (visual mesh, FCL triangle soup) | hulls (convex hulls, solids)
+    cover_spacing_m: float = bounded(0.004, gt=0)  # collision pre-filter point spacing: speed only, never the result
     # friction-cone sampler: contacts matched along a direction inside a cone around -n
     # (half-angle 45 deg: the friction cone of mu = 1, the top of label.friction_range, so the
     # pairs span held and slipping grasps at every friction the trials draw)
@@ -45,20 +46,20 @@ class AnalyzeConfig:
 class LabelConfig:
     # Trial budget (the embedded demo, 6 objects, labels in well under a minute on 2 cores;
     # a full set is a cluster job: the stage prints the trials and core-hours it implies).
-    pairs_per_object: int = bounded(48, ge=1)           # pairs drawn per object (farthest-point spread in each stratum)
-    angles_per_pair: int = bounded(4, ge=1)             # collision-free approach angles tried per pair
+    pairs_per_object: int = bounded(48, ge=1)  # pairs drawn per object (farthest-point spread in each stratum)
+    angles_per_pair: int = bounded(4, ge=1)  # collision-free approach angles tried per pair
     # budget shares of the strata: analytic passes, near misses, pairs well below the threshold,
     # friction-cone sampler pairs (labeling.planning.strata); unused shares go to the others
     stratum_fractions: List[float] = field(default_factory=lambda: [0.25, 0.25, 0.2, 0.3])
-    near_miss_min_antipodal: float = bounded(0.6, ge=0, le=1) # lowest antipodal score of a near miss
-    trials: int = bounded(4, ge=1)                      # K trials per (pair, angle): 1 nominal + K-1 perturbed
-    quality_threshold: float = bounded(0.5, ge=0, le=1)       # label = success fraction >= threshold
+    near_miss_min_antipodal: float = bounded(0.6, ge=0, le=1)  # lowest antipodal score of a near miss
+    trials: int = bounded(4, ge=1)  # K trials per (pair, angle): 1 nominal + K-1 perturbed
+    quality_threshold: float = bounded(0.5, ge=0, le=1)  # label = success fraction >= threshold
     # Simulator (labeling/physics.py; checked against a 1 ms reference by tests and benchmark)
     timestep_s: float = bounded(0.002, gt=0)
-    solver: str = "Newton"               # Newton | CG | PGS
-    solver_iterations: int = bounded(20, ge=1)          # cap; Newton converges in ~1.5 iterations here
-    ls_iterations: int = bounded(50, ge=1)              # line-search cap; fewer lets the solve diverge at contact
-    impratio: float = bounded(10.0, gt=0)               # friction-to-normal impedance ratio (elliptic cones)
+    solver: str = "Newton"  # Newton | CG | PGS
+    solver_iterations: int = bounded(20, ge=1)  # cap; Newton converges in ~1.5 iterations here
+    ls_iterations: int = bounded(50, ge=1)  # line-search cap; fewer lets the solve diverge at contact
+    impratio: float = bounded(10.0, gt=0)  # friction-to-normal impedance ratio (elliptic cones)
     # Motion of one trial (VGN's approach/close/lift plus a shake)
     approach_m: float = bounded(0.05, ge=0)
     approach_s: float = bounded(0.25, gt=0)
@@ -66,47 +67,54 @@ class LabelConfig:
     lift_m: float = bounded(0.10, ge=0)
     lift_s: float = bounded(0.4, gt=0)
     shake_s: float = bounded(0.5, ge=0)
-    shake_amplitude_m: float = bounded(0.03, ge=0)      # circle radius in the vertical plane: peak 3 g at 5 Hz
-    shake_amplitude_deg: float = bounded(10.0, ge=0)    # wobble about the hand's x and y axes
+    shake_amplitude_m: float = bounded(0.03, ge=0)  # circle radius in the vertical plane: peak 3 g at 5 Hz
+    shake_amplitude_deg: float = bounded(10.0, ge=0)  # wobble about the hand's x and y axes
     shake_hz: float = bounded(5.0, ge=0)
-    support: str = "touch"               # the object's weight acts from: touch (fingers reach it) | lift
+    support: str = "touch"  # the object's weight acts from: touch (fingers reach it) | lift
     # Contact model of the pads (patch: several points over the pad, point: one per pad) and
     # the model every candidate is also run under, to flag model-sensitive labels (none: skip)
     contact_model: str = "patch"
     compare_contact_model: str = "point"
     # The world varies between trials 1..K-1 (trial 0 is nominal); ranges and their sources
     # in docs/dataset-format.md (labels)
-    jitter_m: float = bounded(0.003, ge=0)              # translation, uniform in a ball of this radius
-    jitter_deg: float = bounded(3.0, ge=0)              # rotation about a uniform axis, angle uniform in [0, this]
-    friction_range: List[float] = field(default_factory=lambda: [0.2, 1.0])    # sliding friction, uniform
+    jitter_m: float = bounded(0.003, ge=0)  # translation, uniform in a ball of this radius
+    jitter_deg: float = bounded(3.0, ge=0)  # rotation about a uniform axis, angle uniform in [0, this]
+    friction_range: List[float] = field(default_factory=lambda: [0.2, 1.0])  # sliding friction, uniform
     density_range: List[float] = field(default_factory=lambda: [150.0, 1100.0])  # kg/m^3, log-uniform
-    com_offset_fraction: float = bounded(0.2, ge=0, le=1)     # COM offset per axis, uniform in +- this x half extent
+    com_offset_fraction: float = bounded(0.2, ge=0, le=1)  # COM offset per axis, uniform in +- this x half extent
     # Success criterion at the end of the shake
-    min_finger_gap_m: float = bounded(0.002, ge=0)      # fingers closed further than this: object lost
-    max_slip_m: float = bounded(0.02, ge=0)             # object box corners moved less than this in the hand frame
-    max_turn_deg: float = bounded(15.0, ge=0)           # the grasp axis turned less than this in the hand while closing
-    threads: int = bounded(1, ge=1)                     # rollout threads per unit (units already run one per core)
+    min_finger_gap_m: float = bounded(0.002, ge=0)  # fingers closed further than this: object lost
+    max_slip_m: float = bounded(0.02, ge=0)  # object box corners moved less than this in the hand frame
+    max_turn_deg: float = bounded(15.0, ge=0)  # the grasp axis turned less than this in the hand while closing
+    threads: int = bounded(1, ge=1)  # rollout threads per unit (units already run one per core)
 
     def check(self):
-        out = []                         # bounds of single values: bounded() fields
+        out = []  # bounds of single values: bounded() fields
         if self.trials > 255:
             out.append(("label.trials", f"must be <= 255 (stored as uint8 counts), got {self.trials}"))
         if self.solver not in ("Newton", "CG", "PGS"):
             out.append(("label.solver", f"must be Newton, CG or PGS, got {self.solver!r}"))
         fr = list(self.stratum_fractions)
         if len(fr) != 4 or any(not (0 <= x <= 1) for x in fr) or sum(fr) <= 0:
-            out.append(("label.stratum_fractions", f"must be 4 shares in [0, 1] (analytic, near_miss, below, "
-                                                   f"cone) with a positive sum, got {fr}"))
+            out.append(
+                (
+                    "label.stratum_fractions",
+                    f"must be 4 shares in [0, 1] (analytic, near_miss, below, cone) with a positive sum, got {fr}",
+                )
+            )
         if self.support not in ("touch", "lift"):
             out.append(("label.support", f"must be touch or lift, got {self.support!r}"))
         if self.contact_model not in ("patch", "point"):
             out.append(("label.contact_model", f"must be patch or point, got {self.contact_model!r}"))
         if self.compare_contact_model not in ("patch", "point", "none"):
-            out.append(("label.compare_contact_model",
-                        f"must be patch, point or none, got {self.compare_contact_model!r}"))
+            out.append(("label.compare_contact_model", f"must be patch, point or none, got {self.compare_contact_model!r}"))
         if self.timestep_s > 0.005:
-            out.append(("label.timestep_s", f"must be <= 0.005 (the contact and weld time constants, "
-                                            f"0.01 s, need 2 steps), got {self.timestep_s}"))
+            out.append(
+                (
+                    "label.timestep_s",
+                    f"must be <= 0.005 (the contact and weld time constants, 0.01 s, need 2 steps), got {self.timestep_s}",
+                )
+            )
         check_range(self.friction_range, "label.friction_range", out, lo=0.0)
         check_range(self.density_range, "label.density_range", out, lo=1.0)
         return out

@@ -1,6 +1,7 @@
 """What the trials decide: per-angle counts and the pair-level label rule (:func:`pair_labels`,
 pooled over a pair's tried angles) and the label arrays of an object (:func:`aggregate`).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -38,13 +39,16 @@ def pair_labels(trials: np.ndarray, success: np.ndarray, threshold: float) -> di
     best = frac.max(axis=1) if A else np.full(N, -1.0)
     tot = trials.sum(axis=1)
     quality = np.where(tot > 0, success.sum(axis=1) / np.maximum(tot, 1), np.nan).astype(np.float32)
-    return {"quality": quality, "label": np.nan_to_num(quality, nan=-1.0) >= threshold,
-            "quality_best": np.where(best >= 0, best, np.nan).astype(np.float32),
-            "angle_quality": np.where(frac >= 0, frac, np.nan).astype(np.float32), "tried": tot > 0}
+    return {
+        "quality": quality,
+        "label": np.nan_to_num(quality, nan=-1.0) >= threshold,
+        "quality_best": np.where(best >= 0, best, np.nan).astype(np.float32),
+        "angle_quality": np.where(frac >= 0, frac, np.nan).astype(np.float32),
+        "tried": tot > 0,
+    }
 
 
-def aggregate(plan: Plan, results: Results, shape: tuple[int, int], threshold: float,
-              alt: Results | None = None) -> dict:
+def aggregate(plan: Plan, results: Results, shape: tuple[int, int], threshold: float, alt: Results | None = None) -> dict:
     """Per-candidate counts scattered into the analysis grid and the per-pair labels.
 
     Returns trials, success, invalid (N,A) uint8; quality (N,) float32 = success fraction over
@@ -57,17 +61,18 @@ def aggregate(plan: Plan, results: Results, shape: tuple[int, int], threshold: f
     labels differ; angle_flip (N,A) bool the same per candidate (pair, angle)."""
     trials, success, invalid = _per_angle(plan, results, shape)
     out = {"trials": trials, "success": success, "invalid": invalid, **pair_labels(trials, success, threshold)}
-    out["stratum"] = (plan.stratum if plan.stratum is not None
-                      else np.full(shape[0], STRATUM_NONE, np.uint8))
+    out["stratum"] = plan.stratum if plan.stratum is not None else np.full(shape[0], STRATUM_NONE, np.uint8)
     if alt is not None:
         at, asu, _ = _per_angle(plan, alt, shape)
         lab2 = pair_labels(at, asu, threshold)
         both = (trials > 0) & (at > 0)
         good = success >= threshold * np.maximum(trials, 1)
         good2 = asu >= threshold * np.maximum(at, 1)
-        out.update(alt_trials=at, alt_success=asu, alt_label=lab2["label"],
-                   model_flip=out["tried"] & lab2["tried"] & (out["label"] != lab2["label"]),
-                   angle_flip=both & (good != good2))
+        out.update(
+            alt_trials=at,
+            alt_success=asu,
+            alt_label=lab2["label"],
+            model_flip=out["tried"] & lab2["tried"] & (out["label"] != lab2["label"]),
+            angle_flip=both & (good != good2),
+        )
     return out
-
-

@@ -4,6 +4,7 @@ object's weight is carried (:func:`support_steps`), the hand's grasp-frame traje
 (:func:`grasp_trajectory`) and the mocap targets that make the welded hand follow it
 (:func:`weld_targets`). Quaternion algebra is :mod:`datagen.geometry`'s.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -49,7 +50,7 @@ def motion_profile(motion: LabelConfig, dt: float) -> dict:
         "tilt_x": ang * np.sin(phase),
         "tilt_y": ang * np.cos(phase),
         "closing": step >= na,
-        "weightless": step < na + nc,         # the "lift" protocol; "touch": see support_steps
+        "weightless": step < na + nc,  # the "lift" protocol; "touch": see support_steps
     }
 
 
@@ -80,8 +81,8 @@ def grasp_trajectory(T_world_grasp: np.ndarray, profile: dict) -> tuple[np.ndarr
     (w,x,y,z); the hand body of :mod:`datagen.franka` has its origin at this frame."""
     T = np.asarray(T_world_grasp, dtype=np.float64)
     R0 = T[:, :3, :3]
-    q0 = geo.mat_to_quat(R0)                                             # (B,4)
-    qs = geo.quat_mul(geo.quat_about_axis(0, profile["tilt_x"]), geo.quat_about_axis(1, profile["tilt_y"]))   # (S+1,4) grasp frame
+    q0 = geo.mat_to_quat(R0)  # (B,4)
+    qs = geo.quat_mul(geo.quat_about_axis(0, profile["tilt_x"]), geo.quat_about_axis(1, profile["tilt_y"]))  # (S+1,4) grasp frame
     pos = T[:, None, :3, 3] - R0[:, None, :, 2] * profile["back"][None, :, None]
     pos = pos + np.stack([profile["side"], np.zeros_like(profile["up"]), profile["up"]], -1)[None]
     return pos, geo.quat_mul(q0[:, None, :], qs[None, :, :])
@@ -97,16 +98,14 @@ def weld_targets(pos: np.ndarray, quat: np.ndarray, dt: float, lead: tuple[float
     (``lead`` from :func:`datagen.franka.weld_lead`). Rotations: the same, with body rates,
     composed on the right."""
     t1, t2 = lead
-    prev = np.concatenate([pos[:, :1], pos[:, :-2]], axis=1)            # x_{k-1} (at rest before 0)
+    prev = np.concatenate([pos[:, :1], pos[:, :-2]], axis=1)  # x_{k-1} (at rest before 0)
     x, nxt = pos[:, :-1], pos[:, 1:]
     v = (x - prev) / dt
     a = (nxt - 2.0 * x + prev) / (dt * dt)
     target_pos = x + t1 * v + t2 * a
     qprev = np.concatenate([quat[:, :1], quat[:, :-2]], axis=1)
     q, qnxt = quat[:, :-1], quat[:, 1:]
-    w = geo.quat_log_relative(qprev, q) / dt                                         # body rate over [k-1, k]
-    w_next = geo.quat_log_relative(q, qnxt) / dt                                     # body rate over [k, k+1]
+    w = geo.quat_log_relative(qprev, q) / dt  # body rate over [k-1, k]
+    w_next = geo.quat_log_relative(q, qnxt) / dt  # body rate over [k, k+1]
     target_quat = geo.quat_mul(q, geo.quat_exp(t1 * w + t2 * (w_next - w) / dt))
     return target_pos, target_quat
-
-

@@ -51,6 +51,7 @@ iterations or 20 line-search steps the solve diverges on a few per cent of the f
 and launches the object, silently). :func:`labeling.trials.reference_settings` is the fine setting (1 ms,
 100/50 iterations) the labels are checked against (tests, ``benchmarks/label.py``).
 """
+
 from __future__ import annotations
 
 import copy
@@ -71,10 +72,16 @@ class GraspSim:
 
     rec: :class:`datagen.catalog.ObjectRecord`; ``threads`` > 1 runs a rollout thread pool."""
 
-    def __init__(self, rec, gripper: Gripper = Gripper(), grip_force_n: float = 70.0,
-                 settings: LabelConfig | None = None, threads: int = 1, contact: ContactModel = ContactModel()):
+    def __init__(
+        self,
+        rec,
+        gripper: Gripper = Gripper(),
+        grip_force_n: float = 70.0,
+        settings: LabelConfig | None = None,
+        threads: int = 1,
+        contact: ContactModel = ContactModel(),
+    ):
         import mujoco
-
 
         settings = LabelConfig() if settings is None else settings
         self.rec, self.gripper, self.settings, self.threads = rec, gripper, settings, int(threads)
@@ -85,13 +92,17 @@ class GraspSim:
         obj = mjcf.object_body(rec, "obj", free=True).replace('<body name="obj"', '<body name="obj" simple="false"', 1)
         body = franka.hand_body(gripper) + obj
         assets = franka.hand_assets(gripper) + mjcf.object_assets(rec, "obj")
-        xml = mjcf.world(body, assets, timestep=settings.timestep_s, options=solver_options(settings),
-                         extra=franka.hand_extra(gripper, grip_force_n=grip_force_n))
+        xml = mjcf.world(
+            body,
+            assets,
+            timestep=settings.timestep_s,
+            options=solver_options(settings),
+            extra=franka.hand_extra(gripper, grip_force_n=grip_force_n),
+        )
         m = mujoco.MjModel.from_xml_string(xml)
         # One contact model for every geom (hand and object): the pair's friction is then the
         # trial's friction, and the solref is the same at every time step (see datagen.franka).
-        m.geom_friction[:] = (franka.FINGER_FRICTION[0], contact.torsion_per_mu * franka.FINGER_FRICTION[0],
-                              contact.rolling_m)
+        m.geom_friction[:] = (franka.FINGER_FRICTION[0], contact.torsion_per_mu * franka.FINGER_FRICTION[0], contact.rolling_m)
         m.geom_solref[:] = franka.CONTACT_SOLREF
         m.geom_solimp[:] = franka.CONTACT_SOLIMP
         m.geom_condim[:] = 6
@@ -113,8 +124,12 @@ class GraspSim:
         half = 0.5 * np.asarray(rec.extents_m, dtype=np.float64)
         self.corners = half * np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
         self.spec_full = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        parts = [("ctrl", mujoco.mjtState.mjSTATE_CTRL), ("xfrc", mujoco.mjtState.mjSTATE_XFRC_APPLIED),
-                 ("mocap_pos", mujoco.mjtState.mjSTATE_MOCAP_POS), ("mocap_quat", mujoco.mjtState.mjSTATE_MOCAP_QUAT)]
+        parts = [
+            ("ctrl", mujoco.mjtState.mjSTATE_CTRL),
+            ("xfrc", mujoco.mjtState.mjSTATE_XFRC_APPLIED),
+            ("mocap_pos", mujoco.mjtState.mjSTATE_MOCAP_POS),
+            ("mocap_quat", mujoco.mjtState.mjSTATE_MOCAP_QUAT),
+        ]
         self.spec_ctrl = int(sum(int(b) for _, b in parts))
         # offsets of each component in the control vector (MuJoCo orders them by bit)
         self.ctrl_at, at = {}, 0
@@ -160,12 +175,12 @@ class GraspSim:
         B, S = len(trials), pos.shape[1]
         opening = np.minimum(trials.opening_m, self.gripper.max_opening_m)
         x0 = np.tile(self.state0, (B, 1))
-        qpos = x0[:, 1:1 + self.model.nq]                 # view: state = [time, qpos, qvel, ...]
-        qpos[:, self.hand_qpos:self.hand_qpos + 3] = pos_d[:, 0]
-        qpos[:, self.hand_qpos + 3:self.hand_qpos + 7] = quat_d[:, 0]
+        qpos = x0[:, 1 : 1 + self.model.nq]  # view: state = [time, qpos, qvel, ...]
+        qpos[:, self.hand_qpos : self.hand_qpos + 3] = pos_d[:, 0]
+        qpos[:, self.hand_qpos + 3 : self.hand_qpos + 7] = quat_d[:, 0]
         qpos[:, self.finger_qpos] = franka.hand_qpos(opening)
-        qpos[:, self.obj_qpos:self.obj_qpos + 3] = T_world_obj[:, :3, 3]
-        qpos[:, self.obj_qpos + 3:self.obj_qpos + 7] = geo.mat_to_quat(T_world_obj[:, :3, :3])
+        qpos[:, self.obj_qpos : self.obj_qpos + 3] = T_world_obj[:, :3, 3]
+        qpos[:, self.obj_qpos + 3 : self.obj_qpos + 7] = geo.mat_to_quat(T_world_obj[:, :3, :3])
         u = np.zeros((B, S, self.ncontrol))
         c = self.ctrl_at
         u[:, :, c["ctrl"]] = np.where(prof["closing"][None, :], franka.CLOSE_CTRL_M, 0.5 * opening[:, None])
@@ -173,8 +188,8 @@ class GraspSim:
         weight = self.mass0 * trials.mass_scale * GRAVITY
         held = np.arange(S)[None, :] < support_steps(motion, trials, dt, self.grip_force_n)[:, None]
         u[:, :, c["xfrc"] + 6 * self.obj_body + 2] = weight[:, None] * held
-        u[:, :, c["mocap_pos"]:c["mocap_pos"] + 3] = pos
-        u[:, :, c["mocap_quat"]:c["mocap_quat"] + 4] = quat
+        u[:, :, c["mocap_pos"] : c["mocap_pos"] + 3] = pos
+        u[:, :, c["mocap_quat"] : c["mocap_quat"] + 4] = quat
         prof = dict(prof, support_steps=held.sum(axis=1), axis_obj=trials.T_obj_grasp[:, :3, 1].copy())
         return x0, u, prof
 
@@ -186,8 +201,7 @@ class GraspSim:
         criterion = motion if criterion is None else criterion
         S = trial_steps(motion, self.settings.timestep_s)
         batch = max(1, MAX_BATCH_STEPS // S)
-        parts = [self._run_batch(trials.take(slice(i, i + batch)), motion, criterion)
-                 for i in range(0, len(trials), batch)]
+        parts = [self._run_batch(trials.take(slice(i, i + batch)), motion, criterion) for i in range(0, len(trials), batch)]
         if not parts:
             e = np.zeros(0)
             return Results(e.astype(bool), e.astype(bool), e, e, e)
@@ -198,15 +212,14 @@ class GraspSim:
         batches; a loop over the batch's models, not over steps)."""
         while len(self._models) < len(trials):
             self._models.append(copy.deepcopy(self.model))
-        models = self._models[:len(trials)]
+        models = self._models[: len(trials)]
         import mujoco
 
         tors = self.contact.torsion_per_mu
         for mdl, mu, s, com in zip(models, trials.friction, trials.mass_scale, trials.com_offset, strict=False):
             mdl.geom_friction[:, 0] = mu
             mdl.geom_friction[:, 1] = tors * mu
-            if (mdl.body_mass[self.obj_body] != self.mass0 * s
-                    or np.any(mdl.body_ipos[self.obj_body] != self.ipos0 + com)):
+            if mdl.body_mass[self.obj_body] != self.mass0 * s or np.any(mdl.body_ipos[self.obj_body] != self.ipos0 + com):
                 mdl.body_mass[self.obj_body] = self.mass0 * s
                 mdl.body_inertia[self.obj_body] = self.inertia0 * s
                 mdl.body_ipos[self.obj_body] = self.ipos0 + com
@@ -239,12 +252,12 @@ class GraspSim:
         finite = np.isfinite(state).all(axis=(1, 2))
         # rollout stops a trajectory at its first warning and repeats that state: time stalls
         valid = finite & (np.abs(state[:, -1, 0] - self.state0[0] - S * dt) < 0.5 * dt)
-        qpos = np.nan_to_num(state[:, :, 1:1 + self.model.nq])
+        qpos = np.nan_to_num(state[:, :, 1 : 1 + self.model.nq])
         close_end, end = qpos[:, na + nc - 1], qpos[:, -1]
 
         def corners_in_hand(q):
-            p_h, q_h = q[:, self.hand_qpos:self.hand_qpos + 3], q[:, self.hand_qpos + 3:self.hand_qpos + 7]
-            p_o, q_o = q[:, self.obj_qpos:self.obj_qpos + 3], q[:, self.obj_qpos + 3:self.obj_qpos + 7]
+            p_h, q_h = q[:, self.hand_qpos : self.hand_qpos + 3], q[:, self.hand_qpos + 3 : self.hand_qpos + 7]
+            p_o, q_o = q[:, self.obj_qpos : self.obj_qpos + 3], q[:, self.obj_qpos + 3 : self.obj_qpos + 7]
             R_h, R_o = geo.quat_to_mat(geo.quat_or_identity(q_h)), geo.quat_to_mat(geo.quat_or_identity(q_o))
             world = p_o[:, None, :] + np.einsum("bij,kj->bki", R_o, self.corners)
             return np.einsum("bji,bkj->bki", R_h, world - p_h[:, None, :])
@@ -253,18 +266,18 @@ class GraspSim:
         gap = end[:, self.finger_qpos].sum(-1)
         turn = np.zeros(len(state))
         if "axis_obj" in prof:
+
             def axis_in_hand(q):
-                R_h = geo.quat_to_mat(geo.quat_or_identity(q[:, self.hand_qpos + 3:self.hand_qpos + 7]))
-                R_o = geo.quat_to_mat(geo.quat_or_identity(q[:, self.obj_qpos + 3:self.obj_qpos + 7]))
+                R_h = geo.quat_to_mat(geo.quat_or_identity(q[:, self.hand_qpos + 3 : self.hand_qpos + 7]))
+                R_o = geo.quat_to_mat(geo.quat_or_identity(q[:, self.obj_qpos + 3 : self.obj_qpos + 7]))
                 return np.einsum("bji,bjk,bk->bi", R_h, R_o, prof["axis_obj"])
+
             # before the fingers move (end of the approach) against the end of closing; the
             # axis has no sign (a half turn about z maps the hand onto itself)
             c = np.abs(np.sum(axis_in_hand(qpos[:, max(na - 1, 0)]) * axis_in_hand(close_end), -1))
             turn = np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
-        success = (valid & (gap > criterion.min_finger_gap_m) & (slip < criterion.max_slip_m)
-                   & (turn < criterion.max_turn_deg))
-        return Results(valid, success, np.where(valid, gap, np.nan), np.where(valid, slip, np.nan),
-                       np.where(valid, turn, np.nan))
+        success = valid & (gap > criterion.min_finger_gap_m) & (slip < criterion.max_slip_m) & (turn < criterion.max_turn_deg)
+        return Results(valid, success, np.where(valid, gap, np.nan), np.where(valid, slip, np.nan), np.where(valid, turn, np.nan))
 
     # ---------------------------------------------------------------- measurement
     def rollout_limit(self, trials: Trials, motion: LabelConfig | None = None, repeats: int = 1) -> tuple[float, int]:
@@ -283,7 +296,7 @@ class GraspSim:
                 sub = trials.take(slice(i, i + batch))
                 x0, u, _ = self.inputs(sub, motion)
                 models = self._models_for(sub)
-                t0 = time.process_time()          # CPU time: the rollout runs in this thread
+                t0 = time.process_time()  # CPU time: the rollout runs in this thread
                 self.simulate(x0, u, models)
                 spent += time.process_time() - t0
                 n += len(sub)

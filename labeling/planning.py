@@ -3,6 +3,7 @@ drawn in strata that span the verdicts (:func:`strata`, :func:`allocate`) and th
 object's analysis (:func:`plan_trials` -> :class:`Plan`). See :mod:`labeling.physics` for the
 trial itself.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -32,8 +33,7 @@ def nominal_density(label: LabelConfig) -> float:
     return float(np.sqrt(label.density_range[0] * label.density_range[1]))
 
 
-def sample_variation(label: LabelConfig, rng: np.random.Generator, count: int, trials: int, density0: float,
-                     extents_m) -> dict:
+def sample_variation(label: LabelConfig, rng: np.random.Generator, count: int, trials: int, density0: float, extents_m) -> dict:
     """Perturbations of ``count`` candidates x ``trials`` trials -> (count*trials,) rows,
     candidate-major: T_jitter (n,4,4), friction (n,), mass_scale (n,) (drawn density /
     ``density0``, the density the object's record was built with), com_offset (n,3).
@@ -62,13 +62,19 @@ def sample_variation(label: LabelConfig, rng: np.random.Generator, count: int, t
     return {"T_jitter": T, "friction": friction, "mass_scale": density / float(density0), "com_offset": com}
 
 
-def variation_trials(label: LabelConfig, rng, T_obj_grasp, opening_m, width_m, K: int, density0: float,
-                     extents_m) -> Trials:
+def variation_trials(label: LabelConfig, rng, T_obj_grasp, opening_m, width_m, K: int, density0: float, extents_m) -> Trials:
     """K perturbed trials (candidate-major, :func:`sample_variation`) of each candidate (C,4,4),
     (C,), (C,)."""
     v = sample_variation(label, rng, len(T_obj_grasp), K, density0, extents_m)
-    return Trials(np.repeat(T_obj_grasp, K, axis=0), np.repeat(opening_m, K), v["T_jitter"], v["friction"],
-                  v["mass_scale"], v["com_offset"], np.repeat(width_m, K))
+    return Trials(
+        np.repeat(T_obj_grasp, K, axis=0),
+        np.repeat(opening_m, K),
+        v["T_jitter"],
+        v["friction"],
+        v["mass_scale"],
+        v["com_offset"],
+        np.repeat(width_m, K),
+    )
 
 
 def farthest_points(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -85,7 +91,7 @@ def spread_angles(free: np.ndarray, count: int, rng: np.random.Generator) -> tup
     mask (P,count) bool (False where a row has fewer free angles than ``count``)."""
     free = np.asarray(free, dtype=bool)
     P = len(free)
-    order = np.argsort(~free, axis=1, kind="stable")       # free indices first, ascending
+    order = np.argsort(~free, axis=1, kind="stable")  # free indices first, ascending
     c = free.sum(axis=1)
     j = np.arange(count)
     pos = np.floor((j[None, :] + rng.random(P)[:, None]) * c[:, None] / count).astype(np.int64)
@@ -96,7 +102,7 @@ def spread_angles(free: np.ndarray, count: int, rng: np.random.Generator) -> tup
 
 
 STRATA = ("analytic", "near_miss", "below", "cone")
-STRATUM_NONE = 255               # a pair the budget did not draw
+STRATUM_NONE = 255  # a pair the budget did not draw
 
 
 def strata(analysis: dict, near_miss_min_antipodal: float) -> np.ndarray:
@@ -123,9 +129,9 @@ def allocate(total: int, fractions, available) -> np.ndarray:
     f = np.asarray(fractions, dtype=np.float64)
     avail = np.asarray(available, dtype=np.int64)
     want = np.floor(total * f / max(f.sum(), 1e-12) + 0.5).astype(np.int64)
-    want[np.argmax(f)] += total - want.sum()                    # rounding: the sum is the total
+    want[np.argmax(f)] += total - want.sum()  # rounding: the sum is the total
     n = np.minimum(np.maximum(want, 0), avail)
-    for _ in range(len(f) + 1):                                 # at most one round per stratum
+    for _ in range(len(f) + 1):  # at most one round per stratum
         left = total - n.sum()
         spare = avail - n
         if left <= 0 or spare.sum() == 0:
@@ -147,6 +153,7 @@ class Plan:
     not drawn); eligible: number of analytic passes with at least one collision-free angle;
     candidates_all: collision-free (pair, angle) candidates among them (the exhaustive budget);
     available (4,) pairs with a free angle per stratum."""
+
     pair: np.ndarray
     angle: np.ndarray
     trials: Trials
@@ -157,8 +164,7 @@ class Plan:
     available: np.ndarray | None = None
 
 
-def plan_trials(analysis: dict, label, gripper: Gripper, clearance_m: float, rng: np.random.Generator,
-                rec=None) -> Plan:
+def plan_trials(analysis: dict, label, gripper: Gripper, clearance_m: float, rng: np.random.Generator, rec=None) -> Plan:
     """Choose pairs, angles and perturbations for one object from its analysis arrays.
 
     analysis: p1, p2 (N,3), width_m (N,), analytic_ok (N,), approach_angles (A,),
@@ -199,7 +205,13 @@ def plan_trials(analysis: dict, label, gripper: Gripper, clearance_m: float, rng
         pts = np.vstack([p1, p2]) if N else np.zeros((1, 3))
         extents = pts.max(0) - pts.min(0)
     trials = variation_trials(label, rng, T_obj_grasp, opening, width, K, density0, extents)
-    return Plan(pair.astype(np.int64), angle.astype(np.int64), trials, K, int(len(eligible)),
-                int(free[eligible].sum()), stratum, np.array([len(p) for p in pools], np.int64))
-
-
+    return Plan(
+        pair.astype(np.int64),
+        angle.astype(np.int64),
+        trials,
+        K,
+        int(len(eligible)),
+        int(free[eligible].sum()),
+        stratum,
+        np.array([len(p) for p in pools], np.int64),
+    )

@@ -10,6 +10,7 @@ Units of counting: a *pair* is one analysis row (its label is the pair-level rul
 ``labeling.labels.pair_labels``: pooled over its tried angles); a *candidate* is one (pair, approach angle) with valid
 trials, failed when its success fraction is below ``label.quality_threshold``.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -58,7 +59,9 @@ def collect(paths, threshold: float) -> dict:
             trials, success = f["physics/trials"], f["physics/success"]
             N = len(tried)
             rec = {
-                "tried": tried, "label": f["label"], "quality": f["quality"],
+                "tried": tried,
+                "label": f["label"],
+                "quality": f["quality"],
                 "analytic_ok": f["analytic_ok"],
                 "antipodal": f["antipodal"] if "antipodal" in f else np.full(N, np.nan),
                 "stratum": f["stratum"] if "stratum" in f else np.full(N, 255, np.uint8),
@@ -85,56 +88,75 @@ def by_bin(tried, label, score) -> dict:
 
 def tables(data: dict, threshold: float, min_candidates: int = 20, min_share: float = 0.10) -> dict:
     """Counts and rates of the set and of every object (see the module docstring)."""
+
     def cat(k):
         return np.concatenate([d[k] for d in data.values()]) if data else np.zeros(0)
 
     tried, label = cat("tried").astype(bool), cat("label").astype(bool)
     ok, st, s, q = cat("analytic_ok").astype(bool), cat("stratum"), cat("antipodal"), cat("quality")
-    by_stratum = {name: rate(int((label & tried & (st == k)).sum()), int((tried & (st == k)).sum()))
-                  for k, name in enumerate(STRATA)}
+    by_stratum = {
+        name: rate(int((label & tried & (st == k)).sum()), int((tried & (st == k)).sum())) for k, name in enumerate(STRATA)
+    }
     bins = by_bin(tried, label, s)
     hist, edges = np.histogram(q[tried], bins=QUALITY_BINS, range=(0.0, 1.0))
-    confusion = {"analytic_pass": {"physics_pos": int((tried & ok & label).sum()),
-                                   "physics_neg": int((tried & ok & ~label).sum())},
-                 "analytic_fail": {"physics_pos": int((tried & ~ok & label).sum()),
-                                   "physics_neg": int((tried & ~ok & ~label).sum())}}
+    confusion = {
+        "analytic_pass": {"physics_pos": int((tried & ok & label).sum()), "physics_neg": int((tried & ok & ~label).sum())},
+        "analytic_fail": {"physics_pos": int((tried & ~ok & label).sum()), "physics_neg": int((tried & ~ok & ~label).sum())},
+    }
     flips = [d["model_flip"] for d in data.values() if d["model_flip"] is not None]
     flip_n = int(sum(int((d["model_flip"] & d["tried"]).sum()) for d in data.values() if d["model_flip"] is not None))
     pooled = [d for d in data.values() if d["quality_best"] is not None]
-    pooled_changes = int(sum(int((d["tried"] & ((np.nan_to_num(d["quality_best"], nan=-1) >= threshold)
-                                                != d["label"])).sum()) for d in pooled))
+    pooled_changes = int(
+        sum(int((d["tried"] & ((np.nan_to_num(d["quality_best"], nan=-1) >= threshold) != d["label"])).sum()) for d in pooled)
+    )
     cand_n = int(sum(d["cand_n"] for d in data.values()))
     cand_fail = int(sum(d["cand_fail"] for d in data.values()))
     objects, exceptions = {}, []
     for oid, d in data.items():
         t, lb = d["tried"].astype(bool), d["label"].astype(bool)
-        o = {"trials": d["trials"], "pairs_tried": int(t.sum()), "positives": int((t & lb).sum()),
-             "negatives": int((t & ~lb).sum()), "positive_rate": rate(int((t & lb).sum()), int(t.sum())),
-             "candidates": d["cand_n"], "candidate_fail_rate": rate(d["cand_fail"], d["cand_n"]),
-             "by_stratum": {name: rate(int((t & lb & (d["stratum"] == k)).sum()), int((t & (d["stratum"] == k)).sum()))
-                            for k, name in enumerate(STRATA)},
-             "by_antipodal": by_bin(t, lb, d["antipodal"]),
-             "analytic_overturned": int((t & d["analytic_ok"] & ~lb).sum()),
-             "analytic_rescued": int((t & ~d["analytic_ok"] & lb).sum()),
-             "model_flips": int((d["model_flip"] & t).sum()) if d["model_flip"] is not None else None}
+        o = {
+            "trials": d["trials"],
+            "pairs_tried": int(t.sum()),
+            "positives": int((t & lb).sum()),
+            "negatives": int((t & ~lb).sum()),
+            "positive_rate": rate(int((t & lb).sum()), int(t.sum())),
+            "candidates": d["cand_n"],
+            "candidate_fail_rate": rate(d["cand_fail"], d["cand_n"]),
+            "by_stratum": {
+                name: rate(int((t & lb & (d["stratum"] == k)).sum()), int((t & (d["stratum"] == k)).sum()))
+                for k, name in enumerate(STRATA)
+            },
+            "by_antipodal": by_bin(t, lb, d["antipodal"]),
+            "analytic_overturned": int((t & d["analytic_ok"] & ~lb).sum()),
+            "analytic_rescued": int((t & ~d["analytic_ok"] & lb).sum()),
+            "model_flips": int((d["model_flip"] & t).sum()) if d["model_flip"] is not None else None,
+        }
         if d["cand_n"] >= min_candidates:
             share = d["cand_fail"] / d["cand_n"]
             if min(share, 1 - share) < min_share:
                 exceptions.append(oid)
         objects[oid] = o
     return {
-        "pairs_tried": int(tried.sum()), "positives": int((tried & label).sum()),
-        "negatives": int((tried & ~label).sum()), "positive_rate": rate(int((tried & label).sum()), int(tried.sum())),
-        "candidates": cand_n, "candidate_fail_rate": rate(cand_fail, cand_n),
-        "by_stratum": by_stratum, "by_antipodal": bins,
+        "pairs_tried": int(tried.sum()),
+        "positives": int((tried & label).sum()),
+        "negatives": int((tried & ~label).sum()),
+        "positive_rate": rate(int((tried & label).sum()), int(tried.sum())),
+        "candidates": cand_n,
+        "candidate_fail_rate": rate(cand_fail, cand_n),
+        "by_stratum": by_stratum,
+        "by_antipodal": bins,
         "quality_hist": {"edges": [round(e, 3) for e in edges.tolist()], "counts": hist.tolist()},
         "confusion": confusion,
         "model_flips": rate(flip_n, int(tried.sum())) if flips else None,
         "best_angle_rule_changes": rate(pooled_changes, int(sum(int(d["tried"].sum()) for d in pooled))),
-        "targets": {"candidate_fail_share_min": 0.25, "min_candidates": min_candidates, "min_class_share": min_share,
-                    "candidate_fail_share": round(cand_fail / cand_n, 4) if cand_n else None,
-                    "objects_checked": int(sum(d["cand_n"] >= min_candidates for d in data.values())),
-                    "objects_below_min_class_share": exceptions},
+        "targets": {
+            "candidate_fail_share_min": 0.25,
+            "min_candidates": min_candidates,
+            "min_class_share": min_share,
+            "candidate_fail_share": round(cand_fail / cand_n, 4) if cand_n else None,
+            "objects_checked": int(sum(d["cand_n"] >= min_candidates for d in data.values())),
+            "objects_below_min_class_share": exceptions,
+        },
         "objects": objects,
     }
 
@@ -182,13 +204,16 @@ def plots(tab: dict, folder: Path) -> list[str]:
     axes[0].set_ylabel("pairs")
     axes[0].set_title("quality histogram", fontsize=10)
     c = tab["confusion"]
-    m = np.array([[c["analytic_pass"]["physics_pos"], c["analytic_pass"]["physics_neg"]],
-                  [c["analytic_fail"]["physics_pos"], c["analytic_fail"]["physics_neg"]]])
+    m = np.array(
+        [
+            [c["analytic_pass"]["physics_pos"], c["analytic_pass"]["physics_neg"]],
+            [c["analytic_fail"]["physics_pos"], c["analytic_fail"]["physics_neg"]],
+        ]
+    )
     axes[1].imshow(m, cmap="Blues")
     for i in range(2):
         for j in range(2):
-            axes[1].text(j, i, str(m[i, j]), ha="center", va="center",
-                         color="white" if m[i, j] > m.max() / 2 else "black")
+            axes[1].text(j, i, str(m[i, j]), ha="center", va="center", color="white" if m[i, j] > m.max() / 2 else "black")
     axes[1].set_xticks([0, 1], ["physics positive", "physics negative"])
     axes[1].set_yticks([0, 1], ["analytic pass", "analytic fail"])
     axes[1].set_title("physics vs analytic verdict (pairs)", fontsize=10)
@@ -202,8 +227,12 @@ def plots(tab: dict, folder: Path) -> list[str]:
         axes[0].bar(x, [objs[i]["trials"] for i in ids], color="tab:gray")
         axes[0].set_ylabel("trials")
         axes[0].set_title("per object", fontsize=10)
-        _bar(axes[1], [i.split("-")[-1] + "-" + i.split("-")[1] if i.count("-") >= 2 else i for i in ids],
-             [objs[i]["positive_rate"] for i in ids], "")
+        _bar(
+            axes[1],
+            [i.split("-")[-1] + "-" + i.split("-")[1] if i.count("-") >= 2 else i for i in ids],
+            [objs[i]["positive_rate"] for i in ids],
+            "",
+        )
         save(fig, "labels_objects.png")
     return names
 
@@ -213,48 +242,78 @@ def write_card(folder: Path, tab: dict, header: dict) -> Path:
     folder = Path(folder)
     pngs = plots(tab, folder)
     t = tab["targets"]
-    lines = [f"# Physical labels: set `{header['set']}`", "",
-             f"Config hash `{header['config_hash']}`. Budget: {header['budget']}. World per trial: "
-             f"{header['world']}. Contact model `{header['contact_model']}`, compared with "
-             f"`{header['compare_contact_model']}`; the object's weight acts from `{header['support']}`.", "",
-             "Rates are `percent (k/n; 95 % Wilson interval)`. A pair's label: its success fraction over "
-             "the valid trials of all its tried approach angles >= the quality threshold; a candidate is one "
-             "(pair, angle).", "",
-             "## The set", "",
-             f"* pairs tried: {tab['pairs_tried']}, positive {fmt(tab['positive_rate'])}",
-             f"* candidates tried: {tab['candidates']}, physically failed {fmt(tab['candidate_fail_rate'])} "
-             f"(target >= 25 %)",
-             f"* objects with >= {t['min_candidates']} candidates: {t['objects_checked']}; below "
-             f"{int(100 * t['min_class_share'])} % of either class: "
-             + (", ".join(f"`{o}`" for o in t["objects_below_min_class_share"]) or "none"),
-             "* labels that flip between the two contact models (`model_flip`): "
-             + (fmt(tab["model_flips"]) if tab["model_flips"] else "not measured"),
-             f"* pairs whose label the best-angle rule (positive when one angle passes) would change: "
-             f"{fmt(tab['best_angle_rule_changes'])} (all of them positive under it, negative here)", "",
-             "| stratum | positive rate |", "| --- | --- |"]
+    lines = [
+        f"# Physical labels: set `{header['set']}`",
+        "",
+        f"Config hash `{header['config_hash']}`. Budget: {header['budget']}. World per trial: "
+        f"{header['world']}. Contact model `{header['contact_model']}`, compared with "
+        f"`{header['compare_contact_model']}`; the object's weight acts from `{header['support']}`.",
+        "",
+        "Rates are `percent (k/n; 95 % Wilson interval)`. A pair's label: its success fraction over "
+        "the valid trials of all its tried approach angles >= the quality threshold; a candidate is one "
+        "(pair, angle).",
+        "",
+        "## The set",
+        "",
+        f"* pairs tried: {tab['pairs_tried']}, positive {fmt(tab['positive_rate'])}",
+        f"* candidates tried: {tab['candidates']}, physically failed {fmt(tab['candidate_fail_rate'])} (target >= 25 %)",
+        f"* objects with >= {t['min_candidates']} candidates: {t['objects_checked']}; below "
+        f"{int(100 * t['min_class_share'])} % of either class: "
+        + (", ".join(f"`{o}`" for o in t["objects_below_min_class_share"]) or "none"),
+        "* labels that flip between the two contact models (`model_flip`): "
+        + (fmt(tab["model_flips"]) if tab["model_flips"] else "not measured"),
+        f"* pairs whose label the best-angle rule (positive when one angle passes) would change: "
+        f"{fmt(tab['best_angle_rule_changes'])} (all of them positive under it, negative here)",
+        "",
+        "| stratum | positive rate |",
+        "| --- | --- |",
+    ]
     lines += [f"| {k} | {fmt(v)} |" for k, v in tab["by_stratum"].items()]
     lines += ["", "| antipodal score | positive rate |", "| --- | --- |"]
     lines += [f"| {k} | {fmt(v)} |" for k, v in tab["by_antipodal"].items()]
     c = tab["confusion"]
-    lines += ["", "Physics against the analytic verdict (pairs):", "",
-              "| | physics positive | physics negative |", "| --- | --- | --- |",
-              f"| analytic pass | {c['analytic_pass']['physics_pos']} | {c['analytic_pass']['physics_neg']} |",
-              f"| analytic fail | {c['analytic_fail']['physics_pos']} | {c['analytic_fail']['physics_neg']} |", ""]
+    lines += [
+        "",
+        "Physics against the analytic verdict (pairs):",
+        "",
+        "| | physics positive | physics negative |",
+        "| --- | --- | --- |",
+        f"| analytic pass | {c['analytic_pass']['physics_pos']} | {c['analytic_pass']['physics_neg']} |",
+        f"| analytic fail | {c['analytic_fail']['physics_pos']} | {c['analytic_fail']['physics_neg']} |",
+        "",
+    ]
     lines += [f"![{p}]({p})" for p in pngs]
-    lines += ["", "## Per object", "",
-              "| object | trials | pairs | positive rate | candidates failed | analytic pass -> negative | "
-              "analytic fail -> positive | model flips |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [
+        "",
+        "## Per object",
+        "",
+        "| object | trials | pairs | positive rate | candidates failed | analytic pass -> negative | "
+        "analytic fail -> positive | model flips |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for oid, o in tab["objects"].items():
-        lines.append(f"| `{oid}` | {o['trials']} | {o['pairs_tried']} | {fmt(o['positive_rate'])} | "
-                     f"{fmt(o['candidate_fail_rate'])} | {o['analytic_overturned']} | {o['analytic_rescued']} | "
-                     f"{o['model_flips'] if o['model_flips'] is not None else '-'} |")
-    lines += ["", "Positive rate by stratum, per object:", "",
-              "| object | " + " | ".join(STRATA) + " |", "| --- |" + " --- |" * len(STRATA)]
+        lines.append(
+            f"| `{oid}` | {o['trials']} | {o['pairs_tried']} | {fmt(o['positive_rate'])} | "
+            f"{fmt(o['candidate_fail_rate'])} | {o['analytic_overturned']} | {o['analytic_rescued']} | "
+            f"{o['model_flips'] if o['model_flips'] is not None else '-'} |"
+        )
+    lines += [
+        "",
+        "Positive rate by stratum, per object:",
+        "",
+        "| object | " + " | ".join(STRATA) + " |",
+        "| --- |" + " --- |" * len(STRATA),
+    ]
     for oid, o in tab["objects"].items():
         lines.append(f"| `{oid}` | " + " | ".join(fmt(o["by_stratum"][k]) for k in STRATA) + " |")
     bins = list(tab["by_antipodal"])
-    lines += ["", "Positive rate by antipodal score, per object:", "",
-              "| object | " + " | ".join(bins) + " |", "| --- |" + " --- |" * len(bins)]
+    lines += [
+        "",
+        "Positive rate by antipodal score, per object:",
+        "",
+        "| object | " + " | ".join(bins) + " |",
+        "| --- |" + " --- |" * len(bins),
+    ]
     for oid, o in tab["objects"].items():
         lines.append(f"| `{oid}` | " + " | ".join(fmt(o["by_antipodal"][k]) for k in bins) + " |")
     path = folder / "labels.md"

@@ -5,6 +5,7 @@
 (:mod:`labeling.planning`), motion (:mod:`labeling.motion`), the labels (:mod:`labeling.labels`)
 and the simulator (:mod:`labeling.physics`) build on it.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -16,7 +17,7 @@ from labeling.config import LabelConfig
 GRAVITY = 9.81
 # Nominal world grasp frame: approach axis (z) pointing down, grasp axis along -y.
 R_WORLD_GRASP = np.diag([1.0, -1.0, -1.0])
-MAX_BATCH_STEPS = 48_000          # trials x steps per rollout call (memory of the state output)
+MAX_BATCH_STEPS = 48_000  # trials x steps per rollout call (memory of the state output)
 
 
 # --------------------------------------------------------------------------- settings
@@ -29,8 +30,10 @@ def reference_settings(label: LabelConfig, timestep_s: float = 0.001) -> LabelCo
 
 def solver_options(label: LabelConfig) -> str:
     """The MJCF ``<option>`` attributes of the label section's solver settings."""
-    return (f'solver="{label.solver}" iterations="{label.solver_iterations}" '
-            f'ls_iterations="{label.ls_iterations}" impratio="{label.impratio:.9g}"')
+    return (
+        f'solver="{label.solver}" iterations="{label.solver_iterations}" '
+        f'ls_iterations="{label.ls_iterations}" impratio="{label.impratio:.9g}"'
+    )
 
 
 @dataclass(frozen=True)
@@ -43,10 +46,11 @@ class ContactModel:
     patch (``torsion_patch_m`` x mu). ``point``: one contact per pad (multiccd off) carrying
     the torsional friction of the whole pad as a uniform-pressure disc (``torsion_pad_m`` x
     mu). Both: condim 6 with rolling friction ``rolling_m``."""
+
     name: str = "patch"
-    torsion_patch_m: float = 0.00365    # 3 pi/16 a, a = 6.2 mm (Hertz: 35 N, R 3 cm, E 2.5 MPa rubber)
-    torsion_pad_m: float = 0.00713      # 2/3 a, a = 10.7 mm: a 2 x 1.8 cm pad as a disc
-    rolling_m: float = 0.0001           # rolling resistance length of rubber (c_rr 0.01 x a)
+    torsion_patch_m: float = 0.00365  # 3 pi/16 a, a = 6.2 mm (Hertz: 35 N, R 3 cm, E 2.5 MPa rubber)
+    torsion_pad_m: float = 0.00713  # 2/3 a, a = 10.7 mm: a 2 x 1.8 cm pad as a disc
+    rolling_m: float = 0.0001  # rolling resistance length of rubber (c_rr 0.01 x a)
 
     @property
     def multiccd(self) -> bool:
@@ -94,6 +98,7 @@ class Trials:
                                  the object is then supported until the fingers are closed
                                  as far as the opening allows, see :func:`support_steps`)
     """
+
     T_obj_grasp: np.ndarray
     opening_m: np.ndarray
     T_jitter: np.ndarray
@@ -113,17 +118,30 @@ class Trials:
         return len(self.opening_m)
 
     def take(self, idx) -> Trials:
-        return Trials(self.T_obj_grasp[idx], self.opening_m[idx], self.T_jitter[idx], self.friction[idx],
-                      self.mass_scale[idx], self.com_offset[idx], self.width_m[idx])
+        return Trials(
+            self.T_obj_grasp[idx],
+            self.opening_m[idx],
+            self.T_jitter[idx],
+            self.friction[idx],
+            self.mass_scale[idx],
+            self.com_offset[idx],
+            self.width_m[idx],
+        )
 
     @classmethod
     def nominal(cls, T_obj_grasp, opening_m, friction: float = 0.8, width_m=None) -> Trials:
         T = np.asarray(T_obj_grasp, dtype=np.float64).reshape(-1, 4, 4)
         b = len(T)
         w = None if width_m is None else np.broadcast_to(np.asarray(width_m, float), (b,)).copy()
-        return cls(T, np.broadcast_to(np.asarray(opening_m, float), (b,)).copy(),
-                   np.broadcast_to(np.eye(4), (b, 4, 4)).copy(), np.full(b, float(friction)), np.ones(b),
-                   None, w)
+        return cls(
+            T,
+            np.broadcast_to(np.asarray(opening_m, float), (b,)).copy(),
+            np.broadcast_to(np.eye(4), (b, 4, 4)).copy(),
+            np.full(b, float(friction)),
+            np.ones(b),
+            None,
+            w,
+        )
 
 
 @dataclass
@@ -132,6 +150,7 @@ class Results:
     slip (m): the largest displacement of the object's box corners in the hand frame since the
     end of closing; turn (deg): how far the grasp axis turned in the hand while the fingers
     closed. gap, slip and turn are NaN where invalid."""
+
     valid: np.ndarray
     success: np.ndarray
     gap_m: np.ndarray
@@ -144,7 +163,4 @@ class Results:
 
     @classmethod
     def concat(cls, parts: list[Results]) -> Results:
-        return cls(*(np.concatenate([getattr(p, k) for p in parts])
-                     for k in ("valid", "success", "gap_m", "slip_m", "turn_deg")))
-
-
+        return cls(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("valid", "success", "gap_m", "slip_m", "turn_deg")))

@@ -12,6 +12,7 @@ URL (``file://``, ``http://``) is refused, every file read must resolve inside
 ``objects.path`` (no ``..`` out of it, symlinks only to targets inside it) and be a regular
 file.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -50,8 +51,11 @@ def find_files(root: str | Path) -> list[Path]:
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"objects.path: no such folder {root}")
-    files = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in SUFFIXES
-                   and not any(part.startswith(".") for part in p.relative_to(root).parts))
+    files = sorted(
+        p
+        for p in root.rglob("*")
+        if p.is_file() and p.suffix.lower() in SUFFIXES and not any(part.startswith(".") for part in p.relative_to(root).parts)
+    )
     referenced = set()
     for p in files:
         if p.suffix.lower() == ".urdf" and outside_reason(p, root) is None:
@@ -60,7 +64,7 @@ def find_files(root: str | Path) -> list[Path]:
                     if geom.get("file") is not None:
                         referenced.add(Path(geom["file"]).resolve())
             except BadFile:
-                pass   # the URDF's own unit reports what is wrong with it
+                pass  # the URDF's own unit reports what is wrong with it
     return [p for p in files if p.suffix.lower() == ".urdf" or p.resolve() not in referenced]
 
 
@@ -79,9 +83,13 @@ def _rpy_matrix(rpy: np.ndarray) -> np.ndarray:
     """URDF fixed-axis roll-pitch-yaw: R = Rz(yaw) Ry(pitch) Rx(roll)."""
     r, p, y = rpy
     cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
 
 
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:")
@@ -102,7 +110,7 @@ def mesh_path(urdf: Path, fname: str, root: Path | None = None) -> Path:
     """The file a URDF's ``<mesh filename>`` names: relative to the URDF (``package://pkg/x``
     also tried without the package name), never absolute, never a URL, and with ``root``
     inside that folder. Raises BadFile."""
-    rel = fname[len("package://"):] if fname.startswith("package://") else fname
+    rel = fname[len("package://") :] if fname.startswith("package://") else fname
     if _URL.match(rel) or rel.startswith("//"):
         raise BadFile(f"mesh filename {fname!r} is a URL; only paths relative to the URDF are read")
     if Path(rel).is_absolute() or rel.startswith("~"):
@@ -110,7 +118,7 @@ def mesh_path(urdf: Path, fname: str, root: Path | None = None) -> Path:
     f = urdf.parent / rel
     parts = Path(rel).parts
     if not f.is_file() and rel != fname and len(parts) > 1 and (urdf.parent / Path(*parts[1:])).is_file():
-        f = urdf.parent / Path(*parts[1:])     # package://pkg/meshes/x.obj: the path without the package
+        f = urdf.parent / Path(*parts[1:])  # package://pkg/meshes/x.obj: the path without the package
     if root is not None:
         why = outside_reason(f, root)
         if why:
@@ -200,7 +208,6 @@ def load_mesh_file(path: str | Path):
 
 def load_urdf(path: str | Path) -> list:
     """The URDF's geometry as a list of trimesh meshes in the link frame (metres)."""
-
 
     path = Path(path)
     meshes = []

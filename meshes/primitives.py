@@ -11,6 +11,7 @@ sizes and proportions come from the unit's rng. Most objects have at least one d
 0.07 m (the Franka hand opens 0.08 m); convex kinds are drawn non-graspable (every dimension
 over 0.085 m) with probability ``NON_GRASPABLE_P``. Dimensions stay within 2-15 cm.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -19,33 +20,35 @@ import numpy as np
 import trimesh
 
 # Fixed kind order: the first objects of any set (the demo uses 6) are varied and graspable.
-KIND_CYCLE = ("box", "cylinder", "sphere", "tri_prism", "l_shape", "ellipsoid", "hex_prism",
-              "t_shape", "wedge", "cube", "arch")
+KIND_CYCLE = ("box", "cylinder", "sphere", "tri_prism", "l_shape", "ellipsoid", "hex_prism", "t_shape", "wedge", "cube", "arch")
 # Kinds that are drawn non-graspable sometimes (a fat L or arch still has graspable parts).
 CAN_BE_LARGE = ("box", "cube", "sphere", "ellipsoid", "cylinder", "hex_prism")
 NON_GRASPABLE_P = 0.2
-ALWAYS_GRASPABLE_FIRST = 8     # the first objects of every set are graspable (demo set)
-GRASP_MAX_M = 0.065            # "graspable" dimension drawn below this (hand opens 0.08 m)
-LARGE_MIN_M = 0.085            # "non-graspable": every dimension above this
+ALWAYS_GRASPABLE_FIRST = 8  # the first objects of every set are graspable (demo set)
+GRASP_MAX_M = 0.065  # "graspable" dimension drawn below this (hand opens 0.08 m)
+LARGE_MIN_M = 0.085  # "non-graspable": every dimension above this
 MAX_DIM_M = 0.15
 
 
 @dataclass
 class Shape:
     """A shape as a union of convex parts (metres, the shape's own frame, not yet centred)."""
+
     kind: str
-    parts: list                           # [trimesh.Trimesh], each convex and watertight
+    parts: list  # [trimesh.Trimesh], each convex and watertight
     params: dict = field(default_factory=dict)
-    convex: bool = False                  # the union is itself convex (one part)
+    convex: bool = False  # the union is itself convex (one part)
 
     def spec(self) -> str:
         """Readable generator spec stored as the record's ``source``."""
+
         def fmt(v):
             if isinstance(v, (list, tuple, np.ndarray)):
                 return "[" + ",".join(fmt(x) for x in v) + "]"
             if isinstance(v, float):
                 return f"{v:.4f}"
             return str(v)
+
         return f"{self.kind}(" + ", ".join(f"{k}={fmt(v)}" for k, v in self.params.items()) + ")"
 
 
@@ -73,7 +76,7 @@ def sphere_subdivisions(radius: float, target_edge_m: float) -> int:
 
 def ellipsoid(radii, subdivisions: int = 3) -> trimesh.Trimesh:
     m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
-    m.apply_scale(np.asarray(radii, dtype=np.float64))   # non-uniform: keeps it convex
+    m.apply_scale(np.asarray(radii, dtype=np.float64))  # non-uniform: keeps it convex
     return m
 
 
@@ -113,8 +116,10 @@ def l_shape(arm_x: float, arm_y: float, thickness: float, depth: float) -> list:
 
 def t_shape(bar: float, stem: float, thickness: float, depth: float) -> list:
     """A top bar of length ``bar`` over a centred stem of length ``stem`` (xy-plane)."""
-    return [box_at((-bar / 2, stem, 0), (bar / 2, stem + thickness, depth)),
-            box_at((-thickness / 2, 0, 0), (thickness / 2, stem + thickness, depth))]
+    return [
+        box_at((-bar / 2, stem, 0), (bar / 2, stem + thickness, depth)),
+        box_at((-thickness / 2, 0, 0), (thickness / 2, stem + thickness, depth)),
+    ]
 
 
 def arch(width: float, height: float, depth: float, radius: float, segments: int = 12) -> list:
@@ -135,13 +140,12 @@ def arch(width: float, height: float, depth: float, radius: float, segments: int
     corners = np.array([[w2, height], [-w2, height]])
     corner_angle = np.arctan2(corners[:, 1], corners[:, 0])
     parts = []
-    for i in range(segments):   # a loop over a dozen parts, not a hot path
+    for i in range(segments):  # a loop over a dozen parts, not a hot path
         pts = [inner[i], inner[i + 1], outer[i], outer[i + 1]]
         inside = (corner_angle > theta[i]) & (corner_angle < theta[i + 1])
         pts += list(corners[inside])
         xz = np.asarray(pts)
-        p3 = np.concatenate([np.c_[xz[:, 0], np.zeros(len(xz)), xz[:, 1]],
-                             np.c_[xz[:, 0], np.full(len(xz), depth), xz[:, 1]]])
+        p3 = np.concatenate([np.c_[xz[:, 0], np.zeros(len(xz)), xz[:, 1]], np.c_[xz[:, 0], np.full(len(xz), depth), xz[:, 1]]])
         parts.append(trimesh.convex.convex_hull(p3))
     return parts
 
@@ -161,9 +165,9 @@ def _u(rng, lo, hi) -> float:
 def generate(index: int, rng: np.random.Generator, target_edge_m: float = 0.004) -> Shape:
     """The primitive of ``index``: kind from the fixed cycle, size and proportions from ``rng``."""
     kind = kind_of(index)
-    large = (kind in CAN_BE_LARGE and index >= ALWAYS_GRASPABLE_FIRST and rng.random() < NON_GRASPABLE_P)
-    g_lo, g_hi = 0.025, GRASP_MAX_M          # a graspable dimension
-    l_lo, l_hi = LARGE_MIN_M, MAX_DIM_M      # every dimension of a non-graspable object
+    large = kind in CAN_BE_LARGE and index >= ALWAYS_GRASPABLE_FIRST and rng.random() < NON_GRASPABLE_P
+    g_lo, g_hi = 0.025, GRASP_MAX_M  # a graspable dimension
+    l_lo, l_hi = LARGE_MIN_M, MAX_DIM_M  # every dimension of a non-graspable object
     if kind == "box":
         if large:
             ext = [_u(rng, l_lo, l_hi) for _ in range(3)]
@@ -177,8 +181,7 @@ def generate(index: int, rng: np.random.Generator, target_edge_m: float = 0.004)
     if kind == "sphere":
         r = _u(rng, l_lo / 2, 0.065) if large else _u(rng, 0.015, g_hi / 2 + 0.002)
         sub = sphere_subdivisions(r, target_edge_m)
-        return Shape(kind, [sphere(r, sub)], {"radius": r, "subdivisions": sub, "graspable": not large},
-                     convex=True)
+        return Shape(kind, [sphere(r, sub)], {"radius": r, "subdivisions": sub, "graspable": not large}, convex=True)
     if kind == "ellipsoid":
         if large:
             radii = [_u(rng, l_lo / 2, 0.07) for _ in range(3)]
@@ -187,22 +190,19 @@ def generate(index: int, rng: np.random.Generator, target_edge_m: float = 0.004)
         # shortest axis vertical: the object's frame is a stable resting pose on a plane
         radii = sorted(radii, reverse=True)
         sub = sphere_subdivisions(max(radii), target_edge_m)
-        return Shape(kind, [ellipsoid(radii, sub)], {"radii": radii, "subdivisions": sub, "graspable": not large},
-                     convex=True)
+        return Shape(kind, [ellipsoid(radii, sub)], {"radii": radii, "subdivisions": sub, "graspable": not large}, convex=True)
     if kind == "cylinder":
         if large:
             r, h = _u(rng, l_lo / 2, 0.07), _u(rng, l_lo, l_hi)
         else:
             r, h = _u(rng, 0.0125, g_hi / 2), _u(rng, 0.03, 0.15)
         n = cylinder_sections(r, target_edge_m)
-        return Shape(kind, [cylinder(r, h, n)], {"radius": r, "height": h, "sections": n, "graspable": not large},
-                     convex=True)
+        return Shape(kind, [cylinder(r, h, n)], {"radius": r, "height": h, "sections": n, "graspable": not large}, convex=True)
     if kind == "hex_prism":
         across = _u(rng, l_lo, 0.13) if large else _u(rng, 0.03, g_hi)
         h = _u(rng, l_lo, l_hi) if large else _u(rng, 0.02, 0.12)
-        poly = regular_polygon(6, across / np.sqrt(3.0))   # across flats = sqrt(3) * circumradius
-        return Shape(kind, [prism(poly, h)], {"across_flats": across, "height": h, "graspable": not large},
-                     convex=True)
+        poly = regular_polygon(6, across / np.sqrt(3.0))  # across flats = sqrt(3) * circumradius
+        return Shape(kind, [prism(poly, h)], {"across_flats": across, "height": h, "graspable": not large}, convex=True)
     if kind == "tri_prism":
         # no two side faces are parallel: the end faces (height apart) are the graspable pair
         side, h = _u(rng, 0.04, 0.12), _u(rng, g_lo, g_hi)
@@ -210,18 +210,20 @@ def generate(index: int, rng: np.random.Generator, target_edge_m: float = 0.004)
         return Shape(kind, [prism(poly, h)], {"side": side, "height": h, "graspable": True}, convex=True)
     if kind == "wedge":
         length, width, height = _u(rng, 0.04, 0.12), _u(rng, g_lo, g_hi), _u(rng, 0.02, 0.08)
-        return Shape(kind, [wedge(length, width, height)],
-                     {"length": length, "width": width, "height": height, "graspable": True}, convex=True)
+        return Shape(
+            kind,
+            [wedge(length, width, height)],
+            {"length": length, "width": width, "height": height, "graspable": True},
+            convex=True,
+        )
     if kind == "l_shape":
         t, d = _u(rng, 0.02, 0.04), _u(rng, 0.02, 0.06)
         ax, ay = _u(rng, t + 0.03, 0.13), _u(rng, t + 0.03, 0.13)
-        return Shape(kind, l_shape(ax, ay, t, d), {"arm_x": ax, "arm_y": ay, "thickness": t, "depth": d,
-                                                   "graspable": True})
+        return Shape(kind, l_shape(ax, ay, t, d), {"arm_x": ax, "arm_y": ay, "thickness": t, "depth": d, "graspable": True})
     if kind == "t_shape":
         t, d = _u(rng, 0.02, 0.04), _u(rng, 0.02, 0.06)
         bar, stem = _u(rng, t + 0.04, 0.13), _u(rng, 0.03, 0.10)
-        return Shape(kind, t_shape(bar, stem, t, d), {"bar": bar, "stem": stem, "thickness": t, "depth": d,
-                                                      "graspable": True})
+        return Shape(kind, t_shape(bar, stem, t, d), {"bar": bar, "stem": stem, "thickness": t, "depth": d, "graspable": True})
     if kind == "arch":
         w, h, d = _u(rng, 0.06, 0.14), _u(rng, 0.03, 0.07), _u(rng, g_lo, 0.06)
         r_max = min(0.5 * w - 0.012, h - 0.01)

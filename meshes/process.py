@@ -8,6 +8,7 @@ raises :class:`MeshError` with what is wrong; the stage turns it into a skipped 
 
 Arrays: vertices (V,3) float64 metres, faces (F,3) int64, object frame = centre of mass.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -23,18 +24,21 @@ from datagen.catalog import ObjectRecord
 from meshes.config import ObjectsConfig
 from meshes.repair import MeshError, check_solid, from_arrays, simplify
 
-MIN_HULL_VOLUME_M3 = 1e-9     # hull slivers below 1 mm^3 carry no contact and upset inertia
-
+MIN_HULL_VOLUME_M3 = 1e-9  # hull slivers below 1 mm^3 carry no contact and upset inertia
 
 
 def check_size(mesh: trimesh.Trimesh, min_size_m: float, max_size_m: float) -> None:
     size = float(np.max(mesh.extents))
     if size < min_size_m:
-        raise MeshError(f"too small: largest extent {size:.4g} m < objects.min_size_m={min_size_m} "
-                        f"(wrong units? try objects.scale or objects.target_size_m)")
+        raise MeshError(
+            f"too small: largest extent {size:.4g} m < objects.min_size_m={min_size_m} "
+            f"(wrong units? try objects.scale or objects.target_size_m)"
+        )
     if size > max_size_m:
-        raise MeshError(f"too large: largest extent {size:.4g} m > objects.max_size_m={max_size_m} "
-                        f"(wrong units? try objects.scale or objects.target_size_m)")
+        raise MeshError(
+            f"too large: largest extent {size:.4g} m > objects.max_size_m={max_size_m} "
+            f"(wrong units? try objects.scale or objects.target_size_m)"
+        )
 
 
 def normalise_scale(mesh: trimesh.Trimesh, scale: float = 1.0, target_size_m: float | None = None) -> float:
@@ -61,9 +65,12 @@ def mass_properties(mesh: trimesh.Trimesh, density_kg_m3: float) -> dict:
 
     ``mesh`` should already be centred at its centre of mass (then ``com`` is ~0)."""
     props = trimesh.triangles.mass_properties(mesh.triangles, density=float(density_kg_m3), skip_inertia=False)
-    return {"mass_kg": float(props["mass"]), "volume_m3": float(props["volume"]),
-            "com": np.asarray(props["center_mass"], dtype=np.float64),
-            "inertia": np.asarray(props["inertia"], dtype=np.float64)}
+    return {
+        "mass_kg": float(props["mass"]),
+        "volume_m3": float(props["volume"]),
+        "com": np.asarray(props["center_mass"], dtype=np.float64),
+        "inertia": np.asarray(props["inertia"], dtype=np.float64),
+    }
 
 
 def is_convex(mesh: trimesh.Trimesh, rtol: float = 1e-3) -> bool:
@@ -116,15 +123,19 @@ def convex_hull(points: np.ndarray) -> trimesh.Trimesh | None:
     return hull
 
 
-COACD_SEED = 0                 # CoACD's own random seed: fixed, so a decomposition is repeatable
+COACD_SEED = 0  # CoACD's own random seed: fixed, so a decomposition is repeatable
 
 
 def _coacd_settings(ocfg: ObjectsConfig) -> dict:
     """The CoACD settings of the ``objects`` section as CoACD names them (also the cache key)."""
-    return {"threshold": float(ocfg.coacd_threshold), "max_hulls": int(ocfg.coacd_max_hulls),
-            "mcts_iterations": int(ocfg.coacd_mcts_iterations),
-            "preprocess_resolution": int(ocfg.coacd_preprocess_resolution),
-            "resolution": int(ocfg.coacd_resolution), "seed": COACD_SEED}
+    return {
+        "threshold": float(ocfg.coacd_threshold),
+        "max_hulls": int(ocfg.coacd_max_hulls),
+        "mcts_iterations": int(ocfg.coacd_mcts_iterations),
+        "preprocess_resolution": int(ocfg.coacd_preprocess_resolution),
+        "resolution": int(ocfg.coacd_resolution),
+        "seed": COACD_SEED,
+    }
 
 
 def content_hash(mesh: trimesh.Trimesh, extra: dict | None = None) -> str:
@@ -159,9 +170,12 @@ def coacd_hulls(mesh: trimesh.Trimesh, ocfg: ObjectsConfig, cache_dir: str | Pat
     coacd = _import_coacd()
     parts = coacd.run_coacd(
         coacd.Mesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32)),
-        threshold=settings["threshold"], max_convex_hull=settings["max_hulls"],
-        preprocess_resolution=settings["preprocess_resolution"], resolution=settings["resolution"],
-        mcts_iterations=settings["mcts_iterations"], seed=settings["seed"],
+        threshold=settings["threshold"],
+        max_convex_hull=settings["max_hulls"],
+        preprocess_resolution=settings["preprocess_resolution"],
+        resolution=settings["resolution"],
+        mcts_iterations=settings["mcts_iterations"],
+        seed=settings["seed"],
     )
     hulls = [h for h in (convex_hull(np.asarray(v)) for v, _ in parts) if h is not None]
     hulls = cap_hulls(hulls, settings["max_hulls"])
@@ -208,7 +222,7 @@ def cap_hulls(hulls: list, max_hulls: int) -> list:
     while len(hulls) > max_hulls:
         vols = np.array([h.volume for h in hulls])
         best, best_cost = None, np.inf
-        for i in range(len(hulls)):            # a few dozen hulls at most: not a hot path
+        for i in range(len(hulls)):  # a few dozen hulls at most: not a hot path
             for j in range(i + 1, len(hulls)):
                 merged = convex_hull(np.concatenate([hulls[i].vertices, hulls[j].vertices]))
                 if merged is None:
@@ -234,7 +248,7 @@ def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None
     """Plain OBJ (v and f lines, 1-based), fixed float format so the same mesh gives the same bytes."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64) + 1
-    v = np.where(v == 0, 0.0, v)   # no "-0" in the file
+    v = np.where(v == 0, 0.0, v)  # no "-0" in the file
     lines = ["# datagen object mesh, metres, object frame (centre of mass)"]
     lines += [f"v {a:.9g} {b:.9g} {c:.9g}" for a, b, c in v.tolist()]
     lines += [f"f {a} {b} {c}" for a, b, c in f.tolist()]
@@ -248,10 +262,21 @@ def _rounded(info: dict) -> dict:
     return {k: (float(f"{v:.6g}") if isinstance(v, float) else v) for k, v in info.items() if k != "seconds"}
 
 
-def build_object(mesh: trimesh.Trimesh, *, object_id: str, source: str, kind: str, ocfg, folder: str | Path,
-                 parts: list | None = None, scale: float = 1.0, hulls: str = "auto",
-                 cache_dir: str | Path | None = None, known_convex: bool | None = None,
-                 solid_info: dict | None = None) -> tuple:
+def build_object(
+    mesh: trimesh.Trimesh,
+    *,
+    object_id: str,
+    source: str,
+    kind: str,
+    ocfg,
+    folder: str | Path,
+    parts: list | None = None,
+    scale: float = 1.0,
+    hulls: str = "auto",
+    cache_dir: str | Path | None = None,
+    known_convex: bool | None = None,
+    solid_info: dict | None = None,
+) -> tuple:
     """Turn a (repaired, scaled) mesh into an object folder: object.json, visual.obj, hulls/.
 
     mesh: watertight, metres, any frame. parts: a known convex decomposition (same frame) or
@@ -289,13 +314,22 @@ def build_object(mesh: trimesh.Trimesh, *, object_id: str, source: str, kind: st
 
     visual = remesh(coarse, ocfg.target_edge_m)
     record = ObjectRecord(
-        id=object_id, source=source, kind=kind, scale=float(scale),
-        mass_kg=props["mass_kg"], inertia=props["inertia"].tolist(),
-        extents_m=np.round(visual.extents, 9).tolist(), volume_m3=props["volume_m3"],
-        density_kg_m3=float(ocfg.density_kg_m3), num_vertices=int(len(visual.vertices)),
-        num_faces=int(len(visual.faces)), num_hulls=len(hull_meshes),
+        id=object_id,
+        source=source,
+        kind=kind,
+        scale=float(scale),
+        mass_kg=props["mass_kg"],
+        inertia=props["inertia"].tolist(),
+        extents_m=np.round(visual.extents, 9).tolist(),
+        volume_m3=props["volume_m3"],
+        density_kg_m3=float(ocfg.density_kg_m3),
+        num_vertices=int(len(visual.vertices)),
+        num_faces=int(len(visual.faces)),
+        num_hulls=len(hull_meshes),
         hull_files=[f"hulls/hull_{i:03d}.obj" for i in range(len(hull_meshes))],
-        content_hash=content_hash(visual)[:16], convex=convex, offset_m=(-com).tolist(),
+        content_hash=content_hash(visual)[:16],
+        convex=convex,
+        offset_m=(-com).tolist(),
         watertight=_rounded(solid_info or {}),
     )
     folder = Path(folder)

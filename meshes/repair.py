@@ -6,6 +6,7 @@ edge, :func:`bad_edge_count`), the solid check, and the manifold3d conversions (
 
 Arrays: vertices (V,3) float64 metres, faces (F,3) int64. manifold3d is imported where used.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -17,8 +18,9 @@ class MeshError(ValueError):
 
 
 def from_arrays(vertices, faces) -> trimesh.Trimesh:
-    return trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64),
-                           process=False, validate=False)
+    return trimesh.Trimesh(
+        np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), process=False, validate=False
+    )
 
 
 def check_finite(mesh: trimesh.Trimesh) -> None:
@@ -59,7 +61,7 @@ def repair(mesh: trimesh.Trimesh, fill_holes: bool = True) -> trimesh.Trimesh:
     if fill_holes and not m.is_watertight:
         attempt(_fill_small_holes)
     trimesh.repair.fix_winding(m)
-    with np.errstate(invalid="ignore", divide="ignore"):   # a zero-volume shell: check_solid says so
+    with np.errstate(invalid="ignore", divide="ignore"):  # a zero-volume shell: check_solid says so
         trimesh.repair.fix_inversion(m, multibody=True)
     if m.is_watertight and (~m.nondegenerate_faces()).any():
         m = _manifold_clean(m)
@@ -121,17 +123,19 @@ def to_manifold(mesh: trimesh.Trimesh):
     import manifold3d
 
     # fresh writable copies: manifold3d refuses read-only buffers (its own earlier output)
-    man = manifold3d.Manifold(manifold3d.Mesh64(
-        vert_properties=np.array(mesh.vertices, dtype=np.float64, order="C", copy=True),
-        tri_verts=np.array(mesh.faces, dtype=np.uint64, order="C", copy=True)))
+    man = manifold3d.Manifold(
+        manifold3d.Mesh64(
+            vert_properties=np.array(mesh.vertices, dtype=np.float64, order="C", copy=True),
+            tri_verts=np.array(mesh.faces, dtype=np.uint64, order="C", copy=True),
+        )
+    )
     return man if man.status() == manifold3d.Error.NoError else None
 
 
 def from_manifold(man) -> trimesh.Trimesh:
     """A manifold3d ``Manifold`` as a trimesh (float64 vertices, as exact as the parts)."""
-    out = man.to_mesh64()   # float64 throughout: part vertices stay exact
-    return from_arrays(np.array(out.vert_properties, dtype=np.float64)[:, :3].copy(),
-                       np.array(out.tri_verts, dtype=np.int64))
+    out = man.to_mesh64()  # float64 throughout: part vertices stay exact
+    return from_arrays(np.array(out.vert_properties, dtype=np.float64)[:, :3].copy(), np.array(out.tri_verts, dtype=np.int64))
 
 
 def simplify(mesh: trimesh.Trimesh, tolerance: float) -> trimesh.Trimesh:
@@ -139,7 +143,7 @@ def simplify(mesh: trimesh.Trimesh, tolerance: float) -> trimesh.Trimesh:
     clean manifold or the result is not a closed solid."""
     man = to_manifold(mesh)
     if man is None:
-        return mesh   # not a clean manifold for manifold3d: keep the dense mesh
+        return mesh  # not a clean manifold for manifold3d: keep the dense mesh
     simple = from_manifold(man.simplify(tolerance))
     if not simple.is_watertight or simple.volume <= 0:
         return mesh

@@ -38,6 +38,7 @@ Raising ``objects.convert_resolution`` reaches narrower openings (time and faces
 
 Arrays: vertices (V,3) float64 metres, faces (F,3) int64.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -57,7 +58,7 @@ from meshes.repair import (
     union,
 )
 
-DISTANCE_SAMPLES = 20000      # points per side for the surface distances (seeded)
+DISTANCE_SAMPLES = 20000  # points per side for the surface distances (seeded)
 
 
 # --------------------------------------------------------------------------- scale
@@ -89,7 +90,7 @@ def cap_faces(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
     man = to_manifold(mesh) if mesh.is_watertight else None
     if man is not None:
         tol = 1e-4 * size
-        for _ in range(8):            # each pass from the original manifold
+        for _ in range(8):  # each pass from the original manifold
             out = from_manifold(man.simplify(tol))
             if len(out.faces) <= max_faces:
                 if out.is_watertight and out.volume > 0:
@@ -147,15 +148,16 @@ def closest_points(points: np.ndarray, mesh: trimesh.Trimesh):
     d, fid, bc = pcu.closest_points_on_mesh(points, v, f)
     fid = np.asarray(fid, dtype=np.int64)
     c = np.einsum("ni,nij->nj", np.asarray(bc, dtype=np.float64), v[f[fid]])
-    bad = ~np.isfinite(c).all(axis=1)           # a zero-area face: its barycentrics are undefined
+    bad = ~np.isfinite(c).all(axis=1)  # a zero-area face: its barycentrics are undefined
     if bad.any():
         tri = v[f[fid[bad]]]
         c[bad] = tri[np.arange(len(tri)), np.argmin(np.linalg.norm(tri - points[bad, None], axis=2), axis=1)]
     return np.asarray(d, dtype=np.float64), c, fid
 
 
-def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, samples: int = DISTANCE_SAMPLES,
-                     seed: int = 0) -> tuple[float, float]:
+def surface_distance(
+    a: trimesh.Trimesh, b: trimesh.Trimesh, samples: int = DISTANCE_SAMPLES, seed: int = 0
+) -> tuple[float, float]:
     """Two-sided (Hausdorff, mean) surface distance in metres between meshes ``a`` and ``b``:
     ``samples`` seeded points on each surface, exact point-to-surface distances to the other."""
     rng = np.random.default_rng(seed)
@@ -165,8 +167,9 @@ def surface_distance(a: trimesh.Trimesh, b: trimesh.Trimesh, samples: int = DIST
 
 
 # --------------------------------------------------------------------------- conversion
-def convert(mesh: trimesh.Trimesh, resolution: int, wall_thickness_m: float, simplify_tol_m: float,
-            seed: int = 0) -> trimesh.Trimesh:
+def convert(
+    mesh: trimesh.Trimesh, resolution: int, wall_thickness_m: float, simplify_tol_m: float, seed: int = 0
+) -> trimesh.Trimesh:
     """Watertight manifold from any triangle mesh (see the module docstring); raises MeshError.
 
     The Manifold conversion's vertices sit up to about one octree leaf off the input. Each is
@@ -177,7 +180,6 @@ def convert(mesh: trimesh.Trimesh, resolution: int, wall_thickness_m: float, sim
     input's face orientation is not used: real meshes often have it wrong."""
     import point_cloud_utils as pcu
 
-
     v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
     f = np.ascontiguousarray(mesh.faces, dtype=np.int32)
     vw, fw = pcu.make_mesh_watertight(v, f, resolution=float(resolution), seed=int(seed))
@@ -186,13 +188,13 @@ def convert(mesh: trimesh.Trimesh, resolution: int, wall_thickness_m: float, sim
     if len(fw) == 0:
         raise MeshError("watertight conversion produced no surface")
     d, c, fid = closest_points(vw, mesh)
-    leaf = float(np.percentile(d, 95))                 # how far the conversion sits off the input
-    u = (c - vw) / np.maximum(d, 1e-300)[:, None]      # towards the input surface
+    leaf = float(np.percentile(d, 95))  # how far the conversion sits off the input
+    u = (c - vw) / np.maximum(d, 1e-300)[:, None]  # towards the input surface
     eps = 1e-6 * float(np.max(mesh.extents))
     hit, _, t = pcu.ray_mesh_intersection(vw, fw, c + eps * u, np.ascontiguousarray(u), ray_near=0.0)
     t = np.where(np.asarray(hit) >= 0, np.asarray(t, dtype=np.float64), 0.0)
     n = np.asarray(mesh.face_normals, dtype=np.float64)[fid]
-    facing = np.abs(np.einsum("ij,ij->i", u, n)) > 0.5          # not the rim of an opening
+    facing = np.abs(np.einsum("ij,ij->i", u, n)) > 0.5  # not the rim of an opening
     solid_behind = (t > 2.0 * leaf) & facing & (d > 0)
     keep = np.minimum(1.0, 0.5 * wall_thickness_m / np.maximum(d, 1e-300))
     moved = np.where(solid_behind[:, None], c, c + (vw - c) * keep[:, None])
@@ -241,7 +243,6 @@ def make_solid(pieces: list, ocfg) -> tuple[trimesh.Trimesh, dict]:
     ``hausdorff_share`` (of the largest extent). Raises MeshError with an actionable reason."""
     import time
 
-
     t0 = time.perf_counter()
     mode = ocfg.watertight
     for p in pieces:
@@ -267,10 +268,9 @@ def make_solid(pieces: list, ocfg) -> tuple[trimesh.Trimesh, dict]:
         return joined, info
     bad = bad_edge_count(whole)
     if bad == 0 and joined is None:
-        check_solid(whole)    # closed but flat or inside out: says which (zero volume, winding)
+        check_solid(whole)  # closed but flat or inside out: says which (zero volume, winding)
     if mode == "reject":
-        raise MeshError(f"not watertight ({bad} open or non-manifold edges); objects.watertight=convert "
-                        f"converts such meshes")
+        raise MeshError(f"not watertight ({bad} open or non-manifold edges); objects.watertight=convert converts such meshes")
     if mode == "repair":
         filled = repair(whole, fill_holes=True)
         closed2, open2, _ = split_closed(filled)
@@ -278,8 +278,10 @@ def make_solid(pieces: list, ocfg) -> tuple[trimesh.Trimesh, dict]:
         if not open2 and joined2 is not None and is_solid(joined2):
             info["method"] = "hole_fill"
             return joined2, info
-        raise MeshError(f"not watertight after repair ({bad_edge_count(filled)} open or non-manifold edges); "
-                        f"objects.watertight=convert converts such meshes")
+        raise MeshError(
+            f"not watertight after repair ({bad_edge_count(filled)} open or non-manifold edges); "
+            f"objects.watertight=convert converts such meshes"
+        )
     # closed bodies joined exactly first, so only the open ones are left to the conversion
     parts = ([joined] if joined is not None else closed) + open_
     whole = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
@@ -287,7 +289,7 @@ def make_solid(pieces: list, ocfg) -> tuple[trimesh.Trimesh, dict]:
     haus = share = mean = None
     for attempt in range(int(ocfg.convert_tries)):
         # a finer octree each try keeps narrower openings and thinner parts (~4x the time)
-        res = int(ocfg.convert_resolution) * 4 ** attempt
+        res = int(ocfg.convert_resolution) * 4**attempt
         try:
             out = convert(whole, res, float(ocfg.wall_thickness_m), 0.1 * float(ocfg.target_edge_m))
         except MeshError:
@@ -297,15 +299,28 @@ def make_solid(pieces: list, ocfg) -> tuple[trimesh.Trimesh, dict]:
         if share <= float(ocfg.convert_max_shift):
             break
     if haus is None:
-        raise MeshError(f"watertight conversion did not give a closed solid (up to resolution {res}); "
-                        f"close the mesh's {bad} open edges in a mesh editor")
-    info.update({"method": "convert", "library": "point-cloud-utils make_mesh_watertight",
-                 "resolution": res, "wall_thickness_m": float(ocfg.wall_thickness_m),
-                 "hausdorff_m": haus, "mean_distance_m": mean, "hausdorff_share": share,
-                 "open_edges_before": bad, "seconds": time.perf_counter() - t0})
+        raise MeshError(
+            f"watertight conversion did not give a closed solid (up to resolution {res}); "
+            f"close the mesh's {bad} open edges in a mesh editor"
+        )
+    info.update(
+        {
+            "method": "convert",
+            "library": "point-cloud-utils make_mesh_watertight",
+            "resolution": res,
+            "wall_thickness_m": float(ocfg.wall_thickness_m),
+            "hausdorff_m": haus,
+            "mean_distance_m": mean,
+            "hausdorff_share": share,
+            "open_edges_before": bad,
+            "seconds": time.perf_counter() - t0,
+        }
+    )
     if share > float(ocfg.convert_max_shift):
-        raise MeshError(f"watertight conversion moved the surface by up to {haus * 1000:.2f} mm "
-                        f"({100 * share:.1f} % of its {size * 1000:.0f} mm size, at resolution {res}) > "
-                        f"objects.convert_max_shift={ocfg.convert_max_shift}; raise objects.convert_resolution "
-                        f"or objects.convert_max_shift, or close the mesh's {bad} open edges in a mesh editor")
+        raise MeshError(
+            f"watertight conversion moved the surface by up to {haus * 1000:.2f} mm "
+            f"({100 * share:.1f} % of its {size * 1000:.0f} mm size, at resolution {res}) > "
+            f"objects.convert_max_shift={ocfg.convert_max_shift}; raise objects.convert_resolution "
+            f"or objects.convert_max_shift, or close the mesh's {bad} open edges in a mesh editor"
+        )
     return out, info

@@ -8,6 +8,7 @@ should be a test split: scenes (and objects) the checkpoint was neither trained 
 on. ``held_out`` says whether the shards' objects are among the checkpoint's training objects
 (by content hash, from the object set beside the shards).
 """
+
 from __future__ import annotations
 
 import argparse

@@ -13,6 +13,7 @@ misplaced or left unobserved; one that hits a neighbour approached through unobs
 Prints one JSON line: per method, the colliding attempts, their causes and their share of all
 attempts.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,8 +45,7 @@ def causes(eval_dir: Path, objects_dir: Path | None = None) -> dict:
         if "single_grasp" not in rnd.get("protocols", []):
             continue
         for method, slot in rnd["single_grasp"].items():
-            row = out.setdefault(method, {"attempts": 0, "colliding": 0, "floor": 0, "target": 0, "other": 0,
-                                          "scenes": {}})
+            row = out.setdefault(method, {"attempts": 0, "colliding": 0, "floor": 0, "target": 0, "other": 0, "scenes": {}})
             a = slot.get("attempt")
             if a is None:
                 continue

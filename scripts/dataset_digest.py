@@ -10,6 +10,7 @@ can be compared file by file: equal digests mean equal data. ``--ignore ATTR`` (
 out attributes of that name too (also inside JSON text attributes), e.g. ``config_hash`` when
 comparing runs whose code hashes the config differently.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -98,8 +99,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path)
     ap.add_argument("--json", action="store_true", help="one JSON object instead of lines")
-    ap.add_argument("--ignore", action="append", default=[], metavar="ATTR",
-                    help="leave out attributes of this name too (repeatable), e.g. config_hash")
+    ap.add_argument(
+        "--ignore",
+        action="append",
+        default=[],
+        metavar="ATTR",
+        help="leave out attributes of this name too (repeatable), e.g. config_hash",
+    )
     a = ap.parse_args(argv)
     if not a.out.is_dir():
         print(f"error: {a.out} is not a folder", file=sys.stderr)

@@ -10,6 +10,7 @@ every ``train/<name>/metrics.jsonl`` the same way (also ``data_wait_fraction``, 
 (``sha256  path``) and a total: equal digests mean equal results. The output root's own path is
 written ``<out>`` before hashing, so runs into two folders compare.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -21,6 +21,7 @@ part of this repository.
     python scripts/household_meshes.py DEST
     python -m datagen stage=meshes objects=folder objects.path=DEST objects.name=household
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,12 +38,12 @@ OBJECTS = {
     "cereal": ("robosuite", "robosuite/models/assets/objects/meshes/cereal.stl", 1.0),
     "lemon": ("robosuite", "robosuite/models/assets/objects/meshes/lemon.stl", (1.5, 1.0, 1.0)),
     "milk": ("robosuite", "robosuite/models/assets/objects/meshes/milk.stl", 0.9),
-    "duck": ("pybullet", "pybullet_data/duck.obj", 0.05),                       # duck_vhacd.urdf
-    "teddy": ("pybullet", "pybullet_data/teddy2_VHACD_CHs.obj", 0.1),           # teddy_vhacd.urdf
+    "duck": ("pybullet", "pybullet_data/duck.obj", 0.05),  # duck_vhacd.urdf
+    "teddy": ("pybullet", "pybullet_data/teddy2_VHACD_CHs.obj", 0.1),  # teddy_vhacd.urdf
     "bunny": ("pybullet", "pybullet_data/bunny.obj", 0.06),
-    "mug": ("pybullet", "pybullet_data/objects/mug.obj", 1.0),                  # mug.urdf
-    "lego": ("pybullet", "pybullet_data/lego/lego.obj", 0.1),                   # lego.urdf
-    "domino": ("pybullet", "pybullet_data/domino/domino.obj", 1.0),             # domino.urdf
+    "mug": ("pybullet", "pybullet_data/objects/mug.obj", 1.0),  # mug.urdf
+    "lego": ("pybullet", "pybullet_data/lego/lego.obj", 0.1),  # lego.urdf
+    "domino": ("pybullet", "pybullet_data/domino/domino.obj", 1.0),  # domino.urdf
     "jenga": ("pybullet", "pybullet_data/jenga/jenga.obj", (0.15, 0.05, 0.03)),  # jenga.urdf
     "torus": ("pybullet", "pybullet_data/torus/torus_textured.obj", 0.08),
     "soccerball": ("pybullet", "pybullet_data/soccerball.obj", 0.1),
@@ -54,8 +55,7 @@ OBJECTS = {
     "concave_box": ("pybullet", "pybullet_data/toys/concave_box.obj", 0.1),
     "stone": ("pybullet", "pybullet_data/stone.obj", 0.2),
     "tray": ("pybullet", "pybullet_data/tray/tray_textured.obj", 0.2),
-    "kettle": ("gymnasium-robotics",
-               "gymnasium_robotics/envs/assets/kitchen_franka/kitchen_assets/meshes/kettle.stl", 1.0),
+    "kettle": ("gymnasium-robotics", "gymnasium_robotics/envs/assets/kitchen_franka/kitchen_assets/meshes/kettle.stl", 1.0),
 }
 INSTALL = "pip install --no-deps robosuite==1.5.2 pybullet==3.2.7 gymnasium-robotics==1.4.2"
 
@@ -75,15 +75,16 @@ def locate(dist_name: str, rel: str) -> Path:
 
 def _licence_files(dist_name: str) -> list[Path]:
     dist = metadata.distribution(dist_name)
-    return [Path(str(dist.locate_file(f))) for f in dist.files or []
-            if "licen" in f.name.lower() or "copying" in f.name.lower()]
+    return [Path(str(dist.locate_file(f))) for f in dist.files or [] if "licen" in f.name.lower() or "copying" in f.name.lower()]
 
 
 def urdf(name: str, mesh_file: str, scale) -> str:
     s = " ".join(f"{x:g}" for x in (scale if isinstance(scale, tuple) else (scale,) * 3))
-    return (f'<?xml version="1.0"?>\n<robot name="{name}">\n  <link name="{name}">\n'
-            f'    <collision><geometry><mesh filename="{mesh_file}" scale="{s}"/></geometry></collision>\n'
-            f'  </link>\n</robot>\n')
+    return (
+        f'<?xml version="1.0"?>\n<robot name="{name}">\n  <link name="{name}">\n'
+        f'    <collision><geometry><mesh filename="{mesh_file}" scale="{s}"/></geometry></collision>\n'
+        f"  </link>\n</robot>\n"
+    )
 
 
 def copy_set(dest: str | Path, names: list[str] | None = None) -> list[Path]:

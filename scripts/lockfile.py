@@ -9,6 +9,7 @@ passed with, and the checks scripts/setup.sh makes against it.
 Run it with the interpreter of the environment in question (the venv's python). Standard library
 only, Python 3.10+.
 """
+
 from __future__ import annotations
 
 import re
@@ -74,8 +75,9 @@ def matches(lock: Path) -> int:
     py, plat = this_python()
     if want.get("python") == py and want.get("platform") == plat:
         return 0
-    print(f"{lock.name} was made for Python {want.get('python', '?')} on {want.get('platform', '?')}, "
-          f"this is Python {py} on {plat}")
+    print(
+        f"{lock.name} was made for Python {want.get('python', '?')} on {want.get('platform', '?')}, this is Python {py} on {plat}"
+    )
     return 3
 
 

@@ -20,6 +20,7 @@ on them.
 adds (or replaces) only ``trained_on.objects`` of an existing manifest, from an object set
 rebuilt with the manifest's own ``objects`` config (checked key by key; the .pt is not touched).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -70,8 +71,9 @@ def add_objects(name: str, meshes_set_dir: Path) -> None:
         raise SystemExit(f"{meshes_set_dir}: made with other objects settings than {path.name} records: {diff}")
     block = objects_of(meshes_set_dir)
     if block["count"] != want["objects"]["count"]:
-        raise SystemExit(f"{meshes_set_dir}: {block['count']} objects, the manifest trained on "
-                         f"objects.count={want['objects']['count']}")
+        raise SystemExit(
+            f"{meshes_set_dir}: {block['count']} objects, the manifest trained on objects.count={want['objects']['count']}"
+        )
     card["trained_on"]["objects"] = block
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(card, indent=2))
@@ -86,17 +88,27 @@ def summary_of(index: dict, objects: dict, split: dict | None) -> dict:
     for sh in index.get("shards", []):
         for k, v in (sh.get("pairs_by_kind") or {}).items():
             kinds[k] = kinds.get(k, 0) + int(v)
-    out = {"objects": int(objects["count"]), "object_set": objects["set"],
-           "scenes": sum(int(sh.get("scenes", 0)) for sh in index.get("shards", [])),
-           "volumes": sum(int(sh.get("volumes", 0)) for sh in index.get("shards", [])),
-           "shards": len(index.get("shards", [])), "pairs_by_kind": kinds, "pairs": sum(kinds.values())}
+    out = {
+        "objects": int(objects["count"]),
+        "object_set": objects["set"],
+        "scenes": sum(int(sh.get("scenes", 0)) for sh in index.get("shards", [])),
+        "volumes": sum(int(sh.get("volumes", 0)) for sh in index.get("shards", [])),
+        "shards": len(index.get("shards", [])),
+        "pairs_by_kind": kinds,
+        "pairs": sum(kinds.values()),
+    }
     if split:
-        out["split"] = {"train_scenes": len(split.get("train_scenes", [])),
-                        "val_scenes": len(split.get("val_scenes", [])),
-                        "test_scenes": len(split.get("test_scenes", [])),
-                        "train_volumes": split.get("train_volumes"), "val_volumes": split.get("val_volumes"),
-                        "test_volumes": split.get("test_volumes"), "empty_volumes": split.get("empty_volumes"),
-                        "voxel_size_m": split.get("voxel_size_m"), "shape": split.get("shape")}
+        out["split"] = {
+            "train_scenes": len(split.get("train_scenes", [])),
+            "val_scenes": len(split.get("val_scenes", [])),
+            "test_scenes": len(split.get("test_scenes", [])),
+            "train_volumes": split.get("train_volumes"),
+            "val_volumes": split.get("val_volumes"),
+            "test_volumes": split.get("test_volumes"),
+            "empty_volumes": split.get("empty_volumes"),
+            "voxel_size_m": split.get("voxel_size_m"),
+            "shape": split.get("shape"),
+        }
     return out
 
 
@@ -105,10 +117,15 @@ def main() -> None:
     ap.add_argument("train_dir", type=Path, nargs="?")
     ap.add_argument("data_dir", type=Path, nargs="?")
     ap.add_argument("--name", default="cpn-default")
-    ap.add_argument("--command", action="append", default=[],
-                    help="a command that made the data or the checkpoint (repeat, in order)")
-    ap.add_argument("--objects-from", type=Path, default=None,
-                    help="only add trained_on.objects to an existing manifest, from this object set folder")
+    ap.add_argument(
+        "--command", action="append", default=[], help="a command that made the data or the checkpoint (repeat, in order)"
+    )
+    ap.add_argument(
+        "--objects-from",
+        type=Path,
+        default=None,
+        help="only add trained_on.objects to an existing manifest, from this object set folder",
+    )
     a = ap.parse_args()
     if a.objects_from is not None:
         add_objects(a.name, a.objects_from)
@@ -170,9 +187,17 @@ def main() -> None:
     tmp = out / f"{a.name}.json.tmp"
     tmp.write_text(json.dumps(card, indent=2))
     tmp.replace(out / f"{a.name}.json")
-    print(json.dumps({"checkpoint": str(dst.relative_to(ROOT)), "bytes": dst.stat().st_size,
-                      "best_epoch": best_epoch.get("epoch"), "val_ap": best_epoch.get("val_ap"),
-                      "val_accuracy": best_epoch.get("val_accuracy")}))
+    print(
+        json.dumps(
+            {
+                "checkpoint": str(dst.relative_to(ROOT)),
+                "bytes": dst.stat().st_size,
+                "best_epoch": best_epoch.get("epoch"),
+                "val_ap": best_epoch.get("val_ap"),
+                "val_accuracy": best_epoch.get("val_accuracy"),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

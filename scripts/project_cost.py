@@ -13,6 +13,7 @@ projected from the volumes per second of ``benchmarks/train.py --preset paper --
 rates and the machine they came from are part of the output: the projection holds for cores
 like those.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,8 +23,12 @@ import platform
 import sys
 from pathlib import Path
 
-STAGES = (("meshes", "meshes", "object"), ("analyze", "analysis", "object"), ("label", "labels", "object"),
-          ("scenes", "scenes", "scene"))
+STAGES = (
+    ("meshes", "meshes", "object"),
+    ("analyze", "analysis", "object"),
+    ("label", "labels", "object"),
+    ("scenes", "scenes", "scene"),
+)
 
 
 def unit_rows(folder: Path) -> list[dict]:
@@ -54,7 +59,7 @@ def project(rates: dict, objects: int, scenes: int, train: dict | None = None, e
         out[stage] = round(r["seconds_per"] * n / 3600.0, 2)
     if train and epochs:
         vps = float(train["train_volumes_per_s"])
-        cores = int(train.get("torch_threads") or os.cpu_count() or 1)     # the threads it trained with
+        cores = int(train.get("torch_threads") or os.cpu_count() or 1)  # the threads it trained with
         out["train"] = round(4 * scenes * epochs / vps / 3600.0 * cores, 2)
     out["total"] = round(sum(out.values()), 2)
     return out
@@ -76,12 +81,22 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     cfg = json.loads((a.out / "scenes" / a.set / "config.json").read_text())["config"]
-    print(json.dumps({"recipe": {"objects": a.objects, "scenes": a.scenes, "epochs": a.epochs if train else None,
-                                 "voxel_size_m": cfg["volume"]["voxel_size_m"], "camera": [cfg["camera"]["width"],
-                                 cfg["camera"]["height"], cfg["camera"]["frames"]]},
-                      "measured": {k: {**v, "seconds_per": round(v["seconds_per"], 2)} for k, v in rates.items()},
-                      "core_hours": project(rates, a.objects, a.scenes, train, a.epochs),
-                      "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine()}}))
+    print(
+        json.dumps(
+            {
+                "recipe": {
+                    "objects": a.objects,
+                    "scenes": a.scenes,
+                    "epochs": a.epochs if train else None,
+                    "voxel_size_m": cfg["volume"]["voxel_size_m"],
+                    "camera": [cfg["camera"]["width"], cfg["camera"]["height"], cfg["camera"]["frames"]],
+                },
+                "measured": {k: {**v, "seconds_per": round(v["seconds_per"], 2)} for k, v in rates.items()},
+                "core_hours": project(rates, a.objects, a.scenes, train, a.epochs),
+                "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine()},
+            }
+        )
+    )
     return 0
 
 

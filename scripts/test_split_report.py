@@ -7,6 +7,7 @@ checkpoint on every labelled item of its test scenes (``data.json`` ``test_scene
 was neither trained nor selected on) once, at the natural prevalence, as the trainer writes them
 (:func:`training.checkpointreport.test_split_report`). Prints the file's JSON on one line.
 """
+
 from __future__ import annotations
 
 import argparse

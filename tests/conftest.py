@@ -1,5 +1,6 @@
 """Shared test setup: quiet progress bars, MuJoCo's rendering backend chosen before import, and
 a session confined to temporary folders."""
+
 import atexit
 import os
 import shutil
@@ -19,9 +20,14 @@ RAY_TMPDIR = Path(tempfile.mkdtemp(prefix="dgray"))
 atexit.register(shutil.rmtree, TEST_HOME, True)
 atexit.register(shutil.rmtree, RAY_TMPDIR, True)
 os.environ.update(
-    HOME=str(TEST_HOME), XDG_CACHE_HOME=str(TEST_HOME / ".cache"), XDG_CONFIG_HOME=str(TEST_HOME / ".config"),
-    XDG_DATA_HOME=str(TEST_HOME / ".local" / "share"), MPLCONFIGDIR=str(TEST_HOME / ".config" / "matplotlib"),
-    RAY_TMPDIR=str(RAY_TMPDIR), RAY_USAGE_STATS_ENABLED="0", DATAGEN_TEST_HOME=str(TEST_HOME),
+    HOME=str(TEST_HOME),
+    XDG_CACHE_HOME=str(TEST_HOME / ".cache"),
+    XDG_CONFIG_HOME=str(TEST_HOME / ".config"),
+    XDG_DATA_HOME=str(TEST_HOME / ".local" / "share"),
+    MPLCONFIGDIR=str(TEST_HOME / ".config" / "matplotlib"),
+    RAY_TMPDIR=str(RAY_TMPDIR),
+    RAY_USAGE_STATS_ENABLED="0",
+    DATAGEN_TEST_HOME=str(TEST_HOME),
     # Token authentication as Ray ships it (the default since 2.61), whatever the caller's shell
     # says; every Ray of the session shares the one token under TEST_HOME/.ray.
     RAY_AUTH_MODE="token",
@@ -33,9 +39,18 @@ import pytest  # noqa: E402  (after the environment above is cleaned)
 
 # The smallest complete dataset: 2 objects through meshes -> analyze -> label -> scenes.
 TINY_PIPELINE = [
-    "objects.count=2", "analyze.contacts=400", "label.pairs_per_object=8", "label.angles_per_pair=2",
-    "label.trials=2", "scenes.num_scenes=2", "scenes.scenes_per_shard=1", "scenes.object_counts=[3]",
-    "camera=small", "volume.keep_after=[6]", "executor=serial", "progress=false",
+    "objects.count=2",
+    "analyze.contacts=400",
+    "label.pairs_per_object=8",
+    "label.angles_per_pair=2",
+    "label.trials=2",
+    "scenes.num_scenes=2",
+    "scenes.scenes_per_shard=1",
+    "scenes.object_counts=[3]",
+    "camera=small",
+    "volume.keep_after=[6]",
+    "executor=serial",
+    "progress=false",
 ]
 
 

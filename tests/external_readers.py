@@ -21,6 +21,7 @@ scene with ``obj_paths``, ``obj_scales``, ``obj_transforms`` (pose of the scaled
 subtracting its vertex mean), ``grasp_transforms`` (G,4,4) and ``scene_contact_points``
 (G,2,3) of the positive grasps in the scene frame.
 """
+
 from __future__ import annotations
 
 import glob
@@ -50,10 +51,12 @@ def load_object_info(path: str) -> dict:
     with h5py.File(path, "r") as data:
         mesh_file = data["object/file"][()]
         gtype = data["gripper/type"][()]
-        return {"file": mesh_file.decode() if isinstance(mesh_file, bytes) else str(mesh_file),
-                "scale": float(np.ravel(data["object/scale"][()])[0]),
-                "gripper_type": gtype.decode() if isinstance(gtype, bytes) else str(gtype),
-                "configuration": np.asarray(data["gripper/configuration"][()], dtype=np.float64)}
+        return {
+            "file": mesh_file.decode() if isinstance(mesh_file, bytes) else str(mesh_file),
+            "scale": float(np.ravel(data["object/scale"][()])[0]),
+            "gripper_type": gtype.decode() if isinstance(gtype, bytes) else str(gtype),
+            "configuration": np.asarray(data["gripper/configuration"][()], dtype=np.float64),
+        }
 
 
 def load_mesh(path: str, mesh_root: str):
@@ -70,8 +73,17 @@ def read_dataset(root: str) -> list[dict]:
     for path in sorted(glob.glob(os.path.join(root, "grasps", "*.h5"))):
         category, obj_id, scale = parse_grasp_file_name(path)
         T, success = load_grasps(path)
-        out.append({"path": path, "category": category, "id": obj_id, "name_scale": scale, "transforms": T,
-                    "success": success, **load_object_info(path)})
+        out.append(
+            {
+                "path": path,
+                "category": category,
+                "id": obj_id,
+                "name_scale": scale,
+                "transforms": T,
+                "success": success,
+                **load_object_info(path),
+            }
+        )
     return out
 
 
@@ -90,9 +102,11 @@ def panda_gripper_parts(hand_vertices: np.ndarray, finger_vertices: np.ndarray, 
     """Contact-GraspNet's PandaGripper assembly: vertices (n,3) of the hand mesh and the finger
     mesh, each in the format's frame -> {"hand", "finger_l" (+x, turned), "finger_r" (-x)}."""
     turn = np.diag([-1.0, -1.0, 1.0])
-    return {"hand": np.asarray(hand_vertices, np.float64),
-            "finger_l": np.asarray(finger_vertices, np.float64) @ turn.T + [q, 0.0, PANDA_FINGER_Z],
-            "finger_r": np.asarray(finger_vertices, np.float64) + [-q, 0.0, PANDA_FINGER_Z]}
+    return {
+        "hand": np.asarray(hand_vertices, np.float64),
+        "finger_l": np.asarray(finger_vertices, np.float64) @ turn.T + [q, 0.0, PANDA_FINGER_Z],
+        "finger_r": np.asarray(finger_vertices, np.float64) + [-q, 0.0, PANDA_FINGER_Z],
+    }
 
 
 def read_scene_contacts(root: str) -> list[dict]:

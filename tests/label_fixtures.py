@@ -6,6 +6,7 @@ pairs across opposite faces on a grid (antipodal 1), and an approach angle count
 collision-free when the box does not reach the palm (its support along -z of the grasp frame
 stays below the palm's distance from the fingertip centre).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -33,10 +34,24 @@ def box_record(folder: str | Path, extents, mass_kg: float, object_id: str = "bo
     mesh.export(folder / "visual.obj")
     sx, sy, sz = ext
     inertia = mass_kg / 12.0 * np.diag([sy * sy + sz * sz, sx * sx + sz * sz, sx * sx + sy * sy])
-    rec = ObjectRecord(id=object_id, source=f"box({list(ext)})", kind="box", scale=1.0, mass_kg=float(mass_kg),
-                       inertia=inertia.tolist(), extents_m=ext.tolist(), volume_m3=float(np.prod(ext)),
-                       density_kg_m3=float(mass_kg / np.prod(ext)), num_vertices=8, num_faces=12, num_hulls=1,
-                       hull_files=["hulls/hull_000.obj"], content_hash="", convex=True, dir=str(folder.resolve()))
+    rec = ObjectRecord(
+        id=object_id,
+        source=f"box({list(ext)})",
+        kind="box",
+        scale=1.0,
+        mass_kg=float(mass_kg),
+        inertia=inertia.tolist(),
+        extents_m=ext.tolist(),
+        volume_m3=float(np.prod(ext)),
+        density_kg_m3=float(mass_kg / np.prod(ext)),
+        num_vertices=8,
+        num_faces=12,
+        num_hulls=1,
+        hull_files=["hulls/hull_000.obj"],
+        content_hash="",
+        convex=True,
+        dir=str(folder.resolve()),
+    )
     rec.write(folder)
     return rec
 
@@ -52,11 +67,24 @@ def sphere_record(folder: str | Path, radius: float, mass_kg: float, object_id: 
     mesh.export(folder / "visual.obj")
     volume = float(mesh.volume)
     inertia = 0.4 * mass_kg * radius * radius * np.eye(3)
-    rec = ObjectRecord(id=object_id, source=f"sphere({radius})", kind="sphere", scale=1.0, mass_kg=float(mass_kg),
-                       inertia=inertia.tolist(), extents_m=[2 * radius] * 3, volume_m3=volume,
-                       density_kg_m3=float(mass_kg / volume), num_vertices=len(mesh.vertices),
-                       num_faces=len(mesh.faces), num_hulls=1, hull_files=["hulls/hull_000.obj"], content_hash="",
-                       convex=True, dir=str(folder.resolve()))
+    rec = ObjectRecord(
+        id=object_id,
+        source=f"sphere({radius})",
+        kind="sphere",
+        scale=1.0,
+        mass_kg=float(mass_kg),
+        inertia=inertia.tolist(),
+        extents_m=[2 * radius] * 3,
+        volume_m3=volume,
+        density_kg_m3=float(mass_kg / volume),
+        num_vertices=len(mesh.vertices),
+        num_faces=len(mesh.faces),
+        num_hulls=1,
+        hull_files=["hulls/hull_000.obj"],
+        content_hash="",
+        convex=True,
+        dir=str(folder.resolve()),
+    )
     rec.write(folder)
     return rec
 
@@ -89,15 +117,24 @@ def box_candidates(extents, angles: int = 8, grid: int = 3, gripper: Gripper = G
     width = np.linalg.norm(p2 - p1, axis=1).astype(np.float32)
     antipodal = geo.antipodal_score(p1, p2, n1, n2).astype(np.float32)
     approach = geo.approach_angles(angles).astype(np.float32)
-    T = geo.grasp_frames(p1, p2, approach)                              # (N,A,4,4)
+    T = geo.grasp_frames(p1, p2, approach)  # (N,A,4,4)
     corners = 0.5 * ext * np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
     rel = corners[None, None, :, :] - T[:, :, None, :3, 3]
     support_back = np.einsum("nakj,naj->nak", rel, -T[:, :, :3, 2]).max(-1)
     collision_free = support_back < PALM_CLEARANCE_M
     ok = (antipodal >= 0.93) & (width <= gripper.max_opening_m)
-    return {"p1": p1, "p2": p2, "n1": n1, "n2": n2, "width_m": width, "antipodal": antipodal,
-            "analytic_ok": ok, "approach_angles": approach, "collision_free": collision_free & ok[:, None],
-            "source": np.zeros(len(p1), np.uint8)}
+    return {
+        "p1": p1,
+        "p2": p2,
+        "n1": n1,
+        "n2": n2,
+        "width_m": width,
+        "antipodal": antipodal,
+        "analytic_ok": ok,
+        "approach_angles": approach,
+        "collision_free": collision_free & ok[:, None],
+        "source": np.zeros(len(p1), np.uint8),
+    }
 
 
 def write_analysis(path: str | Path, arrays: dict, object_id: str, config_hash: str = "fixture") -> Path:
@@ -106,8 +143,9 @@ def write_analysis(path: str | Path, arrays: dict, object_id: str, config_hash: 
     return analysis.write(path, arrays, {"config_hash": config_hash, "object_id": object_id, "gripper": "franka"})
 
 
-def box_set(out: str | Path, set_name: str, boxes: list[tuple[str, list, float]], angles: int = 8,
-            grid: int = 3) -> list[ObjectRecord]:
+def box_set(
+    out: str | Path, set_name: str, boxes: list[tuple[str, list, float]], angles: int = 8, grid: int = 3
+) -> list[ObjectRecord]:
     """A fixture object set with analysis files: boxes = [(id, extents, mass_kg), ...]."""
     out = Path(out)
     mdir = out / "meshes" / set_name

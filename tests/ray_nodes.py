@@ -7,6 +7,7 @@ of a node carries an environment marker of its own, so one node can be killed (S
 raylet, object store, agents and workers: what a preempted machine looks like to the rest) and
 the whole cluster torn down without touching any other Ray on the machine (``ray stop`` would).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -21,8 +22,14 @@ import uuid
 from pathlib import Path
 
 RAY = str(Path(sys.executable).with_name("ray"))
-NODE_PORTS = ["node-manager-port", "object-manager-port", "metrics-export-port", "runtime-env-agent-port",
-              "dashboard-agent-grpc-port", "dashboard-agent-listen-port"]
+NODE_PORTS = [
+    "node-manager-port",
+    "object-manager-port",
+    "metrics-export-port",
+    "runtime-env-agent-port",
+    "dashboard-agent-grpc-port",
+    "dashboard-agent-listen-port",
+]
 HEAD_PORTS = ["port", "dashboard-port", "ray-client-server-port"]
 MARKER = "DATAGEN_TEST_RAY_NODE"
 
@@ -109,8 +116,16 @@ class Cluster:
         ports = dict(zip(NODE_PORTS, free_ports(len(NODE_PORTS)), strict=False))
         temp = self.root / node
         temp.mkdir()
-        cmd = [RAY, "start", "--node-ip-address=127.0.0.1", "--disable-usage-stats", f"--temp-dir={temp}",
-               f"--object-store-memory={self.object_store}", *(f"--{k}={v}" for k, v in ports.items()), *args]
+        cmd = [
+            RAY,
+            "start",
+            "--node-ip-address=127.0.0.1",
+            "--disable-usage-stats",
+            f"--temp-dir={temp}",
+            f"--object-store-memory={self.object_store}",
+            *(f"--{k}={v}" for k, v in ports.items()),
+            *args,
+        ]
         proc = subprocess.run(cmd, capture_output=True, text=True, env=self.node_env(node), timeout=240)
         if proc.returncode != 0:
             raise RuntimeError(f"ray start of node {node} failed: {(proc.stdout + proc.stderr)[-2000:]}")
@@ -120,23 +135,28 @@ class Cluster:
         home = Path(os.environ["HOME"])
         # a loaded 2-core machine can take longer than Ray's default wait for a raylet; a lost
         # node is noticed within seconds, not the default half minute
-        self.env.update(RAY_AUTH_MODE="token", RAY_raylet_start_wait_time_s="120", RAY_health_check_period_ms="1000",
-                        RAY_health_check_failure_threshold="4", RAY_health_check_initial_delay_ms="1000",
-                        PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
-        token = subprocess.run([RAY, "get-auth-token", "--generate"], capture_output=True, text=True, env=self.env,
-                               timeout=60)
+        self.env.update(
+            RAY_AUTH_MODE="token",
+            RAY_raylet_start_wait_time_s="120",
+            RAY_health_check_period_ms="1000",
+            RAY_health_check_failure_threshold="4",
+            RAY_health_check_initial_delay_ms="1000",
+            PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
+        )
+        token = subprocess.run([RAY, "get-auth-token", "--generate"], capture_output=True, text=True, env=self.env, timeout=60)
         if token.returncode != 0 or len(token.stdout.strip()) < 32:
             raise RuntimeError(f"no auth token: {token.stderr[-2000:]}")
         self.token = token.stdout.strip()
         assert (home / ".ray" / "auth_token").read_text().strip() == self.token
         head = dict(zip(HEAD_PORTS, free_ports(len(HEAD_PORTS)), strict=False))
-        self._start("head", ["--head", f"--num-cpus={self.head_cpus}", "--dashboard-host=127.0.0.1",
-                             *(f"--{k}={v}" for k, v in head.items())])
+        self._start(
+            "head",
+            ["--head", f"--num-cpus={self.head_cpus}", "--dashboard-host=127.0.0.1", *(f"--{k}={v}" for k, v in head.items())],
+        )
         self.address = f"127.0.0.1:{head['port']}"
         self.jobs = f"http://127.0.0.1:{head['dashboard-port']}"
         for name, cpus in self.workers.items():
-            self._start(name, [f"--address={self.address}", f"--num-cpus={cpus}",
-                               f'--resources={{"node_{name}": 1}}'])
+            self._start(name, [f"--address={self.address}", f"--num-cpus={cpus}", f'--resources={{"node_{name}": 1}}'])
         self.wait_for_nodes(len(self.nodes))
         return self
 
@@ -147,10 +167,13 @@ class Cluster:
         self.wait_for_nodes(len(self.nodes))
 
     def alive_nodes(self) -> int:
-        probe = ("import ray, sys; ray.init(address=sys.argv[1], logging_level='ERROR', log_to_driver=False); "
-                 "print(sum(1 for n in ray.nodes() if n['Alive']))")
-        proc = subprocess.run([sys.executable, "-c", probe, self.address], capture_output=True, text=True,
-                              env=self.env, timeout=120)
+        probe = (
+            "import ray, sys; ray.init(address=sys.argv[1], logging_level='ERROR', log_to_driver=False); "
+            "print(sum(1 for n in ray.nodes() if n['Alive']))"
+        )
+        proc = subprocess.run(
+            [sys.executable, "-c", probe, self.address], capture_output=True, text=True, env=self.env, timeout=120
+        )
         counts = [line for line in proc.stdout.splitlines() if line.strip().isdigit()]
         return int(counts[-1]) if proc.returncode == 0 and counts else -1
 

@@ -14,6 +14,7 @@ Per angle, as the label stage records them: each tried pair has half its angles 
 others, a failed pair holds in one trial of one angle only. So a positive pair's scene kind
 depends on which of its angles are free in the scene, and the kind test can fail.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -31,14 +32,26 @@ def _record(mesh, oid: str, kind: str, folder: Path):
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "hulls").mkdir(exist_ok=True)
     mesh.export(folder / "visual.obj")
-    mesh.export(folder / "hulls" / "hull_000.obj")   # convex: the mesh is its own hull
+    mesh.export(folder / "hulls" / "hull_000.obj")  # convex: the mesh is its own hull
     mesh.density = DENSITY
     rec = ObjectRecord(
-        id=oid, source=f"fixture:{kind}", kind=kind, scale=1.0, mass_kg=float(mesh.mass),
-        inertia=np.asarray(mesh.moment_inertia).tolist(), extents_m=np.asarray(mesh.extents).tolist(),
-        volume_m3=float(mesh.volume), density_kg_m3=DENSITY, num_vertices=len(mesh.vertices),
-        num_faces=len(mesh.faces), num_hulls=1, hull_files=["hulls/hull_000.obj"], content_hash=oid,
-        convex=True, dir=str(folder.resolve()))
+        id=oid,
+        source=f"fixture:{kind}",
+        kind=kind,
+        scale=1.0,
+        mass_kg=float(mesh.mass),
+        inertia=np.asarray(mesh.moment_inertia).tolist(),
+        extents_m=np.asarray(mesh.extents).tolist(),
+        volume_m3=float(mesh.volume),
+        density_kg_m3=DENSITY,
+        num_vertices=len(mesh.vertices),
+        num_faces=len(mesh.faces),
+        num_hulls=1,
+        hull_files=["hulls/hull_000.obj"],
+        content_hash=oid,
+        convex=True,
+        dir=str(folder.resolve()),
+    )
     rec.write(folder)
     return rec
 
@@ -77,8 +90,9 @@ def cylinder_pairs(rng, n_diametral: int, n_axial: int):
     return P1, P2, N1, N2, diametral
 
 
-def write_label_file(path: Path, object_id: str, p1, p2, n1, n2, label, tried, angles: int = 8,
-                     trials: int = 4, config_hash: str = "fixture") -> Path:
+def write_label_file(
+    path: Path, object_id: str, p1, p2, n1, n2, label, tried, angles: int = 8, trials: int = 4, config_hash: str = "fixture"
+) -> Path:
     """A label file in the layout stage=label writes (root kind 'labels')."""
     from datagen import geometry as geo
     from datagen.formats import labels
@@ -89,29 +103,39 @@ def write_label_file(path: Path, object_id: str, p1, p2, n1, n2, label, tried, a
     label, tried = np.asarray(label, bool), np.asarray(tried, bool)
     i = np.arange(N)[:, None]
     a = np.arange(A)[None, :]
-    angle_tried = tried[:, None] & ((a % 2) == (i % 2))                    # half the angles, alternating
-    rank = a // 2                                                            # 0.. among the tried angles
+    angle_tried = tried[:, None] & ((a % 2) == (i % 2))  # half the angles, alternating
+    rank = a // 2  # 0.. among the tried angles
     n_tried = max((A + 1) // 2, 1)
-    failing = rank == (i % n_tried)                                          # one failing angle per pair
+    failing = rank == (i % n_tried)  # one failing angle per pair
     physics_trials = np.where(angle_tried, trials, 0).astype(np.uint8)
     success = np.where(label[:, None], np.where(failing, 0, trials), np.where(failing, 1, 0))
     success = np.where(angle_tried, success, 0).astype(np.uint8)
     quality = np.where(tried, success.sum(1) / np.maximum(physics_trials.sum(1), 1), np.nan).astype(np.float32)
     assert np.all((np.nan_to_num(quality, nan=-1) >= 0.5) == (label & tried))
-    labels.write(path, {
-        "p1": np.asarray(p1, np.float32), "p2": np.asarray(p2, np.float32),
-        "n1": np.asarray(n1, np.float32), "n2": np.asarray(n2, np.float32),
-        "width_m": np.linalg.norm(np.asarray(p2) - np.asarray(p1), axis=1).astype(np.float32),
-        "antipodal": geo.antipodal_score(p1, p2, n1, n2).astype(np.float32),
-        "analytic_ok": np.ones(N, bool), "approach_angles": geo.approach_angles(A).astype(np.float32),
-        "collision_free": np.ones((N, A), bool), "physics/trials": physics_trials, "physics/success": success,
-        "quality": quality, "label": label, "tried": tried,
-    }, {"config_hash": config_hash, "object_id": object_id, "gripper": "franka"})
+    labels.write(
+        path,
+        {
+            "p1": np.asarray(p1, np.float32),
+            "p2": np.asarray(p2, np.float32),
+            "n1": np.asarray(n1, np.float32),
+            "n2": np.asarray(n2, np.float32),
+            "width_m": np.linalg.norm(np.asarray(p2) - np.asarray(p1), axis=1).astype(np.float32),
+            "antipodal": geo.antipodal_score(p1, p2, n1, n2).astype(np.float32),
+            "analytic_ok": np.ones(N, bool),
+            "approach_angles": geo.approach_angles(A).astype(np.float32),
+            "collision_free": np.ones((N, A), bool),
+            "physics/trials": physics_trials,
+            "physics/success": success,
+            "quality": quality,
+            "label": label,
+            "tried": tried,
+        },
+        {"config_hash": config_hash, "object_id": object_id, "gripper": "franka"},
+    )
     return path
 
 
-def make_fixture_set(out: str | Path, set_name: str = "fixture", pairs: int = 12, angles: int = 8,
-                     seed: int = 0) -> list:
+def make_fixture_set(out: str | Path, set_name: str = "fixture", pairs: int = 12, angles: int = 8, seed: int = 0) -> list:
     """Box + cylinder set under ``<out>/meshes/<set>`` and labels under ``<out>/labels/<set>``."""
     import trimesh
 
@@ -121,16 +145,15 @@ def make_fixture_set(out: str | Path, set_name: str = "fixture", pairs: int = 12
     rng = np.random.default_rng(seed)
     set_dir = out / "meshes" / set_name
     box = _record(trimesh.creation.box(extents=BOX_EXTENTS), "box", "box", set_dir / "box")
-    cyl = _record(trimesh.creation.cylinder(radius=CYL_RADIUS, height=CYL_HEIGHT, sections=48), "cylinder",
-                  "cylinder", set_dir / "cylinder")
+    cyl = _record(
+        trimesh.creation.cylinder(radius=CYL_RADIUS, height=CYL_HEIGHT, sections=48), "cylinder", "cylinder", set_dir / "cylinder"
+    )
     write_catalog(set_dir, set_name, [box, cyl])
     labels = out / "labels" / set_name
     p1, p2, n1, n2, axis = box_pairs(rng, pairs)
-    write_label_file(labels / "box.h5", "box", p1, p2, n1, n2, label=axis != 0, tried=np.ones(len(p1), bool),
-                     angles=angles)
+    write_label_file(labels / "box.h5", "box", p1, p2, n1, n2, label=axis != 0, tried=np.ones(len(p1), bool), angles=angles)
     p1, p2, n1, n2, diam = cylinder_pairs(rng, pairs, pairs // 2)
     tried = np.ones(len(p1), bool)
     tried[:3] = False
-    write_label_file(labels / "cylinder.h5", "cylinder", p1, p2, n1, n2, label=diam & tried, tried=tried,
-                     angles=angles)
+    write_label_file(labels / "cylinder.h5", "cylinder", p1, p2, n1, n2, label=diam & tried, tried=tried, angles=angles)
     return [box, cyl]

@@ -1,5 +1,6 @@
 """stage=analyze: contact pairs against analytic answers, the collision checker against plain FCL,
 same seed same bytes, and the stage end to end on a tiny object set."""
+
 import json
 from pathlib import Path
 
@@ -86,8 +87,9 @@ def test_vertex_sampling_and_bad_input():
 def test_rays_that_enter_the_solid_first_are_dropped():
     """A box inside a box, both facing out: a ray from the outer box meets the inner box's
     outward face first (entering, not leaving): that contact is dropped, never paired 5 mm away."""
-    nested = trimesh.util.concatenate([trimesh.creation.box(extents=(0.06, 0.06, 0.06)),
-                                       trimesh.creation.box(extents=(0.05, 0.05, 0.05))])
+    nested = trimesh.util.concatenate(
+        [trimesh.creation.box(extents=(0.06, 0.06, 0.06)), trimesh.creation.box(extents=(0.05, 0.05, 0.05))]
+    )
     pairs = pairs_of(nested, count=500)
     assert pairs.no_hit > 50
     w = pairs.width_m
@@ -130,22 +132,26 @@ def _convex(hull):
     import fcl
 
     f = np.asarray(hull.faces)
-    return fcl.Convex(np.asarray(hull.vertices, float), len(f),
-                      np.hstack([np.full((len(f), 1), 3), f]).ravel().astype(np.int32))
+    return fcl.Convex(np.asarray(hull.vertices, float), len(f), np.hstack([np.full((len(f), 1), 3), f]).ravel().astype(np.int32))
 
 
 def _environments():
     rng = np.random.default_rng(7)
     box = trimesh.creation.box(extents=(0.05, 0.05, 0.05))
     cyl = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=32)
-    two = trimesh.util.concatenate([trimesh.creation.box(extents=(0.02, 0.06, 0.03)),
-                                    trimesh.creation.box(extents=(0.03, 0.03, 0.03),
-                                                         transform=geo.translation([0.0, 0.0, 0.045]))])
+    two = trimesh.util.concatenate(
+        [
+            trimesh.creation.box(extents=(0.02, 0.06, 0.03)),
+            trimesh.creation.box(extents=(0.03, 0.03, 0.03), transform=geo.translation([0.0, 0.0, 0.045])),
+        ]
+    )
     torus = trimesh.creation.torus(major_radius=0.04, minor_radius=0.012, major_sections=24, minor_sections=12)
     T1 = geo.make_transform(geo.random_rotations(rng, 1)[0], [0.02, -0.01, 0.0])
     T2 = geo.translation([0.0, 0.09, 0.01])
-    hulls = [trimesh.creation.box(extents=(0.04, 0.03, 0.05)).convex_hull,
-             trimesh.creation.icosphere(subdivisions=1, radius=0.02).apply_translation([0.0, 0.03, 0.02])]
+    hulls = [
+        trimesh.creation.box(extents=(0.04, 0.03, 0.05)).convex_hull,
+        trimesh.creation.icosphere(subdivisions=1, radius=0.02).apply_translation([0.0, 0.03, 0.02]),
+    ]
     return {
         "box": ([box], None, [(_fcl_bvh(box), np.eye(4))]),
         "cylinder": ([cyl], None, [(_fcl_bvh(cyl), np.eye(4))]),
@@ -166,22 +172,21 @@ def test_checker_agrees_with_plain_fcl_on_random_poses(name):
     centre = np.zeros(3) if transforms is None else np.mean([T[:3, 3] for T in transforms], axis=0)
     T_grasp = geo.make_transform(geo.random_rotations(rng, M), centre + rng.normal(scale=0.05, size=(M, 3)))
     T_hand = GRIPPER.hand_poses(T_grasp)
-    width = rng.uniform(0.0, 0.085, M)          # includes openings past the maximum (clipped)
+    width = rng.uniform(0.0, 0.085, M)  # includes openings past the maximum (clipped)
     ch = HandCollisionChecker(GRIPPER)
     ch.set_environment(meshes, transforms)
     got = ch.in_collision(T_hand, width)
     ref = plain_fcl(env, T_hand, width)
-    assert 0.1 < ref.mean() < 0.9                # both outcomes are exercised
+    assert 0.1 < ref.mean() < 0.9  # both outcomes are exercised
     np.testing.assert_array_equal(got, ref)
     np.testing.assert_array_equal(ch.in_collision_fcl(T_hand, width), ref)
     s = ch.stats
-    assert s.free_prefilter + s.collision_prefilter + s.fcl_poses == 2 * M - M   # in_collision only
+    assert s.free_prefilter + s.collision_prefilter + s.fcl_poses == 2 * M - M  # in_collision only
     assert s.free_prefilter > 0 and s.collision_prefilter > 0
 
 
 @pytest.mark.parametrize("name", ["box", "cylinder", "two_components", "torus_placed", "scene_hulls_and_mesh"])
-@pytest.mark.parametrize("angles", [geo.approach_angles(64), geo.approach_angles(12, np.pi),
-                                    np.array([0.3, 1.1, 1.2, 4.0])])
+@pytest.mark.parametrize("angles", [geo.approach_angles(64), geo.approach_angles(12, np.pi), np.array([0.3, 1.1, 1.2, 4.0])])
 @pytest.mark.parametrize("budget", [8.0, np.inf])
 def test_grasp_collisions_agree_with_plain_fcl(name, angles, budget):
     """Pair x angle sets (the analysis' path, arcs for evenly spaced angles) vs per-pose FCL;
@@ -218,7 +223,7 @@ def test_cube_grasp_free_and_overlapping_fingers_collide():
     T0 = geo.grasp_frames(p1, p2, [0.0])[:, 0]
     angles = geo.approach_angles(64)
     free = ~ch.grasp_collisions(T0, angles, finger_opening([a], 0.005, 0.08))
-    assert free.all()          # a 5 cm cube grasped across two faces: every approach is free
+    assert free.all()  # a 5 cm cube grasped across two faces: every approach is free
     # fingers opened less than the cube is wide overlap it: every approach collides
     assert ch.grasp_collisions(T0, angles, np.array([0.03])).all()
     # each approach pushed 4 cm further along itself: the palm hits the cube
@@ -284,11 +289,22 @@ def write_object(set_dir: Path, oid: str, mesh, hulls=None):
     for k, h in enumerate(hulls):
         names.append(f"hulls/hull_{k:03d}.obj")
         h.export(d / names[-1])
-    rec = ObjectRecord(id=oid, source="test", kind="test", scale=1.0, mass_kg=0.1,
-                       inertia=np.eye(3).tolist(), extents_m=mesh.extents.tolist(),
-                       volume_m3=float(abs(mesh.volume)), density_kg_m3=400.0,
-                       num_vertices=len(mesh.vertices), num_faces=len(mesh.faces), num_hulls=len(hulls),
-                       hull_files=names, convex=True)
+    rec = ObjectRecord(
+        id=oid,
+        source="test",
+        kind="test",
+        scale=1.0,
+        mass_kg=0.1,
+        inertia=np.eye(3).tolist(),
+        extents_m=mesh.extents.tolist(),
+        volume_m3=float(abs(mesh.volume)),
+        density_kg_m3=400.0,
+        num_vertices=len(mesh.vertices),
+        num_faces=len(mesh.faces),
+        num_hulls=len(hulls),
+        hull_files=names,
+        convex=True,
+    )
     rec.write(d)
     return rec
 
@@ -298,9 +314,11 @@ def tiny_set(tmp_path):
     from datagen.catalog import write_catalog
 
     set_dir = tmp_path / "meshes" / "tiny"
-    recs = [write_object(set_dir, "cube", trimesh.creation.box(extents=(0.05, 0.05, 0.05))),
-            write_object(set_dir, "ball", trimesh.creation.icosphere(subdivisions=3, radius=0.025)),
-            write_object(set_dir, "can", trimesh.creation.cylinder(radius=0.03, height=0.1, sections=32))]
+    recs = [
+        write_object(set_dir, "cube", trimesh.creation.box(extents=(0.05, 0.05, 0.05))),
+        write_object(set_dir, "ball", trimesh.creation.icosphere(subdivisions=3, radius=0.025)),
+        write_object(set_dir, "can", trimesh.creation.cylinder(radius=0.03, height=0.1, sections=32)),
+    ]
     write_catalog(set_dir, "tiny", recs)
     return tmp_path
 
@@ -393,7 +411,7 @@ def test_stage_hull_geometry_and_bad_object(tiny_set):
 
     set_dir = tiny_set / "meshes" / "tiny"
     broken = trimesh.creation.box(extents=(0.04, 0.04, 0.04))
-    broken.faces = broken.faces[:-2]          # an open box: not watertight
+    broken.faces = broken.faces[:-2]  # an open box: not watertight
     recs = load_catalog(set_dir) + [write_object(set_dir, "open-box", broken, [trimesh.creation.box().convex_hull])]
     write_catalog(set_dir, "tiny", recs)
     cfg = make_cfg(tiny_set, collision_geometry="hulls", contacts=150)

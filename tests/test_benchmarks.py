@@ -5,6 +5,7 @@ Each must exit 0 and print exactly one JSON line holding the keys its figures ar
 in the README and docs/, with finite values of the right type. No speed is checked: a smoke run
 is not a measurement. A benchmark added to ``benchmarks/`` without an entry in ``SMOKE`` fails
 ``test_every_benchmark_has_a_smoke_run``."""
+
 from __future__ import annotations
 
 import json
@@ -21,12 +22,14 @@ ROOT = Path(__file__).resolve().parents[1]
 BENCHMARKS = sorted(p.stem for p in (ROOT / "benchmarks").glob("*.py") if p.name != "_common.py")
 
 
-def run_script(script: str, args: list[str], cwd: Path, env_path: list[Path] = (), timeout: int = 900,
-               check: bool = True) -> subprocess.CompletedProcess:
+def run_script(
+    script: str, args: list[str], cwd: Path, env_path: list[Path] = (), timeout: int = 900, check: bool = True
+) -> subprocess.CompletedProcess:
     """``python SCRIPT ARGS`` in ``cwd`` with the checkout (and ``env_path``) on PYTHONPATH."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), *map(str, env_path)])}
-    proc = subprocess.run([sys.executable, str(ROOT / script), *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / script), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+    )
     if check:
         assert proc.returncode == 0, f"{script} {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-4000:]}"
     return proc
@@ -104,7 +107,7 @@ def check_analyze(o):
     assert o["benchmark"] == "analyze" and o["smoke"] is True and len(o["objects"]) == 1
     for k in ("stage_poses_per_s", "raw_fcl_collide_per_s", "ratio", "seconds_per_object"):
         positive(o[k])
-    assert o["agree"] is True                 # the stage's answers equal plain FCL on every pose
+    assert o["agree"] is True  # the stage's answers equal plain FCL on every pose
     for row in o["objects"].values():
         for k in ("stage_poses_per_s", "raw_fcl_collide_per_s", "plain_fcl_poses_per_s", "seconds_per_object"):
             positive(row[k])
@@ -120,9 +123,14 @@ def check_detect(o):
     assert v["shape"] == [48, 48, 36] and v["voxel_size_m"] == 0.008
     positive(v["fusion_640x480_ms"])
     # every method gets as far as a grasp (each step of its detector ran)
-    steps = {"antipodal": ("ray_march", "score", "approach", "cluster"), "normal": ("approach", "cluster"),
-             "cpn": ("ray_march", "score", "approach", "cluster"), "cpn_antipodal": ("score", "approach", "cluster"),
-             "vgn": ("resample", "network", "approach"), "vpn": ("score", "approach", "nms")}
+    steps = {
+        "antipodal": ("ray_march", "score", "approach", "cluster"),
+        "normal": ("approach", "cluster"),
+        "cpn": ("ray_march", "score", "approach", "cluster"),
+        "cpn_antipodal": ("score", "approach", "cluster"),
+        "vgn": ("resample", "network", "approach"),
+        "vpn": ("score", "approach", "nms"),
+    }
     assert set(v["methods"]) == set(steps), "every method runs (the shipped CPN, VGN and VPN checkpoints)"
     for m, row in v["methods"].items():
         for k in ("total", *steps[m]):
@@ -137,13 +145,18 @@ def check_detect(o):
 
 def check_meshes(o):
     assert o["benchmark"] == "meshes" and o["smoke"] is True and o["primitive_objects"] == 2
-    for k in ("primitive_objects_per_s", "coacd_s_per_object_mean", "cache_hit_s_per_object",
-              "cache_hit_over_miss", "speedup_vs_library_defaults"):
+    for k in (
+        "primitive_objects_per_s",
+        "coacd_s_per_object_mean",
+        "cache_hit_s_per_object",
+        "cache_hit_over_miss",
+        "speedup_vs_library_defaults",
+    ):
         positive(o[k])
     assert set(o["coacd_s_per_object"]) == set(o["library_defaults_s"]) == {"primitive-0004-l_shape"}
     number(o["coacd_hulls"]["primitive-0004-l_shape"], 1, True)
     check_watertight(o["watertight"], {"fixture:open_bottle", "fixture:sliver_box"})
-    d = o["dense"]                            # README: a dense scan imports in bounded time and memory
+    d = o["dense"]  # README: a dense scan imports in bounded time and memory
     assert d["faces"] >= 5000 and d["max_faces"] == 2000 and 0 < d["decimated_to"] <= 2000
     for k in ("import_s", "import_s_over_read_s", "peak_rss_mb", "volume_rel_error"):
         number(d[k], 0)
@@ -192,8 +205,18 @@ def check_scenes(o):
     assert set(o["split_s_per_scene"]) == {"drop", "render", "fuse", "transfer_collision", "write"}
     for v in o["split_s_per_scene"].values():
         number(v, 0)
-    for k in ("s_per_scene", "cpu_s_per_scene", "vs_target_4s", "render_fps", "bare_render_fps", "render_vs_bare",
-              "fuse_ms_per_frame", "drop_mj_steps_per_s", "raw_read_s_per_volume", "dataset_volumes_per_s"):
+    for k in (
+        "s_per_scene",
+        "cpu_s_per_scene",
+        "vs_target_4s",
+        "render_fps",
+        "bare_render_fps",
+        "render_vs_bare",
+        "fuse_ms_per_frame",
+        "drop_mj_steps_per_s",
+        "raw_read_s_per_volume",
+        "dataset_volumes_per_s",
+    ):
         positive(o[k])
     number(o["pairs_per_scene"], 1)
     number(o["pairs_positive_per_scene"], 0)
@@ -203,9 +226,20 @@ def check_train(o):
     # README and docs: training volumes/s, the loader's share, minutes per 1000 volume samples,
     # the crop speed-up; scripts/project_cost.py reads train_volumes_per_s and torch_threads
     assert o["benchmark"] == "train" and o["smoke"] is True and o["volume_shape"] == [64, 64, 48]
-    for k in ("train_step_s", "train_volumes_per_s", "train_pairs_per_s", "minutes_per_1000_volume_samples",
-              "infer_unet_s", "infer_pairs_per_s", "conv_gmac_per_volume", "train_conv_gflops_per_s",
-              "matmul_gflops_per_s", "crop_train_step_s", "crop_train_volumes_per_s", "crop_speedup"):
+    for k in (
+        "train_step_s",
+        "train_volumes_per_s",
+        "train_pairs_per_s",
+        "minutes_per_1000_volume_samples",
+        "infer_unet_s",
+        "infer_pairs_per_s",
+        "conv_gmac_per_volume",
+        "train_conv_gflops_per_s",
+        "matmul_gflops_per_s",
+        "crop_train_step_s",
+        "crop_train_volumes_per_s",
+        "crop_speedup",
+    ):
         positive(o[k])
     assert 0 <= o["loader_share_of_step"] <= 1
     number(o["torch_threads"], 1, True)
@@ -238,14 +272,16 @@ def smoke_output(name: str, tmp: Path) -> dict:
 
 
 def test_every_benchmark_has_a_smoke_run():
-    assert BENCHMARKS and set(SMOKE) == set(BENCHMARKS), \
+    assert BENCHMARKS and set(SMOKE) == set(BENCHMARKS), (
         f"benchmarks without a smoke run here: {sorted(set(BENCHMARKS) - set(SMOKE))}; gone: {sorted(set(SMOKE) - set(BENCHMARKS))}"
+    )
     for name in BENCHMARKS:
         assert "--smoke" in (ROOT / "benchmarks" / f"{name}.py").read_text(), name
 
 
-@pytest.mark.parametrize("name", [pytest.param(b, marks=[pytest.mark.slow] if SMOKE.get(b, (0, 0, False))[2] else [])
-                                  for b in BENCHMARKS])
+@pytest.mark.parametrize(
+    "name", [pytest.param(b, marks=[pytest.mark.slow] if SMOKE.get(b, (0, 0, False))[2] else []) for b in BENCHMARKS]
+)
 def test_benchmark_smoke(name, tmp_path):
     assert name in SMOKE, f"benchmarks/{name}.py has no smoke run in tests/test_benchmarks.py"
     SMOKE[name][1](smoke_output(name, tmp_path / "run"))
@@ -284,12 +320,13 @@ def test_meshes_watertight_on_a_folder(tmp_path):
     folder = tmp_path / "household" / "box"
     folder.mkdir(parents=True)
     box = trimesh.creation.box([0.04, 0.05, 0.06])
-    trimesh.Trimesh(box.vertices, box.faces[1:], process=False).export(folder / "open_box.obj")   # one hole
+    trimesh.Trimesh(box.vertices, box.faces[1:], process=False).export(folder / "open_box.obj")  # one hole
     (tmp_path / "household" / "unreadable.obj").write_text("not a mesh\n")
     run = tmp_path / "run"
     run.mkdir()
-    o = one_json_line(run_script("benchmarks/meshes.py", ["--smoke", "--only", "watertight", "--folder",
-                                                          str(tmp_path / "household")], run))
+    o = one_json_line(
+        run_script("benchmarks/meshes.py", ["--smoke", "--only", "watertight", "--folder", str(tmp_path / "household")], run)
+    )
     assert o["benchmark"] == "meshes.watertight" and "coacd_s_per_object" not in o
     names = {"fixture:open_bottle", "fixture:sliver_box", "file:box/open_box.obj", "file:unreadable.obj"}
     check_watertight(o["watertight"], names)
@@ -304,9 +341,25 @@ def test_project_cost_script(tiny_dataset, tmp_path):
     train benchmark's own JSON line."""
     train = smoke_output("train", tmp_path / "train-run")
     (tmp_path / "train.json").write_text(json.dumps(train) + "\n")
-    o = one_json_line(run_script("scripts/project_cost.py", [str(tiny_dataset), "--set", "demo", "--objects", "191",
-                                                             "--scenes", "8000", "--train-json", "train.json",
-                                                             "--epochs", "20"], tmp_path))
+    o = one_json_line(
+        run_script(
+            "scripts/project_cost.py",
+            [
+                str(tiny_dataset),
+                "--set",
+                "demo",
+                "--objects",
+                "191",
+                "--scenes",
+                "8000",
+                "--train-json",
+                "train.json",
+                "--epochs",
+                "20",
+            ],
+            tmp_path,
+        )
+    )
     assert o["recipe"] == {"objects": 191, "scenes": 8000, "epochs": 20, "voxel_size_m": 0.006, "camera": [320, 240, 8]}
     assert set(o["measured"]) == {"meshes", "analyze", "label", "scenes"}
     assert o["measured"]["label"]["measured"] == 2 and o["measured"]["scenes"]["measured"] == 2
@@ -333,10 +386,15 @@ def tiny_cpn(path: Path, voxel_size_m: float = 0.006) -> Path:
 
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=voxel_size_m)
-    return save_checkpoint(path, {"epoch": 0, "model_params": params.to_dict(),
-                                  "model_state": build_cpn(params).state_dict(),
-                                  "volume": {"shape": [64, 64, 48], "voxel_size_m": voxel_size_m,
-                                             "truncation_m": 3 * voxel_size_m}})
+    return save_checkpoint(
+        path,
+        {
+            "epoch": 0,
+            "model_params": params.to_dict(),
+            "model_state": build_cpn(params).state_dict(),
+            "volume": {"shape": [64, 64, 48], "voxel_size_m": voxel_size_m, "truncation_m": 3 * voxel_size_m},
+        },
+    )
 
 
 def test_classification_report_script(tiny_dataset, tmp_path):
@@ -346,14 +404,14 @@ def test_classification_report_script(tiny_dataset, tmp_path):
 
     ckpt = tiny_cpn(tmp_path / "tiny.pt")
     data = Path(tiny_dataset) / "scenes" / "demo"
-    o = one_json_line(run_script("scripts/classification_report.py", [str(ckpt), str(data), "--out", "report.json"],
-                                 tmp_path))
+    o = one_json_line(run_script("scripts/classification_report.py", [str(ckpt), str(data), "--out", "report.json"], tmp_path))
     assert json.loads((tmp_path / "report.json").read_text()) == o
     observed = 0
     for p in sorted(data.glob("shard-*.h5")):
         with h5py.File(p, "r") as f:
-            observed += sum(int(g["pairs/observed"][()].sum()) for g in f.values()
-                            if isinstance(g, h5py.Group) and "pairs/observed" in g)
+            observed += sum(
+                int(g["pairs/observed"][()].sum()) for g in f.values() if isinstance(g, h5py.Group) and "pairs/observed" in g
+            )
     n = o["natural"]
     assert n["pairs"] == observed > 0 and o["volumes"] >= 1 and o["scenes"] == 2
     assert 0 <= n["ap"] <= 1 and 0 <= n["prevalence"] <= 1
@@ -365,7 +423,7 @@ def test_classification_report_script(tiny_dataset, tmp_path):
         rate(row["accuracy"])
     b = o["balanced"]
     assert "balanced" in b["label"] and b["pairs"] == 512 * o["volumes"] and 0 <= b["ap"] <= 1
-    assert o["held_out"]["status"] == "unknown"           # a checkpoint without a card
+    assert o["held_out"]["status"] == "unknown"  # a checkpoint without a card
     # the wrong volume: one line naming both voxel sizes, exit 1
     other = tiny_cpn(tmp_path / "fine.pt", 0.004)
     bad = run_script("scripts/classification_report.py", [str(other), str(data)], tmp_path, check=False)
@@ -380,10 +438,28 @@ def test_collision_causes_script(tmp_path):
     from datagen.__main__ import main
 
     out = tmp_path / "out"
-    assert main(["stage=eval", "objects=demo", "objects.count=2", f"out={out}", "executor=serial", "progress=false",
-                 "camera=small", "camera.width=160", "camera.height=120", "eval.frames=2", "eval.scenes=1",
-                 "eval.object_counts=[2]", "eval.protocols=[single_grasp]", "eval.methods=[normal]",
-                 "eval.name=smoke"]) == 0
+    assert (
+        main(
+            [
+                "stage=eval",
+                "objects=demo",
+                "objects.count=2",
+                f"out={out}",
+                "executor=serial",
+                "progress=false",
+                "camera=small",
+                "camera.width=160",
+                "camera.height=120",
+                "eval.frames=2",
+                "eval.scenes=1",
+                "eval.object_counts=[2]",
+                "eval.protocols=[single_grasp]",
+                "eval.methods=[normal]",
+                "eval.name=smoke",
+            ]
+        )
+        == 0
+    )
     res = json.loads((out / "eval" / "smoke" / "results.json").read_text())
     o = one_json_line(run_script("scripts/collision_causes.py", [str(out / "eval" / "smoke")], tmp_path))
     assert o["eval"] == "smoke" and o["object_set"] == "demo" and set(o["methods"]) == {"normal"}
@@ -399,12 +475,17 @@ def test_collision_causes_script(tmp_path):
     T[:3, 3] = np.asarray(rnd["T_world_object"][0])[:3, 3]
     floor = T.copy()
     floor[2, 3] = -0.05
-    forced = {m: {"attempt": {"collision_free": False, "T_world_grasp": t.tolist(), "width_m": 0.0, "target_object": 0}}
-              for m, t in (("on_target", T), ("under_floor", floor))}
+    forced = {
+        m: {"attempt": {"collision_free": False, "T_world_grasp": t.tolist(), "width_m": 0.0, "target_object": 0}}
+        for m, t in (("on_target", T), ("under_floor", floor))
+    }
     (out / "eval" / "forced").mkdir()
     (out / "eval" / "forced" / "results.json").write_text(json.dumps({**res, "rounds": [{**rnd, "single_grasp": forced}]}))
-    o = one_json_line(run_script("scripts/collision_causes.py", [str(out / "eval" / "forced"), "--objects",
-                                                                 str(out / "meshes" / "demo")], tmp_path))
+    o = one_json_line(
+        run_script(
+            "scripts/collision_causes.py", [str(out / "eval" / "forced"), "--objects", str(out / "meshes" / "demo")], tmp_path
+        )
+    )
     got = o["methods"]
     assert (got["on_target"]["target"], got["under_floor"]["floor"]) == (1, 1)
     assert got["on_target"]["colliding_share"] == got["under_floor"]["colliding_share"] == 1.0
@@ -446,11 +527,10 @@ def test_household_meshes_script(tmp_path):
     assert sorted(p.name for p in dest.iterdir()) == ["LICENSES", "duck", "mug"]
     assert (dest / "duck" / "duck.obj").read_bytes() == obj
     assert (dest / "LICENSES" / "pybullet-LICENSE.txt").read_text() == "pybullet licence text\n"
-    (duck,) = folder.load(dest / "duck" / "duck.urdf")               # pybullet's duck URDF scale, 0.05
+    (duck,) = folder.load(dest / "duck" / "duck.urdf")  # pybullet's duck URDF scale, 0.05
     np.testing.assert_allclose(duck.extents, [0.05, 0.03, 0.02], rtol=1e-6)
     (mug,) = folder.load(dest / "mug" / "mug.urdf")
     np.testing.assert_allclose(mug.extents, [1.0, 0.6, 0.4], rtol=1e-6)
-    bad = run_script("scripts/household_meshes.py", [str(tmp_path / "more"), "--only", "bottle"], tmp_path, [site],
-                     check=False)
+    bad = run_script("scripts/household_meshes.py", [str(tmp_path / "more"), "--only", "bottle"], tmp_path, [site], check=False)
     assert bad.returncode == 2 and bad.stdout == "" and len(bad.stderr.strip().splitlines()) == 1
     assert "robosuite is not installed" in bad.stderr and "pip install --no-deps robosuite==1.5.2" in bad.stderr

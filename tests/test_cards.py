@@ -1,5 +1,6 @@
 """Dataset cards (README.md) of scene sets and exports: mesh sources and licences, counts per
 kind equal to the index's, the config hash, the commands, intended use, the label card linked."""
+
 from __future__ import annotations
 
 import json
@@ -35,12 +36,12 @@ def test_the_scene_set_card(tiny_dataset):
     assert f"| scenes | {index['totals']['scenes']} |" in text
     assert f"`{index['config_hash']}`" in text
     run = json.loads((folder / "run.json").read_text())
-    assert f"`{run['command']}`" in text                       # the command that made it
+    assert f"`{run['command']}`" in text  # the command that made it
     for stage in ("meshes", "analyze", "label", "scenes"):
         assert f"* `{stage}` (" in text
     catalog = json.loads((tiny_dataset / "meshes" / "demo" / "catalog.json").read_text())
     for o in catalog["objects"]:
-        assert f"| `{o['id']}` |" in text                      # every mesh with its source
+        assert f"| `{o['id']}` |" in text  # every mesh with its source
     assert "## Intended use" in text and "not of success on a real robot" in text
     _linked_label_card(card, text)
 
@@ -52,9 +53,18 @@ def test_the_export_card_and_the_licences_of_imported_meshes(tiny_dataset, tmp_p
     src.mkdir()
     shutil.copy(tmp_path / "box" / "visual.obj", src / "box.obj")
     (src / "LICENSE").write_text("CC-BY-4.0, the box's author\n")
-    common = ["objects=folder", f"objects.path={src}", "objects.name=mine", f"out={out}", "executor=serial",
-              "progress=false", "analyze.contacts=400", "label.pairs_per_object=8", "label.angles_per_pair=2",
-              "label.trials=2"]
+    common = [
+        "objects=folder",
+        f"objects.path={src}",
+        "objects.name=mine",
+        f"out={out}",
+        "executor=serial",
+        "progress=false",
+        "analyze.contacts=400",
+        "label.pairs_per_object=8",
+        "label.angles_per_pair=2",
+        "label.trials=2",
+    ]
     for stage in ("meshes", "analyze", "label"):
         assert main([f"stage={stage}", *common]) == 0, stage
     assert main(["stage=export", "format=acronym", *common]) == 0

@@ -2,6 +2,7 @@
 authentication, on ports reserved at run time, in the suite's own HOME), a whole pipeline
 submitted with `ray job submit` and verified, and faults: a worker killed mid-unit, a driver
 interrupted with Ctrl-C and restarted."""
+
 from __future__ import annotations
 
 import contextlib
@@ -83,25 +84,51 @@ def ray_cluster():
     address and the environment (venv first on PATH, the token's HOME) for `ray` commands."""
     home = Path(os.environ["HOME"])
     assert str(home) == os.environ.get("DATAGEN_TEST_HOME"), "the suite must run in its own HOME (tests/conftest.py)"
-    names = ["port", "dashboard-port", "ray-client-server-port", "dashboard-agent-listen-port",
-             "dashboard-agent-grpc-port", "runtime-env-agent-port", "metrics-export-port",
-             "node-manager-port", "object-manager-port"]
+    names = [
+        "port",
+        "dashboard-port",
+        "ray-client-server-port",
+        "dashboard-agent-listen-port",
+        "dashboard-agent-grpc-port",
+        "runtime-env-agent-port",
+        "metrics-export-port",
+        "node-manager-port",
+        "object-manager-port",
+    ]
     ports = dict(zip(names, _free_ports(len(names)), strict=False))
     head_id = f"{os.getpid()}-{ports['port']}"
     # a loaded 2-core machine can take longer than Ray's default wait for the raylet to register
-    env = dict(os.environ, RAY_AUTH_MODE="token", DATAGEN_TEST_RAY_HEAD=head_id, RAY_raylet_start_wait_time_s="120",
-               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
+    env = dict(
+        os.environ,
+        RAY_AUTH_MODE="token",
+        DATAGEN_TEST_RAY_HEAD=head_id,
+        RAY_raylet_start_wait_time_s="120",
+        PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
+    )
     token = subprocess.run([RAY, "get-auth-token", "--generate"], capture_output=True, text=True, env=env, timeout=60)
     assert token.returncode == 0 and len(token.stdout.strip()) >= 32, token.stderr[-2000:]
     assert (home / ".ray" / "auth_token").read_text().strip() == token.stdout.strip()
     temp = Path(tempfile.mkdtemp(prefix="dgh", dir=os.environ["RAY_TMPDIR"]))  # short: Ray's socket paths
-    cmd = [RAY, "start", "--head", "--node-ip-address=127.0.0.1", "--num-cpus=2", "--dashboard-host=127.0.0.1",
-           *(f"--{k}={v}" for k, v in ports.items()), "--disable-usage-stats", f"--temp-dir={temp}"]
+    cmd = [
+        RAY,
+        "start",
+        "--head",
+        "--node-ip-address=127.0.0.1",
+        "--num-cpus=2",
+        "--dashboard-host=127.0.0.1",
+        *(f"--{k}={v}" for k, v in ports.items()),
+        "--disable-usage-stats",
+        f"--temp-dir={temp}",
+    ]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=180)
         assert proc.returncode == 0, (proc.stdout + proc.stderr)[-2000:]
-        yield {"address": f"127.0.0.1:{ports['port']}", "jobs": f"http://127.0.0.1:{ports['dashboard-port']}",
-               "env": env, "token": token.stdout.strip()}
+        yield {
+            "address": f"127.0.0.1:{ports['port']}",
+            "jobs": f"http://127.0.0.1:{ports['dashboard-port']}",
+            "env": env,
+            "token": token.stdout.strip(),
+        }
     finally:
         _stop_head(f"DATAGEN_TEST_RAY_HEAD={head_id}")
 
@@ -190,8 +217,14 @@ def test_interrupted_driver_resumes_without_redoing_units(executor, tmp_path):
     out = tmp_path / "out"
     gate = tmp_path / "gate"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, str(script), str(out), executor, str(gate)], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(out), executor, str(gate)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 60
     while time.time() < deadline and len(list(out.glob("u*.json"))) < 3:
         time.sleep(0.05)
@@ -204,8 +237,9 @@ def test_interrupted_driver_resumes_without_redoing_units(executor, tmp_path):
     for p in out.glob("u*.json"):
         json.loads(p.read_text())  # every output present is complete
     before = {p.name: p.stat().st_mtime_ns for p in out.glob("u*.json")}
-    again = subprocess.run([sys.executable, str(script), str(out), executor], cwd=ROOT, env=env,
-                           capture_output=True, text=True, timeout=120)
+    again = subprocess.run(
+        [sys.executable, str(script), str(out), executor], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120
+    )
     assert again.returncode == 0, again.stderr[-2000:]
     ok, done_before, failed = map(int, again.stdout.split("SUMMARY")[1].split())
     assert failed == 0 and done_before >= len(finished) and ok + done_before == 12
@@ -224,8 +258,7 @@ def test_the_head_refuses_a_client_without_its_token(ray_cluster, tmp_path):
     ok = subprocess.run([RAY, "job", "list", "--address", jobs], capture_output=True, text=True, env=holder, timeout=120)
     assert ok.returncode == 0, (ok.stdout + ok.stderr)[-2000:]
     stranger = dict(env, HOME=str(tmp_path), RAY_AUTH_TOKEN="0" * 64)
-    bad = subprocess.run([RAY, "job", "list", "--address", jobs], capture_output=True, text=True, env=stranger,
-                         timeout=120)
+    bad = subprocess.run([RAY, "job", "list", "--address", jobs], capture_output=True, text=True, env=stranger, timeout=120)
     assert bad.returncode != 0
     assert "token" in (bad.stdout + bad.stderr).lower()
 
@@ -239,9 +272,25 @@ def test_ray_job_submit_runs_the_pipeline_then_verify_checks_it(ray_cluster, tmp
     address, env = ray_cluster["jobs"], ray_cluster["env"]
     out = tmp_path / "shared"
     tiny = [a for a in TINY_PIPELINE if not a.startswith("executor=")]
-    cmd = [RAY, "job", "submit", "--address", address, "--working-dir", ".",
-           "--runtime-env-json", json.dumps({"excludes": [".venv", ".git", "outputs", "*.h5"]}), "--",
-           "python", "-m", "datagen", "stage=pipeline", *tiny, "executor=ray", f"out={out}"]
+    cmd = [
+        RAY,
+        "job",
+        "submit",
+        "--address",
+        address,
+        "--working-dir",
+        ".",
+        "--runtime-env-json",
+        json.dumps({"excludes": [".venv", ".git", "outputs", "*.h5"]}),
+        "--",
+        "python",
+        "-m",
+        "datagen",
+        "stage=pipeline",
+        *tiny,
+        "executor=ray",
+        f"out={out}",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     log = (proc.stdout + proc.stderr)[-4000:]
     assert proc.returncode == 0, log
@@ -249,9 +298,23 @@ def test_ray_job_submit_runs_the_pipeline_then_verify_checks_it(ray_cluster, tmp
     index = json.loads((out / "scenes" / "demo" / "index.json").read_text())
     shards = index["shards"]
     assert len(shards) == 2, log
-    verify = subprocess.run([sys.executable, "-m", "datagen", "stage=verify", f"data={out / 'scenes' / 'demo'}",
-                             f"out={tmp_path / 'checks'}", "executor=serial", "progress=false"],
-                            capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    verify = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "datagen",
+            "stage=verify",
+            f"data={out / 'scenes' / 'demo'}",
+            f"out={tmp_path / 'checks'}",
+            "executor=serial",
+            "progress=false",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=300,
+    )
     assert verify.returncode == 0, (verify.stdout + verify.stderr)[-3000:]
     report = json.loads((tmp_path / "checks" / "verify" / "scenes-demo" / "report.json").read_text())
     assert (report["total"], report["ok"], report["failed"]) == (len(shards), len(shards), 0)
@@ -262,8 +325,14 @@ def test_a_python_without_the_dependencies_fails_with_one_line(tmp_path):
     """A job whose `python` is not the project's environment (here: the same interpreter without
     its site-packages) stops with one line naming the missing module and the interpreter."""
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    proc = subprocess.run([sys.executable, "-S", "-m", "datagen", "stage=meshes", f"out={tmp_path}"], cwd=ROOT,
-                          env=env, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-S", "-m", "datagen", "stage=meshes", f"out={tmp_path}"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 1, proc.stderr[-2000:]
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr[-2000:]
@@ -285,8 +354,14 @@ def test_worker_killed_from_outside_during_a_run(tmp_path):
     script.write_text(DRIVER)
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, str(script), str(out), "process"], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(out), "process"],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 60
     while time.time() < deadline and len(list(out.glob("u*.json"))) < 2:
         time.sleep(0.05)

@@ -1,5 +1,6 @@
 """The TSDF grasp detector against analytic volumes: trilinear lookups, the ray march on a sphere,
 a single box on the floor, an empty tray, the normal baseline, determinism."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,7 +16,7 @@ from training.detector import AntipodalScorer, NormalDetector, PairDetector, mar
 VS = 0.006
 TRUNC = 0.018
 SHAPE = (64, 64, 48)
-ORIGIN = np.array([-0.192, -0.192, -3 * VS])     # three voxel layers below the floor (z = 0)
+ORIGIN = np.array([-0.192, -0.192, -3 * VS])  # three voxel layers below the floor (z = 0)
 
 
 def box_sdf(centre, half, R=None):
@@ -25,6 +26,7 @@ def box_sdf(centre, half, R=None):
     def f(x):
         q = np.abs((x - centre) @ R) - half
         return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+
     return f
 
 
@@ -33,8 +35,7 @@ def floor_sdf(x):
 
 
 def scene(*sdfs, **kw):
-    return volume_from_sdf(lambda x: np.minimum.reduce([f(x) for f in sdfs]), ORIGIN, SHAPE, VS, TRUNC,
-                           floor_z=0.0, **kw)
+    return volume_from_sdf(lambda x: np.minimum.reduce([f(x) for f in sdfs]), ORIGIN, SHAPE, VS, TRUNC, floor_z=0.0, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -61,13 +62,17 @@ def test_trilinear_lookup_is_exact_on_a_linear_field():
 
 
 def test_free_space_outside_the_volume_follows_the_height_rule():
-    vol = scene(floor_sdf, outside_free_above_z=0.06)          # e.g. the top of the tray walls
-    pts = np.array([[0.0, 0.0, 0.1],      # inside, above the floor: free
-                    [0.0, 0.0, -0.01],    # inside, below the floor: not free
-                    [0.5, 0.0, 0.1],      # outside, above the walls: free
-                    [0.5, 0.0, 0.03],     # outside, below the wall top: not free
-                    [0.0, 0.0, 1.0],      # far above: free
-                    [0.0, 0.0, -1.0]])    # far below: not free
+    vol = scene(floor_sdf, outside_free_above_z=0.06)  # e.g. the top of the tray walls
+    pts = np.array(
+        [
+            [0.0, 0.0, 0.1],  # inside, above the floor: free
+            [0.0, 0.0, -0.01],  # inside, below the floor: not free
+            [0.5, 0.0, 0.1],  # outside, above the walls: free
+            [0.5, 0.0, 0.03],  # outside, below the wall top: not free
+            [0.0, 0.0, 1.0],  # far above: free
+            [0.0, 0.0, -1.0],
+        ]
+    )  # far below: not free
     assert vol.free(pts).tolist() == [True, False, True, False, True, False]
     # Unobserved voxels are not free; marching cubes ignores them.
     w = np.ones(SHAPE, np.float32)
@@ -76,7 +81,7 @@ def test_free_space_outside_the_volume_follows_the_height_rule():
     z_unseen = ORIGIN[2] + 30.5 * VS
     assert seen.free(np.array([[0.0, 0.0, z_unseen]])).tolist() == [False]
     p, _ = surface_contacts(seen)
-    assert len(p) > 0 and np.abs(p[:, 2]).max() < VS          # only the floor, no frontier surface
+    assert len(p) > 0 and np.abs(p[:, 2]).max() < VS  # only the floor, no frontier surface
 
 
 def test_volume_rejects_bad_input():
@@ -115,7 +120,7 @@ def test_top_down_angles_span_pi_around_straight_down():
     # At angle 0 a horizontal grasp axis approaches from straight above.
     T = geo.grasp_frames(np.array([[0, -0.02, 0.05]]), np.array([[0, 0.02, 0.05]]), a)
     np.testing.assert_allclose(T[0, a == 0.0, :3, 2], [[0, 0, -1]], atol=1e-12)
-    assert (T[0, :, 2, 2] <= 1e-12).all()          # no approach from below
+    assert (T[0, :, 2, 2] <= 1e-12).all()  # no approach from below
 
 
 def test_feasibility_of_poses_around_a_box(gripper):
@@ -124,7 +129,7 @@ def test_feasibility_of_poses_around_a_box(gripper):
     assert len(gp.palm) > 500 and len(gp.finger) > 100
     T = geo.grasp_frames(np.array([[0, -0.015, 0.02]]), np.array([[0, 0.015, 0.02]]), np.array([0.0]))[0]
     down = T.copy()
-    down[0, 2, 3] -= 0.05                              # fingertips 3 cm into the floor
+    down[0, 2, 3] -= 0.05  # fingertips 3 cm into the floor
     wide = np.array([0.04, 0.04])
     ok = feasible_poses(vol, gp, np.concatenate([T, down]), wide)
     assert ok.tolist() == [True, False]
@@ -151,9 +156,9 @@ def test_box_gives_a_grasp_across_two_faces(gripper, yaw):
     assert len(g) >= 1
     y = g.T_world_grasp[0, :3, 1]
     dims = 2 * half
-    axis = int(np.argmax(np.abs(R.T @ y)))               # box axis the grasp closes along
+    axis = int(np.argmax(np.abs(R.T @ y)))  # box axis the grasp closes along
     assert abs((R.T @ y)[axis]) > 0.97
-    assert axis in (0, 1)                                # across side faces (top-bottom is on the floor)
+    assert axis in (0, 1)  # across side faces (top-bottom is on the floor)
     assert abs(np.linalg.norm(g.p2[0] - g.p1[0]) - dims[axis]) < 0.5 * VS
     assert g.width_m[0] == pytest.approx(min(dims[axis] + params.width_margin_m, 0.08), abs=0.5 * VS)
     assert g.score[0] > 0.99
@@ -165,8 +170,8 @@ def test_box_gives_a_grasp_across_two_faces(gripper, yaw):
 
 def test_empty_tray_gives_no_grasp(gripper):
     vol = scene(floor_sdf)
-    assert len(surface_contacts(vol)[0]) > 1000        # the floor is a surface...
-    assert len(PairDetector(AntipodalScorer(), gripper).detect(vol)) == 0   # ...but not a grasp
+    assert len(surface_contacts(vol)[0]) > 1000  # the floor is a surface...
+    assert len(PairDetector(AntipodalScorer(), gripper).detect(vol)) == 0  # ...but not a grasp
     assert len(NormalDetector(gripper).detect(vol)) == 0
     # A volume with no surface at all.
     free = TSDFVolume.from_arrays(np.ones(SHAPE, np.float32), ORIGIN, VS, TRUNC)
@@ -187,20 +192,19 @@ def test_normal_baseline_approaches_a_box_face_along_its_inverse_normal(gripper)
     for T, p in zip(g.T_world_grasp, g.p1, strict=False):
         z = T[:3, 2]
         face = int(np.argmax(np.abs(z)))
-        assert abs(z[face]) > 0.99                       # along -n of one face (no edge normals)
-        assert z[face] * (p - centre)[face] < 0          # pointing into the box
+        assert abs(z[face]) > 0.99  # along -n of one face (no edge normals)
+        assert z[face] * (p - centre)[face] < 0  # pointing into the box
         np.testing.assert_allclose(T[:3, 3], p + 0.02 * z, atol=1e-9)
         assert abs(abs(p - centre)[face] - half[face]) < 0.5 * VS
-        assert z[2] < 0.5                                # never from below
-    assert (g.width_m == pytest.approx(0.08))
+        assert z[2] < 0.5  # never from below
+    assert g.width_m == pytest.approx(0.08)
     # the fixed width (eval.normal_width_m) is capped at the hand's largest opening
     narrow = NormalDetector(Gripper(max_opening_m=0.06), EvalConfig()).detect(vol)
     assert len(narrow) >= 1 and np.all(narrow.width_m == 0.06)
 
 
 def test_detection_is_deterministic_and_ranked(gripper):
-    vol = scene(floor_sdf, box_sdf([0.05, 0.05, 0.02], [0.02, 0.015, 0.02]),
-                box_sdf([-0.07, -0.02, 0.025], [0.012, 0.03, 0.025]))
+    vol = scene(floor_sdf, box_sdf([0.05, 0.05, 0.02], [0.02, 0.015, 0.02]), box_sdf([-0.07, -0.02, 0.025], [0.012, 0.03, 0.025]))
     det = PairDetector(AntipodalScorer(), gripper)
     a, b = det.detect(vol), det.detect(vol)
     assert len(a) >= 2
@@ -227,10 +231,15 @@ def test_cpn_scorer_from_a_checkpoint_drives_the_detector(gripper, tmp_path):
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=VS)
     model = build_cpn(params)
-    path = save_checkpoint(tmp_path / "tiny.pt", {"epoch": 0, "model_params": params.to_dict(),
-                                                  "model_state": model.state_dict(),
-                                                  "volume": {"shape": list(SHAPE), "voxel_size_m": VS,
-                                                             "truncation_m": TRUNC}})
+    path = save_checkpoint(
+        tmp_path / "tiny.pt",
+        {
+            "epoch": 0,
+            "model_params": params.to_dict(),
+            "model_state": model.state_dict(),
+            "volume": {"shape": list(SHAPE), "voxel_size_m": VS, "truncation_m": TRUNC},
+        },
+    )
     scorer = CPNScorer(str(path), min_score=0.0)
     half = np.array([0.02, 0.015, 0.025])
     vol = scene(floor_sdf, box_sdf([0.0, 0.0, half[2]], half))
@@ -272,10 +281,15 @@ def test_cpn_antipodal_gates_on_both_scores_and_ranks_by_their_product(gripper, 
 
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=VS)
-    path = save_checkpoint(tmp_path / "tiny.pt", {"epoch": 0, "model_params": params.to_dict(),
-                                                  "model_state": build_cpn(params).state_dict(),
-                                                  "volume": {"shape": list(SHAPE), "voxel_size_m": VS,
-                                                             "truncation_m": TRUNC}})
+    path = save_checkpoint(
+        tmp_path / "tiny.pt",
+        {
+            "epoch": 0,
+            "model_params": params.to_dict(),
+            "model_state": build_cpn(params).state_dict(),
+            "volume": {"shape": list(SHAPE), "voxel_size_m": VS, "truncation_m": TRUNC},
+        },
+    )
     cfg = Config()
     cfg.eval.cpn_min_score = 0.0
     det = make_detector("cpn_antipodal", cfg, str(path))
@@ -302,10 +316,10 @@ def test_no_surface_where_observed_inside_meets_unobserved_space():
     z = ORIGIN[2] + (np.arange(SHAPE[2]) + 0.5) * VS
     inside_xy = np.zeros(SHAPE[:2], bool)
     inside_xy[27:37, 27:37] = True
-    deep = z < top - 3 * VS                      # more than a truncation below the top face
+    deep = z < top - 3 * VS  # more than a truncation below the top face
     w[inside_xy[:, :, None] & deep[None, None, :]] = 0
     t = vol.tsdf.copy()
-    t[w == 0] = 1.0                              # never-updated voxels keep their initial value
+    t[w == 0] = 1.0  # never-updated voxels keep their initial value
     seen = TSDFVolume.from_arrays(t, vol.origin, vol.voxel_size_m, vol.truncation_m, weight=w, floor_z=0.0)
     p, _ = surface_contacts(seen)
     above_box = (np.abs(p[:, 0]) < 0.03) & (np.abs(p[:, 1]) < 0.03)

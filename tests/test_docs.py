@@ -1,5 +1,6 @@
 """docs/dataset-format.md and the schema tables agree: every dataset of every file kind is
 documented in its section with the same shape and dtype."""
+
 from __future__ import annotations
 
 import re
@@ -96,8 +97,13 @@ def quickstart_folder(tmp_path_factory):
 
     here = tmp_path_factory.mktemp("quickstart")
     for cmd in _quickstart():
-        proc = subprocess.run(["bash", "-c", f'python() {{ "{sys.executable}" "$@"; }}; {cmd}'], cwd=here,
-                              capture_output=True, text=True, timeout=900)
+        proc = subprocess.run(
+            ["bash", "-c", f'python() {{ "{sys.executable}" "$@"; }}; {cmd}'],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=900,
+        )
         assert proc.returncode == 0, f"{cmd}\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}"
         assert not [l for l in proc.stderr.splitlines() if l.startswith("error:")], proc.stderr[-2000:]
     return here, proc.stdout
@@ -107,8 +113,13 @@ def quickstart_folder(tmp_path_factory):
 def test_the_quickstart_runs_as_written(quickstart_folder):
     here, last = quickstart_folder
     out = here / "outputs"
-    for f in ("scenes/demo/index.json", "train/cpn/checkpoints/best.pt", "train/cpn/metrics.jsonl",
-              "eval/default/results.json", "export/acronym/demo"):
+    for f in (
+        "scenes/demo/index.json",
+        "train/cpn/checkpoints/best.pt",
+        "train/cpn/metrics.jsonl",
+        "eval/default/results.json",
+        "export/acronym/demo",
+    ):
         assert (out / f).exists(), f
     for folder in ("meshes/demo", "analysis/demo", "labels/demo", "scenes/demo", "train/cpn", "eval/default"):
         assert (out / folder / "config.json").is_file() and (out / folder / "run.json").is_file(), folder
@@ -132,8 +143,9 @@ def test_import_datagen_loads_no_heavy_library():
     import subprocess
     import sys
 
-    code = ("import sys, datagen; datagen.__version__; print(' '.join(sorted(m for m in sys.modules "
-            "if m.split('.')[0] in ('torch', 'h5py', 'mujoco', 'numpy', 'hydra', 'training', 'trimesh'))))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                       cwd=README.parent)
+    code = (
+        "import sys, datagen; datagen.__version__; print(' '.join(sorted(m for m in sys.modules "
+        "if m.split('.')[0] in ('torch', 'h5py', 'mujoco', 'numpy', 'hydra', 'training', 'trimesh'))))"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=README.parent)
     assert r.returncode == 0 and r.stdout.split() == [], (r.stdout, r.stderr[-2000:])

@@ -1,5 +1,6 @@
 """Closed-loop clutter removal: metrics on the true meshes, the MuJoCo world's contracts, the
 report, and one small round of stage=eval end to end."""
+
 from __future__ import annotations
 
 import json
@@ -22,8 +23,7 @@ SMALL_CAMERA = ["camera=small", "camera.width=160", "camera.height=120"]
 @pytest.fixture(scope="module")
 def object_set(tmp_path_factory):
     out = tmp_path_factory.mktemp("eval")
-    assert main(["stage=meshes", "objects=demo", "objects.count=3", f"out={out}", "executor=serial",
-                 "progress=false"]) == 0
+    assert main(["stage=meshes", "objects=demo", "objects.count=3", f"out={out}", "executor=serial", "progress=false"]) == 0
     return out
 
 
@@ -74,9 +74,11 @@ def test_metrics_aggregate_attempts_and_rounds():
     a = lambda s, cf, AS: {"success": s, "collision_free": cf, "AS": AS}  # noqa: E731
     m = summarise([a(True, True, 1.0), a(False, True, 0.5), a(True, False, 0.9), a(False, False, 0.0)], 5, 2)
     assert m["GSR"] == 0.5 and m["CFR"] == 0.5 and m["AS"] == pytest.approx(0.6) and m["GCR"] == 0.4
-    rounds = [{"objects_dropped": 5, "variants": {"x": {"attempts": [a(True, True, 1.0)], "objects": 5, "cleared": 1}}},
-              {"objects_dropped": 5, "variants": {"x": {"attempts": [a(False, True, 0.0)], "objects": 4, "cleared": 0}}},
-              {"objects_dropped": 10, "variants": {"x": {"attempts": [], "objects": 10, "cleared": 0}}}]
+    rounds = [
+        {"objects_dropped": 5, "variants": {"x": {"attempts": [a(True, True, 1.0)], "objects": 5, "cleared": 1}}},
+        {"objects_dropped": 5, "variants": {"x": {"attempts": [a(False, True, 0.0)], "objects": 4, "cleared": 0}}},
+        {"objects_dropped": 10, "variants": {"x": {"attempts": [], "objects": 10, "cleared": 0}}},
+    ]
     agg = aggregate(rounds)
     assert agg["x"]["5"]["GSR"] == 0.5 and agg["x"]["5"]["GCR"] == pytest.approx(1 / 9)
     assert agg["x"]["5"]["rounds"] == 2 and agg["x"]["10"]["attempts"] == 0
@@ -122,9 +124,9 @@ def test_eval_runs_at_the_checkpoint_volume_unless_told_otherwise(tmp_path):
     got = stage.volume_of_checkpoint(cfg, str(path), notes)
     assert got.volume.voxel_size_m == 0.004 and got.volume.truncation_m == 0.012
     assert got.volume.shape == (96, 96, 72) and list(got.volume.size_m) == list(cfg.volume.size_m)
-    assert cfg.volume.voxel_size_m == 0.006                      # the caller's config is not changed
+    assert cfg.volume.voxel_size_m == 0.006  # the caller's config is not changed
     assert len(notes) == 1 and "4 mm voxels" in notes[0] and "eval.volume=checkpoint" in notes[0]
-    assert got.hash("eval") != cfg.hash("eval")                 # recorded: another volume, other results
+    assert got.hash("eval") != cfg.hash("eval")  # recorded: another volume, other results
     # the checkpoint's volume already: nothing to say; eval.volume=config keeps the config's
     notes = []
     assert stage.volume_of_checkpoint(got, str(path), notes) is got and notes == []
@@ -148,8 +150,10 @@ def test_world_tracks_the_hand_hides_it_and_parks_objects(object_set):
 
     cfg = small_cfg(object_set)
     recs = load_catalog(Path(object_set) / "meshes" / "demo")[:2]
-    T = geo.make_transform(np.broadcast_to(np.eye(3), (2, 3, 3)),
-                           np.array([[0.06, 0.0, 0.5 * recs[0].extents_m[2]], [-0.08, 0.05, 0.5 * recs[1].extents_m[2]]]))
+    T = geo.make_transform(
+        np.broadcast_to(np.eye(3), (2, 3, 3)),
+        np.array([[0.06, 0.0, 0.5 * recs[0].extents_m[2]], [-0.08, 0.05, 0.5 * recs[1].extents_m[2]]]),
+    )
     w = ClutterWorld(recs, T, np.array([True, True]), cfg)
     try:
         rng = np.random.default_rng(0)
@@ -167,11 +171,11 @@ def test_world_tracks_the_hand_hides_it_and_parks_objects(object_set):
         assert np.all((depth == 0) | (depth > 0.2))
         w.set_hand(w.start_pose(), 0.08)
         view, _ = w.render_depth(rng)
-        np.testing.assert_allclose(view, empty_view, atol=1e-3)     # objects settle by microns
+        np.testing.assert_allclose(view, empty_view, atol=1e-3)  # objects settle by microns
         w.remove(np.array([True, False]))
         assert w.in_tray().tolist() == [False, True]
         parked, _ = w.render_depth(rng)
-        assert (parked != view).any()                    # the removed object left the view
+        assert (parked != view).any()  # the removed object left the view
         w.step(250)
         assert not any(wn.number for wn in w.data.warning)
         w.reset()
@@ -185,18 +189,18 @@ def test_world_tracks_the_hand_hides_it_and_parks_objects(object_set):
         ex, ez = recs[0].extents_m[0], recs[0].extents_m[2]
         assert ex + 0.015 <= w.gripper.max_opening_m, "the demo box must be graspable across x"
         c = w.object_poses()[0, :3, 3].copy()
-        c[2] += ez / 2 - 0.02                      # 2 cm below the top face: the palm stays above it
+        c[2] += ez / 2 - 0.02  # 2 cm below the top face: the palm stays above it
         T = geo.grasp_frames(c[None] - [ex / 2, 0, 0], c[None] + [ex / 2, 0, 0], np.zeros(1))[0, 0]
         assert T[2, 2] < -0.99 and not w.pose_collides(checker, T, ex + 0.015)
         assert w.pose_collides(checker, T, ex - 0.015)
         low = T.copy()
-        low[2, 3] -= ez - 0.02 + 0.01               # fingertip centre 1 cm under the floor
+        low[2, 3] -= ez - 0.02 + 0.01  # fingertip centre 1 cm under the floor
         assert w.pose_collides(checker, low, ex + 0.015)
         # the world's own checker rebuilds its environment only when the scene changed
         chk = w.hand_checker()
         assert w.hand_checker() is chk and w.pose_collides(chk, T, ex - 0.015)
         w.remove(np.array([True, False]))
-        assert not w.pose_collides(chk, T, ex - 0.015)            # the box is gone from the scene
+        assert not w.pose_collides(chk, T, ex - 0.015)  # the box is gone from the scene
         w.reset()
         assert w.pose_collides(chk, T, ex - 0.015)
     finally:
@@ -213,17 +217,37 @@ def tiny_checkpoint(path: Path) -> Path:
 
     torch.manual_seed(0)
     params = CPNParams(channels=[4, 8, 16], feature_scales=2, head_hidden=[16], voxel_size_m=0.006)
-    return save_checkpoint(path, {"epoch": 0, "model_params": params.to_dict(),
-                                  "model_state": build_cpn(params).state_dict(),
-                                  "volume": {"shape": [64, 64, 48], "voxel_size_m": 0.006, "truncation_m": 0.018}})
+    return save_checkpoint(
+        path,
+        {
+            "epoch": 0,
+            "model_params": params.to_dict(),
+            "model_state": build_cpn(params).state_dict(),
+            "volume": {"shape": [64, 64, 48], "voxel_size_m": 0.006, "truncation_m": 0.018},
+        },
+    )
 
 
 def test_one_eval_round_end_to_end(object_set):
     out = Path(object_set)
     ckpt = tiny_checkpoint(out / "tiny.pt")
-    args = ["stage=eval", "objects=demo", f"out={out}", "executor=serial", "progress=false", *SMALL_CAMERA,
-            "eval.frames=4", "eval.rounds=1", "eval.scenes=1", "eval.object_counts=[2]",
-            "eval.single_shot=true", "eval.methods=[cpn,antipodal,normal]", f"eval.checkpoint={ckpt}", "eval.cpn_min_score=0", "eval.name=e2e"]
+    args = [
+        "stage=eval",
+        "objects=demo",
+        f"out={out}",
+        "executor=serial",
+        "progress=false",
+        *SMALL_CAMERA,
+        "eval.frames=4",
+        "eval.rounds=1",
+        "eval.scenes=1",
+        "eval.object_counts=[2]",
+        "eval.single_shot=true",
+        "eval.methods=[cpn,antipodal,normal]",
+        f"eval.checkpoint={ckpt}",
+        "eval.cpn_min_score=0",
+        "eval.name=e2e",
+    ]
     assert main(args) == 0
     d = out / "eval" / "e2e"
     res = json.loads((d / "results.json").read_text())
@@ -249,12 +273,14 @@ def test_one_eval_round_end_to_end(object_set):
     for f in ("strip.png", "success_vs_clutter.png", "rounds/n02-r000.json", "rounds/n02-r000.timings.json"):
         assert (d / f).is_file(), f
     before = (d / "rounds" / "n02-r000.json").read_bytes()
-    assert main(args) == 0                              # resumes: the finished round is kept
+    assert main(args) == 0  # resumes: the finished round is kept
     assert (d / "rounds" / "n02-r000.json").read_bytes() == before
     # Both protocols on the same seeded scene (two units): a clutter-removal round and a single
     # grasp per variant; the documented fields are there.
-    assert [(r["round"], r["protocols"]) for r in res["rounds"]] == [("n02-r000", ["clutter_removal"]),
-                                                                    ("n02-s000", ["single_grasp"])]
+    assert [(r["round"], r["protocols"]) for r in res["rounds"]] == [
+        ("n02-r000", ["clutter_removal"]),
+        ("n02-s000", ["single_grasp"]),
+    ]
     assert res["rounds"][0]["T_world_object"] == res["rounds"][1]["T_world_object"]
     assert res["rounds"][0]["objects"] == res["rounds"][1]["objects"]
     for name in res["variants"]:
@@ -270,8 +296,16 @@ def test_one_eval_round_end_to_end(object_set):
         for r in (r for r in res["rounds"] if r["protocols"] == ["single_grasp"]):
             a = r["single_grasp"][name]["attempt"]
             if a is not None:
-                assert {"target_object", "target_id", "success", "other_lifted", "wrong_object", "AS",
-                        "collision_free", "detector"} <= set(a)
+                assert {
+                    "target_object",
+                    "target_id",
+                    "success",
+                    "other_lifted",
+                    "wrong_object",
+                    "AS",
+                    "collision_free",
+                    "detector",
+                } <= set(a)
                 assert not (a["success"] and a["target_object"] not in a["lifted"])
             else:
                 assert r["single_grasp"][name]["no_grasp"]["contacts"] >= 0
@@ -296,12 +330,14 @@ def test_one_eval_round_end_to_end(object_set):
     k = 0
     centre = np.asarray(single["T_world_object"][k])[:3, 3]
     T = np.eye(4)
-    T[:3, :3] = np.diag([1.0, -1.0, -1.0])                   # approach straight down
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # approach straight down
     T[:3, 3] = centre
     floor = T.copy()
     floor[2, 3] = -0.05
-    forced = {m: {"attempt": {"collision_free": False, "T_world_grasp": t.tolist(), "width_m": 0.0,
-                              "target_object": k}} for m, t in (("a", T), ("b", floor))}
+    forced = {
+        m: {"attempt": {"collision_free": False, "T_world_grasp": t.tolist(), "width_m": 0.0, "target_object": k}}
+        for m, t in (("a", T), ("b", floor))
+    }
     fake = {"object_set": res["object_set"], "rounds": [{**single, "single_grasp": forced}]}
     d2 = out / "eval" / "forced"
     d2.mkdir()
@@ -319,8 +355,18 @@ def test_same_seed_same_round_bytes(object_set, tmp_path):
     outs = []
     for i in range(2):
         path = tmp_path / f"run{i}" / "n02-r000.json"
-        unit = Unit("n02-r000", str(path), {"objects": 2, "round": 0, "methods": ["antipodal"], "checkpoint": None,
-                                            "seed": unit_seed(cfg.seed, "eval", "n02-r000"), "strip": False})
+        unit = Unit(
+            "n02-r000",
+            str(path),
+            {
+                "objects": 2,
+                "round": 0,
+                "methods": ["antipodal"],
+                "checkpoint": None,
+                "seed": unit_seed(cfg.seed, "eval", "n02-r000"),
+                "strip": False,
+            },
+        )
         stage.process(unit, cfg, unit_rng(cfg.seed, "eval", "n02-r000"))
         outs.append(path.read_bytes())
     assert outs[0] == outs[1]
@@ -328,8 +374,7 @@ def test_same_seed_same_round_bytes(object_set, tmp_path):
 
 def test_eval_without_an_object_set_says_what_to_run(tmp_path, capsys):
     # A folder set must be imported first; generated sets (primitive, procedural) are built.
-    assert main(["stage=eval", f"out={tmp_path}", "objects=folder", f"objects.path={tmp_path}",
-                 "progress=false"]) == 1
+    assert main(["stage=eval", f"out={tmp_path}", "objects=folder", f"objects.path={tmp_path}", "progress=false"]) == 1
     err = capsys.readouterr().err
     assert "stage=meshes" in err and len(err.strip().splitlines()) == 1
 
@@ -343,7 +388,7 @@ def test_a_missing_generated_set_is_built_first_by_the_meshes_stage(tmp_path):
     cfg = small_cfg(tmp_path)
     assert stage.prerequisites(cfg) == [("meshes", "the object set 'demo'")]
     with pytest.raises(FileNotFoundError, match="stage=meshes"):
-        stage.run(cfg)                                   # alone it never builds one
+        stage.run(cfg)  # alone it never builds one
     src = Path(stage.__file__).read_text()
     assert "datagen.stages import meshes" not in src and "get_stage" not in src
 
@@ -355,8 +400,12 @@ def test_wilson_interval_against_known_values():
     assert wilson_interval(10, 10) == pytest.approx((0.72247, 1.0), abs=5e-5)
     assert wilson_interval(81, 263) == pytest.approx((0.25529, 0.36621), abs=5e-5)
     assert all(np.isnan(wilson_interval(0, 0)))
-    m = summarise([{"success": True, "collision_free": True, "AS": 1.0}] * 9
-                  + [{"success": False, "collision_free": True, "AS": 0.5, "wrong_object": True}], 10, 9)
+    m = summarise(
+        [{"success": True, "collision_free": True, "AS": 1.0}] * 9
+        + [{"success": False, "collision_free": True, "AS": 0.5, "wrong_object": True}],
+        10,
+        9,
+    )
     assert m["intervals"]["GSR"] == {"rate": 0.9, "k": 9, "n": 10, "ci95": list(wilson_interval(9, 10))}
     assert m["wrong_object"] == 1 and m["intervals"]["GCR"]["k"] == 9
 
@@ -396,11 +445,11 @@ def test_blocked_approaches_are_told_apart():
         got = blocking_causes(vol, gp, frames, np.array([width]))
         return [k for k, v in got.items() if v]
 
-    assert cause(moved(), 0.01) == ["object"]                  # closed too far: the fingers cut the box
-    assert cause(moved(dz=-0.027), 0.04) == ["floor"]           # fingertips through the floor
-    assert cause(moved(dx=0.19, dz=0.01), 0.04) == ["wall"]     # beside the tray, below the wall top
+    assert cause(moved(), 0.01) == ["object"]  # closed too far: the fingers cut the box
+    assert cause(moved(dz=-0.027), 0.04) == ["floor"]  # fingertips through the floor
+    assert cause(moved(dx=0.19, dz=0.01), 0.04) == ["wall"]  # beside the tray, below the wall top
     assert cause(moved(dx=0.5), 0.04) == ["centre_outside"]
-    assert cause(moved(), 0.04) == ["dense_points"]             # free at the sparse points
+    assert cause(moved(), 0.04) == ["dense_points"]  # free at the sparse points
 
 
 # ----------------------------------------------------------------------------- held out by construction
@@ -409,7 +458,7 @@ def test_stage_eval_defaults_to_held_out_objects_and_paper_preset_composes():
 
     assert compose(["stage=eval"]).objects.name == "procedural"
     assert compose(["stage=eval", "objects=demo"]).objects.name == "demo"
-    assert compose([]).objects.name == "demo"                     # the data pipeline keeps its default
+    assert compose([]).objects.name == "demo"  # the data pipeline keeps its default
     paper = compose(["stage=eval", "eval=paper"]).eval
     assert paper.scenes == 1000 and list(paper.object_counts) == [5, 10, 15, 20]
     assert set(paper.protocols) == {"single_grasp", "clutter_removal"}
@@ -426,8 +475,7 @@ def test_shipped_manifest_names_the_demo_objects_as_training_objects(object_set,
 
     records = load_catalog(Path(object_set) / "meshes" / "demo")
     # The hash is of the file the meshes stage writes: rebuilding the set gives the same hashes.
-    assert main(["stage=meshes", "objects=demo", "objects.count=1", f"out={tmp_path}", "executor=serial",
-                 "progress=false"]) == 0
+    assert main(["stage=meshes", "objects=demo", "objects.count=1", f"out={tmp_path}", "executor=serial", "progress=false"]) == 0
     again = load_catalog(tmp_path / "meshes" / "demo")
     assert object_entries(again) == object_entries(records[:1])
     if not DEFAULT_CHECKPOINT.with_suffix(".json").is_file():
@@ -449,8 +497,15 @@ def test_eval_refuses_seen_objects_and_marks_them_when_allowed(object_set, tmp_p
     block = objects_block(records[1:2], "other")
     block["objects"][0]["id"] = "renamed-object"
     (tmp_path / "seen.json").write_text(json.dumps({"trained_on": {"objects": block}}))
-    args = ["stage=eval", "objects=demo", f"out={object_set}", "executor=serial", "progress=false",
-            f"eval.checkpoint={ckpt}", "eval.name=seen"]
+    args = [
+        "stage=eval",
+        "objects=demo",
+        f"out={object_set}",
+        "executor=serial",
+        "progress=false",
+        f"eval.checkpoint={ckpt}",
+        "eval.name=seen",
+    ]
     assert main(args) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "renamed" not in err and records[1].id in err
@@ -469,10 +524,23 @@ def test_eval_refuses_seen_objects_and_marks_them_when_allowed(object_set, tmp_p
     assert held["status"] == "seen objects" and held["seen"] == [{"id": records[1].id, "trained_as": "renamed-object"}]
     cfg = small_cfg(tmp_path, methods=["antipodal"], single_shot=False)
     a = {"success": True, "collision_free": True, "AS": 0.9, "wrong_object": False}
-    rounds = [{"round": "n02-r000", "objects_dropped": 2,
-               "variants": {"antipodal": {"attempts": [a], "objects": 2, "cleared": 1, "end": "no_grasp", "left": 1,
-                                          "no_grasp": {"contacts": 10, "pairs": 4, "above_min_score": 0}}},
-               "single_grasp": {"antipodal": {"attempt": a, "no_grasp": None}}}]
+    rounds = [
+        {
+            "round": "n02-r000",
+            "objects_dropped": 2,
+            "variants": {
+                "antipodal": {
+                    "attempts": [a],
+                    "objects": 2,
+                    "cleared": 1,
+                    "end": "no_grasp",
+                    "left": 1,
+                    "no_grasp": {"contacts": 10, "pairs": 4, "above_min_score": 0},
+                }
+            },
+            "single_grasp": {"antipodal": {"attempt": a, "no_grasp": None}},
+        }
+    ]
     res = stage.write_results(cfg, tmp_path, rounds, ["antipodal"], str(ckpt), [], held)
     report = (tmp_path / "report.md").read_text()
     assert res["seen_objects"] and report.count("SEEN OBJECTS") >= 3
@@ -487,8 +555,10 @@ def test_success_is_the_targeted_object_lifted(object_set):
 
     cfg = small_cfg(object_set)
     recs = load_catalog(Path(object_set) / "meshes" / "demo")[:2]
-    T = geo.make_transform(np.broadcast_to(np.eye(3), (2, 3, 3)),
-                           np.array([[0.06, 0.0, 0.5 * recs[0].extents_m[2]], [-0.1, 0.08, 0.5 * recs[1].extents_m[2]]]))
+    T = geo.make_transform(
+        np.broadcast_to(np.eye(3), (2, 3, 3)),
+        np.array([[0.06, 0.0, 0.5 * recs[0].extents_m[2]], [-0.1, 0.08, 0.5 * recs[1].extents_m[2]]]),
+    )
     w = ClutterWorld(recs, T, np.array([True, True]), cfg)
     try:
         ex, ez = recs[0].extents_m[0], recs[0].extents_m[2]
@@ -517,7 +587,7 @@ def test_natural_prevalence_figures(tiny_dataset, tmp_path):
     kind = np.array([0, 0, 2, 2, 3, 1])
     m = natural_metrics(prob, label, kind)
     assert m["prevalence"] == pytest.approx(1 / 3) and m["accuracy"]["k"] == 5
-    assert m["ap"] == pytest.approx((1 + 2 / 3) / 2)              # ranks 1 and 3
+    assert m["ap"] == pytest.approx((1 + 2 / 3) / 2)  # ranks 1 and 3
     assert m["by_kind"]["scene-colliding"]["accuracy"]["k"] == 1
     assert m["by_kind"]["scene-colliding"]["ap_vs_positives"] == pytest.approx((1 + 2 / 3) / 2)
     assert m["by_kind"]["re-paired"]["ap_vs_positives"] == 1.0
@@ -539,16 +609,19 @@ def test_natural_prevalence_figures(tiny_dataset, tmp_path):
 def test_cost_projection_from_a_measured_run(tiny_dataset):
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("project_cost", Path(__file__).resolve().parents[1] / "scripts"
-                                                  / "project_cost.py")
+    spec = importlib.util.spec_from_file_location(
+        "project_cost", Path(__file__).resolve().parents[1] / "scripts" / "project_cost.py"
+    )
     pc = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(pc)
     rates = pc.measure(Path(tiny_dataset), "demo")
     assert set(rates) == {"meshes", "analyze", "label", "scenes"}
-    assert rates["label"]["measured"] == 2 and rates["scenes"]["measured"] == 2   # 2 objects, 2 scenes
-    seconds = sum(json.loads(line)["seconds"] for line in
-                  (Path(tiny_dataset) / "labels" / "demo" / "manifest.jsonl").read_text().splitlines()
-                  if json.loads(line)["status"] == "ok")
+    assert rates["label"]["measured"] == 2 and rates["scenes"]["measured"] == 2  # 2 objects, 2 scenes
+    seconds = sum(
+        json.loads(line)["seconds"]
+        for line in (Path(tiny_dataset) / "labels" / "demo" / "manifest.jsonl").read_text().splitlines()
+        if json.loads(line)["status"] == "ok"
+    )
     assert rates["label"]["seconds_per"] == pytest.approx(seconds / 2)
     hours = pc.project(rates, objects=191, scenes=8000)
     assert hours["label"] == pytest.approx(round(rates["label"]["seconds_per"] * 191 / 3600, 2))
@@ -584,10 +657,10 @@ def test_true_contact_pairs_on_a_box():
 
     box = trimesh.creation.box(extents=(0.04, 0.06, 0.05))
     p1, p2, n1, n2 = true_contact_pairs([box], 2000, 0.08, seed=3)
-    assert len(p1) > 1900                                     # every surface point pairs with its opposite face
+    assert len(p1) > 1900  # every surface point pairs with its opposite face
     w = np.linalg.norm(p2 - p1, axis=1)
     assert np.all(np.isclose(w[:, None], [0.04, 0.05, 0.06], atol=1e-6).any(axis=1))
-    np.testing.assert_allclose(p2, p1 - w[:, None] * n1, atol=1e-6)   # across the solid along -n1
+    np.testing.assert_allclose(p2, p1 - w[:, None] * n1, atol=1e-6)  # across the solid along -n1
     np.testing.assert_allclose(n2, -n1, atol=1e-9)
     assert geo.antipodal_score(p1, p2, n1, n2) == pytest.approx(np.ones(len(p1)))
     # Pairs wider than the opening are dropped: only the 4 cm and 5 cm sides remain under 5.5 cm.
@@ -610,8 +683,10 @@ def test_truth_upper_bound_grasps_on_the_true_contacts(object_set):
     with pytest.raises(RuntimeError, match="bind_world"):
         det.detect(TSDFVolume.from_config(cfg.volume, device="cpu"))
     recs = load_catalog(Path(object_set) / "meshes" / "demo")[:2]
-    T = geo.make_transform(np.broadcast_to(np.eye(3), (2, 3, 3)),
-                           np.array([[0.06, 0.0, 0.5 * recs[0].extents_m[2]], [-0.08, 0.05, 0.5 * recs[1].extents_m[2]]]))
+    T = geo.make_transform(
+        np.broadcast_to(np.eye(3), (2, 3, 3)),
+        np.array([[0.06, 0.0, 0.5 * recs[0].extents_m[2]], [-0.08, 0.05, 0.5 * recs[1].extents_m[2]]]),
+    )
     w = ClutterWorld(recs, T, np.array([True, True]), cfg)
     try:
         det.bind_world(w)
@@ -619,7 +694,7 @@ def test_truth_upper_bound_grasps_on_the_true_contacts(object_set):
         assert acq.grasp_found and acq.stats["pairs"] > 0 and acq.stats["feasible_pairs"] > 0
         meshes, _ = w.true_meshes()
         score, obj = true_antipodal_score(meshes, acq.T_world_grasp, acq.width_m)
-        assert obj >= 0 and score >= cfg.analyze.antipodal_threshold     # closes on true antipodal contacts
+        assert obj >= 0 and score >= cfg.analyze.antipodal_threshold  # closes on true antipodal contacts
         assert not w.pose_collides(w.hand_checker(), acq.T_world_grasp, acq.width_m)
     finally:
         w.close()
@@ -632,36 +707,57 @@ def test_report_says_which_targets_are_missed_and_by_how_much():
     def single(as_, cfr_k, gsr_k, n=40):
         return {"20": {"AS": as_, "CFR": cfr_k / n, "GSR": gsr_k / n}}
 
-    results = {"variants": ["cpn", "antipodal", "cpn-single", "antipodal-single"],
-               "single_grasp": {"cpn": single(0.929, 33, 40), "antipodal": single(0.940, 34, 39),
-                                "cpn-single": single(0.95, 38, 39), "antipodal-single": single(0.96, 37, 39)},
-               "aggregates": {"cpn": {"20": {"GCR": 1.0}}, "antipodal": {"20": {"GCR": 0.9}}}}
+    results = {
+        "variants": ["cpn", "antipodal", "cpn-single", "antipodal-single"],
+        "single_grasp": {
+            "cpn": single(0.929, 33, 40),
+            "antipodal": single(0.940, 34, 39),
+            "cpn-single": single(0.95, 38, 39),
+            "antipodal-single": single(0.96, 37, 39),
+        },
+        "aggregates": {"cpn": {"20": {"GCR": 1.0}}, "antipodal": {"20": {"GCR": 0.9}}},
+    }
     c = check_targets(results, EvalTargets())
     cpn = c["variants"]["cpn"]
     assert cpn["AS"]["met"] is False and cpn["AS"]["gap"] == pytest.approx(-0.011)
     assert cpn["CFR"]["gap"] == pytest.approx(33 / 40 - 0.90) and cpn["GSR"]["met"] and cpn["GCR"]["met"]
     assert cpn["ahead_of_reference"] == {"AS": False, "CFR": False}
-    assert c["variants"]["cpn-single"]["ahead_of_reference"] == {"AS": False, "CFR": True}   # against antipodal-single
+    assert c["variants"]["cpn-single"]["ahead_of_reference"] == {"AS": False, "CFR": True}  # against antipodal-single
     assert "ahead_of_reference" not in c["variants"]["antipodal"]
     assert c["variants"]["antipodal"]["GCR"]["met"] is False
     text = "\n".join(target_lines(c))
-    assert "| cpn | 0.929: **missed by 0.011** | 82.5 %: **missed by 7.5 points** | 100.0 %: met | 100.0 %: met | AS no, CFR no |" in text
+    assert (
+        "| cpn | 0.929: **missed by 0.011** | 82.5 %: **missed by 7.5 points** | 100.0 %: met | 100.0 %: met | AS no, CFR no |"
+        in text
+    )
     # A level that was not run gives no section.
     assert check_targets(results, EvalTargets(level=5)) == {} and target_lines({}) == []
 
 
 def test_stage_eval_runs_the_upper_bound_and_checks_the_targets(object_set):
     out = Path(object_set)
-    args = ["stage=eval", "objects=demo", f"out={out}", "executor=serial", "progress=false", *SMALL_CAMERA,
-            "eval.frames=4", "eval.scenes=1", "eval.object_counts=[2]", "eval.protocols=[single_grasp]",
-            "eval.methods=[truth_antipodal,antipodal]", "eval.name=bound", "eval.targets.level=2"]
+    args = [
+        "stage=eval",
+        "objects=demo",
+        f"out={out}",
+        "executor=serial",
+        "progress=false",
+        *SMALL_CAMERA,
+        "eval.frames=4",
+        "eval.scenes=1",
+        "eval.object_counts=[2]",
+        "eval.protocols=[single_grasp]",
+        "eval.methods=[truth_antipodal,antipodal]",
+        "eval.name=bound",
+        "eval.targets.level=2",
+    ]
     assert main(args) == 0
     d = out / "eval" / "bound"
     res = json.loads((d / "results.json").read_text())
     assert res["methods"] == ["truth_antipodal", "antipodal"] and "UPPER BOUND" in res["method_labels"]["truth_antipodal"]
     a = res["rounds"][0]["single_grasp"]["truth_antipodal"]["attempt"]
-    assert a is not None and a["detector"]["pairs"] > 0            # it read the true meshes of this scene
-    assert a["AS"] >= 0.93                                          # and closed on true antipodal contacts
+    assert a is not None and a["detector"]["pairs"] > 0  # it read the true meshes of this scene
+    assert a["AS"] >= 0.93  # and closed on true antipodal contacts
     t = res["targets"]
     assert t["level"] == 2 and set(t["variants"]) == {"truth_antipodal", "antipodal"}
     assert t["variants"]["truth_antipodal"]["AS"]["value"] == pytest.approx(a["AS"], abs=1e-9)

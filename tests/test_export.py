@@ -1,6 +1,7 @@
 """stage=export: the ACRONYM files and the scene files read back through readers written from
 the formats' descriptions (tests/external_readers.py), and the ACRONYM gripper frame checked
 against the hand we simulate."""
+
 from __future__ import annotations
 
 import json
@@ -39,15 +40,15 @@ def _simulated_parts(poses: np.ndarray, opening_m: float) -> list[dict]:
     fingers = [model.jnt_qposadr[model.joint(f"hand_{s}_joint").id] for s in ("left", "right")]
     out = []
     for T in poses:
-        data.qpos[free:free + 3] = T[:3, 3]
-        data.qpos[free + 3:free + 7] = geo.mat_to_quat(T[:3, :3])
+        data.qpos[free : free + 3] = T[:3, 3]
+        data.qpos[free + 3 : free + 7] = geo.mat_to_quat(T[:3, :3])
         data.qpos[fingers] = franka.hand_qpos(opening_m)
         mujoco.mj_kinematics(model, data)
         parts = {}
         for name in ("palm", "left_pad", "right_pad"):
             g = model.geom(f"hand_{name}").id
             m = model.geom_dataid[g]
-            v = model.mesh_vert[model.mesh_vertadr[m]:model.mesh_vertadr[m] + model.mesh_vertnum[m]].astype(np.float64)
+            v = model.mesh_vert[model.mesh_vertadr[m] : model.mesh_vertadr[m] + model.mesh_vertnum[m]].astype(np.float64)
             parts[name] = v @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
         out.append(parts)
     return out
@@ -87,7 +88,7 @@ def test_format_gripper_at_exported_poses_coincides_with_the_simulated_hand(fixt
     T_export, pair, angle = T_export[simulated_grasp], pair[simulated_grasp], angle[simulated_grasp]
     with h5py.File(fixture_export / "labels" / "fixture" / "box.h5", "r") as f:
         T_grasp = geo.grasp_frames(f["p1"][()], f["p2"][()], f["approach_angles"][()])[pair, angle]
-    pick = np.linspace(0, len(T_export) - 1, 6).astype(int)     # a spread of pairs and angles
+    pick = np.linspace(0, len(T_export) - 1, 6).astype(int)  # a spread of pairs and angles
     simulated = _simulated_parts(T_grasp[pick], 2 * q)
     hand_v, finger_v = _format_gripper_meshes()
     parts = ext.panda_gripper_parts(hand_v, finger_v, q)
@@ -104,13 +105,14 @@ def test_format_gripper_at_exported_poses_coincides_with_the_simulated_hand(fixt
         marker_local = ext.panda_marker_points()
         marker = geo.transform_points(T, marker_local)
         hulls = [trimesh.convex.convex_hull(sim[k]) for k in ("left_pad", "right_pad")]
-        signed = np.max([trimesh.proximity.signed_distance(h, marker) for h in hulls], axis=0)   # > 0 inside
+        signed = np.max([trimesh.proximity.signed_distance(h, marker) for h in hulls], axis=0)  # > 0 inside
         assert signed.min() > -0.002
         pad_zone = (marker_local[:, 2] > 0.0944) & (marker_local[:, 2] < 0.111)
         assert pad_zone.sum() >= 8 and (signed[pad_zone] > 0).all()
     # The old convention (+90 deg) puts the back of the palm 19 mm off: the check can fail.
     T_old = Gripper().hand_poses(T_grasp[pick[0]]) @ geo.make_transform(
-        geo.axis_angle_to_mat(np.array([0.0, 0.0, 1.0]), np.pi / 2), np.zeros(3))
+        geo.axis_angle_to_mat(np.array([0.0, 0.0, 1.0]), np.pi / 2), np.zeros(3)
+    )
     assert _nearest(simulated[0]["palm"], geo.transform_points(T_old, parts["hand"])) > 0.015
 
 
@@ -137,11 +139,13 @@ def test_acronym_export_reads_back_with_the_format_reader(tiny_dataset, tmp_path
         assert set(np.unique(d["success"])) == {0, 1}
         ext.sample_balanced(d["success"], 8, rng)
         with h5py.File(d["path"], "r") as f:
-            for name, (shape, dtype, _) in EXPORT_DATASETS["acronym"].items():   # the documented layout
+            for name, (shape, dtype, _) in EXPORT_DATASETS["acronym"].items():  # the documented layout
                 ds = f[name]
                 assert (h5py.check_string_dtype(ds.dtype) is not None) if dtype == "str" else ds.dtype == dtype, name
                 dims = [w for w in shape.strip("()").split(",") if w]
-                assert len(ds.shape) == len(dims) and all(not w.isdigit() or int(w) == n for w, n in zip(dims, ds.shape, strict=False))
+                assert len(ds.shape) == len(dims) and all(
+                    not w.isdigit() or int(w) == n for w, n in zip(dims, ds.shape, strict=False)
+                )
             source = f["grasps/qualities/datagen/label_source"][()]
             frac = f["grasps/qualities/datagen/success_fraction"][()]
             pair, angle = f["grasps/source_pair"][()], f["grasps/source_angle"][()]
@@ -189,8 +193,7 @@ def test_category_mapping_names_the_files(fixture_export, tmp_path, capsys):
     assert sorted(p.name for p in (root / "grasps").glob("*.h5")) == ["Can_cylinder_1.0.h5", "Crate_box_1.0.h5"]
     assert (root / "meshes" / "Crate" / "box.obj").is_file() and (root / "meshes" / "Can" / "cylinder.obj").is_file()
     mapping.write_text(json.dumps({"box": "Crate_1"}))
-    assert main(["stage=export", "objects.name=fixture", f"export.categories={mapping}", f"out={out}",
-                 *Q]) == 1
+    assert main(["stage=export", "objects.name=fixture", f"export.categories={mapping}", f"out={out}", *Q]) == 1
     assert "export.categories" in capsys.readouterr().err
 
 
@@ -205,7 +208,7 @@ def test_scene_export_reads_back_as_contact_graspnet_scenes(tiny_dataset, tmp_pa
     fields = json.loads((root / "export.json").read_text())["fields"]
     for s in scenes:
         assert set(fields) == set(EXPORT_DATASETS["scenes"]) and set(fields) <= set(s)
-        for name, (shape, dtype, _) in EXPORT_DATASETS["scenes"].items():           # the documented layout
+        for name, (shape, dtype, _) in EXPORT_DATASETS["scenes"].items():  # the documented layout
             assert s[name].dtype.kind == "U" if dtype == "str" else s[name].dtype == dtype, name
             assert s[name].ndim == len([w for w in shape.strip("()").split(",") if w]), name
         shard = out / "scenes" / "demo" / str(s["shard"])
@@ -229,16 +232,19 @@ def test_scene_export_reads_back_as_contact_graspnet_scenes(tiny_dataset, tmp_pa
         pos = s["candidate_labels"] == 1
         np.testing.assert_allclose(s["grasp_transforms"], s["candidate_transforms"][pos])
         np.testing.assert_allclose(s["scene_contact_points"], s["candidate_contact_points"][pos])
-        assert (pairs_label[s["candidate_pair"][pos]] == 1).all() and free[s["candidate_pair"][pos], s["candidate_angle"][pos]].all()
-        assert set(np.flatnonzero(kind == 0)) == set(s["candidate_pair"][pos])       # every positive pair has one
-        assert (kind[s["candidate_pair"][s["candidate_kind"] == 3]] == 3).all()       # re-paired stay re-paired
+        assert (pairs_label[s["candidate_pair"][pos]] == 1).all() and free[
+            s["candidate_pair"][pos], s["candidate_angle"][pos]
+        ].all()
+        assert set(np.flatnonzero(kind == 0)) == set(s["candidate_pair"][pos])  # every positive pair has one
+        assert (kind[s["candidate_pair"][s["candidate_kind"] == 3]] == 3).all()  # re-paired stay re-paired
         assert (s["candidate_kind"][kind[s["candidate_pair"]] == 3] == 3).all()
         np.testing.assert_allclose(s["candidate_contact_points"][:, 0], p1[s["candidate_pair"]], atol=1e-6)
         np.testing.assert_allclose(s["candidate_contact_points"][:, 1], p2[s["candidate_pair"]], atol=1e-6)
         T = s["candidate_transforms"]
         np.testing.assert_allclose(T[:, :3, 3] + 0.1034 * T[:, :3, 2], s["candidate_contact_points"].mean(axis=1), atol=1e-5)
-        np.testing.assert_array_equal(s["obj_grasp_idcs"], np.searchsorted(s["candidate_object"][pos],
-                                                                           np.arange(len(s["obj_paths"]))))
+        np.testing.assert_array_equal(
+            s["obj_grasp_idcs"], np.searchsorted(s["candidate_object"][pos], np.arange(len(s["obj_paths"])))
+        )
         # cameras: OpenGL poses are the OpenCV ones with y and z flipped; the image centre is K's
         np.testing.assert_allclose(s["camera_poses_opengl"][:, :3, 1:3], -s["camera_poses"][:, :3, 1:3])
         np.testing.assert_allclose(s["image_size"][::-1] / 2.0, s["camera_K"][:2, 2])
@@ -247,7 +253,9 @@ def test_scene_export_reads_back_as_contact_graspnet_scenes(tiny_dataset, tmp_pa
 
         tray = trimesh.load(root / str(s["support_path"]), force="mesh")
         np.testing.assert_allclose(s["support_transform"], np.eye(4))
-        half = 0.5 * np.asarray(json.loads((out / "scenes" / "demo" / "config.json").read_text())["config"]["scenes"]["tray_size_m"])
+        half = 0.5 * np.asarray(
+            json.loads((out / "scenes" / "demo" / "config.json").read_text())["config"]["scenes"]["tray_size_m"]
+        )
         probes = [[0.0, 0.0, 0.0], [half[0], 0.0, 0.03], [-half[0], 0.0, 0.03], [0.0, half[1], 0.03], [0.0, -half[1], 0.03]]
         assert tray.nearest.on_surface(probes)[1].max() < 1e-9 and tray.bounds[1][2] == pytest.approx(0.06)
 
@@ -274,13 +282,16 @@ def test_analysis_negatives_come_from_both_sources_within_the_budget(fixture_exp
         out = tmp_path / run
         shutil.copytree(fixture_export, out, ignore=shutil.ignore_patterns("export"))
         _mark_untried_candidates(out / "labels" / "fixture" / "box.h5")
-        assert main(["stage=export", "objects.name=fixture", f"export.analysis_negatives_max={budget}",
-                     f"out={out}", *Q]) == 0
+        assert main(["stage=export", "objects.name=fixture", f"export.analysis_negatives_max={budget}", f"out={out}", *Q]) == 0
         with h5py.File(out / "labels" / "fixture" / "box.h5", "r") as f:
-            simulated = int((f["physics/trials"][()] > 0).sum())        # (pair, angle) run in physics
+            simulated = int((f["physics/trials"][()] > 0).sum())  # (pair, angle) run in physics
         with h5py.File(out / "export" / "acronym" / "fixture" / "grasps" / "Box_box_1.0.h5", "r") as f:
-            runs.append({k: f[f"grasps/{k}"][()] for k in ("qualities/datagen/label_source", "source_pair",
-                                                           "source_angle", "qualities/flex/object_in_gripper")})
+            runs.append(
+                {
+                    k: f[f"grasps/{k}"][()]
+                    for k in ("qualities/datagen/label_source", "source_pair", "source_angle", "qualities/flex/object_in_gripper")
+                }
+            )
     src, pair, angle = runs[0]["qualities/datagen/label_source"], runs[0]["source_pair"], runs[0]["source_angle"]
     assert simulated > 0 and ((src == 1).sum(), (src == 2).sum()) == expect and (src == 0).sum() == simulated
     # the rest of the budget (min(budget, simulated grasps)) is pushed simulated grasps
@@ -289,7 +300,7 @@ def test_analysis_negatives_come_from_both_sources_within_the_budget(fixture_exp
     assert set(pair[src == 3]) <= set(range(6, 18))
     assert set(pair[src == 1]) <= {3, 4, 5} and (angle[src == 1] < 4).all() and set(pair[src == 2]) <= {0, 1, 2}
     assert (runs[0]["qualities/flex/object_in_gripper"][src > 0] == 0).all()
-    for k in runs[0]:                                   # the unit's seed: the same draw every run
+    for k in runs[0]:  # the unit's seed: the same draw every run
         np.testing.assert_array_equal(runs[0][k], runs[1][k])
 
 
@@ -305,7 +316,7 @@ def test_names_and_categories_follow_the_formats_rules(tmp_path):
     assert category_of(rec("file-cup-1a2b3c", "file", str(root / "cup.obj")), "my_set", {}, str(root)) == "MySet"
     assert category_of(rec("file-cup-1a2b3c", "file"), "s", {"file-cup-*": "Cup"}) == "Cup"
     name = grasp_file_name("Mugs", "file-cup_a-1a2b3c")
-    category, obj_id, scale = ext.parse_grasp_file_name(name)   # the format's readers split at "_"
+    category, obj_id, scale = ext.parse_grasp_file_name(name)  # the format's readers split at "_"
     assert (category, obj_id, scale) == ("Mugs", "file-cup-a-1a2b3c", 1.0)
     assert mesh_rel_path("Mugs", "file-cup_a-1a2b3c") == f"meshes/Mugs/{obj_id}.obj"
 
@@ -316,7 +327,7 @@ def test_optional_label_fields_are_carried_when_present(fixture_export, tmp_path
     shutil.copytree(fixture_export, out, ignore=shutil.ignore_patterns("export"))
     with h5py.File(out / "labels" / "fixture" / "box.h5", "r+") as f:
         f["stratum"] = (np.arange(len(f["p1"])) % 4).astype(np.uint8)
-        f["physics/angle_quality"] = np.zeros(f["physics/trials"].shape, np.float32)   # unknown: ignored
+        f["physics/angle_quality"] = np.zeros(f["physics/trials"].shape, np.float32)  # unknown: ignored
     assert main(["stage=export", "objects.name=fixture", f"out={out}", *Q]) == 0
     root = out / "export" / "acronym" / "fixture" / "grasps"
     with h5py.File(root / "Box_box_1.0.h5", "r") as f:
@@ -349,8 +360,7 @@ def test_pushed_negatives_put_the_hand_into_the_object(fixture_export):
         assert (success[pushed] == 0).all() and (trials[pushed] == 0).all()
         # the pose: the simulated grasp moved along its approach, the grasp centre inside the palm
         tip = T[pushed, :3, 3] + gripper.fingertip_depth_m * T[pushed, :3, 2]
-        np.testing.assert_allclose(tip - push_distance_m(gripper) * T[pushed, :3, 2], contacts[pushed].mean(axis=1),
-                                   atol=1e-6)
+        np.testing.assert_allclose(tip - push_distance_m(gripper) * T[pushed, :3, 2], contacts[pushed].mean(axis=1), atol=1e-6)
         # plain per-pose FCL on the object mesh: every pushed hand intersects the object
         checker = HandCollisionChecker(gripper)
         checker.set_environment([load_object(fixture_export / "meshes" / "fixture" / oid).load_mesh()])

@@ -1,6 +1,7 @@
 """Faults a hostile or careless user causes: killed drivers, damaged outputs, two runs into one
 folder, values that pass a type check but break the run, datasets that disagree with their
 index, inputs that point outside their folder."""
+
 from __future__ import annotations
 
 import contextlib
@@ -98,23 +99,26 @@ def _wait_for_workers(proc, n=2, timeout=60.0) -> set:
     while time.monotonic() - t < timeout:
         kids = _children(proc.pid)
         if len(kids) >= n:
-            time.sleep(1.5)          # let them import and start their units
+            time.sleep(1.5)  # let them import and start their units
             return _children(proc.pid)
         time.sleep(0.2)
     raise AssertionError("the driver started no workers")
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
-@pytest.mark.parametrize("sig, executor", [
-    (signal.SIGKILL, "process"), (signal.SIGTERM, "process"),
-    pytest.param(signal.SIGKILL, "ray", marks=pytest.mark.slow),   # a local instance: gcs, raylet, agents
-])
+@pytest.mark.parametrize(
+    "sig, executor",
+    [
+        (signal.SIGKILL, "process"),
+        (signal.SIGTERM, "process"),
+        pytest.param(signal.SIGKILL, "ray", marks=pytest.mark.slow),  # a local instance: gcs, raylet, agents
+    ],
+)
 def test_no_worker_outlives_a_killed_driver(sig, executor, tmp_path):
     proc = _start_driver(tmp_path, sleep=60, executor=executor)
     if executor == "ray":
         t = time.monotonic()
-        while time.monotonic() - t < 90 and not any(
-                "execute_unit" in _cmdline(k) for k in _children(proc.pid)):
+        while time.monotonic() - t < 90 and not any("execute_unit" in _cmdline(k) for k in _children(proc.pid)):
             time.sleep(0.5)
     kids = _wait_for_workers(proc)
     try:
@@ -144,7 +148,7 @@ def test_an_output_no_manifest_records_is_redone_and_counted(tmp_path):
     assert s.counts == {"numbers": 16}, "the summary must describe every output"
     assert [r["status"] for r in _rows(tmp_path, "u1")] == ["redo", "ok"]
     assert "no manifest line" in _rows(tmp_path, "u1")[0]["error"]
-    assert (tmp_path / "u1.json").read_bytes() == before      # same seed, same bytes
+    assert (tmp_path / "u1.json").read_bytes() == before  # same seed, same bytes
 
 
 def test_a_finished_output_its_driver_never_recorded_is_recorded_from_the_workers_result(tmp_path):
@@ -152,7 +156,7 @@ def test_a_finished_output_its_driver_never_recorded_is_recorded_from_the_worker
     cfg = _cfg()
     us = _units(tmp_path)
     run_stage("t", cfg, us[:3], write_random, tmp_path)
-    r = units.execute_unit(units.function_ref(write_random), us[3], cfg.to_dict(), "t")   # no driver records it
+    r = units.execute_unit(units.function_ref(write_random), us[3], cfg.to_dict(), "t")  # no driver records it
     assert r["status"] == "ok" and not _rows(tmp_path, "u3")
     mtime = (tmp_path / "u3.json").stat().st_mtime_ns
     s = run_stage("t", cfg, us, write_random, tmp_path)
@@ -191,7 +195,7 @@ def test_resume_redoes_a_damaged_output_and_says_why(damage, tmp_path):
     import h5py
     import numpy as np
 
-    with h5py.File(target, "r") as f:        # same seed, same values (the `created` stamp differs)
+    with h5py.File(target, "r") as f:  # same seed, same values (the `created` stamp differs)
         np.testing.assert_array_equal(f["values"][()], good_values)
     assert (tmp_path / ".u2.h5.rejected").is_file(), "the damaged output is set aside, not deleted"
 
@@ -202,8 +206,7 @@ def test_every_failed_attempt_has_its_manifest_line(tmp_path):
     units = _units(tmp_path, 2) + [Unit(id="doomed", output=str(tmp_path / "d.json"), payload={"always_fail": True})]
     s = run_stage("t", cfg, units, write_random, tmp_path)
     assert s.failed == 1
-    assert [(r["attempt"], r["status"]) for r in _rows(tmp_path, "doomed")] == [(1, "retried"), (2, "retried"),
-                                                                                 (3, "failed")]
+    assert [(r["attempt"], r["status"]) for r in _rows(tmp_path, "doomed")] == [(1, "retried"), (2, "retried"), (3, "failed")]
 
 
 # ----------------------------------------------------------------------------- one writer
@@ -270,21 +273,24 @@ def test_a_lock_of_another_host_is_never_taken_over(tmp_path):
 
 
 # ----------------------------------------------------------------------------- values
-@pytest.mark.parametrize("overrides, key", [
-    (["objects.max_size_m=nan"], "objects.max_size_m"),
-    (["gripper.finger_base_z_m=nan"], "gripper.finger_base_z_m"),
-    (["scenes.drop_offset_m=[nan,0]"], "scenes.drop_offset_m[0]"),
-    (["camera.target_z_m=inf"], "camera.target_z_m"),
-    (["eval.camera_offset_m=[0.05,0,nan]"], "eval.camera_offset_m[2]"),
-    (["objects.count=99999999999999999999"], "objects.count"),
-    (["executor.workers=100000"], "executor.workers"),
-    (["volume.voxel_size_m=0.0001"], "volume.voxel_size_m"),
-    (["camera.width=100000", "camera.height=100000"], "camera.width"),
-    (["stage=scenes", "camera=small"], "volume.keep_after"),
-    (["objects.name=../outside"], "objects.name"),
-    (["eval.name=/abs/path"], "eval.name"),
-    (["train.name=a/b"], "train.name"),
-])
+@pytest.mark.parametrize(
+    "overrides, key",
+    [
+        (["objects.max_size_m=nan"], "objects.max_size_m"),
+        (["gripper.finger_base_z_m=nan"], "gripper.finger_base_z_m"),
+        (["scenes.drop_offset_m=[nan,0]"], "scenes.drop_offset_m[0]"),
+        (["camera.target_z_m=inf"], "camera.target_z_m"),
+        (["eval.camera_offset_m=[0.05,0,nan]"], "eval.camera_offset_m[2]"),
+        (["objects.count=99999999999999999999"], "objects.count"),
+        (["executor.workers=100000"], "executor.workers"),
+        (["volume.voxel_size_m=0.0001"], "volume.voxel_size_m"),
+        (["camera.width=100000", "camera.height=100000"], "camera.width"),
+        (["stage=scenes", "camera=small"], "volume.keep_after"),
+        (["objects.name=../outside"], "objects.name"),
+        (["eval.name=/abs/path"], "eval.name"),
+        (["train.name=a/b"], "train.name"),
+    ],
+)
 def test_values_that_would_break_the_run_are_refused_naming_the_key(overrides, key):
     with pytest.raises(UsageError, match="^" + re.escape(key) + ": "):
         compose(overrides)
@@ -342,9 +348,22 @@ def _indexed_shards(folder: Path, shards=2) -> Path:
 
 
 def _train_args(data: Path, out: Path, *extra):
-    return ["stage=train", f"data={data}", f"out={out}", "train.epochs=1", "train.num_workers=0", "train.batch_volumes=2",
-            "train.pairs_per_volume=16", "train.channels=[4,8]", "train.feature_scales=1", "train.head_hidden=[8]",
-            "train.val_fraction=0", "executor=serial", "progress=false", *extra]
+    return [
+        "stage=train",
+        f"data={data}",
+        f"out={out}",
+        "train.epochs=1",
+        "train.num_workers=0",
+        "train.batch_volumes=2",
+        "train.pairs_per_volume=16",
+        "train.channels=[4,8]",
+        "train.feature_scales=1",
+        "train.head_hidden=[8]",
+        "train.val_fraction=0",
+        "executor=serial",
+        "progress=false",
+        *extra,
+    ]
 
 
 def test_train_refuses_a_shard_that_contradicts_its_checksum(tmp_path, capsys):
@@ -355,7 +374,7 @@ def test_train_refuses_a_shard_that_contradicts_its_checksum(tmp_path, capsys):
     data = _indexed_shards(tmp_path / "scenes")
     with h5py.File(data / "shard-00000.h5", "r+") as f:
         g = next(iter(f.values()))
-        g["pairs/label"][...] = 1 - g["pairs/label"][()]        # labels flipped in place
+        g["pairs/label"][...] = 1 - g["pairs/label"][()]  # labels flipped in place
     assert main(_train_args(data, tmp_path / "run")) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "shard-00000.h5" in err[0] and "sha256" in err[0] and "data_mismatch=warn" in err[0]
@@ -375,7 +394,7 @@ def test_counts_that_disagree_with_the_index_are_refused(tmp_path):
     data = _indexed_shards(tmp_path / "scenes")
     index = json.loads((data / "index.json").read_text())
     index["shards"][1]["pairs_by_kind"]["positive"] += 5
-    index["shards"][1].pop("sha256")              # a hand-edited index: only the counts can tell
+    index["shards"][1].pop("sha256")  # a hand-edited index: only the counts can tell
     (data / "index.json").write_text(json.dumps(index))
     paths, entries = sh.checked_shards(data)
     with pytest.raises(ValueError, match=r"shard-00001.h5: index.json says pairs_by_kind\[positive\]="):
@@ -389,7 +408,7 @@ def test_files_the_index_does_not_list_are_ignored_and_duplicate_scenes_refused(
     from training.dataset import index_shards
 
     data = _indexed_shards(tmp_path / "scenes")
-    shutil.copy(data / "shard-00000.h5", data / "copy-of-shard.h5")       # same scenes, another name
+    shutil.copy(data / "shard-00000.h5", data / "copy-of-shard.h5")  # same scenes, another name
     said = []
     paths, entries = sh.checked_shards(data, log=said.append)
     assert [p.name for p in paths] == ["shard-00000.h5", "shard-00001.h5"]
@@ -411,7 +430,7 @@ def test_the_index_lists_exactly_this_configs_shards(tmp_path):
     data = _indexed_shards(tmp_path / "scenes", shards=3)
     shutil.copy(data / "shard-00000.h5", data / "shard-00000-copy.h5")
     cfg = _cfg(out=str(tmp_path))
-    cfg.scenes.num_scenes, cfg.scenes.scenes_per_shard = 4, 2      # two shards now, three before
+    cfg.scenes.num_scenes, cfg.scenes.scenes_per_shard = 4, 2  # two shards now, three before
     names = [Path(u.output).name for u in list_units(cfg, ["a"])]
     index = sh.write_index(data, "fixture", "0" * 16, names)
     assert [s["path"] for s in index["shards"]] == ["shard-00000.h5", "shard-00001.h5"]
@@ -505,8 +524,12 @@ def test_urdf_meshes_and_files_outside_objects_path_are_never_imported(escape, t
     src = tmp_path / "objects" / "set"
     src.mkdir(parents=True)
     _box(src / "inside" / "ok.obj")
-    fname = {"dotdot": "../../secret/x.obj", "absolute": str(outside), "file_url": f"file://{outside}",
-             "proc": "/proc/self/environ"}.get(escape, "link.obj")
+    fname = {
+        "dotdot": "../../secret/x.obj",
+        "absolute": str(outside),
+        "file_url": f"file://{outside}",
+        "proc": "/proc/self/environ",
+    }.get(escape, "link.obj")
     if escape == "symlinked_urdf":
         (tmp_path / "secret" / "r.urdf").write_text(URDF.format("x.obj"))
         (src / "r.urdf").symlink_to(tmp_path / "secret" / "r.urdf")
@@ -515,8 +538,20 @@ def test_urdf_meshes_and_files_outside_objects_path_are_never_imported(escape, t
         if escape == "symlinked_mesh":
             (src / "link.obj").symlink_to(outside)
     out = tmp_path / "out"
-    assert main(["stage=meshes", "objects=folder", f"objects.path={src}", "objects.name=mine", f"out={out}",
-                 "executor=serial", "progress=false"]) == 0
+    assert (
+        main(
+            [
+                "stage=meshes",
+                "objects=folder",
+                f"objects.path={src}",
+                "objects.name=mine",
+                f"out={out}",
+                "executor=serial",
+                "progress=false",
+            ]
+        )
+        == 0
+    )
     rows = {r["unit"]: r for r in Manifest(out / "meshes" / "mine" / "manifest.jsonl").read()}
     urdf = [r for u, r in rows.items() if u.startswith("file-r-")]
     assert len(urdf) == 1 and urdf[0]["status"] == "skipped", rows
@@ -555,14 +590,30 @@ def test_a_second_run_told_to_wait_runs_once_the_holder_is_gone(tmp_path):
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
 def test_sigterm_of_the_cli_stops_workers_releases_the_lock_and_keeps_finished_units(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "datagen", "stage=meshes", "objects.count=40", f"out={tmp_path}",
-                             "executor=process", "executor.workers=2", "progress=false"], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "datagen",
+            "stage=meshes",
+            "objects.count=40",
+            f"out={tmp_path}",
+            "executor=process",
+            "executor.workers=2",
+            "progress=false",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     folder = tmp_path / "meshes" / "demo"
     try:
         t = time.monotonic()
-        while time.monotonic() - t < 120 and not any(r["status"] == "ok" for r in _rows(folder)
-                                                     if (folder / "manifest.jsonl").is_file()):
+        while time.monotonic() - t < 120 and not any(
+            r["status"] == "ok" for r in _rows(folder) if (folder / "manifest.jsonl").is_file()
+        ):
             time.sleep(0.2)
         kids = _children(proc.pid)
         proc.send_signal(signal.SIGTERM)

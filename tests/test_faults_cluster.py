@@ -1,6 +1,7 @@
 """Faults at cluster scale: temporaries on a folder shared by several hosts, a lost manifest,
 units over their time limit, workers killed as the OOM killer would, a full disk, hostile input
 files, and a real multi-node Ray cluster on loopback losing a node or its driver mid-stage."""
+
 from __future__ import annotations
 
 import json
@@ -33,7 +34,7 @@ def test_a_temporary_names_its_host_and_pid():
     assert t.name.startswith(f".shard-00001.h5.tmp-{host_tag(HOST)}-{os.getpid()}-")
     assert tmp_writer(t.name) == (host_tag(HOST), os.getpid())
     assert tmp_writer(".x.h5.tmp-node-7.cluster.local-4242-abcd1234") == ("node-7.cluster.local", 4242)
-    assert tmp_writer(".x.h5.tmp-4242-abcd1234") == (None, 4242)       # the older host-less form
+    assert tmp_writer(".x.h5.tmp-4242-abcd1234") == (None, 4242)  # the older host-less form
     assert tmp_writer("x.h5") is None
 
 
@@ -100,7 +101,7 @@ def test_label_without_its_manifest_adopts_checked_outputs_and_redoes_the_rest(t
     assert len(files) == 2
     before = {p.name: p.read_bytes() for p in files}
     (folder / "manifest.jsonl").unlink()
-    with h5py.File(files[1], "r+") as f:       # another config's output cannot be adopted
+    with h5py.File(files[1], "r+") as f:  # another config's output cannot be adopted
         f.attrs["config_hash"] = "0" * 16
     capsys.readouterr()
     assert main(_stage_args(out, "label")) == 0
@@ -125,7 +126,7 @@ def test_scenes_with_a_cut_manifest_adopt_shards_matching_their_index(tiny_datas
     assert len(shards) == 2
     # the manifest cut in the middle of its first line (a driver killed while writing it)
     (folder / "manifest.jsonl").write_text((folder / "manifest.jsonl").read_text()[:40])
-    raw = bytearray(shards[1].read_bytes())        # a flipped byte the index's sha256 catches
+    raw = bytearray(shards[1].read_bytes())  # a flipped byte the index's sha256 catches
     raw[-200] ^= 0xFF
     shards[1].write_bytes(bytes(raw))
     mtime = shards[0].stat().st_mtime_ns
@@ -161,7 +162,7 @@ def test_a_unit_over_its_time_limit_is_stopped_recorded_and_the_stage_goes_on(ex
     from tests import fault_fns
 
     cfg = runner_cfg(executor)
-    cfg.executor.unit_timeout_s = 4.0 if executor == "process" else 15.0   # a Ray worker starts slower
+    cfg.executor.unit_timeout_s = 4.0 if executor == "process" else 15.0  # a Ray worker starts slower
     cfg.executor.retries = 2
     units = _units(tmp_path, 5)
     units[1] = Unit(id="u1", output=str(tmp_path / "u1.json"), payload={"hang": str(tmp_path / "stuck.pid")})
@@ -190,10 +191,25 @@ def test_coacd_on_a_pathological_mesh_is_stopped_by_the_time_limit(tmp_path, cap
     trimesh.creation.torus(0.04, 0.012, major_sections=64, minor_sections=32).export(src / "torus.obj")
     out = tmp_path / "out"
     t = time.monotonic()
-    code = main(["stage=meshes", "objects=folder", f"objects.path={src}", "objects.name=mine", f"out={out}",
-                 "objects.coacd_threshold=0.01", "objects.coacd_max_hulls=64", "objects.coacd_mcts_iterations=400",
-                 "objects.coacd_resolution=20000", "objects.coacd_preprocess_resolution=100", "objects.coacd_cache=false",
-                 "executor=process", "executor.workers=2", "executor.unit_timeout_s=25", "progress=false"])
+    code = main(
+        [
+            "stage=meshes",
+            "objects=folder",
+            f"objects.path={src}",
+            "objects.name=mine",
+            f"out={out}",
+            "objects.coacd_threshold=0.01",
+            "objects.coacd_max_hulls=64",
+            "objects.coacd_mcts_iterations=400",
+            "objects.coacd_resolution=20000",
+            "objects.coacd_preprocess_resolution=100",
+            "objects.coacd_cache=false",
+            "executor=process",
+            "executor.workers=2",
+            "executor.unit_timeout_s=25",
+            "progress=false",
+        ]
+    )
     assert time.monotonic() - t < 90
     assert code == 1
     rows = {r["unit"]: r for r in Manifest(out / "meshes" / "mine" / "manifest.jsonl").read()}
@@ -205,7 +221,7 @@ def test_coacd_on_a_pathological_mesh_is_stopped_by_the_time_limit(tmp_path, cap
 
 
 # ----------------------------------------------------------------------------- killed workers
-@pytest.mark.parametrize("executor", ["process"])     # on Ray: the node-loss tests below, tests/test_cluster.py
+@pytest.mark.parametrize("executor", ["process"])  # on Ray: the node-loss tests below, tests/test_cluster.py
 def test_a_worker_killed_as_by_the_oom_killer_is_recorded_retried_then_failed_by_name(executor, tmp_path):
     from tests import fault_fns
 
@@ -213,8 +229,7 @@ def test_a_worker_killed_as_by_the_oom_killer_is_recorded_retried_then_failed_by
     cfg.executor.retries = 2
     counts = tmp_path / "kills"
     units = _units(tmp_path, 4)
-    units[0] = Unit(id="u0", output=str(tmp_path / "u0.json"),
-                    payload={"kills": 1, "count_dir": str(counts), "mid_write": True})
+    units[0] = Unit(id="u0", output=str(tmp_path / "u0.json"), payload={"kills": 1, "count_dir": str(counts), "mid_write": True})
     units[3] = Unit(id="u3", output=str(tmp_path / "u3.json"), payload={"kills": -1, "count_dir": str(counts)})
     s = run_stage("t", cfg, units, fault_fns.sigkilled, tmp_path)
     assert (s.ok, s.failed) == (3, 1) and not s.success
@@ -233,8 +248,9 @@ def test_a_worker_killed_as_by_the_oom_killer_is_recorded_retried_then_failed_by
 
 # ----------------------------------------------------------------------------- a full disk
 def _digest(folder: Path) -> str:
-    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "dataset_digest.py"), str(folder)],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "dataset_digest.py"), str(folder)], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     return proc.stdout.strip().splitlines()[-1].split()[0]
 
@@ -263,8 +279,9 @@ def small_disk(tmp_path):
         subprocess.run(["umount", "-l", str(d)], capture_output=True)
 
 
-def test_a_disk_filling_during_scenes_fails_naming_the_path_and_resumes_to_the_same_data(tiny_dataset, small_disk,
-                                                                                          tmp_path, capsys):
+def test_a_disk_filling_during_scenes_fails_naming_the_path_and_resumes_to_the_same_data(
+    tiny_dataset, small_disk, tmp_path, capsys
+):
     import shutil
 
     from datagen.__main__ import main
@@ -292,14 +309,14 @@ def test_a_disk_filling_during_scenes_fails_naming_the_path_and_resumes_to_the_s
     failed = [r for r in Manifest(folder / "manifest.jsonl").read() if r["status"] == "failed"]
     assert [r["unit"] for r in failed] == ["shard-00001"] and str(target) in failed[0]["error"]
     mtime = (folder / "shard-00000.h5").stat().st_mtime_ns
-    resize(8 * 1024 * 1024)          # space freed
+    resize(8 * 1024 * 1024)  # space freed
     assert main(_stage_args(out, "scenes")) == 0
     rows = Manifest(folder / "manifest.jsonl").read()
     assert [r["status"] for r in rows if r["unit"] == "shard-00000"][-1] == "done"
     assert [r["status"] for r in rows if r["unit"] == "shard-00001"][-1] == "ok"
     assert (folder / "shard-00000.h5").stat().st_mtime_ns == mtime, "the finished shard was not redone"
     assert _digest(folder) == _digest(ref), "the resumed data differ from an undisturbed run's"
-    shutil.rmtree(folder)            # the mount is removed by the fixture
+    shutil.rmtree(folder)  # the mount is removed by the fixture
 
 
 # ----------------------------------------------------------------------------- hostile inputs
@@ -343,23 +360,25 @@ def _hostile_shard(path: Path, how: str) -> Path:
         if how == "shape":
             g.create_dataset("volume/tsdf", shape=(1, 10**5, 10**5, 10**5), dtype=np.float32, chunks=(1, 64, 64, 64))
         else:
-            ds = g.create_dataset("volume/tsdf", shape=(1, 1000, 500, 500), dtype=np.float32,
-                                  chunks=(1, 10, 500, 500), compression="gzip")
+            ds = g.create_dataset(
+                "volume/tsdf", shape=(1, 1000, 500, 500), dtype=np.float32, chunks=(1, 10, 500, 500), compression="gzip"
+            )
             chunk = zlib.compress(np.zeros((1, 10, 500, 500), np.float32).tobytes(), 9)
             for i in range(100):
                 ds.id.write_direct_chunk((0, 10 * i, 0, 0), chunk)
     return path
 
 
-RSS_BOUND_MB = 700      # an interpreter with torch and h5py loaded; reading either dataset takes > 1000 MB
+RSS_BOUND_MB = 700  # an interpreter with torch and h5py loaded; reading either dataset takes > 1000 MB
 
 
 @pytest.mark.parametrize("how", ["shape", "bomb"])
 def test_verify_refuses_absurd_shapes_and_compression_bombs_in_bounded_memory(how, tmp_path):
     data = tmp_path / "scenes"
     _hostile_shard(data / "shard-00000.h5", how)
-    code, out, err, rss = _run_measured(["-m", "datagen", "stage=verify", f"data={data}", f"out={tmp_path / 'v'}",
-                                         "executor=serial", "progress=false"], tmp_path)
+    code, out, err, rss = _run_measured(
+        ["-m", "datagen", "stage=verify", f"data={data}", f"out={tmp_path / 'v'}", "executor=serial", "progress=false"], tmp_path
+    )
     assert code == 1, out + err
     assert "shard-00000.h5" in out and "volume/tsdf" in out, out
     assert ("compression bomb" if how == "bomb" else "declares shape") in out, out
@@ -374,13 +393,39 @@ def test_train_refuses_a_hostile_shard_with_one_line_in_bounded_memory(how, tmp_
     data = tmp_path / "scenes"
     _hostile_shard(data / "shard-00000.h5", how)
     # a consistent folder (an index with the file's true checksum): only the sizes give it away
-    (data / "index.json").write_text(json.dumps({"index_version": 1, "kind": "scenes", "object_set": "x",
-                                                 "config_hash": "0" * 16, "shards": [
-                                                     {"path": "shard-00000.h5", "sha256": sh.sha256_file(data / "shard-00000.h5"),
-                                                      "scenes": 1, "volumes": 1, "pairs_by_kind": {}}]}))
-    code, out, err, rss = _run_measured(["-m", "datagen", "stage=train", f"data={data}", f"out={tmp_path / 'run'}",
-                                         "train.epochs=1", "train.num_workers=0", "executor=serial", "progress=false"],
-                                        tmp_path)
+    (data / "index.json").write_text(
+        json.dumps(
+            {
+                "index_version": 1,
+                "kind": "scenes",
+                "object_set": "x",
+                "config_hash": "0" * 16,
+                "shards": [
+                    {
+                        "path": "shard-00000.h5",
+                        "sha256": sh.sha256_file(data / "shard-00000.h5"),
+                        "scenes": 1,
+                        "volumes": 1,
+                        "pairs_by_kind": {},
+                    }
+                ],
+            }
+        )
+    )
+    code, out, err, rss = _run_measured(
+        [
+            "-m",
+            "datagen",
+            "stage=train",
+            f"data={data}",
+            f"out={tmp_path / 'run'}",
+            "train.epochs=1",
+            "train.num_workers=0",
+            "executor=serial",
+            "progress=false",
+        ],
+        tmp_path,
+    )
     assert code == 1, out + err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "shard-00000.h5" in lines[0] and "volume/tsdf" in lines[0], err
@@ -393,16 +438,29 @@ def test_mesh_files_with_lying_headers_are_skipped_in_bounded_memory(tmp_path):
     src = tmp_path / "objects"
     src.mkdir()
     trimesh.creation.box([0.04, 0.05, 0.06]).export(src / "box.obj")
-    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\nproperty float x\nproperty float y\n"
-              "property float z\nelement face 1000000000\nproperty list uchar int vertex_indices\nend_header\n")
+    header = (
+        "ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\nproperty float x\nproperty float y\n"
+        "property float z\nelement face 1000000000\nproperty list uchar int vertex_indices\nend_header\n"
+    )
     (src / "liar_bin.ply").write_bytes(header.encode() + os.urandom(240))
     (src / "liar_ascii.ply").write_text(header.replace("binary_little_endian", "ascii") + "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
     # an OBJ has no counts in its header: a face that points a billion vertices past the three it has
     (src / "liar.obj").write_text("# vertices 1000000000\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 1000000000\n")
     out = tmp_path / "out"
-    code, said, err, rss = _run_measured(["-m", "datagen", "stage=meshes", "objects=folder", f"objects.path={src}",
-                                          "objects.name=mine", f"out={out}", "executor=serial", "progress=false"],
-                                         tmp_path)
+    code, said, err, rss = _run_measured(
+        [
+            "-m",
+            "datagen",
+            "stage=meshes",
+            "objects=folder",
+            f"objects.path={src}",
+            "objects.name=mine",
+            f"out={out}",
+            "executor=serial",
+            "progress=false",
+        ],
+        tmp_path,
+    )
     assert code == 0, said + err
     rows = {r["unit"]: r for r in Manifest(out / "meshes" / "mine" / "manifest.jsonl").read()}
     by = {u.split("-")[1]: r for u, r in rows.items()}
@@ -428,14 +486,17 @@ def test_a_non_checkpoint_and_a_code_executing_pickle_are_refused_with_one_line(
     ckpts.mkdir(parents=True)
     import torch
 
-    torch.save({"format": "cpn-checkpoint", "x": Evil()}, ckpts / "last.pt")       # a torch zip holding the pickle
-    (tmp_path / "plain.pt").write_bytes(pickle.dumps(Evil()))                      # a bare pickle
+    torch.save({"format": "cpn-checkpoint", "x": Evil()}, ckpts / "last.pt")  # a torch zip holding the pickle
+    (tmp_path / "plain.pt").write_bytes(pickle.dumps(Evil()))  # a bare pickle
     (tmp_path / "noise.pt").write_bytes(os.urandom(4096))
-    probe = ("import sys\nfrom training.checkpoint import load_checkpoint\n"
-             "for p in sys.argv[1:]:\n    try:\n        load_checkpoint(p)\n    except ValueError as e:\n"
-             "        print(str(e).splitlines()[0][:300])\n")
-    code, out, err, rss = _run_measured(["-c", probe, str(ckpts / "last.pt"), str(tmp_path / "plain.pt"),
-                                         str(tmp_path / "noise.pt")], tmp_path)
+    probe = (
+        "import sys\nfrom training.checkpoint import load_checkpoint\n"
+        "for p in sys.argv[1:]:\n    try:\n        load_checkpoint(p)\n    except ValueError as e:\n"
+        "        print(str(e).splitlines()[0][:300])\n"
+    )
+    code, out, err, rss = _run_measured(
+        ["-c", probe, str(ckpts / "last.pt"), str(tmp_path / "plain.pt"), str(tmp_path / "noise.pt")], tmp_path
+    )
     assert code == 0, err
     lines = out.strip().splitlines()
     assert len(lines) == 3 and all("cannot be read as a weights-only torch file" in line for line in lines), out
@@ -443,11 +504,26 @@ def test_a_non_checkpoint_and_a_code_executing_pickle_are_refused_with_one_line(
     assert rss < RSS_BOUND_MB
     # through the CLI: stage=train resuming from a hostile last.pt stops with one line naming it
     data = _indexed_tiny_shards(tmp_path / "scenes")
-    code, out, err, _ = _run_measured(["-m", "datagen", "stage=train", f"data={data}", f"out={tmp_path / 'run'}",
-                                       "train.epochs=1", "train.num_workers=0", "train.batch_volumes=2",
-                                       "train.pairs_per_volume=16", "train.channels=[4,8]", "train.feature_scales=1",
-                                       "train.head_hidden=[8]", "train.val_fraction=0", "executor=serial",
-                                       "progress=false"], tmp_path)
+    code, out, err, _ = _run_measured(
+        [
+            "-m",
+            "datagen",
+            "stage=train",
+            f"data={data}",
+            f"out={tmp_path / 'run'}",
+            "train.epochs=1",
+            "train.num_workers=0",
+            "train.batch_volumes=2",
+            "train.pairs_per_volume=16",
+            "train.channels=[4,8]",
+            "train.feature_scales=1",
+            "train.head_hidden=[8]",
+            "train.val_fraction=0",
+            "executor=serial",
+            "progress=false",
+        ],
+        tmp_path,
+    )
     assert code == 1, out + err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "last.pt" in lines[0], err
@@ -505,9 +581,23 @@ def labelled(tiny_dataset, tmp_path):
 
 def _driver(c, out: Path, stage: str) -> subprocess.Popen:
     env = dict(c.env, PYTHONPATH=str(ROOT))
-    return subprocess.Popen([sys.executable, "-m", "datagen", f"stage={stage}", f"out={out}", *_cluster_args(),
-                             "executor=ray", f"executor.address={c.address}"], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "datagen",
+            f"stage={stage}",
+            f"out={out}",
+            *_cluster_args(),
+            "executor=ray",
+            f"executor.address={c.address}",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def _wait_for_unit_on(c, node: str, proc: subprocess.Popen, timeout: float = 180.0) -> None:
@@ -544,7 +634,7 @@ def _node_loss(c, out: Path, stage: str, folder: Path, n_units: int, victim: str
     lost = [r for r in rows if r["status"] == "retried"]
     assert lost, "the unit running on the lost node was not retried"
     assert not list(folder.glob(".*.tmp-*")) and not list(folder.glob(".*.unit-result"))
-    c.add_node(f"{victim}2", 1)          # back to two worker nodes for the next test
+    c.add_node(f"{victim}2", 1)  # back to two worker nodes for the next test
     return rows
 
 
@@ -582,8 +672,11 @@ def _job_driver_pids(c, out: Path) -> list[int]:
     """The driver process of a submitted job (started by the head's job supervisor)."""
     from tests.ray_nodes import cmdline, marked_pids
 
-    return [p for p in marked_pids(c.marker("head")) if "datagen" in cmdline(p) and f"out={out}" in cmdline(p)
-            and "ray job" not in cmdline(p)]
+    return [
+        p
+        for p in marked_pids(c.marker("head"))
+        if "datagen" in cmdline(p) and f"out={out}" in cmdline(p) and "ray job" not in cmdline(p)
+    ]
 
 
 @pytest.mark.cluster
@@ -595,11 +688,19 @@ def test_a_killed_job_driver_resubmitted_runs_only_the_unfinished_units(cluster,
 
     out = labelled
     folder = out / "scenes" / "demo"
-    cmd = [RAY, "job", "submit", "--address", cluster.jobs, "--working-dir", ".",
-           "--runtime-env-json", json.dumps({"excludes": [".venv", ".git", "outputs", "*.h5", "*.pt"]})]
+    cmd = [
+        RAY,
+        "job",
+        "submit",
+        "--address",
+        cluster.jobs,
+        "--working-dir",
+        ".",
+        "--runtime-env-json",
+        json.dumps({"excludes": [".venv", ".git", "outputs", "*.h5", "*.pt"]}),
+    ]
     entry = ["--", "python", "-m", "datagen", "stage=scenes", f"out={out}", *_cluster_args(), "executor=ray"]
-    first = subprocess.run([*cmd, "--no-wait", *entry], capture_output=True, text=True, env=cluster.env, cwd=ROOT,
-                           timeout=300)
+    first = subprocess.run([*cmd, "--no-wait", *entry], capture_output=True, text=True, env=cluster.env, cwd=ROOT, timeout=300)
     assert first.returncode == 0, (first.stdout + first.stderr)[-3000:]
     deadline = time.monotonic() + 300
     finished: list = []
@@ -613,7 +714,7 @@ def test_a_killed_job_driver_resubmitted_runs_only_the_unfinished_units(cluster,
     drivers = _job_driver_pids(cluster, out)
     assert drivers, "the job's driver process was not found"
     for pid in drivers:
-        os.kill(pid, signal.SIGKILL)        # the driver lost mid-stage (its machine, its session)
+        os.kill(pid, signal.SIGKILL)  # the driver lost mid-stage (its machine, its session)
     time.sleep(1.0)
     before = [r for r in Manifest(folder / "manifest.jsonl").read()]
     ok_before = {r["unit"] for r in before if r["status"] == "ok"}
@@ -621,7 +722,7 @@ def test_a_killed_job_driver_resubmitted_runs_only_the_unfinished_units(cluster,
     mtimes = {u: (folder / f"{u}.h5").stat().st_mtime_ns for u in ok_before}
     again = subprocess.run([*cmd, *entry], capture_output=True, text=True, env=cluster.env, cwd=ROOT, timeout=600)
     assert again.returncode == 0, (again.stdout + again.stderr)[-4000:]
-    after = Manifest(folder / "manifest.jsonl").read()[len(before):]
+    after = Manifest(folder / "manifest.jsonl").read()[len(before) :]
     ran = {r["unit"] for r in after if r["status"] == "ok"}
     assert not ran & ok_before, f"units {sorted(ran & ok_before)} finished before the kill were run again"
     done = {r["unit"] for r in after if r["status"] == "done"}

@@ -1,5 +1,6 @@
 """The skeleton every stage stands on: CLI, config validation, seeds, atomic outputs, manifests,
 resume, and the executors (serial, process, ray) giving the same results."""
+
 from __future__ import annotations
 
 import json
@@ -46,8 +47,9 @@ def test_help_lists_stages_and_groups():
     ],
 )
 def test_bad_values_fail_with_one_line_naming_the_key(override, key, tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "datagen", override, f"out={tmp_path}"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "datagen", override, f"out={tmp_path}"], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
     assert proc.returncode == 2
     lines = [l for l in proc.stderr.splitlines() if l.strip()]
     assert len(lines) == 1, proc.stderr
@@ -252,14 +254,14 @@ def test_main_runs_a_stage_and_reports_missing_inputs(tmp_path, capsys):
 def test_schema_defaults_are_the_command_line_defaults():
     """Config() in code and `python -m datagen` with no arguments mean the same run."""
     expected = Config().to_dict()
-    expected["out"] = str(Path(expected["out"]).resolve())     # the CLI makes the root absolute
+    expected["out"] = str(Path(expected["out"]).resolve())  # the CLI makes the root absolute
     assert compose([]).to_dict() == expected
 
 
 def test_a_rerun_sweeps_temporaries_of_a_killed_run(tmp_path):
     from datagen.fileio import HOST, host_tag
 
-    stale = tmp_path / f".u0.json.tmp-{host_tag(HOST)}-999999999-abcd"     # a pid no process can have
+    stale = tmp_path / f".u0.json.tmp-{host_tag(HOST)}-999999999-abcd"  # a pid no process can have
     stale.write_text("half")
     (tmp_path / f".u1.json.tmp-{host_tag(HOST)}-999999998-ffff").mkdir()
     s = run_stage("t", _cfg("serial"), _units(tmp_path, 2), write_random, tmp_path)

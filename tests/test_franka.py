@@ -1,5 +1,6 @@
 """The MuJoCo Franka hand (datagen/franka.py): compiles, steps without warnings, matches the
 Gripper geometry, squeezes with the configured force, tracks commanded poses."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,9 +16,13 @@ G = Gripper()
 
 
 def hand_model(extra_body: str = "", timestep: float = 0.005, visual: bool = False, grip: float = 70.0):
-    xml = mjcf.world(franka.hand_body(G, visual=visual) + extra_body, franka.hand_assets(G, visual=visual),
-                     timestep=timestep, options='solver="Newton" iterations="20" ls_iterations="50" impratio="10"',
-                     extra=franka.hand_extra(G, grip_force_n=grip))
+    xml = mjcf.world(
+        franka.hand_body(G, visual=visual) + extra_body,
+        franka.hand_assets(G, visual=visual),
+        timestep=timestep,
+        options='solver="Newton" iterations="20" ls_iterations="50" impratio="10"',
+        extra=franka.hand_extra(G, grip_force_n=grip),
+    )
     m = mujoco.MjModel.from_xml_string(xml)
     return m, mujoco.MjData(m)
 
@@ -72,13 +77,13 @@ def test_squeeze_force_is_the_grip_force(grip):
     block = '<body name="block" pos="0 0 0"><geom type="box" size="0.01 0.02 0.01"/></body>'
     m, d = hand_model(block, grip=grip)
     jl = m.jnt_qposadr[m.joint("hand_left_joint").id]
-    d.qpos[jl:jl + 2] = 0.03
+    d.qpos[jl : jl + 2] = 0.03
     d.ctrl[0] = franka.CLOSE_CTRL_M
     for _ in range(200):
         mujoco.mj_step(m, d)
     force = {"hand_left_pad": 0.0, "hand_right_pad": 0.0}
     f6 = np.zeros(6)
-    for i, c in enumerate(d.contact[:d.ncon]):
+    for i, c in enumerate(d.contact[: d.ncon]):
         mujoco.mj_contactForce(m, d, i, f6)
         for g in (c.geom1, c.geom2):
             if m.geom(g).name in force:
@@ -97,7 +102,7 @@ def test_free_closing_speed_is_about_the_real_hand():
     d.ctrl[0] = 0.04
     mujoco.mj_forward(m, d)
     d.ctrl[0] = franka.CLOSE_CTRL_M
-    for _ in range(40):                      # 0.2 s
+    for _ in range(40):  # 0.2 s
         mujoco.mj_step(m, d)
     speed = (0.04 - d.qpos[jl]) / 0.2
     assert speed == pytest.approx(35.0 / franka.FINGER_DAMPING, rel=0.15)

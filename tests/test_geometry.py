@@ -1,4 +1,5 @@
 """datagen/geometry.py: transforms, grasp frames, antipodal scores and cameras against analytic answers."""
+
 import numpy as np
 import pytest
 
@@ -73,7 +74,7 @@ def test_antipodal_score_analytic():
 def test_grasp_frames_geometry(rng):
     p1 = rng.normal(size=(40, 3))
     p2 = p1 + rng.normal(size=(40, 3)) * 0.05
-    p2[0] = p1[0] + [0.0, 0.0, 0.04]          # vertical grasp axis
+    p2[0] = p1[0] + [0.0, 0.0, 0.04]  # vertical grasp axis
     p2[1] = p1[1] + [0.0, 0.03, 0.0]
     ang = geo.approach_angles(16)
     T = geo.grasp_frames(p1, p2, ang)
@@ -99,7 +100,7 @@ def test_grasp_frames_are_order_invariant(rng):
     """The pose built from (p, p') and from (p', p) is the same grasp."""
     p1 = rng.normal(size=(100, 3))
     p2 = p1 + rng.normal(size=(100, 3)) * 0.05
-    p2[:3] = p1[:3] + np.array([[0.04, 0, 0], [0, 0.04, 0], [0, 0, 0.04]])   # axis-aligned edge cases
+    p2[:3] = p1[:3] + np.array([[0.04, 0, 0], [0, 0.04, 0], [0, 0, 0.04]])  # axis-aligned edge cases
     ang = geo.approach_angles(8)
     np.testing.assert_allclose(geo.grasp_frames(p1, p2, ang), geo.grasp_frames(p2, p1, ang), atol=1e-12)
     np.testing.assert_allclose(geo.canonical_grasp_axis(p1, p2), geo.canonical_grasp_axis(p2, p1), atol=0)
@@ -129,9 +130,9 @@ def test_approach_angles():
 def test_look_at_opencv_convention():
     T = geo.look_at(np.array([0.0, -1.0, 1.0]), np.zeros(3))
     R = T[:3, :3]
-    np.testing.assert_allclose(R[:, 2], geo.normalize(np.array([0.0, 1.0, -1.0])), atol=1e-12)   # z forward
-    np.testing.assert_allclose(R[:, 0], [1.0, 0, 0], atol=1e-12)                                  # x right
-    assert R[2, 1] < 0                                                                             # y down
+    np.testing.assert_allclose(R[:, 2], geo.normalize(np.array([0.0, 1.0, -1.0])), atol=1e-12)  # z forward
+    np.testing.assert_allclose(R[:, 0], [1.0, 0, 0], atol=1e-12)  # x right
+    assert R[2, 1] < 0  # y down
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
     # straight down: image up is world +y
     Rd = geo.look_at(np.array([0.0, 0.0, 0.67]), np.zeros(3))[:3, :3]

@@ -2,6 +2,7 @@
 and submitit's local executor), hydra.* keys honoured or refused in one line, +key checked
 against the schema, Hydra's --cfg/--resolve/--info/--shell-completion output, and the run
 record (run.json) beside every config.json."""
+
 from __future__ import annotations
 
 import json
@@ -19,8 +20,7 @@ TINY_MESHES = ["stage=meshes", "objects=primitive", "objects.count=2", "executor
 
 
 def cli(*args: str, cwd: Path = ROOT, timeout: int = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "datagen", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run([sys.executable, "-m", "datagen", *args], cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
 
 def one_error_line(proc: subprocess.CompletedProcess) -> str:
@@ -34,7 +34,7 @@ def _jobs(sweep_root: Path) -> dict[int, Path]:
     """job number -> the job's meshes folder, from the one sweep under ``sweep_root``."""
     sweeps = sorted(sweep_root.glob("multirun/*/*"))
     assert len(sweeps) == 1, sweeps
-    assert (sweeps[0] / "multirun.yaml").is_file()         # Hydra's own record of the sweep
+    assert (sweeps[0] / "multirun.yaml").is_file()  # Hydra's own record of the sweep
     return {int(p.parent.parent.name): p for p in sweeps[0].glob("*/meshes/primitive")}
 
 
@@ -65,8 +65,15 @@ def test_a_two_seed_sweep_runs_through_the_basic_launcher(tmp_path):
 @pytest.mark.slow
 def test_a_two_seed_sweep_runs_through_submitit_local(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="the 'slurm' extra: pip install '.[slurm]'")
-    proc = cli("--multirun", *TINY_MESHES, "seed=range(0,2)", f"out={tmp_path}", "hydra/launcher=submitit_local",
-               "hydra.launcher.timeout_min=5", timeout=400)
+    proc = cli(
+        "--multirun",
+        *TINY_MESHES,
+        "seed=range(0,2)",
+        f"out={tmp_path}",
+        "hydra/launcher=submitit_local",
+        "hydra.launcher.timeout_min=5",
+        timeout=400,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     jobs = _jobs(tmp_path)
     assert sorted(jobs) == [0, 1]
@@ -81,29 +88,34 @@ def test_a_two_seed_sweep_runs_through_submitit_local(tmp_path):
 def test_sweep_syntax_expands_as_the_basic_sweeper_does():
     jobs = expand_sweep(["stage=meshes", "seed=range(0,3)", "objects=glob(pr*)"])
     assert len(jobs) == 6
-    assert {tuple(j) for j in jobs} >= {("stage=meshes", "seed=0", "objects=primitive"),
-                                        ("stage=meshes", "seed=2", "objects=procedural")}
+    assert {tuple(j) for j in jobs} >= {
+        ("stage=meshes", "seed=0", "objects=primitive"),
+        ("stage=meshes", "seed=2", "objects=procedural"),
+    }
     assert expand_sweep(["seed=0,1"]) == [["seed=0"], ["seed=1"]]
 
 
-@pytest.mark.parametrize("args, starts", [
-    (["-m", "seed=0,1", "camera.frames=abc"], "error: camera.frames"),       # every job checked first
-    (["seed=0,1"], "error: Ambiguous value for argument 'seed=0,1'"),        # a sweep needs -m
-    (["+foo=1"], "error: foo: Key 'foo' not in 'Config'"),                   # + outside the schema
-    (["+label.trails=9"], "error: label.trails: Key 'trails' not in 'LabelConfig'"),
-    (["label.trails=9"], "error: label.trails"),                            # the typo without +, the same line
-    (["hydra.sweep.dir=/nowhere"], "error: hydra.sweep.dir: applies to -m/--multirun"),
-    (["hydra/launcher=submitit_local"], "error: hydra/launcher: applies to -m/--multirun"),
-    (["hydra.job.name=x"], "error: hydra.job.name: not used by datagen"),
-    (["-m", "seed=0,1", "hydra/launcher=nosuch"], "error: hydra/launcher: unknown option 'nosuch'"),
-    (["-m", "seed=0,1", "hydra/launcher=submitit_local", "hydra.launcher.nosuch=1"], "error: hydra.launcher.nosuch: "),
-    (["hydra.job.chdir=maybe"], "error: hydra.job.chdir: must be true or false"),
-    (["--cfg", "nosuch"], "error: argument --cfg/-c: invalid choice: 'nosuch'"),
-    (["--resolve"], "error: --resolve: can only be used with --cfg"),
-    (["--shell-completion"], "error: --shell-completion: give install="),
-    (["-cp", "elsewhere"], "error: --config-path/-cp: not supported"),
-    (["--nosuch"], "error: unknown flag '--nosuch'"),
-])
+@pytest.mark.parametrize(
+    "args, starts",
+    [
+        (["-m", "seed=0,1", "camera.frames=abc"], "error: camera.frames"),  # every job checked first
+        (["seed=0,1"], "error: Ambiguous value for argument 'seed=0,1'"),  # a sweep needs -m
+        (["+foo=1"], "error: foo: Key 'foo' not in 'Config'"),  # + outside the schema
+        (["+label.trails=9"], "error: label.trails: Key 'trails' not in 'LabelConfig'"),
+        (["label.trails=9"], "error: label.trails"),  # the typo without +, the same line
+        (["hydra.sweep.dir=/nowhere"], "error: hydra.sweep.dir: applies to -m/--multirun"),
+        (["hydra/launcher=submitit_local"], "error: hydra/launcher: applies to -m/--multirun"),
+        (["hydra.job.name=x"], "error: hydra.job.name: not used by datagen"),
+        (["-m", "seed=0,1", "hydra/launcher=nosuch"], "error: hydra/launcher: unknown option 'nosuch'"),
+        (["-m", "seed=0,1", "hydra/launcher=submitit_local", "hydra.launcher.nosuch=1"], "error: hydra.launcher.nosuch: "),
+        (["hydra.job.chdir=maybe"], "error: hydra.job.chdir: must be true or false"),
+        (["--cfg", "nosuch"], "error: argument --cfg/-c: invalid choice: 'nosuch'"),
+        (["--resolve"], "error: --resolve: can only be used with --cfg"),
+        (["--shell-completion"], "error: --shell-completion: give install="),
+        (["-cp", "elsewhere"], "error: --config-path/-cp: not supported"),
+        (["--nosuch"], "error: unknown flag '--nosuch'"),
+    ],
+)
 def test_refusals_are_one_line_and_write_nothing(args, starts, tmp_path):
     proc = cli(*args, f"out={tmp_path / 'o'}", timeout=120)
     assert proc.returncode == 2, (proc.stdout[-2000:], proc.stderr[-2000:])
@@ -148,9 +160,14 @@ def test_info_shell_completion_and_help():
     comp = cli("--shell-completion", "install=bash", timeout=120)
     assert comp.returncode == 0 and "complete" in comp.stdout and "hydra_bash_completion" in comp.stdout
     # the installed `datagen` command is what the completion script registers for
-    query = subprocess.run([sys.executable, "-m", "datagen", "--shell-completion", "query=bash"], cwd=ROOT,
-                           capture_output=True, text=True, timeout=120,
-                           env={**__import__("os").environ, "COMP_LINE": "datagen objects=pr"})
+    query = subprocess.run(
+        [sys.executable, "-m", "datagen", "--shell-completion", "query=bash"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**__import__("os").environ, "COMP_LINE": "datagen objects=pr"},
+    )
     assert query.returncode == 0 and "objects=primitive" in query.stdout and "objects=procedural" in query.stdout
     helped = cli("--help", timeout=60)
     assert helped.returncode == 0 and "-m, --multirun" in helped.stdout and "hydra/launcher=" in helped.stdout
@@ -200,8 +217,16 @@ def test_a_two_seed_sweep_runs_through_the_ray_launcher(tmp_path):
     """hydra-ray-launcher (the `ray` extra) with this project's Ray: each job a Ray task on a local
     instance the launcher starts (in the suite's own HOME and Ray temp folder)."""
     pytest.importorskip("hydra_plugins.hydra_ray_launcher", reason="the 'ray' extra: pip install '.[ray]'")
-    proc = cli("-m", *TINY_MESHES, "seed=0,1", f"out={tmp_path}", "hydra/launcher=ray",
-               "+hydra.launcher.ray.init.num_cpus=2", "+hydra.launcher.ray.init.include_dashboard=false", timeout=400)
+    proc = cli(
+        "-m",
+        *TINY_MESHES,
+        "seed=0,1",
+        f"out={tmp_path}",
+        "hydra/launcher=ray",
+        "+hydra.launcher.ray.init.num_cpus=2",
+        "+hydra.launcher.ray.init.include_dashboard=false",
+        timeout=400,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     jobs = _jobs(tmp_path)
     assert sorted(jobs) == [0, 1]

@@ -1,4 +1,5 @@
 """stage=label: trial planning, trajectories, physical known answers, determinism, end to end."""
+
 from __future__ import annotations
 
 import json
@@ -20,12 +21,13 @@ from labeling import planning as lplanning  # noqa: E402
 from labeling import trials as ltrials  # noqa: E402
 from tests import label_fixtures as lf  # noqa: E402
 
-A = 0.025   # half size of the 5 cm box
+A = 0.025  # half size of the 5 cm box
 
 
 # --------------------------------------------------------------------------- helpers
-def grasp_quality(rec, p1, p2, angles, trials=8, settings=None, motion=None, seed=0,
-                  variation=None, contact=ltrials.ContactModel()):
+def grasp_quality(
+    rec, p1, p2, angles, trials=8, settings=None, motion=None, seed=0, variation=None, contact=ltrials.ContactModel()
+):
     """Success fraction per approach angle of one contact pair, with perturbed trials (the
     default world variation, or ``variation``, at the record's own mass: the tests name it)."""
     settings = LabelConfig() if settings is None else settings
@@ -34,8 +36,16 @@ def grasp_quality(rec, p1, p2, angles, trials=8, settings=None, motion=None, see
     width = float(np.linalg.norm(np.subtract(p2, p1)))
     var = replace(variation or LabelConfig(), density_range=[rec.density_kg_m3, rec.density_kg_m3])
     C = len(T)
-    tr = lplanning.variation_trials(var, np.random.default_rng(seed), T, np.full(C, min(width + 0.01, 0.08)),
-                             np.full(C, width), trials, rec.density_kg_m3, rec.extents_m)
+    tr = lplanning.variation_trials(
+        var,
+        np.random.default_rng(seed),
+        T,
+        np.full(C, min(width + 0.01, 0.08)),
+        np.full(C, width),
+        trials,
+        rec.density_kg_m3,
+        rec.extents_m,
+    )
     with ph.GraspSim(rec, settings=settings, contact=contact) as sim:
         r = sim.run(tr, motion)
     assert r.valid.all()
@@ -58,16 +68,22 @@ def boxes(tmp_path_factory):
 def fixed_world(friction: float) -> LabelConfig:
     """Pose jitter only: every trial at one friction, no COM offset (grasp_quality keeps the
     record's own mass)."""
-    return replace(LabelConfig(), jitter_m=0.003, jitter_deg=3.0, friction_range=[friction, friction],
-                   density_range=[1.0, 1.0], com_offset_fraction=0.0)
+    return replace(
+        LabelConfig(),
+        jitter_m=0.003,
+        jitter_deg=3.0,
+        friction_range=[friction, friction],
+        density_range=[1.0, 1.0],
+        com_offset_fraction=0.0,
+    )
 
 
 # --------------------------------------------------------------------------- pure functions
 def test_farthest_points_spreads_and_is_seeded():
     rng = np.random.default_rng(0)
-    pts = np.vstack([rng.normal(size=(50, 3)) * 0.001 + c for c in np.eye(3)])   # 3 tight clusters
+    pts = np.vstack([rng.normal(size=(50, 3)) * 0.001 + c for c in np.eye(3)])  # 3 tight clusters
     idx = lplanning.farthest_points(pts, 3, np.random.default_rng(1))
-    assert sorted(set(idx // 50)) == [0, 1, 2]                                      # one per cluster
+    assert sorted(set(idx // 50)) == [0, 1, 2]  # one per cluster
     np.testing.assert_array_equal(idx, lplanning.farthest_points(pts, 3, np.random.default_rng(1)))
     assert len(lplanning.farthest_points(pts, 1000, rng)) == len(pts)
     assert len(lplanning.farthest_points(pts[:0], 5, rng)) == 0
@@ -81,14 +97,20 @@ def test_spread_angles_takes_free_angles_evenly():
     idx, mask = lplanning.spread_angles(free, 4, np.random.default_rng(0))
     assert mask[0].all() and mask[1].all() and mask.sum(axis=1)[2] == 1
     assert free[np.arange(3)[:, None], idx][mask].all()
-    assert len(set(idx[0])) == 4 and np.all(np.diff(np.sort(idx[0])) == 4)       # every 4th of 16
+    assert len(set(idx[0])) == 4 and np.all(np.diff(np.sort(idx[0])) == 4)  # every 4th of 16
     assert sorted(idx[1]) == [4, 5, 6, 7]
     assert idx[2, 0] == 3
 
 
 def test_variation_first_trial_nominal_others_in_range():
-    var = replace(LabelConfig(), jitter_m=0.003, jitter_deg=3.0, friction_range=[0.2, 1.0],
-                  density_range=[150.0, 1100.0], com_offset_fraction=0.2)
+    var = replace(
+        LabelConfig(),
+        jitter_m=0.003,
+        jitter_deg=3.0,
+        friction_range=[0.2, 1.0],
+        density_range=[150.0, 1100.0],
+        com_offset_fraction=0.2,
+    )
     v = lplanning.sample_variation(var, np.random.default_rng(0), 10, 5, density0=400.0, extents_m=[0.1, 0.05, 0.02])
     T, fr, ms, com = v["T_jitter"], v["friction"], v["mass_scale"], v["com_offset"]
     assert T.shape == (50, 4, 4) and fr.shape == ms.shape == (50,) and com.shape == (50, 3)
@@ -125,19 +147,23 @@ def test_motion_profile_is_smooth_and_reaches_its_targets():
     assert p["back"][0] == pytest.approx(m.approach_m) and p["back"][na] == pytest.approx(0.0)
     assert p["up"][na + nc] == 0.0 and p["up"][na + nc + nl] == pytest.approx(m.lift_m)
     w2 = (2 * np.pi * m.shake_hz) ** 2
-    peaks = {"back": 5.78 * m.approach_m / m.approach_s ** 2,           # minimum jerk: 5.77 d / T^2
-             "up": 5.78 * m.lift_m / m.lift_s ** 2 + m.shake_amplitude_m * w2, "side": m.shake_amplitude_m * w2,
-             "tilt_x": np.deg2rad(m.shake_amplitude_deg) * w2, "tilt_y": np.deg2rad(m.shake_amplitude_deg) * w2}
+    peaks = {
+        "back": 5.78 * m.approach_m / m.approach_s**2,  # minimum jerk: 5.77 d / T^2
+        "up": 5.78 * m.lift_m / m.lift_s**2 + m.shake_amplitude_m * w2,
+        "side": m.shake_amplitude_m * w2,
+        "tilt_x": np.deg2rad(m.shake_amplitude_deg) * w2,
+        "tilt_y": np.deg2rad(m.shake_amplitude_deg) * w2,
+    }
     for k, peak in peaks.items():
-        acc = np.abs(np.diff(p[k], 2)) / dt ** 2
-        assert acc.max() < 1.25 * peak, k                         # no velocity jumps anywhere
-    assert np.max(np.abs(np.diff(p["side"], 2))) / dt ** 2 == pytest.approx(peaks["side"], rel=0.1)
+        acc = np.abs(np.diff(p[k], 2)) / dt**2
+        assert acc.max() < 1.25 * peak, k  # no velocity jumps anywhere
+    assert np.max(np.abs(np.diff(p["side"], 2))) / dt**2 == pytest.approx(peaks["side"], rel=0.1)
     assert np.degrees(np.abs(p["tilt_x"]).max()) == pytest.approx(m.shake_amplitude_deg, rel=0.01)
     assert p["closing"].sum() == nc + nl + ns and p["weightless"].sum() == na + nc
     # the "touch" protocol: the support goes once the pads have crossed the clearance
     tr = ltrials.Trials.nominal(np.broadcast_to(np.eye(4), (2, 4, 4)), [0.05, 0.05], width_m=[0.04, np.nan])
     n = lmotion.support_steps(m, tr, dt, 70.0)
-    assert na < n[0] < na + 20 and n[1] == na + nc               # 5 + 3 mm at 0.1 m/s: 16 steps
+    assert na < n[0] < na + 20 and n[1] == na + nc  # 5 + 3 mm at 0.1 m/s: 16 steps
     assert np.all(lmotion.support_steps(replace(m, support="lift"), tr, dt, 70.0) == na + nc)
 
 
@@ -158,21 +184,26 @@ def test_grasp_trajectory_backs_off_along_the_approach_and_ends_on_the_grasp():
 
 def test_aggregate_counts_quality_and_labels():
     K = 4
-    plan = lplanning.Plan(pair=np.array([0, 0, 2]), angle=np.array([1, 3, 0]),
-                   trials=ltrials.Trials.nominal(np.broadcast_to(np.eye(4), (12, 4, 4)), 0.05), per_candidate=K,
-                   eligible=2, candidates_all=5)
+    plan = lplanning.Plan(
+        pair=np.array([0, 0, 2]),
+        angle=np.array([1, 3, 0]),
+        trials=ltrials.Trials.nominal(np.broadcast_to(np.eye(4), (12, 4, 4)), 0.05),
+        per_candidate=K,
+        eligible=2,
+        candidates_all=5,
+    )
     valid = np.array([1, 1, 1, 1, 1, 1, 0, 1, 0, 0, 0, 0], bool)
     success = np.array([1, 0, 0, 0, 1, 1, 0, 1, 0, 0, 0, 0], bool)
     r = ltrials.Results(valid, success, np.zeros(12), np.zeros(12))
     agg = llabels.aggregate(plan, r, (3, 4), threshold=0.5)
     assert agg["trials"][0, 1] == 4 and agg["trials"][0, 3] == 3 and agg["trials"][2, 0] == 0
     assert agg["success"][0, 3] == 3 and agg["invalid"][0, 3] == 1 and agg["invalid"][2, 0] == 4
-    assert agg["quality"][0] == pytest.approx(4 / 7)          # all angles: 4 successes in 7 valid trials
-    assert agg["quality_best"][0] == pytest.approx(1.0)       # the best angle: 3 of 3
+    assert agg["quality"][0] == pytest.approx(4 / 7)  # all angles: 4 successes in 7 valid trials
+    assert agg["quality_best"][0] == pytest.approx(1.0)  # the best angle: 3 of 3
     assert np.isnan(agg["angle_quality"][0, 0]) and agg["angle_quality"][0, 1] == 0.25
-    assert np.isnan(agg["quality"][1]) and np.isnan(agg["quality"][2])   # untried / all invalid
+    assert np.isnan(agg["quality"][1]) and np.isnan(agg["quality"][2])  # untried / all invalid
     np.testing.assert_array_equal(agg["label"], [True, False, False])
-    np.testing.assert_array_equal(agg["tried"], [True, False, False])   # pair 2: only invalid trials
+    np.testing.assert_array_equal(agg["tried"], [True, False, False])  # pair 2: only invalid trials
     assert agg["trials"].dtype == np.uint8 and agg["quality"].dtype == np.float32
 
 
@@ -180,7 +211,7 @@ def test_wilson_interval():
     from labeling.report import rate, wilson
 
     lo, hi = wilson(8, 10)
-    assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)   # textbook values
+    assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)  # textbook values
     assert wilson(0, 0) is None and wilson(0, 20)[0] == 0.0 and wilson(20, 20)[1] == 1.0
     assert rate(3, 4)["rate"] == 0.75 and rate(0, 0)["rate"] is None
 
@@ -188,8 +219,14 @@ def test_wilson_interval():
 def test_config_checks():
     cfg = Config()
     validate(cfg)
-    for bad in (dict(trials=0), dict(trials=300), dict(timestep_s=0.02), dict(solver="Euler"),
-                dict(friction_range=[1.0, 0.5]), dict(impratio=0.0)):
+    for bad in (
+        dict(trials=0),
+        dict(trials=300),
+        dict(timestep_s=0.02),
+        dict(solver="Euler"),
+        dict(friction_range=[1.0, 0.5]),
+        dict(impratio=0.0),
+    ):
         c = Config()
         c.label = replace(c.label, **bad)
         with pytest.raises(ValueError):
@@ -242,10 +279,8 @@ def test_box_across_two_faces_at_low_friction_and_heavy_slips_out(boxes):
     acts from the moment the fingers touch; the same grasp of a 0.3 kg box (4 g at the shake:
     11.8 N) holds."""
     low = fixed_world(0.2)
-    assert np.all(grasp_quality(boxes["heavy"], [0, -A, 0], [0, A, 0], [0.0, np.pi / 2], trials=4,
-                                variation=low) == 0.0)
-    assert np.all(grasp_quality(boxes["light"], [0, -A, 0], [0, A, 0], [0.0, np.pi / 2], trials=4,
-                                variation=low) >= 0.75)
+    assert np.all(grasp_quality(boxes["heavy"], [0, -A, 0], [0, A, 0], [0.0, np.pi / 2], trials=4, variation=low) == 0.0)
+    assert np.all(grasp_quality(boxes["light"], [0, -A, 0], [0, A, 0], [0.0, np.pi / 2], trials=4, variation=low) >= 0.75)
 
 
 def test_high_friction_pair_below_the_analytic_threshold_holds_and_is_positive(boxes):
@@ -258,11 +293,21 @@ def test_high_friction_pair_below_the_analytic_threshold_holds_and_is_positive(b
     s = geo.antipodal_score(p1, p2, n1, n2)
     assert 0.85 < s[0] < 0.93
     A_ = 4
-    analysis = {"p1": p1, "p2": p2, "n1": n1, "n2": n2, "width_m": np.linalg.norm(p2 - p1, axis=1),
-                "antipodal": s, "analytic_ok": s >= 0.93, "approach_angles": geo.approach_angles(A_),
-                "collision_free": np.array([[True, False, True, False]]), "source": np.zeros(1, np.uint8)}
-    lab = replace(LabelConfig(), pairs_per_object=1, angles_per_pair=2, trials=4, friction_range=[1.0, 1.0],
-                  com_offset_fraction=0.0)
+    analysis = {
+        "p1": p1,
+        "p2": p2,
+        "n1": n1,
+        "n2": n2,
+        "width_m": np.linalg.norm(p2 - p1, axis=1),
+        "antipodal": s,
+        "analytic_ok": s >= 0.93,
+        "approach_angles": geo.approach_angles(A_),
+        "collision_free": np.array([[True, False, True, False]]),
+        "source": np.zeros(1, np.uint8),
+    }
+    lab = replace(
+        LabelConfig(), pairs_per_object=1, angles_per_pair=2, trials=4, friction_range=[1.0, 1.0], com_offset_fraction=0.0
+    )
     plan = lplanning.plan_trials(analysis, lab, Gripper(), 0.005, np.random.default_rng(0), rec=boxes["light"])
     assert plan.stratum.tolist() == [1] and sorted(plan.angle.tolist()) == [0, 2]
     with ph.GraspSim(boxes["light"]) as sim:
@@ -270,11 +315,12 @@ def test_high_friction_pair_below_the_analytic_threshold_holds_and_is_positive(b
     agg = llabels.aggregate(plan, r, (1, A_), lab.quality_threshold)
     assert agg["label"][0] and agg["quality"][0] >= 0.75 and not analysis["analytic_ok"][0]
     assert agg["trials"][0].tolist() == [4, 0, 4, 0]
-    assert np.nanmax(r.turn_deg) < 5.0                       # held where it was gripped
+    assert np.nanmax(r.turn_deg) < 5.0  # held where it was gripped
     # at friction 0.2 (tan 20 deg = 0.36 outside the cone) the box turns in the fingers until
     # its faces lie on the pads: held, but at another pair, so this one fails
-    plan0 = lplanning.plan_trials(analysis, replace(lab, friction_range=[0.2, 0.2]), Gripper(), 0.005,
-                           np.random.default_rng(0), rec=boxes["light"])
+    plan0 = lplanning.plan_trials(
+        analysis, replace(lab, friction_range=[0.2, 0.2]), Gripper(), 0.005, np.random.default_rng(0), rec=boxes["light"]
+    )
     with ph.GraspSim(boxes["light"]) as sim:
         r0 = sim.run(plan0.trials, lab)
     assert np.nanmin(r0.turn_deg) > 15.0 and not r0.success.any()
@@ -283,9 +329,13 @@ def test_high_friction_pair_below_the_analytic_threshold_holds_and_is_positive(b
 
 def test_labels_match_the_fine_reference_setting(boxes):
     """The 5 ms / 20-iteration setting gives the labels of a 1 ms / converged reference."""
-    cases = [("box5", [0, -A, 0], [0, A, 0]), ("box5", [0.015, -A, 0.015], [0.015, A, 0.015]),
-             ("box5", [A, A - 0.01, 0], [A - 0.01, A, 0]), ("heavy", [0, -A, 0], [0, A, 0]),
-             ("bar", [0.0, -0.015, 0], [0.0, 0.015, 0])]
+    cases = [
+        ("box5", [0, -A, 0], [0, A, 0]),
+        ("box5", [0.015, -A, 0.015], [0.015, A, 0.015]),
+        ("box5", [A, A - 0.01, 0], [A - 0.01, A, 0]),
+        ("heavy", [0, -A, 0], [0, A, 0]),
+        ("bar", [0.0, -0.015, 0], [0.0, 0.015, 0]),
+    ]
     angles = [0.0, np.pi / 2]
     fast, ref = [], []
     for name, p1, p2 in cases:
@@ -302,7 +352,7 @@ def test_a_trial_with_a_mujoco_warning_is_invalid(boxes):
     tr = ltrials.Trials.nominal(np.repeat(T, 3, 0), 0.06)
     with ph.GraspSim(boxes["box5"]) as sim:
         x0, u, prof = sim.inputs(tr, LabelConfig())
-        x0[1, 1 + sim.model.nq + sim.obj_dof] = np.nan          # trial 1: NaN object velocity
+        x0[1, 1 + sim.model.nq + sim.obj_dof] = np.nan  # trial 1: NaN object velocity
         state = sim.simulate(x0, u, sim._models_for(tr))
         r = sim.evaluate(state, prof, LabelConfig())
     np.testing.assert_array_equal(r.valid, [True, False, True])
@@ -340,8 +390,19 @@ def test_threaded_rollout_gives_the_same_results(boxes):
 def _run_stage(out, *extra):
     from datagen.__main__ import main
 
-    return main(["stage=label", "objects.name=fx", f"out={out}", "executor=serial", "progress=false",
-                 "label.pairs_per_object=6", "label.angles_per_pair=2", "label.trials=2", *extra])
+    return main(
+        [
+            "stage=label",
+            "objects.name=fx",
+            f"out={out}",
+            "executor=serial",
+            "progress=false",
+            "label.pairs_per_object=6",
+            "label.angles_per_pair=2",
+            "label.trials=2",
+            *extra,
+        ]
+    )
 
 
 def test_stage_end_to_end(tmp_path, capsys):
@@ -359,8 +420,9 @@ def test_stage_end_to_end(tmp_path, capsys):
     summary = json.loads((ldir / "summary.json").read_text())
     assert set(summary["objects"]) == {"box5", "box9", "bar"}
     assert summary["totals"]["trials_run"] == sum(o["trials"] for o in summary["objects"].values()) > 0
-    assert summary["projection"]["budget_trials_set"] == summary["totals"]["trials_simulated"] \
-        == 2 * summary["totals"]["trials_run"]                   # both contact models
+    assert (
+        summary["projection"]["budget_trials_set"] == summary["totals"]["trials_simulated"] == 2 * summary["totals"]["trials_run"]
+    )  # both contact models
     lab = summary["labels"]
     assert lab["pairs_tried"] == lab["positives"] + lab["negatives"] == summary["totals"]["pairs_tried"]
     assert lab["positive_rate"]["n"] == lab["pairs_tried"] and len(lab["positive_rate"]["ci95"]) == 2
@@ -376,7 +438,7 @@ def test_stage_end_to_end(tmp_path, capsys):
         with open_checked(paths[0], "labels") as f, h5py.File(paths[1], "r") as g:
             for name, (_shape, dtype, _) in DATASETS["labels"].items():
                 assert f[name].dtype == np.dtype(dtype), name
-                np.testing.assert_array_equal(f[name][()], g[name][()])   # same seed, same labels
+                np.testing.assert_array_equal(f[name][()], g[name][()])  # same seed, same labels
             for name in DATASETS["analysis"]:
                 assert name in f
             N, A = f["collision_free"].shape
@@ -389,8 +451,9 @@ def test_stage_end_to_end(tmp_path, capsys):
             assert np.all(st[tried] < 4) and np.all((st == 255) | f["collision_free"][()].any(1))
             np.testing.assert_array_equal(f["model_flip"][()], tried & (f["alt_label"][()] != f["label"][()]))
             at, asu = f["physics/alt_trials"][()], f["physics/alt_success"][()]
-            np.testing.assert_array_equal(f["physics/angle_flip"][()], (trials > 0) & (at > 0)
-                                          & ((succ >= 0.5 * trials) != (asu >= 0.5 * at)))
+            np.testing.assert_array_equal(
+                f["physics/angle_flip"][()], (trials > 0) & (at > 0) & ((succ >= 0.5 * trials) != (asu >= 0.5 * at))
+            )
             assert np.all(trials[tried].sum(axis=1) > 0) and not np.any(trials[~tried])
             np.testing.assert_array_equal(np.isfinite(f["quality"][()]), tried)
             assert np.all(f["collision_free"][()][trials + inval > 0])
@@ -399,9 +462,9 @@ def test_stage_end_to_end(tmp_path, capsys):
             assert f.attrs["object_id"] == oid and f.attrs["kind"] == "labels"
             assert int(f.attrs["trials_run"]) == int((trials + inval).sum())
     with open_checked(ldir / "box5.h5", "labels") as f:
-        assert f["label"][()].sum() >= 5                 # the 5 cm box is graspable across its faces
+        assert f["label"][()].sum() >= 5  # the 5 cm box is graspable across its faces
     with open_checked(ldir / "box9.h5", "labels") as f:
-        assert not f["tried"][()].any()                  # nothing fits the hand: no trials at all
+        assert not f["tried"][()].any()  # nothing fits the hand: no trials at all
     # every dataset is documented in the labels section of the dataset document
     doc = (Path(__file__).resolve().parents[1] / "docs" / "dataset-format.md").read_text()
     section = doc.split("<!-- section: labels -->")[1].split("<!-- end: labels -->")[0]
@@ -419,7 +482,7 @@ def test_stage_skips_a_missing_or_bad_analysis_file(tmp_path, capsys):
 
     with h5py.File(tmp_path / "analysis" / "fx" / "box5.h5", "a") as f:
         del f["collision_free"]
-    assert _run_stage(tmp_path) == 1                      # every unit skipped: the run made nothing
+    assert _run_stage(tmp_path) == 1  # every unit skipped: the run made nothing
     out = capsys.readouterr().out
     assert "skipped bar" in out and "no analysis file" in out
     assert "skipped box5" in out and "collision_free" in out
@@ -429,7 +492,7 @@ def test_stage_skips_a_missing_or_bad_analysis_file(tmp_path, capsys):
 def test_stage_skips_an_object_mujoco_cannot_build(tmp_path, capsys):
     lf.box_set(tmp_path, "fx", [("box5", [0.05] * 3, 0.06)])
     (tmp_path / "meshes" / "fx" / "box5" / "hulls" / "hull_000.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 1\n")
-    assert _run_stage(tmp_path) == 1                      # its only unit skipped: the run made nothing
+    assert _run_stage(tmp_path) == 1  # its only unit skipped: the run made nothing
     out = capsys.readouterr().out
     assert "skipped box5" in out and "MuJoCo cannot build" in out
 
@@ -444,9 +507,17 @@ def test_plan_draws_every_stratum_with_free_approaches():
     s = np.concatenate([np.full(100, 0.97), np.full(60, 0.75), np.full(40, 0.3), np.full(100, 0.95)])
     source = np.concatenate([np.zeros(200, np.uint8), np.ones(100, np.uint8)])
     free = np.ones((N, A), bool)
-    free[::7] = False                                     # some pairs have no free approach at all
-    analysis = {"p1": p1, "p2": p2, "width_m": np.full(N, 0.04), "antipodal": s, "analytic_ok": s >= 0.93,
-                "approach_angles": geo.approach_angles(A), "collision_free": free, "source": source}
+    free[::7] = False  # some pairs have no free approach at all
+    analysis = {
+        "p1": p1,
+        "p2": p2,
+        "width_m": np.full(N, 0.04),
+        "antipodal": s,
+        "analytic_ok": s >= 0.93,
+        "approach_angles": geo.approach_angles(A),
+        "collision_free": free,
+        "source": source,
+    }
     lab = LabelConfig(pairs_per_object=40, angles_per_pair=2, trials=1)
     plan = lplanning.plan_trials(analysis, lab, Gripper(), 0.005, rng)
     pairs = np.unique(plan.pair)
@@ -469,10 +540,11 @@ def test_antipodal_cone_sampler_pairs_leave_the_solid_inside_the_cone():
     d = cone_directions(n, 30.0, np.random.default_rng(1))
     cosang = np.sum(d * -n, axis=1)
     assert np.allclose(np.linalg.norm(d, axis=1), 1) and cosang.min() >= np.cos(np.deg2rad(30)) - 1e-9
-    assert cosang.min() < np.cos(np.deg2rad(25))            # the whole cone is used
+    assert cosang.min() < np.cos(np.deg2rad(25))  # the whole cone is used
     box = trimesh.creation.box(extents=[0.05, 0.04, 0.03])
-    res = analyze_mesh(box, Gripper(), np.random.default_rng(0), contacts=200, approach_angles=8,
-                       cone_contacts=200, cone_half_angle_deg=40.0)
+    res = analyze_mesh(
+        box, Gripper(), np.random.default_rng(0), contacts=200, approach_angles=8, cone_contacts=200, cone_half_angle_deg=40.0
+    )
     src = res["source"]
     assert (src == SOURCE_CONE).sum() > 100 and res["collision_free"].shape == (len(src), 8)
     cone = src == SOURCE_CONE

@@ -1,6 +1,7 @@
 """requirements.lock and scripts/lockfile.py: the lock pins public versions (so the CPU and the
 CUDA build of torch both satisfy it), knows its Python and platform, and setup can tell which
 dependencies it lacks."""
+
 from __future__ import annotations
 
 import re
@@ -34,7 +35,7 @@ def test_a_lock_of_another_python_is_named_in_one_line(tmp_path):
     lock.write_text("# python: 2.7\n# platform: win32\nnumpy==1.0\n")
     proc = _run("matches", str(lock))
     assert proc.returncode == 3
-    line, = proc.stdout.strip().splitlines()
+    (line,) = proc.stdout.strip().splitlines()
     assert "Python 2.7 on win32" in line and f"Python {sys.version_info[0]}.{sys.version_info[1]}" in line
 
 
@@ -43,13 +44,14 @@ def test_missing_names_the_requirements_the_lock_does_not_pin(tmp_path):
     assert _run("freeze", str(full)).returncode == 0
     assert _run("missing", str(full)).stdout.split() == []
     partial = tmp_path / "partial.lock"
-    partial.write_text("".join(l + "\n" for l in full.read_text().splitlines()
-                               if not l.lower().startswith(("numpy==", "h5py=="))))
+    partial.write_text(
+        "".join(l + "\n" for l in full.read_text().splitlines() if not l.lower().startswith(("numpy==", "h5py==")))
+    )
     assert _run("missing", str(partial)).stdout.split() == ["h5py", "numpy"]
 
 
 def test_the_committed_lock_pins_torch_without_a_build_label():
     text = (ROOT / "requirements.lock").read_text()
     assert re.search(r"^# python: 3\.\d+$", text, re.M) and re.search(r"^# platform: \S+$", text, re.M)
-    torch, = re.findall(r"^torch==(\S+)$", text, re.M)
+    (torch,) = re.findall(r"^torch==(\S+)$", text, re.M)
     assert "+" not in torch  # a CPU user keeps the CPU wheel; nothing pulls a CUDA build

@@ -1,5 +1,6 @@
 """stage=meshes: generators, processing against analytic answers, the MuJoCo contract for every
 primitive, determinism, resume, folder import and bad input."""
+
 from __future__ import annotations
 
 import json
@@ -40,9 +41,10 @@ def run_meshes(cfg):
 def test_box_mass_and_inertia_match_the_formulas(tmp_path):
     a, b, c, rho = 0.04, 0.06, 0.10, 700.0
     mesh = P.box([a, b, c])
-    mesh.apply_translation([0.3, -0.2, 0.1])           # centring must remove this
-    rec, _ = build_object(mesh, object_id="b", source="box", kind="box",
-                          ocfg=ObjectsConfig(density_kg_m3=rho), folder=tmp_path, known_convex=True)
+    mesh.apply_translation([0.3, -0.2, 0.1])  # centring must remove this
+    rec, _ = build_object(
+        mesh, object_id="b", source="box", kind="box", ocfg=ObjectsConfig(density_kg_m3=rho), folder=tmp_path, known_convex=True
+    )
     m = rho * a * b * c
     assert rec.mass_kg == pytest.approx(m, rel=1e-9)
     assert rec.volume_m3 == pytest.approx(a * b * c, rel=1e-9)
@@ -50,7 +52,7 @@ def test_box_mass_and_inertia_match_the_formulas(tmp_path):
     np.testing.assert_allclose(np.asarray(rec.inertia), expected, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(rec.extents_m, [a, b, c], atol=1e-9)
     visual = trimesh.load(tmp_path / "visual.obj", force="mesh", process=False)
-    np.testing.assert_allclose(visual.center_mass, 0.0, atol=1e-9)   # object frame = centre of mass
+    np.testing.assert_allclose(visual.center_mass, 0.0, atol=1e-9)  # object frame = centre of mass
     assert visual.is_watertight and rec.num_hulls == 1 and rec.convex
 
 
@@ -61,11 +63,13 @@ def test_l_shape_centre_of_mass_and_volume(tmp_path):
     vol = (ax * t + ay * t - t * t) * d
     assert mesh.volume == pytest.approx(vol, rel=1e-9)
     # inclusion-exclusion over the two bars and their shared corner square
-    com = (ax * t * np.array([ax / 2, t / 2]) + ay * t * np.array([t / 2, ay / 2])
-           - t * t * np.array([t / 2, t / 2])) / (ax * t + ay * t - t * t)
+    com = (ax * t * np.array([ax / 2, t / 2]) + ay * t * np.array([t / 2, ay / 2]) - t * t * np.array([t / 2, t / 2])) / (
+        ax * t + ay * t - t * t
+    )
     np.testing.assert_allclose(mesh.center_mass[:2], com, atol=1e-9)
-    rec, _ = build_object(mesh, object_id="l", source="l", kind="l_shape", ocfg=ObjectsConfig(), folder=tmp_path,
-                          parts=shape_parts)
+    rec, _ = build_object(
+        mesh, object_id="l", source="l", kind="l_shape", ocfg=ObjectsConfig(), folder=tmp_path, parts=shape_parts
+    )
     assert rec.num_hulls == 2 and not rec.convex
     hulls = rec.__class__.from_dict(rec.to_dict(), dir=tmp_path).load_hulls()
     # the hulls are the bars, moved into the object frame with the mesh
@@ -80,7 +84,7 @@ def test_arch_parts_tile_the_arch_exactly():
     assert all(p.is_volume and p.is_convex for p in parts)
     half_polygon = n * 0.5 * r * r * np.sin(np.pi / n)
     expected = (w * h - half_polygon) * d
-    assert sum(p.volume for p in parts) == pytest.approx(expected, rel=1e-9)   # no overlap, no gap
+    assert sum(p.volume for p in parts) == pytest.approx(expected, rel=1e-9)  # no overlap, no gap
     mesh = union(parts)
     assert mesh.is_watertight and mesh.volume == pytest.approx(expected, rel=1e-9)
     assert not trimesh.convex.is_convex(mesh)
@@ -115,7 +119,7 @@ def test_normalise_scale_and_size_checks():
 def test_mass_properties_of_a_sphere_approach_the_analytic_value():
     r, rho = 0.03, 400.0
     props = mass_properties(P.sphere(r, subdivisions=4), rho)
-    m = rho * 4 / 3 * np.pi * r ** 3
+    m = rho * 4 / 3 * np.pi * r**3
     assert props["mass_kg"] == pytest.approx(m, rel=0.01)
     np.testing.assert_allclose(np.diag(props["inertia"]), 0.4 * m * r * r, rtol=0.02)
 
@@ -146,7 +150,7 @@ def test_cap_hulls_merges_down_to_the_limit():
     boxes = [P.box_at((i * 0.02, 0, 0), (i * 0.02 + 0.02, 0.02, 0.02)) for i in range(5)]
     capped = cap_hulls(boxes, 2)
     assert len(capped) == 2
-    assert sum(h.volume for h in capped) == pytest.approx(5 * 0.02 ** 3, rel=1e-6)   # adjacent: no extra volume
+    assert sum(h.volume for h in capped) == pytest.approx(5 * 0.02**3, rel=1e-6)  # adjacent: no extra volume
 
 
 # --------------------------------------------------------------------------- the generated sets
@@ -159,8 +163,8 @@ def test_primitive_set_is_varied_and_mostly_graspable():
     assert (extents.max(axis=1) <= 0.15 + 1e-9).all() and (smallest >= 0.02 - 1e-9).all()
     graspable = smallest < 0.07
     assert graspable.mean() > 0.8
-    assert (~graspable).sum() >= 5                          # and some the hand cannot close on
-    demo = shapes[:6]                                       # objects=demo
+    assert (~graspable).sum() >= 5  # and some the hand cannot close on
+    demo = shapes[:6]  # objects=demo
     assert len({s.kind for s in demo}) == 6 and all(s.params["graspable"] for s in demo)
     assert graspable[:6].all()
 
@@ -188,8 +192,7 @@ def _settle(rec, quat=(1.0, 0.0, 0.0, 0.0), seconds=1.0):
     R = quat_to_mat(np.asarray(quat, dtype=np.float64))
     hull_v = np.concatenate([h.vertices for h in rec.load_hulls()])
     z0 = 0.01 - (hull_v @ R.T)[:, 2].min()
-    xml = mjcf.world(mjcf.floor() + mjcf.object_body(rec, "obj", pos=(0, 0, z0), quat=quat),
-                     mjcf.object_assets(rec, "obj"))
+    xml = mjcf.world(mjcf.floor() + mjcf.object_body(rec, "obj", pos=(0, 0, z0), quat=quat), mjcf.object_assets(rec, "obj"))
     model = mujoco.MjModel.from_xml_string(xml)
     data = mujoco.MjData(model)
     for _ in range(int(round(seconds / model.opt.timestep))):
@@ -242,10 +245,10 @@ def test_procedural_and_coacd_objects_load_and_settle(tmp_path):
     recs = load_catalog(tmp_path / "meshes" / "proc")
     cfg = make_cfg(tmp_path, name="forced", count=5, hulls="coacd")
     s = run_meshes(cfg)
-    assert s.counts["coacd"] == 1                          # only the L (index 4) is non-convex
+    assert s.counts["coacd"] == 1  # only the L (index 4) is non-convex
     forced = load_catalog(tmp_path / "meshes" / "forced")
     assert forced[4].kind == "l_shape" and 1 <= forced[4].num_hulls <= cfg.objects.coacd_max_hulls
-    assert all(r.num_hulls == 1 for r in forced[:4])       # convex: their own hull, no CoACD
+    assert all(r.num_hulls == 1 for r in forced[:4])  # convex: their own hull, no CoACD
     rng = np.random.default_rng(0)
     for rec in recs + forced:
         for quat in [(1.0, 0.0, 0.0, 0.0), mat_to_quat(random_rotations(rng, 1)[0])]:
@@ -256,8 +259,11 @@ def test_procedural_and_coacd_objects_load_and_settle(tmp_path):
 
 # --------------------------------------------------------------------------- stage behaviour
 def _files(set_dir: Path) -> dict:
-    return {p.relative_to(set_dir).as_posix(): p.read_bytes() for p in sorted(set_dir.rglob("*"))
-            if p.is_file() and (p.name in ("object.json", "visual.obj") or p.parent.name == "hulls")}
+    return {
+        p.relative_to(set_dir).as_posix(): p.read_bytes()
+        for p in sorted(set_dir.rglob("*"))
+        if p.is_file() and (p.name in ("object.json", "visual.obj") or p.parent.name == "hulls")
+    }
 
 
 def test_same_seed_same_bytes_on_any_executor(tmp_path):
@@ -273,7 +279,7 @@ def test_same_seed_same_bytes_on_any_executor(tmp_path):
     other.seed = 1
     run_meshes(other)
     fc = _files(c / "meshes" / "t")
-    assert fc.keys() == fa.keys()                          # ids depend on the index only
+    assert fc.keys() == fa.keys()  # ids depend on the index only
     assert fc["primitive-0000-box/object.json"] != fa["primitive-0000-box/object.json"]
 
 
@@ -289,9 +295,13 @@ def test_rerun_skips_finished_objects(tmp_path):
     assert [r["status"] for r in rows[-4:]] == ["done"] * 4
     assert (set_dir / "primitive-0001-cylinder" / "visual.obj").stat().st_mtime_ns == before
     cat = json.loads((set_dir / "catalog.json").read_text())
-    assert [o["id"] for o in cat["objects"]] == ["primitive-0000-box", "primitive-0001-cylinder",
-                                                 "primitive-0002-sphere", "primitive-0003-tri_prism"]
-    assert not list(set_dir.glob(".*tmp*"))                # no half-written object left behind
+    assert [o["id"] for o in cat["objects"]] == [
+        "primitive-0000-box",
+        "primitive-0001-cylinder",
+        "primitive-0002-sphere",
+        "primitive-0003-tri_prism",
+    ]
+    assert not list(set_dir.glob(".*tmp*"))  # no half-written object left behind
 
 
 def _box_obj(path: Path, extents, scale=1.0):
@@ -307,7 +317,7 @@ def test_folder_import_obj_stl_ply_and_urdf(tmp_path):
     cyl = P.cylinder(0.02, 0.06, 32)
     cyl.export(src / "can.stl")
     P.sphere(0.025, 3).export(src / "ball.ply")
-    _box_obj(src / "meshes" / "part_mm.obj", [40.0, 40.0, 60.0])          # millimetres
+    _box_obj(src / "meshes" / "part_mm.obj", [40.0, 40.0, 60.0])  # millimetres
     (src / "thing.urdf").write_text("""<?xml version="1.0"?>
 <robot name="thing"><link name="base">
   <visual><geometry><mesh filename="meshes/part_mm.obj" scale="0.001 0.001 0.001"/></geometry></visual>
@@ -316,14 +326,14 @@ def test_folder_import_obj_stl_ply_and_urdf(tmp_path):
 </link></robot>""")
     cfg = make_cfg(tmp_path / "out", name="mine", kind="folder", path=str(src), count=100)
     s = run_meshes(cfg)
-    assert (s.ok, s.skipped, s.failed) == (4, 0, 0)        # part_mm.obj only through the URDF
+    assert (s.ok, s.skipped, s.failed) == (4, 0, 0)  # part_mm.obj only through the URDF
     recs = {Path(r.source).name: r for r in load_catalog(tmp_path / "out" / "meshes" / "mine")}
     assert set(recs) == {"block.obj", "can.stl", "ball.ply", "thing.urdf"}
     assert sorted(recs["block.obj"].extents_m) == pytest.approx([0.03, 0.05, 0.07], abs=1e-6)
     assert recs["block.obj"].mass_kg == pytest.approx(400 * 0.03 * 0.05 * 0.07, rel=1e-6)
     assert recs["can.stl"].convex and recs["can.stl"].num_hulls == 1
     assert recs["thing.urdf"].kind == "urdf"
-    assert recs["thing.urdf"].volume_m3 == pytest.approx(0.04 * 0.04 * 0.06, rel=1e-6)   # URDF scale applied
+    assert recs["thing.urdf"].volume_m3 == pytest.approx(0.04 * 0.04 * 0.06, rel=1e-6)  # URDF scale applied
     assert recs["block.obj"].id.startswith("file-block-")
     # the same folder rescaled to a target size: every object's largest extent becomes 0.1 m
     cfg2 = make_cfg(tmp_path / "out", name="mine10", kind="folder", path=str(src), count=100, target_size_m=0.1)
@@ -335,7 +345,7 @@ def test_folder_import_obj_stl_ply_and_urdf(tmp_path):
 def test_dense_scan_is_decimated_to_the_target_edge(tmp_path):
     src = tmp_path / "scan"
     src.mkdir()
-    dense = trimesh.creation.icosphere(subdivisions=6, radius=0.03)      # 0.6 mm edges
+    dense = trimesh.creation.icosphere(subdivisions=6, radius=0.03)  # 0.6 mm edges
     dense.export(src / "scan.ply")
     s = run_meshes(make_cfg(tmp_path / "out", name="scan", kind="folder", path=str(src)))
     assert s.ok == 1
@@ -343,7 +353,7 @@ def test_dense_scan_is_decimated_to_the_target_edge(tmp_path):
     assert rec.num_vertices < len(dense.vertices) / 3
     edges = rec.load_mesh().edges_unique_length
     assert 0.5 * 0.004 < edges.mean() < 1.5 * 0.004
-    assert rec.volume_m3 == pytest.approx(dense.volume, rel=1e-6)   # mass from the source geometry
+    assert rec.volume_m3 == pytest.approx(dense.volume, rel=1e-6)  # mass from the source geometry
     assert len(rec.load_hulls()[0].vertices) < len(dense.vertices) / 3
 
 
@@ -356,7 +366,7 @@ def test_folder_import_non_convex_goes_through_coacd(tmp_path):
     assert s.ok == 1 and s.counts["coacd"] == 1 and s.counts["coacd_cache_hits"] == 0
     rec = load_catalog(tmp_path / "out" / "meshes" / "ell")[0]
     assert not rec.convex and 2 <= rec.num_hulls <= cfg.objects.coacd_max_hulls
-    cfg.objects.name = "ell2"                             # a new set of the same mesh: cache hit
+    cfg.objects.name = "ell2"  # a new set of the same mesh: cache hit
     s2 = run_meshes(cfg)
     assert s2.counts["coacd_cache_hits"] == 1
     assert (tmp_path / "out" / "cache" / "coacd").is_dir()
@@ -381,21 +391,28 @@ def test_bad_input_is_skipped_with_a_clear_reason(tmp_path):
     _box_obj(src / "tiny.obj", [0.001, 0.001, 0.001])
     (src / "missing.urdf").write_text(
         '<robot name="m"><link name="l"><collision><geometry><mesh filename="meshes/nope.obj"/></geometry>'
-        '</collision></link></robot>')
+        "</collision></link></robot>"
+    )
     inverted = P.box([0.04, 0.05, 0.06])
-    inverted.invert()                                      # inside-out: repaired, not refused
+    inverted.invert()  # inside-out: repaired, not refused
     inverted.export(src / "inverted.stl")
     # objects.watertight=repair: fill small holes only, refuse what stays open (convert is tested below)
-    s = run_meshes(make_cfg(tmp_path / "out", name="bad", kind="folder", path=str(src), count=100,
-                            watertight="repair"))
+    s = run_meshes(make_cfg(tmp_path / "out", name="bad", kind="folder", path=str(src), count=100, watertight="repair"))
     assert s.failed == 0 and s.ok == 1 and s.skipped == 8
     reasons = {}
     for _uid, why in s.skips:
         name = Path(why.split(":")[0]).name
         reasons[name] = why
-    expect = {"empty.obj": "empty file", "garbage.ply": "unreadable", "open_box.stl": "not watertight",
-              "sheet.obj": "zero or negative volume", "nan.obj": "NaN", "huge.obj": "too large",
-              "tiny.obj": "too small", "missing.urdf": "not found"}
+    expect = {
+        "empty.obj": "empty file",
+        "garbage.ply": "unreadable",
+        "open_box.stl": "not watertight",
+        "sheet.obj": "zero or negative volume",
+        "nan.obj": "NaN",
+        "huge.obj": "too large",
+        "tiny.obj": "too small",
+        "missing.urdf": "not found",
+    }
     assert set(reasons) == set(expect), reasons
     for name, text in expect.items():
         assert text in reasons[name], reasons[name]
@@ -426,6 +443,7 @@ def test_config_rejects_unknown_hull_mode(tmp_path):
 
 # --------------------------------------------------------------------------- real-world meshes
 
+
 def test_repair_never_opens_a_closed_mesh():
     """Slivers and doubled faces that the closed surface needs stay; the old repair opened both."""
     for make in (lambda: sliver_box([0.04, 0.05, 0.06]), touching_boxes):
@@ -434,7 +452,7 @@ def test_repair_never_opens_a_closed_mesh():
         out = repair(raw)
         assert out.is_watertight and out.is_winding_consistent, make
         assert out.volume == pytest.approx(raw.volume, rel=1e-9)
-    old = sliver_box([0.04, 0.05, 0.06])                   # what dropping degenerate faces does
+    old = sliver_box([0.04, 0.05, 0.06])  # what dropping degenerate faces does
     old.update_faces(old.nondegenerate_faces())
     assert not old.is_watertight
     # a mesh that is not closed is still cleaned: a duplicated face goes, a flipped one is turned
@@ -448,7 +466,7 @@ def test_repair_never_opens_a_closed_mesh():
 def test_dense_face_cap_decimates_before_anything_else():
     from meshes.watertight import cap_faces
 
-    dense = trimesh.creation.icosphere(subdivisions=7, radius=0.04)      # 327,680 faces
+    dense = trimesh.creation.icosphere(subdivisions=7, radius=0.04)  # 327,680 faces
     capped = cap_faces(dense, 100000)
     assert len(capped.faces) <= 100000 and capped.is_watertight
     assert capped.volume == pytest.approx(dense.volume, rel=0.01)
@@ -458,7 +476,7 @@ def test_dense_face_cap_decimates_before_anything_else():
     clustered = cap_faces(open_dense, 50000)
     assert len(clustered.faces) <= 50000
     assert abs(clustered.bounds - open_dense.bounds).max() < 0.002
-    assert cap_faces(P.box([0.03] * 3), 1000).faces.shape == (12, 3)      # under the cap: itself
+    assert cap_faces(P.box([0.03] * 3), 1000).faces.shape == (12, 3)  # under the cap: itself
 
 
 def test_surface_distance_of_offset_spheres():
@@ -502,8 +520,8 @@ def test_broken_real_style_meshes_import_as_solids(broken_set):
             assert w["method"] == "convert" and w["resolution"] >= cfg.objects.convert_resolution, (name, w)
             assert 0 < w["hausdorff_share"] <= cfg.objects.convert_max_shift, (name, w)
             assert w["mean_distance_m"] <= w["hausdorff_m"] and w["mean_distance_m"] < 0.002
-            assert listed[rec.id]["watertight"]["hausdorff_m"] == w["hausdorff_m"]        # and in the catalog
-            assert summary.extra["watertight"][rec.id]["method"] == "convert"              # and in the summary
+            assert listed[rec.id]["watertight"]["hausdorff_m"] == w["hausdorff_m"]  # and in the catalog
+            assert summary.extra["watertight"][rec.id]["method"] == "convert"  # and in the summary
             # a wall, not a block: the volume is about the surface times the wall thickness,
             # and a point inside the container is outside the solid
             src = inputs[name]
@@ -535,8 +553,7 @@ def test_watertight_modes_and_the_distance_bound(tmp_path):
     revolve([(0, 0), (0.04, 0), (0.065, 0.05)]).export(src / "bowl.stl")
     skipped = {}
     for mode, extra in (("reject", {}), ("repair", {}), ("convert", {"convert_max_shift": 1e-4, "convert_tries": 1})):
-        s = run_meshes(make_cfg(tmp_path / "out", name=f"bowl-{mode}", kind="folder", path=str(src),
-                                watertight=mode, **extra))
+        s = run_meshes(make_cfg(tmp_path / "out", name=f"bowl-{mode}", kind="folder", path=str(src), watertight=mode, **extra))
         assert (s.ok, s.skipped) == (0, 1), mode
         skipped[mode] = s.skips[0][1]
     assert "not watertight (" in skipped["reject"] and "objects.watertight=convert" in skipped["reject"]
@@ -544,8 +561,7 @@ def test_watertight_modes_and_the_distance_bound(tmp_path):
     assert "moved the surface by up to" in skipped["convert"] and "objects.convert_max_shift" in skipped["convert"]
     from datagen.__main__ import main
 
-    assert main(["stage=meshes", f"out={tmp_path}", "objects=folder", f"objects.path={src}",
-                 "objects.watertight=mend"]) == 2
+    assert main(["stage=meshes", f"out={tmp_path}", "objects=folder", f"objects.path={src}", "objects.watertight=mend"]) == 2
 
 
 @pytest.mark.slow
@@ -571,7 +587,7 @@ def test_preview_draws_the_converted_mesh_over_the_input(broken_set):
     from datagen.stages import preview
 
     summary, recs, _, cfg = broken_set
-    s = preview.run(cfg)                                     # an object set without scenes: previews of the objects
+    s = preview.run(cfg)  # an object set without scenes: previews of the objects
     changed = sorted(r.id for r in recs.values() if r.watertight["method"] != "none")
     pngs = sorted(p.name for p in (Path(cfg.out) / "preview" / "broken").glob("*_watertight.png"))
     assert pngs == [f"{i}_watertight.png" for i in changed] and s.counts["objects"] == len(changed)
@@ -584,7 +600,9 @@ def test_household_script_writes_urdfs_the_importer_reads(tmp_path):
     missing source package is one clear line with the install command."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("household_meshes", Path(__file__).parents[1] / "scripts" / "household_meshes.py")
+    spec = importlib.util.spec_from_file_location(
+        "household_meshes", Path(__file__).parents[1] / "scripts" / "household_meshes.py"
+    )
     hm = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(hm)
     assert len(hm.OBJECTS) >= 20

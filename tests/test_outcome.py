@@ -1,5 +1,6 @@
 """A run that had work and made nothing exits non-zero with one line; a run that failed before
 making anything leaves no folder; preview writes config.json like every stage."""
+
 from __future__ import annotations
 
 import json
@@ -20,7 +21,7 @@ def test_a_folder_of_only_bad_files_is_an_error_and_so_is_the_empty_stage_after_
     cap = capsys.readouterr()
     (line,) = _error_lines(cap.err)
     assert "[meshes] no unit made an output (1 of 1 skipped as bad input" in line and "no triangles" in line
-    assert "0 ok, 0 already done, 1 skipped" in cap.out             # the summary is still printed
+    assert "0 ok, 0 already done, 1 skipped" in cap.out  # the summary is still printed
     assert main(["stage=analyze", *common]) == 1
     (line,) = _error_lines(capsys.readouterr().err)
     assert line.startswith("error: [analyze] nothing to do: its inputs list no unit")

@@ -1,4 +1,5 @@
 """The whole data pipeline end to end: the tiny run, and the embedded default as `python -m datagen`."""
+
 from __future__ import annotations
 
 import json
@@ -35,15 +36,21 @@ def test_tiny_pipeline_outputs_every_stage(tiny_dataset):
 def test_rerun_skips_everything_and_reports_the_same_dataset(tiny_dataset, capsys):
     assert main([f"out={tiny_dataset}", *TINY_PIPELINE]) == 0
     out = capsys.readouterr().out
-    assert "0 ok, 2 already done" in out          # meshes: nothing redone
-    assert "2 in 2 shard(s)" in out               # the summary still describes the whole dataset
+    assert "0 ok, 2 already done" in out  # meshes: nothing redone
+    assert "2 in 2 shard(s)" in out  # the summary still describes the whole dataset
 
 
 @pytest.mark.slow
 def test_embedded_default_runs_as_the_readme_says(tmp_path):
     """`python -m datagen` with no arguments (here only out= moved to a temporary folder)."""
-    proc = subprocess.run([sys.executable, "-m", "datagen", f"out={tmp_path}"], cwd=ROOT, capture_output=True,
-                          text=True, timeout=900, env={**__import__("os").environ, "CI": "true"})
+    proc = subprocess.run(
+        [sys.executable, "-m", "datagen", f"out={tmp_path}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env={**__import__("os").environ, "CI": "true"},
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "== dataset 'demo'" in proc.stdout and "positive" in proc.stdout
     index = json.loads((tmp_path / "scenes" / "demo" / "index.json").read_text())

@@ -1,4 +1,5 @@
 """Depth rendering: the OpenCV -> MuJoCo camera convention, depth values, the noise model."""
+
 import numpy as np
 import pytest
 
@@ -8,7 +9,7 @@ from datagen import mjcf
 from datagen.render import CV_TO_MJ, DepthCamera, add_depth_noise, camera_xml, check_intrinsics, opencv_to_mujoco
 
 W, H, FOV = 320, 240, 42.0
-BOX_CENTRE = np.array([0.05, -0.03, 0.02])   # off-centre so a mirrored image would be caught
+BOX_CENTRE = np.array([0.05, -0.03, 0.02])  # off-centre so a mirrored image would be caught
 BOX_HALF = 0.02
 
 
@@ -16,8 +17,10 @@ BOX_HALF = 0.02
 def box_world():
     import mujoco
 
-    body = (mjcf.floor(1.0) + f'<geom type="box" pos="{BOX_CENTRE[0]} {BOX_CENTRE[1]} {BOX_CENTRE[2]}" '
-            f'size="{BOX_HALF} {BOX_HALF} {BOX_HALF}"/>' + camera_xml(FOV))
+    body = (
+        mjcf.floor(1.0) + f'<geom type="box" pos="{BOX_CENTRE[0]} {BOX_CENTRE[1]} {BOX_CENTRE[2]}" '
+        f'size="{BOX_HALF} {BOX_HALF} {BOX_HALF}"/>' + camera_xml(FOV)
+    )
     model = mujoco.MjModel.from_xml_string(mjcf.world(body, offscreen=(W, H)))
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)

@@ -1,4 +1,5 @@
 """stage=scenes: drop/settle, pair transfer and kinds, shards, index, skips, preview, end to end."""
+
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +15,17 @@ from datagen.schema import DATASETS, SchemaError
 from datagen.shards import ShardReader, read_index, sha256_file, write_shard
 from tests.scene_fixtures import BOX_EXTENTS, make_fixture_set
 
-BASE = ["objects.name=fixture", "executor=serial", "progress=false", "camera=small", "camera.frames=4",
-        "volume.keep_after=[2,4]", "scenes.num_scenes=2", "scenes.scenes_per_shard=1", "scenes.object_counts=[3]"]
+BASE = [
+    "objects.name=fixture",
+    "executor=serial",
+    "progress=false",
+    "camera=small",
+    "camera.frames=4",
+    "volume.keep_after=[2,4]",
+    "scenes.num_scenes=2",
+    "scenes.scenes_per_shard=1",
+    "scenes.object_counts=[3]",
+]
 
 
 @pytest.fixture(scope="module")
@@ -44,9 +54,9 @@ def test_drop_settles_in_the_tray_without_warnings(fixture_set):
     T = drop.T_world_object
     assert np.all(np.abs(T[:, :2, 3]) < 0.192) and np.all(T[:, 2, 3] > 0.0)
     assert np.allclose(T[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2), np.eye(3), atol=1e-6)
-    assert np.all(T[:, 2, 3] < 0.1)                          # resting, not floating at the drop height
+    assert np.all(T[:, 2, 3] < 0.1)  # resting, not floating at the drop height
     again = drop_objects(pool, np.random.default_rng(3), cfg)
-    assert again.T_world_object.tobytes() == T.tobytes()     # same seed, same bytes
+    assert again.T_world_object.tobytes() == T.tobytes()  # same seed, same bytes
 
 
 def test_drop_poses_do_not_overlap(fixture_set):
@@ -54,7 +64,7 @@ def test_drop_poses_do_not_overlap(fixture_set):
     pool = records * 6
     T = sample_drop_poses(pool, np.random.default_rng(0), (0.1, 0.1), (0.37, 0.40))
     r = np.array([bounding_radius(rec) for rec in pool])
-    for rec in records:   # the radius contains the mesh about the centre of mass
+    for rec in records:  # the radius contains the mesh about the centre of mass
         assert bounding_radius(rec) == pytest.approx(np.linalg.norm(rec.load_mesh().vertices, axis=1).max())
     d = np.linalg.norm(T[:, None, :3, 3] - T[None, :, :3, 3], axis=-1)
     off = ~np.eye(len(pool), dtype=bool)
@@ -114,8 +124,9 @@ def test_repaired_contacts_change_direction_and_are_not_antipodal():
     pool[np.arange(400), axis] = sign * e[axis]
     pool_n = np.zeros((400, 3))
     pool_n[np.arange(400), axis] = sign
-    rows, q, nq = repair_contacts(src, src_n, src_dir, pool, pool_n, rng, min_width_m=0.002, max_width_m=0.08,
-                                  antipodal_max=0.5, min_angle_deg=30.0)
+    rows, q, nq = repair_contacts(
+        src, src_n, src_dir, pool, pool_n, rng, min_width_m=0.002, max_width_m=0.08, antipodal_max=0.5, min_angle_deg=30.0
+    )
     assert rows.tolist() == [0, 1]
     g = geo.normalize(q - src[rows])
     assert np.all(np.abs(g[:, 0]) <= np.cos(np.deg2rad(30)) + 1e-9)
@@ -149,9 +160,14 @@ def test_below_floor_matches_every_hand_vertex():
     want = np.zeros_like(got)
     for a, Ra in enumerate(rot_y(angles)):
         Th = T0 @ Ra @ g.T_grasp_hand
-        z = np.concatenate([geo.transform_points(Th, hand.vertices[None].repeat(40, 0))[..., 2],
-                            geo.transform_points(Th @ left, finger.vertices[None].repeat(40, 0))[..., 2],
-                            geo.transform_points(Th @ right, finger.vertices[None].repeat(40, 0))[..., 2]], 1)
+        z = np.concatenate(
+            [
+                geo.transform_points(Th, hand.vertices[None].repeat(40, 0))[..., 2],
+                geo.transform_points(Th @ left, finger.vertices[None].repeat(40, 0))[..., 2],
+                geo.transform_points(Th @ right, finger.vertices[None].repeat(40, 0))[..., 2],
+            ],
+            1,
+        )
         want[:, a] = z.min(1) < 0
     assert np.array_equal(got, want) and 0 < got.mean() < 1
 
@@ -183,8 +199,7 @@ def synthetic_scene(rng, sid="scene-000000", M=7, A=4, V=2, shape=(6, 5, 4)):
             "pairs/approach_free": rng.random((M, A)) > 0.5,
             "pairs/approach_angles": geo.approach_angles(A).astype(np.float32),
         },
-        "group_attrs": {"volume": {"origin": np.array([-0.192, -0.192, -0.006]), "voxel_size_m": 0.003,
-                                   "truncation_m": 0.005}},
+        "group_attrs": {"volume": {"origin": np.array([-0.192, -0.192, -0.006]), "voxel_size_m": 0.003, "truncation_m": 0.005}},
     }
 
 
@@ -318,10 +333,11 @@ def test_scenes_whose_objects_all_fall_out_are_skipped(fixture_set, tmp_path):
     out, _ = fixture_set
     shutil.copytree(out / "meshes", tmp_path / "meshes")
     shutil.copytree(out / "labels", tmp_path / "labels")
-    assert main(["stage=scenes", f"out={tmp_path}", *BASE, "scenes.num_scenes=1",
-                 "scenes.drop_offset_m=[0.6,0.0]"]) == 1                    # its only scene skipped: nothing made
+    assert (
+        main(["stage=scenes", f"out={tmp_path}", *BASE, "scenes.num_scenes=1", "scenes.drop_offset_m=[0.6,0.0]"]) == 1
+    )  # its only scene skipped: nothing made
     folder = tmp_path / "scenes" / "fixture"
-    assert not list(folder.glob("shard-*.h5"))                       # never written empty
+    assert not list(folder.glob("shard-*.h5"))  # never written empty
     rows = Manifest(folder / "manifest.jsonl").read()
     assert rows[-1]["status"] == "skipped" and "left the scene" in rows[-1]["error"]
     assert read_index(folder)["totals"]["scenes"] == 0
@@ -347,7 +363,7 @@ def test_preview_writes_pngs(stage_run):
 
     for p in pngs:
         img = iio.imread(p)
-        assert img.ndim == 3 and img.shape[0] > 300 and img[..., :3].std() > 10   # drawn, not blank
+        assert img.ndim == 3 and img.shape[0] > 300 and img[..., :3].std() > 10  # drawn, not blank
 
 
 def test_config_checks():
@@ -412,7 +428,7 @@ def test_scene_kinds_follow_the_per_angle_labels(fixture_set):
     labels = {r.id: load_labels(out / "labels" / "fixture" / f"{r.id}.h5") for r in records}
     pairs = scene_pairs(cfg, pool, labels, drop, np.random.default_rng(0), cfg.gripper.model())
     good, positive = [], []
-    for k in np.flatnonzero(drop.kept):            # the order scene_pairs emits labelled pairs in
+    for k in np.flatnonzero(drop.kept):  # the order scene_pairs emits labelled pairs in
         lab = labels[pool[k].id]
         rows = np.flatnonzero(lab["tried"])
         t, s = lab["physics/trials"][rows], lab["physics/success"][rows]
@@ -427,7 +443,7 @@ def test_scene_kinds_follow_the_per_angle_labels(fixture_set):
     assert np.all(kind[~positive] == KIND_FAILED) and np.all(kind[positive] != KIND_FAILED)
     # the case that tells the rules apart is there: positives with a free but failed angle
     assert np.any(positive & (free & ~good).any(1))
-    assert (kind == KIND_FAILED).sum() >= 0.2 * len(kind)          # physically failed pairs are common
+    assert (kind == KIND_FAILED).sum() >= 0.2 * len(kind)  # physically failed pairs are common
 
 
 def test_kinds_need_one_angle_both_physically_good_and_free_in_the_scene():

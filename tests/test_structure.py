@@ -21,6 +21,7 @@ imports, imports inside functions and ``importlib.import_module`` with a literal
   imports exactly their config modules (``<component>.config``), which import nothing of the
   project but the config base (``datagen.configbase``).
 """
+
 from __future__ import annotations
 
 import ast
@@ -39,9 +40,9 @@ DRIVERS = RUNNER_SIDE | {"datagen.__main__", "datagen.api"}
 # Known exceptions while a rework is under way; each entry names the import to be removed.
 PENDING: set[tuple[str, str]] = set()
 COMPONENTS = ("meshes", "labeling", "training")
-ROOT_SCHEMA = "datagen.config"                              # nests every component's section
-SECTIONS = {f"{c}.config" for c in COMPONENTS}              # a component's own config section
-CONFIG_BASE = "datagen.configbase"                          # what every section is built from
+ROOT_SCHEMA = "datagen.config"  # nests every component's section
+SECTIONS = {f"{c}.config" for c in COMPONENTS}  # a component's own config section
+CONFIG_BASE = "datagen.configbase"  # what every section is built from
 
 
 def module_name(path: Path) -> str:
@@ -56,8 +57,7 @@ def _import_module_literal(node: ast.AST) -> str | None:
     if not isinstance(node, ast.Call) or not node.args or not isinstance(node.args[0], ast.Constant):
         return None
     f = node.func
-    named = (isinstance(f, ast.Attribute) and f.attr == "import_module") or \
-        (isinstance(f, ast.Name) and f.id == "import_module")
+    named = (isinstance(f, ast.Attribute) and f.attr == "import_module") or (isinstance(f, ast.Name) and f.id == "import_module")
     return node.args[0].value if named and isinstance(node.args[0].value, str) else None
 
 
@@ -118,8 +118,7 @@ def _within(name: str, modules) -> bool:
 
 def test_the_core_imports_no_component_but_the_root_schema_their_config_sections():
     mods = modules()
-    core = {m for m in mods if m.split(".")[0] == "datagen" and m not in DRIVERS and not is_stage(m)
-            and m != "datagen.stages"}
+    core = {m for m in mods if m.split(".")[0] == "datagen" and m not in DRIVERS and not is_stage(m) and m != "datagen.stages"}
     assert {"datagen.workunit", "datagen.fileio", ROOT_SCHEMA, CONFIG_BASE} <= core
     problems = []
     for mod in sorted(core):
@@ -137,13 +136,14 @@ def test_the_core_imports_no_component_but_the_root_schema_their_config_sections
 
 
 def test_the_root_schema_loads_no_component_library_and_no_heavy_library():
-    code = ("import sys, datagen.config; print(' '.join(sorted(m for m in sys.modules "
-            "if m.split('.')[0] in ('meshes', 'labeling', 'training', 'numpy', 'torch', 'mujoco', 'h5py', "
-            "'trimesh', 'fcl'))))")
+    code = (
+        "import sys, datagen.config; print(' '.join(sorted(m for m in sys.modules "
+        "if m.split('.')[0] in ('meshes', 'labeling', 'training', 'numpy', 'torch', 'mujoco', 'h5py', "
+        "'trimesh', 'fcl'))))"
+    )
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert r.stdout.split() == sorted(["labeling", "labeling.config", "meshes", "meshes.config", "training",
-                                       "training.config"])
+    assert r.stdout.split() == sorted(["labeling", "labeling.config", "meshes", "meshes.config", "training", "training.config"])
 
 
 def test_worker_side_and_file_io_do_not_import_the_runner():
@@ -297,8 +297,12 @@ def layer(mod: str) -> str:
 def test_every_import_points_down_the_layer_table():
     edges = project_edges(modules())
     assert {layer(m) for m in edges} == set(LAYERS)
-    problems = [f"{m} ({layer(m)}) imports {n} ({layer(n)})" for m in sorted(edges) for n in sorted(edges[m])
-                if LAYERS.index(layer(n)) > LAYERS.index(layer(m)) and (m, n) not in LAYER_PENDING]
+    problems = [
+        f"{m} ({layer(m)}) imports {n} ({layer(n)})"
+        for m in sorted(edges)
+        for n in sorted(edges[m])
+        if LAYERS.index(layer(n)) > LAYERS.index(layer(m)) and (m, n) not in LAYER_PENDING
+    ]
     assert not problems, "\n".join(problems)
     assert all(n in edges[m] for m, n in LAYER_PENDING), "a pending exception is gone: drop it from LAYER_PENDING"
 
@@ -307,15 +311,18 @@ def test_no_component_imports_another():
     # meshes, labeling and training share only through the core (datagen's library, e.g. the
     # object catalog datagen.catalog); a component's config section is core (nested by the root)
     edges = project_edges(modules())
-    problems = [f"{m} imports {n}" for m in sorted(edges) for n in sorted(edges[m])
-                if layer(m) == layer(n) == "components" and m.split(".")[0] != n.split(".")[0]]
+    problems = [
+        f"{m} imports {n}"
+        for m in sorted(edges)
+        for n in sorted(edges[m])
+        if layer(m) == layer(n) == "components" and m.split(".")[0] != n.split(".")[0]
+    ]
     assert not problems, "\n".join(problems)
 
 
 def _tool(module: str, *args: str) -> subprocess.CompletedProcess:
     pytest.importorskip(module, reason=f"{module} is a dev dependency: pip install -e '.[dev]'")
-    return subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=600)
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, capture_output=True, text=True, timeout=600)
 
 
 def test_ruff_passes():
@@ -330,7 +337,7 @@ def test_the_tree_is_formatted():
 
 def test_mypy_passes_on_every_package(tmp_path):
     # the packages are listed in pyproject.toml ([tool.mypy] files); a fresh cache outside the checkout
-    tomllib = pytest.importorskip("tomllib")     # Python 3.11+
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
     files = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["mypy"]["files"]
     assert sorted(files) == sorted(PACKAGES), "mypy checks every package"
     r = _tool("mypy", "--cache-dir", str(tmp_path / "mypy-cache"))
@@ -354,7 +361,7 @@ def test_package_data_is_found_and_every_shipped_file_is_declared():
 
     from datagen.resources import package_data
 
-    tomllib = pytest.importorskip("tomllib")     # Python 3.11+
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
 
     conf, ckpt, assets = package_data("conf"), package_data("checkpoints"), package_data("assets")
     assert (conf / "config.yaml").is_file() and (ckpt / "cpn-default.pt").is_file()

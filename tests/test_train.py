@@ -1,4 +1,5 @@
 """stage=train: the CPN, its shard dataset, the trainer and checkpoints (synthetic shards)."""
+
 from __future__ import annotations
 
 import json
@@ -29,8 +30,13 @@ from training.metrics import average_precision, bce_loss, binary_metrics
 from training.trainer import lr_at
 
 SMALL = dict(channels=[8, 16, 32, 64], feature_scales=3)
-TINY_CLI = ["train.channels=[4,8,16]", "train.feature_scales=2", "train.pairs_per_volume=32",
-            "train.head_hidden=[16]", "progress=false"]
+TINY_CLI = [
+    "train.channels=[4,8,16]",
+    "train.feature_scales=2",
+    "train.pairs_per_volume=32",
+    "train.head_hidden=[16]",
+    "progress=false",
+]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -84,13 +90,13 @@ def test_forward_has_the_documented_shapes():
     torch.manual_seed(0)
     p = CPNParams(channels=PRESETS["cpu"])
     model = CPN(p)
-    x = torch.rand(2, 1, 30, 32, 22) * 2 - 1    # not a multiple of 16: padded inside
+    x = torch.rand(2, 1, 30, 32, 22) * 2 - 1  # not a multiple of 16: padded inside
     w1, w2 = torch.rand(2, 10, 3) * 20, torch.rand(2, 10, 3) * 20
     assert model(x, w1, w2).shape == (2, 10)
     feats = model.features(x)
     assert feats["size"] == (32, 32, 32)
     assert [f.shape[1] for f in feats["scales"]] == [4, 8, 16, 32]
-    assert [tuple(f.shape[2:]) for f in feats["scales"]] == [(32 // 2 ** l,) * 3 for l in range(4)]
+    assert [tuple(f.shape[2:]) for f in feats["scales"]] == [(32 // 2**l,) * 3 for l in range(4)]
     assert model.contact_features(feats, w1).shape == (2, 10, 60)
     paper = CPNParams(channels=PRESETS["paper"], pair_geometry=False)
     assert paper.contact_channels == 64 + 32 + 16 + 8
@@ -110,7 +116,7 @@ def test_pair_score_does_not_depend_on_the_contacts_order():
     with torch.no_grad():
         a, b = model(x, w1, w2), model(x, w2, w1)
     assert torch.equal(a, b)
-    assert a.std() > 0          # not trivially constant
+    assert a.std() > 0  # not trivially constant
     score = model.pair_scorer(sc["volume/tsdf"][1], sc["origin"], sc["voxel_size_m"])
     s12, s21 = score(sc["pairs/p1"], sc["pairs/p2"]), score(sc["pairs/p2"], sc["pairs/p1"])
     assert s12.shape == (len(sc["pairs/p1"]),) and s12.dtype == np.float32
@@ -162,8 +168,7 @@ def test_overfitting_two_volumes_reaches_near_perfect_accuracy(index, geometry):
             obs = g["pairs/observed"][r.v]
             x = torch.from_numpy(g["volume/tsdf"][r.v].astype(np.float32))[None, None]
             origin = index.origins[r.scene_key]
-            w = [torch.from_numpy((g[f"pairs/{p}"][()][obs] - origin) / index.voxel_size_m).float()[None]
-                 for p in ("p1", "p2")]
+            w = [torch.from_numpy((g[f"pairs/{p}"][()][obs] - origin) / index.voxel_size_m).float()[None] for p in ("p1", "p2")]
             with torch.no_grad():
                 pred = model(x, *w)[0] > 0
             y = torch.from_numpy(g["pairs/label"][()][obs] > 0)
@@ -192,7 +197,7 @@ def test_augmentation_keeps_the_tsdf_at_the_contacts(shape):
             np.testing.assert_allclose(np.linalg.norm(q - p, axis=1), np.linalg.norm(pts2 - pts, axis=1), atol=1e-4)
             np.testing.assert_allclose(((q - p) * n).sum(1), ((pts2 - pts) * nrm).sum(1), atol=1e-4)
             seen.add(t2.tobytes())
-    assert len(seen) == 2 * len(turns)        # all group elements differ
+    assert len(seen) == 2 * len(turns)  # all group elements differ
 
 
 def test_dataset_augmentation_matches_the_original_sample(index):
@@ -214,8 +219,8 @@ def test_balanced_draws_and_volumes_with_one_class():
     rng = np.random.default_rng(0)
     pos, neg = np.arange(0, 5), np.arange(100, 200)
     idx = draw_pairs(rng, pos, neg, 20, 0.5)
-    assert (idx < 100).sum() == 10 and set(pos) <= set(idx.tolist())   # too few: all used, then repeated
-    assert len(set(idx[idx >= 100].tolist())) == 10                   # enough: no repeats
+    assert (idx < 100).sum() == 10 and set(pos) <= set(idx.tolist())  # too few: all used, then repeated
+    assert len(set(idx[idx >= 100].tolist())) == 10  # enough: no repeats
     assert (draw_pairs(rng, pos[:0], neg, 20, 0.5) >= 100).all()
     assert (draw_pairs(rng, pos, neg[:0], 20, 0.5) < 100).all()
     with pytest.raises(ValueError):
@@ -231,7 +236,7 @@ def test_samples_are_balanced_observed_and_reproducible(index):
     again = VolumePairDataset(index, index.volumes, 50, 0.4, True, seed=3)[(2, 4)]
     for k in s:
         assert torch.equal(s[k], again[k])
-    assert not torch.equal(ds[(3, 4)]["w1"], s["w1"])     # another epoch, another draw
+    assert not torch.equal(ds[(3, 4)]["w1"], s["w1"])  # another epoch, another draw
 
 
 def test_split_is_by_scene_and_deterministic(index):
@@ -266,8 +271,8 @@ def test_crops_hold_their_pairs_and_are_reproducible(index):
         s = crop[key]
         assert s["tsdf"].shape == (1, 16, 16, 16) and s["w1"].shape == (40, 3)
         for w in ("w1", "w2"):
-            assert bool(((s[w] >= 0.5) & (s[w] <= 15.5)).all())   # every drawn pair inside the window
-        assert int(s["label"].sum()) > 0                         # centred on a positive: positives in view
+            assert bool(((s[w] >= 0.5) & (s[w] <= 15.5)).all())  # every drawn pair inside the window
+        assert int(s["label"].sum()) > 0  # centred on a positive: positives in view
         firsts.add(tuple(np.round(s["w1"][0].numpy(), 3)))
     assert len(firsts) > 1
     again = VolumePairDataset(index, index.volumes, 40, 0.5, True, seed=5, crop=(16, 16, 16))[(2, 2)]
@@ -323,7 +328,7 @@ def test_missing_data_is_one_clear_error(tmp_path, capsys):
 # ------------------------------------------------------------------ trainer pieces
 def test_average_precision_against_hand_computed_values():
     assert average_precision([0.9, 0.8, 0.7, 0.6], [1, 0, 1, 0]) == pytest.approx(0.5 * 1 + 0.5 * 2 / 3)
-    assert average_precision([0.5, 0.5], [1, 0]) == pytest.approx(0.5)     # a tie is one threshold
+    assert average_precision([0.5, 0.5], [1, 0]) == pytest.approx(0.5)  # a tie is one threshold
     assert average_precision([0.1, 0.9, 0.3], [0, 1, 1]) == pytest.approx(1.0)
     assert average_precision([0.2, 0.4], [0, 0]) is None
     m = binary_metrics(np.array([0.9, 0.6, 0.4, 0.1]), np.array([1, 0, 1, 0]))
@@ -351,18 +356,43 @@ def test_learning_rate_schedules():
 
 # ------------------------------------------------------------------ the stage end to end
 def test_stage_end_to_end_writes_checkpoints_metrics_and_curve(shards, tmp_path):
-    args = ["stage=train", f"data={shards}", f"out={tmp_path}", "train.epochs=1", "train.num_workers=2",
-            "train.batch_volumes=3", *TINY_CLI]
+    args = [
+        "stage=train",
+        f"data={shards}",
+        f"out={tmp_path}",
+        "train.epochs=1",
+        "train.num_workers=2",
+        "train.batch_volumes=3",
+        *TINY_CLI,
+    ]
     assert main(args) == 0
     run = tmp_path / "train" / "cpn"
-    for name in ("checkpoints/last.pt", "checkpoints/best.pt", "checkpoints/epoch-0001.pt", "metrics.jsonl",
-                 "config.json", "data.json", "manifest.jsonl"):
+    for name in (
+        "checkpoints/last.pt",
+        "checkpoints/best.pt",
+        "checkpoints/epoch-0001.pt",
+        "metrics.jsonl",
+        "config.json",
+        "data.json",
+        "manifest.jsonl",
+    ):
         assert (run / name).is_file(), name
     assert (run / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 1
-    for k in ("train_loss", "val_loss", "val_accuracy", "val_precision", "val_recall", "val_ap",
-              "val_positive_rate", "seconds", "lr", "val_natural_accuracy", "val_natural_prevalence"):
+    for k in (
+        "train_loss",
+        "val_loss",
+        "val_accuracy",
+        "val_precision",
+        "val_recall",
+        "val_ap",
+        "val_positive_rate",
+        "seconds",
+        "lr",
+        "val_natural_accuracy",
+        "val_natural_prevalence",
+    ):
         assert k in rows[0] and rows[0][k] is not None and math.isfinite(rows[0][k]), k
     # every observed validation pair once: the natural prevalence, below the balanced 50 %
     assert 0 < rows[0]["val_natural_prevalence"] < 0.5
@@ -378,8 +408,17 @@ def test_stage_end_to_end_writes_checkpoints_metrics_and_curve(shards, tmp_path)
 
 
 def test_stage_reports_natural_figures_on_a_test_split_it_never_trained_on(shards, tmp_path):
-    args = ["stage=train", f"data={shards}", f"out={tmp_path}", "train.epochs=1", "train.num_workers=0",
-            "train.val_fraction=0.34", "train.test_fraction=0.2", "train.crop_voxels=[16,16,16]", *TINY_CLI]
+    args = [
+        "stage=train",
+        f"data={shards}",
+        f"out={tmp_path}",
+        "train.epochs=1",
+        "train.num_workers=0",
+        "train.val_fraction=0.34",
+        "train.test_fraction=0.2",
+        "train.crop_voxels=[16,16,16]",
+        *TINY_CLI,
+    ]
     assert main(args) == 0
     run = tmp_path / "train" / "cpn"
     data = json.loads((run / "data.json").read_text())
@@ -398,7 +437,7 @@ def test_checkpoint_round_trips_and_resume_continues_from_the_saved_epoch(shards
     assert main(base + [f"out={tmp_path / 'a'}", "train.epochs=2"]) == 0
     assert main(base + [f"out={tmp_path / 'b'}", "train.epochs=1", "train.schedule=constant"]) == 0
     ckpt_b1 = tmp_path / "b" / "train" / "cpn" / "checkpoints" / "last.pt"
-    raw = torch.load(ckpt_b1, weights_only=True)             # plain tensors and dicts only
+    raw = torch.load(ckpt_b1, weights_only=True)  # plain tensors and dicts only
     assert raw["epoch"] == 1 and raw["schema_version"] == 1 and "optimizer_state" in raw
     assert raw["config"]["train"]["epochs"] == 1 and raw["model_params"]["channels"] == [4, 8, 16]
     # round trip: the loaded model gives the saved model's scores
@@ -428,12 +467,19 @@ def test_resume_refuses_a_different_model(shards, tmp_path, capsys):
 
 
 def test_time_budget_stops_at_an_epoch_boundary_and_the_next_run_continues(shards, tmp_path):
-    base = ["stage=train", f"data={shards}", f"out={tmp_path}", "train.epochs=3", "train.num_workers=0",
-            "train.val_fraction=0", *TINY_CLI]
+    base = [
+        "stage=train",
+        f"data={shards}",
+        f"out={tmp_path}",
+        "train.epochs=3",
+        "train.num_workers=0",
+        "train.val_fraction=0",
+        *TINY_CLI,
+    ]
     assert main(base + ["train.max_minutes=0.000001"]) == 0
     metrics = tmp_path / "train" / "cpn" / "metrics.jsonl"
     rows = [json.loads(l) for l in metrics.read_text().splitlines()]
-    assert [r["epoch"] for r in rows] == [1] and "val_loss" not in rows[0]     # no validation scenes
+    assert [r["epoch"] for r in rows] == [1] and "val_loss" not in rows[0]  # no validation scenes
     assert main(base) == 0
     assert [json.loads(l)["epoch"] for l in metrics.read_text().splitlines()] == [1, 2, 3]
     # without validation the best checkpoint follows the training loss

@@ -1,4 +1,5 @@
 """TSDF fusion: a rendered sphere against its analytic signed distance, layout, kept volumes."""
+
 import numpy as np
 import pytest
 
@@ -55,11 +56,11 @@ def test_fused_sphere_matches_analytic_distance(sphere_frames, voxel, trunc):
     # the fused zero level of the whole observed sphere lies within a voxel of the sphere
     verts, faces, normals = surface_mesh(tsdf, weight, vol.origin, voxel)
     on_sphere = np.linalg.norm(verts - CENTRE, axis=1) < RADIUS + 3 * voxel
-    on_sphere &= verts[:, 2] > 2 * voxel                     # not the floor
+    on_sphere &= verts[:, 2] > 2 * voxel  # not the floor
     assert on_sphere.sum() > 300
     assert np.abs(np.linalg.norm(verts[on_sphere] - CENTRE, axis=1) - RADIUS).max() < voxel
     outward = (verts[on_sphere] - CENTRE) / np.linalg.norm(verts[on_sphere] - CENTRE, axis=1, keepdims=True)
-    assert np.mean(np.sum(normals[on_sphere] * outward, axis=1)) > 0.9     # normals point to free space
+    assert np.mean(np.sum(normals[on_sphere] * outward, axis=1)) > 0.9  # normals point to free space
 
 
 def test_signs_and_unobserved(sphere_frames):
@@ -70,9 +71,9 @@ def test_signs_and_unobserved(sphere_frames):
     tsdf, weight = vol.tsdf, vol.weight
     P = vol.voxel_centres()
     sd = np.minimum(np.linalg.norm(P - CENTRE, axis=-1) - RADIUS, P[..., 2])
-    assert np.all(tsdf[(sd > 0.03) & (weight > 0)] == 1.0)          # free space far from surfaces
+    assert np.all(tsdf[(sd > 0.03) & (weight > 0)] == 1.0)  # free space far from surfaces
     deep = sd < -0.02
-    assert np.all(weight[deep] == 0) and np.all(tsdf[deep] == 1.0)   # never observed: weight 0, tsdf 1
+    assert np.all(weight[deep] == 0) and np.all(tsdf[deep] == 1.0)  # never observed: weight 0, tsdf 1
     assert weight.max() <= len(depths) and tsdf.min() >= -1.0
 
 
@@ -140,17 +141,16 @@ def test_sample_with_weight_is_trilinear_and_observed_needs_weight():
     cfg = small_cfg()
     origin = volume_origin(cfg)
     c = TSDFVolume.from_config(cfg, "cpu").voxel_centres()
-    field = (0.3 * c[..., 0] - 0.2 * c[..., 1] + 0.5 * c[..., 2]).astype(np.float32)   # linear: exact
+    field = (0.3 * c[..., 0] - 0.2 * c[..., 1] + 0.5 * c[..., 2]).astype(np.float32)  # linear: exact
     weight = np.ones(cfg.shape, np.uint8)
     vol = TSDFVolume.from_arrays(field, origin, cfg.voxel_size_m, cfg.truncation_m, weight=weight)
     pts = np.random.default_rng(0).uniform(origin + 0.01, origin + np.array(cfg.size_m) - 0.01, size=(200, 3))
     val, w = vol.sample_with_weight(pts)
     assert np.allclose(val, pts @ [0.3, -0.2, 0.5], atol=1e-6) and np.all(w == 1)
     val, w = vol.sample_with_weight(np.array([[5.0, 0, 0]]))
-    assert val[0] == 1.0 and w[0] == 0                                                   # outside
+    assert val[0] == 1.0 and w[0] == 0  # outside
     weight[:, :, : cfg.shape[2] // 2] = 0
-    zero = TSDFVolume.from_arrays(np.zeros(cfg.shape, np.float32), origin, cfg.voxel_size_m, cfg.truncation_m,
-                                  weight=weight)
+    zero = TSDFVolume.from_arrays(np.zeros(cfg.shape, np.float32), origin, cfg.voxel_size_m, cfg.truncation_m, weight=weight)
     low, high = np.array([[0.0, 0.0, 0.02]]), np.array([[0.0, 0.0, 0.12]])
     assert not zero.pairs_observed(low, high, 0.5)[0]
     assert zero.pairs_observed(high, high, 0.5)[0]
@@ -197,8 +197,9 @@ def test_one_volume_class_fuses_and_reads_the_stored_arrays_alike(sphere_frames)
     live = vol.copy(floor_z=0.0)
     assert np.array_equal(live.tsdf, vol.tsdf) and live.tsdf is not vol.tsdf and live.floor_z == 0.0
     eff = np.where(vol.weight > 0, vol.tsdf, -1.0)
-    inner = np.all((pts > vol.origin + 0.5 * vol.voxel_size_m)
-                   & (pts < vol.origin + (np.array(cfg.shape) - 0.5) * vol.voxel_size_m), axis=1)
+    inner = np.all(
+        (pts > vol.origin + 0.5 * vol.voxel_size_m) & (pts < vol.origin + (np.array(cfg.shape) - 0.5) * vol.voxel_size_m), axis=1
+    )
     s, inside = live.sample(pts[inner])
     ref_s, _ = _trilinear_reference(eff, np.ones(cfg.shape), vol.origin, vol.voxel_size_m, pts[inner])
     assert inside.all() and np.allclose(s, ref_s, atol=1e-5)

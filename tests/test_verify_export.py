@@ -1,4 +1,5 @@
 """stage=verify finds corrupted datasets and exports; stage=export writes ACRONYM files plain h5py can read."""
+
 from __future__ import annotations
 
 import shutil
@@ -75,7 +76,7 @@ def test_export_acronym_reads_back_with_plain_h5py(tiny_dataset, tmp_path):
             mesh_file = f["object/file"][()].decode()
             scale = float(f["object/scale"][()])
             contacts = np.array(f["grasps/contacts"])
-            between = f["grasps/qualities/datagen/label_source"][()] != 3     # pushed negatives are not
+            between = f["grasps/qualities/datagen/label_source"][()] != 3  # pushed negatives are not
             assert f["gripper/type"][()].decode() == "panda"
             assert float(f["gripper/configuration"][()]) == gripper.finger_travel_m
         assert T.shape[1:] == (4, 4) and len(T) == len(success) == len(contacts) > 0
@@ -101,8 +102,7 @@ def exports(tiny_dataset, tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("fmt,sub", [("acronym", ""), ("acronym", "grasps"), ("scenes", ""),
-                                     ("scenes", "scene_contacts")])
+@pytest.mark.parametrize("fmt,sub", [("acronym", ""), ("acronym", "grasps"), ("scenes", ""), ("scenes", "scene_contacts")])
 def test_verify_accepts_a_fresh_export(exports, fmt, sub, capsys):
     folder = exports / "export" / fmt / "demo" / sub
     assert main(["stage=verify", f"data={folder}", f"out={exports}", *Q]) == 0
@@ -114,11 +114,11 @@ def test_verify_accepts_a_fresh_export(exports, fmt, sub, capsys):
     assert report["format"] == fmt and c["problems"] == 0 and c["positives"] > 0 and c["negatives"] > 0
     assert c["contact_max_off_mesh_mm"] < 0.1
     if fmt == "acronym":
-        assert c["files"] == 2 and c["grasps"] == c["positives"] + c["negatives"] == c["source_physics"] + \
-            c.get("source_collision", 0) + c.get("source_non_antipodal", 0)
+        assert c["files"] == 2 and c["grasps"] == c["positives"] + c["negatives"] == c["source_physics"] + c.get(
+            "source_collision", 0
+        ) + c.get("source_non_antipodal", 0)
     else:
-        assert c["scenes"] == 2 and c["candidates"] == sum(c[f"kind_{k}"] for k in ("positive", "failed", "collides",
-                                                                                     "repaired"))
+        assert c["scenes"] == 2 and c["candidates"] == sum(c[f"kind_{k}"] for k in ("positive", "failed", "collides", "repaired"))
 
 
 def test_verify_finds_broken_acronym_files(exports, tmp_path, capsys):
@@ -126,15 +126,15 @@ def test_verify_finds_broken_acronym_files(exports, tmp_path, capsys):
     shutil.copytree(exports / "export" / "acronym" / "demo", root)
     a, b = sorted((root / "grasps").glob("*.h5"))
     with h5py.File(a, "r+") as f:
-        f["grasps/transforms"][0, :3, :3] *= 1.1                     # not rigid
+        f["grasps/transforms"][0, :3, :3] *= 1.1  # not rigid
         c = f["grasps/contacts"][()]
-        c[1] += 0.01                                                 # 1 cm off the surface
+        c[1] += 0.01  # 1 cm off the surface
         f["grasps/contacts"][...] = c
         del f["gripper/type"]
         f["gripper/type"] = "franka_panda"
     with h5py.File(b, "r+") as f:
-        f["grasps/qualities/flex/object_in_gripper"][...] = 1        # no negative left
-    b.rename(b.with_name(b.name.replace("_1.0.h5", "_2.0.h5")))       # name and object/scale disagree
+        f["grasps/qualities/flex/object_in_gripper"][...] = 1  # no negative left
+    b.rename(b.with_name(b.name.replace("_1.0.h5", "_2.0.h5")))  # name and object/scale disagree
     assert main(["stage=verify", f"data={root}", f"out={tmp_path}", *Q]) == 1
     out = capsys.readouterr().out
     for msg in ("not rigid", "off the mesh surface", "'panda'", "no negative", "differs from object/scale"):

@@ -1,5 +1,6 @@
 """VGN: the grid and grasp conversions, the network overfitting two volumes, its detector on a
 synthetic box, the VGN export and its check, and stage=train train.model=vgn through the CLI."""
+
 from __future__ import annotations
 
 import csv
@@ -50,7 +51,7 @@ def test_resampling_is_trilinear_and_free_above_the_volume():
     origin, vs, shape = np.array([-0.1, -0.1, 0.0]), 0.005, (40, 40, 20)
     idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
     x = origin + (idx + 0.5) * vs
-    field = np.clip((x @ np.array([0.3, -0.2, 0.5]) - 0.01) / 0.05, -1, 1).astype(np.float32)   # linear inside
+    field = np.clip((x @ np.array([0.3, -0.2, 0.5]) - 0.01) / 0.05, -1, 1).astype(np.float32)  # linear inside
     grid = layout.grid_for_volume(origin, shape, vs, resolution=16)
     out = layout.resample_tsdf(field, origin, vs, grid)
     c = grid.centres()
@@ -99,9 +100,9 @@ def test_shard_pairs_become_grasps_in_the_hand_frame(shards):
         p2 = g["pairs/p2"][()][gr["rows"]].astype(np.float64)
     T = gr["T_world_grasp"]
     assert len(T) == len(p1) > 0
-    assert np.allclose(T[:, :3, 3], 0.5 * (p1 + p2))                              # origin the midpoint
+    assert np.allclose(T[:, :3, 3], 0.5 * (p1 + p2))  # origin the midpoint
     y = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1, keepdims=True)
-    assert np.allclose(np.abs(np.sum(T[:, :3, 1] * y, axis=1)), 1)               # y the grasp axis
+    assert np.allclose(np.abs(np.sum(T[:, :3, 1] * y, axis=1)), 1)  # y the grasp axis
     assert np.allclose(np.linalg.det(T[:, :3, :3]), 1)
     # no approach_free in this shard: the top-down frame of angle 0 built in the world
     assert np.allclose(T, geo.grasp_frames(p1, p2, np.zeros(1))[:, 0])
@@ -178,7 +179,7 @@ def test_dataset_augmentation_turns_grid_and_grasps_together(index):
 
     plain = VGNVolumeDataset(index, index.volumes[:1], 32, 0.5, False, 0, 2)
     aug = VGNVolumeDataset(index, index.volumes[:1], 32, 0.5, True, 0, 2)
-    a, b = plain[0], aug[(0, 0)]          # same draws (the generator of epoch 0, index 0)
+    a, b = plain[0], aug[(0, 0)]  # same draws (the generator of epoch 0, index 0)
     assert torch.equal(a["label"], b["label"])
     # the grid value at each grasp's voxel is unchanged by the turn
     va = a["grid"][0][tuple(a["voxel"].T)]
@@ -228,16 +229,17 @@ def test_vgn_detector_returns_ranked_collision_checked_grasps_on_a_box():
     # and one in observed free space 4 cm above the box, where no label ever is (must be masked)
     iup, _ = grid.voxel_of(np.array([[0.0, 0.0, 2 * half[2] + 0.04]]))
     q[tuple(iup[0])] = 0.95
-    down = Rotation.from_matrix(geo.make_transform(np.array([[0, 1.0, 0], [1.0, 0, 0], [0, 0, -1.0]]),
-                                                   np.zeros(3))[:3, :3]).as_quat()   # y = world x, z down
+    down = Rotation.from_matrix(
+        geo.make_transform(np.array([[0, 1.0, 0], [1.0, 0, 0], [0, 0, -1.0]]), np.zeros(3))[:3, :3]
+    ).as_quat()  # y = world x, z down
     quat = np.broadcast_to(down, (40, 40, 40, 4)).copy()
     width = np.full((40, 40, 40), 2 * half[0] / grid.voxel_size_m)
     params = VGNParams(grid_voxel_size_m=grid.voxel_size_m, source_voxel_size_m=vol.voxel_size_m)
     det = VGNDetector(FixedOutputs(params, q, quat, width), Gripper(), min_quality=0.5)
     g = det.detect(vol)
     assert len(g) == 1, g.stats
-    assert g.stats["candidates"] == 2                       # floor and free-space voxels masked, two peaks left
-    assert g.stats["feasible_pairs"] == 1                   # the one beside the box collides
+    assert g.stats["candidates"] == 2  # floor and free-space voxels masked, two peaks left
+    assert g.stats["feasible_pairs"] == 1  # the one beside the box collides
     T = g.T_world_grasp[0]
     assert np.abs(T[:3, 3] - centre).max() <= grid.voxel_size_m
     assert abs(T[:3, 1] @ np.array([1.0, 0, 0])) > 0.99 and T[2, 2] < -0.99
@@ -258,8 +260,20 @@ def test_vgn_detector_returns_ranked_collision_checked_grasps_on_a_box():
 # ----------------------------------------------------------------------------- export
 def test_export_writes_the_vgn_layout_and_its_check_passes_and_fails(shards, tmp_path):
     out = tmp_path / "out"
-    assert main(["stage=export", "format=vgn", f"data={shards}", f"out={out}", "objects=primitive",
-                 "executor=serial", "progress=false"]) == 0
+    assert (
+        main(
+            [
+                "stage=export",
+                "format=vgn",
+                f"data={shards}",
+                f"out={out}",
+                "objects=primitive",
+                "executor=serial",
+                "progress=false",
+            ]
+        )
+        == 0
+    )
     root = out / "export" / "vgn" / "primitive"
     files = sorted((root / "scenes").glob("*.npz"))
     assert len(files) == 4
@@ -275,7 +289,7 @@ def test_export_writes_the_vgn_layout_and_its_check_passes_and_fails(shards, tmp
     assert set(num[:, 8]) == {0.0, 1.0} and np.allclose(np.linalg.norm(num[:, :4], axis=1), 1, atol=1e-6)
     # positions are grid-frame metres: back in the world they are the pairs' midpoints
     assert (num[:, 4:7] >= 0).all() and (num[:, 4:7] <= setup["size"]).all()
-    assert setup["labels"] == "pair"                          # shards alone: no label files beside them
+    assert setup["labels"] == "pair"  # shards alone: no label files beside them
     assert main(["stage=verify", f"data={root}", f"out={out}", "executor=serial", "progress=false"]) == 0
     report = json.loads((out / "verify" / "export-vgn-primitive" / "report.json").read_text())
     assert report["counts"]["grasps"] == len(rows) - 1 and report["counts"]["scenes"] == 4
@@ -297,9 +311,19 @@ def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards,
     from training.kinds import get_kind, load_model
     from training.vgn import VGN
 
-    args = ["stage=train", "train.model=vgn", "train.name=vgn", f"data={shards}", f"out={tmp_path}",
-            "train.epochs=1", "train.num_workers=0", "train.pairs_per_volume=16", "train.val_fraction=0.25",
-            "train.test_fraction=0.25", "progress=false"]
+    args = [
+        "stage=train",
+        "train.model=vgn",
+        "train.name=vgn",
+        f"data={shards}",
+        f"out={tmp_path}",
+        "train.epochs=1",
+        "train.num_workers=0",
+        "train.pairs_per_volume=16",
+        "train.val_fraction=0.25",
+        "train.test_fraction=0.25",
+        "progress=false",
+    ]
     assert main(args) == 0
     run = tmp_path / "train" / "vgn"
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
@@ -312,8 +336,9 @@ def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards,
     observed = 0
     for p in sorted(shards.glob("*.h5")):
         with h5py.File(p, "r") as f:
-            observed += sum(int(f[k]["pairs/observed"][()].sum()) for k in f
-                            if isinstance(f[k], h5py.Group) and f"{p.name}/{k}" in scenes)
+            observed += sum(
+                int(f[k]["pairs/observed"][()].sum()) for k in f if isinstance(f[k], h5py.Group) and f"{p.name}/{k}" in scenes
+            )
     assert test["split"] == "test" and test["pairs"] == observed > 0 and len(scenes) == 1
     assert 0 < test["positives"] < test["pairs"] and 0 <= test["ap"] <= 1
     # the script rewrites the same figures from the run folder alone
@@ -325,9 +350,10 @@ def test_stage_train_vgn_runs_one_epoch_and_writes_a_loadable_checkpoint(shards,
     (run / "test_metrics.json").unlink()
     assert tsr.main([str(run)]) == 0
     again = json.loads((run / "test_metrics.json").read_text())
-    assert {k: again[k] for k in ("pairs", "positives", "ap", "accuracy")} == \
-        {k: test[k] for k in ("pairs", "positives", "ap", "accuracy")}
-    assert tsr.main([str(tmp_path)]) == 2                       # not a run folder
+    assert {k: again[k] for k in ("pairs", "positives", "ap", "accuracy")} == {
+        k: test[k] for k in ("pairs", "positives", "ap", "accuracy")
+    }
+    assert tsr.main([str(tmp_path)]) == 2  # not a run folder
     model, meta = load_model(run / "checkpoints" / "best.pt")
     assert isinstance(model, VGN) and meta["model"] == "vgn" and not model.training
     assert meta["model_params"]["grid_voxel_size_m"] == pytest.approx(0.008)
@@ -352,8 +378,7 @@ def test_a_checkpoint_without_a_model_kind_loads_as_a_cpn(tmp_path):
 
     params = CPNParams(channels=[4, 8], feature_scales=1, head_hidden=[8])
     model = build_cpn(params)
-    save_checkpoint(tmp_path / "old.pt", {"epoch": 1, "model_params": params.to_dict(),
-                                          "model_state": model.state_dict()})
+    save_checkpoint(tmp_path / "old.pt", {"epoch": 1, "model_params": params.to_dict(), "model_state": model.state_dict()})
     loaded, meta = load_model(tmp_path / "old.pt")
     assert isinstance(loaded, CPN) and meta["model"] == "cpn"
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), loaded.state_dict().values(), strict=False))
@@ -366,8 +391,9 @@ def tiny_vgn_checkpoint(path):
 
     torch.manual_seed(0)
     params = VGNParams(channels=[4, 8, 16])
-    save_checkpoint(path, {"epoch": 0, "model": "vgn", "model_params": params.to_dict(),
-                           "model_state": build_vgn(params).state_dict()})
+    save_checkpoint(
+        path, {"epoch": 0, "model": "vgn", "model_params": params.to_dict(), "model_state": build_vgn(params).state_dict()}
+    )
     return path
 
 
@@ -409,7 +435,7 @@ def test_vgn_labels_one_grasp_per_tried_pair_and_approach_angle_from_the_label_f
     assert labels_for(compose(["stage=train", "train.vgn_labels=pair"]), index)[0] is None
     ds = VGNVolumeDataset(index, index.volumes, 64, 0.5, False, 0, 2, labels_dir=folder, quality_threshold=threshold)
     checked = positives = 0
-    for rec in index.volumes[::len(index.volumes) // 2 or 1]:
+    for rec in index.volumes[:: len(index.volumes) // 2 or 1]:
         with h5py.File(rec.shard, "r") as f:
             g = f[rec.scene]
             tab = ds._table(rec, g)
@@ -421,11 +447,10 @@ def test_vgn_labels_one_grasp_per_tried_pair_and_approach_angle_from_the_label_f
             P1, P2, obj = g["pairs/p1"][()], g["pairs/p2"][()], g["pairs/object"][()]
             tried = 0
             for k in np.unique(obj[kind != 3]):
-                lab = labels_format.read(str(folder / f"{ids[k]}.h5"), ("p1", "p2", "physics/trials",
-                                                                       "physics/success")).arrays
+                lab = labels_format.read(str(folder / f"{ids[k]}.h5"), ("p1", "p2", "physics/trials", "physics/success")).arrays
                 tried_k = lab["physics/trials"] > 0
                 rows = np.flatnonzero((obj == k) & (kind != 3))
-                for m in rows:                                           # the pair's label-file row
+                for m in rows:  # the pair's label-file row
                     p1o, p2o = geo.transform_points(geo.invert(T_wo[k]), np.stack([P1[m], P2[m]]))
                     r = int(np.argmin(np.linalg.norm(lab["p1"] - p1o, axis=1) + np.linalg.norm(lab["p2"] - p2o, axis=1)))
                     sel = np.flatnonzero(tab["pair"] == m)
@@ -455,8 +480,10 @@ def test_vgn_export_beside_label_files_writes_one_row_per_tried_angle(tiny_datas
 
     data = tiny_dataset / "scenes" / "demo"
     out = tmp_path / "out"
-    assert main(["stage=export", "format=vgn", f"data={data}", f"out={out}", "objects=demo",
-                 "executor=serial", "progress=false"]) == 0
+    assert (
+        main(["stage=export", "format=vgn", f"data={data}", f"out={out}", "objects=demo", "executor=serial", "progress=false"])
+        == 0
+    )
     root = out / "export" / "vgn" / "demo"
     setup = json.loads((root / "setup.json").read_text())
     assert setup["labels"] == "angle" and setup["format_version"] == 2
@@ -470,8 +497,9 @@ def test_vgn_export_beside_label_files_writes_one_row_per_tried_angle(tiny_datas
                     continue
                 c = scene_candidates(g, tiny_dataset / "labels" / "demo", 0.5, Gripper())
                 seen = g["pairs/observed"][len(g["volume/frames"]) - 1].astype(bool)[c["pair"]]
-                grid = layout.grid_for_volume(g["volume"].attrs["origin"], g["volume/tsdf"].shape[1:],
-                                              float(g["volume"].attrs["voxel_size_m"]))
+                grid = layout.grid_for_volume(
+                    g["volume"].attrs["origin"], g["volume/tsdf"].shape[1:], float(g["volume"].attrs["voxel_size_m"])
+                )
                 local = c["frames"][:, :3, 3] - np.asarray(grid.origin)
                 inside = np.all((local >= 0) & (local < grid.size_m), axis=1)
                 ok = seen & inside & (c["width"] > 0) & (c["width"] <= 0.08)

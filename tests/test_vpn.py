@@ -1,5 +1,6 @@
 """The VPN baseline: frames of surface points and their inverse, the labels it learns from the
 pairs' trials, its dataset and loss, overfitting two volumes, checkpoints and the detector."""
+
 from __future__ import annotations
 
 import math
@@ -37,7 +38,7 @@ from training.vpn import (
 VS = 0.006
 TRUNC = 0.018
 SHAPE = (48, 48, 32)
-ORIGIN = np.array([-0.144, -0.144, -3 * VS])       # three voxel layers below the floor (z = 0)
+ORIGIN = np.array([-0.144, -0.144, -3 * VS])  # three voxel layers below the floor (z = 0)
 TINY = dict(channels=[4, 8, 16], feature_scales=2, head_hidden=[32])
 
 
@@ -56,20 +57,19 @@ def box_sdf(centre, half, R=None):
     def f(x):
         q = np.abs((x - centre) @ R) - half
         return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+
     return f
 
 
 def floor_scene(*sdfs, origin=ORIGIN, shape=SHAPE, vs=VS, trunc=TRUNC):
-    return volume_from_sdf(lambda x: np.minimum.reduce([x[..., 2]] + [f(x) for f in sdfs]), origin, shape, vs,
-                           trunc, floor_z=0.0)
+    return volume_from_sdf(lambda x: np.minimum.reduce([x[..., 2]] + [f(x) for f in sdfs]), origin, shape, vs, trunc, floor_z=0.0)
 
 
 def with_approaches(sc: dict, count: int = 16) -> dict:
     """The shard datasets a scene stage adds per approach angle: which hand poses about each pair's
     axis are free (here the detector's TSDF check of the Franka hand on the scene's cleaner volume)."""
     angles = geo.approach_angles(count)
-    vol = TSDFVolume.from_arrays(sc["volume/tsdf"][-1].astype(np.float32), sc["origin"], sc["voxel_size_m"],
-                                 sc["truncation_m"])
+    vol = TSDFVolume.from_arrays(sc["volume/tsdf"][-1].astype(np.float32), sc["origin"], sc["voxel_size_m"], sc["truncation_m"])
     T = geo.grasp_frames(sc["pairs/p1"], sc["pairs/p2"], angles)
     w = np.linalg.norm(sc["pairs/p2"] - sc["pairs/p1"], axis=1) + 0.01
     free = feasible_poses(vol, GripperPoints(Gripper(), 0.006), T.reshape(-1, 4, 4), np.repeat(w, count))
@@ -105,10 +105,10 @@ def test_bins_cover_a_half_turn_with_the_hand_symmetry():
     centres = bin_angles(K)
     assert np.allclose(centres, np.arange(K) * np.pi / K)
     assert (angle_bin(centres, K) == np.arange(K)).all()
-    assert (angle_bin(centres + np.pi, K) == np.arange(K)).all()                      # half turn: same bin
+    assert (angle_bin(centres + np.pi, K) == np.arange(K)).all()  # half turn: same bin
     assert (angle_bin(centres + 0.49 * np.pi / K, K) == np.arange(K)).all()
     assert (angle_bin(centres - 0.49 * np.pi / K, K) == np.arange(K)).all()
-    assert angle_bin(np.array([np.pi - 1e-3]), K)[0] == 0                           # wraps to bin 0
+    assert angle_bin(np.array([np.pi - 1e-3]), K)[0] == 0  # wraps to bin 0
     for bad in ({"bins": 0}, {"max_tilt_deg": 90.0}, {"depth_tolerance_m": -0.01}, {"feature_scales": 9}):
         with pytest.raises(ValueError):
             VPNParams(**bad)
@@ -133,20 +133,21 @@ def test_point_frames_and_their_inverse_round_trip():
     T = point_frames(p, n, a, depth)
     np.testing.assert_allclose(T[:, :3, 2], -n, atol=1e-12)
     np.testing.assert_allclose(T[:, :3, 3], p - depth * n, atol=1e-12)
-    np.testing.assert_allclose(np.einsum("nij,nik->njk", T[:, :3, :3], T[:, :3, :3]), np.broadcast_to(np.eye(3), (len(p), 3, 3)),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        np.einsum("nij,nik->njk", T[:, :3, :3], T[:, :3, :3]), np.broadcast_to(np.eye(3), (len(p), 3, 3)), atol=1e-12
+    )
     assert np.allclose(np.linalg.det(T[:, :3, :3]), 1.0)
 
     back = grasps_to_points(vol, T, K, depth + 0.02)
     assert back["hit"].all()
-    assert np.abs(np.linalg.norm(back["p"] - p, axis=1)).max() < 0.15 * VS          # the point
+    assert np.abs(np.linalg.norm(back["p"] - p, axis=1)).max() < 0.15 * VS  # the point
     assert np.abs(back["depth"] - depth).max() < 0.15 * VS
     assert np.degrees(back["tilt"]).max() < 3.0
-    assert (back["bin"] == k).all()                                                  # the bin
+    assert (back["bin"] == k).all()  # the bin
     rebuilt = point_frames(back["p"], back["n"], bin_angles(K)[back["bin"]], depth)
-    np.testing.assert_allclose(rebuilt[:, :3, 3], T[:, :3, 3], atol=0.25 * VS)       # the frame
+    np.testing.assert_allclose(rebuilt[:, :3, 3], T[:, :3, 3], atol=0.25 * VS)  # the frame
     assert np.all(np.sum(rebuilt[:, :3, 2] * T[:, :3, 2], -1) > math.cos(math.radians(3)))
-    cos_y = np.abs(np.sum(rebuilt[:, :3, 1] * T[:, :3, 1], -1))                      # y up to its sign
+    cos_y = np.abs(np.sum(rebuilt[:, :3, 1] * T[:, :3, 1], -1))  # y up to its sign
     assert np.all(cos_y >= math.cos(0.5 * np.pi / K + math.radians(3)))
 
 
@@ -158,8 +159,8 @@ def test_pair_grasps_become_point_labels_on_a_box():
     h = 0.015
     p1 = np.array([[-half[0], 0.004, h], [-0.004, -half[1], h]])
     p2 = np.array([[half[0], 0.004, h], [-0.004, half[1], h]])
-    angles = np.array([0.0, 0.5 * np.pi, np.pi])          # straight down, horizontal, from below
-    params = VPNParams(voxel_size_m=VS, bins=8)           # depth 2 cm +- 1 cm, tilt <= 20 deg
+    angles = np.array([0.0, 0.5 * np.pi, np.pi])  # straight down, horizontal, from below
+    params = VPNParams(voxel_size_m=VS, bins=8)  # depth 2 cm +- 1 cm, tilt <= 20 deg
     free = np.array([[True, True, False], [True, False, False]])
     grasps, counts = pair_grasp_points(vol, p1, p2, angles, np.array([1, 1]), np.array([0, 0]), free, params)
     assert counts["grasps"] == 6 and counts["positive"] == 3
@@ -181,10 +182,14 @@ def test_pair_grasps_become_point_labels_on_a_box():
     side = (grasps["pair"] == 0) & (grasps["angle"] == 1)
     assert side.sum() == 1 and abs(grasps["n"][side][0] @ geo.grasp_frames(p1[:1], p2[:1], angles[1:2])[0, 0, :3, 2]) > 0.99
     # colliding angles of a positive pair are negatives of kind 2; failed pairs keep their kind
-    g2, _ = pair_grasp_points(vol, p1, p2, angles, np.array([1, 0]), np.array([0, 1]),
-                              np.array([[False, True, False], [True, True, False]]), params)
-    assert dict(zip(zip(g2["pair"].tolist(), g2["angle"].tolist(), strict=False), g2["kind"].tolist(), strict=False)) == \
-        {(0, 0): 2, (0, 1): 0, (1, 0): 1}
+    g2, _ = pair_grasp_points(
+        vol, p1, p2, angles, np.array([1, 0]), np.array([0, 1]), np.array([[False, True, False], [True, True, False]]), params
+    )
+    assert dict(zip(zip(g2["pair"].tolist(), g2["angle"].tolist(), strict=False), g2["kind"].tolist(), strict=False)) == {
+        (0, 0): 2,
+        (0, 1): 0,
+        (1, 0): 1,
+    }
 
 
 def test_approaches_at_the_contacts_would_never_be_along_the_normal():
@@ -213,6 +218,7 @@ def test_dataset_batches_feed_the_loss(index):
 
     def at(s):
         return sample_grid(s["tsdf"][None], s["w"][None], s["tsdf"].shape[1:])[0, :, 0]
+
     torch.testing.assert_close(at(item), at(plain), atol=1e-4, rtol=0)
     assert torch.equal(item["label"], plain["label"])
     # a loader batch, padded by vpn_collate, goes through the loss and its gradient
@@ -258,11 +264,24 @@ def test_crops_keep_the_grasps_inside_their_window_and_read_the_same_tsdf(index)
 
 
 def test_collate_pads_volumes_without_grasps():
-    a = {"tsdf": torch.zeros(1, 4, 4, 4), "index": torch.tensor(0), "w": torch.ones(3, 3),
-         "bin": torch.tensor([1, 2, 3]), "label": torch.tensor([1.0, 0.0, 1.0]), "width": torch.full((3,), 0.03),
-         "kind": torch.tensor([0, 1, 0])}
-    b = {**a, "index": torch.tensor(1), "w": torch.zeros(0, 3), "bin": torch.zeros(0, dtype=torch.int64),
-         "label": torch.zeros(0), "width": torch.zeros(0), "kind": torch.zeros(0, dtype=torch.int64)}
+    a = {
+        "tsdf": torch.zeros(1, 4, 4, 4),
+        "index": torch.tensor(0),
+        "w": torch.ones(3, 3),
+        "bin": torch.tensor([1, 2, 3]),
+        "label": torch.tensor([1.0, 0.0, 1.0]),
+        "width": torch.full((3,), 0.03),
+        "kind": torch.tensor([0, 1, 0]),
+    }
+    b = {
+        **a,
+        "index": torch.tensor(1),
+        "w": torch.zeros(0, 3),
+        "bin": torch.zeros(0, dtype=torch.int64),
+        "label": torch.zeros(0),
+        "width": torch.zeros(0),
+        "kind": torch.zeros(0, dtype=torch.int64),
+    }
     batch = vpn_collate([a, b])
     assert batch["valid"].tolist() == [[True] * 3, [False] * 3]
     assert batch["w"].shape == (2, 3, 3) and batch["kind"][1].tolist() == [-1] * 3
@@ -323,8 +342,10 @@ def test_vpn_overfits_two_volumes(overfit):
 
 def test_checkpoint_rebuilds_the_same_model(overfit, tmp_path):
     model, ds, _ = overfit
-    path = save_checkpoint(tmp_path / "vpn.pt", {"model": "vpn", "epoch": 1, "model_params": model.params.to_dict(),
-                                                 "model_state": model.state_dict()})
+    path = save_checkpoint(
+        tmp_path / "vpn.pt",
+        {"model": "vpn", "epoch": 1, "model_params": model.params.to_dict(), "model_state": model.state_dict()},
+    )
     ckpt = load_checkpoint(path)
     again = build_vpn(ckpt["model_params"], "cpu")
     again.load_state_dict(ckpt["model_state"])
@@ -352,12 +373,15 @@ def test_radius_nms_keeps_the_best_per_neighbourhood():
 
 def test_detector_returns_ranked_collision_checked_grasps_on_a_box(overfit, tmp_path):
     model, _, _ = overfit
-    path = save_checkpoint(tmp_path / "vpn.pt", {"model": "vpn", "epoch": 1, "model_params": model.params.to_dict(),
-                                                 "model_state": model.state_dict()})
-    vs = model.params.voxel_size_m              # the fixture's 1 cm voxels
+    path = save_checkpoint(
+        tmp_path / "vpn.pt",
+        {"model": "vpn", "epoch": 1, "model_params": model.params.to_dict(), "model_state": model.state_dict()},
+    )
+    vs = model.params.voxel_size_m  # the fixture's 1 cm voxels
     half = np.array([0.025, 0.018, 0.03])
-    vol = floor_scene(box_sdf([0.01, -0.01, half[2]], half), origin=np.array([-0.16, -0.16, -2 * vs]),
-                      shape=(32, 32, 20), vs=vs, trunc=0.03)
+    vol = floor_scene(
+        box_sdf([0.01, -0.01, half[2]], half), origin=np.array([-0.16, -0.16, -2 * vs]), shape=(32, 32, 20), vs=vs, trunc=0.03
+    )
     cfg = Config()
     det = vpn_detector(str(path), cfg, "cpu")
     assert det.name == "vpn"
@@ -369,9 +393,8 @@ def test_detector_returns_ranked_collision_checked_grasps_on_a_box(overfit, tmp_
     np.testing.assert_allclose(np.einsum("gij,gik->gjk", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
     assert np.allclose(np.linalg.det(R), 1.0)
     n, _ = vol.normals(g.p1)
-    np.testing.assert_allclose(g.T_world_grasp[:, :3, 2], -n, atol=1e-9)             # approach along -n
-    np.testing.assert_allclose(g.T_world_grasp[:, :3, 3], g.p1 + model.params.depth_m * g.T_world_grasp[:, :3, 2],
-                               atol=1e-9)
+    np.testing.assert_allclose(g.T_world_grasp[:, :3, 2], -n, atol=1e-9)  # approach along -n
+    np.testing.assert_allclose(g.T_world_grasp[:, :3, 3], g.p1 + model.params.depth_m * g.T_world_grasp[:, :3, 2], atol=1e-9)
     # on the box (no floor points), every pose free of the volume, openings within the hand
     assert np.all(np.abs(g.p1[:, :2] - [0.01, -0.01]) <= half[:2] + vs) and np.all(g.p1[:, 2] > 0.5 * vs)
     params = cfg.eval
@@ -384,8 +407,7 @@ def test_detector_returns_ranked_collision_checked_grasps_on_a_box(overfit, tmp_
     again = det.detect(vol)
     assert np.array_equal(again.T_world_grasp, g.T_world_grasp) and np.array_equal(again.score, g.score)
     # an empty tray gives no grasp
-    assert len(det.detect(floor_scene(origin=np.array([-0.16, -0.16, -2 * vs]), shape=(32, 32, 20), vs=vs,
-                                      trunc=0.03))) == 0
+    assert len(det.detect(floor_scene(origin=np.array([-0.16, -0.16, -2 * vs]), shape=(32, 32, 20), vs=vs, trunc=0.03))) == 0
 
 
 # ------------------------------------------------------------------ through the shared trainer
@@ -401,10 +423,26 @@ def test_stage_train_model_vpn_writes_a_checkpoint_the_detector_loads(index, tmp
     assert VPN_KIND is KIND and models.get_kind("vpn") is VPN_KIND
     assert (VPN_KIND.collate, VPN_KIND.loss, VPN_KIND.detector) == (vpn_collate, vpn_loss, vpn_detector)
     data = index.shards[0].rsplit("/", 1)[0]
-    assert main([f"out={tmp_path}", "stage=train", f"data={data}", "train.model=vpn", "train.name=vpn",
-                 "train.channels=[4,8,16]", "train.feature_scales=2", "train.head_hidden=[16]",
-                 "train.pairs_per_volume=32", "train.epochs=1", "train.num_workers=0", "train.val_fraction=0.5",
-                 "progress=false"]) == 0
+    assert (
+        main(
+            [
+                f"out={tmp_path}",
+                "stage=train",
+                f"data={data}",
+                "train.model=vpn",
+                "train.name=vpn",
+                "train.channels=[4,8,16]",
+                "train.feature_scales=2",
+                "train.head_hidden=[16]",
+                "train.pairs_per_volume=32",
+                "train.epochs=1",
+                "train.num_workers=0",
+                "train.val_fraction=0.5",
+                "progress=false",
+            ]
+        )
+        == 0
+    )
     best = tmp_path / "train" / "vpn" / "checkpoints" / "best.pt"
     model, meta = load_model(best)
     assert isinstance(model, VPN) and meta["model"] == "vpn" and meta["model_params"]["bins"] == VPNParams().bins

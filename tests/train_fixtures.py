@@ -6,6 +6,7 @@ non-antipodal pairs on one object (negative, kind 1) and contacts re-paired acro
 (negative, kind 3). Volume 0 of a scene is noisier and observes a random three quarters of the
 pairs; volume 1 observes all of them.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -49,12 +50,14 @@ def box_pairs(rng, R, centre, half, n):
     q3 = off * (1 - other) + (side * half[1 - axis])[:, None] * other
     m3 = side[:, None] * other
     w = lambda q: centre + q @ R.T  # noqa: E731
-    return [np.concatenate(x) for x in ((w(q1), w(q1)), (w(q2), w(q3)), (m1 @ R.T, m1 @ R.T), (m2 @ R.T, m3 @ R.T))] + \
-        [np.r_[np.zeros(n), np.ones(n)].astype(np.uint8)]
+    return [np.concatenate(x) for x in ((w(q1), w(q1)), (w(q2), w(q3)), (m1 @ R.T, m1 @ R.T), (m2 @ R.T, m3 @ R.T))] + [
+        np.r_[np.zeros(n), np.ones(n)].astype(np.uint8)
+    ]
 
 
-def make_scene(rng: np.random.Generator, shape=(32, 32, 24), voxel_size_m=0.01, truncation_m=0.03,
-               pairs_per_object=24, volumes=2) -> dict:
+def make_scene(
+    rng: np.random.Generator, shape=(32, 32, 24), voxel_size_m=0.01, truncation_m=0.03, pairs_per_object=24, volumes=2
+) -> dict:
     """One synthetic scene as a dict of the shard's datasets (and 'origin', 'voxel_size_m', 'truncation_m')."""
     shape = tuple(int(s) for s in shape)
     ext = np.array(shape) * voxel_size_m
@@ -76,9 +79,11 @@ def make_scene(rng: np.random.Generator, shape=(32, 32, 24), voxel_size_m=0.01, 
     noise = [0.05, 0.01]
     tsdf = np.stack([np.clip(clean + rng.normal(0, noise[v % 2], clean.shape), -1, 1) for v in range(volumes)])
 
-    parts = [sphere_pairs(rng, centres[0], radii[0], pairs_per_object),
-             sphere_pairs(rng, centres[1], radii[1], pairs_per_object),
-             box_pairs(rng, R, centres[2], half, pairs_per_object)]
+    parts = [
+        sphere_pairs(rng, centres[0], radii[0], pairs_per_object),
+        sphere_pairs(rng, centres[1], radii[1], pairs_per_object),
+        box_pairs(rng, R, centres[2], half, pairs_per_object),
+    ]
     p1, p2, n1, n2, kind = (np.concatenate(x) for x in zip(*parts, strict=False))
     obj = np.repeat(np.arange(3), 2 * pairs_per_object).astype(np.int16)
     # re-paired negatives: the first contact of a positive pair on one object with the second
@@ -87,23 +92,33 @@ def make_scene(rng: np.random.Generator, shape=(32, 32, 24), voxel_size_m=0.01, 
     o = rng.integers(0, 3, n_re)
     i1 = o * 2 * pairs_per_object + rng.integers(0, pairs_per_object, n_re)
     i2 = (o + 1) % 3 * 2 * pairs_per_object + rng.integers(0, pairs_per_object, n_re)
-    p1 = np.concatenate([p1, p1[i1]]); n1 = np.concatenate([n1, n1[i1]])  # noqa: E702
-    p2 = np.concatenate([p2, p2[i2]]); n2 = np.concatenate([n2, n2[i2]])  # noqa: E702
+    p1 = np.concatenate([p1, p1[i1]])
+    n1 = np.concatenate([n1, n1[i1]])  # noqa: E702
+    p2 = np.concatenate([p2, p2[i2]])
+    n2 = np.concatenate([n2, n2[i2]])  # noqa: E702
     kind = np.concatenate([kind, np.full(n_re, 3, np.uint8)])
     obj = np.concatenate([obj, obj[i1]])
     m = len(kind)
     observed = np.ones((volumes, m), bool)
     observed[0] = rng.random(m) < 0.75
-    T = np.stack([make_transform(np.eye(3), centres[0]), make_transform(np.eye(3), centres[1]),
-                  make_transform(R, centres[2])])
+    T = np.stack([make_transform(np.eye(3), centres[0]), make_transform(np.eye(3), centres[1]), make_transform(R, centres[2])])
     return {
-        "objects/id": np.array(["sphere_a", "sphere_b", "box"]), "objects/T_world_object": T,
-        "volume/tsdf": tsdf.astype(np.float16), "volume/frames": np.linspace(6, 20, volumes).astype(np.int16),
-        "pairs/p1": p1.astype(np.float32), "pairs/p2": p2.astype(np.float32),
-        "pairs/n1": n1.astype(np.float32), "pairs/n2": n2.astype(np.float32),
-        "pairs/object": obj, "pairs/label": (kind == 0).astype(np.uint8), "pairs/kind": kind,
-        "pairs/quality": (kind == 0).astype(np.float32), "pairs/observed": observed,
-        "origin": origin, "voxel_size_m": voxel_size_m, "truncation_m": truncation_m,
+        "objects/id": np.array(["sphere_a", "sphere_b", "box"]),
+        "objects/T_world_object": T,
+        "volume/tsdf": tsdf.astype(np.float16),
+        "volume/frames": np.linspace(6, 20, volumes).astype(np.int16),
+        "pairs/p1": p1.astype(np.float32),
+        "pairs/p2": p2.astype(np.float32),
+        "pairs/n1": n1.astype(np.float32),
+        "pairs/n2": n2.astype(np.float32),
+        "pairs/object": obj,
+        "pairs/label": (kind == 0).astype(np.uint8),
+        "pairs/kind": kind,
+        "pairs/quality": (kind == 0).astype(np.float32),
+        "pairs/observed": observed,
+        "origin": origin,
+        "voxel_size_m": voxel_size_m,
+        "truncation_m": truncation_m,
     }
 
 

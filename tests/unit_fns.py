@@ -1,4 +1,5 @@
 """Module-level unit functions for the executor tests (workers import them by name)."""
+
 from __future__ import annotations
 
 import json

@@ -7,6 +7,7 @@ suppression (:func:`radius_nms`) of the feasible candidates, the result type (:c
 with its step timer (:class:`Timer`), and the one tail from candidates to grasps
 (:func:`screened_grasps`). torch is imported where the lookups run.
 """
+
 from __future__ import annotations
 
 import time
@@ -16,7 +17,7 @@ import numpy as np
 
 from datagen.tsdf import TSDFVolume
 
-MAX_POINTS_PER_CHUNK = 1 << 21    # gripper points looked up per vectorised batch
+MAX_POINTS_PER_CHUNK = 1 << 21  # gripper points looked up per vectorised batch
 
 
 @dataclass
@@ -43,13 +44,20 @@ class Grasps:
 
     @classmethod
     def empty(cls, timings=None, stats=None) -> Grasps:
-        return cls(np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)),
-                   np.zeros(0, dtype=np.int64), dict(timings or {}), dict(stats or {}))
+        return cls(
+            np.zeros((0, 4, 4)),
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            np.zeros(0, dtype=np.int64),
+            dict(timings or {}),
+            dict(stats or {}),
+        )
 
 
 class Timer:
     """Seconds per named step of one detection (``lap`` after each step, ``done`` at the end)."""
-
 
     def __init__(self):
         self.t = {}
@@ -77,9 +85,9 @@ class GripperPoints:
         p0 = gripper.surface_points(0.0, spacing_m)
         p1 = gripper.surface_points(gripper.max_opening_m, spacing_m)
         side = np.round((p1[:, 1] - p0[:, 1]) / (0.5 * gripper.max_opening_m)).astype(np.int64)
-        self.palm = p0[side == 0]                                          # (Pp,3) hand frame
-        self.finger = p0[side != 0]                                        # (Pf,3) at width 0
-        self.finger_side = side[side != 0].astype(np.float64)             # (Pf,) +1 left, -1 right
+        self.palm = p0[side == 0]  # (Pp,3) hand frame
+        self.finger = p0[side != 0]  # (Pf,3) at width 0
+        self.finger_side = side[side != 0].astype(np.float64)  # (Pf,) +1 left, -1 right
         self.gripper = gripper
 
     def fingers_at(self, width_m: np.ndarray) -> np.ndarray:
@@ -90,12 +98,19 @@ class GripperPoints:
         return pts
 
 
-FULL = (("finger", 4), ("finger", 1), ("palm", 8), ("palm", 1))   # (part, point stride) cascade
+FULL = (("finger", 4), ("finger", 1), ("palm", 8), ("palm", 1))  # (part, point stride) cascade
 SCREEN = (("finger", 4), ("palm", 8))
 
 
-def feasible_poses(volume: TSDFVolume, gp: GripperPoints, T_world_grasp: np.ndarray, width_m: np.ndarray,
-                   chunk_points: int = 1 << 21, stages=FULL, clearance_m: float = 0.0) -> np.ndarray:
+def feasible_poses(
+    volume: TSDFVolume,
+    gp: GripperPoints,
+    T_world_grasp: np.ndarray,
+    width_m: np.ndarray,
+    chunk_points: int = 1 << 21,
+    stages=FULL,
+    clearance_m: float = 0.0,
+) -> np.ndarray:
     """Which grasp poses keep the whole gripper in free space.
 
     T_world_grasp: (M,4,4) grasp frames; width_m: (M,) openings. Returns (M,) bool: grasp centre
@@ -113,8 +128,8 @@ def feasible_poses(volume: TSDFVolume, gp: GripperPoints, T_world_grasp: np.ndar
     if M == 0:
         return ok
     T = gp.gripper.hand_poses(T_world_grasp)
-    R = torch.from_numpy(np.ascontiguousarray(T[:, :3, :3], dtype=np.float32))      # (M,3,3)
-    t = torch.from_numpy(np.ascontiguousarray(T[:, :3, 3], dtype=np.float32))       # (M,3)
+    R = torch.from_numpy(np.ascontiguousarray(T[:, :3, :3], dtype=np.float32))  # (M,3,3)
+    t = torch.from_numpy(np.ascontiguousarray(T[:, :3, 3], dtype=np.float32))  # (M,3)
     half = torch.from_numpy(0.5 * np.clip(np.asarray(width_m, dtype=np.float32), 0, gp.gripper.max_opening_m))
     finger = torch.from_numpy(gp.finger.astype(np.float32))
     side = torch.from_numpy(gp.finger_side.astype(np.float32))
@@ -126,8 +141,7 @@ def feasible_poses(volume: TSDFVolume, gp: GripperPoints, T_world_grasp: np.ndar
             if len(idx) == 0:
                 break
             if part == "finger":
-                free = volume.poses_free(R[idx], t[idx], finger[::stride], (half[idx], side[::stride]), chunk_points,
-                                         clearance_m)
+                free = volume.poses_free(R[idx], t[idx], finger[::stride], (half[idx], side[::stride]), chunk_points, clearance_m)
             else:
                 free = volume.poses_free(R[idx], t[idx], palm[::stride], None, chunk_points, clearance_m)
             okt[idx] = free
@@ -140,15 +154,21 @@ def middle_angle(frames: np.ndarray, allowed: np.ndarray) -> np.ndarray:
     frames (C,A,4,4), allowed (C,A) bool -> (C,) angle index: the allowed approach vector with the
     largest dot product with the mean allowed approach (the most clearance on both sides).
     Rows with nothing allowed get index 0."""
-    z = frames[..., :3, 2]                                                  # (C,A,3)
-    mean = np.sum(z * allowed[..., None], axis=1)                           # (C,3)
+    z = frames[..., :3, 2]  # (C,A,3)
+    mean = np.sum(z * allowed[..., None], axis=1)  # (C,3)
     dots = np.where(allowed, np.einsum("cak,ck->ca", z, mean), -np.inf)
     return np.argmax(dots, axis=1)
 
 
-def select_approaches(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray, width_m: np.ndarray,
-                      chunk_points: int = 1 << 21, verify_rounds: int = 3,
-                      clearance_m: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def select_approaches(
+    volume: TSDFVolume,
+    gp: GripperPoints,
+    frames: np.ndarray,
+    width_m: np.ndarray,
+    chunk_points: int = 1 << 21,
+    verify_rounds: int = 3,
+    clearance_m: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Approach selection for candidate pairs, exact for the poses it returns.
 
     frames (C,A,4,4) grasp frames per pair and approach angle; width_m (C,) openings. Every pose
@@ -159,12 +179,11 @@ def select_approaches(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray,
     exists), angle (C,) int (its index) and screened (C,A) bool."""
     C, A = frames.shape[:2]
     flat = frames.reshape(C * A, 4, 4)
-    screened = feasible_poses(volume, gp, flat, np.repeat(width_m, A), chunk_points, SCREEN,
-                              clearance_m).reshape(C, A)
+    screened = feasible_poses(volume, gp, flat, np.repeat(width_m, A), chunk_points, SCREEN, clearance_m).reshape(C, A)
     allowed = screened.copy()
     ok = np.zeros(C, dtype=bool)
     angle = np.zeros(C, dtype=np.int64)
-    for _ in range(verify_rounds):                       # rounds, each over every unresolved pair
+    for _ in range(verify_rounds):  # rounds, each over every unresolved pair
         todo = np.nonzero(~ok & allowed.any(axis=1))[0]
         if len(todo) == 0:
             break
@@ -179,8 +198,7 @@ def select_approaches(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray,
 BLOCKED = ("centre_outside", "floor", "wall", "unobserved", "object", "dense_points")
 
 
-def blocking_causes(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray, width_m: np.ndarray,
-                    max_angles: int = 8) -> dict:
+def blocking_causes(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray, width_m: np.ndarray, max_angles: int = 8) -> dict:
     """Why candidate pairs have no free approach, for the "no grasp" diagnosis.
 
     frames (C,A,4,4) grasp frames of the rejected candidates at their approach angles (at most
@@ -196,14 +214,14 @@ def blocking_causes(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray, w
     C, A = frames.shape[:2]
     if C == 0:
         return out
-    frames = frames[:, ::max(1, -(-A // max_angles))]
+    frames = frames[:, :: max(1, -(-A // max_angles))]
     A = frames.shape[1]
     flat = frames.reshape(C * A, 4, 4)
-    T = gp.gripper.hand_poses(flat)                                           # (M,4,4) hand frames
+    T = gp.gripper.hand_poses(flat)  # (M,4,4) hand frames
     w = np.repeat(np.asarray(width_m, dtype=np.float64), A)
     palm = gp.palm[::8]
     local = np.concatenate([gp.fingers_at(w)[:, ::4], np.broadcast_to(palm, (len(w),) + palm.shape)], axis=1)
-    pts = np.matmul(local, np.transpose(T[:, :3, :3], (0, 2, 1))) + T[:, None, :3, 3]   # (M,P,3) world
+    pts = np.matmul(local, np.transpose(T[:, :3, :3], (0, 2, 1))) + T[:, None, :3, 3]  # (M,P,3) world
     blocked = ~volume.free(pts)
     xy_in = np.all((pts[..., :2] >= volume.origin[:2]) & (pts[..., :2] <= volume.upper[:2]), axis=-1)
     floor = pts[..., 2] < volume.floor_z + 0.5 * volume.voxel_size_m
@@ -211,18 +229,19 @@ def blocking_causes(volume: TSDFVolume, gp: GripperPoints, frames: np.ndarray, w
     rest = ~floor & ~wall
     unobs = rest & volume.contains(pts) & (volume.observed(pts) <= 0.5) if volume.weight is not None else np.zeros_like(rest)
     obj = rest & ~unobs
-    counts = np.stack([(blocked & c).sum(axis=1) for c in (floor, wall, unobs, obj)], axis=1)   # (M,4)
+    counts = np.stack([(blocked & c).sum(axis=1) for c in (floor, wall, unobs, obj)], axis=1)  # (M,4)
     centre = flat[:, :3, 3]
     cause = np.where(counts.sum(axis=1) == 0, 5, 1 + np.argmax(counts, axis=1))
     cause = np.where(centre[:, 2] <= volume.floor_z, 1, cause)
-    cause = np.where(~volume.contains(centre), 0, cause)                       # (M,) index into BLOCKED
-    per = (cause.reshape(C, A)[..., None] == np.arange(len(BLOCKED))).sum(axis=1)    # (C,6)
+    cause = np.where(~volume.contains(centre), 0, cause)  # (M,) index into BLOCKED
+    per = (cause.reshape(C, A)[..., None] == np.arange(len(BLOCKED))).sum(axis=1)  # (C,6)
     top = np.bincount(np.argmax(per, axis=1), minlength=len(BLOCKED))
     return {k: int(v) for k, v in zip(BLOCKED, top, strict=False)}
 
 
-def cluster_grasps(centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radius_m: float,
-                   max_grasps: int) -> tuple[np.ndarray, np.ndarray]:
+def cluster_grasps(
+    centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radius_m: float, max_grasps: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Greedy density clustering of the feasible candidates.
 
     centres (C,3) grasp centres, score (C,), ok (C,) bool feasible. The density of a candidate
@@ -236,10 +255,10 @@ def cluster_grasps(centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radiu
         return empty, empty
     c = centres[cand]
     s = np.maximum(score[cand], 1e-9)
-    near = np.sum((c[:, None, :] - c[None, :, :]) ** 2, axis=-1) <= radius_m ** 2   # (C',C')
+    near = np.sum((c[:, None, :] - c[None, :, :]) ** 2, axis=-1) <= radius_m**2  # (C',C')
     remaining = np.ones(len(cand), dtype=bool)
     chosen, sizes = [], []
-    for _ in range(max_grasps):                                   # one iteration per cluster
+    for _ in range(max_grasps):  # one iteration per cluster
         if not remaining.any():
             break
         density = near[:, remaining] @ s[remaining]
@@ -253,8 +272,9 @@ def cluster_grasps(centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radiu
     return np.asarray(chosen, dtype=np.int64), np.asarray(sizes, dtype=np.int64)
 
 
-def radius_nms(centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radius_m: float,
-               max_grasps: int) -> tuple[np.ndarray, np.ndarray]:
+def radius_nms(
+    centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radius_m: float, max_grasps: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Greedy non-maximum suppression: the best feasible candidate, then the best one farther
     than ``radius_m`` from every chosen, ... up to ``max_grasps``. centres (C, 3), score (C,), ok
     (C,) bool. Returns indices (G,) best first and the feasible candidates each one suppressed
@@ -267,11 +287,11 @@ def radius_nms(centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radius_m:
     c = centres[cand]
     alive = np.ones(len(cand), dtype=bool)
     chosen, sizes = [], []
-    for _ in range(max_grasps):                   # one iteration per kept grasp
+    for _ in range(max_grasps):  # one iteration per kept grasp
         if not alive.any():
             break
-        i = int(np.argmax(alive))                 # best remaining (cand is sorted)
-        near = alive & (np.sum((c - c[i]) ** 2, axis=-1) <= radius_m ** 2)
+        i = int(np.argmax(alive))  # best remaining (cand is sorted)
+        near = alive & (np.sum((c - c[i]) ** 2, axis=-1) <= radius_m**2)
         chosen.append(cand[i])
         sizes.append(int(near.sum()))
         alive &= ~near
@@ -282,10 +302,23 @@ def radius_nms(centres: np.ndarray, score: np.ndarray, ok: np.ndarray, radius_m:
 SELECTIONS = ("cluster", "nms", "ranked")
 
 
-def screened_grasps(volume: TSDFVolume, points: GripperPoints, frames: np.ndarray, opening_m: np.ndarray,
-                    score: np.ndarray, p1: np.ndarray, p2: np.ndarray, params, stats: dict, tm: Timer, *,
-                    selection: str = "cluster", counted: str = "pairs", lap: str | None = "cluster",
-                    count_screened_pairs: bool = False) -> Grasps:
+def screened_grasps(
+    volume: TSDFVolume,
+    points: GripperPoints,
+    frames: np.ndarray,
+    opening_m: np.ndarray,
+    score: np.ndarray,
+    p1: np.ndarray,
+    p2: np.ndarray,
+    params,
+    stats: dict,
+    tm: Timer,
+    *,
+    selection: str = "cluster",
+    counted: str = "pairs",
+    lap: str | None = "cluster",
+    count_screened_pairs: bool = False,
+) -> Grasps:
     """The tail every detector shares: approach selection -> its counts -> what blocked the
     approaches when none is free -> clustering or non-maximum suppression -> :class:`Grasps`.
 
@@ -298,13 +331,14 @@ def screened_grasps(volume: TSDFVolume, points: GripperPoints, frames: np.ndarra
     ``cluster`` (:func:`cluster_grasps` on the grasp centres), ``nms`` (:func:`radius_nms`) or
     ``ranked`` (the feasible candidates in their given order, up to ``max_grasps``, each a
     cluster of one). ``lap``: the timer's name for the selection step (None: not timed apart)."""
-    ok, angle, screened = select_approaches(volume, points, frames, opening_m, MAX_POINTS_PER_CHUNK,
-                                            clearance_m=params.clearance_m)
+    ok, angle, screened = select_approaches(
+        volume, points, frames, opening_m, MAX_POINTS_PER_CHUNK, clearance_m=params.clearance_m
+    )
     stats["screened_poses"] = int(screened.sum())
     if count_screened_pairs:
         stats["screened_pairs"] = int(screened.any(axis=1).sum())
     stats[f"feasible_{counted}"] = int(ok.sum())
-    if not ok.any():        # no grasp: say what blocked the approaches (only then: it costs a detection's worth)
+    if not ok.any():  # no grasp: say what blocked the approaches (only then: it costs a detection's worth)
         stats.update({f"blocked_{k}": v for k, v in blocking_causes(volume, points, frames, opening_m).items()})
     tm.lap("approach")
     if selection == "cluster":

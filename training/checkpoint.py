@@ -16,6 +16,7 @@ older files keep working):
 * ``history``: the per-epoch metrics (as in ``metrics.jsonl``); ``best``: epoch and metric of the
   best validation epoch so far.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -32,9 +33,13 @@ FORMAT_VERSION = 1
 
 def save_checkpoint(path, payload: dict) -> Path:
     """Write ``payload`` (plain types and tensors) atomically to ``path``."""
-    payload = {"format": FORMAT, "format_version": FORMAT_VERSION,
-               "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-               "torch_version": str(torch.__version__), **payload}
+    payload = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "torch_version": str(torch.__version__),
+        **payload,
+    }
     with atomic_output(path) as tmp:
         torch.save(payload, tmp)
     return Path(path)
@@ -59,13 +64,17 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - a clear message for any unreadable file
-        raise ValueError(f"checkpoint {path} cannot be read as a weights-only torch file ({_load_reason(e)}); "
-                         f"a file that needs more than tensors and plain types is never loaded") from None
+        raise ValueError(
+            f"checkpoint {path} cannot be read as a weights-only torch file ({_load_reason(e)}); "
+            f"a file that needs more than tensors and plain types is never loaded"
+        ) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ValueError(f"{path} is not a CPN checkpoint (no format={FORMAT!r})")
     if int(ckpt.get("format_version", -1)) != FORMAT_VERSION:
-        raise ValueError(f"{path}: checkpoint format_version {ckpt.get('format_version')} is not supported "
-                         f"(this reader knows {FORMAT_VERSION})")
+        raise ValueError(
+            f"{path}: checkpoint format_version {ckpt.get('format_version')} is not supported "
+            f"(this reader knows {FORMAT_VERSION})"
+        )
     return ckpt
 
 

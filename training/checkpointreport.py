@@ -3,6 +3,7 @@ prevalence and on the trainer's balanced draw (:func:`evaluate_pairs`), on the t
 (:func:`test_split_report`), and whether the shards' objects are held out from its training
 (:func:`held_out_status`). The figures themselves are :mod:`training.classification`'s.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -17,25 +18,36 @@ from training.kinds import get_kind, load_model
 from training.metrics import binary_metrics
 
 
-def evaluate_pairs(checkpoint, data_dir, device: str = "cpu", pairs_per_volume: int = 512,
-                   positive_fraction: float = 0.5, seed: int = 0) -> dict:
+def evaluate_pairs(
+    checkpoint, data_dir, device: str = "cpu", pairs_per_volume: int = 512, positive_fraction: float = 0.5, seed: int = 0
+) -> dict:
     """Natural-prevalence and balanced figures of a checkpoint on a folder of scene shards."""
     model, meta = load_model(checkpoint, device)
     index = index_shards(find_shards(data_dir))
     trained_vs = (meta.get("volume") or {}).get("voxel_size_m")
     if trained_vs and abs(trained_vs - index.voxel_size_m) > 0.01 * trained_vs:
-        raise ValueError(f"{data_dir}: {index.voxel_size_m * 1000:.1f} mm voxels, the checkpoint was trained on "
-                         f"{trained_vs * 1000:.1f} mm")
+        raise ValueError(
+            f"{data_dir}: {index.voxel_size_m * 1000:.1f} mm voxels, the checkpoint was trained on {trained_vs * 1000:.1f} mm"
+        )
     records = index.volumes
     prob, label, kind, rows = score_volumes(model, index, records, device)
     natural = natural_metrics(prob, label, kind)
     pick = balanced_draw(index, records, rows, label, pairs_per_volume, positive_fraction, seed)
     bal = binary_metrics(prob[pick], label[pick])
-    return {"checkpoint": str(checkpoint), "data": str(data_dir), "volumes": len(records),
-            "scenes": len(index.scene_keys), "natural": natural,
-            "balanced": {"label": f"balanced: {pairs_per_volume} pairs per volume re-drawn to "
-                                  f"{positive_fraction:.0%} positives (with repeats), as the trainer's validation",
-                         "pairs": int(len(pick)), "ap": bal["ap"], "accuracy": bal["accuracy"]}}
+    return {
+        "checkpoint": str(checkpoint),
+        "data": str(data_dir),
+        "volumes": len(records),
+        "scenes": len(index.scene_keys),
+        "natural": natural,
+        "balanced": {
+            "label": f"balanced: {pairs_per_volume} pairs per volume re-drawn to "
+            f"{positive_fraction:.0%} positives (with repeats), as the trainer's validation",
+            "pairs": int(len(pick)),
+            "ap": bal["ap"],
+            "accuracy": bal["accuracy"],
+        },
+    }
 
 
 def test_split_report(checkpoint, index, records, device: str = "cpu", cfg=None) -> dict | None:
@@ -49,8 +61,13 @@ def test_split_report(checkpoint, index, records, device: str = "cpu", cfg=None)
         return None
     prob, label, kind = kind_of.score_volumes(model, cfg, index, records, device)
     out = natural_metrics(prob, label, kind)
-    out.update(split="test", checkpoint=str(checkpoint), epoch=int(meta.get("epoch", 0)),
-               volumes=len(records), scenes=len({r.scene_key for r in records}))
+    out.update(
+        split="test",
+        checkpoint=str(checkpoint),
+        epoch=int(meta.get("epoch", 0)),
+        volumes=len(records),
+        scenes=len({r.scene_key for r in records}),
+    )
     return out
 
 

@@ -17,6 +17,7 @@ Use it on shards the model was neither trained nor selected on (a separate test 
 scenes, other objects): ``scripts/classification_report.py CHECKPOINT SHARD_DIR``
 (:mod:`training.checkpointreport` gives these figures of a checkpoint file).
 """
+
 from __future__ import annotations
 
 import h5py
@@ -41,7 +42,7 @@ def score_volumes(model, index, records, device="cpu", chunk: int = 16384):
     dev = torch.device(device)
     files = {}
     try:
-        for vi, rec in enumerate(records):                                # volumes
+        for vi, rec in enumerate(records):  # volumes
             f = files.get(rec.shard) or files.setdefault(rec.shard, h5py.File(rec.shard, "r"))
             g = f[rec.scene]
             observed = g["pairs/observed"][rec.v].astype(bool)
@@ -55,15 +56,23 @@ def score_volumes(model, index, records, device="cpu", chunk: int = 16384):
             w2 = (g["pairs/p2"][()][sel].astype(np.float64) - origin) / vs
             with torch.no_grad():
                 feats = model.features(tsdf)
-                out = [torch.sigmoid(model.score(feats, torch.as_tensor(w1[s:s + chunk], dtype=torch.float32,
-                                                                         device=dev)[None],
-                                                 torch.as_tensor(w2[s:s + chunk], dtype=torch.float32,
-                                                                 device=dev)[None])).float().cpu().numpy().ravel()
-                       for s in range(0, len(sel), chunk)]
+                out = [
+                    torch.sigmoid(
+                        model.score(
+                            feats,
+                            torch.as_tensor(w1[s : s + chunk], dtype=torch.float32, device=dev)[None],
+                            torch.as_tensor(w2[s : s + chunk], dtype=torch.float32, device=dev)[None],
+                        )
+                    )
+                    .float()
+                    .cpu()
+                    .numpy()
+                    .ravel()
+                    for s in range(0, len(sel), chunk)
+                ]
             probs.append(np.concatenate(out))
             labels.append(g["pairs/label"][()][sel].astype(bool))
-            kinds.append(g["pairs/kind"][()][sel].astype(np.int64) if "pairs/kind" in g
-                         else np.where(labels[-1], 0, 1))
+            kinds.append(g["pairs/kind"][()][sel].astype(np.int64) if "pairs/kind" in g else np.where(labels[-1], 0, 1))
             rows.append(np.stack([np.full(len(sel), vi), sel], axis=1))
     finally:
         for f in files.values():
@@ -80,26 +89,38 @@ def natural_metrics(prob: np.ndarray, label: np.ndarray, kind: np.ndarray, thres
     kind = np.asarray(kind, dtype=np.int64)
     pred = prob >= threshold
     m = binary_metrics(prob, y, threshold)
-    out = {"pairs": int(len(y)), "positives": int(y.sum()), "prevalence": float(y.mean()) if len(y) else None,
-           "ap": m["ap"], "accuracy": rate(int((pred == y).sum()), len(y)),
-           "precision": m["precision"], "recall": m["recall"], "threshold": threshold, "by_kind": {}}
+    out = {
+        "pairs": int(len(y)),
+        "positives": int(y.sum()),
+        "prevalence": float(y.mean()) if len(y) else None,
+        "ap": m["ap"],
+        "accuracy": rate(int((pred == y).sum()), len(y)),
+        "precision": m["precision"],
+        "recall": m["recall"],
+        "threshold": threshold,
+        "by_kind": {},
+    }
     for k in np.unique(kind):
         sel = kind == k
-        row = {"pairs": int(sel.sum()), "accuracy": rate(int((pred[sel] == y[sel]).sum()), int(sel.sum())),
-               "mean_score": float(prob[sel].mean())}
-        if not y[sel].all():          # a negative kind: positives against this kind alone
+        row = {
+            "pairs": int(sel.sum()),
+            "accuracy": rate(int((pred[sel] == y[sel]).sum()), int(sel.sum())),
+            "mean_score": float(prob[sel].mean()),
+        }
+        if not y[sel].all():  # a negative kind: positives against this kind alone
             both = y | sel
             row["ap_vs_positives"] = average_precision(prob[both], y[both])
         out["by_kind"][kind_name(k)] = row
     return out
 
 
-def balanced_draw(index, records, rows: np.ndarray, label: np.ndarray, pairs_per_volume: int,
-                  positive_fraction: float, seed: int) -> np.ndarray:
+def balanced_draw(
+    index, records, rows: np.ndarray, label: np.ndarray, pairs_per_volume: int, positive_fraction: float, seed: int
+) -> np.ndarray:
     """Indices into the flat arrays of the trainer's balanced draw (``draw_pairs`` per volume,
     the validation stream), so the balanced figure is the one the trainer reports."""
     picks = []
-    for vi in range(len(records)):                                     # volumes
+    for vi in range(len(records)):  # volumes
         rows_v = np.flatnonzero(rows[:, 0] == vi)
         if len(rows_v) == 0:
             continue

@@ -2,6 +2,7 @@
 detectors and closed-loop evaluation (``training.detector`` and ``training.evaluate`` read the
 eval section directly). ``eval`` is also a Hydra group (``conf/eval/``). Nested in the root
 schema (:class:`datagen.config.Config`)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -9,42 +10,42 @@ from typing import ClassVar, List, Optional
 
 from datagen.configbase import bounded, check_positive
 
-MODEL_KINDS = ("cpn", "vgn", "vpn")     # training/kinds.py REGISTRY
+MODEL_KINDS = ("cpn", "vgn", "vpn")  # training/kinds.py REGISTRY
 
 
 @dataclass
 class TrainConfig:
-    name: str = "cpn"                    # run name: out/train/<name>
+    name: str = "cpn"  # run name: out/train/<name>
     epochs: int = bounded(20, ge=1)
-    batch_volumes: int = bounded(2, ge=1)               # volumes per optimisation step
-    pairs_per_volume: int = bounded(512, ge=1)          # pairs drawn per volume (paper: 512)
-    positive_fraction: float = 0.5       # of those, positive (paper: half)
-    lr: float = bounded(5e-4, gt=0)                     # Adam (paper: 5e-4)
+    batch_volumes: int = bounded(2, ge=1)  # volumes per optimisation step
+    pairs_per_volume: int = bounded(512, ge=1)  # pairs drawn per volume (paper: 512)
+    positive_fraction: float = 0.5  # of those, positive (paper: half)
+    lr: float = bounded(5e-4, gt=0)  # Adam (paper: 5e-4)
     weight_decay: float = bounded(0.0, ge=0)
-    schedule: str = "cosine"             # cosine | step | constant learning-rate schedule per epoch
-    lr_final_fraction: float = 0.05      # cosine: the last epoch's lr as a fraction of lr
-    step_epochs: int = 0                 # step: lr x 0.1 every this many epochs (0: a third of the run)
-    preset: str = "cpu"                  # U-Net widths: cpu 8-16-32-64-128 | paper 16-32-64-128-256
-    channels: List[int] = field(default_factory=list)   # explicit widths per level (overrides preset)
-    feature_scales: int = bounded(4, ge=1)              # finest decoder scales sampled at each contact
+    schedule: str = "cosine"  # cosine | step | constant learning-rate schedule per epoch
+    lr_final_fraction: float = 0.05  # cosine: the last epoch's lr as a fraction of lr
+    step_epochs: int = 0  # step: lr x 0.1 every this many epochs (0: a third of the run)
+    preset: str = "cpu"  # U-Net widths: cpu 8-16-32-64-128 | paper 16-32-64-128-256
+    channels: List[int] = field(default_factory=list)  # explicit widths per level (overrides preset)
+    feature_scales: int = bounded(4, ge=1)  # finest decoder scales sampled at each contact
     head_hidden: List[int] = field(default_factory=lambda: [128, 128])  # pair MLP (paper: 128-128)
-    pair_geometry: bool = True           # add symmetric pair geometry (width, normal alignment) to the head
-    val_fraction: float = 0.2            # fraction of scenes (never pairs) held out for validation
-    test_fraction: float = 0.0           # fraction of scenes held out as a test split (never trained or selected on)
+    pair_geometry: bool = True  # add symmetric pair geometry (width, normal alignment) to the head
+    val_fraction: float = 0.2  # fraction of scenes (never pairs) held out for validation
+    test_fraction: float = 0.0  # fraction of scenes held out as a test split (never trained or selected on)
     crop_voxels: List[int] = field(default_factory=list)  # train on (X, Y, Z) crops around pairs ([]: whole volumes)
-    class_weighted: bool = False         # BCE weights so both classes of a batch weigh the same
-    augment: bool = True                 # flips in x/y and 90-degree rotations about z (train only)
-    num_workers: int = 2                 # DataLoader worker processes (0: in the training process)
-    device: str = "auto"                 # auto | cpu | cuda
-    threads: int = 0                     # torch intra-op CPU threads (0: half the cores, at least 1)
-    amp: bool = True                     # mixed precision (CUDA only)
-    checkpoint_every: int = bounded(1, ge=1)            # epochs between numbered checkpoints (last.pt every epoch)
-    keep_checkpoints: int = 3            # numbered checkpoints kept (0: all)
-    max_minutes: float = bounded(0.0, ge=0)             # stop after the epoch that passes this budget (0: no limit)
-    resume: bool = True                  # continue from checkpoints/last.pt when it exists
+    class_weighted: bool = False  # BCE weights so both classes of a batch weigh the same
+    augment: bool = True  # flips in x/y and 90-degree rotations about z (train only)
+    num_workers: int = 2  # DataLoader worker processes (0: in the training process)
+    device: str = "auto"  # auto | cpu | cuda
+    threads: int = 0  # torch intra-op CPU threads (0: half the cores, at least 1)
+    amp: bool = True  # mixed precision (CUDA only)
+    checkpoint_every: int = bounded(1, ge=1)  # epochs between numbered checkpoints (last.pt every epoch)
+    keep_checkpoints: int = 3  # numbered checkpoints kept (0: all)
+    max_minutes: float = bounded(0.0, ge=0)  # stop after the epoch that passes this budget (0: no limit)
+    resume: bool = True  # continue from checkpoints/last.pt when it exists
     # --- model kind (training/kinds.py): one loop and one checkpoint format for all
-    model: str = "cpn"                   # cpn | vgn | vpn
-    vgn_labels: str = "auto"             # vgn: angle (one grasp per tried pair x approach angle, from the label files) | pair | auto (angle where the label files are found)
+    model: str = "cpn"  # cpn | vgn | vpn
+    vgn_labels: str = "auto"  # vgn: angle (one grasp per tried pair x approach angle, from the label files) | pair | auto (angle where the label files are found)
 
     PRESETS: ClassVar[dict] = {"cpu": [8, 16, 32, 64, 128], "paper": [16, 32, 64, 128, 256]}
 
@@ -64,8 +65,9 @@ class TrainConfig:
         if not (0 <= self.val_fraction < 1):
             out.append(("train.val_fraction", f"must be in [0, 1), got {self.val_fraction}"))
         if not (0 <= self.test_fraction < 1) or self.val_fraction + self.test_fraction >= 1:
-            out.append(("train.test_fraction", f"must be in [0, 1) with val_fraction + test_fraction < 1, "
-                                               f"got {self.test_fraction}"))
+            out.append(
+                ("train.test_fraction", f"must be in [0, 1) with val_fraction + test_fraction < 1, got {self.test_fraction}")
+            )
         if self.crop_voxels and (len(self.crop_voxels) != 3 or any(int(c) < 16 for c in self.crop_voxels)):
             out.append(("train.crop_voxels", f"must be [] or three sizes >= 16 voxels, got {list(self.crop_voxels)!r}"))
         if not self.channels and self.preset not in self.PRESETS:
@@ -74,8 +76,9 @@ class TrainConfig:
         if self.channels and (len(ch) < 2 or any(c < 1 for c in ch)):
             out.append(("train.channels", f"must be >= 2 positive widths, got {list(self.channels)!r}"))
         elif ch and self.feature_scales > len(ch) - 1:
-            out.append(("train.feature_scales", f"must be <= {len(ch) - 1} (decoder levels of channels {ch}), "
-                                                f"got {self.feature_scales}"))
+            out.append(
+                ("train.feature_scales", f"must be <= {len(ch) - 1} (decoder levels of channels {ch}), got {self.feature_scales}")
+            )
         if not self.head_hidden or any(h < 1 for h in self.head_hidden):
             out.append(("train.head_hidden", f"must be positive widths, got {list(self.head_hidden)!r}"))
         if self.num_workers < 0:
@@ -94,8 +97,8 @@ class TrainConfig:
 
 
 EVAL_PROTOCOLS = ("single_grasp", "clutter_removal")
-EVAL_METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal", "truth_antipodal")   # training/detector.py METHODS
-LEARNED_METHODS = MODEL_KINDS                                    # methods that need a checkpoint
+EVAL_METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal", "truth_antipodal")  # training/detector.py METHODS
+LEARNED_METHODS = MODEL_KINDS  # methods that need a checkpoint
 
 
 @dataclass
@@ -127,7 +130,7 @@ class EvalTargets:
 @dataclass
 class EvalConfig:
     name: str = "default"
-    checkpoint: Optional[str] = None     # default: the shipped checkpoint
+    checkpoint: Optional[str] = None  # default: the shipped checkpoint
     # checkpoint: the TSDF volume of the CPN checkpoint's training data (its voxel and truncation;
     # the network refuses other voxel sizes) | config: the volume.* section as given
     volume: str = "checkpoint"
@@ -135,53 +138,53 @@ class EvalConfig:
     # single_grasp (Table 1: one grasp per scene, AS / CFR / GSR over eval.scenes scenes per level),
     # clutter_removal (Table 2: clear the tray, GSR / GCR over eval.rounds rounds per level).
     protocols: List[str] = field(default_factory=lambda: ["single_grasp", "clutter_removal"])
-    scenes: int = 4                      # single_grasp: independent scenes per clutter level
-    rounds: int = 1                      # clutter_removal: rounds per clutter level (the first scenes)
+    scenes: int = 4  # single_grasp: independent scenes per clutter level
+    rounds: int = 1  # clutter_removal: rounds per clutter level (the first scenes)
     object_counts: List[int] = field(default_factory=lambda: [5, 10, 20])
-    allow_seen_objects: bool = False     # report on the checkpoint's training objects (marked "seen objects")
-    failure_strips: int = 4              # image strips of failed attempts in the report
+    allow_seen_objects: bool = False  # report on the checkpoint's training objects (marked "seen objects")
+    failure_strips: int = 4  # image strips of failed attempts in the report
     methods: List[str] = field(default_factory=lambda: ["cpn", "antipodal", "normal"])
     top_fraction: float = 0.003
-    approach_angles: int = bounded(32, ge=1)            # over pi
+    approach_angles: int = bounded(32, ge=1)  # over pi
     cluster_radius_m: float = bounded(0.02, gt=0)
     width_margin_m: float = bounded(0.01, ge=0)
-    clearance_m: float = bounded(0.0, ge=0)             # TSDF check: the hand's points this far from the fused surface
+    clearance_m: float = bounded(0.0, ge=0)  # TSDF check: the hand's points this far from the fused surface
     max_failures: int = bounded(3, ge=1)
-    single_shot: bool = False            # also each method's single-shot variant (all views, then one detection)
+    single_shot: bool = False  # also each method's single-shot variant (all views, then one detection)
     # detector (training/detector.py)
-    min_width_m: float = bounded(0.004, ge=0)           # pairs narrower than this are ray-march artefacts
-    max_contacts: int = 20000            # marching-cubes vertices kept (even stride subsample)
-    march_step_voxels: float = bounded(0.5, gt=0)       # ray-march step along -n, in voxels
-    batch_pairs: int = 8192              # pairs per scorer call
-    min_candidates: int = 64             # top-k floor when the top fraction keeps fewer pairs
-    max_candidates: int = 256            # top-k cap on pairs checked for approach collisions
-    point_spacing_m: float = bounded(0.006, gt=0)       # gripper surface-point spacing for the TSDF check
-    max_grasps: int = 8                  # ranked grasps returned (one per cluster)
-    normal_depth_m: float = bounded(0.02, ge=0)         # normal baseline: grasp centre this far inside along -n
-    normal_width_m: float = bounded(0.08, gt=0)         # normal baseline: fixed opening width
-    normal_points: int = 512             # normal baseline: surface points tried
+    min_width_m: float = bounded(0.004, ge=0)  # pairs narrower than this are ray-march artefacts
+    max_contacts: int = 20000  # marching-cubes vertices kept (even stride subsample)
+    march_step_voxels: float = bounded(0.5, gt=0)  # ray-march step along -n, in voxels
+    batch_pairs: int = 8192  # pairs per scorer call
+    min_candidates: int = 64  # top-k floor when the top fraction keeps fewer pairs
+    max_candidates: int = 256  # top-k cap on pairs checked for approach collisions
+    point_spacing_m: float = bounded(0.006, gt=0)  # gripper surface-point spacing for the TSDF check
+    max_grasps: int = 8  # ranked grasps returned (one per cluster)
+    normal_depth_m: float = bounded(0.02, ge=0)  # normal baseline: grasp centre this far inside along -n
+    normal_width_m: float = bounded(0.08, gt=0)  # normal baseline: fixed opening width
+    normal_points: int = 512  # normal baseline: surface points tried
     # closed loop (training/evaluate.py)
-    frames: int = 4                      # depth views per attempt (closed loop and single shot)
-    max_attempts: int = 0                # per method and round; 0: 2 x objects + 2
+    frames: int = 4  # depth views per attempt (closed loop and single shot)
+    max_attempts: int = 0  # per method and round; 0: 2 x objects + 2
     camera_offset_m: List[float] = field(default_factory=lambda: [0.05, 0.0, 0.0])  # eye-in-hand camera, hand frame
-    approach_m: float = bounded(0.08, ge=0)             # pre-grasp stand-off along the approach axis
-    lift_m: float = bounded(0.2, ge=0)                  # lift height after closing (the tray walls are 0.06 m)
-    move_speed_m_s: float = 0.5          # hand speed between views and to the pre-grasp pose
+    approach_m: float = bounded(0.08, ge=0)  # pre-grasp stand-off along the approach axis
+    lift_m: float = bounded(0.2, ge=0)  # lift height after closing (the tray walls are 0.06 m)
+    move_speed_m_s: float = 0.5  # hand speed between views and to the pre-grasp pose
     turn_speed_rad_s: float = 3.0
     approach_speed_m_s: float = 0.1
     lift_speed_m_s: float = 0.2
     close_s: float = 0.6
     hold_s: float = bounded(0.4, ge=0)
     timestep_s: float = 0.002
-    min_finger_gap_m: float = bounded(0.002, ge=0)      # fingers closer than this at the end: nothing held
-    strip: bool = True                   # image strip of the first round (strip.png)
-    device: str = "auto"                 # CPN: auto | cpu | cuda
-    cpn_min_score: float = 0.5           # CPN pairs below this probability are never grasped
+    min_finger_gap_m: float = bounded(0.002, ge=0)  # fingers closer than this at the end: nothing held
+    strip: bool = True  # image strip of the first round (strip.png)
+    device: str = "auto"  # CPN: auto | cpu | cuda
+    cpn_min_score: float = 0.5  # CPN pairs below this probability are never grasped
     # --- learned baselines (training/kinds.py): one checkpoint per learned method other than cpn
     checkpoints: LearnedCheckpoints = field(default_factory=lambda: LearnedCheckpoints())
-    vgn_min_quality: float = 0.5         # VGN voxels below this quality are never grasped
-    vgn_nms_voxels: int = bounded(3, ge=1)             # VGN non-maximum suppression window, voxels per side
-    targets: EvalTargets = field(default_factory=lambda: EvalTargets())   # checked in report.md
+    vgn_min_quality: float = 0.5  # VGN voxels below this quality are never grasped
+    vgn_nms_voxels: int = bounded(3, ge=1)  # VGN non-maximum suppression window, voxels per side
+    targets: EvalTargets = field(default_factory=lambda: EvalTargets())  # checked in report.md
 
     def check(self):
         out = []
@@ -214,17 +217,17 @@ class EvalConfig:
             out.append(("eval.camera_offset_m", f"must have 3 values, got {list(self.camera_offset_m)!r}"))
         if self.max_attempts < 0:
             out.append(("eval.max_attempts", f"must be >= 0, got {self.max_attempts}"))
-        for k in ("move_speed_m_s", "turn_speed_rad_s", "approach_speed_m_s", "lift_speed_m_s", "timestep_s",
-                  "close_s"):
+        for k in ("move_speed_m_s", "turn_speed_rad_s", "approach_speed_m_s", "lift_speed_m_s", "timestep_s", "close_s"):
             check_positive(getattr(self, k), f"eval.{k}", out)
         if self.device not in ("auto", "cpu", "cuda"):
             out.append(("eval.device", f"must be auto, cpu or cuda, got {self.device!r}"))
-        for k in ("frames", "max_contacts", "batch_pairs", "min_candidates", "max_candidates", "max_grasps",
-                  "normal_points"):
+        for k in ("frames", "max_contacts", "batch_pairs", "min_candidates", "max_candidates", "max_grasps", "normal_points"):
             if getattr(self, k) < 1:
                 out.append((f"eval.{k}", f"must be >= 1, got {getattr(self, k)}"))
         if self.min_candidates > self.max_candidates:
-            out.append(("eval.min_candidates", f"must be <= eval.max_candidates ({self.max_candidates}), got {self.min_candidates}"))
+            out.append(
+                ("eval.min_candidates", f"must be <= eval.max_candidates ({self.max_candidates}), got {self.min_candidates}")
+            )
         if self.rounds < 0 or ("clutter_removal" in self.protocols and self.rounds < 1):
             out.append(("eval.rounds", f"must be >= 1 with the clutter_removal protocol, got {self.rounds}"))
         if not self.object_counts or any(c < 1 for c in self.object_counts):

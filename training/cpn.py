@@ -20,6 +20,7 @@ Architecture (widths ``c_0 .. c_{L-1}``, ``L = len(channels)``):
   4 symmetric geometric features of the pair (see :func:`pair_geometry`), then an MLP
   (hidden 128-128) to one logit per pair.
 """
+
 from __future__ import annotations
 
 import math
@@ -42,13 +43,13 @@ class CPNParams:
     """Hyper-parameters of a CPN; stored in every checkpoint (plain types only)."""
 
     channels: list[int] = field(default_factory=lambda: list(PRESETS["cpu"]))
-    feature_scales: int = 4          # finest decoder scales sampled at each contact
+    feature_scales: int = 4  # finest decoder scales sampled at each contact
     head_hidden: list[int] = field(default_factory=lambda: [128, 128])
-    pair_geometry: bool = True       # add the symmetric geometric pair features to the head
-    max_groups: int = 8              # GroupNorm groups (at most; a divisor of the width)
-    negative_slope: float = 0.01     # LeakyReLU
-    voxel_size_m: float = 0.006      # of the training volumes: converts widths to metres
-    width_scale_m: float = 0.08      # widths are divided by this (the gripper's max opening)
+    pair_geometry: bool = True  # add the symmetric geometric pair features to the head
+    max_groups: int = 8  # GroupNorm groups (at most; a divisor of the width)
+    negative_slope: float = 0.01  # LeakyReLU
+    voxel_size_m: float = 0.006  # of the training volumes: converts widths to metres
+    width_scale_m: float = 0.08  # widths are divided by this (the gripper's max opening)
 
     def __post_init__(self):
         self.channels = [int(c) for c in self.channels]
@@ -56,8 +57,9 @@ class CPNParams:
         if len(self.channels) < 2:
             raise ValueError(f"channels: a U-Net needs at least 2 levels, got {self.channels}")
         if not 1 <= self.feature_scales <= len(self.channels) - 1:
-            raise ValueError(f"feature_scales must be in [1, {len(self.channels) - 1}] for channels "
-                             f"{self.channels}, got {self.feature_scales}")
+            raise ValueError(
+                f"feature_scales must be in [1, {len(self.channels) - 1}] for channels {self.channels}, got {self.feature_scales}"
+            )
 
     @property
     def decoder_channels(self) -> list[int]:
@@ -134,8 +136,9 @@ def tsdf_gradient(tsdf: torch.Tensor) -> torch.Tensor:
     return torch.cat([gx, gy, gz], dim=1)
 
 
-def pair_geometry(w1: torch.Tensor, w2: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor,
-                  voxel_size_m: float, width_scale_m: float) -> torch.Tensor:
+def pair_geometry(
+    w1: torch.Tensor, w2: torch.Tensor, n1: torch.Tensor, n2: torch.Tensor, voxel_size_m: float, width_scale_m: float
+) -> torch.Tensor:
     """Symmetric geometric features of pairs: (B, M, 4).
 
     w1, w2 (B, M, 3) grid coordinates; n1, n2 (B, M, 3) unit outward normals (here from the TSDF
@@ -148,8 +151,10 @@ def pair_geometry(w1: torch.Tensor, w2: torch.Tensor, n1: torch.Tensor, n2: torc
     d = delta / width.clamp_min(1e-6)
     a = -(n1 * d).sum(-1, keepdim=True)
     b = (n2 * d).sum(-1, keepdim=True)
-    return torch.cat([width * (voxel_size_m / width_scale_m), torch.minimum(a, b), torch.maximum(a, b),
-                      (n1 * n2).sum(-1, keepdim=True)], dim=-1)
+    return torch.cat(
+        [width * (voxel_size_m / width_scale_m), torch.minimum(a, b), torch.maximum(a, b), (n1 * n2).sum(-1, keepdim=True)],
+        dim=-1,
+    )
 
 
 class CPN(nn.Module):
@@ -175,7 +180,7 @@ class CPN(nn.Module):
         for lvl in range(len(ch) - 2, -1, -1):
             blocks.append(ConvBlock(below + ch[lvl], dec[lvl], p))
             below = dec[lvl]
-        self.dec = nn.ModuleList(blocks[::-1])   # index = level
+        self.dec = nn.ModuleList(blocks[::-1])  # index = level
         layers, cin = [], p.head_inputs
         for h in p.head_hidden:
             layers += [nn.Linear(cin, h), nn.LeakyReLU(p.negative_slope, inplace=True)]
@@ -228,8 +233,7 @@ class CPN(nn.Module):
         if self.params.pair_geometry:
             n1 = F.normalize(sample_grid(feats["grad"], w1, feats["size"]), dim=-1, eps=1e-6)
             n2 = F.normalize(sample_grid(feats["grad"], w2, feats["size"]), dim=-1, eps=1e-6)
-            parts.append(pair_geometry(w1, w2, n1, n2, self.params.voxel_size_m,
-                                       self.params.width_scale_m).to(a.dtype))
+            parts.append(pair_geometry(w1, w2, n1, n2, self.params.voxel_size_m, self.params.width_scale_m).to(a.dtype))
         return self.head(torch.cat(parts, dim=-1)).squeeze(-1)
 
     def forward(self, tsdf: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor) -> torch.Tensor:
@@ -252,7 +256,7 @@ class CPN(nn.Module):
             out = []
             with torch.no_grad():
                 for i in range(0, w1.shape[0], chunk):
-                    out.append(torch.sigmoid(self.score(feats, w1[None, i:i + chunk], w2[None, i:i + chunk])[0]))
+                    out.append(torch.sigmoid(self.score(feats, w1[None, i : i + chunk], w2[None, i : i + chunk])[0]))
             return (torch.cat(out) if out else w1.new_zeros(0)).cpu().numpy().astype(np.float32)
 
         return score
@@ -268,8 +272,11 @@ def encode_volume(model: nn.Module, tsdf, origin, voxel_size_m: float, device, l
 
     trained = model.params.voxel_size_m
     if abs(float(voxel_size_m) - trained) > 0.01 * trained:
-        warnings.warn(f"{label} trained on {trained * 1000:.1f} mm voxels is applied to "
-                      f"{float(voxel_size_m) * 1000:.1f} mm voxels; its scores may be meaningless", stacklevel=3)
+        warnings.warn(
+            f"{label} trained on {trained * 1000:.1f} mm voxels is applied to "
+            f"{float(voxel_size_m) * 1000:.1f} mm voxels; its scores may be meaningless",
+            stacklevel=3,
+        )
     dev = torch.device(device)
     grid = torch.as_tensor(np.ascontiguousarray(tsdf), dtype=torch.float32, device=dev)[None, None]
     was_training = model.training
@@ -301,12 +308,12 @@ def conv_macs(params: CPNParams, shape_xyz) -> int:
     ch, dec = params.channels, params.decoder_channels
     total, cin = 0, 1
     for lvl, c in enumerate(ch):
-        n = vox / 8 ** lvl
+        n = vox / 8**lvl
         total += n * 27 * (cin * c + c * c)
         cin = c
     below = ch[-1]
     for lvl in range(len(ch) - 2, -1, -1):
-        n = vox / 8 ** lvl
+        n = vox / 8**lvl
         total += n * 27 * ((below + ch[lvl]) * dec[lvl] + dec[lvl] * dec[lvl])
         below = dec[lvl]
     return int(total)

@@ -2,6 +2,7 @@
 ``train.*`` and the training volumes, the module (:mod:`training.cpn`), its pair dataset, loss,
 detector and the test split's scores. Registered by :mod:`training.kinds`.
 """
+
 from __future__ import annotations
 
 import torch
@@ -18,9 +19,14 @@ NAME = "cpn"
 
 def model_params(tcfg, voxel_size_m: float, max_opening_m: float = 0.08) -> CPNParams:
     """CPN hyper-parameters from the train config and the training volumes' voxel size."""
-    return CPNParams(channels=tcfg.resolved_channels(), feature_scales=tcfg.feature_scales,
-                     head_hidden=list(tcfg.head_hidden), pair_geometry=tcfg.pair_geometry,
-                     voxel_size_m=float(voxel_size_m), width_scale_m=float(max_opening_m))
+    return CPNParams(
+        channels=tcfg.resolved_channels(),
+        feature_scales=tcfg.feature_scales,
+        head_hidden=list(tcfg.head_hidden),
+        pair_geometry=tcfg.pair_geometry,
+        voxel_size_m=float(voxel_size_m),
+        width_scale_m=float(max_opening_m),
+    )
 
 
 def params(cfg, index) -> dict:
@@ -29,16 +35,21 @@ def params(cfg, index) -> dict:
 
 def dataset(cfg, index, records, augment: bool, seed: int, stream: int):
     t = cfg.train
-    return VolumePairDataset(index, records, t.pairs_per_volume, t.positive_fraction, augment, seed, stream,
-                             crop=list(t.crop_voxels) or None)
+    return VolumePairDataset(
+        index, records, t.pairs_per_volume, t.positive_fraction, augment, seed, stream, crop=list(t.crop_voxels) or None
+    )
 
 
 def loss(model, b: dict) -> tuple:
     logits = model(b["tsdf"], b["w1"], b["w2"])
     weighted = bool(getattr(model, "train_options", {}).get("class_weighted", False))
     value = bce_loss(logits.float(), b["label"], weighted)
-    return (value, torch.sigmoid(logits.detach().float()).cpu().numpy().ravel(), b["label"].cpu().numpy().ravel(),
-            b["kind"].cpu().numpy().ravel())
+    return (
+        value,
+        torch.sigmoid(logits.detach().float()).cpu().numpy().ravel(),
+        b["label"].cpu().numpy().ravel(),
+        b["kind"].cpu().numpy().ravel(),
+    )
 
 
 def detector(path, cfg, device="cpu"):

@@ -41,6 +41,7 @@ from its own stream (``round(test_fraction * n)``, at least 1 when ``test_fracti
 there are 3 scenes or more) and splits the rest as above with the same number of validation
 scenes as the whole set would give; with ``test_fraction = 0`` it equals :func:`split_scenes`.
 """
+
 from __future__ import annotations
 
 import math
@@ -67,11 +68,11 @@ _PAIR_DATASETS = ("pairs/p1", "pairs/p2", "pairs/n1", "pairs/n2", "pairs/label",
 
 @dataclass(frozen=True)
 class VolumeRecord:
-    shard: str            # path of the shard file
-    scene: str            # scene group name in the shard
-    v: int                # volume index in the scene
-    positives: int        # observed positive pairs in this volume
-    negatives: int        # observed negative pairs in this volume
+    shard: str  # path of the shard file
+    scene: str  # scene group name in the shard
+    v: int  # volume index in the scene
+    positives: int  # observed positive pairs in this volume
+    negatives: int  # observed negative pairs in this volume
 
     @property
     def scene_key(self) -> str:
@@ -80,14 +81,14 @@ class VolumeRecord:
 
 @dataclass
 class ShardIndex:
-    shards: list                  # shard paths, sorted
-    volumes: list                 # [VolumeRecord]
-    shape: tuple                  # (X, Y, Z) of every volume
+    shards: list  # shard paths, sorted
+    volumes: list  # [VolumeRecord]
+    shape: tuple  # (X, Y, Z) of every volume
     voxel_size_m: float
     truncation_m: float
-    origins: dict = field(default_factory=dict)   # scene key -> (3,) float64 origin, metres world
+    origins: dict = field(default_factory=dict)  # scene key -> (3,) float64 origin, metres world
     shard_info: list = field(default_factory=list)  # [{name, bytes, config_hash, created, scenes}]
-    empty_volumes: int = 0        # volumes without any observed pair (left out)
+    empty_volumes: int = 0  # volumes without any observed pair (left out)
 
     @property
     def scene_keys(self) -> list:
@@ -102,8 +103,10 @@ def find_shards(data_dir) -> list:
     """Sorted scene shard paths (``*.h5``) in a scenes folder."""
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
-        raise FileNotFoundError(f"data: {data_dir} is not a folder of scene shards; run stage=scenes first "
-                                f"or pass data=DIR (a folder <out>/scenes/<set>)")
+        raise FileNotFoundError(
+            f"data: {data_dir} is not a folder of scene shards; run stage=scenes first "
+            f"or pass data=DIR (a folder <out>/scenes/<set>)"
+        )
     shards = sorted(p for p in data_dir.glob("*.h5") if not p.name.startswith("."))
     if not shards:
         raise FileNotFoundError(f"data: no scene shards (*.h5) in {data_dir}; run stage=scenes first")
@@ -123,7 +126,6 @@ def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", 
     with ``mismatch="warn"`` logged). A scene held by two files is always refused."""
     import h5py
 
-
     volumes, origins, info = [], {}, []
     owner: dict = {}
     shape = voxel = trunc = None
@@ -135,17 +137,25 @@ def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", 
             scenes = sorted(k for k in f if isinstance(f[k], h5py.Group))
             for sid in scenes:
                 if sid in owner:
-                    raise ValueError(f"data: scene {sid} is in both {owner[sid]} and {path} (a copied shard?); "
-                                     f"one scene in two files would be both trained and validated on")
+                    raise ValueError(
+                        f"data: scene {sid} is in both {owner[sid]} and {path} (a copied shard?); "
+                        f"one scene in two files would be both trained and validated on"
+                    )
                 owner[sid] = path
             entry = (expected or {}).get(path.name)
             if entry is not None:
                 problems = count_disagreements(entry, scene_counts(f), "index.json")
                 if problems:
                     mismatch_problem(f"{path}: " + "; ".join(problems), mismatch, log)
-            info.append({"name": path.name, "bytes": path.stat().st_size,
-                         "config_hash": _str(f.attrs.get("config_hash", "")),
-                         "created": _str(f.attrs.get("created", "")), "scenes": len(scenes)})
+            info.append(
+                {
+                    "name": path.name,
+                    "bytes": path.stat().st_size,
+                    "config_hash": _str(f.attrs.get("config_hash", "")),
+                    "created": _str(f.attrs.get("created", "")),
+                    "scenes": len(scenes),
+                }
+            )
             for sid in scenes:
                 g = f[sid]
                 for name in ("volume/tsdf",) + _PAIR_DATASETS:
@@ -162,14 +172,18 @@ def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", 
                 if shape is None:
                     shape, voxel, trunc, first = s, vs, tr, f"{path.name}/{sid}"
                 elif s != shape or not math.isclose(vs, voxel, rel_tol=1e-6):
-                    raise ValueError(f"{path}: scene {sid} has a {s} volume of {vs * 1000:.3f} mm voxels but "
-                                     f"{first} has {shape} of {voxel * 1000:.3f} mm; one training run needs one grid")
+                    raise ValueError(
+                        f"{path}: scene {sid} has a {s} volume of {vs * 1000:.3f} mm voxels but "
+                        f"{first} has {shape} of {voxel * 1000:.3f} mm; one training run needs one grid"
+                    )
                 observed = g["pairs/observed"][()].astype(bool)
                 label = g["pairs/label"][()].astype(bool)
                 m = label.shape[0]
                 if observed.shape != (tsdf.shape[0], m) or g["pairs/p1"].shape != (m, 3):
-                    raise ValueError(f"{path}: scene {sid}: pairs/observed {observed.shape}, pairs/label ({m},), "
-                                     f"pairs/p1 {g['pairs/p1'].shape} and volume/tsdf {tsdf.shape} disagree")
+                    raise ValueError(
+                        f"{path}: scene {sid}: pairs/observed {observed.shape}, pairs/label ({m},), "
+                        f"pairs/p1 {g['pairs/p1'].shape} and volume/tsdf {tsdf.shape} disagree"
+                    )
                 key = f"{path.name}/{sid}"
                 origins[key] = origin
                 pos = (observed & label).sum(1)
@@ -183,8 +197,7 @@ def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", 
         raise ValueError(f"data: the shards {[str(p) for p in paths]} hold no scenes")
     if not volumes:
         raise ValueError("data: no volume of the shards has an observed pair to train on")
-    return ShardIndex([str(p) for p in sorted(Path(p) for p in paths)], volumes, shape, voxel, trunc,
-                      origins, info, empty)
+    return ShardIndex([str(p) for p in sorted(Path(p) for p in paths)], volumes, shape, voxel, trunc, origins, info, empty)
 
 
 def _str(v) -> str:
@@ -273,8 +286,9 @@ def apply_transform(tsdf: np.ndarray, points: list, vectors: list, turns: int, f
 
 
 # ------------------------------------------------------------------------------- the dataset
-def draw_pairs(rng: np.random.Generator, positives: np.ndarray, negatives: np.ndarray, count: int,
-               positive_fraction: float) -> np.ndarray:
+def draw_pairs(
+    rng: np.random.Generator, positives: np.ndarray, negatives: np.ndarray, count: int, positive_fraction: float
+) -> np.ndarray:
     """Indices (count,) of pairs: ``round(fraction * count)`` from ``positives`` and the rest from
     ``negatives``; each class uses all its pairs before repeating any (see module doc)."""
     if len(positives) == 0 and len(negatives) == 0:
@@ -304,8 +318,17 @@ class VolumePairDataset(Dataset):
     augmented grid's axes); ``label`` (P,) float32 1 = positive; ``kind`` (P,) int64 the pair kind;
     ``index`` () int64 the sample index."""
 
-    def __init__(self, index: ShardIndex, records: list, pairs_per_volume: int, positive_fraction: float,
-                 augment: bool, seed: int, stream: int = _STREAM_TRAIN, crop=None):
+    def __init__(
+        self,
+        index: ShardIndex,
+        records: list,
+        pairs_per_volume: int,
+        positive_fraction: float,
+        augment: bool,
+        seed: int,
+        stream: int = _STREAM_TRAIN,
+        crop=None,
+    ):
         self.index = index
         self.crop = tuple(int(c) for c in crop) if crop else None
         self.records = list(records)
@@ -317,10 +340,20 @@ class VolumePairDataset(Dataset):
         self._files, self._pid = {}, None
 
     @classmethod
-    def from_folder(cls, folder, split: str = "train", *, pairs_per_volume: int | None = None,
-                    positive_fraction: float | None = None, augment: bool | None = None, seed: int = 0,
-                    val_fraction: float | None = None, test_fraction: float | None = None, crop=None,
-                    mismatch: str = "refuse") -> "VolumePairDataset":
+    def from_folder(
+        cls,
+        folder,
+        split: str = "train",
+        *,
+        pairs_per_volume: int | None = None,
+        positive_fraction: float | None = None,
+        augment: bool | None = None,
+        seed: int = 0,
+        val_fraction: float | None = None,
+        test_fraction: float | None = None,
+        crop=None,
+        mismatch: str = "refuse",
+    ) -> "VolumePairDataset":
         """The dataset of a scenes folder (``<out>/scenes/<set>``): the shards its ``index.json``
         lists, checked as ``stage=train`` checks them, split by scene as ``stage=train`` splits
         them with the same ``seed`` and fractions (defaults: ``train.*`` of the config).
@@ -339,10 +372,16 @@ class VolumePairDataset(Dataset):
         train_keys, val_keys, test_keys = split_train_val_test(index.scene_keys, vf, tf, seed)
         keys = {"train": train_keys, "val": val_keys, "test": test_keys, "all": index.scene_keys}[split]
         stream = {"train": _STREAM_TRAIN, "val": _STREAM_VAL, "test": _STREAM_TEST, "all": _STREAM_VAL}[split]
-        return cls(index, index.select(keys), t.pairs_per_volume if pairs_per_volume is None else pairs_per_volume,
-                   t.positive_fraction if positive_fraction is None else positive_fraction,
-                   (split == "train" and t.augment) if augment is None else augment, seed, stream,
-                   crop if crop is not None else (t.crop_voxels or None))
+        return cls(
+            index,
+            index.select(keys),
+            t.pairs_per_volume if pairs_per_volume is None else pairs_per_volume,
+            t.positive_fraction if positive_fraction is None else positive_fraction,
+            (split == "train" and t.augment) if augment is None else augment,
+            seed,
+            stream,
+            crop if crop is not None else (t.crop_voxels or None),
+        )
 
     def volume(self, i: int):
         """Sample ``i``'s whole TSDF volume (not cropped, not augmented) as a read-only
@@ -351,15 +390,20 @@ class VolumePairDataset(Dataset):
 
         rec = self.records[i]
         g = self._file(rec.shard)[rec.scene]
-        return TSDFVolume.from_arrays(g["volume/tsdf"][rec.v], self.index.origins[rec.scene_key],
-                                      self.index.voxel_size_m, self.index.truncation_m, floor_z=0.0)
+        return TSDFVolume.from_arrays(
+            g["volume/tsdf"][rec.v],
+            self.index.origins[rec.scene_key],
+            self.index.voxel_size_m,
+            self.index.truncation_m,
+            floor_z=0.0,
+        )
 
     def __len__(self) -> int:
         return len(self.records)
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        state["_files"], state["_pid"] = {}, None   # h5py handles never cross processes
+        state["_files"], state["_pid"] = {}, None  # h5py handles never cross processes
         return state
 
     def _file(self, path: str):
@@ -401,10 +445,15 @@ class VolumePairDataset(Dataset):
             inside = inside_window(a1, lo, crop) & inside_window(a2, lo, crop)
             inside[c] = True
             observed = observed & inside
-            tsdf = tsdf[lo[0]:lo[0] + crop[0], lo[1]:lo[1] + crop[1], lo[2]:lo[2] + crop[2]]
+            tsdf = tsdf[lo[0] : lo[0] + crop[0], lo[1] : lo[1] + crop[1], lo[2] : lo[2] + crop[2]]
             a1, a2 = a1 - lo, a2 - lo
-        idx = draw_pairs(rng, np.flatnonzero(observed & label), np.flatnonzero(observed & ~label),
-                         self.pairs_per_volume, self.positive_fraction)
+        idx = draw_pairs(
+            rng,
+            np.flatnonzero(observed & label),
+            np.flatnonzero(observed & ~label),
+            self.pairs_per_volume,
+            self.positive_fraction,
+        )
         w1, w2 = a1[idx], a2[idx]
         n1 = g["pairs/n1"][()][idx]
         n2 = g["pairs/n2"][()][idx]
@@ -455,8 +504,16 @@ def _worker_init(worker_id: int) -> None:
     torch.set_num_threads(1)
 
 
-def make_loader(dataset: Dataset, batch_size: int, shuffle: bool, num_workers: int, seed: int,
-                pin_memory: bool = False, fixed_epoch: int | None = None, collate=None) -> DataLoader:
+def make_loader(
+    dataset: Dataset,
+    batch_size: int,
+    shuffle: bool,
+    num_workers: int,
+    seed: int,
+    pin_memory: bool = False,
+    fixed_epoch: int | None = None,
+    collate=None,
+) -> DataLoader:
     """A DataLoader over ``dataset`` with an :class:`EpochSampler` (``loader.sampler.set_epoch``);
     ``collate`` None is torch's default collate.
 
@@ -464,7 +521,15 @@ def make_loader(dataset: Dataset, batch_size: int, shuffle: bool, num_workers: i
     sampler = EpochSampler(len(dataset), shuffle, seed, fixed_epoch)
     gen = torch.Generator()
     gen.manual_seed(int(np.random.SeedSequence(int(seed), spawn_key=(_STREAM_LOADER,)).generate_state(1)[0]))
-    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers, collate_fn=collate,
-                      worker_init_fn=_worker_init if num_workers else None, generator=gen,
-                      persistent_workers=num_workers > 0, pin_memory=pin_memory,
-                      prefetch_factor=2 if num_workers else None)
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=num_workers,
+        collate_fn=collate,
+        worker_init_fn=_worker_init if num_workers else None,
+        generator=gen,
+        persistent_workers=num_workers > 0,
+        pin_memory=pin_memory,
+        prefetch_factor=2 if num_workers else None,
+    )

@@ -53,6 +53,7 @@ Volumes: ``tsdf`` (X, Y, Z) float in truncation units (> 0 free, < 0 inside); vo
 has its centre at ``origin + (ijk + 0.5) * voxel_size_m`` in the world frame (metres); the lookups are
 :class:`datagen.tsdf.TSDFVolume`'s.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -96,7 +97,7 @@ def surface_contacts(volume: TSDFVolume, max_contacts: int | None = None) -> tup
     mask = None if volume.known is None else observed_cubes(volume.known)
     try:
         verts, _, _, _ = marching_cubes(t, level=0.0, mask=mask, allow_degenerate=False)
-    except (ValueError, RuntimeError):   # no crossing inside the mask
+    except (ValueError, RuntimeError):  # no crossing inside the mask
         return np.zeros((0, 3)), np.zeros((0, 3))
     if max_contacts is not None and len(verts) > max_contacts:
         verts = verts[np.linspace(0, len(verts) - 1, max_contacts).round().astype(np.int64)]
@@ -105,8 +106,9 @@ def surface_contacts(volume: TSDFVolume, max_contacts: int | None = None) -> tup
     return p[ok], n[ok]
 
 
-def march_pairs(volume: TSDFVolume, p: np.ndarray, n: np.ndarray, max_width_m: float,
-                step_voxels: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+def march_pairs(
+    volume: TSDFVolume, p: np.ndarray, n: np.ndarray, max_width_m: float, step_voxels: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
     """Opposite contacts along the inverse normals, all rays at once.
 
     p, n: (K,3) surface points and outward unit normals (world). Samples ``p - t n`` at
@@ -120,9 +122,9 @@ def march_pairs(volume: TSDFVolume, p: np.ndarray, n: np.ndarray, max_width_m: f
         return np.zeros((0, 3)), np.zeros(0, dtype=bool)
     ds = step_voxels * volume.voxel_size_m
     S = int(np.ceil((max_width_m - 0.5 * ds) / ds)) + 1
-    t = 0.5 * ds + ds * np.arange(S)                                      # (S,)
-    pts = p[:, None, :] - t[None, :, None] * n[:, None, :]               # (K,S,3)
-    v, inside = volume.sample(pts)                                        # (K,S)
+    t = 0.5 * ds + ds * np.arange(S)  # (S,)
+    pts = p[:, None, :] - t[None, :, None] * n[:, None, :]  # (K,S,3)
+    v, inside = volume.sample(pts)  # (K,S)
     neg = (v < 0) & inside
     first_neg = np.argmax(neg, axis=1)
     entered = neg.any(axis=1) & (first_neg <= 1)
@@ -135,7 +137,7 @@ def march_pairs(volume: TSDFVolume, p: np.ndarray, n: np.ndarray, max_width_m: f
     e = np.maximum(e, 1)
     if volume.weight is not None:
         # An exit out of unobserved space is the edge of what was seen, not the object's far side.
-        seen = volume.observed(np.stack([pts[rows, e - 1], pts[rows, e]], axis=1))   # (K,2)
+        seen = volume.observed(np.stack([pts[rows, e - 1], pts[rows, e]], axis=1))  # (K,2)
         matched &= (seen > 0.99).all(axis=1)
     va, vb = v[rows, e - 1], v[rows, e]
     frac = np.clip(va / np.where(va - vb != 0, va - vb, -1e-9), 0.0, 1.0)
@@ -166,8 +168,7 @@ def top_down_angles(count: int) -> np.ndarray:
     return geo.approach_angles(count, np.pi) - (count // 2) * (np.pi / count)
 
 
-def dedup_candidates(order: np.ndarray, p1: np.ndarray, p2: np.ndarray, cell_m: float,
-                     axis_bins: int = 12) -> np.ndarray:
+def dedup_candidates(order: np.ndarray, p1: np.ndarray, p2: np.ndarray, cell_m: float, axis_bins: int = 12) -> np.ndarray:
     """Keep the first (best) pair of ``order`` per (grasp-centre cell, grasp-axis bin).
 
     Near-identical pairs from neighbouring vertices would otherwise fill the candidate budget
@@ -204,6 +205,7 @@ class AntipodalScorer(PairScorer):
     def bind(self, volume: TSDFVolume) -> Callable:
         def score(p1, p2, n1, n2):
             return geo.antipodal_score(p1, p2, n1, n2)
+
         return score
 
 
@@ -244,6 +246,7 @@ class GatedScorer(PairScorer):
             a = np.asarray(f_ant(p1, p2, n1, n2), dtype=np.float64)
             c = np.asarray(f_cpn(p1, p2, n1, n2), dtype=np.float64)
             return np.where((c >= self.cpn.min_score) & (a >= self.antipodal.min_score), c * a, 0.0)
+
         return score
 
 
@@ -302,8 +305,12 @@ class PairDetector:
         max_opening_m = self.gripper.max_opening_m
         f = self.scorer.bind(volume)
         B = P.batch_pairs
-        score = np.concatenate([np.asarray(f(p1[s:s + B], p2[s:s + B], n1[s:s + B], n2[s:s + B]), dtype=np.float64)
-                                for s in range(0, len(p1), B)])
+        score = np.concatenate(
+            [
+                np.asarray(f(p1[s : s + B], p2[s : s + B], n1[s : s + B], n2[s : s + B]), dtype=np.float64)
+                for s in range(0, len(p1), B)
+            ]
+        )
         tm.lap("score")
         good = score >= self.scorer.min_score
         stats["above_min_score"] = int(good.sum())
@@ -313,10 +320,11 @@ class PairDetector:
         cand = gi[rank_candidates(score[gi], p1[gi], p2[gi], P)]
         stats["candidates"] = len(cand)
         tm.lap("select")
-        frames = geo.grasp_frames(p1[cand], p2[cand], self.angles)            # (C,A,4,4)
+        frames = geo.grasp_frames(p1[cand], p2[cand], self.angles)  # (C,A,4,4)
         opening = np.minimum(width[cand] + P.width_margin_m, max_opening_m)
-        return screened_grasps(volume, self.points, frames, opening, score[cand], p1[cand], p2[cand], P, stats, tm,
-                               count_screened_pairs=True)
+        return screened_grasps(
+            volume, self.points, frames, opening, score[cand], p1[cand], p2[cand], P, stats, tm, count_screened_pairs=True
+        )
 
 
 def true_contact_pairs(meshes, count: int, max_width_m: float, seed: int = 0):
@@ -356,7 +364,7 @@ class TruthPairDetector(PairDetector):
     ground truth and is not a method a robot can
     run; :meth:`bind_world` gives it the world before each scene."""
 
-    CANDIDATE_FACTOR = 16     # approach checks on up to this many times eval.max_candidates pairs
+    CANDIDATE_FACTOR = 16  # approach checks on up to this many times eval.max_candidates pairs
 
     def __init__(self, gripper=None, params: EvalConfig | None = None, min_score: float = 0.93):
         import dataclasses
@@ -431,7 +439,7 @@ class NormalDetector:
         e1 = geo.normalize(ref - np.sum(ref * z, -1, keepdims=True) * z)
         e2 = np.cross(z, e1)
         c, s = np.cos(self.angles)[None, :, None], np.sin(self.angles)[None, :, None]
-        y = c * e1[:, None] + s * e2[:, None]                                  # (C,A,3)
+        y = c * e1[:, None] + s * e2[:, None]  # (C,A,3)
         zb = np.broadcast_to(z[:, None], y.shape)
         x = np.cross(y, zb)
         centre = p - P.normal_depth_m * n

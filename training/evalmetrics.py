@@ -4,6 +4,7 @@ and clutter level with their intervals (:func:`aggregate`, :func:`aggregate_sing
 the candidates of a detection that found no grasp died (:func:`diagnose_no_grasp`,
 :func:`no_grasp_totals`). The protocol that produces the attempts is :mod:`training.evaluate`.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,12 +30,12 @@ def closing_line_contacts(meshes, T_world_grasp: np.ndarray, width_m: float):
     out_n = np.full((2, 3), np.nan)
     obj = np.array([-1, -1])
     best = np.full(2, np.inf)
-    for k, mesh in enumerate(meshes):                     # loop over objects
+    for k, mesh in enumerate(meshes):  # loop over objects
         loc, ray, tri = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
         if len(loc) == 0:
             continue
         d = np.einsum("ij,ij->i", loc - origins[ray], dirs[ray])
-        for r, dist, p, t in zip(ray, d, loc, tri, strict=False):        # at most two hits (one per ray)
+        for r, dist, p, t in zip(ray, d, loc, tri, strict=False):  # at most two hits (one per ray)
             if -1e-9 <= dist <= 2 * half and dist < best[r]:
                 best[r], out_p[r], out_n[r], obj[r] = dist, p, mesh.face_normals[t], k
     hit = np.isfinite(best)
@@ -60,7 +61,7 @@ def mean_interval(values, lo_hi: tuple | None = (0.0, 1.0)) -> dict:
         return {"mean": float("nan"), "n": 0, "ci95": [float("nan"), float("nan")]}
     half = Z95 * v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float("nan")
     lo, hi = v.mean() - half, v.mean() + half
-    if np.isfinite(half) and lo_hi is not None:        # a score in [lo_hi]: the interval stays inside
+    if np.isfinite(half) and lo_hi is not None:  # a score in [lo_hi]: the interval stays inside
         lo, hi = max(lo, lo_hi[0]), min(hi, lo_hi[1])
     return {"mean": float(v.mean()), "n": int(len(v)), "ci95": [float(lo), float(hi)]}
 
@@ -72,13 +73,24 @@ def summarise(attempts: list[dict], objects: int, cleared: int) -> dict:
     n = len(attempts)
     mean = lambda key: float(np.mean([float(a[key]) for a in attempts])) if n else float("nan")  # noqa: E731
     k = lambda key: int(sum(bool(a.get(key)) for a in attempts))  # noqa: E731
-    return {"attempts": n, "successes": k("success"),
-            "AS": mean("AS"), "CFR": mean("collision_free"), "GSR": mean("success"),
-            "GCR": cleared / objects if objects else float("nan"), "objects": objects, "cleared": cleared,
-            "wrong_object": k("wrong_object"),
-            "intervals": {"AS": mean_interval([a["AS"] for a in attempts]),
-                          "CFR": rate(k("collision_free"), n), "GSR": rate(k("success"), n),
-                          "GCR": rate(cleared, objects), "wrong_object": rate(k("wrong_object"), n)}}
+    return {
+        "attempts": n,
+        "successes": k("success"),
+        "AS": mean("AS"),
+        "CFR": mean("collision_free"),
+        "GSR": mean("success"),
+        "GCR": cleared / objects if objects else float("nan"),
+        "objects": objects,
+        "cleared": cleared,
+        "wrong_object": k("wrong_object"),
+        "intervals": {
+            "AS": mean_interval([a["AS"] for a in attempts]),
+            "CFR": rate(k("collision_free"), n),
+            "GSR": rate(k("success"), n),
+            "GCR": rate(cleared, objects),
+            "wrong_object": rate(k("wrong_object"), n),
+        },
+    }
 
 
 def aggregate(rounds: list[dict]) -> dict:
@@ -87,18 +99,21 @@ def aggregate(rounds: list[dict]) -> dict:
     out: dict = {}
     for r in rounds:
         for name, res in (r.get("variants") or {}).items():
-            slot = out.setdefault(name, {}).setdefault(str(r["objects_dropped"]), {"attempts": [], "objects": 0,
-                                                                                   "cleared": 0, "rounds": 0,
-                                                                                   "ends": {}})
+            slot = out.setdefault(name, {}).setdefault(
+                str(r["objects_dropped"]), {"attempts": [], "objects": 0, "cleared": 0, "rounds": 0, "ends": {}}
+            )
             slot["attempts"] += res["attempts"]
             slot["objects"] += res["objects"]
             slot["cleared"] += res["cleared"]
             slot["rounds"] += 1
             slot["ends"][res.get("end", "?")] = slot["ends"].get(res.get("end", "?"), 0) + 1
-    return {name: {lvl: {**summarise(s["attempts"], s["objects"], s["cleared"]), "rounds": s["rounds"],
-                         "ends": s["ends"]}
-                   for lvl, s in sorted(levels.items(), key=lambda kv: int(kv[0]))}
-            for name, levels in out.items()}
+    return {
+        name: {
+            lvl: {**summarise(s["attempts"], s["objects"], s["cleared"]), "rounds": s["rounds"], "ends": s["ends"]}
+            for lvl, s in sorted(levels.items(), key=lambda kv: int(kv[0]))
+        }
+        for name, levels in out.items()
+    }
 
 
 def aggregate_single(rounds: list[dict]) -> dict:
@@ -107,8 +122,7 @@ def aggregate_single(rounds: list[dict]) -> dict:
     out: dict = {}
     for r in rounds:
         for name, res in (r.get("single_grasp") or {}).items():
-            slot = out.setdefault(name, {}).setdefault(str(r["objects_dropped"]), {"attempts": [], "scenes": 0,
-                                                                                   "no_grasp": 0})
+            slot = out.setdefault(name, {}).setdefault(str(r["objects_dropped"]), {"attempts": [], "scenes": 0, "no_grasp": 0})
             slot["scenes"] += 1
             if res["attempt"] is None:
                 slot["no_grasp"] += 1
@@ -129,8 +143,16 @@ def aggregate_single(rounds: list[dict]) -> dict:
     return agg
 
 
-DIAGNOSIS_CHAIN = ("contacts", "paired_within_opening", "wider_than_min", "pairs", "above_min_score",
-                   "candidates", "screened_pairs", "feasible_pairs")
+DIAGNOSIS_CHAIN = (
+    "contacts",
+    "paired_within_opening",
+    "wider_than_min",
+    "pairs",
+    "above_min_score",
+    "candidates",
+    "screened_pairs",
+    "feasible_pairs",
+)
 
 
 def diagnose_no_grasp(stats: dict) -> str:
@@ -155,10 +177,14 @@ def no_grasp_totals(rounds: list[dict]) -> dict:
             if v.get("end") == "no_grasp" and v.get("left", 0) > 0:
                 slot = out.setdefault(n, {"detections": 0, "died_at": {}, "blocked": {}})
                 slot["objects_left"] = slot.get("objects_left", 0) + int(v["left"])
-                slot["left_wider_than_opening"] = (slot.get("left_wider_than_opening", 0)
-                                                   + len(v.get("left_wider_than_opening", [])))
-        sources = [(n, v["no_grasp"]) for n, v in (r.get("variants") or {}).items()
-                   if v.get("end") == "no_grasp" and v.get("left", 0) > 0]
+                slot["left_wider_than_opening"] = slot.get("left_wider_than_opening", 0) + len(
+                    v.get("left_wider_than_opening", [])
+                )
+        sources = [
+            (n, v["no_grasp"])
+            for n, v in (r.get("variants") or {}).items()
+            if v.get("end") == "no_grasp" and v.get("left", 0) > 0
+        ]
         sources += [(n, v["no_grasp"]) for n, v in (r.get("single_grasp") or {}).items() if v.get("no_grasp")]
         for name, stats in sources:
             if not stats:

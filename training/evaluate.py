@@ -50,6 +50,7 @@ true meshes and their aggregation are :mod:`training.evalmetrics`; this module i
 
 Heavy imports (mujoco, torch, trimesh) are inside the functions.
 """
+
 from __future__ import annotations
 
 import time
@@ -121,7 +122,7 @@ class Evaluator:
         views = self._views(rng)
         best, detect_s, stats = None, 0.0, {}
         M = w.motion
-        for f in range(self.frames):                                    # views
+        for f in range(self.frames):  # views
             depth, T_wc = w.render_depth(rng)
             self.volume.integrate(depth, w.K, T_wc)
             if self.variant == "loop" or f == self.frames - 1:
@@ -162,13 +163,21 @@ class Evaluator:
         collides = w.pose_collides(self.checker, T, acq.width_m)
         out = w.execute(T, acq.width_m, frames, target=target)
         rec = {
-            "attempt": index, "views": acq.views, "detect_s": round(acq.detect_s, 4),
+            "attempt": index,
+            "views": acq.views,
+            "detect_s": round(acq.detect_s, 4),
             "seconds": round(time.perf_counter() - t0, 3),
-            "T_world_grasp": np.round(T, 6).tolist(), "width_m": round(acq.width_m, 5),
-            "score": round(acq.score, 5), "cluster_size": acq.cluster_size,
-            "target_object": target, "target_id": w.records[target].id if target >= 0 else None,
-            "AS": round(as_score, 5), "collision_free": not collides, "success": out["success"],
-            "lifted": out["lifted"], "other_lifted": out["other_lifted"],
+            "T_world_grasp": np.round(T, 6).tolist(),
+            "width_m": round(acq.width_m, 5),
+            "score": round(acq.score, 5),
+            "cluster_size": acq.cluster_size,
+            "target_object": target,
+            "target_id": w.records[target].id if target >= 0 else None,
+            "AS": round(as_score, 5),
+            "collision_free": not collides,
+            "success": out["success"],
+            "lifted": out["lifted"],
+            "other_lifted": out["other_lifted"],
             "wrong_object": bool(out["other_lifted"]) and not out["success"],
             "finger_gap_m": round(out["finger_gap_m"], 5),
             "detector": {k: int(v) for k, v in acq.stats.items()},
@@ -195,8 +204,14 @@ class Evaluator:
         out["attempt"] = rec
         return out
 
-    def run(self, rng: np.random.Generator, max_attempts: int, max_failures: int, strip: list | None = None,
-            failures: list | None = None) -> dict:
+    def run(
+        self,
+        rng: np.random.Generator,
+        max_attempts: int,
+        max_failures: int,
+        strip: list | None = None,
+        failures: list | None = None,
+    ) -> dict:
         """Clear the tray with this method (the clutter-removal protocol, the paper's Table 2).
 
         A successful grasp removes the targeted object (and any other object that came up with
@@ -215,7 +230,7 @@ class Evaluator:
         no_grasp = None
         if strip is not None:
             strip.append(w.snapshot())
-        for i in range(max_attempts):                                   # attempts
+        for i in range(max_attempts):  # attempts
             if not w.in_tray().any():
                 end = "cleared"
                 break
@@ -241,7 +256,7 @@ class Evaluator:
                 streak = streak + 1 if target == streak_obj else 1
                 streak_obj = target
                 if streak >= max_failures and target >= 0 and w.present[target] and not lifted[target]:
-                    lifted[target] = True                 # removed by hand with what came up
+                    lifted[target] = True  # removed by hand with what came up
                     by_hand += 1
                     removed_by_hand = True
                     streak_obj, streak = -1, 0
@@ -265,13 +280,20 @@ class Evaluator:
                 end = "cleared"
         left = np.flatnonzero(w.in_tray())
         opening = w.gripper.max_opening_m
-        return {"objects": n_objects, "attempts": attempts, "end": end, "cleared": cleared,
-                "removed_by_hand": by_hand, "fell_out": fell, "other_removed": other_removed,
-                "left": int(len(left)), "no_grasp": no_grasp,
-                # objects left whose every bounding-box side is wider than the hand opens: no
-                # method can close on them (a property of the object set, not of a detector)
-                "left_wider_than_opening": [w.records[k].id for k in left
-                                            if min(w.records[k].extents_m) > opening]}
+        return {
+            "objects": n_objects,
+            "attempts": attempts,
+            "end": end,
+            "cleared": cleared,
+            "removed_by_hand": by_hand,
+            "fell_out": fell,
+            "other_removed": other_removed,
+            "left": int(len(left)),
+            "no_grasp": no_grasp,
+            # objects left whose every bounding-box side is wider than the hand opens: no
+            # method can close on them (a property of the object set, not of a detector)
+            "left_wider_than_opening": [w.records[k].id for k in left if min(w.records[k].extents_m) > opening],
+        }
 
     def _nearest_object(self, point: np.ndarray) -> int:
         present = np.flatnonzero(self.world.in_tray())
@@ -279,5 +301,3 @@ class Evaluator:
             return -1
         p = self.world.object_poses()[present, :3, 3]
         return int(present[np.argmin(np.linalg.norm(p - point, axis=1))])
-
-

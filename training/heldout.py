@@ -18,6 +18,7 @@ object of the set named in its config, while ``<out>/meshes/<set>`` exists.
 ``stage=eval`` refuses to report on an object set that contains any of them unless
 ``eval.allow_seen_objects=true``, and then marks every table "seen objects".
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -71,8 +72,7 @@ def _from_training_run(checkpoint) -> dict | None:
     if mdir is None or not (mdir / "catalog.json").is_file():
         return None
     records = load_catalog(mdir)
-    return {"manifest": str(mdir / "catalog.json"), "set": name,
-            "sha256": {object_hash(r): r.id for r in records}}
+    return {"manifest": str(mdir / "catalog.json"), "set": name, "sha256": {object_hash(r): r.id for r in records}}
 
 
 def training_objects(checkpoint) -> dict | None:
@@ -124,12 +124,18 @@ def check_held_out(records, checkpoint, allow_seen: bool, set_name: str) -> dict
     seen = seen_objects(records, trained)
     if seen and not allow_seen:
         names = ", ".join(s["id"] for s in seen[:3]) + (" ..." if len(seen) > 3 else "")
-        raise ValueError(f"objects {set_name}: {len(seen)} of {len(records)} objects ({names}) are training objects "
-                         f"of the checkpoint (by content hash, {trained['manifest']}); evaluate on held-out objects "
-                         f"(objects=procedural or objects=folder) or pass eval.allow_seen_objects=true to report "
-                         f"them marked 'seen objects'")
-    return {"status": "seen objects" if seen else "held-out", "seen": seen, "manifest": trained["manifest"],
-            "training_objects": len(trained["sha256"])}
+        raise ValueError(
+            f"objects {set_name}: {len(seen)} of {len(records)} objects ({names}) are training objects "
+            f"of the checkpoint (by content hash, {trained['manifest']}); evaluate on held-out objects "
+            f"(objects=procedural or objects=folder) or pass eval.allow_seen_objects=true to report "
+            f"them marked 'seen objects'"
+        )
+    return {
+        "status": "seen objects" if seen else "held-out",
+        "seen": seen,
+        "manifest": trained["manifest"],
+        "training_objects": len(trained["sha256"]),
+    }
 
 
 def check_held_out_all(records, checkpoints: dict, allow_seen: bool, set_name: str) -> dict:
@@ -156,6 +162,12 @@ def check_held_out_all(records, checkpoints: dict, allow_seen: bool, set_name: s
                 ids.add(s["id"])
                 seen.append(s)
     first = next(iter(parts.values()))
-    return {"status": status, "seen": seen, "manifest": first["manifest"], "training_objects": first["training_objects"],
-            "by_method": {m: {k: p[k] for k in ("status", "manifest", "training_objects")} | {"seen": len(p["seen"])}
-                          for m, p in parts.items()}}
+    return {
+        "status": status,
+        "seen": seen,
+        "manifest": first["manifest"],
+        "training_objects": first["training_objects"],
+        "by_method": {
+            m: {k: p[k] for k in ("status", "manifest", "training_objects")} | {"seen": len(p["seen"])} for m, p in parts.items()
+        },
+    }

@@ -10,6 +10,7 @@ this registry imports them at its top and owns loading a checkpoint of any kind
 (:mod:`training.trainer`) goes through :func:`get_kind` only; a checkpoint records its kind under
 ``model`` (absent: ``cpn``, the only kind older checkpoints hold).
 """
+
 from __future__ import annotations
 
 import torch

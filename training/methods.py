@@ -3,6 +3,7 @@ method with the config's ``eval`` settings, the learned ones (:data:`LEARNED`) b
 (:mod:`training.kinds`) from a checkpoint, the others from :mod:`training.detector`; the shipped
 checkpoints (:func:`default_checkpoint`).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -12,11 +13,11 @@ from training.detector import AntipodalScorer, CPNScorer, GatedScorer, NormalDet
 from training.kinds import get_kind
 
 METHODS = ("cpn", "cpn_antipodal", "vgn", "vpn", "antipodal", "normal", "truth_antipodal")
-LEARNED = ("cpn", "vgn", "vpn")         # the methods with a checkpoint (training.kinds kinds)
+LEARNED = ("cpn", "vgn", "vpn")  # the methods with a checkpoint (training.kinds kinds)
 CPN_METHODS = ("cpn", "cpn_antipodal")  # the methods that read the CPN checkpoint (eval.checkpoint)
 
 
-DEFAULT_CHECKPOINT = package_data("checkpoints") / "cpn-default.pt"   # shipped with the package
+DEFAULT_CHECKPOINT = package_data("checkpoints") / "cpn-default.pt"  # shipped with the package
 
 
 def default_checkpoint(method: str = "cpn") -> Path | None:
@@ -44,8 +45,13 @@ def make_detector(method: str, cfg, checkpoint: str | None = None, device: str =
     if method == "cpn_antipodal":
         if checkpoint is None:
             raise FileNotFoundError("method cpn_antipodal needs the CPN checkpoint (eval.checkpoint=PATH)")
-        return PairDetector(GatedScorer(CPNScorer(checkpoint, device, min_score=cfg.eval.cpn_min_score),
-                                        AntipodalScorer(cfg.analyze.antipodal_threshold)), gripper, params)
+        return PairDetector(
+            GatedScorer(
+                CPNScorer(checkpoint, device, min_score=cfg.eval.cpn_min_score), AntipodalScorer(cfg.analyze.antipodal_threshold)
+            ),
+            gripper,
+            params,
+        )
     if method in LEARNED:
         if checkpoint is None:
             raise FileNotFoundError(f"method {method} needs a checkpoint (eval.checkpoints.{method}=PATH)")

@@ -2,6 +2,7 @@
 the classification reports: the (class-weighted) cross-entropy, average precision, the threshold
 figures.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -4,6 +4,7 @@ tables, the targets met or missed, per-level tables with intervals, the rounds, 
 and the plot of success against clutter (:func:`write_results`, written by ``stage=eval`` after its
 rounds). The figures come from :mod:`training.evalmetrics`.
 """
+
 from __future__ import annotations
 
 import shutil
@@ -20,15 +21,16 @@ SINGLE_METRICS = ("AS", "CFR", "GSR")
 REMOVAL_METRICS = ("GSR", "GCR")
 # What each method is, said wherever results are shown: the normal baseline is a heuristic
 # (approach along the inverse normal at a fixed width), not the paper's learned VPN.
-METHOD_LABELS = {"cpn": "CPN (learned contact-pair scores)",
-                 "cpn_antipodal": "CPN x TSDF antipodal score (the CPN ranked with the analytic prior)",
-                 "antipodal": "TSDF antipodal score (analytic)",
-                 "normal": "normal-based heuristic (not the paper's VPN)",
-                 "vgn": "VGN (learned volumetric grasp quality, orientation, width)",
-                 "vpn": "VPN (learned per-point approach and rotation scores)",
-                 "truth_antipodal": "UPPER BOUND, reads the true meshes: antipodal pairs of the true surfaces and "
-                                    "normals, approach checked in the observed TSDF (not a method a robot can run)"}
-
+METHOD_LABELS = {
+    "cpn": "CPN (learned contact-pair scores)",
+    "cpn_antipodal": "CPN x TSDF antipodal score (the CPN ranked with the analytic prior)",
+    "antipodal": "TSDF antipodal score (analytic)",
+    "normal": "normal-based heuristic (not the paper's VPN)",
+    "vgn": "VGN (learned volumetric grasp quality, orientation, width)",
+    "vpn": "VPN (learned per-point approach and rotation scores)",
+    "truth_antipodal": "UPPER BOUND, reads the true meshes: antipodal pairs of the true surfaces and "
+    "normals, approach checked in the observed TSDF (not a method a robot can run)",
+}
 
 
 def write_results(cfg, out: Path, rounds: list[dict], methods, ckpt, notes, held: dict | None = None) -> dict:
@@ -38,21 +40,36 @@ def write_results(cfg, out: Path, rounds: list[dict], methods, ckpt, notes, held
     agg = aggregate(rounds)
     single = aggregate_single(rounds)
     held = held or {"status": "unknown", "seen": [], "manifest": None, "training_objects": 0}
-    results = {"kind": "eval-results", "version": 2, "config_hash": cfg.hash("eval"), "object_set": cfg.objects.name,
-               "preset": cfg.eval.name,
-               "methods": methods, "method_labels": {m: METHOD_LABELS[m] for m in methods},
-               "variants": names, "checkpoint": ckpt, "notes": notes,
-               "held_out": held, "seen_objects": held["status"] == "seen objects",
-               "protocols": list(cfg.eval.protocols),
-               "object_counts": list(cfg.eval.object_counts), "rounds_per_level": cfg.eval.rounds,
-               "scenes_per_level": cfg.eval.scenes,
-               "volume": {"shape": list(cfg.volume.shape), "voxel_size_m": cfg.volume.voxel_size_m},
-               "camera": {"width": cfg.camera.width, "height": cfg.camera.height, "frames": cfg.eval.frames},
-               "aggregates": agg, "single_grasp": single, "no_grasp": no_grasp_totals(rounds), "rounds": rounds}
+    results = {
+        "kind": "eval-results",
+        "version": 2,
+        "config_hash": cfg.hash("eval"),
+        "object_set": cfg.objects.name,
+        "preset": cfg.eval.name,
+        "methods": methods,
+        "method_labels": {m: METHOD_LABELS[m] for m in methods},
+        "variants": names,
+        "checkpoint": ckpt,
+        "notes": notes,
+        "held_out": held,
+        "seen_objects": held["status"] == "seen objects",
+        "protocols": list(cfg.eval.protocols),
+        "object_counts": list(cfg.eval.object_counts),
+        "rounds_per_level": cfg.eval.rounds,
+        "scenes_per_level": cfg.eval.scenes,
+        "volume": {"shape": list(cfg.volume.shape), "voxel_size_m": cfg.volume.voxel_size_m},
+        "camera": {"width": cfg.camera.width, "height": cfg.camera.height, "frames": cfg.eval.frames},
+        "aggregates": agg,
+        "single_grasp": single,
+        "no_grasp": no_grasp_totals(rounds),
+        "rounds": rounds,
+    }
     results["targets"] = check_targets(results, cfg.eval.targets)
     write_json_atomic(out / "results.json", _finite(results))
-    strip_src = next((out / "rounds" / f"{r['round']}.strip.png" for r in rounds
-                      if (out / "rounds" / f"{r['round']}.strip.png").is_file()), None)
+    strip_src = next(
+        (out / "rounds" / f"{r['round']}.strip.png" for r in rounds if (out / "rounds" / f"{r['round']}.strip.png").is_file()),
+        None,
+    )
     if strip_src is not None:
         with atomic_output(out / "strip.png") as tmp:
             shutil.copyfile(strip_src, tmp)
@@ -79,7 +96,7 @@ def _failure_strips(out: Path, rounds: list[dict], limit: int) -> list[dict]:
         for i, c in enumerate(r.get("failure_strip", [])):
             if len(caps) >= limit:
                 break
-            rows.append(img[i * per:(i + 1) * per])
+            rows.append(img[i * per : (i + 1) * per])
             caps.append({"round": r["round"], **c})
     if rows and len({x.shape for x in rows}) == 1:
         with atomic_output(out / "failures.png") as tmp:
@@ -146,16 +163,19 @@ def check_targets(results: dict, targets) -> dict:
             t = float(getattr(targets, metric))
             row[metric] = {"value": float(v), "target": t, "met": bool(v >= t - 1e-12), "gap": float(v - t)}
         base, _, _ = name.partition("-single")
-        ref = ref_name + name[len(base):]
+        ref = ref_name + name[len(base) :]
         rs = (single.get(ref) or {}).get(lvl)
         if base != ref_name and s is not None and rs is not None:
-            row["ahead_of_reference"] = {m: bool(s[m] > rs[m]) for m in ("AS", "CFR")
-                                         if np.isfinite(s[m]) and np.isfinite(rs[m])}
+            row["ahead_of_reference"] = {m: bool(s[m] > rs[m]) for m in ("AS", "CFR") if np.isfinite(s[m]) and np.isfinite(rs[m])}
         out[name] = row
     if not out:
         return {}
-    return {"level": int(targets.level), "reference": ref_name,
-            "targets": {m: float(getattr(targets, m)) for m in ("AS", "CFR", "GSR", "GCR")}, "variants": out}
+    return {
+        "level": int(targets.level),
+        "reference": ref_name,
+        "targets": {m: float(getattr(targets, m)) for m in ("AS", "CFR", "GSR", "GCR")},
+        "variants": out,
+    }
 
 
 def target_lines(check: dict) -> list[str]:
@@ -164,12 +184,17 @@ def target_lines(check: dict) -> list[str]:
         return []
     t = check["targets"]
     ref = check["reference"]
-    lines = [f"## Against the targets at {check['level']} objects", "",
-             f"Targets: AS >= {t['AS']:.3f}, CFR >= {100 * t['CFR']:.1f} %, GSR >= {100 * t['GSR']:.1f} % "
-             f"(single grasp), GCR >= {100 * t['GCR']:.1f} % (clutter removal), ahead of `{ref}` on the same "
-             "scenes (`eval.targets`). Point estimates against the targets; the intervals are in the tables "
-             "above.", "",
-             f"| method | AS | CFR | GSR | GCR | ahead of {ref} (AS, CFR) |", "|---|---|---|---|---|---|"]
+    lines = [
+        f"## Against the targets at {check['level']} objects",
+        "",
+        f"Targets: AS >= {t['AS']:.3f}, CFR >= {100 * t['CFR']:.1f} %, GSR >= {100 * t['GSR']:.1f} % "
+        f"(single grasp), GCR >= {100 * t['GCR']:.1f} % (clutter removal), ahead of `{ref}` on the same "
+        "scenes (`eval.targets`). Point estimates against the targets; the intervals are in the tables "
+        "above.",
+        "",
+        f"| method | AS | CFR | GSR | GCR | ahead of {ref} (AS, CFR) |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, row in check["variants"].items():
         cells = []
         for m in ("AS", "CFR", "GSR", "GCR"):
@@ -192,13 +217,17 @@ def table_lines(results: dict) -> list[str]:
     levels = [str(c) for c in results["object_counts"]]
     seen = " (SEEN OBJECTS)" if results.get("seen_objects") else ""
     rows = []
-    for title, agg, metrics in (("single grasp (Table 1)", results.get("single_grasp") or {}, SINGLE_METRICS),
-                                ("clutter removal (Table 2)", results.get("aggregates") or {}, REMOVAL_METRICS)):
+    for title, agg, metrics in (
+        ("single grasp (Table 1)", results.get("single_grasp") or {}, SINGLE_METRICS),
+        ("clutter removal (Table 2)", results.get("aggregates") or {}, REMOVAL_METRICS),
+    ):
         if not agg:
             continue
-        rows += [f"{title}{seen}:",
-                 "| method | " + " | ".join(f"{lvl} obj: {m}" for lvl in levels for m in metrics) + " |",
-                 "|" + "---|" * (1 + len(levels) * len(metrics))]
+        rows += [
+            f"{title}{seen}:",
+            "| method | " + " | ".join(f"{lvl} obj: {m}" for lvl in levels for m in metrics) + " |",
+            "|" + "---|" * (1 + len(levels) * len(metrics)),
+        ]
         for name in results["variants"]:
             cells = []
             for lvl in levels:
@@ -213,88 +242,130 @@ def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict], 
     seen = results.get("seen_objects")
     mark = " — SEEN OBJECTS" if seen else ""
     held = results.get("held_out") or {}
-    lines = [f"# Grasp evaluation{mark}", "",
-             f"Object set `{results['object_set']}`, clutter levels {results['object_counts']} objects; "
-             f"single grasp: {results['scenes_per_level']} scene(s) per level, clutter removal: "
-             f"{results['rounds_per_level']} round(s) per level (protocols: {', '.join(results['protocols'])}); "
-             f"{results['camera']['frames']} depth views per attempt "
-             f"({results['camera']['width']}x{results['camera']['height']}), volume "
-             f"{'x'.join(map(str, results['volume']['shape']))} at {results['volume']['voxel_size_m'] * 1000:g} mm, "
-             f"config `{results['config_hash']}`.", "",
-             f"CPN checkpoint: `{results['checkpoint']}`" if results["checkpoint"] else
-             "CPN checkpoint: none (see notes).", "",
-             f"Objects against the training objects of every checkpoint used (content hash): "
-             f"**{held.get('status', 'unknown')}**"
-             + (f" ({len(held.get('seen', []))} seen: " + ", ".join(s["id"] for s in held.get("seen", [])[:8]) + ")"
-                if seen else "")
-             + (" (" + "; ".join(f"{m}: {b['status']}, {b['training_objects']} training objects"
-                                 for m, b in held["by_method"].items()) + ")" if held.get("by_method") else "")
-             + ".", ""]
+    lines = [
+        f"# Grasp evaluation{mark}",
+        "",
+        f"Object set `{results['object_set']}`, clutter levels {results['object_counts']} objects; "
+        f"single grasp: {results['scenes_per_level']} scene(s) per level, clutter removal: "
+        f"{results['rounds_per_level']} round(s) per level (protocols: {', '.join(results['protocols'])}); "
+        f"{results['camera']['frames']} depth views per attempt "
+        f"({results['camera']['width']}x{results['camera']['height']}), volume "
+        f"{'x'.join(map(str, results['volume']['shape']))} at {results['volume']['voxel_size_m'] * 1000:g} mm, "
+        f"config `{results['config_hash']}`.",
+        "",
+        f"CPN checkpoint: `{results['checkpoint']}`" if results["checkpoint"] else "CPN checkpoint: none (see notes).",
+        "",
+        f"Objects against the training objects of every checkpoint used (content hash): "
+        f"**{held.get('status', 'unknown')}**"
+        + (f" ({len(held.get('seen', []))} seen: " + ", ".join(s["id"] for s in held.get("seen", [])[:8]) + ")" if seen else "")
+        + (
+            " ("
+            + "; ".join(f"{m}: {b['status']}, {b['training_objects']} training objects" for m, b in held["by_method"].items())
+            + ")"
+            if held.get("by_method")
+            else ""
+        )
+        + ".",
+        "",
+    ]
     if results.get("preset") == "light":
-        lines += ["> **Smoke test (eval=light):** a few scenes per level; the intervals are too wide to rank "
-                  "methods. Use the default eval or eval=paper for figures.", ""]
+        lines += [
+            "> **Smoke test (eval=light):** a few scenes per level; the intervals are too wide to rank "
+            "methods. Use the default eval or eval=paper for figures.",
+            "",
+        ]
     for n in results["notes"]:
         lines += [f"> **Note:** {n}", ""]
-    lines += ["Methods: " + "; ".join(f"`{m}`: {lab}" for m, lab in results.get("method_labels", {}).items())
-              + ". `-single`: all views first, then one detection; otherwise the closed loop (re-detection "
-              "at every view).", "",
-              "AS: antipodal score of the executed grasp on the true meshes (mean, %, with a normal-approximation "
-              "95 % interval); CFR: chosen pose collision-free against the true scene; GSR: the targeted object "
-              "lifted and held / grasps executed; GCR: targeted objects removed by grasps / objects. Rates in % "
-              "as value (count, 95 % Wilson interval). 'wrong object': grasps that lifted another object "
-              "but not the target (not successes).", ""]
+    lines += [
+        "Methods: "
+        + "; ".join(f"`{m}`: {lab}" for m, lab in results.get("method_labels", {}).items())
+        + ". `-single`: all views first, then one detection; otherwise the closed loop (re-detection "
+        "at every view).",
+        "",
+        "AS: antipodal score of the executed grasp on the true meshes (mean, %, with a normal-approximation "
+        "95 % interval); CFR: chosen pose collision-free against the true scene; GSR: the targeted object "
+        "lifted and held / grasps executed; GCR: targeted objects removed by grasps / objects. Rates in % "
+        "as value (count, 95 % Wilson interval). 'wrong object': grasps that lifted another object "
+        "but not the target (not successes).",
+        "",
+    ]
     lines += table_lines(results)
     lines += target_lines(results.get("targets") or {})
     single = results.get("single_grasp") or {}
     if single:
-        lines += [f"## Single grasp (Table 1){mark}", "",
-                  "| method | objects | scenes | no grasp | AS | CFR | GSR | GSR over scenes | wrong object |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"## Single grasp (Table 1){mark}",
+            "",
+            "| method | objects | scenes | no grasp | AS | CFR | GSR | GSR over scenes | wrong object |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         for name in results["variants"]:
             for lvl, a in single.get(name, {}).items():
                 iv = a["intervals"]
-                lines.append(f"| {_name(name)} | {lvl} | {a['scenes']} | {a['no_grasp']} | {_cell(iv['AS'])} | "
-                             f"{_cell(iv['CFR'])} | {_cell(iv['GSR'])} | {_cell(iv['GSR_scenes'])} | "
-                             f"{_cell(iv['wrong_object'])} |")
+                lines.append(
+                    f"| {_name(name)} | {lvl} | {a['scenes']} | {a['no_grasp']} | {_cell(iv['AS'])} | "
+                    f"{_cell(iv['CFR'])} | {_cell(iv['GSR'])} | {_cell(iv['GSR_scenes'])} | "
+                    f"{_cell(iv['wrong_object'])} |"
+                )
         lines.append("")
     agg = results.get("aggregates") or {}
     if agg:
-        lines += [f"## Clutter removal (Table 2){mark}", "",
-                  "| method | objects | rounds | GSR | GCR | wrong object | round endings |", "|---|---|---|---|---|---|---|"]
+        lines += [
+            f"## Clutter removal (Table 2){mark}",
+            "",
+            "| method | objects | rounds | GSR | GCR | wrong object | round endings |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for name in results["variants"]:
             for lvl, a in agg.get(name, {}).items():
                 iv = a["intervals"]
                 ends = ", ".join(f"{k} x{c}" for k, c in sorted(a.get("ends", {}).items()))
-                lines.append(f"| {_name(name)} | {lvl} | {a['rounds']} | {_cell(iv['GSR'])} | {_cell(iv['GCR'])} | "
-                             f"{_cell(iv['wrong_object'])} | {ends} |")
-        lines += ["", "GCR pools the objects of a level's rounds; its interval treats them as independent."
-                  " Attempts are pooled the same way for GSR.", ""]
+                lines.append(
+                    f"| {_name(name)} | {lvl} | {a['rounds']} | {_cell(iv['GSR'])} | {_cell(iv['GCR'])} | "
+                    f"{_cell(iv['wrong_object'])} | {ends} |"
+                )
+        lines += [
+            "",
+            "GCR pools the objects of a level's rounds; its interval treats them as independent."
+            " Attempts are pooled the same way for GSR.",
+            "",
+        ]
     ng = results.get("no_grasp") or {}
     if ng:
-        lines += ["## No grasp with objects left", "",
-                  "Detections that returned no grasp while objects were in the tray, by the first detector "
-                  "stage that kept no candidate (`above_min_score`: every pair scored below the method's "
-                  "threshold; `feasible_pairs`/`feasible_points`: every approach blocked), and what blocked the "
-                  "rejected candidates' approaches (summed over those detections).", "",
-                  "| method | detections | died at | blocked approaches | clutter removal: objects left (wider than "
-                  "the opening) |", "|---|---|---|---|---|"]
+        lines += [
+            "## No grasp with objects left",
+            "",
+            "Detections that returned no grasp while objects were in the tray, by the first detector "
+            "stage that kept no candidate (`above_min_score`: every pair scored below the method's "
+            "threshold; `feasible_pairs`/`feasible_points`: every approach blocked), and what blocked the "
+            "rejected candidates' approaches (summed over those detections).",
+            "",
+            "| method | detections | died at | blocked approaches | clutter removal: objects left (wider than the opening) |",
+            "|---|---|---|---|---|",
+        ]
         for name in [v for v in results["variants"] if v in ng] + [v for v in ng if v not in results["variants"]]:
             d = ng[name]
             died = ", ".join(f"{k} x{c}" for k, c in sorted(d["died_at"].items(), key=lambda kv: -kv[1]))
             blocked = ", ".join(f"{k} {c}" for k, c in sorted(d["blocked"].items(), key=lambda kv: -kv[1]) if c)
-            left = (f"{d['objects_left']} ({d.get('left_wider_than_opening', 0)})" if "objects_left" in d else "-")
+            left = f"{d['objects_left']} ({d.get('left_wider_than_opening', 0)})" if "objects_left" in d else "-"
             lines.append(f"| {_name(name)} | {d['detections']} | {died} | {blocked or '-'} | {left} |")
         lines.append("")
     if plot:
         lines += ["![success against clutter level](success_vs_clutter.png)", ""]
     if strip:
-        lines += ["One clutter-removal round (overview at the start, after each grasp closes and after each lift):",
-                  "", "![one round](strip.png)", ""]
+        lines += [
+            "One clutter-removal round (overview at the start, after each grasp closes and after each lift):",
+            "",
+            "![one round](strip.png)",
+            "",
+        ]
     if failures:
         lines += ["Failed attempts (after closing | after lifting), top to bottom:", ""]
-        lines += [f"{i + 1}. `{c['round']}` {_name(c['variant'])}, {c['protocol']} attempt {c['attempt']}, target "
-                  f"`{c['target_id']}`" + (" (another object came up)" if c.get("wrong_object") else "")
-                  for i, c in enumerate(failures)]
+        lines += [
+            f"{i + 1}. `{c['round']}` {_name(c['variant'])}, {c['protocol']} attempt {c['attempt']}, target "
+            f"`{c['target_id']}`" + (" (another object came up)" if c.get("wrong_object") else "")
+            for i, c in enumerate(failures)
+        ]
         lines += ["", "![failed attempts](failures.png)", ""]
     return "\n".join(lines)
 
@@ -307,8 +378,12 @@ def plot_success(path: Path, agg: dict, single: dict, names: list[str], seen: bo
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [("single grasp: CFR", single, "CFR"), ("single grasp: GSR", single, "GSR"),
-              ("clutter removal: GSR", agg, "GSR"), ("clutter removal: GCR", agg, "GCR")]
+    panels = [
+        ("single grasp: CFR", single, "CFR"),
+        ("single grasp: GSR", single, "GSR"),
+        ("clutter removal: GSR", agg, "GSR"),
+        ("clutter removal: GCR", agg, "GCR"),
+    ]
     panels = [p for p in panels if p[1]]
     fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4), squeeze=False)
     levels = sorted({int(k) for src in (agg, single) for v in src.values() for k in v})
@@ -321,9 +396,16 @@ def plot_success(path: Path, agg: dict, single: dict, names: list[str], seen: bo
             y = np.array([100 * v["rate"] if v["n"] else np.nan for v in iv])
             lo = np.array([100 * v["ci95"][0] if v["n"] else np.nan for v in iv])
             hi = np.array([100 * v["ci95"][1] if v["n"] else np.nan for v in iv])
-            x = np.array([int(k) for k in lv]) + 0.25 * (j - len(names) / 2)       # dodge the bars
-            ax.errorbar(x, y, yerr=[np.clip(y - lo, 0, None), np.clip(hi - y, 0, None)], marker="o", capsize=3,
-                        linestyle="--" if name.endswith("-single") else "-", label=_name(name))
+            x = np.array([int(k) for k in lv]) + 0.25 * (j - len(names) / 2)  # dodge the bars
+            ax.errorbar(
+                x,
+                y,
+                yerr=[np.clip(y - lo, 0, None), np.clip(hi - y, 0, None)],
+                marker="o",
+                capsize=3,
+                linestyle="--" if name.endswith("-single") else "-",
+                label=_name(name),
+            )
         ax.set_xticks(levels)
         ax.set_title(title + (" (seen objects)" if seen else ""), fontsize=9)
         ax.set_xlabel("objects in the tray")

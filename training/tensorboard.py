@@ -6,6 +6,7 @@ two always hold the same scalars (one tag per numeric key of a row, the row's ``
 step), a resumed run included; ``tensorboard --logdir OUT/train`` shows every run. Without
 tensorboard nothing is written and nothing fails.
 """
+
 from __future__ import annotations
 
 import math

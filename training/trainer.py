@@ -7,6 +7,7 @@ train): ``checkpoints/last.pt`` (every epoch, full state for resuming), ``checkp
 (weights only, best validation AP), ``metrics.jsonl`` (one line per epoch), ``learning_curve.png``
 and ``data.json`` (the shards, their checksums and the scene split).
 """
+
 from __future__ import annotations
 
 import json
@@ -135,8 +136,7 @@ def _run_batches(model, loader, device, use_amp, loss_fn, optimizer=None, scaler
     if not losses:
         return None, np.zeros(0), np.zeros(0), np.zeros(0, np.int64), wait
     total = max(sum(n for _, n in losses), 1)
-    return (sum(l * n for l, n in losses) / total, np.concatenate(probs), np.concatenate(labels),
-            np.concatenate(kinds), wait)
+    return (sum(l * n for l, n in losses) / total, np.concatenate(probs), np.concatenate(labels), np.concatenate(kinds), wait)
 
 
 def _clean_run(paths: RunPaths) -> None:
@@ -153,13 +153,20 @@ def describe_data(index, data_dir, train_keys, val_keys, train_records, val_reco
     shards = []
     for info, path in zip(index.shard_info, index.shards, strict=False):
         shards.append({**info, "sha256": sha256_file(path)})
-    return {"data_dir": str(data_dir), "shards": shards, "shape": list(index.shape),
-            "voxel_size_m": index.voxel_size_m, "truncation_m": index.truncation_m,
-            "train_scenes": list(train_keys), "val_scenes": list(val_keys),
-            "train_volumes": len(train_records), "val_volumes": len(val_records),
-            "train_positive_pairs": int(sum(r.positives for r in train_records)),
-            "train_negative_pairs": int(sum(r.negatives for r in train_records)),
-            "empty_volumes": index.empty_volumes}
+    return {
+        "data_dir": str(data_dir),
+        "shards": shards,
+        "shape": list(index.shape),
+        "voxel_size_m": index.voxel_size_m,
+        "truncation_m": index.truncation_m,
+        "train_scenes": list(train_keys),
+        "val_scenes": list(val_keys),
+        "train_volumes": len(train_records),
+        "val_volumes": len(val_records),
+        "train_positive_pairs": int(sum(r.positives for r in train_records)),
+        "train_negative_pairs": int(sum(r.negatives for r in train_records)),
+        "empty_volumes": index.empty_volumes,
+    }
 
 
 def train(cfg, data_dir, out_dir, log=logs.get(__name__).info) -> dict:
@@ -174,11 +181,9 @@ def train(cfg, data_dir, out_dir, log=logs.get(__name__).info) -> dict:
     use_amp = bool(t.amp and device.type == "cuda")
     data_dir = Path(data_dir)
 
-
     shard_paths, entries = checked_shards(data_dir, cfg.data_mismatch, log)
     index = index_shards(shard_paths or find_shards(data_dir), entries, cfg.data_mismatch, log)
-    train_keys, val_keys, test_keys = split_train_val_test(index.scene_keys, t.val_fraction, t.test_fraction,
-                                                           cfg.seed)
+    train_keys, val_keys, test_keys = split_train_val_test(index.scene_keys, t.val_fraction, t.test_fraction, cfg.seed)
     train_records, val_records = index.select(train_keys), index.select(val_keys)
     test_records = index.select(test_keys)
     if not train_records:
@@ -188,7 +193,6 @@ def train(cfg, data_dir, out_dir, log=logs.get(__name__).info) -> dict:
     write_json_atomic(paths.data, data)
     if (data_dir / "index.json").is_file():
         copy_atomic(data_dir / "index.json", paths.root / "data_index.json")
-
 
     kind = get_kind(t.model)
     params = kind.params(cfg, index)
@@ -202,11 +206,15 @@ def train(cfg, data_dir, out_dir, log=logs.get(__name__).info) -> dict:
     if t.resume and paths.last.is_file():
         ckpt = load_checkpoint(paths.last, device)
         if ckpt.get("model", "cpn") != kind.name:
-            raise ValueError(f"train.resume: {paths.last} holds a {ckpt.get('model', 'cpn')} model, the config asks "
-                             f"for train.model={kind.name}; use another train.name or train.resume=false")
+            raise ValueError(
+                f"train.resume: {paths.last} holds a {ckpt.get('model', 'cpn')} model, the config asks "
+                f"for train.model={kind.name}; use another train.name or train.resume=false"
+            )
         if ckpt["model_params"] != params:
-            raise ValueError(f"train.resume: {paths.last} holds a model with {ckpt['model_params']}, the config "
-                             f"asks for {params}; use another train.name or train.resume=false")
+            raise ValueError(
+                f"train.resume: {paths.last} holds a model with {ckpt['model_params']}, the config "
+                f"asks for {params}; use another train.name or train.resume=false"
+            )
         model.load_state_dict(ckpt["model_state"])
         optimizer.load_state_dict(ckpt["optimizer_state"])
         if ckpt.get("scaler_state"):
@@ -216,23 +224,36 @@ def train(cfg, data_dir, out_dir, log=logs.get(__name__).info) -> dict:
     elif not t.resume:
         _clean_run(paths)
 
-    log(f"[train] {len(train_records)} training volumes ({len(train_keys)} scenes), {len(val_records)} "
+    log(
+        f"[train] {len(train_records)} training volumes ({len(train_keys)} scenes), {len(val_records)} "
         f"validation volumes ({len(val_keys)} scenes), grid {index.shape} at {index.voxel_size_m * 1000:.1f} mm; "
-        f"{kind.name.upper()} {params.get('channels')}, {count_parameters(model) / 1e6:.2f} M parameters, on {device}")
+        f"{kind.name.upper()} {params.get('channels')}, {count_parameters(model) / 1e6:.2f} M parameters, on {device}"
+    )
 
     pin = device.type == "cuda"
     train_ds = kind.dataset(cfg, index, train_records, t.augment, cfg.seed, _STREAM_TRAIN)
     val_ds = kind.dataset(cfg, index, val_records, False, cfg.seed, _STREAM_VAL)
     train_loader = make_loader(train_ds, t.batch_volumes, True, t.num_workers, cfg.seed, pin, collate=kind.collate)
-    val_loader = make_loader(val_ds, t.batch_volumes, False, t.num_workers, cfg.seed, pin, fixed_epoch=0,
-                             collate=kind.collate) if len(val_ds) else None
+    val_loader = (
+        make_loader(val_ds, t.batch_volumes, False, t.num_workers, cfg.seed, pin, fixed_epoch=0, collate=kind.collate)
+        if len(val_ds)
+        else None
+    )
 
     def payload(epoch, full=True):
-        d = {"schema_version": SCHEMA_VERSION, "epoch": epoch, "model": kind.name, "model_params": params,
-             "model_state": model.state_dict(), "config": cfg.to_dict(), "config_hash": cfg.hash("train"),
-             "volume": {"shape": list(index.shape), "voxel_size_m": index.voxel_size_m,
-                        "truncation_m": index.truncation_m},
-             "data": data, "history": history, "best": best}
+        d = {
+            "schema_version": SCHEMA_VERSION,
+            "epoch": epoch,
+            "model": kind.name,
+            "model_params": params,
+            "model_state": model.state_dict(),
+            "config": cfg.to_dict(),
+            "config_hash": cfg.hash("train"),
+            "volume": {"shape": list(index.shape), "voxel_size_m": index.voxel_size_m, "truncation_m": index.truncation_m},
+            "data": data,
+            "history": history,
+            "best": best,
+        }
         if full:
             d["optimizer_state"] = optimizer.state_dict()
             d["scaler_state"] = scaler.state_dict() if use_amp else {}
@@ -248,10 +269,8 @@ def train(cfg, data_dir, out_dir, log=logs.get(__name__).info) -> dict:
             t0 = time.perf_counter()
             model.train()
             train_loader.sampler.set_epoch(epoch)
-            bar = progress(total=len(train_loader), desc=f"train {epoch + 1}/{t.epochs}", unit="batch",
-                           enabled=cfg.progress)
-            tr_loss, tr_p, tr_y, _, wait = _run_batches(model, train_loader, device, use_amp, kind.loss,
-                                                        optimizer, scaler, bar)
+            bar = progress(total=len(train_loader), desc=f"train {epoch + 1}/{t.epochs}", unit="batch", enabled=cfg.progress)
+            tr_loss, tr_p, tr_y, _, wait = _run_batches(model, train_loader, device, use_amp, kind.loss, optimizer, scaler, bar)
             bar.close()
             t_train = time.perf_counter() - t0
             row = {"epoch": epoch + 1, "lr": lr, "train_loss": tr_loss}
@@ -270,37 +289,49 @@ def train(cfg, data_dir, out_dir, log=logs.get(__name__).info) -> dict:
                 # validation volumes once, at its natural prevalence (training.classification; the
                 # CPN scores pairs, the other kinds their own grasp representations).
                 if kind.name == "cpn":
-
                     nat_p, nat_y, nat_k, _ = score_volumes(model, index, val_records, device)
                     nat = natural_metrics(nat_p, nat_y, nat_k)
-                    row.update(val_natural_ap=nat["ap"], val_natural_accuracy=nat["accuracy"]["rate"],
-                               val_natural_prevalence=nat["prevalence"])
-            row.update(train_seconds=round(t_train, 3), val_seconds=round(time.perf_counter() - t1, 3),
-                       seconds=round(time.perf_counter() - t0, 3),
-                       train_volumes_per_s=round(len(train_ds) / t_train, 4),
-                       data_wait_fraction=round(wait / t_train, 4))
+                    row.update(
+                        val_natural_ap=nat["ap"],
+                        val_natural_accuracy=nat["accuracy"]["rate"],
+                        val_natural_prevalence=nat["prevalence"],
+                    )
+            row.update(
+                train_seconds=round(t_train, 3),
+                val_seconds=round(time.perf_counter() - t1, 3),
+                seconds=round(time.perf_counter() - t0, 3),
+                train_volumes_per_s=round(len(train_ds) / t_train, 4),
+                data_wait_fraction=round(wait / t_train, 4),
+            )
             history.append(row)
             score = row.get("val_ap")
-            improved = (best["val_ap"] is None or (score is not None and score > best["val_ap"])) \
-                if val_loader is not None else (best["train_loss"] is None or tr_loss < best["train_loss"])
+            improved = (
+                (best["val_ap"] is None or (score is not None and score > best["val_ap"]))
+                if val_loader is not None
+                else (best["train_loss"] is None or tr_loss < best["train_loss"])
+            )
             if improved:
                 best = {"epoch": epoch + 1, "val_ap": score, "train_loss": tr_loss}
             save_checkpoint(paths.last, payload(epoch + 1))
             if (epoch + 1) % t.checkpoint_every == 0 or epoch + 1 == t.epochs:
                 copy_atomic(paths.last, paths.epoch(epoch + 1))
                 if t.keep_checkpoints:
-                    for old in sorted(paths.checkpoints.glob("epoch-*.pt"))[:-t.keep_checkpoints]:
+                    for old in sorted(paths.checkpoints.glob("epoch-*.pt"))[: -t.keep_checkpoints]:
                         old.unlink()
             if improved:
                 save_checkpoint(paths.best, payload(epoch + 1, full=False))
             _write_metrics(paths, history)
             epochs_run += 1
-            log(f"[train] epoch {epoch + 1}/{t.epochs}: " + ", ".join(
-                f"{k}={v:.4g}" for k, v in row.items()
-                if k in ("train_loss", "val_loss", "val_accuracy", "val_ap", "seconds") and v is not None))
+            log(
+                f"[train] epoch {epoch + 1}/{t.epochs}: "
+                + ", ".join(
+                    f"{k}={v:.4g}"
+                    for k, v in row.items()
+                    if k in ("train_loss", "val_loss", "val_accuracy", "val_ap", "seconds") and v is not None
+                )
+            )
             if t.max_minutes and time.perf_counter() - t_run > 60 * t.max_minutes and epoch + 1 < t.epochs:
-                log(f"[train] stopping after epoch {epoch + 1}: train.max_minutes={t.max_minutes} reached; "
-                    f"run again to continue")
+                log(f"[train] stopping after epoch {epoch + 1}: train.max_minutes={t.max_minutes} reached; run again to continue")
                 break
     finally:
         for ds in (train_ds, val_ds):
@@ -309,24 +340,33 @@ def train(cfg, data_dir, out_dir, log=logs.get(__name__).info) -> dict:
     if history:
         _write_metrics(paths, history)
     test = None
-    if test_records and kind.score_volumes is not None and (epochs_run or not paths.test.is_file()) \
-            and paths.best.is_file():
+    if test_records and kind.score_volumes is not None and (epochs_run or not paths.test.is_file()) and paths.best.is_file():
         # The reported figures: the selected checkpoint on scenes it was neither trained nor selected on.
 
         test = test_split_report(paths.best, index, test_records, device, cfg)
         write_json_atomic(paths.test, test)
-        log(f"[train] test split ({len(test_keys)} scenes, {test['pairs']} pairs at prevalence "
-            f"{test['prevalence']:.3f}): AP {test['ap']:.3f}, accuracy {test['accuracy']['rate']:.3f} -> {paths.test}")
-    return {"epochs_done": history[-1]["epoch"] if history else 0, "epochs_run": epochs_run,
-            "best": best, "last": history[-1] if history else {}, "device": str(device),
-            "parameters": count_parameters(model), "train_volumes": len(train_records),
-            "val_volumes": len(val_records), "test_volumes": len(test_records), "test": test,
-            "checkpoint": str(paths.best if paths.best.exists() else paths.last),
-            "seconds": time.perf_counter() - t_run}
+        log(
+            f"[train] test split ({len(test_keys)} scenes, {test['pairs']} pairs at prevalence "
+            f"{test['prevalence']:.3f}): AP {test['ap']:.3f}, accuracy {test['accuracy']['rate']:.3f} -> {paths.test}"
+        )
+    return {
+        "epochs_done": history[-1]["epoch"] if history else 0,
+        "epochs_run": epochs_run,
+        "best": best,
+        "last": history[-1] if history else {},
+        "device": str(device),
+        "parameters": count_parameters(model),
+        "train_volumes": len(train_records),
+        "val_volumes": len(val_records),
+        "test_volumes": len(test_records),
+        "test": test,
+        "checkpoint": str(paths.best if paths.best.exists() else paths.last),
+        "seconds": time.perf_counter() - t_run,
+    }
 
 
 def _write_metrics(paths: RunPaths, history: list) -> None:
     with atomic_output(paths.metrics) as tmp:
         Path(tmp).write_text("".join(json.dumps(r) + "\n" for r in history))
     plot_learning_curve(history, paths.curve)
-    tensorboard.write_history(paths.root, history)     # the same scalars for TensorBoard (when installed)
+    tensorboard.write_history(paths.root, history)  # the same scalars for TensorBoard (when installed)

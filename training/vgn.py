@@ -43,6 +43,7 @@ with the same gripper-point screening as every other method
 (:func:`training.detector.select_approaches`, both half-turn frames of a voxel as its two
 "angles"), and the ``eval.max_grasps`` best feasible ones returned.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
@@ -75,11 +76,11 @@ from training.config import EvalConfig
 from training.dataset import VolumePairDataset, apply_transform, augment_transform, draw_pairs
 from training.kind import ModelKind
 
-WIDTH_LOSS_WEIGHT = 0.01     # on the squared width error in voxels (the paper's weight)
-MASK_TSDF = 0.5              # grasp centres: the observed band -1 < TSDF < this (truncation units)...
-MASK_VOXELS = 2              # ...and the unobserved voxels this near it
-EMPTY_FRACTION = 0.25        # "empty" negatives per volume, as a fraction of train.pairs_per_volume
-KIND_EMPTY = 4               # their kind in the loss's outputs (0-3: the shards' pair kinds)
+WIDTH_LOSS_WEIGHT = 0.01  # on the squared width error in voxels (the paper's weight)
+MASK_TSDF = 0.5  # grasp centres: the observed band -1 < TSDF < this (truncation units)...
+MASK_VOXELS = 2  # ...and the unobserved voxels this near it
+EMPTY_FRACTION = 0.25  # "empty" negatives per volume, as a fraction of train.pairs_per_volume
+KIND_EMPTY = 4  # their kind in the loss's outputs (0-3: the shards' pair kinds)
 
 
 @dataclass
@@ -88,10 +89,10 @@ class VGNParams:
 
     channels: list[int] = field(default_factory=lambda: [16, 32, 64])
     resolution: int = RESOLUTION
-    grid_voxel_size_m: float = 0.0096     # of the training grid (0.384 m / 40)
-    source_voxel_size_m: float = 0.006    # of the scene volumes it was trained on
+    grid_voxel_size_m: float = 0.0096  # of the training grid (0.384 m / 40)
+    source_voxel_size_m: float = 0.006  # of the scene volumes it was trained on
     max_opening_m: float = 0.08
-    labels: str = "pair"                  # the rule of its training labels: angle | pair (train.vgn_labels)
+    labels: str = "pair"  # the rule of its training labels: angle | pair (train.vgn_labels)
 
     def __post_init__(self):
         self.channels = [int(c) for c in self.channels]
@@ -116,10 +117,16 @@ class VGN(nn.Module):
         super().__init__()
         self.params = p = params or VGNParams()
         c1, c2, c3 = p.channels
-        self.enc = nn.ModuleList([nn.Conv3d(1, c1, 5, stride=2, padding=2), nn.Conv3d(c1, c2, 3, stride=2, padding=1),
-                                  nn.Conv3d(c2, c3, 3, stride=2, padding=1)])
-        self.dec = nn.ModuleList([nn.Conv3d(c3, c3, 3, padding=1), nn.Conv3d(c3, c2, 3, padding=1),
-                                  nn.Conv3d(c2, c1, 5, padding=2)])
+        self.enc = nn.ModuleList(
+            [
+                nn.Conv3d(1, c1, 5, stride=2, padding=2),
+                nn.Conv3d(c1, c2, 3, stride=2, padding=1),
+                nn.Conv3d(c2, c3, 3, stride=2, padding=1),
+            ]
+        )
+        self.dec = nn.ModuleList(
+            [nn.Conv3d(c3, c3, 3, padding=1), nn.Conv3d(c3, c2, 3, padding=1), nn.Conv3d(c2, c1, 5, padding=2)]
+        )
         self.quality = nn.Conv3d(c1, 1, 5, padding=2)
         self.rotation = nn.Conv3d(c1, 4, 5, padding=2)
         self.width = nn.Conv3d(c1, 1, 5, padding=2)
@@ -156,7 +163,7 @@ def _gather(vol: torch.Tensor, voxel: torch.Tensor) -> torch.Tensor:
     """vol (B,C,R,R,R), voxel (B,P,3) int -> (B,P,C) values at those voxels."""
     B, C, R = vol.shape[0], vol.shape[1], vol.shape[2]
     v = voxel.clamp(0, R - 1)
-    flat = (v[..., 0] * R + v[..., 1]) * R + v[..., 2]                   # (B,P)
+    flat = (v[..., 0] * R + v[..., 1]) * R + v[..., 2]  # (B,P)
     return vol.reshape(B, C, -1).gather(2, flat[:, None, :].expand(B, C, flat.shape[1])).transpose(1, 2)
 
 
@@ -186,9 +193,19 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
     w); ``width`` (P,) float32 in grid voxels; ``label`` (P,) float32; ``kind`` (P,) int64;
     ``valid`` (P,) float32 (0 where the grasp centre is outside the cube); ``index`` ()."""
 
-    def __init__(self, index, records, pairs_per_volume: int, positive_fraction: float, augment: bool,
-                 seed: int, stream: int, resolution: int = RESOLUTION, labels_dir=None,
-                 quality_threshold: float = 0.5):
+    def __init__(
+        self,
+        index,
+        records,
+        pairs_per_volume: int,
+        positive_fraction: float,
+        augment: bool,
+        seed: int,
+        stream: int,
+        resolution: int = RESOLUTION,
+        labels_dir=None,
+        quality_threshold: float = 0.5,
+    ):
 
         self.base = VolumePairDataset(index, records, pairs_per_volume, positive_fraction, augment, seed, stream)
         self.resolution = int(resolution)
@@ -214,16 +231,18 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
         physically tried (pair, approach angle) of the label files, else one per pair."""
         key = rec.scene_key
         if key not in self._tables:
-
             t = scene_grasp_table(g, self.labels_dir, self.quality_threshold)
-            self._tables[key] = {"frames": t["T_world_grasp"].astype(np.float32), "width": t["width_m"],
-                                 "label": t["label"].astype(bool), "kind": t["kind"].astype(np.int64),
-                                 "pair": t["pair"]}
+            self._tables[key] = {
+                "frames": t["T_world_grasp"].astype(np.float32),
+                "width": t["width_m"],
+                "label": t["label"].astype(bool),
+                "kind": t["kind"].astype(np.int64),
+                "pair": t["pair"],
+            }
         return self._tables[key]
 
     def __getitem__(self, key):
         from scipy.spatial.transform import Rotation
-
 
         epoch, i = key if isinstance(key, tuple) else (0, key)
         ds = self.base
@@ -234,14 +253,15 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
         tab = self._table(rec, g)
         observed = g["pairs/observed"][rec.v].astype(bool)[tab["pair"]]
         label = tab["label"]
-        idx = draw_pairs(rng, np.flatnonzero(observed & label), np.flatnonzero(observed & ~label),
-                         ds.pairs_per_volume, ds.positive_fraction)
+        idx = draw_pairs(
+            rng, np.flatnonzero(observed & label), np.flatnonzero(observed & ~label), ds.pairs_per_volume, ds.positive_fraction
+        )
         kind = tab["kind"][idx]
         grid = self.grid(rec)
         weight = g["volume/weight"][rec.v] if "volume/weight" in g else None
         vol, seen = resample_with_seen(tsdf, ds.index.origins[rec.scene_key], ds.index.voxel_size_m, grid, weight)
         T = tab["frames"][idx].astype(np.float64)
-        w = (T[:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m        # continuous grid coordinates
+        w = (T[:, :3, 3] - np.asarray(grid.origin)) / grid.voxel_size_m  # continuous grid coordinates
         axes = [T[:, :3, 0], T[:, :3, 1], T[:, :3, 2]]
         width = tab["width"][idx] / grid.voxel_size_m
         lab = label[idx].astype(np.float32)
@@ -287,8 +307,7 @@ def label_band(t: np.ndarray, seen: np.ndarray) -> np.ndarray:
     return (t > -1.0) & (t < MASK_TSDF) & (seen > 0.5)
 
 
-def empty_voxels(rng: np.random.Generator, t: np.ndarray, seen: np.ndarray, centres: np.ndarray,
-                 count: int) -> np.ndarray:
+def empty_voxels(rng: np.random.Generator, t: np.ndarray, seen: np.ndarray, centres: np.ndarray, count: int) -> np.ndarray:
     """Grid coordinates (count, 3) of "empty" grasp centres, voxel centres drawn uniformly among
     the voxels of the detector's observed band (-1 < TSDF < :data:`MASK_TSDF`, observed) that are
     not within one voxel (3^3) of any observed pair's centre ``centres`` (N, 3), with
@@ -314,8 +333,7 @@ class VGNDetector:
 
     name = "vgn"
 
-    def __init__(self, model: VGN, gripper=None, params=None, min_quality: float = 0.5, nms_voxels: int = 3,
-                 device: str = "cpu"):
+    def __init__(self, model: VGN, gripper=None, params=None, min_quality: float = 0.5, nms_voxels: int = 3, device: str = "cpu"):
 
         self.model = model.eval()
         self.gripper = gripper or Gripper()
@@ -331,8 +349,11 @@ class VGNDetector:
         if abs(grid.voxel_size_m - p.grid_voxel_size_m) > 0.01 * p.grid_voxel_size_m:
             import warnings
 
-            warnings.warn(f"VGN trained on a {p.grid_voxel_size_m * 1000:.2f} mm grid is applied to a "
-                          f"{grid.voxel_size_m * 1000:.2f} mm grid; its output may be meaningless", stacklevel=2)
+            warnings.warn(
+                f"VGN trained on a {p.grid_voxel_size_m * 1000:.2f} mm grid is applied to a "
+                f"{grid.voxel_size_m * 1000:.2f} mm grid; its output may be meaningless",
+                stacklevel=2,
+            )
         return grid
 
     def select(self, grid: VGNGrid, t, seen, q, width_m, floor_z: float) -> tuple[np.ndarray, dict]:
@@ -343,15 +364,18 @@ class VGNDetector:
         band = label_band(t, seen)
         near = binary_dilation(band, iterations=MASK_VOXELS) & (band | (seen <= 0.5))
         z = grid.centres()[..., 2]
-        valid = (near & (z > floor_z + 0.5 * grid.voxel_size_m) & (width_m >= P.min_width_m)
-                 & (width_m <= self.gripper.max_opening_m))
+        valid = (
+            near & (z > floor_z + 0.5 * grid.voxel_size_m) & (width_m >= P.min_width_m) & (width_m <= self.gripper.max_opening_m)
+        )
         qm = np.where(valid, q, 0.0)
-        peak = valid & (qm == maximum_filter(qm, size=self.nms_voxels, mode="constant", cval=0.0)) \
-            & (qm >= self.min_quality)
+        peak = valid & (qm == maximum_filter(qm, size=self.nms_voxels, mode="constant", cval=0.0)) & (qm >= self.min_quality)
         cand = np.argwhere(peak)
         order = np.argsort(-qm[peak], kind="stable")[: P.max_candidates]
-        return cand[order], {"valid_voxels": int(valid.sum()), "above_threshold": int((valid & (qm >= self.min_quality)).sum()),
-                             "candidates": int(len(order))}
+        return cand[order], {
+            "valid_voxels": int(valid.sum()),
+            "above_threshold": int((valid & (qm >= self.min_quality)).sum()),
+            "candidates": int(len(order)),
+        }
 
     def detect(self, volume):
 
@@ -376,12 +400,24 @@ class VGNDetector:
         quat = rot[ci]
         T0, w = voxel_to_grasp(cand, quat, width_m[ci], grid)
         T1, _ = voxel_to_grasp(cand, half_turn(quat), width_m[ci], grid)
-        frames = np.stack([T0, T1], axis=1)                                 # (C,2,4,4): the two half-turn frames
+        frames = np.stack([T0, T1], axis=1)  # (C,2,4,4): the two half-turn frames
         opening = np.minimum(w + P.width_margin_m, self.gripper.max_opening_m)
-        centre, axis = frames[..., :3, 3], frames[..., :3, 1]                # (C,2,3): contacts per frame
+        centre, axis = frames[..., :3, 3], frames[..., :3, 1]  # (C,2,3): contacts per frame
         half = 0.5 * w[:, None, None]
-        return screened_grasps(volume, self.points, frames, opening, q[ci].astype(np.float64), centre - half * axis,
-                               centre + half * axis, P, stats, tm, selection="ranked", lap=None)
+        return screened_grasps(
+            volume,
+            self.points,
+            frames,
+            opening,
+            q[ci].astype(np.float64),
+            centre - half * axis,
+            centre + half * axis,
+            P,
+            stats,
+            tm,
+            selection="ranked",
+            lap=None,
+        )
 
 
 # --------------------------------------------------------------------------- the model kind
@@ -391,7 +427,6 @@ def score_volumes(model: VGN, cfg, index, records, device="cpu") -> tuple:
     trainer adds, are not among them), by the checkpoint's own label rule
     (``model_params.labels``); grasps centred outside the cube are left out, as in training."""
     from pathlib import Path
-
 
     labels, threshold = None, float(cfg.label.quality_threshold) if cfg is not None else 0.5
     if records and model.params.labels == "angle":
@@ -409,8 +444,9 @@ def score_volumes(model: VGN, cfg, index, records, device="cpu") -> tuple:
                 continue
             grid = ds.grid(rec)
             weight = g["volume/weight"][rec.v] if "volume/weight" in g else None
-            t, _ = resample_with_seen(g["volume/tsdf"][rec.v].astype(np.float32), index.origins[rec.scene_key],
-                                      index.voxel_size_m, grid, weight)
+            t, _ = resample_with_seen(
+                g["volume/tsdf"][rec.v].astype(np.float32), index.origins[rec.scene_key], index.voxel_size_m, grid, weight
+            )
             with torch.no_grad():
                 ql, _, _ = model(torch.from_numpy(np.ascontiguousarray(t, dtype=np.float32))[None, None].to(dev))
             q = torch.sigmoid(ql)[0, 0].float().cpu().numpy()
@@ -421,6 +457,7 @@ def score_volumes(model: VGN, cfg, index, records, device="cpu") -> tuple:
             kinds.append(tab["kind"][obs][inside])
     finally:
         ds.close()
+
     def cat(xs, dt):
         return np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt)
 
@@ -430,9 +467,12 @@ def score_volumes(model: VGN, cfg, index, records, device="cpu") -> tuple:
 def kind_params(cfg, index) -> dict:
     grid = grid_for_volume(np.zeros(3), index.shape, index.voxel_size_m, RESOLUTION)
     labels, _ = labels_for(cfg, index)
-    return VGNParams(grid_voxel_size_m=float(grid.voxel_size_m), source_voxel_size_m=float(index.voxel_size_m),
-                     max_opening_m=float(cfg.gripper.max_opening_m),
-                     labels="pair" if labels is None else "angle").to_dict()
+    return VGNParams(
+        grid_voxel_size_m=float(grid.voxel_size_m),
+        source_voxel_size_m=float(index.voxel_size_m),
+        max_opening_m=float(cfg.gripper.max_opening_m),
+        labels="pair" if labels is None else "angle",
+    ).to_dict()
 
 
 def kind_build(params: dict, device="cpu") -> VGN:
@@ -446,7 +486,6 @@ def labels_for(cfg, index):
     a clear error there."""
     from pathlib import Path
 
-
     mode = cfg.train.vgn_labels
     threshold = float(cfg.label.quality_threshold)
     if mode == "pair" or not index.volumes:
@@ -454,22 +493,32 @@ def labels_for(cfg, index):
     folder = Path(index.volumes[0].shard).parent
     labels, threshold = label_files_beside(folder, threshold)
     if labels is None and mode == "angle":
-        raise FileNotFoundError(f"train.vgn_labels=angle reads the label files of the shards in {folder} at "
-                                f"{labels_beside(folder)}, which does not exist (train.vgn_labels=pair labels per pair)")
+        raise FileNotFoundError(
+            f"train.vgn_labels=angle reads the label files of the shards in {folder} at "
+            f"{labels_beside(folder)}, which does not exist (train.vgn_labels=pair labels per pair)"
+        )
     return labels, threshold
 
 
 def kind_dataset(cfg, index, records, augment: bool, seed: int, stream: int):
     t = cfg.train
     labels, threshold = labels_for(cfg, index)
-    return VGNVolumeDataset(index, records, t.pairs_per_volume, t.positive_fraction, augment, seed, stream,
-                            labels_dir=labels, quality_threshold=threshold)
+    return VGNVolumeDataset(
+        index,
+        records,
+        t.pairs_per_volume,
+        t.positive_fraction,
+        augment,
+        seed,
+        stream,
+        labels_dir=labels,
+        quality_threshold=threshold,
+    )
 
 
 def kind_detector(path, cfg, device="cpu") -> VGNDetector:
     model, _ = load_kind_model(path, "vgn", kind_build, device)
-    return VGNDetector(model, cfg.gripper.model(), cfg.eval, cfg.eval.vgn_min_quality,
-                       cfg.eval.vgn_nms_voxels, device)
+    return VGNDetector(model, cfg.gripper.model(), cfg.eval, cfg.eval.vgn_min_quality, cfg.eval.vgn_nms_voxels, device)
 
 
 KIND = ModelKind("vgn", kind_params, kind_build, kind_dataset, None, vgn_loss, kind_detector, score_volumes)

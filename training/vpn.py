@@ -66,6 +66,7 @@ Config keys: the VPN's own settings are :class:`VPNParams` (defaults here; ``tra
 / ``channels`` / ``feature_scales`` / ``head_hidden``, the depth from ``train.vpn_depth_m`` when
 the config has it, else ``eval.normal_depth_m``.
 """
+
 from __future__ import annotations
 
 import math
@@ -110,17 +111,17 @@ class VPNParams:
     """Hyper-parameters of a VPN and of its label conversion; stored in every checkpoint."""
 
     channels: list[int] = field(default_factory=lambda: list(PRESETS["cpu"]))
-    feature_scales: int = 4          # finest decoder scales sampled at the point
+    feature_scales: int = 4  # finest decoder scales sampled at the point
     head_hidden: list[int] = field(default_factory=lambda: [128, 128])
-    max_groups: int = 8              # GroupNorm groups (at most)
-    negative_slope: float = 0.01     # LeakyReLU
-    voxel_size_m: float = 0.006      # of the training volumes
-    width_scale_m: float = 0.08      # the gripper's max opening: widths are sigmoid * this
-    bins: int = 8                    # rotation bins about the normal over a half turn
-    depth_m: float = 0.02            # fingertip centre below the surface point (eval.normal_depth_m)
-    max_tilt_deg: float = 20.0       # labels: approach within this angle of -n
+    max_groups: int = 8  # GroupNorm groups (at most)
+    negative_slope: float = 0.01  # LeakyReLU
+    voxel_size_m: float = 0.006  # of the training volumes
+    width_scale_m: float = 0.08  # the gripper's max opening: widths are sigmoid * this
+    bins: int = 8  # rotation bins about the normal over a half turn
+    depth_m: float = 0.02  # fingertip centre below the surface point (eval.normal_depth_m)
+    max_tilt_deg: float = 20.0  # labels: approach within this angle of -n
     depth_tolerance_m: float = 0.01  # labels: |grasp depth - depth_m| within this
-    width_weight: float = 1.0        # loss: weight of the width term
+    width_weight: float = 1.0  # loss: weight of the width term
 
     def __post_init__(self):
         self.channels = [int(c) for c in self.channels]
@@ -130,15 +131,21 @@ class VPNParams:
         if not 0 < self.max_tilt_deg < 90:
             raise ValueError(f"vpn max_tilt_deg must be in (0, 90), got {self.max_tilt_deg}")
         if self.depth_m < 0 or self.depth_tolerance_m < 0:
-            raise ValueError(f"vpn depth_m and depth_tolerance_m must be >= 0, got {self.depth_m}, "
-                             f"{self.depth_tolerance_m}")
-        self.unet_params()       # checks channels / feature_scales
+            raise ValueError(f"vpn depth_m and depth_tolerance_m must be >= 0, got {self.depth_m}, {self.depth_tolerance_m}")
+        self.unet_params()  # checks channels / feature_scales
 
     def unet_params(self) -> CPNParams:
         """The CPN parameters of the shared U-Net (its pair head is not used)."""
-        return CPNParams(channels=self.channels, feature_scales=self.feature_scales, head_hidden=[],
-                         pair_geometry=False, max_groups=self.max_groups, negative_slope=self.negative_slope,
-                         voxel_size_m=self.voxel_size_m, width_scale_m=self.width_scale_m)
+        return CPNParams(
+            channels=self.channels,
+            feature_scales=self.feature_scales,
+            head_hidden=[],
+            pair_geometry=False,
+            max_groups=self.max_groups,
+            negative_slope=self.negative_slope,
+            voxel_size_m=self.voxel_size_m,
+            width_scale_m=self.width_scale_m,
+        )
 
     @property
     def search_m(self) -> float:
@@ -155,13 +162,18 @@ class VPNParams:
     @classmethod
     def from_config(cls, cfg, voxel_size_m: float) -> VPNParams:
         t, d = cfg.train, cls()
-        return cls(channels=t.resolved_channels(), feature_scales=t.feature_scales, head_hidden=list(t.head_hidden),
-                   voxel_size_m=float(voxel_size_m), width_scale_m=float(cfg.gripper.max_opening_m),
-                   bins=int(getattr(t, "vpn_bins", d.bins)),
-                   depth_m=float(getattr(t, "vpn_depth_m", cfg.eval.normal_depth_m)),
-                   max_tilt_deg=float(getattr(t, "vpn_max_tilt_deg", d.max_tilt_deg)),
-                   depth_tolerance_m=float(getattr(t, "vpn_depth_tolerance_m", d.depth_tolerance_m)),
-                   width_weight=float(getattr(t, "vpn_width_weight", d.width_weight)))
+        return cls(
+            channels=t.resolved_channels(),
+            feature_scales=t.feature_scales,
+            head_hidden=list(t.head_hidden),
+            voxel_size_m=float(voxel_size_m),
+            width_scale_m=float(cfg.gripper.max_opening_m),
+            bins=int(getattr(t, "vpn_bins", d.bins)),
+            depth_m=float(getattr(t, "vpn_depth_m", cfg.eval.normal_depth_m)),
+            max_tilt_deg=float(getattr(t, "vpn_max_tilt_deg", d.max_tilt_deg)),
+            depth_tolerance_m=float(getattr(t, "vpn_depth_tolerance_m", d.depth_tolerance_m)),
+            width_weight=float(getattr(t, "vpn_width_weight", d.width_weight)),
+        )
 
 
 # ------------------------------------------------------------------------------ frames and bins
@@ -210,8 +222,7 @@ def point_frames(p: np.ndarray, n: np.ndarray, angle: np.ndarray, depth_m: float
     return geo.make_transform(np.stack([x, y, z], -1), p - float(depth_m) * n)
 
 
-def grasps_to_points(volume: TSDFVolume, T_world_grasp: np.ndarray, bins: int, search_m: float,
-                     step_voxels: float = 0.5) -> dict:
+def grasps_to_points(volume: TSDFVolume, T_world_grasp: np.ndarray, bins: int, search_m: float, step_voxels: float = 0.5) -> dict:
     """Where each grasp's approach meets the surface: the inverse of :func:`point_frames`.
 
     T_world_grasp (N, 4, 4) grasp frames (z approach, y grasp axis, origin the fingertip centre).
@@ -229,17 +240,16 @@ def grasps_to_points(volume: TSDFVolume, T_world_grasp: np.ndarray, bins: int, s
     c, y, z = T[:, :3, 3], T[:, :3, 1], T[:, :3, 2]
     ds = step_voxels * volume.voxel_size_m
     S = int(math.ceil(search_m / ds)) + 1
-    t = ds * np.arange(S)                                                    # (S,)
+    t = ds * np.arange(S)  # (S,)
     if N == 0:
         z3, z1 = np.zeros((0, 3)), np.zeros(0)
-        return {"p": z3, "n": z3, "depth": z1, "tilt": z1, "angle": z1, "bin": np.zeros(0, np.int64),
-                "hit": np.zeros(0, bool)}
-    q = c[:, None, :] - t[None, :, None] * z[:, None, :]                    # (N,S,3)
-    v, inside = volume.sample(q)                                              # (N,S)
+        return {"p": z3, "n": z3, "depth": z1, "tilt": z1, "angle": z1, "bin": np.zeros(0, np.int64), "hit": np.zeros(0, bool)}
+    q = c[:, None, :] - t[None, :, None] * z[:, None, :]  # (N,S,3)
+    v, inside = volume.sample(q)  # (N,S)
     # outside the volume: free above outside_free_above_z, occupied below (the detector's rule)
     v = np.where(inside, v, np.where(q[..., 2] > volume.outside_free_above_z, 1.0, -1.0))
     nonpos = v <= 0.0
-    last = S - 1 - np.argmax(nonpos[:, ::-1], axis=1)                         # last inside sample
+    last = S - 1 - np.argmax(nonpos[:, ::-1], axis=1)  # last inside sample
     hit = nonpos.any(axis=1) & (last < S - 1)
     j = np.minimum(last, S - 2)
     rows = np.arange(N)
@@ -257,9 +267,16 @@ def grasps_to_points(volume: TSDFVolume, T_world_grasp: np.ndarray, bins: int, s
     return {"p": p, "n": n, "depth": depth, "tilt": tilt, "angle": angle, "bin": angle_bin(angle, bins), "hit": hit}
 
 
-def pair_grasp_points(volume: TSDFVolume, p1: np.ndarray, p2: np.ndarray, approach_angles: np.ndarray,
-                      pair_label: np.ndarray, pair_kind: np.ndarray, approach_free: np.ndarray,
-                      params: VPNParams) -> tuple[dict, dict]:
+def pair_grasp_points(
+    volume: TSDFVolume,
+    p1: np.ndarray,
+    p2: np.ndarray,
+    approach_angles: np.ndarray,
+    pair_label: np.ndarray,
+    pair_kind: np.ndarray,
+    approach_free: np.ndarray,
+    params: VPNParams,
+) -> tuple[dict, dict]:
     """The labelled grasps of pairs (every pair x approach angle) as VPN point labels.
 
     p1, p2 (M, 3) world contacts; approach_angles (A,) rad about the pair axis
@@ -275,9 +292,9 @@ def pair_grasp_points(volume: TSDFVolume, p1: np.ndarray, p2: np.ndarray, approa
     angles = np.asarray(approach_angles, dtype=np.float64).reshape(-1)
     M, A = len(p1), len(angles)
     free = np.asarray(approach_free, dtype=bool).reshape(M, A)
-    label = (np.asarray(pair_label).reshape(M, 1) > 0) & free                     # (M,A)
+    label = (np.asarray(pair_label).reshape(M, 1) > 0) & free  # (M,A)
     kind = np.asarray(pair_kind, dtype=np.int64).reshape(M, 1)
-    kind = np.where(label, 0, np.where(kind == 0, 2, kind))                         # (M,A)
+    kind = np.where(label, 0, np.where(kind == 0, 2, kind))  # (M,A)
     T = geo.grasp_frames(p1, p2, angles).reshape(-1, 4, 4) if M and A else np.zeros((0, 4, 4))
     conv = grasps_to_points(volume, T, params.bins, params.search_m)
     hit = conv["hit"]
@@ -286,12 +303,28 @@ def pair_grasp_points(volume: TSDFVolume, p1: np.ndarray, p2: np.ndarray, approa
     pair, ang = np.divmod(np.arange(M * A), max(A, 1))
     width = np.linalg.norm(p2 - p1, axis=-1)
     k = np.flatnonzero(keep)
-    grasps = {"p": conv["p"][k], "n": conv["n"][k], "axis": T[k, :3, 1] if len(k) else np.zeros((0, 3)),
-              "bin": conv["bin"][k], "label": label.reshape(-1)[k], "kind": kind.reshape(-1)[k],
-              "width": width[pair[k]], "tilt": conv["tilt"][k], "depth": conv["depth"][k],
-              "pair": pair[k], "angle": ang[k]}
-    counts = {"grasps": M * A, "positive": int(label.sum()), "hit": int(hit.sum()), "tilt_ok": int(tilt_ok.sum()),
-              "depth_ok": int(keep.sum()), "kept": int(len(k)), "kept_positive": int(grasps["label"].sum())}
+    grasps = {
+        "p": conv["p"][k],
+        "n": conv["n"][k],
+        "axis": T[k, :3, 1] if len(k) else np.zeros((0, 3)),
+        "bin": conv["bin"][k],
+        "label": label.reshape(-1)[k],
+        "kind": kind.reshape(-1)[k],
+        "width": width[pair[k]],
+        "tilt": conv["tilt"][k],
+        "depth": conv["depth"][k],
+        "pair": pair[k],
+        "angle": ang[k],
+    }
+    counts = {
+        "grasps": M * A,
+        "positive": int(label.sum()),
+        "hit": int(hit.sum()),
+        "tilt_ok": int(tilt_ok.sum()),
+        "depth_ok": int(keep.sum()),
+        "kept": int(len(k)),
+        "kept_positive": int(grasps["label"].sum()),
+    }
     return grasps, counts
 
 
@@ -305,7 +338,7 @@ class VPN(nn.Module):
         super().__init__()
         self.params = p = params or VPNParams()
         self.unet = CPN(p.unet_params())
-        self.unet.head = nn.Identity()       # the CPN's pair head is not part of the VPN
+        self.unet.head = nn.Identity()  # the CPN's pair head is not part of the VPN
         layers: list = []
         cin = p.unet_params().contact_channels + 3
         for h in p.head_hidden:
@@ -342,13 +375,12 @@ class VPN(nn.Module):
             probs, widths = [], []
             with torch.no_grad():
                 for i in range(0, w.shape[0], chunk):
-                    lg, wd = self.point_outputs(feats, w[None, i:i + chunk])
+                    lg, wd = self.point_outputs(feats, w[None, i : i + chunk])
                     probs.append(torch.sigmoid(lg[0]))
                     widths.append(wd[0])
             if not probs:
                 return np.zeros((0, K), np.float32), np.zeros((0, K), np.float32)
-            return (torch.cat(probs).cpu().numpy().astype(np.float32),
-                    torch.cat(widths).cpu().numpy().astype(np.float32))
+            return (torch.cat(probs).cpu().numpy().astype(np.float32), torch.cat(widths).cpu().numpy().astype(np.float32))
 
         return score
 
@@ -383,8 +415,18 @@ class VPNDataset(VolumePairDataset):
     random offset of up to a quarter window (:func:`training.dataset.crop_window`), and the draw
     is made among the grasps whose point lies inside it."""
 
-    def __init__(self, index, records: list, grasps_per_volume: int, positive_fraction: float, augment: bool,
-                 seed: int, stream: int = _STREAM_TRAIN, params: VPNParams | None = None, crop=None):
+    def __init__(
+        self,
+        index,
+        records: list,
+        grasps_per_volume: int,
+        positive_fraction: float,
+        augment: bool,
+        seed: int,
+        stream: int = _STREAM_TRAIN,
+        params: VPNParams | None = None,
+        crop=None,
+    ):
         super().__init__(index, records, grasps_per_volume, positive_fraction, augment, seed, stream, crop=crop)
         self.params = params or VPNParams(voxel_size_m=index.voxel_size_m)
 
@@ -394,17 +436,27 @@ class VPNDataset(VolumePairDataset):
         g = self._file(rec.shard)[rec.scene]
         for name in ("pairs/approach_free", "pairs/approach_angles"):
             if name not in g:
-                raise ValueError(f"{rec.shard}: scene {rec.scene} has no dataset {name!r}; VPN labels need the "
-                                 f"per-angle approaches of stage=scenes")
+                raise ValueError(
+                    f"{rec.shard}: scene {rec.scene} has no dataset {name!r}; VPN labels need the "
+                    f"per-angle approaches of stage=scenes"
+                )
         tsdf = g["volume/tsdf"][rec.v].astype(np.float32)
         weight = g["volume/weight"][rec.v] if "volume/weight" in g else None
         obs = np.flatnonzero(g["pairs/observed"][rec.v])
-        vol = TSDFVolume.from_arrays(tsdf, self.index.origins[rec.scene_key], self.index.voxel_size_m,
-                                     self.index.truncation_m, weight=weight)
+        vol = TSDFVolume.from_arrays(
+            tsdf, self.index.origins[rec.scene_key], self.index.voxel_size_m, self.index.truncation_m, weight=weight
+        )
         kind = g["pairs/kind"][()][obs] if "pairs/kind" in g else np.where(g["pairs/label"][()][obs] > 0, 0, 1)
-        grasps, counts = pair_grasp_points(vol, g["pairs/p1"][()][obs], g["pairs/p2"][()][obs],
-                                           g["pairs/approach_angles"][()], g["pairs/label"][()][obs], kind,
-                                           g["pairs/approach_free"][()][obs], self.params)
+        grasps, counts = pair_grasp_points(
+            vol,
+            g["pairs/p1"][()][obs],
+            g["pairs/p2"][()][obs],
+            g["pairs/approach_angles"][()],
+            g["pairs/label"][()][obs],
+            kind,
+            g["pairs/approach_free"][()][obs],
+            self.params,
+        )
         return tsdf, grasps, counts
 
     def __getitem__(self, key):
@@ -420,11 +472,12 @@ class VPNDataset(VolumePairDataset):
             centre = w_all[int(pool[rng.integers(len(pool))])] if len(pool) else 0.5 * np.asarray(tsdf.shape)
             lo = crop_window(rng, centre, tsdf.shape, crop)
             keep = inside_window(w_all, lo, crop)
-            tsdf = tsdf[lo[0]:lo[0] + crop[0], lo[1]:lo[1] + crop[1], lo[2]:lo[2] + crop[2]]
+            tsdf = tsdf[lo[0] : lo[0] + crop[0], lo[1] : lo[1] + crop[1], lo[2] : lo[2] + crop[2]]
             w_all = w_all - lo
         if keep.any():
-            idx = draw_pairs(rng, np.flatnonzero(keep & lab), np.flatnonzero(keep & ~lab), self.pairs_per_volume,
-                             self.positive_fraction)
+            idx = draw_pairs(
+                rng, np.flatnonzero(keep & lab), np.flatnonzero(keep & ~lab), self.pairs_per_volume, self.positive_fraction
+            )
         else:
             idx = np.zeros(0, np.int64)
         w = w_all[idx]
@@ -447,8 +500,17 @@ class VPNDataset(VolumePairDataset):
 def vpn_dataset(cfg, index, records, augment: bool, seed: int, stream: int = _STREAM_TRAIN) -> VPNDataset:
     """The VPN's dataset over ``records`` with the config's draw sizes and label conversion."""
     t = cfg.train
-    return VPNDataset(index, records, t.pairs_per_volume, t.positive_fraction, augment, seed, stream,
-                      VPNParams.from_config(cfg, index.voxel_size_m), crop=list(t.crop_voxels) or None)
+    return VPNDataset(
+        index,
+        records,
+        t.pairs_per_volume,
+        t.positive_fraction,
+        augment,
+        seed,
+        stream,
+        VPNParams.from_config(cfg, index.voxel_size_m),
+        crop=list(t.crop_voxels) or None,
+    )
 
 
 def vpn_collate(items: list) -> dict:
@@ -456,10 +518,16 @@ def vpn_collate(items: list) -> dict:
     to the batch's largest count, and ``valid`` (B, G) bool marks the real entries."""
     B = len(items)
     G = max((len(it["label"]) for it in items), default=0)
-    out = {"tsdf": torch.stack([it["tsdf"] for it in items]), "index": torch.stack([it["index"] for it in items]),
-           "w": torch.zeros(B, G, 3), "bin": torch.zeros(B, G, dtype=torch.int64), "label": torch.zeros(B, G),
-           "width": torch.zeros(B, G), "kind": torch.full((B, G), -1, dtype=torch.int64),
-           "valid": torch.zeros(B, G, dtype=torch.bool)}
+    out = {
+        "tsdf": torch.stack([it["tsdf"] for it in items]),
+        "index": torch.stack([it["index"] for it in items]),
+        "w": torch.zeros(B, G, 3),
+        "bin": torch.zeros(B, G, dtype=torch.int64),
+        "label": torch.zeros(B, G),
+        "width": torch.zeros(B, G),
+        "kind": torch.full((B, G), -1, dtype=torch.int64),
+        "valid": torch.zeros(B, G, dtype=torch.bool),
+    }
     for b, it in enumerate(items):
         g = len(it["label"])
         for k in ("w", "bin", "label", "width", "kind"):
@@ -480,15 +548,14 @@ def vpn_loss(model: VPN, batch: dict) -> tuple:
     wd = width.gather(-1, k).squeeze(-1)[v].float()
     y = batch["label"][v].float()
     if y.numel() == 0:
-        loss = logits.float().sum() * 0.0 + width.float().sum() * 0.0     # keeps the graph, no grasp to learn
+        loss = logits.float().sum() * 0.0 + width.float().sum() * 0.0  # keeps the graph, no grasp to learn
     else:
         loss = bce_loss(lg, y, bool(getattr(model, "train_options", {}).get("class_weighted", False)))
         pos = y > 0.5
         if bool(pos.any()):
             scale = model.params.width_scale_m
             loss = loss + model.params.width_weight * (((wd[pos] - batch["width"][v][pos].float()) / scale) ** 2).mean()
-    return (loss, torch.sigmoid(lg.detach()).cpu().numpy(), y.cpu().numpy(),
-            batch["kind"][v].cpu().numpy())
+    return (loss, torch.sigmoid(lg.detach()).cpu().numpy(), y.cpu().numpy(), batch["kind"][v].cpu().numpy())
 
 
 # ------------------------------------------------------------------------------ the detector
@@ -497,8 +564,7 @@ class VPNDetector:
 
     name = MODEL_NAME
 
-    def __init__(self, path, cfg=None, device: str = "cpu", gripper=None, params=None,
-                 min_score: float | None = None):
+    def __init__(self, path, cfg=None, device: str = "cpu", gripper=None, params=None, min_score: float | None = None):
 
         self.model, self.meta = load_kind_model(path, MODEL_NAME, build_vpn, device)
         self.path, self.device = str(path), device
@@ -534,13 +600,26 @@ class VPNDetector:
         order = good[np.argsort(-score[good], kind="stable")]
         cell = np.floor(p[order] / (0.25 * P.cluster_radius_m)).astype(np.int64)
         _, first = np.unique(cell, axis=0, return_index=True)
-        cand = order[np.sort(first)][:P.max_candidates]
+        cand = order[np.sort(first)][: P.max_candidates]
         stats["candidates"] = len(cand)
         tm.lap("select")
-        frames = point_frames(p[cand], n[cand], bin_angles(vp.bins)[best[cand]], vp.depth_m)[:, None]   # (C,1,4,4)
+        frames = point_frames(p[cand], n[cand], bin_angles(vp.bins)[best[cand]], vp.depth_m)[:, None]  # (C,1,4,4)
         opening = np.clip(width[cand] + P.width_margin_m, 0.0, self.gripper.max_opening_m)
-        return screened_grasps(volume, self.points, frames, opening, score[cand], p[cand], p[cand], P, stats, tm,
-                               selection="nms", counted="points", lap="nms")
+        return screened_grasps(
+            volume,
+            self.points,
+            frames,
+            opening,
+            score[cand],
+            p[cand],
+            p[cand],
+            P,
+            stats,
+            tm,
+            selection="nms",
+            counted="points",
+            lap="nms",
+        )
 
 
 def vpn_detector(path: str, cfg, device: str = "cpu") -> VPNDetector:
@@ -548,6 +627,13 @@ def vpn_detector(path: str, cfg, device: str = "cpu") -> VPNDetector:
     return VPNDetector(path, cfg, device)
 
 
-KIND = ModelKind(name=MODEL_NAME, params=vpn_params, build=build_vpn, dataset=vpn_dataset, collate=vpn_collate,
-                 loss=vpn_loss, detector=vpn_detector)
-VPN_KIND = KIND        # the name this module's users know
+KIND = ModelKind(
+    name=MODEL_NAME,
+    params=vpn_params,
+    build=build_vpn,
+    dataset=vpn_dataset,
+    collate=vpn_collate,
+    loss=vpn_loss,
+    detector=vpn_detector,
+)
+VPN_KIND = KIND  # the name this module's users know

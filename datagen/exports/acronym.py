@@ -32,6 +32,7 @@ geometry; source 3): the "hard negatives" of 6-DOF GraspNet. Their contacts are 
 grasp they were pushed from (no longer between the fingers). Every object with a simulated
 success thus has both classes.
 """
+
 from __future__ import annotations
 
 import json
@@ -49,8 +50,12 @@ GRIPPER_TYPE = "panda"
 T_HAND_PANDA = geo.make_transform(geo.axis_angle_to_mat(np.array([0.0, 0.0, 1.0]), -np.pi / 2), np.zeros(3))
 # Where each grasp's label comes from (grasps/qualities/datagen/label_source).
 SOURCE_PHYSICS, SOURCE_COLLISION, SOURCE_NON_ANTIPODAL, SOURCE_PUSHED = 0, 1, 2, 3
-SOURCE_NAMES = {SOURCE_PHYSICS: "physics", SOURCE_COLLISION: "collision", SOURCE_NON_ANTIPODAL: "non_antipodal",
-                SOURCE_PUSHED: "pushed"}
+SOURCE_NAMES = {
+    SOURCE_PHYSICS: "physics",
+    SOURCE_COLLISION: "collision",
+    SOURCE_NON_ANTIPODAL: "non_antipodal",
+    SOURCE_PUSHED: "pushed",
+}
 # A pushed negative moves a simulated grasp this far past the point where the palm's front face
 # reaches the grasp centre, along the approach (the palm then cuts through the object).
 PUSH_MARGIN_M = 0.005
@@ -92,9 +97,14 @@ def select_candidates(f, analysis_negatives: bool, max_negatives: int, rng) -> t
     push = _sample(rng, np.argwhere(tried), budget - len(col) - len(non)).reshape(-1, 2)
     pair = np.concatenate([pair, col[:, 0], non[:, 0], push[:, 0]])
     ang = np.concatenate([ang, col[:, 1], non[:, 1], push[:, 1]])
-    source = np.concatenate([source, np.full(len(col), SOURCE_COLLISION, np.uint8),
-                             np.full(len(non), SOURCE_NON_ANTIPODAL, np.uint8),
-                             np.full(len(push), SOURCE_PUSHED, np.uint8)])
+    source = np.concatenate(
+        [
+            source,
+            np.full(len(col), SOURCE_COLLISION, np.uint8),
+            np.full(len(non), SOURCE_NON_ANTIPODAL, np.uint8),
+            np.full(len(push), SOURCE_PUSHED, np.uint8),
+        ]
+    )
     return pair, ang, source
 
 
@@ -110,11 +120,10 @@ def object_collision_check(rec, gripper, clearance_m: float, geometry: str = "me
     """``collides(T_object_grasp (K,4,4), width_m (K,)) -> (K,) bool``: the hand (fingers opened
     to the contact width + 2 clearance, as in the analysis) against the object, exact FCL
     (``datagen.collision.HandCollisionChecker``, the analysis' geometry)."""
-    checker = []   # built on the first call: most objects need no pushed negatives
+    checker = []  # built on the first call: most objects need no pushed negatives
 
     def collides(T_grasp, width_m):
         if not checker:
-
             checker.append(HandCollisionChecker(gripper, cover_spacing_m=cover_spacing_m))
             checker[0].set_environment([rec.load_hulls() if geometry == "hulls" else rec.load_mesh()])
         opening = np.minimum(np.asarray(width_m, np.float64) + 2 * clearance_m, gripper.max_opening_m)
@@ -123,8 +132,9 @@ def object_collision_check(rec, gripper, clearance_m: float, geometry: str = "me
     return collides
 
 
-def grasps_from_labels(f, gripper, quality_threshold: float, analysis_negatives: bool = True,
-                       max_negatives: int = 256, rng=None, collides=None) -> dict:
+def grasps_from_labels(
+    f, gripper, quality_threshold: float, analysis_negatives: bool = True, max_negatives: int = 256, rng=None, collides=None
+) -> dict:
     """One labels file -> ACRONYM-ready arrays, G grasps (see the module docstring).
 
     ``collides`` (:func:`object_collision_check`) decides which pushed negatives are kept;
@@ -137,7 +147,7 @@ def grasps_from_labels(f, gripper, quality_threshold: float, analysis_negatives:
     pushed = source == SOURCE_PUSHED
     # frames of each distinct pair at every angle (U,A,4,4), then one per grasp: memory ~ pairs x angles
     upair, inv = np.unique(pair, return_inverse=True)
-    T_grasp = geo.grasp_frames(p1[upair], p2[upair], angles)[inv.reshape(-1), ang]      # (G,4,4)
+    T_grasp = geo.grasp_frames(p1[upair], p2[upair], angles)[inv.reshape(-1), ang]  # (G,4,4)
     if pushed.any():
         T_grasp[pushed] = T_grasp[pushed] @ geo.translation([0.0, 0.0, push_distance_m(gripper)])
         keep = ~pushed
@@ -168,7 +178,6 @@ def grasps_from_labels(f, gripper, quality_threshold: float, analysis_negatives:
 def write_grasp_file(path, g: dict, rec, mesh_rel: str, category: str, cfg, source_name: str) -> None:
     """Write one ACRONYM file at ``path`` (a temporary path: the caller renames it)."""
     import h5py
-
 
     with h5py.File(path, "w") as out:
         out.attrs["producer"] = "datagen"

@@ -23,6 +23,7 @@ float32 in [0, 1] with an observed surface; ``grasps.csv`` has VGN's columns in 
 file for every scene id, unit quaternions, positions inside the cube of ``setup.json``, widths
 in (0, max opening] and both labels (:mod:`datagen.exports.vgn`).
 """
+
 from __future__ import annotations
 
 import json
@@ -37,7 +38,7 @@ from datagen.fileio import write_check_report
 
 SURFACE_TOL_M = 1e-4
 RIGID_TOL = 1e-5
-FINGERTIP_DEPTH_M = 0.1034           # panda: flange to the fingertip centre along z
+FINGERTIP_DEPTH_M = 0.1034  # panda: flange to the fingertip centre along z
 NAME = re.compile(r"^(?P<category>[^_]+)_(?P<id>[^_]+)_(?P<scale>[^_]+)\.h5$")
 
 
@@ -69,8 +70,9 @@ def _rigid_problems(T: np.ndarray, name: str) -> list[str]:
     orth = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-1, -2))
     det = np.linalg.det(R)
     bottom = np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1)
-    bad = np.atleast_1d((orth > RIGID_TOL) | (np.abs(det - 1) > RIGID_TOL) | (bottom > RIGID_TOL)
-                        | ~np.isfinite(T).all(axis=(-1, -2)))
+    bad = np.atleast_1d(
+        (orth > RIGID_TOL) | (np.abs(det - 1) > RIGID_TOL) | (bottom > RIGID_TOL) | ~np.isfinite(T).all(axis=(-1, -2))
+    )
     if bad.any():
         out.append(f"{name}: {int(bad.sum())} of {len(bad)} transforms are not rigid (first at {int(np.argmax(bad))})")
     return out
@@ -96,8 +98,14 @@ def check_acronym_file(path: Path, root: Path, min_grasps: int, problems: list) 
 
     counts: dict = {"files": 1, "grasps": 0, "positives": 0, "negatives": 0}
     with h5py.File(path, "r") as f:
-        need = {"grasps/transforms": 3, "grasps/qualities/flex/object_in_gripper": 1, "object/file": 0,
-                "object/scale": 0, "gripper/type": 0, "gripper/configuration": 0}
+        need = {
+            "grasps/transforms": 3,
+            "grasps/qualities/flex/object_in_gripper": 1,
+            "object/file": 0,
+            "object/scale": 0,
+            "gripper/type": 0,
+            "gripper/configuration": 0,
+        }
         missing = [k for k in need if k not in f]
         if missing:
             problems.append(f"missing datasets {missing}")
@@ -113,8 +121,9 @@ def check_acronym_file(path: Path, root: Path, min_grasps: int, problems: list) 
             problems.append(f"grasps/qualities/flex/object_in_gripper: shape {success.shape}, expected ({G},)")
             return counts
         if T.dtype.kind != "f" or success.dtype.kind not in "iub":
-            problems.append(f"dtypes: grasps/transforms {T.dtype}, object_in_gripper {success.dtype}; "
-                            f"expected floating point and integer")
+            problems.append(
+                f"dtypes: grasps/transforms {T.dtype}, object_in_gripper {success.dtype}; expected floating point and integer"
+            )
         if not np.isin(success, (0, 1)).all():
             problems.append("grasps/qualities/flex/object_in_gripper: values other than 0 and 1")
         gtype = _str(f["gripper/type"])
@@ -151,8 +160,10 @@ def check_acronym_file(path: Path, root: Path, min_grasps: int, problems: list) 
                     if int(code) != 0 and (success[src == code] != 0).any():
                         problems.append(f"grasps labelled by the analysis ({name}) include successes")
         if G >= min_grasps and (pos == 0 or pos == G):
-            problems.append(f"{G} grasps but no {'positive' if pos == 0 else 'negative'}: readers that sample both "
-                            f"classes fail on this object")
+            problems.append(
+                f"{G} grasps but no {'positive' if pos == 0 else 'negative'}: readers that sample both "
+                f"classes fail on this object"
+            )
         mesh_path = root / mesh_rel
         if not mesh_path.is_file():
             problems.append(f"object/file {mesh_rel} is missing from the export")
@@ -166,30 +177,35 @@ def check_acronym_file(path: Path, root: Path, min_grasps: int, problems: list) 
                 d = _surface_distance(mesh, contacts.reshape(-1, 3))
                 off = d > SURFACE_TOL_M
                 if off.any():
-                    problems.append(f"grasps/contacts: {int(off.sum())} contact(s) off the mesh surface "
-                                    f"(up to {d.max() * 1000:.2f} mm)")
+                    problems.append(
+                        f"grasps/contacts: {int(off.sum())} contact(s) off the mesh surface (up to {d.max() * 1000:.2f} mm)"
+                    )
                 counts["contact_max_off_mesh_mm"] = float(d.max() * 1000) if len(d) else 0.0
                 tip = T[:, :3, 3] + FINGERTIP_DEPTH_M * T[:, :3, 2]
                 off_tip = contacts.mean(axis=1) - tip
                 # pushed negatives (label_source 3) hold the contacts of the grasp they were pushed
                 # from: on the gripper's approach axis, behind the fingertip centre (towards the palm)
-                pushed = (f["grasps/qualities/datagen/label_source"][()] == 3
-                          if "grasps/qualities/datagen/label_source" in f else np.zeros(G, bool))
+                pushed = (
+                    f["grasps/qualities/datagen/label_source"][()] == 3
+                    if "grasps/qualities/datagen/label_source" in f
+                    else np.zeros(G, bool)
+                )
                 ahead = np.sum(off_tip * T[:, :3, 2], axis=1)
                 mid_err = np.linalg.norm(off_tip - np.where(pushed, ahead, 0.0)[:, None] * T[:, :3, 2], axis=1)
                 axis = contacts[:, 1] - contacts[:, 0]
                 axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
                 along = np.abs(np.sum(axis * T[:, :3, 0], axis=1))
                 if G and (mid_err.max() > 1e-4 or along.min() < 1 - 1e-4 or (ahead[pushed] > 1e-4).any()):
-                    problems.append(f"grasps/contacts are not between the fingers: fingertip centre up to "
-                                    f"{mid_err.max() * 1000:.2f} mm from their midpoint, |cos| to x down to {along.min():.4f}")
+                    problems.append(
+                        f"grasps/contacts are not between the fingers: fingertip centre up to "
+                        f"{mid_err.max() * 1000:.2f} mm from their midpoint, |cos| to x down to {along.min():.4f}"
+                    )
     return counts
 
 
 # --------------------------------------------------------------------------- scenes
 def check_scene_file(path: Path, root: Path, problems: list) -> dict:
     import trimesh
-
 
     counts: dict = {"files": 1, "scenes": 1}
     with np.load(path, allow_pickle=False) as z:
@@ -213,8 +229,14 @@ def check_scene_file(path: Path, root: Path, problems: list) -> dict:
                 problems.append(f"{k}: {w} = {g}, other fields have {dims[w]}")
     if problems:
         return counts
-    for k in ("obj_transforms", "T_world_object", "grasp_transforms", "candidate_transforms", "camera_poses",
-              "camera_poses_opengl"):
+    for k in (
+        "obj_transforms",
+        "T_world_object",
+        "grasp_transforms",
+        "candidate_transforms",
+        "camera_poses",
+        "camera_poses_opengl",
+    ):
         problems.extend(_rigid_problems(data[k], k))
     labels = data["candidate_labels"]
     P = int(labels.sum())
@@ -223,8 +245,7 @@ def check_scene_file(path: Path, root: Path, problems: list) -> dict:
         counts[f"kind_{name}"] = int((data["candidate_kind"] == code).sum())
     if ((data["candidate_kind"] == 0) != (labels == 1)).any():
         problems.append("candidate_labels and candidate_kind disagree")
-    if len(data["grasp_transforms"]) != P or not np.allclose(data["grasp_transforms"],
-                                                             data["candidate_transforms"][labels == 1]):
+    if len(data["grasp_transforms"]) != P or not np.allclose(data["grasp_transforms"], data["candidate_transforms"][labels == 1]):
         problems.append("grasp_transforms are not the positive candidates")
     obj_of_pos = data["candidate_object"][labels == 1]
     if P and (np.diff(obj_of_pos) < 0).any():
@@ -275,9 +296,7 @@ def process(unit, cfg, rng) -> dict:
         if unit.payload["format"] == "acronym":
             counts = check_acronym_file(path, root, int(cfg.export.min_grasps), problems)
         elif unit.payload["format"] == "vgn":
-
-            counts = (vgn.check_table(path, root, problems) if path.suffix == ".csv"
-                      else vgn.check_scene_file(path, problems))
+            counts = vgn.check_table(path, root, problems) if path.suffix == ".csv" else vgn.check_scene_file(path, problems)
         else:
             counts = check_scene_file(path, root, problems)
     except (OSError, ValueError, KeyError) as e:

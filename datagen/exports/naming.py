@@ -9,6 +9,7 @@ patterns), else from the object set: the generator's kind for generated objects 
 files the name of the folder that holds the source file (``mugs/cup.obj`` -> ``Mugs``), or the
 set name for files at the top of the folder.
 """
+
 from __future__ import annotations
 
 import fnmatch
@@ -52,8 +53,10 @@ def load_category_map(path: str | None) -> dict:
         raise ValueError(f"export.categories: {p} must hold one JSON object of strings {{id or pattern: Category}}")
     for key, cat in data.items():
         if not re.fullmatch(r"[A-Za-z0-9.-]+", cat):
-            raise ValueError(f"export.categories: {p}: category {cat!r} of {key!r} may only hold letters, digits, "
-                             f"'.' and '-' (readers split file names at '_')")
+            raise ValueError(
+                f"export.categories: {p}: category {cat!r} of {key!r} may only hold letters, digits, "
+                f"'.' and '-' (readers split file names at '_')"
+            )
     return data
 
 

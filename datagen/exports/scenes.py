@@ -21,6 +21,7 @@ one (1 failed in the trials, 2 good alone but colliding in the scene); for re-pa
 scene did not check negatives). The per-angle physics comes from the label files: a scene pair is
 matched to its label-file row by its contacts carried back into the object frame.
 """
+
 from __future__ import annotations
 
 import json
@@ -99,8 +100,10 @@ def scene_candidates(g, labels_dir: Path, threshold: float, gripper) -> dict:
             sel = m[~rep]
             rows = _match_rows(lab, p1o[~rep], p2o[~rep])
             if (rows < 0).any():
-                raise ValueError(f"{ids[k]}: {int((rows < 0).sum())} scene pair(s) have no row in its label file; "
-                                 "the labels changed after the scenes were made")
+                raise ValueError(
+                    f"{ids[k]}: {int((rows < 0).sum())} scene pair(s) have no row in its label file; "
+                    "the labels changed after the scenes were made"
+                )
             trials = lab["physics/trials"][rows].astype(np.int64)
             success = lab["physics/success"][rows].astype(np.int64)
             tried = trials > 0
@@ -134,11 +137,18 @@ def scene_candidates(g, labels_dir: Path, threshold: float, gripper) -> dict:
         frames = T_world = np.zeros((0, 4, 4))
     order = np.argsort(obj[pair], kind="stable")
     contacts = np.stack([P1[pair], P2[pair]], axis=1)
-    return {"transforms": T_world[order], "frames": frames[order], "contacts": contacts[order], "labels": cat["label"][order].astype(np.uint8),
-            "kind": cat["kind"][order].astype(np.uint8), "quality": cat["quality"][order].astype(np.float32),
-            "width": np.linalg.norm(contacts[:, 1] - contacts[:, 0], axis=1)[order].astype(np.float32),
-            "object": obj[pair][order].astype(np.int16), "pair": pair[order].astype(np.int32),
-            "angle": ang[order].astype(np.int16)}
+    return {
+        "transforms": T_world[order],
+        "frames": frames[order],
+        "contacts": contacts[order],
+        "labels": cat["label"][order].astype(np.uint8),
+        "kind": cat["kind"][order].astype(np.uint8),
+        "quality": cat["quality"][order].astype(np.float32),
+        "width": np.linalg.norm(contacts[:, 1] - contacts[:, 0], axis=1)[order].astype(np.float32),
+        "object": obj[pair][order].astype(np.int16),
+        "pair": pair[order].astype(np.int32),
+        "angle": ang[order].astype(np.int16),
+    }
 
 
 def made_with(scenes_folder: Path, section: str) -> dict:
@@ -217,7 +227,6 @@ def export_shard(shard: Path, root: Path, cfg, meshes: dict, labels_dir: Path) -
             try:
                 rec = scene_record(r.file[sid], sid, shard, meshes, labels_dir, cfg.label.quality_threshold, gripper)
             except ValueError as e:
-
                 raise SkipUnit(str(e)) from None
             out = root / "scene_contacts" / scene_file_name(sid)
             with atomic_output(out) as tmp, open(tmp, "wb") as fh:
@@ -239,9 +248,13 @@ def tray_mesh(tray_size_m, wall_height: float = 0.06, wall_thickness: float = 0.
 
     sx, sy = 0.5 * tray_size_m[0], 0.5 * tray_size_m[1]
     h, t = 0.5 * wall_height, 0.5 * wall_thickness
-    boxes = [((0.0, 0.0, -t), (floor_size_m, floor_size_m, wall_thickness)),
-             ((sx + t, 0.0, h), (2 * t, 2 * (sy + 2 * t), 2 * h)), ((-sx - t, 0.0, h), (2 * t, 2 * (sy + 2 * t), 2 * h)),
-             ((0.0, sy + t, h), (2 * (sx + 2 * t), 2 * t, 2 * h)), ((0.0, -sy - t, h), (2 * (sx + 2 * t), 2 * t, 2 * h))]
+    boxes = [
+        ((0.0, 0.0, -t), (floor_size_m, floor_size_m, wall_thickness)),
+        ((sx + t, 0.0, h), (2 * t, 2 * (sy + 2 * t), 2 * h)),
+        ((-sx - t, 0.0, h), (2 * t, 2 * (sy + 2 * t), 2 * h)),
+        ((0.0, sy + t, h), (2 * (sx + 2 * t), 2 * t, 2 * h)),
+        ((0.0, -sy - t, h), (2 * (sx + 2 * t), 2 * t, 2 * h)),
+    ]
     return trimesh.util.concatenate([trimesh.creation.box(extents=e, transform=geo.translation(p)) for p, e in boxes])
 
 
@@ -256,11 +269,18 @@ def write_support(root: Path, cfg, scenes_folder: Path) -> None:
 def write_readme(root: Path, cfg, summary) -> None:
     """``export.json``: what the folder holds, for a reader without this code."""
 
-    write_json_atomic(Path(root) / "export.json", {
-        "format": "scenes", "format_version": FORMAT_VERSION, "layout": "contact_graspnet scene_contacts",
-        "object_set": cfg.objects.name, "config_hash": cfg.hash("export"), "gripper": "panda",
-        "gripper_configuration": float(cfg.gripper.model().finger_travel_m),
-        "quality_threshold": float(cfg.label.quality_threshold),
-        "counts": summary.counts,
-        "fields": {k: {"shape": s, "dtype": d, "meaning": m} for k, (s, d, m) in FIELDS.items()},
-    })
+    write_json_atomic(
+        Path(root) / "export.json",
+        {
+            "format": "scenes",
+            "format_version": FORMAT_VERSION,
+            "layout": "contact_graspnet scene_contacts",
+            "object_set": cfg.objects.name,
+            "config_hash": cfg.hash("export"),
+            "gripper": "panda",
+            "gripper_configuration": float(cfg.gripper.model().finger_travel_m),
+            "quality_threshold": float(cfg.label.quality_threshold),
+            "counts": summary.counts,
+            "fields": {k: {"shape": s, "dtype": d, "meaning": m} for k, (s, d, m) in FIELDS.items()},
+        },
+    )

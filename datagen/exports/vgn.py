@@ -42,6 +42,7 @@ is exported with the pairs observed in it (less those wider than the max opening
 outside the cube: ``left_out`` in the counts). ``shards/<shard>.json`` and ``shards/<shard>.csv``
 are the resumable units' outputs; ``grasps.csv`` is their concatenation in shard order.
 """
+
 from __future__ import annotations
 
 import csv
@@ -60,9 +61,9 @@ from datagen.paths import labels_beside
 from datagen.shards import ShardReader
 
 RESOLUTION = 40
-FORMAT_VERSION = 2           # 2: one row per tried (pair, approach angle) where the label files are found
+FORMAT_VERSION = 2  # 2: one row per tried (pair, approach angle) where the label files are found
 CSV_COLUMNS = ("scene_id", "qx", "qy", "qz", "qw", "x", "y", "z", "width", "label")
-OPEN3D_BAND = 0.98           # Open3D exports voxels with |tsdf| below this (VGN's grid input)
+OPEN3D_BAND = 0.98  # Open3D exports voxels with |tsdf| below this (VGN's grid input)
 
 
 @dataclass(frozen=True)
@@ -98,8 +99,7 @@ class VGNGrid:
 def grid_for_volume(origin, shape, voxel_size_m: float, resolution: int = RESOLUTION) -> VGNGrid:
     """The VGN cube over a scene volume: its corner, side ``max(X, Y) * voxel_size_m``."""
     side = max(int(shape[0]), int(shape[1])) * float(voxel_size_m)
-    return VGNGrid(tuple(float(o) for o in np.asarray(origin, dtype=np.float64).reshape(3)), side / resolution,
-                   int(resolution))
+    return VGNGrid(tuple(float(o) for o in np.asarray(origin, dtype=np.float64).reshape(3)), side / resolution, int(resolution))
 
 
 def resample_tsdf(tsdf: np.ndarray, origin, voxel_size_m: float, grid: VGNGrid, weight=None):
@@ -110,7 +110,7 @@ def resample_tsdf(tsdf: np.ndarray, origin, voxel_size_m: float, grid: VGNGrid, 
     from scipy.ndimage import map_coordinates
 
     c = grid.centres().reshape(-1, 3)
-    idx = (c - np.asarray(origin, dtype=np.float64)) / float(voxel_size_m) - 0.5    # voxel-centre index units
+    idx = (c - np.asarray(origin, dtype=np.float64)) / float(voxel_size_m) - 0.5  # voxel-centre index units
     shape = np.asarray(tsdf.shape)
     inside = np.all((idx >= -0.5) & (idx <= shape - 0.5), axis=1)
     coords = np.clip(idx, 0, shape - 1).T
@@ -120,8 +120,7 @@ def resample_tsdf(tsdf: np.ndarray, origin, voxel_size_m: float, grid: VGNGrid, 
     if weight is None:
         return out.reshape(R, R, R)
     seen = np.zeros(len(c), dtype=np.float32)
-    seen[inside] = map_coordinates((np.asarray(weight) > 0).astype(np.float32), coords[:, inside], order=1,
-                                   mode="nearest")
+    seen[inside] = map_coordinates((np.asarray(weight) > 0).astype(np.float32), coords[:, inside], order=1, mode="nearest")
     return out.reshape(R, R, R), seen.reshape(R, R, R)
 
 
@@ -171,7 +170,7 @@ def pair_frames(g, rows: np.ndarray | None = None) -> np.ndarray:
     P2 = g["pairs/p2"][()].astype(np.float64)
     rows = np.arange(len(P1)) if rows is None else np.asarray(rows, dtype=np.int64)
     p1, p2 = P1[rows], P2[rows]
-    T = geo.grasp_frames(p1, p2, np.zeros(1))[:, 0]                       # world top-down fallback
+    T = geo.grasp_frames(p1, p2, np.zeros(1))[:, 0]  # world top-down fallback
     if "pairs/approach_free" not in g or "pairs/approach_angles" not in g or len(rows) == 0:
         return T
     free = g["pairs/approach_free"][()].astype(bool)[rows]
@@ -182,11 +181,11 @@ def pair_frames(g, rows: np.ndarray | None = None) -> np.ndarray:
     sel = np.flatnonzero(has)
     T_wo = g["objects/T_world_object"][()].astype(np.float64)
     obj = g["pairs/object"][()].astype(np.int64)[rows][sel]
-    T_ow = geo.invert(T_wo[obj])                                           # (S,4,4)
+    T_ow = geo.invert(T_wo[obj])  # (S,4,4)
     p1o = np.einsum("sij,sj->si", T_ow[:, :3, :3], p1[sel]) + T_ow[:, :3, 3]
     p2o = np.einsum("sij,sj->si", T_ow[:, :3, :3], p2[sel]) + T_ow[:, :3, 3]
-    frames = T_wo[obj][:, None] @ geo.grasp_frames(p1o, p2o, angles)       # (S,A,4,4) world
-    down = np.where(free[sel], -frames[..., 2, 2], -np.inf)                # approach . (0,0,-1)
+    frames = T_wo[obj][:, None] @ geo.grasp_frames(p1o, p2o, angles)  # (S,A,4,4) world
+    down = np.where(free[sel], -frames[..., 2, 2], -np.inf)  # approach . (0,0,-1)
     a = np.argmax(down, axis=1)
     T[sel] = frames[np.arange(len(sel)), a]
     return T
@@ -214,17 +213,27 @@ def scene_grasp_table(g, labels_dir=None, threshold: float = 0.5, gripper=None) 
     (:func:`datagen.exports.scenes.scene_candidates`). Without: each pair once, label
     ``pairs/label``, in the frame of :func:`pair_frames`."""
     if labels_dir is not None:
-
         c = scene_candidates(g, Path(labels_dir), threshold, gripper or Gripper())
-        return {"pair": c["pair"].astype(np.int64), "T_world_grasp": c["frames"], "width_m": c["width"].astype(np.float64),
-                "label": c["labels"].astype(np.uint8), "kind": c["kind"].astype(np.uint8),
-                "angle": c["angle"].astype(np.int16)}
+        return {
+            "pair": c["pair"].astype(np.int64),
+            "T_world_grasp": c["frames"],
+            "width_m": c["width"].astype(np.float64),
+            "label": c["labels"].astype(np.uint8),
+            "kind": c["kind"].astype(np.uint8),
+            "angle": c["angle"].astype(np.int16),
+        }
     M = len(g["pairs/label"])
     p1 = g["pairs/p1"][()].astype(np.float64)
     p2 = g["pairs/p2"][()].astype(np.float64)
     kind = g["pairs/kind"][()].astype(np.uint8) if "pairs/kind" in g else np.zeros(M, np.uint8)
-    return {"pair": np.arange(M), "T_world_grasp": pair_frames(g), "width_m": np.linalg.norm(p2 - p1, axis=1),
-            "label": g["pairs/label"][()].astype(np.uint8), "kind": kind, "angle": np.full(M, -1, np.int16)}
+    return {
+        "pair": np.arange(M),
+        "T_world_grasp": pair_frames(g),
+        "width_m": np.linalg.norm(p2 - p1, axis=1),
+        "label": g["pairs/label"][()].astype(np.uint8),
+        "kind": kind,
+        "angle": np.full(M, -1, np.int16),
+    }
 
 
 def scene_grasps(g, v: int, observed_only: bool = True, labels_dir=None, threshold: float = 0.5) -> dict:
@@ -239,8 +248,9 @@ def scene_grasps(g, v: int, observed_only: bool = True, labels_dir=None, thresho
 
 
 # --------------------------------------------------------------------------- the export
-def scene_record(g, scene_id: str, max_opening_m: float, resolution: int = RESOLUTION, labels_dir=None,
-                 threshold: float = 0.5) -> tuple[np.ndarray, list, VGNGrid, int]:
+def scene_record(
+    g, scene_id: str, max_opening_m: float, resolution: int = RESOLUTION, labels_dir=None, threshold: float = 0.5
+) -> tuple[np.ndarray, list, VGNGrid, int]:
     """(grid (1,R,R,R) float32 in VGN's values, CSV rows, the grid, the grasps before leaving
     out) of a scene's last volume.
     Grasps whose centre is outside the cube or whose width exceeds ``max_opening_m`` (re-paired
@@ -258,8 +268,10 @@ def scene_record(g, scene_id: str, max_opening_m: float, resolution: int = RESOL
     gr = scene_grasps(g, v, labels_dir=labels_dir, threshold=threshold)
     ijk, quat, width, inside = grasp_to_voxel(gr["T_world_grasp"], gr["width_m"], grid)
     pos = gr["T_world_grasp"][:, :3, 3] - np.asarray(grid.origin)
-    rows = [(scene_id, *(float(x) for x in quat[i]), *(float(x) for x in pos[i]), float(width[i]), int(gr["label"][i]))
-            for i in np.flatnonzero(inside & (width > 0) & (width <= max_opening_m))]
+    rows = [
+        (scene_id, *(float(x) for x in quat[i]), *(float(x) for x in pos[i]), float(width[i]), int(gr["label"][i]))
+        for i in np.flatnonzero(inside & (width > 0) & (width <= max_opening_m))
+    ]
     return values, rows, grid, len(gr["rows"])
 
 
@@ -273,8 +285,7 @@ def _csv_text(rows: list, header: bool) -> str:
     return buf.getvalue()
 
 
-def export_shard(shard: Path, root: Path, csv_path: Path, max_opening_m: float, labels_dir=None,
-                 threshold: float = 0.5) -> dict:
+def export_shard(shard: Path, root: Path, csv_path: Path, max_opening_m: float, labels_dir=None, threshold: float = 0.5) -> dict:
     """Every scene of a shard -> ``scenes/<scene_id>.npz``; its grasps -> ``csv_path`` (no header).
     ``labels_dir``: one grasp per tried (pair, approach angle) (:func:`scene_grasp_table`)."""
 
@@ -314,13 +325,24 @@ def write_setup(root: Path, cfg, grid: VGNGrid, summary, labels: str = "pair") -
     """``setup.json``: VGN's setup keys plus what a reader needs to place the grid in our world."""
 
     gripper = cfg.gripper.model()
-    write_json_atomic(Path(root) / "setup.json", {
-        "format": "vgn", "format_version": FORMAT_VERSION, "size": grid.size_m, "resolution": grid.resolution,
-        "voxel_size_m": grid.voxel_size_m, "origin_world": list(grid.origin),
-        "max_opening_width": float(gripper.max_opening_m), "finger_depth": float(gripper.finger_length_m),
-        "columns": list(CSV_COLUMNS), "labels": labels, "object_set": cfg.objects.name, "config_hash": cfg.hash("export"),
-        "counts": summary.counts,
-    })
+    write_json_atomic(
+        Path(root) / "setup.json",
+        {
+            "format": "vgn",
+            "format_version": FORMAT_VERSION,
+            "size": grid.size_m,
+            "resolution": grid.resolution,
+            "voxel_size_m": grid.voxel_size_m,
+            "origin_world": list(grid.origin),
+            "max_opening_width": float(gripper.max_opening_m),
+            "finger_depth": float(gripper.finger_length_m),
+            "columns": list(CSV_COLUMNS),
+            "labels": labels,
+            "object_set": cfg.objects.name,
+            "config_hash": cfg.hash("export"),
+            "counts": summary.counts,
+        },
+    )
 
 
 # --------------------------------------------------------------------------- the check
@@ -333,8 +355,7 @@ def check_scene_file(path: Path, problems: list, resolution: int = RESOLUTION) -
         problems.append(f"no array 'grid' (has {keys})")
         return {"files": 1}
     if grid.shape != (1, resolution, resolution, resolution) or grid.dtype != np.float32:
-        problems.append(f"grid: shape {grid.shape} {grid.dtype}, expected (1, {resolution}, {resolution}, "
-                        f"{resolution}) float32")
+        problems.append(f"grid: shape {grid.shape} {grid.dtype}, expected (1, {resolution}, {resolution}, {resolution}) float32")
     elif not np.isfinite(grid).all() or grid.min() < 0 or grid.max() > 1:
         problems.append(f"grid: values outside [0, 1] (min {grid.min():.3g}, max {grid.max():.3g})")
     elif not (grid > 0).any():

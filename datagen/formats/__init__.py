@@ -6,6 +6,7 @@
 after reading, so a shape or dtype is declared once. Library code: it imports only numpy, h5py,
 :mod:`datagen.schema` and :mod:`datagen.fileio`.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -65,8 +66,10 @@ def check_arrays(kind: str, arrays: dict, name: str) -> dict[str, int]:
                 if got != w:
                     raise DatasetError(f"{name}: dataset {key} has shape {tuple(a.shape)}, the schema says {shape_spec}")
             elif sizes.setdefault(w, got) != got:
-                raise DatasetError(f"{name}: dataset {key} has shape {tuple(a.shape)}: {w} = {got}, but "
-                                  f"{seen[w]} has {w} = {sizes[w]} (schema {shape_spec})")
+                raise DatasetError(
+                    f"{name}: dataset {key} has shape {tuple(a.shape)}: {w} = {got}, but "
+                    f"{seen[w]} has {w} = {sizes[w]} (schema {shape_spec})"
+                )
             else:
                 seen.setdefault(w, key)
     return sizes
@@ -131,6 +134,6 @@ def read_file(path, kind: str, keys=None, required=None, essentials=()) -> Recor
         with open_checked(path, kind) as f:
             arrays = read_datasets(f, kind, str(path), keys, required)
             attrs = decode_attrs(f.attrs)
-    except OSError as e:   # h5py's messages (a flipped byte: "inflate() failed") name no file
+    except OSError as e:  # h5py's messages (a flipped byte: "inflate() failed") name no file
         raise OSError(f"{path}: unreadable {kind} file ({str(e).splitlines()[0]})") from None
     return Record(path, arrays, attrs)

@@ -1,5 +1,6 @@
 """The analysis file (stage=analyze): ``write`` and ``read`` side by side, checked against
 ``DATASETS["analysis"]`` of :mod:`datagen.schema` (docs/dataset-format.md, section analysis)."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,6 +1,7 @@
 """The labels file (stage=label): the analysis datasets copied, plus the physics results;
 ``write`` and ``read`` side by side, checked against ``DATASETS["labels"]`` and
 ``DATASETS["analysis"]`` of :mod:`datagen.schema` (docs/dataset-format.md, section labels)."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -3,6 +3,7 @@
 No stage module imports another: a stage that can make a missing input itself names the stage
 that makes it (``prerequisites(cfg) -> [(stage, what)]``), and :func:`run_stage_module` runs
 those first (the CLI and the pipeline call stages through it)."""
+
 from __future__ import annotations
 
 import importlib

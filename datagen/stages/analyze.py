@@ -5,6 +5,7 @@ One unit per object of the set built by stage=meshes; each writes
 ``atomic_output``. The work itself is :func:`labeling.antipodal.analyze_mesh`; collisions are
 checked with FCL on the real Franka hand meshes (:mod:`datagen.collision`).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,8 +24,9 @@ STAGE = "analyze"
 def list_units(cfg) -> list[Unit]:
 
     out = analysis_dir(cfg)
-    return [Unit(id=rec.id, output=str(out / f"{rec.id}.h5"), payload={"dir": str(rec.dir)})
-            for rec in load_catalog(meshes_dir(cfg))]
+    return [
+        Unit(id=rec.id, output=str(out / f"{rec.id}.h5"), payload={"dir": str(rec.dir)}) for rec in load_catalog(meshes_dir(cfg))
+    ]
 
 
 def _load(rec, geometry: str):
@@ -49,14 +51,27 @@ def write_analysis(path, result: dict, cfg, object_id: str, seed: int) -> None:
     """Write one analysis file (float32 geometry, bool masks) with its root attributes."""
 
     g, a = cfg.gripper, cfg.analyze
-    analysis.write(path, analysis.cast(result), dict(
-        config_hash=cfg.hash(STAGE), object_id=object_id, gripper=g.name, seed=seed,
-        max_opening_m=g.max_opening_m, clearance_m=g.clearance_m,
-        fingertip_depth_m=g.fingertip_depth_m, finger_base_z_m=g.finger_base_z_m,
-        antipodal_threshold=a.antipodal_threshold, min_width_m=a.min_width_m,
-        contacts_sampled=a.contacts, sampling=a.sampling,
-        collision_geometry=a.collision_geometry, cone_contacts=a.cone_contacts,
-        cone_half_angle_deg=a.cone_half_angle_deg))
+    analysis.write(
+        path,
+        analysis.cast(result),
+        dict(
+            config_hash=cfg.hash(STAGE),
+            object_id=object_id,
+            gripper=g.name,
+            seed=seed,
+            max_opening_m=g.max_opening_m,
+            clearance_m=g.clearance_m,
+            fingertip_depth_m=g.fingertip_depth_m,
+            finger_base_z_m=g.finger_base_z_m,
+            antipodal_threshold=a.antipodal_threshold,
+            min_width_m=a.min_width_m,
+            contacts_sampled=a.contacts,
+            sampling=a.sampling,
+            collision_geometry=a.collision_geometry,
+            cone_contacts=a.cone_contacts,
+            cone_half_angle_deg=a.cone_half_angle_deg,
+        ),
+    )
 
 
 def process(unit: Unit, cfg, rng) -> dict:
@@ -67,11 +82,21 @@ def process(unit: Unit, cfg, rng) -> dict:
     a = cfg.analyze
     gripper = cfg.gripper.model()
     checker = HandCollisionChecker(gripper, cover_spacing_m=a.cover_spacing_m, batch_poses=a.batch_poses)
-    result = analyze_mesh(mesh, gripper, rng, contacts=a.contacts, sampling=a.sampling,
-                          min_width_m=a.min_width_m, antipodal_threshold=a.antipodal_threshold,
-                          approach_angles=a.approach_angles, clearance_m=cfg.gripper.clearance_m,
-                          checker=checker, environment=env, cone_contacts=a.cone_contacts,
-                          cone_half_angle_deg=a.cone_half_angle_deg)
+    result = analyze_mesh(
+        mesh,
+        gripper,
+        rng,
+        contacts=a.contacts,
+        sampling=a.sampling,
+        min_width_m=a.min_width_m,
+        antipodal_threshold=a.antipodal_threshold,
+        approach_angles=a.approach_angles,
+        clearance_m=cfg.gripper.clearance_m,
+        checker=checker,
+        environment=env,
+        cone_contacts=a.cone_contacts,
+        cone_half_angle_deg=a.cone_half_angle_deg,
+    )
     write_analysis(unit.output, result, cfg, rec.id, unit_seed(cfg.seed, STAGE, unit.id))
     counts = dict(result["counts"])
     counts["collision_seconds"] = round(result["seconds"]["collision"], 4)

@@ -38,6 +38,7 @@ The CPN runs from ``eval.checkpoint``, else the repository's shipped checkpoint
 root (``<out>/train/<train.name>/checkpoints/best.pt``); without any, the ``cpn`` method falls
 back to the antipodal scorer (said on the console and in the report).
 """
+
 from __future__ import annotations
 
 import json
@@ -92,9 +93,11 @@ def resolve_methods(cfg) -> tuple[list[str], str | None, list[str]]:
             found = default_checkpoint() or (trained if trained.is_file() else None)
             ckpt = str(found) if found is not None else None
         if ckpt is None:
-            msg = ("no CPN checkpoint: eval.checkpoint is unset, the repository ships no "
-                   f"checkpoints/cpn-default.pt and there is no {trained}, so the cpn method falls back "
-                   "to the antipodal scorer (train one with stage=train, or pass eval.checkpoint=PATH)")
+            msg = (
+                "no CPN checkpoint: eval.checkpoint is unset, the repository ships no "
+                f"checkpoints/cpn-default.pt and there is no {trained}, so the cpn method falls back "
+                "to the antipodal scorer (train one with stage=train, or pass eval.checkpoint=PATH)"
+            )
             notes.append(msg)
             i = min(methods.index(m) for m in methods if m in CPN_METHODS)
             methods = [m for m in methods if m not in CPN_METHODS]
@@ -130,11 +133,12 @@ def volume_of_checkpoint(cfg, ckpt: str | None, notes: list, method: str = "cpn"
     v = cfg.volume
     if abs(vs - v.voxel_size_m) <= 1e-9 and abs(tr - v.truncation_m) <= 1e-9:
         return cfg
-    notes.append(f"volume: {vs * 1000:g} mm voxels, {tr * 1000:g} mm truncation, the {method.upper()} checkpoint's training "
-                 f"volume (eval.volume=checkpoint; volume.* asked for {v.voxel_size_m * 1000:g} mm)")
+    notes.append(
+        f"volume: {vs * 1000:g} mm voxels, {tr * 1000:g} mm truncation, the {method.upper()} checkpoint's training "
+        f"volume (eval.volume=checkpoint; volume.* asked for {v.voxel_size_m * 1000:g} mm)"
+    )
     name = v.name if abs(vs - v.voxel_size_m) <= 1e-9 else f"checkpoint-{vs * 1000:g}mm"
-    return dataclasses.replace(cfg, volume=dataclasses.replace(v, name=name, voxel_size_m=float(vs),
-                                                               truncation_m=float(tr)))
+    return dataclasses.replace(cfg, volume=dataclasses.replace(v, name=name, voxel_size_m=float(vs), truncation_m=float(tr)))
 
 
 def resolve_learned(cfg, methods: list, notes: list) -> tuple[list[str], dict]:
@@ -155,9 +159,11 @@ def resolve_learned(cfg, methods: list, notes: list) -> tuple[list[str], dict]:
         trained = stage_dir(cfg, "train", m) / "checkpoints" / "best.pt"
         path = default_checkpoint(m) or (trained if trained.is_file() else None)
         if path is None:
-            notes.append(f"no {m.upper()} checkpoint: eval.checkpoints.{m} is unset, the repository ships no "
-                         f"checkpoints/{m}-default.pt and there is no {trained}, so the {m} method is skipped "
-                         f"(train one with stage=train train.model={m} train.name={m})")
+            notes.append(
+                f"no {m.upper()} checkpoint: eval.checkpoints.{m} is unset, the repository ships no "
+                f"checkpoints/{m}-default.pt and there is no {trained}, so the {m} method is skipped "
+                f"(train one with stage=train train.model={m} train.name={m})"
+            )
             continue
         found[m] = str(path)
         notes.append(f"{m.upper()} checkpoint: {path}")
@@ -167,7 +173,6 @@ def resolve_learned(cfg, methods: list, notes: list) -> tuple[list[str], dict]:
 # --------------------------------------------------------------------------- one round
 def _torch_threads(cfg) -> None:
     import torch
-
 
     workers = cfg.executor.workers or os.cpu_count() or 1
     if cfg.executor.name != "serial":
@@ -202,7 +207,7 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     detectors = {m: make_detector(m, cfg, learned.get(m, p.get("checkpoint")), device) for m in p["methods"]}
     world = ClutterWorld(chosen, drop.T_world_object, drop.kept, cfg)
     for d in detectors.values():
-        if hasattr(d, "bind_world"):            # the upper bound reads the true meshes
+        if hasattr(d, "bind_world"):  # the upper bound reads the true meshes
             d.bind_world(world)
     max_attempts = cfg.eval.max_attempts or 2 * n + 2
     keep_failures = int(getattr(cfg.eval, "failure_strips", 0))
@@ -217,35 +222,68 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
                 res = ev.single(np.random.default_rng(variant_seed), frames)
                 a = res["attempt"]
                 if a is not None:
-                    tm["single_grasp"] = {"seconds": round(time.perf_counter() - t0, 3),
-                                          "detect_s": a.pop("detect_s"), "attempt_s": a.pop("seconds")}
+                    tm["single_grasp"] = {
+                        "seconds": round(time.perf_counter() - t0, 3),
+                        "detect_s": a.pop("detect_s"),
+                        "attempt_s": a.pop("seconds"),
+                    }
                     if frames and not a["success"]:
-                        failures.append(({"variant": name, "protocol": "single_grasp", "attempt": 0,
-                                          "target_id": a["target_id"], "wrong_object": a["wrong_object"]}, frames))
+                        failures.append(
+                            (
+                                {
+                                    "variant": name,
+                                    "protocol": "single_grasp",
+                                    "attempt": 0,
+                                    "target_id": a["target_id"],
+                                    "wrong_object": a["wrong_object"],
+                                },
+                                frames,
+                            )
+                        )
                 single[name] = {"method": method, "variant": variant, **res}
             if do_removal:
                 t0 = time.perf_counter()
                 frames = [] if (p.get("strip") and strip is None) else None
                 fails = [] if keep_failures else None
                 res = ev.run(np.random.default_rng(variant_seed), max_attempts, cfg.eval.max_failures, frames, fails)
-                tm["clutter_removal"] = {"seconds": round(time.perf_counter() - t0, 3),
-                                         "detect_s": [a.pop("detect_s") for a in res["attempts"]],
-                                         "attempt_s": [a.pop("seconds") for a in res["attempts"]]}
+                tm["clutter_removal"] = {
+                    "seconds": round(time.perf_counter() - t0, 3),
+                    "detect_s": [a.pop("detect_s") for a in res["attempts"]],
+                    "attempt_s": [a.pop("seconds") for a in res["attempts"]],
+                }
                 results[name] = {"method": method, "variant": variant, **res}
                 if frames:
                     strip = (name, frames)
                 for i, fr in fails or []:
                     a = res["attempts"][i]
-                    failures.append(({"variant": name, "protocol": "clutter_removal", "attempt": i,
-                                      "target_id": a["target_id"], "wrong_object": a["wrong_object"]}, fr))
+                    failures.append(
+                        (
+                            {
+                                "variant": name,
+                                "protocol": "clutter_removal",
+                                "attempt": i,
+                                "target_id": a["target_id"],
+                                "wrong_object": a["wrong_object"],
+                            },
+                            fr,
+                        )
+                    )
     finally:
         world.close()
-    out = {"round": unit.id, "scene": p.get("scene", unit.id), "objects_dropped": n, "level_round": int(p["round"]),
-           "seed": int(p["seed"]), "variant_seed": variant_seed,
-           "objects": [r.id for r in chosen], "kept": drop.kept.tolist(),
-           "T_world_object": np.round(drop.T_world_object, 6).tolist(),
-           "protocols": [protocol],
-           "variants": results, "single_grasp": single}
+    out = {
+        "round": unit.id,
+        "scene": p.get("scene", unit.id),
+        "objects_dropped": n,
+        "level_round": int(p["round"]),
+        "seed": int(p["seed"]),
+        "variant_seed": variant_seed,
+        "objects": [r.id for r in chosen],
+        "kept": drop.kept.tolist(),
+        "T_world_object": np.round(drop.T_world_object, 6).tolist(),
+        "protocols": [protocol],
+        "variants": results,
+        "single_grasp": single,
+    }
     out_path = Path(unit.output)
     write_json_atomic(out_path.with_name(f"{unit.id}.timings.json"), timings)
     if strip is not None:
@@ -256,12 +294,11 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
         _write_rows(out_path.with_name(f"{unit.id}.failures.png"), [f[:2] for _, f in failures])
         out["failure_strip"] = [c for c, _ in failures]
     write_json_atomic(out_path, out)
-    attempts = sum(len(r["attempts"]) for r in results.values()) + sum(r["attempt"] is not None
-                                                                      for r in single.values())
-    successes = (sum(a["success"] for r in results.values() for a in r["attempts"])
-                 + sum(bool(r["attempt"] and r["attempt"]["success"]) for r in single.values()))
-    return {"rounds": int(do_removal), "single_grasp_scenes": int(do_single), "attempts": attempts,
-            "successes": successes}
+    attempts = sum(len(r["attempts"]) for r in results.values()) + sum(r["attempt"] is not None for r in single.values())
+    successes = sum(a["success"] for r in results.values() for a in r["attempts"]) + sum(
+        bool(r["attempt"] and r["attempt"]["success"]) for r in single.values()
+    )
+    return {"rounds": int(do_removal), "single_grasp_scenes": int(do_single), "attempts": attempts, "successes": successes}
 
 
 def _write_rows(path: Path, rows: list) -> None:
@@ -320,11 +357,14 @@ def _run(cfg) -> Summary:
         raise ValueError("eval.methods: no method left to run: " + "; ".join(notes))
     # the training objects of every checkpoint the eval uses (the CPN's and each learned baseline's)
     uses_cpn = ckpt is not None and any(m in CPN_METHODS for m in methods)
-    held = check_held_out_all(load_catalog(mdir), ({"cpn": ckpt} if uses_cpn else {}) | dict(learned),
-                              cfg.eval.allow_seen_objects, cfg.objects.name)
+    held = check_held_out_all(
+        load_catalog(mdir), ({"cpn": ckpt} if uses_cpn else {}) | dict(learned), cfg.eval.allow_seen_objects, cfg.objects.name
+    )
     if held["status"] == "seen objects":
-        notes.append(f"SEEN OBJECTS: {len(held['seen'])} object(s) of this set are training objects of the "
-                     f"checkpoint (eval.allow_seen_objects=true); these figures do not measure generalisation")
+        notes.append(
+            f"SEEN OBJECTS: {len(held['seen'])} object(s) of this set are training objects of the "
+            f"checkpoint (eval.allow_seen_objects=true); these figures do not measure generalisation"
+        )
     elif held["status"] == "unknown":
         log.info("[eval] held-out status unknown: the checkpoint has no data manifest listing its training objects")
     src, path = volume_source(ckpt if uses_cpn else None, learned)
@@ -333,7 +373,6 @@ def _run(cfg) -> Summary:
         log.info(f"[eval] {n}")
     device = "cpu"
     if uses_cpn or learned:
-
         device = resolve_device(cfg.eval.device, "eval.device")
     out = eval_dir(cfg)
     units = []
@@ -348,12 +387,24 @@ def _run(cfg) -> Summary:
             for r in range(count):
                 scene = f"n{int(level):02d}-r{r:03d}"
                 uid = f"n{int(level):02d}-{tag}{r:03d}"
-                units.append(Unit(uid, str(out / "rounds" / f"{uid}.json"),
-                                  {"objects": int(level), "round": r, "scene": scene, "protocol": protocol,
-                                   "methods": methods, "checkpoint": ckpt, "checkpoints": learned,
-                                   "device": device,
-                                   "seed": unit_seed(cfg.seed, "eval", scene),
-                                   "strip": bool(cfg.eval.strip and first and protocol == "clutter_removal")}))
+                units.append(
+                    Unit(
+                        uid,
+                        str(out / "rounds" / f"{uid}.json"),
+                        {
+                            "objects": int(level),
+                            "round": r,
+                            "scene": scene,
+                            "protocol": protocol,
+                            "methods": methods,
+                            "checkpoint": ckpt,
+                            "checkpoints": learned,
+                            "device": device,
+                            "seed": unit_seed(cfg.seed, "eval", scene),
+                            "strip": bool(cfg.eval.strip and first and protocol == "clutter_removal"),
+                        },
+                    )
+                )
                 first = first and protocol != "clutter_removal"
     summary = run_stage("eval", cfg, units, process, out, desc="eval rounds")
     rounds = [json.loads(Path(u.output).read_text()) for u in units if Path(u.output).is_file()]

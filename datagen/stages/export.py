@@ -23,6 +23,7 @@
 All three are checked by ``stage=verify data=<export folder>`` (:mod:`datagen.exports.check`); the
 layouts are documented field by field in ``docs/dataset-format.md`` (External readers).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -38,7 +39,7 @@ from datagen.runner import OutputLock, run_stage
 from datagen.shards import ShardReader
 from datagen.workunit import SkipUnit, Unit
 
-STAGE = "export"          # feeds the unit seeds (datagen.workunit.seed_sequence): never renamed
+STAGE = "export"  # feeds the unit seeds (datagen.workunit.seed_sequence): never renamed
 
 
 def export_dir(cfg) -> Path:
@@ -58,15 +59,28 @@ def process(unit: Unit, cfg, rng) -> dict:
     rec = load_object(unit.payload["object_dir"])
     src = Path(unit.payload["labels"])
     try:
-        f = labels.read(src, required=("p1", "p2", "width_m", "approach_angles", "collision_free", "analytic_ok",
-                                       "physics/trials", "physics/success"))
-    except DatasetError as e:   # a dataset missing or off the schema: this object is skipped
+        f = labels.read(
+            src,
+            required=(
+                "p1",
+                "p2",
+                "width_m",
+                "approach_angles",
+                "collision_free",
+                "analytic_ok",
+                "physics/trials",
+                "physics/success",
+            ),
+        )
+    except DatasetError as e:  # a dataset missing or off the schema: this object is skipped
         raise SkipUnit(str(e)) from None
     gripper = cfg.gripper.model()
-    collides = acronym.object_collision_check(rec, gripper, cfg.gripper.clearance_m, cfg.analyze.collision_geometry,
-                                              cfg.analyze.cover_spacing_m)
-    g = acronym.grasps_from_labels(f, gripper, cfg.label.quality_threshold, cfg.export.analysis_negatives,
-                                   cfg.export.analysis_negatives_max, rng, collides)
+    collides = acronym.object_collision_check(
+        rec, gripper, cfg.gripper.clearance_m, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m
+    )
+    g = acronym.grasps_from_labels(
+        f, gripper, cfg.label.quality_threshold, cfg.export.analysis_negatives, cfg.export.analysis_negatives_max, rng, collides
+    )
     if not (g["label_source"] == acronym.SOURCE_PHYSICS).any():
         raise SkipUnit(f"{rec.id}: no physically tried candidates in {src.name}")
     root = Path(unit.payload["root"])
@@ -74,10 +88,13 @@ def process(unit: Unit, cfg, rng) -> dict:
     with atomic_output(unit.output) as tmp:
         acronym.write_grasp_file(tmp, g, rec, unit.payload["mesh"], unit.payload["category"], cfg, src.name)
     positives = int(g["object_in_gripper"].sum())
-    return {"grasps": int(len(g["transforms"])), "positive_grasps": positives,
-            "negative_grasps": int(len(g["transforms"]) - positives),
-            "physics_grasps": int((g["label_source"] == acronym.SOURCE_PHYSICS).sum()),
-            "pushed_grasps": int((g["label_source"] == acronym.SOURCE_PUSHED).sum())}
+    return {
+        "grasps": int(len(g["transforms"])),
+        "positive_grasps": positives,
+        "negative_grasps": int(len(g["transforms"]) - positives),
+        "physics_grasps": int((g["label_source"] == acronym.SOURCE_PHYSICS).sum()),
+        "pushed_grasps": int((g["label_source"] == acronym.SOURCE_PUSHED).sum()),
+    }
 
 
 def run_acronym(cfg):
@@ -94,15 +111,26 @@ def run_acronym(cfg):
         if rec is None:
             continue
         cat = cats[rec.id]
-        units.append(Unit(id=path.stem, output=str(root / "grasps" / grasp_file_name(cat, rec.id)),
-                          payload={"labels": str(path), "object_dir": rec.dir, "root": str(root),
-                                   "category": cat, "mesh": mesh_rel_path(cat, rec.id)}))
+        units.append(
+            Unit(
+                id=path.stem,
+                output=str(root / "grasps" / grasp_file_name(cat, rec.id)),
+                payload={
+                    "labels": str(path),
+                    "object_dir": rec.dir,
+                    "root": str(root),
+                    "category": cat,
+                    "mesh": mesh_rel_path(cat, rec.id),
+                },
+            )
+        )
     if not units:
         raise FileNotFoundError(f"no label files for the objects of set {cfg.objects.name!r} in {src}")
     names = [Path(u.output).name for u in units]
     if len(set(names)) != len(names):
-        raise ValueError("export: two objects map to one ACRONYM file name; give them distinct ids or categories "
-                         "(export.categories)")
+        raise ValueError(
+            "export: two objects map to one ACRONYM file name; give them distinct ids or categories (export.categories)"
+        )
     # label files must be those their stage wrote (checksums in its manifest)
 
     check_against_manifest([Path(u.payload["labels"]) for u in units], src, cfg.data_mismatch)
@@ -113,8 +141,9 @@ def run_acronym(cfg):
 def process_shard(unit: Unit, cfg, rng) -> dict:
     """One shard: each of its scenes -> one ``scene_contacts/<n>.npz``; then the shard's summary."""
 
-    counts = scenes.export_shard(Path(unit.payload["shard"]), Path(unit.payload["root"]), cfg,
-                                 unit.payload["meshes"], Path(unit.payload["labels"]))
+    counts = scenes.export_shard(
+        Path(unit.payload["shard"]), Path(unit.payload["root"]), cfg, unit.payload["meshes"], Path(unit.payload["labels"])
+    )
     write_json_atomic(unit.output, {"shard": Path(unit.payload["shard"]).name, "counts": counts})
     return counts
 
@@ -136,9 +165,14 @@ def run_scenes(cfg):
         copy_mesh(rec, root, rel)
         meshes[rec.id] = {"path": rel, "dir": rec.dir}
     scenes.write_support(root, cfg, src)
-    units = [Unit(id=p.stem, output=str(root / "shards" / f"{p.stem}.json"),
-                  payload={"shard": str(p.resolve()), "root": str(root), "meshes": meshes,
-                           "labels": str(labels_dir(cfg))}) for p in shards]
+    units = [
+        Unit(
+            id=p.stem,
+            output=str(root / "shards" / f"{p.stem}.json"),
+            payload={"shard": str(p.resolve()), "root": str(root), "meshes": meshes, "labels": str(labels_dir(cfg))},
+        )
+        for p in shards
+    ]
     summary = run_stage(STAGE, cfg, units, process_shard, root, desc="export scenes")
     scenes.write_readme(root, cfg, summary)
     return summary
@@ -149,9 +183,14 @@ def process_vgn_shard(unit: Unit, cfg, rng) -> dict:
     """One shard: each scene -> ``scenes/<scene_id>.npz``, its grasps -> ``shards/<shard>.csv``."""
 
     labels = unit.payload.get("labels")
-    counts = vgn.export_shard(Path(unit.payload["shard"]), Path(unit.payload["root"]), Path(unit.payload["csv"]),
-                              cfg.gripper.max_opening_m, labels_dir=labels,
-                              threshold=float(unit.payload.get("threshold", cfg.label.quality_threshold)))
+    counts = vgn.export_shard(
+        Path(unit.payload["shard"]),
+        Path(unit.payload["root"]),
+        Path(unit.payload["csv"]),
+        cfg.gripper.max_opening_m,
+        labels_dir=labels,
+        threshold=float(unit.payload.get("threshold", cfg.label.quality_threshold)),
+    )
     write_json_atomic(unit.output, {"shard": Path(unit.payload["shard"]).name, "counts": counts})
     return counts
 
@@ -164,11 +203,16 @@ def run_vgn(cfg):
         raise FileNotFoundError(f"no scene shards in {src}: run `python -m datagen stage=scenes` first (or set data=DIR)")
     root = export_dir(cfg)
     labels, threshold = vgn.label_files_beside(src.resolve(), cfg.label.quality_threshold)
-    rule = {"labels": str(labels), "threshold": threshold} if labels is not None else {}   # per angle where found
-    with OutputLock(root, "export", cfg.executor.lock_wait_s):   # grasps.csv and setup.json under the lock too
-        units = [Unit(id=p.stem, output=str(root / "shards" / f"{p.stem}.json"),
-                      payload={"shard": str(p.resolve()), "root": str(root),
-                               "csv": str(root / "shards" / f"{p.stem}.csv"), **rule}) for p in shards]
+    rule = {"labels": str(labels), "threshold": threshold} if labels is not None else {}  # per angle where found
+    with OutputLock(root, "export", cfg.executor.lock_wait_s):  # grasps.csv and setup.json under the lock too
+        units = [
+            Unit(
+                id=p.stem,
+                output=str(root / "shards" / f"{p.stem}.json"),
+                payload={"shard": str(p.resolve()), "root": str(root), "csv": str(root / "shards" / f"{p.stem}.csv"), **rule},
+            )
+            for p in shards
+        ]
         summary = run_stage(STAGE, cfg, units, process_vgn_shard, root, desc="export vgn")
         parts = [u.payload["csv"] for u in units if Path(u.output).is_file() and Path(u.payload["csv"]).is_file()]
         summary.counts["table_rows"] = vgn.write_table(root, parts)
@@ -185,6 +229,6 @@ def run(cfg):
     if run_format is not None:
         summary = run_format(cfg)
         if summary.ok + summary.done_before:
-            cards.write_export_card(cfg, export_dir(cfg), summary)     # README.md: the dataset card
+            cards.write_export_card(cfg, export_dir(cfg), summary)  # README.md: the dataset card
         return summary
     raise ValueError(f"format: unknown export format {cfg.format!r}; available: ['acronym', 'scenes', 'vgn']")

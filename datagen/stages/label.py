@@ -14,6 +14,7 @@ and how long it takes at the measured rate, against the exhaustive budget), and 
 decided (:mod:`labeling.report`), which ``labels.md`` (the dataset card, with PNG plots)
 presents.
 """
+
 from __future__ import annotations
 
 import json
@@ -46,9 +47,10 @@ def list_units(cfg) -> list[Unit]:
 
     records = load_catalog(meshes_dir(cfg))
     adir, ldir = analysis_dir(cfg), labels_dir(cfg)
-    return [Unit(id=r.id, output=str(ldir / f"{r.id}.h5"),
-                 payload={"object_dir": str(r.dir), "analysis": str(adir / f"{r.id}.h5")})
-            for r in records]
+    return [
+        Unit(id=r.id, output=str(ldir / f"{r.id}.h5"), payload={"object_dir": str(r.dir), "analysis": str(adir / f"{r.id}.h5")})
+        for r in records
+    ]
 
 
 def read_analysis(path: Path) -> tuple[dict, dict]:
@@ -84,22 +86,21 @@ def process(unit: Unit, cfg, rng) -> dict:
     lab, gripper = cfg.label, cfg.gripper.model()
     N, A = arrays["collision_free"].shape
     plan = plan_trials(arrays, lab, gripper, cfg.gripper.clearance_m, rng, rec=rec)
-    motion = criterion = lab           # the trial's motion and success criterion: the label section itself
-    models = [lab.contact_model] + ([lab.compare_contact_model]
-                                    if lab.compare_contact_model not in ("none", lab.contact_model) else [])
+    motion = criterion = lab  # the trial's motion and success criterion: the label section itself
+    models = [lab.contact_model] + (
+        [lab.compare_contact_model] if lab.compare_contact_model not in ("none", lab.contact_model) else []
+    )
     results, sim_s, cpu_s = [], 0.0, 0.0
     for name in models:
         t_sim, c_sim = time.perf_counter(), time.process_time()
         try:
-            sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, lab,
-                                   threads=lab.threads, contact=ContactModel(name))
-        except ValueError as e:       # MuJoCo's compile error: a hull it cannot use
+            sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, lab, threads=lab.threads, contact=ContactModel(name))
+        except ValueError as e:  # MuJoCo's compile error: a hull it cannot use
             raise SkipUnit(f"{rec.id}: MuJoCo cannot build the object's model from {rec.dir}: {e}") from None
         with sim:
             results.append(sim.run(plan.trials, motion, criterion))
         sim_s, cpu_s = sim_s + time.perf_counter() - t_sim, cpu_s + time.process_time() - c_sim
-    agg = aggregate(plan, results[0], (N, A), lab.quality_threshold,
-                            alt=results[1] if len(results) > 1 else None)
+    agg = aggregate(plan, results[0], (N, A), lab.quality_threshold, alt=results[1] if len(results) > 1 else None)
     results = results[0]
 
     n_trials = len(plan.trials)
@@ -108,43 +109,66 @@ def process(unit: Unit, cfg, rng) -> dict:
     tried = agg["tried"]
     best_label = np.nan_to_num(agg["quality_best"], nan=-1.0) >= lab.quality_threshold
     stats = {
-        "pairs": int(N), "pairs_eligible": plan.eligible, "pairs_tried": int(tried.sum()),
-        "candidates_tried": int(len(plan.pair)), "candidates_all": plan.candidates_all,
-        "trials_per_candidate": int(plan.per_candidate), "trials_run": n_trials, "trials_valid": n_valid,
+        "pairs": int(N),
+        "pairs_eligible": plan.eligible,
+        "pairs_tried": int(tried.sum()),
+        "candidates_tried": int(len(plan.pair)),
+        "candidates_all": plan.candidates_all,
+        "trials_per_candidate": int(plan.per_candidate),
+        "trials_run": n_trials,
+        "trials_valid": n_valid,
         "trials_simulated": n_trials * len(models),
-        "trials_invalid": n_trials - n_valid, "trials_success": n_succ,
+        "trials_invalid": n_trials - n_valid,
+        "trials_success": n_succ,
         "success_rate": float(n_succ / n_valid) if n_valid else None,
-        "positives": int(agg["label"].sum()), "negatives": int((tried & ~agg["label"]).sum()),
+        "positives": int(agg["label"].sum()),
+        "negatives": int((tried & ~agg["label"]).sum()),
         "pairs_by_stratum": {nm: int(((agg["stratum"] == k) & tried).sum()) for k, nm in enumerate(STRATA)},
-        "positives_by_stratum": {nm: int(((agg["stratum"] == k) & agg["label"]).sum())
-                                 for k, nm in enumerate(STRATA)},
+        "positives_by_stratum": {nm: int(((agg["stratum"] == k) & agg["label"]).sum()) for k, nm in enumerate(STRATA)},
         "available_by_stratum": {nm: int(n) for nm, n in zip(STRATA, plan.available, strict=False)},
         "best_angle_rule_changes": int((tried & (best_label != agg["label"])).sum()),
         "contact_models": models,
         "model_flips": int(agg["model_flip"].sum()) if "model_flip" in agg else None,
         # CPU seconds of the simulation (the per-core rate; wall time grows with contention)
-        "sim_seconds": round(sim_s, 4), "sim_cpu_seconds": round(cpu_s, 4),
+        "sim_seconds": round(sim_s, 4),
+        "sim_cpu_seconds": round(cpu_s, 4),
         "trials_per_cpu_s": round(n_trials * len(models) / cpu_s, 2) if cpu_s > 0 else 0.0,
         "steps_per_trial": trial_steps(motion, lab.timestep_s),
     }
-    own = {**{f"physics/{k}": agg[k] for k in ("trials", "success", "invalid", "angle_quality", "alt_trials",
-                                                "alt_success", "angle_flip") if k in agg},
-           **{k: agg[k] for k in ("quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip")
-              if k in agg}}
-    labels.write(unit.output, {**{k: v for k, v in arrays.items() if k.split("/")[0] not in OWN}, **own}, dict(
-        config_hash=cfg.hash(STAGE), object_id=rec.id, gripper=cfg.gripper.name,
-        seed=unit_seed(cfg.seed, STAGE, unit.id),
-        analysis_config_hash=str(attrs.get("config_hash", "")),
-        timestep_s=lab.timestep_s, quality_threshold=lab.quality_threshold,
-        stats=json.dumps(stats),
-        support=lab.support, contact_model=lab.contact_model,
-        compare_contact_model=lab.compare_contact_model,
-        **{k: (np.nan if v is None else v) for k, v in stats.items() if not isinstance(v, (dict, list))}))
+    own = {
+        **{
+            f"physics/{k}": agg[k]
+            for k in ("trials", "success", "invalid", "angle_quality", "alt_trials", "alt_success", "angle_flip")
+            if k in agg
+        },
+        **{k: agg[k] for k in ("quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip") if k in agg},
+    }
+    labels.write(
+        unit.output,
+        {**{k: v for k, v in arrays.items() if k.split("/")[0] not in OWN}, **own},
+        dict(
+            config_hash=cfg.hash(STAGE),
+            object_id=rec.id,
+            gripper=cfg.gripper.name,
+            seed=unit_seed(cfg.seed, STAGE, unit.id),
+            analysis_config_hash=str(attrs.get("config_hash", "")),
+            timestep_s=lab.timestep_s,
+            quality_threshold=lab.quality_threshold,
+            stats=json.dumps(stats),
+            support=lab.support,
+            contact_model=lab.contact_model,
+            compare_contact_model=lab.compare_contact_model,
+            **{k: (np.nan if v is None else v) for k, v in stats.items() if not isinstance(v, (dict, list))},
+        ),
+    )
     stats["unit_seconds"] = round(time.perf_counter() - t0, 4)
     # manifest counts are summed over units: only additive quantities
-    return {k: v for k, v in stats.items()
-            if k not in ("success_rate", "trials_per_cpu_s", "steps_per_trial", "trials_per_candidate")
-            and isinstance(v, (int, float))}
+    return {
+        k: v
+        for k, v in stats.items()
+        if k not in ("success_rate", "trials_per_cpu_s", "steps_per_trial", "trials_per_candidate")
+        and isinstance(v, (int, float))
+    }
 
 
 def _object_stats(path: Path) -> dict | None:
@@ -168,9 +192,22 @@ def set_summary(cfg, units: list[Unit]) -> dict:
         st = _object_stats(Path(u.output)) if Path(u.output).exists() else None
         if st is not None:
             objects[u.id] = st
-    tot = {k: int(sum(o.get(k, 0) for o in objects.values())) for k in
-           ("trials_run", "trials_valid", "trials_invalid", "trials_success", "positives", "pairs_tried",
-            "candidates_tried", "candidates_all", "pairs_eligible", "negatives", "trials_simulated")}
+    tot = {
+        k: int(sum(o.get(k, 0) for o in objects.values()))
+        for k in (
+            "trials_run",
+            "trials_valid",
+            "trials_invalid",
+            "trials_success",
+            "positives",
+            "pairs_tried",
+            "candidates_tried",
+            "candidates_all",
+            "pairs_eligible",
+            "negatives",
+            "trials_simulated",
+        )
+    }
     sim_s = float(sum(o["sim_seconds"] for o in objects.values()))
     cpu_s = float(sum(o["sim_cpu_seconds"] for o in objects.values()))
     # every simulated trial (both contact models) over the simulation's CPU time
@@ -185,40 +222,66 @@ def set_summary(cfg, units: list[Unit]) -> dict:
         return round(n / rate / 3600.0, 4) if rate else None
 
     return {
-        "stage": STAGE, "set": cfg.objects.name, "config_hash": cfg.hash(STAGE),
-        "budget": {"pairs_per_object": cfg.label.pairs_per_object, "angles_per_pair": cfg.label.angles_per_pair,
-                   "trials": cfg.label.trials, "steps_per_trial": next(iter(objects.values()))["steps_per_trial"]
-                   if objects else None, "timestep_s": cfg.label.timestep_s},
-        "totals": {**tot, "sim_seconds": round(sim_s, 3), "sim_cpu_seconds": round(cpu_s, 3),
-                   "success_rate": tot["trials_success"] / tot["trials_valid"] if tot["trials_valid"] else None},
+        "stage": STAGE,
+        "set": cfg.objects.name,
+        "config_hash": cfg.hash(STAGE),
+        "budget": {
+            "pairs_per_object": cfg.label.pairs_per_object,
+            "angles_per_pair": cfg.label.angles_per_pair,
+            "trials": cfg.label.trials,
+            "steps_per_trial": next(iter(objects.values()))["steps_per_trial"] if objects else None,
+            "timestep_s": cfg.label.timestep_s,
+        },
+        "totals": {
+            **tot,
+            "sim_seconds": round(sim_s, 3),
+            "sim_cpu_seconds": round(cpu_s, 3),
+            "success_rate": tot["trials_success"] / tot["trials_valid"] if tot["trials_valid"] else None,
+        },
         "projection": {
-            "objects_labelled": len(objects), "objects_in_set": len(units),
+            "objects_labelled": len(objects),
+            "objects_in_set": len(units),
             "trials_per_s_per_core": round(rate, 2) if rate else None,
             "labels_per_s_per_core": round(tot["pairs_tried"] / cpu_s, 3) if cpu_s > 0 else None,
-            "budget_trials_set": int(round(budget_trials)), "budget_core_hours_set": core_hours(budget_trials),
-            "exhaustive_trials_set": int(round(full_trials)), "exhaustive_core_hours_set": core_hours(full_trials),
+            "budget_trials_set": int(round(budget_trials)),
+            "budget_core_hours_set": core_hours(budget_trials),
+            "exhaustive_trials_set": int(round(full_trials)),
+            "exhaustive_core_hours_set": core_hours(full_trials),
         },
-        "objects": {k: {"trials": o["trials_run"], "valid": o["trials_valid"], "invalid": o["trials_invalid"],
-                        "success_rate": o["success_rate"], "positives": o["positives"],
-                        "negatives": o.get("negatives"), "pairs_tried": o["pairs_tried"],
-                        "pairs_by_stratum": o.get("pairs_by_stratum"),
-                        "positives_by_stratum": o.get("positives_by_stratum"),
-                        "model_flips": o.get("model_flips"), "seconds": o["sim_seconds"],
-                        "cpu_seconds": o["sim_cpu_seconds"]}
-                    for k, o in objects.items()},
+        "objects": {
+            k: {
+                "trials": o["trials_run"],
+                "valid": o["trials_valid"],
+                "invalid": o["trials_invalid"],
+                "success_rate": o["success_rate"],
+                "positives": o["positives"],
+                "negatives": o.get("negatives"),
+                "pairs_tried": o["pairs_tried"],
+                "pairs_by_stratum": o.get("pairs_by_stratum"),
+                "positives_by_stratum": o.get("positives_by_stratum"),
+                "model_flips": o.get("model_flips"),
+                "seconds": o["sim_seconds"],
+                "cpu_seconds": o["sim_cpu_seconds"],
+            }
+            for k, o in objects.items()
+        },
     }
 
 
 def card_header(cfg) -> dict:
     lab = cfg.label
-    return {"set": cfg.objects.name, "config_hash": cfg.hash(STAGE),
-            "budget": f"{lab.pairs_per_object} pairs per object (strata shares {list(lab.stratum_fractions)} of "
-                      f"analytic / near_miss / below / cone) x {lab.angles_per_pair} angles x {lab.trials} trials",
-            "world": f"friction U{list(lab.friction_range)}, density log-U{list(lab.density_range)} kg/m^3, COM offset "
-                     f"+-{lab.com_offset_fraction} x half extent, pose jitter {lab.jitter_m * 1000:g} mm / "
-                     f"{lab.jitter_deg:g} deg",
-            "contact_model": lab.contact_model, "compare_contact_model": lab.compare_contact_model,
-            "support": lab.support}
+    return {
+        "set": cfg.objects.name,
+        "config_hash": cfg.hash(STAGE),
+        "budget": f"{lab.pairs_per_object} pairs per object (strata shares {list(lab.stratum_fractions)} of "
+        f"analytic / near_miss / below / cone) x {lab.angles_per_pair} angles x {lab.trials} trials",
+        "world": f"friction U{list(lab.friction_range)}, density log-U{list(lab.density_range)} kg/m^3, COM offset "
+        f"+-{lab.com_offset_fraction} x half extent, pose jitter {lab.jitter_m * 1000:g} mm / "
+        f"{lab.jitter_deg:g} deg",
+        "contact_model": lab.contact_model,
+        "compare_contact_model": lab.compare_contact_model,
+        "support": lab.support,
+    }
 
 
 def run(cfg) -> Summary:
@@ -234,8 +297,7 @@ def _run(cfg) -> Summary:
     summary = run_stage(STAGE, cfg, units, process, out, desc="label")
 
     report = set_summary(cfg, units)
-    tab = card.tables(card.collect([u.output for u in units], cfg.label.quality_threshold),
-                      cfg.label.quality_threshold)
+    tab = card.tables(card.collect([u.output for u in units], cfg.label.quality_threshold), cfg.label.quality_threshold)
     report["labels"] = {k: v for k, v in tab.items() if k != "objects"}
     for oid, o in tab["objects"].items():
         if oid in report["objects"]:
@@ -244,15 +306,21 @@ def _run(cfg) -> Summary:
     card.write_card(out, tab, card_header(cfg))
     p = report["projection"]
     summary.extra["label"] = report["projection"] | {"summary_json": str(out / "summary.json")}
-    log.info(f"[label] {report['totals']['trials_run']} trials ({report['totals']['trials_invalid']} invalid) on "
-          f"{p['objects_labelled']} objects at {p['trials_per_s_per_core']} trials/s per core; "
-          f"success rate {report['totals']['success_rate']}")
-    log.info(f"[label] budget {cfg.label.pairs_per_object} pairs x {cfg.label.angles_per_pair} angles x "
-          f"{cfg.label.trials} trials: {p['budget_trials_set']} trials for the set = "
-          f"{p['budget_core_hours_set']} core-hours; exhaustive (every collision-free candidate): "
-          f"{p['exhaustive_trials_set']} trials = {p['exhaustive_core_hours_set']} core-hours")
+    log.info(
+        f"[label] {report['totals']['trials_run']} trials ({report['totals']['trials_invalid']} invalid) on "
+        f"{p['objects_labelled']} objects at {p['trials_per_s_per_core']} trials/s per core; "
+        f"success rate {report['totals']['success_rate']}"
+    )
+    log.info(
+        f"[label] budget {cfg.label.pairs_per_object} pairs x {cfg.label.angles_per_pair} angles x "
+        f"{cfg.label.trials} trials: {p['budget_trials_set']} trials for the set = "
+        f"{p['budget_core_hours_set']} core-hours; exhaustive (every collision-free candidate): "
+        f"{p['exhaustive_trials_set']} trials = {p['exhaustive_core_hours_set']} core-hours"
+    )
     t = tab["targets"]
-    log.info(f"[label] pairs tried {tab['pairs_tried']}, positive {card.fmt(tab['positive_rate'])}; candidates "
-          f"failed {card.fmt(tab['candidate_fail_rate'])}; objects below {int(100 * t['min_class_share'])} % of a "
-          f"class: {len(t['objects_below_min_class_share'])} of {t['objects_checked']}; card {out / 'labels.md'}")
+    log.info(
+        f"[label] pairs tried {tab['pairs_tried']}, positive {card.fmt(tab['positive_rate'])}; candidates "
+        f"failed {card.fmt(tab['candidate_fail_rate'])}; objects below {int(100 * t['min_class_share'])} % of a "
+        f"class: {len(t['objects_below_min_class_share'])} of {t['objects_checked']}; card {out / 'labels.md'}"
+    )
     return summary

@@ -7,6 +7,7 @@ completed, in unit order. Imported meshes are made watertight solids first (``me
 Bad input (unreadable, not convertible, zero volume, NaN, wrong size,
 URDF with a missing mesh) is a skipped unit with the file and the reason in the manifest.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -54,7 +55,7 @@ def _generated(unit, cfg, rng):
     shape = gen(int(unit.payload["index"]), rng, o.target_edge_m)
     try:
         mesh = repair(union(shape.parts))
-    except MeshError as e:   # a generator bug, not bad input: fail loudly
+    except MeshError as e:  # a generator bug, not bad input: fail loudly
         raise RuntimeError(f"{unit.id}: generated shape is invalid: {e}") from None
     return mesh, shape.parts, shape.spec(), shape.kind, 1.0, (True if shape.convex else None), None
 
@@ -71,7 +72,7 @@ def _imported(unit, cfg):
     file = unit.payload["file"]
     try:
         if o.path:
-            folder.check_confined(file, o.path)     # nothing outside objects.path is read
+            folder.check_confined(file, o.path)  # nothing outside objects.path is read
         pieces = folder.load(file)
         scale = scale_pieces(pieces, o.scale, o.target_size_m)
         mesh, info = make_solid(pieces, o)
@@ -94,15 +95,31 @@ def process(unit: Unit, cfg, rng) -> dict:
         mesh, parts, source, kind, scale, convex, solid = _imported(unit, cfg)
     with atomic_output(unit.output) as tmp:
         try:
-            record, info = build_object(mesh, object_id=unit.id, source=source, kind=kind, ocfg=o, folder=tmp,
-                                        parts=parts, scale=scale, hulls=o.hulls, cache_dir=coacd_cache_dir(cfg),
-                                        known_convex=convex, solid_info=solid)
+            record, info = build_object(
+                mesh,
+                object_id=unit.id,
+                source=source,
+                kind=kind,
+                ocfg=o,
+                folder=tmp,
+                parts=parts,
+                scale=scale,
+                hulls=o.hulls,
+                cache_dir=coacd_cache_dir(cfg),
+                known_convex=convex,
+                solid_info=solid,
+            )
         except MeshError as e:
             if "generator" in unit.payload:
                 raise RuntimeError(f"{unit.id}: generated shape is invalid: {e}") from None
             raise SkipUnit(f"{source}: {e}") from None
-    counts = {"objects": 1, "vertices": info["vertices"], "hulls": info["hulls"], "coacd": info["coacd"],
-              "coacd_cache_hits": info["coacd_cache_hits"]}
+    counts = {
+        "objects": 1,
+        "vertices": info["vertices"],
+        "hulls": info["hulls"],
+        "coacd": info["coacd"],
+        "coacd_cache_hits": info["coacd_cache_hits"],
+    }
     if solid is not None:
         counts["converted"] = int(solid["method"] == "convert")
         counts["decimated"] = int("decimated_to" in solid)
@@ -124,10 +141,11 @@ def _run(cfg) -> Summary:
     units = list_units(cfg)
     summary = run_stage(STAGE, cfg, units, process, out, desc=f"meshes {cfg.objects.name}")
     records = [load_object(u.output) for u in units if (Path(u.output) / "object.json").is_file()]
-    path = write_catalog(out, cfg.objects.name, records,
-                         extra={"kind": cfg.objects.kind, "seed": cfg.seed, "config_hash": cfg.hash(STAGE)})
+    path = write_catalog(
+        out, cfg.objects.name, records, extra={"kind": cfg.objects.kind, "seed": cfg.seed, "config_hash": cfg.hash(STAGE)}
+    )
     summary.extra.update({"catalog": str(path), "objects": len(records)})
     changed = {r.id: r.watertight for r in records if r.watertight.get("method", "none") != "none"}
-    if changed:   # what was done to the user's meshes, per object (also in object.json and catalog.json)
+    if changed:  # what was done to the user's meshes, per object (also in object.json and catalog.json)
         summary.extra["watertight"] = changed
     return summary

@@ -1,4 +1,5 @@
 """stage=pipeline: the data stages end to end on one object set, then one summary."""
+
 from __future__ import annotations
 
 import copy
@@ -45,6 +46,7 @@ def run(cfg) -> Summary:
 
 def report(cfg, summaries: dict, seconds: float) -> list[str]:
     """The closing summary a person reads: what the dataset holds, where, and how fast."""
+
     def c(stage, key, default=0):
         s = summaries.get(stage)
         return s.counts.get(key, default) if s else default
@@ -57,22 +59,43 @@ def report(cfg, summaries: dict, seconds: float) -> list[str]:
     rows = []
     if "meshes" in summaries:
         n = c("meshes", "objects")
-        rows.append(("objects", f"{n} ({c('meshes', 'hulls')} convex hulls)", rate("meshes", n, " objects"), summaries["meshes"].out_dir))
+        rows.append(
+            ("objects", f"{n} ({c('meshes', 'hulls')} convex hulls)", rate("meshes", n, " objects"), summaries["meshes"].out_dir)
+        )
     if "analyze" in summaries:
         n = c("analyze", "pairs")
-        rows.append(("candidate pairs", f"{n} ({c('analyze', 'analytic_ok')} antipodal, "
-                     f"{c('analyze', 'analytic_ok_free')} with a free approach)", rate("analyze", c("analyze", "poses"), " poses"),
-                     summaries["analyze"].out_dir))
+        rows.append(
+            (
+                "candidate pairs",
+                f"{n} ({c('analyze', 'analytic_ok')} antipodal, {c('analyze', 'analytic_ok_free')} with a free approach)",
+                rate("analyze", c("analyze", "poses"), " poses"),
+                summaries["analyze"].out_dir,
+            )
+        )
     if "label" in summaries:
         n = c("label", "trials_run")
         ok = c("label", "trials_success")
-        rows.append(("physical trials", f"{n} ({100.0 * ok / max(n, 1):.1f}% held), {c('label', 'pairs_tried')} pairs "
-                     f"labelled, {c('label', 'positives')} positive", rate("label", n, " trials"), summaries["label"].out_dir))
+        rows.append(
+            (
+                "physical trials",
+                f"{n} ({100.0 * ok / max(n, 1):.1f}% held), {c('label', 'pairs_tried')} pairs "
+                f"labelled, {c('label', 'positives')} positive",
+                rate("label", n, " trials"),
+                summaries["label"].out_dir,
+            )
+        )
     if "scenes" in summaries:
         n = c("scenes", "scenes")
         shards = summaries["scenes"].ok + summaries["scenes"].done_before
-        rows.append(("scenes", f"{n} in {shards} shard(s), {c('scenes', 'volumes')} volumes, {c('scenes', 'pairs')} pairs "
-                     f"({c('scenes', 'pairs_positive')} positive)", rate("scenes", n, " scenes"), summaries["scenes"].out_dir))
+        rows.append(
+            (
+                "scenes",
+                f"{n} in {shards} shard(s), {c('scenes', 'volumes')} volumes, {c('scenes', 'pairs')} pairs "
+                f"({c('scenes', 'pairs_positive')} positive)",
+                rate("scenes", n, " scenes"),
+                summaries["scenes"].out_dir,
+            )
+        )
     width = max((len(r[0]) for r in rows), default=10)
     lines = ["", f"== dataset {cfg.objects.name!r}: {len(summaries)} stage(s) in {seconds:.1f} s =="]
     for name, what, speed, where in rows:
@@ -80,6 +103,8 @@ def report(cfg, summaries: dict, seconds: float) -> list[str]:
         lines.append(f"  {'':<{width}}  -> {where}")
     if "scenes" in summaries:
         scenes = summaries["scenes"].out_dir
-        lines.append(f"  next: python -m datagen stage=preview objects={cfg.objects.name} out={cfg.out}   |   "
-                     f"python -m datagen stage=train data={scenes} out={cfg.out}")
+        lines.append(
+            f"  next: python -m datagen stage=preview objects={cfg.objects.name} out={cfg.out}   |   "
+            f"python -m datagen stage=train data={scenes} out={cfg.out}"
+        )
     return lines

@@ -15,6 +15,7 @@ decimated), ``<object>_watertight.png``: the object's mesh (grey) with the input
 over it (red), in 3-D and in a section through the centre, titled with what was done and the
 distances. These need only the object set, not scenes.
 """
+
 from __future__ import annotations
 
 import time
@@ -32,10 +33,10 @@ from datagen.shards import ShardReader
 from datagen.tsdf import surface_mesh
 from datagen.workunit import unit_rng
 
-STAGE = "preview"         # feeds the preview's random choice (datagen.workunit.unit_rng): never renamed
+STAGE = "preview"  # feeds the preview's random choice (datagen.workunit.unit_rng): never renamed
 
-MAX_PAIRS_DRAWN = 150      # per class, so the segments stay readable
-MAX_FACES_DRAWN = 60000    # marching cubes step grows until the surface has fewer faces
+MAX_PAIRS_DRAWN = 150  # per class, so the segments stay readable
+MAX_FACES_DRAWN = 60000  # marching cubes step grows until the surface has fewer faces
 
 
 def _shard_paths(cfg) -> list[Path]:
@@ -44,15 +45,15 @@ def _shard_paths(cfg) -> list[Path]:
         return [src]
     paths = sorted(src.glob("shard-*.h5"))
     if not paths:
-        raise FileNotFoundError(f"no scene shards in {src}: run `python -m datagen stage=scenes` first "
-                                f"or pass data=FOLDER_OR_SHARD")
+        raise FileNotFoundError(
+            f"no scene shards in {src}: run `python -m datagen stage=scenes` first or pass data=FOLDER_OR_SHARD"
+        )
     return paths
 
 
 def rerender_depth(cfg, scene: dict, frame: int = 0) -> np.ndarray | None:
     """Noise-free depth (H,W) of a recorded scene from its camera ``frame``; None without meshes."""
     import mujoco
-
 
     a = scene["arrays"]
     try:
@@ -66,8 +67,7 @@ def rerender_depth(cfg, scene: dict, frame: int = 0) -> np.ndarray | None:
     W, H = int(round(2 * K[0, 2])), int(round(2 * K[1, 2]))
     fov = float(np.rad2deg(2 * np.arctan(0.5 * H / K[1, 1])))
     records = [by_id[i] for i in ids]
-    model = mujoco.MjModel.from_xml_string(scene_xml(records, a["objects/T_world_object"], cfg.scenes.tray_size_m,
-                                                     fov, (W, H)))
+    model = mujoco.MjModel.from_xml_string(scene_xml(records, a["objects/T_world_object"], cfg.scenes.tray_size_m, fov, (W, H)))
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     with DepthCamera(model, W, H, cfg.camera.near_m, cfg.camera.far_m) as cam:
@@ -91,10 +91,9 @@ def draw_tsdf(path: Path, tsdf: np.ndarray, weight: np.ndarray, origin, voxel_si
     import matplotlib.pyplot as plt
 
     X, Y, Z = tsdf.shape
-    k = int(np.clip(np.floor((0.01 - origin[2]) / voxel_size_m), 0, Z - 1))   # 1 cm above the floor
+    k = int(np.clip(np.floor((0.01 - origin[2]) / voxel_size_m), 0, Z - 1))  # 1 cm above the floor
     j = Y // 2
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), dpi=100,
-                             gridspec_kw={"width_ratios": [1.0, X / max(Y, 1) * 1.0]})
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), dpi=100, gridspec_kw={"width_ratios": [1.0, X / max(Y, 1) * 1.0]})
     cmap = plt.get_cmap("RdBu").with_extremes(bad="0.75")
     ext_xy = [origin[0], origin[0] + X * voxel_size_m, origin[1], origin[1] + Y * voxel_size_m]
     ext_xz = [origin[0], origin[0] + X * voxel_size_m, origin[2], origin[2] + Z * voxel_size_m]
@@ -111,11 +110,9 @@ def draw_tsdf(path: Path, tsdf: np.ndarray, weight: np.ndarray, origin, voxel_si
     save_figure(fig, path)
 
 
-def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positive, title: str,
-                 rng: np.random.Generator) -> None:
+def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positive, title: str, rng: np.random.Generator) -> None:
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
-
 
     step = 1
     while True:
@@ -151,8 +148,11 @@ def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positiv
     ax.set_box_aspect((hi[0] - lo[0], hi[1] - lo[1], max(hi[0] - lo[0], hi[1] - lo[1]) * 0.5))
     ax.view_init(elev=50, azim=-60)
     ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)"), ax.set_zlabel("z (m)")
-    ax.set_title(title + f"\n{int(positive.sum())} positive (green), {int((~positive).sum())} negative (red) "
-                 f"observed pairs (at most {MAX_PAIRS_DRAWN} of each drawn)", fontsize=9)
+    ax.set_title(
+        title + f"\n{int(positive.sum())} positive (green), {int((~positive).sum())} negative (red) "
+        f"observed pairs (at most {MAX_PAIRS_DRAWN} of each drawn)",
+        fontsize=9,
+    )
     fig.tight_layout()
     save_figure(fig, path)
 
@@ -177,13 +177,13 @@ def draw_watertight(path: Path, rec) -> bool:
     fig = plt.figure(figsize=(11, 5.2), dpi=100)
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     for m, face, edge in ((out, (0.6, 0.6, 0.6, 0.35), "none"), (src, (1, 0, 0, 0.0), (0.85, 0.1, 0.1, 0.5))):
-        tri = m.triangles[:: max(1, len(m.faces) // 6000)]   # a subset keeps the drawing fast
+        tri = m.triangles[:: max(1, len(m.faces) // 6000)]  # a subset keeps the drawing fast
         ax.add_collection3d(Poly3DCollection(tri, facecolors=face, edgecolors=edge, linewidths=0.3))
     lo, hi = out.bounds.min(), out.bounds.max()
     ax.set_xlim(lo, hi), ax.set_ylim(lo, hi), ax.set_zlim(lo, hi)
     ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)"), ax.set_zlabel("z (m)")
     ax2 = fig.add_subplot(1, 2, 2)
-    y = 1e-4 * float(np.max(out.extents))     # just off the centre: a plane through vertices cuts badly
+    y = 1e-4 * float(np.max(out.extents))  # just off the centre: a plane through vertices cuts badly
     for m, colour, style in ((out, "0.45", "-"), (src, "red", "--")):
         sec = m.section(plane_origin=[0, y, 0], plane_normal=[0, 1, 0])
         for line in [] if sec is None else sec.discrete:
@@ -194,8 +194,10 @@ def draw_watertight(path: Path, rec) -> bool:
     w = rec.watertight
     what = w.get("method", "none")
     if what == "convert":
-        what += (f" at resolution {w['resolution']}: Hausdorff {w['hausdorff_m'] * 1000:.2f} mm "
-                 f"({100 * w['hausdorff_share']:.1f} % of the size), mean {w['mean_distance_m'] * 1000:.2f} mm")
+        what += (
+            f" at resolution {w['resolution']}: Hausdorff {w['hausdorff_m'] * 1000:.2f} mm "
+            f"({100 * w['hausdorff_share']:.1f} % of the size), mean {w['mean_distance_m'] * 1000:.2f} mm"
+        )
     if "decimated_to" in w:
         what += f"; decimated {w['input_faces']} -> {w['decimated_to']} faces"
     fig.suptitle(f"{rec.id}: {what}", fontsize=9)
@@ -240,8 +242,18 @@ def preview_scene(cfg, scene: dict, out_dir: Path, rng: np.random.Generator) -> 
     written.append(p)
     obs = a["pairs/observed"][v].astype(bool) if a["pairs/p1"].size else np.zeros(0, bool)
     p = out_dir / f"{sid}_surface.png"
-    draw_surface(p, tsdf, weight, origin, vs, a["pairs/p1"][obs], a["pairs/p2"][obs],
-                 a["pairs/label"][obs].astype(bool), f"{sid}: fused surface after {frames} frames", rng)
+    draw_surface(
+        p,
+        tsdf,
+        weight,
+        origin,
+        vs,
+        a["pairs/p1"][obs],
+        a["pairs/p2"][obs],
+        a["pairs/label"][obs].astype(bool),
+        f"{sid}: fused surface after {frames} frames",
+        rng,
+    )
     written.append(p)
     return written
 
@@ -254,7 +266,7 @@ def run(cfg) -> Summary:
     t0 = time.perf_counter()
     out_dir = stage_dir(cfg, "preview")
     out_dir.mkdir(parents=True, exist_ok=True)
-    save_resolved_config(cfg, out_dir, STAGE)    # config.json (and run.json) like every stage
+    save_resolved_config(cfg, out_dir, STAGE)  # config.json (and run.json) like every stage
     summary = Summary(stage="preview", out_dir=str(out_dir))
 
     rng = unit_rng(cfg.seed, STAGE, cfg.objects.name)
@@ -265,7 +277,7 @@ def run(cfg) -> Summary:
     except FileNotFoundError:
         if not written:
             raise
-        shards = []              # an object set without scenes yet: its mesh previews only
+        shards = []  # an object set without scenes yet: its mesh previews only
     left = cfg.scenes.preview_scenes
     for path in shards:
         with ShardReader(path) as r:

@@ -23,6 +23,7 @@ written: it is counted in the shard's ``skipped_scenes`` attribute and the manif
 shard without any scene raises :class:`SkipUnit`. After the units, ``index.json`` lists the
 shards with their checksums.
 """
+
 from __future__ import annotations
 
 import json
@@ -62,11 +63,22 @@ def load_labels(path: Path) -> dict:
     """The datasets of a label file this stage uses, checked against the schema
     (:mod:`datagen.formats.labels`)."""
 
-    keys = ("p1", "p2", "n1", "n2", "width_m", "approach_angles", "quality", "label", "tried",
-            "physics/trials", "physics/success")
+    keys = (
+        "p1",
+        "p2",
+        "n1",
+        "n2",
+        "width_m",
+        "approach_angles",
+        "quality",
+        "label",
+        "tried",
+        "physics/trials",
+        "physics/success",
+    )
     try:
         out = dict(labels.read(path, keys).arrays)
-    except DatasetError as e:   # shapes, dtypes, a dataset missing: this object is skipped
+    except DatasetError as e:  # shapes, dtypes, a dataset missing: this object is skipped
         raise SkipUnit(str(e)) from None
     except OSError as e:
         raise OSError(f"{e}; re-run stage=label for it") from None
@@ -79,7 +91,6 @@ def load_labels(path: Path) -> dict:
 def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     """One shard: ``payload`` has first_scene, count, objects (ids with label files)."""
     import torch
-
 
     threads_before = torch.get_num_threads()
     torch.set_num_threads(max(1, int(cfg.executor.num_cpus_per_unit)))
@@ -114,17 +125,34 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
             observed += int(sc["arrays"]["pairs/observed"][-1].sum()) if kinds.size else 0
         volumes = sum(len(sc["arrays"]["volume/frames"]) for sc in scenes)
         t = time.perf_counter()
-        write_shard(unit.output, scenes, cfg.hash(PRODUCER_STAGE), attrs={
-            "object_set": cfg.objects.name, "num_scenes": len(scenes), "num_volumes": volumes,
-            "pairs_by_kind": by_kind, "skipped_scenes": json.dumps(skipped), "num_skipped_scenes": len(skipped),
-            "unit": unit.id}, compression=cfg.scenes.compression, level=cfg.scenes.compression_level)
+        write_shard(
+            unit.output,
+            scenes,
+            cfg.hash(PRODUCER_STAGE),
+            attrs={
+                "object_set": cfg.objects.name,
+                "num_scenes": len(scenes),
+                "num_volumes": volumes,
+                "pairs_by_kind": by_kind,
+                "skipped_scenes": json.dumps(skipped),
+                "num_skipped_scenes": len(skipped),
+                "unit": unit.id,
+            },
+            compression=cfg.scenes.compression,
+            level=cfg.scenes.compression_level,
+        )
         timers["write_s"] += time.perf_counter() - t
-        counts = {"scenes": len(scenes), "scenes_skipped": len(skipped), "volumes": volumes,
-                  "objects": sum(sc["attrs"]["num_objects"] for sc in scenes),
-                  "objects_removed": sum(sc["attrs"]["removed"] for sc in scenes),
-                  "pairs": sum(by_kind.values()), "pairs_observed_last_volume": observed,
-                  **{f"pairs_{k}": v for k, v in by_kind.items()},
-                  **{k: round(v, 4) for k, v in timers.items()}}
+        counts = {
+            "scenes": len(scenes),
+            "scenes_skipped": len(skipped),
+            "volumes": volumes,
+            "objects": sum(sc["attrs"]["num_objects"] for sc in scenes),
+            "objects_removed": sum(sc["attrs"]["removed"] for sc in scenes),
+            "pairs": sum(by_kind.values()),
+            "pairs_observed_last_volume": observed,
+            **{f"pairs_{k}": v for k, v in by_kind.items()},
+            **{k: round(v, 4) for k, v in timers.items()},
+        }
         for sk in skipped:
             key = "skipped_fell_out" if "left the scene" in sk["reason"] else "skipped_other"
             counts[key] = counts.get(key, 0) + 1
@@ -139,10 +167,14 @@ def list_units(cfg, object_ids: list) -> list[Unit]:
     out = scenes_dir(cfg)
     per = cfg.scenes.scenes_per_shard
     n = math.ceil(cfg.scenes.num_scenes / per)
-    return [Unit(id=f"shard-{i:05d}", output=str(out / shard_name(i)),
-                 payload={"first_scene": i * per, "count": min(per, cfg.scenes.num_scenes - i * per),
-                          "objects": list(object_ids)})
-            for i in range(n)]
+    return [
+        Unit(
+            id=f"shard-{i:05d}",
+            output=str(out / shard_name(i)),
+            payload={"first_scene": i * per, "count": min(per, cfg.scenes.num_scenes - i * per), "objects": list(object_ids)},
+        )
+        for i in range(n)
+    ]
 
 
 def check_shard(unit: Unit, path: Path) -> str | None:
@@ -150,7 +182,6 @@ def check_shard(unit: Unit, path: Path) -> str | None:
     (``unit`` attribute), holds its scenes (kept + skipped = the unit's count) and its own
     count attributes agree with its data."""
     import h5py
-
 
     with h5py.File(path, "r") as f:
         a = f.attrs
@@ -173,16 +204,17 @@ def run(cfg) -> Summary:
         resolve_device("cuda", "volume.device")
     pool, missing = labelled_objects(cfg)
     if not pool:
-        raise FileNotFoundError(f"no label files for the objects of {meshes_dir(cfg)} in {labels_dir(cfg)}: "
-                                f"run `python -m datagen stage=label objects={cfg.objects.name}` first")
+        raise FileNotFoundError(
+            f"no label files for the objects of {meshes_dir(cfg)} in {labels_dir(cfg)}: "
+            f"run `python -m datagen stage=label objects={cfg.objects.name}` first"
+        )
     out = scenes_dir(cfg)
     units = list_units(cfg, [r.id for r in pool])
     with OutputLock(out, PRODUCER_STAGE, cfg.executor.lock_wait_s):
-        summary = run_stage(PRODUCER_STAGE, cfg, units, process, out, desc=f"scenes {cfg.objects.name}",
-                            check=check_shard)
+        summary = run_stage(PRODUCER_STAGE, cfg, units, process, out, desc=f"scenes {cfg.objects.name}", check=check_shard)
         # exactly this config's shards: no stray copies, none of a larger earlier run
         index = write_index(out, cfg.objects.name, cfg.hash(PRODUCER_STAGE), [Path(u.output).name for u in units])
-        cards.write_scene_card(cfg, out, index)     # README.md: the dataset card
+        cards.write_scene_card(cfg, out, index)  # README.md: the dataset card
     summary.extra["index"] = str(out / INDEX_NAME)
     summary.extra["totals"] = index["totals"]
     if missing:

@@ -8,6 +8,7 @@ Training is one job, not a set of work units: it runs in this process (its DataL
 are its own child processes, which an executor's daemonic workers could not start). It resumes
 from ``checkpoints/last.pt`` when run again (``train.resume``).
 """
+
 from __future__ import annotations
 
 import time
@@ -41,19 +42,31 @@ def _run(cfg, data: Path, out_dir: Path) -> Summary:
         result = train(cfg, data, out_dir)
     except (FileNotFoundError, ValueError) as e:
         # bad input or an impossible resume: recorded, then one line from the CLI
-        manifest.append({**record, "status": "skipped", "error": str(e), "seconds": round(time.perf_counter() - t0, 3),
-                         "counts": {}})
+        manifest.append(
+            {**record, "status": "skipped", "error": str(e), "seconds": round(time.perf_counter() - t0, 3), "counts": {}}
+        )
         raise
     except Exception as e:  # noqa: BLE001 - recorded; the stage exits non-zero
         summary.failed = 1
         summary.failures.append(("train", f"{type(e).__name__}: {e}"))
-        manifest.append({**record, "status": "failed", "error": f"{type(e).__name__}: {e}",
-                         "seconds": round(time.perf_counter() - t0, 3), "counts": {}})
+        manifest.append(
+            {
+                **record,
+                "status": "failed",
+                "error": f"{type(e).__name__}: {e}",
+                "seconds": round(time.perf_counter() - t0, 3),
+                "counts": {},
+            }
+        )
         summary.seconds = time.perf_counter() - t0
         return summary
     last = result["last"]
-    counts = {"epochs_done": result["epochs_done"], "epochs_run": result["epochs_run"],
-              "train_volumes": result["train_volumes"], "val_volumes": result["val_volumes"]}
+    counts = {
+        "epochs_done": result["epochs_done"],
+        "epochs_run": result["epochs_run"],
+        "train_volumes": result["train_volumes"],
+        "val_volumes": result["val_volumes"],
+    }
     for k in ("val_ap", "val_accuracy", "val_loss", "train_loss"):
         if last.get(k) is not None:
             counts[k] = round(float(last[k]), 4)
@@ -63,10 +76,18 @@ def _run(cfg, data: Path, out_dir: Path) -> Summary:
         summary.ok = 1
     summary.counts = counts
     summary.extra = {"checkpoint": result["checkpoint"], "best": result["best"], "device": result["device"]}
-    manifest.append({**record, "status": "ok" if result["epochs_run"] else "done",
-                     "seconds": round(time.perf_counter() - t0, 3), "counts": counts})
+    manifest.append(
+        {
+            **record,
+            "status": "ok" if result["epochs_run"] else "done",
+            "seconds": round(time.perf_counter() - t0, 3),
+            "counts": counts,
+        }
+    )
     summary.seconds = time.perf_counter() - t0
     best = result["best"]
-    log.info(f"[train] checkpoint {result['checkpoint']} (best epoch {best['epoch']}"
-          + (f", val AP {best['val_ap']:.3f})" if best.get("val_ap") is not None else ")"))
+    log.info(
+        f"[train] checkpoint {result['checkpoint']} (best epoch {best['epoch']}"
+        + (f", val AP {best['val_ap']:.3f})" if best.get("val_ap") is not None else ")")
+    )
     return summary

@@ -12,6 +12,7 @@ rigid object poses; for scene shards, a file's own count attributes (``num_scene
 is said in the summary; a file the index does not list is a problem). Reports go to ``<out>/verify/<parent>-<folder>/`` (e.g. ``scenes-demo``):
 ``report.json`` plus one JSON per file; the command exits 1 when any file has a problem.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,9 +27,8 @@ from datagen.paths import stage_dir
 from datagen.runner import OutputLock, run_stage
 from datagen.workunit import Unit
 
-STAGE = "verify"          # feeds the unit seeds (datagen.workunit.seed_sequence): never renamed
+STAGE = "verify"  # feeds the unit seeds (datagen.workunit.seed_sequence): never renamed
 log = logs.get(__name__)
-
 
 
 class DatasetProblem(Exception):
@@ -87,7 +87,7 @@ def _check_pairs(ds: dict, problems: list, prefix: str = "") -> int:
         if n.size and np.abs(np.linalg.norm(n, axis=-1) - 1).max() > 1e-3:
             problems.append(f"{k}: normals are not unit length")
     for name, d in ds.items():
-        if name.startswith(prefix) and d.ndim >= 1 and name not in need and "/" not in name[len(prefix):]:
+        if name.startswith(prefix) and d.ndim >= 1 and name not in need and "/" not in name[len(prefix) :]:
             if name.endswith("approach_angles") or name.endswith("observed"):
                 continue
             if d.shape[0] != m:
@@ -104,8 +104,7 @@ def schema_problems(f, kind: str, ds: dict) -> list[str]:
 
     if kind not in ("analysis", "labels", "scenes"):
         return []
-    groups = {"schema": ds} if kind != "scenes" else {
-        sid: _walk(g) for sid, g in f.items() if isinstance(g, h5py.Group)}
+    groups = {"schema": ds} if kind != "scenes" else {sid: _walk(g) for sid, g in f.items() if isinstance(g, h5py.Group)}
     problems = []
     for name, datasets in groups.items():
         try:
@@ -246,14 +245,19 @@ def run(cfg):
 
 
 def _verify(cfg, src: Path, files: list, index: dict, out: Path, lock) -> object:
-    for p in out.iterdir():                 # a check is always made afresh (under the lock)
+    for p in out.iterdir():  # a check is always made afresh (under the lock)
         if p != lock.path:
             shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
-    cfg.executor.retries = 0                # a problem is not transient
+    cfg.executor.retries = 0  # a problem is not transient
     has_index = (src / "index.json").is_file()
-    units = [Unit(id=p.stem, output=str(out / f"{p.stem}.json"),
-                  payload={"path": str(p.resolve()), "index_entry": index.get(p.name),
-                           "unlisted": has_index and p.name not in index}) for p in files]
+    units = [
+        Unit(
+            id=p.stem,
+            output=str(out / f"{p.stem}.json"),
+            payload={"path": str(p.resolve()), "index_entry": index.get(p.name), "unlisted": has_index and p.name not in index},
+        )
+        for p in files
+    ]
     summary = run_stage(STAGE, cfg, units, process, out, desc="verify")
     if not has_index and any(p.name.startswith("shard-") for p in files):
         summary.extra["note"] = f"{src} has no index.json: checksums not checked (internal counts were)"
@@ -281,9 +285,15 @@ def run_export_check(cfg, fmt: str, root: Path):
         raise FileNotFoundError(f"no {'grasp' if fmt == 'acronym' else 'scene'} files in {root}")
     out = stage_dir(cfg, STAGE, f"export-{fmt}-{root.name}")
     shutil.rmtree(out, ignore_errors=True)  # a check is always made afresh
-    cfg.executor.retries = 0                # a problem is not transient
-    units = [Unit(id=p.stem, output=str(out / f"{p.stem}.json"),
-                  payload={"path": str(p.resolve()), "root": str(root.resolve()), "format": fmt}) for p in files]
+    cfg.executor.retries = 0  # a problem is not transient
+    units = [
+        Unit(
+            id=p.stem,
+            output=str(out / f"{p.stem}.json"),
+            payload={"path": str(p.resolve()), "root": str(root.resolve()), "format": fmt},
+        )
+        for p in files
+    ]
     summary = run_stage(STAGE, cfg, units, export_check.process, out, desc=f"verify {fmt} export")
     reports = [json.loads(Path(u.output).read_text()) for u in units if Path(u.output).is_file()]
     summary.counts = {}
