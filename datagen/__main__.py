@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import re
 import sys
 from pathlib import Path
-from typing import Any
 
-from datagen.resources import package_data
+from datagen.cli import CONF_DIR, UsageError, compose, options, run_config
 
-CONF_DIR = package_data("conf")
+__all__ = ["CONF_DIR", "UsageError", "compose", "main", "run_config"]
 
 HELP = """\
 usage: python -m datagen [-m] [stage=NAME] [GROUP=OPTION ...] [key=value ...] [--cfg job] [--help]
@@ -55,100 +53,13 @@ examples:
 """
 
 
-def _options(group: str) -> list[str]:
-    return sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
-
-
 def help_text() -> str:
     from datagen.config import GROUPS
     from datagen.stages import STAGE_MODULES
 
     stages = "\n".join(f"  {name:<10} {doc}" for name, (_, doc) in STAGE_MODULES.items())
-    groups = "\n".join(f"  {g:<10} {', '.join(_options(g))}" for g in GROUPS)
+    groups = "\n".join(f"  {g:<10} {', '.join(options(g))}" for g in GROUPS)
     return HELP.format(stages=stages, groups=groups)
-
-
-from datagen.hydra_cli import UsageError  # noqa: E402  (one error type for every usage problem)
-
-
-def _added_key_problem(override: str) -> str | None:
-    """``+key=value`` for a key outside the schema: the same one line as a typo without ``+``
-    (Hydra would add it to the config, and the schema would drop it silently)."""
-    import dataclasses
-
-    from datagen.config import GROUPS, Config
-
-    if not override.startswith("+"):
-        return None
-    key = override.lstrip("+").split("=", 1)[0].split("@", 1)[0]
-    if key in GROUPS or "/" in key or key == "hydra" or key.startswith("hydra."):
-        return None  # a config group option (+recipe=paper), Hydra's own node
-    node: Any = Config
-    for part in key.split("."):
-        if node is dict:
-            return None  # a dict-valued field takes new keys
-        if node is None:
-            return f"{key}: Key {part!r} not in a value (it has no sub-keys)"
-        names = {f.name: f for f in dataclasses.fields(node)}
-        if part not in names:
-            return f"{key}: Key {part!r} not in {node.__name__!r}"
-        f = names[part]
-        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        node = type(default) if dataclasses.is_dataclass(default) else (dict if isinstance(default, dict) else None)
-    return None
-
-
-def compose(overrides: list[str]):
-    """Compose conf/config.yaml with the overrides -> a checked :class:`datagen.config.Config`."""
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.errors import HydraException, MissingConfigException
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
-
-    from datagen.config import Config, ConfigError, register_configs, stage_default_overrides, validate
-
-    overrides = stage_default_overrides(overrides)
-    for o in overrides:
-        problem = _added_key_problem(o)
-        if problem:
-            raise UsageError(problem)
-    register_configs()
-    GlobalHydra.instance().clear()
-    try:
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            dcfg = hydra_compose(config_name="config", overrides=overrides)
-        obj = OmegaConf.to_object(dcfg)
-    except MissingConfigException as e:
-        m = re.search(r"Could not (?:find|load) '([^']+)/([^']+)'", str(e))
-        if m:
-            group, option = m.groups()
-            raise UsageError(f"{group}: unknown option {option!r}; available: {', '.join(_options(group))}") from None
-        raise UsageError(str(e).splitlines()[0]) from None
-    except OmegaConfBaseException as e:
-        key = getattr(e, "full_key", None)
-        first = str(e).splitlines()[0]
-        raise UsageError(f"{key}: {first}" if key else first) from None
-    except HydraException as e:
-        cause = e.__cause__
-        if isinstance(cause, OmegaConfBaseException) and getattr(cause, "full_key", None):
-            raise UsageError(f"{cause.full_key}: {str(cause).splitlines()[0]}") from None
-        msg = str(e).splitlines()[0]
-        m = re.search(r"Key '([^']+)' is not in struct", str(e)) or re.search(r"Could not override '([^']+)'", str(e))
-        if m and "not in struct" not in msg:
-            msg = f"{m.group(1)}: no such config key"
-        raise UsageError(msg) from None
-    finally:
-        GlobalHydra.instance().clear()
-    assert isinstance(obj, Config)
-    # Absolute output root: workers (other processes, other cluster nodes) must write where the
-    # driver means, whatever their working directory.
-    obj.out = str(Path(obj.out).expanduser().resolve()) if obj.out else obj.out
-    try:
-        return validate(obj)
-    except ConfigError as e:
-        raise UsageError(str(e)) from None
 
 
 # The project's own packages: an import error inside them is a bug and keeps its traceback.
@@ -239,43 +150,6 @@ def _main(argv: list[str] | None) -> int:
         return run_config(cfg, argv=argv, overrides=overrides)
     finally:
         os.chdir(here)
-
-
-def run_config(cfg, argv: list[str] | None = None, overrides: list[str] | None = None, job: str | None = None) -> int:
-    """Run the stage a checked config names; the exit status (errors in one line on stderr)."""
-    from datagen import logs, outcome, runinfo
-    from datagen.stages import StageUnavailable, get_stage, run_stage_module
-
-    try:
-        module = get_stage(cfg.stage.name)
-    except (KeyError, StageUnavailable) as e:
-        print(f"error: {e.args[0]}", file=sys.stderr)
-        return 2
-    before = outcome.folders(cfg.out)
-    try:
-        with runinfo.invocation(argv if argv is not None else sys.argv[1:], overrides or [], job=job):
-            summary = run_stage_module(module, cfg)
-            for line in summary.lines():  # on stdout and in the run's log file
-                logs.get("datagen.cli").info(line)
-    except KeyboardInterrupt:
-        print("\ninterrupted: finished units are kept; run the same command again to resume", file=sys.stderr)
-        return 130
-    except (OSError, ValueError, ConnectionError) as e:
-        # Missing inputs (an earlier stage not run), unreadable or bad data, an unreachable
-        # cluster: one line, no traceback, and no folder left that holds nothing.
-        outcome.remove_empty_new(cfg.out, before)
-        print(
-            f"error: {type(e).__name__ + ': ' if not isinstance(e, (FileNotFoundError, ValueError)) else ''}{e}", file=sys.stderr
-        )
-        return 1
-    if not summary.success:
-        print(f"[{summary.stage}] {summary.failed} unit(s) failed; see the manifest in {summary.out_dir}", file=sys.stderr)
-        return 1
-    problem = outcome.nothing_made(summary)
-    if problem:
-        print(f"error: {problem}", file=sys.stderr)
-        return 1
-    return 0
 
 
 if __name__ == "__main__":

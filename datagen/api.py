@@ -15,8 +15,9 @@ when called.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -68,11 +69,11 @@ def detect(
     ``best.pt`` of any model kind (default: the shipped CPN). ``overrides``: config overrides as
     on the command line (``eval.*``, ``gripper.*``, ``volume.*``), checked the same way. The
     volume's voxel size must be the checkpoint's (the networks are trained at one)."""
-    from datagen.__main__ import compose
+    from datagen.cli import compose
     from datagen.tsdf import TSDFVolume, volume_origin
     from training.checkpoint import load_checkpoint
-    from training.methods import default_checkpoint
     from training.kinds import get_kind
+    from training.methods import default_checkpoint
 
     path = Path(checkpoint) if checkpoint is not None else default_checkpoint("cpn")
     if path is None:
@@ -144,7 +145,7 @@ def run(stage: str, overrides: Sequence[str] = (), **kwargs: Any):
     the key; missing inputs raise FileNotFoundError or ValueError, as the command line's one-line
     errors say."""
     from datagen import runinfo
-    from datagen.__main__ import compose
+    from datagen.cli import compose
     from datagen.stages import get_stage, run_stage_module
 
     args = overrides_of(stage, overrides, **kwargs)

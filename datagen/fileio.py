@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+LOG = logging.getLogger("datagen.fileio")  # the default of the ``log`` arguments below
+
 HOST = socket.gethostname()
 
 
@@ -205,7 +207,7 @@ class Manifest:
         return rows
 
 
-def mismatch_problem(message: str, mismatch: str, log=logging.getLogger("datagen.fileio").warning) -> None:
+def mismatch_problem(message: str, mismatch: str, log=LOG.warning) -> None:
     """Refuse data that disagrees with its index (``ValueError``) or, told to, warn and go on."""
     if mismatch == "warn":
         log(f"[data] warning: {message} (used anyway: data_mismatch=warn)")
@@ -213,9 +215,7 @@ def mismatch_problem(message: str, mismatch: str, log=logging.getLogger("datagen
     raise ValueError(f"data: {message}; regenerate it, or pass data_mismatch=warn to use it anyway")
 
 
-def check_against_manifest(
-    paths: Iterable[Path], folder: str | Path, mismatch: str = "refuse", log=logging.getLogger("datagen.fileio").info
-) -> int:
+def check_against_manifest(paths: Iterable[Path], folder: str | Path, mismatch: str = "refuse", log=LOG.info) -> int:
     """Check outputs (files ``<unit id>.<ext>``, folders ``<unit id>``) of a stage folder against
     the sha256 its manifest recorded when they were written (a reader's check where there is
     no index.json: label files for export, object folders for eval). A mismatch is

@@ -1,6 +1,6 @@
 """Hydra's command line as its users know it, on top of the CLI's own composition.
 
-A single run composes the config with Hydra's compose API (``datagen.__main__.compose``: one-line
+A single run composes the config with Hydra's compose API (``datagen.cli.compose``: one-line
 errors naming the key, outputs under ``out=``). Everything else goes through Hydra's own
 machinery, the code ``@hydra.main`` runs: ``-m/--multirun`` sweeps (``seed=0,1,2``,
 ``seed=range(3)``, ``objects=glob(*)``) through the sweeper and a launcher plugin
@@ -25,6 +25,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from datagen.cli import CONF_DIR, UsageError, compose, run_config
+
 # hydra.* keys a single run honours; the rest of what Hydra knows applies to sweeps only
 RUN_HYDRA_KEYS = ("hydra.run.dir", "hydra.job.chdir", "hydra.verbose")
 SWEEP_HYDRA_PREFIXES = ("hydra.sweep.", "hydra.launcher.", "hydra.sweeper.", "hydra/launcher", "hydra/sweeper")
@@ -32,10 +34,6 @@ SWEEP_HYDRA_PREFIXES = ("hydra.sweep.", "hydra.launcher.", "hydra.sweeper.", "hy
 PRINT_FLAGS = ("info", "shell_completion", "hydra_help")
 LAUNCHER_EXTRAS = {"submitit_local": "slurm", "submitit_slurm": "slurm", "ray": "ray"}
 LAUNCHER_PACKAGES = {"slurm": "hydra-submitit-launcher", "ray": "hydra-ray-launcher"}
-
-
-class UsageError(ValueError):
-    pass
 
 
 class PrintedAndExit(Exception):
@@ -141,8 +139,6 @@ def single_run_overrides(overrides: list[str]) -> tuple[list[str], dict[str, Any
 def _search_path():
     from hydra._internal.utils import create_config_search_path
 
-    from datagen.__main__ import CONF_DIR
-
     return create_config_search_path(str(CONF_DIR))
 
 
@@ -191,7 +187,6 @@ def _launcher_problem(overrides: list[str]) -> str | None:
 def check_sweep(overrides: list[str]) -> list[list[str]]:
     """Every job of the sweep composed and checked (one-line UsageError naming the job's
     overrides); the jobs' override lists."""
-    from datagen.__main__ import compose
 
     check_hydra_overrides(overrides, multirun=True)
     problem = _launcher_problem(overrides)
@@ -213,7 +208,6 @@ def sweep_task(cfg) -> int:
     from hydra.core.hydra_config import HydraConfig
     from omegaconf import OmegaConf
 
-    from datagen.__main__ import run_config
     from datagen.config import Config, validate
 
     hc = HydraConfig.get()
@@ -304,7 +298,6 @@ def hydra_print(args: argparse.Namespace, overrides: list[str]) -> int:
     from hydra._internal.utils import _run_hydra
     from hydra.core.global_hydra import GlobalHydra
 
-    from datagen.__main__ import CONF_DIR, compose
     from datagen.config import register_configs, stage_default_overrides
 
     if args.resolve and args.cfg is None:

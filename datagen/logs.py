@@ -45,7 +45,7 @@ class _Stream(logging.StreamHandler):
         super().__init__()
         self.stream_name = name
 
-    @property  # type: ignore[override]
+    @property
     def stream(self):
         return getattr(sys, self.stream_name)
 

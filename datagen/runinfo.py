@@ -20,8 +20,9 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 RUN_NAME = "run.json"
 # the distributions whose versions shape what a run makes (present ones are recorded)

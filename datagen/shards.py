@@ -22,11 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.fileio import atomic_output, hdf5_file, mismatch_problem, sha256_file, write_json_atomic
 from datagen import logs
+from datagen.fileio import atomic_output, hdf5_file, mismatch_problem, sha256_file, write_json_atomic
 from datagen.formats import check_arrays
 from datagen.pairs import KIND_NAMES
 from datagen.schema import COMPRESSION, check_file, write_root_attrs
+
+LOG = logs.get(__name__)  # the default of the ``log`` arguments below
 
 KIND = "scenes"
 INDEX_NAME = "index.json"
@@ -268,7 +270,7 @@ def count_disagreements(claimed: dict, actual: dict, who: str) -> list:
     return out
 
 
-def checked_shards(folder: str | Path, mismatch: str = "refuse", log=logs.get(__name__).info) -> tuple[list, dict]:
+def checked_shards(folder: str | Path, mismatch: str = "refuse", log=LOG.info) -> tuple[list, dict]:
     """The shards of a scenes folder a reader may use, checked against ``index.json``.
 
     Returns (paths, index entries by file name). With an index: exactly the shards it lists

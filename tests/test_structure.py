@@ -34,9 +34,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("datagen", "meshes", "labeling", "training")
 RUNNER_SIDE = {"datagen.runner", "datagen.units", "datagen.executors"}
-# modules allowed to import the runner side: the stages, the runner side itself, the CLI and the
-# Python API (datagen.api, which sits above the library like the CLI)
-DRIVERS = RUNNER_SIDE | {"datagen.__main__", "datagen.api"}
+# modules allowed to import the runner side: the stages, the runner side itself, the command line
+# (__main__, cli: one run, hydra_cli: Hydra's flags and sweeps) and the Python API (datagen.api, which sits above the library like the CLI)
+DRIVERS = RUNNER_SIDE | {"datagen.__main__", "datagen.cli", "datagen.hydra_cli", "datagen.api"}
 # Known exceptions while a rework is under way; each entry names the import to be removed.
 PENDING: set[tuple[str, str]] = set()
 COMPONENTS = ("meshes", "labeling", "training")

@@ -53,9 +53,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from datagen import logs
 from datagen.schema import check_file
 from datagen.shards import count_disagreements, mismatch_problem, scene_counts
-from datagen import logs
+
+LOG = logs.get(__name__)  # the default of the ``log`` arguments below
 
 _STREAM_SPLIT = 1
 _STREAM_TRAIN = 2
@@ -119,7 +121,7 @@ def _attr(g, name, path):
     return g.attrs[name]
 
 
-def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", log=logs.get(__name__).info) -> ShardIndex:
+def index_shards(paths, expected: dict | None = None, mismatch: str = "refuse", log=LOG.info) -> ShardIndex:
     """Open every shard once: schema check, grid consistency, per-volume pair counts.
 
     ``expected``: index.json entries by file name; a file whose counts disagree is refused (or
@@ -353,7 +355,7 @@ class VolumePairDataset(Dataset):
         test_fraction: float | None = None,
         crop=None,
         mismatch: str = "refuse",
-    ) -> "VolumePairDataset":
+    ) -> VolumePairDataset:
         """The dataset of a scenes folder (``<out>/scenes/<set>``): the shards its ``index.json``
         lists, checked as ``stage=train`` checks them, split by scene as ``stage=train`` splits
         them with the same ``seed`` and fractions (defaults: ``train.*`` of the config).

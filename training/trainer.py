@@ -33,6 +33,8 @@ from training.dataset import _STREAM_TRAIN, _STREAM_VAL, find_shards, index_shar
 from training.kinds import get_kind
 from training.metrics import binary_metrics
 
+LOG = logs.get(__name__)  # the default of the ``log`` arguments below
+
 
 # ------------------------------------------------------------------------------ pure pieces
 def lr_at(epoch: int, tcfg) -> float:
@@ -169,7 +171,7 @@ def describe_data(index, data_dir, train_keys, val_keys, train_records, val_reco
     }
 
 
-def train(cfg, data_dir, out_dir, log=logs.get(__name__).info) -> dict:
+def train(cfg, data_dir, out_dir, log=LOG.info) -> dict:
     """Train (or resume) a model of kind ``train.model`` on the scene shards in ``data_dir``; outputs in ``out_dir``.
 
     Returns a summary dict: epochs_done, epochs_run, best (epoch, val_ap), last metrics row, paths."""

@@ -28,12 +28,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from datagen import cards
 from datagen.catalog import load_catalog, load_object
 from datagen.exports import acronym, scenes, vgn
 from datagen.exports.naming import category_of, copy_mesh, grasp_file_name, load_category_map, mesh_rel_path
 from datagen.fileio import atomic_output, check_against_manifest, write_json_atomic
 from datagen.formats import DatasetError, labels
-from datagen import cards
 from datagen.paths import labels_dir, meshes_dir, scenes_dir, stage_dir
 from datagen.runner import OutputLock, run_stage
 from datagen.shards import ShardReader

@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen import logs
 from datagen.catalog import load_catalog, load_object
 from datagen.formats import analysis, labels
-from datagen import logs
 from datagen.paths import analysis_dir, labels_dir, meshes_dir
 from datagen.schema import SchemaError
 from datagen.units import OutputLock, SkipUnit, Summary, Unit, run_stage, unit_seed, write_json_atomic

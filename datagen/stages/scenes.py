@@ -33,10 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen import cards
 from datagen.catalog import load_catalog
 from datagen.formats import DatasetError, labels
 from datagen.pairs import KIND_NAMES
-from datagen import cards
 from datagen.paths import labels_dir, meshes_dir, scenes_dir
 from datagen.runtime import resolve_device
 from datagen.scene import build_scene
