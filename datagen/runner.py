@@ -472,6 +472,23 @@ def run_stage(
         return _run_stage(stage, cfg, list(units), fn, out_dir, desc, check)
 
 
+def _redo(u: Unit, why: str, manifest: Manifest, summary: Summary, seed: int) -> None:
+    """An output that fails its check: set aside (never deleted), recorded as ``redo`` with the
+    reason, counted, and its unit run again."""
+    aside = _set_aside(Path(u.output))
+    summary.redone += 1
+    manifest.append(
+        {
+            "unit": u.id,
+            "status": "redo",
+            "error": f"{u.output}: {why}; set aside as {aside.name}",
+            "seed": seed,
+            "seconds": 0.0,
+            "counts": {},
+        }
+    )
+
+
 def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
     check_same_config(stage, cfg, out_dir, units)
     save_resolved_config(cfg, out_dir, stage)
@@ -521,18 +538,7 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
                     }
                 )
                 continue
-            aside = _set_aside(Path(u.output))
-            summary.redone += 1
-            manifest.append(
-                {
-                    "unit": u.id,
-                    "status": "redo",
-                    "error": f"{u.output}: {why}; set aside as {aside.name}",
-                    "seed": unit_seed(cfg.seed, stage, u.id),
-                    "seconds": 0.0,
-                    "counts": {},
-                }
-            )
+            _redo(u, why, manifest, summary, unit_seed(cfg.seed, stage, u.id))
             result_path(u.output).unlink(missing_ok=True)
             pending.append(u)
             continue
@@ -557,18 +563,7 @@ def _run_stage(stage, cfg, units, fn, out_dir: Path, desc, check) -> Summary:
                 )
                 result_path(u.output).unlink(missing_ok=True)
                 continue
-            aside = _set_aside(Path(u.output))
-            summary.redone += 1
-            manifest.append(
-                {
-                    "unit": u.id,
-                    "status": "redo",
-                    "error": f"{u.output}: {why}; set aside as {aside.name}",
-                    "seed": unit_seed(cfg.seed, stage, u.id),
-                    "seconds": 0.0,
-                    "counts": {},
-                }
-            )
+            _redo(u, why, manifest, summary, unit_seed(cfg.seed, stage, u.id))
         result_path(u.output).unlink(missing_ok=True)
         pending.append(u)
     fn_ref = function_ref(fn)

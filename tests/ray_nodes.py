@@ -48,9 +48,9 @@ def free_ports(n: int) -> list[int]:
             s.close()
 
 
-def marked_pids(value: str) -> list[int]:
-    """Processes whose environment has ``MARKER=value`` (a node's every process)."""
-    want = f"{MARKER}={value}".encode()
+def pids_with_env(entry: str) -> list[int]:
+    """Processes (other than this one) whose environment holds ``entry`` (``NAME=value``)."""
+    want = entry.encode()
     pids = []
     for env in Path("/proc").glob("[0-9]*/environ"):
         try:
@@ -59,6 +59,11 @@ def marked_pids(value: str) -> list[int]:
         except OSError:
             pass
     return [p for p in pids if p != os.getpid()]
+
+
+def marked_pids(value: str) -> list[int]:
+    """Processes whose environment has ``MARKER=value`` (a node's every process)."""
+    return pids_with_env(f"{MARKER}={value}")
 
 
 def _alive(pid: int) -> bool:

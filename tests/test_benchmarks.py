@@ -246,9 +246,24 @@ def check_train(o):
     assert o["crop_voxels"] == [16, 16, 16] and o["parameters"] > 1_000_000
 
 
+def check_chaos(o):
+    # docs/cluster.md: units done, redone, lost and duplicated (both 0), the kills, the digest, the overhead
+    assert o["benchmark"] == "chaos" and o["smoke"] is True and o["executor"] == "process"
+    number(o["units"], 1, True)
+    assert o["done"] == o["units"], o
+    assert o["lost"] == 0 and o["duplicated"] == 0, o
+    number(o["redone"], 0, True)
+    number(o["worker_kills"], 0, True)
+    assert o["node_kills"] == 0  # no cluster at smoke size
+    assert o["digest_equal"] is True and o["ok"] is True and o["chaos_errors"] == []
+    for k in ("wall_s_undisturbed", "wall_s_chaos", "overhead"):
+        positive(o[k])
+
+
 # benchmark: (smoke arguments, check of its JSON line, slow)
 SMOKE = {
     "analyze": (["--smoke"], check_analyze, False),
+    "chaos": (["--smoke"], check_chaos, True),
     "detect": (["--smoke"], check_detect, False),
     "label": (["--smoke"], check_label, False),
     "meshes": (["--smoke"], check_meshes, False),

@@ -9,7 +9,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -21,6 +20,7 @@ import pytest
 
 from datagen.config import Config
 from datagen.units import Manifest, Unit, run_stage
+from tests.ray_nodes import free_ports, pids_with_env
 from tests.unit_fns import write_random
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,37 +29,10 @@ RAY = str(Path(sys.executable).with_name("ray"))
 pytestmark = pytest.mark.cluster
 
 
-def _free_ports(n: int) -> list[int]:
-    """n distinct ports free on loopback now (all held open until every one is chosen)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket()
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def _marked_pids(marker: str) -> list[int]:
-    """Processes whose environment carries ``marker`` (every process of one test head: the
-    head's services, its workers, and job drivers, which Ray starts in sessions of their own)."""
-    pids = []
-    for env in Path("/proc").glob("[0-9]*/environ"):
-        try:
-            if marker.encode() in env.read_bytes().split(b"\0"):
-                pids.append(int(env.parent.name))
-        except OSError:
-            pass
-    return [p for p in pids if p != os.getpid()]
-
-
 def _stop_head(marker: str) -> None:
     """Stop exactly this test's Ray processes (``ray stop`` would stop every Ray on the machine)."""
     for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
-        pids = _marked_pids(marker)
+        pids = pids_with_env(marker)
         for pid in pids:
             with contextlib.suppress(OSError):
                 os.kill(pid, sig)
@@ -95,7 +68,7 @@ def ray_cluster():
         "node-manager-port",
         "object-manager-port",
     ]
-    ports = dict(zip(names, _free_ports(len(names)), strict=False))
+    ports = dict(zip(names, free_ports(len(names)), strict=False))
     head_id = f"{os.getpid()}-{ports['port']}"
     # a loaded 2-core machine can take longer than Ray's default wait for the raylet to register
     env = dict(

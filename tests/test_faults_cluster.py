@@ -320,25 +320,41 @@ def test_a_disk_filling_during_scenes_fails_naming_the_path_and_resumes_to_the_s
 
 
 # ----------------------------------------------------------------------------- hostile inputs
+# Runs the measured command inside a fresh interpreter and writes that process's own peak RSS
+# (VmHWM of its memory map, which exec starts anew) when it exits. The kernel's rusage of a child
+# would also count the pages of the parent it was forked from, i.e. the test runner's own size.
+_MEASURE = """
+import atexit, runpy, sys
+report, args = sys.argv[1], sys.argv[2:]
+def _report():
+    hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")][0].split()[1]
+    open(report, "w").write(hwm)
+atexit.register(_report)
+if args[0] == "-m":
+    sys.argv = [args[1], *args[2:]]
+    runpy.run_module(args[1], run_name="__main__", alter_sys=True)
+else:
+    sys.argv = ["-c", *args[2:]]
+    exec(compile(args[1], "<probe>", "exec"), {"__name__": "__main__"})
+"""
+
+
 def _run_measured(args: list[str], tmp_path: Path, timeout: float = 180.0) -> tuple[int, str, str, float]:
-    """Run ``python args...`` and return (exit code, stdout, stderr, peak RSS in MB of that
-    process, from the kernel's accounting of it: os.wait4)."""
-    out, err = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    """Run ``python args...`` (``-m module ...`` or ``-c code ...``) and return (exit code, stdout,
+    stderr, peak RSS in MB of that process alone: its VmHWM at exit)."""
+    out, err, hwm = tmp_path / "stdout.txt", tmp_path / "stderr.txt", tmp_path / "vmhwm.txt"
+    hwm.unlink(missing_ok=True)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     with open(out, "w") as o, open(err, "w") as e:
-        proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=o, stderr=e)
-        deadline = time.monotonic() + timeout
-        while True:
-            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                break
-            if time.monotonic() > deadline:
-                proc.kill()
-                proc.wait()
-                raise AssertionError(f"{args} ran past {timeout} s")
-            time.sleep(0.05)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    return proc.returncode, out.read_text(), err.read_text(), usage.ru_maxrss / 1024.0
+        proc = subprocess.Popen([sys.executable, "-c", _MEASURE, str(hwm), *args], cwd=ROOT, env=env, stdout=o, stderr=e)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            raise AssertionError(f"{args} ran past {timeout} s") from None
+    assert hwm.is_file(), f"{args}: the process wrote no peak RSS (it did not exit through Python)"
+    return proc.returncode, out.read_text(), err.read_text(), int(hwm.read_text()) / 1024.0
 
 
 def _hostile_shard(path: Path, how: str) -> Path:
