@@ -549,3 +549,23 @@ def test_household_meshes_script(tmp_path):
     bad = run_script("scripts/household_meshes.py", [str(tmp_path / "more"), "--only", "bottle"], tmp_path, [site], check=False)
     assert bad.returncode == 2 and bad.stdout == "" and len(bad.stderr.strip().splitlines()) == 1
     assert "robosuite is not installed" in bad.stderr and "pip install --no-deps robosuite==1.5.2" in bad.stderr
+
+
+def test_readme_figure_script(tiny_dataset, tmp_path):
+    """``scripts/readme_figure.py SCENES`` draws the README's picture from a scene set: a depth
+    view, the surface with its labelled pairs, and detected grasps with the hand's meshes. The
+    tiny set's 6 mm volume is not the shipped CPN's, so the analytic method runs, and says so."""
+    from PIL import Image
+
+    data = Path(tiny_dataset) / "scenes" / "demo"
+    out = tmp_path / "overview.png"
+    o = one_json_line(run_script("scripts/readme_figure.py", [str(data), "--out", str(out), "--grasps", "2"], tmp_path))
+    assert o["method"] == "antipodal" and o["out"] == str(out)
+    assert o["grasps_drawn"] == min(2, o["grasps_detected"])
+    number(o["pairs_drawn"]["positive"], 0, True), number(o["pairs_drawn"]["negative"], 0, True)
+    with Image.open(out) as im:
+        assert im.size[0] > 1000 and im.size[1] > 400
+        # not a blank canvas: the panels hold many colours
+        assert len(set(im.convert("RGB").resize((200, 70)).getdata())) > 50
+    bad = run_script("scripts/readme_figure.py", [str(tmp_path / "nothing")], tmp_path, check=False)
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, bad.stderr

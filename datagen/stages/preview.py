@@ -110,8 +110,12 @@ def draw_tsdf(path: Path, tsdf: np.ndarray, weight: np.ndarray, origin, voxel_si
     save_figure(fig, path)
 
 
-def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positive, title: str, rng: np.random.Generator) -> None:
-    import matplotlib.pyplot as plt
+def plot_surface(
+    ax, tsdf, weight, origin, voxel_size_m, p1, p2, positive, rng: np.random.Generator, pair_alpha: float = 1.0
+) -> None:
+    """The fused surface of one volume (marching cubes on observed voxels, translucent) on a 3-D
+    axis, with pairs as segments: positives green over negatives red, at most
+    :data:`MAX_PAIRS_DRAWN` of each; the tray's extent as the axis limits."""
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
     step = 1
@@ -120,8 +124,6 @@ def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positiv
         if len(faces) <= MAX_FACES_DRAWN or step >= 4:
             break
         step += 1
-    fig = plt.figure(figsize=(8, 7), dpi=100)
-    ax = fig.add_subplot(projection="3d")
     if len(faces):
         tri = verts[faces]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -138,8 +140,8 @@ def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positiv
             idx = np.sort(rng.choice(idx, MAX_PAIRS_DRAWN, replace=False))
         if len(idx):
             seg = np.stack([p1[idx], p2[idx]], 1)
-            ax.add_collection3d(Line3DCollection(seg, colors=colour, linewidths=lw))
-            ax.scatter(*np.concatenate([p1[idx], p2[idx]]).T, color=colour, s=6, depthshade=False)
+            ax.add_collection3d(Line3DCollection(seg, colors=colour, linewidths=lw, alpha=pair_alpha))
+            ax.scatter(*np.concatenate([p1[idx], p2[idx]]).T, color=colour, s=6, depthshade=False, alpha=pair_alpha)
     X, Y, Z = tsdf.shape
     lo = np.asarray(origin)
     hi = lo + np.array([X, Y, Z]) * voxel_size_m
@@ -148,6 +150,14 @@ def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positiv
     ax.set_box_aspect((hi[0] - lo[0], hi[1] - lo[1], max(hi[0] - lo[0], hi[1] - lo[1]) * 0.5))
     ax.view_init(elev=50, azim=-60)
     ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)"), ax.set_zlabel("z (m)")
+
+
+def draw_surface(path: Path, tsdf, weight, origin, voxel_size_m, p1, p2, positive, title: str, rng: np.random.Generator) -> None:
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(8, 7), dpi=100)
+    ax = fig.add_subplot(projection="3d")
+    plot_surface(ax, tsdf, weight, origin, voxel_size_m, p1, p2, positive, rng)
     ax.set_title(
         title + f"\n{int(positive.sum())} positive (green), {int((~positive).sum())} negative (red) "
         f"observed pairs (at most {MAX_PAIRS_DRAWN} of each drawn)",
