@@ -232,7 +232,7 @@ def test_cube_grasp_free_and_overlapping_fingers_collide():
 
 
 def test_checker_parts_bound_the_real_meshes():
-    from datagen.collision import _gripper_parts
+    from datagen.collision.checker import _gripper_parts
 
     hand, finger = collision_meshes(GRIPPER)
     parts = _gripper_parts(GRIPPER)
