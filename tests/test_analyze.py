@@ -232,10 +232,10 @@ def test_cube_grasp_free_and_overlapping_fingers_collide():
 
 
 def test_checker_parts_bound_the_real_meshes():
-    from datagen.collision.checker import _gripper_parts
+    from datagen.collision import gripper_parts
 
     hand, finger = collision_meshes(GRIPPER)
-    parts = _gripper_parts(GRIPPER)
+    parts = gripper_parts(GRIPPER)
     rng = np.random.default_rng(0)
     for mesh, g in ((hand, parts["palm"]), (finger, parts["finger"])):
         # every vertex in some outer box; points of every inner box inside the solid
