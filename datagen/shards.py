@@ -329,3 +329,12 @@ def read_index(folder: str | Path) -> dict:
     if index.get("index_version") != INDEX_VERSION:
         raise ValueError(f"{path}: index_version {index.get('index_version')!r} is not {INDEX_VERSION}")
     return index
+
+
+def made_with(scenes_folder: Path, section: str) -> dict:
+    """A section of the config the shards were made with (``config.json`` beside them), {} if absent."""
+    path = Path(scenes_folder) / "config.json"
+    try:
+        return json.loads(path.read_text()).get("config", {}).get(section, {}) or {}
+    except (OSError, ValueError):
+        return {}

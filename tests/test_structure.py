@@ -276,11 +276,8 @@ def test_the_cycle_check_finds_a_cycle_through_a_function_level_and_an_importlib
 # other projects' formats, built from the core and the components); drivers: the runner side, the
 # stage registry and stages, the CLI.
 LAYERS = ("core", "components", "exports", "drivers")
-# Known exceptions to the layer table while a rework is under way, each the import to be removed:
-# the VGN network trains on the VGN export's grid, grasp <-> voxel conversion and per-angle grasp
-# table (datagen/exports/vgn.py, which builds on the scene export's candidates); that
-# representation is to move into the core, below both.
-LAYER_PENDING = {("training.vgn", "datagen.exports.vgn")}
+# Known exceptions to the layer table while a rework is under way, each the import to be removed.
+LAYER_PENDING: set[tuple[str, str]] = set()
 
 
 def layer(mod: str) -> str:

@@ -13,8 +13,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from datagen import geometry as geo
+from datagen import vgngrid as layout
 from datagen.__main__ import main
-from datagen.exports import vgn as layout
 from tests.train_fixtures import make_shards
 from training.dataset import find_shards, index_shards
 

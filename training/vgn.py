@@ -1,7 +1,7 @@
 """VGN, the Volumetric Grasping Network (Breyer et al., CoRL 2020), written from its paper.
 
 **Input.** A 40^3 TSDF of the workspace: the scene volume resampled trilinearly onto the cube
-of :func:`datagen.exports.vgn.grid_for_volume` (default and paper volume: a 0.384 m cube of
+of :func:`datagen.vgngrid.grid_for_volume` (default and paper volume: a 0.384 m cube of
 9.6 mm voxels from the volume's corner; above the volume's top it is empty, +1), in the scene
 volume's truncation units (> 0 free, unobserved voxels +1 as the shards store them).
 
@@ -16,7 +16,7 @@ opening width (in grid voxels).
 positives the orientation loss ``min(1 - |<q, q_hat>|, 1 - |<q Rz(pi), q_hat>|)`` (the hand's
 half-turn symmetry about its approach axis) plus ``0.01 (w - w_hat)^2`` on the width in voxels.
 
-**Labels** from our physics (:func:`datagen.exports.vgn.scene_grasp_table`): every physically
+**Labels** from our physics (:func:`datagen.vgngrid.scene_grasp_table`): every physically
 tried (pair, approach angle) of the label files whose pair a training volume observes is a
 grasp at the pair midpoint's voxel, in that angle's frame, with the contact distance as width,
 positive where that angle succeeded and is free in the scene (``train.vgn_labels=angle``, the
@@ -53,7 +53,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from datagen.exports.vgn import (
+from datagen.gripper import Gripper
+from datagen.paths import labels_beside
+from datagen.vgngrid import (
     RESOLUTION,
     VGNGrid,
     grid_for_volume,
@@ -63,8 +65,6 @@ from datagen.exports.vgn import (
     scene_grasp_table,
     voxel_to_grasp,
 )
-from datagen.gripper import Gripper
-from datagen.paths import labels_beside
 from training.approach import (
     Grasps,
     GripperPoints,
@@ -227,7 +227,7 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
         """The labelled grasps of a scene, computed once per process: ``frames`` (G,4,4) float32
         world grasp frames, ``width`` (G,) m, ``label`` (G,) bool, ``kind`` (G,) int64 and
         ``pair`` (G,) the shard pair row (whose ``pairs/observed`` decides if a volume sees it).
-        :func:`datagen.exports.vgn.scene_grasp_table`: with ``labels_dir`` one grasp per
+        :func:`datagen.vgngrid.scene_grasp_table`: with ``labels_dir`` one grasp per
         physically tried (pair, approach angle) of the label files, else one per pair."""
         key = rec.scene_key
         if key not in self._tables:
@@ -294,7 +294,7 @@ class VGNVolumeDataset(torch.utils.data.Dataset):
 
 
 def resample_with_seen(tsdf, origin, voxel_size_m: float, grid: VGNGrid, weight=None):
-    """(t, seen) on the cube (:func:`datagen.exports.vgn.resample_tsdf`); seen is all ones
+    """(t, seen) on the cube (:func:`datagen.vgngrid.resample_tsdf`); seen is all ones
     without a weight grid."""
     if weight is None:
         t = resample_tsdf(tsdf, origin, voxel_size_m, grid)

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from datagen import cards
+from datagen import cards, vgngrid
 from datagen.catalog import load_catalog, load_object
 from datagen.exports import acronym, scenes, vgn
 from datagen.exports.naming import category_of, copy_mesh, grasp_file_name, load_category_map, mesh_rel_path
@@ -202,7 +202,7 @@ def run_vgn(cfg):
     if not shards:
         raise FileNotFoundError(f"no scene shards in {src}: run `python -m datagen stage=scenes` first (or set data=DIR)")
     root = export_dir(cfg)
-    labels, threshold = vgn.label_files_beside(src.resolve(), cfg.label.quality_threshold)
+    labels, threshold = vgngrid.label_files_beside(src.resolve(), cfg.label.quality_threshold)
     rule = {"labels": str(labels), "threshold": threshold} if labels is not None else {}  # per angle where found
     with OutputLock(root, "export", cfg.executor.lock_wait_s):  # grasps.csv and setup.json under the lock too
         units = [
@@ -219,7 +219,7 @@ def run_vgn(cfg):
 
         with ShardReader(shards[0]) as r:
             g = r.file[r.scene_ids[0]]["volume"]
-            grid = vgn.grid_for_volume(g.attrs["origin"], g["tsdf"].shape[1:], float(g.attrs["voxel_size_m"]))
+            grid = vgngrid.grid_for_volume(g.attrs["origin"], g["tsdf"].shape[1:], float(g.attrs["voxel_size_m"]))
         vgn.write_setup(root, cfg, grid, summary, labels="angle" if rule else "pair")
     return summary
 
