@@ -409,6 +409,20 @@ def surviving_checksums(out_dir: Path) -> dict:
         return {}
 
 
+def _checked_digest(u: Unit, check: Callable | None) -> tuple[str | None, str | None]:
+    """(why an existing output fails its checks or None, its sha256 when it passes): the
+    output's own check, the stage's ``check``, then the digest of what is there."""
+    why = check_output(u.output)
+    if why is None and check is not None:
+        why = check(u, Path(u.output))
+    if why:
+        return why, None
+    try:
+        return None, output_digest(u.output)
+    except OSError as e:
+        return f"{u.output}: unreadable ({e})", None
+
+
 def adoption_problem(u: Unit, want_hash: str, check: Callable | None, sums: dict) -> tuple[str | None, str | None]:
     """(why an output that no manifest line records cannot be adopted or None, its sha256 when it
     can): it must pass :func:`check_output` and the stage's own check, carry this config's stage
@@ -420,15 +434,9 @@ def adoption_problem(u: Unit, want_hash: str, check: Callable | None, sums: dict
         ), None
     if got != want_hash:
         return f"its stage hash {got} is not this config's {want_hash}", None
-    why = check_output(u.output)
-    if why is None and check is not None:
-        why = check(u, Path(u.output))
-    if why:
+    why, digest = _checked_digest(u, check)
+    if why or digest is None:
         return why, None
-    try:
-        digest = output_digest(u.output)
-    except OSError as e:
-        return f"{u.output}: unreadable ({e})", None
     want = sums.get(Path(u.output).name)
     if want and want != digest:
         return f"checksum {digest[:12]}... differs from the {want[:12]}... its index recorded", None
@@ -439,15 +447,9 @@ def _resume_problem(u: Unit, record: dict | None, check: Callable | None) -> tup
     """(why the unit's existing output must be re-done or None, its sha256 when accepted)."""
     if record is None:
         return ("no manifest line records this output, nor a result left beside it (its run stopped before recording it)"), None
-    why = check_output(u.output)
-    if why is None and check is not None:
-        why = check(u, Path(u.output))
-    if why:
+    why, digest = _checked_digest(u, check)
+    if why or digest is None:
         return why, None
-    try:
-        digest = output_digest(u.output)
-    except OSError as e:
-        return f"{u.output}: unreadable ({e})", None
     if record.get("sha256") and record["sha256"] != digest:
         return (f"checksum {digest[:12]}... differs from the {record['sha256'][:12]}... recorded when it was written"), None
     return None, digest

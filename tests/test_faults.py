@@ -21,6 +21,7 @@ from datagen.__main__ import UsageError, compose
 from datagen.config import Config, ConfigError, validate
 from datagen.units import Manifest, Unit, run_stage
 from tests import unit_fns
+from tests.train_fixtures import tiny_train_args
 from tests.unit_fns import runner_cfg, write_random
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -347,25 +348,6 @@ def _indexed_shards(folder: Path, shards=2) -> Path:
     return folder
 
 
-def _train_args(data: Path, out: Path, *extra):
-    return [
-        "stage=train",
-        f"data={data}",
-        f"out={out}",
-        "train.epochs=1",
-        "train.num_workers=0",
-        "train.batch_volumes=2",
-        "train.pairs_per_volume=16",
-        "train.channels=[4,8]",
-        "train.feature_scales=1",
-        "train.head_hidden=[8]",
-        "train.val_fraction=0",
-        "executor=serial",
-        "progress=false",
-        *extra,
-    ]
-
-
 def test_train_refuses_a_shard_that_contradicts_its_checksum(tmp_path, capsys):
     import h5py
 
@@ -375,7 +357,7 @@ def test_train_refuses_a_shard_that_contradicts_its_checksum(tmp_path, capsys):
     with h5py.File(data / "shard-00000.h5", "r+") as f:
         g = next(iter(f.values()))
         g["pairs/label"][...] = 1 - g["pairs/label"][()]  # labels flipped in place
-    assert main(_train_args(data, tmp_path / "run")) == 1
+    assert main(tiny_train_args(data, tmp_path / "run")) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "shard-00000.h5" in err[0] and "sha256" in err[0] and "data_mismatch=warn" in err[0]
     assert not (tmp_path / "run" / "train" / "cpn" / "checkpoints" / "last.pt").exists()

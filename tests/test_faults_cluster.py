@@ -15,6 +15,7 @@ import pytest
 
 from datagen.fileio import HOST, host_tag, tmp_name, tmp_writer
 from datagen.units import Manifest, Unit, run_stage
+from tests.train_fixtures import tiny_train_args
 from tests.unit_fns import runner_cfg, write_random
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -521,23 +522,7 @@ def test_a_non_checkpoint_and_a_code_executing_pickle_are_refused_with_one_line(
     # through the CLI: stage=train resuming from a hostile last.pt stops with one line naming it
     data = _indexed_tiny_shards(tmp_path / "scenes")
     code, out, err, _ = _run_measured(
-        [
-            "-m",
-            "datagen",
-            "stage=train",
-            f"data={data}",
-            f"out={tmp_path / 'run'}",
-            "train.epochs=1",
-            "train.num_workers=0",
-            "train.batch_volumes=2",
-            "train.pairs_per_volume=16",
-            "train.channels=[4,8]",
-            "train.feature_scales=1",
-            "train.head_hidden=[8]",
-            "train.val_fraction=0",
-            "executor=serial",
-            "progress=false",
-        ],
+        ["-m", "datagen", *tiny_train_args(data, tmp_path / "run")],
         tmp_path,
     )
     assert code == 1, out + err

@@ -160,3 +160,23 @@ def make_shards(folder, shards: int = 2, scenes_per_shard: int = 2, seed: int = 
             k += 1
         write_shard(folder / f"shard-{s:05d}.h5", scenes)
     return folder
+
+
+def tiny_train_args(data: Path, out: Path, *extra) -> list[str]:
+    """The command line of the smallest `stage=train` run on ``data`` (one epoch of a tiny CPN)."""
+    return [
+        "stage=train",
+        f"data={data}",
+        f"out={out}",
+        "train.epochs=1",
+        "train.num_workers=0",
+        "train.batch_volumes=2",
+        "train.pairs_per_volume=16",
+        "train.channels=[4,8]",
+        "train.feature_scales=1",
+        "train.head_hidden=[8]",
+        "train.val_fraction=0",
+        "executor=serial",
+        "progress=false",
+        *extra,
+    ]
