@@ -8,8 +8,9 @@
 #   DATAGEN_LOCK=FILE      another constraints file
 #   DATAGEN_VENV=DIR       another environment folder (default .venv; `make lock` uses a scratch one)
 #   DATAGEN_TORCH_CUDA=1   the CUDA build of torch from the ordinary index (default: the CPU build)
-#   DATAGEN_EXTRAS=LIST    the project's extras to install (default dev,slurm,tensorboard; add
-#                          ray for the Hydra Ray launcher: dev,slurm,tensorboard,ray)
+#   DATAGEN_EXTRAS=LIST    the project's extras to install (default dev,slurm,tensorboard,ray: the
+#                          test tools and every launcher and logger the suite tests; a user who
+#                          wants none of the launchers can give DATAGEN_EXTRAS=dev)
 # A dependency that pyproject.toml names and the lock does not pin is still installed (the
 # newest allowed version), with a line saying to run `make lock`.
 set -euo pipefail
@@ -90,7 +91,7 @@ fi
 # 5. The project (editable, so edits take effect in place; a plain `pip install .` also works: conf/,
 #    checkpoints/ and the assets are package data), the test tools (pytest, ruff, mypy), the
 #    SLURM launcher for -m sweeps (its local executor is tested) and TensorBoard.
-EXTRAS=${DATAGEN_EXTRAS:-dev,slurm,tensorboard}
+EXTRAS=${DATAGEN_EXTRAS:-dev,slurm,tensorboard,ray}
 if ! $PIP install -q -e ".[$EXTRAS]" ${CONSTRAINT[@]+"${CONSTRAINT[@]}"}; then
   if [ "$LOCK" != "none" ]; then
     echo "[setup] error: installing with $LOCK failed (a locked version conflicts with pyproject.toml or is not available): run \`make lock\` to re-resolve it" >&2
