@@ -56,26 +56,12 @@ def analysis_arrays(rec, cfg, checker, folder):
     """The analysis arrays of one object: read from ``folder`` or computed (default config)."""
     from datagen.stages.label import read_analysis
     from datagen.units import unit_rng
-    from labeling.antipodal import analyze_mesh
+    from datagen.stages.analyze import analyze_object
 
     if folder is not None:
         arrays, _ = read_analysis(Path(folder) / f"{rec.id}.h5")
         return arrays
-    a = cfg.analyze
-    return analyze_mesh(
-        rec.load_mesh(),
-        cfg.gripper.model(),
-        unit_rng(cfg.seed, "analyze", rec.id),
-        contacts=a.contacts,
-        sampling=a.sampling,
-        min_width_m=a.min_width_m,
-        antipodal_threshold=a.antipodal_threshold,
-        approach_angles=a.approach_angles,
-        clearance_m=cfg.gripper.clearance_m,
-        checker=checker,
-        cone_contacts=a.cone_contacts,
-        cone_half_angle_deg=a.cone_half_angle_deg,
-    )
+    return analyze_object(rec, cfg, unit_rng(cfg.seed, "analyze", rec.id), checker)  # as stage=analyze makes it
 
 
 def candidate_labels(results, K, threshold):

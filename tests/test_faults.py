@@ -21,7 +21,7 @@ from datagen.__main__ import UsageError, compose
 from datagen.config import Config, ConfigError, validate
 from datagen.units import Manifest, Unit, run_stage
 from tests import unit_fns
-from tests.train_fixtures import tiny_train_args
+from tests.train_fixtures import indexed_shards, tiny_train_args
 from tests.unit_fns import runner_cfg, write_random
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -331,29 +331,12 @@ def test_local_workers_are_capped_by_units_and_cores():
 
 
 # ----------------------------------------------------------------------------- datasets
-def _indexed_shards(folder: Path, shards=2) -> Path:
-    """Synthetic shards with their own count attributes and an index.json, as stage=scenes makes."""
-    import h5py
-
-    from datagen import shards as sh
-    from tests.train_fixtures import make_shards
-
-    make_shards(folder, shards=shards, scenes_per_shard=2, volumes=2, shape=(16, 16, 12), pairs_per_object=8)
-    names = sorted(p.name for p in folder.glob("*.h5"))
-    for n in names:
-        with h5py.File(folder / n, "r+") as f:
-            c = sh.scene_counts(f)
-            f.attrs.update(num_scenes=c["scenes"], num_volumes=c["volumes"], pairs_by_kind=json.dumps(c["pairs_by_kind"]))
-    sh.write_index(folder, "fixture", "0" * 16, names)
-    return folder
-
-
 def test_train_refuses_a_shard_that_contradicts_its_checksum(tmp_path, capsys):
     import h5py
 
     from datagen.__main__ import main
 
-    data = _indexed_shards(tmp_path / "scenes")
+    data = indexed_shards(tmp_path / "scenes")
     with h5py.File(data / "shard-00000.h5", "r+") as f:
         g = next(iter(f.values()))
         g["pairs/label"][...] = 1 - g["pairs/label"][()]  # labels flipped in place
@@ -373,7 +356,7 @@ def test_counts_that_disagree_with_the_index_are_refused(tmp_path):
     from datagen import shards as sh
     from training.dataset import index_shards
 
-    data = _indexed_shards(tmp_path / "scenes")
+    data = indexed_shards(tmp_path / "scenes")
     index = json.loads((data / "index.json").read_text())
     index["shards"][1]["pairs_by_kind"]["positive"] += 5
     index["shards"][1].pop("sha256")  # a hand-edited index: only the counts can tell
@@ -389,7 +372,7 @@ def test_files_the_index_does_not_list_are_ignored_and_duplicate_scenes_refused(
     from datagen import shards as sh
     from training.dataset import index_shards
 
-    data = _indexed_shards(tmp_path / "scenes")
+    data = indexed_shards(tmp_path / "scenes")
     shutil.copy(data / "shard-00000.h5", data / "copy-of-shard.h5")  # same scenes, another name
     said = []
     paths, entries = sh.checked_shards(data, log=said.append)
@@ -409,7 +392,7 @@ def test_the_index_lists_exactly_this_configs_shards(tmp_path):
     from datagen import shards as sh
     from datagen.stages.scenes import list_units
 
-    data = _indexed_shards(tmp_path / "scenes", shards=3)
+    data = indexed_shards(tmp_path / "scenes", shards=3)
     shutil.copy(data / "shard-00000.h5", data / "shard-00000-copy.h5")
     cfg = _cfg(out=str(tmp_path))
     cfg.scenes.num_scenes, cfg.scenes.scenes_per_shard = 4, 2  # two shards now, three before
@@ -425,7 +408,7 @@ def test_a_scenes_resume_rejects_a_shard_of_another_unit_size_or_with_wrong_coun
 
     from datagen.stages.scenes import check_shard
 
-    data = _indexed_shards(tmp_path / "scenes", shards=1)
+    data = indexed_shards(tmp_path / "scenes", shards=1)
     path = data / "shard-00000.h5"
     with h5py.File(path, "r+") as f:
         f.attrs.update(unit="shard-00000", num_skipped_scenes=0)
@@ -443,7 +426,7 @@ def test_verify_checks_a_shards_own_counts_without_an_index(tmp_path, capsys):
 
     from datagen.__main__ import main
 
-    data = _indexed_shards(tmp_path / "scenes")
+    data = indexed_shards(tmp_path / "scenes")
     (data / "index.json").unlink()
     with h5py.File(data / "shard-00001.h5", "r+") as f:
         kinds = json.loads(f.attrs["pairs_by_kind"])

@@ -15,7 +15,7 @@ import pytest
 
 from datagen.fileio import HOST, host_tag, tmp_name, tmp_writer
 from datagen.units import Manifest, Unit, run_stage
-from tests.train_fixtures import tiny_train_args
+from tests.train_fixtures import indexed_shards, tiny_train_args
 from tests.unit_fns import runner_cfg, write_random
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -520,7 +520,7 @@ def test_a_non_checkpoint_and_a_code_executing_pickle_are_refused_with_one_line(
     assert not marker.exists(), "loading a checkpoint ran code from it"
     assert rss < RSS_BOUND_MB
     # through the CLI: stage=train resuming from a hostile last.pt stops with one line naming it
-    data = _indexed_tiny_shards(tmp_path / "scenes")
+    data = indexed_shards(tmp_path / "scenes", shards=1)
     code, out, err, _ = _run_measured(
         ["-m", "datagen", *tiny_train_args(data, tmp_path / "run")],
         tmp_path,
@@ -529,22 +529,6 @@ def test_a_non_checkpoint_and_a_code_executing_pickle_are_refused_with_one_line(
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "last.pt" in lines[0], err
     assert not marker.exists()
-
-
-def _indexed_tiny_shards(folder: Path) -> Path:
-    import h5py
-
-    from datagen import shards as sh
-    from tests.train_fixtures import make_shards
-
-    make_shards(folder, shards=1, scenes_per_shard=2, volumes=2, shape=(16, 16, 12), pairs_per_object=8)
-    names = sorted(p.name for p in folder.glob("*.h5"))
-    for n in names:
-        with h5py.File(folder / n, "r+") as f:
-            c = sh.scene_counts(f)
-            f.attrs.update(num_scenes=c["scenes"], num_volumes=c["volumes"], pairs_by_kind=json.dumps(c["pairs_by_kind"]))
-    sh.write_index(folder, "fixture", "0" * 16, names)
-    return folder
 
 
 # ----------------------------------------------------------------------------- a real multi-node cluster

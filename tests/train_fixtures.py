@@ -9,6 +9,7 @@ pairs; volume 1 observes all of them.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -180,3 +181,19 @@ def tiny_train_args(data: Path, out: Path, *extra) -> list[str]:
         "progress=false",
         *extra,
     ]
+
+
+def indexed_shards(folder: Path, shards=2) -> Path:
+    """Synthetic shards with their own count attributes and an index.json, as stage=scenes makes."""
+    import h5py
+
+    from datagen import shards as sh
+
+    make_shards(folder, shards=shards, scenes_per_shard=2, volumes=2, shape=(16, 16, 12), pairs_per_object=8)
+    names = sorted(p.name for p in folder.glob("*.h5"))
+    for n in names:
+        with h5py.File(folder / n, "r+") as f:
+            c = sh.scene_counts(f)
+            f.attrs.update(num_scenes=c["scenes"], num_volumes=c["volumes"], pairs_by_kind=json.dumps(c["pairs_by_kind"]))
+    sh.write_index(folder, "fixture", "0" * 16, names)
+    return folder

@@ -74,15 +74,16 @@ def write_analysis(path, result: dict, cfg, object_id: str, seed: int) -> None:
     )
 
 
-def process(unit: Unit, cfg, rng) -> dict:
-    """Analyse one object: contacts, matched pairs, scores, collision-free approaches."""
-
-    rec = load_object(unit.payload["dir"])
+def analyze_object(rec, cfg, rng, checker: HandCollisionChecker | None = None) -> dict:
+    """One object's analysis as this stage makes it (``analyze_mesh`` with the config's settings,
+    the hand checked against ``analyze.collision_geometry``); ``checker`` reuses a checker built
+    for the config's gripper."""
     mesh, env = _load(rec, cfg.analyze.collision_geometry)
     a = cfg.analyze
     gripper = cfg.gripper.model()
-    checker = HandCollisionChecker(gripper, cover_spacing_m=a.cover_spacing_m, batch_poses=a.batch_poses)
-    result = analyze_mesh(
+    if checker is None:
+        checker = HandCollisionChecker(gripper, cover_spacing_m=a.cover_spacing_m, batch_poses=a.batch_poses)
+    return analyze_mesh(
         mesh,
         gripper,
         rng,
@@ -97,6 +98,13 @@ def process(unit: Unit, cfg, rng) -> dict:
         cone_contacts=a.cone_contacts,
         cone_half_angle_deg=a.cone_half_angle_deg,
     )
+
+
+def process(unit: Unit, cfg, rng) -> dict:
+    """Analyse one object: contacts, matched pairs, scores, collision-free approaches."""
+
+    rec = load_object(unit.payload["dir"])
+    result = analyze_object(rec, cfg, rng)
     write_analysis(unit.output, result, cfg, rec.id, unit_seed(cfg.seed, STAGE, unit.id))
     counts = dict(result["counts"])
     counts["collision_seconds"] = round(result["seconds"]["collision"], 4)
