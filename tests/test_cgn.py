@@ -369,3 +369,17 @@ def test_the_shipped_network_grasps_a_rendered_scene_sanely(tmp_path):
         np.testing.assert_array_equal(one.score, two.score)
     finally:
         w.close()
+
+
+def test_the_cgn_options_at_their_defaults_leave_every_hash_as_before():
+    # eval.cgn_views and eval.cgn_min_score came after outputs that hash the eval section (the
+    # eval's and VGN's data recipe's): at their defaults those outputs keep their hash and resume
+    from datagen.config import Config, config_hash, stage_values
+
+    cfg = Config()
+    d = cfg.to_dict()
+    del d["eval"]["cgn_views"], d["eval"]["cgn_min_score"]
+    for stage in ("eval", "vgndata"):
+        assert cfg.hash(stage) == config_hash(stage_values(stage, d))
+    cfg.eval.cgn_min_score = 0.3
+    assert cfg.hash("vgndata") != config_hash(stage_values("vgndata", d))
