@@ -367,6 +367,7 @@ ADDS_UNITS_ONLY = {
     "eval.rounds",
     "eval.checkpoint",
     "eval.scenes",
+    "eval.methods",
     "eval.allow_seen_objects",
     "eval.checkpoints.vgn",
     "eval.checkpoints.vpn",

@@ -253,9 +253,15 @@ def test_one_eval_round_end_to_end(object_set):
     res = json.loads((d / "results.json").read_text())
     assert res["checkpoint"] == str(ckpt.resolve()) and res["notes"] == []
     assert res["variants"] == ["cpn", "antipodal", "normal", "cpn-single", "antipodal-single", "normal-single"]
-    rnd = res["rounds"][0]
-    assert rnd["objects_dropped"] == 2 and len(rnd["objects"]) == 2
+    # one unit per method, scene and protocol: a method's unit holds it and its single-shot variant
+    removal = {m: r for r in res["rounds"] if r["protocols"] == ["clutter_removal"] for m in r["variants"]}
+    single_of = {m: r for r in res["rounds"] if r["protocols"] == ["single_grasp"] for m in r["single_grasp"]}
+    assert sorted(removal) == sorted(single_of) == sorted(res["variants"])
     for name in res["variants"]:
+        rnd = removal[name]
+        assert rnd["objects_dropped"] == 2 and len(rnd["objects"]) == 2
+        assert rnd["methods"] == [name.removesuffix("-single")]
+        assert bool(rnd["weights"]) == name.startswith("cpn")
         v = rnd["variants"][name]
         assert v["end"] in ("cleared", "no_grasp", "max_attempts")
         assert len(v["attempts"]) >= 1
@@ -270,19 +276,21 @@ def test_one_eval_round_end_to_end(object_set):
     assert res["aggregates"]["antipodal"]["2"]["cleared"] >= 1
     report = (d / "report.md").read_text()
     assert "| antipodal | " in report and "2 obj: GSR" in report
-    for f in ("strip.png", "success_vs_clutter.png", "rounds/n02-r000.json", "rounds/n02-r000.timings.json"):
+    for f in ("strip.png", "success_vs_clutter.png", "rounds/n02-r000.cpn.json", "rounds/n02-r000.cpn.timings.json"):
         assert (d / f).is_file(), f
-    before = (d / "rounds" / "n02-r000.json").read_bytes()
+    before = (d / "rounds" / "n02-r000.cpn.json").read_bytes()
     assert main(args) == 0  # resumes: the finished round is kept
-    assert (d / "rounds" / "n02-r000.json").read_bytes() == before
-    # Both protocols on the same seeded scene (two units): a clutter-removal round and a single
-    # grasp per variant; the documented fields are there.
+    assert (d / "rounds" / "n02-r000.cpn.json").read_bytes() == before
+    # Both protocols on the same seeded scene: per method a clutter-removal round and a single
+    # grasp per variant; every unit drops the same scene; the documented fields are there.
     assert [(r["round"], r["protocols"]) for r in res["rounds"]] == [
-        ("n02-r000", ["clutter_removal"]),
-        ("n02-s000", ["single_grasp"]),
+        (f"n02-{tag}000.{m}", [protocol])
+        for tag, protocol in (("r", "clutter_removal"), ("s", "single_grasp"))
+        for m in ("cpn", "antipodal", "normal")
     ]
-    assert res["rounds"][0]["T_world_object"] == res["rounds"][1]["T_world_object"]
-    assert res["rounds"][0]["objects"] == res["rounds"][1]["objects"]
+    for r in res["rounds"][1:]:
+        assert r["T_world_object"] == res["rounds"][0]["T_world_object"] and r["objects"] == res["rounds"][0]["objects"]
+        assert r["variant_seed"] == res["rounds"][0]["variant_seed"]
     for name in res["variants"]:
         s1 = res["single_grasp"][name]["2"]
         assert s1["scenes"] == 1 and s1["attempts"] + s1["no_grasp"] == 1
@@ -293,7 +301,7 @@ def test_one_eval_round_end_to_end(object_set):
                 lo, hi = iv["ci95"]
                 value = iv["mean"] if m == "AS" else iv["rate"]
                 assert (m == "AS" and iv["n"] == 1) or lo <= value <= hi
-        for r in (r for r in res["rounds"] if r["protocols"] == ["single_grasp"]):
+        for r in [single_of[name]]:
             a = r["single_grasp"][name]["attempt"]
             if a is not None:
                 assert {
@@ -310,8 +318,8 @@ def test_one_eval_round_end_to_end(object_set):
             else:
                 assert r["single_grasp"][name]["no_grasp"]["contacts"] >= 0
         cr = res["aggregates"][name]["2"]["intervals"]
-        assert cr["GCR"]["n"] == rnd["variants"][name]["objects"]
-        assert cr["GSR"]["n"] == len(rnd["variants"][name]["attempts"])
+        assert cr["GCR"]["n"] == removal[name]["variants"][name]["objects"]
+        assert cr["GSR"]["n"] == len(removal[name]["variants"][name]["attempts"])
     assert res["held_out"]["status"] == "unknown" and not res["seen_objects"]
     assert "## Single grasp (Table 1)" in report and "## Clutter removal (Table 2)" in report
     # scripts/collision_causes.py re-checks every colliding single grasp against the truth
@@ -320,7 +328,7 @@ def test_one_eval_round_end_to_end(object_set):
 
     got = causes(d, out / "meshes" / "demo")["methods"]
     for name in res["methods"]:
-        a = next(r for r in res["rounds"] if r["protocols"] == ["single_grasp"])["single_grasp"][name]["attempt"]
+        a = single_of[name]["single_grasp"][name]["attempt"]
         row = got[name]
         assert row["attempts"] == (a is not None)
         assert row["colliding"] == (a is not None and not a["collision_free"])
@@ -370,6 +378,44 @@ def test_same_seed_same_round_bytes(object_set, tmp_path):
         stage.process(unit, cfg, unit_rng(cfg.seed, "eval", "n02-r000"))
         outs.append(path.read_bytes())
     assert outs[0] == outs[1]
+
+
+def test_an_eval_grows_a_method_at_a_time_and_never_mixes_two_checkpoints(object_set, tmp_path):
+    from datagen.stages.eval import check_rounds_checkpoints
+
+    out = Path(object_set)
+    base = [
+        "stage=eval",
+        "objects=demo",
+        f"out={out}",
+        "executor=serial",
+        "progress=false",
+        *SMALL_CAMERA,
+        "eval.frames=2",
+        "eval.protocols=[single_grasp]",
+        "eval.scenes=1",
+        "eval.object_counts=[2]",
+        "eval.strip=false",
+        "eval.name=grow",
+    ]
+    assert main([*base, "eval.methods=[antipodal]"]) == 0
+    d = out / "eval" / "grow" / "rounds"
+    first = (d / "n02-s000.antipodal.json").read_bytes()
+    # more methods only add units: the finished one is kept, byte for byte
+    assert main([*base, "eval.methods=[antipodal,normal]"]) == 0
+    assert (d / "n02-s000.antipodal.json").read_bytes() == first
+    res = json.loads((d.parent / "results.json").read_text())
+    assert res["methods"] == ["antipodal", "normal"] and set(res["single_grasp"]) == {"antipodal", "normal"}
+    a, b = (json.loads((d / f"n02-s000.{m}.json").read_text()) for m in ("antipodal", "normal"))
+    assert a["T_world_object"] == b["T_world_object"] and a["variant_seed"] == b["variant_seed"]
+    # a method's units remember the weights they ran: other weights under its name are refused
+    unit = json.loads((d / "n02-s000.normal.json").read_text())
+    (d / "n02-s000.cpn.json").write_text(json.dumps({**unit, "weights": {"cpn": "a" * 64}}))
+    check_rounds_checkpoints(d.parent, {"cpn": "a" * 64, "vgn": "b" * 64})
+    with pytest.raises(
+        ValueError, match=r"unit n02-s000.cpn ran cpn from weights aaaaaaaaaaaa, this run's cpn checkpoint is cccccccccccc"
+    ):
+        check_rounds_checkpoints(d.parent, {"cpn": "c" * 64})
 
 
 def test_eval_without_an_object_set_says_what_to_run(tmp_path, capsys):

@@ -3,18 +3,21 @@
 A seeded scene ``n<objects>-r<index>``: N objects of the set (with replacement when N exceeds
 the set) dropped into the tray and settled, from a generator derived from (seed, eval, scene
 key); ``eval.scene=pile|packed`` lays the same objects out by VGN's protocols instead, on a
-table without walls (:mod:`datagen.sceneprotocols`; ``results.json`` names the scene protocol). One work unit = one scene under one protocol, on which every method (``eval.methods``;
-with ``eval.single_shot`` also each method's single-shot perception variant) runs with the same
-random streams (:mod:`training.evaluate`):
+table without walls (:mod:`datagen.sceneprotocols`; ``results.json`` names the scene protocol).
+One work unit = one method (of ``eval.methods``; with ``eval.single_shot`` also its single-shot
+perception variant) on one scene under one protocol; every method's unit of a scene drops the same
+scene and draws the same random streams (:mod:`training.evaluate`):
 
-* ``single_grasp`` (the paper's Table 1), units ``n<objects>-s<index>`` on the first
+* ``single_grasp`` (the paper's Table 1), units ``n<objects>-s<index>.<method>`` on the first
   ``eval.scenes`` scenes of each level: one grasp per scene; AS, CFR, GSR;
-* ``clutter_removal`` (Table 2), units ``n<objects>-r<index>`` on the first ``eval.rounds``
-  scenes: clear the tray, an object removed after ``eval.max_failures`` successive failures;
-  GSR, GCR.
+* ``clutter_removal`` (Table 2), units ``n<objects>-r<index>.<method>`` on the first
+  ``eval.rounds`` scenes: clear the tray, an object removed after ``eval.max_failures``
+  successive failures; GSR, GCR.
 
-Scene k's two units drop the same scene, so the protocols are compared on the same scenes too;
-adding scenes or rounds only adds units.
+Scene k's units drop the same scene, so methods and protocols are compared on the same scenes;
+adding scenes, rounds or methods only adds units (a long eval grows a method at a time). Each unit
+records the sha256 of the weights its method ran; the stage refuses to resume a folder whose
+units of a method ran other weights than this run's.
 
 Success is the targeted object lifted and held; another object coming up is counted apart
 (``wrong_object``). Every rate is reported with its count and a 95 % Wilson interval. A detection
@@ -282,6 +285,8 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
         "kept": drop.kept.tolist(),
         "T_world_object": np.round(drop.T_world_object, 6).tolist(),
         "protocols": [protocol],
+        "methods": list(p["methods"]),
+        "weights": dict(p.get("weights") or {}),
         "variants": results,
         "single_grasp": single,
     }
@@ -315,6 +320,42 @@ def _write_strip(path: Path, frames: list) -> None:
 
     with atomic_output(path) as tmp:
         iio.imwrite(tmp, np.concatenate(frames, axis=1), extension=".png")
+
+
+# --------------------------------------------------------------------------- resume
+def method_checkpoints(methods: list, ckpt: str | None, learned: dict) -> dict:
+    """{method: sha256 of the weights it runs from} for the methods that read a checkpoint (the
+    CPN's methods and each learned baseline)."""
+    from datagen.fileio import sha256_file
+    from training.methods import CPN_METHODS
+
+    paths = {m: learned[m] for m in methods if m in learned}
+    if ckpt is not None:
+        paths.update({m: ckpt for m in methods if m in CPN_METHODS})
+    shas = {p: sha256_file(p) for p in set(paths.values())}
+    return {m: shas[p] for m, p in paths.items()}
+
+
+def check_rounds_checkpoints(out: Path, weights: dict) -> None:
+    """Refuse to resume an eval folder whose finished units of a method ran other weights than
+    this run's: a unit is one method on one scene, so a run that adds methods or scenes reuses
+    the units already done, and must never mix two checkpoints under one method's name."""
+    rounds = out / "rounds"
+    if not rounds.is_dir():
+        return
+    for f in sorted(rounds.glob("*.json")):
+        if f.name.endswith(".timings.json"):
+            continue
+        try:
+            done = json.loads(f.read_text()).get("weights") or {}
+        except (OSError, ValueError):
+            continue  # an unreadable unit file is the runner's to report and redo
+        for m, sha in done.items():
+            if m in weights and weights[m] != sha:
+                raise ValueError(
+                    f"{out}: unit {f.stem} ran {m} from weights {sha[:12]}, this run's {m} checkpoint is "
+                    f"{weights[m][:12]}; use another eval.name (or delete that folder's {m} units to redo them)"
+                )
 
 
 # --------------------------------------------------------------------------- the stage
@@ -382,32 +423,36 @@ def _run(cfg) -> Summary:
     protocols = set(cfg.eval.protocols)
     n_single = cfg.eval.scenes if "single_grasp" in protocols else 0
     n_removal = cfg.eval.rounds if "clutter_removal" in protocols else 0
+    weights = method_checkpoints(methods, ckpt, learned)
+    check_rounds_checkpoints(out, weights)
     for level in cfg.eval.object_counts:
-        # Scene k of a level is n<level>-r<k>: its clutter-removal unit has that id, its
-        # single-grasp unit n<level>-s<k> drops the same scene (same seed).
+        # Scene k of a level is n<level>-r<k>: its clutter-removal units n<level>-r<k>.<method>
+        # and its single-grasp units n<level>-s<k>.<method> drop the same scene (same seed).
         for protocol, count, tag in (("clutter_removal", n_removal, "r"), ("single_grasp", n_single, "s")):
             for r in range(count):
                 scene = f"n{int(level):02d}-r{r:03d}"
-                uid = f"n{int(level):02d}-{tag}{r:03d}"
-                units.append(
-                    Unit(
-                        uid,
-                        str(out / "rounds" / f"{uid}.json"),
-                        {
-                            "objects": int(level),
-                            "round": r,
-                            "scene": scene,
-                            "protocol": protocol,
-                            "methods": methods,
-                            "checkpoint": ckpt,
-                            "checkpoints": learned,
-                            "device": device,
-                            "seed": unit_seed(cfg.seed, "eval", scene),
-                            "strip": bool(cfg.eval.strip and first and protocol == "clutter_removal"),
-                        },
+                for m in methods:
+                    uid = f"n{int(level):02d}-{tag}{r:03d}.{m}"
+                    units.append(
+                        Unit(
+                            uid,
+                            str(out / "rounds" / f"{uid}.json"),
+                            {
+                                "objects": int(level),
+                                "round": r,
+                                "scene": scene,
+                                "protocol": protocol,
+                                "methods": [m],
+                                "checkpoint": ckpt,
+                                "checkpoints": learned,
+                                "weights": {m: weights[m]} if m in weights else {},
+                                "device": device,
+                                "seed": unit_seed(cfg.seed, "eval", scene),
+                                "strip": bool(cfg.eval.strip and first and protocol == "clutter_removal"),
+                            },
+                        )
                     )
-                )
-                first = first and protocol != "clutter_removal"
+                    first = first and protocol != "clutter_removal"
     summary = run_stage("eval", cfg, units, process, out, desc="eval rounds")
     rounds = [json.loads(Path(u.output).read_text()) for u in units if Path(u.output).is_file()]
     results = write_results(cfg, out, rounds, methods, ckpt, notes, held)
