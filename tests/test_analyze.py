@@ -185,6 +185,31 @@ def test_checker_agrees_with_plain_fcl_on_random_poses(name):
     assert s.free_prefilter > 0 and s.collision_prefilter > 0
 
 
+def test_a_mesh_met_again_at_another_pose_reuses_its_work_and_gives_fcl_s_answers():
+    # the eval rebuilds the environment of the same objects at every attempt, moved: the
+    # pose-free work of a mesh (cover points, BVH, is it its own hull) is done once per content
+    from datagen.collision import checker as chk
+
+    box = trimesh.creation.box(extents=(0.04, 0.03, 0.05))
+    torus = trimesh.creation.torus(0.03, 0.012)
+    rng = np.random.default_rng(5)
+    before = len(chk._MESH_WORK)
+    for k in range(3):
+        T = [geo.make_transform(geo.random_rotations(rng, 1)[0], rng.normal(scale=0.03, size=3)) for _ in range(2)]
+        T_grasp = geo.make_transform(geo.random_rotations(rng, 300), T[0][:3, 3] + rng.normal(scale=0.05, size=(300, 3)))
+        T_hand, width = GRIPPER.hand_poses(T_grasp), rng.uniform(0.0, 0.08, 300)
+        ch = HandCollisionChecker(GRIPPER)
+        ch.set_environment([box, torus.copy()], T)  # a copy: the same content is the same work
+        ref = plain_fcl([(_fcl_bvh(box), T[0]), (_fcl_bvh(torus), T[1])], T_hand, width)
+        assert 0.05 < ref.mean() < 0.95
+        np.testing.assert_array_equal(ch.in_collision(T_hand, width), ref)
+        assert [it.solid_convex for it in ch._items] == [True, False]
+        assert len(chk._MESH_WORK) - before <= 2  # two meshes' work, whatever the poses
+    # another spacing is other work
+    HandCollisionChecker(GRIPPER, cover_spacing_m=0.006).set_environment([box])
+    assert len(chk._MESH_WORK) - before <= 3
+
+
 @pytest.mark.parametrize("name", ["box", "cylinder", "two_components", "torus_placed", "scene_hulls_and_mesh"])
 @pytest.mark.parametrize("angles", [geo.approach_angles(64), geo.approach_angles(12, np.pi), np.array([0.3, 1.1, 1.2, 4.0])])
 @pytest.mark.parametrize("budget", [8.0, np.inf])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +35,35 @@ class CheckStats:
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+# --------------------------------------------------------------------------- per-mesh work
+# What a surface mesh costs the checker whatever its pose (cover points, covering radius, FCL
+# BVH, whether the mesh is its own hull), once per process and mesh content: the eval rebuilds
+# the environment of the same objects at every attempt, each object moved.
+_MESH_WORK: OrderedDict = OrderedDict()
+MESH_WORK_ENTRIES = 512  # meshes remembered (least recently used dropped first)
+
+
+def _mesh_key(v: np.ndarray, f: np.ndarray, spacing_m: float) -> tuple:
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.ascontiguousarray(v).tobytes())
+    h.update(np.ascontiguousarray(f).tobytes())
+    return (h.hexdigest(), v.shape, f.shape, float(spacing_m))
+
+
+def _mesh_work(v: np.ndarray, f: np.ndarray, spacing_m: float) -> dict:
+    key = _mesh_key(v, f, spacing_m)
+    work = _MESH_WORK.get(key)
+    if work is None:
+        pts, comp, ncomp, r = cover_points(v, f, spacing_m)
+        work = {"pts": pts, "comp": comp, "ncomp": ncomp, "r": r, "bvh": mesh_bvh(v, f), "is_hull": None}
+        _MESH_WORK[key] = work
+        while len(_MESH_WORK) > MESH_WORK_ENTRIES:
+            _MESH_WORK.popitem(last=False)
+    else:
+        _MESH_WORK.move_to_end(key)
+    return work
 
 
 # --------------------------------------------------------------------------- the checker
@@ -86,10 +117,14 @@ class HandCollisionChecker:
                 f = np.asarray(entry.faces, dtype=np.int64)
                 if len(f) == 0:
                     raise ValueError(f"set_environment: mesh {k} has no faces")
-                pts, comp, ncomp, r = cover_points(v, f, self.cover_spacing_m)
-                obj = fcl.CollisionObject(mesh_bvh(v, f), _fcl_transform(T))
-                item = make_item(obj, geo.transform_points(T, pts), comp, ncomp, r, self.cluster_m, self.cluster_ratio)
-                item.solid_convex = ncomp == 1 and mesh_is_hull(geo.transform_points(T, v), f, item.hull_planes)
+                w = _mesh_work(v, f, self.cover_spacing_m)
+                obj = fcl.CollisionObject(w["bvh"], _fcl_transform(T))
+                item = make_item(
+                    obj, geo.transform_points(T, w["pts"]), w["comp"], w["ncomp"], w["r"], self.cluster_m, self.cluster_ratio
+                )
+                if w["is_hull"] is None:  # a property of the solid, the same at every pose
+                    w["is_hull"] = w["ncomp"] == 1 and mesh_is_hull(geo.transform_points(T, v), f, item.hull_planes)
+                item.solid_convex = bool(w["is_hull"])
                 items.append(item)
             else:
                 for h, hull in enumerate(entry):

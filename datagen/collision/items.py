@@ -201,13 +201,15 @@ def mesh_is_hull(vertices, faces, planes, tol=1e-8) -> bool:
         return False
     tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]  # (F,3,3)
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    on = np.ones(len(tri), bool)
-    for s in range(0, len(tri), 4096):  # bounded memory
-        t = tri[s : s + 4096]
+    step = 256
+    while len(tri):  # chunks growing 4x up to 4096 faces: bounded memory, and a mesh that is
+        # not its hull (most) is told by its first faces
+        t, n = tri[:step], fn[:step]
         res = np.abs(np.einsum("fkj,pj->fkp", t, planes[:, :3]) - planes[None, None, :, 3]).max(1)  # (f,P)
-        aligned = (fn[s : s + 4096] @ planes[:, :3].T) > 0
-        on[s : s + 4096] = ((res <= tol) & aligned).any(1)
-    return bool(on.all())
+        if not ((res <= tol) & ((n @ planes[:, :3].T) > 0)).any(1).all():
+            return False
+        tri, fn, step = tri[step:], fn[step:], min(4 * step, 4096)
+    return True
 
 
 # --------------------------------------------------------------------------- the gripper's parts
