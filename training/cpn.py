@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from training.layers import Conv3d, GroupNorm
+
 # Named channel presets (train.preset); train.channels overrides them when given.
 PRESETS = {
     "cpu": [8, 16, 32, 64, 128],
@@ -95,11 +97,11 @@ def _groups(c: int, max_groups: int) -> int:
 class ConvBlock(nn.Sequential):
     def __init__(self, cin: int, cout: int, p: CPNParams):
         super().__init__(
-            nn.Conv3d(cin, cout, 3, padding=1, bias=False),
-            nn.GroupNorm(_groups(cout, p.max_groups), cout),
+            Conv3d(cin, cout, 3, padding=1, bias=False),
+            GroupNorm(_groups(cout, p.max_groups), cout),
             nn.LeakyReLU(p.negative_slope, inplace=True),
-            nn.Conv3d(cout, cout, 3, padding=1, bias=False),
-            nn.GroupNorm(_groups(cout, p.max_groups), cout),
+            Conv3d(cout, cout, 3, padding=1, bias=False),
+            GroupNorm(_groups(cout, p.max_groups), cout),
             nn.LeakyReLU(p.negative_slope, inplace=True),
         )
 

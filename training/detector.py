@@ -59,6 +59,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+import torch
 
 from datagen import geometry as geo
 from datagen.gripper import Gripper
@@ -218,6 +219,8 @@ class CPNScorer(PairScorer):
     def __init__(self, path: str, device: str = "cpu", min_score: float = 0.5):
         self.model, self.meta = load_kind_model(path, "cpn", build_from_params, device)
         self.model.eval()
+        if str(device) == "cpu":  # weights in the channels-last layout of its inputs: oneDNN reorders nothing
+            self.model = self.model.to(memory_format=torch.channels_last_3d)
         self.device = device
         self.path = str(path)
         self.min_score = float(min_score)

@@ -84,6 +84,7 @@ from training.checkpoint import load_kind_model
 from training.config import EvalConfig
 from training.dataset import VolumePairDataset, apply_transform, augment_transform, draw_pairs
 from training.kind import ModelKind
+from training.layers import Conv3d
 
 WIDTH_LOSS_WEIGHT = 0.01  # on the squared width error in voxels (the paper's weight)
 MASK_TSDF = 0.5  # grasp centres: the observed band -1 < TSDF < this (truncation units)...
@@ -136,17 +137,15 @@ class VGN(nn.Module):
         c1, c2, c3 = p.channels
         self.enc = nn.ModuleList(
             [
-                nn.Conv3d(1, c1, 5, stride=2, padding=2),
-                nn.Conv3d(c1, c2, 3, stride=2, padding=1),
-                nn.Conv3d(c2, c3, 3, stride=2, padding=1),
+                Conv3d(1, c1, 5, stride=2, padding=2),
+                Conv3d(c1, c2, 3, stride=2, padding=1),
+                Conv3d(c2, c3, 3, stride=2, padding=1),
             ]
         )
-        self.dec = nn.ModuleList(
-            [nn.Conv3d(c3, c3, 3, padding=1), nn.Conv3d(c3, c2, 3, padding=1), nn.Conv3d(c2, c1, 5, padding=2)]
-        )
-        self.quality = nn.Conv3d(c1, 1, 5, padding=2)
-        self.rotation = nn.Conv3d(c1, 4, 5, padding=2)
-        self.width = nn.Conv3d(c1, 1, 5, padding=2)
+        self.dec = nn.ModuleList([Conv3d(c3, c3, 3, padding=1), Conv3d(c3, c2, 3, padding=1), Conv3d(c2, c1, 5, padding=2)])
+        self.quality = Conv3d(c1, 1, 5, padding=2)
+        self.rotation = Conv3d(c1, 4, 5, padding=2)
+        self.width = Conv3d(c1, 1, 5, padding=2)
 
     def forward(self, grid: torch.Tensor):
         sizes = [tuple(grid.shape[2:])]
