@@ -368,6 +368,7 @@ ADDS_UNITS_ONLY = {
     "eval.checkpoint",
     "eval.scenes",
     "eval.methods",
+    "eval.protocols",
     "eval.allow_seen_objects",
     "eval.checkpoints.vgn",
     "eval.checkpoints.vpn",

@@ -408,6 +408,11 @@ def test_an_eval_grows_a_method_at_a_time_and_never_mixes_two_checkpoints(object
     assert res["methods"] == ["antipodal", "normal"] and set(res["single_grasp"]) == {"antipodal", "normal"}
     a, b = (json.loads((d / f"n02-s000.{m}.json").read_text()) for m in ("antipodal", "normal"))
     assert a["T_world_object"] == b["T_world_object"] and a["variant_seed"] == b["variant_seed"]
+    # so does the other protocol: its units are added, the single-grasp ones kept
+    assert main([*base, "eval.methods=[antipodal,normal]", "eval.protocols=[single_grasp,clutter_removal]"]) == 0
+    assert (d / "n02-s000.antipodal.json").read_bytes() == first and (d / "n02-r000.normal.json").is_file()
+    res = json.loads((d.parent / "results.json").read_text())
+    assert set(res["aggregates"]) == {"antipodal", "normal"} and set(res["single_grasp"]) == {"antipodal", "normal"}
     # a method's units remember the weights they ran: other weights under its name are refused
     unit = json.loads((d / "n02-s000.normal.json").read_text())
     (d / "n02-s000.cpn.json").write_text(json.dumps({**unit, "weights": {"cpn": "a" * 64}}))

@@ -15,7 +15,7 @@ scene and draws the same random streams (:mod:`training.evaluate`):
   successive failures; GSR, GCR.
 
 Scene k's units drop the same scene, so methods and protocols are compared on the same scenes;
-adding scenes, rounds or methods only adds units (a long eval grows a method at a time). Each unit
+adding scenes, rounds, methods or a protocol only adds units (a long eval grows a method at a time). Each unit
 records the sha256 of the weights its method ran; the stage refuses to resume a folder whose
 units of a method ran other weights than this run's.
 
