@@ -30,8 +30,10 @@ Per scene (:func:`generate_scene`, one work unit of ``stage=vgndata``):
    approach) to the grasp fails without being simulated (VGN's contact check at the pre-grasp and
    its ``move_tcp_xyz(abort_on_contact=True)``); the others are executed as the eval executes a
    grasp (:meth:`datagen.world.ClutterWorld.execute`: approach, close with the grip force, lift
-   ``eval.lift_m``, hold), the hand placed at the pre-grasp first (VGN's ``gripper.reset``).
-   Success: an object rose with the hand and is held (the fingers not closed), VGN's
+   ``eval.lift_m``, hold), the hand placed at the pre-grasp first (VGN's ``gripper.reset``); a
+   trial whose fingers closed on nothing ends there, a failure (VGN's grasp too stops after the
+   close when nothing is between the fingers; the closing fingers never open again, so the lift
+   could not change the label: ``closed_empty`` counts them). Success: an object rose with the hand and is held (the fingers not closed), VGN's
    ``check_success``. The width of a success is the finger gap after the hold (VGN's
    ``gripper.read()``), of a failure the full opening.
 6. **Label** (:func:`point_label`): 1 when any yaw succeeded; then the orientation is the yaw at
@@ -189,13 +191,14 @@ def try_grasps(world, T_grasp: np.ndarray, collides: np.ndarray) -> tuple[np.nda
     success = np.zeros(N, bool)
     width = np.full(N, g.max_opening_m)
     t0 = time.perf_counter()
-    warnings = 0
+    warnings = stopped = 0
     for i in np.flatnonzero(~np.asarray(collides, bool)):  # trials: sequential physics
         world.reset()
         T_pre = g.hand_poses(T_grasp[i]) @ geo.translation([0.0, 0.0, -M.approach_m])
         world.set_hand(T_pre, g.max_opening_m)
         warn0 = np.array([w.number for w in world.data.warning])
-        out = world.execute(T_grasp[i], g.max_opening_m)
+        out = world.execute(T_grasp[i], g.max_opening_m, stop_if_empty=True)
+        stopped += bool(out["stopped"])
         if (np.array([w.number for w in world.data.warning]) - warn0).any() or not out["finite"]:
             warnings += 1  # an unstable simulation says nothing: a failure
             continue
@@ -206,7 +209,12 @@ def try_grasps(world, T_grasp: np.ndarray, collides: np.ndarray) -> tuple[np.nda
     return (
         success,
         width,
-        {"simulated": int((~np.asarray(collides, bool)).sum()), "sim_s": time.perf_counter() - t0, "warnings": warnings},
+        {
+            "simulated": int((~np.asarray(collides, bool)).sum()),
+            "sim_s": time.perf_counter() - t0,
+            "warnings": warnings,
+            "closed_empty": stopped,
+        },
     )
 
 
@@ -272,6 +280,7 @@ def generate_scene(cfg, records, rng: np.random.Generator, scene_id: str) -> dic
         "collision_free_trials": c["simulated"],
         "successful_trials": int(success.sum()),
         "sim_warnings": c["warnings"],
+        "closed_empty_trials": c["closed_empty"],
         "positive_points": int(label.sum()),
         "negative_points": int(G - label.sum()),
         **{k: round(v, 3) for k, v in tm.items()},

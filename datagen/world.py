@@ -315,12 +315,18 @@ class ClutterWorld:
         return hit or bool(below_floor(self.gripper, T_world_grasp[None], np.zeros(1), np.array([width_m]))[0, 0])
 
     # ----------------------------------------------------------------- grasp execution
-    def execute(self, T_world_grasp: np.ndarray, width_m: float, frames: list | None = None, target: int = -1) -> dict:
+    def execute(
+        self, T_world_grasp: np.ndarray, width_m: float, frames: list | None = None, target: int = -1, stop_if_empty: bool = False
+    ) -> dict:
         """Pre-grasp, approach, close, lift, hold. Returns the outcome: ``success`` (the targeted
         object ``target`` rose with the hand and is still held after the hold, fingers not
         closed on nothing), ``lifted`` (every object that rose), ``other_lifted`` (lifted objects
-        that are not the target: recorded, never a success), finger gap. ``frames``: a list that
-        receives RGB snapshots (after closing, after lifting)."""
+        that are not the target: recorded, never a success), finger gap, ``stopped`` (the trial
+        ended after closing). ``frames``: a list that receives RGB snapshots (after closing,
+        after lifting). ``stop_if_empty``: end the trial once the fingers have closed on nothing
+        (gap at most ``min_finger_gap_m``): the closing fingers never open again, so the grasp
+        has failed whatever the lift would do (VGN's recipe labels that way; the eval lifts
+        anyway, as an object scooped up outside the fingers is recorded)."""
 
         M = self.motion
         opening = float(min(width_m, self.gripper.max_opening_m))
@@ -334,6 +340,15 @@ class ClutterWorld:
         self.step(int(np.ceil(M.close_s / M.timestep_s)))
         if frames is not None:
             frames.append(self.snapshot())
+        if stop_if_empty and self.finger_gap() <= M.min_finger_gap_m:
+            return {
+                "success": False,
+                "lifted": [],
+                "other_lifted": [],
+                "finger_gap_m": self.finger_gap(),
+                "finite": mjcf.state_finite(self.data),
+                "stopped": True,
+            }
         T_lift = self.target_pose()
         T_lift[2, 3] += M.lift_m
         self.move(T_lift, M.lift_speed_m_s)
@@ -352,6 +367,7 @@ class ClutterWorld:
             "other_lifted": other,
             "finger_gap_m": gap,
             "finite": mjcf.state_finite(self.data),
+            "stopped": False,
         }
 
 

@@ -626,6 +626,36 @@ def test_success_is_the_targeted_object_lifted(object_set):
         w.close()
 
 
+def test_a_trial_stopped_on_empty_fingers_fails_as_the_full_trial_does(object_set):
+    # VGN's recipe ends a trial whose fingers closed on nothing (stop_if_empty): the full trial's
+    # outcome is the same failure; a grasp that holds is never stopped
+    from datagen.catalog import load_catalog
+    from datagen.world import ClutterWorld
+
+    cfg = small_cfg(object_set)
+    recs = load_catalog(Path(object_set) / "meshes" / "demo")[:1]
+    T = geo.make_transform(np.eye(3)[None], np.array([[0.06, 0.0, 0.5 * recs[0].extents_m[2]]]))
+    w = ClutterWorld(recs, T, np.array([True]), cfg)
+    try:
+        ex, ez = recs[0].extents_m[0], recs[0].extents_m[2]
+        c = w.object_poses()[0, :3, 3].copy()
+        c[2] += ez / 2 - 0.02
+        G = geo.grasp_frames(c[None] - [ex / 2, 0, 0], c[None] + [ex / 2, 0, 0], np.zeros(1))[0, 0]
+        empty = G.copy()
+        empty[:2, 3] = [-0.1, 0.1]  # the same grasp over the empty floor of the tray
+        full = w.execute(empty, ex + 0.015)
+        w.reset()
+        stopped = w.execute(empty, ex + 0.015, stop_if_empty=True)
+        assert stopped["stopped"] and not full["stopped"]
+        assert not stopped["success"] and not full["success"] and full["lifted"] == stopped["lifted"] == []
+        assert full["finger_gap_m"] <= cfg.eval.min_finger_gap_m and stopped["finger_gap_m"] <= cfg.eval.min_finger_gap_m
+        w.reset()
+        held = w.execute(G, ex + 0.015, target=0, stop_if_empty=True)
+        assert held["success"] and not held["stopped"] and held["lifted"] == [0]
+    finally:
+        w.close()
+
+
 def test_natural_prevalence_figures(tiny_dataset, tmp_path):
     import h5py
 
