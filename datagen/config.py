@@ -377,7 +377,7 @@ ADDS_UNITS_ONLY = {
 # Keys added after outputs were made without them, each with the value that behaves as those
 # outputs did: at that value a key is left out of the stage hash, so the outputs made before it
 # keep their hash (and resume) and a config that never names it hashes as before.
-HASH_OMITTED_AT = {"eval.scene": "tray", "eval.cgn_views": "all", "eval.cgn_min_score": 0.5}
+HASH_OMITTED_AT = {"eval.scene": "tray", "eval.cgn_views": "all", "eval.cgn_min_score": 0.5, "eval.ceiling": True}
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:

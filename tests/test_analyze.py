@@ -192,22 +192,23 @@ def test_a_mesh_met_again_at_another_pose_reuses_its_work_and_gives_fcl_s_answer
 
     box = trimesh.creation.box(extents=(0.04, 0.03, 0.05))
     torus = trimesh.creation.torus(0.03, 0.012)
+    hull = trimesh.creation.icosphere(subdivisions=1, radius=0.02)
     rng = np.random.default_rng(5)
     before = len(chk._MESH_WORK)
     for _ in range(3):
-        T = [geo.make_transform(geo.random_rotations(rng, 1)[0], rng.normal(scale=0.03, size=3)) for _ in range(2)]
+        T = [geo.make_transform(geo.random_rotations(rng, 1)[0], rng.normal(scale=0.03, size=3)) for _ in range(3)]
         T_grasp = geo.make_transform(geo.random_rotations(rng, 300), T[0][:3, 3] + rng.normal(scale=0.05, size=(300, 3)))
         T_hand, width = GRIPPER.hand_poses(T_grasp), rng.uniform(0.0, 0.08, 300)
         ch = HandCollisionChecker(GRIPPER)
-        ch.set_environment([box, torus.copy()], T)  # a copy: the same content is the same work
-        ref = plain_fcl([(_fcl_bvh(box), T[0]), (_fcl_bvh(torus), T[1])], T_hand, width)
+        ch.set_environment([box, torus.copy(), [hull]], T)  # a copy: the same content is the same work
+        ref = plain_fcl([(_fcl_bvh(box), T[0]), (_fcl_bvh(torus), T[1]), (_convex(hull), T[2])], T_hand, width)
         assert 0.05 < ref.mean() < 0.95
         np.testing.assert_array_equal(ch.in_collision(T_hand, width), ref)
-        assert [it.solid_convex for it in ch._items] == [True, False]
-        assert len(chk._MESH_WORK) - before <= 2  # two meshes' work, whatever the poses
+        assert [it.solid_convex for it in ch._items] == [True, False, True]
+        assert len(chk._MESH_WORK) - before <= 3  # two meshes' and a hull's work, whatever the poses
     # another spacing is other work
     HandCollisionChecker(GRIPPER, cover_spacing_m=0.006).set_environment([box])
-    assert len(chk._MESH_WORK) - before <= 3
+    assert len(chk._MESH_WORK) - before <= 4
 
 
 @pytest.mark.parametrize("name", ["box", "cylinder", "two_components", "torus_placed", "scene_hulls_and_mesh"])

@@ -656,6 +656,62 @@ def test_a_trial_stopped_on_empty_fingers_fails_as_the_full_trial_does(object_se
         w.close()
 
 
+def test_the_ceiling_of_a_stop_finds_the_grasp_a_free_box_offers(object_set):
+    # one box alone in the tray: graspable from some approach; no pair at all above a 0.5 m
+    # minimum width: nothing is
+    from datagen.catalog import load_catalog
+    from datagen.world import ClutterWorld
+    from training.ceiling import stop_ceiling
+
+    cfg = small_cfg(object_set)
+    recs = load_catalog(Path(object_set) / "meshes" / "demo")[:1]
+    T = geo.make_transform(np.eye(3)[None], np.array([[0.0, 0.0, 0.5 * recs[0].extents_m[2]]]))
+    w = ClutterWorld(recs, T, np.array([True]), cfg)
+    try:
+        c = stop_ceiling(w, cfg.eval.width_margin_m, cfg.eval.min_width_m)
+        assert c["objects_left"] == 1 and c["graspable"] == 1 and c["graspable_ids"] == [recs[0].id]
+        assert 0 < c["feasible_poses"] < c["poses"] and c["pairs"] > 0
+        none = stop_ceiling(w, cfg.eval.width_margin_m, 0.5)
+        assert none["objects_left"] == 1 and none["graspable"] == 0 and none["pairs"] == 0
+        w.remove(np.array([True]))
+        assert stop_ceiling(w, cfg.eval.width_margin_m, cfg.eval.min_width_m)["objects_left"] == 0
+    finally:
+        w.close()
+
+
+def test_a_no_grasp_stop_carries_its_ceiling_into_the_results(object_set):
+    # a CPN that accepts no pair (threshold 1) stops at once: the stop is checked and reported
+    out = Path(object_set)
+    ckpt = tiny_checkpoint(out / "tiny-ceiling.pt")
+    args = [
+        "stage=eval",
+        "objects=demo",
+        f"out={out}",
+        "executor=serial",
+        "progress=false",
+        *SMALL_CAMERA,
+        "eval.frames=2",
+        "eval.rounds=1",
+        "eval.scenes=1",
+        "eval.object_counts=[2]",
+        "eval.methods=[cpn]",
+        f"eval.checkpoint={ckpt}",
+        "eval.cpn_min_score=1.0",
+        "eval.strip=false",
+        "eval.name=ceiling",
+    ]
+    assert main(args) == 0
+    d = out / "eval" / "ceiling"
+    res = json.loads((d / "results.json").read_text())
+    removal = next(r for r in res["rounds"] if r["protocols"] == ["clutter_removal"])["variants"]["cpn"]
+    assert removal["end"] == "no_grasp" and removal["ceiling"]["objects_left"] == removal["left"] > 0
+    c = res["ceiling"]["cpn"]
+    assert c["stops"] == 2 and c["objects_left"] == 2 * removal["left"]  # the round's stop and the single grasp's
+    assert c["share_with_feasible_grasp"]["n"] == 2 and c["stops_with_feasible_grasp"] == c["share_with_feasible_grasp"]["k"]
+    assert c["objects_graspable"] >= c["stops_with_feasible_grasp"]
+    assert "Was a grasp there?" in (d / "report.md").read_text()
+
+
 def test_natural_prevalence_figures(tiny_dataset, tmp_path):
     import h5py
 

@@ -178,6 +178,7 @@ class EvalConfig:
     normal_points: int = 512  # normal baseline: surface points tried
     # closed loop (training/evaluate.py)
     frames: int = 4  # depth views per attempt (closed loop and single shot)
+    ceiling: bool = True  # at each "no grasp" stop: is any object left graspable at all (training/ceiling.py)
     max_attempts: int = 0  # per method and round; 0: 2 x objects + 2
     camera_offset_m: List[float] = field(default_factory=lambda: [0.05, 0.0, 0.0])  # eye-in-hand camera, hand frame
     approach_m: float = bounded(0.08, ge=0)  # pre-grasp stand-off along the approach axis

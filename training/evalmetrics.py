@@ -197,3 +197,25 @@ def no_grasp_totals(rounds: list[dict]) -> dict:
                 if k.startswith("blocked_"):
                     slot["blocked"][k[8:]] = slot["blocked"].get(k[8:], 0) + int(v)
     return out
+
+
+def ceiling_totals(rounds: list[dict]) -> dict:
+    """Per variant: the "no grasp" stops checked by the exhaustive ceiling (:mod:`training.ceiling`;
+    clutter-removal rounds that ended on it and single-grasp scenes without a grasp), how many
+    had a feasible grasp (some object left graspable by the hand in the true scene) with its 95 %
+    Wilson interval, and the objects left and graspable summed over the stops."""
+    out: dict = {}
+    for r in rounds:
+        found = [(n, v.get("ceiling")) for n, v in (r.get("variants") or {}).items() if v.get("end") == "no_grasp"]
+        found += [(n, v.get("ceiling")) for n, v in (r.get("single_grasp") or {}).items() if v.get("no_grasp")]
+        for name, c in found:
+            if not c or not c.get("objects_left"):
+                continue
+            slot = out.setdefault(name, {"stops": 0, "stops_with_feasible_grasp": 0, "objects_left": 0, "objects_graspable": 0})
+            slot["stops"] += 1
+            slot["stops_with_feasible_grasp"] += int(c["graspable"] > 0)
+            slot["objects_left"] += int(c["objects_left"])
+            slot["objects_graspable"] += int(c["graspable"])
+    for slot in out.values():
+        slot["share_with_feasible_grasp"] = rate(slot["stops_with_feasible_grasp"], slot["stops"])
+    return out

@@ -105,6 +105,16 @@ class Evaluator:
         self.checker = world.hand_checker()
         self.wall_top = world.wall_height_m + 0.005
 
+    def _ceiling(self, seed: int) -> dict | None:
+        """The exhaustive ceiling of a "no grasp" stop (:mod:`training.ceiling`), or None when
+        ``eval.ceiling`` is off."""
+        if not bool(getattr(self.cfg.eval, "ceiling", True)):
+            return None
+        from training.ceiling import stop_ceiling
+
+        P = self.cfg.eval
+        return stop_ceiling(self.world, P.width_margin_m, P.min_width_m, seed=seed)
+
     def _grid(self):
         return self.volume.copy(floor_z=0.0, outside_free_above_z=self.wall_top)
 
@@ -208,6 +218,7 @@ class Evaluator:
         out = {"objects": int(w.present.sum()), "attempt": None, "no_grasp": None}
         if rec is None:
             out["no_grasp"] = {k: int(v) for k, v in acq.stats.items()}
+            out["ceiling"] = self._ceiling(0)
             return out
         finite = rec.pop("_finite")
         new = np.array([wn.number for wn in w.data.warning]) - warn0
@@ -239,7 +250,7 @@ class Evaluator:
         attempts, end = [], "max_attempts"
         streak_obj, streak = -1, 0
         cleared = by_hand = fell = other_removed = 0
-        no_grasp = None
+        no_grasp = ceiling = None
         if strip is not None:
             strip.append(w.snapshot())
         for i in range(max_attempts):  # attempts
@@ -253,6 +264,7 @@ class Evaluator:
             if rec is None:
                 end = "no_grasp"
                 no_grasp = {k: int(v) for k, v in acq.stats.items()}
+                ceiling = self._ceiling(i)
                 break
             finite = rec.pop("_finite")
             target = rec["target_object"]
@@ -302,6 +314,7 @@ class Evaluator:
             "other_removed": other_removed,
             "left": int(len(left)),
             "no_grasp": no_grasp,
+            "ceiling": ceiling,
             # objects left whose every bounding-box side is wider than the hand opens: no
             # method can close on them (a property of the object set, not of a detector)
             "left_wider_than_opening": [w.records[k].id for k in left if min(w.records[k].extents_m) > opening],

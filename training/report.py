@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.fileio import atomic_output, save_figure, write_json_atomic
-from training.evalmetrics import aggregate, aggregate_single, no_grasp_totals
+from training.evalmetrics import aggregate, aggregate_single, ceiling_totals, no_grasp_totals
 from training.evaluate import variant_names
 
 METRICS = ("AS", "CFR", "GSR", "GCR")
@@ -85,6 +85,7 @@ def write_results(cfg, out: Path, rounds: list[dict], methods, ckpt, notes, held
         "aggregates": agg,
         "single_grasp": single,
         "no_grasp": no_grasp_totals(rounds),
+        "ceiling": ceiling_totals(rounds),
         "rounds": rounds,
     }
     results["targets"] = check_targets(results, cfg.eval.targets)
@@ -375,6 +376,24 @@ def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict], 
             blocked = ", ".join(f"{k} {c}" for k, c in sorted(d["blocked"].items(), key=lambda kv: -kv[1]) if c)
             left = f"{d['objects_left']} ({d.get('left_wider_than_opening', 0)})" if "objects_left" in d else "-"
             lines.append(f"| {_name(name)} | {d['detections']} | {died} | {blocked or '-'} | {left} |")
+        lines.append("")
+    ceil = results.get("ceiling") or {}
+    if ceil:
+        lines += [
+            "Was a grasp there? At each such stop every true antipodal pair of every object left, at 64 "
+            "approach angles, was checked against the true scene (walls, objects, floor; kinematic only, "
+            "no physics): a stop *with a feasible grasp* had some object graspable by this hand, so a "
+            "better detector could have gone on there.",
+            "",
+            "| method | stops checked | with a feasible grasp | objects left | of them graspable |",
+            "|---|---|---|---|---|",
+        ]
+        for name in [v for v in results["variants"] if v in ceil] + [v for v in ceil if v not in results["variants"]]:
+            c = ceil[name]
+            lines.append(
+                f"| {_name(name)} | {c['stops']} | {_cell(c['share_with_feasible_grasp'])} | {c['objects_left']} | "
+                f"{c['objects_graspable']} |"
+            )
         lines.append("")
     if plot:
         lines += ["![success against clutter level](success_vs_clutter.png)", ""]

@@ -244,7 +244,7 @@ def train_recipe(cfg, data, out_dir, log=print) -> dict:
     if device.type == "cpu":
         # channels-last weights and grids: 1.7x faster steps on CPU (oneDNN's blocked 3-D
         # convolutions; measured at batch 32, one thread), the same arithmetic
-        model = model.to(memory_format=torch.channels_last_3d)
+        model = model.to(memory_format=torch.channels_last_3d)  # type: ignore[call-overload]
     optimizer = torch.optim.Adam(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
     last_path, best_path, metrics = ck / "last.pt", ck / "best.pt", out_dir / "metrics.jsonl"
     start, history, stale = 0, [], 0

@@ -66,6 +66,33 @@ def _mesh_work(v: np.ndarray, f: np.ndarray, spacing_m: float) -> dict:
     return work
 
 
+def _hull_work(v: np.ndarray, spacing_m: float) -> dict:
+    """A convex solid's pose-free work (its hull's outward triangles, FCL polytope, face
+    planes, cover points), once per process and vertex content (the tray walls recur in every
+    environment the eval builds)."""
+    import fcl
+    from scipy.spatial import ConvexHull
+
+    key = ("hull", *_mesh_key(v, np.zeros(0, np.int64), spacing_m))
+    work = _MESH_WORK.get(key)
+    if work is not None:
+        _MESH_WORK.move_to_end(key)
+        return work
+    ch = ConvexHull(v)
+    hf = ch.simplices.astype(np.int64)
+    # orient every triangle outward so the FCL polytope is well formed
+    nrm = np.cross(v[hf[:, 1]] - v[hf[:, 0]], v[hf[:, 2]] - v[hf[:, 0]])
+    flip = np.sum(nrm * ch.equations[:, :3], -1) < 0
+    hf[flip] = hf[flip][:, ::-1]
+    pts, _, _, r = cover_points(v, hf, spacing_m)
+    faces_flat = np.hstack([np.full((len(hf), 1), 3), hf]).ravel().astype(np.int32)
+    work = {"pts": pts, "r": r, "equations": ch.equations, "convex": fcl.Convex(v, len(hf), faces_flat)}
+    _MESH_WORK[key] = work
+    while len(_MESH_WORK) > MESH_WORK_ENTRIES:
+        _MESH_WORK.popitem(last=False)
+    return work
+
+
 # --------------------------------------------------------------------------- the checker
 class HandCollisionChecker:
     """The hand (palm + both fingers at a given opening) against a fixed environment.
@@ -101,7 +128,6 @@ class HandCollisionChecker:
         FCL Convex), each placed by a 4x4 ``T_ref_mesh`` (default identity)."""
         import fcl
         import trimesh
-        from scipy.spatial import ConvexHull
 
         if transforms is None:
             transforms = [np.eye(4)] * len(meshes)
@@ -131,18 +157,12 @@ class HandCollisionChecker:
                     v = np.asarray(getattr(hull, "vertices", hull), dtype=np.float64)
                     if len(v) < 4:
                         raise ValueError(f"set_environment: hull {h} of entry {k} has fewer than 4 vertices")
-                    ch = ConvexHull(v)
-                    hv, hf = v, ch.simplices.astype(np.int64)
-                    # orient every triangle outward so the FCL polytope is well formed
-                    nrm = np.cross(hv[hf[:, 1]] - hv[hf[:, 0]], hv[hf[:, 2]] - hv[hf[:, 0]])
-                    flip = np.sum(nrm * ch.equations[:, :3], -1) < 0
-                    hf[flip] = hf[flip][:, ::-1]
-                    pts, _, _, r = cover_points(hv, hf, self.cover_spacing_m)
-                    faces_flat = np.hstack([np.full((len(hf), 1), 3), hf]).ravel().astype(np.int32)
-                    obj = fcl.CollisionObject(fcl.Convex(hv, len(hf), faces_flat), _fcl_transform(T))
+                    w = _hull_work(v, self.cover_spacing_m)
+                    pts, r, eq = w["pts"], w["r"], w["equations"]
+                    obj = fcl.CollisionObject(w["convex"], _fcl_transform(T))
                     # planes in the reference frame: n.x <= d inside
-                    n_ref = ch.equations[:, :3] @ T[:3, :3].T
-                    d_ref = -ch.equations[:, 3] + n_ref @ T[:3, 3]
+                    n_ref = eq[:, :3] @ T[:3, :3].T
+                    d_ref = -eq[:, 3] + n_ref @ T[:3, 3]
                     item = make_item(
                         obj, geo.transform_points(T, pts), np.zeros(len(pts), np.int64), 1, r, self.cluster_m, self.cluster_ratio
                     )
