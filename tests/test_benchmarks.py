@@ -575,3 +575,42 @@ def test_readme_figure_script(tiny_dataset, tmp_path):
         assert len(set(im.convert("RGB").resize((200, 70)).getdata())) > 50
     bad = run_script("scripts/readme_figure.py", [str(tmp_path / "nothing")], tmp_path, check=False)
     assert bad.returncode == 1 and "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+
+
+def test_faithfulness_script_sets_published_figures_beside_ours(tmp_path):
+    """``scripts/faithfulness.py OUT/eval/NAME``: our single-grasp figures (from the eval's own
+    aggregation) beside the published ones, and whether each published value is inside our
+    95 % interval."""
+    from training.evalmetrics import aggregate_single
+
+    def attempt(success, free, AS):
+        return {"success": success, "collision_free": free, "AS": AS, "wrong_object": False}
+
+    rounds = []
+    for k in range(20):  # VGN: 13 of 20 lifted (65 %), CPN: 20 of 20, 18 of them collision free
+        rounds.append(
+            {
+                "objects_dropped": 20,
+                "single_grasp": {
+                    "vgn": {"attempt": attempt(k < 13, k % 2 == 0, 0.5), "no_grasp": None},
+                    "cpn": {"attempt": attempt(True, k < 18, 0.95), "no_grasp": None},
+                    "cgn": {"attempt": None if k == 0 else attempt(True, True, 0.8), "no_grasp": {} if k == 0 else None},
+                },
+            }
+        )
+    d = tmp_path / "eval" / "fx"
+    d.mkdir(parents=True)
+    results = {"object_set": "procedural", "methods": ["cpn", "vgn", "cgn"], "single_grasp": aggregate_single(rounds)}
+    (d / "results.json").write_text(json.dumps(results))
+    proc = run_script("scripts/faithfulness.py", [str(d), "--markdown"], tmp_path)
+    o = one_json_line(proc)
+    by = {r["method"]: r for r in o["rows"]}
+    assert list(by) == ["cpn", "vgn", "cgn"] and o["level"] == 20
+    assert by["vgn"]["GSR"]["k"] == 13 and by["vgn"]["GSR"]["published"] == 0.659
+    assert by["vgn"]["GSR"]["published_inside_ci95"]  # 65.9 % inside the interval of 13/20
+    assert by["vgn"]["AS"]["published_inside_ci95"] is False  # 0.47 against a constant 0.5
+    assert by["cpn"]["CFR"]["k"] == 18 and by["cpn"]["CFR"]["published_inside_ci95"]  # 90.3 % vs 18/20
+    assert by["cgn"]["published_source"] is None and "published" not in by["cgn"]["GSR"] and by["cgn"]["no_grasp"] == 1
+    assert "| vgn | 0.500" in proc.stderr and "(outside)" in proc.stderr
+    bad = run_script("scripts/faithfulness.py", [str(tmp_path / "nowhere")], tmp_path, check=False)
+    assert bad.returncode == 1 and "does not exist" in bad.stderr
