@@ -23,6 +23,7 @@ with the one-second budget of the closed loop on CPU. ``total_min_ms`` is the fa
 (the least disturbed by other processes); ``loadavg_1m`` tells how busy the machine was.
 
     .venv/bin/python benchmarks/detect.py [--repeats 3] [--volumes default,fine,paper] [--methods ...] [--threads N]
+        [--device cpu|cuda]
     .venv/bin/python benchmarks/detect.py --smoke     # every method on a 48x48x36 volume of 8 mm voxels,
                                                       # 1 repeat, no warm-up: not a measurement
 
@@ -149,6 +150,7 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="antipodal,normal,cpn,cpn_antipodal,vgn,vpn,cgn")
     ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where the networks run (benchmarks/gpu.py: cuda)")
     args = ap.parse_args(argv)
     if args.smoke:
         args.repeats, args.volumes = 1, "smoke"
@@ -157,6 +159,9 @@ def main(argv=None) -> int:
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print("error: --device cuda: torch sees no CUDA device", file=sys.stderr)
+        return 1
 
     from datagen.gripper import Gripper
     from datagen.tsdf import volume_from_sdf
@@ -173,15 +178,15 @@ def main(argv=None) -> int:
         elif m == "normal":
             detectors[m] = NormalDetector(gripper, params)
         elif m == "cpn":
-            detectors[m], cpn_source = _cpn_detector(gripper, params)
+            detectors[m], cpn_source = _cpn_detector(gripper, params, args.device)
             weights[m] = cpn_source
         elif m == "cpn_antipodal":
             from training.detector import GatedScorer
 
-            cpn, weights[m] = _cpn_detector(gripper, params)
+            cpn, weights[m] = _cpn_detector(gripper, params, args.device)
             detectors[m] = PairDetector(GatedScorer(cpn.scorer, AntipodalScorer()), gripper, params)
         elif m in ("vgn", "vpn"):
-            det, weights[m] = _learned_detector(m, gripper, params)
+            det, weights[m] = _learned_detector(m, gripper, params, args.device)
             if det is not None:
                 detectors[m] = det
         elif m == "cgn":
@@ -194,7 +199,7 @@ def main(argv=None) -> int:
     out = {
         "benchmark": "detect",
         "smoke": args.smoke,
-        "device": "cpu",
+        "device": args.device,
         "torch_threads": torch.get_num_threads(),
         "cpus": os.cpu_count(),
         "loadavg_1m": round(os.getloadavg()[0], 2),
@@ -245,14 +250,14 @@ def main(argv=None) -> int:
     return 0
 
 
-def _cpn_detector(gripper, params):
+def _cpn_detector(gripper, params, device: str = "cpu"):
     """The shipped checkpoint's CPN, or a random default-preset CPN for timing only."""
     from training.detector import CPNScorer, PairDetector
     from training.methods import default_checkpoint
 
     path = default_checkpoint()
     if path is not None:
-        return PairDetector(CPNScorer(str(path)), gripper, params), str(path.name)
+        return PairDetector(CPNScorer(str(path), device), gripper, params), str(path.name)
 
     from training.cpn import CPNParams, build_cpn
 
@@ -261,13 +266,13 @@ def _cpn_detector(gripper, params):
             import torch
 
             torch.manual_seed(0)
-            self.model = build_cpn(CPNParams()).eval()
-            self.device, self.path, self.min_score = "cpu", None, 0.0
+            self.model = build_cpn(CPNParams()).eval().to(device)
+            self.device, self.path, self.min_score = device, None, 0.0
 
     return PairDetector(RandomCPN(), gripper, params), "random-init (no checkpoint shipped)"
 
 
-def _learned_detector(method: str, gripper, params):
+def _learned_detector(method: str, gripper, params, device: str = "cpu"):
     """(detector or None, weights source) of a learned baseline: its shipped checkpoint, else for
     VGN a random-init network (threshold 0: every step does its full work), else None."""
     from training.methods import default_checkpoint
@@ -277,8 +282,8 @@ def _learned_detector(method: str, gripper, params):
         from datagen.config import Config
         from training.kinds import get_kind
 
-        return get_kind(method).detector(str(path), Config(), "cpu"), str(path.name)
-    if method != "vgn":
+        return get_kind(method).detector(str(path), Config(), device), str(path.name)
+    if method != "vgn" or device != "cpu":
         return None, f"skipped (no checkpoints/{method}-default.pt shipped)"
     import torch
 

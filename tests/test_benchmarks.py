@@ -267,10 +267,45 @@ def check_chaos(o):
 
 
 # benchmark: (smoke arguments, check of its JSON line, slow)
+def check_gpu(o):
+    # the projection always; the measured lines only where torch sees CUDA (never on CI)
+    import torch
+
+    from training.cpn import conv_macs
+
+    assert o["benchmark"] == "gpu" and o["smoke"] is True and o["cuda"] == torch.cuda.is_available()
+    p = o["projection"]["default"]
+    assert p["shape"] == [64, 64, 48]
+    positive(p["cpu_unet_ms"])
+    assert p["cpu_gflops_per_s"] == pytest.approx(p["unet_gflop"] / (p["cpu_unet_ms"] / 1e3), rel=0.02)
+    assert p["projected_gpu_unet_ms"] == pytest.approx(p["unet_gflop"] / o["assumed_gpu_tflops"], rel=0.02)
+    from training.cpn import CPNParams
+    from training.methods import default_checkpoint
+
+    shipped = default_checkpoint()
+    params = (
+        CPNParams.from_dict(torch.load(shipped, map_location="cpu", weights_only=False)["model_params"])
+        if shipped
+        else CPNParams()
+    )
+    assert p["unet_gflop"] == pytest.approx(2 * conv_macs(params, (64, 64, 48)) / 1e9, abs=1e-3)  # the detector's U-Net
+    if o["cuda"]:
+        m = o["measured"]
+        positive(m["fusion_cpu_over_cuda"])
+        positive(m["train_cpu_over_cuda"])
+        assert m["detect"]["device"] == "cuda"
+    else:
+        assert o["measured"] is None and "no CUDA" in o["measured_skipped"]
+        # the same lines on CUDA are refused with a clear error where there is none
+        bad = run_script("benchmarks/detect.py", ["--smoke", "--device", "cuda"], ROOT, check=False)
+        assert bad.returncode == 1 and "no CUDA device" in bad.stderr
+
+
 SMOKE = {
     "analyze": (["--smoke"], check_analyze, False),
     "chaos": (["--smoke"], check_chaos, True),
     "detect": (["--smoke"], check_detect, False),
+    "gpu": (["--smoke"], check_gpu, False),
     "label": (["--smoke"], check_label, False),
     "meshes": (["--smoke"], check_meshes, False),
     "resume": (["--smoke"], check_resume, False),
