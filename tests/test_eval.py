@@ -228,26 +228,34 @@ def tiny_checkpoint(path: Path) -> Path:
     )
 
 
-def test_one_eval_round_end_to_end(object_set):
-    out = Path(object_set)
-    ckpt = tiny_checkpoint(out / "tiny.pt")
-    args = [
+def eval_args(out: Path, *extra: str) -> list[str]:
+    """``stage=eval`` on the demo set at 2 objects, small frames, serial: one scene or round."""
+    return [
         "stage=eval",
         "objects=demo",
         f"out={out}",
         "executor=serial",
         "progress=false",
         *SMALL_CAMERA,
-        "eval.frames=4",
-        "eval.rounds=1",
         "eval.scenes=1",
         "eval.object_counts=[2]",
+        *extra,
+    ]
+
+
+def test_one_eval_round_end_to_end(object_set):
+    out = Path(object_set)
+    ckpt = tiny_checkpoint(out / "tiny.pt")
+    args = eval_args(
+        out,
+        "eval.frames=4",
+        "eval.rounds=1",
         "eval.single_shot=true",
         "eval.methods=[cpn,antipodal,normal]",
         f"eval.checkpoint={ckpt}",
         "eval.cpn_min_score=0",
         "eval.name=e2e",
-    ]
+    )
     assert main(args) == 0
     d = out / "eval" / "e2e"
     res = json.loads((d / "results.json").read_text())
@@ -384,20 +392,7 @@ def test_an_eval_grows_a_method_at_a_time_and_never_mixes_two_checkpoints(object
     from datagen.stages.eval import check_rounds_checkpoints
 
     out = Path(object_set)
-    base = [
-        "stage=eval",
-        "objects=demo",
-        f"out={out}",
-        "executor=serial",
-        "progress=false",
-        *SMALL_CAMERA,
-        "eval.frames=2",
-        "eval.protocols=[single_grasp]",
-        "eval.scenes=1",
-        "eval.object_counts=[2]",
-        "eval.strip=false",
-        "eval.name=grow",
-    ]
+    base = eval_args(out, "eval.frames=2", "eval.protocols=[single_grasp]", "eval.strip=false", "eval.name=grow")
     assert main([*base, "eval.methods=[antipodal]"]) == 0
     d = out / "eval" / "grow" / "rounds"
     first = (d / "n02-s000.antipodal.json").read_bytes()
@@ -600,27 +595,35 @@ def test_eval_refuses_seen_objects_and_marks_them_when_allowed(object_set, tmp_p
     assert res["single_grasp"]["antipodal"]["2"]["GSR"] == 1.0 and res["aggregates"]["antipodal"]["2"]["GCR"] == 0.5
 
 
-def test_success_is_the_targeted_object_lifted(object_set):
+def objects_on_the_floor(object_set, xy):
+    """(cfg, records, world): the first ``len(xy)`` demo objects upright at ``xy`` on the tray floor."""
     from datagen.catalog import load_catalog
     from datagen.world import ClutterWorld
 
     cfg = small_cfg(object_set)
-    recs = load_catalog(Path(object_set) / "meshes" / "demo")[:2]
-    T = geo.make_transform(
-        np.broadcast_to(np.eye(3), (2, 3, 3)),
-        np.array([[0.06, 0.0, 0.5 * recs[0].extents_m[2]], [-0.1, 0.08, 0.5 * recs[1].extents_m[2]]]),
-    )
-    w = ClutterWorld(recs, T, np.array([True, True]), cfg)
+    recs = load_catalog(Path(object_set) / "meshes" / "demo")[: len(xy)]
+    pos = np.array([[x, y, 0.5 * r.extents_m[2]] for (x, y), r in zip(xy, recs, strict=True)])
+    T = geo.make_transform(np.broadcast_to(np.eye(3), (len(xy), 3, 3)), pos)
+    return cfg, recs, ClutterWorld(recs, T, np.ones(len(xy), bool), cfg)
+
+
+def across_the_top(world, rec, k: int = 0):
+    """(grasp, opening) closing across object ``k`` 2 cm below its top, along x."""
+    ex, ez = rec.extents_m[0], rec.extents_m[2]
+    c = world.object_poses()[k, :3, 3].copy()
+    c[2] += ez / 2 - 0.02
+    return geo.grasp_frames(c[None] - [ex / 2, 0, 0], c[None] + [ex / 2, 0, 0], np.zeros(1))[0, 0], ex + 0.015
+
+
+def test_success_is_the_targeted_object_lifted(object_set):
+    cfg, recs, w = objects_on_the_floor(object_set, [(0.06, 0.0), (-0.1, 0.08)])
     try:
-        ex, ez = recs[0].extents_m[0], recs[0].extents_m[2]
-        c = w.object_poses()[0, :3, 3].copy()
-        c[2] += ez / 2 - 0.02
-        G = geo.grasp_frames(c[None] - [ex / 2, 0, 0], c[None] + [ex / 2, 0, 0], np.zeros(1))[0, 0]
+        G, width = across_the_top(w, recs[0])
         # Box 0 is grasped and lifted; called a success only when box 0 was the target.
-        right = w.execute(G, ex + 0.015, target=0)
+        right = w.execute(G, width, target=0)
         assert right["success"] and right["lifted"] == [0] and right["other_lifted"] == []
         w.reset()
-        wrong = w.execute(G, ex + 0.015, target=1)
+        wrong = w.execute(G, width, target=1)
         assert not wrong["success"] and wrong["lifted"] == [0] and wrong["other_lifted"] == [0]
     finally:
         w.close()
@@ -629,28 +632,19 @@ def test_success_is_the_targeted_object_lifted(object_set):
 def test_a_trial_stopped_on_empty_fingers_fails_as_the_full_trial_does(object_set):
     # VGN's recipe ends a trial whose fingers closed on nothing (stop_if_empty): the full trial's
     # outcome is the same failure; a grasp that holds is never stopped
-    from datagen.catalog import load_catalog
-    from datagen.world import ClutterWorld
-
-    cfg = small_cfg(object_set)
-    recs = load_catalog(Path(object_set) / "meshes" / "demo")[:1]
-    T = geo.make_transform(np.eye(3)[None], np.array([[0.06, 0.0, 0.5 * recs[0].extents_m[2]]]))
-    w = ClutterWorld(recs, T, np.array([True]), cfg)
+    cfg, recs, w = objects_on_the_floor(object_set, [(0.06, 0.0)])
     try:
-        ex, ez = recs[0].extents_m[0], recs[0].extents_m[2]
-        c = w.object_poses()[0, :3, 3].copy()
-        c[2] += ez / 2 - 0.02
-        G = geo.grasp_frames(c[None] - [ex / 2, 0, 0], c[None] + [ex / 2, 0, 0], np.zeros(1))[0, 0]
+        G, width = across_the_top(w, recs[0])
         empty = G.copy()
         empty[:2, 3] = [-0.1, 0.1]  # the same grasp over the empty floor of the tray
-        full = w.execute(empty, ex + 0.015)
+        full = w.execute(empty, width)
         w.reset()
-        stopped = w.execute(empty, ex + 0.015, stop_if_empty=True)
+        stopped = w.execute(empty, width, stop_if_empty=True)
         assert stopped["stopped"] and not full["stopped"]
         assert not stopped["success"] and not full["success"] and full["lifted"] == stopped["lifted"] == []
         assert full["finger_gap_m"] <= cfg.eval.min_finger_gap_m and stopped["finger_gap_m"] <= cfg.eval.min_finger_gap_m
         w.reset()
-        held = w.execute(G, ex + 0.015, target=0, stop_if_empty=True)
+        held = w.execute(G, width, target=0, stop_if_empty=True)
         assert held["success"] and not held["stopped"] and held["lifted"] == [0]
     finally:
         w.close()
@@ -659,14 +653,9 @@ def test_a_trial_stopped_on_empty_fingers_fails_as_the_full_trial_does(object_se
 def test_the_ceiling_of_a_stop_finds_the_grasp_a_free_box_offers(object_set):
     # one box alone in the tray: graspable from some approach; no pair at all above a 0.5 m
     # minimum width: nothing is
-    from datagen.catalog import load_catalog
-    from datagen.world import ClutterWorld
     from training.ceiling import stop_ceiling
 
-    cfg = small_cfg(object_set)
-    recs = load_catalog(Path(object_set) / "meshes" / "demo")[:1]
-    T = geo.make_transform(np.eye(3)[None], np.array([[0.0, 0.0, 0.5 * recs[0].extents_m[2]]]))
-    w = ClutterWorld(recs, T, np.array([True]), cfg)
+    cfg, recs, w = objects_on_the_floor(object_set, [(0.0, 0.0)])
     try:
         c = stop_ceiling(w, cfg.eval.width_margin_m, cfg.eval.min_width_m)
         assert c["objects_left"] == 1 and c["graspable"] == 1 and c["graspable_ids"] == [recs[0].id]
@@ -683,23 +672,16 @@ def test_a_no_grasp_stop_carries_its_ceiling_into_the_results(object_set):
     # a CPN that accepts no pair (threshold 1) stops at once: the stop is checked and reported
     out = Path(object_set)
     ckpt = tiny_checkpoint(out / "tiny-ceiling.pt")
-    args = [
-        "stage=eval",
-        "objects=demo",
-        f"out={out}",
-        "executor=serial",
-        "progress=false",
-        *SMALL_CAMERA,
+    args = eval_args(
+        out,
         "eval.frames=2",
         "eval.rounds=1",
-        "eval.scenes=1",
-        "eval.object_counts=[2]",
         "eval.methods=[cpn]",
         f"eval.checkpoint={ckpt}",
         "eval.cpn_min_score=1.0",
         "eval.strip=false",
         "eval.name=ceiling",
-    ]
+    )
     assert main(args) == 0
     d = out / "eval" / "ceiling"
     res = json.loads((d / "results.json").read_text())

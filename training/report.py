@@ -146,6 +146,11 @@ def _fmt(v, pct=True) -> str:
     return f"{100 * v:.1f}" if pct else f"{v:.3f}"
 
 
+def _in_variant_order(results: dict, table: dict) -> list:
+    """The keys of ``table`` in the eval's variant order, any others after them."""
+    return [v for v in results["variants"] if v in table] + [v for v in table if v not in results["variants"]]
+
+
 def _cell(iv: dict | None, pct: bool = True) -> str:
     """A rate as "value (k/n, lo-hi)" in %, or a mean as "value (n, lo-hi)"."""
     if not iv or not iv.get("n"):
@@ -370,7 +375,7 @@ def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict], 
             "| method | detections | died at | blocked approaches | clutter removal: objects left (wider than the opening) |",
             "|---|---|---|---|---|",
         ]
-        for name in [v for v in results["variants"] if v in ng] + [v for v in ng if v not in results["variants"]]:
+        for name in _in_variant_order(results, ng):
             d = ng[name]
             died = ", ".join(f"{k} x{c}" for k, c in sorted(d["died_at"].items(), key=lambda kv: -kv[1]))
             blocked = ", ".join(f"{k} {c}" for k, c in sorted(d["blocked"].items(), key=lambda kv: -kv[1]) if c)
@@ -388,7 +393,7 @@ def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict], 
             "| method | stops checked | with a feasible grasp | objects left | of them graspable |",
             "|---|---|---|---|---|",
         ]
-        for name in [v for v in results["variants"] if v in ceil] + [v for v in ceil if v not in results["variants"]]:
+        for name in _in_variant_order(results, ceil):
             c = ceil[name]
             lines.append(
                 f"| {_name(name)} | {c['stops']} | {_cell(c['share_with_feasible_grasp'])} | {c['objects_left']} | "
