@@ -174,11 +174,21 @@ def approach_collides(world, checker, T_grasp: np.ndarray, opening_m: float, app
     meshes, transforms = world.environment()
     checker.set_environment(meshes, transforms)
     back = np.linspace(0.0, approach_m, APPROACH_STEPS)
-    steps = T[:, None] @ geo.translation(np.stack([np.zeros_like(back), np.zeros_like(back), -back], -1))[None]
-    flat = steps.reshape(-1, 4, 4)
-    w = np.full(len(flat), float(opening_m))
-    hit = checker.in_collision(world.gripper.hand_poses(flat), w) | below_floor(world.gripper, flat, np.zeros(1), w)[:, 0]
-    return hit.reshape(len(T), APPROACH_STEPS).any(axis=1)
+
+    def hits(T_steps: np.ndarray) -> np.ndarray:
+        w = np.full(len(T_steps), float(opening_m))
+        return (
+            checker.in_collision(world.gripper.hand_poses(T_steps), w) | below_floor(world.gripper, T_steps, np.zeros(1), w)[:, 0]
+        )
+
+    # the grasp itself first (the deepest pose, where most of them collide), then the rest of
+    # the approach only for those still free: the same any-over-steps answer, far fewer poses
+    hit = hits(T)
+    free = np.flatnonzero(~hit)
+    if len(free) and APPROACH_STEPS > 1:
+        steps = T[free, None] @ geo.translation(np.stack([np.zeros_like(back[1:]), np.zeros_like(back[1:]), -back[1:]], -1))[None]
+        hit[free] = hits(steps.reshape(-1, 4, 4)).reshape(len(free), APPROACH_STEPS - 1).any(axis=1)
+    return hit
 
 
 def try_grasps(world, T_grasp: np.ndarray, collides: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
