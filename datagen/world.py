@@ -308,7 +308,8 @@ class ClutterWorld:
         key = (id(checker), tuple(np.flatnonzero(self.in_tray()).tolist()), np.round(self.object_poses(), 9).tobytes())
         if self._env_key != key:
             meshes, transforms = self.environment()
-            checker.set_environment(meshes, transforms)
+            # one pose per attempt: plain FCL against the objects' cached BVHs, no certificates
+            checker.set_environment(meshes, transforms, prefilter=False)
             self._env_key = key
         hand = self.gripper.hand_poses(T_world_grasp)[None]
         hit = bool(checker.in_collision(hand, np.array([width_m]))[0])

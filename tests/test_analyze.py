@@ -180,6 +180,11 @@ def test_checker_agrees_with_plain_fcl_on_random_poses(name):
     assert 0.1 < ref.mean() < 0.9  # both outcomes are exercised
     np.testing.assert_array_equal(got, ref)
     np.testing.assert_array_equal(ch.in_collision_fcl(T_hand, width), ref)
+    # without certificates (the eval's one-pose check of the true scene): the same answers
+    fcl_only = HandCollisionChecker(GRIPPER)
+    fcl_only.set_environment(meshes, transforms, prefilter=False)
+    np.testing.assert_array_equal(fcl_only.in_collision(T_hand[:100], width[:100]), ref[:100])
+    assert fcl_only.stats.fcl_poses == 100
     s = ch.stats
     assert s.free_prefilter + s.collision_prefilter + s.fcl_poses == 2 * M - M  # in_collision only
     assert s.free_prefilter > 0 and s.collision_prefilter > 0
@@ -237,6 +242,10 @@ def test_grasp_collisions_agree_with_plain_fcl(name, angles, budget):
     T_hand = GRIPPER.hand_poses(geo.grasp_frames(p1, p2, angles)).reshape(-1, 4, 4)
     ref = plain_fcl(env, T_hand, np.repeat(opening, len(angles))).reshape(got.shape)
     assert ref.any() and not ref.all()
+    if budget == 8.0:  # the certificate-free path on the same pair x angle sets (one budget suffices)
+        fcl_only = HandCollisionChecker(GRIPPER)
+        fcl_only.set_environment(meshes, transforms, prefilter=False)
+        np.testing.assert_array_equal(fcl_only.grasp_collisions(T0[:20], angles, opening[:20]), ref[:20])
     np.testing.assert_array_equal(got, ref)
 
 

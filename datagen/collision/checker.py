@@ -93,6 +93,11 @@ def _hull_work(v: np.ndarray, spacing_m: float) -> dict:
     return work
 
 
+def _fcl_item(obj) -> Item:
+    """An environment item that is its FCL object alone (``set_environment(prefilter=False)``)."""
+    return Item(fcl_obj=obj, levels=[], comp_pure=np.zeros(0, bool), radius=0.0, centre=np.zeros(3), bound=np.inf)
+
+
 # --------------------------------------------------------------------------- the checker
 class HandCollisionChecker:
     """The hand (palm + both fingers at a given opening) against a fixed environment.
@@ -119,13 +124,16 @@ class HandCollisionChecker:
         self._palm = fcl.CollisionObject(mesh_bvh(self._geom["palm"].vertices, self._geom["palm"].faces))
         self._finger = fcl.CollisionObject(mesh_bvh(self._geom["finger"].vertices, self._geom["finger"].faces))
         self._items: list[Item] = []
+        self._fcl_only = False
         self._r = 0.0
         self.stats = CheckStats()
 
     # ----------------------------------------------------------------- environment
-    def set_environment(self, meshes: list, transforms=None) -> None:
+    def set_environment(self, meshes: list, transforms=None, prefilter: bool = True) -> None:
         """meshes: trimesh meshes (surfaces, FCL BVH) or lists of convex trimesh hulls (solids,
-        FCL Convex), each placed by a 4x4 ``T_ref_mesh`` (default identity)."""
+        FCL Convex), each placed by a 4x4 ``T_ref_mesh`` (default identity). ``prefilter=False``:
+        FCL objects only, no certificates (every query is plain per-pose FCL, the reference
+        answer): for a handful of poses, where building the certificates costs more than they save."""
         import fcl
         import trimesh
 
@@ -134,6 +142,7 @@ class HandCollisionChecker:
         if len(transforms) != len(meshes):
             raise ValueError(f"set_environment: {len(meshes)} meshes but {len(transforms)} transforms")
         items = []
+        self._fcl_only = not prefilter
         for k, (entry, T) in enumerate(zip(meshes, transforms, strict=False)):
             T = np.asarray(T, dtype=np.float64)
             if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -145,6 +154,9 @@ class HandCollisionChecker:
                     raise ValueError(f"set_environment: mesh {k} has no faces")
                 w = _mesh_work(v, f, self.cover_spacing_m)
                 obj = fcl.CollisionObject(w["bvh"], _fcl_transform(T))
+                if not prefilter:
+                    items.append(_fcl_item(obj))
+                    continue
                 item = make_item(
                     obj, geo.transform_points(T, w["pts"]), w["comp"], w["ncomp"], w["r"], self.cluster_m, self.cluster_ratio
                 )
@@ -160,6 +172,9 @@ class HandCollisionChecker:
                     w = _hull_work(v, self.cover_spacing_m)
                     pts, r, eq = w["pts"], w["r"], w["equations"]
                     obj = fcl.CollisionObject(w["convex"], _fcl_transform(T))
+                    if not prefilter:
+                        items.append(_fcl_item(obj))
+                        continue
                     # planes in the reference frame: n.x <= d inside
                     n_ref = eq[:, :3] @ T[:3, :3].T
                     d_ref = -eq[:, 3] + n_ref @ T[:3, 3]
@@ -196,6 +211,13 @@ class HandCollisionChecker:
             self.stats.poses += out.size
             self.stats.free_prefilter += out.size
             return out
+        if self._fcl_only:  # no certificates: plain FCL for every pose
+            T_hand = (T0[:, None] @ rot_y(angles)[None] @ self.gripper.T_grasp_hand).reshape(-1, 4, 4)
+            hit, calls = self._fcl_poses(T_hand, np.repeat(w, len(angles)), np.ones((len(T_hand), 3), bool), None)
+            self.stats.poses += out.size
+            self.stats.fcl_poses += out.size
+            self.stats.fcl_calls += calls
+            return hit.reshape(len(T0), len(angles))
         # chunk the pairs so that pair x point arrays stay a few MB
         npts = max(1, max(len(it.levels[0].centre) for it in self._items))
         chunk = int(np.clip(min(2_000_000 // npts, self.batch_poses // max(1, len(angles))), 1, 4096))
