@@ -52,44 +52,48 @@ def _mesh_key(v: np.ndarray, f: np.ndarray, spacing_m: float) -> tuple:
     return (h.hexdigest(), v.shape, f.shape, float(spacing_m))
 
 
-def _mesh_work(v: np.ndarray, f: np.ndarray, spacing_m: float) -> dict:
+def _mesh_work(v: np.ndarray, f: np.ndarray, spacing_m: float, cover: bool = True) -> dict:
+    """The mesh's cached work: its BVH always, its cover points when ``cover`` (the
+    certificates need them; plain FCL does not)."""
     key = _mesh_key(v, f, spacing_m)
     work = _MESH_WORK.get(key)
     if work is None:
-        pts, comp, ncomp, r = cover_points(v, f, spacing_m)
-        work = {"pts": pts, "comp": comp, "ncomp": ncomp, "r": r, "bvh": mesh_bvh(v, f), "is_hull": None}
+        work = {"bvh": mesh_bvh(v, f), "is_hull": None}
         _MESH_WORK[key] = work
         while len(_MESH_WORK) > MESH_WORK_ENTRIES:
             _MESH_WORK.popitem(last=False)
     else:
         _MESH_WORK.move_to_end(key)
+    if cover and "pts" not in work:
+        work["pts"], work["comp"], work["ncomp"], work["r"] = cover_points(v, f, spacing_m)
     return work
 
 
-def _hull_work(v: np.ndarray, spacing_m: float) -> dict:
+def _hull_work(v: np.ndarray, spacing_m: float, cover: bool = True) -> dict:
     """A convex solid's pose-free work (its hull's outward triangles, FCL polytope, face
-    planes, cover points), once per process and vertex content (the tray walls recur in every
-    environment the eval builds)."""
+    planes; its cover points when ``cover``), once per process and vertex content (the tray
+    walls recur in every environment the eval builds)."""
     import fcl
     from scipy.spatial import ConvexHull
 
     key = ("hull", *_mesh_key(v, np.zeros(0, np.int64), spacing_m))
     work = _MESH_WORK.get(key)
-    if work is not None:
+    if work is None:
+        ch = ConvexHull(v)
+        hf = ch.simplices.astype(np.int64)
+        # orient every triangle outward so the FCL polytope is well formed
+        nrm = np.cross(v[hf[:, 1]] - v[hf[:, 0]], v[hf[:, 2]] - v[hf[:, 0]])
+        flip = np.sum(nrm * ch.equations[:, :3], -1) < 0
+        hf[flip] = hf[flip][:, ::-1]
+        faces_flat = np.hstack([np.full((len(hf), 1), 3), hf]).ravel().astype(np.int32)
+        work = {"faces": hf, "equations": ch.equations, "convex": fcl.Convex(v, len(hf), faces_flat)}
+        _MESH_WORK[key] = work
+        while len(_MESH_WORK) > MESH_WORK_ENTRIES:
+            _MESH_WORK.popitem(last=False)
+    else:
         _MESH_WORK.move_to_end(key)
-        return work
-    ch = ConvexHull(v)
-    hf = ch.simplices.astype(np.int64)
-    # orient every triangle outward so the FCL polytope is well formed
-    nrm = np.cross(v[hf[:, 1]] - v[hf[:, 0]], v[hf[:, 2]] - v[hf[:, 0]])
-    flip = np.sum(nrm * ch.equations[:, :3], -1) < 0
-    hf[flip] = hf[flip][:, ::-1]
-    pts, _, _, r = cover_points(v, hf, spacing_m)
-    faces_flat = np.hstack([np.full((len(hf), 1), 3), hf]).ravel().astype(np.int32)
-    work = {"pts": pts, "r": r, "equations": ch.equations, "convex": fcl.Convex(v, len(hf), faces_flat)}
-    _MESH_WORK[key] = work
-    while len(_MESH_WORK) > MESH_WORK_ENTRIES:
-        _MESH_WORK.popitem(last=False)
+    if cover and "pts" not in work:
+        work["pts"], _, _, work["r"] = cover_points(v, work["faces"], spacing_m)
     return work
 
 
@@ -152,7 +156,7 @@ class HandCollisionChecker:
                 f = np.asarray(entry.faces, dtype=np.int64)
                 if len(f) == 0:
                     raise ValueError(f"set_environment: mesh {k} has no faces")
-                w = _mesh_work(v, f, self.cover_spacing_m)
+                w = _mesh_work(v, f, self.cover_spacing_m, cover=prefilter)
                 obj = fcl.CollisionObject(w["bvh"], _fcl_transform(T))
                 if not prefilter:
                     items.append(_fcl_item(obj))
@@ -169,12 +173,12 @@ class HandCollisionChecker:
                     v = np.asarray(getattr(hull, "vertices", hull), dtype=np.float64)
                     if len(v) < 4:
                         raise ValueError(f"set_environment: hull {h} of entry {k} has fewer than 4 vertices")
-                    w = _hull_work(v, self.cover_spacing_m)
-                    pts, r, eq = w["pts"], w["r"], w["equations"]
+                    w = _hull_work(v, self.cover_spacing_m, cover=prefilter)
                     obj = fcl.CollisionObject(w["convex"], _fcl_transform(T))
                     if not prefilter:
                         items.append(_fcl_item(obj))
                         continue
+                    pts, r, eq = w["pts"], w["r"], w["equations"]
                     # planes in the reference frame: n.x <= d inside
                     n_ref = eq[:, :3] @ T[:3, :3].T
                     d_ref = -eq[:, 3] + n_ref @ T[:3, 3]
