@@ -57,3 +57,20 @@ def test_the_cpn_s_fast_inference_scores_as_its_training_forward():
     )
     fast = model.to(memory_format=torch.channels_last_3d).pair_scorer(tsdf, np.zeros(3), 0.006)(p1, p2)
     np.testing.assert_allclose(fast, ref, atol=1e-5)
+
+
+def test_group_norm_of_a_channels_last_volume_is_the_contiguous_kernel_s():
+    # the channels-last CPU kernel is imprecise (training/layers.py): ours normalises in the
+    # contiguous layout, to float64's answer, and keeps the caller's layout
+    from training.layers import GroupNorm
+
+    torch.manual_seed(0)
+    gn = GroupNorm(4, 16)
+    with torch.no_grad():
+        gn.weight.uniform_(0.5, 1.5), gn.bias.uniform_(-0.5, 0.5)
+    x = (torch.rand(1, 16, 24, 20, 12) * 0.01 + 3.0).contiguous(memory_format=torch.channels_last_3d)  # large mean, small spread
+    y = gn(x)
+    assert y.is_contiguous(memory_format=torch.channels_last_3d) and not y.is_contiguous()
+    ref = torch.nn.functional.group_norm(x.double().contiguous(), 4, gn.weight.double(), gn.bias.double(), gn.eps)
+    torch.testing.assert_close(y.double(), ref, atol=2e-4, rtol=1e-4)
+    torch.testing.assert_close(y, torch.nn.GroupNorm.forward(gn, x.contiguous()), atol=0, rtol=0)

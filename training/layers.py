@@ -42,17 +42,19 @@ class Conv3d(nn.Conv3d):
 
 
 class GroupNorm(nn.GroupNorm):
-    """``torch.nn.GroupNorm`` (same parameters and state-dict keys, same results) that
-    normalises a channels-last 3-D CPU input in the contiguous layout and hands it back
-    channels-last: the stock kernel walks a channels-last volume with few channels (the CPN's
-    finest decoder level has 4) ~15x slower than the two copies and its contiguous kernel (from
-    8 channels on the copies cost more than they save: those take the stock path)."""
+    """``torch.nn.GroupNorm`` (same parameters and state-dict keys) that normalises a
+    channels-last 3-D CPU input in the contiguous layout and hands it back channels-last.
+
+    PyTorch's channels-last group norm on CPU is both slow (~15x at 4 channels) and imprecise:
+    on the detection benchmark's 4 mm scene the CPN's pair probabilities through it differ from a
+    float64 run of the same network by up to 0.009-0.018 (median 0.001; 7-13 of 5,866 pairs
+    change side of 0.5), through the contiguous kernel by at most 3e-6. The two copies cost less
+    than that kernel at few channels and little at many. Training and inference alike."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if (
             x.dim() == 5
             and x.device.type == "cpu"
-            and x.shape[1] <= 4
             and not x.is_contiguous()
             and x.is_contiguous(memory_format=torch.channels_last_3d)
         ):
