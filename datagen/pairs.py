@@ -14,6 +14,7 @@ import numpy as np
 from datagen import geometry as geo
 from datagen.catalog import bounding_radius
 from datagen.collision import HandCollisionChecker
+from datagen.collision.boxes import BoxChecker
 from datagen.gripper import collision_meshes
 from datagen.mjcf import tray, tray_walls, world
 from datagen.workunit import SkipUnit
@@ -281,19 +282,18 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     }
 
 
-WALL_COVER_SPACING_M = 0.01  # the walls' pre-filter points: speed only, never the result
+WALL_COVER_SPACING_M = 0.01  # the walls' FCL fallback checker's points: built once, never read
 
 
 @lru_cache(maxsize=4)
-def wall_checker(gripper, tray_size_m: tuple):
+def wall_checker(gripper, tray_size_m: tuple) -> BoxChecker:
     """A checker holding the tray walls, built once per process: they are the same in every
-    scene, and as large flat boxes they are the costliest part of an environment to set up."""
+    scene. The walls are boxes aligned with the world's axes, so the hand's triangles meet them
+    directly (:class:`datagen.collision.boxes.BoxChecker`, plain FCL's answers)."""
     import mujoco
 
     model = mujoco.MjModel.from_xml_string(world(tray(tray_size_m)))
-    checker = HandCollisionChecker(gripper, cover_spacing_m=WALL_COVER_SPACING_M)
-    checker.set_environment(*tray_walls(model))
-    return checker
+    return BoxChecker(gripper, *tray_walls(model), fallback_cover_spacing_m=WALL_COVER_SPACING_M)
 
 
 _OBJECT_CHECKERS: dict = {}
