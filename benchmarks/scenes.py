@@ -10,11 +10,17 @@ needs no physics labelling run.
 Reported (after a one-scene warm-up that builds what a worker keeps between shards: the
 collision checkers of the objects and the tray walls, the GL context; its time is reported
 apart): seconds per scene and its split (drop, render, fuse, transfer + collision, write),
-the ratio against the 4 s per scene target, and limits measured in the same run: bare MuJoCo
-depth renders per second of the same scene (no noise), one float32 add over the whole volume
-(the fusion's cost in such passes per frame), MuJoCo steps per second of the drop. Reading:
-raw read seconds per volume (``datagen.shards.ShardReader``) and the torch Dataset's volumes/s
-(``training.dataset``, when it exists).
+the ratio against the 4 s per scene target, and each step against its own limit measured in the
+same run (``limits``: the step's seconds per scene, the limit's, their ratio):
+
+* render: bare MuJoCo depth renders of the same scene (no noise, one renderer kept), per frame;
+* fuse: one float32 add over the whole volume per frame (a single pass over the voxels);
+* transfer_collision: plain FCL (``in_collision_fcl``: one ``fcl.collide`` per part and item)
+  on a sample of the very poses the scenes checked, at its rate, for every pose checked;
+* drop: MuJoCo steps per second of the drop (reported, no ratio).
+
+Reading: raw read seconds per volume (``datagen.shards.ShardReader``) and the torch Dataset's
+volumes/s (``training.dataset``, when it exists).
 
     .venv/bin/python benchmarks/scenes.py [--scenes 3] [--objects 10] [--frames 20] [--volume paper]
     .venv/bin/python benchmarks/scenes.py --smoke     # 1 scene, 3 objects, 2 small frames, 6 mm: not a measurement
@@ -73,12 +79,12 @@ def add_rate(shape, seconds=0.5) -> float:
 
 
 def bare_render_rate(cfg, records, rng, frames=20) -> tuple[float, float]:
-    """(depth renders/s without noise, mj_step/s while settling) of one dropped scene."""
+    """(depth renders/s without noise, mj_step/s while settling) of one dropped scene: MuJoCo's
+    own ``mujoco.Renderer`` in depth mode, made once, the camera moved between frames."""
     import mujoco
 
-    from datagen.render import DepthCamera
-    from datagen.scene import drop_objects
-    from datagen.scene import camera_poses
+    from datagen.render import CAMERA_NAME, opencv_to_mujoco
+    from datagen.scene import camera_poses, drop_objects
 
     pool = [records[i] for i in rng.integers(0, len(records), size=cfg.scenes.object_counts[0])]
     t0 = time.perf_counter()
@@ -86,14 +92,81 @@ def bare_render_rate(cfg, records, rng, frames=20) -> tuple[float, float]:
     steps = drop.sim_time_s / cfg.scenes.timestep_s
     step_rate = steps / (time.perf_counter() - t0)
     T = camera_poses(cfg, rng)
-    with DepthCamera(drop.model, cfg.camera.width, cfg.camera.height, cfg.camera.near_m, cfg.camera.far_m) as cam:
-        cam.render(drop.data, T[0])
-        t0 = time.perf_counter()
-        for f in range(frames):
-            cam.render(drop.data, T[f % len(T)])
+    model, data = drop.model, drop.data
+    model.stat.extent = 1.0
+    model.vis.map.znear, model.vis.map.zfar = cfg.camera.near_m, cfg.camera.far_m
+    cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
+    cam = mujoco.MjvCamera()
+    cam.type, cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, cam_id
+    renderer = mujoco.Renderer(model, height=cfg.camera.height, width=cfg.camera.width)
+    renderer.enable_depth_rendering()
+    try:
+        for f in range(frames + 1):  # the first frame is not timed
+            if f == 1:
+                t0 = time.perf_counter()
+            pos, xmat = opencv_to_mujoco(T[f % len(T)])
+            data.cam_xpos[cam_id], data.cam_xmat[cam_id] = pos, xmat.ravel()
+            renderer.update_scene(data, camera=cam)
+            renderer.render()
         render_rate = frames / (time.perf_counter() - t0)
-    del mujoco
+    finally:
+        renderer.close()
     return render_rate, step_rate
+
+
+class PoseRecorder:
+    """Records the pair x angle sets every scene checker is asked for (checker, T0, angles,
+    width), to time plain FCL on the same poses afterwards."""
+
+    def __init__(self):
+        from datagen.collision import HandCollisionChecker
+        from datagen.collision.boxes import BoxChecker
+
+        self.calls: list = []
+        self.classes = (HandCollisionChecker, BoxChecker)
+        self.saved = [c.grasp_collisions for c in self.classes]
+
+    def __enter__(self):
+        for cls, orig in zip(self.classes, self.saved, strict=True):
+
+            def wrapped(checker, T0, angles, width, orig=orig):
+                self.calls.append((checker, T0, angles, width))
+                return orig(checker, T0, angles, width)
+
+            cls.grasp_collisions = wrapped
+        return self
+
+    def __exit__(self, *exc):
+        for cls, orig in zip(self.classes, self.saved, strict=True):
+            cls.grasp_collisions = orig
+
+    @property
+    def poses(self) -> int:
+        return sum(len(T0) * len(angles) for _, T0, angles, _ in self.calls)
+
+    def fcl_rate(self, rng, sample: int = 3000) -> float:
+        """Poses per second of plain per-pose FCL on a uniform sample of the recorded poses."""
+        import numpy as np
+
+        from datagen.collision.items import rot_y
+
+        sizes = np.array([len(T0) * len(a) for _, T0, a, _ in self.calls])
+        if sizes.sum() == 0:
+            return float("nan")
+        pick = np.sort(rng.choice(sizes.sum(), size=min(sample, int(sizes.sum())), replace=False))
+        call = np.searchsorted(np.cumsum(sizes), pick, side="right")
+        start = np.concatenate([[0], np.cumsum(sizes)])[call]
+        seconds = 0.0
+        for c in np.unique(call):
+            checker, T0, angles, width = self.calls[c]
+            k = pick[call == c] - start[call == c]
+            n, a = k // len(angles), k % len(angles)
+            T_hand = np.asarray(T0)[n] @ rot_y(angles)[a] @ checker.gripper.T_grasp_hand
+            fcl = checker.fcl if hasattr(checker, "fcl") else checker  # the wall checker's FCL objects
+            t0 = time.perf_counter()
+            fcl.in_collision_fcl(T_hand, np.asarray(width)[n])
+            seconds += time.perf_counter() - t0
+        return len(pick) / seconds
 
 
 def read_rates(shard: Path) -> dict:
@@ -180,17 +253,24 @@ def main(argv=None) -> dict:
         process(warm, cfg, unit_rng(cfg.seed, "scenes", warm.id))
         warmup_s = time.perf_counter() - t0
         unit = units[0]
-        t0, c0 = time.perf_counter(), time.process_time()
-        counts = process(unit, cfg, unit_rng(cfg.seed, "scenes", unit.id))
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        with PoseRecorder() as poses:
+            t0, c0 = time.perf_counter(), time.process_time()
+            counts = process(unit, cfg, unit_rng(cfg.seed, "scenes", unit.id))
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         n = counts["scenes"]
         render_rate, step_rate = bare_render_rate(cfg, records, rng, args.frames)
         passes = add_rate(cfg.volume.shape)
+        fcl_rate = poses.fcl_rate(rng, sample=300 if args.smoke else 3000)
         reads = read_rates(Path(unit.output))
     names = {"drop_s": "drop", "render_s": "render", "fuse_s": "fuse", "pairs_s": "transfer_collision", "write_s": "write"}
     split = {names[k]: round(counts[k] / n, 3) for k in TIMERS}
     per_scene = wall / n
     frames_fused = args.frames * n
+    poses_per_scene = poses.poses / n
+
+    def limit(step: str, limit_s: float) -> dict:
+        return {"s": split[step], "limit_s": round(limit_s, 4), "ratio": round(split[step] / limit_s, 2) if limit_s > 0 else None}
+
     out = {
         "benchmark": "scenes",
         "smoke": args.smoke,
@@ -216,6 +296,14 @@ def main(argv=None) -> dict:
         "fuse_ms_per_frame": round(1000 * counts["fuse_s"] / frames_fused, 2),
         "fuse_in_volume_add_passes": round((counts["fuse_s"] / frames_fused) * passes, 1),
         "drop_mj_steps_per_s": round(step_rate, 0),
+        "limits": {
+            "render": limit("render", args.frames / render_rate),
+            "fuse": limit("fuse", args.frames / passes),
+            "transfer_collision": limit("transfer_collision", poses_per_scene / fcl_rate),
+        },
+        "poses_checked_per_scene": round(poses_per_scene, 1),
+        "fcl_poses_per_s": round(fcl_rate, 1),
+        "checker_poses_per_s": round(poses_per_scene / split["transfer_collision"], 1) if split["transfer_collision"] else None,
         "pairs_per_scene": round(counts["pairs"] / n, 1),
         "pairs_positive_per_scene": round(counts["pairs_positive"] / n, 1),
         **reads,

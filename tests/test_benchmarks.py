@@ -211,6 +211,12 @@ def check_scenes(o):
     assert set(o["split_s_per_scene"]) == {"drop", "render", "fuse", "transfer_collision", "write"}
     for v in o["split_s_per_scene"].values():
         number(v, 0)
+    # each step against its own limit measured in the same run
+    assert set(o["limits"]) == {"render", "fuse", "transfer_collision"}
+    for step, lim in o["limits"].items():
+        assert lim["s"] == o["split_s_per_scene"][step]
+        positive(lim["limit_s"]), positive(lim["ratio"])
+    positive(o["poses_checked_per_scene"]), positive(o["fcl_poses_per_s"]), positive(o["checker_poses_per_s"])
     for k in (
         "s_per_scene",
         "cpu_s_per_scene",
