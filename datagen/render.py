@@ -50,13 +50,38 @@ def check_intrinsics(K: np.ndarray, width: int, height: int, fov_y_deg: float) -
         )
 
 
+_GL: dict = {}  # (pid, width, height) -> the process's GL context, made once and kept
+
+
+def _gl_context(width: int, height: int):
+    """The process's offscreen GL context (MuJoCo's ``MUJOCO_GL`` backend), made on first use and
+    kept: a scene's camera is made per model, the context need not be. None without a backend.
+    Rendering goes to the model's own offscreen framebuffer, so the context's size is nominal."""
+    import os
+
+    from mujoco.rendering.classic import gl_context
+
+    if gl_context.GLContext is None:
+        return None
+    key = (os.getpid(), int(width), int(height))
+    ctx = _GL.get(key)
+    if ctx is None:
+        ctx = _GL[key] = gl_context.GLContext(int(width), int(height))
+    return ctx
+
+
 class DepthCamera:
     """Renders depth images of a MuJoCo model from OpenCV camera poses.
 
     The model must contain :func:`camera_xml` and an offscreen buffer of at least
     ``width x height`` (``datagen.mjcf.world(offscreen=...)``). ``near_m``/``far_m`` set the
     clipping planes (written into the model's visual map, which also sets how MuJoCo linearises
-    the depth buffer)."""
+    the depth buffer).
+
+    The depth of a frame is exactly what ``mujoco.Renderer`` in depth mode returns (the same
+    scene flags, read-back and float64 linearisation, the rows flipped), made with less around
+    it: the GL context is the process's (:func:`_gl_context`), only the model's render context
+    is made per camera, and the read-back and linearisation reuse buffers."""
 
     def __init__(self, model, width: int, height: int, near_m: float = 0.1, far_m: float = 2.0):
         import mujoco
@@ -66,18 +91,35 @@ class DepthCamera:
         self.cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
         if self.cam_id < 0:
             raise ValueError(f"model has no camera {CAMERA_NAME!r}; add datagen.render.camera_xml()")
+        buf_w, buf_h = model.vis.global_.offwidth, model.vis.global_.offheight
+        if self.width > buf_w or self.height > buf_h:
+            raise ValueError(f"depth image {self.width}x{self.height} exceeds the model's offscreen buffer {buf_w}x{buf_h}")
         # near/far are fractions of the model extent in MuJoCo: make them metres.
         model.stat.extent = 1.0
         model.vis.map.znear = float(near_m)
         model.vis.map.zfar = float(far_m)
         self.near_m, self.far_m = float(near_m), float(far_m)
         self.fov_y_deg = float(model.cam_fovy[self.cam_id])
-        self._renderer = mujoco.Renderer(model, height=self.height, width=self.width)
-        self._renderer.enable_depth_rendering()
+        self._gl = _gl_context(self.width, self.height)
+        if self._gl is not None:
+            self._gl.make_current()
+        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._con)
+        self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        # room for every geom and site of the model and MuJoCo's decorations (checked per frame)
+        self._scene = mujoco.MjvScene(model=model, maxgeom=1000 + 2 * (model.ngeom + model.nsite))
+        self._option = mujoco.MjvOption()
+        self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._cam.fixedcamid = self.cam_id
-        self._buf = np.empty((self.height, self.width), dtype=np.float32)
+        self._raw = np.empty((self.height, self.width), dtype=np.float32)
+        self._f64 = np.empty((self.height, self.width), dtype=np.float64)
+        # mujoco.Renderer's reversed-z linearisation constants, in float32 as it computes them
+        zfar, znear = np.float32(model.vis.map.zfar * model.stat.extent), np.float32(model.vis.map.znear * model.stat.extent)
+        c_coef = -(zfar + znear) / (zfar - znear)
+        d_coef = -(np.float32(2) * zfar * znear) / (zfar - znear)
+        self._c, self._d = np.float32(-0.5) * c_coef - np.float32(0.5), np.float32(-0.5) * d_coef
 
     @property
     def K(self) -> np.ndarray:
@@ -89,24 +131,55 @@ class DepthCamera:
 
         ``data`` must hold current kinematics (mj_forward or a step); the camera pose is
         written straight into ``data.cam_xpos``/``cam_xmat`` so no kinematics pass is needed."""
+        import mujoco
+
+        if self._con is None:
+            raise RuntimeError("DepthCamera.render called after close")
         pos, xmat = opencv_to_mujoco(T_world_camera)
         data.cam_xpos[self.cam_id] = pos
         data.cam_xmat[self.cam_id] = xmat.ravel()
-        self._renderer.update_scene(data, camera=self._cam)
-        depth = self._renderer.render(out=self._buf).copy()
+        if self._gl is not None:
+            self._gl.make_current()
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._con)  # cameras share the GL context
+        mujoco.mjv_updateScene(self.model, data, self._option, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+        if self._scene.ngeom >= self._scene.maxgeom:
+            raise RuntimeError(f"depth render: the scene holds more than {self._scene.maxgeom} geoms")
+        flags = self._scene.flags
+        before = flags.copy()
+        flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True  # as mujoco.Renderer's depth mode
+        flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        try:
+            mujoco.mjr_render(self._rect, self._scene, self._con)
+            mujoco.mjr_readPixels(None, self._raw, self._rect, self._con)
+        finally:
+            np.copyto(flags, before)
+        f64 = self._f64
+        np.copyto(f64, self._raw)
+        f64 += self._c
+        np.divide(self._d, f64, out=f64)
+        depth = np.empty((self.height, self.width), dtype=np.float32)
+        np.copyto(depth, f64[::-1] if self._gl is not None else f64, casting="same_kind")  # GL rows are bottom-up
         depth[depth >= self.far_m * 0.999] = 0.0
         return depth
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        if self._con is not None:
+            if self._gl is not None:
+                self._gl.make_current()
+            self._con.free()
+            self._con = None
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: the GL library may be gone
+            pass
 
 
 @lru_cache(maxsize=1)
@@ -126,8 +199,16 @@ def _shift_table(sigma_px: float) -> np.ndarray:
 
 
 @lru_cache(maxsize=8)
-def _pixel_grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
-    return np.arange(H, dtype=np.int32)[:, None], np.arange(W, dtype=np.int32)[None, :]
+def _lateral_plan(H: int, W: int, sigma_px: float) -> tuple:
+    """What the lateral shifts of an (H,W) image need besides the random bytes: each pixel's flat
+    index, the flat offset per (8-bit v level, 8-bit u level) split in two 256-entry tables, and
+    the border pixels (within the largest shift of an edge) whose shifted index is clipped."""
+    table = _shift_table(sigma_px)
+    reach = int(np.abs(table).max())
+    base = np.arange(H * W, dtype=np.int32)
+    rows, cols = np.divmod(base, W)
+    border = np.flatnonzero((rows < reach) | (rows >= H - reach) | (cols < reach) | (cols >= W - reach)).astype(np.int32)
+    return base, table * np.int32(W), table, border, rows[border], cols[border]
 
 
 def add_depth_noise(
@@ -145,19 +226,29 @@ def add_depth_noise(
     depth = np.asarray(depth, dtype=np.float32)
     H, W = depth.shape
     raw = rng.bytes(6 * H * W)
-    shifts = np.frombuffer(raw, dtype=np.uint8, count=2 * H * W).reshape(2, H, W)
-    levels = np.frombuffer(raw, dtype=np.uint16, offset=2 * H * W, count=2 * H * W).reshape(2, H, W)
+    shifts = np.frombuffer(raw, dtype=np.uint8, count=2 * H * W).reshape(2, H * W)
+    levels = np.frombuffer(raw, dtype=np.uint16, offset=2 * H * W, count=2 * H * W).reshape(2, H * W)
     if lateral_px > 0:
-        table = _shift_table(float(lateral_px))
-        rows, cols = _pixel_grid(H, W)
-        vv = np.clip(rows + table[shifts[1]], 0, H - 1)
-        uu = np.clip(cols + table[shifts[0]], 0, W - 1)
-        out = np.take(depth.ravel(), vv * W + uu)
+        # pixel (v, u) reads (clip(v + dv), clip(u + du)): away from the edges no clipping is
+        # needed and the flat index is the pixel's plus dv W + du
+        base, table_vw, table, border, brow, bcol = _lateral_plan(H, W, float(lateral_px))
+        idx = np.take(table_vw, shifts[1])
+        idx += np.take(table, shifts[0])
+        idx += base
+        vv = np.clip(brow + table[shifts[1, border]], 0, H - 1)
+        uu = np.clip(bcol + table[shifts[0, border]], 0, W - 1)
+        idx[border] = vv * W + uu
+        out = np.take(depth.ravel(), idx)
     else:
-        out = depth.copy()
+        out = depth.ravel().copy()
     if axial_m > 0:
-        out += _gauss_table()[levels[0]] * (np.float32(axial_m) * out * out)
+        # out + N * (axial z^2), evaluated as ((axial * z) * z) * N, as ever
+        t = np.multiply(np.float32(axial_m), out)
+        t *= out
+        g = np.take(_gauss_table(), levels[0])
+        g *= t
+        out += g
     if dropout > 0:
-        out[levels[1] < np.uint16(min(65535, int(round(dropout * 65536))))] = 0.0
+        np.copyto(out, np.float32(0.0), where=levels[1] < np.uint16(min(65535, int(round(dropout * 65536)))))
     np.fmax(out, 0.0, out=out)  # no negative (or NaN) depths; 0 stays "no return"
-    return out
+    return out.reshape(H, W)

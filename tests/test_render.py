@@ -134,3 +134,39 @@ def test_noise_dropout_lateral_and_determinism():
     again = add_depth_noise(depth, np.random.default_rng(1), axial_m=0.0, lateral_px=0.7, dropout=0.05)
     assert again.tobytes() == noisy.tobytes()
     assert np.all(add_depth_noise(np.zeros((8, 8), np.float32), rng) == 0)
+
+
+def test_depth_is_mujoco_renderers_bit_for_bit_with_cameras_sharing_the_gl_context(box_world):
+    """The camera's own read-back and linearisation give exactly what mujoco.Renderer's depth
+    mode gives (then the far plane as no return), also with two cameras on two models alive at
+    once in the process's one GL context, rendered in turn."""
+    import mujoco
+
+    model, data, cam = box_world
+    body = mjcf.floor(1.0) + '<geom type="sphere" pos="0.02 0.04 0.03" size="0.03"/>' + camera_xml(FOV)
+    model2 = mujoco.MjModel.from_xml_string(mjcf.world(body, offscreen=(W, H)))
+    data2 = mujoco.MjData(model2)
+    mujoco.mj_forward(model2, data2)
+    rng = np.random.default_rng(4)
+    poses = geo.sample_viewpoints(rng, 4, [0.0, 0.0, 0.0], (0.4, 0.7), (0.0, 60.0), 0.6)
+    with DepthCamera(model2, W, H, near_m=0.1, far_m=2.0) as cam2:
+        ours = [(cam.render(data, T), cam2.render(data2, T)) for T in poses]
+    for m, d, k in ((model, data, 0), (model2, data2, 1)):
+        cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "datagen_depth")
+        view = mujoco.MjvCamera()
+        view.type, view.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, cid
+        with mujoco.Renderer(m, height=H, width=W) as r:
+            r.enable_depth_rendering()
+            for f, T in enumerate(poses):
+                pos, xmat = opencv_to_mujoco(T)
+                d.cam_xpos[cid], d.cam_xmat[cid] = pos, xmat.ravel()
+                r.update_scene(d, camera=view)
+                ref = r.render().copy()
+                ref[ref >= 2.0 * 0.999] = 0.0
+                assert ref.dtype == ours[f][k].dtype == np.float32
+                assert (ref > 0).mean() > 0.5
+                np.testing.assert_array_equal(ours[f][k], ref)
+    for box_view, sphere_view in ours:  # the two cameras saw their own models
+        assert (box_view != sphere_view).sum() > 100
+    with pytest.raises(RuntimeError, match="after close"):
+        cam2.render(data2, poses[0])
