@@ -248,8 +248,10 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
         approach_free[~checked] = False
         todo = np.flatnonzero(approach_free.any(axis=1))
         if len(todo):
+            # each check is asked only the poses still free: a pose's answer is the OR over the
+            # floor, the walls and the objects, so one that collides needs no further answer
             approach_free[todo] &= ~wall_checker(gripper, tuple(cfg.scenes.tray_size_m)).grasp_collisions(
-                T0[todo], angles, width[todo]
+                T0[todo], angles, width[todo], poses=approach_free[todo]
             )
         # objects one by one, each in its own frame with a checker built once per process: the
         # result is the OR over environment items either way, and no per-scene set-up is needed
@@ -262,7 +264,7 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
             if len(todo):
                 checker = object_checker(gripper, rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)
                 T_og = geo.invert(T_wo) @ T0[todo]
-                approach_free[todo] &= ~checker.grasp_collisions(T_og, angles, width[todo])
+                approach_free[todo] &= ~checker.grasp_collisions(T_og, angles, width[todo], poses=approach_free[todo])
     kind = assign_kinds(cat["label"], cat["tried"], approach_free, cat["good"])
     kind[cat["repaired"]] = KIND_REPAIRED
     keep = kind != 255

@@ -74,24 +74,28 @@ class BoxChecker:
         self.fcl.set_environment(boxes, transforms)
         self.stats = CheckStats()
 
-    def grasp_collisions(self, T_ref_grasp, angles, width_m) -> np.ndarray:
+    def grasp_collisions(self, T_ref_grasp, angles, width_m, poses=None) -> np.ndarray:
         """(N,4,4) grasp frames at angle 0, (A,) angles, (N,) openings -> (N,A) bool (pose (n, a) is
-        ``T_ref_grasp[n] @ rot_y(angles[a])`` with the hand ``gripper.T_grasp_hand`` behind it)."""
+        ``T_ref_grasp[n] @ rot_y(angles[a])`` with the hand ``gripper.T_grasp_hand`` behind it);
+        ``poses`` (N,A) bool: only these are asked, the others come back False."""
         T0 = np.asarray(T_ref_grasp, dtype=np.float64).reshape(-1, 4, 4)
         angles = np.asarray(angles, dtype=np.float64).reshape(-1)
         w = np.broadcast_to(np.asarray(width_m, dtype=np.float64), (len(T0),)).astype(np.float64)
         N, A = len(T0), len(angles)
+        ask = np.ones((N, A), bool) if poses is None else np.asarray(poses, dtype=bool)
+        if ask.shape != (N, A):
+            raise ValueError(f"grasp_collisions: poses must be ({N}, {A}) bool, got {ask.shape}")
         out = np.zeros((N, A), bool)
-        stats = CheckStats(poses=N * A)
+        stats = CheckStats(poses=int(ask.sum()))
         if N and A:
             undecided = np.zeros((N, A, 3, len(self.lo)), bool)
             for s in range(0, N, PAIRS_PER_BLOCK):
                 sl = slice(s, s + PAIRS_PER_BLOCK)
-                out[sl], undecided[sl] = self._decide(T0[sl], angles, w[sl])
+                out[sl], undecided[sl] = self._decide(T0[sl], angles, w[sl], ask[sl])
             undecided &= ~out[:, :, None, None]
             pn, pa = np.nonzero(undecided.any((2, 3)))
             stats.collision_prefilter = int(out.sum())
-            stats.free_prefilter = N * A - stats.collision_prefilter - len(pn)
+            stats.free_prefilter = stats.poses - stats.collision_prefilter - len(pn)
             if len(pn):
                 T_hand = T0[pn] @ rot_y(angles)[pa] @ self.gripper.T_grasp_hand
                 hit, calls = self.fcl._fcl_poses(T_hand, w[pn], undecided[pn, pa].any(2), undecided[pn, pa])
@@ -121,8 +125,9 @@ class BoxChecker:
             out.append((name, base, U, W, np.linalg.norm(q, axis=-1).max(1)))
         return out
 
-    def _decide(self, T0, angles, w):
-        """(n,A) certain collisions and (n,A,3,B) part-box combinations left to FCL, one block."""
+    def _decide(self, T0, angles, w, ask):
+        """(n,A) certain collisions and (n,A,3,B) part-box combinations left to FCL, one block;
+        only the poses in ``ask`` (n,A) are looked at."""
         n, A, B = len(T0), len(angles), len(self.lo)
         c, s = np.cos(angles), np.sin(angles)
         coll = np.zeros((n, A), bool)
@@ -142,7 +147,10 @@ class BoxChecker:
                 rows = np.flatnonzero(gap <= rmax + EPS_M)
                 if len(rows) == 0:
                     continue
-                near = ~self._outer_apart(Ra[rows], o0[rows], part_boxes[j]["outer"], rows, lo, hi)  # (m,A)
+                rows = rows[ask[rows].any(1)]
+                if len(rows) == 0:
+                    continue
+                near = ask[rows] & ~self._outer_apart(Ra[rows], o0[rows], part_boxes[j]["outer"], rows, lo, hi)  # (m,A)
                 pm, pa = np.nonzero(near)
                 if len(pm) == 0:
                     continue

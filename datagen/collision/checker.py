@@ -161,26 +161,31 @@ class HandCollisionChecker:
         T0 = T @ geo.invert(self.gripper.T_grasp_hand)
         return self.grasp_collisions(T0, np.zeros(1), w)[:, 0]
 
-    def grasp_collisions(self, T_ref_grasp, angles, width_m) -> np.ndarray:
+    def grasp_collisions(self, T_ref_grasp, angles, width_m, poses=None) -> np.ndarray:
         """Collision of the hand at grasp frames rotated about their grasp axis.
 
         T_ref_grasp (N,4,4): grasp frames at angle 0 (``geometry.grasp_frames(p1, p2, [0])``);
         angles (A,) radians; width_m (N,) finger opening (m). Pose (n, a) is
         ``T_ref_grasp[n] @ rot_y(angles[a])`` (what ``geometry.grasp_frames`` gives for the same
-        angles) with the hand ``gripper.T_grasp_hand`` behind it. Returns (N,A) bool."""
+        angles) with the hand ``gripper.T_grasp_hand`` behind it. ``poses`` (N,A) bool: only
+        these poses are asked (a scene's poses already known to collide need no other answer);
+        the others come back False and cost nothing. Returns (N,A) bool."""
         T0 = np.asarray(T_ref_grasp, dtype=np.float64).reshape(-1, 4, 4)
         angles = np.asarray(angles, dtype=np.float64).reshape(-1)
         w = np.broadcast_to(np.asarray(width_m, dtype=np.float64), (len(T0),)).astype(np.float64)
+        ask = np.ones((len(T0), len(angles)), bool) if poses is None else np.asarray(poses, dtype=bool)
+        if ask.shape != (len(T0), len(angles)):
+            raise ValueError(f"grasp_collisions: poses must be ({len(T0)}, {len(angles)}) bool, got {ask.shape}")
         out = np.zeros((len(T0), len(angles)), bool)
         if len(T0) == 0 or len(angles) == 0 or not self._items:
-            self.stats.poses += out.size
-            self.stats.free_prefilter += out.size
+            self.stats.poses += int(ask.sum())
+            self.stats.free_prefilter += int(ask.sum())
             return out
         # chunk the pairs so that pair x point arrays stay a few MB
         npts = max(1, max(len(it.levels[0].centre) for it in self._items))
         chunk = int(np.clip(min(2_000_000 // npts, self.batch_poses // max(1, len(angles))), 1, 4096))
         for s in range(0, len(T0), chunk):
-            out[s : s + chunk] = self._decide(T0[s : s + chunk], angles, w[s : s + chunk])
+            out[s : s + chunk] = self._decide(T0[s : s + chunk], angles, w[s : s + chunk], ask[s : s + chunk])
         return out
 
     def in_collision_fcl(self, T_ref_hand, width_m) -> np.ndarray:
@@ -225,26 +230,27 @@ class HandCollisionChecker:
             )
         return out
 
-    def _decide(self, T0, angles, w):
-        """(n,A) collisions for one chunk of pairs: certificates level by level, then FCL."""
+    def _decide(self, T0, angles, w, ask):
+        """(n,A) collisions for one chunk of pairs: certificates level by level, then FCL; the
+        poses not asked (``ask`` (n,A) False) are neither opened nor counted, and come back False."""
         n, A = len(T0), len(angles)
-        stats = CheckStats(poses=n * A)
+        stats = CheckStats(poses=int(ask.sum()))
         R0, o0 = T0[:, :3, :3], T0[:, :3, 3]  # grasp axes, origins
         boxes = self._boxes(w)
         items = self._items
         item_near, outside_ok = near_items(items, R0, o0, boxes)
         # per (pair, part, angle): still open / certified colliding; free = neither
-        open_ = np.broadcast_to(item_near.any(-1)[:, :, None], (n, 3, A)).copy()
+        open_ = item_near.any(-1)[:, :, None] & ask[:, None, :]
         coll = np.zeros((n, 3, A), bool)
         hull_pass(items, R0, o0, angles, boxes, item_near, outside_ok, open_, coll)
         sphere_pass(items, R0, o0, angles, boxes, item_near, outside_ok, open_, coll, self.refine_budget)
         free_part = ~open_ & ~coll  # (n,3,A)
         convex_inside(items, T0, angles, boxes, item_near, free_part, coll)
-        collide = coll.any(1)  # (n,A)
-        free = free_part.all(1) & ~collide
+        collide = coll.any(1) & ask  # (n,A)
+        free = (free_part.all(1) & ~collide) | ~ask
         undecided = ~collide & ~free
         stats.collision_prefilter += int(collide.sum())
-        stats.free_prefilter += int(free.sum())
+        stats.free_prefilter += int((free & ask).sum())
         result = collide.copy()
         pn, pa = np.nonzero(undecided)
         if len(pn):
