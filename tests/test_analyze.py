@@ -290,6 +290,106 @@ def test_covering_radius_analytic():
     assert covering_radius(obtuse, np.array([[0, 1, 2]])) == pytest.approx(brute, rel=1e-6)
 
 
+def _tray_walls():
+    import mujoco
+
+    from datagen.mjcf import tray, tray_walls, world
+
+    return tray_walls(mujoco.MjModel.from_xml_string(world(tray((0.384, 0.384)))))
+
+
+def _poses_near_walls(rng, n, half=0.192):
+    """Grasp frames at random orientations with origins within 6 cm of a wall's inner face."""
+    o = rng.uniform(-1, 1, (n, 3)) * np.array([half + 0.03, half + 0.03, 0.05]) + np.array([0.0, 0.0, 0.05])
+    side = rng.integers(0, 4, n)
+    o[np.arange(n), side // 2] = np.where(side % 2, 1.0, -1.0) * (half + rng.uniform(-0.06, 0.06, n))
+    return geo.make_transform(geo.random_rotations(rng, n), o)
+
+
+def test_box_checker_agrees_with_plain_fcl_at_the_tray_walls():
+    """The walls' triangle tests (and their FCL fallback within 1e-7 of touching) vs per-pose FCL
+    on the walls as convex solids: poses all around the walls, and poses grazing a wall face or
+    its top by 1e-9 m or 1 mm, in and out."""
+    from datagen.collision.boxes import BoxChecker
+
+    boxes, transforms = _tray_walls()
+    bc = BoxChecker(GRIPPER, boxes, transforms)
+    env = [(_convex(b[0]), T) for b, T in zip(boxes, transforms, strict=True)]
+    rng = np.random.default_rng(21)
+    angles = geo.approach_angles(64)
+    T0 = _poses_near_walls(rng, 90)
+    width = rng.uniform(0.0, 0.085, len(T0))
+    got = bc.grasp_collisions(T0, angles, width)
+    T_hand = (T0[:, None] @ rot_y(angles)[None] @ GRIPPER.T_grasp_hand).reshape(-1, 4, 4)
+    ref = plain_fcl(env, T_hand, np.repeat(width, len(angles))).reshape(got.shape)
+    assert 0.1 < ref.mean() < 0.9
+    np.testing.assert_array_equal(got, ref)
+    assert bc.stats.free_prefilter > 0 and bc.stats.collision_prefilter > 0
+    # grazing: the hand upright (approach -z), its palm's +x extreme or the fingertips' lowest
+    # point a hair before or past the +x wall's inner face or its top
+    hand, finger = collision_meshes(GRIPPER)
+    wall = [T[:3, 3] + b[0].bounds for b, T in zip(boxes, transforms, strict=True) if T[0, 3] > 0.1][0]  # (2,3)
+    R = np.diag([1.0, -1.0, -1.0])  # hand z pointing down
+    T_hands, widths = [], []
+    for d in (-1e-3, -1e-9, 1e-9, 1e-3):
+        v = np.asarray(hand.vertices) @ R.T
+        top = v[np.argmax(v[:, 0])]  # the palm's +x extreme, put at mid wall height, x = wall face + d
+        T_hands.append(geo.make_transform(R, [wall[0, 0] - top[0] + d, -top[1], 0.5 * wall[1, 2] - top[2]]))
+        left, _ = GRIPPER.finger_transforms(np.array([0.04]))
+        tip = np.min(geo.transform_points(geo.make_transform(R, np.zeros(3)) @ left[0], np.asarray(finger.vertices))[:, 2])
+        T_hands.append(geo.make_transform(R, [wall[0, 0] + 0.005, 0.0, wall[1, 2] - tip - d]))  # fingertips at the top + d
+        widths += [0.04, 0.04]
+    T_hands, widths = np.array(T_hands), np.array(widths)
+    before = bc.stats.fcl_poses
+    got = bc.grasp_collisions(T_hands @ geo.invert(GRIPPER.T_grasp_hand), np.zeros(1), widths)[:, 0]
+    ref = plain_fcl(env, T_hands, widths)
+    np.testing.assert_array_equal(got, ref)
+    assert ref[-2:].all() and not ref[:2].any()  # 1 mm in collides, 1 mm out is free
+    assert bc.stats.fcl_poses > before  # the 1e-9 m cases went to FCL
+
+
+def test_asked_poses_only():
+    """``grasp_collisions(poses=mask)``: the full answer where asked, False elsewhere, the
+    statistics counting the asked poses; the same for the walls' checker."""
+    from datagen.collision.boxes import BoxChecker
+
+    meshes, transforms, _ = ENVS["scene_hulls_and_mesh"]
+    rng = np.random.default_rng(8)
+    angles = geo.approach_angles(64)
+    walls = BoxChecker(GRIPPER, *_tray_walls())
+    for ch, T0 in (
+        (HandCollisionChecker(GRIPPER), geo.make_transform(geo.random_rotations(rng, 80), rng.normal(scale=0.05, size=(80, 3)))),
+        (walls, _poses_near_walls(rng, 80)),
+    ):
+        if isinstance(ch, HandCollisionChecker):
+            ch.set_environment(meshes, transforms)
+        width = rng.uniform(0.0, 0.08, len(T0))
+        full = ch.grasp_collisions(T0, angles, width)
+        assert 0.05 < full.mean() < 0.95
+        mask = rng.random(full.shape) < 0.4
+        mask[:5] = False  # pairs with nothing asked
+        before = ch.stats.poses
+        np.testing.assert_array_equal(ch.grasp_collisions(T0, angles, width, poses=mask), full & mask)
+        assert ch.stats.poses - before == mask.sum()
+        with pytest.raises(ValueError, match="poses must be"):
+            ch.grasp_collisions(T0, angles, width, poses=mask[:, :3])
+
+
+def test_box_checker_bad_input():
+    from datagen.collision.boxes import BoxChecker
+
+    boxes, transforms = _tray_walls()
+    turned = [geo.make_transform(geo.random_rotations(np.random.default_rng(0), 1)[0], T[:3, 3]) for T in transforms]
+    with pytest.raises(ValueError, match="not one axis-aligned box"):
+        BoxChecker(GRIPPER, boxes, turned)
+    with pytest.raises(ValueError, match="not one axis-aligned box"):
+        BoxChecker(GRIPPER, [[trimesh.creation.icosphere(radius=0.3)]], [np.eye(4)])
+    with pytest.raises(ValueError, match="longer than the hand"):
+        BoxChecker(GRIPPER, [[trimesh.creation.box(extents=(0.05, 0.05, 0.05))]], [np.eye(4)])
+    with pytest.raises(ValueError, match="transforms"):
+        BoxChecker(GRIPPER, boxes, transforms[:2])
+
+
 def test_set_environment_bad_input():
     ch = HandCollisionChecker(GRIPPER)
     box = trimesh.creation.box()
