@@ -295,7 +295,8 @@ def wall_checker(gripper, tray_size_m: tuple) -> BoxChecker:
     import mujoco
 
     model = mujoco.MjModel.from_xml_string(world(tray(tray_size_m)))
-    return BoxChecker(gripper, *tray_walls(model), fallback_cover_spacing_m=WALL_COVER_SPACING_M)
+    walls, transforms = tray_walls(model)
+    return BoxChecker(gripper, walls, transforms, fallback_cover_spacing_m=WALL_COVER_SPACING_M)
 
 
 _OBJECT_CHECKERS: dict = {}

@@ -16,6 +16,7 @@ mujoco is imported inside the functions (the module is imported by the scenes st
 
 from __future__ import annotations
 
+import contextlib
 from functools import lru_cache
 
 import numpy as np
@@ -176,10 +177,8 @@ class DepthCamera:
         self.close()
 
     def __del__(self):
-        try:
+        with contextlib.suppress(Exception):  # interpreter shutdown: the GL library may be gone
             self.close()
-        except Exception:  # interpreter shutdown: the GL library may be gone
-            pass
 
 
 @lru_cache(maxsize=1)

@@ -194,7 +194,7 @@ def test_a_mesh_met_again_at_another_pose_reuses_its_work_and_gives_fcl_s_answer
     torus = trimesh.creation.torus(0.03, 0.012)
     rng = np.random.default_rng(5)
     before = len(chk._MESH_WORK)
-    for k in range(3):
+    for _k in range(3):
         T = [geo.make_transform(geo.random_rotations(rng, 1)[0], rng.normal(scale=0.03, size=3)) for _ in range(2)]
         T_grasp = geo.make_transform(geo.random_rotations(rng, 300), T[0][:3, 3] + rng.normal(scale=0.05, size=(300, 3)))
         T_hand, width = GRIPPER.hand_poses(T_grasp), rng.uniform(0.0, 0.08, 300)

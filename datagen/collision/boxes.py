@@ -55,7 +55,8 @@ class BoxChecker:
             corners = np.all(np.isclose(v, b0, rtol=0, atol=1e-12) | np.isclose(v, b1, rtol=0, atol=1e-12))
             if T.shape != (4, 4) or not np.array_equal(T[:3, :3], np.eye(3)) or len(v) != 8 or not corners or np.any(b1 <= b0):
                 raise ValueError(f"BoxChecker: entry {k} is not one axis-aligned box placed by a translation")
-            lo.append(T[:3, 3] + b0), hi.append(T[:3, 3] + b1)
+            lo.append(T[:3, 3] + b0)
+            hi.append(T[:3, 3] + b1)
         self.lo, self.hi = np.array(lo), np.array(hi)
         self.gripper = gripper
         parts = gripper_parts(gripper)
