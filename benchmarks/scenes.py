@@ -16,7 +16,9 @@ same run (``limits``: the step's seconds per scene, the limit's, their ratio):
 * render: bare MuJoCo depth renders of the same scene (no noise, one renderer kept), per frame;
 * fuse: one float32 add over the whole volume per frame (a single pass over the voxels);
 * transfer_collision: plain FCL (``in_collision_fcl``: one ``fcl.collide`` per part and item)
-  on a sample of the very poses the scenes checked, at its rate, for every pose checked;
+  on a sample of the very poses the scenes' checkers were asked, at its rate, for every pose
+  asked (``collision_checkers_s_per_scene``: the checkers' own share of the step, and
+  ``checker_poses_per_s`` beside ``fcl_poses_per_s``);
 * drop: MuJoCo steps per second of the drop (reported, no ratio).
 
 Reading: raw read seconds per volume (``datagen.shards.ShardReader``) and the torch Dataset's
@@ -115,23 +117,31 @@ def bare_render_rate(cfg, records, rng, frames=20) -> tuple[float, float]:
 
 
 class PoseRecorder:
-    """Records the pair x angle sets every scene checker is asked for (checker, T0, angles,
-    width), to time plain FCL on the same poses afterwards."""
+    """Records the poses every scene checker is asked (checker, T0, angles, width, the asked
+    (pair, angle) mask), to time plain FCL on the same poses afterwards."""
 
     def __init__(self):
         from datagen.collision import HandCollisionChecker
         from datagen.collision.boxes import BoxChecker
 
         self.calls: list = []
+        self.seconds = 0.0  # spent inside the checkers
         self.classes = (HandCollisionChecker, BoxChecker)
         self.saved = [c.grasp_collisions for c in self.classes]
 
     def __enter__(self):
+        import numpy as np
+
         for cls, orig in zip(self.classes, self.saved, strict=True):
 
-            def wrapped(checker, T0, angles, width, orig=orig):
-                self.calls.append((checker, T0, angles, width))
-                return orig(checker, T0, angles, width)
+            def wrapped(checker, T0, angles, width, poses=None, orig=orig):
+                ask = np.ones((len(T0), len(angles)), bool) if poses is None else np.asarray(poses, bool)
+                self.calls.append((checker, np.asarray(T0), np.asarray(angles), np.asarray(width), ask.copy()))
+                t0 = time.perf_counter()
+                try:
+                    return orig(checker, T0, angles, width, poses=poses)
+                finally:
+                    self.seconds += time.perf_counter() - t0
 
             cls.grasp_collisions = wrapped
         return self
@@ -142,29 +152,31 @@ class PoseRecorder:
 
     @property
     def poses(self) -> int:
-        return sum(len(T0) * len(angles) for _, T0, angles, _ in self.calls)
+        return int(sum(ask.sum() for *_, ask in self.calls))
 
     def fcl_rate(self, rng, sample: int = 3000) -> float:
-        """Poses per second of plain per-pose FCL on a uniform sample of the recorded poses."""
+        """Poses per second of plain per-pose FCL (``in_collision_fcl``) on a uniform sample of
+        the asked poses."""
         import numpy as np
 
         from datagen.collision.items import rot_y
 
-        sizes = np.array([len(T0) * len(a) for _, T0, a, _ in self.calls])
-        if sizes.sum() == 0:
+        if self.poses == 0:
             return float("nan")
+        per_call = [np.flatnonzero(ask.ravel()) for *_, ask in self.calls]
+        sizes = np.array([len(p) for p in per_call])
         pick = np.sort(rng.choice(sizes.sum(), size=min(sample, int(sizes.sum())), replace=False))
         call = np.searchsorted(np.cumsum(sizes), pick, side="right")
         start = np.concatenate([[0], np.cumsum(sizes)])[call]
         seconds = 0.0
         for c in np.unique(call):
-            checker, T0, angles, width = self.calls[c]
-            k = pick[call == c] - start[call == c]
-            n, a = k // len(angles), k % len(angles)
-            T_hand = np.asarray(T0)[n] @ rot_y(angles)[a] @ checker.gripper.T_grasp_hand
-            fcl = checker.fcl if hasattr(checker, "fcl") else checker  # the wall checker's FCL objects
+            checker, T0, angles, width, _ = self.calls[c]
+            flat = per_call[c][pick[call == c] - start[call == c]]
+            n, a = flat // len(angles), flat % len(angles)
+            T_hand = T0[n] @ rot_y(angles)[a] @ checker.gripper.T_grasp_hand
+            fcl = checker.fcl if hasattr(checker, "fcl") else checker  # the walls' checker's FCL objects
             t0 = time.perf_counter()
-            fcl.in_collision_fcl(T_hand, np.asarray(width)[n])
+            fcl.in_collision_fcl(T_hand, width[n])
             seconds += time.perf_counter() - t0
         return len(pick) / seconds
 
@@ -222,6 +234,7 @@ def main(argv=None) -> dict:
     from datagen.stages.scenes import TIMERS, list_units, process
     from datagen.units import Unit, unit_rng
     from datagen.catalog import load_catalog
+    from datagen.pairs import object_checker
 
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
@@ -244,13 +257,16 @@ def main(argv=None) -> dict:
         rng = np.random.default_rng(0)
         make_labels(records, Path(tmp) / "labels" / "demo", rng)
         units = list_units(cfg, [r.id for r in records])
-        # warm-up: one scene of another unit builds what a worker keeps between shards (the
-        # per-object and wall collision checkers, the GL context); reported apart
+        # warm-up: one scene of another unit and every object's checker build what a worker
+        # keeps between shards (the per-object and wall collision checkers, the GL context);
+        # reported apart
         warm = Unit(
             id="warmup", output=str(Path(tmp) / "warmup.h5"), payload={**units[0].payload, "count": 1, "first_scene": 10_000}
         )
         t0 = time.perf_counter()
         process(warm, cfg, unit_rng(cfg.seed, "scenes", warm.id))
+        for rec in records:
+            object_checker(cfg.gripper.model(), rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)
         warmup_s = time.perf_counter() - t0
         unit = units[0]
         with PoseRecorder() as poses:
@@ -301,9 +317,10 @@ def main(argv=None) -> dict:
             "fuse": limit("fuse", args.frames / passes),
             "transfer_collision": limit("transfer_collision", poses_per_scene / fcl_rate),
         },
+        "collision_checkers_s_per_scene": round(poses.seconds / n, 3),  # of transfer_collision: the checkers alone
         "poses_checked_per_scene": round(poses_per_scene, 1),
         "fcl_poses_per_s": round(fcl_rate, 1),
-        "checker_poses_per_s": round(poses_per_scene / split["transfer_collision"], 1) if split["transfer_collision"] else None,
+        "checker_poses_per_s": round(poses.poses / poses.seconds, 1) if poses.seconds else None,
         "pairs_per_scene": round(counts["pairs"] / n, 1),
         "pairs_positive_per_scene": round(counts["pairs_positive"] / n, 1),
         **reads,

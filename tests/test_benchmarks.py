@@ -217,6 +217,7 @@ def check_scenes(o):
         assert lim["s"] == o["split_s_per_scene"][step]
         positive(lim["limit_s"]), positive(lim["ratio"])
     positive(o["poses_checked_per_scene"]), positive(o["fcl_poses_per_s"]), positive(o["checker_poses_per_s"])
+    assert 0 < o["collision_checkers_s_per_scene"] <= o["split_s_per_scene"]["transfer_collision"]
     for k in (
         "s_per_scene",
         "cpu_s_per_scene",
