@@ -35,8 +35,11 @@ pairs with one angle.
 
 The package by job: ``items`` (the per-object geometry the checker holds: cover points in a
 sphere hierarchy, hulls, probes, the gripper's outer and inner boxes), ``certificates`` (the
-vectorised passes above, every approach angle at once) and ``checker``
-(:class:`HandCollisionChecker`, its statistics and the FCL fallback).
+vectorised passes above, every approach angle at once), ``checker``
+(:class:`HandCollisionChecker`, its statistics and the FCL fallback) and ``boxes``
+(``BoxChecker``: the hand's own triangles against boxes aligned with the reference frame, such
+as the tray walls, with the same answers and FCL within 1e-7 m of touching). Both checkers take
+``poses=`` (N,A) to be asked only some of the pair x angle poses.
 """
 
 from datagen.collision.checker import CheckStats, HandCollisionChecker
