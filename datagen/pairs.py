@@ -241,11 +241,10 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
         T0 = cat["T0"]
         # the hand approaches open by the clearance on each side, as in the per-object analysis
         width = np.minimum(np.linalg.norm(cat["p2"] - cat["p1"], axis=1) + 2 * cfg.gripper.clearance_m, gripper.max_opening_m)
-        approach_free = ~below_floor(gripper, T0, angles, width)
         # the scene check decides the kind of physically good pairs; the others are negatives
         # whatever it says, so they are checked only on request (else approach_free is False)
-        checked = cat["label"] | bool(cfg.scenes.check_negatives)
-        approach_free[~checked] = False
+        checked = np.flatnonzero(cat["label"] | bool(cfg.scenes.check_negatives))
+        approach_free[checked] = ~below_floor(gripper, T0[checked], angles, width[checked])
         todo = np.flatnonzero(approach_free.any(axis=1))
         if len(todo):
             # each check is asked only the poses still free: a pose's answer is the OR over the
