@@ -253,17 +253,21 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
                 T0[todo], angles, width[todo], poses=approach_free[todo]
             )
         # objects one by one, each in its own frame with a checker built once per process: the
-        # result is the OR over environment items either way, and no per-scene set-up is needed
+        # result is the OR over environment items either way, and no per-scene set-up is needed.
+        # Each pair meets its own object first (the hand is around it: most collisions are
+        # there, ~20 % fewer poses left to ask the others), then the other objects
         reach = hand_reach_m(gripper)
-        for k in kept:
-            rec = records[k]
-            T_wo = drop.T_world_object[k]
-            near = np.linalg.norm(T0[:, :3, 3] - T_wo[:3, 3], axis=1) <= reach + bounding_radius(rec)
-            todo = np.flatnonzero(near & approach_free.any(axis=1))
-            if len(todo):
-                checker = object_checker(gripper, rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)
-                T_og = geo.invert(T_wo) @ T0[todo]
-                approach_free[todo] &= ~checker.grasp_collisions(T_og, angles, width[todo], poses=approach_free[todo])
+        centre_dist = np.linalg.norm(T0[:, None, :3, 3] - drop.T_world_object[kept][None, :, :3, 3], axis=-1)  # (M,K)
+        for own_first in (True, False):
+            for new_k, k in enumerate(kept):
+                rec = records[k]
+                own = cat["object"] == new_k
+                near = (own if own_first else ~own) & (centre_dist[:, new_k] <= reach + bounding_radius(rec))
+                todo = np.flatnonzero(near & approach_free.any(axis=1))
+                if len(todo):
+                    checker = object_checker(gripper, rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)
+                    T_og = geo.invert(drop.T_world_object[k]) @ T0[todo]
+                    approach_free[todo] &= ~checker.grasp_collisions(T_og, angles, width[todo], poses=approach_free[todo])
     kind = assign_kinds(cat["label"], cat["tried"], approach_free, cat["good"])
     kind[cat["repaired"]] = KIND_REPAIRED
     keep = kind != 255
