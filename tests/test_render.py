@@ -170,3 +170,40 @@ def test_depth_is_mujoco_renderers_bit_for_bit_with_cameras_sharing_the_gl_conte
         assert (box_view != sphere_view).sum() > 100
     with pytest.raises(RuntimeError, match="after close"):
         cam2.render(data2, poses[0])
+
+
+def _noise_reference(depth, rng, axial_m, lateral_px, dropout):
+    """The noise model written plainly: every pixel's shifted neighbour clipped at the edges."""
+    from scipy.special import ndtri
+
+    H, W = depth.shape
+    raw = rng.bytes(6 * H * W)
+    shifts = np.frombuffer(raw, dtype=np.uint8, count=2 * H * W).reshape(2, H, W)
+    levels = np.frombuffer(raw, dtype=np.uint16, offset=2 * H * W, count=2 * H * W).reshape(2, H, W)
+    out = depth.copy()
+    if lateral_px > 0:
+        table = np.rint(ndtri((np.arange(256) + 0.5) / 256.0) * lateral_px).astype(np.int32)
+        vv = np.clip(np.arange(H)[:, None] + table[shifts[1]], 0, H - 1)
+        uu = np.clip(np.arange(W)[None, :] + table[shifts[0]], 0, W - 1)
+        out = depth[vv, uu]
+    if axial_m > 0:
+        gauss = ndtri((np.arange(65536, dtype=np.float64) + 0.5) / 65536.0).astype(np.float32)
+        out = out + gauss[levels[0]] * (np.float32(axial_m) * out * out)
+    if dropout > 0:
+        out[levels[1] < np.uint16(min(65535, int(round(dropout * 65536))))] = 0.0
+    return np.fmax(out, 0.0)
+
+
+@pytest.mark.parametrize("shape", [(48, 64), (5, 7)])
+@pytest.mark.parametrize("params", [(0.0012, 0.5, 0.01), (0.003, 1.5, 0.2), (0.0, 0.5, 0.0), (0.002, 0.0, 0.05)])
+def test_noise_is_the_plain_models_bytes(shape, params):
+    """The lateral shifts unclipped away from the edges give the same bytes as clipping every
+    pixel (shifts of up to several pixels, images smaller than the shift reach included)."""
+    rng = np.random.default_rng(2)
+    depth = rng.uniform(0.3, 1.5, shape).astype(np.float32)
+    depth[rng.random(shape) < 0.1] = 0.0
+    got = add_depth_noise(depth, np.random.default_rng(9), *params)
+    ref = _noise_reference(depth, np.random.default_rng(9), *params)
+    assert got.dtype == ref.dtype == np.float32 and got.shape == shape
+    assert got.tobytes() == ref.tobytes()
+    assert (got != depth).mean() > 0.3
