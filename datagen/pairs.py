@@ -14,6 +14,7 @@ import numpy as np
 from datagen import geometry as geo
 from datagen.catalog import bounding_radius
 from datagen.collision import HandCollisionChecker
+from datagen.collision.boxes import BoxChecker
 from datagen.gripper import collision_meshes
 from datagen.mjcf import tray, tray_walls, world
 from datagen.workunit import SkipUnit
@@ -240,28 +241,33 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
         T0 = cat["T0"]
         # the hand approaches open by the clearance on each side, as in the per-object analysis
         width = np.minimum(np.linalg.norm(cat["p2"] - cat["p1"], axis=1) + 2 * cfg.gripper.clearance_m, gripper.max_opening_m)
-        approach_free = ~below_floor(gripper, T0, angles, width)
         # the scene check decides the kind of physically good pairs; the others are negatives
         # whatever it says, so they are checked only on request (else approach_free is False)
-        checked = cat["label"] | bool(cfg.scenes.check_negatives)
-        approach_free[~checked] = False
+        checked = np.flatnonzero(cat["label"] | bool(cfg.scenes.check_negatives))
+        approach_free[checked] = ~below_floor(gripper, T0[checked], angles, width[checked])
         todo = np.flatnonzero(approach_free.any(axis=1))
         if len(todo):
+            # each check is asked only the poses still free: a pose's answer is the OR over the
+            # floor, the walls and the objects, so one that collides needs no further answer
             approach_free[todo] &= ~wall_checker(gripper, tuple(cfg.scenes.tray_size_m)).grasp_collisions(
-                T0[todo], angles, width[todo]
+                T0[todo], angles, width[todo], poses=approach_free[todo]
             )
         # objects one by one, each in its own frame with a checker built once per process: the
-        # result is the OR over environment items either way, and no per-scene set-up is needed
+        # result is the OR over environment items either way, and no per-scene set-up is needed.
+        # Each pair meets its own object first (the hand is around it: most collisions are
+        # there, ~20 % fewer poses left to ask the others), then the other objects
         reach = hand_reach_m(gripper)
-        for k in kept:
-            rec = records[k]
-            T_wo = drop.T_world_object[k]
-            near = np.linalg.norm(T0[:, :3, 3] - T_wo[:3, 3], axis=1) <= reach + bounding_radius(rec)
-            todo = np.flatnonzero(near & approach_free.any(axis=1))
-            if len(todo):
-                checker = object_checker(gripper, rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)
-                T_og = geo.invert(T_wo) @ T0[todo]
-                approach_free[todo] &= ~checker.grasp_collisions(T_og, angles, width[todo])
+        centre_dist = np.linalg.norm(T0[:, None, :3, 3] - drop.T_world_object[kept][None, :, :3, 3], axis=-1)  # (M,K)
+        for own_first in (True, False):
+            for new_k, k in enumerate(kept):
+                rec = records[k]
+                own = cat["object"] == new_k
+                near = (own if own_first else ~own) & (centre_dist[:, new_k] <= reach + bounding_radius(rec))
+                todo = np.flatnonzero(near & approach_free.any(axis=1))
+                if len(todo):
+                    checker = object_checker(gripper, rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)
+                    T_og = geo.invert(drop.T_world_object[k]) @ T0[todo]
+                    approach_free[todo] &= ~checker.grasp_collisions(T_og, angles, width[todo], poses=approach_free[todo])
     kind = assign_kinds(cat["label"], cat["tried"], approach_free, cat["good"])
     kind[cat["repaired"]] = KIND_REPAIRED
     keep = kind != 255
@@ -281,19 +287,19 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     }
 
 
-WALL_COVER_SPACING_M = 0.01  # the walls' pre-filter points: speed only, never the result
+WALL_COVER_SPACING_M = 0.01  # the walls' FCL fallback checker's points: built once, never read
 
 
 @lru_cache(maxsize=4)
-def wall_checker(gripper, tray_size_m: tuple):
+def wall_checker(gripper, tray_size_m: tuple) -> BoxChecker:
     """A checker holding the tray walls, built once per process: they are the same in every
-    scene, and as large flat boxes they are the costliest part of an environment to set up."""
+    scene. The walls are boxes aligned with the world's axes, so the hand's triangles meet them
+    directly (:class:`datagen.collision.boxes.BoxChecker`, plain FCL's answers)."""
     import mujoco
 
     model = mujoco.MjModel.from_xml_string(world(tray(tray_size_m)))
-    checker = HandCollisionChecker(gripper, cover_spacing_m=WALL_COVER_SPACING_M)
-    checker.set_environment(*tray_walls(model))
-    return checker
+    walls, transforms = tray_walls(model)
+    return BoxChecker(gripper, walls, transforms, fallback_cover_spacing_m=WALL_COVER_SPACING_M)
 
 
 _OBJECT_CHECKERS: dict = {}

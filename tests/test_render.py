@@ -134,3 +134,76 @@ def test_noise_dropout_lateral_and_determinism():
     again = add_depth_noise(depth, np.random.default_rng(1), axial_m=0.0, lateral_px=0.7, dropout=0.05)
     assert again.tobytes() == noisy.tobytes()
     assert np.all(add_depth_noise(np.zeros((8, 8), np.float32), rng) == 0)
+
+
+def test_depth_is_mujoco_renderers_bit_for_bit_with_cameras_sharing_the_gl_context(box_world):
+    """The camera's own read-back and linearisation give exactly what mujoco.Renderer's depth
+    mode gives (then the far plane as no return), also with two cameras on two models alive at
+    once in the process's one GL context, rendered in turn."""
+    import mujoco
+
+    model, data, cam = box_world
+    body = mjcf.floor(1.0) + '<geom type="sphere" pos="0.02 0.04 0.03" size="0.03"/>' + camera_xml(FOV)
+    model2 = mujoco.MjModel.from_xml_string(mjcf.world(body, offscreen=(W, H)))
+    data2 = mujoco.MjData(model2)
+    mujoco.mj_forward(model2, data2)
+    rng = np.random.default_rng(4)
+    poses = geo.sample_viewpoints(rng, 4, [0.0, 0.0, 0.0], (0.4, 0.7), (0.0, 60.0), 0.6)
+    with DepthCamera(model2, W, H, near_m=0.1, far_m=2.0) as cam2:
+        ours = [(cam.render(data, T), cam2.render(data2, T)) for T in poses]
+    for m, d, k in ((model, data, 0), (model2, data2, 1)):
+        cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "datagen_depth")
+        view = mujoco.MjvCamera()
+        view.type, view.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, cid
+        with mujoco.Renderer(m, height=H, width=W) as r:
+            r.enable_depth_rendering()
+            for f, T in enumerate(poses):
+                pos, xmat = opencv_to_mujoco(T)
+                d.cam_xpos[cid], d.cam_xmat[cid] = pos, xmat.ravel()
+                r.update_scene(d, camera=view)
+                ref = r.render().copy()
+                ref[ref >= 2.0 * 0.999] = 0.0
+                assert ref.dtype == ours[f][k].dtype == np.float32
+                assert (ref > 0).mean() > 0.5
+                np.testing.assert_array_equal(ours[f][k], ref)
+    for box_view, sphere_view in ours:  # the two cameras saw their own models
+        assert (box_view != sphere_view).sum() > 100
+    with pytest.raises(RuntimeError, match="after close"):
+        cam2.render(data2, poses[0])
+
+
+def _noise_reference(depth, rng, axial_m, lateral_px, dropout):
+    """The noise model written plainly: every pixel's shifted neighbour clipped at the edges."""
+    from scipy.special import ndtri
+
+    H, W = depth.shape
+    raw = rng.bytes(6 * H * W)
+    shifts = np.frombuffer(raw, dtype=np.uint8, count=2 * H * W).reshape(2, H, W)
+    levels = np.frombuffer(raw, dtype=np.uint16, offset=2 * H * W, count=2 * H * W).reshape(2, H, W)
+    out = depth.copy()
+    if lateral_px > 0:
+        table = np.rint(ndtri((np.arange(256) + 0.5) / 256.0) * lateral_px).astype(np.int32)
+        vv = np.clip(np.arange(H)[:, None] + table[shifts[1]], 0, H - 1)
+        uu = np.clip(np.arange(W)[None, :] + table[shifts[0]], 0, W - 1)
+        out = depth[vv, uu]
+    if axial_m > 0:
+        gauss = ndtri((np.arange(65536, dtype=np.float64) + 0.5) / 65536.0).astype(np.float32)
+        out = out + gauss[levels[0]] * (np.float32(axial_m) * out * out)
+    if dropout > 0:
+        out[levels[1] < np.uint16(min(65535, int(round(dropout * 65536))))] = 0.0
+    return np.fmax(out, 0.0)
+
+
+@pytest.mark.parametrize("shape", [(48, 64), (5, 7)])
+@pytest.mark.parametrize("params", [(0.0012, 0.5, 0.01), (0.003, 1.5, 0.2), (0.0, 0.5, 0.0), (0.002, 0.0, 0.05)])
+def test_noise_is_the_plain_models_bytes(shape, params):
+    """The lateral shifts unclipped away from the edges give the same bytes as clipping every
+    pixel (shifts of up to several pixels, images smaller than the shift reach included)."""
+    rng = np.random.default_rng(2)
+    depth = rng.uniform(0.3, 1.5, shape).astype(np.float32)
+    depth[rng.random(shape) < 0.1] = 0.0
+    got = add_depth_noise(depth, np.random.default_rng(9), *params)
+    ref = _noise_reference(depth, np.random.default_rng(9), *params)
+    assert got.dtype == ref.dtype == np.float32 and got.shape == shape
+    assert got.tobytes() == ref.tobytes()
+    assert (got != depth).mean() > 0.3
