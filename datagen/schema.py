@@ -49,6 +49,7 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
         ),
         "alt_label": ("(N,)", "bool", "the label under the comparison contact model"),
         "model_flip": ("(N,)", "bool", "tried under both contact models and the labels differ"),
+        "audited": ("(N,)", "bool", "the pair also ran under the comparison contact model (the audit sample)"),
     },
     # one group per scene: /<scene_id>/<name>
     "scenes": {

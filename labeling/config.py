@@ -75,6 +75,20 @@ class LabelConfig:
     # the model every candidate is also run under, to flag model-sensitive labels (none: skip)
     contact_model: str = "patch"
     compare_contact_model: str = "point"
+    # which pairs the comparison model runs on: audit (a random sample sized to measure the flip
+    # rate of the set to +- audit_margin at audit_confidence, :func:`labeling.schedule.audit_size`)
+    # | all (every pair, the rule before)
+    compare_sample: str = "audit"
+    audit_margin: float = bounded(0.02, gt=0, le=0.5)  # half-width of the flip rate's interval
+    audit_confidence: float = bounded(0.95, gt=0, le=0.999)
+    audit_flip_rate: float = bounded(0.5, gt=0, le=0.5)  # flip rate assumed when sizing (0.5: the worst case)
+    # Cost (labeling/schedule.py): stop a trial once its outcome is decided (the object fell out
+    # of the hand's reach, or the grasp axis turned at closing), checked every early_stop_check_s
+    # after the fingers closed; sequential: curtail (a pair's remaining trials are skipped once no
+    # outcome of them can change its label) | off (every trial runs)
+    early_stop: bool = True
+    early_stop_check_s: float = bounded(0.05, gt=0)
+    sequential: str = "curtail"
     # The world varies between trials 1..K-1 (trial 0 is nominal); ranges and their sources
     # in docs/dataset-format.md (labels)
     jitter_m: float = bounded(0.003, ge=0)  # translation, uniform in a ball of this radius
@@ -106,6 +120,10 @@ class LabelConfig:
             out.append(("label.support", f"must be touch or lift, got {self.support!r}"))
         if self.contact_model not in ("patch", "point"):
             out.append(("label.contact_model", f"must be patch or point, got {self.contact_model!r}"))
+        if self.compare_sample not in ("audit", "all"):
+            out.append(("label.compare_sample", f"must be audit or all, got {self.compare_sample!r}"))
+        if self.sequential not in ("curtail", "off"):
+            out.append(("label.sequential", f"must be curtail or off, got {self.sequential!r}"))
         if self.compare_contact_model not in ("patch", "point", "none"):
             out.append(("label.compare_contact_model", f"must be patch, point or none, got {self.compare_contact_model!r}"))
         if self.timestep_s > 0.005:

@@ -143,8 +143,41 @@ class GraspSim:
         mujoco.mj_getState(m, data, self.state0, self.spec_full)
         self._datas = [mujoco.MjData(m) for _ in range(max(1, self.threads))]
         self._const_data = mujoco.MjData(m)
+        self._hand_points(m, data)
         self._models: list = []
         self._rollout = None
+
+    def _hand_points(self, m, data) -> None:
+        """What the early stop's fall test needs (:meth:`fallen`): the hand's geoms as spheres
+        in the hand (grasp) frame, fingers fully open and fully closed (a finger between the two
+        lies on the segment joining them), and the object's bounding radius about its body
+        origin (the free joint's position)."""
+        import mujoco
+
+        hand = m.body("hand").id
+        geoms = np.flatnonzero(m.body_rootid[m.geom_bodyid] == hand)
+        centres = []
+        for opening in (self.gripper.max_opening_m, 0.0):
+            data.qpos[:] = m.qpos0
+            data.qpos[self.hand_qpos : self.hand_qpos + 7] = (0, 0, 0, 1, 0, 0, 0)
+            data.qpos[self.finger_qpos] = franka.hand_qpos(np.array([opening]))[0]
+            mujoco.mj_kinematics(m, data)
+            centres.append(data.geom_xpos[geoms].copy())
+        self.hand_geom_centres = np.concatenate(centres)  # (2G,3) hand frame (the hand at the origin)
+        self.hand_geom_radii = np.tile(m.geom_rbound[geoms], 2)
+        obj = np.flatnonzero(m.geom_bodyid == self.obj_body)
+        self.obj_radius = float((np.linalg.norm(m.geom_pos[obj], axis=1) + m.geom_rbound[obj]).max())
+
+    def hand_reach(self, tilt_rad: np.ndarray) -> np.ndarray:
+        """How far (m) any point of the hand can reach below its grasp centre (TCP) when its
+        approach axis is at most ``tilt_rad`` (B,) from straight down: over every hand geom's
+        bounding sphere (centre c, radius r), max over tilts phi <= tilt of
+        c_z cos(phi) + |c_xy| sin(phi) + r = |c| cos(phi - alpha) + r, alpha = atan2(|c_xy|, c_z)."""
+        c, r = self.hand_geom_centres, self.hand_geom_radii
+        norm = np.linalg.norm(c, axis=1)
+        alpha = np.arctan2(np.linalg.norm(c[:, :2], axis=1), c[:, 2])
+        phi = np.clip(alpha[None, :], 0.0, np.asarray(tilt_rad, float)[:, None])
+        return (norm[None, :] * np.cos(phi - alpha[None, :]) + r[None, :]).max(axis=1)
 
     def close(self) -> None:
         if self._rollout is not None:
@@ -191,17 +224,27 @@ class GraspSim:
         u[:, :, c["mocap_pos"] : c["mocap_pos"] + 3] = pos
         u[:, :, c["mocap_quat"] : c["mocap_quat"] + 4] = quat
         prof = dict(prof, support_steps=held.sum(axis=1), axis_obj=trials.T_obj_grasp[:, :3, 1].copy())
+        # for the early stop's fall test: the lowest the grasp centre is commanded to go from
+        # each sample on, and the largest tilt of the approach axis from straight down
+        prof["tcp_z_min_after"] = np.minimum.accumulate(pos_d[:, ::-1, 2], axis=1)[:, ::-1]
+        down = -geo.quat_to_mat(geo.quat_or_identity(quat_d))[..., 2, 2]  # cos of the tilt, (B,S+1)
+        prof["tilt_max_rad"] = np.arccos(np.clip(down.min(axis=1), -1.0, 1.0))
         return x0, u, prof
 
     # ---------------------------------------------------------------- running
-    def run(self, trials: Trials, motion: LabelConfig | None = None, criterion: LabelConfig | None = None) -> Results:
+    def run(
+        self, trials: Trials, motion: LabelConfig | None = None, criterion: LabelConfig | None = None, early_stop: bool = False
+    ) -> Results:
         """Simulate every trial; batches bounded by :data:`MAX_BATCH_STEPS`. Success is judged by
-        ``criterion``'s min_finger_gap_m, max_slip_m and max_turn_deg (default: ``motion``'s)."""
+        ``criterion``'s min_finger_gap_m, max_slip_m and max_turn_deg (default: ``motion``'s).
+        ``early_stop``: each trial stops as soon as its outcome is decided (:meth:`run_early`)."""
         motion = LabelConfig() if motion is None else motion
         criterion = motion if criterion is None else criterion
         S = trial_steps(motion, self.settings.timestep_s)
         batch = max(1, MAX_BATCH_STEPS // S)
-        parts = [self._run_batch(trials.take(slice(i, i + batch)), motion, criterion) for i in range(0, len(trials), batch)]
+        parts = [
+            self._run_batch(trials.take(slice(i, i + batch)), motion, criterion, early_stop) for i in range(0, len(trials), batch)
+        ]
         if not parts:
             e = np.zeros(0)
             return Results(e.astype(bool), e.astype(bool), e, e, e)
@@ -229,9 +272,73 @@ class GraspSim:
                 mujoco.mj_setConst(mdl, self._const_data)
         return models
 
-    def _run_batch(self, trials: Trials, motion: LabelConfig, criterion: LabelConfig) -> Results:
+    def _run_batch(self, trials: Trials, motion: LabelConfig, criterion: LabelConfig, early_stop: bool) -> Results:
         x0, u, prof = self.inputs(trials, motion)
+        if early_stop:
+            return self.run_early(x0, u, prof, self._models_for(trials), criterion, motion.early_stop_check_s)
         return self.evaluate(self.simulate(x0, u, self._models_for(trials)), prof, criterion)
+
+    def run_early(self, x0, u, prof: dict, models: list, criterion: LabelConfig, check_s: float) -> Results:
+        """Roll out in chunks and drop the trials whose outcome is decided between chunks.
+
+        The first chunk ends with the closing (the turn is then known); then every ``check_s``.
+        A trial stops when (1) it is invalid (a MuJoCo warning stalled its clock, or a
+        non-finite state), (2) the grasp axis turned ``criterion.max_turn_deg`` or more while
+        the fingers closed (the turn is judged at the end of closing only, so this is the full
+        trial's verdict), or (3) the object has fallen out of the hand's reach
+        (:meth:`fallen`): from then on it falls freely and the full trial would fail on slip.
+        A success is never decided early: the shake is the last phase, so a held object is
+        held only at its end. The verdict of a stopped trial is that of the full trial (a
+        fallen one fails whatever its gap and slip at the stop, which are the ones reported). ``Results.steps`` counts the steps simulated."""
+        dt = self.settings.timestep_s
+        na, nc, _, _ = prof["steps"]
+        B, S = u.shape[0], u.shape[1]
+        nq = self.model.nq
+        k0 = max(na + nc, 1)
+        check = max(1, int(round(check_s / dt)))
+        bounds = sorted({min(k0, S), *range(k0 + check, S, check), S})
+        state = np.array(x0, dtype=np.float64, copy=True)
+        snap = {k: np.zeros((B, nq)) for k in ("approach_end", "close_end")}
+        finite = np.ones(B, bool)
+        steps = np.zeros(B, np.int64)
+        fallen = np.zeros(B, bool)
+        alive = np.arange(B)
+        start = 0
+        for b in bounds:
+            if not len(alive) or b <= start:
+                continue
+            seg = self.simulate(state[alive], u[alive, start:b], [models[i] for i in alive])
+            fin = np.isfinite(seg).all(axis=(1, 2))
+            finite[alive] &= fin
+            for key, k in (("approach_end", max(na - 1, 0)), ("close_end", k0 - 1)):
+                if start <= k < b:
+                    snap[key][alive] = np.nan_to_num(seg[:, k - start, 1 : 1 + nq])
+            last = seg[:, -1]
+            state[alive], steps[alive] = last, b
+            done = ~fin | (np.abs(last[:, 0] - self.state0[0] - b * dt) >= 0.5 * dt)
+            if b >= k0 and b < S:
+                turn = self._turn(snap["approach_end"][alive], snap["close_end"][alive], prof["axis_obj"][alive])
+                fell = self.fallen(np.nan_to_num(last), prof, alive, b)
+                fallen[alive] = fell
+                done |= (turn >= criterion.max_turn_deg) | fell
+            alive = alive[~done]
+            start = b
+        snap["end"] = np.nan_to_num(state[:, 1 : 1 + nq])
+        return self._judge(snap, finite, state[:, 0], steps, prof, criterion, fallen)
+
+    def fallen(self, state: np.ndarray, prof: dict, rows: np.ndarray, k: int, margin_m: float = 0.005) -> np.ndarray:
+        """Trials ``rows`` whose object, in ``state`` (n,nstate) after step ``k``, can never touch
+        the hand again: it moves down or not at all, and its highest point (body origin + its
+        bounding radius) lies below the lowest point any hand geom can reach for the rest of
+        the trial (the lowest commanded grasp centre from step ``k`` on, less the hand's reach
+        below it at the trial's largest tilt, :meth:`hand_reach`), with ``margin_m`` for the
+        weld's tracking. Free of contact (and of the support, which ends before the lift),
+        the object then only accelerates downwards, so it stays out of reach."""
+        nq = self.model.nq
+        z = state[:, 1 + self.obj_qpos + 2]
+        vz = state[:, 1 + nq + self.obj_dof + 2]
+        lowest_hand = prof["tcp_z_min_after"][rows, k] - self.hand_reach(prof["tilt_max_rad"][rows] + np.deg2rad(2.0))
+        return (vz <= 0.0) & (z + self.obj_radius + margin_m < lowest_hand)
 
     def simulate(self, x0: np.ndarray, u: np.ndarray, models: list) -> np.ndarray:
         """Roll out initial states x0 (B,nstate) under controls u (B,S,ncontrol) with one model
@@ -246,14 +353,34 @@ class GraspSim:
 
     def evaluate(self, state: np.ndarray, prof: dict, criterion: LabelConfig) -> Results:
         """Success/validity from the rollout states (B,S,nstate) by the label section ``criterion``."""
-        dt = self.settings.timestep_s
         na, nc, nl, ns = prof["steps"]
-        S = state.shape[1]
+        B, S = state.shape[0], state.shape[1]
         finite = np.isfinite(state).all(axis=(1, 2))
-        # rollout stops a trajectory at its first warning and repeats that state: time stalls
-        valid = finite & (np.abs(state[:, -1, 0] - self.state0[0] - S * dt) < 0.5 * dt)
         qpos = np.nan_to_num(state[:, :, 1 : 1 + self.model.nq])
-        close_end, end = qpos[:, na + nc - 1], qpos[:, -1]
+        snap = {"approach_end": qpos[:, max(na - 1, 0)], "close_end": qpos[:, na + nc - 1], "end": qpos[:, -1]}
+        return self._judge(snap, finite, state[:, -1, 0], np.full(B, S, np.int64), prof, criterion)
+
+    def _turn(self, approach_end: np.ndarray, close_end: np.ndarray, axis_obj: np.ndarray) -> np.ndarray:
+        """How far (deg) the grasp axis turned in the hand from the end of the approach (before
+        the fingers move) to the end of closing; the axis has no sign (a half turn about z maps
+        the hand onto itself)."""
+
+        def axis_in_hand(q):
+            R_h = geo.quat_to_mat(geo.quat_or_identity(q[:, self.hand_qpos + 3 : self.hand_qpos + 7]))
+            R_o = geo.quat_to_mat(geo.quat_or_identity(q[:, self.obj_qpos + 3 : self.obj_qpos + 7]))
+            return np.einsum("bji,bjk,bk->bi", R_h, R_o, axis_obj)
+
+        c = np.abs(np.sum(axis_in_hand(approach_end) * axis_in_hand(close_end), -1))
+        return np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
+
+    def _judge(self, snap: dict, finite, time_end, steps, prof: dict, criterion: LabelConfig, fallen=None) -> Results:
+        """The verdict from qpos snapshots (B,nq) at the end of the approach, of closing and of
+        the trial (or its stop), the final clock and the steps each trial ran; ``fallen`` (B,)
+        trials stopped because the object fell out of reach (a failure, whatever the snapshot)."""
+        dt = self.settings.timestep_s
+        # rollout stops a trajectory at its first warning and repeats that state: time stalls
+        valid = finite & (np.abs(time_end - self.state0[0] - steps * dt) < 0.5 * dt)
+        close_end, end = snap["close_end"], snap["end"]
 
         def corners_in_hand(q):
             p_h, q_h = q[:, self.hand_qpos : self.hand_qpos + 3], q[:, self.hand_qpos + 3 : self.hand_qpos + 7]
@@ -264,20 +391,20 @@ class GraspSim:
 
         slip = np.linalg.norm(corners_in_hand(end) - corners_in_hand(close_end), axis=-1).max(-1)
         gap = end[:, self.finger_qpos].sum(-1)
-        turn = np.zeros(len(state))
+        turn = np.zeros(len(end))
         if "axis_obj" in prof:
-
-            def axis_in_hand(q):
-                R_h = geo.quat_to_mat(geo.quat_or_identity(q[:, self.hand_qpos + 3 : self.hand_qpos + 7]))
-                R_o = geo.quat_to_mat(geo.quat_or_identity(q[:, self.obj_qpos + 3 : self.obj_qpos + 7]))
-                return np.einsum("bji,bjk,bk->bi", R_h, R_o, prof["axis_obj"])
-
-            # before the fingers move (end of the approach) against the end of closing; the
-            # axis has no sign (a half turn about z maps the hand onto itself)
-            c = np.abs(np.sum(axis_in_hand(qpos[:, max(na - 1, 0)]) * axis_in_hand(close_end), -1))
-            turn = np.degrees(np.arccos(np.clip(c, 0.0, 1.0)))
+            turn = self._turn(snap["approach_end"], close_end, prof["axis_obj"])
         success = valid & (gap > criterion.min_finger_gap_m) & (slip < criterion.max_slip_m) & (turn < criterion.max_turn_deg)
-        return Results(valid, success, np.where(valid, gap, np.nan), np.where(valid, slip, np.nan), np.where(valid, turn, np.nan))
+        if fallen is not None:
+            success &= ~fallen
+        return Results(
+            valid,
+            success,
+            np.where(valid, gap, np.nan),
+            np.where(valid, slip, np.nan),
+            np.where(valid, turn, np.nan),
+            steps=np.asarray(steps, np.int64),
+        )
 
     # ---------------------------------------------------------------- measurement
     def rollout_limit(self, trials: Trials, motion: LabelConfig | None = None, repeats: int = 1) -> tuple[float, int]:

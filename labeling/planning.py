@@ -6,7 +6,7 @@ trial itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -215,3 +215,20 @@ def plan_trials(analysis: dict, label, gripper: Gripper, clearance_m: float, rng
         stratum,
         np.array([len(p) for p in pools], np.int64),
     )
+
+
+def redraw_world(plan: Plan, label: LabelConfig, rng: np.random.Generator, rec=None) -> Plan:
+    """The same candidates (pairs, angles, grasp frames, openings) with the world drawn afresh
+    from ``rng`` (:func:`variation_trials`): the label's reproducibility under independent world
+    draws. ``rec`` as in :func:`plan_trials` (without it: the nominal density, extents from the
+    grasp centres)."""
+    K = int(plan.per_candidate)
+    tr = plan.trials
+    T, opening, width = tr.T_obj_grasp[::K], tr.opening_m[::K], tr.width_m[::K]
+    if rec is not None:
+        density0, extents = float(rec.density_kg_m3), rec.extents_m
+    else:
+        density0 = nominal_density(label)
+        c = T[:, :3, 3] if len(T) else np.zeros((1, 3))
+        extents = c.max(0) - c.min(0)
+    return replace(plan, trials=variation_trials(label, rng, T, opening, width, K, density0, extents))

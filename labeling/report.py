@@ -66,6 +66,8 @@ def collect(paths, threshold: float) -> dict:
                 "antipodal": f["antipodal"] if "antipodal" in f else np.full(N, np.nan),
                 "stratum": f["stratum"] if "stratum" in f else np.full(N, 255, np.uint8),
                 "model_flip": f["model_flip"] if "model_flip" in f else None,  # noqa: SIM401 (a Record has no get)
+                # the flip rate's pairs: the audit sample (every tried pair in files before it)
+                "audited": f["audited"] if "audited" in f else tried,  # noqa: SIM401
                 "quality_best": f["quality_best"] if "quality_best" in f else None,  # noqa: SIM401
                 "cand_n": int((trials > 0).sum()),
                 "cand_fail": int(((trials > 0) & (success < threshold * np.maximum(trials, 1))).sum()),
@@ -105,6 +107,7 @@ def tables(data: dict, threshold: float, min_candidates: int = 20, min_share: fl
     }
     flips = [d["model_flip"] for d in data.values() if d["model_flip"] is not None]
     flip_n = int(sum(int((d["model_flip"] & d["tried"]).sum()) for d in data.values() if d["model_flip"] is not None))
+    flip_of = int(sum(int((d["audited"] & d["tried"]).sum()) for d in data.values() if d["model_flip"] is not None))
     pooled = [d for d in data.values() if d["quality_best"] is not None]
     pooled_changes = int(
         sum(int((d["tried"] & ((np.nan_to_num(d["quality_best"], nan=-1) >= threshold) != d["label"])).sum()) for d in pooled)
@@ -147,7 +150,7 @@ def tables(data: dict, threshold: float, min_candidates: int = 20, min_share: fl
         "by_antipodal": bins,
         "quality_hist": {"edges": [round(e, 3) for e in edges.tolist()], "counts": hist.tolist()},
         "confusion": confusion,
-        "model_flips": rate(flip_n, int(tried.sum())) if flips else None,
+        "model_flips": rate(flip_n, flip_of) if flips else None,
         "best_angle_rule_changes": rate(pooled_changes, int(sum(int(d["tried"].sum()) for d in pooled))),
         "targets": {
             "candidate_fail_share_min": 0.25,

@@ -156,11 +156,32 @@ class Results:
     gap_m: np.ndarray
     slip_m: np.ndarray
     turn_deg: np.ndarray | None = None
+    steps: np.ndarray | None = None  # (B,) int64 time steps simulated (fewer where stopped early)
+    ran: np.ndarray | None = None  # (B,) bool the trial was run (False: skipped by the sequential rule)
 
     def __post_init__(self):
         if self.turn_deg is None:
             self.turn_deg = np.zeros(len(self.valid))
+        if self.steps is None:
+            self.steps = np.zeros(len(self.valid), np.int64)
+        if self.ran is None:
+            self.ran = np.ones(len(self.valid), bool)
+
+    FIELDS = ("valid", "success", "gap_m", "slip_m", "turn_deg", "steps", "ran")
 
     @classmethod
     def concat(cls, parts: list[Results]) -> Results:
-        return cls(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("valid", "success", "gap_m", "slip_m", "turn_deg")))
+        return cls(*(np.concatenate([getattr(p, k) for p in parts]) for k in cls.FIELDS))
+
+    @classmethod
+    def skipped(cls, n: int) -> Results:
+        """``n`` trials not run: neither valid nor a success, no steps."""
+        e = np.full(n, np.nan)
+        return cls(np.zeros(n, bool), np.zeros(n, bool), e, e.copy(), e.copy(), np.zeros(n, np.int64), np.zeros(n, bool))
+
+    def scatter(self, n: int, rows: np.ndarray, into: Results | None = None) -> Results:
+        """These results placed at ``rows`` of ``n`` trials (the others from ``into``, or skipped)."""
+        out = Results.skipped(n) if into is None else Results(*(getattr(into, k).copy() for k in Results.FIELDS))
+        for k in Results.FIELDS:
+            getattr(out, k)[rows] = getattr(self, k)
+        return out

@@ -31,6 +31,7 @@ from datagen.schema import SchemaError
 from datagen.units import OutputLock, SkipUnit, Summary, Unit, run_stage, unit_seed, write_json_atomic
 from labeling import physics
 from labeling import report as card
+from labeling import schedule
 from labeling.labels import aggregate
 from labeling.planning import STRATA, plan_trials
 from labeling.trials import ContactModel, trial_steps
@@ -39,7 +40,7 @@ log = logs.get(__name__)
 
 STAGE = "label"
 # datasets this stage writes (never copied)
-OWN = ("physics", "quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip")
+OWN = ("physics", "quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip", "audited")
 
 
 def list_units(cfg) -> list[Unit]:
@@ -48,7 +49,11 @@ def list_units(cfg) -> list[Unit]:
     records = load_catalog(meshes_dir(cfg))
     adir, ldir = analysis_dir(cfg), labels_dir(cfg)
     return [
-        Unit(id=r.id, output=str(ldir / f"{r.id}.h5"), payload={"object_dir": str(r.dir), "analysis": str(adir / f"{r.id}.h5")})
+        Unit(
+            id=r.id,
+            output=str(ldir / f"{r.id}.h5"),
+            payload={"object_dir": str(r.dir), "analysis": str(adir / f"{r.id}.h5"), "set_objects": len(records)},
+        )
         for r in records
     ]
 
@@ -90,20 +95,25 @@ def process(unit: Unit, cfg, rng) -> dict:
     models = [lab.contact_model] + (
         [lab.compare_contact_model] if lab.compare_contact_model not in ("none", lab.contact_model) else []
     )
+    # the comparison model on an audit sample of pairs (drawn after the plan, from the unit's stream)
+    audit_n = schedule.audit_pairs(lab, int(unit.payload.get("set_objects", 1)))
+    audit = schedule.audit_candidates(plan, audit_n, rng) if len(models) > 1 else None
     results, sim_s, cpu_s = [], 0.0, 0.0
-    for name in models:
+    for i, name in enumerate(models):
         t_sim, c_sim = time.perf_counter(), time.process_time()
         try:
             sim = physics.GraspSim(rec, gripper, cfg.gripper.grip_force_n, lab, threads=lab.threads, contact=ContactModel(name))
         except ValueError as e:  # MuJoCo's compile error: a hull it cannot use
             raise SkipUnit(f"{rec.id}: MuJoCo cannot build the object's model from {rec.dir}: {e}") from None
         with sim:
-            results.append(sim.run(plan.trials, motion, criterion))
+            results.append(schedule.run_plan(sim, plan, lab, motion, criterion, candidates=None if i == 0 else audit))
         sim_s, cpu_s = sim_s + time.perf_counter() - t_sim, cpu_s + time.process_time() - c_sim
     agg = aggregate(plan, results[0], (N, A), lab.quality_threshold, alt=results[1] if len(results) > 1 else None)
+    ran = [int(r.ran.sum()) for r in results]
+    steps = int(sum(int(r.steps.sum()) for r in results))
     results = results[0]
 
-    n_trials = len(plan.trials)
+    n_trials = ran[0]
     n_valid = int(results.valid.sum())
     n_succ = int(results.success.sum())
     tried = agg["tried"]
@@ -115,9 +125,12 @@ def process(unit: Unit, cfg, rng) -> dict:
         "candidates_tried": int(len(plan.pair)),
         "candidates_all": plan.candidates_all,
         "trials_per_candidate": int(plan.per_candidate),
+        "trials_planned": int(len(plan.trials)),
         "trials_run": n_trials,
         "trials_valid": n_valid,
-        "trials_simulated": n_trials * len(models),
+        "trials_simulated": int(sum(ran)),
+        "steps_simulated": steps,
+        "pairs_audited": int(agg["audited"].sum()) if "audited" in agg else 0,
         "trials_invalid": n_trials - n_valid,
         "trials_success": n_succ,
         "success_rate": float(n_succ / n_valid) if n_valid else None,
@@ -132,8 +145,9 @@ def process(unit: Unit, cfg, rng) -> dict:
         # CPU seconds of the simulation (the per-core rate; wall time grows with contention)
         "sim_seconds": round(sim_s, 4),
         "sim_cpu_seconds": round(cpu_s, 4),
-        "trials_per_cpu_s": round(n_trials * len(models) / cpu_s, 2) if cpu_s > 0 else 0.0,
-        "steps_per_trial": trial_steps(motion, lab.timestep_s),
+        "trials_per_cpu_s": round(sum(ran) / cpu_s, 2) if cpu_s > 0 else 0.0,
+        "steps_per_trial": round(steps / sum(ran), 1) if sum(ran) else float(trial_steps(motion, lab.timestep_s)),
+        "steps_per_full_trial": trial_steps(motion, lab.timestep_s),
     }
     own = {
         **{
@@ -141,7 +155,11 @@ def process(unit: Unit, cfg, rng) -> dict:
             for k in ("trials", "success", "invalid", "angle_quality", "alt_trials", "alt_success", "angle_flip")
             if k in agg
         },
-        **{k: agg[k] for k in ("quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip") if k in agg},
+        **{
+            k: agg[k]
+            for k in ("quality", "label", "tried", "stratum", "quality_best", "alt_label", "model_flip", "audited")
+            if k in agg
+        },
     }
     labels.write(
         unit.output,
@@ -158,6 +176,10 @@ def process(unit: Unit, cfg, rng) -> dict:
             support=lab.support,
             contact_model=lab.contact_model,
             compare_contact_model=lab.compare_contact_model,
+            compare_sample=lab.compare_sample,
+            audit_pairs_per_object=audit_n if len(models) > 1 else 0,
+            early_stop=bool(lab.early_stop),
+            sequential=lab.sequential,
             **{k: (np.nan if v is None else v) for k, v in stats.items() if not isinstance(v, (dict, list))},
         ),
     )
@@ -166,7 +188,7 @@ def process(unit: Unit, cfg, rng) -> dict:
     return {
         k: v
         for k, v in stats.items()
-        if k not in ("success_rate", "trials_per_cpu_s", "steps_per_trial", "trials_per_candidate")
+        if k not in ("success_rate", "trials_per_cpu_s", "steps_per_trial", "steps_per_full_trial", "trials_per_candidate")
         and isinstance(v, (int, float))
     }
 
@@ -206,6 +228,9 @@ def set_summary(cfg, units: list[Unit]) -> dict:
             "pairs_eligible",
             "negatives",
             "trials_simulated",
+            "trials_planned",
+            "steps_simulated",
+            "pairs_audited",
         )
     }
     sim_s = float(sum(o["sim_seconds"] for o in objects.values()))
@@ -213,10 +238,11 @@ def set_summary(cfg, units: list[Unit]) -> dict:
     # every simulated trial (both contact models) over the simulation's CPU time
     simulated = tot["trials_simulated"] or tot["trials_run"]
     rate = simulated / cpu_s if cpu_s > 0 and simulated else None
-    n_models = simulated / tot["trials_run"] if tot["trials_run"] else 1.0
+    # trials spent per tried candidate (both contact models, the sequential rule, the audit)
+    per_candidate = simulated / tot["candidates_tried"] if tot["candidates_tried"] else cfg.label.trials
     scale = len(units) / max(len(objects), 1)
     budget_trials = simulated * scale
-    full_trials = tot["candidates_all"] * cfg.label.trials * scale * n_models
+    full_trials = tot["candidates_all"] * per_candidate * scale
 
     def core_hours(n):
         return round(n / rate / 3600.0, 4) if rate else None
@@ -229,8 +255,11 @@ def set_summary(cfg, units: list[Unit]) -> dict:
             "pairs_per_object": cfg.label.pairs_per_object,
             "angles_per_pair": cfg.label.angles_per_pair,
             "trials": cfg.label.trials,
-            "steps_per_trial": next(iter(objects.values()))["steps_per_trial"] if objects else None,
+            "steps_per_trial": round(tot["steps_simulated"] / simulated, 1) if tot["steps_simulated"] and simulated else None,
             "timestep_s": cfg.label.timestep_s,
+            "early_stop": cfg.label.early_stop,
+            "sequential": cfg.label.sequential,
+            "compare_sample": cfg.label.compare_sample,
         },
         "totals": {
             **tot,
