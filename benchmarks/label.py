@@ -121,7 +121,11 @@ def label_objects(objs, lab, cfg, gripper, audit_objects, limit_trials=0, second
                     m = min(limit_trials, len(plan.trials))
                     sub = plan.trials.take(np.linspace(0, len(plan.trials) - 1, m).astype(int))
                     lim, _ = sim.rollout_limit(sub, lab)
-                    tot["limit_s"] += int(res[name].ran.sum()) * (res[name].steps[res[name].ran].mean() / ltrials.trial_steps(lab, lab.timestep_s)) / lim
+                    tot["limit_s"] += (
+                        int(res[name].ran.sum())
+                        * (res[name].steps[res[name].ran].mean() / ltrials.trial_steps(lab, lab.timestep_s))
+                        / lim
+                    )
                     tot["limit_n"] += m
         main, alt = res[lab.contact_model], res[lab.compare_contact_model]
         tot["trials"] += int(main.ran.sum() + alt.ran.sum())
@@ -133,7 +137,11 @@ def label_objects(objs, lab, cfg, gripper, audit_objects, limit_trials=0, second
             with ph.GraspSim(rec, gripper, cfg.gripper.grip_force_n, lab, contact=ltrials.ContactModel(lab.contact_model)) as sim:
                 o["agg_b"] = llabels.aggregate(plan_b, schedule.run_plan(sim, plan_b, lab), (N, A), lab.quality_threshold)
         out.append(o)
-        print(f"label benchmark: {rec.id} labelled ({lab.sequential}, early stop {lab.early_stop}, compare {lab.compare_sample})", file=sys.stderr, flush=True)
+        print(
+            f"label benchmark: {rec.id} labelled ({lab.sequential}, early stop {lab.early_stop}, compare {lab.compare_sample})",
+            file=sys.stderr,
+            flush=True,
+        )
     return out, tot
 
 
@@ -196,7 +204,9 @@ def compare(args, objs, cfg, gripper):
         o, n = old_recs[i], new_recs[i]
         pairs = np.array([p for j, p, _ in chosen if j == i])
         cand = np.isin(o["plan"].pair, pairs)
-        with ph.GraspSim(o["rec"], gripper, cfg.gripper.grip_force_n, ref, contact=ltrials.ContactModel(lab.contact_model)) as sim:
+        with ph.GraspSim(
+            o["rec"], gripper, cfg.gripper.grip_force_n, ref, contact=ltrials.ContactModel(lab.contact_model)
+        ) as sim:
             r = schedule.run_plan(sim, o["plan"], ref, candidates=cand)
         v = np.bincount(o["plan"].pair[cand].repeat(K), weights=r.valid.reshape(-1, K)[cand].ravel(), minlength=o["N"])
         s = np.bincount(o["plan"].pair[cand].repeat(K), weights=r.success.reshape(-1, K)[cand].ravel(), minlength=o["N"])
@@ -211,7 +221,7 @@ def compare(args, objs, cfg, gripper):
         return {"positive": rate(int((fl & rl).sum()), int(rl.sum())), "negative": rate(int((~fl & ~rl).sum()), int((~rl).sum()))}
 
     # the new rule against the full budget on the same draws (plan and world of the first seed)
-    same_pair = same_cand = n_pair = n_cand = same_trial = n_trial = 0
+    same_cand = n_cand = same_trial = n_trial = 0
     pos_old = pos_same = neg_old = neg_same = 0
     for o, n in zip(old_recs, new_recs, strict=True):
         t = o["agg"]["tried"] & n["agg"]["tried"]
@@ -241,7 +251,8 @@ def compare(args, objs, cfg, gripper):
         "before": {**b, "reproducibility_by_class": runs["before"][2], "agreement_by_class": agreement(ol)},
         "new": {**nw, "reproducibility_by_class": runs["new"][2], "agreement_by_class": agreement(nl)},
         "ratio_new_to_before": {
-            k: round(nw[k] / b[k], 3) if b[k] and nw[k] else None for k in ("labels_per_core_s", "trials_per_core_s", "steps_per_trial")
+            k: round(nw[k] / b[k], 3) if b[k] and nw[k] else None
+            for k in ("labels_per_core_s", "trials_per_core_s", "steps_per_trial")
         },
         "new_vs_full_budget": {
             "pair_label_same_positive": rate(pos_same, pos_old),
@@ -396,7 +407,9 @@ def main() -> None:
             "cpu_seconds": round(c_ref, 1),
         },
         "protocols": {
-            "compared": "weight from touch (stage) vs from lift, same candidates and trials" if args.protocols else "not run (--protocols)",
+            "compared": "weight from touch (stage) vs from lift, same candidates and trials"
+            if args.protocols
+            else "not run (--protocols)",
             "labels_differ": rate(int((fl != ll).sum()), int(len(fl))) if ll is not None else rate(0, 0),
             "positive_touch": int(fl.sum()),
             "positive_lift": int(ll.sum()) if ll is not None else 0,

@@ -45,7 +45,9 @@ def audit_size(population: int, margin: float, confidence: float, flip_rate: flo
     if population <= 0:
         return 0
     if not (0 < margin <= 0.5 and 0 < confidence < 1 and 0 < flip_rate <= 0.5):
-        raise ValueError(f"audit size needs margin in (0, 0.5], confidence in (0, 1), flip rate in (0, 0.5]; got {margin}, {confidence}, {flip_rate}")
+        raise ValueError(
+            f"audit size needs margin in (0, 0.5], confidence in (0, 1), flip rate in (0, 0.5]; got {margin}, {confidence}, {flip_rate}"
+        )
     z = NormalDist().inv_cdf(0.5 + 0.5 * confidence)
     n0 = z * z * flip_rate * (1.0 - flip_rate) / (margin * margin)
     n = n0 / (1.0 + (n0 - 1.0) / population)
@@ -58,7 +60,9 @@ def audit_pairs(label: LabelConfig, objects: int) -> int:
     ``label.compare_sample`` is ``all``)."""
     if label.compare_sample == "all":
         return int(label.pairs_per_object)
-    n = audit_size(max(int(objects), 1) * int(label.pairs_per_object), label.audit_margin, label.audit_confidence, label.audit_flip_rate)
+    n = audit_size(
+        max(int(objects), 1) * int(label.pairs_per_object), label.audit_margin, label.audit_confidence, label.audit_flip_rate
+    )
     return int(math.ceil(n / max(int(objects), 1)))
 
 
@@ -82,7 +86,9 @@ def settled(success: np.ndarray, valid: np.ndarray, remaining: np.ndarray, thres
     return (m <= 0) | pos | neg
 
 
-def run_plan(sim, plan: Plan, label: LabelConfig, motion: LabelConfig | None = None, criterion: LabelConfig | None = None, candidates=None) -> Results:
+def run_plan(
+    sim, plan: Plan, label: LabelConfig, motion: LabelConfig | None = None, criterion: LabelConfig | None = None, candidates=None
+) -> Results:
     """Run the plan's trials (of the ``candidates`` (C,) bool, default all) on ``sim`` (a
     :class:`labeling.physics.GraspSim`) under ``label.sequential`` and ``label.early_stop``.
     Returns one row per planned trial (C*K, candidate-major); trials not run have

@@ -81,7 +81,7 @@ def check_label(o):
     number(o["trials"], 1, True)
     number(o["limit_trials_timed"], 1, True)
     number(o["pairs_labelled"], 1, True)
-    number(o["steps_per_trial"], 1, True)
+    number(o["steps_per_trial"], 1)  # the mean over the simulated trials (early stops end sooner)
     assert o["candidates"] == rate(o["candidate_fail_share"])["n"]
     assert isinstance(o["objects_below_min_class_share"], list)
     ref = o["reference"]
@@ -97,10 +97,39 @@ def check_label(o):
     assert rate(p["labels_differ"])["n"] == ref["candidates"]
     number(p["positive_touch"], 0, True)
     number(p["positive_lift"], 0, True)
-    assert rate(o["contact_models"]["pair_labels_flip"])["n"] == o["pairs_labelled"]
+    # the flip rate is measured on the audit sample (at the smoke size every pair)
+    assert 0 < rate(o["contact_models"]["pair_labels_flip"])["n"] <= o["pairs_labelled"]
     assert o["contact_models"]["compared"] == "patch vs point"
     assert set(o["targets"]) >= {"candidate_fail_share", "agreement_per_class", "ratio_to_limit"}
     positive(o["wall_s"])
+
+
+def test_label_compare_smoke(tmp_path):
+    """``benchmarks/label.py --compare``: the rule before and the defaults side by side in one
+    line (cost, agreement with the fine reference, reproducibility under a second seed, the flip
+    rate, the new rule against the full budget)."""
+    o = one_json_line(run_script("benchmarks/label.py", ["--smoke", "--compare"], tmp_path))
+    assert o["benchmark"] == "label" and o["mode"] == "compare" and o["smoke"] is True and o["objects"] == 2
+    ref = o["reference"]
+    assert (ref["timestep_s"], ref["iterations"]) == (0.001, 100)
+    assert ref["reference_positives"] + ref["reference_negatives"] == ref["pairs"] > 0
+    for key in ("before", "new"):
+        r = o[key]
+        for k in ("labels_per_core_s", "trials_per_core_s", "steps_per_trial", "cpu_s"):
+            positive(r[k])
+        number(r["trials"], 1, True)
+        assert rate(r["agreement_by_class"]["positive"])["n"] == ref["reference_positives"]
+        assert rate(r["agreement_by_class"]["negative"])["n"] == ref["reference_negatives"]
+        for cls in ("positive", "negative"):
+            rate(r["reproducibility_by_class"][cls])
+        assert rate(r["flip_rate"])["n"] == r["pairs_audited"] <= r["pairs_labelled"]
+    assert o["before"]["steps_per_trial"] == 825.0 and o["new"]["steps_per_trial"] <= 825.0
+    assert o["new"]["trials"] < o["before"]["trials"]
+    for k in ("labels_per_core_s", "trials_per_core_s", "steps_per_trial"):
+        assert o["ratio_new_to_before"][k] == pytest.approx(o["new"][k] / o["before"][k], abs=2e-3)
+    for k in ("pair_label_same_positive", "pair_label_same_negative", "candidate_label_same", "trial_outcome_same"):
+        rate(o["new_vs_full_budget"][k])
+    assert len(o["load_average"]) == 3
 
 
 def check_analyze(o):

@@ -29,9 +29,8 @@ from datagen.formats import analysis, labels
 from datagen.paths import analysis_dir, labels_dir, meshes_dir
 from datagen.schema import SchemaError
 from datagen.units import OutputLock, SkipUnit, Summary, Unit, run_stage, unit_seed, write_json_atomic
-from labeling import physics
+from labeling import physics, schedule
 from labeling import report as card
-from labeling import schedule
 from labeling.labels import aggregate
 from labeling.planning import STRATA, plan_trials
 from labeling.trials import ContactModel, trial_steps
