@@ -43,6 +43,11 @@ closed (an object squeezed round into another pair was not held at this one). A 
 raised any MuJoCo warning (rollout stops it there: its clock stalls) or reached a non-finite
 state is *invalid*: neither success nor failure.
 
+Early stop (:meth:`GraspSim.run_early`, ``run(..., early_stop=True)``): the rollout runs in
+chunks and a trial whose outcome is decided (invalid, turned while closing, or the object out
+of the hand's reach for good, :meth:`GraspSim.fallen`) leaves the batch between chunks; which
+trials run at all is :mod:`labeling.schedule`'s.
+
 Simulator settings (the ``label`` config section itself): 2 ms step (trials at a criterion's
 edge agree with the 1 ms reference far better than at 5 ms, see docs), ``implicitfast``,
 elliptic cones, ``impratio`` 10, Newton with up to 20 iterations and 50 line-search iterations

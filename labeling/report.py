@@ -263,7 +263,7 @@ def write_card(folder: Path, tab: dict, header: dict) -> Path:
         f"* objects with >= {t['min_candidates']} candidates: {t['objects_checked']}; below "
         f"{int(100 * t['min_class_share'])} % of either class: "
         + (", ".join(f"`{o}`" for o in t["objects_below_min_class_share"]) or "none"),
-        "* labels that flip between the two contact models (`model_flip`): "
+        "* labels that flip between the two contact models (`model_flip`, among the audited pairs): "
         + (fmt(tab["model_flips"]) if tab["model_flips"] else "not measured"),
         f"* pairs whose label the best-angle rule (positive when one angle passes) would change: "
         f"{fmt(tab['best_angle_rule_changes'])} (all of them positive under it, negative here)",

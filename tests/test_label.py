@@ -420,9 +420,13 @@ def test_stage_end_to_end(tmp_path, capsys):
     summary = json.loads((ldir / "summary.json").read_text())
     assert set(summary["objects"]) == {"box5", "box9", "bar"}
     assert summary["totals"]["trials_run"] == sum(o["trials"] for o in summary["objects"].values()) > 0
-    assert (
-        summary["projection"]["budget_trials_set"] == summary["totals"]["trials_simulated"] == 2 * summary["totals"]["trials_run"]
-    )  # both contact models
+    tot = summary["totals"]
+    # both contact models (the audit of a 3-object set is every pair), the sequential rule
+    # running at most the planned trials of each, the early stop at most the full trial's steps
+    assert summary["projection"]["budget_trials_set"] == tot["trials_simulated"] <= 2 * tot["trials_planned"]
+    assert 0 < tot["trials_run"] <= tot["trials_planned"] and tot["pairs_audited"] > 0
+    assert 0 < tot["steps_simulated"] <= 825 * tot["trials_simulated"]
+    assert summary["budget"]["sequential"] == "curtail" and summary["budget"]["early_stop"] is True
     lab = summary["labels"]
     assert lab["pairs_tried"] == lab["positives"] + lab["negatives"] == summary["totals"]["pairs_tried"]
     assert lab["positive_rate"]["n"] == lab["pairs_tried"] and len(lab["positive_rate"]["ci95"]) == 2
@@ -449,8 +453,11 @@ def test_stage_end_to_end(tmp_path, capsys):
             assert np.all(~tried | f["collision_free"][()].any(1))
             st = f["stratum"][()]
             assert np.all(st[tried] < 4) and np.all((st == 255) | f["collision_free"][()].any(1))
-            np.testing.assert_array_equal(f["model_flip"][()], tried & (f["alt_label"][()] != f["label"][()]))
             at, asu = f["physics/alt_trials"][()], f["physics/alt_success"][()]
+            audited = f["audited"][()]
+            assert np.all(audited[tried]) and int(f.attrs["audit_pairs_per_object"]) == 6  # 18 pairs: all audited
+            flip = tried & audited & (at.sum(axis=1) > 0) & (f["alt_label"][()] != f["label"][()])
+            np.testing.assert_array_equal(f["model_flip"][()], flip)
             np.testing.assert_array_equal(
                 f["physics/angle_flip"][()], (trials > 0) & (at > 0) & ((succ >= 0.5 * trials) != (asu >= 0.5 * at))
             )
