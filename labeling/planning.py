@@ -224,7 +224,7 @@ def redraw_world(plan: Plan, label: LabelConfig, rng: np.random.Generator, rec=N
     grasp centres)."""
     K = int(plan.per_candidate)
     tr = plan.trials
-    T, opening, width = tr.T_obj_grasp[::K], tr.opening_m[::K], tr.width_m[::K]
+    T, opening, width = tr.T_obj_grasp[::K], tr.opening_m[::K], np.asarray(tr.width_m)[::K]
     if rec is not None:
         density0, extents = float(rec.density_kg_m3), rec.extents_m
     else:

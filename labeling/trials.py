@@ -156,8 +156,10 @@ class Results:
     gap_m: np.ndarray
     slip_m: np.ndarray
     turn_deg: np.ndarray | None = None
-    steps: np.ndarray | None = None  # (B,) int64 time steps simulated (fewer where stopped early)
-    ran: np.ndarray | None = None  # (B,) bool the trial was run (False: skipped by the sequential rule)
+    # (B,) int64 time steps simulated (fewer where stopped early); (B,) bool the trial was run
+    # (False: skipped by the sequential rule). None at construction: filled in (no steps, all run)
+    steps: np.ndarray = None  # type: ignore[assignment]
+    ran: np.ndarray = None  # type: ignore[assignment]
 
     def __post_init__(self):
         if self.turn_deg is None:
