@@ -174,6 +174,26 @@ def reproducibility(recs):
     return {"positive": rate(int((a & b).sum()), int(a.sum())), "negative": rate(int((~a & ~b).sum()), int((~a).sum()))}
 
 
+def new_rule(lab, overrides):
+    """``lab`` with the ``--new KEY=VALUE`` values (parsed as the field's type), checked."""
+    from dataclasses import fields
+
+    types = {f.name: type(getattr(lab, f.name)) for f in fields(lab)}
+    values = {}
+    for item in overrides:
+        key, _, text = item.partition("=")
+        key = key.removeprefix("label.")
+        if key not in types:
+            raise SystemExit(f"--new {item}: label has no key {key!r}")
+        t = types[key]
+        values[key] = (text.lower() in ("1", "true", "yes")) if t is bool else t(text)
+    new = replace(lab, **values)
+    problems = new.check()
+    if problems:
+        raise SystemExit(f"--new: {problems[0][0]} {problems[0][1]}")
+    return new
+
+
 def compare(args, objs, cfg, gripper):
     """The rule before and the defaults side by side (see the module docstring)."""
     from labeling import physics as ph
@@ -184,8 +204,9 @@ def compare(args, objs, cfg, gripper):
 
     lab = cfg.label
     old_lab = replace(lab, early_stop=False, sequential="off", compare_sample="all")
+    lab = new_rule(lab, args.new)
     ref = replace(ltrials.reference_settings(lab), early_stop=False, sequential="off")
-    K, thr = int(lab.trials), lab.quality_threshold
+    K, Kn, thr = int(old_lab.trials), int(lab.trials), lab.quality_threshold
     runs = {}
     for key, L in (("before", old_lab), ("new", lab)):
         recs, tot = label_objects(objs, L, cfg, gripper, args.audit_set_objects, second_seed=True)
@@ -228,6 +249,8 @@ def compare(args, objs, cfg, gripper):
         a, b = o["agg"]["label"][t], n["agg"]["label"][t]
         pos_old, pos_same = pos_old + int(a.sum()), pos_same + int((a & b).sum())
         neg_old, neg_same = neg_old + int((~a).sum()), neg_same + int((~a & ~b).sum())
+        if Kn != K:  # other world draws: only the pair labels compare
+            continue
         _, ca, va = candidate_labels(o["main"], K, thr)
         _, cb, vb = candidate_labels(n["main"], K, thr)
         both = va & vb
@@ -244,8 +267,9 @@ def compare(args, objs, cfg, gripper):
         "object_set": f"primitive, first {len(objs)} (seed {cfg.seed})",
         "pairs_per_object": lab.pairs_per_object,
         "rules": {
-            "before": "every trial to its end, every candidate under both contact models",
-            "new": f"label.sequential={lab.sequential}, label.early_stop={lab.early_stop}, label.compare_sample={lab.compare_sample} "
+            "before": f"label.trials={old_lab.trials}, every trial to its end, every candidate under both contact models",
+            "new": f"label.trials={lab.trials}, label.sequential={lab.sequential}, label.early_stop={lab.early_stop}, "
+            f"label.compare_sample={lab.compare_sample} "
             f"(sized for {args.audit_set_objects} objects: {schedule.audit_pairs(lab, args.audit_set_objects)} pairs per object)",
         },
         "before": {**b, "reproducibility_by_class": runs["before"][2], "agreement_by_class": agreement(ol)},
@@ -286,6 +310,13 @@ def main() -> None:
     ap.add_argument("--audit-set-objects", type=int, default=191, help="objects of the set the audit sample is sized for")
     ap.add_argument("--compare", action="store_true", help="the rule before and the defaults side by side")
     ap.add_argument("--protocols", action="store_true", help="also the reference candidates with the weight from the lift")
+    ap.add_argument(
+        "--new",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="with --compare: a label.* value of the new rule (repeatable)",
+    )
     ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
     args = ap.parse_args()
     if args.smoke:

@@ -33,9 +33,9 @@ DATASETS: dict[str, dict[str, tuple[str, str, str]]] = {
     "labels": {  # plus every "analysis" dataset, copied
         "physics/trials": ("(N,A)", "uint8", "valid physical trials run at (pair, angle)"),
         "physics/success": ("(N,A)", "uint8", "successful trials among them"),
-        "physics/invalid": ("(N,A)", "uint8", "trials marked invalid (MuJoCo warning or non-finite state)"),
+        "physics/invalid": ("(N,A)", "uint8", "trials run and marked invalid (MuJoCo warning or non-finite state)"),
         "physics/angle_quality": ("(N,A)", "float32", "success / trials at (pair, angle); NaN where not tried"),
-        "physics/alt_trials": ("(N,A)", "uint8", "valid trials under the comparison contact model (same trials)"),
+        "physics/alt_trials": ("(N,A)", "uint8", "valid trials under the comparison contact model (same trials; audited pairs)"),
         "physics/alt_success": ("(N,A)", "uint8", "successful trials under the comparison contact model"),
         "physics/angle_flip": ("(N,A)", "bool", "tried under both contact models and the candidate's verdict differs"),
         "quality": ("(N,)", "float32", "successes / valid trials over all the pair's tried angles; NaN untried"),
