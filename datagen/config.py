@@ -377,7 +377,23 @@ ADDS_UNITS_ONLY = {
 # Keys added after outputs were made without them, each with the value that behaves as those
 # outputs did: at that value a key is left out of the stage hash, so the outputs made before it
 # keep their hash (and resume) and a config that never names it hashes as before.
-HASH_OMITTED_AT = {"eval.scene": "tray", "eval.cgn_views": "all", "eval.cgn_min_score": 0.5, "eval.ceiling": True}
+HASH_OMITTED_AT = {
+    "eval.scene": "tray",
+    "eval.cgn_views": "all",
+    "eval.cgn_min_score": 0.5,
+    "eval.ceiling": True,
+    # the labelling rule before the cost rules (labeling/schedule.py): every trial run in full,
+    # the second pad model on every pair; at these values a config hashes as before, so outputs
+    # made under that rule resume with label.early_stop=false label.sequential=off
+    # label.compare_sample=all (the new defaults are another rule, and hash as one)
+    "label.early_stop": False,
+    "label.sequential": "off",
+    "label.compare_sample": "all",
+    "label.early_stop_check_s": 0.05,
+    "label.audit_margin": 0.02,
+    "label.audit_confidence": 0.95,
+    "label.audit_flip_rate": 0.5,
+}
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
