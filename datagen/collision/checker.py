@@ -52,18 +52,22 @@ def _mesh_key(v: np.ndarray, f: np.ndarray, spacing_m: float) -> tuple:
     return (h.hexdigest(), v.shape, f.shape, float(spacing_m))
 
 
-def _mesh_work(v: np.ndarray, f: np.ndarray, spacing_m: float, cover: bool = True) -> dict:
-    """The mesh's cached work: its BVH always, its cover points when ``cover`` (the
-    certificates need them; plain FCL does not)."""
-    key = _mesh_key(v, f, spacing_m)
+def _recall(key: tuple, build) -> dict:
+    """The remembered work under ``key``, or ``build()`` remembered (least recently used dropped)."""
     work = _MESH_WORK.get(key)
     if work is None:
-        work = {"bvh": mesh_bvh(v, f), "is_hull": None}
-        _MESH_WORK[key] = work
+        work = _MESH_WORK[key] = build()
         while len(_MESH_WORK) > MESH_WORK_ENTRIES:
             _MESH_WORK.popitem(last=False)
     else:
         _MESH_WORK.move_to_end(key)
+    return work
+
+
+def _mesh_work(v: np.ndarray, f: np.ndarray, spacing_m: float, cover: bool = True) -> dict:
+    """The mesh's cached work: its BVH always, its cover points when ``cover`` (the
+    certificates need them; plain FCL does not)."""
+    work = _recall(_mesh_key(v, f, spacing_m), lambda: {"bvh": mesh_bvh(v, f), "is_hull": None})
     if cover and "pts" not in work:
         work["pts"], work["comp"], work["ncomp"], work["r"] = cover_points(v, f, spacing_m)
     return work
@@ -76,9 +80,7 @@ def _hull_work(v: np.ndarray, spacing_m: float, cover: bool = True) -> dict:
     import fcl
     from scipy.spatial import ConvexHull
 
-    key = ("hull", *_mesh_key(v, np.zeros(0, np.int64), spacing_m))
-    work = _MESH_WORK.get(key)
-    if work is None:
+    def build() -> dict:
         ch = ConvexHull(v)
         hf = ch.simplices.astype(np.int64)
         # orient every triangle outward so the FCL polytope is well formed
@@ -86,12 +88,9 @@ def _hull_work(v: np.ndarray, spacing_m: float, cover: bool = True) -> dict:
         flip = np.sum(nrm * ch.equations[:, :3], -1) < 0
         hf[flip] = hf[flip][:, ::-1]
         faces_flat = np.hstack([np.full((len(hf), 1), 3), hf]).ravel().astype(np.int32)
-        work = {"faces": hf, "equations": ch.equations, "convex": fcl.Convex(v, len(hf), faces_flat)}
-        _MESH_WORK[key] = work
-        while len(_MESH_WORK) > MESH_WORK_ENTRIES:
-            _MESH_WORK.popitem(last=False)
-    else:
-        _MESH_WORK.move_to_end(key)
+        return {"faces": hf, "equations": ch.equations, "convex": fcl.Convex(v, len(hf), faces_flat)}
+
+    work = _recall(("hull", *_mesh_key(v, np.zeros(0, np.int64), spacing_m)), build)
     if cover and "pts" not in work:
         work["pts"], _, _, work["r"] = cover_points(v, work["faces"], spacing_m)
     return work
