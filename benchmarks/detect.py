@@ -283,8 +283,10 @@ def _learned_detector(method: str, gripper, params, device: str = "cpu"):
         from training.kinds import get_kind
 
         return get_kind(method).detector(str(path), Config(), device), str(path.name)
-    if method != "vgn" or device != "cpu":
+    if method != "vgn":
         return None, f"skipped (no checkpoints/{method}-default.pt shipped)"
+    if device != "cpu":
+        return None, "skipped (no checkpoints/vgn-default.pt shipped; the random-init network runs on the CPU only)"
     import torch
 
     from training.vgn import VGNDetector, VGNParams, build_vgn

@@ -79,9 +79,7 @@ def stop_ceiling(world, width_margin_m: float, min_width_m: float, seed: int = 0
         while start < len(p1):
             sl = slice(start, start + step)
             free = ~below_floor(g, T0[sl], angles, opening[sl])
-            todo = np.flatnonzero(free.any(axis=1))
-            if len(todo):
-                free[todo] &= ~checker.grasp_collisions(T0[sl][todo], angles, opening[sl][todo])
+            free &= ~checker.grasp_collisions(T0[sl], angles, opening[sl], poses=free)  # only the poses still free
             out["pairs"] += int(len(free))
             out["poses"] += int(free.size)
             out["feasible_poses"] += int(free.sum())

@@ -108,7 +108,7 @@ class Evaluator:
     def _ceiling(self, seed: int) -> dict | None:
         """The exhaustive ceiling of a "no grasp" stop (:mod:`training.ceiling`), or None when
         ``eval.ceiling`` is off."""
-        if not bool(getattr(self.cfg.eval, "ceiling", True)):
+        if not self.cfg.eval.ceiling:
             return None
         from training.ceiling import stop_ceiling
 
