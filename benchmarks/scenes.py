@@ -44,12 +44,22 @@ sys.path.insert(0, str(ROOT))
 TARGET_S_PER_SCENE_4MM, TARGET_S_PER_SCENE_3MM = 0.6, 1.0
 
 
-def make_labels(records, labels_dir: Path, rng, contacts=2000, tried=64, angles=64, max_width=0.08):
-    """Label files for the records: ray-matched antipodal pairs (see the module docstring)."""
+def make_labels(records, labels_dir: Path, rng, cfg, contacts=2000, tried=64, angles=64, own_answer=True):
+    """Label files for the records: ray-matched antipodal pairs (see the module docstring),
+    each with the hand's collision against its object at every angle (``collision_free``, as
+    the analysis stage computes it) and, with ``own_answer``, the run's label stage hash, so
+    the scenes take that answer as a real run's do; without it the hash is another run's and
+    the scenes ask their own-object checks again (the rule before)."""
     import numpy as np
 
     from datagen import geometry as geo
+    from datagen.pairs import object_checker
+    from labeling.antipodal import finger_opening
     from tests.scene_fixtures import write_label_file
+
+    gripper = cfg.gripper.model()
+    max_width = gripper.max_opening_m
+    a = geo.approach_angles(angles)
 
     for rec in records:
         mesh = rec.load_mesh()
@@ -61,11 +71,25 @@ def make_labels(records, labels_dir: Path, rng, contacts=2000, tried=64, angles=
         w = np.linalg.norm(p2 - p1, axis=1)
         s = geo.antipodal_score(p1, p2, n1, n2)
         ok = (w > 0.002) & (w < max_width) & (s >= 0.93)
-        p1, p2, n1, n2, s = p1[ok], p2[ok], n1[ok], n2[ok], s[ok]
+        p1, p2, n1, n2, s, w = p1[ok], p2[ok], n1[ok], n2[ok], s[ok], w[ok]
+        checker = object_checker(gripper, rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)
+        T0 = geo.grasp_frames(p1, p2, np.zeros(1))[:, 0]
+        free = ~checker.grasp_collisions(T0, a, finger_opening(w, cfg.gripper.clearance_m, max_width))
+        # the label stage tries pairs with a free approach only
         is_tried = np.zeros(len(p1), bool)
-        is_tried[rng.permutation(len(p1))[:tried]] = True
+        is_tried[rng.permutation(np.flatnonzero(free.any(1)))[:tried]] = True
         write_label_file(
-            labels_dir / f"{rec.id}.h5", rec.id, p1, p2, n1, n2, label=is_tried & (s >= 0.97), tried=is_tried, angles=angles
+            labels_dir / f"{rec.id}.h5",
+            rec.id,
+            p1,
+            p2,
+            n1,
+            n2,
+            label=is_tried & (s >= 0.97),
+            tried=is_tried,
+            angles=angles,
+            collision_free=free,
+            config_hash=cfg.hash("label") if own_answer else "another-run",
         )
 
 
@@ -220,6 +244,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--volume", default="paper")
     ap.add_argument("--camera", default="default")
     ap.add_argument("--smoke", action="store_true", help="a tiny run through every code path (not a measurement)")
+    ap.add_argument(
+        "--own-check",
+        action="store_true",
+        help="label files made under other settings: each pair's own object checked again in the scene (the rule before)",
+    )
     args = ap.parse_args(argv)
     extra = []
     if args.smoke:
@@ -256,7 +285,7 @@ def main(argv=None) -> dict:
         )
         records = load_catalog(Path(tmp) / "meshes" / "demo")
         rng = np.random.default_rng(0)
-        make_labels(records, Path(tmp) / "labels" / "demo", rng)
+        make_labels(records, Path(tmp) / "labels" / "demo", rng, cfg, own_answer=not args.own_check)
         units = list_units(cfg, [r.id for r in records])
         # warm-up: one scene of another unit and every object's checker build what a worker
         # keeps between shards (the per-object and wall collision checkers, the GL context);
@@ -301,6 +330,8 @@ def main(argv=None) -> dict:
             "scenes": n,
             "threads": 1,
             "device": "cpu",
+            # whose answer a pair's own object gets: the label file's (the analysis') or the scene's checker
+            "own_object": "scene checker" if args.own_check else "label file",
         },
         "warmup_first_scene_s": round(warmup_s, 3),
         "s_per_scene": round(per_scene, 3),

@@ -182,10 +182,8 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     a is T0 turned by angles[a] about its y axis)."""
     kept = np.flatnonzero(drop.kept)
     angles = None
-    parts = {
-        k: []
-        for k in ("p1", "p2", "n1", "n2", "object", "label", "tried", "quality", "repaired", "T0", "good", "trials", "success")
-    }
+    keys = "p1 p2 n1 n2 object label tried quality repaired T0 good trials success own_free own_known"
+    parts = {k: [] for k in keys.split()}
     threshold = cfg.label.quality_threshold
     for new_k, k in enumerate(kept):  # loop over objects; each object's pairs are vectorised
         rec = records[k]
@@ -212,6 +210,12 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
         parts["label"].append(lab["label"][rows]), parts["tried"].append(np.ones(len(rows), bool))
         parts["quality"].append(lab["quality"][rows].astype(np.float32))
         parts["repaired"].append(np.zeros(len(rows), bool))
+        # the hand against this object alone at every angle, when the label file carries its
+        # analysis' answer made under this run's settings (load_labels): the same poses in the
+        # object's frame, so the own-object check below is not asked again
+        own = lab.get("collision_free")
+        parts["own_known"].append(np.full(len(rows), own is not None))
+        parts["own_free"].append(own[rows] if own is not None else np.ones((len(rows), len(a)), bool))
         # re-paired negatives: positive first contacts with another contact of this object
         pos = np.flatnonzero(lab["label"])
         R = min(cfg.scenes.repaired_per_object, len(pos))
@@ -242,10 +246,12 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
             parts["good"].append(np.zeros((len(sel), len(a)), bool))
             parts["trials"].append(np.zeros((len(sel), len(a)), np.uint8))
             parts["success"].append(np.zeros((len(sel), len(a)), np.uint8))
+            parts["own_known"].append(np.zeros(len(sel), bool))  # new pairs: never analysed
+            parts["own_free"].append(np.ones((len(sel), len(a)), bool))
     if angles is None:
         angles = np.zeros(0)
     empty = {"p1": (0, 3), "p2": (0, 3), "n1": (0, 3), "n2": (0, 3), "T0": (0, 4, 4)}
-    empty.update({k: (0, len(angles)) for k in ("good", "trials", "success")})
+    empty.update({k: (0, len(angles)) for k in ("good", "trials", "success", "own_free")})
     cat = {k: (np.concatenate(v) if v else np.zeros(empty.get(k, 0))) for k, v in parts.items()}
     M = len(cat["p1"])
     approach_free = np.zeros((M, len(angles)), dtype=bool)
@@ -256,7 +262,7 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
         # the scene check decides the kind of physically good pairs; the others are negatives
         # whatever it says, so they are checked only on request (else approach_free is False)
         checked = np.flatnonzero(cat["label"] | bool(cfg.scenes.check_negatives))
-        approach_free[checked] = ~below_floor(gripper, T0[checked], angles, width[checked])
+        approach_free[checked] = ~below_floor(gripper, T0[checked], angles, width[checked]) & cat["own_free"][checked]
         todo = np.flatnonzero(approach_free.any(axis=1))
         if len(todo):
             # each check is asked only the poses still free: a pose's answer is the OR over the
@@ -267,14 +273,15 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
         # objects one by one, each in its own frame with a checker built once per process: the
         # result is the OR over environment items either way, and no per-scene set-up is needed.
         # Each pair meets its own object first (the hand is around it: most collisions are
-        # there, ~20 % fewer poses left to ask the others), then the other objects
+        # there, ~20 % fewer poses left to ask the others), then the other objects; a pair
+        # whose label file carried its own-object answer (own_known) was given it above
         reach = hand_reach_m(gripper)
         centre_dist = np.linalg.norm(T0[:, None, :3, 3] - drop.T_world_object[kept][None, :, :3, 3], axis=-1)  # (M,K)
         for own_first in (True, False):
             for new_k, k in enumerate(kept):
                 rec = records[k]
                 own = cat["object"] == new_k
-                near = (own if own_first else ~own) & (centre_dist[:, new_k] <= reach + bounding_radius(rec))
+                near = (own & ~cat["own_known"] if own_first else ~own) & (centre_dist[:, new_k] <= reach + bounding_radius(rec))
                 todo = np.flatnonzero(near & approach_free.any(axis=1))
                 if len(todo):
                     checker = object_checker(gripper, rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)

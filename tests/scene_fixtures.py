@@ -91,9 +91,21 @@ def cylinder_pairs(rng, n_diametral: int, n_axial: int):
 
 
 def write_label_file(
-    path: Path, object_id: str, p1, p2, n1, n2, label, tried, angles: int = 8, trials: int = 4, config_hash: str = "fixture"
+    path: Path,
+    object_id: str,
+    p1,
+    p2,
+    n1,
+    n2,
+    label,
+    tried,
+    angles: int = 8,
+    trials: int = 4,
+    config_hash: str = "fixture",
+    collision_free=None,
 ) -> Path:
-    """A label file in the layout stage=label writes (root kind 'labels')."""
+    """A label file in the layout stage=label writes (root kind 'labels'); ``collision_free``
+    (N,A) the analysis' own-object answer (default: every approach free)."""
     from datagen import geometry as geo
     from datagen.formats import labels
 
@@ -123,7 +135,7 @@ def write_label_file(
             "antipodal": geo.antipodal_score(p1, p2, n1, n2).astype(np.float32),
             "analytic_ok": np.ones(N, bool),
             "approach_angles": geo.approach_angles(A).astype(np.float32),
-            "collision_free": np.ones((N, A), bool),
+            "collision_free": np.ones((N, A), bool) if collision_free is None else np.asarray(collision_free, bool),
             "physics/trials": physics_trials,
             "physics/success": success,
             "quality": quality,

@@ -377,10 +377,7 @@ def test_config_checks():
 def test_scene_collisions_match_one_checker_over_the_whole_scene(fixture_set):
     """Floor plane, cached wall and per-object checkers give what one checker of the whole scene
     (floor as a thick convex slab) gives, for every checked pair and angle."""
-    import trimesh
 
-    from datagen.collision import HandCollisionChecker
-    from datagen.mjcf import tray_walls
     from datagen.pairs import scene_pairs
     from datagen.stages.scenes import load_labels
 
@@ -394,6 +391,25 @@ def test_scene_collisions_match_one_checker_over_the_whole_scene(fixture_set):
     labels = {r.id: load_labels(out / "labels" / "fixture" / f"{r.id}.h5") for r in records}
     gripper = cfg.gripper.model()
     pairs = scene_pairs(cfg, pool, labels, drop, np.random.default_rng(0), gripper)
+    p1, p2 = pairs["p1"].astype(np.float64), pairs["p2"].astype(np.float64)
+    T0 = pairs["T0"]
+    # T0 is a grasp frame of the pair: origin at the midpoint, y along the grasp axis.
+    np.testing.assert_allclose(T0[:, :3, 3], 0.5 * (p1 + p2), atol=1e-6)
+    axis = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.abs(np.sum(T0[:, :3, 1] * axis, axis=1)), 1.0, atol=1e-5)
+    want = scene_fcl_free(cfg, pool, drop, pairs, gripper)
+    assert np.array_equal(pairs["approach_free"], want)
+    assert 0.05 < want.mean() < 0.95
+
+
+def scene_fcl_free(cfg, pool, drop, pairs, gripper):
+    """Plain FCL's answer for every (pair, angle) of ``pairs`` against the whole scene: floor
+    slab, tray walls and every object."""
+    import trimesh
+
+    from datagen.collision import HandCollisionChecker
+    from datagen.mjcf import tray_walls
+
     ref = HandCollisionChecker(gripper, cover_spacing_m=0.02)
     walls, walls_T = tray_walls(drop.model)
     slab = [trimesh.creation.box(extents=(1.2, 1.2, 0.4))]
@@ -402,14 +418,53 @@ def test_scene_collisions_match_one_checker_over_the_whole_scene(fixture_set):
     ref.set_environment(meshes, transforms)
     p1, p2 = pairs["p1"].astype(np.float64), pairs["p2"].astype(np.float64)
     width = np.minimum(np.linalg.norm(p2 - p1, axis=1) + 2 * cfg.gripper.clearance_m, gripper.max_opening_m)
-    T0 = pairs["T0"]
-    # T0 is a grasp frame of the pair: origin at the midpoint, y along the grasp axis.
-    np.testing.assert_allclose(T0[:, :3, 3], 0.5 * (p1 + p2), atol=1e-6)
-    axis = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1, keepdims=True)
-    np.testing.assert_allclose(np.abs(np.sum(T0[:, :3, 1] * axis, axis=1)), 1.0, atol=1e-5)
-    want = ~ref.grasp_collisions(T0, pairs["angles"], width)
-    assert np.array_equal(pairs["approach_free"], want)
-    assert 0.05 < want.mean() < 0.95
+    return ~ref.grasp_collisions(pairs["T0"], pairs["angles"], width)
+
+
+def test_scene_takes_the_own_object_answer_of_labels_made_under_its_settings(fixture_set, tmp_path):
+    """A label file made under this run's label settings carries the analysis' answer for the
+    hand against its own object (``collision_free``), and the scene takes it in place of asking
+    again; one made under other settings does not, and the scene asks. A stored answer that says
+    "collides" where the scene's FCL says free shows which one was used."""
+    from datagen.pairs import object_checker, scene_pairs
+    from datagen.stages.scenes import load_labels
+    from labeling.antipodal import finger_opening
+    from tests.scene_fixtures import write_label_file
+
+    out, records = fixture_set
+    cfg = Config()
+    cfg.scenes.check_negatives = True
+    cfg.scenes.repaired_per_object = 0
+    gripper = cfg.gripper.model()
+    label_hash = cfg.hash("label")
+    rng = np.random.default_rng(4)
+    marked = {}
+    for rec in records:
+        lab = load_labels(out / "labels" / "fixture" / f"{rec.id}.h5")
+        a = lab["approach_angles"].astype(np.float64)
+        checker = object_checker(gripper, rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)
+        T0 = geo.grasp_frames(lab["p1"], lab["p2"], np.zeros(1))[:, 0]
+        own = ~checker.grasp_collisions(T0, a, finger_opening(lab["width_m"], cfg.gripper.clearance_m, gripper.max_opening_m))
+        mark = own & (rng.random(own.shape) < 0.3)  # free for FCL, said to collide
+        marked[rec.id] = mark
+        for name, h in (("same", label_hash), ("other", "another-run")):
+            write_label_file(
+                tmp_path / name / f"{rec.id}.h5", rec.id, lab["p1"], lab["p2"], lab["n1"], lab["n2"],
+                label=lab["label"], tried=lab["tried"], angles=len(a), config_hash=h, collision_free=own & ~mark,
+            )  # fmt: skip
+    pool = [records[0], records[1], records[0], records[1]]
+    drop = drop_objects(pool, np.random.default_rng(5), cfg.scenes)
+    same = {r.id: load_labels(tmp_path / "same" / f"{r.id}.h5", gripper, label_hash) for r in records}
+    other = {r.id: load_labels(tmp_path / "other" / f"{r.id}.h5", gripper, label_hash) for r in records}
+    assert all("collision_free" in v for v in same.values()) and not any("collision_free" in v for v in other.values())
+    asked = scene_pairs(cfg, pool, other, drop, np.random.default_rng(0), gripper)
+    taken = scene_pairs(cfg, pool, same, drop, np.random.default_rng(0), gripper)
+    want = scene_fcl_free(cfg, pool, drop, asked, gripper)
+    assert np.array_equal(asked["approach_free"], want)
+    # the stored answer, rows in the order scene_pairs emits them (kept objects, tried rows)
+    stored = np.concatenate([marked[pool[k].id][same[pool[k].id]["tried"]] for k in np.flatnonzero(drop.kept)])
+    assert stored.any() and (want & stored).any()
+    assert np.array_equal(taken["approach_free"], want & ~stored)
 
 
 def test_scene_kinds_follow_the_per_angle_labels(fixture_set):

@@ -60,10 +60,13 @@ def labelled_objects(cfg) -> tuple[list, list]:
     return have, missing
 
 
-def load_labels(path: Path, gripper=None) -> dict:
+def load_labels(path: Path, gripper=None, label_hash: str | None = None) -> dict:
     """The datasets of a label file this stage uses, checked against the schema
     (:mod:`datagen.formats.labels`); with ``gripper``, a file made with another gripper is
-    refused."""
+    refused. With ``label_hash`` (this run's label stage hash) and a file made under it, also
+    its analysis' ``collision_free``: the hand against the object itself at every approach of
+    every pair, the answer the scene's own-object check would give, so that check is skipped
+    (:func:`datagen.pairs.scene_pairs`); a file made under other settings carries none."""
 
     keys = (
         "p1",
@@ -79,7 +82,7 @@ def load_labels(path: Path, gripper=None) -> dict:
         "physics/success",
     )
     try:
-        rec = labels.read(path, keys)
+        rec = labels.read(path, keys + ("collision_free",), required=keys)
         out = dict(rec.arrays)
     except DatasetError as e:  # shapes, dtypes, a dataset missing: this object is skipped
         raise SkipUnit(str(e)) from None
@@ -87,6 +90,9 @@ def load_labels(path: Path, gripper=None) -> dict:
         raise OSError(f"{e}; re-run stage=label for it") from None
     if gripper is not None:
         refuse_other_gripper(path, rec.attrs, gripper)
+    own = out.pop("collision_free", None)
+    if label_hash is not None and own is not None and str(rec.attrs.get("config_hash", "")) == label_hash:
+        out["collision_free"] = np.asarray(own, dtype=bool)
     out["label"] = out["label"].astype(bool) & out["tried"].astype(bool)
     out["tried"] = out["tried"].astype(bool)
     return out
@@ -107,7 +113,8 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
             raise SkipUnit(f"objects {missing} are not in the catalog of {meshes_dir(cfg)}")
         pool = [by_id[i] for i in ids]
         gripper = cfg.gripper.model()
-        labels = {i: load_labels(labels_dir(cfg) / f"{i}.h5", gripper) for i in ids}
+        label_hash = cfg.hash("label")
+        labels = {i: load_labels(labels_dir(cfg) / f"{i}.h5", gripper, label_hash) for i in ids}
         volume = TSDFVolume.from_config(cfg.volume, resolve_device(cfg.volume.device, "volume.device"))
         timers = {k: 0.0 for k in TIMERS}
         scenes, skipped = [], []
