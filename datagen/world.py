@@ -281,14 +281,15 @@ class ClutterWorld:
             idx.append(int(k))
         return out, np.asarray(idx, dtype=np.int64)
 
-    def environment(self):
+    def environment(self, mask: np.ndarray | None = None):
         """Collision environment of the current true scene for ``HandCollisionChecker``: the tray
-        walls (convex solids) and every object's mesh at its pose (world). The floor is the plane
-        z = 0, checked by :func:`datagen.pairs.below_floor`."""
+        walls (convex solids) and every object's mesh at its pose (world): those in the tray, or
+        those of ``mask`` (K,) bool. The floor is the plane z = 0, checked by
+        :func:`datagen.pairs.below_floor`."""
 
         meshes, transforms = tray_walls(self.model)
         T = self.object_poses()
-        for k in np.flatnonzero(self.in_tray()):
+        for k in np.flatnonzero(self.in_tray() if mask is None else mask):
             rec = self.records[k]
             if rec.id not in self._mesh_cache:
                 self._mesh_cache[rec.id] = rec.load_mesh()

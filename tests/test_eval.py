@@ -671,6 +671,7 @@ def test_the_ceiling_of_a_stop_finds_the_grasp_a_free_box_offers(object_set):
     try:
         c = stop_ceiling(w, cfg.eval.width_margin_m, cfg.eval.min_width_m)
         assert c["objects_left"] == 1 and c["graspable"] == 1 and c["graspable_ids"] == [recs[0].id]
+        assert c["clearable"] == 1 and c["clearable_ids"] == [recs[0].id] and c["clear_passes"] == 1
         assert 0 < c["feasible_poses"] < c["poses"] and c["pairs"] > 0
         none = stop_ceiling(w, cfg.eval.width_margin_m, 0.5)
         assert none["objects_left"] == 1 and none["graspable"] == 0 and none["pairs"] == 0
@@ -697,13 +698,41 @@ def test_a_no_grasp_stop_carries_its_ceiling_into_the_results(object_set):
     assert main(args) == 0
     d = out / "eval" / "ceiling"
     res = json.loads((d / "results.json").read_text())
-    removal = next(r for r in res["rounds"] if r["protocols"] == ["clutter_removal"])["variants"]["cpn"]
+    round_ = next(r for r in res["rounds"] if r["protocols"] == ["clutter_removal"])
+    removal = round_["variants"]["cpn"]
     assert removal["end"] == "no_grasp" and removal["ceiling"]["objects_left"] == removal["left"] > 0
     c = res["ceiling"]["cpn"]
     assert c["stops"] == 2 and c["objects_left"] == 2 * removal["left"]  # the round's stop and the single grasp's
     assert c["share_with_feasible_grasp"]["n"] == 2 and c["stops_with_feasible_grasp"] == c["share_with_feasible_grasp"]["k"]
     assert c["objects_graspable"] >= c["stops_with_feasible_grasp"]
     assert "Was a grasp there?" in (d / "report.md").read_text()
+    # the round's ceiling: its cleared objects plus what could be cleared from its stop
+    lvl = c["clutter_removal"][str(round_["objects_dropped"])]
+    assert lvl["rounds"] == 1 and lvl["objects"] == removal["objects"] and lvl["cleared"] == removal["cleared"]
+    assert lvl["clearable_at_stops"] == removal["ceiling"]["clearable"] >= removal["ceiling"]["graspable"]
+    assert lvl["GCR_ceiling"]["k"] == removal["cleared"] + removal["ceiling"]["clearable"] >= lvl["GCR"]["k"]
+    assert "GCR ceiling" in (d / "report.md").read_text()
+
+
+def test_clearing_in_passes_reaches_the_objects_a_neighbour_blocked():
+    # known answers on a blocking graph: 0 is free, 1 is blocked by 0, 2 by 1 and 3, 3 by
+    # 4 which is never graspable; 5 is free. Passes: {0, 5}, then {1}; 2 stays (3 stays)
+    from training.ceiling import clear_in_passes
+
+    blocked_by = {0: [], 1: [0], 2: [1, 3], 3: [4], 4: None, 5: []}
+    asked = []
+
+    def graspable_among(present, ask):
+        asked.append(list(ask))
+        return [k for k in ask if blocked_by[k] is not None and not any(present[b] for b in blocked_by[k])]
+
+    order, passes = clear_in_passes(np.ones(6, bool), graspable_among)
+    assert order == [[0, 5], [1]] and passes == 2
+    assert asked == [[0, 1, 2, 3, 4, 5], [1, 2, 3, 4], [2, 3, 4]]  # each pass asks only what is left
+    assert clear_in_passes(np.zeros(6, bool), graspable_among) == ([], 0)
+    # the order a pass frees objects in does not change the fixed point
+    order, _ = clear_in_passes(np.array([0, 1, 1, 1, 1, 0], bool), graspable_among)
+    assert order == [[1]]
 
 
 def test_natural_prevalence_figures(tiny_dataset, tmp_path):

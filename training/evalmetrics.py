@@ -204,9 +204,33 @@ def ceiling_totals(rounds: list[dict]) -> dict:
     """Per variant: the "no grasp" stops checked by the exhaustive ceiling (:mod:`training.ceiling`;
     clutter-removal rounds that ended on it and single-grasp scenes without a grasp), how many
     had a feasible grasp (some object left graspable by the hand in the true scene) with its 95 %
-    Wilson interval, and the objects left and graspable summed over the stops."""
+    Wilson interval, and the objects left and graspable summed over the stops.
+
+    ``clutter_removal``, per clutter level, over every clutter-removal round of the variant:
+    ``objects``, ``cleared``, ``clearable_at_stops`` (what a kinematic oracle could have cleared
+    from its "no grasp" stops, :mod:`training.ceiling`), ``GCR`` and ``GCR_ceiling`` = (cleared +
+    clearable) / objects with their intervals: the GCR had each stop gone on as far as any grasp
+    of the hand could. Rounds that ended otherwise add their cleared objects only; a stop checked
+    before the passes (no ``clearable``) adds its first pass's graspable objects
+    (``stops_first_pass_only``), so the ceiling is not above what was checked."""
     out: dict = {}
     for r in rounds:
+        if "clutter_removal" in (r.get("protocols") or []):
+            for name, v in (r.get("variants") or {}).items():
+                slot = out.setdefault(
+                    name, {"stops": 0, "stops_with_feasible_grasp": 0, "objects_left": 0, "objects_graspable": 0}
+                )
+                lvl = slot.setdefault("clutter_removal", {}).setdefault(
+                    str(r["objects_dropped"]),
+                    {"rounds": 0, "objects": 0, "cleared": 0, "clearable_at_stops": 0, "stops_first_pass_only": 0},
+                )
+                lvl["rounds"] += 1
+                lvl["objects"] += int(v["objects"])
+                lvl["cleared"] += int(v["cleared"])
+                c = v.get("ceiling") if v.get("end") == "no_grasp" else None
+                if c:
+                    lvl["clearable_at_stops"] += int(c.get("clearable", c["graspable"]))
+                    lvl["stops_first_pass_only"] += int("clearable" not in c)
         found = [(n, v.get("ceiling")) for n, v in (r.get("variants") or {}).items() if v.get("end") == "no_grasp"]
         found += [(n, v.get("ceiling")) for n, v in (r.get("single_grasp") or {}).items() if v.get("no_grasp")]
         for name, c in found:
@@ -218,7 +242,10 @@ def ceiling_totals(rounds: list[dict]) -> dict:
             slot["objects_left"] += int(c["objects_left"])
             slot["objects_graspable"] += int(c["graspable"])
     for slot in out.values():
-        slot["share_with_feasible_grasp"] = rate(slot["stops_with_feasible_grasp"], slot["stops"])
+        slot["share_with_feasible_grasp"] = rate(slot["stops_with_feasible_grasp"], slot["stops"], empty=None)
+        for lvl in (slot.get("clutter_removal") or {}).values():
+            lvl["GCR"] = rate(lvl["cleared"], lvl["objects"])
+            lvl["GCR_ceiling"] = rate(min(lvl["objects"], lvl["cleared"] + lvl["clearable_at_stops"]), lvl["objects"])
     return out
 
 

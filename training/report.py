@@ -407,6 +407,28 @@ def report_markdown(results: dict, strip: bool, plot: bool, rounds: list[dict], 
                 f"{c['objects_graspable']} |"
             )
         lines.append("")
+        gcr = [
+            (name, lvl, d)
+            for name in _in_variant_order(results, ceil)
+            for lvl, d in (ceil[name].get("clutter_removal") or {}).items()
+        ]
+        if gcr:
+            lines += [
+                "The ceiling of clutter removal: from each such stop the graspable objects were taken out of the "
+                "true scene and the rest checked again, until no more came free (*clearable*); `GCR ceiling` = "
+                "(cleared + clearable) / objects, the GCR had every stop gone on as far as any grasp of this hand "
+                "could take it (kinematic: a feasible grasp may still slip).",
+                "",
+                "| method | objects | rounds | GCR | clearable at its stops | GCR ceiling |",
+                "|---|---|---|---|---|---|",
+            ]
+            for name, lvl, d in gcr:
+                first = f" ({d['stops_first_pass_only']} stops checked before the passes)" if d["stops_first_pass_only"] else ""
+                lines.append(
+                    f"| {_name(name)} | {lvl} | {d['rounds']} | {_cell(d['GCR'])} | {d['clearable_at_stops']}{first} | "
+                    f"{_cell(d['GCR_ceiling'])} |"
+                )
+            lines.append("")
     opt = results.get("on_no_grasp")
     if opt:
         lines += _on_no_grasp_lines(results, opt)
