@@ -786,3 +786,41 @@ def test_tune_detection_runs_each_grid_point_on_validation_scenes_and_keeps_the_
     assert json.loads((out / "tune" / "cpn.json").read_text())["chosen"] == o["chosen"]
     bad = run_script("scripts/tune_detection.py", [str(out), "--scores", "1.5"], tmp_path, check=False)
     assert bad.returncode == 2 and "not a probability" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.slow
+def test_data_scaling_trains_nested_subsets_and_judges_each_on_the_same_test_scenes_and_eval(tmp_path):
+    """``scripts/data_scaling.py DATA OUT``: one training per size on nested subsets of the set's
+    training scenes with the same validation and test scenes, each judged on the set's test
+    scenes and the same seeded eval scenes; a rerun reuses the runs; a size larger than the set
+    stops with one line."""
+    from tests.test_eval import SMALL_CAMERA
+    from tests.train_fixtures import make_shards, tiny_train_args
+
+    data = make_shards(tmp_path / "scenes" / "fixture", shards=3, scenes_per_shard=3, seed=2)  # 9 scenes
+    out = tmp_path / "out"
+    tiny = [a for a in tiny_train_args(data, out)[3:] if not a.startswith(("train.val_fraction", "progress"))]
+    train = [f"--train={a}" for a in [*tiny, "train.val_fraction=0.12", "train.test_fraction=0.23", "train.crop_voxels=[]"]]
+    ev = [f"--eval={a}" for a in ["objects=demo", "objects.count=2", "executor=serial", *SMALL_CAMERA, "eval.frames=2", "eval.scenes=1",
+                                   "eval.object_counts=[2]", "eval.allow_seen_objects=true", "eval.volume=config"]]  # fmt: skip
+    args = [str(data), str(out), "--sizes", "4,9", *train, *ev, "--markdown"]
+    o = one_json_line(run_script("scripts/data_scaling.py", args, tmp_path))
+    assert o["scenes_in_set"] == 9 and [r["scenes"] for r in o["sizes"]] == [4, 9]
+    small, full = o["sizes"]
+    runs = {r["scenes"]: json.loads((out / "train" / r["run"] / "data.json").read_text()) for r in o["sizes"]}
+    # nested training scenes, the same validation and test scenes for both sizes
+    assert set(runs[4]["train_scenes"]) < set(runs[9]["train_scenes"]) and small["train_scenes"] < full["train_scenes"]
+    assert runs[4]["val_scenes"] == runs[9]["val_scenes"] and runs[4]["test_scenes"] == runs[9]["test_scenes"]
+    assert full["train_scenes"] + full["val_scenes"] + full["test_scenes"] == 9
+    for r in o["sizes"]:
+        assert 0 <= r["test"]["ap"] <= 1 and r["test"]["pairs"] > 0 and 0 < r["test"]["prevalence"] < 1
+        assert r["eval"]["scenes"] == 1 and r["eval"]["GSR_scenes"]["n"] == 1
+        res = json.loads((out / "eval" / r["run"] / "results.json").read_text())
+        assert res["single_grasp"]["cpn"]["2"]["scenes"] == 1
+    assert (out / "scaling" / "scale.png").stat().st_size > 1000
+    assert json.loads((out / "scaling" / "scale.json").read_text())["sizes"] == o["sizes"]
+    # a rerun reuses what is there: the same figures
+    again = one_json_line(run_script("scripts/data_scaling.py", args, tmp_path))
+    assert again["sizes"] == o["sizes"]
+    bad = run_script("scripts/data_scaling.py", [str(data), str(out), "--sizes", "12"], tmp_path, check=False)
+    assert bad.returncode == 2 and "holds 9" in bad.stderr and "Traceback" not in bad.stderr
