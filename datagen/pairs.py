@@ -277,11 +277,12 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
         # whose label file carried its own-object answer (own_known) was given it above
         reach = hand_reach_m(gripper)
         centre_dist = np.linalg.norm(T0[:, None, :3, 3] - drop.T_world_object[kept][None, :, :3, 3], axis=-1)  # (M,K)
+        known = np.asarray(cat["own_known"], dtype=bool)
         for own_first in (True, False):
             for new_k, k in enumerate(kept):
                 rec = records[k]
                 own = cat["object"] == new_k
-                near = (own & ~cat["own_known"] if own_first else ~own) & (centre_dist[:, new_k] <= reach + bounding_radius(rec))
+                near = (own & ~known if own_first else ~own) & (centre_dist[:, new_k] <= reach + bounding_radius(rec))
                 todo = np.flatnonzero(near & approach_free.any(axis=1))
                 if len(todo):
                     checker = object_checker(gripper, rec, cfg.analyze.collision_geometry, cfg.analyze.cover_spacing_m)

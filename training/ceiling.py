@@ -105,10 +105,10 @@ def stop_ceiling(world, width_margin_m: float, min_width_m: float, seed: int = 0
         checker.set_environment(*world.environment(present))
         return [k for k in ask if k in grasps and has_free_pose(k, checker)]
 
-    order, passes = clear_in_passes(left, graspable_among)
-    first = order[0] if order else []
+    freed, passes = clear_in_passes(left, graspable_among)
+    first = freed[0] if freed else []
     out["graspable"], out["graspable_ids"] = len(first), [world.records[k].id for k in first]
-    cleared = [k for p in order for k in p]
+    cleared = [k for p in freed for k in p]
     out["clearable"], out["clearable_ids"] = len(cleared), [world.records[k].id for k in cleared]
     out["clear_passes"] = passes
     return out
