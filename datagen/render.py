@@ -17,6 +17,7 @@ mujoco is imported inside the functions (the module is imported by the scenes st
 from __future__ import annotations
 
 import contextlib
+import sys
 from functools import lru_cache
 
 import numpy as np
@@ -210,6 +211,18 @@ def _lateral_plan(H: int, W: int, sigma_px: float) -> tuple:
     return base, table * np.int32(W), table, border, rows[border], cols[border]
 
 
+def random_bytes(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` random bytes (uint8), the very bytes ``rng.bytes(n)`` returns, leaving ``rng`` where
+    that call leaves it. ``Generator.bytes`` draws full-range uint32 values, which PCG64 serves
+    as the low then the high half of each 64-bit output; with no half buffered and ``n`` a
+    multiple of 8 those are the little-endian bytes of ``n / 8`` raw outputs, read here in one
+    call (about 19x faster for a 640x480 image's 1.8 MB). Any other case asks ``rng.bytes``."""
+    bg = rng.bit_generator
+    if n % 8 == 0 and type(bg) is np.random.PCG64 and sys.byteorder == "little" and not bg.state["has_uint32"]:
+        return bg.random_raw(n // 8).view(np.uint8)
+    return np.frombuffer(rng.bytes(n), dtype=np.uint8)
+
+
 def add_depth_noise(
     depth: np.ndarray, rng: np.random.Generator, axial_m: float = 0.0012, lateral_px: float = 0.5, dropout: float = 0.01
 ) -> np.ndarray:
@@ -219,12 +232,12 @@ def add_depth_noise(
       pixels in u and v, which jitters depth edges as a structured-light sensor does;
     * axial: N(0, axial_m * z^2) added along the ray (``axial_m`` is the sigma at 1 m);
     * dropout: each pixel is lost (0) with probability ``dropout``.
-    Random numbers come from one ``rng.bytes`` call per image, turned into normal deviates by
+    Random numbers come from one ``rng.bytes`` draw per image (:func:`random_bytes`), turned into normal deviates by
     inverse-CDF tables (8-bit for the pixel shifts, 16-bit for the axial noise): several times
     faster than per-pixel normal sampling."""
     depth = np.asarray(depth, dtype=np.float32)
     H, W = depth.shape
-    raw = rng.bytes(6 * H * W)
+    raw = random_bytes(rng, 6 * H * W)
     shifts = np.frombuffer(raw, dtype=np.uint8, count=2 * H * W).reshape(2, H * W)
     levels = np.frombuffer(raw, dtype=np.uint16, offset=2 * H * W, count=2 * H * W).reshape(2, H * W)
     if lateral_px > 0:

@@ -207,3 +207,28 @@ def test_noise_is_the_plain_models_bytes(shape, params):
     assert got.dtype == ref.dtype == np.float32 and got.shape == shape
     assert got.tobytes() == ref.tobytes()
     assert (got != depth).mean() > 0.3
+
+
+def test_random_bytes_are_generator_bytes_and_leave_the_generator_where_bytes_does():
+    """The noise's raw draw gives ``Generator.bytes``' very bytes on every path (a fresh PCG64, one
+    with half a 64-bit output buffered, a length not a multiple of 8, another bit generator) and
+    the draws after it are the same."""
+    from datagen.render import random_bytes
+
+    def pair(make, n, before=None):
+        a, b = make(), make()
+        if before:
+            before(a), before(b)
+        got, want = random_bytes(a, n), np.frombuffer(b.bytes(n), np.uint8)
+        assert got.dtype == np.uint8 and got.tobytes() == want.tobytes()
+        assert (
+            a.random(5).tolist() == b.random(5).tolist()
+            and a.integers(0, 2**32, 3, dtype=np.uint32).tolist() == b.integers(0, 2**32, 3, dtype=np.uint32).tolist()
+        )
+
+    pcg = lambda: np.random.default_rng(11)  # noqa: E731
+    for n in (8, 6 * 48 * 64, 6 * 480 * 640):
+        pair(pcg, n)
+        pair(pcg, n, before=lambda g: g.integers(0, 10, dtype=np.uint32))  # half an output buffered
+    pair(pcg, 210)
+    pair(lambda: np.random.Generator(np.random.MT19937(3)), 6 * 48 * 64)
