@@ -1,6 +1,7 @@
-"""Copy a trained CPN checkpoint into checkpoints/ with the manifest of the data it was trained on.
+"""Copy a trained checkpoint into checkpoints/ with the manifest of the data it was trained on.
 
     .venv/bin/python scripts/package_checkpoint.py OUT/train/cpn OUT/scenes/primitive [--name cpn-default]
+    .venv/bin/python scripts/package_checkpoint.py OUT/train/vgn-authors OUT/vgndata/primitive --name vgn-default
 
         [--command "python -m datagen ..."]...
 
@@ -10,8 +11,10 @@ per kind of the data; the train / validation / test split by scenes and volumes)
 (the exact commands that made the data and the checkpoint, as given with ``--command``), the
 training config, the final and best validation metrics, every epoch's metrics (``history``),
 the test split's natural-prevalence figures (``test_split``, from the run's
-``test_metrics.json``), the dataset's index.json (shards with sha256 checksums, label counts),
-the config of the stages that made it, and the training objects by content hash
+``test_metrics.json``), the best epoch (the best validation AP, or the lowest validation loss
+for a kind without AP, VGN's recipe), the dataset's index.json (shards with sha256 checksums, label counts),
+the config of the stages that made it (for VGN's recipe folder, ``stage=vgndata``, in place of
+the shard index: its grasp table's checksum and counts and its setup), and the training objects by content hash
 (``trained_on.objects``, :mod:`training.heldout`), so that ``stage=eval`` can refuse to report
 on them.
 
@@ -112,6 +115,36 @@ def summary_of(index: dict, objects: dict, split: dict | None) -> dict:
     return out
 
 
+def recipe_index(data_dir: Path) -> dict:
+    """A VGN recipe folder (``stage=vgndata``: ``grasps.csv`` and ``setup.json``) in place of a
+    shard index: the grasp table's checksum and counts, the setup VGN's code reads."""
+    import csv
+
+    path = data_dir / "grasps.csv"
+    with path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    setup = json.loads((data_dir / "setup.json").read_text())
+    return {
+        "kind": "vgn_recipe",
+        "grasps_csv_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "grasps": len(rows),
+        "positives": sum(int(float(r["label"])) for r in rows),
+        "scenes": len({r["scene_id"] for r in rows}),
+        "setup": {k: v for k, v in setup.items() if k != "intrinsic"},
+    }
+
+
+def recipe_summary(index: dict, objects: dict) -> dict:
+    return {
+        "objects": int(objects["count"]),
+        "object_set": objects["set"],
+        "scenes": index["scenes"],
+        "grasps": index["grasps"],
+        "positives": index["positives"],
+        "recipe": "vgn",
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("train_dir", type=Path, nargs="?")
@@ -149,13 +182,23 @@ def main() -> None:
     torch.save(ckpt, tmp)
     tmp.replace(dst)
     scored = [m for m in metrics if m.get("val_ap") is not None]
-    best_epoch = max(scored, key=lambda m: m["val_ap"]) if scored else metrics[-1]
+    by_loss = [m for m in metrics if m.get("val_loss") is not None]
+    # the trainer's own choice: the best validation AP, or (VGN on its own recipe, which has no
+    # AP) the lowest validation loss
+    best_epoch = (
+        max(scored, key=lambda m: m["val_ap"])
+        if scored
+        else min(by_loss, key=lambda m: m["val_loss"])
+        if by_loss
+        else metrics[-1]
+    )
+    recipe = not (a.data_dir / "index.json").is_file() and (a.data_dir / "grasps.csv").is_file()
     stage_configs = {}
-    for stage in ("meshes", "analysis", "labels", "scenes"):
+    for stage in ("meshes", "analysis", "labels", "vgndata" if recipe else "scenes"):
         cfg = data_root / stage / a.data_dir.name / "config.json"
         if cfg.is_file():
             stage_configs[stage] = json.loads(cfg.read_text())["config_hash"]
-    index = json.loads((a.data_dir / "index.json").read_text())
+    index = recipe_index(a.data_dir) if recipe else json.loads((a.data_dir / "index.json").read_text())
     split = json.loads((a.train_dir / "data.json").read_text()) if (a.train_dir / "data.json").is_file() else None
     objects = objects_of(data_root / "meshes" / a.data_dir.name)
     test_path = a.train_dir / "test_metrics.json"
@@ -166,13 +209,13 @@ def main() -> None:
         tmp_png.replace(out / f"{a.name}-learning_curve.png")
     card = {
         "checkpoint": dst.name,
-        "summary": summary_of(index, objects, split),
+        "summary": recipe_summary(index, objects) if recipe else summary_of(index, objects, split),
         "commands": list(a.command),
         "sha256": hashlib.sha256(dst.read_bytes()).hexdigest(),
         "trained_on": {
             "index": index,
             "stage_config_hashes": stage_configs,
-            "scenes_config": json.loads((data_root / "scenes" / a.data_dir.name / "config.json").read_text())["config"],
+            "scenes_config": json.loads((a.data_dir / "config.json").read_text())["config"],
             "objects": objects,
         },
         "train_config": json.loads((a.train_dir / "config.json").read_text()),
