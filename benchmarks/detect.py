@@ -6,7 +6,9 @@ running the data pipeline. Methods: the analytic antipodal scorer, the normal ba
 CPN, alone and gated and ranked with the antipodal score (``cpn_antipodal``) (the shipped checkpoint when present, otherwise a randomly initialised network of the
 default preset: the same arithmetic, meaningless scores), VGN (``checkpoints/vgn-default.pt``
 when shipped, otherwise a randomly initialised network with its quality threshold at 0 and its
-widths near 4 cm so every step does its full work), VPN (only with a shipped ``checkpoints/vpn-default.pt``)
+widths near 4 cm so every step does its full work; the shipped one, of VGN's own recipe, fuses the
+rendered view below into its own 30 cm cube before the timed detections, as the eval shows it its
+frames), VPN (only with a shipped ``checkpoints/vpn-default.pt``)
 and the pretrained Contact-GraspNet ``cgn`` (only with the ``cgn`` extra installed; it reads a
 depth view, so the scene is also rendered by sphere tracing its SDF from a camera 0.6 m above
 the tray, 20 degrees off vertical, 320x240 (160x120 with ``--smoke``; the network reads 20000 of
@@ -219,10 +221,14 @@ def main(argv=None) -> int:
         entry = {"shape": list(shape), "voxel_size_m": voxel, "methods": {}}
         fuse_all = []
         views = None
-        if any(getattr(d, "reads_views", False) for d in detectors.values()):
+        if any(getattr(d, "reads_views", False) or getattr(d, "own_grid", False) for d in detectors.values()):
             views = [sdf_view(sdf, (160, 120) if args.smoke else (320, 240))]
         for m, det in detectors.items():
             kw = {"views": views} if getattr(det, "reads_views", False) else {}
+            if getattr(det, "own_grid", False):  # VGN of its own recipe fuses the views into its own cube, as in the eval
+                det.reset()
+                for depth, K, T in views:
+                    det.integrate(depth, K, T)
             if not args.smoke:
                 det.detect(vol, **kw)  # warm-up (caches, allocator)
             runs, ratios, stats = [], [], None
