@@ -531,8 +531,8 @@ def test_stage_train_vgn_on_its_recipe_data_and_its_detector_sees_the_training_g
     assert eval_stage.volume_of_checkpoint(cfg, str(run / "checkpoints" / "best.pt"), [], "vgn") is cfg
     assert method_labels(["vgn"], [])["vgn"] == "VGN (trained here on VGN's own data recipe)"
     shipped = default_checkpoint("vgn")
-    if shipped is not None:  # the repository's checkpoint predates the recipe
-        assert checkpoint_recipe(shipped) == "shards"
+    if shipped is not None:  # the repository ships VGN of its own recipe (checkpoints/vgn-default.json)
+        assert checkpoint_recipe(shipped) == "vgn"
     assert method_labels(["vgn", "cpn"], [f"{VGN_EARLIER_NOTE} (x.pt)"])["vgn"] == VGN_EARLIER_LABEL
     sid = crow[0][0]
     with np.load(root / "scenes" / f"{sid}.npz") as z:
