@@ -129,44 +129,74 @@ def _part_hull_vertices(gripper) -> tuple[np.ndarray, np.ndarray]:
     return _hull_vertices(hand), _hull_vertices(finger)
 
 
+FLOOR_MARGIN_M = 1e-9  # the bounds decide a pose only this far from touching; nearer: every vertex
+
+
+@lru_cache(maxsize=8)
+def _part_bounds(gripper) -> tuple:
+    """Per part (hand, finger), in its own frame: its hull vertices' box (centre, half extents)
+    and the vertices farthest along the 8 diagonal directions (its "corners"), once per gripper."""
+    out = []
+    for v in _part_hull_vertices(gripper):
+        lo, hi = v.min(0), v.max(0)
+        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+        corners = v[np.unique(np.argmax(v @ signs.T, axis=0))]
+        out.append((0.5 * (lo + hi), 0.5 * (hi - lo), corners))
+    return tuple(out)
+
+
 def below_floor(gripper, T_world_grasp0: np.ndarray, angles, width_m) -> np.ndarray:
     """Hand poses that reach below the floor plane z = 0: (N,4,4), (A,), (N,) -> (N,A) bool.
 
     The floor is MuJoCo's infinite plane, so a pose collides with it exactly when a vertex of
     a part's convex hull is below z = 0 (a linear function's minimum over a solid is at a hull
     vertex). Pose (n, a) is ``T_world_grasp0[n] @ rot_y(angles[a])``, the hand
-    ``gripper.T_grasp_hand`` behind it (as ``HandCollisionChecker.grasp_collisions``)."""
+    ``gripper.T_grasp_hand`` behind it (as ``HandCollisionChecker.grasp_collisions``).
+
+    Most poses are decided by two bounds on that minimum: a part's hull lies in its vertices'
+    box, so the box's lowest corner bounds it from below (above the floor by more than
+    ``FLOOR_MARGIN_M``: free), and any vertex bounds it from above (a part's corner vertices
+    below by more than the margin: a collision). Only the poses the bounds leave open, those
+    within a part's box of touching, are asked every vertex."""
 
     hv, fv = _part_hull_vertices(gripper)
-    T0 = np.asarray(T_world_grasp0, dtype=np.float64)
-    angles = np.asarray(angles, dtype=np.float64)
-    left, right = gripper.finger_transforms(np.asarray(width_m, dtype=np.float64))  # (N,4,4)
+    T0 = np.asarray(T_world_grasp0, dtype=np.float64).reshape(-1, 4, 4)
+    angles = np.asarray(angles, dtype=np.float64).reshape(-1)
+    N, A = len(T0), len(angles)
+    out = np.zeros((N, A), dtype=bool)
+    if N == 0 or A == 0:
+        return out
+    left, right = gripper.finger_transforms(np.broadcast_to(np.asarray(width_m, dtype=np.float64), (N,)))  # (N,4,4)
     Tgh = gripper.T_grasp_hand
-    # part vertices in the base grasp frame per pair, before the rotation about y: (N,P,3)
-    pts = np.concatenate(
-        [
-            np.broadcast_to(geo.transform_points(Tgh, hv), (len(T0), len(hv), 3)),
-            geo.transform_points(Tgh @ left, fv),
-            geo.transform_points(Tgh @ right, fv),
-        ],
-        axis=1,
-    )
-    # world z of a part point q after the rotation by a about y (Ry q = (c qx + s qz, qy, c qz - s qx)):
-    # z = oz + r2y qy + c (r2x qx + r2z qz) + s (r2x qz - r2z qx), r2 the third row of R0
-    # (cos, sin) times (zc, zs) for every angle is one small matrix product per pair, the points
-    # last so that the minimum runs along contiguous memory
-    r2 = T0[:, 2, :3]  # (N,3)
-    M = np.empty((len(T0), 2, pts.shape[1]))
-    M[:, 0] = r2[:, None, 0] * pts[..., 0] + r2[:, None, 2] * pts[..., 2]  # zc (N,P)
-    M[:, 1] = r2[:, None, 0] * pts[..., 2] - r2[:, None, 2] * pts[..., 0]  # zs
-    z0 = r2[:, None, 1] * pts[..., 1] + T0[:, None, 2, 3]
-    cs = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # (A,2)
-    out = np.zeros((len(T0), len(angles)), dtype=bool)
-    step = 256  # bounds the (n,A,P) block
-    for i in range(0, len(T0), step):
-        z = cs @ M[i : i + step]  # (n,A,P)
-        z += z0[i : i + step, None, :]
-        out[i : i + step] = z.min(axis=2) < 0.0
+    parts = [(np.broadcast_to(Tgh, (N, 4, 4)), 0), (Tgh @ left, 1), (Tgh @ right, 1)]  # part -> base grasp frame
+    # world z of a point q of the base grasp frame turned by a about y: oz + d(n, a) . q with
+    # d = rot_y(a)^T r2, r2 the third row of R0 (a unit vector: the world's z in that frame)
+    r2, oz = T0[:, 2, :3], T0[:, 2, 3]
+    c, s = np.cos(angles), np.sin(angles)
+    d = np.empty((N, A, 3))
+    d[..., 0] = c * r2[:, None, 0] - s * r2[:, None, 2]
+    d[..., 1] = r2[:, None, 1]
+    d[..., 2] = s * r2[:, None, 0] + c * r2[:, None, 2]
+    bounds = _part_bounds(gripper)
+    # a part's point v (its own frame, placed by R, t) is at oz + (R^T d) . v + d . t
+    Dp, dt = [], []
+    for T, _ in parts:
+        R, t = T[:, :3, :3], T[:, :3, 3]
+        Dp.append(d @ R)  # (N,A,3)
+        dt.append(np.einsum("nak,nk->na", d, t) + oz[:, None])
+    low = np.full((N, A), np.inf)  # the lowest box corner over the parts: a lower bound
+    high = np.full((N, A), np.inf)  # the lowest corner vertex: an upper bound
+    for (_, k), D, o in zip(parts, Dp, dt, strict=True):
+        centre, half, corners = bounds[k]
+        np.minimum(low, D @ centre - np.abs(D) @ half + o, out=low)
+        np.minimum(high, (corners @ D.reshape(-1, 3).T).min(0).reshape(N, A) + o, out=high)  # rows: corners
+    out[high < -FLOOR_MARGIN_M] = True
+    pn, pa = np.nonzero((low <= FLOOR_MARGIN_M) & (high >= -FLOOR_MARGIN_M))
+    if len(pn):  # the poses the bounds left open: every vertex
+        z = np.full(len(pn), np.inf)
+        for (_, k), D, o in zip(parts, Dp, dt, strict=True):
+            np.minimum(z, (D[pn, pa] @ (hv if k == 0 else fv).T).min(1) + o[pn, pa], out=z)
+        out[pn, pa] = z < 0.0
     return out
 
 

@@ -172,6 +172,44 @@ def test_below_floor_matches_every_hand_vertex():
     assert np.array_equal(got, want) and 0 < got.mean() < 1
 
 
+@pytest.mark.parametrize("name", ["franka", "robotiq_2f85"])
+def test_below_floor_decides_touching_poses_by_every_vertex(name):
+    """Poses whose lowest vertex is 1e-7 m above or below the floor (inside the bounds' margin
+    of error for a box, outside their margin of decision) come out as every vertex says."""
+    from datagen.__main__ import compose
+    from datagen.collision import rot_y
+    from datagen.gripper import collision_meshes
+
+    g = compose([f"gripper={name}"]).gripper.model()
+    hand, finger = collision_meshes(g)
+    rng = np.random.default_rng(3)
+    n = 60
+    p1 = rng.uniform(-0.1, 0.1, (n, 3))
+    p2 = p1 + geo.normalize(rng.normal(size=(n, 3))) * rng.uniform(0.01, 0.08, (n, 1))
+    width = np.linalg.norm(p2 - p1, axis=1)
+    angles = geo.approach_angles(8)
+    T0 = geo.grasp_frames(p1, p2, np.zeros(1))[:, 0]
+    left, right = g.finger_transforms(width)
+
+    def lowest(T0, a):
+        Th = T0 @ rot_y(angles)[a] @ g.T_grasp_hand
+        parts = [(Th, hand), (Th @ left, finger), (Th @ right, finger)]
+        return np.min([geo.transform_points(T, m.vertices[None].repeat(n, 0))[..., 2].min(1) for T, m in parts], axis=0)
+
+    for a in range(len(angles)):
+        for gap in (1e-7, -1e-7):
+            T = T0.copy()
+            T[:, 2, 3] += gap - lowest(T0, a)
+            got = below_floor(g, T, angles, width)[:, a]
+            assert got.tolist() == [gap < 0] * n, (a, gap)
+    # and at random heights, every pose as its vertices say
+    T = T0.copy()
+    T[:, 2, 3] = rng.uniform(0.0, 0.12, n)
+    want = np.stack([lowest(T, a) < 0 for a in range(len(angles))], 1)
+    got = below_floor(g, T, angles, width)
+    assert np.array_equal(got, want) and 0 < got.mean() < 1
+
+
 # --------------------------------------------------------------------------- shards
 def synthetic_scene(rng, sid="scene-000000", M=7, A=4, V=2, shape=(6, 5, 4)):
     return {
