@@ -8,8 +8,8 @@ the antipodal score standing in for the physical label, 64 approach angles) so t
 needs no physics labelling run.
 
 Reported (after a one-scene warm-up that builds what a worker keeps between shards: the
-collision checkers of the objects and the tray walls, the GL context; its time is reported
-apart): seconds per scene and its split (drop, render, fuse, transfer + collision, write),
+collision checkers of the objects and the tray walls, the GL context, the objects' label files
+read; its time is reported apart): seconds per scene and its split (drop, render, fuse, transfer + collision, write),
 the CPU seconds per scene against the target (0.6 s at 4 mm, 1 s at 3 mm; ``cpu_vs_target``), and each step against its own limit measured in the
 same run (``limits``: the step's seconds per scene, the limit's, their ratio):
 
@@ -288,8 +288,8 @@ def main(argv=None) -> dict:
         make_labels(records, Path(tmp) / "labels" / "demo", rng, cfg, own_answer=not args.own_check)
         units = list_units(cfg, [r.id for r in records])
         # warm-up: one scene of another unit and every object's checker build what a worker
-        # keeps between shards (the per-object and wall collision checkers, the GL context);
-        # reported apart
+        # keeps between shards (the per-object and wall collision checkers, the GL context, the
+        # label files read); reported apart
         warm = Unit(
             id="warmup", output=str(Path(tmp) / "warmup.h5"), payload={**units[0].payload, "count": 1, "first_scene": 10_000}
         )

@@ -459,6 +459,36 @@ def scene_fcl_free(cfg, pool, drop, pairs, gripper):
     return ~ref.grasp_collisions(pairs["T0"], pairs["angles"], width)
 
 
+def test_label_files_are_read_once_per_process_until_rewritten(fixture_set, tmp_path):
+    """The scene stage keeps each label file it read (every shard reads the whole set's): the
+    same dict again, its arrays read-only, and a file rewritten is read anew; the settings it
+    was read under (the run's label hash) are part of what is kept."""
+    import shutil
+
+    from datagen.stages.scenes import cached_labels, load_labels
+    from tests.scene_fixtures import write_label_file
+
+    out, records = fixture_set
+    rec = records[0]
+    path = tmp_path / f"{rec.id}.h5"
+    shutil.copy(out / "labels" / "fixture" / f"{rec.id}.h5", path)
+    first = cached_labels(path)
+    assert cached_labels(path) is first
+    for k, v in load_labels(path).items():
+        assert np.array_equal(first[k], v) and not first[k].flags.writeable, k
+    with pytest.raises(ValueError):
+        first["label"][0] = not first["label"][0]
+    assert cached_labels(path, label_hash="another-run") is not first
+    lab = load_labels(path)
+    keep = np.arange(len(lab["p1"])) % 2 == 0
+    write_label_file(
+        path, rec.id, lab["p1"][keep], lab["p2"][keep], lab["n1"][keep], lab["n2"][keep],
+        label=lab["label"][keep], tried=lab["tried"][keep], angles=len(lab["approach_angles"]),
+    )  # fmt: skip
+    again = cached_labels(path)
+    assert again is not first and len(again["p1"]) == keep.sum() < len(first["p1"])
+
+
 def test_scene_takes_the_own_object_answer_of_labels_made_under_its_settings(fixture_set, tmp_path):
     """A label file made under this run's label settings carries the analysis' answer for the
     hand against its own object (``collision_free``), and the scene takes it in place of asking

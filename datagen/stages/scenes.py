@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +99,29 @@ def load_labels(path: Path, gripper=None, label_hash: str | None = None) -> dict
     return out
 
 
+_LABELS: OrderedDict = OrderedDict()  # (file, its size and mtime, gripper, label hash) -> load_labels' dict
+LABELS_MAX = 512  # label files kept per process (one per object: a set's every object)
+
+
+def cached_labels(path: Path, gripper=None, label_hash: str | None = None) -> dict:
+    """:func:`load_labels`, kept per process: every shard of a run reads the label files of the
+    whole object set (about 9 ms each), which do not change while it runs. A file rewritten
+    (another size or modification time) is read again. The arrays are read-only."""
+    st = Path(path).stat()
+    key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns, gripper, label_hash)
+    out = _LABELS.get(key)
+    if out is None:
+        out = load_labels(path, gripper, label_hash)
+        for v in out.values():
+            v.flags.writeable = False
+        if len(_LABELS) >= LABELS_MAX:
+            _LABELS.popitem(last=False)
+        _LABELS[key] = out
+    else:
+        _LABELS.move_to_end(key)
+    return out
+
+
 # --------------------------------------------------------------------------- the unit
 def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
     """One shard: ``payload`` has first_scene, count, objects (ids with label files)."""
@@ -114,7 +138,7 @@ def process(unit: Unit, cfg, rng: np.random.Generator) -> dict:
         pool = [by_id[i] for i in ids]
         gripper = cfg.gripper.model()
         label_hash = cfg.hash("label")
-        labels = {i: load_labels(labels_dir(cfg) / f"{i}.h5", gripper, label_hash) for i in ids}
+        labels = {i: cached_labels(labels_dir(cfg) / f"{i}.h5", gripper, label_hash) for i in ids}
         volume = TSDFVolume.from_config(cfg.volume, resolve_device(cfg.volume.device, "volume.device"))
         timers = {k: 0.0 for k in TIMERS}
         scenes, skipped = [], []
