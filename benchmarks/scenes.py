@@ -37,8 +37,9 @@ import tempfile
 import time
 from pathlib import Path
 
+import _common  # noqa: F401  (first: one-thread pools, as the stage's workers run, and the repository on the path)
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 # the targets per scene on one core (10 objects, 20 views): 0.6 s at 4 mm (and coarser), 1 s at 3 mm
 TARGET_S_PER_SCENE_4MM, TARGET_S_PER_SCENE_3MM = 0.6, 1.0
