@@ -81,7 +81,7 @@ def execute_unit(fn_ref: str, unit: Unit, cfg_dict: dict, stage: str) -> dict:
 
     cfg = Config.from_dict(cfg_dict)
     seed = unit_seed(cfg.seed, stage, unit.id)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         counts = resolve_function(fn_ref)(unit, cfg, unit_rng(cfg.seed, stage, unit.id)) or {}
         status, error = "ok", ""
@@ -95,6 +95,7 @@ def execute_unit(fn_ref: str, unit: Unit, cfg_dict: dict, stage: str) -> dict:
             text = f"{text} (unit {unit.id}, output {unit.output})"
         error = f"{type(e).__name__}: {text}\n{traceback.format_exc(limit=8)}"
     seconds = round(time.perf_counter() - t0, 4)
+    cpu_seconds = round(time.process_time() - c0, 4)  # every thread of this process: the unit's core-seconds
     digest = None
     if status == "ok" and Path(unit.output).exists():
         try:
@@ -107,6 +108,7 @@ def execute_unit(fn_ref: str, unit: Unit, cfg_dict: dict, stage: str) -> dict:
         "error": error,
         "seed": seed,
         "seconds": seconds,
+        "cpu_seconds": cpu_seconds,
         "counts": counts,
         "pid": os.getpid(),
         "sha256": digest,

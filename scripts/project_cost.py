@@ -7,6 +7,11 @@
 Per-unit seconds come from each stage's ``manifest.jsonl`` (units run on one core each):
 meshes, analyze and label cost per object, scenes per scene (a shard's seconds / its scenes;
 run at least one scene per clutter level, as scenes cycle through ``scenes.object_counts``).
+A unit's CPU seconds (``cpu_seconds``: every thread of its worker, the core-seconds it used)
+are taken where every counted unit of a stage recorded them, its wall-clock seconds otherwise
+(a machine running more work than cores stretches those); ``clock`` says which. ``--since
+TIME`` counts only the units finished at or after an ISO time (e.g. those of the current code
+in a long run that began under older code).
 The projection multiplies the mean per object / per scene by the target counts. Training is
 projected from the volumes per second of ``benchmarks/train.py --preset paper --volume paper``
 (its JSON line in ``--train-json``) times 4 volumes per scene and ``--epochs``. The measured
@@ -31,29 +36,32 @@ STAGES = (
 )
 
 
-def unit_rows(folder: Path) -> list[dict]:
+def unit_rows(folder: Path, since: str = "") -> list[dict]:
     path = folder / "manifest.jsonl"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no manifest (run the tiny recipe first)")
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return [r for r in rows if r.get("status") == "ok" and r.get("seconds")]
+    return [r for r in rows if r.get("status") == "ok" and r.get("seconds") and str(r.get("time", "")) >= since]
 
 
-def measure(out: Path, set_name: str) -> dict:
-    """{stage: {"per": object|scene, "units": n, "seconds_per": s}} from the manifests."""
+def measure(out: Path, set_name: str, since: str = "") -> dict:
+    """{stage: {"per": object|scene, "measured": n, "seconds_per": s, "clock": cpu|wall}} from
+    the manifests (the units finished at or after ``since``, an ISO time, when given)."""
     rates = {}
     for stage, folder, per in STAGES:
-        rows = unit_rows(out / folder / set_name)
+        rows = unit_rows(out / folder / set_name, since)
         if not rows:
-            raise ValueError(f"{out / folder / set_name}: no finished units in the manifest")
-        seconds = sum(float(r["seconds"]) for r in rows)
+            after = f" finished at or after {since}" if since else ""
+            raise ValueError(f"{out / folder / set_name}: no finished units{after} in the manifest")
+        clock = "cpu" if all(r.get("cpu_seconds") is not None for r in rows) else "wall"
+        seconds = sum(float(r["cpu_seconds" if clock == "cpu" else "seconds"]) for r in rows)
         count = sum(int(r.get("counts", {}).get("scenes", 1)) for r in rows) if per == "scene" else len(rows)
-        rates[stage] = {"per": per, "measured": count, "seconds_per": seconds / max(1, count)}
+        rates[stage] = {"per": per, "measured": count, "seconds_per": seconds / max(1, count), "clock": clock}
     return rates
 
 
 def project(rates: dict, objects: int, scenes: int, train: dict | None = None, epochs: int = 0) -> dict:
-    out = {}
+    out: dict = {}
     for stage, r in rates.items():
         n = objects if r["per"] == "object" else scenes
         out[stage] = round(r["seconds_per"] * n / 3600.0, 2)
@@ -73,9 +81,10 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", type=int, default=8000)
     ap.add_argument("--train-json", type=Path, default=None)
     ap.add_argument("--epochs", type=int, default=20)
+    ap.add_argument("--since", default="", help="count only the units finished at or after this ISO time")
     a = ap.parse_args(argv)
     try:
-        rates = measure(a.out, a.set)
+        rates = measure(a.out, a.set, a.since)
         train = json.loads(a.train_json.read_text().strip().splitlines()[-1]) if a.train_json else None
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -777,16 +777,45 @@ def test_cost_projection_from_a_measured_run(tiny_dataset):
     rates = pc.measure(Path(tiny_dataset), "demo")
     assert set(rates) == {"meshes", "analyze", "label", "scenes"}
     assert rates["label"]["measured"] == 2 and rates["scenes"]["measured"] == 2  # 2 objects, 2 scenes
-    seconds = sum(
-        json.loads(line)["seconds"]
-        for line in (Path(tiny_dataset) / "labels" / "demo" / "manifest.jsonl").read_text().splitlines()
-        if json.loads(line)["status"] == "ok"
-    )
-    assert rates["label"]["seconds_per"] == pytest.approx(seconds / 2)
+    rows = [json.loads(line) for line in (Path(tiny_dataset) / "labels" / "demo" / "manifest.jsonl").read_text().splitlines()]
+    rows = [r for r in rows if r["status"] == "ok"]
+    # the units' CPU seconds (every thread of the worker) where each unit recorded them
+    assert all(r["cpu_seconds"] > 0 for r in rows) and {v["clock"] for v in rates.values()} == {"cpu"}
+    assert rates["label"]["seconds_per"] == pytest.approx(sum(r["cpu_seconds"] for r in rows) / 2)
     hours = pc.project(rates, objects=191, scenes=8000)
     assert hours["label"] == pytest.approx(round(rates["label"]["seconds_per"] * 191 / 3600, 2))
     assert hours["scenes"] == pytest.approx(round(rates["scenes"]["seconds_per"] * 8000 / 3600, 2))
     assert hours["total"] == pytest.approx(sum(v for k, v in hours.items() if k != "total"), abs=0.011)
+
+
+def test_cost_projection_reads_wall_clocks_of_older_units_and_counts_from_a_time(tiny_dataset, tmp_path):
+    """Units recorded before CPU seconds were (wall-clock seconds only) are projected from their
+    seconds, said as ``clock: wall``; ``since`` counts only the units finished from that time."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "project_cost", Path(__file__).resolve().parents[1] / "scripts" / "project_cost.py"
+    )
+    pc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pc)
+    for _, folder, _ in pc.STAGES:
+        rows = [json.loads(line) for line in (Path(tiny_dataset) / folder / "demo" / "manifest.jsonl").read_text().splitlines()]
+        (tmp_path / folder / "demo").mkdir(parents=True)
+        with open(tmp_path / folder / "demo" / "manifest.jsonl", "w") as f:
+            for i, r in enumerate(rows):
+                r.pop("cpu_seconds", None)
+                r["time"] = f"2026-01-0{1 + i % 2}T00:00:00"  # units alternately on two days
+                f.write(json.dumps(r) + "\n")
+    rates = pc.measure(tmp_path, "demo")
+    assert {v["clock"] for v in rates.values()} == {"wall"}
+    rows = [json.loads(line) for line in (tmp_path / "labels" / "demo" / "manifest.jsonl").read_text().splitlines()]
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert rates["label"]["seconds_per"] == pytest.approx(sum(r["seconds"] for r in ok) / len(ok))
+    later = [r for r in ok if r["time"] >= "2026-01-02"]
+    assert 0 < len(later) < len(ok)
+    assert pc.measure(tmp_path, "demo", since="2026-01-02")["label"]["measured"] == len(later)
+    with pytest.raises(ValueError, match="finished at or after 2027"):
+        pc.measure(tmp_path, "demo", since="2027-01-01")
 
 
 def test_held_out_check_covers_every_checkpoint_the_eval_uses(object_set, tmp_path):
