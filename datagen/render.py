@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import threading
 from functools import lru_cache
 
 import numpy as np
@@ -128,11 +129,12 @@ class DepthCamera:
 
         return intrinsics(self.width, self.height, self.fov_y_deg)
 
-    def render(self, data, T_world_camera: np.ndarray) -> np.ndarray:
+    def render(self, data, T_world_camera: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Noise-free depth (H,W) float32 metres, 0 where nothing is within the far plane.
 
         ``data`` must hold current kinematics (mj_forward or a step); the camera pose is
-        written straight into ``data.cam_xpos``/``cam_xmat`` so no kinematics pass is needed."""
+        written straight into ``data.cam_xpos``/``cam_xmat`` so no kinematics pass is needed.
+        ``out``: an (H,W) float32 array the depth is written into (and returned), else a new one."""
         import mujoco
 
         if self._con is None:
@@ -159,7 +161,9 @@ class DepthCamera:
         np.copyto(f64, self._raw)
         f64 += self._c
         np.divide(self._d, f64, out=f64)
-        depth = np.empty((self.height, self.width), dtype=np.float32)
+        depth = np.empty((self.height, self.width), dtype=np.float32) if out is None else out
+        if depth.shape != (self.height, self.width) or depth.dtype != np.float32:
+            raise ValueError(f"render: out must be ({self.height}, {self.width}) float32, got {depth.shape} {depth.dtype}")
         np.copyto(depth, f64[::-1] if self._gl is not None else f64, casting="same_kind")  # GL rows are bottom-up
         depth[depth >= self.far_m * 0.999] = 0.0
         return depth
@@ -223,8 +227,32 @@ def random_bytes(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.frombuffer(rng.bytes(n), dtype=np.uint8)
 
 
+_SCRATCH = threading.local()  # per thread: (H, W) -> the noise's work arrays, reused frame after frame
+
+
+def _scratch(H: int, W: int) -> tuple:
+    """(pixel index int32, its second part int32, axial factor float32, normal deviates float32),
+    each (H*W,), kept per thread and image size: fresh megabyte arrays each frame cost their
+    page faults again (several times the arithmetic on some machines)."""
+    cache = getattr(_SCRATCH, "arrays", None)
+    if cache is None:
+        cache = _SCRATCH.arrays = {}
+    key = (int(H), int(W))
+    if key not in cache:
+        if len(cache) >= 4:
+            cache.clear()
+        n = H * W
+        cache[key] = (np.empty(n, np.int32), np.empty(n, np.int32), np.empty(n, np.float32), np.empty(n, np.float32))
+    return cache[key]
+
+
 def add_depth_noise(
-    depth: np.ndarray, rng: np.random.Generator, axial_m: float = 0.0012, lateral_px: float = 0.5, dropout: float = 0.01
+    depth: np.ndarray,
+    rng: np.random.Generator,
+    axial_m: float = 0.0012,
+    lateral_px: float = 0.5,
+    dropout: float = 0.01,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Kinect-style noise on a depth image (H,W) float32 metres (0 = no return) -> new image.
 
@@ -234,33 +262,41 @@ def add_depth_noise(
     * dropout: each pixel is lost (0) with probability ``dropout``.
     Random numbers come from one ``rng.bytes`` draw per image (:func:`random_bytes`), turned into normal deviates by
     inverse-CDF tables (8-bit for the pixel shifts, 16-bit for the axial noise): several times
-    faster than per-pixel normal sampling."""
+    faster than per-pixel normal sampling. ``out``: an (H,W) float32 C-contiguous array, not
+    ``depth`` itself, the noisy image is written into (and returned), else a new one."""
     depth = np.asarray(depth, dtype=np.float32)
     H, W = depth.shape
+    if out is None:
+        out = np.empty((H, W), dtype=np.float32)
+    elif out.shape != (H, W) or out.dtype != np.float32 or not out.flags.c_contiguous or np.shares_memory(out, depth):
+        raise ValueError(f"add_depth_noise: out must be a ({H}, {W}) float32 C-contiguous array apart from depth")
+    flat = out.reshape(-1)  # a view
+    idx, part, t, g = _scratch(H, W)
     raw = random_bytes(rng, 6 * H * W)
     shifts = np.frombuffer(raw, dtype=np.uint8, count=2 * H * W).reshape(2, H * W)
     levels = np.frombuffer(raw, dtype=np.uint16, offset=2 * H * W, count=2 * H * W).reshape(2, H * W)
     if lateral_px > 0:
         # pixel (v, u) reads (clip(v + dv), clip(u + du)): away from the edges no clipping is
-        # needed and the flat index is the pixel's plus dv W + du
+        # needed and the flat index is the pixel's plus dv W + du (every index in range:
+        # "clip" takes no copy and changes none)
         base, table_vw, table, border, brow, bcol = _lateral_plan(H, W, float(lateral_px))
-        idx = np.take(table_vw, shifts[1])
-        idx += np.take(table, shifts[0])
+        np.take(table_vw, shifts[1], out=idx, mode="clip")
+        idx += np.take(table, shifts[0], out=part, mode="clip")
         idx += base
         vv = np.clip(brow + table[shifts[1, border]], 0, H - 1)
         uu = np.clip(bcol + table[shifts[0, border]], 0, W - 1)
         idx[border] = vv * W + uu
-        out = np.take(depth.ravel(), idx)
+        np.take(depth.reshape(-1), idx, out=flat, mode="clip")
     else:
-        out = depth.ravel().copy()
+        np.copyto(out, depth)
     if axial_m > 0:
         # out + N * (axial z^2), evaluated as ((axial * z) * z) * N, as ever
-        t = np.multiply(np.float32(axial_m), out)
-        t *= out
-        g = np.take(_gauss_table(), levels[0])
+        np.multiply(np.float32(axial_m), flat, out=t)
+        t *= flat
+        np.take(_gauss_table(), levels[0], out=g, mode="clip")
         g *= t
-        out += g
+        flat += g
     if dropout > 0:
-        np.copyto(out, np.float32(0.0), where=levels[1] < np.uint16(min(65535, int(round(dropout * 65536)))))
-    np.fmax(out, 0.0, out=out)  # no negative (or NaN) depths; 0 stays "no return"
-    return out.reshape(H, W)
+        np.copyto(flat, np.float32(0.0), where=levels[1] < np.uint16(min(65535, int(round(dropout * 65536)))))
+    np.fmax(flat, 0.0, out=flat)  # no negative (or NaN) depths; 0 stays "no return"
+    return out

@@ -209,13 +209,16 @@ def render_frames(drop, cfg, T_world_camera, rng) -> tuple[np.ndarray, np.ndarra
     c = cfg.camera
     K = geo.intrinsics(c.width, c.height, c.fov_y_deg)
     depths = np.empty((len(T_world_camera), c.height, c.width), dtype=np.float32)
+    clean = np.empty((c.height, c.width), dtype=np.float32) if c.noise else None
     with DepthCamera(drop.model, c.width, c.height, c.near_m, c.far_m) as cam:
         check_intrinsics(K, c.width, c.height, cam.fov_y_deg)
-        for f, T in enumerate(T_world_camera):
-            d = cam.render(drop.data, T)
+        for f, T in enumerate(T_world_camera):  # each frame written in place: no fresh image per frame
             if c.noise:
-                d = add_depth_noise(d, rng, c.noise_axial_m, c.noise_lateral_px, c.dropout)
-            depths[f] = d
+                add_depth_noise(
+                    cam.render(drop.data, T, out=clean), rng, c.noise_axial_m, c.noise_lateral_px, c.dropout, out=depths[f]
+                )
+            else:
+                cam.render(drop.data, T, out=depths[f])
     return depths, K
 
 

@@ -96,6 +96,7 @@ class TSDFVolume:
         # into bool, and they multiply straight into the update
         self._mask = torch.empty((s, Y, Z), dtype=torch.float32, device=dev)
         self._tmp_mask = torch.empty((s, Y, Z), dtype=torch.float32, device=dev)
+        self._padded = None  # the depth image with its zero border, kept for the next frame of that size
 
     def _geometry(self, origin, voxel_size_m, truncation_m, floor_z=None, outside_free_above_z=None) -> None:
         self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
@@ -206,7 +207,11 @@ class TSDFVolume:
         ).to(self.device)
         H, W = depth_t.shape
         # A zero border: pixels outside the image read "no return", so no bounds masks are needed.
-        padded = torch.zeros((H + 2, W + 2), dtype=torch.float32, device=self.device)
+        # The buffer is kept (its border stays zero): a fresh megabyte per frame costs its page
+        # faults again.
+        padded = self._padded
+        if padded is None or padded.shape != (H + 2, W + 2):
+            padded = self._padded = torch.zeros((H + 2, W + 2), dtype=torch.float32, device=self.device)
         padded[1:-1, 1:-1] = depth_t
         depth_flat = padded.reshape(-1)
         K = np.asarray(K, dtype=np.float64)

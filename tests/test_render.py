@@ -209,6 +209,28 @@ def test_noise_is_the_plain_models_bytes(shape, params):
     assert (got != depth).mean() > 0.3
 
 
+def test_frames_written_in_place_are_the_fresh_frames(box_world):
+    """Depth rendered into a given array and noise written into another (the scenes stage's
+    frames, no new image per frame; the noise's work arrays kept per image size) are the images
+    a fresh call returns, whatever size was noised in between; a target that is the input, or
+    of another shape or type, is refused."""
+    model, data, cam = box_world
+    T = geo.sample_viewpoints(np.random.default_rng(5), 1, [0.0, 0.0, 0.0], (0.5, 0.6), (10.0, 40.0), 0.6)[0]
+    fresh = cam.render(data, T)
+    buf = np.full((H, W), 7.0, np.float32)
+    assert cam.render(data, T, out=buf) is buf and buf.tobytes() == fresh.tobytes()
+    want = add_depth_noise(fresh, np.random.default_rng(3))
+    add_depth_noise(np.ones((5, 7), np.float32), np.random.default_rng(0))  # another size between
+    into = np.empty((H, W), np.float32)
+    assert add_depth_noise(buf, np.random.default_rng(3), out=into) is into and into.tobytes() == want.tobytes()
+    assert add_depth_noise(fresh, np.random.default_rng(3)).tobytes() == want.tobytes()
+    for bad in (buf, np.empty((H, W + 1), np.float32), np.empty((H, W), np.float64), np.empty((W, H), np.float32).T):
+        with pytest.raises(ValueError, match="out must be"):
+            add_depth_noise(buf, np.random.default_rng(3), out=bad)
+    with pytest.raises(ValueError, match="out must be"):
+        cam.render(data, T, out=np.empty((H, W), np.float64))
+
+
 def test_random_bytes_are_generator_bytes_and_leave_the_generator_where_bytes_does():
     """The noise's raw draw gives ``Generator.bytes``' very bytes on every path (a fresh PCG64, one
     with half a 64-bit output buffered, a length not a multiple of 8, another bit generator) and
