@@ -764,6 +764,74 @@ def test_faithfulness_script_sets_published_figures_beside_ours(tmp_path):
     assert bad.returncode == 1 and "does not exist" in bad.stderr
 
 
+def test_headline_script_reports_every_level_with_the_ceiling_and_the_targets(tmp_path):
+    """``scripts/headline.py OUT/eval/NAME ...``: per set, method and level the single-grasp and
+    clutter-removal figures with counts (from the eval's own aggregation), the clearing ceiling,
+    the targets met or not, and a learned method's AS against the analytic score's."""
+    from training.evalmetrics import aggregate, aggregate_single, ceiling_totals
+
+    def attempt(success, free, AS):
+        return {"success": success, "collision_free": free, "AS": AS, "wrong_object": False}
+
+    rounds = []
+    for k in range(10):  # single grasp at 5 objects: cpn 10/10 lifted (AS 0.95), antipodal 8/10 (AS 0.97)
+        rounds.append(
+            {
+                "objects_dropped": 5,
+                "protocols": ["single_grasp"],
+                "single_grasp": {
+                    "cpn": {"attempt": attempt(True, True, 0.95), "no_grasp": None},
+                    "antipodal": {"attempt": attempt(k < 8, k < 9, 0.97), "no_grasp": None},
+                },
+            }
+        )
+    for _ in range(4):  # clutter removal: cpn clears 4 of 5 and stops where 1 more was clearable
+        stop = {"objects_left": 1, "graspable": 1, "clearable": 1}
+        rounds.append(
+            {
+                "objects_dropped": 5,
+                "protocols": ["clutter_removal"],
+                "variants": {
+                    "cpn": {
+                        "attempts": [attempt(True, True, 0.9)] * 4,
+                        "objects": 5,
+                        "cleared": 4,
+                        "end": "no_grasp",
+                        "ceiling": stop,
+                    },
+                    "antipodal": {"attempts": [attempt(True, True, 0.9)] * 5, "objects": 5, "cleared": 5, "end": "cleared"},
+                },
+            }
+        )
+    d = tmp_path / "eval" / "ext"
+    d.mkdir(parents=True)
+    results = {
+        "object_set": "household",
+        "methods": ["cpn", "antipodal"],
+        "object_counts": [5],
+        "single_grasp": aggregate_single([r for r in rounds if "single_grasp" in r]),
+        "aggregates": aggregate([r for r in rounds if "variants" in r]),
+        "ceiling": ceiling_totals(rounds),
+    }
+    (d / "results.json").write_text(json.dumps(results))
+    proc = run_script("scripts/headline.py", [str(d), "--markdown"], tmp_path)
+    o = one_json_line(proc)
+    (s,) = o["sets"]
+    by = {r["method"]: r for r in s["rows"]}
+    cpn, ant = by["cpn"], by["antipodal"]
+    assert cpn["objects"] == 5 and cpn["single_grasp"]["GSR"]["k"] == 10 and cpn["single_grasp"]["scenes"] == 10
+    assert cpn["clutter_removal"]["GCR"]["k"] == 16 and cpn["clutter_removal"]["GCR"]["n"] == 20
+    assert cpn["clutter_removal"]["GCR_ceiling"]["k"] == 20  # 16 cleared + 4 clearable at the stops
+    # GCR 80 %: below 90 % but within 5 points of its ceiling? no (100 %): not met; AS 0.95 behind 0.97
+    assert cpn["targets_met"] == {"AS": True, "CFR": True, "GSR": True, "AS_not_behind_analytic": False, "GCR": False}
+    assert ant["targets_met"]["GSR"] is False and ant["targets_met"]["GCR"] is True  # 8/10 lifted; 20/20 cleared
+    assert "AS_not_behind_analytic" not in ant["targets_met"]  # the analytic score is the reference
+    assert s["stops_with_feasible_grasp"]["cpn"]["k"] == 4 and s["stops_with_feasible_grasp"]["cpn"]["n"] == 4
+    assert "| cpn | 5 | 0.950" in proc.stderr and "80.0 (16/20" in proc.stderr and "100.0 (20/20" in proc.stderr
+    bad = run_script("scripts/headline.py", [str(tmp_path / "nowhere")], tmp_path, check=False)
+    assert bad.returncode == 1 and "does not exist" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
 @pytest.mark.slow
 def test_tune_detection_runs_each_grid_point_on_validation_scenes_and_keeps_the_default_on_a_tie(tmp_path):
     """``scripts/tune_detection.py OUT``: one eval folder per (threshold, candidates) point on the
