@@ -18,6 +18,9 @@ Each run is then judged on what none of them trained on:
   scenes at 20 objects, single grasp; ``--eval`` adds or replaces overrides), AS, CFR and GSR with
   counts and 95 % intervals (``OUT/eval/<name>-<n>/results.json``).
 
+A size of every scene the set was made with (its ``index.json``) is the whole set, also where a
+scene without an observed pair leaves the trainer one scene fewer to index.
+
 Every step is a ``python -m datagen`` process, as a user runs it, and resumes: rerun the same
 command after an interruption and the finished runs are reused. The runs must have trained on
 the same shards (the set must not grow between them; checked). Writes
@@ -78,6 +81,16 @@ def set_split(data: Path, val: float, test: float, seed: int) -> tuple[int, int]
 
     keys = index_shards(find_shards(data), log=lambda *a: None).scene_keys
     return len(keys), len(split_train_val_test(keys, val, test, seed)[0])
+
+
+def scenes_made(data: Path, trainable: int) -> int:
+    """The scenes the set was made with (its ``index.json``), at least the ``trainable`` ones the
+    trainer indexes (a scene none of whose volumes has an observed pair is not one of those)."""
+    try:
+        index = json.loads((data / "index.json").read_text())
+        return max(trainable, sum(int(s.get("scenes", 0)) for s in index.get("shards", [])))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return trainable
 
 
 def training_scenes(size: int, total: int, train_total: int) -> int:
@@ -173,9 +186,11 @@ def main(argv=None) -> int:
         print("error: train.test_fraction must be > 0: the curve's AP is read on the test scenes", file=sys.stderr)
         return 2
     total, train_total = set_split(a.data, val, test, int(train.get("seed", 0)))
-    if sizes[-1] > total:
-        print(f"error: --sizes asks for {sizes[-1]} scenes; {a.data} holds {total}", file=sys.stderr)
+    made = scenes_made(a.data, total)
+    if sizes[-1] > made:
+        print(f"error: --sizes asks for {sizes[-1]} scenes; {a.data} holds {made}", file=sys.stderr)
         return 2
+    # a size of every scene made is the whole set, the few without an observed pair included
     level = ev["eval.object_counts"].strip("[]").split(",")[0].strip()
     rows, shards = [], None
     for size in sizes:
@@ -226,7 +241,8 @@ def main(argv=None) -> int:
     plot(rows, out_dir / f"{a.name}.png")
     report = {
         "data": str(a.data),
-        "scenes_in_set": total,
+        "scenes_in_set": made,
+        "scenes_trainable": total,
         "train": train,
         "eval": ev,
         "method": a.method,

@@ -856,6 +856,23 @@ def test_tune_detection_runs_each_grid_point_on_validation_scenes_and_keeps_the_
     assert bad.returncode == 2 and "not a probability" in bad.stderr and "Traceback" not in bad.stderr
 
 
+def test_data_scaling_takes_every_scene_made_as_the_whole_set(tmp_path):
+    """A set of 8,000 scenes made, one of them without an observed pair (the trainer indexes
+    7,999): a size of 8,000 is the whole set (every training scene), not refused."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "data_scaling", Path(__file__).resolve().parents[1] / "scripts" / "data_scaling.py"
+    )
+    ds = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ds)
+    (tmp_path / "index.json").write_text(json.dumps({"shards": [{"scenes": 8}] * 1000}))
+    assert ds.scenes_made(tmp_path, 7999) == 8000
+    assert ds.scenes_made(tmp_path / "elsewhere", 7999) == 7999  # no index: the trainable scenes
+    assert ds.training_scenes(8000, 7999, 6999) == 0  # 0: every training scene
+    assert ds.training_scenes(4000, 7999, 6999) == round(4000 * 6999 / 7999)
+
+
 @pytest.mark.slow
 def test_data_scaling_trains_nested_subsets_and_judges_each_on_the_same_test_scenes_and_eval(tmp_path):
     """``scripts/data_scaling.py DATA OUT``: one training per size on nested subsets of the set's
