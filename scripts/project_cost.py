@@ -11,7 +11,8 @@ A unit's CPU seconds (``cpu_seconds``: every thread of its worker, the core-seco
 are taken where every counted unit of a stage recorded them, its wall-clock seconds otherwise
 (a machine running more work than cores stretches those); ``clock`` says which. ``--since
 TIME`` counts only the units finished at or after an ISO time (e.g. those of the current code
-in a long run that began under older code).
+in a long run that began under older code); ``--since STAGE=TIME`` (repeatable) does so for one
+stage (``meshes``, ``analyze``, ``label``, ``scenes``).
 The projection multiplies the mean per object / per scene by the target counts. Training is
 projected from the volumes per second of ``benchmarks/train.py --preset paper --volume paper``
 (its JSON line in ``--train-json``) times 4 volumes per scene and ``--epochs``. The measured
@@ -44,14 +45,16 @@ def unit_rows(folder: Path, since: str = "") -> list[dict]:
     return [r for r in rows if r.get("status") == "ok" and r.get("seconds") and str(r.get("time", "")) >= since]
 
 
-def measure(out: Path, set_name: str, since: str = "") -> dict:
+def measure(out: Path, set_name: str, since: str | dict = "") -> dict:
     """{stage: {"per": object|scene, "measured": n, "seconds_per": s, "clock": cpu|wall}} from
-    the manifests (the units finished at or after ``since``, an ISO time, when given)."""
+    the manifests (the units finished at or after ``since``, an ISO time, when given; a dict
+    {stage: time} for some stages only)."""
     rates = {}
     for stage, folder, per in STAGES:
-        rows = unit_rows(out / folder / set_name, since)
+        t = since.get(stage, "") if isinstance(since, dict) else since
+        rows = unit_rows(out / folder / set_name, t)
         if not rows:
-            after = f" finished at or after {since}" if since else ""
+            after = f" finished at or after {t}" if t else ""
             raise ValueError(f"{out / folder / set_name}: no finished units{after} in the manifest")
         clock = "cpu" if all(r.get("cpu_seconds") is not None for r in rows) else "wall"
         seconds = sum(float(r["cpu_seconds" if clock == "cpu" else "seconds"]) for r in rows)
@@ -81,10 +84,26 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", type=int, default=8000)
     ap.add_argument("--train-json", type=Path, default=None)
     ap.add_argument("--epochs", type=int, default=20)
-    ap.add_argument("--since", default="", help="count only the units finished at or after this ISO time")
+    ap.add_argument(
+        "--since",
+        action="append",
+        default=[],
+        metavar="[STAGE=]TIME",
+        help="count only the units finished at or after this ISO time (of one stage with STAGE=; repeatable)",
+    )
     a = ap.parse_args(argv)
+    since: dict = {}
+    for item in a.since:
+        stage, sep, when = item.partition("=")
+        if not sep:
+            since.update({s: item for s, _, _ in STAGES})
+        elif stage in {s for s, _, _ in STAGES}:
+            since[stage] = when
+        else:
+            print(f"error: --since {item!r}: the stage must be one of {[s for s, _, _ in STAGES]}", file=sys.stderr)
+            return 2
     try:
-        rates = measure(a.out, a.set, a.since)
+        rates = measure(a.out, a.set, since)
         train = json.loads(a.train_json.read_text().strip().splitlines()[-1]) if a.train_json else None
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -468,6 +468,18 @@ def test_project_cost_script(tiny_dataset, tmp_path):
     bad = run_script("scripts/project_cost.py", [str(tmp_path / "nothing")], tmp_path, check=False)
     assert bad.returncode == 1 and bad.stdout == "" and "no manifest" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
+    # the scenes' units from a time: every one of the tiny run's is later than 2000
+    later = one_json_line(
+        run_script("scripts/project_cost.py", [str(tiny_dataset), "--set", "demo", "--since", "scenes=2000-01-01"], tmp_path)
+    )
+    assert (
+        later["measured"]["scenes"]["measured"] == o["measured"]["scenes"]["measured"]
+        and later["measured"]["scenes"]["clock"] == "cpu"
+    )
+    bad = run_script(
+        "scripts/project_cost.py", [str(tiny_dataset), "--set", "demo", "--since", "train=2000-01-01"], tmp_path, check=False
+    )
+    assert bad.returncode == 2 and "the stage must be one of" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
 
 
 def tiny_cpn(path: Path, voxel_size_m: float = 0.006) -> Path:

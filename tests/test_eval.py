@@ -816,6 +816,9 @@ def test_cost_projection_reads_wall_clocks_of_older_units_and_counts_from_a_time
     assert pc.measure(tmp_path, "demo", since="2026-01-02")["label"]["measured"] == len(later)
     with pytest.raises(ValueError, match="finished at or after 2027"):
         pc.measure(tmp_path, "demo", since="2027-01-01")
+    # one stage's units from a time, the others all
+    one = pc.measure(tmp_path, "demo", since={"label": "2026-01-02"})
+    assert one["label"]["measured"] == len(later) and one["scenes"]["measured"] == rates["scenes"]["measured"]
 
 
 def test_held_out_check_covers_every_checkpoint_the_eval_uses(object_set, tmp_path):
