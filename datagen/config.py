@@ -503,6 +503,8 @@ HASH_OMITTED_AT = {
     "eval.ceiling": True,
     "eval.on_no_grasp": "stop",
     "eval.push_m": 0.04,
+    "eval.unobserved": "occupied",
+    "eval.unobserved_margin_m": 0.02,
     # the labelling rule before the cost rules (labeling/schedule.py): every trial run in full,
     # the second pad model on every pair; at these values a config hashes as before, so outputs
     # made under that rule resume with label.early_stop=false label.sequential=off

@@ -97,6 +97,7 @@ class TSDFVolume:
         self._mask = torch.empty((s, Y, Z), dtype=torch.float32, device=dev)
         self._tmp_mask = torch.empty((s, Y, Z), dtype=torch.float32, device=dev)
         self._padded = None  # the depth image with its zero border, kept for the next frame of that size
+        self.unseen_free_beyond_m = None  # unseen voxels occupied for the free tests (see from_arrays)
 
     def _geometry(self, origin, voxel_size_m, truncation_m, floor_z=None, outside_free_above_z=None) -> None:
         self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
@@ -135,9 +136,13 @@ class TSDFVolume:
         weight=None,
         floor_z: float | None = None,
         outside_free_above_z: float | None = None,
+        unseen_free_beyond_m: float | None = None,
     ) -> TSDFVolume:
         """A read-only volume over ``tsdf`` (X,Y,Z) (kept as float32) and optional ``weight``
-        (X,Y,Z) (kept in its own dtype)."""
+        (X,Y,Z) (kept in its own dtype). ``unseen_free_beyond_m``: for the free-space tests
+        (:meth:`free`, :meth:`poses_free`), unseen voxels (weight 0) farther than this from every
+        seen occupied one (weight > 0, TSDF <= 0), and above the floor, count as free; None:
+        every unseen voxel is occupied."""
         self = cls.__new__(cls)
         self.torch = None
         tsdf = np.ascontiguousarray(tsdf, dtype=np.float32)
@@ -152,6 +157,7 @@ class TSDFVolume:
         self._geometry(origin, voxel_size_m, truncation_m, floor_z, outside_free_above_z)
         self._tsdf, self._weight = tsdf, weight
         self._tsdf_t = self._weight_t = None
+        self.unseen_free_beyond_m = None if unseen_free_beyond_m is None else float(unseen_free_beyond_m)
         self.shape = tsdf.shape
         self.device = None
         self.frames = 0
@@ -160,7 +166,12 @@ class TSDFVolume:
     def copy(self, **kwargs) -> TSDFVolume:
         """A read-only copy of the current values (``floor_z``, ``outside_free_above_z`` as
         :meth:`from_arrays`; default: this volume's)."""
-        kw = {"floor_z": self.floor_z, "outside_free_above_z": self.outside_free_above_z, **kwargs}
+        kw = {
+            "floor_z": self.floor_z,
+            "outside_free_above_z": self.outside_free_above_z,
+            "unseen_free_beyond_m": getattr(self, "unseen_free_beyond_m", None),
+            **kwargs,
+        }
         w = self.weight
         return TSDFVolume.from_arrays(
             self.tsdf.copy(), self.origin, self.voxel_size_m, self.truncation_m, weight=None if w is None else w.copy(), **kw
@@ -387,7 +398,7 @@ class TSDFVolume:
         if getattr(self, "_fgrid", None) is None:
             import torch
 
-            eff = self.tsdf if self.weight is None else np.where(self.weight > 0, self.tsdf, np.float32(-1.0))
+            eff = self.tsdf if self.weight is None else np.where(self.weight > 0, self.tsdf, self._unseen_value())
             X, Y, Z = self.shape
             zc = self.origin[2] + (np.arange(Z + 2) - 0.5) * self.voxel_size_m
             out = np.where(zc > self.outside_free_above_z, np.float32(1.0), np.float32(-1.0))
@@ -401,6 +412,25 @@ class TSDFVolume:
                 torch.tensor(-2.0 * (origin / self.voxel_size_m + 0.5) / (dims - 1) - 1.0, dtype=torch.float32),
             )
         return self._fgrid
+
+    def _unseen_value(self):
+        """What an unseen voxel reads in the free-space grid: -1 (occupied), or with
+        ``unseen_free_beyond_m`` +1 where it is farther than that from every seen occupied voxel
+        and its centre above the floor (an (X,Y,Z) array then)."""
+        margin = getattr(self, "unseen_free_beyond_m", None)
+        if margin is None or self.weight is None:
+            return np.float32(-1.0)
+        from scipy.ndimage import distance_transform_edt
+
+        seen = self.weight > 0
+        occupied = seen & (self.tsdf <= 0)
+        if not occupied.any():
+            far = np.ones(self.shape, dtype=bool)
+        else:
+            far = distance_transform_edt(~occupied) * self.voxel_size_m > margin
+        zc = self.origin[2] + (np.arange(self.shape[2]) + 0.5) * self.voxel_size_m
+        far &= (zc > self.floor_z)[None, None, :]
+        return np.where(far, np.float32(1.0), np.float32(-1.0))
 
     def free_torch(self, points):
         """(N,3) float32 torch world points -> (N,) bool free (see :meth:`free`)."""

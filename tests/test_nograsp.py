@@ -274,3 +274,41 @@ def test_stage_eval_reports_the_option_beside_unchanged_plain_figures(object_set
         assert c["resolved"]["n"] == c["actions"] and c["GCR_with_option"]["n"] == c["objects"] == 3
     report = (out / "eval" / option / "report.md").read_text()
     assert f"eval.on_no_grasp={option}" in report and "GCR with the option" in report
+
+
+@pytest.mark.slow
+def test_stage_eval_with_unseen_space_far_from_surfaces_free(object_set):
+    """``eval.unobserved=far_free`` reaches the volume the screen reads (its margin), and a
+    stage eval with it runs the same seeded scenes under another config hash."""
+    from datagen.catalog import load_catalog
+    from datagen.world import ClutterWorld
+    from training.evaluate import Evaluator
+    from training.methods import make_detector
+
+    out = Path(object_set)
+    cfg = small_cfg(object_set, frames=2)
+    recs = load_catalog(out / "meshes" / "demo")[:1]
+    T = geo.translation([0.0, 0.0, 0.5 * recs[0].extents_m[2]])[None]
+    w = ClutterWorld(recs, T, np.array([True]), cfg)
+    try:
+        for rule, margin in (("occupied", None), ("far_free", 0.03)):
+            cfg.eval.unobserved, cfg.eval.unobserved_margin_m = rule, 0.03
+            grid = Evaluator(w, make_detector("antipodal", cfg), "single", cfg)._grid()
+            assert grid.unseen_free_beyond_m == margin and grid.outside_free_above_z > 0
+    finally:
+        w.close()
+    common = [
+        "eval.frames=2",
+        "eval.rounds=1",
+        "eval.object_counts=[3]",
+        "eval.methods=[antipodal]",
+        "eval.strip=false",
+        "eval.failure_strips=0",
+        "eval.ceiling=false",
+    ]
+    assert main(eval_args(out, *common, "eval.name=unseen-plain")) == 0
+    assert main(eval_args(out, *common, "eval.unobserved=far_free", "eval.name=unseen-far")) == 0
+    plain = json.loads((out / "eval" / "unseen-plain" / "results.json").read_text())
+    far = json.loads((out / "eval" / "unseen-far" / "results.json").read_text())
+    assert far["config_hash"] != plain["config_hash"]
+    assert [r["objects"] for r in far["rounds"]] == [r["objects"] for r in plain["rounds"]]

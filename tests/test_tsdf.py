@@ -215,3 +215,50 @@ def test_observed_cubes_erodes():
     w[1:5, 1:5, 1:5] = 1
     m = observed_cubes(w)
     assert m.sum() == 8 and m[2:4, 2:4, 2:4].all()
+
+
+def test_unseen_space_far_from_seen_surfaces_counts_as_free_only_when_asked():
+    """``unseen_free_beyond_m`` (eval.unobserved=far_free): unseen voxels farther than the margin
+    from every seen occupied voxel, above the floor, are free for the free-space tests; nearer
+    ones and those below the floor stay occupied; without it every unseen voxel is occupied and
+    seen voxels read their TSDF either way."""
+    from datagen.tsdf import TSDFVolume
+
+    v = 0.01
+    tsdf = np.ones((30, 10, 20), np.float32)
+    weight = np.ones_like(tsdf)
+    tsdf[:, :, :2] = -0.5  # a seen occupied floor slab, z < 2 cm
+    tsdf[10:12, :, 2:8] = -0.5  # a seen occupied wall at x = 10-12 cm
+    weight[14:, :, 2:] = 0.0  # unseen beyond x = 14 cm
+    origin = np.zeros(3)
+    plain = TSDFVolume.from_arrays(tsdf, origin, v, 0.03, weight=weight, floor_z=0.02)
+    lever = plain.copy(unseen_free_beyond_m=0.035)
+    assert lever.unseen_free_beyond_m == 0.035 and plain.unseen_free_beyond_m is None
+    y = 0.055
+    near = np.array([[0.145, y, 0.055]])  # unseen, 2.5 cm from the wall's seen voxels
+    far = np.array([[0.255, y, 0.155]])  # unseen, far from every seen occupied voxel
+    seen_free, seen_wall = np.array([[0.055, y, 0.105]]), np.array([[0.105, y, 0.045]])
+    assert not plain.free(near)[0] and not plain.free(far)[0]
+    assert not lever.free(near)[0] and lever.free(far)[0]
+    assert plain.free(seen_free)[0] and lever.free(seen_free)[0] and not lever.free(seen_wall)[0]
+    # unseen below the floor stays occupied whatever its distance
+    deep = tsdf.copy()
+    deep[:, :, :2] = 1.0
+    w2 = weight.copy()
+    w2[:, :, :2] = 0.0
+    low = TSDFVolume.from_arrays(deep, origin, v, 0.03, weight=w2, floor_z=0.05, unseen_free_beyond_m=0.001)
+    assert not low.free(np.array([[0.255, y, 0.035]]))[0] and low.free(np.array([[0.255, y, 0.155]]))[0]
+
+
+def test_the_unobserved_rule_is_in_the_eval_hash_only_away_from_its_default():
+    from datagen.config import Config, stage_hash, stage_hash_of
+
+    cfg = Config()
+    d = cfg.to_dict()
+    base = stage_hash(cfg, "eval")
+    del d["eval"]["unobserved"], d["eval"]["unobserved_margin_m"]
+    assert stage_hash_of("eval", d) == base  # an eval made before the rule hashes the same
+    cfg.eval.unobserved = "far_free"
+    assert stage_hash(cfg, "eval") != base and not cfg.eval.check()
+    cfg.eval.unobserved = "free"
+    assert any(k == "eval.unobserved" and "far_free" in m for k, m in cfg.eval.check())

@@ -104,6 +104,8 @@ class TrainConfig:
 EVAL_PROTOCOLS = ("single_grasp", "clutter_removal")
 # eval.on_no_grasp (training/nograsp.py): what the eval does at a "no grasp" stop, beside the plain protocol
 NO_GRASP_OPTIONS = ("stop", "neighbour", "view", "push")
+# eval.unobserved: what space no view has seen is to the approach screen
+UNOBSERVED_RULES = ("occupied", "far_free")
 # training/methods.py METHODS
 EVAL_METHODS = ("cpn", "cpn_antipodal", "vgn", "vgn_raw", "vpn", "antipodal", "normal", "truth_antipodal", "cgn", "cgn_raw")
 # The pretrained Contact-GraspNet (training/cgn.py): the modules it imports, and how to install them.
@@ -191,6 +193,12 @@ class EvalConfig:
     # push (push an object at the wall eval.push_m away from it, then go on)
     on_no_grasp: str = "stop"
     push_m: float = bounded(0.04, gt=0, le=0.2)  # on_no_grasp=push: the push's length
+    # space no view has seen, for the approach screen: occupied (every unseen voxel) | far_free
+    # (unseen voxels farther than eval.unobserved_margin_m from every seen occupied voxel are
+    # free; nearer ones, and those below the floor, occupied): a lever against the stops unseen
+    # space causes, its collisions counted by CFR on the same scenes
+    unobserved: str = "occupied"
+    unobserved_margin_m: float = bounded(0.02, gt=0, le=0.2)
     max_attempts: int = 0  # per method and round; 0: 2 x objects + 2
     camera_offset_m: List[float] = field(default_factory=lambda: [0.05, 0.0, 0.0])  # eye-in-hand camera, hand frame
     approach_m: float = bounded(0.08, ge=0)  # pre-grasp stand-off along the approach axis
@@ -227,6 +235,8 @@ class EvalConfig:
             out.append(("eval.scene", f"unknown scene protocol {self.scene!r}; choose from {list(SCENE_PROTOCOLS)}"))
         if self.on_no_grasp not in NO_GRASP_OPTIONS:
             out.append(("eval.on_no_grasp", f"unknown option {self.on_no_grasp!r}; choose from {list(NO_GRASP_OPTIONS)}"))
+        if self.unobserved not in UNOBSERVED_RULES:
+            out.append(("eval.unobserved", f"unknown rule {self.unobserved!r}; choose from {list(UNOBSERVED_RULES)}"))
         if self.volume not in ("checkpoint", "config"):
             out.append(("eval.volume", f"must be checkpoint or config, got {self.volume!r}"))
         if self.scenes < 0:

@@ -137,7 +137,9 @@ class Evaluator:
         return stop_ceiling(self.world, P.width_margin_m, P.min_width_m, seed=seed)
 
     def _grid(self):
-        return self.volume.copy(floor_z=0.0, outside_free_above_z=self.wall_top)
+        P = self.cfg.eval
+        beyond = P.unobserved_margin_m if P.unobserved == "far_free" else None
+        return self.volume.copy(floor_z=0.0, outside_free_above_z=self.wall_top, unseen_free_beyond_m=beyond)
 
     def _views(self, rng: np.random.Generator) -> np.ndarray:
         """Hand poses (F,4,4) of the single-shot views (camera poses as stage=scenes samples them)."""
