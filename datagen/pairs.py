@@ -130,6 +130,7 @@ def _part_hull_vertices(gripper) -> tuple[np.ndarray, np.ndarray]:
 
 
 FLOOR_MARGIN_M = 1e-9  # the bounds decide a pose only this far from touching; nearer: every vertex
+_DIAGONALS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
 
 
 @lru_cache(maxsize=8)
@@ -139,8 +140,7 @@ def _part_bounds(gripper) -> tuple:
     out = []
     for v in _part_hull_vertices(gripper):
         lo, hi = v.min(0), v.max(0)
-        signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
-        corners = v[np.unique(np.argmax(v @ signs.T, axis=0))]
+        corners = v[np.unique(np.argmax(v @ _DIAGONALS.T, axis=0))]
         out.append((0.5 * (lo + hi), 0.5 * (hi - lo), corners))
     return tuple(out)
 

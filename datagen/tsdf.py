@@ -169,7 +169,7 @@ class TSDFVolume:
         kw = {
             "floor_z": self.floor_z,
             "outside_free_above_z": self.outside_free_above_z,
-            "unseen_free_beyond_m": getattr(self, "unseen_free_beyond_m", None),
+            "unseen_free_beyond_m": self.unseen_free_beyond_m,
             **kwargs,
         }
         w = self.weight
@@ -417,7 +417,7 @@ class TSDFVolume:
         """What an unseen voxel reads in the free-space grid: -1 (occupied), or with
         ``unseen_free_beyond_m`` +1 where it is farther than that from every seen occupied voxel
         and its centre above the floor (an (X,Y,Z) array then)."""
-        margin = getattr(self, "unseen_free_beyond_m", None)
+        margin = self.unseen_free_beyond_m
         if margin is None or self.weight is None:
             return np.float32(-1.0)
         from scipy.ndimage import distance_transform_edt

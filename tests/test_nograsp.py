@@ -210,22 +210,32 @@ def test_a_push_moves_an_object_off_the_wall_in_mujoco(object_set):
         w.close()
 
 
-def test_the_option_is_in_the_eval_hash_only_away_from_its_default():
+@pytest.mark.parametrize(
+    "key, other, extra, extra_value, bad, hint",
+    [
+        ("on_no_grasp", "push", "push_m", 0.05, "wiggle", "neighbour"),
+        ("unobserved", "far_free", "unobserved_margin_m", 0.03, "free", "far_free"),
+    ],
+)
+def test_the_option_is_in_the_eval_hash_only_away_from_its_default(key, other, extra, extra_value, bad, hint):
+    """An eval option and its parameter: an eval made before them hashes the same, either away
+    from its default changes the hash, and an unknown value is refused naming the choices."""
+    from datagen.config import stage_hash_of
+
     cfg = Config()
     d = cfg.to_dict()
     base = stage_hash(cfg, "eval")
-    del d["eval"]["on_no_grasp"], d["eval"]["push_m"]
-    from datagen.config import stage_hash_of
-
+    del d["eval"][key], d["eval"][extra]
     assert stage_hash_of("eval", d) == base  # an eval made before the option hashes the same
-    cfg.eval.on_no_grasp = "push"
+    default, default_extra = getattr(cfg.eval, key), getattr(cfg.eval, extra)
+    setattr(cfg.eval, key, other)
+    assert stage_hash(cfg, "eval") != base and not cfg.eval.check()
+    setattr(cfg.eval, key, default)
+    setattr(cfg.eval, extra, extra_value)
     assert stage_hash(cfg, "eval") != base
-    cfg.eval.on_no_grasp = "stop"
-    cfg.eval.push_m = 0.05
-    assert stage_hash(cfg, "eval") != base
-    cfg.eval.push_m = 0.04
-    cfg.eval.on_no_grasp = "wiggle"
-    assert any(k == "eval.on_no_grasp" and "neighbour" in m for k, m in cfg.eval.check())
+    setattr(cfg.eval, extra, default_extra)
+    setattr(cfg.eval, key, bad)
+    assert any(k == f"eval.{key}" and hint in m for k, m in cfg.eval.check())
 
 
 @pytest.mark.slow

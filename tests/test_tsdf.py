@@ -248,17 +248,3 @@ def test_unseen_space_far_from_seen_surfaces_counts_as_free_only_when_asked():
     w2[:, :, :2] = 0.0
     low = TSDFVolume.from_arrays(deep, origin, v, 0.03, weight=w2, floor_z=0.05, unseen_free_beyond_m=0.001)
     assert not low.free(np.array([[0.255, y, 0.035]]))[0] and low.free(np.array([[0.255, y, 0.155]]))[0]
-
-
-def test_the_unobserved_rule_is_in_the_eval_hash_only_away_from_its_default():
-    from datagen.config import Config, stage_hash, stage_hash_of
-
-    cfg = Config()
-    d = cfg.to_dict()
-    base = stage_hash(cfg, "eval")
-    del d["eval"]["unobserved"], d["eval"]["unobserved_margin_m"]
-    assert stage_hash_of("eval", d) == base  # an eval made before the rule hashes the same
-    cfg.eval.unobserved = "far_free"
-    assert stage_hash(cfg, "eval") != base and not cfg.eval.check()
-    cfg.eval.unobserved = "free"
-    assert any(k == "eval.unobserved" and "far_free" in m for k, m in cfg.eval.check())
