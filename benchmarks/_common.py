@@ -17,8 +17,8 @@ sys.path[:] = [str(ROOT)] + [p for p in sys.path if Path(p or ".").resolve() != 
 
 from datagen.runtime import SINGLE_THREAD_ENV  # noqa: E402  (standard library only: numpy not loaded yet)
 
-for _v in (*SINGLE_THREAD_ENV, "TBB_NUM_THREADS"):
-    os.environ.setdefault(_v, "1")  # one core: "per core" figures
+for _v, _n in {**SINGLE_THREAD_ENV, "TBB_NUM_THREADS": "1"}.items():
+    os.environ.setdefault(_v, _n)  # one core: "per core" figures (as the stage's workers run)
 
 
 def build_objects(tmp: str, count: int):

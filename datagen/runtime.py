@@ -6,7 +6,7 @@ apply the thread policy before any native library loads.
 Policy:
 
 * local worker processes: at most two per core and one per unit (:func:`local_workers`); each
-  runs its native thread pools (OpenMP, MKL, OpenBLAS) with one thread (:data:`SINGLE_THREAD_ENV`),
+  runs its native thread pools (OpenMP, MKL, OpenBLAS, Mesa's software rasteriser) with one thread (:data:`SINGLE_THREAD_ENV`),
   since the processes already use the cores;
 * torch intra-op threads of a training run: ``train.threads`` or half the usable cores
   (:func:`cpu_threads`); of a worker that fuses or evaluates: its share (:func:`share_threads`);
@@ -20,8 +20,12 @@ import contextlib
 import os
 from collections.abc import Iterator
 
-# environment of a worker process: one thread per native pool (set before numpy/torch load)
-SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+# environment of a worker process: one thread per native pool (set before numpy/torch load).
+# LP_NUM_THREADS is Mesa's software rasteriser (llvmpipe, the offscreen renderer without a GPU):
+# 0 rasterises in the calling thread instead of handing every frame to a pool of one thread per
+# core (the same depth, byte for byte; on 2 busy cores 5.4 instead of 7.7 ms a 640x480 frame).
+# A GPU's EGL driver ignores it.
+SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "LP_NUM_THREADS": "0"}
 
 
 def cpu_count() -> int:

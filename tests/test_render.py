@@ -254,3 +254,50 @@ def test_random_bytes_are_generator_bytes_and_leave_the_generator_where_bytes_do
         pair(pcg, n, before=lambda g: g.integers(0, 10, dtype=np.uint32))  # half an output buffered
     pair(pcg, 210)
     pair(lambda: np.random.Generator(np.random.MT19937(3)), 6 * 48 * 64)
+
+
+_DEPTH_DIGEST = """
+import hashlib, sys
+import numpy as np
+import datagen
+from datagen import geometry as geo, mjcf
+from datagen.render import DepthCamera, camera_xml
+import mujoco
+body = mjcf.floor(1.0) + ''.join(
+    f'<geom type="{t}" pos="{x} {y} 0.03" size="0.03 0.02 0.025"/>'
+    for t, x, y in (("box", 0.05, -0.03), ("sphere", -0.04, 0.02), ("capsule", 0.0, 0.06), ("ellipsoid", -0.06, -0.05))
+) + camera_xml(42.0)
+model = mujoco.MjModel.from_xml_string(mjcf.world(body, offscreen=(320, 240)))
+data = mujoco.MjData(model)
+mujoco.mj_forward(model, data)
+poses = geo.sample_viewpoints(np.random.default_rng(2), 6, [0.0, 0.0, 0.0], (0.4, 0.7), (0.0, 60.0), 0.6)
+h = hashlib.sha256()
+with DepthCamera(model, 320, 240) as cam:
+    for T in poses:
+        d = cam.render(data, T)
+        assert (d > 0).mean() > 0.5
+        h.update(d.tobytes())
+print(h.hexdigest())
+"""
+
+
+def test_depth_is_the_same_with_the_software_rasteriser_in_the_calling_thread(tmp_path):
+    """Workers run Mesa's software rasteriser without its thread pool (``LP_NUM_THREADS=0`` in
+    the workers' environment): the depth frames are byte for byte those of its default pool of
+    threads (a GPU's EGL driver ignores the variable, and the frames agree there too)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from datagen.runtime import SINGLE_THREAD_ENV
+
+    assert SINGLE_THREAD_ENV["LP_NUM_THREADS"] == "0"
+    root = Path(__file__).resolve().parents[1]
+    digests = []
+    for threads in ("0", "4"):
+        env = {**os.environ, "LP_NUM_THREADS": threads, "PYTHONPATH": str(root), "HOME": str(tmp_path)}
+        out = subprocess.run([sys.executable, "-c", _DEPTH_DIGEST], cwd=tmp_path, env=env, capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr[-2000:]
+        digests.append(out.stdout.strip())
+    assert len(digests[0]) == 64 and digests[0] == digests[1]
