@@ -485,6 +485,12 @@ ADDS_UNITS_ONLY = {
     "eval.checkpoints.vpn",
     "vgndata.num_scenes",
 }
+# Keys that say only how a run executes, never what it makes: left out of every stage hash (the
+# execution keys older than this table, such as train.threads, stay in it so the hashes of the
+# outputs made before keep their values).
+EXECUTION_ONLY = {
+    "train.save_minutes",  # how often an epoch in progress is saved; the weights are the same
+}
 _FRANKA_DESCRIPTION = {
     "kinematics": "slide",
     "linkage": [],
@@ -548,6 +554,7 @@ def stage_values(stage: str, d: dict) -> dict:
         for k, v in flat.items()
         if (sections is None or k.split(".")[0] in sections)
         and k not in ADDS_UNITS_ONLY
+        and k not in EXECUTION_ONLY
         and not (k in HASH_OMITTED_AT and v == HASH_OMITTED_AT[k])
     }
 

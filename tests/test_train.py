@@ -567,3 +567,65 @@ def test_time_budget_stops_at_an_epoch_boundary_and_the_next_run_continues(shard
     # without validation the best checkpoint follows the training loss
     best = load_checkpoint(tmp_path / "train" / "cpn" / "checkpoints" / "best.pt")
     assert "optimizer_state" not in best and best["best"]["val_ap"] is None
+
+
+def test_an_epoch_cut_part_way_resumes_after_its_saved_batch_with_the_weights_of_an_uncut_run(shards, tmp_path, monkeypatch):
+    """train.save_minutes: the epoch in progress is saved (checkpoints/partial.pt) every so
+    often; a run killed after a save continues from that batch (the loader yields the batches
+    after it, the model, optimiser and random state as they were) and ends with the weights, the
+    losses and the metrics of a run never cut; the partial file goes once its epoch is in last.pt."""
+    import training.trainer as trainer
+
+    base = ["stage=train", f"data={shards}", "train.num_workers=0", "train.epochs=2", "train.batch_volumes=1", *TINY_CLI]
+    assert main(base + [f"out={tmp_path / 'a'}"]) == 0
+    run_b = tmp_path / "b" / "train" / "cpn"
+    partial = run_b / "checkpoints" / "partial.pt"
+
+    class Cut(Exception):
+        pass
+
+    real_save, saves = trainer.save_checkpoint, []
+
+    def save_then_cut(path, payload):
+        out = real_save(path, payload)
+        if "partial" in payload:
+            saves.append(payload["partial"]["batches"])
+            if payload["epoch"] == 1 and payload["partial"]["batches"] == 2:
+                raise Cut  # killed right after the save in epoch 2
+        return out
+
+    monkeypatch.setattr(trainer, "save_checkpoint", save_then_cut)
+    # 1e-9 minutes: a save after every batch
+    with pytest.raises(Cut):
+        trainer.train(_cfg(base + [f"out={tmp_path / 'b'}", "train.save_minutes=1e-9"]), shards, run_b)
+    monkeypatch.setattr(trainer, "save_checkpoint", real_save)
+    K = saves.index(1, 1)  # the first epoch's batches, each saved, then two of the second's
+    assert K > 2 and saves == [*range(1, K + 1), 1, 2] and partial.is_file()
+    cut = load_checkpoint(partial)
+    assert cut["epoch"] == 1 and cut["partial"]["batches"] == 2 and len(cut["partial"]["losses"]) == 2
+    logs = []
+    summary = trainer.train(_cfg(base + [f"out={tmp_path / 'b'}"]), shards, run_b, log=logs.append)
+    assert any("resuming epoch 2 after batch 2" in line for line in logs), logs
+    assert summary["epochs_done"] == 2 and summary["epochs_run"] == 1 and not partial.exists()
+    a = load_checkpoint(tmp_path / "a" / "train" / "cpn" / "checkpoints" / "last.pt")
+    b = load_checkpoint(run_b / "checkpoints" / "last.pt")
+    for k in a["model_state"]:
+        torch.testing.assert_close(b["model_state"][k], a["model_state"][k], rtol=0, atol=0)
+    for ra, rb in zip(a["history"], b["history"], strict=True):
+        for key in ("train_loss", "train_ap", "train_accuracy", "val_loss", "val_ap"):
+            assert ra.get(key) == rb.get(key), key
+    # a partial file of another batch size is not resumed from
+    real_save(partial, {**cut, "epoch": 2})
+    logs.clear()
+    trainer.train(
+        _cfg(base + [f"out={tmp_path / 'b'}", "train.epochs=3", "train.batch_volumes=2"]), shards, run_b, log=logs.append
+    )
+    assert any("not resumed from, removed" in line for line in logs), logs
+    assert not partial.exists()
+
+
+def _cfg(args):
+    """The resolved config of a command line (as ``python -m datagen`` composes it)."""
+    from datagen.__main__ import compose
+
+    return compose(args)

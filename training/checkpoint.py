@@ -14,7 +14,10 @@ older files keep working):
 * ``config`` (the resolved config dict) and ``config_hash``; ``volume``: ``shape`` (X, Y, Z),
   ``voxel_size_m``, ``truncation_m`` of the training volumes; ``data``: shards and scene split;
 * ``history``: the per-epoch metrics (as in ``metrics.jsonl``); ``best``: epoch and metric of the
-  best validation epoch so far.
+  best validation epoch so far;
+* ``partial`` (only in ``partial.pt``, an epoch in progress): the batches done and what they
+  accumulated (losses, scores, labels, kinds), their seconds and torch's random state after them
+  (``training.trainer``).
 """
 
 from __future__ import annotations

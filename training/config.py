@@ -45,6 +45,9 @@ class TrainConfig:
     checkpoint_every: int = bounded(1, ge=1)  # epochs between numbered checkpoints (last.pt every epoch)
     keep_checkpoints: int = 3  # numbered checkpoints kept (0: all)
     max_minutes: float = bounded(0.0, ge=0)  # stop after the epoch that passes this budget (0: no limit)
+    save_minutes: float = bounded(
+        10.0, ge=0
+    )  # within an epoch, its resumable state every this many minutes (checkpoints/partial.pt; 0: at epoch ends only)
     patience: int = bounded(5, ge=1)  # vgn on its recipe data: stop after this many epochs without a better validation loss
     stop_when_stalled: bool = False  # cpn, vpn: stop after train.patience epochs without a better validation AP
     resume: bool = True  # continue from checkpoints/last.pt when it exists

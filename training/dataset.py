@@ -514,19 +514,24 @@ class EpochSampler(Sampler):
         self.n, self.shuffle, self.seed = int(n), bool(shuffle), int(seed)
         self.fixed_epoch = fixed_epoch
         self.epoch = 0
+        self.skip = 0
 
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
+    def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        """The epoch to draw next; ``skip``: leave out its first ``skip`` keys (an epoch resumed
+        part way: the keys after them are the very keys the whole epoch would have given)."""
+        if not 0 <= int(skip) <= self.n:
+            raise ValueError(f"EpochSampler.set_epoch: skip must be in [0, {self.n}], got {skip}")
+        self.epoch, self.skip = int(epoch), int(skip)
 
     def __len__(self) -> int:
-        return self.n
+        return self.n - self.skip
 
     def __iter__(self):
         e = self.epoch if self.fixed_epoch is None else self.fixed_epoch
         order = np.arange(self.n)
         if self.shuffle:
             order = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(_STREAM_LOADER, e))).permutation(self.n)
-        return iter([(e, int(i)) for i in order])
+        return iter([(e, int(i)) for i in order[self.skip :]])
 
 
 def _worker_init(worker_id: int) -> None:

@@ -97,6 +97,7 @@ class RunPaths:
         self.root = Path(out_dir)
         self.checkpoints = self.root / "checkpoints"
         self.last = self.checkpoints / "last.pt"
+        self.partial = self.checkpoints / "partial.pt"  # the epoch in progress (train.save_minutes)
         self.best = self.checkpoints / "best.pt"
         self.metrics = self.root / "metrics.jsonl"
         self.curve = self.root / "learning_curve.png"
@@ -111,13 +112,21 @@ def _to(batch: dict, device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
-def _run_batches(model, loader, device, use_amp, loss_fn, optimizer=None, scaler=None, bar=None):
+def _run_batches(
+    model, loader, device, use_amp, loss_fn, optimizer=None, scaler=None, bar=None, done=None, save=None, save_s=0.0
+):
     """One pass; trains when ``optimizer`` is given. ``loss_fn(model, batch) -> (loss, scores,
     labels, kinds)`` (:class:`training.kind.ModelKind`). Returns (mean loss over samples,
-    scores, labels, kinds, wait s)."""
-    losses, probs, labels, kinds = [], [], [], []
-    wait = 0.0
-    tick = time.perf_counter()
+    scores, labels, kinds, wait s).
+
+    ``done``: the accumulators of a pass interrupted part way (:func:`_partial_accumulators`),
+    continued by this one (the loader then yields the batches after those); ``save(acc)`` is
+    called with the accumulators after a batch whenever ``save_s`` seconds have passed since
+    the pass began or last saved."""
+    acc = done or {"losses": [], "probs": [], "labels": [], "kinds": [], "wait": 0.0, "batches": 0}
+    losses, probs, labels, kinds = acc["losses"], acc["probs"], acc["labels"], acc["kinds"]
+    wait = float(acc["wait"])
+    tick = saved = time.perf_counter()
     for batch in loader:
         wait += time.perf_counter() - tick
         b = _to(batch, device)
@@ -139,14 +148,77 @@ def _run_batches(model, loader, device, use_amp, loss_fn, optimizer=None, scaler
         probs.append(np.asarray(p, dtype=np.float32).ravel())
         labels.append(np.asarray(y).ravel())
         kinds.append(np.asarray(k).ravel())
+        acc["batches"] += 1
         if bar is not None:
             bar.update(1)
             bar.set_postfix_str(f"loss={loss.item():.3f}")
+        if save is not None and save_s > 0 and time.perf_counter() - saved >= save_s:
+            acc["wait"] = wait
+            save(acc)
+            saved = time.perf_counter()
         tick = time.perf_counter()
     if not losses:
         return None, np.zeros(0), np.zeros(0), np.zeros(0, np.int64), wait
     total = max(sum(n for _, n in losses), 1)
     return (sum(l * n for l, n in losses) / total, np.concatenate(probs), np.concatenate(labels), np.concatenate(kinds), wait)
+
+
+def _partial_payload(acc: dict, batch_volumes: int, train_seconds: float) -> dict:
+    """The accumulators of an epoch in progress as plain tensors (a weights-only checkpoint):
+    the batches done, their losses and scores, and torch's random state after them."""
+
+    def cat(parts, dtype):
+        return torch.from_numpy(np.concatenate(parts).astype(dtype)) if parts else torch.zeros(0)
+
+    return {
+        "batches": int(acc["batches"]),
+        "batch_volumes": int(batch_volumes),
+        "losses": torch.tensor(acc["losses"], dtype=torch.float64).reshape(-1, 2),
+        "probs": cat(acc["probs"], np.float32),
+        "labels": cat(acc["labels"], np.float32),
+        "kinds": cat(acc["kinds"], np.int64),
+        "wait": float(acc["wait"]),
+        "train_seconds": float(train_seconds),
+        "torch_rng": torch.get_rng_state(),
+    }
+
+
+def _partial_accumulators(part: dict) -> dict:
+    """:func:`_run_batches`' accumulators back from :func:`_partial_payload`."""
+    return {
+        "losses": [(float(l), int(n)) for l, n in part["losses"].tolist()],
+        "probs": [part["probs"].numpy()] if len(part["probs"]) else [],
+        "labels": [part["labels"].numpy()] if len(part["labels"]) else [],
+        "kinds": [part["kinds"].numpy()] if len(part["kinds"]) else [],
+        "wait": float(part["wait"]),
+        "batches": int(part["batches"]),
+    }
+
+
+def _usable_partial(path: Path, epoch: int, kind_name: str, params: dict, batch_volumes: int, log) -> dict | None:
+    """The epoch in progress saved at ``path`` when it continues this run (the epoch after the
+    last finished one, the same model and batch size), else None (a stale file is removed)."""
+    if not path.is_file():
+        return None
+    try:
+        ckpt = load_checkpoint(path)
+    except ValueError as e:
+        log(f"[train] {path} cannot be read ({e}); the epoch starts again")
+        path.unlink()
+        return None
+    part = ckpt.get("partial") or {}
+    why = None
+    if ckpt.get("model", "cpn") != kind_name or ckpt.get("model_params") != params:
+        why = "another model"
+    elif int(ckpt.get("epoch", -1)) != epoch:
+        why = f"epoch {int(ckpt.get('epoch', -1)) + 1}, the run is at epoch {epoch + 1}"
+    elif int(part.get("batch_volumes", -1)) != int(batch_volumes):
+        why = f"batches of {part.get('batch_volumes')} volumes, train.batch_volumes is {batch_volumes}"
+    if why:
+        log(f"[train] {path} holds {why}: not resumed from, removed")
+        path.unlink()
+        return None
+    return ckpt
 
 
 def _clean_run(paths: RunPaths) -> None:
@@ -231,7 +303,7 @@ def train(cfg, data_dir, out_dir, log=LOG.info) -> dict:
         raise ValueError(f"data: no training volume with observed pairs in {data_dir}")
     data = describe_data(index, data_dir, train_keys, val_keys, train_records, val_records)
     data.update(test_scenes=list(test_keys), test_volumes=len(test_records))
-    if t.resume and paths.last.is_file():
+    if t.resume and (paths.last.is_file() or paths.partial.is_file()):
         check_same_data(paths.data, data)
     write_json_atomic(paths.data, data)
     if (data_dir / "index.json").is_file():
@@ -266,6 +338,7 @@ def train(cfg, data_dir, out_dir, log=LOG.info) -> dict:
         log(f"[train] resuming {paths.root} after epoch {start}")
     elif not t.resume:
         _clean_run(paths)
+    resumed = _usable_partial(paths.partial, start, kind.name, params, t.batch_volumes, log) if t.resume else None
 
     log(
         f"[train] {len(train_records)} training volumes ({len(train_keys)} scenes), {len(val_records)} "
@@ -322,12 +395,40 @@ def train(cfg, data_dir, out_dir, log=LOG.info) -> dict:
             for g in optimizer.param_groups:
                 g["lr"] = lr
             t0 = time.perf_counter()
+            done, before_s = None, 0.0
+            if resumed is not None and epoch == start:
+                # the epoch was saved part way: its model, optimiser and random state after the
+                # batches done, the loader continuing with the batches after them
+                model.load_state_dict(resumed["model_state"])
+                optimizer.load_state_dict(resumed["optimizer_state"])
+                if resumed.get("scaler_state"):
+                    scaler.load_state_dict(resumed["scaler_state"])
+                part = resumed["partial"]
+                torch.set_rng_state(part["torch_rng"])
+                done, before_s = _partial_accumulators(part), float(part["train_seconds"])
+                log(f"[train] resuming epoch {epoch + 1} after batch {done['batches']} ({paths.partial})")
+            resumed = None
             model.train()
-            train_loader.sampler.set_epoch(epoch)
-            bar = progress(total=len(train_loader), desc=f"train {epoch + 1}/{t.epochs}", unit="batch", enabled=cfg.progress)
-            tr_loss, tr_p, tr_y, _, wait = _run_batches(model, train_loader, device, use_amp, kind.loss, optimizer, scaler, bar)
+            train_loader.sampler.set_epoch(epoch, skip=done["batches"] * t.batch_volumes if done else 0)
+            bar = progress(
+                total=len(train_loader) + (done["batches"] if done else 0),
+                initial=done["batches"] if done else 0,
+                desc=f"train {epoch + 1}/{t.epochs}",
+                unit="batch",
+                enabled=cfg.progress,
+            )
+
+            def save_partial(acc, epoch=epoch, t0=t0, before_s=before_s):
+                save_checkpoint(
+                    paths.partial,
+                    {**payload(epoch), "partial": _partial_payload(acc, t.batch_volumes, before_s + time.perf_counter() - t0)},
+                )
+
+            tr_loss, tr_p, tr_y, _, wait = _run_batches(
+                model, train_loader, device, use_amp, kind.loss, optimizer, scaler, bar, done, save_partial, 60.0 * t.save_minutes
+            )
             bar.close()
-            t_train = time.perf_counter() - t0
+            t_train = before_s + time.perf_counter() - t0
             row = {"epoch": epoch + 1, "lr": lr, "train_loss": tr_loss}
             trm = binary_metrics(tr_p, tr_y)
             row.update(train_accuracy=trm["accuracy"], train_ap=trm["ap"])
@@ -368,6 +469,7 @@ def train(cfg, data_dir, out_dir, log=LOG.info) -> dict:
             if improved:
                 best = {"epoch": epoch + 1, "val_ap": score, "train_loss": tr_loss}
             save_checkpoint(paths.last, payload(epoch + 1))
+            paths.partial.unlink(missing_ok=True)  # the epoch is in last.pt now
             if (epoch + 1) % t.checkpoint_every == 0 or epoch + 1 == t.epochs:
                 copy_atomic(paths.last, paths.epoch(epoch + 1))
                 if t.keep_checkpoints:
