@@ -210,10 +210,40 @@ def test_a_push_moves_an_object_off_the_wall_in_mujoco(object_set):
         w.close()
 
 
+def test_an_object_against_the_wall_is_pushed_off_it_from_its_top_in_mujoco(object_set):
+    """eval.push_from=side_top: the sphere 1 mm from the -x wall leaves the closed fingers no room
+    beside it (no side start); from its top, the fingers' lowest point pressed 4 mm below the
+    surface under them on its wall side, the push rolls it off the wall in MuJoCo."""
+    from training.nograsp import TOP_CLEAR_M, TOP_PRESS_M, push_start, top_frames
+
+    half, r = 0.192, 0.5 * 0.067712573
+    cfg, recs, w = placed(object_set, [2], [(-half + 0.001 + r, 0.0)])
+    try:
+        side = push_start(w)
+        assert side["at_wall"] == 1 and side["object"] == -1 and side["start"] is None
+        st = push_start(w, top=True)
+        assert st["object"] == 0 and st["start"] == "top"
+        np.testing.assert_allclose(st["normal"], [1.0, 0.0, 0.0])
+        pressed, above = top_frames(w, 0, st["normal"])
+        assert len(pressed) == len(above) > 0
+        np.testing.assert_allclose(above[:, 2, 3] - pressed[:, 2, 3], TOP_PRESS_M + TOP_CLEAR_M)
+        T = st["T_world_grasp"]
+        c = w.object_poses()[0, :3, 3]
+        assert (
+            T[0, 3] < c[0] and T[2, 3] - 0.0088 < c[2] + r
+        )  # on the wall side, the pads (8.8 mm below the tip centre) below its top
+        res = w.push(T, 0.04, st["normal"])
+        assert res["finite"] and res["moved_m"][0, 0] > 0.01  # off the wall by more than a centimetre
+        assert w.finger_gap() <= 0.01
+    finally:
+        w.close()
+
+
 @pytest.mark.parametrize(
     "key, other, extra, extra_value, bad, hint",
     [
         ("on_no_grasp", "push", "push_m", 0.05, "wiggle", "neighbour"),
+        ("push_from", "side_top", "push_m", 0.05, "above", "side_top"),
         ("unobserved", "far_free", "unobserved_margin_m", 0.03, "free", "far_free"),
     ],
 )

@@ -196,6 +196,10 @@ class EvalConfig:
     # push (push an object at the wall eval.push_m away from it, then go on)
     on_no_grasp: str = "stop"
     push_m: float = bounded(0.04, gt=0, le=0.2)  # on_no_grasp=push: the push's length
+    # on_no_grasp=push: side (the closed fingers between the object and the wall, pushing it off)
+    # | side_top (where no side start is free, the fingers pressed on the object's top at its wall
+    # side, moving off the wall: an object against the wall leaves no room beside it)
+    push_from: str = "side"
     # space no view has seen, for the approach screen: occupied (every unseen voxel) | far_free
     # (unseen voxels farther than eval.unobserved_margin_m from every seen occupied voxel are
     # free; nearer ones, and those below the floor, occupied): a lever against the stops unseen
@@ -238,6 +242,8 @@ class EvalConfig:
             out.append(("eval.scene", f"unknown scene protocol {self.scene!r}; choose from {list(SCENE_PROTOCOLS)}"))
         if self.on_no_grasp not in NO_GRASP_OPTIONS:
             out.append(("eval.on_no_grasp", f"unknown option {self.on_no_grasp!r}; choose from {list(NO_GRASP_OPTIONS)}"))
+        if self.push_from not in ("side", "side_top"):
+            out.append(("eval.push_from", f"unknown value {self.push_from!r}; choose from ['side', 'side_top']"))
         if self.unobserved not in UNOBSERVED_RULES:
             out.append(("eval.unobserved", f"unknown rule {self.unobserved!r}; choose from {list(UNOBSERVED_RULES)}"))
         if self.volume not in ("checkpoint", "config"):

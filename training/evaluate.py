@@ -452,7 +452,7 @@ class Evaluator:
         w = self.world
         gp = getattr(self.detector, "points", None) or GripperPoints(w.gripper, self.cfg.eval.point_spacing_m)
         walled = wall_blocked_objects(w, self._grid(), gp, acq.blocked)
-        st = push_start(w, walled)
+        st = push_start(w, walled, top=self.cfg.eval.push_from == "side_top")
         info: dict = {"action": "push", "object": None, "done": False, "at_wall": st["at_wall"], "wall_blocked": len(walled)}
         if st["object"] < 0:
             info["reason"] = "no object at a wall" if not st["at_wall"] else "no free push start"
@@ -467,6 +467,7 @@ class Evaluator:
         info.update(
             object=w.records[k].id,
             done=True,
+            start=st["start"],
             wall_gap_m=round(float(st["gap_m"]), 5),
             moved_m=round(float(np.linalg.norm(moved[:2])), 5),
             moved_off_wall_m=round(float(moved[:2] @ st["normal"][:2]), 5),

@@ -33,7 +33,12 @@ there; ``eval.on_no_grasp`` says what it does instead, reported *beside* the pla
   first): the first with a collision-free push start (:func:`push_start`, checked on the true
   scene: walls, objects, floor) is pushed by the closed fingers ``eval.push_m`` along the wall's inward
   normal at the object's height (:meth:`datagen.world.ClutterWorld.push`, simulated in MuJoCo as
-  the grasps are); the round then goes on with a fresh detection.
+  the grasps are); the round then goes on with a fresh detection. An object against the wall
+  leaves no room for the fingers beside it; with ``eval.push_from=side_top`` such an object
+  is pushed from its top instead (:func:`top_frames`): the closed fingers come down on its wall
+  side until their lowest point is :data:`TOP_PRESS_M` below the highest surface under them and
+  move off the wall from there (a rounded top is pushed down and away, the way a hand rolls a
+  ball off a wall; a flat top is only rubbed, friction being alike on both sides of it).
 
 Heavy imports (scipy, trimesh) are inside the functions.
 """
@@ -52,6 +57,9 @@ NEIGHBOURS_TRIED = 3  # blocking objects tried in turn until the detector grasps
 NEAR_WALL_M = 0.02  # an object this near a wall's inner face is "at the wall" (push)
 PUSH_CLEARANCE_M = 0.003  # the closed fingers start this far from the object's wall-side extent
 PUSH_MIN_TIP_Z_M = 0.012  # the fingertip centre at least this high (the pads reach 9 mm below it)
+TOP_PRESS_M = 0.004  # push from the top: the fingers' lowest point this far below the surface under them
+TOP_CLEAR_M = 0.002  # its descent is checked free down to this far above that surface
+TOP_INSETS_M = (0.012, 0.016, 0.020)  # the fingers' centre this far inside the object's wall-side extent
 SIGHT_MARGIN_VOXELS = 1.5  # view: the line of sight is checked up to this many voxels short of its target
 
 
@@ -286,6 +294,48 @@ def push_frames(world, k: int, normal: np.ndarray, heights: int = 6) -> np.ndarr
     return geo.make_transform(np.broadcast_to(R, (len(pos), 3, 3)), pos)
 
 
+def top_frames(world, k: int, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Push starts on the top of object ``k`` for the inward normal of its wall: ``(pressed
+    (S,4,4), above (S,4,4))`` grasp frames (fingertip centre, approach straight down, the closed
+    fingers' pads facing along the normal as in :func:`push_frames`). The fingers' centre stands
+    :data:`TOP_INSETS_M` inside the object's wall-side extent, in front of its centre and a third
+    of its width to either side along the wall; ``pressed`` puts the fingers' lowest point
+    :data:`TOP_PRESS_M` below the highest point of the true surface under their footprint (rays
+    straight down), ``above`` :data:`TOP_CLEAR_M` above it (the pose whose descent is checked).
+    Starts where no ray meets the object are left out."""
+    g = world.gripper
+    meshes, _ = world.true_meshes(np.arange(len(world.records)) == k)
+    mesh = meshes[0]
+    v = mesh.vertices
+    n = np.asarray(normal, dtype=np.float64)
+    tangent = np.array([-n[1], n[0], 0.0])
+    centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
+    reach = float(np.max(-(v - centre) @ n))
+    side = float(np.ptp(v @ tangent)) / 3.0
+    # the closed fingers in the grasp frame: half sizes of their footprint, their reach below the tip centre
+    fp = GripperPoints(g, 0.003).finger @ g.T_grasp_hand[:3, :3].T + g.T_grasp_hand[:3, 3]
+    hx, hy, below = float(np.abs(fp[:, 0]).max()), float(np.abs(fp[:, 1]).max()), float(fp[:, 2].max())
+    gx, gy = np.meshgrid(np.linspace(-hx, hx, 7), np.linspace(-hy, hy, 11), indexing="ij")
+    foot = gx.reshape(-1, 1) * n[None, :2] + gy.reshape(-1, 1) * tangent[None, :2]  # (F,2)
+    inset = np.asarray(TOP_INSETS_M, dtype=np.float64)
+    xy = centre[None, :2] - (reach - inset)[:, None] * n[None, :2]  # (I,2)
+    xy = (xy[:, None] + np.array([0.0, side, -side])[None, :, None] * tangent[None, None, :2]).reshape(-1, 2)  # (S,2)
+    P = (xy[:, None] + foot[None]).reshape(-1, 2)
+    origins = np.concatenate([P, np.full((len(P), 1), v[:, 2].max() + 0.05)], axis=1)
+    loc, ray, _ = mesh.ray.intersects_location(origins, np.tile([0.0, 0.0, -1.0], (len(P), 1)), multiple_hits=False)
+    top = np.full(len(P), -np.inf)
+    np.maximum.at(top, ray, loc[:, 2])
+    top = top.reshape(len(xy), len(foot)).max(axis=1)
+    keep = np.isfinite(top)
+    xy, top = xy[keep], top[keep]
+    zaxis = np.array([0.0, 0.0, -1.0])
+    R = np.broadcast_to(np.stack([n, np.cross(zaxis, n), zaxis], axis=1), (len(xy), 3, 3))
+    z = np.maximum(top + below - TOP_PRESS_M, PUSH_MIN_TIP_Z_M)
+    pressed = geo.make_transform(R, np.concatenate([xy, z[:, None]], axis=1))
+    above = geo.make_transform(R, np.concatenate([xy, (top + below + TOP_CLEAR_M)[:, None]], axis=1))
+    return pressed, above
+
+
 def free_descent(world, checker, T: np.ndarray, steps: int = 6) -> np.ndarray:
     """(H,) bool: the closed hand free in the true scene (walls, objects, floor) at each start
     ``T`` (H,4,4) and on its way down from ``approach_m`` above it (``steps`` poses)."""
@@ -303,12 +353,13 @@ def free_descent(world, checker, T: np.ndarray, steps: int = 6) -> np.ndarray:
     return ~hit.reshape(H, steps).any(axis=1)
 
 
-def push_start(world, first: list[int] | tuple = ()) -> dict:
+def push_start(world, first: list[int] | tuple = (), top: bool = False) -> dict:
     """The push to make: ``{"object": index or -1, "gap_m", "normal", "T_world_grasp" (4,4) or
-    None, "at_wall": objects considered}``. The objects ``first`` (those whose best candidates
-    the wall blocked, :func:`wall_blocked_objects`) are tried first, then those within
-    :data:`NEAR_WALL_M` of a wall, nearest first; the first with a free start is pushed along
-    its nearest wall's inward normal."""
+    None, "start": "side" | "top" | None, "at_wall": objects considered}``. The objects
+    ``first`` (those whose best candidates the wall blocked, :func:`wall_blocked_objects`) are
+    tried first, then those within :data:`NEAR_WALL_M` of a wall, nearest first; the first with a
+    free start is pushed along its nearest wall's inward normal. With ``top``, an object without
+    a free start beside it is offered its top starts (:func:`top_frames`) before the next one."""
     from datagen.collision import HandCollisionChecker
 
     checker = HandCollisionChecker(world.gripper)  # its own: the world's checker caches its scene
@@ -317,11 +368,18 @@ def push_start(world, first: list[int] | tuple = ()) -> dict:
     order = np.argsort(gap, kind="stable")
     near = [int(idx[i]) for i in order if gap[i] <= NEAR_WALL_M]
     at = [row[k] for k in dict.fromkeys([int(k) for k in first if int(k) in row] + near)]
-    out: dict = {"object": -1, "gap_m": None, "normal": None, "T_world_grasp": None, "at_wall": len(at)}
+    out: dict = {"object": -1, "gap_m": None, "normal": None, "T_world_grasp": None, "start": None, "at_wall": len(at)}
     for i in at:  # the objects at a wall (few), in that order
         T = push_frames(world, int(idx[i]), normal[i])
         ok = free_descent(world, checker, T)
+        start = "side"
+        if not ok.any() and top:
+            T, above = top_frames(world, int(idx[i]), normal[i])
+            ok = free_descent(world, checker, above) if len(T) else np.zeros(0, bool)
+            start = "top"
         if ok.any():
-            out.update(object=int(idx[i]), gap_m=float(gap[i]), normal=normal[i], T_world_grasp=T[int(np.argmax(ok))])
+            out.update(
+                object=int(idx[i]), gap_m=float(gap[i]), normal=normal[i], T_world_grasp=T[int(np.argmax(ok))], start=start
+            )
             return out
     return out
