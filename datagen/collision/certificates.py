@@ -527,32 +527,29 @@ def sphere_pass(items, R0, o0, angles, boxes, item_near, outside_ok, open_, coll
                 continue
             rows, el, loc, bound = rows[q], el[q], loc[q], bound[q]
             rho, phi = np.hypot(loc[:, 0], loc[:, 2]), np.arctan2(loc[:, 0], loc[:, 2])
-            # every outer box's spheres in one painting (the runs are OR-ed, in any order)
-            S, rects = [], []
+            ivs = []
             for lo, hi in boxes[j]["outer"]:
                 lo, hi = lo[rows], hi[rows]
                 s = np.flatnonzero((loc[:, 1] >= lo[:, 1] - bound) & (loc[:, 1] <= hi[:, 1] + bound))
-                if len(s):
-                    S.append(s), rects.append(_rect(lo[s], hi[s], bound[s], outer=True))
-            if not S:
+                if len(s) == 0:
+                    continue
+                X, Z0, Z1 = _rect(lo[s], hi[s], bound[s], outer=True)
+                idx, k0, k1 = painter.intervals(rho[s], phi[s], X, Z0, Z1)
+                ivs.append((s[idx], k0, k1))
+            if not ivs:
                 continue
-            s = np.concatenate(S)
-            idx, k0, k1 = painter.intervals(rho[s], phi[s], *(np.concatenate(x) for x in zip(*rects, strict=True)))
-            iv = (s[idx], k0, k1)
+            iv = tuple(np.concatenate(x) for x in zip(*ivs, strict=False))
             near_L[:, j] |= painter.aggregate(rows, iv, n)
             kept[i, j] = (rows, el, iv)
             g, cp = lev.geom[el], lev.comp[el]
             good = (cp >= 0) & outside_ok[i, j][rows, np.maximum(cp, 0)]
-            S, rects = [], []
             for lo, hi in boxes[j]["inner"]:
                 lo, hi = lo[rows], hi[rows]
                 s = np.flatnonzero(good & (loc[:, 1] >= lo[:, 1] + g) & (loc[:, 1] <= hi[:, 1] - g))
-                if len(s):
-                    S.append(s), rects.append(_rect(lo[s], hi[s], -g[s], outer=False))
-            if S:
-                s = np.concatenate(S)
-                iv_in = painter.intervals(rho[s], phi[s], *(np.concatenate(x) for x in zip(*rects, strict=True)))
-                in_L[:, j] |= painter.aggregate(rows[s], iv_in, n)
+                if len(s) == 0:
+                    continue
+                Xi, Z0i, Z1i = _rect(lo[s], hi[s], -g[s], outer=False)
+                in_L[:, j] |= painter.aggregate(rows[s], painter.intervals(rho[s], phi[s], Xi, Z0i, Z1i), n)
         # at an open angle every sphere near the part was refined to this level, so near_L
         # and in_L are this level's exact certificates there
         coll |= open_ & in_L
