@@ -201,6 +201,19 @@ def below_floor(gripper, T_world_grasp0: np.ndarray, angles, width_m) -> np.ndar
 
 
 # --------------------------------------------------------------------------- a scene's pairs
+def analysis_angles(stored) -> np.ndarray:
+    """The approach angles (A,) float64 a label file's float32 ``approach_angles`` stand for: the
+    analysis' evenly spaced angles (:func:`datagen.geometry.approach_angles`) where the file's are
+    exactly those rounded to float32, else the file's as stored. The hand poses are then the very
+    poses the analysis asked about the object alone, and the collision checks see evenly spaced
+    angles (their certificates' fast path: runs of angles instead of every angle tried)."""
+    a = np.asarray(stored)
+    nominal = geo.approach_angles(len(a))
+    if a.ndim == 1 and np.array_equal(a.astype(np.float32), nominal.astype(np.float32)):
+        return nominal
+    return a.astype(np.float64)
+
+
 def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     """Labelled pairs of the kept objects in the world frame, with kinds and approach_free.
 
@@ -218,7 +231,7 @@ def scene_pairs(cfg, records, labels, drop, rng, gripper) -> dict:
     for new_k, k in enumerate(kept):  # loop over objects; each object's pairs are vectorised
         rec = records[k]
         lab = labels[rec.id]
-        a = np.asarray(lab["approach_angles"], dtype=np.float64)
+        a = analysis_angles(lab["approach_angles"])
         if angles is None:
             angles = a
         elif a.shape != angles.shape or not np.allclose(a, angles):

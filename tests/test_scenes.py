@@ -580,3 +580,23 @@ def test_kinds_need_one_angle_both_physically_good_and_free_in_the_scene():
     # pair 0 held only at angle 0, which collides in the scene; pair 1 held at a free angle
     assert kind.tolist() == [KIND_COLLIDES, KIND_POSITIVE, KIND_FAILED, 255]
     assert assign_kinds(label, tried, free).tolist()[:2] == [KIND_POSITIVE, KIND_POSITIVE]
+
+
+def test_label_file_angles_stand_for_the_analysis_evenly_spaced_angles():
+    """A label file stores the analysis' approach angles as float32; the scene stage asks its
+    collision checks at the angles they stand for (geo.approach_angles, exactly evenly spaced,
+    the poses the analysis asked), which the checkers' certificates paint as runs of angles; the
+    float32 values are not evenly spaced to float64 precision and would be tried one by one.
+    Angles that are not those rounded are taken as stored."""
+    from datagen.collision.certificates import _Painter
+    from datagen.pairs import analysis_angles
+
+    nominal = geo.approach_angles(64)
+    stored = nominal.astype(np.float32)
+    assert not np.array_equal(stored.astype(np.float64), nominal)
+    a = analysis_angles(stored)
+    assert a.dtype == np.float64 and np.array_equal(a, nominal)
+    assert _Painter(a).uniform and not _Painter(stored.astype(np.float64)).uniform
+    for other in (geo.approach_angles(64, np.pi).astype(np.float32), stored[:-1], np.float32([0.1, 0.2, 0.4])):
+        b = analysis_angles(other)
+        assert b.dtype == np.float64 and np.array_equal(b, other.astype(np.float64))
