@@ -264,6 +264,22 @@ def wall_gaps(world) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return idx, gaps[np.arange(len(w)), w], normals[w]
 
 
+def _wall_side(world, k: int, normal: np.ndarray) -> tuple:
+    """What a push start of object ``k`` off the wall with inward normal ``normal`` is built from:
+    (its true posed mesh, the normal n (3,), the wall's tangent (3,), the mesh's box centre (3,),
+    its extent towards the wall from that centre, a third of its width along the wall, and the
+    grasp frame's rotation (3,3): approach straight down, the closed fingers' pads along n)."""
+    meshes, _ = world.true_meshes(np.arange(len(world.records)) == k)
+    v = meshes[0].vertices
+    n = np.asarray(normal, dtype=np.float64)
+    tangent = np.array([-n[1], n[0], 0.0])
+    centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
+    reach = float(np.max(-(v - centre) @ n))  # the object's extent towards the wall
+    side = float(np.ptp(v @ tangent)) / 3.0
+    zaxis = np.array([0.0, 0.0, -1.0])
+    return meshes[0], n, tangent, centre, reach, side, np.stack([n, np.cross(zaxis, n), zaxis], axis=1)
+
+
 def push_frames(world, k: int, normal: np.ndarray, heights: int = 6) -> np.ndarray:
     """(3H,4,4) push starts (grasp frames, fingertip centre) for object ``k`` and the inward
     normal of its wall: approach straight down, the closed fingers' side (the pads' width, along
@@ -272,15 +288,9 @@ def push_frames(world, k: int, normal: np.ndarray, heights: int = 6) -> np.ndarr
     object's middle up to 5 mm below its top, middle first, in front of the object's centre and
     then a third of its width to either side along the wall (an irregular object touching the
     wall at one place leaves room beside it)."""
-    g = world.gripper
-    meshes, _ = world.true_meshes(np.arange(len(world.records)) == k)
-    v = meshes[0].vertices
-    n = np.asarray(normal, dtype=np.float64)
-    tangent = np.array([-n[1], n[0], 0.0])
-    centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
-    reach = float(np.max(-(v - centre) @ n))  # the object's extent towards the wall
-    side = float(np.ptp(v @ tangent)) / 3.0
-    hx = float(np.abs(GripperPoints(g, 0.003).finger[:, 0]).max())  # the closed fingers' half width along x
+    mesh, n, tangent, centre, reach, side, R = _wall_side(world, k, normal)
+    v = mesh.vertices
+    hx = float(np.abs(GripperPoints(world.gripper, 0.003).finger[:, 0]).max())  # the closed fingers' half width along x
     half = 0.5 * np.asarray(world.cfg.scenes.tray_size_m, dtype=np.float64)
     wall = -half @ np.abs(n[:2])  # the wall's inner face, along n from the tray centre
     xy = centre[:2] - (reach + hx + PUSH_CLEARANCE_M) * n[:2]
@@ -289,8 +299,6 @@ def push_frames(world, k: int, normal: np.ndarray, heights: int = 6) -> np.ndarr
     z_lo = max(0.5 * (v[:, 2].min() + v[:, 2].max()), PUSH_MIN_TIP_Z_M)
     z = np.linspace(z_lo, max(z_lo, v[:, 2].max() - 0.005), heights)
     pos = np.concatenate([np.repeat(xy, heights, axis=0), np.tile(z, 3)[:, None]], axis=1)  # (3H,3)
-    zaxis = np.array([0.0, 0.0, -1.0])
-    R = np.stack([n, np.cross(zaxis, n), zaxis], axis=1)
     return geo.make_transform(np.broadcast_to(R, (len(pos), 3, 3)), pos)
 
 
@@ -304,14 +312,8 @@ def top_frames(world, k: int, normal: np.ndarray) -> tuple[np.ndarray, np.ndarra
     straight down), ``above`` :data:`TOP_CLEAR_M` above it (the pose whose descent is checked).
     Starts where no ray meets the object are left out."""
     g = world.gripper
-    meshes, _ = world.true_meshes(np.arange(len(world.records)) == k)
-    mesh = meshes[0]
+    mesh, n, tangent, centre, reach, side, R = _wall_side(world, k, normal)
     v = mesh.vertices
-    n = np.asarray(normal, dtype=np.float64)
-    tangent = np.array([-n[1], n[0], 0.0])
-    centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
-    reach = float(np.max(-(v - centre) @ n))
-    side = float(np.ptp(v @ tangent)) / 3.0
     # the closed fingers in the grasp frame: half sizes of their footprint, their reach below the tip centre
     fp = GripperPoints(g, 0.003).finger @ g.T_grasp_hand[:3, :3].T + g.T_grasp_hand[:3, 3]
     hx, hy, below = float(np.abs(fp[:, 0]).max()), float(np.abs(fp[:, 1]).max()), float(fp[:, 2].max())
@@ -328,8 +330,7 @@ def top_frames(world, k: int, normal: np.ndarray) -> tuple[np.ndarray, np.ndarra
     top = top.reshape(len(xy), len(foot)).max(axis=1)
     keep = np.isfinite(top)
     xy, top = xy[keep], top[keep]
-    zaxis = np.array([0.0, 0.0, -1.0])
-    R = np.broadcast_to(np.stack([n, np.cross(zaxis, n), zaxis], axis=1), (len(xy), 3, 3))
+    R = np.broadcast_to(R, (len(xy), 3, 3))
     z = np.maximum(top + below - TOP_PRESS_M, PUSH_MIN_TIP_Z_M)
     pressed = geo.make_transform(R, np.concatenate([xy, z[:, None]], axis=1))
     above = geo.make_transform(R, np.concatenate([xy, (top + below + TOP_CLEAR_M)[:, None]], axis=1))
