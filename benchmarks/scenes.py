@@ -14,7 +14,9 @@ the CPU seconds per scene against the target (0.6 s at 4 mm, 1 s at 3 mm; ``cpu_
 same run (``limits``: the step's seconds per scene, the limit's, their ratio):
 
 * render: bare MuJoCo depth renders of the same scene (no noise, one renderer kept), per frame;
-* fuse: one float32 add over the whole volume per frame (a single pass over the voxels);
+* fuse: one float32 add over the whole volume per frame (a single pass over the voxels); beside
+  it the compiled CPU loop against the torch array code it replaces, on one scene's frames
+  (``fuse_array_code_vs_compiled``);
 * transfer_collision: plain FCL (``in_collision_fcl``: one ``fcl.collide`` per part and item)
   on a sample of the very poses the scenes' checkers were asked, at its rate, for every pose
   asked (``collision_checkers_s_per_scene``: the checkers' own share of the step, and
@@ -139,6 +141,39 @@ def bare_render_rate(cfg, records, rng, frames=20) -> tuple[float, float]:
     finally:
         renderer.close()
     return render_rate, step_rate
+
+
+def fuse_rates(cfg, records, rng, repeats: int = 3) -> tuple[float, float]:
+    """(compiled, torch) fusion seconds per frame on one scene's rendered, noisy frames: the CPU
+    fusion loop (``datagen.kernels``) and the torch array code it replaces (``DATAGEN_KERNELS=0``),
+    alternated ``repeats`` times, the best of each."""
+    import os
+
+    from datagen.scene import camera_poses, drop_objects, render_frames
+    from datagen.tsdf import TSDFVolume
+
+    pool = [records[i] for i in rng.integers(0, len(records), size=cfg.scenes.object_counts[0])]
+    drop = drop_objects(pool, rng, cfg.scenes, cfg.camera, timestep=cfg.scenes.timestep_s)
+    Ts = camera_poses(cfg, rng)
+    depths, K = render_frames(drop, cfg, Ts, rng)
+    best = {"1": float("inf"), "0": float("inf")}
+    before = os.environ.get("DATAGEN_KERNELS")
+    try:
+        for _ in range(repeats):
+            for flag in best:
+                os.environ["DATAGEN_KERNELS"] = flag
+                vol = TSDFVolume.from_config(cfg.volume, "cpu")
+                vol.integrate(depths[0], K, Ts[0])  # the first frame (a compile or cache load) untimed
+                t0 = time.process_time()
+                for d, T in zip(depths, Ts, strict=True):
+                    vol.integrate(d, K, T)
+                best[flag] = min(best[flag], (time.process_time() - t0) / len(depths))
+    finally:
+        if before is None:
+            os.environ.pop("DATAGEN_KERNELS", None)
+        else:
+            os.environ["DATAGEN_KERNELS"] = before
+    return best["1"], best["0"]
 
 
 class PoseRecorder:
@@ -305,6 +340,7 @@ def main(argv=None) -> dict:
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         n = counts["scenes"]
         render_rate, step_rate = bare_render_rate(cfg, records, rng, args.frames)
+        fuse_compiled, fuse_array = fuse_rates(cfg, records, rng)
         passes = add_rate(cfg.volume.shape)
         fcl_rate = poses.fcl_rate(rng, sample=300 if args.smoke else 3000)
         reads = read_rates(Path(unit.output))
@@ -345,6 +381,10 @@ def main(argv=None) -> dict:
         "render_vs_bare": round((frames_fused / counts["render_s"]) / render_rate, 3),
         "fuse_ms_per_frame": round(1000 * counts["fuse_s"] / frames_fused, 2),
         "fuse_in_volume_add_passes": round((counts["fuse_s"] / frames_fused) * passes, 1),
+        # the CPU fusion loop against the torch array code on the same frames (CPU seconds, best of 3)
+        "fuse_compiled_ms_per_frame": round(1000 * fuse_compiled, 2),
+        "fuse_array_code_ms_per_frame": round(1000 * fuse_array, 2),
+        "fuse_array_code_vs_compiled": round(fuse_array / fuse_compiled, 2) if fuse_compiled > 0 else None,
         "drop_mj_steps_per_s": round(step_rate, 0),
         "limits": {
             "render": limit("render", args.frames / render_rate),

@@ -18,7 +18,9 @@ matmul); the depth image gets a zero border so out-of-image voxels read "no retu
 bounds masks; masks are float32 (torch's CPU comparisons into float are several times faster
 than into bool); slabs whose 8 corners project outside the image are skipped; and on the CPU the
 volume is swept in x-slabs of ``slab_voxels`` so each slab's temporaries stay in cache. About 12
-float passes over the volume per frame.
+float passes over the volume per frame. On the CPU the same operations run compiled, one visit per
+voxel (:mod:`datagen.kernels`; the volume bit for bit the torch code's, which stays the
+reference, the GPU's path, and the CPU's with ``DATAGEN_KERNELS=0``).
 
 Lookups (every reader of a volume goes through :class:`TSDFVolume`: the detector, the eval
 loop, the scene stage's observed flags): a volume built from stored arrays
@@ -97,6 +99,9 @@ class TSDFVolume:
         self._mask = torch.empty((s, Y, Z), dtype=torch.float32, device=dev)
         self._tmp_mask = torch.empty((s, Y, Z), dtype=torch.float32, device=dev)
         self._padded = None  # the depth image with its zero border, kept for the next frame of that size
+        from datagen import kernels
+
+        self._kernel = self.device.type == "cpu" and kernels.enabled()  # the compiled loop (datagen.kernels)
         self.unseen_free_beyond_m = None  # unseen voxels occupied for the free tests (see from_arrays)
 
     def _geometry(self, origin, voxel_size_m, truncation_m, floor_z=None, outside_free_above_z=None) -> None:
@@ -242,25 +247,34 @@ class TSDFVolume:
         trunc = self.truncation_m
         # a return d = 0 gives sdf = -z < -trunc, so "sdf >= -trunc" alone also rejects no-returns
         near = max(float(near_m), 1.01 * trunc)
-        corners_yz = np.array([[M[:, 1] * ramps[1][a] + M[:, 2] * ramps[2][c] + b for a in (0, -1)] for c in (0, -1)])
-        corners_yz = corners_yz.reshape(-1, 3)  # (4, 3) rows (u z, v z, z) at the 4 y-z corners
-        for i0 in range(0, X, self.slab):
+        modes = self._slab_modes(M, b, ramps, near, W, H)
+        if self._kernel:
+            from datagen import kernels
+
+            kernels.fuse(
+                self._tsdf_t.numpy(),
+                self._weight_t.numpy(),
+                depth_flat.numpy(),
+                [t.numpy() for t in yz],
+                [t.numpy() for t in xs],
+                modes,
+                self.slab,
+                near,
+                trunc,
+                W,
+                H,
+            )
+            self.frames += 1
+            return
+        for s, mode in enumerate(modes.tolist()):
+            if mode == 0:
+                continue
+            i0 = s * self.slab
             i1 = min(X, i0 + self.slab)
             n = i1 - i0
-            # slab culling from its 8 corners (a box projects inside the hull of its corners when
-            # it is in front of the camera): skip slabs outside the image or behind the camera
-            cx = np.concatenate([corners_yz + M[:, 0] * ramps[0][i0], corners_yz + M[:, 0] * ramps[0][i1 - 1]])
-            zc = cx[:, 2]
-            z_min = zc.min()  # an affine function's minimum is at a corner
-            if zc.max() <= near:
-                continue
-            if zc.min() > near:
-                uc, vc = cx[:, 0] / zc, cx[:, 1] / zc
-                if uc.max() < 0 or uc.min() >= W or vc.max() < 0 or vc.min() >= H:
-                    continue
             uz, vz, z = (torch.add(yz[r][None, :, :], xs[r][i0:i1, None, None], out=self._buf[r][:n]) for r in range(3))
             m = self._mask[:n]
-            behind = z_min <= near
+            behind = mode == 2
             if behind:  # rare: part of the slab too near the camera
                 zmask = torch.ge(z, near, out=self._tmp_mask[:n])
                 z.clamp_(min=near)
@@ -278,6 +292,33 @@ class TSDFVolume:
             wt = torch.clamp(w, min=1.0, out=self._buf[0][:n])
             self._tsdf_t[i0:i1].lerp_(obs, m.div_(wt))
         self.frames += 1
+
+    def _slab_modes(self, M, b, ramps, near, W, H) -> np.ndarray:
+        """Per x-slab: 0 culled (its 8 corners behind the camera or projecting outside the
+        image: a box projects inside the hull of its corners when it is in front of the camera),
+        1 in front of the camera, 2 partly nearer than ``near`` (int8, all slabs at once)."""
+        X, Y, Z = self.shape
+        starts = np.arange(0, X, self.slab)
+        ends = np.minimum(X, starts + self.slab) - 1
+        corners_yz = np.array([[M[:, 1] * ramps[1][a] + M[:, 2] * ramps[2][c] + b for a in (0, -1)] for c in (0, -1)])
+        corners_yz = corners_yz.reshape(-1, 3)  # (4, 3) rows (u z, v z, z) at the 4 y-z corners
+        cx = np.concatenate(
+            [
+                corners_yz[None] + (M[:, 0] * ramps[0][starts][:, None])[:, None],
+                corners_yz[None] + (M[:, 0] * ramps[0][ends][:, None])[:, None],
+            ],
+            axis=1,
+        )  # (slabs, 8, 3)
+        zc = cx[..., 2]
+        z_min = zc.min(axis=1)  # an affine function's minimum is at a corner
+        modes = np.where(z_min <= near, 2, 1).astype(np.int8)
+        modes[zc.max(axis=1) <= near] = 0
+        front = z_min > near
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uc, vc = cx[..., 0] / zc, cx[..., 1] / zc
+        outside = (uc.max(axis=1) < 0) | (uc.min(axis=1) >= W) | (vc.max(axis=1) < 0) | (vc.min(axis=1) >= H)
+        modes[front & outside] = 0
+        return modes
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
         """(tsdf float16 (X,Y,Z), weight uint8 (X,Y,Z), saturating at 255) on the host."""

@@ -95,6 +95,54 @@ def test_layout_slabs_and_device_agree(sphere_frames):
     assert np.allclose(c[2, 5, 7], vol.origin + (np.array([2, 5, 7]) + 0.5) * cfg.voxel_size_m)
 
 
+def _look_at(eye, target):
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+def test_compiled_fusion_matches_the_array_code(sphere_frames, monkeypatch):
+    """The compiled CPU loop (datagen.kernels) fuses the very volume the torch passes do, bit for
+    bit, over slabs culled, slabs in front of the camera and slabs partly too near it (a camera
+    inside the volume), noisy frames with holes, weights past 2 (lerp's fused-multiply-add side)."""
+    from datagen import kernels
+    from datagen.render import add_depth_noise
+
+    if not kernels.enabled():
+        pytest.skip("numba is not installed")
+    depths, K, Ts = sphere_frames
+    cfg = small_cfg()
+    rng = np.random.default_rng(5)
+    frames = [(add_depth_noise(d, rng), T) for d, T in zip(depths, Ts, strict=False)]
+    inside = _look_at(np.array([0.0, 0.0, 0.05]), CENTRE + [0.1, 0.0, 0.0])  # in the volume, looking out along x
+    edge = _look_at(np.array([0.3, 0.2, 0.3]), np.array([0.12, 0.12, 0.0]))  # sees a corner only
+    for T in (inside, edge):
+        d = rng.uniform(0.02, 0.4, (H, W)).astype(np.float32)
+        d[rng.random((H, W)) < 0.2] = 0.0
+        frames.append((d, T))
+    out, modes = [], set()
+    for flag in ("0", "1"):
+        monkeypatch.setenv("DATAGEN_KERNELS", flag)
+        vol = TSDFVolume.from_config(cfg, "cpu")
+        assert vol._kernel == (flag == "1")
+        for d, T in frames:
+            vol.integrate(d, K, T)
+            M = K @ T[:3, :3].T
+            near = max(1e-3, 1.01 * vol.truncation_m)
+            ramps = [r.numpy() for r in vol._ramp]
+            modes.update(vol._slab_modes(M, M @ (vol.origin - T[:3, 3]), ramps, near, W, H).tolist())
+        out.append((vol.tsdf.copy(), vol.weight.copy()))
+    assert modes == {0, 1, 2}  # every kind of slab was met
+    assert out[0][1].max() > 2  # running averages past the lerp's exact half
+    assert np.array_equal(out[0][1], out[1][1])
+    assert np.array_equal(out[0][0], out[1][0])
+
+
 @pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="no CUDA device")
 def test_cuda_matches_cpu(sphere_frames):
     depths, K, Ts = sphere_frames
