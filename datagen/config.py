@@ -510,6 +510,7 @@ HASH_OMITTED_AT = {
     "eval.on_no_grasp": "stop",
     "eval.push_m": 0.04,
     "eval.push_from": "side",
+    "eval.push_skip_unmoved": False,
     "eval.unobserved": "occupied",
     "eval.unobserved_margin_m": 0.02,
     # the labelling rule before the cost rules (labeling/schedule.py): every trial run in full,

@@ -352,3 +352,49 @@ def test_stage_eval_with_unseen_space_far_from_surfaces_free(object_set):
     far = json.loads((out / "eval" / "unseen-far" / "results.json").read_text())
     assert far["config_hash"] != plain["config_hash"]
     assert [r["objects"] for r in far["rounds"]] == [r["objects"] for r in plain["rounds"]]
+
+
+@pytest.mark.parametrize("skip", [False, True])
+def test_an_object_a_push_left_in_place_is_not_pushed_again_with_push_skip_unmoved(object_set, skip):
+    """eval.push_skip_unmoved: the box 1 mm from the -x wall (no side start) is pushed from its
+    flat top, which the fingers only rub (in MuJoCo it moves less than LEFT_IN_PLACE_M off the
+    wall); at the next stop the option pushes the sphere at the +x wall instead, where without it
+    the same box is pushed again."""
+    from training.evaluate import Evaluator
+    from training.nograsp import LEFT_IN_PLACE_M
+
+    half, r = 0.192, 0.5 * 0.067712573
+    box_half = 0.5 * 0.058613143
+    cfg, recs, w = placed(object_set, [0, 2], [(-half + 0.001 + box_half, 0.0), (half - 0.012 - r, 0.0)])
+    try:
+        cfg.eval.push_from = "side_top"
+        cfg.eval.push_skip_unmoved = skip
+        ev = Evaluator(w, None, "single", cfg)
+        ev._left_in_place = set()
+        ev.volume.reset()
+        depth, T_wc = w.render_depth(np.random.default_rng(0))
+        ev.volume.integrate(depth, w.K, T_wc)
+        acq = type("Stop", (), {"blocked": None})()
+        first = ev._push(acq)
+        assert first["done"] and first["object"] == recs[0].id and first["start"] == "top"
+        assert first["moved_off_wall_m"] < LEFT_IN_PLACE_M and first.get("left_in_place")
+        second = ev._push(acq)
+        assert second["done"]
+        if skip:
+            assert second["object"] == recs[1].id and second["skipped_left_in_place"] == 1
+        else:
+            assert second["object"] == recs[0].id and "skipped_left_in_place" not in second
+    finally:
+        w.close()
+
+
+def test_push_skip_unmoved_is_in_the_eval_hash_only_when_on():
+    from datagen.config import stage_hash_of
+
+    cfg = Config()
+    d = cfg.to_dict()
+    base = stage_hash(cfg, "eval")
+    del d["eval"]["push_skip_unmoved"]
+    assert stage_hash_of("eval", d) == base  # an eval made before the option hashes the same
+    cfg.eval.push_skip_unmoved = True
+    assert stage_hash(cfg, "eval") != base

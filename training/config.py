@@ -200,6 +200,10 @@ class EvalConfig:
     # | side_top (where no side start is free, the fingers pressed on the object's top at its wall
     # side, moving off the wall: an object against the wall leaves no room beside it)
     push_from: str = "side"
+    # on_no_grasp=push: an object a push left in place (moved off its wall less than
+    # training.nograsp.LEFT_IN_PLACE_M, e.g. a flat top only rubbed) is not pushed again in that
+    # round; the next object at a wall is tried instead (false: it may be pushed again at the next stop)
+    push_skip_unmoved: bool = False
     # space no view has seen, for the approach screen: occupied (every unseen voxel) | far_free
     # (unseen voxels farther than eval.unobserved_margin_m from every seen occupied voxel are
     # free; nearer ones, and those below the floor, occupied): a lever against the stops unseen

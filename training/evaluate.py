@@ -447,15 +447,23 @@ class Evaluator:
         whose best candidates the wall blocked first), the objects it pushed out of the tray
         removed. Returns what was done."""
         from training.approach import GripperPoints
-        from training.nograsp import push_start, wall_blocked_objects
+        from training.nograsp import LEFT_IN_PLACE_M, push_start, wall_blocked_objects
 
         w = self.world
         gp = getattr(self.detector, "points", None) or GripperPoints(w.gripper, self.cfg.eval.point_spacing_m)
         walled = wall_blocked_objects(w, self._grid(), gp, acq.blocked)
-        st = push_start(w, walled, top=self.cfg.eval.push_from == "side_top")
+        skip = self._left_in_place if self.cfg.eval.push_skip_unmoved else ()
+        st = push_start(w, walled, top=self.cfg.eval.push_from == "side_top", skip=skip)
         info: dict = {"action": "push", "object": None, "done": False, "at_wall": st["at_wall"], "wall_blocked": len(walled)}
+        if st["skipped"]:
+            info["skipped_left_in_place"] = st["skipped"]
         if st["object"] < 0:
-            info["reason"] = "no object at a wall" if not st["at_wall"] else "no free push start"
+            if st["at_wall"]:
+                info["reason"] = "no free push start"
+            else:
+                info["reason"] = (
+                    "every object at a wall left in place by a push before" if st["skipped"] else "no object at a wall"
+                )
             return info
         k = st["object"]
         warn0 = np.array([wn.number for wn in w.data.warning])
@@ -473,6 +481,9 @@ class Evaluator:
             moved_off_wall_m=round(float(moved[:2] @ st["normal"][:2]), 5),
             fell_out=np.flatnonzero(out_of_tray).tolist(),
         )
+        if float(moved[:2] @ st["normal"][:2]) < LEFT_IN_PLACE_M and w.present[k]:
+            self._left_in_place.add(int(k))
+            info["left_in_place"] = True
         if new.any() or not res["finite"]:
             info["sim_warnings"] = [mjcf_warning_name(i) for i in np.flatnonzero(new)]
         w.set_hand(w.start_pose(), w.gripper.max_opening_m)
@@ -505,6 +516,7 @@ class Evaluator:
         w = self.world
         t = _Tally()
         actions: list[dict] = []
+        self._left_in_place = set()  # objects a push of this round left in place (eval.push_skip_unmoved)
         end, used, unresolved = "max_attempts", 0, 0
         while used < budget:  # stops
             info = self._act(acq, first + used, t, max_failures, rng)

@@ -38,7 +38,9 @@ there; ``eval.on_no_grasp`` says what it does instead, reported *beside* the pla
   is pushed from its top instead (:func:`top_frames`): the closed fingers come down on its wall
   side until their lowest point is :data:`TOP_PRESS_M` below the highest surface under them and
   move off the wall from there (a rounded top is pushed down and away, the way a hand rolls a
-  ball off a wall; a flat top is only rubbed, friction being alike on both sides of it).
+  ball off a wall; a flat top is only rubbed, friction being alike on both sides of it). With
+  ``eval.push_skip_unmoved`` an object a push of the round left in place (moved off its wall less
+  than :data:`LEFT_IN_PLACE_M`) is not pushed again in that round: the next object at a wall is.
 
 Heavy imports (scipy, trimesh) are inside the functions.
 """
@@ -57,6 +59,7 @@ NEIGHBOURS_TRIED = 3  # blocking objects tried in turn until the detector grasps
 NEAR_WALL_M = 0.02  # an object this near a wall's inner face is "at the wall" (push)
 PUSH_CLEARANCE_M = 0.003  # the closed fingers start this far from the object's wall-side extent
 PUSH_MIN_TIP_Z_M = 0.012  # the fingertip centre at least this high (the pads reach 9 mm below it)
+LEFT_IN_PLACE_M = 0.005  # a push that moved its object less than this off the wall left it in place
 TOP_PRESS_M = 0.004  # push from the top: the fingers' lowest point this far below the surface under them
 TOP_CLEAR_M = 0.002  # its descent is checked free down to this far above that surface
 TOP_INSETS_M = (0.012, 0.016, 0.020)  # the fingers' centre this far inside the object's wall-side extent
@@ -354,13 +357,15 @@ def free_descent(world, checker, T: np.ndarray, steps: int = 6) -> np.ndarray:
     return ~hit.reshape(H, steps).any(axis=1)
 
 
-def push_start(world, first: list[int] | tuple = (), top: bool = False) -> dict:
+def push_start(world, first: list[int] | tuple = (), top: bool = False, skip=()) -> dict:
     """The push to make: ``{"object": index or -1, "gap_m", "normal", "T_world_grasp" (4,4) or
-    None, "start": "side" | "top" | None, "at_wall": objects considered}``. The objects
-    ``first`` (those whose best candidates the wall blocked, :func:`wall_blocked_objects`) are
-    tried first, then those within :data:`NEAR_WALL_M` of a wall, nearest first; the first with a
-    free start is pushed along its nearest wall's inward normal. With ``top``, an object without
-    a free start beside it is offered its top starts (:func:`top_frames`) before the next one."""
+    None, "start": "side" | "top" | None, "at_wall": objects considered, "skipped": objects at a
+    wall left out}``. The objects ``first`` (those whose best candidates the wall blocked,
+    :func:`wall_blocked_objects`) are tried first, then those within :data:`NEAR_WALL_M` of a
+    wall, nearest first; the first with a free start is pushed along its nearest wall's inward
+    normal. With ``top``, an object without a free start beside it is offered its top starts
+    (:func:`top_frames`) before the next one. Objects in ``skip`` (world indices: those an
+    earlier push left in place, ``eval.push_skip_unmoved``) are not considered."""
     from datagen.collision import HandCollisionChecker
 
     checker = HandCollisionChecker(world.gripper)  # its own: the world's checker caches its scene
@@ -368,8 +373,18 @@ def push_start(world, first: list[int] | tuple = (), top: bool = False) -> dict:
     row = {int(k): i for i, k in enumerate(idx)}
     order = np.argsort(gap, kind="stable")
     near = [int(idx[i]) for i in order if gap[i] <= NEAR_WALL_M]
-    at = [row[k] for k in dict.fromkeys([int(k) for k in first if int(k) in row] + near)]
-    out: dict = {"object": -1, "gap_m": None, "normal": None, "T_world_grasp": None, "start": None, "at_wall": len(at)}
+    skip = {int(k) for k in skip}
+    candidates = list(dict.fromkeys([int(k) for k in first if int(k) in row] + near))
+    at = [row[k] for k in candidates if k not in skip]
+    out: dict = {
+        "object": -1,
+        "gap_m": None,
+        "normal": None,
+        "T_world_grasp": None,
+        "start": None,
+        "at_wall": len(at),
+        "skipped": len(candidates) - len(at),
+    }
     for i in at:  # the objects at a wall (few), in that order
         T = push_frames(world, int(idx[i]), normal[i])
         ok = free_descent(world, checker, T)
