@@ -47,7 +47,7 @@ def _numba():
 def _compiled() -> dict:
     numba = _numba()
     njit = numba.njit(
-        cache=os.environ.get("DATAGEN_KERNELS_CACHE", "1") != "0",
+        cache=True,
         nogil=True,
         boundscheck=False,
         fastmath=False,
