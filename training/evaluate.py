@@ -123,6 +123,7 @@ class Evaluator:
         self.cfg = cfg
         self.frames = int(cfg.eval.frames)
         self.volume = TSDFVolume.from_config(cfg.volume, device="cpu")
+        self._left_in_place: set[int] = set()  # objects a push of the round left in place (eval.push_skip_unmoved)
         self.checker = world.hand_checker()
         self.wall_top = world.wall_height_m + 0.005
 
