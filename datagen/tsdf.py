@@ -38,6 +38,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from datagen import kernels
 from datagen.runtime import resolve_device
 
 
@@ -99,8 +100,6 @@ class TSDFVolume:
         self._mask = torch.empty((s, Y, Z), dtype=torch.float32, device=dev)
         self._tmp_mask = torch.empty((s, Y, Z), dtype=torch.float32, device=dev)
         self._padded = None  # the depth image with its zero border, kept for the next frame of that size
-        from datagen import kernels
-
         self._kernel = self.device.type == "cpu" and kernels.enabled()  # the compiled loop (datagen.kernels)
         self.unseen_free_beyond_m = None  # unseen voxels occupied for the free tests (see from_arrays)
 
@@ -249,8 +248,6 @@ class TSDFVolume:
         near = max(float(near_m), 1.01 * trunc)
         modes = self._slab_modes(M, b, ramps, near, W, H)
         if self._kernel:
-            from datagen import kernels
-
             kernels.fuse(
                 self._tsdf_t.numpy(),
                 self._weight_t.numpy(),

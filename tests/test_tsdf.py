@@ -95,17 +95,6 @@ def test_layout_slabs_and_device_agree(sphere_frames):
     assert np.allclose(c[2, 5, 7], vol.origin + (np.array([2, 5, 7]) + 0.5) * cfg.voxel_size_m)
 
 
-def _look_at(eye, target):
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    T[:3, 3] = eye
-    return T
-
-
 def test_compiled_fusion_matches_the_array_code(sphere_frames, monkeypatch):
     """The compiled CPU loop (datagen.kernels) fuses the very volume the torch passes do, bit for
     bit, over slabs culled, slabs in front of the camera and slabs partly too near it (a camera
@@ -119,8 +108,8 @@ def test_compiled_fusion_matches_the_array_code(sphere_frames, monkeypatch):
     cfg = small_cfg()
     rng = np.random.default_rng(5)
     frames = [(add_depth_noise(d, rng), T) for d, T in zip(depths, Ts, strict=False)]
-    inside = _look_at(np.array([0.0, 0.0, 0.05]), CENTRE + [0.1, 0.0, 0.0])  # in the volume, looking out along x
-    edge = _look_at(np.array([0.3, 0.2, 0.3]), np.array([0.12, 0.12, 0.0]))  # sees a corner only
+    inside = geo.look_at(np.array([0.0, 0.0, 0.05]), CENTRE + [0.1, 0.0, 0.0])  # in the volume, looking out along x
+    edge = geo.look_at(np.array([0.3, 0.2, 0.3]), np.array([0.12, 0.12, 0.0]))  # sees a corner only
     for T in (inside, edge):
         d = rng.uniform(0.02, 0.4, (H, W)).astype(np.float32)
         d[rng.random((H, W)) < 0.2] = 0.0

@@ -470,6 +470,7 @@ class Evaluator:
         warn0 = np.array([wn.number for wn in w.data.warning])
         res = w.push(st["T_world_grasp"], self.cfg.eval.push_m, st["normal"])
         moved = res["moved_m"][k]
+        off_wall = float(moved[:2] @ st["normal"][:2])
         out_of_tray = w.present & ~w.in_tray()
         w.remove(out_of_tray)
         new = np.array([wn.number for wn in w.data.warning]) - warn0
@@ -479,10 +480,10 @@ class Evaluator:
             start=st["start"],
             wall_gap_m=round(float(st["gap_m"]), 5),
             moved_m=round(float(np.linalg.norm(moved[:2])), 5),
-            moved_off_wall_m=round(float(moved[:2] @ st["normal"][:2]), 5),
+            moved_off_wall_m=round(off_wall, 5),
             fell_out=np.flatnonzero(out_of_tray).tolist(),
         )
-        if float(moved[:2] @ st["normal"][:2]) < LEFT_IN_PLACE_M and w.present[k]:
+        if off_wall < LEFT_IN_PLACE_M and w.present[k]:
             self._left_in_place.add(int(k))
             info["left_in_place"] = True
         if new.any() or not res["finite"]:
